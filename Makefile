@@ -1,0 +1,31 @@
+# tessera: two commands on a fresh machine with python3 and make.
+#   make demo   set up .venv, simulate a free-hand ceiling campaign, process it end to end
+#   make test   set up .venv (and the browser and database the tests use), run the whole suite
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-stamp
+DEMO_OUT ?= demo-output
+
+.PHONY: demo test install services clean
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/tessera demo --out $(DEMO_OUT)
+
+services:
+	bash deploy/setup-browser.sh
+	bash deploy/setup-postgres.sh
+
+test: $(STAMP) services
+	TESSERA_TEST_ARTIFACTS=$(CURDIR)/test-artifacts $(PY) -m pytest -q -p no:cacheprovider
+
+clean:
+	rm -rf $(VENV) $(DEMO_OUT) test-artifacts

@@ -1,0 +1,1 @@
+"""tessera service: FastAPI front end."""

@@ -1,0 +1,62 @@
+"""One exception hierarchy for the whole project.
+
+Every message is written for the user: what was wrong, in which file, line or parameter, and what
+to do about it. The command line prints ``str(error)`` (one line per problem) and exits non-zero;
+the service turns these into HTTP errors in :mod:`api` only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+class TesseraError(Exception):
+    """Base class of every error tessera raises on purpose (bad input, impossible request)."""
+
+    exit_code = 2
+
+
+class ParameterError(TesseraError, ValueError):
+    """An option or argument has a value that cannot be used."""
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One problem found in an input: the file, optionally the line, and the message."""
+
+    path: Path | str
+    message: str
+    line: int | None = None
+
+    def __str__(self) -> str:
+        where = f"{self.path}:{self.line}" if self.line is not None else f"{self.path}"
+        return f"{where}: {self.message}"
+
+
+class CaptureError(TesseraError):
+    """A capture set failed validation. Holds every problem found, not just the first."""
+
+    def __init__(self, problems: list[Problem] | Problem | str, path: Path | str | None = None):
+        if isinstance(problems, str):
+            problems = [Problem(path or "capture", problems)]
+        elif isinstance(problems, Problem):
+            problems = [problems]
+        self.problems: list[Problem] = list(problems)
+        super().__init__("\n".join(str(p) for p in self.problems))
+
+
+class CalibrationError(TesseraError):
+    """Light or colour calibration could not be done from the images (no sphere, no highlight...)."""
+
+
+class FitError(TesseraError):
+    """A fit cannot be done with the given input and options (for example too few lights)."""
+
+
+class FormatError(TesseraError):
+    """A file tessera reads (a result, an export, a scene, a campaign) is malformed."""
+
+
+class StitchError(TesseraError):
+    """Tiles of a campaign cannot be registered or stitched."""

@@ -1,0 +1,1 @@
+"""File formats: light files, images, capture sets, result groups, scenes, exports."""

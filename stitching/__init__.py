@@ -1,0 +1,1 @@
+"""tessera stitching: register tiles of a campaign, harmonise, blend, write the pyramid."""

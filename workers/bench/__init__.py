@@ -1,0 +1,1 @@
+"""Benchmarks behind ``tessera bench``; shared helpers in :mod:`workers.bench.common`."""

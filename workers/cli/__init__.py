@@ -1,0 +1,102 @@
+"""The ``tessera`` command line.
+
+Each subcommand lives in its own module ``workers/cli/<name>.py`` exposing ``register(app)``.
+Errors: a :class:`pipeline.errors.TesseraError` prints its message (one line per problem) on stderr
+and exits with its ``exit_code``; any other exception prints one line and exits 1. ``--debug``
+shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import sys
+
+import typer
+
+from pipeline.errors import TesseraError
+
+COMMANDS = (
+    "simulate",
+    "check",
+    "lights",
+    "calibrate",
+    "fit",
+    "relight",
+    "quality",
+    "ingest",
+    "export",
+    "stitch",
+    "run",
+    "serve",
+    "bench",
+    "demo",
+)
+
+app = typer.Typer(
+    name="tessera",
+    help="Enhanced RTI (eRTI) of mosaics and glossy surfaces: simulate, calibrate, fit, stitch, export, serve.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+_state = {"debug": False}
+
+
+@app.callback()
+def _main(
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks and debug logging."),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Log progress details."),
+) -> None:
+    _state["debug"] = debug
+    level = logging.DEBUG if debug else (logging.INFO if verbose else logging.WARNING)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+
+
+for _name in COMMANDS:
+    importlib.import_module(f"{__name__}.{_name}").register(app)
+
+
+def _error(message: str) -> None:
+    for line in str(message).splitlines() or [""]:
+        sys.stderr.write(f"tessera: error: {line}\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the console script; returns the exit code."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in args
+    try:
+        app(args=args, prog_name="tessera", standalone_mode=False)
+    except TesseraError as exc:
+        if debug:
+            raise
+        _error(str(exc))
+        return exc.exit_code
+    except (typer.Exit, SystemExit) as exc:
+        code = getattr(exc, "exit_code", None)
+        if code is None:
+            code = exc.code if isinstance(exc.code, int) else 0
+        return int(code or 0)
+    except typer.Abort:
+        _error("aborted")
+        return 130
+    except KeyboardInterrupt:
+        _error("interrupted")
+        return 130
+    except Exception as exc:  # click usage errors and the unexpected
+        import click
+
+        if isinstance(exc, click.exceptions.ClickException):
+            exc.show()
+            return exc.exit_code
+        if debug:
+            raise
+        _error(f"{type(exc).__name__}: {exc} (run with --debug for the traceback)")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

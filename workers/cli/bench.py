@@ -1,0 +1,17 @@
+"""``tessera bench NAME``: benchmarks. Each lives in ``workers/bench/<name>.py`` with ``register(bench_app)``."""
+
+from __future__ import annotations
+
+import importlib
+
+import typer
+
+BENCHMARKS = ("scale", "accuracy", "lights", "stitch", "viewer", "api")
+
+bench_app = typer.Typer(help="Benchmarks; each writes its table into BENCHMARKS.md.", no_args_is_help=True)
+
+
+def register(app: typer.Typer) -> None:
+    for name in BENCHMARKS:
+        importlib.import_module(f"workers.bench.{name}").register(bench_app)
+    app.add_typer(bench_app, name="bench")

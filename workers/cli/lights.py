@@ -1,0 +1,5 @@
+"""`tessera lights` (not yet implemented: registered by the module that implements it)."""
+
+
+def register(app) -> None:
+    """Add this subcommand to the Typer app."""

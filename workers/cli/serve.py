@@ -1,0 +1,5 @@
+"""`tessera serve` (not yet implemented: registered by the module that implements it)."""
+
+
+def register(app) -> None:
+    """Add this subcommand to the Typer app."""
