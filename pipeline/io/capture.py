@@ -1,0 +1,344 @@
+"""Capture sets on disk: a folder of images, one ``.lp`` light file and an optional ``capture.json``.
+
+:func:`open_capture` checks everything before any work starts and reports every problem it finds
+(each naming the file, and the line of the ``.lp``) in one :class:`~pipeline.errors.CaptureError`:
+
+- no ``.lp`` or more than one; the ``.lp``'s own problems (see :mod:`pipeline.io.lp`);
+- a listed image missing; an image that cannot be decoded (truncated, not an image);
+- images of different sizes, channel counts or bit depths (named against the majority);
+- a ``capture.json`` that is not valid JSON or whose fields are wrong, or whose per-light lists
+  (gains, positions) do not have one entry per light.
+
+Reading is lazy: :meth:`CaptureSet.read` decodes one image; :meth:`CaptureSet.load` is the only
+call that holds the whole set in memory.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from collections import Counter
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from pipeline.errors import CaptureError, Problem
+from pipeline.io.images import (
+    RAW_SUFFIXES,
+    ImageInfo,
+    ImageReadError,
+    RawSettings,
+    camera_white_balance,
+    probe_image,
+    read_image,
+    write_image,
+)
+from pipeline.io.lp import read_lp, resolve_image, write_lp
+
+CAPTURE_JSON = "capture.json"
+
+
+class Sphere(BaseModel):
+    """A calibration sphere in the image: centre (cx, cy) = (col, row) and radius, in pixels."""
+
+    model_config = ConfigDict(extra="forbid")
+    cx: float
+    cy: float
+    r: float = Field(gt=0)
+
+
+class CaptureMeta(BaseModel):
+    """The optional ``capture.json`` beside the images (all fields optional)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    source: str = Field("unknown", description="'free-hand' or a dome name such as 'dome:broncolor-48'")
+    encoding: Literal["srgb", "linear"] | None = Field(
+        None, description="how pixel values encode light; default: linear for raw, sRGB otherwise"
+    )
+    spheres: list[Sphere] = Field(default_factory=list)
+    white_region: tuple[int, int, int, int] | None = Field(None, description="x, y, w, h in pixels")
+    light_gains: list[float | tuple[float, float, float]] | None = None
+    light_positions: list[tuple[float, float, float]] | None = Field(
+        None, description="near lights: X, Y, Z in pixels, origin at the image centre, Y up"
+    )
+    sphere_distance: float | None = Field(None, gt=0)
+    focal_length_px: float | None = Field(None, gt=0)
+    pixel_size_mm: float | None = Field(None, gt=0)
+    exposure: dict | None = None
+    notes: str = ""
+
+    @field_validator("white_region")
+    @classmethod
+    def _positive_region(cls, v):
+        if v is not None and (v[2] <= 0 or v[3] <= 0):
+            raise ValueError("width and height must be positive")
+        return v
+
+
+@dataclass
+class CaptureSet:
+    """A validated capture set. Images are read one at a time.
+
+    Attributes
+    ----------
+    lights : ndarray, shape (light, 3)
+        Unit light vectors (x right, y up, z towards the camera).
+    files : list of Path
+        The image of each light, in ``.lp`` order.
+    """
+
+    root: Path
+    lp_path: Path
+    names: list[str]
+    files: list[Path]
+    lights: np.ndarray
+    height: int
+    width: int
+    channels: int
+    dtype: np.dtype
+    meta: CaptureMeta
+    warnings: list[str] = field(default_factory=list)
+    raw: RawSettings | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.height, self.width)
+
+    @property
+    def bit_depth(self) -> int:
+        return int(np.dtype(self.dtype).itemsize * 8)
+
+    @property
+    def is_raw(self) -> bool:
+        return self.raw is not None
+
+    @property
+    def encoding(self) -> str:
+        if self.meta.encoding:
+            return self.meta.encoding
+        return "linear" if self.is_raw else "srgb"
+
+    @property
+    def nbytes(self) -> int:
+        return len(self) * self.height * self.width * self.channels * np.dtype(self.dtype).itemsize
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def read(self, i: int) -> np.ndarray:
+        """Image ``i`` as ``(row, col, channel)`` in the set's dtype."""
+        try:
+            return read_image(self.files[i], raw=self.raw)
+        except ImageReadError as exc:
+            raise CaptureError(Problem(self.files[i], str(exc))) from exc
+
+    def iter_images(self) -> Iterator[np.ndarray]:
+        for i in range(len(self)):
+            yield self.read(i)
+
+    def load(self) -> np.ndarray:
+        """The whole set as ``(light, row, col, channel)``: only when it fits in memory."""
+        out = np.empty((len(self), self.height, self.width, self.channels), dtype=self.dtype)
+        for i in range(len(self)):
+            out[i] = self.read(i)
+        return out
+
+    def subset(self, keep: Sequence[int]) -> "CaptureSet":
+        """The same set restricted to the lights ``keep`` (e.g. to hold some out)."""
+        keep = list(keep)
+        positions = self.meta.light_positions
+        gains = self.meta.light_gains
+        meta = self.meta.model_copy(update={
+            "light_positions": [positions[i] for i in keep] if positions else None,
+            "light_gains": [gains[i] for i in keep] if gains else None,
+        })
+        return CaptureSet(
+            root=self.root, lp_path=self.lp_path, names=[self.names[i] for i in keep],
+            files=[self.files[i] for i in keep], lights=self.lights[keep], height=self.height,
+            width=self.width, channels=self.channels, dtype=self.dtype, meta=meta,
+            warnings=list(self.warnings), raw=self.raw,
+        )
+
+
+def _read_meta(path: Path, problems: list[Problem]) -> CaptureMeta:
+    if not path.exists():
+        return CaptureMeta()
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        problems.append(Problem(path, f"not valid JSON ({exc.msg}, column {exc.colno})", exc.lineno))
+        return CaptureMeta()
+    if not isinstance(data, dict):
+        problems.append(Problem(path, "must hold a JSON object"))
+        return CaptureMeta()
+    try:
+        return CaptureMeta.model_validate(data)
+    except ValidationError as exc:
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+            problems.append(Problem(path, f"field {loc!r}: {err['msg']}"))
+        return CaptureMeta()
+
+
+def find_light_file(root: Path, problems: list[Problem]) -> Path | None:
+    lps = sorted(p for p in root.glob("*.lp") if p.is_file())
+    if not lps:
+        problems.append(Problem(root, "no .lp light file in the capture folder; add one "
+                                      "(or estimate the lights with `tessera lights`)"))
+        return None
+    if len(lps) > 1:
+        problems.append(Problem(root, "more than one .lp light file (" + ", ".join(p.name for p in lps)
+                                + "); keep exactly one"))
+        return None
+    return lps[0]
+
+
+def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool = True) -> CaptureSet:
+    """Open and validate a capture set.
+
+    Parameters
+    ----------
+    path : str or Path
+        The capture folder.
+    lp : str or Path, optional
+        A light file to use instead of the folder's own ``.lp``.
+    decode : bool
+        Decode every image once to find truncated or corrupt files (default). ``False`` reads only
+        headers, for a quick look at very large sets.
+
+    Raises
+    ------
+    CaptureError
+        With every problem found, each naming its file (and ``.lp`` line).
+    """
+    root = Path(path)
+    problems: list[Problem] = []
+    if not root.exists():
+        raise CaptureError(Problem(root, "no such capture folder; check the path"))
+    if not root.is_dir():
+        raise CaptureError(Problem(root, "a capture set is a folder of images with one .lp file; this is a file"))
+    lp_path = Path(lp) if lp is not None else find_light_file(root, problems)
+    meta = _read_meta(root / CAPTURE_JSON, problems)
+    if lp_path is None:
+        raise CaptureError(problems)
+    lightfile = read_lp(lp_path)
+    problems.extend(lightfile.problems)
+    warnings = list(lightfile.warnings)
+
+    files = [resolve_image(lp_path.parent, name) for name in lightfile.names]
+    raw = None
+    infos: dict[int, ImageInfo] = {}
+    for i, f in enumerate(files):
+        line = lightfile.lines[i]
+        if not f.exists():
+            problems.append(Problem(lp_path, f"image {lightfile.names[i]!r} is listed but missing "
+                                             f"(looked for {f}); add it or remove the row", line))
+            continue
+        if raw is None and f.suffix.lower() in RAW_SUFFIXES:
+            try:  # one white balance for the whole set: the first raw image's as-shot one
+                raw = RawSettings(white_balance=camera_white_balance(f))
+            except Exception as exc:
+                problems.append(Problem(f, f"cannot decode the raw image ({exc})"))
+                continue
+        try:
+            infos[i] = probe_image(f, raw=raw, decode=decode)
+        except ImageReadError as exc:
+            problems.append(Problem(f, f"{exc}; replace or re-export it"))
+
+    height = width = channels = 0
+    dtype = np.dtype(np.uint8)
+    if infos:
+        for attr, label in (("size", "size"), ("channels", "channel count"), ("dtype", "bit depth")):
+            def key(info: ImageInfo):
+                return {"size": (info.width, info.height), "channels": info.channels,
+                        "dtype": info.bit_depth}[attr]
+
+            counts = Counter(key(info) for info in infos.values())
+            majority, _ = counts.most_common(1)[0]
+            for i, info in infos.items():
+                if key(info) != majority:
+                    shown = {"size": lambda v: f"{v[0]}x{v[1]}", "channels": str, "dtype": lambda v: f"{v}-bit"}[attr]
+                    problems.append(Problem(files[i], f"{label} {shown(key(info))} differs from the rest of the set "
+                                                      f"({shown(majority)}); every image must match"))
+        first = next(iter(infos.values()))
+        sizes = Counter((v.height, v.width) for v in infos.values()).most_common(1)[0][0]
+        height, width = sizes
+        channels = Counter(v.channels for v in infos.values()).most_common(1)[0][0]
+        dtype = Counter(np.dtype(v.dtype) for v in infos.values()).most_common(1)[0][0] if infos else first.dtype
+
+    n = len(lightfile.names)
+    cj = root / CAPTURE_JSON
+    for fld in ("light_gains", "light_positions"):
+        values = getattr(meta, fld)
+        if values is not None and len(values) != n:
+            problems.append(Problem(cj, f"field {fld!r} has {len(values)} entries for {n} lights; give one per light"))
+    if meta.white_region is not None and infos:
+        x, y, w, h = meta.white_region
+        if x < 0 or y < 0 or x + w > width or y + h > height:
+            problems.append(Problem(cj, f"field 'white_region' {list(meta.white_region)} lies outside the "
+                                        f"{width}x{height} images"))
+    if meta.light_gains is not None:
+        flat = np.asarray([g if isinstance(g, (tuple, list)) else (g, g, g) for g in meta.light_gains], float)
+        if flat.size and (not np.all(np.isfinite(flat)) or np.any(flat <= 0)):
+            problems.append(Problem(cj, "field 'light_gains' must be positive finite numbers"))
+
+    if problems:
+        raise CaptureError(problems)
+    return CaptureSet(
+        root=root, lp_path=lp_path, names=lightfile.names, files=files, lights=lightfile.lights,
+        height=height, width=width, channels=channels, dtype=np.dtype(dtype), meta=meta,
+        warnings=warnings, raw=raw,
+    )
+
+
+def write_capture(
+    path: str | Path,
+    images: Iterable[np.ndarray],
+    lights: np.ndarray,
+    *,
+    names: Sequence[str] | None = None,
+    meta: CaptureMeta | dict | None = None,
+    fmt: str = "tiff",
+    lp_name: str = "lights.lp",
+) -> Path:
+    """Write a capture set: images (one at a time from an iterable), the ``.lp``, ``capture.json``.
+
+    The folder is written under a temporary sibling and renamed at the end, so an interrupted
+    write leaves nothing at ``path``.
+    """
+    path = Path(path)
+    lights = np.asarray(lights, dtype=np.float64)
+    ext = {"tiff": ".tif", "tif": ".tif", "png": ".png", "jpeg": ".jpg", "jpg": ".jpg"}.get(fmt)
+    if ext is None:
+        raise ValueError(f"fmt must be one of tiff, png, jpeg; got {fmt!r}")
+    if names is None:
+        names = [f"image{i + 1:03d}{ext}" for i in range(len(lights))]
+    if len(names) != len(lights):
+        raise ValueError(f"{len(names)} names for {len(lights)} lights")
+    if path.exists():
+        raise FileExistsError(f"{path} exists; choose a new output folder or remove it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        count = 0
+        for name, image in zip(names, images):
+            write_image(tmp / name, image)
+            count += 1
+        if count != len(names):
+            raise ValueError(f"{count} images for {len(names)} lights")
+        write_lp(tmp / lp_name, list(names), lights)
+        if meta is not None:
+            meta_obj = meta if isinstance(meta, CaptureMeta) else CaptureMeta.model_validate(meta)
+            (tmp / CAPTURE_JSON).write_text(
+                meta_obj.model_dump_json(indent=2, exclude_defaults=True), encoding="utf-8")
+        tmp.rename(path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path

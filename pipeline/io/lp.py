@@ -1,0 +1,162 @@
+"""The field's light file (``.lp``), as RTIBuilder, relight and OpenLIME read it.
+
+Format: the first line holds the number of images; each following line is
+``filename lu lv lw``, the unit vector from the surface towards the light with x right, y up and
+z towards the camera. File names may carry directories (often absolute paths from the machine that
+made the file); :func:`resolve_image` looks for the image beside the ``.lp`` when the path does not
+exist as written.
+
+Checks, each reported with the file and line (:class:`pipeline.errors.Problem`):
+
+- the count line is a positive integer and agrees with the number of rows;
+- each row has a name and three numbers, all finite;
+- ``lw < -0.05`` is a light below the horizon (refused); ``-0.05 <= lw < 0`` is rounding, clamped
+  to 0 with a warning;
+- a vector whose length differs from 1 by more than ``1e-3`` is normalised with a warning (real
+  sets have them); a zero vector is refused.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path, PureWindowsPath
+
+import numpy as np
+
+from pipeline.errors import CaptureError, Problem
+
+HORIZON_TOLERANCE = 0.05
+"""Lights with ``-HORIZON_TOLERANCE <= lw < 0`` are clamped to the horizon; lower ones are refused."""
+
+LENGTH_TOLERANCE = 1e-3
+"""Vectors whose length is off by more than this are normalised (with a warning)."""
+
+
+@dataclass
+class LightFile:
+    """A parsed ``.lp``: names as written, unit light vectors, and what was found on the way."""
+
+    path: Path
+    names: list[str]
+    lights: np.ndarray  # (light, 3) float64
+    lines: list[int]  # line number of each row, for messages
+    problems: list[Problem] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def raise_problems(self) -> None:
+        if self.problems:
+            raise CaptureError(self.problems)
+
+
+def read_lp(path: str | Path) -> LightFile:
+    """Read and check a ``.lp`` light file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The light file.
+
+    Returns
+    -------
+    LightFile
+        ``lights`` is ``(N, 3)`` float64 of unit vectors (clamped and normalised where allowed).
+        Problems are collected in ``problems`` rather than raised, so a caller can report them
+        together with those of the images; call :meth:`LightFile.raise_problems` to raise.
+    """
+    path = Path(path)
+    problems: list[Problem] = []
+    warnings: list[str] = []
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise CaptureError(Problem(path, f"cannot read the light file ({exc.strerror}); check the path"))
+    raw_lines = text.splitlines()
+    numbered = [(i + 1, ln.strip()) for i, ln in enumerate(raw_lines)]
+    numbered = [(n, ln) for n, ln in numbered if ln and not ln.startswith("#")]
+    if not numbered:
+        raise CaptureError(Problem(path, "the light file is empty; it needs a count line and one row per image", 1))
+
+    count_line, count_text = numbered[0]
+    count: int | None
+    try:
+        count = int(count_text.split()[0])
+        if count <= 0 or len(count_text.split()) != 1:
+            raise ValueError
+    except ValueError:
+        problems.append(
+            Problem(path, f"the first line must be the number of images, found {count_text!r}", count_line)
+        )
+        count = None
+
+    names: list[str] = []
+    vectors: list[tuple[float, float, float]] = []
+    lines: list[int] = []
+    for lineno, line in numbered[1:]:
+        parts = line.split()
+        if len(parts) < 4:
+            problems.append(Problem(path, f"expected 'filename lu lv lw', found {line!r}", lineno))
+            continue
+        name = " ".join(parts[:-3])
+        try:
+            lu, lv, lw = (float(p) for p in parts[-3:])
+        except ValueError:
+            problems.append(Problem(path, f"light of {name!r} is not three numbers: {' '.join(parts[-3:])!r}", lineno))
+            continue
+        if not all(math.isfinite(c) for c in (lu, lv, lw)):
+            problems.append(Problem(path, f"light of {name!r} is not finite ({lu} {lv} {lw}); fix or remove the row", lineno))
+            continue
+        if lw < -HORIZON_TOLERANCE:
+            problems.append(
+                Problem(path, f"light of {name!r} is below the horizon (lw = {lw:g} < -{HORIZON_TOLERANCE}); "
+                        "check the sign convention (z towards the camera)", lineno)
+            )
+            continue
+        if lw < 0:
+            warnings.append(f"{path}:{lineno}: lw = {lw:g} of {name!r} clamped to 0 (rounding below the horizon)")
+            lw = 0.0
+        norm = math.sqrt(lu * lu + lv * lv + lw * lw)
+        if norm == 0.0:
+            problems.append(Problem(path, f"light of {name!r} is the zero vector", lineno))
+            continue
+        if abs(norm - 1.0) > LENGTH_TOLERANCE:
+            warnings.append(f"{path}:{lineno}: light of {name!r} has length {norm:.4f}; normalised")
+        vectors.append((lu / norm, lv / norm, lw / norm))
+        names.append(name)
+        lines.append(lineno)
+
+    rows = len(numbered) - 1
+    if count is not None and count != rows:
+        problems.append(Problem(path, f"the count line says {count} images but {rows} rows follow", count_line))
+
+    lights = np.asarray(vectors, dtype=np.float64).reshape(-1, 3)
+    return LightFile(path=path, names=names, lights=lights, lines=lines, problems=problems, warnings=warnings)
+
+
+def write_lp(path: str | Path, names: list[str], lights: np.ndarray) -> Path:
+    """Write a ``.lp`` file: the count, then ``name lu lv lw`` per image (15 significant digits)."""
+    path = Path(path)
+    lights = np.asarray(lights, dtype=np.float64)
+    if lights.ndim != 2 or lights.shape[1] != 3 or lights.shape[0] != len(names):
+        raise ValueError(f"lights must be ({len(names)}, 3), got {lights.shape}")
+    rows = [f"{len(names)}"] + [f"{n} {l[0]:.15g} {l[1]:.15g} {l[2]:.15g}" for n, l in zip(names, lights)]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(rows) + "\n", encoding="utf-8")
+    tmp.replace(path)
+    return path
+
+
+def resolve_image(lp_dir: Path, name: str) -> Path:
+    """Where the image named in a ``.lp`` is: as written (relative to the ``.lp``), else its base name.
+
+    Light files made on another machine often carry absolute (even Windows) paths; the images are
+    then expected beside the ``.lp``.
+    """
+    candidate = Path(name)
+    if not candidate.is_absolute():
+        candidate = lp_dir / candidate
+    if candidate.exists():
+        return candidate
+    base = PureWindowsPath(name).name if "\\" in name else Path(name).name
+    beside = lp_dir / base
+    return beside if beside.exists() else candidate
