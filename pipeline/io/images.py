@@ -63,6 +63,13 @@ def _check_dtype(arr: np.ndarray) -> np.ndarray:
     return arr
 
 
+def _is_16bit_colour_png(path: Path) -> bool:
+    with open(path, "rb") as fh:
+        head = fh.read(26)
+    # IHDR: bytes 24 (bit depth) and 25 (colour type: 2 RGB, 6 RGBA)
+    return len(head) == 26 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[24] == 16 and head[25] in (2, 6)
+
+
 def camera_white_balance(path: str | Path) -> tuple[float, float, float, float]:
     """The camera's as-shot white balance of a raw file (used once for a whole set)."""
     import rawpy
@@ -101,6 +108,16 @@ def read_image(path: str | Path, *, raw: RawSettings | None = None) -> np.ndarra
                     gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=False,
                     use_auto_wb=False, user_wb=wb, output_color=rawpy.ColorSpace.sRGB,
                 )
+        elif suffix == ".png" and _is_16bit_colour_png(path):  # PIL reduces these to 8 bits
+            import cv2
+            from PIL import Image
+
+            with Image.open(path) as im:
+                im.load()  # integrity check (truncation) with a clear error
+            arr = cv2.imdecode(np.fromfile(path, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+            if arr is None:
+                raise ImageReadError("cannot decode the image (corrupt PNG)")
+            arr = arr[:, :, [2, 1, 0, 3][: arr.shape[2]]]
         else:
             from PIL import Image
 
