@@ -1,0 +1,106 @@
+"""Where the work runs: a dask ``LocalCluster`` by default, or an existing scheduler.
+
+Every size of job takes the same path: :func:`get_client` returns a :class:`distributed.Client`;
+the caller submits the same graph whether it talks to two local processes or to a cluster.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Iterator
+
+import psutil
+
+from pipeline.errors import ParameterError
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["get_client", "client_for", "default_workers"]
+
+
+def default_workers() -> int:
+    """Number of worker processes of a local cluster: the cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def get_client(
+    scheduler: str | None = None,
+    *,
+    n_workers: int | None = None,
+    threads_per_worker: int = 1,
+    memory_limit: str | int | None = None,
+):
+    """Connect to a dask scheduler, or start a local cluster.
+
+    Parameters
+    ----------
+    scheduler : str or None
+        Address of a running dask distributed scheduler (``tcp://host:8786``). ``None`` starts a
+        :class:`distributed.LocalCluster` of worker *processes* on this machine.
+    n_workers : int, optional
+        Worker processes of the local cluster; default one per core (:func:`default_workers`).
+        Ignored with a scheduler address.
+    threads_per_worker : int
+        Threads per local worker. One keeps the BLAS of each worker from fighting the others.
+    memory_limit : str or int, optional
+        Per-worker memory limit of the local cluster; default the machine's memory divided
+        between the workers.
+
+    Returns
+    -------
+    distributed.Client
+        Close it when done; a local cluster is closed with it (``client.close()`` then
+        ``client.cluster.close()``), or use :func:`client_for`.
+
+    Raises
+    ------
+    ParameterError
+        The scheduler address cannot be reached.
+    """
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError) as exc:
+            raise ParameterError(
+                f"--scheduler {scheduler}: cannot reach a dask scheduler there ({exc}); "
+                "start one with `dask scheduler` or omit --scheduler to run locally"
+            ) from None
+        logger.info("connected to dask scheduler %s (%d workers)", scheduler,
+                    len(client.scheduler_info().get("workers", {})))
+        return client
+    n = default_workers() if n_workers is None else int(n_workers)
+    if n < 1:
+        raise ParameterError(f"n_workers={n_workers}: need at least one worker process")
+    if memory_limit is None:
+        memory_limit = int(psutil.virtual_memory().total * 0.8 / n)
+    cluster = LocalCluster(
+        n_workers=n,
+        threads_per_worker=threads_per_worker,
+        processes=True,
+        memory_limit=memory_limit,
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    )
+    client = Client(cluster)
+    logger.info("started a local dask cluster: %d worker processes x %d threads", n, threads_per_worker)
+    return client
+
+
+@contextlib.contextmanager
+def client_for(scheduler: str | None = None, **kwargs) -> Iterator:
+    """Context manager around :func:`get_client` that closes what it started."""
+    client = get_client(scheduler, **kwargs)
+    try:
+        yield client
+    finally:
+        cluster = client.cluster if not scheduler else None
+        client.close()
+        if cluster is not None:
+            cluster.close()

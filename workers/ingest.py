@@ -1,0 +1,383 @@
+"""Ingest a capture set into a chunked, compressed zarr v3 array, resumably.
+
+Layout of an ingested store (a zarr v3 group)::
+
+    stack     (light, y, x, channel)  input dtype, chunks (N, c, c, C): the whole light axis in
+              every chunk, so one chunk is everything a spatial block of the fit needs.
+    attrs     "tessera_ingest": source, fingerprint, lights, names, meta, codec, chunk and the
+              per-band completion record {band: {"crc32", "max_m"}}; "complete": true at the end.
+
+The ingest reads one image at a time (only the rows of the current band: a TIFF strip/memory map
+read, not the whole image) and writes one band of chunks (all the chunks of ``c`` rows) at a time,
+so memory is one band: ``N * c * W * C`` samples. It writes under ``OUT.partial`` and renames to
+``OUT`` at the end. An interrupted ingest resumes: a band counts as done only if it is in the
+record *and* its data read back from the store has the recorded CRC-32 (``verify=True``); the
+record is only accepted if the source files (names, sizes, modification times), the lights and the
+options are the ones it was made from.
+
+The same region reader (:class:`CaptureStack`) also serves the fit directly from the TIFFs, as a
+lazy array for :func:`dask.array.from_array`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from pipeline.errors import CaptureError, FormatError, ParameterError, Problem
+from pipeline.io.capture import CaptureSet, open_capture
+from pipeline.io.images import TIFF_SUFFIXES, ImageReadError, read_image
+from workers.progress import ProgressCallback
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["CaptureStack", "IngestInfo", "ingest", "open_ingested", "is_ingested", "light_gains",
+           "max_luminance", "CODECS"]
+
+INGEST_FORMAT = "tessera-ingest/1"
+CODECS = ("lz4", "zstd", "none")
+DEFAULT_CHUNK = 512
+
+
+# --------------------------------------------------------------------------------------------
+# reading regions of the capture's images
+
+
+class CaptureStack:
+    """The capture set as a lazy ``(light, row, col, channel)`` array that reads only regions.
+
+    Picklable (it holds paths, not open files), so dask workers can read their own blocks:
+    ``dask.array.from_array(CaptureStack(cs), chunks=..., asarray=False)``.
+
+    Uncompressed TIFFs are memory mapped, compressed TIFFs decode only the strips/tiles that
+    intersect the region (through tifffile's zarr view); other formats are decoded whole and
+    cropped (cheap only for small images).
+    """
+
+    def __init__(self, capture: CaptureSet):
+        self.files = [str(f) for f in capture.files]
+        self.shape = (len(capture), capture.height, capture.width, capture.channels)
+        self.dtype = np.dtype(capture.dtype)
+        self.ndim = 4
+        self.raw = capture.raw
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def read_region(self, i: int, rows: slice, cols: slice) -> np.ndarray:
+        """Rows ``rows`` and columns ``cols`` of image ``i`` as ``(row, col, channel)``."""
+        path = self.files[i]
+        c = self.shape[3]
+        try:
+            if Path(path).suffix.lower() in TIFF_SUFFIXES:
+                out = _tiff_region(path, rows, cols, c)
+                if out is not None:
+                    return out
+            return read_image(path, raw=self.raw)[rows, cols]
+        except ImageReadError as exc:
+            raise CaptureError(Problem(path, f"{exc}; replace or re-export it")) from None
+        except (OSError, ValueError) as exc:
+            raise CaptureError(Problem(path, f"cannot read the image ({exc}); replace or re-export it")) from None
+
+    def __getitem__(self, key) -> np.ndarray:
+        key = key if isinstance(key, tuple) else (key,)
+        key = key + (slice(None),) * (4 - len(key))
+        lsel, rows, cols, chans = key
+        lights = range(self.shape[0])[lsel] if isinstance(lsel, slice) else np.atleast_1d(lsel)
+        rows = _as_slice(rows, self.shape[1])
+        cols = _as_slice(cols, self.shape[2])
+        h = len(range(*rows.indices(self.shape[1])))
+        w = len(range(*cols.indices(self.shape[2])))
+        out = np.empty((len(lights), h, w, self.shape[3]), dtype=self.dtype)
+        for k, i in enumerate(lights):
+            out[k] = self.read_region(int(i), rows, cols)
+        out = out[:, :, :, chans]
+        return out[0] if np.isscalar(lsel) or isinstance(lsel, (int, np.integer)) else out
+
+
+def _as_slice(s, n: int) -> slice:
+    if isinstance(s, slice):
+        return s
+    raise TypeError(f"CaptureStack supports slices over rows and columns only, got {s!r}")
+
+
+def _tiff_region(path: str, rows: slice, cols: slice, channels: int) -> np.ndarray | None:
+    import tifffile
+
+    with tifffile.TiffFile(path) as tf:
+        page = tf.pages[0]
+        if page.planarconfig != 1 and len(page.shape) == 3:  # separate planes: not worth a fast path
+            return None
+        if page.is_memmappable:
+            arr = tf.asarray(out="memmap")  # a read-only view of the file, no decode
+        else:
+            arr = zarr.open(page.aszarr(), mode="r")
+        region = np.asarray(arr[rows, cols])
+    if region.ndim == 2:
+        region = region[:, :, None]
+    if region.shape[2] != channels:  # alpha or grey+alpha: as images.read_image does
+        region = region[:, :, :channels]
+    return np.ascontiguousarray(region)
+
+
+# --------------------------------------------------------------------------------------------
+# luminance helpers shared with the fit's first pass
+
+
+def light_gains(capture_meta, n_lights: int, channels: int) -> np.ndarray:
+    """Per-light, per-channel gains of the capture's ``light_gains`` as ``(light, channel)``."""
+    gains = getattr(capture_meta, "light_gains", None)
+    if not gains:
+        return np.ones((n_lights, channels))
+    g = np.asarray([v if isinstance(v, (tuple, list)) else (v,) * 3 for v in gains], dtype=np.float64)
+    return g[:, :channels] if channels <= g.shape[1] else np.repeat(g[:, :1], channels, axis=1)
+
+
+def max_luminance(block: np.ndarray, gains: np.ndarray | None = None) -> float:
+    """Largest mean-over-channels value of a ``(light, row, col, channel)`` block, after gains."""
+    if block.size == 0:
+        return 0.0
+    m = block.astype(np.float32)
+    if gains is not None and not np.all(gains == 1):
+        m *= gains[:, None, None, :].astype(np.float32)
+    return float(m.mean(axis=-1).max())
+
+
+# --------------------------------------------------------------------------------------------
+# the ingested store
+
+
+@dataclass(frozen=True)
+class IngestInfo:
+    """An ingested store opened for reading."""
+
+    path: Path
+    array: zarr.Array
+    attrs: dict
+
+    @property
+    def lights(self) -> np.ndarray:
+        return np.asarray(self.attrs["lights"], dtype=np.float64)
+
+    @property
+    def max_m(self) -> float:
+        """Largest mean channel value over all pixels and lights (after gains), from the record."""
+        return max(float(b["max_m"]) for b in self.attrs["bands"].values())
+
+
+def is_ingested(path: str | Path) -> bool:
+    """Whether ``path`` is a (complete) ingested store rather than a capture folder."""
+    p = Path(path)
+    return (p / "zarr.json").exists() and _read_group_attrs(p).get("tessera_ingest", {}).get("complete", False)
+
+
+def _read_group_attrs(path: Path) -> dict:
+    try:
+        return json.loads((path / "zarr.json").read_text()).get("attributes", {})
+    except (OSError, ValueError):
+        return {}
+
+
+def open_ingested(path: str | Path) -> IngestInfo:
+    """Open an ingested store; raises :class:`FormatError` if it is not a complete one."""
+    path = Path(path)
+    attrs = _read_group_attrs(path).get("tessera_ingest")
+    if not attrs or attrs.get("format") != INGEST_FORMAT:
+        raise FormatError(f"{path}: not an ingested capture (run `tessera ingest CAPTURE --out {path}`)")
+    if not attrs.get("complete"):
+        raise FormatError(f"{path}: the ingest is incomplete; run `tessera ingest` again to finish it")
+    group = zarr.open_group(str(path), mode="r")
+    return IngestInfo(path=path, array=group["stack"], attrs=attrs)
+
+
+def _fingerprint(cs: CaptureSet) -> list:
+    out = []
+    for name, f in zip(cs.names, cs.files):
+        st = os.stat(f)
+        out.append([name, int(st.st_size), int(st.st_mtime_ns)])
+    return out
+
+
+def _codecs(codec: str, clevel: int | None, itemsize: int) -> list:
+    from zarr.codecs import BloscCodec, BloscShuffle
+
+    if codec == "none":
+        return []
+    if codec not in CODECS:
+        raise ParameterError(f"--codec {codec!r}: choose one of {', '.join(CODECS)}")
+    level = clevel if clevel is not None else (1 if codec == "zstd" else 5)
+    return [BloscCodec(cname=codec, clevel=level, shuffle=BloscShuffle.shuffle, typesize=itemsize)]
+
+
+def ingest(
+    capture: str | Path,
+    out: str | Path,
+    *,
+    chunk: int = DEFAULT_CHUNK,
+    codec: str = "lz4",
+    clevel: int | None = None,
+    shard: bool = False,
+    verify: bool = True,
+    overwrite: bool = False,
+    progress: ProgressCallback | None = None,
+    stop_after_bands: int | None = None,
+) -> Path:
+    """Write a capture set into a zarr v3 store chunked over space with the whole light axis.
+
+    Parameters
+    ----------
+    capture : str or Path
+        The capture folder (images, one ``.lp``, optional ``capture.json``).
+    out : str or Path
+        The store to write (a folder). Written under ``OUT.partial``, renamed at the end.
+    chunk : int
+        Spatial chunk size (pixels); chunks are ``(N, chunk, chunk, C)``.
+    codec : {"lz4", "zstd", "none"}
+        Blosc compressor with byte shuffle, or no compression.
+    clevel : int, optional
+        Compression level (default 5 for lz4, 1 for zstd).
+    shard : bool
+        Store each band (``chunk`` rows, all columns) as one shard of ``chunk x chunk`` inner
+        chunks: one file per band instead of one per chunk.
+    verify : bool
+        On resume, read back each band recorded as done and check its CRC-32.
+    overwrite : bool
+        Replace an existing ``OUT``.
+    progress : callable, optional
+        ``progress(fraction, step)``.
+    stop_after_bands : int, optional
+        Stop (leaving the partial store) after writing this many bands: for tests of resuming.
+
+    Returns
+    -------
+    Path
+        ``out``.
+
+    Raises
+    ------
+    CaptureError
+        The capture set is invalid or an image cannot be read.
+    ParameterError
+        Bad option, or ``out`` exists and ``overwrite`` is false.
+    """
+    out = Path(out)
+    if chunk < 1:
+        raise ParameterError(f"--chunk {chunk}: must be a positive number of pixels (e.g. 512)")
+    if out.exists() and not overwrite:
+        raise ParameterError(f"{out} exists; choose another --out or pass --overwrite")
+    cs = open_capture(capture, decode=False)
+    n, h, w, c = len(cs), cs.height, cs.width, cs.channels
+    dtype = np.dtype(cs.dtype)
+    codecs = _codecs(codec, clevel, dtype.itemsize)
+    nbands = -(-h // chunk)
+    params = {"chunk": int(chunk), "codec": codec, "clevel": clevel, "shard": bool(shard)}
+    identity = {
+        "format": INGEST_FORMAT,
+        "source": str(Path(capture).resolve()),
+        "fingerprint": _fingerprint(cs),
+        "lights": cs.lights.tolist(),
+        "names": list(cs.names),
+        "meta": json.loads(cs.meta.model_dump_json()),
+        "encoding": cs.encoding,
+        "bit_depth": cs.bit_depth,
+        "shape": [n, h, w, c],
+        "dtype": dtype.name,
+        "params": params,
+    }
+    partial = out.with_name(out.name + ".partial")
+    group, done = _open_partial(partial, identity, verify=verify)
+    if group is None:
+        if partial.exists():
+            shutil.rmtree(partial)
+        group = zarr.open_group(str(partial), mode="w", zarr_format=3)
+        cy, cx = min(chunk, h), min(chunk, w)
+        kwargs: dict[str, Any] = {"chunks": (n, cy, cx, c)}
+        if shard:
+            kwargs = {"shards": (n, cy, -(-w // cx) * cx, c), "chunks": (n, cy, cx, c)}
+        group.create_array("stack", shape=(n, h, w, c), dtype=dtype, fill_value=0,
+                           compressors=codecs, dimension_names=("light", "y", "x", "channel"), **kwargs)
+        group.attrs["tessera_ingest"] = {**identity, "bands": {}, "complete": False}
+        done = {}
+    arr = group["stack"]
+    gains = light_gains(cs.meta, n, c)
+    reader = CaptureStack(cs)
+    record = dict(done)
+    if done:
+        logger.info("resuming ingest into %s: %d of %d bands already written and verified", partial,
+                    len(done), nbands)
+    written = 0
+    t0 = time.perf_counter()
+    for b in range(nbands):
+        if str(b) in record:
+            continue
+        if stop_after_bands is not None and written >= stop_after_bands:
+            logger.info("stopping after %d bands as asked; run again to resume", written)
+            return out
+        y0, y1 = b * chunk, min(h, (b + 1) * chunk)
+        band = np.empty((n, y1 - y0, w, c), dtype=dtype)
+        for i in range(n):  # one image at a time, only the rows of this band
+            band[i] = reader.read_region(i, slice(y0, y1), slice(0, w))
+        arr[:, y0:y1] = band
+        record[str(b)] = {"crc32": zlib.crc32(band), "max_m": max_luminance(band, gains)}
+        del band
+        meta = dict(group.attrs["tessera_ingest"])
+        meta["bands"] = record
+        group.attrs["tessera_ingest"] = meta  # the record is written only after the band's data
+        written += 1
+        if progress is not None:
+            progress(len(record) / nbands, f"ingest band {b + 1}/{nbands}")
+    meta = dict(group.attrs["tessera_ingest"])
+    meta["complete"] = True
+    group.attrs["tessera_ingest"] = meta
+    if out.exists():
+        shutil.rmtree(out)
+    partial.rename(out)
+    logger.info("ingested %s -> %s (%d bands written now, %.1f s)", capture, out, written, time.perf_counter() - t0)
+    return out
+
+
+def _open_partial(partial: Path, identity: dict, *, verify: bool):
+    """Open a partial ingest if it was made from the same inputs; return (group, verified bands)."""
+    if not partial.exists():
+        return None, {}
+    attrs = _read_group_attrs(partial).get("tessera_ingest")
+    if not attrs:
+        logger.warning("%s holds no ingest record; starting again", partial)
+        return None, {}
+    same = {k: attrs.get(k) for k in identity} == json.loads(json.dumps(identity))
+    if not same:
+        logger.warning("%s was made from other inputs or options; starting again", partial)
+        return None, {}
+    try:
+        group = zarr.open_group(str(partial), mode="r+")
+        arr = group["stack"]
+    except Exception as exc:  # a broken store: start again rather than trust it
+        logger.warning("%s cannot be opened (%s); starting again", partial, exc)
+        return None, {}
+    chunk = identity["params"]["chunk"]
+    h = identity["shape"][1]
+    verified = {}
+    for key, rec in attrs.get("bands", {}).items():
+        b = int(key)
+        if verify:
+            y0, y1 = b * chunk, min(h, (b + 1) * chunk)
+            try:
+                data = arr[:, y0:y1]
+            except Exception as exc:
+                logger.warning("band %d of %s cannot be read back (%s); rewriting it", b, partial, exc)
+                continue
+            if zlib.crc32(np.ascontiguousarray(data)) != rec["crc32"]:
+                logger.warning("band %d of %s does not match its record; rewriting it", b, partial)
+                continue
+        verified[key] = rec
+    return group, verified
