@@ -1,0 +1,351 @@
+"""Light calibration of a capture folder: spheres -> directions (and near-light positions) -> files.
+
+:func:`run_lights` is what ``tessera lights`` (and the service) call. It reads each image twice at
+most, so memory stays bounded for 36 MP sets: once (decimated) for the median image in which the
+spheres are found, once for crops around the spheres in which the highlights are found.
+
+Outputs, each written to a temporary sibling and renamed at the end:
+
+- the ``.lp`` (``--out``): one direction per image (the mean over spheres weighted by confidence;
+  for near lights, the direction from the image centre);
+- ``<out stem>.json`` beside it: spheres, per-image highlights and confidences, positions;
+- ``capture.json`` beside the ``.lp`` (merged with the capture's own) with the spheres and, when
+  near lights were found, ``light_positions``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import lights as L
+from pipeline.errors import CalibrationError, CaptureError, ParameterError, Problem
+from pipeline.io.capture import CAPTURE_JSON, CaptureMeta, open_capture
+from pipeline.io.images import IMAGE_SUFFIXES, ImageReadError, read_image
+from pipeline.io.lp import write_lp
+from pipeline.lens import CameraModel, undistort, undistort_maps
+
+log = logging.getLogger(__name__)
+
+DETECT_PIXELS = 4_000_000
+"""The median image for sphere detection is decimated to about this many pixels."""
+
+NEAR_RATIO = 40.0
+"""Two spheres give near lights when the median light distance is below this many times the
+spheres' baseline; farther lights are treated as distant (one direction per image)."""
+
+
+@dataclass
+class ImageSource:
+    """The images of a capture folder, with or without a ``.lp``."""
+
+    root: Path
+    names: list[str]
+    files: list[Path]
+    meta: CaptureMeta
+    shape: tuple[int, int]
+    dtype: np.dtype
+    camera: CameraModel | None = None
+    _maps: tuple | None = None
+
+    def read(self, i: int) -> np.ndarray:
+        try:
+            img = read_image(self.files[i])
+        except ImageReadError as exc:
+            raise CaptureError(Problem(self.files[i], f"{exc}; replace or re-export it")) from exc
+        if img.shape[:2] != self.shape:
+            raise CaptureError(Problem(self.files[i], f"size {img.shape[1]}x{img.shape[0]} differs from the first "
+                                                      f"image's {self.shape[1]}x{self.shape[0]}; every image must match"))
+        if self.camera is not None:
+            if self._maps is None:
+                self._maps = undistort_maps(self.camera, self.shape)
+            img = undistort(img, maps=self._maps)
+        return img
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+
+def open_images(path: str | Path, *, camera: CameraModel | None = None) -> ImageSource:
+    """The images of a folder: those of its ``.lp`` when it has one, else every image file (sorted)."""
+    root = Path(path)
+    if not root.is_dir():
+        raise CaptureError(Problem(root, "no such capture folder; check the path"))
+    lps = sorted(root.glob("*.lp"))
+    if len(lps) == 1:
+        cs = open_capture(root, decode=False)
+        names, files, meta = cs.names, cs.files, cs.meta
+    else:
+        if len(lps) > 1:
+            raise CaptureError(Problem(root, f"{len(lps)} .lp files ({', '.join(p.name for p in lps)}); keep one"))
+        files = sorted(p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+        if not files:
+            raise CaptureError(Problem(root, "no images in the folder (.tif, .png, .jpg or raw)"))
+        names = [p.name for p in files]
+        meta = CaptureMeta()
+        cj = root / CAPTURE_JSON
+        if cj.exists():
+            try:
+                meta = CaptureMeta.model_validate_json(cj.read_text(encoding="utf-8"))
+            except Exception as exc:
+                raise CaptureError(Problem(cj, f"invalid capture.json ({str(exc).splitlines()[0]}); fix or remove it"))
+    first = read_image(files[0])
+    return ImageSource(root, list(names), list(files), meta, first.shape[:2], first.dtype, camera)
+
+
+@dataclass
+class LightsResult:
+    """What :func:`run_lights` found and wrote."""
+
+    lp: Path
+    report: Path
+    capture_json: Path | None
+    names: list[str]
+    directions: np.ndarray  # (N, 3)
+    confidence: np.ndarray  # (N,)
+    kept: np.ndarray  # (N,) bool
+    spheres: list[L.Sphere]
+    positions: np.ndarray | None  # (N, 3) or None
+    residual: np.ndarray | None
+    per_sphere: list[L.SphereLights]
+    warnings: list[str] = field(default_factory=list)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def median_image(src: ImageSource, *, step: int = 1, progress: Callable | None = None) -> np.ndarray:
+    """Per-pixel median over the images of the channel mean, (row/step, col/step) float32."""
+    h, w = src.shape
+    stack = np.empty((len(src), len(range(0, h, step)), len(range(0, w, step))), np.float32)
+    for i in range(len(src)):
+        img = src.read(i)[::step, ::step]
+        stack[i] = img.astype(np.float32).mean(axis=2)
+        if progress:
+            progress(0.5 * (i + 1) / len(src), "median image")
+    return np.median(stack, axis=0)
+
+
+def run_lights(
+    capture: str | Path,
+    out: str | Path,
+    *,
+    spheres: list[tuple[float, float, float]] | None = None,
+    count: int | None = None,
+    skip_unlit: bool = False,
+    focal_length: float | None = None,
+    sphere_distance: float | None = None,
+    sphere_height: float = 0.0,
+    camera: CameraModel | None = None,
+    progress: Callable[[float, str], None] | None = None,
+) -> LightsResult:
+    """Calibrate the lights of a capture folder from its black spheres and write the results.
+
+    Parameters
+    ----------
+    capture : path
+        The capture folder (a ``.lp`` is not needed).
+    out : path
+        The ``.lp`` to write.
+    spheres : list of (cx, cy, r), optional
+        Spheres given by the user (pixels); else those of ``capture.json``; else found.
+    count : int, optional
+        How many spheres to look for when finding them (all round dark discs when None).
+    skip_unlit : bool
+        Leave out images with no highlight instead of refusing.
+    focal_length : float, optional
+        Camera focal length in pixels (perspective sphere model); else ``capture.json``'s.
+    sphere_distance : float, optional
+        Known light distance from the sphere (pixels) for near lights with one sphere.
+    sphere_height : float
+        Height of the spheres' centres above the surface plane (pixels); 0 = centre in the plane.
+    camera : CameraModel, optional
+        Undistort every image first.
+    """
+    out = Path(out)
+    if out.suffix.lower() != ".lp":
+        raise ParameterError(f"--out {out}: the light file must end in .lp")
+    src = open_images(capture, camera=camera)
+    h, w = src.shape
+    warnings: list[str] = []
+    meta = src.meta
+    focal_length = focal_length if focal_length is not None else meta.focal_length_px
+    sphere_distance = sphere_distance if sphere_distance is not None else meta.sphere_distance
+    if camera is not None and focal_length is None:
+        focal_length = camera.focal_length
+
+    # 1. the spheres: given, from capture.json, or found in the (decimated) median image
+    if spheres:
+        found = [L.Sphere(float(cx), float(cy), float(r), height=sphere_height) for cx, cy, r in spheres]
+        source = "given"
+    elif meta.spheres:
+        found = [L.Sphere(s.cx, s.cy, s.r, height=sphere_height) for s in meta.spheres]
+        source = "capture.json"
+    else:
+        step = max(1, int(np.ceil(np.sqrt(h * w / DETECT_PIXELS))))
+        med = median_image(src, step=step, progress=progress)
+        try:
+            rough = L.find_spheres(med, count=count, min_radius=max(4.0, 8.0 / step))
+        except CalibrationError as exc:
+            raise CalibrationError(f"{src.root}: {exc}") from None
+        found = [L.Sphere(s.cx * step, s.cy * step, s.r * step, height=sphere_height) for s in rough]
+        source = "found"
+    for s in found:
+        if not (0 <= s.cx < w and 0 <= s.cy < h) or s.r <= 2:
+            raise ParameterError(f"sphere ({s.cx:g}, {s.cy:g}, r={s.r:g}) is outside the {w}x{h} images; check --sphere CX CY R")
+
+    # 2. crops around each sphere: one read of every image
+    boxes = []
+    for s in found:
+        m = 1.4 * s.r + 4
+        y0, y1 = max(0, int(s.cy - m)), min(h, int(np.ceil(s.cy + m)) + 1)
+        x0, x1 = max(0, int(s.cx - m)), min(w, int(np.ceil(s.cx + m)) + 1)
+        boxes.append((y0, y1, x0, x1))
+    crops: list[np.ndarray] = []
+    for i in range(len(src)):
+        img = src.read(i)
+        if not crops:
+            crops = [np.empty((len(src), y1 - y0, x1 - x0, img.shape[2]), img.dtype) for y0, y1, x0, x1 in boxes]
+        for k, (y0, y1, x0, x1) in enumerate(boxes):
+            crops[k][i] = img[y0:y1, x0:x1]
+        if progress:
+            progress(0.5 + 0.4 * (i + 1) / len(src), "sphere crops")
+
+    # 3. refine each sphere in its crop's median, then the highlights
+    per_sphere: list[L.SphereLights] = []
+    final_spheres: list[L.Sphere] = []
+    for s, (y0, y1, x0, x1), crop in zip(found, boxes, crops):
+        med = np.median(crop, axis=0).astype(np.float32)
+        local = L.Sphere(s.cx - x0, s.cy - y0, s.r, height=s.height)
+        if source == "found":
+            refined = L.refine_sphere(med, local.cx, local.cy, local.r)
+            local = L.Sphere(refined.cx, refined.cy, refined.r, ellipse=refined.ellipse,
+                             rim_rms=refined.rim_rms, rim_points=refined.rim_points, height=s.height)
+        # the perspective model needs full-image coordinates: highlight_normal gets them back
+        full = L.Sphere(local.cx + x0, local.cy + y0, local.r, ellipse=local.ellipse,
+                        rim_rms=local.rim_rms, rim_points=local.rim_points, height=s.height)
+        try:
+            res = _directions_in_crop(crop, local, full, med, src.names, focal_length, (h, w), skip_unlit)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{src.root}: {exc}") from None
+        per_sphere.append(res)
+        final_spheres.append(full)
+        warnings.extend(res.warnings)
+
+    kept = np.logical_and.reduce([m.found for m in per_sphere])
+    conf = np.min(np.stack([m.confidence for m in per_sphere]), axis=0)
+
+    # 4. near lights
+    positions = residual = None
+    if len(per_sphere) >= 2:
+        pos, resid = L.near_lights(per_sphere, (h, w)) if kept.all() else _near_kept(per_sphere, (h, w), kept)
+        cents = np.array([L.sphere_centre_3d(s, (h, w)) for s in final_spheres])
+        baseline = max(np.linalg.norm(cents[:, None] - cents[None], axis=-1).max(), 1.0)
+        dist = np.linalg.norm(pos[kept] - cents.mean(axis=0), axis=1)
+        if np.median(dist) < NEAR_RATIO * baseline and np.all(pos[kept, 2] > 0):
+            positions, residual = pos, resid
+        else:
+            warnings.append(f"the lights are far (median {np.median(dist):.0f} px, {np.median(dist) / baseline:.0f} "
+                            "sphere baselines): treated as distant, one direction per image")
+    elif sphere_distance is not None:
+        positions = L.position_from_distance(per_sphere[0], sphere_distance, (h, w))
+        residual = np.zeros(len(src))
+
+    if positions is not None:
+        directions = L._unit(positions.copy())  # from the image centre (0, 0, 0)
+    else:
+        wts = np.stack([np.where(m.found, np.maximum(m.confidence, 1e-3), 0) for m in per_sphere])
+        directions = L._unit(np.einsum("sn,snk->nk", wts, np.stack([m.directions for m in per_sphere])))
+    directions[~kept] = L.VIEWER
+    names = [n for n, k in zip(src.names, kept) if k]
+
+    # 5. write: the .lp, the report, capture.json
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_lp(out, names, directions[kept])
+    report = out.with_suffix(".json")
+    doc = {
+        "capture": str(src.root),
+        "sphere_source": source,
+        "model": "perspective" if focal_length else "orthographic",
+        "focal_length_px": focal_length,
+        "spheres": [{**s.to_dict(), "rim_rms": s.rim_rms, "rim_points": s.rim_points,
+                     "ellipse": list(s.ellipse) if s.ellipse else None} for s in final_spheres],
+        "images": [],
+        "light_positions": positions[kept].tolist() if positions is not None else None,
+        "triangulation_residual_px": residual[kept].tolist() if residual is not None else None,
+        "warnings": warnings,
+    }
+    for i, n in enumerate(src.names):
+        hls = []
+        for m in per_sphere:
+            hl = m.highlights[i]
+            hls.append(None if hl is None else {"x": hl.x, "y": hl.y, "confidence": hl.confidence, "snr": hl.snr,
+                                                "saturated": hl.saturated, "method": hl.method,
+                                                "direction": m.directions[i].tolist()})
+        doc["images"].append({"name": n, "kept": bool(kept[i]), "direction": directions[i].tolist(),
+                              "confidence": float(conf[i]), "highlights": hls})
+    _atomic_write_text(report, json.dumps(doc, indent=2))
+    cj_path = out.parent / CAPTURE_JSON
+    base = meta
+    if cj_path.exists() and cj_path.resolve() != (src.root / CAPTURE_JSON).resolve():
+        try:
+            base = CaptureMeta.model_validate_json(cj_path.read_text(encoding="utf-8"))
+        except Exception:
+            base = meta
+    update = {"spheres": [{"cx": s.cx, "cy": s.cy, "r": s.r} for s in final_spheres]}
+    if focal_length:
+        update["focal_length_px"] = focal_length
+    if positions is not None:
+        update["light_positions"] = [tuple(map(float, p)) for p in positions[kept]]
+    if base.light_gains is not None and not kept.all():
+        update["light_gains"] = [g for g, k in zip(base.light_gains, kept) if k]
+    new_meta = CaptureMeta.model_validate({**base.model_dump(), **update})
+    _atomic_write_text(cj_path, new_meta.model_dump_json(indent=2, exclude_defaults=True))
+    if progress:
+        progress(1.0, "lights written")
+    return LightsResult(out, report, cj_path, src.names, directions, conf, kept, final_spheres, positions, residual,
+                        per_sphere, warnings)
+
+
+def _directions_in_crop(crop, local, full, med, names, focal_length, shape, skip_unlit) -> L.SphereLights:
+    """Highlights in crop coordinates, directions with the full-image sphere (perspective needs it)."""
+    res = L.sphere_directions(crop, local, median=med, names=names, skip_unlit=skip_unlit)
+    if focal_length:
+        for i, hl in enumerate(res.highlights):
+            if hl is None:
+                continue
+            ox, oy = full.cx - local.cx, full.cy - local.cy
+            n, v = L.highlight_normal(hl.x + ox, hl.y + oy, full, focal_length=focal_length, image_shape=shape)
+            res.normals[i], res.directions[i] = n, L.reflect(n, v)
+    res.sphere = full
+    return res
+
+
+def _near_kept(per_sphere, shape, kept):
+    """Triangulate only the kept lights; others get the image-centre zenith (never written)."""
+    pos = np.zeros((len(kept), 3))
+    resid = np.zeros(len(kept))
+    sub = []
+    for m in per_sphere:
+        sub.append(L.SphereLights(m.sphere, m.directions[kept], m.normals[kept], [h for h, k in zip(m.highlights, kept) if k],
+                                  m.confidence[kept], m.found[kept]))
+    p, r = L.near_lights(sub, shape)
+    pos[kept], resid[kept] = p, r
+    pos[~kept] = (0.0, 0.0, 1.0)
+    return pos, resid
