@@ -1,0 +1,209 @@
+"""Feathered blending of placed tiles, one output chunk at a time.
+
+Every output pixel ``x`` of the mosaic is a weighted mean over the tiles ``k`` that cover it:
+
+.. math::
+
+    v(x) = \\frac{\\sum_k w_k(x)\\, h_k(v_k(S_k^{-1} x))}{\\sum_k w_k(x)}, \\qquad
+    w_k(x) = \\min(d_k(S_k^{-1} x), \\text{feather})
+
+with ``S_k`` the tile's transform, ``v_k`` its layer resampled bilinearly, ``h_k`` the
+harmonisation of its values (gain, rotation of directional layers: :mod:`stitching.harmonise`) and
+``d_k`` the distance (pixels) to the tile's border, so the weights fall to 0 at every border and no
+step is left at a seam. Integer layers (classes, flags) take the value of the tile with the largest
+weight, sampled at the nearest pixel.
+
+:func:`blend_block` is the kernel (numpy; it reads only the window of each tile that the block
+needs, from any array supporting slicing such as a zarr array). :func:`blend_layer` is the thin dask
+wrapper: one task per output chunk, so the whole mosaic is never in memory.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from pipeline.errors import ParameterError
+
+__all__ = ["TileSource", "blend_block", "blend_layer", "mosaic_extent"]
+
+
+@dataclass
+class TileSource:
+    """One tile's layer as a blending source.
+
+    Attributes
+    ----------
+    array : array-like, (C, row, col) or (row, col)
+        The tile's layer (a zarr array or an ndarray); only the windows needed are read.
+    transform : (3, 3) ndarray
+        Tile pixel ``(col, row, 1)`` -> mosaic pixel.
+    value_map : callable, optional
+        ``value_map(window) -> window``: harmonisation applied to each window read (same shape).
+    """
+
+    array: object
+    transform: np.ndarray
+    value_map: Callable[[np.ndarray], np.ndarray] | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(int(s) for s in self.array.shape[-2:])
+
+    def bbox(self) -> tuple[float, float, float, float]:
+        """Mosaic bounding box (x0, x1, y0, y1) of the tile's pixel footprint."""
+        h, w = self.shape
+        corners = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [-0.5, h - 0.5, 1], [w - 0.5, h - 0.5, 1]]).T
+        xy = (np.asarray(self.transform, float) @ corners)[:2]
+        return xy[0].min(), xy[0].max(), xy[1].min(), xy[1].max()
+
+
+def mosaic_extent(sources: Sequence[TileSource]) -> tuple[tuple[int, int], np.ndarray]:
+    """Shape (rows, cols) of the mosaic covering all sources and the (3, 3) shift to apply first.
+
+    The shift moves the top-left of the union of the footprints to pixel (0, 0).
+    """
+    boxes = np.array([s.bbox() for s in sources])
+    x0, y0 = np.floor(boxes[:, 0].min() + 0.5), np.floor(boxes[:, 2].min() + 0.5)
+    x1, y1 = np.ceil(boxes[:, 1].max() - 0.5), np.ceil(boxes[:, 3].max() - 0.5)
+    shift = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
+    return (int(y1 - y0) + 1, int(x1 - x0) + 1), shift
+
+
+def _lead(array) -> tuple[int, ...]:
+    return tuple(int(s) for s in array.shape[:-2])
+
+
+def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *, mode: str = "feather",
+                feather: float = 1e9, dtype=np.float32, fill=0) -> tuple[np.ndarray, np.ndarray]:
+    """Blend the sources over the mosaic window ``box = (row0, row1, col0, col1)``.
+
+    Parameters
+    ----------
+    sources : sequence of TileSource
+        All sharing the same leading (channel) shape.
+    mode : {"feather", "nearest"}
+        Weighted mean with bilinear sampling, or the value of the highest-weight tile at the
+        nearest pixel (for integer layers).
+    feather : float
+        Weight cap in pixels (default: no cap, a linear ramp from every border).
+    fill : number
+        Value where no tile covers the pixel.
+
+    Returns
+    -------
+    values : (C, rows, cols) or (rows, cols) array of ``dtype``
+    weight : (rows, cols) float32
+        Sum of the weights (0 where nothing covers the pixel).
+    """
+    if mode not in ("feather", "nearest"):
+        raise ParameterError(f"mode must be 'feather' or 'nearest', got {mode!r}")
+    r0, r1, c0, c1 = (int(v) for v in box)
+    h, w = r1 - r0, c1 - c0
+    lead = _lead(sources[0].array) if sources else ()
+    nch = int(np.prod(lead)) if lead else 1
+    acc = np.zeros((nch, h, w), np.float64 if mode == "feather" else dtype)
+    wsum = np.zeros((h, w), np.float64)
+    best = np.zeros((h, w), np.float64)
+    gx, gy = np.meshgrid(np.arange(c0, c1, dtype=np.float64), np.arange(r0, r1, dtype=np.float64))
+    for src in sources:
+        bx0, bx1, by0, by1 = src.bbox()
+        if bx1 < c0 - 1 or bx0 > c1 or by1 < r0 - 1 or by0 > r1:
+            continue
+        th, tw = src.shape
+        inv = np.linalg.inv(np.asarray(src.transform, float))
+        xt = inv[0, 0] * gx + inv[0, 1] * gy + inv[0, 2]
+        yt = inv[1, 0] * gx + inv[1, 1] * gy + inv[1, 2]
+        dist = np.minimum.reduce([xt + 0.5, tw - 0.5 - xt, yt + 0.5, th - 0.5 - yt])
+        inside = dist > 0
+        if not inside.any():
+            continue
+        weight = np.where(inside, np.minimum(dist, feather), 0.0)
+        xs0 = max(0, int(np.floor(xt[inside].min())) - 1)
+        xs1 = min(tw, int(np.ceil(xt[inside].max())) + 2)
+        ys0 = max(0, int(np.floor(yt[inside].min())) - 1)
+        ys1 = min(th, int(np.ceil(yt[inside].max())) + 2)
+        window = np.asarray(src.array[..., ys0:ys1, xs0:xs1])
+        if src.value_map is not None:
+            window = np.asarray(src.value_map(window))
+        window = window.reshape((nch, ys1 - ys0, xs1 - xs0))
+        mx = (xt - xs0).astype(np.float32)
+        my = (yt - ys0).astype(np.float32)
+        if mode == "feather":
+            for ch in range(nch):
+                plane = np.ascontiguousarray(window[ch], dtype=np.float32)
+                sampled = cv2.remap(plane, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                acc[ch] += weight * sampled
+            wsum += weight
+        else:
+            better = weight > best
+            if better.any():
+                ix = np.clip(np.rint(mx).astype(np.intp), 0, xs1 - xs0 - 1)
+                iy = np.clip(np.rint(my).astype(np.intp), 0, ys1 - ys0 - 1)
+                for ch in range(nch):
+                    acc[ch][better] = window[ch][iy[better], ix[better]]
+                best = np.where(better, weight, best)
+                wsum += weight
+    if mode == "feather":
+        covered = wsum > 0
+        out = np.full((nch, h, w), fill, np.float64)
+        np.divide(acc, wsum, out=out, where=covered[None])
+        out = np.where(np.isfinite(out), out, fill)
+    else:
+        out = np.where((wsum > 0)[None], acc, fill)
+    out = out.astype(dtype).reshape(lead + (h, w))
+    return out, wsum.astype(np.float32)
+
+
+def blend_layer(sources: Sequence[TileSource], shape: tuple[int, int], *, chunk: int = 512,
+                mode: str = "feather", dtype=np.float32, feather: float = 1e9, fill=0,
+                post: Callable[[np.ndarray], np.ndarray] | None = None, name: str = "blend"):
+    """Dask array of the blended layer, one task per ``chunk x chunk`` output block.
+
+    Parameters
+    ----------
+    sources : sequence of TileSource
+    shape : (rows, cols)
+        Mosaic shape (see :func:`mosaic_extent`; the transforms must already include its shift).
+    post : callable, optional
+        Applied to each blended block (for example renormalising normals).
+
+    Returns
+    -------
+    dask.array.Array, shape ``lead + shape``, chunks ``lead`` whole and ``chunk`` in rows and cols.
+    """
+    import dask.array as da
+
+    if chunk < 1:
+        raise ParameterError(f"chunk must be >= 1 pixel, got {chunk!r}")
+    if not sources:
+        raise ParameterError("no tiles to blend: every tile is unplaced")
+    lead = _lead(sources[0].array)
+    for s in sources:
+        if _lead(s.array) != lead:
+            raise ParameterError(f"tiles disagree on the layer's leading shape: {_lead(s.array)} vs {lead}")
+    rows, cols = int(shape[0]), int(shape[1])
+    full = lead + (rows, cols)
+    chunks = tuple((n,) for n in lead) + (_split(rows, chunk), _split(cols, chunk))
+    template = da.empty(full, chunks=chunks, dtype=np.uint8)
+
+    def _block(_, block_info=None):
+        loc = block_info[None]["array-location"]
+        (r0, r1), (c0, c1) = loc[-2], loc[-1]
+        values, _w = blend_block(sources, (r0, r1, c0, c1), mode=mode, feather=feather, dtype=dtype, fill=fill)
+        if post is not None:
+            values = post(values)
+        return values
+
+    return da.map_blocks(_block, template, dtype=dtype, chunks=chunks,
+                         meta=np.empty((0,) * len(full), dtype=dtype),
+                         name=f"{name}-{uuid.uuid4().hex[:12]}")
+
+
+def _split(n: int, chunk: int) -> tuple[int, ...]:
+    full, rest = divmod(n, chunk)
+    return (chunk,) * full + ((rest,) if rest else ())

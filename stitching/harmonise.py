@@ -1,0 +1,209 @@
+"""Harmonisation: bring every tile's layers to the mosaic's frame and luminance scale.
+
+Two things differ from tile to tile:
+
+* **Exposure and luminance scale.** Each tile's luminance is ``L = m / scale_k`` with its own
+  ``scale_k``, and its exposure differs. Rendering in input units is ``scale_k * L``; a per-tile
+  gain ``g_k`` (estimated from the overlaps, :func:`estimate_gains`) makes ``g_k scale_k L_k`` agree
+  across tiles. With one output scale ``S = max_k g_k scale_k`` the layers of tile ``k`` are
+  multiplied by ``f_k = g_k scale_k / S``: coefficients and MV by ``f``, variance and G2 by
+  ``f^2``, G3 by ``f^3``; colour (``rgb``, mean 1), normals, classes and flags are unchanged.
+* **In-plane rotation.** A tile rotated by ``theta`` (counter-clockwise on screen) in the mosaic
+  also rotates its light coordinates: ``l_mosaic = R(theta) l_tile`` with
+  ``R = [[cos, -sin], [sin, cos]]`` acting on ``(lu, lv)`` (y up). The reflectance function must
+  not change, ``f'(l) = f(R^T l)``, so the coefficients mix (:func:`rotation_matrix_for_basis`): for
+  the PTM the quadratic form ``Q' = R Q R^T`` mixes ``lu^2``, ``lv^2`` and ``lu lv``. Normals
+  rotate as vectors.
+
+Everything here is a pure kernel: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from pipeline.bases import design_matrix, get_basis
+from pipeline.errors import ParameterError, StitchError
+
+__all__ = [
+    "light_rotation",
+    "rotation_matrix_for_basis",
+    "rotate_coefficients",
+    "rotate_normals",
+    "layer_factor",
+    "harmonise_layer",
+    "relight_luminance",
+    "estimate_gains",
+]
+
+#: power of the tile factor ``f_k`` each layer scales with (None: unchanged)
+GAIN_POWER = {"coefficients": 1, "mean": 1, "variance": 2, "g2": 2, "g3": 3}
+#: layers whose values depend on the in-plane light frame
+DIRECTIONAL = ("coefficients", "normals")
+
+
+def light_rotation(angle: float) -> np.ndarray:
+    """(3, 3) rotation of light vectors ``(lu, lv, lw)`` about the viewer axis by ``angle`` degrees."""
+    a = np.deg2rad(angle)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _hemisphere(n: int = 24) -> np.ndarray:
+    """Sample directions on the upper hemisphere, (n*n*2, 3)."""
+    theta = np.linspace(0.0, np.deg2rad(85.0), n)
+    phi = np.linspace(0.0, 2 * np.pi, 2 * n, endpoint=False)
+    t, p = np.meshgrid(theta, phi, indexing="ij")
+    return np.column_stack([(np.sin(t) * np.cos(p)).ravel(), (np.sin(t) * np.sin(p)).ravel(), np.cos(t).ravel()])
+
+
+@lru_cache(maxsize=64)
+def _basis_rotation(basis: str, angle_key: float) -> tuple[np.ndarray, float]:
+    lights = _hemisphere()
+    f = design_matrix(lights, basis)
+    g = design_matrix(lights @ light_rotation(angle_key), basis)  # rows: basis at R^T l
+    m, *_ = np.linalg.lstsq(f, g, rcond=None)
+    err = float(np.abs(f @ m - g).max() / max(np.abs(g).max(), 1e-12))
+    return m, err
+
+
+def rotation_matrix_for_basis(basis: str, angle: float, *, tolerance: float = 1e-6) -> np.ndarray:
+    """Matrix ``M`` (K, K) with ``c_mosaic = M @ c_tile`` for a tile rotated by ``angle`` degrees.
+
+    ``M`` solves ``A(l) M = A(R^T l)`` in least squares over a dense set of hemisphere directions,
+    ``A`` the basis' design matrix: exact for bases closed under rotations about the viewer (PTM,
+    HSH). A basis that is not (Drew's has ``u^2`` but no ``v^2``) cannot be rotated faithfully:
+    :class:`StitchError` unless the angle is 0.
+
+    Raises
+    ------
+    StitchError
+        If the basis is not closed under the rotation (relative error above ``tolerance``).
+    """
+    get_basis(basis)  # validates the name
+    key = round(float(angle) % 360.0, 9)
+    if key in (0.0, 360.0):
+        k = get_basis(basis).size
+        return np.eye(k)
+    m, err = _basis_rotation(basis, key)
+    if err > tolerance:
+        raise StitchError(
+            f"basis {basis!r} cannot be rotated by {angle:.3f} degrees (relative error {err:.2g}); "
+            "fit rotated tiles with the ptm or hsh bases")
+    return m
+
+
+def rotate_coefficients(coefficients: np.ndarray, angle: float, basis: str = "ptm") -> np.ndarray:
+    """Coefficients of a tile in the mosaic frame.
+
+    Parameters
+    ----------
+    coefficients : (K, row, col) array
+        Basis coefficients in the tile's light frame.
+    angle : float
+        Rotation of the tile in the mosaic (degrees, counter-clockwise on screen).
+
+    Returns
+    -------
+    (K, row, col) float32 array such that ``sum_k c'_k b_k(R l) = sum_k c_k b_k(l)``.
+    """
+    c = np.asarray(coefficients, dtype=np.float32)
+    m = rotation_matrix_for_basis(basis, angle)
+    if c.shape[0] != m.shape[0]:
+        raise ParameterError(f"coefficients have {c.shape[0]} planes but basis {basis!r} has {m.shape[0]} terms")
+    if np.allclose(m, np.eye(m.shape[0])):
+        return c
+    return np.tensordot(m.astype(np.float32), c, axes=1).astype(np.float32)
+
+
+def rotate_normals(normals: np.ndarray, angle: float) -> np.ndarray:
+    """Rotate (3, row, col) normals (x right, y up, z) about z by ``angle`` degrees."""
+    n = np.asarray(normals, dtype=np.float32)
+    if angle % 360.0 == 0:
+        return n
+    r = light_rotation(angle).astype(np.float32)
+    return np.tensordot(r, n, axes=1).astype(np.float32)
+
+
+def layer_factor(name: str, factor: float) -> float:
+    """The multiplier of layer ``name`` for a tile luminance factor ``f`` (1 if the layer does not scale)."""
+    power = GAIN_POWER.get(name)
+    return 1.0 if power is None else float(factor) ** power
+
+
+def harmonise_layer(name: str, values: np.ndarray, *, factor: float = 1.0, angle: float = 0.0,
+                    basis: str = "ptm") -> np.ndarray:
+    """One layer window of a tile, in the mosaic's frame and scale.
+
+    Parameters
+    ----------
+    name : str
+        Result layer name (``coefficients``, ``rgb``, ``g2``, ``mean``, ``normals``...).
+    values : (C, row, col) or (row, col) array
+    factor : float
+        Tile luminance factor ``f_k = g_k scale_k / S``.
+    angle : float
+        Tile rotation in the mosaic, degrees counter-clockwise on screen.
+    """
+    out = values
+    if name == "coefficients":
+        out = rotate_coefficients(out, angle, basis)
+    elif name == "normals":
+        out = rotate_normals(out, angle)
+    mult = layer_factor(name, factor)
+    if mult != 1.0:
+        out = (np.asarray(out, dtype=np.float32) * np.float32(mult)).astype(np.float32)
+    return out
+
+
+def relight_luminance(coefficients: np.ndarray, lights: np.ndarray, basis: str = "ptm") -> np.ndarray:
+    """Luminance ``sum_k c_k b_k(l)`` of (K, ...) coefficients at (N, 3) lights: (N, ...) array."""
+    a = design_matrix(np.asarray(lights, float).reshape(-1, 3), basis)
+    return np.tensordot(a, np.asarray(coefficients, np.float64), axes=1)
+
+
+def estimate_gains(n_tiles: int, ratios: list[tuple[int, int, float, float]], *, root: int) -> np.ndarray:
+    """Per-tile gains from the overlaps, by least squares on the log ratios.
+
+    Parameters
+    ----------
+    n_tiles : int
+    ratios : list of (i, j, r, weight)
+        ``r`` = median over the overlap of ``value_i / value_j`` (values in input units, that is
+        ``scale * L``); weight, for example the number of overlap pixels.
+    root : int
+        The tile whose gain is 1.
+
+    Returns
+    -------
+    (n_tiles,) float64 array
+        ``g`` with ``g_i value_i = g_j value_j`` in least squares; tiles without ratios get 1.
+
+    .. math::  \\min_g \\sum w_{ij} (\\log g_i - \\log g_j + \\log r_{ij})^2, \\quad g_{root} = 1
+    """
+    rows, rhs, w = [], [], []
+    for i, j, r, weight in ratios:
+        if not (np.isfinite(r) and r > 0):
+            continue
+        row = np.zeros(n_tiles)
+        row[i], row[j] = 1.0, -1.0
+        rows.append(row)
+        rhs.append(-np.log(r))
+        w.append(np.sqrt(max(weight, 1e-12)))
+    row = np.zeros(n_tiles)
+    row[root] = 1.0
+    rows.append(row * 1e3)
+    rhs.append(0.0)
+    w.append(1.0)
+    a_mat = np.array(rows) * np.array(w)[:, None]
+    b_vec = np.array(rhs) * np.array(w)
+    sol, *_ = np.linalg.lstsq(a_mat, b_vec, rcond=None)
+    connected = np.zeros(n_tiles, bool)
+    connected[root] = True
+    for i, j, r, _ in ratios:
+        if np.isfinite(r) and r > 0:
+            connected[i] = connected[j] = True
+    sol[~connected] = 0.0
+    return np.exp(sol)

@@ -1,0 +1,141 @@
+"""OME-Zarr 0.5 multiscale images, one per result layer, written level by level.
+
+Layout of one layer ``name`` inside a zarr v3 result group (as ome-zarr-py writes a multiscale image):
+
+* ``name/0``, ``name/1``, ... arrays, each level half the size of the previous one, **made from the
+  previous level read back** (so memory stays bounded however large the mosaic);
+* chunks ``(C, 512, 512)`` (channel axis whole): the 512-pixel tiles of the IIIF export fall on
+  chunk boundaries at every level; dask blocks equal zarr chunks so no two tasks write one chunk;
+* axes ``c, y, x`` for (C, Y, X) layers and ``y, x`` for (Y, X) layers, each level with its
+  ``scale`` transform, written once at the end in the group attr ``ome`` (OME-NGFF 0.5).
+
+Downsampling by 2 per level: the mean of each 2 x 2 block for real-valued layers (``mean``),
+renormalised for unit vectors (``normals``), the top-left pixel for labels (``nearest``: classes),
+and the bitwise OR for bit fields (``or``: flags, so a flagged pixel stays visible).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import zarr
+
+from pipeline.errors import ParameterError
+
+__all__ = ["OME_VERSION", "DOWNSAMPLE", "downsample_block", "n_levels", "multiscale_attrs", "write_multiscale"]
+
+OME_VERSION = "0.5"
+#: how each result layer is reduced from one level to the next
+DOWNSAMPLE = {"normals": "normals", "classes": "nearest", "flags": "or"}
+
+
+def downsample_block(block: np.ndarray, method: str = "mean") -> np.ndarray:
+    """Halve the last two axes of ``block`` (odd sizes: the last row/col is repeated).
+
+    Parameters
+    ----------
+    block : (..., rows, cols) array
+    method : {"mean", "normals", "nearest", "or"}
+
+    Returns
+    -------
+    (..., ceil(rows / 2), ceil(cols / 2)) array of the same dtype.
+    """
+    if method not in ("mean", "normals", "nearest", "or"):
+        raise ParameterError(f"downsampling method must be mean, normals, nearest or or; got {method!r}")
+    rows, cols = block.shape[-2:]
+    if method == "nearest":
+        return block[..., ::2, ::2].copy()
+    pad = [(0, 0)] * (block.ndim - 2) + [(0, rows % 2), (0, cols % 2)]
+    if rows % 2 or cols % 2:
+        block = np.pad(block, pad, mode="edge")
+    a = block[..., 0::2, 0::2]
+    b = block[..., 1::2, 0::2]
+    c = block[..., 0::2, 1::2]
+    d = block[..., 1::2, 1::2]
+    if method == "or":
+        return a | b | c | d
+    out = (a.astype(np.float64) + b + c + d) / 4.0
+    if method == "normals":
+        norm = np.sqrt((out ** 2).sum(axis=-3, keepdims=True))
+        out = np.where(norm > 0, out / np.where(norm > 0, norm, 1.0), np.array([0, 0, 1.0]).reshape(3, 1, 1))
+    return out.astype(block.dtype)
+
+
+def n_levels(shape: tuple[int, int], tile: int = 512) -> int:
+    """Number of levels: halve until the whole image fits in one ``tile`` (at least 1)."""
+    rows, cols = int(shape[0]), int(shape[1])
+    levels = 1
+    while max(rows, cols) > tile:
+        rows, cols = (rows + 1) // 2, (cols + 1) // 2
+        levels += 1
+    return levels
+
+
+def multiscale_attrs(name: str, ndim: int, levels: int) -> dict[str, Any]:
+    """The ``ome`` attribute (OME-NGFF 0.5) of a multiscale image with ``levels`` levels."""
+    axes = ([{"name": "c", "type": "channel"}] if ndim == 3 else []) + [
+        {"name": "y", "type": "space", "unit": "pixel"}, {"name": "x", "type": "space", "unit": "pixel"}]
+    lead = [1.0] if ndim == 3 else []
+    datasets = [{"path": str(k), "coordinateTransformations": [
+        {"type": "scale", "scale": lead + [float(2 ** k), float(2 ** k)]}]} for k in range(levels)]
+    return {"version": OME_VERSION, "multiscales": [{"name": name, "axes": axes, "datasets": datasets,
+                                                     "type": "2x2 block reduction"}]}
+
+
+def _align(chunks: tuple[int, ...], chunk: int):
+    """dask chunks equal to the zarr chunk grid."""
+    return chunks[:-2] + (chunk, chunk)
+
+
+def write_multiscale(group: zarr.Group, name: str, level0, *, chunk: int = 512, method: str = "mean",
+                     max_levels: int | None = None, attrs: Mapping[str, Any] | None = None) -> zarr.Group:
+    """Write ``level0`` (a dask array (C, Y, X) or (Y, X)) and its downsampled levels under ``group[name]``.
+
+    Each level is stored, then read back from the store to make the next one: the graph never
+    holds more than a few chunks per worker. The levels are computed in order (with the current dask
+    scheduler), so unlike ome-zarr-py there is no ``compute=False``. Metadata is written last.
+
+    Parameters
+    ----------
+    group : zarr.Group
+        The (result) group to write into; ``group[name]`` is created (it must not exist).
+    level0 : dask.array.Array
+    chunk : int
+        Spatial chunk (and IIIF tile) size.
+    method : str
+        Downsampling method (:func:`downsample_block`).
+    attrs : mapping, optional
+        Extra attributes of the layer group (for example ``basis`` and ``terms``).
+
+    Returns
+    -------
+    zarr.Group of the layer.
+    """
+    import dask.array as da
+
+    if level0.ndim not in (2, 3):
+        raise ParameterError(f"a layer must be (C, Y, X) or (Y, X), got {level0.ndim} dimensions")
+    levels = n_levels(level0.shape[-2:], chunk)
+    if max_levels is not None:
+        levels = max(1, min(levels, int(max_levels)))
+    node = group.create_group(name)
+    dims = (("c",) if level0.ndim == 3 else ()) + ("y", "x")
+    current = level0
+    for k in range(levels):
+        shape = tuple(int(s) for s in current.shape)
+        zchunks = shape[:-2] + (min(chunk, shape[-2]), min(chunk, shape[-1]))
+        arr = node.create_array(str(k), shape=shape, chunks=zchunks, dtype=current.dtype, fill_value=0,
+                                dimension_names=dims)
+        current = current.rechunk(zchunks)
+        da.store(current, arr, lock=False)
+        if k + 1 < levels:
+            src = da.from_zarr(arr, chunks=shape[:-2] + (2 * chunk, 2 * chunk))
+            out_chunks = tuple((n,) for n in shape[:-2]) + tuple(
+                tuple((c + 1) // 2 for c in ax) for ax in src.chunks[-2:])
+            current = src.map_blocks(downsample_block, method, dtype=src.dtype, chunks=out_chunks,
+                                     meta=np.empty((0,) * src.ndim, src.dtype))
+    node.attrs.update({"ome": multiscale_attrs(name, level0.ndim, levels), **dict(attrs or {})})
+    return node

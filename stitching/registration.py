@@ -1,0 +1,459 @@
+"""Pairwise registration of the tiles of a campaign.
+
+Registration runs on a layer that does not depend on the light: the mean value (MV) of the
+luminance or the albedo luminance of a fitted tile, high-passed so that the slow fall-off of a
+near light and the exposure of the tile do not matter (:func:`registration_layer`).
+
+Two estimators, as in ASHLAR [1]_ for the translation and as in panorama stitching for the rest:
+
+* :func:`register_pair` with a ``hint``: the moving tile is resampled into the reference tile's frame
+  by the approximate transform (integer translation, exact for rotations by multiples of 90
+  degrees), and the remaining shift is measured by phase correlation with sub-pixel upsampling
+  [2]_ (two passes, the second on the corrected overlap).
+* :func:`register_pair` without a hint: SIFT key points, Lowe's ratio test, and a similarity
+  transform (rotation, uniform scale, translation) by RANSAC, then refined as above.
+
+A match is accepted when the normalised cross-correlation (NCC) of the overlap, after alignment,
+exceeds a threshold measured on pairs of random *non-overlapping* strips registered in the same way
+(:func:`null_threshold`): what phase correlation scores when there is nothing to find.
+
+Transforms are 3 x 3 matrices acting on homogeneous pixel coordinates ``(x, y, 1) = (col, row, 1)``.
+A pairwise transform ``T_ij`` maps pixel coordinates of tile ``j`` into pixel coordinates of tile ``i``.
+
+References
+----------
+.. [1] Muhlich J. L. et al., "Stitching and registering highly multiplexed whole-slide images of
+       tissues and tumors using ASHLAR", Bioinformatics 38 (2022).
+.. [2] Guizar-Sicairos M., Thurman S. T., Fienup J. R., "Efficient subpixel image registration
+       algorithms", Optics Letters 33 (2008).
+.. [3] Evangelidis G. D., Psarakis E. Z., "Parametric image alignment using enhanced correlation
+       coefficient maximization", IEEE TPAMI 30 (2008).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy import ndimage
+from skimage.registration import phase_cross_correlation
+
+from pipeline.errors import ParameterError
+
+__all__ = [
+    "PairMatch",
+    "registration_layer",
+    "similarity",
+    "transform_angle",
+    "register_pair",
+    "overlap_score",
+    "null_threshold",
+]
+
+
+@dataclass
+class PairMatch:
+    """The result of registering tile ``j`` onto tile ``i``.
+
+    Attributes
+    ----------
+    i, j : int
+        Tile indices (reference, moving).
+    transform : (3, 3) ndarray
+        Maps pixel coordinates ``(col, row, 1)`` of tile ``j`` into those of tile ``i``.
+    score : float
+        NCC of the overlap after alignment, in [-1, 1].
+    overlap : int
+        Number of overlapping pixels the score was computed on.
+    method : str
+        ``"phase"`` (seeded phase correlation) or ``"sift"`` (features, then phase correlation).
+    accepted : bool
+        Set by the caller once the score is compared with the threshold.
+    reason : str
+        Why a match was refused (empty when accepted).
+    """
+
+    i: int
+    j: int
+    transform: np.ndarray
+    score: float
+    overlap: int
+    method: str
+    accepted: bool = False
+    reason: str = ""
+    inliers: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def _as_float(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.dtype == np.float32 or image.dtype == np.float64:
+        return image
+    return image.astype(np.float32 if image.dtype.itemsize <= 2 else np.float64)
+
+
+def registration_layer(image: np.ndarray, *, sigma: float = 8.0, smooth: float = 0.7) -> np.ndarray:
+    """High-passed, standardised, light-independent layer for registration.
+
+    Parameters
+    ----------
+    image : (row, col) or (C, row, col) array
+        The mean value (MV) layer, an albedo or luminance layer; channel-first colour is averaged.
+    sigma : float
+        Gaussian sigma (pixels) of the low-pass that is subtracted: removes exposure and near-light
+        fall-off, which vary slowly. Must be > 0.
+    smooth : float
+        Gaussian sigma (pixels) of a light smoothing against pixel noise (0 to skip).
+
+    Returns
+    -------
+    (row, col) float32 array
+        Zero mean, unit standard deviation (all zeros if the input is constant). Non-finite input
+        pixels become 0.
+    """
+    if sigma <= 0:
+        raise ParameterError(f"registration sigma must be > 0 pixels, got {sigma!r}")
+    image = _as_float(image)
+    if image.ndim == 3:
+        image = image.mean(axis=0)
+    if image.ndim != 2:
+        raise ParameterError(f"registration layer must be (row, col) or (C, row, col), got shape {image.shape}")
+    image = np.where(np.isfinite(image), image, 0.0).astype(np.float32)
+    high = image - ndimage.gaussian_filter(image, sigma, mode="reflect")
+    if smooth > 0:
+        high = ndimage.gaussian_filter(high, smooth, mode="reflect")
+    high = high - high.mean()
+    std = float(high.std())
+    if std > 0:
+        high /= std
+    return high.astype(np.float32)
+
+
+def similarity(*, angle: float = 0.0, scale: float = 1.0, tx: float = 0.0, ty: float = 0.0) -> np.ndarray:
+    """A similarity transform of pixel coordinates ``(col, row)``.
+
+    ``angle`` is in degrees, counter-clockwise **as seen on screen** (the y-up frame of the lights),
+    which in ``(col, row)`` coordinates (row down) is the matrix
+    ``scale * [[cos a, sin a], [-sin a, cos a]]``.
+
+    Returns
+    -------
+    (3, 3) float64 array
+    """
+    a = np.deg2rad(angle)
+    c, s = np.cos(a) * scale, np.sin(a) * scale
+    return np.array([[c, s, tx], [-s, c, ty], [0.0, 0.0, 1.0]])
+
+
+def transform_angle(transform: np.ndarray) -> float:
+    """Rotation (degrees, counter-clockwise on screen) of a similarity transform (see :func:`similarity`)."""
+    t = np.asarray(transform, dtype=float)
+    return float(np.rad2deg(np.arctan2(t[0, 1] - t[1, 0], t[0, 0] + t[1, 1])))
+
+
+def _warp_into(moving: np.ndarray, transform: np.ndarray, shape: tuple[int, int], origin: tuple[int, int]):
+    """Resample ``moving`` onto the window of the reference grid starting at ``origin`` = (row, col).
+
+    ``transform`` maps moving coordinates to reference coordinates. Returns (values, valid mask).
+    """
+    oy, ox = origin
+    shift = np.array([[1.0, 0, -ox], [0, 1.0, -oy], [0, 0, 1.0]])
+    m = (shift @ transform)[:2]
+    size = (int(shape[1]), int(shape[0]))
+    flags = cv2.INTER_LINEAR
+    exact = np.allclose(m[:, :2], np.round(m[:, :2])) and np.allclose(m[:, 2], np.round(m[:, 2]))
+    if exact:
+        flags = cv2.INTER_NEAREST
+    values = cv2.warpAffine(moving.astype(np.float32), m, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    ones = np.ones(moving.shape, np.uint8)
+    valid = cv2.warpAffine(ones, m, size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    if not exact:  # keep only pixels whose bilinear support is fully inside the tile
+        valid = cv2.erode(valid, np.ones((3, 3), np.uint8))
+    return values, valid.astype(bool)
+
+
+def _overlap_box(ref_shape, mov_shape, transform):
+    """Bounding box (r0, r1, c0, c1) on the reference grid of the moving tile's footprint."""
+    h, w = mov_shape
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float).T
+    xy = (transform @ corners)[:2]
+    c0 = max(0, int(np.floor(xy[0].min())))
+    c1 = min(ref_shape[1], int(np.ceil(xy[0].max())) + 1)
+    r0 = max(0, int(np.floor(xy[1].min())))
+    r1 = min(ref_shape[0], int(np.ceil(xy[1].max())) + 1)
+    return r0, r1, c0, c1
+
+
+def _valid_rect(valid: np.ndarray):
+    """Largest axis-aligned box of rows/cols that are fully valid (good for 90-degree multiples)."""
+    rows = np.flatnonzero(valid.all(axis=1))
+    cols = np.flatnonzero(valid.all(axis=0))
+    if rows.size == 0 or cols.size == 0:
+        rows = np.flatnonzero(valid.any(axis=1))
+        cols = np.flatnonzero(valid.any(axis=0))
+        if rows.size == 0 or cols.size == 0:
+            return None
+    return rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+
+
+def overlap_score(reference: np.ndarray, moving: np.ndarray, transform: np.ndarray) -> tuple[float, int]:
+    """NCC of the overlap of two registration layers under ``transform`` (moving -> reference).
+
+    Returns
+    -------
+    score : float
+        Normalised cross-correlation in [-1, 1] (0 when the overlap is empty or flat).
+    n : int
+        Number of overlapping pixels.
+    """
+    r0, r1, c0, c1 = _overlap_box(reference.shape, moving.shape, transform)
+    if r1 - r0 < 2 or c1 - c0 < 2:
+        return 0.0, 0
+    warped, valid = _warp_into(moving, transform, (r1 - r0, c1 - c0), (r0, c0))
+    a = reference[r0:r1, c0:c1][valid].astype(np.float64)
+    b = warped[valid].astype(np.float64)
+    n = int(a.size)
+    if n < 16:
+        return 0.0, n
+    a = a - a.mean()
+    b = b - b.mean()
+    den = np.sqrt((a * a).sum() * (b * b).sum())
+    if den <= 0:
+        return 0.0, n
+    return float((a * b).sum() / den), n
+
+
+def _phase_refine(reference, moving, transform, *, upsample: int, passes: int = 2) -> np.ndarray:
+    """Refine the translation of ``transform`` by phase correlation on the overlap."""
+    current = np.array(transform, dtype=float)
+    for _ in range(passes):
+        rounded = current.copy()
+        rounded[:2, 2] = np.round(current[:2, 2])
+        rounded[:2, :2] = np.where(np.isclose(rounded[:2, :2], np.round(rounded[:2, :2]), atol=1e-9),
+                                   np.round(rounded[:2, :2]), rounded[:2, :2])
+        box = _overlap_box(reference.shape, moving.shape, rounded)
+        r0, r1, c0, c1 = box
+        if r1 - r0 < 8 or c1 - c0 < 8:
+            return current
+        warped, valid = _warp_into(moving, rounded, (r1 - r0, c1 - c0), (r0, c0))
+        rect = _valid_rect(valid)
+        if rect is None:
+            return current
+        a0, a1, b0, b1 = rect
+        if a1 - a0 < 8 or b1 - b0 < 8:
+            return current
+        ref = reference[r0:r1, c0:c1][a0:a1, b0:b1]
+        mov = np.where(valid, warped, 0.0)[a0:a1, b0:b1]
+        win = np.outer(np.hanning(ref.shape[0]), np.hanning(ref.shape[1])).astype(np.float32)
+        ref = (ref - ref.mean()) * win
+        mov = (mov - mov.mean()) * win
+        shift, _, _ = phase_cross_correlation(ref, mov, upsample_factor=upsample, normalization=None)
+        dy, dx = float(shift[0]), float(shift[1])
+        current = np.array([[1.0, 0, dx], [0, 1.0, dy], [0, 0, 1.0]]) @ rounded
+    return current
+
+
+def _to_uint8(layer: np.ndarray) -> np.ndarray:
+    lo, hi = np.percentile(layer, [0.5, 99.5])
+    if hi <= lo:
+        return np.zeros(layer.shape, np.uint8)
+    return np.clip((layer - lo) / (hi - lo) * 255.0, 0, 255).astype(np.uint8)
+
+
+def sift_features(layer: np.ndarray, *, nfeatures: int = 4000):
+    """SIFT key points and descriptors of a registration layer: (points (n, 2) float32, descriptors)."""
+    sift = cv2.SIFT_create(nfeatures=nfeatures)
+    kps, desc = sift.detectAndCompute(_to_uint8(layer), None)
+    pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+    return pts, desc
+
+
+def sift_transform(ref_feat, mov_feat, *, ratio: float = 0.75, reproj: float = 2.0, min_inliers: int = 8):
+    """Similarity (moving -> reference) from SIFT matches by RANSAC; ``(None, n_inliers)`` if none."""
+    pr, dr = ref_feat
+    pm, dm = mov_feat
+    if dr is None or dm is None or len(pr) < min_inliers or len(pm) < min_inliers:
+        return None, 0
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    knn = matcher.knnMatch(dm, dr, k=2)
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+    if len(good) < min_inliers:
+        return None, len(good)
+    src = np.float32([pm[m.queryIdx] for m in good])
+    dst = np.float32([pr[m.trainIdx] for m in good])
+    model, inl = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=reproj,
+                                             maxIters=4000, confidence=0.999, refineIters=20)
+    if model is None or inl is None:
+        return None, 0
+    n_in = int(inl.sum())
+    if n_in < min_inliers:
+        return None, n_in
+    # least-squares similarity on the inliers (closed form, Umeyama without reflection)
+    mask = inl.ravel().astype(bool)
+    model = _similarity_lsq(src[mask].astype(float), dst[mask].astype(float))
+    return model, n_in
+
+
+def _similarity_lsq(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Least-squares similarity mapping ``src`` (n, 2) onto ``dst`` (n, 2): x' = a x + b y + tx, y' = -b x + a y + ty."""
+    x, y = src[:, 0], src[:, 1]
+    n = len(x)
+    a_mat = np.zeros((2 * n, 4))
+    a_mat[0::2] = np.column_stack([x, y, np.ones(n), np.zeros(n)])
+    a_mat[1::2] = np.column_stack([y, -x, np.zeros(n), np.ones(n)])
+    rhs = dst.reshape(-1)
+    (a, b, tx, ty), *_ = np.linalg.lstsq(a_mat, rhs, rcond=None)
+    return np.array([[a, b, tx], [-b, a, ty], [0.0, 0.0, 1.0]])
+
+
+def _ecc_refine(reference, moving, transform, iterations: int = 100):
+    """Refine a rigid transform by ECC maximisation [3]_ on the overlap (for free rotations).
+
+    Returns the refined transform (moving -> reference), or ``transform`` unchanged when the
+    overlap is too small or ECC does not converge.
+    """
+    # OpenCV's Euclidean ECC keeps cos(theta) > 0: first turn the moving tile (exactly) by the
+    # multiple of 90 degrees nearest its rotation, so that the remaining angle is within 45 degrees
+    k = int(round(transform_angle(transform) / 90.0)) % 4
+    if k:
+        turn = similarity(angle=-90.0 * k)  # turned-tile pixel -> moving pixel
+        h, w = moving.shape
+        th, tw = (h, w) if k == 2 else (w, h)
+        corners = turn[:2, :2] @ np.array([[0, tw - 1, 0, tw - 1], [0, 0, th - 1, th - 1]], float)
+        turn[:2, 2] = -np.round(corners.min(axis=1))
+        turned = cv2.warpAffine(np.ascontiguousarray(moving, dtype=np.float32), turn[:2], (tw, th),
+                                flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
+        refined = _ecc_refine(reference, turned, transform @ turn, iterations)
+        return refined @ np.linalg.inv(turn)
+    r0, r1, c0, c1 = _overlap_box(reference.shape, moving.shape, transform)
+    if r1 - r0 < 16 or c1 - c0 < 16:
+        return transform
+    # ECC's warp maps template (reference window) coordinates to input (moving) coordinates
+    shift = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]])
+    warp = np.linalg.inv(shift @ transform)[:2].astype(np.float32)
+    template = np.ascontiguousarray(reference[r0:r1, c0:c1], dtype=np.float32)
+    mask = np.ones(moving.shape, np.uint8)  # valid pixels of the input image
+    try:
+        _, warp = cv2.findTransformECC(template, np.ascontiguousarray(moving, dtype=np.float32), warp,
+                                       cv2.MOTION_EUCLIDEAN,
+                                       (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, 1e-7),
+                                       mask, 1)
+    except cv2.error:
+        return transform
+    m = np.vstack([warp.astype(float), [0, 0, 1]])
+    return np.linalg.inv(shift) @ np.linalg.inv(m)
+
+
+def register_pair(reference: np.ndarray, moving: np.ndarray, *, hint: np.ndarray | None = None,
+                  features=None, upsample: int = 50, snap_degrees: float = 0.05,
+                  i: int = 0, j: int = 1) -> PairMatch | None:
+    """Register ``moving`` (tile j) onto ``reference`` (tile i).
+
+    Parameters
+    ----------
+    reference, moving : (row, col) float32 arrays
+        Registration layers (:func:`registration_layer`).
+    hint : (3, 3) array, optional
+        Approximate transform moving -> reference (from the campaign's positions and rotations).
+        Without it, SIFT + RANSAC gives the starting transform.
+    features : tuple, optional
+        ``(reference_features, moving_features)`` from :func:`sift_features`, to reuse them.
+    upsample : int
+        Sub-pixel factor of the phase correlation (1/upsample pixel resolution).
+    snap_degrees : float
+        A rotation this close to a multiple of 90 degrees is made exact, and the shift refined by
+        phase correlation; other rotations keep the ECC estimate.
+
+    Returns
+    -------
+    PairMatch or None
+        None when no starting transform could be found (no hint and too few feature matches).
+        The match is not yet accepted: compare ``score`` with :func:`null_threshold`.
+    """
+    if upsample < 1:
+        raise ParameterError(f"upsample must be >= 1, got {upsample!r}")
+    inliers = 0
+    if hint is not None:
+        start = np.asarray(hint, dtype=float)
+        method = "phase"
+    else:
+        rf, mf = features if features is not None else (sift_features(reference), sift_features(moving))
+        start, inliers = sift_transform(rf, mf)
+        if start is None:
+            return None
+        method = "sift"
+    if method == "sift":
+        # free rotation: refine rotation and shift together by ECC
+        refined = _ecc_refine(reference, moving, start)
+        if np.all(np.isfinite(refined)):
+            start = refined
+    angle = transform_angle(start)
+    quarter = abs(angle / 90.0 - round(angle / 90.0)) * 90.0 < snap_degrees
+    if quarter:
+        # a rotation by a multiple of 90 degrees: make it exact, then refine the shift
+        exact = similarity(angle=90.0 * (int(round(angle / 90.0)) % 4))
+        exact[:2, 2] = start[:2, 2]
+        start = exact
+    if quarter or method == "phase":
+        refined = _phase_refine(reference, moving, start, upsample=upsample)
+    else:
+        refined = start
+    score, n = overlap_score(reference, moving, refined)
+    return PairMatch(i=i, j=j, transform=refined, score=score, overlap=n, method=method, inliers=inliers)
+
+
+def null_threshold(layers, *, shape: tuple[int, int], n: int = 40, quantile: float = 0.99,
+                   minimum: float = 0.2, upsample: int = 4, seed: int = 0) -> tuple[float, np.ndarray]:
+    """Acceptance threshold for a pairwise match, from random non-overlapping strips.
+
+    Pairs of windows of ``shape`` are drawn at random from the tiles, each pair from two disjoint
+    places (so there is nothing to register), registered by phase correlation like a real pair, and
+    scored by the NCC of the aligned overlap. The threshold is the ``quantile`` of those scores
+    (at least ``minimum``), as ASHLAR does with the registration error of non-overlapping strips.
+
+    Parameters
+    ----------
+    layers : sequence of (row, col) float32 arrays, or a callable ``index -> array`` with ``len``
+        Registration layers of the tiles.
+    shape : (int, int)
+        Window (rows, cols), typically the size of an expected overlap.
+
+    Returns
+    -------
+    threshold : float
+    scores : (n,) float64 array
+        The null scores, for the report.
+    """
+    if not 0 < quantile <= 1:
+        raise ParameterError(f"quantile must be in (0, 1], got {quantile!r}")
+    rng = np.random.default_rng(seed)
+    count = len(layers)
+    h, w = int(shape[0]), int(shape[1])
+    scores = []
+    attempts = 0
+    while len(scores) < n and attempts < 20 * n:
+        attempts += 1
+        a_i, b_i = rng.integers(count), rng.integers(count)
+        a, b = layers[a_i], layers[b_i]
+        hh, ww = min(h, a.shape[0] // 2, b.shape[0] // 2), min(w, a.shape[1] // 2, b.shape[1] // 2)
+        if hh < 8 or ww < 8:
+            continue
+        ya, xa = rng.integers(0, a.shape[0] - hh + 1), rng.integers(0, a.shape[1] - ww + 1)
+        yb, xb = rng.integers(0, b.shape[0] - hh + 1), rng.integers(0, b.shape[1] - ww + 1)
+        if a_i == b_i and abs(ya - yb) < hh and abs(xa - xb) < ww:
+            continue  # same tile: the windows must not overlap
+        wa = a[ya:ya + hh, xa:xa + ww]
+        wb = b[yb:yb + hh, xb:xb + ww]
+        match = register_pair(wa, wb, hint=np.eye(3), upsample=upsample)
+        if match is None:
+            continue
+        # score only if a sizeable part still overlaps, as for real matches
+        if match.overlap < 0.25 * hh * ww:
+            scores.append(0.0)
+        else:
+            scores.append(match.score)
+    scores = np.asarray(scores, float)
+    if scores.size == 0:
+        return float(minimum), scores
+    return float(max(minimum, np.quantile(scores, quantile))), scores

@@ -1,0 +1,103 @@
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from pipeline.errors import ParameterError
+from stitching.registration import (
+    null_threshold,
+    overlap_score,
+    register_pair,
+    registration_layer,
+    similarity,
+    transform_angle,
+)
+
+from .synth import cut, texture
+
+BIG = texture((420, 420), seed=3)
+
+
+def _pair(t_a, t_b, shape=(128, 128)):
+    a, b = cut(BIG, t_a, shape), cut(BIG, t_b, shape)
+    return registration_layer(a), registration_layer(b), np.linalg.inv(t_a) @ t_b
+
+
+def _corner_error(found, truth, shape=(128, 128)):
+    h, w = shape
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float).T
+    return float(np.hypot(*((found @ corners)[:2] - (truth @ corners)[:2])).max())
+
+
+def test_similarity_angle_round_trip():
+    for angle in (-170.0, -30.0, 0.0, 12.5, 90.0, 179.0):
+        assert_allclose(transform_angle(similarity(angle=angle, tx=3, ty=-2)), angle, atol=1e-9)
+    # counter-clockwise on screen: the tile's x axis points up the screen (negative rows) at +90
+    assert_allclose(similarity(angle=90.0)[:2, :2] @ [1.0, 0.0], [0.0, -1.0], atol=1e-12)
+
+
+def test_registration_layer_ignores_gain_and_slow_light_falloff():
+    img = BIG[:128, :128] + 5.0
+    yy, xx = np.mgrid[:128, :128]
+    lit = 2.5 * img * (1.0 + 0.3 * xx / 128.0) + 0.02 * yy
+    a, b = registration_layer(img), registration_layer(lit)
+    # the high-pass removes exposure and a slow gradient; 0.95 leaves room for the multiplicative ramp
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.95
+    assert a.dtype == np.float32 and abs(float(a.mean())) < 1e-4 and abs(float(a.std()) - 1) < 1e-3
+
+
+def test_registration_layer_rejects_bad_sigma():
+    with pytest.raises(ParameterError, match="sigma must be > 0"):
+        registration_layer(BIG, sigma=0)
+
+
+@pytest.mark.parametrize("offset", [(90.3, 5.7), (-3.25, 97.6), (88.8, -90.1)])
+def test_seeded_phase_correlation_recovers_subpixel_shift(offset):
+    t_a = similarity(tx=150.0, ty=150.0)
+    t_b = similarity(tx=150.0 + offset[0], ty=150.0 + offset[1])
+    la, lb, truth = _pair(t_a, t_b)
+    hint = truth.copy()
+    hint[:2, 2] += [4.0, -3.0]  # approximate positions a few pixels off
+    m = register_pair(la, lb, hint=hint)
+    # phase correlation upsampled 50x on a cubic-resampled texture: 0.1 px is 5x the resolution
+    assert _corner_error(m.transform, truth) < 0.1
+    assert m.method == "phase" and m.score > 0.9
+
+
+@pytest.mark.parametrize("angle", [90.0, 7.3, -178.0])
+def test_sift_registration_recovers_rotation_without_hint(angle):
+    t_a = similarity(tx=140.0, ty=140.0)
+    rot = similarity(angle=angle)
+    centre = rot[:2, :2] @ [63.5, 63.5]
+    t_b = rot.copy()
+    t_b[:2, 2] = [140.0 + 63.5 + 60.4, 140.0 + 63.5 + 20.2] - centre
+    la, lb, truth = _pair(t_a, t_b)
+    m = register_pair(la, lb)
+    assert m is not None and m.method == "sift"
+    # the targets: 0.5 px and 0.1 degree
+    assert _corner_error(m.transform, truth) < 0.5
+    assert abs(transform_angle(m.transform) - angle) < 0.1
+
+
+def test_random_strips_score_below_threshold_true_overlap_above():
+    t_a = similarity(tx=150.0, ty=150.0)
+    la, lb, truth = _pair(t_a, similarity(tx=230.0, ty=152.0))
+    threshold, scores = null_threshold([la, lb], shape=(128, 48), n=30)
+    assert scores.size == 30 and threshold >= 0.2
+    good = register_pair(la, lb, hint=truth)
+    assert good.score > threshold
+    # a tile that claims the same overlap but shows another part of the surface
+    far = registration_layer(cut(BIG, similarity(tx=10.0, ty=290.0), (128, 128)))
+    bad = register_pair(la, far, hint=truth)
+    assert bad.score < threshold
+
+
+def test_overlap_score_is_one_for_identical_content():
+    la = registration_layer(BIG[:100, :100])
+    score, n = overlap_score(la, la, np.eye(3))
+    assert_allclose(score, 1.0, atol=1e-6)
+    assert n == 100 * 100
+
+
+def test_register_pair_rejects_bad_upsample():
+    with pytest.raises(ParameterError, match="upsample must be >= 1"):
+        register_pair(BIG, BIG, hint=np.eye(3), upsample=0)
