@@ -3,16 +3,12 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
-
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from pipeline.errors import ParameterError
 from pipeline.quantize import dequantize8, dequantize16, plane_range, quantize8, quantize16
-
-FIXTURE = Path(__file__).resolve().parents[3] / "shared" / "data" / "relight-ptm-fixture"
 
 
 def _planes(rng, k=6, shape=(37, 29)):
@@ -77,11 +73,13 @@ def test_quantize8_round_trip_within_half_lsb(shared):
     assert np.all(np.abs(back - p) <= 0.5 * lsb + 1e-12)
 
 
-def test_quantize8_agrees_with_relight_fixture_convention():
+def test_quantize8_agrees_with_relight_fixture_convention(shared_data):
     # relight writes coef = (texel/255 - bias) * scale. Decode the real planes with its numbers,
     # re-encode with the range those numbers imply (lo = -bias*scale, hi = lo + scale): the texels
     # must come back exactly, which holds only if our (scale, bias) meaning is relight's.
-    cv2 = pytest.importorskip("cv2")
+    import cv2
+
+    FIXTURE = shared_data / "relight-ptm-fixture"
     info = json.loads((FIXTURE / "info.json").read_text())
     mat = info["materials"][0]
     scale = np.asarray(mat["scale"][:3])

@@ -1,5 +1,55 @@
-"""`tessera quality` (not yet implemented: registered by the module that implements it)."""
+"""``tessera quality CAPTURE RESULT --sweep kd|ks|alpha``: MSE_eRTI and the thesis's parameter search."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
 
 
-def register(app) -> None:
-    """Add this subcommand to the Typer app."""
+def _grid(text: str, name: str) -> tuple[float, float, float]:
+    from pipeline.errors import ParameterError
+
+    try:
+        start, stop, step = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ParameterError(f"{name} {text!r}: expected START:STOP:STEP, e.g. 0:2.5:0.05") from None
+    return start, stop, step
+
+
+def quality(
+    capture: Path = typer.Argument(..., help="Capture folder (the photos the MSE compares with)."),
+    result: Path = typer.Argument(..., help="Result folder fitted from that capture."),
+    sweep: str = typer.Option("kd", "--sweep", help="kd: MSE vs kd (PTM, eRTI ks=0, G2, G3); ks: kd then ks; alpha: ks per alpha."),
+    out: Path | None = typer.Option(None, "--out", help="Folder for quality_<stage>.csv/.png and quality.json."),
+    alpha: float = typer.Option(75.0, "--alpha", help="Shininess exponent held fixed (kd and ks sweeps)."),
+    gloss: str = typer.Option("g2", "--gloss", help="Gloss model whose ks minimum is searched: g2 or g3."),
+    specular: str = typer.Option("phong", "--specular", help="phong or blinn."),
+    ka: float = typer.Option(0.0, "--ka", help="Ambient coefficient held fixed."),
+    ks: float | None = typer.Option(None, "--ks", help="For --sweep kd: ks of the gloss curves (default: found by the procedure)."),
+    kd_grid: str = typer.Option("0:2.5:0.05", "--kd-grid", help="kd values START:STOP:STEP."),
+    ks_grid: str = typer.Option("0:1.5:0.05", "--ks-grid", help="ks values START:STOP:STEP."),
+    alphas: str = typer.Option("50,75,100", "--alphas", help="For --sweep alpha: comma-separated alphas."),
+    block_rows: int = typer.Option(256, "--block-rows", help="Rows of result layers read at a time for big results."),
+) -> None:
+    """Measure MSE_eRTI (thesis eq. 5.2) over a parameter sweep, following the thesis (§5.3): alpha and
+    the gloss model fixed, kd minimised at ks = 0, then ks at that kd. Prints the minima."""
+    from pipeline.errors import ParameterError
+    from workers.quality import run_quality
+
+    try:
+        alpha_values = [float(a) for a in alphas.split(",") if a.strip()]
+    except ValueError:
+        raise ParameterError(f"--alphas {alphas!r}: expected comma-separated numbers, e.g. 50,75,100") from None
+    report = run_quality(capture, result, sweep, out_dir=out, alpha=alpha, gloss=gloss, specular=specular, ka=ka,
+                         ks=ks, kd_grid=_grid(kd_grid, "--kd-grid"), ks_grid=_grid(ks_grid, "--ks-grid"),
+                         alphas=alpha_values, block_rows=block_rows)
+    for line in report.lines():
+        typer.echo(line)
+    if out is not None:
+        typer.echo(f"wrote {out}/quality_*.csv, quality_*.png, quality.json")
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``tessera quality`` to the app."""
+    app.command("quality")(quality)

@@ -1,5 +1,49 @@
-"""`tessera relight` (not yet implemented: registered by the module that implements it)."""
+"""``tessera relight RESULT --light LU LV LW --out IMAGE``: render a result under a new light."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from pipeline.render import RenderParams
 
 
-def register(app) -> None:
-    """Add this subcommand to the Typer app."""
+def relight(
+    result: Path = typer.Argument(..., help="Result folder written by `tessera fit` (a zarr group)."),
+    light: tuple[float, float, float] = typer.Option(..., "--light", help="Light direction LU LV LW (x right, y up, z to camera); normalised."),
+    out: Path = typer.Option(..., "--out", help="Output image: .tif (16-bit for a 16-bit input), .png or .jpg (8-bit inputs)."),
+    render: str = typer.Option("erti", "--render", help="ptm (plain RTI: f_matte * RGB) or erti (eq. 4.8)."),
+    kd: float = typer.Option(1.0, "--kd", help="Diffuse coefficient kd (eRTI)."),
+    ks: float = typer.Option(0.65, "--ks", help="Specular coefficient ks (eRTI)."),
+    ka: float = typer.Option(0.0, "--ka", help="Ambient coefficient ka (eRTI), times --ambient."),
+    ambient: float = typer.Option(1.0, "--ambient", help="Ambient luminance La (units of the luminance scale)."),
+    alpha: float = typer.Option(75.0, "--alpha", help="Shininess exponent alpha (eRTI)."),
+    gloss: str = typer.Option("g2", "--gloss", help="Gloss layer: g2, g3 or none."),
+    specular: str = typer.Option("phong", "--specular", help="Specular function: phong (eq. 2.31) or blinn (eq. 2.32)."),
+    block_rows: int = typer.Option(512, "--block-rows", help="Rows rendered at a time (bounds memory)."),
+) -> None:
+    """Relight a result: an image of the result's size in the input's units and bit depth, so it
+    compares directly with the photo taken under that light. Gloss is normalised by its largest
+    value over the result (0..1, as the thesis displays it) and applied to the result's gloss classes."""
+    from pipeline.io.result import open_result
+    from workers.quality import default_params
+    from workers.relight import relight_result, write_relit
+
+    res = open_result(result)
+    RenderParams(mode=render, kd=kd, ks=ks, ka=ka, ambient=ambient, alpha=alpha, gloss=gloss, specular=specular)
+    params = default_params(res, gloss=gloss if render == "erti" else "none", mode=render, kd=kd, ks=ks, ka=ka,
+                            ambient=ambient, alpha=alpha, specular=specular)
+    if render == "erti" and gloss != "none" and gloss not in res.layers:
+        from pipeline.errors import ParameterError
+
+        raise ParameterError(f"--gloss {gloss}: the result {result} has no {gloss!r} layer; use --gloss none")
+    image = relight_result(res, light, params, block_rows=block_rows)
+    path = write_relit(image, out)
+    typer.echo(f"{path}: {image.shape[1]}x{image.shape[0]} {image.dtype.itemsize * 8}-bit, {render}"
+               + (f" kd={kd:g} ks={ks:g} ka={ka:g} alpha={alpha:g} gloss={gloss} {specular}" if render == "erti" else ""))
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``tessera relight`` to the app."""
+    app.command("relight")(relight)

@@ -1,0 +1,169 @@
+"""`tessera relight` and `tessera quality` on a capture rendered from known layers.
+
+The photos are rendered from a hand-made result with known kd, ks and alpha (eq. 4.8), so the
+commands have exact answers: relighting reproduces a photo within rounding, and the thesis's
+search finds the parameters the photos were made with.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import tifffile
+
+from pipeline.io.capture import write_capture
+from pipeline.io.result import write_result
+from pipeline.render import RenderParams, relight
+
+H, W = 32, 40
+SCALE = 60000.0
+TRUE = dict(kd=1.25, ks=0.65, alpha=75.0)
+TERMS = ["lu^2", "lv^2", "lu*lv", "lu", "lv", "1"]
+
+
+def _scene(rng):
+    yy, xx = np.mgrid[0:H, 0:W]
+    normals = np.stack([0.25 * np.sin(xx / 5.0), 0.2 * np.cos(yy / 4.0), np.ones((H, W))])
+    normals /= np.linalg.norm(normals, axis=0)
+    # a Lambertian-looking PTM: L ~ albedo * (n . l) expanded to second order around the normal
+    albedo = np.where(xx < W // 2, 0.55, 0.8) + rng.uniform(-0.05, 0.05, size=(H, W))
+    coef = np.zeros((6, H, W))
+    coef[0] = coef[1] = -0.3 * albedo * normals[2]
+    coef[3], coef[4], coef[5] = albedo * normals[0], albedo * normals[1], albedo * normals[2]
+    rgb = np.stack([np.full((H, W), 1.2), np.full((H, W), 1.0), np.full((H, W), 0.8)])
+    glossy = (yy > H // 2) & (xx > W // 4)
+    g2 = np.where(glossy, 0.01, 0.0005) * rng.uniform(0.8, 1.2, size=(H, W))
+    g3 = np.where(glossy, 0.002, 0.0005) * rng.uniform(0.5, 1.5, size=(H, W))
+    classes = glossy.astype(np.uint8)
+    layers = {k: v.astype(np.float32) for k, v in dict(coefficients=coef, rgb=rgb, normals=normals, g2=g2, g3=g3,
+                                                       mean=coef[5]).items()}
+    layers["classes"] = classes
+    return layers
+
+
+def _lights():
+    out = []
+    for ring, elev in ((8, 60.0), (8, 35.0), (4, 80.0)):
+        for k in range(ring):
+            az = 2 * np.pi * k / ring + elev / 50.0
+            e = np.radians(elev)
+            out.append([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)])
+    # lights near the mirror direction of the glossy region's normals, so the gloss is seen
+    out += [[0.05, 0.0, 0.9987], [-0.1, 0.05, 0.9937], [0.0, -0.12, 0.9928], [0.12, 0.1, 0.9877]]
+    return np.asarray(out)
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    rng = np.random.default_rng(7)
+    root = tmp_path_factory.mktemp("relight")
+    layers = _scene(rng)
+    lights = _lights()
+    gmax = float(layers["g2"].max())
+    truth = RenderParams(gloss_scale=gmax, gloss_classes=(1,), **TRUE)
+    photos = [np.clip(np.rint(np.moveaxis(relight(layers, s, truth), 0, -1).astype(np.float64) * SCALE), 0, 65535)
+              .astype(np.uint16) for s in lights]
+    cap = write_capture(root / "cap", photos, lights, meta={"source": "dome:test", "encoding": "linear"})
+    attrs = {"basis": "ptm", "terms": TERMS, "luminance_scale": SCALE, "bit_depth": 16, "encoding": "linear",
+             "lights": lights.tolist(), "gloss_classes": [1], "solver": "none"}
+    res = write_result(root / "res.zarr", layers, attrs)
+    ptm_photo = np.clip(np.rint(np.moveaxis(relight(layers, lights[3], RenderParams(mode="ptm")), 0, -1)
+                                .astype(np.float64) * SCALE), 0, 65535).astype(np.uint16)
+    return dict(root=root, cap=cap, res=res, photos=photos, lights=lights, layers=layers, ptm3=ptm_photo)
+
+
+def test_relight_reproduces_the_photo_at_its_light(case, run_cli):
+    out = case["root"] / "relit.tif"
+    lu, lv, lw = case["lights"][5]
+    code, stdout, err = run_cli("relight", case["res"], "--light", lu, lv, lw, "--out", out, "--render", "erti",
+                                "--kd", 1.25, "--ks", 0.65, "--alpha", 75)
+    assert code == 0, err
+    img = tifffile.imread(out)
+    assert img.dtype == np.uint16 and img.shape == (H, W, 3)
+    # the same equation on float32 layers: at most one 16-bit step from rounding at the boundary
+    diff = np.abs(img.astype(np.int64) - case["photos"][5].astype(np.int64))
+    assert diff.max() <= 1
+    assert "16-bit" in stdout
+    # the plain PTM rendering at another light, negative components given on the command line
+    out2 = case["root"] / "ptm.tif"
+    lu, lv, lw = case["lights"][3]
+    assert lu < 0 or lv < 0
+    code, _, err = run_cli("relight", case["res"], "--light", lu, lv, lw, "--out", out2, "--render", "ptm")
+    assert code == 0, err
+    assert np.abs(tifffile.imread(out2).astype(np.int64) - case["ptm3"].astype(np.int64)).max() <= 1
+
+
+def test_relight_bad_requests_fail_with_one_line(case, run_cli):
+    code, _, err = run_cli("relight", case["res"], "--light", 0.1, 0.2, 0.9, "--out", case["root"] / "x.jpg")
+    assert code == 2 and "JPEG holds 8 bits but the input is 16-bit" in err
+    assert not (case["root"] / "x.jpg").exists()
+    code, _, err = run_cli("relight", case["res"], "--light", 0.1, 0.2, -0.5, "--out", case["root"] / "y.tif")
+    assert code == 2 and "lw must be > 0" in err
+    code, _, err = run_cli("relight", case["res"], "--light", 0, 0, 1, "--out", case["root"] / "y.tif", "--render", "pbr")
+    assert code == 2 and "mode='pbr' is not valid" in err
+    code, _, err = run_cli("relight", case["root"] / "nothing", "--light", 0, 0, 1, "--out", case["root"] / "y.tif")
+    assert code == 2 and "no such result" in err
+    assert "Traceback" not in err and not (case["root"] / "y.tif").exists()
+
+
+def _read_csv(path):
+    with open(path) as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], np.asarray(rows[1:], dtype=float)
+
+
+def test_quality_sweep_kd_finds_the_true_kd(case, run_cli):
+    out = case["root"] / "q_kd"
+    code, stdout, err = run_cli("quality", case["cap"], case["res"], "--sweep", "kd", "--ks", 0.65, "--out", out)
+    assert code == 0, err
+    header, table = _read_csv(out / "quality_kd.csv")
+    assert header == ["kd", "ptm", "erti ks=0", "erti g2 ks=0.65", "erti g3 ks=0.65"]
+    kd, ptm, ks0, g2, g3 = table.T
+    best = int(np.argmin(g2))
+    # the photos are eq. 4.8 at kd = 1.25 rounded to 16 bit: the G2 curve is zero there up to
+    # rounding ((1/65535)^2 / 12 ~ 2e-11 per sample; 1e-9 leaves room for float32 layers)
+    assert kd[best] == pytest.approx(1.25) and g2[best] < 1e-9
+    assert 0 < best < len(kd) - 1
+    # G2 (the model the photos were made with) beats G3 and the plain PTM at the true kd
+    assert g3[best] > g2[best] and ptm[best] > g2[best]
+    assert np.all(ptm == ptm[0])
+    assert (out / "quality_kd.png").stat().st_size > 1000
+    summary = json.loads((out / "quality.json").read_text())
+    assert summary["minima"]["kd/erti g2 ks=0.65"]["x"] == pytest.approx(1.25)
+    assert "erti g2 ks=0.65: minimum MSE" in stdout and "at kd = 1.25 (interior)" in stdout
+
+
+def test_quality_sweep_ks_follows_the_thesis_procedure(case, run_cli):
+    out = case["root"] / "q_ks"
+    code, stdout, err = run_cli("quality", case["cap"], case["res"], "--sweep", "ks", "--out", out)
+    assert code == 0, err
+    summary = json.loads((out / "quality.json").read_text())
+    # gloss covers a minority of pixels and few lights hit its lobe, so the ks = 0 search already
+    # lands on the true kd on the 0.05 grid; then ks at that kd is the true ks for G2
+    assert summary["kd_min_ks0"] == pytest.approx(1.25)
+    assert summary["ks_min_g2"] == pytest.approx(0.65)
+    assert summary["mse_min_g2"] < summary["mse_min_g3"]
+    header, table = _read_csv(out / "quality_ks.csv")
+    assert header == ["ks", "erti g2 kd=1.25", "erti g3 kd=1.25"]
+    assert (out / "quality_kd.csv").is_file() and (out / "quality_ks.png").is_file()
+
+
+def test_quality_sweep_alpha_picks_the_true_alpha(case, run_cli):
+    code, stdout, err = run_cli("quality", case["cap"], case["res"], "--sweep", "alpha", "--alphas", "50,75,100",
+                                "--ks-grid", "0.4:0.9:0.05")
+    assert code == 0, err
+    assert "lowest MSE at alpha = 75 (ks = 0.65)" in stdout
+
+
+def test_quality_refuses_mismatched_inputs(case, run_cli, tmp_path):
+    small = write_capture(tmp_path / "small", [p[:16] for p in case["photos"]], case["lights"],
+                          meta={"source": "dome:test", "encoding": "linear"})
+    code, _, err = run_cli("quality", small, case["res"])
+    assert code == 2 and "images are 40x16 but the result" in err
+    code, _, err = run_cli("quality", case["cap"], case["res"], "--sweep", "gamma")
+    assert code == 2 and "--sweep 'gamma' is not valid" in err
+    code, _, err = run_cli("quality", case["cap"], case["res"], "--kd-grid", "0:2")
+    assert code == 2 and "expected START:STOP:STEP" in err

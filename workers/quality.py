@@ -1,0 +1,387 @@
+"""MSE_eRTI of a result against its capture set, and the thesis's parameter search (§5.3).
+
+The procedure of the thesis: fix the shininess alpha and the gloss model, find the kd that minimises
+MSE_eRTI with ks = 0, then with that kd find the ks. :func:`run_quality` runs it for one swept
+parameter:
+
+``kd``
+    MSE against kd for the plain PTM (constant), eRTI with ks = 0, and eRTI with G2 and with G3 at
+    ks (given, or found by the procedure): the thesis's figs. 5.2 and 5.4.
+``ks``
+    kd at ks = 0, then MSE against ks at that kd for G2 and G3 (fig. 5.3).
+``alpha``
+    kd at ks = 0, then MSE against ks at that kd for each alpha (fig. 5.6).
+
+Memory stays bounded: images are read one at a time, and the result's layers are read in blocks of
+rows unless they fit in ``layer_budget`` bytes. Every rendering of one image for all the parameter
+sets of a pass is compared while the image is in memory, so a pass reads each image once.
+
+Units: photos and renderings are divided by the input's full scale (255 or 65535) and renderings are
+clipped to [0, 1] (a photo saturates), so MSE is in units of the full range squared.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import shutil
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import ParameterError
+from pipeline.quality import CurveMinimum, MSEAccumulator, curve_minimum, psnr
+from pipeline.render import RenderParams, compose, gloss_layer, shading_terms
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["Curve", "QualityReport", "gloss_scale", "mse_for_params", "run_quality", "grid", "SWEEPS"]
+
+SWEEPS = ("kd", "ks", "alpha")
+DEFAULT_KD_GRID = (0.0, 2.5, 0.05)
+DEFAULT_KS_GRID = (0.0, 1.5, 0.05)
+DEFAULT_ALPHAS = (50.0, 75.0, 100.0)
+RENDER_LAYERS = ("coefficients", "rgb", "normals", "g2", "g3", "classes")
+
+
+def grid(start: float, stop: float, step: float) -> np.ndarray:
+    """Values ``start, start + step, ..., stop`` (inclusive, rounded to 10 decimals)."""
+    if not (np.isfinite(start) and np.isfinite(stop) and np.isfinite(step)) or step <= 0 or stop < start:
+        raise ParameterError(f"grid {start}:{stop}:{step}: need start <= stop and step > 0")
+    n = int(np.floor((stop - start) / step + 1e-9)) + 1
+    return np.round(start + step * np.arange(n), 10)
+
+
+def gloss_scale(result, name: str) -> float:
+    """Largest value of a gloss layer over the whole result (read by chunks), 1.0 if none is > 0."""
+    arr = result.array(name)
+    rows = arr.chunks[-2]
+    top = 0.0
+    for r0 in range(0, arr.shape[-2], rows):
+        block = np.asarray(arr[r0:r0 + rows])
+        if block.size:
+            top = max(top, float(np.max(block)))
+    return top if np.isfinite(top) and top > 0 else 1.0
+
+
+def default_params(result, *, gloss: str = "g2", **kw) -> RenderParams:
+    """RenderParams for a result: its basis, the gloss layer's global maximum, its gloss classes."""
+    attrs = result.attrs
+    classes = attrs.get("gloss_classes")
+    use_classes = classes is not None and "classes" in result.layers and gloss != "none"
+    scale = gloss_scale(result, gloss) if gloss != "none" and gloss in result.layers else 1.0
+    return RenderParams(gloss=gloss, gloss_scale=scale, basis=str(attrs.get("basis") or "ptm"),
+                        gloss_classes=tuple(classes) if use_classes else None, **kw)
+
+
+def _check_pair(capture, result) -> None:
+    if tuple(capture.shape) != (result.height, result.width):
+        raise ParameterError(
+            f"{capture.root}: images are {capture.width}x{capture.height} but the result {result.path} is "
+            f"{result.width}x{result.height}; give the capture set the result was fitted from"
+        )
+
+
+def _row_blocks(result, block_rows: int, layer_budget: int):
+    names = [n for n in RENDER_LAYERS if n in result.layers]
+    per_row = sum(int(np.prod(result.array(n).shape[:-2])) * result.width * 8 for n in names)
+    if per_row * result.height <= layer_budget:
+        block_rows = result.height
+    for r0 in range(0, result.height, block_rows):
+        r1 = min(r0 + block_rows, result.height)
+        yield slice(r0, r1), (lambda r0=r0, r1=r1: {n: np.asarray(result.array(n)[..., r0:r1, :]) for n in names})
+
+
+def mse_for_params(
+    capture,
+    result,
+    params: Sequence[RenderParams],
+    *,
+    lights: Sequence[int] | None = None,
+    block_rows: int = 256,
+    layer_budget: int = 256 * 2**20,
+    progress: Callable[[float, str], None] | None = None,
+) -> np.ndarray:
+    """MSE_eRTI of the result rendered with each parameter set against the capture's photos.
+
+    Parameters
+    ----------
+    capture : pipeline.io.capture.CaptureSet
+    result : pipeline.io.result.Result
+    params : sequence of RenderParams
+    lights : sequence of int, optional
+        Indices of the capture's lights to compare (default: all).
+    block_rows : int
+        Rows of result layers read at a time when they do not fit in ``layer_budget`` bytes.
+    progress : callable(fraction, step), optional
+
+    Returns
+    -------
+    (len(params),) ndarray of float64
+        MSE in units of the full range squared.
+    """
+    _check_pair(capture, result)
+    if not params:
+        raise ParameterError("params: give at least one parameter set")
+    full = float(np.iinfo(capture.dtype).max)
+    lum_scale = float(result.attrs.get("luminance_scale") or 0.0)
+    if not np.isfinite(lum_scale) or lum_scale <= 0:
+        raise ParameterError(f"{result.path}: luminance_scale attr is {lum_scale!r}; the result is incomplete, fit again")
+    factor = lum_scale / full
+    indices = list(range(len(capture))) if lights is None else [int(i) for i in lights]
+    acc = MSEAccumulator(len(params))
+    cached = None
+    blocks = list(_row_blocks(result, block_rows, layer_budget))
+    if len(blocks) == 1:
+        cached = blocks[0][1]()
+    for step, i in enumerate(indices):
+        image = capture.read(i)
+        observed = np.moveaxis(image, -1, 0).astype(np.float64) / full  # (C, row, col)
+        light = capture.lights[i]
+        for rows, load in blocks:
+            layers = cached if cached is not None else load()
+            obs = observed[:, rows]
+            terms: dict[tuple, Any] = {}
+            glosses: dict[tuple, Any] = {}
+            for j, p in enumerate(params):
+                key = (p.mode == "erti", p.alpha if p.mode == "erti" else None, p.specular, p.basis)
+                if key not in terms:
+                    terms[key] = shading_terms(layers, light, basis=p.basis, alpha=p.alpha,
+                                               specular=p.specular, need_normals=key[0])
+                gkey = (p.mode, p.gloss, p.gloss_scale, p.gloss_classes)
+                if gkey not in glosses:
+                    glosses[gkey] = gloss_layer(layers, p)
+                rendered = compose(terms[key], layers["rgb"], p, glosses[gkey])
+                rendered = np.clip(rendered * factor, 0.0, 1.0)
+                if obs.shape[0] == 1:
+                    rendered = rendered.mean(axis=0, keepdims=True)
+                acc.add(j, obs, rendered)
+        if progress is not None:
+            progress((step + 1) / len(indices), f"image {step + 1}/{len(indices)}")
+    return acc.values()
+
+
+@dataclass(frozen=True)
+class Curve:
+    """One MSE curve: ``mse[k]`` at ``x[k]`` of the swept parameter ``x_name``."""
+
+    name: str
+    x_name: str
+    x: np.ndarray
+    mse: np.ndarray
+
+    @property
+    def minimum(self) -> CurveMinimum:
+        return curve_minimum(self.x, self.mse)
+
+
+@dataclass
+class QualityReport:
+    """What :func:`run_quality` found: the curves of each stage and the minima, as the thesis reports."""
+
+    sweep: str
+    curves: dict[str, list[Curve]] = field(default_factory=dict)  # stage name -> curves
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    def lines(self) -> list[str]:
+        """Human-readable lines: the minima of every curve and the comparisons."""
+        out = []
+        for stage, curves in self.curves.items():
+            for c in curves:
+                m = c.minimum
+                where = "interior" if m.interior else "at the end of the range"
+                out.append(f"{stage}: {c.name}: minimum MSE {m.y:.6g} (PSNR {psnr(m.y):.2f} dB) "
+                           f"at {c.x_name} = {m.x:g} ({where})")
+        for key, value in self.summary.items():
+            if key.startswith("note"):
+                out.append(str(value))
+        return out
+
+
+def _kd_stage(capture, result, base: RenderParams, kds, run) -> list[Curve]:
+    params = [replace(base, mode="ptm")] + [replace(base, kd=float(k), ks=0.0) for k in kds]
+    values = run(params, "kd at ks = 0")
+    return [Curve("ptm", "kd", kds, np.full(len(kds), values[0])), Curve("erti ks=0", "kd", kds, values[1:])]
+
+
+def run_quality(
+    capture_path,
+    result_path,
+    sweep: str,
+    *,
+    out_dir: str | Path | None = None,
+    alpha: float = 75.0,
+    gloss: str = "g2",
+    specular: str = "phong",
+    ka: float = 0.0,
+    ambient: float = 1.0,
+    ks: float | None = None,
+    kd_grid: tuple[float, float, float] = DEFAULT_KD_GRID,
+    ks_grid: tuple[float, float, float] = DEFAULT_KS_GRID,
+    alphas: Sequence[float] = DEFAULT_ALPHAS,
+    lights: Sequence[int] | None = None,
+    block_rows: int = 256,
+    progress: Callable[[float, str], None] | None = None,
+) -> QualityReport:
+    """Run the thesis's MSE_eRTI procedure (§5.3) for one swept parameter; optionally write CSV + PNG.
+
+    Parameters
+    ----------
+    capture_path, result_path : path
+        The capture set (the photos O_i) and a result fitted from it.
+    sweep : {"kd", "ks", "alpha"}
+    out_dir : path, optional
+        Folder for ``quality_<stage>.csv``, ``quality_<stage>.png`` and ``quality.json`` (all
+        written to a temporary sibling first, then moved in; other files there are kept).
+    alpha, gloss, specular, ka, ambient : rendering parameters held fixed (gloss: ``g2`` or ``g3``,
+        the model whose ks minimum is searched for).
+    ks : float, optional
+        For ``sweep="kd"``: the ks of the gloss curves (default: found by the procedure).
+    kd_grid, ks_grid : (start, stop, step)
+    alphas : sequence of float
+        For ``sweep="alpha"``.
+    lights : sequence of int, optional
+        Capture lights to compare (default all).
+
+    Returns
+    -------
+    QualityReport
+    """
+    from pipeline.io.capture import open_capture
+    from pipeline.io.result import open_result
+
+    if sweep not in SWEEPS:
+        raise ParameterError(f"--sweep {sweep!r} is not valid; use one of {', '.join(SWEEPS)}")
+    if gloss not in ("g2", "g3"):
+        raise ParameterError(f"--gloss {gloss!r}: the ks search needs a gloss model, g2 or g3")
+    capture = open_capture(capture_path)
+    result = open_result(result_path)
+    _check_pair(capture, result)
+    for name in ("coefficients", "rgb", "normals", "g2", "g3"):
+        if name not in result.layers:
+            raise ParameterError(f"{result.path}: the result has no {name!r} layer; MSE_eRTI needs it")
+    kds, kss = grid(*kd_grid), grid(*ks_grid)
+    base = {g: default_params(result, gloss=g, alpha=alpha, specular=specular, ka=ka, ambient=ambient)
+            for g in ("g2", "g3")}
+    n_passes = {"kd": 2 if ks is not None else 3, "ks": 2, "alpha": 2}[sweep]
+    done = [0]
+
+    def run(params, step):
+        def sub(fraction, what):
+            if progress is not None:
+                progress((done[0] + fraction) / n_passes, f"{step}: {what}")
+        values = mse_for_params(capture, result, params, lights=lights, block_rows=block_rows, progress=sub)
+        done[0] += 1
+        logger.info("%s: %d parameter sets done", step, len(params))
+        return values
+
+    report = QualityReport(sweep)
+    kd_curves = _kd_stage(capture, result, base[gloss], kds, run)
+    report.curves["kd"] = kd_curves
+    kd_best = kd_curves[1].minimum
+    report.summary.update({"kd_min_ks0": kd_best.x, "mse_min_ks0": kd_best.y, "kd_min_interior": kd_best.interior,
+                           "mse_ptm": float(kd_curves[0].mse[0]), "alpha": alpha, "gloss": gloss,
+                           "specular": specular, "luminance_scale": result.attrs.get("luminance_scale")})
+
+    if sweep in ("ks", "alpha") or ks is None:
+        if sweep == "alpha":
+            params = [replace(base[gloss], alpha=float(a), kd=kd_best.x, ks=float(s)) for a in alphas for s in kss]
+            values = run(params, f"ks at kd = {kd_best.x:g}").reshape(len(alphas), len(kss))
+            curves = [Curve(f"erti {gloss} alpha={a:g}", "ks", kss, values[k]) for k, a in enumerate(alphas)]
+            report.curves["alpha"] = curves
+            mins = {f"{a:g}": {"ks": c.minimum.x, "mse": c.minimum.y} for a, c in zip(alphas, curves)}
+            best_alpha = min(mins, key=lambda a: mins[a]["mse"])
+            report.summary.update({"ks_min_by_alpha": mins, "alpha_best": float(best_alpha)})
+            report.summary["note_alpha"] = (f"lowest MSE at alpha = {best_alpha} (ks = {mins[best_alpha]['ks']:g}); "
+                                            f"kd = {kd_best.x:g} from the ks = 0 search")
+        else:
+            params = [replace(base[g], kd=kd_best.x, ks=float(s)) for g in ("g2", "g3") for s in kss]
+            values = run(params, f"ks at kd = {kd_best.x:g}").reshape(2, len(kss))
+            curves = [Curve(f"erti {g} kd={kd_best.x:g}", "ks", kss, values[k]) for k, g in enumerate(("g2", "g3"))]
+            report.curves["ks"] = curves
+            report.summary.update({f"ks_min_{g}": c.minimum.x for g, c in zip(("g2", "g3"), curves)})
+            report.summary.update({f"mse_min_{g}": c.minimum.y for g, c in zip(("g2", "g3"), curves)})
+            ks_chosen = report.summary[f"ks_min_{gloss}"]
+    if sweep == "kd":
+        ks_ref = float(ks) if ks is not None else float(ks_chosen)
+        params = [replace(base[g], kd=float(k), ks=ks_ref) for g in ("g2", "g3") for k in kds]
+        values = run(params, f"kd at ks = {ks_ref:g}").reshape(2, len(kds))
+        g2c = Curve(f"erti g2 ks={ks_ref:g}", "kd", kds, values[0])
+        g3c = Curve(f"erti g3 ks={ks_ref:g}", "kd", kds, values[1])
+        report.curves["kd"] = kd_curves + [g2c, g3c]
+        ptm = kd_curves[0].mse
+        report.summary.update(_comparison(kds, ptm, kd_curves[1].mse, g2c.mse, g3c.mse, ks_ref))
+    if out_dir is not None:
+        _write_outputs(report, Path(out_dir))
+    return report
+
+
+def _ranges(x: np.ndarray, mask: np.ndarray) -> list[list[float]]:
+    out, start = [], None
+    for k, m in enumerate(mask):
+        if m and start is None:
+            start = k
+        if (not m or k == len(mask) - 1) and start is not None:
+            end = k if m else k - 1
+            out.append([float(x[start]), float(x[end])])
+            start = None
+    return out
+
+
+def _comparison(kds, ptm, ks0, g2, g3, ks_ref) -> dict[str, Any]:
+    below_ptm = g2 < ptm
+    g2_below_g3 = g2 < g3
+    ranges = _ranges(kds, below_ptm)
+    note = (f"eRTI G2 (ks = {ks_ref:g}) below plain PTM for kd in "
+            + (", ".join(f"[{a:g}, {b:g}]" for a, b in ranges) if ranges else "no part of the grid")
+            + f"; G2 below G3 at {int(g2_below_g3.sum())} of {len(kds)} kd values; "
+            + f"G2 below eRTI ks=0 at {int((g2 < ks0).sum())} of {len(kds)}")
+    return {"ks_ref": ks_ref, "kd_ranges_g2_below_ptm": ranges, "n_kd": int(len(kds)),
+            "n_kd_g2_below_g3": int(g2_below_g3.sum()), "n_kd_g2_below_ks0": int((g2 < ks0).sum()),
+            "note_comparison": note}
+
+
+def _write_outputs(report: QualityReport, out_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        for stage, curves in report.curves.items():
+            x_name = curves[0].x_name
+            with open(tmp / f"quality_{stage}.csv", "w", newline="") as fh:
+                w = csv.writer(fh)
+                w.writerow([x_name] + [c.name for c in curves])
+                for k in range(len(curves[0].x)):
+                    w.writerow([f"{curves[0].x[k]:g}"] + [f"{c.mse[k]:.9g}" for c in curves])
+            fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+            for c in curves:
+                ax.plot(c.x, c.mse, "--" if c.name == "ptm" else "-", label=c.name)
+                m = c.minimum
+                ax.plot([m.x], [m.y], "o", color=ax.lines[-1].get_color())
+            ax.set_xlabel(x_name)
+            ax.set_ylabel("MSE_eRTI (full range = 1)")
+            ax.set_title(f"MSE_eRTI against {x_name} ({stage} stage)")
+            ax.legend(fontsize=8)
+            fig.tight_layout()
+            fig.savefig(tmp / f"quality_{stage}.png")
+            plt.close(fig)
+        summary = dict(report.summary)
+        summary["sweep"] = report.sweep
+        summary["minima"] = {f"{stage}/{c.name}": {"x": c.minimum.x, "mse": c.minimum.y, "interior": c.minimum.interior}
+                             for stage, curves in report.curves.items() for c in curves}
+        (tmp / "quality.json").write_text(json.dumps(summary, indent=1, default=float))
+        # every file complete before any is moved; each move is a rename within one filesystem
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for p in sorted(tmp.iterdir()):
+            p.replace(out_dir / p.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,73 @@
+"""Relighting a whole result (block by block) into an image in the input's units and bit depth."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import ParameterError
+from pipeline.render import RenderParams, light_vector, relight
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["relight_result", "write_relit"]
+
+_LAYERS = ("coefficients", "rgb", "normals", "g2", "g3", "classes")
+
+
+def relight_result(result, light, params: RenderParams, *, block_rows: int = 512) -> np.ndarray:
+    """Render the whole result under one light, in the input's units and dtype.
+
+    Parameters
+    ----------
+    result : pipeline.io.result.Result
+    light : (3,) array_like
+        Light direction ``(lu, lv, lw)``, normalised here; ``lw`` must be > 0.
+    params : RenderParams
+    block_rows : int
+        Rows rendered at a time (memory bound: about 100 bytes per pixel of a block).
+
+    Returns
+    -------
+    (row, col, 3) ndarray of uint8 or uint16 (the result's ``bit_depth``); (row, col, 1) for a
+    grey input (result attr ``channels`` = 1).
+    """
+    s = light_vector(light)
+    if s.shape != (3,) or s[2] <= 0:
+        raise ParameterError(f"--light {np.asarray(light).tolist()}: lw must be > 0 (a light above the surface)")
+    attrs = result.attrs
+    bits = int(attrs.get("bit_depth") or 8)
+    if bits not in (8, 16):
+        raise ParameterError(f"{result.path}: bit_depth attr is {bits}; expected 8 or 16")
+    dtype = np.uint8 if bits == 8 else np.uint16
+    full = float(np.iinfo(dtype).max)
+    scale = float(attrs.get("luminance_scale") or 0.0)
+    if not np.isfinite(scale) or scale <= 0:
+        raise ParameterError(f"{result.path}: luminance_scale attr is {scale!r}; the result is incomplete, fit again")
+    names = [n for n in _LAYERS if n in result.layers]
+    out = np.empty((result.height, result.width, 3), dtype=dtype)
+    for r0 in range(0, result.height, block_rows):
+        r1 = min(r0 + block_rows, result.height)
+        layers = {n: np.asarray(result.array(n)[..., r0:r1, :]) for n in names}
+        value = relight(layers, s, params).astype(np.float64) * scale
+        out[r0:r1] = np.clip(np.rint(np.moveaxis(value, 0, -1)), 0.0, full).astype(dtype)
+    if int(attrs.get("channels") or 3) == 1:
+        out = np.rint(out.mean(axis=-1, keepdims=True)).astype(dtype)
+    return out
+
+
+def write_relit(image: np.ndarray, out: str | Path) -> Path:
+    """Write a relit image (TIFF, PNG; JPEG for 8-bit only), atomically."""
+    from pipeline.io.images import write_image
+
+    out = Path(out)
+    suffix = out.suffix.lower()
+    if suffix not in (".tif", ".tiff", ".png", ".jpg", ".jpeg"):
+        raise ParameterError(f"--out {out}: unsupported image format {suffix!r}; use .tif, .png or .jpg")
+    if suffix in (".jpg", ".jpeg") and image.dtype != np.uint8:
+        raise ParameterError(f"--out {out}: JPEG holds 8 bits but the input is 16-bit; write a .tif (or .png)")
+    if not out.parent.exists():
+        raise ParameterError(f"--out {out}: the folder {out.parent} does not exist; create it first")
+    return write_image(out, image)
