@@ -1,0 +1,522 @@
+"""The per-pixel eRTI fit of one block: luminance, matte basis fit, colour, gloss, statistics, normals.
+
+:func:`fit_block` works on any block of pixels with all lights (the light axis whole); the only
+whole-image inputs are the luminance ``scale`` (:func:`pipeline.luminance.global_scale`) and, for
+the colour of glossy classes, the MV thresholds in the options. :func:`fit_stack` is the in-memory
+path over a whole image, and the recipe a blockwise engine reproduces:
+
+1. ``scale = global_scale(stack)`` (the maximum over blocks of the blocks' maxima);
+2. ``mean = mean_value(block, scale=scale, options=options)`` per block, histogram with
+   :func:`pipeline.cuts.histogram` (fixed edges), summed; ``thresholds =
+   auto_thresholds((counts, edges), n_classes)`` unless the options give them;
+3. ``options = options.replace(thresholds=thresholds)``; ``fit_block`` per block;
+4. ``classes = classify(layers['mean'], thresholds)``.
+
+Samples and fallbacks (each pixel's reasons are bits of ``flags``, names in :data:`FLAG_BITS`):
+
+- a sample is *shadowed* if ``L < shadow_floor``, *saturated* if any channel is at or above
+  ``saturation_ceiling * full_range`` (``full_range`` the dtype's maximum for integer input, 1.0
+  for float input, unless given); NaN/Inf samples are *missing*. The matte fit uses the valid
+  samples (none of these); where every sample of every pixel of the block is valid the fit is one
+  matrix product.
+- a pixel with fewer than ``min_valid`` (default K) valid samples is fitted on all its finite
+  samples (``few_valid``).
+- G2/G3 count the non-shadowed finite samples (saturated highlights included: they are the
+  gloss), normalised by their number (the mean).
+- MV and variance count every finite sample.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline import cuts
+from pipeline.bases import design_matrix, get_basis
+from pipeline.errors import FitError, ParameterError
+from pipeline.gloss import gloss, mean_variance
+from pipeline.luminance import colour, global_scale, srgb_to_linear
+from pipeline.normals import ps_normals, ptm_normals
+from pipeline.solvers import SOLVERS, Conditioning, LTSOptions, condition_report, predict, solve
+
+__all__ = [
+    "FLAG_BITS",
+    "LAYERS",
+    "FitOptions",
+    "condition_info",
+    "fit_block",
+    "fit_stack",
+    "flag_names",
+    "mean_value",
+]
+
+#: Reason bits of the ``flags`` layer (bit index).
+FLAG_BITS = {
+    "few_valid": 0,  # fewer than min_valid valid samples: fitted on all finite samples
+    "black": 1,  # black in every image: coefficients 0, rgb (1, 1, 1)
+    "saturated": 2,  # saturated in every image
+    "rank_deficient": 3,  # system rank deficient / too ill-conditioned: truncated-SVD solution
+    "regularised": 4,  # Tikhonov lambda > 0 applied
+    "lts_not_converged": 5,  # lts C-steps hit lts_max_iter
+    "normal_fallback": 6,  # normal not from the method (see pipeline.normals)
+    "colour_fallback": 7,  # colour source sample was black: rgb (1, 1, 1)
+    "missing_samples": 8,  # some input samples were NaN/Inf (ignored)
+    "nonfinite_output": 9,  # a layer value was not finite and was replaced by 0 (should not happen)
+}
+
+#: Layers fit_block returns, with their channel-first shapes.
+LAYERS = ("coefficients", "rgb", "g2", "g3", "mean", "variance", "normals", "flags")
+
+NORMALS = ("ps", "ptm")
+ENCODINGS = ("srgb", "linear")
+DTYPES = {"float32": np.float32, "float64": np.float64}
+
+
+def flag_names(flags: int) -> list[str]:
+    """The reason names set in one ``flags`` value."""
+    return [name for name, bit in FLAG_BITS.items() if int(flags) >> bit & 1]
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Every option of the per-pixel fit (serialisable with :meth:`to_dict`).
+
+    Attributes
+    ----------
+    basis : {'ptm', 'drew', 'hsh2', 'hsh3'}
+    solver : {'necf', 'qr', 'svd', 'lts'}
+    dtype : {'float32', 'float64'}
+        Working precision of the fit (layers are stored float32 either way).
+    gamma : float in (0, 1]
+        Glossy pixels take their colour from the image with ``L`` nearest ``gamma * max L``.
+    shadow_floor : float
+        Samples with ``L`` below it are shadowed (masked from the fit, PS normals and gloss).
+    saturation_ceiling : float
+        Samples with a channel at or above ``saturation_ceiling * full_range`` are saturated
+        (masked from the fit and PS normals, kept for gloss).
+    full_range : float or None
+        Full scale of the input values; None: the integer dtype's maximum, 1.0 for floats.
+    min_valid : int or None
+        Fewest valid samples a pixel's own masked fit needs; None: K (the basis size).
+    n_classes : int
+        Number of material classes of the automatic MV thresholds.
+    thresholds : tuple of float or None
+        MV thresholds (user, or resolved by :func:`fit_stack`); None: automatic.
+    threshold_method : {'otsu', 'gmm'}
+    gloss_classes : tuple of int or None
+        Classes that are glossy (colour by the gamma rule, gloss rendered); None: all.
+    normals : {'ps', 'ptm'}
+        Photometric stereo (default) or the PTM maximum (needs ``basis='ptm'``).
+    encoding : {'srgb', 'linear'}
+        Encoding of the input values. The fit works on them as they are (as the thesis);
+        photometric stereo decodes sRGB to linear first.
+    centre, scale_columns, tikhonov, max_condition, rcond
+        Conditioning remedies (:class:`pipeline.solvers.Conditioning`).
+    lts_fraction, lts_starts, lts_max_iter, lts_seed
+        ``lts`` options (:class:`pipeline.solvers.LTSOptions`).
+    """
+
+    basis: str = "ptm"
+    solver: str = "qr"
+    dtype: str = "float64"
+    gamma: float = 0.7
+    shadow_floor: float = 0.0
+    saturation_ceiling: float = 0.995
+    full_range: float | None = None
+    min_valid: int | None = None
+    n_classes: int = 3
+    thresholds: tuple[float, ...] | None = None
+    threshold_method: str = "otsu"
+    gloss_classes: tuple[int, ...] | None = None
+    normals: str = "ps"
+    encoding: str = "srgb"
+    centre: bool = True
+    scale_columns: bool = True
+    tikhonov: float | str = 0.0
+    max_condition: float = 1e4
+    rcond: float | None = None
+    lts_fraction: float | None = None
+    lts_starts: int = 50
+    lts_max_iter: int = 30
+    lts_seed: int = 0
+
+    def __post_init__(self):
+        get_basis(self.basis)
+        if self.solver not in SOLVERS:
+            raise ParameterError(f"solver={self.solver!r}: use one of {', '.join(SOLVERS)}")
+        if isinstance(self.dtype, type) or isinstance(self.dtype, np.dtype):
+            object.__setattr__(self, "dtype", np.dtype(self.dtype).name)
+        if self.dtype not in DTYPES:
+            raise ParameterError(f"dtype={self.dtype!r}: use float32 or float64")
+        if not (0 < float(self.gamma) <= 1):
+            raise ParameterError(f"gamma={self.gamma!r} must be in (0, 1] (the thesis uses 0.7)")
+        if not (0 <= float(self.shadow_floor) < 1):
+            raise ParameterError(f"shadow_floor={self.shadow_floor!r} must be in [0, 1)")
+        if not (0 < float(self.saturation_ceiling) <= 1):
+            raise ParameterError(f"saturation_ceiling={self.saturation_ceiling!r} must be in (0, 1]")
+        if self.full_range is not None and not (np.isfinite(self.full_range) and self.full_range > 0):
+            raise ParameterError(f"full_range={self.full_range!r} must be > 0 or None")
+        if self.min_valid is not None and int(self.min_valid) < 1:
+            raise ParameterError(f"min_valid={self.min_valid!r} must be >= 1 or None")
+        if not (1 <= int(self.n_classes) <= 255):
+            raise ParameterError(f"n_classes={self.n_classes!r} must be from 1 to 255")
+        if self.thresholds is not None:
+            object.__setattr__(self, "thresholds", cuts.check_thresholds(self.thresholds))
+        if self.threshold_method not in cuts.METHODS:
+            raise ParameterError(
+                f"threshold_method={self.threshold_method!r}: use one of {', '.join(cuts.METHODS)}"
+            )
+        if self.gloss_classes is not None:
+            object.__setattr__(self, "gloss_classes", tuple(int(c) for c in self.gloss_classes))
+        if self.normals not in NORMALS:
+            raise ParameterError(f"normals={self.normals!r}: use 'ps' (photometric stereo) or 'ptm'")
+        if self.normals == "ptm" and self.basis != "ptm":
+            raise ParameterError(f"normals='ptm' needs basis='ptm' (got basis={self.basis!r}); use normals='ps'")
+        if self.encoding not in ENCODINGS:
+            raise ParameterError(f"encoding={self.encoding!r}: use 'srgb' or 'linear'")
+        self.conditioning  # validates
+        self.lts
+
+    # -- derived -----------------------------------------------------------------------------
+    @property
+    def float_dtype(self):
+        return DTYPES[self.dtype]
+
+    @property
+    def conditioning(self) -> Conditioning:
+        return Conditioning(
+            scale=self.scale_columns,
+            centre=self.centre,
+            tikhonov=self.tikhonov,
+            max_condition=self.max_condition,
+            rcond=self.rcond,
+        )
+
+    @property
+    def lts(self) -> LTSOptions:
+        return LTSOptions(
+            fraction=self.lts_fraction, starts=self.lts_starts, max_iter=self.lts_max_iter, seed=self.lts_seed
+        )
+
+    @property
+    def normals_method(self) -> str:
+        """The result attr: ``photometric-stereo`` or ``ptm-maximum``."""
+        return "photometric-stereo" if self.normals == "ps" else "ptm-maximum"
+
+    # -- (de)serialisation ---------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """A JSON-able dict of every option (tuples as lists)."""
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FitOptions:
+        """Options from :meth:`to_dict` output; unknown keys are refused by name."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ParameterError(f"unknown fit option(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+        d = dict(d)
+        for k in ("thresholds", "gloss_classes"):
+            if d.get(k) is not None:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+    def replace(self, **changes) -> FitOptions:
+        """A copy with some options changed."""
+        return dataclasses.replace(self, **changes)
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+def _full_range(dtype, options: FitOptions) -> float:
+    if options.full_range is not None:
+        return float(options.full_range)
+    if np.issubdtype(dtype, np.integer):
+        return float(np.iinfo(dtype).max)
+    return 1.0
+
+
+def _check_inputs(stack, lights):
+    stack = np.asarray(stack)
+    if stack.ndim != 4 or stack.shape[-1] not in (1, 3):
+        raise FitError(f"stack must have shape (light, row, col, channel) with 1 or 3 channels; got {stack.shape}")
+    if not (np.issubdtype(stack.dtype, np.integer) or np.issubdtype(stack.dtype, np.floating)):
+        raise FitError(f"stack dtype {stack.dtype} is not numeric")
+    N, R, C, _ = stack.shape
+    lights = np.asarray(lights, dtype=np.float64)
+    if lights.shape == (N, 3):
+        pass
+    elif lights.shape == (N, R, C, 3):
+        pass
+    else:
+        raise FitError(
+            f"lights of shape {lights.shape} do not match the stack {stack.shape}: "
+            f"give ({N}, 3) directions or ({N}, {R}, {C}, 3) per-pixel directions"
+        )
+    if not np.all(np.isfinite(lights)):
+        raise FitError("lights contain NaN or Inf; check the .lp file")
+    norm = np.linalg.norm(lights, axis=-1)
+    if np.any(norm < 1e-9):
+        raise FitError("a light direction has zero length; check the .lp file")
+    lights = lights / norm[..., None]
+    return stack, lights
+
+
+def _min_lights(options: FitOptions, n: int):
+    K = get_basis(options.basis).size
+    if n < K:
+        raise FitError(
+            f"{n} lights but basis {options.basis!r} has {K} terms: at least {K} lights are needed "
+            f"(30 or more make the fit stable)"
+        )
+    return K
+
+
+def mean_value(stack: np.ndarray, *, scale: float, options: FitOptions | None = None) -> np.ndarray:
+    """MV of a block (eq. 4.6), exactly as :func:`fit_block`'s ``mean`` layer.
+
+    Parameters
+    ----------
+    stack : (light, row, col, channel) array_like
+    scale : float
+    options : FitOptions
+
+    Returns
+    -------
+    mean : (row, col) float32 ndarray
+    """
+    opts = options or FitOptions()
+    dt = opts.float_dtype
+    s = np.asarray(stack)
+    if s.ndim != 4:
+        raise FitError(f"stack must have shape (light, row, col, channel); got {s.shape}")
+    raw = s.astype(dt, copy=False)
+    finite = np.all(np.isfinite(raw), axis=-1)
+    m = np.where(finite, raw.mean(axis=-1), 0.0) / dt(scale)
+    N, R, C = m.shape
+    mv, _ = mean_variance(m.reshape(N, R * C).T, finite.reshape(N, R * C).T)
+    return np.nan_to_num(mv).reshape(R, C).astype(np.float32)
+
+
+def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None) -> dict[str, np.ndarray]:
+    """Fit every pixel of a block.
+
+    Parameters
+    ----------
+    stack : (light, row, col, channel) array_like
+        Any numeric dtype; channel 1 or 3; all lights of the block.
+    lights : (light, 3) or (light, row, col, 3) array_like
+        Unit light directions, shared or per pixel (near lights).
+    scale : float
+        Global luminance scale (:func:`pipeline.luminance.global_scale` of the whole capture).
+    options : FitOptions
+
+    Returns
+    -------
+    dict of float32 / uint16 ndarrays, channel-first
+        ``coefficients`` (K, row, col), ``rgb`` (3, row, col), ``g2``, ``g3``, ``mean``,
+        ``variance`` (row, col), ``normals`` (3, row, col) unit vectors, ``flags`` (row, col)
+        uint16 (bits :data:`FLAG_BITS`). No NaN or Inf.
+    """
+    opts = options or FitOptions()
+    if not (np.isfinite(scale) and scale > 0):
+        raise ParameterError(f"scale={scale!r} must be a finite number > 0 (see global_scale)")
+    stack, lights = _check_inputs(stack, lights)
+    N, R, C, ch = stack.shape
+    P = R * C
+    K = _min_lights(opts, N)
+    basis = get_basis(opts.basis)
+    dt = opts.float_dtype
+    cond = opts.conditioning
+    full = _full_range(stack.dtype, opts)
+
+    raw = stack.reshape(N, P, ch).astype(dt, copy=False)
+    finite = np.all(np.isfinite(raw), axis=-1)  # (N, P)
+    if not np.all(finite):
+        raw = np.where(finite[..., None], raw, 0.0)
+    m = raw.mean(axis=-1)
+    L = (m / dt(scale)).T  # (P, N)
+    fin = finite.T
+    sat = (raw.max(axis=-1) >= dt(opts.saturation_ceiling * full)).T & fin
+    shadow = (L < dt(opts.shadow_floor)) & fin
+    valid = fin & ~sat & ~shadow
+    nvalid = valid.sum(axis=1)
+    min_valid = K if opts.min_valid is None else int(opts.min_valid)
+    few = nvalid < max(min_valid, K)
+    wfit = np.where(few[:, None], fin, valid)
+    few_finite = wfit.sum(axis=1) < K  # not even K finite samples: all samples, zeros in
+    wfit[few_finite] = True
+
+    flags = np.zeros(P, dtype=np.uint16)
+
+    def setbit(mask, name):
+        flags[mask] |= np.uint16(1 << FLAG_BITS[name])
+
+    setbit(few, "few_valid")
+    setbit(~np.any(fin & (L > 0), axis=1), "black")
+    setbit(np.all(sat | ~fin, axis=1) & np.any(sat, axis=1), "saturated")
+    setbit(~np.all(fin, axis=1), "missing_samples")
+
+    # design matrix: shared (N, K) or per pixel (P, N, K)
+    if lights.ndim == 2:
+        A = design_matrix(lights, basis, dtype=dt)
+        Lpp = lights
+    else:
+        A = design_matrix(lights.reshape(N, P, 3), basis, dtype=dt).transpose(1, 0, 2)
+        Lpp = lights.reshape(N, P, 3).transpose(1, 0, 2)
+
+    res = solve(A, L, weights=wfit, solver=opts.solver, conditioning=cond, constant=basis.constant,
+                dtype=dt, lts=opts.lts)
+    coef = res.coef
+    setbit(res.rank_deficient, "rank_deficient")
+    setbit(res.regularised, "regularised")
+    setbit(res.not_converged, "lts_not_converged")
+
+    resid = predict(A, coef) - L
+    gw = fin & ~shadow
+    gw = np.where(few[:, None], fin, gw)
+    g2, g3 = gloss(resid, gw)
+    mean, var = mean_variance(L, fin)
+
+    # colour: glossy pixels (by class, when thresholds are known) use the gamma rule
+    if opts.thresholds is not None:
+        cls = cuts.classify(mean, opts.thresholds)
+        glossy = np.ones(P, dtype=bool) if opts.gloss_classes is None else np.isin(cls, opts.gloss_classes)
+    else:
+        glossy = np.full(P, opts.gloss_classes is None or 0 in opts.gloss_classes)
+    csrc = fin & ~sat
+    rgb, cfb = colour(raw, L.T, valid=csrc.T, glossy=glossy, gamma=opts.gamma)
+    setbit(cfb, "colour_fallback")
+
+    # normals
+    if opts.normals == "ps":
+        if opts.encoding == "srgb":
+            lin = srgb_to_linear(raw / dt(full)).mean(axis=-1).T.astype(dt, copy=False)
+        else:
+            lin = L
+        nrm, _, nfb = ps_normals(lin, Lpp.astype(dt), valid=valid, solver=opts.solver, conditioning=cond,
+                                 lts=opts.lts, dtype=dt)
+    else:
+        nrm, nfb = ptm_normals(coef)
+    setbit(nfb, "normal_fallback")
+
+    out = {
+        "coefficients": coef.T.reshape(K, R, C),
+        "rgb": rgb.reshape(3, R, C),
+        "g2": g2.reshape(R, C),
+        "g3": g3.reshape(R, C),
+        "mean": mean.reshape(R, C),
+        "variance": var.reshape(R, C),
+        "normals": nrm.T.reshape(3, R, C),
+    }
+    bad = np.zeros((R, C), dtype=bool)
+    for k, v in out.items():
+        v = v.astype(np.float32)
+        nf = ~np.isfinite(v)
+        if np.any(nf):
+            bad |= nf if v.ndim == 2 else np.any(nf, axis=0)
+            v = np.where(nf, 0.0, v).astype(np.float32)
+        out[k] = v
+    if np.any(bad):
+        setbit(bad.ravel(), "nonfinite_output")
+        n = out["normals"]
+        n[:, bad] = np.array([0, 0, 1], np.float32)[:, None]
+    out["flags"] = flags.reshape(R, C)
+    return out
+
+
+def condition_info(lights, *, options: FitOptions | None = None, flags: np.ndarray | None = None) -> dict:
+    """The per-block condition report for the result's attrs.
+
+    Parameters
+    ----------
+    lights : (light, 3) or (light, row, col, 3) array_like
+        For per-pixel lights, the worst of the block's centre and corner pixels is reported.
+    options : FitOptions
+    flags : (row, col) uint16 ndarray, optional
+        The block's flags layer.
+
+    Returns
+    -------
+    dict
+        ``condition`` (of A), ``condition_conditioned`` (after centring and scaling),
+        ``effective_rank``, ``terms`` (K), ``flagged_fraction`` and ``flagged`` (fraction per reason).
+    """
+    opts = options or FitOptions()
+    basis = get_basis(opts.basis)
+    lights = np.asarray(lights, dtype=np.float64)
+    if lights.ndim == 2:
+        samples = [lights]
+    else:
+        _, R, C, _ = lights.shape
+        samples = [lights[:, r, c] for r, c in ((R // 2, C // 2), (0, 0), (0, C - 1), (R - 1, 0), (R - 1, C - 1))]
+    reps = [
+        condition_report(design_matrix(s, basis), conditioning=opts.conditioning, constant=basis.constant)
+        for s in samples
+    ]
+    worst = max(reps, key=lambda r: r["condition_conditioned"])
+    info = {
+        "condition": worst["condition"],
+        "condition_conditioned": worst["condition_conditioned"],
+        "effective_rank": worst["rank"],
+        "terms": basis.size,
+    }
+    if flags is not None:
+        f = np.asarray(flags)
+        info["flagged_fraction"] = float(np.count_nonzero(f)) / max(f.size, 1)
+        info["flagged"] = {
+            name: float(np.count_nonzero(f >> bit & 1)) / max(f.size, 1) for name, bit in FLAG_BITS.items()
+        }
+    return info
+
+
+def fit_stack(stack, lights, *, options: FitOptions | None = None, return_info: bool = False):
+    """Fit a whole image in memory: global scale, MV thresholds, :func:`fit_block`, classes.
+
+    Parameters
+    ----------
+    stack : (light, row, col, channel) array_like
+    lights : (light, 3) or (light, row, col, 3) array_like
+    options : FitOptions
+        ``thresholds=None`` means automatic thresholds from the MV histogram.
+
+    return_info : bool
+        Also return the facts a result's attrs need.
+
+    Returns
+    -------
+    layers : dict of ndarray
+        The layers of :func:`fit_block` plus ``classes`` (row, col) uint8.
+    info : dict, only with ``return_info``
+        ``scale`` (float), ``thresholds`` (tuple), ``options`` (the resolved :class:`FitOptions`),
+        ``condition`` (:func:`condition_info`), ``terms``, ``normals_method``, ``flag_bits``.
+    """
+    opts = options or FitOptions()
+    stack, lights = _check_inputs(stack, lights)
+    _min_lights(opts, stack.shape[0])
+    scale = global_scale(stack)
+    if opts.thresholds is None:
+        mv = mean_value(stack, scale=scale, options=opts)
+        thresholds = cuts.auto_thresholds(cuts.histogram(mv), opts.n_classes, method=opts.threshold_method)
+        opts = opts.replace(thresholds=thresholds)
+    layers = fit_block(stack, lights, scale=scale, options=opts)
+    layers["classes"] = cuts.classify(layers["mean"], opts.thresholds)
+    if not return_info:
+        return layers
+    info = {
+        "scale": scale,
+        "thresholds": tuple(opts.thresholds),
+        "options": opts,
+        "condition": condition_info(lights, options=opts, flags=layers["flags"]),
+        "terms": list(get_basis(opts.basis).terms),
+        "normals_method": opts.normals_method,
+        "flag_bits": dict(FLAG_BITS),
+    }
+    return layers, info

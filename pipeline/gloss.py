@@ -1,0 +1,71 @@
+"""Gloss coefficients and per-pixel statistics (thesis §4.3 eq. 4.4, 4.5; §4.4 eq. 4.6, 4.7).
+
+.. math::
+
+    G_2 = \\frac{1}{n} \\sum_{i \\in V} (f_{matte}(l_i) - L_i)^2, \\qquad
+    G_3 = \\frac{1}{n} \\sum_{i \\in V} |f_{matte}(l_i) - L_i|^3
+
+with ``V`` the pixel's valid samples and ``n = |V|`` (the normalisation the thesis leaves open:
+the mean over the valid samples). The residuals are formed explicitly, ``r = A p - L``, and then
+squared: no running sums ``sum L^2 - 2 sum L f + sum f^2``, which cancel catastrophically in
+float32 where the fit is good.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["gloss", "mean_variance"]
+
+
+def gloss(residual: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """G2 and G3 from the residuals of the matte fit.
+
+    Parameters
+    ----------
+    residual : (pixel, light) ndarray
+        ``f_matte(l_i) - L_i``.
+    valid : (pixel, light) bool ndarray, optional
+        Samples that count; None: all.
+
+    Returns
+    -------
+    g2, g3 : (pixel,) ndarray
+        0 where a pixel has no valid sample.
+    """
+    r = np.abs(residual)
+    if valid is None:
+        valid = np.ones(r.shape, dtype=bool)
+    r = np.where(valid, r, 0.0)
+    n = valid.sum(axis=1)
+    den = np.maximum(n, 1).astype(r.dtype)
+    r2 = r * r
+    g2 = r2.sum(axis=1) / den
+    g3 = (r2 * r).sum(axis=1) / den
+    return g2, g3
+
+
+def mean_variance(L: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Mean value MV (eq. 4.6) and variance (eq. 4.7) of the luminance over the lights.
+
+    Two passes (mean first, then the mean squared deviation), normalised by the number of
+    samples counted (``1/N`` as the thesis, not ``1/(N-1)``).
+
+    Parameters
+    ----------
+    L : (pixel, light) ndarray
+    valid : (pixel, light) bool ndarray, optional
+        Samples that count (for example the finite ones); None: all.
+
+    Returns
+    -------
+    mean, variance : (pixel,) ndarray
+    """
+    if valid is None:
+        valid = np.ones(L.shape, dtype=bool)
+    n = np.maximum(valid.sum(axis=1), 1).astype(L.dtype)
+    Lv = np.where(valid, L, 0.0)
+    mean = Lv.sum(axis=1) / n
+    d = np.where(valid, L - mean[:, None], 0.0)
+    var = (d * d).sum(axis=1) / n
+    return mean, var
