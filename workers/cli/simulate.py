@@ -1,5 +1,70 @@
-"""`tessera simulate` (not yet implemented: registered by the module that implements it)."""
+"""`tessera simulate`: render a capture set (or a tiled campaign) from a scene preset or file."""
+
+from __future__ import annotations
+
+import logging
+import time
+import tomllib
+from pathlib import Path
+
+import typer
+
+from pipeline.errors import ParameterError
+
+log = logging.getLogger(__name__)
+
+
+def _parse_set(items: list[str]) -> dict:
+    """``key.sub=value`` pairs (values in TOML syntax, bare words as strings) -> nested dict."""
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ParameterError(f"--set {item!r}: expected KEY=VALUE, e.g. --set size=[64,64]")
+        try:
+            parsed = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            parsed = value
+        node = out
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = parsed
+    return out
 
 
 def register(app) -> None:
-    """Add this subcommand to the Typer app."""
+    """Add ``simulate`` to the Typer app."""
+
+    @app.command("simulate")
+    def simulate(
+        scene: str = typer.Option("mosaic", "--scene", "-s",
+                                  help="Preset name (mosaic, leaf, coins, chart, ceiling, ...) or a .toml/.json scene file."),
+        out: Path = typer.Option(..., "--out", "-o", help="Output folder (must not exist unless --overwrite)."),
+        set_: list[str] = typer.Option([], "--set", help="Override a scene key, e.g. --set size=[64,64] "
+                                       "--set effects.noise=true (repeatable)."),
+        seed: int | None = typer.Option(None, "--seed", help="Random seed (overrides the scene's)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output folder."),
+        list_: bool = typer.Option(False, "--list", help="List the presets and exit."),
+    ) -> None:
+        """Render a simulated capture set: uint16 TIFFs, lights.lp, capture.json and truth/."""
+        from pipeline.simulate import list_presets, load_scene, render, write_simulation
+
+        if list_:
+            typer.echo("\n".join(list_presets()))
+            return
+        overrides = _parse_set(set_)
+        if seed is not None:
+            overrides["seed"] = seed
+        sc = load_scene(scene, overrides or None)
+        t0 = time.perf_counter()
+        result = render(sc)
+        path = write_simulation(result, out, overwrite=overwrite)
+        if hasattr(result, "tiles"):
+            n = sum(len(t.simulation.images) for t in result.tiles)
+            typer.echo(f"wrote campaign {sc.name!r}: {len(result.tiles)} tiles, {n} images -> {path} "
+                       f"({time.perf_counter() - t0:.1f} s)")
+        else:
+            n, h, w, c = result.images.shape
+            typer.echo(f"wrote {n} images {w}x{h}x{c} uint16 ({sc.encoding}) + lights.lp -> {path} "
+                       f"({time.perf_counter() - t0:.1f} s)")

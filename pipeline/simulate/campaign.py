@@ -1,0 +1,211 @@
+"""Campaigns: one large scene cut into overlapping tiles, each its own capture set and lights.
+
+Tile ``(r, c)`` covers the big scene from ``offset = (c * step_x, r * step_y)`` with
+``step = round(tile * (1 - overlap))``. A tile may be rotated in-plane by ``rotation`` degrees
+(counter-clockwise as displayed): its image is the big scene around the tile centre rotated by that
+angle. ``affine`` (2 x 3) maps a tile pixel ``(col, row, 1)`` to the big scene's ``(col, row)``.
+Every tile gets its own light set (from the scene's ``[lights]``, its own random stream), its own
+near-light positions if named, an optional exposure gain, and a calibration sphere.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from pipeline.errors import ParameterError
+from pipeline.simulate.lights import make_lights, near_positions
+from pipeline.simulate import effects as fxm
+from pipeline.simulate.renderer import (
+    Simulation,
+    auto_exposure,
+    build_maps,
+    radiance_bound,
+    render_capture,
+    rng_for,
+)
+from pipeline.simulate.scene import Scene, SphereSpec
+from pipeline.simulate.surfaces import SurfaceMaps, add_sphere
+
+
+@dataclass
+class Tile:
+    """One tile of a campaign: its capture set and where it truly is in the big scene."""
+
+    name: str
+    simulation: Simulation
+    offset: tuple[float, float]  # (x, y) of the (unrotated) tile origin in the big scene, pixels
+    rotation: float  # degrees, counter-clockwise as displayed
+    gain: float  # exposure gain of this tile
+    affine: np.ndarray  # (2, 3): tile (col, row, 1) -> big scene (col, row)
+    grid: tuple[int, int]  # (row, col) in the tile grid
+
+    @property
+    def images(self) -> np.ndarray:
+        return self.simulation.images
+
+
+@dataclass
+class Campaign:
+    """A rendered campaign: ``tiles``, the big scene's ``truth`` (maps) and ``info``."""
+
+    name: str
+    tiles: list[Tile]
+    truth: dict[str, np.ndarray]
+    info: dict
+    capture_type: str
+    hints: list[dict] = field(default_factory=list)
+
+    def campaign_json(self) -> dict:
+        """The ``campaign.json`` of ARCHITECTURE.md (positions and rotations are hints)."""
+        return {"name": self.name, "capture_type": self.capture_type, "tiles": self.hints}
+
+    def tiles_json(self) -> list[dict]:
+        """The truth of every tile for ``truth/tiles.json``."""
+        return [
+            {"name": t.name, "path": t.name, "grid": list(t.grid), "offset": list(t.offset),
+             "rotation": t.rotation, "gain": t.gain, "affine": t.affine.tolist(),
+             "size": list(t.simulation.shape), "spheres": t.simulation.info.get("spheres", [])}
+            for t in self.tiles
+        ]
+
+
+def tile_name(r: int, c: int, rows: int, cols: int) -> str:
+    return f"t{r}{c}" if rows <= 10 and cols <= 10 else f"t{r:02d}_{c:02d}"
+
+
+def _affine(theta_deg: float, tile_shape, centre_xy) -> np.ndarray:
+    th, tw = tile_shape
+    t = math.radians(theta_deg)
+    c, s = math.cos(t), math.sin(t)
+    if abs(theta_deg % 90) < 1e-9:
+        c, s = round(c), round(s)
+    ct, rt = (tw - 1) / 2, (th - 1) / 2
+    xc, yc = centre_xy
+    return np.array([[c, -s, xc - c * ct + s * rt], [s, c, yc - s * ct - c * rt]], np.float64)
+
+
+def sample_tile(big: SurfaceMaps, affine: np.ndarray, theta_deg: float, tile_shape) -> SurfaceMaps:
+    """The maps seen by a tile whose pixels map to ``big`` through ``affine`` (normals rotated)."""
+    th, tw = tile_shape
+    rows, cols = np.mgrid[0:th, 0:tw].astype(np.float64)
+    mx = (affine[0, 0] * cols + affine[0, 1] * rows + affine[0, 2]).astype(np.float32)
+    my = (affine[1, 0] * cols + affine[1, 1] * rows + affine[1, 2]).astype(np.float32)
+
+    def lin(a):
+        return cv2.remap(a, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(
+            (th, tw) + a.shape[2:])
+
+    t = math.radians(theta_deg)
+    c, s = math.cos(t), math.sin(t)
+    n = lin(big.normals)
+    n = np.stack([n[..., 0] * c - n[..., 1] * s, n[..., 0] * s + n[..., 1] * c, n[..., 2]], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    material = cv2.remap(big.material, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+    return SurfaceMaps(height=lin(big.height), normals=n.astype(np.float32), albedo=lin(big.albedo),
+                       ks=lin(big.ks), exponent=lin(big.exponent), material=material)
+
+
+def _crop(big: SurfaceMaps, y: int, x: int, th: int, tw: int) -> SurfaceMaps:
+    win = (slice(y, y + th), slice(x, x + tw))
+    return SurfaceMaps(*(a[win].copy() for a in (big.height, big.normals, big.albedo, big.ks,
+                                                  big.exponent, big.material)))
+
+
+def render_campaign(scene: Scene) -> Campaign:
+    """Render every tile of a campaign scene (see the module docstring)."""
+    spec = scene.campaign
+    rows, cols = spec.tiles
+    th, tw = spec.tile_size
+    step_y, step_x = round(th * (1 - spec.overlap)), round(tw * (1 - spec.overlap))
+    big_h, big_w = step_y * (rows - 1) + th, step_x * (cols - 1) + tw
+    names = {tile_name(r, c, rows, cols) for r in range(rows) for c in range(cols)}
+    unknown = sorted(set(spec.rotations) - names)
+    if unknown:
+        raise ParameterError(f"scene {scene.name!r}: campaign.rotations names unknown tiles {unknown}; "
+                             f"tiles are {sorted(names)}")
+    rotated = any(abs(a % 360) > 1e-9 for a in spec.rotations.values())
+    margin = int(math.ceil((math.hypot(th, tw) - min(th, tw)) / 2)) + 2 if rotated else 0
+    big, mat = build_maps(scene, shape=(big_h + 2 * margin, big_w + 2 * margin))
+    ids = mat["ids"]
+    fx = scene.effects
+
+    plans = []
+    for r in range(rows):
+        for c in range(cols):
+            name = tile_name(r, c, rows, cols)
+            theta = float(spec.rotations.get(name, 0.0))
+            x, y = c * step_x, r * step_y
+            centre = (x + (tw - 1) / 2, y + (th - 1) / 2)
+            affine = _affine(theta, (th, tw), centre)
+            if abs(theta % 360) < 1e-9:
+                maps = _crop(big, y + margin, x + margin, th, tw)
+            else:
+                shifted = affine.copy()
+                shifted[:, 2] += margin
+                maps = sample_tile(big, shifted, theta, (th, tw))
+            spheres = []
+            if spec.sphere_radius > 0:
+                sr = spec.sphere_radius
+                jit = rng_for(scene.seed, "sphere", name).uniform(-0.2, 0.2, 2) * sr
+                sph = SphereSpec(cx=float(tw - 1 - 1.6 * sr + jit[0]), cy=float(th - 1 - 1.6 * sr + jit[1]), r=sr)
+                if sph.cx < sr or sph.cy < sr:
+                    raise ParameterError(f"scene {scene.name!r}: campaign.sphere_radius {sr} is too large "
+                                         f"for {tw}x{th} tiles")
+                add_sphere(maps, sph, ids)
+                spheres = [{"cx": sph.cx, "cy": sph.cy, "r": sph.r, "cz": 0.0}]
+            directions, source = make_lights(scene.lights, rng_for(scene.seed, "lights", name))
+            plans.append((r, c, name, theta, (x, y), affine, maps, spheres, directions, source))
+
+    # one exposure for the whole campaign (the bound over all tiles), then per-tile gains
+    bounds = []
+    for _r, _c, name, _theta, _xy, _affine_, maps, _spheres, directions, _source in plans:
+        key = (name,)
+        gains = positions = None
+        if fx.light_spread is not None:
+            gains = fxm.light_gains(len(directions), fx.light_spread, rng_for(scene.seed, "spread", *key))
+        if fx.near_lights is not None:
+            positions = near_positions(directions, fx.near_lights, rng_for(scene.seed, "near", *key))
+        bounds.append(radiance_bound(maps, scene, gains, positions))
+    exposure = auto_exposure(max(bounds), scene) / (1.0 + spec.exposure_spread)
+
+    tiles, hints = [], []
+    hint_rng = rng_for(scene.seed, "hints")
+    for r, c, name, theta, (x, y), affine, maps, spheres, directions, source in plans:
+        gain = 1.0
+        if spec.exposure_spread > 0:
+            gain = float(rng_for(scene.seed, "gain", name).uniform(1 - spec.exposure_spread,
+                                                                   1 + spec.exposure_spread))
+        sim = render_capture(scene, maps, directions, source, key=(name,), exposure=exposure, gain=gain,
+                             spheres=spheres, material_info=mat["materials"])
+        sim.info.update(scene=scene.name, tile=name, offset=[x, y], rotation=theta,
+                        affine=affine.tolist(), size=[th, tw])
+        tiles.append(Tile(name=name, simulation=sim, offset=(float(x), float(y)), rotation=theta,
+                          gain=gain, affine=affine, grid=(r, c)))
+        pos = np.array([x, y], float)
+        if spec.position_error > 0:
+            pos = pos + hint_rng.normal(0, spec.position_error, 2)
+        hint = {"name": name, "path": name, "position": pos.round(2).tolist()}
+        if spec.write_rotation_hints:
+            hint["rotation"] = theta
+        hints.append(hint)
+
+    win = (slice(margin, margin + big_h), slice(margin, margin + big_w))
+    truth = {
+        "normals": np.ascontiguousarray(np.moveaxis(big.normals[win], -1, 0), np.float32),
+        "albedo": np.ascontiguousarray(np.moveaxis(big.albedo[win], -1, 0), np.float32),
+        "specular": np.ascontiguousarray(np.moveaxis(big.ks[win], -1, 0), np.float32),
+        "gloss": big.ks[win].mean(axis=-1).astype(np.float32),
+        "exponent": big.exponent[win].astype(np.float32),
+        "height": big.height[win].astype(np.float32),
+        "materials": big.material[win].astype(np.uint8),
+    }
+    capture_type = "free-hand" if scene.lights.kind == "free-hand" else tiles[0].simulation.info["source"]
+    info = {"scene": scene.name, "size": [big_h, big_w], "tiles": [rows, cols], "tile_size": [th, tw],
+            "step": [step_y, step_x], "overlap": spec.overlap, "exposure": exposure,
+            "effects": fx.named(), "encoding": scene.encoding, "materials": mat["materials"]}
+    return Campaign(name=scene.name, tiles=tiles, truth=truth, info=info, capture_type=capture_type,
+                    hints=hints)

@@ -1,0 +1,302 @@
+"""Render a capture set from a scene: linear radiance, then the sensor, then 16-bit encoding.
+
+Per light ``i``, pixel ``p`` and channel ``c`` (orthographic camera, viewer ``V = (0, 0, 1)``):
+
+.. math::
+
+    E_{ipc} = g_{ic} f_{ip} v_{ip} \\left[ \\rho_{pc} \\max(0, n_p \\cdot l_{ip})
+              + k_{s,pc} [n_p \\cdot l_{ip} > 0] \\max(0, n_p \\cdot h_{ip})^{\\alpha_p} \\right]
+              + k_a \\rho_{pc}
+
+with ``h = normalize(l + V)`` (Blinn-Phong), ``g`` the per-light gains (``light_spread``), ``f`` the
+inverse-square falloff (``near_lights``, 1 at the image centre), ``v`` the cast-shadow visibility
+(``shadows``) and ``k_a`` the ambient level (``ambient``); each factor is 1 (or 0) and not computed
+unless its effect is named. Then vignetting, misregistration and lens distortion resample the
+radiance image; the sensor scales to DN (``exposure``), adds noise, clips, and encodes to uint16.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.errors import ParameterError
+from pipeline.simulate import effects as fxm
+from pipeline.simulate.lights import make_lights, near_positions, perturb_directions
+from pipeline.simulate.materials import scene_materials
+from pipeline.simulate.scene import Scene
+from pipeline.simulate.surfaces import SurfaceMaps, add_sphere, add_white_patch, make_surface
+
+HEADROOM = 0.95
+"""The auto exposure maps the largest possible radiance to this fraction of 65535."""
+
+
+@dataclass
+class Simulation:
+    """One simulated capture set.
+
+    Attributes
+    ----------
+    images : (N, H, W, C) uint16
+    lights : (N, 3) float64
+        Directions as written to the ``.lp`` (with ``light_error`` if named).
+    true_lights : (N, 3) float64
+        Directions used to render (from the image centre for near lights).
+    truth : dict of str -> ndarray
+        ``normals`` (3, H, W), ``albedo`` (3, H, W), ``gloss`` (H, W) (mean ks), ``specular``
+        (3, H, W), ``exponent`` (H, W), ``height`` (H, W), ``materials`` (H, W) uint8, ``lights``
+        (N, 3); with effects: ``light_positions`` (N, 3), ``light_gains`` (N, 3), ``shifts`` (N, 2)
+        (col, row), ``vignetting`` (H, W), ``saturated`` (N,) fraction of clipped samples.
+    info : dict
+        JSON-able scalars for ``truth.json`` (materials, spheres, white region, exposure...).
+    meta : dict
+        The ``capture.json`` fields.
+    names : list of str
+        Image file names.
+    """
+
+    images: np.ndarray
+    lights: np.ndarray
+    true_lights: np.ndarray
+    truth: dict[str, np.ndarray]
+    info: dict
+    meta: dict
+    names: list[str] = field(default_factory=list)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.images.shape[1:3]
+
+
+def rng_for(seed: int, *keys: str | int) -> np.random.Generator:
+    """An independent random stream per purpose, so naming one effect changes nothing else."""
+    words = [seed] + [zlib.crc32(str(k).encode()) for k in keys]
+    return np.random.default_rng(words)
+
+
+def build_maps(scene: Scene, shape=None, rng=None) -> tuple[SurfaceMaps, dict]:
+    """The surface of ``scene`` with its spheres and white patch; also the material table."""
+    mats, ids = scene_materials(scene)
+    shape = tuple(scene.size) if shape is None else tuple(shape)
+    rng = rng_for(scene.seed, "surface") if rng is None else rng
+    try:
+        maps = make_surface(scene.surface, shape, rng, mats, ids)
+    except ValueError as exc:
+        raise ParameterError(f"scene {scene.name!r}: surface: {exc}") from None
+    for sphere in scene.spheres if scene.campaign is None else []:
+        add_sphere(maps, sphere, ids)
+    if scene.white_patch is not None and scene.campaign is None:
+        add_white_patch(maps, scene.white_patch, ids)
+    return maps, {"materials": {str(i): n for n, i in ids.items()}, "ids": ids, "specs": mats}
+
+
+def _pixel_points(maps: SurfaceMaps) -> np.ndarray:
+    """3-D points ``(H, W, 3)`` of the surface: image-centred pixels, Y up, Z the height."""
+    h, w = maps.shape
+    rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
+    return np.stack([cols - (w - 1) / 2, (h - 1) / 2 - rows, maps.height], axis=-1)
+
+
+def falloff_bound(positions: np.ndarray, shape: tuple[int, int], top: float) -> float:
+    """Largest inverse-square gain ``|P|^2 / |P - X|^2`` over the image rectangle (heights <= top)."""
+    h, w = shape
+    hx, hy = (w - 1) / 2, (h - 1) / 2
+    dx = positions[:, 0] - np.clip(positions[:, 0], -hx, hx)
+    dy = positions[:, 1] - np.clip(positions[:, 1], -hy, hy)
+    dz = np.maximum(positions[:, 2] - top, 1.0)
+    return float(np.max(np.sum(positions**2, axis=1) / (dx**2 + dy**2 + dz**2)))
+
+
+def radiance_bound(maps: SurfaceMaps, scene: Scene, gains=None, positions=None) -> float:
+    """An upper bound of the linear radiance any pixel can reach in this scene."""
+    peak = float(np.max(maps.albedo.max(axis=-1) + maps.ks.max(axis=-1)))
+    if gains is not None:
+        peak *= float(gains.max())
+    if positions is not None:
+        peak *= falloff_bound(positions, maps.shape, float(maps.height.max()))
+    if scene.effects.ambient is not None:
+        peak += scene.effects.ambient.level * float(maps.albedo.max())
+    return max(peak, 1e-6)
+
+
+def shade(maps: SurfaceMaps, directions: np.ndarray, scene: Scene, *, gains=None,
+          positions=None) -> np.ndarray:
+    """Linear radiance ``(N, H, W, 3)`` float32 (before optics and sensor)."""
+    fx = scene.effects
+    h, w = maps.shape
+    n = maps.normals
+    out = np.empty((len(directions), h, w, 3), np.float32)
+    points = _pixel_points(maps) if positions is not None else None
+    ambient = fx.ambient.level * maps.albedo if fx.ambient is not None else None
+    for i, l in enumerate(directions):
+        if positions is None:
+            ldir = l.astype(np.float32)
+            ndl = n @ ldir
+            half = ldir + np.float32([0, 0, 1])
+            ndh = n @ (half / np.linalg.norm(half))
+            scale = None
+        else:
+            vec = positions[i].astype(np.float32) - points
+            d2 = np.sum(vec * vec, axis=-1)
+            ldir = vec / np.sqrt(d2)[..., None]
+            ndl = np.sum(n * ldir, axis=-1)
+            half = ldir + np.float32([0, 0, 1])
+            half /= np.linalg.norm(half, axis=-1, keepdims=True)
+            ndh = np.sum(n * half, axis=-1)
+            scale = (np.sum(positions[i] ** 2) / d2).astype(np.float32)
+        lit = ndl > 0
+        spec = np.where(lit, np.power(np.clip(ndh, 0.0, 1.0), maps.exponent), 0.0).astype(np.float32)
+        diff = np.maximum(ndl, 0.0)
+        if fx.shadows is not None:
+            vis = fxm.cast_shadows(maps.height, l, fx.shadows.max_distance)
+            diff = diff * vis
+            spec = spec * vis
+        if scale is not None:
+            diff = diff * scale
+            spec = spec * scale
+        rad = maps.albedo * diff[..., None] + maps.ks * spec[..., None]
+        if gains is not None:
+            rad *= gains[i].astype(np.float32)
+        if ambient is not None:
+            rad += ambient
+        out[i] = rad
+    return out
+
+
+def expose(radiance: np.ndarray, scene: Scene, exposure: float, rng_noise=None) -> tuple[np.ndarray, np.ndarray]:
+    """Sensor: DN = radiance * exposure, noise, clipping, encoding. Returns uint16 and the clipped fraction."""
+    fx = scene.effects
+    dn = radiance * np.float32(exposure)
+    if fx.noise is not None:
+        fxm.add_noise(dn, fx.noise, rng_noise)
+    level = fxm.FULL_SCALE * (fx.saturation.level if fx.saturation is not None else 1.0)
+    over = dn > level
+    if fx.saturation is None and over.any() and scene.exposure != "auto":
+        raise ParameterError(
+            f"scene {scene.name!r}: exposure = {scene.exposure} overflows 16 bit in {over.mean():.2%} of "
+            "the samples; lower 'exposure' or name [effects.saturation]")
+    saturated = over.reshape(len(dn), -1).mean(axis=1)
+    np.clip(dn, 0.0, level, out=dn)
+    if scene.encoding == "srgb":
+        dn = fxm.srgb_encode(dn / fxm.FULL_SCALE) * np.float32(fxm.FULL_SCALE)
+    if scene.channels == 1:
+        dn = dn.mean(axis=-1, keepdims=True)
+    return np.rint(dn).astype(np.uint16), saturated
+
+
+def auto_exposure(bound: float, scene: Scene) -> float:
+    """DN per unit radiance: the bound maps to ``HEADROOM`` of full scale (times ``overexpose``)."""
+    if scene.exposure != "auto":
+        return float(scene.exposure)
+    e = HEADROOM * fxm.FULL_SCALE / bound
+    if scene.effects.saturation is not None:
+        e *= scene.effects.saturation.overexpose
+    return e
+
+
+def render_capture(scene: Scene, maps: SurfaceMaps, directions: np.ndarray, source: str, *,
+                   key: tuple = (), exposure: float | None = None, gain: float = 1.0,
+                   spheres: list[dict] | None = None, white_region=None, material_info=None) -> Simulation:
+    """Render one capture set of ``maps`` under ``directions``; ``key`` separates random streams."""
+    fx = scene.effects
+    seed = scene.seed
+    n = len(directions)
+    truth: dict[str, np.ndarray] = {}
+    info: dict = {"effects": fx.named(), "encoding": scene.encoding, "source": source}
+    meta: dict = {"source": source, "encoding": scene.encoding}
+
+    positions = gains = None
+    if fx.near_lights is not None:
+        positions = near_positions(directions, fx.near_lights, rng_for(seed, "near", *key))
+        truth["light_positions"] = positions.astype(np.float64)
+        if fx.near_lights.write_positions:
+            meta["light_positions"] = positions.round(4).tolist()
+    written = directions
+    if fx.light_error is not None:
+        written = perturb_directions(directions, fx.light_error, rng_for(seed, "light_error", *key))
+    if fx.light_spread is not None:
+        gains = fxm.light_gains(n, fx.light_spread, rng_for(seed, "spread", *key))
+        truth["light_gains"] = gains
+        if fx.light_spread.write_gains:
+            meta["light_gains"] = gains.round(6).tolist()
+
+    if exposure is None:
+        exposure = auto_exposure(radiance_bound(maps, scene, gains, positions), scene)
+    exposure *= gain
+    radiance = shade(maps, directions, scene, gains=gains, positions=positions)
+
+    if fx.vignetting is not None:
+        vig = fxm.vignetting_map(maps.shape, fx.vignetting.strength)
+        radiance *= vig[None, :, :, None]
+        truth["vignetting"] = vig
+    if fx.misregistration is not None:
+        shifts = rng_for(seed, "misregistration", *key).normal(0.0, fx.misregistration.std, (n, 2))
+        for i in range(n):
+            radiance[i] = fxm.shift(radiance[i], *shifts[i])
+        truth["shifts"] = shifts
+    if fx.distortion is not None:
+        dmaps = fxm.distortion_maps(maps.shape, fx.distortion.k1, fx.distortion.k2)
+        for i in range(n):
+            radiance[i] = fxm.remap(radiance[i], dmaps)
+        info["distortion"] = {"k1": fx.distortion.k1, "k2": fx.distortion.k2,
+                              "centre": [(maps.shape[1] - 1) / 2, (maps.shape[0] - 1) / 2],
+                              "norm_radius": float(np.hypot((maps.shape[1] - 1) / 2, (maps.shape[0] - 1) / 2))}
+    images, saturated = expose(radiance, scene, exposure, rng_for(seed, "noise", *key))
+    del radiance
+    if fx.saturation is not None:
+        truth["saturated"] = saturated
+    info["exposure"] = float(exposure)
+    info["gain"] = float(gain)
+
+    truth.update(
+        normals=np.ascontiguousarray(np.moveaxis(maps.normals, -1, 0), np.float32),
+        albedo=np.ascontiguousarray(np.moveaxis(maps.albedo, -1, 0), np.float32),
+        specular=np.ascontiguousarray(np.moveaxis(maps.ks, -1, 0), np.float32),
+        gloss=maps.ks.mean(axis=-1).astype(np.float32),
+        exponent=maps.exponent.astype(np.float32),
+        height=maps.height.astype(np.float32),
+        materials=maps.material.astype(np.uint8),
+        lights=np.asarray(directions, np.float64),
+    )
+    if material_info is not None:
+        info["materials"] = material_info
+    if spheres:
+        info["spheres"] = spheres
+        meta["spheres"] = [{"cx": s["cx"], "cy": s["cy"], "r": s["r"]} for s in spheres]
+    if white_region is not None:
+        info["white_region"] = list(white_region)
+        meta["white_region"] = list(white_region)
+    if fx.light_error is not None:
+        cosang = np.clip(np.sum(written * directions, axis=1), -1, 1)
+        info["light_error_deg"] = np.rad2deg(np.arccos(cosang)).round(6).tolist()
+    names = [f"image{i + 1:03d}.tif" for i in range(n)]
+    meta["notes"] = f"simulated by tessera from scene {scene.name!r}; effects: {', '.join(fx.named()) or 'none'}"
+    return Simulation(images=images, lights=np.asarray(written, np.float64),
+                      true_lights=np.asarray(directions, np.float64), truth=truth, info=info,
+                      meta=meta, names=names)
+
+
+def _sphere_info(scene: Scene) -> list[dict]:
+    return [{"cx": s.cx, "cy": s.cy, "r": s.r, "cz": 0.0} for s in scene.spheres]
+
+
+def render(scene: Scene):
+    """Render ``scene``: a :class:`Simulation`, or a :class:`~pipeline.simulate.campaign.Campaign`
+    when the scene has a ``[campaign]`` table."""
+    if scene.campaign is not None:
+        from pipeline.simulate.campaign import render_campaign
+
+        return render_campaign(scene)
+    maps, mat = build_maps(scene)
+    try:
+        directions, source = make_lights(scene.lights, rng_for(scene.seed, "lights"))
+    except ValueError as exc:
+        raise ParameterError(f"scene {scene.name!r}: lights: {exc}") from None
+    white = scene.white_patch.region if scene.white_patch is not None else None
+    sim = render_capture(scene, maps, directions, source, spheres=_sphere_info(scene),
+                         white_region=white, material_info=mat["materials"])
+    sim.info["scene"] = scene.name
+    sim.info["size"] = list(scene.size)
+    return sim

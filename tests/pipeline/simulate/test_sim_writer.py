@@ -1,0 +1,108 @@
+"""Writing simulations: capture set + truth, and `tessera simulate` on the command line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import tifffile
+
+from pipeline.errors import FormatError, ParameterError
+from pipeline.io.capture import open_capture
+from pipeline.simulate import load_scene, render, write_simulation
+
+
+def test_cli_mosaic_writes_uint16_capture_set(tmp_path, run_cli):
+    out = tmp_path / "X"
+    code, stdout, stderr = run_cli("simulate", "--scene", "mosaic", "--out", out, "--set", "size=[64,64]")
+    assert code == 0, stderr
+    assert "48 images" in stdout
+    tifs = sorted(out.glob("*.tif"))
+    assert len(tifs) >= 24
+    assert all(tifffile.imread(p).dtype == np.uint16 for p in tifs[:3])
+    lp = (out / "lights.lp").read_text().splitlines()
+    assert int(lp[0]) == len(tifs) and len(lp) == len(tifs) + 1
+    name, *vec = lp[1].split()
+    assert (out / name).is_file() and abs(np.linalg.norm(np.array(vec, float)) - 1) < 1e-6
+    meta = json.loads((out / "capture.json").read_text())
+    assert meta["source"] == "dome:broncolor-48" and meta["encoding"] == "linear"
+    cs = open_capture(out)  # the project's reader accepts it
+    assert len(cs) == len(tifs) and cs.shape == (64, 64) and cs.bit_depth == 16
+    for f in ("normals", "albedo", "gloss", "materials", "lights"):
+        assert (out / "truth" / f"{f}.npy").is_file()
+    assert np.load(out / "truth" / "normals.npy").shape == (3, 64, 64)
+    truth = json.loads((out / "truth" / "truth.json").read_text())
+    assert "gold" in truth["materials"].values()
+
+
+def test_written_images_equal_rendered(tmp_path):
+    sim = render(load_scene("leaf", {"size": [40, 48]}))
+    out = write_simulation(sim, tmp_path / "leaf")
+    cs = open_capture(out)
+    assert np.array_equal(cs.load(), sim.images)
+    assert np.allclose(cs.lights, sim.lights, atol=1e-9)
+
+
+def test_existing_output_refused_and_nothing_left(tmp_path, run_cli):
+    out = tmp_path / "X"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    code, _, stderr = run_cli("simulate", "--scene", "mosaic", "--out", out, "--set", "size=[32,32]")
+    assert code == 2
+    assert f"{out} exists" in stderr and "--overwrite" in stderr and "Traceback" not in stderr
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["X"]  # no temporary sibling left behind
+
+
+def test_bad_scene_is_one_line_error(tmp_path, run_cli):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "b"\n[surface]\nkind = "mosaic"\ntessera_sise = 5\n')
+    out = tmp_path / "out"
+    code, _, stderr = run_cli("simulate", "--scene", bad, "--out", out)
+    assert code == 2
+    assert stderr.strip().count("\n") == 0
+    assert f"{bad}: surface.tessera_sise: unknown key" in stderr
+    assert not out.exists()
+    code, _, stderr = run_cli("simulate", "--scene", "no-such-preset", "--out", out)
+    assert code == 2 and "unknown scene 'no-such-preset'" in stderr and "mosaic" in stderr
+
+
+def test_write_failure_leaves_nothing(tmp_path, monkeypatch):
+    import pipeline.simulate.writer as writer
+
+    def boom(folder, truth, info):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(writer, "_write_truth", boom)
+    with pytest.raises(OSError, match="disk full"):
+        write_simulation(render(load_scene("mosaic", {"size": [16, 16]})), tmp_path / "s")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_overwrite_replaces(tmp_path):
+    sim = render(load_scene("mosaic", {"size": [16, 16]}))
+    write_simulation(sim, tmp_path / "s")
+    with pytest.raises(ParameterError, match="exists; choose a new --out folder or pass --overwrite"):
+        write_simulation(sim, tmp_path / "s")
+    write_simulation(sim, tmp_path / "s", overwrite=True)
+    assert len(list((tmp_path / "s").glob("*.tif"))) == len(sim.images)
+
+
+def test_set_parses_nested_and_strings(tmp_path, run_cli):
+    out = tmp_path / "c"
+    code, stdout, stderr = run_cli("simulate", "--scene", "mosaic", "--out", out, "--set", "size=[24,24]",
+                                   "--set", "lights.dome=flash-18", "--set", "effects.noise=true")
+    assert code == 0, stderr
+    assert len(list(out.glob("*.tif"))) == 18
+    assert "noise" in json.loads((out / "truth" / "truth.json").read_text())["effects"]
+
+
+def test_json_scene_file(tmp_path):
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps({"name": "j", "size": [20, 30], "surface": {"kind": "chart"}}))
+    scene = load_scene(path)
+    assert scene.size == (20, 30) and scene.surface.kind == "chart"
+    path.write_text("{oops")
+    with pytest.raises(FormatError, match=r"s\.json:1: not valid JSON"):
+        load_scene(path)
