@@ -1,0 +1,56 @@
+"""Lookups scoped to one institution: another institution's resources are simply not found (404)."""
+
+from __future__ import annotations
+
+from fastapi import HTTPException
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from api import models
+
+ACTIVE = ("queued", "running")
+
+
+def get_campaign(session: Session, institution: models.Institution, campaign_id: str) -> models.Campaign:
+    campaign = session.get(models.Campaign, campaign_id)
+    if campaign is None or campaign.institution_id != institution.id:
+        raise HTTPException(404, detail=f"campaign {campaign_id} not found")
+    return campaign
+
+
+def get_tile(session: Session, campaign: models.Campaign, name: str) -> models.Tile:
+    tile = session.scalar(
+        select(models.Tile).where(models.Tile.campaign_id == campaign.id, models.Tile.name == name)
+    )
+    if tile is None:
+        raise HTTPException(404, detail=f"tile {name!r} not found in campaign {campaign.id}")
+    return tile
+
+
+def get_job(session: Session, institution: models.Institution, job_id: str) -> models.Job:
+    job = session.get(models.Job, job_id)
+    if job is None or job.institution_id != institution.id:
+        raise HTTPException(404, detail=f"job {job_id} not found")
+    return job
+
+
+def get_upload(session: Session, institution: models.Institution, upload_id: str) -> models.Upload:
+    upload = session.get(models.Upload, upload_id)
+    if upload is None or upload.institution_id != institution.id:
+        raise HTTPException(404, detail=f"upload {upload_id} not found")
+    return upload
+
+
+def active_job(session: Session, campaign_id: str) -> models.Job | None:
+    return session.scalar(
+        select(models.Job).where(models.Job.campaign_id == campaign_id, models.Job.status.in_(ACTIVE))
+    )
+
+
+def refuse_if_busy(session: Session, campaign: models.Campaign) -> None:
+    """Campaign contents are frozen while a job runs on them (409)."""
+    job = active_job(session, campaign.id)
+    if job is not None:
+        raise HTTPException(
+            409, detail=f"campaign {campaign.id} has job {job.id} {job.status}: wait for it or cancel it first"
+        )

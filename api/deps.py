@@ -1,0 +1,75 @@
+"""Dependencies as ``Annotated`` aliases (FastAPI full-stack template style)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, Security
+from fastapi.security import APIKeyHeader
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from api import models
+from api.security import key_matches, split_prefix
+from api.settings import Settings
+from api.storage import Storage
+
+api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="An institution's API key.")
+admin_key_header = APIKeyHeader(name="X-Admin-Key", auto_error=False, description="The operator's admin key.")
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_db(request: Request) -> Iterator[Session]:
+    with request.app.state.sessionmaker() as session:
+        yield session
+
+
+def get_storage(request: Request) -> Storage:
+    return request.app.state.storage
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+SessionDep = Annotated[Session, Depends(get_db)]
+StorageDep = Annotated[Storage, Depends(get_storage)]
+
+_UNAUTHORIZED = {"WWW-Authenticate": "APIKey"}
+
+
+def get_current_institution(session: SessionDep, request: Request,
+                            key: Annotated[str | None, Security(api_key_header)]) -> models.Institution:
+    """The institution whose key is in ``X-API-Key`` (or ``Authorization: Bearer``); 401 otherwise."""
+    if not key:
+        auth = request.headers.get("authorization", "")
+        if auth.lower().startswith("bearer "):
+            key = auth[7:].strip()
+    if not key:
+        raise HTTPException(401, detail="missing API key: send it in the X-API-Key header",
+                            headers=_UNAUTHORIZED)
+    prefix = split_prefix(key)
+    row = None
+    if prefix is not None:
+        row = session.scalar(select(models.ApiKey).where(models.ApiKey.prefix == prefix))
+    if row is None or row.revoked_at is not None or not key_matches(key, row.key_hash):
+        raise HTTPException(401, detail="invalid API key", headers=_UNAUTHORIZED)
+    return row.institution
+
+
+CurrentInstitution = Annotated[models.Institution, Depends(get_current_institution)]
+
+
+def require_admin(settings: SettingsDep, key: Annotated[str | None, Security(admin_key_header)]) -> None:
+    """Only the operator (``X-Admin-Key`` equal to TESSERA_ADMIN_KEY) may create institutions."""
+    import hmac
+
+    if not key:
+        raise HTTPException(401, detail="missing admin key: send it in the X-Admin-Key header",
+                            headers=_UNAUTHORIZED)
+    if settings.admin_key is None or not hmac.compare_digest(key, settings.admin_key.get_secret_value()):
+        raise HTTPException(401, detail="invalid admin key", headers=_UNAUTHORIZED)
+
+
+AdminDep = Annotated[None, Depends(require_admin)]

@@ -1,0 +1,399 @@
+"""Jobs run on dask distributed, never in a request; their state lives in the database.
+
+The request only writes a ``queued`` row. A :class:`JobRunner` (one per service process) claims
+queued rows and submits :func:`execute_job` to the cluster: a ``LocalCluster`` the service starts,
+or an existing scheduler (``TESSERA_SCHEDULER``). The task calls
+``workers.campaign.run_campaign(campaign_dir, out, options=params, scheduler=address,
+progress=progress)`` and writes progress, step, heartbeat, logs and the final state straight into
+the database, guarded by the attempt's ``owner`` token, so that
+
+* a service restart with an external scheduler finds the task still heart-beating: re-attached;
+* a task that died with its service (its LocalCluster) stops heart-beating: after
+  ``job_lease_seconds`` (at once after a clean stop, which re-queues its jobs) the job is queued
+  again and re-run, with the same output folder and the list of steps already done;
+* a stale attempt (cancelled, re-queued, taken over) notices at its next progress call that it no
+  longer owns the row and stops, writing nothing.
+
+When a job ends, the runner POSTs its public status to the job's callback URL (if any).
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import socket
+import threading
+import time
+import traceback
+import uuid
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+from sqlalchemy import Engine, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from api import models
+from api.settings import Settings
+from api.storage import Storage
+
+logger = logging.getLogger(__name__)
+
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+def as_utc(t: datetime | None) -> datetime | None:
+    """SQLite hands naive datetimes back; they were written in UTC."""
+    if t is not None and t.tzinfo is None:
+        return t.replace(tzinfo=timezone.utc)
+    return t
+
+
+class JobStopped(Exception):
+    """Raised inside a job's progress callback when the attempt must stop (cancel / lost ownership)."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+def add_log(session: Session, job_id: str, message: str, level: str = "info") -> None:
+    session.add(models.JobLog(job_id=job_id, message=message[:20000], level=level))
+
+
+# ------------------------------------------------------------------------------- the task (worker)
+
+_engines: dict[str, Engine] = {}
+_engines_lock = threading.Lock()
+
+
+def _task_engine(url: str) -> sessionmaker[Session]:
+    from api.db import make_engine, make_sessionmaker
+
+    with _engines_lock:
+        if url not in _engines:
+            _engines[url] = make_engine(url)
+        return make_sessionmaker(_engines[url])
+
+
+def load_function(spec: str):
+    """Import ``module:function``."""
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+class _ThreadLogHandler(logging.Handler):
+    """Collects warnings logged by the job's own thread (the orchestration of run_campaign)."""
+
+    def __init__(self, thread_id: int):
+        super().__init__(level=logging.WARNING)
+        self.thread_id = thread_id
+        self.records: list[tuple[str, str]] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.thread == self.thread_id and len(self.records) < 1000:
+            self.records.append((record.levelname.lower(), f"{record.name}: {record.getMessage()}"))
+
+
+def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, out: str, params: dict,
+                scheduler: str | None, job_function: str, heartbeat_seconds: float) -> str:
+    """Run one attempt of a job (on a dask worker). Returns the final status it wrote (or 'stale')."""
+    try:
+        from distributed import secede
+
+        secede()  # long-running: free the worker's slot for the job's own dask tasks
+    except (ImportError, ValueError):
+        pass
+    factory = _task_engine(database_url)
+    state = {"step": "", "steps_done": [], "last_write": 0.0, "stop": None}
+    lock = threading.Lock()
+
+    def write(values: dict, *, log: str | None = None, level: str = "info") -> bool:
+        with lock, factory() as s:
+            n = s.execute(update(models.Job).where(models.Job.id == job_id, models.Job.owner == owner)
+                          .values(heartbeat_at=utcnow(), **values)).rowcount
+            if n and log:
+                add_log(s, job_id, log, level)
+            row = s.execute(select(models.Job.cancel_requested).where(models.Job.id == job_id)).first()
+            s.commit()
+        if not n:
+            state["stop"] = state["stop"] or "the attempt no longer owns the job (re-queued or taken over)"
+        elif row is not None and row[0]:
+            state["stop"] = state["stop"] or "cancelled"
+        return bool(n)
+
+    def progress(fraction: float, step: str) -> None:
+        fraction = min(max(float(fraction), 0.0), 1.0) if fraction == fraction else 0.0
+        step = str(step)[:200]
+        now = time.monotonic()
+        values: dict = {"progress": fraction, "step": step}
+        log = None
+        if step != state["step"]:
+            if state["step"] and state["step"] not in state["steps_done"]:
+                state["steps_done"].append(state["step"])
+            values["steps_done"] = list(state["steps_done"])
+            state["step"] = step
+            log = f"step: {step}"
+        if log or now - state["last_write"] > 0.25 or fraction >= 1.0:
+            state["last_write"] = now
+            write(values, log=log)
+        if state["stop"]:
+            raise JobStopped(state["stop"])
+
+    stop_beat = threading.Event()
+
+    def beat() -> None:
+        while not stop_beat.wait(heartbeat_seconds):
+            write({})
+
+    if not write({}, log=f"attempt started on {socket.gethostname()} (pid {os.getpid()})"):
+        return "stale"
+    beater = threading.Thread(target=beat, name=f"heartbeat-{job_id}", daemon=True)
+    beater.start()
+    handler = _ThreadLogHandler(threading.get_ident())
+    logging.getLogger().addHandler(handler)
+    status, values, message, level = "failed", {}, "", "error"
+    try:
+        with factory() as s:
+            steps_done = list(s.get(models.Job, job_id).steps_done or [])
+        state["steps_done"] = steps_done
+        options = dict(params)
+        run = load_function(job_function)
+        result = run(Path(campaign_dir), Path(out), options=options, scheduler=scheduler, progress=progress)
+        status, message, level = "succeeded", "finished", "info"
+        values = {"progress": 1.0, "result_path": str(result or out), "error": None}
+    except JobStopped as exc:
+        if exc.reason == "cancelled":
+            status, message, level = "cancelled", "cancelled at step " + (state["step"] or "start"), "info"
+        else:
+            status = "stale"
+    except Exception as exc:  # the job failed: keep the message, the traceback goes to the log
+        from pipeline.errors import TesseraError
+
+        text = str(exc) if isinstance(exc, TesseraError) else f"{type(exc).__name__}: {exc}"
+        values = {"error": text[:4000]}
+        message = f"failed at step {state['step'] or 'start'}: {text}\n{traceback.format_exc(limit=20)}"
+    finally:
+        stop_beat.set()
+        logging.getLogger().removeHandler(handler)
+    if status == "stale":
+        return status
+    with lock, factory() as s:
+        n = s.execute(update(models.Job).where(models.Job.id == job_id, models.Job.owner == owner).values(
+            status=status, finished_at=utcnow(), heartbeat_at=utcnow(), owner=None,
+            steps_done=state["steps_done"] + ([state["step"]] if status == "succeeded" and state["step"]
+                                              and state["step"] not in state["steps_done"] else []),
+            **values)).rowcount
+        if n:
+            for lvl, text in handler.records:
+                add_log(s, job_id, text, lvl)
+            add_log(s, job_id, message, level)
+        s.commit()
+    return status if n else "stale"
+
+
+# ------------------------------------------------------------------------------- the runner (service)
+
+
+class JobRunner:
+    """Claims queued jobs, submits them to dask, re-queues lost ones, sends callbacks."""
+
+    def __init__(self, settings: Settings, factory: sessionmaker[Session], storage: Storage):
+        self.settings = settings
+        self.factory = factory
+        self.storage = storage
+        self.id = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._futures: dict[str, object] = {}  # owner token -> dask future
+        self.client = None
+        self.cluster = None
+        self.address: str | None = None
+        self.error: str | None = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive() and self.client is not None
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._loop, name="tessera-job-runner", daemon=True)
+        self._thread.start()
+
+    def _connect(self) -> None:
+        from distributed import Client, LocalCluster
+
+        if self.settings.scheduler:
+            self.client = Client(self.settings.scheduler, timeout="20s", set_as_default=False)
+            self.address = self.settings.scheduler
+        else:
+            from workers.cluster import default_workers
+
+            n = self.settings.cluster_workers or default_workers()
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=self.settings.cluster_processes,
+                                        dashboard_address=None, silence_logs=logging.ERROR)
+            self.client = Client(self.cluster, set_as_default=False)
+            self.address = self.cluster.scheduler_address
+        logger.info("job runner %s on dask %s", self.id, self.address)
+
+    def _loop(self) -> None:
+        try:
+            self._connect()
+        except Exception as exc:  # keep the service up; health reports the runner off
+            self.error = f"cannot start dask: {exc}"
+            logger.error(self.error)
+            return
+        while not self._stop.is_set():
+            try:
+                self.tick()
+            except Exception:  # a bad tick must not kill the runner
+                logger.exception("job runner tick failed")
+            self._stop.wait(self.settings.job_poll_seconds)
+
+    # one round of bookkeeping; public so tests can drive it
+    def tick(self) -> None:
+        self._reap_stale()
+        self._watch_futures()
+        self._claim_queued()
+        self._send_callbacks()
+
+    def _claim_queued(self) -> None:
+        with self.factory() as s:
+            queued = s.scalars(select(models.Job).where(models.Job.status == "queued")
+                               .order_by(models.Job.created_at).limit(20)).all()
+            for job in queued:
+                if job.cancel_requested:
+                    s.execute(update(models.Job).where(models.Job.id == job.id, models.Job.status == "queued")
+                              .values(status="cancelled", finished_at=utcnow()))
+                    add_log(s, job.id, "cancelled before it started")
+                    s.commit()
+                    continue
+                attempt = job.attempts + 1
+                owner = f"{self.id}/{attempt}"
+                n = s.execute(update(models.Job).where(models.Job.id == job.id, models.Job.status == "queued")
+                              .values(status="running", owner=owner, attempts=attempt, heartbeat_at=utcnow(),
+                                      started_at=job.started_at or utcnow())).rowcount
+                if not n:
+                    s.rollback()
+                    continue
+                done = ", ".join(job.steps_done or []) or "none"
+                add_log(s, job.id, f"attempt {attempt} submitted to dask {self.address} (steps done: {done})")
+                s.commit()
+                campaign_dir = self.storage.capture_dir(job.institution_id, job.campaign_id)
+                out = self.storage.job_dir(job.institution_id, job.campaign_id, job.id) / "result"
+                out.parent.mkdir(parents=True, exist_ok=True)
+                future = self.client.submit(
+                    execute_job, job.id, owner, self.settings.sqlalchemy_url, str(campaign_dir), str(out),
+                    dict(job.params or {}), self.address, self.settings.job_function,
+                    max(self.settings.job_lease_seconds / 4, 0.2),
+                    key=f"tessera-job-{job.id}-{attempt}", pure=False)
+                self._futures[owner] = (job.id, future)
+
+    def _watch_futures(self) -> None:
+        now = utcnow()
+        for owner, (job_id, future) in list(self._futures.items()):
+            if not future.done():
+                with self.factory() as s:  # the task may still wait for a thread: keep its lease
+                    s.execute(update(models.Job).where(models.Job.id == job_id, models.Job.owner == owner)
+                              .values(heartbeat_at=now))
+                    s.commit()
+                continue
+            del self._futures[owner]
+            if future.status != "error":
+                continue
+            exc = future.exception()
+            with self.factory() as s:
+                job = s.get(models.Job, job_id)
+                if job is None or job.owner != owner:
+                    continue
+                text = f"{type(exc).__name__}: {exc}"
+                if type(exc).__name__ == "KilledWorker" and job.attempts < self.settings.job_max_attempts:
+                    job.status, job.owner = "queued", None
+                    add_log(s, job_id, f"the dask worker died ({text}); re-queued", "warning")
+                else:
+                    job.status, job.owner, job.error, job.finished_at = "failed", None, text[:4000], now
+                    add_log(s, job_id, f"failed outside the job: {text}", "error")
+                s.commit()
+
+    def _reap_stale(self) -> None:
+        limit = utcnow() - timedelta(seconds=self.settings.job_lease_seconds)
+        mine = {owner for owner in self._futures}
+        with self.factory() as s:
+            stale = s.scalars(select(models.Job).where(models.Job.status == "running",
+                                                       models.Job.heartbeat_at < limit)).all()
+            for job in stale:
+                if job.owner in mine:
+                    continue
+                if job.cancel_requested:
+                    values = {"status": "cancelled", "owner": None, "finished_at": utcnow()}
+                    message = "cancelled (its attempt had stopped)"
+                elif job.attempts >= self.settings.job_max_attempts:
+                    values = {"status": "failed", "owner": None, "finished_at": utcnow(),
+                              "error": f"lost {job.attempts} times (no heartbeat for "
+                                       f"{self.settings.job_lease_seconds:g} s)"}
+                    message = values["error"]
+                else:
+                    values = {"status": "queued", "owner": None}
+                    message = (f"no heartbeat for {self.settings.job_lease_seconds:g} s during step "
+                               f"{job.step or 'start'}: re-queued")
+                n = s.execute(update(models.Job).where(models.Job.id == job.id, models.Job.owner == job.owner,
+                                                       models.Job.status == "running").values(**values)).rowcount
+                if n:
+                    add_log(s, job.id, message, "warning")
+            s.commit()
+
+    def _send_callbacks(self) -> None:
+        import httpx
+
+        from api.routes.jobs import job_public
+
+        with self.factory() as s:
+            rows = s.scalars(select(models.Job).where(models.Job.status.in_(TERMINAL),
+                                                      models.Job.callback_url.is_not(None),
+                                                      models.Job.callback_state.is_(None)).limit(20)).all()
+            for job in rows:
+                n = s.execute(update(models.Job).where(models.Job.id == job.id, models.Job.callback_state.is_(None))
+                              .values(callback_state=f"sending by {self.id}")).rowcount
+                s.commit()
+                if not n:
+                    continue
+                body = job_public(job).model_dump(mode="json")
+                try:
+                    r = httpx.post(job.callback_url, json=body, timeout=self.settings.callback_timeout_seconds)
+                    state = f"sent: HTTP {r.status_code}"
+                except httpx.HTTPError as exc:
+                    state = f"failed: {type(exc).__name__}: {exc}"[:200]
+                job.callback_state = state
+                add_log(s, job.id, f"callback {job.callback_url}: {state}",
+                        "info" if state.startswith("sent") else "warning")
+                s.commit()
+
+    def stop(self) -> None:
+        """Clean stop: re-queue this runner's running jobs at once, then close dask."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=30)
+        owners = list(self._futures)
+        if owners:
+            with self.factory() as s:
+                for owner in owners:
+                    job_id = self._futures[owner][0]
+                    n = s.execute(update(models.Job).where(models.Job.id == job_id, models.Job.owner == owner,
+                                                           models.Job.status == "running")
+                                  .values(status="queued", owner=None)).rowcount
+                    if n:
+                        job = s.get(models.Job, job_id)
+                        add_log(s, job_id, f"service stopped during step {job.step or 'start'}: "
+                                           "re-queued, it runs again when a service starts", "warning")
+                s.commit()
+        self._futures.clear()
+        try:
+            if self.client is not None:
+                self.client.close(timeout=10)
+            if self.cluster is not None:
+                self.cluster.close(timeout=10)
+        except Exception:  # closing a dying cluster may raise; the process is going away
+            logger.warning("closing dask failed", exc_info=True)

@@ -1,0 +1,89 @@
+"""The app factory: ``create_app(settings)`` builds engine, migrations, storage and the job runner.
+
+Run it with ``tessera serve`` (or ``uvicorn --factory api.main:create_app``).
+"""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+
+from api.db import make_engine, make_sessionmaker, migrate
+from api.settings import Settings, load_settings
+from api.storage import Storage, UploadRefused
+from pipeline.errors import CaptureError, TesseraError
+
+logger = logging.getLogger(__name__)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the service. ``settings`` defaults to the environment (:func:`api.settings.load_settings`)."""
+    settings = settings or load_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        data_dir = settings.data_dir
+        data_dir.mkdir(parents=True, exist_ok=True)
+        engine = make_engine(settings.sqlalchemy_url)
+        migrate(engine)
+        app.state.engine = engine
+        app.state.sessionmaker = make_sessionmaker(engine)
+        app.state.storage = Storage(settings.data_dir)
+        app.state.runner = None
+        if settings.run_jobs:
+            from api.jobs import JobRunner
+
+            app.state.runner = JobRunner(settings, app.state.sessionmaker, app.state.storage)
+            app.state.runner.start()
+        logger.info("tessera service up: data %s, database %s", settings.data_dir, engine.url.render_as_string())
+        try:
+            yield
+        finally:
+            if app.state.runner is not None:
+                app.state.runner.stop()
+            engine.dispose()
+
+    app = FastAPI(
+        title="tessera",
+        summary="Batch eRTI processing of mosaics and glossy surfaces: upload capture sets, run, fetch results.",
+        version="0.1.0",
+        lifespan=lifespan,
+        openapi_url=f"{settings.api_prefix}/openapi.json",
+        docs_url="/docs",
+        redoc_url=None,
+    )
+    app.state.settings = settings
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["*"],
+            allow_headers=["*"],
+            expose_headers=["Location", "Upload-Offset", "Upload-Length", "Tus-Resumable", "Tus-Version",
+                            "Tus-Extension", "Tus-Max-Size"],
+        )
+
+    @app.exception_handler(CaptureError)
+    async def _capture_error(_request: Request, exc: CaptureError) -> JSONResponse:
+        return JSONResponse(status_code=422, content={
+            "detail": f"capture set validation failed: {len(exc.problems)} problem(s)",
+            "problems": [{"path": str(p.path), "line": p.line, "message": p.message} for p in exc.problems],
+        })
+
+    @app.exception_handler(UploadRefused)
+    async def _refused(_request: Request, exc: UploadRefused) -> JSONResponse:
+        return JSONResponse(status_code=exc.status, content={"detail": str(exc)})
+
+    @app.exception_handler(TesseraError)
+    async def _tessera_error(_request: Request, exc: TesseraError) -> JSONResponse:
+        return JSONResponse(status_code=422, content={"detail": str(exc)})
+
+    from api.routes import campaigns, files, health, institutions, jobs, results, uploads
+
+    for module in (health, institutions, campaigns, files, uploads, jobs, results):
+        app.include_router(module.router, prefix=settings.api_prefix)
+    return app

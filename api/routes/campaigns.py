@@ -1,0 +1,121 @@
+"""Campaigns and their tiles (each tile is one capture set: one camera position, many lights)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException
+from sqlalchemy import select
+
+from api import crud, models
+from api.deps import CurrentInstitution, SessionDep, StorageDep
+from api.schemas.campaigns import (
+    CampaignCreate,
+    CampaignPublic,
+    CampaignsPublic,
+    TileCreate,
+    TilePublic,
+    TilesPublic,
+)
+from api.storage import remove_tree
+
+router = APIRouter(prefix="/campaigns", tags=["campaigns"])
+
+
+def tile_public(tile: models.Tile) -> TilePublic:
+    out = TilePublic.model_validate(tile)
+    out.file_count = len(tile.files)
+    out.total_bytes = sum(f.size for f in tile.files)
+    return out
+
+
+def campaign_public(campaign: models.Campaign) -> CampaignPublic:
+    out = CampaignPublic.model_validate(campaign, from_attributes=True)
+    out.tiles = [tile_public(t) for t in campaign.tiles]
+    return out
+
+
+@router.post("", status_code=201, response_model=CampaignPublic)
+def create_campaign(body: CampaignCreate, institution: CurrentInstitution, session: SessionDep) -> CampaignPublic:
+    names = [t.name for t in body.tiles]
+    if len(set(names)) != len(names):
+        raise HTTPException(422, detail="tile names must be unique within a campaign")
+    campaign = models.Campaign(institution_id=institution.id, name=body.name, capture_type=body.capture_type)
+    campaign.tiles = [
+        models.Tile(name=t.name, position=list(t.position) if t.position else None, rotation=t.rotation)
+        for t in body.tiles
+    ]
+    session.add(campaign)
+    session.commit()
+    return campaign_public(campaign)
+
+
+@router.get("", response_model=CampaignsPublic)
+def list_campaigns(institution: CurrentInstitution, session: SessionDep, skip: int = 0,
+                   limit: int = 100) -> CampaignsPublic:
+    rows = session.scalars(
+        select(models.Campaign).where(models.Campaign.institution_id == institution.id)
+        .order_by(models.Campaign.created_at).offset(skip).limit(min(limit, 1000))
+    ).all()
+    return CampaignsPublic(data=[campaign_public(c) for c in rows], count=len(rows))
+
+
+@router.get("/{campaign_id}", response_model=CampaignPublic)
+def read_campaign(campaign_id: str, institution: CurrentInstitution, session: SessionDep) -> CampaignPublic:
+    return campaign_public(crud.get_campaign(session, institution, campaign_id))
+
+
+@router.delete("/{campaign_id}", status_code=204)
+def delete_campaign(campaign_id: str, institution: CurrentInstitution, session: SessionDep,
+                    storage: StorageDep) -> None:
+    """Delete a campaign with its files, jobs and results (409 while a job runs)."""
+    campaign = crud.get_campaign(session, institution, campaign_id)
+    crud.refuse_if_busy(session, campaign)
+    for job in session.scalars(select(models.Job).where(models.Job.campaign_id == campaign.id)):
+        session.delete(job)
+    for tile in campaign.tiles:
+        for up in session.scalars(select(models.Upload).where(models.Upload.tile_id == tile.id)):
+            storage.upload_part(up.id).unlink(missing_ok=True)
+            session.delete(up)
+    session.delete(campaign)
+    session.commit()
+    remove_tree(storage.campaign_dir(institution.id, campaign.id))
+
+
+@router.post("/{campaign_id}/tiles", status_code=201, response_model=TilePublic)
+def create_tile(campaign_id: str, body: TileCreate, institution: CurrentInstitution,
+                session: SessionDep) -> TilePublic:
+    campaign = crud.get_campaign(session, institution, campaign_id)
+    crud.refuse_if_busy(session, campaign)
+    if any(t.name == body.name for t in campaign.tiles):
+        raise HTTPException(409, detail=f"tile {body.name!r} exists already in campaign {campaign.id}")
+    tile = models.Tile(campaign_id=campaign.id, name=body.name,
+                       position=list(body.position) if body.position else None, rotation=body.rotation)
+    session.add(tile)
+    session.commit()
+    session.refresh(tile)
+    return tile_public(tile)
+
+
+@router.get("/{campaign_id}/tiles", response_model=TilesPublic)
+def list_tiles(campaign_id: str, institution: CurrentInstitution, session: SessionDep) -> TilesPublic:
+    campaign = crud.get_campaign(session, institution, campaign_id)
+    return TilesPublic(data=[tile_public(t) for t in campaign.tiles], count=len(campaign.tiles))
+
+
+@router.get("/{campaign_id}/tiles/{tile}", response_model=TilePublic)
+def read_tile(campaign_id: str, tile: str, institution: CurrentInstitution, session: SessionDep) -> TilePublic:
+    campaign = crud.get_campaign(session, institution, campaign_id)
+    return tile_public(crud.get_tile(session, campaign, tile))
+
+
+@router.delete("/{campaign_id}/tiles/{tile}", status_code=204)
+def delete_tile(campaign_id: str, tile: str, institution: CurrentInstitution, session: SessionDep,
+                storage: StorageDep) -> None:
+    campaign = crud.get_campaign(session, institution, campaign_id)
+    crud.refuse_if_busy(session, campaign)
+    row = crud.get_tile(session, campaign, tile)
+    for up in session.scalars(select(models.Upload).where(models.Upload.tile_id == row.id)):
+        storage.upload_part(up.id).unlink(missing_ok=True)
+        session.delete(up)
+    session.delete(row)
+    session.commit()
+    remove_tree(storage.tile_dir(institution.id, campaign.id, row.name))

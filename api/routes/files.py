@@ -1,0 +1,222 @@
+"""Files of a tile: many files in one multipart request, or one zip / tar archive.
+
+Large files go through the resumable uploads (:mod:`api.routes.uploads`, tus 1.0). Every name is
+checked before anything is written; a refused request leaves nothing stored.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse
+from sqlalchemy import select
+from starlette.datastructures import UploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from api import crud, models
+from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
+from api.schemas.campaigns import FilePublic, FilesPublic
+from api.storage import StoredFile, UploadRefused, check_file_name, discard, file_chunks, place, stage_archive
+
+router = APIRouter(prefix="/campaigns/{campaign_id}/tiles/{tile}", tags=["files"])
+
+_MULTIPART = {
+    "requestBody": {
+        "required": True,
+        "content": {"multipart/form-data": {"schema": {
+            "type": "object",
+            "properties": {
+                "files": {"type": "array", "items": {"type": "string", "format": "binary"}},
+                "checksums": {"type": "string", "description": 'JSON {"name": "sha256 hex"} to verify'},
+            },
+            "required": ["files"],
+        }}},
+    }
+}
+_ARCHIVE = {
+    "requestBody": {
+        "required": True,
+        "content": {"multipart/form-data": {"schema": {
+            "type": "object",
+            "properties": {"archive": {"type": "string", "format": "binary"}},
+            "required": ["archive"],
+        }}},
+    }
+}
+
+
+@contextlib.asynccontextmanager
+async def _closing(form):
+    try:
+        yield form
+    finally:
+        await form.close()
+
+
+def _refuse(exc: UploadRefused) -> HTTPException:
+    return HTTPException(exc.status, detail=str(exc))
+
+
+def _check_length(request: Request, limit: int) -> None:
+    length = request.headers.get("content-length")
+    if length is not None and length.isdigit() and int(length) > limit:
+        raise HTTPException(413, detail=f"request of {length} bytes is larger than the limit of {limit} bytes: "
+                                        "send fewer files per request or use the resumable uploads (/uploads)")
+
+
+def commit_files(session, storage, settings, institution, campaign, tile, staged: list[StoredFile]) -> list:
+    """Move staged files into the tile and record them; refuse (discarding them) past the tile limit."""
+    try:
+        existing = {f.name: f for f in tile.files}
+        count = len(set(existing) | {s.name for s in staged})
+        if count > settings.max_files_per_tile:
+            raise HTTPException(413, detail=f"tile {tile.name!r} would hold {count} files, more than the "
+                                            f"limit of {settings.max_files_per_tile}")
+        directory = storage.tile_dir(institution.id, campaign.id, tile.name)
+        rows = []
+        for s in staged:
+            place(s, directory)
+            row = existing.get(s.name)
+            if row is None:
+                row = models.File(tile_id=tile.id, name=s.name, size=s.size, sha256=s.sha256)
+                session.add(row)
+            else:
+                row.size, row.sha256 = s.size, s.sha256
+            rows.append(row)
+        session.commit()
+        return [FilePublic.model_validate(r) for r in rows]
+    finally:
+        discard(staged)
+
+
+def _lookup(session, institution, campaign_id, tile):
+    campaign = crud.get_campaign(session, institution, campaign_id)
+    crud.refuse_if_busy(session, campaign)
+    return campaign, crud.get_tile(session, campaign, tile)
+
+
+@router.post("/files", status_code=201, response_model=FilesPublic, openapi_extra=_MULTIPART)
+async def upload_files(campaign_id: str, tile: str, request: Request, institution: CurrentInstitution,
+                       session: SessionDep, storage: StorageDep, settings: SettingsDep) -> FilesPublic:
+    """Upload many files into a tile (form field ``files``, repeated); optional ``checksums`` to verify."""
+    _check_length(request, settings.max_request_bytes)
+    campaign, row = await run_in_threadpool(_lookup, session, institution, campaign_id, tile)
+    try:
+        form = await request.form(max_files=settings.max_files_per_request, max_fields=20)
+    except StarletteHTTPException as exc:  # starlette refuses too many files with a 400
+        raise HTTPException(413 if "files" in str(exc.detail).lower() else 400, detail=str(exc.detail)) from None
+    async with _closing(form):
+        uploads = [f for f in form.getlist("files") if isinstance(f, UploadFile)]
+        if not uploads:
+            raise HTTPException(422, detail="no files: send them as repeated multipart field 'files'")
+        try:
+            checksums = json.loads(form.get("checksums") or "{}")
+            if not isinstance(checksums, dict):
+                raise ValueError("not an object")
+        except ValueError as exc:
+            raise HTTPException(422, detail=f"field 'checksums' must be a JSON object name -> sha256 ({exc})") from None
+        try:
+            names = [check_file_name(f.filename) for f in uploads]
+        except UploadRefused as exc:
+            raise _refuse(exc) from None
+        if len(set(names)) != len(names):
+            raise HTTPException(400, detail="the same file name is sent twice in one request")
+        unknown = set(checksums) - set(names)
+        if unknown:
+            raise HTTPException(422, detail=f"checksums given for files not sent: {sorted(unknown)}")
+
+        def stage() -> list[StoredFile]:
+            staged: list[StoredFile] = []
+            try:
+                total = 0
+                for f in uploads:
+                    f.file.seek(0)
+                    s = storage.stage_stream(f.filename, file_chunks(f.file), max_bytes=settings.max_file_bytes)
+                    staged.append(s)
+                    total += s.size
+                    if total > settings.max_request_bytes:
+                        raise UploadRefused(f"request is larger than the limit of {settings.max_request_bytes} "
+                                            "bytes: use the resumable uploads (/uploads)", status=413)
+                    want = checksums.get(s.name)
+                    if want is not None and str(want).lower() != s.sha256:
+                        raise UploadRefused(f"file {s.name!r}: SHA-256 is {s.sha256}, not {want}: "
+                                            "the file was damaged in transit, upload it again", status=460)
+            except BaseException:
+                discard(staged)
+                raise
+            return staged
+
+        try:
+            staged = await run_in_threadpool(stage)
+        except UploadRefused as exc:
+            raise _refuse(exc) from None
+    data = await run_in_threadpool(commit_files, session, storage, settings, institution, campaign, row, staged)
+    return FilesPublic(data=data, count=len(data))
+
+
+@router.post("/archive", status_code=201, response_model=FilesPublic, openapi_extra=_ARCHIVE)
+async def upload_archive(campaign_id: str, tile: str, request: Request, institution: CurrentInstitution,
+                         session: SessionDep, storage: StorageDep, settings: SettingsDep) -> FilesPublic:
+    """Upload one zip or tar(.gz/.bz2/.xz) archive of a capture set (flat, or in one top folder)."""
+    _check_length(request, settings.max_request_bytes)
+    campaign, row = await run_in_threadpool(_lookup, session, institution, campaign_id, tile)
+    form = await request.form(max_files=1, max_fields=5)
+    async with _closing(form):
+        archive = form.get("archive")
+        if not isinstance(archive, UploadFile):
+            raise HTTPException(422, detail="no archive: send it as multipart field 'archive'")
+        display = archive.filename or "archive"
+
+        def stage() -> list[StoredFile]:
+            archive.file.seek(0)
+            packed = storage.stage_stream("archive", file_chunks(archive.file), max_bytes=settings.max_request_bytes)
+            try:
+                return stage_archive(storage, packed.temp, display, max_bytes=settings.max_archive_bytes,
+                                     max_ratio=settings.max_archive_ratio, max_members=settings.max_archive_members,
+                                     max_file_bytes=settings.max_file_bytes)
+            finally:
+                packed.temp.unlink(missing_ok=True)
+
+        try:
+            staged = await run_in_threadpool(stage)
+        except UploadRefused as exc:
+            raise _refuse(exc) from None
+    data = await run_in_threadpool(commit_files, session, storage, settings, institution, campaign, row, staged)
+    return FilesPublic(data=data, count=len(data))
+
+
+@router.get("/files", response_model=FilesPublic)
+def list_files(campaign_id: str, tile: str, institution: CurrentInstitution, session: SessionDep) -> FilesPublic:
+    campaign = crud.get_campaign(session, institution, campaign_id)
+    row = crud.get_tile(session, campaign, tile)
+    return FilesPublic(data=[FilePublic.model_validate(f) for f in row.files], count=len(row.files))
+
+
+def _file(session, institution, campaign_id, tile, name) -> tuple[models.Campaign, models.Tile, models.File]:
+    campaign = crud.get_campaign(session, institution, campaign_id)
+    row = crud.get_tile(session, campaign, tile)
+    f = session.scalar(select(models.File).where(models.File.tile_id == row.id, models.File.name == name))
+    if f is None:
+        raise HTTPException(404, detail=f"file {name!r} not found in tile {tile!r}")
+    return campaign, row, f
+
+
+@router.get("/files/{name}")
+def download_file(campaign_id: str, tile: str, name: str, institution: CurrentInstitution, session: SessionDep,
+                  storage: StorageDep) -> FileResponse:
+    campaign, row, f = _file(session, institution, campaign_id, tile, name)
+    path = storage.tile_dir(institution.id, campaign.id, row.name) / f.name
+    return FileResponse(path, filename=f.name, headers={"X-Checksum-SHA256": f.sha256})
+
+
+@router.delete("/files/{name}", status_code=204)
+def delete_file(campaign_id: str, tile: str, name: str, institution: CurrentInstitution, session: SessionDep,
+                storage: StorageDep) -> None:
+    campaign, row, f = _file(session, institution, campaign_id, tile, name)
+    crud.refuse_if_busy(session, campaign)
+    session.delete(f)
+    session.commit()
+    (storage.tile_dir(institution.id, campaign.id, row.name) / f.name).unlink(missing_ok=True)

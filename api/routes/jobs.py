@@ -1,0 +1,147 @@
+"""Jobs: submit a campaign with parameters, follow progress, cancel, read the log.
+
+Submitting validates every tile's capture set first (422 listing every problem), writes the
+campaign's ``campaign.json`` and queues the job; the work itself runs on dask (:mod:`api.jobs`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from datetime import datetime, timezone
+from pathlib import Path
+
+from fastapi import APIRouter, HTTPException, Response
+from fastapi.responses import JSONResponse
+from sqlalchemy import func, select
+
+from api import crud, models
+from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
+from api.schemas.jobs import JobCreate, JobLogPublic, JobLogsPublic, JobPublic, JobsPublic
+from api.jobs import add_log
+
+router = APIRouter(tags=["jobs"])
+
+
+def job_public(job: models.Job) -> JobPublic:
+    return JobPublic(
+        id=job.id, campaign_id=job.campaign_id, status=job.status, params=job.params or {},
+        progress=float(job.progress or 0.0), step=job.step or "", steps_done=list(job.steps_done or []),
+        attempts=job.attempts, cancel_requested=bool(job.cancel_requested), callback_url=job.callback_url,
+        callback_state=job.callback_state, error=job.error, created_at=job.created_at,
+        started_at=job.started_at, finished_at=job.finished_at,
+    )
+
+
+def validate_campaign(session, storage, institution, campaign) -> list[dict]:
+    """Every problem of every tile (capture-set validation), with paths relative to the campaign."""
+    from pipeline.errors import CaptureError
+    from pipeline.io.capture import open_capture
+
+    root = storage.capture_dir(institution.id, campaign.id)
+    problems: list[dict] = []
+    if not campaign.tiles:
+        problems.append({"tile": None, "path": "", "line": None,
+                         "message": "the campaign has no tiles: create one and upload its capture set"})
+    for tile in campaign.tiles:
+        pending = session.scalars(select(models.Upload).where(models.Upload.tile_id == tile.id,
+                                                              models.Upload.completed_at.is_(None))).all()
+        for up in pending:
+            problems.append({"tile": tile.name, "path": f"{tile.name}/{up.filename}", "line": None,
+                             "message": f"resumable upload {up.id} is incomplete ({up.offset} of {up.length} "
+                                        "bytes): finish it (HEAD, then PATCH) or delete it"})
+        if not tile.files:
+            problems.append({"tile": tile.name, "path": tile.name, "line": None,
+                             "message": "no files uploaded for this tile"})
+            continue
+        try:
+            open_capture(root / tile.name)
+        except CaptureError as exc:
+            for p in exc.problems:
+                path = Path(str(p.path))
+                try:
+                    shown = str(path.resolve().relative_to(root.resolve()))
+                except ValueError:
+                    shown = f"{tile.name}/{path.name}"
+                problems.append({"tile": tile.name, "path": shown, "line": p.line, "message": p.message})
+    return problems
+
+
+def write_campaign_json(storage, institution, campaign) -> Path:
+    """Write ``campaign.json`` (docs/ARCHITECTURE.md) from the database's tiles, atomically."""
+    root = storage.capture_dir(institution.id, campaign.id)
+    root.mkdir(parents=True, exist_ok=True)
+    doc = {"name": campaign.name, "capture_type": campaign.capture_type, "tiles": [
+        {"name": t.name, "path": t.name, **({"position": t.position} if t.position else {}),
+         **({"rotation": t.rotation} if t.rotation is not None else {})} for t in campaign.tiles]}
+    path = root / "campaign.json"
+    tmp = root / ".campaign.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=2))
+    os.replace(tmp, path)
+    return path
+
+
+@router.post("/campaigns/{campaign_id}/jobs", status_code=202, response_model=JobPublic)
+def submit_job(campaign_id: str, body: JobCreate, institution: CurrentInstitution, session: SessionDep,
+               storage: StorageDep, settings: SettingsDep) -> JSONResponse:
+    """Validate the campaign's capture sets and queue a job (202; poll ``/jobs/{id}``)."""
+    campaign = crud.get_campaign(session, institution, campaign_id)
+    crud.refuse_if_busy(session, campaign)
+    if len(json.dumps(body.params)) > settings.max_params_bytes:
+        raise HTTPException(413, detail=f"params are larger than {settings.max_params_bytes} bytes of JSON")
+    problems = validate_campaign(session, storage, institution, campaign)
+    if problems:
+        return JSONResponse(status_code=422, content={
+            "detail": f"the campaign cannot run: {len(problems)} problem(s) in its capture sets",
+            "problems": problems})
+    write_campaign_json(storage, institution, campaign)
+    job = models.Job(institution_id=institution.id, campaign_id=campaign.id, params=body.params,
+                     callback_url=str(body.callback_url) if body.callback_url else None)
+    session.add(job)
+    session.flush()
+    add_log(session, job.id, f"queued: campaign {campaign.name!r}, {len(campaign.tiles)} tile(s)")
+    session.commit()
+    return JSONResponse(status_code=202, content=job_public(job).model_dump(mode="json"),
+                        headers={"Location": f"{settings.api_prefix}/jobs/{job.id}"})
+
+
+@router.get("/jobs", response_model=JobsPublic)
+def list_jobs(institution: CurrentInstitution, session: SessionDep, campaign_id: str | None = None,
+              status: str | None = None, skip: int = 0, limit: int = 100) -> JobsPublic:
+    q = select(models.Job).where(models.Job.institution_id == institution.id)
+    if campaign_id:
+        q = q.where(models.Job.campaign_id == campaign_id)
+    if status:
+        q = q.where(models.Job.status == status)
+    rows = session.scalars(q.order_by(models.Job.created_at).offset(skip).limit(min(limit, 1000))).all()
+    return JobsPublic(data=[job_public(j) for j in rows], count=len(rows))
+
+
+@router.get("/jobs/{job_id}", response_model=JobPublic)
+def read_job(job_id: str, institution: CurrentInstitution, session: SessionDep) -> JobPublic:
+    return job_public(crud.get_job(session, institution, job_id))
+
+
+@router.post("/jobs/{job_id}/cancel", status_code=202, response_model=JobPublic)
+def cancel_job(job_id: str, institution: CurrentInstitution, session: SessionDep) -> JobPublic:
+    """Ask a job to stop: a queued job is cancelled at once, a running one at its next progress step."""
+    job = crud.get_job(session, institution, job_id)
+    if job.status not in crud.ACTIVE:
+        raise HTTPException(409, detail=f"job {job_id} is {job.status} already: nothing to cancel")
+    job.cancel_requested = 1
+    if job.status == "queued":
+        job.status, job.finished_at = "cancelled", datetime.now(timezone.utc)
+        add_log(session, job.id, "cancelled before it started")
+    else:
+        add_log(session, job.id, "cancel requested")
+    session.commit()
+    return job_public(job)
+
+
+@router.get("/jobs/{job_id}/logs", response_model=JobLogsPublic)
+def job_logs(job_id: str, institution: CurrentInstitution, session: SessionDep, skip: int = 0,
+             limit: int = 1000) -> JobLogsPublic:
+    job = crud.get_job(session, institution, job_id)
+    rows = session.scalars(select(models.JobLog).where(models.JobLog.job_id == job.id)
+                           .order_by(models.JobLog.id).offset(skip).limit(min(limit, 10000))).all()
+    return JobLogsPublic(data=[JobLogPublic.model_validate(r) for r in rows], count=len(rows))

@@ -1,0 +1,5 @@
+"""Results (placeholder until the IIIF part lands)."""
+
+from fastapi import APIRouter
+
+router = APIRouter(prefix="/results", tags=["results"])

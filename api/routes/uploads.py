@@ -1,0 +1,217 @@
+"""Resumable uploads: the tus protocol 1.0.0, core + creation + termination + checksum extensions.
+
+A client creates an upload with ``POST /uploads`` (headers ``Upload-Length`` and ``Upload-Metadata``
+with base64 values of ``campaign`` (id), ``tile`` (name), ``filename`` and optionally ``sha256`` (hex
+of the whole file)), then sends the bytes with ``PATCH`` (``Upload-Offset``, content type
+``application/offset+octet-stream``, optional ``Upload-Checksum: sha1|sha256|md5 <base64>`` of the
+chunk). After a cut connection, ``HEAD`` gives the offset the server has, and the client continues
+from there: bytes that arrived before the cut are kept (unless the chunk carried a checksum, then
+the chunk is dropped whole). When the last byte arrives the whole-file SHA-256 is checked and the
+file moves into its tile. See https://tus.io/protocols/resumable-upload.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import hashlib
+import os
+import threading
+from datetime import datetime, timezone
+
+from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from starlette.requests import ClientDisconnect
+
+from api import crud, models
+from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
+from api.routes.files import commit_files
+from api.storage import StoredFile, UploadRefused, check_file_name
+
+router = APIRouter(prefix="/uploads", tags=["uploads"])
+
+TUS_VERSION = "1.0.0"
+ALGORITHMS = {"sha1": hashlib.sha1, "sha256": hashlib.sha256, "md5": hashlib.md5}
+_locks: dict[str, threading.Lock] = {}
+_locks_guard = threading.Lock()
+
+
+def _lock(upload_id: str) -> threading.Lock:
+    with _locks_guard:
+        return _locks.setdefault(upload_id, threading.Lock())
+
+
+def _tus_headers(**extra: str) -> dict[str, str]:
+    return {"Tus-Resumable": TUS_VERSION, "Cache-Control": "no-store", **extra}
+
+
+def _check_version(request: Request) -> None:
+    if request.headers.get("tus-resumable") != TUS_VERSION:
+        raise HTTPException(412, detail=f"send header Tus-Resumable: {TUS_VERSION}",
+                            headers={"Tus-Version": TUS_VERSION})
+
+
+def parse_metadata(header: str) -> dict[str, str]:
+    """Parse ``Upload-Metadata`` (``key base64,key base64``)."""
+    out: dict[str, str] = {}
+    for item in filter(None, (p.strip() for p in header.split(","))):
+        key, _, value = item.partition(" ")
+        try:
+            out[key] = base64.b64decode(value, validate=True).decode() if value else ""
+        except (binascii.Error, UnicodeDecodeError):
+            raise HTTPException(400, detail=f"Upload-Metadata {key!r}: value is not base64 of UTF-8 text") from None
+    return out
+
+
+@router.options("", status_code=204)
+def tus_options(_institution: CurrentInstitution, settings: SettingsDep) -> Response:
+    return Response(status_code=204, headers=_tus_headers(
+        **{"Tus-Version": TUS_VERSION, "Tus-Extension": "creation,termination,checksum",
+           "Tus-Max-Size": str(settings.max_file_bytes), "Tus-Checksum-Algorithm": ",".join(ALGORITHMS)}))
+
+
+@router.post("", status_code=201)
+def create_upload(request: Request, institution: CurrentInstitution, session: SessionDep, storage: StorageDep,
+                  settings: SettingsDep) -> Response:
+    _check_version(request)
+    length = request.headers.get("upload-length", "")
+    if not length.isdigit():
+        raise HTTPException(400, detail="send header Upload-Length with the file's size in bytes "
+                                        "(deferred lengths are not supported)")
+    if int(length) > settings.max_file_bytes:
+        raise HTTPException(413, detail=f"Upload-Length {length} is larger than the limit of "
+                                        f"{settings.max_file_bytes} bytes")
+    meta = parse_metadata(request.headers.get("upload-metadata", ""))
+    missing = [k for k in ("campaign", "tile", "filename") if not meta.get(k)]
+    if missing:
+        raise HTTPException(400, detail=f"Upload-Metadata lacks {', '.join(missing)} (base64 values)")
+    campaign = crud.get_campaign(session, institution, meta["campaign"])
+    crud.refuse_if_busy(session, campaign)
+    tile = crud.get_tile(session, campaign, meta["tile"])
+    try:
+        name = check_file_name(meta["filename"])
+    except UploadRefused as exc:
+        raise HTTPException(exc.status, detail=str(exc)) from None
+    sha = meta.get("sha256", "").lower() or None
+    if sha is not None and (len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha)):
+        raise HTTPException(400, detail="Upload-Metadata sha256 must be 64 hex digits")
+    upload = models.Upload(institution_id=institution.id, tile_id=tile.id, filename=name, length=int(length),
+                           sha256=sha)
+    session.add(upload)
+    session.flush()
+    storage.upload_part(upload.id).touch()
+    session.commit()
+    location = f"{request.url.path.rstrip('/')}/{upload.id}"
+    return Response(status_code=201, headers=_tus_headers(Location=location, **{"Upload-Offset": "0"}))
+
+
+@router.head("/{upload_id}")
+def upload_offset(upload_id: str, request: Request, institution: CurrentInstitution,
+                  session: SessionDep) -> Response:
+    upload = crud.get_upload(session, institution, upload_id)
+    return Response(status_code=200, headers=_tus_headers(**{
+        "Upload-Offset": str(upload.offset), "Upload-Length": str(upload.length)}))
+
+
+def _parse_checksum(header: str | None):
+    if not header:
+        return None
+    algo, _, value = header.strip().partition(" ")
+    if algo not in ALGORITHMS:
+        raise HTTPException(400, detail=f"Upload-Checksum algorithm {algo!r} not supported: use "
+                                        f"{', '.join(ALGORITHMS)}")
+    try:
+        return algo, base64.b64decode(value, validate=True)
+    except binascii.Error:
+        raise HTTPException(400, detail="Upload-Checksum value must be base64") from None
+
+
+@router.patch("/{upload_id}", status_code=204)
+async def upload_chunk(upload_id: str, request: Request, institution: CurrentInstitution, session: SessionDep,
+                       storage: StorageDep, settings: SettingsDep) -> Response:
+    _check_version(request)
+    if request.headers.get("content-type", "").split(";")[0].strip() != "application/offset+octet-stream":
+        raise HTTPException(415, detail="send the bytes with Content-Type: application/offset+octet-stream")
+    checksum = _parse_checksum(request.headers.get("upload-checksum"))
+    upload = await run_in_threadpool(crud.get_upload, session, institution, upload_id)
+    if upload.completed_at is not None:
+        raise HTTPException(409, detail=f"upload {upload_id} is complete already")
+    offset = request.headers.get("upload-offset", "")
+    lock = _lock(upload_id)
+    if not lock.acquire(blocking=False):
+        raise HTTPException(409, detail=f"upload {upload_id} is receiving another PATCH: wait and HEAD again")
+    try:
+        await run_in_threadpool(session.refresh, upload)
+        if not offset.isdigit() or int(offset) != upload.offset:
+            raise HTTPException(409, detail=f"Upload-Offset {offset or '(missing)'} is not the server's offset "
+                                            f"{upload.offset}: HEAD the upload and continue from there",
+                                headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
+        part = storage.upload_part(upload.id)
+        start = upload.offset
+        digest = ALGORITHMS[checksum[0]]() if checksum else None
+        received = 0
+        cut = False
+        with open(part, "r+b") as fh:
+            fh.truncate(start)
+            fh.seek(start)
+            try:
+                async for chunk in request.stream():
+                    if start + received + len(chunk) > upload.length:
+                        fh.truncate(start)
+                        raise HTTPException(413, detail=f"more bytes than Upload-Length {upload.length}")
+                    fh.write(chunk)
+                    received += len(chunk)
+                    if digest:
+                        digest.update(chunk)
+            except ClientDisconnect:
+                cut = True
+            fh.flush()
+            os.fsync(fh.fileno())
+            if digest is not None and (cut or digest.digest() != checksum[1]):
+                fh.truncate(start)
+                if not cut:
+                    raise HTTPException(460, detail="Upload-Checksum does not match the chunk: chunk dropped, "
+                                                    "send it again", headers=_tus_headers(**{"Upload-Offset": str(start)}))
+                received = 0
+        upload.offset = start + received
+        done = upload.offset == upload.length
+        await run_in_threadpool(session.commit)
+        if done:
+            await run_in_threadpool(_finish, session, storage, settings, institution, upload)
+        return Response(status_code=204, headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
+    finally:
+        lock.release()
+
+
+def _finish(session, storage, settings, institution, upload: models.Upload) -> None:
+    """All bytes are in: verify the whole-file SHA-256 and move the file into its tile."""
+    part = storage.upload_part(upload.id)
+    digest = hashlib.sha256()
+    with open(part, "rb") as fh:
+        while chunk := fh.read(1 << 20):
+            digest.update(chunk)
+    sha = digest.hexdigest()
+    if upload.sha256 and sha != upload.sha256:
+        upload.offset = 0
+        with open(part, "r+b") as fh:
+            fh.truncate(0)
+        session.commit()
+        raise HTTPException(460, detail=f"file {upload.filename!r}: SHA-256 is {sha}, not {upload.sha256}: "
+                                        "the upload was reset to offset 0, send it again")
+    tile = session.get(models.Tile, upload.tile_id)
+    campaign = session.get(models.Campaign, tile.campaign_id)
+    staged = StoredFile(upload.filename, part, upload.length, sha)
+    commit_files(session, storage, settings, institution, campaign, tile, [staged])
+    upload.completed_at = datetime.now(timezone.utc)
+    session.commit()
+
+
+@router.delete("/{upload_id}", status_code=204)
+def delete_upload(upload_id: str, request: Request, institution: CurrentInstitution, session: SessionDep,
+                  storage: StorageDep) -> Response:
+    _check_version(request)
+    upload = crud.get_upload(session, institution, upload_id)
+    storage.upload_part(upload.id).unlink(missing_ok=True)
+    session.delete(upload)
+    session.commit()
+    return Response(status_code=204, headers=_tus_headers())

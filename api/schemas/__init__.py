@@ -1,0 +1,1 @@
+"""Request and response models, one family (Create / Public / List) per resource."""

@@ -1,0 +1,60 @@
+from __future__ import annotations
+
+from datetime import datetime
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class TileCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+    position: tuple[float, float] | None = Field(None, description="Approximate (x, y) in mosaic pixels.")
+    rotation: float | None = Field(None, description="Approximate rotation in degrees.")
+
+
+class FilePublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    name: str
+    size: int
+    sha256: str
+    created_at: datetime
+
+
+class FilesPublic(BaseModel):
+    data: list[FilePublic]
+    count: int
+
+
+class TilePublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: str
+    name: str
+    position: list[float] | None = None
+    rotation: float | None = None
+    created_at: datetime
+    file_count: int = 0
+    total_bytes: int = 0
+
+
+class TilesPublic(BaseModel):
+    data: list[TilePublic]
+    count: int
+
+
+class CampaignCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=200)
+    capture_type: str = Field("free-hand", max_length=64)
+    tiles: list[TileCreate] = Field(default_factory=list)
+
+
+class CampaignPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: str
+    name: str
+    capture_type: str
+    created_at: datetime
+    tiles: list[TilePublic] = Field(default_factory=list)
+
+
+class CampaignsPublic(BaseModel):
+    data: list[CampaignPublic]
+    count: int

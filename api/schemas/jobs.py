@@ -1,0 +1,49 @@
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, HttpUrl
+
+JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+
+
+class JobCreate(BaseModel):
+    params: dict[str, Any] = Field(default_factory=dict, description="Options passed to run_campaign.")
+    callback_url: HttpUrl | None = Field(None, description="POSTed the job's status when it ends.")
+
+
+class JobPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: str
+    campaign_id: str
+    status: JobStatus
+    params: dict[str, Any]
+    progress: float = Field(description="Fraction done, 0..1.")
+    step: str = Field(description="The step running now (or the last one).")
+    steps_done: list[str]
+    attempts: int
+    cancel_requested: bool
+    callback_url: str | None = None
+    callback_state: str | None = None
+    error: str | None = None
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+
+
+class JobsPublic(BaseModel):
+    data: list[JobPublic]
+    count: int
+
+
+class JobLogPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    at: datetime
+    level: str
+    message: str
+
+
+class JobLogsPublic(BaseModel):
+    data: list[JobLogPublic]
+    count: int

@@ -1,0 +1,72 @@
+"""Service settings, read from the environment (prefix ``TESSERA_``) by pydantic-settings.
+
+Nothing is built at import time: :func:`load_settings` builds and caches one :class:`Settings`,
+the app factory (:func:`api.main.create_app`) takes it (or an override in tests) and every route
+reads it through the ``SettingsDep`` dependency.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+GiB = 1024**3
+MiB = 1024**2
+
+
+class Settings(BaseSettings):
+    """Everything the service can be configured with (env ``TESSERA_<NAME>``)."""
+
+    model_config = SettingsConfigDict(env_prefix="TESSERA_", extra="ignore")
+
+    api_prefix: str = "/api/v1"
+    data_dir: Path = Field(Path("tessera-data"), description="Uploaded capture sets, results, the SQLite file.")
+    database_url: str | None = Field(
+        None, description="SQLAlchemy URL; default: a SQLite file `tessera.db` in data_dir."
+    )
+    scheduler: str | None = Field(
+        None, description="dask scheduler address; default: the service starts a LocalCluster."
+    )
+    cluster_workers: int | None = Field(None, ge=1, description="LocalCluster workers (default: cores).")
+    cluster_processes: bool = Field(True, description="LocalCluster with worker processes (False: threads).")
+    admin_key: SecretStr | None = Field(
+        None, description="Key that may create institutions (header X-Admin-Key); unset: nobody can."
+    )
+    cors_origins: list[str] = Field(default_factory=list, description="Origins allowed by CORS (VRE front ends).")
+
+    # upload limits
+    max_file_bytes: int = Field(4 * GiB, ge=1, description="Largest single file.")
+    max_request_bytes: int = Field(8 * GiB, ge=1, description="Largest multipart request or archive upload.")
+    max_files_per_request: int = Field(1000, ge=1)
+    max_files_per_tile: int = Field(2000, ge=1)
+    max_archive_bytes: int = Field(16 * GiB, ge=1, description="Largest total uncompressed size of an archive.")
+    max_archive_ratio: float = Field(50.0, gt=1, description="Largest uncompressed / compressed ratio.")
+    max_archive_members: int = Field(5000, ge=1)
+    max_params_bytes: int = Field(64 * 1024, ge=1, description="Largest JSON of job parameters.")
+
+    # jobs
+    run_jobs: bool = Field(True, description="Start the job runner (dask) with the service.")
+    job_function: str = Field(
+        "workers.campaign:run_campaign",
+        description="`module:function` with the signature of workers.campaign.run_campaign.",
+    )
+    job_poll_seconds: float = Field(1.0, gt=0)
+    job_lease_seconds: float = Field(30.0, gt=0, description="A running job without heartbeat this long is re-run.")
+    job_max_attempts: int = Field(3, ge=1)
+    callback_timeout_seconds: float = Field(10.0, gt=0)
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        """The database URL, defaulting to a SQLite file beside the data."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(Path(self.data_dir) / 'tessera.db').resolve()}"
+
+
+@lru_cache
+def load_settings() -> Settings:
+    """Build the settings from the environment once per process (cached)."""
+    return Settings()

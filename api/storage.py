@@ -1,0 +1,298 @@
+"""Where the service keeps files, and the checks every name and archive passes before it is stored.
+
+Layout under ``data_dir``::
+
+    institutions/<institution>/campaigns/<campaign>/capture/campaign.json
+    institutions/<institution>/campaigns/<campaign>/capture/<tile>/<file>      (a capture set)
+    institutions/<institution>/campaigns/<campaign>/jobs/<job>/result          (run_campaign's out)
+    uploads/<upload>.part                                                      (tus uploads in flight)
+    tmp/                                                                       (staging, same file system)
+
+Files are written to a temporary sibling and renamed into place, so nothing half-written is ever
+at a final path; a refused request leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import stat
+import tarfile
+import tempfile
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+
+from pipeline.errors import TesseraError
+
+CHUNK = 1024 * 1024
+RATIO_MIN_BYTES = 64 * 1024  # below this a high compression ratio is harmless (text, flat images)
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+()\- ]{0,254}$")
+_TILE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+
+
+class UploadRefused(TesseraError):
+    """An upload breaks a rule (name, size, archive content); ``status`` is the HTTP code to send."""
+
+    def __init__(self, message: str, status: int = 400):
+        super().__init__(message)
+        self.status = status
+
+
+def check_file_name(name: str | None) -> str:
+    """Return ``name`` if it is a plain file name (no directory part, no traversal); raise otherwise."""
+    if not name:
+        raise UploadRefused("file name is empty: give every file a plain name such as img_000.tif")
+    if "\x00" in name or "/" in name or "\\" in name or name in (".", ".."):
+        raise UploadRefused(
+            f"file name {name!r} has a directory part or traversal: send plain names without '/', '\\' or '..'"
+        )
+    if not _NAME.match(name) or name.endswith((" ", ".")):
+        raise UploadRefused(
+            f"file name {name!r} is not allowed: use letters, digits and . _ - + ( ) (not starting with '.')"
+        )
+    return name
+
+
+def check_tile_name(name: str) -> str:
+    if not _TILE.match(name or ""):
+        raise UploadRefused(
+            f"tile name {name!r} is not allowed: use 1-64 letters, digits, '.', '_' or '-' (not starting with '.')",
+            status=422,
+        )
+    return name
+
+
+@dataclass(frozen=True)
+class StoredFile:
+    """A file staged in the temp area: its final name, size and SHA-256."""
+
+    name: str
+    temp: Path
+    size: int
+    sha256: str
+
+
+class Storage:
+    """Paths of the service's files under one data directory."""
+
+    def __init__(self, data_dir: Path):
+        self.root = Path(data_dir).resolve()
+        self.tmp.mkdir(parents=True, exist_ok=True)
+        self.uploads.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def tmp(self) -> Path:
+        return self.root / "tmp"
+
+    @property
+    def uploads(self) -> Path:
+        return self.root / "uploads"
+
+    def campaign_dir(self, institution_id: str, campaign_id: str) -> Path:
+        return self.root / "institutions" / institution_id / "campaigns" / campaign_id
+
+    def capture_dir(self, institution_id: str, campaign_id: str) -> Path:
+        return self.campaign_dir(institution_id, campaign_id) / "capture"
+
+    def tile_dir(self, institution_id: str, campaign_id: str, tile: str) -> Path:
+        return self.capture_dir(institution_id, campaign_id) / check_tile_name(tile)
+
+    def job_dir(self, institution_id: str, campaign_id: str, job_id: str) -> Path:
+        return self.campaign_dir(institution_id, campaign_id) / "jobs" / job_id
+
+    def upload_part(self, upload_id: str) -> Path:
+        return self.uploads / f"{upload_id}.part"
+
+    def temp_path(self, suffix: str = "") -> Path:
+        fd, name = tempfile.mkstemp(dir=self.tmp, suffix=suffix)
+        os.close(fd)
+        return Path(name)
+
+    def stage_stream(self, name: str, chunks: Iterator[bytes], *, max_bytes: int) -> StoredFile:
+        """Write ``chunks`` to a temp file, hashing; refuse (and delete) past ``max_bytes``."""
+        temp = self.temp_path(".upload")
+        digest = hashlib.sha256()
+        size = 0
+        try:
+            with open(temp, "wb") as fh:
+                for chunk in chunks:
+                    size += len(chunk)
+                    if size > max_bytes:
+                        raise UploadRefused(
+                            f"file {name!r} is larger than the limit of {max_bytes} bytes: split the upload "
+                            "or ask the operator to raise TESSERA_MAX_FILE_BYTES",
+                            status=413,
+                        )
+                    digest.update(chunk)
+                    fh.write(chunk)
+        except BaseException:
+            temp.unlink(missing_ok=True)
+            raise
+        return StoredFile(name, temp, size, digest.hexdigest())
+
+
+def file_chunks(fh, size: int = CHUNK) -> Iterator[bytes]:
+    while chunk := fh.read(size):
+        yield chunk
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in file_chunks(fh):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def place(staged: StoredFile, directory: Path) -> Path:
+    """Move a staged file to ``directory / name`` atomically (same file system)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    final = directory / staged.name
+    os.replace(staged.temp, final)
+    return final
+
+
+def discard(staged: list[StoredFile]) -> None:
+    for s in staged:
+        s.temp.unlink(missing_ok=True)
+
+
+def remove_tree(path: Path) -> None:
+    shutil.rmtree(path, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------------------- archives
+
+
+def _member_name(raw: str, archive: str) -> PurePosixPath:
+    if raw.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", raw):
+        raise UploadRefused(f"archive {archive!r}: member {raw!r} has an absolute path: refuse to extract it")
+    parts = PurePosixPath(raw.replace("\\", "/")).parts
+    if any(p == ".." for p in parts):
+        raise UploadRefused(f"archive {archive!r}: member {raw!r} climbs out with '..': refuse to extract it")
+    return PurePosixPath(*[p for p in parts if p not in ("", ".")])
+
+
+@dataclass(frozen=True)
+class _Member:
+    path: PurePosixPath
+    size: int
+    handle: object
+
+
+def _strip_top(members: list[_Member], archive: str) -> list[tuple[str, _Member]]:
+    """Members must be flat, or all inside one top folder (which is stripped)."""
+    if not members:
+        raise UploadRefused(f"archive {archive!r} holds no files")
+    tops = {m.path.parts[0] for m in members if len(m.path.parts) > 1}
+    depth = {len(m.path.parts) for m in members}
+    if depth == {1}:
+        named = [(m.path.parts[0], m) for m in members]
+    elif depth == {2} and len(tops) == 1:
+        named = [(m.path.parts[1], m) for m in members]
+    else:
+        raise UploadRefused(
+            f"archive {archive!r} has nested folders: put one capture set's files at the top (or in one folder)"
+        )
+    for name, _ in named:
+        check_file_name(name)
+    return named
+
+
+def stage_archive(storage: Storage, archive: Path, display: str, *, max_bytes: int, max_ratio: float,
+                  max_members: int, max_file_bytes: int) -> list[StoredFile]:
+    """Check and extract a zip or tar archive into staged files; refuse links, traversal and bombs.
+
+    Sizes are checked from the headers before anything is extracted (total, ratio to the archive's
+    own size, member count) and again while extracting, so a lying header cannot pass either.
+    """
+    packed = max(archive.stat().st_size, 1)
+    members: list[_Member] = []
+    total = 0
+
+    def account(path: PurePosixPath, size: int, compressed: int | None) -> None:
+        nonlocal total
+        total += size
+        if len(members) >= max_members:
+            raise UploadRefused(f"archive {display!r} has more than {max_members} members", status=413)
+        if total > max_bytes:
+            raise UploadRefused(
+                f"archive {display!r} unpacks to more than {max_bytes} bytes: refused (archive bomb limit)",
+                status=413)
+        if compressed is not None and size > max_ratio * max(compressed, 1) and size > RATIO_MIN_BYTES:
+            raise UploadRefused(
+                f"archive {display!r}: member {str(path)!r} expands {size / max(compressed, 1):.0f}x "
+                f"(limit {max_ratio:g}x): refused as an archive bomb", status=413)
+        if total > max_ratio * packed and total > RATIO_MIN_BYTES:
+            raise UploadRefused(
+                f"archive {display!r} expands {total / packed:.0f}x (limit {max_ratio:g}x): refused as an archive bomb",
+                status=413)
+        if size > max_file_bytes:
+            raise UploadRefused(f"archive {display!r}: member {str(path)!r} is larger than {max_file_bytes} bytes",
+                                status=413)
+
+    staged: list[StoredFile] = []
+    try:
+        if zipfile.is_zipfile(archive):
+            with zipfile.ZipFile(archive) as zf:
+                for info in zf.infolist():
+                    path = _member_name(info.filename, display)
+                    mode = info.external_attr >> 16
+                    if stat.S_ISLNK(mode):
+                        raise UploadRefused(f"archive {display!r}: member {info.filename!r} is a link: refused")
+                    if info.is_dir() or not path.parts:
+                        continue
+                    if stat.S_IFMT(mode) and not stat.S_ISREG(mode):
+                        raise UploadRefused(f"archive {display!r}: member {info.filename!r} is not a regular file")
+                    account(path, info.file_size, info.compress_size)
+                    members.append(_Member(path, info.file_size, info))
+                for name, m in _strip_top(members, display):
+                    with zf.open(m.handle) as fh:
+                        staged.append(storage.stage_stream(name, _bounded(fh, m.size, display, name),
+                                                           max_bytes=max_file_bytes))
+        else:
+            try:
+                tf = tarfile.open(archive, mode="r:*")
+            except tarfile.TarError:
+                raise UploadRefused(f"{display!r} is neither a zip nor a tar archive: send .zip, .tar or .tar.gz",
+                                    status=415) from None
+            with tf:
+                for info in tf:
+                    path = _member_name(info.name, display)
+                    if info.issym() or info.islnk():
+                        raise UploadRefused(f"archive {display!r}: member {info.name!r} is a link: refused")
+                    if info.isdir() or not path.parts:
+                        continue
+                    if not info.isfile():
+                        raise UploadRefused(f"archive {display!r}: member {info.name!r} is not a regular file")
+                    account(path, info.size, None)
+                    members.append(_Member(path, info.size, info))
+                for name, m in _strip_top(members, display):
+                    fh = tf.extractfile(m.handle)
+                    staged.append(storage.stage_stream(name, _bounded(fh, m.size, display, name),
+                                                       max_bytes=max_file_bytes))
+        names = [s.name for s in staged]
+        if len(set(names)) != len(names):
+            raise UploadRefused(f"archive {display!r} holds the same file name twice")
+    except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError) as exc:
+        discard(staged)
+        raise UploadRefused(f"archive {display!r} is damaged ({exc}): upload it again") from None
+    except BaseException:
+        discard(staged)
+        raise
+    return staged
+
+
+def _bounded(fh, declared: int, display: str, name: str) -> Iterator[bytes]:
+    """Read a member, refusing if it yields more bytes than its header declared."""
+    seen = 0
+    for chunk in file_chunks(fh):
+        seen += len(chunk)
+        if seen > declared:
+            raise UploadRefused(f"archive {display!r}: member {name!r} is larger than its header says: refused",
+                                status=413)
+        yield chunk

@@ -1,0 +1,46 @@
+from __future__ import annotations
+
+import uuid
+
+import pytest
+from fastapi.testclient import TestClient
+
+from api.main import create_app
+from api.settings import Settings
+from tests.api.helpers import ADMIN, postgres_url
+
+
+@pytest.fixture
+def settings(tmp_path) -> Settings:
+    """SQLite in a temp data dir, no job runner (tests that need one turn it on)."""
+    return Settings(data_dir=tmp_path / "data", run_jobs=False, admin_key=ADMIN, max_file_bytes=200_000,
+                    max_request_bytes=1_000_000, max_files_per_request=50, max_archive_bytes=600_000,
+                    max_archive_ratio=20.0)
+
+
+@pytest.fixture
+def client(settings):
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+@pytest.fixture
+def pg_database():
+    """A fresh database on the project's test PostgreSQL (deploy/setup-postgres.sh), dropped after."""
+    url = postgres_url()
+    if not url:
+        pytest.skip("no PostgreSQL: run deploy/setup-postgres.sh or set TESSERA_TEST_POSTGRES_URL")
+    import sqlalchemy as sa
+
+    admin = sa.create_engine(url, isolation_level="AUTOCOMMIT")
+    name = f"tessera_test_{uuid.uuid4().hex[:10]}"
+    try:
+        with admin.connect() as conn:
+            conn.execute(sa.text(f'CREATE DATABASE "{name}"'))
+    except sa.exc.OperationalError as exc:
+        pytest.skip(f"PostgreSQL at {url} not reachable: {exc.orig}")
+    test_url = sa.engine.make_url(url).set(database=name).render_as_string(hide_password=False)
+    yield test_url
+    with admin.connect() as conn:
+        conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
