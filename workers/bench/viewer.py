@@ -1,5 +1,260 @@
-"""`tessera bench viewer` (registered by the module that implements it)."""
+"""``tessera bench viewer``: redraw time of the WebGL viewer after a light move, at 1920 x 1080, in
+headless Chromium (software WebGL), written into the ``## viewer`` section of BENCHMARKS.md.
+
+Also home of what the viewer's tests and this benchmark share: a small synthetic mosaic result (gold
+tesserae in a halo among matte stones, PTM fitted per pixel with least squares, gloss from the fit's
+residuals, eq. 4.4 and 4.5), a static file server on 127.0.0.1 and the Chromium launcher.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import http.server
+import logging
+import statistics
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import typer
+
+logger = logging.getLogger(__name__)
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--disable-quic", "--no-first-run",
+    # software WebGL 2 through ANGLE on SwiftShader (Chromium refuses SwiftShader WebGL without it)
+    "--enable-unsafe-swiftshader", "--use-gl=angle", "--use-angle=swiftshader",
+]
+PTM_TERMS = ["lu^2", "lv^2", "lu*lv", "lu", "lv", "1"]
+
+
+def hemisphere_lights(n: int, *, min_elevation: float = 15.0, max_elevation: float = 80.0) -> np.ndarray:
+    """``n`` light directions on a spiral over the hemisphere, (N, 3) unit vectors."""
+    i = np.arange(n)
+    el = np.deg2rad(min_elevation + (max_elevation - min_elevation) * (i + 0.5) / n)
+    az = i * np.pi * (3 - np.sqrt(5))
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+
+
+def synthetic_mosaic(height: int = 96, width: int = 128, *, n_lights: int = 30, tessera: int = 12,
+                     seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, np.ndarray]]:
+    """A mosaic's eRTI layers, from a known scene: gold tesserae in a central halo, matte stones around.
+
+    Each tessera is a flat facet, gold tilted by up to 12 degrees, stones by up to 5. Luminance per light: Lambertian
+    ``albedo (N . l)`` for every material plus a Phong lobe (exponent 40) on gold. The PTM is fitted to
+    it by least squares; G2 and G3 are the fit's mean squared and cubed residuals (eq. 4.4, 4.5).
+
+    Returns
+    -------
+    layers : dict
+        Result layers (channel-first) as :func:`pipeline.io.result.write_result` takes them.
+    attrs : dict
+        Result attributes (PTM basis, lights, 8-bit sRGB capture).
+    truth : dict
+        ``material`` (Y, X) uint8: 0 grout, 1 matte stone, 2 gold.
+    """
+    rng = np.random.default_rng(seed)
+    rows, cols = np.mgrid[0:height, 0:width]
+    ti, tj = rows // tessera, cols // tessera
+    n_ti, n_tj = ti.max() + 1, tj.max() + 1
+    grout = ((rows % tessera) < 2) | ((cols % tessera) < 2)
+    cy, cx = (n_ti - 1) / 2, (n_tj - 1) / 2
+    rad = np.hypot(np.arange(n_ti)[:, None] - cy, np.arange(n_tj)[None, :] - cx)
+    gold_tile = rad <= max(1.0, 0.3 * min(n_ti, n_tj))
+    material = np.where(grout, 0, np.where(gold_tile[ti, tj], 2, 1)).astype(np.uint8)
+    # a facet normal per tessera
+    # gold is set at angles on purpose (it glitters); stones lie flatter
+    tilt = np.deg2rad(rng.uniform(0, 1, (n_ti, n_tj)) * np.where(gold_tile, 12.0, 5.0))
+    azim = rng.uniform(0, 2 * np.pi, (n_ti, n_tj))
+    nt = np.stack([np.sin(tilt) * np.cos(azim), np.sin(tilt) * np.sin(azim), np.cos(tilt)])
+    normals = np.where(grout[None], np.array([0.0, 0.0, 1.0])[:, None, None], nt[:, ti, tj])
+    stone_colours = rng.uniform(0.25, 0.9, (n_ti, n_tj, 3))
+    colour = np.where(material[..., None] == 2, np.array([1.0, 0.78, 0.32]), stone_colours[ti, tj])
+    colour = np.where(material[..., None] == 0, np.array([0.45, 0.42, 0.40]), colour)
+    albedo = np.where(material == 0, 0.35, np.where(material == 2, 0.55, 0.75))
+    spec = np.where(material == 2, 1.6, 0.0)
+
+    lights = hemisphere_lights(n_lights)
+    nl = np.einsum("lc,cyx->lyx", lights, normals)
+    refl = 2 * nl[:, None] * normals[None] - lights[:, :, None, None]
+    rv = np.clip(refl[:, 2], 0, None)
+    lum = albedo * np.clip(nl, 0, None) + spec * rv**40 * (nl > 0)
+    lum /= lum.max()
+
+    a = np.stack([lights[:, 0] ** 2, lights[:, 1] ** 2, lights[:, 0] * lights[:, 1],
+                  lights[:, 0], lights[:, 1], np.ones(n_lights)], axis=1)
+    flat = lum.reshape(n_lights, -1)
+    coef = np.linalg.pinv(a) @ flat
+    resid = a @ coef - flat
+    mean = flat.mean(axis=0)
+    layers = {
+        "coefficients": coef.reshape(6, height, width).astype(np.float32),
+        "rgb": np.moveaxis(colour / colour.mean(axis=-1, keepdims=True), -1, 0).astype(np.float32),
+        "g2": (resid**2).mean(axis=0).reshape(height, width).astype(np.float32),
+        "g3": (np.abs(resid) ** 3).mean(axis=0).reshape(height, width).astype(np.float32),
+        "mean": mean.reshape(height, width).astype(np.float32),
+        "variance": flat.var(axis=0).reshape(height, width).astype(np.float32),
+        "normals": normals.astype(np.float32),
+        "flags": np.zeros((height, width), np.uint16),
+    }
+    thresholds = [float(np.quantile(mean, 0.15))]
+    layers["classes"] = np.digitize(layers["mean"], thresholds).astype(np.uint8)
+    attrs = {
+        "lights": lights.tolist(), "light_positions": None, "basis": "ptm", "terms": PTM_TERMS,
+        "solver": "svd", "luminance_scale": 250.0, "bit_depth": 8, "encoding": "srgb",
+        "params": {"synthetic": True, "seed": seed}, "thresholds": thresholds, "gloss_classes": [1],
+        "flag_bits": {}, "condition": {}, "source": "synthetic-mosaic", "normals_method": "photometric-stereo",
+    }
+    return layers, attrs, {"material": material}
+
+
+def write_synthetic_result(path: str | Path, **kwargs) -> tuple[Path, dict[str, np.ndarray]]:
+    """Write :func:`synthetic_mosaic` as a result group; returns the path and the truth."""
+    from pipeline.io.result import write_result
+
+    layers, attrs, truth = synthetic_mosaic(**kwargs)
+    return write_result(path, layers, attrs, overwrite=True), truth
+
+
+@contextlib.contextmanager
+def static_server(folder: str | Path) -> Iterator[str]:
+    """Serve ``folder`` on 127.0.0.1 at a free port in a thread; yields the base URL."""
+
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def log_message(self, *args):  # keep test output clean
+            pass
+
+    handler = functools.partial(Quiet, directory=str(folder))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}/"
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(timeout=5)
+
+
+@contextlib.contextmanager
+def chromium(width: int, height: int) -> Iterator[Any]:
+    """A headless Chromium page of ``width x height`` CSS pixels (device pixel ratio 1)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            page = browser.new_page(viewport={"width": width, "height": height}, device_scale_factor=1)
+            yield page
+        finally:
+            browser.close()
+
+
+def open_viewer(page, url: str, *, timeout_ms: int = 60000) -> None:
+    """Load the viewer and wait until every visible tile is drawn (raises with the page's error)."""
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(url)
+    page.wait_for_function("() => (window.tessera && window.tessera.loaded) || window.tesseraError",
+                           timeout=timeout_ms)
+    err = page.evaluate("() => window.tesseraError || null")
+    if err or errors:
+        raise RuntimeError(f"the viewer failed to start: {err or errors}")
+    page.evaluate(f"() => window.tessera.ready({timeout_ms})")
+
+
+def measure_redraws(page, moves: int = 30) -> dict[str, float]:
+    """Median redraw time (ms) after a light move, for the eRTI mode and the plain colour layer."""
+    script = """([moves, layer]) => {
+      const v = window.tessera; v.set({layer}); v.redrawTimed();
+      const out = [];
+      for (let i = 0; i < moves; i++) {
+        const a = 2 * Math.PI * i / moves;
+        v.state.lu = 0.6 * Math.cos(a); v.state.lv = 0.6 * Math.sin(a);
+        out.push(v.redrawTimed());
+      }
+      return out;
+    }"""
+    page.evaluate("() => window.tessera.ready(60000)")
+    erti = page.evaluate(script, [moves, "erti"])
+    page.evaluate("() => { window.tessera.set({layer: 'colour'}); return window.tessera.ready(60000); }")
+    colour = page.evaluate(script, [moves, "colour"])
+    return {"erti_ms": statistics.median(erti), "colour_ms": statistics.median(colour),
+            "erti_p90_ms": float(np.percentile(erti, 90)), "n": moves}
+
+
+def _write_section(text: str, path: Path) -> None:
+    content = path.read_text() if path.exists() else "# tessera benchmarks\n"
+    head = "## viewer (issue 7)"
+    if head not in content:
+        content = content.rstrip("\n") + f"\n\n{head}\n"
+    start = content.index(head) + len(head)
+    nxt = content.find("\n## ", start)
+    end = len(content) if nxt < 0 else nxt
+    content = content[:start] + "\n\n" + text.strip("\n") + "\n" + content[end:]
+    path.write_text(content)
+
+
+def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats: int = 3) -> dict[str, Any]:
+    """Export a 2048 x 1152 synthetic mosaic and time redraws at ``width x height``; returns the numbers."""
+    from pipeline.io.export_iiif import export_iiif
+    from pipeline.io.result import open_result
+
+    with tempfile.TemporaryDirectory(prefix="tessera-bench-viewer-") as tmp:
+        tmp = Path(tmp)
+        t0 = time.perf_counter()
+        path, _ = write_synthetic_result(tmp / "mosaic.zarr", height=1152, width=2048, n_lights=24, tessera=16)
+        t1 = time.perf_counter()
+        export_iiif(open_result(path), tmp / "export")
+        t2 = time.perf_counter()
+        runs = []
+        with static_server(tmp / "export") as url, chromium(width, height) as page:
+            open_viewer(page, url + "index.html")
+            renderer = page.evaluate("""() => { const gl = window.tessera.gl;
+              const e = gl.getExtension('WEBGL_debug_renderer_info');
+              return e ? gl.getParameter(e.UNMASKED_RENDERER_WEBGL) : gl.getParameter(gl.RENDERER); }""")
+            canvas = page.evaluate("() => [window.tessera.canvas.width, window.tessera.canvas.height]")
+            for _ in range(repeats):
+                runs.append(measure_redraws(page, moves))
+    erti = statistics.median(r["erti_ms"] for r in runs)
+    colour = statistics.median(r["colour_ms"] for r in runs)
+    return {"erti_ms": erti, "colour_ms": colour, "ratio": erti / colour if colour > 0 else float("nan"),
+            "p90_ms": statistics.median(r["erti_p90_ms"] for r in runs), "canvas": canvas, "renderer": renderer,
+            "moves": moves, "repeats": repeats, "synth_s": t1 - t0, "export_s": t2 - t1}
 
 
 def register(bench_app) -> None:
     """Add this benchmark to the bench group."""
+
+    @bench_app.command("viewer")
+    def viewer(
+        moves: int = typer.Option(30, help="Light moves per run (median taken)."),
+        repeats: int = typer.Option(3, help="Runs (median of the run medians)."),
+        write: bool = typer.Option(True, help="Write the table into BENCHMARKS.md."),
+        benchmarks: Path = typer.Option(Path("BENCHMARKS.md"), help="File to update."),
+    ) -> None:
+        """Redraw time after a light move at 1920 x 1080 in headless Chromium (software WebGL)."""
+        r = run_bench(moves=moves, repeats=repeats)
+        budget = 1000 / 30
+        text = f"""Command: `tessera bench viewer --moves {moves} --repeats {repeats}`
+(median over {repeats} runs of the median of {moves} light moves; each redraw = draw + wait for the GPU via
+`readPixels`; canvas {r['canvas'][0]} x {r['canvas'][1]}, renderer `{r['renderer']}`, a 2048 x 1152 synthetic
+mosaic exported with 256-pixel tiles, level 0 on screen; shared 2-core machine, no GPU.)
+
+| mode | redraw (ms, median) | vs. 1/30 s budget ({budget:.1f} ms) |
+|---|---|---|
+| eRTI eq. 4.8 (PTM + normals + G2 + Phong, 6 textures) | {r['erti_ms']:.1f} | {r['erti_ms'] / budget:.2f} x |
+| reference: the colour layer shown as is (1 texture), same run | {r['colour_ms']:.1f} | {r['colour_ms'] / budget:.2f} x |
+
+Ratio eRTI / reference: {r['ratio']:.2f}; eRTI 90th percentile {r['p90_ms']:.1f} ms. This is CPU
+rendering (SwiftShader); any GPU is one to two orders of magnitude faster."""
+        typer.echo(text)
+        if write:
+            _write_section(text, benchmarks)

@@ -1,0 +1,259 @@
+"""HP PTM 1.2 files, ``PTM_FORMAT_LRGB`` (what CHI's RTIViewer opens), written from a result and read
+back for round-trip tests.
+
+File layout (Malzbender, Gelb, Wolters: "Polynomial Texture Map (.ptm) File Format", HP Labs 2001):
+
+.. code-block:: text
+
+    PTM_1.2\\n
+    PTM_FORMAT_LRGB\\n
+    <width>\\n
+    <height>\\n
+    <scale0> ... <scale5>\\n          six floats
+    <bias0> ... <bias5>\\n            six integers
+    <coefficients>                    width*height*6 bytes: a0..a5 per pixel
+    <rgb>                             width*height*3 bytes: R, G, B per pixel
+
+Both blocks run from the **bottom** scanline up, left to right. A coefficient decodes as
+``a_i = (byte - bias_i) * scale_i``; the luminance ``L = a0 lu^2 + a1 lv^2 + a2 lu lv + a3 lu + a4 lv
++ a5`` is in byte units (255 = full) and the displayed colour is ``L / 255 * RGB``.
+
+A tessera result holds the luminance PTM of ``L = m / luminance_scale`` and the colour ``rgb`` with
+mean 1 (eq. 2.33), so a rendering in display units (0..1 of the capture's full range) is
+``gain * L(l) * rgb`` with ``gain = luminance_scale / full_range``. The writer stores
+``RGB = round(255 rgb / rgb_max)`` and ``a_k = 255 * gain * rgb_max * p_k``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from pipeline.errors import FormatError, ParameterError
+from pipeline.io.export_common import HP_ORDER, atomic_file, full_range, ptm_term_index, ptm_weights, read_layers
+
+__all__ = ["PTMFile", "ptm_lrgb_planes", "quantize_ptm", "write_ptm", "write_ptm_arrays", "read_ptm", "render_ptm"]
+
+MAGIC = "PTM_1.2"
+FORMAT_LRGB = "PTM_FORMAT_LRGB"
+
+
+class PTMFile(NamedTuple):
+    """A decoded LRGB PTM, top row first.
+
+    Attributes
+    ----------
+    coefficients : (6, row, col) ndarray of float32
+        ``a0 .. a5`` (HP order lu^2, lv^2, lu lv, lu, lv, 1), decoded, in byte units.
+    raw : (6, row, col) ndarray of uint8
+        The stored coefficient bytes.
+    rgb : (3, row, col) ndarray of uint8
+    scale : (6,) ndarray of float64
+    bias : (6,) ndarray of int64
+    """
+
+    coefficients: np.ndarray
+    raw: np.ndarray
+    rgb: np.ndarray
+    scale: np.ndarray
+    bias: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.rgb.shape[1:]
+
+
+def ptm_lrgb_planes(coefficients, rgb, *, gain: float) -> tuple[np.ndarray, np.ndarray]:
+    """Turn a tessera luminance PTM and colour into LRGB PTM coefficients and colour bytes.
+
+    Parameters
+    ----------
+    coefficients : (6, row, col) array_like
+        Luminance PTM in the HP order (lu^2, lv^2, lu lv, lu, lv, 1), ``L`` in [0, 1].
+    rgb : (3, row, col) array_like
+        Light-independent colour, mean over channels 1 (eq. 2.33); negative values are clipped.
+    gain : float
+        ``luminance_scale / full_range``: display value of ``L * rgb = 1``.
+
+    Returns
+    -------
+    a : (6, row, col) ndarray of float64
+        Coefficients in byte units.
+    rgb8 : (3, row, col) ndarray of uint8
+    """
+    coefficients = np.asarray(coefficients, dtype=np.float64)
+    rgb = np.clip(np.asarray(rgb, dtype=np.float64), 0.0, None)
+    if coefficients.shape[0] != 6 or coefficients.ndim != 3:
+        raise ParameterError(f"coefficients: expected (6, row, col), got {coefficients.shape}")
+    if rgb.shape != (3,) + coefficients.shape[1:]:
+        raise ParameterError(f"rgb: expected {(3,) + coefficients.shape[1:]}, got {rgb.shape}")
+    if not np.isfinite(gain) or gain <= 0:
+        raise ParameterError(f"gain: must be finite and > 0, got {gain}")
+    rgb_max = float(rgb.max()) if rgb.size and rgb.max() > 0 else 1.0
+    rgb8 = np.clip(np.rint(255.0 * rgb / rgb_max), 0, 255).astype(np.uint8)
+    a = coefficients * (255.0 * gain * rgb_max)
+    return a, rgb8
+
+
+def quantize_ptm(a) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Quantise coefficient planes to bytes with a float scale and an integer bias per plane.
+
+    ``byte = round(a / scale + bias)``, decoded ``a = (byte - bias) * scale``; the range of each plane
+    is widened to include 0 so the integer bias fits, and every value is within ``scale / 2``.
+
+    Parameters
+    ----------
+    a : (6, row, col) array_like
+
+    Returns
+    -------
+    raw : (6, row, col) uint8; scale : (6,) float64; bias : (6,) int64
+    """
+    a = np.asarray(a, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        raise ParameterError("coefficients: contain NaN or Inf; fix the result before writing a PTM")
+    lo = np.minimum(a.min(axis=(1, 2)), 0.0)
+    hi = np.maximum(a.max(axis=(1, 2)), 0.0)
+    span = hi - lo
+    scale = np.where(span > 0, span / 255.0, 1.0)
+    bias = np.clip(np.rint(-lo / scale), 0, 255).astype(np.int64)
+    # the rounded bias shifts the range: widen the scale so both ends still fit in 0..255
+    up = np.where(bias < 255, hi / np.maximum(255 - bias, 1), 0.0)
+    down = np.where(bias > 0, -lo / np.maximum(bias, 1), 0.0)
+    scale = np.maximum(scale, np.maximum(up, down))
+    scale = np.where(scale > 0, scale, 1.0)
+    raw = np.clip(np.rint(a / scale[:, None, None] + bias[:, None, None]), 0, 255).astype(np.uint8)
+    return raw, scale, bias
+
+
+def write_ptm_arrays(coefficients, rgb, out: str | Path, *, gain: float, overwrite: bool = False) -> Path:
+    """Write an LRGB ``.ptm`` file from in-memory layers (see :func:`ptm_lrgb_planes`).
+
+    Parameters
+    ----------
+    coefficients : (6, row, col) array_like
+        HP order, luminance in [0, 1].
+    rgb : (3, row, col) array_like
+    out : path
+        The ``.ptm`` file; written to a temporary sibling and renamed.
+    gain : float
+    overwrite : bool, optional
+
+    Returns
+    -------
+    Path
+    """
+    a, rgb8 = ptm_lrgb_planes(coefficients, rgb, gain=gain)
+    raw, scale, bias = quantize_ptm(a)
+    height, width = rgb8.shape[1:]
+    header = (
+        f"{MAGIC}\n{FORMAT_LRGB}\n{width}\n{height}\n"
+        + " ".join(f"{s:.9g}" for s in scale) + "\n"
+        + " ".join(str(int(b)) for b in bias) + "\n"
+    )
+    # bottom scanline first, then pixel-interleaved bytes
+    coef_block = np.ascontiguousarray(np.moveaxis(raw[:, ::-1, :], 0, -1))
+    rgb_block = np.ascontiguousarray(np.moveaxis(rgb8[:, ::-1, :], 0, -1))
+    with atomic_file(out, overwrite=overwrite) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(header.encode("ascii"))
+            fh.write(coef_block.tobytes())
+            fh.write(rgb_block.tobytes())
+    return Path(out)
+
+
+def write_ptm(result, out: str | Path, *, overwrite: bool = False) -> Path:
+    """Write a tessera result as an HP PTM 1.2 ``PTM_FORMAT_LRGB`` file.
+
+    Parameters
+    ----------
+    result : pipeline.io.result.Result
+        A result fitted with the PTM basis (``coefficients`` and ``rgb`` layers).
+    out : path
+        The ``.ptm`` file to write.
+    overwrite : bool, optional
+
+    Returns
+    -------
+    Path
+    """
+    attrs = result.attrs
+    layers = read_layers(result, ("coefficients", "rgb"), required=("coefficients", "rgb"))
+    coef_attrs = dict(result.array("coefficients").attrs)
+    index = ptm_term_index(coef_attrs.get("terms", attrs.get("terms")), coef_attrs.get("basis", attrs.get("basis")))
+    gain = float(attrs.get("luminance_scale") or full_range(attrs)) / full_range(attrs)
+    return write_ptm_arrays(layers["coefficients"][index], layers["rgb"], out, gain=gain, overwrite=overwrite)
+
+
+def _tokens(fh, n: int, path) -> list[str]:
+    out: list[str] = []
+    while len(out) < n:
+        line = fh.readline()
+        if not line:
+            raise FormatError(f"{path}: the PTM header ends early; the file is truncated, write it again")
+        out.extend(line.decode("ascii", "replace").split())
+    if len(out) != n:
+        raise FormatError(f"{path}: expected {n} numbers in the PTM header, found {len(out)}")
+    return out
+
+
+def read_ptm(path: str | Path) -> PTMFile:
+    """Read an HP PTM 1.2 ``PTM_FORMAT_LRGB`` file.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    PTMFile
+        Planes channel-first, top row first.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"{path}: no such PTM file")
+    with open(path, "rb") as fh:
+        magic = fh.readline().strip().decode("ascii", "replace")
+        if magic != MAGIC:
+            raise FormatError(f"{path}:1: expected {MAGIC!r}, found {magic[:20]!r}; not a PTM 1.2 file")
+        fmt = fh.readline().strip().decode("ascii", "replace")
+        if fmt != FORMAT_LRGB:
+            raise FormatError(f"{path}:2: format {fmt!r} is not supported; only {FORMAT_LRGB} is read")
+        try:
+            width, height = (int(t) for t in _tokens(fh, 2, path))
+            scale = np.array([float(t) for t in _tokens(fh, 6, path)])
+            bias = np.array([int(t) for t in _tokens(fh, 6, path)], dtype=np.int64)
+        except ValueError as exc:
+            raise FormatError(f"{path}: malformed PTM header ({exc}); write the file again") from exc
+        if width <= 0 or height <= 0:
+            raise FormatError(f"{path}: image size {width} x {height} is not positive")
+        data = fh.read()
+    n = width * height
+    if len(data) != 9 * n:
+        raise FormatError(f"{path}: expected {9 * n} data bytes for {width} x {height}, found {len(data)}; truncated")
+    buf = np.frombuffer(data, dtype=np.uint8)
+    raw = np.moveaxis(buf[: 6 * n].reshape(height, width, 6), -1, 0)[:, ::-1, :]
+    rgb = np.moveaxis(buf[6 * n :].reshape(height, width, 3), -1, 0)[:, ::-1, :]
+    coef = ((raw.astype(np.float64) - bias[:, None, None]) * scale[:, None, None]).astype(np.float32)
+    return PTMFile(coef, np.ascontiguousarray(raw), np.ascontiguousarray(rgb), scale, bias)
+
+
+def render_ptm(ptm: PTMFile, light) -> np.ndarray:
+    """Render an LRGB PTM for one light as RTIViewer does: ``clip(L / 255 * RGB)``.
+
+    Parameters
+    ----------
+    ptm : PTMFile
+    light : (2,) or (3,) array_like
+        ``(lu, lv[, lw])``.
+
+    Returns
+    -------
+    (3, row, col) ndarray of float32
+        Values in 0..255.
+    """
+    w = ptm_weights(np.asarray(light, dtype=np.float64)[None, :2], HP_ORDER)[0]
+    lum = np.tensordot(w, ptm.coefficients.astype(np.float64), axes=1)
+    return np.clip(lum[None] / 255.0 * ptm.rgb, 0, 255).astype(np.float32)

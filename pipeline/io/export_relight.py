@@ -1,0 +1,239 @@
+"""The relight / OpenLIME layout for a PTM: ``info.json`` plus ``plane_k.jpg`` images.
+
+What relight's builder writes for ``type: ptm, colorspace: rgb`` (checked against the real output in
+``shared/data/relight-ptm-fixture``) and what OpenLIME's ``ShaderRTI`` reads:
+
+* ``info.json``: ``width``, ``height``, ``format`` (``jpg`` or ``png``), ``type`` ``"ptm"``,
+  ``colorspace`` ``"rgb"``, ``lights`` (flat list ``x0, y0, z0, x1, ...``), ``nplanes`` (18),
+  ``materials`` = ``[{"scale": [18 floats], "bias": [18 floats]}]``.
+* ``plane_k.<format>`` for ``k = 0 .. 5``: plane ``3k + c`` in channel ``c`` (R, G, B); plane ``3k + c``
+  is the coefficient of basis function ``k`` of colour channel ``c``, the basis being
+  ``1, lu, lv, lu^2, lu lv, lv^2`` (OpenLIME ``PTM.lightWeights``).
+* decoding: ``coef = (texel / 255 - bias) * scale``; the rendered colour (0..1) is
+  ``sum_k base_k(l) coef_{3k+c}``.
+
+tessera's luminance PTM times its colour gives an RGB PTM exactly: ``coef_{3k+c} = gain * rgb_c * p_k``
+with ``gain = luminance_scale / full_range``. Quantisation rounds (:func:`pipeline.quantize.quantize8`).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from pipeline.errors import FormatError, ParameterError
+from pipeline.io.export_common import (
+    RELIGHT_ORDER,
+    atomic_dir,
+    decode_image,
+    encode_image,
+    full_range,
+    ptm_term_index,
+    ptm_weights,
+    read_layers,
+)
+from pipeline.quantize import dequantize8, quantize8
+
+__all__ = ["RelightPTM", "relight_planes", "write_relight", "write_relight_arrays", "read_relight", "render_relight"]
+
+INFO_KEYS = ("width", "height", "format", "type", "colorspace", "lights", "nplanes", "materials")
+"""Keys every relight ``info.json`` for a PTM carries (the fixture's, less ``sigma`` which only the
+RBF basis uses)."""
+
+
+class RelightPTM(NamedTuple):
+    """A relight PTM read back.
+
+    Attributes
+    ----------
+    coefficients : (nplanes, row, col) ndarray of float32
+        Plane ``3k + c``: basis function ``k`` (order ``1, lu, lv, lu^2, lu lv, lv^2``), channel ``c``.
+    texels : (nplanes, row, col) ndarray of uint8
+    info : dict
+        The ``info.json``.
+    """
+
+    coefficients: np.ndarray
+    texels: np.ndarray
+    info: dict[str, Any]
+
+    @property
+    def lights(self) -> np.ndarray:
+        return np.asarray(self.info.get("lights", []), dtype=np.float64).reshape(-1, 3)
+
+
+def relight_planes(coefficients, rgb, *, gain: float) -> np.ndarray:
+    """RGB PTM planes in relight's order from a luminance PTM and a colour.
+
+    Parameters
+    ----------
+    coefficients : (6, row, col) array_like
+        Luminance PTM in relight's order ``1, lu, lv, lu^2, lu lv, lv^2``.
+    rgb : (3, row, col) array_like
+        Light-independent colour (mean 1 over channels).
+    gain : float
+        ``luminance_scale / full_range``.
+
+    Returns
+    -------
+    (18, row, col) ndarray of float64
+        Plane ``3k + c`` = ``gain * rgb_c * p_k``.
+    """
+    coefficients = np.asarray(coefficients, dtype=np.float64)
+    rgb = np.clip(np.asarray(rgb, dtype=np.float64), 0.0, None)
+    if coefficients.ndim != 3 or coefficients.shape[0] != 6:
+        raise ParameterError(f"coefficients: expected (6, row, col), got {coefficients.shape}")
+    if rgb.shape != (3,) + coefficients.shape[1:]:
+        raise ParameterError(f"rgb: expected {(3,) + coefficients.shape[1:]}, got {rgb.shape}")
+    planes = gain * coefficients[:, None] * rgb[None, :]  # (6, 3, row, col)
+    return planes.reshape(18, *coefficients.shape[1:])
+
+
+def write_relight_arrays(
+    planes,
+    lights,
+    out: str | Path,
+    *,
+    fmt: str = "jpg",
+    quality: int = 95,
+    overwrite: bool = False,
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """Write RGB PTM planes as a relight folder.
+
+    Parameters
+    ----------
+    planes : (18, row, col) array_like
+        As :func:`relight_planes` returns them.
+    lights : (N, 3) array_like
+        Light directions of the capture (stored as a flat list).
+    out : path
+        Folder to create (temporary sibling, renamed at the end).
+    fmt : {'jpg', 'png'}, optional
+        Image format of the planes; ``png`` is lossless, ``jpg`` (relight's default) is written at
+        ``quality`` without chroma subsampling.
+    quality : int, optional
+    overwrite : bool, optional
+    extra : dict, optional
+        More keys for ``info.json`` (tessera keeps its provenance there).
+
+    Returns
+    -------
+    Path
+    """
+    if fmt not in ("jpg", "png"):
+        raise ParameterError(f"format: {fmt!r} is not one relight reads; use 'jpg' or 'png'")
+    planes = np.asarray(planes)
+    if planes.ndim != 3 or planes.shape[0] % 3:
+        raise ParameterError(f"planes: expected (3 k, row, col), got {planes.shape}")
+    q = quantize8(planes)
+    height, width = planes.shape[1:]
+    info: dict[str, Any] = {
+        "width": int(width),
+        "height": int(height),
+        "format": fmt,
+        "type": "ptm",
+        "colorspace": "rgb",
+        "lights": [float(x) for x in np.asarray(lights, dtype=np.float64).reshape(-1)],
+        "nplanes": int(planes.shape[0]),
+        "materials": [{"scale": [float(s) for s in q.scale], "bias": [float(b) for b in q.bias]}],
+    }
+    info.update(extra or {})
+    with atomic_dir(out, overwrite=overwrite) as tmp:
+        for k in range(planes.shape[0] // 3):
+            image = np.moveaxis(q.values[3 * k : 3 * k + 3], 0, -1)
+            (tmp / f"plane_{k}.{fmt}").write_bytes(encode_image(image, fmt, quality=quality))
+        (tmp / "info.json").write_text(json.dumps(info, indent=1))
+    return Path(out)
+
+
+def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int = 95, overwrite: bool = False) -> Path:
+    """Export a tessera PTM result in the relight / OpenLIME layout.
+
+    Parameters
+    ----------
+    result : pipeline.io.result.Result
+    out : path
+    fmt : {'jpg', 'png'}, optional
+    quality : int, optional
+    overwrite : bool, optional
+
+    Returns
+    -------
+    Path
+    """
+    attrs = result.attrs
+    layers = read_layers(result, ("coefficients", "rgb"), required=("coefficients", "rgb"))
+    coef_attrs = dict(result.array("coefficients").attrs)
+    index = ptm_term_index(
+        coef_attrs.get("terms", attrs.get("terms")), coef_attrs.get("basis", attrs.get("basis")), RELIGHT_ORDER
+    )
+    gain = float(attrs.get("luminance_scale") or full_range(attrs)) / full_range(attrs)
+    planes = relight_planes(layers["coefficients"][index], layers["rgb"], gain=gain)
+    extra = {"tessera": {"source": str(result.path), "encoding": attrs.get("encoding"), "basis": attrs.get("basis")}}
+    return write_relight_arrays(planes, result.lights, out, fmt=fmt, quality=quality, overwrite=overwrite, extra=extra)
+
+
+def read_relight(path: str | Path) -> RelightPTM:
+    """Read a relight PTM folder (``info.json`` + ``plane_k`` images), ours or relight's own.
+
+    Parameters
+    ----------
+    path : path
+        The folder.
+
+    Returns
+    -------
+    RelightPTM
+    """
+    path = Path(path)
+    info_path = path / "info.json"
+    if not info_path.is_file():
+        raise FormatError(f"{path}: no info.json; give a folder written by relight or `tessera export --format relight`")
+    try:
+        info = json.loads(info_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise FormatError(f"{info_path}:{exc.lineno}: not valid JSON ({exc.msg})") from exc
+    missing = [k for k in INFO_KEYS if k not in info]
+    if missing:
+        raise FormatError(f"{info_path}: missing keys {missing}; not a relight info.json")
+    if info["type"] != "ptm" or info["colorspace"] != "rgb":
+        raise FormatError(
+            f"{info_path}: type {info['type']!r} colorspace {info['colorspace']!r} is not supported; only ptm / rgb is read"
+        )
+    nplanes = int(info["nplanes"])
+    material = info["materials"][0]
+    scale, bias = np.asarray(material["scale"], float), np.asarray(material["bias"], float)
+    if nplanes != 18 or scale.shape != (nplanes,) or bias.shape != (nplanes,):
+        raise FormatError(f"{info_path}: a ptm/rgb needs 18 planes with 18 scales and biases, got {nplanes}, "
+                          f"{scale.shape[0]}, {bias.shape[0]}")
+    height, width = int(info["height"]), int(info["width"])
+    texels = np.zeros((nplanes, height, width), np.uint8)
+    for k in range(nplanes // 3):
+        plane_path = path / f"plane_{k}.{info['format']}"
+        image = decode_image(plane_path)
+        if image.shape != (height, width, 3):
+            raise FormatError(f"{plane_path}: expected {height}x{width} RGB, got {image.shape}; export again")
+        texels[3 * k : 3 * k + 3] = np.moveaxis(image, -1, 0)
+    return RelightPTM(dequantize8(texels, scale, bias), texels, info)
+
+
+def render_relight(ptm: RelightPTM, light) -> np.ndarray:
+    """Render a relight PTM for one light as OpenLIME does (no clipping).
+
+    Parameters
+    ----------
+    ptm : RelightPTM
+    light : (2,) or (3,) array_like
+
+    Returns
+    -------
+    (3, row, col) ndarray of float32
+        Display values, 0..1 for a well-exposed capture.
+    """
+    w = ptm_weights(np.asarray(light, dtype=np.float64)[None, :2], RELIGHT_ORDER)[0]
+    c = ptm.coefficients.astype(np.float64).reshape(6, 3, *ptm.coefficients.shape[1:])
+    return np.tensordot(w, c, axes=1).astype(np.float32)
