@@ -1,0 +1,150 @@
+"""The job machinery through HTTP: queued -> dask -> progress -> done, failure, cancel, callback, re-run.
+
+These use ``tests.api.jobfuncs`` (run_campaign's signature, quick and deterministic); the real
+pipeline runs in the end-to-end tests.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from datetime import datetime, timedelta, timezone
+from http.server import BaseHTTPRequestHandler, HTTPServer
+
+import pytest
+from fastapi.testclient import TestClient
+
+from api.main import create_app
+from tests.api.helpers import PREFIX, capture_files, files_payload, lambert_capture, new_institution, wait_for
+
+
+@pytest.fixture
+def job_client(settings):
+    s = settings.model_copy(update={"run_jobs": True, "cluster_processes": False, "cluster_workers": 1,
+                                    "job_function": "tests.api.jobfuncs:quick", "job_poll_seconds": 0.05,
+                                    "job_lease_seconds": 2.0})
+    with TestClient(create_app(s)) as c:
+        wait_for(lambda: c.get(f"{PREFIX}/health").json()["jobs"] == "running", 60, what="dask to start")
+        yield c
+
+
+@pytest.fixture
+def ready(job_client, tmp_path):
+    h = new_institution(job_client, "J")
+    c = job_client.post(f"{PREFIX}/campaigns", json={"name": "c", "tiles": [{"name": "t00"}]}, headers=h).json()
+    cap = capture_files(lambert_capture(tmp_path / "cap"))
+    r = job_client.post(f"{PREFIX}/campaigns/{c['id']}/tiles/t00/files", files=files_payload(cap), headers=h)
+    assert r.status_code == 201
+    return job_client, h, c["id"]
+
+
+def _wait_status(client, h, job_id, statuses, timeout=60):
+    return wait_for(lambda: (j := client.get(f"{PREFIX}/jobs/{job_id}", headers=h).json())["status"] in statuses
+                    and j, timeout, what=f"job {job_id} to reach {statuses}")
+
+
+def test_job_runs_on_dask_and_reports_progress(ready):
+    client, h, cid = ready
+    r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": {"steps": 4, "delay": 0.05}}, headers=h)
+    assert r.status_code == 202 and r.json()["status"] == "queued"
+    assert r.headers["Location"] == f"{PREFIX}/jobs/{r.json()['id']}"
+    job_id = r.json()["id"]
+    seen = set()
+
+    def poll():
+        j = client.get(f"{PREFIX}/jobs/{job_id}", headers=h).json()
+        seen.add((j["status"], j["step"]))
+        return j["status"] in ("succeeded", "failed") and j
+
+    job = wait_for(poll, 60, 0.02, "the job to end")
+    assert job["status"] == "succeeded", job
+    assert job["progress"] == 1.0 and job["step"] == "done" and job["attempts"] == 1
+    assert job["steps_done"] == ["step 0", "step 1", "step 2", "step 3", "done"]
+    assert any(s == "running" for s, _ in seen)
+    logs = [e["message"] for e in client.get(f"{PREFIX}/jobs/{job_id}/logs", headers=h).json()["data"]]
+    assert logs[0].startswith("queued") and any(m.startswith("attempt started") for m in logs)
+    assert "step: step 2" in logs and logs[-1] == "finished"
+    # while it ran the campaign was frozen; now it is free again
+    assert client.post(f"{PREFIX}/campaigns/{cid}/tiles", json={"name": "t01"}, headers=h).status_code == 201
+
+
+def test_campaign_is_frozen_while_a_job_runs(ready):
+    client, h, cid = ready
+    job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": {"steps": 50, "delay": 0.1}},
+                         headers=h).json()["id"]
+    r = client.post(f"{PREFIX}/campaigns/{cid}/tiles/t00/files", files=[("files", ("x.png", b"x"))], headers=h)
+    assert r.status_code == 409 and job_id in r.json()["detail"]
+    r = client.delete(f"{PREFIX}/campaigns/{cid}", headers=h)
+    assert r.status_code == 409
+    r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={}, headers=h)
+    assert r.status_code == 409
+    _wait_status(client, h, job_id, ("running",))
+    r = client.post(f"{PREFIX}/jobs/{job_id}/cancel", headers=h)
+    assert r.status_code == 202 and r.json()["cancel_requested"] is True
+    job = _wait_status(client, h, job_id, ("cancelled", "succeeded", "failed"))
+    assert job["status"] == "cancelled" and job["progress"] < 1.0
+    logs = [e["message"] for e in client.get(f"{PREFIX}/jobs/{job_id}/logs", headers=h).json()["data"]]
+    assert "cancel requested" in logs and any(m.startswith("cancelled at step") for m in logs)
+    r = client.post(f"{PREFIX}/jobs/{job_id}/cancel", headers=h)
+    assert r.status_code == 409 and "cancelled already" in r.json()["detail"]
+
+
+def test_failed_job_keeps_its_message(ready):
+    client, h, cid = ready
+    job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": {"fail": True}}, headers=h).json()["id"]
+    job = _wait_status(client, h, job_id, ("failed", "succeeded"))
+    assert job["status"] == "failed"
+    assert job["error"] == "tile t00: 2 lights, a PTM needs at least 6: capture more images"
+    logs = client.get(f"{PREFIX}/jobs/{job_id}/logs", headers=h).json()["data"]
+    assert logs[-1]["level"] == "error" and "failed at step step 2" in logs[-1]["message"]
+
+
+def test_callback_is_called_when_the_job_ends(ready):
+    client, h, cid = ready
+    got: list[dict] = []
+
+    class Hook(BaseHTTPRequestHandler):
+        def do_POST(self):
+            got.append(json.loads(self.rfile.read(int(self.headers["Content-Length"]))))
+            self.send_response(204)
+            self.end_headers()
+
+        def log_message(self, *args):
+            pass
+
+    server = HTTPServer(("127.0.0.1", 0), Hook)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_port}/hook"
+        job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"callback_url": url}, headers=h).json()["id"]
+        wait_for(lambda: got, 60, what="the callback")
+        assert got[0]["id"] == job_id and got[0]["status"] == "succeeded" and got[0]["progress"] == 1.0
+        job = wait_for(lambda: (j := client.get(f"{PREFIX}/jobs/{job_id}", headers=h).json())["callback_state"]
+                       and j["callback_state"].startswith("sent") and j, 10, what="callback state")
+        assert job["callback_state"] == "sent: HTTP 204"
+    finally:
+        server.shutdown()
+
+
+def test_lost_job_is_requeued_and_rerun(ready):
+    """A job whose attempt died (no heartbeat for the lease) runs again, keeping its steps done."""
+    from api import models
+
+    client, h, cid = ready
+    first = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={}, headers=h).json()["id"]
+    _wait_status(client, h, first, ("succeeded",))  # the submit wrote campaign.json
+    # a dead service's attempt: running, heartbeat a minute old, a foreign owner
+    with client.app.state.sessionmaker() as s:
+        job = models.Job(institution_id=s.get(models.Campaign, cid).institution_id, campaign_id=cid,
+                         status="running", owner="dead-host:1:x/1", attempts=1, params={"steps": 2},
+                         heartbeat_at=datetime.now(timezone.utc) - timedelta(seconds=60), step="step 0",
+                         steps_done=["ingest"])
+        s.add(job)
+        s.commit()
+        job_id = job.id
+    job = _wait_status(client, h, job_id, ("succeeded", "failed"))
+    assert job["status"] == "succeeded" and job["attempts"] == 2
+    assert job["steps_done"][0] == "ingest"
+    logs = [e["message"] for e in client.get(f"{PREFIX}/jobs/{job_id}/logs", headers=h).json()["data"]]
+    assert any("no heartbeat" in m and "re-queued" in m for m in logs)
+    assert any(m.startswith("attempt 2 submitted") for m in logs)
