@@ -36,7 +36,7 @@ import numpy as np
 
 from pipeline.errors import ParameterError
 from pipeline.quality import CurveMinimum, MSEAccumulator, curve_minimum, psnr
-from pipeline.render import RenderParams, compose, gloss_layer, shading_terms
+from pipeline.render import RenderParams, gloss_layer, shading_terms
 
 logger = logging.getLogger(__name__)
 
@@ -145,25 +145,54 @@ def mse_for_params(
         light = capture.lights[i]
         for rows, load in blocks:
             layers = cached if cached is not None else load()
-            obs = observed[:, rows]
-            terms: dict[tuple, Any] = {}
-            glosses: dict[tuple, Any] = {}
-            for j, p in enumerate(params):
-                key = (p.mode == "erti", p.alpha if p.mode == "erti" else None, p.specular, p.basis)
-                if key not in terms:
-                    terms[key] = shading_terms(layers, light, basis=p.basis, alpha=p.alpha,
-                                               specular=p.specular, need_normals=key[0])
-                gkey = (p.mode, p.gloss, p.gloss_scale, p.gloss_classes)
-                if gkey not in glosses:
-                    glosses[gkey] = gloss_layer(layers, p)
-                rendered = compose(terms[key], layers["rgb"], p, glosses[gkey])
-                rendered = np.clip(rendered * factor, 0.0, 1.0)
-                if obs.shape[0] == 1:
-                    rendered = rendered.mean(axis=0, keepdims=True)
-                acc.add(j, obs, rendered)
+            _accumulate(acc, params, layers, light, observed[:, rows].astype(np.float32), factor)
         if progress is not None:
             progress((step + 1) / len(indices), f"image {step + 1}/{len(indices)}")
     return acc.values()
+
+
+def _accumulate(acc: MSEAccumulator, params, layers, light, obs: np.ndarray, factor: float) -> None:
+    """Add one block of one image to every curve (eq. 4.8 as :func:`pipeline.render.compose`, in float32).
+
+    The light-dependent factors are computed once per (alpha, specular) and the gloss once per gloss
+    setting; each parameter set then costs a few array operations. Renderings are >= 0 already
+    (every term is), so only the upper clip (saturation) is applied.
+    """
+    weight = (np.asarray(layers["rgb"], dtype=np.float32) * np.float32(factor))  # (3, row, col)
+    grey = obs.shape[0] == 1
+    terms: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+    glosses: dict[tuple, np.ndarray | None] = {}
+    spec: dict[tuple, np.ndarray] = {}
+    for j, p in enumerate(params):
+        erti = p.mode == "erti"
+        key = (erti, p.alpha if erti else None, p.specular if erti else None, p.basis)
+        if key not in terms:
+            t = shading_terms(layers, light, basis=p.basis, alpha=p.alpha, specular=p.specular, need_normals=erti)
+            terms[key] = (t.matte.astype(np.float32), (t.matte * t.cosine).astype(np.float32),
+                          (t.matte * t.specular).astype(np.float32))
+        matte, diffuse, specular = terms[key]
+        if not erti:
+            lum = matte
+        else:
+            lum = np.float32(p.kd) * diffuse
+            gkey = (p.gloss, p.gloss_scale, p.gloss_classes)
+            if gkey not in glosses:
+                glosses[gkey] = gloss_layer(layers, p)
+            if glosses[gkey] is not None and p.ks > 0:
+                skey = key + gkey
+                if skey not in spec:
+                    spec[skey] = (glosses[gkey] * specular).astype(np.float32)
+                lum += np.float32(p.ks) * spec[skey]
+            if p.ka * p.ambient > 0:
+                lum += np.float32(p.ka * p.ambient)
+        rendered = lum[np.newaxis] * weight
+        np.minimum(rendered, np.float32(1.0), out=rendered)
+        if grey:
+            rendered = rendered.mean(axis=0, keepdims=True)
+        rendered -= obs
+        flat = rendered.ravel()
+        acc.sse[j] += float(np.dot(flat.astype(np.float64), flat.astype(np.float64)))
+        acc.count[j] += flat.size
 
 
 @dataclass(frozen=True)
@@ -333,17 +362,23 @@ def _ranges(x: np.ndarray, mask: np.ndarray) -> list[list[float]]:
     return out
 
 
+def _fmt_ranges(ranges) -> str:
+    return ", ".join(f"[{a:g}, {b:g}]" for a, b in ranges) if ranges else "no part of the grid"
+
+
 def _comparison(kds, ptm, ks0, g2, g3, ks_ref) -> dict[str, Any]:
-    below_ptm = g2 < ptm
+    """Where the gloss curves beat the references. Two references: the plain PTM rendering
+    ``f_matte RGB`` (constant in kd), and eq. 4.8 without gloss (ks = 0), which is what the thesis's
+    figs. 5.4/5.5 plot as "RTI/PTM" against kd (it "does not have a gloss component")."""
+    vs_ptm = _ranges(kds, g2 < ptm)
+    vs_ks0 = _ranges(kds, g2 < ks0)
     g2_below_g3 = g2 < g3
-    ranges = _ranges(kds, below_ptm)
-    note = (f"eRTI G2 (ks = {ks_ref:g}) below plain PTM for kd in "
-            + (", ".join(f"[{a:g}, {b:g}]" for a, b in ranges) if ranges else "no part of the grid")
-            + f"; G2 below G3 at {int(g2_below_g3.sum())} of {len(kds)} kd values; "
-            + f"G2 below eRTI ks=0 at {int((g2 < ks0).sum())} of {len(kds)}")
-    return {"ks_ref": ks_ref, "kd_ranges_g2_below_ptm": ranges, "n_kd": int(len(kds)),
-            "n_kd_g2_below_g3": int(g2_below_g3.sum()), "n_kd_g2_below_ks0": int((g2 < ks0).sum()),
-            "note_comparison": note}
+    note = (f"eRTI G2 (ks = {ks_ref:g}) below plain PTM for kd in {_fmt_ranges(vs_ptm)}; "
+            f"below eq. 4.8 without gloss (the thesis's RTI/PTM curve) for kd in {_fmt_ranges(vs_ks0)}; "
+            f"G2 below G3 at {int(g2_below_g3.sum())} of {len(kds)} kd values")
+    return {"ks_ref": ks_ref, "kd_ranges_g2_below_ptm": vs_ptm, "kd_ranges_g2_below_ks0": vs_ks0,
+            "n_kd": int(len(kds)), "n_kd_g2_below_g3": int(g2_below_g3.sum()),
+            "n_kd_g2_below_ks0": int((g2 < ks0).sum()), "note_comparison": note}
 
 
 def _write_outputs(report: QualityReport, out_dir: Path) -> None:

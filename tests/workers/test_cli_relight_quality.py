@@ -167,3 +167,25 @@ def test_quality_refuses_mismatched_inputs(case, run_cli, tmp_path):
     assert code == 2 and "--sweep 'gamma' is not valid" in err
     code, _, err = run_cli("quality", case["cap"], case["res"], "--kd-grid", "0:2")
     assert code == 2 and "expected START:STOP:STEP" in err
+
+
+def test_fast_mse_matches_the_rendering_kernel(case):
+    # workers.quality accumulates eq. 4.8 in float32 with cached terms; it must agree with
+    # pipeline.render.relight + pipeline.quality.mse_erti (float64) for every kind of parameter set
+    from pipeline.io.capture import open_capture
+    from pipeline.io.result import open_result
+    from pipeline.quality import mse_erti
+    from workers.quality import default_params, mse_for_params
+
+    cap, res = open_capture(case["cap"]), open_result(case["res"])
+    layers = {n: res.read(n) for n in res.layers}
+    params = [default_params(res, mode="ptm", gloss="none"), default_params(res, kd=0.9, ks=0.0),
+              default_params(res, kd=1.1, ks=0.5, gloss="g3", specular="blinn", alpha=40.0),
+              default_params(res, kd=1.4, ks=0.9, ka=0.2, ambient=0.5)]
+    fast = mse_for_params(cap, res, params, block_rows=7, layer_budget=0)  # uneven row blocks
+    photos = np.stack(case["photos"]).astype(np.float64) / 65535.0
+    for value, p in zip(fast, params):
+        rendered = np.stack([np.clip(np.moveaxis(relight(layers, s, p), 0, -1).astype(np.float64) * SCALE / 65535.0, 0, 1)
+                             for s in case["lights"]])
+        # float32 arithmetic on values <= 1: relative agreement 1e-4 of MSE values >= 1e-6
+        assert value == pytest.approx(mse_erti(photos, rendered), rel=1e-4)
