@@ -103,11 +103,11 @@ def _hsh3(lu, lv, lw):
     cos_t, phi, s = _hsh_parts(lu, lv, lw)
     c2 = cos_t - cos_t * cos_t
     return _hsh2(lu, lv, lw) + [
-        np.sqrt(15.0 / (2.0 * np.pi)) * np.sin(2.0 * phi) * c2,
+        np.sqrt(30.0 / np.pi) * np.sin(2.0 * phi) * c2,
         np.sqrt(30.0 / np.pi) * np.sin(phi) * (2.0 * cos_t - 1.0) * s,
         np.sqrt(5.0 / (2.0 * np.pi)) * (6.0 * cos_t * cos_t - 6.0 * cos_t + 1.0),
         np.sqrt(30.0 / np.pi) * np.cos(phi) * (2.0 * cos_t - 1.0) * s,
-        np.sqrt(15.0 / (2.0 * np.pi)) * np.cos(2.0 * phi) * c2,
+        np.sqrt(30.0 / np.pi) * np.cos(2.0 * phi) * c2,
     ]
 
 
