@@ -83,6 +83,13 @@ def _paint(maps: SurfaceMaps, mask: np.ndarray, name: str, mats: dict[str, Mater
     maps.material[mask] = ids[name]
 
 
+def _need(mats: dict, names, where: str) -> None:
+    for name in names:
+        if name not in mats:
+            raise ValueError(f"unknown material {name!r} in {where}; known: {', '.join(sorted(mats))} "
+                             "(or define it in [materials])")
+
+
 def _object_albedo(spec: MaterialSpec, rng: np.random.Generator) -> np.ndarray:
     base = np.asarray(spec.albedo if not spec.palette else spec.palette[rng.integers(len(spec.palette))])
     if spec.jitter:
@@ -120,6 +127,7 @@ def mosaic(spec: MosaicSurface, shape, rng, mats, ids) -> SurfaceMaps:
     names = [n for n, f in spec.mix.items() if f > 0]
     if not names:
         raise ValueError("surface.mix needs at least one material with a positive fraction")
+    _need(mats, names, "surface.mix")
     frac = np.asarray([spec.mix[n] for n in names], float)
     n_cells = len(seeds)
     kind = rng.choice(len(names), size=n_cells, p=frac / frac.sum())
@@ -145,6 +153,7 @@ def mosaic(spec: MosaicSurface, shape, rng, mats, ids) -> SurfaceMaps:
 def leaf(spec: LeafSurface, shape, rng, mats, ids) -> SurfaceMaps:
     """An elliptical leaf with a midrib and side veins, bulging over a paper background."""
     h, w = shape
+    _need(mats, [spec.background], "surface.background")
     rows, cols = _grid(shape)
     angle = np.deg2rad(rng.uniform(15, 35))
     x = cols - (w - 1) / 2
@@ -178,6 +187,7 @@ def coins(spec: CoinsSurface, shape, rng, mats, ids) -> SurfaceMaps:
     h, w = shape
     rows, cols = _grid(shape)
     lo, hi = spec.radius
+    _need(mats, list(spec.metals) + [spec.background], "surface.metals/background")
     placed: list[tuple[float, float, float]] = []
     for _ in range(200 * spec.count):
         if len(placed) == spec.count:
