@@ -70,11 +70,13 @@ SATURATED_EVERYWHERE = 0.5
 class Sphere:
     """A sphere's image: centre ``(cx, cy) = (col, row)`` and radius ``r`` in pixels.
 
-    ``ellipse`` is ``(cx, cy, semi_major, semi_minor, angle_deg)`` of the ellipse fitted to the
-    same rim points (perspective makes an off-axis sphere an ellipse), ``rim_rms`` the RMS distance
+    ``ellipse`` is ``(cx, cy, a, b, angle_deg)`` of the ellipse fitted to the same rim points
+    (perspective makes an off-axis sphere an ellipse): half-axes ``a`` along the direction at
+    ``angle_deg`` from the image x axis (towards +row) and ``b`` across it, as ``cv2.fitEllipse``; ``rim_rms`` the RMS distance
     in pixels of the sub-pixel rim points from the circle, ``rim_points`` the number used.
     ``height`` is the height of the sphere's centre above the surface plane in pixels (used by the
-    near-light triangulation); ``None`` means "resting on the surface", i.e. ``r``.
+    near-light triangulation); 0 puts the centre in the plane (as the simulator does); a sphere
+    resting on the surface has ``height = r``.
     """
 
     cx: float
@@ -83,17 +85,14 @@ class Sphere:
     ellipse: tuple[float, float, float, float, float] | None = None
     rim_rms: float = 0.0
     rim_points: int = 0
-    height: float | None = None
+    height: float = 0.0
 
     @property
     def centre_height(self) -> float:
-        return float(self.r if self.height is None else self.height)
+        return float(self.height)
 
     def to_dict(self) -> dict:
-        out = {"cx": float(self.cx), "cy": float(self.cy), "r": float(self.r)}
-        if self.height is not None:
-            out["height"] = float(self.height)
-        return out
+        return {"cx": float(self.cx), "cy": float(self.cy), "r": float(self.r), "height": float(self.height)}
 
 
 @dataclass(frozen=True)
@@ -324,12 +323,29 @@ def refine_sphere(
             )
         strong = peak > 0.3 * np.median(peak[ok])
         ok &= strong
-        kk = np.clip(k, 1, len(t) - 2)
-        dm, d0, dp = (d[np.arange(n_rays), kk + j] for j in (-1, 0, 1))
-        den = dm - 2 * d0 + dp
-        off = np.where(np.abs(den) > 1e-12, 0.5 * (dm - dp) / np.where(den == 0, 1, den), 0.0)
-        off = np.clip(off, -1, 1)
-        rad = t[kk] + off * 0.1
+        # half-level crossing between the levels 1.5 px either side of the steepest rise: for a
+        # blended rim pixel it sits at coverage 0.5, and unlike the derivative's peak it is not
+        # pulled by the gradient of a textured surround
+        kk = np.clip(k, 15, len(t) - 16)
+        rows_i = np.arange(n_rays)
+        lo_lvl = prof[rows_i, kk - 15]
+        hi_lvl = prof[rows_i, kk + 15]
+        half = 0.5 * (lo_lvl + hi_lvl)
+        seg = prof[rows_i[:, None], kk[:, None] + np.arange(-15, 16)[None, :]]
+        above = seg >= half[:, None]
+        first = np.argmax(above, axis=1)
+        first = np.clip(first, 1, 30)
+        p0 = seg[rows_i, first - 1]
+        p1 = seg[rows_i, first]
+        frac = np.where(p1 > p0, (half - p0) / np.where(p1 > p0, p1 - p0, 1.0), 0.5)
+        rad = t[kk] + (first - 1 - 15 + np.clip(frac, 0, 1)) * 0.1
+        ok &= (hi_lvl > lo_lvl) & above.any(axis=1)
+        # a textured surround (a grout line crossing the rim) biases the crossing: keep the rays
+        # whose surround is smoothest, 3 px beyond the rim, relative to the rim's step
+        outside = prof[rows_i[:, None], np.clip(kk[:, None] + np.arange(15, 45)[None, :], 0, len(t) - 1)]
+        rough = np.std(outside, axis=1) / np.maximum(hi_lvl - lo_lvl, 1e-12)
+        if ok.sum() > 60:
+            ok &= rough <= np.percentile(rough[ok], 60)
         px = cx + np.cos(angles) * rad
         py = cy + np.sin(angles) * rad
         x, y = px[ok], py[ok]
@@ -349,7 +365,7 @@ def refine_sphere(
         npts = int(len(x))
         if len(x) >= 5:
             (ex, ey), (ea, eb), ang = cv2.fitEllipse(np.column_stack([x, y]).astype(np.float32))
-            ellipse = (float(ex), float(ey), float(max(ea, eb) / 2), float(min(ea, eb) / 2), float(ang))
+            ellipse = (float(ex), float(ey), float(ea / 2), float(eb / 2), float(ang))
     return Sphere(float(cx), float(cy), float(r), ellipse=ellipse, rim_rms=rms, rim_points=npts)
 
 
@@ -518,10 +534,10 @@ def highlight_normal(
     """Sphere normal and viewer direction at a highlight.
 
     Orthographic (``focal_length`` None): ``n = ((hx - cx) / r, (cy - hy) / r, sqrt(1 - ...))`` and
-    ``V = (0, 0, 1)``. Perspective: the principal point is the image centre; the sphere (unit
-    radius) is placed at distance ``1 / sin(theta)`` along the ray through its image centre,
-    ``theta`` its angular radius, the highlight ray is intersected with it and ``V`` points back
-    along the ray.
+    ``V = (0, 0, 1)``. Perspective: the principal point is the image centre; the rays to the
+    sphere's outline (its fitted ellipse, else its circle) form a cone whose axis points at the
+    sphere's centre and whose half-angle ``theta`` gives its distance, ``1 / sin(theta)`` radii;
+    the highlight ray is intersected with that unit sphere and ``V`` points back along the ray.
 
     Returns
     -------
@@ -546,17 +562,31 @@ def highlight_normal(
     def ray(x, y):
         return _unit(np.array([x - px, py - y, -f], dtype=np.float64))
 
-    dc = ray(sphere.cx, sphere.cy)
-    a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
-    rims = [ray(sphere.cx + sphere.r * np.cos(t), sphere.cy + sphere.r * np.sin(t)) for t in a]
-    theta = float(np.mean([np.arccos(np.clip(dc @ q, -1, 1)) for q in rims]))
-    centre = dc / np.sin(theta)
+    # the silhouette is a cone around the ray to the sphere's centre: every rim ray q makes the
+    # same angle theta with its axis a, so q . (a / cos theta) = 1 is linear in a / cos theta
+    rim = np.array([ray(x, y) for x, y in rim_points(sphere, 64)])
+    b_vec, *_ = np.linalg.lstsq(rim, np.ones(len(rim)), rcond=None)
+    cos_t = 1.0 / np.linalg.norm(b_vec)
+    axis = b_vec * cos_t
+    theta = float(np.arccos(np.clip(cos_t, -1.0, 1.0)))
+    centre = axis / np.sin(theta)
     dh = ray(hx, hy)
     b = float(dh @ centre)
     disc = b * b - (centre @ centre - 1.0)
     t = b - np.sqrt(max(disc, 0.0))
     n = _unit(t * dh - centre)
     return n, -dh
+
+
+def rim_points(sphere: Sphere, n: int = 64) -> np.ndarray:
+    """``(n, 2)`` points ``(x, y)`` on the sphere's outline: its ellipse when fitted, else its circle."""
+    t = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    if sphere.ellipse is None:
+        return np.column_stack([sphere.cx + sphere.r * np.cos(t), sphere.cy + sphere.r * np.sin(t)])
+    ex, ey, a, b, ang = sphere.ellipse
+    ca, sa = np.cos(np.radians(ang)), np.sin(np.radians(ang))
+    u, v = a * np.cos(t), b * np.sin(t)
+    return np.column_stack([ex + u * ca - v * sa, ey + u * sa + v * ca])
 
 
 def reflect(n: np.ndarray, v: np.ndarray) -> np.ndarray:
