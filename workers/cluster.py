@@ -64,6 +64,7 @@ def get_client(
     """
     from distributed import Client, LocalCluster
 
+    _quiet_distributed()
     if scheduler:
         try:
             client = Client(scheduler, timeout="10s")
@@ -86,11 +87,20 @@ def get_client(
         processes=True,
         memory_limit=memory_limit,
         dashboard_address=None,
-        silence_logs=logging.ERROR,
+        silence_logs=logging.ERROR if logging.getLogger().getEffectiveLevel() > logging.DEBUG else False,
     )
     client = Client(cluster)
     logger.info("started a local dask cluster: %d worker processes x %d threads", n, threads_per_worker)
     return client
+
+
+def _quiet_distributed() -> None:
+    """Keep dask's own INFO chatter out of the command line's output unless --debug."""
+    level = logging.getLogger().getEffectiveLevel()
+    if level > logging.DEBUG:
+        for name in ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.worker",
+                     "distributed.core", "distributed.http.proxy", "distributed.batched"):
+            logging.getLogger(name).setLevel(logging.ERROR)
 
 
 @contextlib.contextmanager

@@ -5,7 +5,9 @@ Layout of an ingested store (a zarr v3 group)::
     stack     (light, y, x, channel)  input dtype, chunks (N, c, c, C): the whole light axis in
               every chunk, so one chunk is everything a spatial block of the fit needs.
     attrs     "tessera_ingest": source, fingerprint, lights, names, meta, codec, chunk and the
-              per-band completion record {band: {"crc32", "max_m"}}; "complete": true at the end.
+              per-band completion record {band: {"crc32", "max_m"}} (max_m: the band's largest
+              mean-channel value, so the fit's luminance scale needs no pass over the data);
+              "complete": true at the end.
 
 The ingest reads one image at a time (only the rows of the current band: a TIFF strip/memory map
 read, not the whole image) and writes one band of chunks (all the chunks of ``c`` rows) at a time,
@@ -41,8 +43,7 @@ from workers.progress import ProgressCallback
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CaptureStack", "IngestInfo", "ingest", "open_ingested", "is_ingested", "light_gains",
-           "max_luminance", "CODECS"]
+__all__ = ["CaptureStack", "IngestInfo", "ingest", "open_ingested", "is_ingested", "max_luminance", "CODECS"]
 
 INGEST_FORMAT = "tessera-ingest/1"
 CODECS = ("lz4", "zstd", "none")
@@ -70,9 +71,13 @@ class CaptureStack:
         self.dtype = np.dtype(capture.dtype)
         self.ndim = 4
         self.raw = capture.raw
+        self._mtimes = [os.stat(f).st_mtime_ns for f in self.files]
 
     def __len__(self) -> int:
         return self.shape[0]
+
+    def __dask_tokenize__(self):
+        return ("CaptureStack", self.files, self.shape, self.dtype.str, self._mtimes)
 
     def read_region(self, i: int, rows: slice, cols: slice) -> np.ndarray:
         """Rows ``rows`` and columns ``cols`` of image ``i`` as ``(row, col, channel)``."""
@@ -134,23 +139,16 @@ def _tiff_region(path: str, rows: slice, cols: slice, channels: int) -> np.ndarr
 # luminance helpers shared with the fit's first pass
 
 
-def light_gains(capture_meta, n_lights: int, channels: int) -> np.ndarray:
-    """Per-light, per-channel gains of the capture's ``light_gains`` as ``(light, channel)``."""
-    gains = getattr(capture_meta, "light_gains", None)
-    if not gains:
-        return np.ones((n_lights, channels))
-    g = np.asarray([v if isinstance(v, (tuple, list)) else (v,) * 3 for v in gains], dtype=np.float64)
-    return g[:, :channels] if channels <= g.shape[1] else np.repeat(g[:, :1], channels, axis=1)
+def max_luminance(block: np.ndarray) -> float:
+    """Largest mean-over-channels value of a ``(light, row, col, channel)`` block.
 
+    The same number :func:`pipeline.luminance.global_scale` gives (exactly, for 8/16-bit input).
+    Gains (``light_gains``) are not applied: the fit works on the values as stored, as
+    :func:`pipeline.fit.fit_stack` does (``tessera calibrate apply`` corrects the images).
+    """
+    from pipeline.blockwise import _block_max
 
-def max_luminance(block: np.ndarray, gains: np.ndarray | None = None) -> float:
-    """Largest mean-over-channels value of a ``(light, row, col, channel)`` block, after gains."""
-    if block.size == 0:
-        return 0.0
-    m = block.astype(np.float32)
-    if gains is not None and not np.all(gains == 1):
-        m *= gains[:, None, None, :].astype(np.float32)
-    return float(m.mean(axis=-1).max())
+    return float(_block_max(block, near=None, image_shape=block.shape[1:3])[0, 0])
 
 
 # --------------------------------------------------------------------------------------------
@@ -171,7 +169,7 @@ class IngestInfo:
 
     @property
     def max_m(self) -> float:
-        """Largest mean channel value over all pixels and lights (after gains), from the record."""
+        """Largest mean channel value over all pixels and lights, from the record."""
         return max(float(b["max_m"]) for b in self.attrs["bands"].values())
 
 
@@ -309,7 +307,6 @@ def ingest(
         group.attrs["tessera_ingest"] = {**identity, "bands": {}, "complete": False}
         done = {}
     arr = group["stack"]
-    gains = light_gains(cs.meta, n, c)
     reader = CaptureStack(cs)
     record = dict(done)
     if done:
@@ -328,7 +325,7 @@ def ingest(
         for i in range(n):  # one image at a time, only the rows of this band
             band[i] = reader.read_region(i, slice(y0, y1), slice(0, w))
         arr[:, y0:y1] = band
-        record[str(b)] = {"crc32": zlib.crc32(band), "max_m": max_luminance(band, gains)}
+        record[str(b)] = {"crc32": zlib.crc32(band), "max_m": max_luminance(band)}
         del band
         meta = dict(group.attrs["tessera_ingest"])
         meta["bands"] = record

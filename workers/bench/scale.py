@@ -1,5 +1,412 @@
-"""`tessera bench scale` (registered by the module that implements it)."""
+"""`tessera bench scale`: how the chunked fit scales with the image, against the machine's limits.
+
+For each size (default 1024^2, 2048^2, 4096^2) a set of 48 uncompressed 16-bit RGB TIFFs is made
+(a smooth Lambertian relief with a little gloss and noise), then, in the same run:
+
+- machine limits: memory bandwidth (a large numpy copy), the disk read rate of the set with the
+  page cache dropped for its files (``posix_fadvise(DONTNEED)``), and the time to just read the TIFFs;
+- the plain in-memory numpy reference, in its own process: read all images, luminance, one
+  pseudo-inverse product for the PTM, G2;
+- ``tessera ingest`` and ``tessera fit`` (on the TIFFs, and on the ingested store), each in its own
+  process; wall time and peak memory (resident set of the process tree, sampled every 50 ms);
+- where the time goes: the fit's own per-phase and per-task (read / fit / write) timings.
+
+Every measured command is run ``--repeats`` times and the median is reported.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parents[2]
+SECTION = "## scale (issue 5)"
+
+
+# --------------------------------------------------------------------------------------------
+# data
+
+
+def make_set(path: Path, size: int, n_lights: int = 48, seed: int = 5) -> Path:
+    """Write ``n_lights`` uncompressed 16-bit RGB TIFFs of ``size x size`` and a ``.lp``."""
+    import tifffile
+
+    from pipeline.io.lp import write_lp
+
+    done = path / "lights.lp"
+    if done.exists() and len(list(path.glob("*.tif"))) == n_lights:
+        return path
+    shutil.rmtree(path, ignore_errors=True)
+    tmp = path.with_name(path.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    rng = np.random.default_rng(seed)
+    # lights: a hemisphere of elevations 15..75 degrees
+    az = np.linspace(0, 2 * np.pi, n_lights, endpoint=False)
+    el = np.deg2rad(np.linspace(15, 75, n_lights))
+    lights = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / np.float32(size)
+    hgt = 0.04 * (np.sin(17 * xx) * np.cos(13 * yy) + np.sin(40 * xx * yy))
+    gy, gx = np.gradient(hgt * size / 8)
+    normals = np.stack([-gx, gy, np.ones_like(gx)], axis=-1).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    albedo = (0.5 + 0.3 * np.stack([np.sin(9 * xx), np.cos(7 * yy), np.sin(5 * (xx + yy))], -1)).astype(np.float32)
+    names = []
+    for i, light in enumerate(lights):
+        shade = np.clip(normals @ light.astype(np.float32), 0, None)
+        img = albedo * shade[..., None] * np.float32(50000)
+        img += rng.normal(0, 200, size=img.shape).astype(np.float32)
+        name = f"img{i:03d}.tif"
+        tifffile.imwrite(tmp / name, np.clip(img, 0, 65535).astype(np.uint16), photometric="rgb")
+        names.append(name)
+    write_lp(tmp / "lights.lp", names, lights)
+    tmp.rename(path)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# measuring
+
+
+class PeakRSS:
+    """Sample the resident set of a process and its children; keep the peak (bytes)."""
+
+    def __init__(self, pid: int, interval: float = 0.05):
+        import psutil
+
+        self._proc = psutil.Process(pid)
+        self.peak = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(interval,), daemon=True)
+
+    def _run(self, interval: float) -> None:
+        import psutil
+
+        while not self._stop.is_set():
+            try:
+                procs = [self._proc] + self._proc.children(recursive=True)
+                total = 0
+                for p in procs:
+                    try:
+                        total += p.memory_info().rss
+                    except psutil.Error:
+                        pass
+                self.peak = max(self.peak, total)
+            except psutil.Error:
+                return
+            self._stop.wait(interval)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def run_measured(cmd: list[str], *, env: dict | None = None) -> dict:
+    """Run a command; return wall time (s), peak RSS (bytes) of its process tree, and its stdout."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, **(env or {})})
+    with PeakRSS(proc.pid) as peak:
+        out, err = proc.communicate()
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {err.strip()[-2000:]}")
+    return {"wall": wall, "peak": peak.peak, "stdout": out}
+
+
+def memory_bandwidth(nbytes: int = 1 << 29, repeats: int = 5) -> float:
+    """Copy bandwidth of a large array, GB/s (read + write counted), median of ``repeats``."""
+    a = np.ones(nbytes // 8)
+    b = np.empty_like(a)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        np.copyto(b, a)
+        times.append(time.perf_counter() - t0)
+    return 2 * nbytes / statistics.median(times) / 1e9
+
+
+def drop_cache(files: list[Path]) -> None:
+    for f in files:
+        fd = os.open(f, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
+def disk_read_rate(files: list[Path]) -> float:
+    """MB/s reading the files with their pages dropped from the page cache first."""
+    drop_cache(files)
+    total = 0
+    t0 = time.perf_counter()
+    for f in files:
+        with open(f, "rb", buffering=0) as fh:
+            while True:
+                chunk = fh.read(1 << 24)
+                if not chunk:
+                    break
+                total += len(chunk)
+    return total / (time.perf_counter() - t0) / 1e6
+
+
+def tiff_read_time(files: list[Path]) -> float:
+    """Seconds to decode every TIFF into memory one after the other (warm page cache)."""
+    import tifffile
+
+    t0 = time.perf_counter()
+    for f in files:
+        tifffile.imread(f)
+    return time.perf_counter() - t0
+
+
+# --------------------------------------------------------------------------------------------
+# the plain in-memory reference
+
+
+def reference(capture: Path) -> dict:
+    """Read all images, luminance, one pseudo-inverse product (PTM), G2; all in memory.
+
+    Returns the timings of its steps and a checksum of G2 (so the work cannot be skipped).
+    """
+    import tifffile
+
+    from pipeline.io.lp import read_lp
+
+    t0 = time.perf_counter()
+    lp = read_lp(capture / "lights.lp")
+    files = [capture / n for n in lp.names]
+    first = tifffile.imread(files[0])
+    n = len(files)
+    stack = np.empty((n,) + first.shape, dtype=first.dtype)
+    for i, f in enumerate(files):
+        stack[i] = tifffile.imread(f)
+    t_read = time.perf_counter()
+    m = stack.reshape(n, -1, stack.shape[-1]).mean(axis=-1, dtype=np.float32)  # (N, P)
+    del stack
+    m /= m.max()
+    lu, lv = lp.lights[:, 0], lp.lights[:, 1]
+    a = np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=1)
+    pinv = np.linalg.pinv(a).astype(np.float32)
+    t_lum = time.perf_counter()
+    coef = pinv @ m  # (6, P)
+    t_fit = time.perf_counter()
+    resid = a.astype(np.float32) @ coef
+    resid -= m
+    resid *= resid
+    g2 = resid.mean(axis=0)
+    t_g2 = time.perf_counter()
+    return {"read": t_read - t0, "luminance": t_lum - t_read, "pinv_product": t_fit - t_lum, "g2": t_g2 - t_fit,
+            "total": t_g2 - t0, "g2_sum": float(g2.sum())}
+
+
+# --------------------------------------------------------------------------------------------
+# the benchmark
+
+
+def _median(runs: list[dict], key: str) -> float:
+    return statistics.median(r[key] for r in runs)
+
+
+def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: int, out_json: dict) -> dict:
+    cap = make_set(workdir / f"set{size}", size, n_lights)
+    files = sorted(cap.glob("*.tif"))
+    nbytes = sum(f.stat().st_size for f in files)
+    row: dict = {"size": size, "lights": n_lights, "bytes": nbytes}
+    row["disk_MBps"] = disk_read_rate(files)
+    row["tiff_read_s"] = statistics.median(tiff_read_time(files) for _ in range(max(1, repeats)))
+    py = sys.executable
+    tessera = [py, "-m", "workers.cli"] if False else [str(Path(py).with_name("tessera"))]
+
+    need = nbytes * (1 + 2 * 4 / 6) * 1.2
+    import psutil
+
+    if psutil.virtual_memory().available > need + 4e9:
+        runs = [run_measured([py, "-m", "workers.bench.scale", "reference", str(cap)]) for _ in range(repeats)]
+        row["ref_s"] = _median(runs, "wall")
+        row["ref_peak"] = _median(runs, "peak")
+        row["ref_steps"] = json.loads(runs[-1]["stdout"].strip().splitlines()[-1])
+    else:
+        row["ref_s"] = None
+        row["ref_note"] = f"skipped: needs ~{need / 1e9:.1f} GB free"
+    fit_out = workdir / f"fit{size}.zarr"
+    runs = []
+    for _ in range(repeats):
+        shutil.rmtree(fit_out, ignore_errors=True)
+        runs.append(run_measured(tessera + ["fit", str(cap), "--out", str(fit_out), "--chunk", str(chunk),
+                                            "--overwrite"]))
+    row["fit_s"] = _median(runs, "wall")
+    row["fit_peak"] = _median(runs, "peak")
+    try:
+        import zarr
+
+        row["fit_profile"] = dict(zarr.open_group(str(fit_out), mode="r").attrs.get("profile", {}))
+    except Exception as exc:  # the profile is a nice-to-have
+        row["fit_profile"] = {"error": str(exc)}
+    ing_out = workdir / f"ingest{size}.zarr"
+    runs = []
+    for _ in range(repeats):
+        shutil.rmtree(ing_out, ignore_errors=True)
+        shutil.rmtree(ing_out.with_name(ing_out.name + ".partial"), ignore_errors=True)
+        runs.append(run_measured(tessera + ["ingest", str(cap), "--out", str(ing_out), "--chunk", str(chunk)]))
+    row["ingest_s"] = _median(runs, "wall")
+    row["ingest_peak"] = _median(runs, "peak")
+    row["ingest_bytes"] = sum(p.stat().st_size for p in ing_out.rglob("*") if p.is_file())
+    fit2 = workdir / f"fitz{size}.zarr"
+    runs = []
+    for _ in range(repeats):
+        shutil.rmtree(fit2, ignore_errors=True)
+        runs.append(run_measured(tessera + ["fit", str(ing_out), "--out", str(fit2), "--overwrite"]))
+    row["fitz_s"] = _median(runs, "wall")
+    row["fitz_peak"] = _median(runs, "peak")
+    out_json[str(size)] = row
+    logger.info("size %d: %s", size, {k: v for k, v in row.items() if k not in ("fit_profile", "ref_steps")})
+    return row
+
+
+def bench_codecs(size: int, workdir: Path, chunk: int) -> list[dict]:
+    """Ingest wall time and stored size per codec (same set, same run)."""
+    cap = workdir / f"set{size}"
+    py = sys.executable
+    tessera = [str(Path(py).with_name("tessera"))]
+    rows = []
+    for codec in ("none", "lz4", "zstd"):
+        for shard in (False, True):
+            out = workdir / f"codec-{codec}-{int(shard)}.zarr"
+            shutil.rmtree(out, ignore_errors=True)
+            r = run_measured(tessera + ["ingest", str(cap), "--out", str(out), "--chunk", str(chunk), "--codec", codec]
+                             + (["--shard"] if shard else []))
+            files = [p for p in out.rglob("*") if p.is_file()]
+            rows.append({"codec": codec, "shard": shard, "wall": r["wall"], "peak": r["peak"],
+                         "bytes": sum(p.stat().st_size for p in files), "files": len(files)})
+            shutil.rmtree(out, ignore_errors=True)
+    return rows
+
+
+def _fmt_s(v) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
+def render_markdown(results: dict, codecs: list[dict], machine: dict, command: str) -> str:
+    cores = machine["cores"]
+    lines = [SECTION, "", f"Command: `{command}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}).",
+             "", f"Machine (same run): {cores} cores, memory copy bandwidth {machine['mem_GBps']:.1f} GB/s "
+             f"(read + write), {machine['mem_total'] / 1e9:.0f} GB RAM. Sets: 48 uncompressed 16-bit RGB TIFFs "
+             "(synthetic relief); medians of the repeats. The reference is the plain in-memory numpy fit "
+             "(read all images, luminance, one pseudo-inverse product, G2) in its own process; "
+             "`tessera fit` is the whole command (interpreter start, local dask cluster of "
+             f"{cores} worker processes, luminance pass, blockwise fit, result write, classes).", "",
+             "| size | set GB | disk read (cold) MB/s | read TIFFs s | reference s | fit s | fit / ref | "
+             "fit MP/s/core | fit peak GB | ref peak GB | ingest s | ingest peak GB | fit from store s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key in sorted(results, key=int):
+        r = results[key]
+        mp = r["size"] ** 2 / 1e6
+        ratio = f"{r['fit_s'] / r['ref_s']:.2f}" if r.get("ref_s") else r.get("ref_note", "-")
+        lines.append(
+            f"| {r['size']}^2 | {r['bytes'] / 1e9:.2f} | {r['disk_MBps']:.0f} | {r['tiff_read_s']:.2f} | "
+            f"{_fmt_s(r.get('ref_s'))} | {r['fit_s']:.2f} | {ratio} | {mp / r['fit_s'] / cores:.2f} | "
+            f"{r['fit_peak'] / 1e9:.2f} | {(r.get('ref_peak') or 0) / 1e9:.2f} | {r['ingest_s']:.2f} | "
+            f"{r['ingest_peak'] / 1e9:.2f} | {r['fitz_s']:.2f} |")
+    sizes = sorted(results, key=int)
+    if len(sizes) >= 2:
+        lo, hi = results[sizes[0]], results[sizes[-1]]
+        lines += ["", f"Peak memory of `tessera fit`, {hi['size']}^2 / {lo['size']}^2: "
+                      f"**{hi['fit_peak'] / lo['fit_peak']:.2f}x** (target <= 1.5x)."]
+    if "2048" in results and results["2048"].get("ref_s"):
+        r = results["2048"]
+        lines += [f"`tessera fit` / reference at 2048^2: **{r['fit_s'] / r['ref_s']:.2f}x** (target <= 2x)."]
+    lines += ["", "Where the time goes (`tessera fit`, seconds; per-task sums are CPU-seconds over all workers):", "",
+              "| size | open+cluster | luminance pass | fit pass | classes | tasks: read | tasks: fit | tasks: write | "
+              "reference: read / luminance / pinv / G2 |", "|---|---|---|---|---|---|---|---|---|"]
+    for key in sizes:
+        r = results[key]
+        p = r.get("fit_profile", {})
+        ref = r.get("ref_steps") or {}
+        refs = " / ".join(f"{ref.get(k, 0):.2f}" for k in ("read", "luminance", "pinv_product", "g2")) if ref else "-"
+        lines.append(f"| {r['size']}^2 | {p.get('setup', 0):.2f} | {p.get('scale', 0):.2f} | {p.get('fit', 0):.2f} | "
+                     f"{p.get('classes', 0):.2f} | {p.get('task_read', 0):.2f} | {p.get('task_fit', 0):.2f} | "
+                     f"{p.get('task_write', 0):.2f} | {refs} |")
+    if codecs:
+        lines += ["", f"Ingest codecs ({codecs[0].get('size', '')}^2 set, blosc with byte shuffle; one run each):", "",
+                  "| codec | shard per band | wall s | stored GB | ratio | files |", "|---|---|---|---|---|---|"]
+        raw = next(c["bytes"] for c in codecs if c["codec"] == "none")
+        for c in codecs:
+            lines.append(f"| {c['codec']} | {'yes' if c['shard'] else 'no'} | {c['wall']:.2f} | {c['bytes'] / 1e9:.2f} | "
+                         f"{raw / c['bytes']:.2f} | {c['files']} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_section(markdown: str, path: Path = REPO / "BENCHMARKS.md") -> None:
+    """Replace this benchmark's section of BENCHMARKS.md (up to the next ``## `` heading)."""
+    text = path.read_text()
+    start = text.index(SECTION)
+    nxt = text.find("\n## ", start + len(SECTION))
+    end = len(text) if nxt < 0 else nxt + 1
+    path.write_text(text[:start] + markdown + ("\n" if nxt >= 0 else "") + text[end:])
 
 
 def register(bench_app) -> None:
     """Add this benchmark to the bench group."""
+    import typer
+
+    @bench_app.command("scale")
+    def scale_cmd(
+        sizes: str = typer.Option("1024,2048,4096", help="Image sizes (pixels, square), comma separated."),
+        lights: int = typer.Option(48, help="Images per set."),
+        repeats: int = typer.Option(3, help="Runs of each measured command (median reported)."),
+        chunk: int = typer.Option(512, help="Spatial chunk of the fit and the ingest."),
+        workdir: Path = typer.Option(Path("/tmp/tessera-bench-scale"), help="Where the sets and outputs go."),
+        codecs: bool = typer.Option(True, "--codecs/--no-codecs", help="Also compare ingest codecs (2048^2)."),
+        write: bool = typer.Option(True, "--write/--no-write", help="Write the table into BENCHMARKS.md."),
+    ) -> None:
+        """Wall time and peak memory of ingest and fit for growing images, against a numpy reference."""
+        import psutil
+
+        logging.getLogger().setLevel(logging.INFO)
+        workdir.mkdir(parents=True, exist_ok=True)
+        size_list = [int(s) for s in sizes.split(",") if s.strip()]
+        from workers.cluster import default_workers
+
+        machine = {"cores": default_workers(), "mem_GBps": memory_bandwidth(),
+                   "mem_total": psutil.virtual_memory().total}
+        results: dict = {}
+        for size in size_list:
+            bench_size(size, workdir, n_lights=lights, repeats=repeats if size < 4096 else 1, chunk=chunk,
+                       out_json=results)
+            (workdir / "results.json").write_text(json.dumps({"machine": machine, "results": results}, indent=1))
+        codec_rows = []
+        if codecs:
+            csize = 2048 if 2048 in size_list else size_list[0]
+            codec_rows = [{**c, "size": csize} for c in bench_codecs(csize, workdir, chunk)]
+        command = "tessera bench scale " + " ".join(sys.argv[3:]) if len(sys.argv) > 3 else "tessera bench scale"
+        md = render_markdown(results, codec_rows, machine, command.strip())
+        (workdir / "results.json").write_text(json.dumps({"machine": machine, "results": results,
+                                                          "codecs": codec_rows}, indent=1))
+        typer.echo(md)
+        if write:
+            write_section(md)
+
+
+if __name__ == "__main__":  # the reference, in its own process: python -m workers.bench.scale reference DIR
+    if len(sys.argv) == 3 and sys.argv[1] == "reference":
+        print(json.dumps(reference(Path(sys.argv[2]))))
+    else:
+        sys.exit("usage: python -m workers.bench.scale reference CAPTURE_DIR")

@@ -1,5 +1,74 @@
-"""`tessera fit` (not yet implemented: registered by the module that implements it)."""
+"""`tessera fit CAPTURE --out RESULT`: the chunked fit on dask (local cluster or --scheduler)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from pipeline.errors import ParameterError
 
 
-def register(app) -> None:
+def _floats(text: str | None, name: str) -> tuple[float, ...] | None:
+    if text is None or not text.strip():
+        return None
+    try:
+        return tuple(float(v) for v in text.replace(",", " ").split())
+    except ValueError:
+        raise ParameterError(f"{name} {text!r}: give numbers separated by commas, e.g. 0.15,0.44") from None
+
+
+def condition_report(attrs: dict) -> str:
+    """The condition report of a result's attrs, as printed by ``tessera fit``."""
+    cond = attrs.get("condition", {})
+    lines = [
+        f"basis {attrs.get('basis')} ({len(attrs.get('terms') or [])} terms), solver {attrs.get('solver')}, "
+        f"{len(attrs.get('lights', []))} lights, {attrs.get('width')}x{attrs.get('height')} px",
+        f"condition number {cond.get('condition', float('nan')):.3g} "
+        f"(after conditioning {cond.get('condition_conditioned', float('nan')):.3g}), "
+        f"effective rank {cond.get('effective_rank')} of {cond.get('terms')}",
+        f"luminance scale {attrs.get('luminance_scale'):g}; MV thresholds "
+        + (", ".join(f"{t:.3f}" for t in attrs.get("thresholds", [])) or "none"),
+        f"flagged pixels {100 * cond.get('flagged_fraction', 0.0):.2f}%"
+        + "".join(f"; {name} {100 * v:.2f}%" for name, v in sorted(cond.get("flagged", {}).items()) if v > 0),
+    ]
+    prof = attrs.get("profile", {})
+    if prof:
+        lines.append(f"time {prof.get('total', 0):.1f} s (scale {prof.get('scale', 0):.1f}, fit {prof.get('fit', 0):.1f}, "
+                     f"classes {prof.get('classes', 0):.1f}); blocks fitted {prof.get('blocks_fitted')}, "
+                     f"resumed {prof.get('blocks_resumed')}")
+    return "\n".join(lines)
+
+
+def register(app: typer.Typer) -> None:
     """Add this subcommand to the Typer app."""
+
+    @app.command("fit")
+    def fit_cmd(
+        capture: Path = typer.Argument(..., help="Capture folder, or a store written by `tessera ingest`."),
+        out: Path = typer.Option(..., "--out", "-o", help="Result group to write (zarr v3)."),
+        solver: str = typer.Option("qr", "--solver", help="necf, qr, svd or lts."),
+        basis: str = typer.Option("ptm", "--basis", help="ptm, drew, hsh2 or hsh3."),
+        gamma: float = typer.Option(0.7, "--gamma", help="Glossy pixels' colour from the image nearest gamma * max L."),
+        classes: int = typer.Option(3, "--classes", help="Material classes from the MV histogram."),
+        thresholds: str = typer.Option(None, "--thresholds", help="MV cuts instead of automatic, e.g. 0.15,0.44."),
+        normals: str = typer.Option("ps", "--normals", help="ps (photometric stereo) or ptm (PTM maximum)."),
+        dtype: str = typer.Option("float64", "--dtype", help="Working precision: float32 or float64."),
+        scheduler: str = typer.Option(None, "--scheduler", help="Address of a dask scheduler (default: a local cluster)."),
+        chunk: int = typer.Option(512, "--chunk", help="Spatial block and result chunk size (pixels)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+    ) -> None:
+        """Fit PTM + gloss layers block by block on dask; prints the condition report."""
+        from pipeline.fit import FitOptions
+        from pipeline.io.capture import open_capture  # noqa: F401  (import errors surface early)
+        from pipeline.io.result import open_result
+        from workers.fit import run_fit
+        from workers.progress import terminal_progress
+
+        options = FitOptions(basis=basis, solver=solver, gamma=gamma, n_classes=classes,
+                             thresholds=_floats(thresholds, "--thresholds"), normals=normals, dtype=dtype)
+        with terminal_progress("fit") as progress:
+            path = run_fit(capture, out, options=options, scheduler=scheduler, progress=progress, chunk=chunk,
+                           overwrite=overwrite)
+        typer.echo(f"wrote {path}")
+        typer.echo(condition_report(open_result(path).attrs))
