@@ -24,6 +24,7 @@ Samples and fallbacks (each pixel's reasons are bits of ``flags``, names in :dat
 - G2/G3 count the non-shadowed finite samples (saturated highlights included: they are the
   gloss), normalised by their number (the mean).
 - MV and variance count every finite sample.
+- photometric stereo uses the valid samples with ``L > 0`` (a black sample is in shadow).
 """
 
 from __future__ import annotations
@@ -401,7 +402,8 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
             lin = srgb_to_linear(raw / dt(full)).mean(axis=-1).T.astype(dt, copy=False)
         else:
             lin = L
-        nrm, _, nfb = ps_normals(lin, Lpp.astype(dt), valid=valid, solver=opts.solver, conditioning=cond,
+        # a black sample (L = 0) is in attached or cast shadow: no Lambertian information
+        nrm, _, nfb = ps_normals(lin, Lpp.astype(dt), valid=valid & (L > 0), solver=opts.solver, conditioning=cond,
                                  lts=opts.lts, dtype=dt)
     else:
         nrm, nfb = ptm_normals(coef)

@@ -1,0 +1,199 @@
+"""fit_block / fit_stack: layers, blocks = whole image, masks and fallbacks with reasons, options."""
+
+import json
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+from pipeline.bases import design_matrix
+from pipeline.errors import FitError, ParameterError
+from pipeline.fit import FLAG_BITS, FitOptions, condition_info, fit_block, fit_stack, flag_names, mean_value
+from pipeline.luminance import global_scale
+
+from .fit_synth import dome_lights, lambertian_stack, random_normals
+
+SHAPE = (40, 36)
+
+
+@pytest.fixture(scope="module")
+def lamb():
+    lights = dome_lights(48, min_elev=12)
+    normals = random_normals(SHAPE, tilt=0.4)
+    rng = np.random.default_rng(2)
+    albedo = rng.uniform(0.1, 0.9, SHAPE + (3,))
+    return lambertian_stack(normals, albedo, lights), lights, normals
+
+
+def _ptm_stack(coef, lights, rgb=(1.2, 1.0, 0.8), peak=50000.0):
+    """(N, P, 1, 3) float stack whose luminance is exactly the PTM with ``coef`` (P, 6)."""
+    L = coef @ design_matrix(lights, "ptm").T  # (P, N)
+    rgb = np.asarray(rgb) / np.mean(rgb)
+    return (L.T[:, :, None, None] * rgb * peak), L
+
+
+def test_layers_shapes_dtypes_and_finite(lamb):
+    stack, lights, _ = lamb
+    out = fit_block(stack, lights, scale=global_scale(stack), options=FitOptions(encoding="linear"))
+    assert set(out) == {"coefficients", "rgb", "g2", "g3", "mean", "variance", "normals", "flags"}
+    assert out["coefficients"].shape == (6,) + SHAPE and out["coefficients"].dtype == np.float32
+    assert out["rgb"].shape == (3,) + SHAPE and out["normals"].shape == (3,) + SHAPE
+    for k in ("g2", "g3", "mean", "variance"):
+        assert out[k].shape == SHAPE and out[k].dtype == np.float32
+    assert out["flags"].dtype == np.uint16
+    for k, v in out.items():
+        assert np.isfinite(v).all(), k
+    assert_allclose(np.linalg.norm(out["normals"], axis=0), 1.0, atol=1e-6)
+    assert_allclose(out["rgb"].mean(axis=0), 1.0, atol=1e-5)  # mean_c rgb = 1 (eq. 2.33)
+    assert out["mean"].max() <= 1.0 and out["g2"].min() >= 0
+
+
+@pytest.mark.parametrize("solver", ["qr", "necf", "svd", "lts"])
+def test_blocks_reproduce_the_whole_image(lamb, solver):
+    stack, lights, _ = lamb
+    opts = FitOptions(solver=solver, encoding="linear", shadow_floor=0.02, lts_starts=10)
+    whole, info = fit_stack(stack, lights, options=opts, return_info=True)
+    resolved = info["options"]
+    assert resolved.thresholds == info["thresholds"] and len(info["thresholds"]) == 2
+    # uneven blocks; every layer within 1e-6 of the whole-image fit (the contract for CHUNK)
+    for rs in (slice(0, 13), slice(13, 40)):
+        for cs in (slice(0, 7), slice(7, 29), slice(29, 36)):
+            blk = fit_block(stack[:, rs, cs], lights, scale=info["scale"], options=resolved)
+            for k, v in blk.items():
+                assert_allclose(v, whole[k][..., rs, cs], atol=1e-6, rtol=0, err_msg=k)
+    assert_array_equal(mean_value(stack, scale=info["scale"], options=resolved), whole["mean"])
+
+
+def test_float32_close_to_float64(lamb):
+    stack, lights, _ = lamb
+    s = global_scale(stack)
+    a = fit_block(stack, lights, scale=s, options=FitOptions(encoding="linear", dtype="float64"))
+    b = fit_block(stack, lights, scale=s, options=FitOptions(encoding="linear", dtype="float32"))
+    # coefficients of order 1, cond ~ 2 after conditioning: float32 rounding ~1e-6; 1e-4 as the issue
+    assert_allclose(b["coefficients"], a["coefficients"], atol=1e-4)
+    assert_allclose(b["normals"], a["normals"], atol=1e-4)
+
+
+def test_shadowed_and_saturated_samples_are_masked():
+    lights = dome_lights(48)
+    rng = np.random.default_rng(0)
+    coef = np.array([[-0.3, -0.25, 0.05, 0.1, -0.05, 0.8]]) + 0.02 * rng.normal(size=(6, 6))
+    stack, L = _ptm_stack(coef, lights)
+    stack = stack.copy()
+    stack[[0, 5, 9], 0] = 0.0  # three shadowed samples of pixel 0
+    stack[[1, 2], 1] = 1e9  # two saturated samples of pixel 1 (float input: full range given)
+    opts = FitOptions(shadow_floor=0.01, full_range=60000.0, saturation_ceiling=0.99)
+    out = fit_block(stack, lights, scale=50000.0, options=opts)
+    # exact data elsewhere: the masked fit recovers the PTM to rounding (1e-6 in float32 output)
+    assert_allclose(out["coefficients"][:, :, 0].T, coef, atol=1e-6)
+    assert not out["flags"].any()
+    plain = fit_block(stack, lights, scale=50000.0, options=opts.replace(shadow_floor=0.0, saturation_ceiling=1.0,
+                                                                         full_range=1e12))
+    assert np.abs(plain["coefficients"][:, :2, 0].T - coef[:2]).max() > 1e-2  # unmasked: pulled off
+
+
+def test_fallbacks_are_flagged_with_reasons():
+    lights = dome_lights(20)
+    N = 20
+    stack = np.full((N, 1, 5, 3), 20000, np.uint16)
+    stack[:, 0, 0] = 0  # black everywhere
+    stack[:, 0, 1] = 65535  # saturated everywhere
+    stack[3:, 0, 2] = 0  # only 3 lit samples: fewer than K = 6 valid
+    out = fit_block(stack, lights, scale=20000.0, options=FitOptions(shadow_floor=0.01))
+    f = out["flags"][0]
+    assert {"black", "few_valid", "normal_fallback"} <= set(flag_names(f[0]))
+    assert {"saturated", "few_valid"} <= set(flag_names(f[1]))
+    assert "few_valid" in flag_names(f[2])
+    assert f[3] == 0 and f[4] == 0
+    assert_allclose(out["coefficients"][:, 0, 0], 0.0)
+    assert_allclose(out["rgb"][:, 0, 0], 1.0)
+    for k, v in out.items():
+        assert np.isfinite(v).all(), k
+    assert_allclose(out["normals"][:, 0, 0], [0, 0, 1])
+
+
+def test_nan_samples_ignored_and_flagged():
+    lights = dome_lights(30)
+    coef = np.array([[-0.3, -0.25, 0.05, 0.1, -0.05, 0.8]] * 2)
+    stack, _ = _ptm_stack(coef, lights)
+    stack = stack.copy()
+    stack[4, 0, 0, 1] = np.nan
+    stack[7, 0, 0, 0] = np.inf
+    out = fit_block(stack, lights, scale=50000.0, options=FitOptions(full_range=1e9))
+    assert out["flags"][0, 0] & (1 << FLAG_BITS["missing_samples"])
+    assert out["flags"][1, 0] == 0
+    assert_allclose(out["coefficients"][:, :, 0].T, coef, atol=1e-6)  # the other samples suffice
+
+
+def test_near_lights_per_pixel(lamb):
+    _, _, normals = lamb
+    H, W = SHAPE
+    pos = np.concatenate([dome_lights(40)[:, :2] * 400, np.full((40, 1), 300.0)], 1)
+    X = np.arange(W) - (W - 1) / 2
+    Y = (H - 1) / 2 - np.arange(H)
+    P = np.stack(np.broadcast_arrays(X[None, :], Y[:, None], np.zeros((H, W))), -1)
+    d = pos[:, None, None, :] - P[None]
+    l = d / np.linalg.norm(d, axis=-1, keepdims=True)  # (N, H, W, 3)
+    shade = np.einsum("nrck,rck->nrc", l, normals).clip(0)
+    stack = (shade[..., None] * np.full(3, 0.5) * 60000).astype(np.float64)
+    out = fit_block(stack, l, scale=stack.mean(-1).max(), options=FitOptions(encoding="linear", full_range=1e9))
+    ang = np.degrees(np.arccos(np.clip(np.einsum("krc,rck->rc", out["normals"], normals), -1, 1)))
+    # exact data: rounding only; with float32 layers arccos resolves ~sqrt(2 eps32) = 3.5e-4 rad
+    # = 0.02 deg, so 0.05 deg
+    assert ang.max() < 0.05
+
+
+def test_ptm_normals_option_and_method_name(lamb):
+    stack, lights, _ = lamb
+    o = FitOptions(normals="ptm", encoding="linear")
+    out = fit_block(stack, lights, scale=global_scale(stack), options=o)
+    assert o.normals_method == "ptm-maximum" and FitOptions().normals_method == "photometric-stereo"
+    assert np.isfinite(out["normals"]).all()
+    with pytest.raises(ParameterError, match=r"normals='ptm' needs basis='ptm' \(got basis='hsh3'\)"):
+        FitOptions(normals="ptm", basis="hsh3")
+
+
+@pytest.mark.parametrize("basis", ["drew", "hsh2", "hsh3"])
+def test_other_bases_fit(lamb, basis):
+    stack, lights, _ = lamb
+    out = fit_block(stack[:, :8, :8], lights, scale=global_scale(stack), options=FitOptions(basis=basis))
+    assert out["coefficients"].shape[0] == {"drew": 6, "hsh2": 4, "hsh3": 9}[basis]
+    assert all(np.isfinite(v).all() for v in out.values())
+
+
+def test_too_few_lights_and_bad_shapes_refused():
+    lights = dome_lights(5)
+    with pytest.raises(FitError, match=r"5 lights but basis 'ptm' has 6 terms: at least 6 lights are needed"):
+        fit_block(np.ones((5, 2, 2, 3)), lights, scale=1.0)
+    with pytest.raises(FitError, match=r"lights of shape \(5, 3\) do not match the stack \(6, 2, 2, 3\)"):
+        fit_block(np.ones((6, 2, 2, 3)), lights, scale=1.0)
+    with pytest.raises(FitError, match=r"stack must have shape \(light, row, col, channel\)"):
+        fit_block(np.ones((6, 2, 2)), dome_lights(6), scale=1.0)
+    with pytest.raises(ParameterError, match=r"scale=nan must be a finite number > 0"):
+        fit_block(np.ones((6, 2, 2, 3)), dome_lights(6), scale=float("nan"))
+
+
+def test_options_round_trip_and_errors():
+    o = FitOptions(solver="lts", dtype="float32", thresholds=(0.15, 0.44), gloss_classes=[0, 2], tikhonov="auto")
+    d = json.loads(json.dumps(o.to_dict()))
+    assert FitOptions.from_dict(d) == o
+    with pytest.raises(ParameterError, match=r"unknown fit option\(s\) colour"):
+        FitOptions.from_dict({"colour": 1})
+    with pytest.raises(ParameterError, match=r"solver='ls': use one of necf, qr, svd, lts"):
+        FitOptions(solver="ls")
+    with pytest.raises(ParameterError, match=r"gamma=0 must be in \(0, 1\]"):
+        FitOptions(gamma=0)
+    with pytest.raises(ParameterError, match=r"dtype='float16': use float32 or float64"):
+        FitOptions(dtype="float16")
+
+
+def test_condition_info_reports_condition_rank_and_flags(lamb):
+    stack, lights, _ = lamb
+    out = fit_block(stack, lights, scale=global_scale(stack))
+    info = condition_info(lights, options=FitOptions(), flags=out["flags"])
+    assert info["effective_rank"] == 6 and info["terms"] == 6
+    assert info["condition"] > info["condition_conditioned"] >= 1
+    assert 0 <= info["flagged_fraction"] <= 1 and set(info["flagged"]) == set(FLAG_BITS)
+    dup = np.repeat(dome_lights(4), 3, axis=0)
+    bad = condition_info(dup)
+    assert bad["effective_rank"] < 6
