@@ -59,7 +59,8 @@ def footprint_overlap(shape_i, shape_j, transform_ij) -> tuple[int, int]:
 def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | None] | None = None,
                 min_overlap: int = 16, max_residual: float = 1.0, n_null: int = 40,
                 null_quantile: float = 0.99, min_score: float = 0.2, root: int | None = None,
-                progress: Callable[[float, str], None] | None = None, seed: int = 0) -> Alignment:
+                progress: Callable[[float, str], None] | None = None, seed: int = 0,
+                fallback: bool = True) -> Alignment:
     """Register the tiles and solve their placement.
 
     Parameters
@@ -77,6 +78,9 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
         The statistical threshold (:func:`~.registration.null_threshold`).
     root : int, optional
         Tile fixing the mosaic frame (its hint, or identity, is kept exactly).
+    fallback : bool
+        When a hinted pair scores below the threshold, also try feature matching (the hint may be
+        too far off); the better of the two is kept and must still pass the threshold.
 
     Returns
     -------
@@ -135,6 +139,11 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
             match = register_pair(ref, mov, features=(feats(i), feats(j)), i=i, j=j)
         else:
             match = register_pair(ref, mov, hint=seed_t, i=i, j=j)
+            if match is not None and match.score <= threshold and fallback:
+                # the hint may be too far off for phase correlation: try features
+                other = register_pair(ref, mov, features=(feats(i), feats(j)), i=i, j=j)
+                if other is not None and other.score > match.score:
+                    match = other
         report(0.05 + 0.9 * (step + 1) / max(1, len(candidates)), f"register {i}-{j}")
         if match is None:
             continue

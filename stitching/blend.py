@@ -7,7 +7,7 @@ Every output pixel ``x`` of the mosaic is a weighted mean over the tiles ``k`` t
     v(x) = \\frac{\\sum_k w_k(x)\\, h_k(v_k(S_k^{-1} x))}{\\sum_k w_k(x)}, \\qquad
     w_k(x) = \\min(d_k(S_k^{-1} x), \\text{feather})
 
-with ``S_k`` the tile's transform, ``v_k`` its layer resampled bilinearly, ``h_k`` the
+with ``S_k`` the tile's transform, ``v_k`` its layer resampled (bicubic by default), ``h_k`` the
 harmonisation of its values (gain, rotation of directional layers: :mod:`stitching.harmonise`) and
 ``d_k`` the distance (pixels) to the tile's border, so the weights fall to 0 at every border and no
 step is left at a seam. Integer layers (classes, flags) take the value of the tile with the largest
@@ -30,6 +30,8 @@ import numpy as np
 from pipeline.errors import ParameterError
 
 __all__ = ["TileSource", "blend_block", "blend_layer", "mosaic_extent"]
+
+_INTERP = {"cubic": cv2.INTER_CUBIC, "linear": cv2.INTER_LINEAR}
 
 
 @dataclass
@@ -79,7 +81,8 @@ def _lead(array) -> tuple[int, ...]:
 
 
 def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *, mode: str = "feather",
-                feather: float = 1e9, dtype=np.float32, fill=0) -> tuple[np.ndarray, np.ndarray]:
+                feather: float = 1e9, dtype=np.float32, fill=0, interpolation: str = "cubic"
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Blend the sources over the mosaic window ``box = (row0, row1, col0, col1)``.
 
     Parameters
@@ -93,6 +96,8 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
         Weight cap in pixels (default: no cap, a linear ramp from every border).
     fill : number
         Value where no tile covers the pixel.
+    interpolation : {"cubic", "linear"}
+        Resampling of real-valued layers (cubic keeps a fine texture sharper).
 
     Returns
     -------
@@ -102,6 +107,9 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
     """
     if mode not in ("feather", "nearest"):
         raise ParameterError(f"mode must be 'feather' or 'nearest', got {mode!r}")
+    if interpolation not in _INTERP:
+        raise ParameterError(f"interpolation must be one of {sorted(_INTERP)}, got {interpolation!r}")
+    interp = _INTERP[interpolation]
     r0, r1, c0, c1 = (int(v) for v in box)
     h, w = r1 - r0, c1 - c0
     lead = _lead(sources[0].array) if sources else ()
@@ -123,10 +131,10 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
         if not inside.any():
             continue
         weight = np.where(inside, np.minimum(dist, feather), 0.0)
-        xs0 = max(0, int(np.floor(xt[inside].min())) - 1)
-        xs1 = min(tw, int(np.ceil(xt[inside].max())) + 2)
-        ys0 = max(0, int(np.floor(yt[inside].min())) - 1)
-        ys1 = min(th, int(np.ceil(yt[inside].max())) + 2)
+        xs0 = max(0, int(np.floor(xt[inside].min())) - 2)
+        xs1 = min(tw, int(np.ceil(xt[inside].max())) + 3)
+        ys0 = max(0, int(np.floor(yt[inside].min())) - 2)
+        ys1 = min(th, int(np.ceil(yt[inside].max())) + 3)
         window = np.asarray(src.array[..., ys0:ys1, xs0:xs1])
         if src.value_map is not None:
             window = np.asarray(src.value_map(window))
@@ -136,7 +144,7 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
         if mode == "feather":
             for ch in range(nch):
                 plane = np.ascontiguousarray(window[ch], dtype=np.float32)
-                sampled = cv2.remap(plane, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                sampled = cv2.remap(plane, mx, my, interp, borderMode=cv2.BORDER_REPLICATE)
                 acc[ch] += weight * sampled
             wsum += weight
         else:

@@ -89,20 +89,21 @@ def _rows(p: np.ndarray):
 
 def _solve(n_tiles, pairs, shapes, root, root_transform, tiles):
     index = {k: n for n, k in enumerate(tiles)}
-    blocks, rhs, owners = [], [], []
+    blocks, rhs = [], []
     nvar = 4 * len(tiles)
+    mean_overlap = float(np.mean([max(m.overlap, 1) for m in pairs])) if pairs else 1.0
     for m in pairs:
+        weight = np.sqrt(max(m.overlap, 1) / mean_overlap)  # small overlaps measure less well
         p = _sample_points(shapes[m.j], m.transform, shapes[m.i])
         q = (m.transform @ np.column_stack([p, np.ones(len(p))]).T).T[:, :2]
         jx, jy = _rows(p)
         ix, iy = _rows(q)
         for rj, ri in ((jx, ix), (jy, iy)):
             row = np.zeros((len(p), nvar))
-            row[:, 4 * index[m.j]:4 * index[m.j] + 4] += rj
-            row[:, 4 * index[m.i]:4 * index[m.i] + 4] -= ri
+            row[:, 4 * index[m.j]:4 * index[m.j] + 4] += weight * rj
+            row[:, 4 * index[m.i]:4 * index[m.i] + 4] -= weight * ri
             blocks.append(row)
             rhs.append(np.zeros(len(p)))
-            owners.extend([(m.i, m.j)] * len(p))
     # fix the root: a strong equation S_root = root_transform
     r = root_transform
     fix = np.zeros((4, nvar))
@@ -112,22 +113,16 @@ def _solve(n_tiles, pairs, shapes, root, root_transform, tiles):
     a_mat = np.vstack(blocks)
     b_vec = np.concatenate(rhs)
     sol, *_ = np.linalg.lstsq(a_mat, b_vec, rcond=None)
-    res = a_mat[:-4] @ sol - b_vec[:-4]
     transforms = {}
     for k in tiles:
         a, b, tx, ty = sol[4 * index[k]:4 * index[k] + 4]
         transforms[k] = np.array([[a, b, tx], [-b, a, ty], [0.0, 0.0, 1.0]])
     per_pair = {}
-    owners = np.array(owners, dtype=object)
-    n_eq = len(res)
-    keys = [(m.i, m.j) for m in pairs]
-    start = 0
     for m in pairs:
-        n = 2 * 9
-        seg = res[start:start + n]
-        per_pair[(m.i, m.j)] = float(np.sqrt(np.mean(seg ** 2)))
-        start += n
-    assert start == n_eq and len(keys) == len(per_pair)
+        p = _sample_points(shapes[m.j], m.transform, shapes[m.i])
+        ph = np.column_stack([p, np.ones(len(p))]).T
+        d = (transforms[m.j] @ ph)[:2] - (transforms[m.i] @ m.transform @ ph)[:2]
+        per_pair[(m.i, m.j)] = float(np.sqrt(np.mean(np.sum(d ** 2, axis=0))))
     return transforms, per_pair
 
 

@@ -307,7 +307,7 @@ def _similarity_lsq(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return np.array([[a, b, tx], [-b, a, ty], [0.0, 0.0, 1.0]])
 
 
-def _ecc_refine(reference, moving, transform, iterations: int = 100):
+def _ecc_refine(reference, moving, transform, iterations: int = 100, motion: str = "euclidean"):
     """Refine a rigid transform by ECC maximisation [3]_ on the overlap (for free rotations).
 
     Returns the refined transform (moving -> reference), or ``transform`` unchanged when the
@@ -324,7 +324,7 @@ def _ecc_refine(reference, moving, transform, iterations: int = 100):
         turn[:2, 2] = -np.round(corners.min(axis=1))
         turned = cv2.warpAffine(np.ascontiguousarray(moving, dtype=np.float32), turn[:2], (tw, th),
                                 flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
-        refined = _ecc_refine(reference, turned, transform @ turn, iterations)
+        refined = _ecc_refine(reference, turned, transform @ turn, iterations, motion)
         return refined @ np.linalg.inv(turn)
     r0, r1, c0, c1 = _overlap_box(reference.shape, moving.shape, transform)
     if r1 - r0 < 16 or c1 - c0 < 16:
@@ -336,7 +336,7 @@ def _ecc_refine(reference, moving, transform, iterations: int = 100):
     mask = np.ones(moving.shape, np.uint8)  # valid pixels of the input image
     try:
         _, warp = cv2.findTransformECC(template, np.ascontiguousarray(moving, dtype=np.float32), warp,
-                                       cv2.MOTION_EUCLIDEAN,
+                                       cv2.MOTION_TRANSLATION if motion == "translation" else cv2.MOTION_EUCLIDEAN,
                                        (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, 1e-7),
                                        mask, 1)
     except cv2.error:
@@ -397,6 +397,11 @@ def register_pair(reference: np.ndarray, moving: np.ndarray, *, hint: np.ndarray
         start = exact
     if quarter or method == "phase":
         refined = _phase_refine(reference, moving, start, upsample=upsample)
+        # phase correlation on a narrow, windowed overlap is good to a few tenths of a pixel;
+        # ECC on the translation alone brings it to a few hundredths (kept if it stays close)
+        polished = _ecc_refine(reference, moving, refined, motion="translation")
+        if np.all(np.isfinite(polished)) and np.hypot(*(polished[:2, 2] - refined[:2, 2])) < 1.0:
+            refined = polished
     else:
         refined = start
     score, n = overlap_score(reference, moving, refined)
