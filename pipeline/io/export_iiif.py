@@ -371,7 +371,8 @@ def _erti(images: list[LayerImage], infos: dict[str, dict], attrs: dict[str, Any
         "layers": {li.name: {"path": f"iiif/{li.name}", "format": li.fmt, "kind": li.kind,
                              "channels": 1 if li.image.ndim == 2 else 3, **li.meta} for li in images},
         "rendering": {
-            "equation": "thesis eq. 4.8: {ka La + f_matte [kd (N.S) + G ks Fs(S, V)]} RGB, La = MV",
+            "equation": "thesis eq. 4.8: {ka La + f_matte [kd (N.S) + G ks Fs(S, V)]} RGB (as pipeline.render)",
+            "ambient": 1.0,
             "gloss_normalisation": "G / max G over the image (the layer's texel / 255)",
             "viewer": [0, 0, 1],
         },
@@ -393,6 +394,7 @@ def export_iiif(
     viewer: bool = True,
     quality: int = 90,
     title: str | None = None,
+    colour_format: str = "jpg",
     overwrite: bool = False,
 ) -> Path:
     """Export a result as IIIF level-0 tiles, a Presentation 3 manifest, ``erti.json`` and the viewer.
@@ -414,6 +416,8 @@ def export_iiif(
         JPEG quality of the colour tiles.
     title : str, optional
         Manifest label (default: the result's folder name).
+    colour_format : {'jpg', 'png'}, optional
+        Format of the colour tiles (the other layers are always PNG: they are data).
     overwrite : bool, optional
 
     Returns
@@ -436,7 +440,7 @@ def export_iiif(
         if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
             logger.warning("%s: layer %s has non-finite values; exported as 0", result.path, name)
             levels0[name] = np.nan_to_num(arr, nan=0.0, posinf=0.0, neginf=0.0)
-    images = layer_images(levels0, attrs, names=layers)
+    images = layer_images(levels0, attrs, names=layers, colour_format=colour_format)
     if not images:
         raise FormatError(f"{result.path}: none of the layers {list(layers)} is in the result ({result.layers})")
     _attach_stored_levels(images, result, levels0, n_levels)

@@ -6,7 +6,7 @@
  *   [R,G,B] = { ka La + f_matte(S) [ kd (N.S) + G ks Fs(S, V) ] } [R,G,B]
  *
  * f_matte: the PTM (6 coefficient planes, 8-bit scale/bias), N: the normals layer, G: G2 or G3
- * divided by its maximum, La: the mean value (MV), Fs: Phong [(2N(N.S) - S).V]^alpha or Blinn
+ * divided by its maximum, La: a uniform ambient luminance (1, as pipeline.render), Fs: Phong [(2N(N.S) - S).V]^alpha or Blinn
  * [N.(S+V)/|S+V|]^alpha, V = (0, 0, 1). Display value = luminance_scale / full_range * result.
  *
  * Every parameter is in the page's URL (lu, lv, kd, ks, ka, alpha, gloss, model, layer, x, y, z),
@@ -32,12 +32,12 @@ void main() {
 precision highp float;
 in vec2 v_uv;
 out vec4 outColor;
-uniform sampler2D u_c0, u_c1, u_colour, u_normals, u_gloss, u_mean, u_show;
+uniform sampler2D u_c0, u_c1, u_colour, u_normals, u_gloss, u_show;
 uniform vec3 u_w0, u_w1;      // PTM weight x scale of each coefficient plane (texture channel)
 uniform vec3 u_b0, u_b1;      // bias of each plane
 uniform vec3 u_light;         // S
 uniform float u_kd, u_ks, u_ka, u_alpha;
-uniform float u_colourMax, u_meanMax, u_gain;
+uniform float u_colourMax, u_ambient, u_gain;
 uniform int u_mode, u_model, u_glossOn, u_linear;
 
 vec3 srgb(vec3 c) {
@@ -74,8 +74,7 @@ void main() {
     }
     fs *= step(0.0, ns);                               // no highlight from behind the surface
     float G = u_glossOn == 1 ? texture(u_gloss, v_uv).r : 0.0;
-    float La = texture(u_mean, v_uv).r * u_meanMax;
-    value = (u_ka * La + fm * (u_kd * max(ns, 0.0) + G * u_ks * fs)) * rgb;   // eq. 4.8
+    value = (u_ka * u_ambient + fm * (u_kd * max(ns, 0.0) + G * u_ks * fs)) * rgb;   // eq. 4.8
   }
   value *= u_gain;
   if (u_linear == 1) value = srgb(value);
@@ -144,7 +143,7 @@ void main() {
       gl.enableVertexAttribArray(a);
       gl.vertexAttribPointer(a, 2, gl.FLOAT, false, 0, 0);
       gl.useProgram(p);
-      const units = { u_c0: 0, u_c1: 1, u_colour: 2, u_normals: 3, u_gloss: 4, u_mean: 5, u_show: 6 };
+      const units = { u_c0: 0, u_c1: 1, u_colour: 2, u_normals: 3, u_gloss: 4, u_show: 5 };
       for (const [name, unit] of Object.entries(units)) if (this.loc[name]) gl.uniform1i(this.loc[name], unit);
       this.units = units;
       // a 1x1 black texture stands in for layers a mode does not use
@@ -244,7 +243,7 @@ void main() {
       const s = this.state;
       switch (s.layer) {
         case 'erti': {
-          const l = ['coeff_0', 'coeff_1', 'colour', 'normals', 'mean'];
+          const l = ['coeff_0', 'coeff_1', 'colour', 'normals'];
           if (s.gloss !== 'none' && this.meta.layers[s.gloss]) l.push(s.gloss);
           return l;
         }
@@ -365,7 +364,7 @@ void main() {
         gl.uniform1i(L.u_model, s.model === 'blinn' ? 1 : 0);
         gl.uniform1i(L.u_glossOn, s.gloss !== 'none' && m.layers[s.gloss] ? 1 : 0);
         gl.uniform1f(L.u_colourMax, m.layers.colour ? m.layers.colour.max : 1);
-        gl.uniform1f(L.u_meanMax, m.layers.mean ? m.layers.mean.max : 0);
+        gl.uniform1f(L.u_ambient, (m.rendering && m.rendering.ambient != null) ? m.rendering.ambient : 1.0);
         const gain = (m.luminance_scale || m.full_range) / (m.full_range || 255);
         gl.uniform1f(L.u_gain, gain);
         gl.uniform1i(L.u_linear, m.encoding === 'linear' ? 1 : 0);
@@ -380,12 +379,11 @@ void main() {
           if (name === 'coeff_1') return this.units.u_c1;
           if (name === 'colour') return this.units.u_colour;
           if (name === 'normals') return this.units.u_normals;
-          if (name === 'mean') return this.units.u_mean;
           return this.units.u_gloss;
         }
         return this.units.u_show;
       };
-      for (let u = 0; u <= 6; u++) { gl.activeTexture(gl.TEXTURE0 + u); gl.bindTexture(gl.TEXTURE_2D, this.blank); }
+      for (let u = 0; u <= 5; u++) { gl.activeTexture(gl.TEXTURE0 + u); gl.bindTexture(gl.TEXTURE_2D, this.blank); }
       for (const name of layers) {
         const e = this.cache.get(`${name}/${level}/${tx}/${ty}`);
         gl.activeTexture(gl.TEXTURE0 + slot(name));

@@ -1,0 +1,42 @@
+"""A small simulated mosaic, fitted: the result the export and viewer tests work on.
+
+SIM renders the preset ``mosaic`` (stone, glass and gold tesserae under the 48-LED dome, linear 16-bit)
+and FIT fits it in memory (``pipeline.fit.fit_stack``); the layers are written with the lead's
+``write_result``. Material ids of the truth: 0 grout, 1 stone, 2 glass, 3 gold.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+GROUT, STONE, GLASS, GOLD = 0, 1, 2, 3
+
+
+def simulated_result(path: Path, *, size=(97, 131), seed: int = 1) -> tuple[Path, np.ndarray]:
+    """Simulate, fit and write a mosaic result; returns its path and the true material map (Y, X)."""
+    from pipeline.fit import fit_stack
+    from pipeline.io.result import write_result
+    from pipeline.simulate import load_scene, render
+
+    sim = render(load_scene("mosaic", {"size": list(size), "seed": seed}))
+    layers, info = fit_stack(sim.images, sim.lights, return_info=True)
+    attrs = {
+        "lights": np.asarray(sim.lights).tolist(),
+        "light_positions": None,
+        "basis": "ptm",
+        "terms": list(info["terms"]),
+        "solver": info["options"].solver,
+        "luminance_scale": float(info["scale"]),
+        "bit_depth": 16,
+        "encoding": "linear",
+        "params": {"scene": "mosaic", "size": list(size)},
+        "thresholds": [float(t) for t in info["thresholds"]],
+        "gloss_classes": None,
+        "flag_bits": dict(info["flag_bits"]),
+        "condition": {},
+        "source": "simulated mosaic",
+        "normals_method": info["normals_method"],
+    }
+    return write_result(path, layers, attrs, overwrite=True), np.asarray(sim.truth["materials"])

@@ -1,0 +1,179 @@
+"""IIIF export: Image API 3.0 level-0 tiles per layer, Presentation 3 manifest with a Choice, erti.json."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import zarr
+from numpy.testing import assert_allclose
+
+from pipeline.errors import FormatError, ParameterError
+from pipeline.io.export_common import decode_image
+from pipeline.io.export_iiif import export_iiif, scale_factors, tile_regions, validate_iiif
+from pipeline.io.result import open_result
+from tests.pipeline.io.export_helpers import simulated_result
+
+TILE = 64  # small tiles so the 97 x 131 result has three scale factors and ragged edge tiles
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    path, materials = simulated_result(tmp_path_factory.mktemp("sim") / "mosaic.zarr")
+    return open_result(path)
+
+
+@pytest.fixture(scope="module")
+def exported(result, tmp_path_factory):
+    return export_iiif(result, tmp_path_factory.mktemp("iiif") / "out", tile_size=TILE)
+
+
+def _mosaic(folder, layer, info, s):
+    """Reassemble one scale factor of a layer from its tiles."""
+    w, h = math.ceil(info["width"] / s), math.ceil(info["height"] / s)
+    ext = (info.get("preferredFormats") or ["jpg"])[0]
+    out = None
+    for x, y, rw, rh, ws, hs in tile_regions(info["width"], info["height"], TILE, s):
+        tile = decode_image(folder / "iiif" / layer / f"{x},{y},{rw},{rh}" / f"{ws},{hs}" / "0" / f"default.{ext}")
+        assert tile.shape[:2] == (hs, ws)  # IIIF sizes: ceil(region / s), odd sizes rounded up
+        if out is None:
+            out = np.zeros((h, w) + tile.shape[2:], np.uint8)
+        out[y // s : y // s + hs, x // s : x // s + ws] = tile
+    return out
+
+
+def test_export_of_a_simulated_result_validates(exported):
+    assert validate_iiif(exported) == []
+    erti = json.loads((exported / "erti.json").read_text())
+    for layer in ("colour", "normals", "g2", "g3", "mean", "classes", "coeff_0", "coeff_1"):
+        info = json.loads((exported / "iiif" / layer / "info.json").read_text())
+        assert info["@context"] == "http://iiif.io/api/image/3/context.json"
+        assert info["type"] == "ImageService3" and info["profile"] == "level0"
+        assert (info["width"], info["height"]) == (131, 97)
+        assert info["tiles"] == [{"width": TILE, "height": TILE, "scaleFactors": [1, 2, 4]}]
+        # one tile covers the level at s = 4 (33 x 25): listed in sizes, served at full/w,h
+        assert {"width": 33, "height": 25} in info["sizes"]
+        ext = erti["layers"][layer]["format"]
+        assert (exported / "iiif" / layer / "full" / "33,25" / "0" / f"default.{ext}").is_file()
+
+
+def test_validator_finds_a_missing_tile(exported, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(exported, copy)
+    victim = copy / "iiif" / "g2" / "128,64,3,33" / "3,33" / "0" / "default.png"
+    assert victim.is_file()  # the ragged corner tile at s = 1 (131 = 2 * 64 + 3, 97 = 64 + 33)
+    victim.unlink()
+    problems = validate_iiif(copy)
+    assert len(problems) == 1 and "128,64,3,33" in problems[0]
+
+
+def test_manifest_is_presentation3_with_the_layers_as_a_choice(exported):
+    m = json.loads((exported / "manifest.json").read_text())
+    assert m["@context"] == "http://iiif.io/api/presentation/3/context.json" and m["type"] == "Manifest"
+    canvas = m["items"][0]
+    assert canvas["type"] == "Canvas" and (canvas["width"], canvas["height"]) == (131, 97)
+    anno = canvas["items"][0]["items"][0]
+    assert anno["motivation"] == "painting" and anno["target"] == canvas["id"]
+    body = anno["body"]
+    assert body["type"] == "Choice"
+    labels = [item["label"]["en"][0] for item in body["items"]]
+    assert labels[0] == "colour"
+    assert set(labels) == {"colour", "normals", "g2", "g3", "mean", "classes", "coeff_0", "coeff_1"}
+    for item in body["items"]:
+        assert item["service"][0]["type"] == "ImageService3"
+        assert (exported / item["id"]).is_file()  # relative ids resolve inside the folder
+    see = m["seeAlso"][0]
+    assert see["id"] == "erti.json" and see["format"] == "application/json"
+    assert (exported / "index.html").is_file() and (exported / "viewer.js").is_file()
+
+
+def test_erti_metadata_has_what_the_viewer_needs(exported, result):
+    erti = json.loads((exported / "erti.json").read_text())
+    assert erti["lights"] == result.attrs["lights"]
+    assert erti["basis"] == "ptm" and erti["terms"] == result.attrs["terms"]
+    assert erti["ptm_order"] == [0, 1, 2, 3, 4, 5]  # FIT's terms are already the thesis's order
+    assert len(erti["planes"]) == 6 and all({"scale", "bias", "layer", "channel"} <= set(p) for p in erti["planes"])
+    d = erti["defaults"]
+    assert (d["kd"], d["ks"], d["ka"], d["alpha"], d["gloss"], d["model"]) == (1.25, 0.65, 0.0, 75.0, "g2", "phong")
+    assert erti["scale_factors"] == [1, 2, 4]
+
+
+def test_coefficient_tiles_dequantise_within_half_a_step(exported, result):
+    erti = json.loads((exported / "erti.json").read_text())
+    coef = result.read("coefficients")
+    for p in erti["planes"]:
+        info = json.loads((exported / "iiif" / p["layer"] / "info.json").read_text())
+        texel = _mosaic(exported, p["layer"], info, 1)[..., p["channel"]].astype(np.float64)
+        value = (texel / 255 - p["bias"]) * p["scale"]
+        step = p["scale"] / 255
+        # rounding (not truncation) to 8 bit: every value within half a step (+ float32 slack)
+        assert np.max(np.abs(value - coef[p["index"]])) <= 0.5 * step * (1 + 1e-4)
+
+
+def test_lower_levels_are_area_averages(exported, result):
+    info = json.loads((exported / "iiif" / "mean" / "info.json").read_text())
+    full = _mosaic(exported, "mean", info, 1).astype(np.float64)
+    half = _mosaic(exported, "mean", info, 2).astype(np.float64)
+    # 2 x 2 means of level 0 (odd edge replicated): within 1 code of rounding twice
+    padded = np.pad(full, ((0, full.shape[0] % 2), (0, full.shape[1] % 2)), mode="edge")
+    expect = padded.reshape(half.shape[0], 2, half.shape[1], 2).mean(axis=(1, 3))
+    assert np.max(np.abs(half - expect)) <= 1.0
+
+
+def test_a_multiscale_layer_exports_its_own_levels(tmp_path, result):
+    # a stitched result stores pyramids: make `mean` a 2-level group whose level 1 is recognisable
+    import shutil
+
+    path = tmp_path / "multi.zarr"
+    shutil.copytree(result.path, path)
+    group = zarr.open_group(str(path), mode="r+")
+    mean = np.asarray(group["mean"][...])
+    del group["mean"]
+    pyr = group.create_group("mean")
+    pyr.create_array("0", data=mean)
+    level1 = np.full((49, 66), float(mean.max()) / 2, np.float32)  # a constant no averaging would give
+    pyr.create_array("1", data=level1)
+    res = open_result(path)
+    assert res.levels("mean") == 2
+    out = export_iiif(res, tmp_path / "out", tile_size=TILE, layers=("mean", "coefficients"), viewer=False)
+    info = json.loads((out / "iiif" / "mean" / "info.json").read_text())
+    half = _mosaic(out, "mean", info, 2)
+    assert_allclose(half, 128, atol=1)  # half the maximum: texel 127.5 rounded
+    assert validate_iiif(out) == []
+
+
+def test_scale_factors_stop_when_one_tile_covers_the_image():
+    assert scale_factors(131, 97, 64) == [1, 2, 4]
+    assert scale_factors(64, 64, 64) == [1]
+    assert scale_factors(65, 10, 64) == [1, 2]
+    with pytest.raises(ParameterError, match="tile_size: 8 is too small"):
+        scale_factors(100, 100, 8)
+
+
+def test_existing_output_is_refused_and_nothing_half_written(exported, result, tmp_path):
+    with pytest.raises(ParameterError, match="exists; choose a new output path or pass --overwrite"):
+        export_iiif(result, exported)
+    with pytest.raises(ParameterError, match="layers: unknown"):
+        export_iiif(result, tmp_path / "bad", layers=("colour", "sparkle"))
+    assert not (tmp_path / "bad").exists()
+    assert not any(p.name.startswith(".bad") for p in tmp_path.iterdir())
+
+
+def test_result_without_coefficients_is_refused(tmp_path):
+    from pipeline.io.result import write_result
+
+    path = write_result(tmp_path / "r.zarr", {"mean": np.zeros((8, 8), np.float32)}, {"lights": []})
+    with pytest.raises(FormatError, match="no coefficients layer"):
+        export_iiif(open_result(path), tmp_path / "out")
+
+
+def test_cli_export_iiif(run_cli, result, tmp_path):
+    code, out, err = run_cli("export", result.path, "--format", "iiif", "--out", tmp_path / "cli", "--tile-size", "64")
+    assert code == 0, err
+    assert validate_iiif(tmp_path / "cli") == []
+    code, out, err = run_cli("export", tmp_path / "missing.zarr", "--format", "iiif", "--out", tmp_path / "x")
+    assert code == 2 and "missing.zarr: no such result" in err and "Traceback" not in err
