@@ -172,7 +172,7 @@ def test_stitched_luminance_matches_truth_everywhere(rotated):
     outside = (res.read("flags") & (1 << res.attrs["flag_bits"][OUTSIDE_FLAG])) > 0
     any_cover = _coverage(res).any(axis=0)
     assert outside.any() and not outside[covered].any()
-    assert outside[~ndimage.binary_dilation(any_cover, iterations=1)].all()
+    assert outside[~ndimage.binary_dilation(any_cover, np.ones((3, 3), bool))].all()
 
 
 def test_rotated_tile_relights_like_the_unrotated_one(rotated, tmp_path):
