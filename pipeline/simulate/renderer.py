@@ -92,13 +92,6 @@ def build_maps(scene: Scene, shape=None, rng=None) -> tuple[SurfaceMaps, dict]:
     return maps, {"materials": {str(i): n for n, i in ids.items()}, "ids": ids, "specs": mats}
 
 
-def _pixel_points(maps: SurfaceMaps) -> np.ndarray:
-    """3-D points ``(H, W, 3)`` of the surface: image-centred pixels, Y up, Z the height."""
-    h, w = maps.shape
-    rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
-    return np.stack([cols - (w - 1) / 2, (h - 1) / 2 - rows, maps.height], axis=-1)
-
-
 def falloff_bound(positions: np.ndarray, shape: tuple[int, int], top: float) -> float:
     """Largest inverse-square gain ``|P|^2 / |P - X|^2`` over the image rectangle (heights <= top)."""
     h, w = shape
@@ -123,32 +116,41 @@ def radiance_bound(maps: SurfaceMaps, scene: Scene, gains=None, positions=None) 
 
 def shade(maps: SurfaceMaps, directions: np.ndarray, scene: Scene, *, gains=None,
           positions=None) -> np.ndarray:
-    """Linear radiance ``(N, H, W, 3)`` float32 (before optics and sensor)."""
+    """Linear radiance ``(N, H, W, 3)`` float32 (before optics and sensor).
+
+    With ``V = (0, 0, 1)``, ``|l + V| = sqrt(2 + 2 l_z)``, so ``n . h = (n . l + n_z) / sqrt(2 + 2 l_z)``;
+    the specular power is evaluated only on pixels whose ``ks`` is non-zero.
+    """
     fx = scene.effects
     h, w = maps.shape
-    n = maps.normals
+    nx, ny, nz = (np.ascontiguousarray(maps.normals[..., k]) for k in range(3))
+    glossy = np.flatnonzero(maps.ks.max(axis=-1) > 0)
+    exponent = maps.exponent.ravel()[glossy]
     out = np.empty((len(directions), h, w, 3), np.float32)
-    points = _pixel_points(maps) if positions is not None else None
+    if positions is not None:
+        rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
+        px, py, pz = cols - (w - 1) / 2, (h - 1) / 2 - rows, maps.height.astype(np.float32)
     ambient = fx.ambient.level * maps.albedo if fx.ambient is not None else None
     for i, l in enumerate(directions):
         if positions is None:
-            ldir = l.astype(np.float32)
-            ndl = n @ ldir
-            half = ldir + np.float32([0, 0, 1])
-            ndh = n @ (half / np.linalg.norm(half))
+            lx, ly, lz = (np.float32(c) for c in l)
             scale = None
         else:
-            vec = positions[i].astype(np.float32) - points
-            d2 = np.sum(vec * vec, axis=-1)
-            ldir = vec / np.sqrt(d2)[..., None]
-            ndl = np.sum(n * ldir, axis=-1)
-            half = ldir + np.float32([0, 0, 1])
-            half /= np.linalg.norm(half, axis=-1, keepdims=True)
-            ndh = np.sum(n * half, axis=-1)
-            scale = (np.sum(positions[i] ** 2) / d2).astype(np.float32)
-        lit = ndl > 0
-        spec = np.where(lit, np.power(np.clip(ndh, 0.0, 1.0), maps.exponent), 0.0).astype(np.float32)
+            p = positions[i].astype(np.float32)
+            vx, vy, vz = p[0] - px, p[1] - py, p[2] - pz
+            d2 = vx * vx + vy * vy + vz * vz
+            inv = 1.0 / np.sqrt(d2)
+            lx, ly, lz = vx * inv, vy * inv, vz * inv
+            scale = np.float32(p @ p) / d2
+        ndl = nx * lx + ny * ly + nz * lz
         diff = np.maximum(ndl, 0.0)
+        spec = np.zeros(h * w, np.float32)
+        if glossy.size:
+            lzg = lz if np.ndim(lz) == 0 else lz.ravel()[glossy]
+            ndl_g = ndl.ravel()[glossy]
+            ndh = np.clip((ndl_g + nz.ravel()[glossy]) / np.sqrt(2.0 + 2.0 * lzg), 0.0, 1.0)
+            spec[glossy] = np.where(ndl_g > 0, np.power(ndh, exponent), 0.0)
+        spec = spec.reshape(h, w)
         if fx.shadows is not None:
             vis = fxm.cast_shadows(maps.height, l, fx.shadows.max_distance)
             diff = diff * vis
@@ -156,7 +158,9 @@ def shade(maps: SurfaceMaps, directions: np.ndarray, scene: Scene, *, gains=None
         if scale is not None:
             diff = diff * scale
             spec = spec * scale
-        rad = maps.albedo * diff[..., None] + maps.ks * spec[..., None]
+        rad = maps.albedo * diff[..., None]
+        if glossy.size:
+            rad += maps.ks * spec[..., None]
         if gains is not None:
             rad *= gains[i].astype(np.float32)
         if ambient is not None:
@@ -165,25 +169,33 @@ def shade(maps: SurfaceMaps, directions: np.ndarray, scene: Scene, *, gains=None
     return out
 
 
-def expose(radiance: np.ndarray, scene: Scene, exposure: float, rng_noise=None) -> tuple[np.ndarray, np.ndarray]:
-    """Sensor: DN = radiance * exposure, noise, clipping, encoding. Returns uint16 and the clipped fraction."""
+def expose(radiance: np.ndarray, scene: Scene, exposure: float, rng_noise=None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Sensor: DN = radiance * exposure, noise, clipping, encoding (works in place on ``radiance``).
+
+    Returns the uint16 images and, when saturation is named, the clipped fraction per light.
+    """
     fx = scene.effects
-    dn = radiance * np.float32(exposure)
+    dn = radiance
+    dn *= np.float32(exposure)
     if fx.noise is not None:
         fxm.add_noise(dn, fx.noise, rng_noise)
     level = fxm.FULL_SCALE * (fx.saturation.level if fx.saturation is not None else 1.0)
-    over = dn > level
-    if fx.saturation is None and over.any() and scene.exposure != "auto":
-        raise ParameterError(
-            f"scene {scene.name!r}: exposure = {scene.exposure} overflows 16 bit in {over.mean():.2%} of "
-            "the samples; lower 'exposure' or name [effects.saturation]")
-    saturated = over.reshape(len(dn), -1).mean(axis=1)
+    saturated = None
+    if fx.saturation is not None:
+        saturated = (dn > level).reshape(len(dn), -1).mean(axis=1)
+    elif scene.exposure != "auto":
+        over = float(np.mean(dn > level))
+        if over > 0:
+            raise ParameterError(
+                f"scene {scene.name!r}: exposure = {scene.exposure} overflows 16 bit in {over:.2%} of "
+                "the samples; lower 'exposure' or name [effects.saturation]")
     np.clip(dn, 0.0, level, out=dn)
     if scene.encoding == "srgb":
         dn = fxm.srgb_encode(dn / fxm.FULL_SCALE) * np.float32(fxm.FULL_SCALE)
     if scene.channels == 1:
         dn = dn.mean(axis=-1, keepdims=True)
-    return np.rint(dn).astype(np.uint16), saturated
+    np.rint(dn, out=dn)
+    return dn.astype(np.uint16), saturated
 
 
 def auto_exposure(bound: float, scene: Scene) -> float:
@@ -213,6 +225,8 @@ def render_capture(scene: Scene, maps: SurfaceMaps, directions: np.ndarray, sour
         truth["light_positions"] = positions.astype(np.float64)
         if fx.near_lights.write_positions:
             meta["light_positions"] = positions.round(4).tolist()
+        if fx.near_lights.write_distance:
+            meta["sphere_distance"] = float(np.linalg.norm(positions, axis=1).mean())
     written = directions
     if fx.light_error is not None:
         written = perturb_directions(directions, fx.light_error, rng_for(seed, "light_error", *key))

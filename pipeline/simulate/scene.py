@@ -190,6 +190,7 @@ class NearLightsFx(_Model):
     distance: float = Field(1250.0, gt=0, description="light distance from the image centre, pixels")
     jitter: float = Field(0.0, ge=0, lt=0.5, description="relative spread of the distance")
     write_positions: bool = Field(True, description="write light_positions to capture.json")
+    write_distance: bool = Field(False, description="write sphere_distance (the mean distance) to capture.json")
 
 
 class VignettingFx(_Model):

@@ -97,6 +97,15 @@ def test_rotated_tile_is_the_big_scene_rotated():
     assert_allclose(own[1][keep], big_n[0][keep], atol=1e-5)
 
 
+def test_position_hints_error():
+    exact = render(small())
+    noisy = render(small(position_error=3.0, write_rotation_hints=False))
+    err = np.array([h["position"] for h in noisy.hints]) - np.array([h["position"] for h in exact.hints])
+    assert 0.3 < np.abs(err).max() < 15.0  # 12 draws of N(0, 3): within 5 sigma, not all tiny
+    assert all("rotation" not in h for h in noisy.hints)
+    assert [t.offset for t in noisy.tiles] == [t.offset for t in exact.tiles]  # the truth is unchanged
+
+
 def test_unknown_rotation_tile_refused():
     with pytest.raises(ParameterError, match=r"campaign.rotations names unknown tiles \['t99'\]"):
         render(small(rotations={"t99": 90.0}))

@@ -170,6 +170,9 @@ def test_near_lights_absent_is_uniform_present_follows_inverse_square():
             expected = E * 0.9 * (v[2] / np.sqrt(d2)) * (pos[i] @ pos[i]) / d2
             assert on.images[i, row, col, 0] == pytest.approx(expected, abs=0.51)
     assert np.ptp(on.images[1]) > 1000  # strongly non-uniform at 100 px
+    assert "sphere_distance" not in on.meta and "light_positions" not in off.meta
+    d = render(flat(effects={"near_lights": {"distance": 500.0, "write_distance": True}}))
+    assert d.meta["sphere_distance"] == pytest.approx(500.0)
 
 
 # --- vignetting ------------------------------------------------------------------------------
