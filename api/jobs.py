@@ -100,7 +100,7 @@ class _ThreadLogHandler(logging.Handler):
 
 
 def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, out: str, params: dict,
-                scheduler: str | None, job_function: str, heartbeat_seconds: float) -> str:
+                scheduler: str | None, job_function: str, heartbeat_seconds: float, export: bool = True) -> str:
     """Run one attempt of a job (on a dask worker). Returns the final status it wrote (or 'stale')."""
     try:
         from distributed import secede
@@ -162,10 +162,22 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
             steps_done = list(s.get(models.Job, job_id).steps_done or [])
         state["steps_done"] = steps_done
         options = dict(params)
-        run = load_function(job_function)
-        result = run(Path(campaign_dir), Path(out), options=options, scheduler=scheduler, progress=progress)
+        result = Path(out)
+        if _finished_result(result):
+            write({}, log="reusing the finished result of an earlier attempt")
+        else:
+            run = load_function(job_function)
+            share = 0.9 if export else 1.0
+            result = Path(run(Path(campaign_dir), result, options=options, scheduler=scheduler,
+                              progress=lambda f, s: progress(share * float(f), s)) or out)
+        if export:
+            progress(0.92, "export")
+            try:
+                export_result(result, result.parent / "export", title=Path(campaign_dir).parent.name)
+            except Exception as exc:  # the result stands without its static export
+                write({}, log=f"no static export: {type(exc).__name__}: {exc}", level="warning")
         status, message, level = "succeeded", "finished", "info"
-        values = {"progress": 1.0, "result_path": str(result or out), "error": None}
+        values = {"progress": 1.0, "result_path": str(result), "error": None}
     except JobStopped as exc:
         if exc.reason == "cancelled":
             status, message, level = "cancelled", "cancelled at step " + (state["step"] or "start"), "info"
@@ -197,6 +209,41 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
 
 
 # ------------------------------------------------------------------------------- the runner (service)
+
+
+def _finished_result(path: Path) -> bool:
+    if not path.exists():
+        return False
+    try:
+        from pipeline.io.result import open_result
+
+        open_result(path)
+        return True
+    except Exception:  # not (yet) a readable result: run the job
+        return False
+
+
+def export_result(result: Path, folder: Path, *, title: str) -> Path:
+    """The static export (IIIF level-0 tiles, manifest, erti.json, viewer) and its zip beside it."""
+    import tempfile
+    import zipfile
+
+    from pipeline.io.export_iiif import export_iiif
+    from pipeline.io.result import open_result
+
+    export_iiif(open_result(result), folder, overwrite=True, title=title)
+    fd, tmp = tempfile.mkstemp(dir=folder.parent, suffix=".zip.tmp")
+    os.close(fd)
+    try:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for path in sorted(folder.rglob("*")):
+                if path.is_file():
+                    zf.write(path, Path("export") / path.relative_to(folder))
+        os.replace(tmp, folder.parent / "export.zip")
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return folder
 
 
 class JobRunner:
@@ -288,7 +335,7 @@ class JobRunner:
                 future = self.client.submit(
                     execute_job, job.id, owner, self.settings.sqlalchemy_url, str(campaign_dir), str(out),
                     dict(job.params or {}), self.address, self.settings.job_function,
-                    max(self.settings.job_lease_seconds / 4, 0.2),
+                    max(self.settings.job_lease_seconds / 4, 0.2), bool(job.export),
                     key=f"tessera-job-{job.id}-{attempt}", pure=False)
                 self._futures[owner] = (job.id, future)
 

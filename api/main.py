@@ -6,6 +6,8 @@ Run it with ``tessera serve`` (or ``uvicorn --factory api.main:create_app``).
 from __future__ import annotations
 
 import logging
+import os
+import secrets
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
@@ -13,11 +15,25 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 
 from api.db import make_engine, make_sessionmaker, migrate
+from api.iiif import RendererCache
 from api.settings import Settings, load_settings
 from api.storage import Storage, UploadRefused
 from pipeline.errors import CaptureError, TesseraError
 
 logger = logging.getLogger(__name__)
+
+
+def _secret(settings: Settings) -> bytes:
+    """The key that signs viewer links: TESSERA_SECRET_KEY, else one kept in data_dir (made once)."""
+    if settings.secret_key is not None:
+        return settings.secret_key.get_secret_value().encode()
+    path = settings.data_dir / "secret-key"
+    if not path.exists():
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(secrets.token_hex(32))
+        os.chmod(tmp, 0o600)
+        os.replace(tmp, path)
+    return path.read_text().strip().encode()
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -33,6 +49,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.engine = engine
         app.state.sessionmaker = make_sessionmaker(engine)
         app.state.storage = Storage(settings.data_dir)
+        app.state.secret = _secret(settings)
+        app.state.renderers = RendererCache()
         app.state.runner = None
         if settings.run_jobs:
             from api.jobs import JobRunner

@@ -120,6 +120,7 @@ class Job(Base):
     campaign_id: Mapped[str] = mapped_column(ForeignKey("campaigns.id", ondelete="CASCADE"), index=True)
     status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
     params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    export: Mapped[int] = mapped_column(Integer, default=1)
     callback_url: Mapped[str | None] = mapped_column(String(2000), nullable=True)
     callback_state: Mapped[str | None] = mapped_column(String(200), nullable=True)
     progress: Mapped[float] = mapped_column(Float, default=0.0)

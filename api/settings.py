@@ -35,6 +35,9 @@ class Settings(BaseSettings):
     admin_key: SecretStr | None = Field(
         None, description="Key that may create institutions (header X-Admin-Key); unset: nobody can."
     )
+    secret_key: SecretStr | None = Field(
+        None, description="Signs viewer links; default: a random key kept in data_dir/secret-key."
+    )
     cors_origins: list[str] = Field(default_factory=list, description="Origins allowed by CORS (VRE front ends).")
 
     # upload limits

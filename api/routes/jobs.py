@@ -25,7 +25,7 @@ router = APIRouter(tags=["jobs"])
 
 def job_public(job: models.Job) -> JobPublic:
     return JobPublic(
-        id=job.id, campaign_id=job.campaign_id, status=job.status, params=job.params or {},
+        id=job.id, campaign_id=job.campaign_id, status=job.status, params=job.params or {}, export=bool(job.export),
         progress=float(job.progress or 0.0), step=job.step or "", steps_done=list(job.steps_done or []),
         attempts=job.attempts, cancel_requested=bool(job.cancel_requested), callback_url=job.callback_url,
         callback_state=job.callback_state, error=job.error, created_at=job.created_at,
@@ -95,7 +95,7 @@ def submit_job(campaign_id: str, body: JobCreate, institution: CurrentInstitutio
             "detail": f"the campaign cannot run: {len(problems)} problem(s) in its capture sets",
             "problems": problems})
     write_campaign_json(storage, institution, campaign)
-    job = models.Job(institution_id=institution.id, campaign_id=campaign.id, params=body.params,
+    job = models.Job(institution_id=institution.id, campaign_id=campaign.id, params=body.params, export=int(body.export),
                      callback_url=str(body.callback_url) if body.callback_url else None)
     session.add(job)
     session.flush()

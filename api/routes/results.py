@@ -1,5 +1,274 @@
-"""Results (placeholder until the IIIF part lands)."""
+"""Results of finished jobs: layers, the static export, a IIIF Image API server, the manifest, the viewer.
 
-from fastapi import APIRouter
+Everything here needs the institution's API key, except that a browser opening the viewer cannot
+send headers: ``POST /results/{id}/viewer-token`` gives a short-lived link (HMAC-signed for that one
+result); opening it sets a cookie scoped to the result's path so the viewer's own requests
+(``erti.json``, tiles) pass too.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import io
+import mimetypes
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Depends, HTTPException, Request, Response, Security
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
+from sqlalchemy import select
+
+from api import crud, models
+from api.deps import SessionDep, SettingsDep, api_key_header, get_current_institution
+from api.iiif import (
+    IMAGE_CONTEXT,
+    IIIFError,
+    LayerRenderer,
+    encode,
+    finish,
+    info_json,
+    layer_views,
+    parse_region,
+    parse_size,
+)
+from api.schemas.results import LayerPublic, ResultPublic, ResultsPublic
 
 router = APIRouter(prefix="/results", tags=["results"])
+
+TOKEN_SECONDS = 12 * 3600
+MAX_LAYER_BYTES = 256 * 1024**2
+
+
+def _sign(secret: bytes, job_id: str, expires: int) -> str:
+    return hmac.new(secret, f"{job_id}.{expires}".encode(), hashlib.sha256).hexdigest()[:40]
+
+
+def make_token(secret: bytes, job_id: str, seconds: int = TOKEN_SECONDS) -> tuple[str, int]:
+    expires = int(time.time()) + seconds
+    return f"{expires}.{_sign(secret, job_id, expires)}", expires
+
+
+def check_token(secret: bytes, job_id: str, token: str) -> bool:
+    expires, _, sig = token.partition(".")
+    if not expires.isdigit() or int(expires) < time.time():
+        return False
+    return hmac.compare_digest(sig, _sign(secret, job_id, int(expires)))
+
+
+def _cookie(job_id: str) -> str:
+    return f"tessera_viewer_{job_id}"
+
+
+def result_job(job_id: str, request: Request, session: SessionDep,
+               key: Annotated[str | None, Security(api_key_header)]) -> models.Job:
+    """The finished job behind a result: by API key (own jobs only) or by a viewer token for it."""
+    token = request.query_params.get("token") or request.cookies.get(_cookie(job_id))
+    has_key = bool(key) or request.headers.get("authorization", "").lower().startswith("bearer ")
+    if has_key or not token:
+        institution = get_current_institution(session, request, key)
+        job = crud.get_job(session, institution, job_id)
+    elif check_token(request.app.state.secret, job_id, token):
+        job = session.get(models.Job, job_id)
+        if job is None:
+            raise HTTPException(404, detail=f"job {job_id} not found")
+    else:
+        raise HTTPException(401, detail="invalid or expired viewer token: ask for a new one "
+                                        "(POST /results/{id}/viewer-token)")
+    if job.status != "succeeded" or not job.result_path:
+        raise HTTPException(409, detail=f"job {job_id} is {job.status}: its result exists once it has succeeded")
+    return job
+
+
+ResultJob = Annotated[models.Job, Depends(result_job)]
+
+
+def _result(request: Request, job: models.Job):
+    from pipeline.io.result import open_result
+
+    return request.app.state.renderers.get(("result", job.id), lambda: open_result(job.result_path))
+
+
+def _views(request: Request, job: models.Job) -> dict:
+    return request.app.state.renderers.get(("views", job.id),
+                                           lambda: {v.id: v for v in layer_views(_result(request, job))})
+
+
+def _renderer(request: Request, job: models.Job, layer: str) -> LayerRenderer:
+    views = _views(request, job)
+    if layer not in views:
+        raise HTTPException(404, detail=f"layer {layer!r} not found in result {job.id} "
+                                        f"(it has {', '.join(views)})")
+    return request.app.state.renderers.get(("layer", job.id, layer),
+                                           lambda: LayerRenderer(_result(request, job), views[layer]))
+
+
+def _base(request: Request, settings, job_id: str) -> str:
+    return f"{str(request.base_url).rstrip('/')}{settings.api_prefix}/results/{job_id}"
+
+
+def result_public(request: Request, settings, job: models.Job) -> ResultPublic:
+    res = _result(request, job)
+    base = _base(request, settings, job.id)
+    layers = []
+    for v in _views(request, job).values():
+        arr = res.array(v.array)
+        layers.append(LayerPublic(id=v.id, array=v.array, channels=list(v.channels), width=int(arr.shape[-1]),
+                                  height=int(arr.shape[-2]), levels=res.levels(v.array), dtype=str(arr.dtype),
+                                  info_url=f"{base}/iiif/{v.id}/info.json"))
+    keep = ("basis", "terms", "solver", "encoding", "bit_depth", "luminance_scale", "thresholds", "flag_bits",
+            "condition", "width", "height", "tessera_version")
+    return ResultPublic(id=job.id, job_id=job.id, campaign_id=job.campaign_id, created_at=job.finished_at,
+                        width=res.width, height=res.height, layers=layers,
+                        attrs={k: res.attrs[k] for k in keep if k in res.attrs},
+                        manifest_url=f"{base}/manifest.json", viewer_url=f"{base}/viewer/",
+                        export_url=f"{base}/export")
+
+
+@router.get("", response_model=ResultsPublic)
+def list_results(request: Request, session: SessionDep, settings: SettingsDep,
+                 institution: Annotated[models.Institution, Depends(get_current_institution)]) -> ResultsPublic:
+    jobs = session.scalars(select(models.Job).where(models.Job.institution_id == institution.id,
+                                                    models.Job.status == "succeeded")
+                           .order_by(models.Job.finished_at)).all()
+    data = []
+    for job in jobs:
+        try:
+            data.append(result_public(request, settings, job))
+        except Exception:  # a result removed from disk: leave it out of the list
+            continue
+    return ResultsPublic(data=data, count=len(data))
+
+
+@router.get("/{job_id}", response_model=ResultPublic)
+def read_result(job: ResultJob, request: Request, settings: SettingsDep) -> ResultPublic:
+    return result_public(request, settings, job)
+
+
+@router.get("/{job_id}/layers/{layer}")
+def download_layer(job: ResultJob, layer: str, request: Request, level: int = 0) -> Response:
+    """One layer (a result array, e.g. ``coefficients``) at one pyramid level, as a ``.npy`` file."""
+    from pipeline.errors import FormatError
+
+    res = _result(request, job)
+    if layer not in res.layers:
+        raise HTTPException(404, detail=f"layer {layer!r} not found in result {job.id} (it has "
+                                        f"{', '.join(res.layers)})")
+    try:
+        arr = res.array(layer, level)
+    except FormatError as exc:
+        raise HTTPException(404, detail=str(exc).split(": ", 1)[-1]) from None
+    if arr.nbytes > MAX_LAYER_BYTES:
+        raise HTTPException(413, detail=f"layer {layer!r} level {level} is {arr.nbytes} bytes: ask for a coarser "
+                                        "level (?level=N) or use the IIIF endpoint")
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(arr[...]), allow_pickle=False)
+    return Response(buf.getvalue(), media_type="application/octet-stream",
+                    headers={"Content-Disposition": f'attachment; filename="{layer}-{level}.npy"'})
+
+
+def _export_dir(job: models.Job) -> Path:
+    return Path(job.result_path).parent / "export"
+
+
+@router.get("/{job_id}/export")
+def download_export(job: ResultJob) -> FileResponse:
+    """The static export (IIIF level-0 tiles, manifest, erti.json, WebGL viewer) as one zip."""
+    path = Path(job.result_path).parent / "export.zip"
+    if not path.is_file():
+        raise HTTPException(404, detail=f"result {job.id} has no static export (the job ran with export=false "
+                                        "or the export failed: see the job's logs)")
+    return FileResponse(path, media_type="application/zip", filename=f"tessera-{job.id}.zip")
+
+
+@router.get("/{job_id}/manifest.json")
+def manifest(job: ResultJob, request: Request, settings: SettingsDep) -> JSONResponse:
+    """IIIF Presentation 3 manifest: one canvas, a Choice of every layer, each a live Image API 3 service."""
+    res = _result(request, job)
+    base = _base(request, settings, job.id)
+    canvas = f"{base}/canvas/1"
+    items = []
+    for v in _views(request, job).values():
+        r = _renderer(request, job, v.id)
+        items.append({"id": f"{base}/iiif/{v.id}/full/max/0/default.{v.fmt}", "type": "Image",
+                      "format": "image/jpeg" if v.fmt == "jpg" else "image/png",
+                      "width": r.width, "height": r.height, "label": {"en": [v.id]},
+                      "service": [{"id": f"{base}/iiif/{v.id}", "type": "ImageService3", "profile": "level1"}]})
+    body = {
+        "@context": "http://iiif.io/api/presentation/3/context.json",
+        "id": f"{base}/manifest.json",
+        "type": "Manifest",
+        "label": {"en": [f"tessera result {job.id}"]},
+        "metadata": [{"label": {"en": [k]}, "value": {"en": [str(res.attrs.get(k))]}}
+                     for k in ("basis", "encoding") if k in res.attrs],
+        "rendering": [{"id": f"{base}/viewer/", "type": "Text", "format": "text/html",
+                       "label": {"en": ["eRTI viewer (WebGL)"]}}],
+        "items": [{"id": canvas, "type": "Canvas", "width": res.width, "height": res.height,
+                   "items": [{"id": f"{canvas}/page/1", "type": "AnnotationPage", "items": [{
+                       "id": f"{canvas}/page/1/annotation/1", "type": "Annotation", "motivation": "painting",
+                       "body": {"type": "Choice", "items": items}, "target": canvas}]}]}],
+    }
+    return JSONResponse(body, media_type="application/ld+json")
+
+
+@router.get("/{job_id}/iiif/{layer}")
+def iiif_base(job: ResultJob, layer: str, request: Request) -> RedirectResponse:
+    _renderer(request, job, layer)
+    return RedirectResponse(f"{request.url.path}/info.json", status_code=303)
+
+
+@router.get("/{job_id}/iiif/{layer}/info.json")
+def iiif_info(job: ResultJob, layer: str, request: Request, settings: SettingsDep) -> JSONResponse:
+    r = _renderer(request, job, layer)
+    body = info_json(f"{_base(request, settings, job.id)}/iiif/{layer}", r.width, r.height, r.view.fmt)
+    return JSONResponse(body, media_type=f'application/ld+json;profile="{IMAGE_CONTEXT}"')
+
+
+@router.get("/{job_id}/iiif/{layer}/{region}/{size}/{rotation}/{quality}.{fmt}")
+def iiif_image(job: ResultJob, layer: str, region: str, size: str, rotation: str, quality: str, fmt: str,
+               request: Request) -> Response:
+    """IIIF Image API 3.0 image request, rendered from the result's pyramid."""
+    r = _renderer(request, job, layer)
+    try:
+        x, y, w, h = parse_region(region, r.width, r.height)
+        ow, oh = parse_size(size, w, h)
+        image = finish(r.render(x, y, w, h, ow, oh), rotation, quality)
+        data, media = encode(image, fmt)
+    except IIIFError as exc:
+        raise HTTPException(exc.status, detail=str(exc)) from None
+    return Response(data, media_type=media, headers={"Cache-Control": "private, max-age=3600"})
+
+
+@router.post("/{job_id}/viewer-token")
+def viewer_token(job: ResultJob, request: Request, settings: SettingsDep) -> dict:
+    """A link to the viewer that works in a browser for 12 hours (no header needed)."""
+    token, expires = make_token(request.app.state.secret, job.id)
+    return {"token": token, "expires_at": expires,
+            "url": f"{_base(request, settings, job.id)}/viewer/?token={token}"}
+
+
+@router.get("/{job_id}/viewer")
+def viewer_redirect(job: ResultJob, request: Request) -> RedirectResponse:
+    query = f"?{request.url.query}" if request.url.query else ""
+    return RedirectResponse(f"{request.url.path}/{query}", status_code=307)
+
+
+@router.get("/{job_id}/viewer/{path:path}")
+def viewer_file(job: ResultJob, path: str, request: Request, settings: SettingsDep) -> Response:
+    """The WebGL eRTI viewer of the static export, and the files it reads."""
+    root = _export_dir(job).resolve()
+    if not root.is_dir():
+        raise HTTPException(404, detail=f"result {job.id} has no viewer: the job ran with export=false or the "
+                                        "export failed (see the job's logs)")
+    target = (root / (path or "index.html")).resolve()
+    if not target.is_relative_to(root) or not target.is_file():
+        raise HTTPException(404, detail=f"{path!r} not found in the viewer of result {job.id}")
+    media = mimetypes.guess_type(target.name)[0] or "application/octet-stream"
+    response = FileResponse(target, media_type=media)
+    token = request.query_params.get("token")
+    if token and not path:
+        response.set_cookie(_cookie(job.id), token, max_age=TOKEN_SECONDS, httponly=True, samesite="strict",
+                            path=f"{settings.api_prefix}/results/{job.id}/")
+    return response

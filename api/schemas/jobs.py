@@ -11,6 +11,7 @@ JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 class JobCreate(BaseModel):
     params: dict[str, Any] = Field(default_factory=dict, description="Options passed to run_campaign.")
     callback_url: HttpUrl | None = Field(None, description="POSTed the job's status when it ends.")
+    export: bool = Field(True, description="Also write the static IIIF + viewer export (download).")
 
 
 class JobPublic(BaseModel):
@@ -19,6 +20,7 @@ class JobPublic(BaseModel):
     campaign_id: str
     status: JobStatus
     params: dict[str, Any]
+    export: bool
     progress: float = Field(description="Fraction done, 0..1.")
     step: str = Field(description="The step running now (or the last one).")
     steps_done: list[str]

@@ -45,7 +45,7 @@ def _wait_status(client, h, job_id, statuses, timeout=60):
 
 def test_job_runs_on_dask_and_reports_progress(ready):
     client, h, cid = ready
-    r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": {"steps": 4, "delay": 0.05}}, headers=h)
+    r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": {"steps": 4, "delay": 0.05}, "export": False}, headers=h)
     assert r.status_code == 202 and r.json()["status"] == "queued"
     assert r.headers["Location"] == f"{PREFIX}/jobs/{r.json()['id']}"
     job_id = r.json()["id"]

@@ -86,23 +86,29 @@ def _requests(w):
         ("GET", "/results/{job_id}/iiif/{layer}/{region}/{size}/{rotation}/{quality}.{fmt}"): (
             f"/results/{j}/iiif/rgb/full/max/0/default.png", {}),
         ("GET", "/results/{job_id}/layers/{layer}"): (f"/results/{j}/layers/rgb", {}),
+        ("GET", "/results/{job_id}/iiif/{layer}"): (f"/results/{j}/iiif/colour", {}),
+        ("POST", "/results/{job_id}/viewer-token"): (f"/results/{j}/viewer-token", {}),
+        ("GET", "/results/{job_id}/viewer"): (f"/results/{j}/viewer", {}),
+        ("GET", "/results/{job_id}/viewer/{path}"): (f"/results/{j}/viewer/index.html", {}),
     }
 
 
-def _routes(app):
+def _routes(app, with_params: bool = True):
+    """(METHOD, path) of every route, from the OpenAPI document (FastAPI nests included routers)."""
     out = set()
-    for r in app.routes:
-        if isinstance(r, APIRoute) and "{" in r.path:
-            for m in r.methods:
-                out.add((m, r.path.removeprefix(PREFIX)))
+    for path, methods in app.openapi()["paths"].items():
+        if ("{" in path) == with_params:
+            out.update((m.upper(), path.removeprefix(PREFIX)) for m in methods)
     return out
 
 
 def test_every_resource_route_is_covered(client, world):
-    # the table below must name every route with a path parameter, so none escapes the 404 test
+    # the table must name every route with a path parameter, so none escapes the 404 test
     table = set(_requests(world))
-    missing = _routes(client.app) - table
-    assert not missing, f"routes not covered by the isolation test: {sorted(missing)}"
+    routes = _routes(client.app)
+    assert len(routes) >= 25
+    assert not routes - table, f"routes not covered by the isolation test: {sorted(routes - table)}"
+    assert not table - routes, f"table names routes that do not exist: {sorted(table - routes)}"
 
 
 def test_other_institution_gets_404_on_every_route(client, world):
@@ -137,8 +143,8 @@ def test_missing_wrong_and_revoked_keys_are_401(client, world):
     routes = _requests(world)
     bad = {"none": {}, "wrong": {"X-API-Key": "tsk_000000000000_nope"}, "garbage": {"X-API-Key": "hello"},
            "bearer-wrong": {"Authorization": "Bearer tsk_000000000000_x"}}
-    plain = [("GET", "/campaigns"), ("POST", "/campaigns"), ("GET", "/jobs"), ("GET", "/institutions/me"),
-             ("POST", "/uploads"), ("OPTIONS", "/uploads")]
+    plain = sorted(_routes(client.app, with_params=False) - {("GET", "/health"), ("POST", "/institutions")})
+    assert len(plain) >= 9
     for label, headers in bad.items():
         for method, template in [r for r in routes if r in _routes(client.app)] + plain:
             path, kwargs = routes.get((method, template), (template, {}))

@@ -2,7 +2,7 @@
 
 Revision ID: 0001
 Revises: 
-Create Date: 2026-12-12 08:59:51.664065
+Create Date: 2026-12-12 09:08:28.548642
 """
 from alembic import op
 import sqlalchemy as sa
@@ -55,6 +55,7 @@ def upgrade() -> None:
     sa.Column('campaign_id', sa.String(length=32), nullable=False),
     sa.Column('status', sa.String(length=16), nullable=False),
     sa.Column('params', sa.JSON(), nullable=False),
+    sa.Column('export', sa.Integer(), nullable=False),
     sa.Column('callback_url', sa.String(length=2000), nullable=True),
     sa.Column('callback_state', sa.String(length=200), nullable=True),
     sa.Column('progress', sa.Float(), nullable=False),
