@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import partial
 
 import cv2
 import numpy as np
@@ -31,21 +32,46 @@ from pipeline.simulate.scene import Scene, SphereSpec
 from pipeline.simulate.surfaces import SurfaceMaps, add_sphere
 
 
-@dataclass
 class Tile:
-    """One tile of a campaign: its capture set and where it truly is in the big scene."""
+    """One tile of a campaign: its capture set and where it truly is in the big scene.
 
-    name: str
-    simulation: Simulation
-    offset: tuple[float, float]  # (x, y) of the (unrotated) tile origin in the big scene, pixels
-    rotation: float  # degrees, counter-clockwise as displayed
-    gain: float  # exposure gain of this tile
-    affine: np.ndarray  # (2, 3): tile (col, row, 1) -> big scene (col, row)
-    grid: tuple[int, int]  # (row, col) in the tile grid
+    The capture set is rendered on first access of :attr:`simulation` (and kept); the writer
+    renders, writes and releases one tile at a time, so a large campaign never holds every tile's
+    images in memory at once.
+    """
+
+    def __init__(self, name, offset, rotation, gain, affine, grid, factory, size, spheres):
+        self.name: str = name
+        self.offset: tuple[float, float] = offset  # (x, y) of the unrotated tile origin, pixels
+        self.rotation: float = rotation  # degrees, counter-clockwise as displayed
+        self.gain: float = gain  # exposure gain of this tile
+        self.affine: np.ndarray = affine  # (2, 3): tile (col, row, 1) -> big scene (col, row)
+        self.grid: tuple[int, int] = grid  # (row, col) in the tile grid
+        self.size: tuple[int, int] = size  # (height, width)
+        self.spheres: list[dict] = spheres  # the tile's calibration sphere(s), tile pixels
+        self._factory = factory
+        self._sim: Simulation | None = None
+
+    @property
+    def simulation(self) -> Simulation:
+        if self._sim is None:
+            self._sim = self._factory()
+        return self._sim
+
+    @property
+    def rendered(self) -> bool:
+        return self._sim is not None
+
+    def release(self) -> None:
+        """Drop the rendered images (they are rendered again, identically, on the next access)."""
+        self._sim = None
 
     @property
     def images(self) -> np.ndarray:
         return self.simulation.images
+
+    def __repr__(self) -> str:
+        return f"Tile({self.name!r}, offset={self.offset}, rotation={self.rotation}, gain={self.gain:.3f})"
 
 
 @dataclass
@@ -68,7 +94,7 @@ class Campaign:
         return [
             {"name": t.name, "path": t.name, "grid": list(t.grid), "offset": list(t.offset),
              "rotation": t.rotation, "gain": t.gain, "affine": t.affine.tolist(),
-             "size": list(t.simulation.shape), "spheres": t.simulation.info.get("spheres", [])}
+             "size": list(t.size), "spheres": t.spheres}
             for t in self.tiles
         ]
 
@@ -113,6 +139,13 @@ def _crop(big: SurfaceMaps, y: int, x: int, th: int, tw: int) -> SurfaceMaps:
     win = (slice(y, y + th), slice(x, x + tw))
     return SurfaceMaps(*(a[win].copy() for a in (big.height, big.normals, big.albedo, big.ks,
                                                   big.exponent, big.material)))
+
+
+def _render_tile(scene, maps, directions, source, name, exposure, gain, spheres, materials, extra):
+    sim = render_capture(scene, maps, directions, source, key=(name,), exposure=exposure, gain=gain,
+                         spheres=spheres, material_info=materials)
+    sim.info.update(extra)
+    return sim
 
 
 def render_campaign(scene: Scene) -> Campaign:
@@ -179,12 +212,11 @@ def render_campaign(scene: Scene) -> Campaign:
         if spec.exposure_spread > 0:
             gain = float(rng_for(scene.seed, "gain", name).uniform(1 - spec.exposure_spread,
                                                                    1 + spec.exposure_spread))
-        sim = render_capture(scene, maps, directions, source, key=(name,), exposure=exposure, gain=gain,
-                             spheres=spheres, material_info=mat["materials"])
-        sim.info.update(scene=scene.name, tile=name, offset=[x, y], rotation=theta,
-                        affine=affine.tolist(), size=[th, tw])
-        tiles.append(Tile(name=name, simulation=sim, offset=(float(x), float(y)), rotation=theta,
-                          gain=gain, affine=affine, grid=(r, c)))
+        factory = partial(_render_tile, scene, maps, directions, source, name, exposure, gain, spheres,
+                          mat["materials"], dict(scene=scene.name, tile=name, offset=[x, y], rotation=theta,
+                                                 affine=affine.tolist(), size=[th, tw]))
+        tiles.append(Tile(name=name, offset=(float(x), float(y)), rotation=theta, gain=gain,
+                          affine=affine, grid=(r, c), factory=factory, size=(th, tw), spheres=spheres))
         pos = np.array([x, y], float)
         if spec.position_error > 0:
             pos = pos + hint_rng.normal(0, spec.position_error, 2)
@@ -203,7 +235,7 @@ def render_campaign(scene: Scene) -> Campaign:
         "height": big.height[win].astype(np.float32),
         "materials": big.material[win].astype(np.uint8),
     }
-    capture_type = "free-hand" if scene.lights.kind == "free-hand" else tiles[0].simulation.info["source"]
+    capture_type = "free-hand" if scene.lights.kind == "free-hand" else plans[0][-1]
     info = {"scene": scene.name, "size": [big_h, big_w], "tiles": [rows, cols], "tile_size": [th, tw],
             "step": [step_y, step_x], "overlap": spec.overlap, "exposure": exposure,
             "effects": fx.named(), "encoding": scene.encoding, "materials": mat["materials"]}

@@ -81,8 +81,11 @@ def write_simulation(sim, out: str | Path, *, overwrite: bool = False) -> Path:
         if hasattr(sim, "tiles"):
             item.mkdir()
             for tile in sim.tiles:
+                was_rendered = tile.rendered
                 _write_capture_set(item / tile.name, tile.simulation)
                 _write_truth(item / tile.name / "truth", tile.simulation.truth, tile.simulation.info)
+                if not was_rendered:
+                    tile.release()  # one tile's images in memory at a time
             (item / "campaign.json").write_text(json.dumps(sim.campaign_json(), indent=2), encoding="utf-8")
             _write_truth(item / "truth", sim.truth, sim.info)
             (item / "truth" / "tiles.json").write_text(

@@ -58,6 +58,28 @@ def test_each_tile_its_own_lights_near_and_a_sphere(camp):
         assert d.min() >= 1250 * 0.92 - 1e-9 and d.max() <= 1250 * 1.08 + 1e-9
 
 
+def test_tiles_render_lazily_and_identically(tmp_path, monkeypatch):
+    import pipeline.simulate.writer as writer
+
+    camp = render(small())
+    assert not any(t.rendered for t in camp.tiles)  # nothing rendered until asked
+    first = camp.tiles[0].images.copy()
+    camp.tiles[0].release()
+    assert np.array_equal(camp.tiles[0].images, first)  # rendered again, identically
+    camp.tiles[0].release()
+    live = []
+    real = writer._write_capture_set
+
+    def counting(path, sim):
+        live.append(sum(t.rendered for t in camp.tiles))
+        return real(path, sim)
+
+    monkeypatch.setattr(writer, "_write_capture_set", counting)
+    write_simulation(camp, tmp_path / "c")
+    assert live == [1] * len(camp.tiles)  # the writer holds one tile's images at a time
+    assert not any(t.rendered for t in camp.tiles)
+
+
 def test_one_exposure_for_all_tiles(camp):
     assert len({t.simulation.info["exposure"] for t in camp.tiles}) == 1
     assert all(t.gain == 1.0 for t in camp.tiles)
@@ -95,6 +117,27 @@ def test_rotated_tile_is_the_big_scene_rotated():
     own = np.rot90(tile.simulation.truth["normals"], -1, axes=(1, 2))
     assert_allclose(own[0][keep], -big_n[1][keep], atol=1e-5)
     assert_allclose(own[1][keep], big_n[0][keep], atol=1e-5)
+
+
+def test_tile_at_any_angle_follows_its_affine():
+    camp = render(small(rotations={"t01": 30.0}))
+    tile = camp.tiles[1]
+    a, mats, big = tile.affine, tile.simulation.truth["materials"], camp.truth["materials"]
+    rows, cols = np.mgrid[:64, :64]
+    bc = a[0, 0] * cols + a[0, 1] * rows + a[0, 2]
+    br = a[1, 0] * cols + a[1, 1] * rows + a[1, 2]
+    ok = (bc >= 0) & (bc <= big.shape[1] - 1) & (br >= 0) & (br <= big.shape[0] - 1)
+    ok &= mats != MATERIAL_IDS["sphere"]
+    assert 0.8 < ok.mean() < 0.95  # a 30-degree tile pokes out of the frame at its corners
+    i, j = np.rint(br[ok]).astype(int), np.rint(bc[ok]).astype(int)
+    # material ids are sampled nearest, at the same points: they agree exactly
+    assert np.array_equal(big[i, j], mats[ok])
+    # normals are the big scene's turned by +30 degrees; where a pixel sits on a tessera (not on
+    # an edge where bilinear sampling mixes two tesserae) they agree to float precision
+    t = np.radians(30.0)
+    rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    pred = rot @ camp.truth["normals"][:2, i, j]
+    assert np.median(np.abs(pred - tile.simulation.truth["normals"][:2][:, ok])) < 1e-5
 
 
 def test_position_hints_error():
