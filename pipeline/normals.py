@@ -9,7 +9,8 @@
 
     Guard: the stationary point must be a maximum (``p0 < 0`` and ``4 p0 p1 - p2^2 > 0``, the
     Hessian negative definite), the denominator must not vanish (``4 p0 p1 - p2^2 >
-    1e-6 (p0^2 + p1^2 + p2^2)``) and ``lu0^2 + lv0^2 <= 1``. Elsewhere the fallback is the
+    1e-6 (p0^2 + p1^2 + p2^2)``), the quadratic terms must not be at rounding level
+    (``|(p0, p1, p2)| > 1e-4 (|p3| + |p4| + |p5|)``) and ``lu0^2 + lv0^2 <= 1``. Elsewhere the fallback is the
     Lambertian reading of the linear terms, ``N ~ (p3, p4, p5)`` (for ``L = rho N . l`` the PTM's
     gradient at the zenith is ``rho (Nx, Ny)`` and its value there ``rho Nz``), and
     ``(0, 0, 1)`` if that is not in the upper hemisphere; those pixels are reported.
@@ -49,7 +50,10 @@ def ptm_normals(coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     p0, p1, p2, p3, p4, p5 = (coef[:, i] for i in range(6))
     den = 4.0 * p0 * p1 - p2 * p2
     mag = p0 * p0 + p1 * p1 + p2 * p2
-    ok = (p0 < 0) & (den > 1e-6 * mag) & (mag > 0)
+    # quadratic terms at noise level against the linear and constant ones mean a flat pixel:
+    # the stationary point is then a ratio of rounding errors (hard case ``flat``)
+    lin_mag = np.abs(p3) + np.abs(p4) + np.abs(p5)
+    ok = (p0 < 0) & (den > 1e-6 * mag) & (mag > (1e-4 * lin_mag) ** 2) & (mag > 0)
     safe = np.where(ok, den, 1.0)
     lu0 = np.where(ok, (p2 * p4 - 2.0 * p1 * p3) / safe, 0.0)
     lv0 = np.where(ok, (p2 * p3 - 2.0 * p0 * p4) / safe, 0.0)

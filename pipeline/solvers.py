@@ -106,10 +106,16 @@ class Conditioning:
             raise ParameterError(f"rcond={self.rcond!r} must be in (0, 1) or None")
 
     def cutoff(self, n: int, k: int, dtype) -> float:
-        """The relative singular-value cut-off for an n x k system in ``dtype``."""
+        """The relative singular-value cut-off for an n x k system in ``dtype``.
+
+        Never below float32's: the layers are stored float32, so a direction float32 cannot
+        resolve (coefficients of 1e6 that cancel) is dropped even from a float64 fit; otherwise
+        the stored coefficients would relight with errors of percent (hard case ``coplanar``).
+        """
         if self.rcond is not None:
             return float(self.rcond)
-        return float(max(n, k) * np.finfo(dtype).eps)
+        eps = max(np.finfo(dtype).eps, np.finfo(np.float32).eps)
+        return float(max(n, k) * eps)
 
 
 @dataclass(frozen=True)
