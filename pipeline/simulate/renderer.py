@@ -254,9 +254,13 @@ def render_capture(scene: Scene, maps: SurfaceMaps, directions: np.ndarray, sour
         dmaps = fxm.distortion_maps(maps.shape, fx.distortion.k1, fx.distortion.k2)
         for i in range(n):
             radiance[i] = fxm.remap(radiance[i], dmaps)
-        info["distortion"] = {"k1": fx.distortion.k1, "k2": fx.distortion.k2,
-                              "centre": [(maps.shape[1] - 1) / 2, (maps.shape[0] - 1) / 2],
-                              "norm_radius": float(np.hypot((maps.shape[1] - 1) / 2, (maps.shape[0] - 1) / 2))}
+        cx, cy = (maps.shape[1] - 1) / 2, (maps.shape[0] - 1) / 2
+        f = float(np.hypot(cx, cy))
+        # the same model in OpenCV's terms (pipeline.lens.CameraModel): fx = fy = the half diagonal
+        info["distortion"] = {"k1": fx.distortion.k1, "k2": fx.distortion.k2, "centre": [cx, cy],
+                              "norm_radius": f,
+                              "camera_matrix": [[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]],
+                              "dist_coeffs": [fx.distortion.k1, fx.distortion.k2, 0.0, 0.0, 0.0]}
     images, saturated = expose(radiance, scene, exposure, rng_for(seed, "noise", *key))
     del radiance
     if fx.saturation is not None:

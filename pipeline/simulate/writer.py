@@ -60,7 +60,7 @@ def _finish(tmp_item: Path, out: Path, tmp_root: Path) -> Path:
     return out
 
 
-def write_simulation(sim, out: str | Path, *, overwrite: bool = False) -> Path:
+def write_simulation(sim, out: str | Path, *, overwrite: bool = False, progress=None) -> Path:
     """Write a :class:`Simulation` (one capture set) or a :class:`Campaign` (tiles) to ``out``.
 
     A simulation: ``out/`` holds ``image001.tif ...``, ``lights.lp``, ``capture.json`` and
@@ -68,6 +68,8 @@ def write_simulation(sim, out: str | Path, *, overwrite: bool = False) -> Path:
     ``materials.npy`` (H, W) uint8, ``lights.npy`` (N, 3), ... and ``truth.json``).
     A campaign: ``out/campaign.json``, one capture set per tile (``out/t00/`` ... each with its own
     ``truth/``), and ``out/truth/`` with the big scene's maps and ``tiles.json``.
+
+    ``progress``, if given, is called as ``progress(fraction, step)`` after each tile.
 
     Returns
     -------
@@ -80,12 +82,14 @@ def write_simulation(sim, out: str | Path, *, overwrite: bool = False) -> Path:
         item = tmp_root / "result"
         if hasattr(sim, "tiles"):
             item.mkdir()
-            for tile in sim.tiles:
+            for k, tile in enumerate(sim.tiles):
                 was_rendered = tile.rendered
                 _write_capture_set(item / tile.name, tile.simulation)
                 _write_truth(item / tile.name / "truth", tile.simulation.truth, tile.simulation.info)
                 if not was_rendered:
                     tile.release()  # one tile's images in memory at a time
+                if progress is not None:
+                    progress((k + 1) / len(sim.tiles), f"tile {tile.name}")
             (item / "campaign.json").write_text(json.dumps(sim.campaign_json(), indent=2), encoding="utf-8")
             _write_truth(item / "truth", sim.truth, sim.info)
             (item / "truth" / "tiles.json").write_text(

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import logging
+import sys
 import time
 import tomllib
 from pathlib import Path
@@ -10,8 +10,6 @@ from pathlib import Path
 import typer
 
 from pipeline.errors import ParameterError
-
-log = logging.getLogger(__name__)
 
 
 def _parse_set(items: list[str]) -> dict:
@@ -59,7 +57,15 @@ def register(app) -> None:
         sc = load_scene(scene, overrides or None)
         t0 = time.perf_counter()
         result = render(sc)
-        path = write_simulation(result, out, overwrite=overwrite)
+        if hasattr(result, "tiles") and sys.stderr.isatty():
+            from rich.progress import Progress
+
+            with Progress(transient=True) as bar:
+                task = bar.add_task("rendering tiles", total=1.0)
+                path = write_simulation(result, out, overwrite=overwrite,
+                                        progress=lambda f, step: bar.update(task, completed=f, description=step))
+        else:
+            path = write_simulation(result, out, overwrite=overwrite)
         if hasattr(result, "tiles"):
             n = sum(len(t.simulation.images) for t in result.tiles)
             typer.echo(f"wrote campaign {sc.name!r}: {len(result.tiles)} tiles, {n} images -> {path} "

@@ -168,3 +168,10 @@ def test_write_campaign(tmp_path, camp):
         assert len(cs) == 12 and cs.meta.source == "free-hand" and len(cs.meta.spheres) == 1
         assert cs.meta.light_positions is not None
         assert (out / t["path"] / "truth" / "normals.npy").is_file()
+
+
+def test_write_reports_progress(tmp_path):
+    seen = []
+    write_simulation(render(small()), tmp_path / "p", progress=lambda f, step: seen.append((f, step)))
+    assert [s for _, s in seen] == [f"tile t{r}{c}" for r in range(2) for c in range(3)]
+    assert seen[-1][0] == 1.0 and all(a < b for (a, _), (b, _) in zip(seen, seen[1:]))

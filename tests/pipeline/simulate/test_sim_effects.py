@@ -212,6 +212,13 @@ def test_distortion_moves_points_radially():
     assert np.linalg.norm(expected - np.array([69.0, 10.0])) > 4  # the effect is large ...
     assert_allclose(got, expected, atol=0.35)  # ... and where the model puts it (disc of r = 4 px)
     assert on.info["distortion"]["k1"] == k1 and "distortion" not in off.info
+    # the truth states the model in OpenCV's terms: undistorting the seen point gives the true one
+    import cv2
+
+    d = on.info["distortion"]
+    back = cv2.undistortPoints(got.reshape(1, 1, 2), np.array(d["camera_matrix"]), np.array(d["dist_coeffs"]),
+                               P=np.array(d["camera_matrix"])).ravel()
+    assert_allclose(back, [69.0, 10.0], atol=0.35)  # the centroid's own error, mapped back
 
 
 # --- misregistration -------------------------------------------------------------------------
