@@ -116,6 +116,8 @@ def mse_for_params(
     params : sequence of RenderParams
     lights : sequence of int, optional
         Indices of the capture's lights to compare (default: all).
+        With near lights (``light_positions`` in capture.json) each pixel gets its own direction
+        and the rendering is multiplied by the light's relative irradiance (the fit divided by it).
     block_rows : int
         Rows of result layers read at a time when they do not fit in ``layer_budget`` bytes.
     progress : callable(fraction, step), optional
@@ -139,26 +141,38 @@ def mse_for_params(
     blocks = list(_row_blocks(result, block_rows, layer_budget))
     if len(blocks) == 1:
         cached = blocks[0][1]()
+    positions = capture.meta.light_positions
     for step, i in enumerate(indices):
         image = capture.read(i)
         observed = np.moveaxis(image, -1, 0).astype(np.float64) / full  # (C, row, col)
-        light = capture.lights[i]
         for rows, load in blocks:
             layers = cached if cached is not None else load()
-            _accumulate(acc, params, layers, light, observed[:, rows].astype(np.float32), factor)
+            light, falloff = capture.lights[i], None
+            if positions:
+                # near lights, as the fit saw them: per-pixel directions, and samples divided by the
+                # relative irradiance, so the rendering is multiplied by it to compare with the photo
+                from pipeline.lights import near_light_field
+
+                fld = near_light_field(np.asarray(positions[i:i + 1], dtype=np.float64), capture.shape, rows,
+                                       vignetting_focal=capture.meta.focal_length_px, dtype=np.float64)
+                light, falloff = fld.directions[0], fld.falloff[0]
+            _accumulate(acc, params, layers, light, observed[:, rows].astype(np.float32), factor, falloff)
         if progress is not None:
             progress((step + 1) / len(indices), f"image {step + 1}/{len(indices)}")
     return acc.values()
 
 
-def _accumulate(acc: MSEAccumulator, params, layers, light, obs: np.ndarray, factor: float) -> None:
+def _accumulate(acc: MSEAccumulator, params, layers, light, obs: np.ndarray, factor: float,
+                falloff: np.ndarray | None = None) -> None:
     """Add one block of one image to every curve (eq. 4.8 as :func:`pipeline.render.compose`, in float32).
 
     The light-dependent factors are computed once per (alpha, specular) and the gloss once per gloss
     setting; each parameter set then costs a few array operations. Renderings are >= 0 already
     (every term is), so only the upper clip (saturation) is applied.
     """
-    weight = (np.asarray(layers["rgb"], dtype=np.float32) * np.float32(factor))  # (3, row, col)
+    weight = np.asarray(layers["rgb"], dtype=np.float32) * np.float32(factor)  # (3, row, col)
+    if falloff is not None:
+        weight = weight * falloff.astype(np.float32)[np.newaxis]
     grey = obs.shape[0] == 1
     terms: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
     glosses: dict[tuple, np.ndarray | None] = {}

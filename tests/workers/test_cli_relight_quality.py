@@ -189,3 +189,34 @@ def test_fast_mse_matches_the_rendering_kernel(case):
                              for s in case["lights"]])
         # float32 arithmetic on values <= 1: relative agreement 1e-4 of MSE values >= 1e-6
         assert value == pytest.approx(mse_erti(photos, rendered), rel=1e-4)
+
+
+def test_near_lights_are_rendered_per_pixel_with_falloff(case, tmp_path):
+    # photos lit by near lights (positions in capture.json): each pixel sees its own direction and
+    # an inverse-square falloff. MSE at the true parameters is rounding only; rendering them as
+    # distant lights instead (positions dropped) is clearly worse.
+    from pipeline.io.capture import open_capture
+    from pipeline.io.result import open_result
+    from pipeline.lights import near_light_field
+    from workers.quality import default_params, mse_for_params
+
+    layers = case["layers"]
+    dirs = case["lights"][:10]
+    positions = dirs * 60.0  # 60 pixels away: strong per-pixel variation over a 40 x 32 image
+    fld = near_light_field(positions, (H, W), dtype=np.float64)
+    truth = RenderParams(gloss_scale=float(layers["g2"].max()), gloss_classes=(1,), **TRUE)
+    photos = [np.clip(np.rint(np.moveaxis(relight(layers, fld.directions[i], truth).astype(np.float64)
+                                          * fld.falloff[i][None], 0, -1) * SCALE * 0.5), 0, 65535).astype(np.uint16)
+              for i in range(len(dirs))]
+    meta = {"source": "free-hand", "encoding": "linear", "light_positions": positions.tolist()}
+    near_cap = write_capture(tmp_path / "near", photos, fld.directions[:, H // 2, W // 2], meta=meta)
+    far_cap = write_capture(tmp_path / "far", photos, fld.directions[:, H // 2, W // 2],
+                            meta={"source": "free-hand", "encoding": "linear"})
+    res = open_result(case["res"])
+    # the photos were made at half the result's scale: render with kd and ks halved, ka = 0
+    p = default_params(res, kd=TRUE["kd"] * 0.5, ks=TRUE["ks"] * 0.5, alpha=TRUE["alpha"])
+    near = mse_for_params(open_capture(near_cap), res, [p], block_rows=9, layer_budget=0)[0]
+    far = mse_for_params(open_capture(far_cap), res, [p])[0]
+    # 16-bit rounding alone gives ~2e-11; float32 rendering adds less than that
+    assert near < 1e-9
+    assert far > 1000 * near
