@@ -116,3 +116,17 @@ def test_presets_render_small(preset):
     sim = render(scene)
     assert sim.images.dtype == np.uint16 and sim.images.max() > 1000
     assert np.all(np.isfinite(sim.truth["normals"]))
+
+
+def test_mosaic_classes_separate_on_mean_luminance():
+    # thesis section 4.4: the MV histogram of a mosaic has one peak per class (glossy, gold, matte)
+    sim = render(load_scene("mosaic-classes", {"size": [128, 128]}))
+    m = sim.images.astype(np.float32).mean(axis=-1)
+    mv = (m / m.max()).mean(axis=0)
+    mats = sim.truth["materials"]
+    glass = mv[mats == MATERIAL_IDS["glass"]]
+    gold = mv[mats == MATERIAL_IDS["gold"]]
+    matte = mv[np.isin(mats, [MATERIAL_IDS["stone"], MATERIAL_IDS["grout"]])]
+    # 98th percentile of one class below the 2nd of the next: the cuts fall in clear gaps
+    assert np.percentile(glass, 98) < np.percentile(gold, 2)
+    assert np.percentile(gold, 98) < np.percentile(matte, 2)
