@@ -413,9 +413,11 @@ def _write_outputs(report: QualityReport, out_dir: Path) -> None:
                     w.writerow([f"{curves[0].x[k]:g}"] + [f"{c.mse[k]:.9g}" for c in curves])
             fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
             for c in curves:
-                ax.plot(c.x, c.mse, "--" if c.name == "ptm" else "-", label=c.name)
-                m = c.minimum
-                ax.plot([m.x], [m.y], "o", color=ax.lines[-1].get_color())
+                constant = bool(np.all(c.mse == c.mse[0]))
+                ax.plot(c.x, c.mse, "--" if constant else "-", label=c.name)
+                if not constant:  # mark the minimum of each curve that depends on the swept parameter
+                    m = c.minimum
+                    ax.plot([m.x], [m.y], "o", color=ax.lines[-1].get_color())
             ax.set_xlabel(x_name)
             ax.set_ylabel("MSE_eRTI (full range = 1)")
             ax.set_title(f"MSE_eRTI against {x_name} ({stage} stage)")
