@@ -2,7 +2,8 @@
 
 A client creates an upload with ``POST /uploads`` (headers ``Upload-Length`` and ``Upload-Metadata``
 with base64 values of ``campaign`` (id), ``tile`` (name), ``filename`` and optionally ``sha256`` (hex
-of the whole file)), then sends the bytes with ``PATCH`` (``Upload-Offset``, content type
+of the whole file) and ``archive`` (``1``: the file is a zip / tar of the tile's capture set, checked
+and unpacked into the tile when complete)), then sends the bytes with ``PATCH`` (``Upload-Offset``, content type
 ``application/offset+octet-stream``, optional ``Upload-Checksum: sha1|sha256|md5 <base64>`` of the
 chunk). After a cut connection, ``HEAD`` gives the offset the server has, and the client continues
 from there: bytes that arrived before the cut are kept (unless the chunk carried a checksum, then
@@ -26,7 +27,7 @@ from starlette.requests import ClientDisconnect
 from api import crud, models
 from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
 from api.routes.files import commit_files
-from api.storage import StoredFile, UploadRefused, check_file_name
+from api.storage import StoredFile, UploadRefused, check_file_name, stage_archive
 
 router = APIRouter(prefix="/uploads", tags=["uploads"])
 
@@ -78,10 +79,11 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
     if not length.isdigit():
         raise HTTPException(400, detail="send header Upload-Length with the file's size in bytes "
                                         "(deferred lengths are not supported)")
-    if int(length) > settings.max_file_bytes:
-        raise HTTPException(413, detail=f"Upload-Length {length} is larger than the limit of "
-                                        f"{settings.max_file_bytes} bytes")
     meta = parse_metadata(request.headers.get("upload-metadata", ""))
+    archive = meta.get("archive", "").lower() in ("1", "true", "yes")
+    limit = settings.max_request_bytes if archive else settings.max_file_bytes
+    if int(length) > limit:
+        raise HTTPException(413, detail=f"Upload-Length {length} is larger than the limit of {limit} bytes")
     missing = [k for k in ("campaign", "tile", "filename") if not meta.get(k)]
     if missing:
         raise HTTPException(400, detail=f"Upload-Metadata lacks {', '.join(missing)} (base64 values)")
@@ -96,12 +98,12 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
     if sha is not None and (len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha)):
         raise HTTPException(400, detail="Upload-Metadata sha256 must be 64 hex digits")
     upload = models.Upload(institution_id=institution.id, tile_id=tile.id, filename=name, length=int(length),
-                           sha256=sha)
+                           sha256=sha, archive=int(archive))
     session.add(upload)
     session.flush()
     storage.upload_part(upload.id).touch()
     session.commit()
-    location = f"{request.url.path.rstrip('/')}/{upload.id}"
+    location = f"{str(request.url).split('?')[0].rstrip('/')}/{upload.id}"
     return Response(status_code=201, headers=_tus_headers(Location=location, **{"Upload-Offset": "0"}))
 
 
@@ -200,8 +202,20 @@ def _finish(session, storage, settings, institution, upload: models.Upload) -> N
                                         "the upload was reset to offset 0, send it again")
     tile = session.get(models.Tile, upload.tile_id)
     campaign = session.get(models.Campaign, tile.campaign_id)
-    staged = StoredFile(upload.filename, part, upload.length, sha)
-    commit_files(session, storage, settings, institution, campaign, tile, [staged])
+    if upload.archive:
+        try:
+            staged = stage_archive(storage, part, upload.filename, max_bytes=settings.max_archive_bytes,
+                                   max_ratio=settings.max_archive_ratio, max_members=settings.max_archive_members,
+                                   max_file_bytes=settings.max_file_bytes)
+        except UploadRefused as exc:
+            session.delete(upload)
+            session.commit()
+            part.unlink(missing_ok=True)
+            raise HTTPException(exc.status, detail=f"{exc} (the upload was deleted)") from None
+        part.unlink(missing_ok=True)
+    else:
+        staged = [StoredFile(upload.filename, part, upload.length, sha)]
+    commit_files(session, storage, settings, institution, campaign, tile, staged)
     upload.completed_at = datetime.now(timezone.utc)
     session.commit()
 

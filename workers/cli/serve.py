@@ -1,5 +1,79 @@
-"""`tessera serve` (not yet implemented: registered by the module that implements it)."""
+"""``tessera serve``: the FastAPI service (REST API under /api/v1, OpenAPI at /docs)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+from pathlib import Path
+
+import typer
+
+logger = logging.getLogger(__name__)
 
 
-def register(app) -> None:
-    """Add this subcommand to the Typer app."""
+def _admin_key(data_dir: Path) -> tuple[str, Path | None]:
+    """TESSERA_ADMIN_KEY, else a key kept in ``data_dir/admin-key`` (made on first start)."""
+    key = os.environ.get("TESSERA_ADMIN_KEY")
+    if key:
+        return key, None
+    path = data_dir / "admin-key"
+    if not path.exists():
+        data_dir.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(secrets.token_urlsafe(32))
+        os.chmod(tmp, 0o600)
+        os.replace(tmp, path)
+    return path.read_text().strip(), path
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``serve`` to the Typer app."""
+
+    @app.command("serve")
+    def serve(
+        host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on."),
+        port: int = typer.Option(8000, "--port", min=1, max=65535, help="Port to listen on."),
+        database_url: str = typer.Option(None, "--database-url",
+                                         help="SQLAlchemy URL (default: SQLite file tessera.db in --data-dir)."),
+        data_dir: Path = typer.Option(Path("tessera-data"), "--data-dir", help="Uploads, results, SQLite file."),
+        scheduler: str = typer.Option(None, "--scheduler",
+                                      help="dask scheduler address (default: start a LocalCluster)."),
+        cluster_workers: int = typer.Option(None, "--cluster-workers", min=1,
+                                            help="LocalCluster workers (default: one per core)."),
+        threads: bool = typer.Option(False, "--threads",
+                                     help="LocalCluster with worker threads instead of processes."),
+        cors_origin: list[str] = typer.Option([], "--cors-origin", help="Origin allowed by CORS (repeat)."),
+        log_level: str = typer.Option("info", "--log-level", help="uvicorn log level."),
+    ) -> None:
+        """Start the service: upload capture sets, run campaigns on dask, fetch IIIF results and the viewer.
+
+        Institutions are created with the admin key (header X-Admin-Key): TESSERA_ADMIN_KEY, or the key
+        kept in DATA_DIR/admin-key. Every other setting can also come from TESSERA_* variables.
+        """
+        import uvicorn
+
+        from api.main import create_app
+        from api.settings import Settings
+        from pipeline.errors import ParameterError
+
+        data_dir = data_dir.resolve()
+        key, key_file = _admin_key(data_dir)
+        overrides = {"data_dir": data_dir, "admin_key": key}
+        for name, value in (("database_url", database_url), ("scheduler", scheduler),
+                            ("cluster_workers", cluster_workers)):
+            if value is not None:
+                overrides[name] = value
+        if threads:
+            overrides["cluster_processes"] = False
+        if cors_origin:
+            overrides["cors_origins"] = list(cors_origin)
+        try:
+            settings = Settings(**overrides)
+        except ValueError as exc:
+            raise ParameterError(f"tessera serve: bad setting: {exc}") from None
+        shown = "localhost" if host in ("0.0.0.0", "::") else host
+        typer.echo(f"tessera service on http://{shown}:{port}{settings.api_prefix} (docs: http://{shown}:{port}/docs)")
+        typer.echo(f"data in {data_dir}; database {settings.sqlalchemy_url.split('@')[-1]}")
+        typer.echo("admin key: " + (f"in {key_file}" if key_file else "from TESSERA_ADMIN_KEY"))
+        uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, timeout_graceful_shutdown=20)
