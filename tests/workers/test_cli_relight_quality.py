@@ -220,3 +220,39 @@ def test_near_lights_are_rendered_per_pixel_with_falloff(case, tmp_path):
     # 16-bit rounding alone gives ~2e-11; float32 rendering adds less than that
     assert near < 1e-9
     assert far > 1000 * near
+
+
+def test_relight_of_a_real_fit_matches_held_out_photos(tmp_path, run_cli):
+    # the whole chain on the simulator: a matte mosaic (stone only: no gloss, so the PTM is the
+    # right model), 40 of 48 dome lights fitted by FIT's fit_stack, `tessera relight --render ptm`
+    # at the 8 held-out lights compared with the photos taken there
+    from pipeline.fit import FitOptions, fit_stack
+    from pipeline.quality import psnr
+    from pipeline.simulate import load_scene, render
+
+    sim = render(load_scene("mosaic", {"size": [64, 64], "surface": {"mix": {"stone": 1.0}}}))
+    images, lights = sim.images, sim.lights
+    hold = np.arange(len(lights)) % 6 == 5
+    layers, info = fit_stack(images[~hold], lights[~hold], options=FitOptions(encoding="linear"), return_info=True)
+    attrs = {"basis": "ptm", "terms": info["terms"], "luminance_scale": info["scale"], "bit_depth": 16,
+             "encoding": "linear", "lights": lights[~hold].tolist()}
+    res = write_result(tmp_path / "res.zarr", layers, attrs)
+    ours, mirrored = [], []
+    for i in np.nonzero(hold)[0]:
+        out = tmp_path / f"relit{i}.tif"
+        code, _, err = run_cli("relight", res, "--light", *lights[i], "--out", out, "--render", "ptm")
+        assert code == 0, err
+        img = tifffile.imread(out)
+        # units: the image is the kernel's rendering times the luminance scale, rounded
+        kernel = np.moveaxis(relight(layers, lights[i], RenderParams(mode="ptm")), 0, -1) * info["scale"]
+        assert np.abs(img - np.clip(np.rint(kernel.astype(np.float64)), 0, 65535)).max() <= 1
+        photo = images[i].astype(np.float64) / 65535
+        ours.append(psnr(np.mean((img / 65535 - photo) ** 2)))
+        flip = lights[i] * [-1, -1, 1]  # a light-axis mistake would look like this
+        wrong = np.clip(np.moveaxis(relight(layers, flip, RenderParams(mode="ptm")), 0, -1) * info["scale"], 0, 65535)
+        mirrored.append(psnr(np.mean((wrong / 65535 - photo) ** 2)))
+    print("held-out PSNR (dB):", np.round(ours, 2), "mirrored light:", np.round(mirrored, 2))
+    # measured 22-35 dB (median 31.5; plain least squares gives the same, the PTM's own limit on
+    # tilted tesserae); the bounds are a few dB below, the mirrored light is ~8 dB worse
+    assert min(ours) > 20.0 and np.median(ours) > 28.0
+    assert np.median(ours) > np.median(mirrored) + 4.0
