@@ -16,12 +16,13 @@ GROUT, STONE, GLASS, GOLD = 0, 1, 2, 3
 
 def simulated_result(path: Path, *, size=(97, 131), seed: int = 1) -> tuple[Path, np.ndarray]:
     """Simulate, fit and write a mosaic result; returns its path and the true material map (Y, X)."""
-    from pipeline.fit import fit_stack
+    from pipeline.fit import FitOptions, fit_stack
     from pipeline.io.result import write_result
     from pipeline.simulate import load_scene, render
 
     sim = render(load_scene("mosaic", {"size": list(size), "seed": seed}))
-    layers, info = fit_stack(sim.images, sim.lights, return_info=True)
+    encoding = sim.meta["encoding"]  # the preset renders linear radiance
+    layers, info = fit_stack(sim.images, sim.lights, options=FitOptions(encoding=encoding), return_info=True)
     attrs = {
         "lights": np.asarray(sim.lights).tolist(),
         "light_positions": None,
@@ -30,7 +31,7 @@ def simulated_result(path: Path, *, size=(97, 131), seed: int = 1) -> tuple[Path
         "solver": info["options"].solver,
         "luminance_scale": float(info["scale"]),
         "bit_depth": 16,
-        "encoding": "linear",
+        "encoding": encoding,
         "params": {"scene": "mosaic", "size": list(size)},
         "thresholds": [float(t) for t in info["thresholds"]],
         "gloss_classes": None,

@@ -1,0 +1,238 @@
+"""The WebGL eRTI viewer in headless Chromium: it draws, relights (eq. 4.8), reacts to every control.
+
+Screenshots go to $TESSERA_TEST_ARTIFACTS (default test-artifacts/) as viewer-*.png.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from pipeline.io.export_common import decode_image
+from pipeline.io.export_iiif import tile_regions
+from pipeline.render import RenderParams, relight
+from tests.pipeline.io.export_helpers import GOLD, STONE
+from tests.viewer.conftest import SIZE, TILE, erti_meta
+
+pytestmark = pytest.mark.browser
+
+H, W = SIZE
+# lights within 14 degrees of the camera axis: a tessera tilted by up to 6 degrees (the preset) mirrors
+# one of them towards the camera, while a matte stone's cosine changes by 3 % at most
+NEAR_AXIS = [(r * np.cos(a + r * 9), r * np.sin(a + r * 9)) for r in (0.08, 0.16, 0.24)
+             for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
+
+
+def _save(artifacts_dir, name, image):
+    Image.fromarray(np.asarray(image, np.uint8)).save(artifacts_dir / f"viewer-{name}.png")
+
+
+def _level0(folder, layer, meta):
+    """A layer at full resolution, reassembled from its level-0 tiles (what the browser receives)."""
+    fmt = meta["layers"][layer]["format"]
+    out = None
+    for x, y, w, h, ws, hs in tile_regions(W, H, TILE, 1):
+        tile = decode_image(folder / "iiif" / layer / f"{x},{y},{w},{h}" / f"{ws},{hs}" / "0" / f"default.{fmt}")
+        if out is None:
+            out = np.zeros((H, W) + tile.shape[2:], np.uint8)
+        out[y : y + h, x : x + w] = tile
+    return out
+
+
+def test_canvas_shows_the_relit_mosaic(open_page, artifacts_dir):
+    v = open_page()
+    shot = v.canvas()
+    _save(artifacts_dir, "overhead", shot)
+    img = v.in_image(shot)
+    assert img.std() > 15  # tesserae, grout and gold: far from a flat colour
+    background = np.all(np.abs(img - 18) < 3, axis=-1)  # the clear colour 0.07 * 255
+    assert background.mean() < 0.01 and img.mean() > 20
+    assert not v.errors
+
+
+def test_moving_the_light_lights_up_gold_much_more_than_stone(open_page, exported, artifacts_dir):
+    _, materials, _ = exported
+    gold, stone = materials == GOLD, materials == STONE
+    # the glossy end of the art historians' ranges for mosaics (table 5.2: kd 0.8-1.5, ks 0.65-0.9)
+    v = open_page("panel=0&kd=0.8&ks=0.9")
+
+    def sweep(layer):
+        v.set(layer=layer)
+        frames, shots = [], []
+        for lu, lv in NEAR_AXIS:
+            v.set(lu=float(lu), lv=float(lv))
+            shots.append(v.canvas())
+            frames.append(v.in_image(shots[-1]).mean(axis=-1))
+        frames = np.stack(frames)
+        return frames.max(axis=0) - frames.min(axis=0), shots  # how much each pixel changes
+
+    change, shots = sweep("erti")
+    gap = np.full((shots[0].shape[0], 8, 3), 255, np.uint8)
+    _save(artifacts_dir, "light-moves", np.concatenate([shots[0], gap, shots[8], gap, shots[15]], axis=1))
+    ptm_change, _ = sweep("ptm")
+    ratio = change[gold].mean() / change[stone].mean()
+    ptm_ratio = ptm_change[gold].mean() / ptm_change[stone].mean()
+    # measured (and reproduced with pipeline.render): gold changes by 34 gray levels, stone by 12
+    # (ratio 2.8); in the plain PTM rendering both change alike (ratio 1.2): the gloss term makes it
+    assert ratio > 2.2, (change[gold].mean(), change[stone].mean())
+    assert change[gold].mean() > 15  # gray levels: visible, not just measurable
+    assert ptm_ratio < 1.6 and ratio > 1.6 * ptm_ratio, (ratio, ptm_ratio)
+
+
+def test_viewer_computes_eq_4_8_like_pipeline_render(open_page, exported, artifacts_dir):
+    folder, _, res = exported
+    meta = erti_meta(exported)
+    params = dict(lu=0.25, lv=0.15, kd=1.2, ks=0.8, ka=0.05, alpha=60.0)
+    for model in ("phong", "blinn"):
+        v = open_page(f"panel=0&x={W / 2}&y={H / 2}&z=1&model={model}&gloss=g2", viewport=(W, H))
+        v.set(**params)
+        shot = v.canvas().astype(np.float64)
+        # the layers as the browser gets them, dequantised
+        coef = np.zeros((6, H, W))
+        for p in meta["planes"]:
+            t = _level0(folder, p["layer"], meta)[..., p["channel"]] / 255.0
+            coef[p["index"]] = (t - p["bias"]) * p["scale"]
+        layers = {
+            "coefficients": coef,
+            "rgb": np.moveaxis(_level0(folder, "colour", meta) / 255.0 * meta["layers"]["colour"]["max"], -1, 0),
+            "normals": np.moveaxis(_level0(folder, "normals", meta) / 255.0 * 2 - 1, -1, 0),
+            "g2": _level0(folder, "g2", meta) / 255.0,  # G / max G
+        }
+        light = (params["lu"], params["lv"], np.sqrt(1 - params["lu"] ** 2 - params["lv"] ** 2))
+        rp = RenderParams(kd=params["kd"], ks=params["ks"], ka=params["ka"], alpha=params["alpha"],
+                          gloss="g2", specular=model, gloss_scale=1.0)
+        value = np.clip(res.attrs["luminance_scale"] / 65535.0 * relight(layers, light, rp), 0, 1)
+        srgb = np.where(value <= 0.0031308, 12.92 * value, 1.055 * value ** (1 / 2.4) - 0.055)  # linear result
+        expected = np.moveaxis(255 * srgb, 0, -1)
+        diff = np.abs(shot - expected)
+        # float32 shader vs float64 numpy, then 8-bit output rounding: 1 code; a few pixels on the
+        # steep alpha = 60 lobe may differ by more
+        assert np.percentile(diff, 99) <= 1.5, (model, np.percentile(diff, [50, 99, 100]))
+        assert diff.mean() < 0.6
+    _save(artifacts_dir, "eq48-blinn", shot)
+
+
+def test_sliders_change_the_image(open_page, exported):
+    _, materials, _ = exported
+    v = open_page("panel=1", viewport=(1000, 600))  # the panel covers the right-hand 240 pixels
+    page = v.page
+    gold, stone = materials == GOLD, materials == STONE
+    x_max = (1000 - 240 - 10)  # compare only pixels left of the panel
+    cols = np.array([v.page.evaluate(f"() => window.tessera.imageToCanvas({c + 0.5}, 0)[0]") for c in (0, W - 1)])
+    visible = np.zeros(SIZE, bool)
+    visible[:, : int(W * min(1.0, (x_max - cols[0]) / (cols[1] - cols[0])))] = True
+    v.set(lu=0.1, lv=0.05)
+
+    def grab():
+        return v.in_image(v.canvas()).mean(axis=-1)
+
+    base = grab()
+    page.fill("#ks", "2")
+    v.wait()
+    assert v.state()["ks"] == 2
+    after = grab()
+    d = np.abs(after - base)
+    # ks scales only the specular term: gold brightens, matte stone (G ~ 0) stays
+    assert d[gold & visible].mean() > 3 * d[stone & visible].mean() and d[gold & visible].mean() > 3
+    for sel, value in (("#kd", "0.5"), ("#ka", "0.3"), ("#alpha", "10")):
+        before = grab()
+        page.fill(sel, value)
+        v.wait()
+        assert v.state()[sel[1:]] == float(value)
+        assert np.abs(grab() - before)[visible].mean() > 1, sel
+    for sel, value in (("#model", "blinn"), ("#gloss", "g3"), ("#gloss", "none")):
+        before = grab()
+        page.select_option(sel, value)
+        v.wait()
+        assert v.state()[sel[1:]] == value
+        assert np.abs(grab() - before)[gold & visible].mean() > 0.5, (sel, value)
+    page.wait_for_function("() => location.search.includes('gloss=none') && location.search.includes('ks=2')")
+
+
+def test_url_parameters_restore_a_view(open_page):
+    q = "panel=0&lu=0.5&lv=-0.25&kd=1.1&ks=0.8&ka=0.1&alpha=90&gloss=g3&model=blinn&layer=erti&x=80&y=60&z=2.5"
+    v = open_page(q)
+    s = v.state()
+    assert (s["lu"], s["lv"], s["kd"], s["ks"], s["ka"], s["alpha"]) == (0.5, -0.25, 1.1, 0.8, 0.1, 90)
+    assert (s["gloss"], s["model"], s["layer"], s["x"], s["y"], s["z"]) == ("g3", "blinn", "erti", 80, 60, 2.5)
+    assert v.page.eval_on_selector("#model", "e => e.value") == "blinn"
+    shot = v.canvas()
+    # the same view reached by hand draws the same pixels
+    w = open_page()
+    w.set(lu=0.5, lv=-0.25, kd=1.1, ks=0.8, ka=0.1, alpha=90, gloss="g3", model="blinn", x=80, y=60, z=2.5)
+    assert np.array_equal(w.canvas(), shot)
+
+
+def test_layer_switch_shows_each_stored_layer(open_page, exported, artifacts_dir):
+    folder, _, _ = exported
+    meta = erti_meta(exported)
+    v = open_page(f"panel=0&x={W / 2}&y={H / 2}&z=1", viewport=(W, H))
+    shots = []
+    for layer, source in (("colour", "colour"), ("normals", "normals"), ("gloss", "g2"), ("classes", "classes"),
+                          ("mean", "mean")):
+        v.set(layer=layer)  # the select itself is exercised in test_layer_select_and_drag_and_circular_control
+        shot = v.canvas().astype(np.float64)
+        tile = _level0(folder, source, meta).astype(np.float64)
+        tile = tile[..., None].repeat(3, -1) if tile.ndim == 2 else tile
+        # a stored layer is shown texel for texel (zoom 1): equal up to the colour-managed 1-code rounding
+        assert np.abs(shot - tile).max() <= 1, layer
+        shots.append(shot)
+    _save(artifacts_dir, "layers", np.concatenate(shots, axis=1))
+
+
+def test_layer_select_and_drag_and_circular_control(open_page):
+    v = open_page("panel=1", viewport=(900, 600))
+    page = v.page
+    page.select_option("#layer", "normals")
+    assert v.state()["layer"] == "normals"
+    page.select_option("#layer", "erti")
+    box = page.locator("#view").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    r = min(box["width"], box["height"]) / 2
+    page.mouse.move(cx + 0.5 * r, cy)
+    page.mouse.down()
+    s = v.state()
+    assert s["lu"] == pytest.approx(0.5, abs=0.01) and s["lv"] == pytest.approx(0.0, abs=0.01)
+    page.mouse.move(cx + 0.5 * r, cy - 0.4 * r, steps=4)  # drag up: light from the top (y up)
+    page.mouse.up()
+    s = v.state()
+    assert s["lv"] == pytest.approx(0.4, abs=0.01)
+    # shift-drag pans, the wheel zooms, the light stays
+    x0, z0 = s["x"], s["z"]
+    page.keyboard.down("Shift")
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    page.mouse.move(cx + 100, cy, steps=3)
+    page.mouse.up()
+    page.keyboard.up("Shift")
+    page.mouse.wheel(0, -300)
+    v.wait()
+    s = v.state()
+    assert s["x"] < x0 and s["z"] > z0 and s["lv"] == pytest.approx(0.4, abs=0.01)
+    # the circular control: a click at its top edge puts the light near the horizon, up
+    pad = page.locator("#lightpad").bounding_box()
+    page.mouse.click(pad["x"] + pad["width"] / 2, pad["y"] + 6)
+    s = v.state()
+    assert s["lu"] == pytest.approx(0.0, abs=0.03) and s["lv"] > 0.95
+
+
+def test_device_tilt_moves_the_light(open_page):
+    v = open_page("panel=1", viewport=(900, 600))
+    v.page.check("#tilt")
+    v.page.evaluate("""() => {
+      const fire = (beta, gamma) => window.dispatchEvent(new DeviceOrientationEvent('deviceorientation', {beta, gamma}));
+      fire(40, 0); fire(40, 30); }""")  # rest pose, then 30 degrees to the right
+    s = v.state()
+    assert s["lu"] == pytest.approx(0.5, abs=0.01) and s["lv"] == pytest.approx(0.0, abs=0.01)
+
+
+def test_deep_zoom_fetches_the_level_it_needs(open_page):
+    requested: list[str] = []
+    v = open_page("panel=0", viewport=(112, 80))  # fits at zoom 0.5: scale factor 2
+    v.page.on("request", lambda r: requested.append(r.url))
+    tiles = v.page.evaluate("() => [...window.tessera.cache.keys()]")
+    assert tiles and all(k.split("/")[1] in ("1", "2") for k in tiles)  # levels 1 (s = 2) and the top
+    v.set(z=4.0, x=30.0, y=30.0)  # deep zoom on the top-left corner: level 0, one tile
+    level0 = [u for u in requested if "/0,0,64,64/64,64/" in u]
+    assert level0 and not any("/128,128," in u for u in requested)  # only what is on screen
