@@ -117,6 +117,7 @@ class CampaignOptions:
     stitch: StitchOptions = field(default_factory=StitchOptions)
     calibrate_lights: bool = True
     keep_tiles: bool = True
+    fit_chunk: int = 512
 
 
 def _stitch_options(options) -> StitchOptions:
@@ -430,12 +431,12 @@ def _stitch_report(alignment: Alignment, names, results, shapes, transforms, ang
     }
 
 
-def _fit_tile(capture: Path, out: Path, *, fit_options, scheduler, progress):
+def _fit_tile(capture: Path, out: Path, *, fit_options, scheduler, progress, chunk: int = 512):
     try:
         from workers.fit import run_fit
     except ImportError as exc:  # pragma: no cover - until the fit worker lands
         raise StitchError(f"cannot fit tile {capture}: workers.fit.run_fit is not available ({exc})") from None
-    return run_fit(capture, out, options=fit_options, scheduler=scheduler, progress=progress)
+    return run_fit(capture, out, options=fit_options, scheduler=scheduler, progress=progress, chunk=chunk)
 
 
 def _calibrated_capture(tile_dir: Path, work: Path) -> Path:
@@ -470,7 +471,9 @@ def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: Campaign
     out : path
         The stitched result to write. The tile fits go to ``<out>.tiles/<name>.zarr`` beside it
         (reused when already complete, so an interrupted run resumes).
-    options : CampaignOptions or mapping with keys ``fit``, ``stitch``, ``calibrate_lights``
+    options : CampaignOptions or mapping with keys ``fit`` (FitOptions), ``stitch`` (StitchOptions or
+        mapping), ``calibrate_lights``, ``keep_tiles``, ``fit_chunk`` (block size of the tile fits:
+        smaller than a tile lets the cluster's workers share one tile)
     scheduler : dask scheduler address, or None (local)
     progress : callable(fraction, step)
 
@@ -485,10 +488,11 @@ def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: Campaign
     elif isinstance(options, Mapping):
         bad = sorted(set(options) - set(CampaignOptions.__dataclass_fields__))
         if bad:
-            raise ParameterError(f"unknown campaign option(s) {bad}; known: fit, stitch, calibrate_lights, keep_tiles")
+            raise ParameterError(f"unknown campaign option(s) {bad}; known: fit, stitch, calibrate_lights, keep_tiles, fit_chunk")
         opts = CampaignOptions(fit=options.get("fit"), stitch=_stitch_options(options.get("stitch")),
                                calibrate_lights=bool(options.get("calibrate_lights", True)),
-                               keep_tiles=bool(options.get("keep_tiles", True)))
+                               keep_tiles=bool(options.get("keep_tiles", True)),
+                               fit_chunk=int(options.get("fit_chunk", 512)))
     else:
         raise ParameterError(f"options must be CampaignOptions or a mapping, got {type(options).__name__}")
     report = progress or (lambda f, s: None)
@@ -498,29 +502,17 @@ def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: Campaign
         raise ParameterError(f"--out {out} exists; choose a new output path or remove it")
     work = out.parent / f"{out.name}.tiles"
     work.mkdir(parents=True, exist_ok=True)
-    n = len(campaign.tiles)
-    fitted = []
-    for k, tile in enumerate(campaign.tiles):
-        tile_dir = root / tile.path
-        done = work / f"{tile.name}.zarr"
-        base = 0.7 * k / n
-        if done.exists():
-            try:
-                if open_result(done).attrs.get("format") == RESULT_FORMAT:
-                    fitted.append(done)
-                    logger.info("tile %s: reusing %s", tile.name, done)
-                    continue
-            except FormatError:
-                shutil.rmtree(done)
-        capture = tile_dir
-        if opts.calibrate_lights:
-            report(base, f"lights {tile.name}")
-            capture = _calibrated_capture(tile_dir, work / tile.name)
-        fit_progress = (lambda f, s, base=base: report(base + 0.7 / n * float(f), f"fit {tile.name}: {s}"))
-        _fit_tile(capture, done, fit_options=opts.fit, scheduler=scheduler, progress=fit_progress)
-        fitted.append(done)
-    shapes = [(open_result(p).height, open_result(p).width) for p in fitted]
-    hints = [tile_hint(t.position, t.rotation, shape) for t, shape in zip(campaign.tiles, shapes)]
+    with contextlib.ExitStack() as stack:
+        fit_scheduler = scheduler
+        todo = [t for t in campaign.tiles if not _complete(work / f"{t.name}.zarr")]
+        if scheduler is None and todo:
+            # one local cluster for every tile's fit (starting one per tile costs seconds each)
+            from workers.cluster import client_for
+
+            client = stack.enter_context(client_for(None))
+            fit_scheduler = client.scheduler.address
+        fitted = _fit_tiles(campaign, root, work, opts, fit_scheduler, report)
+    hints = _campaign_hints(campaign, fitted)
     result = stitch_results(fitted, out, names=[t.name for t in campaign.tiles], hints=hints, options=opts.stitch,
                             scheduler=scheduler, progress=lambda f, s: report(0.7 + 0.3 * f, s),
                             extra_attrs={"campaign": {"name": campaign.name, "capture_type": campaign.capture_type,
@@ -528,3 +520,45 @@ def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: Campaign
     if not opts.keep_tiles:
         shutil.rmtree(work, ignore_errors=True)
     return result
+
+
+def _complete(path: Path) -> bool:
+    """Is ``path`` a finished tile result (so an interrupted campaign resumes without refitting it)?"""
+    if not path.exists():
+        return False
+    try:
+        return open_result(path).attrs.get("format") == RESULT_FORMAT
+    except FormatError:
+        return False
+
+
+def _campaign_hints(campaign: Campaign, fitted: list[Path]):
+    shapes = []
+    for p in fitted:
+        res = open_result(p)
+        shapes.append((res.height, res.width))
+    return [tile_hint(t.position, t.rotation, shape) for t, shape in zip(campaign.tiles, shapes)]
+
+
+def _fit_tiles(campaign: Campaign, root: Path, work: Path, opts: CampaignOptions, scheduler, report) -> list[Path]:
+    n = len(campaign.tiles)
+    fitted = []
+    for k, tile in enumerate(campaign.tiles):
+        tile_dir = root / tile.path
+        done = work / f"{tile.name}.zarr"
+        base = 0.7 * k / n
+        if _complete(done):
+            fitted.append(done)
+            logger.info("tile %s: reusing %s", tile.name, done)
+            continue
+        if done.exists():
+            shutil.rmtree(done)
+        capture = tile_dir
+        if opts.calibrate_lights:
+            report(base, f"lights {tile.name}")
+            capture = _calibrated_capture(tile_dir, work / tile.name)
+        fit_progress = (lambda f, s, base=base: report(base + 0.7 / n * float(f), f"fit {tile.name}: {s}"))
+        _fit_tile(capture, done, fit_options=opts.fit, scheduler=scheduler, progress=fit_progress,
+                  chunk=opts.fit_chunk)
+        fitted.append(done)
+    return fitted

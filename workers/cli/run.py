@@ -1,5 +1,35 @@
-"""`tessera run` (not yet implemented: registered by the module that implements it)."""
+"""`tessera run CAMPAIGN --out MOSAIC`: lights, fit every tile, stitch: one result for export/relight."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
 
 
-def register(app) -> None:
+def register(app: typer.Typer) -> None:
     """Add this subcommand to the Typer app."""
+
+    @app.command("run")
+    def run_cmd(
+        campaign: Path = typer.Argument(..., help="Campaign folder (campaign.json + one capture set per tile)."),
+        out: Path = typer.Option(..., "--out", "-o", help="Stitched result to write; tile fits go to OUT.tiles/."),
+        solver: str = typer.Option("qr", "--solver", help="necf, qr, svd or lts."),
+        basis: str = typer.Option("ptm", "--basis", help="ptm, drew, hsh2 or hsh3 (rotated tiles: ptm or hsh)."),
+        chunk: int = typer.Option(512, "--chunk", help="Output chunk and IIIF tile size (pixels)."),
+        no_lights: bool = typer.Option(False, "--no-lights", help="Keep each tile's .lp; do not calibrate from spheres."),
+        scheduler: str = typer.Option(None, "--scheduler", help="Address of a dask scheduler (default: local)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+    ) -> None:
+        """Process a campaign end to end and print where the result and its layout picture are."""
+        from pipeline.fit import FitOptions
+        from workers.campaign import CampaignOptions, StitchOptions, run_campaign
+        from workers.cli.stitch import summary
+        from workers.progress import terminal_progress
+
+        options = CampaignOptions(fit=FitOptions(basis=basis, solver=solver),
+                                  stitch=StitchOptions(chunk=chunk, overwrite=overwrite),
+                                  calibrate_lights=not no_lights)
+        with terminal_progress("run") as progress:
+            path = run_campaign(campaign, out, options=options, scheduler=scheduler, progress=progress)
+        typer.echo(summary(path))
