@@ -108,6 +108,10 @@ class FitOptions:
     threshold_method : {'otsu', 'gmm'}
     gloss_classes : tuple of int or None
         Classes that are glossy (colour by the gamma rule, gloss rendered); None: all.
+    gloss_detect : float
+        A pixel of a glossy class takes the gamma-rule colour only where its brightest usable
+        sample exceeds the matte fit by more than ``gloss_detect`` times its value (gloss is
+        "detected", §4.3); elsewhere the colour of the brightest image.
     normals : {'ps', 'ptm'}
         Photometric stereo (default) or the PTM maximum (needs ``basis='ptm'``).
     encoding : {'srgb', 'linear'}
@@ -131,6 +135,7 @@ class FitOptions:
     thresholds: tuple[float, ...] | None = None
     threshold_method: str = "otsu"
     gloss_classes: tuple[int, ...] | None = None
+    gloss_detect: float = 0.1
     normals: str = "ps"
     encoding: str = "srgb"
     centre: bool = True
@@ -171,6 +176,8 @@ class FitOptions:
             )
         if self.gloss_classes is not None:
             object.__setattr__(self, "gloss_classes", tuple(int(c) for c in self.gloss_classes))
+        if not (np.isfinite(self.gloss_detect) and self.gloss_detect >= 0):
+            raise ParameterError(f"gloss_detect={self.gloss_detect!r} must be >= 0")
         if self.normals not in NORMALS:
             raise ParameterError(f"normals={self.normals!r}: use 'ps' (photometric stereo) or 'ptm'")
         if self.normals == "ptm" and self.basis != "ptm":
@@ -280,6 +287,45 @@ def _min_lights(options: FitOptions, n: int):
     return K
 
 
+def _channel_stats(raw: np.ndarray, dt):
+    """Mean channel, max channel and finiteness of (N, P, C) samples, without a float copy of
+    the whole stack; NaN/Inf samples get m = 0 and are reported in ``finite``."""
+    ch = raw.shape[-1]
+    if np.issubdtype(raw.dtype, np.integer):
+        finite = np.ones(raw.shape[:2], dtype=bool)
+        if ch == 1:
+            c0 = raw[..., 0]
+            return c0.astype(dt), c0, finite
+        m = raw[..., 0].astype(dt)
+        mx = raw[..., 0].copy()
+        for c in range(1, ch):
+            m += raw[..., c]
+            np.maximum(mx, raw[..., c], out=mx)
+        m /= dt(ch)
+        return m, mx, finite
+    finite = np.all(np.isfinite(raw), axis=-1)
+    clean = raw if finite.all() else np.where(finite[..., None], raw, 0)
+    m = clean[..., 0].astype(dt)
+    mx = clean[..., 0].copy()
+    for c in range(1, ch):
+        m += clean[..., c]
+        np.maximum(mx, clean[..., c], out=mx)
+    m /= dt(ch)
+    return m, mx, finite
+
+
+def _linear_mean(raw: np.ndarray, full: float, dt) -> np.ndarray:
+    """Mean over channels of the sRGB-decoded values / full (N, P); a lookup table for integers."""
+    if np.issubdtype(raw.dtype, np.integer) and np.iinfo(raw.dtype).max <= 65535 and raw.dtype.itemsize <= 2:
+        lut = srgb_to_linear(np.arange(np.iinfo(raw.dtype).max + 1, dtype=np.float64) / full).astype(dt)
+        out = lut[raw[..., 0]]
+        for c in range(1, raw.shape[-1]):
+            out += lut[raw[..., c]]
+        return out / dt(raw.shape[-1])
+    v = np.where(np.isfinite(raw), raw, 0).astype(dt) / dt(full)
+    return srgb_to_linear(v).mean(axis=-1)
+
+
 def mean_value(stack: np.ndarray, *, scale: float, options: FitOptions | None = None) -> np.ndarray:
     """MV of a block (eq. 4.6), exactly as :func:`fit_block`'s ``mean`` layer.
 
@@ -298,11 +344,10 @@ def mean_value(stack: np.ndarray, *, scale: float, options: FitOptions | None = 
     s = np.asarray(stack)
     if s.ndim != 4:
         raise FitError(f"stack must have shape (light, row, col, channel); got {s.shape}")
-    raw = s.astype(dt, copy=False)
-    finite = np.all(np.isfinite(raw), axis=-1)
-    m = np.where(finite, raw.mean(axis=-1), 0.0) / dt(scale)
-    N, R, C = m.shape
-    mv, _ = mean_variance(m.reshape(N, R * C).T, finite.reshape(N, R * C).T)
+    N, R, C, ch = s.shape
+    m, _, fin = _channel_stats(s.reshape(N, R * C, ch), dt)
+    L = np.ascontiguousarray((m / dt(scale)).T)
+    mv, _ = mean_variance(L, np.ascontiguousarray(fin.T))
     return np.nan_to_num(mv).reshape(R, C).astype(np.float32)
 
 
@@ -338,14 +383,11 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
     cond = opts.conditioning
     full = _full_range(stack.dtype, opts)
 
-    raw = stack.reshape(N, P, ch).astype(dt, copy=False)
-    finite = np.all(np.isfinite(raw), axis=-1)  # (N, P)
-    if not np.all(finite):
-        raw = np.where(finite[..., None], raw, 0.0)
-    m = raw.mean(axis=-1)
-    L = (m / dt(scale)).T  # (P, N)
-    fin = finite.T
-    sat = (raw.max(axis=-1) >= dt(opts.saturation_ceiling * full)).T & fin
+    raw = stack.reshape(N, P, ch)
+    m, mx, fin = _channel_stats(raw, dt)  # (N, P) each
+    L = np.ascontiguousarray((m / dt(scale)).T)  # (P, N)
+    fin = np.ascontiguousarray(fin.T)
+    sat = np.ascontiguousarray((mx >= opts.saturation_ceiling * full).T) & fin
     shadow = (L < dt(opts.shadow_floor)) & fin
     valid = fin & ~sat & ~shadow
     nvalid = valid.sum(axis=1)
@@ -386,20 +428,26 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
     g2, g3 = gloss(resid, gw)
     mean, var = mean_variance(L, fin)
 
-    # colour: glossy pixels (by class, when thresholds are known) use the gamma rule
+    # colour: pixels of a glossy class (by class when thresholds are known) where gloss is
+    # detected use the gamma rule. Detected: the brightest usable sample lies more than
+    # gloss_detect * L above the matte fit (a highlight the matte model does not explain).
     if opts.thresholds is not None:
         cls = cuts.classify(mean, opts.thresholds)
         glossy = np.ones(P, dtype=bool) if opts.gloss_classes is None else np.isin(cls, opts.gloss_classes)
     else:
         glossy = np.full(P, opts.gloss_classes is None or 0 in opts.gloss_classes)
     csrc = fin & ~sat
-    rgb, cfb = colour(raw, L.T, valid=csrc.T, glossy=glossy, gamma=opts.gamma)
+    src = np.where(np.any(csrc, axis=1, keepdims=True), csrc, fin)
+    imax = np.argmax(np.where(src, L, -np.inf), axis=1)
+    rows = np.arange(P)
+    glossy &= -resid[rows, imax] > dt(opts.gloss_detect) * L[rows, imax]
+    rgb, cfb = colour(raw, L.T, valid=csrc.T, glossy=glossy, gamma=opts.gamma, dtype=dt)
     setbit(cfb, "colour_fallback")
 
     # normals
     if opts.normals == "ps":
         if opts.encoding == "srgb":
-            lin = srgb_to_linear(raw / dt(full)).mean(axis=-1).T.astype(dt, copy=False)
+            lin = np.ascontiguousarray(_linear_mean(raw, full, dt).T)
         else:
             lin = L
         # a black sample (L = 0) is in attached or cast shadow: no Lambertian information

@@ -106,6 +106,7 @@ def colour(
     valid: np.ndarray | None = None,
     glossy: np.ndarray | None = None,
     gamma: float = 0.7,
+    dtype=np.float64,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Light-independent colour per pixel.
 
@@ -121,6 +122,7 @@ def colour(
     glossy : (pixel,) bool ndarray, optional
         Pixels that take the colour from the image with ``L`` nearest ``gamma * max L``.
     gamma : float in (0, 1]
+    dtype : float dtype of the result.
 
     Returns
     -------
@@ -144,11 +146,10 @@ def colour(
         dist = np.where(valid, np.abs(L - target[None, :]), np.inf)
         igam = np.argmin(dist, axis=0)
         idx = np.where(glossy, igam, imax)
-    a = values[idx, cols, :]  # (pixel, channel)
+    a = values[idx, cols, :].astype(dtype)  # (pixel, channel)
     m = a.mean(axis=1)
     ok = np.isfinite(m) & (m > 0)
     if ch == 1:
-        rgb = np.ones((3, p), dtype=values.dtype)
-        return rgb, ~ok
+        return np.ones((3, p), dtype=dtype), ~ok
     rgb = np.where(ok[:, None], a / np.where(ok, m, 1.0)[:, None], 1.0).T
-    return rgb.astype(values.dtype, copy=False), ~ok
+    return np.ascontiguousarray(rgb, dtype=dtype), ~ok

@@ -384,9 +384,10 @@ def _solve_batched(A, Y, W, solver, cond: Conditioning, constant, dtype):
     W = W.astype(dtype, copy=False)
     Y = Y.astype(dtype, copy=False)
     cut = cond.cutoff(N, K, dtype)
+    G0 = _gram(W, A)  # A^T W A per pixel (P, K, K)
     if A.ndim == 2:
         # weighted column statistics for a shared A, without materialising (P, N, K)
-        T = _transform_shared_weighted(A, W, cond, constant)
+        T = _transform_shared_weighted(A, W, cond, constant, G0)
         Ab = A
     else:
         T = _transform(A, W, cond, constant)
@@ -394,11 +395,7 @@ def _solve_batched(A, Y, W, solver, cond: Conditioning, constant, dtype):
     rank_def = np.zeros(P, dtype=bool)
     lam = np.zeros(P, dtype=dtype)
     if solver == "necf" or cond.tikhonov == "auto":
-        if Ab.ndim == 2:
-            G = np.einsum("pn,nk,nl->pkl", W, Ab, Ab, optimize=True)
-        else:
-            G = np.einsum("pn,pnk,pnl->pkl", W, Ab, Ab, optimize=True)
-        G = np.einsum("pki,pkl,plj->pij", T, G, T, optimize=True)  # T^T G T
+        G = np.swapaxes(T, 1, 2) @ G0 @ T  # T^T A^T W A T
         G = 0.5 * (G + np.swapaxes(G, 1, 2))
         if cond.tikhonov == "auto":
             ev = np.linalg.eigvalsh(G)
@@ -409,14 +406,14 @@ def _solve_batched(A, Y, W, solver, cond: Conditioning, constant, dtype):
         lam[:] = cond.tikhonov
     reg = lam > 0
     if Ab.ndim == 2:
-        rhs = np.einsum("pn,nk->pk", W * Y, Ab)
+        rhs = (W * Y) @ Ab
     else:
-        rhs = np.einsum("pn,pnk->pk", W * Y, Ab)
-    rhs = np.einsum("pki,pk->pi", T, rhs)  # T^T A^T W y
+        rhs = (Ab * (W * Y)[:, :, None]).sum(axis=1)
+    rhs = (rhs[:, None, :] @ T)[:, 0, :]  # T^T A^T W y
 
     def _aw():
         sw = np.sqrt(W)
-        Ap = np.einsum("nk,pkl->pnl", Ab, T) if Ab.ndim == 2 else np.einsum("pnk,pkl->pnl", Ab, T)
+        Ap = np.matmul(Ab[None] if Ab.ndim == 2 else Ab, T)
         return Ap * sw[:, :, None], Y * sw
 
     if solver == "necf":
@@ -449,11 +446,20 @@ def _solve_batched(A, Y, W, solver, cond: Conditioning, constant, dtype):
         Aw, yw = _aw()
         q[bad], _ = _svd_solve(Aw[bad], yw[bad], cut, lam[bad])
         rank_def |= bad
-    coef = np.einsum("pkl,pl->pk", T, q)
+    coef = (T @ q[:, :, None])[:, :, 0]
     return coef.astype(dtype, copy=False), rank_def, reg
 
 
-def _transform_shared_weighted(A, W, cond: Conditioning, constant):
+def _gram(W: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """``A^T diag(w) A`` per pixel: W (P, N); A (N, K) shared (one BLAS product) or (P, N, K)."""
+    if A.ndim == 2:
+        N, K = A.shape
+        outer = (A[:, :, None] * A[:, None, :]).reshape(N, K * K)
+        return (W @ outer).reshape(W.shape[0], K, K)
+    return np.matmul(np.swapaxes(A * W[:, :, None], 1, 2), A)
+
+
+def _transform_shared_weighted(A, W, cond: Conditioning, constant, G=None):
     """Per-pixel T for a shared A (N, K) and per-pixel weights W (P, N), without (P, N, K)."""
     P = W.shape[0]
     K = A.shape[1]
@@ -469,7 +475,8 @@ def _transform_shared_weighted(A, W, cond: Conditioning, constant):
         T[:, constant, :] += ratio
     if cond.scale:
         # ||sqrt(w) A t_k||^2 = t_k^T (A^T W A) t_k
-        G = np.einsum("pn,nk,nl->pkl", W, A, A, optimize=True)
+        if G is None:
+            G = _gram(W, A)
         d2 = np.einsum("pki,pkl,pli->pi", T, G, T, optimize=True)
         d = np.sqrt(np.maximum(d2, 0.0))
         d = np.where(d > 0, d, 1.0)
