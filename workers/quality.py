@@ -13,8 +13,9 @@ parameter:
     kd at ks = 0, then MSE against ks at that kd for each alpha (fig. 5.6).
 
 Memory stays bounded: images are read one at a time, and the result's layers are read in blocks of
-rows unless they fit in ``layer_budget`` bytes. Every rendering of one image for all the parameter
-sets of a pass is compared while the image is in memory, so a pass reads each image once.
+rows unless they fit in ``layer_budget`` bytes. A pass reads each image once and evaluates whole
+curves exactly at once (:func:`mse_for_families`: eq. 4.8 is linear in kd and in ks, so the error of
+a clipped rendering along a curve is piecewise quadratic), so a sweep's cost hardly grows with its grid.
 
 Units: photos and renderings are divided by the input's full scale (255 or 65535) and renderings are
 clipped to [0, 1] (a photo saturates), so MSE is in units of the full range squared.
@@ -40,7 +41,8 @@ from pipeline.render import RenderParams, gloss_layer, shading_terms
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Curve", "QualityReport", "gloss_scale", "mse_for_params", "run_quality", "grid", "SWEEPS"]
+__all__ = ["Curve", "Family", "QualityReport", "gloss_scale", "mse_for_families", "mse_for_params", "run_quality",
+           "grid", "SWEEPS"]
 
 SWEEPS = ("kd", "ks", "alpha")
 DEFAULT_KD_GRID = (0.0, 2.5, 0.05)
@@ -97,6 +99,156 @@ def _row_blocks(result, block_rows: int, layer_budget: int):
         yield slice(r0, r1), (lambda r0=r0, r1=r1: {n: np.asarray(result.array(n)[..., r0:r1, :]) for n in names})
 
 
+@dataclass(frozen=True)
+class Family:
+    """Parameter sets that differ only in one linear coefficient: ``base`` with ``vary`` set to each of ``values``.
+
+    ``vary`` is ``"kd"`` or ``"ks"`` (eq. 4.8 is linear in each), or None for ``base`` alone.
+    """
+
+    base: RenderParams
+    vary: str | None = None
+    values: tuple[float, ...] = (0.0,)
+
+    def params(self) -> list[RenderParams]:
+        if self.vary is None:
+            return [self.base]
+        return [replace(self.base, **{self.vary: float(v)}) for v in self.values]
+
+    def __len__(self) -> int:
+        return 1 if self.vary is None else len(self.values)
+
+
+def _blocks_of_images(capture, result, indices, block_rows, layer_budget, progress):
+    """Yield (layers, light, observed (C, row, col) float64 in full-range units, falloff or None) per block per image."""
+    full = float(np.iinfo(capture.dtype).max)
+    blocks = list(_row_blocks(result, block_rows, layer_budget))
+    cached = blocks[0][1]() if len(blocks) == 1 else None
+    positions = capture.meta.light_positions
+    for step, i in enumerate(indices):
+        observed = np.moveaxis(capture.read(i), -1, 0).astype(np.float64) / full  # (C, row, col)
+        for rows, load in blocks:
+            layers = cached if cached is not None else load()
+            light, falloff = capture.lights[i], None
+            if positions:
+                # near lights, as the fit saw them: per-pixel directions, and samples divided by the
+                # relative irradiance, so the rendering is multiplied by it to compare with the photo
+                from pipeline.lights import near_light_field
+
+                fld = near_light_field(np.asarray(positions[i:i + 1], dtype=np.float64), capture.shape, rows,
+                                       vignetting_focal=capture.meta.focal_length_px, dtype=np.float64)
+                light, falloff = fld.directions[0], fld.falloff[0]
+            yield layers, light, observed[:, rows], falloff
+        if progress is not None:
+            progress((step + 1) / len(indices), f"image {step + 1}/{len(indices)}")
+
+
+def _factor(capture, result) -> float:
+    lum_scale = float(result.attrs.get("luminance_scale") or 0.0)
+    if not np.isfinite(lum_scale) or lum_scale <= 0:
+        raise ParameterError(f"{result.path}: luminance_scale attr is {lum_scale!r}; the result is incomplete, fit again")
+    return lum_scale / float(np.iinfo(capture.dtype).max)
+
+
+def mse_for_families(
+    capture,
+    result,
+    families: Sequence[Family],
+    *,
+    lights: Sequence[int] | None = None,
+    block_rows: int = 256,
+    layer_budget: int = 256 * 2**20,
+    progress: Callable[[float, str], None] | None = None,
+) -> list[np.ndarray]:
+    """MSE_eRTI for whole families of parameter sets, each evaluated exactly in one pass.
+
+    Along a family the rendering of a pixel and channel is ``min((a + t b) w, 1)`` with ``t`` the
+    varied coefficient (eq. 4.8 is linear in kd and in ks, and every term is >= 0), so its squared
+    error is a quadratic in ``t`` up to the ``t`` where it saturates and a constant after. Binning
+    the pixels by that ``t`` over the grid gives the error at every grid value from four weighted
+    counts: the cost per image does not grow with the grid.
+
+    Parameters
+    ----------
+    capture, result, lights, block_rows, layer_budget, progress
+        As :func:`mse_for_params`.
+    families : sequence of Family
+
+    Returns
+    -------
+    list of (len(family),) ndarrays of float64
+        MSE in units of the full range squared.
+    """
+    _check_pair(capture, result)
+    if capture.channels == 1:  # grey: the channel mean of clipped channels is not one line; go per set
+        flat = [p for f in families for p in f.params()]
+        values = mse_for_params(capture, result, flat, lights=lights, block_rows=block_rows,
+                                layer_budget=layer_budget, progress=progress)
+        return list(np.split(values, np.cumsum([len(f) for f in families])[:-1]))
+    for f in families:
+        if f.vary not in (None, "kd", "ks"):
+            raise ParameterError(f"family vary={f.vary!r}: only kd or ks (eq. 4.8 is linear in them)")
+        if f.vary is not None and (np.any(np.diff(f.values) <= 0) or min(f.values) < 0):
+            raise ParameterError(f"family values for {f.vary}: must be increasing and >= 0")
+    factor = _factor(capture, result)
+    indices = list(range(len(capture))) if lights is None else [int(i) for i in lights]
+    sse = [np.zeros(len(f)) for f in families]
+    count = 0
+    for layers, light, obs, falloff in _blocks_of_images(capture, result, indices, block_rows, layer_budget, progress):
+        w = np.asarray(layers["rgb"], dtype=np.float64) * factor
+        if falloff is not None:
+            w = w * falloff[np.newaxis]
+        terms: dict[tuple, Any] = {}
+        glosses: dict[tuple, Any] = {}
+        for f, acc in zip(families, sse):
+            p = f.base
+            erti = p.mode == "erti"
+            key = (erti, p.alpha if erti else None, p.specular if erti else None, p.basis)
+            if key not in terms:
+                terms[key] = shading_terms(layers, light, basis=p.basis, alpha=p.alpha, specular=p.specular,
+                                           need_normals=erti)
+            t = terms[key]
+            if not erti:
+                a, b = t.matte, np.zeros_like(t.matte)
+            else:
+                gkey = (p.gloss, p.gloss_scale, p.gloss_classes)
+                if gkey not in glosses:
+                    glosses[gkey] = gloss_layer(layers, p)
+                g = glosses[gkey]
+                diffuse = t.matte * t.cosine
+                spec = t.matte * g * t.specular if g is not None else np.zeros_like(diffuse)
+                ambient = p.ka * p.ambient
+                if f.vary == "kd":
+                    a, b = ambient + p.ks * spec, diffuse
+                elif f.vary == "ks":
+                    a, b = ambient + p.kd * diffuse, spec
+                else:
+                    a, b = ambient + p.kd * diffuse + p.ks * spec, np.zeros_like(diffuse)
+            values = np.asarray(f.values if f.vary is not None else (0.0,), dtype=np.float64)
+            acc += _line_sse(a, b, w, obs, values)
+        count += obs.size
+    return [acc / count for acc in sse]
+
+
+def _line_sse(a: np.ndarray, b: np.ndarray, w: np.ndarray, obs: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Sum over pixels and channels of ``(obs - min((a + t_k b) w, 1))^2`` for every ``t_k`` (increasing)."""
+    aw = (a[np.newaxis] * w).ravel()
+    c = (b[np.newaxis] * w).ravel()
+    o = obs.ravel()
+    e = o - aw
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_sat = np.where(c > 0, (1.0 - aw) / np.where(c > 0, c, 1.0), np.where(aw < 1.0, np.inf, -np.inf))
+    n = len(t)
+    k = np.searchsorted(t, t_sat, side="left")  # unsaturated at grid values t_j, j < k
+    e2 = np.bincount(k, weights=e * e, minlength=n + 1)
+    ec = np.bincount(k, weights=e * c, minlength=n + 1)
+    c2 = np.bincount(k, weights=c * c, minlength=n + 1)
+    sat = np.bincount(k, weights=(o - 1.0) ** 2, minlength=n + 1)
+    # pixels with k > j are unsaturated at t_j; those with k <= j are saturated
+    above = lambda v: np.cumsum(v[::-1])[::-1][1:]  # noqa: E731  above(v)[j] = sum_{k > j} v[k]
+    return above(e2) - 2.0 * t * above(ec) + t * t * above(c2) + np.cumsum(sat)[:n]
+
+
 def mse_for_params(
     capture,
     result,
@@ -130,35 +282,11 @@ def mse_for_params(
     _check_pair(capture, result)
     if not params:
         raise ParameterError("params: give at least one parameter set")
-    full = float(np.iinfo(capture.dtype).max)
-    lum_scale = float(result.attrs.get("luminance_scale") or 0.0)
-    if not np.isfinite(lum_scale) or lum_scale <= 0:
-        raise ParameterError(f"{result.path}: luminance_scale attr is {lum_scale!r}; the result is incomplete, fit again")
-    factor = lum_scale / full
+    factor = _factor(capture, result)
     indices = list(range(len(capture))) if lights is None else [int(i) for i in lights]
     acc = MSEAccumulator(len(params))
-    cached = None
-    blocks = list(_row_blocks(result, block_rows, layer_budget))
-    if len(blocks) == 1:
-        cached = blocks[0][1]()
-    positions = capture.meta.light_positions
-    for step, i in enumerate(indices):
-        image = capture.read(i)
-        observed = np.moveaxis(image, -1, 0).astype(np.float64) / full  # (C, row, col)
-        for rows, load in blocks:
-            layers = cached if cached is not None else load()
-            light, falloff = capture.lights[i], None
-            if positions:
-                # near lights, as the fit saw them: per-pixel directions, and samples divided by the
-                # relative irradiance, so the rendering is multiplied by it to compare with the photo
-                from pipeline.lights import near_light_field
-
-                fld = near_light_field(np.asarray(positions[i:i + 1], dtype=np.float64), capture.shape, rows,
-                                       vignetting_focal=capture.meta.focal_length_px, dtype=np.float64)
-                light, falloff = fld.directions[0], fld.falloff[0]
-            _accumulate(acc, params, layers, light, observed[:, rows].astype(np.float32), factor, falloff)
-        if progress is not None:
-            progress((step + 1) / len(indices), f"image {step + 1}/{len(indices)}")
+    for layers, light, obs, falloff in _blocks_of_images(capture, result, indices, block_rows, layer_budget, progress):
+        _accumulate(acc, params, layers, light, obs.astype(np.float32), factor, falloff)
     return acc.values()
 
 
@@ -247,9 +375,8 @@ class QualityReport:
 
 
 def _kd_stage(capture, result, base: RenderParams, kds, run) -> list[Curve]:
-    params = [replace(base, mode="ptm")] + [replace(base, kd=float(k), ks=0.0) for k in kds]
-    values = run(params, "kd at ks = 0")
-    return [Curve("ptm", "kd", kds, np.full(len(kds), values[0])), Curve("erti ks=0", "kd", kds, values[1:])]
+    ptm, ks0 = run([Family(replace(base, mode="ptm")), Family(replace(base, ks=0.0), "kd", tuple(kds))], "kd at ks = 0")
+    return [Curve("ptm", "kd", kds, np.full(len(kds), ptm[0])), Curve("erti ks=0", "kd", kds, ks0)]
 
 
 def run_quality(
@@ -314,13 +441,13 @@ def run_quality(
     n_passes = {"kd": 2 if ks is not None else 3, "ks": 2, "alpha": 2}[sweep]
     done = [0]
 
-    def run(params, step):
+    def run(families, step):
         def sub(fraction, what):
             if progress is not None:
                 progress((done[0] + fraction) / n_passes, f"{step}: {what}")
-        values = mse_for_params(capture, result, params, lights=lights, block_rows=block_rows, progress=sub)
+        values = mse_for_families(capture, result, families, lights=lights, block_rows=block_rows, progress=sub)
         done[0] += 1
-        logger.info("%s: %d parameter sets done", step, len(params))
+        logger.info("%s: %d parameter sets done", step, sum(len(f) for f in families))
         return values
 
     report = QualityReport(sweep)
@@ -333,8 +460,8 @@ def run_quality(
 
     if sweep in ("ks", "alpha") or ks is None:
         if sweep == "alpha":
-            params = [replace(base[gloss], alpha=float(a), kd=kd_best.x, ks=float(s)) for a in alphas for s in kss]
-            values = run(params, f"ks at kd = {kd_best.x:g}").reshape(len(alphas), len(kss))
+            fams = [Family(replace(base[gloss], alpha=float(a), kd=kd_best.x), "ks", tuple(kss)) for a in alphas]
+            values = run(fams, f"ks at kd = {kd_best.x:g}")
             curves = [Curve(f"erti {gloss} alpha={a:g}", "ks", kss, values[k]) for k, a in enumerate(alphas)]
             report.curves["alpha"] = curves
             mins = {f"{a:g}": {"ks": c.minimum.x, "mse": c.minimum.y} for a, c in zip(alphas, curves)}
@@ -343,8 +470,8 @@ def run_quality(
             report.summary["note_alpha"] = (f"lowest MSE at alpha = {best_alpha} (ks = {mins[best_alpha]['ks']:g}); "
                                             f"kd = {kd_best.x:g} from the ks = 0 search")
         else:
-            params = [replace(base[g], kd=kd_best.x, ks=float(s)) for g in ("g2", "g3") for s in kss]
-            values = run(params, f"ks at kd = {kd_best.x:g}").reshape(2, len(kss))
+            fams = [Family(replace(base[g], kd=kd_best.x), "ks", tuple(kss)) for g in ("g2", "g3")]
+            values = run(fams, f"ks at kd = {kd_best.x:g}")
             curves = [Curve(f"erti {g} kd={kd_best.x:g}", "ks", kss, values[k]) for k, g in enumerate(("g2", "g3"))]
             report.curves["ks"] = curves
             report.summary.update({f"ks_min_{g}": c.minimum.x for g, c in zip(("g2", "g3"), curves)})
@@ -352,8 +479,8 @@ def run_quality(
             ks_chosen = report.summary[f"ks_min_{gloss}"]
     if sweep == "kd":
         ks_ref = float(ks) if ks is not None else float(ks_chosen)
-        params = [replace(base[g], kd=float(k), ks=ks_ref) for g in ("g2", "g3") for k in kds]
-        values = run(params, f"kd at ks = {ks_ref:g}").reshape(2, len(kds))
+        fams = [Family(replace(base[g], ks=ks_ref), "kd", tuple(kds)) for g in ("g2", "g3")]
+        values = run(fams, f"kd at ks = {ks_ref:g}")
         g2c = Curve(f"erti g2 ks={ks_ref:g}", "kd", kds, values[0])
         g3c = Curve(f"erti g3 ks={ks_ref:g}", "kd", kds, values[1])
         report.curves["kd"] = kd_curves + [g2c, g3c]

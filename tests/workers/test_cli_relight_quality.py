@@ -13,6 +13,7 @@ import json
 import numpy as np
 import pytest
 import tifffile
+from numpy.testing import assert_allclose
 
 from pipeline.io.capture import write_capture
 from pipeline.io.result import write_result
@@ -256,3 +257,27 @@ def test_relight_of_a_real_fit_matches_held_out_photos(tmp_path, run_cli):
     # tilted tesserae); the bounds are a few dB below, the mirrored light is ~8 dB worse
     assert min(ours) > 20.0 and np.median(ours) > 28.0
     assert np.median(ours) > np.median(mirrored) + 4.0
+
+
+def test_exact_curves_match_per_parameter_evaluation(case):
+    # mse_for_families evaluates a whole kd or ks curve in one pass from the piecewise-quadratic
+    # error of the clipped rendering; it must equal evaluating every parameter set, including
+    # where the rendering saturates (kd up to 3 overexposes many pixels here)
+    from pipeline.io.capture import open_capture
+    from pipeline.io.result import open_result
+    from workers.quality import Family, default_params, mse_for_families, mse_for_params
+
+    cap, res = open_capture(case["cap"]), open_result(case["res"])
+    layers = {n: res.read(n) for n in res.layers}
+    over = relight(layers, case["lights"][0], default_params(res, kd=3.0, ks=0.65)) * SCALE / 65535
+    assert np.mean(over > 1) > 0.1  # the clip matters on this curve
+    kds = tuple(np.round(np.arange(0, 3.01, 0.25), 10))
+    kss = tuple(np.round(np.arange(0, 2.01, 0.25), 10))
+    fams = [Family(default_params(res, ks=0.65, gloss="g3", specular="blinn", alpha=40.0), "kd", kds),
+            Family(default_params(res, kd=1.6, ka=0.1), "ks", kss),
+            Family(default_params(res, mode="ptm", gloss="none"))]
+    exact = mse_for_families(cap, res, fams, block_rows=11, layer_budget=0)
+    for fam, values in zip(fams, exact):
+        direct = mse_for_params(cap, res, fam.params())
+        # the per-set path works in float32: relative 1e-4 of MSE values >= 1e-6
+        assert_allclose(values, direct, rtol=1e-4)
