@@ -74,8 +74,11 @@ def _kernel_kwargs(fn, *, lights_block, falloff, scale, options) -> dict:
     return kw
 
 
-def _fit_one(block, lights, *, scale, options, near, rows, cols, image_shape):
-    from pipeline.fit import fit_block
+def _fit_one(block, lights, *, scale, options, near, rows, cols, image_shape, kernel=None):
+    if kernel is None:
+        from pipeline.fit import fit_block
+    else:
+        fit_block = kernel
 
     falloff = None
     if near is not None:
@@ -114,21 +117,22 @@ def correct_falloff(block: np.ndarray, falloff: np.ndarray, options):
 
 
 def probe_layout(n_lights: int, channels: int, lights: np.ndarray, *, scale: float, options,
-                 dtype=np.uint16, near: dict | None = None, image_shape=None) -> Layout:
+                 dtype=np.uint16, near: dict | None = None, image_shape=None, kernel=None) -> Layout:
     """Run the kernel on a 2 x 2 block of mid-level values to learn the layers it returns."""
     block = np.full((n_lights, 2, 2, channels), max(1.0, scale / 2), dtype=dtype)
     shape = image_shape or (2, 2)
     out = _fit_one(block, lights, scale=scale, options=options, near=near,
-                   rows=slice(0, 2), cols=slice(0, 2), image_shape=shape)
+                   rows=slice(0, 2), cols=slice(0, 2), image_shape=shape, kernel=kernel)
     return layout_of(out)
 
 
-def _packed_block(block, lights, *, scale, options, layout: Layout, near, image_shape, block_info=None):
+def _packed_block(block, lights, *, scale, options, layout: Layout, near, image_shape, kernel=None,
+                  block_info=None):
     loc = block_info[0]["array-location"] if block_info else [(0, block.shape[0]), (0, block.shape[1]),
                                                               (0, block.shape[2]), (0, block.shape[3])]
     rows, cols = slice(*loc[1]), slice(*loc[2])
     layers = _fit_one(block, lights, scale=scale, options=options, near=near, rows=rows, cols=cols,
-                      image_shape=image_shape)
+                      image_shape=image_shape, kernel=kernel)
     out = np.empty((layout.n_planes,) + block.shape[1:3], dtype=layout.dtype)
     for name, sl in layout.slices().items():
         out[sl] = np.asarray(layers[name]).reshape((-1,) + block.shape[1:3])
@@ -155,6 +159,7 @@ def fit_blocks_packed(
     options,
     near: dict | None = None,
     layout: Layout | None = None,
+    kernel=None,
 ) -> tuple[da.Array, Layout]:
     """The fit of every spatial block, packed: ``(P, row, col)``.
 
@@ -173,6 +178,8 @@ def fit_blocks_packed(
         gets its per-pixel directions and falloff from :func:`pipeline.lights.near_light_field`.
     layout : Layout, optional
         The kernel's output layout (probed with a tiny block when not given).
+    kernel : callable, optional
+        A function with :func:`pipeline.fit.fit_block`'s signature to map instead (benchmarks).
 
     Returns
     -------
@@ -192,10 +199,10 @@ def fit_blocks_packed(
         near = {"positions": pos, "vignetting_focal": near.get("vignetting_focal")}
     if layout is None:
         layout = probe_layout(stack.shape[0], stack.shape[3], lights, scale=scale, options=options,
-                              dtype=stack.dtype, near=near, image_shape=image_shape)
+                              dtype=stack.dtype, near=near, image_shape=image_shape, kernel=kernel)
     packed = da.map_blocks(
         _packed_block, stack, lights,
-        scale=float(scale), options=options, layout=layout, near=near, image_shape=image_shape,
+        scale=float(scale), options=options, layout=layout, near=near, image_shape=image_shape, kernel=kernel,
         dtype=layout.dtype,
         chunks=((layout.n_planes,),) + stack.chunks[1:3],
         drop_axis=[0, 3], new_axis=[0],
@@ -238,8 +245,8 @@ def _near_falloff(near, image_shape, loc):
 
 
 def _block_max(block, *, near, image_shape, block_info=None):
-    if near is not None:
-        block = block.astype(np.float64) / _near_falloff(near, image_shape, block_info[0]["array-location"])[..., None]
+    if near is not None:  # corrected exactly as the fit corrects it
+        block, _ = correct_falloff(block, _near_falloff(near, image_shape, block_info[0]["array-location"]), None)
     if block.size == 0:
         value = 0.0
     elif np.issubdtype(block.dtype, np.integer) and block.dtype.itemsize <= 2:

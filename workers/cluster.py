@@ -34,6 +34,7 @@ def get_client(
     n_workers: int | None = None,
     threads_per_worker: int = 1,
     memory_limit: str | int | None = None,
+    timeout: str = "10s",
 ):
     """Connect to a dask scheduler, or start a local cluster.
 
@@ -50,6 +51,8 @@ def get_client(
     memory_limit : str or int, optional
         Per-worker memory limit of the local cluster; default the machine's memory divided
         between the workers.
+    timeout : str
+        How long to try to reach ``scheduler``.
 
     Returns
     -------
@@ -67,7 +70,7 @@ def get_client(
     _quiet_distributed()
     if scheduler:
         try:
-            client = Client(scheduler, timeout="10s")
+            client = Client(scheduler, timeout=timeout)
         except (OSError, TimeoutError) as exc:
             raise ParameterError(
                 f"--scheduler {scheduler}: cannot reach a dask scheduler there ({exc}); "
@@ -86,7 +89,7 @@ def get_client(
         threads_per_worker=threads_per_worker,
         processes=True,
         memory_limit=memory_limit,
-        dashboard_address=None,
+        dashboard_address=":0",
         silence_logs=logging.ERROR if logging.getLogger().getEffectiveLevel() > logging.DEBUG else False,
     )
     client = Client(cluster)

@@ -250,6 +250,7 @@ def run_fit(
     progress: ProgressCallback | None = None,
     chunk: int = DEFAULT_CHUNK,
     overwrite: bool = False,
+    kernel=None,
 ) -> Path:
     """Fit a capture set (or an ingested store) block by block on dask and write the result group.
 
@@ -270,6 +271,9 @@ def run_fit(
         Spatial block = result chunk size (pixels).
     overwrite : bool
         Replace an existing ``out``.
+    kernel : callable, optional
+        For benchmarks: a function with :func:`pipeline.fit.fit_block`'s signature mapped instead
+        (it must return at least ``mean`` and ``flags``).
 
     Returns
     -------
@@ -349,7 +353,8 @@ def run_fit(
         profile["scale"] = time.perf_counter() - t0
         phases.report("scale", 1.0, f"scale {scale:g}")
 
-        packed, layout = blockwise.fit_blocks_packed(inp.stack, inp.lights, scale=scale, options=opts, near=near)
+        packed, layout = blockwise.fit_blocks_packed(inp.stack, inp.lights, scale=scale, options=opts, near=near,
+                                                     kernel=kernel)
         names = layout.names()
         k = dict((nm, p) for nm, p, _ in layout.entries).get("coefficients", 0)
         if state is None:

@@ -217,6 +217,32 @@ def reference(capture: Path) -> dict:
             "total": t_g2 - t0, "g2_sum": float(g2.sum())}
 
 
+def reference_kernel(stack, lights, *, scale, options=None):
+    """The reference's arithmetic as a block kernel (luminance, one pseudo-inverse product, G2),
+    for measuring the chunked machinery with the same work as the reference."""
+    n, r, c, _ = stack.shape
+    m = stack.reshape(n, r * c, -1).mean(axis=-1, dtype=np.float32)
+    m /= np.float32(scale)
+    lu, lv = lights[:, 0], lights[:, 1]
+    a = np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=1)
+    coef = np.linalg.pinv(a).astype(np.float32) @ m
+    resid = a.astype(np.float32) @ coef
+    resid -= m
+    resid *= resid
+    return {"coefficients": coef.reshape(6, r, c), "g2": resid.mean(axis=0).reshape(r, c),
+            "mean": m.mean(axis=0).reshape(r, c), "flags": np.zeros((r, c), np.uint16)}
+
+
+def machinery(capture: Path, out: Path, chunk: int) -> dict:
+    """``run_fit`` (local cluster, scale pass, blockwise map, aligned writes, classes) with
+    :func:`reference_kernel`: the chunked path doing the reference's work."""
+    from workers.fit import run_fit
+
+    shutil.rmtree(out, ignore_errors=True)
+    run_fit(capture, out, chunk=chunk, kernel=reference_kernel, overwrite=True)
+    return {"ok": True}
+
+
 # --------------------------------------------------------------------------------------------
 # the benchmark
 
@@ -254,6 +280,11 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
                                             "--overwrite"]))
     row["fit_s"] = _median(runs, "wall")
     row["fit_peak"] = _median(runs, "peak")
+    mach_out = workdir / f"mach{size}.zarr"
+    runs = [run_measured([py, "-m", "workers.bench.scale", "machinery", str(cap), str(mach_out), str(chunk)])
+            for _ in range(repeats)]
+    row["mach_s"] = _median(runs, "wall")
+    row["mach_peak"] = _median(runs, "peak")
     try:
         import zarr
 
@@ -271,7 +302,7 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
     row["ingest_bytes"] = sum(p.stat().st_size for p in ing_out.rglob("*") if p.is_file())
     fit2 = workdir / f"fitz{size}.zarr"
     runs = []
-    for _ in range(repeats):
+    for _ in range(1):  # once: the fit itself is measured above
         shutil.rmtree(fit2, ignore_errors=True)
         runs.append(run_measured(tessera + ["fit", str(ing_out), "--out", str(fit2), "--overwrite"]))
     row["fitz_s"] = _median(runs, "wall")
@@ -314,25 +345,31 @@ def render_markdown(results: dict, codecs: list[dict], machine: dict, command: s
              "`tessera fit` is the whole command (interpreter start, local dask cluster of "
              f"{cores} worker processes, luminance pass, blockwise fit, result write, classes).", "",
              "| size | set GB | disk read (cold) MB/s | read TIFFs s | reference s | fit s | fit / ref | "
-             "fit MP/s/core | fit peak GB | ref peak GB | ingest s | ingest peak GB | fit from store s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "fit MP/s/core | fit peak GB | ref peak GB | chunked ref-kernel s | chunked / ref | "
+             "chunked peak GB | ingest s | ingest peak GB | fit from store s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key in sorted(results, key=int):
         r = results[key]
         mp = r["size"] ** 2 / 1e6
         ratio = f"{r['fit_s'] / r['ref_s']:.2f}" if r.get("ref_s") else r.get("ref_note", "-")
+        mratio = f"{r['mach_s'] / r['ref_s']:.2f}" if r.get("ref_s") else "-"
         lines.append(
             f"| {r['size']}^2 | {r['bytes'] / 1e9:.2f} | {r['disk_MBps']:.0f} | {r['tiff_read_s']:.2f} | "
             f"{_fmt_s(r.get('ref_s'))} | {r['fit_s']:.2f} | {ratio} | {mp / r['fit_s'] / cores:.2f} | "
-            f"{r['fit_peak'] / 1e9:.2f} | {(r.get('ref_peak') or 0) / 1e9:.2f} | {r['ingest_s']:.2f} | "
+            f"{r['fit_peak'] / 1e9:.2f} | {(r.get('ref_peak') or 0) / 1e9:.2f} | {r['mach_s']:.2f} | {mratio} | "
+            f"{r['mach_peak'] / 1e9:.2f} | {r['ingest_s']:.2f} | "
             f"{r['ingest_peak'] / 1e9:.2f} | {r['fitz_s']:.2f} |")
     sizes = sorted(results, key=int)
     if len(sizes) >= 2:
         lo, hi = results[sizes[0]], results[sizes[-1]]
         lines += ["", f"Peak memory of `tessera fit`, {hi['size']}^2 / {lo['size']}^2: "
-                      f"**{hi['fit_peak'] / lo['fit_peak']:.2f}x** (target <= 1.5x)."]
+                      f"**{hi['fit_peak'] / lo['fit_peak']:.2f}x** (target <= 1.5x); of the chunked "
+                      f"reference-kernel run: {hi['mach_peak'] / lo['mach_peak']:.2f}x."]
     if "2048" in results and results["2048"].get("ref_s"):
         r = results["2048"]
-        lines += [f"`tessera fit` / reference at 2048^2: **{r['fit_s'] / r['ref_s']:.2f}x** (target <= 2x)."]
+        lines += [f"`tessera fit` / reference at 2048^2: **{r['fit_s'] / r['ref_s']:.2f}x** (target <= 2x); "
+                  f"the same chunked run with the reference's arithmetic as the block kernel: "
+                  f"**{r['mach_s'] / r['ref_s']:.2f}x**."]
     lines += ["", "Where the time goes (`tessera fit`, seconds; per-task sums are CPU-seconds over all workers):", "",
               "| size | open+cluster | luminance pass | fit pass | classes | tasks: read | tasks: fit | tasks: write | "
               "reference: read / luminance / pinv / G2 |", "|---|---|---|---|---|---|---|---|---|"]
@@ -405,8 +442,10 @@ def register(bench_app) -> None:
             write_section(md)
 
 
-if __name__ == "__main__":  # the reference, in its own process: python -m workers.bench.scale reference DIR
+if __name__ == "__main__":  # measured in their own processes: python -m workers.bench.scale reference DIR
     if len(sys.argv) == 3 and sys.argv[1] == "reference":
         print(json.dumps(reference(Path(sys.argv[2]))))
+    elif len(sys.argv) == 5 and sys.argv[1] == "machinery":
+        print(json.dumps(machinery(Path(sys.argv[2]), Path(sys.argv[3]), int(sys.argv[4]))))
     else:
-        sys.exit("usage: python -m workers.bench.scale reference CAPTURE_DIR")
+        sys.exit("usage: python -m workers.bench.scale reference CAPTURE_DIR | machinery CAPTURE_DIR OUT CHUNK")

@@ -1,0 +1,123 @@
+"""Ingest: a capture set into zarr v3 (light, y, x, channel), compressed, resumable (issue 5)."""
+
+from __future__ import annotations
+
+import logging
+import os
+
+import numpy as np
+import pytest
+import zarr
+
+from pipeline.errors import CaptureError, FormatError, ParameterError
+from workers.ingest import CaptureStack, ingest, is_ingested, open_ingested
+
+try:
+    from tests.workers import chunk_data as cd
+except ImportError:  # tests/workers is not a package: pytest put its folder on sys.path
+    import chunk_data as cd
+
+
+@pytest.mark.parametrize("codec", ["lz4", "zstd", "none"])
+@pytest.mark.parametrize("shard", [False, True])
+def test_ingest_round_trip(tmp_path, codec, shard):
+    cap, imgs, lights = cd.write_set(tmp_path / "cap", 45, 38, 8)
+    out = ingest(cap, tmp_path / "st.zarr", chunk=16, codec=codec, shard=shard)
+    info = open_ingested(out)
+    arr = info.array
+    assert arr.shape == imgs.shape and arr.dtype == np.uint16
+    assert arr.metadata.dimension_names == ("light", "y", "x", "channel")
+    assert arr.chunks == (8, 16, 16, 3)  # the whole light axis in every chunk
+    assert (arr.shards is not None) == shard
+    if shard:
+        assert arr.shards == (8, 16, 48, 3)  # one shard per band of 16 rows
+    assert [type(c).__name__ for c in arr.compressors] == ([] if codec == "none" else ["BloscCodec"])
+    np.testing.assert_array_equal(arr[...], imgs)  # lossless: exact
+    np.testing.assert_allclose(info.lights, lights, atol=1e-6)  # the .lp stores 6 decimals
+    assert info.max_m == imgs.astype(np.float64).mean(axis=-1).max()  # exact for 16-bit input
+    assert is_ingested(out) and not (tmp_path / "st.zarr.partial").exists()
+
+
+def test_interrupted_ingest_resumes_from_verified_bands(tmp_path, caplog):
+    cap, imgs, _ = cd.write_set(tmp_path / "cap", 70, 33, 8)
+    out = tmp_path / "st.zarr"
+    ingest(cap, out, chunk=16, stop_after_bands=2)  # 5 bands; stop after 2
+    partial = tmp_path / "st.zarr.partial"
+    assert not out.exists() and partial.exists()
+    record = zarr.open_group(str(partial), mode="r").attrs["tessera_ingest"]
+    assert sorted(record["bands"]) == ["0", "1"] and record["complete"] is False
+    # damage band 1 on disk: its record must not be trusted
+    chunk_files = sorted((partial / "stack" / "c" / "0" / "1").rglob("*"))
+    victim = next(p for p in chunk_files if p.is_file())
+    victim.write_bytes(b"\0" * 10)
+    with caplog.at_level(logging.INFO, logger="workers.ingest"):
+        ingest(cap, out, chunk=16)
+    text = caplog.text
+    assert "band 1" in text and "rewriting it" in text
+    assert "1 of 5 bands already written and verified" in text
+    np.testing.assert_array_equal(open_ingested(out).array[...], imgs)
+
+
+def test_changed_input_restarts_the_ingest(tmp_path, caplog):
+    cap, imgs, _ = cd.write_set(tmp_path / "cap", 40, 20, 8)
+    out = tmp_path / "st.zarr"
+    ingest(cap, out, chunk=16, stop_after_bands=1)
+    img = sorted(cap.glob("*.tif"))[0]
+    st = img.stat()
+    os.utime(img, ns=(st.st_atime_ns, st.st_mtime_ns + 10_000_000))  # the source changed since
+    with caplog.at_level(logging.WARNING, logger="workers.ingest"):
+        ingest(cap, out, chunk=16)
+    assert "made from other inputs or options; starting again" in caplog.text
+    np.testing.assert_array_equal(open_ingested(out).array[...], imgs)
+
+
+@pytest.mark.parametrize("compressed", [True, False])
+def test_capture_stack_reads_regions(tmp_path, compressed):
+    from pipeline.io.capture import open_capture
+
+    cap, imgs, _ = cd.write_set(tmp_path / "cap", 50, 41, 7, compressed=compressed)
+    stack = CaptureStack(open_capture(cap))
+    np.testing.assert_array_equal(stack[:, 13:29, 5:40], imgs[:, 13:29, 5:40])
+    np.testing.assert_array_equal(stack[2:5, :, 40:], imgs[2:5, :, 40:])
+    np.testing.assert_array_equal(stack.read_region(3, slice(0, 50), slice(0, 41)), imgs[3])
+
+
+def test_ingest_8bit(tmp_path):
+    cap, imgs, _ = cd.write_set(tmp_path / "cap", 30, 30, 7, dtype=np.uint8)
+    info = open_ingested(ingest(cap, tmp_path / "st.zarr", chunk=512))
+    assert info.array.dtype == np.uint8 and info.array.chunks == (7, 30, 30, 3)
+    np.testing.assert_array_equal(info.array[...], imgs)
+
+
+def test_ingest_refuses_bad_options(tmp_path):
+    cap, _, _ = cd.write_set(tmp_path / "cap", 20, 20, 7)
+    with pytest.raises(ParameterError, match="--chunk 0: must be a positive"):
+        ingest(cap, tmp_path / "a.zarr", chunk=0)
+    with pytest.raises(ParameterError, match="--codec 'gzip': choose one of lz4, zstd, none"):
+        ingest(cap, tmp_path / "a.zarr", codec="gzip")
+    (tmp_path / "b.zarr").mkdir()
+    with pytest.raises(ParameterError, match="b.zarr exists; choose another --out or pass --overwrite"):
+        ingest(cap, tmp_path / "b.zarr")
+    with pytest.raises(CaptureError, match="no such capture folder"):
+        ingest(tmp_path / "missing", tmp_path / "c.zarr")
+    with pytest.raises(FormatError, match="not an ingested capture"):
+        open_ingested(cap)
+
+
+def test_ingest_names_a_truncated_image(tmp_path):
+    cap, _, _ = cd.write_set(tmp_path / "cap", 40, 40, 7)
+    bad = sorted(cap.glob("*.tif"))[3]
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    with pytest.raises(CaptureError, match=bad.name):
+        ingest(cap, tmp_path / "st.zarr")
+    assert not (tmp_path / "st.zarr").exists()
+
+
+def test_cli_ingest(tmp_path, run_cli):
+    cap, imgs, _ = cd.write_set(tmp_path / "cap", 33, 20, 7)
+    code, out, err = run_cli("ingest", cap, "--out", tmp_path / "st.zarr", "--chunk", "16", "--codec", "zstd")
+    assert code == 0, err
+    assert "wrote" in out
+    np.testing.assert_array_equal(open_ingested(tmp_path / "st.zarr").array[...], imgs)
+    code, out, err = run_cli("ingest", cap, "--out", tmp_path / "x.zarr", "--codec", "brotli")
+    assert code == 2 and "--codec 'brotli': choose one of lz4, zstd, none" in err
