@@ -148,3 +148,26 @@ def test_lost_job_is_requeued_and_rerun(ready):
     logs = [e["message"] for e in client.get(f"{PREFIX}/jobs/{job_id}/logs", headers=h).json()["data"]]
     assert any("no heartbeat" in m and "re-queued" in m for m in logs)
     assert any(m.startswith("attempt 2 submitted") for m in logs)
+
+
+def test_job_runs_in_worker_processes(settings, tmp_path, monkeypatch):
+    """The service's default LocalCluster has worker processes: the task reaches the database from there."""
+    from pathlib import Path
+
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).resolve().parents[2]))
+    s = settings.model_copy(update={"run_jobs": True, "cluster_processes": True, "cluster_workers": 1,
+                                    "job_function": "tests.api.jobfuncs:quick", "job_poll_seconds": 0.1})
+    with TestClient(create_app(s)) as client:
+        wait_for(lambda: client.get(f"{PREFIX}/health").json()["jobs"] == "running", 90, what="dask to start")
+        h = new_institution(client, "P")
+        cid = client.post(f"{PREFIX}/campaigns", json={"name": "c", "tiles": [{"name": "t00"}]}, headers=h).json()["id"]
+        cap = capture_files(lambert_capture(tmp_path / "cap"))
+        client.post(f"{PREFIX}/campaigns/{cid}/tiles/t00/files", files=files_payload(cap), headers=h)
+        job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"export": False}, headers=h).json()["id"]
+        job = _wait_status(client, h, job_id, ("succeeded", "failed"), timeout=90)
+        assert job["status"] == "succeeded", job
+        logs = [e["message"] for e in client.get(f"{PREFIX}/jobs/{job_id}/logs", headers=h).json()["data"]]
+        started = next(m for m in logs if m.startswith("attempt started"))
+        import os
+
+        assert f"(pid {os.getpid()})" not in started  # it ran in another process
