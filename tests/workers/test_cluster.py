@@ -1,0 +1,105 @@
+"""Where the work runs (issue 5): a LocalCluster of worker processes, or an existing scheduler;
+and the progress a job reports (a fraction the service reads, a bar on a terminal)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+
+import pytest
+
+from pipeline.errors import ParameterError
+from workers.cluster import client_for, default_workers, get_client
+from workers.progress import FractionRecorder, Phases, terminal_progress
+
+try:
+    from tests.workers import chunk_data as cd
+except ImportError:  # tests/workers is not a package: pytest put its folder on sys.path
+    import chunk_data as cd
+
+
+def _square(x):
+    return x * x
+
+
+def test_local_cluster_has_one_worker_process_per_core():
+    assert default_workers() == len(os.sched_getaffinity(0))
+    with client_for(None, memory_limit="1GiB") as client:
+        pids = client.run(os.getpid)
+        assert len(pids) == default_workers()
+        assert os.getpid() not in pids.values() and len(set(pids.values())) == len(pids)  # processes
+        threads = {w["nthreads"] for w in client.scheduler_info()["workers"].values()}
+        assert threads == {1}
+        assert client.submit(_square, 7).result() == 49
+        cluster = client.cluster
+    assert cluster.status.name == "closed"  # client_for closes the cluster it started
+
+
+def test_existing_scheduler_is_used_and_left_running():
+    with cd.local_cluster(2) as cluster:
+        with client_for(cluster.scheduler_address) as client:
+            assert len(client.scheduler_info()["workers"]) == 2
+            assert client.scheduler.address == cluster.scheduler_address
+            assert sum(client.gather(client.map(_square, range(5)))) == 30
+        assert cluster.status.name == "running"  # not ours to close
+        client = get_client(cluster.scheduler_address)
+        try:
+            assert client.submit(_square, 3).result() == 9
+        finally:
+            client.close()
+
+
+def test_unreachable_scheduler_is_a_clear_error():
+    with pytest.raises(ParameterError, match=r"--scheduler tcp://127.0.0.1:9: cannot reach a dask scheduler"):
+        get_client("tcp://127.0.0.1:9", timeout="1s")
+    with pytest.raises(ParameterError, match="n_workers=0: need at least one worker process"):
+        get_client(None, n_workers=0)
+
+
+def test_phases_give_one_monotone_fraction():
+    rec = FractionRecorder()
+    ph = Phases(rec, {"scale": 1, "fit": 3})
+    ph.report("scale", 0.5)
+    ph.report("scale", 1.0)
+    ph.report("fit", 0.5, "block 2/4")
+    ph.report("scale", 0.0)  # a phase re-entered must not move the fraction back
+    ph.report("fit", 2.0)  # clipped
+    fractions = [f for f, _ in rec.history]
+    assert fractions == pytest.approx([0.125, 0.25, 0.625, 0.625, 1.0])  # weights 1:3
+    assert rec.step == "fit" and rec.history[2][1] == "fit: block 2/4"
+    assert all(b >= a for a, b in zip(fractions, fractions[1:]))
+
+
+def test_fraction_recorder_is_read_from_another_thread():
+    rec = FractionRecorder()
+    seen = []
+
+    def work():
+        for i in range(1, 201):
+            rec(i / 200, f"step {i}")
+
+    t = threading.Thread(target=work)
+    t.start()
+    while t.is_alive():
+        seen.append(rec.fraction)
+    t.join()
+    assert rec.fraction == 1.0 and rec.step == "step 200"
+    assert all(b >= a for a, b in zip(seen, seen[1:]))
+
+
+def test_terminal_progress_logs_when_not_a_terminal(caplog):
+    with caplog.at_level(logging.INFO, logger="workers.progress"):
+        with terminal_progress("fit", enabled=False) as progress:
+            for i in range(11):
+                progress(i / 10, f"block {i}")
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines[0].startswith("fit:   0%") and lines[-1].startswith("fit: 100%")
+    assert len(lines) == 11
+
+
+def test_terminal_progress_draws_a_bar(capsys):
+    with terminal_progress("fit", enabled=True) as progress:
+        progress(0.5, "half")
+    err = capsys.readouterr().err
+    assert "fit" in err and "100.0%" in err
