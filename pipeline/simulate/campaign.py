@@ -188,7 +188,7 @@ def render_campaign(scene: Scene) -> Campaign:
                 if sph.cx < sr or sph.cy < sr:
                     raise ParameterError(f"scene {scene.name!r}: campaign.sphere_radius {sr} is too large "
                                          f"for {tw}x{th} tiles")
-                add_sphere(maps, sph, ids)
+                add_sphere(maps, sph, ids, focal_length=scene.camera.focal_length_px if scene.camera else None)
                 spheres = [{"cx": sph.cx, "cy": sph.cy, "r": sph.r, "cz": 0.0}]
             directions, source = make_lights(scene.lights, rng_for(scene.seed, "lights", name))
             plans.append((r, c, name, theta, (x, y), affine, maps, spheres, directions, source))

@@ -252,6 +252,18 @@ class Effects(_Model):
 
 # --- scene elements ----------------------------------------------------------------------------
 
+class CameraSpec(_Model):
+    """A pinhole camera at height ``focal_length_px`` above the image centre (perspective).
+
+    Without ``[camera]`` the camera is orthographic (viewer ``(0, 0, 1)`` everywhere). With it, the
+    surface plane z = 0 is imaged at one pixel per pixel unit, the viewer direction varies per pixel,
+    ``normalize(-X, -Y, f - height)``, and spheres are ray traced (an off-centre sphere images as an
+    ellipse). The parallax of the relief itself (``X h / f``, a small fraction of a pixel) is ignored.
+    """
+
+    focal_length_px: float = Field(gt=0)
+
+
 class SphereSpec(_Model):
     """A black glossy calibration sphere, centre in the surface plane (z = 0)."""
 
@@ -306,6 +318,7 @@ class Scene(_Model):
     effects: Effects = Field(default_factory=Effects)
     spheres: list[SphereSpec] = Field(default_factory=list)
     white_patch: WhitePatchSpec | None = None
+    camera: CameraSpec | None = None
     campaign: CampaignSpec | None = None
     notes: str = ""
 
@@ -325,6 +338,11 @@ class Scene(_Model):
 
     @model_validator(mode="after")
     def _inside(self) -> "Scene":
+        if self.camera is not None:
+            for k, s in enumerate(self.spheres):
+                if self.camera.focal_length_px <= 4 * s.r:
+                    raise ValueError(f"camera.focal_length_px = {self.camera.focal_length_px} must exceed "
+                                     f"4 x the radius of spheres[{k}] ({s.r})")
         if self.campaign is not None:
             return self
         h, w = self.size

@@ -7,7 +7,7 @@ one geometry), so cast shadows and shading tell the same story.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -50,6 +50,7 @@ class SurfaceMaps:
     ks: np.ndarray
     exponent: np.ndarray
     material: np.ndarray
+    overlays: list["SphereOverlay"] = field(default_factory=list)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -57,7 +58,44 @@ class SurfaceMaps:
 
     def copy(self) -> "SurfaceMaps":
         return SurfaceMaps(*(a.copy() for a in (self.height, self.normals, self.albedo, self.ks,
-                                                 self.exponent, self.material)))
+                                                 self.exponent, self.material)), overlays=list(self.overlays))
+
+
+@dataclass
+class SphereOverlay:
+    """A sphere's pixels, shaded from 4 x 4 sub-samples each (the pixel integrates the highlight).
+
+    Attributes
+    ----------
+    rows, cols : (M,) int
+        Pixels the sphere covers at least partly.
+    hit : (M, S) bool
+        Sub-samples that see the sphere.
+    normals, points : (M, S, 3) float32
+        Sphere normal and 3-D point (pixel units, origin at the image centre) of each sub-sample.
+    albedo, ks, exponent : float
+        The sphere's material.
+    bg_normals, bg_albedo, bg_ks : (M, 3) float32; bg_exponent, bg_height : (M,) float32
+        The surface behind the sphere at the pixel centres (seen through the uncovered sub-samples).
+    """
+
+    rows: np.ndarray
+    cols: np.ndarray
+    hit: np.ndarray
+    normals: np.ndarray
+    points: np.ndarray
+    albedo: float
+    ks: float
+    exponent: float
+    bg_normals: np.ndarray
+    bg_albedo: np.ndarray
+    bg_ks: np.ndarray
+    bg_exponent: np.ndarray
+    bg_height: np.ndarray
+    full: np.ndarray | None = None  # (M,) bool: the pixel is wholly on the sphere
+    centre_normals: np.ndarray | None = None  # (M, 3) normal at the pixel centre (where full)
+    centre_points: np.ndarray | None = None  # (M, 3)
+    spread: np.ndarray | None = None  # (M,) bound of the normal's angle change within the pixel, rad
 
 
 def _empty(shape: tuple[int, int]) -> SurfaceMaps:
@@ -245,39 +283,88 @@ def make_surface(spec, shape, rng, mats, ids) -> SurfaceMaps:
     return GENERATORS[spec.kind](spec, tuple(shape), rng, mats, ids)
 
 
-def add_sphere(maps: SurfaceMaps, sphere: SphereSpec, ids: dict[str, int]) -> None:
+def _ray_sphere(x, y, centre, r, focal):
+    """Rays from the camera ``(0, 0, f)`` through the plane points ``(x, y, 0)``: the nearest hit on
+    the sphere. Returns ``(hit mask, points (..., 3))``."""
+    d = np.stack([x, y, np.full_like(x, -focal)], axis=-1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    oc = np.array([0.0, 0.0, focal]) - centre
+    b = d @ oc
+    disc = b * b - (oc @ oc - r * r)
+    hit = disc > 0
+    t = -b - np.sqrt(np.maximum(disc, 0.0))
+    return hit, np.array([0.0, 0.0, focal]) + t[..., None] * d
+
+
+def add_sphere(maps: SurfaceMaps, sphere: SphereSpec, ids: dict[str, int], *,
+               focal_length: float | None = None) -> None:
     """Place a black glossy sphere (centre in the plane z = 0) over the surface, in place.
 
-    Inside the disc the normals are the sphere's, ``((x-cx)/r, (cy-y)/r, sqrt(1-...))``; pixels on
-    the rim keep the background geometry with albedo and ks scaled by ``1 - coverage`` (coverage from
-    4 x 4 sub-samples), which approximates the black rim blending into the background.
+    Orthographic (``focal_length`` None): the normal at image point ``(x, y)`` inside the disc is
+    ``((x-cx)/r, (cy-y)/r, sqrt(1-...))``. Perspective: each ray from the camera at ``(0, 0, f)``
+    is intersected with the sphere (an off-centre sphere images as an ellipse). Every pixel the
+    sphere touches is described by 4 x 4 sub-samples (a :class:`SphereOverlay` the renderer shades
+    and averages, so the sharp highlight and the rim are integrated over the pixel). The maps get
+    the sphere's normal, material and height (its upper surface, so near lights and shadows see it)
+    where the pixel is fully covered; on the rim, albedo and ks are scaled by ``1 - coverage``.
     """
     h, w = maps.shape
     r = sphere.r
-    r0, r1 = max(int(np.floor(sphere.cy - r - 2)), 0), min(int(np.ceil(sphere.cy + r + 3)), h)
-    c0, c1 = max(int(np.floor(sphere.cx - r - 2)), 0), min(int(np.ceil(sphere.cx + r + 3)), w)
+    reach = r + 2
+    if focal_length is not None:
+        off = np.hypot(sphere.cx - (w - 1) / 2, sphere.cy - (h - 1) / 2)
+        reach = r * focal_length / (focal_length - r) + off * r / (focal_length - r) + 3
+    r0, r1 = max(int(np.floor(sphere.cy - reach)), 0), min(int(np.ceil(sphere.cy + reach + 1)), h)
+    c0, c1 = max(int(np.floor(sphere.cx - reach)), 0), min(int(np.ceil(sphere.cx + reach + 1)), w)
     rows, cols = np.mgrid[r0:r1, c0:c1].astype(np.float64)
-    dx, dy = cols - sphere.cx, sphere.cy - rows
     sub = (np.arange(4) + 0.5) / 4 - 0.5
-    cover = np.zeros(rows.shape)
-    for oy in sub:
-        for ox in sub:
-            cover += ((dx + ox) ** 2 + (dy + oy) ** 2) < r * r
-    cover /= 16.0
+    oy, ox = (a.ravel() for a in np.meshgrid(sub, sub, indexing="ij"))  # (S,) sub-sample offsets
+    # image-plane coordinates (x right, y up, origin at the image centre) of pixel centres and sub-samples
+    x, y = cols - (w - 1) / 2, (h - 1) / 2 - rows
+    xs, ys = x[..., None] + ox, y[..., None] - oy
+    centre = np.array([sphere.cx - (w - 1) / 2, (h - 1) / 2 - sphere.cy, 0.0])
+
+    def trace(px, py):
+        if focal_length is None:
+            dx, dy = px - centre[0], py - centre[1]
+            nz2 = 1.0 - (dx * dx + dy * dy) / (r * r)
+            hit = nz2 > 0
+            pts = np.stack([px, py, r * np.sqrt(np.clip(nz2, 0, 1))], axis=-1)
+            return hit, pts
+        return _ray_sphere(px, py, centre, r, focal_length)
+
+    hit_s, pts_s = trace(xs, ys)
+    cover = hit_s.mean(axis=-1)
+    _, pts_c = trace(x, y)
     full = cover >= 1.0
-    nz2 = 1.0 - (dx * dx + dy * dy) / (r * r)
+    touched = cover > 0
     win = (slice(r0, r1), slice(c0, c1))
-    normals = maps.normals[win]
-    normals[full] = np.stack([dx / r, dy / r, np.sqrt(np.clip(nz2, 0, 1))], axis=-1)[full]
+    ti = np.nonzero(touched)
+    normals_s = (pts_s - centre) / r
+    normals_s /= np.maximum(np.linalg.norm(normals_s, axis=-1, keepdims=True), 1e-12)
+    normal_c = (pts_c - centre) / r
+    normal_c /= np.maximum(np.linalg.norm(normal_c, axis=-1, keepdims=True), 1e-12)
+    # the normal turns by ~1 / (r n_z) radians per pixel; half a diagonal, with a margin
+    spread = 1.0 / (r * np.maximum(normal_c[..., 2], 0.05))
+    maps.overlays.append(SphereOverlay(
+        rows=ti[0] + r0, cols=ti[1] + c0, hit=hit_s[ti], normals=normals_s[ti].astype(np.float32),
+        points=pts_s[ti].astype(np.float32), albedo=sphere.albedo, ks=sphere.ks, exponent=sphere.exponent,
+        bg_normals=maps.normals[win][ti].copy(), bg_albedo=maps.albedo[win][ti].copy(),
+        bg_ks=maps.ks[win][ti].copy(), bg_exponent=maps.exponent[win][ti].copy(),
+        bg_height=maps.height[win][ti].copy(), full=full[ti],
+        centre_normals=normal_c[ti].astype(np.float32), centre_points=pts_c[ti].astype(np.float32),
+        spread=spread[ti].astype(np.float32),
+    ))
+    maps.normals[win][full] = normal_c[full]
     maps.albedo[win][full] = sphere.albedo
     maps.ks[win][full] = sphere.ks
     maps.exponent[win][full] = sphere.exponent
-    rim = (cover > 0) & ~full
+    rim = touched & ~full
     maps.albedo[win][rim] *= (1.0 - cover[rim])[:, None]
     maps.ks[win][rim] *= (1.0 - cover[rim])[:, None]
     maps.material[win][cover >= 0.5] = ids["sphere"]
     height = maps.height[win]
-    height[full] = np.maximum(height[full], r * np.sqrt(np.clip(nz2[full], 0, 1)))
+    height[full] = np.maximum(height[full], pts_c[..., 2][full])
 
 
 def add_white_patch(maps: SurfaceMaps, patch: WhitePatchSpec, ids: dict[str, int]) -> None:

@@ -295,3 +295,50 @@ def test_white_patch_absent_and_present():
     assert (on.truth["materials"][20:28, 10:26] == MATERIAL_IDS["white"]).all()
     with pytest.raises(Exception, match=r"white_patch.region \[60, 20, 16, 8\] is not inside the 64x64 image"):
         load_scene("mosaic", {"size": [64, 64], "white_patch": {"region": [60, 20, 16, 8]}})
+
+
+# --- perspective camera ----------------------------------------------------------------------
+
+def test_camera_absent_orthographic_present_ray_traced_sphere():
+    sph = [{"cx": 150.0, "cy": 40.0, "r": 24.0}]
+    base = {"size": [160, 200], "spheres": sph, "lights": {"dome": "flash-18"}}
+    ortho = render(load_scene("mosaic", base))
+    assert "focal_length_px" not in ortho.meta
+    f = 300.0  # a short lens so the effect is large
+    sim = render(load_scene("mosaic", {**base, "camera": {"focal_length_px": f}}))
+    assert sim.meta["focal_length_px"] == f
+    mask_o = ortho.truth["materials"] == MATERIAL_IDS["sphere"]
+    mask_p = sim.truth["materials"] == MATERIAL_IDS["sphere"]
+    # off-centre sphere: its image is an ellipse stretched radially by ~1 / cos(phi), phi the angle
+    # of its centre off the axis; measured from the second moments of the sphere's pixels
+    rows, cols = np.nonzero(mask_p)
+    centre = np.array([(200 - 1) / 2, (160 - 1) / 2])
+    radial = np.array([150.0, 40.0]) - centre
+    phi = np.arctan(np.linalg.norm(radial) / f)
+    radial /= np.linalg.norm(radial)
+    pts = np.stack([cols, rows], axis=1) - np.array([cols.mean(), rows.mean()])
+    along, across = np.std(pts @ radial), np.std(pts @ np.array([-radial[1], radial[0]]))
+    assert along / across == pytest.approx(1 / np.cos(phi), abs=0.01)  # 1/cos(phi) = 1.022
+    rows_o, cols_o = np.nonzero(mask_o)
+    pts_o = np.stack([cols_o, rows_o], axis=1) - np.array([cols_o.mean(), rows_o.mean()])
+    assert np.std(pts_o @ radial) / np.std(pts_o @ np.array([-radial[1], radial[0]])) == pytest.approx(1, abs=0.005)
+    # mirror law with the per-pixel viewer: trace the ray of the highlight back to the sphere
+    c3 = np.array([150.0 - centre[0], centre[1] - 40.0, 0.0])
+    rr, cc = np.mgrid[:160, :200]
+    errors = []
+    inner = ndimage.binary_erosion(mask_p, iterations=2)  # off the rim, where the background shows
+    for i, light in enumerate(sim.true_lights):
+        v = np.where(inner, sim.images[i].mean(axis=-1), 0.0)
+        wgt = np.where(v > 0.5 * v.max(), v, 0.0)
+        hx, hy = (wgt * cc).sum() / wgt.sum(), (wgt * rr).sum() / wgt.sum()
+        d = np.array([hx - centre[0], centre[1] - hy, -f])
+        d /= np.linalg.norm(d)
+        cam = np.array([0.0, 0.0, f])
+        b = d @ (cam - c3)
+        t = -b - np.sqrt(b * b - ((cam - c3) @ (cam - c3) - 24.0**2))
+        n = (cam + t * d - c3) / 24.0
+        est = 2 * (n @ -d) * n + d  # l = 2 (n . V) n - V with V = -d
+        errors.append(np.degrees(np.arccos(np.clip(est @ light, -1, 1))))
+    assert max(errors) < 2.0  # highlight centroid to ~0.3 px on a 24 px sphere
+    with pytest.raises(Exception, match=r"camera.focal_length_px = 50.0 must exceed 4 x the radius"):
+        load_scene("mosaic", {**base, "camera": {"focal_length_px": 50.0}})
