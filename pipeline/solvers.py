@@ -39,6 +39,15 @@ Conditioning remedies (:class:`Conditioning`), all applied as a change of variab
   ``necf`` and ``qr`` detect a rank-deficient system (Cholesky pivot or ``|R_kk|`` below the
   cut-off) and solve it by the truncated SVD instead; such pixels are reported.
 
+Measured (float32 fits of the hard cases of ``workers.bench.hardcases`` against a float64
+``numpy.linalg.lstsq`` reference, largest error of the fitted luminance, L in [0, 1]): on the
+one-sided free-hand set (cond(A) = 174) necf 1.8e-4 without remedies, 4.3e-5 scaled, 4.5e-6
+centred and scaled; qr 2.9e-6, 1.4e-6, 6.9e-7; svd 9.4e-7. Near the zenith (cond 476) every
+variant stays below 1e-6 once centred and scaled. Tikhonov with ``max_condition=1e3`` never
+triggers after centring and scaling on these sets (their conditioned condition numbers are
+below 40), so it only adds bias where it does: the default is centring + scaling, no Tikhonov,
+SVD cut-off at ``max(N, K) eps``.
+
 References
 ----------
 .. [1] P. J. Rousseeuw, K. Van Driessen, "Computing LTS regression for large data sets",
