@@ -362,10 +362,18 @@ class Scene(_Model):
 # --- loading -----------------------------------------------------------------------------------
 
 def deep_merge(base: dict, overrides: dict) -> dict:
-    """Return ``base`` with ``overrides`` merged in: tables merge recursively, other values replace."""
+    """Return ``base`` with ``overrides`` merged in: tables merge recursively, other values replace.
+
+    A table whose ``kind`` changes (``{"surface": {"kind": "leaf"}}`` over a mosaic) replaces the
+    old table instead of merging into it.
+    """
     out = copy.deepcopy(base)
     for key, value in overrides.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
+        old = out.get(key)
+        if (isinstance(value, dict) and isinstance(old, dict) and "kind" in value and "kind" in old
+                and value["kind"] != old["kind"]):
+            out[key] = copy.deepcopy(value)  # another kind of surface: its keys start afresh
+        elif isinstance(value, dict) and isinstance(old, dict):
             out[key] = deep_merge(out[key], value)
         else:
             out[key] = copy.deepcopy(value)

@@ -11,7 +11,7 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy import ndimage
 
-from pipeline.errors import ParameterError
+from pipeline.errors import FormatError, ParameterError
 from pipeline.simulate import load_scene, render
 from pipeline.simulate import effects as fxm
 from pipeline.simulate import renderer
@@ -293,7 +293,7 @@ def test_white_patch_absent_and_present():
     lw = on.true_lights[:, 2]
     assert_allclose(patch, np.broadcast_to((30000.0 * 0.9 * lw)[:, None, None, None], patch.shape), atol=0.51)
     assert (on.truth["materials"][20:28, 10:26] == MATERIAL_IDS["white"]).all()
-    with pytest.raises(Exception, match=r"white_patch.region \[60, 20, 16, 8\] is not inside the 64x64 image"):
+    with pytest.raises(FormatError, match=r"white_patch.region \[60, 20, 16, 8\] is not inside the 64x64 image"):
         load_scene("mosaic", {"size": [64, 64], "white_patch": {"region": [60, 20, 16, 8]}})
 
 
@@ -340,5 +340,5 @@ def test_camera_absent_orthographic_present_ray_traced_sphere():
         est = 2 * (n @ -d) * n + d  # l = 2 (n . V) n - V with V = -d
         errors.append(np.degrees(np.arccos(np.clip(est @ light, -1, 1))))
     assert max(errors) < 2.0  # highlight centroid to ~0.3 px on a 24 px sphere
-    with pytest.raises(Exception, match=r"camera.focal_length_px = 50.0 must exceed 4 x the radius"):
+    with pytest.raises(FormatError, match=r"camera.focal_length_px = 50.0 must exceed 4 x the radius"):
         load_scene("mosaic", {**base, "camera": {"focal_length_px": 50.0}})

@@ -49,6 +49,9 @@ def test_presets_exist():
 def test_overrides_deep_merge():
     s = load_scene("mosaic", {"size": [64, 64], "surface": {"grout": 3.0}})
     assert s.size == (64, 64) and s.surface.grout == 3.0 and s.surface.tessera_size == 14.0
+    # another kind of surface starts from its own defaults (no mosaic keys carried over)
+    leaf = load_scene("mosaic", {"surface": {"kind": "leaf", "veins": 3}})
+    assert leaf.surface.kind == "leaf" and leaf.surface.veins == 3 and leaf.surface.bulge == 4.0
 
 
 @pytest.mark.parametrize("overrides, message", [
