@@ -38,7 +38,7 @@ def register(app) -> None:
     def simulate(
         scene: str = typer.Option("mosaic", "--scene", "-s",
                                   help="Preset name (mosaic, leaf, coins, chart, ceiling, ...) or a .toml/.json scene file."),
-        out: Path = typer.Option(..., "--out", "-o", help="Output folder (must not exist unless --overwrite)."),
+        out: Path | None = typer.Option(None, "--out", "-o", help="Output folder (must not exist unless --overwrite)."),
         set_: list[str] = typer.Option([], "--set", help="Override a scene key, e.g. --set size=[64,64] "
                                        "--set effects.noise=true (repeatable)."),
         seed: int | None = typer.Option(None, "--seed", help="Random seed (overrides the scene's)."),
@@ -51,6 +51,8 @@ def register(app) -> None:
         if list_:
             typer.echo("\n".join(list_presets()))
             return
+        if out is None:
+            raise ParameterError("--out is missing: give the folder to write the capture set to, e.g. --out sim/mosaic")
         overrides = _parse_set(set_)
         if seed is not None:
             overrides["seed"] = seed

@@ -106,3 +106,10 @@ def test_json_scene_file(tmp_path):
     path.write_text("{oops")
     with pytest.raises(FormatError, match=r"s\.json:1: not valid JSON"):
         load_scene(path)
+
+
+def test_list_presets_and_missing_out(run_cli):
+    code, stdout, _ = run_cli("simulate", "--list")
+    assert code == 0 and {"mosaic", "ceiling", "dome-sphere"} <= set(stdout.split())
+    code, _, stderr = run_cli("simulate", "--scene", "mosaic")
+    assert code == 2 and "--out is missing" in stderr
