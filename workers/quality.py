@@ -71,10 +71,13 @@ def gloss_scale(result, name: str) -> float:
     return top if np.isfinite(top) and top > 0 else 1.0
 
 
-def default_params(result, *, gloss: str = "g2", **kw) -> RenderParams:
-    """RenderParams for a result: its basis, the gloss layer's global maximum, its gloss classes."""
+def default_params(result, *, gloss: str = "g2", gloss_classes: Sequence[int] | None = None, **kw) -> RenderParams:
+    """RenderParams for a result: its basis, the gloss layer's global maximum, its gloss classes
+    (the result's ``gloss_classes`` attr unless ``gloss_classes`` is given)."""
     attrs = result.attrs
-    classes = attrs.get("gloss_classes")
+    classes = attrs.get("gloss_classes") if gloss_classes is None else list(gloss_classes)
+    if gloss_classes is not None and "classes" not in result.layers:
+        raise ParameterError(f"--gloss-classes: the result {result.path} has no 'classes' layer")
     use_classes = classes is not None and "classes" in result.layers and gloss != "none"
     scale = gloss_scale(result, gloss) if gloss != "none" and gloss in result.layers else 1.0
     return RenderParams(gloss=gloss, gloss_scale=scale, basis=str(attrs.get("basis") or "ptm"),
@@ -395,6 +398,7 @@ def run_quality(
     ks_grid: tuple[float, float, float] = DEFAULT_KS_GRID,
     alphas: Sequence[float] = DEFAULT_ALPHAS,
     lights: Sequence[int] | None = None,
+    gloss_classes: Sequence[int] | None = None,
     block_rows: int = 256,
     progress: Callable[[float, str], None] | None = None,
 ) -> QualityReport:
@@ -417,6 +421,9 @@ def run_quality(
         For ``sweep="alpha"``.
     lights : sequence of int, optional
         Capture lights to compare (default all).
+    gloss_classes : sequence of int, optional
+        Material classes that get gloss (default: the result's ``gloss_classes`` attr; None there
+        means every pixel).
 
     Returns
     -------
@@ -436,8 +443,8 @@ def run_quality(
         if name not in result.layers:
             raise ParameterError(f"{result.path}: the result has no {name!r} layer; MSE_eRTI needs it")
     kds, kss = grid(*kd_grid), grid(*ks_grid)
-    base = {g: default_params(result, gloss=g, alpha=alpha, specular=specular, ka=ka, ambient=ambient)
-            for g in ("g2", "g3")}
+    base = {g: default_params(result, gloss=g, alpha=alpha, specular=specular, ka=ka, ambient=ambient,
+                              gloss_classes=gloss_classes) for g in ("g2", "g3")}
     n_passes = {"kd": 2 if ks is not None else 3, "ks": 2, "alpha": 2}[sweep]
     done = [0]
 
@@ -456,7 +463,8 @@ def run_quality(
     kd_best = kd_curves[1].minimum
     report.summary.update({"kd_min_ks0": kd_best.x, "mse_min_ks0": kd_best.y, "kd_min_interior": kd_best.interior,
                            "mse_ptm": float(kd_curves[0].mse[0]), "alpha": alpha, "gloss": gloss,
-                           "specular": specular, "luminance_scale": result.attrs.get("luminance_scale")})
+                           "specular": specular, "luminance_scale": result.attrs.get("luminance_scale"),
+                           "gloss_classes": None if base[gloss].gloss_classes is None else list(base[gloss].gloss_classes)})
 
     if sweep in ("ks", "alpha") or ks is None:
         if sweep == "alpha":

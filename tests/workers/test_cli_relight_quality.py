@@ -281,3 +281,21 @@ def test_exact_curves_match_per_parameter_evaluation(case):
         direct = mse_for_params(cap, res, fam.params())
         # the per-set path works in float32: relative 1e-4 of MSE values >= 1e-6
         assert_allclose(values, direct, rtol=1e-4)
+
+
+def test_gloss_classes_option_overrides_the_result(case, run_cli):
+    # the result says gloss on class 1; --gloss-classes 0 moves it to class 0, so class 1 pixels
+    # render as with ks = 0 and class 0 pixels get brighter where the highlight falls
+    lu, lv, lw = case["lights"][-4]  # near the mirror direction: visible highlights
+    common = ["--light", lu, lv, lw, "--kd", 1.25, "--alpha", 75]
+    paths = {}
+    for tag, extra in (("ks0", ["--ks", 0]), ("c0", ["--ks", 0.65, "--gloss-classes", "0"])):
+        paths[tag] = case["root"] / f"gc_{tag}.tif"
+        code, _, err = run_cli("relight", case["res"], *common, "--out", paths[tag], *extra)
+        assert code == 0, err
+    ks0, c0 = (tifffile.imread(paths[t]).astype(np.int64) for t in ("ks0", "c0"))
+    cls = case["layers"]["classes"]
+    assert np.array_equal(ks0[cls == 1], c0[cls == 1])
+    assert (c0[cls == 0] - ks0[cls == 0]).max() > 100
+    code, _, err = run_cli("relight", case["res"], *common, "--out", paths["c0"], "--gloss-classes", "a,b")
+    assert code == 2 and "--gloss-classes 'a,b': expected comma-separated class numbers" in err

@@ -17,6 +17,18 @@ def _grid(text: str, name: str) -> tuple[float, float, float]:
     return start, stop, step
 
 
+def parse_classes(text: str | None) -> list[int] | None:
+    """``"0,2"`` -> ``[0, 2]``; None stays None."""
+    from pipeline.errors import ParameterError
+
+    if text is None:
+        return None
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ParameterError(f"--gloss-classes {text!r}: expected comma-separated class numbers, e.g. 0,1") from None
+
+
 def quality(
     capture: Path = typer.Argument(..., help="Capture folder (the photos the MSE compares with)."),
     result: Path = typer.Argument(..., help="Result folder fitted from that capture."),
@@ -30,6 +42,7 @@ def quality(
     kd_grid: str = typer.Option("0:2.5:0.05", "--kd-grid", help="kd values START:STOP:STEP."),
     ks_grid: str = typer.Option("0:1.5:0.05", "--ks-grid", help="ks values START:STOP:STEP."),
     alphas: str = typer.Option("50,75,100", "--alphas", help="For --sweep alpha: comma-separated alphas."),
+    gloss_classes: str | None = typer.Option(None, "--gloss-classes", help="Classes that get gloss, e.g. 0 or 0,1 (default: the result's gloss_classes; all pixels if unset)."),
     block_rows: int = typer.Option(256, "--block-rows", help="Rows of result layers read at a time for big results."),
 ) -> None:
     """Measure MSE_eRTI (thesis eq. 5.2) over a parameter sweep, following the thesis (§5.3): alpha and
@@ -43,7 +56,7 @@ def quality(
         raise ParameterError(f"--alphas {alphas!r}: expected comma-separated numbers, e.g. 50,75,100") from None
     report = run_quality(capture, result, sweep, out_dir=out, alpha=alpha, gloss=gloss, specular=specular, ka=ka,
                          ks=ks, kd_grid=_grid(kd_grid, "--kd-grid"), ks_grid=_grid(ks_grid, "--ks-grid"),
-                         alphas=alpha_values, block_rows=block_rows)
+                         alphas=alpha_values, gloss_classes=parse_classes(gloss_classes), block_rows=block_rows)
     for line in report.lines():
         typer.echo(line)
     if out is not None:

@@ -21,19 +21,22 @@ def relight(
     alpha: float = typer.Option(75.0, "--alpha", help="Shininess exponent alpha (eRTI)."),
     gloss: str = typer.Option("g2", "--gloss", help="Gloss layer: g2, g3 or none."),
     specular: str = typer.Option("phong", "--specular", help="Specular function: phong (eq. 2.31) or blinn (eq. 2.32)."),
+    gloss_classes: str | None = typer.Option(None, "--gloss-classes", help="Classes that get gloss, e.g. 0 or 0,1 (default: the result's gloss_classes; all pixels if unset)."),
     block_rows: int = typer.Option(512, "--block-rows", help="Rows rendered at a time (bounds memory)."),
 ) -> None:
     """Relight a result: an image of the result's size in the input's units and bit depth, so it
     compares directly with the photo taken under that light. Gloss is normalised by its largest
     value over the result (0..1, as the thesis displays it) and applied to the result's gloss classes."""
     from pipeline.io.result import open_result
+    from workers.cli.quality import parse_classes
     from workers.quality import default_params
     from workers.relight import relight_result, write_relit
 
     res = open_result(result)
     RenderParams(mode=render, kd=kd, ks=ks, ka=ka, ambient=ambient, alpha=alpha, gloss=gloss, specular=specular)
     params = default_params(res, gloss=gloss if render == "erti" else "none", mode=render, kd=kd, ks=ks, ka=ka,
-                            ambient=ambient, alpha=alpha, specular=specular)
+                            ambient=ambient, alpha=alpha, specular=specular,
+                            gloss_classes=parse_classes(gloss_classes) if render == "erti" else None)
     if render == "erti" and gloss != "none" and gloss not in res.layers:
         from pipeline.errors import ParameterError
 
