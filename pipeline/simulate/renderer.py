@@ -298,6 +298,12 @@ def expose(radiance: np.ndarray, scene: Scene, exposure: float, rng_noise=None) 
         dn = fxm.srgb_encode(dn / fxm.FULL_SCALE) * np.float32(fxm.FULL_SCALE)
     if scene.channels == 1:
         dn = dn.mean(axis=-1, keepdims=True)
+    if not np.isfinite(dn).all():  # a bug, never an input problem: refuse to write garbage
+        raise RuntimeError(f"scene {scene.name!r}: non-finite radiance rendered; please report this scene")
+    if scene.bit_depth == 8:
+        dn *= np.float32(255.0 / fxm.FULL_SCALE)
+        np.rint(dn, out=dn)
+        return dn.astype(np.uint8), saturated
     np.rint(dn, out=dn)
     return dn.astype(np.uint16), saturated
 
@@ -396,7 +402,8 @@ def render_capture(scene: Scene, maps: SurfaceMaps, directions: np.ndarray, sour
     if fx.light_error is not None:
         cosang = np.clip(np.sum(written * directions, axis=1), -1, 1)
         info["light_error_deg"] = np.rad2deg(np.arccos(cosang)).round(6).tolist()
-    names = [f"image{i + 1:03d}.tif" for i in range(n)]
+    ext = {"tiff": "tif", "png": "png", "jpeg": "jpg"}[scene.format]
+    names = [f"image{i + 1:03d}.{ext}" for i in range(n)]
     meta["notes"] = f"simulated by tessera from scene {scene.name!r}; effects: {', '.join(fx.named()) or 'none'}"
     return Simulation(images=images, lights=np.asarray(written, np.float64),
                       true_lights=np.asarray(directions, np.float64), truth=truth, info=info,

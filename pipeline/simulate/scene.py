@@ -311,6 +311,8 @@ class Scene(_Model):
     channels: Literal[1, 3] = 3
     seed: int = 0
     encoding: Literal["linear", "srgb"] = "linear"
+    bit_depth: Literal[8, 16] = 16
+    format: Literal["tiff", "png", "jpeg"] = "tiff"
     exposure: float | Literal["auto"] = "auto"
     surface: Surface
     materials: dict[str, MaterialSpec] = Field(default_factory=dict)
@@ -338,6 +340,8 @@ class Scene(_Model):
 
     @model_validator(mode="after")
     def _inside(self) -> "Scene":
+        if self.format == "jpeg" and self.bit_depth != 8:
+            raise ValueError("format = 'jpeg' holds 8-bit images only; set bit_depth = 8 or use tiff/png")
         if self.camera is not None:
             for k, s in enumerate(self.spheres):
                 if self.camera.focal_length_px <= 4 * s.r:

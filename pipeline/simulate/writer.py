@@ -22,7 +22,8 @@ def _write_capture_set(path: Path, sim) -> None:
     """The capture set itself, through the project's capture-set writer."""
     from pipeline.io.capture import write_capture
 
-    write_capture(path, iter(sim.images), sim.lights, names=sim.names, meta=sim.meta, fmt="tiff",
+    fmt = {".tif": "tiff", ".png": "png", ".jpg": "jpeg"}[Path(sim.names[0]).suffix]
+    write_capture(path, iter(sim.images), sim.lights, names=sim.names, meta=sim.meta, fmt=fmt,
                   lp_name=LP_NAME)
 
 

@@ -113,3 +113,26 @@ def test_list_presets_and_missing_out(run_cli):
     assert code == 0 and {"mosaic", "ceiling", "dome-sphere"} <= set(stdout.split())
     code, _, stderr = run_cli("simulate", "--scene", "mosaic")
     assert code == 2 and "--out is missing" in stderr
+
+
+@pytest.mark.parametrize("fmt, suffix", [("jpeg", ".jpg"), ("png", ".png")])
+def test_eight_bit_srgb_sets(tmp_path, fmt, suffix):
+    scene = load_scene("mosaic", {"size": [32, 32], "bit_depth": 8, "format": fmt, "encoding": "srgb"})
+    sim = render(scene)
+    ref = render(load_scene("mosaic", {"size": [32, 32], "encoding": "srgb"}))
+    assert sim.images.dtype == np.uint8
+    # the 8-bit values are the 16-bit ones scaled by 255 / 65535 (one rounding, 0.5 level + 0.5 of the 16-bit)
+    assert np.abs(sim.images.astype(float) - ref.images.astype(float) * 255 / 65535).max() <= 0.51
+    out = write_simulation(sim, tmp_path / fmt)
+    cs = open_capture(out)
+    assert cs.bit_depth == 8 and cs.files[0].suffix == suffix and cs.meta.encoding == "srgb"
+    if fmt == "png":
+        assert np.array_equal(cs.load(), sim.images)
+    else:  # JPEG is lossy (quality 95, chroma subsampled): the luminance stays within a few levels
+        grey = cs.load().astype(float).mean(axis=-1) - sim.images.astype(float).mean(axis=-1)
+        assert np.abs(grey).mean() < 3
+
+
+def test_jpeg_needs_eight_bits():
+    with pytest.raises(FormatError, match="format = 'jpeg' holds 8-bit images only"):
+        load_scene("mosaic", {"format": "jpeg"})
