@@ -382,6 +382,7 @@ def find_highlight(
     search: float = HIGHLIGHT_SEARCH,
     min_snr: float = MIN_HIGHLIGHT_SNR,
     name: str = "image",
+    offset: tuple[float, float] = (0.0, 0.0),
 ) -> Highlight | None:
     """Find the highlight of one image on one sphere, to sub-pixel.
 
@@ -408,6 +409,8 @@ def find_highlight(
         The peak must be this many robust sigmas above the sphere's background.
     name : str
         The image's name, for messages.
+    offset : (x, y)
+        Added to the sphere's position in messages (when the image is a crop).
 
     Returns
     -------
@@ -436,7 +439,7 @@ def find_highlight(
         frac = float(clipped[disc].mean())
         if frac > SATURATED_EVERYWHERE:
             raise CalibrationError(
-                f"{name}: the sphere at ({sphere.cx:.0f}, {sphere.cy:.0f}) is saturated over {100 * frac:.0f}% "
+                f"{name}: the sphere at ({sphere.cx + offset[0]:.0f}, {sphere.cy + offset[1]:.0f}) is saturated over {100 * frac:.0f}% "
                 "of its disc; lower the exposure or the light's power and capture again"
             )
     else:
@@ -605,6 +608,7 @@ def sphere_directions(
     saturation: float | None = None,
     focal_length: float | None = None,
     skip_unlit: bool = False,
+    offset: tuple[float, float] = (0.0, 0.0),
 ) -> SphereLights:
     """Light directions of every image from the highlights on one sphere.
 
@@ -623,6 +627,8 @@ def sphere_directions(
         Focal length in pixels: perspective model; orthographic when None.
     skip_unlit : bool
         Leave out images with no highlight (``found`` False, direction (0, 0, 1)) instead of raising.
+    offset : (x, y)
+        Added to the sphere's position in messages (when the images are crops).
 
     Returns
     -------
@@ -646,7 +652,7 @@ def sphere_directions(
     for i in range(n_img):
         img = images[i]
         shape = np.asarray(img).shape[:2]
-        hl = find_highlight(img, sphere, background=median, saturation=saturation, name=names[i])
+        hl = find_highlight(img, sphere, background=median, saturation=saturation, name=names[i], offset=offset)
         hls.append(hl)
         if hl is None:
             missing.append(names[i])
@@ -663,7 +669,7 @@ def sphere_directions(
     if missing and not skip_unlit:
         shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
         raise CalibrationError(
-            f"no highlight found on the sphere at ({sphere.cx:.0f}, {sphere.cy:.0f}) in {shown}; "
+            f"no highlight found on the sphere at ({sphere.cx + offset[0]:.0f}, {sphere.cy + offset[1]:.0f}) in {shown}; "
             "check that the light was on, or pass --skip-unlit to leave them out"
         )
     if missing:

@@ -325,7 +325,8 @@ def run_lights(
 
 def _directions_in_crop(crop, local, full, med, names, focal_length, shape, skip_unlit) -> L.SphereLights:
     """Highlights in crop coordinates, directions with the full-image sphere (perspective needs it)."""
-    res = L.sphere_directions(crop, local, median=med, names=names, skip_unlit=skip_unlit)
+    res = L.sphere_directions(crop, local, median=med, names=names, skip_unlit=skip_unlit,
+                              offset=(full.cx - local.cx, full.cy - local.cy))
     if focal_length:
         for i, hl in enumerate(res.highlights):
             if hl is None:

@@ -1,0 +1,116 @@
+"""``tessera lights`` end to end on simulated capture folders (no .lp needed)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import tifffile
+
+from pipeline.io.capture import CaptureMeta
+from pipeline.io.lp import read_lp
+from pipeline.lights import angular_error
+from pipeline.simulate import load_scene, render, write_simulation
+
+
+@pytest.fixture(scope="module")
+def dome_sim():
+    return render(load_scene("dome-sphere", {"effects": {"noise": {}}}))
+
+
+def _photos_only(sim, folder, *, keep_spheres=False):
+    """A capture folder as a user brings it: photos, maybe a capture.json, no .lp."""
+    write_simulation(sim, folder)
+    (folder / "lights.lp").unlink()
+    meta = json.loads((folder / "capture.json").read_text())
+    if not keep_spheres:
+        meta.pop("spheres", None)
+    meta.pop("light_positions", None)
+    (folder / "capture.json").write_text(json.dumps(meta))
+    return folder
+
+
+def test_lights_finds_sphere_and_writes_lp(tmp_path, run_cli, dome_sim):
+    cap = _photos_only(dome_sim, tmp_path / "cap")
+    out = tmp_path / "out" / "lights.lp"
+    code, stdout, stderr = run_cli("lights", cap, "--out", out)
+    assert code == 0, stderr
+    assert "48 of 48 lights" in stdout
+    lp = read_lp(out)
+    assert lp.names == dome_sim.names
+    err = angular_error(lp.lights, dome_sim.true_lights)
+    assert np.median(err) <= 1.0  # sphere found automatically: the issue's threshold
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["sphere_source"] == "found" and report["model"] == "orthographic"
+    assert len(report["images"]) == 48
+    assert all(0 < im["confidence"] <= 1 for im in report["images"])
+    meta = CaptureMeta.model_validate_json((out.parent / "capture.json").read_text())
+    assert len(meta.spheres) == 1
+    np.testing.assert_allclose([meta.spheres[0].cx, meta.spheres[0].cy, meta.spheres[0].r], [90, 128, 70], atol=0.3)
+    assert meta.source == "dome:broncolor-48"  # the capture's own fields are kept
+
+
+@pytest.mark.parametrize("form", [("90", "128", "70"), ("90 128 70",), ("90,128,70",)])
+def test_lights_sphere_option(tmp_path, run_cli, dome_sim, form):
+    cap = _photos_only(dome_sim, tmp_path / "cap")
+    out = tmp_path / "lights.lp"
+    code, stdout, stderr = run_cli("lights", cap, "--out", out, "--sphere", *form)
+    assert code == 0, stderr
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["sphere_source"] == "given"
+    assert report["spheres"][0]["cx"] == 90.0 and report["spheres"][0]["r"] == 70.0
+    err = angular_error(read_lp(out).lights, dome_sim.true_lights)
+    assert np.median(err) <= 0.5 and err.max() <= 2.0  # sphere given: the issue's thresholds
+
+
+def test_bad_sphere_option_refused(tmp_path, run_cli, dome_sim):
+    cap = _photos_only(dome_sim, tmp_path / "cap")
+    code, _, stderr = run_cli("lights", cap, "--out", tmp_path / "l.lp", "--sphere", "90", "abc")
+    assert code == 2
+    assert "--sphere 90: give three numbers 'CX CY R' in pixels" in stderr
+    assert not (tmp_path / "l.lp").exists()
+
+
+def test_no_sphere_refused_naming_the_folder(tmp_path, run_cli):
+    sim = render(load_scene("mosaic", {"size": [96, 96]}))
+    cap = _photos_only(sim, tmp_path / "plain")
+    out = tmp_path / "out" / "lights.lp"
+    code, stdout, stderr = run_cli("lights", cap, "--out", out)
+    assert code == 2
+    assert f"tessera: error: {cap}: no sphere found" in stderr and "--sphere CX CY R" in stderr
+    assert "Traceback" not in stderr
+    assert not out.exists() and not (out.parent / "capture.json").exists()
+
+
+def test_unlit_image_refused_or_skipped(tmp_path, run_cli, dome_sim):
+    cap = _photos_only(dome_sim, tmp_path / "cap", keep_spheres=True)
+    med = np.median(dome_sim.images, axis=0).astype(np.uint16)
+    name = dome_sim.names[7]
+    tifffile.imwrite(cap / name, med)  # the flash did not fire: no highlight anywhere
+    out = tmp_path / "lights.lp"
+    code, _, stderr = run_cli("lights", cap, "--out", out)
+    assert code == 2
+    assert f"no highlight found on the sphere at (90, 128) in {name}" in stderr and "--skip-unlit" in stderr
+    assert not out.exists()
+    code, _, stderr = run_cli("lights", cap, "--out", out, "--skip-unlit")
+    assert code == 0, stderr
+    assert f"left out (no highlight): {name}" in stderr
+    lp = read_lp(out)
+    assert len(lp.names) == 47 and name not in lp.names
+
+
+def test_near_lights_positions_written(tmp_path, run_cli):
+    sim = render(load_scene("freehand-two-spheres", {"effects": {"noise": {}}}))
+    cap = _photos_only(sim, tmp_path / "cap", keep_spheres=True)
+    out = tmp_path / "out" / "lights.lp"
+    code, stdout, stderr = run_cli("lights", cap, "--out", out)
+    assert code == 0, stderr
+    assert "near lights: median distance" in stdout
+    meta = CaptureMeta.model_validate_json((out.parent / "capture.json").read_text())
+    pos = np.asarray(meta.light_positions)
+    true = sim.truth["light_positions"]
+    rel = np.linalg.norm(pos - true, axis=1) / np.linalg.norm(true, axis=1)
+    assert rel.max() <= 0.02  # the issue's threshold
+    # the .lp holds the direction from the image centre to each light
+    np.testing.assert_allclose(read_lp(out).lights, pos / np.linalg.norm(pos, axis=1, keepdims=True), atol=1e-9)
