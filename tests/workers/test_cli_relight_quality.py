@@ -299,3 +299,21 @@ def test_gloss_classes_option_overrides_the_result(case, run_cli):
     assert (c0[cls == 0] - ks0[cls == 0]).max() > 100
     code, _, err = run_cli("relight", case["res"], *common, "--out", paths["c0"], "--gloss-classes", "a,b")
     assert code == 2 and "--gloss-classes 'a,b': expected comma-separated class numbers" in err
+
+
+def test_quality_on_a_subset_of_lights(case, run_cli):
+    from pipeline.io.capture import open_capture
+    from pipeline.io.result import open_result
+    from workers.quality import Family, default_params, mse_for_families
+
+    out = case["root"] / "q_sub"
+    code, _, err = run_cli("quality", case["cap"], case["res"], "--sweep", "kd", "--ks", 0.65, "--lights", "1::6",
+                           "--out", out)
+    assert code == 0, err
+    summary = json.loads((out / "quality.json").read_text())
+    res = open_result(case["res"])
+    expected = mse_for_families(open_capture(case["cap"]), res, [Family(default_params(res, mode="ptm", gloss="none"))],
+                                lights=list(range(len(case["lights"])))[1::6])[0]
+    assert summary["mse_ptm"] == pytest.approx(expected[0], rel=1e-12)
+    code, _, err = run_cli("quality", case["cap"], case["res"], "--lights", "3,99")
+    assert code == 2 and "--lights '3,99': gives [99] light(s) outside 0..23" in err

@@ -29,6 +29,28 @@ def parse_classes(text: str | None) -> list[int] | None:
         raise ParameterError(f"--gloss-classes {text!r}: expected comma-separated class numbers, e.g. 0,1") from None
 
 
+def parse_lights(text: str | None, n: int) -> list[int] | None:
+    """``"5::6"`` (a slice) or ``"0,3,7"`` (indices) -> light indices; None: all."""
+    from pipeline.errors import ParameterError
+
+    if text is None:
+        return None
+    try:
+        if ":" in text:
+            parts = [int(v) if v.strip() else None for v in text.split(":")]
+            if len(parts) > 3:
+                raise ValueError
+            out = list(range(n))[slice(*parts)]
+        else:
+            out = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ParameterError(f"--lights {text!r}: expected START:STOP:STEP (e.g. 5::6) or indices (e.g. 0,3,7)") from None
+    bad = [i for i in out if not 0 <= i < n]
+    if bad or not out:
+        raise ParameterError(f"--lights {text!r}: gives {bad or 'no'} light(s) outside 0..{n - 1}")
+    return out
+
+
 def quality(
     capture: Path = typer.Argument(..., help="Capture folder (the photos the MSE compares with)."),
     result: Path = typer.Argument(..., help="Result folder fitted from that capture."),
@@ -42,6 +64,7 @@ def quality(
     kd_grid: str = typer.Option("0:2.5:0.05", "--kd-grid", help="kd values START:STOP:STEP."),
     ks_grid: str = typer.Option("0:1.5:0.05", "--ks-grid", help="ks values START:STOP:STEP."),
     alphas: str = typer.Option("50,75,100", "--alphas", help="For --sweep alpha: comma-separated alphas."),
+    lights: str | None = typer.Option(None, "--lights", help="Capture lights to compare: START:STOP:STEP (e.g. 5::6, held-out lights) or 0,3,7 (default all)."),
     gloss_classes: str | None = typer.Option(None, "--gloss-classes", help="Classes that get gloss, e.g. 0 or 0,1 (default: the result's gloss_classes; all pixels if unset)."),
     block_rows: int = typer.Option(256, "--block-rows", help="Rows of result layers read at a time for big results."),
 ) -> None:
@@ -54,7 +77,10 @@ def quality(
         alpha_values = [float(a) for a in alphas.split(",") if a.strip()]
     except ValueError:
         raise ParameterError(f"--alphas {alphas!r}: expected comma-separated numbers, e.g. 50,75,100") from None
-    report = run_quality(capture, result, sweep, out_dir=out, alpha=alpha, gloss=gloss, specular=specular, ka=ka,
+    from pipeline.io.capture import open_capture
+
+    n_lights = len(open_capture(capture, decode=False))
+    report = run_quality(capture, result, sweep, lights=parse_lights(lights, n_lights), out_dir=out, alpha=alpha, gloss=gloss, specular=specular, ka=ka,
                          ks=ks, kd_grid=_grid(kd_grid, "--kd-grid"), ks_grid=_grid(ks_grid, "--ks-grid"),
                          alphas=alpha_values, gloss_classes=parse_classes(gloss_classes), block_rows=block_rows)
     for line in report.lines():
