@@ -42,6 +42,7 @@ class Alignment:
     threshold: float
     null_scores: np.ndarray
     candidates: list[tuple[int, int]] = field(default_factory=list)
+    thresholds: dict[str, float] = field(default_factory=dict)
 
 
 def footprint_overlap(shape_i, shape_j, transform_ij) -> tuple[int, int]:
@@ -59,6 +60,7 @@ def footprint_overlap(shape_i, shape_j, transform_ij) -> tuple[int, int]:
 def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | None] | None = None,
                 min_overlap: int = 16, max_residual: float = 1.0, n_null: int = 40,
                 null_quantile: float = 0.99, min_score: float = 0.2, root: int | None = None,
+                max_shift: float | None = None,
                 progress: Callable[[float, str], None] | None = None, seed: int = 0,
                 fallback: bool = True) -> Alignment:
     """Register the tiles and solve their placement.
@@ -76,6 +78,10 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
         Pairs whose residual in the global solve exceeds this (pixels) are dropped.
     n_null, null_quantile, min_score
         The statistical threshold (:func:`~.registration.null_threshold`).
+    max_shift : float, optional
+        How far (pixels) the true shift of a hinted pair may be from its hint. Default: 40 % of the
+        smaller side of the expected overlap (at least 5): a mosaic's repetitive texture makes
+        false correlation peaks further away.
     root : int, optional
         Tile fixing the mosaic frame (its hint, or identity, is kept exactly).
     fallback : bool
@@ -110,17 +116,26 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
         else:
             candidates.append((i, j))
             seeds[(i, j)] = None
-    if sizes:
-        strip = tuple(int(v) for v in np.median(np.array(sizes), axis=0))
-    else:
-        strip = (max(min_overlap, min(s[0] for s in shapes) // 4), max(min_overlap, min(s[1] for s in shapes) // 4))
-    logger.info("%d tiles, %d candidate pairs, strips %s", n, len(candidates), strip)
+    default_strip = (max(min_overlap, min(s[0] for s in shapes) // 4),
+                     max(min_overlap, min(s[1] for s in shapes) // 4))
+    logger.info("%d tiles, %d candidate pairs", n, len(candidates))
 
-    # 2. threshold from random non-overlapping strips
-    threshold, null_scores = null_threshold(layers, shape=strip, n=n_null, quantile=null_quantile,
-                                            minimum=min_score, seed=seed)
-    logger.info("acceptance threshold %.3f (null median %.3f)", threshold,
-                float(np.median(null_scores)) if null_scores.size else float("nan"))
+    # 2. thresholds from random non-overlapping strips, one per size of overlap (rounded to 8 px):
+    #    smaller windows reach higher chance correlations
+    def radius(size):
+        return float(max_shift) if max_shift is not None else max(5.0, 0.4 * min(size))
+
+    nulls: dict[tuple[int, int], tuple[float, np.ndarray]] = {}
+
+    def threshold_for(size):
+        key = tuple(int(max(8, 8 * round(v / 8))) for v in size)
+        if key not in nulls:
+            nulls[key] = null_threshold(layers, shape=key, n=n_null, quantile=null_quantile, minimum=min_score,
+                                        search=radius(key), seed=seed)
+            logger.info("acceptance threshold %.3f for %s overlaps (null median %.3f)", nulls[key][0], key,
+                        float(np.median(nulls[key][1])) if nulls[key][1].size else float("nan"))
+        return nulls[key][0]
+
     report(0.05, "threshold")
 
     # 3. pairwise registration
@@ -135,11 +150,12 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
     for step, (i, j) in enumerate(candidates):
         seed_t = seeds[(i, j)]
         ref, mov = layers[i], layers[j]
+        size = footprint_overlap(shapes[i], shapes[j], seed_t) if seed_t is not None else None
         if seed_t is None:
             match = register_pair(ref, mov, features=(feats(i), feats(j)), i=i, j=j)
         else:
-            match = register_pair(ref, mov, hint=seed_t, i=i, j=j)
-            if match is not None and match.score <= threshold and fallback:
+            match = register_pair(ref, mov, hint=seed_t, i=i, j=j, search=radius(size))
+            if match is not None and match.score <= threshold_for(size) and fallback:
                 # the hint may be too far off for phase correlation: try features
                 other = register_pair(ref, mov, features=(feats(i), feats(j)), i=i, j=j)
                 if other is not None and other.score > match.score:
@@ -148,6 +164,8 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
         if match is None:
             continue
         rows, cols = footprint_overlap(shapes[i], shapes[j], match.transform)
+        threshold = threshold_for(size or ((rows, cols) if rows and cols else default_strip))
+        match.extra["threshold"] = threshold
         if rows < min_overlap or cols < min_overlap:
             match.reason = f"overlap {rows} x {cols} px is below min_overlap={min_overlap}"
         elif match.score <= threshold:
@@ -172,5 +190,9 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
     report(1.0, "placement")
     if placement.unplaced:
         logger.warning("unplaced tiles: %s", placement.unplaced)
-    return Alignment(placement=placement, matches=matches, threshold=threshold, null_scores=null_scores,
-                     candidates=candidates)
+    if not nulls:
+        threshold_for(default_strip)
+    all_null = np.concatenate([v[1] for v in nulls.values()])
+    return Alignment(placement=placement, matches=matches, threshold=max(v[0] for v in nulls.values()),
+                     null_scores=all_null, candidates=candidates,
+                     thresholds={f"{k[0]}x{k[1]}": v[0] for k, v in nulls.items()})

@@ -46,11 +46,16 @@ class TileSource:
         Tile pixel ``(col, row, 1)`` -> mosaic pixel.
     value_map : callable, optional
         ``value_map(window) -> window``: harmonisation applied to each window read (same shape).
+    exclude : sequence of (cx, cy, r), optional
+        Discs of the tile (pixels: col, row, radius) that other tiles should cover, such as the
+        calibration spheres: weight ``1e-6`` of the normal there, so they show only where no
+        other tile sees the surface.
     """
 
     array: object
     transform: np.ndarray
     value_map: Callable[[np.ndarray], np.ndarray] | None = None
+    exclude: Sequence[tuple[float, float, float]] = ()
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -131,6 +136,8 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
         if not inside.any():
             continue
         weight = np.where(inside, np.minimum(dist, feather), 0.0)
+        for cx, cy, r in src.exclude:
+            weight = np.where((xt - cx) ** 2 + (yt - cy) ** 2 <= r * r, weight * 1e-6, weight)
         xs0 = max(0, int(np.floor(xt[inside].min())) - 2)
         xs1 = min(tw, int(np.ceil(xt[inside].max())) + 3)
         ys0 = max(0, int(np.floor(yt[inside].min())) - 2)

@@ -93,7 +93,8 @@ def _as_float(image: np.ndarray) -> np.ndarray:
     return image.astype(np.float32 if image.dtype.itemsize <= 2 else np.float64)
 
 
-def registration_layer(image: np.ndarray, *, sigma: float = 8.0, smooth: float = 0.7) -> np.ndarray:
+def registration_layer(image: np.ndarray, *, sigma: float = 8.0, smooth: float = 0.7,
+                       exclude=()) -> np.ndarray:
     """High-passed, standardised, light-independent layer for registration.
 
     Parameters
@@ -105,6 +106,10 @@ def registration_layer(image: np.ndarray, *, sigma: float = 8.0, smooth: float =
         fall-off, which vary slowly. Must be > 0.
     smooth : float
         Gaussian sigma (pixels) of a light smoothing against pixel noise (0 to skip).
+    exclude : sequence of (cx, cy, r)
+        Discs (pixels: col, row, radius) that are not the surface (calibration spheres): filled with
+        the median before the high-pass and set to exactly 0 after it. A pixel exactly 0 counts as
+        "no data" in :func:`overlap_score`.
 
     Returns
     -------
@@ -120,13 +125,22 @@ def registration_layer(image: np.ndarray, *, sigma: float = 8.0, smooth: float =
     if image.ndim != 2:
         raise ParameterError(f"registration layer must be (row, col) or (C, row, col), got shape {image.shape}")
     image = np.where(np.isfinite(image), image, 0.0).astype(np.float32)
+    masked = np.zeros(image.shape, bool)
+    if len(exclude):
+        yy, xx = np.mgrid[:image.shape[0], :image.shape[1]]
+        for cx, cy, r in exclude:
+            masked |= (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
+        if masked.all():
+            return np.zeros(image.shape, np.float32)
+        image = np.where(masked, np.median(image[~masked]), image)
     high = image - ndimage.gaussian_filter(image, sigma, mode="reflect")
     if smooth > 0:
         high = ndimage.gaussian_filter(high, smooth, mode="reflect")
-    high = high - high.mean()
-    std = float(high.std())
+    high = high - high[~masked].mean()
+    std = float(high[~masked].std())
     if std > 0:
         high /= std
+    high[masked] = 0.0
     return high.astype(np.float32)
 
 
@@ -211,7 +225,9 @@ def overlap_score(reference: np.ndarray, moving: np.ndarray, transform: np.ndarr
     if r1 - r0 < 2 or c1 - c0 < 2:
         return 0.0, 0
     warped, valid = _warp_into(moving, transform, (r1 - r0, c1 - c0), (r0, c0))
-    a = reference[r0:r1, c0:c1][valid].astype(np.float64)
+    ref = reference[r0:r1, c0:c1]
+    valid &= (ref != 0) & (warped != 0)  # exactly 0: masked (see registration_layer)
+    a = ref[valid].astype(np.float64)
     b = warped[valid].astype(np.float64)
     n = int(a.size)
     if n < 16:
@@ -224,8 +240,10 @@ def overlap_score(reference: np.ndarray, moving: np.ndarray, transform: np.ndarr
     return float((a * b).sum() / den), n
 
 
-def _phase_refine(reference, moving, transform, *, upsample: int, passes: int = 2) -> np.ndarray:
-    """Refine the translation of ``transform`` by phase correlation on the overlap."""
+def _phase_refine(reference, moving, transform, *, upsample: int, passes: int = 2,
+                  search: float | None = None) -> np.ndarray:
+    """Refine the translation of ``transform`` by phase correlation on the overlap (the shift
+    limited to ``search`` pixels per pass when given)."""
     current = np.array(transform, dtype=float)
     for _ in range(passes):
         rounded = current.copy()
@@ -248,10 +266,33 @@ def _phase_refine(reference, moving, transform, *, upsample: int, passes: int = 
         win = np.outer(np.hanning(ref.shape[0]), np.hanning(ref.shape[1])).astype(np.float32)
         ref = (ref - ref.mean()) * win
         mov = (mov - mov.mean()) * win
-        shift, _, _ = phase_cross_correlation(ref, mov, upsample_factor=upsample, normalization=None)
-        dy, dx = float(shift[0]), float(shift[1])
+        if search is None:
+            shift, _, _ = phase_cross_correlation(ref, mov, upsample_factor=upsample, normalization=None)
+            dy, dx = float(shift[0]), float(shift[1])
+        else:
+            dy, dx = _peak_within(ref, mov, search)
         current = np.array([[1.0, 0, dx], [0, 1.0, dy], [0, 0, 1.0]]) @ rounded
     return current
+
+
+def _peak_within(ref: np.ndarray, mov: np.ndarray, search: float) -> tuple[float, float]:
+    """Shift (dy, dx) with ``ref(x) ~ mov(x - shift)``: the cross-correlation peak within ``search``
+    pixels of zero, refined to sub-pixel by a parabola through the peak and its neighbours."""
+    h, w = ref.shape
+    corr = np.fft.ifft2(np.fft.fft2(ref) * np.conj(np.fft.fft2(mov))).real
+    dy = np.fft.fftfreq(h) * h
+    dx = np.fft.fftfreq(w) * w
+    allowed = (np.abs(dy)[:, None] <= search) & (np.abs(dx)[None, :] <= search)
+    masked = np.where(allowed, corr, -np.inf)
+    iy, ix = np.unravel_index(int(np.argmax(masked)), corr.shape)
+
+    def parabola(m1, c0, p1):
+        den = m1 - 2 * c0 + p1
+        return 0.0 if den >= 0 else float(np.clip(0.5 * (m1 - p1) / den, -0.5, 0.5))
+
+    sy = parabola(corr[(iy - 1) % h, ix], corr[iy, ix], corr[(iy + 1) % h, ix])
+    sx = parabola(corr[iy, (ix - 1) % w], corr[iy, ix], corr[iy, (ix + 1) % w])
+    return float(dy[iy] + sy), float(dx[ix] + sx)
 
 
 def _to_uint8(layer: np.ndarray) -> np.ndarray:
@@ -347,7 +388,7 @@ def _ecc_refine(reference, moving, transform, iterations: int = 100, motion: str
 
 def register_pair(reference: np.ndarray, moving: np.ndarray, *, hint: np.ndarray | None = None,
                   features=None, upsample: int = 50, snap_degrees: float = 0.05,
-                  i: int = 0, j: int = 1) -> PairMatch | None:
+                  search: float | None = None, i: int = 0, j: int = 1) -> PairMatch | None:
     """Register ``moving`` (tile j) onto ``reference`` (tile i).
 
     Parameters
@@ -361,6 +402,10 @@ def register_pair(reference: np.ndarray, moving: np.ndarray, *, hint: np.ndarray
         ``(reference_features, moving_features)`` from :func:`sift_features`, to reuse them.
     upsample : int
         Sub-pixel factor of the phase correlation (1/upsample pixel resolution).
+    search : float, optional
+        Largest correction (pixels, each axis) of the starting transform's shift that phase
+        correlation may find; None: anywhere in the overlap. A mosaic's repetitive texture gives
+        false peaks far from the truth: with approximate positions, limit the search to their error.
     snap_degrees : float
         A rotation this close to a multiple of 90 degrees is made exact, and the shift refined by
         phase correlation; other rotations keep the ECC estimate.
@@ -396,7 +441,7 @@ def register_pair(reference: np.ndarray, moving: np.ndarray, *, hint: np.ndarray
         exact[:2, 2] = start[:2, 2]
         start = exact
     if quarter or method == "phase":
-        refined = _phase_refine(reference, moving, start, upsample=upsample)
+        refined = _phase_refine(reference, moving, start, upsample=upsample, search=search)
         # phase correlation on a narrow, windowed overlap is good to a few tenths of a pixel;
         # ECC on the translation alone brings it to a few hundredths (kept if it stays close)
         polished = _ecc_refine(reference, moving, refined, motion="translation")
@@ -409,20 +454,23 @@ def register_pair(reference: np.ndarray, moving: np.ndarray, *, hint: np.ndarray
 
 
 def null_threshold(layers, *, shape: tuple[int, int], n: int = 40, quantile: float = 0.99,
-                   minimum: float = 0.2, upsample: int = 4, seed: int = 0) -> tuple[float, np.ndarray]:
+                   minimum: float = 0.2, search: float | None = None, seed: int = 0) -> tuple[float, np.ndarray]:
     """Acceptance threshold for a pairwise match, from random non-overlapping strips.
 
-    Pairs of windows of ``shape`` are drawn at random from the tiles, each pair from two disjoint
-    places (so there is nothing to register), registered by phase correlation like a real pair, and
-    scored by the NCC of the aligned overlap. The threshold is the ``quantile`` of those scores
+    Pairs of windows of ``shape`` are drawn at random, each pair from two disjoint places of one
+    tile (so there is certainly nothing to register: two different tiles of a campaign may show the
+    same place), registered like a real pair (phase correlation limited to ``search``, ECC polish),
+    and scored by the NCC of the aligned overlap. The threshold is the ``quantile`` of those scores
     (at least ``minimum``), as ASHLAR does with the registration error of non-overlapping strips.
 
     Parameters
     ----------
-    layers : sequence of (row, col) float32 arrays, or a callable ``index -> array`` with ``len``
+    layers : sequence of (row, col) float32 arrays (``len`` and ``[k]``)
         Registration layers of the tiles.
     shape : (int, int)
         Window (rows, cols), typically the size of an expected overlap.
+    search : float, optional
+        The shift search radius used for real pairs.
 
     Returns
     -------
@@ -434,30 +482,26 @@ def null_threshold(layers, *, shape: tuple[int, int], n: int = 40, quantile: flo
         raise ParameterError(f"quantile must be in (0, 1], got {quantile!r}")
     rng = np.random.default_rng(seed)
     count = len(layers)
-    h, w = int(shape[0]), int(shape[1])
     scores = []
     attempts = 0
-    while len(scores) < n and attempts < 20 * n:
+    while len(scores) < n and attempts < 50 * n:
         attempts += 1
-        a_i, b_i = rng.integers(count), rng.integers(count)
-        a, b = layers[a_i], layers[b_i]
-        hh, ww = min(h, a.shape[0] // 2, b.shape[0] // 2), min(w, a.shape[1] // 2, b.shape[1] // 2)
+        a = layers[int(rng.integers(count))]
+        hh, ww = int(min(shape[0], a.shape[0])), int(min(shape[1], a.shape[1]))
+        if hh > a.shape[0] // 2 and ww > a.shape[1] // 2:
+            ww = a.shape[1] // 2  # two disjoint windows must fit (smaller is stricter)
         if hh < 8 or ww < 8:
             continue
         ya, xa = rng.integers(0, a.shape[0] - hh + 1), rng.integers(0, a.shape[1] - ww + 1)
-        yb, xb = rng.integers(0, b.shape[0] - hh + 1), rng.integers(0, b.shape[1] - ww + 1)
-        if a_i == b_i and abs(ya - yb) < hh and abs(xa - xb) < ww:
-            continue  # same tile: the windows must not overlap
-        wa = a[ya:ya + hh, xa:xa + ww]
-        wb = b[yb:yb + hh, xb:xb + ww]
-        match = register_pair(wa, wb, hint=np.eye(3), upsample=upsample)
+        yb, xb = rng.integers(0, a.shape[0] - hh + 1), rng.integers(0, a.shape[1] - ww + 1)
+        if abs(ya - yb) < hh and abs(xa - xb) < ww:
+            continue  # the two windows must not overlap
+        match = register_pair(a[ya:ya + hh, xa:xa + ww], a[yb:yb + hh, xb:xb + ww], hint=np.eye(3),
+                              upsample=4, search=search)
         if match is None:
             continue
-        # score only if a sizeable part still overlaps, as for real matches
-        if match.overlap < 0.25 * hh * ww:
-            scores.append(0.0)
-        else:
-            scores.append(match.score)
+        # a shift that leaves little overlap is scored 0, as a real pair with no overlap is refused
+        scores.append(match.score if match.overlap >= 0.25 * hh * ww else 0.0)
     scores = np.asarray(scores, float)
     if scores.size == 0:
         return float(minimum), scores

@@ -96,6 +96,11 @@ class StitchOptions:
         Cap on the pyramid levels.
     cache_tiles : int
         Registration layers kept in memory at once.
+    mask_spheres : bool
+        Leave each tile's calibration spheres (from its capture's ``capture.json``) out of the
+        registration and the gains, and let other tiles cover them in the blend.
+    max_shift : float or None
+        How far (pixels) a true shift may be from the campaign's hint (default: from the overlap).
     """
 
     chunk: int = 512
@@ -106,6 +111,8 @@ class StitchOptions:
     gains: bool = True
     max_levels: int | None = None
     cache_tiles: int = 4
+    mask_spheres: bool = True
+    max_shift: float | None = None
     overwrite: bool = False
 
 
@@ -185,11 +192,32 @@ def tile_hint(position: Sequence[float] | None, rotation: float | None, shape: t
     return t
 
 
+def tile_spheres(result, *, margin: float = 1.2, pad: float = 3.0) -> list[tuple[float, float, float]]:
+    """Discs (cx, cy, r) of a tile's calibration spheres, from the ``capture.json`` of the result's
+    source capture (enlarged by ``margin`` and ``pad`` pixels for the shadow and the rim); [] if none."""
+    source = result.attrs.get("source")
+    if not isinstance(source, str):
+        return []
+    path = Path(source) / "capture.json"
+    try:
+        spheres = json.loads(path.read_text(encoding="utf-8")).get("spheres") or []
+    except (OSError, ValueError):
+        return []
+    discs = []
+    for sph in spheres:
+        try:
+            discs.append((float(sph["cx"]), float(sph["cy"]), float(sph["r"]) * margin + pad))
+        except (KeyError, TypeError, ValueError):
+            continue
+    return discs
+
+
 class _Layers:
     """Registration layers of the tiles, read on demand with a small LRU cache (bounded memory)."""
 
-    def __init__(self, results, sigma: float, cache: int):
+    def __init__(self, results, sigma: float, cache: int, exclude=None):
         self._results = results
+        self._exclude = exclude or [()] * len(results)
         self._sigma = sigma
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self._size = max(2, int(cache))
@@ -204,7 +232,7 @@ class _Layers:
             return self._cache[k]
         res = self._results[k]
         source = "mean" if "mean" in res.layers else "rgb"
-        layer = registration_layer(np.asarray(res.read(source)), sigma=self._sigma)
+        layer = registration_layer(np.asarray(res.read(source)), sigma=self._sigma, exclude=self._exclude[k])
         self._cache[k] = layer
         if len(self._cache) > self._size:
             self._cache.popitem(last=False)
@@ -223,7 +251,15 @@ def _sample(array, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     return np.stack([map_coordinates(p, [ys - y0, xs - x0], order=1, mode="nearest") for p in win])
 
 
-def _pair_ratio(res_i, res_j, t_ij, angle_i, angle_j, basis, step: int = 4) -> tuple[float, int]:
+def _outside(xs, ys, discs) -> np.ndarray:
+    keep = np.ones(xs.shape, bool)
+    for cx, cy, r in discs:
+        keep &= (xs - cx) ** 2 + (ys - cy) ** 2 > r * r
+    return keep
+
+
+def _pair_ratio(res_i, res_j, t_ij, angle_i, angle_j, basis, step: int = 4, exclude_i=(),
+                exclude_j=()) -> tuple[float, int]:
     """Median ratio (value_i / value_j, input units) over the overlap of tiles i and j."""
     hi, wi = res_i.height, res_i.width
     hj, wj = res_j.height, res_j.width
@@ -231,6 +267,7 @@ def _pair_ratio(res_i, res_j, t_ij, angle_i, angle_j, basis, step: int = 4) -> t
     pts = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)]).astype(float)
     pj = np.linalg.inv(t_ij) @ pts
     inside = (pj[0] >= 1) & (pj[0] <= wj - 2) & (pj[1] >= 1) & (pj[1] <= hj - 2)
+    inside &= _outside(pts[0], pts[1], exclude_i) & _outside(pj[0], pj[1], exclude_j)
     if inside.sum() < 16:
         return float("nan"), 0
     xi, yi = pts[0, inside], pts[1, inside]
@@ -326,11 +363,12 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
         raise StitchError(f"{results[0]}: no 'mean' or 'rgb' layer to register on")
     shapes = [(res.height, res.width) for res in opened]
     n = len(opened)
+    excludes = [tile_spheres(res) if opts.mask_spheres else [] for res in opened]
 
     # 1-2. register and place
-    reg_layers = _Layers(opened, opts.sigma, opts.cache_tiles)
+    reg_layers = _Layers(opened, opts.sigma, opts.cache_tiles, excludes)
     alignment = align_tiles(reg_layers, hints=hints, min_overlap=opts.min_overlap, max_residual=opts.max_residual,
-                            progress=lambda f, s: report(0.4 * f, s))
+                            max_shift=opts.max_shift, progress=lambda f, s: report(0.4 * f, s))
     pl = alignment.placement
     if not pl.placed:
         raise StitchError("no tile could be placed; check the campaign's positions and overlaps")
@@ -341,7 +379,8 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
     ratios = []
     if opts.gains:
         for m in pl.used:
-            r, count = _pair_ratio(opened[m.i], opened[m.j], m.transform, angles[m.i], angles[m.j], basis)
+            r, count = _pair_ratio(opened[m.i], opened[m.j], m.transform, angles[m.i], angles[m.j], basis,
+                                   exclude_i=excludes[m.i], exclude_j=excludes[m.j])
             ratios.append((m.i, m.j, r, count))
         gains = estimate_gains(n, ratios, root=pl.root)
     scales = np.array([float(res.attrs.get("luminance_scale", 1.0) or 1.0) for res in opened])
@@ -368,7 +407,8 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
             for step, name in enumerate(layers):
                 dtype = np.dtype(LAYERS[name][1])
                 sources = [TileSource(opened[k].array(name), transforms[k],
-                                      partial(harmonise_layer, name, factor=factors[k], angle=angles[k], basis=basis))
+                                      partial(harmonise_layer, name, factor=factors[k], angle=angles[k], basis=basis),
+                                      exclude=excludes[k])
                            for k in pl.placed]
                 nearest = name in ("classes", "flags")
                 blended = blend_layer(sources, shape, chunk=opts.chunk, mode="nearest" if nearest else "feather",

@@ -1,5 +1,69 @@
-"""`tessera demo` (not yet implemented: registered by the module that implements it)."""
+"""`tessera demo --out DIR`: simulate the `ceiling` campaign, run it end to end, export IIIF + viewer."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import typer
+
+from pipeline.errors import ParameterError
+
+logger = logging.getLogger(__name__)
+
+#: the demo's scene: the `ceiling` preset made small enough to run in a couple of minutes on 2 cores
+DEMO_OVERRIDES = {"campaign": {"tiles": [3, 3], "tile_size": [160, 160]}, "lights": {"count": 24}}
 
 
-def register(app) -> None:
+def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, export: bool = True,
+             progress=None) -> dict[str, Path]:
+    """Simulate, run and export the demo campaign into ``out``; returns the paths written."""
+    from pipeline.simulate import load_scene, render, write_simulation
+    from workers.campaign import CampaignOptions, StitchOptions, run_campaign
+
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise ParameterError(f"--out {out} exists and is not empty; choose a new folder or remove it")
+    out.mkdir(parents=True, exist_ok=True)
+    paths: dict[str, Path] = {}
+    scene = load_scene("ceiling", overrides if overrides is not None else DEMO_OVERRIDES)
+    campaign = write_simulation(render(scene), out / "campaign")
+    paths["campaign"] = Path(campaign)
+    options = CampaignOptions(stitch=StitchOptions(), fit_chunk=fit_chunk)
+    paths["result"] = run_campaign(paths["campaign"], out / "mosaic.zarr", options=options, progress=progress)
+    paths["layout"] = paths["result"] / "layout.png"
+    if export:
+        try:
+            from pipeline.io.export_iiif import export_iiif
+        except ImportError:  # pragma: no cover - until the exporter lands
+            logger.warning("the IIIF exporter is not available; skipping the export")
+        else:
+            from pipeline.io.result import open_result
+
+            paths["iiif"] = Path(export_iiif(open_result(paths["result"]), out / "iiif", viewer=True))
+            paths["viewer"] = paths["iiif"] / "index.html"
+    return paths
+
+
+def register(app: typer.Typer) -> None:
     """Add this subcommand to the Typer app."""
+
+    @app.command("demo")
+    def demo_cmd(
+        out: Path = typer.Option(..., "--out", "-o", help="Folder for the campaign, the result and the export."),
+        no_export: bool = typer.Option(False, "--no-export", help="Stop after the stitched result."),
+    ) -> None:
+        """Simulate a free-hand ceiling campaign (3 x 3 tiles), fit, stitch and export it with the viewer."""
+        from workers.cli.stitch import summary
+        from workers.progress import terminal_progress
+
+        t0 = time.perf_counter()
+        with terminal_progress("demo") as progress:
+            paths = run_demo(out, export=not no_export, progress=progress)
+        typer.echo(summary(paths["result"]))
+        typer.echo(f"campaign: {paths['campaign']}")
+        if "viewer" in paths:
+            typer.echo(f"viewer: {paths['viewer']} (serve the folder, e.g. "
+                       f"`python -m http.server -d {paths['iiif']}`, and open index.html)")
+        typer.echo(f"done in {time.perf_counter() - t0:.0f} s")
