@@ -13,6 +13,7 @@ inverse-square falloff (``near_lights``, 1 at the image centre), ``v`` the cast-
 (``shadows``) and ``k_a`` the ambient level (``ambient``); each factor is 1 (or 0) and not computed
 unless its effect is named. Then vignetting, misregistration and lens distortion resample the
 radiance image; the sensor scales to DN (``exposure``), adds noise, clips, and encodes to uint16.
+Lights are rendered one at a time through optics and sensor, so only the finished images are held.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ class Simulation:
 
     Attributes
     ----------
-    images : (N, H, W, C) uint16
+    images : (N, H, W, C) uint16 (uint8 when the scene's ``bit_depth`` is 8)
     lights : (N, 3) float64
         Directions as written to the ``.lp`` (with ``light_error`` if named).
     true_lights : (N, 3) float64
@@ -203,7 +204,16 @@ def _overlay_direct(ov, light, position, focal, shape) -> np.ndarray:
 
 def shade(maps: SurfaceMaps, directions: np.ndarray, scene: Scene, *, gains=None,
           positions=None) -> np.ndarray:
-    """Linear radiance ``(N, H, W, 3)`` float32 (before optics and sensor).
+    """Linear radiance ``(N, H, W, 3)`` float32 (before optics and sensor); see :func:`iter_shade`."""
+    h, w = maps.shape
+    out = np.empty((len(directions), h, w, 3), np.float32)
+    for i, rad in enumerate(iter_shade(maps, directions, scene, gains=gains, positions=positions)):
+        out[i] = rad
+    return out
+
+
+def iter_shade(maps: SurfaceMaps, directions: np.ndarray, scene: Scene, *, gains=None, positions=None):
+    """Yield the linear radiance ``(H, W, 3)`` float32 of each light in turn (before optics and sensor).
 
     ``n . h = (n . l + n . V) / sqrt(2 + 2 l . V)`` with ``h = normalize(l + V)``; for the
     orthographic camera ``V = (0, 0, 1)``, with ``[camera]`` V is per pixel. The specular power is
@@ -214,7 +224,6 @@ def shade(maps: SurfaceMaps, directions: np.ndarray, scene: Scene, *, gains=None
     nx, ny, nz = (np.ascontiguousarray(maps.normals[..., k]) for k in range(3))
     glossy = np.flatnonzero(maps.ks.max(axis=-1) > 0)
     exponent = maps.exponent.ravel()[glossy]
-    out = np.empty((len(directions), h, w, 3), np.float32)
     if positions is not None or scene.camera is not None:
         rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
         px, py, pz = cols - (w - 1) / 2, (h - 1) / 2 - rows, maps.height.astype(np.float32)
@@ -269,14 +278,15 @@ def shade(maps: SurfaceMaps, directions: np.ndarray, scene: Scene, *, gains=None
             rad *= gains[i].astype(np.float32)
         if ambient is not None:
             rad += ambient
-        out[i] = rad
-    return out
+        yield rad
 
 
-def expose(radiance: np.ndarray, scene: Scene, exposure: float, rng_noise=None) -> tuple[np.ndarray, np.ndarray | None]:
-    """Sensor: DN = radiance * exposure, noise, clipping, encoding (works in place on ``radiance``).
+def expose(radiance: np.ndarray, scene: Scene, exposure: float, rng_noise=None, *,
+           index: int | None = None) -> tuple[np.ndarray, float | None]:
+    """Sensor for one image ``(H, W, 3)``: DN = radiance * exposure, noise, clipping, encoding.
 
-    Returns the uint16 images and, when saturation is named, the clipped fraction per light.
+    Works in place on ``radiance``. Returns the image (uint16, or uint8 for ``bit_depth = 8``) and,
+    when saturation is named, the fraction of clipped samples.
     """
     fx = scene.effects
     dn = radiance
@@ -286,20 +296,21 @@ def expose(radiance: np.ndarray, scene: Scene, exposure: float, rng_noise=None) 
     level = fxm.FULL_SCALE * (fx.saturation.level if fx.saturation is not None else 1.0)
     saturated = None
     if fx.saturation is not None:
-        saturated = (dn > level).reshape(len(dn), -1).mean(axis=1)
+        saturated = float(np.mean(dn > level))
     elif scene.exposure != "auto":
         over = float(np.mean(dn > level))
         if over > 0:
+            which = "" if index is None else f" of image {index + 1}"
             raise ParameterError(
                 f"scene {scene.name!r}: exposure = {scene.exposure} overflows 16 bit in {over:.2%} of "
-                "the samples; lower 'exposure' or name [effects.saturation]")
+                f"the samples{which}; lower 'exposure' or name [effects.saturation]")
+    if not np.isfinite(dn).all():  # a bug, never an input problem: refuse to write garbage
+        raise RuntimeError(f"scene {scene.name!r}: non-finite radiance rendered; please report this scene")
     np.clip(dn, 0.0, level, out=dn)
     if scene.encoding == "srgb":
         dn = fxm.srgb_encode(dn / fxm.FULL_SCALE) * np.float32(fxm.FULL_SCALE)
     if scene.channels == 1:
         dn = dn.mean(axis=-1, keepdims=True)
-    if not np.isfinite(dn).all():  # a bug, never an input problem: refuse to write garbage
-        raise RuntimeError(f"scene {scene.name!r}: non-finite radiance rendered; please report this scene")
     if scene.bit_depth == 8:
         dn *= np.float32(255.0 / fxm.FULL_SCALE)
         np.rint(dn, out=dn)
@@ -352,30 +363,38 @@ def render_capture(scene: Scene, maps: SurfaceMaps, directions: np.ndarray, sour
     if exposure is None:
         exposure = auto_exposure(radiance_bound(maps, scene, gains, positions), scene)
     exposure *= gain
-    radiance = shade(maps, directions, scene, gains=gains, positions=positions)
-
+    h, w = maps.shape
+    vig = dmaps = shifts = None
     if fx.vignetting is not None:
         vig = fxm.vignetting_map(maps.shape, fx.vignetting.strength)
-        radiance *= vig[None, :, :, None]
         truth["vignetting"] = vig
     if fx.misregistration is not None:
         shifts = rng_for(seed, "misregistration", *key).normal(0.0, fx.misregistration.std, (n, 2))
-        for i in range(n):
-            radiance[i] = fxm.shift(radiance[i], *shifts[i])
         truth["shifts"] = shifts
     if fx.distortion is not None:
         dmaps = fxm.distortion_maps(maps.shape, fx.distortion.k1, fx.distortion.k2)
-        for i in range(n):
-            radiance[i] = fxm.remap(radiance[i], dmaps)
-        cx, cy = (maps.shape[1] - 1) / 2, (maps.shape[0] - 1) / 2
+        cx, cy = (w - 1) / 2, (h - 1) / 2
         f = float(np.hypot(cx, cy))
         # the same model in OpenCV's terms (pipeline.lens.CameraModel): fx = fy = the half diagonal
         info["distortion"] = {"k1": fx.distortion.k1, "k2": fx.distortion.k2, "centre": [cx, cy],
                               "norm_radius": f,
                               "camera_matrix": [[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]],
                               "dist_coeffs": [fx.distortion.k1, fx.distortion.k2, 0.0, 0.0, 0.0]}
-    images, saturated = expose(radiance, scene, exposure, rng_for(seed, "noise", *key))
-    del radiance
+    channels = scene.channels
+    images = np.empty((n, h, w, channels), np.uint8 if scene.bit_depth == 8 else np.uint16)
+    saturated = np.zeros(n)
+    rng_noise = rng_for(seed, "noise", *key)
+    # one light at a time: optics, then the sensor; only the finished images are kept
+    for i, rad in enumerate(iter_shade(maps, directions, scene, gains=gains, positions=positions)):
+        if vig is not None:
+            rad *= vig[:, :, None]
+        if shifts is not None:
+            rad = fxm.shift(rad, *shifts[i])
+        if dmaps is not None:
+            rad = fxm.remap(rad, dmaps)
+        images[i], sat = expose(rad, scene, exposure, rng_noise, index=i)
+        if sat is not None:
+            saturated[i] = sat
     if fx.saturation is not None:
         truth["saturated"] = saturated
     info["exposure"] = float(exposure)
