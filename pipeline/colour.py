@@ -237,9 +237,10 @@ def exposure_outliers(
     """Flag images whose exposure differs from the rest of the set.
 
     The brightness of an image varies with its light's direction; a smooth model of it,
-    ``log2 b = PTM-basis(lu, lv)`` (6 terms; the mean only with fewer than 12 images), is fitted
-    with Tukey's biweight (robust to the outliers it looks for), and an image is flagged when its
-    residual is above ``threshold_stops`` and above ``k_sigma`` robust sigmas.
+    ``b = c . (lu, lv, lw, lu^2, lv^2, lu lv)`` (the Lambertian mean shading plus quadratic terms;
+    ``b = c lw`` with fewer than 12 images), is fitted in relative terms with Tukey's biweight
+    (robust to the outliers it looks for), and an image is flagged when its residual
+    ``log2(b / model)`` is above ``threshold_stops`` and above ``k_sigma`` robust sigmas.
 
     Parameters
     ----------
@@ -258,22 +259,23 @@ def exposure_outliers(
     if np.any(~np.isfinite(b)) or np.any(b <= 0):
         bad = int(np.nonzero(~(np.isfinite(b) & (b > 0)))[0][0])
         raise CalibrationError(f"image {bad} is black (brightness {b[bad]}); was the light on?")
-    y = np.log2(b)
-    u, v = lights[:, 0], lights[:, 1]
+    u, v, lw = lights[:, 0], lights[:, 1], lights[:, 2]
     if len(b) >= 12:
-        a = np.column_stack([u * u, v * v, u * v, u, v, np.ones_like(u)])
-        model = "ptm"
+        # Lambertian mean shading (lu, lv, lw) plus the quadratic terms of a PTM for the rest
+        a = np.column_stack([u, v, lw, u * u, v * v, u * v])
+        model = "lambertian+quadratic"
     else:
-        a = np.ones((len(b), 1))
-        model = "mean"
-    w = np.ones_like(y)
-    for _ in range(20):
-        coef, *_ = np.linalg.lstsq(a * w[:, None], y * w, rcond=None)
-        r = y - a @ coef
+        a = lw[:, None]
+        model = "lambertian"
+    w = np.ones_like(b)
+    for _ in range(30):
+        sw = w / b  # relative errors: residuals in stops
+        coef, *_ = np.linalg.lstsq(a * sw[:, None], b * sw, rcond=None)
+        fit = a @ coef
+        r = np.log2(b / np.maximum(fit, 1e-12 * b.max()))
         s = 1.4826 * np.median(np.abs(r - np.median(r))) + 1e-9
         t = r / (4.685 * s)
         w_new = np.where(np.abs(t) < 1, (1 - t * t) ** 2, 0.0)
-        w_new = np.sqrt(w_new)
         if np.allclose(w_new, w, atol=1e-6):
             break
         w = w_new
