@@ -109,7 +109,7 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
     except (ImportError, ValueError):
         pass
     factory = _task_engine(database_url)
-    state = {"step": "", "steps_done": [], "last_write": 0.0, "stop": None}
+    state = {"step": "", "steps_done": [], "last_write": 0.0, "stop": None, "fraction": 0.0}
     lock = threading.Lock()
 
     def write(values: dict, *, log: str | None = None, level: str = "info") -> bool:
@@ -128,15 +128,18 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
 
     def progress(fraction: float, step: str) -> None:
         fraction = min(max(float(fraction), 0.0), 1.0) if fraction == fraction else 0.0
+        fraction = max(fraction, state["fraction"])  # monotone for the client
+        state["fraction"] = fraction
         step = str(step)[:200]
         now = time.monotonic()
         values: dict = {"progress": fraction, "step": step}
         log = None
-        if step != state["step"]:
+        coarse = step.split(":")[0].strip()  # "fit t00: fit: block 3/40" -> "fit t00"
+        if coarse != state["step"]:
             if state["step"] and state["step"] not in state["steps_done"]:
                 state["steps_done"].append(state["step"])
             values["steps_done"] = list(state["steps_done"])
-            state["step"] = step
+            state["step"] = coarse
             log = f"step: {step}"
         if log or now - state["last_write"] > 0.25 or fraction >= 1.0:
             state["last_write"] = now

@@ -136,6 +136,8 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
         raise HTTPException(415, detail="send the bytes with Content-Type: application/offset+octet-stream")
     checksum = _parse_checksum(request.headers.get("upload-checksum"))
     upload = await run_in_threadpool(crud.get_upload, session, institution, upload_id)
+    tile = await run_in_threadpool(session.get, models.Tile, upload.tile_id)
+    await run_in_threadpool(crud.refuse_if_busy, session, tile.campaign)
     if upload.completed_at is not None:
         raise HTTPException(409, detail=f"upload {upload_id} is complete already")
     offset = request.headers.get("upload-offset", "")

@@ -1,5 +1,294 @@
-"""`tessera bench api` (registered by the module that implements it)."""
+"""``tessera bench api``: a bounded loopback load test of the service, into BENCHMARKS.md (## api).
+
+Starts ``tessera serve`` as a subprocess on a free 127.0.0.1 port with a temporary data folder, then
+runs ``--clients`` concurrent clients for ``--seconds``. Each client has its own campaign and tile and
+loops: a multipart upload of small files, a resumable (tus) upload in chunks, and polls (job status,
+tus offset, file listing). At the end every upload acknowledged by the service must be listed with its
+SHA-256 (no lost upload) and no request may have failed. Latency percentiles per operation, and the
+ratio of the median under load to the median of the same request on the idle service measured first
+in the same run (the reference).
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import os
+import secrets
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import typer
+
+PREFIX = "/api/v1"
+
+
+@dataclass
+class LoadReport:
+    clients: int
+    seconds: float
+    latencies: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    idle: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    errors: list[str] = field(default_factory=list)
+    uploaded: int = 0
+    lost: int = 0
+    bytes_up: int = 0
+    elapsed: float = 0.0
+    job_id: str = ""
+    job_status: str = ""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _meta(**kv: str) -> str:
+    return ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in kv.items())
+
+
+def start_server(data: Path, admin: str, database_url: str | None = None) -> tuple[subprocess.Popen, str]:
+    """``tessera serve`` on loopback (1 worker thread: this measures the service, not the fit)."""
+    import httpx
+
+    port = _free_port()
+    cmd = [sys.executable, "-c", "import sys; from workers.cli import main; sys.exit(main())", "serve",
+           "--host", "127.0.0.1", "--port", str(port), "--data-dir", str(data), "--threads", "--cluster-workers", "1",
+           "--log-level", "warning"]
+    if database_url:
+        cmd += ["--database-url", database_url]
+    proc = subprocess.Popen(cmd, env={**os.environ, "TESSERA_ADMIN_KEY": admin}, stdout=subprocess.DEVNULL,
+                            stderr=open(data / "serve.log", "ab"))
+    url = f"http://127.0.0.1:{port}"
+    end = time.monotonic() + 90
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"tessera serve exited ({proc.returncode}); see {data / 'serve.log'}")
+        try:
+            if httpx.get(url + PREFIX + "/health", timeout=2).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.3)
+    proc.kill()
+    raise RuntimeError("tessera serve did not start within 90 s")
+
+
+def stop_server(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def run_load(url: str, admin: str, *, clients: int = 20, seconds: float = 60.0, file_bytes: int = 32 * 1024,
+             tus_bytes: int = 256 * 1024, tus_chunk: int = 64 * 1024) -> LoadReport:
+    """Run the load against a service at ``url`` (loopback) and check that nothing was lost."""
+    import httpx
+
+    report = LoadReport(clients=clients, seconds=seconds)
+    lock = threading.Lock()
+    with httpx.Client(base_url=url + PREFIX, timeout=60) as http:
+        key = http.post("/institutions", json={"name": f"bench-{secrets.token_hex(4)}"},
+                        headers={"X-Admin-Key": admin}).raise_for_status().json()["api_key"]["key"]
+        h = {"X-API-Key": key}
+        for _ in range(30):  # the reference: the idle service, one client
+            for name, call in (("GET /health", lambda: http.get("/health")),
+                               ("GET /campaigns", lambda: http.get("/campaigns", headers=h))):
+                t0 = time.perf_counter()
+                call().raise_for_status()
+                report.idle[name].append(time.perf_counter() - t0)
+        cid = http.post("/campaigns", json={"name": "poll-target", "tiles": [{"name": "t00"}]},
+                        headers=h).raise_for_status().json()["id"]
+        # a real (small) job runs on the service's dask while the clients upload; they poll it
+        http.post(f"/campaigns/{cid}/tiles/t00/files", headers=h,
+                  files=[("files", (k, v)) for k, v in _small_capture().items()]).raise_for_status()
+        job_ids = [http.post(f"/campaigns/{cid}/jobs", json={"params": {"calibrate_lights": False}},
+                             headers=h).raise_for_status().json()["id"]]
+
+    def client(index: int) -> None:
+        rng = np.random.default_rng(index)
+        expected: dict[str, str] = {}
+        with httpx.Client(base_url=url + PREFIX, timeout=60, headers=h) as c:
+            def timed(name: str, fn):
+                t0 = time.perf_counter()
+                try:
+                    r = fn()
+                except httpx.HTTPError as exc:
+                    with lock:
+                        report.errors.append(f"{name}: {type(exc).__name__}: {exc}")
+                    return None
+                dt = time.perf_counter() - t0
+                with lock:
+                    report.latencies[name].append(dt)
+                if r.status_code >= 400:
+                    with lock:
+                        report.errors.append(f"{name}: HTTP {r.status_code} {r.text[:200]}")
+                    return None
+                return r
+
+            camp = timed("POST /campaigns", lambda: c.post("/campaigns", json={
+                "name": f"load-{index}", "tiles": [{"name": "t00"}]}))
+            if camp is None:
+                return
+            ccid = camp.json()["id"]
+            tile = f"/campaigns/{ccid}/tiles/t00"
+            end = time.monotonic() + seconds
+            n = 0
+            while time.monotonic() < end:
+                n += 1
+                files = {f"f{n:05d}_{k}.tif": rng.bytes(file_bytes) for k in range(4)}
+                r = timed("POST files (4 x %d KiB)" % (file_bytes // 1024),
+                          lambda: c.post(f"{tile}/files", files=[("files", (k, v)) for k, v in files.items()]))
+                if r is not None:
+                    got = {f["name"]: f["sha256"] for f in r.json()["data"]}
+                    for k, v in files.items():
+                        if got.get(k) == hashlib.sha256(v).hexdigest():
+                            expected[k] = got[k]
+                        else:
+                            with lock:
+                                report.errors.append(f"upload {k}: acknowledged without the right checksum")
+                    with lock:
+                        report.bytes_up += sum(len(v) for v in files.values())
+                blob = rng.bytes(tus_bytes)
+                name = f"big{n:05d}.tif"
+                r = timed("POST /uploads (tus create)", lambda: c.post("/uploads", headers={
+                    "Tus-Resumable": "1.0.0", "Upload-Length": str(len(blob)),
+                    "Upload-Metadata": _meta(campaign=ccid, tile="t00", filename=name,
+                                             sha256=hashlib.sha256(blob).hexdigest())}))
+                if r is not None:
+                    loc = r.headers["Location"]
+                    ok = True
+                    for off in range(0, len(blob), tus_chunk):
+                        chunk = blob[off:off + tus_chunk]
+                        r = timed("PATCH /uploads (%d KiB)" % (tus_chunk // 1024), lambda: c.patch(loc, content=chunk, headers={
+                            "Tus-Resumable": "1.0.0", "Upload-Offset": str(off),
+                            "Content-Type": "application/offset+octet-stream"}))
+                        ok = ok and r is not None
+                        if r is None:
+                            break
+                        timed("HEAD /uploads (offset)", lambda: c.head(loc, headers={"Tus-Resumable": "1.0.0"}))
+                    if ok:
+                        expected[name] = hashlib.sha256(blob).hexdigest()
+                        with lock:
+                            report.bytes_up += len(blob)
+                timed("GET files (listing)", lambda: c.get(f"{tile}/files"))
+                timed("GET /campaigns/{id}", lambda: c.get(f"/campaigns/{ccid}"))
+                timed("GET /jobs", lambda: c.get("/jobs", params={"campaign_id": cid}))
+                for jid in job_ids[:1]:
+                    timed("GET /jobs/{id}", lambda: c.get(f"/jobs/{jid}"))
+            listed = c.get(f"{tile}/files")
+            have = {f["name"]: f["sha256"] for f in listed.json()["data"]} if listed.status_code == 200 else {}
+            lost = sum(1 for k, v in expected.items() if have.get(k) != v)
+            with lock:
+                report.uploaded += len(expected)
+                report.lost += lost
+
+    t0 = time.perf_counter()
+    report.job_id = job_ids[0]
+    threads = [threading.Thread(target=client, args=(i,), name=f"load-{i}") for i in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    report.elapsed = time.perf_counter() - t0
+    with httpx.Client(base_url=url + PREFIX, timeout=60, headers=h) as http:
+        report.job_status = http.get(f"/jobs/{report.job_id}").json()["status"]
+    return report
+
+
+def _small_capture() -> dict[str, bytes]:
+    """A 64 x 64 Lambertian capture set with 12 lights (the lead's write_capture), as file bytes."""
+    from pipeline.io.capture import write_capture
+
+    n = 12
+    az = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    el = np.deg2rad(np.linspace(30, 70, n))
+    lights = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+    albedo = 0.3 + 0.6 * np.random.default_rng(1).random((64, 64, 3))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = write_capture(Path(tmp) / "cap", [np.clip(albedo * l[2] * 255, 0, 255).astype(np.uint8)
+                                                 for l in lights], lights, fmt="png")
+        return {p.name: p.read_bytes() for p in sorted(path.iterdir()) if p.is_file()}
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values) * 1000, q)) if values else float("nan")
+
+
+def to_markdown(report: LoadReport, command: str) -> str:
+    from workers.bench.common import machine_line, markdown_table
+
+    rows = []
+    for name, values in sorted(report.latencies.items()):
+        rows.append([name, len(values), _pct(values, 50), _pct(values, 90), _pct(values, 99),
+                     max(values) * 1000 if values else float("nan")])
+    idle = {k: statistics.median(v) * 1000 for k, v in report.idle.items()}
+    lines = [
+        f"Command: `{command}` ({machine_line()}; server `tessera serve --threads --cluster-workers 1` on "
+        f"127.0.0.1, SQLite, in a subprocess; load from {report.clients} client threads in the bench process).",
+        "",
+        f"{report.clients} clients for {report.seconds:g} s (ran {report.elapsed:.1f} s): "
+        f"**{len(report.errors)} errors**, **{report.uploaded} uploads acknowledged, {report.lost} lost** "
+        f"(every acknowledged file listed afterwards with its SHA-256), "
+        f"{report.bytes_up / 1e6:.1f} MB uploaded ({report.bytes_up / 1e6 / max(report.elapsed, 1e-9):.2f} MB/s), "
+        f"{sum(len(v) for v in report.latencies.values()) / max(report.elapsed, 1e-9):.0f} requests/s.",
+        "",
+        f"A small real job (one 64 x 64 tile, 12 lights) ran on the service's dask during the load; clients "
+        f"polled it: it ended `{report.job_status}`.",
+        "",
+        "Latency per request under load, milliseconds:",
+        "",
+        markdown_table(["request", "n", "p50", "p90", "p99", "max"], rows),
+        "",
+        "Reference in the same run (idle service, one client, median of 30): "
+        + ", ".join(f"`{k}` {v:.1f} ms" for k, v in idle.items()) + ".",
+    ]
+    if "GET /campaigns" in idle and "GET /campaigns/{id}" in report.latencies:
+        ratio = _pct(report.latencies["GET /campaigns/{id}"], 50) / idle["GET /campaigns"]
+        lines.append(f"Ratio p50 under load / idle for a campaign read: {ratio:.1f}x.")
+    if report.errors:
+        lines += ["", "First errors:", ""] + [f"- {e}" for e in report.errors[:5]]
+    return "\n".join(lines)
 
 
 def register(bench_app) -> None:
-    """Add this benchmark to the bench group."""
+    """Add ``api`` to the bench group."""
+
+    @bench_app.command("api")
+    def bench_api(
+        clients: int = typer.Option(20, "--clients", min=1, max=64, help="Concurrent clients (bounded)."),
+        seconds: float = typer.Option(60.0, "--seconds", min=1.0, max=600.0, help="Duration (bounded)."),
+        database_url: str = typer.Option(None, "--database-url", help="Run the service on this database."),
+        write: bool = typer.Option(True, "--write/--no-write", help="Write the ## api section of BENCHMARKS.md."),
+    ) -> None:
+        """Loopback load test: CLIENTS upload (multipart + tus) and poll for SECONDS; no error, no lost upload."""
+        from pipeline.errors import TesseraError
+        from workers.bench.common import write_section
+
+        admin = secrets.token_urlsafe(16)
+        with tempfile.TemporaryDirectory(prefix="tessera-bench-api-") as tmp:
+            proc, url = start_server(Path(tmp), admin, database_url)
+            try:
+                report = run_load(url, admin, clients=clients, seconds=seconds)
+            finally:
+                stop_server(proc)
+        command = f"tessera bench api --clients {clients} --seconds {seconds:g}"
+        text = to_markdown(report, command)
+        typer.echo(text)
+        if write:
+            write_section("api (issue 9)", text)
+        if report.errors or report.lost:
+            raise TesseraError(f"bench api: {len(report.errors)} errors, {report.lost} lost uploads (see above)")
