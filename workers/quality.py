@@ -239,7 +239,7 @@ def _line_sse(a: np.ndarray, b: np.ndarray, w: np.ndarray, obs: np.ndarray, t: n
     c = (b[np.newaxis] * w).ravel()
     o = obs.ravel()
     e = o - aw
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # +inf: never saturates
         t_sat = np.where(c > 0, (1.0 - aw) / np.where(c > 0, c, 1.0), np.where(aw < 1.0, np.inf, -np.inf))
     n = len(t)
     k = np.searchsorted(t, t_sat, side="left")  # unsaturated at grid values t_j, j < k
