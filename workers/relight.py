@@ -17,15 +17,21 @@ __all__ = ["relight_result", "write_relit"]
 _LAYERS = ("coefficients", "rgb", "normals", "g2", "g3", "classes")
 
 
-def relight_result(result, light, params: RenderParams, *, block_rows: int = 512) -> np.ndarray:
+def relight_result(result, light=None, params: RenderParams | None = None, *, position=None,
+                   block_rows: int = 512) -> np.ndarray:
     """Render the whole result under one light, in the input's units and dtype.
 
     Parameters
     ----------
     result : pipeline.io.result.Result
-    light : (3,) array_like
-        Light direction ``(lu, lv, lw)``, normalised here; ``lw`` must be > 0.
+    light : (3,) array_like, optional
+        Distant light direction ``(lu, lv, lw)``, normalised here; ``lw`` must be > 0.
     params : RenderParams
+    position : (3,) array_like, optional
+        Instead of ``light``: a near light's position ``(X, Y, Z)`` in pixels (origin at the image
+        centre, y up, Z above the surface; docs/ARCHITECTURE.md). Each pixel gets its own direction
+        and the inverse-square falloff relative to the image centre, as the fit of a near-light
+        capture assumes (no vignetting term).
     block_rows : int
         Rows rendered at a time (memory bound: about 100 bytes per pixel of a block).
 
@@ -34,9 +40,17 @@ def relight_result(result, light, params: RenderParams, *, block_rows: int = 512
     (row, col, 3) ndarray of uint8 or uint16 (the result's ``bit_depth``); (row, col, 1) for a
     grey input (result attr ``channels`` = 1).
     """
-    s = light_vector(light)
-    if s.shape != (3,) or s[2] <= 0:
-        raise ParameterError(f"--light {np.asarray(light).tolist()}: lw must be > 0 (a light above the surface)")
+    params = RenderParams() if params is None else params
+    if (light is None) == (position is None):
+        raise ParameterError("give exactly one of --light LU LV LW (distant) or --position X Y Z (near light)")
+    if light is not None:
+        s = light_vector(light)
+        if s.shape != (3,) or s[2] <= 0:
+            raise ParameterError(f"--light {np.asarray(light).tolist()}: lw must be > 0 (a light above the surface)")
+    else:
+        pos = np.asarray(position, dtype=np.float64).reshape(-1)
+        if pos.shape != (3,) or not np.all(np.isfinite(pos)) or pos[2] <= 0:
+            raise ParameterError(f"--position {np.asarray(position).tolist()}: give finite X Y Z with Z > 0 (pixels above the surface)")
     attrs = result.attrs
     bits = int(attrs.get("bit_depth") or 8)
     if bits not in (8, 16):
@@ -51,7 +65,13 @@ def relight_result(result, light, params: RenderParams, *, block_rows: int = 512
     for r0 in range(0, result.height, block_rows):
         r1 = min(r0 + block_rows, result.height)
         layers = {n: np.asarray(result.array(n)[..., r0:r1, :]) for n in names}
-        value = relight(layers, s, params).astype(np.float64) * scale
+        if light is not None:
+            value = relight(layers, s, params).astype(np.float64) * scale
+        else:
+            from pipeline.lights import near_light_field
+
+            fld = near_light_field(pos[np.newaxis], (result.height, result.width), slice(r0, r1), dtype=np.float64)
+            value = relight(layers, fld.directions[0], params).astype(np.float64) * (scale * fld.falloff[0])
         out[r0:r1] = np.clip(np.rint(np.moveaxis(value, 0, -1)), 0.0, full).astype(dtype)
     if int(attrs.get("channels") or 3) == 1:
         out = np.rint(out.mean(axis=-1, keepdims=True)).astype(dtype)

@@ -317,3 +317,24 @@ def test_quality_on_a_subset_of_lights(case, run_cli):
     assert summary["mse_ptm"] == pytest.approx(expected[0], rel=1e-12)
     code, _, err = run_cli("quality", case["cap"], case["res"], "--lights", "3,99")
     assert code == 2 and "--lights '3,99': gives [99] light(s) outside 0..23" in err
+
+
+def test_relight_near_light_position(case, run_cli):
+    from pipeline.lights import near_light_field
+
+    pos = np.array([-15.0, 10.0, 50.0])
+    out = case["root"] / "near.tif"
+    code, _, err = run_cli("relight", case["res"], "--position", *pos, "--out", out, "--kd", 1.25, "--ks", 0.65,
+                           "--block-rows", 7)
+    assert code == 0, err
+    fld = near_light_field(pos[None], (H, W), dtype=np.float64)
+    truth = RenderParams(gloss_scale=float(case["layers"]["g2"].max()), gloss_classes=(1,), **TRUE)
+    expected = np.moveaxis(relight(case["layers"], fld.directions[0], truth) * fld.falloff[0][None], 0, -1) * SCALE
+    img = tifffile.imread(out)
+    assert np.abs(img - np.clip(np.rint(expected.astype(np.float64)), 0, 65535)).max() <= 1
+    # the falloff is real: the corner nearest the light is brighter than the one farthest away
+    assert fld.falloff[0][0, 0] > 1.2 * fld.falloff[0][-1, -1]
+    code, _, err = run_cli("relight", case["res"], "--position", *pos, "--light", 0, 0, 1, "--out", out)
+    assert code == 2 and "give exactly one of --light" in err
+    code, _, err = run_cli("relight", case["res"], "--position", 0, 0, -5, "--out", out)
+    assert code == 2 and "Z > 0" in err

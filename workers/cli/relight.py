@@ -11,7 +11,8 @@ from pipeline.render import RenderParams
 
 def relight(
     result: Path = typer.Argument(..., help="Result folder written by `tessera fit` (a zarr group)."),
-    light: tuple[float, float, float] = typer.Option(..., "--light", help="Light direction LU LV LW (x right, y up, z to camera); normalised."),
+    light: tuple[float, float, float] | None = typer.Option(None, "--light", help="Light direction LU LV LW (x right, y up, z to camera); normalised."),
+    position: tuple[float, float, float] | None = typer.Option(None, "--position", help="Instead of --light: a near light at X Y Z pixels (origin image centre, y up, Z above the surface)."),
     out: Path = typer.Option(..., "--out", help="Output image: .tif (16-bit for a 16-bit input), .png or .jpg (8-bit inputs)."),
     render: str = typer.Option("erti", "--render", help="ptm (plain RTI: f_matte * RGB) or erti (eq. 4.8)."),
     kd: float = typer.Option(1.0, "--kd", help="Diffuse coefficient kd (eRTI)."),
@@ -41,7 +42,7 @@ def relight(
         from pipeline.errors import ParameterError
 
         raise ParameterError(f"--gloss {gloss}: the result {result} has no {gloss!r} layer; use --gloss none")
-    image = relight_result(res, light, params, block_rows=block_rows)
+    image = relight_result(res, light, params, position=position, block_rows=block_rows)
     path = write_relit(image, out)
     typer.echo(f"{path}: {image.shape[1]}x{image.shape[0]} {image.dtype.itemsize * 8}-bit, {render}"
                + (f" kd={kd:g} ks={ks:g} ka={ka:g} alpha={alpha:g} gloss={gloss} {specular}" if render == "erti" else ""))
