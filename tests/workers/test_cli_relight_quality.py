@@ -338,3 +338,21 @@ def test_relight_near_light_position(case, run_cli):
     assert code == 2 and "give exactly one of --light" in err
     code, _, err = run_cli("relight", case["res"], "--position", 0, 0, -5, "--out", out)
     assert code == 2 and "Z > 0" in err
+
+
+@pytest.mark.parametrize("suffix", [".png", ".jpg", ".tif"])
+def test_relight_8bit_result_writes_8bit_images(case, run_cli, tmp_path, suffix):
+    from pipeline.io.images import read_image
+
+    attrs = {"basis": "ptm", "terms": TERMS, "luminance_scale": 230.0, "bit_depth": 8, "encoding": "srgb"}
+    res = write_result(tmp_path / "r8.zarr", case["layers"], attrs)
+    out = tmp_path / f"relit{suffix}"
+    code, _, err = run_cli("relight", res, "--light", 0.2, -0.1, 0.97, "--out", out, "--render", "ptm")
+    assert code == 0, err
+    img = read_image(out)
+    assert img.dtype == np.uint8 and img.shape == (H, W, 3)
+    expected = np.clip(np.rint(np.moveaxis(relight(case["layers"], [0.2, -0.1, 0.97], RenderParams(mode="ptm")), 0, -1)
+                               .astype(np.float64) * 230.0), 0, 255)
+    # lossless formats within rounding; JPEG (quality 95) within its compression error
+    tol = 1 if suffix != ".jpg" else 12
+    assert np.abs(img.astype(np.int64) - expected).max() <= tol
