@@ -168,3 +168,30 @@ def test_run_fit_refuses_bad_input(cluster, capture, tmp_path):
     with pytest.raises(ParameterError, match="lights: expected shape"):
         blockwise.fit_blocks(da.zeros((8, 4, 4, 3), chunks=2), l, scale=1.0, options=FitOptions())
     json.dumps(FitOptions().to_dict())  # options are what the partial's identity is made of
+
+
+def test_real_handheld_capture_blockwise_equals_in_memory(cluster, shared_data):
+    # the real icon capture (72 sRGB JPEGs): the region reader and the blockwise fit on a crop,
+    # against fit_stack of the same crop with the whole set's scale
+    from distributed import Client
+
+    from pipeline.io.capture import open_capture
+    from workers.ingest import CaptureStack
+
+    cs = open_capture(shared_data / "icon-handheld", decode=False)
+    whole = da.from_array(CaptureStack(cs), chunks=(len(cs), 60, 50, 3), asarray=False)
+    crop = whole[:, 180:240, 200:270]  # blocks of 60 x (50, 20) pixels: an uneven seam
+    loaded = cs.load()
+    scale = float(loaded.astype(np.float64).mean(axis=-1).max())
+    opts = FitOptions(thresholds=(0.3, 0.6))
+    with Client(cluster) as client:
+        assert float(client.compute(blockwise.block_max_luminance(crop).max()).result()) == \
+            float(loaded[:, 180:240, 200:270].astype(np.float64).mean(axis=-1).max())
+        layers = blockwise.fit_blocks(crop, cs.lights, scale=scale, options=opts)
+        computed = dict(zip(layers, client.gather(client.compute(list(layers.values())))))
+    from pipeline.cuts import classify
+    from pipeline.fit import fit_block
+
+    ref = fit_block(loaded[:, 180:240, 200:270], cs.lights, scale=scale, options=opts)
+    ref["classes"] = classify(ref["mean"], opts.thresholds)
+    _compare(computed, ref)
