@@ -58,17 +58,26 @@ class Simulation:
         Image file names.
     """
 
-    images: np.ndarray
+    images: np.ndarray | None
     lights: np.ndarray
     true_lights: np.ndarray
     truth: dict[str, np.ndarray]
     info: dict
     meta: dict
     names: list[str] = field(default_factory=list)
+    producer: object = None  # lazy simulations: a function returning a fresh image generator
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.images.shape[1:3]
+        return tuple(self.truth["height"].shape)
+
+    def iter_images(self):
+        """The images one at a time, ``(H, W, C)`` each (rendered now if the simulation is lazy;
+        ``truth["saturated"]`` is complete once the iteration ends)."""
+        if self.images is not None:
+            yield from self.images
+        else:
+            yield from self.producer()
 
 
 def rng_for(seed: int, *keys: str | int) -> np.random.Generator:
@@ -331,8 +340,12 @@ def auto_exposure(bound: float, scene: Scene) -> float:
 
 def render_capture(scene: Scene, maps: SurfaceMaps, directions: np.ndarray, source: str, *,
                    key: tuple = (), exposure: float | None = None, gain: float = 1.0,
-                   spheres: list[dict] | None = None, white_region=None, material_info=None) -> Simulation:
-    """Render one capture set of ``maps`` under ``directions``; ``key`` separates random streams."""
+                   spheres: list[dict] | None = None, white_region=None, material_info=None,
+                   lazy: bool = False) -> Simulation:
+    """Render one capture set of ``maps`` under ``directions``; ``key`` separates random streams.
+
+    ``lazy``: render nothing yet; :meth:`Simulation.iter_images` renders one image at a time.
+    """
     fx = scene.effects
     seed = scene.seed
     n = len(directions)
@@ -380,23 +393,29 @@ def render_capture(scene: Scene, maps: SurfaceMaps, directions: np.ndarray, sour
                               "norm_radius": f,
                               "camera_matrix": [[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]],
                               "dist_coeffs": [fx.distortion.k1, fx.distortion.k2, 0.0, 0.0, 0.0]}
-    channels = scene.channels
-    images = np.empty((n, h, w, channels), np.uint8 if scene.bit_depth == 8 else np.uint16)
-    saturated = np.zeros(n)
-    rng_noise = rng_for(seed, "noise", *key)
-    # one light at a time: optics, then the sensor; only the finished images are kept
-    for i, rad in enumerate(iter_shade(maps, directions, scene, gains=gains, positions=positions)):
-        if vig is not None:
-            rad *= vig[:, :, None]
-        if shifts is not None:
-            rad = fxm.shift(rad, *shifts[i])
-        if dmaps is not None:
-            rad = fxm.remap(rad, dmaps)
-        images[i], sat = expose(rad, scene, exposure, rng_noise, index=i)
-        if sat is not None:
-            saturated[i] = sat
-    if fx.saturation is not None:
-        truth["saturated"] = saturated
+    def produce():
+        # one light at a time: optics, then the sensor; only the finished image leaves
+        saturated = np.zeros(n)
+        rng_noise = rng_for(seed, "noise", *key)
+        for i, rad in enumerate(iter_shade(maps, directions, scene, gains=gains, positions=positions)):
+            if vig is not None:
+                rad *= vig[:, :, None]
+            if shifts is not None:
+                rad = fxm.shift(rad, *shifts[i])
+            if dmaps is not None:
+                rad = fxm.remap(rad, dmaps)
+            image, sat = expose(rad, scene, exposure, rng_noise, index=i)
+            if sat is not None:
+                saturated[i] = sat
+            if i == n - 1 and fx.saturation is not None:
+                truth["saturated"] = saturated  # before the last yield: a consumer may stop there
+            yield image
+
+    images = None
+    if not lazy:
+        images = np.empty((n, h, w, scene.channels), np.uint8 if scene.bit_depth == 8 else np.uint16)
+        for i, image in enumerate(produce()):
+            images[i] = image
     info["exposure"] = float(exposure)
     info["gain"] = float(gain)
 
@@ -426,16 +445,21 @@ def render_capture(scene: Scene, maps: SurfaceMaps, directions: np.ndarray, sour
     meta["notes"] = f"simulated by tessera from scene {scene.name!r}; effects: {', '.join(fx.named()) or 'none'}"
     return Simulation(images=images, lights=np.asarray(written, np.float64),
                       true_lights=np.asarray(directions, np.float64), truth=truth, info=info,
-                      meta=meta, names=names)
+                      meta=meta, names=names, producer=None if images is not None else produce)
 
 
 def _sphere_info(scene: Scene) -> list[dict]:
     return [{"cx": s.cx, "cy": s.cy, "r": s.r, "cz": 0.0} for s in scene.spheres]
 
 
-def render(scene: Scene):
+def render(scene: Scene, *, lazy: bool = False):
     """Render ``scene``: a :class:`Simulation`, or a :class:`~pipeline.simulate.campaign.Campaign`
-    when the scene has a ``[campaign]`` table."""
+    when the scene has a ``[campaign]`` table.
+
+    ``lazy=True`` builds the surface, lights and truth but renders no image yet: ``images`` is
+    None and :meth:`Simulation.iter_images` (which :func:`write_simulation` uses) renders them one
+    at a time, so a capture set larger than memory can be written. Campaign tiles are always lazy.
+    """
     if scene.campaign is not None:
         from pipeline.simulate.campaign import render_campaign
 
@@ -447,7 +471,7 @@ def render(scene: Scene):
         raise ParameterError(f"scene {scene.name!r}: lights: {exc}") from None
     white = scene.white_patch.region if scene.white_patch is not None else None
     sim = render_capture(scene, maps, directions, source, spheres=_sphere_info(scene),
-                         white_region=white, material_info=mat["materials"])
+                         white_region=white, material_info=mat["materials"], lazy=lazy)
     sim.info["scene"] = scene.name
     sim.info["size"] = list(scene.size)
     return sim

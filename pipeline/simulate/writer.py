@@ -23,7 +23,7 @@ def _write_capture_set(path: Path, sim) -> None:
     from pipeline.io.capture import write_capture
 
     fmt = {".tif": "tiff", ".png": "png", ".jpg": "jpeg"}[Path(sim.names[0]).suffix]
-    write_capture(path, iter(sim.images), sim.lights, names=sim.names, meta=sim.meta, fmt=fmt,
+    write_capture(path, sim.iter_images(), sim.lights, names=sim.names, meta=sim.meta, fmt=fmt,
                   lp_name=LP_NAME)
 
 

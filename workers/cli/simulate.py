@@ -12,6 +12,10 @@ import typer
 from pipeline.errors import ParameterError
 
 
+STREAM_BYTES = 2 * 1024**3
+"""Above this size of the images, ``simulate`` renders and writes one image at a time."""
+
+
 def _parse_set(items: list[str]) -> dict:
     """``key.sub=value`` pairs (values in TOML syntax, bare words as strings) -> nested dict."""
     out: dict = {}
@@ -43,6 +47,8 @@ def register(app) -> None:
                                        "--set effects.noise=true (repeatable)."),
         seed: int | None = typer.Option(None, "--seed", help="Random seed (overrides the scene's)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output folder."),
+        stream: bool = typer.Option(False, "--stream", help="Render and write one image at a time "
+                                    "(automatic when the images would take more than 2 GiB)."),
         list_: bool = typer.Option(False, "--list", help="List the presets and exit."),
     ) -> None:
         """Render a simulated capture set: uint16 TIFFs, lights.lp, capture.json and truth/."""
@@ -58,7 +64,11 @@ def register(app) -> None:
             overrides["seed"] = seed
         sc = load_scene(scene, overrides or None)
         t0 = time.perf_counter()
-        result = render(sc)
+        h, w = sc.size
+        n_lights = {"broncolor-48": 48, "poly-58": 58, "flash-18": 18}[sc.lights.dome] if sc.lights.kind == "dome" \
+            else (sc.lights.count if sc.lights.kind == "free-hand" else len(sc.lights.directions or []))
+        stream = stream or n_lights * h * w * sc.channels * sc.bit_depth // 8 > STREAM_BYTES
+        result = render(sc, lazy=stream)
         if hasattr(result, "tiles") and sys.stderr.isatty():
             from rich.progress import Progress
 
@@ -73,6 +83,6 @@ def register(app) -> None:
             typer.echo(f"wrote campaign {sc.name!r}: {len(result.tiles)} tiles, {n} images -> {path} "
                        f"({time.perf_counter() - t0:.1f} s)")
         else:
-            n, h, w, c = result.images.shape
-            typer.echo(f"wrote {n} images {w}x{h}x{c} uint16 ({sc.encoding}) + lights.lp -> {path} "
+            n, (h, w), c = len(result.lights), result.shape, sc.channels
+            typer.echo(f"wrote {n} images {w}x{h}x{c} uint{sc.bit_depth} ({sc.encoding}) + lights.lp -> {path} "
                        f"({time.perf_counter() - t0:.1f} s)")

@@ -136,3 +136,17 @@ def test_eight_bit_srgb_sets(tmp_path, fmt, suffix):
 def test_jpeg_needs_eight_bits():
     with pytest.raises(FormatError, match="format = 'jpeg' holds 8-bit images only"):
         load_scene("mosaic", {"format": "jpeg"})
+
+
+def test_lazy_simulation_writes_the_same_set(tmp_path, run_cli):
+    scene = load_scene("coins", {"size": [40, 48], "effects": {"saturation": True, "noise": True}})
+    eager = render(scene)
+    lazy = render(scene, lazy=True)
+    assert lazy.images is None and "saturated" not in lazy.truth  # nothing rendered yet
+    out = write_simulation(lazy, tmp_path / "lazy")
+    assert np.array_equal(open_capture(out).load(), eager.images)
+    assert np.array_equal(np.load(out / "truth" / "saturated.npy"), eager.truth["saturated"])
+    code, _, stderr = run_cli("simulate", "--scene", "coins", "--set", "size=[40,48]", "--stream",
+                              "--out", tmp_path / "cli")
+    assert code == 0, stderr
+    assert np.array_equal(open_capture(tmp_path / "cli").load(), render(load_scene("coins", {"size": [40, 48]})).images)
