@@ -1010,13 +1010,13 @@ def estimate_directions(
         rows, cols, grey = rows[pick], cols[pick], grey[:, pick]
     m = grey  # (light, pixel)
     keep = np.ones(m.shape[1], bool)
-    for _ in range(3):  # drop the pixels a rank-3 model does not explain (gloss, interreflection)
+    for _ in range(5):  # drop the pixels a rank-3 model does not explain (gloss, interreflection)
         # the light-side factor from the (light x light) Gram matrix: as the SVD's, much cheaper
         ev_g, u = np.linalg.eigh(m[:, keep] @ m[:, keep].T)
         lh = u[:, ::-1][:, :3] * np.sqrt(np.sqrt(np.maximum(ev_g[::-1][:3], 0.0)))
         bh_all = np.linalg.pinv(lh) @ m
         res = np.linalg.norm(m - lh @ bh_all, axis=0) / np.maximum(np.linalg.norm(m, axis=0), 1e-12)
-        keep = res <= 2.0 * np.median(res[keep])
+        keep = res <= 1.5 * np.median(res[keep])
     bh = bh_all[:, keep]
     # equal intensities: l_i^T Q l_i = 1, Q = A A^T
     x, y, z = lh[:, 0], lh[:, 1], lh[:, 2]

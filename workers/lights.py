@@ -350,3 +350,69 @@ def _near_kept(per_sphere, shape, kept):
     pos[kept], resid[kept] = p, r
     pos[~kept] = (0.0, 0.0, 1.0)
     return pos, resid
+
+
+SPHERE_FREE_BYTES = 400_000_000
+"""The sphere-free estimate reads a regular subsample of the images of at most about this size."""
+
+
+def run_sphere_free(
+    capture: str | Path,
+    out: str | Path,
+    *,
+    anchors_lp: str | Path | None = None,
+    region: tuple[int, int, int, int] | None = None,
+    camera: CameraModel | None = None,
+) -> tuple[Path, L.SphereFreeEstimate]:
+    """Estimate directions without a sphere (:func:`pipeline.lights.estimate_directions`).
+
+    ``anchors_lp`` is a ``.lp`` naming some images whose directions are known (two or more);
+    ``region`` (x, y, w, h) a matte region. sRGB images are decoded to linear first.
+    """
+    from pipeline.io.lp import read_lp
+    from pipeline.luminance import srgb_to_linear
+
+    out = Path(out)
+    if out.suffix.lower() != ".lp":
+        raise ParameterError(f"--out {out}: the light file must end in .lp")
+    src = open_images(capture, camera=camera)
+    h, w = src.shape
+    first = src.read(0)
+    step = max(1, int(np.ceil(np.sqrt(len(src) * first.nbytes * 4 / first.itemsize / SPHERE_FREE_BYTES))))
+    stack = np.stack([src.read(i)[::step, ::step].astype(np.float32) for i in range(len(src))])
+    encoding = src.meta.encoding or ("srgb" if src.dtype == np.uint8 else "linear")
+    full = float(np.iinfo(src.dtype).max) if np.issubdtype(src.dtype, np.integer) else 1.0
+    saturation = 0.995 * full
+    if encoding == "srgb":
+        stack = srgb_to_linear(stack / full).astype(np.float32)
+        saturation = float(srgb_to_linear(np.array(0.995)))
+    mask = None
+    if region is not None:
+        x, y, rw, rh = (int(v) for v in region)
+        if rw <= 0 or rh <= 0 or x < 0 or y < 0 or x + rw > w or y + rh > h:
+            raise ParameterError(f"--region {[x, y, rw, rh]} is not inside the {w}x{h} images")
+        mask = np.zeros(stack.shape[1:3], bool)
+        mask[-(-y // step):(y + rh) // step, -(-x // step):(x + rw) // step] = True
+    anchors = None
+    if anchors_lp is not None:
+        known = read_lp(anchors_lp)
+        known.raise_problems()
+        index = {Path(n).name: i for i, n in enumerate(src.names)}
+        anchors = {}
+        for name, vec in zip(known.names, known.lights):
+            if Path(name).name not in index:
+                raise CaptureError(Problem(anchors_lp, f"image {name!r} is not in {src.root}; name images of this set"))
+            anchors[index[Path(name).name]] = vec
+    try:
+        est = L.estimate_directions(stack, mask=mask, anchors=anchors, saturation=saturation)
+    except CalibrationError as exc:
+        raise CalibrationError(f"{src.root}: {exc}") from None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_lp(out, src.names, est.directions)
+    doc = {"capture": str(src.root), "method": "sphere-free (uncalibrated photometric stereo)",
+           "azimuth": est.azimuth_method, "azimuth_fit": est.azimuth_fit, "pixels": est.pixels,
+           "subsample": step, "assumptions": list(est.assumptions),
+           "images": [{"name": n, "direction": d.tolist(), "intensity": float(s)}
+                      for n, d, s in zip(src.names, est.directions, est.intensity)]}
+    _atomic_write_text(out.with_suffix(".json"), json.dumps(doc, indent=2))
+    return out, est

@@ -114,3 +114,26 @@ def test_near_lights_positions_written(tmp_path, run_cli):
     assert rel.max() <= 0.02  # the threshold
     # the .lp holds the direction from the image centre to each light
     np.testing.assert_allclose(read_lp(out).lights, pos / np.linalg.norm(pos, axis=1, keepdims=True), atol=1e-9)
+
+
+def test_sphere_free_with_anchors(tmp_path, run_cli, dome_sim):
+    cap = _photos_only(dome_sim, tmp_path / "cap")
+    known = tmp_path / "known.lp"
+    t = dome_sim.true_lights
+    known.write_text(f"2\n{dome_sim.names[0]} {t[0][0]} {t[0][1]} {t[0][2]}\n"
+                     f"{dome_sim.names[20]} {t[20][0]} {t[20][1]} {t[20][2]}\n")
+    out = tmp_path / "free.lp"
+    code, stdout, stderr = run_cli("lights", cap, "--out", out, "--sphere-free", "--anchors", known,
+                                   "--region", "170", "0", "150", "256")  # the mosaic right of the sphere
+    assert code == 0, stderr
+    assert "azimuth from anchors" in stdout and "same intensity" in stdout
+    err = angular_error(read_lp(out).lights, t)
+    assert np.median(err) <= 1.0  # measured ~0.2 deg; 1 deg leaves room for the smaller region
+
+
+def test_sphere_free_far_lights_without_anchors_refused(tmp_path, run_cli, dome_sim):
+    cap = _photos_only(dome_sim, tmp_path / "cap")
+    code, _, stderr = run_cli("lights", cap, "--out", tmp_path / "free.lp", "--sphere-free", "--region", "170", "0", "150", "256")
+    assert code == 2
+    assert f"{cap}: cannot fix the azimuths" in stderr and "far lights" in stderr
+    assert not (tmp_path / "free.lp").exists()

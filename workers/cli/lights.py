@@ -27,6 +27,11 @@ def register(app: typer.Typer) -> None:
                                               help="Known light distance from the sphere (pixels): near lights from one sphere."),
         sphere_height: float = typer.Option(0.0, "--sphere-height", help="Height of the sphere centres above the surface (pixels)."),
         lens: Path = typer.Option(None, "--lens", help="OpenCV camera parameters (JSON): undistort every image first."),
+        sphere_free: bool = typer.Option(False, "--sphere-free",
+                                         help="No sphere: estimate the directions from a matte region (a starting estimate)."),
+        anchors: Path = typer.Option(None, "--anchors", help="With --sphere-free: a .lp with the known directions of 2+ images."),
+        region: tuple[int, int, int, int] = typer.Option(None, "--region", metavar="X Y W H",
+                                                         help="With --sphere-free: the matte region to use."),
     ) -> None:
         """Find the black spheres, the highlight in every image, and write the light directions.
 
@@ -44,6 +49,16 @@ def register(app: typer.Typer) -> None:
             except (OSError, ValueError) as exc:
                 raise ParameterError(f"--lens {lens}: cannot read the camera parameters ({exc}); give a JSON file") from None
             camera = CameraModel.from_dict(data, source=f"--lens {lens}")
+        if sphere_free:
+            from workers.lights import run_sphere_free
+
+            path, est = run_sphere_free(capture, out, anchors_lp=anchors, region=region, camera=camera)
+            typer.echo(f"sphere-free estimate from {est.pixels} pixels; azimuth from {est.azimuth_method} "
+                       f"(agreement {est.azimuth_fit:.2f}); assumptions:")
+            for a in est.assumptions:
+                typer.echo(f"  - {a}")
+            typer.echo(f"wrote {path}, {path.with_suffix('.json')}")
+            return
         res = run_lights(capture, out, spheres=spheres or None, count=count, skip_unlit=skip_unlit,
                          focal_length=focal_length, sphere_distance=sphere_distance, sphere_height=sphere_height,
                          camera=camera)
