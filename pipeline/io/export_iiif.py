@@ -17,8 +17,11 @@ Layers: ``colour`` (rgb / max, JPEG), ``normals`` ((n + 1) / 2 as RGB), ``g2``, 
 8-bit scale/bias per plane, :func:`pipeline.quantize.quantize8`). Sizes follow IIIF: a region of
 ``w x h`` full-resolution pixels at scale factor ``s`` is ``ceil(w / s) x ceil(h / s)``.
 
-A layer stored as a multiscale pyramid (stitched mosaics) is exported from its own levels where they
-exist; further levels are made by 2 x 2 area averaging of the previous 8-bit level.
+Level 0 is read, encoded and tiled one strip of rows at a time (the 8-bit scale and bias come from a
+first pass over the whole image), so memory stays bounded by a strip plus level 1 in 8 bit. A layer
+stored as a multiscale pyramid (stitched mosaics) is exported from its own levels where they exist;
+further levels are made by 2 x 2 area averaging of the previous 8-bit level (class labels: the
+top-left label of each block).
 """
 
 from __future__ import annotations
@@ -46,8 +49,9 @@ __all__ = [
     "scale_factors",
     "level_size",
     "tile_regions",
-    "layer_images",
-    "write_iiif_layer",
+    "LayerEncoder",
+    "plan_layers",
+    "write_layer",
     "export_iiif",
     "validate_iiif",
     "viewer_assets",
@@ -74,16 +78,250 @@ CLASS_PALETTE = np.array(
 
 
 @dataclass
-class LayerImage:
-    """One exported layer at full resolution, as 8-bit, with what decodes it."""
+class LayerEncoder:
+    """How one exported layer is made from a result layer: 8-bit encoding with global numbers.
+
+    The scale and bias come from the whole image (a first pass), so any block, strip or stored
+    pyramid level is encoded with the same numbers and the tiles agree at their seams.
+    """
 
     name: str
-    image: np.ndarray  # (row, col) or (row, col, 3) uint8
+    kind: str  # colour | normals | gloss | mean | classes | coefficients
+    source: str  # the result layer it is made from
     fmt: str
-    kind: str
     meta: dict[str, Any] = field(default_factory=dict)
-    levels: list[np.ndarray] = field(default_factory=list)  # optional precomputed lower levels
-    nearest: bool = False  # downsample by picking, not averaging (class labels)
+    lo: np.ndarray | None = None
+    hi: np.ndarray | None = None
+    planes: tuple[int, ...] = ()
+
+    @property
+    def nearest(self) -> bool:
+        """Class labels are picked, not averaged, when a level is made."""
+        return self.kind == "classes"
+
+    def encode(self, block: np.ndarray) -> np.ndarray:
+        """Encode a channel-first block of the source layer as a (row, col) or (row, col, 3) uint8 image."""
+        block = np.asarray(block)
+        if block.dtype.kind == "f":
+            block = np.nan_to_num(block, nan=0.0, posinf=0.0, neginf=0.0)
+        if self.kind == "normals":
+            image = np.clip(np.rint((np.clip(block, -1, 1) + 1) * 127.5), 0, 255).astype(np.uint8)
+            return np.moveaxis(image, 0, -1)
+        if self.kind == "classes":
+            return CLASS_PALETTE[block.astype(np.intp) % len(CLASS_PALETTE)]
+        if self.kind == "coefficients":
+            idx = list(self.planes)
+            q = quantize8(block[idx], lo=self.lo[idx], hi=self.hi[idx]).values
+            planes = np.zeros((3,) + block.shape[1:], np.uint8)
+            planes[: len(idx)] = q
+            return np.moveaxis(planes, 0, -1)
+        q = quantize8(np.clip(block, 0, None), lo=0.0, hi=self.hi).values
+        return np.moveaxis(q, 0, -1) if self.kind == "colour" else q[0]
+
+
+def _plain(values) -> list[float]:
+    return [float(v) for v in np.asarray(values).reshape(-1)]
+
+
+def _codes(lo, hi) -> tuple[list[float], list[float]]:
+    """Scale and bias :func:`pipeline.quantize.quantize8` uses for the range [lo, hi]."""
+    lo = np.atleast_1d(np.asarray(lo, dtype=np.float64))
+    hi = np.atleast_1d(np.asarray(hi, dtype=np.float64))
+    q = quantize8(np.zeros((lo.size, 1, 1)), lo=lo, hi=hi)
+    return _plain(q.scale), _plain(q.bias)
+
+
+def _strips(height: int, strip: int) -> Iterable[tuple[int, int]]:
+    for r0 in range(0, height, strip):
+        yield r0, min(height, r0 + strip)
+
+
+def _block(result, name: str, r0: int, r1: int) -> np.ndarray:
+    arr = result.array(name, 0)
+    return np.asarray(arr[..., r0:r1, :])
+
+
+def plan_layers(result, names: Sequence[str] = LAYERS, *, colour_format: str = "jpg",
+                strip: int = 512) -> list[LayerEncoder]:
+    """Decide the exported layers and their 8-bit numbers from one pass over the result.
+
+    Parameters
+    ----------
+    result : pipeline.io.result.Result
+    names : sequence of str, optional
+        Layers to export, from :data:`LAYERS`; those the result lacks are skipped.
+    colour_format : {'jpg', 'png'}, optional
+    strip : int, optional
+        Rows read at a time (memory stays bounded by a strip of every layer).
+
+    Returns
+    -------
+    list of LayerEncoder
+    """
+    unknown = set(names) - set(LAYERS)
+    if unknown:
+        raise ParameterError(f"layers: unknown {sorted(unknown)}; choose from {', '.join(LAYERS)}")
+    if colour_format not in ("jpg", "png"):
+        raise ParameterError(f"colour_format: {colour_format!r}; use 'jpg' or 'png'")
+    source_of = {"colour": "rgb"}
+    present = [n for n in names if source_of.get(n, n) in result.layers]
+    height = int(result.attrs.get("height") or result.array(source_of.get(present[0], present[0])).shape[-2]) \
+        if present else 0
+    lo: dict[str, np.ndarray] = {}
+    hi: dict[str, np.ndarray] = {}
+    for r0, r1 in _strips(height, strip):
+        for name in present:
+            src = source_of.get(name, name)
+            block = _block(result, src, r0, r1)
+            block = np.nan_to_num(block, nan=0.0, posinf=0.0, neginf=0.0) if block.dtype.kind == "f" else block
+            if src == "coefficients":
+                b_lo, b_hi = block.min(axis=(1, 2)), block.max(axis=(1, 2))
+            elif src == "normals":
+                continue
+            else:
+                b_lo = np.zeros(1)
+                b_hi = np.atleast_1d(np.clip(block, 0, None).max()).astype(np.float64)
+            lo[src] = b_lo if src not in lo else np.minimum(lo[src], b_lo)
+            hi[src] = b_hi if src not in hi else np.maximum(hi[src], b_hi)
+    out: list[LayerEncoder] = []
+    for name in present:
+        if name == "colour":
+            top = float(hi["rgb"][0]) or 1.0
+            scale, bias = _codes(0.0, top)
+            out.append(LayerEncoder("colour", "colour", "rgb", colour_format,
+                                    {"scale": scale * 3, "bias": bias * 3, "max": top}, hi=np.float64(top)))
+        elif name == "normals":
+            out.append(LayerEncoder("normals", "normals", "normals", "png",
+                                    {"decode": "n = 2 * texel / 255 - 1 (x right, y up, z to the camera)"}))
+        elif name in ("g2", "g3", "mean"):
+            top = float(hi[name][0]) or 1.0
+            scale, bias = _codes(0.0, top)
+            out.append(LayerEncoder(name, "gloss" if name != "mean" else "mean", name, "png",
+                                    {"scale": scale, "bias": bias, "max": top}, hi=np.float64(top)))
+        elif name == "classes":
+            n_classes = int(hi["classes"][0]) + 1
+            out.append(LayerEncoder("classes", "classes", "classes", "png",
+                                    {"palette": CLASS_PALETTE[: max(n_classes, 1)].tolist(),
+                                     "thresholds": result.attrs.get("thresholds")}))
+        elif name == "coefficients":
+            c_lo, c_hi = lo["coefficients"], hi["coefficients"]
+            for j in range(0, c_lo.size, 3):
+                planes = tuple(range(j, min(j + 3, c_lo.size)))
+                scale, bias = _codes(c_lo[list(planes)], c_hi[list(planes)])
+                out.append(LayerEncoder(f"coeff_{j // 3}", "coefficients", "coefficients", "png",
+                                        {"planes": list(planes), "scale": scale, "bias": bias},
+                                        lo=c_lo, hi=c_hi, planes=planes))
+    return out
+
+
+def _write_band(folder: Path, image: np.ndarray, y0: int, width: int, height: int, tile: int, s: int,
+                ext: str, quality: int) -> None:
+    """Write the tiles of scale factor ``s`` whose region starts in a band of a level image.
+
+    ``image`` holds level rows from ``y0 / s`` on (``y0`` in full-resolution pixels, a multiple of
+    ``tile * s``); every tile starting in the band must be complete in it.
+    """
+    step = tile * s
+    band_end = y0 + image.shape[0] * s
+    for y in range(y0, min(height, band_end), step):
+        h = min(step, height - y)
+        hs = math.ceil(h / s)
+        py = (y - y0) // s
+        for x in range(0, width, step):
+            w = min(step, width - x)
+            ws = math.ceil(w / s)
+            crop = image[py : py + hs, x // s : x // s + ws]
+            path = folder / f"{x},{y},{w},{h}" / f"{ws},{hs}" / "0" / f"default.{ext}"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(encode_image(np.ascontiguousarray(crop), ext, quality=quality))
+
+
+def _stored_level(result, enc: LayerEncoder, level: int, size: tuple[int, int]) -> np.ndarray | None:
+    """A multiscale layer's own level, encoded like level 0 and brought to the IIIF size."""
+    if result.levels(enc.source) <= level:
+        return None
+    image = enc.encode(result.read(enc.source, level))
+    if image.shape[:2] != (size[1], size[0]):  # a pyramid rounded down where IIIF rounds up
+        interp = cv2.INTER_NEAREST if enc.nearest else cv2.INTER_AREA
+        image = cv2.resize(image, size, interpolation=interp)
+    return image
+
+
+def write_layer(result, enc: LayerEncoder, root: Path, *, tile: int, base_url: str, quality: int = 90,
+                strip: int = 512) -> dict[str, Any]:
+    """Write one layer's tiles of every scale factor and its ``info.json`` under ``root / enc.name``.
+
+    Level 0 is read, encoded and tiled one strip of rows at a time and averaged 2 x 2 into level 1 on
+    the way; each further level is made from the previous one (or taken from a multiscale layer's
+    own levels). Memory: one strip of the source plus level 1 (a quarter of level 0) in 8 bit.
+
+    Returns
+    -------
+    dict
+        The ``info.json`` content.
+    """
+    width, height = int(result.attrs["width"]), int(result.attrs["height"])
+    factors = scale_factors(width, height, tile)
+    folder = root / enc.name
+    ext = enc.fmt
+    strip = max(2 * tile, (strip // (2 * tile)) * 2 * tile)  # whole tile rows, even: 2 x 2 blocks stay inside
+    sizes = []
+    level1 = None
+    if len(factors) > 1:
+        w1, h1 = level_size(width, height, 2)
+        level1 = _stored_level(result, enc, 1, (w1, h1))
+        fill1 = level1 is None
+    image0 = None
+    for r0, r1 in _strips(height, strip):
+        block = enc.encode(_block(result, enc.source, r0, r1))
+        _write_band(folder, block, r0, width, height, tile, 1, ext, quality)
+        if len(factors) == 1:
+            image0 = block
+        elif fill1:
+            half = _downsample(block, (w1, math.ceil((r1 - r0) / 2)), enc.nearest)
+            if level1 is None:
+                level1 = np.zeros((h1,) + half.shape[1:], np.uint8)
+            level1[r0 // 2 : r0 // 2 + half.shape[0]] = half
+    if image0 is not None:
+        _write_full(folder, image0, ext, quality, full=True)
+        sizes.append({"width": width, "height": height})
+    image = level1
+    for i, s in enumerate(factors[1:], start=1):
+        lw, lh = level_size(width, height, s)
+        if i > 1:
+            image = _stored_level(result, enc, i, (lw, lh))
+            image = _downsample(previous, (lw, lh), enc.nearest) if image is None else image
+        _write_band(folder, image, 0, width, height, tile, s, ext, quality)
+        if lw <= tile and lh <= tile:
+            _write_full(folder, image, ext, quality, full=False)
+            sizes.append({"width": lw, "height": lh})
+        previous = image
+    info: dict[str, Any] = {
+        "@context": IMAGE_CONTEXT,
+        "id": f"{base_url}iiif/{enc.name}",
+        "type": "ImageService3",
+        "protocol": "http://iiif.io/api/image",
+        "profile": "level0",
+        "width": width,
+        "height": height,
+        "sizes": sorted(sizes, key=lambda d: d["width"]),
+        "tiles": [{"width": tile, "height": tile, "scaleFactors": factors}],
+    }
+    if ext != "jpg":
+        info["preferredFormats"] = [ext]
+        info["extraFormats"] = [ext]
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "info.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+def _write_full(folder: Path, image: np.ndarray, ext: str, quality: int, *, full: bool) -> None:
+    data = encode_image(np.ascontiguousarray(image), ext, quality=quality)
+    names = [f"{image.shape[1]},{image.shape[0]}"] + (["max"] if full else [])
+    for size_name in names:
+        path = folder / "full" / size_name / "0" / f"default.{ext}"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
 
 
 def scale_factors(width: int, height: int, tile: int) -> list[int]:
@@ -122,151 +360,17 @@ def tile_regions(width: int, height: int, tile: int, s: int) -> Iterable[tuple[i
             yield x, y, w, h, math.ceil(w / s), math.ceil(h / s)
 
 
-def _plain(values) -> list[float]:
-    return [float(v) for v in np.asarray(values).reshape(-1)]
-
-
-def _unit8(values: np.ndarray, hi: float) -> tuple[np.ndarray, dict[str, Any]]:
-    """Quantise non-negative values with range [0, hi] to 8 bit; texel / 255 * hi decodes."""
-    q = quantize8(values, lo=0.0, hi=hi if hi > 0 else 1.0)
-    return q.values, {"scale": _plain(q.scale), "bias": _plain(q.bias), "max": float(hi)}
-
-
-def layer_images(layers: dict[str, np.ndarray], attrs: dict[str, Any], *, names: Sequence[str] = LAYERS,
-                 colour_format: str = "jpg") -> list[LayerImage]:
-    """Turn a result's float layers into the 8-bit images the export writes.
-
-    Parameters
-    ----------
-    layers : dict of str to ndarray
-        Channel-first result layers (``coefficients`` (K, Y, X), ``rgb`` (3, Y, X), ``normals``
-        (3, Y, X), ``g2``, ``g3``, ``mean`` (Y, X) float, ``classes`` (Y, X) uint8); any may be absent.
-    attrs : dict
-        Result attributes (for the basis and terms).
-    names : sequence of str, optional
-        Layers to make, from :data:`LAYERS`.
-    colour_format : {'jpg', 'png'}, optional
-
-    Returns
-    -------
-    list of LayerImage
-    """
-    out: list[LayerImage] = []
-    unknown = set(names) - set(LAYERS)
-    if unknown:
-        raise ParameterError(f"layers: unknown {sorted(unknown)}; choose from {', '.join(LAYERS)}")
-    for name in names:
-        if name == "colour" and "rgb" in layers:
-            rgb = np.clip(layers["rgb"], 0, None)
-            values, meta = _unit8(rgb, float(rgb.max()))
-            out.append(LayerImage("colour", np.moveaxis(values, 0, -1), colour_format, "colour", meta))
-        elif name == "normals" and "normals" in layers:
-            n = np.clip(layers["normals"], -1, 1)
-            image = np.clip(np.rint((n + 1) * 127.5), 0, 255).astype(np.uint8)
-            out.append(LayerImage("normals", np.moveaxis(image, 0, -1), "png", "normals",
-                                  {"decode": "n = 2 * texel / 255 - 1 (x right, y up, z to the camera)"}))
-        elif name in ("g2", "g3", "mean") and name in layers:
-            v = np.clip(layers[name], 0, None)
-            values, meta = _unit8(v, float(v.max()))
-            out.append(LayerImage(name, values[0], "png", "gloss" if name != "mean" else "mean", meta))
-        elif name == "classes" and "classes" in layers:
-            c = np.asarray(layers["classes"]).astype(np.intp)
-            image = CLASS_PALETTE[c % len(CLASS_PALETTE)]
-            n_classes = int(c.max()) + 1 if c.size else 0
-            out.append(LayerImage("classes", image, "png", "classes",
-                                  {"palette": CLASS_PALETTE[: max(n_classes, 1)].tolist(),
-                                   "thresholds": attrs.get("thresholds")}, nearest=True))
-        elif name == "coefficients" and "coefficients" in layers:
-            coef = layers["coefficients"]
-            q = quantize8(coef)
-            k = coef.shape[0]
-            for j in range(0, k, 3):
-                planes = np.zeros((3,) + coef.shape[1:], np.uint8)
-                planes[: min(3, k - j)] = q.values[j : j + 3]
-                out.append(LayerImage(f"coeff_{j // 3}", np.moveaxis(planes, 0, -1), "png", "coefficients",
-                                      {"planes": list(range(j, min(j + 3, k))),
-                                       "scale": _plain(q.scale[j : j + 3]), "bias": _plain(q.bias[j : j + 3])}))
-    return out
-
-
 def _downsample(image: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
     w, h = size
     if image.shape[1] == w and image.shape[0] == h:
         return image
-    if nearest:
-        rows = np.minimum((np.arange(h) + 0.5) * image.shape[0] / h, image.shape[0] - 1).astype(np.intp)
-        cols = np.minimum((np.arange(w) + 0.5) * image.shape[1] / w, image.shape[1] - 1).astype(np.intp)
-        return image[rows][:, cols]
+    if nearest:  # the top-left label of each 2 x 2 block: the same for a strip or the whole image
+        return np.ascontiguousarray(image[::2, ::2][:h, :w])
     if image.shape[1] % 2 or image.shape[0] % 2:
         # pad odd sizes by edge replication so every output pixel averages a full 2x2 block
         pad = ((0, image.shape[0] % 2), (0, image.shape[1] % 2)) + ((0, 0),) * (image.ndim - 2)
         image = np.pad(image, pad, mode="edge")
     return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
-
-
-def write_iiif_layer(layer: LayerImage, root: Path, *, tile: int, base_url: str, quality: int = 90) -> dict[str, Any]:
-    """Write one layer's tiles and ``info.json`` under ``root / layer.name``.
-
-    Parameters
-    ----------
-    layer : LayerImage
-    root : Path
-        The ``iiif`` folder.
-    tile : int
-        Tile size (square).
-    base_url : str
-        Prefix of the ``id`` (``''`` for ids relative to the export folder).
-    quality : int, optional
-        JPEG quality.
-
-    Returns
-    -------
-    dict
-        The ``info.json`` content.
-    """
-    height, width = layer.image.shape[:2]
-    factors = scale_factors(width, height, tile)
-    folder = root / layer.name
-    ext = layer.fmt
-    image = layer.image
-    sizes = []
-    for i, s in enumerate(factors):
-        lw, lh = level_size(width, height, s)
-        if i > 0:
-            src = layer.levels[i] if i < len(layer.levels) and layer.levels[i] is not None else image
-            image = _downsample(src, (lw, lh), layer.nearest)
-            if image.shape[:2] != (lh, lw):  # a stored level of another rounding
-                image = cv2.resize(image, (lw, lh), interpolation=cv2.INTER_AREA)
-        for x, y, w, h, ws, hs in tile_regions(width, height, tile, s):
-            px, py = x // s, y // s
-            crop = image[py : py + hs, px : px + ws]
-            path = folder / f"{x},{y},{w},{h}" / f"{ws},{hs}" / "0" / f"default.{ext}"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(encode_image(crop, ext, quality=quality))
-        if lw <= tile and lh <= tile:
-            data = encode_image(image, ext, quality=quality)
-            names = [f"{lw},{lh}"] + (["max"] if s == 1 else [])
-            for size_name in names:
-                path = folder / "full" / size_name / "0" / f"default.{ext}"
-                path.parent.mkdir(parents=True, exist_ok=True)
-                path.write_bytes(data)
-            sizes.append({"width": lw, "height": lh})
-    info: dict[str, Any] = {
-        "@context": IMAGE_CONTEXT,
-        "id": f"{base_url}iiif/{layer.name}",
-        "type": "ImageService3",
-        "protocol": "http://iiif.io/api/image",
-        "profile": "level0",
-        "width": int(width),
-        "height": int(height),
-        "sizes": sorted(sizes, key=lambda d: d["width"]),
-        "tiles": [{"width": tile, "height": tile, "scaleFactors": factors}],
-    }
-    if ext != "jpg":
-        info["preferredFormats"] = [ext]
-        info["extraFormats"] = [ext]
-    (folder / "info.json").write_text(json.dumps(info, indent=1))
-    return info
 
 
 def viewer_assets() -> Path:
@@ -277,7 +381,7 @@ def viewer_assets() -> Path:
     return path
 
 
-def _manifest(images: list[LayerImage], infos: dict[str, dict], attrs: dict[str, Any], base_url: str,
+def _manifest(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, Any], base_url: str,
               title: str) -> dict[str, Any]:
     width, height = int(attrs["width"]), int(attrs["height"])
     canvas = f"{base_url}canvas/1"
@@ -334,7 +438,7 @@ def _manifest(images: list[LayerImage], infos: dict[str, dict], attrs: dict[str,
     }
 
 
-def _erti(images: list[LayerImage], infos: dict[str, dict], attrs: dict[str, Any], coef_attrs: dict[str, Any],
+def _erti(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, Any], coef_attrs: dict[str, Any],
           tile: int) -> dict[str, Any]:
     width, height = int(attrs["width"]), int(attrs["height"])
     terms = coef_attrs.get("terms", attrs.get("terms"))
@@ -369,7 +473,7 @@ def _erti(images: list[LayerImage], infos: dict[str, dict], attrs: dict[str, Any
         "dequantise": "value = (texel / 255 - bias) * scale",
         "planes": planes,
         "layers": {li.name: {"path": f"iiif/{li.name}", "format": li.fmt, "kind": li.kind,
-                             "channels": 1 if li.image.ndim == 2 else 3, **li.meta} for li in images},
+                             "channels": 1 if li.kind in ("gloss", "mean") else 3, **li.meta} for li in images},
         "rendering": {
             "equation": "thesis eq. 4.8: {ka La + f_matte [kd (N.S) + G ks Fs(S, V)]} RGB (as pipeline.render)",
             "ambient": 1.0,
@@ -395,6 +499,7 @@ def export_iiif(
     quality: int = 90,
     title: str | None = None,
     colour_format: str = "jpg",
+    strip: int = 512,
     overwrite: bool = False,
 ) -> Path:
     """Export a result as IIIF level-0 tiles, a Presentation 3 manifest, ``erti.json`` and the viewer.
@@ -418,6 +523,9 @@ def export_iiif(
         Manifest label (default: the result's folder name).
     colour_format : {'jpg', 'png'}, optional
         Format of the colour tiles (the other layers are always PNG: they are data).
+    strip : int, optional
+        Rows of level 0 read and tiled at a time (rounded to an even number of tile rows); memory
+        is bounded by one strip of each layer plus a quarter of level 0 in 8 bit.
     overwrite : bool, optional
 
     Returns
@@ -426,68 +534,30 @@ def export_iiif(
     """
     base = "" if not base_url else (base_url if base_url.endswith("/") else base_url + "/")
     attrs = dict(result.attrs)
-    wanted = {"colour": "rgb"}
-    sources = [wanted.get(n, n) for n in layers]
-    levels0 = {}
-    n_levels = {}
-    for src in sources:
-        if src in result.layers:
-            levels0[src] = np.asarray(result.read(src, 0))
-            n_levels[src] = result.levels(src)
-    if "coefficients" not in levels0 and "coefficients" in layers:
+    if "coefficients" in layers and "coefficients" not in result.layers:
         raise FormatError(f"{result.path}: the result has no coefficients layer; refit it with `tessera fit`")
-    for name, arr in levels0.items():
-        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
-            logger.warning("%s: layer %s has non-finite values; exported as 0", result.path, name)
-            levels0[name] = np.nan_to_num(arr, nan=0.0, posinf=0.0, neginf=0.0)
-    images = layer_images(levels0, attrs, names=layers, colour_format=colour_format)
-    if not images:
-        raise FormatError(f"{result.path}: none of the layers {list(layers)} is in the result ({result.layers})")
-    _attach_stored_levels(images, result, levels0, n_levels)
-    coef_attrs = dict(result.array("coefficients").attrs) if "coefficients" in result.layers else {}
     if "width" not in attrs or "height" not in attrs:
-        attrs["height"], attrs["width"] = images[0].image.shape[:2]
+        name = next(n for n in result.layers)
+        attrs["height"], attrs["width"] = result.array(name).shape[-2:]
+        result.attrs.update(height=attrs["height"], width=attrs["width"])
+    encoders = plan_layers(result, layers, colour_format=colour_format, strip=strip)
+    if not encoders:
+        raise FormatError(f"{result.path}: none of the layers {list(layers)} is in the result ({result.layers})")
+    coef_attrs = dict(result.array("coefficients").attrs) if "coefficients" in result.layers else {}
     with atomic_dir(out, overwrite=overwrite) as tmp:
-        infos = {li.name: write_iiif_layer(li, tmp / "iiif", tile=tile_size, base_url=base, quality=quality)
-                 for li in images}
-        manifest = _manifest(images, infos, attrs, base, title or Path(str(result.path)).name)
+        infos = {}
+        for enc in encoders:
+            infos[enc.name] = write_layer(result, enc, tmp / "iiif", tile=tile_size, base_url=base,
+                                          quality=quality, strip=strip)
+            logger.info("%s: layer %s written", out, enc.name)
+        manifest = _manifest(encoders, infos, attrs, base, title or Path(str(result.path)).name)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-        (tmp / "erti.json").write_text(json.dumps(_erti(images, infos, attrs, coef_attrs, tile_size), indent=1))
+        (tmp / "erti.json").write_text(json.dumps(_erti(encoders, infos, attrs, coef_attrs, tile_size), indent=1))
         if viewer:
             for asset in viewer_assets().iterdir():
                 if asset.suffix in (".html", ".js", ".css"):
                     shutil.copy2(asset, tmp / asset.name)
     return Path(out)
-
-
-def _attach_stored_levels(images: list[LayerImage], result, levels0: dict, n_levels: dict) -> None:
-    """Use a multiscale layer's own lower levels (encoded like level 0) instead of downsampling."""
-    source_of = {"colour": "rgb"}
-    for li in images:
-        src = "coefficients" if li.kind == "coefficients" else source_of.get(li.name, li.name)
-        n = n_levels.get(src, 1)
-        if n <= 1:
-            continue
-        li.levels = [None]
-        for level in range(1, n):
-            arr = np.asarray(result.read(src, level))
-            arr = np.nan_to_num(arr, nan=0.0, posinf=0.0, neginf=0.0) if arr.dtype.kind == "f" else arr
-            li.levels.append(_encode_like(li, arr))
-
-
-def _encode_like(li: LayerImage, arr: np.ndarray) -> np.ndarray:
-    if li.kind == "coefficients":
-        planes = np.zeros((3,) + arr.shape[1:], np.uint8)
-        for c, (p, s, b) in enumerate(zip(li.meta["planes"], li.meta["scale"], li.meta["bias"])):
-            planes[c] = np.clip(np.rint(255 * (arr[p] / s + b)), 0, 255)
-        return np.moveaxis(planes, 0, -1)
-    if li.kind == "normals":
-        return np.moveaxis(np.clip(np.rint((np.clip(arr, -1, 1) + 1) * 127.5), 0, 255).astype(np.uint8), 0, -1)
-    if li.kind == "classes":
-        return CLASS_PALETTE[arr.astype(np.intp) % len(CLASS_PALETTE)]
-    s, b = li.meta["scale"][0], li.meta["bias"][0]
-    v = np.clip(np.rint(255 * (np.clip(arr, 0, None) / s + b)), 0, 255).astype(np.uint8)
-    return np.moveaxis(v, 0, -1) if v.ndim == 3 else v
 
 
 def validate_iiif(folder: str | Path) -> list[str]:

@@ -220,10 +220,12 @@ def test_layer_select_and_drag_and_circular_control(open_page):
 def test_device_tilt_moves_the_light(open_page):
     v = open_page("panel=1", viewport=(900, 600))
     v.page.check("#tilt")
-    v.page.evaluate("""() => {
+    # fire the events and read the state in one synchronous script, so a real (sensor-less) event
+    # Chromium may deliver in between cannot interleave
+    s = v.page.evaluate("""() => {
       const fire = (beta, gamma) => window.dispatchEvent(new DeviceOrientationEvent('deviceorientation', {beta, gamma}));
-      fire(40, 0); fire(40, 30); }""")  # rest pose, then 30 degrees to the right
-    s = v.state()
+      fire(40, 0); fire(40, 30);  // rest pose, then 30 degrees to the right
+      return {...window.tessera.state}; }""")
     assert s["lu"] == pytest.approx(0.5, abs=0.01) and s["lv"] == pytest.approx(0.0, abs=0.01)
 
 

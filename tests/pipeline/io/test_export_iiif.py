@@ -146,6 +146,16 @@ def test_a_multiscale_layer_exports_its_own_levels(tmp_path, result):
     assert validate_iiif(out) == []
 
 
+def test_strip_wise_export_equals_whole_image_export(result, tmp_path):
+    # 16-pixel tiles: strips of 32 rows (4 strips of the 97 rows, the last one odd) against one strip
+    a = export_iiif(result, tmp_path / "a", tile_size=16, strip=32, viewer=False, layers=("colour", "classes", "coefficients"))
+    b = export_iiif(result, tmp_path / "b", tile_size=16, strip=4096, viewer=False, layers=("colour", "classes", "coefficients"))
+    files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    files_b = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    assert files_a == files_b and len(files_a) > 300
+    assert all((a / f).read_bytes() == (b / f).read_bytes() for f in files_a)
+
+
 def test_scale_factors_stop_when_one_tile_covers_the_image():
     assert scale_factors(131, 97, 64) == [1, 2, 4]
     assert scale_factors(64, 64, 64) == [1]
