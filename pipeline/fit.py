@@ -109,7 +109,7 @@ class FitOptions:
     gloss_classes : tuple of int or None
         Classes that are glossy (colour by the gamma rule, gloss rendered); None: all.
     gloss_detect : float
-        A pixel of a glossy class takes the gamma-rule colour only where its brightest usable
+        A pixel of a glossy class takes the gamma-rule colour only where its brightest finite
         sample exceeds the matte fit by more than ``gloss_detect`` times its value (gloss is
         "detected", §4.3); elsewhere the colour of the brightest image.
     normals : {'ps', 'ptm'}
@@ -429,16 +429,16 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
     mean, var = mean_variance(L, fin)
 
     # colour: pixels of a glossy class (by class when thresholds are known) where gloss is
-    # detected use the gamma rule. Detected: the brightest usable sample lies more than
-    # gloss_detect * L above the matte fit (a highlight the matte model does not explain).
+    # detected use the gamma rule. Detected: the brightest finite sample (saturated ones too:
+    # a clipped highlight is still a highlight) lies more than gloss_detect * L above the matte
+    # fit. The colour itself comes from unsaturated samples only.
     if opts.thresholds is not None:
         cls = cuts.classify(mean, opts.thresholds)
         glossy = np.ones(P, dtype=bool) if opts.gloss_classes is None else np.isin(cls, opts.gloss_classes)
     else:
         glossy = np.full(P, opts.gloss_classes is None or 0 in opts.gloss_classes)
     csrc = fin & ~sat
-    src = np.where(np.any(csrc, axis=1, keepdims=True), csrc, fin)
-    imax = np.argmax(np.where(src, L, -np.inf), axis=1)
+    imax = np.argmax(np.where(fin, L, -np.inf), axis=1)
     rows = np.arange(P)
     glossy &= -resid[rows, imax] > dt(opts.gloss_detect) * L[rows, imax]
     rgb, cfb = colour(raw, L.T, valid=csrc.T, glossy=glossy, gamma=opts.gamma, dtype=dt)

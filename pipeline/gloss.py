@@ -34,11 +34,11 @@ def gloss(residual: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.nda
         0 where a pixel has no valid sample.
     """
     r = np.abs(residual)
-    if valid is None:
-        valid = np.ones(r.shape, dtype=bool)
-    r = np.where(valid, r, 0.0)
-    n = valid.sum(axis=1)
-    den = np.maximum(n, 1).astype(r.dtype)
+    if valid is None or valid.all():
+        den = r.dtype.type(max(r.shape[1], 1))
+    else:
+        r = np.where(valid, r, r.dtype.type(0))
+        den = np.maximum(valid.sum(axis=1), 1).astype(r.dtype)
     r2 = r * r
     g2 = r2.sum(axis=1) / den
     g3 = (r2 * r).sum(axis=1) / den
@@ -61,8 +61,10 @@ def mean_variance(L: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.nd
     -------
     mean, variance : (pixel,) ndarray
     """
-    if valid is None:
-        valid = np.ones(L.shape, dtype=bool)
+    if valid is None or valid.all():
+        mean = L.mean(axis=1)
+        d = L - mean[:, None]
+        return mean, (d * d).mean(axis=1)
     n = np.maximum(valid.sum(axis=1), 1).astype(L.dtype)
     Lv = np.where(valid, L, 0.0)
     mean = Lv.sum(axis=1) / n

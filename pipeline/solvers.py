@@ -24,7 +24,9 @@ Four solvers, selected by name (``FitOptions.solver``) and float dtype:
 Where no sample of a pixel is masked and ``A`` is shared, the solver factors ``A`` once and the
 whole block is fitted by one matrix product ``P = Y X^T`` with ``X`` the (regularised)
 pseudo-inverse. Masked samples (weights) give one small weighted system per pixel, solved batched
-over the block (vectorised over pixels; no Python loop over pixels).
+over the block (vectorised over pixels; no Python loop over pixels); pixels that share a boolean
+mask (commonly the same few saturated or shadowed lights) share the masked matrix, factored once
+per pattern that at least 8 pixels of the block share.
 
 Conditioning remedies (:class:`Conditioning`), all applied as a change of variables
 ``A' = A T`` (``p = T q``) so they do not change the least-squares solution, only its accuracy:
@@ -288,7 +290,7 @@ def pseudo_inverse(
     N, K = A.shape
     T = _transform(A, None, cond, constant)
     Ap = A @ T
-    U, s, Vt = scipy.linalg.svd(Ap, full_matrices=False, lapack_driver="gesvd")
+    U, s, Vt = np.linalg.svd(Ap, full_matrices=False)
     cut = cond.cutoff(N, K, dtype)
     rank = int(np.sum(s > cut * s[0])) if s[0] > 0 else 0
     if cond.tikhonov == "auto":
@@ -299,12 +301,13 @@ def pseudo_inverse(
     if solver == "necf" and not rank_deficient:
         G = Ap.T @ Ap + lam * np.eye(K, dtype=dtype)
         try:
-            c, low = scipy.linalg.cho_factor(G, lower=True, check_finite=False)
+            c = np.linalg.cholesky(G)
             # Cholesky pivots relative to the largest: like the batched check
             piv = np.diag(c) ** 2
             if piv.min() <= cut * piv.max():
                 raise np.linalg.LinAlgError("pivot")
-            Xp = scipy.linalg.cho_solve((c, low), Ap.T, check_finite=False)
+            # triangular solves (numpy's LAPACK: scipy's trtrs has a large per-call overhead)
+            Xp = np.linalg.solve(c.T, np.linalg.solve(c, Ap.T))
         except np.linalg.LinAlgError:
             rank_deficient = True
     elif solver == "qr" and not rank_deficient:
@@ -314,7 +317,7 @@ def pseudo_inverse(
         if rd.min() <= cut * rd.max():
             rank_deficient = True
         else:
-            Z = scipy.linalg.solve_triangular(R, Q.T, check_finite=False)[:, :N]
+            Z = np.linalg.solve(R, Q.T)[:, :N]  # R upper triangular, non-singular here
             Xp = np.empty_like(Z)
             Xp[piv] = Z
     elif solver not in ("necf", "qr", "svd"):
@@ -609,12 +612,33 @@ def solve(
         rest = np.ones(P, dtype=bool) if A.ndim == 3 or W is None else ~full
         if A.ndim == 3 and W is None:
             W = np.ones((P, N), dtype=dtype)
+    if A.ndim == 2 and W is not None and W.dtype == bool and np.any(rest):
+        # pixels sharing a mask share the masked matrix: factor it once per common pattern
+        idx = np.flatnonzero(rest)
+        keys = np.packbits(W[idx], axis=1)
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        inverse = inverse.ravel()
+        for g in np.flatnonzero(counts >= _MIN_GROUP):
+            members = idx[inverse == g]
+            m = W[members[0]]
+            if m.sum() < K:
+                continue
+            X, sinfo = pseudo_inverse(A[m], solver=solver, conditioning=cond, constant=constant, dtype=dtype)
+            coef[members] = Y[members][:, m] @ X.T
+            rank_def[members] = sinfo["rank_deficient"]
+            reg[members] = sinfo["lambda"] > 0
+            rest[members] = False
     if np.any(rest):
         Ar = A[rest] if A.ndim == 3 else A
         Wr = (W[rest] if W is not None else np.ones((int(rest.sum()), N))).astype(dtype)
         c, rd, rg = _solve_batched(Ar, Y[rest], Wr, solver, cond, constant, dtype)
         coef[rest], rank_def[rest], reg[rest] = c, rd, rg
     return SolveResult(coef, rank_def, reg, np.zeros(P, dtype=bool), None, info)
+
+
+#: Pixels with the same mask are solved with one shared factorisation when at least this many
+#: share it (below, the batched per-pixel path is cheaper). Both give the same solution.
+_MIN_GROUP = 8
 
 
 # --------------------------------------------------------------------------------------------
