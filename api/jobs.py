@@ -162,16 +162,14 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
     status, values, message, level = "failed", {}, "", "error"
     try:
         with factory() as s:
-            steps_done = list(s.get(models.Job, job_id).steps_done or [])
-        state["steps_done"] = steps_done
-        options = dict(params)
+            state["steps_done"] = list(s.get(models.Job, job_id).steps_done or [])
         result = Path(out)
         if _finished_result(result):
             write({}, log="reusing the finished result of an earlier attempt")
         else:
             run = load_function(job_function)
             share = 0.9 if export else 1.0
-            result = Path(run(Path(campaign_dir), result, options=options, scheduler=scheduler,
+            result = Path(run(Path(campaign_dir), result, options=dict(params), scheduler=scheduler,
                               progress=lambda f, s: progress(share * float(f), s)) or out)
         if export:
             progress(0.92, "export")
@@ -181,17 +179,18 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
                 write({}, log=f"no static export: {type(exc).__name__}: {exc}", level="warning")
         status, message, level = "succeeded", "finished", "info"
         values = {"progress": 1.0, "result_path": str(result), "error": None}
-    except JobStopped as exc:
-        if exc.reason == "cancelled":
-            status, message, level = "cancelled", "cancelled at step " + (state["step"] or "start"), "info"
-        else:
-            status = "stale"
-    except Exception as exc:  # the job failed: keep the message, the traceback goes to the log
+    except Exception as exc:  # stopped on purpose, or the job failed
         from pipeline.errors import TesseraError
 
-        text = str(exc) if isinstance(exc, TesseraError) else f"{type(exc).__name__}: {exc}"
-        values = {"error": text[:4000]}
-        message = f"failed at step {state['step'] or 'start'}: {text}\n{traceback.format_exc(limit=20)}"
+        reason = exc.reason if isinstance(exc, JobStopped) else state["stop"]  # the job may wrap our stop
+        if reason == "cancelled":
+            status, message, level = "cancelled", "cancelled at step " + (state["step"] or "start"), "info"
+        elif reason:
+            status = "stale"
+        else:
+            text = str(exc) if isinstance(exc, TesseraError) else f"{type(exc).__name__}: {exc}"
+            values = {"error": text[:4000]}
+            message = f"failed at step {state['step'] or 'start'}: {text}\n{traceback.format_exc(limit=20)}"
     finally:
         stop_beat.set()
         logging.getLogger().removeHandler(handler)
@@ -311,6 +310,8 @@ class JobRunner:
         self._send_callbacks()
 
     def _claim_queued(self) -> None:
+        from distributed import fire_and_forget
+
         with self.factory() as s:
             queued = s.scalars(select(models.Job).where(models.Job.status == "queued")
                                .order_by(models.Job.created_at).limit(20)).all()
@@ -340,6 +341,7 @@ class JobRunner:
                     dict(job.params or {}), self.address, self.settings.job_function,
                     max(self.settings.job_lease_seconds / 4, 0.2), bool(job.export),
                     key=f"tessera-job-{job.id}-{attempt}", pure=False)
+                fire_and_forget(future)  # it runs on even if this service (its client) goes away
                 self._futures[owner] = (job.id, future)
 
     def _watch_futures(self) -> None:
@@ -422,11 +424,15 @@ class JobRunner:
                 s.commit()
 
     def stop(self) -> None:
-        """Clean stop: re-queue this runner's running jobs at once, then close dask."""
+        """Clean stop: close dask; jobs on the service's own cluster are re-queued at once.
+
+        With an external scheduler the tasks keep running there and keep writing their state: the
+        next service finds them heart-beating (re-attached) and nothing is re-queued.
+        """
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=30)
-        owners = list(self._futures)
+        owners = list(self._futures) if self.cluster is not None else []
         if owners:
             with self.factory() as s:
                 for owner in owners:

@@ -171,3 +171,32 @@ def test_job_runs_in_worker_processes(settings, tmp_path, monkeypatch):
         import os
 
         assert f"(pid {os.getpid()})" not in started  # it ran in another process
+
+
+def test_restarted_service_reattaches_to_jobs_on_an_external_scheduler(settings, tmp_path):
+    """With --scheduler, a job keeps running on the cluster while the service restarts: same attempt."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+        s = settings.model_copy(update={"run_jobs": True, "scheduler": cluster.scheduler_address,
+                                        "job_function": "tests.api.jobfuncs:quick", "job_poll_seconds": 0.05,
+                                        "job_lease_seconds": 3.0})
+        with TestClient(create_app(s)) as client:
+            wait_for(lambda: client.get(f"{PREFIX}/health").json()["jobs"] == "running", 60, what="the runner")
+            h = new_institution(client, "X")
+            cid = client.post(f"{PREFIX}/campaigns", json={"name": "c", "tiles": [{"name": "t00"}]},
+                              headers=h).json()["id"]
+            cap = capture_files(lambert_capture(tmp_path / "cap"))
+            client.post(f"{PREFIX}/campaigns/{cid}/tiles/t00/files", files=files_payload(cap), headers=h)
+            job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={
+                "params": {"steps": 30, "delay": 0.2}, "export": False}, headers=h).json()["id"]
+            _wait_status(client, h, job_id, ("running",))
+            wait_for(lambda: client.get(f"{PREFIX}/jobs/{job_id}", headers=h).json()["step"] == "step 2", 30,
+                     what="the job to be under way")
+        # the service is down; the job goes on on the cluster
+        with TestClient(create_app(s)) as client:
+            job = _wait_status(client, h, job_id, ("succeeded", "failed", "cancelled"), timeout=60)
+            assert job["status"] == "succeeded" and job["attempts"] == 1, job
+            logs = [e["message"] for e in client.get(f"{PREFIX}/jobs/{job_id}/logs", headers=h).json()["data"]]
+            assert not any("re-queued" in m for m in logs), logs
+            assert sum(m.startswith("attempt started") for m in logs) == 1
