@@ -10,6 +10,8 @@ from pipeline.errors import ParameterError, StitchError
 from pipeline.io.result import open_result, write_result
 from stitching.harmonise import relight_luminance, rotate_coefficients
 from tests.stitching.ptm_synth import truth_layers, write_tiles
+from tests.stitching.seams import coverage as _coverage
+from tests.stitching.seams import seam_steps
 from tests.stitching.synth import cut, grid_transforms, position_error
 from workers.campaign import OUTSIDE_FLAG, load_campaign, stitch_results, tile_hint
 
@@ -50,41 +52,9 @@ def _truth_on_mosaic(res, truth_t, lights):
     return relight_luminance(coef, lights)
 
 
-def _coverage(res):
-    """(n_tiles, Y, X) bool: which tiles cover each mosaic pixel (from the recovered transforms)."""
-    gy, gx = np.mgrid[:res.height, :res.width].astype(float)
-    masks = []
-    for t in res.attrs["stitch"]["tiles"]:
-        m = np.array(t["transform"])
-        inv = np.linalg.inv(m)
-        x = inv[0, 0] * gx + inv[0, 1] * gy + inv[0, 2]
-        y = inv[1, 0] * gx + inv[1, 1] * gy + inv[1, 2]
-        masks.append((x >= 0) & (x <= t["width"] - 1) & (y >= 0) & (y <= t["height"] - 1))
-    return np.array(masks)
-
-
 def _seam_steps(res, truth_t):
-    """For each accepted pair: the step of stitched/truth luminance across the seam, relative.
-
-    Strips 6 px wide on either side of the overlap band (each covered by one tile only) are
-    compared: a gain or scale error between the tiles shows as a step, feathering or not.
-    """
     ratio = _relit(res, LIGHTS[:1])[0] / np.maximum(_truth_on_mosaic(res, truth_t, LIGHTS[:1])[0], 1e-6)
-    cov = _coverage(res)
-    alone = cov.sum(axis=0) == 1
-    steps = []
-    for p in res.attrs["stitch"]["pairs"]:
-        if not p["accepted"]:
-            continue
-        i, j = p["i"], p["j"]
-        near_j = ndimage.distance_transform_edt(~cov[j]) <= 6
-        near_i = ndimage.distance_transform_edt(~cov[i]) <= 6
-        a = alone & cov[i] & near_j
-        b = alone & cov[j] & near_i
-        if a.sum() < 50 or b.sum() < 50:
-            continue  # diagonal neighbours: no strip covered by one tile only
-        steps.append(abs(np.median(ratio[a]) - np.median(ratio[b])) / np.median(ratio[cov[i] | cov[j]]))
-    return np.array(steps)
+    return seam_steps(res, ratio)
 
 
 @pytest.fixture(scope="module")
