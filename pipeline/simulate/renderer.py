@@ -363,7 +363,12 @@ def render_capture(scene: Scene, maps: SurfaceMaps, directions: np.ndarray, sour
         if fx.near_lights.write_positions:
             meta["light_positions"] = positions.round(4).tolist()
         if fx.near_lights.write_distance:
-            meta["sphere_distance"] = float(np.linalg.norm(positions, axis=1).mean())
+            # the mean distance of the lights from the (first) sphere's centre, else the image centre
+            h0, w0 = maps.shape
+            origin = np.zeros(3)
+            if spheres:
+                origin = np.array([spheres[0]["cx"] - (w0 - 1) / 2, (h0 - 1) / 2 - spheres[0]["cy"], 0.0])
+            meta["sphere_distance"] = float(np.linalg.norm(positions - origin, axis=1).mean())
     written = directions
     if fx.light_error is not None:
         written = perturb_directions(directions, fx.light_error, rng_for(seed, "light_error", *key))

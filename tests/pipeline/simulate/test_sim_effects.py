@@ -173,6 +173,12 @@ def test_near_lights_absent_is_uniform_present_follows_inverse_square():
     assert "sphere_distance" not in on.meta and "light_positions" not in off.meta
     d = render(flat(effects={"near_lights": {"distance": 500.0, "write_distance": True}}))
     assert d.meta["sphere_distance"] == pytest.approx(500.0)
+    # with a sphere: the mean distance from the sphere's centre (13.5 px left of the image centre)
+    sph = render(flat(spheres=[{"cx": 6.0, "cy": 15.5, "r": 5.0}],
+                      effects={"near_lights": {"distance": 500.0, "write_distance": True}}))
+    pos = sph.truth["light_positions"]
+    expected = np.linalg.norm(pos - np.array([-13.5, 0.0, 0.0]), axis=1).mean()
+    assert sph.meta["sphere_distance"] == pytest.approx(expected) and expected != pytest.approx(500.0)
 
 
 # --- vignetting ------------------------------------------------------------------------------
