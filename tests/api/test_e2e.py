@@ -84,7 +84,8 @@ def meta(**kv: str) -> str:
     return ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in kv.items())
 
 
-def run_through_http(url: str, port: int, campaign_dir: Path) -> None:
+def run_through_http(url: str, port: int, campaign_dir: Path) -> str:
+    """The whole flow; returns a signed viewer link of the finished result."""
     doc = json.loads((campaign_dir / "campaign.json").read_text())
     with httpx.Client(base_url=url + PREFIX, timeout=60) as http:
         assert http.get("/health").json()["status"] == "ok"
@@ -195,6 +196,7 @@ def run_through_http(url: str, port: int, campaign_dir: Path) -> None:
         names = zipfile.ZipFile(io.BytesIO(z.content)).namelist()
         assert "export/manifest.json" in names and "export/index.html" in names
         assert any(n.startswith("export/iiif/colour/") for n in names)
+        return http.post(f"/results/{job_id}/viewer-token", headers=h).json()["url"]
 
 
 def _settings(tmp_path, url: str | None, processes: bool) -> Settings:
@@ -202,9 +204,40 @@ def _settings(tmp_path, url: str | None, processes: bool) -> Settings:
                     cluster_processes=processes, job_poll_seconds=0.2)
 
 
-def test_end_to_end_sqlite(tmp_path, campaign_dir):
-    with LiveServer(_settings(tmp_path, None, processes=False)) as server:
-        run_through_http(server.url, server.port, campaign_dir)
+@pytest.fixture(scope="module")
+def sqlite_service(tmp_path_factory, campaign_dir):
+    """A live service on SQLite that has been through the whole flow: (server, viewer link)."""
+    with LiveServer(_settings(tmp_path_factory.mktemp("e2e"), None, processes=False)) as server:
+        yield server, run_through_http(server.url, server.port, campaign_dir)
+
+
+def test_end_to_end_sqlite(sqlite_service):
+    server, link = sqlite_service
+    assert link.startswith(server.url) and "token=" in link
+
+
+@pytest.mark.browser
+def test_viewer_link_opens_in_a_browser(sqlite_service):
+    """The signed link, in headless Chromium: the WebGL viewer starts and draws the stitched result."""
+    from workers.bench.viewer import CHROMIUM, CHROMIUM_ARGS, open_viewer
+
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: run `bash deploy/setup-browser.sh` (make test does) first")
+    from playwright.sync_api import sync_playwright
+
+    _, link = sqlite_service
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            page = browser.new_page(viewport={"width": 400, "height": 300})
+            failed = []
+            page.on("response", lambda r: failed.append(f"{r.status} {r.url}") if r.status >= 400 else None)
+            open_viewer(page, link)  # raises with the page's error if it does not start
+            shot = cv2.imdecode(np.frombuffer(page.locator("#view").screenshot(), np.uint8), cv2.IMREAD_COLOR)
+            assert failed == []  # every file the viewer asked for came through the cookie
+            assert shot.std() > 5.0  # it drew the mosaic, not a blank canvas
+        finally:
+            browser.close()
 
 
 @pytest.mark.postgres
