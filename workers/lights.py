@@ -130,6 +130,33 @@ def _atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
+def exif_focal_length(path: Path, shape: tuple[int, int]) -> float | None:
+    """Focal length in pixels from a photo's EXIF, or None.
+
+    ``FocalLengthIn35mmFilm`` (mm on a 36 mm wide frame) scaled to the image's long side, else
+    ``FocalLength`` with ``FocalPlaneXResolution`` (pixels per unit of ``FocalPlaneResolutionUnit``).
+    """
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            exif = im.getexif()
+            sub = exif.get_ifd(0x8769) if hasattr(exif, "get_ifd") else {}
+    except Exception:
+        return None
+    tags = {**dict(exif), **dict(sub)}
+    h, w = shape
+    f35 = tags.get(41989)
+    if f35:
+        return float(f35) * max(h, w) / 36.0
+    f_mm, xres, unit = tags.get(37386), tags.get(41486), tags.get(41488, 2)
+    if f_mm and xres:
+        per_mm = float(xres) / {2: 25.4, 3: 10.0, 4: 1.0}.get(int(unit), 25.4)
+        if per_mm > 0:
+            return float(f_mm) * per_mm
+    return None
+
+
 def median_image(src: ImageSource, *, step: int = 1, progress: Callable | None = None) -> np.ndarray:
     """Per-pixel median over the images of the channel mean, (row/step, col/step) float32."""
     h, w = src.shape
@@ -185,10 +212,15 @@ def run_lights(
     h, w = src.shape
     warnings: list[str] = []
     meta = src.meta
-    focal_length = focal_length if focal_length is not None else meta.focal_length_px
+    focal_source = "option" if focal_length is not None else None
+    if focal_length is None and meta.focal_length_px is not None:
+        focal_length, focal_source = meta.focal_length_px, "capture.json"
+    if focal_length is None and src.files[0].suffix.lower() in (".jpg", ".jpeg", ".tif", ".tiff"):
+        focal_length = exif_focal_length(src.files[0], src.shape)
+        focal_source = "exif" if focal_length else None
     sphere_distance = sphere_distance if sphere_distance is not None else meta.sphere_distance
     if camera is not None and focal_length is None:
-        focal_length = camera.focal_length
+        focal_length, focal_source = camera.focal_length, "lens"
 
     # 1. the spheres: given, from capture.json, or found in the (decimated) median image
     if spheres:
@@ -284,6 +316,7 @@ def run_lights(
         "sphere_source": source,
         "model": "perspective" if focal_length else "orthographic",
         "focal_length_px": focal_length,
+        "focal_length_source": focal_source,
         "spheres": [{**s.to_dict(), "rim_rms": s.rim_rms, "rim_points": s.rim_points,
                      "ellipse": list(s.ellipse) if s.ellipse else None} for s in final_spheres],
         "images": [],

@@ -137,3 +137,35 @@ def test_sphere_free_far_lights_without_anchors_refused(tmp_path, run_cli, dome_
     assert code == 2
     assert f"{cap}: cannot fix the azimuths" in stderr and "far lights" in stderr
     assert not (tmp_path / "free.lp").exists()
+
+
+def test_real_icon_without_sphere_refused(tmp_path, run_cli, shared_data):
+    """The real hand-held icon capture has no sphere in frame: refused, naming the folder."""
+    cap = shared_data / "icon-handheld"
+    out = tmp_path / "icon.lp"
+    code, _, stderr = run_cli("lights", cap, "--out", out)
+    assert code == 2
+    assert f"{cap}: no sphere found" in stderr
+    assert not out.exists()
+
+
+def test_exif_focal_length(tmp_path):
+    from PIL import Image
+
+    from workers.lights import exif_focal_length
+
+    exif = Image.Exif()
+    exif[41989] = 50  # FocalLengthIn35mmFilm: 50 mm on a 36 mm frame
+    Image.fromarray(np.zeros((30, 60, 3), np.uint8)).save(tmp_path / "a.jpg", exif=exif)
+    assert exif_focal_length(tmp_path / "a.jpg", (30, 60)) == pytest.approx(50 * 60 / 36)
+    Image.fromarray(np.zeros((30, 60, 3), np.uint8)).save(tmp_path / "b.jpg")
+    assert exif_focal_length(tmp_path / "b.jpg", (30, 60)) is None
+
+
+def test_bad_lens_file_refused(tmp_path, run_cli, dome_sim):
+    cap = _photos_only(dome_sim, tmp_path / "cap")
+    lens = tmp_path / "cam.json"
+    lens.write_text(json.dumps({"fx": 100.0}))
+    code, _, stderr = run_cli("lights", cap, "--out", tmp_path / "l.lp", "--lens", lens)
+    assert code == 2
+    assert f"--lens {lens}: missing fy, cx, cy" in stderr
