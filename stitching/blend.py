@@ -48,8 +48,9 @@ class TileSource:
         ``value_map(window) -> window``: harmonisation applied to each window read (same shape).
     exclude : sequence of (cx, cy, r), optional
         Discs of the tile (pixels: col, row, radius) that other tiles should cover, such as the
-        calibration spheres: weight ``1e-6`` of the normal there, so they show only where no
-        other tile sees the surface.
+        calibration spheres: weight ``1e-6`` of the normal there (rising to the normal weight over
+        ``max(4, r / 2)`` pixels outside the disc), so they show only where no other tile sees the
+        surface, without an edge.
     """
 
     array: object
@@ -137,7 +138,10 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
             continue
         weight = np.where(inside, np.minimum(dist, feather), 0.0)
         for cx, cy, r in src.exclude:
-            weight = np.where((xt - cx) ** 2 + (yt - cy) ** 2 <= r * r, weight * 1e-6, weight)
+            # 1e-6 inside the disc, rising linearly to 1 over max(4, r / 2) px outside it: no edge
+            ramp = max(4.0, 0.5 * r)
+            d = np.sqrt((xt - cx) ** 2 + (yt - cy) ** 2)
+            weight = weight * np.clip((d - r) / ramp, 1e-6, 1.0)
         xs0 = max(0, int(np.floor(xt[inside].min())) - 2)
         xs1 = min(tw, int(np.ceil(xt[inside].max())) + 3)
         ys0 = max(0, int(np.floor(yt[inside].min())) - 2)

@@ -1,0 +1,109 @@
+import dask
+import numpy as np
+import pytest
+import zarr
+from numpy.testing import assert_allclose
+
+from pipeline.errors import ParameterError
+from stitching.blend import TileSource, blend_block, blend_layer, mosaic_extent
+from stitching.pyramid import downsample_block, multiscale_attrs, n_levels, write_multiscale
+from stitching.registration import similarity
+
+from .synth import cut, texture
+
+BIG = texture((260, 260), seed=9, sigma=3.0) + 4.0
+
+
+def _sources(shape=(100, 120)):
+    t = [similarity(tx=10.0, ty=12.0), similarity(tx=90.3, ty=20.6), similarity(angle=90.0, tx=40.0, ty=219.0)]
+    return [TileSource(cut(BIG, m, shape)[None], m) for m in t], t
+
+
+def test_blend_reproduces_the_surface_and_dask_matches_the_kernel():
+    sources, _ = _sources()
+    shape, shift = mosaic_extent(sources)
+    for s in sources:
+        s.transform = shift @ s.transform
+    full, weight = blend_block(sources, (0, shape[0], 0, shape[1]))
+    # uneven chunks (37 px) so block seams are exercised: the one-block kernel's values, up to float32
+    # rounding (values ~5, ulp 5e-7; windows read at other offsets change the interpolation's sums)
+    with dask.config.set(scheduler="threads"):
+        lazy = blend_layer(sources, shape, chunk=37).compute()
+    assert_allclose(lazy, full, atol=1e-5)
+    # where covered away from the borders the blend is the surface (tiles are resamplings of it):
+    # 2 % covers cubic resampling twice of a 3 px grain texture
+    covered = weight > 3
+    truth = cut(BIG, np.linalg.inv(shift), shape)
+    rel = np.abs(full[0][covered] / truth[covered] - 1)
+    assert np.percentile(rel, 99) < 0.02
+    assert (full[0][weight == 0] == 0).all() and (weight == 0).any()
+
+
+def test_feather_has_no_step_where_tiles_disagree_by_a_gain():
+    flat = np.ones((1, 60, 80), np.float32)
+    a = TileSource(flat, similarity())
+    b = TileSource(flat * 1.2, similarity(tx=50.0))
+    out, _ = blend_block([a, b], (0, 60, 0, 130))
+    row = out[0, 30]
+    # the 20 % difference is spread over the 30 px overlap: no jump larger than 1/30 of it (+ slack)
+    assert np.abs(np.diff(row)).max() < 0.2 / 30 * 2
+    assert row[5] == pytest.approx(1.0) and row[-5] == pytest.approx(1.2)
+
+
+def test_excluded_disc_is_covered_by_the_other_tile():
+    a = TileSource(np.zeros((1, 60, 80), np.float32), similarity(), exclude=[(70.0, 30.0, 6.0)])
+    b = TileSource(np.ones((1, 60, 80), np.float32), similarity(tx=50.0))
+    out, _ = blend_block([a, b], (0, 60, 0, 130))
+    assert out[0, 30, 70] == pytest.approx(1.0, abs=1e-4)  # tile a's sphere: tile b shows there
+    only_a = TileSource(np.zeros((1, 60, 80), np.float32), similarity(), exclude=[(20.0, 30.0, 6.0)])
+    out, w = blend_block([only_a], (0, 60, 0, 80))
+    assert w[30, 20] > 0  # nothing else covers it: the tile's own pixels stay
+
+
+def test_nearest_mode_keeps_integer_values():
+    a = TileSource(np.full((40, 40), 3, np.uint8), similarity())
+    b = TileSource(np.full((40, 40), 7, np.uint8), similarity(tx=30.0))
+    out, _ = blend_block([a, b], (0, 40, 0, 70), mode="nearest", dtype=np.uint8, fill=255)
+    assert set(np.unique(out)) <= {3, 7}
+    assert out[20, 5] == 3 and out[20, 65] == 7
+    with pytest.raises(ParameterError, match="mode must be 'feather' or 'nearest'"):
+        blend_block([a], (0, 4, 0, 4), mode="multiband")
+
+
+def test_downsample_methods():
+    x = np.arange(2 * 5 * 5, dtype=np.float32).reshape(2, 5, 5)
+    out = downsample_block(x)
+    assert out.shape == (2, 3, 3)
+    assert_allclose(out[0, 0, 0], (0 + 1 + 5 + 6) / 4)
+    assert_allclose(out[0, 2, 2], 24.0)  # odd edge: the last pixel repeated
+    flags = np.array([[1, 2], [4, 0]], np.uint16)
+    assert downsample_block(flags, "or")[0, 0] == 7
+    n = np.zeros((3, 2, 2), np.float32)
+    n[0, 0, 0] = n[2, 0, 1] = n[2, 1, 0] = n[2, 1, 1] = 1
+    assert_allclose(np.linalg.norm(downsample_block(n, "normals")[:, 0, 0]), 1.0, atol=1e-6)
+    with pytest.raises(ParameterError, match="downsampling method"):
+        downsample_block(x, "median")
+
+
+def test_multiscale_written_level_by_level_and_valid(tmp_path):
+    import dask.array as da
+
+    data = np.random.default_rng(0).random((3, 300, 170)).astype(np.float32)
+    group = zarr.open_group(str(tmp_path / "m.zarr"), mode="w", zarr_format=3)
+    node = write_multiscale(group, "rgb", da.from_array(data, chunks=(3, 100, 100)), chunk=64,
+                            attrs={"note": "kept"})
+    assert n_levels((300, 170), 64) == 4
+    shapes = [node[str(k)].shape for k in range(4)]
+    assert shapes == [(3, 300, 170), (3, 150, 85), (3, 75, 43), (3, 38, 22)]
+    assert node["0"].chunks == (3, 64, 64)
+    assert_allclose(node["0"][...], data)
+    # each level is the 2 x 2 mean of the previous one as stored
+    assert_allclose(node["2"][...], downsample_block(node["1"][...]), rtol=1e-6)
+    ome = node.attrs["ome"]
+    assert ome == multiscale_attrs("rgb", 3, 4) and node.attrs["note"] == "kept"
+    assert ome["version"] == "0.5"
+    assert [a["name"] for a in ome["multiscales"][0]["axes"]] == ["c", "y", "x"]
+    assert ome["multiscales"][0]["datasets"][3]["coordinateTransformations"][0]["scale"] == [1.0, 8.0, 8.0]
+    flat = write_multiscale(group, "mean", da.from_array(data[0], chunks=100), chunk=64, max_levels=2)
+    assert [a["name"] for a in flat.attrs["ome"]["multiscales"][0]["axes"]] == ["y", "x"]
+    assert len(flat.attrs["ome"]["multiscales"][0]["datasets"]) == 2
