@@ -10,38 +10,59 @@ from pipeline.simulate.scene import LightSpreadFx, NoiseFx
 FULL_SCALE = 65535.0
 
 
-def cast_shadows(height: np.ndarray, direction: np.ndarray, max_distance: float) -> np.ndarray:
-    """Visibility ``(H, W)`` float32 of a directional light over a height field (1 lit, 0 shadowed).
+def cast_shadows(height: np.ndarray, direction: np.ndarray, max_distance: float,
+                 position: np.ndarray | None = None) -> np.ndarray:
+    """Visibility ``(H, W)`` float32 of a light over a height field (1 lit, 0 shadowed).
 
     A pixel is in shadow when, marching from it towards the light in steps of one pixel, the
-    height field rises above the ray: ``h(p + t d) > h(p) + t tan(elevation)``. Heights are sampled
-    bilinearly; outside the image nothing occludes.
+    height field rises above the ray: ``h(p + t d) > h(p) + t s``, with ``d`` the horizontal
+    direction and ``s`` the slope of the ray. A directional light has one ``d`` and ``s``; a near
+    light (``position``) has them per pixel, from the pixel towards the light's position. Heights
+    are sampled bilinearly; outside the image nothing occludes.
 
     Parameters
     ----------
     height : (H, W) float32
         Height above the plane, pixels.
     direction : (3,) float
-        Unit vector towards the light (x right, y up, z up).
+        Unit vector towards the light (x right, y up, z up); used when ``position`` is None.
     max_distance : float
         Longest shadow searched, pixels.
+    position : (3,) float, optional
+        Near light position (pixels, origin at the image centre, Y up).
     """
-    lu, lv, lw = (float(c) for c in direction)
-    rho = np.hypot(lu, lv)
-    visible = np.ones(height.shape, np.float32)
-    if rho < 1e-6:
-        return visible
-    d_col, d_row = lu / rho, -lv / rho
-    slope = lw / rho
     h = height.astype(np.float32)
+    rows_n, cols_n = h.shape
+    visible = np.ones(h.shape, np.float32)
     span = float(h.max() - h.min())
-    steps = int(min(max_distance, np.ceil(span / max(slope, 1e-6))))
     occluded = np.zeros(h.shape, bool)
-    for t in range(1, steps + 1):
-        m = np.float32([[1, 0, t * d_col], [0, 1, t * d_row]])
-        ahead = cv2.warpAffine(h, m, (h.shape[1], h.shape[0]), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=-1e9)
-        occluded |= ahead > h + t * slope + 1e-3
+    if position is None:
+        lu, lv, lw = (float(c) for c in direction)
+        rho = np.hypot(lu, lv)
+        if rho < 1e-6:
+            return visible
+        d_col, d_row = lu / rho, -lv / rho
+        slope = lw / rho
+        steps = int(min(max_distance, np.ceil(span / max(slope, 1e-6))))
+        for t in range(1, steps + 1):
+            m = np.float32([[1, 0, t * d_col], [0, 1, t * d_row]])
+            ahead = cv2.warpAffine(h, m, (cols_n, rows_n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=-1e9)
+            occluded |= ahead > h + t * slope + 1e-3
+    else:
+        rows, cols = np.mgrid[0:rows_n, 0:cols_n].astype(np.float32)
+        px, py, pz = (np.float32(c) for c in position)
+        vx, vy = px - (cols - (cols_n - 1) / 2), py - ((rows_n - 1) / 2 - rows)
+        rho = np.maximum(np.hypot(vx, vy), 1e-6)
+        d_col, d_row = vx / rho, -vy / rho
+        slope = (pz - h) / rho
+        if float(slope.min()) <= 0:
+            slope = np.maximum(slope, 1e-6)  # a light at or below a point: nothing above it
+        steps = int(min(max_distance, np.ceil(span / float(slope.min()))))
+        for t in range(1, steps + 1):
+            ahead = cv2.remap(h, cols + t * d_col, rows + t * d_row, cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=-1e9)
+            occluded |= (ahead > h + t * slope + 1e-3) & (t < rho)
     visible[occluded] = 0.0
     return visible
 

@@ -269,7 +269,8 @@ def iter_shade(maps: SurfaceMaps, directions: np.ndarray, scene: Scene, *, gains
             spec[glossy] = np.where(ndl_g > 0, np.power(ndh, exponent), 0.0)
         spec = spec.reshape(h, w)
         if fx.shadows is not None:
-            vis = fxm.cast_shadows(maps.height, l, fx.shadows.max_distance)
+            vis = fxm.cast_shadows(maps.height, l, fx.shadows.max_distance,
+                                   None if positions is None else positions[i])
             diff = diff * vis
             spec = spec * vis
         if scale is not None:

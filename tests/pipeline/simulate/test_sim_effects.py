@@ -106,11 +106,15 @@ def test_saturation_present_clips_at_level():
 
 # --- cast shadows ----------------------------------------------------------------------------
 
-def _coins(**extra):
+def _coins_over():
     # one grazing light from +x (elevation 15 degrees) and one from straight above
     d = [[np.cos(np.radians(15)), 0.0, np.sin(np.radians(15))], [0.0, 0.0, 1.0]]
-    return load_scene("coins", {"size": [80, 80], "exposure": 30000.0, "surface": {"count": 1},
-                                "lights": {"kind": "list", "directions": d}, **extra})
+    return {"size": [80, 80], "exposure": 30000.0, "surface": {"count": 1},
+            "lights": {"kind": "list", "directions": d}}
+
+
+def _coins(**extra):
+    return load_scene("coins", {**_coins_over(), **extra})
 
 
 def test_shadows_absent_and_present():
@@ -127,6 +131,26 @@ def test_shadows_absent_and_present():
     assert np.array_equal(on.images[1], off.images[1])  # light overhead: no cast shadow
     lit = paper & ~shadow
     assert np.array_equal(on.images[0][lit], off.images[0][lit])
+
+
+def test_near_light_shadows_point_away_from_the_light():
+    # a lamp 40 px straight above the image centre: a directional light from there would cast no
+    # shadow at all; a near one throws each coin's shadow outwards, away from the centre
+    base = {**_coins_over(), "exposure": 5000.0, "lights": {"kind": "list", "directions": [[0.0, 0.0, 1.0]]}}
+    off = render(load_scene("coins", {**base, "effects": {"near_lights": {"distance": 40.0}}}))
+    on = render(load_scene("coins", {**base, "effects": {"near_lights": {"distance": 40.0}, "shadows": True}}))
+    flat_on = render(load_scene("coins", {**base, "effects": {"shadows": True}}))
+    assert np.array_equal(flat_on.images, render(load_scene("coins", base)).images)  # far overhead: none
+    paper = off.truth["materials"] == MATERIAL_IDS["paper"]
+    shadow = paper & (on.images[0].astype(int) < off.images[0].astype(int) - 100).all(axis=-1)
+    assert shadow.sum() > 20
+    coin = off.truth["materials"] != MATERIAL_IDS["paper"]
+    rows, cols = np.nonzero(coin)
+    c_coin = np.array([cols.mean(), rows.mean()]) - 39.5
+    rs, cs = np.nonzero(shadow)
+    c_shadow = np.array([cs.mean(), rs.mean()]) - 39.5
+    assert np.linalg.norm(c_shadow) > np.linalg.norm(c_coin) + 2  # farther from the lamp's foot
+    assert c_shadow @ c_coin > 0  # on the same side
 
 
 # --- ambient ---------------------------------------------------------------------------------
