@@ -184,6 +184,7 @@ def find_spheres(
     min_radius: float = 8.0,
     max_radius: float | None = None,
     min_roundness: float = 0.85,
+    rim_image: np.ndarray | None = None,
 ) -> list[Sphere]:
     """Find black spheres as dark round discs in the median image of a capture set.
 
@@ -197,6 +198,10 @@ def find_spheres(
         Radius range in pixels; ``max_radius`` defaults to a third of the shorter image side.
     min_roundness : float
         Intersection over union of a candidate with the disc of its own area and centroid.
+    rim_image : array, optional
+        The image the rims are refined in (default ``median``). A high percentile over the lights
+        (the 90th) shows a textured surround lit from more sides, with a sharper rim: on the
+        simulator it halves the centre error.
 
     Returns
     -------
@@ -268,7 +273,8 @@ def find_spheres(
                 f"(found {len(candidates)}); give them with --sphere CX CY R"
             )
         candidates = candidates[:count]
-    spheres = [refine_sphere(median, cx, cy, r) for _, cx, cy, r in candidates]
+    rim = median if rim_image is None else rim_image
+    spheres = [refine_sphere(rim, cx, cy, r) for _, cx, cy, r in candidates]
     return sorted(spheres, key=lambda s: (s.cx, s.cy))
 
 

@@ -265,8 +265,8 @@ def run_lights(
     for s, (y0, y1, x0, x1), crop in zip(found, boxes, crops):
         med = np.median(crop, axis=0).astype(np.float32)
         local = L.Sphere(s.cx - x0, s.cy - y0, s.r, height=s.height)
-        if source == "found":
-            refined = L.refine_sphere(med, local.cx, local.cy, local.r)
+        if source == "found":  # the rim in the 90th percentile over lights (see find_spheres)
+            refined = L.refine_sphere(np.percentile(crop, 90, axis=0).astype(np.float32), local.cx, local.cy, local.r)
             local = L.Sphere(refined.cx, refined.cy, refined.r, ellipse=refined.ellipse,
                              rim_rms=refined.rim_rms, rim_points=refined.rim_points, height=s.height)
         # the perspective model needs full-image coordinates: highlight_normal gets them back

@@ -203,8 +203,9 @@ def test_near_lights_within_2_percent(freehand):
     h, w = sim.images.shape[1:3]
     true = sim.truth["light_positions"]
     dist = np.linalg.norm(true, axis=1)
+    p90 = np.percentile(sim.images, 90, axis=0)
     for label, spheres in (("given", [L.Sphere(60.0, 60.0, 40.0), L.Sphere(323.0, 195.0, 40.0)]),
-                           ("found", L.find_spheres(med, count=2))):
+                           ("found", L.find_spheres(med, count=2, rim_image=p90))):
         measured = [L.sphere_directions(sim.images, s, median=med) for s in spheres]
         pos, resid = L.near_lights(measured, (h, w))
         rel = np.linalg.norm(pos - true, axis=1) / dist

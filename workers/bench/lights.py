@@ -36,7 +36,7 @@ def _dome(seed: int) -> dict:
     given = L.sphere_directions(sim.images, L.Sphere(90.0, 128.0, 70.0), median=med)
     e = L.angular_error(given.directions, true)
     out["given"] = (float(np.median(e)), float(e.max()))
-    (found,) = L.find_spheres(med)
+    (found,) = L.find_spheres(med, rim_image=np.percentile(sim.images, 90, axis=0))
     out["centre_err"] = float(np.hypot(found.cx - 90.0, found.cy - 128.0))
     out["radius_err"] = float(abs(found.r - 70.0))
     e = L.angular_error(L.sphere_directions(sim.images, found, median=med).directions, true)
@@ -64,7 +64,8 @@ def _freehand(seed: int) -> dict:
     dist = np.linalg.norm(true, axis=1)
     out = {}
     given = [L.Sphere(60.0, 60.0, 40.0), L.Sphere(323.0, 195.0, 40.0)]
-    for label, spheres in (("given", given), ("found", L.find_spheres(med, count=2))):
+    p90 = np.percentile(images, 90, axis=0)
+    for label, spheres in (("given", given), ("found", L.find_spheres(med, count=2, rim_image=p90))):
         pos, _ = L.near_lights([L.sphere_directions(images, s, median=med) for s in spheres], (h, w))
         rel = np.linalg.norm(pos - true, axis=1) / dist
         out[label] = (float(np.median(rel)), float(rel.max()))
