@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, Security
 from fastapi.security import APIKeyHeader
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from api import models
 from api.security import key_matches, split_prefix
@@ -52,7 +52,8 @@ def get_current_institution(session: SessionDep, request: Request,
     prefix = split_prefix(key)
     row = None
     if prefix is not None:
-        row = session.scalar(select(models.ApiKey).where(models.ApiKey.prefix == prefix))
+        row = session.scalar(select(models.ApiKey).options(joinedload(models.ApiKey.institution))
+                             .where(models.ApiKey.prefix == prefix))
     if row is None or row.revoked_at is not None or not key_matches(key, row.key_hash):
         raise HTTPException(401, detail="invalid API key", headers=_UNAUTHORIZED)
     return row.institution

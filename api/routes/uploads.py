@@ -169,8 +169,7 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
                         digest.update(chunk)
             except ClientDisconnect:
                 cut = True
-            fh.flush()
-            os.fsync(fh.fileno())
+            await run_in_threadpool(_sync, fh)  # durable before the offset is acknowledged
             if digest is not None and (cut or digest.digest() != checksum[1]):
                 fh.truncate(start)
                 if not cut:
@@ -185,6 +184,11 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
         return Response(status_code=204, headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
     finally:
         lock.release()
+
+
+def _sync(fh) -> None:
+    fh.flush()
+    os.fsync(fh.fileno())
 
 
 def _finish(session, storage, settings, institution, upload: models.Upload) -> None:

@@ -228,8 +228,8 @@ def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values) * 1000, q)) if values else float("nan")
 
 
-def to_markdown(report: LoadReport, command: str) -> str:
-    from workers.bench.common import machine_line, markdown_table
+def _block(label: str, report: LoadReport) -> list[str]:
+    from workers.bench.common import markdown_table
 
     rows = []
     for name, values in sorted(report.latencies.items()):
@@ -237,17 +237,15 @@ def to_markdown(report: LoadReport, command: str) -> str:
                      max(values) * 1000 if values else float("nan")])
     idle = {k: statistics.median(v) * 1000 for k, v in report.idle.items()}
     lines = [
-        f"Command: `{command}` ({machine_line()}; server `tessera serve --threads --cluster-workers 1` on "
-        f"127.0.0.1, SQLite, in a subprocess; load from {report.clients} client threads in the bench process).",
+        f"### {label}",
         "",
         f"{report.clients} clients for {report.seconds:g} s (ran {report.elapsed:.1f} s): "
         f"**{len(report.errors)} errors**, **{report.uploaded} uploads acknowledged, {report.lost} lost** "
         f"(every acknowledged file listed afterwards with its SHA-256), "
         f"{report.bytes_up / 1e6:.1f} MB uploaded ({report.bytes_up / 1e6 / max(report.elapsed, 1e-9):.2f} MB/s), "
-        f"{sum(len(v) for v in report.latencies.values()) / max(report.elapsed, 1e-9):.0f} requests/s.",
-        "",
-        f"A small real job (one 64 x 64 tile, 12 lights) ran on the service's dask during the load; clients "
-        f"polled it: it ended `{report.job_status}`.",
+        f"{sum(len(v) for v in report.latencies.values()) / max(report.elapsed, 1e-9):.0f} requests/s. "
+        f"A small real job (one 64 x 64 tile, 12 lights) ran on the service's dask during the load and was "
+        f"polled: it ended `{report.job_status}`.",
         "",
         "Latency per request under load, milliseconds:",
         "",
@@ -261,7 +259,51 @@ def to_markdown(report: LoadReport, command: str) -> str:
         lines.append(f"Ratio p50 under load / idle for a campaign read: {ratio:.1f}x.")
     if report.errors:
         lines += ["", "First errors:", ""] + [f"- {e}" for e in report.errors[:5]]
-    return "\n".join(lines)
+    return lines + [""]
+
+
+def to_markdown(reports: list[tuple[str, LoadReport]] | LoadReport, command: str) -> str:
+    from workers.bench.common import machine_line
+
+    if isinstance(reports, LoadReport):
+        reports = [("SQLite", reports)]
+    clients = reports[0][1].clients
+    lines = [
+        f"Command: `{command}` ({machine_line()}; the server is `tessera serve --threads --cluster-workers 1` "
+        f"on 127.0.0.1 in a subprocess; the load comes from {clients} client threads in the bench process, "
+        "on the same cores, so the latencies include that contention).",
+        "",
+    ]
+    for label, report in reports:
+        lines += _block(label, report)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _postgres_database():
+    """A fresh database on the test PostgreSQL (deploy/setup-postgres.sh); returns (url, drop)."""
+    import uuid
+
+    import sqlalchemy as sa
+
+    url = os.environ.get("TESSERA_TEST_POSTGRES_URL")
+    f = Path(__file__).resolve().parents[2] / "deploy" / ".postgres-url"
+    if not url and f.exists():
+        url = f.read_text().strip()
+    if not url:
+        from pipeline.errors import ParameterError
+
+        raise ParameterError("--postgres: no PostgreSQL; run deploy/setup-postgres.sh or set TESSERA_TEST_POSTGRES_URL")
+    admin = sa.create_engine(url, isolation_level="AUTOCOMMIT")
+    name = f"tessera_bench_{uuid.uuid4().hex[:8]}"
+    with admin.connect() as conn:
+        conn.execute(sa.text(f'CREATE DATABASE "{name}"'))
+
+    def drop() -> None:
+        with admin.connect() as conn:
+            conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+    return sa.engine.make_url(url).set(database=name).render_as_string(hide_password=False), drop
 
 
 def register(bench_app) -> None:
@@ -271,24 +313,33 @@ def register(bench_app) -> None:
     def bench_api(
         clients: int = typer.Option(20, "--clients", min=1, max=64, help="Concurrent clients (bounded)."),
         seconds: float = typer.Option(60.0, "--seconds", min=1.0, max=600.0, help="Duration (bounded)."),
-        database_url: str = typer.Option(None, "--database-url", help="Run the service on this database."),
+        postgres: bool = typer.Option(False, "--postgres",
+                                      help="Also run on the test PostgreSQL (deploy/setup-postgres.sh)."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the ## api section of BENCHMARKS.md."),
     ) -> None:
         """Loopback load test: CLIENTS upload (multipart + tus) and poll for SECONDS; no error, no lost upload."""
         from pipeline.errors import TesseraError
         from workers.bench.common import write_section
 
-        admin = secrets.token_urlsafe(16)
-        with tempfile.TemporaryDirectory(prefix="tessera-bench-api-") as tmp:
-            proc, url = start_server(Path(tmp), admin, database_url)
+        runs: list[tuple[str, LoadReport]] = []
+        for label in ["SQLite"] + (["PostgreSQL"] if postgres else []):
+            admin = secrets.token_urlsafe(16)
+            url_db, drop = _postgres_database() if label == "PostgreSQL" else (None, lambda: None)
             try:
-                report = run_load(url, admin, clients=clients, seconds=seconds)
+                with tempfile.TemporaryDirectory(prefix="tessera-bench-api-") as tmp:
+                    proc, url = start_server(Path(tmp), admin, url_db)
+                    try:
+                        runs.append((label, run_load(url, admin, clients=clients, seconds=seconds)))
+                    finally:
+                        stop_server(proc)
             finally:
-                stop_server(proc)
-        command = f"tessera bench api --clients {clients} --seconds {seconds:g}"
-        text = to_markdown(report, command)
+                drop()
+        command = f"tessera bench api --clients {clients} --seconds {seconds:g}" + (" --postgres" if postgres else "")
+        text = to_markdown(runs, command)
         typer.echo(text)
         if write:
             write_section("api (issue 9)", text)
-        if report.errors or report.lost:
-            raise TesseraError(f"bench api: {len(report.errors)} errors, {report.lost} lost uploads (see above)")
+        bad = [(label, r) for label, r in runs if r.errors or r.lost]
+        if bad:
+            raise TesseraError("bench api: " + "; ".join(f"{label}: {len(r.errors)} errors, {r.lost} lost uploads"
+                                                         for label, r in bad))
