@@ -46,7 +46,7 @@ __all__ = ["Curve", "Family", "QualityReport", "gloss_scale", "mse_for_families"
 
 SWEEPS = ("kd", "ks", "alpha")
 DEFAULT_KD_GRID = (0.0, 2.5, 0.05)
-DEFAULT_KS_GRID = (0.0, 1.5, 0.05)
+DEFAULT_KS_GRID = (0.0, 3.0, 0.05)
 DEFAULT_ALPHAS = (50.0, 75.0, 100.0)
 RENDER_LAYERS = ("coefficients", "rgb", "normals", "g2", "g3", "classes")
 

@@ -62,7 +62,7 @@ def quality(
     ka: float = typer.Option(0.0, "--ka", help="Ambient coefficient held fixed."),
     ks: float | None = typer.Option(None, "--ks", help="For --sweep kd: ks of the gloss curves (default: found by the procedure)."),
     kd_grid: str = typer.Option("0:2.5:0.05", "--kd-grid", help="kd values START:STOP:STEP."),
-    ks_grid: str = typer.Option("0:1.5:0.05", "--ks-grid", help="ks values START:STOP:STEP."),
+    ks_grid: str = typer.Option("0:3:0.05", "--ks-grid", help="ks values START:STOP:STEP (a minimum at the end of the grid is reported as such: widen it)."),
     alphas: str = typer.Option("50,75,100", "--alphas", help="For --sweep alpha: comma-separated alphas."),
     lights: str | None = typer.Option(None, "--lights", help="Capture lights to compare: START:STOP:STEP (e.g. 5::6, held-out lights) or 0,3,7 (default all)."),
     gloss_classes: str | None = typer.Option(None, "--gloss-classes", help="Classes that get gloss, e.g. 0 or 0,1 (default: the result's gloss_classes; all pixels if unset)."),
