@@ -483,6 +483,7 @@ def _erti(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, A
         "defaults": {**DEFAULTS, "gloss": gloss_default},
         "ranges": {"kd": [0, 3], "ks": [0, 3], "ka": [0, 1], "alpha": [1, 200]},
         "thresholds": attrs.get("thresholds"),
+        "gloss_classes": attrs.get("gloss_classes"),
         "flag_bits": attrs.get("flag_bits"),
         "source": attrs.get("source"),
     }

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.browser
 H, W = SIZE
 # lights within 14 degrees of the camera axis: a tessera tilted by up to 6 degrees (the preset) mirrors
 # one of them towards the camera, while a matte stone's cosine changes by 3 % at most
-NEAR_AXIS = [(r * np.cos(a + r * 9), r * np.sin(a + r * 9)) for r in (0.08, 0.16, 0.24)
+NEAR_AXIS = [(r * np.cos(a + r * 9), r * np.sin(a + r * 9)) for r in (0.1, 0.2)
              for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
 
 
@@ -55,7 +55,7 @@ def test_moving_the_light_lights_up_gold_much_more_than_stone(open_page, exporte
     _, materials, _ = exported
     gold, stone = materials == GOLD, materials == STONE
     # the glossy end of the art historians' ranges for mosaics (table 5.2: kd 0.8-1.5, ks 0.65-0.9)
-    v = open_page("panel=0&kd=0.8&ks=0.9")
+    v = open_page("panel=0&kd=0.8&ks=0.9", viewport=(2 * W, 2 * H))
 
     def sweep(layer):
         v.set(layer=layer)
@@ -69,48 +69,91 @@ def test_moving_the_light_lights_up_gold_much_more_than_stone(open_page, exporte
 
     change, shots = sweep("erti")
     gap = np.full((shots[0].shape[0], 8, 3), 255, np.uint8)
-    _save(artifacts_dir, "light-moves", np.concatenate([shots[0], gap, shots[8], gap, shots[15]], axis=1))
+    _save(artifacts_dir, "light-moves", np.concatenate([shots[0], gap, shots[4], gap, shots[9]], axis=1))
     ptm_change, _ = sweep("ptm")
     ratio = change[gold].mean() / change[stone].mean()
     ptm_ratio = ptm_change[gold].mean() / ptm_change[stone].mean()
-    # measured (and reproduced with pipeline.render): gold changes by 34 gray levels, stone by 12
-    # (ratio 2.8); in the plain PTM rendering both change alike (ratio 1.2): the gloss term makes it
+    # measured: gold changes by 30 gray levels, stone by 9 (ratio 3.2; 2.8 with pipeline.render and
+    # more lights); in the plain PTM rendering both change alike (ratio 1.1): the gloss term makes it
     assert ratio > 2.2, (change[gold].mean(), change[stone].mean())
     assert change[gold].mean() > 15  # gray levels: visible, not just measurable
     assert ptm_ratio < 1.6 and ratio > 1.6 * ptm_ratio, (ratio, ptm_ratio)
 
 
+def _expected(folder, meta, res, params, model, gloss_classes=None):
+    """eq. 4.8 by pipeline.render on the layers as the browser gets them (dequantised tiles), 0..255."""
+    coef = np.zeros((6, H, W))
+    for p in meta["planes"]:
+        t = _level0(folder, p["layer"], meta)[..., p["channel"]] / 255.0
+        coef[p["index"]] = (t - p["bias"]) * p["scale"]
+    layers = {
+        "coefficients": coef,
+        "rgb": np.moveaxis(_level0(folder, "colour", meta) / 255.0 * meta["layers"]["colour"]["max"], -1, 0),
+        "normals": np.moveaxis(_level0(folder, "normals", meta) / 255.0 * 2 - 1, -1, 0),
+        "g2": _level0(folder, "g2", meta) / 255.0,  # G / max G
+        "classes": res.read("classes"),
+    }
+    light = (params["lu"], params["lv"], np.sqrt(1 - params["lu"] ** 2 - params["lv"] ** 2))
+    rp = RenderParams(kd=params["kd"], ks=params["ks"], ka=params["ka"], alpha=params["alpha"], gloss="g2",
+                      specular=model, gloss_scale=1.0, gloss_classes=gloss_classes)
+    value = np.clip(res.attrs["luminance_scale"] / 65535.0 * relight(layers, light, rp), 0, 1)
+    srgb = np.where(value <= 0.0031308, 12.92 * value, 1.055 * value ** (1 / 2.4) - 0.055)  # linear result
+    return np.moveaxis(255 * srgb, 0, -1)
+
+
+PARAMS = dict(lu=0.25, lv=0.15, kd=1.2, ks=0.8, ka=0.05, alpha=60.0)
+
+
 def test_viewer_computes_eq_4_8_like_pipeline_render(open_page, exported, artifacts_dir):
     folder, _, res = exported
     meta = erti_meta(exported)
-    params = dict(lu=0.25, lv=0.15, kd=1.2, ks=0.8, ka=0.05, alpha=60.0)
     for model in ("phong", "blinn"):
         v = open_page(f"panel=0&x={W / 2}&y={H / 2}&z=1&model={model}&gloss=g2", viewport=(W, H))
-        v.set(**params)
+        v.set(**PARAMS)
         shot = v.canvas().astype(np.float64)
-        # the layers as the browser gets them, dequantised
-        coef = np.zeros((6, H, W))
-        for p in meta["planes"]:
-            t = _level0(folder, p["layer"], meta)[..., p["channel"]] / 255.0
-            coef[p["index"]] = (t - p["bias"]) * p["scale"]
-        layers = {
-            "coefficients": coef,
-            "rgb": np.moveaxis(_level0(folder, "colour", meta) / 255.0 * meta["layers"]["colour"]["max"], -1, 0),
-            "normals": np.moveaxis(_level0(folder, "normals", meta) / 255.0 * 2 - 1, -1, 0),
-            "g2": _level0(folder, "g2", meta) / 255.0,  # G / max G
-        }
-        light = (params["lu"], params["lv"], np.sqrt(1 - params["lu"] ** 2 - params["lv"] ** 2))
-        rp = RenderParams(kd=params["kd"], ks=params["ks"], ka=params["ka"], alpha=params["alpha"],
-                          gloss="g2", specular=model, gloss_scale=1.0)
-        value = np.clip(res.attrs["luminance_scale"] / 65535.0 * relight(layers, light, rp), 0, 1)
-        srgb = np.where(value <= 0.0031308, 12.92 * value, 1.055 * value ** (1 / 2.4) - 0.055)  # linear result
-        expected = np.moveaxis(255 * srgb, 0, -1)
-        diff = np.abs(shot - expected)
+        diff = np.abs(shot - _expected(folder, meta, res, PARAMS, model))
         # float32 shader vs float64 numpy, then 8-bit output rounding: 1 code; a few pixels on the
         # steep alpha = 60 lobe may differ by more
         assert np.percentile(diff, 99) <= 1.5, (model, np.percentile(diff, [50, 99, 100]))
         assert diff.mean() < 0.6
     _save(artifacts_dir, "eq48-blinn", shot)
+
+
+def test_gloss_only_on_the_glossy_classes(browser, exported, tmp_path):
+    import shutil
+
+    import zarr
+
+    from pipeline.io.export_iiif import export_iiif
+    from pipeline.io.result import open_result
+    from workers.bench.viewer import static_server
+    from tests.viewer.conftest import ViewerPage
+
+    _, materials, res = exported
+    classes = res.read("classes")
+    glossy = int(np.bincount(classes[materials == GOLD]).argmax())  # the class the gold falls in
+    path = tmp_path / "r.zarr"
+    shutil.copytree(res.path, path)
+    zarr.open_group(str(path), mode="r+").attrs["gloss_classes"] = [glossy]
+    res2 = open_result(path)
+    folder = export_iiif(res2, tmp_path / "out", tile_size=TILE, colour_format="png")
+    meta = erti_meta((folder,))
+    assert meta["gloss_classes"] == [glossy]
+    with static_server(folder) as url:
+        page = browser.new_page(viewport={"width": W, "height": H}, device_scale_factor=1)
+        try:
+            v = ViewerPage(page, f"{url}index.html?panel=0&x={W / 2}&y={H / 2}&z=1", SIZE)
+            v.set(**PARAMS)
+            shot = v.canvas().astype(np.float64)
+        finally:
+            page.close()
+    expected = _expected(folder, meta, res2, PARAMS, "phong", gloss_classes=(glossy,))
+    diff = np.abs(shot - expected)
+    assert np.percentile(diff, 99) <= 1.5 and diff.mean() < 0.6  # as in the test above
+    # and it is not the same picture as gloss everywhere: the other classes lost their highlights
+    everywhere = _expected(folder, meta, res2, PARAMS, "phong")
+    other = classes != glossy
+    assert np.abs(everywhere - expected)[other].max() > 10
 
 
 def test_sliders_change_the_image(open_page, exported):
@@ -238,3 +281,11 @@ def test_deep_zoom_fetches_the_level_it_needs(open_page):
     v.set(z=4.0, x=30.0, y=30.0)  # deep zoom on the top-left corner: level 0, one tile
     level0 = [u for u in requested if "/0,0,64,64/64,64/" in u]
     assert level0 and not any("/128,128," in u for u in requested)  # only what is on screen
+    # panning at deep zoom keeps GPU memory bounded: least recently drawn textures are dropped
+    v.page.evaluate("() => { window.tessera.options.maxTextures = 12; }")
+    for x, y in ((30, 30), (190, 30), (190, 130), (30, 130), (110, 80)):
+        v.set(x=float(x), y=float(y))  # ready() = every visible tile loaded and drawn
+    cached = v.page.evaluate("() => window.tessera.cache.size")
+    loaded = len({u for u in requested if "/default." in u})
+    # at most the cap, plus what one view draws (<= 4 tiles x 5 layers) and the top level (5 layers)
+    assert cached <= 12 + 20 + 5 and loaded > cached

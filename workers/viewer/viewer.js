@@ -32,7 +32,9 @@ void main() {
 precision highp float;
 in vec2 v_uv;
 out vec4 outColor;
-uniform sampler2D u_c0, u_c1, u_colour, u_normals, u_gloss, u_show;
+uniform sampler2D u_c0, u_c1, u_colour, u_normals, u_gloss, u_show, u_classes;
+uniform int u_classMask;       // bit i set: class i gets gloss (0: every class does)
+uniform vec3 u_palette[10];   // colours of the classes layer, to read a class back
 uniform vec3 u_w0, u_w1;      // PTM weight x scale of each coefficient plane (texture channel)
 uniform vec3 u_b0, u_b1;      // bias of each plane
 uniform vec3 u_light;         // S
@@ -74,6 +76,17 @@ void main() {
     }
     fs *= step(0.0, ns);                               // no highlight from behind the surface
     float G = u_glossOn == 1 ? texture(u_gloss, v_uv).r : 0.0;
+    if (u_classMask != 0) {                            // gloss only on the glossy classes (4.4)
+      vec3 c = texture(u_classes, v_uv).rgb;
+      int best = 0;
+      float dmin = 1e9;
+      for (int i = 0; i < 10; i++) {
+        vec3 d = c - u_palette[i];
+        float dd = dot(d, d);
+        if (dd < dmin) { dmin = dd; best = i; }
+      }
+      if (((u_classMask >> best) & 1) == 0) G = 0.0;
+    }
     value = (u_ka * u_ambient + fm * (u_kd * max(ns, 0.0) + G * u_ks * fs)) * rgb;   // eq. 4.8
   }
   value *= u_gain;
@@ -143,7 +156,7 @@ void main() {
       gl.enableVertexAttribArray(a);
       gl.vertexAttribPointer(a, 2, gl.FLOAT, false, 0, 0);
       gl.useProgram(p);
-      const units = { u_c0: 0, u_c1: 1, u_colour: 2, u_normals: 3, u_gloss: 4, u_show: 5 };
+      const units = { u_c0: 0, u_c1: 1, u_colour: 2, u_normals: 3, u_gloss: 4, u_show: 5, u_classes: 6 };
       for (const [name, unit] of Object.entries(units)) if (this.loc[name]) gl.uniform1i(this.loc[name], unit);
       this.units = units;
       // a 1x1 black texture stands in for layers a mode does not use
@@ -244,13 +257,23 @@ void main() {
       switch (s.layer) {
         case 'erti': {
           const l = ['coeff_0', 'coeff_1', 'colour', 'normals'];
-          if (s.gloss !== 'none' && this.meta.layers[s.gloss]) l.push(s.gloss);
+          if (s.gloss !== 'none' && this.meta.layers[s.gloss]) {
+            l.push(s.gloss);
+            if (this.classMask()) l.push('classes');
+          }
           return l;
         }
         case 'ptm': return ['coeff_0', 'coeff_1', 'colour'];
         case 'gloss': return [this.meta.layers[s.gloss] ? s.gloss : (this.meta.layers.g2 ? 'g2' : 'g3')];
         default: return [s.layer];
       }
+    }
+
+    /* Bit mask of the classes that get gloss (erti.json gloss_classes), 0 when every class does. */
+    classMask() {
+      const g = this.meta.gloss_classes;
+      if (!Array.isArray(g) || !g.length || !this.meta.layers.classes) return 0;
+      return g.reduce((m, c) => (c >= 0 && c < 10 ? m | (1 << c) : m), 0);
     }
 
     levelFor(z) {
@@ -363,6 +386,13 @@ void main() {
         gl.uniform1f(L.u_alpha, Math.max(1, s.alpha));
         gl.uniform1i(L.u_model, s.model === 'blinn' ? 1 : 0);
         gl.uniform1i(L.u_glossOn, s.gloss !== 'none' && m.layers[s.gloss] ? 1 : 0);
+        gl.uniform1i(L.u_classMask, this.classMask());
+        if (m.layers.classes && L['u_palette[0]']) {
+          const pal = new Float32Array(30);
+          m.layers.classes.palette.forEach((c, i) => { if (i < 10) pal.set(c.map((x) => x / 255), 3 * i); });
+          for (let i = m.layers.classes.palette.length; i < 10; i++) pal.set([-10, -10, -10], 3 * i);
+          gl.uniform3fv(L['u_palette[0]'], pal);
+        }
         gl.uniform1f(L.u_colourMax, m.layers.colour ? m.layers.colour.max : 1);
         gl.uniform1f(L.u_ambient, (m.rendering && m.rendering.ambient != null) ? m.rendering.ambient : 1.0);
         const gain = (m.luminance_scale || m.full_range) / (m.full_range || 255);
@@ -379,13 +409,15 @@ void main() {
           if (name === 'coeff_1') return this.units.u_c1;
           if (name === 'colour') return this.units.u_colour;
           if (name === 'normals') return this.units.u_normals;
+          if (name === 'classes') return this.units.u_classes;
           return this.units.u_gloss;
         }
         return this.units.u_show;
       };
-      for (let u = 0; u <= 5; u++) { gl.activeTexture(gl.TEXTURE0 + u); gl.bindTexture(gl.TEXTURE_2D, this.blank); }
+      for (let u = 0; u <= 6; u++) { gl.activeTexture(gl.TEXTURE0 + u); gl.bindTexture(gl.TEXTURE_2D, this.blank); }
       for (const name of layers) {
         const e = this.cache.get(`${name}/${level}/${tx}/${ty}`);
+        if (e) e.used = this.frame;
         gl.activeTexture(gl.TEXTURE0 + slot(name));
         gl.bindTexture(gl.TEXTURE_2D, e && e.tex ? e.tex : this.blank);
       }
@@ -397,6 +429,7 @@ void main() {
       if (!this.meta) return;
       const gl = this.gl, s = this.state;
       const t0 = performance.now();
+      this.frame = (this.frame || 0) + 1;
       gl.viewport(0, 0, this.canvas.width, this.canvas.height);
       gl.clearColor(0.07, 0.07, 0.07, 1);
       gl.clear(gl.COLOR_BUFFER_BIT);
@@ -432,12 +465,28 @@ void main() {
         gl.drawArrays(gl.TRIANGLE_STRIP, 0, 4);
       }
       this.complete = missing === 0 && this.pending === 0;
+      this._evict();
       this.lastDrawCpuMs = performance.now() - t0;
       this.drawCount = (this.drawCount || 0) + 1;
       this._emitDrawn();
     }
 
     _emitDrawn() { if (this.onDrawn) this.onDrawn(); }
+
+    /* Keep GPU memory bounded: drop the least recently drawn textures beyond MAX_TEXTURES (never the
+       top level, never one drawn in this frame, never one still loading). */
+    _evict() {
+      const max = this.options.maxTextures || 1200;
+      if (this.cache.size <= max) return;
+      const top = String(this.factors.length - 1);
+      const old = [...this.cache.entries()]
+        .filter(([k, e]) => e.state !== 'loading' && (e.used || 0) < this.frame && k.split('/')[1] !== top)
+        .sort((a, b) => (a[1].used || 0) - (b[1].used || 0));
+      for (const [k, e] of old.slice(0, this.cache.size - max)) {
+        if (e.tex) this.gl.deleteTexture(e.tex);
+        this.cache.delete(k);
+      }
+    }
 
     /* Draw now and wait for the GPU: the redraw time a light move costs. */
     redrawTimed() {
