@@ -144,7 +144,7 @@ class FitOptions:
     max_condition: float = 1e4
     rcond: float | None = None
     lts_fraction: float | None = None
-    lts_starts: int = 50
+    lts_starts: int | None = None
     lts_max_iter: int = 30
     lts_seed: int = 0
 

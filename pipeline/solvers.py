@@ -12,7 +12,7 @@ Four solvers, selected by name (``FitOptions.solver``) and float dtype:
     Singular value decomposition with a rank cut-off: singular values below ``rcond * s_max``
     are dropped (minimum-norm solution).
 ``lts``
-    Least trimmed squares, FAST-LTS style [1]_: random elemental starts (``lts_starts`` (default 50) subsets of
+    Least trimmed squares, FAST-LTS style [1]_: random elemental starts (``lts_starts`` subsets of
     K lights, the same subsets for every pixel, drawn from a fixed seed so a block gives the same
     answer as the whole image) plus the all-sample least-squares fit; per pixel the start with the
     smallest trimmed sum of the ``h`` smallest squared residuals is refined by C-steps (refit on the
@@ -131,18 +131,29 @@ class Conditioning:
 
 @dataclass(frozen=True)
 class LTSOptions:
-    """Options of the ``lts`` solver (see the module docstring)."""
+    """Options of the ``lts`` solver (see the module docstring).
+
+    ``starts=None`` draws enough elemental starts that, with 25% of the samples outliers, at least
+    one start is outlier-free with probability 99.9%: ``ceil(log(0.001) / log(1 - 0.75^K))``,
+    clipped to [10, 100] (K = 3: 13, K = 4: 19, K = 6: 36, K = 9: 89).
+    """
 
     fraction: float | None = None
-    starts: int = 50
+    starts: int | None = None
     max_iter: int = 30
     seed: int = 0
     cutoff: float = 2.5
 
+    def n_starts(self, k: int) -> int:
+        """Number of random elemental starts for a K-term fit."""
+        if self.starts is not None:
+            return int(self.starts)
+        return int(np.clip(np.ceil(np.log(1e-3) / np.log1p(-(0.75**k))), 10, 100))
+
     def __post_init__(self):
         if self.fraction is not None and not (0.5 <= self.fraction <= 1.0):
             raise ParameterError(f"lts_fraction={self.fraction!r} must be in [0.5, 1] or None")
-        if self.starts < 0 or self.max_iter < 1:
+        if (self.starts is not None and self.starts < 0) or self.max_iter < 1:
             raise ParameterError(
                 f"lts_starts={self.starts!r} must be >= 0 and lts_max_iter={self.max_iter!r} >= 1"
             )
@@ -668,7 +679,8 @@ def _elemental_subsets(A: np.ndarray, opts: LTSOptions, cond: Conditioning, cons
     subsets = []
     tries = 0
     Aref = A if A.ndim == 2 else A[0]
-    while len(subsets) < opts.starts and tries < 20 * max(opts.starts, 1):
+    want = opts.n_starts(K)
+    while len(subsets) < want and tries < 20 * max(want, 1):
         tries += 1
         S = np.sort(rng.choice(N, size=K, replace=False))
         rep = condition_report(np.asarray(Aref[S], dtype=np.float64), conditioning=cond, constant=constant)
@@ -689,11 +701,17 @@ def _lts(A, Y, weights, cond: Conditioning, constant, dtype, opts: LTSOptions, i
     h = np.clip(h, min(K, N), np.maximum(n, 1)).astype(np.int64)
     inf = np.array(np.inf, dtype=dtype)
 
+    all_valid = bool(valid.all())
+    AT = np.ascontiguousarray(A.T) if A.ndim == 2 else None
+
     def objective(coef):
         # start selection by the h-th smallest squared residual (the LMS criterion: one
         # partition, no sum); the C-steps below minimise the trimmed sum itself
-        r2 = (predict(A, coef) - Y) ** 2
-        r2 = np.where(valid, r2, inf)
+        r2 = coef @ AT if AT is not None else predict(A, coef)
+        r2 -= Y
+        r2 *= r2
+        if not all_valid:
+            r2[~valid] = inf
         return _kth_smallest(r2, h), r2
 
     # start 0: weighted least squares over the valid samples

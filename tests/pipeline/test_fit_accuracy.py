@@ -75,7 +75,7 @@ def fits(mosaic):
     out = {"plain": _plain_ls(sim.images[fi], sim.lights[fi])}
     for name, opts in (
         ("qr", FitOptions(encoding="linear")),
-        ("lts", FitOptions(encoding="linear", solver="lts", lts_starts=20)),
+        ("lts", FitOptions(encoding="linear", solver="lts")),
     ):
         out[name] = fit_stack(sim.images[fi], sim.lights[fi], options=opts, return_info=True)
     return out
