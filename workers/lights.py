@@ -309,6 +309,10 @@ def run_lights(
 
     # 5. write: the .lp, the report, capture.json
     out.parent.mkdir(parents=True, exist_ok=True)
+    others = [p.name for p in out.parent.glob("*.lp") if p.name != out.name]
+    if others:
+        warnings.append(f"{out.parent} also holds {', '.join(others)}: a capture set needs exactly one .lp; "
+                        "remove the others before fitting")
     write_lp(out, names, directions[kept])
     report = out.with_suffix(".json")
     doc = {
@@ -342,7 +346,7 @@ def run_lights(
         except Exception:
             base = meta
     update = {"spheres": [{"cx": s.cx, "cy": s.cy, "r": s.r} for s in final_spheres]}
-    if focal_length:
+    if focal_length and focal_source == "option":  # the fit uses it for cos^4 vignetting: only when asked
         update["focal_length_px"] = focal_length
     if positions is not None:
         update["light_positions"] = [tuple(map(float, p)) for p in positions[kept]]

@@ -103,11 +103,14 @@ def test_unlit_image_refused_or_skipped(tmp_path, run_cli, dome_sim):
 def test_near_lights_positions_written(tmp_path, run_cli):
     sim = render(load_scene("freehand-two-spheres", {"effects": {"noise": {}}}))
     cap = _photos_only(sim, tmp_path / "cap", keep_spheres=True)
-    out = tmp_path / "out" / "lights.lp"
+    out = cap / "lights.lp"  # into the capture folder: it becomes a complete capture set
     code, stdout, stderr = run_cli("lights", cap, "--out", out)
     assert code == 0, stderr
     assert "near lights: median distance" in stdout
-    meta = CaptureMeta.model_validate_json((out.parent / "capture.json").read_text())
+    from pipeline.io.capture import open_capture
+
+    meta = open_capture(cap).meta
+    assert meta.source == "free-hand" and meta.focal_length_px is None
     pos = np.asarray(meta.light_positions)
     true = sim.truth["light_positions"]
     rel = np.linalg.norm(pos - true, axis=1) / np.linalg.norm(true, axis=1)
