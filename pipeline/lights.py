@@ -227,7 +227,9 @@ def find_spheres(
     med = float(np.median(g8))
     candidates: list[tuple[float, float, float, float]] = []  # (score, cx, cy, r)
     seen: list[tuple[float, float, float]] = []
-    for thr in sorted({min(otsu, 0.5 * med), 0.35 * med, 0.2 * med + 0.8 * min(otsu, 0.5 * med) * 0.5}):
+    # a black sphere is darker than most of the surface: a few thresholds, each component judged
+    # by its roundness, so a dark region touching the sphere at one threshold is cut at another
+    for thr in sorted({min(otsu, 0.5 * med), 0.35 * med, 0.2 * med}):
         dark = g8 <= thr
         dark = ndimage.binary_opening(dark, structure=np.ones((3, 3)), iterations=1)
         labels, n = ndimage.label(dark)

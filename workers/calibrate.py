@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import colour as C
-from pipeline.errors import CalibrationError, CaptureError, FormatError, ParameterError, Problem
+from pipeline.errors import CalibrationError, FormatError, ParameterError
 from pipeline.io.capture import CAPTURE_JSON, CaptureMeta, CaptureSet, open_capture
 from pipeline.lights import angular_error
 from workers.lights import _atomic_write_text
@@ -67,10 +67,7 @@ def patch_means(cs: CaptureSet, region) -> np.ndarray:
     g = _gains(cs)
     out = np.empty((len(cs), cs.channels))
     for i in range(len(cs)):
-        try:
-            out[i] = C.patch_mean(cs.read(i), region, name=f"{cs.files[i]}: region {list(region)}")
-        except CalibrationError:
-            raise
+        out[i] = C.patch_mean(cs.read(i), region, name=f"{cs.files[i]}: region {list(region)}")
     return out * g
 
 
