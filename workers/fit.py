@@ -300,6 +300,9 @@ def run_fit(
     options = options if options is not None else FitOptions()
     inp = open_input(capture, chunk=chunk)
     n, h, w, c = inp.stack.shape
+    if options.encoding != inp.encoding:  # the option describes the input: the capture knows best
+        logger.info("%s is %s-encoded: fitting with encoding=%r", capture, inp.encoding, inp.encoding)
+        options = options.replace(encoding=inp.encoding)
     from pipeline.bases import get_basis
 
     if n < get_basis(options.basis).size:

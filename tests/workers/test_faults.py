@@ -141,9 +141,6 @@ def test_killed_worker_during_fit_gives_the_identical_result(cluster, capture, r
     assert killed, "the worker was never killed: the fit reported no block"
     assert res.attrs["profile"]["blocks_fitted"] == 16
     _same(res, reference)
-    with Client(cluster.scheduler_address) as client:  # the nanny replaced the lost worker
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and (len(client.scheduler_info()["workers"]) < 2):
-            time.sleep(0.5)
+    with Client(cluster.scheduler_address) as client:  # the scheduler saw the worker go
         after = client.run(os.getpid)
     assert killed[0] not in after.values()
