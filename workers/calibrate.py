@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,15 +72,34 @@ def patch_means(cs: CaptureSet, region) -> np.ndarray:
     return out * g
 
 
-def run_dome(capture: str | Path, out: str | Path, *, dome: str | None = None, region=None) -> C.DomeCalibration:
-    """Measure a dome's per-light gains from a white target capture and write the JSON."""
+def domes_dir() -> Path:
+    """Where dome calibrations are kept: ``$TESSERA_DOMES_DIR``, else ``~/.config/tessera/domes``."""
+    env = os.environ.get("TESSERA_DOMES_DIR")
+    return Path(env) if env else Path.home() / ".config" / "tessera" / "domes"
+
+
+def dome_file(name: str) -> Path:
+    """The stored calibration of the dome ``name`` (``dome:`` prefix allowed)."""
+    name = name.removeprefix("dome:")
+    if not name or any(c in name for c in "/\\") or name.startswith("."):
+        raise ParameterError(f"dome name {name!r}: use a plain name such as broncolor-48")
+    return domes_dir() / f"{name}.json"
+
+
+def run_dome(capture: str | Path, out: str | Path | None = None, *, dome: str | None = None,
+             region=None) -> tuple[C.DomeCalibration, Path]:
+    """Measure a dome's per-light gains from a white target capture and write the JSON.
+
+    Without ``out`` the calibration goes to the dome store (:func:`domes_dir`) as ``NAME.json``,
+    where :func:`apply_dome` finds it for every set whose ``capture.json`` says ``dome:NAME``.
+    """
     cs = open_capture(capture)
-    out = Path(out)
     if region is None:
         region = cs.meta.white_region or centre_region(cs.shape)
     name = dome or (cs.meta.source[5:] if cs.meta.source.startswith("dome:") else "")
     if not name:
         raise ParameterError(f"{cs.root}: name the dome with --dome (capture.json's source is {cs.meta.source!r})")
+    out = Path(out) if out is not None else dome_file(name)
     means = np.empty((len(cs), cs.channels))
     for i in range(len(cs)):
         means[i] = C.patch_mean(cs.read(i), region, name=f"{cs.files[i]}: region {list(region)}")
@@ -88,7 +108,7 @@ def run_dome(capture: str | Path, out: str | Path, *, dome: str | None = None, r
     except CalibrationError as exc:
         raise CalibrationError(f"{cs.root}: {exc}") from None
     _atomic_write_text(out, json.dumps(cal.to_dict(), indent=2))
-    return cal
+    return cal, out
 
 
 def load_dome(path: str | Path) -> C.DomeCalibration:
@@ -109,14 +129,24 @@ class ApplyResult:
     max_light_error_deg: float
 
 
-def apply_dome(capture: str | Path, calibration: str | Path, *, max_light_error_deg: float = 5.0) -> ApplyResult:
+def apply_dome(capture: str | Path, calibration: str | Path | None = None, *,
+               max_light_error_deg: float = 5.0) -> ApplyResult:
     """Write a dome calibration's gains (with its white balance) into the set's ``capture.json``.
 
-    The set must have as many lights as the dome; its lights are matched in order and must agree
-    with the dome's within ``max_light_error_deg`` (else the set is not from that dome, or its
-    lights are in another order).
+    Without ``calibration`` the stored one of the set's dome (``capture.json`` source
+    ``dome:NAME``) is used. The set must have as many lights as the dome; its lights are matched
+    in order and must agree with the dome's within ``max_light_error_deg`` (else the set is not
+    from that dome, or its lights are in another order).
     """
     cs = open_capture(capture)
+    if calibration is None:
+        if not cs.meta.source.startswith("dome:"):
+            raise ParameterError(f"{cs.root}: capture.json does not name its dome (source {cs.meta.source!r}); "
+                                 "give --dome FILE or set source to 'dome:NAME'")
+        calibration = dome_file(cs.meta.source)
+        if not calibration.exists():
+            raise CalibrationError(f"{cs.root}: no stored calibration of {cs.meta.source} ({calibration}); "
+                                   "make it with `tessera calibrate dome WHITE_CAPTURE`")
     cal = load_dome(calibration)
     if len(cs) != len(cal.names):
         raise CalibrationError(f"{cs.root}: {len(cs)} images, but the dome calibration {calibration} has "

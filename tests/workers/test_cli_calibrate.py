@@ -22,7 +22,7 @@ def test_dome_calibration_reused_on_another_set(tmp_path, run_cli):
     assert np.allclose(white.truth["light_gains"], mosaic.truth["light_gains"])
     write_simulation(white, tmp_path / "white")
     write_simulation(mosaic, tmp_path / "mosaic")
-    dome = tmp_path / "domes" / "broncolor-48.json"
+    dome = tmp_path / "domes" / "b48.json"
     code, out, err = run_cli("calibrate", "dome", tmp_path / "white", "--out", dome)
     assert code == 0, err
     assert "dome broncolor-48: 48 lights" in out
@@ -79,3 +79,23 @@ def test_exposure_flags_and_corrects(tmp_path, run_cli):
     assert code == 0 and "wrote" in out
     code, out, err = run_cli("calibrate", "exposure", tmp_path / "cap")
     assert "0 flagged" in out  # measured after the gains written: the set is consistent now
+
+
+def test_dome_store_reused_by_name(tmp_path, run_cli, monkeypatch):
+    monkeypatch.setenv("TESSERA_DOMES_DIR", str(tmp_path / "store"))
+    white = render(scene_from_dict({"seed": 3, "size": [16, 16], "surface": {"kind": "flat", "material": "white"},
+                                    "lights": {"kind": "dome", "dome": "broncolor-48"}, "effects": SPREAD}))
+    write_simulation(white, tmp_path / "white")
+    code, out, err = run_cli("calibrate", "dome", tmp_path / "white")  # capture.json says dome:broncolor-48
+    assert code == 0, err
+    assert (tmp_path / "store" / "broncolor-48.json").exists()
+    sets = [render(load_scene("mosaic", {"seed": 3, "size": [16, 16], "effects": SPREAD})) for _ in range(2)]
+    for k, sim in enumerate(sets):  # every set of that dome, without naming the file
+        write_simulation(sim, tmp_path / f"set{k}")
+        code, out, err = run_cli("calibrate", "apply", tmp_path / f"set{k}")
+        assert code == 0, err
+        g = np.asarray(open_capture(tmp_path / f"set{k}").meta.light_gains) * sim.truth["light_gains"]
+        np.testing.assert_allclose(g / g.mean(axis=0), 1.0, atol=5e-4)
+    write_simulation(render(load_scene("mosaic", {"size": [16, 16], "lights": {"dome": "poly-58"}})), tmp_path / "poly")
+    code, _, err = run_cli("calibrate", "apply", tmp_path / "poly")
+    assert code == 2 and "no stored calibration of dome:poly-58" in err

@@ -15,7 +15,8 @@ def register(app: typer.Typer) -> None:
     @calib.command("dome")
     def dome(
         capture: Path = typer.Argument(..., help="Capture of a flat matte white target, one image per light (with its .lp)."),
-        out: Path = typer.Option(..., "--out", "-o", help="The dome calibration JSON to write."),
+        out: Path = typer.Option(None, "--out", "-o",
+                                 help="The JSON to write (default: the dome store, $TESSERA_DOMES_DIR or ~/.config/tessera/domes)."),
         name: str = typer.Option(None, "--dome", help="The dome's name (default: capture.json's source 'dome:NAME')."),
         region: tuple[int, int, int, int] = typer.Option(None, "--region", metavar="X Y W H",
                                                          help="Target region (default: white_region, else the central half)."),
@@ -23,7 +24,7 @@ def register(app: typer.Typer) -> None:
         """Measure per-light intensity and colour gains of a dome; reuse them for every set of that dome."""
         from workers.calibrate import run_dome
 
-        cal = run_dome(capture, out, dome=name, region=region)
+        cal, out = run_dome(capture, out, dome=name, region=region)
         g = cal.gains
         typer.echo(f"dome {cal.dome}: {len(cal.names)} lights, gains {g.min():.3f}..{g.max():.3f}, "
                    f"white balance {' '.join(f'{v:.3f}' for v in cal.white_balance)}")
@@ -32,7 +33,8 @@ def register(app: typer.Typer) -> None:
     @calib.command("apply")
     def apply(
         capture: Path = typer.Argument(..., help="A capture set of that dome."),
-        dome_file: Path = typer.Option(..., "--dome", help="The dome calibration JSON (from `tessera calibrate dome`)."),
+        dome_file: Path = typer.Option(None, "--dome",
+                                       help="The dome calibration JSON (default: the stored one of capture.json's dome)."),
     ) -> None:
         """Write a dome calibration's gains into the set's capture.json (light_gains)."""
         from workers.calibrate import apply_dome
