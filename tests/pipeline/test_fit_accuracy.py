@@ -13,6 +13,7 @@ from scipy.stats import rankdata
 
 from pipeline.bases import design_matrix
 from pipeline.fit import FitOptions, fit_stack
+from pipeline.luminance import srgb_to_linear
 from pipeline.simulate import list_presets, load_scene, render
 
 SIZE = [96, 96]
@@ -174,6 +175,22 @@ def test_icon_handheld_holdout_every_sixth_light(shared_data):
     p_plain = _psnr(images[hold], lights[hold], *plain[:3])
     lay, info = fit_stack(images[fi], lights[fi], options=FitOptions(encoding=cs.encoding), return_info=True)
     p_ours = _psnr(images[hold], lights[hold], lay["coefficients"], lay["rgb"], info["scale"])
-    print(f"icon-handheld held-out PSNR (12 of 72 lights, 160x160 crop): ours {p_ours:.2f} dB, plain LS PTM {p_plain:.2f} dB")
+    # the same fit on linear values (decoded from sRGB), relit and encoded back (SCIENCE.md:
+    # "a PTM fitted to sRGB values relit held-out lights 0.6 to 4 dB better")
+    lin = srgb_to_linear(images / 255.0)
+    lay_l, info_l = fit_stack(lin[fi], lights[fi], options=FitOptions(encoding="linear", full_range=1.0),
+                              return_info=True)
+    Lp = np.einsum("nk,krc->nrc", design_matrix(lights[hold], "ptm"), lay_l["coefficients"])
+    pred = 255.0 * _linear_to_srgb(info_l["scale"] * Lp[:, None] * lay_l["rgb"][None])
+    obs = images[hold].transpose(0, 3, 1, 2).astype(np.float64)
+    p_lin = 10 * np.log10(255.0**2 / np.mean((pred - obs) ** 2))
+    print(f"icon-handheld held-out PSNR (12 of 72 lights, 160x160 crop): ours {p_ours:.2f} dB, "
+          f"plain LS PTM {p_plain:.2f} dB, ours fitted in linear values {p_lin:.2f} dB")
     assert all(np.isfinite(v).all() for v in lay.values())
     assert p_ours >= p_plain - 1e-3
+    assert p_ours > p_lin  # fitting the encoded values, as the thesis, relights the photos better
+
+
+def _linear_to_srgb(x):
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
