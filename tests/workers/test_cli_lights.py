@@ -172,3 +172,17 @@ def test_bad_lens_file_refused(tmp_path, run_cli, dome_sim):
     code, _, stderr = run_cli("lights", cap, "--out", tmp_path / "l.lp", "--lens", lens)
     assert code == 2
     assert f"--lens {lens}: missing fy, cx, cy" in stderr
+
+
+def test_saturated_sphere_refused_naming_the_image(tmp_path, run_cli, dome_sim):
+    cap = _photos_only(dome_sim, tmp_path / "cap", keep_spheres=True)
+    name = dome_sim.names[12]
+    img = tifffile.imread(cap / name)
+    yy, xx = np.mgrid[: img.shape[0], : img.shape[1]]
+    img[(xx - 90) ** 2 + (yy - 128) ** 2 <= 65**2] = 65535  # the sphere blown out in this image
+    tifffile.imwrite(cap / name, img)
+    out = tmp_path / "lights.lp"
+    code, _, stderr = run_cli("lights", cap, "--out", out)
+    assert code == 2
+    assert f"{name}: the sphere at (90, 128) is saturated over 100% of its disc; lower the exposure" in stderr
+    assert not out.exists()
