@@ -120,19 +120,23 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
     h, w = r1 - r0, c1 - c0
     lead = _lead(sources[0].array) if sources else ()
     nch = int(np.prod(lead)) if lead else 1
-    acc = np.zeros((nch, h, w), np.float64 if mode == "feather" else dtype)
+    acc = np.zeros((nch, h, w), np.float32 if mode == "feather" else dtype)
     wsum = np.zeros((h, w), np.float64)
     best = np.zeros((h, w), np.float64)
-    gx, gy = np.meshgrid(np.arange(c0, c1, dtype=np.float64), np.arange(r0, r1, dtype=np.float64))
     for src in sources:
         bx0, bx1, by0, by1 = src.bbox()
-        if bx1 < c0 - 1 or bx0 > c1 or by1 < r0 - 1 or by0 > r1:
+        # the part of the block the tile can reach: all the work below is on it only
+        q0, q1 = max(r0, int(np.floor(by0)) - 1), min(r1, int(np.ceil(by1)) + 2)
+        p0, p1 = max(c0, int(np.floor(bx0)) - 1), min(c1, int(np.ceil(bx1)) + 2)
+        if q1 <= q0 or p1 <= p0:
             continue
+        sub = (slice(q0 - r0, q1 - r0), slice(p0 - c0, p1 - c0))
+        gx, gy = np.meshgrid(np.arange(p0, p1, dtype=np.float64), np.arange(q0, q1, dtype=np.float64))
         th, tw = src.shape
         inv = np.linalg.inv(np.asarray(src.transform, float))
         xt = inv[0, 0] * gx + inv[0, 1] * gy + inv[0, 2]
         yt = inv[1, 0] * gx + inv[1, 1] * gy + inv[1, 2]
-        dist = np.minimum.reduce([xt + 0.5, tw - 0.5 - xt, yt + 0.5, th - 0.5 - yt])
+        dist = np.minimum(np.minimum(xt + 0.5, tw - 0.5 - xt), np.minimum(yt + 0.5, th - 0.5 - yt))
         inside = dist > 0
         if not inside.any():
             continue
@@ -153,24 +157,25 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
         mx = (xt - xs0).astype(np.float32)
         my = (yt - ys0).astype(np.float32)
         if mode == "feather":
+            w32 = weight.astype(np.float32)
             for ch in range(nch):
                 plane = np.ascontiguousarray(window[ch], dtype=np.float32)
                 sampled = cv2.remap(plane, mx, my, interp, borderMode=cv2.BORDER_REPLICATE)
-                acc[ch] += weight * sampled
-            wsum += weight
+                acc[ch][sub] += w32 * sampled
+            wsum[sub] += weight
         else:
-            better = weight > best
+            better = weight > best[sub]
             if better.any():
                 ix = np.clip(np.rint(mx).astype(np.intp), 0, xs1 - xs0 - 1)
                 iy = np.clip(np.rint(my).astype(np.intp), 0, ys1 - ys0 - 1)
                 for ch in range(nch):
-                    acc[ch][better] = window[ch][iy[better], ix[better]]
-                best = np.where(better, weight, best)
-                wsum += weight
+                    acc[ch][sub][better] = window[ch][iy[better], ix[better]]
+                best[sub] = np.where(better, weight, best[sub])
+            wsum[sub] += weight
     if mode == "feather":
         covered = wsum > 0
-        out = np.full((nch, h, w), fill, np.float64)
-        np.divide(acc, wsum, out=out, where=covered[None])
+        out = np.full((nch, h, w), fill, np.float32)
+        np.divide(acc, wsum.astype(np.float32), out=out, where=covered[None])
         out = np.where(np.isfinite(out), out, fill)
     else:
         out = np.where((wsum > 0)[None], acc, fill)

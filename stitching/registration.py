@@ -454,7 +454,8 @@ def register_pair(reference: np.ndarray, moving: np.ndarray, *, hint: np.ndarray
 
 
 def null_threshold(layers, *, shape: tuple[int, int], n: int = 40, quantile: float = 0.99,
-                   minimum: float = 0.2, search: float | None = None, seed: int = 0) -> tuple[float, np.ndarray]:
+                   minimum: float = 0.2, search: float | None = None, max_tiles: int = 3,
+                   seed: int = 0) -> tuple[float, np.ndarray]:
     """Acceptance threshold for a pairwise match, from random non-overlapping strips.
 
     Pairs of windows of ``shape`` are drawn at random, each pair from two disjoint places of one
@@ -471,6 +472,8 @@ def null_threshold(layers, *, shape: tuple[int, int], n: int = 40, quantile: flo
         Window (rows, cols), typically the size of an expected overlap.
     search : float, optional
         The shift search radius used for real pairs.
+    max_tiles : int
+        Strips are drawn from this many tiles chosen at random.
 
     Returns
     -------
@@ -481,12 +484,13 @@ def null_threshold(layers, *, shape: tuple[int, int], n: int = 40, quantile: flo
     if not 0 < quantile <= 1:
         raise ParameterError(f"quantile must be in (0, 1], got {quantile!r}")
     rng = np.random.default_rng(seed)
-    count = len(layers)
+    # a few tiles suffice (and a lazy loader then keeps them all in its cache)
+    chosen = rng.choice(len(layers), size=min(len(layers), max_tiles), replace=False)
     scores = []
     attempts = 0
     while len(scores) < n and attempts < 50 * n:
         attempts += 1
-        a = layers[int(rng.integers(count))]
+        a = layers[int(chosen[rng.integers(chosen.size)])]
         hh, ww = int(min(shape[0], a.shape[0])), int(min(shape[1], a.shape[1]))
         if hh > a.shape[0] // 2 and ww > a.shape[1] // 2:
             ww = a.shape[1] // 2  # two disjoint windows must fit (smaller is stricter)

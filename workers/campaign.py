@@ -231,7 +231,7 @@ class _Layers:
             self._cache.move_to_end(k)
             return self._cache[k]
         res = self._results[k]
-        source = "mean" if "mean" in res.layers else "rgb"
+        source = "mean" if "mean" in res.group else "rgb"
         layer = registration_layer(np.asarray(res.read(source)), sigma=self._sigma, exclude=self._exclude[k])
         self._cache[k] = layer
         if len(self._cache) > self._size:
