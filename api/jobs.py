@@ -151,7 +151,10 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
 
     def beat() -> None:
         while not stop_beat.wait(heartbeat_seconds):
-            write({})
+            try:
+                write({})
+            except Exception:  # a busy database: try again at the next beat, well within the lease
+                logger.warning("job %s: heartbeat failed", job_id, exc_info=True)
 
     if not write({}, log=f"attempt started on {socket.gethostname()} (pid {os.getpid()})"):
         return "stale"
@@ -174,7 +177,7 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         if export:
             progress(0.92, "export")
             try:
-                export_result(result, result.parent / "export", title=Path(campaign_dir).parent.name)
+                export_result(result, result.parent / "export", title=_campaign_name(campaign_dir))
             except Exception as exc:  # the result stands without its static export
                 write({}, log=f"no static export: {type(exc).__name__}: {exc}", level="warning")
         status, message, level = "succeeded", "finished", "info"
@@ -211,6 +214,15 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
 
 
 # ------------------------------------------------------------------------------- the runner (service)
+
+
+def _campaign_name(campaign_dir: str) -> str:
+    import json
+
+    try:
+        return str(json.loads((Path(campaign_dir) / "campaign.json").read_text())["name"])
+    except (OSError, ValueError, KeyError):
+        return Path(campaign_dir).parent.name
 
 
 def _finished_result(path: Path) -> bool:

@@ -45,6 +45,8 @@ class LoadReport:
     bytes_up: int = 0
     elapsed: float = 0.0
     job_id: str = ""
+    load_before: float = -1.0
+    load_after: float = -1.0
     job_status: str = ""
 
 
@@ -197,6 +199,7 @@ def run_load(url: str, admin: str, *, clients: int = 20, seconds: float = 60.0, 
                 report.lost += lost
 
     t0 = time.perf_counter()
+    report.load_before = os.getloadavg()[0]
     report.job_id = job_ids[0]
     threads = [threading.Thread(target=client, args=(i,), name=f"load-{i}") for i in range(clients)]
     for t in threads:
@@ -204,6 +207,7 @@ def run_load(url: str, admin: str, *, clients: int = 20, seconds: float = 60.0, 
     for t in threads:
         t.join()
     report.elapsed = time.perf_counter() - t0
+    report.load_after = os.getloadavg()[0]
     with httpx.Client(base_url=url + PREFIX, timeout=60, headers=h) as http:
         report.job_status = http.get(f"/jobs/{report.job_id}").json()["status"]
     return report
@@ -274,6 +278,10 @@ def to_markdown(reports: list[tuple[str, LoadReport]] | LoadReport, command: str
         "on the same cores, so the latencies include that contention).",
         "",
     ]
+    loads = [f"{label} {r.load_before:.1f} -> {r.load_after:.1f}" for label, r in reports if r.load_before >= 0]
+    if loads:
+        lines += ["Machine load (1-minute load average before -> after each run, other work included): "
+                  + "; ".join(loads) + ".", ""]
     for label, report in reports:
         lines += _block(label, report)
     return "\n".join(lines).rstrip() + "\n"
