@@ -639,12 +639,20 @@ def solve(
             rank_def[members] = sinfo["rank_deficient"]
             reg[members] = sinfo["lambda"] > 0
             rest[members] = False
-    if np.any(rest):
-        Ar = A[rest] if A.ndim == 3 else A
-        Wr = (W[rest] if W is not None else np.ones((int(rest.sum()), N))).astype(dtype)
-        c, rd, rg = _solve_batched(Ar, Y[rest], Wr, solver, cond, constant, dtype)
-        coef[rest], rank_def[rest], reg[rest] = c, rd, rg
+    # the batched systems in slices of _BATCH pixels: bounded memory for (P, N, K) temporaries
+    for sl in np.array_split(np.flatnonzero(rest), max(1, -(-int(rest.sum()) // _BATCH))):
+        if sl.size == 0:
+            continue
+        Ar = A[sl] if A.ndim == 3 else A
+        Wr = (W[sl] if W is not None else np.ones((sl.size, N))).astype(dtype)
+        c, rd, rg = _solve_batched(Ar, Y[sl], Wr, solver, cond, constant, dtype)
+        coef[sl], rank_def[sl], reg[sl] = c, rd, rg
     return SolveResult(coef, rank_def, reg, np.zeros(P, dtype=bool), None, info)
+
+
+#: Pixels per slice of the batched per-pixel path (a (slice, N, K) float64 temporary is ~40 MB
+#: for N = 100 lights, K = 6).
+_BATCH = 8192
 
 
 #: Pixels with the same mask are solved with one shared factorisation when at least this many

@@ -199,3 +199,19 @@ def test_unknown_solver_and_dtype():
         solve(A, np.zeros((3, 10)), dtype=np.float16)
     with pytest.raises(ParameterError, match=r"tikhonov='big'"):
         Conditioning(tikhonov="big")
+
+
+@pytest.mark.parametrize("solver", ["necf", "qr", "svd"])
+def test_batched_slices_and_mask_groups_give_the_same_answer(ptm_case, solver, monkeypatch):
+    import pipeline.solvers as S
+
+    A, p, Y, rng = ptm_case
+    W = rng.random(Y.shape) > 0.2
+    W[:200] = W[0]  # 200 pixels share one mask: solved with one shared factorisation
+    ref = solve(A, Y, weights=W, solver=solver, constant=5).coef
+    monkeypatch.setattr(S, "_BATCH", 37)  # uneven slices of the per-pixel path
+    monkeypatch.setattr(S, "_MIN_GROUP", 10**9)  # and no mask groups
+    res = solve(A, Y, weights=W, solver=solver, constant=5).coef
+    # the same least-squares solutions by different factorisations: rounding (1e-12)
+    assert_allclose(res, ref, rtol=0, atol=1e-12)
+    assert _relerr(res, p) < 1e-9
