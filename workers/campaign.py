@@ -529,7 +529,12 @@ def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: Campaign
         bad = sorted(set(options) - set(CampaignOptions.__dataclass_fields__))
         if bad:
             raise ParameterError(f"unknown campaign option(s) {bad}; known: fit, stitch, calibrate_lights, keep_tiles, fit_chunk")
-        opts = CampaignOptions(fit=options.get("fit"), stitch=_stitch_options(options.get("stitch")),
+        fit = options.get("fit")
+        if isinstance(fit, Mapping):  # from JSON (the service's job params)
+            from pipeline.fit import FitOptions
+
+            fit = FitOptions.from_dict(dict(fit))
+        opts = CampaignOptions(fit=fit, stitch=_stitch_options(options.get("stitch")),
                                calibrate_lights=bool(options.get("calibrate_lights", True)),
                                keep_tiles=bool(options.get("keep_tiles", True)),
                                fit_chunk=int(options.get("fit_chunk", 512)))

@@ -220,3 +220,15 @@ def test_tile_hint_matches_simulator_convention():
     sim_affine = np.array([[c, -s, xc - c * ct + s * rt], [s, c, yc - s * ct - c * rt]])
     np.testing.assert_allclose(tile_hint(pos, theta, shape)[:2], sim_affine, atol=1e-9)
     assert tile_hint(None, 10.0, shape) is None
+
+
+def test_run_campaign_refuses_bad_options_before_any_work(tmp_path):
+    from workers.campaign import run_campaign
+
+    with pytest.raises(ParameterError, match="unknown campaign option"):
+        run_campaign(tmp_path, tmp_path / "o.zarr", options={"tiles": 3})
+    with pytest.raises(ParameterError, match="unknown fit option"):
+        run_campaign(tmp_path, tmp_path / "o.zarr", options={"fit": {"bases": "ptm"}})
+    with pytest.raises(ParameterError, match="unknown stitch option"):
+        run_campaign(tmp_path, tmp_path / "o.zarr", options={"stitch": {"chunks": 64}})
+    assert not (tmp_path / "o.zarr").exists() and not (tmp_path / "o.zarr.tiles").exists()
