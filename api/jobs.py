@@ -409,30 +409,43 @@ class JobRunner:
                     add_log(s, job.id, message, "warning")
             s.commit()
 
+    CALLBACK_ATTEMPTS = 3
+
     def _send_callbacks(self) -> None:
+        """POST the ended job's JSON to its callback URL; up to 3 attempts, a later tick each."""
         import httpx
 
         from api.routes.jobs import job_public
 
         with self.factory() as s:
-            rows = s.scalars(select(models.Job).where(models.Job.status.in_(TERMINAL),
-                                                      models.Job.callback_url.is_not(None),
-                                                      models.Job.callback_state.is_(None)).limit(20)).all()
+            rows = s.scalars(select(models.Job).where(
+                models.Job.status.in_(TERMINAL), models.Job.callback_url.is_not(None),
+                (models.Job.callback_state.is_(None)) | (models.Job.callback_state.like("retry %"))).limit(20)).all()
             for job in rows:
-                n = s.execute(update(models.Job).where(models.Job.id == job.id, models.Job.callback_state.is_(None))
-                              .values(callback_state=f"sending by {self.id}")).rowcount
-                s.commit()
-                if not n:
+                previous = job.callback_state
+                tried = int(previous.split()[1].rstrip(":")) if previous else 0
+                q = update(models.Job).where(models.Job.id == job.id)
+                q = q.where(models.Job.callback_state.is_(None) if previous is None
+                            else models.Job.callback_state == previous)
+                if not s.execute(q.values(callback_state=f"sending by {self.id}")).rowcount:
+                    s.rollback()
                     continue
+                s.commit()
                 body = job_public(job).model_dump(mode="json")
                 try:
                     r = httpx.post(job.callback_url, json=body, timeout=self.settings.callback_timeout_seconds)
-                    state = f"sent: HTTP {r.status_code}"
+                    ok, what = r.status_code < 500, f"HTTP {r.status_code}"
                 except httpx.HTTPError as exc:
-                    state = f"failed: {type(exc).__name__}: {exc}"[:200]
-                job.callback_state = state
-                add_log(s, job.id, f"callback {job.callback_url}: {state}",
-                        "info" if state.startswith("sent") else "warning")
+                    ok, what = False, f"{type(exc).__name__}: {exc}"
+                tried += 1
+                if ok:
+                    state = f"sent: {what}"
+                elif tried < self.CALLBACK_ATTEMPTS:
+                    state = f"retry {tried}: {what}"
+                else:
+                    state = f"failed after {tried} attempts: {what}"
+                job.callback_state = state[:200]
+                add_log(s, job.id, f"callback {job.callback_url}: {state}", "info" if ok else "warning")
                 s.commit()
 
     def stop(self) -> None:

@@ -104,9 +104,9 @@ def test_callback_is_called_when_the_job_ends(ready):
     got: list[dict] = []
 
     class Hook(BaseHTTPRequestHandler):
-        def do_POST(self):
+        def do_POST(self):  # the VRE is down the first time, then answers
             got.append(json.loads(self.rfile.read(int(self.headers["Content-Length"]))))
-            self.send_response(204)
+            self.send_response(503 if len(got) == 1 else 204)
             self.end_headers()
 
         def log_message(self, *args):
@@ -117,11 +117,13 @@ def test_callback_is_called_when_the_job_ends(ready):
     try:
         url = f"http://127.0.0.1:{server.server_port}/hook"
         job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"callback_url": url}, headers=h).json()["id"]
-        wait_for(lambda: got, 60, what="the callback")
-        assert got[0]["id"] == job_id and got[0]["status"] == "succeeded" and got[0]["progress"] == 1.0
+        wait_for(lambda: len(got) >= 2, 60, what="the callback and its retry")
+        assert got[1]["id"] == job_id and got[1]["status"] == "succeeded" and got[1]["progress"] == 1.0
         job = wait_for(lambda: (j := client.get(f"{PREFIX}/jobs/{job_id}", headers=h).json())["callback_state"]
                        and j["callback_state"].startswith("sent") and j, 10, what="callback state")
-        assert job["callback_state"] == "sent: HTTP 204"
+        assert job["callback_state"] == "sent: HTTP 204" and len(got) == 2
+        logs = [e["message"] for e in client.get(f"{PREFIX}/jobs/{job_id}/logs", headers=h).json()["data"]]
+        assert f"callback {url}: retry 1: HTTP 503" in logs
     finally:
         server.shutdown()
 
