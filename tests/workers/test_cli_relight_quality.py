@@ -356,3 +356,25 @@ def test_relight_8bit_result_writes_8bit_images(case, run_cli, tmp_path, suffix)
     # lossless formats within rounding; JPEG (quality 95) within its compression error
     tol = 1 if suffix != ".jpg" else 12
     assert np.abs(img.astype(np.int64) - expected).max() <= tol
+
+
+def test_quality_and_relight_on_a_tessera_fit_result(tmp_path, run_cli):
+    # the commands chained as a user runs them: simulate, fit (CHUNK's dask fit), quality, relight
+    cap, res, q = tmp_path / "cap", tmp_path / "res.zarr", tmp_path / "q"
+    code, _, err = run_cli("simulate", "--scene", "mosaic", "--set", "size=[48,48]", "--out", cap)
+    assert code == 0, err
+    code, _, err = run_cli("fit", cap, "--out", res)
+    assert code == 0, err
+    code, stdout, err = run_cli("quality", cap, res, "--sweep", "kd", "--out", q)
+    assert code == 0, err
+    header, table = _read_csv(q / "quality_kd.csv")
+    assert header[:3] == ["kd", "ptm", "erti ks=0"] and np.all(np.isfinite(table)) and table.min() >= 0
+    summary = json.loads((q / "quality.json").read_text())
+    # the rendering is black at kd = 0 and overexposed at kd = 2.5 for any sensible fit, so the
+    # ks = 0 curve has its minimum inside the range
+    assert summary["kd_min_interior"] and 0.5 < summary["kd_min_ks0"] < 2.0
+    assert "kd: erti ks=0: minimum MSE" in stdout
+    code, _, err = run_cli("relight", res, "--light", 0.3, 0.3, 0.9, "--out", tmp_path / "r.tif")
+    assert code == 0, err
+    img = tifffile.imread(tmp_path / "r.tif")
+    assert img.shape == (48, 48, 3) and img.dtype == np.uint16 and img.max() > 0
