@@ -173,6 +173,20 @@ def run_through_http(url: str, port: int, campaign_dir: Path) -> str:
         assert img.shape == (res["height"], res["width"], 3)
         # flat-ish surface: normals point to the camera, blue (z) channel high on average
         assert img[..., 0].mean() > 180
+        # IIIF errors are clear 4xx
+        iiif = f"/results/{job_id}/iiif"
+        r = http.get(f"{iiif}/colour/0,0,64,64/128,/0/default.jpg", headers=h)
+        assert r.status_code == 400 and "prefix ^ to upscale" in r.json()["detail"]
+        assert http.get(f"{iiif}/colour/0,0,64,64/^128,/0/default.jpg", headers=h).status_code == 200
+        r = http.get(f"{iiif}/colour/99999,0,10,10/max/0/default.jpg", headers=h)
+        assert r.status_code == 400 and "outside" in r.json()["detail"]
+        r = http.get(f"{iiif}/colour/full/max/45/default.jpg", headers=h)
+        assert r.status_code == 400 and "rotation" in r.json()["detail"]
+        r = http.get(f"{iiif}/nosuch/info.json", headers=h)
+        assert r.status_code == 404 and "nosuch" in r.json()["detail"]
+        rot = http.get(f"{iiif}/mean/0,0,64,32/max/90/gray.png", headers=h)
+        img = cv2.imdecode(np.frombuffer(rot.content, np.uint8), cv2.IMREAD_UNCHANGED)
+        assert img.shape == (64, 32)  # rotated by 90: rows and columns swap
         m = http.get(f"/results/{job_id}/manifest.json", headers=h).json()
         assert m["type"] == "Manifest" and m["items"][0]["width"] == res["width"]
         bodies = m["items"][0]["items"][0]["items"][0]["body"]["items"]
@@ -180,6 +194,9 @@ def run_through_http(url: str, port: int, campaign_dir: Path) -> str:
         assert http.get(service + "/info.json", headers=h).status_code == 200
 
         # viewer: with the key, and in a browser through a signed link (cookie for its own requests)
+        for sneaky in ("..%2F..%2F..%2F..%2Fsecret-key", "%2e%2e/%2e%2e/%2e%2e/%2e%2e/tessera.db"):
+            r = http.get(f"/results/{job_id}/viewer/{sneaky}", headers=h)
+            assert r.status_code == 404, (sneaky, r.status_code)
         page = http.get(f"/results/{job_id}/viewer/", headers=h)
         assert page.status_code == 200 and "viewer.js" in page.text
         link = http.post(f"/results/{job_id}/viewer-token", headers=h).json()["url"]
