@@ -275,6 +275,7 @@ class JobRunner:
         self.cluster = None
         self.address: str | None = None
         self.error: str | None = None
+        self._last_expiry = 0.0
 
     @property
     def running(self) -> bool:
@@ -316,6 +317,13 @@ class JobRunner:
 
     # one round of bookkeeping; public so tests can drive it
     def tick(self) -> None:
+        if time.monotonic() - self._last_expiry > 60:
+            from api.routes.uploads import expire_uploads
+
+            self._last_expiry = time.monotonic()
+            n = expire_uploads(self.factory, self.storage, self.settings.upload_expire_hours)
+            if n:
+                logger.info("deleted %d expired incomplete uploads", n)
         self._reap_stale()
         self._watch_futures()
         self._claim_queued()

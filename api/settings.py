@@ -48,6 +48,7 @@ class Settings(BaseSettings):
     max_archive_bytes: int = Field(16 * GiB, ge=1, description="Largest total uncompressed size of an archive.")
     max_archive_ratio: float = Field(50.0, gt=1, description="Largest uncompressed / compressed ratio.")
     max_archive_members: int = Field(5000, ge=1)
+    upload_expire_hours: float = Field(72.0, gt=0, description="Incomplete resumable uploads are deleted after this.")
     max_params_bytes: int = Field(64 * 1024, ge=1, description="Largest JSON of job parameters.")
 
     # jobs

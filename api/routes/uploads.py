@@ -18,7 +18,7 @@ import binascii
 import hashlib
 import os
 import threading
-from datetime import datetime, timezone
+from datetime import datetime, timedelta, timezone
 
 from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -67,7 +67,7 @@ def parse_metadata(header: str) -> dict[str, str]:
 @router.options("", status_code=204)
 def tus_options(_institution: CurrentInstitution, settings: SettingsDep) -> Response:
     return Response(status_code=204, headers=_tus_headers(
-        **{"Tus-Version": TUS_VERSION, "Tus-Extension": "creation,termination,checksum",
+        **{"Tus-Version": TUS_VERSION, "Tus-Extension": "creation,termination,checksum,expiration",
            "Tus-Max-Size": str(settings.max_file_bytes), "Tus-Checksum-Algorithm": ",".join(ALGORITHMS)}))
 
 
@@ -104,15 +104,39 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
     storage.upload_part(upload.id).touch()
     session.commit()
     location = f"{str(request.url).split('?')[0].rstrip('/')}/{upload.id}"
-    return Response(status_code=201, headers=_tus_headers(Location=location, **{"Upload-Offset": "0"}))
+    return Response(status_code=201, headers=_tus_headers(Location=location, **{
+        "Upload-Offset": "0", "Upload-Expires": _expires(upload, settings)}))
+
+
+def _expires(upload: models.Upload, settings) -> str:
+    from email.utils import format_datetime
+
+    created = upload.created_at if upload.created_at.tzinfo else upload.created_at.replace(tzinfo=timezone.utc)
+    return format_datetime(created + timedelta(hours=settings.upload_expire_hours), usegmt=True)
+
+
+def expire_uploads(factory, storage, hours: float) -> int:
+    """Delete incomplete uploads created more than ``hours`` ago (and their bytes); returns how many."""
+    from sqlalchemy import select
+
+    limit = datetime.now(timezone.utc) - timedelta(hours=hours)
+    with factory() as session:
+        old = session.scalars(select(models.Upload).where(models.Upload.completed_at.is_(None),
+                                                          models.Upload.created_at < limit)).all()
+        for upload in old:
+            storage.upload_part(upload.id).unlink(missing_ok=True)
+            session.delete(upload)
+        session.commit()
+    return len(old)
 
 
 @router.head("/{upload_id}")
 def upload_offset(upload_id: str, request: Request, institution: CurrentInstitution,
-                  session: SessionDep) -> Response:
+                  session: SessionDep, settings: SettingsDep) -> Response:
     upload = crud.get_upload(session, institution, upload_id)
+    extra = {} if upload.completed_at else {"Upload-Expires": _expires(upload, settings)}
     return Response(status_code=200, headers=_tus_headers(**{
-        "Upload-Offset": str(upload.offset), "Upload-Length": str(upload.length)}))
+        "Upload-Offset": str(upload.offset), "Upload-Length": str(upload.length), **extra}))
 
 
 def _parse_checksum(header: str | None):

@@ -43,7 +43,7 @@ def test_options_advertise_the_protocol(client, target):
     r = client.options(f"{PREFIX}/uploads", headers=h)
     assert r.status_code == 204
     assert r.headers["Tus-Version"] == "1.0.0"
-    assert set(r.headers["Tus-Extension"].split(",")) == {"creation", "termination", "checksum"}
+    assert set(r.headers["Tus-Extension"].split(",")) == {"creation", "termination", "checksum", "expiration"}
     assert "sha1" in r.headers["Tus-Checksum-Algorithm"]
 
 
@@ -118,3 +118,28 @@ def test_incomplete_upload_blocks_the_job(client, target, tmp_path):
     r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={}, headers=h)
     assert r.status_code == 422
     assert any("incomplete" in p["message"] and "5 of 10" in p["message"] for p in r.json()["problems"])
+
+
+def test_incomplete_uploads_expire(client, target, settings):
+    from datetime import datetime, timedelta, timezone
+    from email.utils import parsedate_to_datetime
+
+    from api import models
+    from api.routes.uploads import expire_uploads
+
+    h, cid = target
+    old = create(client, h, cid, b"0123456789", name="old.png")
+    fresh = create(client, h, cid, b"0123456789", name="fresh.png")
+    patch(client, h, old, b"01234", 0)
+    expires = parsedate_to_datetime(client.head(old, headers={**h, **TUS}).headers["Upload-Expires"])
+    hours = (expires - datetime.now(timezone.utc)).total_seconds() / 3600
+    assert abs(hours - settings.upload_expire_hours) < 0.1  # 6 minutes: the request is well under that
+    with client.app.state.sessionmaker() as s:
+        row = s.get(models.Upload, old.rsplit("/", 1)[1])
+        row.created_at = datetime.now(timezone.utc) - timedelta(hours=settings.upload_expire_hours + 1)
+        s.commit()
+    assert expire_uploads(client.app.state.sessionmaker, client.app.state.storage, settings.upload_expire_hours) == 1
+    assert client.head(old, headers={**h, **TUS}).status_code == 404
+    assert client.head(fresh, headers={**h, **TUS}).status_code == 200
+    parts = sorted(p.name for p in (settings.data_dir / "uploads").iterdir())
+    assert parts == [fresh.rsplit("/", 1)[1] + ".part"]
