@@ -62,7 +62,7 @@ logger = logging.getLogger(__name__)
 IMAGE_CONTEXT = "http://iiif.io/api/image/3/context.json"
 PRESENTATION_CONTEXT = "http://iiif.io/api/presentation/3/context.json"
 ERTI_FORMAT = "tessera-erti/1"
-ERTI_PROFILE = "https://github.com/tessera-erti/tessera/blob/main/docs/erti.md"
+ERTI_PROFILE = "urn:tessera:erti:1"  # described in docs/EXPORT.md
 
 LAYERS = ("colour", "normals", "g2", "g3", "mean", "classes", "coefficients")
 """Layers exported by default (``coefficients`` becomes ``coeff_0``, ``coeff_1``...)."""

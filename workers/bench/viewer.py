@@ -223,11 +223,14 @@ def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats
             canvas = page.evaluate("() => [window.tessera.canvas.width, window.tessera.canvas.height]")
             for _ in range(repeats):
                 runs.append(measure_redraws(page, moves))
+    import os
+
+    load = os.getloadavg()[0]
     erti = statistics.median(r["erti_ms"] for r in runs)
     colour = statistics.median(r["colour_ms"] for r in runs)
     return {"erti_ms": erti, "colour_ms": colour, "ratio": erti / colour if colour > 0 else float("nan"),
             "p90_ms": statistics.median(r["erti_p90_ms"] for r in runs), "canvas": canvas, "renderer": renderer,
-            "moves": moves, "repeats": repeats, "synth_s": t1 - t0, "export_s": t2 - t1}
+            "moves": moves, "repeats": repeats, "synth_s": t1 - t0, "export_s": t2 - t1, "load": load}
 
 
 def register(bench_app) -> None:
@@ -246,15 +249,16 @@ def register(bench_app) -> None:
         text = f"""Command: `tessera bench viewer --moves {moves} --repeats {repeats}`
 (median over {repeats} runs of the median of {moves} light moves; each redraw = draw + wait for the GPU via
 `readPixels`; canvas {r['canvas'][0]} x {r['canvas'][1]}, renderer `{r['renderer']}`, a 2048 x 1152 synthetic
-mosaic exported with 256-pixel tiles, level 0 on screen; shared 2-core machine, no GPU.)
+mosaic exported with 256-pixel tiles, level 0 on screen (40 tiles); shared 2-core machine, no GPU, load
+average {r['load']:.1f} at the end of the run.)
 
 | mode | redraw (ms, median) | vs. 1/30 s budget ({budget:.1f} ms) |
 |---|---|---|
-| eRTI eq. 4.8 (PTM + normals + G2 + Phong, 6 textures) | {r['erti_ms']:.1f} | {r['erti_ms'] / budget:.2f} x |
+| eRTI eq. 4.8 (PTM + colour + normals + G2 + Phong, 5 textures) | {r['erti_ms']:.1f} | {r['erti_ms'] / budget:.2f} x |
 | reference: the colour layer shown as is (1 texture), same run | {r['colour_ms']:.1f} | {r['colour_ms'] / budget:.2f} x |
 
 Ratio eRTI / reference: {r['ratio']:.2f}; eRTI 90th percentile {r['p90_ms']:.1f} ms. This is CPU
-rendering (SwiftShader); any GPU is one to two orders of magnitude faster."""
+rendering (SwiftShader): no GPU was available to measure."""
         typer.echo(text)
         if write:
             _write_section(text, benchmarks)
