@@ -261,3 +261,14 @@ def test_viewer_link_opens_in_a_browser(sqlite_service):
 def test_end_to_end_postgres(tmp_path, campaign_dir, pg_database):
     with LiveServer(_settings(tmp_path, pg_database, processes=False)) as server:
         run_through_http(server.url, server.port, campaign_dir)
+
+
+def test_serve_demo_flow_prints_a_working_viewer_link(sqlite_service):
+    """What ``tessera serve --demo`` runs once the service is up: its link opens the viewer."""
+    from api.demo import run_demo
+
+    server, _ = sqlite_service
+    link = run_demo(server.url, ADMIN, timeout=300, tile_size=96)
+    assert link.startswith(server.url + PREFIX + "/results/") and "/viewer/?token=" in link
+    page = httpx.get(link, timeout=30)
+    assert page.status_code == 200 and "viewer.js" in page.text

@@ -45,6 +45,8 @@ def register(app: typer.Typer) -> None:
                                      help="LocalCluster with worker threads instead of processes."),
         cors_origin: list[str] = typer.Option([], "--cors-origin", help="Origin allowed by CORS (repeat)."),
         log_level: str = typer.Option("info", "--log-level", help="uvicorn log level."),
+        demo: bool = typer.Option(False, "--demo", help="Once up, run a small simulated campaign through the "
+                                                        "service and print its viewer link."),
     ) -> None:
         """Start the service: upload capture sets, run campaigns on dask, fetch IIIF results and the viewer.
 
@@ -76,4 +78,33 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"tessera service on http://{shown}:{port}{settings.api_prefix} (docs: http://{shown}:{port}/docs)")
         typer.echo(f"data in {data_dir}; database {settings.sqlalchemy_url.split('@')[-1]}")
         typer.echo("admin key: " + (f"in {key_file}" if key_file else "from TESSERA_ADMIN_KEY"))
+        if demo:
+            _start_demo(f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}", key)
         uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, timeout_graceful_shutdown=20)
+
+
+def _start_demo(url: str, admin_key: str) -> None:
+    """A thread that waits for the service, runs :func:`api.demo.run_demo` and prints the viewer link."""
+    import threading
+    import time
+
+    import httpx
+
+    def go() -> None:
+        from api.demo import run_demo
+
+        for _ in range(300):
+            try:
+                if httpx.get(f"{url}/api/v1/health", timeout=2).json().get("jobs") == "running":
+                    break
+            except (httpx.HTTPError, ValueError):
+                pass
+            time.sleep(0.5)
+        try:
+            link = run_demo(url, admin_key)
+        except Exception as exc:  # the service stays up; say what went wrong
+            typer.echo(f"demo failed: {type(exc).__name__}: {exc}", err=True)
+            return
+        typer.echo(f"demo ready: open the viewer at {link}")
+
+    threading.Thread(target=go, name="tessera-demo", daemon=True).start()
