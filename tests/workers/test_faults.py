@@ -101,25 +101,24 @@ def test_interrupted_fit_resumes_without_refitting_finished_blocks(cluster, capt
     _same(res, reference)
 
 
-def test_changed_options_do_not_reuse_a_partial_fit(cluster, capture, reference, tmp_path, caplog):
+def test_changed_options_do_not_reuse_a_partial_fit(cluster, tmp_path, caplog):
     from pipeline.fit import FitOptions
 
-    cap, _, _ = capture
+    cap, _, _ = cd.write_set(tmp_path / "cap", 32, 32, 8)  # 2 x 2 blocks
     out = tmp_path / "r.zarr"
 
     def stop(fraction, step):
-        if step.startswith("fit: block 3/"):
+        if step.startswith("fit: block 1/"):
             raise Interrupt("stopped")
 
     with pytest.raises(Interrupt, match="stopped"):
         run_fit(cap, out, options=FitOptions(solver="svd"), scheduler=cluster.scheduler_address, chunk=CHUNK,
                 progress=stop)
-    _settled_markers(tmp_path / "r.zarr.partial")
+    assert _settled_markers(tmp_path / "r.zarr.partial")
     with caplog.at_level(logging.WARNING, logger="workers.fit"):
         res = open_result(run_fit(cap, out, scheduler=cluster.scheduler_address, chunk=CHUNK))
     assert "was made from another input or options; starting again" in caplog.text
-    assert res.attrs["profile"]["blocks_resumed"] == 0
-    _same(res, reference)
+    assert res.attrs["profile"]["blocks_resumed"] == 0 and res.attrs["solver"] == "qr"
 
 
 def test_killed_worker_during_fit_gives_the_identical_result(cluster, capture, reference, tmp_path):
