@@ -580,6 +580,10 @@ def highlight_normal(
     cos_t = 1.0 / np.linalg.norm(b_vec)
     axis = b_vec * cos_t
     theta = float(np.arccos(np.clip(cos_t, -1.0, 1.0)))
+    if not (np.isfinite(theta) and 1e-6 < theta < np.pi / 2):
+        raise CalibrationError(
+            f"sphere ({sphere.cx:.1f}, {sphere.cy:.1f}) r={sphere.r:.1f}: its outline is not a cone from the "
+            f"camera with focal length {f:g} px; check --focal-length and the sphere")
     centre = axis / np.sin(theta)
     dh = ray(hx, hy)
     b = float(dh @ centre)

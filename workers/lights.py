@@ -270,7 +270,11 @@ def run_lights(
             local = L.Sphere(refined.cx, refined.cy, refined.r, ellipse=refined.ellipse,
                              rim_rms=refined.rim_rms, rim_points=refined.rim_points, height=s.height)
         # the perspective model needs full-image coordinates: highlight_normal gets them back
-        full = L.Sphere(local.cx + x0, local.cy + y0, local.r, ellipse=local.ellipse,
+        ellipse = None
+        if local.ellipse is not None:  # into full-image coordinates, as the circle
+            ex, ey, ea, eb, eang = local.ellipse
+            ellipse = (ex + x0, ey + y0, ea, eb, eang)
+        full = L.Sphere(local.cx + x0, local.cy + y0, local.r, ellipse=ellipse,
                         rim_rms=local.rim_rms, rim_points=local.rim_points, height=s.height)
         try:
             res = _directions_in_crop(crop, local, full, med, src.names, focal_length, (h, w), skip_unlit)
@@ -305,6 +309,9 @@ def run_lights(
         wts = np.stack([np.where(m.found, np.maximum(m.confidence, 1e-3), 0) for m in per_sphere])
         directions = L._unit(np.einsum("sn,snk->nk", wts, np.stack([m.directions for m in per_sphere])))
     directions[~kept] = L.VIEWER
+    if not np.all(np.isfinite(directions)) or (positions is not None and not np.all(np.isfinite(positions))):
+        raise CalibrationError(f"{src.root}: the calibration gave non-finite directions; check the spheres "
+                               "and --focal-length (nothing was written)")
     names = [n for n, k in zip(src.names, kept) if k]
 
     # 5. write: the .lp, the report, capture.json

@@ -186,3 +186,62 @@ def test_saturated_sphere_refused_naming_the_image(tmp_path, run_cli, dome_sim):
     assert code == 2
     assert f"{name}: the sphere at (90, 128) is saturated over 100% of its disc; lower the exposure" in stderr
     assert not out.exists()
+
+
+def _perspective_capture(folder, lights, *, f=500.0, shape=(320, 400), centre=(120.0, -60.0, -500.0), radius=60.0):
+    """A black glossy sphere seen by a pinhole camera (the simulator is orthographic).
+
+    Ray-traced at 3 x 3 samples per pixel: camera at the origin looking down -z, principal point
+    at the image centre; the sphere Lambertian 0.02 plus a Blinn lobe exponent 3000, over a grey
+    matte plane. Only what the perspective test needs.
+    """
+    from pipeline.io.capture import write_capture
+
+    h, w = shape
+    ss = 3
+    off = (np.arange(ss) + 0.5) / ss - 0.5
+    cols = (np.arange(w)[:, None] + off[None, :]).ravel()
+    rows = (np.arange(h)[:, None] + off[None, :]).ravel()
+    xx, yy = np.meshgrid(cols - (w - 1) / 2, (h - 1) / 2 - rows)
+    d = np.stack([xx, yy, -np.full_like(xx, f)], axis=-1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    c = np.asarray(centre)
+    b = d @ c
+    disc = b * b - (c @ c - radius**2)
+    hit = disc > 0
+    t = b - np.sqrt(np.where(hit, disc, 0))
+    n = (t[..., None] * d - c) / radius
+    v = -d
+    images = []
+    for l in lights:
+        hv = l + v
+        hv /= np.linalg.norm(hv, axis=-1, keepdims=True)
+        ndh = np.clip(np.sum(n * hv, axis=-1), 0, 1)
+        sphere = 0.02 * np.clip(n @ l, 0, None) + 1.0 * ndh**3000
+        value = np.where(hit, sphere, 0.5 * l[2])
+        value = value.reshape(h, ss, w, ss).mean(axis=(1, 3))
+        images.append(np.repeat((np.clip(value, 0, 1) * 60000).astype(np.uint16)[..., None], 3, axis=2))
+    write_capture(folder, images, lights)
+    (folder / "lights.lp").unlink()
+    return folder
+
+
+def test_perspective_with_focal_length(tmp_path, run_cli):
+    rng = np.random.default_rng(3)
+    az, el = rng.uniform(0, 2 * np.pi, 12), np.radians(rng.uniform(25, 80, 12))
+    lights = np.column_stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    cap = _perspective_capture(tmp_path / "cap", lights)
+    errs = {}
+    for label, extra in (("perspective", ["--focal-length", "500"]), ("orthographic", [])):
+        out = tmp_path / label / "lights.lp"
+        code, _, stderr = run_cli("lights", cap, "--out", out, *extra)
+        assert code == 0, stderr
+        errs[label] = angular_error(read_lp(out).lights, lights)
+    for label, e in errs.items():  # after the runs: run_cli takes what is printed before it returns
+        print(f"{label}: median {np.median(e):.2f} deg, max {e.max():.2f} deg")
+    # the sphere found automatically, its outline an ellipse (15 deg off-axis): 1 deg median as
+    # the issue's found-sphere threshold; the orthographic model is clearly worse on the same images
+    assert np.median(errs["perspective"]) <= 1.0
+    assert np.median(errs["orthographic"]) > 2 * np.median(errs["perspective"])
+    report = json.loads((tmp_path / "perspective" / "lights.json").read_text())
+    assert report["model"] == "perspective" and report["focal_length_source"] == "option"
