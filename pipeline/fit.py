@@ -385,7 +385,9 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
 
     raw = stack.reshape(N, P, ch)
     m, mx, fin = _channel_stats(raw, dt)  # (N, P) each
-    L = np.ascontiguousarray((m / dt(scale)).T)  # (P, N)
+    m /= dt(scale)
+    L = np.ascontiguousarray(m.T)  # (P, N)
+    del m
     fin = np.ascontiguousarray(fin.T)
     sat = np.ascontiguousarray((mx >= opts.saturation_ceiling * full).T) & fin
     shadow = (L < dt(opts.shadow_floor)) & fin
@@ -422,7 +424,8 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
     setbit(res.regularised, "regularised")
     setbit(res.not_converged, "lts_not_converged")
 
-    resid = predict(A, coef) - L
+    resid = predict(A, coef)
+    resid -= L
     gw = fin & ~shadow
     gw = np.where(few[:, None], fin, gw)
     g2, g3 = gloss(resid, gw)

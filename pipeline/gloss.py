@@ -39,9 +39,9 @@ def gloss(residual: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.nda
     else:
         r = np.where(valid, r, r.dtype.type(0))
         den = np.maximum(valid.sum(axis=1), 1).astype(r.dtype)
-    r2 = r * r
-    g2 = r2.sum(axis=1) / den
-    g3 = (r2 * r).sum(axis=1) / den
+    # row-wise sums of r^2 and |r|^3 without (pixel, light) temporaries
+    g2 = np.einsum("ij,ij->i", r, r) / den
+    g3 = np.einsum("ij,ij,ij->i", r, r, r) / den
     return g2, g3
 
 
@@ -64,10 +64,10 @@ def mean_variance(L: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.nd
     if valid is None or valid.all():
         mean = L.mean(axis=1)
         d = L - mean[:, None]
-        return mean, (d * d).mean(axis=1)
+        return mean, np.einsum("ij,ij->i", d, d) / L.dtype.type(max(L.shape[1], 1))
     n = np.maximum(valid.sum(axis=1), 1).astype(L.dtype)
     Lv = np.where(valid, L, 0.0)
     mean = Lv.sum(axis=1) / n
-    d = np.where(valid, L - mean[:, None], 0.0)
-    var = (d * d).sum(axis=1) / n
+    d = np.where(valid, L - mean[:, None], L.dtype.type(0))
+    var = np.einsum("ij,ij->i", d, d) / n
     return mean, var

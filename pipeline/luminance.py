@@ -142,10 +142,14 @@ def colour(
     cols = np.arange(p)
     idx = imax
     if glossy is not None and np.any(glossy):
-        target = gamma * Lv[imax, cols]
-        dist = np.where(valid, np.abs(L - target[None, :]), np.inf)
-        igam = np.argmin(dist, axis=0)
-        idx = np.where(glossy, igam, imax)
+        g = np.flatnonzero(glossy)
+        target = gamma * Lv[imax[g], g]
+        del Lv
+        dist = L[:, g] - target[None, :]
+        np.abs(dist, out=dist)
+        dist[~valid[:, g]] = np.inf
+        idx = imax.copy()
+        idx[g] = np.argmin(dist, axis=0)
     a = values[idx, cols, :].astype(dtype)  # (pixel, channel)
     m = a.mean(axis=1)
     ok = np.isfinite(m) & (m > 0)
