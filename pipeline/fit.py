@@ -71,6 +71,9 @@ FLAG_BITS = {
 LAYERS = ("coefficients", "rgb", "g2", "g3", "mean", "variance", "normals", "flags")
 
 NORMALS = ("ps", "ptm")
+#: Pixels per band when lights are per pixel (a (band, N, K) float64 design matrix is ~150 MB
+#: for N = 48, K = 6 at 65536 pixels).
+_NEAR_SLICE = 65536
 ENCODINGS = ("srgb", "linear")
 DTYPES = {"float32": np.float32, "float64": np.float64}
 
@@ -378,6 +381,15 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
     N, R, C, ch = stack.shape
     P = R * C
     K = _min_lights(opts, N)
+    if lights.ndim == 4 and P > _NEAR_SLICE and R > 1:
+        # per-pixel lights: A is (pixel, light, K); fit bands of rows to bound its memory
+        # (every pixel's result is independent of the others, so this changes nothing)
+        step = max(1, _NEAR_SLICE // C)
+        parts = [
+            fit_block(stack[:, r : r + step], lights[:, r : r + step], scale=scale, options=opts)
+            for r in range(0, R, step)
+        ]
+        return {k: np.concatenate([q[k] for q in parts], axis=-2) for k in parts[0]}
     basis = get_basis(opts.basis)
     dt = opts.float_dtype
     cond = opts.conditioning

@@ -686,12 +686,16 @@ def _elemental_subsets(A: np.ndarray, opts: LTSOptions, cond: Conditioning, cons
     rng = np.random.default_rng(opts.seed)
     subsets = []
     tries = 0
-    Aref = A if A.ndim == 2 else A[0]
     want = opts.n_starts(K)
     while len(subsets) < want and tries < 20 * max(want, 1):
         tries += 1
         S = np.sort(rng.choice(N, size=K, replace=False))
-        rep = condition_report(np.asarray(Aref[S], dtype=np.float64), conditioning=cond, constant=constant)
+        if A.ndim == 3:
+            # per-pixel A: no shared matrix to check, and the subsets must not depend on the
+            # block's pixels (blocks = whole image); a degenerate start simply loses
+            subsets.append(S)
+            continue
+        rep = condition_report(np.asarray(A[S], dtype=np.float64), conditioning=cond, constant=constant)
         if rep["condition_conditioned"] < 1e3:
             subsets.append(S)
     return subsets

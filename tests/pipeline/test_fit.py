@@ -197,3 +197,25 @@ def test_condition_info_reports_condition_rank_and_flags(lamb):
     dup = np.repeat(dome_lights(4), 3, axis=0)
     bad = condition_info(dup)
     assert bad["effective_rank"] < 6
+
+
+def test_near_lights_bands_give_the_same_layers(lamb, monkeypatch):
+    import pipeline.fit as F
+
+    _, _, normals = lamb
+    H, W = SHAPE
+    pos = np.concatenate([dome_lights(30)[:, :2] * 400, np.full((30, 1), 300.0)], 1)
+    X = np.arange(W) - (W - 1) / 2
+    Y = (H - 1) / 2 - np.arange(H)
+    P = np.stack(np.broadcast_arrays(X[None, :], Y[:, None], np.zeros((H, W))), -1)
+    d = pos[:, None, None, :] - P[None]
+    l = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    stack = (np.einsum("nrck,rck->nrc", l, normals).clip(0)[..., None] * np.full(3, 0.5) * 60000).astype(np.uint16)
+    for solver in ("qr", "lts"):
+        o = FitOptions(encoding="linear", solver=solver, lts_starts=8)
+        ref = fit_block(stack, l, scale=30000.0, options=o)
+        monkeypatch.setattr(F, "_NEAR_SLICE", 100)  # bands of 2 rows
+        got = fit_block(stack, l, scale=30000.0, options=o)
+        monkeypatch.undo()
+        for k in ref:
+            assert_allclose(got[k], ref[k], atol=1e-6, rtol=0, err_msg=f"{solver} {k}")
