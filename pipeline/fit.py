@@ -97,9 +97,13 @@ class FitOptions:
         Glossy pixels take their colour from the image with ``L`` nearest ``gamma * max L``.
     shadow_floor : float
         Samples with ``L`` below it are shadowed (masked from the fit, PS normals and gloss).
+        Default 0 (off): on the simulated mosaic with cast shadows, a floor of 0.01 lowered the
+        held-out matte PSNR from 32.40 to 31.97 dB (held-out photos have shadows too).
     saturation_ceiling : float
         Samples with a channel at or above ``saturation_ceiling * full_range`` are saturated
-        (masked from the fit and PS normals, kept for gloss).
+        (masked from the fit and PS normals, kept for gloss). Measured: held-out PSNR 22.03 dB
+        against 22.01 dB unmasked on icon-handheld (every sixth light held out), 29.82 against
+        29.81 dB on the mosaic with the saturation effect.
     full_range : float or None
         Full scale of the input values; None: the integer dtype's maximum, 1.0 for floats.
     min_valid : int or None
