@@ -15,21 +15,19 @@ from pipeline import lights as L
 from pipeline.errors import CalibrationError, ParameterError
 from pipeline.simulate import load_scene, render
 
+from . import calib_scenes
+
 
 @pytest.fixture(scope="module")
 def dome():
     """The dome-sphere preset (48 LEDs, sphere r = 70 px at (90, 128)) with sensor noise."""
-    sim = render(load_scene("dome-sphere", {"effects": {"noise": {}}}))
-    med = np.median(sim.images, axis=0)
-    return sim, med
+    return calib_scenes.dome_sphere()
 
 
 @pytest.fixture(scope="module")
 def freehand():
     """Free hand, 40 near lights at 1250 px (+-10%), two spheres r = 40 px, with noise."""
-    sim = render(load_scene("freehand-two-spheres", {"effects": {"noise": {}}}))
-    med = np.median(sim.images, axis=0)
-    return sim, med
+    return calib_scenes.freehand()
 
 
 def test_sphere_given_dome_accuracy(dome):

@@ -15,13 +15,13 @@ from pipeline.fit import FitOptions, fit_block
 from pipeline.luminance import global_scale
 from pipeline.quality import psnr
 from pipeline.render import RenderParams, relight
-from pipeline.simulate import load_scene, render
+
+from . import calib_scenes
 
 
 @pytest.fixture(scope="module")
 def freehand():
-    sim = render(load_scene("freehand-two-spheres", {"effects": {"noise": {}}}))
-    return sim, np.median(sim.images, axis=0)
+    return calib_scenes.freehand()
 
 
 def _psnr(observed, rendered, mask):

@@ -7,14 +7,15 @@ import pytest
 
 from pipeline import lights as L
 from pipeline.errors import CalibrationError, ParameterError
-from pipeline.simulate import load_scene, render
+
+from . import calib_scenes
 
 SPHERE = 12  # the simulator's material id of the calibration sphere (truth.json)
 
 
 @pytest.fixture(scope="module")
 def dome():
-    sim = render(load_scene("dome-sphere", {"effects": {"noise": {}}}))
+    sim, _ = calib_scenes.dome_sphere()
     assert sim.info["materials"][str(SPHERE)] == "sphere"
     return sim, sim.truth["materials"] != SPHERE
 
@@ -45,7 +46,7 @@ def test_one_anchor_refused(dome):
 
 
 def test_freehand_falloff_cue():
-    sim = render(load_scene("freehand-two-spheres", {"effects": {"noise": {}}}))
+    sim, _ = calib_scenes.freehand()
     true = L._unit(sim.truth["light_positions"])  # the direction from the image centre
     est = L.estimate_directions(sim.images, mask=sim.truth["materials"] != SPHERE)
     err = L.angular_error(est.directions, true)

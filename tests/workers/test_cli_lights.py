@@ -12,11 +12,12 @@ from pipeline.io.capture import CaptureMeta
 from pipeline.io.lp import read_lp
 from pipeline.lights import angular_error
 from pipeline.simulate import load_scene, render, write_simulation
+from tests.pipeline import calib_scenes
 
 
 @pytest.fixture(scope="module")
 def dome_sim():
-    return render(load_scene("dome-sphere", {"effects": {"noise": {}}}))
+    return calib_scenes.dome_sphere()[0]
 
 
 def _photos_only(sim, folder, *, keep_spheres=False):
@@ -51,11 +52,20 @@ def test_lights_finds_sphere_and_writes_lp(tmp_path, run_cli, dome_sim):
     assert meta.source == "dome:broncolor-48"  # the capture's own fields are kept
 
 
-@pytest.mark.parametrize("form", [("90", "128", "70"), ("90 128 70",), ("90,128,70",)])
-def test_lights_sphere_option(tmp_path, run_cli, dome_sim, form):
+def test_sphere_option_forms():
+    from pathlib import Path
+
+    from workers.cli.lights import _split_args
+
+    # click gives the first number to --sphere and the other two to the positionals, in order
+    assert _split_args(["cap", "128", "70", "30", "20"], ["90", "10"]) == (Path("cap"), [(90, 128, 70), (10, 30, 20)])
+    assert _split_args(["cap"], ["90 128 70", "1,2,3"]) == (Path("cap"), [(90, 128, 70), (1, 2, 3)])
+
+
+def test_lights_sphere_option(tmp_path, run_cli, dome_sim):
     cap = _photos_only(dome_sim, tmp_path / "cap")
     out = tmp_path / "lights.lp"
-    code, stdout, stderr = run_cli("lights", cap, "--out", out, "--sphere", *form)
+    code, stdout, stderr = run_cli("lights", cap, "--out", out, "--sphere", "90", "128", "70")
     assert code == 0, stderr
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["sphere_source"] == "given"
@@ -101,7 +111,7 @@ def test_unlit_image_refused_or_skipped(tmp_path, run_cli, dome_sim):
 
 
 def test_near_lights_positions_written(tmp_path, run_cli):
-    sim = render(load_scene("freehand-two-spheres", {"effects": {"noise": {}}}))
+    sim = calib_scenes.freehand()[0]
     cap = _photos_only(sim, tmp_path / "cap", keep_spheres=True)
     out = cap / "lights.lp"  # into the capture folder: it becomes a complete capture set
     code, stdout, stderr = run_cli("lights", cap, "--out", out)
