@@ -251,7 +251,8 @@ def _median(runs: list[dict], key: str) -> float:
     return statistics.median(r[key] for r in runs)
 
 
-def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: int, out_json: dict) -> dict:
+def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: int, out_json: dict,
+               fit_repeats: int = 1, extras: bool = True) -> dict:
     cap = make_set(workdir / f"set{size}", size, n_lights)
     files = sorted(cap.glob("*.tif"))
     nbytes = sum(f.stat().st_size for f in files)
@@ -274,17 +275,18 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
         row["ref_note"] = f"skipped: needs ~{need / 1e9:.1f} GB free"
     fit_out = workdir / f"fit{size}.zarr"
     runs = []
-    for _ in range(repeats):
+    for _ in range(fit_repeats):
         shutil.rmtree(fit_out, ignore_errors=True)
         runs.append(run_measured(tessera + ["fit", str(cap), "--out", str(fit_out), "--chunk", str(chunk),
                                             "--overwrite"]))
     row["fit_s"] = _median(runs, "wall")
     row["fit_peak"] = _median(runs, "peak")
     mach_out = workdir / f"mach{size}.zarr"
-    runs = [run_measured([py, "-m", "workers.bench.scale", "machinery", str(cap), str(mach_out), str(chunk)])
-            for _ in range(repeats)]
-    row["mach_s"] = _median(runs, "wall")
-    row["mach_peak"] = _median(runs, "peak")
+    if extras:
+        runs = [run_measured([py, "-m", "workers.bench.scale", "machinery", str(cap), str(mach_out), str(chunk)])
+                for _ in range(fit_repeats)]
+        row["mach_s"] = _median(runs, "wall")
+        row["mach_peak"] = _median(runs, "peak")
     try:
         import zarr
 
@@ -293,7 +295,7 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
         row["fit_profile"] = {"error": str(exc)}
     ing_out = workdir / f"ingest{size}.zarr"
     runs = []
-    for _ in range(repeats):
+    for _ in range(fit_repeats):
         shutil.rmtree(ing_out, ignore_errors=True)
         shutil.rmtree(ing_out.with_name(ing_out.name + ".partial"), ignore_errors=True)
         runs.append(run_measured(tessera + ["ingest", str(cap), "--out", str(ing_out), "--chunk", str(chunk)]))
@@ -301,12 +303,12 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
     row["ingest_peak"] = _median(runs, "peak")
     row["ingest_bytes"] = sum(p.stat().st_size for p in ing_out.rglob("*") if p.is_file())
     fit2 = workdir / f"fitz{size}.zarr"
-    runs = []
-    for _ in range(1):  # once: the fit itself is measured above
+    if extras:  # once: the fit itself is measured above
         shutil.rmtree(fit2, ignore_errors=True)
-        runs.append(run_measured(tessera + ["fit", str(ing_out), "--out", str(fit2), "--overwrite"]))
-    row["fitz_s"] = _median(runs, "wall")
-    row["fitz_peak"] = _median(runs, "peak")
+        r = run_measured(tessera + ["fit", str(ing_out), "--out", str(fit2), "--overwrite"])
+        row["fitz_s"], row["fitz_peak"] = r["wall"], r["peak"]
+    for p in (fit2, ing_out, mach_out):  # keep the disk free for the next size
+        shutil.rmtree(p, ignore_errors=True)
     out_json[str(size)] = row
     logger.info("size %d: %s", size, {k: v for k, v in row.items() if k not in ("fit_profile", "ref_steps")})
     return row
@@ -339,8 +341,11 @@ def render_markdown(results: dict, codecs: list[dict], machine: dict, command: s
     cores = machine["cores"]
     lines = [SECTION, "", f"Command: `{command}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}).",
              "", f"Machine (same run): {cores} cores, memory copy bandwidth {machine['mem_GBps']:.1f} GB/s "
-             f"(read + write), {machine['mem_total'] / 1e9:.0f} GB RAM. Sets: 48 uncompressed 16-bit RGB TIFFs "
-             "(synthetic relief); medians of the repeats. The reference is the plain in-memory numpy fit "
+             f"(read + write), {machine['mem_total'] / 1e9:.0f} GB RAM, load average "
+             f"{machine.get('load_avg_start', (0,))[0]:.1f} at the start and {machine.get('load_avg_end', (0,))[0]:.1f} "
+             "at the end (the machine is shared). Sets: 48 uncompressed 16-bit RGB TIFFs "
+             f"(synthetic relief); reference and TIFF read: median of {machine.get('repeats', 1)} runs, the rest "
+             f"{machine.get('fit_repeats', 1)} run(s) each. The reference is the plain in-memory numpy fit "
              "(read all images, luminance, one pseudo-inverse product, G2) in its own process; "
              "`tessera fit` is the whole command (interpreter start, local dask cluster of "
              f"{cores} worker processes, luminance pass, blockwise fit, result write, classes).", "",
@@ -352,20 +357,19 @@ def render_markdown(results: dict, codecs: list[dict], machine: dict, command: s
         r = results[key]
         mp = r["size"] ** 2 / 1e6
         ratio = f"{r['fit_s'] / r['ref_s']:.2f}" if r.get("ref_s") else r.get("ref_note", "-")
-        mratio = f"{r['mach_s'] / r['ref_s']:.2f}" if r.get("ref_s") else "-"
+        mratio = f"{r['mach_s'] / r['ref_s']:.2f}" if r.get("ref_s") and r.get("mach_s") else "-"
         lines.append(
             f"| {r['size']}^2 | {r['bytes'] / 1e9:.2f} | {r['disk_MBps']:.0f} | {r['tiff_read_s']:.2f} | "
             f"{_fmt_s(r.get('ref_s'))} | {r['fit_s']:.2f} | {ratio} | {mp / r['fit_s'] / cores:.2f} | "
-            f"{r['fit_peak'] / 1e9:.2f} | {(r.get('ref_peak') or 0) / 1e9:.2f} | {r['mach_s']:.2f} | {mratio} | "
-            f"{r['mach_peak'] / 1e9:.2f} | {r['ingest_s']:.2f} | "
-            f"{r['ingest_peak'] / 1e9:.2f} | {r['fitz_s']:.2f} |")
+            f"{r['fit_peak'] / 1e9:.2f} | {(r.get('ref_peak') or 0) / 1e9:.2f} | {_fmt_s(r.get('mach_s'))} | {mratio} | "
+            f"{(r.get('mach_peak') or 0) / 1e9:.2f} | {r['ingest_s']:.2f} | "
+            f"{r['ingest_peak'] / 1e9:.2f} | {_fmt_s(r.get('fitz_s'))} |")
     sizes = sorted(results, key=int)
     if len(sizes) >= 2:
         lo, hi = results[sizes[0]], results[sizes[-1]]
         lines += ["", f"Peak memory of `tessera fit`, {hi['size']}^2 / {lo['size']}^2: "
-                      f"**{hi['fit_peak'] / lo['fit_peak']:.2f}x** (target <= 1.5x); of the chunked "
-                      f"reference-kernel run: {hi['mach_peak'] / lo['mach_peak']:.2f}x."]
-    if "2048" in results and results["2048"].get("ref_s"):
+                      f"**{hi['fit_peak'] / lo['fit_peak']:.2f}x** (target <= 1.5x)."]
+    if "2048" in results and results["2048"].get("ref_s") and results["2048"].get("mach_s"):
         r = results["2048"]
         lines += [f"`tessera fit` / reference at 2048^2: **{r['fit_s'] / r['ref_s']:.2f}x** (target <= 2x); "
                   f"the same chunked run with the reference's arithmetic as the block kernel: "
@@ -408,7 +412,11 @@ def register(bench_app) -> None:
     def scale_cmd(
         sizes: str = typer.Option("1024,2048,4096", help="Image sizes (pixels, square), comma separated."),
         lights: int = typer.Option(48, help="Images per set."),
-        repeats: int = typer.Option(3, help="Runs of each measured command (median reported)."),
+        repeats: int = typer.Option(3, help="Runs of the reference and the TIFF read (median reported)."),
+        fit_repeats: int = typer.Option(1, help="Runs of tessera fit / ingest and the chunked reference-kernel run."),
+        extras_max: int = typer.Option(2048, help="Largest size that also gets the chunked reference-kernel run "
+                                                  "and the fit from the ingested store."),
+        codec_size: int = typer.Option(1024, help="Size of the set the ingest codecs are compared on."),
         chunk: int = typer.Option(512, help="Spatial chunk of the fit and the ingest."),
         workdir: Path = typer.Option(Path("/tmp/tessera-bench-scale"), help="Where the sets and outputs go."),
         codecs: bool = typer.Option(True, "--codecs/--no-codecs", help="Also compare ingest codecs (2048^2)."),
@@ -423,16 +431,18 @@ def register(bench_app) -> None:
         from workers.cluster import default_workers
 
         machine = {"cores": default_workers(), "mem_GBps": memory_bandwidth(),
-                   "mem_total": psutil.virtual_memory().total}
+                   "mem_total": psutil.virtual_memory().total, "repeats": repeats, "fit_repeats": fit_repeats,
+                   "load_avg_start": os.getloadavg()}
         results: dict = {}
         for size in size_list:
-            bench_size(size, workdir, n_lights=lights, repeats=repeats if size < 4096 else 1, chunk=chunk,
-                       out_json=results)
+            bench_size(size, workdir, n_lights=lights, repeats=repeats, chunk=chunk, out_json=results,
+                       fit_repeats=fit_repeats, extras=size <= extras_max)
             (workdir / "results.json").write_text(json.dumps({"machine": machine, "results": results}, indent=1))
         codec_rows = []
         if codecs:
-            csize = 2048 if 2048 in size_list else size_list[0]
+            csize = codec_size if codec_size in size_list else size_list[0]
             codec_rows = [{**c, "size": csize} for c in bench_codecs(csize, workdir, chunk)]
+        machine["load_avg_end"] = os.getloadavg()
         command = "tessera bench scale " + " ".join(sys.argv[3:]) if len(sys.argv) > 3 else "tessera bench scale"
         md = render_markdown(results, codec_rows, machine, command.strip())
         (workdir / "results.json").write_text(json.dumps({"machine": machine, "results": results,
