@@ -34,7 +34,7 @@ from pipeline.lens import CameraModel, undistort, undistort_maps
 
 log = logging.getLogger(__name__)
 
-DETECT_PIXELS = 4_000_000
+DETECT_PIXELS = 1_000_000
 """The median image for sphere detection is decimated to about this many pixels."""
 
 NEAR_RATIO = 40.0

@@ -255,3 +255,17 @@ def test_perspective_with_focal_length(tmp_path, run_cli):
     assert np.median(errs["orthographic"]) > 2 * np.median(errs["perspective"])
     report = json.loads((tmp_path / "perspective" / "lights.json").read_text())
     assert report["model"] == "perspective" and report["focal_length_source"] == "option"
+
+
+def test_large_images_detect_on_a_decimated_median(tmp_path, run_cli, dome_sim, monkeypatch):
+    """Big images: the sphere is found on a subsampled median, refined at full resolution."""
+    import workers.lights
+
+    monkeypatch.setattr(workers.lights, "DETECT_PIXELS", 10_000)  # 256 x 320 -> every 3rd pixel
+    cap = _photos_only(dome_sim, tmp_path / "cap")
+    out = tmp_path / "lights.lp"
+    code, _, stderr = run_cli("lights", cap, "--out", out)
+    assert code == 0, stderr
+    sphere = json.loads(out.with_suffix(".json").read_text())["spheres"][0]
+    np.testing.assert_allclose([sphere["cx"], sphere["cy"], sphere["r"]], [90, 128, 70], atol=0.3)
+    assert np.median(angular_error(read_lp(out).lights, dome_sim.true_lights)) <= 1.0
