@@ -168,3 +168,21 @@ def test_bad_parameters_are_named():
     assert relight(no_normals, [0, 0, 1], RenderParams(mode="ptm")).shape == (3, H, W)
     with pytest.raises(ParameterError, match="does not match the block"):
         relight(layers, np.zeros((4, 4, 3)) + [0, 0, 1])
+
+
+@pytest.mark.parametrize("basis, k", [("hsh3", 9), ("drew", 6), ("hsh2", 4)])
+def test_other_bases_render_their_own_terms(basis, k):
+    # the matte term is the basis evaluated at the light, dotted with the coefficients, term by
+    # term in the basis' order (pipeline.bases); a per-pixel light field gives the same per pixel
+    from pipeline.bases import design_matrix
+
+    rng = np.random.default_rng(6)
+    coef = rng.normal(0.2, 0.1, size=(k, 5, 7))
+    layers = {"coefficients": coef, "rgb": np.ones((3, 5, 7))}
+    s = _unit([0.2, -0.3, 0.9])
+    row = design_matrix(s[None], basis)[0]
+    expected = np.maximum(np.tensordot(row, coef, axes=(0, 0)), 0)
+    out = relight(layers, s, RenderParams(mode="ptm", basis=basis))
+    assert_allclose(out[1], expected, rtol=1e-6, atol=1e-7)
+    field = np.broadcast_to(s, (5, 7, 3))
+    assert_allclose(relight(layers, field, RenderParams(mode="ptm", basis=basis)), out, rtol=1e-6)
