@@ -20,6 +20,7 @@ pytestmark = pytest.mark.browser
 H, W = SIZE
 # lights within 14 degrees of the camera axis: a tessera tilted by up to 6 degrees (the preset) mirrors
 # one of them towards the camera, while a matte stone's cosine changes by 3 % at most
+WIDE = [(0.6 * np.cos(a), 0.6 * np.sin(a)) for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
 NEAR_AXIS = [(r * np.cos(a + r * 9), r * np.sin(a + r * 9)) for r in (0.1, 0.2)
              for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
 
@@ -289,3 +290,50 @@ def test_deep_zoom_fetches_the_level_it_needs(open_page):
     loaded = len({u for u in requested if "/default." in u})
     # at most the cap, plus what one view draws (<= 4 tiles x 5 layers) and the top level (5 layers)
     assert cached <= 12 + 20 + 5 and loaded > cached
+
+
+def test_real_icon_capture_gilding_lights_up(browser, shared_data, tmp_path, artifacts_dir):
+    """The real hand-held icon (72 JPEGs), fitted at half resolution, exported and relit: the gilding
+    changes more than the paint when the light circles at 37 degrees from the axis."""
+    from pipeline.fit import FitOptions, fit_stack
+    from pipeline.io.capture import open_capture
+    from pipeline.io.export_iiif import export_iiif
+    from pipeline.io.result import open_result, write_result
+    from tests.viewer.conftest import ViewerPage
+    from workers.bench.viewer import static_server
+
+    cs = open_capture(shared_data / "icon-handheld")
+    stack = cs.load()[:, ::2, ::2]  # 198 x 201: the test stays fast
+    layers, info = fit_stack(stack, cs.lights, options=FitOptions(encoding=cs.encoding), return_info=True)
+    attrs = {"lights": cs.lights.tolist(), "basis": "ptm", "terms": list(info["terms"]),
+             "luminance_scale": float(info["scale"]), "bit_depth": cs.bit_depth, "encoding": cs.encoding,
+             "thresholds": [float(t) for t in info["thresholds"]], "flag_bits": dict(info["flag_bits"])}
+    res = open_result(write_result(tmp_path / "icon.zarr", layers, attrs))
+    folder = export_iiif(res, tmp_path / "out", tile_size=128)
+    h, w = stack.shape[1:3]
+    g2 = res.read("g2")
+    shiny, matte = g2 >= np.quantile(g2, 0.9), g2 <= np.quantile(g2, 0.5)
+    with static_server(folder) as url:
+        page = browser.new_page(viewport={"width": 2 * w, "height": 2 * h}, device_scale_factor=1)
+        try:
+            v = ViewerPage(page, f"{url}index.html?panel=0", (h, w))
+            changes = {}
+            for layer in ("erti", "ptm"):
+                v.set(layer=layer)
+                frames, shots = [], []
+                for lu, lv in WIDE:
+                    v.set(lu=float(lu), lv=float(lv))
+                    shots.append(v.canvas())
+                    frames.append(v.in_image(shots[-1]).mean(axis=-1))
+                changes[layer] = np.ptp(np.stack(frames), axis=0)
+                if layer == "erti":
+                    gap = np.full((shots[0].shape[0], 8, 3), 255, np.uint8)
+                    _save(artifacts_dir, "icon", np.concatenate([shots[0], gap, shots[2], gap, shots[5]], axis=1))
+        finally:
+            page.close()
+    ratio = {k: c[shiny].mean() / c[matte].mean() for k, c in changes.items()}
+    # measured: the glossiest tenth (G2, mostly the gilded halo) changes by 107 gray levels over the
+    # circle, the matte half by 64 (ratio 1.66); the plain PTM already shows part of it (1.41) and the
+    # gloss term adds the rest. Real gilding is far less of a mirror than the simulated gold.
+    assert ratio["erti"] > 1.4
+    assert ratio["erti"] > ratio["ptm"] + 0.1
