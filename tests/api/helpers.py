@@ -6,7 +6,6 @@ import hashlib
 import io
 import os
 import socket
-import threading
 import time
 import zipfile
 from pathlib import Path

@@ -179,7 +179,8 @@ def test_restarted_service_reattaches_to_jobs_on_an_external_scheduler(settings,
     """With --scheduler, a job keeps running on the cluster while the service restarts: same attempt."""
     from distributed import LocalCluster
 
-    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                      dashboard_address="127.0.0.1:0") as cluster:
         s = settings.model_copy(update={"run_jobs": True, "scheduler": cluster.scheduler_address,
                                         "job_function": "tests.api.jobfuncs:quick", "job_poll_seconds": 0.05,
                                         "job_lease_seconds": 3.0})

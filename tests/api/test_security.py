@@ -9,7 +9,6 @@ import re
 import tarfile
 
 import pytest
-from fastapi.routing import APIRoute
 
 from tests.api.helpers import (
     ADMIN,
