@@ -86,7 +86,8 @@ def test_reads_the_coarsest_level_with_enough_resolution():
     full = r.render(0, 0, 512, 256, 128, 64)  # a quarter of the resolution: level 2, as it is
     assert res.reads == [("mean", 2)] and full.shape == (64, 128)
     hi = mean[2].max()
-    np.testing.assert_allclose(full, np.rint(255 * mean[2] / hi), atol=1)  # the layer's one mapping
+    # one mapping for the whole layer (range from the coarsest level); atol 1 = one 8-bit rounding step
+    np.testing.assert_allclose(full, np.rint(255 * mean[2] / hi), atol=1)
     res.reads.clear()
     tile = r.render(256, 128, 256, 128, 128, 64)  # half resolution of the bottom-right quarter: level 1
     assert res.reads == [("mean", 1)]
