@@ -57,7 +57,8 @@ def downsample_block(block: np.ndarray, method: str = "mean") -> np.ndarray:
     d = block[..., 1::2, 1::2]
     if method == "or":
         return a | b | c | d
-    out = (a.astype(np.float64) + b + c + d) / 4.0
+    work = np.float32 if block.dtype in (np.float32, np.float16) else np.float64  # float32 kept: half the memory
+    out = (a.astype(work) + b + c + d) * work(0.25)
     if method == "normals":
         norm = np.sqrt((out ** 2).sum(axis=-3, keepdims=True))
         out = np.where(norm > 0, out / np.where(norm > 0, norm, 1.0), np.array([0, 0, 1.0]).reshape(3, 1, 1))

@@ -389,8 +389,8 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
     report(0.45, "gains")
 
     # 4. blend and write
-    tmp_root = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent if out.parent.exists() else None))
     out.parent.mkdir(parents=True, exist_ok=True)
+    tmp_root = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))  # a sibling: rename is atomic
     try:
         import zarr
 

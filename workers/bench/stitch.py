@@ -95,7 +95,7 @@ def make_campaign(folder: Path, rows: int, cols: int, *, seed: int = 3) -> dict:
     return {"paths": paths, "transforms": transforms, "hints": hints}
 
 
-def _errors(result: Path, truth_transforms) -> dict:
+def _errors(result: Path, truth_transforms, lights=LIGHTS) -> dict:
     """Registration error (largest tile-corner displacement, rotation) vs the truth, and how well
     the harmonised overlaps agree (largest |median ratio - 1| over pairs, at three lights)."""
     from pipeline.io.result import open_result
@@ -116,6 +116,9 @@ def _errors(result: Path, truth_transforms) -> dict:
         g = align @ f
         px = max(px, float(np.hypot(*((g @ corners)[:2] - (truth[k] @ corners)[:2])).max()))
         deg = max(deg, abs((transform_angle(g) - transform_angle(truth[k]) + 180) % 360 - 180))
+    from workers.campaign import _outside, tile_spheres
+
+    spheres = [tile_spheres(open_result(t["result"])) for t in tiles]
     worst = 0.0
     for p in info["pairs"]:
         if not p["accepted"]:
@@ -125,13 +128,16 @@ def _errors(result: Path, truth_transforms) -> dict:
         pts = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
         pj = np.linalg.inv(np.array(tj["transform"])) @ np.array(ti["transform"]) @ pts
         inside = (pj[0] > 3) & (pj[0] < TILE - 4) & (pj[1] > 3) & (pj[1] < TILE - 4)
+        inside &= _outside(pts[0], pts[1], spheres[p["i"]]) & _outside(pj[0], pj[1], spheres[p["j"]])
+        if inside.sum() < 16:
+            continue
         vals = []
         for t, q in ((ti, pts[:, inside]), (tj, pj[:, inside])):
             coef = open_result(t["result"]).array("coefficients")
             x0, y0 = int(q[0].min()), int(q[1].min())
             win = coef[:, y0:int(q[1].max()) + 2, x0:int(q[0].max()) + 2]
             c = np.stack([ndimage.map_coordinates(pl, [q[1] - y0, q[0] - x0], order=1) for pl in win])
-            vals.append(relight_luminance(rotate_coefficients(c[:, None], t["angle"])[:, 0] * t["factor"], LIGHTS))
+            vals.append(relight_luminance(rotate_coefficients(c[:, None], t["angle"])[:, 0] * t["factor"], lights))
         worst = max(worst, float(np.abs(np.median(vals[0] / vals[1], axis=1) - 1).max()))
     return {"px": px, "deg": deg, "overlap": worst, "placed": len(found), "unplaced": len(info["unplaced"])}
 
@@ -197,14 +203,18 @@ def bench_sim(workdir: Path, rows: int = 4, cols: int = 4, tile: int = 128) -> d
     global TILE
     saved, TILE = TILE, tile
     try:
-        errors = _errors(out, transforms)
+        # at the zenith: each tile's one-sided light cluster leaves its PTM unconstrained far from it
+        errors = _errors(out, transforms, lights=LIGHTS[:1])
     finally:
         TILE = saved
     info = res.attrs["stitch"]
     root = [t["name"] for t in info["tiles"]].index(info["root"])
     gain_err = max(abs(t["gain"] / (truth[root]["gain"] / s["gain"]) - 1)
                    for t, s in zip(info["tiles"], truth) if t["placed"])
-    return {"tiles": rows * cols, "wall": wall, "gain": gain_err, **errors}
+    gains = [t["gain"] for t in info["tiles"]]
+    after = [abs(r["ratio"] * gains[r["i"]] / gains[r["j"]] - 1) for r in info["gain_ratios"]]
+    return {"tiles": rows * cols, "wall": wall, "gain": gain_err, "pair_after": max(after) if after else 0.0,
+            **errors}
 
 
 def render_markdown(grids: list[dict], sim: dict | None, command: str, repeats: int) -> str:
@@ -228,8 +238,10 @@ def render_markdown(grids: list[dict], sim: dict | None, command: str, repeats: 
         text += [f"Simulated `ceiling` campaign (renderer: near lights, a sphere per tile, 24 lights, 10 % exposure "
                  f"spread, hints 2 px off), {sim['tiles']} tiles fitted by `run_fit` and stitched by `run_campaign`: "
                  f"{sim['placed']}/{sim['tiles']} placed, max corner error {sim['px']:.3f} px, rotation "
-                 f"{sim['deg']:.4f} deg, worst overlap disagreement {100 * sim['overlap']:.2f} %, gains within "
-                 f"{100 * sim['gain']:.2f} % of the simulator's, {sim['wall']:.0f} s end to end (fits included).", ""]
+                 f"{sim['deg']:.4f} deg; after harmonisation the worst pair's overlap (median relit luminance "
+                 f"at the zenith, spheres left out) disagrees by {100 * sim['overlap']:.2f} % and the worst gain-solve "
+                 f"residual is {100 * sim['pair_after']:.2f} %; gains within {100 * sim['gain']:.2f} % of the "
+                 f"simulator's exposures; {sim['wall']:.0f} s end to end (fits included).", ""]
     return "\n".join(text)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import shutil
 import time
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from pipeline.errors import ParameterError
 
 logger = logging.getLogger(__name__)
 
+MARKER = ".tessera-demo"
 #: the demo's scene: the `ceiling` preset made small enough to run in a couple of minutes on 2 cores
 DEMO_OVERRIDES = {"campaign": {"tiles": [3, 3], "tile_size": [160, 160]}, "lights": {"count": 24}}
 
@@ -24,8 +26,12 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
-        raise ParameterError(f"--out {out} exists and is not empty; choose a new folder or remove it")
+        if not (out / MARKER).exists():
+            raise ParameterError(f"--out {out} exists and is not an earlier demo's folder; choose a new folder "
+                                 "or remove it")
+        shutil.rmtree(out)  # an earlier demo: start again
     out.mkdir(parents=True, exist_ok=True)
+    (out / MARKER).write_text("written by `tessera demo`; the next demo into this folder replaces it\n")
     paths: dict[str, Path] = {}
     scene = load_scene("ceiling", overrides if overrides is not None else DEMO_OVERRIDES)
     campaign = write_simulation(render(scene), out / "campaign")
