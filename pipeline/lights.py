@@ -908,6 +908,8 @@ ASSUMPTIONS = (
     "the region is Lambertian (rank 3) where it is used: shadowed, clipped and glossy pixels are dropped",
     "every light has the same intensity at the surface (fixes the 3x3 ambiguity up to a rotation)",
     "the region's mean normal faces the camera (fixes the rotation's tilt)",
+    "near lights (seen as a falloff across the image) change direction little over the central "
+    "quarter of the image, which alone is then factorised",
 )
 
 
@@ -947,6 +949,19 @@ def _rotation_to_z(m: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * kx + (1 - c) * (kx @ kx)
 
 
+def _rank3_pixels(m: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Of ``keep``, the pixels a rank-3 model explains (drops gloss, interreflection): 5 passes."""
+    base = keep
+    for _ in range(5):
+        # the light-side factor from the (light x light) Gram matrix: as the SVD's, much cheaper
+        ev_g, u = np.linalg.eigh(m[:, keep] @ m[:, keep].T)
+        lh = u[:, ::-1][:, :3] * np.sqrt(np.sqrt(np.maximum(ev_g[::-1][:3], 0.0)))
+        fit = lh @ (np.linalg.pinv(lh) @ m)
+        res = np.linalg.norm(m - fit, axis=0) / np.maximum(np.linalg.norm(m, axis=0), 1e-12)
+        keep = base & (res <= 1.5 * np.median(res[keep]))  # a pixel may come back in a later pass
+    return keep
+
+
 def estimate_directions(
     stack: np.ndarray,
     *,
@@ -967,7 +982,9 @@ def estimate_directions(
     - ``anchors``: known directions of two or more images (for example two LEDs of a dome's
       layout, or two images calibrated on a sphere), by orthogonal Procrustes; or
     - the near-light falloff (no input needed): each image is brighter towards the light's foot,
-      so the gradient of ``M / (L B)`` across the image points at the light's azimuth.
+      so the gradient of its log brightness less the mean over lights points at the light's
+      azimuth (relative to the mean light's). Near lights also change direction across the image,
+      which no rank-3 model holds, so then only the central quarter of the image is factorised.
 
     Parameters
     ----------
@@ -1021,15 +1038,27 @@ def estimate_directions(
         pick = rng.choice(len(rows), max_pixels, replace=False)
         rows, cols, grey = rows[pick], cols[pick], grey[:, pick]
     m = grey  # (light, pixel)
-    keep = np.ones(m.shape[1], bool)
-    for _ in range(5):  # drop the pixels a rank-3 model does not explain (gloss, interreflection)
-        # the light-side factor from the (light x light) Gram matrix: as the SVD's, much cheaper
-        ev_g, u = np.linalg.eigh(m[:, keep] @ m[:, keep].T)
-        lh = u[:, ::-1][:, :3] * np.sqrt(np.sqrt(np.maximum(ev_g[::-1][:3], 0.0)))
-        bh_all = np.linalg.pinv(lh) @ m
-        res = np.linalg.norm(m - lh @ bh_all, axis=0) / np.maximum(np.linalg.norm(m, axis=0), 1e-12)
-        keep = res <= 1.5 * np.median(res[keep])
-    bh = bh_all[:, keep]
+    keep = _rank3_pixels(m, np.ones(m.shape[1], bool))
+    # the near-light cue: each image brightens towards its light's foot (grad log I ~ 3 P_xy / |P|^2,
+    # inverse square and incidence); the mean over lights goes out with the albedo
+    xs = cols - (w - 1) / 2.0
+    ys = (h - 1) / 2.0 - rows
+    logm = np.log(np.maximum(m[:, keep], 1e-12))
+    ratio = logm - logm.mean(axis=0)
+    g_design = np.column_stack([np.ones(int(keep.sum())), xs[keep], ys[keep]])
+    g, *_ = np.linalg.lstsq(g_design, ratio.T, rcond=None)  # (3, light)
+    grad = g[1] + 1j * g[2]
+    span = float(np.median(np.abs(grad)) * np.hypot(h, w) / 2)
+    near = span >= MIN_FALLOFF_SPAN
+    if near:
+        # near lights change direction across the image, which no rank-3 model holds: factorise
+        # the central half of the image (a quarter of its area), where they change least
+        central = keep & (np.abs(xs) <= w / 4) & (np.abs(ys) <= h / 4)
+        if central.sum() >= 500:
+            keep = _rank3_pixels(m, central)
+    ev_g, u = np.linalg.eigh(m[:, keep] @ m[:, keep].T)
+    lh = u[:, ::-1][:, :3] * np.sqrt(np.sqrt(np.maximum(ev_g[::-1][:3], 0.0)))
+    bh = np.linalg.pinv(lh) @ m[:, keep]
     # equal intensities: l_i^T Q l_i = 1, Q = A A^T
     x, y, z = lh[:, 0], lh[:, 1], lh[:, 2]
     design = np.column_stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z])
@@ -1057,17 +1086,7 @@ def estimate_directions(
         target = _unit(np.array([anchors[i] for i in idx], float))
         method = "anchors"
     else:
-        hh, ww = h, w
-        xs = cols - (ww - 1) / 2.0
-        ys = (hh - 1) / 2.0 - rows
-        ok = keep
-        logm = np.log(np.maximum(m[:, ok], 1e-12))
-        ratio = logm - logm.mean(axis=0)  # the albedo (and the mean light's falloff) cancel
-        g_design = np.column_stack([np.ones(ok.sum()), xs[ok], ys[ok]])
-        g, *_ = np.linalg.lstsq(g_design, ratio.T, rcond=None)  # (3, light)
-        grad = g[1] + 1j * g[2]
-        span = float(np.median(np.abs(grad)) * np.hypot(hh, ww) / 2)
-        if span < MIN_FALLOFF_SPAN:
+        if not near:
             raise CalibrationError(
                 f"cannot fix the azimuths: the lights' falloff changes the brightness by {100 * span:.1f}% "
                 f"across the image (need {100 * MIN_FALLOFF_SPAN:.0f}%: far lights); give the directions of "

@@ -52,8 +52,9 @@ def test_freehand_falloff_cue():
     err = L.angular_error(est.directions, true)
     print(f"sphere-free, free hand (falloff cue): median {np.median(err):.2f} deg, max {err.max():.2f} deg")
     assert est.azimuth_method == "falloff" and est.azimuth_fit > 0.9
-    # a starting estimate: the lights' distances vary by +-10% here, so their intensities by
-    # +-20%, against the equal-intensity assumption; measured 6.5 deg median. 10 deg would still
-    # seed a refinement; a wrong azimuth or mirror would give tens of degrees
+    # a starting estimate: a near light's direction changes by ~9 deg across the tile (not rank 3)
+    # and the distances vary by +-10% (intensities +-20%, against the equal-intensity assumption);
+    # measured 4.9 deg median. 10 deg still seeds a refinement; a wrong azimuth or mirror would
+    # give tens of degrees
     assert np.median(err) <= 10.0
     assert np.all(est.directions[:, 2] >= 0)

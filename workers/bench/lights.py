@@ -140,8 +140,11 @@ def register(bench_app: typer.Typer) -> None:
             f"inverse-square falloff) against {med(free, 'psnr_single'):.2f} dB with one direction per image.\n\n"
             "The sphere-free estimate assumes equal light intensities, a Lambertian region and a mean normal "
             "facing the camera; far lights (a dome) need two anchor directions for the azimuth, near lights "
-            "give it through their falloff. On free hand the lights' distances vary by +-10% (intensities by "
-            "+-20%), against the first assumption: that is most of its error."
+            "give it through their falloff. On free hand a near light's direction changes by up to ~9 deg "
+            "across the tile, which no rank-3 model holds (the factorisation uses the central quarter of the "
+            "image, where it changes least), and the lights' distances vary by +-10% (intensities by +-20%) "
+            "against the equal-intensity assumption: with equal distances the error is about the same, so "
+            "the first is the larger part."
         )
         body = (f"Command: `tessera bench lights --seeds {seeds}` ({machine_line()}); medians over {seeds} "
                 f"scene seeds of per-seed medians and maxima; images with sensor noise.\n\n{table}\n\n{extra}")
