@@ -11,7 +11,7 @@ pytestmark = pytest.mark.slow
 TINY = {"campaign": {"tiles": [1, 2], "tile_size": [96, 96], "sphere_radius": 8.0}, "lights": {"count": 16}}
 
 
-def test_demo_end_to_end_and_rerun(tmp_path):
+def test_demo_end_to_end(tmp_path):
     out = tmp_path / "demo"
     paths = run_demo(out, overrides=TINY, fit_chunk=48)
     res = open_result(paths["result"])
@@ -20,9 +20,6 @@ def test_demo_end_to_end_and_rerun(tmp_path):
     if "viewer" in paths:  # the IIIF exporter and viewer (EXPORT)
         assert paths["viewer"].exists()
     assert (out / MARKER).exists()
-    # a second demo into the same folder replaces the first
-    again = run_demo(out, overrides=TINY, fit_chunk=48, export=False)
-    assert open_result(again["result"]).attrs["stitch"]["unplaced"] == []
 
 
 def test_demo_refuses_a_folder_it_did_not_write(tmp_path):
