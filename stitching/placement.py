@@ -128,7 +128,7 @@ def _solve(n_tiles, pairs, shapes, root, root_transform, tiles):
 
 def place_tiles(n_tiles: int, matches: list[PairMatch], shapes, *, root: int | None = None,
                 root_transform: np.ndarray | None = None, max_residual: float = 1.0,
-                rigid: bool = True) -> Placement:
+                rigid: bool | None = None) -> Placement:
     """Solve the tile transforms from the accepted pairwise matches.
 
     Parameters
@@ -147,8 +147,10 @@ def place_tiles(n_tiles: int, matches: list[PairMatch], shapes, *, root: int | N
     max_residual : float
         A pair whose RMS residual (pixels) exceeds this is dropped, worst first, one at a time, and
         the solve repeated; a pair that is the only link between two parts is kept.
-    rigid : bool
+    rigid : bool or None
         Project every solved transform to a rotation (scale 1): tiles of one camera at one distance.
+        None: rigid unless an accepted match has a scale differing from 1 by more than 0.5 %
+        (tiles taken from different distances).
 
     Returns
     -------
@@ -182,6 +184,9 @@ def place_tiles(n_tiles: int, matches: list[PairMatch], shapes, *, root: int | N
             accepted = [m for m in accepted if m is not bad]
             continue
         break
+    if rigid is None:
+        scales = [np.sqrt(abs(np.linalg.det(m.transform[:2, :2]))) for m in pairs]
+        rigid = not any(abs(sc - 1.0) > 5e-3 for sc in scales)
     if rigid:
         for k, t in transforms.items():
             s = np.hypot(t[0, 0], t[0, 1])

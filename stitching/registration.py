@@ -428,13 +428,15 @@ def register_pair(reference: np.ndarray, moving: np.ndarray, *, hint: np.ndarray
         if start is None:
             return None
         method = "sift"
-    if method == "sift":
-        # free rotation: refine rotation and shift together by ECC
+    if method == "sift" and abs(np.sqrt(abs(np.linalg.det(start[:2, :2]))) - 1.0) < 2e-3:
+        # free rotation at the same scale: refine rotation and shift together by ECC (Euclidean);
+        # a scaled tile keeps the least-squares similarity of the RANSAC inliers
         refined = _ecc_refine(reference, moving, start)
         if np.all(np.isfinite(refined)):
             start = refined
     angle = transform_angle(start)
-    quarter = abs(angle / 90.0 - round(angle / 90.0)) * 90.0 < snap_degrees
+    scale = float(np.sqrt(abs(np.linalg.det(start[:2, :2]))))
+    quarter = abs(angle / 90.0 - round(angle / 90.0)) * 90.0 < snap_degrees and abs(scale - 1.0) < 2e-3
     if quarter:
         # a rotation by a multiple of 90 degrees: make it exact, then refine the shift
         exact = similarity(angle=90.0 * (int(round(angle / 90.0)) % 4))

@@ -101,3 +101,14 @@ def test_overlap_score_is_one_for_identical_content():
 def test_register_pair_rejects_bad_upsample():
     with pytest.raises(ParameterError, match="upsample must be >= 1"):
         register_pair(BIG, BIG, hint=np.eye(3), upsample=0)
+
+
+def test_sift_registration_recovers_scale_of_a_closer_tile():
+    t_a = similarity(tx=140.0, ty=140.0)
+    t_b = similarity(angle=12.0, scale=1.0 / 1.12, tx=200.3, ty=150.6)  # seen 12 % closer, turned
+    la, lb, truth = _pair(t_a, t_b)
+    m = register_pair(la, lb)
+    assert m is not None
+    scale = np.sqrt(np.linalg.det(m.transform[:2, :2]))
+    assert abs(scale - 1 / 1.12) < 2e-3  # ECC keeps the SIFT scale; RANSAC on ~100 inliers
+    assert _corner_error(m.transform, truth) < 1.0
