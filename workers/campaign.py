@@ -8,7 +8,8 @@ calibration where a tile has a sphere, a fit of every tile (:func:`workers.fit.r
 2. alignment (:func:`stitching.align.align_tiles`): candidates from the campaign's approximate
    positions, statistical threshold, pairwise registration, global placement, unplaced tiles;
 3. harmonisation: per-tile gains from the overlaps (relit luminance of the rotated coefficients at a
-   few lights, or the MV layer), one luminance scale, rotation of the directional layers;
+   few lights, or the MV layer), one luminance scale, rotation of the directional layers; the
+   classes are cut again on the stitched MV with the root tile's thresholds in the mosaic's scale;
 4. blending per output chunk with dask and an OME-Zarr 0.5 pyramid per layer
    (:mod:`stitching.blend`, :mod:`stitching.pyramid`), written to a temporary sibling and renamed;
 5. a layout picture (``layout.png``) and a report (``stitch.json``) inside the result.
@@ -403,6 +404,14 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
         if OUTSIDE_FLAG not in flag_bits:
             flag_bits[OUTSIDE_FLAG] = (max(flag_bits.values()) + 1) if flag_bits else 0
         outside_value = 1 << int(flag_bits[OUTSIDE_FLAG])
+        root_thresholds = opened[pl.root].attrs.get("thresholds")
+        if root_thresholds is not None:
+            try:
+                root_thresholds = [float(t) for t in root_thresholds]
+            except (TypeError, ValueError):
+                root_thresholds = None
+        mosaic_thresholds = ([t * factors[pl.root] for t in root_thresholds] if root_thresholds is not None
+                             else first.attrs.get("thresholds"))
         with _scheduler(scheduler):
             for step, name in enumerate(layers):
                 dtype = np.dtype(LAYERS[name][1])
@@ -411,6 +420,20 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
                                       exclude=excludes[k])
                            for k in pl.placed]
                 nearest = name in ("classes", "flags")
+                if name == "classes" and "mean" in layers and root_thresholds is not None:
+                    # one luminance scale, one set of MV cuts: the root tile's, in the mosaic's scale
+                    import dask.array as da
+
+                    from pipeline.cuts import classify
+
+                    mean0 = da.from_zarr(group["mean"]["0"])
+                    blended = mean0.map_blocks(classify, mosaic_thresholds, dtype=np.uint8,
+                                               meta=np.empty((0, 0), np.uint8))
+                    attrs = dict(opened[0].array(name).attrs)
+                    write_multiscale(group, name, blended, chunk=opts.chunk, method=DOWNSAMPLE.get(name, "mean"),
+                                     max_levels=opts.max_levels, attrs=attrs)
+                    report(0.45 + 0.5 * (step + 1) / len(layers), f"blend {name}")
+                    continue
                 blended = blend_layer(sources, shape, chunk=opts.chunk, mode="nearest" if nearest else "feather",
                                       dtype=dtype, feather=opts.feather or 1e9,
                                       fill=outside_value if name == "flags" else 0,
@@ -424,6 +447,7 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
         attrs = {k: v for k, v in first.attrs.items() if k not in ("format", "tessera_version", "height", "width")}
         attrs.update({
             "luminance_scale": out_scale,
+            "thresholds": mosaic_thresholds,
             "flag_bits": flag_bits,
             "source": [str(p) for p in results],
             "stitch": stitch_info,

@@ -232,3 +232,20 @@ def test_run_campaign_refuses_bad_options_before_any_work(tmp_path):
     with pytest.raises(ParameterError, match="unknown stitch option"):
         run_campaign(tmp_path, tmp_path / "o.zarr", options={"stitch": {"chunks": 64}})
     assert not (tmp_path / "o.zarr").exists() and not (tmp_path / "o.zarr.tiles").exists()
+
+
+def test_classes_cut_again_on_the_stitched_mean_with_one_threshold(tmp_path):
+    from pipeline.cuts import classify
+
+    truth_t = grid_transforms(1, 2, tile=TILE, step=STEP, seed=5)
+    paths = write_tiles(tmp_path, TRUTH, truth_t, TILE, angles=[0.0] * 2, exposures=[1.0, 1.3], scales=[1.0, 0.8])
+    for p in paths:  # give the tiles MV cuts (in their own luminance scales)
+        import zarr
+
+        zarr.open_group(str(p), mode="r+").attrs["thresholds"] = [0.5]
+    res = open_result(stitch_results(paths, tmp_path / "c.zarr", hints=grid_transforms(1, 2, tile=TILE, step=STEP),
+                                     options={"chunk": 64}))
+    root = [t["name"] for t in res.attrs["stitch"]["tiles"]].index(res.attrs["stitch"]["root"])
+    factor = res.attrs["stitch"]["tiles"][root]["factor"]
+    assert res.attrs["thresholds"] == pytest.approx([0.5 * factor])
+    np.testing.assert_array_equal(res.read("classes"), classify(res.read("mean"), res.attrs["thresholds"]))
