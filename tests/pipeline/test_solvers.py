@@ -215,3 +215,27 @@ def test_batched_slices_and_mask_groups_give_the_same_answer(ptm_case, solver, m
     # the same least-squares solutions by different factorisations: rounding (1e-12)
     assert_allclose(res, ref, rtol=0, atol=1e-12)
     assert _relerr(res, p) < 1e-9
+
+
+def test_centring_and_scaling_make_float32_necf_accurate_on_one_sided_lights():
+    # free-hand lights clustered on one side (azimuth +-40 deg, elevation 20-60 deg): the PTM
+    # columns are nearly collinear and necf squares their condition number
+    rng = np.random.default_rng(7)
+    az = np.radians(rng.uniform(-40, 40, 40))
+    el = np.radians(rng.uniform(20, 60, 40))
+    lights = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+    A = design_matrix(lights, "ptm")
+    p = rng.normal(size=(300, 6)) * 0.3
+    p[:, 5] += 0.5
+    Y = p @ A.T
+    ref = solve(A, Y, solver="svd", constant=5, dtype=np.float64).coef @ A.T
+    err = {}
+    for name, c in (("none", Conditioning(scale=False, centre=False)), ("centre+scale", Conditioning())):
+        for solver in ("necf", "qr"):
+            fit = solve(A, Y, solver=solver, conditioning=c, constant=5, dtype=np.float32).coef
+            err[name, solver] = np.abs(fit.astype(np.float64) @ A.T - ref).max()
+    rep = condition_report(A, constant=5)
+    print(f"one-sided lights: cond(A) {rep['condition']:.3g} -> {rep['condition_conditioned']:.3g}; float32 "
+          + ", ".join(f"{s} {n}: {e:.2g}" for (n, s), e in err.items()))
+    assert err["centre+scale", "necf"] < err["none", "necf"] / 3
+    assert err["centre+scale", "necf"] < 1e-4 and err["centre+scale", "qr"] < 1e-5
