@@ -35,6 +35,7 @@ __all__ = [
     "RELIGHT_ORDER",
     "ptm_term_index",
     "ptm_weights",
+    "term_exponents",
     "read_layers",
     "full_range",
     "atomic_dir",
@@ -97,6 +98,24 @@ def ptm_term_index(terms: Sequence[str] | None, basis: str | None, order: Sequen
                 "the result's coefficients attribute 'terms' is malformed"
             )
     return np.array([names.index(m) for m in order], dtype=np.intp)
+
+
+def term_exponents(term: str) -> tuple[int, int, int] | None:
+    """Powers ``(a, b, c)`` of a monomial basis term ``lu^a lv^b lw^c`` from its name, or None.
+
+    Names as :mod:`pipeline.bases` writes them: ``1``, ``lu``, ``lv``, ``lw``, ``lu^2``, ``lu*lv``...
+    A term that is not such a product (an HSH harmonic ``H1-1``) gives None.
+    """
+    name = str(term).replace(" ", "")
+    if name in ("1", "const"):
+        return (0, 0, 0)
+    powers = [0, 0, 0]
+    for factor in name.split("*"):
+        base, _, exp = factor.partition("^")
+        if base not in ("lu", "lv", "lw") or (exp and not exp.isdigit()):
+            return None
+        powers[("lu", "lv", "lw").index(base)] += int(exp or 1)
+    return tuple(powers)
 
 
 def ptm_weights(lights, order: Sequence[str] = HP_ORDER) -> np.ndarray:

@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from pipeline.errors import FormatError, ParameterError
-from pipeline.io.export_common import atomic_dir, encode_image, full_range, ptm_term_index
+from pipeline.io.export_common import atomic_dir, encode_image, full_range, ptm_term_index, term_exponents
 from pipeline.quantize import quantize8
 
 __all__ = [
@@ -452,8 +452,13 @@ def _erti(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, A
     ptm_order = None
     try:
         ptm_order = [int(i) for i in ptm_term_index(terms, basis)]
-    except (ParameterError, FormatError) as exc:
-        logger.warning("the viewer relights PTM results only: %s", exc)
+    except (ParameterError, FormatError):
+        pass
+    monomials = [term_exponents(t) for t in terms] if terms else None
+    relightable = bool(monomials) and len(monomials) <= 6 and all(m is not None for m in monomials)
+    if not relightable:
+        logger.warning("the viewer relights bases of at most 6 monomial terms; %r (%s) shows its layers only",
+                       basis, terms)
     gloss_default = "g2" if any(li.name == "g2" for li in images) else ("g3" if any(li.name == "g3" for li in images) else "none")
     return {
         "format": ERTI_FORMAT,
@@ -465,6 +470,9 @@ def _erti(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, A
         "terms": terms,
         "ptm_order": ptm_order,
         "ptm_order_doc": "coefficient plane indices of lu^2, lv^2, lu lv, lu, lv, 1 (thesis eq. 2.34)",
+        "monomials": [list(m) if m is not None else None for m in monomials] if monomials else None,
+        "monomials_doc": "per coefficient plane the powers (a, b, c) of lu^a lv^b lw^c (null: not a monomial)",
+        "relightable": relightable,
         "lights": attrs.get("lights"),
         "luminance_scale": attrs.get("luminance_scale"),
         "bit_depth": attrs.get("bit_depth"),

@@ -157,6 +157,42 @@ def test_gloss_only_on_the_glossy_classes(browser, exported, tmp_path):
     assert np.abs(everywhere - expected)[other].max() > 10
 
 
+def test_drew_basis_is_relit_like_pipeline_render(browser, tmp_path):
+    """Drew et al.'s basis (lu, lv, lw, lu^2, lu lv, 1): the shader weights planes by their monomials."""
+    from pipeline.io.export_iiif import export_iiif
+    from pipeline.io.result import open_result
+    from tests.pipeline.io.export_helpers import simulated_result
+    from tests.viewer.conftest import ViewerPage
+    from workers.bench.viewer import static_server
+
+    h, w = 48, 64
+    path, _ = simulated_result(tmp_path / "d.zarr", size=(h, w), basis="drew")
+    res = open_result(path)
+    folder = export_iiif(res, tmp_path / "out", tile_size=64, colour_format="png")
+    meta = erti_meta((folder,))
+    assert meta["monomials"] == [[1, 0, 0], [0, 1, 0], [0, 0, 1], [2, 0, 0], [1, 1, 0], [0, 0, 0]]
+    light = (-0.45, 0.3)
+    with static_server(folder) as url:
+        page = browser.new_page(viewport={"width": w, "height": h}, device_scale_factor=1)
+        try:
+            v = ViewerPage(page, f"{url}index.html?panel=0&layer=ptm&x={w / 2}&y={h / 2}&z=1", (h, w))
+            v.set(lu=light[0], lv=light[1])
+            shot = v.canvas().astype(np.float64)
+        finally:
+            page.close()
+    image = lambda name: decode_image(folder / "iiif" / name / f"0,0,{w},{h}" / f"{w},{h}" / "0" / "default.png")
+    coef = np.zeros((6, h, w))
+    for p in meta["planes"]:
+        coef[p["index"]] = (image(p["layer"])[..., p["channel"]] / 255.0 - p["bias"]) * p["scale"]
+    rgb = np.moveaxis(image("colour") / 255.0 * meta["layers"]["colour"]["max"], -1, 0)
+    lw = np.sqrt(1 - light[0] ** 2 - light[1] ** 2)
+    out = relight({"coefficients": coef, "rgb": rgb}, (*light, lw), RenderParams(mode="ptm", basis="drew"))
+    value = np.clip(res.attrs["luminance_scale"] / 65535.0 * out, 0, 1)
+    expected = np.moveaxis(255 * np.where(value <= 0.0031308, 12.92 * value, 1.055 * value ** (1 / 2.4) - 0.055), 0, -1)
+    diff = np.abs(shot - expected)
+    assert np.percentile(diff, 99) <= 1.5 and diff.mean() < 0.6  # as for the PTM above
+
+
 def test_sliders_change_the_image(open_page, exported):
     _, materials, _ = exported
     v = open_page("panel=1", viewport=(1000, 600))  # the panel covers the right-hand 240 pixels
@@ -237,7 +273,7 @@ def test_layer_select_and_drag_and_circular_control(open_page):
     page.mouse.move(cx + 0.5 * r, cy)
     page.mouse.down()
     s = v.state()
-    assert s["lu"] == pytest.approx(0.5, abs=0.01) and s["lv"] == pytest.approx(0.0, abs=0.01)
+    assert s["lu"] == pytest.approx(0.5, abs=0.01) and s["lv"] == pytest.approx(0.0, abs=0.01), s
     page.mouse.move(cx + 0.5 * r, cy - 0.4 * r, steps=4)  # drag up: light from the top (y up)
     page.mouse.up()
     s = v.state()
@@ -263,14 +299,16 @@ def test_layer_select_and_drag_and_circular_control(open_page):
 
 def test_device_tilt_moves_the_light(open_page):
     v = open_page("panel=1", viewport=(900, 600))
+    v.page.context.grant_permissions(["accelerometer", "gyroscope", "magnetometer"])
     v.page.check("#tilt")
+    v.page.wait_for_function("() => window.tessera.tiltActive === true")  # after the permission prompt
     # fire the events and read the state in one synchronous script, so a real (sensor-less) event
     # Chromium may deliver in between cannot interleave
     s = v.page.evaluate("""() => {
       const fire = (beta, gamma) => window.dispatchEvent(new DeviceOrientationEvent('deviceorientation', {beta, gamma}));
       fire(40, 0); fire(40, 30);  // rest pose, then 30 degrees to the right
       return {...window.tessera.state}; }""")
-    assert s["lu"] == pytest.approx(0.5, abs=0.01) and s["lv"] == pytest.approx(0.0, abs=0.01)
+    assert s["lu"] == pytest.approx(0.5, abs=0.01) and s["lv"] == pytest.approx(0.0, abs=0.01), s
 
 
 def test_deep_zoom_fetches_the_level_it_needs(open_page):

@@ -106,10 +106,6 @@ void main() {
     return out;
   }
 
-  function ptmMonomials(lu, lv) {   // thesis order lu^2, lv^2, lu lv, lu, lv, 1
-    return [lu * lu, lv * lv, lu * lv, lu, lv, 1.0];
-  }
-
   class Viewer {
     constructor(canvas, options) {
       this.canvas = canvas;
@@ -175,8 +171,9 @@ void main() {
       this.W = meta.width; this.H = meta.height;
       this.factors = meta.scale_factors;
       this.tile = meta.tile_size;
-      const coef = ['coeff_0', 'coeff_1'].map((n) => meta.layers[n]);
-      this.relightable = Array.isArray(meta.ptm_order) && coef.every(Boolean);
+      const coef = ['coeff_0'].map((n) => meta.layers[n]);
+      this.relightable = meta.relightable === true && Array.isArray(meta.monomials) && coef[0] &&
+        meta.planes.every((p) => p.layer === 'coeff_0' || p.layer === 'coeff_1');
       const q = parseQuery(window.location.search);
       const d = meta.defaults || {};
       this.state = {
@@ -256,14 +253,14 @@ void main() {
       const s = this.state;
       switch (s.layer) {
         case 'erti': {
-          const l = ['coeff_0', 'coeff_1', 'colour', 'normals'];
+          const l = ['coeff_0', 'coeff_1', 'colour', 'normals'].filter((n) => this.meta.layers[n]);
           if (s.gloss !== 'none' && this.meta.layers[s.gloss]) {
             l.push(s.gloss);
             if (this.classMask()) l.push('classes');
           }
           return l;
         }
-        case 'ptm': return ['coeff_0', 'coeff_1', 'colour'];
+        case 'ptm': return ['coeff_0', 'coeff_1', 'colour'].filter((n) => this.meta.layers[n]);
         case 'gloss': return [this.meta.layers[s.gloss] ? s.gloss : (this.meta.layers.g2 ? 'g2' : 'g3')];
         default: return [s.layer];
       }
@@ -369,9 +366,8 @@ void main() {
       gl.uniform1i(L.u_mode, MODES[s.layer] ?? 0);
       if (s.layer === 'erti' || s.layer === 'ptm') {
         const lw = Math.sqrt(Math.max(0, 1 - s.lu * s.lu - s.lv * s.lv));
-        const mono = ptmMonomials(s.lu, s.lv);
-        const weightOfPlane = new Array(6).fill(0);
-        m.ptm_order.forEach((plane, i) => { weightOfPlane[plane] = mono[i]; });
+        // each coefficient plane is a monomial lu^a lv^b lw^c of the basis (PTM, Drew et al.)
+        const weightOfPlane = m.monomials.map(([a, b, c]) => (s.lu ** a) * (s.lv ** b) * (lw ** c));
         const w = [[0, 0, 0], [0, 0, 0]], b = [[0, 0, 0], [0, 0, 0]];
         for (const p of m.planes) {
           const t = p.layer === 'coeff_0' ? 0 : (p.layer === 'coeff_1' ? 1 : -1);
@@ -666,7 +662,11 @@ void main() {
           catch (err) { e.target.checked = false; return; }
         }
         window.addEventListener('deviceorientation', onTilt);
-      } else window.removeEventListener('deviceorientation', onTilt);
+        viewer.tiltActive = true;
+      } else {
+        window.removeEventListener('deviceorientation', onTilt);
+        viewer.tiltActive = false;
+      }
     });
   }
 

@@ -14,7 +14,7 @@ import numpy as np
 GROUT, STONE, GLASS, GOLD = 0, 1, 2, 3
 
 
-def simulated_result(path: Path, *, size=(97, 131), seed: int = 1) -> tuple[Path, np.ndarray]:
+def simulated_result(path: Path, *, size=(97, 131), seed: int = 1, basis: str = "ptm") -> tuple[Path, np.ndarray]:
     """Simulate, fit and write a mosaic result; returns its path and the true material map (Y, X)."""
     from pipeline.fit import FitOptions, fit_stack
     from pipeline.io.result import write_result
@@ -22,11 +22,12 @@ def simulated_result(path: Path, *, size=(97, 131), seed: int = 1) -> tuple[Path
 
     sim = render(load_scene("mosaic", {"size": list(size), "seed": seed}))
     encoding = sim.meta["encoding"]  # the preset renders linear radiance
-    layers, info = fit_stack(sim.images, sim.lights, options=FitOptions(encoding=encoding), return_info=True)
+    layers, info = fit_stack(sim.images, sim.lights, options=FitOptions(encoding=encoding, basis=basis),
+                             return_info=True)
     attrs = {
         "lights": np.asarray(sim.lights).tolist(),
         "light_positions": None,
-        "basis": "ptm",
+        "basis": basis,
         "terms": list(info["terms"]),
         "solver": info["options"].solver,
         "luminance_scale": float(info["scale"]),

@@ -102,6 +102,25 @@ def test_erti_metadata_has_what_the_viewer_needs(exported, result):
     assert erti["scale_factors"] == [1, 2, 4]
 
 
+def test_erti_names_each_plane_s_monomial(exported, tmp_path):
+    erti = json.loads((exported / "erti.json").read_text())
+    # lu^2, lv^2, lu lv, lu, lv, 1 as powers of (lu, lv, lw): what the viewer's shader weights by
+    assert erti["monomials"] == [[2, 0, 0], [0, 2, 0], [1, 1, 0], [1, 0, 0], [0, 1, 0], [0, 0, 0]]
+    assert erti["relightable"] is True
+    # a harmonic basis is exported (its layers can be looked at) but the viewer does not relight it
+    from pipeline.io.result import write_result
+
+    rng = np.random.default_rng(0)
+    layers = {"coefficients": rng.normal(size=(4, 20, 30)).astype(np.float32),
+              "rgb": np.ones((3, 20, 30), np.float32)}
+    path = write_result(tmp_path / "h.zarr", layers, {"basis": "hsh2", "terms": ["H00", "H1-1", "H10", "H11"],
+                                                    "lights": [[0, 0, 1]] * 8})
+    out = export_iiif(open_result(path), tmp_path / "h", tile_size=16)
+    erti = json.loads((out / "erti.json").read_text())
+    assert erti["relightable"] is False and erti["ptm_order"] is None and erti["monomials"] == [None] * 4
+    assert validate_iiif(out) == []
+
+
 def test_coefficient_tiles_dequantise_within_half_a_step(exported, result):
     erti = json.loads((exported / "erti.json").read_text())
     coef = result.read("coefficients")
