@@ -144,10 +144,13 @@ def test_lts_cost_against_qr(mosaic, fits):
     assert not (lay["flags"] & (1 << 5)).any()  # C-steps converged everywhere
 
 
-@pytest.mark.parametrize("preset", sorted(list_presets()))
+def _capture_presets() -> list[str]:
+    """Every preset that renders one capture set (a campaign's tiles are fitted like any capture)."""
+    return sorted(p for p in list_presets() if load_scene(p).campaign is None)
+
+
+@pytest.mark.parametrize("preset", _capture_presets())
 def test_no_nan_or_inf_in_any_layer(preset):
-    if preset == "ceiling":
-        pytest.skip("campaign scene: its tiles are fitted like any capture set (STITCH's tests)")
     sim = render(load_scene(preset))  # native size (spheres must fit), every 4th pixel fitted
     lay = fit_stack(sim.images[:, ::4, ::4], sim.lights, options=FitOptions(encoding=sim.meta.get("encoding") or "linear"))
     for k, v in lay.items():
