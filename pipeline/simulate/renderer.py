@@ -376,8 +376,8 @@ def render_capture(scene: Scene, maps: SurfaceMaps, directions: np.ndarray, sour
     if fx.light_spread is not None:
         gains = fxm.light_gains(n, fx.light_spread, rng_for(seed, "spread", *key))
         truth["light_gains"] = gains
-        if fx.light_spread.write_gains:
-            meta["light_gains"] = gains.round(6).tolist()
+        if fx.light_spread.write_gains:  # capture.json holds corrections: multiply the images by them
+            meta["light_gains"] = (1.0 / gains).round(6).tolist()
 
     if exposure is None:
         exposure = auto_exposure(radiance_bound(maps, scene, gains, positions), scene)

@@ -181,7 +181,7 @@ class LightSpreadFx(_Model):
 
     intensity: float = Field(0.05, ge=0, le=0.5, description="std of log intensity")
     colour: float = Field(0.02, ge=0, le=0.3, description="std of per-channel gain")
-    write_gains: bool = Field(False, description="write the true gains to capture.json light_gains")
+    write_gains: bool = Field(False, description="write the corrections (1 / true gains) to capture.json light_gains")
 
 
 class NearLightsFx(_Model):

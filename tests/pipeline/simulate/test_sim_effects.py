@@ -172,7 +172,8 @@ def test_light_spread_absent_and_present():
     assert gains.shape == (2, 3) and not np.allclose(gains, 1.0, atol=1e-3)
     ratio = on.images[:, 5, 5, :].astype(float) / off.images[:, 5, 5, :].astype(float)
     assert_allclose(ratio, gains, atol=5e-5)  # 1 DN in 36000
-    assert_allclose(on.meta["light_gains"], gains, atol=1e-6)
+    # capture.json's light_gains are the corrections (image * gain undoes the spread)
+    assert_allclose(np.asarray(on.meta["light_gains"]) * gains, 1.0, atol=1e-5)
 
 
 # --- near lights -----------------------------------------------------------------------------
