@@ -333,6 +333,7 @@ void main() {
       for (const l of layers) {
         const key = `${l}/${level}/${tx}/${ty}`;
         const e = load ? this._texture(l, level, tx, ty) : this.cache.get(key);
+        if (e && load) e.used = this.frame;   // wanted in this view: never evicted while loading the rest
         if (!e || e.state !== 'ready') ok = false;
       }
       return ok;
