@@ -60,6 +60,8 @@ def relight_result(result, light=None, params: RenderParams | None = None, *, po
     scale = float(attrs.get("luminance_scale") or 0.0)
     if not np.isfinite(scale) or scale <= 0:
         raise ParameterError(f"{result.path}: luminance_scale attr is {scale!r}; the result is incomplete, fit again")
+    if int(block_rows) < 1:
+        raise ParameterError(f"block_rows={block_rows}: give a positive number of rows (e.g. 512)")
     names = [n for n in _LAYERS if n in result.layers]
     out = np.empty((result.height, result.width, 3), dtype=dtype)
     for r0 in range(0, result.height, block_rows):

@@ -63,10 +63,24 @@ def _error(message: str) -> None:
         sys.stderr.write(f"tessera: error: {line}\n")
 
 
+def _click_errors() -> tuple[type, ...]:
+    """Usage-error classes: click's, and those of the click that typer >= 0.20 vendors (typer._click)."""
+    import click
+
+    errors: tuple[type, ...] = (click.exceptions.ClickException,)
+    try:
+        from typer._click.exceptions import ClickException as TyperClickException
+    except ImportError:  # typer that uses the click package itself
+        return errors
+    return errors + (TyperClickException,)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     args = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in args
+    if debug:  # `--debug` is a global option; accept it after the subcommand too
+        args = ["--debug", *(a for a in args if a != "--debug")]
     try:
         app(args=args, prog_name="tessera", standalone_mode=False)
     except TesseraError as exc:
@@ -86,9 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         _error("interrupted")
         return 130
     except Exception as exc:  # click usage errors and the unexpected
-        import click
-
-        if isinstance(exc, click.exceptions.ClickException):
+        if isinstance(exc, _click_errors()):
             exc.show()
             return exc.exit_code
         if debug:

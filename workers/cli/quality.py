@@ -14,6 +14,8 @@ def _grid(text: str, name: str) -> tuple[float, float, float]:
         start, stop, step = (float(v) for v in text.split(":"))
     except ValueError:
         raise ParameterError(f"{name} {text!r}: expected START:STOP:STEP, e.g. 0:2.5:0.05") from None
+    if not start <= stop or not step > 0:
+        raise ParameterError(f"{name} {text!r}: need START <= STOP and STEP > 0, e.g. 0:2.5:0.05")
     return start, stop, step
 
 
@@ -66,10 +68,12 @@ def quality(
     alphas: str = typer.Option("50,75,100", "--alphas", help="For --sweep alpha: comma-separated alphas."),
     lights: str | None = typer.Option(None, "--lights", help="Capture lights to compare: START:STOP:STEP (e.g. 5::6, held-out lights) or 0,3,7 (default all)."),
     gloss_classes: str | None = typer.Option(None, "--gloss-classes", help="Classes that get gloss, e.g. 0 or 0,1 (default: the result's gloss_classes; all pixels if unset)."),
-    block_rows: int = typer.Option(256, "--block-rows", help="Rows of result layers read at a time for big results."),
+    block_rows: int = typer.Option(256, "--block-rows", min=1, help="Rows of result layers read at a time for big results."),
 ) -> None:
-    """Measure MSE_eRTI (thesis eq. 5.2) over a parameter sweep, following the thesis (§5.3): alpha and
-    the gloss model fixed, kd minimised at ks = 0, then ks at that kd. Prints the minima."""
+    """Measure MSE_eRTI (thesis eq. 5.2) over a kd / ks / alpha sweep; prints the minima.
+
+    Follows the thesis (§5.3): alpha and the gloss model fixed, kd minimised at ks = 0, then ks at
+    that kd."""
     from pipeline.errors import ParameterError
     from workers.quality import run_quality
 

@@ -23,11 +23,13 @@ def relight(
     gloss: str = typer.Option("g2", "--gloss", help="Gloss layer: g2, g3 or none."),
     specular: str = typer.Option("phong", "--specular", help="Specular function: phong (eq. 2.31) or blinn (eq. 2.32)."),
     gloss_classes: str | None = typer.Option(None, "--gloss-classes", help="Classes that get gloss, e.g. 0 or 0,1 (default: the result's gloss_classes; all pixels if unset)."),
-    block_rows: int = typer.Option(512, "--block-rows", help="Rows rendered at a time (bounds memory)."),
+    block_rows: int = typer.Option(512, "--block-rows", min=1, help="Rows rendered at a time (bounds memory)."),
 ) -> None:
-    """Relight a result: an image of the result's size in the input's units and bit depth, so it
-    compares directly with the photo taken under that light. Gloss is normalised by its largest
-    value over the result (0..1, as the thesis displays it) and applied to the result's gloss classes."""
+    """Relight a result under a new light: one image in the input's units and bit depth.
+
+    The image has the result's size, so it compares directly with the photo taken under that light.
+    Gloss is normalised by its largest value over the result (0..1, as the thesis displays it) and
+    applied to the result's gloss classes."""
     from pipeline.io.result import open_result
     from workers.cli.quality import parse_classes
     from workers.quality import default_params
