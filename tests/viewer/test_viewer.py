@@ -244,6 +244,14 @@ def test_url_parameters_restore_a_view(open_page):
     assert np.array_equal(w.canvas(), shot)
 
 
+def test_render_scale_parameter(open_page):
+    v = open_page("panel=0&res=0.5", viewport=(400, 300))
+    size = v.page.evaluate("() => [window.tessera.canvas.width, window.tessera.canvas.height]")
+    assert size == [200, 150]  # half the device resolution, stretched by CSS
+    img = v.in_image(v.canvas())
+    assert img.std() > 15 and "res=0.5" in v.page.evaluate("() => window.tessera.query()")
+
+
 def test_layer_switch_shows_each_stored_layer(open_page, exported, artifacts_dir):
     folder, _, _ = exported
     meta = erti_meta(exported)

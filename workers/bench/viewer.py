@@ -223,12 +223,16 @@ def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats
             canvas = page.evaluate("() => [window.tessera.canvas.width, window.tessera.canvas.height]")
             for _ in range(repeats):
                 runs.append(measure_redraws(page, moves))
+            # the same page rendering at half the resolution (?res=0.5: 960 x 540 pixels, CSS-stretched)
+            open_viewer(page, url + "index.html?res=0.5")
+            half = [measure_redraws(page, moves) for _ in range(repeats)]
     import os
 
     load = os.getloadavg()[0]
     erti = statistics.median(r["erti_ms"] for r in runs)
     colour = statistics.median(r["colour_ms"] for r in runs)
-    return {"erti_ms": erti, "colour_ms": colour, "ratio": erti / colour if colour > 0 else float("nan"),
+    half_ms = statistics.median(r["erti_ms"] for r in half)
+    return {"erti_ms": erti, "colour_ms": colour, "half_ms": half_ms, "ratio": erti / colour if colour > 0 else float("nan"),
             "p90_ms": statistics.median(r["erti_p90_ms"] for r in runs), "canvas": canvas, "renderer": renderer,
             "moves": moves, "repeats": repeats, "synth_s": t1 - t0, "export_s": t2 - t1, "load": load}
 
@@ -256,6 +260,7 @@ average {r['load']:.1f} at the end of the run.)
 |---|---|---|
 | eRTI eq. 4.8 (PTM + colour + normals + G2 + Phong, 5 textures) | {r['erti_ms']:.1f} | {r['erti_ms'] / budget:.2f} x |
 | reference: the colour layer shown as is (1 texture), same run | {r['colour_ms']:.1f} | {r['colour_ms'] / budget:.2f} x |
+| eRTI with `?res=0.5` (960 x 540 pixels stretched to the window), same run | {r['half_ms']:.1f} | {r['half_ms'] / budget:.2f} x |
 
 Ratio eRTI / reference: {r['ratio']:.2f}; eRTI 90th percentile {r['p90_ms']:.1f} ms. This is CPU
 rendering (SwiftShader): no GPU was available to measure."""

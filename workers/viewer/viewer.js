@@ -16,7 +16,7 @@
 
 (function () {
   const MODES = { erti: 0, ptm: 1, colour: 2, normals: 3, gloss: 4, classes: 5, mean: 6 };
-  const NUMERIC = ['lu', 'lv', 'kd', 'ks', 'ka', 'alpha', 'x', 'y', 'z'];
+  const NUMERIC = ['lu', 'lv', 'kd', 'ks', 'ka', 'alpha', 'x', 'y', 'z', 'res'];
 
   const VERTEX = `#version 300 es
 in vec2 a_pos;
@@ -206,7 +206,8 @@ void main() {
     }
 
     resize() {
-      const dpr = window.devicePixelRatio || 1;
+      // res (URL, 0.25..1): render at a fraction of the device resolution on slow devices
+      const dpr = (window.devicePixelRatio || 1) * clamp(this.state.res || 1, 0.25, 1);
       const w = Math.max(1, Math.round(this.canvas.clientWidth * dpr));
       const h = Math.max(1, Math.round(this.canvas.clientHeight * dpr));
       if (this.canvas.width !== w || this.canvas.height !== h) {
@@ -525,6 +526,7 @@ void main() {
       q.set('alpha', r(s.alpha, 0));
       for (const k of ['gloss', 'model', 'layer']) q.set(k, s[k]);
       q.set('x', r(s.x, 1)); q.set('y', r(s.y, 1)); q.set('z', r(s.z, 4));
+      if (s.res && s.res !== 1) q.set('res', r(s.res, 2));
       return q.toString();
     }
   }
