@@ -19,6 +19,7 @@ Checks, each reported with the file and line (:class:`pipeline.errors.Problem`):
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path, PureWindowsPath
 
@@ -150,13 +151,15 @@ def resolve_image(lp_dir: Path, name: str) -> Path:
     """Where the image named in a ``.lp`` is: as written (relative to the ``.lp``), else its base name.
 
     Light files made on another machine often carry absolute (even Windows) paths; the images are
-    then expected beside the ``.lp``.
+    then expected beside the ``.lp``. A path as written is used only inside the ``.lp``'s folder
+    (a capture set is one folder; a ``..`` or absolute path elsewhere is looked for beside the ``.lp``).
     """
     candidate = Path(name)
     if not candidate.is_absolute():
         candidate = lp_dir / candidate
-    if candidate.exists():
+    inside = Path(os.path.abspath(candidate)).is_relative_to(os.path.abspath(lp_dir))
+    if inside and candidate.exists():
         return candidate
     base = PureWindowsPath(name).name if "\\" in name else Path(name).name
     beside = lp_dir / base
-    return beside if beside.exists() else candidate
+    return beside if beside.exists() or not inside else candidate
