@@ -295,9 +295,10 @@ class JobRunner:
             from workers.cluster import default_workers
 
             n = self.settings.cluster_workers or default_workers()
-            self.cluster = LocalCluster(  # scheduler and its HTTP routes on loopback only
-                n_workers=n, threads_per_worker=1, processes=self.settings.cluster_processes, host="127.0.0.1",
-                dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
+            processes = self.settings.cluster_processes
+            self.cluster = LocalCluster(  # scheduler (tcp with processes, inproc without) and HTTP on loopback
+                n_workers=n, threads_per_worker=1, processes=processes, dashboard_address="127.0.0.1:0",
+                silence_logs=logging.ERROR, **({"host": "127.0.0.1"} if processes else {}))
             self.client = Client(self.cluster, set_as_default=False)
             self.address = self.cluster.scheduler_address
         logger.info("job runner %s on dask %s", self.id, self.address)

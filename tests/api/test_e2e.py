@@ -62,6 +62,13 @@ class LiveServer:
     def __enter__(self):
         self.thread.start()
         wait_for(lambda: self.server.started, 30, what="uvicorn to start")
+
+        def jobs_running():
+            health = httpx.get(self.url + PREFIX + "/health", timeout=5).json()
+            assert "jobs_error" not in health, health
+            return health["jobs"] == "running"
+
+        wait_for(jobs_running, 60, 0.2, "the job runner (dask) to start")
         return self
 
     def __exit__(self, *exc):
