@@ -7,6 +7,7 @@ interrupted write leaves nothing at ``out``.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -49,6 +50,8 @@ def _prepare(out: Path, overwrite: bool) -> Path:
             raise ParameterError(f"{out} exists; choose a new --out folder or pass --overwrite")
         if not out.is_dir():
             raise ParameterError(f"{out} exists and is not a folder; choose another --out")
+        if Path.cwd().resolve().is_relative_to(out.resolve()):
+            raise ParameterError(f"{out} is the current folder or holds it; choose a new --out folder")
     out.parent.mkdir(parents=True, exist_ok=True)
     return Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
 
@@ -78,7 +81,8 @@ def write_simulation(sim, out: str | Path, *, overwrite: bool = False, progress=
         ``out``.
     """
     out = Path(out)
-    tmp_root = _prepare(out, overwrite)
+    target = Path(os.path.abspath(out))  # 'x/..' or '.': the folder they name (its parent gets the temp)
+    tmp_root = _prepare(target, overwrite)
     try:
         item = tmp_root / "result"
         if hasattr(sim, "tiles"):
@@ -98,7 +102,8 @@ def write_simulation(sim, out: str | Path, *, overwrite: bool = False, progress=
         else:
             _write_capture_set(item, sim)
             _write_truth(item / "truth", sim.truth, sim.info)
-        return _finish(item, out, tmp_root)
+        _finish(item, target, tmp_root)
+        return out
     except BaseException:
         shutil.rmtree(tmp_root, ignore_errors=True)
         raise

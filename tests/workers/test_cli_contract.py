@@ -144,6 +144,10 @@ CASES = [
     C("simulate-bad-toml", "simulate --scene {bad.toml} --out o", "bad.toml", "o"),
     C("simulate-seed-not-int", "simulate --seed abc --out o", "--seed", "o"),
     C("simulate-out-exists", "simulate --set size=[32,32] --out existing", "existing", existing="existing"),
+    # --overwrite never replaces the folder one works in (nor, through 'x/..', a folder holding it)
+    C("simulate-overwrite-cwd", "simulate --set size=[32,32] --out . --overwrite", "current folder", existing="x"),
+    C("simulate-overwrite-parent", "simulate --set size=[32,32] --out existing/.. --overwrite", "current folder",
+      existing="existing"),
     # check (lead)
     C("check-no-folder", "check nosuch", "nosuch"),
     C("check-bad-lp", "check {bad-lp}", "lights.lp:3"),
