@@ -78,9 +78,13 @@ def start_server(data: Path, admin: str, database_url: str | None = None) -> tup
         if proc.poll() is not None:
             raise RuntimeError(f"tessera serve exited ({proc.returncode}); see {data / 'serve.log'}")
         try:
-            if httpx.get(url + PREFIX + "/health", timeout=2).status_code == 200:
+            health = httpx.get(url + PREFIX + "/health", timeout=2).json()
+            if "jobs_error" in health:
+                proc.kill()
+                raise RuntimeError(f"tessera serve: {health['jobs_error']}")
+            if health.get("jobs") == "running":
                 return proc, url
-        except httpx.HTTPError:
+        except (httpx.HTTPError, ValueError):
             pass
         time.sleep(0.3)
     proc.kill()
