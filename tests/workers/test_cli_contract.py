@@ -444,3 +444,52 @@ def test_simulate_list_and_no_out(run_cli, tmp_path, monkeypatch):
     code, out, _ = run_cli("simulate", "--list")
     assert code == 0 and out.split() == list(list_presets())
     assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------------------------------
+# progress: a bar on long work when stderr is a terminal, nothing on stderr otherwise
+
+
+def _run_on_terminal(args, cwd: Path) -> tuple[int, str, str]:
+    """Run the console script with stderr on a pseudo-terminal; returns (code, stdout, terminal text)."""
+    import pty
+
+    master, slave = pty.openpty()
+    env = {**os.environ, "COLUMNS": "100", "TERM": "xterm"}
+    proc = subprocess.Popen([*_tessera(), *map(str, args)], cwd=cwd, env=env, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=slave)
+    os.close(slave)
+    chunks = []
+    while True:  # drain the terminal until the child closes it (EIO on Linux)
+        try:
+            chunk = os.read(master, 65536)
+        except OSError:
+            break
+        if not chunk:
+            break
+        chunks.append(chunk)
+    out = proc.stdout.read().decode()
+    proc.wait(timeout=120)
+    proc.stdout.close()
+    os.close(master)
+    return proc.returncode, out, b"".join(chunks).decode(errors="replace")
+
+
+PROGRESS = [  # quick runs of commands that report progress
+    ("quality", ["quality", "{cap}", "{res.zarr}", "--kd-grid", "0:1:0.5", "--ks-grid", "0:1:0.5"]),
+    ("ingest", ["ingest", "{cap}", "--out", "i.zarr"]),
+]
+
+
+@pytest.mark.parametrize("name,args", PROGRESS, ids=[p[0] for p in PROGRESS])
+def test_progress_bar_only_on_a_terminal(name, args, inputs, tmp_path):
+    args = [str(inputs / a[1:-1]) if a.startswith("{") else a for a in args]
+    (tmp_path / "tty").mkdir()
+    (tmp_path / "pipe").mkdir()
+    code, out, term = _run_on_terminal(args, tmp_path / "tty")
+    assert code == 0, term
+    assert name in term and "100.0%" in term, f"no progress bar on the terminal: {term[-300:]!r}"
+    proc = _run(args, tmp_path / "pipe")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == "", f"stderr is not a terminal, yet: {proc.stderr[:300]!r}"
+    assert proc.stdout.strip() == out.strip().replace(str(tmp_path / "tty"), str(tmp_path / "pipe"))

@@ -83,10 +83,14 @@ def quality(
         raise ParameterError(f"--alphas {alphas!r}: expected comma-separated numbers, e.g. 50,75,100") from None
     from pipeline.io.capture import open_capture
 
+    from workers.progress import terminal_progress
+
     n_lights = len(open_capture(capture, decode=False))
-    report = run_quality(capture, result, sweep, lights=parse_lights(lights, n_lights), out_dir=out, alpha=alpha, gloss=gloss, specular=specular, ka=ka,
-                         ks=ks, kd_grid=_grid(kd_grid, "--kd-grid"), ks_grid=_grid(ks_grid, "--ks-grid"),
-                         alphas=alpha_values, gloss_classes=parse_classes(gloss_classes), block_rows=block_rows)
+    with terminal_progress("quality") as progress:  # a bar when stderr is a terminal
+        report = run_quality(capture, result, sweep, lights=parse_lights(lights, n_lights), out_dir=out, alpha=alpha,
+                             gloss=gloss, specular=specular, ka=ka, ks=ks, kd_grid=_grid(kd_grid, "--kd-grid"),
+                             ks_grid=_grid(ks_grid, "--ks-grid"), alphas=alpha_values,
+                             gloss_classes=parse_classes(gloss_classes), block_rows=block_rows, progress=progress)
     for line in report.lines():
         typer.echo(line)
     if out is not None:
