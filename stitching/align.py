@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -62,7 +63,7 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
                 null_quantile: float = 0.99, min_score: float = 0.2, root: int | None = None,
                 max_shift: float | None = None,
                 progress: Callable[[float, str], None] | None = None, seed: int = 0,
-                fallback: bool = True) -> Alignment:
+                fallback: bool = True, feature_cache: int = 6) -> Alignment:
     """Register the tiles and solve their placement.
 
     Parameters
@@ -85,8 +86,11 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
     root : int, optional
         Tile fixing the mosaic frame (its hint, or identity, is kept exactly).
     fallback : bool
-        When a hinted pair scores below the threshold, also try feature matching (the hint may be
-        too far off); the better of the two is kept and must still pass the threshold.
+        When a hinted pair whose expected overlap is at least 10 % of a tile scores below the
+        threshold, also try feature matching (the hint may be too far off); the better of the two
+        is kept and must still pass the threshold.
+    feature_cache : int
+        SIFT features kept for this many tiles at once.
 
     Returns
     -------
@@ -139,11 +143,16 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
     report(0.05, "threshold")
 
     # 3. pairwise registration
-    features: dict[int, tuple] = {}
+    features: OrderedDict[int, tuple] = OrderedDict()
 
     def feats(k):
-        if k not in features:
+        # SIFT features of a few tiles at a time (a tile's are megabytes: keep memory bounded)
+        if k in features:
+            features.move_to_end(k)
+        else:
             features[k] = sift_features(layers[k])
+            while len(features) > feature_cache:
+                features.popitem(last=False)
         return features[k]
 
     matches: list[PairMatch] = []
@@ -155,7 +164,8 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
             match = register_pair(ref, mov, features=(feats(i), feats(j)), i=i, j=j)
         else:
             match = register_pair(ref, mov, hint=seed_t, i=i, j=j, search=radius(size))
-            if match is not None and match.score <= threshold_for(size) and fallback:
+            big = size[0] * size[1] >= 0.1 * min(shapes[i][0] * shapes[i][1], shapes[j][0] * shapes[j][1])
+            if match is not None and match.score <= threshold_for(size) and fallback and big:
                 # the hint may be too far off for phase correlation: try features
                 other = register_pair(ref, mov, features=(feats(i), feats(j)), i=i, j=j)
                 if other is not None and other.score > match.score:

@@ -88,9 +88,20 @@ def _rows(p: np.ndarray):
 
 
 def _solve(n_tiles, pairs, shapes, root, root_transform, tiles):
-    index = {k: n for n, k in enumerate(tiles)}
-    blocks, rhs = [], []
-    nvar = 4 * len(tiles)
+    """Sparse least squares: 18 equations per pair, 4 unknowns per tile, the root's eliminated.
+
+    Memory and time grow with the number of pairs (the normal matrix is banded by the graph), not
+    with pairs x tiles as a dense solve would.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.linalg import spsolve
+
+    free = [k for k in tiles if k != root]
+    index = {k: n for n, k in enumerate(free)}
+    r = root_transform
+    fixed = np.array([r[0, 0], r[0, 1], r[0, 2], r[1, 2]])
+    rows, cols, vals, rhs = [], [], [], []
+    n_rows = 0
     mean_overlap = float(np.mean([max(m.overlap, 1) for m in pairs])) if pairs else 1.0
     for m in pairs:
         weight = np.sqrt(max(m.overlap, 1) / mean_overlap)  # small overlaps measure less well
@@ -99,22 +110,25 @@ def _solve(n_tiles, pairs, shapes, root, root_transform, tiles):
         jx, jy = _rows(p)
         ix, iy = _rows(q)
         for rj, ri in ((jx, ix), (jy, iy)):
-            row = np.zeros((len(p), nvar))
-            row[:, 4 * index[m.j]:4 * index[m.j] + 4] += weight * rj
-            row[:, 4 * index[m.i]:4 * index[m.i] + 4] -= weight * ri
-            blocks.append(row)
-            rhs.append(np.zeros(len(p)))
-    # fix the root: a strong equation S_root = root_transform
-    r = root_transform
-    fix = np.zeros((4, nvar))
-    fix[:, 4 * index[root]:4 * index[root] + 4] = np.eye(4) * 1e3
-    blocks.append(fix)
-    rhs.append(1e3 * np.array([r[0, 0], r[0, 1], r[0, 2], r[1, 2]]))
-    a_mat = np.vstack(blocks)
-    b_vec = np.concatenate(rhs)
-    sol, *_ = np.linalg.lstsq(a_mat, b_vec, rcond=None)
-    transforms = {}
-    for k in tiles:
+            b_part = np.zeros(len(p))
+            for tile, coef in ((m.j, weight * rj), (m.i, -weight * ri)):
+                if tile == root:
+                    b_part -= coef @ fixed  # known: move to the right-hand side
+                    continue
+                rr, cc = np.nonzero(np.ones_like(coef, dtype=bool))
+                rows.append(n_rows + rr)
+                cols.append(4 * index[tile] + cc)
+                vals.append(coef[rr, cc])
+            rhs.append(b_part)
+            n_rows += len(p)
+    transforms = {root: np.array([[fixed[0], fixed[1], fixed[2]], [-fixed[1], fixed[0], fixed[3]], [0, 0, 1.0]])}
+    if free:
+        a_mat = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(n_rows, 4 * len(free))).tocsr()
+        b_vec = np.concatenate(rhs)
+        normal = (a_mat.T @ a_mat).tocsc()
+        sol = np.atleast_1d(spsolve(normal, a_mat.T @ b_vec))
+    for k in free:
         a, b, tx, ty = sol[4 * index[k]:4 * index[k] + 4]
         transforms[k] = np.array([[a, b, tx], [-b, a, ty], [0.0, 0.0, 1.0]])
     per_pair = {}
