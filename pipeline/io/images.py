@@ -188,23 +188,27 @@ def write_image(path: str | Path, image: np.ndarray, *, quality: int = 95) -> Pa
         image = image[:, :, 0]
     suffix = path.suffix.lower()
     tmp = path.with_name(f".{path.name}.tmp{suffix}")
-    if suffix in TIFF_SUFFIXES:
-        import tifffile
+    try:
+        if suffix in TIFF_SUFFIXES:
+            import tifffile
 
-        tifffile.imwrite(tmp, image, photometric="rgb" if image.ndim == 3 else "minisblack", compression="zlib")
-    elif suffix in PIL_SUFFIXES:
-        from PIL import Image
+            tifffile.imwrite(tmp, image, photometric="rgb" if image.ndim == 3 else "minisblack", compression="zlib")
+        elif suffix in PIL_SUFFIXES:
+            from PIL import Image
 
-        if suffix != ".png" and image.dtype != np.uint8:
-            raise ValueError(f"{path}: JPEG holds 8-bit images only; write a .tif or .png for {image.dtype}")
-        if image.dtype == np.uint16 and image.ndim == 3:
-            import cv2  # PIL cannot write 16-bit RGB PNG
+            if suffix != ".png" and image.dtype != np.uint8:
+                raise ValueError(f"{path}: JPEG holds 8-bit images only; write a .tif or .png for {image.dtype}")
+            if image.dtype == np.uint16 and image.ndim == 3:
+                import cv2  # PIL cannot write 16-bit RGB PNG
 
-            if not cv2.imwrite(str(tmp), image[:, :, ::-1]):
-                raise OSError(f"cannot write {path}")
+                if not cv2.imwrite(str(tmp), image[:, :, ::-1]):
+                    raise OSError(f"cannot write {path}")
+            else:
+                Image.fromarray(image).save(tmp, quality=quality) if suffix != ".png" else Image.fromarray(image).save(tmp)
         else:
-            Image.fromarray(image).save(tmp, quality=quality) if suffix != ".png" else Image.fromarray(image).save(tmp)
-    else:
-        raise ValueError(f"{path}: unsupported image format {suffix!r}; use .tif, .png or .jpg")
-    tmp.replace(path)
+            raise ValueError(f"{path}: unsupported image format {suffix!r}; use .tif, .png or .jpg")
+        tmp.replace(path)
+    except BaseException:  # a failed or interrupted write leaves no temporary sibling
+        tmp.unlink(missing_ok=True)
+        raise
     return path

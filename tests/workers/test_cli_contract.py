@@ -493,3 +493,33 @@ def test_progress_bar_only_on_a_terminal(name, args, inputs, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == "", f"stderr is not a terminal, yet: {proc.stderr[:300]!r}"
     assert proc.stdout.strip() == out.strip().replace(str(tmp_path / "tty"), str(tmp_path / "pipe"))
+
+
+# --------------------------------------------------------------------------------------------------
+# an interrupted write leaves nothing behind
+
+
+def _interrupt_after_partial_write(*args, **kwargs):
+    """Stand-in for a writer: write a few bytes where asked (a path argument), then be interrupted."""
+    target = next((a for a in (*args, *kwargs.values()) if isinstance(a, (str, Path))), None)
+    if target is not None and Path(target).parent.exists() and not Path(target).is_dir():
+        Path(target).write_bytes(b"partial")
+    raise KeyboardInterrupt
+
+
+INTERRUPTED = [  # (id, command line, the writer interrupted, output)
+    ("simulate", "simulate --set size=[32,32] --out o", "pipeline.simulate.writer._write_truth", "o"),
+    ("relight-tif", "relight {res.zarr} --light 0 0 1 --out o.tif", "tifffile.imwrite", "o.tif"),
+    ("relight-png", "relight {res.zarr} --light 0 0 1 --out o.png", "cv2.imwrite", "o.png"),
+    ("quality", "quality {cap} {res.zarr} --kd-grid 0:1:0.5 --ks-grid 0:1:0.5 --out q",
+     "matplotlib.figure.Figure.savefig", "q"),
+]
+
+
+@pytest.mark.parametrize("id_,args,writer,out", INTERRUPTED, ids=[i[0] for i in INTERRUPTED])
+def test_interrupted_write_leaves_nothing(id_, args, writer, out, inputs, tmp_path, monkeypatch, run_cli):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(writer, _interrupt_after_partial_write)
+    code, _, err = run_cli(*_args(C(id_, args, ()), inputs))
+    assert code == 130 and err.strip() == "tessera: error: interrupted", err
+    assert list(tmp_path.iterdir()) == [], f"left behind: {[p.name for p in tmp_path.iterdir()]}"

@@ -82,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     if debug:  # `--debug` is a global option; accept it after the subcommand too
         args = ["--debug", *(a for a in args if a != "--debug")]
     try:
-        app(args=args, prog_name="tessera", standalone_mode=False)
+        # typer (standalone_mode=False) returns the code of a typer.Exit, and 130 for Ctrl-C
+        code = app(args=args, prog_name="tessera", standalone_mode=False)
     except TesseraError as exc:
         if debug:
             raise
@@ -107,6 +108,10 @@ def main(argv: list[str] | None = None) -> int:
             raise
         _error(f"{type(exc).__name__}: {exc} (run with --debug for the traceback)")
         return 1
+    if isinstance(code, int) and not isinstance(code, bool) and code != 0:
+        if code == 130:
+            _error("interrupted")
+        return code
     return 0
 
 
