@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
 from pathlib import Path
 
 from alembic import command
@@ -48,7 +47,3 @@ def migrate(engine: Engine) -> None:
         command.upgrade(cfg, "head")
     logger.info("database schema at head")
 
-
-def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
-    with factory() as session:
-        yield session
