@@ -1,6 +1,7 @@
 # tessera: two commands on a fresh machine with python3 and make.
 #   make demo   set up .venv, simulate a free-hand ceiling campaign, process it end to end
 #   make test   set up .venv (and the browser and database the tests use), run the whole suite
+#   make demo SERVE=1   also start the REST service, put a small campaign through it, print its viewer URL
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
@@ -19,6 +20,9 @@ install: $(STAMP)
 
 demo: $(STAMP)
 	$(VENV)/bin/tessera demo --out $(DEMO_OUT)
+ifdef SERVE
+	$(VENV)/bin/tessera serve --demo --data-dir $(DEMO_OUT)/service
+endif
 
 services:
 	bash deploy/setup-browser.sh
