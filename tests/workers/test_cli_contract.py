@@ -189,6 +189,18 @@ CASES = [
     C("fit-gamma", "fit {cap} --out r.zarr --gamma -1", "gamma", "r.zarr"),
     C("fit-out-exists", "fit {cap} --out existing", "existing", existing="existing"),
     C("fit-no-out", "fit {cap}", "--out"),
+    # --overwrite never deletes an input, nor the current folder (nor, through 'x/..', a folder holding one)
+    C("fit-overwrite-the-input", "fit {cap} --out {cap} --overwrite", ("--out", "the input")),
+    C("fit-overwrite-inputs-parent", "fit {cap} --out {cap}/.. --overwrite", ("--out", "the input")),
+    C("fit-overwrite-cwd", "fit {cap} --out=. --overwrite", ("--out", "current folder"), existing="x"),
+    C("ingest-overwrite-inputs-parent", "ingest {cap} -o {cap}/.. --overwrite", ("--out", "the input")),
+    C("export-overwrite-the-input", "export {res.zarr} --format tiff16 --out {res.zarr} --overwrite",
+      ("--out", "the input")),
+    C("export-overwrite-inputs-parent", "export {res.zarr} --format iiif --out {res.zarr}/.. --overwrite",
+      ("--out", "the input")),
+    C("stitch-overwrite-inputs-parent", "stitch {res.zarr} {res.zarr} --out {res.zarr}/.. --overwrite",
+      ("--out", "the input")),
+    C("run-overwrite-the-campaign", "run {camp} --out {camp} --overwrite", ("--out", "the input")),
     # relight (RENDER)
     C("relight-not-a-result", "relight {cap} --light 0 0 1 --out o.tif", "cap", "o.tif"),
     C("relight-no-result", "relight nosuch --light 0 0 1 --out o.tif", "nosuch", "o.tif"),

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 import sys
 
 import typer
 
-from pipeline.errors import TesseraError
+from pipeline.errors import ParameterError, TesseraError
 
 COMMANDS = (
     "simulate",
@@ -75,6 +76,37 @@ def _click_errors() -> tuple[type, ...]:
     return errors + (TyperClickException,)
 
 
+def refuse_destructive_overwrite(args: list[str]) -> None:
+    """``--overwrite`` must not replace the current folder, an input, or a folder holding one.
+
+    Every command replaces an existing ``--out`` with ``--overwrite``; ``--out .``, ``--out x/..`` or
+    ``--out`` = the input would delete the user's data (the inputs are any other path arguments).
+    """
+    if "--overwrite" not in args or "--help" in args:
+        return
+    outs, others, i = [], [], 0
+    while i < len(args):
+        if args[i] in ("--out", "-o") and i + 1 < len(args):
+            outs.append(args[i + 1])
+            i += 2
+            continue
+        if args[i].startswith("--out="):
+            outs.append(args[i].removeprefix("--out="))
+        elif not args[i].startswith("-"):
+            others.append(args[i])
+        i += 1
+    held = [(os.path.realpath(os.getcwd()), "the current folder")]
+    held += [(os.path.realpath(a), f"the input {a}") for a in others if os.path.exists(a)]
+    for out in outs:
+        target = os.path.realpath(out)
+        if not os.path.exists(target):
+            continue
+        for path, what in held:
+            if path == target or path.startswith(target.rstrip(os.sep) + os.sep):
+                raise ParameterError(f"--out {out}: is or holds {what}, which --overwrite would delete; "
+                                     "choose another --out")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     args = sys.argv[1:] if argv is None else list(argv)
@@ -83,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         args = ["--debug", *(a for a in args if a != "--debug")]
     try:
         # typer (standalone_mode=False) returns the code of a typer.Exit, and 130 for Ctrl-C
+        refuse_destructive_overwrite(args)
         code = app(args=args, prog_name="tessera", standalone_mode=False)
     except TesseraError as exc:
         if debug:
