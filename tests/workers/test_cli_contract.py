@@ -535,3 +535,14 @@ def test_interrupted_write_leaves_nothing(id_, args, writer, out, inputs, tmp_pa
     code, _, err = run_cli(*_args(C(id_, args, ()), inputs))
     assert code == 130 and err.strip() == "tessera: error: interrupted", err
     assert list(tmp_path.iterdir()) == [], f"left behind: {[p.name for p in tmp_path.iterdir()]}"
+
+
+def test_out_through_dot_dot_replaces_the_folder_it_names(tmp_path, monkeypatch, run_cli):
+    """``--out d/sub/.. --overwrite`` replaces ``d`` (what it names) and leaves no temporary sibling;
+    the writers' temporary folder used to be made inside ``d`` and deleted with it, then the rename failed."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "d" / "sub").mkdir(parents=True)
+    code, out, err = run_cli("simulate", "--set", "size=[32,32]", "--out", "d/sub/..", "--overwrite")
+    assert code == 0, err
+    assert (tmp_path / "d" / "lights.lp").is_file() and not (tmp_path / "d" / "sub").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]

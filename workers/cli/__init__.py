@@ -76,6 +76,18 @@ def _click_errors() -> tuple[type, ...]:
     return errors + (TyperClickException,)
 
 
+def _plain_out(args: list[str]) -> list[str]:
+    """``--out x/..`` or ``--out .`` as the absolute folder they name: writers put their temporary
+    sibling in ``out.parent``, which for such a path is inside ``out`` (and deleted with it)."""
+    fixed = list(args)
+    for i, a in enumerate(fixed):
+        if a in ("--out", "-o") and i + 1 < len(fixed) and os.path.basename(fixed[i + 1].rstrip("/")) in ("", ".", ".."):
+            fixed[i + 1] = os.path.abspath(fixed[i + 1])
+        elif a.startswith("--out=") and os.path.basename(a[6:].rstrip("/")) in ("", ".", ".."):
+            fixed[i] = "--out=" + os.path.abspath(a[6:])
+    return fixed
+
+
 def refuse_destructive_overwrite(args: list[str]) -> None:
     """``--overwrite`` must not replace the current folder, an input, or a folder holding one.
 
@@ -116,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # typer (standalone_mode=False) returns the code of a typer.Exit, and 130 for Ctrl-C
         refuse_destructive_overwrite(args)
-        code = app(args=args, prog_name="tessera", standalone_mode=False)
+        code = app(args=_plain_out(args), prog_name="tessera", standalone_mode=False)
     except TesseraError as exc:
         if debug:
             raise
