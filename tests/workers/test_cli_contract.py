@@ -438,7 +438,7 @@ def test_every_command_module_is_registered():
     from workers.cli import COMMANDS as NAMES
     from workers.cli.bench import BENCHMARKS
 
-    modules = {p.stem for p in (REPO / "workers" / "cli").glob("*.py") if p.stem != "__init__"}
+    modules = {p.stem for p in (REPO / "workers" / "cli").glob("*.py")} - {"__init__", "__main__"}
     assert modules == set(NAMES)
     top = {p[0] for p, _ in COMMANDS if len(p) == 1}
     assert top == set(NAMES)
@@ -546,3 +546,10 @@ def test_out_through_dot_dot_replaces_the_folder_it_names(tmp_path, monkeypatch,
     assert code == 0, err
     assert (tmp_path / "d" / "lights.lp").is_file() and not (tmp_path / "d" / "sub").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+
+
+def test_python_m_workers_cli_is_the_console_script(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "workers.cli", "check", "nosuch"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("tessera: error: nosuch: ") and proc.stderr.count("\n") == 1, proc.stderr
