@@ -80,16 +80,24 @@ def relight_result(result, light=None, params: RenderParams | None = None, *, po
     return out
 
 
-def write_relit(image: np.ndarray, out: str | Path) -> Path:
-    """Write a relit image (TIFF, PNG; JPEG for 8-bit only), atomically."""
-    from pipeline.io.images import write_image
-
+def check_relit_out(out: str | Path, bit_depth: int) -> Path:
+    """Refuse an output image path that :func:`write_relit` could not write (checked before rendering)."""
     out = Path(out)
     suffix = out.suffix.lower()
     if suffix not in (".tif", ".tiff", ".png", ".jpg", ".jpeg"):
         raise ParameterError(f"--out {out}: unsupported image format {suffix!r}; use .tif, .png or .jpg")
-    if suffix in (".jpg", ".jpeg") and image.dtype != np.uint8:
+    if suffix in (".jpg", ".jpeg") and bit_depth != 8:
         raise ParameterError(f"--out {out}: JPEG holds 8 bits but the input is 16-bit; write a .tif (or .png)")
-    if not out.parent.exists():
+    if not out.parent.is_dir():
         raise ParameterError(f"--out {out}: the folder {out.parent} does not exist; create it first")
+    if out.is_dir():
+        raise ParameterError(f"--out {out}: is a folder; give an image file name, e.g. {out / 'relit.tif'}")
+    return out
+
+
+def write_relit(image: np.ndarray, out: str | Path) -> Path:
+    """Write a relit image (TIFF, PNG; JPEG for 8-bit only), atomically."""
+    from pipeline.io.images import write_image
+
+    out = check_relit_out(out, 8 if image.dtype == np.uint8 else 16)
     return write_image(out, image)

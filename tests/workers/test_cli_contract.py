@@ -217,7 +217,11 @@ CASES = [
     C("relight-gloss-classes", "relight {res.zarr} --light 0 0 1 --out o.tif --gloss-classes a", "--gloss-classes",
       "o.tif"),
     C("relight-out-folder-missing", "relight {res.zarr} --light 0 0 1 --out nodir/o.tif", "nodir", "nodir"),
+    C("relight-out-folder-is-a-file", "relight {res.zarr} --light 0 0 1 --out {bad.json}/o.tif", "bad.json"),
+    C("relight-out-is-a-folder", "relight {res.zarr} --light 0 0 1 --out d.tif", ("--out", "folder"), existing="d.tif"),
     # quality (RENDER)
+    C("quality-out-is-a-file", "quality {cap} {res.zarr} --out {bad.json}", ("--out", "bad.json")),
+    C("quality-lights-none", "quality {cap} {res.zarr} --lights 5:2 --out q", ("--lights", "no light"), "q"),
     C("quality-no-capture", "quality nosuch {res.zarr} --out q", "nosuch", "q"),
     C("quality-not-a-result", "quality {cap} {cap} --out q", "cap", "q"),
     C("quality-bad-lp", "quality {bad-lp} {res.zarr} --out q", "lights.lp:3", "q"),

@@ -48,8 +48,10 @@ def parse_lights(text: str | None, n: int) -> list[int] | None:
     except ValueError:
         raise ParameterError(f"--lights {text!r}: expected START:STOP:STEP (e.g. 5::6) or indices (e.g. 0,3,7)") from None
     bad = [i for i in out if not 0 <= i < n]
-    if bad or not out:
-        raise ParameterError(f"--lights {text!r}: gives {bad or 'no'} light(s) outside 0..{n - 1}")
+    if bad:
+        raise ParameterError(f"--lights {text!r}: gives {bad} light(s) outside 0..{n - 1}")
+    if not out:
+        raise ParameterError(f"--lights {text!r}: selects no light of 0..{n - 1}")
     return out
 
 
@@ -85,6 +87,8 @@ def quality(
 
     from workers.progress import terminal_progress
 
+    if out is not None and out.exists() and not out.is_dir():
+        raise ParameterError(f"--out {out}: exists and is not a folder; give a folder for the quality files")
     n_lights = len(open_capture(capture, decode=False))
     with terminal_progress("quality") as progress:  # a bar when stderr is a terminal
         report = run_quality(capture, result, sweep, lights=parse_lights(lights, n_lights), out_dir=out, alpha=alpha,

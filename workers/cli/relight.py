@@ -33,9 +33,10 @@ def relight(
     from pipeline.io.result import open_result
     from workers.cli.quality import parse_classes
     from workers.quality import default_params
-    from workers.relight import relight_result, write_relit
+    from workers.relight import check_relit_out, relight_result, write_relit
 
     res = open_result(result)
+    check_relit_out(out, int(res.attrs.get("bit_depth") or 8))  # before the rendering work
     RenderParams(mode=render, kd=kd, ks=ks, ka=ka, ambient=ambient, alpha=alpha, gloss=gloss, specular=specular)
     params = default_params(res, gloss=gloss if render == "erti" else "none", mode=render, kd=kd, ks=ks, ka=ka,
                             ambient=ambient, alpha=alpha, specular=specular,
