@@ -337,9 +337,13 @@ def _fmt_s(v) -> str:
     return "-" if v is None else f"{v:.2f}"
 
 
+def _fmt_gb(v) -> str:
+    return "-" if not v else f"{v / 1e9:.2f}"
+
+
 def render_markdown(results: dict, codecs: list[dict], machine: dict, command: str) -> str:
     cores = machine["cores"]
-    lines = [SECTION, "", f"Command: `{command}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}).",
+    lines = [SECTION, "", f"Command: `{command}` (finished {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}).",
              "", f"Machine (same run): {cores} cores, memory copy bandwidth {machine['mem_GBps']:.1f} GB/s "
              f"(read + write), {machine['mem_total'] / 1e9:.0f} GB RAM, load average "
              f"{machine.get('load_avg_start', (0,))[0]:.1f} at the start and {machine.get('load_avg_end', (0,))[0]:.1f} "
@@ -360,9 +364,9 @@ def render_markdown(results: dict, codecs: list[dict], machine: dict, command: s
         mratio = f"{r['mach_s'] / r['ref_s']:.2f}" if r.get("ref_s") and r.get("mach_s") else "-"
         lines.append(
             f"| {r['size']}^2 | {r['bytes'] / 1e9:.2f} | {r['disk_MBps']:.0f} | {r['tiff_read_s']:.2f} | "
-            f"{_fmt_s(r.get('ref_s'))} | {r['fit_s']:.2f} | {ratio} | {mp / r['fit_s'] / cores:.2f} | "
-            f"{r['fit_peak'] / 1e9:.2f} | {(r.get('ref_peak') or 0) / 1e9:.2f} | {_fmt_s(r.get('mach_s'))} | {mratio} | "
-            f"{(r.get('mach_peak') or 0) / 1e9:.2f} | {r['ingest_s']:.2f} | "
+            f"{_fmt_s(r.get('ref_s'))} | {r['fit_s']:.2f} | {ratio} | {mp / r['fit_s'] / cores:.3g} | "
+            f"{r['fit_peak'] / 1e9:.2f} | {_fmt_gb(r.get('ref_peak'))} | {_fmt_s(r.get('mach_s'))} | {mratio} | "
+            f"{_fmt_gb(r.get('mach_peak'))} | {r['ingest_s']:.2f} | "
             f"{r['ingest_peak'] / 1e9:.2f} | {_fmt_s(r.get('fitz_s'))} |")
     sizes = sorted(results, key=int)
     if len(sizes) >= 2:
