@@ -557,3 +557,22 @@ def test_python_m_workers_cli_is_the_console_script(tmp_path):
                           text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)})
     assert proc.returncode == 2
     assert proc.stderr.startswith("tessera: error: nosuch: ") and proc.stderr.count("\n") == 1, proc.stderr
+
+
+def test_library_warnings_are_one_line(inputs, tmp_path, monkeypatch, run_cli):
+    """A ``warnings.warn`` from the library reaches the user as one ``tessera: warning:`` line
+    (Python's default shows the file, line number and source line: two lines of noise)."""
+    import warnings
+
+    import workers.cli.check as check_cli
+    from pipeline.io.capture import open_capture
+
+    def warning_open(*args, **kwargs):
+        warnings.warn("thresholds from quantiles (a test warning)", UserWarning, stacklevel=2)
+        return open_capture(*args, **kwargs)
+
+    monkeypatch.setattr(check_cli, "open_capture", warning_open)
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)  # restored after the test
+    code, out, err = run_cli("check", inputs / "cap")
+    assert code == 0
+    assert err == "tessera: warning: thresholds from quantiles (a test warning)\n"

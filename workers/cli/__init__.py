@@ -12,6 +12,7 @@ import importlib
 import logging
 import os
 import sys
+import warnings
 
 import typer
 
@@ -62,6 +63,11 @@ for _name in COMMANDS:
 def _error(message: str) -> None:
     for line in str(message).splitlines() or [""]:
         sys.stderr.write(f"tessera: error: {line}\n")
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A library warning as one line on stderr (the file and source line only with --debug)."""
+    sys.stderr.write(f"tessera: warning: {message}\n")
 
 
 def _click_errors() -> tuple[type, ...]:
@@ -125,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in args
     if debug:  # `--debug` is a global option; accept it after the subcommand too
         args = ["--debug", *(a for a in args if a != "--debug")]
+    else:
+        warnings.showwarning = _show_warning
     try:
         # typer (standalone_mode=False) returns the code of a typer.Exit, and 130 for Ctrl-C
         refuse_destructive_overwrite(args)
