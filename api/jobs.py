@@ -23,6 +23,7 @@ import importlib
 import logging
 import os
 import socket
+import tempfile
 import threading
 import time
 import traceback
@@ -100,8 +101,16 @@ class _ThreadLogHandler(logging.Handler):
 
 
 def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, out: str, params: dict,
-                scheduler: str | None, job_function: str, heartbeat_seconds: float, export: bool = True) -> str:
-    """Run one attempt of a job (on a dask worker). Returns the final status it wrote (or 'stale')."""
+                scheduler: str | None, job_function: str, heartbeat_seconds: float, export: bool = True,
+                store: dict | None = None) -> str:
+    """Run one attempt of a job (on a dask worker). Returns the final status it wrote (or 'stale').
+
+    With ``store`` (:meth:`api.storage.Storage.job_store`: the fsspec URL, its options and a local
+    scratch folder), ``campaign_dir`` and ``out`` are URLs in that store: the capture files are staged
+    into a scratch folder on this worker, the job runs there, the result and the export are put back
+    into the store (the result's root ``zarr.json`` last) and the scratch folder is removed, so the
+    workers need no shared file system.
+    """
     try:
         from distributed import secede
 
@@ -163,9 +172,13 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
     handler = _ThreadLogHandler(threading.get_ident())
     logging.getLogger().addHandler(handler)
     status, values, message, level = "failed", {}, "", "error"
+    staged = _StagedJob(store, campaign_dir, out, job_id) if store else None
     try:
         with factory() as s:
             state["steps_done"] = list(s.get(models.Job, job_id).steps_done or [])
+        if staged is not None:
+            write({}, log=f"staging the capture files from {campaign_dir} into a scratch folder")
+            campaign_dir, out = staged.fetch()
         result = Path(out)
         if _finished_result(result):
             write({}, log="reusing the finished result of an earlier attempt")
@@ -180,6 +193,9 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
                 export_result(result, result.parent / "export", title=_campaign_name(campaign_dir))
             except Exception as exc:  # the result stands without its static export
                 write({}, log=f"no static export: {type(exc).__name__}: {exc}", level="warning")
+        if staged is not None:
+            progress(0.96, "upload")
+            result = staged.push(result)
         status, message, level = "succeeded", "finished", "info"
         values = {"progress": 1.0, "result_path": str(result), "error": None}
     except Exception as exc:  # stopped on purpose, or the job failed
@@ -197,6 +213,8 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
     finally:
         stop_beat.set()
         logging.getLogger().removeHandler(handler)
+        if staged is not None:
+            staged.cleanup()
     if status == "stale":
         return status
     with lock, factory() as s:
@@ -211,6 +229,50 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
             add_log(s, job_id, message, level)
         s.commit()
     return status if n else "stale"
+
+
+class _StagedJob:
+    """A job whose files live in an fsspec store: local scratch copies in, the result and export out."""
+
+    def __init__(self, store: dict, campaign_url: str, out_url: str, job_id: str):
+        from fsspec.core import url_to_fs
+
+        self.fs, self.out = url_to_fs(out_url, **store.get("options", {}))
+        self.campaign = self.fs._strip_protocol(campaign_url)
+        self.out = self.out.rstrip("/")
+        self.parent = self.out.rsplit("/", 1)[0]
+        root = Path(store.get("scratch") or tempfile.gettempdir())
+        root.mkdir(parents=True, exist_ok=True)
+        self.scratch = Path(tempfile.mkdtemp(prefix=f"job-{job_id}-", dir=root))
+        self.local_out = self.scratch / "job" / Path(self.out).name
+
+    def fetch(self) -> tuple[str, str]:
+        from api.storage import fetch_tree
+
+        capture = self.scratch / "capture"
+        capture.mkdir()
+        if not fetch_tree(self.fs, self.campaign, capture):
+            raise FileNotFoundError(f"no capture files at {self.fs.unstrip_protocol(self.campaign)}")
+        self.local_out.parent.mkdir(parents=True)
+        if self.fs.exists(f"{self.out}/zarr.json"):  # finished by an earlier attempt (root zarr.json goes last)
+            fetch_tree(self.fs, self.out, self.local_out)
+        return str(capture), str(self.local_out)
+
+    def push(self, result: Path) -> str:
+        from api.storage import push_tree
+
+        export, zipped = result.parent / "export", result.parent / "export.zip"
+        if export.is_dir():
+            push_tree(self.fs, export, f"{self.parent}/export")
+        if zipped.is_file():
+            self.fs.put_file(str(zipped), f"{self.parent}/export.zip")
+        push_tree(self.fs, result, self.out, last=("zarr.json",))
+        return self.fs.unstrip_protocol(self.out)
+
+    def cleanup(self) -> None:
+        import shutil
+
+        shutil.rmtree(self.scratch, ignore_errors=True)
 
 
 # ------------------------------------------------------------------------------- the runner (service)
@@ -357,11 +419,16 @@ class JobRunner:
                 s.commit()
                 campaign_dir = self.storage.capture_dir(job.institution_id, job.campaign_id)
                 out = self.storage.job_dir(job.institution_id, job.campaign_id, job.id) / "result"
-                out.parent.mkdir(parents=True, exist_ok=True)
+                store = self.storage.job_store()
+                if store is None:
+                    out.parent.mkdir(parents=True, exist_ok=True)
+                else:  # the task stages from and uploads to the store (no shared file system)
+                    campaign_dir, out = self.storage.url_of(campaign_dir), self.storage.url_of(out)
                 future = self.client.submit(
                     execute_job, job.id, owner, self.settings.sqlalchemy_url, str(campaign_dir), str(out),
                     dict(job.params or {}), self.address, self.settings.job_function,
                     max(self.settings.job_lease_seconds / 4, 0.2), bool(job.export),
+                    **({"store": store} if store else {}),
                     key=f"tessera-job-{job.id}-{attempt}", pure=False)
                 fire_and_forget(future)  # it runs on even if this service (its client) goes away
                 self._futures[owner] = (job.id, future)

@@ -48,7 +48,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         migrate(engine)
         app.state.engine = engine
         app.state.sessionmaker = make_sessionmaker(engine)
-        app.state.storage = Storage(settings.data_dir)
+        app.state.storage = Storage(settings.data_dir, settings.storage_url, settings.fsspec_options,
+                                    settings.scratch_dir)
         app.state.secret = _secret(settings)
         app.state.renderers = RendererCache()
         app.state.runner = None

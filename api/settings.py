@@ -24,6 +24,15 @@ class Settings(BaseSettings):
 
     api_prefix: str = "/api/v1"
     data_dir: Path = Field(Path("tessera-data"), description="Uploaded capture sets, results, the SQLite file.")
+    storage_url: str | None = Field(
+        None, description="fsspec URL of the data files (s3://bucket/prefix, memory://x, file:///shared); "
+                          "default: local files under data_dir. S3 credentials: storage_options or the AWS env vars.")
+    storage_options: dict = Field(
+        default_factory=dict, description="fsspec options of storage_url as JSON, e.g. {\"key\": ..., \"secret\": ...}.")
+    s3_endpoint_url: str | None = Field(
+        None, description="Endpoint of an S3-compatible store (MinIO, Ceph, ...); default: AWS or AWS_ENDPOINT_URL.")
+    scratch_dir: Path | None = Field(
+        None, description="Local scratch for jobs and checks when storage_url is set; default: data_dir/scratch.")
     database_url: str | None = Field(
         None, description="SQLAlchemy URL; default: a SQLite file `tessera.db` in data_dir."
     )
@@ -61,6 +70,15 @@ class Settings(BaseSettings):
     job_lease_seconds: float = Field(30.0, gt=0, description="A running job without heartbeat this long is re-run.")
     job_max_attempts: int = Field(3, ge=1)
     callback_timeout_seconds: float = Field(10.0, gt=0)
+
+    @property
+    def fsspec_options(self) -> dict:
+        """``storage_options`` plus the S3 endpoint, as fsspec (s3fs) takes them."""
+        options = dict(self.storage_options)
+        if self.s3_endpoint_url:
+            options.setdefault("client_kwargs", {})
+            options["client_kwargs"] = {**options["client_kwargs"], "endpoint_url": self.s3_endpoint_url}
+        return options
 
     @property
     def sqlalchemy_url(self) -> str:

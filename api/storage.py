@@ -10,6 +10,12 @@ Layout under ``data_dir``::
 
 Files are written to a temporary sibling and renamed into place, so nothing half-written is ever
 at a final path; a refused request leaves nothing behind.
+
+With ``storage_url`` (``TESSERA_STORAGE_URL``, an fsspec URL such as ``s3://bucket/prefix``,
+``memory://x`` or ``file:///shared``) the same layout (``institutions/...``) lives under that URL
+instead: files are staged on local disk (``tmp/``, tus ``uploads/*.part``, which need appends) and
+then put into the store as whole objects, so a reader never sees half an object. The routes keep
+computing the paths under ``data_dir``; :class:`Storage` maps them to the store (:meth:`Storage.url_of`).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import tarfile
 import tempfile
 import zipfile
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -79,10 +86,122 @@ class StoredFile:
 class Storage:
     """Paths of the service's files under one data directory."""
 
-    def __init__(self, data_dir: Path):
+    def __init__(self, data_dir: Path, url: str | None = None, options: dict | None = None,
+                 scratch: Path | None = None):
         self.root = Path(data_dir).resolve()
         self.tmp.mkdir(parents=True, exist_ok=True)
         self.uploads.mkdir(parents=True, exist_ok=True)
+        self.url = url or None
+        self.options = dict(options or {})
+        self.scratch = Path(scratch) if scratch else self.root / "scratch"
+        self.fs = None
+        if self.url:
+            from fsspec.core import url_to_fs
+
+            try:
+                self.fs, base = url_to_fs(self.url, **self.options)
+            except (ValueError, ImportError) as exc:
+                raise TesseraError(f"TESSERA_STORAGE_URL {self.url!r}: {exc}: give an fsspec URL such as "
+                                   "s3://bucket/prefix (pip install s3fs), memory://name or file:///path") from None
+            self.base = base.rstrip("/")
+
+    @property
+    def remote(self) -> bool:
+        """True when the files live in an fsspec store (``storage_url``), not under ``data_dir``."""
+        return self.fs is not None
+
+    def store_path(self, path: Path) -> str:
+        """The fsspec path (no protocol) in the store of a path under ``data_dir``."""
+        rel = Path(path).relative_to(self.root).as_posix()
+        return f"{self.base}/{rel}" if rel != "." else self.base
+
+    def url_of(self, path: Path) -> str:
+        """The full URL in the store of a path under ``data_dir`` (what jobs and results record)."""
+        return self.fs.unstrip_protocol(self.store_path(path))
+
+    # ----------------------------------------------------------------- operations, local or in the store
+
+    def place(self, staged: StoredFile, directory: Path) -> None:
+        """Put a staged file at ``directory / name``: a rename on local disk, one whole object in a store."""
+        if not self.remote:
+            place(staged, directory)
+            return
+        self.fs.put_file(str(staged.temp), f"{self.store_path(directory)}/{staged.name}")
+        staged.temp.unlink(missing_ok=True)
+
+    def unlink(self, path: Path) -> None:
+        if not self.remote:
+            Path(path).unlink(missing_ok=True)
+            return
+        try:
+            self.fs.rm_file(self.store_path(path))
+        except FileNotFoundError:
+            pass
+
+    def remove_tree(self, path: Path) -> None:
+        if not self.remote:
+            remove_tree(path)
+            return
+        try:
+            self.fs.rm(self.store_path(path), recursive=True)
+        except FileNotFoundError:
+            pass
+
+    def write_text(self, path: Path, text: str) -> None:
+        """Write a small text file atomically (temp sibling + rename; one object in a store)."""
+        if self.remote:
+            self.fs.pipe_file(self.store_path(path), text.encode())
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.parent / f".{path.name}.tmp"
+        tmp.write_text(text)
+        os.replace(tmp, path)
+
+    @contextmanager
+    def local_copy(self, path: Path) -> Iterator[Path]:
+        """A folder under ``data_dir`` as a local folder: itself, or a scratch copy from the store (removed after)."""
+        if not self.remote:
+            yield Path(path)
+            return
+        self.scratch.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix="copy-", dir=self.scratch))
+        try:
+            local = tmp / Path(path).name
+            local.mkdir()
+            fetch_tree(self.fs, self.store_path(path), local)
+            yield local
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def stream(self, path: Path | str, *, filename: str | None = None, media_type: str | None = None,
+               headers: dict | None = None):
+        """A streaming HTTP response of one file in the store (404 if it is not there)."""
+        from urllib.parse import quote
+
+        from fastapi import HTTPException
+        from fastapi.responses import StreamingResponse
+
+        where = self.store_path(path) if isinstance(path, Path) else path
+        try:
+            size = self.fs.size(where)
+            fh = self.fs.open(where, "rb")
+        except (FileNotFoundError, IsADirectoryError):
+            raise HTTPException(404, detail=f"{PurePosixPath(where).name!r} not found") from None
+
+        def body() -> Iterator[bytes]:
+            with fh:
+                yield from file_chunks(fh)
+
+        extra = {"Content-Length": str(size), **(headers or {})}
+        if filename:
+            extra["Content-Disposition"] = f"attachment; filename*=utf-8''{quote(filename)}"
+        return StreamingResponse(body(), media_type=media_type or "application/octet-stream", headers=extra)
+
+    def job_store(self) -> dict | None:
+        """What a job task needs to reach the store from another machine (None: local disk)."""
+        if not self.remote:
+            return None
+        return {"url": self.url, "options": self.options, "scratch": str(self.scratch)}
 
     @property
     def tmp(self) -> Path:
@@ -163,6 +282,65 @@ def discard(staged: list[StoredFile]) -> None:
 
 def remove_tree(path: Path) -> None:
     shutil.rmtree(path, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------------- fsspec stores
+
+
+def is_url(path: str | os.PathLike) -> bool:
+    """True for an fsspec URL (``s3://...``), as jobs record their results in a store."""
+    return "://" in str(path)
+
+
+def fetch_tree(fs, source: str, local: Path) -> list[Path]:
+    """Copy every file under ``source`` (an fsspec path) into the local folder ``local``."""
+    source = source.rstrip("/")
+    fs.invalidate_cache(source)  # another process may have written there since this instance listed it
+    got = []
+    try:
+        found = fs.find(source)
+    except FileNotFoundError:
+        found = []
+    for path in found:
+        rel = path[len(source):].lstrip("/") if path.startswith(source) else PurePosixPath(path).name
+        target = local.joinpath(*PurePosixPath(rel).parts)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fs.get_file(path, str(target))
+        got.append(target)
+    return got
+
+
+def push_tree(fs, local: Path, target: str, *, last: tuple[str, ...] = ()) -> int:
+    """Put every file of the local folder ``local`` under ``target``; the relative paths in ``last`` go last.
+
+    A zarr group is readable once its root ``zarr.json`` exists, so uploading that last means a
+    reader (or a re-run looking for a finished result) never opens a half-uploaded result.
+    """
+    target = target.rstrip("/")
+    files = sorted(p for p in Path(local).rglob("*") if p.is_file())
+    rel = [p.relative_to(local).as_posix() for p in files]
+    order = sorted(range(len(files)), key=lambda i: rel[i] in last)
+    for i in order:
+        fs.put_file(str(files[i]), f"{target}/{rel[i]}")
+    return len(files)
+
+
+def open_store_result(url: str, options: dict | None = None):
+    """A result (``pipeline.io.result.Result``) read straight from a store through ``zarr.storage.FsspecStore``."""
+    import zarr
+    from zarr.storage import FsspecStore
+
+    from pipeline.errors import FormatError
+    from pipeline.io.result import RESULT_FORMAT, Result
+
+    try:
+        store = FsspecStore.from_url(url, storage_options=dict(options or {}) or None, read_only=True)
+        group = zarr.open_group(store, mode="r")
+    except Exception as exc:
+        raise FormatError(f"{url}: not a zarr group in the store ({exc})") from exc
+    if group.attrs.get("format") != RESULT_FORMAT:
+        raise FormatError(f"{url}: not a tessera result (missing format attribute {RESULT_FORMAT!r})")
+    return Result(url, group)
 
 
 # ----------------------------------------------------------------------------------------- archives

@@ -15,7 +15,6 @@ from api.schemas.campaigns import (
     TilePublic,
     TilesPublic,
 )
-from api.storage import remove_tree
 
 router = APIRouter(prefix="/campaigns", tags=["campaigns"])
 
@@ -77,7 +76,7 @@ def delete_campaign(campaign_id: str, institution: CurrentInstitution, session: 
             session.delete(up)
     session.delete(campaign)
     session.commit()
-    remove_tree(storage.campaign_dir(institution.id, campaign.id))
+    storage.remove_tree(storage.campaign_dir(institution.id, campaign.id))
 
 
 @router.post("/{campaign_id}/tiles", status_code=201, response_model=TilePublic)
@@ -118,4 +117,4 @@ def delete_tile(campaign_id: str, tile: str, institution: CurrentInstitution, se
         session.delete(up)
     session.delete(row)
     session.commit()
-    remove_tree(storage.tile_dir(institution.id, campaign.id, row.name))
+    storage.remove_tree(storage.tile_dir(institution.id, campaign.id, row.name))

@@ -78,7 +78,7 @@ def commit_files(session, storage, settings, institution, campaign, tile, staged
         directory = storage.tile_dir(institution.id, campaign.id, tile.name)
         rows = []
         for s in staged:
-            place(s, directory)
+            storage.place(s, directory)
             row = existing.get(s.name)
             if row is None:
                 row = models.File(tile_id=tile.id, name=s.name, size=s.size, sha256=s.sha256)
@@ -209,6 +209,8 @@ def download_file(campaign_id: str, tile: str, name: str, institution: CurrentIn
                   storage: StorageDep) -> FileResponse:
     campaign, row, f = _file(session, institution, campaign_id, tile, name)
     path = storage.tile_dir(institution.id, campaign.id, row.name) / f.name
+    if storage.remote:
+        return storage.stream(path, filename=f.name, headers={"X-Checksum-SHA256": f.sha256})
     return FileResponse(path, filename=f.name, headers={"X-Checksum-SHA256": f.sha256})
 
 
@@ -219,4 +221,4 @@ def delete_file(campaign_id: str, tile: str, name: str, institution: CurrentInst
     crud.refuse_if_busy(session, campaign)
     session.delete(f)
     session.commit()
-    (storage.tile_dir(institution.id, campaign.id, row.name) / f.name).unlink(missing_ok=True)
+    storage.unlink(storage.tile_dir(institution.id, campaign.id, row.name) / f.name)

@@ -7,7 +7,6 @@ campaign's ``campaign.json`` and queues the job; the work itself runs on dask (:
 from __future__ import annotations
 
 import json
-import os
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -38,7 +37,14 @@ def validate_campaign(session, storage, institution, campaign) -> list[dict]:
     from pipeline.errors import CaptureError
     from pipeline.io.capture import open_capture
 
-    root = storage.capture_dir(institution.id, campaign.id)
+    with storage.local_copy(storage.capture_dir(institution.id, campaign.id)) as root:
+        return _problems(session, root, campaign)
+
+
+def _problems(session, root: Path, campaign) -> list[dict]:
+    from pipeline.errors import CaptureError
+    from pipeline.io.capture import open_capture
+
     problems: list[dict] = []
     if not campaign.tiles:
         problems.append({"tile": None, "path": "", "line": None,
@@ -70,14 +76,11 @@ def validate_campaign(session, storage, institution, campaign) -> list[dict]:
 def write_campaign_json(storage, institution, campaign) -> Path:
     """Write ``campaign.json`` (docs/ARCHITECTURE.md) from the database's tiles, atomically."""
     root = storage.capture_dir(institution.id, campaign.id)
-    root.mkdir(parents=True, exist_ok=True)
     doc = {"name": campaign.name, "capture_type": campaign.capture_type, "tiles": [
         {"name": t.name, "path": t.name, **({"position": t.position} if t.position else {}),
          **({"rotation": t.rotation} if t.rotation is not None else {})} for t in campaign.tiles]}
     path = root / "campaign.json"
-    tmp = root / ".campaign.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=2))
-    os.replace(tmp, path)
+    storage.write_text(path, json.dumps(doc, indent=2))
     return path
 
 

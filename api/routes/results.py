@@ -12,6 +12,7 @@ import hashlib
 import hmac
 import io
 import mimetypes
+import posixpath
 import time
 from pathlib import Path
 from typing import Annotated
@@ -35,6 +36,7 @@ from api.iiif import (
     parse_size,
 )
 from api.schemas.results import LayerPublic, ResultPublic, ResultsPublic
+from api.storage import is_url, open_store_result
 
 router = APIRouter(prefix="/results", tags=["results"])
 
@@ -88,6 +90,10 @@ ResultJob = Annotated[models.Job, Depends(result_job)]
 def _result(request: Request, job: models.Job):
     from pipeline.io.result import open_result
 
+    if is_url(job.result_path):  # in the object store (TESSERA_STORAGE_URL): read through zarr's FsspecStore
+        options = request.app.state.storage.options
+        return request.app.state.renderers.get(("result", job.id),
+                                               lambda: open_store_result(job.result_path, options))
     return request.app.state.renderers.get(("result", job.id), lambda: open_result(job.result_path))
 
 
@@ -174,8 +180,11 @@ def _export_dir(job: models.Job) -> Path:
 
 
 @router.get("/{job_id}/export")
-def download_export(job: ResultJob) -> FileResponse:
+def download_export(job: ResultJob, request: Request) -> FileResponse:
     """The static export (IIIF level-0 tiles, manifest, erti.json, WebGL viewer) as one zip."""
+    if is_url(job.result_path):
+        return _store_file(request, job, "export.zip", media_type="application/zip",
+                           filename=f"tessera-{job.id}.zip", what="static export")
     path = Path(job.result_path).parent / "export.zip"
     if not path.is_file():
         raise HTTPException(404, detail=f"result {job.id} has no static export (the job ran with export=false "
@@ -258,6 +267,34 @@ def viewer_redirect(job: ResultJob, request: Request) -> RedirectResponse:
 @router.get("/{job_id}/viewer/{path:path}")
 def viewer_file(job: ResultJob, path: str, request: Request, settings: SettingsDep) -> Response:
     """The WebGL eRTI viewer of the static export, and the files it reads."""
+    if is_url(job.result_path):
+        rel = posixpath.normpath(path or "index.html")
+        if rel.startswith(("/", "..")) or "\\" in rel:
+            raise HTTPException(404, detail=f"{path!r} not found in the viewer of result {job.id}")
+        response = _store_file(request, job, f"export/{rel}", what="viewer",
+                               media_type=mimetypes.guess_type(rel)[0] or "application/octet-stream")
+    else:
+        response = _local_viewer_file(job, path)
+    token = request.query_params.get("token")
+    if token and not path:
+        response.set_cookie(_cookie(job.id), token, max_age=TOKEN_SECONDS, httponly=True, samesite="strict",
+                            path=f"{settings.api_prefix}/results/{job.id}/")
+    return response
+
+
+def _store_file(request: Request, job: models.Job, rel: str, *, media_type: str, what: str,
+                filename: str | None = None) -> Response:
+    """A file of the job's folder in the object store (beside its result), streamed."""
+    storage = request.app.state.storage
+    where = f"{job.result_path.rstrip('/').rsplit('/', 1)[0]}/{rel}"
+    try:
+        return storage.stream(storage.fs._strip_protocol(where), filename=filename, media_type=media_type)
+    except HTTPException:
+        raise HTTPException(404, detail=f"{rel!r} not found in the {what} of result {job.id} (the job ran with "
+                                        "export=false or the export failed: see the job's logs)") from None
+
+
+def _local_viewer_file(job: models.Job, path: str) -> Response:
     root = _export_dir(job).resolve()
     if not root.is_dir():
         raise HTTPException(404, detail=f"result {job.id} has no viewer: the job ran with export=false or the "
@@ -266,9 +303,4 @@ def viewer_file(job: ResultJob, path: str, request: Request, settings: SettingsD
     if not target.is_relative_to(root) or not target.is_file():
         raise HTTPException(404, detail=f"{path!r} not found in the viewer of result {job.id}")
     media = mimetypes.guess_type(target.name)[0] or "application/octet-stream"
-    response = FileResponse(target, media_type=media)
-    token = request.query_params.get("token")
-    if token and not path:
-        response.set_cookie(_cookie(job.id), token, max_age=TOKEN_SECONDS, httponly=True, samesite="strict",
-                            path=f"{settings.api_prefix}/results/{job.id}/")
-    return response
+    return FileResponse(target, media_type=media)

@@ -1,0 +1,242 @@
+"""Data files in an S3-compatible object store (``TESSERA_STORAGE_URL=s3://...``).
+
+A REAL S3 server on loopback (moto's ThreadedMotoServer on a free 127.0.0.1 port, the bucket made
+by the fixture), the service started with ``storage_url=s3://bucket/prefix``: a simulated two-tile
+campaign (64 x 64 tiles, 12 lights) uploaded through HTTP (t00 as files, t01 as a zip through tus),
+the job run by ``workers.campaign.run_campaign`` on staged scratch copies, then IIIF tile, manifest,
+viewer and export served from the bucket. Asserted: the files are objects in the bucket, nothing is
+left in the local data dir (the scratch copies are removed), another institution's key gets 404.
+A fast part checks the :class:`api.storage.Storage` operations on ``memory://``.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import uuid
+import zipfile
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from api.settings import Settings
+from api.storage import Storage, StoredFile, fetch_tree, push_tree
+from tests.api.helpers import ADMIN, PREFIX, free_port, sha256, wait_for, zip_bytes
+
+KEY, SECRET, REGION = "testing-key", "testing-secret", "us-east-1"
+
+
+# ------------------------------------------------------------------------------- fast: memory://
+
+
+def test_storage_operations_in_a_memory_store(tmp_path):
+    root = f"memory://tessera-{uuid.uuid4().hex[:8]}/prefix"
+    storage = Storage(tmp_path / "data", root)
+    assert storage.remote
+    tile = storage.tile_dir("i1", "c1", "t00")
+    temp = storage.temp_path(".upload")
+    temp.write_bytes(b"abc")
+    storage.place(StoredFile("a.png", temp, 3, sha256(b"abc")), tile)
+    assert not temp.exists()  # moved into the store, not copied
+    assert storage.url_of(tile / "a.png").startswith("memory://")
+    assert storage.fs.cat_file(storage.store_path(tile / "a.png")) == b"abc"
+    storage.write_text(storage.capture_dir("i1", "c1") / "campaign.json", '{"name": "x"}')
+    with storage.local_copy(storage.capture_dir("i1", "c1")) as local:
+        assert (local / "t00" / "a.png").read_bytes() == b"abc"
+        assert json.loads((local / "campaign.json").read_text()) == {"name": "x"}
+        scratch = local
+    assert not scratch.exists()  # the scratch copy is removed after the check
+    storage.unlink(tile / "a.png")
+    storage.unlink(tile / "a.png")  # twice: no error, like unlink(missing_ok=True)
+    assert not storage.fs.exists(storage.store_path(tile / "a.png"))
+    storage.remove_tree(storage.campaign_dir("i1", "c1"))
+    assert not storage.fs.exists(storage.store_path(storage.campaign_dir("i1", "c1")))
+    # nothing but the empty staging folders was made on local disk
+    assert [p for p in (tmp_path / "data").rglob("*") if p.is_file()] == []
+
+
+def test_push_tree_puts_the_named_file_last(tmp_path):
+    """The root zarr.json of a result goes last, so a half-uploaded result is never readable."""
+    import fsspec
+
+    fs = fsspec.filesystem("memory")
+    local = tmp_path / "r"
+    (local / "a" / "0").mkdir(parents=True)
+    for rel in ("zarr.json", "a/zarr.json", "a/0/c"):
+        (local / rel).write_text(rel)
+    order = []
+    put = fs.put_file
+    fs.put_file = lambda src, dst, **kw: (order.append(dst), put(src, dst, **kw))
+    try:
+        target = f"/push-{uuid.uuid4().hex[:8]}"
+        assert push_tree(fs, local, target, last=("zarr.json",)) == 3
+    finally:
+        del fs.put_file
+    assert order[-1] == f"{target}/zarr.json" and len(order) == 3
+    back = tmp_path / "back"
+    assert len(fetch_tree(fs, target, back)) == 3
+    assert (back / "a" / "0" / "c").read_text() == "a/0/c"
+
+
+def test_a_bad_storage_url_is_one_clear_error(tmp_path):
+    from pipeline.errors import TesseraError
+
+    with pytest.raises(TesseraError, match="TESSERA_STORAGE_URL 'nosuch://x'"):
+        Storage(tmp_path / "data", "nosuch://x")
+
+
+# ------------------------------------------------------------------------------- slow: real S3
+
+
+@pytest.fixture(scope="module")
+def s3_server():
+    """moto's S3 server on a free loopback port, with one bucket: (endpoint, bucket, s3fs filesystem)."""
+    pytest.importorskip("moto.server")
+    s3fs = pytest.importorskip("s3fs")
+    from moto.server import ThreadedMotoServer
+
+    port = free_port()
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    endpoint = f"http://127.0.0.1:{port}"
+    try:
+        fs = s3fs.S3FileSystem(key=KEY, secret=SECRET, client_kwargs={"endpoint_url": endpoint,
+                                                                      "region_name": REGION},
+                               skip_instance_cache=True)
+        bucket = f"tessera-{uuid.uuid4().hex[:8]}"
+        boto3 = pytest.importorskip("boto3")  # s3fs.mkdir sends us-east-1 as a LocationConstraint, which S3 refuses
+        boto3.client("s3", endpoint_url=endpoint, aws_access_key_id=KEY, aws_secret_access_key=SECRET,
+                     region_name=REGION).create_bucket(Bucket=bucket)
+        yield endpoint, bucket, fs
+    finally:
+        server.stop()
+
+
+@pytest.fixture(scope="module")
+def campaign_dir(tmp_path_factory) -> Path:
+    """SIM's ceiling preset shrunk to a 1 x 2 campaign of 64 x 64 tiles, 12 lights."""
+    pytest.importorskip("workers.campaign")
+    from pipeline.simulate.renderer import render
+    from pipeline.simulate.scene import load_scene
+    from pipeline.simulate.writer import write_simulation
+
+    scene = load_scene("ceiling", {"campaign": {"tiles": [1, 2], "tile_size": [64, 64], "overlap": 0.3,
+                                                "sphere_radius": 8.0}, "lights": {"count": 12}})
+    return write_simulation(render(scene), tmp_path_factory.mktemp("sim") / "campaign")
+
+
+def _meta(**kv: str) -> str:
+    return ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in kv.items())
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+@pytest.mark.slow
+def test_campaign_through_the_api_with_an_s3_store(tmp_path, s3_server, campaign_dir):
+    from tests.api.test_e2e import LiveServer
+
+    endpoint, bucket, fs = s3_server
+    data = tmp_path / "data"
+    settings = Settings(
+        data_dir=data, storage_url=f"s3://{bucket}/tessera", s3_endpoint_url=endpoint,
+        storage_options={"key": KEY, "secret": SECRET, "client_kwargs": {"region_name": REGION}},
+        database_url=f"sqlite:///{tmp_path / 'db.sqlite'}", admin_key=ADMIN, secret_key="s" * 32,
+        cluster_workers=2, cluster_processes=False, job_poll_seconds=0.2)
+    doc = json.loads((campaign_dir / "campaign.json").read_text())
+    with LiveServer(settings) as server, httpx.Client(base_url=server.url + PREFIX, timeout=60) as http:
+        admin = {"X-Admin-Key": ADMIN}
+        h = {"X-API-Key": http.post("/institutions", json={"name": "A"}, headers=admin).json()["api_key"]["key"]}
+        other = {"X-API-Key": http.post("/institutions", json={"name": "B"}, headers=admin).json()["api_key"]["key"]}
+        c = http.post("/campaigns", headers=h, json={
+            "name": doc["name"], "capture_type": doc.get("capture_type", "free-hand"),
+            "tiles": [{"name": t["name"], **({"position": t["position"]} if t.get("position") else {})}
+                      for t in doc["tiles"]]})
+        assert c.status_code == 201, c.text
+        cid = c.json()["id"]
+        t00, t01 = _files(campaign_dir / "t00"), _files(campaign_dir / "t01")
+        r = http.post(f"/campaigns/{cid}/tiles/t00/files", headers=h, files=[("files", (n, d)) for n, d in t00.items()])
+        assert r.status_code == 201, r.text
+        archive = zip_bytes(t01)  # t01: a zip through tus (the .part is staged locally, then unpacked to S3)
+        r = http.post("/uploads", headers={**h, "Tus-Resumable": "1.0.0", "Upload-Length": str(len(archive)),
+                                           "Upload-Metadata": _meta(campaign=cid, tile="t01", filename="t01.zip",
+                                                                    archive="1", sha256=sha256(archive))})
+        assert r.status_code == 201, r.text
+        loc = r.headers["Location"]
+        half = len(archive) // 2
+        for start, end in ((0, half), (half, len(archive))):
+            r = http.patch(loc, content=archive[start:end], headers={
+                **h, "Tus-Resumable": "1.0.0", "Upload-Offset": str(start),
+                "Content-Type": "application/offset+octet-stream"})
+            assert r.status_code == 204, r.text
+
+        # the capture files are objects in the bucket, byte for byte
+        fs.invalidate_cache()
+        inst = fs.ls(f"{bucket}/tessera/institutions")
+        assert len(inst) == 1
+        capture = f"{inst[0]}/campaigns/{cid}/capture"
+        for tile, files in (("t00", t00), ("t01", t01)):
+            assert sorted(p.rsplit("/", 1)[1] for p in fs.ls(f"{capture}/{tile}")) == sorted(files)
+        name = sorted(t00)[0]
+        assert fs.cat_file(f"{capture}/t00/{name}") == t00[name]
+        got = http.get(f"/campaigns/{cid}/tiles/t00/files/{name}", headers=h)
+        assert got.status_code == 200 and got.content == t00[name]
+        assert got.headers["X-Checksum-SHA256"] == sha256(t00[name])
+
+        r = http.post(f"/campaigns/{cid}/jobs", json={"params": {"calibrate_lights": False}}, headers=h)
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        assert fs.exists(f"{capture}/campaign.json")
+
+        def done():
+            j = http.get(f"/jobs/{job_id}", headers=h).json()
+            return j["status"] in ("succeeded", "failed", "cancelled") and j
+
+        job = wait_for(done, 120, 0.3, "the job to finish")
+        logs = [e["message"] for e in http.get(f"/jobs/{job_id}/logs", headers=h).json()["data"]]
+        assert job["status"] == "succeeded", (job, logs[-5:])
+        assert any("staging the capture files from s3://" in m for m in logs)
+
+        # result, IIIF and manifest read from the bucket
+        fs.invalidate_cache()
+        job_prefix = f"{inst[0]}/campaigns/{cid}/jobs/{job_id}"
+        assert fs.exists(f"{job_prefix}/result/zarr.json") and fs.exists(f"{job_prefix}/export.zip")
+        assert fs.exists(f"{job_prefix}/export/index.html")
+        res = http.get(f"/results/{job_id}", headers=h).json()
+        assert res["width"] > 64  # two tiles side by side, stitched
+        tile = http.get(f"/results/{job_id}/iiif/colour/0,0,64,64/64,/0/default.jpg", headers=h)
+        assert tile.status_code == 200 and tile.headers["content-type"] == "image/jpeg"
+        img = cv2.imdecode(np.frombuffer(tile.content, np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (64, 64, 3) and img.std() > 1.0  # a picture, not a blank
+        m = http.get(f"/results/{job_id}/manifest.json", headers=h)
+        assert m.status_code == 200 and m.json()["items"][0]["width"] == res["width"]
+        page = http.get(f"/results/{job_id}/viewer/", headers=h)
+        assert page.status_code == 200 and "viewer.js" in page.text
+        erti = http.get(f"/results/{job_id}/viewer/erti.json", headers=h)
+        assert erti.status_code == 200 and erti.json()["format"] == "tessera-erti/1"
+        assert http.get(f"/results/{job_id}/viewer/..%2F..%2Fcapture%2Fcampaign.json", headers=h).status_code == 404
+        z = http.get(f"/results/{job_id}/export", headers=h)
+        assert z.status_code == 200 and "export/index.html" in zipfile.ZipFile(io.BytesIO(z.content)).namelist()
+
+        # another institution's key: 404 on the result, its tiles, manifest, viewer, files, job
+        for path in (f"/results/{job_id}", f"/results/{job_id}/iiif/colour/info.json",
+                     f"/results/{job_id}/iiif/colour/0,0,64,64/64,/0/default.jpg", f"/results/{job_id}/manifest.json",
+                     f"/results/{job_id}/viewer/", f"/results/{job_id}/export", f"/jobs/{job_id}",
+                     f"/campaigns/{cid}/tiles/t00/files/{name}"):
+            r = http.get(path, headers=other)
+            assert r.status_code == 404, (path, r.status_code)
+
+        # nothing on local disk but the (empty) staging folders: no capture, result nor scratch files
+        left = [str(p.relative_to(data)) for p in data.rglob("*") if p.is_file()]
+        assert left == []
+        assert not (data / "institutions").exists()
+
+        # deleting the campaign deletes its objects
+        assert http.delete(f"/campaigns/{cid}", headers=h).status_code == 204
+        fs.invalidate_cache()
+        assert not fs.exists(f"{inst[0]}/campaigns/{cid}")
