@@ -93,16 +93,12 @@ class Storage:
         self.uploads.mkdir(parents=True, exist_ok=True)
         self.url = url or None
         self.options = dict(options or {})
+        if self.url and self.url.startswith(("file:", "local:")):
+            self.options.setdefault("auto_mkdir", True)  # object stores have no folders; a file system has
         self.scratch = Path(scratch) if scratch else self.root / "scratch"
         self.fs = None
         if self.url:
-            from fsspec.core import url_to_fs
-
-            try:
-                self.fs, base = url_to_fs(self.url, **self.options)
-            except (ValueError, ImportError) as exc:
-                raise TesseraError(f"TESSERA_STORAGE_URL {self.url!r}: {exc}: give an fsspec URL such as "
-                                   "s3://bucket/prefix (pip install s3fs), memory://name or file:///path") from None
+            self.fs, base = open_store(self.url, self.options)
             self.base = base.rstrip("/")
 
     @property
@@ -285,6 +281,19 @@ def remove_tree(path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------------- fsspec stores
+
+
+def open_store(url: str, options: dict | None = None):
+    """The fsspec file system and root path of ``storage_url``; a bad URL is one clear ParameterError."""
+    from fsspec.core import url_to_fs
+
+    from pipeline.errors import ParameterError
+
+    try:
+        return url_to_fs(url, **dict(options or {}))
+    except (ValueError, ImportError, TypeError) as exc:
+        raise ParameterError(f"TESSERA_STORAGE_URL {url!r}: {exc}: give an fsspec URL such as "
+                             "s3://bucket/prefix (pip install s3fs), memory://name or file:///path") from None
 
 
 def is_url(path: str | os.PathLike) -> bool:

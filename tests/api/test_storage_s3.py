@@ -6,7 +6,8 @@ campaign (64 x 64 tiles, 12 lights) uploaded through HTTP (t00 as files, t01 as 
 the job run by ``workers.campaign.run_campaign`` on staged scratch copies, then IIIF tile, manifest,
 viewer and export served from the bucket. Asserted: the files are objects in the bucket, nothing is
 left in the local data dir (the scratch copies are removed), another institution's key gets 404.
-A fast part checks the :class:`api.storage.Storage` operations on ``memory://``.
+A fast part checks the :class:`api.storage.Storage` operations on ``memory://`` and ``file://``,
+reading a result through zarr's FsspecStore, and the settings.
 """
 
 from __future__ import annotations
@@ -33,8 +34,10 @@ KEY, SECRET, REGION = "testing-key", "testing-secret", "us-east-1"
 # ------------------------------------------------------------------------------- fast: memory://
 
 
-def test_storage_operations_in_a_memory_store(tmp_path):
-    root = f"memory://tessera-{uuid.uuid4().hex[:8]}/prefix"
+@pytest.mark.parametrize("scheme", ["memory", "file"])
+def test_storage_operations_in_an_fsspec_store(tmp_path, scheme):
+    root = (f"memory://tessera-{uuid.uuid4().hex[:8]}/prefix" if scheme == "memory"
+            else f"file://{tmp_path / 'shared'}")
     storage = Storage(tmp_path / "data", root)
     assert storage.remote
     tile = storage.tile_dir("i1", "c1", "t00")
@@ -42,7 +45,7 @@ def test_storage_operations_in_a_memory_store(tmp_path):
     temp.write_bytes(b"abc")
     storage.place(StoredFile("a.png", temp, 3, sha256(b"abc")), tile)
     assert not temp.exists()  # moved into the store, not copied
-    assert storage.url_of(tile / "a.png").startswith("memory://")
+    assert storage.url_of(tile / "a.png").startswith(f"{scheme}://")
     assert storage.fs.cat_file(storage.store_path(tile / "a.png")) == b"abc"
     storage.write_text(storage.capture_dir("i1", "c1") / "campaign.json", '{"name": "x"}')
     with storage.local_copy(storage.capture_dir("i1", "c1")) as local:
@@ -80,6 +83,44 @@ def test_push_tree_puts_the_named_file_last(tmp_path):
     back = tmp_path / "back"
     assert len(fetch_tree(fs, target, back)) == 3
     assert (back / "a" / "0" / "c").read_text() == "a/0/c"
+
+
+def test_a_result_is_read_straight_from_the_store(tmp_path):
+    """open_store_result goes through zarr's FsspecStore: same attributes and pixels as on disk."""
+    import fsspec
+
+    from api.storage import open_store_result
+    from pipeline.errors import FormatError
+    from pipeline.io.result import create_result, open_result
+
+    local = tmp_path / "r.zarr"
+    group = create_result(local, height=16, width=24, n_coefficients=6, attrs={"basis": "ptm"}, chunk=8,
+                          layers=("mean",))
+    values = np.random.default_rng(1).random(group["mean"].shape).astype(group["mean"].dtype)
+    group["mean"][...] = values
+    target = f"/res-{uuid.uuid4().hex[:8]}"
+    push_tree(fsspec.filesystem("memory"), local, target, last=("zarr.json",))
+    res = open_store_result(f"memory://{target}")
+    disk = open_result(local)
+    assert (res.width, res.height, res.layers) == (disk.width, disk.height, disk.layers) == (24, 16, ["mean"])
+    assert res.attrs["basis"] == "ptm"
+    np.testing.assert_array_equal(res.read("mean"), values)  # exact: the same bytes, no conversion
+    with pytest.raises(FormatError, match="not a zarr group in the store"):
+        open_store_result(f"memory:///nosuch-{uuid.uuid4().hex[:8]}")
+
+
+def test_storage_settings_from_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("TESSERA_STORAGE_URL", "s3://bucket/prefix")
+    monkeypatch.setenv("TESSERA_S3_ENDPOINT_URL", "http://127.0.0.1:9000")
+    monkeypatch.setenv("TESSERA_STORAGE_OPTIONS", '{"key": "k", "client_kwargs": {"region_name": "eu-west-1"}}')
+    s = Settings(data_dir=tmp_path)
+    assert s.storage_url == "s3://bucket/prefix"
+    # the endpoint joins the given client_kwargs instead of replacing them
+    assert s.fsspec_options == {"key": "k", "client_kwargs": {"region_name": "eu-west-1",
+                                                              "endpoint_url": "http://127.0.0.1:9000"}}
+    monkeypatch.delenv("TESSERA_STORAGE_URL")
+    local = Settings(data_dir=tmp_path)
+    assert local.storage_url is None and not Storage(tmp_path / "d").remote  # default: local disk
 
 
 def test_a_bad_storage_url_is_one_clear_error(tmp_path):

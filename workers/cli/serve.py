@@ -37,6 +37,9 @@ def register(app: typer.Typer) -> None:
         database_url: str = typer.Option(None, "--database-url",
                                          help="SQLAlchemy URL (default: SQLite file tessera.db in --data-dir)."),
         data_dir: Path = typer.Option(Path("tessera-data"), "--data-dir", help="Uploads, results, SQLite file."),
+        storage_url: str = typer.Option(None, "--storage-url",
+                                        help="fsspec URL for the data files, e.g. s3://bucket/prefix "
+                                             "(default: files under --data-dir)."),
         scheduler: str = typer.Option(None, "--scheduler",
                                       help="dask scheduler address (default: start a LocalCluster)."),
         cluster_workers: int = typer.Option(None, "--cluster-workers", min=1,
@@ -63,7 +66,7 @@ def register(app: typer.Typer) -> None:
         key, key_file = _admin_key(data_dir)
         overrides = {"data_dir": data_dir, "admin_key": key}
         for name, value in (("database_url", database_url), ("scheduler", scheduler),
-                            ("cluster_workers", cluster_workers)):
+                            ("cluster_workers", cluster_workers), ("storage_url", storage_url)):
             if value is not None:
                 overrides[name] = value
         if threads:
@@ -74,9 +77,13 @@ def register(app: typer.Typer) -> None:
             settings = Settings(**overrides)
         except ValueError as exc:
             raise ParameterError(f"tessera serve: bad setting: {exc}") from None
+        if settings.storage_url:
+            from api.storage import open_store
+
+            open_store(settings.storage_url, settings.fsspec_options)  # a bad URL: one line, before starting
         shown = "localhost" if host in ("0.0.0.0", "::") else host
         typer.echo(f"tessera service on http://{shown}:{port}{settings.api_prefix} (docs: http://{shown}:{port}/docs)")
-        typer.echo(f"data in {data_dir}; database {settings.sqlalchemy_url.split('@')[-1]}")
+        typer.echo(f"data in {settings.storage_url or data_dir}; database {settings.sqlalchemy_url.split('@')[-1]}")
         typer.echo("admin key: " + (f"in {key_file}" if key_file else "from TESSERA_ADMIN_KEY"))
         if demo:
             _start_demo(f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}", key)
