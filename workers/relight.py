@@ -51,6 +51,10 @@ def relight_result(result, light=None, params: RenderParams | None = None, *, po
         pos = np.asarray(position, dtype=np.float64).reshape(-1)
         if pos.shape != (3,) or not np.all(np.isfinite(pos)) or pos[2] <= 0:
             raise ParameterError(f"--position {np.asarray(position).tolist()}: give finite X Y Z with Z > 0 (pixels above the surface)")
+    missing = [n for n in ("coefficients", "rgb") if n not in result.layers]
+    if missing:
+        raise ParameterError(f"{result.path}: the result has no {' or '.join(map(repr, missing))} layer; "
+                             "relighting needs it; fit it again with `tessera fit`")
     attrs = result.attrs
     bits = int(attrs.get("bit_depth") or 8)
     if bits not in (8, 16):

@@ -55,6 +55,10 @@ def inputs(tmp_path_factory) -> Path:
              "gloss_classes": None, "flag_bits": info["flag_bits"], "condition": info["condition"],
              "source": str(cap), "normals_method": info["normals_method"]}
     write_result(root / "res.zarr", layers, attrs)
+    shutil.rmtree(shutil.copytree(root / "res.zarr", root / "no-coef.zarr") / "coefficients")  # a damaged result
+    import zarr
+
+    zarr.open_group(root / "plain.zarr", mode="w").attrs["note"] = "a zarr group, not a tessera result"
 
     def variant(name: str) -> Path:
         return Path(shutil.copytree(cap, root / name, ignore=shutil.ignore_patterns("truth")))
@@ -205,6 +209,9 @@ CASES = [
     C("relight-not-a-result", "relight {cap} --light 0 0 1 --out o.tif", "cap", "o.tif"),
     C("relight-no-result", "relight nosuch --light 0 0 1 --out o.tif", "nosuch", "o.tif"),
     C("relight-no-light", "relight {res.zarr} --out o.tif", "--light", "o.tif"),
+    C("relight-zarr-not-a-result", "relight {plain.zarr} --light 0 0 1 --out o.tif", "plain.zarr", "o.tif"),
+    C("relight-result-without-coefficients", "relight {no-coef.zarr} --light 0 0 1 --out o.tif",
+      ("no-coef.zarr", "coefficients"), "o.tif"),
     C("relight-zero-light", "relight {res.zarr} --light 0 0 0 --out o.tif", "light", "o.tif"),
     C("relight-light-below", "relight {res.zarr} --light 0.1 0.2 -0.5 --out o.tif", "lw", "o.tif"),
     C("relight-bad-format", "relight {res.zarr} --light 0 0 1 --out o.bmp", ("--out", ".bmp"), "o.bmp"),
@@ -225,6 +232,8 @@ CASES = [
     C("quality-no-capture", "quality nosuch {res.zarr} --out q", "nosuch", "q"),
     C("quality-not-a-result", "quality {cap} {cap} --out q", "cap", "q"),
     C("quality-bad-lp", "quality {bad-lp} {res.zarr} --out q", "lights.lp:3", "q"),
+    C("quality-result-without-coefficients", "quality {cap} {no-coef.zarr} --out q", ("no-coef.zarr", "coefficients"),
+      "q"),
     C("quality-sweep", "quality {cap} {res.zarr} --sweep foo --out q", "--sweep", "q"),
     C("quality-kd-grid", "quality {cap} {res.zarr} --kd-grid abc --out q", "--kd-grid", "q"),
     C("quality-ks-grid-empty", "quality {cap} {res.zarr} --ks-grid 1:0:0.1 --out q", "--ks-grid", "q"),
@@ -242,6 +251,9 @@ CASES = [
     # export (EXPORT)
     *[C(f"export-{f}-not-a-result", f"export {{cap}} --format {f} --out e", "cap", "e")
       for f in ("iiif", "relight", "ptm", "tiff16")],
+    *[C(f"export-{f}-result-without-coefficients", f"export {{no-coef.zarr}} --format {f} --out e",
+        ("no-coef.zarr", "coefficients"), "e") for f in ("iiif", "relight", "ptm", "tiff16")],
+    C("export-zarr-not-a-result", "export {plain.zarr} --format iiif --out e", "plain.zarr", "e"),
     C("export-no-result", "export nosuch --format iiif --out e", "nosuch", "e"),
     C("export-format", "export {res.zarr} --format foo --out e", "--format", "e"),
     C("export-quality", "export {res.zarr} --format iiif --out e --quality 0", "--quality", "e"),
