@@ -109,6 +109,44 @@ def test_a_result_is_read_straight_from_the_store(tmp_path):
         open_store_result(f"memory:///nosuch-{uuid.uuid4().hex[:8]}")
 
 
+def test_a_job_stages_its_files_in_and_its_result_out(tmp_path):
+    """The worker side of a store job: capture in from the store, result + export out, scratch removed."""
+    import fsspec
+
+    from api.jobs import _finished_result, _StagedJob
+    from pipeline.io.result import create_result
+
+    fs = fsspec.filesystem("memory")
+    root = f"/job-{uuid.uuid4().hex[:8]}"
+    fs.pipe_file(f"{root}/capture/campaign.json", b'{"name": "c"}')
+    fs.pipe_file(f"{root}/capture/t00/a.lp", b"1\na.png 0 0 1\n")
+    store = {"url": f"memory://{root}", "options": {}, "scratch": str(tmp_path / "scratch")}
+    staged = _StagedJob(store, f"memory://{root}/capture", f"memory://{root}/jobs/j1/result", "j1")
+    campaign, out = staged.fetch()
+    assert Path(campaign, "t00", "a.lp").read_bytes() == b"1\na.png 0 0 1\n"
+    assert Path(campaign, "campaign.json").is_file() and not Path(out).exists()
+    assert not _finished_result(Path(out))  # nothing finished yet: the job runs
+    create_result(out, height=8, width=8, n_coefficients=6, attrs={}, chunk=8, layers=("mean",))
+    (Path(out).parent / "export").mkdir()
+    (Path(out).parent / "export" / "index.html").write_text("<html>")
+    (Path(out).parent / "export.zip").write_bytes(b"PK")
+    url = staged.push(Path(out))
+    assert url == f"memory://{root}/jobs/j1/result"
+    assert fs.exists(f"{root}/jobs/j1/result/zarr.json") and fs.exists(f"{root}/jobs/j1/result/mean/zarr.json")
+    assert fs.cat_file(f"{root}/jobs/j1/export/index.html") == b"<html>"
+    assert fs.cat_file(f"{root}/jobs/j1/export.zip") == b"PK"
+    staged.cleanup()
+    assert list((tmp_path / "scratch").iterdir()) == []  # the scratch folder is gone
+    again = _StagedJob(store, f"memory://{root}/capture", f"memory://{root}/jobs/j1/result", "j1")
+    _, out2 = again.fetch()  # a re-run finds the finished result in the store and reuses it
+    assert _finished_result(Path(out2))
+    again.cleanup()
+    empty = _StagedJob(store, f"memory://{root}/nothing", f"memory://{root}/jobs/j2/result", "j2")
+    with pytest.raises(FileNotFoundError, match="no capture files at memory://"):
+        empty.fetch()
+    empty.cleanup()
+
+
 def test_storage_settings_from_the_environment(monkeypatch, tmp_path):
     monkeypatch.setenv("TESSERA_STORAGE_URL", "s3://bucket/prefix")
     monkeypatch.setenv("TESSERA_S3_ENDPOINT_URL", "http://127.0.0.1:9000")
@@ -188,7 +226,9 @@ def test_campaign_through_the_api_with_an_s3_store(tmp_path, s3_server, campaign
         data_dir=data, storage_url=f"s3://{bucket}/tessera", s3_endpoint_url=endpoint,
         storage_options={"key": KEY, "secret": SECRET, "client_kwargs": {"region_name": REGION}},
         database_url=f"sqlite:///{tmp_path / 'db.sqlite'}", admin_key=ADMIN, secret_key="s" * 32,
-        cluster_workers=2, cluster_processes=False, job_poll_seconds=0.2)
+        # worker processes: the job runs in another process that can reach the files only through S3
+        # (nothing is under data_dir, asserted below); ~30 s on 2 cores, threads would take ~10 s
+        cluster_workers=2, cluster_processes=True, job_poll_seconds=0.2)
     doc = json.loads((campaign_dir / "campaign.json").read_text())
     with LiveServer(settings) as server, httpx.Client(base_url=server.url + PREFIX, timeout=60) as http:
         admin = {"X-Admin-Key": ADMIN}
