@@ -5,7 +5,7 @@ units, colour, normals) cut into a grid of tiles with 25 % overlap, each tile pl
 sub-pixel offset (up to 3 px from its nominal position, which is the hint), its own exposure and
 luminance scale, and one tile in four turned by 90 degrees (its light frame turned with it). Each
 grid is written once as fitted tile results; each stitch runs in a fresh process so its peak
-resident memory (``ru_maxrss``) is its own. Optionally (``--sim``) a campaign rendered by the
+resident memory (``VmHWM``) is its own. Optionally (``--sim``) a campaign rendered by the
 simulator is fitted and stitched end to end (``run_campaign``).
 """
 
@@ -144,8 +144,6 @@ def _errors(result: Path, truth_transforms, lights=LIGHTS) -> dict:
 
 def _child(spec_json: str) -> None:
     """Run one stitch in this (fresh) process and print its time and memory as JSON."""
-    import resource
-
     import psutil
 
     from workers.campaign import stitch_results
@@ -156,8 +154,18 @@ def _child(spec_json: str) -> None:
     stitch_results(spec["paths"], spec["out"], hints=[np.array(h) for h in spec["hints"]],
                    options={"chunk": 512})
     wall = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(json.dumps({"wall": wall, "peak": peak, "base": base}))
+    print(json.dumps({"wall": wall, "peak": _hwm(), "base": base}))
+
+
+def _hwm() -> int:
+    """Peak resident memory of this process (bytes): VmHWM, which exec resets. (ru_maxrss does not
+    on Linux: a child started by the benchmark would report the parent's size at fork.)"""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 def _run_child(spec: dict) -> dict:
