@@ -172,12 +172,13 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
     handler = _ThreadLogHandler(threading.get_ident())
     logging.getLogger().addHandler(handler)
     status, values, message, level = "failed", {}, "", "error"
-    staged = _StagedJob(store, campaign_dir, out, job_id) if store else None
+    staged = None
     try:
         with factory() as s:
             state["steps_done"] = list(s.get(models.Job, job_id).steps_done or [])
-        if staged is not None:
+        if store:
             write({}, log=f"staging the capture files from {campaign_dir} into a scratch folder")
+            staged = _StagedJob(store, campaign_dir, out, job_id)
             campaign_dir, out = staged.fetch()
         result = Path(out)
         if _finished_result(result):
