@@ -250,8 +250,12 @@ def _block_max(block, *, near, image_shape, block_info=None):
     if block.size == 0:
         value = 0.0
     elif np.issubdtype(block.dtype, np.integer) and block.dtype.itemsize <= 2:
-        # exact: the float64 mean of a few integers is their (exact) sum divided by the count
-        value = float(block.sum(axis=-1, dtype=np.int32).max()) / block.shape[-1]
+        # exact: the float64 mean of a few integers is their (exact) sum divided by the count;
+        # channel by channel, as a reduction over a length-3 last axis is ~6x slower in numpy
+        total = block[..., 0].astype(np.int32)
+        for ch in range(1, block.shape[-1]):
+            total += block[..., ch]
+        value = float(total.max()) / block.shape[-1]
     else:
         from pipeline.luminance import mean_channel
 
