@@ -321,3 +321,62 @@ def test_campaign_through_the_api_with_an_s3_store(tmp_path, s3_server, campaign
         assert http.delete(f"/campaigns/{cid}", headers=h).status_code == 204
         fs.invalidate_cache()
         assert not fs.exists(f"{inst[0]}/campaigns/{cid}")
+
+
+# ------------------------------------------------------------------- job machinery on memory:// (fast)
+
+
+@pytest.fixture
+def memory_jobs(settings):
+    """The service with its files in a memory:// store (one process: dask threads) and the quick job."""
+    from fastapi.testclient import TestClient
+
+    from api.main import create_app
+
+    url = f"memory://svc-{uuid.uuid4().hex[:8]}/data"
+    s = settings.model_copy(update={"storage_url": url, "run_jobs": True, "cluster_processes": False,
+                                    "cluster_workers": 1, "job_function": "tests.api.jobfuncs:quick",
+                                    "job_poll_seconds": 0.05})
+    with TestClient(create_app(s)) as c:
+        wait_for(lambda: c.get(f"{PREFIX}/health").json()["jobs"] == "running", 60, what="dask to start")
+        yield c, s
+
+
+def test_jobs_validation_and_failure_with_a_memory_store(memory_jobs, tmp_path):
+    import fsspec
+
+    from tests.api.helpers import capture_files, files_payload, lambert_capture, new_institution
+
+    client, settings = memory_jobs
+    fs = fsspec.filesystem("memory")
+    base = settings.storage_url.removeprefix("memory://")
+    h = new_institution(client, "M")
+    c = client.post(f"{PREFIX}/campaigns", json={"name": "c", "tiles": [{"name": "t00"}]}, headers=h).json()
+    files = f"{PREFIX}/campaigns/{c['id']}/tiles/t00/files"
+    # a broken capture set: the 422 lists the problem with a path relative to the campaign
+    r = client.post(files, files=files_payload({"broken.lp": b"3\nnot a line\n"}), headers=h)
+    assert r.status_code == 201, r.text
+    r = client.post(f"{PREFIX}/campaigns/{c['id']}/jobs", json={"params": {}}, headers=h)
+    assert r.status_code == 422, r.text
+    assert r.json()["problems"] and all(p["tile"] == "t00" and p["path"].startswith("t00")
+                                        for p in r.json()["problems"])
+    assert client.delete(f"{files}/broken.lp", headers=h).status_code == 204
+    cap = capture_files(lambert_capture(tmp_path / "cap"))
+    assert client.post(files, files=files_payload(cap), headers=h).status_code == 201
+
+    def run(params):
+        r = client.post(f"{PREFIX}/campaigns/{c['id']}/jobs", json={"params": params}, headers=h)
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        return wait_for(lambda: (j := client.get(f"{PREFIX}/jobs/{job_id}", headers=h).json())["status"]
+                        in ("succeeded", "failed", "cancelled") and j, 60, what="the job to end")
+
+    ok = run({"steps": 2})
+    assert ok["status"] == "succeeded" and "upload" in ok["steps_done"], ok
+    done = [p for p in fs.find(base) if p.endswith(f"/jobs/{ok['id']}/result/done.json")]
+    assert len(done) == 1 and json.loads(fs.cat_file(done[0]))["tiles"] == ["t00"]
+    bad = run({"fail": True})
+    assert bad["status"] == "failed" and "a PTM needs at least 6" in bad["error"]
+    # locally: the database and the signing key only (no capture copies, no job scratch)
+    left = sorted(p.name for p in settings.data_dir.rglob("*") if p.is_file())
+    assert all(n.startswith("tessera.db") or n == "secret-key" for n in left), left
