@@ -399,15 +399,6 @@ def render_markdown(results: dict, codecs: list[dict], machine: dict, command: s
     return "\n".join(lines) + "\n"
 
 
-def write_section(markdown: str, path: Path = REPO / "BENCHMARKS.md") -> None:
-    """Replace this benchmark's section of BENCHMARKS.md (up to the next ``## `` heading)."""
-    text = path.read_text()
-    start = text.index(SECTION)
-    nxt = text.find("\n## ", start + len(SECTION))
-    end = len(text) if nxt < 0 else nxt + 1
-    path.write_text(text[:start] + markdown + ("\n" if nxt >= 0 else "") + text[end:])
-
-
 def register(bench_app) -> None:
     """Add this benchmark to the bench group."""
     import typer
@@ -453,7 +444,9 @@ def register(bench_app) -> None:
                                                           "codecs": codec_rows}, indent=1))
         typer.echo(md)
         if write:
-            write_section(md)
+            from workers.bench.common import write_section
+
+            write_section("scale", md.split("\n", 1)[1] if md.startswith(SECTION) else md)
 
 
 if __name__ == "__main__":  # measured in their own processes: python -m workers.bench.scale reference DIR
