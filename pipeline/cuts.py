@@ -172,5 +172,7 @@ def auto_thresholds(hist_or_values, n_classes: int = 3, *, method: str = "otsu",
         cdf = np.cumsum(counts) / counts.sum()
         q = np.arange(1, n_classes) / n_classes
         out = list(edges[1:][np.minimum(np.searchsorted(cdf, q), len(counts) - 1)])
-        out = list(np.maximum.accumulate(np.asarray(out)) + np.arange(len(out)) * 1e-9)
+        out = np.maximum.accumulate(np.asarray(out)) + np.arange(len(out)) * 1e-9
+        # the last edge is 1.0: keep the cuts inside (0, 1), still increasing (FitOptions checks that)
+        out = list(np.minimum(out, 1.0 - 1e-9 * np.arange(len(out), 0, -1)))
     return tuple(float(x) for x in out)

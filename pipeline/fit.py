@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline import cuts
-from pipeline.bases import design_matrix, get_basis
+from pipeline.bases import BASES, design_matrix, get_basis
 from pipeline.errors import FitError, ParameterError
 from pipeline.gloss import gloss, mean_variance
 from pipeline.luminance import colour, global_scale, srgb_to_linear
@@ -81,6 +81,15 @@ DTYPES = {"float32": np.float32, "float64": np.float64}
 def flag_names(flags: int) -> list[str]:
     """The reason names set in one ``flags`` value."""
     return [name for name, bit in FLAG_BITS.items() if int(flags) >> bit & 1]
+
+
+FLAGS = {"basis": "--basis", "solver": "--solver", "dtype": "--dtype", "gamma": "--gamma",
+         "n_classes": "--classes", "thresholds": "--thresholds", "normals": "--normals"}
+"""The ``tessera fit`` flag of each :class:`FitOptions` field that has one (messages name the flag)."""
+
+
+def _flag(field: str) -> str:
+    return FLAGS.get(field, field)
 
 
 @dataclass(frozen=True)
@@ -156,15 +165,20 @@ class FitOptions:
     lts_seed: int = 0
 
     def __post_init__(self):
-        get_basis(self.basis)
+        f = _flag
+        try:
+            get_basis(self.basis)
+        except ParameterError:
+            raise ParameterError(f"{f('basis')} {self.basis!r} is not a known basis; "
+                                 f"use one of {', '.join(sorted(BASES))}") from None
         if self.solver not in SOLVERS:
-            raise ParameterError(f"solver={self.solver!r}: use one of {', '.join(SOLVERS)}")
+            raise ParameterError(f"{f('solver')} {self.solver!r}: use one of {', '.join(SOLVERS)}")
         if isinstance(self.dtype, type) or isinstance(self.dtype, np.dtype):
             object.__setattr__(self, "dtype", np.dtype(self.dtype).name)
         if self.dtype not in DTYPES:
-            raise ParameterError(f"dtype={self.dtype!r}: use float32 or float64")
+            raise ParameterError(f"{f('dtype')} {self.dtype!r}: use float32 or float64")
         if not (0 < float(self.gamma) <= 1):
-            raise ParameterError(f"gamma={self.gamma!r} must be in (0, 1] (the thesis uses 0.7)")
+            raise ParameterError(f"{f('gamma')} {self.gamma!r} must be in (0, 1] (the thesis uses 0.7)")
         if not (0 <= float(self.shadow_floor) < 1):
             raise ParameterError(f"shadow_floor={self.shadow_floor!r} must be in [0, 1)")
         if not (0 < float(self.saturation_ceiling) <= 1):
@@ -174,9 +188,23 @@ class FitOptions:
         if self.min_valid is not None and int(self.min_valid) < 1:
             raise ParameterError(f"min_valid={self.min_valid!r} must be >= 1 or None")
         if not (1 <= int(self.n_classes) <= 255):
-            raise ParameterError(f"n_classes={self.n_classes!r} must be from 1 to 255")
+            raise ParameterError(f"{f('n_classes')} {self.n_classes!r} must be from 1 to 255")
         if self.thresholds is not None:
-            object.__setattr__(self, "thresholds", cuts.check_thresholds(self.thresholds))
+            try:
+                t = cuts.check_thresholds(self.thresholds)
+            except ParameterError as exc:
+                raise ParameterError(f"{f('thresholds')}: {exc}") from None
+            outside = [x for x in t if not 0 < x < 1]
+            if outside:
+                raise ParameterError(f"{f('thresholds')} {list(t)}: {outside[0]:g} is outside (0, 1); the cuts "
+                                     "are mean values (MV), which lie in [0, 1]")
+            if int(self.n_classes) != len(t) + 1:
+                raise ParameterError(
+                    f"{f('n_classes')} {self.n_classes} and {f('thresholds')} {list(t)} disagree: {len(t)} "
+                    f"threshold(s) make {len(t) + 1} classes; give {f('n_classes')} {len(t) + 1} "
+                    f"or {int(self.n_classes) - 1} thresholds"
+                )
+            object.__setattr__(self, "thresholds", t)
         if self.threshold_method not in cuts.METHODS:
             raise ParameterError(
                 f"threshold_method={self.threshold_method!r}: use one of {', '.join(cuts.METHODS)}"
@@ -186,9 +214,10 @@ class FitOptions:
         if not (np.isfinite(self.gloss_detect) and self.gloss_detect >= 0):
             raise ParameterError(f"gloss_detect={self.gloss_detect!r} must be >= 0")
         if self.normals not in NORMALS:
-            raise ParameterError(f"normals={self.normals!r}: use 'ps' (photometric stereo) or 'ptm'")
+            raise ParameterError(f"{f('normals')} {self.normals!r}: use 'ps' (photometric stereo) or 'ptm'")
         if self.normals == "ptm" and self.basis != "ptm":
-            raise ParameterError(f"normals='ptm' needs basis='ptm' (got basis={self.basis!r}); use normals='ps'")
+            raise ParameterError(f"{f('normals')} 'ptm' needs {f('basis')} ptm (got {f('basis')} {self.basis!r}); "
+                                 f"use {f('normals')} ps")
         if self.encoding not in ENCODINGS:
             raise ParameterError(f"encoding={self.encoding!r}: use 'srgb' or 'linear'")
         self.conditioning  # validates

@@ -149,7 +149,7 @@ def test_ptm_normals_option_and_method_name(lamb):
     out = fit_block(stack, lights, scale=global_scale(stack), options=o)
     assert o.normals_method == "ptm-maximum" and FitOptions().normals_method == "photometric-stereo"
     assert np.isfinite(out["normals"]).all()
-    with pytest.raises(ParameterError, match=r"normals='ptm' needs basis='ptm' \(got basis='hsh3'\)"):
+    with pytest.raises(ParameterError, match=r"--normals 'ptm' needs --basis ptm \(got --basis 'hsh3'\)"):
         FitOptions(normals="ptm", basis="hsh3")
 
 
@@ -179,12 +179,28 @@ def test_options_round_trip_and_errors():
     assert FitOptions.from_dict(d) == o
     with pytest.raises(ParameterError, match=r"unknown fit option\(s\) colour"):
         FitOptions.from_dict({"colour": 1})
-    with pytest.raises(ParameterError, match=r"solver='ls': use one of necf, qr, svd, lts"):
+    with pytest.raises(ParameterError, match=r"--solver 'ls': use one of necf, qr, svd, lts"):
         FitOptions(solver="ls")
-    with pytest.raises(ParameterError, match=r"gamma=0 must be in \(0, 1\]"):
+    with pytest.raises(ParameterError, match=r"--gamma 0 must be in \(0, 1\]"):
         FitOptions(gamma=0)
-    with pytest.raises(ParameterError, match=r"dtype='float16': use float32 or float64"):
+    with pytest.raises(ParameterError, match=r"--dtype 'float16': use float32 or float64"):
         FitOptions(dtype="float16")
+    # messages name the option as `tessera fit` spells it; thresholds are MV cuts inside (0, 1), one
+    # fewer than the classes
+    with pytest.raises(ParameterError, match=r"--basis 'foo' is not a known basis; use one of drew, hsh2"):
+        FitOptions(basis="foo")
+    with pytest.raises(ParameterError, match=r"--classes 0 must be from 1 to 255"):
+        FitOptions(n_classes=0)
+    with pytest.raises(ParameterError, match=r"--thresholds \[0.3, 2.0\]: 2 is outside \(0, 1\)"):
+        FitOptions(thresholds=(0.3, 2))
+    with pytest.raises(ParameterError, match=r"--thresholds \[0.0, 0.5\]: 0 is outside \(0, 1\)"):
+        FitOptions(thresholds=(0, 0.5))
+    with pytest.raises(ParameterError, match=r"--thresholds: thresholds=\[0.44, 0.15\] must be strictly increasing"):
+        FitOptions(thresholds=(0.44, 0.15))
+    with pytest.raises(ParameterError, match=r"--classes 3 and --thresholds \[0.3\] disagree: 1 threshold\(s\) "
+                                             r"make 2 classes; give --classes 2 or 2 thresholds"):
+        FitOptions(n_classes=3, thresholds=(0.3,))
+    assert FitOptions(n_classes=2, thresholds=(0.3,)).thresholds == (0.3,)
 
 
 def test_condition_info_reports_condition_rank_and_flags(lamb):
