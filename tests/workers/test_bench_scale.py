@@ -8,12 +8,17 @@ from workers.bench import scale
 
 
 def test_write_section_replaces_only_the_scale_section(tmp_path):
+    from workers.bench.common import write_section
+
     md = tmp_path / "BENCHMARKS.md"
     md.write_text("# b\n\n## scale (issue 5)\n\nold\n\n## accuracy (issue 6)\n\nkeep me\n")
-    scale.write_section("## scale (issue 5)\n\nnew table\n", md)
+    write_section("scale", "new table\n", md)
     text = md.read_text()
     assert "new table" in text and "old" not in text
+    assert text.startswith("# b\n\n## scale (issue 5)\n")
     assert text.endswith("## accuracy (issue 6)\n\nkeep me\n")
+    write_section("stitch", "appended", md)  # a missing section is appended
+    assert md.read_text().endswith("## stitch\n\nappended\n\n")
 
 
 def test_reference_and_reference_kernel_agree(tmp_path):
