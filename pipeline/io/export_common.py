@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import io
 import logging
+import os
 import shutil
 import tempfile
 from collections.abc import Iterator, Mapping, Sequence
@@ -184,16 +185,36 @@ def read_layers(result, names: Sequence[str], *, level: int = 0, required: Seque
     return out
 
 
-def _check_out(out: Path, overwrite: bool) -> None:
-    if out.exists() and not overwrite:
-        raise ParameterError(f"--out {out}: exists; choose a new output path or pass --overwrite")
+def _check_out(out: str | Path, overwrite: bool, protect: Sequence[str | Path] = ()) -> Path:
+    """``out`` made absolute with ``..`` resolved (its parent is then really beside it), checked.
+
+    An existing ``out`` needs ``overwrite``; even then a folder that is or holds the current working
+    directory or one of ``protect`` (the inputs) is refused, since replacing it would delete them.
+    """
+    given = out
+    out = Path(os.path.abspath(out))
+    if not out.exists() and not out.is_symlink():
+        return out
+    if not overwrite:
+        raise ParameterError(f"--out {given}: exists; choose a new output path or pass --overwrite")
+    target = os.path.realpath(out)
+    held = [(os.getcwd(), "the current folder")] + [(p, f"the input {p}") for p in protect]
+    for path, what in held:
+        path = os.path.realpath(path)
+        if path == target or path.startswith(target.rstrip(os.sep) + os.sep):
+            raise ParameterError(f"--out {given}: is or holds {what}, which --overwrite would delete; "
+                                 "choose another --out")
+    return out
 
 
 @contextmanager
-def atomic_dir(out: str | Path, *, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a temporary sibling folder that becomes ``out`` only when the block succeeds."""
-    out = Path(out)
-    _check_out(out, overwrite)
+def atomic_dir(out: str | Path, *, overwrite: bool = False, protect: Sequence[str | Path] = ()) -> Iterator[Path]:
+    """Yield a temporary sibling folder that becomes ``out`` only when the block succeeds.
+
+    ``out`` is normalised first (``keep/x/..`` is ``keep``), so the temporary folder is never made
+    inside the folder it replaces; see :func:`_check_out` for what ``overwrite`` may not replace.
+    """
+    out = _check_out(out, overwrite, protect)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
@@ -206,10 +227,9 @@ def atomic_dir(out: str | Path, *, overwrite: bool = False) -> Iterator[Path]:
 
 
 @contextmanager
-def atomic_file(out: str | Path, *, overwrite: bool = False) -> Iterator[Path]:
+def atomic_file(out: str | Path, *, overwrite: bool = False, protect: Sequence[str | Path] = ()) -> Iterator[Path]:
     """Yield a temporary sibling file path that is renamed to ``out`` when the block succeeds."""
-    out = Path(out)
-    _check_out(out, overwrite)
+    out = _check_out(out, overwrite, protect)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, name = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
     tmp = Path(name)

@@ -553,7 +553,7 @@ def export_iiif(
     if not encoders:
         raise FormatError(f"{result.path}: none of the layers {list(layers)} is in the result ({result.layers})")
     coef_attrs = dict(result.array("coefficients").attrs) if "coefficients" in result.layers else {}
-    with atomic_dir(out, overwrite=overwrite) as tmp:
+    with atomic_dir(out, overwrite=overwrite, protect=[p for p in [getattr(result, "path", None)] if p]) as tmp:
         infos = {}
         for enc in encoders:
             infos[enc.name] = write_layer(result, enc, tmp / "iiif", tile=tile_size, base_url=base,

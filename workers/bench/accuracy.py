@@ -205,7 +205,6 @@ def plot(results: list[dict], path: Path) -> None:
 def run(size: int = 128, repeats: int = 3, seed: int = 0, out: Path = Path("docs/bench")) -> tuple[list[dict], str]:
     from workers.bench.common import machine_line, markdown_table
 
-    out.mkdir(parents=True, exist_ok=True)
     sets, held = light_sets(seed)
     results = []
     for lset in sets:
@@ -221,6 +220,7 @@ def run(size: int = 128, repeats: int = 3, seed: int = 0, out: Path = Path("docs
         mine = [r for r in results if r["set"] == lset.name]
         for r, p in zip(mine, pareto([(r["time_per_mp"], -r["psnr"]) for r in mine])):
             r["pareto"] = p
+    out.mkdir(parents=True, exist_ok=True)  # only once the results exist: a refused run leaves nothing
     plot(results, out / "accuracy.png")
     (out / "accuracy.json").write_text(json.dumps(results, indent=1, default=float))
 
@@ -265,8 +265,8 @@ of pixels flagged. Lowest median error: **{best}**.
 def register(bench_app: typer.Typer) -> None:
     @bench_app.command("accuracy")
     def accuracy(
-        size: int = typer.Option(128, help="Side of the simulated mosaic (pixels)."),
-        repeats: int = typer.Option(3, help="Timing repeats (median); lts runs once."),
+        size: int = typer.Option(128, min=16, help="Side of the simulated mosaic (pixels)."),
+        repeats: int = typer.Option(3, min=1, help="Timing repeats (median); lts runs once."),
         seed: int = typer.Option(0, help="Random seed of the scene and the free-hand lights."),
         out: Path = typer.Option(Path("docs/bench"), help="Folder for the plot and the raw numbers."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the tables into BENCHMARKS.md."),

@@ -190,18 +190,6 @@ def measure_redraws(page, moves: int = 30) -> dict[str, float]:
             "erti_p90_ms": float(np.percentile(erti, 90)), "n": moves}
 
 
-def _write_section(text: str, path: Path) -> None:
-    content = path.read_text() if path.exists() else "# tessera benchmarks\n"
-    head = "## viewer (issue 7)"
-    if head not in content:
-        content = content.rstrip("\n") + f"\n\n{head}\n"
-    start = content.index(head) + len(head)
-    nxt = content.find("\n## ", start)
-    end = len(content) if nxt < 0 else nxt
-    content = content[:start] + "\n\n" + text.strip("\n") + "\n" + content[end:]
-    path.write_text(content)
-
-
 def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats: int = 3) -> dict[str, Any]:
     """Export a 2048 x 1152 synthetic mosaic and time redraws at ``width x height``; returns the numbers."""
     from pipeline.io.export_iiif import export_iiif
@@ -242,8 +230,8 @@ def register(bench_app) -> None:
 
     @bench_app.command("viewer")
     def viewer(
-        moves: int = typer.Option(30, help="Light moves per run (median taken)."),
-        repeats: int = typer.Option(3, help="Runs (median of the run medians)."),
+        moves: int = typer.Option(30, min=1, help="Light moves per run (median taken)."),
+        repeats: int = typer.Option(3, min=1, help="Runs (median of the run medians)."),
         write: bool = typer.Option(True, help="Write the table into BENCHMARKS.md."),
         benchmarks: Path = typer.Option(Path("BENCHMARKS.md"), help="File to update."),
     ) -> None:
@@ -266,4 +254,6 @@ Ratio eRTI / reference: {r['ratio']:.2f}; eRTI 90th percentile {r['p90_ms']:.1f}
 rendering (SwiftShader): no GPU was available to measure."""
         typer.echo(text)
         if write:
-            _write_section(text, benchmarks)
+            from workers.bench.common import write_section
+
+            write_section("viewer", text, benchmarks)
