@@ -84,8 +84,11 @@ def relight_result(result, light=None, params: RenderParams | None = None, *, po
     return out
 
 
-def check_relit_out(out: str | Path, bit_depth: int) -> Path:
-    """Refuse an output image path that :func:`write_relit` could not write (checked before rendering)."""
+def check_relit_out(out: str | Path, bit_depth: int, *, overwrite: bool = True) -> Path:
+    """Refuse an output image path that :func:`write_relit` could not write (checked before rendering).
+
+    With ``overwrite=False`` an existing ``out`` is refused too (``tessera relight`` without --overwrite).
+    """
     out = Path(out)
     suffix = out.suffix.lower()
     if suffix not in (".tif", ".tiff", ".png", ".jpg", ".jpeg"):
@@ -96,6 +99,8 @@ def check_relit_out(out: str | Path, bit_depth: int) -> Path:
         raise ParameterError(f"--out {out}: the folder {out.parent} does not exist; create it first")
     if out.is_dir():
         raise ParameterError(f"--out {out}: is a folder; give an image file name, e.g. {out / 'relit.tif'}")
+    if not overwrite and (out.exists() or out.is_symlink()):
+        raise ParameterError(f"--out {out}: exists; choose a new image name or pass --overwrite")
     return out
 
 

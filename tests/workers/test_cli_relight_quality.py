@@ -104,7 +104,7 @@ def test_relight_bad_requests_fail_with_one_line(case, run_cli):
     code, _, err = run_cli("relight", case["res"], "--light", 0.1, 0.2, -0.5, "--out", case["root"] / "y.tif")
     assert code == 2 and "lw must be > 0" in err
     code, _, err = run_cli("relight", case["res"], "--light", 0, 0, 1, "--out", case["root"] / "y.tif", "--render", "pbr")
-    assert code == 2 and "mode='pbr' is not valid" in err
+    assert code == 2 and "--render 'pbr' is not valid" in err
     code, _, err = run_cli("relight", case["root"] / "nothing", "--light", 0, 0, 1, "--out", case["root"] / "y.tif")
     assert code == 2 and "no such result" in err
     assert "Traceback" not in err and not (case["root"] / "y.tif").exists()
@@ -297,7 +297,7 @@ def test_gloss_classes_option_overrides_the_result(case, run_cli):
     cls = case["layers"]["classes"]
     assert np.array_equal(ks0[cls == 1], c0[cls == 1])
     assert (c0[cls == 0] - ks0[cls == 0]).max() > 100
-    code, _, err = run_cli("relight", case["res"], *common, "--out", paths["c0"], "--gloss-classes", "a,b")
+    code, _, err = run_cli("relight", case["res"], *common, "--out", paths["c0"], "--gloss-classes", "a,b", "--overwrite")
     assert code == 2 and "--gloss-classes 'a,b': expected comma-separated class numbers" in err
 
 
@@ -334,9 +334,9 @@ def test_relight_near_light_position(case, run_cli):
     assert np.abs(img - np.clip(np.rint(expected.astype(np.float64)), 0, 65535)).max() <= 1
     # the falloff is real: the corner nearest the light is brighter than the one farthest away
     assert fld.falloff[0][0, 0] > 1.2 * fld.falloff[0][-1, -1]
-    code, _, err = run_cli("relight", case["res"], "--position", *pos, "--light", 0, 0, 1, "--out", out)
+    code, _, err = run_cli("relight", case["res"], "--position", *pos, "--light", 0, 0, 1, "--out", out, "--overwrite")
     assert code == 2 and "give exactly one of --light" in err
-    code, _, err = run_cli("relight", case["res"], "--position", 0, 0, -5, "--out", out)
+    code, _, err = run_cli("relight", case["res"], "--position", 0, 0, -5, "--out", out, "--overwrite")
     assert code == 2 and "Z > 0" in err
 
 

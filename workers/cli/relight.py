@@ -24,6 +24,7 @@ def relight(
     specular: str = typer.Option("phong", "--specular", help="Specular function: phong (eq. 2.31) or blinn (eq. 2.32)."),
     gloss_classes: str | None = typer.Option(None, "--gloss-classes", help="Classes that get gloss, e.g. 0 or 0,1 (default: the result's gloss_classes; all pixels if unset)."),
     block_rows: int = typer.Option(512, "--block-rows", min=1, help="Rows rendered at a time (bounds memory)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out image."),
 ) -> None:
     """Relight a result under a new light: one image in the input's units and bit depth.
 
@@ -36,7 +37,7 @@ def relight(
     from workers.relight import check_relit_out, relight_result, write_relit
 
     res = open_result(result)
-    check_relit_out(out, int(res.attrs.get("bit_depth") or 8))  # before the rendering work
+    check_relit_out(out, int(res.attrs.get("bit_depth") or 8), overwrite=overwrite)  # before the rendering work
     RenderParams(mode=render, kd=kd, ks=ks, ka=ka, ambient=ambient, alpha=alpha, gloss=gloss, specular=specular)
     params = default_params(res, gloss=gloss if render == "erti" else "none", mode=render, kd=kd, ks=ks, ka=ka,
                             ambient=ambient, alpha=alpha, specular=specular,
