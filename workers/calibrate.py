@@ -68,7 +68,7 @@ def patch_means(cs: CaptureSet, region) -> np.ndarray:
     g = _gains(cs)
     out = np.empty((len(cs), cs.channels))
     for i in range(len(cs)):
-        out[i] = C.patch_mean(cs.read(i), region, name=f"{cs.files[i]}: region {list(region)}")
+        out[i] = C.patch_mean(cs.read(i), region, name=f"{cs.files[i]}: region")
     return out * g
 
 
@@ -102,7 +102,7 @@ def run_dome(capture: str | Path, out: str | Path | None = None, *, dome: str | 
     out = Path(out) if out is not None else dome_file(name)
     means = np.empty((len(cs), cs.channels))
     for i in range(len(cs)):
-        means[i] = C.patch_mean(cs.read(i), region, name=f"{cs.files[i]}: region {list(region)}")
+        means[i] = C.patch_mean(cs.read(i), region, name=f"{cs.files[i]}: region")
     try:
         cal = C.dome_gains(means, cs.lights, dome=name, names=cs.names, source=str(cs.root), region=region)
     except CalibrationError as exc:

@@ -168,10 +168,15 @@ CASES = [
     C("lights-sphere-not-numbers", "lights {cap} --out l.lp --sphere abc", "--sphere", "l.lp"),
     C("lights-lens-missing", "lights {cap} --out l.lp --lens nosuch.json", ("--lens", "nosuch.json"), "l.lp"),
     C("lights-two-folders", "lights {cap} {cap} --out l.lp", "capture folder", "l.lp"),
+    # a negative radius is a value of --sphere, not an unknown option '-3'
+    C("lights-sphere-negative-radius", "lights {cap} --out l.lp --sphere 1 2 -3", ("--sphere", "radius R must be > 0"),
+      "l.lp"),
+    C("lights-unknown-option", "lights {cap} --out l.lp --foo", ("--foo", "no such option"), "l.lp"),
     C("lights-no-out", "lights {cap}", "--out"),
     # calibrate (CALIB)
     C("calibrate-dome-no-folder", "calibrate dome nosuch --out d.json", "nosuch", "d.json"),
-    C("calibrate-dome-region-outside", "calibrate dome {cap} --out d.json --region 0 0 500 500", "region", "d.json"),
+    C("calibrate-dome-region-outside", "calibrate dome {cap} --out d.json --region 0 0 500 500",
+      ("image001.tif: region=[0, 0, 500, 500] is not inside the 32x32 image",), "d.json"),  # said once, not twice
     C("calibrate-apply-dome-missing", "calibrate apply {cap} --dome nosuch.json", "nosuch.json"),
     C("calibrate-apply-dome-not-json", "calibrate apply {cap} --dome {bad.json}", "bad.json"),
     C("calibrate-white-no-region", "calibrate white {cap}", "--region"),
@@ -182,15 +187,22 @@ CASES = [
     C("fit-no-folder", "fit nosuch --out r.zarr", "nosuch", "r.zarr"),
     C("fit-bad-lp", "fit {bad-lp} --out r.zarr", "lights.lp:3", "r.zarr"),
     C("fit-bad-capture-json", "fit {bad-json} --out r.zarr", "capture.json", "r.zarr"),
-    C("fit-solver", "fit {cap} --out r.zarr --solver foo", ("solver", "foo"), "r.zarr"),
-    C("fit-basis", "fit {cap} --out r.zarr --basis foo", ("basis", "foo"), "r.zarr"),
+    # FitOptions' messages name the flags of `tessera fit`, not its field names (n_classes, ...)
+    C("fit-solver", "fit {cap} --out r.zarr --solver foo", ("--solver 'foo'",), "r.zarr"),
+    C("fit-basis", "fit {cap} --out r.zarr --basis foo", ("--basis 'foo'",), "r.zarr"),
     C("fit-negative-chunk", "fit {cap} --out r.zarr --chunk -5", "--chunk", "r.zarr"),
     C("fit-chunk-not-int", "fit {cap} --out r.zarr --chunk abc", "--chunk", "r.zarr"),
-    C("fit-dtype", "fit {cap} --out r.zarr --dtype float16", "dtype", "r.zarr"),
+    C("fit-dtype", "fit {cap} --out r.zarr --dtype float16", "--dtype 'float16'", "r.zarr"),
     C("fit-thresholds", "fit {cap} --out r.zarr --thresholds abc", "--thresholds", "r.zarr"),
-    C("fit-classes-zero", "fit {cap} --out r.zarr --classes 0", "classes", "r.zarr"),
-    C("fit-normals", "fit {cap} --out r.zarr --normals foo", "normals", "r.zarr"),
-    C("fit-gamma", "fit {cap} --out r.zarr --gamma -1", "gamma", "r.zarr"),
+    C("fit-classes-zero", "fit {cap} --out r.zarr --classes 0", "--classes 0", "r.zarr"),
+    C("fit-normals", "fit {cap} --out r.zarr --normals foo", "--normals 'foo'", "r.zarr"),
+    C("fit-gamma", "fit {cap} --out r.zarr --gamma -1", "--gamma -1", "r.zarr"),
+    C("fit-thresholds-outside", "fit {cap} --out r.zarr --classes 2 --thresholds 2", ("--thresholds", "outside (0, 1)"),
+      "r.zarr"),
+    C("fit-thresholds-negative", "fit {cap} --out r.zarr --thresholds=-0.1,0.5", ("--thresholds", "outside (0, 1)"),
+      "r.zarr"),
+    C("fit-classes-and-thresholds-disagree", "fit {cap} --out r.zarr --classes 3 --thresholds 0.3",
+      ("--classes 3", "--thresholds [0.3]", "disagree", "make 2 classes"), "r.zarr"),
     C("fit-out-exists", "fit {cap} --out existing", "existing", existing="existing"),
     C("fit-no-out", "fit {cap}", "--out"),
     # --overwrite never deletes an input, nor the current folder (nor, through 'x/..', a folder holding one)
@@ -226,6 +238,11 @@ CASES = [
     C("relight-out-folder-missing", "relight {res.zarr} --light 0 0 1 --out nodir/o.tif", "nodir", "nodir"),
     C("relight-out-folder-is-a-file", "relight {res.zarr} --light 0 0 1 --out {bad.json}/o.tif", "bad.json"),
     C("relight-out-is-a-folder", "relight {res.zarr} --light 0 0 1 --out d.tif", ("--out", "folder"), existing="d.tif"),
+    C("relight-render", "relight {res.zarr} --light 0 0 1 --out o.tif --render foo", ("--render 'foo'", "ptm, erti"),
+      "o.tif"),
+    # an existing image is replaced only with --overwrite (the snapshot of the inputs shows it untouched)
+    C("relight-out-exists", "relight {res.zarr} --light 0 0 1 --out {cap}/image001.tif",
+      ("image001.tif", "exists", "--overwrite")),
     # quality (RENDER)
     C("quality-out-is-a-file", "quality {cap} {res.zarr} --out {bad.json}", ("--out", "bad.json")),
     C("quality-lights-none", "quality {cap} {res.zarr} --lights 5:2 --out q", ("--lights", "no light"), "q"),
@@ -276,13 +293,24 @@ CASES = [
     C("serve-port-zero", "serve --port 0", "--port"),
     C("serve-port-too-big", "serve --port 99999", "--port"),
     C("serve-cluster-workers", "serve --cluster-workers 0", "--cluster-workers"),
+    C("serve-database-url-no-dialect", "serve --database-url foo://", ("--database-url", "foo://")),
+    C("serve-database-url-unparsable", "serve --database-url nonsense", "--database-url nonsense"),
+    C("serve-database-url-cannot-connect", "serve --database-url sqlite:////nonexistent-folder/x.db",
+      ("--database-url", "cannot connect")),
+    C("serve-log-level", "serve --log-level foo", ("--log-level", "critical, error, warning, info, debug")),
+    C("serve-data-dir-is-a-file", "serve --data-dir {bad.json}", ("--data-dir", "bad.json", "not a folder")),
     # bench: only option values refused before anything runs
     C("bench-unknown", "bench nosuch", "nosuch"),
     C("bench-scale-lights", "bench scale --lights abc --no-write", "--lights"),
     C("bench-accuracy-size", "bench accuracy --size abc --no-write", "--size"),
+    # refused before the --out folder is made
+    C("bench-accuracy-size-negative", "bench accuracy --size -5 --out b --no-write", "--size", "b"),
+    C("bench-accuracy-repeats-zero", "bench accuracy --repeats 0 --out b --no-write", "--repeats", "b"),
     C("bench-lights-seeds", "bench lights --seeds 0 --no-write", "--seeds"),
     C("bench-stitch-grids", "bench stitch --grids foo --no-write", "--grids"),
     C("bench-viewer-moves", "bench viewer --moves abc --no-write", "--moves"),
+    C("bench-viewer-moves-zero", "bench viewer --moves 0 --no-write", "--moves"),
+    C("bench-viewer-repeats-zero", "bench viewer --repeats 0 --no-write", "--repeats"),
     C("bench-api-clients", "bench api --clients 0 --no-write", "--clients"),
     C("unknown-command", "nosuch", "nosuch"),
 ]
@@ -588,3 +616,72 @@ def test_library_warnings_are_one_line(inputs, tmp_path, monkeypatch, run_cli):
     code, out, err = run_cli("check", inputs / "cap")
     assert code == 0
     assert err == "tessera: warning: thresholds from quantiles (a test warning)\n"
+
+
+# --------------------------------------------------------------------------------------------------
+# the exporters' atomic output folder, called directly (the service calls it without the CLI's checks)
+
+
+def test_atomic_dir_resolves_dot_dot_and_never_replaces_a_folder_holding_the_work(inputs, tmp_path, monkeypatch):
+    """``keep/x/..`` names ``keep``: replaced whole, its temporary folder beside it (it used to be made
+    inside ``keep``, deleted with it, and the rename crashed); a folder holding the current folder or
+    a protected input is refused even with ``overwrite``."""
+    from pipeline.errors import ParameterError
+    from pipeline.io.export_common import atomic_dir, atomic_file
+    from pipeline.io.export_iiif import export_iiif
+    from pipeline.io.result import open_result
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "keep" / "x").mkdir(parents=True)
+    (tmp_path / "keep" / "old.txt").write_text("old")
+    with atomic_dir("keep/x/..", overwrite=True) as tmp:
+        assert tmp.parent == tmp_path  # beside keep, not inside it
+        (tmp / "new.txt").write_text("new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep"]
+    assert sorted(p.name for p in (tmp_path / "keep").iterdir()) == ["new.txt"]
+
+    (tmp_path / "keep" / "here").mkdir()
+    monkeypatch.chdir(tmp_path / "keep" / "here")
+    for out in (tmp_path / "keep", "..", "."):
+        with pytest.raises(ParameterError, match=r"is or holds the current folder, which --overwrite would delete"):
+            with atomic_dir(out, overwrite=True):
+                pass
+    with pytest.raises(ParameterError, match=r"--out \.\.: exists; choose a new output path or pass --overwrite"):
+        with atomic_dir(".."):
+            pass
+    with pytest.raises(ParameterError, match=r"is or holds the input .*res\.zarr"):
+        with atomic_file(inputs, overwrite=True, protect=[inputs / "res.zarr"]):
+            pass
+    assert (tmp_path / "keep" / "new.txt").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep"]
+
+    # the IIIF exporter protects its input result: replacing the folder that holds it is refused
+    copy = Path(shutil.copytree(inputs / "res.zarr", tmp_path / "keep" / "res.zarr"))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ParameterError, match=r"is or holds the input .*res\.zarr"):
+        export_iiif(open_result(copy), tmp_path / "keep" / "x" / "..", overwrite=True)
+    assert copy.is_dir() and (tmp_path / "keep" / "new.txt").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep"]
+
+
+def test_lights_help_shows_one_capture_folder(run_cli, monkeypatch):
+    monkeypatch.setenv("COLUMNS", WIDE)
+    code, out, _ = run_cli("lights", "--help")
+    assert code == 0
+    assert "list[str]" not in out and "CAPTURE..." not in out, out
+    assert "CAPTURE" in out and "<path>" in out
+
+
+def test_lights_progress_bar_only_on_a_terminal(tmp_path, run_cli):
+    """``tessera lights`` (48 images, one sphere) shows a bar on a terminal and nothing on a pipe."""
+    code, _, err = run_cli("simulate", "--scene", "dome-sphere", "--out", tmp_path / "ds")
+    assert code == 0, err
+    (tmp_path / "tty").mkdir()
+    (tmp_path / "pipe").mkdir()
+    code, out, term = _run_on_terminal(["lights", tmp_path / "ds", "--out", "l.lp"], tmp_path / "tty")
+    assert code == 0, term
+    assert "lights" in term and "100.0%" in term, f"no progress bar on the terminal: {term[-300:]!r}"
+    proc = _run(["lights", tmp_path / "ds", "--out", "l.lp"], tmp_path / "pipe")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == "", f"stderr is not a terminal, yet: {proc.stderr[:300]!r}"
+    assert proc.stdout.strip() == out.strip()

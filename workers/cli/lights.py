@@ -13,9 +13,12 @@ from pipeline.errors import ParameterError
 def register(app: typer.Typer) -> None:
     """Add ``lights`` to the Typer app."""
 
-    @app.command("lights")
+    # the numbers after --sphere's first one (CY R, a negative R too) come as extra arguments
+    @app.command("lights", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
     def lights(
-        args: list[str] = typer.Argument(..., metavar="CAPTURE", help="Capture folder (images; a .lp is not needed)."),
+        ctx: typer.Context,
+        capture_arg: Path = typer.Argument(..., metavar="CAPTURE", show_default=False,
+                                          help="Capture folder (images; a .lp is not needed)."),
         out: Path = typer.Option(..., "--out", "-o", help="The .lp light file to write."),
         sphere: list[str] = typer.Option(
             None, "--sphere", metavar="CX CY R",
@@ -40,8 +43,9 @@ def register(app: typer.Typer) -> None:
         """
         from pipeline.lens import CameraModel
         from workers.lights import run_lights
+        from workers.progress import terminal_progress
 
-        capture, spheres = _split_args(list(args), list(sphere or []))
+        capture, spheres = _split_args([str(capture_arg), *ctx.args], list(sphere or []))
         camera = None
         if lens is not None:
             try:
@@ -59,9 +63,10 @@ def register(app: typer.Typer) -> None:
                 typer.echo(f"  - {a}")
             typer.echo(f"wrote {path}, {path.with_suffix('.json')}")
             return
-        res = run_lights(capture, out, spheres=spheres or None, count=count, skip_unlit=skip_unlit,
-                         focal_length=focal_length, sphere_distance=sphere_distance, sphere_height=sphere_height,
-                         camera=camera)
+        with terminal_progress("lights") as progress:
+            res = run_lights(capture, out, spheres=spheres or None, count=count, skip_unlit=skip_unlit,
+                             focal_length=focal_length, sphere_distance=sphere_distance, sphere_height=sphere_height,
+                             camera=camera, progress=progress)
         for w in res.warnings:
             typer.echo(f"warning: {w}", err=True)
         for s in res.spheres:
@@ -95,6 +100,9 @@ def _split_args(args: list[str], sphere_values: list[str]) -> tuple[Path, list[t
 
     A value may also be one string ``"CX CY R"`` or ``CX,CY,R``. What is left is the capture folder.
     """
+    unknown = [a for a in args if a.startswith("-") and not _is_number(a)]
+    if unknown:
+        raise ParameterError(f"{unknown[0]}: no such option of tessera lights; see tessera lights --help")
     spheres = []
     for value in sphere_values:
         if len(value.replace(",", " ").split()) == 1:
@@ -117,5 +125,5 @@ def _parse_sphere(text: str) -> tuple[float, float, float]:
     except ValueError:
         raise ParameterError(f"--sphere {text!r}: give three numbers 'CX CY R' in pixels") from None
     if r <= 0:
-        raise ParameterError(f"--sphere {text!r}: the radius must be positive")
+        raise ParameterError(f"--sphere {text!r}: the radius R must be > 0 (pixels)")
     return cx, cy, r

@@ -27,6 +27,49 @@ def _admin_key(data_dir: Path) -> tuple[str, Path | None]:
     return path.read_text().strip(), path
 
 
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")
+"""uvicorn's log levels (``uvicorn.config.LOG_LEVELS``)."""
+
+
+def _log_level(value: str) -> str:
+    """The ``--log-level`` value, lower-cased, if uvicorn knows it (else a usage error listing them)."""
+    if value.lower() not in LOG_LEVELS:
+        raise typer.BadParameter(f"{value!r} is not one of {', '.join(LOG_LEVELS)}")
+    return value.lower()
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
+
+
+def _check_database_url(url: str) -> None:
+    """Refuse a database URL SQLAlchemy cannot parse, has no driver for, or cannot connect to."""
+    import sqlalchemy
+    from sqlalchemy.engine import make_url
+
+    from pipeline.errors import ParameterError
+
+    try:
+        shown = make_url(url).render_as_string(hide_password=True)
+    except Exception:
+        shown = url
+    try:
+        engine = sqlalchemy.create_engine(make_url(url))
+    except Exception as exc:  # ArgumentError (unparsable), NoSuchModuleError (no dialect), ImportError (no driver)
+        raise ParameterError(f"--database-url {shown}: not usable ({_first_line(exc)}); "
+                             "give a SQLAlchemy URL such as sqlite:///tessera.db or "
+                             "postgresql+psycopg2://user:password@host/db") from None
+    try:
+        with engine.connect():
+            pass
+    except Exception as exc:
+        raise ParameterError(f"--database-url {shown}: cannot connect ({_first_line(exc)}); "
+                             "check the server, the database name and the credentials") from None
+    finally:
+        engine.dispose()
+
+
 def register(app: typer.Typer) -> None:
     """Add ``serve`` to the Typer app."""
 
@@ -47,7 +90,8 @@ def register(app: typer.Typer) -> None:
         threads: bool = typer.Option(False, "--threads",
                                      help="LocalCluster with worker threads instead of processes."),
         cors_origin: list[str] = typer.Option([], "--cors-origin", help="Origin allowed by CORS (repeat)."),
-        log_level: str = typer.Option("info", "--log-level", help="uvicorn log level."),
+        log_level: str = typer.Option("info", "--log-level", callback=_log_level,
+                                      help=f"uvicorn log level: {', '.join(LOG_LEVELS)}."),
         demo: bool = typer.Option(False, "--demo", help="Once up, run a small simulated campaign through the "
                                                         "service and print its viewer link."),
     ) -> None:
@@ -63,6 +107,10 @@ def register(app: typer.Typer) -> None:
         from pipeline.errors import ParameterError
 
         data_dir = data_dir.resolve()
+        if data_dir.exists() and not data_dir.is_dir():
+            raise ParameterError(f"--data-dir {data_dir}: is a file, not a folder; give a folder (made if missing)")
+        if database_url is not None:
+            _check_database_url(database_url)
         key, key_file = _admin_key(data_dir)
         overrides = {"data_dir": data_dir, "admin_key": key}
         for name, value in (("database_url", database_url), ("scheduler", scheduler),
