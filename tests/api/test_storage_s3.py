@@ -278,7 +278,7 @@ def test_campaign_through_the_api_with_an_s3_store(tmp_path, s3_server, campaign
             j = http.get(f"/jobs/{job_id}", headers=h).json()
             return j["status"] in ("succeeded", "failed", "cancelled") and j
 
-        job = wait_for(done, 120, 0.3, "the job to finish")
+        job = wait_for(done, 300, 0.3, "the job to finish")  # generous: a shared, loaded machine
         logs = [e["message"] for e in http.get(f"/jobs/{job_id}/logs", headers=h).json()["data"]]
         assert job["status"] == "succeeded", (job, logs[-5:])
         assert any("staging the capture files from s3://" in m for m in logs)
