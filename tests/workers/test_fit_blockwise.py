@@ -143,6 +143,11 @@ def test_cli_fit_prints_the_condition_report(cluster, capture, tmp_path, run_cli
     res = open_result(tmp_path / "r.zarr")
     assert res.attrs["solver"] == "svd" and res.attrs["thresholds"] == [0.3, 0.6]
     assert set(np.unique(res.read("classes"))) <= {0, 1, 2}
+    # one threshold without --classes: two classes (the thesis's leaf and ceiling cuts are one value)
+    code, out, err = run_cli("fit", cap, "--out", tmp_path / "one.zarr", "--scheduler", cluster.scheduler_address,
+                             "--chunk", "24", "--thresholds", "0.45")
+    assert code == 0, err
+    assert open_result(tmp_path / "one.zarr").attrs["params"]["n_classes"] == 2
     code, _, err = run_cli("fit", cap, "--out", tmp_path / "q.zarr", "--scheduler", cluster.scheduler_address,
                            "--solver", "magic")
     assert code == 2 and "--solver 'magic': use one of necf, qr, svd, lts" in err

@@ -50,7 +50,8 @@ def register(app: typer.Typer) -> None:
         solver: str = typer.Option("qr", "--solver", help="necf, qr, svd or lts."),
         basis: str = typer.Option("ptm", "--basis", help="ptm, drew, hsh2 or hsh3."),
         gamma: float = typer.Option(0.7, "--gamma", help="Glossy pixels' colour from the image nearest gamma * max L."),
-        classes: int = typer.Option(3, "--classes", help="Material classes from the MV histogram."),
+        classes: int = typer.Option(None, "--classes", help="Material classes from the MV histogram "
+                                    "(default 3, or one more than the --thresholds given)."),
         thresholds: str = typer.Option(None, "--thresholds", help="MV cuts instead of automatic, e.g. 0.15,0.44."),
         normals: str = typer.Option("ps", "--normals", help="ps (photometric stereo) or ptm (PTM maximum)."),
         dtype: str = typer.Option("float64", "--dtype", help="Working precision: float32 or float64."),
@@ -65,8 +66,11 @@ def register(app: typer.Typer) -> None:
         from workers.fit import run_fit
         from workers.progress import terminal_progress
 
+        cuts = _floats(thresholds, "--thresholds")
+        if classes is None:
+            classes = len(cuts) + 1 if cuts else 3
         options = FitOptions(basis=basis, solver=solver, gamma=gamma, n_classes=classes,
-                             thresholds=_floats(thresholds, "--thresholds"), normals=normals, dtype=dtype)
+                             thresholds=cuts, normals=normals, dtype=dtype)
         with terminal_progress("fit") as progress:
             path = run_fit(capture, out, options=options, scheduler=scheduler, progress=progress, chunk=chunk,
                            overwrite=overwrite)
