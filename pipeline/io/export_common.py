@@ -185,6 +185,17 @@ def read_layers(result, names: Sequence[str], *, level: int = 0, required: Seque
     return out
 
 
+def ptm_inputs(result, order: Sequence[str] = HP_ORDER) -> tuple[np.ndarray, np.ndarray, float]:
+    """What a PTM file format needs of a result: the six coefficient planes in ``order``, the colour
+    ``rgb`` (3, Y, X), and ``gain = luminance_scale / full_range`` (to the input's units)."""
+    attrs = result.attrs
+    layers = read_layers(result, ("coefficients", "rgb"), required=("coefficients", "rgb"))
+    coef_attrs = dict(result.array("coefficients").attrs)
+    index = ptm_term_index(coef_attrs.get("terms", attrs.get("terms")), coef_attrs.get("basis", attrs.get("basis")), order)
+    gain = float(attrs.get("luminance_scale") or full_range(attrs)) / full_range(attrs)
+    return layers["coefficients"][index], layers["rgb"], gain
+
+
 def _check_out(out: str | Path, overwrite: bool, protect: Sequence[str | Path] = ()) -> Path:
     """``out`` made absolute with ``..`` resolved (its parent is then really beside it), checked.
 

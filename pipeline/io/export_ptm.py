@@ -32,7 +32,7 @@ from typing import NamedTuple
 import numpy as np
 
 from pipeline.errors import FormatError, ParameterError
-from pipeline.io.export_common import HP_ORDER, atomic_file, full_range, ptm_term_index, ptm_weights, read_layers
+from pipeline.io.export_common import HP_ORDER, atomic_file, ptm_inputs, ptm_weights
 
 __all__ = ["PTMFile", "ptm_lrgb_planes", "quantize_ptm", "write_ptm", "write_ptm_arrays", "read_ptm", "render_ptm"]
 
@@ -179,12 +179,8 @@ def write_ptm(result, out: str | Path, *, overwrite: bool = False) -> Path:
     -------
     Path
     """
-    attrs = result.attrs
-    layers = read_layers(result, ("coefficients", "rgb"), required=("coefficients", "rgb"))
-    coef_attrs = dict(result.array("coefficients").attrs)
-    index = ptm_term_index(coef_attrs.get("terms", attrs.get("terms")), coef_attrs.get("basis", attrs.get("basis")))
-    gain = float(attrs.get("luminance_scale") or full_range(attrs)) / full_range(attrs)
-    return write_ptm_arrays(layers["coefficients"][index], layers["rgb"], out, gain=gain, overwrite=overwrite)
+    coef, rgb, gain = ptm_inputs(result, HP_ORDER)
+    return write_ptm_arrays(coef, rgb, out, gain=gain, overwrite=overwrite)
 
 
 def _tokens(fh, n: int, path) -> list[str]:

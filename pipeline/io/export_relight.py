@@ -30,10 +30,8 @@ from pipeline.io.export_common import (
     atomic_dir,
     decode_image,
     encode_image,
-    full_range,
-    ptm_term_index,
+    ptm_inputs,
     ptm_weights,
-    read_layers,
 )
 from pipeline.quantize import dequantize8, quantize8
 
@@ -166,13 +164,8 @@ def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int = 9
     Path
     """
     attrs = result.attrs
-    layers = read_layers(result, ("coefficients", "rgb"), required=("coefficients", "rgb"))
-    coef_attrs = dict(result.array("coefficients").attrs)
-    index = ptm_term_index(
-        coef_attrs.get("terms", attrs.get("terms")), coef_attrs.get("basis", attrs.get("basis")), RELIGHT_ORDER
-    )
-    gain = float(attrs.get("luminance_scale") or full_range(attrs)) / full_range(attrs)
-    planes = relight_planes(layers["coefficients"][index], layers["rgb"], gain=gain)
+    coef, rgb, gain = ptm_inputs(result, RELIGHT_ORDER)
+    planes = relight_planes(coef, rgb, gain=gain)
     extra = {"tessera": {"source": str(result.path), "encoding": attrs.get("encoding"), "basis": attrs.get("basis")}}
     return write_relight_arrays(planes, result.lights, out, fmt=fmt, quality=quality, overwrite=overwrite, extra=extra)
 
