@@ -11,10 +11,8 @@ import numpy as np
 import pytest
 
 from pipeline import lights as L
-from pipeline.fit import FitOptions, fit_block
-from pipeline.luminance import global_scale
 from pipeline.quality import psnr
-from pipeline.render import RenderParams, relight
+from workers.bench.lights import near_light_heldout
 
 from . import calib_scenes
 
@@ -38,36 +36,16 @@ def test_near_light_correction_improves_held_out_relighting(freehand):
     positions, _ = L.near_lights(measured, (h, w))
 
     held = np.arange(n) % 5 == 2  # 8 held-out lights spread over the set
-    train = ~held
     step = 3  # every 3rd pixel each way: the whole tile's extent (where the falloff varies), 1/9 of the work
-    sub = (slice(None), slice(None, None, step), slice(None, None, step))
-    yy, xx = np.mgrid[:h, :w][(slice(None),) + sub[1:]]
+    yy, xx = np.mgrid[:h:step, :w:step]
     # matte stone and grout (materials 0, 1): where a PTM models the light; glass and gold are glossy
     # and their highlights dominate both errors equally; the spheres are not part of the surface
     surface = np.ones(yy.shape, bool)
     for s in spheres:
         surface &= (xx - s.cx) ** 2 + (yy - s.cy) ** 2 > (1.2 * s.r) ** 2
-    matte = surface & (sim.truth["materials"][sub[1:]] <= 1)
-    options = FitOptions(basis="ptm", solver="qr", encoding="linear")
-    params = RenderParams(mode="ptm")
-    imgs = images[sub]
-
-    # one direction per image: the direction from the image centre to the light
-    dirs = L._unit(positions)
-    scale_a = global_scale(imgs[train])
-    layers_a = fit_block(imgs[train], dirs[train], scale=scale_a, options=options)
-    rend_a = np.stack([relight(layers_a, dirs[i], params) * scale_a for i in np.nonzero(held)[0]])
-
-    # per-pixel directions and the falloff divided out before the fit, put back after relighting
-    field = L.near_light_field(positions, (h, w))
-    fdirs, ffall = field.directions[sub], field.falloff[sub]
-    corrected = imgs.astype(np.float32) / ffall[..., None]
-    scale_b = global_scale(corrected[train])
-    layers_b = fit_block(corrected[train], fdirs[train], scale=scale_b, options=options)
-    rend_b = np.stack([relight(layers_b, fdirs[i], params) * scale_b * ffall[i][None]
-                       for i in np.nonzero(held)[0]])
-
-    observed = np.moveaxis(imgs[held], -1, 1)  # (light, channel, row, col) like the renderings
+    matte = surface & (sim.truth["materials"][::step, ::step] <= 1)
+    # one direction per image against per-pixel directions + falloff correction, same fit otherwise
+    observed, rend_a, rend_b = near_light_heldout(images, positions, held, step=step)
     out = {}
     for label, m in (("surface", surface), ("matte", matte)):
         out[label] = (_psnr(observed, rend_a, m), _psnr(observed, rend_b, m))

@@ -50,10 +50,7 @@ def _dome(seed: int) -> dict:
 
 def _freehand(seed: int) -> dict:
     from pipeline import lights as L
-    from pipeline.fit import FitOptions, fit_block
-    from pipeline.luminance import global_scale
     from pipeline.quality import psnr
-    from pipeline.render import RenderParams, relight
     from pipeline.simulate import load_scene, render
 
     sim = render(load_scene("freehand-two-spheres", {"seed": seed, "effects": {"noise": {}}}))
@@ -77,28 +74,58 @@ def _freehand(seed: int) -> dict:
 
     # held-out relighting, matte pixels, every 3rd pixel (as tests/pipeline/test_lights_nearfit.py)
     held = np.arange(n) % 5 == 2
-    train = ~held
-    sub = (slice(None), slice(None, None, 3), slice(None, None, 3))
-    imgs = images[sub]
-    yy, xx = np.mgrid[:h, :w][(slice(None),) + sub[1:]]
-    matte = sim.truth["materials"][sub[1:]] <= 1
+    observed, ra, rb = near_light_heldout(images, positions, held, step=3)
+    yy, xx = np.mgrid[:h:3, :w:3]
+    matte = sim.truth["materials"][::3, ::3] <= 1
     for s in given:
         matte &= (xx - s.cx) ** 2 + (yy - s.cy) ** 2 > (1.2 * s.r) ** 2
+    for label, r in (("psnr_single", ra), ("psnr_near", rb)):
+        out[label] = psnr(float(np.mean((observed - r)[:, :, matte] ** 2)), peak=65535.0)
+    return out
+
+
+def near_light_heldout(images: np.ndarray, positions: np.ndarray, held: np.ndarray, *, step: int = 3):
+    """Relight held-out lights from a PTM fitted two ways, on every ``step``-th pixel.
+
+    One direction per image (from the image centre to the light) against per-pixel directions with
+    the inverse-square falloff divided out before the fit and put back after relighting. Same
+    images, fit and held-out lights: only the light model differs.
+
+    Parameters
+    ----------
+    images : (light, row, col, channel) ndarray
+    positions : (light, 3) ndarray
+        Light positions (pixels, ARCHITECTURE convention).
+    held : (light,) bool ndarray
+        The lights left out of the fit.
+
+    Returns
+    -------
+    observed, single, near : (held, channel, row, col) ndarrays
+        The held-out photos and the two renderings, in the photos' units.
+    """
+    from pipeline import lights as L
+    from pipeline.fit import FitOptions, fit_block
+    from pipeline.luminance import global_scale
+    from pipeline.render import RenderParams, relight
+
+    _, h, w, _ = images.shape
+    train = ~held
+    sub = (slice(None), slice(None, None, step), slice(None, None, step))
+    imgs = images[sub]
     opts, params = FitOptions(basis="ptm", solver="qr", encoding="linear"), RenderParams(mode="ptm")
-    observed = np.moveaxis(imgs[held], -1, 1).astype(np.float64)
+    idx = np.nonzero(held)[0]
     dirs = L._unit(positions)
     sa = global_scale(imgs[train])
     la = fit_block(imgs[train], dirs[train], scale=sa, options=opts)
-    ra = np.stack([relight(la, dirs[i], params) * sa for i in np.nonzero(held)[0]])
+    single = np.stack([relight(la, dirs[i], params) * sa for i in idx])
     field = L.near_light_field(positions, (h, w))
     fd, ff = field.directions[sub], field.falloff[sub]
     corr = imgs.astype(np.float32) / ff[..., None]
     sb = global_scale(corr[train])
     lb = fit_block(corr[train], fd[train], scale=sb, options=opts)
-    rb = np.stack([relight(lb, fd[i], params) * sb * ff[i][None] for i in np.nonzero(held)[0]])
-    for label, r in (("psnr_single", ra), ("psnr_near", rb)):
-        out[label] = psnr(float(np.mean((observed - r)[:, :, matte] ** 2)), peak=65535.0)
-    return out
+    near = np.stack([relight(lb, fd[i], params) * sb * ff[i][None] for i in idx])
+    return np.moveaxis(imgs[held], -1, 1).astype(np.float64), single, near
 
 
 def register(bench_app: typer.Typer) -> None:
