@@ -51,12 +51,16 @@ class TileSource:
         calibration spheres: weight ``1e-6`` of the normal there (rising to the normal weight over
         ``max(4, r / 2)`` pixels outside the disc), so they show only where no other tile sees the
         surface, without an edge.
+    exclude_value : int
+        In ``nearest`` mode (integer layers such as flags), OR-ed into the value taken from this
+        tile inside an ``exclude`` disc: where no other tile covers a sphere, the mosaic says so.
     """
 
     array: object
     transform: np.ndarray
     value_map: Callable[[np.ndarray], np.ndarray] | None = None
     exclude: Sequence[tuple[float, float, float]] = ()
+    exclude_value: int = 0
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -141,11 +145,13 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
         if not inside.any():
             continue
         weight = np.where(inside, np.minimum(dist, feather), 0.0)
+        in_disc = np.zeros(weight.shape, bool)
         for cx, cy, r in src.exclude:
             # 1e-6 inside the disc, rising linearly to 1 over max(4, r / 2) px outside it: no edge
             ramp = max(4.0, 0.5 * r)
             d = np.sqrt((xt - cx) ** 2 + (yt - cy) ** 2)
             weight = weight * np.clip((d - r) / ramp, 1e-6, 1.0)
+            in_disc |= d <= r
         xs0 = max(0, int(np.floor(xt[inside].min())) - 2)
         xs1 = min(tw, int(np.ceil(xt[inside].max())) + 3)
         ys0 = max(0, int(np.floor(yt[inside].min())) - 2)
@@ -169,7 +175,10 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
                 ix = np.clip(np.rint(mx).astype(np.intp), 0, xs1 - xs0 - 1)
                 iy = np.clip(np.rint(my).astype(np.intp), 0, ys1 - ys0 - 1)
                 for ch in range(nch):
-                    acc[ch][sub][better] = window[ch][iy[better], ix[better]]
+                    taken = window[ch][iy[better], ix[better]]
+                    if src.exclude_value:
+                        taken = np.where(in_disc[better], taken | np.asarray(src.exclude_value, taken.dtype), taken)
+                    acc[ch][sub][better] = taken
                 best[sub] = np.where(better, weight, best[sub])
             wsum[sub] += weight
     if mode == "feather":

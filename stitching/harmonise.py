@@ -15,6 +15,14 @@ Two things differ from tile to tile:
   the PTM the quadratic form ``Q' = R Q R^T`` mixes ``lu^2``, ``lv^2`` and ``lu lv``. Normals
   rotate as vectors.
 
+* **Where the gains are measured.** A tile's PTM is only pinned down near the lights it sampled;
+  elsewhere (the zenith of a free-hand set whose lights stop at 70 degrees, the far side of a
+  one-sided cluster) it extrapolates, differently in every tile. Glossy pixels' PTMs differ from
+  tile to tile even at sampled lights (each tile saw the highlights from its own lights). So the
+  ratio of two tiles is measured at the lights both sampled (:func:`shared_lights`), on the pixels
+  both fits call matte (:func:`matte_pixels`), as the median over those lights of the per-light
+  median over the overlap (:func:`overlap_ratio`).
+
 Everything here is a pure kernel: arrays in, arrays out.
 """
 
@@ -36,6 +44,9 @@ __all__ = [
     "harmonise_layer",
     "relight_luminance",
     "estimate_gains",
+    "shared_lights",
+    "matte_pixels",
+    "overlap_ratio",
 ]
 
 #: power of the tile factor ``f_k`` each layer scales with (None: unchanged)
@@ -207,3 +218,62 @@ def estimate_gains(n_tiles: int, ratios: list[tuple[int, int, float, float]], *,
             connected[i] = connected[j] = True
     sol[~connected] = 0.0
     return np.exp(sol)
+
+
+def shared_lights(lights_i: np.ndarray, lights_j: np.ndarray, *, max_angle: float = 10.0) -> np.ndarray:
+    """Directions both tiles sampled: the lights of each tile that lie within ``max_angle`` degrees of
+    a light of the other (both (N, 3) in the same, mosaic, frame); (M, 3), M may be 0."""
+    li = np.asarray(lights_i, float).reshape(-1, 3)
+    lj = np.asarray(lights_j, float).reshape(-1, 3)
+    if not len(li) or not len(lj):
+        return np.zeros((0, 3))
+    li = li / np.linalg.norm(li, axis=1, keepdims=True)
+    lj = lj / np.linalg.norm(lj, axis=1, keepdims=True)
+    near = li @ lj.T >= np.cos(np.deg2rad(max_angle))
+    return np.vstack([li[near.any(axis=1)], lj[near.any(axis=0)]])
+
+
+def matte_pixels(gloss: np.ndarray, mean: np.ndarray, *, factor: float = 2.0) -> np.ndarray:
+    """Pixels whose relative gloss ``sqrt(G2) / MV`` is at most ``factor`` times its lower quartile.
+
+    A matte pixel's G2 is the PTM's own misfit of a cosine (a few % of MV), a glossy one's is the
+    highlight the PTM cannot follow (tens of %); the lower quartile of the overlap sets the matte
+    level, so a campaign with no gloss at all keeps most of its pixels.
+    """
+    rel = np.sqrt(np.clip(np.asarray(gloss, float), 0, None)) / np.maximum(np.asarray(mean, float), 1e-12)
+    finite = np.isfinite(rel)
+    if not finite.any():
+        return np.zeros(rel.shape, bool)
+    return finite & (rel <= factor * np.percentile(rel[finite], 25))
+
+
+def overlap_ratio(values_i: np.ndarray, values_j: np.ndarray, *, floor: float = 0.02) -> tuple[float, int]:
+    """Median over lights of the median over pixels of ``values_i / values_j``.
+
+    Parameters
+    ----------
+    values_i, values_j : (lights, pixels) arrays
+        Both tiles' relit luminance at the same overlap points (input units).
+    floor : float
+        Pixels darker than ``floor`` x the 99th percentile of either tile at a light are left out there.
+
+    Returns
+    -------
+    (ratio, pixels): NaN and 0 when fewer than 16 pixels are usable at every light.
+    """
+    vi = np.atleast_2d(np.asarray(values_i, float))
+    vj = np.atleast_2d(np.asarray(values_j, float))
+    medians, count = [], 0
+    for a, b in zip(vi, vj):
+        fin = np.isfinite(a) & np.isfinite(b)
+        if fin.sum() < 16:
+            continue
+        low = floor * max(float(np.percentile(a[fin], 99)), float(np.percentile(b[fin], 99)), 1e-12)
+        ok = fin & (a > low) & (b > low)
+        if ok.sum() < 16:
+            continue
+        medians.append(float(np.median(a[ok] / b[ok])))
+        count = max(count, int(ok.sum()))
+    if not medians:
+        return float("nan"), 0
+    return float(np.median(medians)), count

@@ -7,8 +7,8 @@ calibration where a tile has a sphere, a fit of every tile (:func:`workers.fit.r
 1. registration layers (the MV layer, high-passed) read tile by tile;
 2. alignment (:func:`stitching.align.align_tiles`): candidates from the campaign's approximate
    positions, statistical threshold, pairwise registration, global placement, unplaced tiles;
-3. harmonisation: per-tile gains from the overlaps (relit luminance of the rotated coefficients at a
-   few lights, or the MV layer), one luminance scale, rotation of the directional layers; the
+3. harmonisation: per-tile gains from the overlaps (relit luminance of the rotated coefficients at
+   the lights both tiles sampled, on their matte pixels, or the MV layer), one luminance scale, rotation of the directional layers; the
    classes are cut again on the stitched MV with the root tile's thresholds in the mosaic's scale;
 4. blending per output chunk with dask and an OME-Zarr 0.5 pyramid per layer
    (:mod:`stitching.blend`, :mod:`stitching.pyramid`), written to a temporary sibling and renamed;
@@ -39,7 +39,8 @@ from pipeline.errors import FormatError, ParameterError, StitchError
 from pipeline.io.result import LAYERS, RESULT_FORMAT, finish_attrs, open_result
 from stitching.align import Alignment, align_tiles
 from stitching.blend import TileSource, blend_layer, mosaic_extent
-from stitching.harmonise import estimate_gains, harmonise_layer, relight_luminance, rotate_coefficients
+from stitching.harmonise import (estimate_gains, harmonise_layer, light_rotation, matte_pixels, overlap_ratio,
+                                relight_luminance, rotate_coefficients, shared_lights)
 from stitching.layout import plot_layout
 from stitching.pyramid import DOWNSAMPLE, write_multiscale
 from stitching.registration import registration_layer, similarity
@@ -47,11 +48,14 @@ from stitching.registration import registration_layer, similarity
 logger = logging.getLogger(__name__)
 
 __all__ = ["Campaign", "CampaignTile", "CampaignOptions", "StitchOptions", "load_campaign", "run_campaign",
-           "stitch_results", "tile_hint", "OUTSIDE_FLAG"]
+           "stitch_results", "tile_hint", "tile_lights", "OUTSIDE_FLAG", "SPHERE_FLAG"]
 
 CAMPAIGN_JSON = "campaign.json"
 OUTSIDE_FLAG = "outside_mosaic"
-#: lights at which the overlaps are compared for the gains (zenith and four at 45 degrees)
+#: flag bit of the mosaic pixels that show a tile's calibration sphere (no other tile covers them)
+SPHERE_FLAG = "calibration_sphere"
+#: lights at which the overlaps are compared for the gains when the tiles share too few sampled
+#: lights (zenith and four at 45 degrees)
 GAIN_LIGHTS = np.array([[0, 0, 1.0], [0.7071, 0, 0.7071], [-0.7071, 0, 0.7071], [0, 0.7071, 0.7071],
                         [0, -0.7071, 0.7071]])
 
@@ -259,9 +263,24 @@ def _outside(xs, ys, discs) -> np.ndarray:
     return keep
 
 
-def _pair_ratio(res_i, res_j, t_ij, angle_i, angle_j, basis, step: int = 4, exclude_i=(),
-                exclude_j=()) -> tuple[float, int]:
-    """Median ratio (value_i / value_j, input units) over the overlap of tiles i and j."""
+def tile_lights(result, angle: float = 0.0) -> np.ndarray:
+    """The directions (N, 3) a tile sampled, seen from its centre (from ``light_positions`` for near
+    lights, else ``lights``), turned into the mosaic frame by the tile's ``angle``; (0, 3) if none."""
+    pos = result.attrs.get("light_positions")
+    lights = np.asarray(pos if pos else (result.attrs.get("lights") or []), float).reshape(-1, 3)
+    norm = np.linalg.norm(lights, axis=1, keepdims=True)
+    lights = lights[norm[:, 0] > 0] / norm[norm[:, 0] > 0]
+    return lights @ light_rotation(angle).T
+
+
+def _pair_ratio(res_i, res_j, t_ij, angle_i, angle_j, basis, step: int = 2, exclude_i=(),
+                exclude_j=()) -> tuple[float, int, int]:
+    """Ratio (value_i / value_j, input units) over the overlap of tiles i and j, the pixels and lights used.
+
+    Relit luminance at the lights both tiles sampled (:func:`stitching.harmonise.shared_lights`;
+    :data:`GAIN_LIGHTS` if fewer than 3), on the pixels both fits call matte; the MV layer for
+    results without coefficients.
+    """
     hi, wi = res_i.height, res_i.width
     hj, wj = res_j.height, res_j.width
     gy, gx = np.mgrid[1:hi - 1:step, 1:wi - 1:step]
@@ -270,24 +289,31 @@ def _pair_ratio(res_i, res_j, t_ij, angle_i, angle_j, basis, step: int = 4, excl
     inside = (pj[0] >= 1) & (pj[0] <= wj - 2) & (pj[1] >= 1) & (pj[1] <= hj - 2)
     inside &= _outside(pts[0], pts[1], exclude_i) & _outside(pj[0], pj[1], exclude_j)
     if inside.sum() < 16:
-        return float("nan"), 0
+        return float("nan"), 0, 0
     xi, yi = pts[0, inside], pts[1, inside]
     xj, yj = pj[0, inside], pj[1, inside]
     si = float(res_i.attrs.get("luminance_scale", 1.0) or 1.0)
     sj = float(res_j.attrs.get("luminance_scale", 1.0) or 1.0)
+    n_lights = 0
     if "coefficients" in res_i.layers and "coefficients" in res_j.layers:
+        lights = shared_lights(tile_lights(res_i, angle_i), tile_lights(res_j, angle_j))
+        if len(lights) < 3:
+            lights = GAIN_LIGHTS
+        n_lights = len(lights)
         ci = rotate_coefficients(_sample(res_i.array("coefficients"), xi, yi)[:, None, :], angle_i, basis)[:, 0]
         cj = rotate_coefficients(_sample(res_j.array("coefficients"), xj, yj)[:, None, :], angle_j, basis)[:, 0]
-        vi = si * relight_luminance(ci, GAIN_LIGHTS, basis)
-        vj = sj * relight_luminance(cj, GAIN_LIGHTS, basis)
+        vi = si * relight_luminance(ci, lights, basis)
+        vj = sj * relight_luminance(cj, lights, basis)
     else:
         vi = si * _sample(res_i.array("mean"), xi, yi)
         vj = sj * _sample(res_j.array("mean"), xj, yj)
-    floor = 0.02 * max(float(np.percentile(vi, 99)), float(np.percentile(vj, 99)), 1e-12)
-    ok = (vi > floor) & (vj > floor) & np.isfinite(vi) & np.isfinite(vj)
-    if ok.sum() < 16:
-        return float("nan"), 0
-    return float(np.median(vi[ok] / vj[ok])), int(ok.sum())
+    if all(name in res.layers for res in (res_i, res_j) for name in ("g2", "mean")):
+        matte = (matte_pixels(_sample(res_i.array("g2"), xi, yi)[0], _sample(res_i.array("mean"), xi, yi)[0])
+                 & matte_pixels(_sample(res_j.array("g2"), xj, yj)[0], _sample(res_j.array("mean"), xj, yj)[0]))
+        if matte.sum() >= 16:
+            vi, vj = vi[:, matte], vj[:, matte]
+    ratio, count = overlap_ratio(vi, vj)
+    return ratio, count, n_lights
 
 
 def _renormalise(block: np.ndarray) -> np.ndarray:
@@ -380,10 +406,10 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
     ratios = []
     if opts.gains:
         for m in pl.used:
-            r, count = _pair_ratio(opened[m.i], opened[m.j], m.transform, angles[m.i], angles[m.j], basis,
-                                   exclude_i=excludes[m.i], exclude_j=excludes[m.j])
-            ratios.append((m.i, m.j, r, count))
-        gains = estimate_gains(n, ratios, root=pl.root)
+            r, count, n_lights = _pair_ratio(opened[m.i], opened[m.j], m.transform, angles[m.i], angles[m.j],
+                                             basis, exclude_i=excludes[m.i], exclude_j=excludes[m.j])
+            ratios.append((m.i, m.j, r, count, n_lights))
+        gains = estimate_gains(n, [r[:4] for r in ratios], root=pl.root)
     scales = np.array([float(res.attrs.get("luminance_scale", 1.0) or 1.0) for res in opened])
     out_scale = float(max(gains[k] * scales[k] for k in pl.placed))
     factors = {k: float(gains[k] * scales[k] / out_scale) for k in pl.placed}
@@ -404,6 +430,9 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
         if OUTSIDE_FLAG not in flag_bits:
             flag_bits[OUTSIDE_FLAG] = (max(flag_bits.values()) + 1) if flag_bits else 0
         outside_value = 1 << int(flag_bits[OUTSIDE_FLAG])
+        if any(excludes[k] for k in pl.placed) and SPHERE_FLAG not in flag_bits:
+            flag_bits[SPHERE_FLAG] = max(flag_bits.values()) + 1
+        sphere_value = 1 << int(flag_bits[SPHERE_FLAG]) if SPHERE_FLAG in flag_bits else 0
         root_thresholds = opened[pl.root].attrs.get("thresholds")
         if root_thresholds is not None:
             try:
@@ -417,7 +446,7 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
                 dtype = np.dtype(LAYERS[name][1])
                 sources = [TileSource(opened[k].array(name), transforms[k],
                                       partial(harmonise_layer, name, factor=factors[k], angle=angles[k], basis=basis),
-                                      exclude=excludes[k])
+                                      exclude=excludes[k], exclude_value=sphere_value if name == "flags" else 0)
                            for k in pl.placed]
                 nearest = name in ("classes", "flags")
                 if name == "classes" and "mean" in layers and root_thresholds is not None:
@@ -488,7 +517,7 @@ def _stitch_report(alignment: Alignment, names, results, shapes, transforms, ang
         "threshold": alignment.threshold,
         "null_score_median": float(np.median(alignment.null_scores)) if alignment.null_scores.size else None,
         "pairs": pairs,
-        "gain_ratios": [{"i": i, "j": j, "ratio": r, "pixels": c} for i, j, r, c in ratios],
+        "gain_ratios": [{"i": i, "j": j, "ratio": r, "pixels": c, "lights": nl} for i, j, r, c, nl in ratios],
         "mosaic_shift": np.round(shift, 9).tolist(),
         "options": asdict(opts),
         "layout": "layout.png",

@@ -97,11 +97,9 @@ def make_campaign(folder: Path, rows: int, cols: int, *, seed: int = 3) -> dict:
 
 def _errors(result: Path, truth_transforms, lights=LIGHTS) -> dict:
     """Registration error (largest tile-corner displacement, rotation) vs the truth, and how well
-    the harmonised overlaps agree (largest |median ratio - 1| over pairs, at three lights)."""
+    the harmonised overlaps agree (largest |median ratio - 1| over pairs and the given lights)."""
     from pipeline.io.result import open_result
-    from stitching.harmonise import relight_luminance, rotate_coefficients
     from stitching.registration import transform_angle
-    from scipy import ndimage
 
     res = open_result(result)
     info = res.attrs["stitch"]
@@ -110,36 +108,89 @@ def _errors(result: Path, truth_transforms, lights=LIGHTS) -> dict:
     truth = [np.array(t) for t in truth_transforms]
     k0 = min(found)
     align = truth[k0] @ np.linalg.inv(found[k0])
-    corners = np.array([[0, 0, 1], [TILE - 1, 0, 1], [0, TILE - 1, 1], [TILE - 1, TILE - 1, 1]], float).T
+    h, w = tiles[k0]["height"], tiles[k0]["width"]
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float).T
     px, deg = 0.0, 0.0
     for k, f in found.items():
         g = align @ f
         px = max(px, float(np.hypot(*((g @ corners)[:2] - (truth[k] @ corners)[:2])).max()))
         deg = max(deg, abs((transform_angle(g) - transform_angle(truth[k]) + 180) % 360 - 180))
-    from workers.campaign import _outside, tile_spheres
+    agreement = overlap_agreement(res, lights=lights)
+    return {"px": px, "deg": deg, "overlap": agreement["worst_light"], "placed": len(found),
+            "unplaced": len(info["unplaced"])}
 
-    spheres = [tile_spheres(open_result(t["result"])) for t in tiles]
-    worst = 0.0
-    for p in info["pairs"]:
-        if not p["accepted"]:
+
+def overlap_agreement(res, *, lights=LIGHTS, pairs=None, keep=None, step: int = 4) -> dict:
+    """How well the harmonised tiles of a stitched result agree in relit luminance over their overlaps.
+
+    For each pair, at each light: the median over the overlap (spheres left out) of
+    ``factor_i relit_i / factor_j relit_j`` (coefficients turned into the mosaic frame).
+
+    Parameters
+    ----------
+    res : Result
+        A stitched result (its ``stitch`` attr names the tiles and their factors).
+    lights : (N, 3) array or "shared"
+        Where to relight; "shared": the lights both tiles of the pair sampled
+        (:func:`stitching.harmonise.shared_lights`; a pair sharing fewer than 3 is left out and counted).
+    pairs : list of (i, j), optional
+        The pairs to measure (default: every accepted pair of the registration).
+    keep : callable(k, xs, ys) -> bool array, optional
+        Which overlap points of tile ``k`` (its pixels) to use, e.g. the matte ones by the truth.
+
+    Returns
+    -------
+    dict: ``worst`` (largest over pairs of |median over lights of the per-light medians - 1|),
+    ``worst_light`` (largest over pairs and lights of |per-light median - 1|), ``pairs`` (per pair:
+    tiles, level, worst light, lights, points), ``skipped`` (pairs without enough shared lights or points).
+    """
+    from scipy import ndimage
+
+    from pipeline.io.result import open_result
+    from stitching.harmonise import relight_luminance, rotate_coefficients, shared_lights
+    from workers.campaign import _outside, tile_lights, tile_spheres
+
+    info = res.attrs["stitch"]
+    tiles = info["tiles"]
+    if pairs is None:
+        pairs = [(p["i"], p["j"]) for p in info["pairs"] if p["accepted"]]
+    opened = {}
+
+    def tile(k):
+        if k not in opened:
+            opened[k] = open_result(tiles[k]["result"])
+        return opened[k]
+
+    out, skipped = [], 0
+    for i, j in pairs:
+        ti, tj = tiles[i], tiles[j]
+        if not (ti["placed"] and tj["placed"]):
+            skipped += 1
             continue
-        ti, tj = tiles[p["i"]], tiles[p["j"]]
-        gy, gx = np.mgrid[3:TILE - 3:4, 3:TILE - 3:4].astype(float)
+        gy, gx = np.mgrid[3:ti["height"] - 3:step, 3:ti["width"] - 3:step].astype(float)
         pts = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
         pj = np.linalg.inv(np.array(tj["transform"])) @ np.array(ti["transform"]) @ pts
-        inside = (pj[0] > 3) & (pj[0] < TILE - 4) & (pj[1] > 3) & (pj[1] < TILE - 4)
-        inside &= _outside(pts[0], pts[1], spheres[p["i"]]) & _outside(pj[0], pj[1], spheres[p["j"]])
-        if inside.sum() < 16:
+        inside = (pj[0] > 3) & (pj[0] < tj["width"] - 4) & (pj[1] > 3) & (pj[1] < tj["height"] - 4)
+        inside &= _outside(pts[0], pts[1], tile_spheres(tile(i))) & _outside(pj[0], pj[1], tile_spheres(tile(j)))
+        if keep is not None:
+            inside[inside] &= keep(i, pts[0, inside], pts[1, inside]) & keep(j, pj[0, inside], pj[1, inside])
+        use = shared_lights(tile_lights(tile(i), ti["angle"]), tile_lights(tile(j), tj["angle"])) \
+            if isinstance(lights, str) else np.asarray(lights, float)
+        if inside.sum() < 16 or len(use) < (3 if isinstance(lights, str) else 1):
+            skipped += 1
             continue
         vals = []
-        for t, q in ((ti, pts[:, inside]), (tj, pj[:, inside])):
-            coef = open_result(t["result"]).array("coefficients")
+        for k, t, q in ((i, ti, pts[:, inside]), (j, tj, pj[:, inside])):
+            coef = tile(k).array("coefficients")
             x0, y0 = int(q[0].min()), int(q[1].min())
             win = coef[:, y0:int(q[1].max()) + 2, x0:int(q[0].max()) + 2]
             c = np.stack([ndimage.map_coordinates(pl, [q[1] - y0, q[0] - x0], order=1) for pl in win])
-            vals.append(relight_luminance(rotate_coefficients(c[:, None], t["angle"])[:, 0] * t["factor"], lights))
-        worst = max(worst, float(np.abs(np.median(vals[0] / vals[1], axis=1) - 1).max()))
-    return {"px": px, "deg": deg, "overlap": worst, "placed": len(found), "unplaced": len(info["unplaced"])}
+            vals.append(relight_luminance(rotate_coefficients(c[:, None], t["angle"])[:, 0] * t["factor"], use))
+        per_light = np.median(vals[0] / vals[1], axis=1)
+        out.append({"tiles": [ti["name"], tj["name"]], "level": float(abs(np.median(per_light) - 1)),
+                    "worst_light": float(np.abs(per_light - 1).max()), "lights": len(use), "points": int(inside.sum())})
+    return {"worst": max((p["level"] for p in out), default=0.0),
+            "worst_light": max((p["worst_light"] for p in out), default=0.0), "pairs": out, "skipped": skipped}
 
 
 def _child(spec_json: str) -> None:
@@ -192,37 +243,89 @@ def bench_grid(rows: int, cols: int, workdir: Path, repeats: int) -> dict:
             **errors}
 
 
-def bench_sim(workdir: Path, rows: int = 4, cols: int = 4, tile: int = 128) -> dict:
-    """Simulated `ceiling` campaign (renderer, near lights, spheres), fitted and stitched end to end."""
+#: simulated ceiling campaign of the benchmark (the preset's 36 lights per tile, all around it)
+SIM_SCENE = {"campaign": {"tiles": [4, 4], "tile_size": [128, 128], "position_error": 2.0, "exposure_spread": 0.1,
+                          "sphere_radius": 10.0}}
+#: materials of the simulator that are Lambertian (no specular lobe): where a per-tile gain can be judged
+MATTE = ("stone", "grout")
+
+
+def sim_agreement(result, folder) -> dict:
+    """Registration, gain and overlap numbers of a simulated campaign stitched by ``run_campaign``.
+
+    Neighbours are the edge-sharing pairs of the simulator's tile grid (a corner overlap is a few
+    tesserae). Relit luminance is compared (:func:`overlap_agreement`) at the zenith and at the lights
+    both tiles of a pair sampled (``shared``), on every pixel and on the matte ones (the truth's
+    :data:`MATTE` materials); ``level`` is the median over those lights, ``worst light`` the largest
+    single one. Gains are compared with the simulator's tile exposures, relative to the root tile.
+    """
     from pipeline.io.result import open_result
+
+    res = open_result(result) if not hasattr(result, "attrs") else result
+    folder = Path(folder)
+    truth = json.loads((folder / "truth" / "tiles.json").read_text())
+    names = json.loads((folder / "truth" / "truth.json").read_text())["materials"]
+    matte_ids = [int(k) for k, v in names.items() if v in MATTE]
+    materials = np.load(folder / "truth" / "materials.npy")
+    affines = [np.vstack([np.array(t["affine"]), [0, 0, 1.0]]) for t in truth]
+    exposures = [json.loads((folder / t["path"] / "truth" / "truth.json").read_text())["exposure"] for t in truth]
+
+    def matte(k, xs, ys):
+        big = affines[k] @ np.stack([xs, ys, np.ones_like(xs)])
+        r = np.clip(np.rint(big[1]).astype(int), 0, materials.shape[0] - 1)
+        c = np.clip(np.rint(big[0]).astype(int), 0, materials.shape[1] - 1)
+        return np.isin(materials[r, c], matte_ids)
+
+    grid = [t["grid"] for t in truth]
+    info = res.attrs["stitch"]
+    edges = [(p["i"], p["j"]) for p in info["pairs"] if p["accepted"]
+             and abs(grid[p["i"]][0] - grid[p["j"]][0]) + abs(grid[p["i"]][1] - grid[p["j"]][1]) == 1]
+    zenith = overlap_agreement(res, lights=LIGHTS[:1], pairs=edges, step=2)
+    shared = overlap_agreement(res, lights="shared", pairs=edges, step=2)
+    shared_matte = overlap_agreement(res, lights="shared", pairs=edges, keep=matte, step=2)
+    root = [t["name"] for t in info["tiles"]].index(info["root"])
+    gain_err = max(abs(t["gain"] * exposures[k] / exposures[root] - 1)
+                   for k, t in enumerate(info["tiles"]) if t["placed"])
+    gains = [t["gain"] for t in info["tiles"]]
+    after = [abs(r["ratio"] * gains[r["i"]] / gains[r["j"]] - 1) for r in info["gain_ratios"]
+             if np.isfinite(r["ratio"])]
+    transforms = [a.tolist() for a in affines]
+    reg = _errors(res.path, transforms, lights=LIGHTS[:1])
+    zenith_truth = [_zenith_vs_truth(open_result(t["result"]), folder / truth[k]["path"], matte_ids)
+                    for k, t in enumerate(info["tiles"])]
+    return {"tiles": len(truth), "placed": reg["placed"], "px": reg["px"], "deg": reg["deg"],
+            "neighbours": len(edges), "zenith": zenith["worst"], "shared": shared["worst"],
+            "shared_light": shared["worst_light"], "matte": shared_matte["worst"],
+            "matte_light": shared_matte["worst_light"], "skipped": shared_matte["skipped"],
+            "gain": gain_err, "pair_after": max(after) if after else 0.0,
+            "zenith_truth": [min(zenith_truth), max(zenith_truth)]}
+
+
+def _zenith_vs_truth(tile, capture: Path, matte_ids) -> float:
+    """Median over a tile's matte pixels of its own relit luminance at the zenith over the truth's
+    (``exposure x albedo luminance x n_z``), minus 1: how far the tile's PTM extrapolates wrong there."""
+    from stitching.harmonise import relight_luminance
+
+    info = json.loads((capture / "truth" / "truth.json").read_text())
+    albedo = np.load(capture / "truth" / "albedo.npy").mean(axis=0)
+    nz = np.load(capture / "truth" / "normals.npy")[2]
+    keep = np.isin(np.load(capture / "truth" / "materials.npy"), matte_ids)
+    relit = float(tile.attrs["luminance_scale"]) * relight_luminance(tile.read("coefficients"), LIGHTS[:1])[0]
+    return float(np.median(relit[keep] / np.maximum(info["exposure"] * albedo[keep] * nz[keep], 1e-9)) - 1)
+
+
+def bench_sim(workdir: Path, scene: dict | None = None) -> dict:
+    """Simulated `ceiling` campaign (renderer, near lights, spheres), fitted and stitched end to end."""
     from pipeline.simulate import load_scene, render, write_simulation
     from workers.campaign import run_campaign
 
-    scene = load_scene("ceiling", {"campaign": {"tiles": [rows, cols], "tile_size": [tile, tile],
-                                                "position_error": 2.0, "exposure_spread": 0.1,
-                                                "sphere_radius": 10.0}, "lights": {"count": 24}})
-    folder = write_simulation(render(scene), workdir / "sim-campaign")
+    spec = SIM_SCENE if scene is None else scene
+    folder = write_simulation(render(load_scene("ceiling", spec)), workdir / "sim-campaign")
+    tile = spec["campaign"]["tile_size"][0]
     t0 = time.perf_counter()
     out = run_campaign(folder, workdir / "sim-mosaic.zarr", options={"fit_chunk": tile // 2})
     wall = time.perf_counter() - t0
-    res = open_result(out)
-    truth = json.loads((folder / "truth" / "tiles.json").read_text())
-    transforms = [np.vstack([np.array(t["affine"]), [0, 0, 1.0]]).tolist() for t in truth]
-    global TILE
-    saved, TILE = TILE, tile
-    try:
-        # at the zenith: each tile's one-sided light cluster leaves its PTM unconstrained far from it
-        errors = _errors(out, transforms, lights=LIGHTS[:1])
-    finally:
-        TILE = saved
-    info = res.attrs["stitch"]
-    root = [t["name"] for t in info["tiles"]].index(info["root"])
-    gain_err = max(abs(t["gain"] / (truth[root]["gain"] / s["gain"]) - 1)
-                   for t, s in zip(info["tiles"], truth) if t["placed"])
-    gains = [t["gain"] for t in info["tiles"]]
-    after = [abs(r["ratio"] * gains[r["i"]] / gains[r["j"]] - 1) for r in info["gain_ratios"]]
-    return {"tiles": rows * cols, "wall": wall, "gain": gain_err, "pair_after": max(after) if after else 0.0,
-            **errors}
+    return {"wall": wall, **sim_agreement(out, folder)}
 
 
 def render_markdown(grids: list[dict], sim: dict | None, command: str, repeats: int) -> str:
@@ -243,13 +346,27 @@ def render_markdown(grids: list[dict], sim: dict | None, command: str, repeats: 
             "and luminance scale), stitched into 512-chunk OME-Zarr pyramids on the threaded scheduler.", "",
             table, ""]
     if sim is not None:
-        text += [f"Simulated `ceiling` campaign (renderer: near lights, a sphere per tile, 24 lights, 10 % exposure "
+        text += [f"Simulated `ceiling` campaign (renderer: near lights at 1250 px with 8 % jitter, 36 free-hand lights per "
+                 f"tile all around it at 25-70 degrees elevation, glossy gold and glass, a sphere per tile, 10 % exposure "
                  f"spread, hints 2 px off), {sim['tiles']} tiles fitted by `run_fit` and stitched by `run_campaign`: "
-                 f"{sim['placed']}/{sim['tiles']} placed, max corner error {sim['px']:.3f} px, rotation "
-                 f"{sim['deg']:.4f} deg; after harmonisation the worst pair's overlap (median relit luminance "
-                 f"at the zenith, spheres left out) disagrees by {100 * sim['overlap']:.2f} % and the worst gain-solve "
-                 f"residual is {100 * sim['pair_after']:.2f} %; gains within {100 * sim['gain']:.2f} % of the "
-                 f"simulator's exposures; {sim['wall']:.0f} s end to end (fits included).", ""]
+                 f"{sim['placed']}/{sim['tiles']} placed, max corner error {sim['px']:.3f} px, rotation {sim['deg']:.4f} deg; "
+                 f"gains within {100 * sim['gain']:.2f} % of the simulator's exposures, worst gain-solve residual "
+                 f"{100 * sim['pair_after']:.2f} %; {sim['wall']:.0f} s end to end (fits included).", "",
+                 f"After harmonisation, over the {sim['neighbours']} edge-sharing neighbour pairs (median ratio of relit "
+                 "luminance over each overlap, spheres left out):", "",
+                 markdown_table(["relit at", "pixels", "worst pair, level (%)", "worst pair, single light (%)"], [
+                     ["lights both tiles sampled", "matte (stone, grout)", f"{100 * sim['matte']:.2f}",
+                      f"{100 * sim['matte_light']:.2f}"],
+                     ["lights both tiles sampled", "all", f"{100 * sim['shared']:.2f}", f"{100 * sim['shared_light']:.2f}"],
+                     ["zenith", "all", f"{100 * sim['zenith']:.2f}", f"{100 * sim['zenith']:.2f}"]]), "",
+                 "Level: the median over the lights both tiles sampled (each tile's lights within 10 degrees of one of "
+                 "the other's) of the per-light median ratio. The single-light figures are not a harmonisation error: a "
+                 "PTM's misfit of a Lambertian cosine (sqrt(G2)/MV about 2 % on stone) depends on the tile's own light set "
+                 "and grows towards grazing light, so two tiles' PTMs differ by a few % at single low lights whatever "
+                 "their gains; the zenith is above every tile's highest light (70 degrees), where each PTM extrapolates "
+                 f"(there the tiles' PTMs are {100 * sim['zenith_truth'][0]:+.1f} to {100 * sim['zenith_truth'][1]:+.1f} % off the "
+                 "truth on matte pixels, each by its own amount); glossy pixels' PTMs differ with the "
+                 "highlights each tile saw.", ""]
     return "\n".join(text)
 
 
