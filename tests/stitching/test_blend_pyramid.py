@@ -60,6 +60,18 @@ def test_excluded_disc_is_covered_by_the_other_tile():
     assert w[30, 20] > 0  # nothing else covers it: the tile's own pixels stay
 
 
+def test_sphere_flagged_in_nearest_mode_only_where_its_own_tile_shows():
+    # flags: tile a has spheres at (70, 30) (tile b covers it) and (20, 30) (nobody else does)
+    discs = [(70.0, 30.0, 6.0), (20.0, 30.0, 6.0)]
+    a = TileSource(np.full((60, 80), 1, np.uint16), similarity(), exclude=discs, exclude_value=8)
+    b = TileSource(np.full((60, 80), 2, np.uint16), similarity(tx=50.0))
+    out, _ = blend_block([a, b], (0, 60, 0, 130), mode="nearest", dtype=np.uint16, fill=4)
+    assert out[30, 20] == 1 | 8  # a's own sphere, flagged
+    assert out[30, 70] == 2  # b shows there: no flag
+    assert out[30, 5] == 1 and out[30, 20 + 7] == 1  # outside the discs a keeps its value
+    assert out[30, 40] == 1 and out[30, 120] == 2
+
+
 def test_nearest_mode_keeps_integer_values():
     a = TileSource(np.full((40, 40), 3, np.uint8), similarity())
     b = TileSource(np.full((40, 40), 7, np.uint8), similarity(tx=30.0))
