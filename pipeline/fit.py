@@ -30,6 +30,7 @@ Samples and fallbacks (each pixel's reasons are bits of ``flags``, names in :dat
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,7 +39,7 @@ from pipeline import cuts
 from pipeline.bases import BASES, design_matrix, get_basis
 from pipeline.errors import FitError, ParameterError
 from pipeline.gloss import gloss, mean_variance
-from pipeline.luminance import colour, global_scale, srgb_to_linear
+from pipeline.luminance import global_scale, pixel_colour, srgb_to_linear
 from pipeline.normals import ps_normals, ptm_normals
 from pipeline.solvers import SOLVERS, Conditioning, LTSOptions, condition_report, predict, solve
 
@@ -71,9 +72,12 @@ FLAG_BITS = {
 LAYERS = ("coefficients", "rgb", "g2", "g3", "mean", "variance", "normals", "flags")
 
 NORMALS = ("ps", "ptm")
-#: Pixels per band when lights are per pixel (a (band, N, K) float64 design matrix is ~150 MB
-#: for N = 48, K = 6 at 65536 pixels).
-_NEAR_SLICE = 65536
+#: Pixels per band: fit_block fits larger blocks band by band (rows), so that its (pixel, light)
+#: temporaries stay a few MB (cache-sized, below malloc's mmap threshold) instead of ~100 MB each
+#: for a 512 x 512 block, which were page-faulted in afresh for every block. Measured on a
+#: 512^2 x 48 block (float64, 2-core machine): 0.99 s whole, 0.67 s in bands of 16384 pixels.
+#: With per-pixel lights a band's (band, N, K) float64 design matrix is ~38 MB for N = 48, K = 6.
+_BAND_PIXELS = 16384
 ENCODINGS = ("srgb", "linear")
 DTYPES = {"float32": np.float32, "float64": np.float64}
 
@@ -350,14 +354,24 @@ def _channel_stats(raw: np.ndarray, dt):
     return m, mx, finite
 
 
+@functools.lru_cache(maxsize=8)
+def _srgb_lut(n: int, full: float, dt) -> np.ndarray:
+    """``srgb_to_linear(i / full)`` for every integer ``i < n`` (read-only)."""
+    lut = srgb_to_linear(np.arange(n, dtype=np.float64) / full).astype(dt)
+    lut.flags.writeable = False
+    return lut
+
+
 def _linear_mean(raw: np.ndarray, full: float, dt) -> np.ndarray:
-    """Mean over channels of the sRGB-decoded values / full (N, P); a lookup table for integers."""
-    if np.issubdtype(raw.dtype, np.integer) and np.iinfo(raw.dtype).max <= 65535 and raw.dtype.itemsize <= 2:
-        lut = srgb_to_linear(np.arange(np.iinfo(raw.dtype).max + 1, dtype=np.float64) / full).astype(dt)
-        out = lut[raw[..., 0]]
+    """Mean over the last (channel) axis of the sRGB-decoded values / full; a lookup table for
+    8/16-bit integers."""
+    if raw.dtype.kind == "u" and raw.dtype.itemsize <= 2:
+        lin = _srgb_lut(int(np.iinfo(raw.dtype).max) + 1, float(full), dt)[raw]  # contiguous gather
+        out = lin[..., 0].copy()
         for c in range(1, raw.shape[-1]):
-            out += lut[raw[..., c]]
-        return out / dt(raw.shape[-1])
+            out += lin[..., c]
+        out /= dt(raw.shape[-1])
+        return out
     v = np.where(np.isfinite(raw), raw, 0).astype(dt) / dt(full)
     return srgb_to_linear(v).mean(axis=-1)
 
@@ -414,27 +428,114 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
     N, R, C, ch = stack.shape
     P = R * C
     K = _min_lights(opts, N)
-    if lights.ndim == 4 and P > _NEAR_SLICE and R > 1:
-        # per-pixel lights: A is (pixel, light, K); fit bands of rows to bound its memory
-        # (every pixel's result is independent of the others, so this changes nothing)
-        step = max(1, _NEAR_SLICE // C)
+    if P > _BAND_PIXELS and R > 1:
+        # fit bands of rows to bound the temporaries (every pixel's result is independent of
+        # the others, so this changes nothing but the rounding of shared factorisations)
+        step = max(1, _BAND_PIXELS // C)
         parts = [
-            fit_block(stack[:, r : r + step], lights[:, r : r + step], scale=scale, options=opts)
+            fit_block(stack[:, r : r + step], lights if lights.ndim == 2 else lights[:, r : r + step],
+                      scale=scale, options=opts)
             for r in range(0, R, step)
         ]
         return {k: np.concatenate([q[k] for q in parts], axis=-2) for k in parts[0]}
+    raw = np.ascontiguousarray(stack.reshape(N, P, ch).transpose(1, 0, 2))
+    if lights.ndim == 4:
+        lights = np.ascontiguousarray(lights.reshape(N, P, 3).transpose(1, 0, 2))
+    layers, flags = _fit_pixels(raw, lights, scale=scale, opts=opts, full=_full_range(stack.dtype, opts))
+    out = {}
+    for k, v in layers.items():
+        out[k] = v.reshape((-1, R, C) if v.ndim == 2 else (R, C))
+    bad = np.zeros((R, C), dtype=bool)
+    for k, v in out.items():
+        v = v.astype(np.float32)
+        nf = ~np.isfinite(v)
+        if np.any(nf):
+            bad |= nf if v.ndim == 2 else np.any(nf, axis=0)
+            v = np.where(nf, 0.0, v).astype(np.float32)
+        out[k] = v
+    flags = flags.reshape(R, C)
+    if np.any(bad):
+        flags[bad] |= np.uint16(1 << FLAG_BITS["nonfinite_output"])
+        n = out["normals"]
+        n[:, bad] = np.array([0, 0, 1], np.float32)[:, None]
+    out["flags"] = flags
+    return out
+
+
+#: Whether fit_block may use the fused kernel (:mod:`pipeline.fastfit`); tests switch it off
+#: to compare with the numpy path.
+FUSED = True
+
+
+def _fit_pixels(raw, lights, *, scale, opts: FitOptions, full: float):
+    """Every layer of pixel-major samples ``raw`` (P, N, ch); ``lights`` (N, 3) or (P, N, 3).
+
+    The fused kernel takes the pixels it can (see :mod:`pipeline.fastfit`), the numpy path the
+    rest. Returns (layers: dict of (K, P) / (P,) arrays, flags (P,) uint16).
+    """
+    P, N, ch = raw.shape
+    K = get_basis(opts.basis).size
+    min_valid = K if opts.min_valid is None else int(opts.min_valid)
+    if not (FUSED and lights.ndim == 2 and opts.solver != "lts" and raw.dtype.kind == "u"
+            and raw.dtype.itemsize <= 2 and N >= max(min_valid, K) and P > 0):
+        return _fit_pixels_numpy(raw, lights, scale=scale, opts=opts, full=full)
+    from pipeline import fastfit
+    from pipeline.solvers import pseudo_inverse
+
+    if not fastfit.available():
+        return _fit_pixels_numpy(raw, lights, scale=scale, opts=opts, full=full)
     basis = get_basis(opts.basis)
     dt = opts.float_dtype
     cond = opts.conditioning
-    full = _full_range(stack.dtype, opts)
+    A = design_matrix(lights, basis, dtype=dt)
+    X, sinfo = pseudo_inverse(A, solver=opts.solver, conditioning=cond, constant=basis.constant, dtype=dt)
+    ps = opts.normals == "ps"
+    Xps = (pseudo_inverse(lights.astype(dt), solver=opts.solver, conditioning=cond, constant=None, dtype=dt)[0]
+           if ps else np.zeros((3, N)))
+    lut = _srgb_lut(int(np.iinfo(raw.dtype).max) + 1, float(full), dt) if ps and opts.encoding == "srgb" else None
+    if opts.thresholds is not None:
+        glossy_all = opts.gloss_classes is None
+    else:
+        glossy_all = opts.gloss_classes is None or 0 in opts.gloss_classes
+    fast = fastfit.fused_fit(
+        raw, scale=scale, sat_level=opts.saturation_ceiling * full, shadow_floor=opts.shadow_floor, X=X, A=A,
+        lut=lut, Xps=Xps, lights=lights, do_ps=ps, gamma=opts.gamma, gloss_detect=opts.gloss_detect,
+        glossy_all=glossy_all, thresholds=opts.thresholds, gloss_classes=opts.gloss_classes,
+        n_classes=opts.n_classes,
+    )
+    todo = fast.pop("todo")
+    nfb = fast.pop("normal_fallback")
+    layers = {k: v.astype(dt, copy=False) for k, v in fast.items()}
+    if not ps:
+        nrm, nfb = ptm_normals(np.ascontiguousarray(layers["coefficients"].T))
+        layers["normals"] = np.ascontiguousarray(nrm.T)
+    flags = np.zeros(P, dtype=np.uint16)
+    if sinfo["rank_deficient"]:
+        flags |= np.uint16(1 << FLAG_BITS["rank_deficient"])
+    if sinfo["lambda"] > 0:
+        flags |= np.uint16(1 << FLAG_BITS["regularised"])
+    flags[nfb] |= np.uint16(1 << FLAG_BITS["normal_fallback"])
+    if np.any(todo):
+        idx = np.flatnonzero(todo)
+        rest, rest_flags = _fit_pixels_numpy(raw[idx], lights, scale=scale, opts=opts, full=full)
+        for k, v in rest.items():
+            layers[k][..., idx] = v
+        flags[idx] = rest_flags
+    return layers, flags
 
-    raw = stack.reshape(N, P, ch)
-    m, mx, fin = _channel_stats(raw, dt)  # (N, P) each
-    m /= dt(scale)
-    L = np.ascontiguousarray(m.T)  # (P, N)
-    del m
-    fin = np.ascontiguousarray(fin.T)
-    sat = np.ascontiguousarray((mx >= opts.saturation_ceiling * full).T) & fin
+
+def _fit_pixels_numpy(raw, lights, *, scale, opts: FitOptions, full: float):
+    """The numpy path of :func:`_fit_pixels`: masks, solvers and fallbacks for every pixel."""
+    P, N, ch = raw.shape
+    K = get_basis(opts.basis).size
+    basis = get_basis(opts.basis)
+    dt = opts.float_dtype
+    cond = opts.conditioning
+    L, mx, fin = _channel_stats(raw, dt)  # (P, N) each
+    L /= dt(scale)
+    sat = mx >= opts.saturation_ceiling * full
+    del mx
+    sat &= fin
     shadow = (L < dt(opts.shadow_floor)) & fin
     valid = fin & ~sat & ~shadow
     nvalid = valid.sum(axis=1)
@@ -457,10 +558,9 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
     # design matrix: shared (N, K) or per pixel (P, N, K)
     if lights.ndim == 2:
         A = design_matrix(lights, basis, dtype=dt)
-        Lpp = lights
     else:
-        A = design_matrix(lights.reshape(N, P, 3), basis, dtype=dt).transpose(1, 0, 2)
-        Lpp = lights.reshape(N, P, 3).transpose(1, 0, 2)
+        A = design_matrix(lights.transpose(1, 0, 2), basis, dtype=dt).transpose(1, 0, 2)
+    Lpp = lights
 
     res = solve(A, L, weights=wfit, solver=opts.solver, conditioning=cond, constant=basis.constant,
                 dtype=dt, lts=opts.lts)
@@ -489,13 +589,13 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
     imax = np.argmax(np.where(fin, L, -np.inf), axis=1)
     rows = np.arange(P)
     glossy &= -resid[rows, imax] > dt(opts.gloss_detect) * L[rows, imax]
-    rgb, cfb = colour(raw, L.T, valid=csrc.T, glossy=glossy, gamma=opts.gamma, dtype=dt)
+    rgb, cfb = pixel_colour(raw, L, valid=csrc, glossy=glossy, gamma=opts.gamma, dtype=dt)
     setbit(cfb, "colour_fallback")
 
     # normals
     if opts.normals == "ps":
         if opts.encoding == "srgb":
-            lin = np.ascontiguousarray(_linear_mean(raw, full, dt).T)
+            lin = _linear_mean(raw, full, dt)
         else:
             lin = L
         # a black sample (L = 0) is in attached or cast shadow: no Lambertian information
@@ -505,29 +605,16 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
         nrm, nfb = ptm_normals(coef)
     setbit(nfb, "normal_fallback")
 
-    out = {
-        "coefficients": coef.T.reshape(K, R, C),
-        "rgb": rgb.reshape(3, R, C),
-        "g2": g2.reshape(R, C),
-        "g3": g3.reshape(R, C),
-        "mean": mean.reshape(R, C),
-        "variance": var.reshape(R, C),
-        "normals": nrm.T.reshape(3, R, C),
+    layers = {
+        "coefficients": np.ascontiguousarray(coef.T),
+        "rgb": rgb,
+        "g2": g2,
+        "g3": g3,
+        "mean": mean,
+        "variance": var,
+        "normals": np.ascontiguousarray(nrm.T),
     }
-    bad = np.zeros((R, C), dtype=bool)
-    for k, v in out.items():
-        v = v.astype(np.float32)
-        nf = ~np.isfinite(v)
-        if np.any(nf):
-            bad |= nf if v.ndim == 2 else np.any(nf, axis=0)
-            v = np.where(nf, 0.0, v).astype(np.float32)
-        out[k] = v
-    if np.any(bad):
-        setbit(bad.ravel(), "nonfinite_output")
-        n = out["normals"]
-        n[:, bad] = np.array([0, 0, 1], np.float32)[:, None]
-    out["flags"] = flags.reshape(R, C)
-    return out
+    return layers, flags
 
 
 def condition_info(lights, *, options: FitOptions | None = None, flags: np.ndarray | None = None) -> dict:

@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.errors import FitError, ParameterError
 
-__all__ = ["colour", "global_scale", "luminance", "mean_channel", "srgb_to_linear"]
+__all__ = ["colour", "global_scale", "luminance", "mean_channel", "pixel_colour", "srgb_to_linear"]
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -131,26 +131,47 @@ def colour(
     fallback : (pixel,) bool ndarray
         The chosen sample was black: ``rgb = (1, 1, 1)``.
     """
+    return pixel_colour(
+        values.transpose(1, 0, 2), np.asarray(L).T, valid=None if valid is None else np.asarray(valid).T,
+        glossy=glossy, gamma=gamma, dtype=dtype,
+    )
+
+
+def pixel_colour(
+    values: np.ndarray,
+    L: np.ndarray,
+    *,
+    valid: np.ndarray | None = None,
+    glossy: np.ndarray | None = None,
+    gamma: float = 0.7,
+    dtype=np.float64,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`colour` on pixel-major arrays: ``values`` (pixel, light, channel), ``L`` and ``valid``
+    (pixel, light). The same result; the layout :func:`pipeline.fit.fit_block` works in."""
     if not (0 < gamma <= 1):
         raise ParameterError(f"gamma={gamma!r} must be in (0, 1]")
-    n, p, ch = values.shape
+    p, n, ch = values.shape
     if valid is None:
-        valid = np.ones((n, p), dtype=bool)
-    valid = valid | ~np.any(valid, axis=0, keepdims=True)  # no valid sample: use them all
-    Lv = np.where(valid, L, -np.inf)
-    imax = np.argmax(Lv, axis=0)
-    cols = np.arange(p)
+        Lv = L
+        valid = None
+    else:
+        none = ~np.any(valid, axis=1)
+        if np.any(none):  # no valid sample: use them all
+            valid = valid | none[:, None]
+        Lv = np.where(valid, L, -np.inf)
+    imax = np.argmax(Lv, axis=1)
+    rows = np.arange(p)
     idx = imax
     if glossy is not None and np.any(glossy):
         g = np.flatnonzero(glossy)
-        target = gamma * Lv[imax[g], g]
-        del Lv
-        dist = L[:, g] - target[None, :]
+        target = gamma * Lv[g, imax[g]]
+        dist = L[g] - target[:, None]
         np.abs(dist, out=dist)
-        dist[~valid[:, g]] = np.inf
+        if valid is not None:
+            dist[~valid[g]] = np.inf
         idx = imax.copy()
-        idx[g] = np.argmin(dist, axis=0)
-    a = values[idx, cols, :].astype(dtype)  # (pixel, channel)
+        idx[g] = np.argmin(dist, axis=1)
+    a = values[rows, idx, :].astype(dtype)  # (pixel, channel)
     m = a.mean(axis=1)
     ok = np.isfinite(m) & (m > 0)
     if ch == 1:

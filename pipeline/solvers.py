@@ -614,7 +614,10 @@ def solve(
         full = np.all(W == 1, axis=1) if W.dtype != bool else np.all(W, axis=1)
     if A.ndim == 2 and np.any(full):
         X, sinfo = pseudo_inverse(A, solver=solver, conditioning=cond, constant=constant, dtype=dtype)
-        coef[full] = Y[full] @ X.T
+        if full.all():  # the common case: no fancy-indexed copy of Y
+            coef = Y @ X.T
+        else:
+            coef[full] = Y[full] @ X.T
         rank_def[full] = sinfo["rank_deficient"]
         reg[full] = sinfo["lambda"] > 0
         info["lambda"] = sinfo["lambda"]

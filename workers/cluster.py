@@ -17,7 +17,17 @@ from pipeline.errors import ParameterError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["get_client", "client_for", "default_workers"]
+__all__ = ["get_client", "client_for", "default_workers", "WORKER_ENVIRON"]
+
+#: dask configuration of the local cluster's worker processes. distributed's nanny sets
+#: ``MALLOC_TRIM_THRESHOLD_=65536`` in every worker by default, and an explicit trim threshold
+#: switches off glibc's dynamic mmap threshold: every array above 128 kB is then mmapped and
+#: page-faulted in afresh, which made the fit kernel ~1.9x slower (a 512^2 x 48 block in bands:
+#: 0.67 s with glibc's defaults, 1.25 s with the nanny's setting, same machine, same run).
+#: The fit's temporaries are bounded by its bands, so glibc's dynamic thresholds (at most 32 MB
+#: per mmap threshold, 64 MB trim) keep memory bounded as well. Set it on your own dask workers
+#: (``deploy/dask.yaml``) when you pass ``--scheduler``.
+WORKER_ENVIRON = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 
 def default_workers() -> int:
@@ -84,14 +94,17 @@ def get_client(
         raise ParameterError(f"n_workers={n_workers}: need at least one worker process")
     if memory_limit is None:
         memory_limit = int(psutil.virtual_memory().total * 0.8 / n)
-    cluster = LocalCluster(
-        n_workers=n,
-        threads_per_worker=threads_per_worker,
-        processes=True,
-        memory_limit=memory_limit,
-        dashboard_address=":0",
-        silence_logs=logging.ERROR if logging.getLogger().getEffectiveLevel() > logging.DEBUG else False,
-    )
+    import dask
+
+    with dask.config.set(WORKER_ENVIRON):
+        cluster = LocalCluster(
+            n_workers=n,
+            threads_per_worker=threads_per_worker,
+            processes=True,
+            memory_limit=memory_limit,
+            dashboard_address=":0",
+            silence_logs=logging.ERROR if logging.getLogger().getEffectiveLevel() > logging.DEBUG else False,
+        )
     client = Client(cluster)
     logger.info("started a local dask cluster: %d worker processes x %d threads", n, threads_per_worker)
     return client

@@ -63,8 +63,10 @@ class FitInput:
     """The input of a fit: a lazy stack plus what the result records about it."""
 
     def __init__(self, *, stack: da.Array, lights: np.ndarray, names: list[str], meta: dict,
-                 encoding: str, bit_depth: int, source: str, fingerprint: list, max_m: float | None):
+                 encoding: str, bit_depth: int, source: str, fingerprint: list, max_m: float | None,
+                 images=None):
         self.stack = stack
+        self.images = images  # the CaptureStack of a capture folder (None for an ingested store)
         self.lights = lights
         self.names = names
         self.meta = meta
@@ -107,11 +109,32 @@ def open_input(path: str | Path, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
 
     cs = open_capture(path, decode=False)
     n, h, w, c = len(cs), cs.height, cs.width, cs.channels
-    stack = da.from_array(CaptureStack(cs), chunks=(n, min(chunk, h), min(chunk, w), c), asarray=False,
+    images = CaptureStack(cs)
+    stack = da.from_array(images, chunks=(n, min(chunk, h), min(chunk, w), c), asarray=False,
                           lock=False, meta=np.empty((0, 0, 0, 0), dtype=cs.dtype))
     return FitInput(stack=stack, lights=cs.lights, names=list(cs.names), meta=json.loads(cs.meta.model_dump_json()),
                     encoding=cs.encoding, bit_depth=cs.bit_depth, source=str(path.resolve()),
-                    fingerprint=_fingerprint(cs), max_m=None)
+                    fingerprint=_fingerprint(cs), max_m=None, images=images)
+
+
+def _scale_pass(client, inp: FitInput, near: dict | None, phases: Phases) -> float:
+    """The global luminance scale: from the ingest record; else image by image (each read once,
+    sequentially, in bands: the cheapest read of every format); with near lights from the
+    falloff-corrected blocks, as the fit corrects them."""
+    if inp.max_m is not None and near is None:
+        return float(inp.max_m)  # no pass over the data
+    phases.report("scale", 0.0, "luminance scale")
+    if near is None and inp.images is not None:
+        from distributed import as_completed
+
+        n = len(inp.images)
+        futures = client.map(inp.images.max_mean, range(n), pure=False)
+        top = 0.0
+        for k, fut in enumerate(as_completed(futures), 1):
+            top = max(top, float(fut.result()))
+            phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
+        return top
+    return float(client.compute(blockwise.block_max_luminance(inp.stack, near=near).max()).result())
 
 
 # --------------------------------------------------------------------------------------------
@@ -339,11 +362,7 @@ def run_fit(
             scale = float(state["scale"])
             opts = FitOptions.from_dict(state["options"])
         else:
-            if inp.max_m is not None and near is None:
-                scale = float(inp.max_m)  # from the ingest record: no pass over the data
-            else:
-                phases.report("scale", 0.0, "luminance scale")
-                scale = float(client.compute(blockwise.block_max_luminance(inp.stack, near=near).max()).result())
+            scale = _scale_pass(client, inp, near, phases)
             if not np.isfinite(scale) or scale <= 0:
                 raise FitError(f"{capture}: every image is black (largest mean channel value {scale}); "
                                "check the exposure and the files")

@@ -23,6 +23,7 @@ lazy array for :func:`dask.array.from_array`.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -94,6 +95,24 @@ class CaptureStack:
         except (OSError, ValueError) as exc:
             raise CaptureError(Problem(path, f"cannot read the image ({exc}); replace or re-export it")) from None
 
+    def max_mean(self, i: int, band: int = 256) -> float:
+        """Largest mean-over-channels value of image ``i`` (:func:`max_luminance` of it), read
+        once, in bands of ``band`` rows (TIFFs: straight from the file's memory map or strips)."""
+        path = self.files[i]
+        c = self.shape[3]
+        try:
+            if Path(path).suffix.lower() in TIFF_SUFFIXES:
+                with _tiff_array(path) as arr:
+                    if arr is not None:
+                        return max((max_luminance(_as_hwc(np.asarray(arr[r : r + band]), c)[None])
+                                    for r in range(0, self.shape[1], band)), default=0.0)
+            img = read_image(path, raw=self.raw)
+        except ImageReadError as exc:
+            raise CaptureError(Problem(path, f"{exc}; replace or re-export it")) from None
+        except (OSError, ValueError) as exc:
+            raise CaptureError(Problem(path, f"cannot read the image ({exc}); replace or re-export it")) from None
+        return max((max_luminance(img[None, r : r + band]) for r in range(0, self.shape[1], band)), default=0.0)
+
     def __getitem__(self, key) -> np.ndarray:
         key = key if isinstance(key, tuple) else (key,)
         key = key + (slice(None),) * (4 - len(key))
@@ -116,23 +135,36 @@ def _as_slice(s, n: int) -> slice:
     raise TypeError(f"CaptureStack supports slices over rows and columns only, got {s!r}")
 
 
-def _tiff_region(path: str, rows: slice, cols: slice, channels: int) -> np.ndarray | None:
+@contextlib.contextmanager
+def _tiff_array(path: str):
+    """The first page of a TIFF as an array-like view (memory map, or tifffile's zarr view that
+    decodes only the strips/tiles a slice touches); None for separate colour planes."""
     import tifffile
 
     with tifffile.TiffFile(path) as tf:
         page = tf.pages[0]
         if page.planarconfig != 1 and len(page.shape) == 3:  # separate planes: not worth a fast path
-            return None
-        if page.is_memmappable:
-            arr = tf.asarray(out="memmap")  # a read-only view of the file, no decode
+            yield None
+        elif page.is_memmappable:
+            yield tf.asarray(out="memmap")  # a read-only view of the file, no decode
         else:
-            arr = zarr.open(page.aszarr(), mode="r")
-        region = np.asarray(arr[rows, cols])
+            yield zarr.open(page.aszarr(), mode="r")
+
+
+def _as_hwc(region: np.ndarray, channels: int) -> np.ndarray:
     if region.ndim == 2:
         region = region[:, :, None]
     if region.shape[2] != channels:  # alpha or grey+alpha: as images.read_image does
         region = region[:, :, :channels]
-    return np.ascontiguousarray(region)
+    return region
+
+
+def _tiff_region(path: str, rows: slice, cols: slice, channels: int) -> np.ndarray | None:
+    with _tiff_array(path) as arr:
+        if arr is None:
+            return None
+        region = np.asarray(arr[rows, cols])
+    return np.ascontiguousarray(_as_hwc(region, channels))
 
 
 # --------------------------------------------------------------------------------------------

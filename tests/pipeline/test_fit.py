@@ -230,8 +230,28 @@ def test_near_lights_bands_give_the_same_layers(lamb, monkeypatch):
     for solver in ("qr", "lts"):
         o = FitOptions(encoding="linear", solver=solver, lts_starts=8)
         ref = fit_block(stack, l, scale=30000.0, options=o)
-        monkeypatch.setattr(F, "_NEAR_SLICE", 100)  # bands of 2 rows
+        monkeypatch.setattr(F, "_BAND_PIXELS", 100)  # bands of 2 rows
         got = fit_block(stack, l, scale=30000.0, options=o)
+        monkeypatch.undo()
+        for k in ref:
+            assert_allclose(got[k], ref[k], atol=1e-6, rtol=0, err_msg=f"{solver} {k}")
+
+
+def test_bands_of_rows_give_the_same_layers_as_one_band(lamb, monkeypatch):
+    """fit_block fits large blocks in bands of rows (memory); shared lights, every solver, with
+    saturated and shadowed samples so that masked and unmasked pixels share a band. 1e-6: the
+    bands change only which pixels share a factorisation (rounding level in float64)."""
+    import pipeline.fit as F
+
+    stack, lights, _ = lamb
+    stack = stack.copy()
+    stack[::5, ::3, ::4] = 65535  # saturated samples: masked fits in some pixels of each band
+    for solver in ("necf", "qr", "svd", "lts"):
+        o = FitOptions(solver=solver, lts_starts=8, shadow_floor=0.02)
+        monkeypatch.setattr(F, "_BAND_PIXELS", 10**9)  # one band
+        ref = fit_block(stack, lights, scale=global_scale(stack), options=o)
+        monkeypatch.setattr(F, "_BAND_PIXELS", 3 * stack.shape[2] - 1)  # bands of 2 rows
+        got = fit_block(stack, lights, scale=global_scale(stack), options=o)
         monkeypatch.undo()
         for k in ref:
             assert_allclose(got[k], ref[k], atol=1e-6, rtol=0, err_msg=f"{solver} {k}")

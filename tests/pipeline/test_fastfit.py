@@ -1,0 +1,174 @@
+"""The fused kernel (pipeline.fastfit) gives fit_block's numpy path's layers and flags.
+
+fit_block sends the pixels it can take (shared lights, every sample valid, no attached shadow)
+through the fused kernel and the rest through the numpy path; ``pipeline.fit.FUSED = False``
+forces the numpy path everywhere. Both must agree on every layer and flag bit.
+
+Tolerances: float64 1e-9 absolute. The two paths evaluate the same products (the same factorised
+pseudo-inverse) in a different summation order; with 48 lights and conditioned design matrices
+(condition < 1e3) the differences are ~1e-13, and layers are then stored as float32 (a float32
+step at 1 is 1.2e-7), so any real disagreement is far above 1e-9. float32: the fused kernel sums
+in float64, the numpy path in float32, so they differ by float32 rounding of the numpy path:
+4e-5 absolute (float32 eps 1.2e-7 x 48 terms x condition ~10 on values of order 1), ~300 times
+below the differences between solvers tested in test_fit.py.
+"""
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+import pipeline.fit as F
+from pipeline import fastfit
+from pipeline.fit import FitOptions, fit_block
+from pipeline.luminance import global_scale
+from pipeline.simulate import load_scene, render
+
+from .fit_synth import dome_lights, lambertian_stack, random_normals
+
+pytestmark = pytest.mark.skipif(not fastfit.available(), reason="numba is not installed")
+
+
+@pytest.fixture(scope="module")
+def mosaic():
+    """Gold, glass and stone tesserae with gloss and noise: about 3/4 of the glossy pixels take
+    their colour by the gamma rule inside the fused kernel."""
+    sim = render(load_scene("mosaic", {"size": [48, 40], "effects": {"noise": {}}}))
+    return sim.images, sim.lights
+
+
+@pytest.fixture(scope="module")
+def saturated():
+    """The same with clipped highlights: the saturated pixels go to the numpy path."""
+    sim = render(load_scene("mosaic", {"size": [48, 40], "effects": {"noise": {}, "saturation": {}}}))
+    return sim.images, sim.lights
+
+
+@pytest.fixture(scope="module")
+def lamb():
+    lights = dome_lights(40, min_elev=12)
+    normals = random_normals((30, 34), tilt=0.5)
+    albedo = np.random.default_rng(3).uniform(0.05, 0.9, (30, 34, 3))
+    stack = lambertian_stack(normals, albedo, lights)
+    return stack, lights
+
+
+def both(stack, lights, options, monkeypatch, *, scale=None):
+    """(fused, numpy, fraction of pixels the fused kernel took)."""
+    scale = global_scale(stack) if scale is None else scale
+    seen = []
+    real = fastfit.fused_fit
+
+    def spy(*a, **k):
+        out = real(*a, **k)
+        seen.append(out["todo"].copy())
+        return out
+
+    monkeypatch.setattr(fastfit, "fused_fit", spy)
+    got = fit_block(stack, lights, scale=scale, options=options)
+    monkeypatch.setattr(F, "FUSED", False)
+    ref = fit_block(stack, lights, scale=scale, options=options)
+    monkeypatch.undo()
+    taken = 1 - np.concatenate(seen).mean() if seen else 0.0
+    return got, ref, taken
+
+
+def check(got, ref, atol, label):
+    assert set(got) == set(ref)
+    for k in ref:
+        if k == "flags":
+            assert_array_equal(got[k], ref[k], err_msg=f"{label}: flags")
+        else:
+            assert np.all(np.isfinite(got[k])), f"{label}: {k} not finite"
+            assert_allclose(got[k], ref[k], atol=atol, rtol=0, err_msg=f"{label}: {k}")
+
+
+@pytest.mark.parametrize("solver", ["necf", "qr", "svd"])
+@pytest.mark.parametrize("basis", ["ptm", "drew", "hsh2", "hsh3"])
+def test_fused_equals_numpy_for_every_basis_and_solver(mosaic, basis, solver, monkeypatch):
+    stack, lights = mosaic
+    got, ref, taken = both(stack, lights, FitOptions(basis=basis, solver=solver), monkeypatch)
+    assert taken > 0.5, f"the fused kernel took only {taken:.0%} of the pixels"
+    check(got, ref, 1e-9, f"{basis}/{solver}")
+
+
+def test_the_gamma_rule_runs_in_the_fused_kernel(mosaic, monkeypatch):
+    """Guard of the tests above: glossy pixels fused with the gamma-rule colour exist."""
+    stack, lights = mosaic
+    seen = []
+    real = fastfit.fused_fit
+    def spy(*a, **k):
+        out = real(*a, **k)
+        seen.append(out["todo"].copy())
+        return out
+
+    monkeypatch.setattr(fastfit, "fused_fit", spy)
+    got = fit_block(stack, lights, scale=global_scale(stack))
+    monkeypatch.undo()
+    brightest = fit_block(stack, lights, scale=global_scale(stack), options=FitOptions(gloss_detect=1e9))
+    fused = ~np.concatenate(seen).reshape(stack.shape[1:3])
+    by_gamma = np.abs(got["rgb"] - brightest["rgb"]).max(axis=0) > 1e-3
+    assert (by_gamma & fused).mean() > 0.1
+
+
+def test_saturated_pixels_go_to_the_numpy_path(saturated, monkeypatch):
+    stack, lights = saturated
+    sat = (stack >= 0.995 * 65535).any(axis=(0, 3))
+    assert sat.mean() > 0.1
+    got, ref, taken = both(stack, lights, FitOptions(), monkeypatch)
+    assert taken <= 1 - sat.mean() + 1e-9
+    check(got, ref, 1e-9, "saturated")
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"thresholds": (0.3, 0.5), "gloss_classes": (2,)},  # colour rule by class
+        {"thresholds": (0.3, 0.5)},  # classes known, every class glossy
+        {"gloss_classes": (1,)},  # no thresholds: pixels are class 0, not glossy
+        {"gamma": 0.5, "gloss_detect": 0.0},
+        {"encoding": "linear"},
+        {"normals": "ptm"},
+        {"shadow_floor": 0.02, "saturation_ceiling": 0.9},
+        {"tikhonov": 1e-3},  # regularised flag on every pixel
+    ],
+    ids=lambda c: ",".join(c),
+)
+def test_fused_equals_numpy_for_options(mosaic, changes, monkeypatch):
+    stack, lights = mosaic
+    got, ref, taken = both(stack, lights, FitOptions(**changes), monkeypatch)
+    assert taken > 0.3
+    check(got, ref, 1e-9, str(changes))
+
+
+def test_fused_float32_is_within_float32_rounding(mosaic, monkeypatch):
+    stack, lights = mosaic
+    got, ref, taken = both(stack, lights, FitOptions(dtype="float32"), monkeypatch)
+    assert taken > 0.5
+    for k in ref:
+        if k != "flags":
+            assert_allclose(got[k], ref[k], atol=4e-5, rtol=0, err_msg=k)
+
+
+def test_attached_shadows_go_to_the_numpy_path(lamb, monkeypatch):
+    """Steep normals put low lights in attached shadow: those pixels must be refitted without the
+    shadowed samples (numpy path); the others are fused. Grey and 8-bit input too."""
+    stack, lights = lamb
+    got, ref, taken = both(stack, lights, FitOptions(), monkeypatch)
+    assert 0.05 < taken < 0.95, f"fused fraction {taken:.2f}: the scene should mix both paths"
+    check(got, ref, 1e-9, "uint16 rgb")
+    grey = stack[..., :1]
+    check(*both(grey, lights, FitOptions(), monkeypatch)[:2], 1e-9, "grey")
+    u8 = (stack // 257).astype(np.uint8)
+    check(*both(u8, lights, FitOptions(), monkeypatch)[:2], 1e-9, "uint8")
+
+
+def test_inputs_the_fused_kernel_does_not_take(lamb, monkeypatch):
+    """Float input, lts and per-pixel lights never reach the kernel (and still fit)."""
+    stack, lights = lamb
+    calls = []
+    monkeypatch.setattr(fastfit, "fused_fit", lambda *a, **k: calls.append(1))
+    fit_block(stack.astype(np.float32) / 65535, lights, scale=1.0)
+    fit_block(stack, lights, scale=60000.0, options=FitOptions(solver="lts", lts_starts=4))
+    per_pixel = np.broadcast_to(lights[:, None, None, :], stack.shape[:3] + (3,))
+    fit_block(stack, per_pixel, scale=60000.0)
+    assert calls == []
