@@ -118,7 +118,12 @@ def correct_falloff(block: np.ndarray, falloff: np.ndarray, options):
 
 def probe_layout(n_lights: int, channels: int, lights: np.ndarray, *, scale: float, options,
                  dtype=np.uint16, near: dict | None = None, image_shape=None, kernel=None) -> Layout:
-    """Run the kernel on a 2 x 2 block of mid-level values to learn the layers it returns."""
+    """The layers the kernel returns: :func:`pipeline.fit.layer_entries` for FIT's kernel, else
+    learnt by running it on a 2 x 2 block of mid-level values."""
+    if kernel is None:
+        from pipeline.fit import layer_entries
+
+        return Layout(layer_entries(options))
     block = np.full((n_lights, 2, 2, channels), max(1.0, scale / 2), dtype=dtype)
     shape = image_shape or (2, 2)
     out = _fit_one(block, lights, scale=scale, options=options, near=near,

@@ -401,6 +401,14 @@ def mean_value(stack: np.ndarray, *, scale: float, options: FitOptions | None = 
     return np.nan_to_num(mv).reshape(R, C).astype(np.float32)
 
 
+def layer_entries(options: FitOptions | None = None) -> tuple[tuple[str, int, str], ...]:
+    """The layers :func:`fit_block` returns, in order: ``(name, planes, dtype)`` with ``planes`` 0
+    for a ``(row, col)`` layer (the entries of :class:`pipeline.blockwise.Layout`)."""
+    K = get_basis((options or FitOptions()).basis).size
+    planes = {"coefficients": K, "rgb": 3, "normals": 3}
+    return tuple((name, planes.get(name, 0), "uint16" if name == "flags" else "float32") for name in LAYERS)
+
+
 def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None) -> dict[str, np.ndarray]:
     """Fit every pixel of a block.
 
@@ -427,7 +435,7 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
     stack, lights = _check_inputs(stack, lights)
     N, R, C, ch = stack.shape
     P = R * C
-    K = _min_lights(opts, N)
+    _min_lights(opts, N)  # enough lights for the basis
     if P > _BAND_PIXELS and R > 1:
         # fit bands of rows to bound the temporaries (every pixel's result is independent of
         # the others, so this changes nothing but the rounding of shared factorisations)

@@ -17,7 +17,7 @@ from pipeline.errors import ParameterError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["get_client", "client_for", "default_workers", "WORKER_ENVIRON"]
+__all__ = ["get_client", "client_for", "client_started", "default_workers", "WORKER_ENVIRON"]
 
 #: dask configuration of the local cluster's worker processes. distributed's nanny sets
 #: ``MALLOC_TRIM_THRESHOLD_=65536`` in every worker by default, and an explicit trim threshold
@@ -27,7 +27,9 @@ __all__ = ["get_client", "client_for", "default_workers", "WORKER_ENVIRON"]
 #: The fit's temporaries are bounded by its bands, so glibc's dynamic thresholds (at most 32 MB
 #: per mmap threshold, 64 MB trim) keep memory bounded as well. Set it on your own dask workers
 #: (``deploy/dask.yaml``) when you pass ``--scheduler``.
-WORKER_ENVIRON = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+#: ``workers.preload`` loads the fit's modules and compiled kernel while the workers start.
+WORKER_ENVIRON = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                  "distributed.worker.preload": ["workers.preload"]}
 
 
 def default_workers() -> int:
@@ -120,13 +122,41 @@ def _quiet_distributed() -> None:
 
 
 @contextlib.contextmanager
+def client_started(scheduler: str | None = None, **kwargs) -> Iterator:
+    """Like :func:`client_for`, but the cluster starts in a background thread while the caller
+    goes on (opening its input, say); the context yields a function that waits for the client.
+
+    Errors of :func:`get_client` (an unreachable scheduler) are raised by that function.
+    """
+    import concurrent.futures
+
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-cluster")
+    future = pool.submit(get_client, scheduler, **kwargs)
+    pool.shutdown(wait=False)
+    try:
+        yield future.result
+    finally:
+        try:
+            client = future.result()
+        except Exception:  # already raised to the caller (or the caller failed first)
+            client = None
+        if client is not None:
+            _close(client, scheduler)
+
+
+@contextlib.contextmanager
 def client_for(scheduler: str | None = None, **kwargs) -> Iterator:
     """Context manager around :func:`get_client` that closes what it started."""
     client = get_client(scheduler, **kwargs)
     try:
         yield client
     finally:
-        cluster = client.cluster if not scheduler else None
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        _close(client, scheduler)
+
+
+def _close(client, scheduler: str | None) -> None:
+    """Close a client, and the local cluster it started (never an existing scheduler)."""
+    cluster = client.cluster if not scheduler else None
+    client.close()
+    if cluster is not None:
+        cluster.close()

@@ -312,15 +312,23 @@ def run_fit(
     FitError
         The set cannot be fitted (every image black, fewer lights than terms).
     """
-    from pipeline.fit import FLAG_BITS, FitOptions, condition_info
-    from pipeline.io.result import LAYERS, create_result, finish_attrs
-    from workers.cluster import client_for
+    from pipeline.fit import FitOptions
+    from workers.cluster import client_started
 
     out = Path(out)
     t_start = time.perf_counter()
     if out.exists() and not overwrite:
         raise ParameterError(f"{out} exists; choose another --out or pass --overwrite")
     options = options if options is not None else FitOptions()
+    with client_started(scheduler) as get_client:  # the cluster starts while the input is opened
+        return _run_fit(capture, out, get_client, options=options, progress=progress, chunk=chunk, kernel=kernel,
+                        t_start=t_start)
+
+
+def _run_fit(capture, out: Path, get_client, *, options, progress, chunk: int, kernel, t_start: float) -> Path:
+    from pipeline.fit import FLAG_BITS, FitOptions, condition_info
+    from pipeline.io.result import LAYERS, create_result, finish_attrs
+
     inp = open_input(capture, chunk=chunk)
     n, h, w, c = inp.stack.shape
     if options.encoding != inp.encoding:  # the option describes the input: the capture knows best
@@ -346,90 +354,90 @@ def run_fit(
     identity = _identity(inp, options, chunk, {})
     profile: dict[str, Any] = {}
 
-    with client_for(scheduler) as client:
-        profile["setup"] = time.perf_counter() - t_start
-        state = _read_state(partial)
-        if state is not None and state.get("identity") != identity:
-            logger.warning("%s was made from another input or options; starting again", partial)
-            state = None
-        if state is None and partial.exists():
-            shutil.rmtree(partial)
-        phases.report("setup", 1.0)
+    client = get_client()
+    profile["setup"] = time.perf_counter() - t_start
+    state = _read_state(partial)
+    if state is not None and state.get("identity") != identity:
+        logger.warning("%s was made from another input or options; starting again", partial)
+        state = None
+    if state is None and partial.exists():
+        shutil.rmtree(partial)
+    phases.report("setup", 1.0)
 
-        # ---- pass 1: the global luminance scale (and, if the colour needs classes, the MV cuts)
-        t0 = time.perf_counter()
-        if state is not None:
-            scale = float(state["scale"])
-            opts = FitOptions.from_dict(state["options"])
-        else:
-            scale = _scale_pass(client, inp, near, phases)
-            if not np.isfinite(scale) or scale <= 0:
-                raise FitError(f"{capture}: every image is black (largest mean channel value {scale}); "
-                               "check the exposure and the files")
-            opts = options
-            if options.thresholds is None and options.gloss_classes is not None:
-                phases.report("scale", 0.5, "MV histogram")
-                hist = client.compute(blockwise.mean_value_histogram(inp.stack, scale=scale, options=options,
-                                                                     near=near)).result()
-                opts = options.replace(thresholds=_thresholds(np.asarray(hist), options))
-        profile["scale"] = time.perf_counter() - t0
-        phases.report("scale", 1.0, f"scale {scale:g}")
+    # ---- pass 1: the global luminance scale (and, if the colour needs classes, the MV cuts)
+    t0 = time.perf_counter()
+    if state is not None:
+        scale = float(state["scale"])
+        opts = FitOptions.from_dict(state["options"])
+    else:
+        scale = _scale_pass(client, inp, near, phases)
+        if not np.isfinite(scale) or scale <= 0:
+            raise FitError(f"{capture}: every image is black (largest mean channel value {scale}); "
+                           "check the exposure and the files")
+        opts = options
+        if options.thresholds is None and options.gloss_classes is not None:
+            phases.report("scale", 0.5, "MV histogram")
+            hist = client.compute(blockwise.mean_value_histogram(inp.stack, scale=scale, options=options,
+                                                                 near=near)).result()
+            opts = options.replace(thresholds=_thresholds(np.asarray(hist), options))
+    profile["scale"] = time.perf_counter() - t0
+    phases.report("scale", 1.0, f"scale {scale:g}")
 
-        packed, layout = blockwise.fit_blocks_packed(inp.stack, inp.lights, scale=scale, options=opts, near=near,
-                                                     kernel=kernel)
-        names = layout.names()
-        k = dict((nm, p) for nm, p, _ in layout.entries).get("coefficients", 0)
-        if state is None:
-            basis = get_basis(opts.basis)
-            create_result(partial, height=h, width=w, n_coefficients=k,
-                          attrs={"basis": opts.basis, "terms": list(basis.terms),
-                                 "normals_method": opts.normals_method},
-                          chunk=chunk, layers=tuple(nm for nm in LAYERS if nm in names or nm == "classes"),
-                          overwrite=True)
-            (partial / MARKERS).mkdir()
-            group = zarr.open_group(str(partial), mode="r+")
-            group.attrs[STATE_ATTR] = {"identity": identity, "scale": scale, "options": opts.to_dict()}
+    packed, layout = blockwise.fit_blocks_packed(inp.stack, inp.lights, scale=scale, options=opts, near=near,
+                                                 kernel=kernel)
+    names = layout.names()
+    k = dict((nm, p) for nm, p, _ in layout.entries).get("coefficients", 0)
+    if state is None:
+        basis = get_basis(opts.basis)
+        create_result(partial, height=h, width=w, n_coefficients=k,
+                      attrs={"basis": opts.basis, "terms": list(basis.terms),
+                             "normals_method": opts.normals_method},
+                      chunk=chunk, layers=tuple(nm for nm in LAYERS if nm in names or nm == "classes"),
+                      overwrite=True)
+        (partial / MARKERS).mkdir()
         group = zarr.open_group(str(partial), mode="r+")
+        group.attrs[STATE_ATTR] = {"identity": identity, "scale": scale, "options": opts.to_dict()}
+    group = zarr.open_group(str(partial), mode="r+")
 
-        # ---- pass 2: the fit, one task per block, each writing its own chunks
-        t0 = time.perf_counter()
-        blocks = list(_blocks(packed.chunks[1:]))
-        done = _load_markers(group, partial, blocks)
-        if done:
-            logger.info("resuming %s: %d of %d blocks already fitted and verified", partial, len(done), len(blocks))
-        todo = [(ij, region) for ij, region in blocks if ij not in done]
-        token = dask.base.tokenize(str(partial), identity, time.time())
-        pieces = packed.to_delayed(optimize_graph=False)  # (1, nby, nbx) per-block Delayed
-        tasks = [dask.delayed(_write_block, pure=False)(pieces[(0,) + ij], str(partial), layout, ij, region,
-                                                        dask_key_name=f"write-block-{ij[0]}-{ij[1]}-{token}")
-                 for ij, region in todo]
-        from distributed import as_completed, get_task_stream
+    # ---- pass 2: the fit, one task per block, each writing its own chunks
+    t0 = time.perf_counter()
+    blocks = list(_blocks(packed.chunks[1:]))
+    done = _load_markers(group, partial, blocks)
+    if done:
+        logger.info("resuming %s: %d of %d blocks already fitted and verified", partial, len(done), len(blocks))
+    todo = [(ij, region) for ij, region in blocks if ij not in done]
+    token = dask.base.tokenize(str(partial), identity, time.time())
+    pieces = packed.to_delayed(optimize_graph=False)  # (1, nby, nbx) per-block Delayed
+    tasks = [dask.delayed(_write_block, pure=False)(pieces[(0,) + ij], str(partial), layout, ij, region,
+                                                    dask_key_name=f"write-block-{ij[0]}-{ij[1]}-{token}")
+             for ij, region in todo]
+    from distributed import as_completed, get_task_stream
 
-        with get_task_stream(client) as stream:
-            futures = client.compute(tasks)
-            try:
-                for fut in as_completed(futures):
-                    record = fut.result()
-                    done[tuple(record["ij"])] = record
-                    phases.report("fit", len(done) / len(blocks), f"block {len(done)}/{len(blocks)}")
-            finally:
-                client.cancel(futures)
-        task_times = _task_times(stream.data)
-        profile["fit"] = time.perf_counter() - t0
-        profile["blocks_fitted"] = len(todo)
-        profile["blocks_resumed"] = len(blocks) - len(todo)
+    with get_task_stream(client) as stream:
+        futures = client.compute(tasks)
+        try:
+            for fut in as_completed(futures):
+                record = fut.result()
+                done[tuple(record["ij"])] = record
+                phases.report("fit", len(done) / len(blocks), f"block {len(done)}/{len(blocks)}")
+        finally:
+            client.cancel(futures)
+    task_times = _task_times(stream.data)
+    profile["fit"] = time.perf_counter() - t0
+    profile["blocks_fitted"] = len(todo)
+    profile["blocks_resumed"] = len(blocks) - len(todo)
 
-        # ---- pass 3: MV thresholds and classes
-        t0 = time.perf_counter()
-        records = [done[ij] for ij, _ in blocks]
-        hist = np.sum([np.asarray(r["hist"], dtype=np.int64) for r in records], axis=0)
-        thresholds = _thresholds(hist, opts)
-        opts = opts.replace(thresholds=thresholds)
-        mean = da.from_zarr(group["mean"])
-        classes = blockwise.classify_blocks(mean, thresholds)
-        client.compute(da.store(classes, group["classes"], lock=False, compute=False)).result()
-        profile["classes"] = time.perf_counter() - t0
-        phases.report("classes", 1.0, "classes")
+    # ---- pass 3: MV thresholds and classes
+    t0 = time.perf_counter()
+    records = [done[ij] for ij, _ in blocks]
+    hist = np.sum([np.asarray(r["hist"], dtype=np.int64) for r in records], axis=0)
+    thresholds = _thresholds(hist, opts)
+    opts = opts.replace(thresholds=thresholds)
+    mean = da.from_zarr(group["mean"])
+    classes = blockwise.classify_blocks(mean, thresholds)
+    client.compute(da.store(classes, group["classes"], lock=False, compute=False)).result()
+    profile["classes"] = time.perf_counter() - t0
+    phases.report("classes", 1.0, "classes")
 
     pixels = float(h * w)
     per_bit = {name: sum(r["bits"].get(name, 0) for r in records) / pixels for name in FLAG_BITS}

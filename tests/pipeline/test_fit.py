@@ -255,3 +255,14 @@ def test_bands_of_rows_give_the_same_layers_as_one_band(lamb, monkeypatch):
         monkeypatch.undo()
         for k in ref:
             assert_allclose(got[k], ref[k], atol=1e-6, rtol=0, err_msg=f"{solver} {k}")
+
+
+@pytest.mark.parametrize("basis", ["ptm", "drew", "hsh2", "hsh3"])
+def test_layer_entries_are_what_fit_block_returns(lamb, basis):
+    """The chunked fit sizes its packed blocks from layer_entries without running the kernel."""
+    from pipeline.blockwise import layout_of
+    from pipeline.fit import layer_entries
+
+    stack, lights, _ = lamb
+    out = fit_block(stack[:, :3, :3], lights, scale=global_scale(stack), options=FitOptions(basis=basis))
+    assert layout_of(out).entries == layer_entries(FitOptions(basis=basis))
