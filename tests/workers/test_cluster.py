@@ -103,3 +103,41 @@ def test_terminal_progress_draws_a_bar(capsys):
         progress(0.5, "half")
     err = capsys.readouterr().err
     assert "fit" in err and "100.0%" in err
+
+
+def _worker_state():
+    import sys
+
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), "pipeline.fastfit" in sys.modules
+
+
+def test_local_workers_keep_glibc_malloc_defaults_and_preload_the_fit(monkeypatch):
+    """distributed's MALLOC_TRIM_THRESHOLD_=65536 slows the fit kernel ~1.9x (BENCHMARKS.md,
+    scale): the local cluster unsets it and preloads the fit, as deploy/dask.yaml does for a
+    cluster of one's own."""
+    import yaml
+
+    from workers.cluster import WORKER_ENVIRON
+
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    with client_for(None, n_workers=1, memory_limit="1GiB") as client:
+        (state,) = client.run(_worker_state).values()
+    assert state == (None, True)
+    cfg = yaml.safe_load(open(os.path.join(os.path.dirname(__file__), "..", "..", "deploy", "dask.yaml")))
+    d = cfg["distributed"]
+    assert d["nanny"]["pre-spawn-environ"] == {"MALLOC_TRIM_THRESHOLD_": None}
+    assert d["worker"]["preload"] == WORKER_ENVIRON["distributed.worker.preload"]
+    assert WORKER_ENVIRON["distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"] is None
+
+
+def test_client_started_starts_the_cluster_in_the_background_and_closes_it():
+    from workers.cluster import client_started
+
+    with client_started(None, n_workers=1, memory_limit="1GiB") as wait:
+        client = wait()
+        assert client.submit(_square, 7).result() == 49
+        cluster = client.cluster
+    assert client.status == "closed" and cluster.status.name == "closed"
+    with pytest.raises(ParameterError, match="--scheduler tcp://127.0.0.1:1"):
+        with client_started("tcp://127.0.0.1:1", timeout="1s") as wait:
+            wait()
