@@ -36,7 +36,7 @@ def _jit(fn):
     # compiled on first use, cached on disk (__pycache__) for the next processes
     if numba is None:  # pragma: no cover
         return fn
-    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    return numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz"})(fn)
 
 
 @_jit
@@ -70,7 +70,7 @@ def _ps(lin, Xps, lights, nrm, nfb, p):
 @_jit
 def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect, glossy_ok,
             thresholds, class_glossy, use_classes, coef, rgb, g2, g3, mean, var, nrm, nfb, todo):
-    P, N, ch = raw.shape
+    N, P, ch = raw.shape
     K = X.shape[0]
     L = np.empty(N)
     lin = np.empty(N)
@@ -85,7 +85,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
             s = 0.0
             top = 0.0
             for c in range(ch):
-                v = float(raw[p, i, c])
+                v = float(raw[i, p, c])
                 s += v
                 if v > top:
                     top = v
@@ -103,7 +103,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
             if lut.shape[0] > 0:
                 t = 0.0
                 for c in range(ch):
-                    t += lut[raw[p, i, c]]
+                    t += lut[raw[i, p, c]]
                 lin[i] = t * inv_ch
             else:
                 lin[i] = li
@@ -162,7 +162,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
                     idx = i
         m = 0.0
         for c in range(ch):
-            m += float(raw[p, idx, c])
+            m += float(raw[idx, p, c])
         m *= inv_ch
         if ch == 1:
             rgb[0, p] = 1.0
@@ -170,7 +170,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
             rgb[2, p] = 1.0
         else:
             for c in range(3):
-                rgb[c, p] = float(raw[p, idx, c]) / m
+                rgb[c, p] = float(raw[idx, p, c]) / m
 
 
 def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect,
@@ -179,7 +179,9 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
 
     Parameters
     ----------
-    raw : (pixel, light, channel) uint8/uint16 ndarray, C-contiguous
+    raw : (light, pixel, channel) uint8/uint16 ndarray
+        The block's samples as stored (a reshaped view of the stack; pixels adjacent in memory,
+        so a pixel's 48 samples are read from 48 cache lines that the next pixels reuse).
     scale : float
         Luminance scale.
     sat_level : float
@@ -212,7 +214,7 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
     ``variance`` (P,), ``normals`` (3, P); ``normal_fallback`` and ``todo`` (P,) bool: the pixels
     left to the numpy path (their layers here are undefined).
     """
-    P, N, ch = raw.shape
+    N, P, ch = raw.shape
     K = X.shape[0]
     f64 = np.float64
     out = {

@@ -446,10 +446,10 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
             for r in range(0, R, step)
         ]
         return {k: np.concatenate([q[k] for q in parts], axis=-2) for k in parts[0]}
-    raw = np.ascontiguousarray(stack.reshape(N, P, ch).transpose(1, 0, 2))
     if lights.ndim == 4:
         lights = np.ascontiguousarray(lights.reshape(N, P, 3).transpose(1, 0, 2))
-    layers, flags = _fit_pixels(raw, lights, scale=scale, opts=opts, full=_full_range(stack.dtype, opts))
+    layers, flags = _fit_pixels(stack.reshape(N, P, ch), lights, scale=scale, opts=opts,
+                                full=_full_range(stack.dtype, opts))
     out = {}
     for k, v in layers.items():
         out[k] = v.reshape((-1, R, C) if v.ndim == 2 else (R, C))
@@ -475,23 +475,31 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
 FUSED = True
 
 
-def _fit_pixels(raw, lights, *, scale, opts: FitOptions, full: float):
-    """Every layer of pixel-major samples ``raw`` (P, N, ch); ``lights`` (N, 3) or (P, N, 3).
+def _pixel_major(samples: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+    """(N, P, ch) samples (of pixels ``idx``) as a contiguous (P, N, ch) array: every (P, N) array
+    of the numpy path is then contiguous along the lights, without transposes."""
+    sub = samples if idx is None else samples[:, idx]
+    return np.ascontiguousarray(sub.transpose(1, 0, 2))
+
+
+def _fit_pixels(samples, lights, *, scale, opts: FitOptions, full: float):
+    """Every layer of ``samples`` (N, P, ch); ``lights`` (N, 3) or (P, N, 3).
 
     The fused kernel takes the pixels it can (see :mod:`pipeline.fastfit`), the numpy path the
     rest. Returns (layers: dict of (K, P) / (P,) arrays, flags (P,) uint16).
     """
-    P, N, ch = raw.shape
+    N, P, ch = samples.shape
+    raw = samples
     K = get_basis(opts.basis).size
     min_valid = K if opts.min_valid is None else int(opts.min_valid)
     if not (FUSED and lights.ndim == 2 and opts.solver != "lts" and raw.dtype.kind == "u"
             and raw.dtype.itemsize <= 2 and N >= max(min_valid, K) and P > 0):
-        return _fit_pixels_numpy(raw, lights, scale=scale, opts=opts, full=full)
+        return _fit_pixels_numpy(_pixel_major(raw), lights, scale=scale, opts=opts, full=full)
     from pipeline import fastfit
     from pipeline.solvers import pseudo_inverse
 
     if not fastfit.available():
-        return _fit_pixels_numpy(raw, lights, scale=scale, opts=opts, full=full)
+        return _fit_pixels_numpy(_pixel_major(raw), lights, scale=scale, opts=opts, full=full)
     basis = get_basis(opts.basis)
     dt = opts.float_dtype
     cond = opts.conditioning
@@ -525,7 +533,7 @@ def _fit_pixels(raw, lights, *, scale, opts: FitOptions, full: float):
     flags[nfb] |= np.uint16(1 << FLAG_BITS["normal_fallback"])
     if np.any(todo):
         idx = np.flatnonzero(todo)
-        rest, rest_flags = _fit_pixels_numpy(raw[idx], lights, scale=scale, opts=opts, full=full)
+        rest, rest_flags = _fit_pixels_numpy(_pixel_major(raw, idx), lights, scale=scale, opts=opts, full=full)
         for k, v in rest.items():
             layers[k][..., idx] = v
         flags[idx] = rest_flags
