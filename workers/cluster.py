@@ -124,9 +124,10 @@ def _quiet_distributed() -> None:
 @contextlib.contextmanager
 def client_started(scheduler: str | None = None, **kwargs) -> Iterator:
     """Like :func:`client_for`, but the cluster starts in a background thread while the caller
-    goes on (opening its input, say); the context yields a function that waits for the client.
+    goes on (opening its input, say); the context yields a :class:`concurrent.futures.Future` of
+    the client (``.done()``: is it up yet; ``.result()``: wait for it).
 
-    Errors of :func:`get_client` (an unreachable scheduler) are raised by that function.
+    Errors of :func:`get_client` (an unreachable scheduler) are raised by ``.result()``.
     """
     import concurrent.futures
 
@@ -134,7 +135,7 @@ def client_started(scheduler: str | None = None, **kwargs) -> Iterator:
     future = pool.submit(get_client, scheduler, **kwargs)
     pool.shutdown(wait=False)
     try:
-        yield future.result
+        yield future
     finally:
         try:
             client = future.result()

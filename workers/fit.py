@@ -118,9 +118,12 @@ def open_input(path: str | Path, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
 
 
 def _scale_pass(client, inp: FitInput, near: dict | None, phases: Phases) -> float:
-    """The global luminance scale: from the ingest record; else image by image (each read once,
-    sequentially, in bands: the cheapest read of every format); with near lights from the
-    falloff-corrected blocks, as the fit corrects them."""
+    """The global luminance scale: from the ingest record; else image by image on the workers
+    (each image read once, sequentially, in bands: the cheapest read of every format); with near
+    lights from the falloff-corrected blocks, as the fit corrects them.
+
+    (Reading images in this process while the cluster starts was slower: on two cores the driver
+    and the starting workers then compete.)"""
     if inp.max_m is not None and near is None:
         return float(inp.max_m)  # no pass over the data
     phases.report("scale", 0.0, "luminance scale")
@@ -320,12 +323,12 @@ def run_fit(
     if out.exists() and not overwrite:
         raise ParameterError(f"{out} exists; choose another --out or pass --overwrite")
     options = options if options is not None else FitOptions()
-    with client_started(scheduler) as get_client:  # the cluster starts while the input is opened
-        return _run_fit(capture, out, get_client, options=options, progress=progress, chunk=chunk, kernel=kernel,
+    with client_started(scheduler) as client_future:  # the cluster starts while the input is opened
+        return _run_fit(capture, out, client_future, options=options, progress=progress, chunk=chunk, kernel=kernel,
                         t_start=t_start)
 
 
-def _run_fit(capture, out: Path, get_client, *, options, progress, chunk: int, kernel, t_start: float) -> Path:
+def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int, kernel, t_start: float) -> Path:
     from pipeline.fit import FLAG_BITS, FitOptions, condition_info
     from pipeline.io.result import LAYERS, create_result, finish_attrs
 
@@ -354,8 +357,7 @@ def _run_fit(capture, out: Path, get_client, *, options, progress, chunk: int, k
     identity = _identity(inp, options, chunk, {})
     profile: dict[str, Any] = {}
 
-    client = get_client()
-    profile["setup"] = time.perf_counter() - t_start
+    client = client_future.result()
     state = _read_state(partial)
     if state is not None and state.get("identity") != identity:
         logger.warning("%s was made from another input or options; starting again", partial)
@@ -363,6 +365,7 @@ def _run_fit(capture, out: Path, get_client, *, options, progress, chunk: int, k
     if state is None and partial.exists():
         shutil.rmtree(partial)
     phases.report("setup", 1.0)
+    profile["setup"] = time.perf_counter() - t_start
 
     # ---- pass 1: the global luminance scale (and, if the colour needs classes, the MV cuts)
     t0 = time.perf_counter()

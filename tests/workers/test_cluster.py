@@ -133,11 +133,12 @@ def test_local_workers_keep_glibc_malloc_defaults_and_preload_the_fit(monkeypatc
 def test_client_started_starts_the_cluster_in_the_background_and_closes_it():
     from workers.cluster import client_started
 
-    with client_started(None, n_workers=1, memory_limit="1GiB") as wait:
-        client = wait()
+    with client_started(None, n_workers=1, memory_limit="1GiB") as future:
+        client = future.result()
+        assert future.done()
         assert client.submit(_square, 7).result() == 49
         cluster = client.cluster
     assert client.status == "closed" and cluster.status.name == "closed"
     with pytest.raises(ParameterError, match="--scheduler tcp://127.0.0.1:1"):
-        with client_started("tcp://127.0.0.1:1", timeout="1s") as wait:
-            wait()
+        with client_started("tcp://127.0.0.1:1", timeout="1s") as future:
+            future.result()
