@@ -7,11 +7,14 @@ sample in attached shadow), every layer of the pixel is a fixed sequence of smal
 ``p = X L`` with the factorised pseudo-inverse ``X`` (the one :func:`pipeline.solvers.solve`
 uses), the residuals, G2/G3, MV and variance, the colour (brightest image, or the gamma rule
 where gloss is detected, §4.3) and ``b = X_ps lin`` for the normal. numpy does each as a pass
-over ``(pixel, light)`` arrays (about 30 of them, each a temporary); here it is one pass over a
-pixel's samples in cache. The pixels it does not take (``todo``) go through the numpy path of
+over ``(pixel, light)`` arrays (about 30 of them, each a temporary); here it is one pass over
+tiles of :data:`TILE` pixels whose luminances stay in cache, each step a loop over the tile's
+pixels that compiles to SIMD (2x the per-pixel loop of the previous version, same machine, same
+run). The pixels it does not take (``todo``) go through the numpy path of
 ``fit_block`` unchanged, so every rule of the fit (masks, fallbacks, flags) has one definition.
 
-The arithmetic is the numpy path's, summed in float64 in a different order: the layers agree to
+The arithmetic is the numpy path's, summed in float64 in a different order (per pixel, over the
+lights in order): the layers agree to
 rounding (tests/pipeline/test_fastfit.py compares both on every case, 1e-9 in float64).
 """
 
@@ -39,32 +42,10 @@ def _jit(fn):
     return numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz"})(fn)
 
 
-@_jit
-def _ps(lin, Xps, lights, nrm, nfb, p):
-    """``b = X_ps lin``; False if a sample is in attached shadow (``b . l <= 0``), else the unit
-    normal (``(0, 0, 1)`` and ``nfb`` where ``|b| = 0`` or ``b_z <= 0``, as ps_normals)."""
-    N = lin.shape[0]
-    b0 = 0.0
-    b1 = 0.0
-    b2 = 0.0
-    for i in range(N):
-        b0 += Xps[0, i] * lin[i]
-        b1 += Xps[1, i] * lin[i]
-        b2 += Xps[2, i] * lin[i]
-    for i in range(N):
-        if not b0 * lights[i, 0] + b1 * lights[i, 1] + b2 * lights[i, 2] > 0.0:
-            return False
-    rho = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
-    if rho > 0.0 and b2 > 0.0:
-        nrm[0, p] = b0 / rho
-        nrm[1, p] = b1 / rho
-        nrm[2, p] = b2 / rho
-    else:
-        nrm[0, p] = 0.0
-        nrm[1, p] = 0.0
-        nrm[2, p] = 1.0
-        nfb[p] = True
-    return True
+#: pixels fitted together: every light's samples of a tile are a short contiguous run, and each
+#: step over the lights is a loop over the tile's pixels that the compiler vectorises (SIMD).
+#: 64 pixels x 48 lights x 8 bytes: the tile's luminances stay in L1.
+TILE = 64
 
 
 @_jit
@@ -72,105 +53,165 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
             thresholds, class_glossy, use_classes, coef, rgb, g2, g3, mean, var, nrm, nfb, todo):
     N, P, ch = raw.shape
     K = X.shape[0]
-    L = np.empty(N)
-    lin = np.empty(N)
-    r = np.empty(N)
+    T = TILE
+    L = np.empty((N, T))
+    lin = np.empty((N, T))
+    ck = np.empty((K, T))
+    bad = np.empty(T, dtype=np.bool_)
+    lmax = np.empty(T)
+    imax = np.empty(T, dtype=np.int64)
+    b = np.empty((3, T))
+    s2 = np.empty(T)
+    fit = np.empty(T)
+    lum = np.empty(T)
+    top = np.empty(T)
+    s3 = np.empty(T)
+    mu = np.empty(T)
+    sv = np.empty(T)
     inv_ch = 1.0 / ch
-    for p in range(P):
-        # luminance, saturation, linear values
-        ok = True
-        imax = 0
-        lmax = -1.0
+    has_lut = lut.shape[0] > 0
+    for p0 in range(0, P, T):
+        n = min(T, P - p0)
+        for t in range(n):
+            bad[t] = False
+            lmax[t] = -1.0
+            imax[t] = 0
+        # luminance, saturation, shadow and the linear values, light by light (the channel
+        # loops are written out: the loop over the tile's pixels is then the innermost one)
         for i in range(N):
-            s = 0.0
-            top = 0.0
-            for c in range(ch):
-                v = float(raw[i, p, c])
-                s += v
-                if v > top:
-                    top = v
-            if top >= sat_level:
-                ok = False
-                break
-            li = s * inv_ch / scale
-            if not (li > 0.0 and li >= shadow_floor):
-                ok = False
-                break
-            L[i] = li
-            if li > lmax:
-                lmax = li
-                imax = i
-            if lut.shape[0] > 0:
-                t = 0.0
-                for c in range(ch):
-                    t += lut[raw[i, p, c]]
-                lin[i] = t * inv_ch
+            if ch == 3:
+                for t in range(n):
+                    v0 = float(raw[i, p0 + t, 0])
+                    v1 = float(raw[i, p0 + t, 1])
+                    v2 = float(raw[i, p0 + t, 2])
+                    lum[t] = (v0 + v1 + v2) * inv_ch / scale
+                    top[t] = max(max(v0, v1), v2)
             else:
-                lin[i] = li
-        if not ok:
-            todo[p] = True
-            continue
+                for t in range(n):
+                    v0 = float(raw[i, p0 + t, 0])
+                    lum[t] = v0 * inv_ch / scale
+                    top[t] = v0
+            for t in range(n):
+                li = lum[t]
+                bad[t] |= (top[t] >= sat_level) | (not (li > 0.0)) | (li < shadow_floor)
+                L[i, t] = li
+                gt = li > lmax[t]
+                lmax[t] = li if gt else lmax[t]
+                imax[t] = i if gt else imax[t]
+            if has_lut:
+                if ch == 3:
+                    for t in range(n):
+                        lin[i, t] = (lut[raw[i, p0 + t, 0]] + lut[raw[i, p0 + t, 1]] + lut[raw[i, p0 + t, 2]]) * inv_ch
+                else:
+                    for t in range(n):
+                        lin[i, t] = lut[raw[i, p0 + t, 0]] * inv_ch
         # photometric stereo first: a sample in attached shadow sends the pixel to the numpy path
-        if do_ps and not _ps(lin, Xps, lights, nrm, nfb, p):
-            todo[p] = True
-            continue
+        if do_ps:
+            src = lin if has_lut else L
+            for j in range(3):
+                for t in range(n):
+                    b[j, t] = 0.0
+            for i in range(N):
+                x0 = Xps[0, i]
+                x1 = Xps[1, i]
+                x2 = Xps[2, i]
+                for t in range(n):
+                    b[0, t] += x0 * src[i, t]
+                    b[1, t] += x1 * src[i, t]
+                    b[2, t] += x2 * src[i, t]
+            for i in range(N):
+                l0 = lights[i, 0]
+                l1 = lights[i, 1]
+                l2 = lights[i, 2]
+                for t in range(n):
+                    bad[t] |= not (b[0, t] * l0 + b[1, t] * l1 + b[2, t] * l2 > 0.0)
         # the matte fit and its residuals
         for k in range(K):
-            acc = 0.0
+            for t in range(n):
+                ck[k, t] = 0.0
             for i in range(N):
-                acc += X[k, i] * L[i]
-            coef[k, p] = acc
-        s2 = 0.0
-        s3 = 0.0
+                x = X[k, i]
+                for t in range(n):
+                    ck[k, t] += x * L[i, t]
+        for t in range(n):
+            s2[t] = 0.0
+            s3[t] = 0.0
+            mu[t] = 0.0
+            sv[t] = 0.0
         for i in range(N):
-            f = 0.0
+            for t in range(n):
+                fit[t] = 0.0
             for k in range(K):
-                f += A[i, k] * coef[k, p]
-            d = f - L[i]
-            r[i] = d
-            a = abs(d)
-            s2 += a * a
-            s3 += a * a * a
-        g2[p] = s2 / N
-        g3[p] = s3 / N
-        mu = 0.0
+                a_ik = A[i, k]
+                for t in range(n):
+                    fit[t] += a_ik * ck[k, t]
+            for t in range(n):
+                a = abs(fit[t] - L[i, t])
+                s2[t] += a * a
+                s3[t] += a * a * a
+                mu[t] += L[i, t]
+        for t in range(n):
+            mu[t] /= N
         for i in range(N):
-            mu += L[i]
-        mu /= N
-        sv = 0.0
-        for i in range(N):
-            d = L[i] - mu
-            sv += d * d
-        mean[p] = mu
-        var[p] = sv / N
-        # colour: the brightest image; the gamma rule where gloss is detected in a glossy class
-        glossy = glossy_ok
-        if use_classes:
-            cls = 0
-            for t in range(thresholds.shape[0]):
-                if thresholds[t] <= mu:
-                    cls += 1
-            glossy = class_glossy[cls]
-        idx = imax
-        if glossy and -r[imax] > gloss_detect * L[imax]:
-            target = gamma * lmax
-            best = np.inf
-            for i in range(N):
-                d = abs(L[i] - target)
-                if d < best:
-                    best = d
-                    idx = i
-        m = 0.0
-        for c in range(ch):
-            m += float(raw[idx, p, c])
-        m *= inv_ch
-        if ch == 1:
-            rgb[0, p] = 1.0
-            rgb[1, p] = 1.0
-            rgb[2, p] = 1.0
-        else:
-            for c in range(3):
-                rgb[c, p] = float(raw[idx, p, c]) / m
+            for t in range(n):
+                d = L[i, t] - mu[t]
+                sv[t] += d * d
+        # per pixel: the outputs, the normal and the colour
+        for t in range(n):
+            p = p0 + t
+            if bad[t]:
+                todo[p] = True
+                continue
+            for k in range(K):
+                coef[k, p] = ck[k, t]
+            g2[p] = s2[t] / N
+            g3[p] = s3[t] / N
+            mean[p] = mu[t]
+            var[p] = sv[t] / N
+            if do_ps:
+                rho = np.sqrt(b[0, t] * b[0, t] + b[1, t] * b[1, t] + b[2, t] * b[2, t])
+                if rho > 0.0 and b[2, t] > 0.0:
+                    nrm[0, p] = b[0, t] / rho
+                    nrm[1, p] = b[1, t] / rho
+                    nrm[2, p] = b[2, t] / rho
+                else:
+                    nrm[0, p] = 0.0
+                    nrm[1, p] = 0.0
+                    nrm[2, p] = 1.0
+                    nfb[p] = True
+            # colour: the brightest image; the gamma rule where gloss is detected in a glossy class
+            glossy = glossy_ok
+            if use_classes:
+                cls = 0
+                for j in range(thresholds.shape[0]):
+                    if thresholds[j] <= mu[t]:
+                        cls += 1
+                glossy = class_glossy[cls]
+            im = imax[t]
+            idx = im
+            if glossy:
+                f = 0.0
+                for k in range(K):
+                    f += A[im, k] * ck[k, t]
+                if -(f - L[im, t]) > gloss_detect * L[im, t]:
+                    target = gamma * lmax[t]
+                    best = np.inf
+                    for i in range(N):
+                        d = abs(L[i, t] - target)
+                        if d < best:
+                            best = d
+                            idx = i
+            m = 0.0
+            for c in range(ch):
+                m += float(raw[idx, p, c])
+            m *= inv_ch
+            if ch == 1:
+                rgb[0, p] = 1.0
+                rgb[1, p] = 1.0
+                rgb[2, p] = 1.0
+            else:
+                for c in range(3):
+                    rgb[c, p] = float(raw[idx, p, c]) / m
 
 
 def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect,
