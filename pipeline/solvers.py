@@ -62,7 +62,6 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import scipy.linalg
-from scipy.stats import chi2
 
 from pipeline.errors import FitError, ParameterError
 
@@ -778,6 +777,8 @@ def _lts(A, Y, weights, cond: Conditioning, constant, dtype, opts: LTSOptions, i
             not_conv[upd] = True
 
     # reweighting: least squares on the samples within cutoff robust sigmas
+    from scipy.stats import chi2  # here: scipy.stats takes 0.4 s to import, and only LTS needs it
+
     alpha = np.clip(h / np.maximum(n, 1), 1e-6, 1.0)
     q = chi2.ppf(alpha, 1)
     fac = np.where(alpha < 1.0, alpha / np.maximum(chi2.cdf(q, 3), 1e-300), 1.0)

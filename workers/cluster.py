@@ -32,6 +32,32 @@ WORKER_ENVIRON = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": 
                   "distributed.worker.preload": ["workers.preload"]}
 
 
+#: what the server the local workers are forked from imports once (see :func:`_use_forkserver`)
+FORKSERVER_PRELOAD = ["distributed", "numpy", "dask.array", "zarr", "workers.preload"]
+
+
+def _use_forkserver() -> None:
+    """Local workers are forked from a server process that has imported the fit once.
+
+    distributed spawns its worker processes by default: each imports python's and tessera's
+    modules afresh (about 1.5 s of CPU, while on two cores the client is starting too), and a
+    nanny restarting a killed worker pays it again. A forkserver pays it once; its children
+    start with the modules and the compiled kernel in memory. The method is set for the process
+    (not only while the cluster starts) so that restarts take the same path. Where there is no
+    forkserver (Windows), distributed's default stays.
+    """
+    import multiprocessing
+
+    import dask
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover - not POSIX
+        return
+    dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
+    from distributed.utils import get_mp_context
+
+    get_mp_context().set_forkserver_preload(FORKSERVER_PRELOAD)  # replaces distributed's list (pandas...)
+
+
 def default_workers() -> int:
     """Number of worker processes of a local cluster: the cores this process may use."""
     try:
@@ -98,6 +124,7 @@ def get_client(
         memory_limit = int(psutil.virtual_memory().total * 0.8 / n)
     import dask
 
+    _use_forkserver()
     with dask.config.set(WORKER_ENVIRON):
         cluster = LocalCluster(
             n_workers=n,

@@ -130,6 +130,20 @@ def test_local_workers_keep_glibc_malloc_defaults_and_preload_the_fit(monkeypatc
     assert WORKER_ENVIRON["distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"] is None
 
 
+def test_local_workers_are_forked_from_a_server_that_imported_the_fit():
+    """Spawned workers import everything afresh (~1.5 s of CPU each, and again on every restart):
+    the local cluster's workers come from a forkserver that has imported the fit once, so their
+    parent is that server, not this process, and they start with the kernel loaded."""
+    import dask
+
+    with client_for(None, n_workers=1, memory_limit="1GiB") as client:
+        (ppid,) = client.run(os.getppid).values()
+        (state,) = client.run(_worker_state).values()
+    assert dask.config.get("distributed.worker.multiprocessing-method") == "forkserver"
+    assert ppid != os.getpid()
+    assert state[1] is True
+
+
 def test_client_started_starts_the_cluster_in_the_background_and_closes_it():
     from workers.cluster import client_started
 
