@@ -275,22 +275,29 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
     need = nbytes * (1 + 2 * 4 / 6) * 1.2
     import psutil
 
-    if psutil.virtual_memory().available > need + 4e9:
-        runs = [run_measured([py, "-m", "workers.bench.scale", "reference", str(cap)]) for _ in range(repeats)]
-        row["ref_s"] = _median(runs, "wall")
-        row["ref_peak"] = _median(runs, "peak")
-        row["ref_steps"] = json.loads(runs[-1]["stdout"].strip().splitlines()[-1])
+    fit_out = workdir / f"fit{size}.zarr"
+    fit_cmd = tessera + ["fit", str(cap), "--out", str(fit_out), "--chunk", str(chunk), "--overwrite"]
+    ref_cmd = [py, "-m", "workers.bench.scale", "reference", str(cap)]
+    with_ref = psutil.virtual_memory().available > need + 4e9
+    refs, fits = [], []
+    # the reference and the fit alternate, so that both see the same slow and fast spells of
+    # the shared machine; the ratio reported is the median of the pairs' ratios
+    for _ in range(max(repeats, fit_repeats) if with_ref else fit_repeats):
+        if with_ref:
+            refs.append(run_measured(ref_cmd))
+        shutil.rmtree(fit_out, ignore_errors=True)
+        fits.append(run_measured(fit_cmd))
+    if with_ref:
+        row["ref_s"] = _median(refs, "wall")
+        row["ref_peak"] = _median(refs, "peak")
+        row["ref_steps"] = json.loads(refs[-1]["stdout"].strip().splitlines()[-1])
+        row["fit_ref_ratio"] = statistics.median(f["wall"] / r["wall"] for f, r in zip(fits, refs))
+        row["pairs"] = [[round(r["wall"], 3), round(f["wall"], 3)] for r, f in zip(refs, fits)]
     else:
         row["ref_s"] = None
         row["ref_note"] = f"skipped: needs ~{need / 1e9:.1f} GB free"
-    fit_out = workdir / f"fit{size}.zarr"
-    runs = []
-    for _ in range(fit_repeats):
-        shutil.rmtree(fit_out, ignore_errors=True)
-        runs.append(run_measured(tessera + ["fit", str(cap), "--out", str(fit_out), "--chunk", str(chunk),
-                                            "--overwrite"]))
-    row["fit_s"] = _median(runs, "wall")
-    row["fit_peak"] = _median(runs, "peak")
+    row["fit_s"] = _median(fits, "wall")
+    row["fit_peak"] = _median(fits, "peak")
     mach_out = workdir / f"mach{size}.zarr"
     if extras:
         runs = [run_measured([py, "-m", "workers.bench.scale", "machinery", str(cap), str(mach_out), str(chunk)])
@@ -358,7 +365,9 @@ def render_markdown(results: dict, codecs: list[dict], machine: dict, command: s
              f"(read + write), {machine['mem_total'] / 1e9:.0f} GB RAM, load average "
              f"{machine.get('load_avg_start', (0,))[0]:.1f} at the start and {machine.get('load_avg_end', (0,))[0]:.1f} "
              "at the end (the machine is shared). Sets: 48 uncompressed 16-bit RGB TIFFs "
-             f"(synthetic relief); reference and TIFF read: median of {machine.get('repeats', 1)} runs, the rest "
+             f"(synthetic relief); the reference and `tessera fit` alternate, "
+             f"{max(machine.get('repeats', 1), machine.get('fit_repeats', 1))} pairs (medians; fit / ref is the median "
+             f"of the pairs' ratios); TIFF read: median of {machine.get('repeats', 1)} runs; the rest "
              f"{machine.get('fit_repeats', 1)} run(s) each. The reference is the plain in-memory numpy fit "
              "(read all images, luminance, one pseudo-inverse product, G2) in its own process; "
              "`tessera fit` is the whole command (interpreter start, local dask cluster of "
@@ -370,7 +379,8 @@ def render_markdown(results: dict, codecs: list[dict], machine: dict, command: s
     for key in sorted(results, key=int):
         r = results[key]
         mp = r["size"] ** 2 / 1e6
-        ratio = f"{r['fit_s'] / r['ref_s']:.2f}" if r.get("ref_s") else r.get("ref_note", "-")
+        ratio = (f"{r.get('fit_ref_ratio', r['fit_s'] / (r['ref_s'] or 1)):.2f}" if r.get("ref_s")
+                 else r.get("ref_note", "-"))
         mratio = f"{r['mach_s'] / r['ref_s']:.2f}" if r.get("ref_s") and r.get("mach_s") else "-"
         lines.append(
             f"| {r['size']}^2 | {r['bytes'] / 1e9:.2f} | {r['disk_MBps']:.0f} | {r['tiff_read_s']:.2f} | "
@@ -383,11 +393,15 @@ def render_markdown(results: dict, codecs: list[dict], machine: dict, command: s
         lo, hi = results[sizes[0]], results[sizes[-1]]
         lines += ["", f"Peak memory of `tessera fit`, {hi['size']}^2 / {lo['size']}^2: "
                       f"**{hi['fit_peak'] / lo['fit_peak']:.2f}x** (target <= 1.5x)."]
-    if "2048" in results and results["2048"].get("ref_s") and results["2048"].get("mach_s"):
+    if "2048" in results and results["2048"].get("ref_s"):
         r = results["2048"]
-        lines += [f"`tessera fit` / reference at 2048^2: **{r['fit_s'] / r['ref_s']:.2f}x** (target <= 2x); "
-                  f"the same chunked run with the reference's arithmetic as the block kernel: "
-                  f"**{r['mach_s'] / r['ref_s']:.2f}x**."]
+        ratio = r.get("fit_ref_ratio", r["fit_s"] / r["ref_s"])
+        pairs = ", ".join(f"{a:.2f} / {b:.2f}" for a, b in r.get("pairs", []))
+        lines += [f"`tessera fit` / reference at 2048^2: **{ratio:.2f}x** (target <= 2x; median of the pairs' "
+                  f"ratios; reference / fit seconds of each pair: {pairs})."]
+        if r.get("mach_s"):
+            lines += [f"The same chunked run with the reference's arithmetic as the block kernel: "
+                      f"**{r['mach_s'] / r['ref_s']:.2f}x**."]
     lines += ["", "Where the time goes (`tessera fit`, seconds; per-task sums are CPU-seconds over all workers):", "",
               "| size | open+cluster | luminance pass | fit pass | classes | tasks: read | tasks: fit | tasks: write | "
               "reference: read / luminance / pinv / G2 |", "|---|---|---|---|---|---|---|---|---|"]
@@ -417,7 +431,8 @@ def register(bench_app) -> None:
     def scale_cmd(
         sizes: str = typer.Option("1024,2048,4096", help="Image sizes (pixels, square), comma separated."),
         lights: int = typer.Option(48, help="Images per set."),
-        repeats: int = typer.Option(3, help="Runs of the reference and the TIFF read (median reported)."),
+        repeats: int = typer.Option(3, help="Runs of the reference (each followed by a tessera fit) and of the "
+                                                "TIFF read; medians reported."),
         fit_repeats: int = typer.Option(1, help="Runs of tessera fit / ingest and the chunked reference-kernel run."),
         extras_max: int = typer.Option(2048, help="Largest size that also gets the chunked reference-kernel run "
                                                   "and the fit from the ingested store."),
