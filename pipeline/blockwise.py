@@ -249,18 +249,26 @@ def _near_falloff(near, image_shape, loc):
                             vignetting_focal=near.get("vignetting_focal")).falloff
 
 
+def _max_channel_sum(block: np.ndarray) -> int:
+    from pipeline import fastfit
+
+    if fastfit.available():
+        return fastfit.max_channel_sum(block)
+    # channel by channel: a reduction over a length-3 last axis is ~6x slower in numpy
+    total = block[..., 0].astype(np.int32)
+    for ch in range(1, block.shape[-1]):
+        total += block[..., ch]
+    return int(total.max())
+
+
 def _block_max(block, *, near, image_shape, block_info=None):
     if near is not None:  # corrected exactly as the fit corrects it
         block, _ = correct_falloff(block, _near_falloff(near, image_shape, block_info[0]["array-location"]), None)
     if block.size == 0:
         value = 0.0
     elif np.issubdtype(block.dtype, np.integer) and block.dtype.itemsize <= 2:
-        # exact: the float64 mean of a few integers is their (exact) sum divided by the count;
-        # channel by channel, as a reduction over a length-3 last axis is ~6x slower in numpy
-        total = block[..., 0].astype(np.int32)
-        for ch in range(1, block.shape[-1]):
-            total += block[..., ch]
-        value = float(total.max()) / block.shape[-1]
+        # exact: the float64 mean of a few integers is their (exact) sum divided by the count
+        value = float(_max_channel_sum(block)) / block.shape[-1]
     else:
         from pipeline.luminance import mean_channel
 

@@ -27,7 +27,7 @@ try:  # numba is a dependency; the numpy path stays the definition and the fallb
 except ImportError:  # pragma: no cover - exercised only without numba installed
     numba = None
 
-__all__ = ["available", "fused_fit"]
+__all__ = ["available", "fused_fit", "max_channel_sum"]
 
 
 def available() -> bool:
@@ -212,6 +212,28 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
             else:
                 for c in range(3):
                     rgb[c, p] = float(raw[idx, p, c]) / m
+
+
+@_jit
+def _max_channel_sum(a):
+    best = 0
+    ch = a.shape[1]
+    for i in range(a.shape[0]):
+        s = 0
+        for c in range(ch):
+            s += a[i, c]
+        best = max(best, s)
+    return best
+
+
+def max_channel_sum(values: np.ndarray) -> int:
+    """Largest sum over the last (channel) axis of an 8/16-bit array, exactly (int64 sums), in
+    one pass without temporaries (the scale pass reads every sample once through it)."""
+    ch = values.shape[-1]
+    flat = values.reshape(-1, ch)
+    if flat.dtype.byteorder not in "=|":
+        flat = flat.astype(flat.dtype.newbyteorder("="))
+    return int(_max_channel_sum(flat)) if flat.shape[0] else 0
 
 
 def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect,

@@ -17,7 +17,7 @@ from pipeline.errors import ParameterError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["get_client", "client_for", "client_started", "default_workers", "WORKER_ENVIRON"]
+__all__ = ["get_client", "client_for", "client_started", "default_workers", "start_forkserver", "WORKER_ENVIRON"]
 
 #: dask configuration of the local cluster's worker processes. distributed's nanny sets
 #: ``MALLOC_TRIM_THRESHOLD_=65536`` in every worker by default, and an explicit trim threshold
@@ -28,7 +28,13 @@ __all__ = ["get_client", "client_for", "client_started", "default_workers", "WOR
 #: per mmap threshold, 64 MB trim) keep memory bounded as well. Set it on your own dask workers
 #: (``deploy/dask.yaml``) when you pass ``--scheduler``.
 #: ``workers.preload`` loads the fit's modules and compiled kernel while the workers start.
-WORKER_ENVIRON = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+#: One BLAS / OpenMP thread per worker process (distributed's defaults too, stated here because
+#: :func:`start_forkserver` applies them to the server the workers are forked from: a worker with
+#: a BLAS thread pool of its own on a machine already given one worker per core ran 2-3x slower).
+_PRE_SPAWN = "distributed.nanny.pre-spawn-environ."
+WORKER_ENVIRON = {_PRE_SPAWN + "MALLOC_TRIM_THRESHOLD_": None,
+                  _PRE_SPAWN + "OMP_NUM_THREADS": 1, _PRE_SPAWN + "MKL_NUM_THREADS": 1,
+                  _PRE_SPAWN + "OPENBLAS_NUM_THREADS": 1,
                   "distributed.worker.preload": ["workers.preload"]}
 
 
@@ -55,7 +61,38 @@ def _use_forkserver() -> None:
     dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
     from distributed.utils import get_mp_context
 
-    get_mp_context().set_forkserver_preload(FORKSERVER_PRELOAD)  # replaces distributed's list (pandas...)
+    # distributed sets its own preload list (pandas...) on the first call; ours replaces it. The
+    # server itself starts with the first worker, after the nanny has set the pre-spawn environment
+    get_mp_context().set_forkserver_preload(FORKSERVER_PRELOAD)
+
+
+def start_forkserver() -> None:
+    """Start the server the local workers will be forked from, now and without waiting for it: its
+    imports (:data:`FORKSERVER_PRELOAD`, about 1.5 s) then overlap the caller's own imports.
+
+    The server gets the workers' pre-spawn environment (:data:`WORKER_ENVIRON`), as it would if
+    the first worker's nanny started it; this process's environment is left as it was. Call it
+    while this process has one thread (a command's first step). A no-op once the server runs, and
+    where there is no forkserver.
+    """
+    import multiprocessing
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover - not POSIX
+        return
+    from multiprocessing import forkserver
+
+    env = {k[len(_PRE_SPAWN):]: str(v) for k, v in WORKER_ENVIRON.items() if k.startswith(_PRE_SPAWN) and v is not None}
+    saved = {k: os.environ.get(k) for k in env}
+    multiprocessing.get_context("forkserver").set_forkserver_preload(FORKSERVER_PRELOAD)
+    try:
+        os.environ.update(env)
+        forkserver.ensure_running()  # spawns the server with this environment and returns
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def default_workers() -> int:

@@ -22,6 +22,7 @@ def _warm() -> None:
         lights = np.eye(3)[[0, 1, 2, 0, 1, 2]] * 0.5 + np.array([0, 0, 0.8])
         lights /= np.linalg.norm(lights, axis=1, keepdims=True)
         for dtype in (np.uint16, np.uint8):  # the two specialisations an image set can need
+            fastfit.max_channel_sum(np.zeros((2, 3), dtype))
             fastfit.fused_fit(raw.astype(dtype), scale=1000.0, sat_level=1e9, shadow_floor=0.0, X=np.zeros((6, 6)),
                               A=np.zeros((6, 6)), lut=np.zeros(1 << (8 * np.dtype(dtype).itemsize)),
                               Xps=np.zeros((3, 6)), lights=lights, do_ps=True, gamma=0.7, gloss_detect=0.1,

@@ -172,3 +172,16 @@ def test_inputs_the_fused_kernel_does_not_take(lamb, monkeypatch):
     per_pixel = np.broadcast_to(lights[:, None, None, :], stack.shape[:3] + (3,))
     fit_block(stack, per_pixel, scale=60000.0)
     assert calls == []
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, ">u2"])
+@pytest.mark.parametrize("channels", [1, 3])
+def test_max_channel_sum_is_exact(dtype, channels):
+    """The scale pass's maximum: the exact integer sum (the 16-bit maximum 3 x 65535 overflows
+    neither it nor the float64 mean it becomes)."""
+    rng = np.random.default_rng(channels)
+    a = rng.integers(0, 255 if dtype == np.uint8 else 65535, (3, 9, 11, channels)).astype(dtype)
+    a[1, 4, 5] = np.iinfo(np.dtype(dtype)).max  # the largest possible sample, in one pixel
+    assert fastfit.max_channel_sum(a) == int(a.astype(np.int64).sum(axis=-1).max())
+    assert fastfit.max_channel_sum(a[:, 2:7, 3:9]) == int(a[:, 2:7, 3:9].astype(np.int64).sum(axis=-1).max())
+    assert fastfit.max_channel_sum(a[:0]) == 0

@@ -108,7 +108,7 @@ def test_terminal_progress_draws_a_bar(capsys):
 def _worker_state():
     import sys
 
-    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), "pipeline.fastfit" in sys.modules
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), "pipeline.fastfit" in sys.modules, os.environ.get("OPENBLAS_NUM_THREADS")
 
 
 def test_local_workers_keep_glibc_malloc_defaults_and_preload_the_fit(monkeypatch):
@@ -122,10 +122,10 @@ def test_local_workers_keep_glibc_malloc_defaults_and_preload_the_fit(monkeypatc
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
     with client_for(None, n_workers=1, memory_limit="1GiB") as client:
         (state,) = client.run(_worker_state).values()
-    assert state == (None, True)
+    assert state == (None, True, "1")
     cfg = yaml.safe_load(open(os.path.join(os.path.dirname(__file__), "..", "..", "deploy", "dask.yaml")))
     d = cfg["distributed"]
-    assert d["nanny"]["pre-spawn-environ"] == {"MALLOC_TRIM_THRESHOLD_": None}
+    assert d["nanny"]["pre-spawn-environ"] == {"MALLOC_TRIM_THRESHOLD_": None}  # the rest: distributed's defaults
     assert d["worker"]["preload"] == WORKER_ENVIRON["distributed.worker.preload"]
     assert WORKER_ENVIRON["distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"] is None
 
@@ -141,7 +141,51 @@ def test_local_workers_are_forked_from_a_server_that_imported_the_fit():
         (state,) = client.run(_worker_state).values()
     assert dask.config.get("distributed.worker.multiprocessing-method") == "forkserver"
     assert ppid != os.getpid()
-    assert state[1] is True
+    assert state[1:] == (True, "1")
+
+
+def _blas_threads():
+    """Threads of the OpenBLAS that numpy loaded in this process (None: no OpenBLAS found)."""
+    import ctypes
+
+    import numpy  # noqa: F401  (loads the library)
+
+    for path in sorted({line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower()}):
+        lib = ctypes.CDLL(path)
+        for name in ("scipy_openblas_get_num_threads64_", "openblas_get_num_threads64_", "openblas_get_num_threads"):
+            if hasattr(lib, name):
+                return int(getattr(lib, name)())
+    return None
+
+
+def test_forkserver_started_early_gives_workers_their_environment_and_leaves_ours(tmp_path):
+    """`tessera fit` starts the forkserver first thing; its workers must still have one BLAS
+    thread each (a pool per worker made the fit 2-3x slower) and this process's environment
+    stays as it was. In a fresh interpreter: the server is per process."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, json\n"
+        "from workers.cluster import start_forkserver, client_for\n"
+        "from tests.workers.test_cluster import _blas_threads\n"
+        "start_forkserver()\n"
+        "mine = os.environ.get('OPENBLAS_NUM_THREADS')\n"
+        "with client_for(None, n_workers=1, memory_limit='1GiB') as c:\n"
+        "    (w,) = c.run(_blas_threads).values()\n"
+        "    (pp,) = c.run(os.getppid).values()\n"
+        "print(json.dumps([mine, w, pp != os.getpid()]))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    root = os.path.join(os.path.dirname(__file__), "..", "..")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120,
+                         cwd=root)
+    assert out.returncode == 0, out.stderr[-2000:]
+    import json
+
+    # the worker's OpenBLAS runs one thread (the variable alone proves nothing: the nanny sets it
+    # in the worker's environment after the fork, when the library has long been loaded)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == [None, 1, True]
 
 
 def test_client_started_starts_the_cluster_in_the_background_and_closes_it():

@@ -60,6 +60,10 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Fit PTM + gloss layers block by block on dask; prints the condition report."""
+        if scheduler is None:  # the local workers' server imports while this process does
+            from workers.cluster import start_forkserver
+
+            start_forkserver()
         from pipeline.fit import FitOptions
         from pipeline.io.capture import open_capture  # noqa: F401  (import errors surface early)
         from pipeline.io.result import open_result
