@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 import zarr
+from zarr.codecs import BloscCodec
 
 from pipeline import __version__
 from pipeline.errors import FormatError
@@ -72,6 +73,13 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+#: Codec of the result layers: blosc lz4 with byte shuffle writes a fit block's 17.6 MB of layers
+#: in 0.061 s and stores 11.95 MB; zarr's default (zstd, no shuffle) 0.131 s and 13.98 MB (one
+#: 512^2 block of a 2048^2 bench fit, median of 5, same process). The write is a fifth of a fit
+#: task's time.
+RESULT_CODEC = BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
+
+
 def create_result(
     path: str | Path,
     *,
@@ -93,6 +101,7 @@ def create_result(
         shape = layer_shape(name, height, width, n_coefficients)
         chunks = shape[:-2] + (min(chunk, height), min(chunk, width))
         arr = group.create_array(name, shape=shape, chunks=chunks, dtype=LAYERS[name][1], fill_value=0,
+                                 compressors=RESULT_CODEC,
                                  dimension_names=(("c",) if len(shape) == 3 else ()) + ("y", "x"))
         if name == "coefficients":
             arr.attrs.update({"basis": attrs.get("basis"), "terms": _jsonable(attrs.get("terms"))})
