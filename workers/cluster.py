@@ -38,8 +38,11 @@ WORKER_ENVIRON = {_PRE_SPAWN + "MALLOC_TRIM_THRESHOLD_": None,
                   "distributed.worker.preload": ["workers.preload"]}
 
 
-#: what the server the local workers are forked from imports once (see :func:`_use_forkserver`)
-FORKSERVER_PRELOAD = ["distributed", "numpy", "dask.array", "zarr", "workers.preload"]
+#: what the server the local workers are forked from imports once (see :func:`_use_forkserver`).
+#: ``workers.cli`` too: multiprocessing makes every child import the parent's main module (the
+#: ``tessera`` script, which imports ``workers.cli``, 0.45 s alone), and it is then imported once.
+#: (End to end at 1024^2 the difference is below this machine's noise: 7.5-8.5 s either way.)
+FORKSERVER_PRELOAD = ["distributed", "numpy", "dask.array", "zarr", "workers.preload", "workers.cli"]
 
 
 def _use_forkserver() -> None:
