@@ -64,9 +64,11 @@ def _use_forkserver() -> None:
     dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
     from distributed.utils import get_mp_context
 
-    # distributed sets its own preload list (pandas...) on the first call; ours replaces it. The
-    # server itself starts with the first worker, after the nanny has set the pre-spawn environment
-    get_mp_context().set_forkserver_preload(FORKSERVER_PRELOAD)
+    get_mp_context()  # distributed sets its own preload list (pandas...) on the first call
+    # ours replaces it, and the server starts now with the workers' environment: started by the
+    # first nanny it would take that nanny's (and whatever an earlier cluster of other settings
+    # left in this process's environment, e.g. distributed's MALLOC_TRIM_THRESHOLD_)
+    start_forkserver()
 
 
 def start_forkserver() -> None:
@@ -74,9 +76,10 @@ def start_forkserver() -> None:
     imports (:data:`FORKSERVER_PRELOAD`, about 1.5 s) then overlap the caller's own imports.
 
     The server gets the workers' pre-spawn environment (:data:`WORKER_ENVIRON`), as it would if
-    the first worker's nanny started it; this process's environment is left as it was. Call it
-    while this process has one thread (a command's first step). A no-op once the server runs, and
-    where there is no forkserver.
+    the first worker's nanny started it; this process's environment is changed only for the
+    moment of the spawn (as the nanny itself does from its event loop's thread), best while this
+    process has one thread (a command's first step). A no-op once the server runs, and where there
+    is no forkserver.
     """
     import multiprocessing
 
@@ -84,11 +87,18 @@ def start_forkserver() -> None:
         return
     from multiprocessing import forkserver
 
-    env = {k[len(_PRE_SPAWN):]: str(v) for k, v in WORKER_ENVIRON.items() if k.startswith(_PRE_SPAWN) and v is not None}
-    saved = {k: os.environ.get(k) for k in env}
     multiprocessing.get_context("forkserver").set_forkserver_preload(FORKSERVER_PRELOAD)
+    if getattr(forkserver._forkserver, "_forkserver_pid", None) is not None:
+        forkserver.ensure_running()  # up already (restarted if it died)
+        return
+    spawn_env = {k[len(_PRE_SPAWN):]: v for k, v in WORKER_ENVIRON.items() if k.startswith(_PRE_SPAWN)}
+    saved = {k: os.environ.get(k) for k in spawn_env}
     try:
-        os.environ.update(env)
+        for k, v in spawn_env.items():  # None: unset (glibc's defaults), as the nanny leaves it
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = str(v)
         forkserver.ensure_running()  # spawns the server with this environment and returns
     finally:
         for k, v in saved.items():
