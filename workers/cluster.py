@@ -94,18 +94,19 @@ def start_forkserver() -> None:
     spawn_env = {k[len(_PRE_SPAWN):]: v for k, v in WORKER_ENVIRON.items() if k.startswith(_PRE_SPAWN)}
     saved = {k: os.environ.get(k) for k in spawn_env}
     try:
-        for k, v in spawn_env.items():  # None: unset (glibc's defaults), as the nanny leaves it
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = str(v)
+        _set_environ(spawn_env)  # None: unset (glibc's defaults for MALLOC_TRIM_THRESHOLD_)
         forkserver.ensure_running()  # spawns the server with this environment and returns
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        _set_environ(saved)
+
+
+def _set_environ(values: dict) -> None:
+    """Set these environment variables (``None``: unset)."""
+    for k, v in values.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = str(v)
 
 
 def default_workers() -> int:
