@@ -10,12 +10,12 @@ where gloss is detected, §4.3) and ``b = X_ps lin`` for the normal. numpy does 
 over ``(pixel, light)`` arrays (about 30 of them, each a temporary); here it is one pass over
 tiles of :data:`TILE` pixels whose luminances stay in cache, each step a loop over the tile's
 pixels that compiles to SIMD (2x the per-pixel loop of the previous version, same machine, same
-run). The pixels it does not take (``todo``) go through the numpy path of
-``fit_block`` unchanged, so every rule of the fit (masks, fallbacks, flags) has one definition.
+run). The pixels it does not take (``todo``) go through the numpy path of ``fit_block``
+unchanged, so every rule of the fit (masks, fallbacks, flags) has one definition.
 
 The arithmetic is the numpy path's, summed in float64 in a different order (per pixel, over the
-lights in order): the layers agree to
-rounding (tests/pipeline/test_fastfit.py compares both on every case, 1e-9 in float64).
+lights in order): the layers agree to rounding (tests/pipeline/test_fastfit.py compares both on
+every case, 1e-9 in float64).
 """
 
 from __future__ import annotations
