@@ -38,14 +38,6 @@ def test_reference_and_reference_kernel_agree(tmp_path):
     assert all(ref[k] >= 0 for k in ("read", "luminance", "pinv_product", "g2"))
 
 
-def test_channel_mean_is_the_mean_over_channels():
-    rng = np.random.default_rng(3)
-    x = rng.integers(0, 65535, (5, 7, 3), dtype=np.uint16)
-    # float32 sum of three values < 2**16: exact to 2**-24 relative before the division
-    np.testing.assert_allclose(scale._channel_mean(x), x.mean(axis=-1), rtol=1e-6)
-    np.testing.assert_array_equal(scale._channel_mean(x[..., :1]), x[..., 0].astype(np.float32))
-
-
 def test_table_reports_the_median_of_paired_ratios():
     row = {"size": 2048, "bytes": 1.2e9, "disk_MBps": 1000.0, "tiff_read_s": 0.3, "ref_s": 4.0, "ref_peak": 2e9,
            "fit_s": 6.0, "fit_peak": 1e9, "ingest_s": 7.0, "ingest_peak": 1e9, "fit_ref_ratio": 1.25,

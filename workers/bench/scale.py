@@ -181,16 +181,6 @@ def tiff_read_time(files: list[Path]) -> float:
 # the plain in-memory reference
 
 
-def _channel_mean(samples: np.ndarray) -> np.ndarray:
-    """Mean over the last (channel) axis in float32, one channel plane at a time: 4-5x faster
-    than ``samples.mean(axis=-1)``, which reduces a 3-long axis element by element."""
-    m = samples[..., 0].astype(np.float32)
-    for c in range(1, samples.shape[-1]):
-        m += samples[..., c]
-    m *= np.float32(1.0 / samples.shape[-1])
-    return m
-
-
 def reference(capture: Path) -> dict:
     """Read all images, luminance, one pseudo-inverse product (PTM), G2; all in memory.
 
@@ -199,6 +189,7 @@ def reference(capture: Path) -> dict:
     import tifffile
 
     from pipeline.io.lp import read_lp
+    from pipeline.luminance import mean_channel
 
     t0 = time.perf_counter()
     lp = read_lp(capture / "lights.lp")
@@ -209,7 +200,7 @@ def reference(capture: Path) -> dict:
     for i, f in enumerate(files):
         stack[i] = tifffile.imread(f)
     t_read = time.perf_counter()
-    m = _channel_mean(stack.reshape(n, -1, stack.shape[-1]))  # (N, P)
+    m = mean_channel(stack, dtype=np.float32).reshape(n, -1)  # (N, P), channel planes summed
     del stack
     m /= m.max()
     lu, lv = lp.lights[:, 0], lp.lights[:, 1]
@@ -230,8 +221,10 @@ def reference(capture: Path) -> dict:
 def reference_kernel(stack, lights, *, scale, options=None):
     """The reference's arithmetic as a block kernel (luminance, one pseudo-inverse product, G2),
     for measuring the chunked machinery with the same work as the reference."""
+    from pipeline.luminance import mean_channel
+
     n, r, c, _ = stack.shape
-    m = _channel_mean(stack.reshape(n, r * c, -1))
+    m = mean_channel(stack, dtype=np.float32).reshape(n, r * c)
     m /= np.float32(scale)
     lu, lv = lights[:, 0], lights[:, 1]
     a = np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=1)
