@@ -24,8 +24,10 @@ lazy array for :func:`dask.array.from_array`.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
+import mmap
 import os
 import shutil
 import time
@@ -61,9 +63,10 @@ class CaptureStack:
     Picklable (it holds paths, not open files), so dask workers can read their own blocks:
     ``dask.array.from_array(CaptureStack(cs), chunks=..., asarray=False)``.
 
-    Uncompressed TIFFs are memory mapped, compressed TIFFs decode only the strips/tiles that
-    intersect the region (through tifffile's zarr view); other formats are decoded whole and
-    cropped (cheap only for small images).
+    Uncompressed TIFFs map just the region's rows of the file (their layout parsed once per file
+    and process), compressed TIFFs decode only the strips/tiles that intersect the region
+    (through tifffile's zarr view); other formats are decoded whole and cropped (cheap only for
+    small images).
     """
 
     def __init__(self, capture: CaptureSet):
@@ -80,16 +83,24 @@ class CaptureStack:
     def __dask_tokenize__(self):
         return ("CaptureStack", self.files, self.shape, self.dtype.str, self._mtimes)
 
-    def read_region(self, i: int, rows: slice, cols: slice) -> np.ndarray:
-        """Rows ``rows`` and columns ``cols`` of image ``i`` as ``(row, col, channel)``."""
+    def read_region(self, i: int, rows: slice, cols: slice, out: np.ndarray | None = None) -> np.ndarray:
+        """Rows ``rows`` and columns ``cols`` of image ``i`` as ``(row, col, channel)`` (into
+        ``out`` if given)."""
         path = self.files[i]
         c = self.shape[3]
         try:
             if Path(path).suffix.lower() in TIFF_SUFFIXES:
-                out = _tiff_region(path, rows, cols, c)
-                if out is not None:
+                strip = _tiff_strip(path)
+                r = range(*rows.indices(self.shape[1]))
+                if strip is not None and r.step == 1:
+                    if out is None:
+                        out = np.empty((len(r), len(range(*cols.indices(self.shape[2]))), c), dtype=self.dtype)
+                    _with_rows(path, strip, r, lambda v: out.__setitem__(Ellipsis, v[:, cols, :c]))
                     return out
-            return read_image(path, raw=self.raw)[rows, cols]
+                region = _tiff_region(path, rows, cols, c)
+                if region is not None:
+                    return _into(out, region)
+            return _into(out, read_image(path, raw=self.raw)[rows, cols])
         except ImageReadError as exc:
             raise CaptureError(Problem(path, f"{exc}; replace or re-export it")) from None
         except (OSError, ValueError) as exc:
@@ -99,19 +110,24 @@ class CaptureStack:
         """Largest mean-over-channels value of image ``i`` (:func:`max_luminance` of it), read
         once, in bands of ``band`` rows (TIFFs: straight from the file's memory map or strips)."""
         path = self.files[i]
-        c = self.shape[3]
+        c, h = self.shape[3], self.shape[1]
         try:
             if Path(path).suffix.lower() in TIFF_SUFFIXES:
+                strip = _tiff_strip(path)
+                if strip is not None:
+                    return max((_with_rows(path, strip, range(r, min(r + band, h)),
+                                           lambda v: max_luminance(v[None, :, :, :c]))
+                                for r in range(0, h, band)), default=0.0)
                 with _tiff_array(path) as arr:
                     if arr is not None:
                         return max((max_luminance(_as_hwc(np.asarray(arr[r : r + band]), c)[None])
-                                    for r in range(0, self.shape[1], band)), default=0.0)
+                                    for r in range(0, h, band)), default=0.0)
             img = read_image(path, raw=self.raw)
         except ImageReadError as exc:
             raise CaptureError(Problem(path, f"{exc}; replace or re-export it")) from None
         except (OSError, ValueError) as exc:
             raise CaptureError(Problem(path, f"cannot read the image ({exc}); replace or re-export it")) from None
-        return max((max_luminance(img[None, r : r + band]) for r in range(0, self.shape[1], band)), default=0.0)
+        return max((max_luminance(img[None, r : r + band]) for r in range(0, h, band)), default=0.0)
 
     def __getitem__(self, key) -> np.ndarray:
         key = key if isinstance(key, tuple) else (key,)
@@ -124,15 +140,83 @@ class CaptureStack:
         w = len(range(*cols.indices(self.shape[2])))
         out = np.empty((len(lights), h, w, self.shape[3]), dtype=self.dtype)
         for k, i in enumerate(lights):
-            out[k] = self.read_region(int(i), rows, cols)
+            self.read_region(int(i), rows, cols, out=out[k])
         out = out[:, :, :, chans]
         return out[0] if np.isscalar(lsel) or isinstance(lsel, (int, np.integer)) else out
+
+
+def _into(out: np.ndarray | None, region: np.ndarray) -> np.ndarray:
+    if out is None:
+        return region
+    out[...] = region
+    return out
 
 
 def _as_slice(s, n: int) -> slice:
     if isinstance(s, slice):
         return s
     raise TypeError(f"CaptureStack supports slices over rows and columns only, got {s!r}")
+
+
+@dataclass(frozen=True)
+class _Strip:
+    """Where an uncompressed TIFF stores its first page contiguously: ``shape`` (row, col,
+    sample) of ``dtype`` (the file's byte order) from byte ``offset``."""
+
+    offset: int
+    shape: tuple[int, int, int]
+    dtype: np.dtype
+
+    @property
+    def row_bytes(self) -> int:
+        return self.shape[1] * self.shape[2] * self.dtype.itemsize
+
+
+def _tiff_strip(path: str) -> _Strip | None:
+    """The contiguous layout of a TIFF's first page, or None (compressed, tiled in pieces,
+    separate planes...). Parsed once per file version in each process: a block reads 48 images,
+    and parsing each file for every block cost as much as the reading (tifffile's own memory map
+    of the whole file per region: 0.065 s per 512^2 x 48 block; a map of the rows: 0.040 s)."""
+    st = os.stat(path)
+    return _tiff_strip_cached(path, st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=4096)
+def _tiff_strip_cached(path: str, mtime_ns: int, size: int) -> _Strip | None:
+    import tifffile
+
+    with tifffile.TiffFile(path) as tf:
+        page = tf.pages[0]
+        if not page.is_memmappable:
+            return None
+        planes, depth, length, width, samples = page.shaped
+        if planes != 1 or depth != 1:
+            return None
+        dtype = np.dtype(tf.byteorder + page.dtype.char)
+        strip = _Strip(int(page.dataoffsets[0]), (int(length), int(width), int(samples)), dtype)
+    if strip.offset + strip.shape[0] * strip.row_bytes > size:
+        return None  # truncated: the general path reports it
+    return strip
+
+
+def _with_rows(path: str, strip: _Strip, rows: range, fn):
+    """``fn(view)`` on rows ``rows`` (step 1) of the image, a read-only ``(row, col, sample)`` view
+    of just those rows of the file mapped into memory; the view must not outlive the call."""
+    if len(rows) == 0:
+        return fn(np.empty((0,) + strip.shape[1:], dtype=strip.dtype))
+    start = strip.offset + rows.start * strip.row_bytes
+    length = len(rows) * strip.row_bytes
+    base = start - start % mmap.ALLOCATIONGRANULARITY
+    with open(path, "rb") as fh:
+        m = mmap.mmap(fh.fileno(), length + start - base, access=mmap.ACCESS_READ, offset=base)
+    try:
+        return fn(np.frombuffer(m, strip.dtype, count=length // strip.dtype.itemsize,
+                                offset=start - base).reshape((len(rows),) + strip.shape[1:]))
+    finally:
+        try:
+            m.close()
+        except BufferError:  # a view kept by an exception's traceback: freed with it
+            pass
 
 
 @contextlib.contextmanager

@@ -121,3 +121,43 @@ def test_cli_ingest(tmp_path, run_cli):
     np.testing.assert_array_equal(open_ingested(tmp_path / "st.zarr").array[...], imgs)
     code, out, err = run_cli("ingest", cap, "--out", tmp_path / "x.zarr", "--codec", "brotli")
     assert code == 2 and "--codec 'brotli': choose one of lz4, zstd, none" in err
+
+
+@pytest.mark.parametrize("layout", ["rgb16", "big_endian", "rgba", "grey8", "strips", "zlib", "planar", "tiles"])
+def test_tiff_rows_are_read_from_the_file_as_tifffile_decodes_them(tmp_path, layout):
+    """The row maps of uncompressed TIFFs (the fit's reads) give tifffile's pixels, in every
+    layout they take; the other layouts are left to the general path (no strip)."""
+    import tifffile
+
+    from workers.ingest import _tiff_strip, _with_rows
+
+    rng = np.random.default_rng(5)
+    shape, kw = {
+        "rgb16": ((37, 29, 3), {}), "big_endian": ((37, 29, 3), {"byteorder": ">"}),
+        "rgba": ((37, 29, 4), {"extrasamples": ["unassalpha"]}), "grey8": ((37, 29), {}),
+        "strips": ((37, 29, 3), {"rowsperstrip": 4}), "zlib": ((37, 29, 3), {"compression": "zlib"}),
+        "planar": ((3, 37, 29), {"planarconfig": "separate"}), "tiles": ((64, 48, 3), {"tile": (16, 16)}),
+    }[layout]
+    dtype = np.uint8 if layout == "grey8" else np.uint16
+    img = rng.integers(0, np.iinfo(dtype).max, size=shape, dtype=dtype)
+    path = str(tmp_path / f"{layout}.tif")
+    tifffile.imwrite(path, img, photometric="minisblack" if img.ndim == 2 or layout == "planar" else "rgb", **kw)
+    strip = _tiff_strip(path)
+    if layout in ("zlib", "planar", "tiles"):
+        assert strip is None
+        return
+    decoded = tifffile.imread(path)
+    decoded = decoded[..., None] if decoded.ndim == 2 else decoded
+    for rows, cols in [(range(0, 37), slice(None)), (range(5, 6), slice(3, 20)), (range(30, 37), slice(28, 29)),
+                       (range(7, 7), slice(None))]:
+        got = _with_rows(path, strip, rows, lambda v, cols=cols: np.array(v[:, cols, :3], dtype=dtype))
+        np.testing.assert_array_equal(got, decoded[rows.start:rows.stop, cols, :3])
+
+
+def test_capture_stack_max_mean_is_the_image_maximum(tmp_path):
+    from pipeline.io.capture import open_capture
+
+    cap, imgs, _ = cd.write_set(tmp_path / "cap", 45, 31, 7)
+    stack = CaptureStack(open_capture(cap))
+    for i in range(7):
+        assert stack.max_mean(i, band=8) == pytest.approx(imgs[i].astype(np.float64).mean(-1).max(), rel=1e-15)
