@@ -6,7 +6,8 @@ The run reads like the method:
    space with the whole light axis (TIFF regions read by the tasks themselves, or the ingested
    zarr store's chunks); start or connect to the cluster.
 2. **luminance scale** (cheap first pass): the largest mean-channel value over every pixel and
-   light (after gains; from the ingest record when the input is an ingested store).
+   light (after gains; from the ingest record when the input is an ingested store), read by this
+   process while the local cluster starts and by the workers once it is up.
 3. **fit**: :func:`pipeline.blockwise.fit_blocks_packed` (FIT's ``fit_block`` on every block);
    one task per block writes all of its layers into the result with region writes aligned to the
    result's chunks (a block *is* a chunk, so no two tasks write one chunk), records the block as
@@ -117,13 +118,14 @@ def open_input(path: str | Path, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
                     fingerprint=_fingerprint(cs), max_m=None, images=images)
 
 
-def _scale_pass(client, inp: FitInput, near: dict | None, phases: Phases) -> float:
-    """The global luminance scale: from the ingest record; else image by image on the workers
-    (each image read once, sequentially, in bands: the cheapest read of every format); with near
-    lights from the falloff-corrected blocks, as the fit corrects them.
+def _scale_pass(client_future, inp: FitInput, near: dict | None, phases: Phases) -> float:
+    """The global luminance scale: from the ingest record; else image by image (each image read
+    once, sequentially, in bands: the cheapest read of every format); with near lights from the
+    falloff-corrected blocks on the workers, as the fit corrects them.
 
-    (Reading images in this process while the cluster starts was slower: on two cores the driver
-    and the starting workers then compete.)"""
+    While the local cluster is still starting, this process reads the images itself: its own
+    set-up is done by then, and the workers' server is still importing on the other core. The
+    workers take the images left once they are up (the maximum is exact in any order)."""
     if inp.max_m is not None and near is None:
         return float(inp.max_m)  # no pass over the data
     phases.report("scale", 0.0, "luminance scale")
@@ -131,12 +133,17 @@ def _scale_pass(client, inp: FitInput, near: dict | None, phases: Phases) -> flo
         from distributed import as_completed
 
         n = len(inp.images)
-        futures = client.map(inp.images.max_mean, range(n), pure=False)
-        top = 0.0
-        for k, fut in enumerate(as_completed(futures), 1):
+        top, k = 0.0, 0
+        while k < n and not client_future.done():
+            top = max(top, inp.images.max_mean(k))
+            k += 1
+            phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
+        futures = client_future.result().map(inp.images.max_mean, range(k, n), pure=False)
+        for k, fut in enumerate(as_completed(futures), k + 1):
             top = max(top, float(fut.result()))
             phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
         return top
+    client = client_future.result()
     return float(client.compute(blockwise.block_max_luminance(inp.stack, near=near).max()).result())
 
 
@@ -357,7 +364,6 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     identity = _identity(inp, options, chunk, {})
     profile: dict[str, Any] = {}
 
-    client = client_future.result()
     state = _read_state(partial)
     if state is not None and state.get("identity") != identity:
         logger.warning("%s was made from another input or options; starting again", partial)
@@ -365,24 +371,25 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     if state is None and partial.exists():
         shutil.rmtree(partial)
     phases.report("setup", 1.0)
-    profile["setup"] = time.perf_counter() - t_start
 
     # ---- pass 1: the global luminance scale (and, if the colour needs classes, the MV cuts)
     t0 = time.perf_counter()
+    profile["setup"] = t0 - t_start  # the cluster may still be starting: the scale pass overlaps it
     if state is not None:
         scale = float(state["scale"])
         opts = FitOptions.from_dict(state["options"])
     else:
-        scale = _scale_pass(client, inp, near, phases)
+        scale = _scale_pass(client_future, inp, near, phases)
         if not np.isfinite(scale) or scale <= 0:
             raise FitError(f"{capture}: every image is black (largest mean channel value {scale}); "
                            "check the exposure and the files")
         opts = options
         if options.thresholds is None and options.gloss_classes is not None:
             phases.report("scale", 0.5, "MV histogram")
-            hist = client.compute(blockwise.mean_value_histogram(inp.stack, scale=scale, options=options,
-                                                                 near=near)).result()
+            hist = client_future.result().compute(
+                blockwise.mean_value_histogram(inp.stack, scale=scale, options=options, near=near)).result()
             opts = options.replace(thresholds=_thresholds(np.asarray(hist), options))
+    client = client_future.result()
     profile["scale"] = time.perf_counter() - t0
     phases.report("scale", 1.0, f"scale {scale:g}")
 

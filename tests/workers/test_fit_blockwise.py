@@ -200,3 +200,40 @@ def test_real_handheld_capture_blockwise_equals_in_memory(cluster, shared_data):
     ref = fit_block(loaded[:, 180:240, 200:270], cs.lights, scale=scale, options=opts)
     ref["classes"] = classify(ref["mean"], opts.thresholds)
     _compare(computed, ref)
+
+
+class _StartingClient:
+    """A client future that is "still starting" for the first ``checks`` calls of ``done()``."""
+
+    def __init__(self, client, checks: int):
+        self.client, self.left = client, checks
+
+    def done(self) -> bool:
+        self.left -= 1
+        return self.left < 0
+
+    def result(self):
+        return self.client
+
+
+def test_scale_pass_split_between_this_process_and_the_workers_is_exact(cluster, capture):
+    """While the cluster starts this process reads images itself; the workers take the rest.
+    Whatever the split, the scale is the maximum over every image (the brightest image placed on
+    each side of the split, so that an image lost or read twice at the boundary shows)."""
+    from distributed import Client
+
+    from workers.fit import _scale_pass, open_input
+    from workers.progress import Phases
+
+    cap, imgs, _ = capture
+    inp = open_input(cap, chunk=16)
+    per_image = imgs.astype(np.float64).mean(-1).reshape(len(imgs), -1).max(axis=1)
+    brightest = int(np.argmax(per_image))
+    assert per_image[brightest] > np.delete(per_image, brightest).max()  # the test needs a unique one
+    seen = []
+    phases = Phases(lambda f, s: seen.append(s), {"scale": 1})
+    with Client(cluster) as client:
+        for local in sorted({0, brightest, brightest + 1, len(imgs)}):
+            seen.clear()
+            assert _scale_pass(_StartingClient(client, local), inp, None, phases) == per_image.max(), local
+            assert len([s for s in seen if "image " in s]) == len(imgs)  # every image counted once
