@@ -2,8 +2,9 @@
 
 Where the lights are shared (an ``.lp``, not near lights), the solver has a shared pseudo-inverse
 (``necf``, ``qr``, ``svd``) and a pixel has every sample valid (integer input, none saturated,
-none below the shadow floor, every luminance > 0, and the first photometric-stereo fit puts no
-sample in attached shadow), every layer of the pixel is a fixed sequence of small dot products:
+none below the shadow floor, every luminance > 0), every layer of the pixel is a fixed sequence
+of small dot products (but the normal where the first photometric-stereo fit puts a sample in
+attached shadow: the numpy path refits it without that sample):
 ``p = X L`` with the factorised pseudo-inverse ``X`` (the one :func:`pipeline.solvers.solve`
 uses), the residuals, G2/G3, MV and variance, the colour (brightest image, or the gamma rule
 where gloss is detected, §4.3) and ``b = X_ps lin`` for the normal. numpy does each as a pass
@@ -50,7 +51,7 @@ TILE = 64
 
 @_jit
 def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect, glossy_ok,
-            thresholds, class_glossy, use_classes, coef, rgb, g2, g3, mean, var, nrm, nfb, todo):
+            thresholds, class_glossy, use_classes, coef, rgb, g2, g3, mean, var, nrm, nfb, todo, ps_todo):
     N, P, ch = raw.shape
     K = X.shape[0]
     T = TILE
@@ -58,6 +59,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
     lin = np.empty((N, T))
     ck = np.empty((K, T))
     bad = np.empty(T, dtype=np.bool_)
+    shade = np.empty(T, dtype=np.bool_)
     lmax = np.empty(T)
     imax = np.empty(T, dtype=np.int64)
     b = np.empty((3, T))
@@ -74,6 +76,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
         n = min(T, P - p0)
         for t in range(n):
             bad[t] = False
+            shade[t] = False
             lmax[t] = -1.0
             imax[t] = 0
         # luminance, saturation, shadow and the linear values, light by light (the channel
@@ -105,7 +108,8 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
                 else:
                     for t in range(n):
                         lin[i, t] = lut[raw[i, p0 + t, 0]] * inv_ch
-        # photometric stereo first: a sample in attached shadow sends the pixel to the numpy path
+        # photometric stereo first: a pixel the first fit puts a sample of in attached shadow gets
+        # its normal from the numpy path (refitted without those samples), the rest from here
         if do_ps:
             src = lin if has_lut else L
             for j in range(3):
@@ -124,7 +128,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
                 l1 = lights[i, 1]
                 l2 = lights[i, 2]
                 for t in range(n):
-                    bad[t] |= not (b[0, t] * l0 + b[1, t] * l1 + b[2, t] * l2 > 0.0)
+                    shade[t] |= not (b[0, t] * l0 + b[1, t] * l1 + b[2, t] * l2 > 0.0)
         # the matte fit and its residuals
         for k in range(K):
             for t in range(n):
@@ -168,7 +172,9 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
             g3[p] = s3[t] / N
             mean[p] = mu[t]
             var[p] = sv[t] / N
-            if do_ps:
+            if do_ps and shade[t]:
+                ps_todo[p] = True
+            elif do_ps:
                 rho = np.sqrt(b[0, t] * b[0, t] + b[1, t] * b[1, t] + b[2, t] * b[2, t])
                 if rho > 0.0 and b[2, t] > 0.0:
                     nrm[0, p] = b[0, t] / rho
@@ -274,8 +280,10 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
     Returns
     -------
     dict of float64 arrays ``coefficients`` (K, P), ``rgb`` (3, P), ``g2``, ``g3``, ``mean``,
-    ``variance`` (P,), ``normals`` (3, P); ``normal_fallback`` and ``todo`` (P,) bool: the pixels
-    left to the numpy path (their layers here are undefined).
+    ``variance`` (P,), ``normals`` (3, P); ``normal_fallback``, ``todo`` and ``ps_todo`` (P,) bool:
+    the pixels left to the numpy path (their layers here are undefined), and those whose every
+    layer is here but the normal (the first photometric-stereo fit puts a sample in attached
+    shadow: the numpy path refits without it).
     """
     N, P, ch = raw.shape
     K = X.shape[0]
@@ -287,6 +295,7 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
     }
     nfb = np.zeros(P, dtype=np.bool_)
     todo = np.zeros(P, dtype=np.bool_)
+    ps_todo = np.zeros(P, dtype=np.bool_)
     use_classes = thresholds is not None and gloss_classes is not None
     thr = np.asarray(thresholds if thresholds is not None else (), dtype=f64)
     class_glossy = np.zeros(max(n_classes, len(thr) + 1), dtype=np.bool_)
@@ -300,8 +309,9 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
         np.ascontiguousarray(A, f64), lut, np.ascontiguousarray(Xps, f64), np.ascontiguousarray(lights, f64),
         bool(do_ps), float(gamma), float(gloss_detect),
         bool(glossy_all), thr, class_glossy, bool(use_classes), out["coefficients"], out["rgb"], out["g2"], out["g3"],
-        out["mean"], out["variance"], out["normals"], nfb, todo,
+        out["mean"], out["variance"], out["normals"], nfb, todo, ps_todo,
     )
     out["normal_fallback"] = nfb
     out["todo"] = todo
+    out["ps_todo"] = ps_todo
     return out

@@ -520,11 +520,23 @@ def _fit_pixels(samples, lights, *, scale, opts: FitOptions, full: float):
         n_classes=opts.n_classes,
     )
     todo = fast.pop("todo")
+    ps_todo = fast.pop("ps_todo")
     nfb = fast.pop("normal_fallback")
     layers = {k: v.astype(dt, copy=False) for k, v in fast.items()}
     if not ps:
         nrm, nfb = ptm_normals(np.ascontiguousarray(layers["coefficients"].T))
         layers["normals"] = np.ascontiguousarray(nrm.T)
+    elif np.any(ps_todo):  # every sample valid, some in attached shadow: the numpy path's normals
+        idx = np.flatnonzero(ps_todo)
+        sub = _pixel_major(raw, idx)
+        if opts.encoding == "srgb":
+            lin = _linear_mean(sub, full, dt)
+        else:
+            lin, _, _ = _channel_stats(sub, dt)
+            lin /= dt(scale)
+        nrm, _, nfb[idx] = ps_normals(lin, lights.astype(dt), solver=opts.solver, conditioning=cond, lts=opts.lts,
+                                      dtype=dt)
+        layers["normals"][:, idx] = nrm.T
     flags = np.zeros(P, dtype=np.uint16)
     if sinfo["rank_deficient"]:
         flags |= np.uint16(1 << FLAG_BITS["rank_deficient"])

@@ -1,7 +1,8 @@
 """The fused kernel (pipeline.fastfit) gives fit_block's numpy path's layers and flags.
 
-fit_block sends the pixels it can take (shared lights, every sample valid, no attached shadow)
-through the fused kernel and the rest through the numpy path; ``pipeline.fit.FUSED = False``
+fit_block sends the pixels it can take (shared lights, every sample valid) through the fused
+kernel (which leaves to the numpy path the normals of pixels with a sample the first photometric-
+stereo fit puts in attached shadow) and the rest through the numpy path; ``pipeline.fit.FUSED = False``
 forces the numpy path everywhere. Both must agree on every layer and flag bit.
 
 Tolerances: float64 1e-9 absolute. The two paths evaluate the same products (the same factorised
@@ -160,6 +161,32 @@ def test_attached_shadows_go_to_the_numpy_path(lamb, monkeypatch):
     check(*both(grey, lights, FitOptions(), monkeypatch)[:2], 1e-9, "grey")
     u8 = (stack // 257).astype(np.uint8)
     check(*both(u8, lights, FitOptions(), monkeypatch)[:2], 1e-9, "uint8")
+
+
+def test_attached_shadow_predictions_take_their_normals_from_the_numpy_path(lamb, monkeypatch):
+    """With ambient light no sample is black, but the first photometric-stereo fit over every
+    sample still puts low lights in attached shadow on steep pixels: the fused kernel gives their
+    other layers and leaves the normal to the numpy path's refit without those samples
+    (``ps_todo``); the layers and flags are the numpy path's."""
+    stack, lights = lamb
+    lit = (stack.astype(np.int64) + 3000).clip(0, 65535).astype(np.uint16)  # ambient: every L > 0
+    seen = []
+    real = fastfit.fused_fit
+
+    def spy(*a, **k):
+        out = real(*a, **k)
+        seen.append((out["todo"].copy(), out["ps_todo"].copy()))
+        return out
+
+    monkeypatch.setattr(fastfit, "fused_fit", spy)
+    got = fit_block(lit, lights, scale=global_scale(lit))
+    monkeypatch.setattr(F, "FUSED", False)
+    ref = fit_block(lit, lights, scale=global_scale(lit))
+    monkeypatch.undo()
+    todo = np.concatenate([t for t, _ in seen])
+    ps_todo = np.concatenate([p for _, p in seen])
+    assert todo.mean() < 0.01 and 0.05 < ps_todo.mean() < 0.95, (todo.mean(), ps_todo.mean())
+    check(got, ref, 1e-9, "ps_todo")
 
 
 def test_inputs_the_fused_kernel_does_not_take(lamb, monkeypatch):
