@@ -249,11 +249,15 @@ def _near_falloff(near, image_shape, loc):
                             vignetting_focal=near.get("vignetting_focal")).falloff
 
 
-def _max_channel_sum(block: np.ndarray) -> int:
-    from pipeline import fastfit
+def _max_channel_sum(block: np.ndarray, compiled: bool = True) -> int:
+    """The largest sum over the channels of an integer block, exactly. ``compiled=False``: numpy
+    only (for a process that has not loaded numba: its import and first kernel load take ~0.8 s,
+    the time of ~25 images of 2048^2 summed by numpy)."""
+    if compiled:
+        from pipeline import fastfit
 
-    if fastfit.available():
-        return fastfit.max_channel_sum(block)
+        if fastfit.available():
+            return fastfit.max_channel_sum(block)
     # channel by channel: a reduction over a length-3 last axis is ~6x slower in numpy
     total = block[..., 0].astype(np.int32)
     for ch in range(1, block.shape[-1]):
@@ -261,14 +265,14 @@ def _max_channel_sum(block: np.ndarray) -> int:
     return int(total.max())
 
 
-def _block_max(block, *, near, image_shape, block_info=None):
+def _block_max(block, *, near, image_shape, block_info=None, compiled: bool = True):
     if near is not None:  # corrected exactly as the fit corrects it
         block, _ = correct_falloff(block, _near_falloff(near, image_shape, block_info[0]["array-location"]), None)
     if block.size == 0:
         value = 0.0
     elif np.issubdtype(block.dtype, np.integer) and block.dtype.itemsize <= 2:
         # exact: the float64 mean of a few integers is their (exact) sum divided by the count
-        value = float(_max_channel_sum(block)) / block.shape[-1]
+        value = float(_max_channel_sum(block, compiled)) / block.shape[-1]
     else:
         from pipeline.luminance import mean_channel
 

@@ -232,6 +232,19 @@ def _max_channel_sum(a):
     return best
 
 
+def _readonly(a: np.ndarray, dtype=None, *, contiguous: bool = True) -> np.ndarray:
+    """A read-only view, C-contiguous unless ``contiguous`` is false (a copy only if the dtype or
+    the layout needs one).
+
+    numba compiles a kernel once per argument *type*, and a read-only array is another type: the
+    inputs are always passed read-only, so that the versions ``workers.preload`` loads serve
+    callers whose arrays are read-only (memory maps, cached tables) or not. (A block's bands of
+    samples are strided views, a small block's samples are contiguous: two layouts, not copied.)"""
+    view = (np.ascontiguousarray(a, dtype) if contiguous else np.asarray(a, dtype)).view()
+    view.flags.writeable = False
+    return view
+
+
 def max_channel_sum(values: np.ndarray) -> int:
     """Largest sum over the last (channel) axis of an 8/16-bit array, exactly (int64 sums), in
     one pass without temporaries (the scale pass reads every sample once through it)."""
@@ -239,7 +252,7 @@ def max_channel_sum(values: np.ndarray) -> int:
     flat = values.reshape(-1, ch)
     if flat.dtype.byteorder not in "=|":
         flat = flat.astype(flat.dtype.newbyteorder("="))
-    return int(_max_channel_sum(flat)) if flat.shape[0] else 0
+    return int(_max_channel_sum(_readonly(flat))) if flat.shape[0] else 0
 
 
 def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect,
@@ -303,12 +316,11 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
         for c in gloss_classes:
             if 0 <= c < class_glossy.size:
                 class_glossy[c] = True
-    lut = np.zeros(0, f64) if lut is None else np.asarray(lut, dtype=f64)
+    lut = np.zeros(0, f64) if lut is None else lut
     _kernel(
-        raw, float(scale), float(sat_level), float(shadow_floor), np.ascontiguousarray(X, f64),
-        np.ascontiguousarray(A, f64), lut, np.ascontiguousarray(Xps, f64), np.ascontiguousarray(lights, f64),
-        bool(do_ps), float(gamma), float(gloss_detect),
-        bool(glossy_all), thr, class_glossy, bool(use_classes), out["coefficients"], out["rgb"], out["g2"], out["g3"],
+        _readonly(raw, contiguous=False), float(scale), float(sat_level), float(shadow_floor), _readonly(X, f64),
+        _readonly(A, f64), _readonly(lut, f64), _readonly(Xps, f64), _readonly(lights, f64), bool(do_ps),
+        float(gamma), float(gloss_detect), bool(glossy_all), thr, class_glossy, bool(use_classes), out["coefficients"], out["rgb"], out["g2"], out["g3"],
         out["mean"], out["variance"], out["normals"], nfb, todo, ps_todo,
     )
     out["normal_fallback"] = nfb

@@ -482,6 +482,24 @@ def _pixel_major(samples: np.ndarray, idx: np.ndarray | None = None) -> np.ndarr
     return np.ascontiguousarray(sub.transpose(1, 0, 2))
 
 
+@functools.lru_cache(maxsize=16)
+def _shared_inverses(lights_bytes: bytes, n: int, basis: str, solver: str, cond: Conditioning, dtype: str, ps: bool):
+    """The design matrix, its pseudo-inverse (and its report) and the lights' pseudo-inverse of
+    shared lights, read-only: made once per set of lights, not once per band of every block."""
+    from pipeline.solvers import pseudo_inverse
+
+    dt = np.dtype(dtype).type
+    lights = np.frombuffer(lights_bytes, dtype=np.float64).reshape(n, 3)
+    b = get_basis(basis)
+    A = design_matrix(lights, b, dtype=dt)
+    X, sinfo = pseudo_inverse(A, solver=solver, conditioning=cond, constant=b.constant, dtype=dt)
+    Xps = (pseudo_inverse(lights.astype(dt), solver=solver, conditioning=cond, constant=None, dtype=dt)[0]
+           if ps else np.zeros((3, n), dt))
+    for a in (A, X, Xps):
+        a.flags.writeable = False
+    return A, X, sinfo, Xps
+
+
 def _fit_pixels(samples, lights, *, scale, opts: FitOptions, full: float):
     """Every layer of ``samples`` (N, P, ch); ``lights`` (N, 3) or (P, N, 3).
 
@@ -496,18 +514,13 @@ def _fit_pixels(samples, lights, *, scale, opts: FitOptions, full: float):
             and raw.dtype.itemsize <= 2 and N >= max(min_valid, K) and P > 0):
         return _fit_pixels_numpy(_pixel_major(raw), lights, scale=scale, opts=opts, full=full)
     from pipeline import fastfit
-    from pipeline.solvers import pseudo_inverse
 
     if not fastfit.available():
         return _fit_pixels_numpy(_pixel_major(raw), lights, scale=scale, opts=opts, full=full)
-    basis = get_basis(opts.basis)
     dt = opts.float_dtype
     cond = opts.conditioning
-    A = design_matrix(lights, basis, dtype=dt)
-    X, sinfo = pseudo_inverse(A, solver=opts.solver, conditioning=cond, constant=basis.constant, dtype=dt)
     ps = opts.normals == "ps"
-    Xps = (pseudo_inverse(lights.astype(dt), solver=opts.solver, conditioning=cond, constant=None, dtype=dt)[0]
-           if ps else np.zeros((3, N)))
+    A, X, sinfo, Xps = _shared_inverses(lights.tobytes(), N, opts.basis, opts.solver, cond, np.dtype(dt).name, ps)
     lut = _srgb_lut(int(np.iinfo(raw.dtype).max) + 1, float(full), dt) if ps and opts.encoding == "srgb" else None
     if opts.thresholds is not None:
         glossy_all = opts.gloss_classes is None

@@ -135,7 +135,7 @@ def _scale_pass(client_future, inp: FitInput, near: dict | None, phases: Phases)
         n = len(inp.images)
         top, k = 0.0, 0
         while k < n and not client_future.done():
-            top = max(top, inp.images.max_mean(k))
+            top = max(top, inp.images.max_mean(k, compiled=False))  # numba is not loaded here
             k += 1
             phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
         futures = client_future.result().map(inp.images.max_mean, range(k, n), pure=False)

@@ -106,9 +106,10 @@ class CaptureStack:
         except (OSError, ValueError) as exc:
             raise CaptureError(Problem(path, f"cannot read the image ({exc}); replace or re-export it")) from None
 
-    def max_mean(self, i: int, band: int = 256) -> float:
+    def max_mean(self, i: int, band: int = 256, *, compiled: bool = True) -> float:
         """Largest mean-over-channels value of image ``i`` (:func:`max_luminance` of it), read
-        once, in bands of ``band`` rows (TIFFs: straight from the file's memory map or strips)."""
+        once, in bands of ``band`` rows (TIFFs: straight from the file's memory map or strips);
+        ``compiled=False``: summed by numpy, not numba (same value)."""
         path = self.files[i]
         c, h = self.shape[3], self.shape[1]
         try:
@@ -116,18 +117,19 @@ class CaptureStack:
                 strip = _tiff_strip(path)
                 if strip is not None:
                     return max((_with_rows(path, strip, range(r, min(r + band, h)),
-                                           lambda v: max_luminance(v[None, :, :, :c]))
+                                           lambda v: max_luminance(v[None, :, :, :c], compiled=compiled))
                                 for r in range(0, h, band)), default=0.0)
                 with _tiff_array(path) as arr:
                     if arr is not None:
-                        return max((max_luminance(_as_hwc(np.asarray(arr[r : r + band]), c)[None])
+                        return max((max_luminance(_as_hwc(np.asarray(arr[r : r + band]), c)[None], compiled=compiled)
                                     for r in range(0, h, band)), default=0.0)
             img = read_image(path, raw=self.raw)
         except ImageReadError as exc:
             raise CaptureError(Problem(path, f"{exc}; replace or re-export it")) from None
         except (OSError, ValueError) as exc:
             raise CaptureError(Problem(path, f"cannot read the image ({exc}); replace or re-export it")) from None
-        return max((max_luminance(img[None, r : r + band]) for r in range(0, h, band)), default=0.0)
+        return max((max_luminance(img[None, r : r + band], compiled=compiled) for r in range(0, h, band)),
+                   default=0.0)
 
     def __getitem__(self, key) -> np.ndarray:
         key = key if isinstance(key, tuple) else (key,)
@@ -255,7 +257,7 @@ def _tiff_region(path: str, rows: slice, cols: slice, channels: int) -> np.ndarr
 # luminance helpers shared with the fit's first pass
 
 
-def max_luminance(block: np.ndarray) -> float:
+def max_luminance(block: np.ndarray, *, compiled: bool = True) -> float:
     """Largest mean-over-channels value of a ``(light, row, col, channel)`` block.
 
     The same number :func:`pipeline.luminance.global_scale` gives (exactly, for 8/16-bit input).
@@ -264,7 +266,7 @@ def max_luminance(block: np.ndarray) -> float:
     """
     from pipeline.blockwise import _block_max
 
-    return float(_block_max(block, near=None, image_shape=block.shape[1:3])[0, 0])
+    return float(_block_max(block, near=None, image_shape=block.shape[1:3], compiled=compiled)[0, 0])
 
 
 # --------------------------------------------------------------------------------------------

@@ -212,3 +212,27 @@ def test_max_channel_sum_is_exact(dtype, channels):
     assert fastfit.max_channel_sum(a) == int(a.astype(np.int64).sum(axis=-1).max())
     assert fastfit.max_channel_sum(a[:, 2:7, 3:9]) == int(a[:, 2:7, 3:9].astype(np.int64).sum(axis=-1).max())
     assert fastfit.max_channel_sum(a[:0]) == 0
+
+
+def test_the_worker_preload_loads_every_kernel_version_a_fit_calls(tmp_path):
+    """numba compiles a version per argument type (dtype, layout, read-only or not). Whatever a
+    fit passes (16- and 8-bit samples, a small contiguous block or the strided bands of a large
+    one, the cached read-only tables, the read-only memory maps of the scale pass) must be one of
+    the versions ``workers.preload`` loads: else every worker loads or compiles another one in its
+    first task (the read-only sRGB table once did exactly that, unnoticed)."""
+    import tifffile
+
+    import workers.preload  # noqa: F401  (loads the versions)
+    from workers.ingest import _tiff_strip, _with_rows
+
+    before = (len(fastfit._kernel.signatures), len(fastfit._max_channel_sum.signatures))
+    lights = dome_lights(40, min_elev=12)
+    rng = np.random.default_rng(0)
+    big = rng.integers(1000, 60000, size=(40, 130, 130, 3), dtype=np.uint16)  # > one band: strided bands
+    for stack in (big, big[:, :9, :9], (big // 257).astype(np.uint8), big[:, :9, :9, :1]):
+        fit_block(stack, lights, scale=60000.0)
+    path = str(tmp_path / "a.tif")
+    tifffile.imwrite(path, big[0])
+    _with_rows(path, _tiff_strip(path), range(0, 20), lambda v: fastfit.max_channel_sum(v))  # read-only map
+    assert (len(fastfit._kernel.signatures), len(fastfit._max_channel_sum.signatures)) == before, \
+        [str(s[0]) for s in fastfit._kernel.signatures]
