@@ -320,8 +320,9 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
     _kernel(
         _readonly(raw, contiguous=False), float(scale), float(sat_level), float(shadow_floor), _readonly(X, f64),
         _readonly(A, f64), _readonly(lut, f64), _readonly(Xps, f64), _readonly(lights, f64), bool(do_ps),
-        float(gamma), float(gloss_detect), bool(glossy_all), thr, class_glossy, bool(use_classes), out["coefficients"], out["rgb"], out["g2"], out["g3"],
-        out["mean"], out["variance"], out["normals"], nfb, todo, ps_todo,
+        float(gamma), float(gloss_detect), bool(glossy_all), thr, class_glossy, bool(use_classes),
+        out["coefficients"], out["rgb"], out["g2"], out["g3"], out["mean"], out["variance"], out["normals"], nfb, todo,
+        ps_todo,
     )
     out["normal_fallback"] = nfb
     out["todo"] = todo
