@@ -45,8 +45,10 @@ def _jit(fn):
 
 #: pixels fitted together: every light's samples of a tile are a short contiguous run, and each
 #: step over the lights is a loop over the tile's pixels that the compiler vectorises (SIMD).
-#: 64 pixels x 48 lights x 8 bytes: the tile's luminances stay in L1.
-TILE = 64
+#: 128 pixels x 48 lights x 8 bytes = 48 kB per (light, pixel) array, in L2. Speed against 64 on
+#: one 512^2 x 48 block (median of 15 alternating pairs' ratios): 16 pixels 0.86x, 32 0.94x,
+#: 128 1.03x, 256 1.05x, 512 0.97x; 128 and 256 are within the noise, 128 keeps the arrays smaller.
+TILE = 128
 
 
 @_jit
@@ -71,6 +73,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
     mu = np.empty(T)
     sv = np.empty(T)
     inv_ch = 1.0 / ch
+    to_l = inv_ch / scale  # one product per sample, not a division
     has_lut = lut.shape[0] > 0
     for p0 in range(0, P, T):
         n = min(T, P - p0)
@@ -87,12 +90,12 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
                     v0 = float(raw[i, p0 + t, 0])
                     v1 = float(raw[i, p0 + t, 1])
                     v2 = float(raw[i, p0 + t, 2])
-                    lum[t] = (v0 + v1 + v2) * inv_ch / scale
+                    lum[t] = (v0 + v1 + v2) * to_l
                     top[t] = max(max(v0, v1), v2)
             else:
                 for t in range(n):
                     v0 = float(raw[i, p0 + t, 0])
-                    lum[t] = v0 * inv_ch / scale
+                    lum[t] = v0 * to_l
                     top[t] = v0
             for t in range(n):
                 li = lum[t]
