@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 DEMO_OUT ?= demo-output
 
-.PHONY: demo test install services clean
+.PHONY: demo test install bytecode services clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -16,9 +16,15 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install --quiet -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
-install: $(STAMP)
+install: $(STAMP) bytecode
 
-demo: $(STAMP)
+# tessera's own modules byte-compiled, as pip does for a regular install (an editable install does
+# not, and with PYTHONDONTWRITEBYTECODE every process compiles them again: ~0.2 s for each `tessera`
+# command and for the server its local workers fork from). Quick when nothing changed.
+bytecode: $(STAMP)
+	$(PY) -m compileall -q pipeline workers api stitching >/dev/null
+
+demo: $(STAMP) bytecode
 	$(VENV)/bin/tessera demo --out $(DEMO_OUT)
 ifdef SERVE
 	$(VENV)/bin/tessera serve --demo --data-dir $(DEMO_OUT)/service
@@ -28,7 +34,7 @@ services:
 	bash deploy/setup-browser.sh
 	bash deploy/setup-postgres.sh
 
-test: $(STAMP) services
+test: $(STAMP) bytecode services
 	TESSERA_TEST_ARTIFACTS=$(CURDIR)/test-artifacts $(PY) -m pytest -q -p no:cacheprovider
 
 clean:
