@@ -542,13 +542,8 @@ def _fit_pixels(samples, lights, *, scale, opts: FitOptions, full: float):
     elif np.any(ps_todo):  # every sample valid, some in attached shadow: the numpy path's normals
         idx = np.flatnonzero(ps_todo)
         sub = _pixel_major(raw, idx)
-        if opts.encoding == "srgb":
-            lin = _linear_mean(sub, full, dt)
-        else:
-            lin, _, _ = _channel_stats(sub, dt)
-            lin /= dt(scale)
-        nrm, _, nfb[idx] = ps_normals(lin, lights.astype(dt), solver=opts.solver, conditioning=cond, lts=opts.lts,
-                                      dtype=dt)
+        L = _channel_stats(sub, dt)[0] / dt(scale)
+        nrm, nfb[idx] = _ps_fit(sub, L, lights, None, opts=opts, full=full, dt=dt)
         layers["normals"][:, idx] = nrm.T
     flags = np.zeros(P, dtype=np.uint16)
     if sinfo["rank_deficient"]:
@@ -563,6 +558,16 @@ def _fit_pixels(samples, lights, *, scale, opts: FitOptions, full: float):
             layers[k][..., idx] = v
         flags[idx] = rest_flags
     return layers, flags
+
+
+def _ps_fit(raw, L, lights, valid, *, opts: FitOptions, full: float, dt):
+    """Photometric-stereo normals and fallbacks of pixel-major samples ``raw`` (P, N, ch) with
+    luminances ``L`` (P, N): fitted to the mean of the sRGB-decoded channels for sRGB input, to
+    ``L`` for linear input; ``valid`` (P, N) or None (every sample)."""
+    lin = _linear_mean(raw, full, dt) if opts.encoding == "srgb" else L
+    nrm, _, nfb = ps_normals(lin, lights.astype(dt), valid=valid, solver=opts.solver, conditioning=opts.conditioning,
+                             lts=opts.lts, dtype=dt)
+    return nrm, nfb
 
 
 def _fit_pixels_numpy(raw, lights, *, scale, opts: FitOptions, full: float):
@@ -635,13 +640,8 @@ def _fit_pixels_numpy(raw, lights, *, scale, opts: FitOptions, full: float):
 
     # normals
     if opts.normals == "ps":
-        if opts.encoding == "srgb":
-            lin = _linear_mean(raw, full, dt)
-        else:
-            lin = L
         # a black sample (L = 0) is in attached or cast shadow: no Lambertian information
-        nrm, _, nfb = ps_normals(lin, Lpp.astype(dt), valid=valid & (L > 0), solver=opts.solver, conditioning=cond,
-                                 lts=opts.lts, dtype=dt)
+        nrm, nfb = _ps_fit(raw, L, Lpp, valid & (L > 0), opts=opts, full=full, dt=dt)
     else:
         nrm, nfb = ptm_normals(coef)
     setbit(nfb, "normal_fallback")
