@@ -42,7 +42,11 @@ WORKER_ENVIRON = {_PRE_SPAWN + "MALLOC_TRIM_THRESHOLD_": None,
 #: ``workers.cli`` too: multiprocessing makes every child import the parent's main module (the
 #: ``tessera`` script, which imports ``workers.cli``, 0.45 s alone), and it is then imported once.
 #: (End to end at 1024^2 the difference is below this machine's noise: 7.5-8.5 s either way.)
-FORKSERVER_PRELOAD = ["distributed", "numpy", "dask.array", "zarr", "workers.preload", "workers.cli"]
+#: ``workers.fastexit`` last: the server then ends without the teardown of all these modules
+#: (0.4-0.5 s) once the process that started it has ended; until it has, whoever reads that
+#: process's stdout or stderr to their end waits, since the server holds them too.
+FORKSERVER_PRELOAD = ["distributed", "numpy", "dask.array", "zarr", "workers.preload", "workers.cli",
+                      "workers.fastexit"]
 
 
 def _use_forkserver() -> None:

@@ -369,11 +369,11 @@ def test_bad_input_is_refused_cleanly(case, inputs, tmp_path, monkeypatch, run_c
 
 
 def _tessera() -> list[str]:
-    """The installed console script (``tessera = workers.cli:main`` in pyproject.toml)."""
+    """The installed console script (``tessera = workers.cli:run`` in pyproject.toml)."""
     script = Path(sys.executable).with_name("tessera")
     if script.exists():
         return [str(script)]
-    return [sys.executable, "-c", "import sys; from workers.cli import main; sys.exit(main())"]
+    return [sys.executable, "-m", "workers.cli"]
 
 
 def _run(args, cwd: Path) -> subprocess.CompletedProcess:

@@ -125,6 +125,16 @@ def refuse_destructive_overwrite(args: list[str]) -> None:
                                      "choose another --out")
 
 
+def run() -> None:
+    """The ``tessera`` console script: :func:`main`, then the process ends with its exit code by
+    :func:`workers.fastexit.leave` (threads joined, ``atexit`` callbacks run, output flushed; not
+    the interpreter's teardown of every module, 0.4-0.5 s with the fit's libraries loaded)."""
+    code = main()
+    from workers.fastexit import leave
+
+    leave(code)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     args = sys.argv[1:] if argv is None else list(argv)

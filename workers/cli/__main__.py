@@ -1,7 +1,5 @@
 """``python -m workers.cli ...``: the same as the ``tessera`` console script."""
 
-import sys
+from workers.cli import run
 
-from workers.cli import main
-
-sys.exit(main())
+run()
