@@ -75,7 +75,7 @@ def _use_forkserver() -> None:
     start_forkserver()
 
 
-def start_forkserver() -> None:
+def start_forkserver(*, fork: bool = False) -> str | None:
     """Start the server the local workers will be forked from, now and without waiting for it: its
     imports (:data:`FORKSERVER_PRELOAD`, about 1.5 s) then overlap the caller's own imports.
 
@@ -84,24 +84,116 @@ def start_forkserver() -> None:
     moment of the spawn (as the nanny itself does from its event loop's thread), best while this
     process has one thread (a command's first step). A no-op once the server runs, and where there
     is no forkserver.
+
+    ``fork=True`` (``tessera fit``'s first step): the server is a fork of this process, which has
+    then started python and imported numpy and the command line already (0.6-1.0 s of CPU a new
+    interpreter would spend again, while on two cores this process is busy starting the cluster);
+    see :func:`_fork_forkserver`. It falls back to a new interpreter where a fork is not safe.
+
+    Returns how the server was started: ``"forked"``, ``"spawned"``, or ``None`` (running already,
+    or no forkserver here).
     """
     import multiprocessing
 
     if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover - not POSIX
-        return
+        return None
     from multiprocessing import forkserver
 
     multiprocessing.get_context("forkserver").set_forkserver_preload(FORKSERVER_PRELOAD)
     if getattr(forkserver._forkserver, "_forkserver_pid", None) is not None:
         forkserver.ensure_running()  # up already (restarted if it died)
-        return
+        return None
     spawn_env = {k[len(_PRE_SPAWN):]: v for k, v in WORKER_ENVIRON.items() if k.startswith(_PRE_SPAWN)}
+    if fork and _fork_forkserver(forkserver._forkserver, spawn_env):
+        return "forked"
     saved = {k: os.environ.get(k) for k in spawn_env}
     try:
         _set_environ(spawn_env)  # None: unset (glibc's defaults for MALLOC_TRIM_THRESHOLD_)
         forkserver.ensure_running()  # spawns the server with this environment and returns
     finally:
         _set_environ(saved)
+    return "spawned"
+
+
+def _fork_forkserver(server, environ: dict) -> bool:
+    """Start multiprocessing's forkserver ``server`` as a fork of this process: what
+    ``ForkServer.ensure_running`` does, with ``os.fork()`` in place of a new interpreter.
+
+    Safe only while this process has one thread, so it is done only then: one python thread, and
+    neither numba (its thread pools) nor zarr (its event loop's thread) loaded yet; numpy's
+    OpenBLAS stops its threads around a fork itself. Otherwise, or if this python's forkserver
+    lacks what is used here, it returns False and the caller spawns the server as usual. A server
+    that dies is restarted by ``ensure_running``, as a new interpreter.
+
+    The child becomes the server: it takes the workers' environment and one BLAS thread (the
+    environment alone does not reach a BLAS loaded already), imports :data:`FORKSERVER_PRELOAD`
+    (what this process has imported is there already) and serves until every process holding the
+    server's pipe has ended. It then ends by ``os._exit``: none of this process's ``atexit``
+    callbacks (its temporary folders...) may run there.
+    """
+    import socket
+    import threading
+    import sys
+    from multiprocessing import connection, forkserver, resource_tracker, util
+
+    if (threading.active_count() != 1 or "numba" in sys.modules or "zarr" in sys.modules
+            or not all(hasattr(server, a) for a in ("_lock", "_forkserver_address", "_forkserver_alive_fd",
+                                                     "_forkserver_pid", "_preload_modules"))):
+        return False
+    with server._lock:
+        resource_tracker.ensure_running()  # as ensure_running does: the workers share its tracker
+        with socket.socket(socket.AF_UNIX) as listener:
+            address = connection.arbitrary_address("AF_UNIX")
+            listener.bind(address)
+            if not util.is_abstract_socket_namespace(address):
+                os.chmod(address, 0o600)
+            listener.listen()
+            alive_r, alive_w = os.pipe()
+            preload = list(server._preload_modules)
+            pid = os.fork()
+            if pid == 0:  # the server
+                code = 1
+                try:
+                    os.close(alive_w)
+                    _as_a_new_interpreter(environ)
+                    forkserver.main(listener.fileno(), alive_r, preload)
+                except SystemExit:  # every process holding the pipe has ended
+                    code = 0
+                except BaseException:  # pragma: no cover - the server failed
+                    import traceback
+
+                    traceback.print_exc()
+                finally:
+                    for stream in (sys.stdout, sys.stderr):
+                        try:
+                            stream.flush()
+                        except (OSError, ValueError):
+                            pass
+                    os._exit(code)
+            os.close(alive_r)
+        server._forkserver_address = address
+        server._forkserver_alive_fd = alive_w
+        server._forkserver_pid = pid
+    logger.debug("forked the local workers' server (pid %d)", pid)
+    return True
+
+
+def _as_a_new_interpreter(environ: dict) -> None:
+    """In the forked server: what its workers would find in a new interpreter, not this command's
+    settings (its log handler, which would print every worker's INFO lines; its one-line
+    warnings), and the workers' environment and BLAS threads."""
+    import logging
+    import warnings
+
+    from threadpoolctl import threadpool_limits
+
+    root = logging.getLogger()
+    for handler in list(root.handlers):
+        root.removeHandler(handler)
+    root.setLevel(logging.WARNING)
+    warnings.showwarning = getattr(warnings, "_showwarning_orig", warnings.showwarning)
+    _set_environ(environ)
+    threadpool_limits(1)
 
 
 def _set_environ(values: dict) -> None:

@@ -63,7 +63,7 @@ def register(app: typer.Typer) -> None:
         if scheduler is None:  # the local workers' server imports while this process does
             from workers.cluster import start_forkserver
 
-            start_forkserver()
+            start_forkserver(fork=True)  # a fork of this process, which has python and numpy started
         from pipeline.fit import FitOptions
         from pipeline.io.capture import open_capture  # noqa: F401  (import errors surface early)
         from pipeline.io.result import open_result
