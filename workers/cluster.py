@@ -132,8 +132,8 @@ def _fork_forkserver(server, environ: dict) -> bool:
     callbacks (its temporary folders...) may run there.
     """
     import socket
-    import threading
     import sys
+    import threading
     from multiprocessing import connection, forkserver, resource_tracker, util
 
     if (threading.active_count() != 1 or "numba" in sys.modules or "zarr" in sys.modules
@@ -164,11 +164,9 @@ def _fork_forkserver(server, environ: dict) -> bool:
 
                     traceback.print_exc()
                 finally:
-                    for stream in (sys.stdout, sys.stderr):
-                        try:
-                            stream.flush()
-                        except (OSError, ValueError):
-                            pass
+                    from workers.fastexit import flush_stdio
+
+                    flush_stdio()
                     os._exit(code)
             os.close(alive_r)
         server._forkserver_address = address

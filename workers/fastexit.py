@@ -25,7 +25,7 @@ import os
 import sys
 import threading
 
-__all__ = ["leave", "forkserver_armed"]
+__all__ = ["leave", "flush_stdio", "forkserver_armed"]
 
 #: pid of the forkserver process this module armed (None elsewhere); see :func:`_arm_in_forkserver`
 _ARMED_PID: int | None = None
@@ -38,11 +38,12 @@ def leave(code: int = 0) -> None:
     if shutdown is not None and threading.current_thread() is threading.main_thread():
         shutdown()
     atexit._run_exitfuncs()
-    _flush()
+    flush_stdio()
     os._exit(code)
 
 
-def _flush() -> None:
+def flush_stdio() -> None:
+    """Flush stdout and stderr, as the interpreter would at its end (a closed pipe is no error)."""
     for stream in (sys.stdout, sys.stderr):
         try:
             if stream is not None:
@@ -71,7 +72,7 @@ def _arm_in_forkserver() -> None:
             return
         atexit.unregister(_leave_forkserver)
         atexit._run_exitfuncs()
-        _flush()
+        flush_stdio()
         os._exit(0)
 
     atexit.register(_leave_forkserver)

@@ -33,7 +33,6 @@ import logging
 import os
 import shutil
 import time
-import zlib
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -45,6 +44,7 @@ import zarr
 
 from pipeline import blockwise
 from pipeline.errors import FitError, ParameterError
+from pipeline.io.checksum import crc32
 from workers.progress import Phases, ProgressCallback
 
 logger = logging.getLogger(__name__)
@@ -152,7 +152,7 @@ def _scale_pass(client_future, inp: FitInput, near: dict | None, phases: Phases)
 
 
 def _crc(a: np.ndarray) -> int:
-    return int(zlib.crc32(np.ascontiguousarray(a)))
+    return crc32(a)
 
 
 def _write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, ij: tuple[int, int],
@@ -166,7 +166,9 @@ def _write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, 
     for name, value in layers.items():
         if name not in group:
             continue
-        arr = group[name]
+        # every chunk is written: zarr's default first scans a chunk for "all fill value" to skip
+        # storing it (one more pass over the block: its write 67 -> 45 ms, median of 16 blocks)
+        arr = group[name].with_config({"write_empty_chunks": True})
         value = np.asarray(value, dtype=arr.dtype)
         if value.ndim == 3:
             arr[:, rows, cols] = value

@@ -31,7 +31,6 @@ import mmap
 import os
 import shutil
 import time
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +40,7 @@ import zarr
 
 from pipeline.errors import CaptureError, FormatError, ParameterError, Problem
 from pipeline.io.capture import CaptureSet, open_capture
+from pipeline.io.checksum import crc32
 from pipeline.io.images import TIFF_SUFFIXES, ImageReadError, read_image
 from workers.progress import ProgressCallback
 
@@ -424,7 +424,7 @@ def ingest(
                            compressors=codecs, dimension_names=("light", "y", "x", "channel"), **kwargs)
         group.attrs["tessera_ingest"] = {**identity, "bands": {}, "complete": False}
         done = {}
-    arr = group["stack"]
+    arr = group["stack"].with_config({"write_empty_chunks": True})  # no scan for all-fill chunks first
     reader = CaptureStack(cs)
     record = dict(done)
     if done:
@@ -443,7 +443,7 @@ def ingest(
         for i in range(n):  # one image at a time, only the rows of this band
             band[i] = reader.read_region(i, slice(y0, y1), slice(0, w))
         arr[:, y0:y1] = band
-        record[str(b)] = {"crc32": zlib.crc32(band), "max_m": max_luminance(band)}
+        record[str(b)] = {"crc32": crc32(band), "max_m": max_luminance(band)}
         del band
         meta = dict(group.attrs["tessera_ingest"])
         meta["bands"] = record
@@ -491,7 +491,7 @@ def _open_partial(partial: Path, identity: dict, *, verify: bool):
             except Exception as exc:
                 logger.warning("band %d of %s cannot be read back (%s); rewriting it", b, partial, exc)
                 continue
-            if zlib.crc32(np.ascontiguousarray(data)) != rec["crc32"]:
+            if crc32(data) != rec["crc32"]:
                 logger.warning("band %d of %s does not match its record; rewriting it", b, partial)
                 continue
         verified[key] = rec
