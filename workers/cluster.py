@@ -31,11 +31,16 @@ __all__ = ["get_client", "client_for", "client_started", "default_workers", "sta
 #: One BLAS / OpenMP thread per worker process (distributed's defaults too, stated here because
 #: :func:`start_forkserver` applies them to the server the workers are forked from: a worker with
 #: a BLAS thread pool of its own on a machine already given one worker per core ran 2-3x slower).
+#: No statistical profiler in the workers: it samples every thread's stack every 10 ms for the
+#: dashboard's profile page, which a local cluster here has no server for (the task stream, from
+#: which a fit's profile comes, is the scheduler's). 2048^2 fit: 0.965x the time without it
+#: (median of 10 alternating pairs).
 _PRE_SPAWN = "distributed.nanny.pre-spawn-environ."
 WORKER_ENVIRON = {_PRE_SPAWN + "MALLOC_TRIM_THRESHOLD_": None,
                   _PRE_SPAWN + "OMP_NUM_THREADS": 1, _PRE_SPAWN + "MKL_NUM_THREADS": 1,
                   _PRE_SPAWN + "OPENBLAS_NUM_THREADS": 1,
-                  "distributed.worker.preload": ["workers.preload"]}
+                  "distributed.worker.preload": ["workers.preload"],
+                  "distributed.worker.profile.enabled": False}
 
 
 #: what the server the local workers are forked from imports once (see :func:`_use_forkserver`).

@@ -111,6 +111,14 @@ def _worker_state():
     return os.environ.get("MALLOC_TRIM_THRESHOLD_"), "pipeline.fastfit" in sys.modules, os.environ.get("OPENBLAS_NUM_THREADS")
 
 
+def _worker_profiles(dask_worker):
+    """Whether this worker runs distributed's statistical profiler (its periodic callbacks)."""
+    import dask
+
+    return dask.config.get("distributed.worker.profile.enabled"), sorted(
+        name for name in dask_worker.periodic_callbacks if "profile" in name)
+
+
 def test_local_workers_keep_glibc_malloc_defaults_and_preload_the_fit(monkeypatch):
     """distributed's MALLOC_TRIM_THRESHOLD_=65536 slows the fit kernel ~1.9x (BENCHMARKS.md,
     scale): the local cluster unsets it and preloads the fit, as deploy/dask.yaml does for a
@@ -122,7 +130,9 @@ def test_local_workers_keep_glibc_malloc_defaults_and_preload_the_fit(monkeypatc
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
     with client_for(None, n_workers=1, memory_limit="1GiB") as client:
         (state,) = client.run(_worker_state).values()
+        (profiles,) = client.run(_worker_profiles).values()
     assert state == (None, True, "1")
+    assert profiles == (False, [])  # no stack sampling every 10 ms in the local workers (0.965x the time)
     cfg = yaml.safe_load(open(os.path.join(os.path.dirname(__file__), "..", "..", "deploy", "dask.yaml")))
     d = cfg["distributed"]
     assert d["nanny"]["pre-spawn-environ"] == {"MALLOC_TRIM_THRESHOLD_": None}  # the rest: distributed's defaults
