@@ -124,11 +124,13 @@ def _fork_forkserver(server, environ: dict) -> bool:
     """Start multiprocessing's forkserver ``server`` as a fork of this process: what
     ``ForkServer.ensure_running`` does, with ``os.fork()`` in place of a new interpreter.
 
-    Safe only while this process has one thread, so it is done only then: one python thread, and
-    neither numba (its thread pools) nor zarr (its event loop's thread) loaded yet; numpy's
-    OpenBLAS stops its threads around a fork itself. Otherwise, or if this python's forkserver
-    lacks what is used here, it returns False and the caller spawns the server as usual. A server
-    that dies is restarted by ``ensure_running``, as a new interpreter.
+    Done on Linux only (macOS's system libraries, which numpy may use, do not survive a fork, and
+    python spawns there by default for that reason), and only while this process has one thread:
+    one python thread, and neither numba (its thread pools) nor zarr (its event loop's thread)
+    loaded yet; numpy's and scipy's OpenBLAS stop their threads around a fork themselves.
+    Otherwise, or if this python's forkserver lacks what is used here, it returns False and the
+    caller spawns the server as usual. A server that dies is restarted by ``ensure_running``, as a
+    new interpreter.
 
     The child becomes the server: it takes the workers' environment and one BLAS thread (the
     environment alone does not reach a BLAS loaded already), imports :data:`FORKSERVER_PRELOAD`
@@ -141,7 +143,8 @@ def _fork_forkserver(server, environ: dict) -> bool:
     import threading
     from multiprocessing import connection, forkserver, resource_tracker, util
 
-    if (threading.active_count() != 1 or "numba" in sys.modules or "zarr" in sys.modules
+    if (not sys.platform.startswith("linux")  # macOS: a fork after its system libraries is unsafe
+            or threading.active_count() != 1 or "numba" in sys.modules or "zarr" in sys.modules
             or not all(hasattr(server, a) for a in ("_lock", "_forkserver_address", "_forkserver_alive_fd",
                                                      "_forkserver_pid", "_preload_modules"))):
         return False
