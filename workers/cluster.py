@@ -91,9 +91,10 @@ def start_forkserver(*, fork: bool = False) -> str | None:
     is no forkserver.
 
     ``fork=True`` (``tessera fit``'s first step): the server is a fork of this process, which has
-    then started python and imported numpy and the command line already (0.6-1.0 s of CPU a new
-    interpreter would spend again, while on two cores this process is busy starting the cluster);
-    see :func:`_fork_forkserver`. It falls back to a new interpreter where a fork is not safe.
+    then started python and imported numpy and the command line already; a new interpreter would
+    do that again while, on two cores, this process is busy starting the cluster (the server's CPU
+    2.23 -> 1.81 s, its workers up 0.45 s earlier, in one measured run); see
+    :func:`_fork_forkserver`. It falls back to a new interpreter where a fork is not safe.
 
     Returns how the server was started: ``"forked"``, ``"spawned"``, or ``None`` (running already,
     or no forkserver here).

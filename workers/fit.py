@@ -151,10 +151,6 @@ def _scale_pass(client_future, inp: FitInput, near: dict | None, phases: Phases)
 # the per-block writer (runs on the workers)
 
 
-def _crc(a: np.ndarray) -> int:
-    return crc32(a)
-
-
 def _write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, ij: tuple[int, int],
                  region: tuple[slice, slice]) -> dict:
     """Write one fitted block into every layer, then its marker; return its histogram and counts."""
@@ -174,7 +170,7 @@ def _write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, 
             arr[:, rows, cols] = value
         else:
             arr[rows, cols] = value
-        crcs[name] = _crc(value)
+        crcs[name] = crc32(value)
     hist = blockwise.mean_histogram(layers["mean"])
     flags = np.asarray(layers["flags"]).astype(np.uint16)
     from pipeline.fit import FLAG_BITS
@@ -196,7 +192,7 @@ def _verify_block(group: zarr.Group, record: dict, region: tuple[slice, slice]) 
     for name, crc in record.get("crc32", {}).items():
         arr = group[name]
         data = arr[:, rows, cols] if arr.ndim == 3 else arr[rows, cols]
-        if _crc(data) != crc:
+        if crc32(data) != crc:
             return False
     return True
 
