@@ -441,7 +441,7 @@ def ingest(
         y0, y1 = b * chunk, min(h, (b + 1) * chunk)
         band = np.empty((n, y1 - y0, w, c), dtype=dtype)
         for i in range(n):  # one image at a time, only the rows of this band
-            band[i] = reader.read_region(i, slice(y0, y1), slice(0, w))
+            reader.read_region(i, slice(y0, y1), slice(0, w), out=band[i])  # decoded into the band
         arr[:, y0:y1] = band
         record[str(b)] = {"crc32": crc32(band), "max_m": max_luminance(band)}
         del band
