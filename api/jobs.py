@@ -1,8 +1,9 @@
 """Jobs run on dask distributed, never in a request; their state lives in the database.
 
 The request only writes a ``queued`` row. A :class:`JobRunner` (one per service process) claims
-queued rows and submits :func:`execute_job` to the cluster: a ``LocalCluster`` the service starts,
-or an existing scheduler (``TESSERA_SCHEDULER``). The task calls
+queued rows and submits :func:`execute_job` to the cluster of :func:`workers.cluster.get_client`:
+a ``LocalCluster`` the service starts, an existing scheduler (``TESSERA_CLUSTER=tcp://...``), or a
+SLURM / Kubernetes cluster (``TESSERA_CLUSTER=slurm|kubernetes`` + ``TESSERA_CLUSTER_CONFIG``). The task calls
 ``workers.campaign.run_campaign(campaign_dir, out, options=params, scheduler=address,
 progress=progress)`` and writes progress, step, heartbeat, logs and the final state straight into
 the database, guarded by the attempt's ``owner`` token, so that
@@ -349,21 +350,15 @@ class JobRunner:
         self._thread.start()
 
     def _connect(self) -> None:
-        from distributed import Client, LocalCluster
+        from workers.backends import load_cluster_config, resolve_cluster
+        from workers.cluster import get_client
 
-        if self.settings.scheduler:
-            self.client = Client(self.settings.scheduler, timeout="20s", set_as_default=False)
-            self.address = self.settings.scheduler
-        else:
-            from workers.cluster import default_workers
-
-            n = self.settings.cluster_workers or default_workers()
-            processes = self.settings.cluster_processes
-            self.cluster = LocalCluster(  # scheduler (tcp with processes, inproc without) and HTTP on loopback
-                n_workers=n, threads_per_worker=1, processes=processes, dashboard_address="127.0.0.1:0",
-                silence_logs=logging.ERROR, **({"host": "127.0.0.1"} if processes else {}))
-            self.client = Client(self.cluster, set_as_default=False)
-            self.address = self.cluster.scheduler_address
+        spec = resolve_cluster(self.settings.cluster, self.settings.scheduler)
+        self.client = get_client(spec, n_workers=self.settings.cluster_workers,
+                                 processes=self.settings.cluster_processes, timeout="20s",
+                                 config=load_cluster_config(self.settings.cluster_config), set_as_default=False)
+        self.cluster = self.client.cluster  # None on an existing scheduler: not ours to close
+        self.address = self.client.scheduler.address
         logger.info("job runner %s on dask %s", self.id, self.address)
 
     def _loop(self) -> None:

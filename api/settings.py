@@ -39,6 +39,11 @@ class Settings(BaseSettings):
     scheduler: str | None = Field(
         None, description="dask scheduler address; default: the service starts a LocalCluster."
     )
+    cluster: str | None = Field(
+        None, description="Where jobs run (workers.cluster.get_client): local (default), a scheduler address, "
+                          "slurm or kubernetes; `scheduler` is the older spelling of an address.")
+    cluster_config: Path | None = Field(
+        None, description="YAML file with the slurm:/kubernetes: cluster parameters (deploy/cluster.yaml).")
     cluster_workers: int | None = Field(None, ge=1, description="LocalCluster workers (default: cores).")
     cluster_processes: bool = Field(True, description="LocalCluster with worker processes (False: threads).")
     admin_key: SecretStr | None = Field(

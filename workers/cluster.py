@@ -227,14 +227,20 @@ def get_client(
     threads_per_worker: int = 1,
     memory_limit: str | int | None = None,
     timeout: str = "10s",
+    processes: bool = True,
+    config: dict | None = None,
+    set_as_default: bool = True,
 ):
-    """Connect to a dask scheduler, or start a local cluster.
+    """Connect to a dask scheduler, or start a cluster: the one place tessera makes a dask client
+    (the command line's ``--cluster`` / ``--scheduler`` and the service's job runner alike).
 
     Parameters
     ----------
     scheduler : str or None
-        Address of a running dask distributed scheduler (``tcp://host:8786``). ``None`` starts a
-        :class:`distributed.LocalCluster` of worker *processes* on this machine.
+        ``None`` or ``"local"`` starts a :class:`distributed.LocalCluster` of worker *processes*
+        on this machine; the address of a running dask scheduler (``tcp://host:8786``) connects
+        to it; ``"slurm"`` or ``"kubernetes"`` starts that cluster (:mod:`workers.backends`) with
+        its section of ``config``.
     n_workers : int, optional
         Worker processes of the local cluster; default one per core (:func:`default_workers`).
         Ignored with a scheduler address.
@@ -245,6 +251,12 @@ def get_client(
         between the workers.
     timeout : str
         How long to try to reach ``scheduler``.
+    processes : bool
+        Local cluster of worker processes (default) or of threads in this process.
+    config : mapping, optional
+        The cluster configuration file's contents (:func:`workers.backends.load_cluster_config`).
+    set_as_default : bool
+        Make the client dask's default (a service running other work beside it says False).
 
     Returns
     -------
@@ -255,14 +267,23 @@ def get_client(
     Raises
     ------
     ParameterError
-        The scheduler address cannot be reached.
+        The scheduler address cannot be reached, the cluster cannot start, or a bad ``scheduler``.
     """
     from distributed import Client, LocalCluster
 
+    from workers.backends import BACKENDS, CLUSTER_CHOICES, is_address, start_cluster
+
     _quiet_distributed()
+    if scheduler == "local":
+        scheduler = None
+    if scheduler in BACKENDS:
+        cluster = start_cluster(scheduler, config or {})
+        return Client(cluster, set_as_default=set_as_default)
+    if scheduler and not is_address(scheduler):
+        raise ParameterError(f"--cluster {scheduler!r}: not one of {CLUSTER_CHOICES}")
     if scheduler:
         try:
-            client = Client(scheduler, timeout=timeout)
+            client = Client(scheduler, timeout=timeout, set_as_default=set_as_default)
         except (OSError, TimeoutError) as exc:
             raise ParameterError(
                 f"--scheduler {scheduler}: cannot reach a dask scheduler there ({exc}); "
@@ -278,17 +299,19 @@ def get_client(
         memory_limit = int(psutil.virtual_memory().total * 0.8 / n)
     import dask
 
-    _use_forkserver()
-    with dask.config.set(WORKER_ENVIRON):
+    if processes:
+        _use_forkserver()
+    with dask.config.set(WORKER_ENVIRON if processes else {}):
         cluster = LocalCluster(
             n_workers=n,
             threads_per_worker=threads_per_worker,
-            processes=True,
+            processes=processes,
             memory_limit=memory_limit,
-            dashboard_address=":0",
+            dashboard_address="127.0.0.1:0",
             silence_logs=logging.ERROR if logging.getLogger().getEffectiveLevel() > logging.DEBUG else False,
+            **({"host": "127.0.0.1"} if processes else {}),  # scheduler on loopback (inproc without)
         )
-    client = Client(cluster)
+    client = Client(cluster, set_as_default=set_as_default)
     logger.info("started a local dask cluster: %d worker processes x %d threads", n, threads_per_worker)
     return client
 
@@ -337,8 +360,8 @@ def client_for(scheduler: str | None = None, **kwargs) -> Iterator:
 
 
 def _close(client, scheduler: str | None) -> None:
-    """Close a client, and the local cluster it started (never an existing scheduler)."""
-    cluster = client.cluster if not scheduler else None
+    """Close a client, and the cluster it started (never an existing scheduler)."""
+    cluster = client.cluster  # None for a client of an existing scheduler
     client.close()
     if cluster is not None:
         cluster.close()

@@ -56,10 +56,17 @@ def register(app: typer.Typer) -> None:
         normals: str = typer.Option("ps", "--normals", help="ps (photometric stereo) or ptm (PTM maximum)."),
         dtype: str = typer.Option("float64", "--dtype", help="Working precision: float32 or float64."),
         scheduler: str = typer.Option(None, "--scheduler", help="Address of a dask scheduler (default: a local cluster)."),
+        cluster: str = typer.Option(None, "--cluster", envvar="TESSERA_CLUSTER",
+                                    help="local (default), a scheduler address, slurm or kubernetes."),
+        cluster_config: Path = typer.Option(None, "--cluster-config", envvar="TESSERA_CLUSTER_CONFIG",
+                                            help="YAML with the slurm:/kubernetes: parameters (deploy/cluster.yaml)."),
         chunk: int = typer.Option(512, "--chunk", help="Spatial block and result chunk size (pixels)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Fit PTM + gloss layers block by block on dask; prints the condition report."""
+        from workers.backends import resolve_cluster, scheduler_for
+
+        scheduler = resolve_cluster(cluster, scheduler)
         if scheduler is None:  # the local workers' server imports while this process does
             from workers.cluster import start_forkserver
 
@@ -75,7 +82,7 @@ def register(app: typer.Typer) -> None:
             classes = len(cuts) + 1 if cuts else 3
         options = FitOptions(basis=basis, solver=solver, gamma=gamma, n_classes=classes,
                              thresholds=cuts, normals=normals, dtype=dtype)
-        with terminal_progress("fit") as progress:
+        with scheduler_for(scheduler, cluster_config) as scheduler, terminal_progress("fit") as progress:
             path = run_fit(capture, out, options=options, scheduler=scheduler, progress=progress, chunk=chunk,
                            overwrite=overwrite)
         typer.echo(f"wrote {path}")

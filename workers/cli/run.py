@@ -19,10 +19,15 @@ def register(app: typer.Typer) -> None:
         chunk: int = typer.Option(512, "--chunk", help="Output chunk and IIIF tile size (pixels)."),
         no_lights: bool = typer.Option(False, "--no-lights", help="Keep each tile's .lp; do not calibrate from spheres."),
         scheduler: str = typer.Option(None, "--scheduler", help="Address of a dask scheduler (default: local)."),
+        cluster: str = typer.Option(None, "--cluster", envvar="TESSERA_CLUSTER",
+                                    help="local (default), a scheduler address, slurm or kubernetes."),
+        cluster_config: Path = typer.Option(None, "--cluster-config", envvar="TESSERA_CLUSTER_CONFIG",
+                                            help="YAML with the slurm:/kubernetes: parameters (deploy/cluster.yaml)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Process a campaign end to end and print where the result and its layout picture are."""
         from pipeline.fit import FitOptions
+        from workers.backends import resolve_cluster, scheduler_for
         from workers.campaign import CampaignOptions, StitchOptions, run_campaign
         from workers.cli.stitch import summary
         from workers.progress import terminal_progress
@@ -30,6 +35,7 @@ def register(app: typer.Typer) -> None:
         options = CampaignOptions(fit=FitOptions(basis=basis, solver=solver),
                                   stitch=StitchOptions(chunk=chunk, overwrite=overwrite),
                                   calibrate_lights=not no_lights)
-        with terminal_progress("run") as progress:
+        with scheduler_for(resolve_cluster(cluster, scheduler), cluster_config) as scheduler, \
+                terminal_progress("run") as progress:
             path = run_campaign(campaign, out, options=options, scheduler=scheduler, progress=progress)
         typer.echo(summary(path))

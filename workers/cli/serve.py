@@ -85,6 +85,10 @@ def register(app: typer.Typer) -> None:
                                              "(default: files under --data-dir)."),
         scheduler: str = typer.Option(None, "--scheduler",
                                       help="dask scheduler address (default: start a LocalCluster)."),
+        cluster: str = typer.Option(None, "--cluster",
+                                    help="Where jobs run: local (default), a scheduler address, slurm or kubernetes."),
+        cluster_config: Path = typer.Option(None, "--cluster-config",
+                                            help="YAML with the slurm:/kubernetes: parameters (deploy/cluster.yaml)."),
         cluster_workers: int = typer.Option(None, "--cluster-workers", min=1,
                                             help="LocalCluster workers (default: one per core)."),
         threads: bool = typer.Option(False, "--threads",
@@ -113,7 +117,12 @@ def register(app: typer.Typer) -> None:
             _check_database_url(database_url)
         key, key_file = _admin_key(data_dir)
         overrides = {"data_dir": data_dir, "admin_key": key}
-        for name, value in (("database_url", database_url), ("scheduler", scheduler),
+        if cluster_config is not None:
+            from workers.backends import load_cluster_config
+
+            load_cluster_config(cluster_config)  # a bad file: one line, before starting
+        for name, value in (("database_url", database_url), ("scheduler", scheduler), ("cluster", cluster),
+                            ("cluster_config", cluster_config),
                             ("cluster_workers", cluster_workers), ("storage_url", storage_url)):
             if value is not None:
                 overrides[name] = value
