@@ -180,6 +180,59 @@ def probe_image(path: str | Path, *, raw: RawSettings | None = None, decode: boo
     return ImageInfo(arr.shape[0], arr.shape[1], arr.shape[2], arr.dtype)
 
 
+def image_header(path: str | Path) -> ImageInfo:
+    """Size, channels and dtype from an image's header alone: no pixel is decoded.
+
+    For limits checked before any decode (a small compressed file may claim a huge image): TIFF
+    through tifffile's page tags, PNG and JPEG through PIL's lazy open (its own pixel limit off:
+    the caller compares), raw through rawpy's opened file (its sizes; nothing unpacked). A raw
+    file's developed dtype is ``uint16``.
+
+    Raises
+    ------
+    ImageReadError
+        When the file has no readable header of its format.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix in TIFF_SUFFIXES:
+            import tifffile
+
+            with tifffile.TiffFile(path) as tf:
+                page = tf.pages[0]
+                shape, dtype, planar = page.shape, np.dtype(page.dtype), page.planarconfig
+            if len(shape) == 2:
+                h, w, c = shape[0], shape[1], 1
+            elif planar == 1:  # contiguous samples
+                h, w, c = shape[-3], shape[-2], min(shape[-1], 3)
+            else:
+                h, w, c = shape[-2], shape[-1], min(shape[-3], 3)
+            return ImageInfo(int(h), int(w), int(c), dtype)
+        if suffix in RAW_SUFFIXES:
+            import rawpy
+
+            with rawpy.imread(str(path)) as raw:
+                sizes = raw.sizes
+            return ImageInfo(int(sizes.height), int(sizes.width), 3, np.dtype(np.uint16))
+        from PIL import Image
+
+        previous = Image.MAX_IMAGE_PIXELS
+        Image.MAX_IMAGE_PIXELS = None  # only the header is read; the caller applies its own limit
+        try:
+            with Image.open(path) as im:
+                w, h = im.size
+                mode = im.mode
+        finally:
+            Image.MAX_IMAGE_PIXELS = previous
+        channels = 1 if mode in ("L", "LA", "I", "I;16", "I;16B", "I;16L", "1") else 3
+        dtype = np.uint16 if mode.startswith("I") or (suffix == ".png" and _is_16bit_colour_png(path)) else np.uint8
+        return ImageInfo(int(h), int(w), channels, np.dtype(dtype))
+    except Exception as exc:  # every decoder has its own exception types
+        msg = str(exc).strip() or type(exc).__name__
+        raise ImageReadError(f"cannot read the image header ({msg})") from exc
+
+
 def write_image(path: str | Path, image: np.ndarray, *, quality: int = 95) -> Path:
     """Write ``(row, col, channel)`` uint8/uint16 as TIFF (zlib), PNG or JPEG (8-bit only), atomically."""
     path = Path(path)

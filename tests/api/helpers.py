@@ -81,3 +81,37 @@ def postgres_url() -> str | None:
         f = Path(__file__).resolve().parents[2] / "deploy" / ".postgres-url"
         url = f.read_text().strip() if f.exists() else None
     return url or None
+
+
+def bomb_tiff(path: Path, *, side: int = 30000, rows_per_strip: int = 1000) -> Path:
+    """A deflate TIFF of a few tens of KB whose header claims ``side x side`` uint16 (zeros).
+
+    Every strip points at the same compressed bytes, so the file stays small while a decoder fills
+    ``side**2 * 2`` bytes (30000: 1.8 GB).
+    """
+    import struct
+    import zlib
+
+    strip = zlib.compress(bytes(side * rows_per_strip * 2), 9)
+    n = -(-side // rows_per_strip)
+    entries = [(256, 4, 1, side), (257, 4, 1, side), (258, 3, 1, 16), (259, 3, 1, 8), (262, 3, 1, 1),
+               (273, 4, n, None), (277, 3, 1, 1), (278, 4, 1, rows_per_strip), (279, 4, n, None), (284, 3, 1, 1)]
+    ifd_at = 8
+    ifd_size = 2 + 12 * len(entries) + 4
+    offsets_at = ifd_at + ifd_size
+    counts_at = offsets_at + 4 * n
+    data_at = counts_at + 4 * n
+    out = bytearray(b"II*\x00" + struct.pack("<I", ifd_at) + struct.pack("<H", len(entries)))
+    for tag, typ, count, value in entries:
+        if tag == 273:
+            value = offsets_at
+        elif tag == 279:
+            value = counts_at
+        out += struct.pack("<HHII", tag, typ, count, value) if typ == 4 or count > 1 else \
+            struct.pack("<HHIHH", tag, typ, count, value, 0)
+    out += struct.pack("<I", 0)
+    out += struct.pack(f"<{n}I", *([data_at] * n))
+    out += struct.pack(f"<{n}I", *([len(strip)] * n))
+    out += strip
+    Path(path).write_bytes(bytes(out))
+    return Path(path)
