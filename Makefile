@@ -33,6 +33,7 @@ endif
 services:
 	bash deploy/setup-browser.sh
 	bash deploy/setup-postgres.sh
+	bash deploy/setup-slurm.sh
 
 test: $(STAMP) bytecode services
 	TESSERA_TEST_ARTIFACTS=$(CURDIR)/test-artifacts $(PY) -m pytest -q -p no:cacheprovider
