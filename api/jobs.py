@@ -30,6 +30,7 @@ import time
 import traceback
 import uuid
 from datetime import datetime, timedelta, timezone
+from functools import partial
 from pathlib import Path
 
 from sqlalchemy import Engine, select, update
@@ -42,6 +43,7 @@ from api.storage import Storage
 logger = logging.getLogger(__name__)
 
 TERMINAL = ("succeeded", "failed", "cancelled")
+DEFAULT_JOB_FUNCTION = "workers.campaign:run_campaign"
 
 
 def utcnow() -> datetime:
@@ -177,7 +179,16 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
     try:
         with factory() as s:
             state["steps_done"] = list(s.get(models.Job, job_id).steps_done or [])
-        if store:
+        run = load_function(job_function)
+        if store and job_function == DEFAULT_JOB_FUNCTION:  # each tile's task stages its own files
+            from workers.storecampaign import run_campaign_in_store
+
+            write({}, log=f"staging the capture files from {campaign_dir} tile by tile, "
+                          "each on the worker that fits it")
+            staged = _StagedJob(store, campaign_dir, out, job_id)
+            run = partial(run_campaign_in_store, campaign_dir, store=store, result_url=out)
+            campaign_dir, out = staged.fetch(capture=False)
+        elif store:
             write({}, log=f"staging the capture files from {campaign_dir} into a scratch folder")
             staged = _StagedJob(store, campaign_dir, out, job_id)
             campaign_dir, out = staged.fetch()
@@ -185,9 +196,9 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         if _finished_result(result):
             write({}, log="reusing the finished result of an earlier attempt")
         else:
-            run = load_function(job_function)
             share = 0.9 if export else 1.0
-            result = Path(run(Path(campaign_dir), result, options=dict(params), scheduler=scheduler,
+            args = () if isinstance(run, partial) else (Path(campaign_dir),)
+            result = Path(run(*args, result, options=dict(params), scheduler=scheduler,
                               progress=lambda f, s: progress(share * float(f), s)) or out)
         if export:
             progress(0.92, "export")
@@ -248,17 +259,20 @@ class _StagedJob:
         self.scratch = Path(tempfile.mkdtemp(prefix=f"job-{job_id}-", dir=root))
         self.local_out = self.scratch / "job" / Path(self.out).name
 
-    def fetch(self) -> tuple[str, str]:
+    def fetch(self, *, capture: bool = True) -> tuple[str, str]:
+        """Local (capture folder, result path); ``capture=False``: the capture files stay in the store
+        (the folder is then where the job writes the campaign's local description)."""
         from api.storage import fetch_tree
 
-        capture = self.scratch / "capture"
-        capture.mkdir()
-        if not fetch_tree(self.fs, self.campaign, capture):
-            raise FileNotFoundError(f"no capture files at {self.fs.unstrip_protocol(self.campaign)}")
+        folder = self.local_out.parent / f"{self.local_out.name}.campaign" if not capture else self.scratch / "capture"
+        if capture:
+            folder.mkdir()
+            if not fetch_tree(self.fs, self.campaign, folder):
+                raise FileNotFoundError(f"no capture files at {self.fs.unstrip_protocol(self.campaign)}")
         self.local_out.parent.mkdir(parents=True)
         if self.fs.exists(f"{self.out}/zarr.json"):  # finished by an earlier attempt (root zarr.json goes last)
             fetch_tree(self.fs, self.out, self.local_out)
-        return str(capture), str(self.local_out)
+        return str(folder), str(self.local_out)
 
     def push(self, result: Path) -> str:
         from api.storage import push_tree

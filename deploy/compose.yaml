@@ -34,11 +34,13 @@ services:
   scheduler:
     <<: *image
     command: [dask, scheduler, --host, 0.0.0.0, --port, "8786", --dashboard-address, ":8787"]
+    restart: unless-stopped
     ports: ["127.0.0.1:8787:8787"]
   worker:     # one process, one thread each: scale with --scale worker=N (N = cores)
     <<: *image
     command: [dask, worker, "tcp://scheduler:8786", --nthreads, "1", --memory-limit, 6GiB, --local-directory, /scratch]
     environment: *secrets
+    restart: unless-stopped   # a worker ends when its scheduler goes away; it comes back with it
     depends_on: [scheduler]
     volumes: [scratch:/scratch]
   tessera:

@@ -25,6 +25,10 @@ until [ -s "$TESSERA_SCHEDULER_FILE" ]; do sleep 1; done
 python -c "import json,sys; print(json.load(open(sys.argv[1]))['address'])" "$TESSERA_SCHEDULER_FILE" \
   > "${TESSERA_SCHEDULER_FILE%.json}.address"
 # one worker process per task, node-local scratch (the workers need no shared scratch: jobs
-# stage their files from the object store)
-srun --ntasks="$SLURM_NTASKS" dask worker --scheduler-file "$TESSERA_SCHEDULER_FILE" \
-  --nthreads 1 --memory-limit 6GiB --local-directory "${TMPDIR:-/tmp}" --death-timeout 120
+# stage their files from the object store); a worker ends when its scheduler goes away, so each
+# task starts its worker again until the job ends
+srun --ntasks="$SLURM_NTASKS" bash -c 'while :; do
+  dask worker --scheduler-file "$0" --nthreads 1 --memory-limit 6GiB --local-directory "${TMPDIR:-/tmp}" \
+    --death-timeout 120 || true
+  sleep 2
+done' "$TESSERA_SCHEDULER_FILE"

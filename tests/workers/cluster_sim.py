@@ -35,3 +35,235 @@ def assert_same_mosaic(a, b) -> None:
     for name in la:
         assert la[name].shape == lb[name].shape, name
         assert np.array_equal(la[name], lb[name]), f"layer {name} differs"
+
+
+# ------------------------------------------------------------------ processes on loopback
+
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+KEY, SECRET, REGION = "testing-key", "testing-secret", "us-east-1"
+DASK = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate, timeout: float, what: str, interval: float = 0.2):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@contextlib.contextmanager
+def s3_server():
+    """moto's S3 server on a free loopback port with one bucket: (endpoint, bucket, storage options)."""
+    import boto3
+    from moto.server import ThreadedMotoServer
+
+    port = free_port()
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    endpoint = f"http://127.0.0.1:{port}"
+    bucket = f"tessera-{os.urandom(4).hex()}"
+    try:
+        boto3.client("s3", endpoint_url=endpoint, aws_access_key_id=KEY, aws_secret_access_key=SECRET,
+                     region_name=REGION).create_bucket(Bucket=bucket)
+        yield endpoint, bucket
+    finally:
+        server.stop()
+
+
+def store_options(endpoint: str) -> dict:
+    return {"key": KEY, "secret": SECRET, "client_kwargs": {"endpoint_url": endpoint, "region_name": REGION},
+            "skip_instance_cache": True}
+
+
+class TcpProxy:
+    """A TCP relay on a loopback port in front of ``target``; :meth:`down` makes the endpoint
+    unreachable (connections refused, open ones cut) until :meth:`up`."""
+
+    def __init__(self, target_port: int):
+        self.target = ("127.0.0.1", target_port)
+        self.port = free_port()
+        self._conns: list[socket.socket] = []
+        self._lock = threading.Lock()
+        self._listener = None
+        self.up()
+
+    def up(self) -> None:
+        listener = socket.socket()
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(("127.0.0.1", self.port))
+        listener.listen(64)
+        self._listener = listener
+        threading.Thread(target=self._accept, args=(listener,), daemon=True).start()
+
+    def down(self) -> None:
+        listener, self._listener = self._listener, None
+        if listener is not None:
+            with contextlib.suppress(OSError):
+                listener.shutdown(socket.SHUT_RDWR)
+            listener.close()
+        with self._lock:
+            for c in self._conns:
+                with contextlib.suppress(OSError):
+                    c.shutdown(socket.SHUT_RDWR)
+                c.close()
+            self._conns.clear()
+
+    def _accept(self, listener) -> None:
+        while True:
+            try:
+                client, _ = listener.accept()
+            except OSError:
+                return
+            try:
+                upstream = socket.create_connection(self.target)
+            except OSError:
+                client.close()
+                continue
+            with self._lock:
+                self._conns += [client, upstream]
+            for a, b in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pipe(a, b) -> None:
+        try:
+            while data := a.recv(65536):
+                b.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (a, b):
+                with contextlib.suppress(OSError):
+                    s.shutdown(socket.SHUT_RDWR)
+
+
+def private_tmp_possible() -> bool:
+    """Can a worker get a mount namespace of its own (root, unshare)?"""
+    if os.geteuid() != 0 or not shutil.which("unshare"):
+        return False
+    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount -t tmpfs tmpfs /mnt && umount /mnt"],
+                           capture_output=True)
+    return probe.returncode == 0
+
+
+class LoopbackCluster:
+    """``dask scheduler`` and ``dask worker`` processes on 127.0.0.1, started here.
+
+    Each worker runs in a mount namespace of its own with a private tmpfs over ``hidden`` (the
+    test's temporary root: the service's data folder, the campaign files, the other workers'
+    folders), its local directory and TMPDIR inside it: it shares no local path with the service
+    or the other worker. A worker process that exits (as ``dask worker`` does when its scheduler
+    goes away) is started again, as a supervisor (systemd, Kubernetes) would.
+    """
+
+    def __init__(self, root: Path, hidden: Path, n_workers: int = 2, env: dict | None = None):
+        self.root = Path(root)
+        self.hidden = Path(hidden)
+        self.port = free_port()
+        self.address = f"tcp://127.0.0.1:{self.port}"
+        self.env = {**os.environ, **(env or {}), "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"}
+        self.scheduler: subprocess.Popen | None = None
+        self.workers: list[subprocess.Popen | None] = [None] * n_workers
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.isolated = private_tmp_possible()
+        self.start_scheduler()
+        for i in range(n_workers):
+            self._start_worker(i)
+        self._supervisor = threading.Thread(target=self._supervise, daemon=True)
+        self._supervisor.start()
+
+    def _log(self, name: str):
+        return open(self.root / f"{name}.log", "ab")
+
+    def start_scheduler(self) -> None:
+        self.scheduler = subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",
+             str(self.port), "--no-dashboard", "--no-show"],
+            stdout=self._log("scheduler"), stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
+
+    def kill_scheduler(self) -> None:
+        os.killpg(self.scheduler.pid, signal.SIGKILL)
+        self.scheduler.wait(30)
+
+    def _start_worker(self, i: int) -> None:
+        local = self.hidden / f"worker-{i}"
+        worker = [sys.executable, "-m", "distributed.cli.dask_worker", self.address, "--nthreads", "1",
+                  "--nworkers", "1", "--host", "127.0.0.1", "--no-dashboard", "--memory-limit", "3GiB",
+                  "--local-directory", str(local), "--name", f"w{i}", "--death-timeout", "60",
+                  "--preload", "workers.preload"]
+        if self.isolated:
+            script = (f"mount -t tmpfs tmpfs {self.hidden} && mkdir -p {local} && "
+                      f"export TMPDIR={local} && exec \"$@\"")
+            cmd = ["unshare", "-m", "sh", "-c", script, "sh", *worker]
+        else:
+            local.mkdir(parents=True, exist_ok=True)
+            cmd = worker
+        self.workers[i] = subprocess.Popen(cmd, stdout=self._log(f"worker-{i}"), stderr=subprocess.STDOUT,
+                                           env=self.env, start_new_session=True)
+
+    def _supervise(self) -> None:
+        while not self._stop.wait(0.5):
+            with self._lock:
+                for i, p in enumerate(self.workers):
+                    if p is not None and p.poll() is not None:
+                        self._start_worker(i)
+
+    def client(self):
+        from workers.cluster import get_client
+
+        return get_client(self.address, timeout="30s", set_as_default=False)
+
+    def wait_for_workers(self, n: int | None = None, timeout: float = 90) -> None:
+        n = len(self.workers) if n is None else n
+        client = wait_until(lambda: _try_client(self), timeout, "the scheduler")
+        try:
+            client.wait_for_workers(n, timeout=timeout)
+        finally:
+            client.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._supervisor.join(5)
+        with self._lock:
+            for p in [*self.workers, self.scheduler]:
+                if p is not None and p.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.killpg(p.pid, signal.SIGTERM)
+            for p in [*self.workers, self.scheduler]:
+                if p is None:
+                    continue
+                try:
+                    p.wait(20)
+                except subprocess.TimeoutExpired:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.killpg(p.pid, signal.SIGKILL)
+                    p.wait(10)
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in sorted(self.root.glob("*.log")))
+
+
+def _try_client(cluster: LoopbackCluster):
+    try:
+        return cluster.client()
+    except Exception:
+        return None

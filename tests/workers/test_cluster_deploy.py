@@ -134,7 +134,8 @@ def test_the_recipes_set_only_settings_the_service_has():
     assert "scheduler" in compose["services"] and "worker" in compose["services"]
     for name in ("README.md", "compose.yaml", "slurm/tessera-workers.sbatch"):
         assert _tessera_env((DEPLOY / name).read_text()) - {"TESSERA_VENV", "TESSERA_SCHEDULER_FILE"} <= known | {
-            "TESSERA_SLURM_DIR", "TESSERA_SLURMCTLD_PORT", "TESSERA_SLURMD_PORT", "TESSERA_TEST_SLURM_CONF"}, name
+            "TESSERA_SLURM_DIR", "TESSERA_SLURMCTLD_PORT", "TESSERA_SLURMD_PORT", "TESSERA_TEST_SLURM_CONF",
+        "TESSERA_STORE_RETRY_SECONDS"}, name  # the test set-up's and the workers' own variables
 
 
 def test_the_example_cluster_configuration_is_accepted_by_the_backends():

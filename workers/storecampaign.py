@@ -1,0 +1,331 @@
+"""A campaign whose files live in an object store (S3 through fsspec), on workers that share no
+file system.
+
+:func:`run_campaign_in_store` is what a service job runs when its files are in a store
+(``TESSERA_STORAGE_URL``). Each tile is fitted by a task of its own, :func:`fit_tile_to_store`,
+on whichever worker is free: it copies the tile's capture files from the store into that worker's
+own scratch folder, fits them there (the tile's blocks on an in-process cluster of that worker)
+and puts the tile result back into the store, then a manifest ``<tile>.zarr.json`` with the size
+and CRC-32 of every file, last. The job then fetches the tile results (each checked against its
+manifest) into its own scratch folder and stitches them with :func:`workers.campaign.run_campaign`,
+which finds every tile fitted.
+
+So a campaign interrupted anywhere (a worker killed, the scheduler restarted, the job re-run)
+resumes from the tiles whose result and manifest are in the store, and a tile whose upload was cut
+short (no manifest, or a file that does not match it) is fitted again. Store calls that fail with
+a connection error are retried with back-off (:data:`STORE_RETRY_SECONDS` in all); after that the
+task fails with one :class:`StoreUnavailable` line.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import TesseraError
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["StoreUnavailable", "TilesLost", "fit_tile_to_store", "run_campaign_in_store", "tile_manifest_ok"]
+
+#: how long store calls are retried after connection errors before the task gives up (the workers'
+#: environment may set TESSERA_STORE_RETRY_SECONDS)
+STORE_RETRY_SECONDS = 60.0
+MANIFEST_FORMAT = "tessera-tile-manifest-1"
+
+
+class StoreUnavailable(TesseraError):
+    """The object store did not answer for :data:`STORE_RETRY_SECONDS`."""
+
+
+class TilesLost(TesseraError):
+    """Tiles whose tasks were lost with their scheduler too often, or whose results do not check."""
+
+
+def _transient(exc: BaseException) -> bool:
+    """A connection-level failure (worth retrying), not a missing key or a refused request."""
+    if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)):
+        return False
+    names = {c.__name__ for c in type(exc).__mro__}
+    return bool(names & {"ConnectionError", "TimeoutError", "EndpointConnectionError", "ConnectTimeoutError",
+                         "ReadTimeoutError", "ClientConnectorError", "ServerDisconnectedError",
+                         "ClientOSError", "ConnectionClosedError"}) or (
+        isinstance(exc, OSError) and exc.errno is None and "connect" in str(exc).lower())
+
+
+def with_retries(call: Callable[[], Any], what: str, *, seconds: float | None = None) -> Any:
+    """``call()``, retried with back-off (0.5 s doubling to 8 s) while it fails with a connection error."""
+    limit = seconds if seconds is not None else float(os.environ.get("TESSERA_STORE_RETRY_SECONDS",
+                                                                      STORE_RETRY_SECONDS))
+    start = time.monotonic()
+    delay = 0.5
+    tries = 0
+    while True:
+        tries += 1
+        try:
+            return call()
+        except Exception as exc:
+            if not _transient(exc):
+                raise
+            waited = time.monotonic() - start
+            if waited + delay > limit:
+                raise StoreUnavailable(
+                    f"{what}: the object store did not answer ({type(exc).__name__}: {str(exc)[:200]}) for "
+                    f"{waited:.0f} s over {tries} attempts; check the store, then re-run the job "
+                    "(finished tiles are kept)") from None
+            logger.warning("%s: %s; retrying in %.1f s", what, type(exc).__name__, delay)
+            time.sleep(delay)
+            delay = min(delay * 2, 8.0)
+
+
+def _fs(store: Mapping[str, Any]):
+    from fsspec.core import url_to_fs
+
+    fs, _ = url_to_fs(store["url"], **dict(store.get("options") or {}))
+    return fs
+
+
+def _scratch_root(store: Mapping[str, Any]) -> Path:
+    """This worker's own scratch: its dask local directory (never a path other workers see)."""
+    try:
+        from distributed import get_worker
+
+        return Path(get_worker().local_directory) / "tessera-scratch"
+    except (ImportError, ValueError):
+        return Path(store.get("scratch") or tempfile.gettempdir())
+
+
+def _file_crc(path: Path) -> int:
+    from pipeline.io.checksum import crc32
+
+    return crc32(np.fromfile(path, dtype=np.uint8))
+
+
+def _fetch(fs, source: str, local: Path, seconds: float | None = None) -> list[Path]:
+    from api.storage import fetch_tree
+
+    return with_retries(lambda: fetch_tree(fs, source, local), f"fetching {fs.unstrip_protocol(source)}",
+                        seconds=seconds)
+
+
+def tile_manifest_ok(local: Path, manifest: Mapping[str, Any]) -> bool:
+    """Does the local copy of a tile result hold exactly the manifest's files, sizes and CRC-32s?"""
+    files = manifest.get("files") or {}
+    present = {p.relative_to(local).as_posix(): p for p in local.rglob("*") if p.is_file()}
+    if manifest.get("format") != MANIFEST_FORMAT or set(present) != set(files):
+        return False
+    return all(present[rel].stat().st_size == f["size"] and _file_crc(present[rel]) == f["crc32"]
+               for rel, f in files.items())
+
+
+def _read_manifest(fs, path: str, seconds: float | None = None) -> dict | None:
+    def read():
+        try:
+            return json.loads(fs.cat_file(path))
+        except FileNotFoundError:
+            return None
+
+    fs.invalidate_cache(path.rsplit("/", 1)[0])
+    try:
+        return with_retries(read, f"reading {fs.unstrip_protocol(path)}", seconds=seconds)
+    except ValueError:  # not JSON: a manifest cut short is no manifest
+        return None
+
+
+def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], *, fit_options: dict | None,
+                      chunk: int, calibrate_lights: bool) -> dict:
+    """Fit one tile whose capture files are at ``tile_url`` and put its result at ``result_url``.
+
+    Runs as a task on a dask worker, in that worker's own scratch folder (removed at the end); the
+    tile's blocks run on an in-process cluster of one thread (the task holds its worker's slot).
+    Returns the manifest it wrote beside the result (``<result_url>.json``).
+    """
+    from api.storage import push_tree
+    from pipeline.fit import FitOptions
+    from workers.campaign import _calibrated_capture
+    from workers.cluster import client_for
+    from workers.fit import run_fit
+
+    fs = _fs(store)
+    wait = store.get("retry_seconds")
+    result = fs._strip_protocol(result_url).rstrip("/")
+    root = _scratch_root(store)
+    root.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix="tile-", dir=root))
+    t0 = time.perf_counter()
+    try:
+        capture = scratch / "capture"
+        if not _fetch(fs, fs._strip_protocol(tile_url), capture, wait):
+            raise FileNotFoundError(f"no capture files at {tile_url}")
+        t_fetch = time.perf_counter() - t0
+        if calibrate_lights:
+            capture = _calibrated_capture(capture, scratch / "lights")
+        out = scratch / "result.zarr"
+        options = FitOptions.from_dict(dict(fit_options)) if fit_options else None
+        with client_for(None, processes=False, n_workers=1, memory_limit=0, set_as_default=False) as client:
+            run_fit(capture, out, options=options, scheduler=client.scheduler.address, chunk=chunk)
+        t_fit = time.perf_counter() - t0 - t_fetch
+        files = sorted(p for p in out.rglob("*") if p.is_file())
+        manifest = {"format": MANIFEST_FORMAT, "tile": Path(result).name.removesuffix(".zarr"),
+                    "files": {p.relative_to(out).as_posix(): {"size": p.stat().st_size, "crc32": _file_crc(p)}
+                              for p in files},
+                    "worker": _worker_address(), "scratch": str(scratch),
+                    "seconds": {"fetch": t_fetch, "fit": t_fit}}
+        t1 = time.perf_counter()
+
+        def upload():
+            if fs.exists(result + ".json"):
+                fs.rm_file(result + ".json")
+            if fs.exists(result):
+                fs.rm(result, recursive=True)
+            push_tree(fs, out, result, last=("zarr.json",))
+            fs.pipe_file(result + ".json", json.dumps(manifest).encode())  # last: the tile is done
+
+        with_retries(upload, f"uploading {result_url}", seconds=wait)
+        manifest["seconds"]["upload"] = time.perf_counter() - t1
+        manifest["bytes"] = {"in": sum(p.stat().st_size for p in (scratch / "capture").rglob("*") if p.is_file()),
+                             "out": sum(f["size"] for f in manifest["files"].values())}
+        return manifest
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _worker_address() -> str | None:
+    try:
+        from distributed import get_worker
+
+        return get_worker().address
+    except (ImportError, ValueError):
+        return None
+
+
+def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[str, Any],
+                          options: Mapping | None = None, scheduler: str | None = None,
+                          progress: Callable[[float, str], None] | None = None,
+                          result_url: str | None = None) -> Path:
+    """Process a campaign whose capture files are under ``campaign_url`` in ``store``; the mosaic is
+    written to the local folder ``out`` (the caller uploads it), the tile results to
+    ``<result_url>.tiles/<tile>.zarr`` in the store (``result_url`` defaults to ``out``'s name
+    under the campaign).
+
+    ``store`` is :meth:`api.storage.Storage.job_store`'s mapping (url, options, scratch);
+    ``options`` are :func:`workers.campaign.run_campaign`'s; ``scheduler`` is the address the tile
+    tasks are submitted to (``None``: a local cluster for the run).
+    """
+    from workers.campaign import Campaign, run_campaign
+
+    report = progress or (lambda f, s: None)
+    opts = dict(options or {})
+    fs = _fs(store)
+    campaign = fs._strip_protocol(campaign_url).rstrip("/")
+    out = Path(out)
+    base = fs._strip_protocol(result_url).rstrip("/") if result_url else f"{campaign}.results/{out.name}"
+    tiles_at = f"{base}.tiles"
+    # the campaign folder as run_campaign reads it: campaign.json and an (empty) folder per tile
+    local = out.parent / f"{out.name}.campaign"
+    local.mkdir(parents=True, exist_ok=True)
+    wait = store.get("retry_seconds")
+    text = with_retries(lambda: fs.cat_file(f"{campaign}/campaign.json"), f"reading {campaign_url}/campaign.json",
+                        seconds=wait)
+    (local / "campaign.json").write_bytes(text)
+    doc = Campaign.model_validate(json.loads(text))
+    for t in doc.tiles:
+        (local / t.path).mkdir(parents=True, exist_ok=True)
+    work = out.parent / f"{out.name}.tiles"
+    work.mkdir(parents=True, exist_ok=True)
+
+    def fetched(name: str) -> bool:
+        """The tile's finished result, fetched and checked against its manifest (False: fit it)."""
+        manifest = _read_manifest(fs, f"{tiles_at}/{name}.zarr.json", wait)
+        target = work / f"{name}.zarr"
+        if target.exists():
+            shutil.rmtree(target)
+        if manifest is None:
+            return False
+        _fetch(fs, f"{tiles_at}/{name}.zarr", target, wait)
+        if tile_manifest_ok(target, manifest):
+            return True
+        logger.warning("tile %s: the result in the store does not match its manifest; fitting it again", name)
+        shutil.rmtree(target, ignore_errors=True)
+        return False
+
+    todo = [t for t in doc.tiles if not fetched(t.name)]
+    if todo:
+        _fit_on_cluster(todo, doc, campaign, tiles_at, base, store, opts, scheduler, report)
+        missing = [t.name for t in todo if not fetched(t.name)]
+        if missing:
+            raise TilesLost(f"tiles {missing}: fitted, but their results in the store do not match "
+                                   "their manifests; re-run the job")
+    opts.setdefault("calibrate_lights", True)
+    result = run_campaign(local, out, options=opts, scheduler=None,
+                          progress=lambda f, s: report(max(0.7, float(f)), s))
+    return result
+
+
+#: how often the tiles lost with their scheduler (a restart) are submitted again, and how long the
+#: scheduler and a worker are waited for each time
+RESUBMIT_ROUNDS = 3
+RESUBMIT_WAIT = "120s"
+
+
+def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, opts: dict, scheduler, report) -> None:
+    """Submit one :func:`fit_tile_to_store` task per tile of ``todo`` and wait for them.
+
+    A tile whose task is lost with its scheduler (killed, restarted: the client reconnects to the
+    new one) is submitted again once a worker is there, unless its manifest is in the store by
+    then; a tile task that fails raises its error here.
+    """
+    from concurrent.futures import CancelledError
+
+    from distributed import as_completed
+
+    from workers.cluster import client_for
+
+    fs = _fs(store)
+    fit = opts.get("fit")
+    fit_dict = fit.to_dict() if hasattr(fit, "to_dict") else (dict(fit) if fit else None)
+    total, done = len(todo), 0
+    with client_for(scheduler, set_as_default=False) as client:
+        for round_ in range(RESUBMIT_ROUNDS):
+            futures = {client.submit(fit_tile_to_store, f"{campaign}/{t.path}", f"{tiles_at}/{t.name}.zarr",
+                                     dict(store), fit_options=fit_dict, chunk=int(opts.get("fit_chunk", 512)),
+                                     calibrate_lights=bool(opts.get("calibrate_lights", True)),
+                                     key=f"tessera-tile-{t.name}-{_token(base, t.name)}", pure=False): t
+                       for t in todo}
+            lost = []
+            try:
+                for future in as_completed(futures, loop=client.loop):
+                    tile = futures[future]
+                    try:
+                        future.result()
+                    except CancelledError:  # its scheduler went away
+                        lost.append(tile)
+                        continue
+                    done += 1
+                    report(0.7 * done / total, f"fit {tile.name}: done ({done}/{total})")
+            finally:
+                client.cancel(list(futures))
+            if not lost:
+                return
+            logger.warning("tiles %s: lost with the scheduler; submitting them again", [t.name for t in lost])
+            client.wait_for_workers(1, timeout=RESUBMIT_WAIT)
+            todo = [t for t in lost if _read_manifest(fs, f"{tiles_at}/{t.name}.zarr.json") is None]
+            if not todo:
+                return
+    raise TilesLost(f"tiles {[t.name for t in todo]}: lost with the scheduler {RESUBMIT_ROUNDS} times; "
+                           "check the cluster, then re-run the job (finished tiles are kept)")
+
+
+def _token(*parts: str) -> str:
+    import hashlib
+
+    return hashlib.sha1("/".join(parts).encode() + str(time.time()).encode()).hexdigest()[:10]
