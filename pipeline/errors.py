@@ -60,3 +60,15 @@ class FormatError(TesseraError):
 
 class StitchError(TesseraError):
     """Tiles of a campaign cannot be registered or stitched."""
+
+
+class DeviceError(TesseraError):
+    """A USB device (dome controller, camera) is missing, refused, gone or not answering.
+
+    ``kind`` says which: ``"no-device"``, ``"permission"``, ``"unplugged"``, ``"timeout"`` or
+    ``"protocol"``; an acquisition stopped by one is left resumable.
+    """
+
+    def __init__(self, message: str, kind: str = "protocol"):
+        super().__init__(message)
+        self.kind = kind

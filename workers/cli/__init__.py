@@ -33,6 +33,7 @@ COMMANDS = (
     "serve",
     "bench",
     "demo",
+    "acquire",
 )
 
 app = typer.Typer(
