@@ -312,6 +312,21 @@ CASES = [
     C("bench-viewer-moves-zero", "bench viewer --moves 0 --no-write", "--moves"),
     C("bench-viewer-repeats-zero", "bench viewer --repeats 0 --no-write", "--repeats"),
     C("bench-api-clients", "bench api --clients 0 --no-write", "--clients"),
+    # acquire (ACQUIRE): refused before any device is opened or --out is made
+    C("acquire-dome-no-dome", "acquire dome --out s", "--dome", "s"),
+    C("acquire-dome-missing-file", "acquire dome --dome nosuch.toml --out s", "nosuch.toml", "s"),
+    C("acquire-dome-not-toml", "acquire dome --dome {bad.json} --out s", "bad.json", "s"),
+    C("acquire-dome-camera", "acquire dome --dome d.toml --camera foo --out s", "--camera", "s"),
+    C("acquire-dome-retakes", "acquire dome --dome d.toml --retakes -1 --out s", "--retakes", "s"),
+    C("acquire-dome-upload-url", "acquire dome --dome d.toml --out s --upload ftp://x", "--upload", "s"),
+    C("acquire-dome-fault", "acquire dome --simulate mosaic --dome d.toml --out s --simulate-fault foo",
+      "--simulate-fault", "s"),
+    C("acquire-watch-no-folder", "acquire watch nosuch --out s", "nosuch", "s"),
+    C("acquire-watch-basis", "acquire watch {cap} --out s --basis foo", "--basis 'foo'", "s"),
+    C("acquire-watch-sphere", "acquire watch {cap} --out s --sphere 1,2", "--sphere", "s"),
+    C("acquire-watch-max-gap", "acquire watch {cap} --out s --max-gap 400", "--max-gap", "s"),
+    C("acquire-watch-out-not-a-session", "acquire watch {cap} --out existing", ("existing", "not an acquisition"),
+      existing="existing"),
     C("unknown-command", "nosuch", "nosuch"),
 ]
 

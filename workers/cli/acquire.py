@@ -71,7 +71,7 @@ def dome_cmd(
     simulate: str = typer.Option(None, "--simulate", help="Drive a simulated dome and camera showing this scene "
                                  "(preset or file, as tessera simulate); writes --dome from the scene if missing."),
     set_: list[str] = typer.Option([], "--set", help="With --simulate: override a scene key (as tessera simulate)."),
-    fault: list[str] = typer.Option([], "--simulate-fault", hidden=True,
+    fault: list[str] = typer.Option([], "--simulate-fault",
                                     help="With --simulate: permission, timeout, unplug:N or stuck:N (tests)."),
 ) -> None:
     """Fire each LED of a USB dome in turn, photograph, check, and write the capture set as it goes."""
@@ -84,6 +84,8 @@ def dome_cmd(
         raise ParameterError(f"--retakes {retakes}: must be 0 or more")
     if timeout <= 0:
         raise ParameterError(f"--timeout {timeout}: must be > 0 seconds")
+    if camera != "ptp" and not (camera.startswith("folder:") and len(camera) > 7):
+        raise ParameterError(f"--camera {camera!r}: use ptp (a camera on USB) or folder:PATH (its tethering software's folder)")
     if dome is None:
         raise ParameterError("--dome is missing: give the dome file (TOML), e.g. --dome domes/broncolor-48.toml")
     if upload is not None:
@@ -154,7 +156,10 @@ def watch_cmd(
     from workers.acquire.coverage import coverage_table
     from workers.acquire.freehand import run_watch
 
-    get_basis(basis)
+    try:
+        get_basis(basis)
+    except ParameterError as exc:
+        raise ParameterError(f"--basis {basis!r}: {str(exc).split('; ', 1)[-1]}") from None
     if encoding not in (None, "srgb", "linear"):
         raise ParameterError(f"--encoding {encoding!r}: use srgb or linear")
     if min_lights < 1:
