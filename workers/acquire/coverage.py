@@ -51,7 +51,7 @@ class Coverage:
 
     def summary(self) -> str:
         state = "enough" if self.enough else ("; ".join(w.split(":")[0] for w in self.warnings) or "more lights")
-        return (f"{self.n} lights, largest azimuth gap {self.largest_gap:.0f} deg, condition {self.condition:.1f}, "
+        return (f"{self.n} lights, largest azimuth gap {self.largest_gap:.0f} deg, condition {self.condition:.3g}, "
                 f"{len(self.missing)} of {self.counts.size} cells empty: {state}")
 
 
@@ -115,7 +115,7 @@ def coverage(lights, *, basis: str = "ptm", min_lights: int = 30, max_gap_deg: f
     if n < terms:
         warnings.append(f"too sparse for {basis}: {n} lights for its {terms} terms: add at least {terms - n + 1}")
     elif sparse:
-        warnings.append(f"too sparse for {basis}: the fit's condition number is {cond:.1f} (limit {max_condition:g}, "
+        warnings.append(f"too sparse for {basis}: the fit's condition number is {cond:.3g} (limit {max_condition:g}, "
                         f"rank {rank} of {terms}): add lights at the empty azimuths and elevations")
     enough = not warnings and n >= min_lights
     return Coverage(n=n, azimuth=az, elevation=el, largest_gap=gap, gap_from=start, condition=cond, rank=rank,
@@ -129,29 +129,35 @@ def write_coverage_png(path: str | Path, cov: Coverage, *, title: str = "Light c
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
 
+    import textwrap
+
     path = Path(path)
-    fig = Figure(figsize=(size, size + 0.9), dpi=100)
-    ax = fig.add_subplot(projection="polar")
+    fig = Figure(figsize=(size, size + 1.2), dpi=100)
+    ax = fig.add_axes((0.1, 0.27, 0.8, 0.64), projection="polar")
     ax.set_theta_zero_location("E")
     ax.set_theta_direction(1)
     width = 2 * np.pi / SECTORS
     for b, (lo, hi) in enumerate(BANDS):
         for s in range(SECTORS):
-            if cov.counts[b, s] == 0:
-                ax.bar(s * width + width / 2, hi - lo, width=width, bottom=90.0 - hi, color="#f4a6a6", alpha=0.55,
-                       edgecolor="white", linewidth=0.8)
+            if cov.counts[b, s] == 0:  # an empty cell: a shaded annular sector
+                t = np.linspace(s * width, (s + 1) * width, 24)
+                ax.fill(np.r_[t, t[::-1]], np.r_[np.full(24, 90.0 - hi), np.full(24, 90.0 - lo)],
+                        color="#f4a6a6", alpha=0.6, linewidth=0)
     if cov.n:
         ax.scatter(np.radians(cov.azimuth), 90.0 - cov.elevation, s=28, c="#1f4e9c", zorder=3,
                    edgecolors="white", linewidths=0.5)
     ax.set_ylim(0, 90)
-    ax.set_yticks([0, 30, 60, 90 - BANDS[0][0]])
-    ax.set_yticklabels(["90", "60", "30", f"{BANDS[0][0]:.0f}"], fontsize=7)
+    ax.set_yticks([90 - hi for _, hi in BANDS] + [90 - BANDS[0][0]])
+    ax.set_yticklabels([f"{hi:.0f}" for _, hi in BANDS] + [f"{BANDS[0][0]:.0f}"], fontsize=7)
+    ax.set_rlabel_position(100)
     ax.set_xticks(np.radians(np.arange(0, 360, 45)))
-    ax.set_xticklabels([f"{a} deg" for a in range(0, 360, 45)], fontsize=7)
-    ax.set_title(title, fontsize=10, pad=14)
+    ax.set_xticklabels([f"{a}" for a in range(0, 360, 45)], fontsize=7)
+    ax.set_title(title, fontsize=10, pad=12)
     colour = "#2e7d32" if cov.enough else ("#b71c1c" if cov.warnings else "#444444")
-    lines = [cov.summary()[:110]] + [w[:110] for w in cov.warnings[:2]]
-    fig.text(0.5, 0.02, "\n".join(lines), ha="center", va="bottom", fontsize=7, color=colour, wrap=True)
+    text = [cov.summary()] + cov.warnings[:2] + ["azimuth in degrees from the image's +x towards +y; elevation rings "
+                                                 "in degrees (zenith at the centre); shaded: no light"]
+    lines = [ln for t in text for ln in textwrap.wrap(t, 78)]
+    fig.text(0.04, 0.02, "\n".join(lines), ha="left", va="bottom", fontsize=7, color=colour, family="monospace")
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp)
     os.replace(tmp, path)
@@ -174,7 +180,7 @@ def coverage_table(cov: Coverage):
         cells = [Text(str(c), style="bold green") if c else Text("--", style="bold red") for c in cov.counts[b]]
         table.add_row(f"{lo:.0f}-{hi:.0f}", *cells)
     style = "green" if cov.enough else ("red" if cov.warnings else "yellow")
-    lines = [Text(f"largest azimuth gap {cov.largest_gap:.0f} deg; condition number {cov.condition:.1f} "
+    lines = [Text(f"largest azimuth gap {cov.largest_gap:.0f} deg; condition number {cov.condition:.3g} "
                   f"({cov.terms} terms)", style="dim")]
     lines += [Text("warning: " + w, style="bold red") for w in cov.warnings]
     lines.append(Text("coverage is enough: stop" if cov.enough else "keep going", style=style))

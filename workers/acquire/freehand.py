@@ -109,7 +109,8 @@ def run_watch(folder: str | Path, out: str | Path, *, basis: str = "ptm", min_li
               max_gap_deg: float = 120.0, max_condition: float = 10.0, sphere=None, max_images: int | None = None,
               idle_s: float = 300.0, poll_s: float = 0.2, settle_s: float = 0.3, png: Path | None = None,
               checks: CheckOptions | None = None, encoding: str | None = None, existing: bool = False,
-              on_update: Callable[[Coverage, str], None] | None = None, stop_when_enough: bool = True) -> WatchReport:
+              on_update: Callable[[Coverage, str], None] | None = None, stop_when_enough: bool = True,
+              png_every_s: float = 1.0) -> WatchReport:
     """Watch ``folder`` and build the free-hand set ``out`` (see the module docstring).
 
     Parameters
@@ -125,7 +126,8 @@ def run_watch(folder: str | Path, out: str | Path, *, basis: str = "ptm", min_li
     max_images, idle_s
         Stop after this many new images, or after this long without one.
     png : path, optional
-        The coverage picture, rewritten after each image.
+        The coverage picture, rewritten after an image at most every ``png_every_s`` seconds (drawing
+        it takes ~0.2 s) and when the session ends.
     existing : bool
         Take the images already in the folder too (a session started after the first photographs).
     on_update : callable(coverage, message), optional
@@ -151,8 +153,14 @@ def run_watch(folder: str | Path, out: str | Path, *, basis: str = "ptm", min_li
                         max_condition=max_condition)
 
     cov = current()
-    if png is not None:
-        write_coverage_png(png, cov, title=f"{cset.out.name}: light coverage")
+    drawn = [0.0]
+
+    def draw(force: bool = False) -> None:
+        if png is not None and (force or time.monotonic() - drawn[0] >= png_every_s):
+            write_coverage_png(png, cov, title=f"{cset.out.name}: light coverage")
+            drawn[0] = time.monotonic()
+
+    draw(force=True)
     stopped = "idle"
     last = time.monotonic()
     new = 0
@@ -186,8 +194,7 @@ def run_watch(folder: str | Path, out: str | Path, *, basis: str = "ptm", min_li
                 cset.write(_meta(tracker.sphere, encoding))
                 taken.add(str(path))
                 cov = current()
-                if png is not None:
-                    write_coverage_png(png, cov, title=f"{cset.out.name}: light coverage")
+                draw()
                 if on_update is not None:
                     on_update(cov, message)
                 if max_images is not None and new >= max_images:
@@ -195,7 +202,9 @@ def run_watch(folder: str | Path, out: str | Path, *, basis: str = "ptm", min_li
     except KeyboardInterrupt:
         stopped = "interrupted"
     cset.state["complete"] = cov.enough
-    cset.write(_meta(tracker.sphere, encoding))
+    if cset.shots:
+        cset.write(_meta(tracker.sphere, encoding))
+    draw(force=True)
     return WatchReport(out=cset.out, kept=len(cset.kept()), skipped=skipped, coverage=cov, stopped=stopped,
                        warnings=warnings)
 
