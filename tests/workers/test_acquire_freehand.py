@@ -117,8 +117,9 @@ def test_free_hand_session_warns_when_one_sided_and_clears_when_hemispherical(tm
     png = tmp_path / "coverage.png"
     seen = []
     writer = arrive(cam, one_sided, "a")
+    # existing=True: the writer may be ahead of the watcher's start (the folder was empty before it)
     report = run_watch(cam, tmp_path / "set", png=png, max_images=12, idle_s=30, poll_s=0.05, settle_s=0.1,
-                       encoding="linear", on_update=lambda cov, msg: seen.append((cov.n, msg)))
+                       encoding="linear", existing=True, on_update=lambda cov, msg: seen.append((cov.n, msg)))
     writer.join()
     assert report.kept == 12 and report.stopped == "max-images"
     assert report.coverage.one_sided and not report.coverage.enough
@@ -136,7 +137,7 @@ def test_free_hand_session_warns_when_one_sided_and_clears_when_hemispherical(tm
     # the person walks round with the light: the same session goes on until the coverage is enough
     writer = arrive(cam, other_side, "b")
     report = run_watch(cam, tmp_path / "set", png=png, min_lights=30, idle_s=30, poll_s=0.05, settle_s=0.1,
-                       encoding="linear")
+                       encoding="linear", existing=True)  # the first batch is in the set already: not taken twice
     writer.join()
     assert report.stopped == "enough" and report.coverage.enough
     assert report.coverage.warnings == [] and not report.coverage.one_sided and report.coverage.condition < 10
