@@ -87,6 +87,27 @@ def global_scale(stack: np.ndarray) -> float:
     return top
 
 
+def max_mean_channel(values: np.ndarray, *, compiled: bool = True) -> float:
+    """Largest mean-over-channels value of ``(..., channel)`` 8/16-bit samples, exactly.
+
+    The number :func:`global_scale` gives, from the integer channel sums (exact) divided once by
+    the channel count, in one pass over the samples: numba's when ``compiled`` (and available),
+    else numpy's, channel by channel (a reduction over a length-3 last axis is ~6x slower).
+    """
+    values = np.asarray(values)
+    if values.size == 0:
+        return 0.0
+    if compiled:
+        from pipeline import fastfit  # numba: loaded only where the fit runs
+
+        if fastfit.available():
+            return fastfit.max_channel_sum(values) / values.shape[-1]
+    total = values[..., 0].astype(np.int32)
+    for ch in range(1, values.shape[-1]):
+        total += values[..., ch]
+    return int(total.max()) / values.shape[-1]
+
+
 def luminance(stack: np.ndarray, scale: float, *, dtype=np.float64) -> np.ndarray:
     """``L = mean_c(a) / scale``.
 

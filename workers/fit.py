@@ -1,39 +1,37 @@
 """The chunked fit: a capture set (or an ingested store) -> a result group, on dask.
 
-The run reads like the method:
+:func:`run_fit` reads like the method (``_run_fit``):
 
-1. **setup**: open the input lazily as a ``(light, row, col, channel)`` dask array chunked over
-   space with the whole light axis (TIFF regions read by the tasks themselves, or the ingested
-   zarr store's chunks); start or connect to the cluster.
-2. **luminance scale** (cheap first pass): the largest mean-channel value over every pixel and
-   light (after gains; from the ingest record when the input is an ingested store), read by this
-   process while the local cluster starts and by the workers once it is up.
-3. **fit**: :func:`pipeline.blockwise.fit_blocks_packed` (FIT's ``fit_block`` on every block);
-   one task per block writes all of its layers into the result with region writes aligned to the
-   result's chunks (a block *is* a chunk, so no two tasks write one chunk), records the block as
-   done (a marker with the block's MV histogram, flag counts and the CRC-32 of what it wrote).
-4. **classes**: MV thresholds (given, or automatic from the summed block histograms, exactly the
-   histogram :func:`pipeline.fit.fit_stack` uses), then the classes blockwise from the ``mean``
-   layer. When the colour depends on the class (``gloss_classes`` set, no thresholds given) the
-   histogram is made before the fit instead, from :func:`pipeline.fit.mean_value` per block, as
-   ``fit_stack`` does.
-5. **finish**: the group attributes, then the temporary sibling ``OUT.partial`` is renamed to
-   ``OUT``.
+1. **input**: the capture folder (or ingested store) opened and checked, headers only.
+2. **resume**: a partial fit made from the same input and options is picked up (``OUT.partial``).
+3. **decode once**: uncompressed TIFFs are read by the fit's tasks straight from the files (the
+   rows of each block mapped, no decode). Every other format (JPEG, PNG, compressed TIFF, raw) is
+   first ingested image by image on the workers into a scratch stack ``OUT.stack``
+   (:func:`workers.ingest.ingest_capture`: each file decoded once, its largest mean-channel value
+   taken from the same decode), so the blocks read their pixels from the stack; an interrupted
+   ingest resumes. The stack is removed at the end.
+4. **luminance scale**: the largest mean-channel value over every pixel and light: from the
+   ingest record; for TIFFs read by this process while the local cluster starts and by the workers
+   once it is up; with near lights from the falloff-corrected blocks. When the colour depends on
+   the class (``gloss_classes`` set, no thresholds given) the MV histogram follows, as
+   :func:`pipeline.fit.fit_stack` makes it.
+5. **fit**: :func:`pipeline.blockwise.fit_blocks_packed` (FIT's ``fit_block`` on every block); one
+   task per block writes all of its layers and its marker (:mod:`workers.fitstore`).
+6. **classes**: MV thresholds (given, or automatic from the summed block histograms), then the
+   classes blockwise from the ``mean`` layer.
+7. **finish**: the group attributes, then ``OUT.partial`` is renamed to ``OUT``.
 
-Re-running an interrupted fit with the same input and options resumes from ``OUT.partial``:
-blocks whose marker exists and whose data read back matches the marker's CRC are not fitted
-again. A worker lost during the fit does not fail it: dask reruns its tasks elsewhere and the
-writes are idempotent (same block, same bytes).
+A worker lost during the fit does not fail it: dask reruns its tasks elsewhere and the writes are
+idempotent (same block, same bytes).
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 import time
-from collections import defaultdict
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -44,38 +42,44 @@ import zarr
 
 from pipeline import blockwise
 from pipeline.errors import FitError, ParameterError
-from pipeline.io.checksum import crc32
+from pipeline.io.capture import CaptureSet, open_capture
+from pipeline.luminance import max_mean_channel
+from workers import fitstore
+from workers.ingest import ingest_capture, is_ingested, open_ingested
 from workers.progress import Phases, ProgressCallback
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["run_fit", "open_input", "FitInput"]
 
-MARKERS = "_tessera_blocks"
-STATE_ATTR = "tessera_fit_state"
+MARKERS = fitstore.MARKERS
 DEFAULT_CHUNK = 512
+SCALE_BAND = 256
+"""Rows per read of the luminance scale pass over a row-mapped TIFF."""
 
 
 # --------------------------------------------------------------------------------------------
 # input
 
 
+@dataclass(frozen=True)
 class FitInput:
-    """The input of a fit: a lazy stack plus what the result records about it."""
+    """The input of a fit: a lazy stack plus what the result records about it.
 
-    def __init__(self, *, stack: da.Array, lights: np.ndarray, names: list[str], meta: dict,
-                 encoding: str, bit_depth: int, source: str, fingerprint: list, max_m: float | None,
-                 images=None):
-        self.stack = stack
-        self.images = images  # the CaptureStack of a capture folder (None for an ingested store)
-        self.lights = lights
-        self.names = names
-        self.meta = meta
-        self.encoding = encoding
-        self.bit_depth = bit_depth
-        self.source = source
-        self.fingerprint = fingerprint
-        self.max_m = max_m
+    ``capture`` is the capture set for a folder (None for an ingested store); ``max_m`` the largest
+    mean-channel value when an ingest record gives it.
+    """
+
+    stack: da.Array
+    lights: np.ndarray
+    names: list[str]
+    meta: dict
+    encoding: str
+    bit_depth: int
+    source: str
+    fingerprint: list
+    max_m: float | None = None
+    capture: CaptureSet | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -86,59 +90,128 @@ class FitInput:
         pos = self.meta.get("light_positions")
         if not pos:
             return None
-        return {"positions": np.asarray(pos, dtype=np.float64), "vignetting_focal": None}
+        return {"positions": np.asarray(pos, dtype=np.float64), "vignetting_focal": self.meta.get("focal_length_px")}
+
+    @property
+    def row_mapped(self) -> bool:
+        """Whether the fit's tasks read this input's blocks straight from uncompressed TIFFs."""
+        return self.capture is not None and self.capture.row_mapped
+
+
+def _store_stack(arr: zarr.Array, chunk: int) -> da.Array:
+    n, h, w, c = arr.shape
+    return da.from_zarr(arr, chunks=(n, min(chunk, h), min(chunk, w), c))
 
 
 def open_input(path: str | Path, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
-    """Open a capture folder or an ingested store as a lazy stack chunked ``(N, chunk, chunk, C)``."""
-    from workers.ingest import CaptureStack, is_ingested, open_ingested
+    """Open a capture folder or an ingested store as a lazy stack chunked ``(N, chunk, chunk, C)``.
 
+    A folder's stack reads blocks through :meth:`CaptureSet.read_rows`: what the fit uses for
+    row-mapped TIFFs; other folders are ingested first (:func:`run_fit`)."""
     path = Path(path)
     if chunk < 1:
         raise ParameterError(f"--chunk {chunk}: must be a positive number of pixels (e.g. 512)")
     if is_ingested(path):
         info = open_ingested(path)
-        arr = info.array
-        n, h, w, c = arr.shape
-        stack = da.from_zarr(arr, chunks=(n, min(chunk, h), min(chunk, w), c))
         attrs = info.attrs
-        return FitInput(stack=stack, lights=info.lights, names=list(attrs["names"]), meta=dict(attrs["meta"]),
-                        encoding=attrs["encoding"], bit_depth=int(attrs["bit_depth"]), source=str(path.resolve()),
-                        fingerprint=attrs["fingerprint"], max_m=info.max_m)
-    from pipeline.io.capture import open_capture
-    from workers.ingest import _fingerprint
-
+        return FitInput(stack=_store_stack(info.array, chunk), lights=info.lights, names=list(attrs["names"]),
+                        meta=dict(attrs["meta"]), encoding=attrs["encoding"], bit_depth=int(attrs["bit_depth"]),
+                        source=str(path.resolve()), fingerprint=attrs["fingerprint"], max_m=info.max_m)
     cs = open_capture(path, decode=False)
     n, h, w, c = len(cs), cs.height, cs.width, cs.channels
-    images = CaptureStack(cs)
-    stack = da.from_array(images, chunks=(n, min(chunk, h), min(chunk, w), c), asarray=False,
+    stack = da.from_array(cs.stack(), chunks=(n, min(chunk, h), min(chunk, w), c), asarray=False,
                           lock=False, meta=np.empty((0, 0, 0, 0), dtype=cs.dtype))
     return FitInput(stack=stack, lights=cs.lights, names=list(cs.names), meta=json.loads(cs.meta.model_dump_json()),
                     encoding=cs.encoding, bit_depth=cs.bit_depth, source=str(path.resolve()),
-                    fingerprint=_fingerprint(cs), max_m=None, images=images)
+                    fingerprint=cs.fingerprint(), capture=cs)
 
 
-def _scale_pass(client_future, inp: FitInput, near: dict | None, phases: Phases) -> float:
-    """The global luminance scale: from the ingest record; else image by image (each image read
-    once, sequentially, in bands: the cheapest read of every format); with near lights from the
-    falloff-corrected blocks on the workers, as the fit corrects them.
+def image_max_mean(capture: CaptureSet, i: int, *, compiled: bool = True) -> float:
+    """Largest mean-channel value of image ``i`` of a row-mapped set, read in bands of rows."""
+    h, w = capture.shape
+    return max((max_mean_channel(capture.read_rows(i, slice(r, min(r + SCALE_BAND, h)), slice(0, w)),
+                                 compiled=compiled) for r in range(0, h, SCALE_BAND)), default=0.0)
 
-    While the local cluster is still starting, this process reads the images itself: its own
-    set-up is done by then, and the workers' server is still importing on the other core. The
-    workers take the images left once they are up (the maximum is exact in any order)."""
+
+# --------------------------------------------------------------------------------------------
+# the steps
+
+
+def _checked_options(inp: FitInput, options, capture) -> Any:
+    """The options as they apply to this input (its encoding), refused when the basis needs more
+    images than there are."""
+    from pipeline.bases import get_basis
+
+    n = int(inp.stack.shape[0])
+    if options.encoding != inp.encoding:  # the option describes the input: the capture knows best
+        logger.info("%s is %s-encoded: fitting with encoding=%r", capture, inp.encoding, inp.encoding)
+        options = options.replace(encoding=inp.encoding)
+    terms = get_basis(options.basis).size
+    if n < terms:
+        raise FitError(f"{capture}: {n} images but basis {options.basis!r} has {terms} terms; give more images "
+                       "(30 or more make the fit stable)")
+    return options
+
+
+def _resume_state(partial: Path, identity: dict) -> dict | None:
+    """The state of a partial fit made from the same input and options, else None (and the
+    stale partial removed)."""
+    state = fitstore.read_state(partial)
+    if state is not None and state.get("identity") != identity:
+        logger.warning("%s was made from another input or options; starting again", partial)
+        state = None
+    if state is None and partial.exists():
+        shutil.rmtree(partial)
+    return state
+
+
+def _decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, chunk: int,
+                  profile: dict) -> FitInput:
+    """The input with every image decoded exactly once: row-mapped TIFFs as they are, any other
+    format ingested image by image on the workers into the scratch stack (resumed if interrupted)."""
+    if inp.capture is None or inp.row_mapped:
+        return inp
+    t0 = time.perf_counter()
+    if not _ingested_from(scratch, inp):
+        phases.report("ingest", 0.0, "decoding the images")
+        ingest_capture(inp.capture, inp.source, scratch, client_future.result(), chunk=chunk, codec="none",
+                       progress=lambda f, step: phases.report("ingest", f, step))
+    info = open_ingested(scratch)
+    images = info.attrs["images"].values()
+    profile.update({"ingest": time.perf_counter() - t0, "task_decode": sum(r.get("decode_s", 0.0) for r in images),
+                    "task_stack_write": sum(r.get("write_s", 0.0) for r in images)})
+    return replace(inp, stack=_store_stack(info.array, chunk), max_m=info.max_m)
+
+
+def _ingested_from(store: Path, inp: FitInput) -> bool:
+    if not is_ingested(store):
+        return False
+    attrs = open_ingested(store).attrs
+    return attrs.get("fingerprint") == inp.fingerprint and attrs.get("source") == inp.source
+
+
+def _luminance_scale(client_future, inp: FitInput, phases: Phases) -> float:
+    """The global luminance scale: from the ingest record; else image by image (row-mapped TIFFs,
+    each read once in bands of rows); with near lights from the falloff-corrected blocks, as the
+    fit corrects them.
+
+    While the local cluster is still starting, this process reads the images itself (its own set-up
+    is done by then and the workers' server is still importing on the other core); the workers take
+    the images left once they are up (the maximum is exact in any order)."""
+    near = inp.near
     if inp.max_m is not None and near is None:
         return float(inp.max_m)  # no pass over the data
     phases.report("scale", 0.0, "luminance scale")
-    if near is None and inp.images is not None:
+    if near is None and inp.row_mapped:
         from distributed import as_completed
 
-        n = len(inp.images)
+        n = len(inp.capture)
         top, k = 0.0, 0
         while k < n and not client_future.done():
-            top = max(top, inp.images.max_mean(k, compiled=False))  # numba is not loaded here
+            top = max(top, image_max_mean(inp.capture, k, compiled=False))  # numba is not loaded here
             k += 1
             phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
-        futures = client_future.result().map(inp.images.max_mean, range(k, n), pure=False)
+        futures = client_future.result().map(image_max_mean, [inp.capture] * (n - k), range(k, n), pure=False)
         for k, fut in enumerate(as_completed(futures), k + 1):
             top = max(top, float(fut.result()))
             phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
@@ -147,88 +220,70 @@ def _scale_pass(client_future, inp: FitInput, near: dict | None, phases: Phases)
     return float(client.compute(blockwise.block_max_luminance(inp.stack, near=near).max()).result())
 
 
-# --------------------------------------------------------------------------------------------
-# the per-block writer (runs on the workers)
+def _class_cuts_first(client, inp: FitInput, scale: float, options, phases: Phases):
+    """The options with MV thresholds fixed before the fit when the colour depends on the class."""
+    if options.thresholds is not None or options.gloss_classes is None:
+        return options
+    phases.report("scale", 0.5, "MV histogram")
+    hist = client.compute(blockwise.mean_value_histogram(inp.stack, scale=scale, options=options,
+                                                         near=inp.near)).result()
+    return options.replace(thresholds=_thresholds(np.asarray(hist), options))
 
 
-def _write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, ij: tuple[int, int],
-                 region: tuple[slice, slice]) -> dict:
-    """Write one fitted block into every layer, then its marker; return its histogram and counts."""
-    t0 = time.perf_counter()
-    group = zarr.open_group(group_path, mode="r+")
-    layers = blockwise.unpack(packed, layout)
-    crcs = {}
-    rows, cols = region
-    for name, value in layers.items():
-        if name not in group:
-            continue
-        # every chunk is written: zarr's default first scans a chunk for "all fill value" to skip
-        # storing it (one more pass over the block: its write 67 -> 45 ms, median of 16 blocks)
-        arr = group[name].with_config({"write_empty_chunks": True})
-        value = np.asarray(value, dtype=arr.dtype)
-        if value.ndim == 3:
-            arr[:, rows, cols] = value
-        else:
-            arr[rows, cols] = value
-        crcs[name] = crc32(value)
-    hist = blockwise.mean_histogram(layers["mean"])
-    flags = np.asarray(layers["flags"]).astype(np.uint16)
-    from pipeline.fit import FLAG_BITS
+def _create_group(partial: Path, inp: FitInput, layout: blockwise.Layout, *, identity: dict, scale: float,
+                  options, chunk: int) -> None:
+    from pipeline.bases import get_basis
+    from pipeline.io.result import LAYERS, create_result
 
-    record = {"ij": [int(ij[0]), int(ij[1])], "crc32": crcs, "hist": hist.tolist(),
-              "flagged": int(np.count_nonzero(flags)),
-              "bits": {name: int(np.count_nonzero(flags >> bit & 1)) for name, bit in FLAG_BITS.items()},
-              "pixels": int(packed.shape[1] * packed.shape[2])}
-    marker = Path(group_path) / MARKERS / f"{ij[0]}_{ij[1]}.json"
-    tmp = marker.with_suffix(f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(record))
-    tmp.replace(marker)  # the block counts as done only once everything above is written
-    record["write_s"] = time.perf_counter() - t0
-    return record
+    h, w = inp.shape
+    names = layout.names()
+    k = dict((nm, p) for nm, p, _ in layout.entries).get("coefficients", 0)
+    create_result(partial, height=h, width=w, n_coefficients=k,
+                  attrs={"basis": options.basis, "terms": list(get_basis(options.basis).terms),
+                         "normals_method": options.normals_method},
+                  chunk=chunk, layers=tuple(nm for nm in LAYERS if nm in names or nm == "classes"), overwrite=True)
+    (partial / MARKERS).mkdir()
+    group = zarr.open_group(str(partial), mode="r+")
+    group.attrs[fitstore.STATE_ATTR] = {"identity": identity, "scale": scale, "options": options.to_dict()}
 
 
-def _verify_block(group: zarr.Group, record: dict, region: tuple[slice, slice]) -> bool:
-    rows, cols = region
-    for name, crc in record.get("crc32", {}).items():
-        arr = group[name]
-        data = arr[:, rows, cols] if arr.ndim == 3 else arr[rows, cols]
-        if crc32(data) != crc:
-            return False
-    return True
+def _fit_blocks(client, packed: da.Array, layout, partial: Path, identity: dict, phases: Phases, profile: dict):
+    """Fit and write every block not already done; return the records of all blocks in order."""
+    from distributed import as_completed, get_task_stream
+
+    group = zarr.open_group(str(partial), mode="r+")
+    blocks = list(fitstore.block_regions(packed.chunks[1:]))
+    done = fitstore.load_markers(group, partial, blocks)
+    if done:
+        logger.info("resuming %s: %d of %d blocks already fitted and verified", partial, len(done), len(blocks))
+    todo = [(ij, region) for ij, region in blocks if ij not in done]
+    token = dask.base.tokenize(str(partial), identity, time.time())
+    pieces = packed.to_delayed(optimize_graph=False)  # (1, nby, nbx) per-block Delayed
+    tasks = [dask.delayed(fitstore.write_block, pure=False)(pieces[(0,) + ij], str(partial), layout, ij, region,
+                                                           dask_key_name=f"write-block-{ij[0]}-{ij[1]}-{token}")
+             for ij, region in todo]
+    with get_task_stream(client) as stream:
+        futures = client.compute(tasks)
+        try:
+            for fut in as_completed(futures):
+                record = fut.result()
+                done[tuple(record["ij"])] = record
+                phases.report("fit", len(done) / len(blocks), f"block {len(done)}/{len(blocks)}")
+        finally:
+            client.cancel(futures)
+    profile["task_times"] = fitstore.task_times(stream.data)
+    profile["blocks_fitted"] = len(todo)
+    profile["blocks_resumed"] = len(blocks) - len(todo)
+    return [done[ij] for ij, _ in blocks]
 
 
-# --------------------------------------------------------------------------------------------
-# helpers on the driver
-
-
-def _identity(inp: FitInput, options, chunk: int, extra: dict) -> dict:
-    return json.loads(json.dumps({
-        "source": inp.source, "fingerprint": inp.fingerprint, "shape": list(inp.stack.shape),
-        "dtype": str(inp.stack.dtype), "options": options.to_dict(), "chunk": int(chunk), **extra,
-    }, default=str))
-
-
-def _blocks(chunks: tuple[tuple[int, ...], tuple[int, ...]]):
-    ys = np.cumsum((0,) + chunks[0])
-    xs = np.cumsum((0,) + chunks[1])
-    for i in range(len(chunks[0])):
-        for j in range(len(chunks[1])):
-            yield (i, j), (slice(int(ys[i]), int(ys[i + 1])), slice(int(xs[j]), int(xs[j + 1])))
-
-
-def _task_times(stream: list[dict]) -> dict[str, float]:
-    """Compute seconds per kind of task (read, scale, fit, write, classes) from a task stream."""
-    kinds = (("array", "read"), ("original", "read"), ("from-zarr", "read"), ("block-max", "scale"),
-             ("fit-block", "fit"), ("write-block", "write"), ("classify", "classes"), ("store", "classes"))
-    out: dict[str, float] = defaultdict(float)
-    for rec in stream:
-        key = rec.get("key")
-        name = str(key[0] if isinstance(key, tuple) else key).strip("('\"")
-        kind = next((v for k, v in kinds if name.startswith(k)), "other")
-        for ss in rec.get("startstops", ()):
-            if ss.get("action") == "compute":
-                out[kind] += ss["stop"] - ss["start"]
-    return dict(out)
+def _classes(client, group: zarr.Group, records: list[dict], options) -> tuple[np.ndarray, Any]:
+    """The MV histogram of all blocks, the options with their thresholds, the classes written."""
+    hist = np.sum([np.asarray(r["hist"], dtype=np.int64) for r in records], axis=0)
+    options = options.replace(thresholds=_thresholds(hist, options))
+    classes = blockwise.classify_blocks(da.from_zarr(group["mean"]), options.thresholds)
+    client.compute(da.store(classes, group["classes"], lock=False, compute=False)).result()
+    return hist, options
 
 
 def _thresholds(hist: np.ndarray, options) -> tuple[float, ...]:
@@ -243,29 +298,24 @@ def _thresholds(hist: np.ndarray, options) -> tuple[float, ...]:
                                                          method=options.threshold_method))
 
 
-def _read_state(partial: Path) -> dict | None:
-    try:
-        attrs = json.loads((partial / "zarr.json").read_text()).get("attributes", {})
-    except (OSError, ValueError):
-        return None
-    return attrs.get(STATE_ATTR)
+def _result_attrs(inp: FitInput, records: list[dict], hist: np.ndarray, *, scale: float, options, chunk: int,
+                  profile: dict) -> dict:
+    from pipeline.bases import get_basis
+    from pipeline.fit import FLAG_BITS, condition_info
 
-
-def _load_markers(group: zarr.Group, partial: Path, blocks) -> dict:
-    done = {}
-    for ij, region in blocks:
-        marker = partial / MARKERS / f"{ij[0]}_{ij[1]}.json"
-        if not marker.exists():
-            continue
-        try:
-            record = json.loads(marker.read_text())
-        except ValueError:
-            continue
-        if _verify_block(group, record, region):
-            done[ij] = record
-        else:
-            logger.warning("block %s of %s does not match its record; fitting it again", ij, partial)
-    return done
+    pixels = float(inp.shape[0] * inp.shape[1])
+    condition = condition_info(inp.lights, options=options)
+    condition["flagged_fraction"] = sum(r["flagged"] for r in records) / pixels
+    condition["flagged"] = {name: sum(r["bits"].get(name, 0) for r in records) / pixels for name in FLAG_BITS}
+    return {
+        "lights": inp.lights.tolist(), "light_positions": inp.meta.get("light_positions"),
+        "basis": options.basis, "terms": list(get_basis(options.basis).terms), "solver": options.solver,
+        "luminance_scale": float(scale), "bit_depth": inp.bit_depth, "encoding": options.encoding,
+        "params": {**options.to_dict(), "chunk": int(chunk)}, "thresholds": list(options.thresholds),
+        "gloss_classes": list(options.gloss_classes) if options.gloss_classes is not None else None,
+        "flag_bits": dict(FLAG_BITS), "condition": condition, "source": inp.source, "names": inp.names,
+        "mv_histogram": {"range": [0.0, 1.0], "counts": hist.tolist()}, "profile": profile,
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -291,7 +341,7 @@ def run_fit(
         A capture folder, or a store written by :func:`workers.ingest.ingest`.
     out : str or Path
         The result group to write (``docs/ARCHITECTURE.md``). Written under ``OUT.partial``,
-        renamed at the end; an interrupted run resumes from ``OUT.partial``.
+        renamed at the end; an interrupted run resumes from ``OUT.partial`` (and ``OUT.stack``).
     options : pipeline.fit.FitOptions, optional
         Basis, solver, gamma, classes, thresholds, ... (defaults when omitted).
     scheduler : str, optional
@@ -334,157 +384,71 @@ def run_fit(
 
 
 def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int, kernel, t_start: float) -> Path:
-    from pipeline.fit import FLAG_BITS, FitOptions, condition_info
-    from pipeline.io.result import LAYERS, create_result, finish_attrs
-
-    inp = open_input(capture, chunk=chunk)
-    n, h, w, c = inp.stack.shape
-    if options.encoding != inp.encoding:  # the option describes the input: the capture knows best
-        logger.info("%s is %s-encoded: fitting with encoding=%r", capture, inp.encoding, inp.encoding)
-        options = options.replace(encoding=inp.encoding)
-    from pipeline.bases import get_basis
-
-    if n < get_basis(options.basis).size:
-        raise FitError(f"{capture}: {n} images but basis {options.basis!r} has {get_basis(options.basis).size} "
-                       "terms; give more images (30 or more make the fit stable)")
-    phases = Phases(progress, {"setup": 1, "scale": 2, "fit": 20, "classes": 1})
-    phases.report("setup", 0.0, "opening the input")
-    near = inp.near
-    if near is not None:
-        try:
-            from pipeline.lights import near_light_field  # noqa: F401
-        except ImportError:
-            raise FitError(f"{capture}: capture.json gives light_positions (near lights), but this tessera has no "
-                           "pipeline.lights.near_light_field yet; remove light_positions to fit with the "
-                           ".lp directions") from None
-        near["vignetting_focal"] = inp.meta.get("focal_length_px")
-    partial = out.with_name(out.name + ".partial")
-    identity = _identity(inp, options, chunk, {})
+    phases = Phases(progress, {"setup": 1, "ingest": 4, "scale": 2, "fit": 20, "classes": 1})
+    partial, scratch = out.with_name(out.name + ".partial"), out.with_name(out.name + ".stack")
     profile: dict[str, Any] = {}
-
-    state = _read_state(partial)
-    if state is not None and state.get("identity") != identity:
-        logger.warning("%s was made from another input or options; starting again", partial)
-        state = None
-    if state is None and partial.exists():
-        shutil.rmtree(partial)
-    phases.report("setup", 1.0)
-
-    # ---- pass 1: the global luminance scale (and, if the colour needs classes, the MV cuts)
     t0 = time.perf_counter()
-    profile["setup"] = t0 - t_start  # the cluster may still be starting: the scale pass overlaps it
-    if state is not None:
-        scale = float(state["scale"])
-        opts = FitOptions.from_dict(state["options"])
+
+    phases.report("setup", 0.0, "opening the input")
+    inp = open_input(capture, chunk=chunk)  # 1. input
+    options = _checked_options(inp, options, capture)
+    if inp.near is not None:
+        _check_near_lights(capture)
+    identity = json.loads(json.dumps({
+        "source": inp.source, "fingerprint": inp.fingerprint, "shape": list(inp.stack.shape),
+        "dtype": str(inp.stack.dtype), "options": options.to_dict(), "chunk": int(chunk)}, default=str))
+    state = _resume_state(partial, identity)  # 2. resume
+    phases.report("setup", 1.0)
+    profile["setup"] = time.perf_counter() - t_start
+
+    inp = _decoded_once(inp, scratch, client_future, phases, chunk, profile)  # 3. decode once
+    t0 = time.perf_counter()
+    if state is not None:  # 4. luminance scale (and MV cuts when the colour needs classes)
+        scale, opts = float(state["scale"]), type(options).from_dict(state["options"])
     else:
-        scale = _scale_pass(client_future, inp, near, phases)
+        scale = _luminance_scale(client_future, inp, phases)
         if not np.isfinite(scale) or scale <= 0:
+            shutil.rmtree(scratch, ignore_errors=True)
             raise FitError(f"{capture}: every image is black (largest mean channel value {scale}); "
                            "check the exposure and the files")
-        opts = options
-        if options.thresholds is None and options.gloss_classes is not None:
-            phases.report("scale", 0.5, "MV histogram")
-            hist = client_future.result().compute(
-                blockwise.mean_value_histogram(inp.stack, scale=scale, options=options, near=near)).result()
-            opts = options.replace(thresholds=_thresholds(np.asarray(hist), options))
+        opts = _class_cuts_first(client_future.result(), inp, scale, options, phases)
     client = client_future.result()
     profile["scale"] = time.perf_counter() - t0
     phases.report("scale", 1.0, f"scale {scale:g}")
 
-    packed, layout = blockwise.fit_blocks_packed(inp.stack, inp.lights, scale=scale, options=opts, near=near,
+    t0 = time.perf_counter()  # 5. fit
+    packed, layout = blockwise.fit_blocks_packed(inp.stack, inp.lights, scale=scale, options=opts, near=inp.near,
                                                  kernel=kernel)
-    names = layout.names()
-    k = dict((nm, p) for nm, p, _ in layout.entries).get("coefficients", 0)
     if state is None:
-        basis = get_basis(opts.basis)
-        create_result(partial, height=h, width=w, n_coefficients=k,
-                      attrs={"basis": opts.basis, "terms": list(basis.terms),
-                             "normals_method": opts.normals_method},
-                      chunk=chunk, layers=tuple(nm for nm in LAYERS if nm in names or nm == "classes"),
-                      overwrite=True)
-        (partial / MARKERS).mkdir()
-        group = zarr.open_group(str(partial), mode="r+")
-        group.attrs[STATE_ATTR] = {"identity": identity, "scale": scale, "options": opts.to_dict()}
-    group = zarr.open_group(str(partial), mode="r+")
-
-    # ---- pass 2: the fit, one task per block, each writing its own chunks
-    t0 = time.perf_counter()
-    blocks = list(_blocks(packed.chunks[1:]))
-    done = _load_markers(group, partial, blocks)
-    if done:
-        logger.info("resuming %s: %d of %d blocks already fitted and verified", partial, len(done), len(blocks))
-    todo = [(ij, region) for ij, region in blocks if ij not in done]
-    token = dask.base.tokenize(str(partial), identity, time.time())
-    pieces = packed.to_delayed(optimize_graph=False)  # (1, nby, nbx) per-block Delayed
-    tasks = [dask.delayed(_write_block, pure=False)(pieces[(0,) + ij], str(partial), layout, ij, region,
-                                                    dask_key_name=f"write-block-{ij[0]}-{ij[1]}-{token}")
-             for ij, region in todo]
-    from distributed import as_completed, get_task_stream
-
-    with get_task_stream(client) as stream:
-        futures = client.compute(tasks)
-        try:
-            for fut in as_completed(futures):
-                record = fut.result()
-                done[tuple(record["ij"])] = record
-                phases.report("fit", len(done) / len(blocks), f"block {len(done)}/{len(blocks)}")
-        finally:
-            client.cancel(futures)
-    task_times = _task_times(stream.data)
+        _create_group(partial, inp, layout, identity=identity, scale=scale, options=opts, chunk=chunk)
+    records = _fit_blocks(client, packed, layout, partial, identity, phases, profile)
     profile["fit"] = time.perf_counter() - t0
-    profile["blocks_fitted"] = len(todo)
-    profile["blocks_resumed"] = len(blocks) - len(todo)
 
-    # ---- pass 3: MV thresholds and classes
-    t0 = time.perf_counter()
-    records = [done[ij] for ij, _ in blocks]
-    hist = np.sum([np.asarray(r["hist"], dtype=np.int64) for r in records], axis=0)
-    thresholds = _thresholds(hist, opts)
-    opts = opts.replace(thresholds=thresholds)
-    mean = da.from_zarr(group["mean"])
-    classes = blockwise.classify_blocks(mean, thresholds)
-    client.compute(da.store(classes, group["classes"], lock=False, compute=False)).result()
+    t0 = time.perf_counter()  # 6. classes
+    group = zarr.open_group(str(partial), mode="r+")
+    hist, opts = _classes(client, group, records, opts)
     profile["classes"] = time.perf_counter() - t0
     phases.report("classes", 1.0, "classes")
 
-    pixels = float(h * w)
-    per_bit = {name: sum(r["bits"].get(name, 0) for r in records) / pixels for name in FLAG_BITS}
-    condition = condition_info(inp.lights, options=opts)
-    condition["flagged_fraction"] = sum(r["flagged"] for r in records) / pixels
-    condition["flagged"] = per_bit
-    profile.update({"task_read": task_times.get("read", 0.0), "task_fit": task_times.get("fit", 0.0),
-                    "task_write": task_times.get("write", 0.0), "task_times": task_times,
+    tt = profile["task_times"]  # 7. finish
+    profile.update({"task_read": tt.get("read", 0.0), "task_fit": tt.get("fit", 0.0),
+                    "task_write": tt.get("write", 0.0), "task_ingest": tt.get("ingest", 0.0),
                     "total": time.perf_counter() - t_start})
-    attrs = {
-        "lights": inp.lights.tolist(),
-        "light_positions": inp.meta.get("light_positions"),
-        "basis": opts.basis,
-        "terms": list(get_basis(opts.basis).terms),
-        "solver": opts.solver,
-        "luminance_scale": float(scale),
-        "bit_depth": inp.bit_depth,
-        "encoding": opts.encoding,
-        "params": {**opts.to_dict(), "chunk": int(chunk)},
-        "thresholds": list(thresholds),
-        "gloss_classes": list(opts.gloss_classes) if opts.gloss_classes is not None else None,
-        "flag_bits": dict(FLAG_BITS),
-        "condition": condition,
-        "source": inp.source,
-        "names": inp.names,
-        "mv_histogram": {"range": [0.0, 1.0], "counts": hist.tolist()},
-        "profile": profile,
-    }
-    finish_attrs(group, attrs, height=h, width=w)
-    _finalise(group, partial, out)
-    logger.info("fit %s -> %s: %d blocks (%d resumed), %.1f s", capture, out, len(blocks),
+    from pipeline.io.result import finish_attrs
+
+    finish_attrs(group, _result_attrs(inp, records, hist, scale=scale, options=opts, chunk=chunk, profile=profile),
+                 height=inp.shape[0], width=inp.shape[1])
+    fitstore.finalise(group, partial, out)
+    shutil.rmtree(scratch, ignore_errors=True)
+    logger.info("fit %s -> %s: %d blocks (%d resumed), %.1f s", capture, out, len(records),
                 profile["blocks_resumed"], profile["total"])
     return out
 
 
-def _finalise(group: zarr.Group, partial: Path, out: Path) -> None:
-    if STATE_ATTR in group.attrs:
-        del group.attrs[STATE_ATTR]
-    shutil.rmtree(partial / MARKERS, ignore_errors=True)
-    if out.exists():
-        shutil.rmtree(out)
-    partial.rename(out)
+def _check_near_lights(capture) -> None:
+    try:
+        from pipeline.lights import near_light_field  # noqa: F401
+    except ImportError:
+        raise FitError(f"{capture}: capture.json gives light_positions (near lights), but this tessera has no "
+                       "pipeline.lights.near_light_field yet; remove light_positions to fit with the "
+                       ".lp directions") from None

@@ -15,7 +15,9 @@ call that holds the whole set in memory.
 
 from __future__ import annotations
 
+import functools
 import json
+import os
 import shutil
 import tempfile
 from collections import Counter
@@ -29,7 +31,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from pipeline.errors import CaptureError, Problem
 from pipeline.io.images import (
+    IMAGE_SUFFIXES,
     RAW_SUFFIXES,
+    TIFF_SUFFIXES,
     ImageInfo,
     ImageReadError,
     RawSettings,
@@ -39,6 +43,7 @@ from pipeline.io.images import (
     write_image,
 )
 from pipeline.io.lp import read_lp, resolve_image, write_lp
+from pipeline.io.tiff import tiff_strip, with_rows
 
 CAPTURE_JSON = "capture.json"
 
@@ -83,21 +88,28 @@ class CaptureMeta(BaseModel):
 
 @dataclass
 class CaptureSet:
-    """A validated capture set. Images are read one at a time.
+    """A validated capture set: the one reader of a capture's images, for every stage.
+
+    Each call of :meth:`read` is one decode of one file (:func:`pipeline.io.images.read_image`,
+    with the set's one raw white balance); :meth:`read_rows` maps just some rows of uncompressed
+    TIFFs (no decode), and is the only partial read. Picklable (paths, no open files): dask
+    workers read their own images.
 
     Attributes
     ----------
-    lights : ndarray, shape (light, 3)
-        Unit light vectors (x right, y up, z towards the camera).
+    lights : ndarray, shape (light, 3), or None
+        Unit light vectors (x right, y up, z towards the camera), parsed, clamped and normalised
+        once by :func:`pipeline.io.lp.read_lp`; None for a folder opened without a ``.lp``
+        (``open_capture(..., require_lights=False)``, for the light calibration).
     files : list of Path
-        The image of each light, in ``.lp`` order.
+        The image of each light, in ``.lp`` order (sorted by name without a ``.lp``).
     """
 
     root: Path
-    lp_path: Path
+    lp_path: Path | None
     names: list[str]
     files: list[Path]
-    lights: np.ndarray
+    lights: np.ndarray | None
     height: int
     width: int
     channels: int
@@ -132,11 +144,59 @@ class CaptureSet:
         return len(self.files)
 
     def read(self, i: int) -> np.ndarray:
-        """Image ``i`` as ``(row, col, channel)`` in the set's dtype."""
+        """Image ``i`` as ``(row, col, channel)`` in the set's dtype: one decode of its file."""
+        path = self.files[i]
         try:
-            return read_image(self.files[i], raw=self.raw)
+            img = read_image(path, raw=self.raw)
         except ImageReadError as exc:
-            raise CaptureError(Problem(self.files[i], str(exc))) from exc
+            raise CaptureError(Problem(path, f"{exc}; replace or re-export it")) from None
+        except OSError as exc:
+            raise CaptureError(Problem(path, f"cannot read the image ({exc.strerror or exc}); check the file")) from None
+        if img.shape != (self.height, self.width, self.channels) or img.dtype != self.dtype:
+            raise CaptureError(Problem(path, f"decodes to {img.shape[1]}x{img.shape[0]}x{img.shape[2]} {img.dtype}, "
+                                             f"not the set's {self.width}x{self.height}x{self.channels} "
+                                             f"{np.dtype(self.dtype)}; every image must match"))
+        return img
+
+    @functools.cached_property
+    def row_mapped(self) -> bool:
+        """Whether every image is an uncompressed, contiguous TIFF, so :meth:`read_rows` maps rows
+        of the files instead of decoding (the fit then reads its blocks straight from them)."""
+        return all(f.suffix.lower() in TIFF_SUFFIXES and tiff_strip(str(f)) is not None for f in self.files)
+
+    def read_rows(self, i: int, rows: slice, cols: slice, out: np.ndarray | None = None) -> np.ndarray:
+        """Rows ``rows`` and columns ``cols`` of image ``i`` as ``(row, col, channel)`` (into
+        ``out`` when given). Mapped from the file when the set is :attr:`row_mapped`; otherwise
+        the whole image is decoded and cropped (for small crops: a fit never reads so)."""
+        path = str(self.files[i])
+        r = range(*rows.indices(self.height))
+        strip = tiff_strip(path) if self.row_mapped and r.step == 1 else None
+        if strip is None:
+            region = self.read(i)[rows, cols]
+            if out is None:
+                return region
+            out[...] = region
+            return out
+        if out is None:
+            out = np.empty((len(r), len(range(*cols.indices(self.width))), self.channels), dtype=self.dtype)
+        try:
+            with_rows(path, strip, r, lambda v: out.__setitem__(Ellipsis, v[:, cols, : self.channels]))
+        except (OSError, ValueError) as exc:
+            raise CaptureError(Problem(path, f"cannot read the image ({exc}); replace or re-export it")) from None
+        return out
+
+    def stack(self) -> "CaptureStack":
+        """The set as a lazy ``(light, row, col, channel)`` array of :meth:`read_rows` regions,
+        for :func:`dask.array.from_array` (``asarray=False``)."""
+        return CaptureStack(self)
+
+    def fingerprint(self) -> list:
+        """``[name, size, mtime_ns]`` of every image: what a resumable stage checks its inputs by."""
+        out = []
+        for name, f in zip(self.names, self.files):
+            st = os.stat(f)
+            out.append([name, int(st.st_size), int(st.st_mtime_ns)])
+        return out
 
     def iter_images(self) -> Iterator[np.ndarray]:
         for i in range(len(self)):
@@ -160,10 +220,43 @@ class CaptureSet:
         })
         return CaptureSet(
             root=self.root, lp_path=self.lp_path, names=[self.names[i] for i in keep],
-            files=[self.files[i] for i in keep], lights=self.lights[keep], height=self.height,
-            width=self.width, channels=self.channels, dtype=self.dtype, meta=meta,
+            files=[self.files[i] for i in keep], lights=None if self.lights is None else self.lights[keep],
+            height=self.height, width=self.width, channels=self.channels, dtype=self.dtype, meta=meta,
             warnings=list(self.warnings), raw=self.raw,
         )
+
+
+class CaptureStack:
+    """A capture set as a lazy ``(light, row, col, channel)`` array: slices over rows and
+    columns are read image by image through :meth:`CaptureSet.read_rows`."""
+
+    def __init__(self, capture: CaptureSet):
+        self.capture = capture
+        self.shape = (len(capture), capture.height, capture.width, capture.channels)
+        self.dtype = np.dtype(capture.dtype)
+        self.ndim = 4
+        self._fingerprint = capture.fingerprint()
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __dask_tokenize__(self):
+        return ("CaptureStack", [str(f) for f in self.capture.files], self.shape, self.dtype.str, self._fingerprint)
+
+    def __getitem__(self, key) -> np.ndarray:
+        key = key if isinstance(key, tuple) else (key,)
+        key = key + (slice(None),) * (4 - len(key))
+        lsel, rows, cols, chans = key
+        if not isinstance(rows, slice) or not isinstance(cols, slice):
+            raise TypeError(f"CaptureStack supports slices over rows and columns only, got {rows!r}, {cols!r}")
+        lights = range(self.shape[0])[lsel] if isinstance(lsel, slice) else np.atleast_1d(lsel)
+        h = len(range(*rows.indices(self.shape[1])))
+        w = len(range(*cols.indices(self.shape[2])))
+        out = np.empty((len(lights), h, w, self.shape[3]), dtype=self.dtype)
+        for k, i in enumerate(lights):
+            self.capture.read_rows(int(i), rows, cols, out=out[k])
+        out = out[:, :, :, chans]
+        return out[0] if isinstance(lsel, (int, np.integer)) else out
 
 
 def _read_meta(path: Path, problems: list[Problem]) -> CaptureMeta:
@@ -199,7 +292,8 @@ def find_light_file(root: Path, problems: list[Problem]) -> Path | None:
     return lps[0]
 
 
-def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool = True) -> CaptureSet:
+def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool = True,
+                 require_lights: bool = True) -> CaptureSet:
     """Open and validate a capture set.
 
     Parameters
@@ -209,8 +303,12 @@ def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool
     lp : str or Path, optional
         A light file to use instead of the folder's own ``.lp``.
     decode : bool
-        Decode every image once to find truncated or corrupt files (default). ``False`` reads only
-        headers, for a quick look at very large sets.
+        Decode every image once to find corrupt files (default, what ``tessera check`` does).
+        ``False`` reads only headers (and checks for truncation where that is cheap): what the
+        fit, the ingest and the calibration use, so that their own read is each file's one decode.
+    require_lights : bool
+        ``False``: a folder without a ``.lp`` is every image file in it, sorted by name, with
+        ``lights`` None (the light calibration's input); a folder with one ``.lp`` is read as usual.
 
     Raises
     ------
@@ -223,22 +321,33 @@ def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool
         raise CaptureError(Problem(root, "no such capture folder; check the path"))
     if not root.is_dir():
         raise CaptureError(Problem(root, "a capture set is a folder of images with one .lp file; this is a file"))
-    lp_path = Path(lp) if lp is not None else find_light_file(root, problems)
+    if lp is None and not require_lights and not any(p.is_file() for p in root.glob("*.lp")):
+        lightfile = None
+        files = sorted(p for p in root.iterdir()
+                       if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file() and not p.name.startswith("."))
+        if not files:
+            problems.append(Problem(root, "no images in the folder (.tif, .png, .jpg or raw)"))
+        names = [p.name for p in files]
+        lp_path = None
+    else:
+        lp_path = Path(lp) if lp is not None else find_light_file(root, problems)
+        if lp_path is None:
+            _read_meta(root / CAPTURE_JSON, problems)
+            raise CaptureError(problems)
+        lightfile = read_lp(lp_path)
+        names = lightfile.names
+        files = [resolve_image(lp_path.parent, name) for name in names]
     meta = _read_meta(root / CAPTURE_JSON, problems)
-    if lp_path is None:
-        raise CaptureError(problems)
-    lightfile = read_lp(lp_path)
-    problems.extend(lightfile.problems)
-    warnings = list(lightfile.warnings)
+    if lightfile is not None:
+        problems.extend(lightfile.problems)
+    warnings = list(lightfile.warnings) if lightfile is not None else []
 
-    files = [resolve_image(lp_path.parent, name) for name in lightfile.names]
     raw = None
     infos: dict[int, ImageInfo] = {}
     for i, f in enumerate(files):
-        line = lightfile.lines[i]
         if not f.exists():
-            problems.append(Problem(lp_path, f"image {lightfile.names[i]!r} is listed but missing "
-                                             f"(looked for {f}); add it or remove the row", line))
+            problems.append(Problem(lp_path, f"image {names[i]!r} is listed but missing "
+                                             f"(looked for {f}); add it or remove the row", lightfile.lines[i]))
             continue
         if raw is None and f.suffix.lower() in RAW_SUFFIXES:
             try:  # one white balance for the whole set: the first raw image's as-shot one
@@ -272,7 +381,7 @@ def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool
         channels = Counter(v.channels for v in infos.values()).most_common(1)[0][0]
         dtype = Counter(np.dtype(v.dtype) for v in infos.values()).most_common(1)[0][0] if infos else first.dtype
 
-    n = len(lightfile.names)
+    n = len(names)
     cj = root / CAPTURE_JSON
     for fld in ("light_gains", "light_positions"):
         values = getattr(meta, fld)
@@ -291,7 +400,8 @@ def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool
     if problems:
         raise CaptureError(problems)
     return CaptureSet(
-        root=root, lp_path=lp_path, names=lightfile.names, files=files, lights=lightfile.lights,
+        root=root, lp_path=lp_path, names=list(names), files=files,
+        lights=lightfile.lights if lightfile is not None else None,
         height=height, width=width, channels=channels, dtype=np.dtype(dtype), meta=meta,
         warnings=warnings, raw=raw,
     )

@@ -12,7 +12,11 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import imagecodecs
 import numpy as np
+import rawpy
+import tifffile
+from PIL import Image
 
 RAW_SUFFIXES = frozenset({".nef", ".cr2", ".cr3", ".arw", ".dng", ".orf", ".rw2", ".raf", ".pef", ".srw"})
 TIFF_SUFFIXES = frozenset({".tif", ".tiff"})
@@ -63,17 +67,8 @@ def _check_dtype(arr: np.ndarray) -> np.ndarray:
     return arr
 
 
-def _is_16bit_colour_png(path: Path) -> bool:
-    with open(path, "rb") as fh:
-        head = fh.read(26)
-    # IHDR: bytes 24 (bit depth) and 25 (colour type: 2 RGB, 6 RGBA)
-    return len(head) == 26 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[24] == 16 and head[25] in (2, 6)
-
-
 def camera_white_balance(path: str | Path) -> tuple[float, float, float, float]:
     """The camera's as-shot white balance of a raw file (used once for a whole set)."""
-    import rawpy
-
     with rawpy.imread(str(path)) as raw:
         wb = tuple(float(v) for v in raw.camera_whitebalance)
     if not any(wb):
@@ -82,7 +77,11 @@ def camera_white_balance(path: str | Path) -> tuple[float, float, float, float]:
 
 
 def read_image(path: str | Path, *, raw: RawSettings | None = None) -> np.ndarray:
-    """Decode one image to ``(row, col, channel)`` in its native dtype.
+    """Decode one image to ``(row, col, channel)`` in its native dtype: the one decode of a file.
+
+    JPEG and PNG are decoded by libjpeg-turbo and libpng through imagecodecs (PIL for the layouts
+    they do not take: palette PNGs, CMYK JPEGs), TIFF by tifffile, camera raw by LibRaw through
+    rawpy (one ``postprocess``, :func:`develop_raw`).
 
     Raises
     ------
@@ -93,91 +92,157 @@ def read_image(path: str | Path, *, raw: RawSettings | None = None) -> np.ndarra
     suffix = path.suffix.lower()
     try:
         if suffix in TIFF_SUFFIXES:
-            import tifffile
-
             arr = tifffile.imread(path, key=0)
             if arr.ndim == 3 and arr.shape[0] in (3, 4) and arr.shape[2] not in (1, 3, 4):
                 arr = np.moveaxis(arr, 0, -1)  # planar configuration
         elif suffix in RAW_SUFFIXES:
-            import rawpy
-
-            settings = raw or RawSettings()
             with rawpy.imread(str(path)) as r:
-                wb = list(settings.white_balance) if settings.white_balance else list(r.camera_whitebalance)
-                arr = r.postprocess(
-                    gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=False,
-                    use_auto_wb=False, user_wb=wb, output_color=rawpy.ColorSpace.sRGB,
-                )
-        elif suffix == ".png" and _is_16bit_colour_png(path):  # PIL reduces these to 8 bits
-            import cv2
-            from PIL import Image
-
-            with Image.open(path) as im:
-                im.load()  # integrity check (truncation) with a clear error
-            arr = cv2.imdecode(np.fromfile(path, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-            if arr is None:
-                raise ImageReadError("cannot decode the image (corrupt PNG)")
-            arr = arr[:, :, [2, 1, 0, 3][: arr.shape[2]]]
+                arr = develop_raw(r, raw or RawSettings())
+        elif suffix == ".png":
+            data = _read_checked(path, _png_complete)
+            arr = imagecodecs.png_decode(data) if _png_header(data)[1] != 3 else _pil_decode(path)
+        elif suffix in (".jpg", ".jpeg"):
+            data = _read_checked(path, _jpeg_complete)
+            try:
+                arr = imagecodecs.jpeg8_decode(data)
+            except imagecodecs.Jpeg8Error:  # CMYK, 12-bit, ...: PIL says what it cannot take
+                arr = _pil_decode(path)
         else:
-            from PIL import Image
-
-            with Image.open(path) as im:
-                im.load()
-                if im.mode in ("I;16", "I;16B", "I;16L"):
-                    arr = np.asarray(im, dtype=np.uint16)
-                elif im.mode in ("L", "RGB"):
-                    arr = np.asarray(im)
-                elif im.mode in ("LA", "RGBA", "P", "CMYK", "YCbCr"):
-                    arr = np.asarray(im.convert("RGB" if im.mode != "LA" else "L"))
-                elif im.mode == "I":
-                    arr = np.asarray(im).astype(np.uint16)
-                else:
-                    raise ImageReadError(f"unsupported image mode {im.mode!r}")
+            arr = _pil_decode(path)
     except ImageReadError:
         raise
     except Exception as exc:  # every decoder has its own exception types
         msg = str(exc).strip() or type(exc).__name__
-        if "truncat" in msg.lower():
+        if "truncat" in msg.lower() or "too small" in msg.lower():
             msg = "the file is truncated"
         raise ImageReadError(f"cannot decode the image ({msg})") from exc
     return _check_dtype(_as_hwc(np.ascontiguousarray(arr)))
 
 
+def develop_raw(raw, settings: RawSettings) -> np.ndarray:
+    """The one ``postprocess`` of an opened raw file: linear 16-bit sRGB primaries, the set's white
+    balance (the file's own as-shot one when ``settings`` has none), no auto-brightness."""
+    wb = list(settings.white_balance) if settings.white_balance else list(raw.camera_whitebalance)
+    return raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=False,
+                           use_auto_wb=False, user_wb=wb, output_color=rawpy.ColorSpace.sRGB)
+
+
+def _pil_decode(path: Path) -> np.ndarray:
+    with Image.open(path) as im:
+        im.load()
+        if im.mode in ("I;16", "I;16B", "I;16L"):
+            return np.asarray(im, dtype=np.uint16)
+        if im.mode in ("L", "RGB"):
+            return np.asarray(im)
+        if im.mode in ("LA", "RGBA", "P", "CMYK", "YCbCr"):
+            return np.asarray(im.convert("RGB" if im.mode != "LA" else "L"))
+        if im.mode == "I":
+            return np.asarray(im).astype(np.uint16)
+        raise ImageReadError(f"unsupported image mode {im.mode!r}")
+
+
+def _read_checked(path: Path, complete) -> bytes:
+    data = path.read_bytes()
+    if not complete(data):
+        raise ImageReadError("cannot decode the image (the file is truncated)")
+    return data
+
+
+def _jpeg_complete(data: bytes) -> bool:
+    """A JPEG ends with its EOI marker (libjpeg-turbo pads a truncated file with grey instead of
+    failing). Cameras may append data after it; entropy-coded data never holds ``FF D9``."""
+    return data[:2] == b"\xff\xd8" and b"\xff\xd9" in data[-65536:]
+
+
+def _png_complete(data: bytes) -> bool:
+    return data[:8] != _PNG_SIGNATURE or b"IEND" in data[-64:]  # not a PNG: the decoder says so
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_header(head: bytes) -> tuple[int, int, int, int]:
+    """(height, width, bit depth, colour type) from a PNG's IHDR; ImageReadError if not a PNG."""
+    if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise ImageReadError("cannot decode the image (not a PNG file)")
+    width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    return height, width, head[24], head[25]
+
+
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 1, 6: 3}  # colour type -> channels kept (alpha dropped)
+
+
 def probe_image(path: str | Path, *, raw: RawSettings | None = None, decode: bool = True) -> ImageInfo:
     """Shape, channels and dtype of an image.
 
-    With ``decode=True`` (what validation uses) the image is fully decoded once, so truncated or
-    corrupt files are found before any work starts; the pixels are dropped at once. With
-    ``decode=False`` only the header is read (TIFF: and the strip/tile offsets checked against the
-    file size).
+    With ``decode=True`` (what ``tessera check`` uses) the image is fully decoded once, so corrupt
+    files are found before any work starts; the pixels are dropped at once. With ``decode=False``
+    only the header is read, and the file checked for truncation where that is cheap (TIFF: the
+    strip/tile offsets against the file size; JPEG: its end marker; PNG: its IEND chunk), so the
+    fit's own read is the file's only decode.
     """
     path = Path(path)
-    suffix = path.suffix.lower()
-    if not decode and suffix in TIFF_SUFFIXES:
-        import tifffile
+    if decode:
+        arr = read_image(path, raw=raw)
+        return ImageInfo(arr.shape[0], arr.shape[1], arr.shape[2], arr.dtype)
+    try:
+        return _probe_header(path, path.suffix.lower())
+    except ImageReadError:
+        raise
+    except Exception as exc:
+        raise ImageReadError(f"cannot decode the image ({str(exc).strip() or type(exc).__name__})") from exc
 
-        try:
-            with tifffile.TiffFile(path) as tf:
-                page = tf.pages[0]
-                size = os.path.getsize(path)
-                ends = [o + n for o, n in zip(page.dataoffsets, page.databytecounts)]
-                if ends and max(ends) > size:
-                    raise ImageReadError("cannot decode the image (the file is truncated)")
-                shape = page.shape
-                dtype = page.dtype
-        except ImageReadError:
-            raise
-        except Exception as exc:
-            raise ImageReadError(f"cannot decode the image ({exc})") from exc
+
+def _probe_header(path: Path, suffix: str) -> ImageInfo:
+    if suffix in TIFF_SUFFIXES:
+        with tifffile.TiffFile(path) as tf:
+            page = tf.pages[0]
+            size = os.path.getsize(path)
+            ends = [o + n for o, n in zip(page.dataoffsets, page.databytecounts)]
+            if ends and max(ends) > size:
+                raise ImageReadError("cannot decode the image (the file is truncated)")
+            shape, dtype, planar = page.shape, page.dtype, page.planarconfig
         if len(shape) == 2:
             h, w, c = shape[0], shape[1], 1
-        elif page.planarconfig == 1:  # contiguous
-            h, w, c = shape[0], shape[1], min(shape[2], 3)
+        elif planar == 1:  # contiguous
+            h, w, c = shape[0], shape[1], _kept_channels(shape[2])
         else:
-            h, w, c = shape[1], shape[2], min(shape[0], 3)
+            h, w, c = shape[1], shape[2], _kept_channels(shape[0])
         return ImageInfo(int(h), int(w), int(c), np.dtype(dtype))
-    arr = read_image(path, raw=raw)
-    return ImageInfo(arr.shape[0], arr.shape[1], arr.shape[2], arr.dtype)
+    if suffix in RAW_SUFFIXES:
+        with rawpy.imread(str(path)) as r:
+            s = r.sizes
+            h, w = (s.width, s.height) if s.flip in (5, 6) else (s.height, s.width)
+        return ImageInfo(int(h), int(w), 3, np.dtype(np.uint16))
+    if suffix == ".png":
+        with open(path, "rb") as fh:
+            head = fh.read(26)
+            fh.seek(max(0, os.path.getsize(path) - 64))
+            tail = fh.read()
+        h, w, depth, colour = _png_header(head)
+        if colour not in _PNG_CHANNELS:
+            raise ImageReadError(f"cannot decode the image (PNG colour type {colour})")
+        if not _png_complete(head[:8] + tail):
+            raise ImageReadError("cannot decode the image (the file is truncated)")
+        return ImageInfo(h, w, _PNG_CHANNELS[colour], np.dtype(np.uint16 if depth == 16 and colour != 3 else np.uint8))
+    with Image.open(path) as im:
+        w, h = im.size
+        mode = im.mode
+    if suffix in (".jpg", ".jpeg"):
+        with open(path, "rb") as fh:
+            head = fh.read(2)
+            fh.seek(max(0, os.path.getsize(path) - 65536))
+            if not _jpeg_complete(head + fh.read()):
+                raise ImageReadError("cannot decode the image (the file is truncated)")
+    if mode in ("I;16", "I;16B", "I;16L", "I"):
+        return ImageInfo(h, w, 1, np.dtype(np.uint16))
+    if mode not in ("L", "LA", "RGB", "RGBA", "P", "CMYK", "YCbCr"):
+        raise ImageReadError(f"unsupported image mode {mode!r}")
+    return ImageInfo(h, w, 1 if mode in ("L", "LA") else 3, np.dtype(np.uint8))
+
+
+def _kept_channels(samples: int) -> int:
+    return {1: 1, 2: 1, 3: 3, 4: 3}.get(int(samples), int(samples))
 
 
 def write_image(path: str | Path, image: np.ndarray, *, quality: int = 95) -> Path:

@@ -223,7 +223,7 @@ def test_the_worker_preload_loads_every_kernel_version_a_fit_calls(tmp_path):
     import tifffile
 
     import workers.preload  # noqa: F401  (loads the versions)
-    from workers.ingest import _tiff_strip, _with_rows
+    from pipeline.io.tiff import tiff_strip, with_rows
 
     before = (len(fastfit._kernel.signatures), len(fastfit._max_channel_sum.signatures))
     lights = dome_lights(40, min_elev=12)
@@ -233,6 +233,6 @@ def test_the_worker_preload_loads_every_kernel_version_a_fit_calls(tmp_path):
         fit_block(stack, lights, scale=60000.0)
     path = str(tmp_path / "a.tif")
     tifffile.imwrite(path, big[0])
-    _with_rows(path, _tiff_strip(path), range(0, 20), lambda v: fastfit.max_channel_sum(v))  # read-only map
+    with_rows(path, tiff_strip(path), range(0, 20), lambda v: fastfit.max_channel_sum(v))  # read-only map
     assert (len(fastfit._kernel.signatures), len(fastfit._max_channel_sum.signatures)) == before, \
         [str(s[0]) for s in fastfit._kernel.signatures]

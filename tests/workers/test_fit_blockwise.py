@@ -181,10 +181,8 @@ def test_real_handheld_capture_blockwise_equals_in_memory(cluster, shared_data):
     from distributed import Client
 
     from pipeline.io.capture import open_capture
-    from workers.ingest import CaptureStack
-
     cs = open_capture(shared_data / "icon-handheld", decode=False)
-    whole = da.from_array(CaptureStack(cs), chunks=(len(cs), 60, 50, 3), asarray=False)
+    whole = da.from_array(cs.stack(), chunks=(len(cs), 60, 50, 3), asarray=False)
     crop = whole[:, 180:240, 200:270]  # blocks of 60 x (50, 20) pixels: an uneven seam
     loaded = cs.load()
     scale = float(loaded.astype(np.float64).mean(axis=-1).max())
@@ -216,17 +214,18 @@ class _StartingClient:
         return self.client
 
 
-def test_scale_pass_split_between_this_process_and_the_workers_is_exact(cluster, capture):
+def test_scale_pass_split_between_this_process_and_the_workers_is_exact(cluster, tmp_path):
     """While the cluster starts this process reads images itself; the workers take the rest.
     Whatever the split, the scale is the maximum over every image (the brightest image placed on
     each side of the split, so that an image lost or read twice at the boundary shows)."""
     from distributed import Client
 
-    from workers.fit import _scale_pass, open_input
+    from workers.fit import _luminance_scale, open_input
     from workers.progress import Phases
 
-    cap, imgs, _ = capture
+    cap, imgs, _ = cd.write_set(tmp_path / "cap", 61, 47, 12, compressed=False)
     inp = open_input(cap, chunk=16)
+    assert inp.row_mapped
     per_image = imgs.astype(np.float64).mean(-1).reshape(len(imgs), -1).max(axis=1)
     brightest = int(np.argmax(per_image))
     assert per_image[brightest] > np.delete(per_image, brightest).max()  # the test needs a unique one
@@ -235,5 +234,5 @@ def test_scale_pass_split_between_this_process_and_the_workers_is_exact(cluster,
     with Client(cluster) as client:
         for local in sorted({0, brightest, brightest + 1, len(imgs)}):
             seen.clear()
-            assert _scale_pass(_StartingClient(client, local), inp, None, phases) == per_image.max(), local
+            assert _luminance_scale(_StartingClient(client, local), inp, phases) == per_image.max(), local
             assert len([s for s in seen if "image " in s]) == len(imgs)  # every image counted once

@@ -10,7 +10,7 @@ import pytest
 import zarr
 
 from pipeline.errors import CaptureError, FormatError, ParameterError
-from workers.ingest import CaptureStack, ingest, is_ingested, open_ingested
+from workers.ingest import ingest, is_ingested, open_ingested
 
 try:
     from tests.workers import chunk_data as cd
@@ -18,19 +18,25 @@ except ImportError:  # tests/workers is not a package: pytest put its folder on 
     import chunk_data as cd
 
 
+@pytest.fixture(scope="module")
+def scheduler():
+    with cd.local_cluster(2) as c:
+        yield c.scheduler_address
+
+
 @pytest.mark.parametrize("codec", ["lz4", "zstd", "none"])
 @pytest.mark.parametrize("shard", [False, True])
-def test_ingest_round_trip(tmp_path, codec, shard):
+def test_ingest_round_trip(tmp_path, codec, shard, scheduler):
     cap, imgs, lights = cd.write_set(tmp_path / "cap", 45, 38, 8)
-    out = ingest(cap, tmp_path / "st.zarr", chunk=16, codec=codec, shard=shard)
+    out = ingest(cap, tmp_path / "st.zarr", chunk=16, codec=codec, shard=shard, scheduler=scheduler)
     info = open_ingested(out)
     arr = info.array
     assert arr.shape == imgs.shape and arr.dtype == np.uint16
     assert arr.metadata.dimension_names == ("light", "y", "x", "channel")
-    assert arr.chunks == (8, 16, 16, 3)  # the whole light axis in every chunk
+    assert arr.chunks == (1, 16, 16, 3)  # one image per chunk: each image written by one task
     assert (arr.shards is not None) == shard
     if shard:
-        assert arr.shards == (8, 16, 48, 3)  # one shard per band of 16 rows
+        assert arr.shards == (1, 48, 48, 3)  # one shard (file) per image
     assert [type(c).__name__ for c in arr.compressors] == ([] if codec == "none" else ["BloscCodec"])
     np.testing.assert_array_equal(arr[...], imgs)  # lossless: exact
     np.testing.assert_allclose(info.lights, lights, atol=1e-6)  # the .lp stores 6 decimals
@@ -38,35 +44,35 @@ def test_ingest_round_trip(tmp_path, codec, shard):
     assert is_ingested(out) and not (tmp_path / "st.zarr.partial").exists()
 
 
-def test_interrupted_ingest_resumes_from_verified_bands(tmp_path, caplog):
+def test_interrupted_ingest_resumes_from_verified_images(tmp_path, caplog, scheduler):
     cap, imgs, _ = cd.write_set(tmp_path / "cap", 70, 33, 8)
     out = tmp_path / "st.zarr"
-    ingest(cap, out, chunk=16, stop_after_bands=2)  # 5 bands; stop after 2
+    ingest(cap, out, chunk=16, stop_after_images=3, scheduler=scheduler)  # 8 images; stop after 3
     partial = tmp_path / "st.zarr.partial"
     assert not out.exists() and partial.exists()
     record = zarr.open_group(str(partial), mode="r").attrs["tessera_ingest"]
-    assert sorted(record["bands"]) == ["0", "1"] and record["complete"] is False
-    # damage band 1 on disk: its record must not be trusted
-    chunk_files = sorted((partial / "stack" / "c" / "0" / "1").rglob("*"))
-    victim = next(p for p in chunk_files if p.is_file())
+    done = sorted(record["images"], key=int)
+    assert len(done) == 3 and record["complete"] is False
+    # damage one recorded image on disk: its record must not be trusted
+    victim = sorted(p for p in (partial / "stack" / "c" / done[0]).rglob("*") if p.is_file())[0]
     victim.write_bytes(b"\0" * 10)
     with caplog.at_level(logging.INFO, logger="workers.ingest"):
-        ingest(cap, out, chunk=16)
+        ingest(cap, out, chunk=16, scheduler=scheduler)
     text = caplog.text
-    assert "band 1" in text and "rewriting it" in text
-    assert "1 of 5 bands already written and verified" in text
+    assert f"image {done[0]} of" in text and "writing it again" in text
+    assert "2 of 8 images already written and verified" in text
     np.testing.assert_array_equal(open_ingested(out).array[...], imgs)
 
 
-def test_changed_input_restarts_the_ingest(tmp_path, caplog):
+def test_changed_input_restarts_the_ingest(tmp_path, caplog, scheduler):
     cap, imgs, _ = cd.write_set(tmp_path / "cap", 40, 20, 8)
     out = tmp_path / "st.zarr"
-    ingest(cap, out, chunk=16, stop_after_bands=1)
+    ingest(cap, out, chunk=16, stop_after_images=1, scheduler=scheduler)
     img = sorted(cap.glob("*.tif"))[0]
     st = img.stat()
     os.utime(img, ns=(st.st_atime_ns, st.st_mtime_ns + 10_000_000))  # the source changed since
     with caplog.at_level(logging.WARNING, logger="workers.ingest"):
-        ingest(cap, out, chunk=16)
+        ingest(cap, out, chunk=16, scheduler=scheduler)
     assert "made from other inputs or options; starting again" in caplog.text
     np.testing.assert_array_equal(open_ingested(out).array[...], imgs)
 
@@ -76,16 +82,18 @@ def test_capture_stack_reads_regions(tmp_path, compressed):
     from pipeline.io.capture import open_capture
 
     cap, imgs, _ = cd.write_set(tmp_path / "cap", 50, 41, 7, compressed=compressed)
-    stack = CaptureStack(open_capture(cap))
+    cs = open_capture(cap)
+    assert cs.row_mapped == (not compressed)
+    stack = cs.stack()
     np.testing.assert_array_equal(stack[:, 13:29, 5:40], imgs[:, 13:29, 5:40])
     np.testing.assert_array_equal(stack[2:5, :, 40:], imgs[2:5, :, 40:])
-    np.testing.assert_array_equal(stack.read_region(3, slice(0, 50), slice(0, 41)), imgs[3])
+    np.testing.assert_array_equal(cs.read_rows(3, slice(0, 50), slice(0, 41)), imgs[3])
 
 
-def test_ingest_8bit(tmp_path):
+def test_ingest_8bit(tmp_path, scheduler):
     cap, imgs, _ = cd.write_set(tmp_path / "cap", 30, 30, 7, dtype=np.uint8)
-    info = open_ingested(ingest(cap, tmp_path / "st.zarr", chunk=512))
-    assert info.array.dtype == np.uint8 and info.array.chunks == (7, 30, 30, 3)
+    info = open_ingested(ingest(cap, tmp_path / "st.zarr", chunk=512, scheduler=scheduler))
+    assert info.array.dtype == np.uint8 and info.array.chunks == (1, 30, 30, 3)
     np.testing.assert_array_equal(info.array[...], imgs)
 
 
@@ -104,12 +112,12 @@ def test_ingest_refuses_bad_options(tmp_path):
         open_ingested(cap)
 
 
-def test_ingest_names_a_truncated_image(tmp_path):
+def test_ingest_names_a_truncated_image(tmp_path, scheduler):
     cap, _, _ = cd.write_set(tmp_path / "cap", 40, 40, 7)
     bad = sorted(cap.glob("*.tif"))[3]
     bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
     with pytest.raises(CaptureError, match=bad.name):
-        ingest(cap, tmp_path / "st.zarr")
+        ingest(cap, tmp_path / "st.zarr", scheduler=scheduler)
     assert not (tmp_path / "st.zarr").exists()
 
 
@@ -129,7 +137,7 @@ def test_tiff_rows_are_read_from_the_file_as_tifffile_decodes_them(tmp_path, lay
     layout they take; the other layouts are left to the general path (no strip)."""
     import tifffile
 
-    from workers.ingest import _tiff_strip, _with_rows
+    from pipeline.io.tiff import tiff_strip, with_rows
 
     rng = np.random.default_rng(5)
     shape, kw = {
@@ -142,7 +150,7 @@ def test_tiff_rows_are_read_from_the_file_as_tifffile_decodes_them(tmp_path, lay
     img = rng.integers(0, np.iinfo(dtype).max, size=shape, dtype=dtype)
     path = str(tmp_path / f"{layout}.tif")
     tifffile.imwrite(path, img, photometric="minisblack" if img.ndim == 2 or layout == "planar" else "rgb", **kw)
-    strip = _tiff_strip(path)
+    strip = tiff_strip(path)
     if layout in ("zlib", "planar", "tiles"):
         assert strip is None
         return
@@ -150,14 +158,17 @@ def test_tiff_rows_are_read_from_the_file_as_tifffile_decodes_them(tmp_path, lay
     decoded = decoded[..., None] if decoded.ndim == 2 else decoded
     for rows, cols in [(range(0, 37), slice(None)), (range(5, 6), slice(3, 20)), (range(30, 37), slice(28, 29)),
                        (range(7, 7), slice(None))]:
-        got = _with_rows(path, strip, rows, lambda v, cols=cols: np.array(v[:, cols, :3], dtype=dtype))
+        got = with_rows(path, strip, rows, lambda v, cols=cols: np.array(v[:, cols, :3], dtype=dtype))
         np.testing.assert_array_equal(got, decoded[rows.start:rows.stop, cols, :3])
 
 
-def test_capture_stack_max_mean_is_the_image_maximum(tmp_path):
+def test_image_max_mean_is_the_image_maximum(tmp_path):
     from pipeline.io.capture import open_capture
+    from workers.fit import image_max_mean
 
-    cap, imgs, _ = cd.write_set(tmp_path / "cap", 45, 31, 7)
-    stack = CaptureStack(open_capture(cap))
+    cap, imgs, _ = cd.write_set(tmp_path / "cap", 45, 31, 7, compressed=False)
+    cs = open_capture(cap)
     for i in range(7):
-        assert stack.max_mean(i, band=8) == pytest.approx(imgs[i].astype(np.float64).mean(-1).max(), rel=1e-15)
+        want = imgs[i].astype(np.float64).mean(-1).max()
+        assert image_max_mean(cs, i, compiled=False) == pytest.approx(want, rel=1e-15)
+        assert image_max_mean(cs, i) == pytest.approx(want, rel=1e-15)

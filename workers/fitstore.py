@@ -1,0 +1,142 @@
+"""The fit's result store: block writes with their markers, resume checks, and the finish.
+
+A fit writes under ``OUT.partial``. One task per block writes every layer of its block (a block is
+a chunk of the result, so no two tasks write one chunk), then the block's marker
+(``_tessera_blocks/I_J.json``: the block's MV histogram, flag counts and the CRC-32 of each layer
+it wrote). A block counts as done only once its marker exists and the data read back match it.
+The group attribute ``tessera_fit_state`` holds what the partial fit was made from (input,
+options, chunk), its luminance scale and resolved options, until the finish renames
+``OUT.partial`` to ``OUT``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from pipeline import blockwise
+from pipeline.fit import FLAG_BITS
+from pipeline.io.checksum import crc32
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["MARKERS", "STATE_ATTR", "write_block", "read_state", "load_markers", "block_regions", "task_times",
+           "finalise"]
+
+MARKERS = "_tessera_blocks"
+STATE_ATTR = "tessera_fit_state"
+
+
+def write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, ij: tuple[int, int],
+                region: tuple[slice, slice]) -> dict:
+    """Write one fitted block into every layer, then its marker; return its histogram and counts
+    (runs on the workers)."""
+    t0 = time.perf_counter()
+    group = zarr.open_group(group_path, mode="r+")
+    layers = blockwise.unpack(packed, layout)
+    crcs = {}
+    rows, cols = region
+    for name, value in layers.items():
+        if name not in group:
+            continue
+        # every chunk is written: zarr's default first scans a chunk for "all fill value" to skip
+        # storing it (one more pass over the block)
+        arr = group[name].with_config({"write_empty_chunks": True})
+        value = np.asarray(value, dtype=arr.dtype)
+        if value.ndim == 3:
+            arr[:, rows, cols] = value
+        else:
+            arr[rows, cols] = value
+        crcs[name] = crc32(value)
+    hist = blockwise.mean_histogram(layers["mean"])
+    flags = np.asarray(layers["flags"]).astype(np.uint16)
+    record = {"ij": [int(ij[0]), int(ij[1])], "crc32": crcs, "hist": hist.tolist(),
+              "flagged": int(np.count_nonzero(flags)),
+              "bits": {name: int(np.count_nonzero(flags >> bit & 1)) for name, bit in FLAG_BITS.items()},
+              "pixels": int(packed.shape[1] * packed.shape[2])}
+    marker = Path(group_path) / MARKERS / f"{ij[0]}_{ij[1]}.json"
+    tmp = marker.with_suffix(f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(record))
+    tmp.replace(marker)  # the block counts as done only once everything above is written
+    record["write_s"] = time.perf_counter() - t0
+    return record
+
+
+def _verify_block(group: zarr.Group, record: dict, region: tuple[slice, slice]) -> bool:
+    rows, cols = region
+    for name, crc in record.get("crc32", {}).items():
+        arr = group[name]
+        data = arr[:, rows, cols] if arr.ndim == 3 else arr[rows, cols]
+        if crc32(data) != crc:
+            return False
+    return True
+
+
+def block_regions(chunks: tuple[tuple[int, ...], tuple[int, ...]]):
+    """``((i, j), (rows, cols))`` of every block of a ``(row chunks, col chunks)`` grid."""
+    ys = np.cumsum((0,) + tuple(chunks[0]))
+    xs = np.cumsum((0,) + tuple(chunks[1]))
+    for i in range(len(chunks[0])):
+        for j in range(len(chunks[1])):
+            yield (i, j), (slice(int(ys[i]), int(ys[i + 1])), slice(int(xs[j]), int(xs[j + 1])))
+
+
+def read_state(partial: Path) -> dict | None:
+    """The ``tessera_fit_state`` of a partial fit, or None."""
+    try:
+        attrs = json.loads((partial / "zarr.json").read_text()).get("attributes", {})
+    except (OSError, ValueError):
+        return None
+    return attrs.get(STATE_ATTR)
+
+
+def load_markers(group: zarr.Group, partial: Path, blocks) -> dict:
+    """The records of the blocks already written whose data match their marker."""
+    done = {}
+    for ij, region in blocks:
+        marker = partial / MARKERS / f"{ij[0]}_{ij[1]}.json"
+        if not marker.exists():
+            continue
+        try:
+            record = json.loads(marker.read_text())
+        except ValueError:
+            continue
+        if _verify_block(group, record, region):
+            done[ij] = record
+        else:
+            logger.warning("block %s of %s does not match its record; fitting it again", ij, partial)
+    return done
+
+
+def task_times(stream: list[dict]) -> dict[str, float]:
+    """Seconds per kind of task (ingest, read, scale, fit, write, classes) from a task stream."""
+    kinds = (("_ingest_image", "ingest"), ("array", "read"), ("original", "read"), ("from-zarr", "read"),
+             ("block-max", "scale"), ("fit-block", "fit"), ("write-block", "write"), ("classify", "classes"),
+             ("store", "classes"))
+    out: dict[str, float] = defaultdict(float)
+    for rec in stream:
+        key = rec.get("key")
+        name = str(key[0] if isinstance(key, tuple) else key).strip("('\"")
+        kind = next((v for k, v in kinds if name.startswith(k)), "other")
+        for ss in rec.get("startstops", ()):
+            if ss.get("action") == "compute":
+                out[kind] += ss["stop"] - ss["start"]
+    return dict(out)
+
+
+def finalise(group: zarr.Group, partial: Path, out: Path) -> None:
+    """Drop the resume state and markers, then rename ``OUT.partial`` to ``OUT``."""
+    if STATE_ATTR in group.attrs:
+        del group.attrs[STATE_ATTR]
+    shutil.rmtree(partial / MARKERS, ignore_errors=True)
+    if out.exists():
+        shutil.rmtree(out)
+    partial.rename(out)
