@@ -2,19 +2,17 @@
 
 :func:`run_fit` reads like the method (``_run_fit``):
 
-1. **input**: the capture folder (or ingested store) opened and checked, headers only.
+1. **input**: the capture folder (or ingested store) opened and checked, headers only
+   (:mod:`workers.fitinput`).
 2. **resume**: a partial fit made from the same input and options is picked up (``OUT.partial``).
 3. **decode once**: uncompressed TIFFs are read by the fit's tasks straight from the files (the
    rows of each block mapped, no decode). Every other format (JPEG, PNG, compressed TIFF, raw) is
-   first ingested image by image on the workers into a scratch stack ``OUT.stack``
-   (:func:`workers.ingest.ingest_capture`: each file decoded once, its largest mean-channel value
-   taken from the same decode), so the blocks read their pixels from the stack; an interrupted
-   ingest resumes. The stack is removed at the end.
-4. **luminance scale**: the largest mean-channel value over every pixel and light: from the
-   ingest record; for TIFFs read by this process while the local cluster starts and by the workers
-   once it is up; with near lights from the falloff-corrected blocks. When the colour depends on
-   the class (``gloss_classes`` set, no thresholds given) the MV histogram follows, as
-   :func:`pipeline.fit.fit_stack` makes it.
+   first ingested image by image on the workers into a scratch stack ``OUT.stack`` (each file
+   decoded once), and the blocks read their pixels from it; an interrupted ingest resumes. The
+   stack is removed at the end.
+4. **luminance scale**: the largest mean-channel value over every pixel and light (from the ingest
+   record, or one read per TIFF). When the colour depends on the class (``gloss_classes`` set, no
+   thresholds given) the MV histogram follows, as :func:`pipeline.fit.fit_stack` makes it.
 5. **fit**: :func:`pipeline.blockwise.fit_blocks_packed` (FIT's ``fit_block`` on every block); one
    task per block writes all of its layers and its marker (:mod:`workers.fitstore`).
 6. **classes**: MV thresholds (given, or automatic from the summed block histograms), then the
@@ -31,7 +29,6 @@ import json
 import logging
 import shutil
 import time
-from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -42,95 +39,15 @@ import zarr
 
 from pipeline import blockwise
 from pipeline.errors import FitError, ParameterError
-from pipeline.io.capture import CaptureSet, open_capture
-from pipeline.luminance import max_mean_channel
 from workers import fitstore
-from workers.ingest import ingest_capture, is_ingested, open_ingested
+from workers.fitinput import DEFAULT_CHUNK, FitInput, decoded_once, luminance_scale, open_input
 from workers.progress import Phases, ProgressCallback
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["run_fit", "open_input", "FitInput"]
+__all__ = ["run_fit", "open_input", "FitInput", "MARKERS"]
 
 MARKERS = fitstore.MARKERS
-DEFAULT_CHUNK = 512
-SCALE_BAND = 256
-"""Rows per read of the luminance scale pass over a row-mapped TIFF."""
-
-
-# --------------------------------------------------------------------------------------------
-# input
-
-
-@dataclass(frozen=True)
-class FitInput:
-    """The input of a fit: a lazy stack plus what the result records about it.
-
-    ``capture`` is the capture set for a folder (None for an ingested store); ``max_m`` the largest
-    mean-channel value when an ingest record gives it.
-    """
-
-    stack: da.Array
-    lights: np.ndarray
-    names: list[str]
-    meta: dict
-    encoding: str
-    bit_depth: int
-    source: str
-    fingerprint: list
-    max_m: float | None = None
-    capture: CaptureSet | None = None
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return tuple(int(s) for s in self.stack.shape[1:3])
-
-    @property
-    def near(self) -> dict | None:
-        pos = self.meta.get("light_positions")
-        if not pos:
-            return None
-        return {"positions": np.asarray(pos, dtype=np.float64), "vignetting_focal": self.meta.get("focal_length_px")}
-
-    @property
-    def row_mapped(self) -> bool:
-        """Whether the fit's tasks read this input's blocks straight from uncompressed TIFFs."""
-        return self.capture is not None and self.capture.row_mapped
-
-
-def _store_stack(arr: zarr.Array, chunk: int) -> da.Array:
-    n, h, w, c = arr.shape
-    return da.from_zarr(arr, chunks=(n, min(chunk, h), min(chunk, w), c))
-
-
-def open_input(path: str | Path, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
-    """Open a capture folder or an ingested store as a lazy stack chunked ``(N, chunk, chunk, C)``.
-
-    A folder's stack reads blocks through :meth:`CaptureSet.read_rows`: what the fit uses for
-    row-mapped TIFFs; other folders are ingested first (:func:`run_fit`)."""
-    path = Path(path)
-    if chunk < 1:
-        raise ParameterError(f"--chunk {chunk}: must be a positive number of pixels (e.g. 512)")
-    if is_ingested(path):
-        info = open_ingested(path)
-        attrs = info.attrs
-        return FitInput(stack=_store_stack(info.array, chunk), lights=info.lights, names=list(attrs["names"]),
-                        meta=dict(attrs["meta"]), encoding=attrs["encoding"], bit_depth=int(attrs["bit_depth"]),
-                        source=str(path.resolve()), fingerprint=attrs["fingerprint"], max_m=info.max_m)
-    cs = open_capture(path, decode=False)
-    n, h, w, c = len(cs), cs.height, cs.width, cs.channels
-    stack = da.from_array(cs.stack(), chunks=(n, min(chunk, h), min(chunk, w), c), asarray=False,
-                          lock=False, meta=np.empty((0, 0, 0, 0), dtype=cs.dtype))
-    return FitInput(stack=stack, lights=cs.lights, names=list(cs.names), meta=json.loads(cs.meta.model_dump_json()),
-                    encoding=cs.encoding, bit_depth=cs.bit_depth, source=str(path.resolve()),
-                    fingerprint=cs.fingerprint(), capture=cs)
-
-
-def image_max_mean(capture: CaptureSet, i: int, *, compiled: bool = True) -> float:
-    """Largest mean-channel value of image ``i`` of a row-mapped set, read in bands of rows."""
-    h, w = capture.shape
-    return max((max_mean_channel(capture.read_rows(i, slice(r, min(r + SCALE_BAND, h)), slice(0, w)),
-                                 compiled=compiled) for r in range(0, h, SCALE_BAND)), default=0.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -163,61 +80,6 @@ def _resume_state(partial: Path, identity: dict) -> dict | None:
     if state is None and partial.exists():
         shutil.rmtree(partial)
     return state
-
-
-def _decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, chunk: int,
-                  profile: dict) -> FitInput:
-    """The input with every image decoded exactly once: row-mapped TIFFs as they are, any other
-    format ingested image by image on the workers into the scratch stack (resumed if interrupted)."""
-    if inp.capture is None or inp.row_mapped:
-        return inp
-    t0 = time.perf_counter()
-    if not _ingested_from(scratch, inp):
-        phases.report("ingest", 0.0, "decoding the images")
-        ingest_capture(inp.capture, inp.source, scratch, client_future.result(), chunk=chunk, codec="none",
-                       progress=lambda f, step: phases.report("ingest", f, step))
-    info = open_ingested(scratch)
-    images = info.attrs["images"].values()
-    profile.update({"ingest": time.perf_counter() - t0, "task_decode": sum(r.get("decode_s", 0.0) for r in images),
-                    "task_stack_write": sum(r.get("write_s", 0.0) for r in images)})
-    return replace(inp, stack=_store_stack(info.array, chunk), max_m=info.max_m)
-
-
-def _ingested_from(store: Path, inp: FitInput) -> bool:
-    if not is_ingested(store):
-        return False
-    attrs = open_ingested(store).attrs
-    return attrs.get("fingerprint") == inp.fingerprint and attrs.get("source") == inp.source
-
-
-def _luminance_scale(client_future, inp: FitInput, phases: Phases) -> float:
-    """The global luminance scale: from the ingest record; else image by image (row-mapped TIFFs,
-    each read once in bands of rows); with near lights from the falloff-corrected blocks, as the
-    fit corrects them.
-
-    While the local cluster is still starting, this process reads the images itself (its own set-up
-    is done by then and the workers' server is still importing on the other core); the workers take
-    the images left once they are up (the maximum is exact in any order)."""
-    near = inp.near
-    if inp.max_m is not None and near is None:
-        return float(inp.max_m)  # no pass over the data
-    phases.report("scale", 0.0, "luminance scale")
-    if near is None and inp.row_mapped:
-        from distributed import as_completed
-
-        n = len(inp.capture)
-        top, k = 0.0, 0
-        while k < n and not client_future.done():
-            top = max(top, image_max_mean(inp.capture, k, compiled=False))  # numba is not loaded here
-            k += 1
-            phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
-        futures = client_future.result().map(image_max_mean, [inp.capture] * (n - k), range(k, n), pure=False)
-        for k, fut in enumerate(as_completed(futures), k + 1):
-            top = max(top, float(fut.result()))
-            phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
-        return top
-    client = client_future.result()
-    return float(client.compute(blockwise.block_max_luminance(inp.stack, near=near).max()).result())
 
 
 def _class_cuts_first(client, inp: FitInput, scale: float, options, phases: Phases):
@@ -401,12 +263,12 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     phases.report("setup", 1.0)
     profile["setup"] = time.perf_counter() - t_start
 
-    inp = _decoded_once(inp, scratch, client_future, phases, chunk, profile)  # 3. decode once
+    inp = decoded_once(inp, scratch, client_future, phases, chunk, profile)  # 3. decode once
     t0 = time.perf_counter()
     if state is not None:  # 4. luminance scale (and MV cuts when the colour needs classes)
         scale, opts = float(state["scale"]), type(options).from_dict(state["options"])
     else:
-        scale = _luminance_scale(client_future, inp, phases)
+        scale = luminance_scale(client_future, inp, phases)
         if not np.isfinite(scale) or scale <= 0:
             shutil.rmtree(scratch, ignore_errors=True)
             raise FitError(f"{capture}: every image is black (largest mean channel value {scale}); "

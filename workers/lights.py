@@ -27,8 +27,7 @@ import numpy as np
 
 from pipeline import lights as L
 from pipeline.errors import CalibrationError, CaptureError, ParameterError, Problem
-from pipeline.io.capture import CAPTURE_JSON, CaptureMeta, open_capture
-from pipeline.io.images import IMAGE_SUFFIXES, ImageReadError, read_image
+from pipeline.io.capture import CAPTURE_JSON, CaptureMeta, CaptureSet, open_capture
 from pipeline.io.lp import write_lp
 from pipeline.lens import CameraModel, undistort, undistort_maps
 
@@ -44,25 +43,39 @@ spheres' baseline; farther lights are treated as distant (one direction per imag
 
 @dataclass
 class ImageSource:
-    """The images of a capture folder, with or without a ``.lp``."""
+    """The images of a capture folder, with or without a ``.lp``: the capture reader
+    (:class:`pipeline.io.capture.CaptureSet`), undistorted when a camera model is given."""
 
-    root: Path
-    names: list[str]
-    files: list[Path]
-    meta: CaptureMeta
-    shape: tuple[int, int]
-    dtype: np.dtype
+    capture: CaptureSet
     camera: CameraModel | None = None
     _maps: tuple | None = None
 
+    @property
+    def root(self) -> Path:
+        return self.capture.root
+
+    @property
+    def names(self) -> list[str]:
+        return self.capture.names
+
+    @property
+    def files(self) -> list[Path]:
+        return self.capture.files
+
+    @property
+    def meta(self) -> CaptureMeta:
+        return self.capture.meta
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.capture.shape
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self.capture.dtype
+
     def read(self, i: int) -> np.ndarray:
-        try:
-            img = read_image(self.files[i])
-        except ImageReadError as exc:
-            raise CaptureError(Problem(self.files[i], f"{exc}; replace or re-export it")) from exc
-        if img.shape[:2] != self.shape:
-            raise CaptureError(Problem(self.files[i], f"size {img.shape[1]}x{img.shape[0]} differs from the first "
-                                                      f"image's {self.shape[1]}x{self.shape[0]}; every image must match"))
+        img = self.capture.read(i)
         if self.camera is not None:
             if self._maps is None:
                 self._maps = undistort_maps(self.camera, self.shape)
@@ -70,34 +83,12 @@ class ImageSource:
         return img
 
     def __len__(self) -> int:
-        return len(self.files)
+        return len(self.capture)
 
 
 def open_images(path: str | Path, *, camera: CameraModel | None = None) -> ImageSource:
     """The images of a folder: those of its ``.lp`` when it has one, else every image file (sorted)."""
-    root = Path(path)
-    if not root.is_dir():
-        raise CaptureError(Problem(root, "no such capture folder; check the path"))
-    lps = sorted(root.glob("*.lp"))
-    if len(lps) == 1:
-        cs = open_capture(root, decode=False)
-        names, files, meta = cs.names, cs.files, cs.meta
-    else:
-        if len(lps) > 1:
-            raise CaptureError(Problem(root, f"{len(lps)} .lp files ({', '.join(p.name for p in lps)}); keep one"))
-        files = sorted(p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
-        if not files:
-            raise CaptureError(Problem(root, "no images in the folder (.tif, .png, .jpg or raw)"))
-        names = [p.name for p in files]
-        meta = CaptureMeta()
-        cj = root / CAPTURE_JSON
-        if cj.exists():
-            try:
-                meta = CaptureMeta.model_validate_json(cj.read_text(encoding="utf-8"))
-            except Exception as exc:
-                raise CaptureError(Problem(cj, f"invalid capture.json ({str(exc).splitlines()[0]}); fix or remove it"))
-    first = read_image(files[0])
-    return ImageSource(root, list(names), list(files), meta, first.shape[:2], first.dtype, camera)
+    return ImageSource(open_capture(path, decode=False, require_lights=False), camera)
 
 
 @dataclass

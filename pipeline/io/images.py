@@ -100,7 +100,7 @@ def read_image(path: str | Path, *, raw: RawSettings | None = None) -> np.ndarra
                 arr = develop_raw(r, raw or RawSettings())
         elif suffix == ".png":
             data = _read_checked(path, _png_complete)
-            arr = imagecodecs.png_decode(data) if _png_header(data)[1] != 3 else _pil_decode(path)
+            arr = imagecodecs.png_decode(data) if _png_header(data)[3] != 3 else _pil_decode(path)
         elif suffix in (".jpg", ".jpeg"):
             data = _read_checked(path, _jpeg_complete)
             try:
@@ -162,9 +162,9 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def _png_header(head: bytes) -> tuple[int, int, int, int]:
-    """(height, width, bit depth, colour type) from a PNG's IHDR; ImageReadError if not a PNG."""
+    """(height, width, bit depth, colour type) from a PNG's IHDR; ValueError if not a PNG."""
     if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
-        raise ImageReadError("cannot decode the image (not a PNG file)")
+        raise ValueError("not a PNG file")
     width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
     return height, width, head[24], head[25]
 
@@ -177,37 +177,55 @@ def probe_image(path: str | Path, *, raw: RawSettings | None = None, decode: boo
 
     With ``decode=True`` (what ``tessera check`` uses) the image is fully decoded once, so corrupt
     files are found before any work starts; the pixels are dropped at once. With ``decode=False``
-    only the header is read, and the file checked for truncation where that is cheap (TIFF: the
-    strip/tile offsets against the file size; JPEG: its end marker; PNG: its IEND chunk), so the
-    fit's own read is the file's only decode.
+    only the header is read (:func:`image_header`), and the file checked for truncation where that
+    is cheap (TIFF: the strip/tile offsets against the file size; JPEG: its end marker; PNG: its
+    IEND chunk), so the fit's own read is the file's only decode.
     """
     path = Path(path)
     if decode:
         arr = read_image(path, raw=raw)
         return ImageInfo(arr.shape[0], arr.shape[1], arr.shape[2], arr.dtype)
     try:
-        return _probe_header(path, path.suffix.lower())
-    except ImageReadError:
-        raise
+        info = _header(path, path.suffix.lower())
+        complete = _complete(path, path.suffix.lower())
     except Exception as exc:
         raise ImageReadError(f"cannot decode the image ({str(exc).strip() or type(exc).__name__})") from exc
+    if not complete:
+        raise ImageReadError("cannot decode the image (the file is truncated)")
+    return info
 
 
-def _probe_header(path: Path, suffix: str) -> ImageInfo:
+def image_header(path: str | Path) -> ImageInfo:
+    """Size, channels and dtype from an image's header alone: no pixel is decoded.
+
+    For limits checked before any decode (a small compressed file may claim a huge image): TIFF
+    through tifffile's page tags, PNG through its IHDR chunk, JPEG through PIL's lazy open (its own
+    pixel limit off: the caller compares), raw through rawpy's opened file (its sizes; nothing
+    unpacked). A raw file's developed dtype is ``uint16``.
+
+    Raises
+    ------
+    ImageReadError
+        When the file has no readable header of its format.
+    """
+    path = Path(path)
+    try:
+        return _header(path, path.suffix.lower())
+    except Exception as exc:  # every decoder has its own exception types
+        raise ImageReadError(f"cannot read the image header ({str(exc).strip() or type(exc).__name__})") from exc
+
+
+def _header(path: Path, suffix: str) -> ImageInfo:
     if suffix in TIFF_SUFFIXES:
         with tifffile.TiffFile(path) as tf:
             page = tf.pages[0]
-            size = os.path.getsize(path)
-            ends = [o + n for o, n in zip(page.dataoffsets, page.databytecounts)]
-            if ends and max(ends) > size:
-                raise ImageReadError("cannot decode the image (the file is truncated)")
             shape, dtype, planar = page.shape, page.dtype, page.planarconfig
         if len(shape) == 2:
             h, w, c = shape[0], shape[1], 1
-        elif planar == 1:  # contiguous
-            h, w, c = shape[0], shape[1], _kept_channels(shape[2])
+        elif planar == 1:  # contiguous samples
+            h, w, c = shape[-3], shape[-2], _kept_channels(shape[-1])
         else:
-            h, w, c = shape[1], shape[2], _kept_channels(shape[0])
+            h, w, c = shape[-2], shape[-1], _kept_channels(shape[-3])
         return ImageInfo(int(h), int(w), int(c), np.dtype(dtype))
     if suffix in RAW_SUFFIXES:
         with rawpy.imread(str(path)) as r:
@@ -216,86 +234,44 @@ def _probe_header(path: Path, suffix: str) -> ImageInfo:
         return ImageInfo(int(h), int(w), 3, np.dtype(np.uint16))
     if suffix == ".png":
         with open(path, "rb") as fh:
-            head = fh.read(26)
-            fh.seek(max(0, os.path.getsize(path) - 64))
-            tail = fh.read()
-        h, w, depth, colour = _png_header(head)
+            h, w, depth, colour = _png_header(fh.read(26))
         if colour not in _PNG_CHANNELS:
-            raise ImageReadError(f"cannot decode the image (PNG colour type {colour})")
-        if not _png_complete(head[:8] + tail):
-            raise ImageReadError("cannot decode the image (the file is truncated)")
+            raise ValueError(f"PNG colour type {colour}")
         return ImageInfo(h, w, _PNG_CHANNELS[colour], np.dtype(np.uint16 if depth == 16 and colour != 3 else np.uint8))
-    with Image.open(path) as im:
-        w, h = im.size
-        mode = im.mode
-    if suffix in (".jpg", ".jpeg"):
-        with open(path, "rb") as fh:
-            head = fh.read(2)
-            fh.seek(max(0, os.path.getsize(path) - 65536))
-            if not _jpeg_complete(head + fh.read()):
-                raise ImageReadError("cannot decode the image (the file is truncated)")
+    previous = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None  # only the header is read; the caller applies its own limit
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            mode = im.mode
+    finally:
+        Image.MAX_IMAGE_PIXELS = previous
     if mode in ("I;16", "I;16B", "I;16L", "I"):
         return ImageInfo(h, w, 1, np.dtype(np.uint16))
-    if mode not in ("L", "LA", "RGB", "RGBA", "P", "CMYK", "YCbCr"):
-        raise ImageReadError(f"unsupported image mode {mode!r}")
-    return ImageInfo(h, w, 1 if mode in ("L", "LA") else 3, np.dtype(np.uint8))
+    if mode not in ("1", "L", "LA", "RGB", "RGBA", "P", "CMYK", "YCbCr"):
+        raise ValueError(f"unsupported image mode {mode!r}")
+    return ImageInfo(h, w, 1 if mode in ("1", "L", "LA") else 3, np.dtype(np.uint8))
+
+
+def _complete(path: Path, suffix: str) -> bool:
+    """Whether the file holds all its image data, as far as its end shows without a decode."""
+    size = os.path.getsize(path)
+    if suffix in TIFF_SUFFIXES:
+        with tifffile.TiffFile(path) as tf:
+            page = tf.pages[0]
+            ends = [o + n for o, n in zip(page.dataoffsets, page.databytecounts)]
+        return not ends or max(ends) <= size
+    if suffix in (".png", ".jpg", ".jpeg"):
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+            fh.seek(max(0, size - 65536))
+            tail = fh.read()
+        return _png_complete(head + tail) if suffix == ".png" else _jpeg_complete(head + tail)
+    return True
 
 
 def _kept_channels(samples: int) -> int:
     return {1: 1, 2: 1, 3: 3, 4: 3}.get(int(samples), int(samples))
-
-
-def image_header(path: str | Path) -> ImageInfo:
-    """Size, channels and dtype from an image's header alone: no pixel is decoded.
-
-    For limits checked before any decode (a small compressed file may claim a huge image): TIFF
-    through tifffile's page tags, PNG and JPEG through PIL's lazy open (its own pixel limit off:
-    the caller compares), raw through rawpy's opened file (its sizes; nothing unpacked). A raw
-    file's developed dtype is ``uint16``.
-
-    Raises
-    ------
-    ImageReadError
-        When the file has no readable header of its format.
-    """
-    path = Path(path)
-    suffix = path.suffix.lower()
-    try:
-        if suffix in TIFF_SUFFIXES:
-            import tifffile
-
-            with tifffile.TiffFile(path) as tf:
-                page = tf.pages[0]
-                shape, dtype, planar = page.shape, np.dtype(page.dtype), page.planarconfig
-            if len(shape) == 2:
-                h, w, c = shape[0], shape[1], 1
-            elif planar == 1:  # contiguous samples
-                h, w, c = shape[-3], shape[-2], min(shape[-1], 3)
-            else:
-                h, w, c = shape[-2], shape[-1], min(shape[-3], 3)
-            return ImageInfo(int(h), int(w), int(c), dtype)
-        if suffix in RAW_SUFFIXES:
-            import rawpy
-
-            with rawpy.imread(str(path)) as raw:
-                sizes = raw.sizes
-            return ImageInfo(int(sizes.height), int(sizes.width), 3, np.dtype(np.uint16))
-        from PIL import Image
-
-        previous = Image.MAX_IMAGE_PIXELS
-        Image.MAX_IMAGE_PIXELS = None  # only the header is read; the caller applies its own limit
-        try:
-            with Image.open(path) as im:
-                w, h = im.size
-                mode = im.mode
-        finally:
-            Image.MAX_IMAGE_PIXELS = previous
-        channels = 1 if mode in ("L", "LA", "I", "I;16", "I;16B", "I;16L", "1") else 3
-        dtype = np.uint16 if mode.startswith("I") or (suffix == ".png" and _is_16bit_colour_png(path)) else np.uint8
-        return ImageInfo(int(h), int(w), channels, np.dtype(dtype))
-    except Exception as exc:  # every decoder has its own exception types
-        msg = str(exc).strip() or type(exc).__name__
-        raise ImageReadError(f"cannot read the image header ({msg})") from exc
 
 
 def write_image(path: str | Path, image: np.ndarray, *, quality: int = 95) -> Path:

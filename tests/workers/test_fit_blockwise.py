@@ -220,7 +220,7 @@ def test_scale_pass_split_between_this_process_and_the_workers_is_exact(cluster,
     each side of the split, so that an image lost or read twice at the boundary shows)."""
     from distributed import Client
 
-    from workers.fit import _luminance_scale, open_input
+    from workers.fitinput import luminance_scale, open_input
     from workers.progress import Phases
 
     cap, imgs, _ = cd.write_set(tmp_path / "cap", 61, 47, 12, compressed=False)
@@ -234,5 +234,5 @@ def test_scale_pass_split_between_this_process_and_the_workers_is_exact(cluster,
     with Client(cluster) as client:
         for local in sorted({0, brightest, brightest + 1, len(imgs)}):
             seen.clear()
-            assert _luminance_scale(_StartingClient(client, local), inp, phases) == per_image.max(), local
+            assert luminance_scale(_StartingClient(client, local), inp, phases) == per_image.max(), local
             assert len([s for s in seen if "image " in s]) == len(imgs)  # every image counted once

@@ -164,7 +164,7 @@ def test_tiff_rows_are_read_from_the_file_as_tifffile_decodes_them(tmp_path, lay
 
 def test_image_max_mean_is_the_image_maximum(tmp_path):
     from pipeline.io.capture import open_capture
-    from workers.fit import image_max_mean
+    from workers.fitinput import image_max_mean
 
     cap, imgs, _ = cd.write_set(tmp_path / "cap", 45, 31, 7, compressed=False)
     cs = open_capture(cap)

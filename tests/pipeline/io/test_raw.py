@@ -1,38 +1,16 @@
 """Camera raw through rawpy: linear 16-bit, one white balance for the whole set, no auto-brightness.
 
 No camera raw files ship with the project, so the tests write minimal DNGs (a Bayer mosaic with the
-DNG tags LibRaw needs) with tifffile.
+DNG tags LibRaw needs) with tifffile (:func:`pipeline.io.dng.write_dng`).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
-import tifffile
 
 from pipeline.io.capture import open_capture
+from pipeline.io.dng import write_dng
 from pipeline.io.lp import write_lp
-
-
-def write_dng(path: Path, rgb_level: tuple[int, int, int], as_shot_neutral=(1, 1, 1)) -> None:
-    h, w = 32, 48
-    cfa = np.zeros((h, w), np.uint16)
-    r, g, b = rgb_level
-    cfa[0::2, 0::2], cfa[0::2, 1::2], cfa[1::2, 0::2], cfa[1::2, 1::2] = r, g, g, b
-    n = [v for a in as_shot_neutral for v in (int(a * 1000), 1000)]
-    tags = [
-        (50706, "B", 4, (1, 4, 0, 0), True),  # DNGVersion
-        (50708, "s", 0, "tessera test camera", True),  # UniqueCameraModel
-        (33421, "H", 2, (2, 2), True),  # CFARepeatPatternDim
-        (33422, "B", 4, (0, 1, 1, 2), True),  # CFAPattern RGGB
-        (50717, "I", 1, (16383,), True),  # WhiteLevel
-        (50714, "I", 1, (0,), True),  # BlackLevel
-        (50721, "2i", 9, (1, 1, 0, 1, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1), True),  # ColorMatrix1
-        (50778, "H", 1, (21,), True),  # CalibrationIlluminant1: D65
-        (50728, "2I", 3, tuple(n), True),  # AsShotNeutral
-    ]
-    tifffile.imwrite(path, cfa, photometric=32803, extratags=tags, subfiletype=0, metadata=None)
 
 
 def test_raw_set_is_linear_16bit_with_one_white_balance(tmp_path):

@@ -1,0 +1,166 @@
+"""The input of a fit, and its first look at the data: every image decoded exactly once.
+
+- :func:`open_input`: a capture folder or an ingested store as a lazy ``(light, row, col,
+  channel)`` stack chunked over space with the whole light axis (:class:`FitInput`).
+- :func:`decoded_once`: uncompressed TIFFs stay as they are (the fit's tasks map the rows of their
+  blocks from the files, no decode); any other format (JPEG, PNG, compressed TIFF, raw) is
+  ingested image by image on the workers into a scratch stack (:func:`workers.ingest.ingest_capture`:
+  one decode per file, its largest mean-channel value from the same decoded array), and the
+  blocks read from that stack.
+- :func:`luminance_scale`: the global scale from the ingest record, or (TIFFs) one banded read
+  per image, or (near lights) from the falloff-corrected blocks.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import dask.array as da
+import numpy as np
+import zarr
+
+from pipeline import blockwise
+from pipeline.errors import ParameterError
+from pipeline.io.capture import CaptureSet, open_capture
+from pipeline.luminance import max_mean_channel
+from workers.ingest import ingest_capture, is_ingested, open_ingested
+from workers.progress import Phases
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["FitInput", "open_input", "decoded_once", "luminance_scale", "image_max_mean", "DEFAULT_CHUNK"]
+
+DEFAULT_CHUNK = 512
+SCALE_BAND = 256
+"""Rows per read of the luminance scale pass over a row-mapped TIFF."""
+
+
+@dataclass(frozen=True)
+class FitInput:
+    """The input of a fit: a lazy stack plus what the result records about it.
+
+    ``capture`` is the capture set for a folder (None for an ingested store); ``max_m`` the largest
+    mean-channel value when an ingest record gives it.
+    """
+
+    stack: da.Array
+    lights: np.ndarray
+    names: list[str]
+    meta: dict
+    encoding: str
+    bit_depth: int
+    source: str
+    fingerprint: list
+    max_m: float | None = None
+    capture: CaptureSet | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(int(s) for s in self.stack.shape[1:3])
+
+    @property
+    def near(self) -> dict | None:
+        pos = self.meta.get("light_positions")
+        if not pos:
+            return None
+        return {"positions": np.asarray(pos, dtype=np.float64), "vignetting_focal": self.meta.get("focal_length_px")}
+
+    @property
+    def row_mapped(self) -> bool:
+        """Whether the fit's tasks read this input's blocks straight from uncompressed TIFFs."""
+        return self.capture is not None and self.capture.row_mapped
+
+
+def _store_stack(arr: zarr.Array, chunk: int) -> da.Array:
+    n, h, w, c = arr.shape
+    return da.from_zarr(arr, chunks=(n, min(chunk, h), min(chunk, w), c))
+
+
+def open_input(path: str | Path, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
+    """Open a capture folder or an ingested store as a lazy stack chunked ``(N, chunk, chunk, C)``.
+
+    A folder's stack reads blocks through :meth:`CaptureSet.read_rows`: what the fit uses for
+    row-mapped TIFFs; other folders are ingested first (:func:`run_fit`)."""
+    path = Path(path)
+    if chunk < 1:
+        raise ParameterError(f"--chunk {chunk}: must be a positive number of pixels (e.g. 512)")
+    if is_ingested(path):
+        info = open_ingested(path)
+        attrs = info.attrs
+        return FitInput(stack=_store_stack(info.array, chunk), lights=info.lights, names=list(attrs["names"]),
+                        meta=dict(attrs["meta"]), encoding=attrs["encoding"], bit_depth=int(attrs["bit_depth"]),
+                        source=str(path.resolve()), fingerprint=attrs["fingerprint"], max_m=info.max_m)
+    cs = open_capture(path, decode=False)
+    n, h, w, c = len(cs), cs.height, cs.width, cs.channels
+    stack = da.from_array(cs.stack(), chunks=(n, min(chunk, h), min(chunk, w), c), asarray=False,
+                          lock=False, meta=np.empty((0, 0, 0, 0), dtype=cs.dtype))
+    return FitInput(stack=stack, lights=cs.lights, names=list(cs.names), meta=json.loads(cs.meta.model_dump_json()),
+                    encoding=cs.encoding, bit_depth=cs.bit_depth, source=str(path.resolve()),
+                    fingerprint=cs.fingerprint(), capture=cs)
+
+
+def image_max_mean(capture: CaptureSet, i: int, *, compiled: bool = True) -> float:
+    """Largest mean-channel value of image ``i`` of a row-mapped set, read in bands of rows."""
+    h, w = capture.shape
+    return max((max_mean_channel(capture.read_rows(i, slice(r, min(r + SCALE_BAND, h)), slice(0, w)),
+                                 compiled=compiled) for r in range(0, h, SCALE_BAND)), default=0.0)
+
+
+
+def decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, chunk: int,
+                  profile: dict) -> FitInput:
+    """The input with every image decoded exactly once: row-mapped TIFFs as they are, any other
+    format ingested image by image on the workers into the scratch stack (resumed if interrupted)."""
+    if inp.capture is None or inp.row_mapped:
+        return inp
+    t0 = time.perf_counter()
+    if not _ingested_from(scratch, inp):
+        phases.report("ingest", 0.0, "decoding the images")
+        ingest_capture(inp.capture, inp.source, scratch, client_future.result(), chunk=chunk, codec="none",
+                       progress=lambda f, step: phases.report("ingest", f, step))
+    info = open_ingested(scratch)
+    images = info.attrs["images"].values()
+    profile.update({"ingest": time.perf_counter() - t0, "task_decode": sum(r.get("decode_s", 0.0) for r in images),
+                    "task_stack_write": sum(r.get("write_s", 0.0) for r in images)})
+    return replace(inp, stack=_store_stack(info.array, chunk), max_m=info.max_m)
+
+
+def _ingested_from(store: Path, inp: FitInput) -> bool:
+    if not is_ingested(store):
+        return False
+    attrs = open_ingested(store).attrs
+    return attrs.get("fingerprint") == inp.fingerprint and attrs.get("source") == inp.source
+
+
+def luminance_scale(client_future, inp: FitInput, phases: Phases) -> float:
+    """The global luminance scale: from the ingest record; else image by image (row-mapped TIFFs,
+    each read once in bands of rows); with near lights from the falloff-corrected blocks, as the
+    fit corrects them.
+
+    While the local cluster is still starting, this process reads the images itself (its own set-up
+    is done by then and the workers' server is still importing on the other core); the workers take
+    the images left once they are up (the maximum is exact in any order)."""
+    near = inp.near
+    if inp.max_m is not None and near is None:
+        return float(inp.max_m)  # no pass over the data
+    phases.report("scale", 0.0, "luminance scale")
+    if near is None and inp.row_mapped:
+        from distributed import as_completed
+
+        n = len(inp.capture)
+        top, k = 0.0, 0
+        while k < n and not client_future.done():
+            top = max(top, image_max_mean(inp.capture, k, compiled=False))  # numba is not loaded here
+            k += 1
+            phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
+        futures = client_future.result().map(image_max_mean, [inp.capture] * (n - k), range(k, n), pure=False)
+        for k, fut in enumerate(as_completed(futures), k + 1):
+            top = max(top, float(fut.result()))
+            phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
+        return top
+    client = client_future.result()
+    return float(client.compute(blockwise.block_max_luminance(inp.stack, near=near).max()).result())
