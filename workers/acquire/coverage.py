@@ -133,7 +133,7 @@ def write_coverage_png(path: str | Path, cov: Coverage, *, title: str = "Light c
 
     path = Path(path)
     fig = Figure(figsize=(size, size + 1.2), dpi=100)
-    ax = fig.add_axes((0.1, 0.27, 0.8, 0.64), projection="polar")
+    ax = fig.add_axes((0.12, 0.28, 0.76, 0.6), projection="polar")
     ax.set_theta_zero_location("E")
     ax.set_theta_direction(1)
     width = 2 * np.pi / SECTORS

@@ -197,8 +197,8 @@ def run_watch(folder: str | Path, out: str | Path, *, basis: str = "ptm", min_li
                 draw()
                 if on_update is not None:
                     on_update(cov, message)
-                if max_images is not None and new >= max_images:
-                    break
+                if (max_images is not None and new >= max_images) or (stop_when_enough and cov.enough):
+                    break  # the rest of this batch is not taken
     except KeyboardInterrupt:
         stopped = "interrupted"
     cset.state["complete"] = cov.enough
