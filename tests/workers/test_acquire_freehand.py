@@ -173,3 +173,19 @@ def test_coverage_png(tmp_path):
     shaded = np.all(np.abs(img.astype(int) - [244, 166, 166]) < 40, axis=-1)  # the empty cells' colour
     assert shaded.mean() > 0.05
     assert not list(tmp_path.glob(".*"))  # no temporary left
+
+
+def test_live_terminal_view_shows_empty_cells_and_the_warning():
+    from rich.console import Console
+
+    from workers.acquire.coverage import coverage_table
+
+    console = Console(record=True, width=120, color_system=None)
+    console.print(coverage_table(coverage(lights_at(np.linspace(-40, 40, 10), np.full(10, 40.0)))))
+    text = console.export_text()
+    assert "hemisphere coverage: 10 lights" in text and "warning: one-sided" in text and "keep going" in text
+    row = next(ln for ln in text.splitlines() if "35-60" in ln)
+    assert row.count("--") == 6 and row.count("5") >= 2  # two sectors with 5 lights each, six empty
+    console = Console(record=True, width=120, color_system=None)
+    console.print(coverage_table(coverage(dome_lights("broncolor-48"))))
+    assert "coverage is enough: stop" in console.export_text()

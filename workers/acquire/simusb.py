@@ -406,22 +406,18 @@ class SimBackend(usb.backend.IBackend):
             dev.bulk_out(bytes(data))
             return len(data)
 
-    def bulk_read(self, dev_handle, ep, intf, buff, timeout):
+    def _read(self, dev_handle, buff, timeout, source) -> int:
         dev = dev_handle.dev
         with dev.lock:
             dev.check(dev_handle)
-            out = None if self.hang else dev.bulk_in(len(buff))
+            out = None if self.hang else source(dev)(len(buff))
             if out is None:
                 self._hang(timeout)
             buff[: len(out)] = array("B", out)
             return len(out)
 
+    def bulk_read(self, dev_handle, ep, intf, buff, timeout):
+        return self._read(dev_handle, buff, timeout, lambda dev: dev.bulk_in)
+
     def intr_read(self, dev_handle, ep, intf, buff, timeout):
-        dev = dev_handle.dev
-        with dev.lock:
-            dev.check(dev_handle)
-            out = None if self.hang else dev.interrupt_in(len(buff))
-            if out is None:
-                self._hang(timeout)
-            buff[: len(out)] = array("B", out)
-            return len(out)
+        return self._read(dev_handle, buff, timeout, lambda dev: dev.interrupt_in)

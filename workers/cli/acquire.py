@@ -45,6 +45,17 @@ def _simulated(scene: str, set_: list[str], faults: list[str]):
     return SimBackend.dome_and_camera(scene, _parse_set(set_) or None, **kw)
 
 
+def _check_upload(url: str | None, api_key: str | None) -> None:
+    """Refuse a bad --upload before the session starts."""
+    if url is None:
+        return
+    from workers.acquire.upload import parse_target
+
+    parse_target(url)
+    if not (api_key or os.environ.get("TESSERA_API_KEY")):
+        raise ParameterError("--api-key is missing (or set TESSERA_API_KEY): --upload needs an institution key")
+
+
 def _upload(out: Path, url: str | None, api_key: str | None) -> None:
     if url is None:
         return
@@ -88,12 +99,7 @@ def dome_cmd(
         raise ParameterError(f"--camera {camera!r}: use ptp (a camera on USB) or folder:PATH (its tethering software's folder)")
     if dome is None:
         raise ParameterError("--dome is missing: give the dome file (TOML), e.g. --dome domes/broncolor-48.toml")
-    if upload is not None:
-        from workers.acquire.upload import parse_target
-
-        parse_target(upload)
-        if not (api_key or os.environ.get("TESSERA_API_KEY")):
-            raise ParameterError("--api-key is missing (or set TESSERA_API_KEY): --upload needs an institution key")
+    _check_upload(upload, api_key)
     backend = None
     if simulate is not None:
         backend = _simulated(simulate, set_, fault)
@@ -174,12 +180,7 @@ def watch_cmd(
         raise ParameterError(f"--idle {idle}: must be > 0 seconds")
     if not folder.is_dir():
         raise ParameterError(f"{folder}: no such folder to watch; give the folder the camera software writes to")
-    if upload is not None:
-        from workers.acquire.upload import parse_target
-
-        parse_target(upload)
-        if not (api_key or os.environ.get("TESSERA_API_KEY")):
-            raise ParameterError("--api-key is missing (or set TESSERA_API_KEY): --upload needs an institution key")
+    _check_upload(upload, api_key)
     circle = _sphere(sphere)
     png = png or out.with_name(out.name + ".coverage.png")
     live = None
