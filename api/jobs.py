@@ -35,6 +35,7 @@ from sqlalchemy import Engine, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from api import models
+from pipeline.options import CampaignOptions
 from api.settings import Settings
 from api.storage import Storage
 
@@ -186,7 +187,8 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         else:
             run = load_function(job_function)
             share = 0.9 if export else 1.0
-            result = Path(run(Path(campaign_dir), result, options=dict(params), scheduler=scheduler,
+            options = CampaignOptions.model_validate(params)  # as validated at submit
+            result = Path(run(Path(campaign_dir), result, options=options, scheduler=scheduler,
                               progress=lambda f, s: progress(share * float(f), s)) or out)
         if export:
             progress(0.92, "export")

@@ -21,6 +21,25 @@ class ParameterError(TesseraError, ValueError):
     """An option or argument has a value that cannot be used."""
 
 
+class OutputExists(ParameterError):
+    """The output path exists (or replacing it would delete ``holds``: the current folder, an input).
+
+    The message names the path and the keyword ``overwrite``; the command line says ``--out`` and
+    ``--overwrite`` instead (:func:`workers.cli.main`).
+    """
+
+    def __init__(self, path, holds: str | None = None):
+        self.path, self.holds = path, holds
+        super().__init__(self.explain("output", "overwrite=True"))
+
+    def explain(self, out: str, overwrite: str) -> str:
+        """The message with the names a caller gives the output path and the overwrite switch."""
+        if self.holds:
+            return (f"{out} {self.path}: is or holds {self.holds}, which {overwrite} would delete; "
+                    f"choose another {out}")
+        return f"{out} {self.path}: exists; choose a new output path or pass {overwrite}"
+
+
 @dataclass(frozen=True)
 class Problem:
     """One problem found in an input: the file, optionally the line, and the message."""

@@ -29,19 +29,18 @@ Samples and fallbacks (each pixel's reasons are bits of ``flags``, names in :dat
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-from dataclasses import dataclass
 
 import numpy as np
 
 from pipeline import cuts
-from pipeline.bases import BASES, design_matrix, get_basis
+from pipeline.bases import design_matrix, get_basis
 from pipeline.errors import FitError, ParameterError
 from pipeline.gloss import gloss, mean_variance
 from pipeline.luminance import global_scale, pixel_colour, srgb_to_linear
 from pipeline.normals import ps_normals, ptm_normals
-from pipeline.solvers import SOLVERS, Conditioning, LTSOptions, condition_report, predict, solve
+from pipeline.options import FitOptions  # the fit's options; also importable from here
+from pipeline.solvers import Conditioning, condition_report, predict, solve
 
 __all__ = [
     "FLAG_BITS",
@@ -71,213 +70,17 @@ FLAG_BITS = {
 #: Layers fit_block returns, with their channel-first shapes.
 LAYERS = ("coefficients", "rgb", "g2", "g3", "mean", "variance", "normals", "flags")
 
-NORMALS = ("ps", "ptm")
 #: Pixels per band: fit_block fits larger blocks band by band (rows), so that its (pixel, light)
 #: temporaries stay a few MB (cache-sized, below malloc's mmap threshold) instead of ~100 MB each
 #: for a 512 x 512 block, which were page-faulted in afresh for every block. Measured on a
 #: 512^2 x 48 block (float64, 2-core machine): 0.99 s whole, 0.67 s in bands of 16384 pixels.
 #: With per-pixel lights a band's (band, N, K) float64 design matrix is ~38 MB for N = 48, K = 6.
 _BAND_PIXELS = 16384
-ENCODINGS = ("srgb", "linear")
-DTYPES = {"float32": np.float32, "float64": np.float64}
 
 
 def flag_names(flags: int) -> list[str]:
     """The reason names set in one ``flags`` value."""
     return [name for name, bit in FLAG_BITS.items() if int(flags) >> bit & 1]
-
-
-FLAGS = {"basis": "--basis", "solver": "--solver", "dtype": "--dtype", "gamma": "--gamma",
-         "n_classes": "--classes", "thresholds": "--thresholds", "normals": "--normals"}
-"""The ``tessera fit`` flag of each :class:`FitOptions` field that has one (messages name the flag)."""
-
-
-def _flag(field: str) -> str:
-    return FLAGS.get(field, field)
-
-
-@dataclass(frozen=True)
-class FitOptions:
-    """Every option of the per-pixel fit (serialisable with :meth:`to_dict`).
-
-    Attributes
-    ----------
-    basis : {'ptm', 'drew', 'hsh2', 'hsh3'}
-    solver : {'necf', 'qr', 'svd', 'lts'}
-    dtype : {'float32', 'float64'}
-        Working precision of the fit (layers are stored float32 either way).
-    gamma : float in (0, 1]
-        Glossy pixels take their colour from the image with ``L`` nearest ``gamma * max L``.
-    shadow_floor : float
-        Samples with ``L`` below it are shadowed (masked from the fit, PS normals and gloss).
-        Default 0 (off): on the simulated mosaic with cast shadows, a floor of 0.01 lowered the
-        held-out matte PSNR from 32.40 to 31.97 dB (held-out photos have shadows too).
-    saturation_ceiling : float
-        Samples with a channel at or above ``saturation_ceiling * full_range`` are saturated
-        (masked from the fit and PS normals, kept for gloss). Measured: held-out PSNR 22.03 dB
-        against 22.01 dB unmasked on icon-handheld (every sixth light held out), 29.82 against
-        29.81 dB on the mosaic with the saturation effect.
-    full_range : float or None
-        Full scale of the input values; None: the integer dtype's maximum, 1.0 for floats.
-    min_valid : int or None
-        Fewest valid samples a pixel's own masked fit needs; None: K (the basis size).
-    n_classes : int
-        Number of material classes of the automatic MV thresholds.
-    thresholds : tuple of float or None
-        MV thresholds (user, or resolved by :func:`fit_stack`); None: automatic.
-    threshold_method : {'otsu', 'gmm'}
-    gloss_classes : tuple of int or None
-        Classes that are glossy (colour by the gamma rule, gloss rendered); None: all.
-    gloss_detect : float
-        A pixel of a glossy class takes the gamma-rule colour only where its brightest finite
-        sample exceeds the matte fit by more than ``gloss_detect`` times its value (gloss is
-        "detected", §4.3); elsewhere the colour of the brightest image.
-    normals : {'ps', 'ptm'}
-        Photometric stereo (default) or the PTM maximum (needs ``basis='ptm'``).
-    encoding : {'srgb', 'linear'}
-        Encoding of the input values. The fit works on them as they are (as the thesis);
-        photometric stereo decodes sRGB to linear first.
-    centre, scale_columns, tikhonov, max_condition, rcond
-        Conditioning remedies (:class:`pipeline.solvers.Conditioning`).
-    lts_fraction, lts_starts, lts_max_iter, lts_seed
-        ``lts`` options (:class:`pipeline.solvers.LTSOptions`).
-    """
-
-    basis: str = "ptm"
-    solver: str = "qr"
-    dtype: str = "float64"
-    gamma: float = 0.7
-    shadow_floor: float = 0.0
-    saturation_ceiling: float = 0.995
-    full_range: float | None = None
-    min_valid: int | None = None
-    n_classes: int = 3
-    thresholds: tuple[float, ...] | None = None
-    threshold_method: str = "otsu"
-    gloss_classes: tuple[int, ...] | None = None
-    gloss_detect: float = 0.1
-    normals: str = "ps"
-    encoding: str = "srgb"
-    centre: bool = True
-    scale_columns: bool = True
-    tikhonov: float | str = 0.0
-    max_condition: float = 1e4
-    rcond: float | None = None
-    lts_fraction: float | None = None
-    lts_starts: int | None = None
-    lts_max_iter: int = 30
-    lts_seed: int = 0
-
-    def __post_init__(self):
-        f = _flag
-        try:
-            get_basis(self.basis)
-        except ParameterError:
-            raise ParameterError(f"{f('basis')} {self.basis!r} is not a known basis; "
-                                 f"use one of {', '.join(sorted(BASES))}") from None
-        if self.solver not in SOLVERS:
-            raise ParameterError(f"{f('solver')} {self.solver!r}: use one of {', '.join(SOLVERS)}")
-        if isinstance(self.dtype, type) or isinstance(self.dtype, np.dtype):
-            object.__setattr__(self, "dtype", np.dtype(self.dtype).name)
-        if self.dtype not in DTYPES:
-            raise ParameterError(f"{f('dtype')} {self.dtype!r}: use float32 or float64")
-        if not (0 < float(self.gamma) <= 1):
-            raise ParameterError(f"{f('gamma')} {self.gamma!r} must be in (0, 1] (the thesis uses 0.7)")
-        if not (0 <= float(self.shadow_floor) < 1):
-            raise ParameterError(f"shadow_floor={self.shadow_floor!r} must be in [0, 1)")
-        if not (0 < float(self.saturation_ceiling) <= 1):
-            raise ParameterError(f"saturation_ceiling={self.saturation_ceiling!r} must be in (0, 1]")
-        if self.full_range is not None and not (np.isfinite(self.full_range) and self.full_range > 0):
-            raise ParameterError(f"full_range={self.full_range!r} must be > 0 or None")
-        if self.min_valid is not None and int(self.min_valid) < 1:
-            raise ParameterError(f"min_valid={self.min_valid!r} must be >= 1 or None")
-        if not (1 <= int(self.n_classes) <= 255):
-            raise ParameterError(f"{f('n_classes')} {self.n_classes!r} must be from 1 to 255")
-        if self.thresholds is not None:
-            try:
-                t = cuts.check_thresholds(self.thresholds)
-            except ParameterError as exc:
-                raise ParameterError(f"{f('thresholds')}: {exc}") from None
-            outside = [x for x in t if not 0 < x < 1]
-            if outside:
-                raise ParameterError(f"{f('thresholds')} {list(t)}: {outside[0]:g} is outside (0, 1); the cuts "
-                                     "are mean values (MV), which lie in [0, 1]")
-            if int(self.n_classes) != len(t) + 1:
-                raise ParameterError(
-                    f"{f('n_classes')} {self.n_classes} and {f('thresholds')} {list(t)} disagree: {len(t)} "
-                    f"threshold(s) make {len(t) + 1} classes; give {f('n_classes')} {len(t) + 1} "
-                    f"or {int(self.n_classes) - 1} thresholds"
-                )
-            object.__setattr__(self, "thresholds", t)
-        if self.threshold_method not in cuts.METHODS:
-            raise ParameterError(
-                f"threshold_method={self.threshold_method!r}: use one of {', '.join(cuts.METHODS)}"
-            )
-        if self.gloss_classes is not None:
-            object.__setattr__(self, "gloss_classes", tuple(int(c) for c in self.gloss_classes))
-        if not (np.isfinite(self.gloss_detect) and self.gloss_detect >= 0):
-            raise ParameterError(f"gloss_detect={self.gloss_detect!r} must be >= 0")
-        if self.normals not in NORMALS:
-            raise ParameterError(f"{f('normals')} {self.normals!r}: use 'ps' (photometric stereo) or 'ptm'")
-        if self.normals == "ptm" and self.basis != "ptm":
-            raise ParameterError(f"{f('normals')} 'ptm' needs {f('basis')} ptm (got {f('basis')} {self.basis!r}); "
-                                 f"use {f('normals')} ps")
-        if self.encoding not in ENCODINGS:
-            raise ParameterError(f"encoding={self.encoding!r}: use 'srgb' or 'linear'")
-        self.conditioning  # validates
-        self.lts
-
-    # -- derived -----------------------------------------------------------------------------
-    @property
-    def float_dtype(self):
-        return DTYPES[self.dtype]
-
-    @property
-    def conditioning(self) -> Conditioning:
-        return Conditioning(
-            scale=self.scale_columns,
-            centre=self.centre,
-            tikhonov=self.tikhonov,
-            max_condition=self.max_condition,
-            rcond=self.rcond,
-        )
-
-    @property
-    def lts(self) -> LTSOptions:
-        return LTSOptions(
-            fraction=self.lts_fraction, starts=self.lts_starts, max_iter=self.lts_max_iter, seed=self.lts_seed
-        )
-
-    @property
-    def normals_method(self) -> str:
-        """The result attr: ``photometric-stereo`` or ``ptm-maximum``."""
-        return "photometric-stereo" if self.normals == "ps" else "ptm-maximum"
-
-    # -- (de)serialisation ---------------------------------------------------------------------
-    def to_dict(self) -> dict:
-        """A JSON-able dict of every option (tuples as lists)."""
-        d = dataclasses.asdict(self)
-        for k, v in d.items():
-            if isinstance(v, tuple):
-                d[k] = list(v)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> FitOptions:
-        """Options from :meth:`to_dict` output; unknown keys are refused by name."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ParameterError(f"unknown fit option(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
-        d = dict(d)
-        for k in ("thresholds", "gloss_classes"):
-            if d.get(k) is not None:
-                d[k] = tuple(d[k])
-        return cls(**d)
-
-    def replace(self, **changes) -> FitOptions:
-        """A copy with some options changed."""
-        return dataclasses.replace(self, **changes)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -29,7 +29,7 @@ import numpy as np
 
 from pipeline.solvers import Conditioning, LTSOptions, solve
 
-__all__ = ["ps_normals", "ptm_normals"]
+__all__ = ["ps_normals", "ptm_normals", "renormalise"]
 
 
 def ptm_normals(coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -132,3 +132,12 @@ def ps_normals(
     rho = np.where(ok, rho, 0.0)
     # fewer than 3 valid samples: fitted on all samples, kept, but reported
     return n, rho, ~ok | few
+
+
+def renormalise(block: np.ndarray) -> np.ndarray:
+    """Unit normals (3, row, col) float32 from a blend or mean of normals; (0, 0, 1) where the
+    vectors cancel (length below 1e-6)."""
+    norm = np.sqrt((block.astype(np.float64) ** 2).sum(axis=0))
+    out = np.where(norm > 1e-6, block / np.where(norm > 1e-6, norm, 1.0), 0.0)
+    out[2] = np.where(norm > 1e-6, out[2], 1.0)
+    return out.astype(np.float32)

@@ -27,11 +27,11 @@ import numpy as np
 from pipeline.errors import ParameterError
 
 from .placement import Placement, place_tiles
-from .registration import PairMatch, null_threshold, register_pair, sift_features
+from .registration import PairMatch, null_threshold, register_pair, sift_features, similarity
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Alignment", "align_tiles", "footprint_overlap"]
+__all__ = ["Alignment", "align_tiles", "footprint_overlap", "tile_hint"]
 
 
 @dataclass
@@ -44,6 +44,23 @@ class Alignment:
     null_scores: np.ndarray
     candidates: list[tuple[int, int]] = field(default_factory=list)
     thresholds: dict[str, float] = field(default_factory=dict)
+
+
+def tile_hint(position: Sequence[float] | None, rotation: float | None, shape: tuple[int, int]) -> np.ndarray | None:
+    """Approximate tile -> mosaic transform from ``campaign.json``'s hints (None without a position).
+
+    As the simulator writes them: ``position`` = (x, y) of the *unrotated* tile's origin in the mosaic,
+    ``rotation`` = degrees by which the tile's image shows the surface turned counter-clockwise (as
+    displayed) about the tile's centre. The tile's axes are then turned clockwise in the mosaic, so
+    the transform is ``similarity(angle=-rotation)`` about the centre.
+    """
+    if position is None:
+        return None
+    h, w = int(shape[0]), int(shape[1])
+    t = similarity(angle=-float(rotation or 0.0))
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    t[:2, 2] = np.array([float(position[0]), float(position[1])]) + centre - t[:2, :2] @ centre
+    return t
 
 
 def footprint_overlap(shape_i, shape_j, transform_ij) -> tuple[int, int]:

@@ -47,6 +47,11 @@ __all__ = [
     "shared_lights",
     "matte_pixels",
     "overlap_ratio",
+    "GAIN_LIGHTS",
+    "outside_discs",
+    "overlap_points",
+    "tile_directions",
+    "pair_ratio",
 ]
 
 #: power of the tile factor ``f_k`` each layer scales with (None: unchanged)
@@ -277,3 +282,80 @@ def overlap_ratio(values_i: np.ndarray, values_j: np.ndarray, *, floor: float = 
     if not medians:
         return float("nan"), 0
     return float(np.median(medians)), count
+
+
+#: lights at which the overlaps are compared for the gains when the tiles share too few sampled
+#: lights (zenith and four at 45 degrees)
+GAIN_LIGHTS = np.array([[0, 0, 1.0], [0.7071, 0, 0.7071], [-0.7071, 0, 0.7071], [0, 0.7071, 0.7071],
+                        [0, -0.7071, 0.7071]])
+
+
+def outside_discs(xs: np.ndarray, ys: np.ndarray, discs) -> np.ndarray:
+    """True where the point (xs, ys) lies outside every disc (cx, cy, r)."""
+    keep = np.ones(np.shape(xs), bool)
+    for cx, cy, r in discs:
+        keep &= (xs - cx) ** 2 + (ys - cy) ** 2 > r * r
+    return keep
+
+
+def overlap_points(shape_i, shape_j, transform_ij: np.ndarray, *, step: int = 2, exclude_i=(),
+                   exclude_j=()) -> tuple[np.ndarray, np.ndarray] | None:
+    """Points of tile i (every ``step`` pixels) that tile j also covers, outside both tiles' excluded
+    discs: ``(pts_i, pts_j)``, each (2, n) as (x, y) in its own tile; None if fewer than 16."""
+    hi, wi = shape_i
+    hj, wj = shape_j
+    gy, gx = np.mgrid[1:hi - 1:step, 1:wi - 1:step]
+    pts = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)]).astype(float)
+    pj = np.linalg.inv(transform_ij) @ pts
+    inside = (pj[0] >= 1) & (pj[0] <= wj - 2) & (pj[1] >= 1) & (pj[1] <= hj - 2)
+    inside &= outside_discs(pts[0], pts[1], exclude_i) & outside_discs(pj[0], pj[1], exclude_j)
+    if inside.sum() < 16:
+        return None
+    return pts[:2, inside], pj[:2, inside]
+
+
+def tile_directions(lights, positions=None, angle: float = 0.0) -> np.ndarray:
+    """The unit directions (N, 3) a tile sampled, seen from its centre (from the near-light
+    ``positions`` when given, else ``lights``), turned into the mosaic frame by the tile's ``angle``;
+    (0, 3) if none."""
+    given = positions if positions is not None and len(positions) else lights
+    dirs = np.asarray(given if given is not None else [], float).reshape(-1, 3)
+    norm = np.linalg.norm(dirs, axis=1)
+    dirs = dirs[norm > 0] / norm[norm > 0, None]
+    return dirs @ light_rotation(angle).T
+
+
+def pair_ratio(samples_i: dict, samples_j: dict, *, lights_i: np.ndarray, lights_j: np.ndarray, angle_i: float,
+               angle_j: float, basis: str, scale_i: float, scale_j: float) -> tuple[float, int, int]:
+    """Ratio (value_i / value_j, input units) of two tiles over their overlap, the pixels and lights used.
+
+    Parameters
+    ----------
+    samples_i, samples_j : dict of ndarray
+        Each tile's layers sampled at the same overlap points: ``coefficients`` (K, n) when both
+        tiles have them, else ``mean`` (n,); ``g2`` and ``mean`` (n,) when present.
+    lights_i, lights_j : (N, 3) directions each tile sampled, in the mosaic frame (:func:`tile_directions`).
+
+    The relit luminance at the lights both tiles sampled (:func:`shared_lights`; :data:`GAIN_LIGHTS`
+    if fewer than 3), on the pixels both fits call matte (:func:`matte_pixels`); the MV layer for
+    results without coefficients.
+    """
+    n_lights = 0
+    if "coefficients" in samples_i and "coefficients" in samples_j:
+        lights = shared_lights(lights_i, lights_j)
+        if len(lights) < 3:
+            lights = GAIN_LIGHTS
+        n_lights = len(lights)
+        ci = rotate_coefficients(samples_i["coefficients"][:, None, :], angle_i, basis)[:, 0]
+        cj = rotate_coefficients(samples_j["coefficients"][:, None, :], angle_j, basis)[:, 0]
+        vi = scale_i * relight_luminance(ci, lights, basis)
+        vj = scale_j * relight_luminance(cj, lights, basis)
+    else:
+        vi = scale_i * np.atleast_2d(samples_i["mean"])
+        vj = scale_j * np.atleast_2d(samples_j["mean"])
+    if all(name in s for s in (samples_i, samples_j) for name in ("g2", "mean")):
+        matte = (matte_pixels(samples_i["g2"], samples_i["mean"]) & matte_pixels(samples_j["g2"], samples_j["mean"]))
+        if matte.sum() >= 16:
+            vi, vj = vi[:, matte], vj[:, matte]
+    ratio, count = overlap_ratio(vi, vj)
+    return ratio, count, n_lights

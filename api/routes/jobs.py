@@ -90,7 +90,8 @@ def submit_job(campaign_id: str, body: JobCreate, institution: CurrentInstitutio
     """Validate the campaign's capture sets and queue a job (202; poll ``/jobs/{id}``)."""
     campaign = crud.get_campaign(session, institution, campaign_id)
     crud.refuse_if_busy(session, campaign)
-    if len(json.dumps(body.params)) > settings.max_params_bytes:
+    params = body.params.to_dict()
+    if len(json.dumps(params)) > settings.max_params_bytes:
         raise HTTPException(413, detail=f"params are larger than {settings.max_params_bytes} bytes of JSON")
     problems = validate_campaign(session, storage, institution, campaign)
     if problems:
@@ -98,7 +99,7 @@ def submit_job(campaign_id: str, body: JobCreate, institution: CurrentInstitutio
             "detail": f"the campaign cannot run: {len(problems)} problem(s) in its capture sets",
             "problems": problems})
     write_campaign_json(storage, institution, campaign)
-    job = models.Job(institution_id=institution.id, campaign_id=campaign.id, params=body.params, export=int(body.export),
+    job = models.Job(institution_id=institution.id, campaign_id=campaign.id, params=params, export=int(body.export),
                      callback_url=str(body.callback_url) if body.callback_url else None)
     session.add(job)
     session.flush()

@@ -5,11 +5,14 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, HttpUrl
 
+from pipeline.options import CampaignOptions
+
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 
 class JobCreate(BaseModel):
-    params: dict[str, Any] = Field(default_factory=dict, description="Options passed to run_campaign.")
+    params: CampaignOptions = Field(default_factory=CampaignOptions,
+                                    description="Options of the run (validated here: a bad one is a 422 naming it).")
     callback_url: HttpUrl | None = Field(None, description="POSTed the job's status when it ends.")
     export: bool = Field(True, description="Also write the static IIIF + viewer export (download).")
 

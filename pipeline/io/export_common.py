@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.errors import FormatError, ParameterError
+from pipeline.errors import FormatError, OutputExists, ParameterError
 
 __all__ = [
     "MONOMIALS",
@@ -207,14 +207,13 @@ def _check_out(out: str | Path, overwrite: bool, protect: Sequence[str | Path] =
     if not out.exists() and not out.is_symlink():
         return out
     if not overwrite:
-        raise ParameterError(f"--out {given}: exists; choose a new output path or pass --overwrite")
+        raise OutputExists(given)
     target = os.path.realpath(out)
     held = [(os.getcwd(), "the current folder")] + [(p, f"the input {p}") for p in protect]
     for path, what in held:
         path = os.path.realpath(path)
         if path == target or path.startswith(target.rstrip(os.sep) + os.sep):
-            raise ParameterError(f"--out {given}: is or holds {what}, which --overwrite would delete; "
-                                 "choose another --out")
+            raise OutputExists(given, holds=what)
     return out
 
 

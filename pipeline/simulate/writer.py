@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import ParameterError
+from pipeline.errors import OutputExists, ParameterError
 
 LP_NAME = "lights.lp"
 
@@ -47,11 +47,11 @@ def _prepare(out: Path, overwrite: bool) -> Path:
     out = Path(out)
     if out.exists():
         if not overwrite:
-            raise ParameterError(f"{out} exists; choose a new --out folder or pass --overwrite")
+            raise OutputExists(out)
         if not out.is_dir():
-            raise ParameterError(f"{out} exists and is not a folder; choose another --out")
+            raise ParameterError(f"{out} exists and is not a folder; choose another output folder")
         if Path.cwd().resolve().is_relative_to(out.resolve()):
-            raise ParameterError(f"{out} is the current folder or holds it; choose a new --out folder")
+            raise OutputExists(out, holds="the current folder")
     out.parent.mkdir(parents=True, exist_ok=True)
     return Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
 

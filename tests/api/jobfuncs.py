@@ -2,28 +2,37 @@
 
 They exercise what the service does around a job (progress, dask from inside the job, cancel,
 failure, restart); the end-to-end tests run the real ``workers.campaign.run_campaign``.
+A job's options are the real :class:`pipeline.options.CampaignOptions` (validated at submit), so the
+stand-in's own knobs (``steps``, ``delay``, ``fail``) come from the environment variable
+:data:`KNOBS` as JSON, which a test sets (``monkeypatch.setenv``) before it submits.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
 from pipeline.errors import FitError
+from pipeline.options import CampaignOptions
+
+KNOBS = "TESSERA_TEST_JOB"
 
 
-def quick(campaign_dir: Path, out: Path, *, options: dict, scheduler=None, progress=None) -> Path:
+def quick(campaign_dir: Path, out: Path, *, options: CampaignOptions, scheduler=None, progress=None) -> Path:
+    assert isinstance(options, CampaignOptions)
+    knobs = json.loads(os.environ.get(KNOBS) or "{}")
     doc = json.loads((Path(campaign_dir) / "campaign.json").read_text())
-    steps = int(options.get("steps", 3))
-    delay = float(options.get("delay", 0.02))
+    steps = int(knobs.get("steps", 3))
+    delay = float(knobs.get("delay", 0.02))
     marks = Path(out).parent / "attempts.txt"
     with open(marks, "a") as fh:
         fh.write("start\n")
     for i in range(steps):
         progress(i / steps, f"step {i}")
         time.sleep(delay)
-    if options.get("fail"):
+    if knobs.get("fail"):
         raise FitError("tile t00: 2 lights, a PTM needs at least 6: capture more images")
     # dask from inside the job, on the service's cluster
     import dask.array as da

@@ -16,6 +16,7 @@ from fastapi.testclient import TestClient
 
 from api.main import create_app
 from tests.api.helpers import PREFIX, capture_files, files_payload, lambert_capture, new_institution, wait_for
+from tests.api.jobfuncs import KNOBS
 
 
 @pytest.fixture
@@ -43,9 +44,15 @@ def _wait_status(client, h, job_id, statuses, timeout=60):
                     and j, timeout, what=f"job {job_id} to reach {statuses}")
 
 
-def test_job_runs_on_dask_and_reports_progress(ready):
+def knobs(monkeypatch, **values):
+    """The stand-in job's own knobs (tests.api.jobfuncs.quick), for the jobs submitted next."""
+    monkeypatch.setenv(KNOBS, json.dumps(values))
+
+
+def test_job_runs_on_dask_and_reports_progress(ready, monkeypatch):
     client, h, cid = ready
-    r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": {"steps": 4, "delay": 0.05}, "export": False}, headers=h)
+    knobs(monkeypatch, steps=4, delay=0.05)
+    r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"export": False}, headers=h)
     assert r.status_code == 202 and r.json()["status"] == "queued"
     assert r.headers["Location"] == f"{PREFIX}/jobs/{r.json()['id']}"
     job_id = r.json()["id"]
@@ -68,10 +75,10 @@ def test_job_runs_on_dask_and_reports_progress(ready):
     assert client.post(f"{PREFIX}/campaigns/{cid}/tiles", json={"name": "t01"}, headers=h).status_code == 201
 
 
-def test_campaign_is_frozen_while_a_job_runs(ready):
+def test_campaign_is_frozen_while_a_job_runs(ready, monkeypatch):
     client, h, cid = ready
-    job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": {"steps": 50, "delay": 0.1}},
-                         headers=h).json()["id"]
+    knobs(monkeypatch, steps=50, delay=0.1)
+    job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={}, headers=h).json()["id"]
     r = client.post(f"{PREFIX}/campaigns/{cid}/tiles/t00/files", files=[("files", ("x.png", b"x"))], headers=h)
     assert r.status_code == 409 and job_id in r.json()["detail"]
     r = client.delete(f"{PREFIX}/campaigns/{cid}", headers=h)
@@ -89,9 +96,10 @@ def test_campaign_is_frozen_while_a_job_runs(ready):
     assert r.status_code == 409 and "cancelled already" in r.json()["detail"]
 
 
-def test_failed_job_keeps_its_message(ready):
+def test_failed_job_keeps_its_message(ready, monkeypatch):
     client, h, cid = ready
-    job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": {"fail": True}}, headers=h).json()["id"]
+    knobs(monkeypatch, fail=True)
+    job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={}, headers=h).json()["id"]
     job = _wait_status(client, h, job_id, ("failed", "succeeded"))
     assert job["status"] == "failed"
     assert job["error"] == "tile t00: 2 lights, a PTM needs at least 6: capture more images"
@@ -128,17 +136,18 @@ def test_callback_is_called_when_the_job_ends(ready):
         server.shutdown()
 
 
-def test_lost_job_is_requeued_and_rerun(ready):
+def test_lost_job_is_requeued_and_rerun(ready, monkeypatch):
     """A job whose attempt died (no heartbeat for the lease) runs again, keeping its steps done."""
     from api import models
 
     client, h, cid = ready
+    knobs(monkeypatch, steps=2)
     first = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={}, headers=h).json()["id"]
     _wait_status(client, h, first, ("succeeded",))  # the submit wrote campaign.json
     # a dead service's attempt: running, heartbeat a minute old, a foreign owner
     with client.app.state.sessionmaker() as s:
         job = models.Job(institution_id=s.get(models.Campaign, cid).institution_id, campaign_id=cid,
-                         status="running", owner="dead-host:1:x/1", attempts=1, params={"steps": 2},
+                         status="running", owner="dead-host:1:x/1", attempts=1, params={},
                          heartbeat_at=datetime.now(timezone.utc) - timedelta(seconds=60), step="step 0",
                          steps_done=["ingest"])
         s.add(job)
@@ -175,7 +184,7 @@ def test_job_runs_in_worker_processes(settings, tmp_path, monkeypatch):
         assert f"(pid {os.getpid()})" not in started  # it ran in another process
 
 
-def test_restarted_service_reattaches_to_jobs_on_an_external_scheduler(settings, tmp_path):
+def test_restarted_service_reattaches_to_jobs_on_an_external_scheduler(settings, tmp_path, monkeypatch):
     """With --scheduler, a job keeps running on the cluster while the service restarts: same attempt."""
     from distributed import LocalCluster
 
@@ -191,8 +200,8 @@ def test_restarted_service_reattaches_to_jobs_on_an_external_scheduler(settings,
                               headers=h).json()["id"]
             cap = capture_files(lambert_capture(tmp_path / "cap"))
             client.post(f"{PREFIX}/campaigns/{cid}/tiles/t00/files", files=files_payload(cap), headers=h)
-            job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={
-                "params": {"steps": 30, "delay": 0.2}, "export": False}, headers=h).json()["id"]
+            knobs(monkeypatch, steps=30, delay=0.2)
+            job_id = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"export": False}, headers=h).json()["id"]
             _wait_status(client, h, job_id, ("running",))
             wait_for(lambda: client.get(f"{PREFIX}/jobs/{job_id}", headers=h).json()["step"] == "step 2", 30,
                      what="the job to be under way")

@@ -27,6 +27,7 @@ import pytest
 from api.settings import Settings
 from api.storage import Storage, StoredFile, fetch_tree, push_tree
 from tests.api.helpers import ADMIN, PREFIX, free_port, sha256, wait_for, zip_bytes
+from tests.api.jobfuncs import KNOBS
 
 KEY, SECRET, REGION = "testing-key", "testing-secret", "us-east-1"
 
@@ -342,7 +343,7 @@ def memory_jobs(settings):
         yield c, s
 
 
-def test_jobs_validation_and_failure_with_a_memory_store(memory_jobs, tmp_path):
+def test_jobs_validation_and_failure_with_a_memory_store(memory_jobs, tmp_path, monkeypatch):
     import fsspec
 
     from tests.api.helpers import capture_files, files_payload, lambert_capture, new_institution
@@ -364,8 +365,9 @@ def test_jobs_validation_and_failure_with_a_memory_store(memory_jobs, tmp_path):
     cap = capture_files(lambert_capture(tmp_path / "cap"))
     assert client.post(files, files=files_payload(cap), headers=h).status_code == 201
 
-    def run(params):
-        r = client.post(f"{PREFIX}/campaigns/{c['id']}/jobs", json={"params": params}, headers=h)
+    def run(knobs):  # the stand-in job's own knobs (tests.api.jobfuncs.KNOBS)
+        monkeypatch.setenv(KNOBS, json.dumps(knobs))
+        r = client.post(f"{PREFIX}/campaigns/{c['id']}/jobs", json={}, headers=h)
         assert r.status_code == 202, r.text
         job_id = r.json()["id"]
         return wait_for(lambda: (j := client.get(f"{PREFIX}/jobs/{job_id}", headers=h).json())["status"]

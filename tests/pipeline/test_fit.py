@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 from numpy.testing import assert_allclose, assert_array_equal
 
 from pipeline.bases import design_matrix
@@ -149,7 +150,7 @@ def test_ptm_normals_option_and_method_name(lamb):
     out = fit_block(stack, lights, scale=global_scale(stack), options=o)
     assert o.normals_method == "ptm-maximum" and FitOptions().normals_method == "photometric-stereo"
     assert np.isfinite(out["normals"]).all()
-    with pytest.raises(ParameterError, match=r"--normals 'ptm' needs --basis ptm \(got --basis 'hsh3'\)"):
+    with pytest.raises(ValidationError, match=r"'ptm' \(the PTM maximum\) needs basis ptm, not 'hsh3'"):
         FitOptions(normals="ptm", basis="hsh3")
 
 
@@ -177,29 +178,25 @@ def test_options_round_trip_and_errors():
     o = FitOptions(solver="lts", dtype="float32", thresholds=(0.15, 0.44), gloss_classes=[0, 2], tikhonov="auto")
     d = json.loads(json.dumps(o.to_dict()))
     assert FitOptions.from_dict(d) == o
-    with pytest.raises(ParameterError, match=r"unknown fit option\(s\) colour"):
-        FitOptions.from_dict({"colour": 1})
-    with pytest.raises(ParameterError, match=r"--solver 'ls': use one of necf, qr, svd, lts"):
-        FitOptions(solver="ls")
-    with pytest.raises(ParameterError, match=r"--gamma 0 must be in \(0, 1\]"):
-        FitOptions(gamma=0)
-    with pytest.raises(ParameterError, match=r"--dtype 'float16': use float32 or float64"):
-        FitOptions(dtype="float16")
-    # messages name the option as `tessera fit` spells it; thresholds are MV cuts inside (0, 1), one
-    # fewer than the classes
-    with pytest.raises(ParameterError, match=r"--basis 'foo' is not a known basis; use one of drew, hsh2"):
-        FitOptions(basis="foo")
-    with pytest.raises(ParameterError, match=r"--classes 0 must be from 1 to 255"):
-        FitOptions(n_classes=0)
-    with pytest.raises(ParameterError, match=r"--thresholds \[0.3, 2.0\]: 2 is outside \(0, 1\)"):
-        FitOptions(thresholds=(0.3, 2))
-    with pytest.raises(ParameterError, match=r"--thresholds \[0.0, 0.5\]: 0 is outside \(0, 1\)"):
-        FitOptions(thresholds=(0, 0.5))
-    with pytest.raises(ParameterError, match=r"--thresholds: thresholds=\[0.44, 0.15\] must be strictly increasing"):
-        FitOptions(thresholds=(0.44, 0.15))
-    with pytest.raises(ParameterError, match=r"--classes 3 and --thresholds \[0.3\] disagree: 1 threshold\(s\) "
-                                             r"make 2 classes; give --classes 2 or 2 thresholds"):
-        FitOptions(n_classes=3, thresholds=(0.3,))
+
+    def refused(match, **values):  # the message names the field (the CLI and the API name it their way)
+        with pytest.raises(ValidationError, match=match) as info:
+            FitOptions.from_dict(values)
+        return [e["loc"] for e in info.value.errors()]
+
+    assert refused(r"Extra inputs are not permitted", colour=1) == [("colour",)]
+    assert refused(r"not a known solver; use one of necf, qr, svd, lts", solver="ls") == [("solver",)]
+    assert refused(r"greater than 0", gamma=0) == [("gamma",)]
+    assert refused(r"'float32' or 'float64'", dtype="float16") == [("dtype",)]
+    assert refused(r"not a known basis; use one of drew, hsh2", basis="foo") == [("basis",)]
+    assert refused(r"greater than or equal to 1", n_classes=0) == [("n_classes",)]
+    # thresholds are MV cuts inside (0, 1), increasing, one fewer than the classes
+    assert refused(r"2 is outside \(0, 1\)", n_classes=3, thresholds=(0.3, 2)) == [("thresholds",)]
+    assert refused(r"0 is outside \(0, 1\)", thresholds=(0, 0.5)) == [("thresholds",)]
+    assert refused(r"must be strictly increasing", thresholds=(0.44, 0.15)) == [("thresholds",)]
+    assert refused(r"disagree with n_classes 3: 1 threshold\(s\) make 2 classes; give n_classes 2 or 2 thresholds",
+                   n_classes=3, thresholds=(0.3,)) == [("thresholds",)]
+    assert refused(r"needs basis ptm", normals="ptm", basis="hsh3") == [("normals",)]
     assert FitOptions(n_classes=2, thresholds=(0.3,)).thresholds == (0.3,)
 
 

@@ -14,7 +14,9 @@ import pytest
 from pipeline.io.result import open_result
 from pipeline.simulate import load_scene, render, write_simulation
 from workers.bench.stitch import sim_agreement
-from workers.campaign import SPHERE_FLAG, run_campaign, stitch_results
+from pipeline.options import CampaignOptions, StitchOptions
+from workers.campaign import run_campaign
+from workers.stitch import SPHERE_FLAG, stitch_results
 
 pytestmark = pytest.mark.slow
 
@@ -29,7 +31,7 @@ def ceiling(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ceiling")
     folder = write_simulation(render(load_scene("ceiling", SCENE)), tmp / "campaign")
     with client_for(None) as client:
-        out = run_campaign(folder, tmp / "mosaic.zarr", options={"fit_chunk": 64, "stitch": {"chunk": 128}},
+        out = run_campaign(folder, tmp / "mosaic.zarr", options=CampaignOptions(fit_chunk=64, stitch=StitchOptions(chunk=128)),
                            scheduler=client.scheduler.address)
     return open_result(out), folder
 
@@ -59,7 +61,7 @@ def test_without_gains_the_same_measure_sees_the_exposures(ceiling, tmp_path):
     res, folder = ceiling
     tiles = [res.path.parent / f"{res.path.name}.tiles" / f"{t['name']}.zarr" for t in res.attrs["stitch"]["tiles"]]
     off = open_result(stitch_results(tiles, tmp_path / "off.zarr", names=[p.stem for p in tiles],
-                                     options={"gains": False, "chunk": 128}))
+                                     options=StitchOptions(gains=False, chunk=128)))
     assert sim_agreement(off, folder)["matte"] > 0.03
 
 

@@ -16,7 +16,9 @@ from pipeline.simulate import load_scene, render, write_simulation
 from stitching.harmonise import relight_luminance, rotate_coefficients
 from tests.stitching.seams import coverage, mosaic_to_truth, seam_steps
 from tests.stitching.synth import cut, position_error
-from workers.campaign import run_campaign, stitch_results
+from pipeline.options import CampaignOptions, StitchOptions
+from workers.campaign import run_campaign
+from workers.stitch import stitch_results
 
 pytestmark = pytest.mark.slow
 
@@ -40,7 +42,7 @@ def _campaign(tmp, cluster, rotations=None):
     if rotations:
         scene["campaign"]["rotations"] = rotations
     folder = write_simulation(render(load_scene("mosaic", scene)), tmp / "campaign")
-    out = run_campaign(folder, tmp / "mosaic.zarr", options={"fit_chunk": 48, "stitch": {"chunk": 64}},
+    out = run_campaign(folder, tmp / "mosaic.zarr", options=CampaignOptions(fit_chunk=48, stitch=StitchOptions(chunk=64)),
                        scheduler=cluster)
     tiles = json.loads((folder / "truth" / "tiles.json").read_text())
     affines = [np.vstack([np.array(t["affine"]), [0, 0, 1.0]]) for t in tiles]
@@ -103,7 +105,7 @@ def test_no_seam_in_colour_and_luminance_against_truth(flat, tmp_path):
         assert colour_steps.max() < 0.01, (c, colour_steps)
     # control: the same tiles stitched without gains show the steps the measure is there to find
     tiles = sorted((res.path.parent / f"{res.path.name}.tiles").glob("*.zarr"))
-    off = open_result(stitch_results(tiles, tmp_path / "off.zarr", hints=None, options={"gains": False, "chunk": 64}))
+    off = open_result(stitch_results(tiles, tmp_path / "off.zarr", hints=None, options=StitchOptions(gains=False, chunk=64)))
     lum_off, _ = _truth_lambert(off, affines, folder)
     inner_off = ndimage.binary_erosion(coverage(off).any(axis=0), iterations=3)
     ratio_off = np.where(inner_off, _relit(off, ZENITH)[0] / np.maximum(lum_off, 1e-6), 1.0)

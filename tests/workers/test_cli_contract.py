@@ -274,14 +274,15 @@ CASES = [
     C("export-no-result", "export nosuch --format iiif --out e", "nosuch", "e"),
     C("export-format", "export {res.zarr} --format foo --out e", "--format", "e"),
     C("export-quality", "export {res.zarr} --format iiif --out e --quality 0", "--quality", "e"),
-    C("export-tile-size", "export {res.zarr} --format iiif --out e --tile-size 0", "tile_size", "e"),
+    C("export-tile-size", "export {res.zarr} --format iiif --out e --tile-size 0", "--tile-size 0", "e"),
     C("export-image-format", "export {res.zarr} --format relight --out e --image-format bmp", "bmp", "e"),
     C("export-out-exists", "export {res.zarr} --format iiif --out existing", "existing", existing="existing"),
     # stitch, run, demo (STITCH)
     C("stitch-no-result", "stitch {res.zarr} nosuch --out s.zarr", "nosuch", "s.zarr"),
     C("stitch-not-a-result", "stitch {res.zarr} {cap} --out s.zarr", "cap", "s.zarr"),
     C("stitch-negative-chunk", "stitch {res.zarr} {res.zarr} --out s.zarr --chunk -1", "chunk", "s.zarr"),
-    C("stitch-min-overlap", "stitch {res.zarr} {res.zarr} --out s.zarr --min-overlap -3", "min_overlap", "s.zarr"),
+    C("stitch-min-overlap", "stitch {res.zarr} {res.zarr} --out s.zarr --min-overlap -3", "--min-overlap -3",
+      "s.zarr"),
     C("stitch-campaign-missing", "stitch {res.zarr} {res.zarr} --out s.zarr --campaign nosuch", "nosuch", "s.zarr"),
     C("run-no-campaign", "run nosuch --out m.zarr", "nosuch", "m.zarr"),
     C("run-bad-campaign-json", "run {camp-bad} --out m.zarr", "campaign.json:2", "m.zarr"),
@@ -482,7 +483,8 @@ def test_every_command_module_is_registered():
     from workers.cli import COMMANDS as NAMES
     from workers.cli.bench import BENCHMARKS
 
-    modules = {p.stem for p in (REPO / "workers" / "cli").glob("*.py")} - {"__init__", "__main__"}
+    # options.py declares the flags from the option models; it is no command
+    modules = {p.stem for p in (REPO / "workers" / "cli").glob("*.py")} - {"__init__", "__main__", "options"}
     assert modules == set(NAMES)
     top = {p[0] for p, _ in COMMANDS if len(p) == 1}
     assert top == set(NAMES)
@@ -643,10 +645,10 @@ def test_atomic_dir_resolves_dot_dot_and_never_replaces_a_folder_holding_the_wor
     (tmp_path / "keep" / "here").mkdir()
     monkeypatch.chdir(tmp_path / "keep" / "here")
     for out in (tmp_path / "keep", "..", "."):
-        with pytest.raises(ParameterError, match=r"is or holds the current folder, which --overwrite would delete"):
+        with pytest.raises(ParameterError, match=r"is or holds the current folder, which overwrite=True would delete"):
             with atomic_dir(out, overwrite=True):
                 pass
-    with pytest.raises(ParameterError, match=r"--out \.\.: exists; choose a new output path or pass --overwrite"):
+    with pytest.raises(ParameterError, match=r"output \.\.: exists; choose a new output path or pass overwrite=True"):
         with atomic_dir(".."):
             pass
     with pytest.raises(ParameterError, match=r"is or holds the input .*res\.zarr"):

@@ -150,7 +150,7 @@ def test_cli_fit_prints_the_condition_report(cluster, capture, tmp_path, run_cli
     assert open_result(tmp_path / "one.zarr").attrs["params"]["n_classes"] == 2
     code, _, err = run_cli("fit", cap, "--out", tmp_path / "q.zarr", "--scheduler", cluster.scheduler_address,
                            "--solver", "magic")
-    assert code == 2 and "--solver 'magic': use one of necf, qr, svd, lts" in err
+    assert code == 2 and "--solver 'magic': not a known solver; use one of necf, qr, svd, lts" in err
     assert not (tmp_path / "q.zarr").exists()
 
 

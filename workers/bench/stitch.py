@@ -148,7 +148,8 @@ def overlap_agreement(res, *, lights=LIGHTS, pairs=None, keep=None, step: int = 
 
     from pipeline.io.result import open_result
     from stitching.harmonise import relight_luminance, rotate_coefficients, shared_lights
-    from workers.campaign import _outside, tile_lights, tile_spheres
+    from stitching.harmonise import outside_discs
+    from workers.stitch import tile_lights, tile_spheres
 
     info = res.attrs["stitch"]
     tiles = info["tiles"]
@@ -171,7 +172,8 @@ def overlap_agreement(res, *, lights=LIGHTS, pairs=None, keep=None, step: int = 
         pts = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
         pj = np.linalg.inv(np.array(tj["transform"])) @ np.array(ti["transform"]) @ pts
         inside = (pj[0] > 3) & (pj[0] < tj["width"] - 4) & (pj[1] > 3) & (pj[1] < tj["height"] - 4)
-        inside &= _outside(pts[0], pts[1], tile_spheres(tile(i))) & _outside(pj[0], pj[1], tile_spheres(tile(j)))
+        inside &= (outside_discs(pts[0], pts[1], tile_spheres(tile(i)))
+                   & outside_discs(pj[0], pj[1], tile_spheres(tile(j))))
         if keep is not None:
             inside[inside] &= keep(i, pts[0, inside], pts[1, inside]) & keep(j, pj[0, inside], pj[1, inside])
         use = shared_lights(tile_lights(tile(i), ti["angle"]), tile_lights(tile(j), tj["angle"])) \
@@ -197,13 +199,14 @@ def _child(spec_json: str) -> None:
     """Run one stitch in this (fresh) process and print its time and memory as JSON."""
     import psutil
 
-    from workers.campaign import stitch_results
+    from pipeline.options import StitchOptions
+    from workers.stitch import stitch_results
 
     spec = json.loads(spec_json)
     base = psutil.Process().memory_info().rss
     t0 = time.perf_counter()
     stitch_results(spec["paths"], spec["out"], hints=[np.array(h) for h in spec["hints"]],
-                   options={"chunk": 512})
+                   options=StitchOptions(chunk=512))
     wall = time.perf_counter() - t0
     print(json.dumps({"wall": wall, "peak": _hwm(), "base": base}))
 
@@ -317,13 +320,14 @@ def _zenith_vs_truth(tile, capture: Path, matte_ids) -> float:
 def bench_sim(workdir: Path, scene: dict | None = None) -> dict:
     """Simulated `ceiling` campaign (renderer, near lights, spheres), fitted and stitched end to end."""
     from pipeline.simulate import load_scene, render, write_simulation
+    from pipeline.options import CampaignOptions
     from workers.campaign import run_campaign
 
     spec = SIM_SCENE if scene is None else scene
     folder = write_simulation(render(load_scene("ceiling", spec)), workdir / "sim-campaign")
     tile = spec["campaign"]["tile_size"][0]
     t0 = time.perf_counter()
-    out = run_campaign(folder, workdir / "sim-mosaic.zarr", options={"fit_chunk": tile // 2})
+    out = run_campaign(folder, workdir / "sim-mosaic.zarr", options=CampaignOptions(fit_chunk=tile // 2))
     wall = time.perf_counter() - t0
     return {"wall": wall, **sim_agreement(out, folder)}
 

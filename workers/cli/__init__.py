@@ -15,8 +15,10 @@ import sys
 import warnings
 
 import typer
+from pydantic import ValidationError
 
-from pipeline.errors import ParameterError, TesseraError
+from pipeline.errors import OutputExists, ParameterError, TesseraError
+from workers.cli.options import explain
 
 COMMANDS = (
     "simulate",
@@ -150,8 +152,13 @@ def main(argv: list[str] | None = None) -> int:
     except TesseraError as exc:
         if debug:
             raise
-        _error(str(exc))
+        _error(exc.explain("--out", "--overwrite") if isinstance(exc, OutputExists) else str(exc))
         return exc.exit_code
+    except ValidationError as exc:  # an option model refused a value: name the flags typed
+        if debug:
+            raise ParameterError(explain(exc)) from exc
+        _error(explain(exc))
+        return ParameterError.exit_code
     except (typer.Exit, SystemExit) as exc:
         code = getattr(exc, "exit_code", None)
         if code is None:

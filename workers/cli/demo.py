@@ -22,7 +22,8 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
              progress=None) -> dict[str, Path]:
     """Simulate, run and export the demo campaign into ``out``; returns the paths written."""
     from pipeline.simulate import load_scene, render, write_simulation
-    from workers.campaign import CampaignOptions, StitchOptions, run_campaign
+    from pipeline.options import CampaignOptions
+    from workers.campaign import run_campaign
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -36,7 +37,7 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
     scene = load_scene("ceiling", overrides if overrides is not None else DEMO_OVERRIDES)
     campaign = write_simulation(render(scene), out / "campaign")
     paths["campaign"] = Path(campaign)
-    options = CampaignOptions(stitch=StitchOptions(), fit_chunk=fit_chunk)
+    options = CampaignOptions(fit_chunk=fit_chunk)
     paths["result"] = run_campaign(paths["campaign"], out / "mosaic.zarr", options=options, progress=progress)
     paths["layout"] = paths["result"] / "layout.png"
     if export:

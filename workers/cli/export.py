@@ -2,51 +2,43 @@
 
 from __future__ import annotations
 
-import enum
 from pathlib import Path
 
 import typer
 
-from pipeline.errors import ParameterError
-
-
-class ExportFormat(str, enum.Enum):
-    iiif = "iiif"
-    relight = "relight"
-    ptm = "ptm"
-    tiff16 = "tiff16"
+from pipeline.options import ExportOptions
+from workers.cli.options import flag
 
 
 def export(
     result: Path = typer.Argument(..., help="Result folder written by `tessera fit` / `tessera run`."),
-    fmt: ExportFormat = typer.Option(..., "--format", "-f", help="iiif (tiles + manifest + viewer), relight "
-                                     "(OpenLIME), ptm (HP PTM 1.2 LRGB file), tiff16 (the thesis's 16-bit layers)."),
+    fmt: str = flag(ExportOptions, "format", "--format", "-f"),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (a .ptm file for --format ptm)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
-    tile_size: int = typer.Option(256, "--tile-size", help="iiif: tile size in pixels."),
-    base_url: str = typer.Option(None, "--base-url", help="iiif: URL the folder will be served at (absolute ids)."),
+    tile_size: int = flag(ExportOptions, "tile_size"),
+    base_url: str = flag(ExportOptions, "base_url"),
     no_viewer: bool = typer.Option(False, "--no-viewer", help="iiif: do not copy the WebGL viewer."),
-    image_format: str = typer.Option("jpg", "--image-format", help="relight: jpg (relight's default) or png (lossless)."),
-    quality: int = typer.Option(95, "--quality", help="JPEG quality (iiif colour tiles, relight planes)."),
+    image_format: str = flag(ExportOptions, "image_format"),
+    quality: int = flag(ExportOptions, "quality"),
 ) -> None:
     """Export a fit result for viewers: IIIF + WebGL viewer, relight/OpenLIME, RTIViewer's .ptm, 16-bit TIFFs."""
     from pipeline.io.result import open_result
 
-    if not 1 <= quality <= 100:
-        raise ParameterError(f"--quality: {quality} is outside 1..100")
+    opts = ExportOptions(format=fmt, tile_size=tile_size, base_url=base_url, viewer=not no_viewer,
+                         image_format=image_format, quality=quality)
     res = open_result(result)
-    if fmt is ExportFormat.iiif:
+    if opts.format == "iiif":
         from pipeline.io.export_iiif import export_iiif
 
-        path = export_iiif(res, out, tile_size=tile_size, base_url=base_url, viewer=not no_viewer,
-                           quality=quality, overwrite=overwrite)
-        typer.echo(f"{path}: IIIF tiles, manifest.json, erti.json" + ("" if no_viewer else ", index.html (viewer)"))
-    elif fmt is ExportFormat.relight:
+        path = export_iiif(res, out, tile_size=opts.tile_size, base_url=opts.base_url, viewer=opts.viewer,
+                           quality=opts.quality, overwrite=overwrite)
+        typer.echo(f"{path}: IIIF tiles, manifest.json, erti.json" + ("" if not opts.viewer else ", index.html (viewer)"))
+    elif opts.format == "relight":
         from pipeline.io.export_relight import write_relight
 
-        path = write_relight(res, out, fmt=image_format, quality=quality, overwrite=overwrite)
-        typer.echo(f"{path}: relight/OpenLIME PTM (info.json + plane_0..5.{image_format})")
-    elif fmt is ExportFormat.ptm:
+        path = write_relight(res, out, fmt=opts.image_format, quality=opts.quality, overwrite=overwrite)
+        typer.echo(f"{path}: relight/OpenLIME PTM (info.json + plane_0..5.{opts.image_format})")
+    elif opts.format == "ptm":
         from pipeline.io.export_ptm import write_ptm
 
         target = out if out.suffix == ".ptm" else out / f"{Path(result).stem}.ptm"

@@ -7,6 +7,8 @@ from pathlib import Path
 import typer
 
 from pipeline.errors import ParameterError
+from pipeline.options import FitOptions
+from workers.cli.options import flag
 
 
 def _floats(text: str | None, name: str) -> tuple[float, ...] | None:
@@ -47,14 +49,14 @@ def register(app: typer.Typer) -> None:
     def fit_cmd(
         capture: Path = typer.Argument(..., help="Capture folder, or a store written by `tessera ingest`."),
         out: Path = typer.Option(..., "--out", "-o", help="Result group to write (zarr v3)."),
-        solver: str = typer.Option("qr", "--solver", help="necf, qr, svd or lts."),
-        basis: str = typer.Option("ptm", "--basis", help="ptm, drew, hsh2 or hsh3."),
-        gamma: float = typer.Option(0.7, "--gamma", help="Glossy pixels' colour from the image nearest gamma * max L."),
-        classes: int = typer.Option(None, "--classes", help="Material classes from the MV histogram "
-                                    "(default 3, or one more than the --thresholds given)."),
-        thresholds: str = typer.Option(None, "--thresholds", help="MV cuts instead of automatic, e.g. 0.15,0.44."),
-        normals: str = typer.Option("ps", "--normals", help="ps (photometric stereo) or ptm (PTM maximum)."),
-        dtype: str = typer.Option("float64", "--dtype", help="Working precision: float32 or float64."),
+        solver: str = flag(FitOptions, "solver"),
+        basis: str = flag(FitOptions, "basis"),
+        gamma: float = flag(FitOptions, "gamma"),
+        classes: int = flag(FitOptions, "n_classes", "--classes", default=None,
+                            help_extra="Default 3, or one more than the --thresholds given."),
+        thresholds: str = flag(FitOptions, "thresholds", default=None, help_extra="Numbers separated by commas."),
+        normals: str = flag(FitOptions, "normals"),
+        dtype: str = flag(FitOptions, "dtype"),
         scheduler: str = typer.Option(None, "--scheduler", help="Address of a dask scheduler (default: a local cluster)."),
         chunk: int = typer.Option(512, "--chunk", help="Spatial block and result chunk size (pixels)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
@@ -64,7 +66,6 @@ def register(app: typer.Typer) -> None:
             from workers.cluster import start_forkserver
 
             start_forkserver(fork=True)  # a fork of this process, which has python and numpy started
-        from pipeline.fit import FitOptions
         from pipeline.io.capture import open_capture  # noqa: F401  (import errors surface early)
         from pipeline.io.result import open_result
         from workers.fit import run_fit

@@ -6,6 +6,9 @@ from pathlib import Path
 
 import typer
 
+from pipeline.options import CampaignOptions
+from workers.cli.options import flag
+
 
 def register(app: typer.Typer) -> None:
     """Add this subcommand to the Typer app."""
@@ -14,22 +17,22 @@ def register(app: typer.Typer) -> None:
     def run_cmd(
         campaign: Path = typer.Argument(..., help="Campaign folder (campaign.json + one capture set per tile)."),
         out: Path = typer.Option(..., "--out", "-o", help="Stitched result to write; tile fits go to OUT.tiles/."),
-        solver: str = typer.Option("qr", "--solver", help="necf, qr, svd or lts."),
-        basis: str = typer.Option("ptm", "--basis", help="ptm, drew, hsh2 or hsh3 (rotated tiles: ptm or hsh)."),
-        chunk: int = typer.Option(512, "--chunk", help="Output chunk and IIIF tile size (pixels)."),
+        solver: str = flag(CampaignOptions, "fit.solver"),
+        basis: str = flag(CampaignOptions, "fit.basis", help_extra="Rotated tiles: ptm or hsh."),
+        chunk: int = flag(CampaignOptions, "stitch.chunk"),
+        fit_chunk: int = flag(CampaignOptions, "fit_chunk"),
         no_lights: bool = typer.Option(False, "--no-lights", help="Keep each tile's .lp; do not calibrate from spheres."),
         scheduler: str = typer.Option(None, "--scheduler", help="Address of a dask scheduler (default: local)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Process a campaign end to end and print where the result and its layout picture are."""
-        from pipeline.fit import FitOptions
-        from workers.campaign import CampaignOptions, StitchOptions, run_campaign
+        from workers.campaign import run_campaign
         from workers.cli.stitch import summary
         from workers.progress import terminal_progress
 
-        options = CampaignOptions(fit=FitOptions(basis=basis, solver=solver),
-                                  stitch=StitchOptions(chunk=chunk, overwrite=overwrite),
-                                  calibrate_lights=not no_lights)
+        options = CampaignOptions.model_validate({"fit": {"basis": basis, "solver": solver}, "stitch": {"chunk": chunk},
+                                                  "fit_chunk": fit_chunk, "calibrate_lights": not no_lights})
         with terminal_progress("run") as progress:
-            path = run_campaign(campaign, out, options=options, scheduler=scheduler, progress=progress)
+            path = run_campaign(campaign, out, options=options, scheduler=scheduler, progress=progress,
+                                overwrite=overwrite)
         typer.echo(summary(path))

@@ -8,6 +8,8 @@ from pathlib import Path
 import typer
 
 from pipeline.errors import ParameterError
+from pipeline.options import StitchOptions
+from workers.cli.options import flag
 
 
 def _hints(path: Path | None, results: list[Path]):
@@ -15,7 +17,8 @@ def _hints(path: Path | None, results: list[Path]):
     if path is None:
         return None, None
     from pipeline.io.result import open_result
-    from workers.campaign import load_campaign, tile_hint
+    from pipeline.io.campaign import load_campaign
+    from stitching.align import tile_hint
 
     _, campaign = load_campaign(path)
     by_name = {t.name: t for t in campaign.tiles}
@@ -61,24 +64,24 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", "-o", help="Stitched result to write (zarr v3, multiscale layers)."),
         campaign: Path = typer.Option(None, "--campaign", help="campaign.json (or its folder) with approximate "
                                       "positions/rotations; results are matched to tiles by name."),
-        chunk: int = typer.Option(512, "--chunk", help="Output chunk and IIIF tile size (pixels)."),
-        min_overlap: int = typer.Option(16, "--min-overlap", help="Smallest overlap (pixels) of a joined pair."),
-        max_residual: float = typer.Option(1.0, "--max-residual", help="Drop pairs with a larger residual (px)."),
+        chunk: int = flag(StitchOptions, "chunk"),
+        min_overlap: int = flag(StitchOptions, "min_overlap"),
+        max_residual: float = flag(StitchOptions, "max_residual"),
         no_gains: bool = typer.Option(False, "--no-gains", help="Do not equalise exposure between tiles."),
         scheduler: str = typer.Option(None, "--scheduler", help="Address of a dask scheduler (default: threads)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
         report_json: bool = typer.Option(False, "--json", help="Print the stitch report as JSON."),
     ) -> None:
         """Register, harmonise and blend fitted tiles into one OME-Zarr multiscale result."""
-        from workers.campaign import StitchOptions, stitch_results
+        from workers.stitch import stitch_results
         from workers.progress import terminal_progress
 
-        names, hints = _hints(campaign, results)
         options = StitchOptions(chunk=chunk, min_overlap=min_overlap, max_residual=max_residual,
-                                gains=not no_gains, overwrite=overwrite)
+                                gains=not no_gains)
+        names, hints = _hints(campaign, results)
         with terminal_progress("stitch") as progress:
             path = stitch_results(results, out, names=names, hints=hints, options=options, scheduler=scheduler,
-                                  progress=progress)
+                                  progress=progress, overwrite=overwrite)
         if report_json:
             from pipeline.io.result import open_result
 

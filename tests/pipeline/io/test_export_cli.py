@@ -45,10 +45,10 @@ def test_bad_requests(run_cli, result_path, tmp_path):
     code, _, err = run_cli("export", result_path, "--format", "gif", "--out", tmp_path / "x")
     assert code != 0 and "gif" in err
     code, _, err = run_cli("export", result_path, "--format", "relight", "--out", tmp_path / "x", "--quality", "0")
-    assert code == 2 and "--quality: 0 is outside 1..100" in err
+    assert code == 2 and "--quality 0: input should be greater than or equal to 1" in err
     code, _, err = run_cli("export", result_path, "--format", "relight", "--out", tmp_path / "y",
                            "--image-format", "bmp")
-    assert code == 2 and "format: 'bmp' is not one relight reads" in err and "Traceback" not in err
+    assert code == 2 and "--image-format 'bmp': input should be 'jpg' or 'png'" in err and "Traceback" not in err
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
     (tmp_path / "z").mkdir()
     code, _, err = run_cli("export", result_path, "--format", "iiif", "--out", tmp_path / "z")

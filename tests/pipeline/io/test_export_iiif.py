@@ -184,7 +184,7 @@ def test_scale_factors_stop_when_one_tile_covers_the_image():
 
 
 def test_existing_output_is_refused_and_nothing_half_written(exported, result, tmp_path):
-    with pytest.raises(ParameterError, match="exists; choose a new output path or pass --overwrite"):
+    with pytest.raises(ParameterError, match="exists; choose a new output path or pass overwrite=True"):
         export_iiif(result, exported)
     with pytest.raises(ParameterError, match="layers: unknown"):
         export_iiif(result, tmp_path / "bad", layers=("colour", "sparkle"))

@@ -50,7 +50,7 @@ def test_existing_output_refused_and_nothing_left(tmp_path, run_cli):
     (out / "keep.txt").write_text("x")
     code, _, stderr = run_cli("simulate", "--scene", "mosaic", "--out", out, "--set", "size=[32,32]")
     assert code == 2
-    assert f"{out} exists" in stderr and "--overwrite" in stderr and "Traceback" not in stderr
+    assert f"{out}: exists" in stderr and "--overwrite" in stderr and "Traceback" not in stderr
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
     assert [p.name for p in tmp_path.iterdir()] == ["X"]  # no temporary sibling left behind
 
@@ -83,7 +83,7 @@ def test_write_failure_leaves_nothing(tmp_path, monkeypatch):
 def test_overwrite_replaces(tmp_path):
     sim = render(load_scene("mosaic", {"size": [16, 16]}))
     write_simulation(sim, tmp_path / "s")
-    with pytest.raises(ParameterError, match="exists; choose a new --out folder or pass --overwrite"):
+    with pytest.raises(ParameterError, match="exists; choose a new output path or pass overwrite=True"):
         write_simulation(sim, tmp_path / "s")
     write_simulation(sim, tmp_path / "s", overwrite=True)
     assert len(list((tmp_path / "s").glob("*.tif"))) == len(sim.images)
