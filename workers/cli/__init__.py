@@ -35,6 +35,7 @@ COMMANDS = (
     "serve",
     "bench",
     "demo",
+    "acquire",
 )
 
 app = typer.Typer(
