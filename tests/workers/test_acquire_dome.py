@@ -197,3 +197,26 @@ def test_ptp_capture_downloads_and_deletes(tmp_path):
     full.light(2, 1.0)
     brighter = full.photograph()
     np.testing.assert_allclose(image.mean(), 0.5 * brighter.mean(), rtol=0.01)
+
+
+def test_resume_takes_a_mended_led_again_and_refuses_a_changed_camera(tmp_path):
+    be = backend(stuck={4})
+    dome = dome_file(tmp_path, be)
+    assert session(dome, be, tmp_path / "set", retakes=0).flagged == [5]
+    be.devices[0].stuck.clear()  # the loose LED is mended
+    report = session(dome, be, tmp_path / "set")
+    assert report.kept == N and report.flagged == [] and report.resumed_from == N - 1
+    cs = open_capture(tmp_path / "set")
+    assert cs.names[4] == "led005.tif" and len(cs) == N
+    np.testing.assert_allclose(cs.lights, dome.directions, atol=1e-12)
+
+    be2 = backend(unplug_after=3)
+    with pytest.raises(DeviceError):
+        session(dome, be2, tmp_path / "set2")
+    be2.replug()
+    photograph = be2.bench.photograph
+    be2.bench.photograph = lambda: photograph()[:, :40]  # someone changed the camera's image size
+    with pytest.raises(DeviceError, match=r"camera: the photograph of LED 4 is 40x40, the set's are 56x40: put the "
+                                          r"camera back to the session's settings and run the same command again"):
+        session(dome, be2, tmp_path / "set2")
+    assert len(open_capture(tmp_path / "set2")) == 3

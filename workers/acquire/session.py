@@ -23,6 +23,7 @@ from pathlib import Path
 
 from pipeline.errors import DeviceError, ParameterError
 from workers.acquire.capture_set import SessionSet
+from workers.acquire.usbio import RESUME
 from workers.acquire.checks import CheckOptions, check_image, mean_level
 from workers.acquire.dome import Dome, DomeDriver, wait_settled
 
@@ -100,7 +101,10 @@ def run_dome_session(dome: Dome, out: str | Path, *, driver: DomeDriver, camera,
         raise ParameterError(f"--retakes {retakes}: must be 0 or more")
     cfg = dome.config
     cset = SessionSet(out, kind="dome", key=dome.name)
-    done = {s["led"] for s in cset.shots}
+    # a resumed session takes the LEDs not yet taken, and again those left out as dark (the operator
+    # may have mended them); flagged photographs that were kept stay
+    done = {s["led"] for s in cset.shots if s.get("file")}
+    cset.state["shots"] = [s for s in cset.shots if s.get("file")]
     resumed_from = len(done)
     retaken = 0
     warnings: list[str] = []
@@ -137,6 +141,11 @@ def run_dome_session(dome: Dome, out: str | Path, *, driver: DomeDriver, camera,
                 record = {"led": led + 1, "attempts": attempt + 1, "checks": found.to_dict(),
                           "direction": [float(v) for v in dome.directions[led]]}
                 if found.lit:
+                    shape = list(image.shape)
+                    if cset.state.setdefault("shape", shape) != shape:
+                        raise DeviceError(f"camera: the photograph of LED {led + 1} is {shape[1]}x{shape[0]}, the set's "
+                                          f"are {cset.state['shape'][1]}x{cset.state['shape'][0]}: put the camera "
+                                          f"back to the session's settings and {RESUME}", "protocol")
                     name = f"led{led + 1:03d}{suffix}"
                     cset.add_image(name, shot.data)
                     record.update(file=name, status="flagged" if found.problems else "ok", camera_file=shot.filename)
@@ -147,6 +156,7 @@ def run_dome_session(dome: Dome, out: str | Path, *, driver: DomeDriver, camera,
                     warnings.append(f"LED {led + 1}: {p}")
                     log.info("LED %d: %s", led + 1, p)
                 cset.shots.append(record)
+                cset.shots.sort(key=lambda r: r["led"])
                 cset.write(_meta(dome, cset.kept(), encoding, _flag_notes(cset.shots)))
             cset.state["complete"] = True
             cset.write(_meta(dome, cset.kept(), encoding, _flag_notes(cset.shots)))

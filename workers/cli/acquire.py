@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import typer
@@ -112,8 +113,16 @@ def dome_cmd(
     elif fault or set_:
         raise ParameterError("--set and --simulate-fault need --simulate SCENE")
     d = load_dome(dome)
-    report = run_dome_session(d, out, driver=d.driver(backend), camera=_camera(camera, backend, timeout),
-                              retakes=retakes, encoding=encoding)
+    run = dict(driver=d.driver(backend), camera=_camera(camera, backend, timeout), retakes=retakes, encoding=encoding)
+    if sys.stderr.isatty():
+        from rich.progress import Progress
+
+        with Progress(transient=True) as bar:
+            task = bar.add_task(f"dome {d.name}", total=1.0)
+            report = run_dome_session(d, out, **run, progress=lambda f, step: bar.update(task, completed=f,
+                                                                                         description=step))
+    else:
+        report = run_dome_session(d, out, **run)
     for w in report.warnings:
         typer.echo(f"warning: {w}", err=True)
     resumed = f", resumed after {report.resumed_from}" if report.resumed_from else ""
@@ -156,8 +165,6 @@ def watch_cmd(
     api_key: str = typer.Option(None, "--api-key", help=KEY_HELP),
 ) -> None:
     """Build a free-hand capture set from a folder, showing the light coverage live; stop when enough."""
-    import sys
-
     from pipeline.bases import get_basis
     from workers.acquire.coverage import coverage_table
     from workers.acquire.freehand import run_watch
