@@ -1,13 +1,27 @@
 """Checks of each photograph as it arrives: exposure, saturation, and whether the light was lit.
 
 Pure functions on arrays. Levels are fractions of the image's full range (the dtype's maximum).
+The levels are measured on a regular grid of at most ``SAMPLES`` pixels (every k-th row and column):
+what they decide (lit or not, a percentile, a clipped fraction against a 1 % limit) does not need
+every pixel of a 36 MP frame, and the session waits for them after every photograph.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
 import numpy as np
+
+SAMPLES = 1 << 20
+"""Largest number of pixels the checks look at."""
+
+
+def _sampled(image: np.ndarray) -> np.ndarray:
+    h, w = image.shape[:2]
+    step = max(1, math.ceil(math.sqrt(h * w / SAMPLES)))
+    return image[::step, ::step]
 
 
 @dataclass(frozen=True)
@@ -54,8 +68,8 @@ def full_range(image: np.ndarray) -> float:
 
 
 def mean_level(image: np.ndarray) -> float:
-    """Mean over pixels and channels, as a fraction of full range."""
-    return float(np.mean(image, dtype=np.float64)) / full_range(image)
+    """Mean over pixels and channels (on the sampling grid), as a fraction of full range."""
+    return float(np.mean(_sampled(image), dtype=np.float64)) / full_range(image)
 
 
 def check_image(image: np.ndarray, *, dark: float = 0.0, reference: float | None = None,
@@ -73,7 +87,7 @@ def check_image(image: np.ndarray, *, dark: float = 0.0, reference: float | None
     """
     opts = options or CheckOptions()
     full = full_range(image)
-    img = image if image.ndim == 3 else image[..., None]
+    img = _sampled(image if image.ndim == 3 else image[..., None])
     signal = mean_level(img) - dark
     grey = img.mean(axis=-1, dtype=np.float32) / np.float32(full)
     peak = float(np.percentile(grey, 99))
