@@ -38,6 +38,23 @@ FIND_FROM = 3
 """The sphere is searched in the minimum of up to this many first images."""
 
 
+def _crop(image: np.ndarray, sphere, margin: float = 1.5):
+    """The part of ``image`` around ``sphere`` (``margin`` radii) and its origin ``(x0, y0)``."""
+    h, w = image.shape[:2]
+    x0, y0 = max(0, int(sphere.cx - margin * sphere.r)), max(0, int(sphere.cy - margin * sphere.r))
+    x1, y1 = min(w, int(np.ceil(sphere.cx + margin * sphere.r)) + 1), min(h, int(np.ceil(sphere.cy + margin * sphere.r)) + 1)
+    return image[y0:y1, x0:x1], (x0, y0)
+
+
+def _moved(sphere, dx: float, dy: float):
+    from dataclasses import replace
+
+    ellipse = sphere.ellipse
+    if ellipse is not None:
+        ellipse = (ellipse[0] + dx, ellipse[1] + dy, *ellipse[2:])
+    return replace(sphere, cx=sphere.cx + dx, cy=sphere.cy + dy, ellipse=ellipse)
+
+
 class SphereTracker:
     """The calibration sphere: found once, then followed image by image."""
 
@@ -64,8 +81,9 @@ class SphereTracker:
                 return None
             return self.sphere
         s = self.sphere
+        crop, (x0, y0) = _crop(image, s)  # the neighbourhood only: a 36 MP frame is not filtered whole
         try:
-            moved = refine_sphere(image, s.cx, s.cy, s.r)
+            moved = _moved(refine_sphere(crop, s.cx - x0, s.cy - y0, s.r), x0, y0)
         except CalibrationError:
             return s
         if np.hypot(moved.cx - s.cx, moved.cy - s.cy) < self.max_shift * s.r and abs(moved.r - s.r) < 0.1 * s.r:
@@ -78,7 +96,9 @@ def light_direction(image: np.ndarray, sphere, name: str = "image"):
     from pipeline.lights import sphere_directions
 
     sat = float(np.iinfo(image.dtype).max) if np.issubdtype(image.dtype, np.integer) else None
-    found = sphere_directions([image], sphere, names=[name], saturation=sat, skip_unlit=True)
+    crop, (x0, y0) = _crop(image, sphere)
+    found = sphere_directions([crop], _moved(sphere, -x0, -y0), names=[name], saturation=sat, skip_unlit=True,
+                              offset=(x0, y0))
     if not found.found[0]:
         return None
     return found.directions[0]
