@@ -37,6 +37,7 @@ from sqlalchemy import Engine, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from api import models
+from pipeline.options import CampaignOptions
 from api.settings import Settings
 from api.storage import Storage
 
@@ -197,8 +198,9 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
             write({}, log="reusing the finished result of an earlier attempt")
         else:
             share = 0.9 if export else 1.0
+            options = CampaignOptions.model_validate(params)  # as validated at submit
             args = () if isinstance(run, partial) else (Path(campaign_dir),)
-            result = Path(run(*args, result, options=dict(params), scheduler=scheduler,
+            result = Path(run(*args, result, options=options, scheduler=scheduler,
                               progress=lambda f, s: progress(share * float(f), s)) or out)
         if export:
             progress(0.92, "export")

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import TesseraError
+from pipeline.options import CampaignOptions
 
 logger = logging.getLogger(__name__)
 
@@ -150,7 +151,7 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
     Returns the manifest it wrote beside the result (``<result_url>.json``).
     """
     from api.storage import push_tree
-    from pipeline.fit import FitOptions
+    from pipeline.options import FitOptions
     from workers.campaign import _calibrated_capture
     from workers.cluster import client_for
     from workers.fit import run_fit
@@ -209,7 +210,7 @@ def _worker_address() -> str | None:
 
 
 def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[str, Any],
-                          options: Mapping | None = None, scheduler: str | None = None,
+                          options: CampaignOptions | Mapping | None = None, scheduler: str | None = None,
                           progress: Callable[[float, str], None] | None = None,
                           result_url: str | None = None) -> Path:
     """Process a campaign whose capture files are under ``campaign_url`` in ``store``; the mosaic is
@@ -218,13 +219,13 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
     under the campaign).
 
     ``store`` is :meth:`api.storage.Storage.job_store`'s mapping (url, options, scratch);
-    ``options`` are :func:`workers.campaign.run_campaign`'s; ``scheduler`` is the address the tile
+    ``options`` are :func:`workers.campaign.run_campaign`'s (a mapping is validated as those); ``scheduler`` is the address the tile
     tasks are submitted to (``None``: a local cluster for the run).
     """
     from workers.campaign import Campaign, run_campaign
 
     report = progress or (lambda f, s: None)
-    opts = dict(options or {})
+    opts = options if isinstance(options, CampaignOptions) else CampaignOptions.model_validate(dict(options or {}))
     fs = _fs(store)
     campaign = fs._strip_protocol(campaign_url).rstrip("/")
     out = Path(out)
@@ -265,7 +266,6 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
         if missing:
             raise TilesLost(f"tiles {missing}: fitted, but their results in the store do not match "
                                    "their manifests; re-run the job")
-    opts.setdefault("calibrate_lights", True)
     result = run_campaign(local, out, options=opts, scheduler=None,
                           progress=lambda f, s: report(max(0.7, float(f)), s))
     return result
@@ -277,7 +277,8 @@ RESUBMIT_ROUNDS = 3
 RESUBMIT_WAIT = "120s"
 
 
-def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, opts: dict, scheduler, report) -> None:
+def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, opts: CampaignOptions, scheduler,
+                    report) -> None:
     """Submit one :func:`fit_tile_to_store` task per tile of ``todo`` and wait for them.
 
     A tile whose task is lost with its scheduler (killed, restarted: the client reconnects to the
@@ -291,14 +292,13 @@ def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, o
     from workers.cluster import client_for
 
     fs = _fs(store)
-    fit = opts.get("fit")
-    fit_dict = fit.to_dict() if hasattr(fit, "to_dict") else (dict(fit) if fit else None)
+    fit_dict = opts.fit.to_dict()
     total, done = len(todo), 0
     with client_for(scheduler, set_as_default=False) as client:
         for round_ in range(RESUBMIT_ROUNDS):
             futures = {client.submit(fit_tile_to_store, f"{campaign}/{t.path}", f"{tiles_at}/{t.name}.zarr",
-                                     dict(store), fit_options=fit_dict, chunk=int(opts.get("fit_chunk", 512)),
-                                     calibrate_lights=bool(opts.get("calibrate_lights", True)),
+                                     dict(store), fit_options=fit_dict, chunk=opts.fit_chunk,
+                                     calibrate_lights=opts.calibrate_lights,
                                      key=f"tessera-tile-{t.name}-{_token(base, t.name)}", pure=False): t
                        for t in todo}
             lost = []

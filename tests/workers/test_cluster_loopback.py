@@ -49,7 +49,10 @@ def reference(campaign, tmp_path_factory) -> Path:
     """The campaign run locally: what every distributed run must give."""
     from workers.campaign import run_campaign
 
-    return run_campaign(campaign, tmp_path_factory.mktemp("local") / "mosaic.zarr", options=sim.OPTIONS)
+    from pipeline.options import CampaignOptions
+
+    return run_campaign(campaign, tmp_path_factory.mktemp("local") / "mosaic.zarr",
+                        options=CampaignOptions.model_validate(sim.OPTIONS))
 
 
 @pytest.fixture(scope="module")

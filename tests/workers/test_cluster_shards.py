@@ -54,7 +54,7 @@ def test_concurrent_writes_of_chunks_of_one_shard_lose_data(tmp_path):
 @pytest.mark.parametrize("shape,chunk", [((100, 70), 32), ((64, 64), 64), ((513, 1030), 512)])
 def test_fit_blocks_write_whole_unsharded_chunks_of_their_own(tmp_path, shape, chunk):
     from pipeline.io.result import create_result
-    from workers.fit import _blocks
+    from workers.fitstore import block_regions
 
     h, w = shape
     create_result(tmp_path / "r.zarr", height=h, width=w, n_coefficients=6, chunk=chunk, attrs={}, overwrite=True)
@@ -66,7 +66,7 @@ def test_fit_blocks_write_whole_unsharded_chunks_of_their_own(tmp_path, shape, c
     rows = tuple(min(chunk, h - i) for i in range(0, h, chunk))
     cols = tuple(min(chunk, w - j) for j in range(0, w, chunk))
     seen = np.zeros(shape, np.int32)
-    for _, (rs, cs) in _blocks((rows, cols)):
+    for _, (rs, cs) in block_regions((rows, cols)):
         assert rs.start % chunk == 0 and cs.start % chunk == 0  # starts on the chunk grid
         assert rs.stop - rs.start == chunk or rs.stop == h  # ends on it (or at the edge)
         assert cs.stop - cs.start == chunk or cs.stop == w
