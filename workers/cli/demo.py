@@ -53,6 +53,30 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
     return paths
 
 
+def demo_scene(tiles: str | None, tile_size: int | None) -> tuple[dict, int]:
+    """The demo's scene overrides and fit block for ``--tiles`` / ``--tile-size`` (defaults: the one-minute demo)."""
+    import json
+
+    scene = json.loads(json.dumps(DEMO_OVERRIDES))
+    if tiles is not None:
+        text = str(tiles).lower().strip()
+        try:
+            if "x" in text:
+                rows, cols = (int(v) for v in text.split("x"))
+            else:
+                n = int(text)
+                rows = max(r for r in range(1, int(n**0.5) + 1) if n % r == 0)
+                rows, cols = rows, n // rows
+        except ValueError:
+            raise ParameterError(f"--tiles {tiles}: give a number of tiles (16) or ROWSxCOLS (4x4)") from None
+        if rows < 1 or cols < 1 or rows * cols > 400:
+            raise ParameterError(f"--tiles {tiles}: give between 1 and 400 tiles")
+        scene["campaign"]["tiles"] = [rows, cols]
+    size = tile_size or scene["campaign"]["tile_size"][0]
+    scene["campaign"]["tile_size"] = [size, size]
+    return scene, max(16, min(512, size // 2))
+
+
 def register(app: typer.Typer) -> None:
     """Add this subcommand to the Typer app."""
 
@@ -60,14 +84,18 @@ def register(app: typer.Typer) -> None:
     def demo_cmd(
         out: Path = typer.Option(..., "--out", "-o", help="Folder for the campaign, the result and the export."),
         no_export: bool = typer.Option(False, "--no-export", help="Stop after the stitched result."),
+        tiles: str = typer.Option(None, "--tiles", help="A bigger campaign: N tiles (in a near-square grid) or "
+                                                       "ROWSxCOLS (default 3x3)."),
+        tile_size: int = typer.Option(None, "--tile-size", min=32, max=8192, help="Tile side in px (default 160)."),
     ) -> None:
         """Simulate a free-hand ceiling campaign (3 x 3 tiles), fit, stitch and export it with the viewer."""
         from workers.cli.stitch import summary
         from workers.progress import terminal_progress
 
         t0 = time.perf_counter()
+        overrides, fit_chunk = demo_scene(tiles, tile_size)
         with terminal_progress("demo") as progress:
-            paths = run_demo(out, export=not no_export, progress=progress)
+            paths = run_demo(out, overrides=overrides, fit_chunk=fit_chunk, export=not no_export, progress=progress)
         typer.echo(summary(paths["result"]))
         typer.echo(f"campaign: {paths['campaign']}")
         if "viewer" in paths:

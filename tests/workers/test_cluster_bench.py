@@ -1,0 +1,60 @@
+"""`tessera bench cluster`'s measurements and projection, and `tessera demo --tiles N --tile-size S`
+(issue 19)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from pipeline.errors import ParameterError
+from workers.bench.cluster import CEILING_TILES, _gaps, _grid, capacity
+from workers.cli.demo import DEMO_OVERRIDES, demo_scene
+
+
+def test_scheduler_gaps_are_per_worker_idle_time_between_tile_tasks():
+    def rec(key, worker, start, stop):
+        return {"key": key, "worker": worker, "startstops": [{"action": "compute", "start": start, "stop": stop}]}
+
+    stream = [rec("tessera-tile-a", "w1", 0.0, 1.0), rec("tessera-tile-b", "w1", 1.05, 2.0),
+              rec("tessera-tile-c", "w2", 0.0, 1.5), rec("tessera-tile-d", "w2", 1.52, 3.0),
+              rec("write-block-0-0", "w2", 1.5, 1.51)]  # not a tile task: ignored
+    assert sorted(round(g, 3) for g in _gaps(stream)) == [0.02, 0.05]
+    assert _grid(16) == (4, 4) and _grid(6) == (2, 3) and _grid(7) == (1, 7)
+
+
+def test_capacity_scales_by_pixels_and_images_and_waves_of_tiles():
+    rows, model = capacity(per_tile_core_s=2.0, bytes_per_tile=1e6, stitch_s_per_mpx=0.5, tile_px=500 * 500,
+                           lights=25)
+    assert model["scale"] == pytest.approx(24e6 / 250_000 * 2)  # pixels x images
+    tile_h = 2.0 * model["scale"] / 3600
+    by_cores = {r[0]: r for r in rows}
+    assert by_cores[2][1] == pytest.approx(round(50 * tile_h, 2))  # 50 waves of 2 tiles
+    assert by_cores[16][1] == pytest.approx(round(math.ceil(CEILING_TILES / 16) * tile_h, 2))  # 7 waves
+    assert by_cores[256][1] == pytest.approx(round(CEILING_TILES * tile_h / 256, 2))  # blocks shared out
+    assert all(r[2] == pytest.approx(round(0.5 * 2400 / 3600, 2)) for r in rows)  # stitch: one process
+    fits = [r[1] for r in rows]
+    assert fits == sorted(fits, reverse=True)
+
+
+def test_demo_keeps_its_default_and_takes_tiles_and_tile_size():
+    assert demo_scene(None, None) == (DEMO_OVERRIDES, 80)  # make demo's one-minute campaign
+    scene, chunk = demo_scene("16", 512)
+    assert scene["campaign"]["tiles"] == [4, 4] and scene["campaign"]["tile_size"] == [512, 512] and chunk == 256
+    assert demo_scene("2x5", None)[0]["campaign"]["tiles"] == [2, 5]
+    for bad in ("abc", "0", "30x30"):
+        with pytest.raises(ParameterError, match=rf"--tiles {bad}: give"):
+            demo_scene(bad, None)
+
+
+@pytest.mark.slow
+def test_demo_runs_a_campaign_of_the_size_given(tmp_path, run_cli):
+    code, out, err = run_cli("demo", "--out", str(tmp_path / "d"), "--tiles", "1x2", "--tile-size", "64",
+                             "--no-export")
+    assert code == 0, err
+    from pipeline.io.result import open_result
+
+    res = open_result(tmp_path / "d" / "mosaic.zarr")
+    assert [t["name"] for t in res.attrs["stitch"]["tiles"]] == ["t00", "t01"]  # the 1 x 2 campaign asked for
+    tiles = [open_result(p) for p in sorted((tmp_path / "d" / "mosaic.zarr.tiles").glob("*.zarr"))]
+    assert [(t.height, t.width) for t in tiles] == [(64, 64), (64, 64)]

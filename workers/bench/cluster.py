@@ -1,0 +1,274 @@
+"""``tessera bench cluster``: a campaign's fit on 1 and on 2 worker processes, and the capacity of
+a real ceiling projected from it.
+
+The campaign (the simulator's ``mosaic`` scene, ``--tiles`` tiles of ``--tile-size`` px with
+``--lights`` images each) is put into an S3 server on loopback (moto) and run the way the service
+runs a job whose files are in a store (:func:`workers.storecampaign.run_campaign_in_store`): one
+task per tile, on a local cluster of 1 or 2 worker processes (one thread each), each task staging
+its tile from the store and putting its result back. Measured, for each worker count (the counts
+alternate between repeats, medians reported):
+
+* the fit's wall time (first tile task submitted to the last tile in the store) and the tiles per
+  second, hence the speed-up of 2 workers over 1;
+* the time per tile inside its task (staging in, fit, upload) from the tiles' manifests;
+* the scheduler's overhead per task: on each worker, the gap between one tile task's end and the
+  next one's start while tiles were waiting (dask's task stream);
+* the bytes moved between the workers and the store (capture files in, tile results out);
+* each worker's peak resident memory (VmHWM).
+
+Then the stitch's peak memory as tiles grow (``workers.bench.stitch.bench_grid``, each stitch in
+a fresh process) and the capacity table for a 1.2-gigapixel ceiling.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import typer
+
+from workers.bench.common import machine_line, markdown_table, write_section
+
+#: the ceiling the capacity table is for (San Zeno: 3.5 x 3.5 m at 0.1 mm/px)
+CEILING_TILES, CEILING_TILE_PX, CEILING_IMAGES = 100, 24e6, 50
+
+
+def _hwm() -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+def _grid(n: int) -> tuple[int, int]:
+    rows = int(math.floor(math.sqrt(n)))
+    while n % rows:
+        rows -= 1
+    return rows, n // rows
+
+
+def make_campaign(folder: Path, tiles: int, size: int, lights: int) -> Path:
+    from pipeline.simulate import load_scene, render, write_simulation
+
+    rows, cols = _grid(tiles)
+    scene = {"campaign": {"tiles": [rows, cols], "tile_size": [size, size], "overlap": 0.25, "sphere_radius": 0,
+                          "position_error": 1.0},
+             "lights": {"count": lights}}
+    return write_simulation(render(load_scene("mosaic", scene)), folder)
+
+
+def _gaps(stream: list[dict], prefix: str = "tessera-tile-") -> list[float]:
+    """Per worker, the idle time between one tile task's end and the next's start."""
+    by_worker: dict[str, list[tuple[float, float]]] = {}
+    for rec in stream:
+        if not str(rec.get("key", "")).startswith(prefix):
+            continue
+        spans = [s for s in rec.get("startstops", ()) if s.get("action") == "compute"]
+        if spans:
+            by_worker.setdefault(rec["worker"], []).append((spans[0]["start"], spans[-1]["stop"]))
+    gaps = []
+    for spans in by_worker.values():
+        spans.sort()
+        gaps += [b[0] - a[1] for a, b in zip(spans, spans[1:])]
+    return gaps
+
+
+def run_once(campaign: Path, n_workers: int, store_root: str, options: dict, *, size: int, scratch: Path) -> dict:
+    """One fit of the campaign on ``n_workers`` local worker processes; what it measured."""
+    from distributed import get_task_stream
+
+    from pipeline.options import CampaignOptions
+    from workers.cluster import client_for
+    from workers.storecampaign import run_campaign_in_store
+
+    import s3fs
+
+    fs = s3fs.S3FileSystem(**options, skip_instance_cache=True)
+    store = {"url": f"s3://{store_root}", "options": options}
+    opts = CampaignOptions.model_validate({"calibrate_lights": False, "fit_chunk": max(16, size),
+                                           "stitch": {"chunk": 512}})
+    run = f"{store_root}/run-{n_workers}-{os.urandom(3).hex()}"
+    marks: dict[str, float] = {}
+
+    def progress(fraction, step):
+        if "done (" in step:
+            done, total = step.rsplit("(", 1)[1].rstrip(")").split("/")
+            if done == total:
+                marks.setdefault("fit_done", time.perf_counter())
+
+    with client_for(None, n_workers=n_workers, memory_limit="6GiB") as client:
+        client.run(lambda: None)
+        with get_task_stream(client) as ts:
+            t0 = time.perf_counter()
+            run_campaign_in_store(f"s3://{store_root}/capture", scratch / f"out-{n_workers}-{os.urandom(3).hex()}" /
+                                  "result", store=store, options=opts, scheduler=client.scheduler.address,
+                                  result_url=f"s3://{run}/result", progress=progress)
+            total = time.perf_counter() - t0
+        peaks = client.run(_hwm)
+    fit_wall = marks.get("fit_done", t0 + total) - t0
+    fs.invalidate_cache()
+    manifests = [json.loads(fs.cat_file(p)) for p in fs.ls(f"{run}/result.tiles") if p.endswith(".zarr.json")]
+    bytes_in = sum(fs.du(f"{store_root}/capture/{t['path']}") for t in
+                   json.loads((campaign / "campaign.json").read_text())["tiles"])
+    bytes_out = sum(sum(f["size"] for f in m["files"].values()) for m in manifests)
+    gaps = _gaps(ts.data)
+    return {"workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall, "stitch": total - fit_wall,
+            "tile_fetch": statistics.median(m["seconds"]["fetch"] for m in manifests),
+            "tile_fit": statistics.median(m["seconds"]["fit"] for m in manifests),
+            "overhead": statistics.median(gaps) if gaps else float("nan"),
+            "bytes_in": bytes_in, "bytes_out": bytes_out,
+            "peak_worker": max(peaks.values()), "workers_used": len({m["worker"] for m in manifests})}
+
+
+def capacity(per_tile_core_s: float, bytes_per_tile: float, stitch_s_per_mpx: float, tile_px: int,
+             lights: int) -> tuple[list[list[object]], dict]:
+    """Wall time of the 1.2-gigapixel ceiling on 2/16/64/256 cores from the measured costs."""
+    scale = (CEILING_TILE_PX / tile_px) * (CEILING_IMAGES / lights)
+    tile_s = per_tile_core_s * scale  # one core, one 24 Mpx x 50-image tile
+    stitch_h = stitch_s_per_mpx * CEILING_TILES * CEILING_TILE_PX / 1e6 / 3600
+    input_gb = bytes_per_tile * scale * CEILING_TILES / 1e9
+    rows = []
+    for cores in (2, 16, 64, 256):
+        if cores <= CEILING_TILES:
+            fit_h = math.ceil(CEILING_TILES / cores) * tile_s / 3600  # whole tiles per core, in waves
+        else:  # more cores than tiles: a tile's blocks are shared out (fit_chunk 512: ~92 blocks per tile)
+            fit_h = CEILING_TILES * tile_s / cores / 3600
+        rows.append([cores, round(fit_h, 2), round(stitch_h, 2), round(fit_h + stitch_h, 2),
+                     round(input_gb / cores, 1)])
+    return rows, {"tile_s": tile_s, "stitch_h": stitch_h, "input_gb": input_gb, "scale": scale}
+
+
+def render_markdown(runs: list[dict], grids: list[dict], args: dict, command: str) -> str:
+    by = {n: [r for r in runs if r["workers"] == n] for n in sorted({r["workers"] for r in runs})}
+    med = {n: {k: statistics.median(r[k] for r in rs) for k in rs[0] if isinstance(rs[0][k], (int, float))}
+           for n, rs in by.items()}
+    lines = [f"`{command}` ({machine_line()}; {args['load']})", ""]
+    lines.append(f"{args['tiles']} tiles of {args['size']} x {args['size']} px x {args['lights']} images (the "
+                 "simulator's mosaic scene), files in an S3 server on loopback (moto), one task per tile on a local "
+                 "cluster of N worker processes x 1 thread, each task staging its tile into its worker's own scratch "
+                 f"(`run_campaign_in_store`, as a service job on a store). Medians of {len(runs) // max(1, len(by))} "
+                 "runs per N, the N alternating.")
+    lines.append("")
+    header = ["workers", "fit wall (s)", "tiles / s", "speed-up", "per tile in its task: stage in / fit (s)",
+              "scheduler gap per task (ms)", "store -> workers (MB)", "workers -> store (MB)",
+              "peak RSS per worker (MiB)", "stitch (s)"]
+    base = med[min(med)]["fit_wall"]
+    rows = []
+    for n, m in med.items():
+        rows.append([n, round(m["fit_wall"], 1), round(m["tiles"] / m["fit_wall"], 3), round(base / m["fit_wall"], 2),
+                     f"{m['tile_fetch']:.2f} / {m['tile_fit']:.2f}", round(1000 * m["overhead"], 1),
+                     round(m["bytes_in"] / 1e6, 1), round(m["bytes_out"] / 1e6, 1),
+                     round(m["peak_worker"] / 2**20), round(m["stitch"], 1)])
+    lines.append(markdown_table(header, rows))
+    lines.append("")
+    if grids:
+        lines.append("Stitch memory as tiles grow (synthetic fitted tiles of 256 x 256 px, `workers.bench.stitch."
+                     "bench_grid`, each stitch in a fresh process):")
+        lines.append("")
+        g0 = grids[0]
+        lines.append(markdown_table(["tiles", "stitch (s)", "s / tile", "peak RSS (MiB)", "peak vs first"],
+                                    [[g["tiles"], round(g["wall"], 1), round(g["wall"] / g["tiles"], 2),
+                                      round(g["peak"] / 2**20), round(g["peak"] / g0["peak"], 2)] for g in grids]))
+        lines.append("")
+    one = med[min(med)]
+    per_tile = one["fit_wall"] / one["tiles"]  # one worker: core-seconds per tile, staging included
+    stitch_s_per_mpx = (grids[-1]["wall"] / (grids[-1]["tiles"] * 256 * 256 / 1e6)) if grids else 0.0
+    table, model = capacity(per_tile, one["bytes_in"] / one["tiles"], stitch_s_per_mpx, args["size"] ** 2,
+                            args["lights"])
+    lines.append(f"Capacity of a 1.2-gigapixel ceiling ({CEILING_TILES} tiles x 24 Mpx x {CEILING_IMAGES} images), "
+                 f"projected from the 1-worker run: {per_tile:.2f} core-s per {args['size']}^2 x {args['lights']} tile "
+                 f"-> {model['tile_s'] / 60:.0f} core-min per 24 Mpx x 50 tile (x{model['scale']:.0f}); "
+                 f"{model['input_gb']:.0f} GB of input in this simulation's encoding:")
+    lines.append("")
+    lines.append(markdown_table(["cores (1 worker each)", "fit (h)", "stitch + pyramid (h)", "total (h)",
+                                 "input per core (GB)"], table))
+    lines.append("")
+    lines.append("Assumptions: the fit's cost is linear in pixels x images (a per-pixel least-squares solve over "
+                 "the images; measured, not assumed, by `tessera bench scale`); tiles are independent tasks, so up "
+                 "to 100 cores the fit runs in ceil(100 / cores) waves of whole tiles, and past 100 cores a tile's "
+                 "512-px blocks are shared out (the local path's `fit_chunk`; ~92 blocks a tile); staging scales "
+                 "with the input bytes and is taken to keep pace (the store's bandwidth divided by the workers; "
+                 "~1 GB/s shared by 256 workers would be ~4 MB/s each, which then bounds it). The stitch and the "
+                 "pyramid run in one process on its threads (not across the cluster): their time is the measured "
+                 "seconds per megapixel of mosaic, linear in the mosaic's area (the stitch's s / tile above stays "
+                 "flat), and do not shrink with cores: past ~16 cores they dominate. Memory: the fit holds a "
+                 "block's images per task (bounded by the block, not the tile); the stitch's peak grows slowly "
+                 "with tiles (above).")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def register(bench_app) -> None:
+    @bench_app.command("cluster")
+    def cluster_cmd(
+        tiles: int = typer.Option(16, "--tiles", min=2, help="Tiles of the campaign."),
+        size: int = typer.Option(384, "--tile-size", min=32, help="Tile side (px)."),
+        lights: int = typer.Option(24, "--lights", min=8, help="Images per tile."),
+        workers: str = typer.Option("1,2", "--workers", help="Worker counts to compare."),
+        repeats: int = typer.Option(2, "--repeats", min=1, help="Runs per worker count (alternating)."),
+        grids: str = typer.Option("4x4,8x8", "--stitch-grids", help="Stitch memory check grids ('' to skip)."),
+        load: str = typer.Option("", "--load-note", help="What else ran on the machine (for the record)."),
+        write: bool = typer.Option(True, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
+    ) -> None:
+        """A campaign's fit on 1 vs 2 worker processes (files on S3 on loopback) and a ceiling's capacity."""
+        import socket
+
+        import boto3
+        from moto.server import ThreadedMotoServer
+
+        from api.storage import push_tree
+
+        counts = [int(n) for n in workers.split(",") if n.strip()]
+        grid_list = [tuple(int(v) for v in g.split("x")) for g in grids.split(",") if g.strip()]
+        load_note = load or f"load average {os.getloadavg()[0]:.1f} at the start"
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+        server.start()
+        endpoint = f"http://127.0.0.1:{port}"
+        options = {"key": "bench", "secret": "bench", "client_kwargs": {"endpoint_url": endpoint,
+                                                                         "region_name": "us-east-1"}}
+        boto3.client("s3", endpoint_url=endpoint, aws_access_key_id="bench", aws_secret_access_key="bench",
+                     region_name="us-east-1").create_bucket(Bucket="tessera-bench")
+        try:
+            with tempfile.TemporaryDirectory(prefix="tessera-bench-cluster-") as tmp:
+                tmp = Path(tmp)
+                typer.echo(f"simulating {tiles} tiles of {size}^2 x {lights} images ...")
+                campaign = make_campaign(tmp / "campaign", tiles, size, lights)
+                import s3fs
+
+                fs = s3fs.S3FileSystem(**options)
+                root = "tessera-bench/campaign"
+                for p in campaign.iterdir():
+                    if p.is_dir() and p.name != "truth":
+                        push_tree(fs, p, f"{root}/capture/{p.name}")
+                fs.pipe_file(f"{root}/capture/campaign.json", (campaign / "campaign.json").read_bytes())
+                runs = []
+                for rep in range(repeats):
+                    for n in (counts if rep % 2 == 0 else counts[::-1]):
+                        r = run_once(campaign, n, root, options, size=size, scratch=tmp)
+                        typer.echo(f"  {n} worker(s): fit {r['fit_wall']:.1f} s, stitch {r['stitch']:.1f} s, "
+                                   f"{r['workers_used']} workers used")
+                        runs.append(r)
+                stitched = []
+                if grid_list:
+                    from workers.bench.stitch import bench_grid
+
+                    for rows, cols in grid_list:
+                        stitched.append(bench_grid(rows, cols, tmp / "grids", 1))
+                        typer.echo(f"  stitch {rows}x{cols}: peak {stitched[-1]['peak'] / 2**20:.0f} MiB")
+        finally:
+            server.stop()
+        command = (f"tessera bench cluster --tiles {tiles} --tile-size {size} --lights {lights} --workers {workers} "
+                   f"--repeats {repeats} --stitch-grids {grids or chr(39) * 2}")
+        text = render_markdown(runs, stitched, {"tiles": tiles, "size": size, "lights": lights, "load": load_note},
+                               command)
+        typer.echo(text)
+        if write:
+            write_section("cluster (issue 19)", text)
