@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request, Security
+from fastapi import Depends, HTTPException, Query, Request, Security
 from fastapi.security import APIKeyHeader
 from sqlalchemy import select
 from sqlalchemy.orm import Session, joinedload
@@ -39,9 +39,17 @@ StorageDep = Annotated[Storage, Depends(get_storage)]
 _UNAUTHORIZED = {"WWW-Authenticate": "APIKey"}
 
 
+def client_address(request: Request) -> str:
+    return request.client.host if request.client else "unknown"
+
+
 def get_current_institution(session: SessionDep, request: Request,
                             key: Annotated[str | None, Security(api_key_header)]) -> models.Institution:
-    """The institution whose key is in ``X-API-Key`` (or ``Authorization: Bearer``); 401 otherwise."""
+    """The institution whose key is in ``X-API-Key`` (or ``Authorization: Bearer``); 401 otherwise.
+
+    An address that sent ``auth_failures`` bad keys is locked out (429) for ``auth_lockout_seconds``;
+    an institution over ``requests_per_minute`` gets 429 with ``Retry-After``.
+    """
     if not key:
         auth = request.headers.get("authorization", "")
         if auth.lower().startswith("bearer "):
@@ -49,28 +57,42 @@ def get_current_institution(session: SessionDep, request: Request,
     if not key:
         raise HTTPException(401, detail="missing API key: send it in the X-API-Key header",
                             headers=_UNAUTHORIZED)
+    lockout = request.app.state.lockout
+    address = client_address(request)
+    lockout.check(address)
     prefix = split_prefix(key)
     row = None
     if prefix is not None:
         row = session.scalar(select(models.ApiKey).options(joinedload(models.ApiKey.institution))
                              .where(models.ApiKey.prefix == prefix))
     if row is None or row.revoked_at is not None or not key_matches(key, row.key_hash):
+        lockout.fail(address)
         raise HTTPException(401, detail="invalid API key", headers=_UNAUTHORIZED)
+    request.state.api_key_id = row.id
+    request.app.state.rate.hit(row.institution_id)
     return row.institution
 
 
 CurrentInstitution = Annotated[models.Institution, Depends(get_current_institution)]
 
 
-def require_admin(settings: SettingsDep, key: Annotated[str | None, Security(admin_key_header)]) -> None:
+def require_admin(settings: SettingsDep, request: Request, key: Annotated[str | None, Security(admin_key_header)]) -> None:
     """Only the operator (``X-Admin-Key`` equal to TESSERA_ADMIN_KEY) may create institutions."""
     import hmac
 
     if not key:
         raise HTTPException(401, detail="missing admin key: send it in the X-Admin-Key header",
                             headers=_UNAUTHORIZED)
-    if settings.admin_key is None or not hmac.compare_digest(key, settings.admin_key.get_secret_value()):
+    lockout = request.app.state.lockout
+    lockout.check(client_address(request))
+    if settings.admin_key is None or not hmac.compare_digest(
+            key.encode("utf-8", "surrogateescape"), settings.admin_key.get_secret_value().encode()):
+        lockout.fail(client_address(request))
         raise HTTPException(401, detail="invalid admin key", headers=_UNAUTHORIZED)
 
 
 AdminDep = Annotated[None, Depends(require_admin)]
+
+Skip = Annotated[int, Query(ge=0, le=2**31 - 1, description="Rows to skip.")]
+Limit = Annotated[int, Query(ge=1, le=1000, description="Rows to return (at most 1000).")]
+LogLimit = Annotated[int, Query(ge=1, le=10000, description="Rows to return (at most 10000).")]

@@ -97,7 +97,7 @@ def info_json(base: str, width: int, height: int, fmt: str) -> dict:
     }
 
 
-_NUM = r"\d+(?:\.\d+)?"
+_NUM = r"\d{1,9}(?:\.\d{1,9})?"  # bounded: a 400-digit number is a malformed request, not a huge one
 
 
 def parse_region(region: str, width: int, height: int) -> tuple[int, int, int, int]:
@@ -136,7 +136,7 @@ def parse_size(size: str, w: int, h: int) -> tuple[int, int]:
     elif m := re.fullmatch(rf"pct:({_NUM})", s):
         p = float(m.group(1)) / 100
         ow, oh = max(1, round(w * p)), max(1, round(h * p))
-    elif m := re.fullmatch(r"(!)?(\d*),(\d*)", s):
+    elif m := re.fullmatch(r"(!)?(\d{0,9}),(\d{0,9})", s):
         bang, sw, sh = m.group(1), m.group(2), m.group(3)
         if bang:
             if not sw or not sh:

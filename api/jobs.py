@@ -20,6 +20,7 @@ When a job ends, the runner POSTs its public status to the job's callback URL (i
 from __future__ import annotations
 
 import importlib
+import json
 import logging
 import os
 import socket
@@ -96,7 +97,7 @@ class _ThreadLogHandler(logging.Handler):
         self.records: list[tuple[str, str]] = []
 
     def emit(self, record: logging.LogRecord) -> None:
-        if record.thread == self.thread_id and len(self.records) < 1000:
+        if record.thread == self.thread_id and record.name != __name__ and len(self.records) < 1000:
             self.records.append((record.levelname.lower(), f"{record.name}: {record.getMessage()}"))
 
 
@@ -200,17 +201,21 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         status, message, level = "succeeded", "finished", "info"
         values = {"progress": 1.0, "result_path": str(result), "error": None}
     except Exception as exc:  # stopped on purpose, or the job failed
-        from pipeline.errors import TesseraError
-
         reason = exc.reason if isinstance(exc, JobStopped) else state["stop"]  # the job may wrap our stop
         if reason == "cancelled":
             status, message, level = "cancelled", "cancelled at step " + (state["step"] or "start"), "info"
         elif reason:
             status = "stale"
         else:
-            text = str(exc) if isinstance(exc, TesseraError) else f"{type(exc).__name__}: {exc}"
-            values = {"error": text[:4000]}
-            message = f"failed at step {state['step'] or 'start'}: {text}\n{traceback.format_exc(limit=20)}"
+            error_id = uuid.uuid4().hex[:12]
+            logger.error("job %s failed (error id %s)\n%s", job_id, error_id, traceback.format_exc())
+            from pipeline.errors import TesseraError
+
+            text = tenant_message(exc, campaign_dir)
+            known = isinstance(exc, TesseraError)  # the input's fault, said in full; else a server's error
+            values = {"error": (text if known else f"{text} (error id {error_id})")[:4000]}
+            message = f"failed at step {state['step'] or 'start'}: {text} (error id {error_id}; the details are in " \
+                      "the server's log)"
     finally:
         stop_beat.set()
         logging.getLogger().removeHandler(handler)
@@ -230,6 +235,30 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
             add_log(s, job_id, message, level)
         s.commit()
     return status if n else "stale"
+
+
+def relative_paths(text: str, root: str | Path) -> str:
+    """``text`` with the server's paths under ``root`` (the campaign's capture folder) relative to it,
+    and any other absolute path cut to its file name."""
+    import re
+
+    for prefix in sorted({str(root).rstrip("/"), os.path.realpath(str(root))}, key=len, reverse=True):
+        text = text.replace(prefix + "/", "").replace(prefix, ".")
+    return re.sub(r"(?<![\w.:/])/(?:[\w.+-]+/)+([\w.+-]+)", r"\1", text)
+
+
+def tenant_message(exc: BaseException, campaign_dir: str | Path) -> str:
+    """One line for the tenant: the real cause (type and message), with no server path in it."""
+    from pipeline.errors import CaptureError, TesseraError
+
+    if isinstance(exc, CaptureError):
+        text = "; ".join(f"{p.path}{f':{p.line}' if p.line else ''}: {p.message}" for p in exc.problems[:20])
+        text = f"capture set validation failed: {text}"
+    elif isinstance(exc, TesseraError):
+        text = str(exc)
+    else:
+        text = f"{type(exc).__name__}: {exc}"
+    return relative_paths(" ".join(text.split()), campaign_dir)
 
 
 class _StagedJob:
@@ -300,6 +329,14 @@ def _finished_result(path: Path) -> bool:
         return False
 
 
+def _campaign_relative(path: str) -> str:
+    """A capture path as the tenant knows it: from the campaign's ``capture`` folder on (tile/...)."""
+    parts = Path(path).parts
+    if "capture" in parts:
+        return "/".join(parts[len(parts) - parts[::-1].index("capture"):]) or "."
+    return Path(path).name
+
+
 def export_result(result: Path, folder: Path, *, title: str) -> Path:
     """The static export (IIIF level-0 tiles, manifest, erti.json, viewer) and its zip beside it."""
     import tempfile
@@ -309,6 +346,13 @@ def export_result(result: Path, folder: Path, *, title: str) -> Path:
     from pipeline.io.result import open_result
 
     export_iiif(open_result(result), folder, overwrite=True, title=title)
+    erti = folder / "erti.json"
+    if erti.is_file():  # the result's source is a server path: keep only what is inside the campaign
+        doc = json.loads(erti.read_text())
+        if isinstance(doc.get("source"), (str, list)):
+            sources = doc["source"] if isinstance(doc["source"], list) else [doc["source"]]
+            doc["source"] = [_campaign_relative(str(p)) for p in sources]
+            erti.write_text(json.dumps(doc))
     fd, tmp = tempfile.mkstemp(dir=folder.parent, suffix=".zip.tmp")
     os.close(fd)
     try:
@@ -326,7 +370,13 @@ def export_result(result: Path, folder: Path, *, title: str) -> Path:
 class JobRunner:
     """Claims queued jobs, submits them to dask, re-queues lost ones, sends callbacks."""
 
-    def __init__(self, settings: Settings, factory: sessionmaker[Session], storage: Storage):
+    def __init__(self, settings: Settings, factory: sessionmaker[Session], storage: Storage,
+                 secret: bytes = b""):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.secret = secret  # the service's key: callback signatures are derived from it
+        self.callbacks = ThreadPoolExecutor(settings.callback_workers, thread_name_prefix="tessera-callback")
+        self._sending: set[str] = set()
         self.settings = settings
         self.factory = factory
         self.storage = storage
@@ -397,10 +447,16 @@ class JobRunner:
     def _claim_queued(self) -> None:
         from distributed import fire_and_forget
 
+        from sqlalchemy import func
+
         with self.factory() as s:
             queued = s.scalars(select(models.Job).where(models.Job.status == "queued")
-                               .order_by(models.Job.created_at).limit(20)).all()
+                               .order_by(models.Job.created_at).limit(200)).all()
+            running = dict(s.execute(select(models.Job.institution_id, func.count()).where(
+                models.Job.status == "running").group_by(models.Job.institution_id)).all())
             for job in queued:
+                if not job.cancel_requested and running.get(job.institution_id, 0) >= self.settings.max_concurrent_jobs:
+                    continue  # max_concurrent_jobs of this institution run already: it waits its turn
                 if job.cancel_requested:
                     s.execute(update(models.Job).where(models.Job.id == job.id, models.Job.status == "queued")
                               .values(status="cancelled", finished_at=utcnow()))
@@ -415,16 +471,22 @@ class JobRunner:
                 if not n:
                     s.rollback()
                     continue
+                running[job.institution_id] = running.get(job.institution_id, 0) + 1
                 done = ", ".join(job.steps_done or []) or "none"
                 add_log(s, job.id, f"attempt {attempt} submitted to dask {self.address} (steps done: {done})")
                 s.commit()
                 campaign_dir = self.storage.capture_dir(job.institution_id, job.campaign_id)
                 out = self.storage.job_dir(job.institution_id, job.campaign_id, job.id) / "result"
                 store = self.storage.job_store()
-                if store is None:
-                    out.parent.mkdir(parents=True, exist_ok=True)
-                else:  # the task stages from and uploads to the store (no shared file system)
-                    campaign_dir, out = self.storage.url_of(campaign_dir), self.storage.url_of(out)
+                try:
+                    if store is None:
+                        out.parent.mkdir(parents=True, exist_ok=True)
+                    else:  # the task stages from and uploads to the store (no shared file system)
+                        campaign_dir, out = self.storage.url_of(campaign_dir), self.storage.url_of(out)
+                except OSError as exc:  # the job's folder cannot be made: that is the job's error
+                    self._fail_before_start(s, job.id, owner, exc)
+                    running[job.institution_id] -= 1
+                    continue
                 future = self.client.submit(
                     execute_job, job.id, owner, self.settings.sqlalchemy_url, str(campaign_dir), str(out),
                     dict(job.params or {}), self.address, self.settings.job_function,
@@ -433,6 +495,18 @@ class JobRunner:
                     key=f"tessera-job-{job.id}-{attempt}", pure=False)
                 fire_and_forget(future)  # it runs on even if this service (its client) goes away
                 self._futures[owner] = (job.id, future)
+
+    def _fail_before_start(self, s: Session, job_id: str, owner: str, exc: OSError) -> None:
+        error_id = uuid.uuid4().hex[:12]
+        logger.error("job %s: cannot prepare its folder (error id %s)", job_id, error_id, exc_info=exc)
+        reason = exc.strerror or type(exc).__name__
+        text = (f"{type(exc).__name__}: cannot create the job's folder on the server ({reason}); the operator "
+                f"must fix the data folder's permissions or space (error id {error_id})")
+        n = s.execute(update(models.Job).where(models.Job.id == job_id, models.Job.owner == owner).values(
+            status="failed", owner=None, error=text, finished_at=utcnow())).rowcount
+        if n:
+            add_log(s, job_id, f"failed at step start: {text}", "error")
+        s.commit()
 
     def _watch_futures(self) -> None:
         now = utcnow()
@@ -487,44 +561,65 @@ class JobRunner:
                     add_log(s, job.id, message, "warning")
             s.commit()
 
-    CALLBACK_ATTEMPTS = 3
-
     def _send_callbacks(self) -> None:
-        """POST the ended job's JSON to its callback URL; up to 3 attempts, a later tick each."""
-        import httpx
-
+        """Hand the ended jobs' callbacks to the pool (its ``callback_workers`` send; the tick never waits)."""
         from api.routes.jobs import job_public
 
+        free = self.settings.callback_workers * 4 - len(self._sending)
+        if free <= 0:
+            return
         with self.factory() as s:
             rows = s.scalars(select(models.Job).where(
                 models.Job.status.in_(TERMINAL), models.Job.callback_url.is_not(None),
-                (models.Job.callback_state.is_(None)) | (models.Job.callback_state.like("retry %"))).limit(20)).all()
+                models.Job.callback_state.is_(None)).limit(free)).all()
             for job in rows:
-                previous = job.callback_state
-                tried = int(previous.split()[1].rstrip(":")) if previous else 0
-                q = update(models.Job).where(models.Job.id == job.id)
-                q = q.where(models.Job.callback_state.is_(None) if previous is None
-                            else models.Job.callback_state == previous)
-                if not s.execute(q.values(callback_state=f"sending by {self.id}")).rowcount:
+                if not s.execute(update(models.Job).where(models.Job.id == job.id,
+                                                          models.Job.callback_state.is_(None))
+                                 .values(callback_state="sending")).rowcount:
                     s.rollback()
                     continue
                 s.commit()
-                body = job_public(job).model_dump(mode="json")
-                try:
-                    r = httpx.post(job.callback_url, json=body, timeout=self.settings.callback_timeout_seconds)
-                    ok, what = r.status_code < 500, f"HTTP {r.status_code}"
-                except httpx.HTTPError as exc:
-                    ok, what = False, f"{type(exc).__name__}: {exc}"
+                job.callback_state = "sending"
+                body = json.dumps(job_public(job).model_dump(mode="json")).encode()
+                self._sending.add(job.id)
+                self.callbacks.submit(self._deliver, job.id, job.institution_id, job.callback_url, body)
+
+    def _deliver(self, job_id: str, institution_id: str, url: str, body: bytes) -> str:
+        """Send one callback with retries and backoff (in the pool); the job's state: delivered or failed."""
+        from api.callbacks import CallbackRefused, institution_secret, post, resolve
+
+        settings = self.settings
+        secret = institution_secret(self.secret, institution_id)
+        state, tried = "failed", 0
+        try:
+            for attempt in range(settings.callback_attempts):
+                if attempt:
+                    if self._stop.wait(settings.callback_backoff_seconds * 2 ** (attempt - 1)):
+                        break
                 tried += 1
-                if ok:
-                    state = f"sent: {what}"
-                elif tried < self.CALLBACK_ATTEMPTS:
-                    state = f"retry {tried}: {what}"
-                else:
-                    state = f"failed after {tried} attempts: {what}"
-                job.callback_state = state[:200]
-                add_log(s, job.id, f"callback {job.callback_url}: {state}", "info" if ok else "warning")
+                try:
+                    target = resolve(url, settings.callback_allow_hosts)  # again: DNS may have changed
+                    code = post(target, body, secret, timeout=settings.callback_timeout_seconds)
+                except CallbackRefused as exc:
+                    logger.warning("job %s: callback refused: %s", job_id, exc)
+                    break
+                except Exception as exc:  # the remote's trouble: retried, then failed (server log only)
+                    logger.info("job %s: callback attempt %d: %s: %s", job_id, tried, type(exc).__name__, exc)
+                    continue
+                logger.info("job %s: callback attempt %d: HTTP %d", job_id, tried, code)
+                if 200 <= code < 300:
+                    state = "delivered"
+                    break
+            with self.factory() as s:
+                s.execute(update(models.Job).where(models.Job.id == job_id).values(callback_state=state))
+                add_log(s, job_id, f"callback {state} ({tried} attempt{'s' if tried != 1 else ''})",
+                        "info" if state == "delivered" else "warning")
                 s.commit()
+        except Exception:  # never let a pool thread die silently
+            logger.exception("job %s: callback bookkeeping failed", job_id)
+        finally:
+            self._sending.discard(job_id)
+        return state
 
     def stop(self) -> None:
         """Clean stop: close dask; jobs on the service's own cluster are re-queued at once.
@@ -535,6 +630,7 @@ class JobRunner:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=30)
+        self.callbacks.shutdown(wait=False, cancel_futures=True)
         owners = list(self._futures) if self.cluster is not None else []
         if owners:
             with self.factory() as s:

@@ -8,7 +8,9 @@ from __future__ import annotations
 import logging
 import os
 import secrets
+import uuid
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
@@ -16,6 +18,7 @@ from fastapi.responses import JSONResponse
 
 from api.db import make_engine, make_sessionmaker, migrate
 from api.iiif import RendererCache
+from api.limits import BodyLimit, Lockout, RateLimit, SecurityHeaders
 from api.settings import Settings, load_settings
 from api.storage import Storage, UploadRefused
 from pipeline.errors import CaptureError, TesseraError
@@ -36,6 +39,16 @@ def _secret(settings: Settings) -> bytes:
     return path.read_text().strip().encode()
 
 
+def private_database_files(engine) -> None:
+    """A SQLite database and its journal files readable by the service's user only (0600)."""
+    if engine.url.get_backend_name() != "sqlite" or not engine.url.database:
+        return
+    for suffix in ("", "-wal", "-shm", "-journal"):
+        path = Path(engine.url.database + suffix)
+        if path.exists():
+            os.chmod(path, 0o600)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the service. ``settings`` defaults to the environment (:func:`api.settings.load_settings`)."""
     settings = settings or load_settings()
@@ -46,6 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         data_dir.mkdir(parents=True, exist_ok=True)
         engine = make_engine(settings.sqlalchemy_url)
         migrate(engine)
+        private_database_files(engine)
         app.state.engine = engine
         app.state.sessionmaker = make_sessionmaker(engine)
         app.state.storage = Storage(settings.data_dir, settings.storage_url, settings.fsspec_options,
@@ -56,7 +70,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.run_jobs:
             from api.jobs import JobRunner
 
-            app.state.runner = JobRunner(settings, app.state.sessionmaker, app.state.storage)
+            app.state.runner = JobRunner(settings, app.state.sessionmaker, app.state.storage, app.state.secret)
             app.state.runner.start()
         logger.info("tessera service up: data %s, database %s", settings.data_dir, engine.url.render_as_string())
         try:
@@ -76,6 +90,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     app.state.settings = settings
+    app.state.rate = RateLimit(settings.requests_per_minute)
+    app.state.lockout = Lockout(settings.auth_failures, settings.auth_lockout_seconds)
+    app.add_middleware(BodyLimit, settings=settings)
+    app.add_middleware(SecurityHeaders)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -90,8 +108,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _capture_error(_request: Request, exc: CaptureError) -> JSONResponse:
         return JSONResponse(status_code=422, content={
             "detail": f"capture set validation failed: {len(exc.problems)} problem(s)",
-            "problems": [{"path": str(p.path), "line": p.line, "message": p.message} for p in exc.problems],
+            "problems": [{"path": Path(str(p.path)).name, "line": p.line, "message": p.message}
+                         for p in exc.problems],
         })
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception) -> JSONResponse:
+        error_id = uuid.uuid4().hex[:12]
+        logger.error("%s %s failed (error id %s)", request.method, request.url.path, error_id, exc_info=exc)
+        return JSONResponse(status_code=500, content={
+            "detail": f"internal error (error id {error_id}); the operator finds the details in the server's log"})
 
     @app.exception_handler(UploadRefused)
     async def _refused(_request: Request, exc: UploadRefused) -> JSONResponse:

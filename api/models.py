@@ -109,6 +109,9 @@ class Upload(Base):
     archive: Mapped[int] = mapped_column(Integer, default=0)
     completed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # the PATCH (any server process) that holds the upload, until when (renewed while bytes arrive)
+    writer: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    writer_until: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 
 
 class Job(Base):

@@ -69,7 +69,37 @@ class Settings(BaseSettings):
     job_poll_seconds: float = Field(1.0, gt=0)
     job_lease_seconds: float = Field(30.0, gt=0, description="A running job without heartbeat this long is re-run.")
     job_max_attempts: int = Field(3, ge=1)
-    callback_timeout_seconds: float = Field(10.0, gt=0)
+    callback_timeout_seconds: float = Field(10.0, gt=0, description="Per attempt, connect and read.")
+    callback_allow_hosts: list[str] = Field(
+        default_factory=list, description="Callback hosts (names, addresses or networks such as 10.0.0.0/8) "
+                                          "allowed although they are not public; default: public addresses only.")
+    callback_workers: int = Field(4, ge=1, description="Callbacks sent at once (a pool outside the job runner).")
+    callback_attempts: int = Field(3, ge=1, description="Tries of one callback before it is marked failed.")
+    callback_backoff_seconds: float = Field(2.0, ge=0, description="Wait before the 2nd try; doubled after each.")
+
+    # work per request, quotas and limits per institution
+    max_image_pixels: int = Field(200_000_000, ge=1, description="Largest image (width x height) a header "
+                                                                 "may claim; checked before any decode.")
+    max_json_bytes: int = Field(MiB, ge=1, description="Largest body of a request that is not a file upload.")
+    max_capture_json_bytes: int = Field(MiB, ge=1, description="Largest capture.json of a tile.")
+    max_concurrent_jobs: int = Field(2, ge=1, description="Jobs of one institution running at once "
+                                                          "(more wait queued).")
+    max_campaigns: int = Field(500, ge=1, description="Campaigns of one institution.")
+    max_stored_bytes: int = Field(500 * GiB, ge=1, description="Bytes one institution may store (files and "
+                                                               "announced resumable uploads).")
+    max_keys: int = Field(20, ge=1, description="Active API keys of one institution.")
+    requests_per_minute: int = Field(3000, ge=1, description="Requests of one institution per minute and "
+                                                             "server process (more: 429 with Retry-After).")
+    min_stitch_chunk: int = Field(128, ge=16, description="Smallest params.stitch.chunk (pixels).")
+    max_stitch_chunk: int = Field(4096, ge=16, description="Largest params.stitch.chunk (pixels).")
+    auth_failures: int = Field(20, ge=1, description="Bad keys from one client address before it is locked out.")
+    auth_lockout_seconds: float = Field(600.0, gt=0, description="Window of auth_failures, and the lockout.")
+    viewer_token_seconds: int = Field(12 * 3600, ge=60, description="Lifetime of a viewer link.")
+    upload_lease_seconds: float = Field(60.0, gt=0, description="A PATCH holds its upload this long (renewed "
+                                                                "while bytes arrive); others get 409.")
+    header_timeout_seconds: float = Field(10.0, gt=0, description="A client must send a request's headers "
+                                                                  "within this (slow clients are dropped).")
+    keep_alive_seconds: float = Field(5.0, gt=0, description="Idle keep-alive connections are closed after this.")
 
     @property
     def fsspec_options(self) -> dict:

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from api import crud, models
-from api.deps import CurrentInstitution, SessionDep, StorageDep
+from api.deps import CurrentInstitution, Limit, SessionDep, SettingsDep, Skip, StorageDep
 from api.schemas.campaigns import (
     CampaignCreate,
     CampaignPublic,
@@ -33,7 +33,14 @@ def campaign_public(campaign: models.Campaign) -> CampaignPublic:
 
 
 @router.post("", status_code=201, response_model=CampaignPublic)
-def create_campaign(body: CampaignCreate, institution: CurrentInstitution, session: SessionDep) -> CampaignPublic:
+def create_campaign(body: CampaignCreate, institution: CurrentInstitution, session: SessionDep,
+                    settings: SettingsDep) -> CampaignPublic:
+    """A campaign with its tiles (at most ``max_campaigns`` per institution: 403 beyond)."""
+    have = session.scalar(select(func.count()).select_from(models.Campaign)
+                          .where(models.Campaign.institution_id == institution.id))
+    if have >= settings.max_campaigns:
+        raise HTTPException(403, detail=f"quota: the institution has {have} campaigns, the limit is "
+                                        f"{settings.max_campaigns} (max_campaigns): delete one first")
     names = [t.name for t in body.tiles]
     if len(set(names)) != len(names):
         raise HTTPException(422, detail="tile names must be unique within a campaign")
@@ -48,11 +55,11 @@ def create_campaign(body: CampaignCreate, institution: CurrentInstitution, sessi
 
 
 @router.get("", response_model=CampaignsPublic)
-def list_campaigns(institution: CurrentInstitution, session: SessionDep, skip: int = 0,
-                   limit: int = 100) -> CampaignsPublic:
+def list_campaigns(institution: CurrentInstitution, session: SessionDep, skip: Skip = 0,
+                   limit: Limit = 100) -> CampaignsPublic:
     rows = session.scalars(
         select(models.Campaign).where(models.Campaign.institution_id == institution.id)
-        .order_by(models.Campaign.created_at).offset(skip).limit(min(limit, 1000))
+        .order_by(models.Campaign.created_at).offset(skip).limit(limit)
     ).all()
     return CampaignsPublic(data=[campaign_public(c) for c in rows], count=len(rows))
 

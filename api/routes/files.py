@@ -67,14 +67,43 @@ def _check_length(request: Request, limit: int) -> None:
                                         "send fewer files per request or use the resumable uploads (/uploads)")
 
 
-def commit_files(session, storage, settings, institution, campaign, tile, staged: list[StoredFile]) -> list:
-    """Move staged files into the tile and record them; refuse (discarding them) past the tile limit."""
+def stored_bytes(session, institution_id: str, *, except_upload: str | None = None) -> int:
+    """Bytes the institution stores: its files and the announced length of its incomplete uploads."""
+    from sqlalchemy import func
+
+    files = session.scalar(select(func.coalesce(func.sum(models.File.size), 0))
+                           .join(models.Tile, models.File.tile_id == models.Tile.id)
+                           .join(models.Campaign, models.Tile.campaign_id == models.Campaign.id)
+                           .where(models.Campaign.institution_id == institution_id))
+    q = select(func.coalesce(func.sum(models.Upload.length), 0)).where(
+        models.Upload.institution_id == institution_id, models.Upload.completed_at.is_(None))
+    if except_upload is not None:
+        q = q.where(models.Upload.id != except_upload)
+    return int(files) + int(session.scalar(q))
+
+
+def check_stored_bytes(session, settings, institution, adding: int, *, except_upload: str | None = None) -> None:
+    """403 when ``adding`` more bytes would take the institution past ``max_stored_bytes``."""
+    have = stored_bytes(session, institution.id, except_upload=except_upload)
+    if have + adding > settings.max_stored_bytes:
+        raise HTTPException(403, detail=f"quota: the institution stores {have} bytes; {adding} more would pass "
+                                        f"the limit of {settings.max_stored_bytes} (max_stored_bytes): delete "
+                                        "campaigns or files first")
+
+
+def commit_files(session, storage, settings, institution, campaign, tile, staged: list[StoredFile], *,
+                 upload_id: str | None = None) -> list:
+    """Move staged files into the tile and record them; refuse (discarding them) past the tile's file
+    limit or the institution's stored bytes (``upload_id``: the upload they come from, not counted)."""
     try:
         existing = {f.name: f for f in tile.files}
         count = len(set(existing) | {s.name for s in staged})
         if count > settings.max_files_per_tile:
             raise HTTPException(413, detail=f"tile {tile.name!r} would hold {count} files, more than the "
                                             f"limit of {settings.max_files_per_tile}")
+        replaced = sum(existing[s.name].size for s in staged if s.name in existing)
+        check_stored_bytes(session, settings, institution, sum(s.size for s in staged) - replaced,
+                           except_upload=upload_id)
         directory = storage.tile_dir(institution.id, campaign.id, tile.name)
         rows = []
         for s in staged:
@@ -107,7 +136,8 @@ async def upload_files(campaign_id: str, tile: str, request: Request, institutio
     try:
         form = await request.form(max_files=settings.max_files_per_request, max_fields=20)
     except StarletteHTTPException as exc:  # starlette refuses too many files with a 400
-        raise HTTPException(413 if "files" in str(exc.detail).lower() else 400, detail=str(exc.detail)) from None
+        status = exc.status_code if exc.status_code == 413 else 413 if "files" in str(exc.detail).lower() else 400
+        raise HTTPException(status, detail=str(exc.detail)) from None
     async with _closing(form):
         uploads = [f for f in form.getlist("files") if isinstance(f, UploadFile)]
         if not uploads:
@@ -163,7 +193,10 @@ async def upload_archive(campaign_id: str, tile: str, request: Request, institut
     """Upload one zip or tar(.gz/.bz2/.xz) archive of a capture set (flat, or in one top folder)."""
     _check_length(request, settings.max_request_bytes)
     campaign, row = await run_in_threadpool(_lookup, session, institution, campaign_id, tile)
-    form = await request.form(max_files=1, max_fields=5)
+    try:
+        form = await request.form(max_files=1, max_fields=5)
+    except StarletteHTTPException as exc:
+        raise HTTPException(exc.status_code if exc.status_code == 413 else 400, detail=str(exc.detail)) from None
     async with _closing(form):
         archive = form.get("archive")
         if not isinstance(archive, UploadFile):

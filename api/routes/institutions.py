@@ -2,11 +2,11 @@ from __future__ import annotations
 
 from datetime import datetime, timezone
 
-from fastapi import APIRouter, HTTPException
-from sqlalchemy import select
+from fastapi import APIRouter, HTTPException, Request
+from sqlalchemy import func, select
 
 from api import models
-from api.deps import AdminDep, CurrentInstitution, SessionDep
+from api.deps import AdminDep, CurrentInstitution, SessionDep, SettingsDep
 from api.schemas.institutions import (
     ApiKeyCreate,
     ApiKeyCreated,
@@ -55,8 +55,18 @@ def list_keys(institution: CurrentInstitution, session: SessionDep) -> ApiKeysPu
     return ApiKeysPublic(data=[ApiKeyPublic.model_validate(r) for r in rows], count=len(rows))
 
 
+def _active_keys(session, institution_id: str) -> int:
+    return session.scalar(select(func.count()).select_from(models.ApiKey).where(
+        models.ApiKey.institution_id == institution_id, models.ApiKey.revoked_at.is_(None)))
+
+
 @router.post("/me/keys", status_code=201, response_model=ApiKeyCreated)
-def create_key(body: ApiKeyCreate, institution: CurrentInstitution, session: SessionDep) -> ApiKeyCreated:
+def create_key(body: ApiKeyCreate, institution: CurrentInstitution, session: SessionDep,
+               settings: SettingsDep) -> ApiKeyCreated:
+    """A new key of the institution (at most ``max_keys`` active ones: 403 beyond)."""
+    if _active_keys(session, institution.id) >= settings.max_keys:
+        raise HTTPException(403, detail=f"quota: the institution has {settings.max_keys} active keys (max_keys): "
+                                        "revoke one first")
     key = _issue_key(session, institution, body.name)
     session.commit()
     return key
@@ -64,8 +74,36 @@ def create_key(body: ApiKeyCreate, institution: CurrentInstitution, session: Ses
 
 @router.delete("/me/keys/{key_id}", status_code=204)
 def revoke_key(key_id: str, institution: CurrentInstitution, session: SessionDep) -> None:
-    row = session.get(models.ApiKey, key_id)
+    """Revoke a key (its viewer links die with it). The last active key cannot be revoked (409)."""
+    row = session.scalar(select(models.ApiKey).where(models.ApiKey.id == key_id).with_for_update())
     if row is None or row.institution_id != institution.id:
         raise HTTPException(404, detail=f"API key {key_id} not found")
+    if row.revoked_at is not None:
+        return
+    active = session.scalars(select(models.ApiKey.id).where(
+        models.ApiKey.institution_id == institution.id, models.ApiKey.revoked_at.is_(None)).with_for_update()).all()
+    if len(active) <= 1:
+        raise HTTPException(409, detail=f"API key {key_id} is the institution's last active key: create another "
+                                        "one first (the operator can issue one: POST /institutions/{id}/keys)")
     row.revoked_at = datetime.now(timezone.utc)
     session.commit()
+
+
+@router.get("/me/callback-secret")
+def callback_secret(institution: CurrentInstitution, request: Request) -> dict:
+    """The secret of the callbacks' signature: ``X-Tessera-Signature: sha256=HMAC-SHA256(secret, body)``."""
+    from api.callbacks import institution_secret
+
+    return {"secret": institution_secret(request.app.state.secret, institution.id).decode(),
+            "header": "X-Tessera-Signature", "algorithm": "sha256=hex(HMAC-SHA256(secret, raw body))"}
+
+
+@router.post("/{institution_id}/keys", status_code=201, response_model=ApiKeyCreated)
+def admin_issue_key(institution_id: str, body: ApiKeyCreate, session: SessionDep, _admin: AdminDep) -> ApiKeyCreated:
+    """Issue a key to an existing institution (operator only: X-Admin-Key), e.g. after it lost all its keys."""
+    institution = session.get(models.Institution, institution_id)
+    if institution is None:
+        raise HTTPException(404, detail=f"institution {institution_id} not found")
+    key = _issue_key(session, institution, body.name)
+    session.commit()
+    return key

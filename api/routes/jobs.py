@@ -1,6 +1,7 @@
 """Jobs: submit a campaign with parameters, follow progress, cancel, read the log.
 
-Submitting validates every tile's capture set first (422 listing every problem), writes the
+Submitting checks every tile's capture set without decoding a pixel (:mod:`api.checks`; 422 listing
+every problem; the checks that need pixels run in the job), writes the
 campaign's ``campaign.json`` and queues the job; the work itself runs on dask (:mod:`api.jobs`).
 """
 
@@ -15,7 +16,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
 from api import crud, models
-from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
+from api.deps import CurrentInstitution, Limit, LogLimit, SessionDep, SettingsDep, Skip, StorageDep
 from api.schemas.jobs import JobCreate, JobLogPublic, JobLogsPublic, JobPublic, JobsPublic
 from api.jobs import add_log
 
@@ -32,18 +33,14 @@ def job_public(job: models.Job) -> JobPublic:
     )
 
 
-def validate_campaign(session, storage, institution, campaign) -> list[dict]:
-    """Every problem of every tile (capture-set validation), with paths relative to the campaign."""
-    from pipeline.errors import CaptureError
-    from pipeline.io.capture import open_capture
-
+def validate_campaign(session, storage, settings, institution, campaign) -> list[dict]:
+    """Every problem found without decoding a pixel (:mod:`api.checks`), paths relative to the campaign."""
     with storage.local_copy(storage.capture_dir(institution.id, campaign.id)) as root:
-        return _problems(session, root, campaign)
+        return _problems(session, settings, root, campaign)
 
 
-def _problems(session, root: Path, campaign) -> list[dict]:
-    from pipeline.errors import CaptureError
-    from pipeline.io.capture import open_capture
+def _problems(session, settings, root: Path, campaign) -> list[dict]:
+    from api.checks import check_tile
 
     problems: list[dict] = []
     if not campaign.tiles:
@@ -60,17 +57,36 @@ def _problems(session, root: Path, campaign) -> list[dict]:
             problems.append({"tile": tile.name, "path": tile.name, "line": None,
                              "message": "no files uploaded for this tile"})
             continue
-        try:
-            open_capture(root / tile.name)
-        except CaptureError as exc:
-            for p in exc.problems:
-                path = Path(str(p.path))
-                try:
-                    shown = str(path.resolve().relative_to(root.resolve()))
-                except ValueError:
-                    shown = f"{tile.name}/{path.name}"
-                problems.append({"tile": tile.name, "path": shown, "line": p.line, "message": p.message})
+        problems += check_tile(root, tile.name, [f.name for f in tile.files],
+                               max_image_pixels=settings.max_image_pixels,
+                               max_capture_json_bytes=settings.max_capture_json_bytes,
+                               max_rows=2 * settings.max_files_per_tile)
     return problems
+
+
+def check_params(params, settings) -> None:
+    """The service's own bounds on job parameters (the options' own checks run in the job)."""
+    raw = params.model_dump(mode="json", exclude_unset=True) if hasattr(params, "model_dump") else params
+    if len(json.dumps(raw)) > settings.max_params_bytes:
+        raise HTTPException(413, detail=f"params are larger than {settings.max_params_bytes} bytes of JSON")
+    stitch = raw.get("stitch") if isinstance(raw, dict) else None
+    chunk = stitch.get("chunk") if isinstance(stitch, dict) else None
+    if chunk is not None and (not isinstance(chunk, int) or isinstance(chunk, bool)
+                              or not settings.min_stitch_chunk <= chunk <= settings.max_stitch_chunk):
+        raise HTTPException(422, detail=f"params.stitch.chunk {chunk!r}: give an integer from "
+                                        f"{settings.min_stitch_chunk} to {settings.max_stitch_chunk} "
+                                        "(min_stitch_chunk, max_stitch_chunk)")
+
+
+def check_callback(url, settings) -> None:
+    from api.callbacks import CallbackRefused, resolve
+
+    if url is None:
+        return
+    try:
+        resolve(str(url), settings.callback_allow_hosts)
+    except CallbackRefused as exc:
+        raise HTTPException(422, detail=str(exc)) from None
 
 
 def write_campaign_json(storage, institution, campaign) -> Path:
@@ -90,9 +106,9 @@ def submit_job(campaign_id: str, body: JobCreate, institution: CurrentInstitutio
     """Validate the campaign's capture sets and queue a job (202; poll ``/jobs/{id}``)."""
     campaign = crud.get_campaign(session, institution, campaign_id)
     crud.refuse_if_busy(session, campaign)
-    if len(json.dumps(body.params)) > settings.max_params_bytes:
-        raise HTTPException(413, detail=f"params are larger than {settings.max_params_bytes} bytes of JSON")
-    problems = validate_campaign(session, storage, institution, campaign)
+    check_params(body.params, settings)
+    check_callback(body.callback_url, settings)
+    problems = validate_campaign(session, storage, settings, institution, campaign)
     if problems:
         return JSONResponse(status_code=422, content={
             "detail": f"the campaign cannot run: {len(problems)} problem(s) in its capture sets",
@@ -110,13 +126,13 @@ def submit_job(campaign_id: str, body: JobCreate, institution: CurrentInstitutio
 
 @router.get("/jobs", response_model=JobsPublic)
 def list_jobs(institution: CurrentInstitution, session: SessionDep, campaign_id: str | None = None,
-              status: str | None = None, skip: int = 0, limit: int = 100) -> JobsPublic:
+              status: str | None = None, skip: Skip = 0, limit: Limit = 100) -> JobsPublic:
     q = select(models.Job).where(models.Job.institution_id == institution.id)
     if campaign_id:
         q = q.where(models.Job.campaign_id == campaign_id)
     if status:
         q = q.where(models.Job.status == status)
-    rows = session.scalars(q.order_by(models.Job.created_at).offset(skip).limit(min(limit, 1000))).all()
+    rows = session.scalars(q.order_by(models.Job.created_at).offset(skip).limit(limit)).all()
     return JobsPublic(data=[job_public(j) for j in rows], count=len(rows))
 
 
@@ -142,9 +158,9 @@ def cancel_job(job_id: str, institution: CurrentInstitution, session: SessionDep
 
 
 @router.get("/jobs/{job_id}/logs", response_model=JobLogsPublic)
-def job_logs(job_id: str, institution: CurrentInstitution, session: SessionDep, skip: int = 0,
-             limit: int = 1000) -> JobLogsPublic:
+def job_logs(job_id: str, institution: CurrentInstitution, session: SessionDep, skip: Skip = 0,
+             limit: LogLimit = 1000) -> JobLogsPublic:
     job = crud.get_job(session, institution, job_id)
     rows = session.scalars(select(models.JobLog).where(models.JobLog.job_id == job.id)
-                           .order_by(models.JobLog.id).offset(skip).limit(min(limit, 10000))).all()
+                           .order_by(models.JobLog.id).offset(skip).limit(limit)).all()
     return JobLogsPublic(data=[JobLogPublic.model_validate(r) for r in rows], count=len(rows))

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException, Request, Response, Security
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, Security
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from sqlalchemy import select
 
@@ -40,51 +40,69 @@ from api.storage import is_url, open_store_result
 
 router = APIRouter(prefix="/results", tags=["results"])
 
-TOKEN_SECONDS = 12 * 3600
 MAX_LAYER_BYTES = 256 * 1024**2
 
 
-def _sign(secret: bytes, job_id: str, expires: int) -> str:
-    return hmac.new(secret, f"{job_id}.{expires}".encode(), hashlib.sha256).hexdigest()[:40]
+def _sign(secret: bytes, job_id: str, key_id: str, expires: int) -> str:
+    return hmac.new(secret, f"viewer:{job_id}:{key_id}:{expires}".encode(), hashlib.sha256).hexdigest()[:40]
 
 
-def make_token(secret: bytes, job_id: str, seconds: int = TOKEN_SECONDS) -> tuple[str, int]:
+def make_token(secret: bytes, job_id: str, key_id: str, seconds: int) -> tuple[str, int]:
+    """A viewer token for one result, bound to the API key that asked for it: ``key_id.expires.signature``."""
     expires = int(time.time()) + seconds
-    return f"{expires}.{_sign(secret, job_id, expires)}", expires
+    return f"{key_id}.{expires}.{_sign(secret, job_id, key_id, expires)}", expires
 
 
-def check_token(secret: bytes, job_id: str, token: str) -> bool:
-    expires, _, sig = token.partition(".")
-    if not expires.isdigit() or int(expires) < time.time():
+def check_token(secret: bytes, session, job: models.Job, token: str, max_seconds: int) -> bool:
+    """The token is this result's, unexpired, and its key is still active in the job's institution."""
+    if not token.isascii():
         return False
-    return hmac.compare_digest(sig, _sign(secret, job_id, int(expires)))
+    key_id, _, rest = token.partition(".")
+    expires, _, sig = rest.partition(".")
+    now = time.time()
+    if not expires.isdigit() or not now <= int(expires) <= now + max_seconds + 60:
+        return False
+    if not hmac.compare_digest(sig.encode(), _sign(secret, job.id, key_id, int(expires)).encode()):
+        return False
+    key = session.get(models.ApiKey, key_id)
+    return key is not None and key.revoked_at is None and key.institution_id == job.institution_id
 
 
 def _cookie(job_id: str) -> str:
     return f"tessera_viewer_{job_id}"
 
 
-def result_job(job_id: str, request: Request, session: SessionDep,
-               key: Annotated[str | None, Security(api_key_header)]) -> models.Job:
-    """The finished job behind a result: by API key (own jobs only) or by a viewer token for it."""
-    token = request.query_params.get("token") or request.cookies.get(_cookie(job_id))
-    has_key = bool(key) or request.headers.get("authorization", "").lower().startswith("bearer ")
-    if has_key or not token:
-        institution = get_current_institution(session, request, key)
-        job = crud.get_job(session, institution, job_id)
-    elif check_token(request.app.state.secret, job_id, token):
-        job = session.get(models.Job, job_id)
-        if job is None:
-            raise HTTPException(404, detail=f"job {job_id} not found")
-    else:
-        raise HTTPException(401, detail="invalid or expired viewer token: ask for a new one "
-                                        "(POST /results/{id}/viewer-token)")
+def _succeeded(job: models.Job) -> models.Job:
     if job.status != "succeeded" or not job.result_path:
-        raise HTTPException(409, detail=f"job {job_id} is {job.status}: its result exists once it has succeeded")
+        raise HTTPException(409, detail=f"job {job.id} is {job.status}: its result exists once it has succeeded")
     return job
 
 
+def key_result_job(job_id: str, request: Request, session: SessionDep,
+                   key: Annotated[str | None, Security(api_key_header)]) -> models.Job:
+    """The finished job behind a result, by API key only (own jobs only)."""
+    institution = get_current_institution(session, request, key)
+    return _succeeded(crud.get_job(session, institution, job_id))
+
+
+def result_job(job_id: str, request: Request, session: SessionDep, settings: SettingsDep,
+               key: Annotated[str | None, Security(api_key_header)]) -> models.Job:
+    """The finished job behind a result: by API key (own jobs only) or, for what the viewer and the IIIF
+    clients read (viewer files, manifest, IIIF), by a viewer token of this result."""
+    token = request.query_params.get("token") or request.cookies.get(_cookie(job_id))
+    has_key = bool(key) or request.headers.get("authorization", "").lower().startswith("bearer ")
+    if has_key or not token:
+        return key_result_job(job_id, request, session, key)
+    job = session.get(models.Job, job_id)
+    if job is None or not check_token(request.app.state.secret, session, job, token, settings.viewer_token_seconds):
+        request.app.state.lockout.fail(request.client.host if request.client else "unknown")
+        raise HTTPException(401, detail="invalid or expired viewer token: ask for a new one with the API key "
+                                        "(POST /results/{id}/viewer-token)")
+    return _succeeded(job)
+
+
 ResultJob = Annotated[models.Job, Depends(result_job)]
+KeyResultJob = Annotated[models.Job, Depends(key_result_job)]
 
 
 def _result(request: Request, job: models.Job):
@@ -149,12 +167,13 @@ def list_results(request: Request, session: SessionDep, settings: SettingsDep,
 
 
 @router.get("/{job_id}", response_model=ResultPublic)
-def read_result(job: ResultJob, request: Request, settings: SettingsDep) -> ResultPublic:
+def read_result(job: KeyResultJob, request: Request, settings: SettingsDep) -> ResultPublic:
     return result_public(request, settings, job)
 
 
 @router.get("/{job_id}/layers/{layer}")
-def download_layer(job: ResultJob, layer: str, request: Request, level: int = 0) -> Response:
+def download_layer(job: KeyResultJob, layer: str, request: Request,
+                   level: Annotated[int, Query(ge=0, le=64)] = 0) -> Response:
     """One layer (a result array, e.g. ``coefficients``) at one pyramid level, as a ``.npy`` file."""
     from pipeline.errors import FormatError
 
@@ -180,7 +199,7 @@ def _export_dir(job: models.Job) -> Path:
 
 
 @router.get("/{job_id}/export")
-def download_export(job: ResultJob, request: Request) -> FileResponse:
+def download_export(job: KeyResultJob, request: Request) -> FileResponse:
     """The static export (IIIF level-0 tiles, manifest, erti.json, WebGL viewer) as one zip."""
     if is_url(job.result_path):
         return _store_file(request, job, "export.zip", media_type="application/zip",
@@ -251,9 +270,14 @@ def iiif_image(job: ResultJob, layer: str, region: str, size: str, rotation: str
 
 
 @router.post("/{job_id}/viewer-token")
-def viewer_token(job: ResultJob, request: Request, settings: SettingsDep) -> dict:
-    """A link to the viewer that works in a browser for 12 hours (no header needed)."""
-    token, expires = make_token(request.app.state.secret, job.id)
+def viewer_token(job: KeyResultJob, request: Request, settings: SettingsDep) -> dict:
+    """A link to the viewer that works in a browser for ``viewer_token_seconds`` (no header needed).
+
+    Asked for with the API key (a token cannot renew itself); it opens the viewer, the manifest and
+    the IIIF images of this one result, and dies when that key is revoked.
+    """
+    token, expires = make_token(request.app.state.secret, job.id, request.state.api_key_id,
+                                settings.viewer_token_seconds)
     return {"token": token, "expires_at": expires,
             "url": f"{_base(request, settings, job.id)}/viewer/?token={token}"}
 
@@ -277,7 +301,8 @@ def viewer_file(job: ResultJob, path: str, request: Request, settings: SettingsD
         response = _local_viewer_file(job, path)
     token = request.query_params.get("token")
     if token and not path:
-        response.set_cookie(_cookie(job.id), token, max_age=TOKEN_SECONDS, httponly=True, samesite="strict",
+        response.set_cookie(_cookie(job.id), token, max_age=settings.viewer_token_seconds, httponly=True,
+                            samesite="strict",
                             path=f"{settings.api_prefix}/results/{job.id}/")
     return response
 

@@ -17,7 +17,8 @@ import base64
 import binascii
 import hashlib
 import os
-import threading
+import secrets
+import time
 from datetime import datetime, timedelta, timezone
 
 from fastapi import APIRouter, HTTPException, Request, Response
@@ -26,22 +27,13 @@ from starlette.requests import ClientDisconnect
 
 from api import crud, models
 from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
-from api.routes.files import commit_files
+from api.routes.files import check_stored_bytes, commit_files
 from api.storage import StoredFile, UploadRefused, check_file_name, stage_archive
 
 router = APIRouter(prefix="/uploads", tags=["uploads"])
 
 TUS_VERSION = "1.0.0"
 ALGORITHMS = {"sha1": hashlib.sha1, "sha256": hashlib.sha256, "md5": hashlib.md5}
-_locks: dict[str, threading.Lock] = {}
-_locks_guard = threading.Lock()
-
-
-def _lock(upload_id: str) -> threading.Lock:
-    with _locks_guard:
-        return _locks.setdefault(upload_id, threading.Lock())
-
-
 def _tus_headers(**extra: str) -> dict[str, str]:
     return {"Tus-Resumable": TUS_VERSION, "Cache-Control": "no-store", **extra}
 
@@ -97,6 +89,7 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
     sha = meta.get("sha256", "").lower() or None
     if sha is not None and (len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha)):
         raise HTTPException(400, detail="Upload-Metadata sha256 must be 64 hex digits")
+    check_stored_bytes(session, settings, institution, int(length))
     upload = models.Upload(institution_id=institution.id, tile_id=tile.id, filename=name, length=int(length),
                            sha256=sha, archive=int(archive))
     session.add(upload)
@@ -165,20 +158,26 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
     if upload.completed_at is not None:
         raise HTTPException(409, detail=f"upload {upload_id} is complete already")
     offset = request.headers.get("upload-offset", "")
-    lock = _lock(upload_id)
-    if not lock.acquire(blocking=False):
-        raise HTTPException(409, detail=f"upload {upload_id} is receiving another PATCH: wait and HEAD again")
-    try:
+    if not offset.isdigit() or int(offset) != upload.offset:
+        raise HTTPException(409, detail=f"Upload-Offset {offset or '(missing)'} is not the server's offset "
+                                        f"{upload.offset}: HEAD the upload and continue from there",
+                            headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
+    start = int(offset)
+    lease = Lease(request.app.state.sessionmaker, upload_id, settings.upload_lease_seconds)
+    if not await run_in_threadpool(lease.claim, start):
         await run_in_threadpool(session.refresh, upload)
-        if not offset.isdigit() or int(offset) != upload.offset:
-            raise HTTPException(409, detail=f"Upload-Offset {offset or '(missing)'} is not the server's offset "
-                                            f"{upload.offset}: HEAD the upload and continue from there",
+        if upload.offset != start:
+            raise HTTPException(409, detail=f"Upload-Offset {start} is not the server's offset {upload.offset}: "
+                                            "HEAD the upload and continue from there",
                                 headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
+        raise HTTPException(409, detail=f"upload {upload_id} is receiving another PATCH: wait, HEAD it and "
+                                        "continue from its offset")
+    try:
         part = storage.upload_part(upload.id)
-        start = upload.offset
         digest = ALGORITHMS[checksum[0]]() if checksum else None
         received = 0
         cut = False
+        renew_at = time.monotonic() + settings.upload_lease_seconds / 3
         with open(part, "r+b") as fh:
             fh.truncate(start)
             fh.seek(start)
@@ -191,6 +190,11 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
                     received += len(chunk)
                     if digest:
                         digest.update(chunk)
+                    if time.monotonic() > renew_at:
+                        renew_at = time.monotonic() + settings.upload_lease_seconds / 3
+                        if not await run_in_threadpool(lease.renew):
+                            raise HTTPException(409, detail=f"upload {upload_id}: this PATCH lost its hold on "
+                                                            "the upload (too slow): HEAD it and continue")
             except ClientDisconnect:
                 cut = True
             await run_in_threadpool(_sync, fh)  # durable before the offset is acknowledged
@@ -200,14 +204,60 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
                     raise HTTPException(460, detail="Upload-Checksum does not match the chunk: chunk dropped, "
                                                     "send it again", headers=_tus_headers(**{"Upload-Offset": str(start)}))
                 received = 0
-        upload.offset = start + received
-        done = upload.offset == upload.length
-        await run_in_threadpool(session.commit)
-        if done:
+        if not await run_in_threadpool(lease.advance, start + received):
+            raise HTTPException(409, detail=f"upload {upload_id}: this PATCH lost its hold on the upload (too "
+                                            "slow): HEAD it and continue")
+        await run_in_threadpool(session.refresh, upload)
+        if upload.offset == upload.length:
             await run_in_threadpool(_finish, session, storage, settings, institution, upload)
         return Response(status_code=204, headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
     finally:
-        lock.release()
+        await run_in_threadpool(lease.release)
+
+
+class Lease:
+    """One PATCH at a time per upload, across server processes: a compare-and-set on the upload's row.
+
+    :meth:`claim` takes the upload only while its offset is the one the client sent and nobody else
+    holds it (or their hold expired: a server that died mid-PATCH); the hold lasts
+    ``upload_lease_seconds`` and is renewed while bytes arrive; :meth:`advance` moves the offset only
+    if this PATCH still holds it. Each is one atomic ``UPDATE ... WHERE`` (SQLite and PostgreSQL).
+    """
+
+    def __init__(self, factory, upload_id: str, seconds: float):
+        self.factory = factory
+        self.upload_id = upload_id
+        self.seconds = seconds
+        self.token = secrets.token_hex(16)
+
+    def _update(self, *where, **values) -> bool:
+        from sqlalchemy import update
+
+        with self.factory() as s:
+            n = s.execute(update(models.Upload).where(models.Upload.id == self.upload_id, *where)
+                          .values(**values)).rowcount
+            s.commit()
+        return bool(n)
+
+    def _until(self) -> datetime:
+        return datetime.now(timezone.utc) + timedelta(seconds=self.seconds)
+
+    def claim(self, offset: int) -> bool:
+        from sqlalchemy import or_
+
+        U = models.Upload
+        return self._update(U.offset == offset, U.completed_at.is_(None), or_(U.offset < U.length, U.length == 0),
+                            or_(U.writer.is_(None), U.writer_until < datetime.now(timezone.utc)),
+                            writer=self.token, writer_until=self._until())
+
+    def renew(self) -> bool:
+        return self._update(models.Upload.writer == self.token, writer_until=self._until())
+
+    def advance(self, offset: int) -> bool:
+        return self._update(models.Upload.writer == self.token, offset=offset, writer_until=self._until())
+
+    def release(self) -> None:
+        self._update(models.Upload.writer == self.token, writer=None, writer_until=None)
 
 
 def _sync(fh) -> None:
@@ -245,7 +295,14 @@ def _finish(session, storage, settings, institution, upload: models.Upload) -> N
         part.unlink(missing_ok=True)
     else:
         staged = [StoredFile(upload.filename, part, upload.length, sha)]
-    commit_files(session, storage, settings, institution, campaign, tile, staged)
+    try:
+        commit_files(session, storage, settings, institution, campaign, tile, staged, upload_id=upload.id)
+    except HTTPException as exc:  # refused (a limit of the tile or the institution): no zombie left behind
+        session.rollback()
+        session.delete(session.get(models.Upload, upload.id))
+        session.commit()
+        part.unlink(missing_ok=True)
+        raise HTTPException(exc.status_code, detail=f"{exc.detail} (the upload was deleted)") from None
     upload.completed_at = datetime.now(timezone.utc)
     session.commit()
 

@@ -2,13 +2,24 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+
+RESERVED_TILE_NAMES = frozenset({"campaign.json"})
+"""Names of the files beside the tiles' folders in a campaign's capture folder."""
 
 
 class TileCreate(BaseModel):
     name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
     position: tuple[float, float] | None = Field(None, description="Approximate (x, y) in mosaic pixels.")
     rotation: float | None = Field(None, description="Approximate rotation in degrees.")
+
+    @field_validator("name")
+    @classmethod
+    def _not_reserved(cls, v: str) -> str:
+        if v.lower() in RESERVED_TILE_NAMES:
+            raise ValueError(f"{v!r} is reserved (the campaign's own file): choose another tile name")
+        return v
 
 
 class FilePublic(BaseModel):

@@ -174,6 +174,12 @@ def _read_meta(path: Path, problems: list[Problem]) -> CaptureMeta:
     except json.JSONDecodeError as exc:
         problems.append(Problem(path, f"not valid JSON ({exc.msg}, column {exc.colno})", exc.lineno))
         return CaptureMeta()
+    except UnicodeDecodeError as exc:
+        problems.append(Problem(path, f"not UTF-8 text (byte {exc.start}); save it as UTF-8"))
+        return CaptureMeta()
+    except RecursionError:
+        problems.append(Problem(path, "JSON nested too deeply; capture.json is a flat object of fields"))
+        return CaptureMeta()
     if not isinstance(data, dict):
         problems.append(Problem(path, "must hold a JSON object"))
         return CaptureMeta()
@@ -234,6 +240,7 @@ def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool
     files = [resolve_image(lp_path.parent, name) for name in lightfile.names]
     raw = None
     infos: dict[int, ImageInfo] = {}
+    probed: dict[Path, ImageInfo | None] = {}  # a file named by several rows is read once
     for i, f in enumerate(files):
         line = lightfile.lines[i]
         if not f.exists():
@@ -246,9 +253,14 @@ def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool
             except Exception as exc:
                 problems.append(Problem(f, f"cannot decode the raw image ({exc})"))
                 continue
+        if f in probed:
+            if probed[f] is not None:
+                infos[i] = probed[f]
+            continue
         try:
-            infos[i] = probe_image(f, raw=raw, decode=decode)
+            infos[i] = probed[f] = probe_image(f, raw=raw, decode=decode)
         except ImageReadError as exc:
+            probed[f] = None
             problems.append(Problem(f, f"{exc}; replace or re-export it"))
 
     height = width = channels = 0

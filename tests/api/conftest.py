@@ -15,7 +15,7 @@ def settings(tmp_path) -> Settings:
     """SQLite in a temp data dir, no job runner (tests that need one turn it on)."""
     return Settings(data_dir=tmp_path / "data", run_jobs=False, admin_key=ADMIN, max_file_bytes=200_000,
                     max_request_bytes=1_000_000, max_files_per_request=50, max_archive_bytes=600_000,
-                    max_archive_ratio=20.0)
+                    max_archive_ratio=20.0, auth_failures=100_000)
 
 
 @pytest.fixture

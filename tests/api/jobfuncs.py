@@ -40,3 +40,9 @@ def quick(campaign_dir: Path, out: Path, *, options: dict, scheduler=None, progr
     (out / "done.json").write_text(json.dumps({"tiles": [t["name"] for t in doc["tiles"]], "total": total}))
     progress(1.0, "done")
     return out
+
+
+def explode(campaign_dir: Path, out: Path, *, options: dict, scheduler=None, progress=None) -> Path:
+    """A server-side failure (not the input's): its message names a server path."""
+    progress(0.1, "step 0")
+    raise RuntimeError(f"internal trouble writing {Path(out).resolve() / 'x.zarr'}")

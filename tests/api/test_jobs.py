@@ -22,7 +22,8 @@ from tests.api.helpers import PREFIX, capture_files, files_payload, lambert_capt
 def job_client(settings):
     s = settings.model_copy(update={"run_jobs": True, "cluster_processes": False, "cluster_workers": 1,
                                     "job_function": "tests.api.jobfuncs:quick", "job_poll_seconds": 0.05,
-                                    "job_lease_seconds": 2.0})
+                                    "job_lease_seconds": 2.0, "callback_allow_hosts": ["127.0.0.1"],
+                                    "callback_backoff_seconds": 0.1})
     with TestClient(create_app(s)) as c:
         wait_for(lambda: c.get(f"{PREFIX}/health").json()["jobs"] == "running", 60, what="dask to start")
         yield c
@@ -120,10 +121,10 @@ def test_callback_is_called_when_the_job_ends(ready):
         wait_for(lambda: len(got) >= 2, 60, what="the callback and its retry")
         assert got[1]["id"] == job_id and got[1]["status"] == "succeeded" and got[1]["progress"] == 1.0
         job = wait_for(lambda: (j := client.get(f"{PREFIX}/jobs/{job_id}", headers=h).json())["callback_state"]
-                       and j["callback_state"].startswith("sent") and j, 10, what="callback state")
-        assert job["callback_state"] == "sent: HTTP 204" and len(got) == 2
+                       in ("delivered", "failed") and j, 10, what="callback state")
+        assert job["callback_state"] == "delivered" and len(got) == 2
         logs = [e["message"] for e in client.get(f"{PREFIX}/jobs/{job_id}/logs", headers=h).json()["data"]]
-        assert f"callback {url}: retry 1: HTTP 503" in logs
+        assert "callback delivered (2 attempts)" in logs
     finally:
         server.shutdown()
 

@@ -92,13 +92,17 @@ def _requests(w):
     }
 
 
+ADMIN_ROUTES = {("POST", "/institutions/{institution_id}/keys")}
+"""Operator routes (X-Admin-Key, not an institution's key): tested in test_abuse."""
+
+
 def _routes(app, with_params: bool = True):
-    """(METHOD, path) of every route, from the OpenAPI document (FastAPI nests included routers)."""
+    """(METHOD, path) of every institution route, from the OpenAPI document (FastAPI nests included routers)."""
     out = set()
     for path, methods in app.openapi()["paths"].items():
         if ("{" in path) == with_params:
             out.update((m.upper(), path.removeprefix(PREFIX)) for m in methods)
-    return out
+    return out - ADMIN_ROUTES
 
 
 def test_every_resource_route_is_covered(client, world):

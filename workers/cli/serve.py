@@ -100,8 +100,6 @@ def register(app: typer.Typer) -> None:
         Institutions are created with the admin key (header X-Admin-Key): TESSERA_ADMIN_KEY, or the key
         kept in DATA_DIR/admin-key. Every other setting can also come from TESSERA_* variables.
         """
-        import uvicorn
-
         from api.main import create_app
         from api.settings import Settings
         from pipeline.errors import ParameterError
@@ -135,7 +133,9 @@ def register(app: typer.Typer) -> None:
         typer.echo("admin key: " + (f"in {key_file}" if key_file else "from TESSERA_ADMIN_KEY"))
         if demo:
             _start_demo(f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}", key)
-        uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, timeout_graceful_shutdown=20)
+        from api.server import run
+
+        run(create_app(settings), settings, host=host, port=port, log_level=log_level)
 
 
 def _start_demo(url: str, admin_key: str) -> None:

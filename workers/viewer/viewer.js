@@ -673,6 +673,13 @@ void main() {
     });
   }
 
+  /* ?erti= may name metadata of this site only: another origin's file would steer what the page shows. */
+  function sameOrigin(src) {
+    const url = new URL(src, window.location.href);
+    if (url.origin !== window.location.origin) throw new Error(`?erti=${src}: only a file of this site (${window.location.origin}) can be opened`);
+    return url.href;
+  }
+
   async function main() {
     const canvas = document.getElementById('view');
     const errorBox = document.getElementById('error');
@@ -682,7 +689,7 @@ void main() {
       viewer = new Viewer(canvas, { onError: showError });
       window.tessera = viewer;
       const q = new URLSearchParams(window.location.search);
-      await viewer.load(q.get('erti') || 'erti.json');
+      await viewer.load(sameOrigin(q.get('erti') || 'erti.json'));
       setupUI(viewer);
       if (q.get('panel') === '0') document.getElementById('panel').style.display = 'none';
       viewer.loaded = true;

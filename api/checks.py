@@ -1,0 +1,151 @@
+"""What a job submit checks in the request: bounded work, whatever the upload holds.
+
+Only headers and small text files are read here; no pixel is decoded. Per tile:
+
+- exactly one ``.lp``; it may have no more rows than the tile has images (counted before the file
+  is parsed; past twice the tile's file limit it is not parsed at all, so a million-row ``.lp``
+  costs one pass over its bytes), then its own checks;
+- each listed image is present, and its header (read once, however many rows name it) claims no more
+  than ``max_image_pixels``;
+- ``capture.json``, when present: at most ``max_capture_json_bytes``, UTF-8, JSON (nesting
+  included), and the fields :class:`pipeline.io.capture.CaptureMeta` knows.
+
+The checks that need pixels (truncated data, sizes that disagree) run in the job, which names them in
+its error. Every problem is ``{"tile", "path", "line", "message"}`` with ``path`` relative to the
+campaign.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pipeline.io.images import IMAGE_SUFFIXES, ImageReadError, image_header
+
+CAPTURE_JSON = "capture.json"
+
+
+def _problem(tile: str, path: str, message: str, line: int | None = None) -> dict:
+    return {"tile": tile, "path": path, "line": line, "message": message}
+
+
+def _data_rows(data: bytes) -> int:
+    """Rows of an ``.lp`` after its count line (non-blank, not ``#`` comments), in one pass."""
+    rows = 0
+    for line in data.splitlines():
+        line = line.strip()
+        if line and not line.startswith(b"#"):
+            rows += 1
+    return max(rows - 1, 0)
+
+
+def check_tile(root: Path, tile: str, names: list[str], *, max_image_pixels: int,
+               max_capture_json_bytes: int, max_rows: int) -> list[dict]:
+    """Problems of one tile's capture set in ``root / tile`` (its stored file ``names``).
+
+    An ``.lp`` with more rows than images is a problem; up to ``max_rows`` rows its rows are still
+    checked (to name the images missing), beyond that it is not parsed at all.
+    """
+    from pipeline.errors import CaptureError
+    from pipeline.io.lp import read_lp, resolve_image
+
+    folder = root / tile
+    problems: list[dict] = []
+    lps = sorted(n for n in names if n.lower().endswith(".lp"))
+    images = [n for n in names if Path(n).suffix.lower() in IMAGE_SUFFIXES]
+    if not lps:
+        problems.append(_problem(tile, tile, "no .lp light file in the tile: upload one"))
+    elif len(lps) > 1:
+        problems.append(_problem(tile, tile, f"more than one .lp light file ({', '.join(lps)}): keep exactly one"))
+    if CAPTURE_JSON in names:
+        problems += _check_meta(folder / CAPTURE_JSON, f"{tile}/{CAPTURE_JSON}", tile, max_capture_json_bytes)
+    if len(lps) != 1:
+        return problems
+    lp = folder / lps[0]
+    shown = f"{tile}/{lps[0]}"
+    rows = _data_rows(lp.read_bytes())
+    if rows > len(images):
+        problems.append(_problem(tile, shown, f"{rows} light rows but the tile holds {len(images)} images: "
+                                              "give one row per image"))
+        if rows > max_rows:  # too many to look at: the count is the whole answer
+            return problems
+    try:
+        lightfile = read_lp(lp)
+    except CaptureError as exc:
+        return problems + [_problem(tile, shown, p.message, p.line) for p in exc.problems]
+    problems += [_problem(tile, shown, p.message, p.line) for p in lightfile.problems]
+    seen: set[Path] = set()
+    infos: dict[str, object] = {}
+    for name, line in zip(lightfile.names, lightfile.lines):
+        path = resolve_image(folder, name)
+        inside = path.resolve().is_relative_to(folder.resolve())
+        if not inside or not path.is_file():
+            problems.append(_problem(tile, shown, f"image {Path(name).name!r} is listed but missing (not "
+                                                  "uploaded): upload it or remove the row", line))
+            continue
+        if path in seen:
+            continue
+        seen.add(path)
+        rel = f"{tile}/{path.relative_to(folder)}"
+        try:
+            info = image_header(path)
+        except ImageReadError as exc:
+            text = str(exc).replace(str(path), path.name).replace(str(path.resolve()), path.name)
+            problems.append(_problem(tile, rel, f"{text}: replace or re-export it"))
+            continue
+        infos[rel] = info
+        pixels = info.width * info.height
+        if pixels > max_image_pixels:
+            problems.append(_problem(tile, rel, f"its header claims {info.width} x {info.height} = {pixels} pixels, "
+                                                f"more than the limit of {max_image_pixels} (max_image_pixels): "
+                                                "split or downscale the image"))
+    return problems + _disagreeing(tile, infos)
+
+
+def _disagreeing(tile: str, infos: dict) -> list[dict]:
+    """Images whose size, channel count or bit depth differ from the majority of the set (headers)."""
+    from collections import Counter
+
+    problems = []
+    for label, key, shown in (("size", lambda i: (i.width, i.height), lambda v: f"{v[0]}x{v[1]}"),
+                              ("channel count", lambda i: i.channels, str),
+                              ("bit depth", lambda i: i.bit_depth, lambda v: f"{v}-bit")):
+        counts = Counter(key(i) for i in infos.values())
+        if len(counts) < 2:
+            continue
+        majority = counts.most_common(1)[0][0]
+        problems += [_problem(tile, rel, f"{label} {shown(key(i))} differs from the rest of the set "
+                                         f"({shown(majority)}); every image must match")
+                     for rel, i in infos.items() if key(i) != majority]
+    return problems
+
+
+def _check_meta(path: Path, shown: str, tile: str, limit: int) -> list[dict]:
+    from pydantic import ValidationError
+
+    from pipeline.io.capture import CaptureMeta
+
+    size = path.stat().st_size
+    if size > limit:
+        return [_problem(tile, shown, f"{size} bytes, more than the limit of {limit} (max_capture_json_bytes)")]
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return [_problem(tile, shown, f"not UTF-8 text (byte {exc.start}): save it as UTF-8")]
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        return [_problem(tile, shown, f"not valid JSON ({exc.msg}, column {exc.colno})", exc.lineno)]
+    except RecursionError:
+        return [_problem(tile, shown, "JSON nested too deeply: capture.json is a flat object of fields")]
+    if not isinstance(doc, dict):
+        return [_problem(tile, shown, "must hold a JSON object")]
+    try:
+        CaptureMeta.model_validate(doc)
+    except ValidationError as exc:
+        return [_problem(tile, shown, f"field {'.'.join(str(p) for p in e['loc']) or '(top level)'!r}: {e['msg']}")
+                for e in exc.errors()[:20]]
+    except RecursionError:
+        return [_problem(tile, shown, "JSON nested too deeply: capture.json is a flat object of fields")]
+    return []

@@ -1,0 +1,186 @@
+"""Bounds on what one client can make the service do: body size, request rate, key guessing, headers.
+
+- :class:`BodyLimit` (ASGI middleware) counts the bytes of every request body as they arrive and
+  stops at the route's limit with a 413, whatever the client announced (chunked bodies included);
+- :class:`RateLimit` (requests per institution and minute) and :class:`Lockout` (bad keys per
+  client address) are sliding windows kept in memory, per server process; over the limit: 429 with
+  ``Retry-After``;
+- :class:`SecurityHeaders` (ASGI middleware) adds CSP, ``X-Content-Type-Options``,
+  ``X-Frame-Options`` and ``Referrer-Policy`` to every response.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import threading
+import time
+from collections import defaultdict, deque
+
+from fastapi import HTTPException
+
+from api.settings import Settings
+
+
+class BodyTooLarge(HTTPException):
+    def __init__(self, limit: int, what: str):
+        super().__init__(413, detail=f"request body is larger than the limit of {limit} bytes for {what}: "
+                                     "send less per request or use the resumable uploads (/uploads)")
+
+
+def body_limit(settings: Settings, method: str, path: str) -> tuple[int | None, str]:
+    """The body limit of a route: file uploads ``max_request_bytes``, tus PATCH its own
+    ``Upload-Length`` (checked by the route), everything else ``max_json_bytes``."""
+    if method == "PATCH" and f"{settings.api_prefix}/uploads/" in path:
+        return None, "a resumable upload"
+    if method == "POST" and path.endswith(("/files", "/archive")):
+        return settings.max_request_bytes, "file uploads (max_request_bytes)"
+    return settings.max_json_bytes, "this route (max_json_bytes)"
+
+
+class BodyLimit:
+    """Pure ASGI middleware: refuse a body over its route's limit by Content-Length at once, and
+    stop reading one without (chunked) at the limit by raising :class:`BodyTooLarge` from
+    ``receive`` (the route's body parsing turns it into the 413)."""
+
+    def __init__(self, app, settings: Settings):
+        self.app = app
+        self.settings = settings
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        limit, what = body_limit(self.settings, scope["method"], scope["path"])
+        if limit is None:
+            return await self.app(scope, receive, send)
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length" and value.isdigit() and int(value) > limit:
+                from starlette.responses import JSONResponse
+
+                exc = BodyTooLarge(limit, what)
+                response = JSONResponse({"detail": exc.detail}, status_code=413, headers={"Connection": "close"})
+                return await response(scope, receive, send)
+        seen = 0
+        done = False
+        gap = self.settings.header_timeout_seconds
+
+        async def counted():
+            nonlocal seen, done
+            if done:  # after the body: the app waits for a disconnect, as long as it likes
+                return await receive()
+            try:
+                message = await asyncio.wait_for(receive(), gap)
+            except asyncio.TimeoutError:
+                raise HTTPException(408, detail=f"no body bytes for {gap:g} s (header_timeout_seconds): "
+                                                "send the request at once") from None
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                done = not message.get("more_body", False)
+                if seen > limit:
+                    raise BodyTooLarge(limit, what)
+            else:
+                done = True
+            return message
+
+        return await self.app(scope, counted, send)
+
+
+class _Window:
+    """Events per key in the last ``seconds`` (thread-safe)."""
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+        self.events: dict[str, deque[float]] = defaultdict(deque)
+        self.lock = threading.Lock()
+
+    def _trim(self, key: str, now: float) -> deque[float]:
+        q = self.events[key]
+        while q and q[0] <= now - self.seconds:
+            q.popleft()
+        return q
+
+    def count(self, key: str) -> tuple[int, float]:
+        """Events in the window, and the seconds until the oldest leaves it."""
+        now = time.monotonic()
+        with self.lock:
+            q = self._trim(key, now)
+            return len(q), (q[0] + self.seconds - now) if q else 0.0
+
+    def add(self, key: str) -> None:
+        now = time.monotonic()
+        with self.lock:
+            self._trim(key, now).append(now)
+            if len(self.events) > 100_000:  # keys of the past: drop the empty ones
+                for k in [k for k, v in self.events.items() if not v]:
+                    del self.events[k]
+
+
+def too_many(detail: str, retry: float) -> HTTPException:
+    return HTTPException(429, detail=detail, headers={"Retry-After": str(max(1, math.ceil(retry)))})
+
+
+class RateLimit:
+    """At most ``per_minute`` requests per institution (per server process)."""
+
+    def __init__(self, per_minute: int):
+        self.per_minute = per_minute
+        self.window = _Window(60.0)
+
+    def hit(self, institution_id: str) -> None:
+        n, retry = self.window.count(institution_id)
+        if n >= self.per_minute:
+            raise too_many(f"more than {self.per_minute} requests per minute (requests_per_minute): "
+                           "slow down and retry after Retry-After seconds", retry)
+        self.window.add(institution_id)
+
+
+class Lockout:
+    """A client address that sent ``failures`` bad keys within ``seconds`` is refused for that long."""
+
+    def __init__(self, failures: int, seconds: float):
+        self.failures = failures
+        self.window = _Window(seconds)
+
+    def check(self, address: str) -> None:
+        n, retry = self.window.count(address)
+        if n >= self.failures:
+            raise too_many(f"locked out after {n} bad keys from this address (auth_failures): "
+                           "retry after Retry-After seconds with a valid key", retry)
+
+    def fail(self, address: str) -> None:
+        self.window.add(address)
+
+
+_CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
+        "connect-src 'self'; font-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; "
+        "frame-ancestors 'self'")
+# FastAPI's /docs page loads Swagger UI from jsDelivr and starts it with an inline script
+_DOCS_CSP = ("default-src 'self'; script-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
+             "style-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; img-src 'self' data: https:; "
+             "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'self'")
+
+
+class SecurityHeaders:
+    """Pure ASGI middleware adding the security headers to every response."""
+
+    def __init__(self, app, docs_path: str = "/docs"):
+        self.app = app
+        self.docs_path = docs_path
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        csp = _DOCS_CSP if scope["path"].startswith(self.docs_path) else _CSP
+
+        async def with_headers(message):
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                present = {k.lower() for k, _ in headers}
+                for k, v in ((b"content-security-policy", csp), (b"x-content-type-options", "nosniff"),
+                             (b"x-frame-options", "SAMEORIGIN"), (b"referrer-policy", "no-referrer")):
+                    if k not in present:
+                        headers.append((k, v.encode()))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        return await self.app(scope, receive, with_headers)
