@@ -870,3 +870,26 @@ def test_the_viewer_opens_metadata_of_its_own_origin_only(tmp_path):
     from urllib.parse import urlsplit
 
     assert asked and not any(urlsplit(u).hostname == "127.0.0.2" for u in asked)
+
+
+def test_the_readme_lists_every_limit_with_its_default():
+    """README's service section names each limit setting with the default the service really has."""
+    import re
+
+    from api.settings import GiB, MiB as MIB
+
+    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = text.split("## The service and its limits", 1)[1].split("\n## ", 1)[0]
+    rows = dict(re.findall(r"^\| `(\w+)` \| ([^|]+) \|", section, re.M))
+    units = {"GiB": GiB, "MiB": MIB, "KiB": 1024}
+    limits = [n for n in Settings.model_fields if n.startswith(("max_", "min_", "callback_", "auth_", "upload_"))
+              or n in ("requests_per_minute", "viewer_token_seconds", "header_timeout_seconds", "keep_alive_seconds")]
+    for name in limits:
+        assert name in rows, f"README's limits table lacks {name}"
+        default = Settings.model_fields[name].get_default(call_default_factory=True)
+        shown = rows[name].strip()
+        if shown == "(none)":
+            assert not default, name
+            continue
+        number, _, unit = shown.partition(" ")
+        assert float(number) * units.get(unit, 1) == default, (name, shown, default)

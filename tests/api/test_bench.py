@@ -23,4 +23,4 @@ def test_short_load_has_no_error_and_no_lost_upload(tmp_path):
     assert len(report.latencies["PATCH /uploads (8 KiB)"]) >= 3 * 2
     text = to_markdown(report, "tessera bench api --clients 3 --seconds 2")
     assert "**0 errors**" in text and "0 lost" in text
-    assert "| request | n | p50 | p90 | p99 | max |" in text
+    assert "| request | n | 429s | p50 | p90 | p99 | max |" in text

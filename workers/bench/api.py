@@ -40,6 +40,7 @@ class LoadReport:
     latencies: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     idle: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     errors: list[str] = field(default_factory=list)
+    throttled: dict[str, int] = field(default_factory=lambda: defaultdict(int))  # intended 429s per request
     uploaded: int = 0
     lost: int = 0
     bytes_up: int = 0
@@ -129,13 +130,19 @@ def run_load(url: str, admin: str, *, clients: int = 20, seconds: float = 60.0, 
         expected: dict[str, str] = {}
         with httpx.Client(base_url=url + PREFIX, timeout=60, headers=h) as c:
             def timed(name: str, fn):
-                t0 = time.perf_counter()
-                try:
-                    r = fn()
-                except httpx.HTTPError as exc:
+                while True:  # a 429 (requests_per_minute) is the limit working: wait as told, send again
+                    t0 = time.perf_counter()
+                    try:
+                        r = fn()
+                    except httpx.HTTPError as exc:
+                        with lock:
+                            report.errors.append(f"{name}: {type(exc).__name__}: {exc}")
+                        return None
+                    if r.status_code != 429 or "Retry-After" not in r.headers:
+                        break
                     with lock:
-                        report.errors.append(f"{name}: {type(exc).__name__}: {exc}")
-                    return None
+                        report.throttled[name] += 1
+                    time.sleep(min(float(r.headers["Retry-After"]), 60.0) * (0.5 + rng.random()))
                 dt = time.perf_counter() - t0
                 with lock:
                     report.latencies[name].append(dt)
@@ -196,6 +203,9 @@ def run_load(url: str, admin: str, *, clients: int = 20, seconds: float = 60.0, 
                 for jid in job_ids[:1]:
                     timed("GET /jobs/{id}", lambda: c.get(f"/jobs/{jid}"))
             listed = c.get(f"{tile}/files")
+            while listed.status_code == 429:
+                time.sleep(float(listed.headers.get("Retry-After", "1")))
+                listed = c.get(f"{tile}/files")
             have = {f["name"]: f["sha256"] for f in listed.json()["data"]} if listed.status_code == 200 else {}
             lost = sum(1 for k, v in expected.items() if have.get(k) != v)
             with lock:
@@ -213,7 +223,11 @@ def run_load(url: str, admin: str, *, clients: int = 20, seconds: float = 60.0, 
     report.elapsed = time.perf_counter() - t0
     report.load_after = os.getloadavg()[0]
     with httpx.Client(base_url=url + PREFIX, timeout=60, headers=h) as http:
-        report.job_status = http.get(f"/jobs/{report.job_id}").json()["status"]
+        job = http.get(f"/jobs/{report.job_id}")
+        while job.status_code == 429:
+            time.sleep(float(job.headers.get("Retry-After", "1")))
+            job = http.get(f"/jobs/{report.job_id}")
+        report.job_status = job.json()["status"]
     return report
 
 
@@ -241,14 +255,17 @@ def _block(label: str, report: LoadReport) -> list[str]:
 
     rows = []
     for name, values in sorted(report.latencies.items()):
-        rows.append([name, len(values), _pct(values, 50), _pct(values, 90), _pct(values, 99),
+        rows.append([name, len(values), report.throttled.get(name, 0), _pct(values, 50), _pct(values, 90),
+                     _pct(values, 99),
                      max(values) * 1000 if values else float("nan")])
     idle = {k: statistics.median(v) * 1000 for k, v in report.idle.items()}
     lines = [
         f"### {label}",
         "",
         f"{report.clients} clients for {report.seconds:g} s (ran {report.elapsed:.1f} s): "
-        f"**{len(report.errors)} errors**, **{report.uploaded} uploads acknowledged, {report.lost} lost** "
+        f"**{len(report.errors)} errors**, **{sum(report.throttled.values())} intended 429s** "
+        f"(requests_per_minute; each waited out and sent again), "
+        f"**{report.uploaded} uploads acknowledged, {report.lost} lost** "
         f"(every acknowledged file listed afterwards with its SHA-256), "
         f"{report.bytes_up / 1e6:.1f} MB uploaded ({report.bytes_up / 1e6 / max(report.elapsed, 1e-9):.2f} MB/s), "
         f"{sum(len(v) for v in report.latencies.values()) / max(report.elapsed, 1e-9):.0f} requests/s. "
@@ -257,7 +274,7 @@ def _block(label: str, report: LoadReport) -> list[str]:
         "",
         "Latency per request under load, milliseconds:",
         "",
-        markdown_table(["request", "n", "p50", "p90", "p99", "max"], rows),
+        markdown_table(["request", "n", "429s", "p50", "p90", "p99", "max"], rows),
         "",
         "Reference in the same run (idle service, one client, median of 30): "
         + ", ".join(f"`{k}` {v:.1f} ms" for k, v in idle.items()) + ".",
