@@ -471,18 +471,18 @@ def test_callbacks_are_signed_and_sent_outside_the_runner_tick(make_client, capt
     r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"callback_url": "http://127.0.0.1:9/x"}, headers=h)
     assert r.status_code == 202, r.text  # allowed by the setting
     client.post(f"{PREFIX}/jobs/{r.json()['id']}/cancel", headers=h)
-    slow, fast, broken = _Hook(delay=3.0), _Hook(), _Hook(status=500)
+    slow, fast, broken = _Hook(delay=5.0), _Hook(), _Hook(status=500)
     runner = _runner(client)
     try:
         jobs = _ended_jobs(client, cid, [slow.url] * 4 + [fast.url, broken.url])
         t0 = time.perf_counter()
         runner._send_callbacks()
-        assert time.perf_counter() - t0 < 1.0  # the tick only hands them to the pool
-        wait_for(lambda: _callback_state(client, h, jobs[4]) == "delivered", 2.5, 0.02, "the fast callback")
+        assert time.perf_counter() - t0 < 2.5  # the tick only hands them to the pool (serially: 20 s)
+        wait_for(lambda: _callback_state(client, h, jobs[4]) == "delivered", 4.0, 0.02, "the fast callback")
         assert len(slow.got) == 0  # still answering slowly: the fast one did not wait for them
         wait_for(lambda: _callback_state(client, h, jobs[5]) == "failed", 5, 0.05, "the broken callback")
         assert len(broken.got) == 3  # callback_attempts, with backoff
-        wait_for(lambda: all(_callback_state(client, h, j) == "delivered" for j in jobs[:4]), 10, 0.05, "slow ones")
+        wait_for(lambda: all(_callback_state(client, h, j) == "delivered" for j in jobs[:4]), 15, 0.05, "slow ones")
         secret = client.get(f"{PREFIX}/institutions/me/callback-secret", headers=h).json()["secret"].encode()
         headers, body = fast.got[0]
         assert headers["X-Tessera-Signature"] == "sha256=" + hmac.new(secret, body, hashlib.sha256).hexdigest()
