@@ -220,3 +220,31 @@ def test_resume_takes_a_mended_led_again_and_refuses_a_changed_camera(tmp_path):
                                           r"camera back to the session's settings and run the same command again"):
         session(dome, be2, tmp_path / "set2")
     assert len(open_capture(tmp_path / "set2")) == 3
+
+
+def test_timeout_through_the_command_line(tmp_path, run_cli, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run_cli("acquire", "dome", "--simulate", "mosaic", "--set", "size=[40,56]", "--dome", "d.toml",
+                             "--out", "set", "--simulate-fault", "timeout")
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tessera: error: dome 'broncolor-48'")
+    assert "no answer within 1000 ms (timeout)" in lines[0] and "run the same command again to resume" in lines[0]
+    assert not (tmp_path / "set").exists()
+
+
+def test_camera_without_object_added_times_out(tmp_path):
+    be = backend()
+    cam = be.devices[1]
+    original = cam.bulk_out
+
+    def no_event(data):
+        original(data)
+        cam.events.clear()  # the camera never reports the new object (autofocus failed)
+
+    cam.bulk_out = no_event
+    with PtpCamera(backend=be, capture_timeout_s=0.3) as camera:
+        with pytest.raises(DeviceError, match=r"camera: no ObjectAdded event within 0.3 s of InitiateCapture "
+                                              r"\(timeout\)") as err:
+            camera.capture()
+    assert err.value.kind == "timeout"
