@@ -64,9 +64,9 @@ def _problems(session, settings, root: Path, campaign) -> list[dict]:
     return problems
 
 
-def check_params(params, settings) -> None:
-    """The service's own bounds on job parameters (the options' own checks run in the job)."""
-    raw = params.model_dump(mode="json", exclude_unset=True) if hasattr(params, "model_dump") else params
+def check_params(params: dict, settings) -> None:
+    """The service's own bounds on job parameters (``CampaignOptions.to_dict()``), beyond the options' own."""
+    raw = params
     if len(json.dumps(raw)) > settings.max_params_bytes:
         raise HTTPException(413, detail=f"params are larger than {settings.max_params_bytes} bytes of JSON")
     stitch = raw.get("stitch") if isinstance(raw, dict) else None
@@ -106,7 +106,8 @@ def submit_job(campaign_id: str, body: JobCreate, institution: CurrentInstitutio
     """Validate the campaign's capture sets and queue a job (202; poll ``/jobs/{id}``)."""
     campaign = crud.get_campaign(session, institution, campaign_id)
     crud.refuse_if_busy(session, campaign)
-    check_params(body.params, settings)
+    params = body.params.to_dict()
+    check_params(params, settings)
     check_callback(body.callback_url, settings)
     problems = validate_campaign(session, storage, settings, institution, campaign)
     if problems:
@@ -114,7 +115,7 @@ def submit_job(campaign_id: str, body: JobCreate, institution: CurrentInstitutio
             "detail": f"the campaign cannot run: {len(problems)} problem(s) in its capture sets",
             "problems": problems})
     write_campaign_json(storage, institution, campaign)
-    job = models.Job(institution_id=institution.id, campaign_id=campaign.id, params=body.params, export=int(body.export),
+    job = models.Job(institution_id=institution.id, campaign_id=campaign.id, params=params, export=int(body.export),
                      callback_url=str(body.callback_url) if body.callback_url else None)
     session.add(job)
     session.flush()

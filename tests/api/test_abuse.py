@@ -592,16 +592,23 @@ def test_the_last_key_cannot_be_revoked_and_the_operator_can_issue_one(make_clie
     assert client.delete(f"{PREFIX}/institutions/me/keys/{key['id']}", headers=h).status_code == 204
 
 
-@pytest.mark.parametrize("chunk", [8, 0, -1, 100000, "512", 12.5])
+@pytest.mark.parametrize("chunk", [8, 64, 127, 5000, 12.5])
 def test_stitch_chunk_has_a_floor(make_client, capture, chunk):
+    """params.stitch.chunk=8 wrote 3030 files in 41 s: the service's floor (min_stitch_chunk, 128) and
+    ceiling hold beyond what the options allow (16..8192)."""
     client = make_client()
     h, cid = _ready(client, capture)
     r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": {"stitch": {"chunk": chunk}}}, headers=h)
     assert r.status_code == 422, r.text
-    assert "params.stitch.chunk" in json.dumps(r.json()["detail"])
+    assert "chunk" in json.dumps(r.json()["detail"])
+    assert client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": {"stitch": {"chunk": 128}}},
+                       headers=h).status_code == 202
 
 
-def test_concurrent_jobs_per_institution_are_capped(make_client, tmp_path):
+def test_concurrent_jobs_per_institution_are_capped(make_client, tmp_path, monkeypatch):
+    from tests.api.jobfuncs import KNOBS
+
+    monkeypatch.setenv(KNOBS, json.dumps({"steps": 10, "delay": 0.1}))
     client = make_client(run_jobs=True, cluster_processes=False, cluster_workers=1, max_concurrent_jobs=2,
                          job_function="tests.api.jobfuncs:quick", job_poll_seconds=0.05)
     wait_for(lambda: client.get(f"{PREFIX}/health").json()["jobs"] == "running", 60, what="dask to start")
@@ -611,8 +618,7 @@ def test_concurrent_jobs_per_institution_are_capped(make_client, tmp_path):
     for i in range(4):
         cid = _campaign(client, h, f"c{i}")
         _upload(client, h, cid, cap)
-        r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": {"steps": 10, "delay": 0.1},
-                                                                  "export": False}, headers=h)
+        r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"export": False}, headers=h)
         jobs.append(r.json()["id"])
     most = 0
 

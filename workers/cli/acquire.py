@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import typer
@@ -43,6 +44,17 @@ def _simulated(scene: str, set_: list[str], faults: list[str]):
         else:
             raise ParameterError(f"--simulate-fault {f!r}: use one of {', '.join(FAULTS)} (N counts from 1)")
     return SimBackend.dome_and_camera(scene, _parse_set(set_) or None, **kw)
+
+
+def _check_upload(url: str | None, api_key: str | None) -> None:
+    """Refuse a bad --upload before the session starts."""
+    if url is None:
+        return
+    from workers.acquire.upload import parse_target
+
+    parse_target(url)
+    if not (api_key or os.environ.get("TESSERA_API_KEY")):
+        raise ParameterError("--api-key is missing (or set TESSERA_API_KEY): --upload needs an institution key")
 
 
 def _upload(out: Path, url: str | None, api_key: str | None) -> None:
@@ -88,12 +100,7 @@ def dome_cmd(
         raise ParameterError(f"--camera {camera!r}: use ptp (a camera on USB) or folder:PATH (its tethering software's folder)")
     if dome is None:
         raise ParameterError("--dome is missing: give the dome file (TOML), e.g. --dome domes/broncolor-48.toml")
-    if upload is not None:
-        from workers.acquire.upload import parse_target
-
-        parse_target(upload)
-        if not (api_key or os.environ.get("TESSERA_API_KEY")):
-            raise ParameterError("--api-key is missing (or set TESSERA_API_KEY): --upload needs an institution key")
+    _check_upload(upload, api_key)
     backend = None
     if simulate is not None:
         backend = _simulated(simulate, set_, fault)
@@ -106,8 +113,16 @@ def dome_cmd(
     elif fault or set_:
         raise ParameterError("--set and --simulate-fault need --simulate SCENE")
     d = load_dome(dome)
-    report = run_dome_session(d, out, driver=d.driver(backend), camera=_camera(camera, backend, timeout),
-                              retakes=retakes, encoding=encoding)
+    run = dict(driver=d.driver(backend), camera=_camera(camera, backend, timeout), retakes=retakes, encoding=encoding)
+    if sys.stderr.isatty():
+        from rich.progress import Progress
+
+        with Progress(transient=True) as bar:
+            task = bar.add_task(f"dome {d.name}", total=1.0)
+            report = run_dome_session(d, out, **run, progress=lambda f, step: bar.update(task, completed=f,
+                                                                                         description=step))
+    else:
+        report = run_dome_session(d, out, **run)
     for w in report.warnings:
         typer.echo(f"warning: {w}", err=True)
     resumed = f", resumed after {report.resumed_from}" if report.resumed_from else ""
@@ -150,8 +165,6 @@ def watch_cmd(
     api_key: str = typer.Option(None, "--api-key", help=KEY_HELP),
 ) -> None:
     """Build a free-hand capture set from a folder, showing the light coverage live; stop when enough."""
-    import sys
-
     from pipeline.bases import get_basis
     from workers.acquire.coverage import coverage_table
     from workers.acquire.freehand import run_watch
@@ -174,12 +187,7 @@ def watch_cmd(
         raise ParameterError(f"--idle {idle}: must be > 0 seconds")
     if not folder.is_dir():
         raise ParameterError(f"{folder}: no such folder to watch; give the folder the camera software writes to")
-    if upload is not None:
-        from workers.acquire.upload import parse_target
-
-        parse_target(upload)
-        if not (api_key or os.environ.get("TESSERA_API_KEY")):
-            raise ParameterError("--api-key is missing (or set TESSERA_API_KEY): --upload needs an institution key")
+    _check_upload(upload, api_key)
     circle = _sphere(sphere)
     png = png or out.with_name(out.name + ".coverage.png")
     live = None
