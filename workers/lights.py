@@ -1,14 +1,17 @@
 """Light calibration of a capture folder: spheres -> directions (and near-light positions) -> files.
 
-:func:`run_lights` is what ``tessera lights`` (and the service) call. It reads each image twice at
-most, so memory stays bounded for 36 MP sets: once (decimated) for the median image in which the
-spheres are found, once for crops around the spheres in which the highlights are found.
+:func:`run_lights` is what ``tessera lights`` (and the service) call. It reads each image twice:
+once area-averaged to about a megapixel for the sphere search, once for crops around the spheres
+in which the highlights are found (``workers.lights_source``), so memory stays bounded for 36 MP
+sets. The maths is in :mod:`pipeline.lights`.
 
 Outputs, each written to a temporary sibling and renamed at the end:
 
-- the ``.lp`` (``--out``): one direction per image (the mean over spheres weighted by confidence;
-  for near lights, the direction from the image centre);
-- ``<out stem>.json`` beside it: spheres, per-image highlights and confidences, positions;
+- the ``.lp`` (``--out``): one direction per image (the mean over spheres weighted by the inverse
+  squared uncertainty; for near lights, the direction from the image centre);
+- ``<out stem>.json`` beside it: the sphere search (candidates, evidence, why the spheres won),
+  spheres, per-image highlights (every localiser's estimate), directions and uncertainties,
+  positions;
 - ``capture.json`` beside the ``.lp`` (merged with the capture's own) with the spheres and, when
   near lights were found, ``light_positions``.
 """
@@ -27,77 +30,47 @@ import numpy as np
 
 from pipeline import lights as L
 from pipeline.errors import CalibrationError, CaptureError, ParameterError, Problem
-from pipeline.io.capture import CAPTURE_JSON, CaptureMeta, open_capture
-from pipeline.io.images import IMAGE_SUFFIXES, ImageReadError, read_image
-from pipeline.io.lp import write_lp
-from pipeline.lens import CameraModel, undistort, undistort_maps
+from pipeline.io.capture import CAPTURE_JSON, CaptureMeta
+from pipeline.io.lp import read_lp, write_lp
+from pipeline.lens import CameraModel
+from pipeline.luminance import srgb_to_linear
+from workers.lights_source import (
+    ImageSource,
+    clip_level,
+    detection_stack,
+    exif_focal_length,
+    open_images,
+    sphere_boxes,
+    sphere_crops,
+)
 
 log = logging.getLogger(__name__)
-
-DETECT_PIXELS = 1_000_000
-"""The median image for sphere detection is decimated to about this many pixels."""
 
 NEAR_RATIO = 40.0
 """Two spheres give near lights when the median light distance is below this many times the
 spheres' baseline; farther lights are treated as distant (one direction per image)."""
 
+HINT_TOLERANCE = 0.05
+"""A given sphere is refined at its rim when the refined circle stays within this fraction of its
+radius (and 2 px) of the hint; else it is used as given, with a warning."""
+
 
 @dataclass
-class ImageSource:
-    """The images of a capture folder, with or without a ``.lp``."""
+class Camera:
+    """The camera model of the set: focal length in pixels (None: orthographic) and its source."""
 
-    root: Path
-    names: list[str]
-    files: list[Path]
-    meta: CaptureMeta
-    shape: tuple[int, int]
-    dtype: np.dtype
-    camera: CameraModel | None = None
-    _maps: tuple | None = None
-
-    def read(self, i: int) -> np.ndarray:
-        try:
-            img = read_image(self.files[i])
-        except ImageReadError as exc:
-            raise CaptureError(Problem(self.files[i], f"{exc}; replace or re-export it")) from exc
-        if img.shape[:2] != self.shape:
-            raise CaptureError(Problem(self.files[i], f"size {img.shape[1]}x{img.shape[0]} differs from the first "
-                                                      f"image's {self.shape[1]}x{self.shape[0]}; every image must match"))
-        if self.camera is not None:
-            if self._maps is None:
-                self._maps = undistort_maps(self.camera, self.shape)
-            img = undistort(img, maps=self._maps)
-        return img
-
-    def __len__(self) -> int:
-        return len(self.files)
+    focal_length: float | None
+    source: str | None
 
 
-def open_images(path: str | Path, *, camera: CameraModel | None = None) -> ImageSource:
-    """The images of a folder: those of its ``.lp`` when it has one, else every image file (sorted)."""
-    root = Path(path)
-    if not root.is_dir():
-        raise CaptureError(Problem(root, "no such capture folder; check the path"))
-    lps = sorted(root.glob("*.lp"))
-    if len(lps) == 1:
-        cs = open_capture(root, decode=False)
-        names, files, meta = cs.names, cs.files, cs.meta
-    else:
-        if len(lps) > 1:
-            raise CaptureError(Problem(root, f"{len(lps)} .lp files ({', '.join(p.name for p in lps)}); keep one"))
-        files = sorted(p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
-        if not files:
-            raise CaptureError(Problem(root, "no images in the folder (.tif, .png, .jpg or raw)"))
-        names = [p.name for p in files]
-        meta = CaptureMeta()
-        cj = root / CAPTURE_JSON
-        if cj.exists():
-            try:
-                meta = CaptureMeta.model_validate_json(cj.read_text(encoding="utf-8"))
-            except Exception as exc:
-                raise CaptureError(Problem(cj, f"invalid capture.json ({str(exc).splitlines()[0]}); fix or remove it"))
-    first = read_image(files[0])
-    return ImageSource(root, list(names), list(files), meta, first.shape[:2], first.dtype, camera)
+@dataclass
+class FoundSpheres:
+    """The spheres to measure, where they came from, and the search's evidence (when searched)."""
+
+    spheres: list[L.Sphere]
+    source: str
+    candidates: list[L.SphereEvidence] = field(default_factory=list)
+    why: str = ""
 
 
 @dataclass
@@ -110,63 +83,14 @@ class LightsResult:
     names: list[str]
     directions: np.ndarray  # (N, 3)
     confidence: np.ndarray  # (N,)
+    uncertainty: np.ndarray  # (N,) degrees
     kept: np.ndarray  # (N,) bool
     spheres: list[L.Sphere]
     positions: np.ndarray | None  # (N, 3) or None
     residual: np.ndarray | None
     per_sphere: list[L.SphereLights]
+    search: FoundSpheres | None = None
     warnings: list[str] = field(default_factory=list)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def exif_focal_length(path: Path, shape: tuple[int, int]) -> float | None:
-    """Focal length in pixels from a photo's EXIF, or None.
-
-    ``FocalLengthIn35mmFilm`` (mm on a 36 mm wide frame) scaled to the image's long side, else
-    ``FocalLength`` with ``FocalPlaneXResolution`` (pixels per unit of ``FocalPlaneResolutionUnit``).
-    """
-    try:
-        from PIL import Image
-
-        with Image.open(path) as im:
-            exif = im.getexif()
-            sub = exif.get_ifd(0x8769) if hasattr(exif, "get_ifd") else {}
-    except Exception:
-        return None
-    tags = {**dict(exif), **dict(sub)}
-    h, w = shape
-    f35 = tags.get(41989)
-    if f35:
-        return float(f35) * max(h, w) / 36.0
-    f_mm, xres, unit = tags.get(37386), tags.get(41486), tags.get(41488, 2)
-    if f_mm and xres:
-        per_mm = float(xres) / {2: 25.4, 3: 10.0, 4: 1.0}.get(int(unit), 25.4)
-        if per_mm > 0:
-            return float(f_mm) * per_mm
-    return None
-
-
-def median_image(src: ImageSource, *, step: int = 1, progress: Callable | None = None) -> np.ndarray:
-    """Per-pixel median over the images of the channel mean, (row/step, col/step) float32."""
-    h, w = src.shape
-    stack = np.empty((len(src), len(range(0, h, step)), len(range(0, w, step))), np.float32)
-    for i in range(len(src)):
-        img = src.read(i)[::step, ::step]
-        stack[i] = img.astype(np.float32).mean(axis=2)
-        if progress:
-            progress(0.5 * (i + 1) / len(src), "median image")
-    return np.median(stack, axis=0)
 
 
 def run_lights(
@@ -180,6 +104,8 @@ def run_lights(
     sphere_distance: float | None = None,
     sphere_height: float = 0.0,
     camera: CameraModel | None = None,
+    method: str = "auto",
+    max_uncertainty: float | None = None,
     progress: Callable[[float, str], None] | None = None,
 ) -> LightsResult:
     """Calibrate the lights of a capture folder from its black spheres and write the results.
@@ -187,111 +113,156 @@ def run_lights(
     Parameters
     ----------
     capture : path
-        The capture folder (a ``.lp`` is not needed).
+        The capture folder (a ``.lp`` is not needed; when present its lights help the search).
     out : path
         The ``.lp`` to write.
     spheres : list of (cx, cy, r), optional
-        Spheres given by the user (pixels); else those of ``capture.json``; else found.
+        Sphere hints from the user (pixels), refined at the rim; else those of ``capture.json``;
+        else searched for.
     count : int, optional
-        How many spheres to look for when finding them (all round dark discs when None).
+        How many spheres to look for (every sphere found when None).
     skip_unlit : bool
         Leave out images with no highlight instead of refusing.
     focal_length : float, optional
-        Camera focal length in pixels (perspective sphere model); else ``capture.json``'s.
+        Camera focal length in pixels (perspective sphere model); else ``capture.json``'s, the
+        photo's EXIF or the lens file's.
     sphere_distance : float, optional
         Known light distance from the sphere (pixels) for near lights with one sphere.
     sphere_height : float
         Height of the spheres' centres above the surface plane (pixels); 0 = centre in the plane.
     camera : CameraModel, optional
         Undistort every image first.
+    method : str
+        The highlight localiser (:data:`pipeline.lights.LOCALISERS`).
+    max_uncertainty : float, optional
+        Leave out of the ``.lp`` the images whose direction is less sure than this (degrees).
     """
     out = Path(out)
     if out.suffix.lower() != ".lp":
         raise ParameterError(f"--out {out}: the light file must end in .lp")
+    if method not in L.LOCALISERS:
+        raise ParameterError(f"--method {method}: choose one of {', '.join(L.LOCALISERS)}")
+    if max_uncertainty is not None and not max_uncertainty > 0:
+        raise ParameterError(f"--max-uncertainty {max_uncertainty}: must be a positive number of degrees")
     src = open_images(capture, camera=camera)
-    h, w = src.shape
+    cam = camera_model(src, focal_length, camera)
+    found = locate_spheres(src, spheres, count=count, height=sphere_height, progress=progress)
+    boxes = sphere_boxes(found.spheres, src.shape)
+    crops = sphere_crops(src, boxes, progress=progress)
     warnings: list[str] = []
-    meta = src.meta
-    focal_source = "option" if focal_length is not None else None
-    if focal_length is None and meta.focal_length_px is not None:
-        focal_length, focal_source = meta.focal_length_px, "capture.json"
-    if focal_length is None and src.files[0].suffix.lower() in (".jpg", ".jpeg", ".tif", ".tiff"):
-        focal_length = exif_focal_length(src.files[0], src.shape)
-        focal_source = "exif" if focal_length else None
-    sphere_distance = sphere_distance if sphere_distance is not None else meta.sphere_distance
-    if camera is not None and focal_length is None:
-        focal_length, focal_source = camera.focal_length, "lens"
+    per_sphere = []
+    for sphere, box, crop in zip(found.spheres, boxes, crops):
+        measured = measure_sphere(src, sphere, box, crop, refine=found.source != "capture.json", cam=cam,
+                                  method=method, skip_unlit=skip_unlit, warnings=warnings)
+        per_sphere.append(measured)
+        warnings.extend(measured.warnings)
+    sphere_distance = sphere_distance if sphere_distance is not None else src.meta.sphere_distance
+    result = combine_spheres(per_sphere, src.shape, sphere_distance, warnings)
+    directions, uncertainty, positions, residual, kept = result
+    if max_uncertainty is not None:
+        unsure = kept & (uncertainty > max_uncertainty)
+        if unsure.any():
+            warnings.append(f"left out (uncertainty over {max_uncertainty:g} deg): "
+                            + ", ".join(n for n, u in zip(src.names, unsure) if u))
+            kept &= ~unsure
+    if not kept.any():
+        raise CalibrationError(f"{src.root}: no image is left to calibrate; check the spheres and --max-uncertainty")
+    confidence = np.min(np.stack([m.confidence for m in per_sphere]), axis=0)
+    res = LightsResult(out, out.with_suffix(".json"), out.parent / CAPTURE_JSON, src.names, directions, confidence,
+                       uncertainty, kept, [m.sphere for m in per_sphere], positions, residual, per_sphere, found,
+                       warnings)
+    write_outputs(res, src, cam)
+    if progress:
+        progress(1.0, "lights written")
+    return res
 
-    # 1. the spheres: given, from capture.json, or found in the (decimated) median image
-    if spheres:
-        found = [L.Sphere(float(cx), float(cy), float(r), height=sphere_height) for cx, cy, r in spheres]
-        source = "given"
-    elif meta.spheres:
-        found = [L.Sphere(s.cx, s.cy, s.r, height=sphere_height) for s in meta.spheres]
-        source = "capture.json"
+
+def camera_model(src: ImageSource, focal_length: float | None, camera: CameraModel | None) -> Camera:
+    """The focal length: the option's, else capture.json's, else the EXIF's, else the lens file's."""
+    if focal_length is not None:
+        return Camera(focal_length, "option")
+    if src.meta.focal_length_px is not None:
+        return Camera(src.meta.focal_length_px, "capture.json")
+    if src.files[0].suffix.lower() in (".jpg", ".jpeg", ".tif", ".tiff"):
+        exif = exif_focal_length(src.files[0], src.shape)
+        if exif:
+            return Camera(exif, "exif")
+    if camera is not None:
+        return Camera(camera.focal_length, "lens")
+    return Camera(None, None)
+
+
+def locate_spheres(src: ImageSource, hints, *, count, height, progress=None) -> FoundSpheres:
+    """The spheres: the user's hints, else capture.json's, else searched by their highlights."""
+    h, w = src.shape
+    if hints:
+        spheres = [L.Sphere(float(cx), float(cy), float(r), height=height) for cx, cy, r in hints]
+        found = FoundSpheres(spheres, "given")
+    elif src.meta.spheres:
+        found = FoundSpheres([L.Sphere(s.cx, s.cy, s.r, height=height) for s in src.meta.spheres], "capture.json")
     else:
-        step = max(1, int(np.ceil(np.sqrt(h * w / DETECT_PIXELS))))
-        med = median_image(src, step=step, progress=progress)
+        stack, step = detection_stack(src, progress=progress)
         try:
-            rough = L.find_spheres(med, count=count, min_radius=max(4.0, 8.0 / step))
+            search = L.search_spheres(stack, count=count, min_radius=max(4.0, 8.0 / step),
+                                      rim_image=np.percentile(stack, 90, axis=0), known_lights=src.lights,
+                                      saturation=clip_level(stack[..., None]))
         except CalibrationError as exc:
             raise CalibrationError(f"{src.root}: {exc}") from None
-        found = [L.Sphere(s.cx * step, s.cy * step, s.r * step, height=sphere_height) for s in rough]
-        source = "found"
-    for s in found:
+        spheres = [s.scaled(step, height=height) for s in search.spheres]
+        found = FoundSpheres(spheres, "found", search.candidates, search.why)
+        for line in [search.why] + [e.reason() for e in search.candidates]:
+            log.info("sphere search: %s", line)
+    for s in found.spheres:
         if not (0 <= s.cx < w and 0 <= s.cy < h) or s.r <= 2:
-            raise ParameterError(f"sphere ({s.cx:g}, {s.cy:g}, r={s.r:g}) is outside the {w}x{h} images; check --sphere CX CY R")
+            raise ParameterError(f"sphere ({s.cx:g}, {s.cy:g}, r={s.r:g}) is outside the {w}x{h} images; "
+                                 "check --sphere CX CY R")
+    return found
 
-    # 2. crops around each sphere: one read of every image
-    boxes = []
-    for s in found:
-        m = 1.4 * s.r + 4
-        y0, y1 = max(0, int(s.cy - m)), min(h, int(np.ceil(s.cy + m)) + 1)
-        x0, x1 = max(0, int(s.cx - m)), min(w, int(np.ceil(s.cx + m)) + 1)
-        boxes.append((y0, y1, x0, x1))
-    crops: list[np.ndarray] = []
-    for i in range(len(src)):
-        img = src.read(i)
-        if not crops:
-            crops = [np.empty((len(src), y1 - y0, x1 - x0, img.shape[2]), img.dtype) for y0, y1, x0, x1 in boxes]
-        for k, (y0, y1, x0, x1) in enumerate(boxes):
-            crops[k][i] = img[y0:y1, x0:x1]
-        if progress:
-            progress(0.5 + 0.4 * (i + 1) / len(src), "sphere crops")
 
-    # 3. refine each sphere in its crop's median, then the highlights
-    per_sphere: list[L.SphereLights] = []
-    final_spheres: list[L.Sphere] = []
-    for s, (y0, y1, x0, x1), crop in zip(found, boxes, crops):
-        med = np.median(crop, axis=0).astype(np.float32)
-        local = L.Sphere(s.cx - x0, s.cy - y0, s.r, height=s.height)
-        if source == "found":  # the rim in the 90th percentile over lights (see find_spheres)
-            refined = L.refine_sphere(np.percentile(crop, 90, axis=0).astype(np.float32), local.cx, local.cy, local.r)
-            local = L.Sphere(refined.cx, refined.cy, refined.r, ellipse=refined.ellipse,
-                             rim_rms=refined.rim_rms, rim_points=refined.rim_points, height=s.height)
-        # the perspective model needs full-image coordinates: highlight_normal gets them back
-        ellipse = None
-        if local.ellipse is not None:  # into full-image coordinates, as the circle
-            ex, ey, ea, eb, eang = local.ellipse
-            ellipse = (ex + x0, ey + y0, ea, eb, eang)
-        full = L.Sphere(local.cx + x0, local.cy + y0, local.r, ellipse=ellipse,
-                        rim_rms=local.rim_rms, rim_points=local.rim_points, height=s.height)
-        try:
-            res = _directions_in_crop(crop, local, full, med, src.names, focal_length, (h, w), skip_unlit)
-        except CalibrationError as exc:
-            raise CalibrationError(f"{src.root}: {exc}") from None
-        per_sphere.append(res)
-        final_spheres.append(full)
-        warnings.extend(res.warnings)
+def measure_sphere(src: ImageSource, sphere: L.Sphere, box, crop: np.ndarray, *, refine: bool, cam: Camera,
+                   method: str, skip_unlit: bool, warnings: list[str]) -> L.SphereLights:
+    """Refine one sphere's rim in its crop (90th percentile over the lights), then every direction."""
+    y0, _, x0, _ = box
+    local = L.Sphere(sphere.cx - x0, sphere.cy - y0, sphere.r, height=sphere.height)
+    if refine:
+        local = refine_hint(np.percentile(crop, 90, axis=0), local, warnings)
+    try:
+        return L.sphere_directions(crop, local, median=np.median(crop, axis=0), names=src.names,
+                                   saturation=clip_level(crop), focal_length=cam.focal_length,
+                                   image_shape=src.shape, offset=(x0, y0), method=method, skip_unlit=skip_unlit)
+    except CalibrationError as exc:
+        raise CalibrationError(f"{src.root}: {exc}") from None
 
+
+def refine_hint(rim_image: np.ndarray, hint: L.Sphere, warnings: list[str]) -> L.Sphere:
+    """The sphere refined at its rim when that stays near the hint, else the hint (with a warning)."""
+    tol = max(2.0, HINT_TOLERANCE * hint.r)
+    try:
+        fit = L.refine_sphere(rim_image, hint.cx, hint.cy, hint.r)
+    except CalibrationError:
+        fit = None
+    if fit is None or np.hypot(fit.cx - hint.cx, fit.cy - hint.cy) > tol or abs(fit.r - hint.r) > tol:
+        warnings.append(f"sphere ({hint.cx:g}, {hint.cy:g}) r={hint.r:g} (crop frame): its rim does not refine near "
+                        "the hint; used as given")
+        return hint
+    return L.Sphere(fit.cx, fit.cy, fit.r, ellipse=fit.ellipse, rim_rms=fit.rim_rms, rim_points=fit.rim_points,
+                    height=hint.height)
+
+
+def combine_spheres(per_sphere: list[L.SphereLights], shape, sphere_distance, warnings):
+    """One direction per image: near-light positions when the spheres say so, else a weighted mean.
+
+    Returns ``directions (N, 3), uncertainty (N,) deg, positions (N, 3) or None, residual, kept (N,)``.
+    """
     kept = np.logical_and.reduce([m.found for m in per_sphere])
-    conf = np.min(np.stack([m.confidence for m in per_sphere]), axis=0)
-
-    # 4. near lights
+    wts = np.stack([m.weights() for m in per_sphere])
+    uncertainty = np.where(kept, 1.0 / np.sqrt(np.maximum(wts.sum(axis=0), 1e-12)), 0.0)
     positions = residual = None
     if len(per_sphere) >= 2:
-        pos, resid = L.near_lights(per_sphere, (h, w)) if kept.all() else _near_kept(per_sphere, (h, w), kept)
-        cents = np.array([L.sphere_centre_3d(s, (h, w)) for s in final_spheres])
+        pos, resid = np.zeros((len(kept), 3)), np.zeros(len(kept))
+        pos[~kept] = (0.0, 0.0, 1.0)  # never written
+        pos[kept], resid[kept] = L.near_lights([m.subset(kept) for m in per_sphere], shape)
+        cents = np.array([L.sphere_centre_3d(m.sphere, shape) for m in per_sphere])
         baseline = max(np.linalg.norm(cents[:, None] - cents[None], axis=-1).max(), 1.0)
         dist = np.linalg.norm(pos[kept] - cents.mean(axis=0), axis=1)
         if np.median(dist) < NEAR_RATIO * baseline and np.all(pos[kept, 2] > 0):
@@ -300,100 +271,92 @@ def run_lights(
             warnings.append(f"the lights are far (median {np.median(dist):.0f} px, {np.median(dist) / baseline:.0f} "
                             "sphere baselines): treated as distant, one direction per image")
     elif sphere_distance is not None:
-        positions = L.position_from_distance(per_sphere[0], sphere_distance, (h, w))
-        residual = np.zeros(len(src))
-
+        positions = L.position_from_distance(per_sphere[0], sphere_distance, shape)
+        residual = np.zeros(len(kept))
     if positions is not None:
-        directions = L._unit(positions.copy())  # from the image centre (0, 0, 0)
+        directions = L.unit(positions.copy())  # from the image centre (0, 0, 0)
     else:
-        wts = np.stack([np.where(m.found, np.maximum(m.confidence, 1e-3), 0) for m in per_sphere])
-        directions = L._unit(np.einsum("sn,snk->nk", wts, np.stack([m.directions for m in per_sphere])))
+        directions = L.unit(np.einsum("sn,snk->nk", wts, np.stack([m.directions for m in per_sphere])))
     directions[~kept] = L.VIEWER
     if not np.all(np.isfinite(directions)) or (positions is not None and not np.all(np.isfinite(positions))):
-        raise CalibrationError(f"{src.root}: the calibration gave non-finite directions; check the spheres "
-                               "and --focal-length (nothing was written)")
-    names = [n for n, k in zip(src.names, kept) if k]
+        raise CalibrationError("the calibration gave non-finite directions; check the spheres and --focal-length "
+                               "(nothing was written)")
+    return directions, uncertainty, positions, residual, kept
 
-    # 5. write: the .lp, the report, capture.json
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary sibling of ``path`` and rename it there."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_outputs(res: LightsResult, src: ImageSource, cam: Camera) -> None:
+    """The ``.lp``, the report beside it and the merged ``capture.json``."""
+    out = res.lp
     out.parent.mkdir(parents=True, exist_ok=True)
     others = [p.name for p in out.parent.glob("*.lp") if p.name != out.name]
     if others:
-        warnings.append(f"{out.parent} also holds {', '.join(others)}: a capture set needs exactly one .lp; "
-                        "remove the others before fitting")
-    write_lp(out, names, directions[kept])
-    report = out.with_suffix(".json")
-    doc = {
-        "capture": str(src.root),
-        "sphere_source": source,
-        "model": "perspective" if focal_length else "orthographic",
-        "focal_length_px": focal_length,
-        "focal_length_source": focal_source,
-        "spheres": [{**s.to_dict(), "rim_rms": s.rim_rms, "rim_points": s.rim_points,
-                     "ellipse": list(s.ellipse) if s.ellipse else None} for s in final_spheres],
-        "images": [],
-        "light_positions": positions[kept].tolist() if positions is not None else None,
-        "triangulation_residual_px": residual[kept].tolist() if residual is not None else None,
-        "warnings": warnings,
-    }
-    for i, n in enumerate(src.names):
-        hls = []
-        for m in per_sphere:
-            hl = m.highlights[i]
-            hls.append(None if hl is None else {"x": hl.x, "y": hl.y, "confidence": hl.confidence, "snr": hl.snr,
-                                                "saturated": hl.saturated, "method": hl.method,
-                                                "direction": m.directions[i].tolist()})
-        doc["images"].append({"name": n, "kept": bool(kept[i]), "direction": directions[i].tolist(),
-                              "confidence": float(conf[i]), "highlights": hls})
-    _atomic_write_text(report, json.dumps(doc, indent=2))
-    cj_path = out.parent / CAPTURE_JSON
-    base = meta
-    if cj_path.exists() and cj_path.resolve() != (src.root / CAPTURE_JSON).resolve():
+        res.warnings.append(f"{out.parent} also holds {', '.join(others)}: a capture set needs exactly one .lp; "
+                            "remove the others before fitting")
+    kept = res.kept
+    write_lp(out, [n for n, k in zip(src.names, kept) if k], res.directions[kept])
+    atomic_write_text(res.report, json.dumps(report(res, src, cam), indent=2))
+    base = src.meta
+    if res.capture_json.exists() and res.capture_json.resolve() != (src.root / CAPTURE_JSON).resolve():
         try:
-            base = CaptureMeta.model_validate_json(cj_path.read_text(encoding="utf-8"))
+            base = CaptureMeta.model_validate_json(res.capture_json.read_text(encoding="utf-8"))
         except Exception:
-            base = meta
-    update = {"spheres": [{"cx": s.cx, "cy": s.cy, "r": s.r} for s in final_spheres]}
-    if focal_length and focal_source == "option":  # the fit uses it for cos^4 vignetting: only when asked
-        update["focal_length_px"] = focal_length
-    if positions is not None:
-        update["light_positions"] = [tuple(map(float, p)) for p in positions[kept]]
+            base = src.meta
+    update = {"spheres": [{"cx": s.cx, "cy": s.cy, "r": s.r} for s in res.spheres]}
+    if cam.focal_length and cam.source == "option":  # the fit uses it for cos^4 vignetting: only when asked
+        update["focal_length_px"] = cam.focal_length
+    if res.positions is not None:
+        update["light_positions"] = [tuple(map(float, p)) for p in res.positions[kept]]
     if base.light_gains is not None and not kept.all():
         update["light_gains"] = [g for g, k in zip(base.light_gains, kept) if k]
     new_meta = CaptureMeta.model_validate({**base.model_dump(), **update})
-    _atomic_write_text(cj_path, new_meta.model_dump_json(indent=2, exclude_defaults=True))
-    if progress:
-        progress(1.0, "lights written")
-    return LightsResult(out, report, cj_path, src.names, directions, conf, kept, final_spheres, positions, residual,
-                        per_sphere, warnings)
+    atomic_write_text(res.capture_json, new_meta.model_dump_json(indent=2, exclude_defaults=True))
 
 
-def _directions_in_crop(crop, local, full, med, names, focal_length, shape, skip_unlit) -> L.SphereLights:
-    """Highlights in crop coordinates, directions with the full-image sphere (perspective needs it)."""
-    res = L.sphere_directions(crop, local, median=med, names=names, skip_unlit=skip_unlit,
-                              offset=(full.cx - local.cx, full.cy - local.cy))
-    if focal_length:
-        for i, hl in enumerate(res.highlights):
-            if hl is None:
-                continue
-            ox, oy = full.cx - local.cx, full.cy - local.cy
-            n, v = L.highlight_normal(hl.x + ox, hl.y + oy, full, focal_length=focal_length, image_shape=shape)
-            res.normals[i], res.directions[i] = n, L.reflect(n, v)
-    res.sphere = full
-    return res
-
-
-def _near_kept(per_sphere, shape, kept):
-    """Triangulate only the kept lights; others get the image-centre zenith (never written)."""
-    pos = np.zeros((len(kept), 3))
-    resid = np.zeros(len(kept))
-    sub = []
-    for m in per_sphere:
-        sub.append(L.SphereLights(m.sphere, m.directions[kept], m.normals[kept], [h for h, k in zip(m.highlights, kept) if k],
-                                  m.confidence[kept], m.found[kept]))
-    p, r = L.near_lights(sub, shape)
-    pos[kept], resid[kept] = p, r
-    pos[~kept] = (0.0, 0.0, 1.0)
-    return pos, resid
+def report(res: LightsResult, src: ImageSource, cam: Camera) -> dict:
+    """The ``lights.json`` document."""
+    kept = res.kept
+    search = res.search
+    doc = {
+        "capture": str(src.root),
+        "sphere_source": search.source,
+        "sphere_search": {"why": search.why, "candidates": [e.to_dict() for e in search.candidates]},
+        "model": "perspective" if cam.focal_length else "orthographic",
+        "focal_length_px": cam.focal_length,
+        "focal_length_source": cam.source,
+        "uncertainty_coverage": L.COVERAGE,
+        "spheres": [{**s.to_dict(), "rim_rms": s.rim_rms, "rim_points": s.rim_points,
+                     "ellipse": list(s.ellipse) if s.ellipse else None} for s in res.spheres],
+        "images": [],
+        "light_positions": res.positions[kept].tolist() if res.positions is not None else None,
+        "triangulation_residual_px": res.residual[kept].tolist() if res.residual is not None else None,
+        "warnings": res.warnings,
+    }
+    for i, n in enumerate(src.names):
+        hls = []
+        for m in res.per_sphere:
+            hl = m.highlights[i]
+            hls.append(None if hl is None else {
+                "x": hl.x, "y": hl.y, "method": hl.method, "estimates": hl.estimates, "sigma_px": hl.sigma_px,
+                "disagreement_px": hl.disagreement_px, "area_px": hl.area, "confidence": hl.confidence,
+                "snr": hl.snr, "saturated": hl.saturated, "direction": m.directions[i].tolist(),
+                "uncertainty_deg": float(m.uncertainty[i])})
+        doc["images"].append({"name": n, "kept": bool(kept[i]), "direction": res.directions[i].tolist(),
+                              "uncertainty_deg": float(res.uncertainty[i]), "confidence": float(res.confidence[i]),
+                              "highlights": hls})
+    return doc
 
 
 SPHERE_FREE_BYTES = 400_000_000
@@ -413,9 +376,6 @@ def run_sphere_free(
     ``anchors_lp`` is a ``.lp`` naming some images whose directions are known (two or more);
     ``region`` (x, y, w, h) a matte region. sRGB images are decoded to linear first.
     """
-    from pipeline.io.lp import read_lp
-    from pipeline.luminance import srgb_to_linear
-
     out = Path(out)
     if out.suffix.lower() != ".lp":
         raise ParameterError(f"--out {out}: the light file must end in .lp")
@@ -458,5 +418,5 @@ def run_sphere_free(
            "subsample": step, "assumptions": list(est.assumptions),
            "images": [{"name": n, "direction": d.tolist(), "intensity": float(s)}
                       for n, d, s in zip(src.names, est.directions, est.intensity)]}
-    _atomic_write_text(out.with_suffix(".json"), json.dumps(doc, indent=2))
+    atomic_write_text(out.with_suffix(".json"), json.dumps(doc, indent=2))
     return out, est

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from pipeline.simulate.scene import LightSpreadFx, NoiseFx
+from pipeline.simulate.scene import BloomFx, JpegFx, LampFx, LightSpreadFx, NoiseFx
 
 FULL_SCALE = 65535.0
 
@@ -129,3 +129,51 @@ def srgb_encode(x: np.ndarray) -> np.ndarray:
     """The sRGB transfer curve on linear values in [0, 1]."""
     x = np.clip(x, 0.0, 1.0)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+def bloom(dn: np.ndarray, level: float, fx: BloomFx) -> np.ndarray:
+    """Spill ``strength`` of the charge above ``level`` into a Gaussian of ``sigma`` px, in place.
+
+    ``dn`` (H, W, C) float32 before clipping: what a saturated pixel cannot hold brightens its
+    neighbours (the spill is symmetric about the plateau in the image, not on the sphere).
+    """
+    excess = np.maximum(dn - np.float32(level), 0.0)
+    if excess.any():
+        spill = cv2.GaussianBlur(excess, (0, 0), fx.sigma, borderType=cv2.BORDER_REFLECT).reshape(dn.shape)
+        dn += np.float32(fx.strength) * spill
+    return dn
+
+
+def lamp_samples(direction: np.ndarray, fx: LampFx) -> np.ndarray:
+    """``(samples, 3)`` unit directions spread evenly over a lamp's elliptical patch.
+
+    The patch is centred on ``direction``; its long half-axis ``radius_deg * elongation`` runs along
+    the azimuth (horizontal, tangent to a dome's ring), its short one ``radius_deg`` along the
+    elevation. Points on a sunflower spiral (equal area) scaled to the ellipse; the mean direction
+    is ``direction`` itself, as the patch is symmetric.
+    """
+    d = np.asarray(direction, np.float64)
+    d = d / np.linalg.norm(d)
+    along = np.cross([0.0, 0.0, 1.0], d)
+    if np.linalg.norm(along) < 1e-9:
+        along = np.array([1.0, 0.0, 0.0])
+    along /= np.linalg.norm(along)
+    up = np.cross(d, along)
+    k = np.arange(fx.samples) + 0.5
+    rho = np.sqrt(k / fx.samples)
+    phi = k * np.pi * (3.0 - np.sqrt(5.0))
+    a = np.tan(np.deg2rad(fx.radius_deg))
+    u, v = a * fx.elongation * rho * np.cos(phi), a * rho * np.sin(phi)
+    u, v = u - u.mean(), v - v.mean()
+    pts = d[None] + u[:, None] * along[None] + v[:, None] * up[None]
+    return pts / np.linalg.norm(pts, axis=1, keepdims=True)
+
+
+def jpeg_roundtrip(image: np.ndarray, fx: JpegFx) -> np.ndarray:
+    """Encode an (H, W, C) uint8 image as JPEG at ``quality`` and decode it back (blocking, ringing)."""
+    bgr = image[..., ::-1] if image.shape[-1] == 3 else image[..., 0]
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(bgr), [cv2.IMWRITE_JPEG_QUALITY, int(fx.quality)])
+    if not ok:  # a bug, never an input problem
+        raise RuntimeError("JPEG encoding of a simulated image failed")
+    out = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    return (out[..., ::-1] if image.shape[-1] == 3 else out[..., None]).reshape(image.shape)

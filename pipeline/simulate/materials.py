@@ -46,6 +46,7 @@ LIBRARY: dict[str, MaterialSpec] = {
     "card": MaterialSpec(albedo=(0.03, 0.03, 0.03)),
     "white": MaterialSpec(albedo=(0.90, 0.90, 0.90)),
     "sphere": MaterialSpec(albedo=(0.01, 0.01, 0.01), ks=(0.9, 0.9, 0.9), exponent=2000.0),
+    "black-glass": MaterialSpec(albedo=(0.015, 0.015, 0.015), ks=(0.35, 0.35, 0.35), exponent=150.0, jitter=0.2),
 }
 
 MATERIAL_IDS: dict[str, int] = {name: i for i, name in enumerate(LIBRARY)}

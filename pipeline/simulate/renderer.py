@@ -247,43 +247,51 @@ def iter_shade(maps: SurfaceMaps, directions: np.ndarray, scene: Scene, *, gains
     else:
         ndv = nz.ravel()[glossy]
     ambient = fx.ambient.level * maps.albedo if fx.ambient is not None else None
-    for i, l in enumerate(directions):
-        if positions is None:
-            lx, ly, lz = (np.float32(c) for c in l)
-            scale = None
-        else:
-            p = positions[i].astype(np.float32)
-            vx, vy, vz = p[0] - px, p[1] - py, p[2] - pz
-            d2 = vx * vx + vy * vy + vz * vz
-            inv = 1.0 / np.sqrt(d2)
-            lx, ly, lz = vx * inv, vy * inv, vz * inv
-            scale = np.float32(p @ p) / d2
-        ndl = nx * lx + ny * ly + nz * lz
-        diff = np.maximum(ndl, 0.0)
-        spec = np.zeros(h * w, np.float32)
-        if glossy.size:
-            lg = [c if np.ndim(c) == 0 else c.ravel()[glossy] for c in (lx, ly, lz)]
-            ldv = lg[2] if view is None else lg[0] * view[0] + lg[1] * view[1] + lg[2] * view[2]
-            ndl_g = ndl.ravel()[glossy]
-            ndh = np.clip((ndl_g + ndv) / np.sqrt(np.maximum(2.0 + 2.0 * ldv, 1e-12)), 0.0, 1.0)
-            spec[glossy] = np.where(ndl_g > 0, np.power(ndh, exponent), 0.0)
-        spec = spec.reshape(h, w)
-        if fx.shadows is not None:
-            vis = fxm.cast_shadows(maps.height, l, fx.shadows.max_distance,
-                                   None if positions is None else positions[i])
-            diff = diff * vis
-            spec = spec * vis
-        if scale is not None:
-            diff = diff * scale
-            spec = spec * scale
-        rad = maps.albedo * diff[..., None]
-        if glossy.size:
-            rad += maps.ks * spec[..., None]
-        for ov in maps.overlays:
-            direct = _overlay_direct(ov, l, None if positions is None else positions[i], focal, (h, w))
+    for i, l_centre in enumerate(directions):
+        # a finite lamp is the mean of point lights over its patch (effects.lamp)
+        samples = [l_centre] if fx.lamp is None else fxm.lamp_samples(l_centre, fx.lamp)
+        rad_sum = None
+        for l in samples:
+            position = None
+            if positions is not None:  # a near lamp's patch at the lamp's distance
+                position = positions[i] if fx.lamp is None else np.linalg.norm(positions[i]) * np.asarray(l)
+            if positions is None:
+                lx, ly, lz = (np.float32(c) for c in l)
+                scale = None
+            else:
+                p = np.asarray(position, np.float32)
+                vx, vy, vz = p[0] - px, p[1] - py, p[2] - pz
+                d2 = vx * vx + vy * vy + vz * vz
+                inv = 1.0 / np.sqrt(d2)
+                lx, ly, lz = vx * inv, vy * inv, vz * inv
+                scale = np.float32(p @ p) / d2
+            ndl = nx * lx + ny * ly + nz * lz
+            diff = np.maximum(ndl, 0.0)
+            spec = np.zeros(h * w, np.float32)
+            if glossy.size:
+                lg = [c if np.ndim(c) == 0 else c.ravel()[glossy] for c in (lx, ly, lz)]
+                ldv = lg[2] if view is None else lg[0] * view[0] + lg[1] * view[1] + lg[2] * view[2]
+                ndl_g = ndl.ravel()[glossy]
+                ndh = np.clip((ndl_g + ndv) / np.sqrt(np.maximum(2.0 + 2.0 * ldv, 1e-12)), 0.0, 1.0)
+                spec[glossy] = np.where(ndl_g > 0, np.power(ndh, exponent), 0.0)
+            spec = spec.reshape(h, w)
             if fx.shadows is not None:
-                direct *= vis[ov.rows, ov.cols][:, None]
-            rad[ov.rows, ov.cols] = direct
+                vis = fxm.cast_shadows(maps.height, l, fx.shadows.max_distance, position)
+                diff = diff * vis
+                spec = spec * vis
+            if scale is not None:
+                diff = diff * scale
+                spec = spec * scale
+            rad = maps.albedo * diff[..., None]
+            if glossy.size:
+                rad += maps.ks * spec[..., None]
+            for ov in maps.overlays:
+                direct = _overlay_direct(ov, l, position, focal, (h, w))
+                if fx.shadows is not None:
+                    direct *= vis[ov.rows, ov.cols][:, None]
+                rad[ov.rows, ov.cols] = direct
+            rad_sum = rad if rad_sum is None else rad_sum + rad
+        rad = rad_sum if fx.lamp is None else rad_sum / np.float32(len(samples))
         if gains is not None:
             rad *= gains[i].astype(np.float32)
         if ambient is not None:
@@ -304,6 +312,8 @@ def expose(radiance: np.ndarray, scene: Scene, exposure: float, rng_noise=None, 
     if fx.noise is not None:
         fxm.add_noise(dn, fx.noise, rng_noise)
     level = fxm.FULL_SCALE * (fx.saturation.level if fx.saturation is not None else 1.0)
+    if fx.bloom is not None:
+        fxm.bloom(dn, level, fx.bloom)
     saturated = None
     if fx.saturation is not None:
         saturated = float(np.mean(dn > level))
@@ -324,6 +334,8 @@ def expose(radiance: np.ndarray, scene: Scene, exposure: float, rng_noise=None, 
     if scene.bit_depth == 8:
         dn *= np.float32(255.0 / fxm.FULL_SCALE)
         np.rint(dn, out=dn)
+        if fx.jpeg is not None:
+            return fxm.jpeg_roundtrip(dn.astype(np.uint8), fx.jpeg), saturated
         return dn.astype(np.uint8), saturated
     np.rint(dn, out=dn)
     return dn.astype(np.uint16), saturated

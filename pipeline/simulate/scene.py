@@ -78,6 +78,28 @@ class MosaicSurface(_Model):
     mix: dict[str, float] = Field(default_factory=lambda: {"stone": 0.6, "glass": 0.25, "gold": 0.15})
 
 
+class DiscsSurface(_Model):
+    """Round tesserae (flat, tilted discs) set in grout; some near-black, as calibration distractors."""
+
+    kind: Literal["discs"]
+    radius: tuple[float, float] = Field((4.0, 9.0), description="min, max radius of a tessera, pixels")
+    gap: float = Field(1.5, ge=0.5, description="smallest grout between two tesserae, pixels")
+    tilt_deg: float = Field(6.0, ge=0, le=45, description="std of the tessera tilt, degrees")
+    relief: float = Field(2.0, ge=0, description="height of a tessera above the grout, pixels")
+    mix: dict[str, float] = Field(default_factory=lambda: {"stone": 0.6, "glass": 0.25, "gold": 0.15})
+    dark_fraction: float = Field(0.15, ge=0, le=1, description="share of near-black tesserae")
+    dark_radius: tuple[float, float] = Field((8.0, 16.0), description="min, max radius of a near-black tessera")
+    dark_material: str = Field("black-glass", description="their material (the library's near-black glass)")
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "DiscsSurface":
+        for key in ("radius", "dark_radius"):
+            lo, hi = getattr(self, key)
+            if not 1.0 <= lo <= hi:
+                raise ValueError(f"{key} must satisfy 1 <= min <= max, got {[lo, hi]}")
+        return self
+
+
 class LeafSurface(_Model):
     """A leaf (ellipse, midrib and veins in relief) lying on paper."""
 
@@ -117,7 +139,7 @@ class FlatSurface(_Model):
 
 
 Surface = Annotated[
-    Union[MosaicSurface, LeafSurface, CoinsSurface, ChartSurface, FlatSurface],
+    Union[MosaicSurface, DiscsSurface, LeafSurface, CoinsSurface, ChartSurface, FlatSurface],
     Field(discriminator="kind"),
 ]
 
@@ -218,6 +240,27 @@ class LightErrorFx(_Model):
     std_deg: float = Field(1.0, gt=0, le=20)
 
 
+class BloomFx(_Model):
+    """Charge spilling from saturated pixels into their neighbours (before clipping)."""
+
+    sigma: float = Field(1.5, gt=0, le=20, description="width of the spill (Gaussian std), pixels")
+    strength: float = Field(0.3, gt=0, le=1, description="share of the light above saturation that spills")
+
+
+class LampFx(_Model):
+    """Lamps of finite size: each light is an elliptical patch of directions, not a point."""
+
+    radius_deg: float = Field(1.5, gt=0, le=15, description="angular half-size across the lamp, degrees")
+    elongation: float = Field(1.0, ge=1, le=8, description="length over width (long axis along the azimuth)")
+    samples: int = Field(13, ge=3, le=200, description="point lights the patch is integrated with")
+
+
+class JpegFx(_Model):
+    """JPEG compression of each rendered 8-bit image (blocking, ringing), kept in the images."""
+
+    quality: int = Field(90, ge=10, le=100)
+
+
 def _named(value: Any) -> Any:
     if value is True:
         return {}
@@ -239,6 +282,9 @@ class Effects(_Model):
     distortion: DistortionFx | None = None
     misregistration: MisregistrationFx | None = None
     light_error: LightErrorFx | None = None
+    bloom: BloomFx | None = None
+    lamp: LampFx | None = None
+    jpeg: JpegFx | None = None
 
     @field_validator("*", mode="before")
     @classmethod
@@ -273,6 +319,7 @@ class SphereSpec(_Model):
     albedo: float = Field(0.01, ge=0, le=1)
     ks: float = Field(0.9, ge=0, le=2)
     exponent: float = Field(2000.0, gt=0)
+    partly_outside: bool = Field(False, description="allow the disc past the frame (its centre stays inside)")
 
 
 class WhitePatchSpec(_Model):
@@ -350,8 +397,13 @@ class Scene(_Model):
         if self.campaign is not None:
             return self
         h, w = self.size
+        if self.effects.jpeg is not None and self.bit_depth != 8:
+            raise ValueError("effects.jpeg compresses 8-bit images; set bit_depth = 8")
         for k, s in enumerate(self.spheres):
-            if not (s.r <= s.cx <= w - 1 - s.r and s.r <= s.cy <= h - 1 - s.r):
+            if s.partly_outside and not (0 <= s.cx <= w - 1 and 0 <= s.cy <= h - 1):
+                raise ValueError(f"spheres[{k}] (cx={s.cx}, cy={s.cy}): partly_outside keeps the centre in the "
+                                 f"{w}x{h} image; move it")
+            if not s.partly_outside and not (s.r <= s.cx <= w - 1 - s.r and s.r <= s.cy <= h - 1 - s.r):
                 raise ValueError(
                     f"spheres[{k}] (cx={s.cx}, cy={s.cy}, r={s.r}) does not fit in the {w}x{h} image; "
                     "move it or make it smaller")
@@ -423,7 +475,7 @@ def _read_source(name_or_path: str | Path) -> tuple[dict, str]:
     return _parse(preset.read_text(encoding="utf-8"), f"preset {text}", ".toml"), f"preset {text}"
 
 
-_SURFACE_KINDS = ("mosaic", "leaf", "coins", "chart", "flat")
+_SURFACE_KINDS = ("mosaic", "discs", "leaf", "coins", "chart", "flat")
 
 
 def scene_from_dict(data: dict, source: str = "scene") -> Scene:

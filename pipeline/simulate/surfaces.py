@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 from pipeline.simulate.scene import (
     ChartSurface,
     CoinsSurface,
+    DiscsSurface,
     FlatSurface,
     LeafSurface,
     MaterialSpec,
@@ -188,6 +189,51 @@ def mosaic(spec: MosaicSurface, shape, rng, mats, ids) -> SurfaceMaps:
     return maps
 
 
+def discs(spec: DiscsSurface, shape, rng, mats, ids) -> SurfaceMaps:
+    """Round tesserae: discs thrown at random (largest first), kept where they clear the others by
+    ``gap``; each a flat tilted plane of one material, near-black ones among them; grout between."""
+    h, w = shape
+    names = [n for n, f in spec.mix.items() if f > 0]
+    if not names:
+        raise ValueError("surface.mix needs at least one material with a positive fraction")
+    _need(mats, names + [spec.dark_material], "surface.mix/dark_material")
+    frac = np.asarray([spec.mix[n] for n in names], float)
+    placed: list[tuple[float, float, float, str]] = []
+    centres = np.empty((0, 2))
+    radii = np.empty(0)
+    mean_r = 0.5 * sum(spec.radius)
+    tries = int(4 * h * w / (np.pi * mean_r**2)) + 50
+    for _ in range(tries):
+        dark = rng.random() < spec.dark_fraction
+        r = rng.uniform(*(spec.dark_radius if dark else spec.radius))
+        c = rng.uniform([-r, -r], [h + r, w + r])
+        if len(radii) and np.any(np.hypot(*(centres - c).T) < radii + r + spec.gap):
+            continue
+        centres = np.vstack([centres, c])
+        radii = np.append(radii, r)
+        placed.append((c[0], c[1], r, spec.dark_material if dark else names[rng.choice(len(names), p=frac / frac.sum())]))
+    maps = _empty(shape)
+    _paint(maps, np.ones(shape, bool), "grout", mats, ids)
+    rows, cols = _grid(shape)
+    slope_std = np.tan(np.deg2rad(spec.tilt_deg))
+    for cy, cx, r, name in placed:
+        r0, r1 = max(int(cy - r - 1), 0), min(int(cy + r + 2), h)
+        c0, c1 = max(int(cx - r - 1), 0), min(int(cx + r + 2), w)
+        if r1 <= r0 or c1 <= c0:
+            continue
+        win = (slice(r0, r1), slice(c0, c1))
+        inside = (rows[win] - cy) ** 2 + (cols[win] - cx) ** 2 <= r * r
+        gx, gy = rng.normal(0.0, slope_std, 2)
+        n = np.float32([-gx, -gy, 1.0]) / np.float32(np.sqrt(gx * gx + gy * gy + 1.0))
+        maps.height[win][inside] = spec.relief + gx * (cols[win][inside] - cx) - gy * (rows[win][inside] - cy)
+        maps.normals[win][inside] = n
+        mask = np.zeros(shape, bool)
+        mask[win] = inside
+        _paint(maps, mask, name, mats, ids, albedo=_object_albedo(mats[name], rng))
+    maps.height = np.maximum(maps.height, 0.0).astype(np.float32)
+    return maps
+
+
 def leaf(spec: LeafSurface, shape, rng, mats, ids) -> SurfaceMaps:
     """An elliptical leaf with a midrib and side veins, bulging over a paper background."""
     h, w = shape
@@ -275,7 +321,7 @@ def flat(spec: FlatSurface, shape, rng, mats, ids) -> SurfaceMaps:
     return maps
 
 
-GENERATORS = {"mosaic": mosaic, "leaf": leaf, "coins": coins, "chart": chart, "flat": flat}
+GENERATORS = {"mosaic": mosaic, "discs": discs, "leaf": leaf, "coins": coins, "chart": chart, "flat": flat}
 
 
 def make_surface(spec, shape, rng, mats, ids) -> SurfaceMaps:

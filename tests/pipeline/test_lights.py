@@ -44,7 +44,7 @@ def test_sphere_given_dome_accuracy(dome):
 
 def test_sphere_found_dome_accuracy(dome):
     sim, med = dome
-    (sphere,) = L.find_spheres(med)
+    (sphere,) = L.find_spheres(sim.images, median=med)
     # the rim fit: 0.3 px keeps the direction error of a centre/radius error under ~0.5 deg at r=70
     assert_allclose([sphere.cx, sphere.cy, sphere.r], [90.0, 128.0, 70.0], atol=0.3)
     res = L.sphere_directions(sim.images, sphere, median=med)
@@ -55,21 +55,21 @@ def test_sphere_found_dome_accuracy(dome):
 
 def test_find_two_spheres_sorted(freehand):
     sim, med = freehand
-    spheres = L.find_spheres(med, count=2)
+    spheres = L.find_spheres(sim.images, median=med, count=2)
     # 0.2 px: sub-pixel rim refinement on a textured surround (measured ~0.05 px)
     assert_allclose([[s.cx, s.cy, s.r] for s in spheres], [[60, 60, 40], [323, 195, 40]], atol=0.2)
 
 
 def test_no_sphere_refused():
     sim = render(load_scene("mosaic", {"size": [96, 96]}))
-    with pytest.raises(CalibrationError, match=r"no sphere found: no dark round disc .* --sphere CX CY R"):
-        L.find_spheres(np.median(sim.images, axis=0))
+    with pytest.raises(CalibrationError, match=r"no sphere found: .* --sphere CX CY R, or .* --sphere-free"):
+        L.find_spheres(sim.images)
 
 
 def test_fewer_spheres_than_asked_refused(dome):
-    _, med = dome
+    sim, med = dome
     with pytest.raises(CalibrationError, match=r"no sphere found for 1 of the 2 spheres"):
-        L.find_spheres(med, count=2)
+        L.find_spheres(sim.images, median=med, count=2)
 
 
 def test_unlit_image_named_or_skipped(dome):
@@ -97,18 +97,22 @@ def test_saturated_sphere_refused(dome):
         L.find_highlight(img, L.Sphere(90.0, 128.0, 70.0), name="img.tif")
 
 
-def test_clipped_highlight_uses_plateau():
-    """Overexposed set: the highlight is clipped; the plateau's centroid still gives the light."""
+def test_clipped_highlight_localisers():
+    """Overexposed set: every highlight is clipped. The normal-space centroid ("mirror", the default
+    for clipped highlights) gives the light to a tenth of a degree; the image centroid of the plateau
+    is pulled towards the sphere's centre by the foreshortening (measured 0.23 deg median)."""
     sim = render(load_scene("dome-sphere", {"effects": {"saturation": {"overexpose": 4.0}}}))
     med = np.median(sim.images, axis=0)
-    res = L.sphere_directions(sim.images, L.Sphere(90.0, 128.0, 70.0), median=med)
-    methods = {h.method for h in res.highlights}
-    assert "plateau" in methods
-    err = L.angular_error(res.directions, sim.true_lights)
-    clipped = np.array([h.method == "plateau" for h in res.highlights])
-    # a clipped plateau is symmetric about the peak up to the lobe's foreshortening: 1 deg
-    assert np.median(err[clipped]) <= 1.0
-    assert np.all(res.confidence[clipped] <= 0.8)
+    errs = {}
+    for method in ("auto", "mirror", "falloff", "plateau"):
+        res = L.sphere_directions(sim.images, L.Sphere(90.0, 128.0, 70.0), median=med, method=method)
+        assert all(h.saturated for h in res.highlights)
+        errs[method] = L.angular_error(res.directions, sim.true_lights)
+        print(f"{method}: median {np.median(errs[method]):.3f} max {errs[method].max():.3f} deg")
+    assert_allclose(errs["auto"], errs["mirror"])
+    assert np.median(errs["mirror"]) <= 0.1 and errs["mirror"].max() <= 0.2
+    assert np.median(errs["falloff"]) <= 0.1
+    assert np.median(errs["plateau"]) > 2 * np.median(errs["mirror"])
 
 
 def test_second_reflection_ignored(dome):
@@ -127,7 +131,7 @@ def test_second_reflection_ignored(dome):
 
 
 def test_reflect_matches_thesis_formula():
-    n = L._unit(np.array([0.3, -0.2, 0.9]))
+    n = L.unit(np.array([0.3, -0.2, 0.9]))
     l = L.reflect(n, L.VIEWER)
     assert_allclose(l, 2 * n[2] * n - np.array([0, 0, 1.0]), atol=1e-12)
     # and the highlight position of a light maps back to it (orthographic, y up, rows down)
@@ -140,10 +144,10 @@ def test_reflect_matches_thesis_formula():
 def _perspective_highlight(light, centre, f, shape):
     """Pixel of the mirror point of a distant light on a unit sphere at ``centre`` (camera frame)."""
     h, w = shape
-    n = L._unit(light + L._unit(-centre))
+    n = L.unit(light + L.unit(-centre))
     for _ in range(200):
         p = centre + n
-        n = L._unit(light + L._unit(-p))
+        n = L.unit(light + L.unit(-p))
     p = centre + n
     return (w - 1) / 2 + f * p[0] / -p[2], (h - 1) / 2 - f * p[1] / -p[2]
 
@@ -162,7 +166,7 @@ def _perspective_silhouette(centre, f, shape):
         pts.append(((w - 1) / 2 + f * ray[0] / -ray[2], (h - 1) / 2 - f * ray[1] / -ray[2]))
     pts = np.array(pts)
     (ex, ey), (ea, eb), ang = cv2.fitEllipse(pts.astype(np.float32))
-    return L._fit_circle_algebraic(pts[:, 0], pts[:, 1]), (ex, ey, ea / 2, eb / 2, ang)
+    return L.fit_circle_algebraic(pts[:, 0], pts[:, 1]), (ex, ey, ea / 2, eb / 2, ang)
 
 
 def test_perspective_model_inverts_projection():
@@ -170,7 +174,7 @@ def test_perspective_model_inverts_projection():
     centre = np.array([9.0, -5.0, -30.0])  # off-axis, 30 radii away: a wide-angle view
     (cx, cy, r), ellipse = _perspective_silhouette(centre, f, shape)
     sphere = L.Sphere(cx, cy, r, ellipse=ellipse)
-    lights = L._unit(np.array([[0.5, 0.3, 0.8], [-0.6, 0.1, 0.5], [0.0, -0.7, 0.7], [0.1, 0.1, 1.0]]))
+    lights = L.unit(np.array([[0.5, 0.3, 0.8], [-0.6, 0.1, 0.5], [0.0, -0.7, 0.7], [0.1, 0.1, 1.0]]))
     persp, ortho = [], []
     for l in lights:
         hx, hy = _perspective_highlight(l, centre, f, shape)
@@ -188,7 +192,7 @@ def test_perspective_model_inverts_projection():
 def test_triangulate_exact_and_parallel_refused():
     p = np.array([[100.0, -50.0, 1200.0], [-300.0, 200.0, 900.0]])
     o = np.array([[[10.0, 0, 0]] * 2, [[-200.0, 50, 0]] * 2, [[0, 300.0, 10]] * 2])
-    d = L._unit(p[None] - o)
+    d = L.unit(p[None] - o)
     pos, res = L.triangulate(o, d)
     assert_allclose(pos, p, atol=1e-6)
     assert np.all(res < 1e-6)
@@ -203,7 +207,7 @@ def test_near_lights_within_2_percent(freehand):
     dist = np.linalg.norm(true, axis=1)
     p90 = np.percentile(sim.images, 90, axis=0)
     for label, spheres in (("given", [L.Sphere(60.0, 60.0, 40.0), L.Sphere(323.0, 195.0, 40.0)]),
-                           ("found", L.find_spheres(med, count=2, rim_image=p90))):
+                           ("found", L.find_spheres(sim.images, median=med, count=2, rim_image=p90))):
         measured = [L.sphere_directions(sim.images, s, median=med) for s in spheres]
         pos, resid = L.near_lights(measured, (h, w))
         rel = np.linalg.norm(pos - true, axis=1) / dist
@@ -238,7 +242,7 @@ def test_near_light_field_blocks_match_whole():
             assert_allclose(blk.directions, whole.directions[:, rows, cols], atol=1e-7)
             assert_allclose(blk.falloff, whole.falloff[:, rows, cols], rtol=1e-6)
     # at the image centre (pixel (18, 26)) the direction is normalize(P) and the falloff 1
-    assert_allclose(whole.directions[:, 18, 26], L._unit(p), atol=1e-6)
+    assert_allclose(whole.directions[:, 18, 26], L.unit(p), atol=1e-6)
     assert_allclose(whole.falloff[:, 18, 26], 1.0, rtol=1e-6)
     # a pixel towards light 0 (right of the centre) is nearer to it: brighter than the centre
     plain = L.near_light_field(p, shape)

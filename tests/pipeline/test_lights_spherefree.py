@@ -47,7 +47,7 @@ def test_one_anchor_refused(dome):
 
 def test_freehand_falloff_cue():
     sim, _ = calib_scenes.freehand()
-    true = L._unit(sim.truth["light_positions"])  # the direction from the image centre
+    true = L.unit(sim.truth["light_positions"])  # the direction from the image centre
     est = L.estimate_directions(sim.images, mask=sim.truth["materials"] != SPHERE)
     err = L.angular_error(est.directions, true)
     print(f"sphere-free, free hand (falloff cue): median {np.median(err):.2f} deg, max {err.max():.2f} deg")

@@ -46,6 +46,8 @@ def test_lights_finds_sphere_and_writes_lp(tmp_path, run_cli, dome_sim):
     assert report["sphere_source"] == "found" and report["model"] == "orthographic"
     assert len(report["images"]) == 48
     assert all(0 < im["confidence"] <= 1 for im in report["images"])
+    assert all(0 < im["uncertainty_deg"] < 5 for im in report["images"])
+    assert report["sphere_search"]["candidates"][0]["lit"] == 48
     meta = CaptureMeta.model_validate_json((out.parent / "capture.json").read_text())
     assert len(meta.spheres) == 1
     np.testing.assert_allclose([meta.spheres[0].cx, meta.spheres[0].cy, meta.spheres[0].r], [90, 128, 70], atol=0.3)
@@ -69,7 +71,9 @@ def test_lights_sphere_option(tmp_path, run_cli, dome_sim):
     assert code == 0, stderr
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["sphere_source"] == "given"
-    assert report["spheres"][0]["cx"] == 90.0 and report["spheres"][0]["r"] == 70.0
+    # a hint is refined at the rim (within 0.3 px of the truth), not used as given
+    np.testing.assert_allclose([report["spheres"][0][k] for k in ("cx", "cy", "r")], [90, 128, 70], atol=0.3)
+    assert report["spheres"][0]["rim_points"] > 0
     err = angular_error(read_lp(out).lights, dome_sim.true_lights)
     assert np.median(err) <= 0.5 and err.max() <= 2.0  # sphere given: the issue's thresholds
 
@@ -259,9 +263,9 @@ def test_perspective_with_focal_length(tmp_path, run_cli):
 
 def test_large_images_detect_on_a_decimated_median(tmp_path, run_cli, dome_sim, monkeypatch):
     """Big images: the sphere is found on a subsampled median, refined at full resolution."""
-    import workers.lights
+    import workers.lights_source
 
-    monkeypatch.setattr(workers.lights, "DETECT_PIXELS", 10_000)  # 256 x 320 -> every 3rd pixel
+    monkeypatch.setattr(workers.lights_source, "DETECT_PIXELS", 10_000)  # 256 x 320 -> every 3rd pixel
     cap = _photos_only(dome_sim, tmp_path / "cap")
     out = tmp_path / "lights.lp"
     code, _, stderr = run_cli("lights", cap, "--out", out)

@@ -36,7 +36,7 @@ def _dome(seed: int) -> dict:
     given = L.sphere_directions(sim.images, L.Sphere(90.0, 128.0, 70.0), median=med)
     e = L.angular_error(given.directions, true)
     out["given"] = (float(np.median(e)), float(e.max()))
-    (found,) = L.find_spheres(med, rim_image=np.percentile(sim.images, 90, axis=0))
+    (found,) = L.find_spheres(sim.images, median=med, rim_image=np.percentile(sim.images, 90, axis=0))
     out["centre_err"] = float(np.hypot(found.cx - 90.0, found.cy - 128.0))
     out["radius_err"] = float(abs(found.r - 70.0))
     e = L.angular_error(L.sphere_directions(sim.images, found, median=med).directions, true)
@@ -62,14 +62,14 @@ def _freehand(seed: int) -> dict:
     out = {}
     given = [L.Sphere(60.0, 60.0, 40.0), L.Sphere(323.0, 195.0, 40.0)]
     p90 = np.percentile(images, 90, axis=0)
-    for label, spheres in (("given", given), ("found", L.find_spheres(med, count=2, rim_image=p90))):
+    for label, spheres in (("given", given), ("found", L.find_spheres(images, median=med, count=2, rim_image=p90))):
         pos, _ = L.near_lights([L.sphere_directions(images, s, median=med) for s in spheres], (h, w))
         rel = np.linalg.norm(pos - true, axis=1) / dist
         out[label] = (float(np.median(rel)), float(rel.max()))
         if label == "given":
             positions = pos
     est = L.estimate_directions(images, mask=sim.truth["materials"] != SPHERE_ID)
-    e = L.angular_error(est.directions, L._unit(true))
+    e = L.angular_error(est.directions, L.unit(true))
     out["free"] = (float(np.median(e)), float(e.max()))
 
     # held-out relighting, matte pixels, every 3rd pixel (as tests/pipeline/test_lights_nearfit.py)
@@ -115,7 +115,7 @@ def near_light_heldout(images: np.ndarray, positions: np.ndarray, held: np.ndarr
     imgs = images[sub]
     opts, params = FitOptions(basis="ptm", solver="qr", encoding="linear"), RenderParams(mode="ptm")
     idx = np.nonzero(held)[0]
-    dirs = L._unit(positions)
+    dirs = L.unit(positions)
     sa = global_scale(imgs[train])
     la = fit_block(imgs[train], dirs[train], scale=sa, options=opts)
     single = np.stack([relight(la, dirs[i], params) * sa for i in idx])

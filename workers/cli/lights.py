@@ -35,6 +35,11 @@ def register(app: typer.Typer) -> None:
         anchors: Path = typer.Option(None, "--anchors", help="With --sphere-free: a .lp with the known directions of 2+ images."),
         region: tuple[int, int, int, int] = typer.Option(None, "--region", metavar="X Y W H",
                                                          help="With --sphere-free: the matte region to use."),
+        method: str = typer.Option("auto", "--method",
+                                   help="Highlight localiser: auto, mirror, falloff or plateau (docs/CALIBRATION.md)."),
+        max_uncertainty: float = typer.Option(None, "--max-uncertainty", min=0.0,
+                                              help="Leave out the images whose direction is less sure (degrees)."),
+        verbose: bool = typer.Option(False, "--verbose", "-v", help="Show the sphere candidates and why the spheres won."),
     ) -> None:
         """Find the black spheres, the highlight in every image, and write the light directions.
 
@@ -66,14 +71,19 @@ def register(app: typer.Typer) -> None:
         with terminal_progress("lights") as progress:
             res = run_lights(capture, out, spheres=spheres or None, count=count, skip_unlit=skip_unlit,
                              focal_length=focal_length, sphere_distance=sphere_distance, sphere_height=sphere_height,
-                             camera=camera, progress=progress)
+                             camera=camera, method=method, max_uncertainty=max_uncertainty, progress=progress)
+        if verbose and res.search is not None and res.search.candidates:
+            typer.echo(f"sphere search: {res.search.why}")
+            for e in res.search.candidates:
+                typer.echo(f"  candidate {e.reason()}")
         for w in res.warnings:
             typer.echo(f"warning: {w}", err=True)
         for s in res.spheres:
             typer.echo(f"sphere ({s.cx:.2f}, {s.cy:.2f}) r={s.r:.2f} px, rim rms {s.rim_rms:.2f} px")
         kept = int(res.kept.sum())
-        typer.echo(f"{kept} of {len(res.names)} lights, confidence median {float(_median(res.confidence[res.kept])):.2f}, "
-                   f"min {float(res.confidence[res.kept].min()):.2f}")
+        unc = res.uncertainty[res.kept]
+        typer.echo(f"{kept} of {len(res.names)} lights, uncertainty (90%) median {float(_median(unc)):.2f} deg, "
+                   f"max {float(unc.max()):.2f} deg")
         if res.positions is not None:
             d = (res.positions[res.kept] ** 2).sum(axis=1) ** 0.5
             typer.echo(f"near lights: median distance {float(_median(d)):.0f} px, "
