@@ -204,7 +204,7 @@ def locate_spheres(src: ImageSource, hints, *, count, height, progress=None) -> 
         stack, step = detection_stack(src, progress=progress)
         try:
             search = L.search_spheres(stack, count=count, min_radius=max(4.0, 8.0 / step),
-                                      rim_image=np.percentile(stack, 90, axis=0), known_lights=src.lights,
+                                      known_lights=src.lights,
                                       saturation=clip_level(stack[..., None]))
         except CalibrationError as exc:
             raise CalibrationError(f"{src.root}: {exc}") from None
@@ -221,11 +221,11 @@ def locate_spheres(src: ImageSource, hints, *, count, height, progress=None) -> 
 
 def measure_sphere(src: ImageSource, sphere: L.Sphere, box, crop: np.ndarray, *, refine: bool, cam: Camera,
                    method: str, skip_unlit: bool, warnings: list[str]) -> L.SphereLights:
-    """Refine one sphere's rim in its crop (90th percentile over the lights), then every direction."""
+    """Refine one sphere's rim in its crop (the maximum over the lights), then every direction."""
     y0, _, x0, _ = box
     local = L.Sphere(sphere.cx - x0, sphere.cy - y0, sphere.r, height=sphere.height)
     if refine:
-        local = refine_hint(np.percentile(crop, 90, axis=0), local, warnings)
+        local = refine_hint(crop.max(axis=0), local, warnings)
     try:
         return L.sphere_directions(crop, local, median=np.median(crop, axis=0), names=src.names,
                                    saturation=clip_level(crop), focal_length=cam.focal_length,

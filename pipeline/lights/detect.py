@@ -185,8 +185,9 @@ def search_spheres(
     min_radius, max_radius : float
         Radius range in pixels (``max_radius``: a third of the shorter side by default).
     rim_image : array, optional
-        The image the rims are refined in (default the median); the 90th percentile over the
-        lights shows a textured surround lit from more sides, with a sharper rim.
+        The image the rims are refined in; default the maximum over the lights, which shows the
+        surround lit from every side (the sharpest rim, and a touching dark tessera's edge apart
+        from the sphere's more often than in the median or the 90th percentile).
     known_lights : (light, 3) array, optional
         Known directions (a ``.lp``), for the consistency term.
     saturation : float, optional
@@ -224,12 +225,13 @@ def search_spheres(
                 f"no sphere found for {count - len(passing)} of the {count} spheres asked for (found {len(passing)}); "
                 "give them with --sphere CX CY R")
         if len(passing) > count and passing[count].score >= EQUALLY_LIKELY * passing[count - 1].score:
-            alike = ", ".join(f"({e.disc.cx:.0f}, {e.disc.cy:.0f}) r={e.disc.r:.0f}" for e in passing[: count + 1])
+            alike = ", ".join(f"({e.disc.cx:.0f}, {e.disc.cy:.0f}) r={e.disc.r:.0f}"
+                              for e in sorted(passing[: count + 1], key=lambda e: (e.disc.cx, e.disc.cy)))
             raise CalibrationError(
                 f"several equally likely spheres for --count {count}: {alike} carry highlights alike; "
                 "give the one(s) to use with --sphere CX CY R")
         passing = passing[:count]
-    rim = median if rim_image is None else rim_image
+    rim = st.max(axis=0) if rim_image is None else rim_image
     spheres = [refine_sphere(rim, e.disc.cx, e.disc.cy, e.disc.r) for e in passing]
     losers = [e for e in ranked if e not in passing]
     why = "; ".join(f"sphere {e.reason()}" for e in passing)

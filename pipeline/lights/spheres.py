@@ -66,8 +66,9 @@ class Sphere:
 class Disc:
     """A dark round disc in the median image: a sphere candidate.
 
-    ``roundness`` is the intersection over union of the dark region with the fitted disc (both cut
-    to the frame); ``inside`` the fraction of the disc's area inside the frame; ``contrast`` how much
+    ``roundness`` is the share of the disc that is dark, ``surround`` the share of a ring just
+    outside it that is not (a touching near-black tessera takes part of it), both counted inside
+    the frame; ``inside`` the fraction of the disc's area inside the frame; ``contrast`` how much
     darker the disc is than the ring around it (0..1).
     """
 
@@ -75,6 +76,7 @@ class Disc:
     cy: float
     r: float
     roundness: float
+    surround: float
     inside: float
     contrast: float
 
@@ -108,15 +110,17 @@ def dark_discs(
     min_radius: float = 8.0,
     max_radius: float | None = None,
     min_roundness: float = 0.85,
+    min_surround: float = 0.5,
     min_inside: float = 0.5,
 ) -> list[Disc]:
     """Every dark round disc of the median image, largest first.
 
-    A few thresholds below the median level (a black sphere is darker than most of the surface;
-    a dark region touching the sphere at one threshold is cut at another); each dark component's
-    outline, less the part on the frame's edge, is fitted with a circle, and the component is kept
-    when it matches the circle's disc (cut to the frame) with ``roundness`` and at least
-    ``min_inside`` of the disc is in the frame.
+    At a few thresholds below the median level (a black sphere is darker than most of the surface),
+    each local maximum of the dark mask's distance transform is the centre of the largest disc
+    that fits there, so a disc touching another dark region (a near-black tessera, a grout line)
+    still has its own maximum. The circle is refitted to the mask's outline near it (less the part
+    on the frame's edge), and kept when the mask fills the disc and clears the ring just outside
+    it (``roundness`` and ``surround`` of :class:`Disc`).
 
     Parameters
     ----------
@@ -125,7 +129,9 @@ def dark_discs(
     min_radius, max_radius : float
         Radius range in pixels; ``max_radius`` defaults to a third of the shorter image side.
     min_roundness : float
-        Intersection over union of a component with its disc, inside the frame.
+        Smallest share of the disc that is dark.
+    min_surround : float
+        Smallest share of the ring around the disc that is not dark.
     min_inside : float
         Smallest fraction of a disc's area inside the frame.
 
@@ -148,10 +154,18 @@ def dark_discs(
     found: list[Disc] = []
     for thr in sorted({min(otsu, 0.5 * med), 0.35 * med, 0.2 * med}):
         dark = ndimage.binary_opening(g8 <= thr, structure=np.ones((3, 3)), iterations=1)
-        labels, n = ndimage.label(dark)
-        for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
-            disc = _disc_of(labels[sl] == lab, sl, (h, w), g, min_radius, max_radius)
-            if disc is None or disc.roundness < min_roundness or disc.inside < min_inside:
+        dt = ndimage.distance_transform_edt(np.pad(dark, 1, constant_values=False))[1:-1, 1:-1]
+        # out of the frame counts as dark, so a disc cut by the frame keeps its centre's distance
+        dt = np.maximum(dt, ndimage.distance_transform_edt(np.pad(dark, 1, constant_values=True))[1:-1, 1:-1])
+        peaks = (dt == ndimage.maximum_filter(dt, size=max(3, int(min_radius)))) & (dt >= min_radius - 1)
+        for py, px in sorted(zip(*np.nonzero(peaks)), key=lambda p: -dt[p]):
+            r0 = float(dt[py, px])
+            if r0 > max_radius + 1 or any(np.hypot(px - d.cx, py - d.cy) < 0.5 * max(d.r, r0) for d in found):
+                continue
+            disc = _disc_at(dark, g, float(px), float(py), r0)
+            if disc is None or not (min_radius <= disc.r <= max_radius):
+                continue
+            if disc.roundness < min_roundness or disc.surround < min_surround or disc.inside < min_inside:
                 continue
             if any(np.hypot(disc.cx - d.cx, disc.cy - d.cy) < 0.5 * max(d.r, disc.r) for d in found):
                 continue
@@ -159,48 +173,33 @@ def dark_discs(
     return sorted(found, key=lambda d: -d.r)
 
 
-def _disc_of(comp, sl, shape, g, min_radius, max_radius) -> Disc | None:
-    """The circle of one dark component (outline off the frame's edge), or None if out of range."""
-    h, w = shape
-    comp = ndimage.binary_fill_holes(comp)
-    area = float(comp.sum())
-    if np.sqrt(area / np.pi) < 0.5 * min_radius:
+def _disc_at(dark: np.ndarray, g: np.ndarray, cx: float, cy: float, r: float) -> Disc | None:
+    """The circle of the dark mask's outline near ``(cx, cy, r)``, with its roundness and contrast."""
+    h, w = dark.shape
+    m = int(np.ceil(1.6 * r)) + 3
+    y0, y1, x0, x1 = max(0, int(cy) - m), min(h, int(cy) + m + 1), max(0, int(cx) - m), min(w, int(cx) + m + 1)
+    win = dark[y0:y1, x0:x1]
+    yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float64)
+    edge = win & ~ndimage.binary_erosion(win, border_value=1)
+    for _ in range(2):  # refit to the outline pixels within 2 px of the circle
+        d = np.hypot(xx - cx, yy - cy)
+        near = edge & (np.abs(d - r) <= 2.0) & (xx > 0) & (yy > 0) & (xx < w - 1) & (yy < h - 1)
+        if near.sum() < 12:
+            return None
+        cx, cy, r = fit_circle_algebraic(xx[near], yy[near])
+        r += 0.5  # the outline pixels lie half a pixel inside the region's boundary
+    d = np.hypot(xx - cx, yy - cy)
+    disc, ring = d <= r - 1.0, (d >= r + 1.5) & (d <= r + 1.5 + max(2.0, 0.15 * r))
+    inside = float((d <= r).sum()) / (np.pi * r * r)
+    if not disc.any() or not ring.any():
         return None
-    edge = comp & ~ndimage.binary_erosion(comp)
-    rr, cc = np.nonzero(edge)
-    rr, cc = rr + sl[0].start, cc + sl[1].start
-    off_frame = (rr == 0) | (cc == 0) | (rr == h - 1) | (cc == w - 1)
-    rr, cc = rr[~off_frame], cc[~off_frame]
-    if len(rr) < 12:
-        return None
-    cx, cy, r = fit_circle_algebraic(cc.astype(float), rr.astype(float))
-    r += 0.5  # the outline pixels lie half a pixel inside the region's boundary
-    if not (min_radius <= r <= max_radius):
-        return None
-    y0, y1 = max(0, int(cy - r - 3)), min(h, int(cy + r + 4))
-    x0, x1 = max(0, int(cx - r - 3)), min(w, int(cx + r + 4))
-    if y1 <= y0 or x1 <= x0:
-        return None
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    disc = (yy - cy) ** 2 + (xx - cx) ** 2 <= r * r
-    full = np.zeros((h, w), bool)
-    full[sl] = comp
-    mine = full[y0:y1, x0:x1]
-    outside_win = area - float(mine.sum())
-    iou = float((disc & mine).sum()) / (float((disc | mine).sum()) + outside_win + 1e-12)
-    inside = float(disc.sum()) / (np.pi * r * r)
-    y0b, y1b = max(0, int(cy - 1.5 * r - 1)), min(h, int(cy + 1.5 * r + 2))
-    x0b, x1b = max(0, int(cx - 1.5 * r - 1)), min(w, int(cx + 1.5 * r + 2))
-    yb, xb = np.mgrid[y0b:y1b, x0b:x1b]
-    d2 = (yb - cy) ** 2 + (xb - cx) ** 2
-    ring = (d2 > (1.15 * r) ** 2) & (d2 <= (1.5 * r) ** 2)
-    core = d2 <= (0.8 * r) ** 2
-    win = g[y0b:y1b, x0b:x1b]
-    if not ring.any() or not core.any():
-        return None
-    outer, inner = float(np.median(win[ring])), float(np.median(win[core]))
+    roundness, surround = float(win[disc].mean()), 1.0 - float(win[ring].mean())
+    core, around = g[y0:y1, x0:x1][d <= 0.8 * r], g[y0:y1, x0:x1][ring]
+    outer, inner = float(np.median(around)), float(np.median(core))
     contrast = float(np.clip((outer - inner) / max(outer, 1e-12), 0.0, 1.0))
-    return Disc(cx, cy, r, iou, min(inside, 1.0), contrast)
+    return Disc(float(cx), float(cy), float(r), roundness, surround, min(inside, 1.0), contrast)
+
+
 def refine_sphere(
     median: np.ndarray,
     cx: float,
@@ -283,10 +282,16 @@ def refine_sphere(
                 f"no sphere found at ({cx:.1f}, {cy:.1f}) r={r:.1f}: fewer than 12 rim points with "
                 "contrast; check --sphere CX CY R"
             )
-        c0 = fit_circle_algebraic(x, y)
+        # a robust (soft L1) circle first: rays across a touching dark tessera find its far edge,
+        # and would bias a least-squares fit's residuals; then 3 robust sigmas (at least 0.25 px)
+        c0 = fit_circle_geometric(x, y, fit_circle_algebraic(x, y))
         res = np.hypot(x - c0[0], y - c0[1]) - c0[2]
         mad = 1.4826 * np.median(np.abs(res - np.median(res))) + 1e-6
-        keep = np.abs(res - np.median(res)) <= 3 * mad
+        keep = np.abs(res - np.median(res)) <= max(3 * mad, 0.25)
+        if keep.sum() < 12:
+            raise CalibrationError(
+                f"no sphere found at ({cx:.1f}, {cy:.1f}) r={r:.1f}: fewer than 12 rim points agree on a "
+                "circle; check --sphere CX CY R")
         x, y = x[keep], y[keep]
         cx, cy, r = fit_circle_geometric(x, y, c0)
         res = np.hypot(x - cx, y - cy) - r
