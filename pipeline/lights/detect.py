@@ -176,8 +176,9 @@ def search_spheres(
 
     Parameters
     ----------
-    stack : (light, row, col[, channel]) array
-        The images (linear values; a decimated copy is enough).
+    stack : (light, row, col[, channel]) array, or one (row, col) image
+        The images (linear values; a decimated copy is enough). Given one image only, the discs
+        are ranked by size and roundness alone (there are no highlights to judge by).
     median : array, optional
         Their per-pixel median (computed when None).
     count : int, optional
@@ -205,6 +206,8 @@ def search_spheres(
         equally likely spheres than ``count``.
     """
     st = np.asarray(stack)
+    if st.ndim == 2:  # one image (a live watcher's darkest so far): no highlights to judge by
+        return _by_shape(st, count=count, min_radius=min_radius, max_radius=max_radius, rim_image=rim_image)
     if median is None:
         median = np.median(st, axis=0)
     discs = dark_discs(median, min_radius=min_radius, max_radius=max_radius)
@@ -239,6 +242,19 @@ def search_spheres(
         why += f"; next best {losers[0].reason()}"
     order = sorted(range(len(spheres)), key=lambda k: (spheres[k].cx, spheres[k].cy))
     return SphereSearch([spheres[k] for k in order], ranked, why)
+
+
+def _by_shape(image, *, count, min_radius, max_radius, rim_image) -> SphereSearch:
+    """The largest round dark discs of one image, refined at the rim (no highlight evidence)."""
+    discs = sorted(dark_discs(image, min_radius=min_radius, max_radius=max_radius),
+                   key=lambda d: -d.roundness * d.r)
+    want = 1 if count is None else count
+    if len(discs) < want:
+        raise CalibrationError(f"no sphere found: {len(discs)} dark round discs in the image, {want} asked for; "
+                               "give it with --sphere CX CY R")
+    rim = image if rim_image is None else rim_image
+    spheres = sorted((refine_sphere(rim, d.cx, d.cy, d.r) for d in discs[:want]), key=lambda s: (s.cx, s.cy))
+    return SphereSearch(spheres, [], "one image: the largest round dark disc(s), no highlight evidence")
 
 
 def find_spheres(stack: np.ndarray, **options) -> list[Sphere]:
