@@ -15,22 +15,11 @@ from pipeline import lights as L
 from pipeline.errors import CalibrationError
 from pipeline.simulate import render
 from pipeline.simulate.materials import MATERIAL_IDS
-from pipeline.simulate.scene import scene_from_dict
 
-SIZE, R = 160, 30.0
-SURFACE = {"kind": "discs", "radius": [3, 7], "dark_fraction": 0.25, "dark_radius": [8, 16]}
+from . import calib_scenes
+from .calib_scenes import discs_scene
 
-
-def discs_scene(seed, spheres=None, **extra):
-    """Round tesserae (a quarter near-black, r 8-16 px > R / 4) with saturated highlights and noise."""
-    if spheres is None:
-        rng = np.random.default_rng(seed)
-        cx, cy = rng.uniform(R, SIZE - 1 - R, 2)  # anywhere in the frame
-        spheres = [{"cx": float(cx), "cy": float(cy), "r": R}]
-    data = {"seed": seed, "size": [SIZE, SIZE], "surface": SURFACE, "lights": {"kind": "dome", "dome": "flash-18"},
-            "effects": {"noise": {}, "saturation": {}}, "spheres": spheres}
-    data.update(extra)
-    return scene_from_dict(data)
+R = calib_scenes.DISCS_R
 
 
 @cache

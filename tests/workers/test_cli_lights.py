@@ -273,3 +273,70 @@ def test_large_images_detect_on_a_decimated_median(tmp_path, run_cli, dome_sim, 
     sphere = json.loads(out.with_suffix(".json").read_text())["spheres"][0]
     np.testing.assert_allclose([sphere["cx"], sphere["cy"], sphere["r"]], [90, 128, 70], atol=0.3)
     assert np.median(angular_error(read_lp(out).lights, dome_sim.true_lights)) <= 1.0
+
+
+def _discs_capture(folder, spheres, *, seed=3, **extra):
+    """Round tesserae with near-black ones, 18 lights, clipped highlights; photos without a .lp."""
+    sim = render(calib_scenes.discs_scene(seed, spheres=spheres, **extra))
+    return sim, _photos_only(sim, folder)
+
+
+def test_verbose_shows_the_candidates_and_why(tmp_path, run_cli):
+    sim, cap = _discs_capture(tmp_path / "cap", None)
+    out = tmp_path / "lights.lp"
+    code, stdout, stderr = run_cli("lights", cap, "--out", out, "--verbose")
+    assert code == 0, stderr
+    lines = stdout.splitlines()
+    assert lines[0].startswith("sphere search: sphere (") and "a compact highlight in 18 of 18 images" in lines[0]
+    candidates = [ln for ln in lines if ln.startswith("  candidate (")]
+    assert len(candidates) >= 3 and "evidence 1.00" in candidates[0]
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["sphere_search"]["why"] == lines[0].removeprefix("sphere search: ")
+    assert len(report["sphere_search"]["candidates"]) == len(candidates)
+    err = angular_error(read_lp(out).lights, sim.true_lights)
+    assert np.median(err) <= 0.5 and err.max() <= 1.5
+
+
+def test_jpeg_capture_calibrated_in_linear_values(tmp_path, run_cli):
+    sim, cap = _discs_capture(tmp_path / "cap", None, format="jpeg", bit_depth=8, encoding="srgb")
+    out = tmp_path / "lights.lp"
+    code, stdout, stderr = run_cli("lights", cap, "--out", out)
+    assert code == 0, stderr
+    err = angular_error(read_lp(out).lights, sim.true_lights)
+    report = json.loads(out.with_suffix(".json").read_text())
+    unc = np.array([im["uncertainty_deg"] for im in report["images"]])
+    assert np.median(err) <= 0.5 and err.max() <= 1.5
+    assert np.mean(err <= unc) >= 0.9
+
+
+def test_no_sphere_among_tesserae_one_line(tmp_path, run_cli):
+    _, cap = _discs_capture(tmp_path / "cap", [])
+    code, _, stderr = run_cli("lights", cap, "--out", tmp_path / "l.lp")
+    assert code == 2
+    (line,) = stderr.strip().splitlines()
+    assert line.startswith(f"tessera: error: {cap}: no sphere found: none of the ")
+    assert line.endswith("give it with --sphere CX CY R, or estimate the lights without a sphere with --sphere-free")
+    assert not (tmp_path / "l.lp").exists()
+
+
+def test_several_equally_likely_spheres_one_line(tmp_path, run_cli):
+    _, cap = _discs_capture(tmp_path / "cap", [{"cx": 40.0, "cy": 40.0, "r": 30.0}, {"cx": 118.0, "cy": 118.0, "r": 30.0}])
+    code, _, stderr = run_cli("lights", cap, "--out", tmp_path / "l.lp", "--count", "1")
+    assert code == 2
+    (line,) = stderr.strip().splitlines()
+    assert line == (f"tessera: error: {cap}: several equally likely spheres for --count 1: (40, 40) r=30, "
+                    "(118, 118) r=30 carry highlights alike; give the one(s) to use with --sphere CX CY R")
+
+
+def test_max_uncertainty_leaves_the_unsure_out(tmp_path, run_cli, dome_sim):
+    cap = _photos_only(dome_sim, tmp_path / "cap")
+    out = tmp_path / "all" / "lights.lp"
+    assert run_cli("lights", cap, "--out", out)[0] == 0
+    unc = np.array([im["uncertainty_deg"] for im in json.loads(out.with_suffix(".json").read_text())["images"]])
+    limit = float(np.median(unc))
+    out2 = tmp_path / "some" / "lights.lp"
+    code, _, stderr = run_cli("lights", cap, "--out", out2, "--max-uncertainty", str(limit))
+    assert code == 0, stderr
+    kept = read_lp(out2).names
+    assert kept == [n for n, u in zip(dome_sim.names, unc) if u <= limit] and 0 < len(kept) < len(unc)
+    assert "left out (uncertainty over" in stderr

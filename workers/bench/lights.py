@@ -1,58 +1,114 @@
 """``tessera bench lights``: light calibration accuracy on the simulator, into BENCHMARKS.md.
 
-For several scene seeds (each a new mosaic, new noise and, for free hand, new lights):
+For several scene seeds:
 
-- the 48-LED dome with a sphere of radius 70 px (preset ``dome-sphere`` + sensor noise): angular
-  error of the directions with the sphere given and found automatically;
-- free hand with two spheres, lights at 1250 px (2.5 m at 2 mm/px) +-10% (``freehand-two-spheres``
-  + noise): the triangulated positions' error as a fraction of the distance; held-out relighting
-  PSNR (matte pixels) with the near-light correction and with one direction per image;
-- the sphere-free estimate (uncalibrated photometric stereo): on the dome with two anchor lights,
-  and on free hand with the falloff cue (no input).
+- **mosaic sets** (issue 21): 512^2 mosaics of round tesserae (a fifth near-black, r 12-30 px),
+  the 48-LED dome, saturated highlights with bloom and sensor noise, a sphere of r = 72 px at
+  (400, 110) (the issue's set), r = 40 and r = 100 px anywhere in the frame; written as 16-bit
+  TIFF and as 8-bit sRGB JPEG (quality 95) and calibrated by ``run_lights`` (the command's path)
+  without a hint and with the integer hint ``--sphere CX CY R``; angular error, and the share of
+  images whose error is within the reported uncertainty;
+- **localisers** on the same kind of set (r = 40, sphere given exactly, so only the highlight's
+  position counts): mirror, falloff and plateau on clipped highlights, with bloom, with an
+  elongated finite lamp, with JPEG blocking, and unclipped;
+- free hand with two spheres, lights at 1250 px (2.5 m at 2 mm/px) +-10%: the triangulated
+  positions' error as a fraction of the distance; held-out relighting PSNR;
+- the sphere-free estimate: on the dome with two anchor lights, on free hand with the falloff cue.
 
-Every number is the median over seeds of a per-seed median or maximum.
+Every number is the median over seeds of a per-seed median or maximum (the mosaic sets: pooled
+over seeds, median and maximum of all images).
 """
 
 from __future__ import annotations
 
+import json
 import statistics
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import typer
 
+from pipeline import lights as L
+from pipeline.fit import FitOptions, fit_block
+from pipeline.luminance import global_scale
+from pipeline.quality import psnr
+from pipeline.render import RenderParams, relight
+from pipeline.simulate import load_scene, render, write_simulation
+from pipeline.simulate.scene import deep_merge, scene_from_dict
 from workers.bench.common import machine_line, markdown_table, write_section
+from workers.lights import run_lights
 
 SPHERE_ID = 12
+MOSAIC = {"kind": "discs", "radius": [4, 9], "dark_fraction": 0.2, "dark_radius": [12, 30]}
+FORMATS = {"16-bit TIFF": {}, "JPEG": {"format": "jpeg", "bit_depth": 8, "encoding": "srgb"}}
+VARIANTS = {
+    "clipped": {},
+    "clipped + bloom": {"bloom": {}},
+    "clipped + lamp 2x6 deg": {"lamp": {"radius_deg": 1.0, "elongation": 3.0, "samples": 9}},
+    "clipped + JPEG q85": {"jpeg": {"quality": 85}},
+    "unclipped": None,
+}
 
 
-def _dome(seed: int) -> dict:
-    from pipeline import lights as L
-    from pipeline.simulate import load_scene, render
+def _sphere_at(seed: int, r: float) -> tuple[float, float]:
+    if r == 72.0:
+        return 400.0, 110.0
+    rng = np.random.default_rng([seed, int(r)])
+    return tuple(float(v) for v in rng.uniform(r, 511 - r, 2))
 
-    sim = render(load_scene("dome-sphere", {"seed": seed, "effects": {"noise": {}}}))
-    med = np.median(sim.images, axis=0)
-    true = sim.true_lights
+
+def mosaic_scene(seed: int, r: float, *, fmt: dict, effects: dict | None = None, size: int = 512, lights=None):
+    """A mosaic of round tesserae with one black sphere, saturated highlights with bloom, noise."""
+    cx, cy = _sphere_at(seed, r) if size == 512 else (size / 2, size / 2)
+    fx = {"noise": {}, "saturation": {"overexpose": 3.0}, "bloom": {}} if effects is None else effects
+    return scene_from_dict({"seed": seed, "size": [size, size], "surface": MOSAIC,
+                            "lights": lights or {"kind": "dome", "dome": "broncolor-48"}, "effects": fx,
+                            "spheres": [{"cx": cx, "cy": cy, "r": r}], **fmt})
+
+
+def _mosaic_set(seed: int, r: float, fmt: dict, work: Path) -> dict:
+    """Render, write, calibrate without and with an integer hint: errors and coverage."""
+    sim = render(mosaic_scene(seed, r, fmt=fmt))
+    cap = work / f"cap-{seed}-{int(r)}"
+    write_simulation(sim, cap, overwrite=True)
+    meta = json.loads((cap / "capture.json").read_text())
+    meta.pop("spheres", None)
+    (cap / "capture.json").write_text(json.dumps(meta))
+    cx, cy = _sphere_at(seed, r)
     out = {}
-    given = L.sphere_directions(sim.images, L.Sphere(90.0, 128.0, 70.0), median=med)
-    e = L.angular_error(given.directions, true)
-    out["given"] = (float(np.median(e)), float(e.max()))
-    (found,) = L.find_spheres(sim.images, median=med, rim_image=np.percentile(sim.images, 90, axis=0))
-    out["centre_err"] = float(np.hypot(found.cx - 90.0, found.cy - 128.0))
-    out["radius_err"] = float(abs(found.r - 70.0))
-    e = L.angular_error(L.sphere_directions(sim.images, found, median=med).directions, true)
-    out["found"] = (float(np.median(e)), float(e.max()))
-    mask = sim.truth["materials"] != SPHERE_ID
-    est = L.estimate_directions(sim.images, mask=mask, anchors={0: true[0], 20: true[20]})
-    e = L.angular_error(est.directions, true)
-    out["free"] = (float(np.median(e)), float(e.max()))
+    for label, hint in (("found", None), ("hint", [(round(cx), round(cy), round(r))])):
+        res = run_lights(cap, work / f"out-{seed}-{int(r)}-{label}" / "lights.lp", spheres=hint)
+        err = L.angular_error(res.directions, sim.true_lights)
+        out[label] = (err, res.uncertainty)
     return out
 
 
-def _freehand(seed: int) -> dict:
-    from pipeline import lights as L
-    from pipeline.quality import psnr
-    from pipeline.simulate import load_scene, render
+def _localisers(seed: int) -> dict:
+    """Per variant and method: the angular errors with the sphere given exactly (r = 40)."""
+    out = {}
+    for name, extra in VARIANTS.items():
+        fx = {"noise": {}} if extra is None else deep_merge({"noise": {}, "saturation": {"overexpose": 3.0}}, extra)
+        fmt = {"bit_depth": 8} if "jpeg" in fx else {}
+        sim = render(mosaic_scene(seed, 40.0, fmt=fmt, effects=fx, size=128,
+                                  lights={"kind": "dome", "dome": "flash-18"}))
+        med = np.median(sim.images, axis=0)
+        for method in ("mirror", "falloff", "plateau"):
+            res = L.sphere_directions(sim.images, L.Sphere(64.0, 64.0, 40.0), median=med, method=method)
+            out[(name, method)] = L.angular_error(res.directions, sim.true_lights)
+    return out
 
+
+def _dome(seed: int) -> dict:
+    sim = render(load_scene("dome-sphere", {"seed": seed, "effects": {"noise": {}}}))
+    true = sim.true_lights
+    est = L.estimate_directions(sim.images, mask=sim.truth["materials"] != SPHERE_ID,
+                                anchors={0: true[0], 20: true[20]})
+    e = L.angular_error(est.directions, true)
+    return {"free": (float(np.median(e)), float(e.max()))}
+
+
+def _freehand(seed: int) -> dict:
     sim = render(load_scene("freehand-two-spheres", {"seed": seed, "effects": {"noise": {}}}))
     images = sim.images
     n, h, w, _ = images.shape
@@ -104,11 +160,6 @@ def near_light_heldout(images: np.ndarray, positions: np.ndarray, held: np.ndarr
     observed, single, near : (held, channel, row, col) ndarrays
         The held-out photos and the two renderings, in the photos' units.
     """
-    from pipeline import lights as L
-    from pipeline.fit import FitOptions, fit_block
-    from pipeline.luminance import global_scale
-    from pipeline.render import RenderParams, relight
-
     _, h, w, _ = images.shape
     train = ~held
     sub = (slice(None), slice(None, None, step), slice(None, None, step))
@@ -136,46 +187,86 @@ def register(bench_app: typer.Typer) -> None:
         seeds: int = typer.Option(3, "--seeds", min=1, help="Scene seeds to run (medians over them)."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the ## lights section of BENCHMARKS.md."),
     ) -> None:
-        """Light calibration accuracy on the simulator (spheres, near lights, sphere-free)."""
-        dome = [_dome(100 + s) for s in range(seeds)]
-        free = [_freehand(200 + s) for s in range(seeds)]
-
-        def med(rows, key, i=None):
-            vals = [r[key] if i is None else r[key][i] for r in rows]
-            return statistics.median(vals)
-
-        rows = [
-            ["dome 48 LEDs, sphere r=70 px given", "direction error (deg)", med(dome, "given", 0), med(dome, "given", 1),
-             "median <= 0.5, max <= 2"],
-            ["dome 48 LEDs, sphere found", "direction error (deg)", med(dome, "found", 0), med(dome, "found", 1),
-             "median <= 1"],
-            ["free hand 2 spheres r=40 px given, lights at 1250 px", "position error (% of distance)",
-             100 * med(free, "given", 0), 100 * med(free, "given", 1), "<= 2"],
-            ["free hand 2 spheres found", "position error (% of distance)",
-             100 * med(free, "found", 0), 100 * med(free, "found", 1), "<= 2"],
-            ["sphere-free, dome, 2 anchor lights", "direction error (deg)", med(dome, "free", 0), med(dome, "free", 1),
-             "starting estimate"],
-            ["sphere-free, free hand, falloff cue", "direction error (deg)", med(free, "free", 0), med(free, "free", 1),
-             "starting estimate"],
-        ]
-        table = markdown_table(["case", "measure", "median", "max", "target"], rows)
-        extra = (
-            f"Sphere found on the dome: centre off by {med(dome, 'centre_err'):.3f} px, radius by "
-            f"{med(dome, 'radius_err'):.3f} px (median over seeds).\n\n"
-            f"Held-out relighting (free hand, 8 of 40 lights held out, matte pixels, PTM): "
-            f"{med(free, 'psnr_near'):.2f} dB with the near-light correction (per-pixel directions + "
-            f"inverse-square falloff) against {med(free, 'psnr_single'):.2f} dB with one direction per image.\n\n"
-            "The sphere-free estimate assumes equal light intensities, a Lambertian region and a mean normal "
-            "facing the camera; far lights (a dome) need two anchor directions for the azimuth, near lights "
-            "give it through their falloff. On free hand a near light's direction changes by up to ~9 deg "
-            "across the tile, which no rank-3 model holds (the factorisation uses the central quarter of the "
-            "image, where it changes least), and the lights' distances vary by +-10% (intensities by +-20%) "
-            "against the equal-intensity assumption: with equal distances the error is about the same, so "
-            "the first is the larger part."
-        )
-        body = (f"Command: `tessera bench lights --seeds {seeds}` ({machine_line()}); medians over {seeds} "
-                f"scene seeds of per-seed medians and maxima; images with sensor noise.\n\n{table}\n\n{extra}")
+        """Light calibration accuracy on the simulator (spheres, localisers, near lights, sphere-free)."""
+        body = bench_body(seeds)
         typer.echo(body)
         if write:
-            path = write_section("lights (issue 4)", body)
+            path = write_section("lights", body)  # the heading line "## lights (...)" is kept
             typer.echo(f"wrote {path}")
+
+
+def _mosaic_table(seeds: int) -> str:
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="tessera-bench-lights-") as tmp:
+        for fmt_name, fmt in FORMATS.items():
+            for r in (40.0, 72.0, 100.0):
+                pooled = {"found": ([], []), "hint": ([], [])}
+                for seed in range(seeds):
+                    for label, (err, unc) in _mosaic_set(300 + seed, r, fmt, Path(tmp)).items():
+                        pooled[label][0].append(err)
+                        pooled[label][1].append(unc)
+                for label in ("found", "hint"):
+                    err, unc = np.concatenate(pooled[label][0]), np.concatenate(pooled[label][1])
+                    where = "(400, 110)" if r == 72.0 else "anywhere"
+                    rows.append([fmt_name, f"r={r:.0f} at {where}", "no hint" if label == "found" else "hint CX CY R",
+                                 float(np.median(err)), float(err.max()), f"{100 * np.mean(err <= unc):.0f}%",
+                                 float(np.median(unc))])
+    return markdown_table(["format", "sphere", "sphere given", "median error (deg)", "max error (deg)",
+                           "error within uncertainty", "median uncertainty (deg)"], rows)
+
+
+def _localiser_table(seeds: int) -> str:
+    per_seed = [_localisers(400 + s) for s in range(seeds)]
+    rows = []
+    for name in VARIANTS:
+        row = [name]
+        for method in ("mirror", "falloff", "plateau"):
+            err = np.concatenate([p[(name, method)] for p in per_seed])
+            row.append(f"{np.median(err):.3f} / {err.max():.3f}")
+        rows.append(row)
+    return markdown_table(["highlights", "mirror (median / max deg)", "falloff", "plateau"], rows)
+
+
+def bench_body(seeds: int) -> str:
+    """The section's markdown."""
+    mosaic = _mosaic_table(seeds)
+    localisers = _localiser_table(seeds)
+    dome = [_dome(100 + s) for s in range(seeds)]
+    free = [_freehand(200 + s) for s in range(seeds)]
+
+    def med(rows, key, i=None):
+        return statistics.median([r[key] if i is None else r[key][i] for r in rows])
+
+    rows = [
+        ["free hand 2 spheres r=40 px given, lights at 1250 px", "position error (% of distance)",
+         100 * med(free, "given", 0), 100 * med(free, "given", 1), "<= 2"],
+        ["free hand 2 spheres found", "position error (% of distance)",
+         100 * med(free, "found", 0), 100 * med(free, "found", 1), "<= 2"],
+        ["sphere-free, dome, 2 anchor lights", "direction error (deg)", med(dome, "free", 0), med(dome, "free", 1),
+         "starting estimate"],
+        ["sphere-free, free hand, falloff cue", "direction error (deg)", med(free, "free", 0), med(free, "free", 1),
+         "starting estimate"],
+    ]
+    body = (
+        f"Command: `tessera bench lights --seeds {seeds}` ({machine_line()}).\n\n"
+        f"**Mosaic sets** (48-LED dome, 512^2 round tesserae with near-black ones r 12-30 px, highlights "
+        f"clipped (exposure x3) with bloom, sensor noise; {seeds} seeds per row, errors pooled over their "
+        "images; through `run_lights`, as `tessera lights`; target median <= 0.5, max <= 1.5 deg; the "
+        "uncertainty is the 90% radius):\n\n"
+        f"{mosaic}\n\n"
+        f"**Highlight localisers** (r = 40 px given exactly, 18 lights, noise; {seeds} seeds pooled):\n\n"
+        f"{localisers}\n\n"
+        "mirror (the normal-space centroid) is the default for clipped highlights: the plateau's image centroid "
+        "is pulled towards the sphere's centre by the foreshortening, and the falloff fit bends under a finite "
+        "lamp's flat-topped lobe, bloom and JPEG ringing; falloff is the default for unclipped highlights, where "
+        "the lobe is the Blinn-Phong shape it fits.\n\n"
+        f"{markdown_table(['case', 'measure', 'median', 'max', 'target'], rows)}\n\n"
+        f"Held-out relighting (free hand, 8 of 40 lights held out, matte pixels, PTM): "
+        f"{med(free, 'psnr_near'):.2f} dB with the near-light correction (per-pixel directions + "
+        f"inverse-square falloff) against {med(free, 'psnr_single'):.2f} dB with one direction per image.\n\n"
+        "The sphere-free estimate assumes equal light intensities, a Lambertian region and a mean normal facing "
+        "the camera; far lights (a dome) need two anchor directions for the azimuth, near lights give it through "
+        "their falloff (a near light's direction changes by up to ~9 deg across the tile, which no rank-3 model "
+        "holds)."
+    )
+    return body
