@@ -50,6 +50,10 @@ NEAR_RATIO = 40.0
 """Two spheres give near lights when the median light distance is below this many times the
 spheres' baseline; farther lights are treated as distant (one direction per image)."""
 
+JPEG_CLIP = 0.95
+"""In JPEG captures a pixel at this fraction of the clip level (linear) or above counts as clipped
+(250 of 255 in sRGB is 0.956 linear)."""
+
 HINT_TOLERANCE = 0.05
 """A given sphere is refined at its rim when the refined circle stays within this fraction of its
 radius (and 2 px) of the hint; else it is used as given, with a warning."""
@@ -226,9 +230,12 @@ def measure_sphere(src: ImageSource, sphere: L.Sphere, box, crop: np.ndarray, *,
     local = L.Sphere(sphere.cx - x0, sphere.cy - y0, sphere.r, height=sphere.height)
     if refine:
         local = refine_hint(crop.max(axis=0), local, warnings)
+    saturation = clip_level(crop)
+    if saturation is not None and src.files[0].suffix.lower() in (".jpg", ".jpeg"):
+        saturation *= JPEG_CLIP  # JPEG ringing leaves a clipped plateau's pixels a few levels under the top
     try:
         return L.sphere_directions(crop, local, median=np.median(crop, axis=0), names=src.names,
-                                   saturation=clip_level(crop), focal_length=cam.focal_length,
+                                   saturation=saturation, focal_length=cam.focal_length,
                                    image_shape=src.shape, offset=(x0, y0), method=method, skip_unlit=skip_unlit)
     except CalibrationError as exc:
         raise CalibrationError(f"{src.root}: {exc}") from None

@@ -30,9 +30,12 @@ COVERAGE_FACTOR = 2.146
 """Radius of the ``COVERAGE`` quantile of a 2-D isotropic Gaussian error, in standard deviations
 (``sqrt(-2 ln(1 - 0.90))``)."""
 
-POSITION_FLOOR_PX = 0.08
+POSITION_FLOOR_PX = 0.05
 """A highlight position's error that no noise estimate shows (the pixel grid's sampling of the lobe,
-its asymmetry under foreshortening): measured on the simulator's dome sets, see BENCHMARKS.md."""
+its asymmetry under foreshortening, a lamp's extent, JPEG blocking). Of 0.03, 0.05 and 0.08 px, the
+smallest for which every simulated set of the localiser bench (clipped, bloom, elongated lamp,
+JPEG, unclipped; r = 40 px, sphere found) had its true error within the uncertainty for >= 90% of
+its images (0.03: 89% in two sets; 0.05: 94% at least, 98% pooled)."""
 
 GIVEN_SPHERE_PX = 0.3
 """Standard deviation assumed for a sphere centre and radius used exactly as given (not refined)."""
