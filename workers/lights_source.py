@@ -15,9 +15,7 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from pipeline.errors import CaptureError, Problem
-from pipeline.io.capture import CAPTURE_JSON, CaptureMeta, open_capture
-from pipeline.io.images import IMAGE_SUFFIXES, ImageReadError, read_image
+from pipeline.io.capture import CaptureMeta, CaptureSet, open_capture
 from pipeline.lens import CameraModel, undistort, undistort_maps
 from pipeline.lights import Sphere
 from pipeline.luminance import srgb_to_linear
@@ -28,26 +26,44 @@ DETECT_PIXELS = 1_000_000
 
 @dataclass
 class ImageSource:
-    """The images of a capture folder, with or without a ``.lp`` (``lights`` None without)."""
+    """The images of a capture folder, with or without a ``.lp``: the capture reader
+    (:class:`pipeline.io.capture.CaptureSet`), undistorted when a camera model is given.
+    ``lights`` are the ``.lp``'s directions (None without one)."""
 
-    root: Path
-    names: list[str]
-    files: list[Path]
-    meta: CaptureMeta
-    shape: tuple[int, int]
-    dtype: np.dtype
+    capture: CaptureSet
     camera: CameraModel | None = None
-    lights: np.ndarray | None = None
     maps: tuple | None = None  # undistortion maps, made at the first read
 
+    @property
+    def root(self) -> Path:
+        return self.capture.root
+
+    @property
+    def names(self) -> list[str]:
+        return self.capture.names
+
+    @property
+    def files(self) -> list[Path]:
+        return self.capture.files
+
+    @property
+    def meta(self) -> CaptureMeta:
+        return self.capture.meta
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.capture.shape
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self.capture.dtype
+
+    @property
+    def lights(self) -> np.ndarray | None:
+        return None if self.capture.lights is None else np.asarray(self.capture.lights, float)
+
     def read(self, i: int) -> np.ndarray:
-        try:
-            img = read_image(self.files[i])
-        except ImageReadError as exc:
-            raise CaptureError(Problem(self.files[i], f"{exc}; replace or re-export it")) from exc
-        if img.shape[:2] != self.shape:
-            raise CaptureError(Problem(self.files[i], f"size {img.shape[1]}x{img.shape[0]} differs from the first "
-                                                      f"image's {self.shape[1]}x{self.shape[0]}; every image must match"))
+        img = self.capture.read(i)
         if self.camera is not None:
             if self.maps is None:
                 self.maps = undistort_maps(self.camera, self.shape)
@@ -56,7 +72,7 @@ class ImageSource:
 
     @property
     def encoding(self) -> str:
-        return self.meta.encoding or ("srgb" if self.dtype == np.uint8 else "linear")
+        return self.capture.encoding
 
     def linear(self, img: np.ndarray) -> np.ndarray:
         """An image (or crop) in linear values of full scale 1, float32."""
@@ -65,35 +81,12 @@ class ImageSource:
         return srgb_to_linear(x).astype(np.float32) if self.encoding == "srgb" else x
 
     def __len__(self) -> int:
-        return len(self.files)
+        return len(self.capture)
 
 
 def open_images(path: str | Path, *, camera: CameraModel | None = None) -> ImageSource:
     """The images of a folder: those of its ``.lp`` when it has one, else every image file (sorted)."""
-    root = Path(path)
-    if not root.is_dir():
-        raise CaptureError(Problem(root, "no such capture folder; check the path"))
-    lps = sorted(root.glob("*.lp"))
-    lights = None
-    if len(lps) == 1:
-        cs = open_capture(root, decode=False)
-        names, files, meta, lights = cs.names, cs.files, cs.meta, np.asarray(cs.lights, float)
-    else:
-        if len(lps) > 1:
-            raise CaptureError(Problem(root, f"{len(lps)} .lp files ({', '.join(p.name for p in lps)}); keep one"))
-        files = sorted(p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
-        if not files:
-            raise CaptureError(Problem(root, "no images in the folder (.tif, .png, .jpg or raw)"))
-        names = [p.name for p in files]
-        meta = CaptureMeta()
-        cj = root / CAPTURE_JSON
-        if cj.exists():
-            try:
-                meta = CaptureMeta.model_validate_json(cj.read_text(encoding="utf-8"))
-            except Exception as exc:
-                raise CaptureError(Problem(cj, f"invalid capture.json ({str(exc).splitlines()[0]}); fix or remove it"))
-    first = read_image(files[0])
-    return ImageSource(root, list(names), list(files), meta, first.shape[:2], first.dtype, camera, lights)
+    return ImageSource(open_capture(path, decode=False, require_lights=False), camera)
 
 
 def exif_focal_length(path: Path, shape: tuple[int, int]) -> float | None:
