@@ -197,3 +197,54 @@ def test_ptp_capture_downloads_and_deletes(tmp_path):
     full.light(2, 1.0)
     brighter = full.photograph()
     np.testing.assert_allclose(image.mean(), 0.5 * brighter.mean(), rtol=0.01)
+
+
+def test_resume_takes_a_mended_led_again_and_refuses_a_changed_camera(tmp_path):
+    be = backend(stuck={4})
+    dome = dome_file(tmp_path, be)
+    assert session(dome, be, tmp_path / "set", retakes=0).flagged == [5]
+    be.devices[0].stuck.clear()  # the loose LED is mended
+    report = session(dome, be, tmp_path / "set")
+    assert report.kept == N and report.flagged == [] and report.resumed_from == N - 1
+    cs = open_capture(tmp_path / "set")
+    assert cs.names[4] == "led005.tif" and len(cs) == N
+    np.testing.assert_allclose(cs.lights, dome.directions, atol=1e-12)
+
+    be2 = backend(unplug_after=3)
+    with pytest.raises(DeviceError):
+        session(dome, be2, tmp_path / "set2")
+    be2.replug()
+    photograph = be2.bench.photograph
+    be2.bench.photograph = lambda: photograph()[:, :40]  # someone changed the camera's image size
+    with pytest.raises(DeviceError, match=r"camera: the photograph of LED 4 is 40x40, the set's are 56x40: put the "
+                                          r"camera back to the session's settings and run the same command again"):
+        session(dome, be2, tmp_path / "set2")
+    assert len(open_capture(tmp_path / "set2")) == 3
+
+
+def test_timeout_through_the_command_line(tmp_path, run_cli, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run_cli("acquire", "dome", "--simulate", "mosaic", "--set", "size=[40,56]", "--dome", "d.toml",
+                             "--out", "set", "--simulate-fault", "timeout")
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tessera: error: dome 'broncolor-48'")
+    assert "no answer within 1000 ms (timeout)" in lines[0] and "run the same command again to resume" in lines[0]
+    assert not (tmp_path / "set").exists()
+
+
+def test_camera_without_object_added_times_out(tmp_path):
+    be = backend()
+    cam = be.devices[1]
+    original = cam.bulk_out
+
+    def no_event(data):
+        original(data)
+        cam.events.clear()  # the camera never reports the new object (autofocus failed)
+
+    cam.bulk_out = no_event
+    with PtpCamera(backend=be, capture_timeout_s=0.3) as camera:
+        with pytest.raises(DeviceError, match=r"camera: no ObjectAdded event within 0.3 s of InitiateCapture "
+                                              r"\(timeout\)") as err:
+            camera.capture()
+    assert err.value.kind == "timeout"
