@@ -13,6 +13,12 @@ harmonisation of its values (gain, rotation of directional layers: :mod:`stitchi
 step is left at a seam. Integer layers (classes, flags) take the value of the tile with the largest
 weight, sampled at the nearest pixel.
 
+A tile's excluded discs (its calibration spheres with a margin, :attr:`TileSource.exclude`) are
+no-data: its weight is 0 inside them, rising to the full weight over a ramp outside, so the
+neighbours fill the disc without an edge. Where no other tile covers a disc the blend has no data
+(weight 0: ``fill`` in real-valued layers); integer layers there take the tile's own value OR-ed with
+its ``exclude_value`` (the flag bit that says why the pixel has no data).
+
 :func:`blend_block` is the kernel (numpy; it reads only the window of each tile that the block
 needs, from any array supporting slicing such as a zarr array). :func:`blend_layer` is the thin dask
 wrapper: one task per output chunk, so the whole mosaic is never in memory.
@@ -47,13 +53,13 @@ class TileSource:
     value_map : callable, optional
         ``value_map(window) -> window``: harmonisation applied to each window read (same shape).
     exclude : sequence of (cx, cy, r), optional
-        Discs of the tile (pixels: col, row, radius) that other tiles should cover, such as the
-        calibration spheres: weight ``1e-6`` of the normal there (rising to the normal weight over
-        ``max(4, r / 2)`` pixels outside the disc), so they show only where no other tile sees the
-        surface, without an edge.
+        Discs of the tile (pixels: col, row, radius) that are no-data for the blend, such as the
+        calibration spheres: weight 0 inside (rising to the normal weight over ``max(4, r / 2)``
+        pixels outside the disc), so the other tiles fill them without an edge and the tile's own
+        pixels there never show.
     exclude_value : int
         In ``nearest`` mode (integer layers such as flags), OR-ed into the value taken from this
-        tile inside an ``exclude`` disc: where no other tile covers a sphere, the mosaic says so.
+        tile inside an ``exclude`` disc that no other tile covers: the mosaic says why it has no data.
     """
 
     array: object
@@ -113,7 +119,7 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
     -------
     values : (C, rows, cols) or (rows, cols) array of ``dtype``
     weight : (rows, cols) float32
-        Sum of the weights (0 where nothing covers the pixel).
+        Sum of the weights (0 where nothing covers the pixel, or only a tile's excluded disc).
     """
     if mode not in ("feather", "nearest"):
         raise ParameterError(f"mode must be 'feather' or 'nearest', got {mode!r}")
@@ -127,6 +133,9 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
     acc = np.zeros((nch, h, w), np.float32 if mode == "feather" else dtype)
     wsum = np.zeros((h, w), np.float64)
     best = np.zeros((h, w), np.float64)
+    # nearest mode: what a pixel covered only by excluded discs gets (the tile's value | exclude_value)
+    fallback = np.zeros((nch, h, w), dtype) if mode == "nearest" else None
+    has_fallback = np.zeros((h, w), bool)
     for src in sources:
         bx0, bx1, by0, by1 = src.bbox()
         # the part of the block the tile can reach: all the work below is on it only
@@ -145,13 +154,8 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
         if not inside.any():
             continue
         weight = np.where(inside, np.minimum(dist, feather), 0.0)
-        in_disc = np.zeros(weight.shape, bool)
-        for cx, cy, r in src.exclude:
-            # 1e-6 inside the disc, rising linearly to 1 over max(4, r / 2) px outside it: no edge
-            ramp = max(4.0, 0.5 * r)
-            d = np.sqrt((xt - cx) ** 2 + (yt - cy) ** 2)
-            weight = weight * np.clip((d - r) / ramp, 1e-6, 1.0)
-            in_disc |= d <= r
+        weight, in_disc = _exclude_discs(weight, xt, yt, src.exclude)
+        in_disc &= inside
         xs0 = max(0, int(np.floor(xt[inside].min())) - 2)
         xs1 = min(tw, int(np.ceil(xt[inside].max())) + 3)
         ys0 = max(0, int(np.floor(yt[inside].min())) - 2)
@@ -171,15 +175,16 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
             wsum[sub] += weight
         else:
             better = weight > best[sub]
-            if better.any():
+            spare = in_disc & ~has_fallback[sub]
+            if better.any() or spare.any():
                 ix = np.clip(np.rint(mx).astype(np.intp), 0, xs1 - xs0 - 1)
                 iy = np.clip(np.rint(my).astype(np.intp), 0, ys1 - ys0 - 1)
                 for ch in range(nch):
-                    taken = window[ch][iy[better], ix[better]]
-                    if src.exclude_value:
-                        taken = np.where(in_disc[better], taken | np.asarray(src.exclude_value, taken.dtype), taken)
-                    acc[ch][sub][better] = taken
+                    acc[ch][sub][better] = window[ch][iy[better], ix[better]]
+                    taken = window[ch][iy[spare], ix[spare]]
+                    fallback[ch][sub][spare] = taken | np.asarray(src.exclude_value, taken.dtype)
                 best[sub] = np.where(better, weight, best[sub])
+                has_fallback[sub] |= spare
             wsum[sub] += weight
     if mode == "feather":
         covered = wsum > 0
@@ -187,9 +192,26 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
         np.divide(acc, wsum.astype(np.float32), out=out, where=covered[None])
         out = np.where(np.isfinite(out), out, fill)
     else:
-        out = np.where((wsum > 0)[None], acc, fill)
+        out = np.where((wsum > 0)[None], acc, np.where(has_fallback[None], fallback, fill))
     out = out.astype(dtype).reshape(lead + (h, w))
     return out, wsum.astype(np.float32)
+
+
+def _exclude_discs(weight: np.ndarray, xt: np.ndarray, yt: np.ndarray,
+                   discs: Sequence[tuple[float, float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """Weights with the excluded discs made no-data, and where the discs are.
+
+    Inside a disc of radius ``r`` the weight is 0; outside it rises linearly to the tile's own weight
+    over ``max(4, r / 2)`` pixels, so a neighbour filling the disc meets the tile without an edge.
+    ``xt, yt`` are the tile coordinates (col, row) of the output pixels.
+    """
+    in_disc = np.zeros(weight.shape, bool)
+    for cx, cy, r in discs:
+        ramp = max(4.0, 0.5 * r)
+        d = np.sqrt((xt - cx) ** 2 + (yt - cy) ** 2)
+        weight = weight * np.clip((d - r) / ramp, 0.0, 1.0)
+        in_disc |= d <= r
+    return weight, in_disc
 
 
 def blend_layer(sources: Sequence[TileSource], shape: tuple[int, int], *, chunk: int = 512,

@@ -43,6 +43,7 @@ __all__ = [
     "atomic_file",
     "encode_image",
     "decode_image",
+    "sphere_discs",
 ]
 
 logger = logging.getLogger(__name__)
@@ -283,10 +284,35 @@ def decode_image(path: str | Path) -> np.ndarray:
 
     try:
         with Image.open(path) as im:
-            if im.mode not in ("L", "RGB"):
+            if im.mode == "LA":  # a grey layer with no-data pixels (alpha 0)
+                im = im.convert("L")
+            elif im.mode not in ("L", "RGB"):
                 im = im.convert("RGB")
             return np.asarray(im)
     except FileNotFoundError:
         raise FormatError(f"{path}: missing; the export folder is incomplete, export again") from None
     except OSError as exc:
         raise FormatError(f"{path}: not a readable image ({exc}); export again") from exc
+
+
+def sphere_discs(result, *, margin: float = 1.2, pad: float = 3.0) -> list[tuple[float, float, float]]:
+    """Discs ``(cx, cy, r)`` (pixels: col, row, radius) of a capture's calibration spheres, from the
+    ``capture.json`` of the result's source capture, enlarged by ``margin`` and ``pad`` pixels for the
+    shadow and the rim; [] if there is none (or the source is not one capture folder)."""
+    import json
+
+    source = result.attrs.get("source")
+    if not isinstance(source, str):
+        return []
+    path = Path(source) / "capture.json"
+    try:
+        spheres = json.loads(path.read_text(encoding="utf-8")).get("spheres") or []
+    except (OSError, ValueError):
+        return []
+    discs = []
+    for sph in spheres:
+        try:
+            discs.append((float(sph["cx"]), float(sph["cy"]), float(sph["r"]) * margin + pad))
+        except (KeyError, TypeError, ValueError):
+            continue
+    return discs

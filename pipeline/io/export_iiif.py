@@ -39,7 +39,14 @@ import cv2
 import numpy as np
 
 from pipeline.errors import FormatError, ParameterError
-from pipeline.io.export_common import atomic_dir, encode_image, full_range, ptm_term_index, term_exponents
+from pipeline.io.export_common import (
+    atomic_dir,
+    encode_image,
+    full_range,
+    ptm_term_index,
+    sphere_discs,
+    term_exponents,
+)
 from pipeline.quantize import quantize8
 
 __all__ = [
@@ -63,6 +70,17 @@ IMAGE_CONTEXT = "http://iiif.io/api/image/3/context.json"
 PRESENTATION_CONTEXT = "http://iiif.io/api/presentation/3/context.json"
 ERTI_FORMAT = "tessera-erti/1"
 ERTI_PROFILE = "urn:tessera:erti:1"  # described in docs/EXPORT.md
+
+DEFAULT_BASE_URL = "http://127.0.0.1:8137/"
+"""Where an export is served when no ``base_url`` is given (IIIF ids must be absolute URLs):
+``make demo`` serves its export there (``tessera serve-export``)."""
+
+MAX_FULL = 4096
+"""Largest side of the ``full/max`` image; a bigger layer's ``max`` is its first level that fits
+(``maxWidth`` / ``maxHeight`` in ``info.json``)."""
+
+NODATA_FLAGS = ("outside_mosaic", "calibration_sphere")
+"""Flag bits of pixels without data: exported transparent (PNG alpha 0; filled in on JPEG)."""
 
 LAYERS = ("colour", "normals", "g2", "g3", "mean", "classes", "coefficients")
 """Layers exported by default (``coefficients`` becomes ``coeff_0``, ``coeff_1``...)."""
@@ -93,6 +111,7 @@ class LayerEncoder:
     lo: np.ndarray | None = None
     hi: np.ndarray | None = None
     planes: tuple[int, ...] = ()
+    formats: tuple[str, ...] = ("jpg", "png")  # written for every image; jpg always (IIIF level 0)
 
     @property
     def nearest(self) -> bool:
@@ -119,6 +138,75 @@ class LayerEncoder:
         return np.moveaxis(q, 0, -1) if self.kind == "colour" else q[0]
 
 
+@dataclass
+class NoData:
+    """The pixels of a result that have no data, at any pyramid level.
+
+    From the result's ``flags`` (any of ``bits``: outside the mosaic, a calibration sphere no tile
+    covers) and from ``discs`` (``(cx, cy, r)`` in level-0 pixels: a single capture's spheres when
+    the export masks them).
+    """
+
+    result: Any
+    bits: int = 0
+    discs: tuple[tuple[float, float, float], ...] = ()
+
+    def _discs(self, rows: np.ndarray, width: int, s: int) -> np.ndarray:
+        cols = (np.arange(width) + 0.5) * s - 0.5
+        yy = ((rows + 0.5) * s - 0.5)[:, None]
+        out = np.zeros((rows.size, width), bool)
+        for cx, cy, r in self.discs:
+            out |= (cols[None, :] - cx) ** 2 + (yy - cy) ** 2 <= r * r
+        return out
+
+    def rows(self, r0: int, r1: int) -> np.ndarray:
+        """(r1 - r0, width) bool: no data at level 0, rows r0..r1."""
+        width = int(self.result.attrs["width"])
+        out = self._discs(np.arange(r0, r1), width, 1)
+        if self.bits:
+            out |= (np.asarray(self.result.array("flags", 0)[r0:r1, :]) & self.bits) != 0
+        return out
+
+    def has_level(self, level: int) -> bool:
+        return not self.bits or self.result.levels("flags") > level
+
+    def level(self, level: int) -> np.ndarray:
+        """No data at a stored pyramid level (flags OR-reduced: a pixel with any no-data below)."""
+        flags = np.asarray(self.result.read("flags", level)) if self.bits else None
+        if flags is not None:
+            height, width = flags.shape
+        else:
+            width, height = level_size(int(self.result.attrs["width"]), int(self.result.attrs["height"]), 2 ** level)
+        out = self._discs(np.arange(height), width, 2 ** level)
+        return out | ((flags & self.bits) != 0) if flags is not None else out
+
+
+def nodata_of(result, *, mask_spheres: bool = False) -> NoData | None:
+    """What of ``result`` has no data (None: every pixel has data).
+
+    Parameters
+    ----------
+    result : pipeline.io.result.Result
+    mask_spheres : bool
+        Also treat the calibration spheres of a single capture (its ``capture.json``, with the
+        margin the stitching uses) as no data; a stitched mosaic has them as no data already.
+    """
+    bit_of = result.attrs.get("flag_bits") or {}
+    bits = 0
+    if "flags" in result.layers:
+        for name in NODATA_FLAGS:
+            if name in bit_of:
+                bits |= 1 << int(bit_of[name])
+    if bits:
+        coarse = np.asarray(result.read("flags", result.levels("flags") - 1))
+        if not (coarse & bits).any():
+            bits = 0
+    discs = tuple(sphere_discs(result)) if mask_spheres else ()
+    if not bits and not discs:
+        return None
+    return NoData(result, bits, discs)
+
+
 def _plain(values) -> list[float]:
     return [float(v) for v in np.asarray(values).reshape(-1)]
 
@@ -142,7 +230,7 @@ def _block(result, name: str, r0: int, r1: int) -> np.ndarray:
 
 
 def plan_layers(result, names: Sequence[str] = LAYERS, *, colour_format: str = "jpg",
-                strip: int = 512) -> list[LayerEncoder]:
+                strip: int = 512, transparent: bool = False) -> list[LayerEncoder]:
     """Decide the exported layers and their 8-bit numbers from one pass over the result.
 
     Parameters
@@ -151,8 +239,12 @@ def plan_layers(result, names: Sequence[str] = LAYERS, *, colour_format: str = "
     names : sequence of str, optional
         Layers to export, from :data:`LAYERS`; those the result lacks are skipped.
     colour_format : {'jpg', 'png'}, optional
+        The viewer's format of the colour layer (the other layers are PNG: they are data); every
+        layer is written as JPEG too (IIIF level 0), with PNG as its extra format.
     strip : int, optional
         Rows read at a time (memory stays bounded by a strip of every layer).
+    transparent : bool, optional
+        The result has no-data pixels: the colour is written as PNG too (its alpha shows them).
 
     Returns
     -------
@@ -188,8 +280,10 @@ def plan_layers(result, names: Sequence[str] = LAYERS, *, colour_format: str = "
         if name == "colour":
             top = float(hi["rgb"][0]) or 1.0
             scale, bias = _codes(0.0, top)
-            out.append(LayerEncoder("colour", "colour", "rgb", colour_format,
-                                    {"scale": scale * 3, "bias": bias * 3, "max": top}, hi=np.float64(top)))
+            fmt = "png" if transparent else colour_format
+            out.append(LayerEncoder("colour", "colour", "rgb", fmt,
+                                    {"scale": scale * 3, "bias": bias * 3, "max": top}, hi=np.float64(top),
+                                    formats=("jpg", "png") if fmt == "png" else ("jpg",)))
         elif name == "normals":
             out.append(LayerEncoder("normals", "normals", "normals", "png",
                                     {"decode": "n = 2 * texel / 255 - 1 (x right, y up, z to the camera)"}))
@@ -215,7 +309,7 @@ def plan_layers(result, names: Sequence[str] = LAYERS, *, colour_format: str = "
 
 
 def _write_band(folder: Path, image: np.ndarray, y0: int, width: int, height: int, tile: int, s: int,
-                ext: str, quality: int) -> None:
+                exts: Sequence[str], quality: int) -> None:
     """Write the tiles of scale factor ``s`` whose region starts in a band of a level image.
 
     ``image`` holds level rows from ``y0 / s`` on (``y0`` in full-resolution pixels, a multiple of
@@ -231,16 +325,17 @@ def _write_band(folder: Path, image: np.ndarray, y0: int, width: int, height: in
             w = min(step, width - x)
             ws = math.ceil(w / s)
             crop = image[py : py + hs, x // s : x // s + ws]
-            path = folder / f"{x},{y},{w},{h}" / f"{ws},{hs}" / "0" / f"default.{ext}"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(encode_image(np.ascontiguousarray(crop), ext, quality=quality))
+            _write_image(folder / f"{x},{y},{w},{h}" / f"{ws},{hs}" / "0" / "default", crop, exts, quality)
 
 
-def _stored_level(result, enc: LayerEncoder, level: int, size: tuple[int, int]) -> np.ndarray | None:
+def _stored_level(result, enc: LayerEncoder, level: int, size: tuple[int, int],
+                  nodata: NoData | None = None) -> np.ndarray | None:
     """A multiscale layer's own level, encoded like level 0 and brought to the IIIF size."""
-    if result.levels(enc.source) <= level:
+    if result.levels(enc.source) <= level or (nodata is not None and not nodata.has_level(level)):
         return None
     image = enc.encode(result.read(enc.source, level))
+    if nodata is not None:
+        image = _with_alpha(image, nodata.level(level), enc)
     if image.shape[:2] != (size[1], size[0]):  # a pyramid rounded down where IIIF rounds up
         interp = cv2.INTER_NEAREST if enc.nearest else cv2.INTER_AREA
         image = cv2.resize(image, size, interpolation=interp)
@@ -248,12 +343,19 @@ def _stored_level(result, enc: LayerEncoder, level: int, size: tuple[int, int]) 
 
 
 def write_layer(result, enc: LayerEncoder, root: Path, *, tile: int, base_url: str, quality: int = 90,
-                strip: int = 512) -> dict[str, Any]:
+                strip: int = 512, nodata: NoData | None = None, max_full: int = MAX_FULL) -> dict[str, Any]:
     """Write one layer's tiles of every scale factor and its ``info.json`` under ``root / enc.name``.
 
     Level 0 is read, encoded and tiled one strip of rows at a time and averaged 2 x 2 into level 1 on
     the way; each further level is made from the previous one (or taken from a multiscale layer's
-    own levels). Memory: one strip of the source plus level 1 (a quarter of level 0) in 8 bit.
+    own levels). Memory: one strip of the source plus level 1 (a quarter of level 0) in 8 bit, and
+    level 0 whole only when it is the ``full/max`` image (at most ``max_full`` pixels a side).
+
+    Every image is written as JPEG (Image API level 0) and, for the layers in ``enc.formats``, as PNG
+    too. ``full/max`` is the largest level of at most ``max_full`` pixels a side; when that is not
+    level 0, ``info.json`` says so with ``maxWidth`` / ``maxHeight``. Where ``nodata`` says a pixel has
+    no data, PNG images are transparent there (alpha 0) and JPEG ones hold the surroundings filled in
+    (inpainted), never black.
 
     Returns
     -------
@@ -263,37 +365,41 @@ def write_layer(result, enc: LayerEncoder, root: Path, *, tile: int, base_url: s
     width, height = int(result.attrs["width"]), int(result.attrs["height"])
     factors = scale_factors(width, height, tile)
     folder = root / enc.name
-    ext = enc.fmt
+    exts = enc.formats
     strip = max(2 * tile, (strip // (2 * tile)) * 2 * tile)  # whole tile rows, even: 2 x 2 blocks stay inside
+    top = next((i for i, s in enumerate(factors) if max(level_size(width, height, s)) <= max_full), len(factors) - 1)
     sizes = []
     level1 = None
     if len(factors) > 1:
         w1, h1 = level_size(width, height, 2)
-        level1 = _stored_level(result, enc, 1, (w1, h1))
+        level1 = _stored_level(result, enc, 1, (w1, h1), nodata)
         fill1 = level1 is None
-    image0 = None
+    image0 = [] if top == 0 else None
     for r0, r1 in _strips(height, strip):
         block = enc.encode(_block(result, enc.source, r0, r1))
-        _write_band(folder, block, r0, width, height, tile, 1, ext, quality)
-        if len(factors) == 1:
-            image0 = block
-        elif fill1:
+        if nodata is not None:
+            block = _with_alpha(block, nodata.rows(r0, r1), enc)
+        _write_band(folder, block, r0, width, height, tile, 1, exts, quality)
+        if image0 is not None:
+            image0.append(block)
+        if len(factors) > 1 and fill1:
             half = _downsample(block, (w1, math.ceil((r1 - r0) / 2)), enc.nearest)
             if level1 is None:
                 level1 = np.zeros((h1,) + half.shape[1:], np.uint8)
             level1[r0 // 2 : r0 // 2 + half.shape[0]] = half
     if image0 is not None:
-        _write_full(folder, image0, ext, quality, full=True)
+        image0 = np.concatenate(image0, axis=0)
+        _write_full(folder, image0, exts, quality, full=True)
         sizes.append({"width": width, "height": height})
     image = level1
     for i, s in enumerate(factors[1:], start=1):
         lw, lh = level_size(width, height, s)
         if i > 1:
-            image = _stored_level(result, enc, i, (lw, lh))
+            image = _stored_level(result, enc, i, (lw, lh), nodata)
             image = _downsample(previous, (lw, lh), enc.nearest) if image is None else image
-        _write_band(folder, image, 0, width, height, tile, s, ext, quality)
-        if lw <= tile and lh <= tile:
-            _write_full(folder, image, ext, quality, full=False)
+        _write_band(folder, image, 0, width, height, tile, s, exts, quality)
+        if (lw <= tile and lh <= tile) or i == top:
+            _write_full(folder, image, exts, quality, full=i == top)
             sizes.append({"width": lw, "height": lh})
         previous = image
     info: dict[str, Any] = {
@@ -307,21 +413,45 @@ def write_layer(result, enc: LayerEncoder, root: Path, *, tile: int, base_url: s
         "sizes": sorted(sizes, key=lambda d: d["width"]),
         "tiles": [{"width": tile, "height": tile, "scaleFactors": factors}],
     }
-    if ext != "jpg":
-        info["preferredFormats"] = [ext]
-        info["extraFormats"] = [ext]
+    if top > 0:
+        info["maxWidth"], info["maxHeight"] = level_size(width, height, factors[top])
+    extra = [e for e in exts if e != "jpg"]
+    if extra:
+        info["preferredFormats"] = extra + ["jpg"]
+        info["extraFormats"] = extra
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "info.json").write_text(json.dumps(info, indent=1))
     return info
 
 
-def _write_full(folder: Path, image: np.ndarray, ext: str, quality: int, *, full: bool) -> None:
-    data = encode_image(np.ascontiguousarray(image), ext, quality=quality)
+def _write_image(path: Path, image: np.ndarray, exts: Sequence[str], quality: int) -> None:
+    """``path.<ext>`` for each format; JPEG drops an alpha channel (its no-data pixels are filled in)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for ext in exts:
+        data = image
+        if ext == "jpg" and image.ndim == 3 and image.shape[2] in (2, 4):
+            data = image[..., :-1] if image.shape[2] == 4 else image[..., 0]
+        path.with_name(f"{path.name}.{ext}").write_bytes(encode_image(np.ascontiguousarray(data), ext, quality=quality))
+
+
+def _write_full(folder: Path, image: np.ndarray, exts: Sequence[str], quality: int, *, full: bool) -> None:
     names = [f"{image.shape[1]},{image.shape[0]}"] + (["max"] if full else [])
     for size_name in names:
-        path = folder / "full" / size_name / "0" / f"default.{ext}"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(data)
+        _write_image(folder / "full" / size_name / "0" / "default", image, exts, quality)
+
+
+def _with_alpha(image: np.ndarray, mask: np.ndarray | None, enc: LayerEncoder) -> np.ndarray:
+    """``image`` with an alpha channel (0 where ``mask`` says no data) and those pixels filled in from
+    their surroundings (so a JPEG, which has no alpha, shows no hole either). Class labels are kept."""
+    if mask is None:
+        mask = np.zeros(image.shape[:2], bool)
+    mask = np.asarray(mask, bool)
+    if mask.any() and not enc.nearest and not mask.all():
+        image = cv2.inpaint(np.ascontiguousarray(image), mask.astype(np.uint8), 3, cv2.INPAINT_TELEA)
+    alpha = np.where(mask, 0, 255).astype(np.uint8)
+    if image.ndim == 2:
+        return np.stack([image, alpha], axis=-1)
+    return np.concatenate([image, alpha[..., None]], axis=-1)
 
 
 def scale_factors(width: int, height: int, tile: int) -> list[int]:
@@ -390,11 +520,10 @@ def _manifest(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[st
     for li in display:
         info = infos[li.name]
         small = info["sizes"][-1] if info["sizes"] else {"width": width, "height": height}
-        fmt = "image/jpeg" if li.fmt == "jpg" else "image/png"
         choice.append({
-            "id": f"{base_url}iiif/{li.name}/full/{small['width']},{small['height']}/0/default.{li.fmt}",
+            "id": f"{base_url}iiif/{li.name}/full/{small['width']},{small['height']}/0/default.jpg",
             "type": "Image",
-            "format": fmt,
+            "format": "image/jpeg",
             "width": small["width"],
             "height": small["height"],
             "label": {"en": [li.name]},
@@ -509,6 +638,8 @@ def export_iiif(
     title: str | None = None,
     colour_format: str = "jpg",
     strip: int = 512,
+    mask_spheres: bool = False,
+    max_full: int = MAX_FULL,
     overwrite: bool = False,
 ) -> Path:
     """Export a result as IIIF level-0 tiles, a Presentation 3 manifest, ``erti.json`` and the viewer.
@@ -523,7 +654,9 @@ def export_iiif(
     layers : sequence of str, optional
         Layers to export, from :data:`LAYERS`; those the result lacks are skipped.
     base_url : str, optional
-        URL the folder will be served at (ids become absolute). Default: ids relative to the folder.
+        URL the folder will be served at: every IIIF id is absolute, under it (Image 3 and
+        Presentation 3 require absolute ids). Default :data:`DEFAULT_BASE_URL`, where
+        ``tessera serve-export`` (and ``make demo``) serve it.
     viewer : bool, optional
         Copy the WebGL viewer (``index.html``...) into the folder.
     quality : int, optional
@@ -531,17 +664,24 @@ def export_iiif(
     title : str, optional
         Manifest label (default: the result's folder name).
     colour_format : {'jpg', 'png'}, optional
-        Format of the colour tiles (the other layers are always PNG: they are data).
+        The viewer's format of the colour tiles (the other layers are PNG: they are data). Every
+        layer is also JPEG (IIIF level 0); the PNG ones are its ``extraFormats``.
     strip : int, optional
         Rows of level 0 read and tiled at a time (rounded to an even number of tile rows); memory
         is bounded by one strip of each layer plus a quarter of level 0 in 8 bit.
+    mask_spheres : bool, optional
+        Treat a single capture's calibration spheres (its ``capture.json``) as no data. A stitched
+        mosaic has its uncovered spheres as no data already (flag ``calibration_sphere``); no-data
+        pixels are transparent in the PNG images and filled in on the JPEG ones.
+    max_full : int, optional
+        Largest side of the ``full/max`` image (:data:`MAX_FULL`).
     overwrite : bool, optional
 
     Returns
     -------
     Path
     """
-    base = "" if not base_url else (base_url if base_url.endswith("/") else base_url + "/")
+    base = _base_url(base_url)
     attrs = dict(result.attrs)
     if "coefficients" in layers and "coefficients" not in result.layers:
         raise FormatError(f"{result.path}: the result has no coefficients layer; refit it with `tessera fit`")
@@ -549,7 +689,8 @@ def export_iiif(
         name = next(n for n in result.layers)
         attrs["height"], attrs["width"] = result.array(name).shape[-2:]
         result.attrs.update(height=attrs["height"], width=attrs["width"])
-    encoders = plan_layers(result, layers, colour_format=colour_format, strip=strip)
+    nodata = nodata_of(result, mask_spheres=mask_spheres)
+    encoders = plan_layers(result, layers, colour_format=colour_format, strip=strip, transparent=nodata is not None)
     if not encoders:
         raise FormatError(f"{result.path}: none of the layers {list(layers)} is in the result ({result.layers})")
     coef_attrs = dict(result.array("coefficients").attrs) if "coefficients" in result.layers else {}
@@ -557,7 +698,7 @@ def export_iiif(
         infos = {}
         for enc in encoders:
             infos[enc.name] = write_layer(result, enc, tmp / "iiif", tile=tile_size, base_url=base,
-                                          quality=quality, strip=strip)
+                                          quality=quality, strip=strip, nodata=nodata, max_full=max_full)
             logger.info("%s: layer %s written", out, enc.name)
         manifest = _manifest(encoders, infos, attrs, base, title or Path(str(result.path)).name)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
@@ -569,11 +710,24 @@ def export_iiif(
     return Path(out)
 
 
+def _base_url(base_url: str | None) -> str:
+    """The export's base URL, absolute and ending in ``/``."""
+    from urllib.parse import urlsplit
+
+    base = DEFAULT_BASE_URL if base_url is None else str(base_url)
+    parts = urlsplit(base)
+    if parts.scheme not in ("http", "https") or not parts.netloc:
+        raise ParameterError(f"--base-url {base_url!r}: IIIF ids must be absolute http(s) URLs; give the URL the "
+                             f"folder will be served at, e.g. {DEFAULT_BASE_URL}")
+    return base if base.endswith("/") else base + "/"
+
+
 def validate_iiif(folder: str | Path) -> list[str]:
     """Check an exported folder against what IIIF clients need; returns the problems found (none: []).
 
-    Every layer of the manifest's Choice must have an ``info.json`` with the Image API 3 keys, and a
-    tile for every scale factor and region; every listed size a ``full/w,h`` image.
+    Every id must be an absolute URL; every layer of the manifest's Choice must have an ``info.json``
+    with the Image API 3 keys, ``full/max/0/default.jpg`` (level 0), and in ``jpg`` and each of its
+    ``extraFormats`` a tile for every scale factor and region and a ``full/w,h`` image of every size.
     """
     folder = Path(folder)
     problems: list[str] = []
@@ -583,6 +737,7 @@ def validate_iiif(folder: str | Path) -> list[str]:
         return [f"{folder / 'manifest.json'}: {exc}"]
     if manifest.get("type") != "Manifest" or manifest.get("@context") != PRESENTATION_CONTEXT:
         problems.append("manifest.json: not a Presentation 3 Manifest")
+    problems += [f"manifest.json: id {i!r} is not an absolute URL" for i in _ids(manifest) if not _absolute(i)]
     try:
         body = manifest["items"][0]["items"][0]["items"][0]["body"]
     except (KeyError, IndexError):
@@ -606,16 +761,39 @@ def validate_iiif(folder: str | Path) -> list[str]:
                 problems.append(f"{info_path}: missing {key!r}")
         if problems and problems[-1].startswith(str(info_path)):
             continue
-        ext = (info.get("preferredFormats") or ["jpg"])[0]
+        if not _absolute(info["id"]):
+            problems.append(f"{info_path}: id {info['id']!r} is not an absolute URL")
         w, h = info["width"], info["height"]
-        for t in info["tiles"]:
-            for s in t["scaleFactors"]:
-                for x, y, rw, rh, ws, hs in tile_regions(w, h, t["width"], s):
-                    p = folder / "iiif" / layer / f"{x},{y},{rw},{rh}" / f"{ws},{hs}" / "0" / f"default.{ext}"
-                    if not p.is_file():
-                        problems.append(f"{p}: missing tile")
-        for size in info["sizes"]:
-            p = folder / "iiif" / layer / "full" / f"{size['width']},{size['height']}" / "0" / f"default.{ext}"
-            if not p.is_file():
-                problems.append(f"{p}: missing size image")
+        if not (folder / "iiif" / layer / "full" / "max" / "0" / "default.jpg").is_file():
+            problems.append(f"{folder / 'iiif' / layer}: no full/max/0/default.jpg (Image API level 0)")
+        for ext in ["jpg"] + [e for e in info.get("extraFormats", []) if e != "jpg"]:
+            for t in info["tiles"]:
+                for s in t["scaleFactors"]:
+                    for x, y, rw, rh, ws, hs in tile_regions(w, h, t["width"], s):
+                        p = folder / "iiif" / layer / f"{x},{y},{rw},{rh}" / f"{ws},{hs}" / "0" / f"default.{ext}"
+                        if not p.is_file():
+                            problems.append(f"{p}: missing tile")
+            for size in info["sizes"]:
+                p = folder / "iiif" / layer / "full" / f"{size['width']},{size['height']}" / "0" / f"default.{ext}"
+                if not p.is_file():
+                    problems.append(f"{p}: missing size image")
     return problems
+
+
+def _ids(node) -> Iterable[str]:
+    """Every ``id`` in a JSON document."""
+    if isinstance(node, dict):
+        if isinstance(node.get("id"), str):
+            yield node["id"]
+        for value in node.values():
+            yield from _ids(value)
+    elif isinstance(node, list):
+        for value in node:
+            yield from _ids(value)
+
+
+def _absolute(url: str) -> bool:
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    return parts.scheme in ("http", "https") and bool(parts.netloc)

@@ -55,9 +55,11 @@ def test_excluded_disc_is_covered_by_the_other_tile():
     b = TileSource(np.ones((1, 60, 80), np.float32), similarity(tx=50.0))
     out, _ = blend_block([a, b], (0, 60, 0, 130))
     assert out[0, 30, 70] == pytest.approx(1.0, abs=1e-4)  # tile a's sphere: tile b shows there
-    only_a = TileSource(np.zeros((1, 60, 80), np.float32), similarity(), exclude=[(20.0, 30.0, 6.0)])
-    out, w = blend_block([only_a], (0, 60, 0, 80))
-    assert w[30, 20] > 0  # nothing else covers it: the tile's own pixels stay
+    only_a = TileSource(np.full((1, 60, 80), 0.5, np.float32), similarity(), exclude=[(20.0, 30.0, 6.0)])
+    out, w = blend_block([only_a], (0, 60, 0, 80), fill=-1.0)
+    # nothing else covers it: no data (weight 0, the fill value), never the tile's own sphere pixels
+    assert w[30, 20] == 0 and out[0, 30, 20] == -1.0
+    assert w[30, 20 + 6 + 1] > 0 and out[0, 30, 20 + 6 + 1] == pytest.approx(0.5)  # just outside: the tile
 
 
 def test_sphere_flagged_in_nearest_mode_only_where_its_own_tile_shows():

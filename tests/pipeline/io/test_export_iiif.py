@@ -12,7 +12,7 @@ from numpy.testing import assert_allclose
 
 from pipeline.errors import FormatError, ParameterError
 from pipeline.io.export_common import decode_image
-from pipeline.io.export_iiif import export_iiif, scale_factors, tile_regions, validate_iiif
+from pipeline.io.export_iiif import DEFAULT_BASE_URL, export_iiif, scale_factors, tile_regions, validate_iiif
 from pipeline.io.result import open_result
 from tests.pipeline.io.export_helpers import simulated_result
 
@@ -71,6 +71,82 @@ def test_validator_finds_a_missing_tile(exported, tmp_path):
     assert len(problems) == 1 and "128,64,3,33" in problems[0]
 
 
+def test_every_layer_is_level0_jpg_with_png_as_extra_format_where_values_matter(exported):
+    for layer in ("colour", "normals", "g2", "g3", "mean", "classes", "coeff_0", "coeff_1"):
+        folder = exported / "iiif" / layer
+        info = json.loads((folder / "info.json").read_text())
+        assert info["id"] == f"{DEFAULT_BASE_URL}iiif/{layer}"
+        full = decode_image(folder / "full" / "max" / "0" / "default.jpg")
+        assert full.shape[:2] == (97, 131) and "maxWidth" not in info  # level 0 is small enough
+        if layer == "colour":
+            assert "extraFormats" not in info  # a picture: jpg only
+        else:
+            assert info["extraFormats"] == ["png"] and info["preferredFormats"] == ["png", "jpg"]
+            assert (folder / "full" / "max" / "0" / "default.png").is_file()
+        assert (folder / "64,64,64,33" / "64,33" / "0" / "default.jpg").is_file()
+
+
+def test_a_layer_larger_than_max_full_says_its_max_size(result, tmp_path):
+    out = export_iiif(result, tmp_path / "m", tile_size=TILE, layers=("colour", "normals"), max_full=70, viewer=False)
+    assert validate_iiif(out) == []
+    for layer in ("colour", "normals"):
+        info = json.loads((out / "iiif" / layer / "info.json").read_text())
+        assert (info["maxWidth"], info["maxHeight"]) == (66, 49)  # level s = 2: ceil(131 / 2), ceil(97 / 2)
+        assert decode_image(out / "iiif" / layer / "full" / "max" / "0" / "default.jpg").shape[:2] == (49, 66)
+        assert {"width": 66, "height": 49} in info["sizes"]
+
+
+def test_base_url_must_be_absolute(result, tmp_path):
+    with pytest.raises(ParameterError, match="--base-url 'iiif/': IIIF ids must be absolute"):
+        export_iiif(result, tmp_path / "rel", base_url="iiif/")
+    assert not (tmp_path / "rel").exists()
+    out = export_iiif(result, tmp_path / "abs", base_url="https://example.org/a", layers=("mean",), viewer=False)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["id"] == "https://example.org/a/manifest.json"
+    assert json.loads((out / "iiif" / "mean" / "info.json").read_text())["id"] == "https://example.org/a/iiif/mean"
+
+
+def test_validator_finds_relative_ids_and_a_missing_level0_jpg(exported, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(exported, copy)
+    (copy / "iiif" / "normals" / "full" / "max" / "0" / "default.jpg").unlink()
+    info_path = copy / "iiif" / "g3" / "info.json"
+    info = json.loads(info_path.read_text())
+    info_path.write_text(json.dumps({**info, "id": "iiif/g3"}))
+    problems = validate_iiif(copy)
+    assert any("normals" in p and "full/max/0/default.jpg" in p for p in problems), problems
+    assert any("'iiif/g3' is not an absolute URL" in p for p in problems), problems
+
+
+def test_no_data_pixels_are_transparent_in_png_and_filled_in_jpg(tmp_path):
+    from pipeline.io.result import write_result
+
+    rows, cols = np.mgrid[0:40, 0:60]
+    disc = (cols - 40) ** 2 + (rows - 20) ** 2 <= 8 ** 2
+    rgb = np.stack([np.full((40, 60), 1.2), np.full((40, 60), 1.0), np.full((40, 60), 0.8)]).astype(np.float32)
+    rgb[:, disc] = 0.0  # what the blend leaves where no tile has data
+    flags = np.where(disc, 1 << 11, 0).astype(np.uint16)
+    path = write_result(tmp_path / "r.zarr", {"rgb": rgb, "flags": flags, "mean": np.full((40, 60), 0.5, np.float32)},
+                        {"flag_bits": {"outside_mosaic": 10, "calibration_sphere": 11}, "lights": [[0, 0, 1]] * 8})
+    out = export_iiif(open_result(path), tmp_path / "out", tile_size=32, layers=("colour", "mean"), viewer=False)
+    assert validate_iiif(out) == []
+    from PIL import Image
+
+    info = json.loads((out / "iiif" / "colour" / "info.json").read_text())
+    assert info["preferredFormats"][0] == "png"  # the colour has holes: png (alpha) first
+    with Image.open(out / "iiif" / "colour" / "full" / "max" / "0" / "default.png") as im:
+        rgba = np.asarray(im)
+    assert rgba.shape == (40, 60, 4)
+    assert (rgba[..., 3][disc] == 0).all() and (rgba[..., 3][~disc] == 255).all()
+    jpg = decode_image(out / "iiif" / "colour" / "full" / "max" / "0" / "default.jpg").astype(float)
+    # filled in from the surroundings: the colour around the hole, not black
+    assert np.abs(jpg[disc].mean(axis=0) - jpg[~disc].mean(axis=0)).max() < 6
+    erti = json.loads((out / "erti.json").read_text())
+    assert erti["layers"]["colour"]["format"] == "png"
+
+
 def test_manifest_is_presentation3_with_the_layers_as_a_choice(exported):
     m = json.loads((exported / "manifest.json").read_text())
     assert m["@context"] == "http://iiif.io/api/presentation/3/context.json" and m["type"] == "Manifest"
@@ -85,9 +161,11 @@ def test_manifest_is_presentation3_with_the_layers_as_a_choice(exported):
     assert set(labels) == {"colour", "normals", "g2", "g3", "mean", "classes", "coeff_0", "coeff_1"}
     for item in body["items"]:
         assert item["service"][0]["type"] == "ImageService3"
-        assert (exported / item["id"]).is_file()  # relative ids resolve inside the folder
+        # ids are absolute (Presentation 3), under the default base the folder is served at
+        assert item["id"].startswith(DEFAULT_BASE_URL) and item["format"] == "image/jpeg"
+        assert (exported / item["id"].removeprefix(DEFAULT_BASE_URL)).is_file()
     see = m["seeAlso"][0]
-    assert see["id"] == "erti.json" and see["format"] == "application/json"
+    assert see["id"] == f"{DEFAULT_BASE_URL}erti.json" and see["format"] == "application/json"
     assert (exported / "index.html").is_file() and (exported / "viewer.js").is_file()
 
 
