@@ -101,3 +101,39 @@ def open_page(browser, server):
 
 def erti_meta(exported) -> dict:
     return json.loads((exported[0] / "erti.json").read_text())
+
+
+CLIENTS = Path(__file__).resolve().parent / "clients"
+
+
+@pytest.fixture(scope="session")
+def demo(tmp_path_factory):
+    """What `make demo` makes (`tessera demo` with no option): the paths of its campaign, result and export."""
+    from workers.cli.demo import run_demo
+
+    return run_demo(tmp_path_factory.mktemp("demo") / "demo-output")
+
+
+@pytest.fixture(scope="session")
+def demo_server(demo):
+    """The demo's export served where its ids say (DEFAULT_BASE_URL, as `make demo` serves it): (url, log)."""
+    from urllib.parse import urlsplit
+
+    from pipeline.io.export_iiif import DEFAULT_BASE_URL
+    from workers.viewer.server import static_server
+
+    with static_server(demo["iiif"], port=urlsplit(DEFAULT_BASE_URL).port) as (url, log):
+        assert url == DEFAULT_BASE_URL
+        yield url, log
+
+
+@pytest.fixture(scope="session")
+def client_pages():
+    """tests/viewer served on another origin: pages/osd.html, pages/mirador.html and clients/ (npm)."""
+    from workers.viewer.server import static_server
+
+    for bundle in ("openseadragon/build/openseadragon/openseadragon.min.js", "mirador/dist/mirador.min.js"):
+        if not (CLIENTS / bundle).is_file():
+            pytest.fail(f"{CLIENTS / bundle} is missing: run `bash deploy/setup-browser.sh` (make test does) first")
+    with static_server(CLIENTS.parent) as (url, _log):
+        yield url

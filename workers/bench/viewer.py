@@ -126,21 +126,10 @@ def write_synthetic_result(path: str | Path, **kwargs) -> tuple[Path, dict[str, 
 @contextlib.contextmanager
 def static_server(folder: str | Path) -> Iterator[str]:
     """Serve ``folder`` on 127.0.0.1 at a free port in a thread; yields the base URL."""
+    from workers.viewer.server import static_server as serve
 
-    class Quiet(http.server.SimpleHTTPRequestHandler):
-        def log_message(self, *args):  # keep test output clean
-            pass
-
-    handler = functools.partial(Quiet, directory=str(folder))
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{server.server_address[1]}/"
-    finally:
-        server.shutdown()
-        server.server_close()
-        thread.join(timeout=5)
+    with serve(folder) as (url, _log):
+        yield url
 
 
 @contextlib.contextmanager

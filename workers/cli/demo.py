@@ -61,6 +61,7 @@ def register(app: typer.Typer) -> None:
         no_export: bool = typer.Option(False, "--no-export", help="Stop after the stitched result."),
     ) -> None:
         """Simulate a free-hand ceiling campaign (3 x 3 tiles), fit, stitch and export it with the viewer."""
+        from pipeline.io.export_iiif import DEFAULT_BASE_URL
         from workers.cli.stitch import summary
         from workers.progress import terminal_progress
 
@@ -70,6 +71,6 @@ def register(app: typer.Typer) -> None:
         typer.echo(summary(paths["result"]))
         typer.echo(f"campaign: {paths['campaign']}")
         if "viewer" in paths:
-            typer.echo(f"viewer: {paths['viewer']} (serve the folder, e.g. "
-                       f"`python -m http.server -d {paths['iiif']}`, and open index.html)")
+            typer.echo(f"viewer: {paths['viewer']} (serve the folder with `tessera serve-export {paths['iiif']}`, "
+                       f"then open {DEFAULT_BASE_URL}index.html; IIIF manifest: {DEFAULT_BASE_URL}manifest.json)")
         typer.echo(f"done in {time.perf_counter() - t0:.0f} s")

@@ -9,6 +9,9 @@
  * divided by its maximum, La: a uniform ambient luminance (1, as pipeline.render), Fs: Phong [(2N(N.S) - S).V]^alpha or Blinn
  * [N.(S+V)/|S+V|]^alpha, V = (0, 0, 1). Display value = luminance_scale / full_range * result.
  *
+ * Pixels without data (outside the mosaic, a calibration sphere no tile covers) have alpha 0 in the
+ * PNG tiles and are drawn as a grey checkerboard.
+ *
  * Every parameter is in the page's URL (lu, lv, kd, ks, ka, alpha, gloss, model, layer, x, y, z),
  * so a view can be cited. window.tessera exposes the viewer for tests and benchmarks.
  */
@@ -47,13 +50,23 @@ vec3 srgb(vec3 c) {
   return mix(c * 12.92, 1.055 * pow(c, vec3(1.0 / 2.4)) - 0.055, step(0.0031308, c));
 }
 
+// no data (alpha 0 in the PNG tiles: outside the mosaic, a calibration sphere no tile covers): a grey
+// checkerboard of 8 screen pixels, the usual sign of transparency, never a black or background hole
+vec4 nodata() {
+  vec2 cell = floor(gl_FragCoord.xy / 8.0);
+  return vec4(vec3(mod(cell.x + cell.y, 2.0) < 0.5 ? 0.75 : 0.90), 1.0);
+}
+
 void main() {
   if (u_mode >= 2) {               // a stored layer shown as it is
-    vec3 t = texture(u_show, v_uv).rgb;
+    vec4 t4 = texture(u_show, v_uv);
+    if (t4.a < 0.5) { outColor = nodata(); return; }
+    vec3 t = t4.rgb;
     if (u_mode == 4 || u_mode == 6) t = vec3(t.r);
     outColor = vec4(t, 1.0);
     return;
   }
+  if (texture(u_colour, v_uv).a < 0.5) { outColor = nodata(); return; }
   vec3 c0 = texture(u_c0, v_uv).rgb;
   vec3 c1 = texture(u_c1, v_uv).rgb;
   float fm = max(dot(u_w0, c0 - u_b0) + dot(u_w1, c1 - u_b1), 0.0);   // f_matte(S), eq. 2.34

@@ -1,0 +1,217 @@
+"""The export `make demo` makes, opened as scholars open it: OpenSeadragon and Mirador (from npm, set
+up by deploy/setup-browser.sh) in headless Chromium, the IIIF validators, and the stitched mosaic's
+calibration spheres (no-data where no tile covers them, the neighbour's colour where one does).
+
+Screenshots go to $TESSERA_TEST_ARTIFACTS as clients-*.png.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from pipeline.io.export_iiif import DEFAULT_BASE_URL, validate_iiif
+from pipeline.io.result import open_result
+
+pytestmark = pytest.mark.browser
+
+LAYERS = ("colour", "normals", "g2", "g3", "mean", "classes", "coeff_0", "coeff_1")
+
+
+def _wait(page, script: str, timeout: float = 60.0) -> None:
+    page.wait_for_function(script, timeout=timeout * 1000, polling=50)
+
+
+def _shot(page, artifacts_dir, name: str) -> np.ndarray:
+    png = page.screenshot()
+    (artifacts_dir / f"clients-{name}.png").write_bytes(png)
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(np.float64)
+
+
+def _errors(log, since: int = 0) -> list[tuple[int, str]]:
+    return [(code, path) for code, path in log[since:] if code >= 400]
+
+
+def test_demo_export_validates_with_absolute_ids(demo):
+    assert validate_iiif(demo["iiif"]) == []
+    manifest = json.loads((demo["iiif"] / "manifest.json").read_text())
+    assert manifest["id"] == f"{DEFAULT_BASE_URL}manifest.json"
+
+
+def test_iiif_prezi3_loads_the_manifest(demo):
+    from iiif_prezi3 import Manifest
+
+    data = json.loads((demo["iiif"] / "manifest.json").read_text())
+    manifest = Manifest(**data)  # pydantic models of Presentation 3: raises on any invalid field
+    choice = manifest.items[0].items[0].items[0].body
+    ids = [str(item.model_dump(exclude_none=True)["id"]) for item in choice.items]
+    assert [i.removeprefix(f"{DEFAULT_BASE_URL}iiif/").split("/")[0] for i in ids] == list(LAYERS)
+    assert str(manifest.id) == f"{DEFAULT_BASE_URL}manifest.json"
+    # what the export used to write: relative ids, which Presentation 3 (and so iiif-prezi3) refuses
+    with pytest.raises(ValueError, match="(?i)url"):
+        Manifest(**{**data, "id": "manifest.json"})
+
+
+def test_iiif_validator_level0_on_every_layer(demo, demo_server):
+    from urllib.parse import urlsplit
+
+    from iiif_validator.validator import ImageAPI, TestSuite, ValidationInfo
+
+    url, _log = demo_server
+    names = [n for n, t in TestSuite(ValidationInfo()).list_tests("3.0").items() if t["level"] == 0]
+    # id_squares needs the validator's own test image (coloured squares); every other level-0 test runs
+    tests = sorted(set(names) - {"id_squares"})
+    assert {"info_json", "id_basic", "format_jpg"} <= set(tests)
+    failed = []
+    for layer in LAYERS:
+        for name in tests:
+            api = ImageAPI(layer, urlsplit(url).netloc, "iiif", "http", "", "3.0", debug=False)
+            TestSuite(ValidationInfo()).run_test(name, api)
+            if api.exception is not None and not getattr(api.exception, "warning", False):
+                failed.append((layer, name, str(api.exception.message), api.urls))
+    assert not failed, failed
+
+
+def test_openseadragon_opens_a_layer_at_several_zooms_with_no_404(browser, demo_server, client_pages, artifacts_dir):
+    url, log = demo_server
+    page = browser.new_page(viewport={"width": 900, "height": 700}, device_scale_factor=1)
+    errors = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    start = len(log)
+    try:
+        for layer in ("colour", "normals"):
+            page.goto(f"{client_pages}pages/osd.html?info={url}iiif/{layer}/info.json")
+            _wait(page, "() => window.osdError || window.osdLoaded()")
+            assert page.evaluate("() => window.osdError || null") is None
+            for zoom in (1.0, 2.0, 4.0, 8.0):
+                page.evaluate(f"() => window.osd.viewport.zoomTo({zoom}, null, true)")
+                time.sleep(0.1)
+                _wait(page, "() => window.osdLoaded()")
+                shot = _shot(page, artifacts_dir, f"osd-{layer}-zoom{zoom:g}")
+                assert shot.std() > 10, (layer, zoom)  # the mosaic, not a blank page
+    finally:
+        page.close()
+    requests = [p for _c, p in log[start:]]
+    assert not _errors(log, start) and not errors, (_errors(log, start), errors)
+    # both scale factors of the 401 x 400 mosaic's 256-pixel tiles were fetched (level 0 and level 1)
+    assert any("/256,0,145,256/145,256/" in p for p in requests), requests
+    assert any("/0,0,401,400/201,200/" in p or "/full/201,200/" in p for p in requests), requests
+    assert any(p.endswith(".png") for p in requests if "/normals/" in p)  # preferredFormats honoured
+
+
+def _sphere_discs_in_mosaic(demo):
+    """(mosaic (cx, cy, r), tile index) of every tile's calibration sphere, with the blend's margin."""
+    from workers.campaign import tile_spheres
+
+    res = open_result(demo["result"])
+    tiles = res.attrs["stitch"]["tiles"]
+    out = []
+    for k, t in enumerate(tiles):
+        tile = open_result(demo["result"].parent / f"{demo['result'].name}.tiles" / f"{t['name']}.zarr")
+        for cx, cy, r in tile_spheres(tile):
+            x, y, _ = np.array(t["transform"]) @ [cx, cy, 1.0]
+            out.append(((x, y, r), k))
+    return res, out
+
+
+def test_mirador_shows_the_canvas_and_switches_colour_to_normals(browser, demo, demo_server, client_pages,
+                                                                 artifacts_dir):
+    url, log = demo_server
+    page = browser.new_page(viewport={"width": 1100, "height": 800}, device_scale_factor=1)
+    errors = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    start = len(log)
+    try:
+        page.goto(f"{client_pages}pages/mirador.html?manifest={url}manifest.json")
+        page.get_by_text("normals", exact=True).wait_for(timeout=60000)  # the layers panel lists the Choice
+        _wait(page, "() => document.querySelector('.openseadragon-canvas canvas') !== null")
+        time.sleep(1.5)  # tiles drawn (Mirador's viewer is not exposed to wait on)
+        before = _shot(page, artifacts_dir, "mirador-colour")
+        page.get_by_role("button", name="Show layer", exact=True).first.click()  # the first hidden: normals
+        page.get_by_role("button", name="Hide layer", exact=True).first.click()  # the one shown: colour
+        time.sleep(1.5)
+        after = _shot(page, artifacts_dir, "mirador-normals")
+        state = page.evaluate("() => window.mv.store.getState().layers")
+    finally:
+        page.close()
+    layers = next(iter(next(iter(state.values())).values()))
+    visible = {k.split("/iiif/")[1].split("/")[0]: v.get("visibility") for k, v in layers.items()}
+    assert visible == {"normals": True, "colour": False}, visible
+    assert not _errors(log, start) and not errors, (_errors(log, start), errors)
+    # the canvas area (right of the side panel): colour first, then the normals' blue (z up: b >> r, g)
+    view = (slice(100, 700), slice(450, 1050))
+    b0, b1 = before[view], after[view]
+    assert b1[..., 2].mean() - b1[..., 0].mean() > 40 > b0[..., 2].mean() - b0[..., 0].mean()
+    # no black disc: no-data (the uncovered spheres) is transparent, showing Mirador's light background
+    assert (before[view].max(axis=-1) < 40).mean() < 0.002 and (after[view].max(axis=-1) < 40).mean() < 0.002
+
+
+def test_demo_mosaic_spheres_are_filled_by_neighbours_or_flagged_and_transparent(demo):
+    from stitching.blend import TileSource, blend_block
+
+    res, discs = _sphere_discs_in_mosaic(demo)
+    tiles = res.attrs["stitch"]["tiles"]
+    bit = 1 << res.attrs["flag_bits"]["calibration_sphere"]
+    flags = np.asarray(res.read("flags"))
+    rgb = np.asarray(res.read("rgb"))
+    erti = json.loads((demo["iiif"] / "erti.json").read_text())
+    top = erti["layers"]["colour"]["max"]
+    with Image.open(demo["iiif"] / "iiif" / "colour" / "full" / "max" / "0" / "default.png") as im:
+        exported = np.asarray(im)
+    assert exported.shape == rgb.shape[1:] + (4,)
+    rows, cols = np.mgrid[0 : rgb.shape[1], 0 : rgb.shape[2]]
+    opened = [open_result(demo["result"].parent / f"{demo['result'].name}.tiles" / f"{t['name']}.zarr") for t in tiles]
+    covered_diffs, own_diffs, n_flagged = [], [], 0
+    for (x, y, r), k in discs:
+        disc = (cols - x) ** 2 + (rows - y) ** 2 <= r * r
+        # which other tiles see each disc pixel (their own footprint, outside their own discs)
+        others = [j for j in range(len(tiles)) if j != k]
+        sources = [TileSource(opened[j].array("rgb"), np.array(tiles[j]["transform"])) for j in others]
+        other_value, weight = blend_block(sources, (0, rgb.shape[1], 0, rgb.shape[2]))
+        covered = disc & (weight > 0)
+        uncovered = disc & (weight == 0)
+        if covered.any():
+            code = lambda v: np.clip(v / top * 255, 0, 255)  # noqa: E731 - the export's 8-bit colour
+            covered_diffs.append(np.abs(code(rgb[:, covered]) - code(other_value[:, covered])).mean())
+            sphere = np.asarray(TileSource(opened[k].array("rgb"), np.array(tiles[k]["transform"])).array)
+            own = blend_block([TileSource(sphere, np.array(tiles[k]["transform"]))],
+                              (0, rgb.shape[1], 0, rgb.shape[2]))[0]
+            own_diffs.append(np.abs(code(own[:, covered]) - code(rgb[:, covered])).mean())
+        if uncovered.any():
+            n_flagged += int(uncovered.sum())
+            assert (flags[uncovered] & bit).all()
+            assert (exported[..., 3][uncovered] == 0).all()  # transparent in the export
+    # measured: 0.3-0.9 codes mean where a neighbour covers (the blend's resampling and gains); the
+    # sphere's own pixels there differ by far more (it is a black glossy ball, not the surface)
+    assert covered_diffs and max(covered_diffs) < 3.0, covered_diffs
+    assert min(own_diffs) > 10, own_diffs
+    assert n_flagged > np.pi * 18 ** 2  # at least the bottom-right tile's whole sphere: nobody else sees it
+    # and nothing outside the spheres and the mosaic's edge is flagged or transparent
+    nodata = (exported[..., 3] == 0)
+    assert ((flags & bit) != 0).sum() == nodata.sum() - ((flags & (1 << res.attrs["flag_bits"]["outside_mosaic"])) != 0).sum()
+
+
+def test_tessera_viewer_shows_no_data_as_a_checkerboard_not_a_black_disc(demo, demo_server, browser, artifacts_dir):
+    from workers.bench.viewer import open_viewer
+
+    url, log = demo_server
+    res, discs = _sphere_discs_in_mosaic(demo)
+    page = browser.new_page(viewport={"width": 800, "height": 800}, device_scale_factor=1)
+    try:
+        open_viewer(page, f"{url}index.html?panel=0")
+        shot = _shot(page, artifacts_dir, "tessera-viewer-erti")
+        # the bottom-right tile's sphere: no other tile covers it
+        (x, y, r), _k = max(discs, key=lambda d: d[0][0] + d[0][1])
+        cx, cy = page.evaluate(f"() => window.tessera.imageToCanvas({x}, {y})")
+        z = page.evaluate("() => window.tessera.state.z")
+    finally:
+        page.close()
+    inner = shot[int(cy - 0.5 * r * z) : int(cy + 0.5 * r * z), int(cx - 0.5 * r * z) : int(cx + 0.5 * r * z)]
+    grey = inner.mean(axis=-1)
+    assert inner.size and grey.min() > 180, grey.min()  # 0.75 and 0.90 grey cells: light, no black
+    assert set(np.unique(np.rint(grey / 255 * 100))) <= {75.0, 90.0}, np.unique(grey)
