@@ -31,7 +31,7 @@ demo: $(STAMP) bytecode
 ifdef SERVE
 	$(VENV)/bin/tessera serve --demo --data-dir $(DEMO_OUT)/service
 else ifndef NOSERVE
-	$(VENV)/bin/tessera serve-export $(DEMO_OUT)/iiif
+	$(VENV)/bin/tessera view $(DEMO_OUT)/iiif
 endif
 
 services:

@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.errors import FitError, ParameterError
 
-__all__ = ["colour", "global_scale", "luminance", "mean_channel", "pixel_colour", "srgb_to_linear"]
+__all__ = ["colour", "global_scale", "linear_to_srgb", "luminance", "mean_channel", "pixel_colour", "srgb_to_linear"]
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -30,6 +30,13 @@ def srgb_to_linear(x: np.ndarray) -> np.ndarray:
     """
     x = np.clip(x, 0.0, 1.0)
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    """Encode linear light in [0, 1] with the sRGB transfer curve (IEC 61966-2-1); the inverse of
+    :func:`srgb_to_linear`. Values outside [0, 1] are clipped (a display shows no more)."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
 def mean_channel(stack: np.ndarray, *, dtype=np.float64) -> np.ndarray:

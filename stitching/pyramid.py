@@ -7,7 +7,14 @@ Layout of one layer ``name`` inside a zarr v3 result group (as ome-zarr-py write
 * chunks ``(C, 512, 512)`` (channel axis whole): the 512-pixel tiles of the IIIF export fall on
   chunk boundaries at every level; dask blocks equal zarr chunks so no two tasks write one chunk;
 * axes ``c, y, x`` for (C, Y, X) layers and ``y, x`` for (Y, X) layers, each level with its
-  ``scale`` transform, written once at the end in the group attr ``ome`` (OME-NGFF 0.5).
+  ``scale`` transform, written once at the end in the group attr ``ome`` (OME-NGFF 0.5): in
+  millimetres (``unit: millimeter``, scale ``pixel_size_mm * 2^k``) when the capture's pixel size is
+  known, else in pixels with no unit (OME-NGFF units are UDUNITS-2 lengths; "pixel" is none).
+
+The result group holding the layers is a collection of multiscale images: :func:`write_collection`
+gives its root the transitional ``bioformats2raw.layout`` (the OME-NGFF 0.5 way to hold several
+images in one hierarchy) and an ``OME`` group whose ``series`` lists the layers, so OME-Zarr
+readers find every layer. Files that are not zarr nodes do not belong inside the hierarchy.
 
 Downsampling by 2 per level: the mean of each 2 x 2 block for real-valued layers (``mean``),
 renormalised for unit vectors (``normals``), the top-left pixel for labels (``nearest``: classes),
@@ -24,7 +31,8 @@ import zarr
 
 from pipeline.errors import ParameterError
 
-__all__ = ["OME_VERSION", "DOWNSAMPLE", "downsample_block", "n_levels", "multiscale_attrs", "write_multiscale"]
+__all__ = ["OME_VERSION", "DOWNSAMPLE", "downsample_block", "n_levels", "multiscale_attrs", "write_multiscale",
+           "write_collection"]
 
 OME_VERSION = "0.5"
 #: how each result layer is reduced from one level to the next
@@ -75,13 +83,19 @@ def n_levels(shape: tuple[int, int], tile: int = 512) -> int:
     return levels
 
 
-def multiscale_attrs(name: str, ndim: int, levels: int) -> dict[str, Any]:
-    """The ``ome`` attribute (OME-NGFF 0.5) of a multiscale image with ``levels`` levels."""
+def multiscale_attrs(name: str, ndim: int, levels: int, *, pixel_size_mm: float | None = None) -> dict[str, Any]:
+    """The ``ome`` attribute (OME-NGFF 0.5) of a multiscale image with ``levels`` levels.
+
+    ``pixel_size_mm`` (the capture's, when known) gives the spatial axes the unit ``millimeter`` and
+    level ``k`` the scale ``pixel_size_mm * 2^k``; without it the axes have no unit (pixels).
+    """
+    unit = {"unit": "millimeter"} if pixel_size_mm else {}
+    size = float(pixel_size_mm) if pixel_size_mm else 1.0
     axes = ([{"name": "c", "type": "channel"}] if ndim == 3 else []) + [
-        {"name": "y", "type": "space", "unit": "pixel"}, {"name": "x", "type": "space", "unit": "pixel"}]
+        {"name": "y", "type": "space", **unit}, {"name": "x", "type": "space", **unit}]
     lead = [1.0] if ndim == 3 else []
     datasets = [{"path": str(k), "coordinateTransformations": [
-        {"type": "scale", "scale": lead + [float(2 ** k), float(2 ** k)]}]} for k in range(levels)]
+        {"type": "scale", "scale": lead + [size * 2 ** k, size * 2 ** k]}]} for k in range(levels)]
     return {"version": OME_VERSION, "multiscales": [{"name": name, "axes": axes, "datasets": datasets,
                                                      "type": "2x2 block reduction"}]}
 
@@ -92,7 +106,8 @@ def _align(chunks: tuple[int, ...], chunk: int):
 
 
 def write_multiscale(group: zarr.Group, name: str, level0, *, chunk: int = 512, method: str = "mean",
-                     max_levels: int | None = None, attrs: Mapping[str, Any] | None = None) -> zarr.Group:
+                     max_levels: int | None = None, attrs: Mapping[str, Any] | None = None,
+                     pixel_size_mm: float | None = None) -> zarr.Group:
     """Write ``level0`` (a dask array (C, Y, X) or (Y, X)) and its downsampled levels under ``group[name]``.
 
     Each level is stored, then read back from the store to make the next one: the graph never
@@ -110,6 +125,8 @@ def write_multiscale(group: zarr.Group, name: str, level0, *, chunk: int = 512, 
         Downsampling method (:func:`downsample_block`).
     attrs : mapping, optional
         Extra attributes of the layer group (for example ``basis`` and ``terms``).
+    pixel_size_mm : float, optional
+        Size of a level-0 pixel on the surface, when known (:func:`multiscale_attrs`).
 
     Returns
     -------
@@ -138,5 +155,22 @@ def write_multiscale(group: zarr.Group, name: str, level0, *, chunk: int = 512, 
                 tuple((c + 1) // 2 for c in ax) for ax in src.chunks[-2:])
             current = src.map_blocks(downsample_block, method, dtype=src.dtype, chunks=out_chunks,
                                      meta=np.empty((0,) * src.ndim, src.dtype))
-    node.attrs.update({"ome": multiscale_attrs(name, level0.ndim, levels), **dict(attrs or {})})
+    node.attrs.update({"ome": multiscale_attrs(name, level0.ndim, levels, pixel_size_mm=pixel_size_mm),
+                       **dict(attrs or {})})
     return node
+
+
+def write_collection(group: zarr.Group, names) -> None:
+    """Mark ``group`` as a collection of the multiscale images ``names`` (OME-NGFF 0.5).
+
+    The root gets ``ome: {"version", "bioformats2raw.layout": 3}`` and a group ``OME`` whose
+    ``ome.series`` lists the images' paths, as the specification's transitional layout for several
+    images in one hierarchy says; call it once every layer is written.
+    """
+    names = [str(n) for n in names]
+    missing = [n for n in names if n not in group]
+    if missing:
+        raise ParameterError(f"write_collection: no layer group {missing} in {group.store_path}; write them first")
+    ome = group.create_group("OME", overwrite=True)
+    ome.attrs.update({"ome": {"version": OME_VERSION, "series": names}})
+    group.attrs.update({"ome": {"version": OME_VERSION, "bioformats2raw.layout": 3}})

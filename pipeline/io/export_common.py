@@ -44,6 +44,9 @@ __all__ = [
     "encode_image",
     "decode_image",
     "sphere_discs",
+    "display_planes",
+    "display_lrgb",
+    "refit_lights",
 ]
 
 logger = logging.getLogger(__name__)
@@ -316,3 +319,141 @@ def sphere_discs(result, *, margin: float = 1.2, pad: float = 3.0) -> list[tuple
         except (KeyError, TypeError, ValueError):
             continue
     return discs
+
+
+# ------------------------------------------------------------------ display-referred PTM planes
+# relight, OpenLIME and RTIViewer show a PTM's rendering as display values, with no colour conversion.
+# A fit made on linear values (16-bit raw captures) is turned into planes of sRGB-encoded values by
+# refitting the PTM, per channel and by least squares, to the sRGB-encoded renderings at a uniform grid
+# of lights over the disc of light directions where relighting is looked at (|(lu, lv)| <= REFIT_RADIUS,
+# elevation >= 37 degrees, and no wider than the capture's lights); the residual there is the
+# conversion's error, reported in 8-bit codes. A quadratic in encoded values cannot follow the sRGB
+# curve down to grazing light (on the simulated mosaic, rms over the grid: 3.9 codes out to 0.97, 2.0
+# to 0.9, 0.95 to 0.8; 6.1 over the capture's own lights, most at 15 degrees): lower lights extrapolate.
+
+#: budget of float64 values per strip of rows in the refit (lights x 3 x rows x cols)
+_REFIT_VALUES = 4_000_000
+#: the refit's lights: a REFIT_GRID x REFIT_GRID grid over the disc |(lu, lv)| <= REFIT_RADIUS
+REFIT_RADIUS = 0.8
+REFIT_GRID = 15
+
+
+def refit_lights(lights) -> np.ndarray:
+    """The light directions (M, 3) a display refit samples: a uniform grid over the disc of radius
+    ``min(REFIT_RADIUS, the capture's widest |(lu, lv)|)``."""
+    lights = np.atleast_2d(np.asarray(lights, dtype=np.float64))
+    radius = min(REFIT_RADIUS, float(np.hypot(lights[:, 0], lights[:, 1]).max()))
+    g = np.linspace(-radius, radius, REFIT_GRID)
+    u, v = (a.reshape(-1) for a in np.meshgrid(g, g))
+    inside = np.hypot(u, v) <= radius + 1e-12
+    u, v = u[inside], v[inside]
+    return np.stack([u, v, np.sqrt(np.clip(1 - u * u - v * v, 0, 1))], axis=1)
+
+
+def _display_strips(coefficients, rgb, lights, gain: float, order: Sequence[str]):
+    """Per strip of rows: (row slice, W (M, 6), the sRGB-encoded renderings S (M, 3, rows, cols)) at
+    :func:`refit_lights`."""
+    from pipeline.luminance import linear_to_srgb
+
+    w = ptm_weights(refit_lights(lights), order)
+    n, (_, height, width) = w.shape[0], coefficients.shape
+    rows = max(1, _REFIT_VALUES // max(1, 3 * n * width))
+    for r0 in range(0, height, rows):
+        sl = slice(r0, min(height, r0 + rows))
+        lum = np.tensordot(w, np.asarray(coefficients[:, sl], np.float64), axes=1)  # (N, rows, cols)
+        linear = gain * lum[:, None] * np.clip(np.asarray(rgb[:, sl], np.float64), 0.0, None)[None]
+        yield sl, w, linear_to_srgb(linear)
+
+
+def _conversion(sq: float, count: int, worst: float, lights) -> dict[str, Any]:
+    grid = refit_lights(lights)
+    radius = float(np.hypot(grid[:, 0], grid[:, 1]).max())
+    return {"planes_encoding": "srgb", "fit_encoding": "linear",
+            "conversion": f"the linear fit's renderings at {len(grid)} lights on a grid over |(lu, lv)| <= "
+                          f"{radius:.3g} (elevation >= {np.degrees(np.arccos(radius)):.0f} deg), sRGB-encoded "
+                          "(IEC 61966-2-1, clipped to 0..1), refitted per channel by least squares; lower "
+                          "lights extrapolate",
+            "conversion_rms_codes": round(255.0 * float(np.sqrt(sq / max(count, 1))), 3),
+            "conversion_max_codes": round(255.0 * worst, 3)}
+
+
+def display_planes(coefficients, rgb, lights, *, gain: float, encoding: str | None,
+                   order: Sequence[str] = HP_ORDER) -> tuple[np.ndarray, dict[str, Any]]:
+    """RGB PTM planes whose rendering is a display (sRGB-encoded) value, whatever the fit's encoding.
+
+    Parameters
+    ----------
+    coefficients : (6, row, col) array_like
+        Luminance PTM in ``order``.
+    rgb : (3, row, col) array_like
+        Light-independent colour (mean 1 over channels).
+    lights : (N, 3) array_like
+        The capture's light directions (they bound the refit's grid, :func:`refit_lights`).
+    gain : float
+        ``luminance_scale / full_range``.
+    encoding : {'srgb', 'linear'} or None
+        The result's ``encoding``; None is taken as ``srgb``.
+    order : sequence of str
+
+    Returns
+    -------
+    planes : (6, 3, row, col) ndarray of float64
+        Plane ``(k, c)``: basis function ``k`` of ``order``, channel ``c``; the rendering
+        ``sum_k base_k(l) planes[k, c]`` is the display value (0..1).
+    info : dict
+        What the planes hold: ``planes_encoding`` and ``fit_encoding``; for a linear fit also the
+        conversion and its error at the refit's lights (``conversion_rms_codes``,
+        ``conversion_max_codes``, in 8-bit codes).
+    """
+    coefficients = np.asarray(coefficients)
+    rgb = np.asarray(rgb)
+    if encoding in (None, "srgb"):  # already display values: the PTM times the colour, exactly
+        planes = gain * coefficients.astype(np.float64)[:, None] * np.clip(rgb.astype(np.float64), 0, None)[None]
+        return planes, {"planes_encoding": "srgb", "fit_encoding": "srgb", "conversion": "none"}
+    if encoding != "linear":
+        raise ParameterError(f"encoding: {encoding!r} is not 'srgb' or 'linear'; the result's attrs are malformed")
+    planes = np.zeros((6, 3) + coefficients.shape[1:], np.float64)
+    sq, count, worst = 0.0, 0, 0.0
+    for sl, w, srgb in _display_strips(coefficients, rgb, lights, gain, order):
+        fit = np.tensordot(np.linalg.pinv(w), srgb, axes=1)  # (6, 3, rows, cols)
+        resid = np.tensordot(w, fit, axes=1) - srgb
+        planes[:, :, sl] = fit
+        sq, count, worst = sq + float((resid ** 2).sum()), count + resid.size, max(worst, float(np.abs(resid).max()))
+    return planes, _conversion(sq, count, worst, lights)
+
+
+def display_lrgb(coefficients, rgb, lights, *, gain: float, encoding: str | None,
+                 order: Sequence[str] = HP_ORDER) -> tuple[np.ndarray, np.ndarray, float, dict[str, Any]]:
+    """A luminance PTM and a colour whose product renders display (sRGB-encoded) values (LRGB PTM).
+
+    An LRGB file shows ``L(l) * RGB``: one luminance per pixel and light, one colour per pixel. For a
+    linear fit the sRGB-encoded renderings ``S_c(l)`` are approached by ``E(l) k_c`` with
+    ``E = mean_c S_c`` refitted as a PTM and ``k_c`` the least-squares colour over the lights.
+
+    Returns
+    -------
+    coefficients : (6, row, col) ndarray, the luminance PTM in ``order``
+    rgb : (3, row, col) ndarray, its colour
+    gain : float, to use with them (1 after a conversion)
+    info : dict, as :func:`display_planes`
+    """
+    if encoding in (None, "srgb"):
+        return (np.asarray(coefficients, np.float64), np.asarray(rgb, np.float64), gain,
+                {"planes_encoding": "srgb", "fit_encoding": "srgb", "conversion": "none"})
+    if encoding != "linear":
+        raise ParameterError(f"encoding: {encoding!r} is not 'srgb' or 'linear'; the result's attrs are malformed")
+    coefficients = np.asarray(coefficients)
+    lum = np.zeros(coefficients.shape, np.float64)
+    colour = np.zeros((3,) + coefficients.shape[1:], np.float64)
+    sq, count, worst = 0.0, 0, 0.0
+    for sl, w, srgb in _display_strips(coefficients, rgb, lights, gain, order):
+        e = srgb.mean(axis=1)  # (N, rows, cols)
+        ee = (e * e).sum(axis=0)
+        k = np.where(ee > 0, (srgb * e[:, None]).sum(axis=0) / np.where(ee > 0, ee, 1.0), 0.0)
+        p = np.tensordot(np.linalg.pinv(w), e, axes=1)
+        resid = np.tensordot(w, p, axes=1)[:, None] * k[None] - srgb
+        lum[:, sl], colour[:, sl] = p, k
+        sq, count, worst = sq + float((resid ** 2).sum()), count + resid.size, max(worst, float(np.abs(resid).max()))
+    info = _conversion(sq, count, worst, lights)
+    info["conversion"] += "; LRGB: their channel mean refitted as the luminance PTM, times a least-squares colour"
+    return lum, colour, 1.0, info

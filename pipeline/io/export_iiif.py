@@ -73,7 +73,7 @@ ERTI_PROFILE = "urn:tessera:erti:1"  # described in docs/EXPORT.md
 
 DEFAULT_BASE_URL = "http://127.0.0.1:8137/"
 """Where an export is served when no ``base_url`` is given (IIIF ids must be absolute URLs):
-``make demo`` serves its export there (``tessera serve-export``)."""
+``make demo`` serves its export there (``tessera view``)."""
 
 MAX_FULL = 4096
 """Largest side of the ``full/max`` image; a bigger layer's ``max`` is its first level that fits
@@ -656,7 +656,7 @@ def export_iiif(
     base_url : str, optional
         URL the folder will be served at: every IIIF id is absolute, under it (Image 3 and
         Presentation 3 require absolute ids). Default :data:`DEFAULT_BASE_URL`, where
-        ``tessera serve-export`` (and ``make demo``) serve it.
+        ``tessera view`` (and ``make demo``) serve it.
     viewer : bool, optional
         Copy the WebGL viewer (``index.html``...) into the folder.
     quality : int, optional

@@ -19,20 +19,28 @@ Both blocks run from the **bottom** scanline up, left to right. A coefficient de
 + a5`` is in byte units (255 = full) and the displayed colour is ``L / 255 * RGB``.
 
 A tessera result holds the luminance PTM of ``L = m / luminance_scale`` and the colour ``rgb`` with
-mean 1 (eq. 2.33), so a rendering in display units (0..1 of the capture's full range) is
+mean 1 (eq. 2.33), so a rendering in the capture's units (0..1 of its full range) is
 ``gain * L(l) * rgb`` with ``gain = luminance_scale / full_range``. The writer stores
 ``RGB = round(255 rgb / rgb_max)`` and ``a_k = 255 * gain * rgb_max * p_k``.
+
+RTIViewer shows ``L / 255 * RGB`` as display values, so a fit on linear values (16-bit raw captures)
+is first made display-referred (:func:`pipeline.io.export_common.display_lrgb`: the sRGB-encoded
+renderings at the capture's lights refitted as a luminance PTM times a colour; its error in 8-bit
+codes is logged). A fit on encoded values is written as it is.
 """
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from pipeline.errors import FormatError, ParameterError
-from pipeline.io.export_common import HP_ORDER, atomic_file, ptm_inputs, ptm_weights
+from pipeline.io.export_common import HP_ORDER, atomic_file, display_lrgb, ptm_inputs, ptm_weights
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["PTMFile", "ptm_lrgb_planes", "quantize_ptm", "write_ptm", "write_ptm_arrays", "read_ptm", "render_ptm"]
 
@@ -180,6 +188,11 @@ def write_ptm(result, out: str | Path, *, overwrite: bool = False) -> Path:
     Path
     """
     coef, rgb, gain = ptm_inputs(result, HP_ORDER)
+    coef, rgb, gain, info = display_lrgb(coef, rgb, result.lights, gain=gain, encoding=result.attrs.get("encoding"),
+                                         order=HP_ORDER)
+    if info["fit_encoding"] != "srgb":
+        logger.info("%s: %s; error at the capture's lights %.2f codes rms, %.1f at most", out, info["conversion"],
+                    info["conversion_rms_codes"], info["conversion_max_codes"])
     return write_ptm_arrays(coef, rgb, out, gain=gain, overwrite=overwrite)
 
 

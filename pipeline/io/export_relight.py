@@ -12,8 +12,21 @@ What relight's builder writes for ``type: ptm, colorspace: rgb`` (checked agains
 * decoding: ``coef = (texel / 255 - bias) * scale``; the rendered colour (0..1) is
   ``sum_k base_k(l) coef_{3k+c}``.
 
-tessera's luminance PTM times its colour gives an RGB PTM exactly: ``coef_{3k+c} = gain * rgb_c * p_k``
-with ``gain = luminance_scale / full_range``. Quantisation rounds (:func:`pipeline.quantize.quantize8`).
+relight, OpenLIME and RTIViewer show that rendering as a display value, with no colour conversion,
+so the planes hold display-referred (sRGB-encoded) values whatever encoding the fit used:
+
+* a fit on encoded values (8-bit captures, the default): tessera's luminance PTM times its colour is an
+  RGB PTM exactly, ``coef_{3k+c} = gain * rgb_c * p_k`` with ``gain = luminance_scale / full_range``;
+* a fit on linear values (16-bit raw captures): the renderings at the capture's lights are
+  sRGB-encoded and refitted per channel (:func:`pipeline.io.export_common.display_planes`); the
+  refit's error (8-bit codes) is stated in ``info.json``.
+
+``info.json`` says what the planes hold: ``encoding`` ``"srgb"`` and, under ``tessera``,
+``planes_encoding``, ``fit_encoding``, ``conversion`` and its ``conversion_rms_codes`` /
+``conversion_max_codes``. Quantisation rounds (:func:`pipeline.quantize.quantize8`).
+
+PNG planes (``fmt="png"``) are lossless but OpenLIME's image layout loads ``plane_k.jpg`` only:
+they are for relight and for tessera's own reader, not for OpenLIME.
 """
 
 from __future__ import annotations
@@ -30,6 +43,7 @@ from pipeline.io.export_common import (
     atomic_dir,
     decode_image,
     encode_image,
+    display_planes,
     ptm_inputs,
     ptm_weights,
 )
@@ -81,12 +95,12 @@ def relight_planes(coefficients, rgb, *, gain: float) -> np.ndarray:
         Plane ``3k + c`` = ``gain * rgb_c * p_k``.
     """
     coefficients = np.asarray(coefficients, dtype=np.float64)
-    rgb = np.clip(np.asarray(rgb, dtype=np.float64), 0.0, None)
+    rgb = np.asarray(rgb, dtype=np.float64)
     if coefficients.ndim != 3 or coefficients.shape[0] != 6:
         raise ParameterError(f"coefficients: expected (6, row, col), got {coefficients.shape}")
     if rgb.shape != (3,) + coefficients.shape[1:]:
         raise ParameterError(f"rgb: expected {(3,) + coefficients.shape[1:]}, got {rgb.shape}")
-    planes = gain * coefficients[:, None] * rgb[None, :]  # (6, 3, row, col)
+    planes, _info = display_planes(coefficients, rgb, None, gain=gain, encoding="srgb", order=RELIGHT_ORDER)
     return planes.reshape(18, *coefficients.shape[1:])
 
 
@@ -111,8 +125,9 @@ def write_relight_arrays(
     out : path
         Folder to create (temporary sibling, renamed at the end).
     fmt : {'jpg', 'png'}, optional
-        Image format of the planes; ``png`` is lossless, ``jpg`` (relight's default) is written at
-        ``quality`` without chroma subsampling.
+        Image format of the planes; ``png`` is lossless (not for OpenLIME, whose image layout
+        loads ``.jpg`` planes only), ``jpg`` (relight's default) is written at ``quality`` without
+        chroma subsampling.
     quality : int, optional
     overwrite : bool, optional
     extra : dict, optional
@@ -149,13 +164,14 @@ def write_relight_arrays(
 
 
 def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int = 95, overwrite: bool = False) -> Path:
-    """Export a tessera PTM result in the relight / OpenLIME layout.
+    """Export a tessera PTM result in the relight / OpenLIME layout, planes display-referred (sRGB).
 
     Parameters
     ----------
     result : pipeline.io.result.Result
     out : path
     fmt : {'jpg', 'png'}, optional
+        ``png`` is lossless but not read by OpenLIME's image layout (``plane_k.jpg`` only).
     quality : int, optional
     overwrite : bool, optional
 
@@ -165,8 +181,11 @@ def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int = 9
     """
     attrs = result.attrs
     coef, rgb, gain = ptm_inputs(result, RELIGHT_ORDER)
-    planes = relight_planes(coef, rgb, gain=gain)
-    extra = {"tessera": {"source": str(result.path), "encoding": attrs.get("encoding"), "basis": attrs.get("basis")}}
+    planes, info = display_planes(coef, rgb, result.lights, gain=gain, encoding=attrs.get("encoding"),
+                                  order=RELIGHT_ORDER)
+    planes = planes.reshape(18, *coef.shape[1:])
+    extra = {"encoding": "srgb",
+             "tessera": {"source": str(result.path), "basis": attrs.get("basis"), **info}}
     return write_relight_arrays(planes, result.lights, out, fmt=fmt, quality=quality, overwrite=overwrite, extra=extra)
 
 

@@ -273,6 +273,8 @@ CASES = [
     C("export-zarr-not-a-result", "export {plain.zarr} --format iiif --out e", "plain.zarr", "e"),
     C("export-no-result", "export nosuch --format iiif --out e", "nosuch", "e"),
     C("export-format", "export {res.zarr} --format foo --out e", "--format", "e"),
+    C("view-not-an-export", "view {res.zarr}", ("res.zarr", "manifest.json")),
+    C("view-port", "view {res.zarr} --port 70000", "--port"),
     C("export-quality", "export {res.zarr} --format iiif --out e --quality 0", "--quality", "e"),
     C("export-tile-size", "export {res.zarr} --format iiif --out e --tile-size 0", "tile_size", "e"),
     C("export-image-format", "export {res.zarr} --format relight --out e --image-format bmp", "bmp", "e"),

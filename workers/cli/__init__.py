@@ -28,6 +28,7 @@ COMMANDS = (
     "quality",
     "ingest",
     "export",
+    "view",
     "stitch",
     "run",
     "serve",

@@ -71,6 +71,6 @@ def register(app: typer.Typer) -> None:
         typer.echo(summary(paths["result"]))
         typer.echo(f"campaign: {paths['campaign']}")
         if "viewer" in paths:
-            typer.echo(f"viewer: {paths['viewer']} (serve the folder with `tessera serve-export {paths['iiif']}`, "
+            typer.echo(f"viewer: {paths['viewer']} (serve the folder with `tessera view {paths['iiif']}`, "
                        f"then open {DEFAULT_BASE_URL}index.html; IIIF manifest: {DEFAULT_BASE_URL}manifest.json)")
         typer.echo(f"done in {time.perf_counter() - t0:.0f} s")

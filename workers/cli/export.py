@@ -26,7 +26,7 @@ def export(
     tile_size: int = typer.Option(256, "--tile-size", help="iiif: tile size in pixels."),
     base_url: str = typer.Option(None, "--base-url", help="iiif: URL the folder will be served at (IIIF ids are "
                                  "absolute, under it); default http://127.0.0.1:8137/, where "
-                                 "`tessera serve-export OUT` serves it."),
+                                 "`tessera view OUT` serves it."),
     mask_spheres: bool = typer.Option(False, "--mask-spheres", help="iiif: treat a single capture's calibration "
                                       "spheres as no data (transparent); a mosaic's are already."),
     no_viewer: bool = typer.Option(False, "--no-viewer", help="iiif: do not copy the WebGL viewer."),
@@ -49,7 +49,7 @@ def export(
                            quality=quality, mask_spheres=mask_spheres, overwrite=overwrite)
         typer.echo(f"{path}: IIIF tiles, manifest.json, erti.json" + ("" if no_viewer else ", index.html (viewer)"))
         if base_url is None:
-            typer.echo(f"ids under {DEFAULT_BASE_URL}: serve it there with `tessera serve-export {path}` "
+            typer.echo(f"ids under {DEFAULT_BASE_URL}: serve it there with `tessera view {path}` "
                        "(or export again with --base-url)")
     elif fmt is ExportFormat.relight:
         from pipeline.io.export_relight import write_relight
@@ -69,28 +69,6 @@ def export(
         typer.echo(f"{path}: 16-bit TIFF layers + layers16.json")
 
 
-def serve_export(
-    folder: Path = typer.Argument(..., help="An export folder (tessera export --format iiif, tessera demo)."),
-    port: int = typer.Option(8137, "--port", help="Port; 8137 is where exports without --base-url expect to be."),
-    host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on."),
-) -> None:
-    """Serve an export folder over HTTP (with CORS, for Mirador and other IIIF clients) until Ctrl-C."""
-    from workers.viewer.server import make_server
-
-    try:
-        server = make_server(folder, host=host, port=port, verbose=True)
-    except OSError as exc:
-        raise ParameterError(f"--port {port}: cannot listen on {host}:{port} ({exc.strerror}); choose another "
-                             "--port and export with a matching --base-url") from None
-    typer.echo(f"serving {folder} at http://{host}:{server.server_address[1]}/ (viewer: index.html, IIIF: "
-               "manifest.json); Ctrl-C stops")
-    try:
-        server.serve_forever()
-    finally:
-        server.server_close()
-
-
 def register(app: typer.Typer) -> None:
-    """Add these subcommands to the Typer app."""
+    """Add this subcommand to the Typer app."""
     app.command("export")(export)
-    app.command("serve-export")(serve_export)

@@ -1,4 +1,4 @@
-"""A static file server for an export folder: what `tessera serve-export` (and `make demo`) runs, and
+"""A static file server for an export folder: what `tessera view` (and `make demo`) runs, and
 what the browser tests and `tessera bench viewer` serve exports with.
 
 It answers with ``Access-Control-Allow-Origin: *`` (IIIF clients such as Mirador load manifests

@@ -7,8 +7,10 @@ import pytest
 from numpy.testing import assert_array_equal
 
 from pipeline.errors import FormatError, ParameterError
+from pipeline.io.export_common import HP_ORDER, display_lrgb, ptm_term_index
 from pipeline.io.export_ptm import ptm_lrgb_planes, quantize_ptm, read_ptm, render_ptm, write_ptm, write_ptm_arrays
 from pipeline.io.result import open_result
+from pipeline.luminance import linear_to_srgb
 from pipeline.render import RenderParams, relight
 from tests.pipeline.io.export_helpers import simulated_result
 
@@ -37,7 +39,10 @@ def test_header_is_ptm_1_2_lrgb(result, tmp_path):
 
 def test_round_trip_through_the_reader(result, tmp_path):
     ptm = read_ptm(write_ptm(result, tmp_path / "m.ptm"))
-    a, rgb8 = ptm_lrgb_planes(result.read("coefficients"), result.read("rgb"), gain=_gain(result))
+    index = ptm_term_index(result.attrs["terms"], "ptm", HP_ORDER)
+    coef, rgb, gain, _info = display_lrgb(result.read("coefficients")[index], result.read("rgb"), result.lights,
+                                          gain=_gain(result), encoding=result.attrs["encoding"])
+    a, rgb8 = ptm_lrgb_planes(coef, rgb, gain=gain)
     assert_array_equal(ptm.rgb, rgb8)
     # integer bias, float scale: every coefficient within half its scale (rounding) of the float value
     err = np.abs(ptm.coefficients - a) / ptm.scale[:, None, None]
@@ -57,15 +62,28 @@ def test_scanlines_are_stored_bottom_up(tmp_path):
     np.testing.assert_allclose(ptm.coefficients[5, :, 0] / 255, [0.1, 0.5, 0.9], atol=0.5 * ptm.scale[5] / 255 + 1e-6)
 
 
-def test_rendering_matches_pipeline_render(result, tmp_path):
+def test_rendering_of_a_linear_fit_matches_tessera_s_srgb_render(result, tmp_path):
+    # RTIViewer shows L / 255 * RGB as display values: the file of a linear fit must hold sRGB values
+    assert result.attrs["encoding"] == "linear"
     ptm = read_ptm(write_ptm(result, tmp_path / "m.ptm"))
     layers = {"coefficients": result.read("coefficients"), "rgb": result.read("rgb")}
-    for light in ((0.0, 0.0, 1.0), (-0.4, 0.3, 0.866)):
+    for light in ((0.0, 0.0, 1.0), (-0.4, 0.3, 0.866), (0.25, 0.1, 0.963)):
         ours = render_ptm(ptm, light)  # 0..255 as RTIViewer shows it
-        ref = np.clip(255 * _gain(result) * relight(layers, light, RenderParams(mode="ptm")), 0, 255)
-        # bytes: rgb rounded to 1/255 of its max, 6 coefficients within half their scale; measured
-        # worst case 2.1 codes here, 3 codes allowed
-        assert np.max(np.abs(ours - ref)) < 3.0
+        linear = np.clip(_gain(result) * relight(layers, light, RenderParams(mode="ptm")), 0, 1)
+        ref = 255 * linear_to_srgb(linear)  # what tessera's viewer shows
+        # one luminance times one colour per pixel for three sRGB-encoded channels, 8-bit bytes:
+        # measured 0.6-1.4 codes mean here (overhead the worst)
+        assert np.abs(ours - ref).mean() < 3.0, light
+        assert np.abs(255 * linear - ref).mean() > 20  # the linear planes, shown as display values, were not
+
+
+def test_an_srgb_fit_is_written_as_it_is(result, tmp_path):
+    index = ptm_term_index(result.attrs["terms"], "ptm", HP_ORDER)
+    coef, rgb = result.read("coefficients")[index], result.read("rgb")
+    out = display_lrgb(coef, rgb, result.lights, gain=0.7, encoding="srgb")
+    assert out[0] is not coef and np.array_equal(out[0], coef) and np.array_equal(out[1], rgb) and out[2] == 0.7
+    with pytest.raises(ParameterError, match="encoding: 'log' is not 'srgb' or 'linear'"):
+        display_lrgb(coef, rgb, result.lights, gain=0.7, encoding="log")
 
 
 def test_quantisation_keeps_zero_and_handles_constant_planes():

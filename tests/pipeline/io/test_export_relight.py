@@ -10,9 +10,10 @@ from numpy.testing import assert_allclose
 from PIL import Image
 
 from pipeline.errors import FormatError, ParameterError
-from pipeline.io.export_common import RELIGHT_ORDER, ptm_term_index
+from pipeline.io.export_common import RELIGHT_ORDER, display_planes, ptm_term_index
 from pipeline.io.export_relight import INFO_KEYS, read_relight, relight_planes, render_relight, write_relight
 from pipeline.io.result import open_result
+from pipeline.luminance import linear_to_srgb
 from pipeline.render import RenderParams, relight
 from tests.pipeline.io.export_helpers import simulated_result
 
@@ -29,9 +30,12 @@ def result(tmp_path_factory):
 
 
 def _expected_planes(result):
+    """The display-referred planes of the (linear) result, before quantisation."""
     index = ptm_term_index(result.attrs["terms"], "ptm", RELIGHT_ORDER)
     gain = result.attrs["luminance_scale"] / 65535.0
-    return relight_planes(result.read("coefficients")[index], result.read("rgb"), gain=gain)
+    planes, _info = display_planes(result.read("coefficients")[index], result.read("rgb"), result.lights,
+                                   gain=gain, encoding=result.attrs["encoding"], order=RELIGHT_ORDER)
+    return planes.reshape(18, *planes.shape[2:])
 
 
 def test_reads_the_real_relight_fixture(fixture_dir):
@@ -99,17 +103,34 @@ def test_jpeg_export_stays_close(result, tmp_path):
     assert np.median(err) <= 2.5 and np.percentile(err, 99) <= 14
 
 
-def test_export_renders_like_pipeline_render(result, tmp_path):
-    ptm = read_relight(write_relight(result, tmp_path / "rl", fmt="png"))
+@pytest.mark.parametrize("fmt", ["jpg", "png"])
+def test_linear_fit_renders_with_relight_s_formula_like_tessera_s_srgb_render(result, tmp_path, fmt):
+    # relight, OpenLIME and RTIViewer show sum_k base_k(l) coef_k as a display value: no conversion
+    assert result.attrs["encoding"] == "linear"
+    ptm = read_relight(write_relight(result, tmp_path / "rl", fmt=fmt))
+    info = ptm.info
+    assert info["encoding"] == "srgb" and info["tessera"]["planes_encoding"] == "srgb"
+    assert info["tessera"]["fit_encoding"] == "linear" and info["tessera"]["conversion_rms_codes"] < 3
     layers = {"coefficients": result.read("coefficients"), "rgb": result.read("rgb")}
     gain = result.attrs["luminance_scale"] / 65535.0
-    for light in ((0.0, 0.0, 1.0), (0.5, -0.3, 0.81)):
-        ours = render_relight(ptm, light)
-        ref = gain * relight(layers, light, RenderParams(mode="ptm"))
-        # OpenLIME does not clip negatives, pipeline.render does: compare where the PTM is positive;
-        # tolerance: 6 terms x half a step of planes whose scale is ~ the value range -> < 0.01
-        pos = ours > 0.01
-        assert np.max(np.abs(ours - ref)[pos]) < 0.01
+    # a capture light (elevation 62 deg), overhead, and lights between the capture's
+    lights = [tuple(result.lights[35]), (0.0, 0.0, 1.0), (0.5, -0.3, 0.81), (-0.2, 0.35, 0.915)]
+    for light in lights:
+        shown = 255 * np.clip(render_relight(ptm, light), 0, 1)  # the canvas clamps what the shader writes
+        linear = np.clip(gain * relight(layers, light, RenderParams(mode="ptm")), 0, 1)
+        ref = 255 * linear_to_srgb(linear)  # tessera's own sRGB render (its viewer's)
+        # measured 0.4-1.5 codes mean (png), 1.2-1.8 (jpg q95), overhead the worst: the refit plus 8-bit planes
+        assert np.abs(shown - ref).mean() < 3.0, (light, np.abs(shown - ref).mean())
+        assert np.abs(255 * linear - ref).mean() > 20  # linear planes shown as display values: far off
+
+
+def test_an_srgb_fit_is_exported_as_its_ptm_times_its_colour(result):
+    index = ptm_term_index(result.attrs["terms"], "ptm", RELIGHT_ORDER)
+    coef, rgb = result.read("coefficients")[index], result.read("rgb")
+    planes, info = display_planes(coef, rgb, result.lights, gain=0.5, encoding="srgb", order=RELIGHT_ORDER)
+    assert info["conversion"] == "none"
+    assert_allclose(planes, 0.5 * coef[:, None].astype(np.float64) * np.clip(rgb, 0, None)[None], rtol=1e-12)
+    assert_allclose(relight_planes(coef, rgb, gain=0.5), planes.reshape(18, *coef.shape[1:]), rtol=1e-12)
 
 
 def test_reader_errors_name_the_file(tmp_path, fixture_dir):
