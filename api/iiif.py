@@ -268,3 +268,28 @@ class RendererCache:
             while len(self._items) > self.size:
                 self._items.popitem(last=False)
         return value
+
+
+def rebase_export_json(raw: bytes, base: str) -> bytes:
+    """A static export's JSON (``manifest.json``, ``iiif/<layer>/info.json``) with its ids moved from
+    the export's default base (:data:`pipeline.io.export_iiif.DEFAULT_BASE_URL`, where the job wrote
+    them) to ``base``, the URL the service serves the export at for this request. Other JSON passes."""
+    import json
+
+    from pipeline.io.export_iiif import DEFAULT_BASE_URL
+
+    base = base if base.endswith("/") else base + "/"
+    try:
+        doc = json.loads(raw)
+    except ValueError:
+        return raw
+
+    def move(node):
+        if isinstance(node, dict):
+            return {k: (base + v[len(DEFAULT_BASE_URL):] if k == "id" and isinstance(v, str)
+                        and v.startswith(DEFAULT_BASE_URL) else move(v)) for k, v in node.items()}
+        if isinstance(node, list):
+            return [move(v) for v in node]
+        return node
+
+    return json.dumps(move(doc), indent=1).encode()

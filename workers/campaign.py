@@ -12,7 +12,10 @@ calibration where a tile has a sphere, a fit of every tile (:func:`workers.fit.r
    classes are cut again on the stitched MV with the root tile's thresholds in the mosaic's scale;
 4. blending per output chunk with dask and an OME-Zarr 0.5 pyramid per layer
    (:mod:`stitching.blend`, :mod:`stitching.pyramid`), written to a temporary sibling and renamed;
-5. a layout picture (``layout.png``) and a report (``stitch.json``) inside the result.
+5. a layout picture and a report beside the result, outside its zarr hierarchy (:func:`side_files`:
+   ``mosaic.layout.png`` and ``mosaic.stitch.json`` for ``mosaic.zarr``); the result's root is an
+   OME-Zarr collection of its layers (:func:`stitching.pyramid.write_collection`), in millimetres
+   when the captures' ``pixel_size_mm`` is known.
 
 The result is a tessera result group (:func:`pipeline.io.result.open_result` reads it) whose layers
 are multiscale groups, plus the group attr ``stitch`` describing tiles, transforms, gains and pairs.
@@ -42,7 +45,7 @@ from stitching.blend import TileSource, blend_layer, mosaic_extent
 from stitching.harmonise import (estimate_gains, harmonise_layer, light_rotation, matte_pixels, overlap_ratio,
                                 relight_luminance, rotate_coefficients, shared_lights)
 from stitching.layout import plot_layout
-from stitching.pyramid import DOWNSAMPLE, write_multiscale
+from stitching.pyramid import DOWNSAMPLE, write_collection, write_multiscale
 from stitching.registration import registration_layer, similarity
 
 logger = logging.getLogger(__name__)
@@ -200,21 +203,28 @@ def tile_hint(position: Sequence[float] | None, rotation: float | None, shape: t
 def tile_spheres(result, *, margin: float = 1.2, pad: float = 3.0) -> list[tuple[float, float, float]]:
     """Discs (cx, cy, r) of a tile's calibration spheres, from the ``capture.json`` of the result's
     source capture (enlarged by ``margin`` and ``pad`` pixels for the shadow and the rim); [] if none."""
-    source = result.attrs.get("source")
-    if not isinstance(source, str):
-        return []
-    path = Path(source) / "capture.json"
-    try:
-        spheres = json.loads(path.read_text(encoding="utf-8")).get("spheres") or []
-    except (OSError, ValueError):
-        return []
-    discs = []
-    for sph in spheres:
-        try:
-            discs.append((float(sph["cx"]), float(sph["cy"]), float(sph["r"]) * margin + pad))
-        except (KeyError, TypeError, ValueError):
-            continue
-    return discs
+    from pipeline.io.export_common import sphere_discs
+
+    return sphere_discs(result, margin=margin, pad=pad)
+
+
+def side_files(out: str | Path) -> tuple[Path, Path]:
+    """The layout picture and the report of a stitched result ``out``, beside it (not inside its zarr
+    hierarchy, where only zarr nodes belong): ``M.layout.png`` and ``M.stitch.json`` for ``M.zarr``."""
+    out = Path(out)
+    stem = out.name.removesuffix(".zarr")
+    return out.parent / f"{stem}.layout.png", out.parent / f"{stem}.stitch.json"
+
+
+def _pixel_size_mm(results) -> float | None:
+    """The tiles' ``pixel_size_mm`` (their captures' ``capture.json``) when every tile gives the same."""
+    from pipeline.io.export_common import source_capture_meta
+
+    sizes = {source_capture_meta(res).get("pixel_size_mm") for res in results}
+    if len(sizes) != 1:
+        return None
+    size = sizes.pop()
+    return float(size) if isinstance(size, (int, float)) and size > 0 else None
 
 
 class _Layers:
@@ -441,6 +451,7 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
                 root_thresholds = None
         mosaic_thresholds = ([t * factors[pl.root] for t in root_thresholds] if root_thresholds is not None
                              else first.attrs.get("thresholds"))
+        pixel_mm = _pixel_size_mm(opened[k] for k in pl.placed)
         with _scheduler(scheduler):
             for step, name in enumerate(layers):
                 dtype = np.dtype(LAYERS[name][1])
@@ -460,7 +471,7 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
                                                meta=np.empty((0, 0), np.uint8))
                     attrs = dict(opened[0].array(name).attrs)
                     write_multiscale(group, name, blended, chunk=opts.chunk, method=DOWNSAMPLE.get(name, "mean"),
-                                     max_levels=opts.max_levels, attrs=attrs)
+                                     max_levels=opts.max_levels, attrs=attrs, pixel_size_mm=pixel_mm)
                     report(0.45 + 0.5 * (step + 1) / len(layers), f"blend {name}")
                     continue
                 blended = blend_layer(sources, shape, chunk=opts.chunk, mode="nearest" if nearest else "feather",
@@ -469,10 +480,13 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
                                       post=_renormalise if name == "normals" else None, name=f"blend-{name}")
                 attrs = dict(opened[0].array(name).attrs)
                 write_multiscale(group, name, blended, chunk=opts.chunk, method=DOWNSAMPLE.get(name, "mean"),
-                                 max_levels=opts.max_levels, attrs=attrs)
+                                 max_levels=opts.max_levels, attrs=attrs, pixel_size_mm=pixel_mm)
                 report(0.45 + 0.5 * (step + 1) / len(layers), f"blend {name}")
+        write_collection(group, layers)
+        layout_path, report_path = side_files(out)
         stitch_info = _stitch_report(alignment, names, results, shapes, transforms, angles, gains, factors,
                                      ratios, opts, shift)
+        stitch_info.update(layout=layout_path.name, pixel_size_mm=pixel_mm)
         attrs = {k: v for k, v in first.attrs.items() if k not in ("format", "tessera_version", "height", "width")}
         attrs.update({
             "luminance_scale": out_scale,
@@ -483,11 +497,13 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
             **dict(extra_attrs or {}),
         })
         finish_attrs(group, attrs, height=shape[0], width=shape[1])
-        plot_layout(alignment, shapes, target / "layout.png", names=names, hints=hints)
-        (target / "stitch.json").write_text(json.dumps(stitch_info, indent=2), encoding="utf-8")
+        plot_layout(alignment, shapes, tmp_root / layout_path.name, names=names, hints=hints)
+        (tmp_root / report_path.name).write_text(json.dumps(stitch_info, indent=2), encoding="utf-8")
         if out.exists():
             shutil.rmtree(out)
         target.rename(out)
+        for path in (layout_path, report_path):
+            (tmp_root / path.name).replace(path)
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
     if pl.unplaced:

@@ -275,11 +275,26 @@ def viewer_file(job: ResultJob, path: str, request: Request, settings: SettingsD
                                media_type=mimetypes.guess_type(rel)[0] or "application/octet-stream")
     else:
         response = _local_viewer_file(job, path)
+    if (path or "").endswith(".json"):  # IIIF ids: the request's own base, not the export's default
+        response = _rebased(request, job, path, response, f"{_base(request, settings, job.id)}/viewer/")
     token = request.query_params.get("token")
     if token and not path:
         response.set_cookie(_cookie(job.id), token, max_age=TOKEN_SECONDS, httponly=True, samesite="strict",
                             path=f"{settings.api_prefix}/results/{job.id}/")
     return response
+
+
+def _rebased(request: Request, job: models.Job, path: str, response: Response, base: str) -> Response:
+    """A JSON file of the static export with its IIIF ids under ``base`` (:func:`api.iiif.rebase_export_json`)."""
+    from api.iiif import rebase_export_json
+
+    if isinstance(response, FileResponse):
+        raw = Path(response.path).read_bytes()
+    else:  # streamed from the object store (checked there): read the small JSON file whole
+        storage = request.app.state.storage
+        where = f"{job.result_path.rstrip('/').rsplit('/', 1)[0]}/export/{posixpath.normpath(path)}"
+        raw = storage.fs.cat_file(storage.fs._strip_protocol(where))
+    return Response(rebase_export_json(raw, base), media_type="application/json")
 
 
 def _store_file(request: Request, job: models.Job, rel: str, *, media_type: str, what: str,

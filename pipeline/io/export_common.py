@@ -44,6 +44,7 @@ __all__ = [
     "encode_image",
     "decode_image",
     "sphere_discs",
+    "source_capture_meta",
     "display_planes",
     "display_lrgb",
     "refit_lights",
@@ -298,20 +299,26 @@ def decode_image(path: str | Path) -> np.ndarray:
         raise FormatError(f"{path}: not a readable image ({exc}); export again") from exc
 
 
-def sphere_discs(result, *, margin: float = 1.2, pad: float = 3.0) -> list[tuple[float, float, float]]:
-    """Discs ``(cx, cy, r)`` (pixels: col, row, radius) of a capture's calibration spheres, from the
-    ``capture.json`` of the result's source capture, enlarged by ``margin`` and ``pad`` pixels for the
-    shadow and the rim; [] if there is none (or the source is not one capture folder)."""
+def source_capture_meta(result) -> dict[str, Any]:
+    """The ``capture.json`` of a result's source capture as a dict ({} when the source is not one
+    capture folder or has none)."""
     import json
 
     source = result.attrs.get("source")
     if not isinstance(source, str):
-        return []
-    path = Path(source) / "capture.json"
+        return {}
     try:
-        spheres = json.loads(path.read_text(encoding="utf-8")).get("spheres") or []
+        meta = json.loads((Path(source) / "capture.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
-        return []
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
+def sphere_discs(result, *, margin: float = 1.2, pad: float = 3.0) -> list[tuple[float, float, float]]:
+    """Discs ``(cx, cy, r)`` (pixels: col, row, radius) of a capture's calibration spheres, from the
+    ``capture.json`` of the result's source capture, enlarged by ``margin`` and ``pad`` pixels for the
+    shadow and the rim; [] if there is none (or the source is not one capture folder)."""
+    spheres = source_capture_meta(result).get("spheres") or []
     discs = []
     for sph in spheres:
         try:

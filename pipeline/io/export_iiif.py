@@ -44,6 +44,7 @@ from pipeline.io.export_common import (
     encode_image,
     full_range,
     ptm_term_index,
+    source_capture_meta,
     sphere_discs,
     term_exponents,
 )
@@ -568,7 +569,7 @@ def _manifest(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[st
 
 
 def _erti(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, Any], coef_attrs: dict[str, Any],
-          tile: int) -> dict[str, Any]:
+          tile: int, pixel_size_mm: float | None = None) -> dict[str, Any]:
     width, height = int(attrs["width"]), int(attrs["height"])
     terms = coef_attrs.get("terms", attrs.get("terms"))
     basis = coef_attrs.get("basis", attrs.get("basis"))
@@ -622,6 +623,9 @@ def _erti(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, A
         "thresholds": attrs.get("thresholds"),
         "gloss_classes": attrs.get("gloss_classes"),
         "flag_bits": attrs.get("flag_bits"),
+        "nodata": {"flags": list(NODATA_FLAGS), "alpha": 0,
+                   "doc": "pixels without data have alpha 0 in the PNG images (JPEG: filled in)"},
+        "pixel_size_mm": pixel_size_mm,
         "source": attrs.get("source"),
     }
 
@@ -702,12 +706,23 @@ def export_iiif(
             logger.info("%s: layer %s written", out, enc.name)
         manifest = _manifest(encoders, infos, attrs, base, title or Path(str(result.path)).name)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-        (tmp / "erti.json").write_text(json.dumps(_erti(encoders, infos, attrs, coef_attrs, tile_size), indent=1))
+        erti = _erti(encoders, infos, attrs, coef_attrs, tile_size, pixel_size_mm=_pixel_size_mm(result))
+        (tmp / "erti.json").write_text(json.dumps(erti, indent=1))
         if viewer:
             for asset in viewer_assets().iterdir():
                 if asset.suffix in (".html", ".js", ".css"):
                     shutil.copy2(asset, tmp / asset.name)
     return Path(out)
+
+
+def _pixel_size_mm(result) -> float | None:
+    """Size of a pixel on the surface (mm), when known: a stitched result's ``stitch.pixel_size_mm``,
+    else its capture's ``capture.json``; None otherwise (the viewer then shows no scale bar)."""
+    stitch = result.attrs.get("stitch")
+    value = stitch.get("pixel_size_mm") if isinstance(stitch, dict) else None
+    if value is None:
+        value = source_capture_meta(result).get("pixel_size_mm")
+    return float(value) if isinstance(value, (int, float)) and value > 0 else None
 
 
 def _base_url(base_url: str | None) -> str:

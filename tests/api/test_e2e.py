@@ -212,6 +212,12 @@ def run_through_http(url: str, port: int, campaign_dir: Path) -> str:
             assert page.status_code == 200 and "viewer.js" in page.text
             erti = browser.get(f"{url}{PREFIX}/results/{job_id}/viewer/erti.json")
             assert erti.status_code == 200 and erti.json()["format"] == "tessera-erti/1"
+            # the static export's IIIF ids: under the request's own base, as the service serves it
+            here = f"{url}{PREFIX}/results/{job_id}/viewer/"
+            static = browser.get(f"{here}manifest.json").json()
+            assert static["id"] == f"{here}manifest.json" and static["items"][0]["id"] == f"{here}canvas/1"
+            info = browser.get(f"{here}iiif/colour/info.json").json()
+            assert info["id"] == f"{here}iiif/colour"
             assert browser.get(f"{url}{PREFIX}/results/{job_id}").status_code == 401  # only the viewer
 
         # the static export as a download

@@ -121,3 +121,15 @@ def test_multiscale_written_level_by_level_and_valid(tmp_path):
     flat = write_multiscale(group, "mean", da.from_array(data[0], chunks=100), chunk=64, max_levels=2)
     assert [a["name"] for a in flat.attrs["ome"]["multiscales"][0]["axes"]] == ["y", "x"]
     assert len(flat.attrs["ome"]["multiscales"][0]["datasets"]) == 2
+
+
+def test_multiscale_axes_in_millimetres_when_the_pixel_size_is_known():
+    from stitching.pyramid import multiscale_attrs
+
+    ome = multiscale_attrs("rgb", 3, 3, pixel_size_mm=0.05)["multiscales"][0]
+    assert [ax.get("unit") for ax in ome["axes"]] == [None, "millimeter", "millimeter"]
+    assert [d["coordinateTransformations"][0]["scale"] for d in ome["datasets"]] == [
+        [1.0, 0.05, 0.05], [1.0, 0.1, 0.1], [1.0, 0.2, 0.2]]
+    plain = multiscale_attrs("mean", 2, 2)["multiscales"][0]
+    assert all("unit" not in ax for ax in plain["axes"])  # unknown: no unit ("pixel" is not one)
+    assert plain["datasets"][1]["coordinateTransformations"][0]["scale"] == [2.0, 2.0]

@@ -383,3 +383,75 @@ def test_real_icon_capture_gilding_lights_up(browser, shared_data, tmp_path, art
     # gloss term adds the rest. Real gilding is far less of a mirror than the simulated gold.
     assert ratio["erti"] > 1.4
     assert ratio["erti"] > ratio["ptm"] + 0.1
+
+
+def test_panel_starts_collapsed_on_a_phone_and_open_on_a_desktop(open_page, artifacts_dir):
+    phone = open_page("", viewport=(390, 844))
+    assert phone.page.evaluate("() => document.getElementById('panel').classList.contains('hidden')")
+    box = phone.page.locator("#panel").bounding_box()
+    assert box["width"] * box["height"] < 0.02 * 390 * 844  # only the toggle shows: the image is free
+    _save(artifacts_dir, "phone", phone.canvas())
+    phone.page.locator("#toggle").click()
+    assert not phone.page.evaluate("() => document.getElementById('panel').classList.contains('hidden')")
+    desktop = open_page("", viewport=(1280, 800))
+    assert not desktop.page.evaluate("() => document.getElementById('panel').classList.contains('hidden')")
+
+
+def test_classes_layer_shows_a_legend_of_its_classes(open_page, exported):
+    meta = erti_meta(exported)
+    palette, thresholds = meta["layers"]["classes"]["palette"], meta["layers"]["classes"]["thresholds"]
+    v = open_page("panel=0&layer=classes")
+    v.wait()
+    legend = v.page.locator("#legend")
+    assert legend.is_visible()
+    entries = legend.locator(".entry").all_inner_texts()
+    assert len(entries) == len(palette) and entries[0].startswith("class 0: MV <")
+    assert f"{thresholds[0]:.2f}" in entries[0] and f"{thresholds[-1]:.2f}" in entries[-1]
+    colours = legend.locator(".swatch").evaluate_all("(els) => els.map((e) => getComputedStyle(e).backgroundColor)")
+    assert colours == [f"rgb({r}, {g}, {b})" for r, g, b in palette]
+    v.set(layer="erti")
+    assert not legend.is_visible()  # only with the classes layer
+
+
+def test_scale_bar_when_the_pixel_size_is_known(open_page, exported):
+    import json
+
+    folder = exported[0]
+    assert erti_meta(exported)["pixel_size_mm"] is None  # the simulated capture says none
+    meta = {**erti_meta(exported), "pixel_size_mm": 0.1}
+    (folder / "erti-mm.json").write_text(json.dumps(meta))
+    v = open_page("panel=0&erti=erti-mm.json")
+    v.wait()
+    bar = v.page.locator("#scalebar")
+    assert bar.is_visible()
+    length_mm = float(bar.get_attribute("data-mm"))
+    z, dpr = v.page.evaluate("() => [window.tessera.state.z, window.tessera.canvas.width / window.tessera.canvas.clientWidth]")
+    width = bar.locator(".bar").evaluate("(e) => parseFloat(e.style.width)")
+    assert width == pytest.approx(length_mm / 0.1 * z / dpr, abs=0.1) and 40 < width <= 130
+    assert bar.locator(".label").inner_text() in (f"{length_mm:g} mm", f"{length_mm / 10:g} cm")
+    plain = open_page("panel=0")
+    plain.wait()
+    assert not plain.page.locator("#scalebar").is_visible()  # no pixel size: no bar
+
+
+def test_progressive_redraw_renders_at_half_resolution_while_dragging(open_page, artifacts_dir):
+    v = open_page("panel=0", viewport=(2 * W, 2 * H))
+    full = v.page.evaluate("() => [window.tessera.canvas.width, window.tessera.canvas.height]")
+    centre = v.page.evaluate(f"() => window.tessera.imageToCanvas({W / 2}, {H / 2})")
+    sharp = v.canvas()
+    box = v.page.locator("#view").bounding_box()
+    v.page.mouse.move(box["x"] + box["width"] * 0.6, box["y"] + box["height"] * 0.4)
+    v.page.mouse.down()  # dragging the light on the image
+    v.page.mouse.move(box["x"] + box["width"] * 0.62, box["y"] + box["height"] * 0.42)
+    half = v.page.evaluate("() => [window.tessera.canvas.width, window.tessera.canvas.height, window.tessera.dragging]")
+    assert half[:2] == [round(full[0] / 2), round(full[1] / 2)] and half[2] is True
+    # the same view (image centre at the same place on screen), drawn at a quarter of the pixels
+    assert v.page.evaluate(f"() => window.tessera.imageToCanvas({W / 2}, {H / 2})") == pytest.approx(centre, abs=1)
+    dragged = v.canvas()
+    v.page.mouse.up()
+    assert v.page.evaluate("() => [window.tessera.canvas.width, window.tessera.canvas.height]") == full
+    released = v.canvas()
+    _save(artifacts_dir, "progressive", np.concatenate([dragged, released], axis=1))
+    # coarser while dragging (fewer distinct neighbouring values), sharp again on release
+    detail = lambda img: np.abs(np.diff(img.astype(float), axis=1)).mean()  # noqa: E731
+    assert detail(dragged) < 0.9 * detail(released) and detail(released) > 0.9 * detail(sharp)

@@ -13,7 +13,7 @@ from tests.stitching.ptm_synth import truth_layers, write_tiles
 from tests.stitching.seams import coverage as _coverage
 from tests.stitching.seams import seam_steps
 from tests.stitching.synth import cut, grid_transforms, position_error
-from workers.campaign import OUTSIDE_FLAG, load_campaign, stitch_results, tile_hint
+from workers.campaign import OUTSIDE_FLAG, load_campaign, side_files, stitch_results, tile_hint
 
 TILE = (112, 112)
 STEP = (86, 86)  # 26 px overlaps
@@ -81,8 +81,26 @@ def test_positions_recovered_and_pyramid_written(rotated):
         for lv in range(res.levels(name)):
             assert np.isfinite(res.read(name, lv)).all()
     assert res.group["coefficients"].attrs["basis"] == "ptm"
-    assert (res.path / "layout.png").stat().st_size > 1000
-    assert json.loads((res.path / "stitch.json").read_text())["root"] == info["root"]
+    layout, report = side_files(res.path)  # beside the result: no file but zarr nodes inside it
+    assert layout.parent == res.path.parent and layout.stat().st_size > 1000
+    assert json.loads(report.read_text())["root"] == info["root"]
+    assert not (res.path / "layout.png").exists() and not (res.path / "stitch.json").exists()
+
+
+def test_stitched_result_is_an_ome_zarr_collection_a_reader_recognises(rotated):
+    import warnings
+
+    import yaozarrs
+
+    res, _, _ = rotated
+    assert res.group.attrs["ome"] == {"version": "0.5", "bioformats2raw.layout": 3}
+    assert res.group["OME"].attrs["ome"]["series"] == res.layers
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the old axis unit "pixel" (not a UDUNITS length) was a warning
+        yaozarrs.validate_zarr_store(str(res.path))  # structure and metadata, every series
+    for name in res.layers:  # no pixel size in these captures: no unit, scales in pixels
+        axes = res.group[name].attrs["ome"]["multiscales"][0]["axes"]
+        assert all("unit" not in ax for ax in axes)
 
 
 def test_overlaps_agree_in_relit_luminance_after_harmonisation(rotated):

@@ -173,10 +173,18 @@ def measure_redraws(page, moves: int = 30) -> dict[str, float]:
     }"""
     page.evaluate("() => window.tessera.ready(60000)")
     erti = page.evaluate(script, [moves, "erti"])
+    # progressive redraw: the same moves while dragging (DRAG_SCALE of the resolution), then the one
+    # full-resolution redraw on release
+    page.evaluate("() => { window.tessera.setDragging(true); return window.tessera.ready(60000); }")
+    drag = page.evaluate(script, [moves, "erti"])
+    release = page.evaluate("""() => { const v = window.tessera; v.setDragging(false); v.redrawTimed();
+      const out = []; for (let i = 0; i < 5; i++) { v.setDragging(true); v.redrawTimed(); v.setDragging(false);
+      out.push(v.redrawTimed()); } return out; }""")
     page.evaluate("() => { window.tessera.set({layer: 'colour'}); return window.tessera.ready(60000); }")
     colour = page.evaluate(script, [moves, "colour"])
     return {"erti_ms": statistics.median(erti), "colour_ms": statistics.median(colour),
-            "erti_p90_ms": float(np.percentile(erti, 90)), "n": moves}
+            "erti_p90_ms": float(np.percentile(erti, 90)), "drag_ms": statistics.median(drag),
+            "release_ms": statistics.median(release), "n": moves}
 
 
 def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats: int = 3) -> dict[str, Any]:
@@ -209,7 +217,10 @@ def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats
     erti = statistics.median(r["erti_ms"] for r in runs)
     colour = statistics.median(r["colour_ms"] for r in runs)
     half_ms = statistics.median(r["erti_ms"] for r in half)
+    drag_ms = statistics.median(r["drag_ms"] for r in runs)
+    release_ms = statistics.median(r["release_ms"] for r in runs)
     return {"erti_ms": erti, "colour_ms": colour, "half_ms": half_ms, "ratio": erti / colour if colour > 0 else float("nan"),
+            "drag_ms": drag_ms, "release_ms": release_ms,
             "p90_ms": statistics.median(r["erti_p90_ms"] for r in runs), "canvas": canvas, "renderer": renderer,
             "moves": moves, "repeats": repeats, "synth_s": t1 - t0, "export_s": t2 - t1, "load": load}
 
@@ -238,8 +249,11 @@ average {r['load']:.1f} at the end of the run.)
 | eRTI eq. 4.8 (PTM + colour + normals + G2 + Phong, 5 textures) | {r['erti_ms']:.1f} | {r['erti_ms'] / budget:.2f} x |
 | reference: the colour layer shown as is (1 texture), same run | {r['colour_ms']:.1f} | {r['colour_ms'] / budget:.2f} x |
 | eRTI with `?res=0.5` (960 x 540 pixels stretched to the window), same run | {r['half_ms']:.1f} | {r['half_ms'] / budget:.2f} x |
+| progressive: eRTI while the light is dragged (half resolution, coarser level), same run | {r['drag_ms']:.1f} | {r['drag_ms'] / budget:.2f} x |
+| progressive: the full-resolution redraw on release, same run | {r['release_ms']:.1f} | {r['release_ms'] / budget:.2f} x |
 
-Ratio eRTI / reference: {r['ratio']:.2f}; eRTI 90th percentile {r['p90_ms']:.1f} ms. This is CPU
+Ratio eRTI / reference: {r['ratio']:.2f}; eRTI 90th percentile {r['p90_ms']:.1f} ms; dragging / full
+{r['drag_ms'] / r['erti_ms']:.2f}. This is CPU
 rendering (SwiftShader): no GPU was available to measure."""
         typer.echo(text)
         if write:

@@ -22,7 +22,7 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
              progress=None) -> dict[str, Path]:
     """Simulate, run and export the demo campaign into ``out``; returns the paths written."""
     from pipeline.simulate import load_scene, render, write_simulation
-    from workers.campaign import CampaignOptions, StitchOptions, run_campaign
+    from workers.campaign import CampaignOptions, StitchOptions, run_campaign, side_files
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -38,7 +38,7 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
     paths["campaign"] = Path(campaign)
     options = CampaignOptions(stitch=StitchOptions(), fit_chunk=fit_chunk)
     paths["result"] = run_campaign(paths["campaign"], out / "mosaic.zarr", options=options, progress=progress)
-    paths["layout"] = paths["result"] / "layout.png"
+    paths["layout"] = side_files(paths["result"])[0]
     if export:
         try:
             from pipeline.io.export_iiif import export_iiif

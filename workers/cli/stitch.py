@@ -47,7 +47,7 @@ def summary(path: Path) -> str:
         f"(threshold {info.get('threshold', float('nan')):.3f}"
         + (f", largest residual {max(residuals):.3f} px" if residuals else "") + ")",
         "unplaced: " + (", ".join(info.get("unplaced", [])) or "none"),
-        f"layout: {path / info.get('layout', 'layout.png')}",
+        f"layout: {Path(path).parent / info.get('layout', 'layout.png')}",
     ]
     return "\n".join(lines)
 

@@ -20,6 +20,8 @@
 (function () {
   const MODES = { erti: 0, ptm: 1, colour: 2, normals: 3, gloss: 4, classes: 5, mean: 6 };
   const NUMERIC = ['lu', 'lv', 'kd', 'ks', 'ka', 'alpha', 'x', 'y', 'z', 'res'];
+  const DRAG_SCALE = 0.5;      // resolution factor while the light is dragged (progressive redraw)
+  const SMALL_SCREEN = '(max-width: 700px), (max-height: 500px)';   // the panel starts collapsed there
 
   const VERTEX = `#version 300 es
 in vec2 a_pos;
@@ -218,9 +220,22 @@ void main() {
       this._emit();
     }
 
+    /* Progressive redraw: while the light is dragged the canvas renders at DRAG_SCALE of its
+       resolution (a quarter of the pixels, stretched by CSS), and at full resolution on release. */
+    setDragging(on) {
+      on = Boolean(on);
+      if (this.dragging === on) return;
+      this.dragging = on;
+      const w0 = this.canvas.width;
+      this.resize();
+      if (this.meta && this.canvas.width !== w0) this.state.z *= this.canvas.width / w0;   // same view
+      this.requestDraw();
+    }
+
     resize() {
       // res (URL, 0.25..1): render at a fraction of the device resolution on slow devices
-      const dpr = (window.devicePixelRatio || 1) * clamp(this.state.res || 1, 0.25, 1);
+      const drag = this.dragging ? (this.options.dragScale || DRAG_SCALE) : 1;
+      const dpr = (window.devicePixelRatio || 1) * clamp(this.state.res || 1, 0.25, 1) * drag;
       const w = Math.max(1, Math.round(this.canvas.clientWidth * dpr));
       const h = Math.max(1, Math.round(this.canvas.clientHeight * dpr));
       if (this.canvas.width !== w || this.canvas.height !== h) {
@@ -570,6 +585,45 @@ void main() {
     return { lu, lv };
   }
 
+  /* The classes layer's legend: each class's palette colour and its mean-value (MV) range from the
+     thresholds (§4.4), the glossy classes marked; shown while the classes layer is. */
+  function drawLegend(box, viewer) {
+    const m = viewer.meta, cls = m.layers.classes;
+    const show = viewer.state.layer === 'classes' && cls && Array.isArray(cls.palette);
+    box.hidden = !show;
+    if (!show || box.dataset.built) return;
+    const t = Array.isArray(cls.thresholds) ? cls.thresholds : (m.thresholds || []);
+    const glossy = Array.isArray(m.gloss_classes) ? m.gloss_classes : [];
+    const n = Math.max(cls.palette.length, t.length + 1);
+    const f = (x) => Number(x).toFixed(2);
+    const rows = [];
+    for (let i = 0; i < n && i < cls.palette.length; i++) {
+      const range = t.length === 0 ? '' : (i === 0 ? `MV < ${f(t[0])}` : (i >= t.length ? `MV \u2265 ${f(t[t.length - 1])}`
+        : `${f(t[i - 1])} \u2264 MV < ${f(t[i])}`));
+      const [r, g, b] = cls.palette[i];
+      rows.push(`<div class="entry"><span class="swatch" style="background: rgb(${r}, ${g}, ${b})"></span>` +
+        `class ${i}${range ? ': ' + range : ''}${glossy.includes(i) ? ' (gloss)' : ''}</div>`);
+    }
+    box.innerHTML = `<div class="title">classes (mean-value cuts)</div>${rows.join('')}`;
+    box.dataset.built = '1';
+  }
+
+  /* A scale bar of a round length (1, 2 or 5 x 10^k mm) when the export knows its pixel size. */
+  function drawScaleBar(box, viewer) {
+    const mm = viewer.meta.pixel_size_mm;
+    if (!(mm > 0)) { box.hidden = true; return; }
+    const dpr = viewer.canvas.width / viewer.canvas.clientWidth;
+    const cssPerMm = viewer.state.z / dpr / mm;            // CSS pixels per millimetre on screen
+    const want = 120 / cssPerMm;                            // about 120 CSS pixels
+    const p = 10 ** Math.floor(Math.log10(want));
+    const len = [1, 2, 5, 10].map((k) => k * p).filter((v) => v <= want).pop() || p;
+    const label = len >= 1000 ? `${len / 1000} m` : (len >= 10 ? `${len / 10} cm` : `${len} mm`);
+    box.hidden = false;
+    box.querySelector('.bar').style.width = `${(len * cssPerMm).toFixed(1)}px`;
+    box.querySelector('.label').textContent = label;
+    box.dataset.mm = String(len);
+  }
+
   function setupUI(viewer) {
     const $ = (id) => document.getElementById(id);
     const canvas = viewer.canvas, pad = $('lightpad'), status = $('status');
@@ -598,14 +652,18 @@ void main() {
       const tiles = viewer.pending ? ` | loading ${viewer.pending} tiles` : '';
       const ms = viewer.lastRedrawMs != null ? ` | redraw ${viewer.lastRedrawMs.toFixed(1)} ms` : '';
       status.textContent = `${viewer.W}\u00d7${viewer.H} | zoom ${viewer.state.z.toFixed(2)}${ms}${tiles}`;
+      drawLegend($('legend'), viewer);
+      drawScaleBar($('scalebar'), viewer);
     };
     refresh(viewer.state);
 
     // the circular control
     let padDrag = false;
-    pad.addEventListener('pointerdown', (e) => { padDrag = true; pad.setPointerCapture(e.pointerId); viewer.set(lightFrom(pad, e, (pad.width / 2 - 4) / (pad.width / 2))); });
+    pad.addEventListener('pointerdown', (e) => { padDrag = true; pad.setPointerCapture(e.pointerId); viewer.setDragging(true); viewer.set(lightFrom(pad, e, (pad.width / 2 - 4) / (pad.width / 2))); });
     pad.addEventListener('pointermove', (e) => { if (padDrag) viewer.set(lightFrom(pad, e, (pad.width / 2 - 4) / (pad.width / 2))); });
-    pad.addEventListener('pointerup', () => { padDrag = false; });
+    const padUp = () => { padDrag = false; viewer.setDragging(false); };
+    pad.addEventListener('pointerup', padUp);
+    pad.addEventListener('pointercancel', padUp);
 
     // dragging on the image: light (default) or pan; shift / right / middle button pans; wheel zooms
     const pointers = new Map();
@@ -618,7 +676,7 @@ void main() {
       if (pointers.size === 2) {
         const [a, b] = [...pointers.values()];
         pinch = { d: Math.hypot(a.x - b.x, a.y - b.y), x: (a.x + b.x) / 2, y: (a.y + b.y) / 2 };
-      } else if (!pointers.get(e.pointerId).pan) viewer.set(lightFrom(canvas, e));
+      } else if (!pointers.get(e.pointerId).pan) { viewer.setDragging(true); viewer.set(lightFrom(canvas, e)); }
     });
     canvas.addEventListener('pointermove', (e) => {
       const p = pointers.get(e.pointerId);
@@ -637,7 +695,11 @@ void main() {
       else viewer.set(lightFrom(canvas, e));
       p.x = e.clientX; p.y = e.clientY;
     });
-    const up = (e) => { pointers.delete(e.pointerId); if (pointers.size < 2) pinch = null; };
+    const up = (e) => {
+      pointers.delete(e.pointerId);
+      if (pointers.size < 2) pinch = null;
+      if (pointers.size === 0) viewer.setDragging(false);   // full resolution on release
+    };
     canvas.addEventListener('pointerup', up);
     canvas.addEventListener('pointercancel', up);
     canvas.addEventListener('wheel', (e) => {
@@ -698,6 +760,8 @@ void main() {
       await viewer.load(q.get('erti') || 'erti.json');
       setupUI(viewer);
       if (q.get('panel') === '0') document.getElementById('panel').style.display = 'none';
+      // a phone: the image first, the controls one tap away (the toggle)
+      else if (!q.has('panel') && window.matchMedia(SMALL_SCREEN).matches) document.getElementById('panel').classList.add('hidden');
       viewer.loaded = true;
     } catch (err) {
       showError(String(err && err.message ? err.message : err));
