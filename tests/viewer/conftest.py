@@ -72,7 +72,8 @@ class ViewerPage:
         from PIL import Image
 
         self.wait()
-        png = self.page.locator("#view").screenshot()
+        # the canvas alone: the overlays drawn over it (legend, scale bar) hidden for the shot
+        png = self.page.locator("#view").screenshot(style="#legend, #scalebar { visibility: hidden !important; }")
         return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
     def in_image(self, shot: np.ndarray) -> np.ndarray:

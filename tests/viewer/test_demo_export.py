@@ -7,6 +7,7 @@ Screenshots go to $TESSERA_TEST_ARTIFACTS as clients-*.png.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import time
@@ -35,6 +36,18 @@ def _shot(page, artifacts_dir, name: str) -> np.ndarray:
 
 def _errors(log, since: int = 0) -> list[tuple[int, str]]:
     return [(code, path) for code, path in log[since:] if code >= 400]
+
+
+@contextlib.contextmanager
+def _client(browser, width: int, height: int):
+    """A page of ``width x height`` and the list its script errors go to; closed afterwards."""
+    page = browser.new_page(viewport={"width": width, "height": height}, device_scale_factor=1)
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    try:
+        yield page, errors
+    finally:
+        page.close()
 
 
 def test_demo_export_validates_with_absolute_ids(demo):
@@ -79,11 +92,8 @@ def test_iiif_validator_level0_on_every_layer(demo, demo_server):
 
 def test_openseadragon_opens_a_layer_at_several_zooms_with_no_404(browser, demo_server, client_pages, artifacts_dir):
     url, log = demo_server
-    page = browser.new_page(viewport={"width": 900, "height": 700}, device_scale_factor=1)
-    errors = []
-    page.on("pageerror", lambda exc: errors.append(str(exc)))
     start = len(log)
-    try:
+    with _client(browser, 900, 700) as (page, errors):
         for layer in ("colour", "normals"):
             page.goto(f"{client_pages}pages/osd.html?info={url}iiif/{layer}/info.json")
             _wait(page, "() => window.osdError || window.osdLoaded()")
@@ -94,8 +104,6 @@ def test_openseadragon_opens_a_layer_at_several_zooms_with_no_404(browser, demo_
                 _wait(page, "() => window.osdLoaded()")
                 shot = _shot(page, artifacts_dir, f"osd-{layer}-zoom{zoom:g}")
                 assert shot.std() > 10, (layer, zoom)  # the mosaic, not a blank page
-    finally:
-        page.close()
     requests = [p for _c, p in log[start:]]
     assert not _errors(log, start) and not errors, (_errors(log, start), errors)
     # both scale factors of the 401 x 400 mosaic's 256-pixel tiles were fetched (level 0 and level 1)
@@ -122,11 +130,8 @@ def _sphere_discs_in_mosaic(demo):
 def test_mirador_shows_the_canvas_and_switches_colour_to_normals(browser, demo, demo_server, client_pages,
                                                                  artifacts_dir):
     url, log = demo_server
-    page = browser.new_page(viewport={"width": 1100, "height": 800}, device_scale_factor=1)
-    errors = []
-    page.on("pageerror", lambda exc: errors.append(str(exc)))
     start = len(log)
-    try:
+    with _client(browser, 1100, 800) as (page, errors):
         page.goto(f"{client_pages}pages/mirador.html?manifest={url}manifest.json")
         page.get_by_text("normals", exact=True).wait_for(timeout=60000)  # the layers panel lists the Choice
         _wait(page, "() => document.querySelector('.openseadragon-canvas canvas') !== null")
@@ -137,8 +142,6 @@ def test_mirador_shows_the_canvas_and_switches_colour_to_normals(browser, demo, 
         time.sleep(1.5)
         after = _shot(page, artifacts_dir, "mirador-normals")
         state = page.evaluate("() => window.mv.store.getState().layers")
-    finally:
-        page.close()
     layers = next(iter(next(iter(state.values())).values()))
     visible = {k.split("/iiif/")[1].split("/")[0]: v.get("visibility") for k, v in layers.items()}
     assert visible == {"normals": True, "colour": False}, visible
@@ -201,16 +204,14 @@ def test_tessera_viewer_shows_no_data_as_a_checkerboard_not_a_black_disc(demo, d
 
     url, log = demo_server
     res, discs = _sphere_discs_in_mosaic(demo)
-    page = browser.new_page(viewport={"width": 800, "height": 800}, device_scale_factor=1)
-    try:
+    with _client(browser, 800, 800) as (page, errors):
         open_viewer(page, f"{url}index.html?panel=0")
         shot = _shot(page, artifacts_dir, "tessera-viewer-erti")
         # the bottom-right tile's sphere: no other tile covers it
         (x, y, r), _k = max(discs, key=lambda d: d[0][0] + d[0][1])
         cx, cy = page.evaluate(f"() => window.tessera.imageToCanvas({x}, {y})")
         z = page.evaluate("() => window.tessera.state.z")
-    finally:
-        page.close()
+    assert not errors
     inner = shot[int(cy - 0.5 * r * z) : int(cy + 0.5 * r * z), int(cx - 0.5 * r * z) : int(cx + 0.5 * r * z)]
     grey = inner.mean(axis=-1)
     assert inner.size and grey.min() > 180, grey.min()  # 0.75 and 0.90 grey cells: light, no black
