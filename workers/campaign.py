@@ -1,9 +1,8 @@
 """Campaigns: many tiles (capture sets) of one surface -> one stitched, multi-resolution result.
 
-:func:`run_campaign` does the whole job (what ``tessera run`` and the service call): light
-calibration where a tile has a sphere, a fit of every tile (:func:`workers.fit.run_fit`), then
-:func:`stitch_results`. :func:`stitch_results` (``tessera stitch``) takes tiles already fitted:
+:func:`run_campaign` (what ``tessera run`` and the service call) reads like the algorithm:
 
+<<<<<<< HEAD
 1. registration layers (the MV layer, high-passed) read tile by tile;
 2. alignment (:func:`stitching.align.align_tiles`): candidates from the campaign's approximate
    positions, statistical threshold, pairwise registration, global placement, unplaced tiles;
@@ -19,22 +18,26 @@ calibration where a tile has a sphere, a fit of every tile (:func:`workers.fit.r
 
 The result is a tessera result group (:func:`pipeline.io.result.open_result` reads it) whose layers
 are multiscale groups, plus the group attr ``stitch`` describing tiles, transforms, gains and pairs.
+=======
+1. read ``campaign.json`` (:func:`pipeline.io.campaign.load_campaign`);
+2. start one local cluster for every tile's fit (unless a scheduler is given);
+3. per tile: calibrate its lights where it has a sphere (:func:`workers.lights.run_lights`), then
+   fit it (:func:`workers.fit.run_fit`) into ``<out>.tiles/<name>.zarr``; a finished tile fit is
+   reused, so an interrupted run resumes;
+4. the position hints of ``campaign.json`` as transforms (:func:`stitching.align.tile_hint`);
+5. stitch the tile fits (:func:`workers.stitch.stitch_results`).
+>>>>>>> main
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import shutil
-import tempfile
-from collections import OrderedDict
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
-from functools import partial
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
+<<<<<<< HEAD
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -47,22 +50,25 @@ from stitching.harmonise import (estimate_gains, harmonise_layer, light_rotation
 from stitching.layout import plot_layout
 from stitching.pyramid import DOWNSAMPLE, write_collection, write_multiscale
 from stitching.registration import registration_layer, similarity
+=======
+from pipeline.errors import FormatError, OutputExists
+from pipeline.io.campaign import Campaign, load_campaign
+from pipeline.io.capture import open_capture
+from pipeline.io.result import RESULT_FORMAT, open_result
+from pipeline.options import CampaignOptions
+from stitching.align import tile_hint
+from workers.cluster import client_for
+from workers.fit import run_fit
+from workers.lights import run_lights
+from workers.stitch import stitch_results
+>>>>>>> main
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Campaign", "CampaignTile", "CampaignOptions", "StitchOptions", "load_campaign", "run_campaign",
-           "stitch_results", "tile_hint", "tile_lights", "OUTSIDE_FLAG", "SPHERE_FLAG"]
-
-CAMPAIGN_JSON = "campaign.json"
-OUTSIDE_FLAG = "outside_mosaic"
-#: flag bit of the mosaic pixels that show a tile's calibration sphere (no other tile covers them)
-SPHERE_FLAG = "calibration_sphere"
-#: lights at which the overlaps are compared for the gains when the tiles share too few sampled
-#: lights (zenith and four at 45 degrees)
-GAIN_LIGHTS = np.array([[0, 0, 1.0], [0.7071, 0, 0.7071], [-0.7071, 0, 0.7071], [0, 0.7071, 0.7071],
-                        [0, -0.7071, 0.7071]])
+__all__ = ["run_campaign"]
 
 
+<<<<<<< HEAD
 class CampaignTile(BaseModel):
     """One tile of ``campaign.json``."""
 
@@ -356,79 +362,59 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
                    scheduler: str | None = None, progress: Callable[[float, str], None] | None = None,
                    extra_attrs: Mapping[str, Any] | None = None) -> Path:
     """Stitch fitted tiles into one multi-resolution result at ``out``.
+=======
+def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: CampaignOptions | None = None,
+                 scheduler: str | None = None, progress: Callable[[float, str], None] | None = None,
+                 overwrite: bool = False) -> Path:
+    """Process a campaign end to end: lights (tiles with a sphere), fit every tile, stitch.
+>>>>>>> main
 
     Parameters
     ----------
-    results : sequence of paths
-        Tile results (``tessera fit`` output), all with the same basis and layers.
+    campaign_dir : path
+        Folder with ``campaign.json`` and one capture set per tile.
     out : path
-        The stitched result group to write (a temporary sibling is renamed at the end).
-    names : tile names (default: the result folder names)
-    hints : approximate tile -> mosaic transforms (:func:`tile_hint`), None where unknown
-    options : StitchOptions or mapping
-    scheduler : dask scheduler address, or None for the local threaded scheduler
+        The stitched result to write. The tile fits go to ``<out>.tiles/<name>.zarr`` beside it
+        (reused when already complete, so an interrupted run resumes).
+    options : CampaignOptions (default: its defaults)
+    scheduler : dask scheduler address, or None (local)
     progress : callable(fraction, step)
+    overwrite : replace an existing ``out``
 
     Returns
     -------
-    Path of the result. Unplaced tiles are listed in its ``stitch`` attr (and logged).
-
-    Raises
-    ------
-    StitchError
-        Tiles that do not fit together (different bases or layers), or none can be placed.
+    Path of the stitched result (``open_result`` reads it; ``tessera export`` / ``relight`` take it).
     """
-    opts = _stitch_options(options)
+    opts = options if options is not None else CampaignOptions()
     report = progress or (lambda f, s: None)
+    root, campaign = load_campaign(campaign_dir)
     out = Path(out)
-    if len(results) < 1:
-        raise ParameterError("give at least one tile result to stitch")
-    if out.exists() and not opts.overwrite:
-        raise ParameterError(f"--out {out} exists; choose a new output path or remove it")
-    opened = [open_result(p) for p in results]
-    names = list(names) if names is not None else [Path(p).name.removesuffix(".zarr") for p in results]
-    first = opened[0]
-    basis = first.attrs.get("basis", "ptm") or "ptm"
-    layers = [name for name in LAYERS if name in first.layers]
-    for p, res in zip(results, opened):
-        if (res.attrs.get("basis", "ptm") or "ptm") != basis:
-            raise StitchError(f"{p}: basis {res.attrs.get('basis')!r} differs from {results[0]}'s {basis!r}; "
-                              "fit every tile with the same basis")
-        if [n for n in LAYERS if n in res.layers] != layers:
-            raise StitchError(f"{p}: layers {res.layers} differ from {results[0]}'s {layers}; fit every tile the same way")
-    if "mean" not in layers and "rgb" not in layers:
-        raise StitchError(f"{results[0]}: no 'mean' or 'rgb' layer to register on")
-    shapes = [(res.height, res.width) for res in opened]
-    n = len(opened)
-    excludes = [tile_spheres(res) if opts.mask_spheres else [] for res in opened]
+    if out.exists() and not overwrite:
+        raise OutputExists(out)
+    work = out.parent / f"{out.name}.tiles"
+    work.mkdir(parents=True, exist_ok=True)
+    with contextlib.ExitStack() as stack:
+        fit_scheduler = scheduler
+        if scheduler is None and any(not _complete(work / f"{t.name}.zarr") for t in campaign.tiles):
+            # one local cluster for every tile's fit (starting one per tile costs seconds each)
+            fit_scheduler = stack.enter_context(client_for(None)).scheduler.address
+        fitted = _fit_tiles(campaign, root, work, opts, fit_scheduler, report)
+    hints = _campaign_hints(campaign, fitted)
+    result = stitch_results(fitted, out, names=[t.name for t in campaign.tiles], hints=hints, options=opts.stitch,
+                            scheduler=scheduler, progress=lambda f, s: report(0.7 + 0.3 * f, s),
+                            extra_attrs={"campaign": {"name": campaign.name, "capture_type": campaign.capture_type,
+                                                      "path": str(root)}}, overwrite=overwrite)
+    if not opts.keep_tiles:
+        shutil.rmtree(work, ignore_errors=True)
+    return result
 
-    # 1-2. register and place
-    reg_layers = _Layers(opened, opts.sigma, opts.cache_tiles, excludes)
-    alignment = align_tiles(reg_layers, hints=hints, min_overlap=opts.min_overlap, max_residual=opts.max_residual,
-                            max_shift=opts.max_shift, progress=lambda f, s: report(0.4 * f, s))
-    pl = alignment.placement
-    if not pl.placed:
-        raise StitchError("no tile could be placed; check the campaign's positions and overlaps")
-    angles = {k: pl.angle(k) for k in pl.placed}
 
-    # 3. gains from the overlaps
-    gains = np.ones(n)
-    ratios = []
-    if opts.gains:
-        for m in pl.used:
-            r, count, n_lights = _pair_ratio(opened[m.i], opened[m.j], m.transform, angles[m.i], angles[m.j],
-                                             basis, exclude_i=excludes[m.i], exclude_j=excludes[m.j])
-            ratios.append((m.i, m.j, r, count, n_lights))
-        gains = estimate_gains(n, [r[:4] for r in ratios], root=pl.root)
-    scales = np.array([float(res.attrs.get("luminance_scale", 1.0) or 1.0) for res in opened])
-    out_scale = float(max(gains[k] * scales[k] for k in pl.placed))
-    factors = {k: float(gains[k] * scales[k] / out_scale) for k in pl.placed}
-    report(0.45, "gains")
-
-    # 4. blend and write
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp_root = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))  # a sibling: rename is atomic
+def _complete(path: Path) -> bool:
+    """Is ``path`` a finished tile result (so an interrupted campaign resumes without refitting it)?"""
+    if not path.exists():
+        return False
     try:
+<<<<<<< HEAD
         import zarr
 
         target = tmp_root / "r.zarr"
@@ -510,49 +496,37 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
         logger.warning("tiles not placed (no accepted overlap): %s", ", ".join(names[k] for k in pl.unplaced))
     report(1.0, "stitched")
     return out
+=======
+        return open_result(path).attrs.get("format") == RESULT_FORMAT
+    except FormatError:
+        return False
+>>>>>>> main
 
 
-def _stitch_report(alignment: Alignment, names, results, shapes, transforms, angles, gains, factors, ratios,
-                   opts: StitchOptions, shift) -> dict[str, Any]:
-    pl = alignment.placement
-    tiles = []
-    for k, name in enumerate(names):
-        entry = {"name": name, "result": str(results[k]), "height": shapes[k][0], "width": shapes[k][1],
-                 "placed": k in transforms}
-        if k in transforms:
-            entry.update({"transform": np.round(transforms[k], 9).tolist(), "angle": angles[k],
-                          "gain": float(gains[k]), "factor": factors[k]})
-        tiles.append(entry)
-    pairs = [{"i": m.i, "j": m.j, "tiles": [names[m.i], names[m.j]], "method": m.method, "score": m.score,
-              "overlap": m.overlap, "accepted": m.accepted, "reason": m.reason,
-              "residual": pl.residuals.get((m.i, m.j))} for m in alignment.matches]
-    return {
-        "tiles": tiles,
-        "unplaced": [names[k] for k in pl.unplaced],
-        "root": names[pl.root],
-        "threshold": alignment.threshold,
-        "null_score_median": float(np.median(alignment.null_scores)) if alignment.null_scores.size else None,
-        "pairs": pairs,
-        "gain_ratios": [{"i": i, "j": j, "ratio": r, "pixels": c, "lights": nl} for i, j, r, c, nl in ratios],
-        "mosaic_shift": np.round(shift, 9).tolist(),
-        "options": asdict(opts),
-        "layout": "layout.png",
-    }
-
-
-def _fit_tile(capture: Path, out: Path, *, fit_options, scheduler, progress, chunk: int = 512):
-    try:
-        from workers.fit import run_fit
-    except ImportError as exc:  # pragma: no cover - until the fit worker lands
-        raise StitchError(f"cannot fit tile {capture}: workers.fit.run_fit is not available ({exc})") from None
-    return run_fit(capture, out, options=fit_options, scheduler=scheduler, progress=progress, chunk=chunk)
+def _fit_tiles(campaign: Campaign, root: Path, work: Path, opts: CampaignOptions, scheduler, report) -> list[Path]:
+    """Step 3: lights and fit of every tile not fitted yet; the tile fits' paths, in campaign order."""
+    n = len(campaign.tiles)
+    fitted = []
+    for k, tile in enumerate(campaign.tiles):
+        done = work / f"{tile.name}.zarr"
+        base = 0.7 * k / n
+        fitted.append(done)
+        if _complete(done):
+            logger.info("tile %s: reusing %s", tile.name, done)
+            continue
+        if done.exists():
+            shutil.rmtree(done)
+        capture = root / tile.path
+        if opts.calibrate_lights:
+            report(base, f"lights {tile.name}")
+            capture = _calibrated_capture(capture, work / tile.name)
+        run_fit(capture, done, options=opts.fit, scheduler=scheduler, chunk=opts.fit_chunk,
+                progress=lambda f, s, base=base, name=tile.name: report(base + 0.7 / n * float(f), f"fit {name}: {s}"))
+    return fitted
 
 
 def _calibrated_capture(tile_dir: Path, work: Path) -> Path:
     """Tile folder with lights from its sphere(s): links to the images, a new .lp and capture.json."""
-    from pipeline.io.capture import open_capture
-    from workers.lights import run_lights
-
     cs = open_capture(tile_dir)
     if not cs.meta.spheres:
         return tile_dir
@@ -569,110 +543,7 @@ def _calibrated_capture(tile_dir: Path, work: Path) -> Path:
     return target
 
 
-def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: CampaignOptions | Mapping | None = None,
-                 scheduler: str | None = None, progress: Callable[[float, str], None] | None = None) -> Path:
-    """Process a campaign end to end: lights (tiles with a sphere), fit every tile, stitch.
-
-    Parameters
-    ----------
-    campaign_dir : path
-        Folder with ``campaign.json`` and one capture set per tile.
-    out : path
-        The stitched result to write. The tile fits go to ``<out>.tiles/<name>.zarr`` beside it
-        (reused when already complete, so an interrupted run resumes).
-    options : CampaignOptions or mapping with keys ``fit`` (FitOptions), ``stitch`` (StitchOptions or
-        mapping), ``calibrate_lights``, ``keep_tiles``, ``fit_chunk`` (block size of the tile fits:
-        smaller than a tile lets the cluster's workers share one tile)
-    scheduler : dask scheduler address, or None (local)
-    progress : callable(fraction, step)
-
-    Returns
-    -------
-    Path of the stitched result (``open_result`` reads it; ``tessera export`` / ``relight`` take it).
-    """
-    if options is None:
-        opts = CampaignOptions()
-    elif isinstance(options, CampaignOptions):
-        opts = options
-    elif isinstance(options, Mapping):
-        bad = sorted(set(options) - set(CampaignOptions.__dataclass_fields__))
-        if bad:
-            raise ParameterError(f"unknown campaign option(s) {bad}; known: fit, stitch, calibrate_lights, keep_tiles, fit_chunk")
-        fit = options.get("fit")
-        if isinstance(fit, Mapping):  # from JSON (the service's job params)
-            from pipeline.fit import FitOptions
-
-            fit = FitOptions.from_dict(dict(fit))
-        opts = CampaignOptions(fit=fit, stitch=_stitch_options(options.get("stitch")),
-                               calibrate_lights=bool(options.get("calibrate_lights", True)),
-                               keep_tiles=bool(options.get("keep_tiles", True)),
-                               fit_chunk=int(options.get("fit_chunk", 512)))
-    else:
-        raise ParameterError(f"options must be CampaignOptions or a mapping, got {type(options).__name__}")
-    report = progress or (lambda f, s: None)
-    root, campaign = load_campaign(campaign_dir)
-    out = Path(out)
-    if out.exists() and not opts.stitch.overwrite:
-        raise ParameterError(f"--out {out} exists; choose a new output path or remove it")
-    work = out.parent / f"{out.name}.tiles"
-    work.mkdir(parents=True, exist_ok=True)
-    with contextlib.ExitStack() as stack:
-        fit_scheduler = scheduler
-        todo = [t for t in campaign.tiles if not _complete(work / f"{t.name}.zarr")]
-        if scheduler is None and todo:
-            # one local cluster for every tile's fit (starting one per tile costs seconds each)
-            from workers.cluster import client_for
-
-            client = stack.enter_context(client_for(None))
-            fit_scheduler = client.scheduler.address
-        fitted = _fit_tiles(campaign, root, work, opts, fit_scheduler, report)
-    hints = _campaign_hints(campaign, fitted)
-    result = stitch_results(fitted, out, names=[t.name for t in campaign.tiles], hints=hints, options=opts.stitch,
-                            scheduler=scheduler, progress=lambda f, s: report(0.7 + 0.3 * f, s),
-                            extra_attrs={"campaign": {"name": campaign.name, "capture_type": campaign.capture_type,
-                                                      "path": str(root)}})
-    if not opts.keep_tiles:
-        shutil.rmtree(work, ignore_errors=True)
-    return result
-
-
-def _complete(path: Path) -> bool:
-    """Is ``path`` a finished tile result (so an interrupted campaign resumes without refitting it)?"""
-    if not path.exists():
-        return False
-    try:
-        return open_result(path).attrs.get("format") == RESULT_FORMAT
-    except FormatError:
-        return False
-
-
 def _campaign_hints(campaign: Campaign, fitted: list[Path]):
-    shapes = []
-    for p in fitted:
-        res = open_result(p)
-        shapes.append((res.height, res.width))
+    """Step 4: the approximate tile -> mosaic transforms of ``campaign.json``'s hints."""
+    shapes = [(res.height, res.width) for res in map(open_result, fitted)]
     return [tile_hint(t.position, t.rotation, shape) for t, shape in zip(campaign.tiles, shapes)]
-
-
-def _fit_tiles(campaign: Campaign, root: Path, work: Path, opts: CampaignOptions, scheduler, report) -> list[Path]:
-    n = len(campaign.tiles)
-    fitted = []
-    for k, tile in enumerate(campaign.tiles):
-        tile_dir = root / tile.path
-        done = work / f"{tile.name}.zarr"
-        base = 0.7 * k / n
-        if _complete(done):
-            fitted.append(done)
-            logger.info("tile %s: reusing %s", tile.name, done)
-            continue
-        if done.exists():
-            shutil.rmtree(done)
-        capture = tile_dir
-        if opts.calibrate_lights:
-            report(base, f"lights {tile.name}")
-            capture = _calibrated_capture(tile_dir, work / tile.name)
-        fit_progress = (lambda f, s, base=base: report(base + 0.7 / n * float(f), f"fit {tile.name}: {s}"))
-        _fit_tile(capture, done, fit_options=opts.fit, scheduler=scheduler, progress=fit_progress,
-                  chunk=opts.fit_chunk)
-        fitted.append(done)
-    return fitted
