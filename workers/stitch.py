@@ -11,8 +11,11 @@
 4. blend every layer per output chunk with dask and write an OME-Zarr 0.5 pyramid per layer
    (:mod:`stitching.blend`, :mod:`stitching.pyramid`), the classes cut again on the stitched MV with
    the root tile's thresholds in the mosaic's scale;
-5. write the attrs, a layout picture (``layout.png``) and a report (``stitch.json``), then rename
-   the temporary sibling into place.
+5. write the attrs, mark the root an OME-Zarr collection of the layers
+   (:func:`stitching.pyramid.write_collection`), rename the temporary sibling into place, and put a
+   layout picture and a report beside it, outside the zarr hierarchy (:func:`side_files`:
+   ``mosaic.layout.png`` and ``mosaic.stitch.json`` for ``mosaic.zarr``). The pyramids' axes are in
+   millimetres when the tiles' captures give one ``pixel_size_mm``, with no unit otherwise.
 
 The result is a tessera result group (:func:`pipeline.io.result.open_result` reads it) whose layers
 are multiscale groups, plus the group attr ``stitch`` describing tiles, transforms, gains and pairs.
@@ -48,16 +51,16 @@ from stitching.align import Alignment, align_tiles
 from stitching.blend import TileSource, blend_layer, mosaic_extent
 from stitching.harmonise import estimate_gains, harmonise_layer, overlap_points, pair_ratio, tile_directions
 from stitching.layout import plot_layout
-from stitching.pyramid import DOWNSAMPLE, write_multiscale
+from stitching.pyramid import DOWNSAMPLE, write_collection, write_multiscale
 from stitching.registration import registration_layer
 from workers.cluster import get_client
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["OUTSIDE_FLAG", "SPHERE_FLAG", "stitch_results", "tile_lights", "tile_spheres"]
+__all__ = ["OUTSIDE_FLAG", "SPHERE_FLAG", "side_files", "stitch_results", "tile_lights", "tile_spheres"]
 
 OUTSIDE_FLAG = "outside_mosaic"
-#: flag bit of the mosaic pixels that show a tile's calibration sphere (no other tile covers them)
+#: flag bit of the mosaic pixels in a tile's calibration-sphere region (no-data) that no other tile covers
 SPHERE_FLAG = "calibration_sphere"
 
 
@@ -65,6 +68,25 @@ def tile_spheres(result, *, margin: float = 1.2, pad: float = 3.0) -> list[tuple
     """Discs (cx, cy, r) of a tile result's calibration spheres (from its source capture's
     ``capture.json``, enlarged by ``margin`` and ``pad`` pixels); [] if none."""
     return capture_spheres(result.attrs.get("source"), margin=margin, pad=pad)
+
+
+def side_files(out: str | Path) -> tuple[Path, Path]:
+    """The layout picture and the report of a stitched result ``out``, beside it (not inside its zarr
+    hierarchy, where only zarr nodes belong): ``M.layout.png`` and ``M.stitch.json`` for ``M.zarr``."""
+    out = Path(out)
+    stem = out.name.removesuffix(".zarr")
+    return out.parent / f"{stem}.layout.png", out.parent / f"{stem}.stitch.json"
+
+
+def _pixel_size_mm(results) -> float | None:
+    """The tiles' ``pixel_size_mm`` (their captures' ``capture.json``) when every tile gives the same."""
+    from pipeline.io.export_common import source_capture_meta
+
+    sizes = {source_capture_meta(res).get("pixel_size_mm") for res in results}
+    if len(sizes) != 1:
+        return None
+    size = sizes.pop()
+    return float(size) if isinstance(size, (int, float)) and size > 0 else None
 
 
 def tile_lights(result, angle: float = 0.0) -> np.ndarray:
@@ -199,21 +221,28 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
     try:
         target = tmp_root / "r.zarr"
         group = zarr.open_group(str(target), mode="w", zarr_format=3)
+        pixel_mm = _pixel_size_mm(tiles.opened[k] for k in pl.placed)
         with _scheduler(scheduler):
-            mosaic = _blend_layers(group, tiles, pl, factors, opts, lambda f, s: report(0.45 + 0.5 * f, s))
+            mosaic = _blend_layers(group, tiles, pl, factors, opts, lambda f, s: report(0.45 + 0.5 * f, s),
+                                   pixel_size_mm=pixel_mm)
+        write_collection(group, tiles.layers)
+        layout_path, report_path = side_files(out)
         stitch_info = _stitch_report(alignment, tiles, mosaic["transforms"], gains, factors, ratios, opts,
                                      mosaic["shift"])
+        stitch_info.update(layout=layout_path.name, pixel_size_mm=pixel_mm)
         first = tiles.opened[0]
         attrs = {k: v for k, v in first.attrs.items() if k not in ("format", "tessera_version", "height", "width")}
         attrs.update({"luminance_scale": out_scale, "thresholds": mosaic["thresholds"],
                       "flag_bits": mosaic["flag_bits"], "source": [str(p) for p in results], "stitch": stitch_info,
                       **dict(extra_attrs or {})})
         finish_attrs(group, attrs, height=mosaic["shape"][0], width=mosaic["shape"][1])
-        plot_layout(alignment, tiles.shapes, target / "layout.png", names=tiles.names, hints=hints)
-        (target / "stitch.json").write_text(json.dumps(stitch_info, indent=2), encoding="utf-8")
+        plot_layout(alignment, tiles.shapes, tmp_root / layout_path.name, names=tiles.names, hints=hints)
+        (tmp_root / report_path.name).write_text(json.dumps(stitch_info, indent=2), encoding="utf-8")
         if out.exists():
             shutil.rmtree(out)
         target.rename(out)
+        for path in (layout_path, report_path):
+            (tmp_root / path.name).replace(path)
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
     if pl.unplaced:
@@ -295,7 +324,8 @@ def _root_thresholds(tiles: _Tiles, root: int) -> list[float] | None:
         return None
 
 
-def _blend_layers(group, tiles: _Tiles, pl, factors: dict, opts: StitchOptions, report) -> dict[str, Any]:
+def _blend_layers(group, tiles: _Tiles, pl, factors: dict, opts: StitchOptions, report, *,
+                  pixel_size_mm: float | None = None) -> dict[str, Any]:
     """Step 4: blend every layer into the mosaic and write its pyramid into ``group``."""
     angles = {k: pl.angle(k) for k in pl.placed}
     probe = [TileSource(tiles.opened[k].array(tiles.layers[0]), pl.transforms[k]) for k in pl.placed]
@@ -324,7 +354,7 @@ def _blend_layers(group, tiles: _Tiles, pl, factors: dict, opts: StitchOptions, 
                                   fill=outside_value if name == "flags" else 0,
                                   post=renormalise if name == "normals" else None, name=f"blend-{name}")
         write_multiscale(group, name, blended, chunk=opts.chunk, method=DOWNSAMPLE.get(name, "mean"),
-                         max_levels=opts.max_levels, attrs=attrs)
+                         max_levels=opts.max_levels, attrs=attrs, pixel_size_mm=pixel_size_mm)
         report((step + 1) / len(tiles.layers), f"blend {name}")
     return {"shape": shape, "shift": shift, "transforms": transforms, "flag_bits": flag_bits,
             "thresholds": mosaic_thresholds}

@@ -43,7 +43,6 @@ __all__ = [
     "atomic_file",
     "encode_image",
     "decode_image",
-    "sphere_discs",
     "source_capture_meta",
     "display_planes",
     "display_lrgb",
@@ -311,20 +310,6 @@ def source_capture_meta(result) -> dict[str, Any]:
     except (OSError, ValueError):
         return {}
     return meta if isinstance(meta, dict) else {}
-
-
-def sphere_discs(result, *, margin: float = 1.2, pad: float = 3.0) -> list[tuple[float, float, float]]:
-    """Discs ``(cx, cy, r)`` (pixels: col, row, radius) of a capture's calibration spheres, from the
-    ``capture.json`` of the result's source capture, enlarged by ``margin`` and ``pad`` pixels for the
-    shadow and the rim; [] if there is none (or the source is not one capture folder)."""
-    spheres = source_capture_meta(result).get("spheres") or []
-    discs = []
-    for sph in spheres:
-        try:
-            discs.append((float(sph["cx"]), float(sph["cy"]), float(sph["r"]) * margin + pad))
-        except (KeyError, TypeError, ValueError):
-            continue
-    return discs
 
 
 # ------------------------------------------------------------------ display-referred PTM planes

@@ -45,7 +45,6 @@ from pipeline.io.export_common import (
     full_range,
     ptm_term_index,
     source_capture_meta,
-    sphere_discs,
     term_exponents,
 )
 from pipeline.quantize import quantize8
@@ -202,7 +201,9 @@ def nodata_of(result, *, mask_spheres: bool = False) -> NoData | None:
         coarse = np.asarray(result.read("flags", result.levels("flags") - 1))
         if not (coarse & bits).any():
             bits = 0
-    discs = tuple(sphere_discs(result)) if mask_spheres else ()
+    from pipeline.io.campaign import capture_spheres
+
+    discs = tuple(capture_spheres(result.attrs.get("source"))) if mask_spheres else ()
     if not bits and not discs:
         return None
     return NoData(result, bits, discs)

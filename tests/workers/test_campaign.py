@@ -16,11 +16,7 @@ from tests.stitching.ptm_synth import truth_layers, write_tiles
 from tests.stitching.seams import coverage as _coverage
 from tests.stitching.seams import seam_steps
 from tests.stitching.synth import cut, grid_transforms, position_error
-<<<<<<< HEAD
-from workers.campaign import OUTSIDE_FLAG, load_campaign, side_files, stitch_results, tile_hint
-=======
-from workers.stitch import OUTSIDE_FLAG, stitch_results
->>>>>>> main
+from workers.stitch import OUTSIDE_FLAG, side_files, stitch_results
 
 TILE = (112, 112)
 STEP = (86, 86)  # 26 px overlaps

@@ -22,12 +22,8 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
              progress=None) -> dict[str, Path]:
     """Simulate, run and export the demo campaign into ``out``; returns the paths written."""
     from pipeline.simulate import load_scene, render, write_simulation
-<<<<<<< HEAD
-    from workers.campaign import CampaignOptions, StitchOptions, run_campaign, side_files
-=======
     from pipeline.options import CampaignOptions
     from workers.campaign import run_campaign
->>>>>>> main
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -43,6 +39,8 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
     paths["campaign"] = Path(campaign)
     options = CampaignOptions(fit_chunk=fit_chunk)
     paths["result"] = run_campaign(paths["campaign"], out / "mosaic.zarr", options=options, progress=progress)
+    from workers.stitch import side_files
+
     paths["layout"] = side_files(paths["result"])[0]
     if export:
         try:
