@@ -232,8 +232,11 @@ class ExportOptions(_Options):
         description="iiif (tiles + manifest + viewer), relight (OpenLIME), ptm (HP PTM 1.2 LRGB file), tiff16 "
         "(the thesis's 16-bit layers).")
     tile_size: int = Field(256, ge=16, le=4096, description="iiif: tile size in pixels.")
-    base_url: str | None = Field(None, description="iiif: URL the folder will be served at (absolute ids).")
+    base_url: str | None = Field(None, description="iiif: URL the folder will be served at (IIIF ids are absolute, "
+                                 "under it); default http://127.0.0.1:8137/, where `tessera view OUT` serves it.")
+    mask_spheres: bool = Field(False, description="iiif: treat a single capture's calibration spheres as no data "
+                               "(transparent); a mosaic's uncovered spheres are already.")
     viewer: bool = Field(True, description="iiif: copy the WebGL viewer.")
     image_format: Literal["jpg", "png"] = Field("jpg", description="relight: jpg (relight's default) or png "
-                                                "(lossless).")
+                                                "(lossless; OpenLIME's image layout reads plane_k.jpg only).")
     quality: int = Field(95, ge=1, le=100, description="JPEG quality (iiif colour tiles, relight planes).")
