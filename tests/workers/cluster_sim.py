@@ -49,24 +49,14 @@ import sys
 import threading
 import time
 
+from tests.api.helpers import free_port, wait_for  # noqa: E402  (helpers shared with the API tests)
+
 KEY, SECRET, REGION = "testing-key", "testing-secret", "us-east-1"
-DASK = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(predicate, timeout: float, what: str, interval: float = 0.2):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    """``predicate()``'s first true value, polled every ``interval`` s (tests.api.helpers.wait_for)."""
+    return wait_for(predicate, timeout, interval, what)
 
 
 @contextlib.contextmanager
