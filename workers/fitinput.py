@@ -27,7 +27,7 @@ from pipeline import blockwise
 from pipeline.errors import ParameterError
 from pipeline.io.capture import CaptureSet, open_capture
 from pipeline.luminance import max_mean_channel
-from workers.ingest import ingest_capture, is_ingested, open_ingested
+from workers.ingest import TiffStack, ingest_capture, is_ingested, open_ingested
 from workers.progress import Phases
 
 logger = logging.getLogger(__name__)
@@ -80,6 +80,12 @@ def _store_stack(arr: zarr.Array, chunk: int) -> da.Array:
     return da.from_zarr(arr, chunks=(n, min(chunk, h), min(chunk, w), c))
 
 
+def _capture_stack(cs: CaptureSet, chunk: int) -> da.Array:
+    n, h, w, c = len(cs), cs.height, cs.width, cs.channels
+    return da.from_array(cs.stack(), chunks=(n, min(chunk, h), min(chunk, w), c), asarray=False, lock=False,
+                         meta=np.empty((0, 0, 0, 0), dtype=cs.dtype))
+
+
 def open_input(path: str | Path, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
     """Open a capture folder or an ingested store as a lazy stack chunked ``(N, chunk, chunk, C)``.
 
@@ -95,10 +101,7 @@ def open_input(path: str | Path, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
                         meta=dict(attrs["meta"]), encoding=attrs["encoding"], bit_depth=int(attrs["bit_depth"]),
                         source=str(path.resolve()), fingerprint=attrs["fingerprint"], max_m=info.max_m)
     cs = open_capture(path, decode=False)
-    n, h, w, c = len(cs), cs.height, cs.width, cs.channels
-    stack = da.from_array(cs.stack(), chunks=(n, min(chunk, h), min(chunk, w), c), asarray=False,
-                          lock=False, meta=np.empty((0, 0, 0, 0), dtype=cs.dtype))
-    return FitInput(stack=stack, lights=cs.lights, names=list(cs.names), meta=json.loads(cs.meta.model_dump_json()),
+    return FitInput(stack=_capture_stack(cs, chunk), lights=cs.lights, names=list(cs.names), meta=json.loads(cs.meta.model_dump_json()),
                     encoding=cs.encoding, bit_depth=cs.bit_depth, source=str(path.resolve()),
                     fingerprint=cs.fingerprint(), capture=cs)
 
@@ -113,27 +116,26 @@ def image_max_mean(capture: CaptureSet, i: int, *, compiled: bool = True) -> flo
 
 def decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, chunk: int,
                   profile: dict) -> FitInput:
-    """The input with every image decoded exactly once: row-mapped TIFFs as they are, any other
-    format ingested image by image on the workers into the scratch stack (resumed if interrupted)."""
+    """The input with every image decoded exactly once: row-mapped TIFFs as they are; any other
+    format ingested image by image on the workers into the scratch stack (uncompressed TIFFs the
+    fit's tasks then map, :class:`workers.ingest.TiffStack`; resumed if interrupted), with the
+    scale from the ingest's record."""
     if inp.capture is None or inp.row_mapped:
         return inp
     t0 = time.perf_counter()
-    if not _ingested_from(scratch, inp):
+    stack = TiffStack(scratch)
+    record = stack.record() if scratch.exists() else None
+    if not (record and record.get("complete") and record.get("fingerprint") == inp.fingerprint
+            and record.get("source") == inp.source):
         phases.report("ingest", 0.0, "decoding the images")
-        ingest_capture(inp.capture, inp.source, scratch, client_future.result(), chunk=chunk, codec="none",
-                       progress=lambda f, step: phases.report("ingest", f, step))
-    info = open_ingested(scratch)
-    images = info.attrs["images"].values()
+        ingest_capture(inp.capture, inp.source, scratch, client_future.result(), chunk=chunk, layout="tiff",
+                       codec="none", progress=lambda f, step: phases.report("ingest", f, step))
+        record = stack.record()
+    images = record["images"].values()
     profile.update({"ingest": time.perf_counter() - t0, "task_decode": sum(r.get("decode_s", 0.0) for r in images),
                     "task_stack_write": sum(r.get("write_s", 0.0) for r in images)})
-    return replace(inp, stack=_store_stack(info.array, chunk), max_m=info.max_m)
-
-
-def _ingested_from(store: Path, inp: FitInput) -> bool:
-    if not is_ingested(store):
-        return False
-    attrs = open_ingested(store).attrs
-    return attrs.get("fingerprint") == inp.fingerprint and attrs.get("source") == inp.source
+    capture = stack.capture(inp.capture)
+    return replace(inp, stack=_capture_stack(capture, chunk), capture=capture, max_m=max(float(r["max_m"]) for r in images))
 
 
 def luminance_scale(client_future, inp: FitInput, phases: Phases) -> float:

@@ -21,6 +21,7 @@ modification times), the lights and the options are the ones it was made from.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import shutil
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tifffile
 import zarr
 from zarr.codecs import BloscCodec, BloscShuffle
 
@@ -41,7 +43,8 @@ from workers.progress import ProgressCallback
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["IngestInfo", "ingest", "ingest_capture", "open_ingested", "is_ingested", "CODECS"]
+__all__ = ["IngestInfo", "ingest", "ingest_capture", "open_ingested", "is_ingested", "ZarrStack", "TiffStack",
+           "CODECS"]
 
 INGEST_FORMAT = "tessera-ingest/2"
 CODECS = ("lz4", "zstd", "none")
@@ -118,25 +121,102 @@ def identity_of(cs: CaptureSet, capture: str | Path, params: dict) -> dict:
 
 
 # --------------------------------------------------------------------------------------------
-# the per-image tasks (run on the workers)
+# the two layouts an image-major ingest writes
 
 
-def _ingest_image(capture: CaptureSet, i: int, store: str) -> dict:
-    """Decode image ``i`` once, write it into the stack, return its CRC-32 and largest mean-channel
-    value (from the same decoded array)."""
+class ZarrStack:
+    """The ingested store: a zarr v3 group with the array ``stack`` and the record in its attrs."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def create(self, cs: CaptureSet, identity: dict, *, chunk: int, codec: str, clevel: int | None,
+               shard: bool) -> None:
+        n, h, w, c = len(cs), cs.height, cs.width, cs.channels
+        group = zarr.open_group(str(self.path), mode="w", zarr_format=3)
+        cy, cx = min(chunk, h), min(chunk, w)
+        kwargs: dict[str, Any] = {"chunks": (1, cy, cx, c)}
+        if shard:
+            kwargs["shards"] = (1, -(-h // cy) * cy, -(-w // cx) * cx, c)
+        group.create_array("stack", shape=(n, h, w, c), dtype=cs.dtype, fill_value=0,
+                           compressors=_codecs(codec, clevel, cs.dtype.itemsize),
+                           dimension_names=("light", "y", "x", "channel"), **kwargs)
+        self.save({**identity, "images": {}, "complete": False})
+
+    def record(self) -> dict | None:
+        return _read_group_attrs(self.path).get("tessera_ingest")
+
+    def save(self, record: dict) -> None:
+        zarr.open_group(str(self.path), mode="r+").attrs["tessera_ingest"] = record
+
+    def write(self, i: int, img: np.ndarray) -> None:
+        arr = zarr.open_array(str(self.path), path="stack", mode="r+").with_config({"write_empty_chunks": True})
+        arr[i] = img  # every chunk is written: no scan for all-fill-value chunks first
+
+    def read(self, i: int) -> np.ndarray:
+        return zarr.open_array(str(self.path), path="stack", mode="r")[i]
+
+
+class TiffStack:
+    """The fit's scratch stack: each decoded image as an uncompressed contiguous TIFF
+    (``NNNNN.tif``), which the fit's tasks map row by row (:meth:`CaptureSet.read_rows`), and the
+    record in ``ingest.json``. Writing and reading it cost a third of the CPU of zarr chunks
+    (48 x 2048^2 RGB: write 0.93 against 2.40 CPU-s, all blocks read 0.34 against 1.04)."""
+
+    RECORD = "ingest.json"
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def create(self, cs: CaptureSet, identity: dict, **_) -> None:
+        self.path.mkdir(parents=True)
+        self.save({**identity, "images": {}, "complete": False})
+
+    def record(self) -> dict | None:
+        try:
+            return json.loads((self.path / self.RECORD).read_text())
+        except (OSError, ValueError):
+            return None
+
+    def save(self, record: dict) -> None:
+        tmp = self.path / (self.RECORD + ".tmp")
+        tmp.write_text(json.dumps(record))
+        tmp.replace(self.path / self.RECORD)
+
+    def file(self, i: int) -> Path:
+        return self.path / f"{i:05d}.tif"
+
+    def write(self, i: int, img: np.ndarray) -> None:
+        tmp = self.path / f".{i:05d}.tif.tmp"
+        tifffile.imwrite(tmp, img[:, :, 0] if img.shape[2] == 1 else img,
+                         photometric="minisblack" if img.shape[2] == 1 else "rgb")
+        tmp.replace(self.file(i))
+
+    def read(self, i: int) -> np.ndarray:
+        img = tifffile.imread(self.file(i))
+        return img[:, :, None] if img.ndim == 2 else img
+
+    def capture(self, cs: CaptureSet) -> CaptureSet:
+        """The capture set ``cs`` read from this stack's files (row-mapped), its encoding kept."""
+        meta = cs.meta.model_copy(update={"encoding": cs.encoding})
+        return dataclasses.replace(cs, files=[self.file(i) for i in range(len(cs))], raw=None, meta=meta)
+
+
+def _ingest_image(capture: CaptureSet, i: int, store) -> dict:
+    """Decode image ``i`` once, write it into the store, return its CRC-32 and largest mean-channel
+    value (from the same decoded array). Runs on the workers."""
     t0 = time.perf_counter()
     img = capture.read(i)
     t1 = time.perf_counter()
-    arr = zarr.open_array(store, path="stack", mode="r+").with_config({"write_empty_chunks": True})
-    arr[i] = img  # every chunk is written: no scan for all-fill-value chunks first
+    store.write(i, img)
     return {"i": int(i), "crc32": crc32(img), "max_m": max_mean_channel(img),
             "decode_s": t1 - t0, "write_s": time.perf_counter() - t1}
 
 
-def _verify_image(store: str, i: int, crc: int) -> bool:
+def _verify_image(store, i: int, crc: int) -> bool:
     try:
-        return crc32(zarr.open_array(store, path="stack", mode="r")[i]) == crc
-    except Exception:  # a damaged chunk: the image is written again
+        return crc32(np.ascontiguousarray(store.read(i))) == crc
+    except Exception:  # a damaged file: the image is written again
         return False
 
 
@@ -213,34 +293,39 @@ def ingest(
 
 
 def ingest_capture(cs: CaptureSet, capture: str | Path, out: Path, client, *, chunk: int = DEFAULT_CHUNK,
-                   codec: str = "lz4", clevel: int | None = None, shard: bool = False, verify: bool = True,
-                   progress: ProgressCallback | None = None, stop_after_images: int | None = None) -> Path:
-    """:func:`ingest` of an opened capture set on a connected ``client`` (the fit calls it with its
-    own cluster); ``out`` is replaced."""
+                   codec: str = "lz4", clevel: int | None = None, shard: bool = False, layout: str = "zarr",
+                   verify: bool = True, progress: ProgressCallback | None = None,
+                   stop_after_images: int | None = None) -> Path:
+    """:func:`ingest` of an opened capture set on a connected ``client``; ``out`` is replaced.
+
+    ``layout="tiff"`` writes the fit's scratch stack (:class:`TiffStack`) instead of the zarr store.
+    """
     from distributed import as_completed
 
     if chunk < 1:
         raise ParameterError(f"--chunk {chunk}: must be a positive number of pixels (e.g. 512)")
     n = len(cs)
-    params = {"chunk": int(chunk), "codec": codec, "clevel": clevel, "shard": bool(shard)}
+    params = {"chunk": int(chunk), "codec": codec, "clevel": clevel, "shard": bool(shard), "layout": layout}
     identity = identity_of(cs, capture, params)
     partial = out.with_name(out.name + ".partial")
-    group, record = _open_partial(partial, identity, client, verify=verify)
-    if group is None:
-        group = _create_store(partial, cs, identity, chunk=chunk, codecs=_codecs(codec, clevel, cs.dtype.itemsize),
-                              shard=shard)
+    store = (TiffStack if layout == "tiff" else ZarrStack)(partial)
+    record = _resumable(store, identity, client, verify=verify)
+    if record is None:
+        if partial.exists():
+            shutil.rmtree(partial)
+        store.create(cs, identity, chunk=chunk, codec=codec, clevel=clevel, shard=shard)
         record = {}
     if record:
         logger.info("resuming ingest into %s: %d of %d images already written and verified", partial, len(record), n)
     todo = [i for i in range(n) if str(i) not in record]
     t0 = time.perf_counter()
-    futures = client.map(_ingest_image, [cs] * len(todo), todo, [str(partial)] * len(todo), pure=False)
+    futures = client.map(_ingest_image, [cs] * len(todo), todo, [store] * len(todo), pure=False)
     written = 0
     try:
         for fut in as_completed(futures):
             rec = fut.result()
             record[str(rec.pop("i"))] = rec
-            _save_record(group, record)  # after the image's data: a recorded image is on disk
+            store.save({**identity, "images": record, "complete": False})  # after the image's data
             written += 1
             if progress is not None:
                 progress(len(record) / n, f"ingest image {len(record)}/{n}")
@@ -249,9 +334,7 @@ def ingest_capture(cs: CaptureSet, capture: str | Path, out: Path, client, *, ch
                 return out
     finally:
         client.cancel(futures)
-    meta = dict(group.attrs["tessera_ingest"])
-    meta["complete"] = True
-    group.attrs["tessera_ingest"] = meta
+    store.save({**identity, "images": record, "complete": True})
     if out.exists():
         shutil.rmtree(out)
     partial.rename(out)
@@ -259,48 +342,21 @@ def ingest_capture(cs: CaptureSet, capture: str | Path, out: Path, client, *, ch
     return out
 
 
-def _create_store(partial: Path, cs: CaptureSet, identity: dict, *, chunk: int, codecs: list, shard: bool):
-    if partial.exists():
-        shutil.rmtree(partial)
-    n, h, w, c = len(cs), cs.height, cs.width, cs.channels
-    group = zarr.open_group(str(partial), mode="w", zarr_format=3)
-    cy, cx = min(chunk, h), min(chunk, w)
-    kwargs: dict[str, Any] = {"chunks": (1, cy, cx, c)}
-    if shard:
-        kwargs["shards"] = (1, -(-h // cy) * cy, -(-w // cx) * cx, c)
-    group.create_array("stack", shape=(n, h, w, c), dtype=cs.dtype, fill_value=0, compressors=codecs,
-                       dimension_names=("light", "y", "x", "channel"), **kwargs)
-    group.attrs["tessera_ingest"] = {**identity, "images": {}, "complete": False}
-    return group
-
-
-def _save_record(group: zarr.Group, record: dict) -> None:
-    meta = dict(group.attrs["tessera_ingest"])
-    meta["images"] = record
-    group.attrs["tessera_ingest"] = meta
-
-
-def _open_partial(partial: Path, identity: dict, client, *, verify: bool):
-    """Open a partial ingest if it was made from the same inputs; return (group, verified images)."""
-    if not partial.exists():
-        return None, {}
-    attrs = _read_group_attrs(partial).get("tessera_ingest")
+def _resumable(store, identity: dict, client, *, verify: bool) -> dict | None:
+    """The verified images of a partial ingest made from the same inputs, or None (start again)."""
+    if not store.path.exists():
+        return None
+    attrs = store.record()
     if not attrs:
-        logger.warning("%s holds no ingest record; starting again", partial)
-        return None, {}
+        logger.warning("%s holds no ingest record; starting again", store.path)
+        return None
     if {k: attrs.get(k) for k in identity} != identity:
-        logger.warning("%s was made from other inputs or options; starting again", partial)
-        return None, {}
-    try:
-        group = zarr.open_group(str(partial), mode="r+")
-        group["stack"]
-    except Exception as exc:  # a broken store: start again rather than trust it
-        logger.warning("%s cannot be opened (%s); starting again", partial, exc)
-        return None, {}
+        logger.warning("%s was made from other inputs or options; starting again", store.path)
+        return None
     recorded = attrs.get("images", {})
     keys = sorted(recorded, key=int)
     if verify and keys:
-        ok = client.gather(client.map(_verify_image, [str(partial)] * len(keys), [int(k) for k in keys],
+        ok = client.gather(client.map(_verify_image, [store] * len(keys), [int(k) for k in keys],
                                       [recorded[k]["crc32"] for k in keys], pure=False))
     else:
         ok = [True] * len(keys)
@@ -309,5 +365,5 @@ def _open_partial(partial: Path, identity: dict, client, *, verify: bool):
         if good:
             verified[key] = recorded[key]
         else:
-            logger.warning("image %s of %s does not match its record; writing it again", key, partial)
-    return group, verified
+            logger.warning("image %s of %s does not match its record; writing it again", key, store.path)
+    return verified

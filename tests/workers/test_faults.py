@@ -143,3 +143,28 @@ def test_killed_worker_during_fit_gives_the_identical_result(cluster, capture, r
     with Client(cluster.scheduler_address) as client:  # the scheduler saw the worker go
         after = client.run(os.getpid)
     assert killed[0] not in after.values()
+
+
+def test_interrupted_ingest_of_a_fit_resumes_from_its_verified_images(cluster, capture, reference, tmp_path, caplog):
+    """A capture that is not uncompressed TIFF is decoded into OUT.stack first; a fit stopped
+    there resumes the decoding (a damaged image written again) and gives the undisturbed result."""
+    cap, _, _ = capture
+    out = tmp_path / "r.zarr"
+
+    def stop_in_the_ingest(fraction, step):
+        if step.startswith("ingest: ingest image 4/"):
+            raise Interrupt("stopped in the ingest")
+
+    with pytest.raises(Interrupt, match="stopped in the ingest"):
+        run_fit(cap, out, scheduler=cluster.scheduler_address, chunk=CHUNK, progress=stop_in_the_ingest)
+    scratch = tmp_path / "r.zarr.stack.partial"
+    record = json.loads((scratch / "ingest.json").read_text())
+    assert len(record["images"]) == 4 and not record["complete"]
+    first = sorted(record["images"], key=int)[0]
+    (scratch / f"{int(first):05d}.tif").write_bytes(b"\0" * 100)  # damaged: its record must not be trusted
+    with caplog.at_level(logging.INFO, logger="workers.ingest"):
+        res = open_result(run_fit(cap, out, scheduler=cluster.scheduler_address, chunk=CHUNK))
+    assert f"image {first} of" in caplog.text and "writing it again" in caplog.text
+    assert "3 of 12 images already written and verified" in caplog.text
+    assert not scratch.exists() and not (tmp_path / "r.zarr.stack").exists()
+    _same(res, reference)
