@@ -236,3 +236,28 @@ def test_scale_pass_split_between_this_process_and_the_workers_is_exact(cluster,
             seen.clear()
             assert luminance_scale(_StartingClient(client, local), inp, phases) == per_image.max(), local
             assert len([s for s in seen if "image " in s]) == len(imgs)  # every image counted once
+
+
+def test_real_handheld_capture_through_tessera_fit_gives_the_layers_as_before(cluster, shared_data, tmp_path, run_cli):
+    """The real icon capture (72 sRGB JPEGs, dirs.lp) through `tessera fit` with 3 x 2 blocks: its
+    JPEGs decoded once into the scratch stack, the blocks fitted from it. "As before" is the
+    earlier path's answer: PIL's decode of every image (the pixels libjpeg-turbo through
+    imagecodecs gives here, exactly) fitted in memory. Tolerance: 1e-6 absolute on the float
+    layers (BLAS orders sums by matrix size), integer layers equal."""
+    from PIL import Image
+
+    from pipeline.io.capture import open_capture
+
+    cap = shared_data / "icon-handheld"
+    code, out, err = run_cli("fit", cap, "--out", tmp_path / "icon.zarr", "--scheduler", cluster.scheduler_address,
+                             "--chunk", "200")  # 402 x 395: rows 200, 200, 2; columns 200, 195
+    assert code == 0, err
+    res = open_result(tmp_path / "icon.zarr")
+    assert res.attrs["profile"]["blocks_fitted"] == 3 * 2 and res.attrs["profile"]["ingest"] > 0
+    cs = open_capture(cap)
+    before = np.stack([np.asarray(Image.open(f).convert("RGB")) for f in cs.files])
+    np.testing.assert_array_equal(cs.load(), before)
+    ref, info = fit_stack(before, cs.lights, return_info=True)
+    assert res.attrs["luminance_scale"] == info["scale"]
+    assert tuple(res.attrs["thresholds"]) == info["thresholds"]
+    _compare({name: res.read(name) for name in res.layers}, ref)

@@ -81,15 +81,22 @@ def make_set(path: Path, size: int, n_lights: int = 48, seed: int = 5) -> Path:
 
 
 class PeakRSS:
-    """Sample the resident set of a process and its children; keep the peak (bytes)."""
+    """Sample the resident set of a process and its children; keep the peak (bytes) and the CPU
+    seconds (user + system) each process of the tree was last seen to have used."""
 
     def __init__(self, pid: int, interval: float = 0.05):
         import psutil
 
         self._proc = psutil.Process(pid)
         self.peak = 0
+        self._cpu: dict[int, float] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, args=(interval,), daemon=True)
+
+    @property
+    def cpu(self) -> float:
+        """CPU seconds of the tree (a process that ended between samples counts as last seen)."""
+        return float(sum(self._cpu.values()))
 
     def _run(self, interval: float) -> None:
         import psutil
@@ -101,6 +108,8 @@ class PeakRSS:
                 for p in procs:
                     try:
                         total += p.memory_info().rss
+                        t = p.cpu_times()
+                        self._cpu[p.pid] = t.user + t.system
                     except psutil.Error:
                         pass
                 self.peak = max(self.peak, total)
@@ -118,7 +127,8 @@ class PeakRSS:
 
 
 def run_measured(cmd: list[str], *, env: dict | None = None) -> dict:
-    """Run a command; return wall time (s), peak RSS (bytes) of its process tree, and its stdout."""
+    """Run a command; return wall time (s), peak RSS (bytes) and CPU seconds of its process tree,
+    and its stdout."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, **(env or {})})
@@ -127,7 +137,7 @@ def run_measured(cmd: list[str], *, env: dict | None = None) -> dict:
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {err.strip()[-2000:]}")
-    return {"wall": wall, "peak": peak.peak, "stdout": out}
+    return {"wall": wall, "peak": peak.peak, "cpu": peak.cpu, "stdout": out}
 
 
 def memory_bandwidth(nbytes: int = 1 << 29, repeats: int = 5) -> float:
