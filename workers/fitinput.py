@@ -128,7 +128,9 @@ def decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, ch
     if not (record and record.get("complete") and record.get("fingerprint") == inp.fingerprint
             and record.get("source") == inp.source):
         phases.report("ingest", 0.0, "decoding the images")
-        ingest_capture(inp.capture, inp.source, scratch, client_future.result(), chunk=chunk, layout="tiff",
+        client = client_future.result()
+        profile["cluster_wait"] = time.perf_counter() - t0  # the local cluster may still be starting
+        ingest_capture(inp.capture, inp.source, scratch, client, chunk=chunk, layout="tiff",
                        codec="none", progress=lambda f, step: phases.report("ingest", f, step))
         record = stack.record()
     images = record["images"].values()

@@ -112,7 +112,7 @@ def _write_dng(stem: Path, img: np.ndarray) -> str:
     return stem.name + ".dng"
 
 
-def make_sets(workdir: Path, sizes: list[tuple[int, int]], other: int) -> list[dict]:
+def make_sets(workdir: Path, sizes: list[tuple[int, int]], other: int, twins: bool = True) -> list[dict]:
     """The benchmark's sets (made once): JPEG at each size with its TIFF twin, 16-bit TIFF and raw."""
     sets = []
     first = None
@@ -121,7 +121,7 @@ def make_sets(workdir: Path, sizes: list[tuple[int, int]], other: int) -> list[d
             jpeg = first = _simulate(workdir / f"jpeg-{w}x{h}", h, w, fmt="jpeg", bit_depth=8, encoding="srgb")
         else:
             jpeg = _converted(first, workdir / f"jpeg-{w}x{h}", _mirror_tiled_jpeg(h, w))
-        twin = _converted(jpeg, workdir / f"jpeg-{w}x{h}-as-tiff", _write_tiff)
+        twin = _converted(jpeg, workdir / f"jpeg-{w}x{h}-as-tiff", _write_tiff) if jpeg is first or twins else None
         sets.append({"name": f"JPEG q95 {w}x{h}", "path": jpeg, "twin": twin, "h": h, "w": w, "kind": "jpeg"})
     t16 = _simulate(workdir / f"tiff16-{other}", other, other, fmt="tiff", bit_depth=16, encoding="linear")
     sets.append({"name": f"TIFF 16-bit zlib {other}x{other}", "path": t16, "h": other, "w": other, "kind": "tiff16"})
@@ -229,7 +229,7 @@ def summarise(spec: dict, runs: dict) -> dict:
         out["fit_over_floor_twin"] = _median([f / (d + t) for f, d, t in zip(fit, floor, twin)])
     prof = [r["profile"] for r in runs["fit"]]
     out["profile"] = {k: _median([p.get(k) for p in prof]) for k in
-                      ("setup", "ingest", "task_decode", "task_stack_write", "scale", "fit", "task_read", "task_fit",
+                      ("setup", "cluster_wait", "ingest", "task_decode", "task_stack_write", "scale", "fit", "task_read", "task_fit",
                        "task_write", "classes", "total")}
     return out
 
@@ -265,12 +265,13 @@ def render_markdown(rows: list[dict], machine: dict, command: str, peer_note: st
             _fmt(r["relight_cpu"], ".1f")]) + " |")
     lines += ["", "Where the fit's time goes (seconds, medians; task sums are seconds inside the tasks, "
                   "summed over both workers):", "",
-              "| set | total | setup | decode into the scratch stack (wall) | tasks: decode | tasks: stack write "
-              "| fit pass (wall) | tasks: read | tasks: fit | tasks: write | classes |", "|" + "---|" * 11]
+              "| set | total | setup | waiting for the cluster | decode into the scratch stack (wall, with the wait) "
+              "| tasks: decode | tasks: stack write | fit pass (wall) | tasks: read | tasks: fit | tasks: write "
+              "| classes |", "|" + "---|" * 12]
     for r in rows:
         p = r["profile"]
         lines.append("| " + " | ".join([r["set"]] + [_fmt(p.get(k), ".2f") for k in (
-            "total", "setup", "ingest", "task_decode", "task_stack_write", "fit", "task_read", "task_fit",
+            "total", "setup", "cluster_wait", "ingest", "task_decode", "task_stack_write", "fit", "task_read", "task_fit",
             "task_write", "classes")]) + " |")
     lines += ["", "relight / tessera per round (s / s): " + "; ".join(
         f"{r['set']}: " + ", ".join(r.get("pairs", [])) for r in rows if r.get("pairs"))]
@@ -288,6 +289,8 @@ def register(bench_app) -> None:
         rounds: int = typer.Option(3, help="Rounds of alternating commands per set; medians reported."),
         workdir: Path = typer.Option(Path("/tmp/tessera-bench-peer"), help="Where the sets and outputs go."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the table into BENCHMARKS.md."),
+        twins: bool = typer.Option(True, "--twins/--no-twins", help="TIFF-twin fits at every JPEG size (else the "
+                                                                    "first only)."),
     ) -> None:
         """tessera fit against relight-cli and the decode-only floor on JPEG, 16-bit TIFF and raw sets."""
         logging.getLogger().setLevel(logging.INFO)
@@ -302,7 +305,7 @@ def register(bench_app) -> None:
 
         machine = {"cores": default_workers(), "load_start": os.getloadavg()}
         rows, raw = [], {}
-        for spec in make_sets(workdir, dims, other_size):
+        for spec in make_sets(workdir, dims, other_size, twins):
             runs = bench_set(spec, workdir, rounds, peer)
             raw[spec["name"]] = runs
             rows.append(summarise(spec, runs))
