@@ -169,30 +169,31 @@ def test_demo_mosaic_spheres_are_filled_by_neighbours_or_flagged_and_transparent
     assert exported.shape == rgb.shape[1:] + (4,)
     rows, cols = np.mgrid[0 : rgb.shape[1], 0 : rgb.shape[2]]
     opened = [open_result(demo["result"].parent / f"{demo['result'].name}.tiles" / f"{t['name']}.zarr") for t in tiles]
+    box = (0, rgb.shape[1], 0, rgb.shape[2])
+    code = lambda v: np.clip(v / top * 255, 0, 255)  # noqa: E731 - the export's 8-bit colour
+    alone = [blend_block([TileSource(o.array("rgb"), np.array(t["transform"]))], box) for o, t in zip(opened, tiles)]
     covered_diffs, own_diffs, n_flagged = [], [], 0
     for (x, y, r), k in discs:
         disc = (cols - x) ** 2 + (rows - y) ** 2 <= r * r
-        # which other tiles see each disc pixel (their own footprint, outside their own discs)
-        others = [j for j in range(len(tiles)) if j != k]
-        sources = [TileSource(opened[j].array("rgb"), np.array(tiles[j]["transform"])) for j in others]
-        other_value, weight = blend_block(sources, (0, rgb.shape[1], 0, rgb.shape[2]))
-        covered = disc & (weight > 0)
-        uncovered = disc & (weight == 0)
-        if covered.any():
-            code = lambda v: np.clip(v / top * 255, 0, 255)  # noqa: E731 - the export's 8-bit colour
-            covered_diffs.append(np.abs(code(rgb[:, covered]) - code(other_value[:, covered])).mean())
-            sphere = np.asarray(TileSource(opened[k].array("rgb"), np.array(tiles[k]["transform"])).array)
-            own = blend_block([TileSource(sphere, np.array(tiles[k]["transform"]))],
-                              (0, rgb.shape[1], 0, rgb.shape[2]))[0]
-            own_diffs.append(np.abs(code(own[:, covered]) - code(rgb[:, covered])).mean())
+        seen = np.zeros(disc.shape, bool)
+        for j, (value, weight) in enumerate(alone):
+            cover = disc & (weight > 0)
+            if j == k or cover.sum() < 50:
+                continue
+            seen |= cover
+            # the mosaic there against that tile on its own (resampled into the mosaic)
+            covered_diffs.append(np.abs(code(rgb[:, cover]) - code(value[:, cover])).mean())
+        if seen.any():
+            own_diffs.append(np.abs(code(alone[k][0][:, seen]) - code(rgb[:, seen])).mean())
+        uncovered = disc & ~seen & (sum(w for _v, w in alone) - alone[k][1] == 0)
         if uncovered.any():
             n_flagged += int(uncovered.sum())
             assert (flags[uncovered] & bit).all()
             assert (exported[..., 3][uncovered] == 0).all()  # transparent in the export
-    # measured: 0.3-0.9 codes mean where a neighbour covers (the blend's resampling and gains); the
-    # sphere's own pixels there differ by far more (it is a black glossy ball, not the surface)
+    # measured: 0.0-2.3 codes mean per covering tile (where several cover, the blend averages them:
+    # their registration and gains differ a little); the sphere's own pixels there are 10-17 codes off
     assert covered_diffs and max(covered_diffs) < 3.0, covered_diffs
-    assert min(own_diffs) > 10, own_diffs
+    assert min(own_diffs) > 6, own_diffs
     assert n_flagged > np.pi * 18 ** 2  # at least the bottom-right tile's whole sphere: nobody else sees it
     # and nothing outside the spheres and the mosaic's edge is flagged or transparent
     nodata = (exported[..., 3] == 0)

@@ -284,3 +284,29 @@ def test_cli_export_iiif(run_cli, result, tmp_path):
     assert validate_iiif(tmp_path / "cli") == []
     code, out, err = run_cli("export", tmp_path / "missing.zarr", "--format", "iiif", "--out", tmp_path / "x")
     assert code == 2 and "missing.zarr: no such result" in err and "Traceback" not in err
+
+
+def test_a_single_capture_keeps_its_sphere_unless_masked(tmp_path):
+    from PIL import Image
+
+    from pipeline.io.result import write_result
+
+    capture = tmp_path / "capture"
+    capture.mkdir()
+    (capture / "capture.json").write_text(json.dumps({"spheres": [{"cx": 40.0, "cy": 20.0, "r": 6.0}]}))
+    rgb = np.ones((3, 40, 60), np.float32)
+    path = write_result(tmp_path / "r.zarr", {"rgb": rgb, "mean": np.full((40, 60), 0.5, np.float32)},
+                        {"lights": [[0, 0, 1]] * 8, "source": str(capture)})
+    kept = export_iiif(open_result(path), tmp_path / "kept", tile_size=32, layers=("colour",), viewer=False)
+    info = json.loads((kept / "iiif" / "colour" / "info.json").read_text())
+    assert "extraFormats" not in info  # nothing is no-data: the sphere stays, jpg only
+    masked = export_iiif(open_result(path), tmp_path / "masked", tile_size=32, layers=("colour",), viewer=False,
+                         mask_spheres=True)
+    assert validate_iiif(masked) == []
+    with Image.open(masked / "iiif" / "colour" / "full" / "max" / "0" / "default.png") as im:
+        alpha = np.asarray(im)[..., 3]
+    rows, cols = np.mgrid[0:40, 0:60]
+    r = 6.0 * 1.2 + 3.0  # the sphere with the margin the stitching uses
+    inside = (cols - 40) ** 2 + (rows - 20) ** 2 <= (r - 1) ** 2
+    outside = (cols - 40) ** 2 + (rows - 20) ** 2 > (r + 1) ** 2
+    assert (alpha[inside] == 0).all() and (alpha[outside] == 255).all()
