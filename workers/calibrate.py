@@ -25,7 +25,7 @@ from pipeline import colour as C
 from pipeline.errors import CalibrationError, FormatError, ParameterError
 from pipeline.io.capture import CAPTURE_JSON, CaptureMeta, CaptureSet, open_capture
 from pipeline.lights import angular_error
-from workers.lights import atomic_write_text
+from workers.lights_report import atomic_write_text
 
 log = logging.getLogger(__name__)
 
