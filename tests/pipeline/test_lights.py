@@ -1,4 +1,4 @@
-"""Light calibration from black spheres (pipeline/lights.py) on the simulator's scenes.
+"""Light calibration from black spheres (pipeline/lights/) on the simulator's scenes.
 
 Each test renders only the effect it isolates (noise where the accuracy thresholds are checked,
 saturation for the clipped highlight, near lights for triangulation).
