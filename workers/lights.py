@@ -189,7 +189,7 @@ def measure_sphere(src: ImageSource, sphere: L.Sphere, box, crop: np.ndarray, *,
     y0, _, x0, _ = box
     local = L.Sphere(sphere.cx - x0, sphere.cy - y0, sphere.r, height=sphere.height)
     if refine:
-        local = refine_hint(crop.max(axis=0), local, warnings)
+        local = refine_hint(crop.max(axis=0), local, warnings, offset=(x0, y0))
     saturation = clip_level(crop)
     if saturation is not None and src.files[0].suffix.lower() in (".jpg", ".jpeg"):
         saturation *= JPEG_CLIP  # JPEG ringing leaves a clipped plateau's pixels a few levels under the top
@@ -201,16 +201,18 @@ def measure_sphere(src: ImageSource, sphere: L.Sphere, box, crop: np.ndarray, *,
         raise CalibrationError(f"{src.root}: {exc}") from None
 
 
-def refine_hint(rim_image: np.ndarray, hint: L.Sphere, warnings: list[str]) -> L.Sphere:
-    """The sphere refined at its rim when that stays near the hint, else the hint (with a warning)."""
+def refine_hint(rim_image: np.ndarray, hint: L.Sphere, warnings: list[str], *, offset=(0, 0)) -> L.Sphere:
+    """The sphere refined at its rim when that stays near the hint, else the hint (with a warning).
+
+    ``offset`` is where the crop ``rim_image`` (and the hint's frame) starts in the whole image."""
     tol = max(2.0, HINT_TOLERANCE * hint.r)
     try:
         fit = L.refine_sphere(rim_image, hint.cx, hint.cy, hint.r)
     except CalibrationError:
         fit = None
     if fit is None or np.hypot(fit.cx - hint.cx, fit.cy - hint.cy) > tol or abs(fit.r - hint.r) > tol:
-        warnings.append(f"sphere ({hint.cx:g}, {hint.cy:g}) r={hint.r:g} (crop frame): its rim does not refine near "
-                        "the hint; used as given")
+        warnings.append(f"sphere ({hint.cx + offset[0]:g}, {hint.cy + offset[1]:g}) r={hint.r:g}: its rim does not "
+                        "refine near the hint; used as given")
         return hint
     return L.Sphere(fit.cx, fit.cy, fit.r, ellipse=fit.ellipse, rim_rms=fit.rim_rms, rim_points=fit.rim_points,
                     height=hint.height)

@@ -5,7 +5,7 @@ is the one that also carries **one compact highlight in every image**, and whose
 as a sphere's would: the directions they imply by the mirror law spread over the hemisphere, and
 where the lights are known (a ``.lp`` beside the images) images whose lights are close imply close
 directions. A flat glossy tessera lights up, whole, under one or two lights only; a dark matte
-disc never does. :func:`rank_spheres` measures that evidence for each disc, :func:`search_spheres`
+disc never does; noise and JPEG artefacts on a dark disc are faint (:data:`BRIGHT`). :func:`rank_spheres` measures that evidence for each disc, :func:`search_spheres`
 picks the spheres by it and says why.
 """
 
@@ -30,6 +30,10 @@ EQUALLY_LIKELY = 0.9
 COMPACT = 0.05
 """A compact highlight covers at most this fraction of the disc (a lit flat tessera fills it)."""
 
+BRIGHT = 0.25
+"""A sphere's highlight (a mirror image of the lamp) stands at least this fraction of the image's
+99.9th percentile above the sphere's shading; compression artefacts and noise on a dark disc do not."""
+
 SPREAD_DEG = 15.0
 """Implied directions whose RMS angle from their mean reaches this count as spread out."""
 
@@ -40,8 +44,8 @@ class SphereEvidence:
 
     ``lit`` images of ``images`` show one compact highlight on it; ``spread_deg`` is the RMS angle
     of the directions those highlights imply (mirror law) from their mean; ``consistency`` the share
-    of images whose implied direction is near their nearest known light's (None without known
-    lights). ``score = lit / images * min(1, spread_deg / SPREAD_DEG) * consistency``.
+    of images whose implied direction is as far from that of the image with the nearest known light
+    as the two known lights are apart (None without known lights). ``score = lit / images * min(1, spread_deg / SPREAD_DEG) * consistency``.
     """
 
     disc: Disc
@@ -121,13 +125,14 @@ def _evidence(g, med, disc: Disc, known, saturation) -> SphereEvidence:
     x0, x1 = max(0, int(disc.cx - m)), min(w, int(np.ceil(disc.cx + m)) + 1)
     sphere = Sphere(disc.cx - x0, disc.cy - y0, disc.r)
     crop, bg = g[:, y0:y1, x0:x1], med[y0:y1, x0:x1]
+    bright = BRIGHT * np.percentile(g.reshape(n, -1), 99.9, axis=1)
     implied = np.full((n, 3), np.nan)
     for i in range(n):
         try:
             hl = find_highlight(crop[i], sphere, background=bg, saturation=saturation, method="plateau")
         except (CalibrationError, ParameterError):
             continue
-        if hl is None or hl.second_ratio > 0.5 or hl.area > COMPACT * np.pi * disc.r**2:
+        if hl is None or hl.second_ratio > 0.5 or hl.area > COMPACT * np.pi * disc.r**2 or hl.peak < bright[i]:
             continue
         nx, ny = (hl.x - sphere.cx) / sphere.r, (sphere.cy - hl.y) / sphere.r
         implied[i] = reflect(np.array([nx, ny, np.sqrt(max(1.0 - nx * nx - ny * ny, 0.0))]), VIEWER)
@@ -144,7 +149,9 @@ def _evidence(g, med, disc: Disc, known, saturation) -> SphereEvidence:
 
 
 def _consistency(implied, lit, known) -> float:
-    """Share of lit images whose implied direction is near the one of the nearest known light."""
+    """Share of lit images whose implied direction is as far from the nearest known light's image's
+    as the known lights are apart (within a quarter and 5 deg): a sphere's highlights move with the
+    lights, artefacts on a tessera do not."""
     idx = np.flatnonzero(lit)
     if len(idx) < 2:
         return 0.0
@@ -154,7 +161,7 @@ def _consistency(implied, lit, known) -> float:
     j = np.argmin(apart, axis=1)
     near = apart[np.arange(len(idx)), j]
     implied_apart = angular_error(implied[idx], implied[idx[j]])
-    return float(np.mean(implied_apart <= 2.0 * near + 10.0))
+    return float(np.mean(np.abs(implied_apart - near) <= 0.25 * near + 5.0))
 
 
 def search_spheres(

@@ -57,6 +57,7 @@ LOCALISERS = ("auto", "mirror", "falloff", "plateau")
 class Highlight:
     """A highlight on a sphere: sub-pixel position ``(x, y) = (col, row)`` and how it was found.
 
+    ``peak`` is the highlight's height above the sphere's own shading, in the image's units.
     ``confidence`` in [0, 1] is the product of the contrast term
     ``min(1, snr / (4 * MIN_HIGHLIGHT_SNR))``, the uniqueness term ``1 - second_ratio`` (energies
     of the two brightest blobs) and the saturation term (1 unclipped, at most 0.8 clipped).
@@ -77,12 +78,13 @@ class Highlight:
     sigma_px: float = 0.0
     disagreement_px: float = 0.0
     estimates: dict = field(default_factory=dict, compare=False)
+    peak: float = 0.0
 
     def shifted(self, dx: float, dy: float) -> "Highlight":
         """The same highlight in a frame moved by ``(dx, dy)`` (a crop back to the whole image)."""
         moved = {k: (x + dx, y + dy) for k, (x, y) in self.estimates.items()}
         return Highlight(self.x + dx, self.y + dy, self.confidence, self.snr, self.saturated, self.second_ratio,
-                         self.method, self.area, self.sigma_px, self.disagreement_px, moved)
+                         self.method, self.area, self.sigma_px, self.disagreement_px, moved, self.peak)
 
 
 def find_highlight(
@@ -187,7 +189,7 @@ def find_highlight(
     conf = min(1.0, snr / (4 * MIN_HIGHLIGHT_SNR)) * (1.0 - second) * sat_term
     return Highlight(float(hx), float(hy), float(conf), float(snr), saturated, float(second), chosen,
                      float(blob.sum()), float(sigmas[chosen]), disagree,
-                     {k: (float(x), float(y)) for k, (x, y) in estimates.items()})
+                     {k: (float(x), float(y)) for k, (x, y) in estimates.items()}, peak)
 
 
 def _search_window(sphere: Sphere, search: float, shape: tuple[int, int]):
