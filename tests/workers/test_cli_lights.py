@@ -340,3 +340,21 @@ def test_max_uncertainty_leaves_the_unsure_out(tmp_path, run_cli, dome_sim):
     kept = read_lp(out2).names
     assert kept == [n for n, u in zip(dome_sim.names, unc) if u <= limit] and 0 < len(kept) < len(unc)
     assert "left out (uncertainty over" in stderr
+
+
+def test_jpeg_artefacts_on_a_dark_tessera_are_no_highlights(tmp_path):
+    """The bench's JPEG set (seed 302, sphere r = 40 at (409, 294), 512^2): a near-black tessera
+    r = 24 px at (438, 343) carried 'highlights' in 26 of 48 images (compression artefacts), loosely
+    consistent with the known lights, and was taken for a second sphere."""
+    from pipeline.lights import search_spheres
+    from workers.bench.lights import FORMATS, mosaic_scene
+    from workers.lights_source import clip_level, detection_stack, open_images
+
+    sim = render(mosaic_scene(302, 40.0, fmt=FORMATS["JPEG"]))
+    write_simulation(sim, tmp_path / "cap")
+    src = open_images(tmp_path / "cap")
+    stack, _ = detection_stack(src)
+    found = search_spheres(stack, known_lights=src.lights, saturation=clip_level(stack[..., None]))
+    assert [(round(s.cx), round(s.cy), round(s.r)) for s in found.spheres] == [(409, 294, 40)]
+    tessera = [e for e in found.candidates if abs(e.disc.cx - 438) < 3 and abs(e.disc.cy - 343) < 3]
+    assert tessera and tessera[0].score < 0.2
