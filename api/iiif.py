@@ -97,7 +97,7 @@ def info_json(base: str, width: int, height: int, fmt: str) -> dict:
     }
 
 
-_NUM = r"\d+(?:\.\d+)?"
+_NUM = r"\d{1,9}(?:\.\d{1,9})?"  # bounded: a 400-digit number is a malformed request, not a huge one
 
 
 def parse_region(region: str, width: int, height: int) -> tuple[int, int, int, int]:
@@ -136,7 +136,7 @@ def parse_size(size: str, w: int, h: int) -> tuple[int, int]:
     elif m := re.fullmatch(rf"pct:({_NUM})", s):
         p = float(m.group(1)) / 100
         ow, oh = max(1, round(w * p)), max(1, round(h * p))
-    elif m := re.fullmatch(r"(!)?(\d*),(\d*)", s):
+    elif m := re.fullmatch(r"(!)?(\d{0,9}),(\d{0,9})", s):
         bang, sw, sh = m.group(1), m.group(2), m.group(3)
         if bang:
             if not sw or not sh:
@@ -268,3 +268,28 @@ class RendererCache:
             while len(self._items) > self.size:
                 self._items.popitem(last=False)
         return value
+
+
+def rebase_export_json(raw: bytes, base: str) -> bytes:
+    """A static export's JSON (``manifest.json``, ``iiif/<layer>/info.json``) with its ids moved from
+    the export's default base (:data:`pipeline.io.export_iiif.DEFAULT_BASE_URL`, where the job wrote
+    them) to ``base``, the URL the service serves the export at for this request. Other JSON passes."""
+    import json
+
+    from pipeline.io.export_iiif import DEFAULT_BASE_URL
+
+    base = base if base.endswith("/") else base + "/"
+    try:
+        doc = json.loads(raw)
+    except ValueError:
+        return raw
+
+    def move(node):
+        if isinstance(node, dict):
+            return {k: (base + v[len(DEFAULT_BASE_URL):] if k == "id" and isinstance(v, str)
+                        and v.startswith(DEFAULT_BASE_URL) else move(v)) for k, v in node.items()}
+        if isinstance(node, list):
+            return [move(v) for v in node]
+        return node
+
+    return json.dumps(move(doc), indent=1).encode()

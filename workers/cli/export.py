@@ -17,6 +17,7 @@ def export(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
     tile_size: int = flag(ExportOptions, "tile_size"),
     base_url: str = flag(ExportOptions, "base_url"),
+    mask_spheres: bool = flag(ExportOptions, "mask_spheres"),
     no_viewer: bool = typer.Option(False, "--no-viewer", help="iiif: do not copy the WebGL viewer."),
     image_format: str = flag(ExportOptions, "image_format"),
     quality: int = flag(ExportOptions, "quality"),
@@ -25,14 +26,19 @@ def export(
     from pipeline.io.result import open_result
 
     opts = ExportOptions(format=fmt, tile_size=tile_size, base_url=base_url, viewer=not no_viewer,
-                         image_format=image_format, quality=quality)
+                         image_format=image_format, quality=quality, mask_spheres=mask_spheres)
     res = open_result(result)
     if opts.format == "iiif":
         from pipeline.io.export_iiif import export_iiif
 
+        from pipeline.io.export_iiif import DEFAULT_BASE_URL
+
         path = export_iiif(res, out, tile_size=opts.tile_size, base_url=opts.base_url, viewer=opts.viewer,
-                           quality=opts.quality, overwrite=overwrite)
+                           quality=opts.quality, mask_spheres=opts.mask_spheres, overwrite=overwrite)
         typer.echo(f"{path}: IIIF tiles, manifest.json, erti.json" + ("" if not opts.viewer else ", index.html (viewer)"))
+        if opts.base_url is None:
+            typer.echo(f"ids under {DEFAULT_BASE_URL}: serve it there with `tessera view {path}` "
+                       "(or export again with --base-url)")
     elif opts.format == "relight":
         from pipeline.io.export_relight import write_relight
 
