@@ -5,8 +5,8 @@ file system.
 (``TESSERA_STORAGE_URL``). Each tile is fitted by a task of its own, :func:`fit_tile_to_store`,
 on whichever worker is free: it copies the tile's capture files from the store into that worker's
 own scratch folder, fits them there (the tile's blocks on an in-process cluster of that worker)
-and puts the tile result back into the store, then a manifest ``<tile>.zarr.json`` with the size
-and CRC-32 of every file, last. The job then fetches the tile results (each checked against its
+and puts the tile result back into the store (a folder of that fit's own), then a manifest
+``<tile>.zarr.json`` naming that folder, with the size and CRC-32 of every file, last. The job then fetches the tile results (each checked against its
 manifest) into its own scratch folder and stitches them with :func:`workers.campaign.run_campaign`,
 which finds every tile fitted.
 
@@ -164,6 +164,9 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
     scratch = Path(tempfile.mkdtemp(prefix="tile-", dir=root))
     t0 = time.perf_counter()
     try:
+        done = _read_manifest(fs, result + ".json", wait)
+        if done is not None:  # another task (of an earlier attempt) finished this tile
+            return done
         capture = scratch / "capture"
         if not _fetch(fs, fs._strip_protocol(tile_url), capture, wait):
             raise FileNotFoundError(f"no capture files at {tile_url}")
@@ -183,15 +186,25 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
                     "seconds": {"fetch": t_fetch, "fit": t_fit}}
         t1 = time.perf_counter()
 
-        def upload():
-            if fs.exists(result + ".json"):
-                fs.rm_file(result + ".json")
-            if fs.exists(result):
-                fs.rm(result, recursive=True)
-            push_tree(fs, out, result, last=("zarr.json",))
-            fs.pipe_file(result + ".json", json.dumps(manifest).encode())  # last: the tile is done
+        # the files go to a folder of this fit's own, the manifest (one object, written last) names it:
+        # a second fit of the same tile (a task that outlived its scheduler) never mixes its files
+        # with these, and the first manifest written stands
+        data = f"{Path(result).name}.{os.urandom(4).hex()}"
+        manifest["data"] = data
+        parent = result.rsplit("/", 1)[0]
 
-        with_retries(upload, f"uploading {result_url}", seconds=wait)
+        def upload():
+            if _read_manifest(fs, result + ".json", wait) is not None:
+                return False  # finished by another task meanwhile
+            push_tree(fs, out, f"{parent}/{data}", last=("zarr.json",))
+            if _read_manifest(fs, result + ".json", wait) is not None:
+                fs.rm(f"{parent}/{data}", recursive=True)
+                return False
+            fs.pipe_file(result + ".json", json.dumps(manifest).encode())  # last: the tile is done
+            return True
+
+        if not with_retries(upload, f"uploading {result_url}", seconds=wait):
+            return _read_manifest(fs, result + ".json", wait)
         manifest["seconds"]["upload"] = time.perf_counter() - t1
         manifest["bytes"] = {"in": sum(p.stat().st_size for p in (scratch / "capture").rglob("*") if p.is_file()),
                              "out": sum(f["size"] for f in manifest["files"].values())}
@@ -252,7 +265,7 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
             shutil.rmtree(target)
         if manifest is None:
             return False
-        _fetch(fs, f"{tiles_at}/{name}.zarr", target, wait)
+        _fetch(fs, f"{tiles_at}/{manifest.get('data', name + '.zarr')}", target, wait)
         if tile_manifest_ok(target, manifest):
             return True
         logger.warning("tile %s: the result in the store does not match its manifest; fitting it again", name)
@@ -266,6 +279,11 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
         if missing:
             raise TilesLost(f"tiles {missing}: fitted, but their results in the store do not match "
                                    "their manifests; re-run the job")
+    from workers.campaign import _complete
+
+    incomplete = [t.name for t in doc.tiles if not _complete(work / f"{t.name}.zarr")]
+    if incomplete:  # run_campaign would fit them here, on a cluster of its own inside this worker
+        raise TilesLost(f"tiles {incomplete}: no finished result in the store after their fits; re-run the job")
     result = run_campaign(local, out, options=opts, scheduler=None,
                           progress=lambda f, s: report(max(0.7, float(f)), s))
     return result

@@ -12,7 +12,7 @@ SCENE = {"campaign": {"tiles": [1, 2], "tile_size": [64, 64], "overlap": 0.3, "s
                       "position_error": 1.0},
          "lights": {"count": 12},
          "surface": {"mix": {"stone": 1.0, "glass": 0.0, "gold": 0.0}}}
-OPTIONS = {"fit_chunk": 32, "calibrate_lights": False, "stitch": {"chunk": 64}}
+OPTIONS = {"fit_chunk": 32, "calibrate_lights": False, "stitch": {"chunk": 128}}  # the service takes >= 128
 
 
 def write_campaign(folder: Path, scene: dict | None = None) -> Path:

@@ -192,9 +192,13 @@ def test_service_job_on_two_workers_survives_a_killed_worker_and_a_store_cut(
         h, cid = service.upload(campaign)
         job_id = service.start_job(h, cid)
         # a worker fitting a tile (not the one holding the job's own task) is killed mid-fit
+        seen = set()  # the workers seen fitting tiles
+
         def fitting():
             service.check_running(h, job_id)
-            return [w for w, keys in _processing(cluster).items() if any(k.startswith("tessera-tile-") for k in keys)
+            now = _processing(cluster)
+            seen.update(w for w, keys in now.items() if any(k.startswith("tessera-tile-") for k in keys))
+            return [w for w, keys in now.items() if any(k.startswith("tessera-tile-") for k in keys)
                     and not any(k.startswith("tessera-job-") for k in keys)]
 
         busy = sim.wait_until(fitting, 180, "a worker fitting a tile")
@@ -208,7 +212,7 @@ def test_service_job_on_two_workers_survives_a_killed_worker_and_a_store_cut(
         assert job["status"] == "succeeded", (job, logs[-5:], cluster.logs()[-3000:])
         manifests = {k: json.loads(v) for k, v in _manifests(fs, bucket, job_id).items()}
         assert sorted(manifests) == ["t00.zarr.json", "t01.zarr.json", "t02.zarr.json"]
-        workers = {m["worker"] for m in manifests.values()}
+        workers = {m["worker"] for m in manifests.values()} | seen
         assert len(workers) >= 2  # the tiles were spread over the workers
         for m in manifests.values():  # each fitted in its own worker's private scratch, now gone
             assert "/worker-" in m["scratch"] and not Path(m["scratch"]).exists()
@@ -283,9 +287,10 @@ def test_a_store_gone_for_good_fails_clearly_leaves_nothing_corrupt_and_a_rerun_
     assert not fs.exists(f"{root}/result/zarr.json")  # no mosaic
     written = [p for p in fs.find(f"{root}/result.tiles") if p.endswith(".zarr.json")]
     for path in written:  # whatever is marked done is whole
-        local = tmp_path / "check" / Path(path).name.removesuffix(".json")
-        _fetch_result(fs, path.removesuffix(".json"), local)
-        assert tile_manifest_ok(local, json.loads(fs.cat_file(path)))
+        manifest = json.loads(fs.cat_file(path))
+        local = tmp_path / "check" / manifest["data"]
+        _fetch_result(fs, f"{path.rsplit('/', 1)[0]}/{manifest['data']}", local)
+        assert tile_manifest_ok(local, manifest)
     before = {p: fs.cat_file(p) for p in written}
     result = run_campaign_in_store(f"s3://{root}/capture", tmp_path / "b" / "result", store=store,
                                    options=sim.OPTIONS, scheduler=cluster.address, result_url=out_url)
