@@ -240,17 +240,47 @@ def _fmt(v, spec=".3g") -> str:
     return format(v, spec) if isinstance(v, float) else str(v)
 
 
+def targets(rows: list[dict]) -> list[str]:
+    """Issue 15's targets, each stated as met or not from this run's rows."""
+    jpeg = {(round(r["mpx"], 1)): r for r in rows if r["set"].startswith("JPEG")}
+    out = []
+
+    def line(text: str, value, goal: float, above: bool) -> None:
+        if value is None or not np.isfinite(value):
+            out.append(f"- {text}: not measured in this run.")
+            return
+        met = value >= goal if above else value <= goal
+        out.append(f"- {text}: **{value:.2f}x** ({'met' if met else 'not met'}; target {'>=' if above else '<='} "
+                   f"{goal:g}x).")
+
+    for r in jpeg.values():
+        goal = 2.0 if r["mpx"] < 8 else 3.0
+        line(f"relight-cli / tessera fit, {r['set']} (wall; CPU-s {_fmt(r.get('speedup_cpu'), '.2f')}x)",
+             r.get("speedup"), goal, True)
+    if len(jpeg) > 1:
+        small, big = jpeg[min(jpeg)], jpeg[max(jpeg)]
+        line(f"time per pixel, {big['set']} / {small['set']}", big["s_per_mpx_image"] / small["s_per_mpx_image"],
+             1.2, False)
+        line(f"peak memory, {big['set']} / {small['set']}", big["fit_peak_gb"] / small["fit_peak_gb"], 1.5, False)
+    for r in jpeg.values():
+        if r.get("fit_over_floor_twin") is not None:
+            line(f"JPEG fit / (decode-only + TIFF fit of the same pixels), {r['set']}", r["fit_over_floor_twin"],
+                 1.5, False)
+    return out
+
+
 def render_markdown(rows: list[dict], machine: dict, command: str, peer_note: str | None) -> str:
     lines = [f"## {SECTION}", "",
              f"Command: `{command}` (finished {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}).", "",
              f"Machine (same run): {machine['cores']} cores, load average {machine['load_start'][0]:.1f} at the "
              f"start and {machine['load_end'][0]:.1f} at the end (the machine is shared with other sessions). "
-             f"{rows[0]['rounds'] if rows else 0} rounds; in each, the commands run in turn: relight-cli, "
+             f"{rows[0]['rounds'] if rows else 0} round(s); in each, the commands run in turn: relight-cli, "
              "decode-only, tessera fit, tessera fit of the same pixels as uncompressed TIFFs. Times are medians; "
              "a ratio is the median of the rounds' ratios. Peak memory: the resident set of the command's "
              "process tree (max over rounds); CPU: its user + system seconds (median).", ""]
     if peer_note:
         lines += [peer_note, ""]
+    lines += ["Targets (issue 15), from this run:", ""] + targets(rows) + [""]
     lines += ["| set | Mpx | relight-cli s | decode-only s | tessera fit s | relight / tessera | same, CPU-s "
               "| fit / (decode + TIFF fit) | TIFF fit s | s per Mpx per image | fit peak GB | relight peak GB "
               "| fit CPU-s | relight CPU-s |",
