@@ -173,6 +173,9 @@ CASES = [
       "l.lp"),
     C("lights-unknown-option", "lights {cap} --out l.lp --foo", ("--foo", "no such option"), "l.lp"),
     C("lights-no-out", "lights {cap}", "--out"),
+    C("lights-bad-method", "lights {cap} --out l.lp --method nosuch", ("--method nosuch", "auto, mirror, falloff"), "l.lp"),
+    C("lights-max-uncertainty-zero", "lights {cap} --out l.lp --max-uncertainty 0",
+      ("--max-uncertainty 0", "positive number of degrees"), "l.lp"),
     # calibrate (CALIB)
     C("calibrate-dome-no-folder", "calibrate dome nosuch --out d.json", "nosuch", "d.json"),
     C("calibrate-dome-region-outside", "calibrate dome {cap} --out d.json --region 0 0 500 500",
