@@ -11,12 +11,14 @@ estimate it (each measured in ``BENCHMARKS.md``, section *lights*):
     covers (``1 / n_z``). The clipped plateau of a lobe, a finite lamp's highlight and an elongated
     one are all regions symmetric about ``m`` on the sphere, though not in the image (the disc is
     foreshortened towards the rim), so this centroid is the mirror point where an image centroid is
-    pulled towards the sphere's centre. Best on saturated highlights.
+    pulled towards the sphere's centre. The smallest worst case on clipped highlights under every
+    effect measured (bloom, finite lamps, JPEG).
 ``falloff``
     A fit of the unclipped falloff around the highlight: a Blinn-Phong lobe ``(n . m)^e`` is
     ``log I = c_0 + e m . n``, linear in the normals, so a weighted least squares on the pixels that
-    are above the noise but not clipped gives ``m = c / |c|``. Best on unclipped highlights; near a
-    clipped plateau, bloom and JPEG ringing bend the falloff it relies on.
+    are above the noise but not clipped gives ``m = c / |c|``. The most accurate wherever that
+    falloff is intact (unclipped, and clipped with bloom or a finite lamp), but JPEG ringing around
+    a clipped plateau bends it.
 ``plateau``
     The centroid of the clipped pixels in the image (the field's usual method): no sub-pixel edge
     and the foreshortening bias; kept as the reference.
