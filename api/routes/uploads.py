@@ -163,7 +163,8 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
                                         f"{upload.offset}: HEAD the upload and continue from there",
                             headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
     start = int(offset)
-    lease = Lease(request.app.state.sessionmaker, upload_id, settings.upload_lease_seconds)
+    await run_in_threadpool(session.commit)  # no connection held while the bytes arrive
+    lease = Lease(session, upload_id, settings.upload_lease_seconds)
     if not await run_in_threadpool(lease.claim, start):
         await run_in_threadpool(session.refresh, upload)
         if upload.offset != start:
@@ -224,19 +225,19 @@ class Lease:
     if this PATCH still holds it. Each is one atomic ``UPDATE ... WHERE`` (SQLite and PostgreSQL).
     """
 
-    def __init__(self, factory, upload_id: str, seconds: float):
-        self.factory = factory
+    def __init__(self, session, upload_id: str, seconds: float):
+        self.session = session
         self.upload_id = upload_id
         self.seconds = seconds
         self.token = secrets.token_hex(16)
 
     def _update(self, *where, **values) -> bool:
+        """One ``UPDATE ... WHERE``, committed at once (the session's connection goes back to the pool)."""
         from sqlalchemy import update
 
-        with self.factory() as s:
-            n = s.execute(update(models.Upload).where(models.Upload.id == self.upload_id, *where)
-                          .values(**values)).rowcount
-            s.commit()
+        n = self.session.execute(update(models.Upload).where(models.Upload.id == self.upload_id, *where)
+                                 .values(**values).execution_options(synchronize_session=False)).rowcount
+        self.session.commit()
         return bool(n)
 
     def _until(self) -> datetime:
@@ -257,6 +258,7 @@ class Lease:
         return self._update(models.Upload.writer == self.token, offset=offset, writer_until=self._until())
 
     def release(self) -> None:
+        self.session.rollback()  # whatever the PATCH left unfinished (it committed all it keeps)
         self._update(models.Upload.writer == self.token, writer=None, writer_until=None)
 
 
