@@ -39,7 +39,9 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
     paths["campaign"] = Path(campaign)
     options = CampaignOptions(fit_chunk=fit_chunk)
     paths["result"] = run_campaign(paths["campaign"], out / "mosaic.zarr", options=options, progress=progress)
-    paths["layout"] = paths["result"] / "layout.png"
+    from workers.stitch import side_files
+
+    paths["layout"] = side_files(paths["result"])[0]
     if export:
         try:
             from pipeline.io.export_iiif import export_iiif
@@ -62,6 +64,7 @@ def register(app: typer.Typer) -> None:
         no_export: bool = typer.Option(False, "--no-export", help="Stop after the stitched result."),
     ) -> None:
         """Simulate a free-hand ceiling campaign (3 x 3 tiles), fit, stitch and export it with the viewer."""
+        from pipeline.io.export_iiif import DEFAULT_BASE_URL
         from workers.cli.stitch import summary
         from workers.progress import terminal_progress
 
@@ -71,6 +74,6 @@ def register(app: typer.Typer) -> None:
         typer.echo(summary(paths["result"]))
         typer.echo(f"campaign: {paths['campaign']}")
         if "viewer" in paths:
-            typer.echo(f"viewer: {paths['viewer']} (serve the folder, e.g. "
-                       f"`python -m http.server -d {paths['iiif']}`, and open index.html)")
+            typer.echo(f"viewer: {paths['viewer']} (serve the folder with `tessera view {paths['iiif']}`, "
+                       f"then open {DEFAULT_BASE_URL}index.html; IIIF manifest: {DEFAULT_BASE_URL}manifest.json)")
         typer.echo(f"done in {time.perf_counter() - t0:.0f} s")
