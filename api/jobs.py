@@ -15,7 +15,9 @@ the database, guarded by the attempt's ``owner`` token, so that
 * a stale attempt (cancelled, re-queued, taken over) notices at its next progress call that it no
   longer owns the row and stops, writing nothing.
 
-When a job ends, the runner POSTs its public status to the job's callback URL (if any).
+When a job ends, the runner hands its public status to a bounded pool that POSTs it, signed, to the
+job's callback URL (if any; public hosts only, :mod:`api.callbacks`), with retries and backoff.
+At most ``max_concurrent_jobs`` jobs of one institution run at once; the rest wait queued.
 """
 
 from __future__ import annotations

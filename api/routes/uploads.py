@@ -8,7 +8,9 @@ and unpacked into the tile when complete)), then sends the bytes with ``PATCH`` 
 chunk). After a cut connection, ``HEAD`` gives the offset the server has, and the client continues
 from there: bytes that arrived before the cut are kept (unless the chunk carried a checksum, then
 the chunk is dropped whole). When the last byte arrives the whole-file SHA-256 is checked and the
-file moves into its tile. See https://tus.io/protocols/resumable-upload.
+file moves into its tile. One PATCH at a time holds an upload, across every server process on the
+database (:class:`Lease`: a compare-and-set on the upload's row); another gets 409. See
+https://tus.io/protocols/resumable-upload.
 """
 
 from __future__ import annotations
