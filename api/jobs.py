@@ -187,13 +187,12 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         if store and job_function == DEFAULT_JOB_FUNCTION:  # each tile's task stages its own files
             from workers.storecampaign import run_campaign_in_store
 
-            write({}, log=f"staging the capture files from {campaign_dir} tile by tile, "
-                          "each on the worker that fits it")
+            write({}, log="staging the capture files from the store tile by tile, each on the worker that fits it")
             staged = _StagedJob(store, campaign_dir, out, job_id)
             run = partial(run_campaign_in_store, campaign_dir, store=store, result_url=out)
             campaign_dir, out = staged.fetch(capture=False)
         elif store:
-            write({}, log=f"staging the capture files from {campaign_dir} into a scratch folder")
+            write({}, log="staging the capture files from the store into a scratch folder")
             staged = _StagedJob(store, campaign_dir, out, job_id)
             campaign_dir, out = staged.fetch()
         result = Path(out)
