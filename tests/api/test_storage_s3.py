@@ -282,7 +282,8 @@ def test_campaign_through_the_api_with_an_s3_store(tmp_path, s3_server, campaign
         job = wait_for(done, 300, 0.3, "the job to finish")  # generous: a shared, loaded machine
         logs = [e["message"] for e in http.get(f"/jobs/{job_id}/logs", headers=h).json()["data"]]
         assert job["status"] == "succeeded", (job, logs[-5:])
-        assert any("staging the capture files from s3://" in m for m in logs)
+        assert any("staging the capture files from the store" in m for m in logs)
+        assert not any("s3://" in m for m in logs)  # the store's address stays with the operator
 
         # result, IIIF and manifest read from the bucket
         fs.invalidate_cache()
