@@ -18,6 +18,10 @@ The bases shipped:
     Hemispherical harmonics of order 2 (bands l = 0, 1: K = 4) and 3 (l = 0..2: K = 9), as
     Gautron et al. [1]_ define them on the upper hemisphere (``cos(theta) = lw``,
     ``phi = atan2(lv, lu)``).
+``rbf``
+    Learnt from the capture (``learned=True``): Gaussian RBF interpolation of the light samples,
+    PCA over the pixels to K = 9 RGB planes (:mod:`pipeline.rbf`). It has no closed form: it is
+    evaluated with the result's ``basis_model``, never by :func:`design_matrix`.
 
 References
 ----------
@@ -58,12 +62,16 @@ class Basis:
     constant : int or None
         Index of the constant column (1 everywhere), or None. Centring the columns (a
         conditioning remedy in :mod:`pipeline.solvers`) needs it.
+    learned : bool
+        The functions are learnt from each capture (``function`` is None); the fit needs the
+        capture's model and renders with it (:mod:`pipeline.rbf`).
     """
 
     name: str
     terms: tuple[str, ...]
-    function: Callable[[np.ndarray, np.ndarray, np.ndarray], Sequence[np.ndarray | float]]
+    function: Callable[[np.ndarray, np.ndarray, np.ndarray], Sequence[np.ndarray | float]] | None
     constant: int | None = None
+    learned: bool = False
 
     @property
     def size(self) -> int:
@@ -133,6 +141,9 @@ register_basis(
 )
 
 
+register_basis(Basis("rbf", tuple(f"pc{k}" for k in range(1, 10)), None, constant=None, learned=True))
+
+
 def get_basis(name: str) -> Basis:
     """The registered basis called ``name``; raises :class:`ParameterError` naming the choices."""
     try:
@@ -162,6 +173,9 @@ def design_matrix(lights: np.ndarray, basis: str | Basis = "ptm", *, dtype=np.fl
         One row per light, one column per term, in the basis' term order.
     """
     b = basis if isinstance(basis, Basis) else get_basis(basis)
+    if b.learned:
+        raise FitError(f"basis {b.name!r} is learnt from each capture and has no design matrix; "
+                       "evaluate it with the result's basis_model (pipeline.rbf)")
     lights = np.asarray(lights, dtype=np.float64)
     if lights.ndim < 2 or lights.shape[-1] != 3:
         raise FitError(f"lights must have shape (N, 3) or (N, row, col, 3); got {lights.shape}")

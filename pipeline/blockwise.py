@@ -74,7 +74,7 @@ def _kernel_kwargs(fn, *, lights_block, falloff, scale, options) -> dict:
     return kw
 
 
-def _fit_one(block, lights, *, scale, options, near, rows, cols, image_shape, kernel=None):
+def _fit_one(block, lights, *, scale, options, near, rows, cols, image_shape, kernel=None, model=None):
     if kernel is None:
         from pipeline.fit import fit_block
     else:
@@ -89,6 +89,8 @@ def _fit_one(block, lights, *, scale, options, near, rows, cols, image_shape, ke
         lights = field.directions
         falloff = field.falloff
     kw = _kernel_kwargs(fit_block, lights_block=lights, falloff=falloff, scale=scale, options=options)
+    if model is not None:
+        kw["model"] = model
     if falloff is not None and "falloff" not in kw:
         # the kernel has no falloff argument: correct the samples here (observed / relative irradiance)
         block, kw["options"] = correct_falloff(block, falloff, options)
@@ -132,12 +134,12 @@ def probe_layout(n_lights: int, channels: int, lights: np.ndarray, *, scale: flo
 
 
 def _packed_block(block, lights, *, scale, options, layout: Layout, near, image_shape, kernel=None,
-                  block_info=None):
+                  model=None, block_info=None):
     loc = block_info[0]["array-location"] if block_info else [(0, block.shape[0]), (0, block.shape[1]),
                                                               (0, block.shape[2]), (0, block.shape[3])]
     rows, cols = slice(*loc[1]), slice(*loc[2])
     layers = _fit_one(block, lights, scale=scale, options=options, near=near, rows=rows, cols=cols,
-                      image_shape=image_shape, kernel=kernel)
+                      image_shape=image_shape, kernel=kernel, model=model)
     out = np.empty((layout.n_planes,) + block.shape[1:3], dtype=layout.dtype)
     for name, sl in layout.slices().items():
         out[sl] = np.asarray(layers[name]).reshape((-1,) + block.shape[1:3])
@@ -165,6 +167,7 @@ def fit_blocks_packed(
     near: dict | None = None,
     layout: Layout | None = None,
     kernel=None,
+    model=None,
 ) -> tuple[da.Array, Layout]:
     """The fit of every spatial block, packed: ``(P, row, col)``.
 
@@ -185,6 +188,8 @@ def fit_blocks_packed(
         The kernel's output layout (probed with a tiny block when not given).
     kernel : callable, optional
         A function with :func:`pipeline.fit.fit_block`'s signature to map instead (benchmarks).
+    model : pipeline.rbf.RBFModel, optional
+        The capture's learnt basis (:func:`pipeline.fit.learn_model`), for a learnt ``options.basis``.
 
     Returns
     -------
@@ -208,7 +213,7 @@ def fit_blocks_packed(
     packed = da.map_blocks(
         _packed_block, stack, lights,
         scale=float(scale), options=options, layout=layout, near=near, image_shape=image_shape, kernel=kernel,
-        dtype=layout.dtype,
+        model=model, dtype=layout.dtype,
         chunks=((layout.n_planes,),) + stack.chunks[1:3],
         drop_axis=[0, 3], new_axis=[0],
         meta=np.empty((0, 0, 0), dtype=layout.dtype),

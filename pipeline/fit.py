@@ -51,6 +51,8 @@ __all__ = [
     "fit_block",
     "fit_stack",
     "flag_names",
+    "learn_model",
+    "lights_needed",
     "mean_value",
 ]
 
@@ -66,6 +68,7 @@ FLAG_BITS = {
     "colour_fallback": 7,  # colour source sample was black: rgb (1, 1, 1)
     "missing_samples": 8,  # some input samples were NaN/Inf (ignored)
     "nonfinite_output": 9,  # a layer value was not finite and was replaced by 0 (should not happen)
+    "basis_fallback": 10,  # learnt basis: too few valid samples, coefficients fitted on every finite sample
 }
 
 #: Layers fit_block returns, with their channel-first shapes.
@@ -102,7 +105,10 @@ class FitOptions:
 
     Attributes
     ----------
-    basis : {'ptm', 'drew', 'hsh2', 'hsh3'}
+    basis : {'ptm', 'drew', 'hsh2', 'hsh3', 'rbf'}
+        ``rbf`` is learnt from the capture (:mod:`pipeline.rbf`): its coefficients need the
+        capture's model (``fit_block(..., model=...)``); the eRTI layers (colour, G2/G3, MV,
+        normals, flags) come from the PTM fit as for ``ptm``.
     solver : {'necf', 'qr', 'svd', 'lts'}
     dtype : {'float32', 'float64'}
         Working precision of the fit (layers are stored float32 either way).
@@ -219,7 +225,7 @@ class FitOptions:
             raise ParameterError(f"gloss_detect={self.gloss_detect!r} must be >= 0")
         if self.normals not in NORMALS:
             raise ParameterError(f"{f('normals')} {self.normals!r}: use 'ps' (photometric stereo) or 'ptm'")
-        if self.normals == "ptm" and self.basis != "ptm":
+        if self.normals == "ptm" and self.basis != "ptm" and not get_basis(self.basis).learned:
             raise ParameterError(f"{f('normals')} 'ptm' needs {f('basis')} ptm (got {f('basis')} {self.basis!r}); "
                                  f"use {f('normals')} ps")
         if self.encoding not in ENCODINGS:
@@ -318,13 +324,25 @@ def _check_inputs(stack, lights):
 
 
 def _min_lights(options: FitOptions, n: int):
-    K = get_basis(options.basis).size
+    K = get_basis(_erti_basis(options)).size
     if n < K:
         raise FitError(
             f"{n} lights but basis {options.basis!r} has {K} terms: at least {K} lights are needed "
             f"(30 or more make the fit stable)"
         )
     return K
+
+
+def lights_needed(options: FitOptions) -> int:
+    """The fewest lights a fit with ``options`` accepts (the terms of the basis that is solved per
+    pixel: the PTM's for a learnt basis)."""
+    return get_basis(_erti_basis(options)).size
+
+
+def _erti_basis(options: FitOptions) -> str:
+    """The basis of the fit that makes the eRTI layers: the options' basis, or ``ptm`` for a
+    learnt basis (whose coefficients are projected on the capture's model afterwards)."""
+    return "ptm" if get_basis(options.basis).learned else options.basis
 
 
 def _channel_stats(raw: np.ndarray, dt):
@@ -409,7 +427,7 @@ def layer_entries(options: FitOptions | None = None) -> tuple[tuple[str, int, st
     return tuple((name, planes.get(name, 0), "uint16" if name == "flags" else "float32") for name in LAYERS)
 
 
-def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None) -> dict[str, np.ndarray]:
+def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None, model=None) -> dict[str, np.ndarray]:
     """Fit every pixel of a block.
 
     Parameters
@@ -421,6 +439,8 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
     scale : float
         Global luminance scale (:func:`pipeline.luminance.global_scale` of the whole capture).
     options : FitOptions
+    model : pipeline.rbf.RBFModel, optional
+        The capture's learnt basis; needed (and only used) when ``options.basis`` is learnt.
 
     Returns
     -------
@@ -433,6 +453,8 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
     if not (np.isfinite(scale) and scale > 0):
         raise ParameterError(f"scale={scale!r} must be a finite number > 0 (see global_scale)")
     stack, lights = _check_inputs(stack, lights)
+    if get_basis(opts.basis).learned:
+        return _fit_block_learned(stack, lights, scale=scale, opts=opts, model=model)
     N, R, C, ch = stack.shape
     P = R * C
     _min_lights(opts, N)  # enough lights for the basis
@@ -468,6 +490,63 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None)
         n[:, bad] = np.array([0, 0, 1], np.float32)[:, None]
     out["flags"] = flags
     return out
+
+
+def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict[str, np.ndarray]:
+    """:func:`fit_block` for a learnt basis: the eRTI layers from the PTM fit, the coefficients
+    projected on ``model``; pixels fitted on every finite sample are flagged ``basis_fallback``."""
+    from pipeline import rbf
+
+    if model is None:
+        raise FitError(f"basis {opts.basis!r} is learnt from the whole capture: give fit_block its model "
+                       "(pipeline.rbf.learn_rbf on a sample of the pixels), or use fit_stack")
+    if lights.ndim != 2:
+        raise FitError(f"basis {opts.basis!r} needs one light direction per image (distant lights); "
+                       "near-light captures are fitted with --basis ptm or hsh3")
+    layers = fit_block(stack, lights, scale=scale, options=opts.replace(basis="ptm"))
+    N, R, C, ch = stack.shape
+    raw = np.ascontiguousarray(stack.reshape(N, R * C, ch).transpose(1, 0, 2))
+    full = _full_range(stack.dtype, opts)
+    y, valid, finite = rbf.sample_mask(raw, scale=scale, sat_level=opts.saturation_ceiling * full,
+                                       shadow_floor=opts.shadow_floor)
+    coef, fallback = rbf.project(y, valid, finite, model, min_valid=opts.min_valid)
+    layers["coefficients"] = coef.reshape(-1, R, C).astype(np.float32)
+    flags = layers["flags"]
+    flags[fallback.reshape(R, C)] |= np.uint16(1 << FLAG_BITS["basis_fallback"])
+    return layers
+
+
+def learn_model(stack, lights, *, scale: float, options: FitOptions, max_pixels: int = 20000, seed: int = 0):
+    """The learnt basis of ``options.basis`` from a sample of a block's (or an image's) pixels.
+
+    Parameters
+    ----------
+    stack : (light, row, col, channel) array_like
+        The pixels to learn from (all of them, or a sample: a strided view of the image).
+    lights : (light, 3) array_like
+    scale : float
+    options : FitOptions
+
+    Returns
+    -------
+    pipeline.rbf.RBFModel
+    """
+    from pipeline import rbf
+
+    stack, lights = _check_inputs(stack, lights)
+    if lights.ndim != 2:
+        raise FitError(f"basis {options.basis!r} needs distant lights (one direction per image)")
+    N, R, C, ch = stack.shape
+    raw = stack.reshape(N, R * C, ch)
+    if R * C > max_pixels:
+        raw = raw[:, np.random.default_rng(seed).choice(R * C, max_pixels, replace=False)]
+    raw = np.ascontiguousarray(raw.transpose(1, 0, 2))
+    full = _full_range(stack.dtype, options)
+    y, valid, finite = rbf.sample_mask(raw, scale=scale, sat_level=options.saturation_ceiling * full,
+                                       shadow_floor=options.shadow_floor)
+    # the PCA takes saturated and shadowed samples as they are: excluding the pixels that have any
+    # would leave out the gilding, whose highlights clip
+    return rbf.learn_rbf(y, finite, lights, planes=get_basis(options.basis).size, seed=seed)
 
 
 #: Whether fit_block may use the fused kernel (:mod:`pipeline.fastfit`); tests switch it off
@@ -676,7 +755,7 @@ def condition_info(lights, *, options: FitOptions | None = None, flags: np.ndarr
         ``effective_rank``, ``terms`` (K), ``flagged_fraction`` and ``flagged`` (fraction per reason).
     """
     opts = options or FitOptions()
-    basis = get_basis(opts.basis)
+    basis = get_basis(_erti_basis(opts))
     lights = np.asarray(lights, dtype=np.float64)
     if lights.ndim == 2:
         samples = [lights]
@@ -732,7 +811,10 @@ def fit_stack(stack, lights, *, options: FitOptions | None = None, return_info: 
         mv = mean_value(stack, scale=scale, options=opts)
         thresholds = cuts.auto_thresholds(cuts.histogram(mv), opts.n_classes, method=opts.threshold_method)
         opts = opts.replace(thresholds=thresholds)
-    layers = fit_block(stack, lights, scale=scale, options=opts)
+    model = None
+    if get_basis(opts.basis).learned:
+        model = learn_model(stack, lights, scale=scale, options=opts)
+    layers = fit_block(stack, lights, scale=scale, options=opts, model=model)
     layers["classes"] = cuts.classify(layers["mean"], opts.thresholds)
     if not return_info:
         return layers
@@ -744,5 +826,6 @@ def fit_stack(stack, lights, *, options: FitOptions | None = None, return_info: 
         "terms": list(get_basis(opts.basis).terms),
         "normals_method": opts.normals_method,
         "flag_bits": dict(FLAG_BITS),
+        "basis_model": model.to_dict() if model is not None else None,
     }
     return layers, info

@@ -19,6 +19,10 @@ the largest value of the image (§4.3, figs. 4.7, 4.8); pass that largest value 
 of a block) as ``gloss_scale`` so ``ks`` has the thesis's range (0.65 to 0.9). ``gloss_classes`` restricts
 gloss to the material classes chosen (§4.4).
 
+A learnt basis (``rbf``, :mod:`pipeline.rbf`) is evaluated with the result's model and gives an RGB
+``f_matte(S) [R, G, B]`` directly (its coefficients hold the colour): the ``ptm`` mode is that
+rendering and eq. 4.8 multiplies it by the same bracket.
+
 Values are in units of the luminance scale: multiply by the result's ``luminance_scale`` for the
 input's units. Negative values (a PTM extrapolated below zero) are set to 0: a photo has no negative light.
 """
@@ -31,7 +35,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from pipeline.bases import design_matrix
+from pipeline.bases import design_matrix, get_basis
 from pipeline.errors import ParameterError
 
 __all__ = ["RenderParams", "ShadingTerms", "shading_terms", "compose", "relight", "light_vector"]
@@ -104,8 +108,9 @@ class ShadingTerms(NamedTuple):
 
     Attributes
     ----------
-    matte : (row, col) ndarray
-        ``max(f_matte(S), 0)``, the basis luminance at the light.
+    matte : (row, col) or (channel, row, col) ndarray
+        ``max(f_matte(S), 0)``, the basis luminance at the light; per channel (already coloured)
+        for a learnt RGB basis.
     cosine : (row, col) ndarray
         ``max(N . S, 0)``.
     specular : (row, col) ndarray
@@ -162,6 +167,7 @@ def shading_terms(
     alpha: float = 75.0,
     specular: str = "phong",
     need_normals: bool = True,
+    model=None,
 ) -> ShadingTerms:
     """The per-pixel factors of eq. 4.8 for one light (the part shared by all kd, ks, ka).
 
@@ -178,6 +184,8 @@ def shading_terms(
     specular : {"phong", "blinn"}
     need_normals : bool
         False for the plain PTM rendering: ``cosine`` and ``specular`` are then zeros.
+    model : pipeline.rbf.RBFModel, optional
+        The result's learnt basis (its ``basis_model`` attr); needed when ``basis`` is learnt.
 
     Returns
     -------
@@ -189,6 +197,9 @@ def shading_terms(
         raise ParameterError(f"coefficients: expected (K, row, col), got shape {coef.shape}")
     rows, cols = coef.shape[1:]
     s = light_vector(light, (rows, cols))
+    if get_basis(basis).learned:
+        matte = _learned_matte(coef, s, basis, model)
+        return _shading(layers, s, matte, rows, cols, alpha=alpha, specular=specular, need_normals=need_normals)
     a = design_matrix(s[np.newaxis], basis)[0]  # (K,) or (row, col, K)
     if a.shape[-1] != coef.shape[0]:
         raise ParameterError(
@@ -200,8 +211,24 @@ def shading_terms(
     else:
         matte = np.einsum("rck,krc->rc", a, coef.astype(np.float64, copy=False))
     matte = np.maximum(matte, 0.0)
+    return _shading(layers, s, matte, rows, cols, alpha=alpha, specular=specular, need_normals=need_normals)
+
+
+def _learned_matte(coef, s, basis: str, model) -> np.ndarray:
+    from pipeline.rbf import render_rbf
+
+    if model is None:
+        raise ParameterError(f"basis {basis!r} is learnt from the capture: relighting needs the result's "
+                             "basis_model attr (fit the capture again with this tessera)")
+    if coef.shape[0] != model.planes:
+        raise ParameterError(f"coefficients: {coef.shape[0]} planes but the {basis!r} model has {model.planes}")
+    return render_rbf(coef, model, s)
+
+
+def _shading(layers, s, matte, rows, cols, *, alpha, specular, need_normals) -> ShadingTerms:
+    """The cosine and specular factors of eq. 4.8 next to ``matte``."""
     if not need_normals:
-        zeros = np.zeros_like(matte)
+        zeros = np.zeros((rows, cols))
         return ShadingTerms(matte, zeros, zeros)
     if "normals" not in layers:
         raise ParameterError("layers: the eRTI rendering needs the 'normals' layer")
@@ -262,17 +289,20 @@ def compose(
     (3, row, col) ndarray of float64, >= 0, in units of the luminance scale.
     """
     rgb = np.asarray(rgb, dtype=np.float64)
+    coloured = terms.matte.ndim == 3  # a learnt RGB basis: f_matte [R, G, B] already
     if params.mode == "ptm":
-        lum = terms.matte
-    else:
-        inner = params.kd * terms.cosine
-        if gloss is not None and params.ks > 0:
-            inner = inner + params.ks * gloss * terms.specular
-        lum = params.ka * params.ambient + terms.matte * inner
+        return np.maximum(terms.matte if coloured else terms.matte[np.newaxis] * rgb, 0.0)
+    inner = params.kd * terms.cosine
+    if gloss is not None and params.ks > 0:
+        inner = inner + params.ks * gloss * terms.specular
+    if coloured:
+        return np.maximum(params.ka * params.ambient * rgb + terms.matte * inner[np.newaxis], 0.0)
+    lum = params.ka * params.ambient + terms.matte * inner
     return np.maximum(lum[np.newaxis] * rgb, 0.0)
 
 
-def relight(layers: Mapping[str, np.ndarray], light, params: RenderParams | None = None) -> np.ndarray:
+def relight(layers: Mapping[str, np.ndarray], light, params: RenderParams | None = None, *,
+            model=None) -> np.ndarray:
     """Render a block of a result under one light (eq. 4.8, or the plain PTM).
 
     Parameters
@@ -285,6 +315,8 @@ def relight(layers: Mapping[str, np.ndarray], light, params: RenderParams | None
         Light direction ``(lu, lv, lw)`` (normalised here); per pixel for near lights.
     params : RenderParams, optional
         Defaults to ``RenderParams()``.
+    model : pipeline.rbf.RBFModel, optional
+        The learnt basis of a result whose basis is learnt (``rbf``).
 
     Returns
     -------
@@ -306,6 +338,8 @@ def relight(layers: Mapping[str, np.ndarray], light, params: RenderParams | None
         raise ParameterError(f"rgb: expected shape {(3, *coef_shape[1:])}, got {rgb.shape}")
     erti = params.mode == "erti"
     terms = shading_terms(layers, light, basis=params.basis, alpha=params.alpha,
-                          specular=params.specular, need_normals=erti)
+                          specular=params.specular, need_normals=erti, model=model)
+    if terms.matte.ndim == 3 and terms.matte.shape[0] != 3:  # a grey capture's model: one channel
+        terms = terms._replace(matte=np.broadcast_to(terms.matte, (3,) + terms.matte.shape[1:]))
     out = compose(terms, rgb, params, gloss_layer(layers, params))
     return out.astype(np.float32)

@@ -343,10 +343,13 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
         logger.info("%s is %s-encoded: fitting with encoding=%r", capture, inp.encoding, inp.encoding)
         options = options.replace(encoding=inp.encoding)
     from pipeline.bases import get_basis
+    from pipeline.fit import lights_needed
 
-    if n < get_basis(options.basis).size:
-        raise FitError(f"{capture}: {n} images but basis {options.basis!r} has {get_basis(options.basis).size} "
-                       "terms; give more images (30 or more make the fit stable)")
+    if n < lights_needed(options):
+        k = lights_needed(options)
+        what = f"needs {k} lights (its eRTI layers are a PTM)" if get_basis(options.basis).learned else f"has {k} terms"
+        raise FitError(f"{capture}: {n} images but basis {options.basis!r} {what}; give more images "
+                       "(30 or more make the fit stable)")
     phases = Phases(progress, {"setup": 1, "scale": 2, "fit": 20, "classes": 1})
     phases.report("setup", 0.0, "opening the input")
     near = inp.near
@@ -391,8 +394,11 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     profile["scale"] = time.perf_counter() - t0
     phases.report("scale", 1.0, f"scale {scale:g}")
 
+    t0 = time.perf_counter()
+    opts, model, basis_fallback = _learnt_basis(client, inp, near, scale, opts, state)
+    profile["basis_model"] = time.perf_counter() - t0
     packed, layout = blockwise.fit_blocks_packed(inp.stack, inp.lights, scale=scale, options=opts, near=near,
-                                                 kernel=kernel)
+                                                 kernel=kernel, model=model)
     names = layout.names()
     k = dict((nm, p) for nm, p, _ in layout.entries).get("coefficients", 0)
     if state is None:
@@ -404,7 +410,8 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
                       overwrite=True)
         (partial / MARKERS).mkdir()
         group = zarr.open_group(str(partial), mode="r+")
-        group.attrs[STATE_ATTR] = {"identity": identity, "scale": scale, "options": opts.to_dict()}
+        group.attrs[STATE_ATTR] = {"identity": identity, "scale": scale, "options": opts.to_dict(),
+                                   "basis_model": model.to_dict() if model is not None else None}
     group = zarr.open_group(str(partial), mode="r+")
 
     # ---- pass 2: the fit, one task per block, each writing its own chunks
@@ -473,12 +480,43 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
         "names": inp.names,
         "mv_histogram": {"range": [0.0, 1.0], "counts": hist.tolist()},
         "profile": profile,
+        "basis_model": model.to_dict() if model is not None else None,
+        "basis_fallback": basis_fallback,
     }
     finish_attrs(group, attrs, height=h, width=w)
     _finalise(group, partial, out)
     logger.info("fit %s -> %s: %d blocks (%d resumed), %.1f s", capture, out, len(blocks),
                 profile["blocks_resumed"], profile["total"])
     return out
+
+
+#: Pixels a learnt basis (``rbf``) is learnt from: a strided sample of the image.
+MODEL_PIXELS = 20000
+
+
+def _learnt_basis(client, inp: FitInput, near, scale: float, opts, state: dict | None):
+    """The model of a learnt basis (``rbf``), from a strided sample of the image's pixels read by the
+    workers (or from the state of an interrupted run); ``(options, model, fallback reason)``.
+
+    A near-light capture has no single direction per image, which the learnt basis needs: it is
+    fitted with ``ptm`` instead, and the result's ``basis_fallback`` attr says why."""
+    from pipeline.bases import get_basis
+    from pipeline.fit import learn_model
+    from pipeline.rbf import RBFModel
+
+    if not get_basis(opts.basis).learned:
+        return opts, None, None
+    if near is not None:
+        reason = (f"basis {opts.basis!r} needs distant lights; this capture has near lights "
+                  "(light_positions): fitted with ptm")
+        logger.warning("%s", reason)
+        return opts.replace(basis="ptm"), None, reason
+    if state is not None and state.get("basis_model"):
+        return opts, RBFModel.from_dict(state["basis_model"]), None
+    n, h, w, c = inp.stack.shape
+    step = max(1, int(np.ceil(np.sqrt(h * w / MODEL_PIXELS))))
+    sample = client.compute(inp.stack[:, ::step, ::step, :]).result()
+    return opts, learn_model(sample, inp.lights, scale=scale, options=opts, max_pixels=MODEL_PIXELS), None
 
 
 def _finalise(group: zarr.Group, partial: Path, out: Path) -> None:

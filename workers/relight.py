@@ -12,7 +12,7 @@ from pipeline.render import RenderParams, light_vector, relight
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["relight_result", "write_relit"]
+__all__ = ["relight_result", "result_model", "write_relit"]
 
 _LAYERS = ("coefficients", "rgb", "normals", "g2", "g3", "classes")
 
@@ -67,21 +67,39 @@ def relight_result(result, light=None, params: RenderParams | None = None, *, po
     if int(block_rows) < 1:
         raise ParameterError(f"block_rows={block_rows}: give a positive number of rows (e.g. 512)")
     names = [n for n in _LAYERS if n in result.layers]
+    model = result_model(result)
     out = np.empty((result.height, result.width, 3), dtype=dtype)
     for r0 in range(0, result.height, block_rows):
         r1 = min(r0 + block_rows, result.height)
         layers = {n: np.asarray(result.array(n)[..., r0:r1, :]) for n in names}
         if light is not None:
-            value = relight(layers, s, params).astype(np.float64) * scale
+            value = relight(layers, s, params, model=model).astype(np.float64) * scale
         else:
             from pipeline.lights import near_light_field
 
             fld = near_light_field(pos[np.newaxis], (result.height, result.width), slice(r0, r1), dtype=np.float64)
-            value = relight(layers, fld.directions[0], params).astype(np.float64) * (scale * fld.falloff[0])
+            value = relight(layers, fld.directions[0], params, model=model).astype(np.float64) * (scale * fld.falloff[0])
         out[r0:r1] = np.clip(np.rint(np.moveaxis(value, 0, -1)), 0.0, full).astype(dtype)
     if int(attrs.get("channels") or 3) == 1:
         out = np.rint(out.mean(axis=-1, keepdims=True)).astype(dtype)
     return out
+
+
+def result_model(result):
+    """The learnt basis of a result (its ``basis_model`` attr as a :class:`pipeline.rbf.RBFModel`),
+    or None for a closed-form basis."""
+    from pipeline.bases import get_basis
+
+    attrs = result.attrs
+    basis = attrs.get("basis") or "ptm"
+    if not get_basis(basis).learned:
+        return None
+    from pipeline.rbf import RBFModel
+
+    d = attrs.get("basis_model")
+    if not d:
+        raise ParameterError(f"{result.path}: basis {basis!r} but no basis_model attr; fit the capture again")
+    return RBFModel.from_dict(d)
 
 
 def check_relit_out(out: str | Path, bit_depth: int, *, overwrite: bool = True) -> Path:
