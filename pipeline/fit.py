@@ -493,8 +493,11 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None,
 
 
 def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict[str, np.ndarray]:
-    """:func:`fit_block` for a learnt basis: the eRTI layers from the PTM fit, the coefficients
-    projected on ``model``; pixels fitted on every finite sample are flagged ``basis_fallback``."""
+    """:func:`fit_block` for a learnt basis: G2/G3, MV, normals and flags from the PTM fit, the colour
+    and the coefficients
+    projected on ``model`` (on the finite, non-shadowed samples, clipped highlights kept: see
+    :func:`pipeline.rbf.sample_mask`); pixels fitted on every finite sample are flagged
+    ``basis_fallback``."""
     from pipeline import rbf
 
     if model is None:
@@ -509,14 +512,18 @@ def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict
     full = _full_range(stack.dtype, opts)
     y, valid, finite = rbf.sample_mask(raw, scale=scale, sat_level=opts.saturation_ceiling * full,
                                        shadow_floor=opts.shadow_floor)
-    coef, fallback = rbf.project(y, valid, finite, model, min_valid=opts.min_valid)
+    coef, colour, fallback = rbf.project(y, valid, finite, model, min_valid=opts.min_valid)
     layers["coefficients"] = coef.reshape(-1, R, C).astype(np.float32)
+    # the colour the basis was normalised by (the mean colour over the lights) is the rgb layer:
+    # the rendering multiplies by it
+    layers["rgb"] = np.broadcast_to(colour.reshape(-1, R, C), (3, R, C)).astype(np.float32)
     flags = layers["flags"]
     flags[fallback.reshape(R, C)] |= np.uint16(1 << FLAG_BITS["basis_fallback"])
     return layers
 
 
-def learn_model(stack, lights, *, scale: float, options: FitOptions, max_pixels: int = 20000, seed: int = 0):
+def learn_model(stack, lights, *, scale: float, options: FitOptions, max_pixels: int = 20000, seed: int = 0,
+                planes: int | None = None):
     """The learnt basis of ``options.basis`` from a sample of a block's (or an image's) pixels.
 
     Parameters
@@ -526,6 +533,9 @@ def learn_model(stack, lights, *, scale: float, options: FitOptions, max_pixels:
     lights : (light, 3) array_like
     scale : float
     options : FitOptions
+    planes : int, optional
+        Coefficient planes (default: the basis's terms; another number only for benchmarks, with
+        :func:`fit_block` in memory: the result layout has the basis's terms).
 
     Returns
     -------
@@ -542,11 +552,11 @@ def learn_model(stack, lights, *, scale: float, options: FitOptions, max_pixels:
         raw = raw[:, np.random.default_rng(seed).choice(R * C, max_pixels, replace=False)]
     raw = np.ascontiguousarray(raw.transpose(1, 0, 2))
     full = _full_range(stack.dtype, options)
-    y, valid, finite = rbf.sample_mask(raw, scale=scale, sat_level=options.saturation_ceiling * full,
-                                       shadow_floor=options.shadow_floor)
-    # the PCA takes saturated and shadowed samples as they are: excluding the pixels that have any
-    # would leave out the gilding, whose highlights clip
-    return rbf.learn_rbf(y, finite, lights, planes=get_basis(options.basis).size, seed=seed)
+    y, _, finite = rbf.sample_mask(raw, scale=scale, sat_level=options.saturation_ceiling * full,
+                                   shadow_floor=options.shadow_floor)
+    # the PCA takes shadowed and saturated samples as they are: leaving out the pixels that have
+    # any would leave out the gilding, whose highlights clip
+    return rbf.learn_rbf(y, finite, lights, planes=planes or get_basis(options.basis).size, seed=seed)
 
 
 #: Whether fit_block may use the fused kernel (:mod:`pipeline.fastfit`); tests switch it off

@@ -4,11 +4,13 @@ compressed by a PCA over the pixels.
 A pixel's samples ``y`` (light, channel) are its reflectance function at the capture's lights. The
 basis is learnt from the capture itself, in two steps:
 
-1. **PCA over pixels** (:func:`learn_rbf`, on a sample of the image's pixels): the mean function
-   ``mu`` (light, channel) and ``K`` principal components ``E_k`` (light, channel) of the pixels'
-   RGB sample vectors (length ``N C``). A pixel is stored as its ``K`` coefficients
-   ``c_k = <y - mu, E_k>`` (:func:`project`; a weighted least-squares fit where samples are
-   shadowed, saturated or missing).
+1. **PCA over pixels** (:func:`learn_rbf`, on a sample of the image's pixels) of the samples divided
+   by the pixel's mean colour ``rgb`` (:func:`pixel_colour`, ``mean_c = 1``): a matte pixel is then
+   the same function of the light in every channel, whatever its colour, and the components spend
+   themselves on shape and on the colour of highlights (gold). The mean function ``mu`` (light,
+   channel) and ``K`` principal components ``E_k`` (light, channel) of those RGB vectors (length
+   ``N C``); a pixel is stored as its colour and its ``K`` coefficients ``c_k = <y / rgb - mu, E_k>``
+   (:func:`project`; a weighted least-squares fit where samples are shadowed or missing).
 2. **Interpolation over lights**: each of the ``K + 1`` functions is known at the ``N`` capture
    lights; between them it is interpolated with Gaussian RBFs plus a linear tail,
 
@@ -27,10 +29,10 @@ interpolation weights times the functions, so ``basis(l) = features(l) @ table``
 
 .. math::
 
-    \\mathrm{rgb}_c(\\mathbf{l}) = \\mathrm{basis}_{0c}(\\mathbf{l})
-                                  + \\sum_k c_k\\, \\mathrm{basis}_{kc}(\\mathbf{l}),
+    I_c(\\mathbf{l}) = \\mathrm{rgb}_c \\left[\\mathrm{basis}_{0c}(\\mathbf{l})
+                      + \\sum_k c_k\\, \\mathrm{basis}_{kc}(\\mathbf{l})\\right],
 
-the same arithmetic as an RGB PTM with ``K`` planes, whatever the light. Values are in units of the
+times the pixel's ``rgb_c``: the arithmetic of an RGB PTM with ``K`` planes, whatever the light. Values are in units of the
 luminance scale (as every tessera layer).
 
 References
@@ -49,7 +51,7 @@ import numpy as np
 
 from pipeline.errors import FitError, ParameterError
 
-__all__ = ["RBFModel", "learn_rbf", "project", "render_rbf", "sample_mask", "DEFAULT_PLANES", "SIGMA_FACTORS",
+__all__ = ["RBFModel", "learn_rbf", "pixel_colour", "project", "render_rbf", "sample_mask", "DEFAULT_PLANES", "SIGMA_FACTORS",
            "REGS"]
 
 DEFAULT_PLANES = 9
@@ -175,7 +177,8 @@ class RBFModel:
         return model
 
 
-def sample_mask(raw: np.ndarray, *, scale: float, sat_level: float, shadow_floor: float):
+def sample_mask(raw: np.ndarray, *, scale: float, sat_level: float, shadow_floor: float,
+                mask_saturated: bool = False):
     """Samples in units of the scale and the masks of a pixel-major block.
 
     Parameters
@@ -186,11 +189,15 @@ def sample_mask(raw: np.ndarray, *, scale: float, sat_level: float, shadow_floor
         A sample with a channel at or above it is saturated.
     shadow_floor : float
         A sample with mean channel / scale below it is shadowed.
+    mask_saturated : bool
+        Whether saturated samples are left out of the fit. Default False: a clipped highlight is
+        kept as it is, which relit held-out photos better (icon-handheld, images 0, 6, 12 held
+        out: 31.6 dB kept against 31.1 dB masked), the held-out photo being clipped there too.
 
     Returns
     -------
     y : (P, N, C) float32, NaN/Inf replaced by 0
-    valid : (P, N) bool (finite, not saturated, not shadowed)
+    valid : (P, N) bool (finite, not shadowed, and not saturated with ``mask_saturated``)
     finite : (P, N) bool
     """
     raw = np.asarray(raw)
@@ -204,7 +211,34 @@ def sample_mask(raw: np.ndarray, *, scale: float, sat_level: float, shadow_floor
         sat = np.max(y, axis=-1) >= sat_level
     y *= np.float32(1.0 / scale)
     shadow = y.mean(axis=-1) < shadow_floor if shadow_floor > 0 else np.zeros_like(finite)
-    return y, finite & ~sat & ~shadow, finite
+    valid = finite & ~shadow
+    if mask_saturated:
+        valid &= ~sat
+    return y, valid, finite
+
+
+#: Smallest channel of the colour a pixel's samples are divided by (a nearly black channel would
+#: otherwise blow its normalised samples up).
+COLOUR_FLOOR = 0.02
+
+
+def pixel_colour(y: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Each pixel's light-independent colour: the channels' sums over its valid samples divided by
+    their mean (``mean_c = 1``; (1, ..., 1) for a black pixel), floored at :data:`COLOUR_FLOOR`.
+
+    Parameters
+    ----------
+    y : (P, N, C) array
+    valid : (P, N) bool array
+
+    Returns
+    -------
+    (P, C) float64
+    """
+    s = np.einsum("pic,pi->pc", y, valid.astype(y.dtype), dtype=np.float64)
+    m = s.mean(axis=1, keepdims=True)
+    col = np.where(m > 1e-12, s / np.where(m > 1e-12, m, 1.0), 1.0)
+    return np.maximum(col, COLOUR_FLOOR)
 
 
 def _median_spacing(lights: np.ndarray) -> float:
@@ -270,7 +304,9 @@ def learn_rbf(samples, valid, lights, *, planes: int = DEFAULT_PLANES, seed: int
     if pool.size == 0:
         raise FitError("no pixels to learn the rbf basis from; the capture is empty")
     pick = pool if pool.size <= PCA_PIXELS else rng.choice(pool, PCA_PIXELS, replace=False)
-    X = y[pick].reshape(len(pick), N * C).astype(np.float64)
+    y = y[pick] / pixel_colour(y[pick], valid[pick] | fallback)[:, None, :]
+    pick = np.arange(len(pick))
+    X = y.reshape(len(pick), N * C).astype(np.float64)
     mu = X.mean(axis=0)
     X -= mu
     # the principal axes from the (N C)^2 scatter matrix (cheaper than an SVD of the pixels)
@@ -313,6 +349,8 @@ def project(samples, valid, finite, model: RBFModel, *, min_valid: int | None = 
     Returns
     -------
     coefficients : (K, P) float64
+    colour : (C, P) float64
+        The pixels' colour (:func:`pixel_colour`), which the rendering multiplies by.
     fallback : (P,) bool
         Pixels fitted on all finite samples (fewer than ``min_valid`` valid).
     """
@@ -323,12 +361,14 @@ def project(samples, valid, finite, model: RBFModel, *, min_valid: int | None = 
                        f"{model.mean.shape[0]} x {model.mean.shape[1]}")
     K = model.planes
     E = model.components.reshape(K, N * C)
-    r = (y - model.mean.astype(y.dtype)).reshape(P, N * C)
-    coef = (r @ E.T.astype(r.dtype)).astype(np.float64)  # exact where every sample is valid (orthonormal E)
     need = max(3, -(-K // C)) if min_valid is None else int(min_valid)
     nvalid = valid.sum(axis=1)
     fallback = nvalid < need
     w = np.where(fallback[:, None], finite, valid)
+    colour = pixel_colour(y, w)
+    y = y / colour[:, None, :].astype(y.dtype)
+    r = (y - model.mean.astype(y.dtype)).reshape(P, N * C)
+    coef = (r @ E.T.astype(r.dtype)).astype(np.float64)  # exact where every sample is valid (orthonormal E)
     masked = np.flatnonzero(~np.all(w, axis=1))
     if masked.size:
         wm = w[masked].astype(np.float64)  # (M, N)
@@ -340,16 +380,18 @@ def project(samples, valid, finite, model: RBFModel, *, min_valid: int | None = 
         b = rm @ E.T.astype(rm.dtype)
         coef[masked] = np.linalg.solve(G, b[..., None])[..., 0]
     coef = np.where(np.isfinite(coef), coef, 0.0)
-    return np.ascontiguousarray(coef.T), fallback
+    return np.ascontiguousarray(coef.T), np.ascontiguousarray(colour.T), fallback
 
 
-def render_rbf(coefficients, model: RBFModel, light, *, rows_per_step: int = 64) -> np.ndarray:
+def render_rbf(coefficients, model: RBFModel, light, colour=None, *, rows_per_step: int = 64) -> np.ndarray:
     """Render the ``rbf`` basis under one light.
 
     Parameters
     ----------
     coefficients : (K, row, col) array_like
     model : RBFModel
+    colour : (C, row, col) array_like, optional
+        The pixels' colour from :func:`project` (the result's ``rgb`` layer); None: 1.
     light : (3,) or (row, col, 3) array_like
         Unit direction, shared or per pixel (normalised here).
 
@@ -365,10 +407,19 @@ def render_rbf(coefficients, model: RBFModel, light, *, rows_per_step: int = 64)
     if s.shape == (3,):
         b = model.basis_at(s)  # (K+1, C)
         out = b[0][:, None, None] + np.tensordot(b[1:].T, coef, axes=(1, 0))
-        return np.maximum(out, 0.0)
+        return _coloured(out, colour)
     out = np.empty((model.channels, R, W))
     for r0 in range(0, R, rows_per_step):
         r1 = min(R, r0 + rows_per_step)
         b = model.basis_at(s[r0:r1])  # (rows, col, K+1, C)
         out[:, r0:r1] = np.moveaxis(b[..., 0, :] + np.einsum("rwkc,krw->rwc", b[..., 1:, :], coef[:, r0:r1]), -1, 0)
+    return _coloured(out, colour)
+
+
+def _coloured(out: np.ndarray, colour) -> np.ndarray:
+    if colour is not None:
+        col = np.asarray(colour, dtype=np.float64)
+        if col.shape[0] != out.shape[0]:  # a grey model under a colour layer (or the reverse)
+            out = np.broadcast_to(out.mean(axis=0, keepdims=True), col.shape) if out.shape[0] > 1 else out
+        out = out * col
     return np.maximum(out, 0.0)

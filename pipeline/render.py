@@ -198,7 +198,7 @@ def shading_terms(
     rows, cols = coef.shape[1:]
     s = light_vector(light, (rows, cols))
     if get_basis(basis).learned:
-        matte = _learned_matte(coef, s, basis, model)
+        matte = _learned_matte(coef, s, basis, model, layers.get("rgb"))
         return _shading(layers, s, matte, rows, cols, alpha=alpha, specular=specular, need_normals=need_normals)
     a = design_matrix(s[np.newaxis], basis)[0]  # (K,) or (row, col, K)
     if a.shape[-1] != coef.shape[0]:
@@ -214,7 +214,7 @@ def shading_terms(
     return _shading(layers, s, matte, rows, cols, alpha=alpha, specular=specular, need_normals=need_normals)
 
 
-def _learned_matte(coef, s, basis: str, model) -> np.ndarray:
+def _learned_matte(coef, s, basis: str, model, rgb) -> np.ndarray:
     from pipeline.rbf import render_rbf
 
     if model is None:
@@ -222,7 +222,7 @@ def _learned_matte(coef, s, basis: str, model) -> np.ndarray:
                              "basis_model attr (fit the capture again with this tessera)")
     if coef.shape[0] != model.planes:
         raise ParameterError(f"coefficients: {coef.shape[0]} planes but the {basis!r} model has {model.planes}")
-    return render_rbf(coef, model, s)
+    return render_rbf(coef, model, s, rgb)
 
 
 def _shading(layers, s, matte, rows, cols, *, alpha, specular, need_normals) -> ShadingTerms:
