@@ -51,7 +51,7 @@ import numpy as np
 
 from pipeline.errors import FitError, ParameterError
 
-__all__ = ["RBFModel", "learn_rbf", "pixel_colour", "project", "render_rbf", "sample_mask", "DEFAULT_PLANES", "SIGMA_FACTORS",
+__all__ = ["RBFModel", "learn_rbf", "model_of", "pixel_colour", "project", "render_rbf", "sample_mask", "DEFAULT_PLANES", "SIGMA_FACTORS",
            "REGS"]
 
 DEFAULT_PLANES = 9
@@ -423,3 +423,18 @@ def _coloured(out: np.ndarray, colour) -> np.ndarray:
             out = np.broadcast_to(out.mean(axis=0, keepdims=True), col.shape) if out.shape[0] > 1 else out
         out = out * col
     return np.maximum(out, 0.0)
+
+
+def model_of(attrs) -> RBFModel | None:
+    """The learnt basis of a result (its ``basis_model`` attr), or None for a closed-form basis.
+
+    Raises :class:`ParameterError` when the basis is learnt and the model is missing or broken."""
+    from pipeline.bases import get_basis
+
+    basis = attrs.get("basis") or "ptm"
+    if not get_basis(basis).learned:
+        return None
+    d = attrs.get("basis_model")
+    if not d:
+        raise ParameterError(f"basis {basis!r} but the result has no basis_model attr; fit the capture again")
+    return RBFModel.from_dict(d)

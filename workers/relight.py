@@ -86,20 +86,13 @@ def relight_result(result, light=None, params: RenderParams | None = None, *, po
 
 
 def result_model(result):
-    """The learnt basis of a result (its ``basis_model`` attr as a :class:`pipeline.rbf.RBFModel`),
-    or None for a closed-form basis."""
-    from pipeline.bases import get_basis
+    """The learnt basis of a result (a :class:`pipeline.rbf.RBFModel`), or None for a closed-form basis."""
+    from pipeline.rbf import model_of
 
-    attrs = result.attrs
-    basis = attrs.get("basis") or "ptm"
-    if not get_basis(basis).learned:
-        return None
-    from pipeline.rbf import RBFModel
-
-    d = attrs.get("basis_model")
-    if not d:
-        raise ParameterError(f"{result.path}: basis {basis!r} but no basis_model attr; fit the capture again")
-    return RBFModel.from_dict(d)
+    try:
+        return model_of(result.attrs)
+    except ParameterError as exc:
+        raise ParameterError(f"{result.path}: {exc}") from None
 
 
 def check_relit_out(out: str | Path, bit_depth: int, *, overwrite: bool = True) -> Path:
