@@ -455,7 +455,8 @@ def _erti(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, A
     except (ParameterError, FormatError):
         pass
     monomials = [term_exponents(t) for t in terms] if terms else None
-    relightable = bool(monomials) and len(monomials) <= 6 and all(m is not None for m in monomials)
+    learned = _learned_basis(attrs)
+    relightable = bool(learned) or (bool(monomials) and len(monomials) <= 6 and all(m is not None for m in monomials))
     if not relightable:
         logger.warning("the viewer relights bases of at most 6 monomial terms; %r (%s) shows its layers only",
                        basis, terms)
@@ -494,7 +495,24 @@ def _erti(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, A
         "gloss_classes": attrs.get("gloss_classes"),
         "flag_bits": attrs.get("flag_bits"),
         "source": attrs.get("source"),
+        **learned,
     }
+
+
+def _learned_basis(attrs: dict[str, Any]) -> dict[str, Any]:
+    """``{"rbf": ...}`` for a result with a learnt basis (what the viewer evaluates per light), else {}."""
+    from pipeline.rbf import model_of
+
+    model = model_of(attrs)
+    if model is None:
+        return {}
+    return {"rbf": {
+        "lights": [float(x) for x in model.lights.reshape(-1)], "sigma": float(model.sigma),
+        "planes": model.planes, "channels": model.channels,
+        "table": [float(x) for x in model.table.reshape(-1)],
+        "doc": "basis(S) = [exp(-|S - l_i|^2 / (2 sigma^2)) for each light i, 1, lu, lv] @ table "
+               "(N + 3, K + 1, C) -> (K + 1, C); f_matte(S) [R, G, B]_c = colour_c (basis_0c + sum_k coef_k basis_(k+1)c)",
+    }}
 
 
 def export_iiif(

@@ -5,7 +5,9 @@
  *
  *   [R,G,B] = { ka La + f_matte(S) [ kd (N.S) + G ks Fs(S, V) ] } [R,G,B]
  *
- * f_matte: the PTM (6 coefficient planes, 8-bit scale/bias), N: the normals layer, G: G2 or G3
+ * f_matte: the PTM (6 coefficient planes, 8-bit scale/bias), or for the learnt rbf basis (erti.json
+ * `rbf`, pipeline.rbf) the RGB f_matte [R,G,B] = rgb * (b_0(S) + sum_k c_k b_k(S)) of 9 planes, the
+ * K + 1 basis values b(S) computed here once per light move; N: the normals layer, G: G2 or G3
  * divided by its maximum, La: a uniform ambient luminance (1, as pipeline.render), Fs: Phong [(2N(N.S) - S).V]^alpha or Blinn
  * [N.(S+V)/|S+V|]^alpha, V = (0, 0, 1). Display value = luminance_scale / full_range * result.
  *
@@ -32,11 +34,14 @@ void main() {
 precision highp float;
 in vec2 v_uv;
 out vec4 outColor;
-uniform sampler2D u_c0, u_c1, u_colour, u_normals, u_gloss, u_show, u_classes;
+uniform sampler2D u_c0, u_c1, u_colour, u_normals, u_gloss, u_show, u_classes, u_c2;
+uniform int u_rbf;            // 1: the learnt rbf basis (9 planes in u_c0..u_c2)
+uniform vec3 u_m0;            // rbf: the mean function at S, per channel
+uniform mat3 u_B0, u_B1, u_B2;  // rbf: column j = basis value x scale of the plane in channel j
 uniform int u_classMask;       // bit i set: class i gets gloss (0: every class does)
 uniform vec3 u_palette[10];   // colours of the classes layer, to read a class back
 uniform vec3 u_w0, u_w1;      // PTM weight x scale of each coefficient plane (texture channel)
-uniform vec3 u_b0, u_b1;      // bias of each plane
+uniform vec3 u_b0, u_b1, u_b2;  // bias of each plane
 uniform vec3 u_light;         // S
 uniform float u_kd, u_ks, u_ka, u_alpha;
 uniform float u_colourMax, u_ambient, u_gain;
@@ -56,11 +61,17 @@ void main() {
   }
   vec3 c0 = texture(u_c0, v_uv).rgb;
   vec3 c1 = texture(u_c1, v_uv).rgb;
-  float fm = max(dot(u_w0, c0 - u_b0) + dot(u_w1, c1 - u_b1), 0.0);   // f_matte(S), eq. 2.34
   vec3 rgb = texture(u_colour, v_uv).rgb * u_colourMax;
+  vec3 fmc;                                            // f_matte(S) [R, G, B]
+  if (u_rbf == 1) {
+    vec3 c2 = texture(u_c2, v_uv).rgb;
+    fmc = max(u_m0 + u_B0 * (c0 - u_b0) + u_B1 * (c1 - u_b1) + u_B2 * (c2 - u_b2), 0.0) * rgb;
+  } else {
+    fmc = max(dot(u_w0, c0 - u_b0) + dot(u_w1, c1 - u_b1), 0.0) * rgb;   // f_matte(S), eq. 2.34
+  }
   vec3 value;
   if (u_mode == 1) {
-    value = fm * rgb;
+    value = fmc;
   } else {
     vec3 N = normalize(texture(u_normals, v_uv).rgb * 2.0 - 1.0);
     vec3 S = u_light;
@@ -87,7 +98,7 @@ void main() {
       }
       if (((u_classMask >> best) & 1) == 0) G = 0.0;
     }
-    value = (u_ka * u_ambient + fm * (u_kd * max(ns, 0.0) + G * u_ks * fs)) * rgb;   // eq. 4.8
+    value = u_ka * u_ambient * rgb + fmc * (u_kd * max(ns, 0.0) + G * u_ks * fs);   // eq. 4.8
   }
   value *= u_gain;
   if (u_linear == 1) value = srgb(value);
@@ -152,7 +163,7 @@ void main() {
       gl.enableVertexAttribArray(a);
       gl.vertexAttribPointer(a, 2, gl.FLOAT, false, 0, 0);
       gl.useProgram(p);
-      const units = { u_c0: 0, u_c1: 1, u_colour: 2, u_normals: 3, u_gloss: 4, u_show: 5, u_classes: 6 };
+      const units = { u_c0: 0, u_c1: 1, u_colour: 2, u_normals: 3, u_gloss: 4, u_show: 5, u_classes: 6, u_c2: 7 };
       for (const [name, unit] of Object.entries(units)) if (this.loc[name]) gl.uniform1i(this.loc[name], unit);
       this.units = units;
       // a 1x1 black texture stands in for layers a mode does not use
@@ -172,8 +183,9 @@ void main() {
       this.factors = meta.scale_factors;
       this.tile = meta.tile_size;
       const coef = ['coeff_0'].map((n) => meta.layers[n]);
-      this.relightable = meta.relightable === true && Array.isArray(meta.monomials) && coef[0] &&
-        meta.planes.every((p) => p.layer === 'coeff_0' || p.layer === 'coeff_1');
+      this.rbf = meta.rbf && meta.relightable === true && coef[0] ? meta.rbf : null;
+      this.relightable = meta.relightable === true && coef[0] && (this.rbf ? true : Array.isArray(meta.monomials) &&
+        meta.planes.every((p) => p.layer === 'coeff_0' || p.layer === 'coeff_1'));
       const q = parseQuery(window.location.search);
       const d = meta.defaults || {};
       this.state = {
@@ -254,14 +266,14 @@ void main() {
       const s = this.state;
       switch (s.layer) {
         case 'erti': {
-          const l = ['coeff_0', 'coeff_1', 'colour', 'normals'].filter((n) => this.meta.layers[n]);
+          const l = ['coeff_0', 'coeff_1', 'coeff_2', 'colour', 'normals'].filter((n) => this.meta.layers[n]);
           if (s.gloss !== 'none' && this.meta.layers[s.gloss]) {
             l.push(s.gloss);
             if (this.classMask()) l.push('classes');
           }
           return l;
         }
-        case 'ptm': return ['coeff_0', 'coeff_1', 'colour'].filter((n) => this.meta.layers[n]);
+        case 'ptm': return ['coeff_0', 'coeff_1', 'coeff_2', 'colour'].filter((n) => this.meta.layers[n]);
         case 'gloss': return [this.meta.layers[s.gloss] ? s.gloss : (this.meta.layers.g2 ? 'g2' : 'g3')];
         default: return [s.layer];
       }
@@ -368,17 +380,20 @@ void main() {
       gl.uniform1i(L.u_mode, MODES[s.layer] ?? 0);
       if (s.layer === 'erti' || s.layer === 'ptm') {
         const lw = Math.sqrt(Math.max(0, 1 - s.lu * s.lu - s.lv * s.lv));
+        gl.uniform1i(L.u_rbf, this.rbf ? 1 : 0);
+        if (this.rbf) this._rbfUniforms([s.lu, s.lv, lw]);
         // each coefficient plane is a monomial lu^a lv^b lw^c of the basis (PTM, Drew et al.)
-        const weightOfPlane = m.monomials.map(([a, b, c]) => (s.lu ** a) * (s.lv ** b) * (lw ** c));
-        const w = [[0, 0, 0], [0, 0, 0]], b = [[0, 0, 0], [0, 0, 0]];
+        const weightOfPlane = this.rbf ? null : m.monomials.map(([a, b, c]) => (s.lu ** a) * (s.lv ** b) * (lw ** c));
+        const w = [[0, 0, 0], [0, 0, 0]], b = [[0, 0, 0], [0, 0, 0], [0, 0, 0]];
         for (const p of m.planes) {
-          const t = p.layer === 'coeff_0' ? 0 : (p.layer === 'coeff_1' ? 1 : -1);
+          const t = { coeff_0: 0, coeff_1: 1, coeff_2: 2 }[p.layer] ?? -1;
           if (t < 0) continue;
-          w[t][p.channel] = weightOfPlane[p.index] * p.scale;
+          if (!this.rbf && t < 2) w[t][p.channel] = weightOfPlane[p.index] * p.scale;
           b[t][p.channel] = p.bias;
         }
         gl.uniform3fv(L.u_w0, w[0]); gl.uniform3fv(L.u_w1, w[1]);
         gl.uniform3fv(L.u_b0, b[0]); gl.uniform3fv(L.u_b1, b[1]);
+        if (L.u_b2) gl.uniform3fv(L.u_b2, b[2]);
         gl.uniform3f(L.u_light, s.lu, s.lv, lw);
         gl.uniform1f(L.u_kd, s.kd); gl.uniform1f(L.u_ks, s.ks); gl.uniform1f(L.u_ka, s.ka);
         gl.uniform1f(L.u_alpha, Math.max(1, s.alpha));
@@ -399,12 +414,42 @@ void main() {
       }
     }
 
+    /* The rbf basis at light S (erti.json rbf: features [exp(-|S - l_i|^2 / (2 sigma^2)), 1, lu, lv]
+       times the table (N + 3, K + 1, C)), folded with each plane's scale into the shader's uniforms. */
+    _rbfUniforms(S) {
+      const gl = this.gl, L = this.loc, r = this.rbf, K = r.planes, C = r.channels, n = r.lights.length / 3;
+      const f = new Float64Array(n + 3);
+      for (let i = 0; i < n; i++) {
+        const dx = S[0] - r.lights[3 * i], dy = S[1] - r.lights[3 * i + 1], dz = S[2] - r.lights[3 * i + 2];
+        f[i] = Math.exp(-(dx * dx + dy * dy + dz * dz) / (2 * r.sigma * r.sigma));
+      }
+      f[n] = 1; f[n + 1] = S[0]; f[n + 2] = S[1];
+      const base = new Float64Array((K + 1) * C);   // base[k * C + c]
+      for (let j = 0; j < n + 3; j++) {
+        if (f[j] === 0) continue;
+        const row = j * (K + 1) * C;
+        for (let q = 0; q < (K + 1) * C; q++) base[q] += f[j] * r.table[row + q];
+      }
+      const at = (k, c) => base[k * C + (C === 1 ? 0 : c)];
+      gl.uniform3f(L.u_m0, at(0, 0), at(0, 1), at(0, 2));
+      const B = [new Float32Array(9), new Float32Array(9), new Float32Array(9)];
+      for (const p of this.meta.planes) {
+        const t = { coeff_0: 0, coeff_1: 1, coeff_2: 2 }[p.layer] ?? -1;
+        if (t < 0 || p.index >= K) continue;
+        for (let c = 0; c < 3; c++) B[t][3 * p.channel + c] = at(p.index + 1, c) * p.scale;   // column = channel
+      }
+      gl.uniformMatrix3fv(L.u_B0, false, B[0]);
+      gl.uniformMatrix3fv(L.u_B1, false, B[1]);
+      gl.uniformMatrix3fv(L.u_B2, false, B[2]);
+    }
+
     _bind(layers, level, tx, ty) {
       const gl = this.gl, s = this.state;
       const slot = (name) => {
         if (['erti', 'ptm'].includes(s.layer)) {
           if (name === 'coeff_0') return this.units.u_c0;
           if (name === 'coeff_1') return this.units.u_c1;
+          if (name === 'coeff_2') return this.units.u_c2;
           if (name === 'colour') return this.units.u_colour;
           if (name === 'normals') return this.units.u_normals;
           if (name === 'classes') return this.units.u_classes;
@@ -412,7 +457,7 @@ void main() {
         }
         return this.units.u_show;
       };
-      for (let u = 0; u <= 6; u++) { gl.activeTexture(gl.TEXTURE0 + u); gl.bindTexture(gl.TEXTURE_2D, this.blank); }
+      for (let u = 0; u <= 7; u++) { gl.activeTexture(gl.TEXTURE0 + u); gl.bindTexture(gl.TEXTURE_2D, this.blank); }
       for (const name of layers) {
         const e = this.cache.get(`${name}/${level}/${tx}/${ty}`);
         if (e) e.used = this.frame;
