@@ -168,6 +168,7 @@ def shading_terms(
     specular: str = "phong",
     need_normals: bool = True,
     model=None,
+    coloured: bool = True,
 ) -> ShadingTerms:
     """The per-pixel factors of eq. 4.8 for one light (the part shared by all kd, ks, ka).
 
@@ -186,6 +187,10 @@ def shading_terms(
         False for the plain PTM rendering: ``cosine`` and ``specular`` are then zeros.
     model : pipeline.rbf.RBFModel, optional
         The result's learnt basis (its ``basis_model`` attr); needed when ``basis`` is learnt.
+    coloured : bool
+        For a learnt basis: ``matte`` multiplied by ``layers['rgb']`` (f_matte [R, G, B], the
+        default), or not (per-channel f_matte, to be multiplied by the colour later, as for a
+        closed-form basis).
 
     Returns
     -------
@@ -198,7 +203,7 @@ def shading_terms(
     rows, cols = coef.shape[1:]
     s = light_vector(light, (rows, cols))
     if get_basis(basis).learned:
-        matte = _learned_matte(coef, s, basis, model, layers.get("rgb"))
+        matte = _learned_matte(coef, s, basis, model, layers.get("rgb") if coloured else None)
         return _shading(layers, s, matte, rows, cols, alpha=alpha, specular=specular, need_normals=need_normals)
     a = design_matrix(s[np.newaxis], basis)[0]  # (K,) or (row, col, K)
     if a.shape[-1] != coef.shape[0]:

@@ -19,7 +19,7 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
-from pipeline.errors import FormatError, OutputExists
+from pipeline.errors import FormatError, OutputExists, ParameterError
 from pipeline.io.campaign import Campaign, load_campaign
 from pipeline.io.capture import open_capture
 from pipeline.io.result import RESULT_FORMAT, open_result
@@ -33,6 +33,17 @@ from workers.stitch import stitch_results
 logger = logging.getLogger(__name__)
 
 __all__ = ["run_campaign"]
+
+
+def _check_basis(opts, campaign) -> None:
+    """A learnt basis (rbf) is learnt per capture: tiles fitted with it have different bases, whose
+    coefficients cannot be blended into one mosaic."""
+    from pipeline.bases import get_basis
+
+    if get_basis(opts.fit.basis).learned and len(campaign.tiles) > 1:
+        raise ParameterError(f"--basis {opts.fit.basis}: a learnt basis is learnt per capture, and the "
+                             f"{len(campaign.tiles)} tiles of this campaign are stitched in one basis; "
+                             "use --basis ptm or hsh3 (or fit each tile with `tessera fit`)")
 
 
 def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: CampaignOptions | None = None,
@@ -59,6 +70,7 @@ def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: Campaign
     opts = options if options is not None else CampaignOptions()
     report = progress or (lambda f, s: None)
     root, campaign = load_campaign(campaign_dir)
+    _check_basis(opts, campaign)
     out = Path(out)
     if out.exists() and not overwrite:
         raise OutputExists(out)

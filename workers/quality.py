@@ -197,6 +197,7 @@ def mse_for_families(
     indices = list(range(len(capture))) if lights is None else [int(i) for i in lights]
     sse = [np.zeros(len(f)) for f in families]
     count = 0
+    model = _model(result)
     for layers, light, obs, falloff in _blocks_of_images(capture, result, indices, block_rows, layer_budget, progress):
         w = np.asarray(layers["rgb"], dtype=np.float64) * factor
         if falloff is not None:
@@ -209,7 +210,7 @@ def mse_for_families(
             key = (erti, p.alpha if erti else None, p.specular if erti else None, p.basis)
             if key not in terms:
                 terms[key] = shading_terms(layers, light, basis=p.basis, alpha=p.alpha, specular=p.specular,
-                                           need_normals=erti)
+                                           need_normals=erti, model=model, coloured=False)
             t = terms[key]
             if not erti:
                 a, b = t.matte, np.zeros_like(t.matte)
@@ -288,13 +289,25 @@ def mse_for_params(
     factor = _factor(capture, result)
     indices = list(range(len(capture))) if lights is None else [int(i) for i in lights]
     acc = MSEAccumulator(len(params))
+    model = _model(result)
     for layers, light, obs, falloff in _blocks_of_images(capture, result, indices, block_rows, layer_budget, progress):
-        _accumulate(acc, params, layers, light, obs.astype(np.float32), factor, falloff)
+        _accumulate(acc, params, layers, light, obs.astype(np.float32), factor, falloff, model)
     return acc.values()
 
 
+def _model(result):
+    """A learnt basis's model (None for a closed-form basis). Its shading terms are taken per channel
+    and uncoloured (``coloured=False``), so the colour weight below applies to every basis alike."""
+    from pipeline.rbf import model_of
+
+    try:
+        return model_of(result.attrs)
+    except ParameterError as exc:
+        raise ParameterError(f"{result.path}: {exc}") from None
+
+
 def _accumulate(acc: MSEAccumulator, params, layers, light, obs: np.ndarray, factor: float,
-                falloff: np.ndarray | None = None) -> None:
+                falloff: np.ndarray | None = None, model=None) -> None:
     """Add one block of one image to every curve (eq. 4.8 as :func:`pipeline.render.compose`, in float32).
 
     The light-dependent factors are computed once per (alpha, specular) and the gloss once per gloss
@@ -312,7 +325,8 @@ def _accumulate(acc: MSEAccumulator, params, layers, light, obs: np.ndarray, fac
         erti = p.mode == "erti"
         key = (erti, p.alpha if erti else None, p.specular if erti else None, p.basis)
         if key not in terms:
-            t = shading_terms(layers, light, basis=p.basis, alpha=p.alpha, specular=p.specular, need_normals=erti)
+            t = shading_terms(layers, light, basis=p.basis, alpha=p.alpha, specular=p.specular, need_normals=erti,
+                              model=model, coloured=False)
             terms[key] = (t.matte.astype(np.float32), (t.matte * t.cosine).astype(np.float32),
                           (t.matte * t.specular).astype(np.float32))
         matte, diffuse, specular = terms[key]

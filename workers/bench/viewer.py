@@ -123,6 +123,27 @@ def write_synthetic_result(path: str | Path, **kwargs) -> tuple[Path, dict[str, 
     return write_result(path, layers, attrs, overwrite=True), truth
 
 
+def write_rbf_result(path: str | Path, *, height: int, width: int, seed: int = 1) -> Path:
+    """An rbf result of ``height x width``: a simulated 128 x 128 mosaic fitted with the rbf basis,
+    its layers tiled to the size (a redraw costs the same per pixel whatever the values)."""
+    from pipeline.fit import FitOptions, fit_stack
+    from pipeline.io.result import write_result
+    from pipeline.simulate import load_scene, render
+
+    sim = render(load_scene("mosaic", {"size": [128, 128], "seed": seed}))
+    layers, info = fit_stack(sim.images, sim.lights, options=FitOptions(encoding=sim.meta["encoding"], basis="rbf"),
+                             return_info=True)
+    reps = (-(-height // 128), -(-width // 128))
+    big = {k: np.tile(v, (1,) * (v.ndim - 2) + reps)[..., :height, :width] for k, v in layers.items()}
+    attrs = {"lights": np.asarray(sim.lights).tolist(), "light_positions": None, "basis": "rbf",
+             "terms": list(info["terms"]), "solver": "qr", "luminance_scale": float(info["scale"]), "bit_depth": 16,
+             "encoding": sim.meta["encoding"], "params": {"synthetic": True}, "thresholds": list(info["thresholds"]),
+             "gloss_classes": None, "flag_bits": dict(info["flag_bits"]), "condition": {},
+             "source": "simulated mosaic, tiled", "normals_method": info["normals_method"],
+             "basis_model": info["basis_model"]}
+    return write_result(path, big, attrs, overwrite=True)
+
+
 @contextlib.contextmanager
 def static_server(folder: str | Path) -> Iterator[str]:
     """Serve ``folder`` on 127.0.0.1 at a free port in a thread; yields the base URL."""
@@ -214,13 +235,26 @@ def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats
             # the same page rendering at half the resolution (?res=0.5: 960 x 540 pixels, CSS-stretched)
             open_viewer(page, url + "index.html?res=0.5")
             half = [measure_redraws(page, moves) for _ in range(repeats)]
+        # the learnt rbf basis (9 coefficient planes, 3 textures) at the same size, in the same run
+        rbf_path = write_rbf_result(tmp / "rbf.zarr", height=1152, width=2048)
+        export_iiif(open_result(rbf_path), tmp / "export-rbf")
+        rbf_runs, ptm_again = [], []
+        with static_server(tmp / "export") as url, static_server(tmp / "export-rbf") as rbf_url, \
+                chromium(width, height) as page:
+            for _ in range(repeats):  # alternating, so the machine's load falls on both alike
+                open_viewer(page, rbf_url + "index.html")
+                rbf_runs.append(measure_redraws(page, moves))
+                open_viewer(page, url + "index.html")
+                ptm_again.append(measure_redraws(page, moves))
     import os
 
     load = os.getloadavg()[0]
     erti = statistics.median(r["erti_ms"] for r in runs)
     colour = statistics.median(r["colour_ms"] for r in runs)
     half_ms = statistics.median(r["erti_ms"] for r in half)
-    return {"erti_ms": erti, "colour_ms": colour, "half_ms": half_ms, "ratio": erti / colour if colour > 0 else float("nan"),
+    rbf_ms = statistics.median(r["erti_ms"] for r in rbf_runs)
+    ptm_ms = statistics.median(r["erti_ms"] for r in ptm_again)
+    return {"rbf_ms": rbf_ms, "ptm_alt_ms": ptm_ms, "rbf_ratio": rbf_ms / ptm_ms if ptm_ms > 0 else float("nan"),"erti_ms": erti, "colour_ms": colour, "half_ms": half_ms, "ratio": erti / colour if colour > 0 else float("nan"),
             "p90_ms": statistics.median(r["erti_p90_ms"] for r in runs), "canvas": canvas, "renderer": renderer,
             "moves": moves, "repeats": repeats, "synth_s": t1 - t0, "export_s": t2 - t1, "load": load}
 
@@ -249,8 +283,11 @@ average {r['load']:.1f} at the end of the run.)
 | eRTI eq. 4.8 (PTM + colour + normals + G2 + Phong, 5 textures) | {r['erti_ms']:.1f} | {r['erti_ms'] / budget:.2f} x |
 | reference: the colour layer shown as is (1 texture), same run | {r['colour_ms']:.1f} | {r['colour_ms'] / budget:.2f} x |
 | eRTI with `?res=0.5` (960 x 540 pixels stretched to the window), same run | {r['half_ms']:.1f} | {r['half_ms'] / budget:.2f} x |
+| eRTI, learnt rbf basis (9 planes, 3 coefficient textures + colour, normals, G2), alternating with the next row | {r['rbf_ms']:.1f} | {r['rbf_ms'] / budget:.2f} x |
+| eRTI, PTM (as the first row), alternating with the rbf row | {r['ptm_alt_ms']:.1f} | {r['ptm_alt_ms'] / budget:.2f} x |
 
-Ratio eRTI / reference: {r['ratio']:.2f}; eRTI 90th percentile {r['p90_ms']:.1f} ms. This is CPU
+Ratio eRTI / reference: {r['ratio']:.2f}; eRTI 90th percentile {r['p90_ms']:.1f} ms. Redraw of the rbf basis /
+PTM, alternating in one browser: {r['rbf_ratio']:.2f}. This is CPU
 rendering (SwiftShader): no GPU was available to measure."""
         typer.echo(text)
         if write:

@@ -42,6 +42,12 @@ def condition_report(attrs: dict) -> str:
     return "\n".join(lines)
 
 
+#: The basis `tessera fit` uses when none is named: chosen from `tessera bench realdata` (BENCHMARKS.md):
+#: the learnt rbf basis relit icon-handheld's held-out photos best of every basis and of relight-cli's.
+#: The library's FitOptions default stays the thesis's PTM.
+DEFAULT_BASIS = "rbf"
+
+
 def register(app: typer.Typer) -> None:
     """Add this subcommand to the Typer app."""
 
@@ -50,7 +56,9 @@ def register(app: typer.Typer) -> None:
         capture: Path = typer.Argument(..., help="Capture folder, or a store written by `tessera ingest`."),
         out: Path = typer.Option(..., "--out", "-o", help="Result group to write (zarr v3)."),
         solver: str = flag(FitOptions, "solver"),
-        basis: str = flag(FitOptions, "basis"),
+        basis: str = flag(FitOptions, "basis", default=DEFAULT_BASIS,
+                          help_extra=f"Default {DEFAULT_BASIS}: the best on real glossy captures (README, BENCHMARKS realdata); "
+                                     "ptm is the thesis's."),
         gamma: float = flag(FitOptions, "gamma"),
         classes: int = flag(FitOptions, "n_classes", "--classes", default=None,
                             help_extra="Default 3, or one more than the --thresholds given."),
