@@ -134,6 +134,8 @@ def write_layers16_arrays(
         "convention": "p_raw = q / scale + bias (q = (p_raw - bias) * scale, thesis 4.2)",
         "files": {},
     }
+    if attrs.get("basis_model"):  # a learnt basis: its functions of the light, needed to relight
+        meta["basis_model"] = attrs["basis_model"]
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:

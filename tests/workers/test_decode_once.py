@@ -104,8 +104,9 @@ class Counter:
 def test_tessera_fit_decodes_each_image_once(threads_cluster, tmp_path, monkeypatch, run_cli, fmt):
     cap = _write_set(tmp_path / "cap", fmt)
     counter = Counter(monkeypatch)
+    # --basis ptm: compared below with fit_stack's default (the command's default is rbf)
     code, out, err = run_cli("fit", cap, "--out", tmp_path / "r.zarr", "--scheduler",
-                             threads_cluster.scheduler_address, "--chunk", str(CHUNK))
+                             threads_cluster.scheduler_address, "--chunk", str(CHUNK), "--basis", "ptm")
     assert code == 0, err
     per_file, decoders = dict(counter.per_file), dict(counter.decoder_calls)
     monkeypatch.undo()  # the reference below decodes again

@@ -66,7 +66,6 @@ ROWS = (
     Row("hsh3", {"basis": "hsh3"}),
     Row("rbf (9 planes)", {"basis": "rbf"}),
     Row("rbf, 18 planes", {"basis": "rbf"}, planes=18),
-    Row("rbf, 27 planes", {"basis": "rbf"}, planes=27),
 )
 PEER_ROWS = (("relight-cli ptm 18", ["-b", "ptm", "-p", "18"], 18),
              ("relight-cli hsh 27", ["-b", "hsh", "-p", "27"], 27),
