@@ -33,6 +33,8 @@ CHROMIUM_ARGS = [
     "--enable-unsafe-swiftshader", "--use-gl=angle", "--use-angle=swiftshader",
 ]
 PTM_TERMS = ["lu^2", "lv^2", "lu*lv", "lu", "lv", "1"]
+#: How long the benchmark waits for the viewer to load its tiles (a loaded 2-core machine is slow).
+LOAD_TIMEOUT_MS = 300000
 
 
 def hemisphere_lights(n: int, *, min_elevation: float = 15.0, max_elevation: float = 80.0) -> np.ndarray:
@@ -225,7 +227,7 @@ def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats
         t2 = time.perf_counter()
         runs = []
         with static_server(tmp / "export") as url, chromium(width, height) as page:
-            open_viewer(page, url + "index.html")
+            open_viewer(page, url + "index.html", timeout_ms=LOAD_TIMEOUT_MS)
             renderer = page.evaluate("""() => { const gl = window.tessera.gl;
               const e = gl.getExtension('WEBGL_debug_renderer_info');
               return e ? gl.getParameter(e.UNMASKED_RENDERER_WEBGL) : gl.getParameter(gl.RENDERER); }""")
@@ -233,7 +235,7 @@ def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats
             for _ in range(repeats):
                 runs.append(measure_redraws(page, moves))
             # the same page rendering at half the resolution (?res=0.5: 960 x 540 pixels, CSS-stretched)
-            open_viewer(page, url + "index.html?res=0.5")
+            open_viewer(page, url + "index.html?res=0.5", timeout_ms=LOAD_TIMEOUT_MS)
             half = [measure_redraws(page, moves) for _ in range(repeats)]
         # the learnt rbf basis (9 coefficient planes, 3 textures) at the same size, in the same run
         rbf_path = write_rbf_result(tmp / "rbf.zarr", height=1152, width=2048)
@@ -242,9 +244,9 @@ def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats
         with static_server(tmp / "export") as url, static_server(tmp / "export-rbf") as rbf_url, \
                 chromium(width, height) as page:
             for _ in range(repeats):  # alternating, so the machine's load falls on both alike
-                open_viewer(page, rbf_url + "index.html")
+                open_viewer(page, rbf_url + "index.html", timeout_ms=LOAD_TIMEOUT_MS)
                 rbf_runs.append(measure_redraws(page, moves))
-                open_viewer(page, url + "index.html")
+                open_viewer(page, url + "index.html", timeout_ms=LOAD_TIMEOUT_MS)
                 ptm_again.append(measure_redraws(page, moves))
     import os
 
