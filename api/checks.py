@@ -18,6 +18,7 @@ campaign.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 from pipeline.io.images import IMAGE_SUFFIXES, ImageReadError, image_header
@@ -29,14 +30,12 @@ def _problem(tile: str, path: str, message: str, line: int | None = None) -> dic
     return {"tile": tile, "path": path, "line": line, "message": message}
 
 
+_ROW = re.compile(rb"^[ \t\f\v]*[^\s#]", re.M)
+
+
 def _data_rows(data: bytes) -> int:
-    """Rows of an ``.lp`` after its count line (non-blank, not ``#`` comments), in one pass."""
-    rows = 0
-    for line in data.splitlines():
-        line = line.strip()
-        if line and not line.startswith(b"#"):
-            rows += 1
-    return max(rows - 1, 0)
+    """Rows of an ``.lp`` after its count line (non-blank, not ``#`` comments), in one regex pass."""
+    return max(len(_ROW.findall(data.replace(b"\r", b"\n"))) - 1, 0)
 
 
 def check_tile(root: Path, tile: str, names: list[str], *, max_image_pixels: int,
