@@ -38,29 +38,72 @@ def _data_rows(data: bytes) -> int:
     return max(len(_ROW.findall(data.replace(b"\r", b"\n"))) - 1, 0)
 
 
-def check_tile(root: Path, tile: str, names: list[str], *, max_image_pixels: int,
+class LocalTile:
+    """A tile's files in a local folder."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+
+    def path(self, name: str) -> Path:
+        return self.folder / name
+
+    def header(self, name: str):
+        return image_header(self.folder / name)
+
+
+class StoreTile:
+    """A tile's files in an fsspec store: the small text files are fetched into ``scratch``, an image
+    is opened in the store and only its header's bytes are read."""
+
+    def __init__(self, fs, base: str, scratch: Path):
+        self.fs, self.base, self.scratch = fs, base.rstrip("/"), Path(scratch)
+
+    def path(self, name: str) -> Path:
+        local = self.scratch / name
+        if not local.exists():
+            self.scratch.mkdir(parents=True, exist_ok=True)
+            self.fs.get_file(f"{self.base}/{name}", str(local))
+        return local
+
+    def header(self, name: str):
+        with self.fs.open(f"{self.base}/{name}", "rb", block_size=256 * 1024) as fh:
+            return image_header(Path(name), file=fh)
+
+
+def listed_file(name: str, names: set[str]) -> str | None:
+    """The stored file a ``.lp`` row names (a tile is flat: the name as written, else its base name,
+    Windows paths included), or None when it was not uploaded."""
+    from pathlib import PureWindowsPath
+
+    if name in names:
+        return name
+    base = PureWindowsPath(name).name if "\\" in name else Path(name).name
+    return base if base in names else None
+
+
+def check_tile(files: LocalTile | StoreTile, tile: str, names: list[str], *, max_image_pixels: int,
                max_capture_json_bytes: int, max_rows: int) -> list[dict]:
-    """Problems of one tile's capture set in ``root / tile`` (its stored file ``names``).
+    """Problems of one tile's capture set (its stored file ``names``, read through ``files``).
 
     An ``.lp`` with more rows than images is a problem; up to ``max_rows`` rows its rows are still
     checked (to name the images missing), beyond that it is not parsed at all.
     """
     from pipeline.errors import CaptureError
-    from pipeline.io.lp import read_lp, resolve_image
+    from pipeline.io.lp import read_lp
 
-    folder = root / tile
     problems: list[dict] = []
+    stored = set(names)
     lps = sorted(n for n in names if n.lower().endswith(".lp"))
     images = [n for n in names if Path(n).suffix.lower() in IMAGE_SUFFIXES]
     if not lps:
         problems.append(_problem(tile, tile, "no .lp light file in the tile: upload one"))
     elif len(lps) > 1:
         problems.append(_problem(tile, tile, f"more than one .lp light file ({', '.join(lps)}): keep exactly one"))
-    if CAPTURE_JSON in names:
-        problems += _check_meta(folder / CAPTURE_JSON, f"{tile}/{CAPTURE_JSON}", tile, max_capture_json_bytes)
+    if CAPTURE_JSON in stored:
+        problems += _check_meta(files.path(CAPTURE_JSON), f"{tile}/{CAPTURE_JSON}", tile, max_capture_json_bytes)
     if len(lps) != 1:
         return problems
-    lp = folder / lps[0]
+    lp = files.path(lps[0])
     shown = f"{tile}/{lps[0]}"
     rows = _data_rows(lp.read_bytes())
     if rows > len(images):
@@ -73,23 +116,23 @@ def check_tile(root: Path, tile: str, names: list[str], *, max_image_pixels: int
     except CaptureError as exc:
         return problems + [_problem(tile, shown, p.message, p.line) for p in exc.problems]
     problems += [_problem(tile, shown, p.message, p.line) for p in lightfile.problems]
-    seen: set[Path] = set()
+    seen: set[str] = set()
     infos: dict[str, object] = {}
     for name, line in zip(lightfile.names, lightfile.lines):
-        path = resolve_image(folder, name)
-        inside = path.resolve().is_relative_to(folder.resolve())
-        if not inside or not path.is_file():
+        found = listed_file(name, stored)
+        if found is None:
             problems.append(_problem(tile, shown, f"image {Path(name).name!r} is listed but missing (not "
                                                   "uploaded): upload it or remove the row", line))
             continue
-        if path in seen:
+        if found in seen:
             continue
-        seen.add(path)
-        rel = f"{tile}/{path.relative_to(folder)}"
+        seen.add(found)
+        rel = f"{tile}/{found}"
         try:
-            info = image_header(path)
+            info = files.header(found)
         except ImageReadError as exc:
-            text = str(exc).replace(str(path), path.name).replace(str(path.resolve()), path.name)
+            text = re.sub(r"'?/[^\s']*/" + re.escape(found) + "'?", found, str(exc))  # no server path,
+            text = re.sub(r"<[^>]*>", found, text)  # no store address (a file object's repr)
             problems.append(_problem(tile, rel, f"{text}: replace or re-export it"))
             continue
         infos[rel] = info

@@ -34,12 +34,28 @@ def job_public(job: models.Job) -> JobPublic:
 
 
 def validate_campaign(session, storage, settings, institution, campaign) -> list[dict]:
-    """Every problem found without decoding a pixel (:mod:`api.checks`), paths relative to the campaign."""
-    with storage.local_copy(storage.capture_dir(institution.id, campaign.id)) as root:
-        return _problems(session, settings, root, campaign)
+    """Every problem found without decoding a pixel (:mod:`api.checks`), paths relative to the campaign.
+
+    With an object store only the tiles' small text files are fetched, and of each image the bytes
+    of its header."""
+    import shutil
+    import tempfile
+
+    from api.checks import LocalTile, StoreTile
+
+    if not storage.remote:
+        return _problems(session, settings, campaign, lambda tile: LocalTile(
+            storage.tile_dir(institution.id, campaign.id, tile)))
+    storage.scratch.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix="check-", dir=storage.scratch))
+    try:
+        return _problems(session, settings, campaign, lambda tile: StoreTile(
+            storage.fs, storage.store_path(storage.tile_dir(institution.id, campaign.id, tile)), scratch / tile))
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _problems(session, settings, root: Path, campaign) -> list[dict]:
+def _problems(session, settings, campaign, tile_files) -> list[dict]:
     from api.checks import check_tile
 
     problems: list[dict] = []
@@ -57,7 +73,7 @@ def _problems(session, settings, root: Path, campaign) -> list[dict]:
             problems.append({"tile": tile.name, "path": tile.name, "line": None,
                              "message": "no files uploaded for this tile"})
             continue
-        problems += check_tile(root, tile.name, [f.name for f in tile.files],
+        problems += check_tile(tile_files(tile.name), tile.name, [f.name for f in tile.files],
                                max_image_pixels=settings.max_image_pixels,
                                max_capture_json_bytes=settings.max_capture_json_bytes,
                                max_rows=2 * settings.max_files_per_tile)

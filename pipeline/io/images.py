@@ -195,13 +195,16 @@ def probe_image(path: str | Path, *, raw: RawSettings | None = None, decode: boo
     return info
 
 
-def image_header(path: str | Path) -> ImageInfo:
+def image_header(path: str | Path, *, file=None) -> ImageInfo:
     """Size, channels and dtype from an image's header alone: no pixel is decoded.
 
     For limits checked before any decode (a small compressed file may claim a huge image): TIFF
     through tifffile's page tags, PNG through its IHDR chunk, JPEG through PIL's lazy open (its own
     pixel limit off: the caller compares), raw through rawpy's opened file (its sizes; nothing
     unpacked). A raw file's developed dtype is ``uint16``.
+
+    ``file``: an open, seekable binary file of the image (e.g. from object storage, where only the
+    header's bytes are then fetched) read instead of ``path``, which then only names the format.
 
     Raises
     ------
@@ -210,12 +213,13 @@ def image_header(path: str | Path) -> ImageInfo:
     """
     path = Path(path)
     try:
-        return _header(path, path.suffix.lower())
+        return _header(path if file is None else file, path.suffix.lower())
     except Exception as exc:  # every decoder has its own exception types
         raise ImageReadError(f"cannot read the image header ({str(exc).strip() or type(exc).__name__})") from exc
 
 
-def _header(path: Path, suffix: str) -> ImageInfo:
+def _header(path, suffix: str) -> ImageInfo:
+    """``path``: a Path, or an open binary file."""
     if suffix in TIFF_SUFFIXES:
         with tifffile.TiffFile(path) as tf:
             page = tf.pages[0]
@@ -228,13 +232,17 @@ def _header(path: Path, suffix: str) -> ImageInfo:
             h, w, c = shape[-2], shape[-1], _kept_channels(shape[-3])
         return ImageInfo(int(h), int(w), int(c), np.dtype(dtype))
     if suffix in RAW_SUFFIXES:
-        with rawpy.imread(str(path)) as r:
+        with rawpy.imread(str(path) if isinstance(path, Path) else path) as r:
             s = r.sizes
             h, w = (s.width, s.height) if s.flip in (5, 6) else (s.height, s.width)
         return ImageInfo(int(h), int(w), 3, np.dtype(np.uint16))
     if suffix == ".png":
-        with open(path, "rb") as fh:
-            h, w, depth, colour = _png_header(fh.read(26))
+        if isinstance(path, Path):
+            with open(path, "rb") as fh:
+                head = fh.read(26)
+        else:
+            head = path.read(26)
+        h, w, depth, colour = _png_header(head)
         if colour not in _PNG_CHANNELS:
             raise ValueError(f"PNG colour type {colour}")
         return ImageInfo(h, w, _PNG_CHANNELS[colour], np.dtype(np.uint16 if depth == 16 and colour != 3 else np.uint8))

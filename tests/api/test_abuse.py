@@ -899,3 +899,31 @@ def test_the_readme_lists_every_limit_with_its_default():
             continue
         number, _, unit = shown.partition(" ")
         assert float(number) * units.get(unit, 1) == default, (name, shown, default)
+
+
+def test_a_tile_in_an_object_store_is_checked_from_its_headers(capture, tmp_path):
+    """With an object store the submit fetches the .lp (and capture.json), not the images: their
+    headers are read in the store. The problems are those of the same tile on local disk."""
+    import fsspec
+
+    from api.checks import LocalTile, StoreTile, check_tile
+
+    files = dict(capture)
+    del files["image001.png"]
+    files["image001.tif"] = bomb_tiff(tmp_path / "bomb.tif").read_bytes()
+    files["lights.lp"] = files["lights.lp"].replace(b"image001.png", b"image001.tif")
+    files["image003.png"] = b"not a png"
+    fs = fsspec.filesystem("memory")
+    local = tmp_path / "local" / "t00"
+    local.mkdir(parents=True)
+    for name, data in files.items():
+        fs.pipe_file(f"/abuse-{tmp_path.name}/t00/{name}", data)
+        (local / name).write_bytes(data)
+    limits = dict(max_image_pixels=10**8, max_capture_json_bytes=MiB, max_rows=100)
+    scratch = tmp_path / "scratch"
+    remote = check_tile(StoreTile(fs, f"/abuse-{tmp_path.name}/t00", scratch), "t00", sorted(files), **limits)
+    assert sorted(p.name for p in scratch.iterdir()) == ["lights.lp"]
+    assert remote == check_tile(LocalTile(local), "t00", sorted(files), **limits)
+    text = json.dumps(remote)
+    assert "max_image_pixels" in text and "t00/image003.png" in text and "memory" not in text.lower()
+    assert str(tmp_path) not in text
