@@ -1,0 +1,60 @@
+"""The learnt ``rbf`` basis through the chunked fit: the model in the result, blocks projected on it,
+relighting from the result, near lights falling back to ptm (and saying so)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from pipeline.fit import FitOptions, fit_block
+from pipeline.io.result import open_result
+from pipeline.rbf import RBFModel
+from pipeline.render import RenderParams
+from workers.fit import run_fit
+from workers.relight import relight_result
+
+try:
+    from tests.workers import chunk_data as cd
+except ImportError:  # tests/workers is not a package: pytest put its folder on sys.path
+    import chunk_data as cd
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    with cd.local_cluster(2) as c:
+        yield c
+
+
+def test_run_fit_rbf_equals_the_kernel_on_its_model(cluster, tmp_path):
+    cap, imgs, lights = cd.write_set(tmp_path / "cap", 37, 29, 14)
+    out = run_fit(cap, tmp_path / "r.zarr", options=FitOptions(basis="rbf"), scheduler=cluster.scheduler_address,
+                  chunk=16)
+    res = open_result(out)
+    attrs = res.attrs
+    assert attrs["basis"] == "rbf" and attrs["basis_fallback"] is None
+    model = RBFModel.from_dict(attrs["basis_model"])
+    coef = np.asarray(res.array("coefficients"))
+    assert coef.shape == (9, 37, 29) and np.all(np.isfinite(coef))
+    ref = fit_block(imgs, lights, scale=attrs["luminance_scale"],
+                    options=FitOptions(basis="rbf", thresholds=tuple(attrs["thresholds"])), model=model)
+    assert_allclose(coef, ref["coefficients"], atol=1e-5)
+    assert_allclose(np.asarray(res.array("rgb")), ref["rgb"], atol=1e-6)
+    # relit under a capture light, the result is close to that photo
+    img = relight_result(res, lights[3], RenderParams(mode="ptm", basis="rbf"))
+    err = np.abs(img.astype(np.float64) - imgs[3]).mean() / 65535
+    assert err < 0.02, err
+
+
+def test_near_lights_fall_back_to_ptm_and_say_so(cluster, tmp_path):
+    cap, imgs, lights = cd.write_set(tmp_path / "near", 20, 24, 12)
+    meta = json.loads((cap / "capture.json").read_text()) if (cap / "capture.json").exists() else {}
+    meta["light_positions"] = (lights * 3000.0).tolist()
+    (cap / "capture.json").write_text(json.dumps(meta))
+    out = run_fit(cap, tmp_path / "n.zarr", options=FitOptions(basis="rbf"), scheduler=cluster.scheduler_address)
+    attrs = open_result(out).attrs
+    assert attrs["basis"] == "ptm"
+    assert "needs distant lights" in attrs["basis_fallback"]
+    assert attrs["basis_model"] is None
