@@ -927,3 +927,17 @@ def test_a_tile_in_an_object_store_is_checked_from_its_headers(capture, tmp_path
     text = json.dumps(remote)
     assert "max_image_pixels" in text and "t00/image003.png" in text and "memory" not in text.lower()
     assert str(tmp_path) not in text
+
+
+def test_a_job_that_fails_validation_names_the_files_relative_to_the_campaign(tmp_path):
+    """The pixel checks run in the job: its error lists each problem with the tile's path, no server path."""
+    from api.jobs import tenant_message
+    from pipeline.errors import CaptureError, Problem
+
+    root = tmp_path / "srv" / "campaigns" / "c" / "capture"
+    exc = CaptureError([Problem(root / "t00" / "image004.png", "cannot decode the image (the file is truncated)"),
+                        Problem(root / "t01" / "lights.lp", f"image 'x.png' is listed but missing (looked for "
+                                                            f"{root / 't01' / 'x.png'})", 3)])
+    text = tenant_message(exc, root)
+    assert text == ("capture set validation failed: t00/image004.png: cannot decode the image (the file is "
+                    "truncated); t01/lights.lp:3: image 'x.png' is listed but missing (looked for t01/x.png)")
