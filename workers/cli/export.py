@@ -43,7 +43,10 @@ def export(
         from pipeline.io.export_relight import write_relight
 
         path = write_relight(res, out, fmt=opts.image_format, quality=opts.quality, overwrite=overwrite)
-        typer.echo(f"{path}: relight/OpenLIME PTM (info.json + plane_0..5.{opts.image_format})")
+        if res.attrs.get("basis_model"):
+            typer.echo(f"{path}: relight/OpenLIME rbf, mrgb (info.json + plane_0..2.{opts.image_format})")
+        else:
+            typer.echo(f"{path}: relight/OpenLIME PTM (info.json + plane_0..5.{opts.image_format})")
     elif opts.format == "ptm":
         from pipeline.io.export_ptm import write_ptm
 
