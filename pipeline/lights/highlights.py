@@ -11,12 +11,14 @@ estimate it (each measured in ``BENCHMARKS.md``, section *lights*):
     covers (``1 / n_z``). The clipped plateau of a lobe, a finite lamp's highlight and an elongated
     one are all regions symmetric about ``m`` on the sphere, though not in the image (the disc is
     foreshortened towards the rim), so this centroid is the mirror point where an image centroid is
-    pulled towards the sphere's centre. Best on saturated highlights.
+    pulled towards the sphere's centre. The smallest worst case on clipped highlights under every
+    effect measured (bloom, finite lamps, JPEG).
 ``falloff``
     A fit of the unclipped falloff around the highlight: a Blinn-Phong lobe ``(n . m)^e`` is
     ``log I = c_0 + e m . n``, linear in the normals, so a weighted least squares on the pixels that
-    are above the noise but not clipped gives ``m = c / |c|``. Best on unclipped highlights; near a
-    clipped plateau, bloom and JPEG ringing bend the falloff it relies on.
+    are above the noise but not clipped gives ``m = c / |c|``. The most accurate wherever that
+    falloff is intact (unclipped, and clipped with bloom or a finite lamp), but JPEG ringing around
+    a clipped plateau bends it.
 ``plateau``
     The centroid of the clipped pixels in the image (the field's usual method): no sub-pixel edge
     and the foreshortening bias; kept as the reference.
@@ -57,6 +59,7 @@ LOCALISERS = ("auto", "mirror", "falloff", "plateau")
 class Highlight:
     """A highlight on a sphere: sub-pixel position ``(x, y) = (col, row)`` and how it was found.
 
+    ``peak`` is the highlight's height above the sphere's own shading, in the image's units.
     ``confidence`` in [0, 1] is the product of the contrast term
     ``min(1, snr / (4 * MIN_HIGHLIGHT_SNR))``, the uniqueness term ``1 - second_ratio`` (energies
     of the two brightest blobs) and the saturation term (1 unclipped, at most 0.8 clipped).
@@ -77,12 +80,13 @@ class Highlight:
     sigma_px: float = 0.0
     disagreement_px: float = 0.0
     estimates: dict = field(default_factory=dict, compare=False)
+    peak: float = 0.0
 
     def shifted(self, dx: float, dy: float) -> "Highlight":
         """The same highlight in a frame moved by ``(dx, dy)`` (a crop back to the whole image)."""
         moved = {k: (x + dx, y + dy) for k, (x, y) in self.estimates.items()}
         return Highlight(self.x + dx, self.y + dy, self.confidence, self.snr, self.saturated, self.second_ratio,
-                         self.method, self.area, self.sigma_px, self.disagreement_px, moved)
+                         self.method, self.area, self.sigma_px, self.disagreement_px, moved, self.peak)
 
 
 def find_highlight(
@@ -187,7 +191,7 @@ def find_highlight(
     conf = min(1.0, snr / (4 * MIN_HIGHLIGHT_SNR)) * (1.0 - second) * sat_term
     return Highlight(float(hx), float(hy), float(conf), float(snr), saturated, float(second), chosen,
                      float(blob.sum()), float(sigmas[chosen]), disagree,
-                     {k: (float(x), float(y)) for k, (x, y) in estimates.items()})
+                     {k: (float(x), float(y)) for k, (x, y) in estimates.items()}, peak)
 
 
 def _search_window(sphere: Sphere, search: float, shape: tuple[int, int]):
