@@ -165,12 +165,12 @@ class CaptureSet:
         return all(f.suffix.lower() in TIFF_SUFFIXES and tiff_strip(str(f)) is not None for f in self.files)
 
     def read_rows(self, i: int, rows: slice, cols: slice, out: np.ndarray | None = None) -> np.ndarray:
-        """Rows ``rows`` and columns ``cols`` of image ``i`` as ``(row, col, channel)`` (into
+        """Rows ``rows`` (any positive step) and columns ``cols`` of image ``i`` as ``(row, col, channel)`` (into
         ``out`` when given). Mapped from the file when the set is :attr:`row_mapped`; otherwise
         the whole image is decoded and cropped (for small crops: a fit never reads so)."""
         path = str(self.files[i])
         r = range(*rows.indices(self.height))
-        strip = tiff_strip(path) if self.row_mapped and r.step == 1 else None
+        strip = tiff_strip(path) if self.row_mapped and r.step > 0 else None
         if strip is None:
             region = self.read(i)[rows, cols]
             if out is None:
@@ -180,7 +180,8 @@ class CaptureSet:
         if out is None:
             out = np.empty((len(r), len(range(*cols.indices(self.width))), self.channels), dtype=self.dtype)
         try:
-            with_rows(path, strip, r, lambda v: out.__setitem__(Ellipsis, v[:, cols, : self.channels]))
+            span = range(r.start, r.start + (len(r) - 1) * r.step + 1) if len(r) else r  # rows read: every step-th
+            with_rows(path, strip, span, lambda v: out.__setitem__(Ellipsis, v[:: r.step, cols, : self.channels]))
         except (OSError, ValueError) as exc:
             raise CaptureError(Problem(path, f"cannot read the image ({exc}); replace or re-export it")) from None
         return out

@@ -87,6 +87,8 @@ def test_capture_stack_reads_regions(tmp_path, compressed):
     stack = cs.stack()
     np.testing.assert_array_equal(stack[:, 13:29, 5:40], imgs[:, 13:29, 5:40])
     np.testing.assert_array_equal(stack[2:5, :, 40:], imgs[2:5, :, 40:])
+    np.testing.assert_array_equal(stack[:, 1::3, ::4], imgs[:, 1::3, ::4])  # a strided sample (rbf's)
+    np.testing.assert_array_equal(stack[:, 49:50:7], imgs[:, 49:50:7])
     np.testing.assert_array_equal(cs.read_rows(3, slice(0, 50), slice(0, 41)), imgs[3])
 
 

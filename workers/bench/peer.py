@@ -167,7 +167,8 @@ def _relight(capture: Path, out: Path) -> dict:
 def _tessera_fit(capture: Path, out: Path) -> dict:
     import zarr
 
-    res = run_measured([sys.executable, "-m", "workers.cli", "fit", str(capture), "--out", str(out), "--overwrite"])
+    res = run_measured([sys.executable, "-m", "workers.cli", "fit", str(capture), "--out", str(out), "--overwrite",
+                        "--basis", "ptm"])  # the peer's basis
     res["profile"] = dict(zarr.open_group(str(out), mode="r").attrs["profile"])
     return res
 
