@@ -250,7 +250,7 @@ def test_real_handheld_capture_through_tessera_fit_gives_the_layers_as_before(cl
 
     cap = shared_data / "icon-handheld"
     code, out, err = run_cli("fit", cap, "--out", tmp_path / "icon.zarr", "--scheduler", cluster.scheduler_address,
-                             "--chunk", "200")  # 402 x 395: rows 200, 200, 2; columns 200, 195
+                             "--chunk", "200", "--basis", "ptm")  # 402 x 395: rows 200, 200, 2; columns 200, 195
     assert code == 0, err
     res = open_result(tmp_path / "icon.zarr")
     assert res.attrs["profile"]["blocks_fitted"] == 3 * 2 and res.attrs["profile"]["ingest"] > 0
