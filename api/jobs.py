@@ -49,13 +49,6 @@ def utcnow() -> datetime:
     return datetime.now(timezone.utc)
 
 
-def as_utc(t: datetime | None) -> datetime | None:
-    """SQLite hands naive datetimes back; they were written in UTC."""
-    if t is not None and t.tzinfo is None:
-        return t.replace(tzinfo=timezone.utc)
-    return t
-
-
 class JobStopped(Exception):
     """Raised inside a job's progress callback when the attempt must stop (cancel / lost ownership)."""
 

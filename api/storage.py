@@ -255,14 +255,6 @@ def file_chunks(fh, size: int = CHUNK) -> Iterator[bytes]:
         yield chunk
 
 
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in file_chunks(fh):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def place(staged: StoredFile, directory: Path) -> Path:
     """Move a staged file to ``directory / name`` atomically (same file system)."""
     directory.mkdir(parents=True, exist_ok=True)

@@ -58,7 +58,7 @@ References
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
@@ -795,8 +795,3 @@ def _lts(A, Y, weights, cond: Conditioning, constant, dtype, opts: LTSOptions, i
         final[enough] = c
     inl[~enough] = valid[~enough]
     return SolveResult(final, base.rank_deficient.copy(), base.regularised.copy(), not_conv, inl, info)
-
-
-def options_dict(cond: Conditioning) -> dict:
-    """A JSON-able dict of the conditioning options."""
-    return asdict(cond)

@@ -86,11 +86,6 @@ def multiscale_attrs(name: str, ndim: int, levels: int) -> dict[str, Any]:
                                                      "type": "2x2 block reduction"}]}
 
 
-def _align(chunks: tuple[int, ...], chunk: int):
-    """dask chunks equal to the zarr chunk grid."""
-    return chunks[:-2] + (chunk, chunk)
-
-
 def write_multiscale(group: zarr.Group, name: str, level0, *, chunk: int = 512, method: str = "mean",
                      max_levels: int | None = None, attrs: Mapping[str, Any] | None = None) -> zarr.Group:
     """Write ``level0`` (a dask array (C, Y, X) or (Y, X)) and its downsampled levels under ``group[name]``.

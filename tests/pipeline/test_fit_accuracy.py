@@ -82,17 +82,20 @@ def fits(mosaic):
     return out
 
 
-def test_matte_psnr_at_least_plain_least_squares(mosaic, fits):
+def test_default_fit_is_least_squares_and_relights_held_out_lights(mosaic, fits):
+    """Nothing is masked on this scene, so the default fit (qr, centred and scaled columns) must
+    be the least-squares PTM itself: its coefficients equal ``numpy.linalg.lstsq``'s to float32
+    storage; and the fit relights the 8 held-out lights of the matte tesserae to 34 dB (34.49
+    measured: the PTM's misfit of a Lambertian surface)."""
     sim, hold = mosaic
+    lay, info = fits["qr"]
+    plain = fits["plain"]
+    np.testing.assert_allclose(lay["coefficients"], plain[0], atol=1e-6)
+    assert info["scale"] == plain[2]
     matte = sim.truth["materials"] == STONE
-    ps = {"plain": _psnr(sim.images[hold], sim.lights[hold], *fits["plain"][:3], mask=matte)}
-    for name in ("qr", "lts"):
-        lay, info = fits[name]
-        ps[name] = _psnr(sim.images[hold], sim.lights[hold], lay["coefficients"], lay["rgb"], info["scale"], matte)
-    print("mosaic held-out matte PSNR (dB): " + ", ".join(f"{k} {v:.3f}" for k, v in ps.items()))
-    # the default fit is least squares on this scene (nothing masked): equal up to float32
-    # storage of the layers (< 1e-3 dB)
-    assert ps["qr"] >= ps["plain"] - 1e-3
+    psnr = _psnr(sim.images[hold], sim.lights[hold], lay["coefficients"], lay["rgb"], info["scale"], matte)
+    print(f"mosaic held-out matte PSNR: {psnr:.3f} dB")
+    assert psnr > 34.0
 
 
 def test_g2_separates_glossy_from_matte_at_least_as_plain(mosaic, fits):
@@ -138,10 +141,27 @@ def test_glossy_colour_closer_to_the_albedo_with_the_gamma_rule(mosaic):
 
 
 def test_lts_cost_against_qr(mosaic, fits):
-    # not a timing assertion (the machine is shared): the ratio is printed for the record
+    """LTS minimises the sum of the h smallest squared residuals (h = (N + K + 1) / 2, its default
+    coverage); the least-squares solution is one candidate, so LTS's trimmed cost is at most qr's
+    at every pixel, and far below it where gloss makes outliers (the median pixel: < 0.5x)."""
+    sim, hold = mosaic
+    fi = ~hold
+    A = design_matrix(sim.lights[fi], "ptm")
+    n, k = A.shape
+    h = (n + k + 1) // 2
+    costs = {}
+    for name in ("qr", "lts"):
+        lay, info = fits[name]
+        lum = sim.images[fi].astype(np.float64).mean(-1) / info["scale"]
+        r2 = (np.einsum("nk,krc->nrc", A, lay["coefficients"].astype(np.float64)) - lum) ** 2
+        costs[name] = np.sort(r2, axis=0)[:h].sum(axis=0)
     lay, info = fits["lts"]
     assert info["options"].solver == "lts"
     assert not (lay["flags"] & (1 << 5)).any()  # C-steps converged everywhere
+    ratio = costs["lts"] / np.maximum(costs["qr"], 1e-30)
+    print(f"LTS / qr trimmed cost: median {np.median(ratio):.3g}, largest {ratio.max():.3g}")
+    assert np.all(costs["lts"] <= costs["qr"] * (1 + 1e-4) + 1e-12)
+    assert np.median(ratio) < 0.5
 
 
 def _capture_presets() -> list[str]:

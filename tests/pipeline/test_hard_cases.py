@@ -74,6 +74,25 @@ def test_within_tolerance_of_float64_reference_or_flagged(name, dtype, solver):
     assert not np.any(bad), f"G2 off by {np.abs(g2 - g2_ref)[bad].max():.2e} on {bad.sum()} pixels"
 
 
+#: Least share of a case's pixels outside its ``marked`` ones that a fit leaves unflagged (so the
+#: tolerance test above, which skips flagged pixels, cannot pass by flagging them all): 1 unless the
+#: case flags more by design. coplanar: every pixel is rank deficient; 16-bit-extremes: its rows of
+#: 0 (black) and of 65535 (saturated), 20 of 100; flat: the 3 pixels beside the 3x3 patch whose PTM
+#: maximum is on the patch's rim fall back too.
+UNFLAGGED_FLOOR = {"coplanar": 0.0, "16-bit-extremes": 0.8, "flat": 0.95}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("solver", LS_SOLVERS)
+def test_most_pixels_are_fitted_unflagged(name, dtype, solver):
+    case = CASES[name]
+    flags = _fit(case, dtype, solver)["flags"].ravel()
+    unmarked = np.ones(flags.size, bool) if case.marked is None else ~np.asarray(case.marked).ravel()
+    share = float(np.mean(flags[unmarked] == 0))
+    assert share >= UNFLAGGED_FLOOR.get(name, 1.0), f"only {share:.0%} of the pixels unflagged"
+
+
 @pytest.mark.parametrize("name", [n for n, c in CASES.items() if c.expect_flag])
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("solver", LS_SOLVERS + ("lts",))

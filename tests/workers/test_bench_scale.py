@@ -39,9 +39,15 @@ def test_reference_and_reference_kernel_agree(tmp_path):
 
 
 def test_table_reports_the_median_of_paired_ratios():
+    refs = [{"wall": 4.0}, {"wall": 3.0}, {"wall": 5.0}]
+    fits = [{"wall": 5.0}, {"wall": 6.0}, {"wall": 6.0}]
+    # pairs' ratios 1.25, 2.0, 1.2: their median 1.25; not the ratio of the medians (6 / 4 = 1.5)
+    # nor their mean (1.48)
+    assert scale.paired_ratio(fits, refs) == 1.25
     row = {"size": 2048, "bytes": 1.2e9, "disk_MBps": 1000.0, "tiff_read_s": 0.3, "ref_s": 4.0, "ref_peak": 2e9,
-           "fit_s": 6.0, "fit_peak": 1e9, "ingest_s": 7.0, "ingest_peak": 1e9, "fit_ref_ratio": 1.25,
-           "pairs": [[4.0, 5.0], [3.0, 6.0], [5.0, 6.0]]}
+           "fit_s": 6.0, "fit_peak": 1e9, "ingest_s": 7.0, "ingest_peak": 1e9,
+           "fit_ref_ratio": scale.paired_ratio(fits, refs),
+           "pairs": [[r["wall"], f["wall"]] for r, f in zip(refs, fits)]}
     md = scale.render_markdown({"2048": row}, [], {"cores": 2, "mem_GBps": 20.0, "mem_total": 25e9}, "cmd")
     assert "| 1.25 |" in md and "**1.25x**" in md  # not fit_s / ref_s = 1.50
     assert "4.00 / 5.00, 3.00 / 6.00, 5.00 / 6.00" in md

@@ -177,12 +177,10 @@ def _worker_view():
     return parent, len(logging.getLogger().handlers)
 
 
-@pytest.mark.parametrize("fork", [False, True], ids=["spawned", "forked"])
-def test_forkserver_started_early_gives_workers_their_environment_and_leaves_ours(tmp_path, fork):
-    """`tessera fit` starts the forkserver first thing (as a fork of itself: ``fork=True``); its
-    workers must still have one BLAS thread each (a pool per worker made the fit 2-3x slower),
-    glibc's malloc defaults and no log handler of the command's, and this process's environment
-    and BLAS stay as they were. In a fresh interpreter: the server is per process."""
+def test_local_workers_get_their_environment_and_leave_ours():
+    """The local workers have one BLAS thread each (a pool per worker made the fit 2-3x slower),
+    glibc's malloc defaults and no log handler of the command's, and this process's BLAS stays as it
+    was. In a fresh interpreter, with the command line's logging: the forkserver is per process."""
     import json
     import subprocess
     import sys
@@ -190,66 +188,26 @@ def test_forkserver_started_early_gives_workers_their_environment_and_leaves_our
     code = (
         "import os, json, sys, logging\n"
         "logging.basicConfig(level=logging.INFO)  # as the command line does\n"
-        "from workers.cluster import start_forkserver, client_for\n"
+        "from workers.cluster import client_for\n"
         "from tests.workers.test_cluster import _blas_threads, _worker_view\n"
         "blas = _blas_threads()\n"
-        f"how = start_forkserver(fork={fork})\n"
-        "from multiprocessing import forkserver\n"
-        "mine = os.environ.get('OPENBLAS_NUM_THREADS')\n"
         "with client_for(None, n_workers=1, memory_limit='1GiB') as c:\n"
         "    (w,) = c.run(_blas_threads).values()\n"
-        "    (pp,) = c.run(os.getppid).values()\n"
         "    (env,) = c.run(lambda: os.environ.get('MALLOC_TRIM_THRESHOLD_', 'unset')).values()\n"
         "    (view,) = c.run(_worker_view).values()\n"
         "    total = c.submit(sum, range(10)).result()\n"
-        "own = open('/proc/self/cmdline', 'rb').read().decode().split('\\0')\n"
-        "print(json.dumps([how, mine, blas == _blas_threads(), w, pp == forkserver._forkserver._forkserver_pid,\n"
-        "                  env, view[0] == own, view[1], total, pp]))\n"
+        "print(json.dumps([blas == _blas_threads(), w, env, view[1], total]))\n"
     )
     env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "MALLOC_TRIM_THRESHOLD_")}
     root = os.path.join(os.path.dirname(__file__), "..", "..")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120,
                          cwd=root)
     assert out.returncode == 0, out.stderr[-2000:]
-    how, mine, blas_kept, w, parent_is_server, malloc, server_is_a_fork, handlers, total, server = \
-        json.loads(out.stdout.strip().splitlines()[-1])
-    assert how == ("forked" if fork else "spawned")
-    # the worker's OpenBLAS runs one thread (the variable alone proves nothing: the nanny sets it
-    # in the worker's environment after the fork, when the library has long been loaded)
-    assert (mine, blas_kept, w, parent_is_server, malloc, total) == (None, True, 1, True, "unset", 45)
-    assert server_is_a_fork == fork  # a fork of this process (its command line), or a new interpreter
+    blas_kept, w, malloc, handlers, total = json.loads(out.stdout.strip().splitlines()[-1])
+    # the worker's OpenBLAS runs one thread (measured through the library, not the variable)
+    assert (blas_kept, w, malloc, total) == (True, 1, "unset", 45)
     assert handlers == 0  # the command's log handler stays in the command (else every worker INFO line prints)
     assert "INFO distributed.worker" not in out.stderr
-    # and the server has ended with the process that started it
-    import time
-
-    for _ in range(100):
-        if not os.path.exists(f"/proc/{server}") or open(f"/proc/{server}/stat").read().split()[2] == "Z":
-            break
-        time.sleep(0.1)
-    else:
-        raise AssertionError(f"the workers' server {server} outlived the process that started it by 10 s")
-
-
-def test_forkserver_is_spawned_when_this_process_has_threads():
-    """A fork of a process with threads may copy a lock that one of them holds: with a second
-    thread running, ``fork=True`` falls back to a new interpreter."""
-    import json
-    import subprocess
-    import sys
-
-    code = (
-        "import threading, time, json\n"
-        "from workers.cluster import start_forkserver\n"
-        "stop = threading.Event(); t = threading.Thread(target=stop.wait); t.start()\n"
-        "how = start_forkserver(fork=True)\n"
-        "stop.set(); t.join()\n"
-        "print(json.dumps(how))\n"
-    )
-    root = os.path.join(os.path.dirname(__file__), "..", "..")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=root)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert json.loads(out.stdout.strip().splitlines()[-1]) == "spawned"
 
 
 def test_client_started_starts_the_cluster_in_the_background_and_closes_it():

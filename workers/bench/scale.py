@@ -255,6 +255,12 @@ def _median(runs: list[dict], key: str) -> float:
     return statistics.median(r[key] for r in runs)
 
 
+def paired_ratio(fits: list[dict], refs: list[dict]) -> float:
+    """The median over alternating (reference, fit) pairs of fit wall / reference wall: each pair
+    saw the same spell of the shared machine (not the ratio of the medians)."""
+    return statistics.median(f["wall"] / r["wall"] for f, r in zip(fits, refs))
+
+
 def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: int, out_json: dict,
                fit_repeats: int = 1, extras: bool = True) -> dict:
     cap = make_set(workdir / f"set{size}", size, n_lights)
@@ -285,7 +291,7 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
         row["ref_s"] = _median(refs, "wall")
         row["ref_peak"] = _median(refs, "peak")
         row["ref_steps"] = json.loads(refs[-1]["stdout"].strip().splitlines()[-1])
-        row["fit_ref_ratio"] = statistics.median(f["wall"] / r["wall"] for f, r in zip(fits, refs))
+        row["fit_ref_ratio"] = paired_ratio(fits, refs)
         row["pairs"] = [[round(r["wall"], 3), round(f["wall"], 3)] for r, f in zip(refs, fits)]
     else:
         row["ref_s"] = None

@@ -129,13 +129,8 @@ def refuse_destructive_overwrite(args: list[str]) -> None:
 
 
 def run() -> None:
-    """The ``tessera`` console script: :func:`main`, then the process ends with its exit code by
-    :func:`workers.fastexit.leave` (threads joined, ``atexit`` callbacks run, output flushed; not
-    the interpreter's teardown of every module, 0.4-0.5 s with the fit's libraries loaded)."""
-    code = main()
-    from workers.fastexit import leave
-
-    leave(code)
+    """The ``tessera`` console script: :func:`main`, and its exit code."""
+    sys.exit(main())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -69,10 +69,6 @@ def register(app: typer.Typer) -> None:
         from workers.backends import resolve_cluster, scheduler_for
 
         scheduler = resolve_cluster(cluster, scheduler)
-        if scheduler is None:  # the local workers' server imports while this process does
-            from workers.cluster import start_forkserver
-
-            start_forkserver(fork=True)  # a fork of this process, which has python and numpy started
         from pipeline.io.capture import open_capture  # noqa: F401  (import errors surface early)
         from pipeline.io.result import open_result
         from workers.fit import run_fit
