@@ -22,7 +22,7 @@ from pipeline import cuts
 from pipeline.bases import BASES
 from pipeline.solvers import FLOAT_DTYPES, SOLVERS, Conditioning, LTSOptions
 
-__all__ = ["CampaignOptions", "ExportOptions", "FitOptions", "StitchOptions", "choices", "basis_names",
+__all__ = ["CampaignOptions", "ExportOptions", "FitOptions", "QualityOptions", "StitchOptions", "choices", "basis_names",
            "solver_names"]
 
 
@@ -237,3 +237,39 @@ class ExportOptions(_Options):
     image_format: Literal["jpg", "png"] = Field("jpg", description="relight: jpg (relight's default) or png "
                                                 "(lossless).")
     quality: int = Field(95, ge=1, le=100, description="JPEG quality (iiif colour tiles, relight planes).")
+
+
+Grid = tuple[Annotated[float, Field(ge=0, allow_inf_nan=False)], Annotated[float, Field(ge=0, allow_inf_nan=False)],
+             Annotated[float, Field(gt=0, allow_inf_nan=False)]]
+
+
+class QualityOptions(_Options):
+    """The MSE_eRTI parameter search of the thesis (§5.3, ``tessera quality``)."""
+
+    sweep: Literal["kd", "ks", "alpha"] = Field("kd", description="kd: MSE vs kd (PTM, eRTI ks=0, G2, G3); ks: kd "
+                                                "then ks; alpha: ks per alpha.")
+    alpha: float = Field(75.0, gt=0, allow_inf_nan=False, description="Shininess exponent held fixed (kd and ks "
+                         "sweeps).")
+    gloss: Literal["g2", "g3"] = Field("g2", description="Gloss model whose ks minimum is searched.")
+    specular: Literal["phong", "blinn"] = Field("phong", description="Specular function (eq. 2.31 or 2.32).")
+    ka: float = Field(0.0, ge=0, allow_inf_nan=False, description="Ambient coefficient held fixed.")
+    ambient: float = Field(1.0, ge=0, allow_inf_nan=False, description="Ambient luminance La.")
+    ks: float | None = Field(None, ge=0, allow_inf_nan=False, description="For sweep kd: ks of the gloss curves "
+                             "(none: found by the procedure).")
+    kd_grid: Grid = Field((0.0, 2.5, 0.05), description="kd values (start, stop, step).")
+    ks_grid: Grid = Field((0.0, 3.0, 0.05), description="ks values (start, stop, step); a minimum at the end of "
+                          "the grid is reported as such: widen it.")
+    alphas: tuple[Annotated[float, Field(gt=0, allow_inf_nan=False)], ...] = Field(
+        (50.0, 75.0, 100.0), min_length=1, description="For sweep alpha: the alphas.")
+    lights: tuple[Annotated[int, Field(ge=0)], ...] | None = Field(None, min_length=1, description="Capture lights "
+                                                                   "to compare (none: all).")
+    gloss_classes: tuple[Annotated[int, Field(ge=0, le=254)], ...] | None = Field(
+        None, description="Classes that get gloss (none: the result's gloss_classes; all pixels if unset).")
+    block_rows: int = Field(256, ge=1, description="Rows of result layers read at a time for big results.")
+
+    @field_validator("kd_grid", "ks_grid")
+    @classmethod
+    def _grid(cls, value):
+        if value[1] < value[0]:
+            raise ValueError(f"start {value[0]:g} is above stop {value[1]:g}")
+        return value

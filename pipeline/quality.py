@@ -21,7 +21,47 @@ import numpy as np
 
 from pipeline.errors import ParameterError
 
-__all__ = ["mse", "mse_erti", "psnr", "MSEAccumulator", "CurveMinimum", "curve_minimum"]
+__all__ = ["mse", "mse_erti", "psnr", "MSEAccumulator", "CurveMinimum", "curve_minimum", "line_sse"]
+
+
+def line_sse(a: np.ndarray, b: np.ndarray, w: np.ndarray, obs: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Sum over pixels and channels of ``(obs - min((a + t_k b) w, 1))^2`` for every ``t_k``.
+
+    The rendering of a pixel and channel along a line of parameters (:func:`pipeline.render.luminance_line`)
+    is ``min((a + t b) w, 1)`` with every term >= 0, so its squared error is a quadratic in ``t`` up
+    to the ``t`` where it saturates and a constant after. Binning the pixels by that ``t`` over the
+    grid gives the error at every grid value from four weighted counts.
+
+    Parameters
+    ----------
+    a, b : (row, col) ndarrays (or scalars)
+    w : (channel, row, col) ndarray
+        The colour weight (``rgb`` times the luminance scale over the full range).
+    obs : (channel, row, col) ndarray
+        The photo over its full range.
+    t : (n,) ndarray, increasing
+
+    Returns
+    -------
+    (n,) ndarray of float64
+    """
+    aw = (np.asarray(a)[np.newaxis] * w).ravel()
+    c = np.broadcast_to(np.asarray(b)[np.newaxis] * w, w.shape).ravel()
+    o = obs.ravel()
+    e = o - aw
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # +inf: never saturates
+        t_sat = np.where(c > 0, (1.0 - aw) / np.where(c > 0, c, 1.0), np.where(aw < 1.0, np.inf, -np.inf))
+    n = len(t)
+    k = np.searchsorted(t, t_sat, side="left")  # unsaturated at grid values t_j, j < k
+    e2 = np.bincount(k, weights=e * e, minlength=n + 1)
+    ec = np.bincount(k, weights=e * c, minlength=n + 1)
+    c2 = np.bincount(k, weights=c * c, minlength=n + 1)
+    sat = np.bincount(k, weights=(o - 1.0) ** 2, minlength=n + 1)
+
+    def above(v):  # above(v)[j] = sum over k > j of v[k]: the pixels unsaturated at t_j
+        return np.cumsum(v[::-1])[::-1][1:]
+
+    return above(e2) - 2.0 * t * above(ec) + t * t * above(c2) + np.cumsum(sat)[:n]
 
 
 def _pair(observed, rendered) -> tuple[np.ndarray, np.ndarray]:

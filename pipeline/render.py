@@ -34,7 +34,7 @@ import numpy as np
 from pipeline.bases import design_matrix
 from pipeline.errors import ParameterError
 
-__all__ = ["RenderParams", "ShadingTerms", "shading_terms", "compose", "relight", "light_vector"]
+__all__ = ["RenderParams", "ShadingTerms", "shading_terms", "compose", "relight", "light_vector", "luminance_line"]
 
 MODES = ("ptm", "erti")
 GLOSS = ("g2", "g3", "none")
@@ -240,6 +240,42 @@ def gloss_layer(layers: Mapping[str, np.ndarray], params: RenderParams) -> np.nd
     return g
 
 
+def luminance_line(terms: ShadingTerms, params: RenderParams, gloss: np.ndarray | None = None, *,
+                   vary: str | None = None) -> tuple[np.ndarray, np.ndarray | float]:
+    """The luminance of eq. 4.8 (or ``f_matte`` for ``ptm``) as a line ``a + t b`` in one coefficient.
+
+    Every term of eq. 4.8 is linear in ``kd`` and in ``ks``: with ``vary="kd"`` the luminance at
+    ``kd = t`` (the other parameters from ``params``) is ``a + t b``, likewise for ``"ks"``; with
+    ``vary=None`` it is ``a`` (``b = 0``). The one place eq. 4.8 is composed: :func:`compose`
+    renders with it and the MSE_eRTI sweeps (:mod:`workers.quality`) evaluate whole curves from it.
+
+    Parameters
+    ----------
+    terms : ShadingTerms
+        From :func:`shading_terms` (with the alpha and specular function of ``params``).
+    params : RenderParams
+    gloss : (row, col) ndarray or None
+        From :func:`gloss_layer`.
+    vary : {None, 'kd', 'ks'}
+
+    Returns
+    -------
+    (a, b) : (row, col) ndarrays (``b`` may be the scalar 0), >= 0, in units of the luminance scale.
+    """
+    if vary not in (None, "kd", "ks"):
+        raise ParameterError(f"vary={vary!r}: only kd or ks (eq. 4.8 is linear in them)")
+    if params.mode == "ptm":
+        return terms.matte, 0.0
+    diffuse = terms.matte * terms.cosine
+    spec = terms.matte * gloss * terms.specular if gloss is not None else np.zeros_like(diffuse)
+    ambient = params.ka * params.ambient
+    if vary == "kd":
+        return ambient + params.ks * spec, diffuse
+    if vary == "ks":
+        return ambient + params.kd * diffuse, spec
+    return ambient + params.kd * diffuse + params.ks * spec, 0.0
+
+
 def compose(
     terms: ShadingTerms,
     rgb: np.ndarray,
@@ -262,13 +298,7 @@ def compose(
     (3, row, col) ndarray of float64, >= 0, in units of the luminance scale.
     """
     rgb = np.asarray(rgb, dtype=np.float64)
-    if params.mode == "ptm":
-        lum = terms.matte
-    else:
-        inner = params.kd * terms.cosine
-        if gloss is not None and params.ks > 0:
-            inner = inner + params.ks * gloss * terms.specular
-        lum = params.ka * params.ambient + terms.matte * inner
+    lum, _ = luminance_line(terms, params, gloss)
     return np.maximum(lum[np.newaxis] * rgb, 0.0)
 
 

@@ -23,25 +23,25 @@ clipped to [0, 1] (a photo saturates), so MSE is in units of the full range squa
 
 from __future__ import annotations
 
-import csv
-import json
 import logging
-import shutil
-import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pipeline.errors import ParameterError
-from pipeline.quality import CurveMinimum, MSEAccumulator, curve_minimum, psnr
-from pipeline.render import RenderParams, gloss_layer, shading_terms
+from pipeline.io.capture import open_capture
+from pipeline.io.result import open_result
+from pipeline.options import QualityOptions
+from pipeline.quality import MSEAccumulator, line_sse
+from pipeline.render import RenderParams, gloss_layer, luminance_line, shading_terms
+from workers.quality_report import Curve, QualityReport, comparison, write_outputs
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Curve", "Family", "QualityReport", "gloss_scale", "mse_for_families", "mse_for_params", "run_quality",
+__all__ = ["Family", "gloss_scale", "mse_for_families", "mse_for_params", "run_quality",
            "grid", "SWEEPS"]
 
 SWEEPS = ("kd", "ks", "alpha")
@@ -210,46 +210,14 @@ def mse_for_families(
             if key not in terms:
                 terms[key] = shading_terms(layers, light, basis=p.basis, alpha=p.alpha, specular=p.specular,
                                            need_normals=erti)
-            t = terms[key]
-            if not erti:
-                a, b = t.matte, np.zeros_like(t.matte)
-            else:
-                gkey = (p.gloss, p.gloss_scale, p.gloss_classes)
-                if gkey not in glosses:
-                    glosses[gkey] = gloss_layer(layers, p)
-                g = glosses[gkey]
-                diffuse = t.matte * t.cosine
-                spec = t.matte * g * t.specular if g is not None else np.zeros_like(diffuse)
-                ambient = p.ka * p.ambient
-                if f.vary == "kd":
-                    a, b = ambient + p.ks * spec, diffuse
-                elif f.vary == "ks":
-                    a, b = ambient + p.kd * diffuse, spec
-                else:
-                    a, b = ambient + p.kd * diffuse + p.ks * spec, np.zeros_like(diffuse)
+            gkey = (p.gloss, p.gloss_scale, p.gloss_classes)
+            if erti and gkey not in glosses:
+                glosses[gkey] = gloss_layer(layers, p)
+            a, b = luminance_line(terms[key], p, glosses.get(gkey) if erti else None, vary=f.vary)
             values = np.asarray(f.values if f.vary is not None else (0.0,), dtype=np.float64)
-            acc += _line_sse(a, b, w, obs, values)
+            acc += line_sse(a, b, w, obs, values)
         count += obs.size
     return [acc / count for acc in sse]
-
-
-def _line_sse(a: np.ndarray, b: np.ndarray, w: np.ndarray, obs: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Sum over pixels and channels of ``(obs - min((a + t_k b) w, 1))^2`` for every ``t_k`` (increasing)."""
-    aw = (a[np.newaxis] * w).ravel()
-    c = (b[np.newaxis] * w).ravel()
-    o = obs.ravel()
-    e = o - aw
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # +inf: never saturates
-        t_sat = np.where(c > 0, (1.0 - aw) / np.where(c > 0, c, 1.0), np.where(aw < 1.0, np.inf, -np.inf))
-    n = len(t)
-    k = np.searchsorted(t, t_sat, side="left")  # unsaturated at grid values t_j, j < k
-    e2 = np.bincount(k, weights=e * e, minlength=n + 1)
-    ec = np.bincount(k, weights=e * c, minlength=n + 1)
-    c2 = np.bincount(k, weights=c * c, minlength=n + 1)
-    sat = np.bincount(k, weights=(o - 1.0) ** 2, minlength=n + 1)
-    # pixels with k > j are unsaturated at t_j; those with k <= j are saturated
-    above = lambda v: np.cumsum(v[::-1])[::-1][1:]  # noqa: E731  above(v)[j] = sum_{k > j} v[k]
-    return above(e2) - 2.0 * t * above(ec) + t * t * above(c2) + np.cumsum(sat)[:n]
 
 
 def mse_for_params(
@@ -295,41 +263,27 @@ def mse_for_params(
 
 def _accumulate(acc: MSEAccumulator, params, layers, light, obs: np.ndarray, factor: float,
                 falloff: np.ndarray | None = None) -> None:
-    """Add one block of one image to every curve (eq. 4.8 as :func:`pipeline.render.compose`, in float32).
+    """Add one block of one image to every curve (eq. 4.8 by :func:`pipeline.render.luminance_line`).
 
     The light-dependent factors are computed once per (alpha, specular) and the gloss once per gloss
-    setting; each parameter set then costs a few array operations. Renderings are >= 0 already
-    (every term is), so only the upper clip (saturation) is applied.
+    setting. Renderings are >= 0 already (every term is), so only the upper clip (saturation) is applied.
     """
     weight = np.asarray(layers["rgb"], dtype=np.float32) * np.float32(factor)  # (3, row, col)
     if falloff is not None:
         weight = weight * falloff.astype(np.float32)[np.newaxis]
     grey = obs.shape[0] == 1
-    terms: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+    terms: dict[tuple, Any] = {}
     glosses: dict[tuple, np.ndarray | None] = {}
-    spec: dict[tuple, np.ndarray] = {}
     for j, p in enumerate(params):
         erti = p.mode == "erti"
         key = (erti, p.alpha if erti else None, p.specular if erti else None, p.basis)
         if key not in terms:
-            t = shading_terms(layers, light, basis=p.basis, alpha=p.alpha, specular=p.specular, need_normals=erti)
-            terms[key] = (t.matte.astype(np.float32), (t.matte * t.cosine).astype(np.float32),
-                          (t.matte * t.specular).astype(np.float32))
-        matte, diffuse, specular = terms[key]
-        if not erti:
-            lum = matte
-        else:
-            lum = np.float32(p.kd) * diffuse
-            gkey = (p.gloss, p.gloss_scale, p.gloss_classes)
-            if gkey not in glosses:
-                glosses[gkey] = gloss_layer(layers, p)
-            if glosses[gkey] is not None and p.ks > 0:
-                skey = key + gkey
-                if skey not in spec:
-                    spec[skey] = (glosses[gkey] * specular).astype(np.float32)
-                lum += np.float32(p.ks) * spec[skey]
-            if p.ka * p.ambient > 0:
-                lum += np.float32(p.ka * p.ambient)
+            terms[key] = shading_terms(layers, light, basis=p.basis, alpha=p.alpha, specular=p.specular,
+                                       need_normals=erti)
+        gkey = (p.gloss, p.gloss_scale, p.gloss_classes)
+        if erti and gkey not in glosses:
+            glosses[gkey] = gloss_layer(layers, p)
+        lum = luminance_line(terms[key], p, glosses.get(gkey) if erti else None)[0].astype(np.float32)
         rendered = lum[np.newaxis] * weight
         np.minimum(rendered, np.float32(1.0), out=rendered)
         if grey:
@@ -340,111 +294,42 @@ def _accumulate(acc: MSEAccumulator, params, layers, light, obs: np.ndarray, fac
         acc.count[j] += flat.size
 
 
-@dataclass(frozen=True)
-class Curve:
-    """One MSE curve: ``mse[k]`` at ``x[k]`` of the swept parameter ``x_name``."""
-
-    name: str
-    x_name: str
-    x: np.ndarray
-    mse: np.ndarray
-
-    @property
-    def minimum(self) -> CurveMinimum:
-        return curve_minimum(self.x, self.mse)
-
-
-@dataclass
-class QualityReport:
-    """What :func:`run_quality` found: the curves of each stage and the minima, as the thesis reports."""
-
-    sweep: str
-    curves: dict[str, list[Curve]] = field(default_factory=dict)  # stage name -> curves
-    summary: dict[str, Any] = field(default_factory=dict)
-
-    def lines(self) -> list[str]:
-        """Human-readable lines: the minima of every curve and the comparisons."""
-        out = []
-        for stage, curves in self.curves.items():
-            for c in curves:
-                m = c.minimum
-                where = "interior" if m.interior else "at the end of the range"
-                out.append(f"{stage}: {c.name}: minimum MSE {m.y:.6g} (PSNR {psnr(m.y):.2f} dB) "
-                           f"at {c.x_name} = {m.x:g} ({where})")
-        for key, value in self.summary.items():
-            if key.startswith("note"):
-                out.append(str(value))
-        return out
-
-
 def _kd_stage(capture, result, base: RenderParams, kds, run) -> list[Curve]:
     ptm, ks0 = run([Family(replace(base, mode="ptm")), Family(replace(base, ks=0.0), "kd", tuple(kds))], "kd at ks = 0")
     return [Curve("ptm", "kd", kds, np.full(len(kds), ptm[0])), Curve("erti ks=0", "kd", kds, ks0)]
 
 
-def run_quality(
-    capture_path,
-    result_path,
-    sweep: str,
-    *,
-    out_dir: str | Path | None = None,
-    alpha: float = 75.0,
-    gloss: str = "g2",
-    specular: str = "phong",
-    ka: float = 0.0,
-    ambient: float = 1.0,
-    ks: float | None = None,
-    kd_grid: tuple[float, float, float] = DEFAULT_KD_GRID,
-    ks_grid: tuple[float, float, float] = DEFAULT_KS_GRID,
-    alphas: Sequence[float] = DEFAULT_ALPHAS,
-    lights: Sequence[int] | None = None,
-    gloss_classes: Sequence[int] | None = None,
-    block_rows: int = 256,
-    progress: Callable[[float, str], None] | None = None,
-) -> QualityReport:
+def run_quality(capture_path, result_path, options: QualityOptions | None = None, *, out_dir: str | Path | None = None,
+                progress: Callable[[float, str], None] | None = None) -> QualityReport:
     """Run the thesis's MSE_eRTI procedure (§5.3) for one swept parameter; optionally write CSV + PNG.
 
     Parameters
     ----------
     capture_path, result_path : path
         The capture set (the photos O_i) and a result fitted from it.
-    sweep : {"kd", "ks", "alpha"}
+    options : QualityOptions
+        The swept parameter, the rendering parameters held fixed, the grids, the lights compared.
     out_dir : path, optional
         Folder for ``quality_<stage>.csv``, ``quality_<stage>.png`` and ``quality.json`` (all
         written to a temporary sibling first, then moved in; other files there are kept).
-    alpha, gloss, specular, ka, ambient : rendering parameters held fixed (gloss: ``g2`` or ``g3``,
-        the model whose ks minimum is searched for).
-    ks : float, optional
-        For ``sweep="kd"``: the ks of the gloss curves (default: found by the procedure).
-    kd_grid, ks_grid : (start, stop, step)
-    alphas : sequence of float
-        For ``sweep="alpha"``.
-    lights : sequence of int, optional
-        Capture lights to compare (default all).
-    gloss_classes : sequence of int, optional
-        Material classes that get gloss (default: the result's ``gloss_classes`` attr; None there
-        means every pixel).
+    progress : callable(fraction, step), optional
 
     Returns
     -------
     QualityReport
     """
-    from pipeline.io.capture import open_capture
-    from pipeline.io.result import open_result
-
-    if sweep not in SWEEPS:
-        raise ParameterError(f"--sweep {sweep!r} is not valid; use one of {', '.join(SWEEPS)}")
-    if gloss not in ("g2", "g3"):
-        raise ParameterError(f"--gloss {gloss!r}: the ks search needs a gloss model, g2 or g3")
+    opts = options if options is not None else QualityOptions()
+    sweep, alpha, gloss, specular, ks = opts.sweep, opts.alpha, opts.gloss, opts.specular, opts.ks
+    lights, block_rows, alphas = opts.lights, opts.block_rows, opts.alphas
     capture = open_capture(capture_path)
     result = open_result(result_path)
     _check_pair(capture, result)
     for name in ("coefficients", "rgb", "normals", "g2", "g3"):
         if name not in result.layers:
             raise ParameterError(f"{result.path}: the result has no {name!r} layer; MSE_eRTI needs it")
-    kds, kss = grid(*kd_grid), grid(*ks_grid)
-    base = {g: default_params(result, gloss=g, alpha=alpha, specular=specular, ka=ka, ambient=ambient,
-                              gloss_classes=gloss_classes) for g in ("g2", "g3")}
+    kds, kss = grid(*opts.kd_grid), grid(*opts.ks_grid)
+    base = {g: default_params(result, gloss=g, alpha=alpha, specular=specular, ka=opts.ka, ambient=opts.ambient,
+                              gloss_classes=opts.gloss_classes) for g in ("g2", "g3")}
     n_passes = {"kd": 2 if ks is not None else 3, "ks": 2, "alpha": 2}[sweep]
     done = [0]
 
@@ -493,81 +378,7 @@ def run_quality(
         g3c = Curve(f"erti g3 ks={ks_ref:g}", "kd", kds, values[1])
         report.curves["kd"] = kd_curves + [g2c, g3c]
         ptm = kd_curves[0].mse
-        report.summary.update(_comparison(kds, ptm, kd_curves[1].mse, g2c.mse, g3c.mse, ks_ref))
+        report.summary.update(comparison(kds, ptm, kd_curves[1].mse, g2c.mse, g3c.mse, ks_ref))
     if out_dir is not None:
-        _write_outputs(report, Path(out_dir))
+        write_outputs(report, Path(out_dir))
     return report
-
-
-def _ranges(x: np.ndarray, mask: np.ndarray) -> list[list[float]]:
-    out, start = [], None
-    for k, m in enumerate(mask):
-        if m and start is None:
-            start = k
-        if (not m or k == len(mask) - 1) and start is not None:
-            end = k if m else k - 1
-            out.append([float(x[start]), float(x[end])])
-            start = None
-    return out
-
-
-def _fmt_ranges(ranges) -> str:
-    return ", ".join(f"[{a:g}, {b:g}]" for a, b in ranges) if ranges else "no part of the grid"
-
-
-def _comparison(kds, ptm, ks0, g2, g3, ks_ref) -> dict[str, Any]:
-    """Where the gloss curves beat the references. Two references: the plain PTM rendering
-    ``f_matte RGB`` (constant in kd), and eq. 4.8 without gloss (ks = 0), which is what the thesis's
-    figs. 5.4/5.5 plot as "RTI/PTM" against kd (it "does not have a gloss component")."""
-    vs_ptm = _ranges(kds, g2 < ptm)
-    vs_ks0 = _ranges(kds, g2 < ks0)
-    g2_below_g3 = g2 < g3
-    note = (f"eRTI G2 (ks = {ks_ref:g}) below plain PTM for kd in {_fmt_ranges(vs_ptm)}; "
-            f"below eq. 4.8 without gloss (the thesis's RTI/PTM curve) for kd in {_fmt_ranges(vs_ks0)}; "
-            f"G2 below G3 at {int(g2_below_g3.sum())} of {len(kds)} kd values")
-    return {"ks_ref": ks_ref, "kd_ranges_g2_below_ptm": vs_ptm, "kd_ranges_g2_below_ks0": vs_ks0,
-            "n_kd": int(len(kds)), "n_kd_g2_below_g3": int(g2_below_g3.sum()),
-            "n_kd_g2_below_ks0": int((g2 < ks0).sum()), "note_comparison": note}
-
-
-def _write_outputs(report: QualityReport, out_dir: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
-        for stage, curves in report.curves.items():
-            x_name = curves[0].x_name
-            with open(tmp / f"quality_{stage}.csv", "w", newline="") as fh:
-                w = csv.writer(fh)
-                w.writerow([x_name] + [c.name for c in curves])
-                for k in range(len(curves[0].x)):
-                    w.writerow([f"{curves[0].x[k]:g}"] + [f"{c.mse[k]:.9g}" for c in curves])
-            fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-            for c in curves:
-                constant = bool(np.all(c.mse == c.mse[0]))
-                ax.plot(c.x, c.mse, "--" if constant else "-", label=c.name)
-                if not constant:  # mark the minimum of each curve that depends on the swept parameter
-                    m = c.minimum
-                    ax.plot([m.x], [m.y], "o", color=ax.lines[-1].get_color())
-            ax.set_xlabel(x_name)
-            ax.set_ylabel("MSE_eRTI (full range = 1)")
-            ax.set_title(f"MSE_eRTI against {x_name} ({stage} stage)")
-            ax.legend(fontsize=8)
-            fig.tight_layout()
-            fig.savefig(tmp / f"quality_{stage}.png")
-            plt.close(fig)
-        summary = dict(report.summary)
-        summary["sweep"] = report.sweep
-        summary["minima"] = {f"{stage}/{c.name}": {"x": c.minimum.x, "mse": c.minimum.y, "interior": c.minimum.interior}
-                             for stage, curves in report.curves.items() for c in curves}
-        (tmp / "quality.json").write_text(json.dumps(summary, indent=1, default=float))
-        # every file complete before any is moved; each move is a rename within one filesystem
-        out_dir.mkdir(parents=True, exist_ok=True)
-        for p in sorted(tmp.iterdir()):
-            p.replace(out_dir / p.name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)

@@ -6,10 +6,12 @@ from pathlib import Path
 
 import typer
 
+from pipeline.errors import ParameterError
+from pipeline.options import QualityOptions
+from workers.cli.options import flag
+
 
 def _grid(text: str, name: str) -> tuple[float, float, float]:
-    from pipeline.errors import ParameterError
-
     try:
         start, stop, step = (float(v) for v in text.split(":"))
     except ValueError:
@@ -21,8 +23,6 @@ def _grid(text: str, name: str) -> tuple[float, float, float]:
 
 def parse_classes(text: str | None) -> list[int] | None:
     """``"0,2"`` -> ``[0, 2]``; None stays None."""
-    from pipeline.errors import ParameterError
-
     if text is None:
         return None
     try:
@@ -33,8 +33,6 @@ def parse_classes(text: str | None) -> list[int] | None:
 
 def parse_lights(text: str | None, n: int) -> list[int] | None:
     """``"5::6"`` (a slice) or ``"0,3,7"`` (indices) -> light indices; None: all."""
-    from pipeline.errors import ParameterError
-
     if text is None:
         return None
     try:
@@ -58,25 +56,25 @@ def parse_lights(text: str | None, n: int) -> list[int] | None:
 def quality(
     capture: Path = typer.Argument(..., help="Capture folder (the photos the MSE compares with)."),
     result: Path = typer.Argument(..., help="Result folder fitted from that capture."),
-    sweep: str = typer.Option("kd", "--sweep", help="kd: MSE vs kd (PTM, eRTI ks=0, G2, G3); ks: kd then ks; alpha: ks per alpha."),
+    sweep: str = flag(QualityOptions, "sweep"),
     out: Path | None = typer.Option(None, "--out", help="Folder for quality_<stage>.csv/.png and quality.json."),
-    alpha: float = typer.Option(75.0, "--alpha", help="Shininess exponent held fixed (kd and ks sweeps)."),
-    gloss: str = typer.Option("g2", "--gloss", help="Gloss model whose ks minimum is searched: g2 or g3."),
-    specular: str = typer.Option("phong", "--specular", help="phong or blinn."),
-    ka: float = typer.Option(0.0, "--ka", help="Ambient coefficient held fixed."),
-    ks: float | None = typer.Option(None, "--ks", help="For --sweep kd: ks of the gloss curves (default: found by the procedure)."),
-    kd_grid: str = typer.Option("0:2.5:0.05", "--kd-grid", help="kd values START:STOP:STEP."),
-    ks_grid: str = typer.Option("0:3:0.05", "--ks-grid", help="ks values START:STOP:STEP (a minimum at the end of the grid is reported as such: widen it)."),
-    alphas: str = typer.Option("50,75,100", "--alphas", help="For --sweep alpha: comma-separated alphas."),
-    lights: str | None = typer.Option(None, "--lights", help="Capture lights to compare: START:STOP:STEP (e.g. 5::6, held-out lights) or 0,3,7 (default all)."),
-    gloss_classes: str | None = typer.Option(None, "--gloss-classes", help="Classes that get gloss, e.g. 0 or 0,1 (default: the result's gloss_classes; all pixels if unset)."),
-    block_rows: int = typer.Option(256, "--block-rows", min=1, help="Rows of result layers read at a time for big results."),
+    alpha: float = flag(QualityOptions, "alpha"),
+    gloss: str = flag(QualityOptions, "gloss"),
+    specular: str = flag(QualityOptions, "specular"),
+    ka: float = flag(QualityOptions, "ka"),
+    ks: float | None = flag(QualityOptions, "ks"),
+    kd_grid: str = flag(QualityOptions, "kd_grid", default="0:2.5:0.05", help_extra="As START:STOP:STEP."),
+    ks_grid: str = flag(QualityOptions, "ks_grid", default="0:3:0.05", help_extra="As START:STOP:STEP."),
+    alphas: str = flag(QualityOptions, "alphas", default="50,75,100", help_extra="Comma-separated."),
+    lights: str | None = flag(QualityOptions, "lights", default=None, help_extra="START:STOP:STEP (e.g. 5::6, "
+                              "held-out lights) or 0,3,7."),
+    gloss_classes: str | None = flag(QualityOptions, "gloss_classes", default=None, help_extra="E.g. 0 or 0,1."),
+    block_rows: int = flag(QualityOptions, "block_rows"),
 ) -> None:
     """Measure MSE_eRTI (thesis eq. 5.2) over a kd / ks / alpha sweep; prints the minima.
 
     Follows the thesis (§5.3): alpha and the gloss model fixed, kd minimised at ks = 0, then ks at
     that kd."""
-    from pipeline.errors import ParameterError
     from workers.quality import run_quality
 
     try:
@@ -90,11 +88,12 @@ def quality(
     if out is not None and out.exists() and not out.is_dir():
         raise ParameterError(f"--out {out}: exists and is not a folder; give a folder for the quality files")
     n_lights = len(open_capture(capture, decode=False))
+    options = QualityOptions(sweep=sweep, alpha=alpha, gloss=gloss, specular=specular, ka=ka, ks=ks,
+                             kd_grid=_grid(kd_grid, "--kd-grid"), ks_grid=_grid(ks_grid, "--ks-grid"),
+                             alphas=alpha_values, lights=parse_lights(lights, n_lights),
+                             gloss_classes=parse_classes(gloss_classes), block_rows=block_rows)
     with terminal_progress("quality") as progress:  # a bar when stderr is a terminal
-        report = run_quality(capture, result, sweep, lights=parse_lights(lights, n_lights), out_dir=out, alpha=alpha,
-                             gloss=gloss, specular=specular, ka=ka, ks=ks, kd_grid=_grid(kd_grid, "--kd-grid"),
-                             ks_grid=_grid(ks_grid, "--ks-grid"), alphas=alpha_values,
-                             gloss_classes=parse_classes(gloss_classes), block_rows=block_rows, progress=progress)
+        report = run_quality(capture, result, options, out_dir=out, progress=progress)
     for line in report.lines():
         typer.echo(line)
     if out is not None:
