@@ -165,7 +165,7 @@ def test_quality_refuses_mismatched_inputs(case, run_cli, tmp_path):
     code, _, err = run_cli("quality", small, case["res"])
     assert code == 2 and "images are 40x16 but the result" in err
     code, _, err = run_cli("quality", case["cap"], case["res"], "--sweep", "gamma")
-    assert code == 2 and "--sweep 'gamma' is not valid" in err
+    assert code == 2 and "--sweep 'gamma': input should be 'kd', 'ks' or 'alpha'" in err
     code, _, err = run_cli("quality", case["cap"], case["res"], "--kd-grid", "0:2")
     assert code == 2 and "expected START:STOP:STEP" in err
 

@@ -76,7 +76,7 @@ def _flags_for_fields(title: str, loc: tuple, msg: str) -> str:
     """``msg`` with the names of the fields beside the one refused (``n_classes``) as their flags."""
     for (model, path), name in FLAG_NAMES.items():
         if model == title and path[:-1] == loc[:-1] and path != loc:
-            msg = re.sub(rf"\b{re.escape(path[-1])}\b", name, msg)
+            msg = re.sub(rf"(?<![\w'-]){re.escape(path[-1])}(?![\w'])", name, msg)  # not a quoted value
     return msg
 
 
