@@ -30,6 +30,7 @@ COMMANDS = (
     "quality",
     "ingest",
     "export",
+    "view",
     "stitch",
     "run",
     "serve",
