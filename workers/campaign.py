@@ -106,13 +106,13 @@ def _fit_tiles(campaign: Campaign, root: Path, work: Path, opts: CampaignOptions
         capture = root / tile.path
         if opts.calibrate_lights:
             report(base, f"lights {tile.name}")
-            capture = _calibrated_capture(capture, work / tile.name)
+            capture = calibrated_capture(capture, work / tile.name)
         run_fit(capture, done, options=opts.fit, scheduler=scheduler, chunk=opts.fit_chunk,
                 progress=lambda f, s, base=base, name=tile.name: report(base + 0.7 / n * float(f), f"fit {name}: {s}"))
     return fitted
 
 
-def _calibrated_capture(tile_dir: Path, work: Path) -> Path:
+def calibrated_capture(tile_dir: Path, work: Path) -> Path:
     """Tile folder with lights from its sphere(s): links to the images, a new .lp and capture.json."""
     cs = open_capture(tile_dir)
     if not cs.meta.spheres:

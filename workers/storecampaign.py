@@ -152,7 +152,7 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
     """
     from api.storage import push_tree
     from pipeline.options import FitOptions
-    from workers.campaign import _calibrated_capture
+    from workers.campaign import calibrated_capture
     from workers.cluster import client_for
     from workers.fit import run_fit
 
@@ -169,7 +169,7 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
             raise FileNotFoundError(f"no capture files at {tile_url}")
         t_fetch = time.perf_counter() - t0
         if calibrate_lights:
-            capture = _calibrated_capture(capture, scratch / "lights")
+            capture = calibrated_capture(capture, scratch / "lights")
         out = scratch / "result.zarr"
         options = FitOptions.from_dict(dict(fit_options)) if fit_options else None
         with client_for(None, processes=False, n_workers=1, memory_limit=0, set_as_default=False) as client:
