@@ -16,7 +16,7 @@ PREFIX = "/api/v1"
 
 def simulate_campaign(out: Path, *, tile_size: int = 128, lights: int = 16) -> Path:
     """SIM's ``ceiling`` preset as a 1 x 2 campaign of ``tile_size`` tiles."""
-    from pipeline.simulate.renderer import render
+    from pipeline.simulate import render
     from pipeline.simulate.scene import load_scene
     from pipeline.simulate.writer import write_simulation
 

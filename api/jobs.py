@@ -567,7 +567,7 @@ class JobRunner:
 
     def _send_callbacks(self) -> None:
         """Hand the ended jobs' callbacks to the pool (its ``callback_workers`` send; the tick never waits)."""
-        from api.routes.jobs import job_public
+        from api.schemas.jobs import job_public
 
         free = self.settings.callback_workers * 4 - len(self._sending)
         if free <= 0:

@@ -21,10 +21,8 @@ Keys the backend does not know are one clear error naming the file and the key.
 
 from __future__ import annotations
 
-import contextlib
 import inspect
 import logging
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +30,7 @@ from pipeline.errors import ParameterError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["BACKENDS", "CLUSTER_CHOICES", "is_address", "load_cluster_config", "resolve_cluster", "scheduler_for",
+__all__ = ["BACKENDS", "CLUSTER_CHOICES", "is_address", "load_cluster_config", "resolve_cluster",
            "start_cluster"]
 
 #: the named backends of ``--cluster`` (anything else with a ``:`` is a scheduler address)
@@ -161,25 +159,3 @@ def resolve_cluster(cluster: str | None, scheduler: str | None = None) -> str | 
         raise ParameterError(f"--cluster {cluster} and --scheduler {scheduler}: give one of them")
     spec = cluster or scheduler
     return None if spec in (None, "", "local") else spec
-
-
-@contextlib.contextmanager
-def scheduler_for(cluster: str | None, config_file: str | Path | None = None) -> Iterator[str | None]:
-    """A command's cluster for its whole run: yields the scheduler address its steps submit to.
-
-    ``None`` (local) yields ``None``: each step then uses the local cluster it starts itself as
-    before. An address is yielded as it is. ``slurm`` / ``kubernetes`` start that cluster once
-    (through :func:`workers.cluster.get_client`), yield its scheduler's address and close it at
-    the end, so a campaign's tiles and its stitch share one cluster.
-    """
-    spec = resolve_cluster(cluster)
-    config = load_cluster_config(config_file)
-    if spec is None or spec not in BACKENDS:
-        if spec is not None and not is_address(spec):
-            raise ParameterError(f"--cluster {spec!r}: not one of {CLUSTER_CHOICES}")
-        yield spec
-        return
-    from workers.cluster import client_for
-
-    with client_for(spec, config=config, set_as_default=False) as client:
-        yield client.scheduler.address

@@ -17,10 +17,11 @@ import psutil
 from distributed.utils import get_mp_context
 
 from pipeline.errors import ParameterError
+from workers.backends import BACKENDS, CLUSTER_CHOICES, is_address, load_cluster_config, resolve_cluster, start_cluster
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["get_client", "client_for", "client_started", "default_workers", "WORKER_ENVIRON"]
+__all__ = ["get_client", "client_for", "client_started", "default_workers", "scheduler_for", "WORKER_ENVIRON"]
 
 #: dask configuration of the local cluster's worker processes (measurements: BENCHMARKS.md, scale):
 #: glibc's malloc defaults (the nanny's ``MALLOC_TRIM_THRESHOLD_`` turns off glibc's dynamic mmap
@@ -114,8 +115,6 @@ def get_client(
     """
     from distributed import Client, LocalCluster
 
-    from workers.backends import BACKENDS, CLUSTER_CHOICES, is_address, start_cluster
-
     _quiet_distributed()
     if scheduler == "local":
         scheduler = None
@@ -206,3 +205,23 @@ def _close(client, scheduler: str | None) -> None:
     client.close()
     if cluster is not None:
         cluster.close()
+
+
+@contextlib.contextmanager
+def scheduler_for(cluster: str | None, config_file: str | Path | None = None) -> Iterator[str | None]:
+    """A command's cluster for its whole run: yields the scheduler address its steps submit to.
+
+    ``None`` (local) yields ``None``: each step then uses the local cluster it starts itself as
+    before. An address is yielded as it is. ``slurm`` / ``kubernetes`` start that cluster once
+    (through :func:`workers.cluster.get_client`), yield its scheduler's address and close it at
+    the end, so a campaign's tiles and its stitch share one cluster.
+    """
+    spec = resolve_cluster(cluster)
+    config = load_cluster_config(config_file)
+    if spec is None or spec not in BACKENDS:
+        if spec is not None and not is_address(spec):
+            raise ParameterError(f"--cluster {spec!r}: not one of {CLUSTER_CHOICES}")
+        yield spec
+        return
+    with client_for(spec, config=config, set_as_default=False) as client:
+        yield client.scheduler.address

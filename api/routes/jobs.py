@@ -17,20 +17,10 @@ from sqlalchemy import select
 
 from api import crud, models
 from api.deps import CurrentInstitution, Limit, LogLimit, SessionDep, SettingsDep, Skip, StorageDep
-from api.schemas.jobs import JobCreate, JobLogPublic, JobLogsPublic, JobPublic, JobsPublic
+from api.schemas.jobs import JobCreate, JobLogPublic, JobLogsPublic, JobPublic, JobsPublic, job_public
 from api.jobs import add_log
 
 router = APIRouter(tags=["jobs"])
-
-
-def job_public(job: models.Job) -> JobPublic:
-    return JobPublic(
-        id=job.id, campaign_id=job.campaign_id, status=job.status, params=job.params or {}, export=bool(job.export),
-        progress=float(job.progress or 0.0), step=job.step or "", steps_done=list(job.steps_done or []),
-        attempts=job.attempts, cancel_requested=bool(job.cancel_requested), callback_url=job.callback_url,
-        callback_state=job.callback_state, error=job.error, created_at=job.created_at,
-        started_at=job.started_at, finished_at=job.finished_at,
-    )
 
 
 def validate_campaign(session, storage, settings, institution, campaign) -> list[dict]:

@@ -52,3 +52,14 @@ class JobLogPublic(BaseModel):
 class JobLogsPublic(BaseModel):
     data: list[JobLogPublic]
     count: int
+
+
+def job_public(job) -> JobPublic:
+    """The public view of an ``api.models.Job`` row."""
+    return JobPublic(
+        id=job.id, campaign_id=job.campaign_id, status=job.status, params=job.params or {}, export=bool(job.export),
+        progress=float(job.progress or 0.0), step=job.step or "", steps_done=list(job.steps_done or []),
+        attempts=job.attempts, cancel_requested=bool(job.cancel_requested), callback_url=job.callback_url,
+        callback_state=job.callback_state, error=job.error, created_at=job.created_at,
+        started_at=job.started_at, finished_at=job.finished_at,
+    )

@@ -470,18 +470,14 @@ def _sphere_info(scene: Scene) -> list[dict]:
     return [{"cx": s.cx, "cy": s.cy, "r": s.r, "cz": 0.0} for s in scene.spheres]
 
 
-def render(scene: Scene, *, lazy: bool = False):
-    """Render ``scene``: a :class:`Simulation`, or a :class:`~pipeline.simulate.campaign.Campaign`
-    when the scene has a ``[campaign]`` table.
+def render_scene(scene: Scene, *, lazy: bool = False) -> Simulation:
+    """Render the one capture set of a scene without a ``[campaign]`` table
+    (:func:`pipeline.simulate.render` renders either kind).
 
     ``lazy=True`` builds the surface, lights and truth but renders no image yet: ``images`` is
     None and :meth:`Simulation.iter_images` (which :func:`write_simulation` uses) renders them one
-    at a time, so a capture set larger than memory can be written. Campaign tiles are always lazy.
+    at a time, so a capture set larger than memory can be written.
     """
-    if scene.campaign is not None:
-        from pipeline.simulate.campaign import render_campaign
-
-        return render_campaign(scene)
     maps, mat = build_maps(scene)
     try:
         directions, source = make_lights(scene.lights, rng_for(scene.seed, "lights"))

@@ -35,7 +35,7 @@ pytestmark = pytest.mark.slow
 def campaign_dir(tmp_path_factory) -> Path:
     """SIM's ceiling preset shrunk to a 1 x 2 campaign of 96 x 96 tiles, 16 lights."""
     pytest.importorskip("workers.campaign")
-    from pipeline.simulate.renderer import render
+    from pipeline.simulate import render
     from pipeline.simulate.scene import load_scene
     from pipeline.simulate.writer import write_simulation
 

@@ -200,7 +200,7 @@ def s3_server():
 def campaign_dir(tmp_path_factory) -> Path:
     """SIM's ceiling preset shrunk to a 1 x 2 campaign of 64 x 64 tiles, 12 lights."""
     pytest.importorskip("workers.campaign")
-    from pipeline.simulate.renderer import render
+    from pipeline.simulate import render
     from pipeline.simulate.scene import load_scene
     from pipeline.simulate.writer import write_simulation
 

@@ -9,7 +9,8 @@ import os
 import pytest
 
 from pipeline.errors import ParameterError
-from workers.backends import is_address, load_cluster_config, resolve_cluster, scheduler_for
+from workers.backends import is_address, load_cluster_config, resolve_cluster
+from workers.cluster import scheduler_for
 from workers.cluster import client_for, get_client
 
 try:

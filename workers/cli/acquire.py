@@ -29,7 +29,7 @@ def _camera(spec: str, backend, timeout_s: float):
 
 def _simulated(scene: str, set_: list[str], faults: list[str]):
     from workers.acquire.simusb import SimBackend
-    from workers.cli.simulate import _parse_set
+    from workers.cli.simulate import parse_set
 
     kw: dict = {"stuck": set()}
     for f in faults:
@@ -43,7 +43,7 @@ def _simulated(scene: str, set_: list[str], faults: list[str]):
                 kw["stuck"].add(int(value) - 1)
         else:
             raise ParameterError(f"--simulate-fault {f!r}: use one of {', '.join(FAULTS)} (N counts from 1)")
-    return SimBackend.dome_and_camera(scene, _parse_set(set_) or None, **kw)
+    return SimBackend.dome_and_camera(scene, parse_set(set_) or None, **kw)
 
 
 def _check_upload(url: str | None, api_key: str | None) -> None:

@@ -66,7 +66,8 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Fit PTM + gloss layers block by block on dask; prints the condition report."""
-        from workers.backends import resolve_cluster, scheduler_for
+        from workers.backends import resolve_cluster
+        from workers.cluster import scheduler_for
 
         scheduler = resolve_cluster(cluster, scheduler)
         from pipeline.io.capture import open_capture  # noqa: F401  (import errors surface early)

@@ -30,7 +30,8 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Process a campaign end to end and print where the result and its layout picture are."""
-        from workers.backends import resolve_cluster, scheduler_for
+        from workers.backends import resolve_cluster
+        from workers.cluster import scheduler_for
         from workers.campaign import run_campaign
         from workers.cli.stitch import summary
         from workers.progress import terminal_progress

@@ -16,7 +16,7 @@ STREAM_BYTES = 2 * 1024**3
 """Above this size of the images, ``simulate`` renders and writes one image at a time."""
 
 
-def _parse_set(items: list[str]) -> dict:
+def parse_set(items: list[str]) -> dict:
     """``key.sub=value`` pairs (values in TOML syntax, bare words as strings) -> nested dict."""
     out: dict = {}
     for item in items:
@@ -59,7 +59,7 @@ def register(app) -> None:
             return
         if out is None:
             raise ParameterError("--out is missing: give the folder to write the capture set to, e.g. --out sim/mosaic")
-        overrides = _parse_set(set_)
+        overrides = parse_set(set_)
         if seed is not None:
             overrides["seed"] = seed
         sc = load_scene(scene, overrides or None)
