@@ -31,7 +31,7 @@ from .registration import PairMatch, null_threshold, register_pair, sift_feature
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Alignment", "align_tiles", "footprint_overlap", "tile_hint"]
+__all__ = ["AlignParams", "Alignment", "align_tiles", "candidate_pairs", "footprint_overlap", "tile_hint"]
 
 
 @dataclass
@@ -75,12 +75,52 @@ def footprint_overlap(shape_i, shape_j, transform_ij) -> tuple[int, int]:
     return int(np.floor(rows)), int(np.floor(cols))
 
 
+@dataclass(frozen=True)
+class AlignParams:
+    """How :func:`align_tiles` judges and places pairs.
+
+    Attributes
+    ----------
+    min_overlap : int
+        Smallest overlap (pixels, in both directions) a pair must have to be joined.
+    max_residual : float
+        Pairs whose residual in the global solve exceeds this (pixels) are dropped.
+    n_null, null_quantile, min_score
+        The statistical threshold (:func:`~.registration.null_threshold`).
+    max_shift : float or None
+        How far (pixels) the true shift of a hinted pair may be from its hint. Default: 40 % of the
+        smaller side of the expected overlap (at least 5): a mosaic's repetitive texture makes
+        false correlation peaks further away.
+    root : int or None
+        Tile fixing the mosaic frame (its hint, or identity, is kept exactly).
+    fallback : bool
+        When a hinted pair whose expected overlap is at least 10 % of a tile scores below the
+        threshold, also try feature matching (the hint may be too far off); the better of the two
+        is kept and must still pass the threshold.
+    feature_cache : int
+        SIFT features kept for this many tiles at once.
+    seed : int
+        Of the random null strips.
+    """
+
+    min_overlap: int = 16
+    max_residual: float = 1.0
+    n_null: int = 40
+    null_quantile: float = 0.99
+    min_score: float = 0.2
+    max_shift: float | None = None
+    root: int | None = None
+    fallback: bool = True
+    feature_cache: int = 6
+    seed: int = 0
+
+    def search(self, size) -> float:
+        """How far from its hint a pair with an expected overlap of ``size`` is searched (pixels)."""
+        return float(self.max_shift) if self.max_shift is not None else max(5.0, 0.4 * min(size))
+
+
 def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | None] | None = None,
-                min_overlap: int = 16, max_residual: float = 1.0, n_null: int = 40,
-                null_quantile: float = 0.99, min_score: float = 0.2, root: int | None = None,
-                max_shift: float | None = None,
-                progress: Callable[[float, str], None] | None = None, seed: int = 0,
-                fallback: bool = True, feature_cache: int = 6) -> Alignment:
+                params: AlignParams | None = None, progress: Callable[[float, str], None] | None = None) -> Alignment:
     """Register the tiles and solve their placement.
 
     Parameters
@@ -90,136 +130,147 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
     hints : sequence of (3, 3) arrays or None, optional
         Approximate tile -> mosaic transforms (position and rotation from the campaign); ``None``
         for a tile without one (its pairs are found by feature matching).
-    min_overlap : int
-        Smallest overlap (pixels, in both directions) a pair must have to be joined.
-    max_residual : float
-        Pairs whose residual in the global solve exceeds this (pixels) are dropped.
-    n_null, null_quantile, min_score
-        The statistical threshold (:func:`~.registration.null_threshold`).
-    max_shift : float, optional
-        How far (pixels) the true shift of a hinted pair may be from its hint. Default: 40 % of the
-        smaller side of the expected overlap (at least 5): a mosaic's repetitive texture makes
-        false correlation peaks further away.
-    root : int, optional
-        Tile fixing the mosaic frame (its hint, or identity, is kept exactly).
-    fallback : bool
-        When a hinted pair whose expected overlap is at least 10 % of a tile scores below the
-        threshold, also try feature matching (the hint may be too far off); the better of the two
-        is kept and must still pass the threshold.
-    feature_cache : int
-        SIFT features kept for this many tiles at once.
+    params : AlignParams, optional
+    progress : callable(fraction, step), optional
 
     Returns
     -------
     Alignment
     """
+    p = params if params is not None else AlignParams()
     n = len(layers)
     if n < 1:
         raise ParameterError("no tiles to align")
-    if min_overlap < 4:
-        raise ParameterError(f"min_overlap must be >= 4 pixels, got {min_overlap!r}")
+    if p.min_overlap < 4:
+        raise ParameterError(f"min_overlap must be >= 4 pixels, got {p.min_overlap!r}")
     hints = list(hints) if hints is not None else [None] * n
     if len(hints) != n:
         raise ParameterError(f"{len(hints)} hints for {n} tiles; give one per tile (None where unknown)")
     report = progress or (lambda f, s: None)
     shapes = [tuple(int(v) for v in layers[k].shape[-2:]) for k in range(n)]
 
-    # 1. candidate pairs
-    candidates, seeds, sizes = [], {}, []
-    for i, j in itertools.combinations(range(n), 2):
-        if hints[i] is not None and hints[j] is not None:
-            t_ij = np.linalg.inv(hints[i]) @ hints[j]
-            rows, cols = footprint_overlap(shapes[i], shapes[j], t_ij)
-            if rows >= min_overlap and cols >= min_overlap:
-                candidates.append((i, j))
-                seeds[(i, j)] = t_ij
-                sizes.append((rows, cols))
-        else:
-            candidates.append((i, j))
-            seeds[(i, j)] = None
-    default_strip = (max(min_overlap, min(s[0] for s in shapes) // 4),
-                     max(min_overlap, min(s[1] for s in shapes) // 4))
+    candidates = candidate_pairs(shapes, hints, p.min_overlap)
     logger.info("%d tiles, %d candidate pairs", n, len(candidates))
-
-    # 2. thresholds from random non-overlapping strips, one per size of overlap (rounded to 8 px):
-    #    smaller windows reach higher chance correlations
-    def radius(size):
-        return float(max_shift) if max_shift is not None else max(5.0, 0.4 * min(size))
-
-    nulls: dict[tuple[int, int], tuple[float, np.ndarray]] = {}
-
-    def threshold_for(size):
-        key = tuple(int(max(8, 8 * round(v / 8))) for v in size)
-        if key not in nulls:
-            nulls[key] = null_threshold(layers, shape=key, n=n_null, quantile=null_quantile, minimum=min_score,
-                                        search=radius(key), seed=seed)
-            logger.info("acceptance threshold %.3f for %s overlaps (null median %.3f)", nulls[key][0], key,
-                        float(np.median(nulls[key][1])) if nulls[key][1].size else float("nan"))
-        return nulls[key][0]
-
+    thresholds = _Thresholds(layers, p)
     report(0.05, "threshold")
-
-    # 3. pairwise registration
-    features: OrderedDict[int, tuple] = OrderedDict()
-
-    def feats(k):
-        # SIFT features of a few tiles at a time (a tile's are megabytes: keep memory bounded)
-        if k in features:
-            features.move_to_end(k)
-        else:
-            features[k] = sift_features(layers[k])
-            while len(features) > feature_cache:
-                features.popitem(last=False)
-        return features[k]
-
+    features = _Features(layers, p.feature_cache)
+    default_strip = (max(p.min_overlap, min(s[0] for s in shapes) // 4),
+                     max(p.min_overlap, min(s[1] for s in shapes) // 4))
     matches: list[PairMatch] = []
-    for step, (i, j) in enumerate(candidates):
-        seed_t = seeds[(i, j)]
-        ref, mov = layers[i], layers[j]
-        size = footprint_overlap(shapes[i], shapes[j], seed_t) if seed_t is not None else None
-        if seed_t is None:
-            match = register_pair(ref, mov, features=(feats(i), feats(j)), i=i, j=j)
-        else:
-            match = register_pair(ref, mov, hint=seed_t, i=i, j=j, search=radius(size))
-            big = size[0] * size[1] >= 0.1 * min(shapes[i][0] * shapes[i][1], shapes[j][0] * shapes[j][1])
-            if match is not None and match.score <= threshold_for(size) and fallback and big:
-                # the hint may be too far off for phase correlation: try features
-                other = register_pair(ref, mov, features=(feats(i), feats(j)), i=i, j=j)
-                if other is not None and other.score > match.score:
-                    match = other
+    for step, ((i, j), seed_t) in enumerate(candidates.items()):
+        match = _register(layers, shapes, i, j, seed_t, thresholds, features, p)
         report(0.05 + 0.9 * (step + 1) / max(1, len(candidates)), f"register {i}-{j}")
         if match is None:
             continue
-        rows, cols = footprint_overlap(shapes[i], shapes[j], match.transform)
-        threshold = threshold_for(size or ((rows, cols) if rows and cols else default_strip))
-        match.extra["threshold"] = threshold
-        if rows < min_overlap or cols < min_overlap:
-            match.reason = f"overlap {rows} x {cols} px is below min_overlap={min_overlap}"
-        elif match.score <= threshold:
-            match.reason = f"score {match.score:.3f} <= threshold {threshold:.3f}"
-        else:
-            match.accepted = True
+        _judge(match, shapes, seed_t, thresholds, default_strip, p.min_overlap)
         if seed_t is None and not match.accepted and match.inliers == 0:
             continue
         matches.append(match)
         logger.debug("pair %d-%d %s score %.3f %s", i, j, match.method, match.score, match.reason or "accepted")
+    placement = _place(n, matches, shapes, hints, p)
+    report(1.0, "placement")
+    if not thresholds.nulls:
+        thresholds(default_strip)
+    nulls = thresholds.nulls
+    return Alignment(placement=placement, matches=matches, threshold=max(v[0] for v in nulls.values()),
+                     null_scores=np.concatenate([v[1] for v in nulls.values()]), candidates=list(candidates),
+                     thresholds={f"{k[0]}x{k[1]}": v[0] for k, v in nulls.items()})
 
-    # 4. global placement
-    root_transform = None
-    if root is not None and hints[root] is not None:
-        root_transform = hints[root]
-    placement = place_tiles(n, matches, shapes, root=root, root_transform=root_transform,
-                            max_residual=max_residual)
+
+def candidate_pairs(shapes, hints, min_overlap: int) -> dict[tuple[int, int], np.ndarray | None]:
+    """Step 1: pairs to register, each with its expected transform j -> i (None: no hint, features).
+
+    Tiles both hinted are a pair when their approximate footprints overlap by ``min_overlap``.
+    """
+    candidates = {}
+    for i, j in itertools.combinations(range(len(shapes)), 2):
+        if hints[i] is not None and hints[j] is not None:
+            t_ij = np.linalg.inv(hints[i]) @ hints[j]
+            rows, cols = footprint_overlap(shapes[i], shapes[j], t_ij)
+            if rows >= min_overlap and cols >= min_overlap:
+                candidates[(i, j)] = t_ij
+        else:
+            candidates[(i, j)] = None
+    return candidates
+
+
+class _Thresholds:
+    """Step 2: acceptance thresholds from random non-overlapping strips, one per size of overlap
+    (rounded to 8 px; smaller windows reach higher chance correlations), made when first needed."""
+
+    def __init__(self, layers, params: AlignParams):
+        self.layers, self.params = layers, params
+        self.nulls: dict[tuple[int, int], tuple[float, np.ndarray]] = {}
+
+    def __call__(self, size) -> float:
+        key = tuple(int(max(8, 8 * round(v / 8))) for v in size)
+        if key not in self.nulls:
+            p = self.params
+            self.nulls[key] = null_threshold(self.layers, shape=key, n=p.n_null, quantile=p.null_quantile,
+                                             minimum=p.min_score, search=p.search(key), seed=p.seed)
+            logger.info("acceptance threshold %.3f for %s overlaps (null median %.3f)", self.nulls[key][0], key,
+                        float(np.median(self.nulls[key][1])) if self.nulls[key][1].size else float("nan"))
+        return self.nulls[key][0]
+
+
+class _Features:
+    """SIFT features of a few tiles at a time (a tile's are megabytes: memory stays bounded)."""
+
+    def __init__(self, layers, size: int):
+        self.layers, self.size = layers, size
+        self.cache: OrderedDict[int, tuple] = OrderedDict()
+
+    def __getitem__(self, k: int):
+        if k in self.cache:
+            self.cache.move_to_end(k)
+        else:
+            self.cache[k] = sift_features(self.layers[k])
+            while len(self.cache) > self.size:
+                self.cache.popitem(last=False)
+        return self.cache[k]
+
+
+def _register(layers, shapes, i, j, seed_t, thresholds: _Thresholds, features: _Features,
+              p: AlignParams) -> PairMatch | None:
+    """Step 3: register one pair: phase correlation near its hint, else (or if that scores below the
+    threshold on a large expected overlap) feature matching."""
+    ref, mov = layers[i], layers[j]
+    if seed_t is None:
+        return register_pair(ref, mov, features=(features[i], features[j]), i=i, j=j)
+    size = footprint_overlap(shapes[i], shapes[j], seed_t)
+    match = register_pair(ref, mov, hint=seed_t, i=i, j=j, search=p.search(size))
+    big = size[0] * size[1] >= 0.1 * min(shapes[i][0] * shapes[i][1], shapes[j][0] * shapes[j][1])
+    if match is not None and match.score <= thresholds(size) and p.fallback and big:
+        other = register_pair(ref, mov, features=(features[i], features[j]), i=i, j=j)  # the hint may be too far off
+        if other is not None and other.score > match.score:
+            match = other
+    return match
+
+
+def _judge(match: PairMatch, shapes, seed_t, thresholds: _Thresholds, default_strip, min_overlap: int) -> None:
+    """Step 4: accept a pair whose overlap is large enough and whose score beats its threshold."""
+    i, j = match.i, match.j
+    rows, cols = footprint_overlap(shapes[i], shapes[j], match.transform)
+    size = footprint_overlap(shapes[i], shapes[j], seed_t) if seed_t is not None else None
+    threshold = thresholds(size or ((rows, cols) if rows and cols else default_strip))
+    match.extra["threshold"] = threshold
+    if rows < min_overlap or cols < min_overlap:
+        match.reason = f"overlap {rows} x {cols} px is below min_overlap={min_overlap}"
+    elif match.score <= threshold:
+        match.reason = f"score {match.score:.3f} <= threshold {threshold:.3f}"
+    else:
+        match.accepted = True
+
+
+def _place(n: int, matches, shapes, hints, p: AlignParams) -> Placement:
+    """Step 5: the global placement on the graph of accepted pairs, in the hints' frame."""
+    root_transform = hints[p.root] if p.root is not None and hints[p.root] is not None else None
+    placement = place_tiles(n, matches, shapes, root=p.root, root_transform=root_transform,
+                            max_residual=p.max_residual)
     r = placement.root
     if root_transform is None and hints[r] is not None:
         # express the mosaic in the hints' frame: the root sits exactly at its hint
         placement.transforms = {k: hints[r] @ t for k, t in placement.transforms.items()}
-    report(1.0, "placement")
     if placement.unplaced:
         logger.warning("unplaced tiles: %s", placement.unplaced)
-    if not nulls:
-        threshold_for(default_strip)
-    all_null = np.concatenate([v[1] for v in nulls.values()])
-    return Alignment(placement=placement, matches=matches, threshold=max(v[0] for v in nulls.values()),
-                     null_scores=all_null, candidates=candidates,
-                     thresholds={f"{k[0]}x{k[1]}": v[0] for k, v in nulls.items()})
+    return placement

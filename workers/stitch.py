@@ -47,7 +47,7 @@ from pipeline.io.campaign import capture_spheres
 from pipeline.io.result import LAYERS, finish_attrs, open_result
 from pipeline.normals import renormalise
 from pipeline.options import StitchOptions
-from stitching.align import Alignment, align_tiles
+from stitching.align import AlignParams, Alignment, align_tiles
 from stitching.blend import TileSource, blend_layer, mosaic_extent
 from stitching.harmonise import estimate_gains, harmonise_layer, overlap_points, pair_ratio, tile_directions
 from stitching.layout import plot_layout
@@ -273,8 +273,8 @@ def _open_tiles(results, names, *, mask_spheres: bool) -> _Tiles:
 def _align(tiles: _Tiles, hints, opts: StitchOptions, report) -> Alignment:
     """Step 2: register the tiles pairwise and place them."""
     reg_layers = _Layers(tiles.opened, opts.sigma, opts.cache_tiles, tiles.excludes)
-    alignment = align_tiles(reg_layers, hints=hints, min_overlap=opts.min_overlap, max_residual=opts.max_residual,
-                            max_shift=opts.max_shift, progress=report)
+    params = AlignParams(min_overlap=opts.min_overlap, max_residual=opts.max_residual, max_shift=opts.max_shift)
+    alignment = align_tiles(reg_layers, hints=hints, params=params, progress=report)
     if not alignment.placement.placed:
         raise StitchError("no tile could be placed; check the campaign's positions and overlaps")
     return alignment
