@@ -12,7 +12,7 @@
    (:mod:`stitching.blend`, :mod:`stitching.pyramid`), the classes cut again on the stitched MV with
    the root tile's thresholds in the mosaic's scale;
 5. write the attrs, mark the root an OME-Zarr collection of the layers
-   (:func:`stitching.pyramid.write_collection`), rename the temporary sibling into place, and put a
+   (:func:`workers.pyramid.write_collection`), rename the temporary sibling into place, and put a
    layout picture and a report beside it, outside the zarr hierarchy (:func:`side_files`:
    ``mosaic.layout.png`` and ``mosaic.stitch.json`` for ``mosaic.zarr``). The pyramids' axes are in
    millimetres when the tiles' captures give one ``pixel_size_mm``, with no unit otherwise.
@@ -51,9 +51,10 @@ from stitching.align import AlignParams, Alignment, align_tiles
 from stitching.blend import TileSource, blend_layer, mosaic_extent
 from stitching.harmonise import estimate_gains, harmonise_layer, overlap_points, pair_ratio, tile_directions
 from stitching.layout import plot_layout
-from stitching.pyramid import DOWNSAMPLE, write_collection, write_multiscale
+from stitching.pyramid import DOWNSAMPLE
 from stitching.registration import registration_layer
 from workers.cluster import get_client
+from workers.pyramid import write_collection, write_multiscale
 
 logger = logging.getLogger(__name__)
 
