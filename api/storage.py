@@ -171,10 +171,15 @@ class Storage:
 
     def stream(self, path: Path | str, *, filename: str | None = None, media_type: str | None = None,
                headers: dict | None = None):
-        """A streaming HTTP response of one file in the store (404 if it is not there)."""
+        """A streaming HTTP response of one file in the store.
+
+        Raises
+        ------
+        FileNotFoundError
+            It is not there (the route says 404 in its own words).
+        """
         from urllib.parse import quote
 
-        from fastapi import HTTPException
         from fastapi.responses import StreamingResponse
 
         where = self.store_path(path) if isinstance(path, Path) else path
@@ -182,7 +187,7 @@ class Storage:
             size = self.fs.size(where)
             fh = self.fs.open(where, "rb")
         except (FileNotFoundError, IsADirectoryError):
-            raise HTTPException(404, detail=f"{PurePosixPath(where).name!r} not found") from None
+            raise FileNotFoundError(f"{PurePosixPath(where).name!r} not found") from None
 
         def body() -> Iterator[bytes]:
             with fh:
@@ -324,24 +329,6 @@ def push_tree(fs, local: Path, target: str, *, last: tuple[str, ...] = ()) -> in
     for i in order:
         fs.put_file(str(files[i]), f"{target}/{rel[i]}")
     return len(files)
-
-
-def open_store_result(url: str, options: dict | None = None):
-    """A result (``pipeline.io.result.Result``) read straight from a store through ``zarr.storage.FsspecStore``."""
-    import zarr
-    from zarr.storage import FsspecStore
-
-    from pipeline.errors import FormatError
-    from pipeline.io.result import RESULT_FORMAT, Result
-
-    try:
-        store = FsspecStore.from_url(url, storage_options=dict(options or {}) or None, read_only=True)
-        group = zarr.open_group(store, mode="r")
-    except Exception as exc:
-        raise FormatError(f"{url}: not a zarr group in the store ({exc})") from exc
-    if group.attrs.get("format") != RESULT_FORMAT:
-        raise FormatError(f"{url}: not a tessera result (missing format attribute {RESULT_FORMAT!r})")
-    return Result(url, group)
 
 
 # ----------------------------------------------------------------------------------------- archives

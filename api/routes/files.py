@@ -243,7 +243,10 @@ def download_file(campaign_id: str, tile: str, name: str, institution: CurrentIn
     campaign, row, f = _file(session, institution, campaign_id, tile, name)
     path = storage.tile_dir(institution.id, campaign.id, row.name) / f.name
     if storage.remote:
-        return storage.stream(path, filename=f.name, headers={"X-Checksum-SHA256": f.sha256})
+        try:
+            return storage.stream(path, filename=f.name, headers={"X-Checksum-SHA256": f.sha256})
+        except FileNotFoundError as exc:
+            raise HTTPException(404, detail=str(exc)) from None
     return FileResponse(path, filename=f.name, headers={"X-Checksum-SHA256": f.sha256})
 
 

@@ -36,7 +36,8 @@ from api.iiif import (
     parse_size,
 )
 from api.schemas.results import LayerPublic, ResultPublic, ResultsPublic
-from api.storage import is_url, open_store_result
+from api.storage import is_url
+from pipeline.io.result import open_store_result
 
 router = APIRouter(prefix="/results", tags=["results"])
 
@@ -329,7 +330,7 @@ def _store_file(request: Request, job: models.Job, rel: str, *, media_type: str,
     where = f"{job.result_path.rstrip('/').rsplit('/', 1)[0]}/{rel}"
     try:
         return storage.stream(storage.fs._strip_protocol(where), filename=filename, media_type=media_type)
-    except HTTPException:
+    except FileNotFoundError:
         raise HTTPException(404, detail=f"{rel!r} not found in the {what} of result {job.id} (the job ran with "
                                         "export=false or the export failed: see the job's logs)") from None
 

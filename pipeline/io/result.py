@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
+from zarr.storage import FsspecStore
 
 from pipeline import __version__
 from pipeline.errors import FormatError
@@ -220,3 +221,15 @@ def open_result(path: str | Path) -> Result:
     if group.attrs.get("format") != RESULT_FORMAT:
         raise FormatError(f"{path}: not a tessera result (missing format attribute {RESULT_FORMAT!r})")
     return Result(path, group)
+
+
+def open_store_result(url: str, options: dict | None = None):
+    """A result (``pipeline.io.result.Result``) read straight from a store through ``zarr.storage.FsspecStore``."""
+    try:
+        store = FsspecStore.from_url(url, storage_options=dict(options or {}) or None, read_only=True)
+        group = zarr.open_group(store, mode="r")
+    except Exception as exc:
+        raise FormatError(f"{url}: not a zarr group in the store ({exc})") from exc
+    if group.attrs.get("format") != RESULT_FORMAT:
+        raise FormatError(f"{url}: not a tessera result (missing format attribute {RESULT_FORMAT!r})")
+    return Result(url, group)

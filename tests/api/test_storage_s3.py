@@ -90,7 +90,7 @@ def test_a_result_is_read_straight_from_the_store(tmp_path):
     """open_store_result goes through zarr's FsspecStore: same attributes and pixels as on disk."""
     import fsspec
 
-    from api.storage import open_store_result
+    from pipeline.io.result import open_store_result
     from pipeline.errors import FormatError
     from pipeline.io.result import create_result, open_result
 
