@@ -40,7 +40,7 @@ from pipeline.gloss import gloss, mean_variance
 from pipeline.luminance import global_scale, pixel_colour, srgb_to_linear
 from pipeline.normals import ps_normals, ptm_normals
 from pipeline.options import FitOptions  # the fit's options; also importable from here
-from pipeline.solvers import Conditioning, condition_report, predict, solve
+from pipeline.solvers import Conditioning, condition_report, predict, pseudo_inverse, solve
 
 __all__ = [
     "FLAG_BITS",
@@ -289,7 +289,6 @@ def _pixel_major(samples: np.ndarray, idx: np.ndarray | None = None) -> np.ndarr
 def _shared_inverses(lights_bytes: bytes, n: int, basis: str, solver: str, cond: Conditioning, dtype: str, ps: bool):
     """The design matrix, its pseudo-inverse (and its report) and the lights' pseudo-inverse of
     shared lights, read-only: made once per set of lights, not once per band of every block."""
-    from pipeline.solvers import pseudo_inverse
 
     dt = np.dtype(dtype).type
     lights = np.frombuffer(lights_bytes, dtype=np.float64).reshape(n, 3)
@@ -316,7 +315,7 @@ def _fit_pixels(samples, lights, *, scale, opts: FitOptions, full: float):
     if not (FUSED and lights.ndim == 2 and opts.solver != "lts" and raw.dtype.kind == "u"
             and raw.dtype.itemsize <= 2 and N >= max(min_valid, K) and P > 0):
         return _fit_pixels_numpy(_pixel_major(raw), lights, scale=scale, opts=opts, full=full)
-    from pipeline import fastfit
+    from pipeline import fastfit  # here, not at the top: numba's import takes ~0.8 s, paid by fused blocks only
 
     if not fastfit.available():
         return _fit_pixels_numpy(_pixel_major(raw), lights, scale=scale, opts=opts, full=full)

@@ -6,6 +6,7 @@ the caller submits the same graph whether it talks to two local processes or to 
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import logging
 import multiprocessing
@@ -14,6 +15,7 @@ from collections.abc import Iterator
 
 import dask
 import psutil
+from distributed import Client, LocalCluster
 from distributed.utils import get_mp_context
 
 from pipeline.errors import ParameterError
@@ -113,8 +115,6 @@ def get_client(
     ParameterError
         The scheduler address cannot be reached, the cluster cannot start, or a bad ``scheduler``.
     """
-    from distributed import Client, LocalCluster
-
     _quiet_distributed()
     if scheduler == "local":
         scheduler = None
@@ -173,8 +173,6 @@ def client_started(scheduler: str | None = None, **kwargs) -> Iterator:
 
     Errors of :func:`get_client` (an unreachable scheduler) are raised by ``.result()``.
     """
-    import concurrent.futures
-
     pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-cluster")
     future = pool.submit(get_client, scheduler, **kwargs)
     pool.shutdown(wait=False)

@@ -34,6 +34,7 @@ import numpy as np
 from pipeline.errors import ParameterError
 from pipeline.io.capture import open_capture
 from pipeline.io.result import open_result
+from pipeline.lights import near_light_field
 from pipeline.options import QualityOptions
 from pipeline.quality import MSEAccumulator, line_sse
 from pipeline.render import RenderParams, gloss_layer, luminance_line, shading_terms
@@ -136,8 +137,6 @@ def _blocks_of_images(capture, result, indices, block_rows, layer_budget, progre
             if positions:
                 # near lights, as the fit saw them: per-pixel directions, and samples divided by the
                 # relative irradiance, so the rendering is multiplied by it to compare with the photo
-                from pipeline.lights import near_light_field
-
                 fld = near_light_field(np.asarray(positions[i:i + 1], dtype=np.float64), capture.shape, rows,
                                        vignetting_focal=capture.meta.focal_length_px, dtype=np.float64)
                 light, falloff = fld.directions[0], fld.falloff[0]

@@ -44,6 +44,7 @@ from scipy.ndimage import map_coordinates
 from pipeline.cuts import classify
 from pipeline.errors import OutputExists, ParameterError, StitchError
 from pipeline.io.campaign import capture_spheres
+from pipeline.io.export_common import source_capture_meta
 from pipeline.io.result import LAYERS, finish_attrs, open_result
 from pipeline.normals import renormalise
 from pipeline.options import StitchOptions
@@ -81,8 +82,6 @@ def side_files(out: str | Path) -> tuple[Path, Path]:
 
 def _pixel_size_mm(results) -> float | None:
     """The tiles' ``pixel_size_mm`` (their captures' ``capture.json``) when every tile gives the same."""
-    from pipeline.io.export_common import source_capture_meta
-
     sizes = {source_capture_meta(res).get("pixel_size_mm") for res in results}
     if len(sizes) != 1:
         return None
