@@ -34,7 +34,7 @@ def line_sse(a: np.ndarray, b: np.ndarray, w: np.ndarray, obs: np.ndarray, t: np
 
     Parameters
     ----------
-    a, b : (row, col) ndarrays (or scalars)
+    a, b : (row, col) or (channel, row, col) ndarrays, or scalars
     w : (channel, row, col) ndarray
         The colour weight (``rgb`` times the luminance scale over the full range).
     obs : (channel, row, col) ndarray
@@ -45,8 +45,8 @@ def line_sse(a: np.ndarray, b: np.ndarray, w: np.ndarray, obs: np.ndarray, t: np
     -------
     (n,) ndarray of float64
     """
-    aw = (np.asarray(a)[np.newaxis] * w).ravel()
-    c = np.broadcast_to(np.asarray(b)[np.newaxis] * w, w.shape).ravel()
+    aw = np.broadcast_to(np.asarray(a) * w, w.shape).ravel()  # a, b: (row, col), per channel, or scalars
+    c = np.broadcast_to(np.asarray(b) * w, w.shape).ravel()
     o = obs.ravel()
     e = o - aw
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # +inf: never saturates
