@@ -98,16 +98,20 @@ def test_default_fit_is_least_squares_and_relights_held_out_lights(mosaic, fits)
     assert psnr > 34.0
 
 
-def test_g2_separates_glossy_from_matte_at_least_as_plain(mosaic, fits):
+def test_g2_separates_glossy_from_matte_tesserae(mosaic, fits):
+    """G2 (the matte fit's misfit) ranks the glass and gold tesserae above the stone ones (ROC AUC:
+    qr 1.0, lts 0.957 measured), which their MV alone does not (AUC 0.003: glossy tesserae are the
+    darker ones). Not a comparison with plain least squares: qr is that here, G2 included."""
     sim, _ = mosaic
     mat = sim.truth["materials"]
     glossy, matte = (mat == GLASS) | (mat == GOLD), mat == STONE
-    aucs = {"plain": _auc(fits["plain"][3], glossy, matte)}
-    for name in ("qr", "lts"):
-        aucs[name] = _auc(fits[name][0]["g2"], glossy, matte)
-    print("G2 ROC AUC glossy vs matte tesserae: " + ", ".join(f"{k} {v:.4f}" for k, v in aucs.items()))
-    assert aucs["qr"] >= aucs["plain"] - 1e-9
-    assert aucs["qr"] > 0.9
+    aucs = {name: _auc(fits[name][0]["g2"], glossy, matte) for name in ("qr", "lts")}
+    mv = _auc(fits["qr"][0]["mean"], glossy, matte)
+    print("G2 ROC AUC glossy vs matte tesserae: " + ", ".join(f"{k} {v:.4f}" for k, v in aucs.items())
+          + f"; MV {mv:.4f}")
+    assert aucs["qr"] > 0.99
+    assert aucs["lts"] > 0.9
+    assert abs(mv - 0.5) < max(abs(a - 0.5) for a in aucs.values())  # G2 says more than the brightness
 
 
 def test_ps_normals_of_matte_tesserae_under_one_degree(mosaic, fits):
