@@ -54,13 +54,6 @@ def utcnow() -> datetime:
     return datetime.now(timezone.utc)
 
 
-def as_utc(t: datetime | None) -> datetime | None:
-    """SQLite hands naive datetimes back; they were written in UTC."""
-    if t is not None and t.tzinfo is None:
-        return t.replace(tzinfo=timezone.utc)
-    return t
-
-
 class JobStopped(Exception):
     """Raised inside a job's progress callback when the attempt must stop (cancel / lost ownership)."""
 
@@ -575,7 +568,7 @@ class JobRunner:
 
     def _send_callbacks(self) -> None:
         """Hand the ended jobs' callbacks to the pool (its ``callback_workers`` send; the tick never waits)."""
-        from api.routes.jobs import job_public
+        from api.schemas.jobs import job_public
 
         free = self.settings.callback_workers * 4 - len(self._sending)
         if free <= 0:

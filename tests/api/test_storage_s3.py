@@ -90,7 +90,7 @@ def test_a_result_is_read_straight_from_the_store(tmp_path):
     """open_store_result goes through zarr's FsspecStore: same attributes and pixels as on disk."""
     import fsspec
 
-    from api.storage import open_store_result
+    from pipeline.io.result import open_store_result
     from pipeline.errors import FormatError
     from pipeline.io.result import create_result, open_result
 
@@ -200,7 +200,7 @@ def s3_server():
 def campaign_dir(tmp_path_factory) -> Path:
     """SIM's ceiling preset shrunk to a 1 x 2 campaign of 64 x 64 tiles, 12 lights."""
     pytest.importorskip("workers.campaign")
-    from pipeline.simulate.renderer import render
+    from pipeline.simulate import render
     from pipeline.simulate.scene import load_scene
     from pipeline.simulate.writer import write_simulation
 
