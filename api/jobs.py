@@ -15,7 +15,9 @@ the database, guarded by the attempt's ``owner`` token, so that
 * a stale attempt (cancelled, re-queued, taken over) notices at its next progress call that it no
   longer owns the row and stops, writing nothing.
 
-When a job ends, the runner POSTs its public status to the job's callback URL (if any).
+When a job ends, the runner hands its public status to a bounded pool that POSTs it, signed, to the
+job's callback URL (if any; public hosts only, :mod:`api.callbacks`), with retries and backoff.
+At most ``max_concurrent_jobs`` jobs of one institution run at once; the rest wait queued.
 """
 
 from __future__ import annotations
@@ -50,13 +52,6 @@ DEFAULT_JOB_FUNCTION = "workers.campaign:run_campaign"
 
 def utcnow() -> datetime:
     return datetime.now(timezone.utc)
-
-
-def as_utc(t: datetime | None) -> datetime | None:
-    """SQLite hands naive datetimes back; they were written in UTC."""
-    if t is not None and t.tzinfo is None:
-        return t.replace(tzinfo=timezone.utc)
-    return t
 
 
 class JobStopped(Exception):
@@ -185,13 +180,12 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         if store and job_function == DEFAULT_JOB_FUNCTION:  # each tile's task stages its own files
             from workers.storecampaign import run_campaign_in_store
 
-            write({}, log=f"staging the capture files from {campaign_dir} tile by tile, "
-                          "each on the worker that fits it")
+            write({}, log="staging the capture files from the store tile by tile, each on the worker that fits it")
             staged = _StagedJob(store, campaign_dir, out, job_id)
             run = partial(run_campaign_in_store, campaign_dir, store=store, result_url=out)
             campaign_dir, out = staged.fetch(capture=False)
         elif store:
-            write({}, log=f"staging the capture files from {campaign_dir} into a scratch folder")
+            write({}, log="staging the capture files from the store into a scratch folder")
             staged = _StagedJob(store, campaign_dir, out, job_id)
             campaign_dir, out = staged.fetch()
         result = Path(out)
@@ -574,7 +568,7 @@ class JobRunner:
 
     def _send_callbacks(self) -> None:
         """Hand the ended jobs' callbacks to the pool (its ``callback_workers`` send; the tick never waits)."""
-        from api.routes.jobs import job_public
+        from api.schemas.jobs import job_public
 
         free = self.settings.callback_workers * 4 - len(self._sending)
         if free <= 0:

@@ -63,9 +63,13 @@ def _checked_options(inp: FitInput, options, capture) -> Any:
     if options.encoding != inp.encoding:  # the option describes the input: the capture knows best
         logger.info("%s is %s-encoded: fitting with encoding=%r", capture, inp.encoding, inp.encoding)
         options = options.replace(encoding=inp.encoding)
-    terms = get_basis(options.basis).size
+    from pipeline.fit import lights_needed
+
+    terms = lights_needed(options)
     if n < terms:
-        raise FitError(f"{capture}: {n} images but basis {options.basis!r} has {terms} terms; give more images "
+        what = (f"needs {terms} lights (its eRTI layers are a PTM)" if get_basis(options.basis).learned
+                else f"has {terms} terms")
+        raise FitError(f"{capture}: {n} images but basis {options.basis!r} {what}; give more images "
                        "(30 or more make the fit stable)")
     return options
 
@@ -93,7 +97,7 @@ def _class_cuts_first(client, inp: FitInput, scale: float, options, phases: Phas
 
 
 def _create_group(partial: Path, inp: FitInput, layout: blockwise.Layout, *, identity: dict, scale: float,
-                  options, chunk: int) -> None:
+                  options, chunk: int, model=None) -> None:
     from pipeline.bases import get_basis
     from pipeline.io.result import LAYERS, create_result
 
@@ -106,7 +110,8 @@ def _create_group(partial: Path, inp: FitInput, layout: blockwise.Layout, *, ide
                   chunk=chunk, layers=tuple(nm for nm in LAYERS if nm in names or nm == "classes"), overwrite=True)
     (partial / MARKERS).mkdir()
     group = zarr.open_group(str(partial), mode="r+")
-    group.attrs[fitstore.STATE_ATTR] = {"identity": identity, "scale": scale, "options": options.to_dict()}
+    group.attrs[fitstore.STATE_ATTR] = {"identity": identity, "scale": scale, "options": options.to_dict(),
+                                        "basis_model": model.to_dict() if model is not None else None}
 
 
 def _fit_blocks(client, packed: da.Array, layout, partial: Path, identity: dict, phases: Phases, profile: dict):
@@ -161,7 +166,7 @@ def _thresholds(hist: np.ndarray, options) -> tuple[float, ...]:
 
 
 def _result_attrs(inp: FitInput, records: list[dict], hist: np.ndarray, *, scale: float, options, chunk: int,
-                  profile: dict) -> dict:
+                  profile: dict, model=None, basis_fallback: str | None = None) -> dict:
     from pipeline.bases import get_basis
     from pipeline.fit import FLAG_BITS, condition_info
 
@@ -177,6 +182,7 @@ def _result_attrs(inp: FitInput, records: list[dict], hist: np.ndarray, *, scale
         "gloss_classes": list(options.gloss_classes) if options.gloss_classes is not None else None,
         "flag_bits": dict(FLAG_BITS), "condition": condition, "source": inp.source, "names": inp.names,
         "mv_histogram": {"range": [0.0, 1.0], "counts": hist.tolist()}, "profile": profile,
+        "basis_model": model.to_dict() if model is not None else None, "basis_fallback": basis_fallback,
     }
 
 
@@ -278,33 +284,66 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     profile["scale"] = time.perf_counter() - t0
     phases.report("scale", 1.0, f"scale {scale:g}")
 
-    t0 = time.perf_counter()  # 5. fit
+    t0 = time.perf_counter()  # 5. a learnt basis's model (rbf), from a sample of the pixels
+    opts, model, basis_fallback = _learnt_basis(client, inp, scale, opts, state)
+    profile["basis_model"] = time.perf_counter() - t0
+    t0 = time.perf_counter()  # 6. fit
     packed, layout = blockwise.fit_blocks_packed(inp.stack, inp.lights, scale=scale, options=opts, near=inp.near,
-                                                 kernel=kernel)
+                                                 kernel=kernel, model=model)
     if state is None:
-        _create_group(partial, inp, layout, identity=identity, scale=scale, options=opts, chunk=chunk)
+        _create_group(partial, inp, layout, identity=identity, scale=scale, options=opts, chunk=chunk, model=model)
     records = _fit_blocks(client, packed, layout, partial, identity, phases, profile)
     profile["fit"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()  # 6. classes
+    t0 = time.perf_counter()  # 7. classes
     group = zarr.open_group(str(partial), mode="r+")
     hist, opts = _classes(client, group, records, opts)
     profile["classes"] = time.perf_counter() - t0
     phases.report("classes", 1.0, "classes")
 
-    tt = profile["task_times"]  # 7. finish
+    tt = profile["task_times"]  # 8. finish
     profile.update({"task_read": tt.get("read", 0.0), "task_fit": tt.get("fit", 0.0),
                     "task_write": tt.get("write", 0.0), "task_ingest": tt.get("ingest", 0.0),
                     "total": time.perf_counter() - t_start})
     from pipeline.io.result import finish_attrs
 
-    finish_attrs(group, _result_attrs(inp, records, hist, scale=scale, options=opts, chunk=chunk, profile=profile),
+    finish_attrs(group, _result_attrs(inp, records, hist, scale=scale, options=opts, chunk=chunk, profile=profile,
+                                      model=model, basis_fallback=basis_fallback),
                  height=inp.shape[0], width=inp.shape[1])
     fitstore.finalise(group, partial, out)
     shutil.rmtree(scratch, ignore_errors=True)
     logger.info("fit %s -> %s: %d blocks (%d resumed), %.1f s", capture, out, len(records),
                 profile["blocks_resumed"], profile["total"])
     return out
+
+
+#: Pixels a learnt basis (``rbf``) is learnt from: a strided sample of the image.
+MODEL_PIXELS = 20000
+
+
+def _learnt_basis(client, inp: FitInput, scale: float, opts, state: dict | None):
+    """The model of a learnt basis (``rbf``), from a strided sample of the image's pixels read by the
+    workers (or from the state of an interrupted run); ``(options, model, fallback reason)``.
+
+    A near-light capture has no single direction per image, which the learnt basis needs: it is
+    fitted with ``ptm`` instead, and the result's ``basis_fallback`` attr says why."""
+    from pipeline.bases import get_basis
+    from pipeline.fit import learn_model
+    from pipeline.rbf import RBFModel
+
+    if not get_basis(opts.basis).learned:
+        return opts, None, None
+    if inp.near is not None:
+        reason = (f"basis {opts.basis!r} needs distant lights; this capture has near lights "
+                  "(light_positions): fitted with ptm")
+        logger.warning("%s", reason)
+        return opts.replace(basis="ptm"), None, reason
+    if state is not None and state.get("basis_model"):
+        return opts, RBFModel.from_dict(state["basis_model"]), None
+    n, h, w, c = inp.stack.shape
+    step = max(1, int(np.ceil(np.sqrt(h * w / MODEL_PIXELS))))
+    sample = client.compute(inp.stack[:, ::step, ::step, :]).result()
+    return opts, learn_model(sample, inp.lights, scale=scale, options=opts, max_pixels=MODEL_PIXELS), None
 
 
 def _check_near_lights(capture) -> None:

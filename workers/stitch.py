@@ -12,7 +12,7 @@
    (:mod:`stitching.blend`, :mod:`stitching.pyramid`), the classes cut again on the stitched MV with
    the root tile's thresholds in the mosaic's scale;
 5. write the attrs, mark the root an OME-Zarr collection of the layers
-   (:func:`stitching.pyramid.write_collection`), rename the temporary sibling into place, and put a
+   (:func:`workers.pyramid.write_collection`), rename the temporary sibling into place, and put a
    layout picture and a report beside it, outside the zarr hierarchy (:func:`side_files`:
    ``mosaic.layout.png`` and ``mosaic.stitch.json`` for ``mosaic.zarr``). The pyramids' axes are in
    millimetres when the tiles' captures give one ``pixel_size_mm``, with no unit otherwise.
@@ -44,16 +44,18 @@ from scipy.ndimage import map_coordinates
 from pipeline.cuts import classify
 from pipeline.errors import OutputExists, ParameterError, StitchError
 from pipeline.io.campaign import capture_spheres
+from pipeline.io.export_common import source_capture_meta
 from pipeline.io.result import LAYERS, finish_attrs, open_result
 from pipeline.normals import renormalise
 from pipeline.options import StitchOptions
-from stitching.align import Alignment, align_tiles
+from stitching.align import AlignParams, Alignment, align_tiles
 from stitching.blend import TileSource, blend_layer, mosaic_extent
 from stitching.harmonise import estimate_gains, harmonise_layer, overlap_points, pair_ratio, tile_directions
 from stitching.layout import plot_layout
-from stitching.pyramid import DOWNSAMPLE, write_collection, write_multiscale
+from stitching.pyramid import DOWNSAMPLE
 from stitching.registration import registration_layer
 from workers.cluster import get_client
+from workers.pyramid import write_collection, write_multiscale
 
 logger = logging.getLogger(__name__)
 
@@ -80,8 +82,6 @@ def side_files(out: str | Path) -> tuple[Path, Path]:
 
 def _pixel_size_mm(results) -> float | None:
     """The tiles' ``pixel_size_mm`` (their captures' ``capture.json``) when every tile gives the same."""
-    from pipeline.io.export_common import source_capture_meta
-
     sizes = {source_capture_meta(res).get("pixel_size_mm") for res in results}
     if len(sizes) != 1:
         return None
@@ -273,8 +273,8 @@ def _open_tiles(results, names, *, mask_spheres: bool) -> _Tiles:
 def _align(tiles: _Tiles, hints, opts: StitchOptions, report) -> Alignment:
     """Step 2: register the tiles pairwise and place them."""
     reg_layers = _Layers(tiles.opened, opts.sigma, opts.cache_tiles, tiles.excludes)
-    alignment = align_tiles(reg_layers, hints=hints, min_overlap=opts.min_overlap, max_residual=opts.max_residual,
-                            max_shift=opts.max_shift, progress=report)
+    params = AlignParams(min_overlap=opts.min_overlap, max_residual=opts.max_residual, max_shift=opts.max_shift)
+    alignment = align_tiles(reg_layers, hints=hints, params=params, progress=report)
     if not alignment.placement.placed:
         raise StitchError("no tile could be placed; check the campaign's positions and overlaps")
     return alignment

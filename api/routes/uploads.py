@@ -8,7 +8,9 @@ and unpacked into the tile when complete)), then sends the bytes with ``PATCH`` 
 chunk). After a cut connection, ``HEAD`` gives the offset the server has, and the client continues
 from there: bytes that arrived before the cut are kept (unless the chunk carried a checksum, then
 the chunk is dropped whole). When the last byte arrives the whole-file SHA-256 is checked and the
-file moves into its tile. See https://tus.io/protocols/resumable-upload.
+file moves into its tile. One PATCH at a time holds an upload, across every server process on the
+database (:class:`Lease`: a compare-and-set on the upload's row); another gets 409. See
+https://tus.io/protocols/resumable-upload.
 """
 
 from __future__ import annotations
@@ -163,7 +165,8 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
                                         f"{upload.offset}: HEAD the upload and continue from there",
                             headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
     start = int(offset)
-    lease = Lease(request.app.state.sessionmaker, upload_id, settings.upload_lease_seconds)
+    await run_in_threadpool(session.commit)  # no connection held while the bytes arrive
+    lease = Lease(session, upload_id, settings.upload_lease_seconds)
     if not await run_in_threadpool(lease.claim, start):
         await run_in_threadpool(session.refresh, upload)
         if upload.offset != start:
@@ -224,19 +227,19 @@ class Lease:
     if this PATCH still holds it. Each is one atomic ``UPDATE ... WHERE`` (SQLite and PostgreSQL).
     """
 
-    def __init__(self, factory, upload_id: str, seconds: float):
-        self.factory = factory
+    def __init__(self, session, upload_id: str, seconds: float):
+        self.session = session
         self.upload_id = upload_id
         self.seconds = seconds
         self.token = secrets.token_hex(16)
 
     def _update(self, *where, **values) -> bool:
+        """One ``UPDATE ... WHERE``, committed at once (the session's connection goes back to the pool)."""
         from sqlalchemy import update
 
-        with self.factory() as s:
-            n = s.execute(update(models.Upload).where(models.Upload.id == self.upload_id, *where)
-                          .values(**values)).rowcount
-            s.commit()
+        n = self.session.execute(update(models.Upload).where(models.Upload.id == self.upload_id, *where)
+                                 .values(**values).execution_options(synchronize_session=False)).rowcount
+        self.session.commit()
         return bool(n)
 
     def _until(self) -> datetime:
@@ -257,6 +260,7 @@ class Lease:
         return self._update(models.Upload.writer == self.token, offset=offset, writer_until=self._until())
 
     def release(self) -> None:
+        self.session.rollback()  # whatever the PATCH left unfinished (it committed all it keeps)
         self._update(models.Upload.writer == self.token, writer=None, writer_until=None)
 
 

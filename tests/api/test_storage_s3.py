@@ -90,7 +90,7 @@ def test_a_result_is_read_straight_from_the_store(tmp_path):
     """open_store_result goes through zarr's FsspecStore: same attributes and pixels as on disk."""
     import fsspec
 
-    from api.storage import open_store_result
+    from pipeline.io.result import open_store_result
     from pipeline.errors import FormatError
     from pipeline.io.result import create_result, open_result
 
@@ -200,7 +200,7 @@ def s3_server():
 def campaign_dir(tmp_path_factory) -> Path:
     """SIM's ceiling preset shrunk to a 1 x 2 campaign of 64 x 64 tiles, 12 lights."""
     pytest.importorskip("workers.campaign")
-    from pipeline.simulate.renderer import render
+    from pipeline.simulate import render
     from pipeline.simulate.scene import load_scene
     from pipeline.simulate.writer import write_simulation
 
@@ -282,7 +282,8 @@ def test_campaign_through_the_api_with_an_s3_store(tmp_path, s3_server, campaign
         job = wait_for(done, 300, 0.3, "the job to finish")  # generous: a shared, loaded machine
         logs = [e["message"] for e in http.get(f"/jobs/{job_id}/logs", headers=h).json()["data"]]
         assert job["status"] == "succeeded", (job, logs[-5:])
-        assert any("staging the capture files from s3://" in m for m in logs)
+        assert any("staging the capture files from the store" in m for m in logs)
+        assert not any("s3://" in m for m in logs)  # the store's address stays with the operator
 
         # result, IIIF and manifest read from the bucket
         fs.invalidate_cache()

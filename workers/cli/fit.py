@@ -42,6 +42,12 @@ def condition_report(attrs: dict) -> str:
     return "\n".join(lines)
 
 
+#: The basis `tessera fit` uses when none is named: chosen from `tessera bench realdata` (BENCHMARKS.md):
+#: the learnt rbf basis relit icon-handheld's held-out photos best of every basis and of relight-cli's.
+#: The library's FitOptions default stays the thesis's PTM.
+DEFAULT_BASIS = "rbf"
+
+
 def register(app: typer.Typer) -> None:
     """Add this subcommand to the Typer app."""
 
@@ -50,7 +56,9 @@ def register(app: typer.Typer) -> None:
         capture: Path = typer.Argument(..., help="Capture folder, or a store written by `tessera ingest`."),
         out: Path = typer.Option(..., "--out", "-o", help="Result group to write (zarr v3)."),
         solver: str = flag(FitOptions, "solver"),
-        basis: str = flag(FitOptions, "basis"),
+        basis: str = flag(FitOptions, "basis", default=DEFAULT_BASIS,
+                          help_extra=f"Default {DEFAULT_BASIS}: the best on real glossy captures (README, BENCHMARKS realdata); "
+                                     "ptm is the thesis's."),
         gamma: float = flag(FitOptions, "gamma"),
         classes: int = flag(FitOptions, "n_classes", "--classes", default=None,
                             help_extra="Default 3, or one more than the --thresholds given."),
@@ -66,13 +74,10 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Fit PTM + gloss layers block by block on dask; prints the condition report."""
-        from workers.backends import resolve_cluster, scheduler_for
+        from workers.backends import resolve_cluster
+        from workers.cluster import scheduler_for
 
         scheduler = resolve_cluster(cluster, scheduler)
-        if scheduler is None:  # the local workers' server imports while this process does
-            from workers.cluster import start_forkserver
-
-            start_forkserver(fork=True)  # a fork of this process, which has python and numpy started
         from pipeline.io.capture import open_capture  # noqa: F401  (import errors surface early)
         from pipeline.io.result import open_result
         from workers.fit import run_fit
