@@ -36,13 +36,28 @@ from datetime import datetime, timedelta, timezone
 from functools import partial
 from pathlib import Path
 
-from sqlalchemy import Engine, select, update
+import re
+import shutil
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+
+from distributed import fire_and_forget, secede
+from fsspec.core import url_to_fs
+from sqlalchemy import Engine, func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from api import models
-from pipeline.options import CampaignOptions
+from api.callbacks import CallbackRefused, institution_secret, post, resolve
+from api.db import make_engine, make_sessionmaker
+from api.schemas.jobs import job_public
 from api.settings import Settings
-from api.storage import Storage
+from api.storage import Storage, fetch_tree, push_tree
+from pipeline.errors import CaptureError, TesseraError
+from pipeline.io.export_iiif import export_iiif
+from pipeline.io.result import open_result
+from pipeline.options import CampaignOptions
+from workers.backends import load_cluster_config, resolve_cluster
+from workers.cluster import get_client
 
 logger = logging.getLogger(__name__)
 
@@ -73,8 +88,6 @@ _engines_lock = threading.Lock()
 
 
 def _task_engine(url: str) -> sessionmaker[Session]:
-    from api.db import make_engine, make_sessionmaker
-
     with _engines_lock:
         if url not in _engines:
             _engines[url] = make_engine(url)
@@ -112,10 +125,8 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
     workers need no shared file system.
     """
     try:
-        from distributed import secede
-
         secede()  # long-running: free the worker's slot for the job's own dask tasks
-    except (ImportError, ValueError):
+    except ValueError:  # not on a dask worker (called directly)
         pass
     factory = _task_engine(database_url)
     state = {"step": "", "steps_done": [], "last_write": 0.0, "stop": None, "fraction": 0.0}
@@ -178,7 +189,7 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
             state["steps_done"] = list(s.get(models.Job, job_id).steps_done or [])
         run = load_function(job_function)
         if store and job_function == DEFAULT_JOB_FUNCTION:  # each tile's task stages its own files
-            from workers.storecampaign import run_campaign_in_store
+            from workers.storecampaign import run_campaign_in_store  # the fit's modules: loaded in the job's worker only
 
             write({}, log="staging the capture files from the store tile by tile, each on the worker that fits it")
             staged = _StagedJob(store, campaign_dir, out, job_id)
@@ -217,7 +228,6 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         else:
             error_id = uuid.uuid4().hex[:12]
             logger.error("job %s failed (error id %s)\n%s", job_id, error_id, traceback.format_exc())
-            from pipeline.errors import TesseraError
 
             text = tenant_message(exc, campaign_dir)
             known = isinstance(exc, TesseraError)  # the input's fault, said in full; else a server's error
@@ -248,7 +258,6 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
 def relative_paths(text: str, root: str | Path) -> str:
     """``text`` with the server's paths under ``root`` (the campaign's capture folder) relative to it,
     and any other absolute path cut to its file name."""
-    import re
 
     for prefix in sorted({str(root).rstrip("/"), os.path.realpath(str(root))}, key=len, reverse=True):
         text = text.replace(prefix + "/", "").replace(prefix, ".")
@@ -257,7 +266,6 @@ def relative_paths(text: str, root: str | Path) -> str:
 
 def tenant_message(exc: BaseException, campaign_dir: str | Path) -> str:
     """One line for the tenant: the real cause (type and message), with no server path in it."""
-    from pipeline.errors import CaptureError, TesseraError
 
     if isinstance(exc, CaptureError):
         text = "; ".join(f"{p.path}{f':{p.line}' if p.line else ''}: {p.message}" for p in exc.problems[:20])
@@ -273,8 +281,6 @@ class _StagedJob:
     """A job whose files live in an fsspec store: local scratch copies in, the result and export out."""
 
     def __init__(self, store: dict, campaign_url: str, out_url: str, job_id: str):
-        from fsspec.core import url_to_fs
-
         self.fs, self.out = url_to_fs(out_url, **store.get("options", {}))
         self.campaign = self.fs._strip_protocol(campaign_url)
         self.out = self.out.rstrip("/")
@@ -287,7 +293,6 @@ class _StagedJob:
     def fetch(self, *, capture: bool = True) -> tuple[str, str]:
         """Local (capture folder, result path); ``capture=False``: the capture files stay in the store
         (the folder is then where the job writes the campaign's local description)."""
-        from api.storage import fetch_tree
 
         folder = self.local_out.parent / f"{self.local_out.name}.campaign" if not capture else self.scratch / "capture"
         if capture:
@@ -300,8 +305,6 @@ class _StagedJob:
         return str(folder), str(self.local_out)
 
     def push(self, result: Path) -> str:
-        from api.storage import push_tree
-
         export, zipped = result.parent / "export", result.parent / "export.zip"
         if export.is_dir():
             push_tree(self.fs, export, f"{self.parent}/export")
@@ -311,8 +314,6 @@ class _StagedJob:
         return self.fs.unstrip_protocol(self.out)
 
     def cleanup(self) -> None:
-        import shutil
-
         shutil.rmtree(self.scratch, ignore_errors=True)
 
 
@@ -320,8 +321,6 @@ class _StagedJob:
 
 
 def _campaign_name(campaign_dir: str) -> str:
-    import json
-
     try:
         return str(json.loads((Path(campaign_dir) / "campaign.json").read_text())["name"])
     except (OSError, ValueError, KeyError):
@@ -332,8 +331,6 @@ def _finished_result(path: Path) -> bool:
     if not path.exists():
         return False
     try:
-        from pipeline.io.result import open_result
-
         open_result(path)
         return True
     except Exception:  # not (yet) a readable result: run the job
@@ -350,11 +347,7 @@ def _campaign_relative(path: str) -> str:
 
 def export_result(result: Path, folder: Path, *, title: str) -> Path:
     """The static export (IIIF level-0 tiles, manifest, erti.json, viewer) and its zip beside it."""
-    import tempfile
-    import zipfile
 
-    from pipeline.io.export_iiif import export_iiif
-    from pipeline.io.result import open_result
 
     export_iiif(open_result(result), folder, overwrite=True, title=title)
     erti = folder / "erti.json"
@@ -383,8 +376,6 @@ class JobRunner:
 
     def __init__(self, settings: Settings, factory: sessionmaker[Session], storage: Storage,
                  secret: bytes = b""):
-        from concurrent.futures import ThreadPoolExecutor
-
         self.secret = secret  # the service's key: callback signatures are derived from it
         self.callbacks = ThreadPoolExecutor(settings.callback_workers, thread_name_prefix="tessera-callback")
         self._sending: set[str] = set()
@@ -410,9 +401,6 @@ class JobRunner:
         self._thread.start()
 
     def _connect(self) -> None:
-        from workers.backends import load_cluster_config, resolve_cluster
-        from workers.cluster import get_client
-
         spec = resolve_cluster(self.settings.cluster, self.settings.scheduler)
         self.client = get_client(spec, n_workers=self.settings.cluster_workers,
                                  processes=self.settings.cluster_processes, timeout="20s",
@@ -450,9 +438,6 @@ class JobRunner:
         self._send_callbacks()
 
     def _claim_queued(self) -> None:
-        from distributed import fire_and_forget
-
-        from sqlalchemy import func
 
         with self.factory() as s:
             queued = s.scalars(select(models.Job).where(models.Job.status == "queued")
@@ -568,8 +553,6 @@ class JobRunner:
 
     def _send_callbacks(self) -> None:
         """Hand the ended jobs' callbacks to the pool (its ``callback_workers`` send; the tick never waits)."""
-        from api.schemas.jobs import job_public
-
         free = self.settings.callback_workers * 4 - len(self._sending)
         if free <= 0:
             return
@@ -591,8 +574,6 @@ class JobRunner:
 
     def _deliver(self, job_id: str, institution_id: str, url: str, body: bytes) -> str:
         """Send one callback with retries and backoff (in the pool); the job's state: delivered or failed."""
-        from api.callbacks import CallbackRefused, institution_secret, post, resolve
-
         settings = self.settings
         secret = institution_secret(self.secret, institution_id)
         state, tried = "failed", 0
