@@ -1,6 +1,8 @@
 """The ``tessera`` command line.
 
 Each subcommand lives in its own module ``workers/cli/<name>.py`` exposing ``register(app)``.
+Every command module is imported when the command line starts, so each imports the libraries only
+its command needs (dask, zarr, the fit) inside the command.
 Errors: a :class:`pipeline.errors.TesseraError` prints its message (one line per problem) on stderr
 and exits with its ``exit_code``; any other exception prints one line and exits 1. ``--debug``
 shows the traceback instead.
