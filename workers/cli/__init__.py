@@ -1,6 +1,8 @@
 """The ``tessera`` command line.
 
 Each subcommand lives in its own module ``workers/cli/<name>.py`` exposing ``register(app)``.
+Every command module is imported when the command line starts, so each imports the libraries only
+its command needs (dask, zarr, the fit) inside the command.
 Errors: a :class:`pipeline.errors.TesseraError` prints its message (one line per problem) on stderr
 and exits with its ``exit_code``; any other exception prints one line and exits 1. ``--debug``
 shows the traceback instead.
@@ -130,13 +132,8 @@ def refuse_destructive_overwrite(args: list[str]) -> None:
 
 
 def run() -> None:
-    """The ``tessera`` console script: :func:`main`, then the process ends with its exit code by
-    :func:`workers.fastexit.leave` (threads joined, ``atexit`` callbacks run, output flushed; not
-    the interpreter's teardown of every module, 0.4-0.5 s with the fit's libraries loaded)."""
-    code = main()
-    from workers.fastexit import leave
-
-    leave(code)
+    """The ``tessera`` console script: :func:`main`, and its exit code."""
+    sys.exit(main())
 
 
 def main(argv: list[str] | None = None) -> int:

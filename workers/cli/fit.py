@@ -74,13 +74,10 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Fit PTM + gloss layers block by block on dask; prints the condition report."""
-        from workers.backends import resolve_cluster, scheduler_for
+        from workers.backends import resolve_cluster
+        from workers.cluster import scheduler_for
 
         scheduler = resolve_cluster(cluster, scheduler)
-        if scheduler is None:  # the local workers' server imports while this process does
-            from workers.cluster import start_forkserver
-
-            start_forkserver(fork=True)  # a fork of this process, which has python and numpy started
         from pipeline.io.capture import open_capture  # noqa: F401  (import errors surface early)
         from pipeline.io.result import open_result
         from workers.fit import run_fit
