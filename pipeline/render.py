@@ -85,12 +85,10 @@ class RenderParams:
     basis: str = "ptm"
 
     def __post_init__(self):
-        # named as `tessera relight` spells the option (mode is --render there)
-        for name, flag, choices in (("mode", "--render", MODES), ("gloss", "--gloss", GLOSS),
-                                    ("specular", "--specular", SPECULAR)):
+        for name, choices in (("mode", MODES), ("gloss", GLOSS), ("specular", SPECULAR)):
             value = getattr(self, name)
             if value not in choices:
-                raise ParameterError(f"{flag} {value!r} is not valid; use one of {', '.join(choices)}")
+                raise ParameterError(f"{name}={value!r} is not valid; use one of {', '.join(choices)}")
         for name in ("kd", "ks", "ka", "ambient"):
             value = float(getattr(self, name))
             if not np.isfinite(value) or value < 0:

@@ -150,13 +150,13 @@ def test_output_is_finite_and_non_negative_for_extreme_input():
 def test_bad_parameters_are_named():
     rng = np.random.default_rng(5)
     layers = _layers(rng)
-    with pytest.raises(ParameterError, match="--render 'pbr' is not valid; use one of ptm, erti"):
+    with pytest.raises(ParameterError, match="mode='pbr' is not valid; use one of ptm, erti"):
         RenderParams(mode="pbr")
     with pytest.raises(ParameterError, match="kd=-1.0 must be a finite number >= 0"):
         RenderParams(kd=-1.0)
     with pytest.raises(ParameterError, match="alpha=0 must be a finite number > 0"):
         RenderParams(alpha=0)
-    with pytest.raises(ParameterError, match="--specular 'cook' is not valid; use one of phong, blinn"):
+    with pytest.raises(ParameterError, match="specular='cook' is not valid; use one of phong, blinn"):
         RenderParams(specular="cook")
     with pytest.raises(ParameterError, match="zero length"):
         relight(layers, [0, 0, 0])

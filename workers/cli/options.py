@@ -17,7 +17,14 @@ from pydantic import BaseModel, ValidationError
 
 from pipeline.options import choices
 
-__all__ = ["FLAG_NAMES", "explain", "field_info", "flag", "help_text"]
+__all__ = ["FLAG_NAMES", "explain", "field_info", "flag", "help_text", "named_as_flags"]
+
+
+def named_as_flags(message: str, flags: dict[str, str]) -> str:
+    """A kernel's message (``mode='pbr' is not valid``) with each ``field=`` as its flag (``--render 'pbr'``)."""
+    for field, name in flags.items():
+        message = re.sub(rf"(?<![\w-]){re.escape(field)}=", f"{name} ", message)
+    return message
 
 #: (model name, field path) -> the flag that sets it, filled by :func:`flag`
 FLAG_NAMES: dict[tuple[str, tuple[str, ...]], str] = {}

@@ -6,7 +6,13 @@ from pathlib import Path
 
 import typer
 
+from pipeline.errors import ParameterError
 from pipeline.render import RenderParams
+from workers.cli.options import named_as_flags
+
+#: the flag of each RenderParams field that tessera relight sets (its messages name the fields)
+RENDER_FLAGS = {"mode": "--render", "gloss": "--gloss", "specular": "--specular", "kd": "--kd", "ks": "--ks",
+                "ka": "--ka", "ambient": "--ambient", "alpha": "--alpha"}
 
 
 def relight(
@@ -38,13 +44,14 @@ def relight(
 
     res = open_result(result)
     check_relit_out(out, int(res.attrs.get("bit_depth") or 8), overwrite=overwrite)  # before the rendering work
-    RenderParams(mode=render, kd=kd, ks=ks, ka=ka, ambient=ambient, alpha=alpha, gloss=gloss, specular=specular)
+    try:
+        RenderParams(mode=render, kd=kd, ks=ks, ka=ka, ambient=ambient, alpha=alpha, gloss=gloss, specular=specular)
+    except ParameterError as exc:
+        raise ParameterError(named_as_flags(str(exc), RENDER_FLAGS)) from None
     params = default_params(res, gloss=gloss if render == "erti" else "none", mode=render, kd=kd, ks=ks, ka=ka,
                             ambient=ambient, alpha=alpha, specular=specular,
                             gloss_classes=parse_classes(gloss_classes) if render == "erti" else None)
     if render == "erti" and gloss != "none" and gloss not in res.layers:
-        from pipeline.errors import ParameterError
-
         raise ParameterError(f"--gloss {gloss}: the result {result} has no {gloss!r} layer; use --gloss none")
     image = relight_result(res, light, params, position=position, block_rows=block_rows)
     path = write_relit(image, out)
