@@ -39,7 +39,9 @@ def quick(campaign_dir: Path, out: Path, *, options: CampaignOptions, scheduler=
 
     from workers.cluster import get_client
 
-    client = get_client(scheduler)
+    # not dask's default: concurrent jobs in one process (thread workers) would set and restore
+    # dask's global scheduler setting out of order, leaving it on a closed client
+    client = get_client(scheduler, set_as_default=False)
     try:
         total = float(client.compute(da.ones((64, 64), chunks=16).sum()).result())
     finally:
