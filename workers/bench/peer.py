@@ -49,9 +49,7 @@ N_LIGHTS = 48
 
 
 def _simulate(path: Path, height: int, width: int, *, fmt: str, bit_depth: int, encoding: str) -> Path:
-    from pipeline.simulate.renderer import render
-    from pipeline.simulate.scene import load_scene
-    from pipeline.simulate.writer import write_simulation
+    from pipeline.simulate import load_scene, render, write_simulation
 
     if (path / "lights.lp").exists():
         return path
