@@ -1,8 +1,9 @@
 # tessera: two commands on a fresh machine with python3 and make.
-#   make demo   set up .venv, simulate a free-hand ceiling campaign, process it end to end
-#   make test   set up .venv (and the browser and database the tests use), run the whole suite
-#               and serve its IIIF export + viewer at http://127.0.0.1:8137/ (the export's ids expect it there;
-#               Ctrl-C stops; NOSERVE=1 skips serving)
+#   make demo   set up .venv, simulate a free-hand ceiling campaign, process it end to end, then
+#               serve its IIIF export + viewer at http://127.0.0.1:8137/ (the export's ids expect it
+#               there; Ctrl-C stops; NOSERVE=1 skips serving)
+#   make test   set up .venv (and the browser, database and SLURM daemons the tests use), run the
+#               whole suite
 #   make demo SERVE=1   instead start the REST service, put a small campaign through it, print its viewer URL
 PYTHON ?= python3
 VENV   := .venv
