@@ -312,7 +312,8 @@ def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, o
     fs = _fs(store)
     fit_dict = opts.fit.to_dict()
     total, done = len(todo), 0
-    with client_for(scheduler, set_as_default=False) as client:
+    # a long timeout: it is also how long the client waits for a restarted scheduler (10 s by default)
+    with client_for(scheduler, set_as_default=False, timeout=RESUBMIT_WAIT) as client:
         for round_ in range(RESUBMIT_ROUNDS):
             futures = {client.submit(fit_tile_to_store, f"{campaign}/{t.path}", f"{tiles_at}/{t.name}.zarr",
                                      dict(store), fit_options=fit_dict, chunk=opts.fit_chunk,
