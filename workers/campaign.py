@@ -78,7 +78,7 @@ def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: Campaign
     work.mkdir(parents=True, exist_ok=True)
     with contextlib.ExitStack() as stack:
         fit_scheduler = scheduler
-        if scheduler is None and any(not _complete(work / f"{t.name}.zarr") for t in campaign.tiles):
+        if scheduler is None and any(not tile_result_complete(work / f"{t.name}.zarr") for t in campaign.tiles):
             # one local cluster for every tile's fit (starting one per tile costs seconds each)
             fit_scheduler = stack.enter_context(client_for(None)).scheduler.address
         fitted = _fit_tiles(campaign, root, work, opts, fit_scheduler, report)
@@ -92,7 +92,7 @@ def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: Campaign
     return result
 
 
-def _complete(path: Path) -> bool:
+def tile_result_complete(path: Path) -> bool:
     """Is ``path`` a finished tile result (so an interrupted campaign resumes without refitting it)?"""
     if not path.exists():
         return False
@@ -110,7 +110,7 @@ def _fit_tiles(campaign: Campaign, root: Path, work: Path, opts: CampaignOptions
         done = work / f"{tile.name}.zarr"
         base = 0.7 * k / n
         fitted.append(done)
-        if _complete(done):
+        if tile_result_complete(done):
             logger.info("tile %s: reusing %s", tile.name, done)
             continue
         if done.exists():

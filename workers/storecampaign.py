@@ -279,9 +279,9 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
         if missing:
             raise TilesLost(f"tiles {missing}: fitted, but their results in the store do not match "
                                    "their manifests; re-run the job")
-    from workers.campaign import _complete
+    from workers.campaign import tile_result_complete
 
-    incomplete = [t.name for t in doc.tiles if not _complete(work / f"{t.name}.zarr")]
+    incomplete = [t.name for t in doc.tiles if not tile_result_complete(work / f"{t.name}.zarr")]
     if incomplete:  # run_campaign would fit them here, on a cluster of its own inside this worker
         raise TilesLost(f"tiles {incomplete}: no finished result in the store after their fits; re-run the job")
     result = run_campaign(local, out, options=opts, scheduler=None,
