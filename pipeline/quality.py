@@ -113,13 +113,21 @@ def mse_erti(observed, rendered) -> float:
     return float(np.mean((o - r) ** 2))
 
 
+#: the PSNR of identical images (dB): finite, and above any PSNR an image pair can measure
+PSNR_CAP = 999.0
+
+
 def psnr(mse_value: float, peak: float = 1.0) -> float:
-    """Peak signal-to-noise ratio in dB, ``10 log10(peak^2 / mse)`` (inf for a zero MSE is capped at 999)."""
+    """Peak signal-to-noise ratio in dB, ``10 log10(peak^2 / mse)``, capped at :data:`PSNR_CAP` (999 dB).
+
+    Identical images (a zero MSE) give the cap, not inf: a fixed sentinel far above any measurable
+    PSNR (one 8-bit level off in one pixel of 10^7 is 118 dB), whatever the peak.
+    """
     if mse_value < 0 or not np.isfinite(mse_value):
         raise ParameterError(f"mse={mse_value!r} must be a finite number >= 0")
     if mse_value == 0:
-        return 999.0
-    return float(10.0 * np.log10(peak * peak / mse_value))
+        return PSNR_CAP
+    return min(float(10.0 * np.log10(peak * peak / mse_value)), PSNR_CAP)
 
 
 class MSEAccumulator:

@@ -18,8 +18,6 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pipeline", "workers", "api", "stitching")
 #: "about 400": a module of workers/ may run a little over while it reads as one subject
 MAX_WORKER_LINES = 430
-#: modules over the limit, each with the reason it still is (empty when the rule holds)
-OVER_LIMIT = {"workers/bench/scale.py": "the scale benchmark: its split is open (helper `reader`, issue 15)"}
 
 
 def _modules() -> dict[str, Path]:
@@ -137,8 +135,6 @@ def test_no_private_name_imported_from_another_module():
 @pytest.mark.parametrize("path", sorted(str(p.relative_to(ROOT)) for p in (ROOT / "workers").rglob("*.py")))
 def test_workers_modules_are_about_400_lines_at_most(path):
     lines = len((ROOT / path).read_text(encoding="utf-8").splitlines())
-    if path in OVER_LIMIT:
-        pytest.xfail(f"{path}: {lines} lines; {OVER_LIMIT[path]}")
     assert lines <= MAX_WORKER_LINES, f"{path}: {lines} lines; split it by subject"
 
 

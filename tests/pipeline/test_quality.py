@@ -43,6 +43,10 @@ def test_accumulator_over_images_and_blocks_equals_whole():
 def test_psnr_and_minimum():
     assert psnr(1e-4) == pytest.approx(40.0)
     assert psnr(0.01, peak=255.0) == pytest.approx(10 * np.log10(255.0 ** 2 / 0.01))
+    # identical images: the finite cap, whatever the peak, and never above it for a tiny MSE
+    assert psnr(0.0) == psnr(0.0, peak=65535.0) == psnr(1e-200) == 999.0
+    with pytest.raises(ParameterError, match="finite number"):
+        psnr(float("nan"))
     m = curve_minimum([0, 1, 2, 3], [4.0, 1.0, 2.0, 3.0])
     assert (m.x, m.y, m.index, m.interior) == (1.0, 1.0, 1, True)
     assert not curve_minimum([0, 1, 2], [3.0, 2.0, 1.0]).interior

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from workers.bench import scale
+from workers.bench import scale, scale_reference
+from workers.bench.common import median, write_section
 
 
 def test_write_section_replaces_only_the_scale_section(tmp_path):
-    from workers.bench.common import write_section
-
     md = tmp_path / "BENCHMARKS.md"
     md.write_text("# b\n\n## scale (issue 5)\n\nold\n\n## accuracy (issue 6)\n\nkeep me\n")
     write_section("scale", "new table\n", md)
@@ -22,8 +21,8 @@ def test_write_section_replaces_only_the_scale_section(tmp_path):
 
 
 def test_reference_and_reference_kernel_agree(tmp_path):
-    cap = scale.make_set(tmp_path / "set", 32, 12)
-    ref = scale.reference(cap)
+    cap = scale_reference.make_set(tmp_path / "set", 32, 12)
+    ref = scale_reference.reference(cap)
     import tifffile
 
     from pipeline.io.lp import read_lp
@@ -31,7 +30,7 @@ def test_reference_and_reference_kernel_agree(tmp_path):
     lp = read_lp(cap / "lights.lp")
     stack = np.stack([tifffile.imread(cap / n) for n in lp.names])
     s = float(stack.mean(axis=-1).max())
-    layers = scale.reference_kernel(stack, lp.lights, scale=s)
+    layers = scale_reference.reference_kernel(stack, lp.lights, scale=s)
     # float32 sums over 1024 pixels of values ~1e-3: relative 1e-4 covers the summation order
     np.testing.assert_allclose(layers["g2"].sum(), ref["g2_sum"], rtol=1e-4)
     assert set(layers) == {"coefficients", "g2", "mean", "flags"}
@@ -51,3 +50,11 @@ def test_table_reports_the_median_of_paired_ratios():
     md = scale.render_markdown({"2048": row}, [], {"cores": 2, "mem_GBps": 20.0, "mem_total": 25e9}, "cmd")
     assert "| 1.25 |" in md and "**1.25x**" in md  # not fit_s / ref_s = 1.50
     assert "4.00 / 5.00, 3.00 / 6.00, 5.00 / 6.00" in md
+
+
+def test_median_skips_missing_values_and_has_none_of_nothing():
+    # a benchmark's row may lack a value (a profile key absent, a peer not installed): the median is
+    # of the values measured, and of none at all None (the table's "-"), never NaN
+    assert median([3.0, None, 1.0, 2.0]) == 2.0
+    assert median([4.0, 1.0]) == 2.5
+    assert median([None, None]) is None and median([]) is None

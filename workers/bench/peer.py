@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workers.bench.scale import run_measured
+from workers.bench.common import median, run_measured
 
 logger = logging.getLogger(__name__)
 
@@ -201,33 +201,28 @@ def bench_set(spec: dict, workdir: Path, rounds: int, peer: bool) -> dict:
 # the report
 
 
-def _median(values) -> float:
-    values = [v for v in values if v is not None]
-    return float(statistics.median(values)) if values else float("nan")
-
-
 def summarise(spec: dict, runs: dict) -> dict:
     fit = [r["wall"] for r in runs["fit"]]
     floor = [r["decode_s"] for r in runs["floor"]]
     relight = [r["wall"] for r in runs["relight"]]
     twin = [r["wall"] for r in runs["twin"]]
     mpx = spec["h"] * spec["w"] / 1e6
-    out = {"set": spec["name"], "mpx": mpx, "fit_s": _median(fit), "floor_s": _median(floor),
-           "relight_s": _median(relight) if relight else None, "twin_s": _median(twin) if twin else None,
-           "s_per_mpx_image": _median(fit) / (mpx * N_LIGHTS),
+    out = {"set": spec["name"], "mpx": mpx, "fit_s": median(fit), "floor_s": median(floor),
+           "relight_s": median(relight) if relight else None, "twin_s": median(twin) if twin else None,
+           "s_per_mpx_image": median(fit) / (mpx * N_LIGHTS),
            "fit_peak_gb": max(r["peak"] for r in runs["fit"]) / 1e9,
            "relight_peak_gb": max(r["peak"] for r in runs["relight"]) / 1e9 if relight else None,
-           "fit_cpu": _median([r["cpu"] for r in runs["fit"]]),
-           "relight_cpu": _median([r["cpu"] for r in runs["relight"]]) if relight else None,
+           "fit_cpu": median([r["cpu"] for r in runs["fit"]]),
+           "relight_cpu": median([r["cpu"] for r in runs["relight"]]) if relight else None,
            "rounds": len(fit)}
     if relight:
-        out["speedup"] = _median([a / b for a, b in zip(relight, fit)])
-        out["speedup_cpu"] = _median([a["cpu"] / b["cpu"] for a, b in zip(runs["relight"], runs["fit"])])
+        out["speedup"] = median([a / b for a, b in zip(relight, fit)])
+        out["speedup_cpu"] = median([a["cpu"] / b["cpu"] for a, b in zip(runs["relight"], runs["fit"])])
         out["pairs"] = [f"{a:.1f} / {b:.1f}" for a, b in zip(relight, fit)]
     if twin:
-        out["fit_over_floor_twin"] = _median([f / (d + t) for f, d, t in zip(fit, floor, twin)])
+        out["fit_over_floor_twin"] = median([f / (d + t) for f, d, t in zip(fit, floor, twin)])
     prof = [r["profile"] for r in runs["fit"]]
-    out["profile"] = {k: _median([p.get(k) for p in prof]) for k in
+    out["profile"] = {k: median([p.get(k) for p in prof]) for k in
                       ("setup", "cluster_wait", "ingest", "task_decode", "task_stack_write", "scale", "fit", "task_read", "task_fit",
                        "task_write", "classes", "total")}
     return out

@@ -35,6 +35,8 @@ from pathlib import Path
 import numpy as np
 import typer
 
+from pipeline.quality import psnr
+
 log = logging.getLogger(__name__)
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "icon-handheld"
@@ -84,9 +86,9 @@ class Measure:
 
 
 def _psnr(a: np.ndarray, b: np.ndarray, peak: float, mask=None) -> float:
+    """PSNR (dB) of a rendering ``a`` against the photo ``b`` (over ``mask`` if given)."""
     d = (a.astype(np.float64) - b.astype(np.float64)) ** 2
-    mse = float(d[mask].mean() if mask is not None else d.mean())
-    return float(10 * np.log10(peak * peak / max(mse, 1e-12)))
+    return psnr(float(d[mask].mean() if mask is not None else d.mean()), peak)
 
 
 def _ssim(a: np.ndarray, b: np.ndarray, peak: float) -> float:

@@ -20,14 +20,14 @@ import json
 import logging
 import os
 import shutil
-import statistics
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
-import numpy as np
+import typer
+
+from workers.bench.common import disk_read_rate, median, memory_bandwidth, run_measured, write_section
+from workers.bench.scale_reference import make_set, tiff_read_time
 
 logger = logging.getLogger(__name__)
 
@@ -36,239 +36,13 @@ SECTION = "## scale (issue 5)"
 
 
 # --------------------------------------------------------------------------------------------
-# data
-
-
-def make_set(path: Path, size: int, n_lights: int = 48, seed: int = 5) -> Path:
-    """Write ``n_lights`` uncompressed 16-bit RGB TIFFs of ``size x size`` and a ``.lp``."""
-    import tifffile
-
-    from pipeline.io.lp import write_lp
-
-    done = path / "lights.lp"
-    if done.exists() and len(list(path.glob("*.tif"))) == n_lights:
-        return path
-    shutil.rmtree(path, ignore_errors=True)
-    tmp = path.with_name(path.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    rng = np.random.default_rng(seed)
-    # lights: a hemisphere of elevations 15..75 degrees
-    az = np.linspace(0, 2 * np.pi, n_lights, endpoint=False)
-    el = np.deg2rad(np.linspace(15, 75, n_lights))
-    lights = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
-    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / np.float32(size)
-    hgt = 0.04 * (np.sin(17 * xx) * np.cos(13 * yy) + np.sin(40 * xx * yy))
-    gy, gx = np.gradient(hgt * size / 8)
-    normals = np.stack([-gx, gy, np.ones_like(gx)], axis=-1).astype(np.float32)
-    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
-    albedo = (0.5 + 0.3 * np.stack([np.sin(9 * xx), np.cos(7 * yy), np.sin(5 * (xx + yy))], -1)).astype(np.float32)
-    names = []
-    for i, light in enumerate(lights):
-        shade = np.clip(normals @ light.astype(np.float32), 0, None)
-        img = albedo * shade[..., None] * np.float32(50000)
-        img += rng.normal(0, 200, size=img.shape).astype(np.float32)
-        name = f"img{i:03d}.tif"
-        tifffile.imwrite(tmp / name, np.clip(img, 0, 65535).astype(np.uint16), photometric="rgb")
-        names.append(name)
-    write_lp(tmp / "lights.lp", names, lights)
-    tmp.rename(path)
-    return path
-
-
-# --------------------------------------------------------------------------------------------
-# measuring
-
-
-class PeakRSS:
-    """Sample the resident set of a process and its children; keep the peak (bytes) and the CPU
-    seconds (user + system) each process of the tree was last seen to have used."""
-
-    def __init__(self, pid: int, interval: float = 0.05):
-        import psutil
-
-        self._proc = psutil.Process(pid)
-        self.peak = 0
-        self._cpu: dict[int, float] = {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, args=(interval,), daemon=True)
-
-    @property
-    def cpu(self) -> float:
-        """CPU seconds of the tree (a process that ended between samples counts as last seen)."""
-        return float(sum(self._cpu.values()))
-
-    def _run(self, interval: float) -> None:
-        import psutil
-
-        while not self._stop.is_set():
-            try:
-                procs = [self._proc] + self._proc.children(recursive=True)
-                total = 0
-                for p in procs:
-                    try:
-                        total += p.memory_info().rss
-                        t = p.cpu_times()
-                        self._cpu[p.pid] = t.user + t.system
-                    except psutil.Error:
-                        pass
-                self.peak = max(self.peak, total)
-            except psutil.Error:
-                return
-            self._stop.wait(interval)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-
-
-def run_measured(cmd: list[str], *, env: dict | None = None) -> dict:
-    """Run a command; return wall time (s), peak RSS (bytes) and CPU seconds of its process tree,
-    and its stdout."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, **(env or {})})
-    with PeakRSS(proc.pid) as peak:
-        out, err = proc.communicate()
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {err.strip()[-2000:]}")
-    return {"wall": wall, "peak": peak.peak, "cpu": peak.cpu, "stdout": out}
-
-
-def memory_bandwidth(nbytes: int = 1 << 29, repeats: int = 5) -> float:
-    """Copy bandwidth of a large array, GB/s (read + write counted), median of ``repeats``."""
-    a = np.ones(nbytes // 8)
-    b = np.empty_like(a)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        np.copyto(b, a)
-        times.append(time.perf_counter() - t0)
-    return 2 * nbytes / statistics.median(times) / 1e9
-
-
-def drop_cache(files: list[Path]) -> None:
-    for f in files:
-        fd = os.open(f, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
-        finally:
-            os.close(fd)
-
-
-def disk_read_rate(files: list[Path]) -> float:
-    """MB/s reading the files with their pages dropped from the page cache first."""
-    drop_cache(files)
-    total = 0
-    t0 = time.perf_counter()
-    for f in files:
-        with open(f, "rb", buffering=0) as fh:
-            while True:
-                chunk = fh.read(1 << 24)
-                if not chunk:
-                    break
-                total += len(chunk)
-    return total / (time.perf_counter() - t0) / 1e6
-
-
-def tiff_read_time(files: list[Path]) -> float:
-    """Seconds to decode every TIFF into memory one after the other (warm page cache)."""
-    import tifffile
-
-    t0 = time.perf_counter()
-    for f in files:
-        tifffile.imread(f)
-    return time.perf_counter() - t0
-
-
-# --------------------------------------------------------------------------------------------
-# the plain in-memory reference
-
-
-def reference(capture: Path) -> dict:
-    """Read all images, luminance, one pseudo-inverse product (PTM), G2; all in memory.
-
-    Returns the timings of its steps and a checksum of G2 (so the work cannot be skipped).
-    """
-    import tifffile
-
-    from pipeline.io.lp import read_lp
-    from pipeline.luminance import mean_channel
-
-    t0 = time.perf_counter()
-    lp = read_lp(capture / "lights.lp")
-    files = [capture / n for n in lp.names]
-    with tifffile.TiffFile(files[0]) as tf:
-        shape, dtype = tf.pages[0].shape, tf.pages[0].dtype
-    n = len(files)
-    stack = np.empty((n,) + tuple(shape), dtype=dtype)
-    for i, f in enumerate(files):
-        tifffile.imread(f, out=stack[i])  # decoded straight into the stack (no copy: 0.32 s, not 0.48 s)
-    t_read = time.perf_counter()
-    m = mean_channel(stack, dtype=np.float32).reshape(n, -1)  # (N, P), channel planes summed
-    del stack
-    m /= m.max()
-    lu, lv = lp.lights[:, 0], lp.lights[:, 1]
-    a = np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=1)
-    pinv = np.linalg.pinv(a).astype(np.float32)
-    t_lum = time.perf_counter()
-    coef = pinv @ m  # (6, P)
-    t_fit = time.perf_counter()
-    resid = a.astype(np.float32) @ coef
-    resid -= m
-    resid *= resid
-    g2 = resid.mean(axis=0)
-    t_g2 = time.perf_counter()
-    return {"read": t_read - t0, "luminance": t_lum - t_read, "pinv_product": t_fit - t_lum, "g2": t_g2 - t_fit,
-            "total": t_g2 - t0, "g2_sum": float(g2.sum())}
-
-
-def reference_kernel(stack, lights, *, scale, options=None):
-    """The reference's arithmetic as a block kernel (luminance, one pseudo-inverse product, G2),
-    for measuring the chunked machinery with the same work as the reference."""
-    from pipeline.luminance import mean_channel
-
-    n, r, c, _ = stack.shape
-    m = mean_channel(stack, dtype=np.float32).reshape(n, r * c)
-    m /= np.float32(scale)
-    lu, lv = lights[:, 0], lights[:, 1]
-    a = np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=1)
-    coef = np.linalg.pinv(a).astype(np.float32) @ m
-    resid = a.astype(np.float32) @ coef
-    resid -= m
-    resid *= resid
-    return {"coefficients": coef.reshape(6, r, c), "g2": resid.mean(axis=0).reshape(r, c),
-            "mean": m.mean(axis=0).reshape(r, c), "flags": np.zeros((r, c), np.uint16)}
-
-
-def machinery(capture: Path, out: Path, chunk: int) -> dict:
-    """``run_fit`` (local cluster, scale pass, blockwise map, aligned writes, classes) with
-    :func:`reference_kernel`: the chunked path doing the reference's work."""
-    from workers.fit import run_fit
-
-    shutil.rmtree(out, ignore_errors=True)
-    run_fit(capture, out, chunk=chunk, kernel=reference_kernel, overwrite=True)
-    return {"ok": True}
-
-
-# --------------------------------------------------------------------------------------------
 # the benchmark
-
-
-def _median(runs: list[dict], key: str) -> float:
-    return statistics.median(r[key] for r in runs)
 
 
 def paired_ratio(fits: list[dict], refs: list[dict]) -> float:
     """The median over alternating (reference, fit) pairs of fit wall / reference wall: each pair
     saw the same spell of the shared machine (not the ratio of the medians)."""
-    return statistics.median(f["wall"] / r["wall"] for f, r in zip(fits, refs))
+    return median(f["wall"] / r["wall"] for f, r in zip(fits, refs))
 
 
 def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: int, out_json: dict,
@@ -278,16 +52,16 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
     nbytes = sum(f.stat().st_size for f in files)
     row: dict = {"size": size, "lights": n_lights, "bytes": nbytes}
     row["disk_MBps"] = disk_read_rate(files)
-    row["tiff_read_s"] = statistics.median(tiff_read_time(files) for _ in range(max(1, repeats)))
+    row["tiff_read_s"] = median(tiff_read_time(files) for _ in range(max(1, repeats)))
     py = sys.executable
-    tessera = [py, "-m", "workers.cli"] if False else [str(Path(py).with_name("tessera"))]
+    tessera = [str(Path(py).with_name("tessera"))]
 
     need = nbytes * (1 + 2 * 4 / 6) * 1.2
-    import psutil
+    import psutil  # lazy: 20 ms, and the command line imports every benchmark module at its start
 
     fit_out = workdir / f"fit{size}.zarr"
     fit_cmd = tessera + ["fit", str(cap), "--out", str(fit_out), "--chunk", str(chunk), "--overwrite"]
-    ref_cmd = [py, "-m", "workers.bench.scale", "reference", str(cap)]
+    ref_cmd = [py, "-m", "workers.bench.scale_reference", "reference", str(cap)]
     with_ref = psutil.virtual_memory().available > need + 4e9
     refs, fits = [], []
     # the reference and the fit alternate, so that both see the same slow and fast spells of
@@ -298,24 +72,24 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
         shutil.rmtree(fit_out, ignore_errors=True)
         fits.append(run_measured(fit_cmd))
     if with_ref:
-        row["ref_s"] = _median(refs, "wall")
-        row["ref_peak"] = _median(refs, "peak")
+        row["ref_s"] = median(r["wall"] for r in refs)
+        row["ref_peak"] = median(r["peak"] for r in refs)
         row["ref_steps"] = json.loads(refs[-1]["stdout"].strip().splitlines()[-1])
         row["fit_ref_ratio"] = paired_ratio(fits, refs)
         row["pairs"] = [[round(r["wall"], 3), round(f["wall"], 3)] for r, f in zip(refs, fits)]
     else:
         row["ref_s"] = None
         row["ref_note"] = f"skipped: needs ~{need / 1e9:.1f} GB free"
-    row["fit_s"] = _median(fits, "wall")
-    row["fit_peak"] = _median(fits, "peak")
+    row["fit_s"] = median(r["wall"] for r in fits)
+    row["fit_peak"] = median(r["peak"] for r in fits)
     mach_out = workdir / f"mach{size}.zarr"
     if extras:
-        runs = [run_measured([py, "-m", "workers.bench.scale", "machinery", str(cap), str(mach_out), str(chunk)])
+        runs = [run_measured([py, "-m", "workers.bench.scale_reference", "machinery", str(cap), str(mach_out), str(chunk)])
                 for _ in range(fit_repeats)]
-        row["mach_s"] = _median(runs, "wall")
-        row["mach_peak"] = _median(runs, "peak")
+        row["mach_s"] = median(r["wall"] for r in runs)
+        row["mach_peak"] = median(r["peak"] for r in runs)
     try:
-        import zarr
+        import zarr  # lazy: 0.15 s, and the command line imports every benchmark module at its start
 
         row["fit_profile"] = dict(zarr.open_group(str(fit_out), mode="r").attrs.get("profile", {}))
     except Exception as exc:  # the profile is a nice-to-have
@@ -326,8 +100,8 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
         shutil.rmtree(ing_out, ignore_errors=True)
         shutil.rmtree(ing_out.with_name(ing_out.name + ".partial"), ignore_errors=True)
         runs.append(run_measured(tessera + ["ingest", str(cap), "--out", str(ing_out), "--chunk", str(chunk)]))
-    row["ingest_s"] = _median(runs, "wall")
-    row["ingest_peak"] = _median(runs, "peak")
+    row["ingest_s"] = median(r["wall"] for r in runs)
+    row["ingest_peak"] = median(r["peak"] for r in runs)
     row["ingest_bytes"] = sum(p.stat().st_size for p in ing_out.rglob("*") if p.is_file())
     fit2 = workdir / f"fitz{size}.zarr"
     if extras:  # once: the fit itself is measured above
@@ -436,8 +210,6 @@ def render_markdown(results: dict, codecs: list[dict], machine: dict, command: s
 
 def register(bench_app) -> None:
     """Add this benchmark to the bench group."""
-    import typer
-
     @bench_app.command("scale")
     def scale_cmd(
         sizes: str = typer.Option("1024,2048,4096", help="Image sizes (pixels, square), comma separated."),
@@ -454,12 +226,12 @@ def register(bench_app) -> None:
         write: bool = typer.Option(True, "--write/--no-write", help="Write the table into BENCHMARKS.md."),
     ) -> None:
         """Wall time and peak memory of ingest and fit for growing images, against a numpy reference."""
-        import psutil
+        import psutil  # lazy: 20 ms, and the command line imports every benchmark module at its start
 
         logging.getLogger().setLevel(logging.INFO)
         workdir.mkdir(parents=True, exist_ok=True)
         size_list = [int(s) for s in sizes.split(",") if s.strip()]
-        from workers.cluster import default_workers
+        from workers.cluster import default_workers  # lazy: 0.2 s (distributed); the CLI imports this at start
 
         machine = {"cores": default_workers(), "mem_GBps": memory_bandwidth(),
                    "mem_total": psutil.virtual_memory().total, "repeats": repeats, "fit_repeats": fit_repeats,
@@ -480,15 +252,4 @@ def register(bench_app) -> None:
                                                           "codecs": codec_rows}, indent=1))
         typer.echo(md)
         if write:
-            from workers.bench.common import write_section
-
             write_section("scale", md.split("\n", 1)[1] if md.startswith(SECTION) else md)
-
-
-if __name__ == "__main__":  # measured in their own processes: python -m workers.bench.scale reference DIR
-    if len(sys.argv) == 3 and sys.argv[1] == "reference":
-        print(json.dumps(reference(Path(sys.argv[2]))))
-    elif len(sys.argv) == 5 and sys.argv[1] == "machinery":
-        print(json.dumps(machinery(Path(sys.argv[2]), Path(sys.argv[3]), int(sys.argv[4]))))
-    else:
-        sys.exit("usage: python -m workers.bench.scale reference CAPTURE_DIR | machinery CAPTURE_DIR OUT CHUNK")
