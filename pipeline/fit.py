@@ -255,16 +255,22 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None,
     stack, lights = _check_inputs(stack, lights)
     if get_basis(opts.basis).learned:
         return _fit_block_learned(stack, lights, scale=scale, opts=opts, model=model)
+    _min_lights(opts, stack.shape[0])  # enough lights for the basis
+    return _fit_checked(stack, lights, scale=scale, opts=opts)
+
+
+def _fit_checked(stack: np.ndarray, lights: np.ndarray, *, scale: float, opts: FitOptions) -> dict[str, np.ndarray]:
+    """:func:`fit_block` on checked inputs (unit ``lights``, a known basis, enough lights)."""
     N, R, C, ch = stack.shape
     P = R * C
-    _min_lights(opts, N)  # enough lights for the basis
-    if P > _BAND_PIXELS and R > 1:
-        # fit bands of rows to bound the temporaries (every pixel's result is independent of
-        # the others, so this changes nothing but the rounding of shared factorisations)
+    if P > _BAND_PIXELS and R > 1 and not _fused_takes(stack.dtype, lights, opts, N):
+        # the numpy path fits bands of rows to bound its temporaries (every pixel's result is
+        # independent of the others, so this changes nothing but the rounding of shared
+        # factorisations); the fused kernel has none and takes the block whole
         step = max(1, _BAND_PIXELS // C)
         parts = [
-            fit_block(stack[:, r : r + step], lights if lights.ndim == 2 else lights[:, r : r + step],
-                      scale=scale, options=opts)
+            _fit_checked(stack[:, r : r + step], lights if lights.ndim == 2 else lights[:, r : r + step],
+                         scale=scale, opts=opts)
             for r in range(0, R, step)
         ]
         return {k: np.concatenate([q[k] for q in parts], axis=-2) for k in parts[0]}
@@ -396,15 +402,10 @@ def _fit_pixels(samples, lights, *, scale, opts: FitOptions, full: float):
     """
     N, P, ch = samples.shape
     raw = samples
-    K = get_basis(opts.basis).size
-    min_valid = K if opts.min_valid is None else int(opts.min_valid)
-    if not (FUSED and lights.ndim == 2 and opts.solver != "lts" and raw.dtype.kind == "u"
-            and raw.dtype.itemsize <= 2 and N >= max(min_valid, K) and P > 0):
+    if P == 0 or not _fused_takes(raw.dtype, lights, opts, N):
         return _fit_pixels_numpy(_pixel_major(raw), lights, scale=scale, opts=opts, full=full)
-    from pipeline import fastfit  # here, not at the top: numba's import takes ~0.8 s, paid by fused blocks only
+    from pipeline import fastfit  # lazy: numba's import takes ~0.8 s, paid by fused blocks only
 
-    if not fastfit.available():
-        return _fit_pixels_numpy(_pixel_major(raw), lights, scale=scale, opts=opts, full=full)
     dt = opts.float_dtype
     cond = opts.conditioning
     ps = opts.normals == "ps"
@@ -427,25 +428,42 @@ def _fit_pixels(samples, lights, *, scale, opts: FitOptions, full: float):
     if not ps:
         nrm, nfb = ptm_normals(np.ascontiguousarray(layers["coefficients"].T))
         layers["normals"] = np.ascontiguousarray(nrm.T)
-    elif np.any(ps_todo):  # every sample valid, some in attached shadow: the numpy path's normals
-        idx = np.flatnonzero(ps_todo)
-        sub = _pixel_major(raw, idx)
-        L = _channel_stats(sub, dt)[0] / dt(scale)
-        nrm, nfb[idx] = _ps_fit(sub, L, lights, None, opts=opts, full=full, dt=dt)
-        layers["normals"][:, idx] = nrm.T
+    else:  # every sample valid, some in attached shadow: the numpy path's normals
+        for idx in _bands(np.flatnonzero(ps_todo)):
+            sub = _pixel_major(raw, idx)
+            L = _channel_stats(sub, dt)[0] / dt(scale)
+            nrm, nfb[idx] = _ps_fit(sub, L, lights, None, opts=opts, full=full, dt=dt)
+            layers["normals"][:, idx] = nrm.T
     flags = np.zeros(P, dtype=np.uint16)
     if sinfo["rank_deficient"]:
         flags |= np.uint16(1 << FLAG_BITS["rank_deficient"])
     if sinfo["lambda"] > 0:
         flags |= np.uint16(1 << FLAG_BITS["regularised"])
     flags[nfb] |= np.uint16(1 << FLAG_BITS["normal_fallback"])
-    if np.any(todo):
-        idx = np.flatnonzero(todo)
+    for idx in _bands(np.flatnonzero(todo)):
         rest, rest_flags = _fit_pixels_numpy(_pixel_major(raw, idx), lights, scale=scale, opts=opts, full=full)
         for k, v in rest.items():
             layers[k][..., idx] = v
         flags[idx] = rest_flags
     return layers, flags
+
+
+def _fused_takes(dtype: np.dtype, lights: np.ndarray, opts: FitOptions, n_lights: int) -> bool:
+    """Whether the fused kernel fits samples of ``dtype`` with these lights and options (shared
+    directions, a solver with a shared pseudo-inverse, 8/16-bit integers, enough lights)."""
+    K = get_basis(opts.basis).size
+    min_valid = K if opts.min_valid is None else int(opts.min_valid)
+    if not (FUSED and lights.ndim == 2 and opts.solver != "lts" and dtype.kind == "u" and dtype.itemsize <= 2
+            and n_lights >= max(min_valid, K)):
+        return False
+    from pipeline import fastfit  # lazy: numba's import takes ~0.8 s, paid by fused blocks only
+
+    return fastfit.available()
+
+
+def _bands(idx: np.ndarray) -> list[np.ndarray]:
+    """``idx`` in runs of at most :data:`_BAND_PIXELS`: the numpy path's temporaries stay bounded."""
+    return [idx[i : i + _BAND_PIXELS] for i in range(0, idx.size, _BAND_PIXELS)]
 
 
 def _ps_fit(raw, L, lights, valid, *, opts: FitOptions, full: float, dt):

@@ -4,9 +4,9 @@
   channel)`` stack chunked over space with the whole light axis (:class:`FitInput`).
 - :func:`decoded_once`: uncompressed TIFFs stay as they are (the fit's tasks map the rows of their
   blocks from the files, no decode); any other format (JPEG, PNG, compressed TIFF, raw) is
-  ingested image by image on the workers into a scratch stack (:func:`workers.ingest.ingest_capture`:
-  one decode per file, its largest mean-channel value from the same decoded array), and the
-  blocks read from that stack.
+  ingested image by image on the workers into a scratch stack of tiles of the fit's blocks
+  (:func:`workers.ingest.ingest_capture`: one decode per file, its largest mean-channel value from
+  the same decoded array), and the blocks read from that stack, one tile per image.
 - :func:`luminance_scale`: the global scale from the ingest record, or (TIFFs) one banded read
   per image, or (near lights) from the falloff-corrected blocks.
 """
@@ -27,7 +27,7 @@ from pipeline import blockwise
 from pipeline.errors import ParameterError
 from pipeline.io.capture import CaptureSet, open_capture
 from pipeline.luminance import max_mean_channel
-from workers.ingest import TiffStack, ingest_capture, is_ingested, open_ingested
+from workers.ingest import TileStack, ingest_capture, is_ingested, open_ingested
 from workers.progress import Phases
 
 logger = logging.getLogger(__name__)
@@ -117,27 +117,30 @@ def image_max_mean(capture: CaptureSet, i: int, *, compiled: bool = True) -> flo
 def decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, chunk: int,
                   profile: dict) -> FitInput:
     """The input with every image decoded exactly once: row-mapped TIFFs as they are; any other
-    format ingested image by image on the workers into the scratch stack (uncompressed TIFFs the
-    fit's tasks then map, :class:`workers.ingest.TiffStack`; resumed if interrupted), with the
-    scale from the ingest's record."""
+    format ingested image by image on the workers into the scratch stack (tiles of the fit's
+    blocks, :class:`workers.ingest.TileStack`; resumed if interrupted), with the scale from the
+    ingest's record."""
     if inp.capture is None or inp.row_mapped:
         return inp
     t0 = time.perf_counter()
-    stack = TiffStack(scratch)
+    stack = TileStack.of(scratch, inp.capture, chunk)
     record = stack.record() if scratch.exists() else None
     if not (record and record.get("complete") and record.get("fingerprint") == inp.fingerprint
-            and record.get("source") == inp.source):
+            and record.get("source") == inp.source
+            and record.get("params", {}).get("chunk") == chunk and record.get("params", {}).get("layout") == "tiles"):
         phases.report("ingest", 0.0, "decoding the images")
         client = client_future.result()
         profile["cluster_wait"] = time.perf_counter() - t0  # the local cluster may still be starting
-        ingest_capture(inp.capture, inp.source, scratch, client, chunk=chunk, layout="tiff",
+        ingest_capture(inp.capture, inp.source, scratch, client, chunk=chunk, layout="tiles",
                        codec="none", progress=lambda f, step: phases.report("ingest", f, step))
         record = stack.record()
     images = record["images"].values()
     profile.update({"ingest": time.perf_counter() - t0, "task_decode": sum(r.get("decode_s", 0.0) for r in images),
                     "task_stack_write": sum(r.get("write_s", 0.0) for r in images)})
-    capture = stack.capture(inp.capture)
-    return replace(inp, stack=_capture_stack(capture, chunk), capture=capture, max_m=max(float(r["max_m"]) for r in images))
+    n, h, w, c = len(inp.capture), inp.capture.height, inp.capture.width, inp.capture.channels
+    tiles = da.from_array(stack.array(n), chunks=(n, min(chunk, h), min(chunk, w), c), asarray=False, lock=False,
+                          meta=np.empty((0, 0, 0, 0), dtype=inp.capture.dtype))
+    return replace(inp, stack=tiles, capture=None, max_m=max(float(r["max_m"]) for r in images))
 
 
 def luminance_scale(client_future, inp: FitInput, phases: Phases) -> float:

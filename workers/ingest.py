@@ -31,19 +31,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tifffile
 import zarr
 from zarr.codecs import BloscCodec, BloscShuffle
 
 from pipeline.errors import FormatError, ParameterError
 from pipeline.io.capture import CaptureSet, open_capture
 from pipeline.io.checksum import crc32
+from pipeline.io.tiles import TiledStack, TileGrid, read_tiled, write_tiles
 from pipeline.luminance import max_mean_channel
 from workers.progress import ProgressCallback
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["IngestInfo", "ingest", "ingest_capture", "open_ingested", "is_ingested", "ZarrStack", "TiffStack",
+__all__ = ["IngestInfo", "ingest", "ingest_capture", "open_ingested", "is_ingested", "ZarrStack", "TileStack",
            "CODECS"]
 
 INGEST_FORMAT = "tessera-ingest/2"
@@ -157,16 +157,21 @@ class ZarrStack:
         return zarr.open_array(str(self.path), path="stack", mode="r")[i]
 
 
-class TiffStack:
-    """The fit's scratch stack: each decoded image as an uncompressed contiguous TIFF
-    (``NNNNN.tif``), which the fit's tasks map row by row (:meth:`CaptureSet.read_rows`), and the
-    record in ``ingest.json``. Writing and reading it cost a third of the CPU of zarr chunks
-    (48 x 2048^2 RGB: write 0.93 against 2.40 CPU-s, all blocks read 0.34 against 1.04)."""
+class TileStack:
+    """The fit's scratch stack: each decoded image as one file of the fit's ``chunk x chunk``
+    blocks (``NNNNN.tiles``, :mod:`pipeline.io.tiles`), written and read around the page cache, and
+    the record in ``ingest.json`` (with the tile grid). A block of the fit reads one tile per
+    image: :meth:`array`."""
 
     RECORD = "ingest.json"
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, grid: TileGrid):
         self.path = Path(path)
+        self.grid = grid
+
+    @classmethod
+    def of(cls, path: Path, cs: CaptureSet, chunk: int) -> TileStack:
+        return cls(path, TileGrid.of((cs.height, cs.width, cs.channels), cs.dtype, chunk))
 
     def create(self, cs: CaptureSet, identity: dict, **_) -> None:
         self.path.mkdir(parents=True)
@@ -184,22 +189,24 @@ class TiffStack:
         tmp.replace(self.path / self.RECORD)
 
     def file(self, i: int) -> Path:
-        return self.path / f"{i:05d}.tif"
+        return self.path / f"{i:05d}.tiles"
 
     def write(self, i: int, img: np.ndarray) -> None:
-        tmp = self.path / f".{i:05d}.tif.tmp"
-        tifffile.imwrite(tmp, img[:, :, 0] if img.shape[2] == 1 else img,
-                         photometric="minisblack" if img.shape[2] == 1 else "rgb")
+        grid = TileGrid.of(img.shape, img.dtype, self.grid.chunk)
+        if grid != self.grid:
+            raise FormatError(f"image {i} decodes to {img.shape} {img.dtype}; the set's first image header "
+                              f"says {(self.grid.height, self.grid.width, self.grid.channels)} {self.grid.dtype}: "
+                              "every image of a set must have one size and type")
+        tmp = self.path / f".{i:05d}.tiles.tmp"
+        write_tiles(tmp, img, self.grid.chunk)
         tmp.replace(self.file(i))
 
     def read(self, i: int) -> np.ndarray:
-        img = tifffile.imread(self.file(i))
-        return img[:, :, None] if img.ndim == 2 else img
+        return read_tiled(self.file(i), self.grid)
 
-    def capture(self, cs: CaptureSet) -> CaptureSet:
-        """The capture set ``cs`` read from this stack's files (row-mapped), its encoding kept."""
-        meta = cs.meta.model_copy(update={"encoding": cs.encoding})
-        return dataclasses.replace(cs, files=[self.file(i) for i in range(len(cs))], raw=None, meta=meta)
+    def array(self, n: int) -> TiledStack:
+        """The stack of the ``n`` images in this stack's files, for :func:`dask.array.from_array`."""
+        return TiledStack([self.file(i) for i in range(n)], self.grid)
 
 
 def _ingest_image(capture: CaptureSet, i: int, store) -> dict:
@@ -298,7 +305,7 @@ def ingest_capture(cs: CaptureSet, capture: str | Path, out: Path, client, *, ch
                    stop_after_images: int | None = None) -> Path:
     """:func:`ingest` of an opened capture set on a connected ``client``; ``out`` is replaced.
 
-    ``layout="tiff"`` writes the fit's scratch stack (:class:`TiffStack`) instead of the zarr store.
+    ``layout="tiles"`` writes the fit's scratch stack (:class:`TileStack`) instead of the zarr store.
     """
     from distributed import as_completed
 
@@ -308,7 +315,7 @@ def ingest_capture(cs: CaptureSet, capture: str | Path, out: Path, client, *, ch
     params = {"chunk": int(chunk), "codec": codec, "clevel": clevel, "shard": bool(shard), "layout": layout}
     identity = identity_of(cs, capture, params)
     partial = out.with_name(out.name + ".partial")
-    store = (TiffStack if layout == "tiff" else ZarrStack)(partial)
+    store = TileStack.of(partial, cs, chunk) if layout == "tiles" else ZarrStack(partial)
     record = _resumable(store, identity, client, verify=verify)
     if record is None:
         if partial.exists():
