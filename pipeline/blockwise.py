@@ -135,14 +135,16 @@ def probe_layout(n_lights: int, channels: int, lights: np.ndarray, *, scale: flo
 
 def _packed_block(block, lights, *, scale, options, layout: Layout, near, image_shape, kernel=None,
                   model=None, block_info=None):
-    loc = block_info[0]["array-location"] if block_info else [(0, block.shape[0]), (0, block.shape[1]),
-                                                              (0, block.shape[2]), (0, block.shape[3])]
-    rows, cols = slice(*loc[1]), slice(*loc[2])
+    """Fit one block of the ``(light, channel, row, col)`` view of the stack; ``(1, P, row, col)``."""
+    block = block.transpose(0, 2, 3, 1)  # back to (light, row, col, channel): a view of the samples
+    loc = block_info[0]["array-location"] if block_info else [(0, block.shape[0]), (0, block.shape[3]),
+                                                              (0, block.shape[1]), (0, block.shape[2])]
+    rows, cols = slice(*loc[2]), slice(*loc[3])
     layers = _fit_one(block, lights, scale=scale, options=options, near=near, rows=rows, cols=cols,
                       image_shape=image_shape, kernel=kernel, model=model)
-    out = np.empty((layout.n_planes,) + block.shape[1:3], dtype=layout.dtype)
+    out = np.empty((1, layout.n_planes) + block.shape[1:3], dtype=layout.dtype)
     for name, sl in layout.slices().items():
-        out[sl] = np.asarray(layers[name]).reshape((-1,) + block.shape[1:3])
+        out[0, sl] = np.asarray(layers[name]).reshape((-1,) + block.shape[1:3])
     return out
 
 
@@ -210,15 +212,17 @@ def fit_blocks_packed(
     if layout is None:
         layout = probe_layout(stack.shape[0], stack.shape[3], lights, scale=scale, options=options,
                               dtype=stack.dtype, near=near, image_shape=image_shape, kernel=kernel)
+    # mapped over the (light, channel, row, col) view: the output's (1, P) axes then stand for the
+    # stack's whole light and channel axes, which map_blocks would otherwise drop by concatenating
+    # each block's one chunk along them (a copy of every block)
     packed = da.map_blocks(
-        _packed_block, stack, lights,
+        _packed_block, stack.transpose(0, 3, 1, 2), lights,
         scale=float(scale), options=options, layout=layout, near=near, image_shape=image_shape, kernel=kernel,
         model=model, dtype=layout.dtype,
-        chunks=((layout.n_planes,),) + stack.chunks[1:3],
-        drop_axis=[0, 3], new_axis=[0],
-        meta=np.empty((0, 0, 0), dtype=layout.dtype),
+        chunks=((1,), (layout.n_planes,)) + stack.chunks[1:3],
+        meta=np.empty((0, 0, 0, 0), dtype=layout.dtype),
         token="fit-block",
-    )
+    )[0]
     return packed, layout
 
 

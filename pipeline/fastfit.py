@@ -225,10 +225,15 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
 
 @_jit
 def _max_channel_sum(a):
-    best = 0
     ch = a.shape[1]
+    if ch == 3:  # written out: the compiler vectorises the max over pixels (2x the loop over channels)
+        best3 = np.int32(0)
+        for i in range(a.shape[0]):
+            best3 = max(best3, np.int32(a[i, 0]) + np.int32(a[i, 1]) + np.int32(a[i, 2]))
+        return np.int64(best3)
+    best = np.int64(0)
     for i in range(a.shape[0]):
-        s = 0
+        s = np.int64(0)
         for c in range(ch):
             s += a[i, c]
         best = max(best, s)

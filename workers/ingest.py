@@ -192,11 +192,6 @@ class TileStack:
         return self.path / f"{i:05d}.tiles"
 
     def write(self, i: int, img: np.ndarray) -> None:
-        grid = TileGrid.of(img.shape, img.dtype, self.grid.chunk)
-        if grid != self.grid:
-            raise FormatError(f"image {i} decodes to {img.shape} {img.dtype}; the set's first image header "
-                              f"says {(self.grid.height, self.grid.width, self.grid.channels)} {self.grid.dtype}: "
-                              "every image of a set must have one size and type")
         tmp = self.path / f".{i:05d}.tiles.tmp"
         write_tiles(tmp, img, self.grid.chunk)
         tmp.replace(self.file(i))

@@ -261,3 +261,26 @@ def test_real_handheld_capture_through_tessera_fit_gives_the_layers_as_before(cl
     assert res.attrs["luminance_scale"] == info["scale"]
     assert tuple(res.attrs["thresholds"]) == info["thresholds"]
     _compare({name: res.read(name) for name in res.layers}, ref)
+
+
+def test_a_block_reaches_the_kernel_without_a_copy(monkeypatch):
+    # map_blocks drops an axis by concatenating the blocks along it, which copies even a single
+    # chunk: the fit maps over the (light, channel, row, col) view instead, so a block's samples
+    # go from the reader to the kernel as they are (on a 4096^2 x 48 JPEG fit the copies took
+    # about 4 s of the tasks' time)
+    import dask
+    import dask.array.core as core
+
+    rng = np.random.default_rng(3)
+    stack = da.from_array(rng.integers(1, 255, (12, 64, 64, 3), dtype=np.uint8), chunks=(12, 32, 32, 3))
+    lights = rng.normal(size=(12, 3))
+    lights[:, 2] = np.abs(lights[:, 2]) + 1
+    lights /= np.linalg.norm(lights, axis=1, keepdims=True)
+    calls = []
+    real = core.concatenate3
+    monkeypatch.setattr(core, "concatenate3", lambda *a, **k: calls.append(1) or real(*a, **k))
+    packed, _ = blockwise.fit_blocks_packed(stack, lights, scale=255.0, options=FitOptions())
+    pieces = packed.to_delayed(optimize_graph=False).ravel()
+    out = dask.compute(*pieces, scheduler="sync")
+    assert len(out) == 4 and all(o.shape[1:] == (32, 32) for o in out)
+    assert calls == []
