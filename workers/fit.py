@@ -200,6 +200,7 @@ def run_fit(
     chunk: int = DEFAULT_CHUNK,
     overwrite: bool = False,
     kernel=None,
+    input_id: dict | None = None,
 ) -> Path:
     """Fit a capture set (or an ingested store) block by block on dask and write the result group.
 
@@ -223,6 +224,10 @@ def run_fit(
     kernel : callable, optional
         For benchmarks: a function with :func:`pipeline.fit.fit_block`'s signature mapped instead
         (it must return at least ``mean`` and ``flags``).
+    input_id : dict, optional
+        What the input is, for resuming ``OUT.partial``, when its own path and file times say
+        nothing (a copy staged from a store, :mod:`workers.storecampaign`): replaces the capture's
+        resolved path and ``[name, size, mtime]`` fingerprint in the partial fit's identity.
 
     Returns
     -------
@@ -248,10 +253,11 @@ def run_fit(
     options = options if options is not None else FitOptions()
     with client_started(scheduler) as client_future:  # the cluster starts while the input is opened
         return _run_fit(capture, out, client_future, options=options, progress=progress, chunk=chunk, kernel=kernel,
-                        t_start=t_start)
+                        t_start=t_start, input_id=input_id)
 
 
-def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int, kernel, t_start: float) -> Path:
+def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int, kernel, t_start: float,
+             input_id: dict | None = None) -> Path:
     phases = Phases(progress, {"setup": 1, "ingest": 4, "scale": 2, "fit": 20, "classes": 1})
     partial, scratch = out.with_name(out.name + ".partial"), out.with_name(out.name + ".stack")
     profile: dict[str, Any] = {}
@@ -263,7 +269,7 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     if inp.near is not None:
         _check_near_lights(capture)
     identity = json.loads(json.dumps({
-        "source": inp.source, "fingerprint": inp.fingerprint, "shape": list(inp.stack.shape),
+        "source": inp.source, "fingerprint": inp.fingerprint, **(input_id or {}), "shape": list(inp.stack.shape),
         "dtype": str(inp.stack.dtype), "options": options.to_dict(), "chunk": int(chunk)}, default=str))
     state = _resume_state(partial, identity)  # 2. resume
     phases.report("setup", 1.0)

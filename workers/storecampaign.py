@@ -4,17 +4,19 @@ file system.
 :func:`run_campaign_in_store` is what a service job runs when its files are in a store
 (``TESSERA_STORAGE_URL``). Each tile is fitted by a task of its own, :func:`fit_tile_to_store`,
 on whichever worker is free: it copies the tile's capture files from the store into that worker's
-own scratch folder, fits them there (the tile's blocks on an in-process cluster of that worker)
-and puts the tile result back into the store (a folder of that fit's own), then a manifest
-``<tile>.zarr.json`` naming that folder, with the size and CRC-32 of every file, last. The job then fetches the tile results (each checked against its
-manifest) into its own scratch folder and stitches them with :func:`workers.campaign.run_campaign`,
-which finds every tile fitted.
+own scratch folder, fits them there (the tile's blocks on an in-process cluster of that worker),
+copying each finished block into the store as it goes (:mod:`workers.storeblocks`), and puts the
+tile result back into the store (a folder of that fit's own), then a manifest ``<tile>.zarr.json``
+naming that folder, with the size and CRC-32 of every file, last. The job then fetches the tile
+results (each checked against its manifest) into its own scratch folder and stitches them with
+:func:`workers.campaign.run_campaign`, which finds every tile fitted.
 
 So a campaign interrupted anywhere (a worker killed, the scheduler restarted, the job re-run)
-resumes from the tiles whose result and manifest are in the store, and a tile whose upload was cut
-short (no manifest, or a file that does not match it) is fitted again. Store calls that fail with
-a connection error are retried with back-off (:data:`STORE_RETRY_SECONDS` in all); after that the
-task fails with one :class:`StoreUnavailable` line.
+resumes from the tiles whose result and manifest are in the store and, within a tile, from the
+blocks whose data and marker are; a tile whose upload was cut short (no manifest, or a file that
+does not match it) is fitted again, and a task whose worker closed under it (a scheduler gone)
+writes no manifest. Store calls that fail with a connection error are retried with back-off
+(:mod:`workers.storeio`); after that the task fails with one :class:`StoreUnavailable` line.
 """
 
 from __future__ import annotations
@@ -29,70 +31,24 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from pipeline.errors import TesseraError
 from pipeline.options import CampaignOptions
+from workers.storeio import StoreUnavailable, fetch, file_crc, store_fs, with_retries, worker_closing
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["StoreUnavailable", "TilesLost", "fit_tile_to_store", "run_campaign_in_store", "tile_manifest_ok"]
+__all__ = ["StoreUnavailable", "TilesLost", "WorkerClosing", "fit_tile_to_store", "run_campaign_in_store",
+           "tile_manifest_ok"]
 
-#: how long store calls are retried after connection errors before the task gives up (the workers'
-#: environment may set TESSERA_STORE_RETRY_SECONDS)
-STORE_RETRY_SECONDS = 60.0
 MANIFEST_FORMAT = "tessera-tile-manifest-1"
-
-
-class StoreUnavailable(TesseraError):
-    """The object store did not answer for :data:`STORE_RETRY_SECONDS`."""
 
 
 class TilesLost(TesseraError):
     """Tiles whose tasks were lost with their scheduler too often, or whose results do not check."""
 
 
-def _transient(exc: BaseException) -> bool:
-    """A connection-level failure (worth retrying), not a missing key or a refused request."""
-    if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)):
-        return False
-    names = {c.__name__ for c in type(exc).__mro__}
-    return bool(names & {"ConnectionError", "TimeoutError", "EndpointConnectionError", "ConnectTimeoutError",
-                         "ReadTimeoutError", "ClientConnectorError", "ServerDisconnectedError",
-                         "ClientOSError", "ConnectionClosedError"}) or (
-        isinstance(exc, OSError) and exc.errno is None and "connect" in str(exc).lower())
-
-
-def with_retries(call: Callable[[], Any], what: str, *, seconds: float | None = None) -> Any:
-    """``call()``, retried with back-off (0.5 s doubling to 8 s) while it fails with a connection error."""
-    limit = seconds if seconds is not None else float(os.environ.get("TESSERA_STORE_RETRY_SECONDS",
-                                                                      STORE_RETRY_SECONDS))
-    start = time.monotonic()
-    delay = 0.5
-    tries = 0
-    while True:
-        tries += 1
-        try:
-            return call()
-        except Exception as exc:
-            if not _transient(exc):
-                raise
-            waited = time.monotonic() - start
-            if waited + delay > limit:
-                raise StoreUnavailable(
-                    f"{what}: the object store did not answer ({type(exc).__name__}: {str(exc)[:200]}) for "
-                    f"{waited:.0f} s over {tries} attempts; check the store, then re-run the job "
-                    "(finished tiles are kept)") from None
-            logger.warning("%s: %s; retrying in %.1f s", what, type(exc).__name__, delay)
-            time.sleep(delay)
-            delay = min(delay * 2, 8.0)
-
-
-def _fs(store: Mapping[str, Any]):
-    from fsspec.core import url_to_fs
-
-    fs, _ = url_to_fs(store["url"], **dict(store.get("options") or {}))
-    return fs
+class WorkerClosing(TesseraError):
+    """The tile task's worker closed under it (its scratch is gone): the tile is fitted elsewhere."""
 
 
 def _scratch_root(store: Mapping[str, Any]) -> Path:
@@ -105,26 +61,14 @@ def _scratch_root(store: Mapping[str, Any]) -> Path:
         return Path(store.get("scratch") or tempfile.gettempdir())
 
 
-def _file_crc(path: Path) -> int:
-    from pipeline.io.checksum import crc32
-
-    return crc32(np.fromfile(path, dtype=np.uint8))
-
-
-def _fetch(fs, source: str, local: Path, seconds: float | None = None) -> list[Path]:
-    from api.storage import fetch_tree
-
-    return with_retries(lambda: fetch_tree(fs, source, local), f"fetching {fs.unstrip_protocol(source)}",
-                        seconds=seconds)
-
-
 def tile_manifest_ok(local: Path, manifest: Mapping[str, Any]) -> bool:
-    """Does the local copy of a tile result hold exactly the manifest's files, sizes and CRC-32s?"""
+    """Does the local copy of a tile result hold exactly the manifest's files, sizes and CRC-32s
+    (and is it a result: a manifest without the group's ``zarr.json`` is none)?"""
     files = manifest.get("files") or {}
     present = {p.relative_to(local).as_posix(): p for p in local.rglob("*") if p.is_file()}
-    if manifest.get("format") != MANIFEST_FORMAT or set(present) != set(files):
+    if manifest.get("format") != MANIFEST_FORMAT or "zarr.json" not in files or set(present) != set(files):
         return False
-    return all(present[rel].stat().st_size == f["size"] and _file_crc(present[rel]) == f["crc32"]
+    return all(present[rel].stat().st_size == f["size"] and file_crc(present[rel]) == f["crc32"]
                for rel, f in files.items())
 
 
@@ -148,15 +92,18 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
 
     Runs as a task on a dask worker, in that worker's own scratch folder (removed at the end); the
     tile's blocks run on an in-process cluster of one thread (the task holds its worker's slot).
-    Returns the manifest it wrote beside the result (``<result_url>.json``).
+    The fit's finished blocks are copied to ``<result_url>.partial`` as it goes, and a task that
+    finds such a copy resumes from it (:mod:`workers.storeblocks`). Returns the manifest it wrote
+    beside the result (``<result_url>.json``).
     """
-    from api.storage import push_tree
+    from pipeline.io.result import open_result
     from pipeline.options import FitOptions
     from workers.campaign import calibrated_capture
     from workers.cluster import client_for
     from workers.fit import run_fit
+    from workers.storeblocks import StoredPartial, input_identity
 
-    fs = _fs(store)
+    fs = store_fs(store)
     wait = store.get("retry_seconds")
     result = fs._strip_protocol(result_url).rstrip("/")
     root = _scratch_root(store)
@@ -168,49 +115,80 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
         if done is not None:  # another task (of an earlier attempt) finished this tile
             return done
         capture = scratch / "capture"
-        if not _fetch(fs, fs._strip_protocol(tile_url), capture, wait):
+        if not fetch(fs, fs._strip_protocol(tile_url), capture, wait):
             raise FileNotFoundError(f"no capture files at {tile_url}")
+        identity = input_identity(tile_url, capture)
+        out = scratch / "result.zarr"
+        blocks = StoredPartial(fs, result + ".partial", out.with_name(out.name + ".partial"), seconds=wait)
+        blocks.restore()
         t_fetch = time.perf_counter() - t0
         if calibrate_lights:
             capture = calibrated_capture(capture, scratch / "lights")
-        out = scratch / "result.zarr"
         options = FitOptions.from_dict(dict(fit_options)) if fit_options else None
         with client_for(None, processes=False, n_workers=1, memory_limit=0, set_as_default=False) as client:
-            run_fit(capture, out, options=options, scheduler=client.scheduler.address, chunk=chunk)
+            run_fit(capture, out, options=options, scheduler=client.scheduler.address, chunk=chunk,
+                    progress=blocks.progress, input_id=identity)
         t_fit = time.perf_counter() - t0 - t_fetch
-        files = sorted(p for p in out.rglob("*") if p.is_file())
-        manifest = {"format": MANIFEST_FORMAT, "tile": Path(result).name.removesuffix(".zarr"),
-                    "files": {p.relative_to(out).as_posix(): {"size": p.stat().st_size, "crc32": _file_crc(p)}
-                              for p in files},
-                    "worker": _worker_address(), "scratch": str(scratch),
-                    "seconds": {"fetch": t_fetch, "fit": t_fit}}
+        manifest = _manifest(out, result, scratch, {"fetch": t_fetch, "fit": t_fit})
+        profile = open_result(out).attrs["profile"]
+        manifest["blocks"] = {"fitted": profile["blocks_fitted"], "resumed": profile["blocks_resumed"],
+                              "restored": blocks.restored, "copied": blocks.blocks_copied}
         t1 = time.perf_counter()
-
-        # the files go to a folder of this fit's own, the manifest (one object, written last) names it:
-        # a second fit of the same tile (a task that outlived its scheduler) never mixes its files
-        # with these, and the first manifest written stands
-        data = f"{Path(result).name}.{os.urandom(4).hex()}"
-        manifest["data"] = data
-        parent = result.rsplit("/", 1)[0]
-
-        def upload():
-            if _read_manifest(fs, result + ".json", wait) is not None:
-                return False  # finished by another task meanwhile
-            push_tree(fs, out, f"{parent}/{data}", last=("zarr.json",))
-            if _read_manifest(fs, result + ".json", wait) is not None:
-                fs.rm(f"{parent}/{data}", recursive=True)
-                return False
-            fs.pipe_file(result + ".json", json.dumps(manifest).encode())  # last: the tile is done
-            return True
-
-        if not with_retries(upload, f"uploading {result_url}", seconds=wait):
+        if not _upload(fs, out, result, manifest, wait):
             return _read_manifest(fs, result + ".json", wait)
+        blocks.remove()
         manifest["seconds"]["upload"] = time.perf_counter() - t1
         manifest["bytes"] = {"in": sum(p.stat().st_size for p in (scratch / "capture").rglob("*") if p.is_file()),
                              "out": sum(f["size"] for f in manifest["files"].values())}
         return manifest
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _manifest(out: Path, result: str, scratch: Path, seconds: dict) -> dict:
+    """The manifest of the tile result ``out``: every file's size and CRC-32.
+
+    A worker that closes deletes its local directory (this task's scratch) while the task may
+    still run: its worker still running after every file was read means they were read whole."""
+    files = sorted(p for p in out.rglob("*") if p.is_file())
+    manifest = {"format": MANIFEST_FORMAT, "tile": Path(result).name.removesuffix(".zarr"),
+                "files": {p.relative_to(out).as_posix(): {"size": p.stat().st_size, "crc32": file_crc(p)}
+                          for p in files},
+                "worker": _worker_address(), "scratch": str(scratch), "seconds": seconds}
+    if worker_closing():
+        raise WorkerClosing(f"{result}: the worker closed during the tile's fit; its result is not trusted "
+                            "(the tile is fitted again)")
+    return manifest
+
+
+def _upload(fs, out: Path, result: str, manifest: dict, wait: float | None) -> bool:
+    """Put the tile result, then its manifest, into the store; False if another task's was there first.
+
+    The files go to a folder of this fit's own, the manifest (one object, written last) names it:
+    a second fit of the same tile (a task that outlived its scheduler) never mixes its files with
+    these, and the first manifest written stands."""
+    from api.storage import push_tree
+
+    data = f"{Path(result).name}.{os.urandom(4).hex()}"
+    manifest["data"] = data
+    parent = result.rsplit("/", 1)[0]
+
+    def upload():
+        if _read_manifest(fs, result + ".json", wait) is not None:
+            return False  # finished by another task meanwhile
+        push_tree(fs, out, f"{parent}/{data}", last=("zarr.json",))
+        # a worker closing (its scheduler gone) has lost this task: the tile is given to another
+        # task, and nothing from here lands in the store after the worker closed
+        closing = worker_closing()
+        if closing or _read_manifest(fs, result + ".json", wait) is not None:
+            fs.rm(f"{parent}/{data}", recursive=True)
+            if closing:
+                raise WorkerClosing(f"{result}: the worker closed during the tile's upload (the tile is fitted again)")
+            return False
+        fs.pipe_file(result + ".json", json.dumps(manifest).encode())  # last: the tile is done
+        return True
+
+    return with_retries(upload, f"uploading {fs.unstrip_protocol(result)}", seconds=wait)
 
 
 def _worker_address() -> str | None:
@@ -239,7 +217,7 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
 
     report = progress or (lambda f, s: None)
     opts = options if isinstance(options, CampaignOptions) else CampaignOptions.model_validate(dict(options or {}))
-    fs = _fs(store)
+    fs = store_fs(store)
     campaign = fs._strip_protocol(campaign_url).rstrip("/")
     out = Path(out)
     base = fs._strip_protocol(result_url).rstrip("/") if result_url else f"{campaign}.results/{out.name}"
@@ -265,7 +243,7 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
             shutil.rmtree(target)
         if manifest is None:
             return False
-        _fetch(fs, f"{tiles_at}/{manifest.get('data', name + '.zarr')}", target, wait)
+        fetch(fs, f"{tiles_at}/{manifest.get('data', name + '.zarr')}", target, wait)
         if tile_manifest_ok(target, manifest):
             return True
         logger.warning("tile %s: the result in the store does not match its manifest; fitting it again", name)
@@ -309,7 +287,7 @@ def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, o
 
     from workers.cluster import client_for
 
-    fs = _fs(store)
+    fs = store_fs(store)
     fit_dict = opts.fit.to_dict()
     total, done = len(todo), 0
     # a long timeout: it is also how long the client waits for a restarted scheduler (10 s by default)

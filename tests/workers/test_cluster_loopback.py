@@ -8,8 +8,10 @@ the project's PostgreSQL. Compared with the same campaign run locally (``run_cam
 
 * the service runs it on that cluster (``TESSERA_CLUSTER=tcp://...``), a worker killed (SIGKILL)
   mid-fit and the store cut off for 2 s on the way: the same mosaic;
-* the scheduler killed and started again mid-campaign: the job is re-run and finishes with the
-  same mosaic, and the tiles whose result and manifest were in the store are not fitted again;
+* the scheduler killed and started again mid-campaign, while a tile has some of its blocks in the
+  store: the job is re-run and finishes with the same mosaic; the tiles whose result and manifest
+  were in the store are not fitted again, nor the blocks whose data and marker were (the S3
+  server's request log shows each block written once);
 * the store cut off for longer than the retries last: one clear error, nothing in the store that
   does not match its manifest, no mosaic; once the store is back, a re-run resumes.
 """
@@ -17,7 +19,9 @@ the project's PostgreSQL. Compared with the same campaign run locally (``run_cam
 from __future__ import annotations
 
 import json
+import logging
 import os
+import re
 import signal
 import time
 from pathlib import Path
@@ -37,6 +41,7 @@ pytestmark = pytest.mark.slow
 
 SCENE = json.loads(json.dumps(sim.SCENE))
 SCENE["campaign"]["tiles"] = [1, 3]
+OPTIONS = {**sim.OPTIONS, "fit_chunk": 16}  # 16 blocks a tile: a tile is caught with some blocks in the store
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +57,7 @@ def reference(campaign, tmp_path_factory) -> Path:
     from pipeline.options import CampaignOptions
 
     return run_campaign(campaign, tmp_path_factory.mktemp("local") / "mosaic.zarr",
-                        options=CampaignOptions.model_validate(sim.OPTIONS))
+                        options=CampaignOptions.model_validate(OPTIONS))
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +155,7 @@ class Service:
         return h, cid
 
     def start_job(self, h: dict, cid: str) -> str:
-        r = self.http.post(f"/campaigns/{cid}/jobs", json={"params": sim.OPTIONS, "export": False}, headers=h)
+        r = self.http.post(f"/campaigns/{cid}/jobs", json={"params": OPTIONS, "export": False}, headers=h)
         assert r.status_code == 202, r.text
         return r.json()["id"]
 
@@ -185,6 +190,12 @@ def _manifests(fs, bucket: str, job_id: str) -> dict[str, bytes]:
     return {p.rsplit("/", 1)[1]: fs.cat_file(p) for p in fs.ls(prefix) if p.endswith(".zarr.json")}
 
 
+def _failure(job: dict, logs: list[str], cluster) -> str:
+    """What a failed job says (its error and every line of its log), then the cluster's logs."""
+    lines = "\n".join(logs)
+    return f"job {job['status']} after {job['attempts']} attempts: {job.get('error')}\n{lines}\n{cluster.logs()[-3000:]}"
+
+
 def test_service_job_on_two_workers_survives_a_killed_worker_and_a_store_cut(
         tmp_path, campaign, reference, s3, cluster, pg_database):  # noqa: F811
     bucket, proxy, options, fs = s3
@@ -209,7 +220,7 @@ def test_service_job_on_two_workers_survives_a_killed_worker_and_a_store_cut(
         time.sleep(2.0)
         proxy.up()
         job, logs = service.wait(h, job_id)
-        assert job["status"] == "succeeded", (job, logs[-5:], cluster.logs()[-3000:])
+        assert job["status"] == "succeeded", _failure(job, logs, cluster)
         manifests = {k: json.loads(v) for k, v in _manifests(fs, bucket, job_id).items()}
         assert sorted(manifests) == ["t00.zarr.json", "t01.zarr.json", "t02.zarr.json"]
         workers = {m["worker"] for m in manifests.values()} | seen
@@ -222,28 +233,60 @@ def test_service_job_on_two_workers_survives_a_killed_worker_and_a_store_cut(
     assert victim not in {_worker_pid(cluster, w) for w in _processing(cluster)}  # it was restarted
 
 
-def test_scheduler_restart_mid_campaign_resumes_without_refitting_finished_tiles(
-        tmp_path, campaign, reference, s3, cluster, pg_database):  # noqa: F811
+def _block_markers(fs, bucket: str, job_id: str) -> tuple[dict[str, set[str]], set[str]]:
+    """The job's tiles' block markers in the store (tile -> marker names) and the tiles with a manifest."""
+    fs.invalidate_cache()
+    found = [p for p in fs.find(f"{bucket}/tessera") if f"/jobs/{job_id}/result.tiles/" in p]
+    markers: dict[str, set[str]] = {}
+    for p in found:
+        if ".zarr.partial/_tessera_blocks/" in p:
+            tile = p.split("/result.tiles/")[1].split(".zarr.partial/")[0]
+            markers.setdefault(tile, set()).add(p.rsplit("/", 1)[1])
+    done = {p.rsplit("/", 1)[1].removesuffix(".zarr.json") for p in found if p.endswith(".zarr.json")}
+    return markers, done
+
+
+def _block_puts(caplog, job_id: str) -> list[str]:
+    """The block markers PUT to the S3 server for the job (werkzeug's request log, in this process)."""
+    text = "\n".join(r.getMessage() for r in caplog.records if r.name == "werkzeug")
+    return [k for k in re.findall(r'"PUT (/\S+) HTTP/1\.1" 200', text)
+            if f"/jobs/{job_id}/result.tiles/" in k and ".zarr.partial/_tessera_blocks/" in k]
+
+
+def test_scheduler_restart_mid_campaign_resumes_without_refitting_finished_tiles_or_blocks(
+        tmp_path, campaign, reference, s3, cluster, pg_database, caplog):  # noqa: F811
     bucket, proxy, options, fs = s3
+    caplog.set_level(logging.INFO, logger="werkzeug")
     with Service(tmp_path, pg_database, bucket, options, cluster) as service:
         h, cid = service.upload(campaign)
         job_id = service.start_job(h, cid)
-        def first_tiles():
-            service.check_running(h, job_id)
-            m = _manifests(fs, bucket, job_id)
-            return m if 1 <= len(m) < 3 else None
 
-        before = sim.wait_until(first_tiles, 240, "a first tile written and checksummed", 0.1)
+        def a_tile_half_written():
+            service.check_running(h, job_id)
+            markers, done = _block_markers(fs, bucket, job_id)
+            return {t: m for t, m in markers.items() if t not in done} or None
+
+        sim.wait_until(a_tile_half_written, 240, "a tile with some of its blocks in the store", 0.05)
         cluster.kill_scheduler()
-        time.sleep(1.0)
+        time.sleep(1.0)  # the workers close at once, and their tasks write nothing more after that
+        before = _manifests(fs, bucket, job_id)  # the tiles finished, and the blocks written
+        at_kill, _ = _block_markers(fs, bucket, job_id)
+        half = {t: m for t, m in at_kill.items() if f"{t}.zarr.json" not in before}
+        assert half, (at_kill, sorted(before))
         cluster.start_scheduler()
         job, logs = service.wait(h, job_id)
-        assert job["status"] == "succeeded", (job, logs[-8:], cluster.logs()[-3000:])
+        assert job["status"] == "succeeded", _failure(job, logs, cluster)
         assert job["attempts"] >= 2 or any("submitting them again" in m for m in logs), logs  # it was interrupted
-        after = _manifests(fs, bucket, job_id)
+        after = {k: json.loads(v) for k, v in _manifests(fs, bucket, job_id).items()}
         assert sorted(after) == ["t00.zarr.json", "t01.zarr.json", "t02.zarr.json"]
         for name, manifest in before.items():  # the same bytes: the same fit (its worker, its timings)
-            assert after[name] == manifest, f"{name} was fitted again"
+            assert after[name] == json.loads(manifest), f"{name} was fitted again"
+        for tile, markers in half.items():  # its blocks in the store were taken up, checked, not fitted again
+            blocks = after[f"{tile}.zarr.json"]["blocks"]
+            assert blocks["restored"] >= len(markers) and blocks["resumed"] == blocks["restored"], (tile, blocks)
+            assert blocks["fitted"] == 16 - blocks["resumed"], (tile, blocks)
+        puts = _block_puts(caplog, job_id)
+        assert puts and len(puts) == len(set(puts)), sorted(puts)  # no block written to the store twice
         result = _fetch_result(fs, _tiles_prefix(fs, bucket, job_id).removesuffix(".tiles"), tmp_path / "fetched.zarr")
     sim.assert_same_mosaic(result, reference)
     cluster.wait_for_workers(2)
@@ -278,7 +321,7 @@ def test_a_store_gone_for_good_fails_clearly_leaves_nothing_corrupt_and_a_rerun_
         with pytest.raises(StoreUnavailable, match=r"the object store did not answer .* for \d+ s over \d+ "
                                                    r"attempts; check the store, then re-run the job"):
             run_campaign_in_store(f"s3://{root}/capture", tmp_path / "a" / "result", store=store,
-                                  options=sim.OPTIONS, scheduler=cluster.address, result_url=out_url)
+                                  options=OPTIONS, scheduler=cluster.address, result_url=out_url)
     finally:
         cutter.join(10)
         proxy.up()
@@ -293,7 +336,7 @@ def test_a_store_gone_for_good_fails_clearly_leaves_nothing_corrupt_and_a_rerun_
         assert tile_manifest_ok(local, manifest)
     before = {p: fs.cat_file(p) for p in written}
     result = run_campaign_in_store(f"s3://{root}/capture", tmp_path / "b" / "result", store=store,
-                                   options=sim.OPTIONS, scheduler=cluster.address, result_url=out_url)
+                                   options=OPTIONS, scheduler=cluster.address, result_url=out_url)
     sim.assert_same_mosaic(result, reference)
     for path, manifest in before.items():
         assert fs.cat_file(path) == manifest  # kept, not fitted again

@@ -1,0 +1,188 @@
+"""A tile task on an object store (issue 19): its blocks copied into the store as it fits, a task
+interrupted mid-tile resumed from them, and a task whose worker closes under it trusted with nothing.
+
+The store is moto's S3 server on loopback, in this process: its request log (werkzeug's, one line
+per request) is what counts the objects written, independently of the code under test.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import time
+
+import numpy as np
+import pytest
+
+from pipeline.io.result import open_result
+
+try:
+    from tests.workers import chunk_data as cd
+    from tests.workers import cluster_sim as sim
+except ImportError:  # tests/workers is not a package: pytest put its folder on sys.path
+    import chunk_data as cd
+    import cluster_sim as sim
+
+CHUNK = 16  # a 64 x 48 tile: 4 x 3 = 12 blocks
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """(fs, store mapping, tile URL, local capture folder): one tile's capture in the bucket."""
+    import s3fs
+
+    from api.storage import push_tree
+
+    cap, _, _ = cd.write_set(tmp_path_factory.mktemp("store") / "t00", 64, 48, 12)
+    with sim.s3_server() as (endpoint, bucket):
+        fs = s3fs.S3FileSystem(**sim.store_options(endpoint))
+        push_tree(fs, cap, f"{bucket}/capture/t00")
+        scratch = tmp_path_factory.mktemp("scratch")
+        yield fs, {"url": f"s3://{bucket}", "options": sim.store_options(endpoint), "scratch": str(scratch),
+                   "retry_seconds": 5}, f"s3://{bucket}/capture/t00", cap
+
+
+@pytest.fixture(scope="module")
+def reference(store, tmp_path_factory):
+    from workers.fit import run_fit
+
+    _, _, _, cap = store
+    return open_result(run_fit(cap, tmp_path_factory.mktemp("ref") / "ref.zarr", chunk=CHUNK))
+
+
+def _puts(caplog, path_part: str) -> list[str]:
+    """The keys PUT to the S3 server whose path contains ``path_part``, in order."""
+    found = re.findall(r'"PUT (/\S+) HTTP/1\.1" 200', "\n".join(r.getMessage() for r in caplog.records
+                                                               if r.name == "werkzeug"))
+    return [k for k in found if path_part in k]
+
+
+def _same(result, reference) -> None:
+    assert result.layers == reference.layers
+    for name in reference.layers:
+        np.testing.assert_array_equal(np.asarray(result.array(name)[...]), np.asarray(reference.array(name)[...]),
+                                      err_msg=name)
+
+
+class Interrupt(Exception):
+    pass
+
+
+def _stopped_after_five_blocks(monkeypatch):
+    """The fit's block writes fail once five blocks are written (their markers counted in the partial
+    fit; the tile's blocks are written one at a time), as a worker lost there would stop it."""
+    from pathlib import Path
+
+    from workers import fitstore
+
+    real = fitstore.write_block
+
+    def write_block(packed, group_path, layout, ij, region):
+        if len(list((Path(group_path) / fitstore.MARKERS).glob("*.json"))) >= 5:
+            raise Interrupt("stopped by the test")
+        return real(packed, group_path, layout, ij, region)
+
+    monkeypatch.setattr(fitstore, "write_block", write_block)
+
+
+def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, reference, tmp_path, monkeypatch,
+                                                                        caplog):
+    from api.storage import fetch_tree
+    from workers.storecampaign import fit_tile_to_store, tile_manifest_ok
+
+    fs, st, tile_url, _ = store
+    result_url = f"{st['url']}/run-a/t00.zarr"
+    caplog.set_level(logging.INFO, logger="werkzeug")
+    with monkeypatch.context() as m:
+        _stopped_after_five_blocks(m)
+        with pytest.raises(Interrupt, match="stopped by the test"):
+            fit_tile_to_store(tile_url, result_url, st, fit_options=None, chunk=CHUNK, calibrate_lights=False)
+    prefix = fs._strip_protocol(result_url) + ".partial"
+    fs.invalidate_cache()
+    markers = sorted(p.rsplit("/", 1)[1] for p in fs.find(f"{prefix}/_tessera_blocks"))
+    n = len(markers)
+    assert n == 5, markers  # every block written before the stop, each after its chunks
+    assert sorted(_puts(caplog, "/run-a/t00.zarr.partial/_tessera_blocks/")) == [
+        f"/{prefix}/_tessera_blocks/{m}" for m in markers]  # each once
+    assert not fs.exists(fs._strip_protocol(result_url) + ".json")  # no result yet
+
+    manifest = fit_tile_to_store(tile_url, result_url, st, fit_options=None, chunk=CHUNK, calibrate_lights=False)
+    blocks = manifest["blocks"]
+    assert (blocks["restored"], blocks["resumed"], blocks["fitted"]) == (n, n, 12 - n)
+    assert blocks["copied"] in (12 - n - 1, 12 - n)  # not the block that completed the fit
+    fs.invalidate_cache()
+    assert not fs.exists(prefix)  # the copy is removed once the result is in
+    put = _puts(caplog, "/run-a/t00.zarr.partial/_tessera_blocks/")
+    assert len(put) == len(set(put)) == n + blocks["copied"]  # each block written to the store once
+    objects = _puts(caplog, "/run-a/t00.zarr.partial/")
+    assert len(objects) == len(set(objects))  # nothing of the copy written twice
+    local = tmp_path / "fetched"
+    fetch_tree(fs, f"{fs._strip_protocol(result_url).rsplit('/', 1)[0]}/{manifest['data']}", local)
+    assert tile_manifest_ok(local, manifest)
+    _same(open_result(local), reference)
+
+
+def test_a_copy_from_other_options_is_not_reused(store, reference, monkeypatch):
+    from workers.storecampaign import fit_tile_to_store
+
+    fs, st, tile_url, _ = store
+    result_url = f"{st['url']}/run-b/t00.zarr"
+    with monkeypatch.context() as m:
+        _stopped_after_five_blocks(m)
+        with pytest.raises(Interrupt):
+            fit_tile_to_store(tile_url, result_url, st, fit_options={"solver": "svd"}, chunk=CHUNK,
+                              calibrate_lights=False)
+    manifest = fit_tile_to_store(tile_url, result_url, st, fit_options=None, chunk=CHUNK, calibrate_lights=False)
+    assert manifest["blocks"]["restored"] == 5  # the copy was there, from the svd fit
+    assert manifest["blocks"]["resumed"] == 0 and manifest["blocks"]["fitted"] == 12
+
+
+def test_a_manifest_without_the_groups_metadata_is_no_result(tmp_path):
+    from workers.storecampaign import MANIFEST_FORMAT, tile_manifest_ok
+
+    (tmp_path / "empty").mkdir()
+    assert not tile_manifest_ok(tmp_path / "empty", {"format": MANIFEST_FORMAT, "files": {}})
+    assert not tile_manifest_ok(tmp_path / "missing", {"format": MANIFEST_FORMAT, "files": {}})
+
+
+def test_a_tile_task_whose_worker_closes_under_it_writes_no_manifest(store, tmp_path, monkeypatch):
+    """A worker whose scheduler goes away closes and deletes its local directory (the task's
+    scratch) while the task's thread runs on: the task must not take what is left for its result."""
+    from distributed import Client, LocalCluster, get_worker
+
+    import workers.fit
+    from workers.storecampaign import fit_tile_to_store
+
+    fs, st, tile_url, _ = store
+    result_url = f"{st['url']}/run-c/t00.zarr"
+    fit = workers.fit.run_fit
+    ended = tmp_path / "ended.txt"  # the task's outcome (the task may be pickled: no shared objects)
+
+    def fit_then_lose_the_worker(*args, **kwargs):
+        out = fit(*args, **kwargs)
+        worker = get_worker()
+        local = worker.local_directory
+        worker.loop.add_callback(worker.close, executor_wait=False, reason="test: scheduler gone")
+        deadline = time.monotonic() + 30
+        while (worker.status.name == "running" or os.path.exists(local)) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return out
+
+    def task():
+        try:
+            fit_tile_to_store(tile_url, result_url, st, fit_options=None, chunk=CHUNK, calibrate_lights=False)
+            ended.write_text("returned")
+        except BaseException as exc:
+            ended.write_text(f"{type(exc).__name__}: {exc}")
+            raise
+
+    monkeypatch.setattr(workers.fit, "run_fit", fit_then_lose_the_worker)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        client.submit(task, pure=False)
+        sim.wait_until(ended.exists, 120, "the tile task to end")
+    assert ended.read_text().startswith("WorkerClosing: "), ended.read_text()
+    assert "the worker closed during the tile's fit" in ended.read_text()
+    fs.invalidate_cache()
+    assert not fs.exists(fs._strip_protocol(result_url) + ".json")
