@@ -13,7 +13,9 @@ the database, guarded by the attempt's ``owner`` token, so that
   ``job_lease_seconds`` (at once after a clean stop, which re-queues its jobs) the job is queued
   again and re-run, with the same output folder and the list of steps already done;
 * a stale attempt (cancelled, re-queued, taken over) notices at its next progress call that it no
-  longer owns the row and stops, writing nothing.
+  longer owns the row and stops, writing nothing;
+* an attempt that fails while its dask worker is closing (the scheduler gone) writes nothing
+  either: its lease runs out and the job is re-run.
 
 When a job ends, the runner hands its public status to a bounded pool that POSTs it, signed, to the
 job's callback URL (if any; public hosts only, :mod:`api.callbacks`), with retries and backoff.
@@ -58,6 +60,7 @@ from pipeline.io.result import open_result
 from pipeline.options import CampaignOptions
 from workers.backends import load_cluster_config, resolve_cluster
 from workers.cluster import get_client
+from workers.storeio import worker_closing
 
 logger = logging.getLogger(__name__)
 
@@ -225,6 +228,10 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
             status, message, level = "cancelled", "cancelled at step " + (state["step"] or "start"), "info"
         elif reason:
             status = "stale"
+        elif worker_closing():  # this attempt's worker is closing (its scheduler gone): its error is the
+            status = "stale"    # cluster's; the job's lease runs out and the job is re-run, not failed
+            logger.warning("job %s: the attempt's worker closed under it (%s: %s); left to be re-run", job_id,
+                           type(exc).__name__, exc)
         else:
             error_id = uuid.uuid4().hex[:12]
             logger.error("job %s failed (error id %s)\n%s", job_id, error_id, traceback.format_exc())

@@ -57,3 +57,21 @@ def explode(campaign_dir: Path, out: Path, *, options: CampaignOptions, schedule
     """A server-side failure (not the input's): its message names a server path."""
     progress(0.1, "step 0")
     raise RuntimeError(f"internal trouble writing {Path(out).resolve() / 'x.zarr'}")
+
+
+def lose_worker(campaign_dir: Path, out: Path, *, options: CampaignOptions, scheduler=None, progress=None) -> Path:
+    """The first time: the job's dask worker closes under it (as when its scheduler goes away), then
+    the job's next call to the cluster fails. Run again (dask reruns the task elsewhere): ``quick``."""
+    from distributed import get_worker
+
+    lost = Path(out).parent / "lost-worker.txt"
+    if not lost.exists():
+        lost.write_text("closed\n")
+        progress(0.1, "step 0")
+        worker = get_worker()
+        worker.loop.add_callback(worker.close, executor_wait=False, reason="test: the scheduler went away")
+        deadline = time.monotonic() + 30
+        while worker.status.name == "running" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        raise OSError("the connection to the scheduler closed")
+    return quick(campaign_dir, out, options=options, scheduler=scheduler, progress=progress)

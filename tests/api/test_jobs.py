@@ -162,6 +162,26 @@ def test_lost_job_is_requeued_and_rerun(ready, monkeypatch):
     assert any(m.startswith("attempt 2 submitted") for m in logs)
 
 
+def test_a_job_whose_worker_closes_under_it_is_run_again_not_failed(settings, tmp_path):
+    """An attempt that fails while its dask worker is closing (its scheduler gone, or the worker
+    stopped) writes nothing: dask runs the task again on the other worker, which finishes the job."""
+    s = settings.model_copy(update={"run_jobs": True, "cluster_processes": False, "cluster_workers": 2,
+                                    "job_function": "tests.api.jobfuncs:lose_worker", "job_poll_seconds": 0.05,
+                                    "job_lease_seconds": 5.0})
+    with TestClient(create_app(s)) as client:
+        wait_for(lambda: client.get(f"{PREFIX}/health").json()["jobs"] == "running", 60, what="dask to start")
+        h = new_institution(client, "L")
+        c = client.post(f"{PREFIX}/campaigns", json={"name": "c", "tiles": [{"name": "t00"}]}, headers=h).json()
+        cap = capture_files(lambert_capture(tmp_path / "cap"))
+        assert client.post(f"{PREFIX}/campaigns/{c['id']}/tiles/t00/files", files=files_payload(cap),
+                           headers=h).status_code == 201
+        job_id = client.post(f"{PREFIX}/campaigns/{c['id']}/jobs", json={"export": False}, headers=h).json()["id"]
+        job = _wait_status(client, h, job_id, ("succeeded", "failed"))
+        logs = [e["message"] for e in client.get(f"{PREFIX}/jobs/{job_id}/logs", headers=h).json()["data"]]
+        assert job["status"] == "succeeded", (job, logs)
+        assert sum(m.startswith("attempt started") for m in logs) == 2, logs  # the lost run, then the rerun
+
+
 def test_job_runs_in_worker_processes(settings, tmp_path, monkeypatch):
     """The service's default LocalCluster has worker processes: the task reaches the database from there."""
     from pathlib import Path
