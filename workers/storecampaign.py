@@ -134,9 +134,10 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
         manifest["blocks"] = {"fitted": profile["blocks_fitted"], "resumed": profile["blocks_resumed"],
                               "restored": blocks.restored, "copied": blocks.blocks_copied}
         t1 = time.perf_counter()
-        if not _upload(fs, out, result, manifest, wait):
+        uploaded = _upload(fs, out, result, manifest, wait)
+        blocks.remove()  # the tile's result is in the store (this task's, or another's that was first)
+        if not uploaded:
             return _read_manifest(fs, result + ".json", wait)
-        blocks.remove()
         manifest["seconds"]["upload"] = time.perf_counter() - t1
         manifest["bytes"] = {"in": sum(p.stat().st_size for p in (scratch / "capture").rglob("*") if p.is_file()),
                              "out": sum(f["size"] for f in manifest["files"].values())}
