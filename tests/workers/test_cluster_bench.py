@@ -8,7 +8,7 @@ import math
 import pytest
 
 from pipeline.errors import ParameterError
-from workers.bench.cluster import CEILING_TILES, _gaps, _grid, capacity
+from workers.bench.cluster import CEILING_TILES, _gaps, _grid, _pair_ratios, _task_spans, capacity
 from workers.cli.demo import DEMO_OVERRIDES, demo_scene
 
 
@@ -21,6 +21,17 @@ def test_scheduler_gaps_are_per_worker_idle_time_between_tile_tasks():
               rec("write-block-0-0", "w2", 1.5, 1.51)]  # not a tile task: ignored
     assert sorted(round(g, 3) for g in _gaps(stream)) == [0.02, 0.05]
     assert _grid(16) == (4, 4) and _grid(6) == (2, 3) and _grid(7) == (1, 7)
+
+
+def test_tile_task_spans_and_the_speed_up_per_pair_of_runs_next_to_each_other():
+    stream = [{"key": "tessera-tile-a", "startstops": [{"action": "transfer", "start": 0.0, "stop": 0.5},
+                                                       {"action": "compute", "start": 0.5, "stop": 2.0}]},
+              {"key": "tessera-job-x", "startstops": [{"action": "compute", "start": 0.0, "stop": 9.0}]}]
+    assert _task_spans(stream) == [1.5]
+    runs = [{"workers": 1, "fit_wall": 10.0}, {"workers": 2, "fit_wall": 5.5},  # rep 0: 1 then 2
+            {"workers": 2, "fit_wall": 6.0}, {"workers": 1, "fit_wall": 11.0}]  # rep 1: 2 then 1
+    assert _pair_ratios(runs) == [(10.0, 5.5), (11.0, 6.0)]
+    assert _pair_ratios(runs[:3]) == [(10.0, 5.5)]  # an unpaired run is left out
 
 
 def test_capacity_scales_by_pixels_and_images_and_waves_of_tiles():

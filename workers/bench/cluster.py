@@ -2,30 +2,38 @@
 a real ceiling projected from it.
 
 The campaign (the simulator's ``mosaic`` scene, ``--tiles`` tiles of ``--tile-size`` px with
-``--lights`` images each) is put into an S3 server on loopback (moto) and run the way the service
-runs a job whose files are in a store (:func:`workers.storecampaign.run_campaign_in_store`): one
-task per tile, on a local cluster of 1 or 2 worker processes (one thread each), each task staging
-its tile from the store and putting its result back. Measured, for each worker count (the counts
+``--lights`` images each) is put into an S3 server on loopback (moto, in a process of its own so
+that its CPU time is measured apart) and run the way the service runs a job whose files are in a
+store (:func:`workers.storecampaign.run_campaign_in_store`, in this process): one task per tile, on
+a local cluster of 1 or 2 worker processes (one thread each), each task staging its tile from the
+store, fitting it and putting its result back. Measured, for each worker count (the counts
 alternate between repeats, medians reported):
 
-* the fit's wall time (first tile task submitted to the last tile in the store) and the tiles per
-  second, hence the speed-up of 2 workers over 1;
+* the fit's wall time (the job's start to the last tile's manifest in the store) and the tiles per
+  second, hence the speed-up of 2 workers over 1, also per pair of runs next to each other;
 * the time per tile inside its task (staging in, fit, upload) from the tiles' manifests;
+* the CPU seconds, over the fit's wall time, of the worker processes, of the S3 server and of this
+  process (the job's orchestration and its client), so what the store costs the cores is shown;
 * the scheduler's overhead per task: on each worker, the gap between one tile task's end and the
   next one's start while tiles were waiting (dask's task stream);
 * the bytes moved between the workers and the store (capture files in, tile results out);
 * each worker's peak resident memory (VmHWM).
 
-Then the stitch's peak memory as tiles grow (``workers.bench.stitch.bench_grid``, each stitch in
-a fresh process) and the capacity table for a 1.2-gigapixel ceiling.
+Then (unless ``--no-stitch``, which stops each job once its tiles are fitted) the campaign's
+stitch, the stitch's peak memory as tiles grow (``workers.bench.stitch.bench_grid``, each stitch
+in a fresh process) and the capacity table for a 1.2-gigapixel ceiling.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import socket
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -45,6 +53,48 @@ def _hwm() -> int:
     return 0
 
 
+def _cpu() -> float:
+    """CPU seconds (user + system) this process has used."""
+    import psutil
+
+    t = psutil.Process().cpu_times()
+    return t.user + t.system
+
+
+class _FitDone(Exception):
+    """Raised from the job's progress once every tile is fitted, to skip the stitch (--no-stitch)."""
+
+
+@contextlib.contextmanager
+def s3_server():
+    """moto's S3 server in a process of its own on a free loopback port: (endpoint, its psutil.Process)."""
+    import psutil
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"moto's S3 server did not start on port {port}") from None
+                time.sleep(0.1)
+        yield f"http://127.0.0.1:{port}", psutil.Process(proc.pid)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+
+
 def _grid(n: int) -> tuple[int, int]:
     rows = int(math.floor(math.sqrt(n)))
     while n % rows:
@@ -60,6 +110,17 @@ def make_campaign(folder: Path, tiles: int, size: int, lights: int) -> Path:
                           "position_error": 1.0},
              "lights": {"count": lights}}
     return write_simulation(render(load_scene("mosaic", scene)), folder)
+
+
+def _task_spans(stream: list[dict], prefix: str = "tessera-tile-") -> list[float]:
+    """Seconds each tile task computed (dask's task stream)."""
+    spans = []
+    for rec in stream:
+        if str(rec.get("key", "")).startswith(prefix):
+            times = [s for s in rec.get("startstops", ()) if s.get("action") == "compute"]
+            if times:
+                spans.append(times[-1]["stop"] - times[0]["start"])
+    return spans
 
 
 def _gaps(stream: list[dict], prefix: str = "tessera-tile-") -> list[float]:
@@ -78,8 +139,12 @@ def _gaps(stream: list[dict], prefix: str = "tessera-tile-") -> list[float]:
     return gaps
 
 
-def run_once(campaign: Path, n_workers: int, store_root: str, options: dict, *, size: int, scratch: Path) -> dict:
-    """One fit of the campaign on ``n_workers`` local worker processes; what it measured."""
+def run_once(campaign: Path, n_workers: int, store_root: str, options: dict, *, size: int, scratch: Path,
+             server=None, stitch: bool = True) -> dict:
+    """One run of the campaign on ``n_workers`` local worker processes; what it measured.
+
+    ``server`` is the S3 server's process (its CPU time over the fit is measured); ``stitch=False``
+    stops the job once every tile is fitted."""
     from distributed import get_task_stream
 
     from pipeline.options import CampaignOptions
@@ -95,31 +160,45 @@ def run_once(campaign: Path, n_workers: int, store_root: str, options: dict, *, 
     run = f"{store_root}/run-{n_workers}-{os.urandom(3).hex()}"
     marks: dict[str, float] = {}
 
-    def progress(fraction, step):
-        if "done (" in step:
-            done, total = step.rsplit("(", 1)[1].rstrip(")").split("/")
-            if done == total:
-                marks.setdefault("fit_done", time.perf_counter())
+    def server_cpu() -> float:
+        return server.cpu_times().user + server.cpu_times().system if server is not None else 0.0
 
     with client_for(None, n_workers=n_workers, memory_limit="6GiB") as client:
         client.run(lambda: None)
+
+        def progress(fraction, step):
+            if "done (" in step:
+                done, total = step.rsplit("(", 1)[1].rstrip(")").split("/")
+                if done == total and "fit_done" not in marks:
+                    marks.update(fit_done=time.perf_counter(), server_cpu=server_cpu(), job_cpu=_cpu(),
+                                 worker_cpu=sum(client.run(_cpu).values()))
+                    if not stitch:
+                        raise _FitDone()
+
         with get_task_stream(client) as ts:
+            cpu0 = {"server_cpu": server_cpu(), "job_cpu": _cpu(), "worker_cpu": sum(client.run(_cpu).values())}
             t0 = time.perf_counter()
-            run_campaign_in_store(f"s3://{store_root}/capture", scratch / f"out-{n_workers}-{os.urandom(3).hex()}" /
-                                  "result", store=store, options=opts, scheduler=client.scheduler.address,
-                                  result_url=f"s3://{run}/result", progress=progress)
+            try:
+                run_campaign_in_store(f"s3://{store_root}/capture", scratch / f"out-{n_workers}-{os.urandom(3).hex()}" /
+                                      "result", store=store, options=opts, scheduler=client.scheduler.address,
+                                      result_url=f"s3://{run}/result", progress=progress)
+            except _FitDone:
+                pass
             total = time.perf_counter() - t0
         peaks = client.run(_hwm)
-    fit_wall = marks.get("fit_done", t0 + total) - t0
+    fit_wall = marks["fit_done"] - t0
     fs.invalidate_cache()
     manifests = [json.loads(fs.cat_file(p)) for p in fs.ls(f"{run}/result.tiles") if p.endswith(".zarr.json")]
     bytes_in = sum(fs.du(f"{store_root}/capture/{t['path']}") for t in
                    json.loads((campaign / "campaign.json").read_text())["tiles"])
     bytes_out = sum(sum(f["size"] for f in m["files"].values()) for m in manifests)
     gaps = _gaps(ts.data)
-    return {"workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall, "stitch": total - fit_wall,
+    return {"workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall,
+            "stitch": total - fit_wall if stitch else float("nan"),
             "tile_fetch": statistics.median(m["seconds"]["fetch"] for m in manifests),
             "tile_fit": statistics.median(m["seconds"]["fit"] for m in manifests),
+            "tile_task": statistics.median(_task_spans(ts.data)),
+            **{k: marks[k] - cpu0[k] for k in cpu0},
             "overhead": statistics.median(gaps) if gaps else float("nan"),
             "bytes_in": bytes_in, "bytes_out": bytes_out,
             "peak_worker": max(peaks.values()), "workers_used": len({m["worker"] for m in manifests})}
@@ -143,29 +222,53 @@ def capacity(per_tile_core_s: float, bytes_per_tile: float, stitch_s_per_mpx: fl
     return rows, {"tile_s": tile_s, "stitch_h": stitch_h, "input_gb": input_gb, "scale": scale}
 
 
+def _pair_ratios(runs: list[dict]) -> list[tuple[float, float]]:
+    """(1-worker fit wall, 2-worker fit wall) of each pair of runs next to each other."""
+    pairs = []
+    for a, b in zip(runs[::2], runs[1::2]):
+        by = {a["workers"]: a["fit_wall"], b["workers"]: b["fit_wall"]}
+        if set(by) == {1, 2}:
+            pairs.append((by[1], by[2]))
+    return pairs
+
+
 def render_markdown(runs: list[dict], grids: list[dict], args: dict, command: str) -> str:
     by = {n: [r for r in runs if r["workers"] == n] for n in sorted({r["workers"] for r in runs})}
     med = {n: {k: statistics.median(r[k] for r in rs) for k in rs[0] if isinstance(rs[0][k], (int, float))}
            for n, rs in by.items()}
     lines = [f"`{command}` ({machine_line()}; {args['load']})", ""]
     lines.append(f"{args['tiles']} tiles of {args['size']} x {args['size']} px x {args['lights']} images (the "
-                 "simulator's mosaic scene), files in an S3 server on loopback (moto), one task per tile on a local "
-                 "cluster of N worker processes x 1 thread, each task staging its tile into its worker's own scratch "
-                 f"(`run_campaign_in_store`, as a service job on a store). Medians of {len(runs) // max(1, len(by))} "
-                 "runs per N, the N alternating.")
+                 "simulator's mosaic scene), files in an S3 server on loopback (moto, a process of its own), one task "
+                 "per tile on a local cluster of N worker processes x 1 thread, each task staging its tile into its "
+                 "worker's own scratch, fitting it (one block a tile) and putting its result and manifest back "
+                 "(`run_campaign_in_store`, as a service job on a store, run by the benchmark's process). Fit wall: "
+                 "the job's start to the last tile's manifest. CPU: core-seconds over that wall, of the worker "
+                 "processes (`workers`), the S3 server (`S3`) and the benchmark's process (`job`: the job's "
+                 f"orchestration and its dask client). Medians of {len(runs) // max(1, len(by))} runs per N, the N "
+                 "alternating.")
     lines.append("")
-    header = ["workers", "fit wall (s)", "tiles / s", "speed-up", "per tile in its task: stage in / fit (s)",
+    header = ["workers", "fit wall (s)", "tiles / s", "speed-up", "per tile in its task: stage in / fit / whole task (s)",
+              "CPU in the fit: workers / S3 / job (core-s)", "workers busy (% of N cores)",
               "scheduler gap per task (ms)", "store -> workers (MB)", "workers -> store (MB)",
               "peak RSS per worker (MiB)", "stitch (s)"]
     base = med[min(med)]["fit_wall"]
     rows = []
     for n, m in med.items():
+        stitched = "-" if math.isnan(m["stitch"]) else round(m["stitch"], 1)
         rows.append([n, round(m["fit_wall"], 1), round(m["tiles"] / m["fit_wall"], 3), round(base / m["fit_wall"], 2),
-                     f"{m['tile_fetch']:.2f} / {m['tile_fit']:.2f}", round(1000 * m["overhead"], 1),
+                     f"{m['tile_fetch']:.2f} / {m['tile_fit']:.2f} / {m['tile_task']:.2f}",
+                     f"{m['worker_cpu']:.1f} / {m['server_cpu']:.1f} / {m['job_cpu']:.1f}",
+                     round(100 * m["worker_cpu"] / (n * m["fit_wall"])), round(1000 * m["overhead"], 1),
                      round(m["bytes_in"] / 1e6, 1), round(m["bytes_out"] / 1e6, 1),
-                     round(m["peak_worker"] / 2**20), round(m["stitch"], 1)])
+                     round(m["peak_worker"] / 2**20), stitched])
     lines.append(markdown_table(header, rows))
     lines.append("")
+    pairs = _pair_ratios(runs)
+    if pairs:
+        lines.append("Speed-up of the fit, 2 workers over 1, per pair of runs next to each other (fit walls, s): "
+                     + "; ".join(f"{a:.1f} / {b:.1f} = {a / b:.2f}x" for a, b in pairs)
+                     + f" (median {statistics.median(a / b for a, b in pairs):.2f}x).")
+        lines.append("")
     if grids:
         lines.append("Stitch memory as tiles grow (synthetic fitted tiles of 256 x 256 px, `workers.bench.stitch."
                      "bench_grid`, each stitch in a fresh process):")
@@ -207,66 +310,62 @@ def register(bench_app) -> None:
     @bench_app.command("cluster")
     def cluster_cmd(
         tiles: int = typer.Option(16, "--tiles", min=2, help="Tiles of the campaign."),
-        size: int = typer.Option(384, "--tile-size", min=32, help="Tile side (px)."),
+        size: int = typer.Option(512, "--tile-size", min=32, help="Tile side (px)."),
         lights: int = typer.Option(24, "--lights", min=8, help="Images per tile."),
         workers: str = typer.Option("1,2", "--workers", help="Worker counts to compare."),
         repeats: int = typer.Option(2, "--repeats", min=1, help="Runs per worker count (alternating)."),
         grids: str = typer.Option("4x4,8x8", "--stitch-grids", help="Stitch memory check grids ('' to skip)."),
+        stitch: bool = typer.Option(True, "--stitch/--no-stitch", help="Stitch each run's mosaic after its fit."),
         load: str = typer.Option("", "--load-note", help="What else ran on the machine (for the record)."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
     ) -> None:
         """A campaign's fit on 1 vs 2 worker processes (files on S3 on loopback) and a ceiling's capacity."""
-        import socket
-
         import boto3
-        from moto.server import ThreadedMotoServer
 
         from api.storage import push_tree
 
         counts = [int(n) for n in workers.split(",") if n.strip()]
         grid_list = [tuple(int(v) for v in g.split("x")) for g in grids.split(",") if g.strip()]
-        load_note = load or f"load average {os.getloadavg()[0]:.1f} at the start"
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = sock.getsockname()[1]
-        server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-        server.start()
-        endpoint = f"http://127.0.0.1:{port}"
-        options = {"key": "bench", "secret": "bench", "client_kwargs": {"endpoint_url": endpoint,
-                                                                         "region_name": "us-east-1"}}
-        boto3.client("s3", endpoint_url=endpoint, aws_access_key_id="bench", aws_secret_access_key="bench",
-                     region_name="us-east-1").create_bucket(Bucket="tessera-bench")
-        try:
-            with tempfile.TemporaryDirectory(prefix="tessera-bench-cluster-") as tmp:
-                tmp = Path(tmp)
-                typer.echo(f"simulating {tiles} tiles of {size}^2 x {lights} images ...")
-                campaign = make_campaign(tmp / "campaign", tiles, size, lights)
-                import s3fs
+        load_start = os.getloadavg()
+        with s3_server() as (endpoint, server), \
+                tempfile.TemporaryDirectory(prefix="tessera-bench-cluster-") as tmp:
+            options = {"key": "bench", "secret": "bench", "client_kwargs": {"endpoint_url": endpoint,
+                                                                             "region_name": "us-east-1"}}
+            boto3.client("s3", endpoint_url=endpoint, aws_access_key_id="bench", aws_secret_access_key="bench",
+                         region_name="us-east-1").create_bucket(Bucket="tessera-bench")
+            tmp = Path(tmp)
+            typer.echo(f"simulating {tiles} tiles of {size}^2 x {lights} images ...")
+            campaign = make_campaign(tmp / "campaign", tiles, size, lights)
+            import s3fs
 
-                fs = s3fs.S3FileSystem(**options)
-                root = "tessera-bench/campaign"
-                for p in campaign.iterdir():
-                    if p.is_dir() and p.name != "truth":
-                        push_tree(fs, p, f"{root}/capture/{p.name}")
-                fs.pipe_file(f"{root}/capture/campaign.json", (campaign / "campaign.json").read_bytes())
-                runs = []
-                for rep in range(repeats):
-                    for n in (counts if rep % 2 == 0 else counts[::-1]):
-                        r = run_once(campaign, n, root, options, size=size, scratch=tmp)
-                        typer.echo(f"  {n} worker(s): fit {r['fit_wall']:.1f} s, stitch {r['stitch']:.1f} s, "
-                                   f"{r['workers_used']} workers used")
-                        runs.append(r)
-                stitched = []
-                if grid_list:
-                    from workers.bench.stitch import bench_grid
+            fs = s3fs.S3FileSystem(**options)
+            root = "tessera-bench/campaign"
+            for p in campaign.iterdir():
+                if p.is_dir() and p.name != "truth":
+                    push_tree(fs, p, f"{root}/capture/{p.name}")
+            fs.pipe_file(f"{root}/capture/campaign.json", (campaign / "campaign.json").read_bytes())
+            runs = []
+            t_start = time.strftime("%H:%M", time.gmtime())
+            for rep in range(repeats):
+                for n in (counts if rep % 2 == 0 else counts[::-1]):
+                    r = run_once(campaign, n, root, options, size=size, scratch=tmp, server=server, stitch=stitch)
+                    typer.echo(f"  {n} worker(s): fit {r['fit_wall']:.1f} s (CPU: workers {r['worker_cpu']:.1f}, "
+                               f"S3 {r['server_cpu']:.1f}, job {r['job_cpu']:.1f} s), stitch {r['stitch']:.1f} s, "
+                               f"{r['workers_used']} workers used")
+                    runs.append(r)
+            t_end = time.strftime("%H:%M", time.gmtime())
+            load_end = os.getloadavg()
+            stitched = []
+            if grid_list:
+                from workers.bench.stitch import bench_grid
 
-                    for rows, cols in grid_list:
-                        stitched.append(bench_grid(rows, cols, tmp / "grids", 1))
-                        typer.echo(f"  stitch {rows}x{cols}: peak {stitched[-1]['peak'] / 2**20:.0f} MiB")
-        finally:
-            server.stop()
+                for rows, cols in grid_list:
+                    stitched.append(bench_grid(rows, cols, tmp / "grids", 1))
+                    typer.echo(f"  stitch {rows}x{cols}: peak {stitched[-1]['peak'] / 2**20:.0f} MiB")
+        load_note = load or (f"runs {t_start}-{t_end} UTC; load average (1 min) {load_start[0]:.2f} at the start, "
+                             f"{load_end[0]:.2f} at the end of the runs")
         command = (f"tessera bench cluster --tiles {tiles} --tile-size {size} --lights {lights} --workers {workers} "
-                   f"--repeats {repeats} --stitch-grids {grids or chr(39) * 2}")
+                   f"--repeats {repeats} --stitch-grids {grids or chr(39) * 2}{'' if stitch else ' --no-stitch'}")
         text = render_markdown(runs, stitched, {"tiles": tiles, "size": size, "lights": lights, "load": load_note},
                                command)
         typer.echo(text)
