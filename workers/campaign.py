@@ -14,14 +14,17 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+from pipeline.bases import get_basis
 from pipeline.errors import FormatError, OutputExists, ParameterError
 from pipeline.io.campaign import Campaign, load_campaign
-from pipeline.io.capture import open_capture
+from pipeline.io.capture import CAPTURE_JSON, CaptureSet, open_capture
+from pipeline.io.lp import checked_lights
 from pipeline.io.result import RESULT_FORMAT, open_result
 from pipeline.options import CampaignOptions
 from stitching.align import tile_hint
@@ -38,8 +41,6 @@ __all__ = ["run_campaign"]
 def _check_basis(opts, campaign) -> None:
     """A learnt basis (rbf) is learnt per capture: tiles fitted with it have different bases, whose
     coefficients cannot be blended into one mosaic."""
-    from pipeline.bases import get_basis
-
     if get_basis(opts.fit.basis).learned and len(campaign.tiles) > 1:
         raise ParameterError(f"--basis {opts.fit.basis}: a learnt basis is learnt per capture, and the "
                              f"{len(campaign.tiles)} tiles of this campaign are stitched in one basis; "
@@ -124,22 +125,35 @@ def _fit_tiles(campaign: Campaign, root: Path, work: Path, opts: CampaignOptions
     return fitted
 
 
-def calibrated_capture(tile_dir: Path, work: Path) -> Path:
-    """Tile folder with lights from its sphere(s): links to the images, a new .lp and capture.json."""
-    cs = open_capture(tile_dir)
-    if not cs.meta.spheres:
-        return tile_dir
+def calibrated_capture(tile_dir: Path, work: Path) -> CaptureSet:
+    """The tile's capture set, with the lights of its sphere(s) when it has any, for the fit.
+
+    ``work/capture`` gets links to the images, the calibration's ``lights.lp``, its report and the
+    merged ``capture.json``: a capture set for people and other tools. The fit is handed the set
+    returned, whose lights are the calibration's arrays (checked as a ``.lp``'s rows are), so it
+    never reads them back from the ``.lp``.
+    """
+    cs = open_capture(tile_dir, decode=False, require_lights=False)
+    if not cs.meta.spheres:  # its own lights (a tile without a .lp: open_capture's error naming it)
+        return cs if cs.lights is not None else open_capture(tile_dir, decode=False)
     target = work / "capture"
     if target.exists():
         shutil.rmtree(target)
     target.mkdir(parents=True)
     for f in cs.files:
         (target / f.name).symlink_to(Path(f).resolve())
-    capture_json = tile_dir / "capture.json"
+    capture_json = tile_dir / CAPTURE_JSON
     if capture_json.exists():
-        shutil.copy(capture_json, target / "capture.json")
-    run_lights(target, target / "lights.lp")
-    return target
+        shutil.copy(capture_json, target / CAPTURE_JSON)
+    res = run_lights(target, target / "lights.lp")
+    names = [n for n, k in zip(res.names, res.kept) if k]
+    lights, notes = checked_lights(names, res.directions[res.kept], source=f"the light calibration of {tile_dir}")
+    for note in notes:
+        logger.warning(note)
+    links = open_capture(target, decode=False, require_lights=False)  # the images as the calibration saw them
+    by_name = dict(zip(links.names, links.files))
+    return dataclasses.replace(links, lp_path=res.lp, names=names, files=[by_name[n] for n in names], lights=lights,
+                               meta=res.meta, warnings=links.warnings + notes)
 
 
 def _campaign_hints(campaign: Campaign, fitted: list[Path]):

@@ -86,21 +86,23 @@ def _capture_stack(cs: CaptureSet, chunk: int) -> da.Array:
                          meta=np.empty((0, 0, 0, 0), dtype=cs.dtype))
 
 
-def open_input(path: str | Path, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
+def open_input(path: str | Path | CaptureSet, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
     """Open a capture folder or an ingested store as a lazy stack chunked ``(N, chunk, chunk, C)``.
 
     A folder's stack reads blocks through :meth:`CaptureSet.read_rows`: what the fit uses for
-    row-mapped TIFFs; other folders are ingested first (:func:`run_fit`)."""
-    path = Path(path)
+    row-mapped TIFFs; other folders are ingested first (:func:`run_fit`). A capture set already
+    opened (a campaign tile with its calibrated lights) is taken as it is."""
+    opened = path if isinstance(path, CaptureSet) else None
+    path = opened.root if opened is not None else Path(path)
     if chunk < 1:
         raise ParameterError(f"--chunk {chunk}: must be a positive number of pixels (e.g. 512)")
-    if is_ingested(path):
+    if opened is None and is_ingested(path):
         info = open_ingested(path)
         attrs = info.attrs
         return FitInput(stack=_store_stack(info.array, chunk), lights=info.lights, names=list(attrs["names"]),
                         meta=dict(attrs["meta"]), encoding=attrs["encoding"], bit_depth=int(attrs["bit_depth"]),
                         source=str(path.resolve()), fingerprint=attrs["fingerprint"], max_m=info.max_m)
-    cs = open_capture(path, decode=False)
+    cs = opened if opened is not None else open_capture(path, decode=False)
     return FitInput(stack=_capture_stack(cs, chunk), lights=cs.lights, names=list(cs.names), meta=json.loads(cs.meta.model_dump_json()),
                     encoding=cs.encoding, bit_depth=cs.bit_depth, source=str(path.resolve()),
                     fingerprint=cs.fingerprint(), capture=cs)

@@ -135,7 +135,7 @@ def run_lights(
     res = LightsResult(out, out.with_suffix(".json"), out.parent / CAPTURE_JSON, src.names, directions, confidence,
                        uncertainty, kept, [m.sphere for m in per_sphere], positions, residual, per_sphere, found,
                        warnings)
-    write_outputs(res, src, cam)
+    res.meta = write_outputs(res, src, cam)
     if progress:
         progress(1.0, "lights written")
     return res

@@ -55,6 +55,7 @@ class LightsResult:
     per_sphere: list[L.SphereLights]
     search: FoundSpheres | None = None
     warnings: list[str] = field(default_factory=list)
+    meta: CaptureMeta | None = None  # the capture.json written: the capture's, with spheres and positions
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -70,8 +71,8 @@ def atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
-def write_outputs(res: LightsResult, src: ImageSource, cam: Camera) -> None:
-    """The ``.lp``, the report beside it and the merged ``capture.json``."""
+def write_outputs(res: LightsResult, src: ImageSource, cam: Camera) -> CaptureMeta:
+    """The ``.lp``, the report beside it and the merged ``capture.json`` (returned)."""
     out = res.lp
     out.parent.mkdir(parents=True, exist_ok=True)
     others = [p.name for p in out.parent.glob("*.lp") if p.name != out.name]
@@ -96,6 +97,7 @@ def write_outputs(res: LightsResult, src: ImageSource, cam: Camera) -> None:
         update["light_gains"] = [g for g, k in zip(base.light_gains, kept) if k]
     new_meta = CaptureMeta.model_validate({**base.model_dump(), **update})
     atomic_write_text(res.capture_json, new_meta.model_dump_json(indent=2, exclude_defaults=True))
+    return new_meta
 
 
 def report(res: LightsResult, src: ImageSource, cam: Camera) -> dict:

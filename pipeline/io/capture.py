@@ -118,6 +118,9 @@ class CaptureSet:
     warnings: list[str] = field(default_factory=list)
     raw: RawSettings | None = None
 
+    def __str__(self) -> str:  # what a message names: the folder
+        return str(self.root)
+
     @property
     def shape(self) -> tuple[int, int]:
         return (self.height, self.width)

@@ -104,25 +104,13 @@ def read_lp(path: str | Path) -> LightFile:
         except ValueError:
             problems.append(Problem(path, f"light of {name!r} is not three numbers: {' '.join(parts[-3:])!r}", lineno))
             continue
-        if not all(math.isfinite(c) for c in (lu, lv, lw)):
-            problems.append(Problem(path, f"light of {name!r} is not finite ({lu} {lv} {lw}); fix or remove the row", lineno))
+        vector, problem, warning = checked_light(name, (lu, lv, lw), fix="fix or remove the row")
+        if warning:
+            warnings.append(f"{path}:{lineno}: {warning}")
+        if problem:
+            problems.append(Problem(path, problem, lineno))
             continue
-        if lw < -HORIZON_TOLERANCE:
-            problems.append(
-                Problem(path, f"light of {name!r} is below the horizon (lw = {lw:g} < -{HORIZON_TOLERANCE}); "
-                        "check the sign convention (z towards the camera)", lineno)
-            )
-            continue
-        if lw < 0:
-            warnings.append(f"{path}:{lineno}: lw = {lw:g} of {name!r} clamped to 0 (rounding below the horizon)")
-            lw = 0.0
-        norm = math.sqrt(lu * lu + lv * lv + lw * lw)
-        if norm == 0.0:
-            problems.append(Problem(path, f"light of {name!r} is the zero vector", lineno))
-            continue
-        if abs(norm - 1.0) > LENGTH_TOLERANCE:
-            warnings.append(f"{path}:{lineno}: light of {name!r} has length {norm:.4f}; normalised")
-        vectors.append((lu / norm, lv / norm, lw / norm))
+        vectors.append(vector)
         names.append(name)
         lines.append(lineno)
 
@@ -132,6 +120,58 @@ def read_lp(path: str | Path) -> LightFile:
 
     lights = np.asarray(vectors, dtype=np.float64).reshape(-1, 3)
     return LightFile(path=path, names=names, lights=lights, lines=lines, problems=problems, warnings=warnings)
+
+
+def checked_light(name: str, vector, *, fix: str = "check the calibration"
+                  ) -> tuple[tuple[float, float, float] | None, str | None, str | None]:
+    """One light vector checked as every light of tessera is, from a ``.lp`` row or a calibration.
+
+    Returns ``(unit vector or None, problem or None, warning or None)``: a non-finite, zero or
+    below-the-horizon vector is a problem; ``-HORIZON_TOLERANCE <= lw < 0`` is clamped to 0 and a
+    length off by more than ``LENGTH_TOLERANCE`` normalised, each with a warning.
+    """
+    lu, lv, lw = (float(c) for c in vector)
+    if not all(math.isfinite(c) for c in (lu, lv, lw)):
+        return None, f"light of {name!r} is not finite ({lu} {lv} {lw}); {fix}", None
+    if lw < -HORIZON_TOLERANCE:
+        return None, (f"light of {name!r} is below the horizon (lw = {lw:g} < -{HORIZON_TOLERANCE}); "
+                      "check the sign convention (z towards the camera)"), None
+    notes = []
+    if lw < 0:
+        notes.append(f"lw = {lw:g} of {name!r} clamped to 0 (rounding below the horizon)")
+        lw = 0.0
+    norm = math.sqrt(lu * lu + lv * lv + lw * lw)
+    if norm == 0.0:
+        return None, f"light of {name!r} is the zero vector", "; ".join(notes) or None
+    if abs(norm - 1.0) > LENGTH_TOLERANCE:
+        notes.append(f"light of {name!r} has length {norm:.4f}; normalised")
+    return (lu / norm, lv / norm, lw / norm), None, "; ".join(notes) or None
+
+
+def checked_lights(names: list[str], lights: np.ndarray, *, source: str | Path) -> tuple[np.ndarray, list[str]]:
+    """Light directions a stage computed (not read from a file), checked as :func:`read_lp` checks
+    its rows: ``(lights (N, 3) float64 unit vectors, warnings)``.
+
+    Raises
+    ------
+    CaptureError
+        Listing every light that is not finite, zero or below the horizon, each naming ``source``
+        (what computed them) and the image.
+    """
+    lights = np.asarray(lights, dtype=np.float64)
+    if lights.shape != (len(names), 3):
+        raise CaptureError(Problem(Path(source), f"{len(names)} images but lights of shape {lights.shape}"))
+    vectors, problems, warnings = [], [], []
+    for name, vector in zip(names, lights):
+        unit, problem, warning = checked_light(name, vector)
+        if warning:
+            warnings.append(f"{source}: {warning}")
+        if problem:
+            problems.append(Problem(Path(source), problem))
+        vectors.append(unit)
+    if problems:
+        raise CaptureError(problems)
+    return np.asarray(vectors, dtype=np.float64).reshape(-1, 3), warnings
 
 
 def write_lp(path: str | Path, names: list[str], lights: np.ndarray) -> Path:
