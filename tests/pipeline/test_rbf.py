@@ -163,12 +163,20 @@ def _hard(kind):
 
 
 @pytest.mark.parametrize("kind", ["near-zenith cluster", "free-hand cluster", "too few lights", "saturation"])
-def test_hard_cases_stay_finite(kind):
+def test_hard_cases_stay_finite_and_fit_their_photos(kind):
     stack, lights = _hard(kind)
     layers, info = fit_stack(stack, lights, options=FitOptions(basis="rbf"), return_info=True)
     model = rbf.RBFModel.from_dict(info["basis_model"])
     for name, v in layers.items():
         assert np.all(np.isfinite(v)), name
+    # finite is not enough (zeros are finite): relit under its own lights the fit gives back the
+    # photos' luminance (measured median error 1e-4 .. 1.5e-3, 1.1e-2 where saturated samples are
+    # clipped; luminance ~0.3 .. 0.7), on every pixel, none flagged
+    assert not layers["flags"].any()
+    observed = stack.astype(np.float64).mean(axis=-1) / info["scale"]
+    relit = np.stack([relight(layers, light, RenderParams(mode="ptm", basis="rbf"), model=model).mean(axis=0)
+                      for light in lights])
+    assert np.median(np.abs(relit - observed)) < 0.03
     for light in ((0.0, 0.0, 1.0), (0.7, -0.2, 0.3), (-0.95, 0.0, 0.05)):  # in and far outside the cluster
         out = relight(layers, light, RenderParams(mode="erti", basis="rbf"), model=model)
         assert np.all(np.isfinite(out)) and out.min() >= 0
