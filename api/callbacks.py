@@ -86,7 +86,7 @@ def institution_secret(app_secret: bytes, institution_id: str) -> bytes:
 
 def post(target: Target, body: bytes, secret: bytes, *, timeout: float) -> int:
     """POST ``body`` to the checked address of ``target``; returns the HTTP status (raises httpx errors)."""
-    import httpx
+    import httpx  # lazy: +0.11 s, needed by post() only
 
     parts = urlsplit(target.url)
     literal = f"[{target.address}]" if ":" in target.address else target.address

@@ -19,9 +19,15 @@ from __future__ import annotations
 
 import json
 import re
-from pathlib import Path
+from collections import Counter
+from pathlib import Path, PureWindowsPath
 
+from pydantic import ValidationError
+
+from pipeline.errors import CaptureError
+from pipeline.io.capture import CaptureMeta
 from pipeline.io.images import IMAGE_SUFFIXES, ImageReadError, image_header
+from pipeline.io.lp import read_lp
 
 CAPTURE_JSON = "capture.json"
 
@@ -73,8 +79,6 @@ class StoreTile:
 def listed_file(name: str, names: set[str]) -> str | None:
     """The stored file a ``.lp`` row names (a tile is flat: the name as written, else its base name,
     Windows paths included), or None when it was not uploaded."""
-    from pathlib import PureWindowsPath
-
     if name in names:
         return name
     base = PureWindowsPath(name).name if "\\" in name else Path(name).name
@@ -88,9 +92,6 @@ def check_tile(files: LocalTile | StoreTile, tile: str, names: list[str], *, max
     An ``.lp`` with more rows than images is a problem; up to ``max_rows`` rows its rows are still
     checked (to name the images missing), beyond that it is not parsed at all.
     """
-    from pipeline.errors import CaptureError
-    from pipeline.io.lp import read_lp
-
     problems: list[dict] = []
     stored = set(names)
     lps = sorted(n for n in names if n.lower().endswith(".lp"))
@@ -146,8 +147,6 @@ def check_tile(files: LocalTile | StoreTile, tile: str, names: list[str], *, max
 
 def _disagreeing(tile: str, infos: dict) -> list[dict]:
     """Images whose size, channel count or bit depth differ from the majority of the set (headers)."""
-    from collections import Counter
-
     problems = []
     for label, key, shown in (("size", lambda i: (i.width, i.height), lambda v: f"{v[0]}x{v[1]}"),
                               ("channel count", lambda i: i.channels, str),
@@ -163,10 +162,6 @@ def _disagreeing(tile: str, infos: dict) -> list[dict]:
 
 
 def _check_meta(path: Path, shown: str, tile: str, limit: int) -> list[dict]:
-    from pydantic import ValidationError
-
-    from pipeline.io.capture import CaptureMeta
-
     size = path.stat().st_size
     if size > limit:
         return [_problem(tile, shown, f"{size} bytes, more than the limit of {limit} (max_capture_json_bytes)")]

@@ -9,6 +9,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from pipeline.simulate import render
+from pipeline.simulate.scene import load_scene
+from pipeline.simulate.writer import write_simulation
+
 logger = logging.getLogger(__name__)
 
 PREFIX = "/api/v1"
@@ -16,10 +20,6 @@ PREFIX = "/api/v1"
 
 def simulate_campaign(out: Path, *, tile_size: int = 128, lights: int = 16) -> Path:
     """SIM's ``ceiling`` preset as a 1 x 2 campaign of ``tile_size`` tiles."""
-    from pipeline.simulate import render
-    from pipeline.simulate.scene import load_scene
-    from pipeline.simulate.writer import write_simulation
-
     scene = load_scene("ceiling", {"campaign": {"tiles": [1, 2], "tile_size": [tile_size, tile_size],
                                                 "overlap": 0.3, "sphere_radius": 10.0},
                                    "lights": {"count": lights}})
@@ -28,7 +28,7 @@ def simulate_campaign(out: Path, *, tile_size: int = 128, lights: int = 16) -> P
 
 def run_demo(base_url: str, admin_key: str, *, timeout: float = 900.0, tile_size: int = 128) -> str:
     """Institution, campaign, upload, job, wait; returns a signed viewer link (valid 12 h)."""
-    import httpx
+    import httpx  # lazy: +90 ms, needed by run_demo() only
 
     with tempfile.TemporaryDirectory(prefix="tessera-demo-") as tmp, \
             httpx.Client(base_url=base_url + PREFIX, timeout=120) as http:

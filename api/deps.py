@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hmac
 from collections.abc import Iterator
 from typing import Annotated
 
@@ -78,8 +79,6 @@ CurrentInstitution = Annotated[models.Institution, Depends(get_current_instituti
 
 def require_admin(settings: SettingsDep, request: Request, key: Annotated[str | None, Security(admin_key_header)]) -> None:
     """Only the operator (``X-Admin-Key`` equal to TESSERA_ADMIN_KEY) may create institutions."""
-    import hmac
-
     if not key:
         raise HTTPException(401, detail="missing admin key: send it in the X-Admin-Key header",
                             headers=_UNAUTHORIZED)

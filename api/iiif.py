@@ -11,6 +11,7 @@ layer, so every tile of a layer uses the same mapping.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import threading
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.io.export_iiif import CLASS_PALETTE
+from pipeline.io.export_iiif import CLASS_PALETTE, DEFAULT_BASE_URL
 
 IMAGE_CONTEXT = "http://iiif.io/api/image/3/context.json"
 TILE = 256
@@ -274,10 +275,6 @@ def rebase_export_json(raw: bytes, base: str) -> bytes:
     """A static export's JSON (``manifest.json``, ``iiif/<layer>/info.json``) with its ids moved from
     the export's default base (:data:`pipeline.io.export_iiif.DEFAULT_BASE_URL`, where the job wrote
     them) to ``base``, the URL the service serves the export at for this request. Other JSON passes."""
-    import json
-
-    from pipeline.io.export_iiif import DEFAULT_BASE_URL
-
     base = base if base.endswith("/") else base + "/"
     try:
         doc = json.loads(raw)

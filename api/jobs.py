@@ -26,20 +26,19 @@ import importlib
 import json
 import logging
 import os
+import re
+import shutil
 import socket
 import tempfile
 import threading
 import time
 import traceback
 import uuid
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime, timedelta, timezone
 from functools import partial
 from pathlib import Path
-
-import re
-import shutil
-import zipfile
-from concurrent.futures import ThreadPoolExecutor
 
 from distributed import fire_and_forget, secede
 from fsspec.core import url_to_fs
@@ -58,6 +57,7 @@ from pipeline.io.result import open_result
 from pipeline.options import CampaignOptions
 from workers.backends import load_cluster_config, resolve_cluster
 from workers.cluster import get_client
+from workers.storecampaign import run_campaign_in_store
 
 logger = logging.getLogger(__name__)
 
@@ -189,7 +189,6 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
             state["steps_done"] = list(s.get(models.Job, job_id).steps_done or [])
         run = load_function(job_function)
         if store and job_function == DEFAULT_JOB_FUNCTION:  # each tile's task stages its own files
-            from workers.storecampaign import run_campaign_in_store  # the fit's modules: loaded in the job's worker only
 
             write({}, log="staging the capture files from the store tile by tile, each on the worker that fits it")
             staged = _StagedJob(store, campaign_dir, out, job_id)
@@ -426,7 +425,7 @@ class JobRunner:
     # one round of bookkeeping; public so tests can drive it
     def tick(self) -> None:
         if time.monotonic() - self._last_expiry > 60:
-            from api.routes.uploads import expire_uploads
+            from api.routes.uploads import expire_uploads  # lazy: +0.20 s, needed by tick() only
 
             self._last_expiry = time.monotonic()
             n = expire_uploads(self.factory, self.storage, self.settings.upload_expire_hours)

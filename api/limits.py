@@ -18,6 +18,7 @@ import time
 from collections import defaultdict, deque
 
 from fastapi import HTTPException
+from starlette.responses import JSONResponse
 
 from api.settings import Settings
 
@@ -55,8 +56,6 @@ class BodyLimit:
             return await self.app(scope, receive, send)
         for name, value in scope.get("headers", ()):
             if name == b"content-length" and value.isdigit() and int(value) > limit:
-                from starlette.responses import JSONResponse
-
                 exc = BodyTooLarge(limit, what)
                 response = JSONResponse({"detail": exc.detail}, status_code=413, headers={"Connection": "close"})
                 return await response(scope, receive, send)

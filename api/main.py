@@ -68,7 +68,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.renderers = RendererCache()
         app.state.runner = None
         if settings.run_jobs:
-            from api.jobs import JobRunner
+            from api.jobs import JobRunner  # lazy: +0.50 s, needed by create_app() only
 
             app.state.runner = JobRunner(settings, app.state.sessionmaker, app.state.storage, app.state.secret)
             app.state.runner.start()
@@ -127,7 +127,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _tessera_error(_request: Request, exc: TesseraError) -> JSONResponse:
         return JSONResponse(status_code=422, content={"detail": str(exc)})
 
-    from api.routes import campaigns, files, health, institutions, jobs, results, uploads
+    from api.routes import campaigns, files, health, institutions, jobs, results, uploads  # lazy: +1.74 s, needed by create_app() only
 
     for module in (health, institutions, campaigns, files, uploads, jobs, results):
         app.include_router(module.router, prefix=settings.api_prefix)

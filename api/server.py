@@ -9,6 +9,7 @@ previous response) is closed. A body that stops arriving for ``header_timeout_se
 
 from __future__ import annotations
 
+import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from api.settings import Settings
@@ -58,7 +59,5 @@ def protocol(header_timeout: float) -> type[H11Protocol]:
 
 def run(app, settings: Settings, *, host: str, port: int, log_level: str = "info") -> None:
     """Serve ``app`` with the settings' timeouts (headers, keep-alive, graceful stop)."""
-    import uvicorn
-
     uvicorn.run(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=20,
                 timeout_keep_alive=settings.keep_alive_seconds, http=protocol(settings.header_timeout_seconds))

@@ -32,8 +32,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from urllib.parse import quote
 
-from pipeline.errors import TesseraError
+from pipeline.errors import ParameterError, TesseraError
 
 CHUNK = 1024 * 1024
 RATIO_MIN_BYTES = 64 * 1024  # below this a high compression ratio is harmless (text, flat images)
@@ -178,9 +179,7 @@ class Storage:
         FileNotFoundError
             It is not there (the route says 404 in its own words).
         """
-        from urllib.parse import quote
-
-        from fastapi.responses import StreamingResponse
+        from fastapi.responses import StreamingResponse  # lazy: +0.23 s, needed by stream() only
 
         where = self.store_path(path) if isinstance(path, Path) else path
         try:
@@ -282,9 +281,7 @@ def remove_tree(path: Path) -> None:
 
 def open_store(url: str, options: dict | None = None):
     """The fsspec file system and root path of ``storage_url``; a bad URL is one clear ParameterError."""
-    from fsspec.core import url_to_fs
-
-    from pipeline.errors import ParameterError
+    from fsspec.core import url_to_fs  # lazy: +50 ms, needed by open_store() only
 
     try:
         return url_to_fs(url, **dict(options or {}))

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.bases import get_basis
 from pipeline.errors import FitError, ParameterError
 
 __all__ = ["RBFModel", "learn_rbf", "model_of", "pixel_colour", "project", "render_rbf", "sample_mask", "DEFAULT_PLANES", "SIGMA_FACTORS",
@@ -429,8 +430,6 @@ def model_of(attrs) -> RBFModel | None:
     """The learnt basis of a result (its ``basis_model`` attr), or None for a closed-form basis.
 
     Raises :class:`ParameterError` when the basis is learnt and the model is missing or broken."""
-    from pipeline.bases import get_basis
-
     basis = attrs.get("basis") or "ptm"
     if not get_basis(basis).learned:
         return None

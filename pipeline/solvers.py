@@ -777,7 +777,7 @@ def _lts(A, Y, weights, cond: Conditioning, constant, dtype, opts: LTSOptions, i
             not_conv[upd] = True
 
     # reweighting: least squares on the samples within cutoff robust sigmas
-    from scipy.stats import chi2  # here: scipy.stats takes 0.4 s to import, and only LTS needs it
+    from scipy.stats import chi2  # lazy: scipy.stats takes 0.4 s to import, and only LTS needs it
 
     alpha = np.clip(h / np.maximum(n, 1), 1e-6, 1.0)
     q = chi2.ppf(alpha, 1)

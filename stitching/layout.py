@@ -31,10 +31,10 @@ def plot_layout(alignment: Alignment, shapes: Sequence[tuple[int, int]], path: s
     -------
     Path of the PNG.
     """
-    import matplotlib
+    import matplotlib  # lazy: +90 ms, needed by plot_layout() only
 
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # lazy: +0.34 s, needed by plot_layout() only
 
     names = list(names) if names is not None else [str(k) for k in range(len(shapes))]
     pl = alignment.placement

@@ -24,10 +24,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
-
-from pipeline.errors import ParameterError, StitchError
+from scipy.sparse.linalg import spsolve
 
 from .registration import PairMatch, transform_angle
+from pipeline.errors import ParameterError, StitchError
 
 __all__ = ["Placement", "place_tiles"]
 
@@ -93,9 +93,6 @@ def _solve(n_tiles, pairs, shapes, root, root_transform, tiles):
     Memory and time grow with the number of pairs (the normal matrix is banded by the graph), not
     with pairs x tiles as a dense solve would.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.linalg import spsolve
-
     free = [k for k in tiles if k != root]
     index = {k: n for n, k in enumerate(free)}
     r = root_transform

@@ -4,12 +4,16 @@
   function is still two modules that cannot be understood apart);
 - no private name (``_x``) imported from another module;
 - no module in ``workers/`` over about 400 lines;
+- imports at the top of a module: one inside a function says why on its own line (``# lazy: ...``,
+  e.g. ``# lazy: +0.3 s to every command's start``: what it would cost the commands that import
+  the module, measured with ``python -X importtime``);
 - the layering of docs/ARCHITECTURE.md: ``pipeline`` imports none of workers, api, stitching, dask.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -18,6 +22,16 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pipeline", "workers", "api", "stitching")
 #: "about 400": a module of workers/ may run a little over while it reads as one subject
 MAX_WORKER_LINES = 430
+#: the reason a function-level import gives, on one of its lines
+LAZY = re.compile(r"#\s*lazy:\s*\S")
+#: modules whose function-level imports are not reviewed yet: the files the coordinator (issue 15:
+#: the fit, the ingest, the cluster, the peer benchmark) and helper cluster2 (issue 19: the store
+#: campaign, the backends, the cluster benchmark) are changing now
+UNREVIEWED = {
+    "pipeline/fit.py", "pipeline/fastfit.py", "pipeline/blockwise.py", "pipeline/io/capture.py",
+    "workers/ingest.py", "workers/fitinput.py", "workers/fit.py", "workers/cluster.py", "workers/bench/peer.py",
+    "workers/storecampaign.py", "workers/backends.py", "workers/bench/cluster.py",
+}
 
 
 def _modules() -> dict[str, Path]:
@@ -61,6 +75,22 @@ def _imports(module: str):
             target = _target(module, node)
             for alias in node.names:
                 yield target, alias.name, node.lineno
+
+
+def _unexplained_lazy_imports(source: str) -> list[int]:
+    """Lines of the imports inside functions of ``source`` that give no ``# lazy:`` reason."""
+    lines = source.splitlines()
+    found = []
+
+    def visit(node: ast.AST, in_function: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            if in_function and isinstance(child, (ast.Import, ast.ImportFrom)):
+                if not any(LAZY.search(lines[i - 1]) for i in range(child.lineno, child.end_lineno + 1)):
+                    found.append(child.lineno)
+            visit(child, in_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
+
+    visit(ast.parse(source), False)
+    return found
 
 
 def _graph() -> dict[str, set[str]]:
@@ -130,6 +160,35 @@ def test_no_private_name_imported_from_another_module():
             if private and _owner(f"{target}.{name}") != m:
                 found.append(f"{MODULES[m].relative_to(ROOT)}:{line}: from {target} import {name}")
     assert found == []
+
+
+def test_lazy_imports_are_found():
+    """The check itself: an import in a function (nested too) without its reason is reported."""
+    source = ("import os\n"
+              "def f():\n"
+              "    import json  # lazy: +1 ms, needed by f() only\n"
+              "    import csv\n"
+              "    def g():\n"
+              "        from pathlib import (\n"
+              "            Path,\n"
+              "        )  # lazy: a reason on the statement's last line counts\n"
+              "        from re import compile  # the reason must say lazy:\n")
+    assert _unexplained_lazy_imports(source) == [4, 9]
+
+
+def test_imports_inside_functions_say_why():
+    found = []
+    for m, path in MODULES.items():
+        rel = str(path.relative_to(ROOT))
+        if rel in UNREVIEWED:
+            continue
+        found += [f"{rel}:{line}" for line in _unexplained_lazy_imports(path.read_text(encoding="utf-8"))]
+    assert found == [], "move these imports to the top, or say why not: `# lazy: +N ms to ...`"
+
+
+def test_unreviewed_modules_exist():
+    """A file renamed or split leaves the exception list: it must not go on excusing nothing."""
+    assert sorted(p for p in UNREVIEWED if not (ROOT / p).exists()) == []
 
 
 @pytest.mark.parametrize("path", sorted(str(p.relative_to(ROOT)) for p in (ROOT / "workers").rglob("*.py")))

@@ -37,6 +37,7 @@ from pipeline.io.result import open_result
 from pipeline.lights import near_light_field
 from pipeline.options import QualityOptions
 from pipeline.quality import MSEAccumulator, line_sse
+from pipeline.rbf import model_of
 from pipeline.render import RenderParams, gloss_layer, luminance_line, shading_terms
 from workers.quality_report import Curve, QualityReport, comparison, write_outputs
 
@@ -265,8 +266,6 @@ def mse_for_params(
 def _model(result):
     """A learnt basis's model (None for a closed-form basis). Its shading terms are taken per channel
     and uncoloured (``coloured=False``), so the colour weight below applies to every basis alike."""
-    from pipeline.rbf import model_of
-
     try:
         return model_of(result.attrs)
     except ParameterError as exc:

@@ -8,6 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import ParameterError
+from pipeline.io.images import write_image
+from pipeline.lights import near_light_field
+from pipeline.rbf import model_of
 from pipeline.render import RenderParams, light_vector, relight
 
 logger = logging.getLogger(__name__)
@@ -75,8 +78,6 @@ def relight_result(result, light=None, params: RenderParams | None = None, *, po
         if light is not None:
             value = relight(layers, s, params, model=model).astype(np.float64) * scale
         else:
-            from pipeline.lights import near_light_field
-
             fld = near_light_field(pos[np.newaxis], (result.height, result.width), slice(r0, r1), dtype=np.float64)
             value = relight(layers, fld.directions[0], params, model=model).astype(np.float64) * (scale * fld.falloff[0])
         out[r0:r1] = np.clip(np.rint(np.moveaxis(value, 0, -1)), 0.0, full).astype(dtype)
@@ -87,8 +88,6 @@ def relight_result(result, light=None, params: RenderParams | None = None, *, po
 
 def result_model(result):
     """The learnt basis of a result (a :class:`pipeline.rbf.RBFModel`), or None for a closed-form basis."""
-    from pipeline.rbf import model_of
-
     try:
         return model_of(result.attrs)
     except ParameterError as exc:
@@ -117,7 +116,5 @@ def check_relit_out(out: str | Path, bit_depth: int, *, overwrite: bool = True) 
 
 def write_relit(image: np.ndarray, out: str | Path) -> Path:
     """Write a relit image (TIFF, PNG; JPEG for 8-bit only), atomically."""
-    from pipeline.io.images import write_image
-
     out = check_relit_out(out, 8 if image.dtype == np.uint8 else 16)
     return write_image(out, image)

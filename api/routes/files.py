@@ -12,14 +12,14 @@ import json
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
-from sqlalchemy import select
+from sqlalchemy import func, select
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api import crud, models
 from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
 from api.schemas.campaigns import FilePublic, FilesPublic
-from api.storage import StoredFile, UploadRefused, check_file_name, discard, file_chunks, place, stage_archive
+from api.storage import StoredFile, UploadRefused, check_file_name, discard, file_chunks, stage_archive
 
 router = APIRouter(prefix="/campaigns/{campaign_id}/tiles/{tile}", tags=["files"])
 
@@ -69,8 +69,6 @@ def _check_length(request: Request, limit: int) -> None:
 
 def stored_bytes(session, institution_id: str, *, except_upload: str | None = None) -> int:
     """Bytes the institution stores: its files and the announced length of its incomplete uploads."""
-    from sqlalchemy import func
-
     files = session.scalar(select(func.coalesce(func.sum(models.File.size), 0))
                            .join(models.Tile, models.File.tile_id == models.Tile.id)
                            .join(models.Campaign, models.Tile.campaign_id == models.Campaign.id)

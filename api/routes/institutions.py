@@ -6,6 +6,7 @@ from fastapi import APIRouter, HTTPException, Request
 from sqlalchemy import func, select
 
 from api import models
+from api.callbacks import institution_secret
 from api.deps import AdminDep, CurrentInstitution, SessionDep, SettingsDep
 from api.schemas.institutions import (
     ApiKeyCreate,
@@ -92,8 +93,6 @@ def revoke_key(key_id: str, institution: CurrentInstitution, session: SessionDep
 @router.get("/me/callback-secret")
 def callback_secret(institution: CurrentInstitution, request: Request) -> dict:
     """The secret of the callbacks' signature: ``X-Tessera-Signature: sha256=HMAC-SHA256(secret, body)``."""
-    from api.callbacks import institution_secret
-
     return {"secret": institution_secret(request.app.state.secret, institution.id).decode(),
             "header": "X-Tessera-Signature", "algorithm": "sha256=hex(HMAC-SHA256(secret, raw body))"}
 

@@ -8,6 +8,8 @@ campaign's ``campaign.json`` and queues the job; the work itself runs on dask (:
 from __future__ import annotations
 
 import json
+import shutil
+import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -16,9 +18,11 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
 from api import crud, models
+from api.callbacks import CallbackRefused, resolve
+from api.checks import LocalTile, StoreTile, check_tile
 from api.deps import CurrentInstitution, Limit, LogLimit, SessionDep, SettingsDep, Skip, StorageDep
-from api.schemas.jobs import JobCreate, JobLogPublic, JobLogsPublic, JobPublic, JobsPublic, job_public
 from api.jobs import add_log
+from api.schemas.jobs import JobCreate, JobLogPublic, JobLogsPublic, JobPublic, JobsPublic, job_public
 
 router = APIRouter(tags=["jobs"])
 
@@ -28,11 +32,6 @@ def validate_campaign(session, storage, settings, institution, campaign) -> list
 
     With an object store only the tiles' small text files are fetched, and of each image the bytes
     of its header."""
-    import shutil
-    import tempfile
-
-    from api.checks import LocalTile, StoreTile
-
     if not storage.remote:
         return _problems(session, settings, campaign, lambda tile: LocalTile(
             storage.tile_dir(institution.id, campaign.id, tile)))
@@ -46,8 +45,6 @@ def validate_campaign(session, storage, settings, institution, campaign) -> list
 
 
 def _problems(session, settings, campaign, tile_files) -> list[dict]:
-    from api.checks import check_tile
-
     problems: list[dict] = []
     if not campaign.tiles:
         problems.append({"tile": None, "path": "", "line": None,
@@ -85,8 +82,6 @@ def check_params(params: dict, settings) -> None:
 
 
 def check_callback(url, settings) -> None:
-    from api.callbacks import CallbackRefused, resolve
-
     if url is None:
         return
     try:

@@ -34,10 +34,12 @@ from api.iiif import (
     layer_views,
     parse_region,
     parse_size,
+    rebase_export_json,
 )
 from api.schemas.results import LayerPublic, ResultPublic, ResultsPublic
 from api.storage import is_url
-from pipeline.io.result import open_store_result
+from pipeline.errors import FormatError
+from pipeline.io.result import open_result, open_store_result
 
 router = APIRouter(prefix="/results", tags=["results"])
 
@@ -107,8 +109,6 @@ KeyResultJob = Annotated[models.Job, Depends(key_result_job)]
 
 
 def _result(request: Request, job: models.Job):
-    from pipeline.io.result import open_result
-
     if is_url(job.result_path):  # in the object store (TESSERA_STORAGE_URL): read through zarr's FsspecStore
         options = request.app.state.storage.options
         return request.app.state.renderers.get(("result", job.id),
@@ -176,8 +176,6 @@ def read_result(job: KeyResultJob, request: Request, settings: SettingsDep) -> R
 def download_layer(job: KeyResultJob, layer: str, request: Request,
                    level: Annotated[int, Query(ge=0, le=64)] = 0) -> Response:
     """One layer (a result array, e.g. ``coefficients``) at one pyramid level, as a ``.npy`` file."""
-    from pipeline.errors import FormatError
-
     res = _result(request, job)
     if layer not in res.layers:
         raise HTTPException(404, detail=f"layer {layer!r} not found in result {job.id} (it has "
@@ -312,8 +310,6 @@ def viewer_file(job: ResultJob, path: str, request: Request, settings: SettingsD
 
 def _rebased(request: Request, job: models.Job, path: str, response: Response, base: str) -> Response:
     """A JSON file of the static export with its IIIF ids under ``base`` (:func:`api.iiif.rebase_export_json`)."""
-    from api.iiif import rebase_export_json
-
     if isinstance(response, FileResponse):
         raw = Path(response.path).read_bytes()
     else:  # streamed from the object store (checked there): read the small JSON file whole

@@ -22,9 +22,11 @@ import os
 import secrets
 import time
 from datetime import datetime, timedelta, timezone
+from email.utils import format_datetime
 
 from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import or_, select, update
 from starlette.requests import ClientDisconnect
 
 from api import crud, models
@@ -104,16 +106,12 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
 
 
 def _expires(upload: models.Upload, settings) -> str:
-    from email.utils import format_datetime
-
     created = upload.created_at if upload.created_at.tzinfo else upload.created_at.replace(tzinfo=timezone.utc)
     return format_datetime(created + timedelta(hours=settings.upload_expire_hours), usegmt=True)
 
 
 def expire_uploads(factory, storage, hours: float) -> int:
     """Delete incomplete uploads created more than ``hours`` ago (and their bytes); returns how many."""
-    from sqlalchemy import select
-
     limit = datetime.now(timezone.utc) - timedelta(hours=hours)
     with factory() as session:
         old = session.scalars(select(models.Upload).where(models.Upload.completed_at.is_(None),
@@ -235,8 +233,6 @@ class Lease:
 
     def _update(self, *where, **values) -> bool:
         """One ``UPDATE ... WHERE``, committed at once (the session's connection goes back to the pool)."""
-        from sqlalchemy import update
-
         n = self.session.execute(update(models.Upload).where(models.Upload.id == self.upload_id, *where)
                                  .values(**values).execution_options(synchronize_session=False)).rowcount
         self.session.commit()
@@ -246,8 +242,6 @@ class Lease:
         return datetime.now(timezone.utc) + timedelta(seconds=self.seconds)
 
     def claim(self, offset: int) -> bool:
-        from sqlalchemy import or_
-
         U = models.Upload
         return self._update(U.offset == offset, U.completed_at.is_(None), or_(U.offset < U.length, U.length == 0),
                             or_(U.writer.is_(None), U.writer_until < datetime.now(timezone.utc)),

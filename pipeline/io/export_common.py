@@ -17,6 +17,7 @@ tessera       the result's ``terms`` attribute            ``pipeline.fit`` (any 
 from __future__ import annotations
 
 import io
+import json
 import logging
 import os
 import shutil
@@ -27,8 +28,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 from pipeline.errors import FormatError, OutputExists, ParameterError
+from pipeline.luminance import linear_to_srgb
 
 __all__ = [
     "MONOMIALS",
@@ -248,8 +251,6 @@ def atomic_file(out: str | Path, *, overwrite: bool = False, protect: Sequence[s
     fd, name = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
     tmp = Path(name)
     try:
-        import os
-
         os.close(fd)
         yield tmp
         tmp.replace(out)
@@ -264,8 +265,6 @@ def encode_image(image: np.ndarray, fmt: str, *, quality: int = 95) -> bytes:
     JPEG is written at ``quality`` without chroma subsampling (coefficient planes are data, not
     pictures: 4:2:0 would mix neighbouring planes' resolution away).
     """
-    from PIL import Image
-
     image = np.ascontiguousarray(image)
     if image.dtype != np.uint8:
         raise ParameterError(f"image: expected uint8, got {image.dtype}")
@@ -282,8 +281,6 @@ def encode_image(image: np.ndarray, fmt: str, *, quality: int = 95) -> bytes:
 
 def decode_image(path: str | Path) -> np.ndarray:
     """Read an 8-bit PNG or JPEG as (row, col) or (row, col, 3) uint8."""
-    from PIL import Image
-
     try:
         with Image.open(path) as im:
             if im.mode == "LA":  # a grey layer with no-data pixels (alpha 0)
@@ -300,8 +297,6 @@ def decode_image(path: str | Path) -> np.ndarray:
 def source_capture_meta(result) -> dict[str, Any]:
     """The ``capture.json`` of a result's source capture as a dict ({} when the source is not one
     capture folder or has none)."""
-    import json
-
     source = result.attrs.get("source")
     if not isinstance(source, str):
         return {}
@@ -344,8 +339,6 @@ def refit_lights(lights) -> np.ndarray:
 def _display_strips(coefficients, rgb, lights, gain: float, order: Sequence[str]):
     """Per strip of rows: (row slice, W (M, 6), the sRGB-encoded renderings S (M, 3, rows, cols)) at
     :func:`refit_lights`."""
-    from pipeline.luminance import linear_to_srgb
-
     w = ptm_weights(refit_lights(lights), order)
     n, (_, height, width) = w.shape[0], coefficients.shape
     rows = max(1, _REFIT_VALUES // max(1, 3 * n * width))

@@ -34,11 +34,13 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import cv2
 import numpy as np
 
 from pipeline.errors import FormatError, ParameterError
+from pipeline.io.campaign import capture_spheres
 from pipeline.io.export_common import (
     atomic_dir,
     encode_image,
@@ -48,6 +50,7 @@ from pipeline.io.export_common import (
     term_exponents,
 )
 from pipeline.quantize import quantize8
+from pipeline.rbf import model_of
 
 __all__ = [
     "LAYERS",
@@ -201,7 +204,6 @@ def nodata_of(result, *, mask_spheres: bool = False) -> NoData | None:
         coarse = np.asarray(result.read("flags", result.levels("flags") - 1))
         if not (coarse & bits).any():
             bits = 0
-    from pipeline.io.campaign import capture_spheres
 
     discs = tuple(capture_spheres(result.attrs.get("source"))) if mask_spheres else ()
     if not bits and not discs:
@@ -635,8 +637,6 @@ def _erti(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, A
 
 def _learned_basis(attrs: dict[str, Any]) -> dict[str, Any]:
     """``{"rbf": ...}`` for a result with a learnt basis (what the viewer evaluates per light), else {}."""
-    from pipeline.rbf import model_of
-
     model = model_of(attrs)
     if model is None:
         return {}
@@ -746,8 +746,6 @@ def _pixel_size_mm(result) -> float | None:
 
 def _base_url(base_url: str | None) -> str:
     """The export's base URL, absolute and ending in ``/``."""
-    from urllib.parse import urlsplit
-
     base = DEFAULT_BASE_URL if base_url is None else str(base_url)
     parts = urlsplit(base)
     if parts.scheme not in ("http", "https") or not parts.netloc:
@@ -827,7 +825,5 @@ def _ids(node) -> Iterable[str]:
 
 
 def _absolute(url: str) -> bool:
-    from urllib.parse import urlsplit
-
     parts = urlsplit(url)
     return parts.scheme in ("http", "https") and bool(parts.netloc)

@@ -42,12 +42,15 @@ from pipeline.io.export_common import (
     RELIGHT_ORDER,
     atomic_dir,
     decode_image,
-    encode_image,
     display_planes,
+    encode_image,
+    full_range,
     ptm_inputs,
     ptm_weights,
+    read_layers,
 )
 from pipeline.quantize import dequantize8, quantize8
+from pipeline.rbf import model_of
 
 __all__ = ["RelightPTM", "relight_planes", "write_relight", "write_relight_arrays", "read_relight", "render_relight",
            "write_relight_rbf", "render_relight_rbf", "relight_rbf_planes"]
@@ -350,9 +353,6 @@ def write_relight_rbf(result, out: str | Path, *, fmt: str = "jpg", quality: int
     ``rgb = base_0 + sum_p base_p(l) (texel_p - bias_p) scale_p`` with ``base(l)`` the
     :func:`openlime_rbf_weights` of the basis (:func:`render_relight_rbf`).
     """
-    from pipeline.io.export_common import full_range, read_layers
-    from pipeline.rbf import model_of
-
     attrs = result.attrs
     model = model_of(attrs)
     if model is None:

@@ -12,6 +12,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import imagecodecs
 import numpy as np
 import rawpy
@@ -292,17 +293,11 @@ def write_image(path: str | Path, image: np.ndarray, *, quality: int = 95) -> Pa
     tmp = path.with_name(f".{path.name}.tmp{suffix}")
     try:
         if suffix in TIFF_SUFFIXES:
-            import tifffile
-
             tifffile.imwrite(tmp, image, photometric="rgb" if image.ndim == 3 else "minisblack", compression="zlib")
         elif suffix in PIL_SUFFIXES:
-            from PIL import Image
-
             if suffix != ".png" and image.dtype != np.uint8:
                 raise ValueError(f"{path}: JPEG holds 8-bit images only; write a .tif or .png for {image.dtype}")
             if image.dtype == np.uint16 and image.ndim == 3:
-                import cv2  # PIL cannot write 16-bit RGB PNG
-
                 if not cv2.imwrite(str(tmp), image[:, :, ::-1]):
                     raise OSError(f"cannot write {path}")
             else:

@@ -33,10 +33,10 @@ def write_histogram_png(
     -------
     Path of the PNG.
     """
-    import matplotlib
+    import matplotlib  # lazy: +95 ms, needed by write_histogram_png() only
 
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # lazy: +0.37 s, needed by write_histogram_png() only
 
     path = Path(path)
     counts = np.asarray(counts)

@@ -15,14 +15,13 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import OutputExists, ParameterError
+from pipeline.io.capture import write_capture
 
 LP_NAME = "lights.lp"
 
 
 def _write_capture_set(path: Path, sim) -> None:
     """The capture set itself, through the project's capture-set writer."""
-    from pipeline.io.capture import write_capture
-
     fmt = {".tif": "tiff", ".png": "png", ".jpg": "jpeg"}[Path(sim.names[0]).suffix]
     write_capture(path, sim.iter_images(), sim.lights, names=sim.names, meta=sim.meta, fmt=fmt,
                   lp_name=LP_NAME)

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import ParameterError
+from pipeline.io.capture import CAPTURE_JSON, CaptureMeta
+from pipeline.io.lp import write_lp
 
 STATE = "acquisition.json"
 LP = "lights.lp"
@@ -91,9 +93,6 @@ class SessionSet:
 
     def write(self, meta: dict) -> None:
         """Rewrite ``lights.lp`` from the kept shots (their ``direction``), ``capture.json`` and the state."""
-        from pipeline.io.capture import CAPTURE_JSON, CaptureMeta
-        from pipeline.io.lp import write_lp
-
         self.out.mkdir(parents=True, exist_ok=True)
         kept = self.kept()
         if kept:

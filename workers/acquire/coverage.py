@@ -16,10 +16,14 @@ light, and the cells (azimuth sector x elevation band) without a light shaded.
 from __future__ import annotations
 
 import os
+import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from pipeline.bases import get_basis
+from pipeline.fit import FitOptions, condition_info
 
 SECTORS = 8
 BANDS = ((10.0, 35.0), (35.0, 60.0), (60.0, 90.0))
@@ -88,8 +92,6 @@ def coverage(lights, *, basis: str = "ptm", min_lights: int = 30, max_gap_deg: f
     max_gap_deg, max_condition : float
         Limits of the one-sided and the too-sparse warnings.
     """
-    from pipeline.fit import FitOptions, condition_info
-
     lights = np.asarray(lights, float).reshape(-1, 3)
     n = len(lights)
     az, el = angles(lights)
@@ -99,8 +101,6 @@ def coverage(lights, *, basis: str = "ptm", min_lights: int = 30, max_gap_deg: f
         info = condition_info(lights, options=opts)
         cond, rank, terms = float(info["condition_conditioned"]), int(info["effective_rank"]), int(info["terms"])
     else:
-        from pipeline.bases import get_basis
-
         cond, rank, terms = 1e300, 0, get_basis(basis).size
     counts = np.zeros((len(BANDS), SECTORS), int)
     for a, e in zip(az, el):
@@ -124,12 +124,10 @@ def coverage(lights, *, basis: str = "ptm", min_lights: int = 30, max_gap_deg: f
 
 def write_coverage_png(path: str | Path, cov: Coverage, *, title: str = "Light coverage", size: float = 5.0) -> Path:
     """The hemisphere as a polar plot: lights as dots, empty cells shaded (written atomically)."""
-    import matplotlib
+    import matplotlib  # lazy: +100 ms, needed by write_coverage_png() only
 
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
-
-    import textwrap
+    from matplotlib.figure import Figure  # lazy: +0.43 s, needed by write_coverage_png() only
 
     path = Path(path)
     fig = Figure(figsize=(size, size + 1.2), dpi=100)
@@ -166,9 +164,9 @@ def write_coverage_png(path: str | Path, cov: Coverage, *, title: str = "Light c
 
 def coverage_table(cov: Coverage):
     """A rich renderable: the cells (elevation bands x azimuth sectors) with their counts, and the state."""
-    from rich.console import Group
-    from rich.table import Table
-    from rich.text import Text
+    from rich.console import Group  # lazy: +45 ms, needed by coverage_table() only
+    from rich.table import Table  # lazy: +25 ms, needed by coverage_table() only
+    from rich.text import Text  # lazy: +20 ms, needed by coverage_table() only
 
     table = Table(title=f"hemisphere coverage: {cov.n} lights", title_justify="left", show_lines=False)
     table.add_column("elevation", justify="right")

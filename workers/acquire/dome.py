@@ -28,6 +28,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pipeline.errors import DeviceError, ParameterError
+from pipeline.io.lp import read_lp, write_lp
+from workers.acquire.usbio import find_device, release, usb_errors
 
 # --------------------------------------------------------------------------------------------------
 # protocol constants (docs/DOME-USB.md)
@@ -113,8 +115,6 @@ class UsbDome(DomeDriver):
         self._max = 0
 
     def open(self) -> None:
-        from workers.acquire.usbio import find_device
-
         self.dev = find_device(self.what, vendor_id=self.vendor_id, product_id=self.product_id,
                                backend=self.backend, hint=" (lsusb lists it; the ids are the dome file's "
                                                           "vendor_id / product_id)")
@@ -129,8 +129,6 @@ class UsbDome(DomeDriver):
                               "the firmware's GET_INFO answer is wrong", "protocol")
 
     def _in(self, request: int, value: int, index: int, length: int):
-        from workers.acquire.usbio import usb_errors
-
         self._need_open()
         with usb_errors(self.what, self.dev, self.timeout_ms):
             data = self.dev.ctrl_transfer(VENDOR_IN, request, value, index, length, timeout=self.timeout_ms)
@@ -140,8 +138,6 @@ class UsbDome(DomeDriver):
         return data
 
     def _out(self, request: int, value: int, index: int, payload: bytes = b"") -> None:
-        from workers.acquire.usbio import usb_errors
-
         self._need_open()
         with usb_errors(self.what, self.dev, self.timeout_ms):
             self.dev.ctrl_transfer(VENDOR_OUT, request, value, index, payload or None, timeout=self.timeout_ms)
@@ -171,8 +167,6 @@ class UsbDome(DomeDriver):
                           int(remaining), FAULTS.get(fault, f"code {fault}"))
 
     def close(self) -> None:
-        from workers.acquire.usbio import release
-
         if self.dev is not None:
             release(self.dev)
             self.dev = None
@@ -224,8 +218,6 @@ def load_dome(path: str | Path) -> Dome:
 
     Raises :class:`ParameterError` naming the file and key.
     """
-    from pipeline.io.lp import read_lp
-
     path = Path(path)
     try:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
@@ -251,8 +243,6 @@ def load_dome(path: str | Path) -> Dome:
 
 def write_dome(path: str | Path, name: str, directions: np.ndarray, **fields) -> Path:
     """Write a dome file and its calibration ``.lp`` (``<stem>.lp`` beside it)."""
-    from pipeline.io.lp import write_lp
-
     path = Path(path)
     lp = path.with_suffix(".lp")
     write_lp(lp, [f"led{i + 1:03d}" for i in range(len(directions))], directions)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.errors import DeviceError, ParameterError
-from pipeline.io.images import IMAGE_SUFFIXES
+from pipeline.io.images import IMAGE_SUFFIXES, ImageReadError, probe_image
 from workers.acquire.ptp import Shot
 
 log = logging.getLogger(__name__)
@@ -64,8 +64,6 @@ class FolderWatcher:
 
     def poll(self) -> list[Path]:
         """The files that became complete since the last call."""
-        from pipeline.io.images import ImageReadError, probe_image
-
         now = time.monotonic()
         ready = []
         for p in self._candidates():

@@ -22,15 +22,18 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.errors import CalibrationError
+from pipeline.io.images import ImageReadError, read_image
+from pipeline.lights import Sphere, find_spheres, refine_sphere, sphere_directions
 from workers.acquire.capture_set import SessionSet
 from workers.acquire.checks import CheckOptions, check_image
 from workers.acquire.coverage import Coverage, coverage, write_coverage_png
+from workers.acquire.folder import FolderWatcher
 
 log = logging.getLogger(__name__)
 
@@ -47,8 +50,6 @@ def _crop(image: np.ndarray, sphere, margin: float = 1.5):
 
 
 def _moved(sphere, dx: float, dy: float):
-    from dataclasses import replace
-
     ellipse = sphere.ellipse
     if ellipse is not None:
         ellipse = (ellipse[0] + dx, ellipse[1] + dy, *ellipse[2:])
@@ -66,8 +67,6 @@ class SphereTracker:
 
     def update(self, image: np.ndarray):
         """The sphere in ``image`` (None while it is still being looked for)."""
-        from pipeline.lights import find_spheres, refine_sphere
-
         if self.sphere is None:
             grey = image.mean(axis=-1) if image.ndim == 3 else image
             self._low = grey if self._low is None else np.minimum(self._low, grey)
@@ -93,8 +92,6 @@ class SphereTracker:
 
 def light_direction(image: np.ndarray, sphere, name: str = "image"):
     """The direction ``(3,)`` of the light of one image from its highlight on ``sphere`` (None if none)."""
-    from pipeline.lights import sphere_directions
-
     sat = float(np.iinfo(image.dtype).max) if np.issubdtype(image.dtype, np.integer) else None
     crop, (x0, y0) = _crop(image, sphere)
     found = sphere_directions([crop], _moved(sphere, -x0, -y0), names=[name], saturation=sat, skip_unlit=True,
@@ -153,10 +150,6 @@ def run_watch(folder: str | Path, out: str | Path, *, basis: str = "ptm", min_li
     on_update : callable(coverage, message), optional
         Called after each image (the live terminal view).
     """
-    from pipeline.io.images import ImageReadError, read_image
-    from pipeline.lights import Sphere
-    from workers.acquire.folder import FolderWatcher
-
     opts = checks or CheckOptions()
     cset = SessionSet(out, kind="free-hand", key="free-hand")
     if sphere is None and cset.state.get("sphere"):

@@ -17,7 +17,11 @@ import struct
 import time
 from dataclasses import dataclass
 
+import usb.core
+import usb.util
+
 from pipeline.errors import DeviceError
+from workers.acquire.usbio import claim, describe, endpoint, find_device, interface_matching, release, usb_errors
 
 # container types
 COMMAND, DATA, RESPONSE, EVENT = 1, 2, 3, 4
@@ -155,10 +159,6 @@ class PtpCamera:
 
     def open(self) -> None:
         """Find the camera, claim its still-image interface and open a PTP session."""
-        import usb.util
-
-        from workers.acquire.usbio import claim, endpoint, find_device, interface_matching
-
         def is_camera(dev) -> bool:
             try:
                 return interface_matching(dev, *STILL_IMAGE_CLASS) is not None
@@ -184,14 +184,10 @@ class PtpCamera:
         self._session = True
 
     def _write(self, data: bytes) -> None:
-        from workers.acquire.usbio import usb_errors
-
         with usb_errors(self.what, self.dev, self.timeout_ms):
             self.dev.write(self.ep_out, data, timeout=self.timeout_ms)
 
     def _read(self, ep, size: int, timeout_ms: int) -> bytes:
-        from workers.acquire.usbio import usb_errors
-
         with usb_errors(self.what, self.dev, timeout_ms):
             return bytes(self.dev.read(ep, size, timeout=timeout_ms))
 
@@ -230,10 +226,6 @@ class PtpCamera:
 
     def wait_event(self, code: int, timeout_s: float) -> list[int]:
         """Read events until one with ``code`` arrives; returns its parameters."""
-        from workers.acquire.usbio import describe
-
-        import usb.core
-
         end = time.monotonic() + timeout_s
         while True:
             left = end - time.monotonic()
@@ -267,8 +259,6 @@ class PtpCamera:
         return Shot(data=data, filename=info.filename or "image.jpg")
 
     def close(self) -> None:
-        from workers.acquire.usbio import release
-
         if self.dev is None:
             return
         if self._session:

@@ -16,16 +16,19 @@ same command resumes it.
 from __future__ import annotations
 
 import logging
+import os
 import statistics
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.errors import DeviceError, ParameterError
+from pipeline.io.images import ImageReadError, read_image
 from workers.acquire.capture_set import SessionSet
-from workers.acquire.usbio import RESUME
 from workers.acquire.checks import CheckOptions, check_image, mean_level
 from workers.acquire.dome import Dome, DomeDriver, wait_settled
+from workers.acquire.usbio import RESUME
 
 log = logging.getLogger(__name__)
 
@@ -45,11 +48,6 @@ class DomeReport:
 
 def decode(shot):
     """Decode a camera shot (bytes) through the project's image reader (a temporary file)."""
-    import os
-    import tempfile
-
-    from pipeline.io.images import ImageReadError, read_image
-
     suffix = Path(shot.filename).suffix.lower() or ".jpg"
     fd, name = tempfile.mkstemp(prefix="tessera-shot-", suffix=suffix)
     tmp = Path(name)

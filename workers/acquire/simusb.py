@@ -24,9 +24,13 @@ from array import array
 from types import SimpleNamespace
 
 import numpy as np
+import tifffile
 import usb.backend
 import usb.core
 
+from pipeline.simulate.lights import make_lights
+from pipeline.simulate.renderer import auto_exposure, build_maps, expose, radiance_bound, render_capture, rng_for
+from pipeline.simulate.scene import Scene, load_scene
 from workers.acquire import dome as D
 from workers.acquire import ptp as P
 
@@ -54,10 +58,6 @@ class SimBench:
     """
 
     def __init__(self, scene="mosaic", overrides: dict | None = None):
-        from pipeline.simulate.lights import make_lights
-        from pipeline.simulate.renderer import auto_exposure, build_maps, radiance_bound, rng_for
-        from pipeline.simulate.scene import Scene, load_scene
-
         self.scene = scene if isinstance(scene, Scene) else load_scene(scene, overrides)
         self.maps, _ = build_maps(self.scene)
         self.directions, self.source = make_lights(self.scene.lights, rng_for(self.scene.seed, "lights"))
@@ -77,8 +77,6 @@ class SimBench:
 
     def photograph(self) -> np.ndarray:
         """The image ``(H, W, C)`` under the light lit now (the dark frame when none is)."""
-        from pipeline.simulate.renderer import expose, render_capture, rng_for
-
         self.shots += 1
         lit = self.lit_now()
         self.fired.append(None if lit is None else lit[0])
@@ -230,8 +228,6 @@ class SimCamera(SimDevice):
             self.session = 0
             return self._respond(P.RC_OK, tid)
         if op == P.OP_INITIATE_CAPTURE:
-            import tifffile
-
             image = self.bench.photograph()
             buf = io.BytesIO()
             tifffile.imwrite(buf, image, photometric="rgb" if image.shape[-1] == 3 else "minisblack")

@@ -26,6 +26,15 @@ from pathlib import Path
 import numpy as np
 import typer
 
+from pipeline.bases import design_matrix
+from pipeline.fit import FitOptions, fit_stack
+from pipeline.quality import mse_erti, psnr
+from pipeline.render import RenderParams, relight
+from pipeline.simulate import load_scene, render
+from pipeline.simulate.lights import dome_lights, free_hand_lights
+from pipeline.simulate.scene import LightsSpec
+from workers.bench.common import machine_line, markdown_table, median_time, write_section
+
 log = logging.getLogger(__name__)
 
 SOLVERS = ("necf", "qr", "svd", "lts")
@@ -42,9 +51,7 @@ class LightSet:
 
 def light_sets(seed: int = 0) -> tuple[list[LightSet], np.ndarray]:
     """The three light sets of the table and the 8 held-out lights."""
-    from pipeline.simulate.lights import dome_lights, free_hand_lights
-    from pipeline.simulate.scene import LightsSpec
-    from workers.bench.hardcases import spread_lights
+    from workers.bench.hardcases import spread_lights  # lazy: +5 ms to every command's start
 
     rng = np.random.default_rng(seed)
     free = free_hand_lights(LightsSpec(kind="free-hand", count=40, azimuth_deg=20.0, spread_deg=70.0), rng)
@@ -58,7 +65,7 @@ def light_sets(seed: int = 0) -> tuple[list[LightSet], np.ndarray]:
 
 def roc_auc(scores: np.ndarray, positive: np.ndarray) -> float:
     """Area under the ROC curve (Mann-Whitney U), ties counted half."""
-    from scipy.stats import rankdata
+    from scipy.stats import rankdata  # lazy: +0.33 s to every command's start
 
     pos, neg = int(positive.sum()), int((~positive).sum())
     if pos == 0 or neg == 0:
@@ -73,8 +80,6 @@ def angular_error_deg(n: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def render_set(lset: LightSet, held: np.ndarray, size: int, seed: int):
-    from pipeline.simulate import load_scene, render
-
     dirs = np.concatenate([lset.lights, held])
     scene = load_scene("mosaic", {"size": [size, size], "seed": seed,
                                   "lights": {"kind": "list", "directions": dirs.tolist()},
@@ -83,11 +88,6 @@ def render_set(lset: LightSet, held: np.ndarray, size: int, seed: int):
 
 
 def evaluate(sim, n_fit: int, basis: str, solver: str, dtype: str, repeats: int) -> dict:
-    from pipeline.fit import FitOptions, fit_stack
-    from pipeline.quality import mse_erti, psnr
-    from pipeline.render import RenderParams, relight
-    from workers.bench.common import median_time
-
     stack, held_imgs = sim.images[:n_fit], sim.images[n_fit:]
     lights, held = sim.lights[:n_fit], sim.lights[n_fit:]
     opts = FitOptions(basis=basis, solver=solver, dtype=dtype)
@@ -142,9 +142,7 @@ def pareto(points: list[tuple[float, float]]) -> list[bool]:
 
 def conditioning_table() -> tuple[list[list], str]:
     """Float32 error against the float64 reference on the hard cases, per remedy."""
-    from pipeline.bases import design_matrix
-    from pipeline.fit import FitOptions, fit_stack
-    from workers.bench.hardcases import build_cases, reference_fit
+    from workers.bench.hardcases import build_cases, reference_fit  # lazy: +5 ms to every command's start
 
     remedies = {
         "none": dict(centre=False, scale_columns=False),
@@ -174,10 +172,10 @@ def conditioning_table() -> tuple[list[list], str]:
 
 
 def plot(results: list[dict], path: Path) -> None:
-    import matplotlib
+    import matplotlib  # lazy: +90 ms to every command's start
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: +0.35 s to every command's start
 
     sets = sorted({r["set"] for r in results}, key=[r["set"] for r in results].index)
     fig, axes = plt.subplots(1, len(sets), figsize=(5 * len(sets), 4.2), sharey=False)
@@ -203,8 +201,6 @@ def plot(results: list[dict], path: Path) -> None:
 
 
 def run(size: int = 128, repeats: int = 3, seed: int = 0, out: Path = Path("docs/bench")) -> tuple[list[dict], str]:
-    from workers.bench.common import machine_line, markdown_table
-
     sets, held = light_sets(seed)
     results = []
     for lset in sets:
@@ -272,8 +268,6 @@ def register(bench_app: typer.Typer) -> None:
         write: bool = typer.Option(True, "--write/--no-write", help="Write the tables into BENCHMARKS.md."),
     ) -> None:
         """Solver x basis x precision x light set: time against accuracy, with the Pareto front."""
-        from workers.bench.common import write_section
-
         _, md = run(size=size, repeats=repeats, seed=seed, out=out)
         if write:
             write_section("accuracy", md)

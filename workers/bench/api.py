@@ -23,12 +23,17 @@ import sys
 import tempfile
 import threading
 import time
+import uuid
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import typer
+
+from pipeline.errors import ParameterError, TesseraError
+from pipeline.io.capture import write_capture
+from workers.bench.common import machine_line, markdown_table, write_section
 
 PREFIX = "/api/v1"
 
@@ -63,7 +68,7 @@ def _meta(**kv: str) -> str:
 
 def start_server(data: Path, admin: str, database_url: str | None = None) -> tuple[subprocess.Popen, str]:
     """``tessera serve`` on loopback (1 worker thread: this measures the service, not the fit)."""
-    import httpx
+    import httpx  # lazy: +90 ms to every command's start
 
     port = _free_port()
     cmd = [sys.executable, "-c", "import sys; from workers.cli import main; sys.exit(main())", "serve",
@@ -103,7 +108,7 @@ def stop_server(proc: subprocess.Popen) -> None:
 def run_load(url: str, admin: str, *, clients: int = 20, seconds: float = 60.0, file_bytes: int = 32 * 1024,
              tus_bytes: int = 256 * 1024, tus_chunk: int = 64 * 1024) -> LoadReport:
     """Run the load against a service at ``url`` (loopback) and check that nothing was lost."""
-    import httpx
+    import httpx  # lazy: +90 ms to every command's start
 
     report = LoadReport(clients=clients, seconds=seconds)
     lock = threading.Lock()
@@ -233,8 +238,6 @@ def run_load(url: str, admin: str, *, clients: int = 20, seconds: float = 60.0, 
 
 def _small_capture() -> dict[str, bytes]:
     """A 64 x 64 Lambertian capture set with 12 lights (the lead's write_capture), as file bytes."""
-    from pipeline.io.capture import write_capture
-
     n = 12
     az = np.linspace(0, 2 * np.pi, n, endpoint=False)
     el = np.deg2rad(np.linspace(30, 70, n))
@@ -251,8 +254,6 @@ def _pct(values: list[float], q: float) -> float:
 
 
 def _block(label: str, report: LoadReport) -> list[str]:
-    from workers.bench.common import markdown_table
-
     rows = []
     for name, values in sorted(report.latencies.items()):
         rows.append([name, len(values), report.throttled.get(name, 0), _pct(values, 50), _pct(values, 90),
@@ -288,8 +289,6 @@ def _block(label: str, report: LoadReport) -> list[str]:
 
 
 def to_markdown(reports: list[tuple[str, LoadReport]] | LoadReport, command: str) -> str:
-    from workers.bench.common import machine_line
-
     if isinstance(reports, LoadReport):
         reports = [("SQLite", reports)]
     clients = reports[0][1].clients
@@ -310,17 +309,13 @@ def to_markdown(reports: list[tuple[str, LoadReport]] | LoadReport, command: str
 
 def _postgres_database():
     """A fresh database on the test PostgreSQL (deploy/setup-postgres.sh); returns (url, drop)."""
-    import uuid
-
-    import sqlalchemy as sa
+    import sqlalchemy as sa  # lazy: +0.23 s to every command's start
 
     url = os.environ.get("TESSERA_TEST_POSTGRES_URL")
     f = Path(__file__).resolve().parents[2] / "deploy" / ".postgres-url"
     if not url and f.exists():
         url = f.read_text().strip()
     if not url:
-        from pipeline.errors import ParameterError
-
         raise ParameterError("--postgres: no PostgreSQL; run deploy/setup-postgres.sh or set TESSERA_TEST_POSTGRES_URL")
     admin = sa.create_engine(url, isolation_level="AUTOCOMMIT")
     name = f"tessera_bench_{uuid.uuid4().hex[:8]}"
@@ -347,9 +342,6 @@ def register(bench_app) -> None:
         write: bool = typer.Option(True, "--write/--no-write", help="Write the ## api section of BENCHMARKS.md."),
     ) -> None:
         """Loopback load test: CLIENTS upload (multipart + tus) and poll for SECONDS; no error, no lost upload."""
-        from pipeline.errors import TesseraError
-        from workers.bench.common import write_section
-
         runs: list[tuple[str, LoadReport]] = []
         for label in ["SQLite"] + (["PostgreSQL"] if postgres else []):
             admin = secrets.token_urlsafe(16)

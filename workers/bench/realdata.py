@@ -35,7 +35,17 @@ from pathlib import Path
 import numpy as np
 import typer
 
+from pipeline.bases import get_basis
+from pipeline.fit import FitOptions, fit_block, fit_stack, learn_model
+from pipeline.io.capture import open_capture
+from pipeline.io.images import read_image
+from pipeline.luminance import global_scale
 from pipeline.quality import psnr
+from pipeline.render import RenderParams, relight
+from pipeline.simulate import load_scene, render
+from pipeline.simulate.lights import dome_lights
+from workers.bench.accuracy import light_sets
+from workers.bench.common import machine_line, markdown_table, write_section
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +102,7 @@ def _psnr(a: np.ndarray, b: np.ndarray, peak: float, mask=None) -> float:
 
 
 def _ssim(a: np.ndarray, b: np.ndarray, peak: float) -> float:
-    from skimage.metrics import structural_similarity
+    from skimage.metrics import structural_similarity  # lazy: +5 ms to every command's start
 
     return float(structural_similarity(a.astype(np.float64), b.astype(np.float64), channel_axis=-1,
                                        data_range=peak))
@@ -101,11 +111,7 @@ def _ssim(a: np.ndarray, b: np.ndarray, peak: float) -> float:
 def fit_and_render(stack, lights, held_lights, row: Row):
     """Fit ``stack`` with a row's options; return (renderings (M, H, W, 3) float in the input's units,
     fit seconds, render seconds per pixel, storage)."""
-    from pipeline import rbf
-    from pipeline.fit import FitOptions, fit_stack, fit_block, learn_model
-    from pipeline.bases import get_basis
-    from pipeline.luminance import global_scale
-    from pipeline.render import RenderParams, relight
+    from pipeline import rbf  # lazy: +10 ms to every command's start
 
     opts = FitOptions(**row.options)
     t0 = time.perf_counter()
@@ -146,8 +152,6 @@ def fit_and_render(stack, lights, held_lights, row: Row):
 
 
 def _icon_rows(data: Path, held, rows, peer: Path | None) -> dict[str, Measure]:
-    from pipeline.io.capture import open_capture
-
     cs = open_capture(data)
     stack = cs.load()
     lights = cs.lights
@@ -175,8 +179,6 @@ def _srgb_encode(v: np.ndarray) -> np.ndarray:
 
 
 def _peer_rows(data: Path, cs, stack, held, peer: Path) -> dict[str, Measure]:
-    from pipeline.io.images import read_image
-
     H, W = stack.shape[1:3]
     mp = H * W / 1e6
     out: dict[str, Measure] = {}
@@ -212,10 +214,6 @@ def _peer_rows(data: Path, cs, stack, held, peer: Path) -> dict[str, Measure]:
 
 
 def _mosaic(size: int, mix: dict | None, seed: int):
-    from pipeline.simulate import load_scene, render
-    from pipeline.simulate.lights import dome_lights
-    from workers.bench.accuracy import light_sets
-
     _, held = light_sets(seed)
     dirs = np.concatenate([dome_lights("broncolor-48"), held])
     params = {"size": [size, size], "seed": seed, "lights": {"kind": "list", "directions": dirs.tolist()},
@@ -269,8 +267,6 @@ def run(*, data: Path = DATA, held=HELD, size: int = 128, seed: int = 0, peer: P
 
 
 def table(results: dict[str, dict[str, Measure]], held=HELD) -> str:
-    from workers.bench.common import markdown_table
-
     header = ["data", "method", "held-out PSNR (dB)", "per image / material (dB)", "SSIM", "fit (s/MP)",
               "storage (planes x bits)", "render (ns/px)"]
     body = []
@@ -329,8 +325,6 @@ def register(bench_app: typer.Typer) -> None:
         write: bool = typer.Option(True, "--write/--no-write", help="Write the table into BENCHMARKS.md."),
     ) -> None:
         """Leave-one-out relighting accuracy, fit time, storage and render cost of every basis, on real data."""
-        from workers.bench.common import machine_line, write_section
-
         t0 = time.perf_counter()
         results = run(data=data, size=size, seed=seed, peer=peer)
         text = (f"Command: `tessera bench realdata --size {size} --seed {seed}` ({machine_line()}, load average "

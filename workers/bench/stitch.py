@@ -20,9 +20,14 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import typer
+from scipy import ndimage
 
+from pipeline.errors import ParameterError
+from pipeline.options import CampaignOptions, StitchOptions
+from pipeline.simulate import load_scene, render, write_simulation
 from workers.bench.common import machine_line, markdown_table, write_section
 
 TILE = 256
@@ -31,8 +36,6 @@ LIGHTS = np.array([[0, 0, 1.0], [0.6, 0.3, 0.7416], [-0.5, -0.55, 0.6690]])
 
 
 def _texture(shape, seed, sigma):
-    from scipy import ndimage
-
     img = ndimage.gaussian_filter(np.random.default_rng(seed).standard_normal(shape), sigma)
     return ((img - img.mean()) / img.std()).astype(np.float32)
 
@@ -48,8 +51,6 @@ def _truth(shape, seed=11):
 
 
 def _cut(big, transform, shape):
-    import cv2
-
     planes = big if big.ndim == 3 else big[None]
     out = np.stack([cv2.warpAffine(np.ascontiguousarray(p), transform[:2], (shape[1], shape[0]),
                                    flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT)
@@ -59,9 +60,9 @@ def _cut(big, transform, shape):
 
 def make_campaign(folder: Path, rows: int, cols: int, *, seed: int = 3) -> dict:
     """Write ``rows x cols`` fitted tiles; returns the truth transforms, hints and paths."""
-    from pipeline.io.result import write_result
-    from stitching.harmonise import relight_luminance, rotate_coefficients, rotate_normals
-    from stitching.registration import similarity
+    from pipeline.io.result import write_result  # lazy: +0.16 s to every command's start
+    from stitching.harmonise import relight_luminance, rotate_coefficients, rotate_normals  # lazy: +5 ms to every command's start
+    from stitching.registration import similarity  # lazy: +15 ms to every command's start
 
     step = round(TILE * (1 - OVERLAP))
     margin = 8
@@ -98,8 +99,8 @@ def make_campaign(folder: Path, rows: int, cols: int, *, seed: int = 3) -> dict:
 def _errors(result: Path, truth_transforms, lights=LIGHTS) -> dict:
     """Registration error (largest tile-corner displacement, rotation) vs the truth, and how well
     the harmonised overlaps agree (largest |median ratio - 1| over pairs and the given lights)."""
-    from pipeline.io.result import open_result
-    from stitching.registration import transform_angle
+    from pipeline.io.result import open_result  # lazy: +0.16 s to every command's start
+    from stitching.registration import transform_angle  # lazy: +15 ms to every command's start
 
     res = open_result(result)
     info = res.attrs["stitch"]
@@ -144,12 +145,10 @@ def overlap_agreement(res, *, lights=LIGHTS, pairs=None, keep=None, step: int = 
     ``worst_light`` (largest over pairs and lights of |per-light median - 1|), ``pairs`` (per pair:
     tiles, level, worst light, lights, points), ``skipped`` (pairs without enough shared lights or points).
     """
-    from scipy import ndimage
-
-    from pipeline.io.result import open_result
-    from stitching.harmonise import relight_luminance, rotate_coefficients, shared_lights
-    from stitching.harmonise import outside_discs
-    from workers.stitch import tile_lights, tile_spheres
+    from pipeline.io.result import open_result  # lazy: +0.16 s to every command's start
+    from stitching.harmonise import relight_luminance, rotate_coefficients, shared_lights  # lazy: +5 ms to every command's start
+    from stitching.harmonise import outside_discs  # lazy: +5 ms to every command's start
+    from workers.stitch import tile_lights, tile_spheres  # lazy: +0.58 s to every command's start
 
     info = res.attrs["stitch"]
     tiles = info["tiles"]
@@ -197,10 +196,9 @@ def overlap_agreement(res, *, lights=LIGHTS, pairs=None, keep=None, step: int = 
 
 def _child(spec_json: str) -> None:
     """Run one stitch in this (fresh) process and print its time and memory as JSON."""
-    import psutil
+    import psutil  # lazy: +15 ms to every command's start
 
-    from pipeline.options import StitchOptions
-    from workers.stitch import stitch_results
+    from workers.stitch import stitch_results  # lazy: +0.58 s to every command's start
 
     spec = json.loads(spec_json)
     base = psutil.Process().memory_info().rss
@@ -217,7 +215,7 @@ def _hwm() -> int:
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) * 1024
-    import resource
+    import resource  # lazy: +5 ms to every command's start
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
@@ -262,7 +260,7 @@ def sim_agreement(result, folder) -> dict:
     :data:`MATTE` materials); ``level`` is the median over those lights, ``worst light`` the largest
     single one. Gains are compared with the simulator's tile exposures, relative to the root tile.
     """
-    from pipeline.io.result import open_result
+    from pipeline.io.result import open_result  # lazy: +0.16 s to every command's start
 
     res = open_result(result) if not hasattr(result, "attrs") else result
     folder = Path(folder)
@@ -307,7 +305,7 @@ def sim_agreement(result, folder) -> dict:
 def _zenith_vs_truth(tile, capture: Path, matte_ids) -> float:
     """Median over a tile's matte pixels of its own relit luminance at the zenith over the truth's
     (``exposure x albedo luminance x n_z``), minus 1: how far the tile's PTM extrapolates wrong there."""
-    from stitching.harmonise import relight_luminance
+    from stitching.harmonise import relight_luminance  # lazy: +5 ms to every command's start
 
     info = json.loads((capture / "truth" / "truth.json").read_text())
     albedo = np.load(capture / "truth" / "albedo.npy").mean(axis=0)
@@ -319,9 +317,7 @@ def _zenith_vs_truth(tile, capture: Path, matte_ids) -> float:
 
 def bench_sim(workdir: Path, scene: dict | None = None) -> dict:
     """Simulated `ceiling` campaign (renderer, near lights, spheres), fitted and stitched end to end."""
-    from pipeline.simulate import load_scene, render, write_simulation
-    from pipeline.options import CampaignOptions
-    from workers.campaign import run_campaign
+    from workers.campaign import run_campaign  # lazy: +0.51 s to every command's start
 
     spec = SIM_SCENE if scene is None else scene
     folder = write_simulation(render(load_scene("ceiling", spec)), workdir / "sim-campaign")
@@ -386,8 +382,6 @@ def register(bench_app) -> None:
         keep: Path = typer.Option(None, "--keep", help="Keep the campaigns in this folder."),
     ) -> None:
         """Stitch simulated campaigns of growing size; registration error, time and peak memory."""
-        from pipeline.errors import ParameterError
-
         try:
             shapes = [tuple(int(v) for v in g.lower().split("x")) for g in grids.split(",")]
         except ValueError:

@@ -9,12 +9,10 @@ residuals, eq. 4.4 and 4.5), a static file server on 127.0.0.1 and the Chromium 
 from __future__ import annotations
 
 import contextlib
-import functools
-import http.server
 import logging
+import os
 import statistics
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,6 +20,10 @@ from typing import Any
 
 import numpy as np
 import typer
+
+from pipeline.fit import FitOptions, fit_stack
+from pipeline.simulate import load_scene, render
+from workers.bench.common import write_section
 
 logger = logging.getLogger(__name__)
 
@@ -119,7 +121,7 @@ def synthetic_mosaic(height: int = 96, width: int = 128, *, n_lights: int = 30, 
 
 def write_synthetic_result(path: str | Path, **kwargs) -> tuple[Path, dict[str, np.ndarray]]:
     """Write :func:`synthetic_mosaic` as a result group; returns the path and the truth."""
-    from pipeline.io.result import write_result
+    from pipeline.io.result import write_result  # lazy: +0.15 s to every command's start
 
     layers, attrs, truth = synthetic_mosaic(**kwargs)
     return write_result(path, layers, attrs, overwrite=True), truth
@@ -128,9 +130,7 @@ def write_synthetic_result(path: str | Path, **kwargs) -> tuple[Path, dict[str, 
 def write_rbf_result(path: str | Path, *, height: int, width: int, seed: int = 1) -> Path:
     """An rbf result of ``height x width``: a simulated 128 x 128 mosaic fitted with the rbf basis,
     its layers tiled to the size (a redraw costs the same per pixel whatever the values)."""
-    from pipeline.fit import FitOptions, fit_stack
-    from pipeline.io.result import write_result
-    from pipeline.simulate import load_scene, render
+    from pipeline.io.result import write_result  # lazy: +0.15 s to every command's start
 
     sim = render(load_scene("mosaic", {"size": [128, 128], "seed": seed}))
     layers, info = fit_stack(sim.images, sim.lights, options=FitOptions(encoding=sim.meta["encoding"], basis="rbf"),
@@ -149,7 +149,7 @@ def write_rbf_result(path: str | Path, *, height: int, width: int, seed: int = 1
 @contextlib.contextmanager
 def static_server(folder: str | Path) -> Iterator[str]:
     """Serve ``folder`` on 127.0.0.1 at a free port in a thread; yields the base URL."""
-    from workers.viewer.server import static_server as serve
+    from workers.viewer.server import static_server as serve  # lazy: +20 ms to every command's start
 
     with serve(folder) as (url, _log):
         yield url
@@ -158,7 +158,7 @@ def static_server(folder: str | Path) -> Iterator[str]:
 @contextlib.contextmanager
 def chromium(width: int, height: int) -> Iterator[Any]:
     """A headless Chromium page of ``width x height`` CSS pixels (device pixel ratio 1)."""
-    from playwright.sync_api import sync_playwright
+    from playwright.sync_api import sync_playwright  # lazy: +0.14 s to every command's start
 
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
@@ -212,8 +212,8 @@ def measure_redraws(page, moves: int = 30) -> dict[str, float]:
 
 def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats: int = 3) -> dict[str, Any]:
     """Export a 2048 x 1152 synthetic mosaic and time redraws at ``width x height``; returns the numbers."""
-    from pipeline.io.export_iiif import export_iiif
-    from pipeline.io.result import open_result
+    from pipeline.io.export_iiif import export_iiif  # lazy: +30 ms to every command's start
+    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
 
     with tempfile.TemporaryDirectory(prefix="tessera-bench-viewer-") as tmp:
         tmp = Path(tmp)
@@ -245,7 +245,6 @@ def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats
                 rbf_runs.append(measure_redraws(page, moves))
                 open_viewer(page, url + "index.html", timeout_ms=LOAD_TIMEOUT_MS)
                 ptm_again.append(measure_redraws(page, moves))
-    import os
 
     load = os.getloadavg()[0]
     erti = statistics.median(r["erti_ms"] for r in runs)
@@ -296,6 +295,4 @@ Ratio eRTI / reference: {r['ratio']:.2f}; eRTI 90th percentile {r['p90_ms']:.1f}
 rendering (SwiftShader): no GPU was available to measure."""
         typer.echo(text)
         if write:
-            from workers.bench.common import write_section
-
             write_section("viewer", text, benchmarks)

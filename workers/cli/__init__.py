@@ -78,11 +78,11 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 
 def _click_errors() -> tuple[type, ...]:
     """Usage-error classes: click's, and those of the click that typer >= 0.20 vendors (typer._click)."""
-    import click
+    import click  # lazy: +15 ms to every command's start
 
     errors: tuple[type, ...] = (click.exceptions.ClickException,)
     try:
-        from typer._click.exceptions import ClickException as TyperClickException
+        from typer._click.exceptions import ClickException as TyperClickException  # lazy: typer >= 0.20 only
     except ImportError:  # typer that uses the click package itself
         return errors
     return errors + (TyperClickException,)

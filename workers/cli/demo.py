@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import logging
+import json
 import shutil
 import time
 from pathlib import Path
@@ -10,8 +10,9 @@ from pathlib import Path
 import typer
 
 from pipeline.errors import ParameterError
-
-logger = logging.getLogger(__name__)
+from pipeline.options import CampaignOptions
+from pipeline.simulate import load_scene, render, write_simulation
+from workers.cli.stitch import summary
 
 MARKER = ".tessera-demo"
 #: the demo's scene: the `ceiling` preset made small enough to run in a couple of minutes on 2 cores
@@ -21,9 +22,7 @@ DEMO_OVERRIDES = {"campaign": {"tiles": [3, 3], "tile_size": [160, 160]}, "light
 def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, export: bool = True,
              progress=None) -> dict[str, Path]:
     """Simulate, run and export the demo campaign into ``out``; returns the paths written."""
-    from pipeline.simulate import load_scene, render, write_simulation
-    from pipeline.options import CampaignOptions
-    from workers.campaign import run_campaign
+    from workers.campaign import run_campaign  # lazy: +1.24 s to every command's start
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -39,26 +38,20 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
     paths["campaign"] = Path(campaign)
     options = CampaignOptions(fit_chunk=fit_chunk)
     paths["result"] = run_campaign(paths["campaign"], out / "mosaic.zarr", options=options, progress=progress)
-    from workers.stitch import side_files
+    from workers.stitch import side_files  # lazy: +0.60 s to every command's start
 
     paths["layout"] = side_files(paths["result"])[0]
     if export:
-        try:
-            from pipeline.io.export_iiif import export_iiif
-        except ImportError:  # pragma: no cover - until the exporter lands
-            logger.warning("the IIIF exporter is not available; skipping the export")
-        else:
-            from pipeline.io.result import open_result
+        from pipeline.io.export_iiif import export_iiif  # lazy: +45 ms to every command's start
+        from pipeline.io.result import open_result  # lazy: +0.17 s to every command's start
 
-            paths["iiif"] = Path(export_iiif(open_result(paths["result"]), out / "iiif", viewer=True))
-            paths["viewer"] = paths["iiif"] / "index.html"
+        paths["iiif"] = Path(export_iiif(open_result(paths["result"]), out / "iiif", viewer=True))
+        paths["viewer"] = paths["iiif"] / "index.html"
     return paths
 
 
 def demo_scene(tiles: str | None, tile_size: int | None) -> tuple[dict, int]:
     """The demo's scene overrides and fit block for ``--tiles`` / ``--tile-size`` (defaults: the one-minute demo)."""
-    import json
-
     scene = json.loads(json.dumps(DEMO_OVERRIDES))
     if tiles is not None:
         text = str(tiles).lower().strip()
@@ -91,9 +84,8 @@ def register(app: typer.Typer) -> None:
         tile_size: int = typer.Option(None, "--tile-size", min=32, max=8192, help="Tile side in px (default 160)."),
     ) -> None:
         """Simulate a free-hand ceiling campaign (3 x 3 tiles), fit, stitch and export it with the viewer."""
-        from pipeline.io.export_iiif import DEFAULT_BASE_URL
-        from workers.cli.stitch import summary
-        from workers.progress import terminal_progress
+        from pipeline.io.export_iiif import DEFAULT_BASE_URL  # lazy: +45 ms to every command's start
+        from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
 
         t0 = time.perf_counter()
         overrides, fit_chunk = demo_scene(tiles, tile_size)

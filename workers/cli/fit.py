@@ -74,14 +74,13 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Fit PTM + gloss layers block by block on dask; prints the condition report."""
-        from workers.backends import resolve_cluster
-        from workers.cluster import scheduler_for
+        from workers.backends import resolve_cluster  # lazy: +5 ms to every command's start
+        from workers.cluster import scheduler_for  # lazy: +0.27 s to every command's start
 
         scheduler = resolve_cluster(cluster, scheduler)
-        from pipeline.io.capture import open_capture  # noqa: F401  (import errors surface early)
-        from pipeline.io.result import open_result
-        from workers.fit import run_fit
-        from workers.progress import terminal_progress
+        from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
+        from workers.fit import run_fit  # lazy: +0.37 s to every command's start
+        from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
 
         cuts = _floats(thresholds, "--thresholds")
         if classes is None:

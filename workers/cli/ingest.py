@@ -21,8 +21,8 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Ingest a capture set into zarr v3 (light, y, x, channel); an interrupted ingest resumes."""
-        from workers.ingest import ingest
-        from workers.progress import terminal_progress
+        from workers.ingest import ingest  # lazy: +0.16 s to every command's start
+        from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
 
         with terminal_progress("ingest") as progress:
             path = ingest(capture, out, chunk=chunk, codec=codec, clevel=clevel, shard=shard,

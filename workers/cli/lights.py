@@ -5,9 +5,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import typer
 
 from pipeline.errors import ParameterError
+from pipeline.lens import CameraModel
+from workers.lights import run_lights, run_sphere_free
 
 
 def register(app: typer.Typer) -> None:
@@ -46,9 +49,7 @@ def register(app: typer.Typer) -> None:
         With two or more spheres (or one and --sphere-distance) the lights' positions are
         triangulated and written to capture.json beside the .lp as light_positions.
         """
-        from pipeline.lens import CameraModel
-        from workers.lights import run_lights
-        from workers.progress import terminal_progress
+        from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
 
         capture, spheres = _split_args([str(capture_arg), *ctx.args], list(sphere or []))
         camera = None
@@ -59,8 +60,6 @@ def register(app: typer.Typer) -> None:
                 raise ParameterError(f"--lens {lens}: cannot read the camera parameters ({exc}); give a JSON file") from None
             camera = CameraModel.from_dict(data, source=f"--lens {lens}")
         if sphere_free:
-            from workers.lights import run_sphere_free
-
             path, est = run_sphere_free(capture, out, anchors_lp=anchors, region=region, camera=camera)
             typer.echo(f"sphere-free estimate from {est.pixels} pixels; azimuth from {est.azimuth_method} "
                        f"(agreement {est.azimuth_fit:.2f}); assumptions:")
@@ -92,8 +91,6 @@ def register(app: typer.Typer) -> None:
 
 
 def _median(a):
-    import numpy as np
-
     return np.median(a) if len(a) else float("nan")
 
 

@@ -9,6 +9,7 @@ import typer
 from pipeline.errors import ParameterError
 from pipeline.render import RenderParams
 from workers.cli.options import named_as_flags
+from workers.cli.quality import parse_classes
 
 #: the flag of each RenderParams field that tessera relight sets (its messages name the fields)
 RENDER_FLAGS = {"mode": "--render", "gloss": "--gloss", "specular": "--specular", "kd": "--kd", "ks": "--ks",
@@ -37,10 +38,9 @@ def relight(
     The image has the result's size, so it compares directly with the photo taken under that light.
     Gloss is normalised by its largest value over the result (0..1, as the thesis displays it) and
     applied to the result's gloss classes."""
-    from pipeline.io.result import open_result
-    from workers.cli.quality import parse_classes
-    from workers.quality import default_params
-    from workers.relight import check_relit_out, relight_result, write_relit
+    from pipeline.io.result import open_result  # lazy: +0.20 s to every command's start
+    from workers.quality import default_params  # lazy: +0.71 s to every command's start
+    from workers.relight import check_relit_out, relight_result, write_relit  # lazy: +10 ms to every command's start
 
     res = open_result(result)
     check_relit_out(out, int(res.attrs.get("bit_depth") or 8), overwrite=overwrite)  # before the rendering work

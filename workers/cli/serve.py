@@ -5,9 +5,13 @@ from __future__ import annotations
 import logging
 import os
 import secrets
+import threading
+import time
 from pathlib import Path
 
 import typer
+
+from pipeline.errors import ParameterError
 
 logger = logging.getLogger(__name__)
 
@@ -45,10 +49,8 @@ def _first_line(exc: BaseException) -> str:
 
 def _check_database_url(url: str) -> None:
     """Refuse a database URL SQLAlchemy cannot parse, has no driver for, or cannot connect to."""
-    import sqlalchemy
-    from sqlalchemy.engine import make_url
-
-    from pipeline.errors import ParameterError
+    import sqlalchemy  # lazy: +0.24 s to every command's start
+    from sqlalchemy.engine import make_url  # lazy: +0.28 s to every command's start
 
     try:
         shown = make_url(url).render_as_string(hide_password=True)
@@ -104,9 +106,8 @@ def register(app: typer.Typer) -> None:
         Institutions are created with the admin key (header X-Admin-Key): TESSERA_ADMIN_KEY, or the key
         kept in DATA_DIR/admin-key. Every other setting can also come from TESSERA_* variables.
         """
-        from api.main import create_app
-        from api.settings import Settings
-        from pipeline.errors import ParameterError
+        from api.main import create_app  # lazy: +0.79 s to every command's start
+        from api.settings import Settings  # lazy: +50 ms to every command's start
 
         data_dir = data_dir.resolve()
         if data_dir.exists() and not data_dir.is_dir():
@@ -116,7 +117,7 @@ def register(app: typer.Typer) -> None:
         key, key_file = _admin_key(data_dir)
         overrides = {"data_dir": data_dir, "admin_key": key}
         if cluster_config is not None:
-            from workers.backends import load_cluster_config
+            from workers.backends import load_cluster_config  # lazy: +5 ms to every command's start
 
             load_cluster_config(cluster_config)  # a bad file: one line, before starting
         for name, value in (("database_url", database_url), ("scheduler", scheduler), ("cluster", cluster),
@@ -133,7 +134,7 @@ def register(app: typer.Typer) -> None:
         except ValueError as exc:
             raise ParameterError(f"tessera serve: bad setting: {exc}") from None
         if settings.storage_url:
-            from api.storage import open_store
+            from api.storage import open_store  # lazy: +15 ms to every command's start
 
             open_store(settings.storage_url, settings.fsspec_options)  # a bad URL: one line, before starting
         shown = "localhost" if host in ("0.0.0.0", "::") else host
@@ -142,20 +143,17 @@ def register(app: typer.Typer) -> None:
         typer.echo("admin key: " + (f"in {key_file}" if key_file else "from TESSERA_ADMIN_KEY"))
         if demo:
             _start_demo(f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}", key)
-        from api.server import run
+        from api.server import run  # lazy: +90 ms to every command's start
 
         run(create_app(settings), settings, host=host, port=port, log_level=log_level)
 
 
 def _start_demo(url: str, admin_key: str) -> None:
     """A thread that waits for the service, runs :func:`api.demo.run_demo` and prints the viewer link."""
-    import threading
-    import time
-
-    import httpx
+    import httpx  # lazy: +0.15 s to every command's start
 
     def go() -> None:
-        from api.demo import run_demo
+        from api.demo import run_demo  # lazy: +5 ms to every command's start
 
         for _ in range(300):
             try:

@@ -10,7 +10,7 @@ from pathlib import Path
 import typer
 
 from pipeline.errors import ParameterError
-
+from pipeline.simulate import list_presets, load_scene, render, write_simulation
 
 STREAM_BYTES = 2 * 1024**3
 """Above this size of the images, ``simulate`` renders and writes one image at a time."""
@@ -52,8 +52,6 @@ def register(app) -> None:
         list_: bool = typer.Option(False, "--list", help="List the presets and exit."),
     ) -> None:
         """Render a simulated capture set: uint16 TIFFs, lights.lp, capture.json and truth/."""
-        from pipeline.simulate import list_presets, load_scene, render, write_simulation
-
         if list_:
             typer.echo("\n".join(list_presets()))
             return
@@ -70,7 +68,7 @@ def register(app) -> None:
         stream = stream or n_lights * h * w * sc.channels * sc.bit_depth // 8 > STREAM_BYTES
         result = render(sc, lazy=stream)
         if hasattr(result, "tiles") and sys.stderr.isatty():
-            from rich.progress import Progress
+            from rich.progress import Progress  # lazy: +35 ms to every command's start
 
             with Progress(transient=True) as bar:
                 task = bar.add_task("rendering tiles", total=1.0)

@@ -16,6 +16,8 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+from pipeline.errors import ParameterError
+
 logger = logging.getLogger(__name__)
 
 __all__ = ["ExportHandler", "make_server", "static_server"]
@@ -49,8 +51,6 @@ def make_server(folder: str | Path, *, host: str = "127.0.0.1", port: int = 0,
     """A threading HTTP server of ``folder`` (port 0: a free one); ``server.requests`` logs requests."""
     folder = Path(folder)
     if not folder.is_dir():
-        from pipeline.errors import ParameterError
-
         raise ParameterError(f"{folder}: not a folder; give the export folder (tessera export --format iiif --out)")
     handler = functools.partial(ExportHandler, directory=str(folder))
     server = http.server.ThreadingHTTPServer((host, int(port)), handler)
