@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import ast
+import fnmatch
 import re
 from pathlib import Path
 
@@ -24,14 +25,15 @@ PACKAGES = ("pipeline", "workers", "api", "stitching")
 MAX_WORKER_LINES = 430
 #: the reason a function-level import gives, on one of its lines
 LAZY = re.compile(r"#\s*lazy:\s*\S")
-#: modules whose function-level imports are not reviewed yet: the files the coordinator (issue 15:
-#: the fit, the ingest, the cluster, the peer benchmark) and helper cluster2 (issue 19: the store
-#: campaign, the backends, the cluster benchmark) are changing now
-UNREVIEWED = {
+#: modules (glob patterns) whose function-level imports are not reviewed yet: the files the
+#: coordinator (issue 15: the fit, the ingest, the cluster, the peer benchmark) and helper cluster2
+#: (issue 19: the store campaign and the modules it is being split into, the backends, the cluster
+#: benchmark) are changing now
+UNREVIEWED = (
     "pipeline/fit.py", "pipeline/fastfit.py", "pipeline/blockwise.py", "pipeline/io/capture.py",
     "workers/ingest.py", "workers/fitinput.py", "workers/fit.py", "workers/cluster.py", "workers/bench/peer.py",
-    "workers/storecampaign.py", "workers/backends.py", "workers/bench/cluster.py",
-}
+    "workers/store*.py", "workers/backends.py", "workers/bench/cluster.py",
+)
 
 
 def _modules() -> dict[str, Path]:
@@ -180,7 +182,7 @@ def test_imports_inside_functions_say_why():
     found = []
     for m, path in MODULES.items():
         rel = str(path.relative_to(ROOT))
-        if rel in UNREVIEWED:
+        if any(fnmatch.fnmatch(rel, pattern) for pattern in UNREVIEWED):
             continue
         found += [f"{rel}:{line}" for line in _unexplained_lazy_imports(path.read_text(encoding="utf-8"))]
     assert found == [], "move these imports to the top, or say why not: `# lazy: +N ms to ...`"
@@ -188,7 +190,7 @@ def test_imports_inside_functions_say_why():
 
 def test_unreviewed_modules_exist():
     """A file renamed or split leaves the exception list: it must not go on excusing nothing."""
-    assert sorted(p for p in UNREVIEWED if not (ROOT / p).exists()) == []
+    assert sorted(p for p in UNREVIEWED if not list(ROOT.glob(p))) == []
 
 
 @pytest.mark.parametrize("path", sorted(str(p.relative_to(ROOT)) for p in (ROOT / "workers").rglob("*.py")))
