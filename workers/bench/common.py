@@ -58,7 +58,7 @@ class PeakRSS:
         return float(sum(self._cpu.values()))
 
     def _run(self, interval: float) -> None:
-        import psutil  # lazy: as in __init__
+        import psutil  # lazy: 20 ms, and the command line imports every benchmark module at its start
 
         while not self._stop.is_set():
             try:

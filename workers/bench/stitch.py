@@ -60,7 +60,7 @@ def _cut(big, transform, shape):
 
 def make_campaign(folder: Path, rows: int, cols: int, *, seed: int = 3) -> dict:
     """Write ``rows x cols`` fitted tiles; returns the truth transforms, hints and paths."""
-    from pipeline.io.result import write_result  # lazy: +0.16 s to every command's start
+    from pipeline.io.result import write_result  # lazy: +0.15 s to every command's start
     from stitching.harmonise import relight_luminance, rotate_coefficients, rotate_normals  # lazy: +5 ms to every command's start
     from stitching.registration import similarity  # lazy: +15 ms to every command's start
 
@@ -99,7 +99,7 @@ def make_campaign(folder: Path, rows: int, cols: int, *, seed: int = 3) -> dict:
 def _errors(result: Path, truth_transforms, lights=LIGHTS) -> dict:
     """Registration error (largest tile-corner displacement, rotation) vs the truth, and how well
     the harmonised overlaps agree (largest |median ratio - 1| over pairs and the given lights)."""
-    from pipeline.io.result import open_result  # lazy: +0.16 s to every command's start
+    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
     from stitching.registration import transform_angle  # lazy: +15 ms to every command's start
 
     res = open_result(result)
@@ -145,7 +145,7 @@ def overlap_agreement(res, *, lights=LIGHTS, pairs=None, keep=None, step: int = 
     ``worst_light`` (largest over pairs and lights of |per-light median - 1|), ``pairs`` (per pair:
     tiles, level, worst light, lights, points), ``skipped`` (pairs without enough shared lights or points).
     """
-    from pipeline.io.result import open_result  # lazy: +0.16 s to every command's start
+    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
     from stitching.harmonise import relight_luminance, rotate_coefficients, shared_lights  # lazy: +5 ms to every command's start
     from stitching.harmonise import outside_discs  # lazy: +5 ms to every command's start
     from workers.stitch import tile_lights, tile_spheres  # lazy: +0.58 s to every command's start
@@ -260,7 +260,7 @@ def sim_agreement(result, folder) -> dict:
     :data:`MATTE` materials); ``level`` is the median over those lights, ``worst light`` the largest
     single one. Gains are compared with the simulator's tile exposures, relative to the root tile.
     """
-    from pipeline.io.result import open_result  # lazy: +0.16 s to every command's start
+    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
 
     res = open_result(result) if not hasattr(result, "attrs") else result
     folder = Path(folder)

@@ -117,7 +117,7 @@ def dome_cmd(
     d = load_dome(dome)
     run = dict(driver=d.driver(backend), camera=_camera(camera, backend, timeout), retakes=retakes, encoding=encoding)
     if sys.stderr.isatty():
-        from rich.progress import Progress  # lazy: +50 ms to every command's start
+        from rich.progress import Progress  # lazy: +35 ms to every command's start
 
         with Progress(transient=True) as bar:
             task = bar.add_task(f"dome {d.name}", total=1.0)

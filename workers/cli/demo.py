@@ -22,7 +22,7 @@ DEMO_OVERRIDES = {"campaign": {"tiles": [3, 3], "tile_size": [160, 160]}, "light
 def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, export: bool = True,
              progress=None) -> dict[str, Path]:
     """Simulate, run and export the demo campaign into ``out``; returns the paths written."""
-    from workers.campaign import run_campaign  # lazy: +1.24 s to every command's start
+    from workers.campaign import run_campaign  # lazy: +0.51 s to every command's start
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -38,12 +38,12 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
     paths["campaign"] = Path(campaign)
     options = CampaignOptions(fit_chunk=fit_chunk)
     paths["result"] = run_campaign(paths["campaign"], out / "mosaic.zarr", options=options, progress=progress)
-    from workers.stitch import side_files  # lazy: +0.60 s to every command's start
+    from workers.stitch import side_files  # lazy: +0.58 s to every command's start
 
     paths["layout"] = side_files(paths["result"])[0]
     if export:
-        from pipeline.io.export_iiif import export_iiif  # lazy: +45 ms to every command's start
-        from pipeline.io.result import open_result  # lazy: +0.17 s to every command's start
+        from pipeline.io.export_iiif import export_iiif  # lazy: +30 ms to every command's start
+        from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
 
         paths["iiif"] = Path(export_iiif(open_result(paths["result"]), out / "iiif", viewer=True))
         paths["viewer"] = paths["iiif"] / "index.html"
@@ -84,7 +84,7 @@ def register(app: typer.Typer) -> None:
         tile_size: int = typer.Option(None, "--tile-size", min=32, max=8192, help="Tile side in px (default 160)."),
     ) -> None:
         """Simulate a free-hand ceiling campaign (3 x 3 tiles), fit, stitch and export it with the viewer."""
-        from pipeline.io.export_iiif import DEFAULT_BASE_URL  # lazy: +45 ms to every command's start
+        from pipeline.io.export_iiif import DEFAULT_BASE_URL  # lazy: +30 ms to every command's start
         from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
 
         t0 = time.perf_counter()

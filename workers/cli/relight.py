@@ -38,8 +38,8 @@ def relight(
     The image has the result's size, so it compares directly with the photo taken under that light.
     Gloss is normalised by its largest value over the result (0..1, as the thesis displays it) and
     applied to the result's gloss classes."""
-    from pipeline.io.result import open_result  # lazy: +0.20 s to every command's start
-    from workers.quality import default_params  # lazy: +0.71 s to every command's start
+    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
+    from workers.quality import default_params  # lazy: +0.44 s to every command's start
     from workers.relight import check_relit_out, relight_result, write_relit  # lazy: +10 ms to every command's start
 
     res = open_result(result)

@@ -32,8 +32,8 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Process a campaign end to end and print where the result and its layout picture are."""
         from workers.backends import resolve_cluster  # lazy: +5 ms to every command's start
-        from workers.cluster import scheduler_for  # lazy: +0.58 s to every command's start
-        from workers.campaign import run_campaign  # lazy: +1.15 s to every command's start
+        from workers.cluster import scheduler_for  # lazy: +0.27 s to every command's start
+        from workers.campaign import run_campaign  # lazy: +0.51 s to every command's start
         from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
 
         options = CampaignOptions.model_validate({"fit": {"basis": basis, "solver": solver}, "stitch": {"chunk": chunk},

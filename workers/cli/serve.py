@@ -49,7 +49,7 @@ def _first_line(exc: BaseException) -> str:
 
 def _check_database_url(url: str) -> None:
     """Refuse a database URL SQLAlchemy cannot parse, has no driver for, or cannot connect to."""
-    import sqlalchemy  # lazy: +0.24 s to every command's start
+    import sqlalchemy  # lazy: +0.23 s to every command's start
     from sqlalchemy.engine import make_url  # lazy: +0.28 s to every command's start
 
     try:
@@ -150,7 +150,7 @@ def register(app: typer.Typer) -> None:
 
 def _start_demo(url: str, admin_key: str) -> None:
     """A thread that waits for the service, runs :func:`api.demo.run_demo` and prints the viewer link."""
-    import httpx  # lazy: +0.15 s to every command's start
+    import httpx  # lazy: +90 ms to every command's start
 
     def go() -> None:
         from api.demo import run_demo  # lazy: +5 ms to every command's start
