@@ -19,6 +19,7 @@ from fastapi.responses import JSONResponse
 from api.db import make_engine, make_sessionmaker, migrate
 from api.iiif import RendererCache
 from api.limits import BodyLimit, Lockout, RateLimit, SecurityHeaders
+from api.routes import campaigns, files, health, institutions, jobs, results, uploads
 from api.settings import Settings, load_settings
 from api.storage import Storage, UploadRefused
 from pipeline.errors import CaptureError, TesseraError
@@ -68,7 +69,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.renderers = RendererCache()
         app.state.runner = None
         if settings.run_jobs:
-            from api.jobs import JobRunner  # lazy: +0.50 s, needed by create_app() only
+            from api.jobs import JobRunner  # lazy: +0.50 s (dask); only an app that runs jobs needs it
 
             app.state.runner = JobRunner(settings, app.state.sessionmaker, app.state.storage, app.state.secret)
             app.state.runner.start()
@@ -126,8 +127,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.exception_handler(TesseraError)
     async def _tessera_error(_request: Request, exc: TesseraError) -> JSONResponse:
         return JSONResponse(status_code=422, content={"detail": str(exc)})
-
-    from api.routes import campaigns, files, health, institutions, jobs, results, uploads  # lazy: +1.74 s, needed by create_app() only
 
     for module in (health, institutions, campaigns, files, uploads, jobs, results):
         app.include_router(module.router, prefix=settings.api_prefix)
