@@ -14,9 +14,10 @@ pixels that compiles to SIMD (2x the per-pixel loop of the previous version, sam
 run). The pixels it does not take (``todo``) go through the numpy path of ``fit_block``
 unchanged, so every rule of the fit (masks, fallbacks, flags) has one definition.
 
-The arithmetic is the numpy path's, summed in float64 in a different order (per pixel, over the
-lights in order): the layers agree to rounding (tests/pipeline/test_fastfit.py compares both on
-every case, 1e-9 in float64).
+The arithmetic is the numpy path's, in the fit's working precision (float32 by default, float64
+on request; the samples are decoded to float64 first), summed in a different order (per pixel,
+over the lights in order): the layers agree to rounding (tests/pipeline/test_fastfit.py compares
+both on every case: 1e-9 in float64, float32's rounding in float32).
 """
 
 from __future__ import annotations
@@ -57,21 +58,21 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
     N, P, ch = raw.shape
     K = X.shape[0]
     T = TILE
-    L = np.empty((N, T))
-    lin = np.empty((N, T))
-    ck = np.empty((K, T))
+    L = np.empty((N, T), X.dtype)
+    lin = np.empty((N, T), X.dtype)
+    ck = np.empty((K, T), X.dtype)
     bad = np.empty(T, dtype=np.bool_)
     shade = np.empty(T, dtype=np.bool_)
-    lmax = np.empty(T)
+    lmax = np.empty(T, X.dtype)
     imax = np.empty(T, dtype=np.int64)
-    b = np.empty((3, T))
-    s2 = np.empty(T)
-    fit = np.empty(T)
-    lum = np.empty(T)
-    top = np.empty(T)
-    s3 = np.empty(T)
-    mu = np.empty(T)
-    sv = np.empty(T)
+    b = np.empty((3, T), X.dtype)
+    s2 = np.empty(T, X.dtype)
+    fit = np.empty(T, X.dtype)
+    lum = np.empty(T, X.dtype)
+    top = np.empty(T, X.dtype)
+    s3 = np.empty(T, X.dtype)
+    mu = np.empty(T, X.dtype)
+    sv = np.empty(T, X.dtype)
     inv_ch = 1.0 / ch
     to_l = inv_ch / scale  # one product per sample, not a division
     has_lut = lut.shape[0] > 0
@@ -278,8 +279,10 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
         A sample with a channel at or above it is saturated.
     shadow_floor : float
         A sample with a lower luminance is shadowed.
-    X : (K, light) ndarray
+    X : (K, light) float32 or float64 ndarray
         Pseudo-inverse of the (conditioned) design matrix, as :func:`pipeline.solvers.pseudo_inverse`.
+        Its dtype is the working precision: the kernel's sums and its outputs are in it (the
+        other tables are taken in it too).
     A : (light, K) ndarray
         Design matrix.
     lut : (2**bits,) float64 ndarray or None
@@ -300,7 +303,7 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
 
     Returns
     -------
-    dict of float64 arrays ``coefficients`` (K, P), ``rgb`` (3, P), ``g2``, ``g3``, ``mean``,
+    dict of arrays of ``X``'s dtype: ``coefficients`` (K, P), ``rgb`` (3, P), ``g2``, ``g3``, ``mean``,
     ``variance`` (P,), ``normals`` (3, P); ``normal_fallback``, ``todo`` and ``ps_todo`` (P,) bool:
     the pixels left to the numpy path (their layers here are undefined), and those whose every
     layer is here but the normal (the first photometric-stereo fit puts a sample in attached
@@ -308,26 +311,26 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
     """
     N, P, ch = raw.shape
     K = X.shape[0]
-    f64 = np.float64
+    ft = np.dtype(X.dtype)
     out = {
-        "coefficients": np.zeros((K, P), f64), "rgb": np.ones((3, P), f64), "g2": np.zeros(P, f64),
-        "g3": np.zeros(P, f64), "mean": np.zeros(P, f64), "variance": np.zeros(P, f64),
-        "normals": np.zeros((3, P), f64),
+        "coefficients": np.zeros((K, P), ft), "rgb": np.ones((3, P), ft), "g2": np.zeros(P, ft),
+        "g3": np.zeros(P, ft), "mean": np.zeros(P, ft), "variance": np.zeros(P, ft),
+        "normals": np.zeros((3, P), ft),
     }
     nfb = np.zeros(P, dtype=np.bool_)
     todo = np.zeros(P, dtype=np.bool_)
     ps_todo = np.zeros(P, dtype=np.bool_)
     use_classes = thresholds is not None and gloss_classes is not None
-    thr = np.asarray(thresholds if thresholds is not None else (), dtype=f64)
+    thr = np.asarray(thresholds if thresholds is not None else (), dtype=np.float64)
     class_glossy = np.zeros(max(n_classes, len(thr) + 1), dtype=np.bool_)
     if gloss_classes is not None:
         for c in gloss_classes:
             if 0 <= c < class_glossy.size:
                 class_glossy[c] = True
-    lut = np.zeros(0, f64) if lut is None else lut
+    lut = np.zeros(0, ft) if lut is None else lut
     _kernel(
-        _readonly(raw, contiguous=False), float(scale), float(sat_level), float(shadow_floor), _readonly(X, f64),
-        _readonly(A, f64), _readonly(lut, f64), _readonly(Xps, f64), _readonly(lights, f64), bool(do_ps),
+        _readonly(raw, contiguous=False), float(scale), float(sat_level), float(shadow_floor), _readonly(X, ft),
+        _readonly(A, ft), _readonly(lut, ft), _readonly(Xps, ft), _readonly(lights, ft), bool(do_ps),
         float(gamma), float(gloss_detect), bool(glossy_all), thr, class_glossy, bool(use_classes),
         out["coefficients"], out["rgb"], out["g2"], out["g3"], out["mean"], out["variance"], out["normals"], nfb, todo,
         ps_todo,

@@ -103,7 +103,7 @@ class FitOptions(_Options):
                            "(least trimmed squares, robust to shadows and highlights).",
                            json_schema_extra=_enum_of(solver_names))
     dtype: Literal["float32", "float64"] = Field(
-        "float64", description="Working precision of the fit (layers are stored float32 either way).")
+        "float32", description="Working precision of the fit (layers are stored float32 either way).")
     gamma: float = Field(0.7, gt=0, le=1, description="Glossy pixels take their colour from the image with L "
                          "nearest gamma * max L (the thesis uses 0.7).")
     shadow_floor: float = Field(

@@ -18,7 +18,7 @@ from pipeline import fastfit
 
 def _warm() -> None:
     """Load every version of the kernels a fit can call: 8/16-bit samples, each as a contiguous
-    block (small blocks) and as a strided band of a larger one (numba compiles one version per
+    block and as a strided view, in either working precision (numba compiles one version per
     argument type; the first load in a process takes ~0.4 s, each further one ~0.01 s)."""
     if fastfit.available():
         lights = np.eye(3)[[0, 1, 2, 0, 1, 2]] * 0.5 + np.array([0, 0, 0.8])
@@ -27,10 +27,12 @@ def _warm() -> None:
             fastfit.max_channel_sum(np.zeros((2, 3), dtype))
             block = np.full((6, 2, 2, 1), 100, dtype=dtype)
             for raw in (block.reshape(6, 4, 1), block[:, :1].reshape(6, 2, 1)):  # contiguous, strided
-                fastfit.fused_fit(raw, scale=1000.0, sat_level=1e9, shadow_floor=0.0, X=np.zeros((6, 6)),
-                                  A=np.zeros((6, 6)), lut=np.zeros(1 << (8 * np.dtype(dtype).itemsize)),
-                                  Xps=np.zeros((3, 6)), lights=lights, do_ps=True, gamma=0.7, gloss_detect=0.1,
-                                  glossy_all=True, thresholds=None, gloss_classes=None, n_classes=3)
+                for ft in (np.float32, np.float64):
+                    fastfit.fused_fit(raw, scale=1000.0, sat_level=1e9, shadow_floor=0.0, X=np.zeros((6, 6), ft),
+                                      A=np.zeros((6, 6), ft), lut=np.zeros(1 << (8 * np.dtype(dtype).itemsize), ft),
+                                      Xps=np.zeros((3, 6), ft), lights=lights.astype(ft), do_ps=True, gamma=0.7,
+                                      gloss_detect=0.1, glossy_all=True, thresholds=None, gloss_classes=None,
+                                      n_classes=3)
 
 
 _warm()

@@ -8,8 +8,9 @@ forces the numpy path everywhere. Both must agree on every layer and flag bit.
 Tolerances: float64 1e-9 absolute. The two paths evaluate the same products (the same factorised
 pseudo-inverse) in a different summation order; with 48 lights and conditioned design matrices
 (condition < 1e3) the differences are ~1e-13, and layers are then stored as float32 (a float32
-step at 1 is 1.2e-7), so any real disagreement is far above 1e-9. float32: the fused kernel sums
-in float64, the numpy path in float32, so they differ by float32 rounding of the numpy path:
+step at 1 is 1.2e-7), so any real disagreement is far above 1e-9. float32 (the fit's default
+working precision; these tests ask for float64 to see the paths' agreement beyond rounding): both
+paths sum in float32, in different orders, so they differ by float32 rounding:
 4e-5 absolute (float32 eps 1.2e-7 x 48 terms x condition ~10 on values of order 1), ~300 times
 below the differences between solvers tested in test_fit.py.
 """
@@ -25,6 +26,11 @@ from pipeline.luminance import global_scale
 from pipeline.simulate import load_scene, render
 
 from .fit_synth import dome_lights, lambertian_stack, random_normals
+
+
+def f64(**changes) -> FitOptions:
+    """Options in float64, where the two paths agree to 1e-9."""
+    return FitOptions(**{"dtype": "float64", **changes})
 
 pytestmark = pytest.mark.skipif(not fastfit.available(), reason="numba is not installed")
 
@@ -87,7 +93,7 @@ def check(got, ref, atol, label):
 @pytest.mark.parametrize("basis", ["ptm", "drew", "hsh2", "hsh3"])
 def test_fused_equals_numpy_for_every_basis_and_solver(mosaic, basis, solver, monkeypatch):
     stack, lights = mosaic
-    got, ref, taken = both(stack, lights, FitOptions(basis=basis, solver=solver), monkeypatch)
+    got, ref, taken = both(stack, lights, f64(basis=basis, solver=solver), monkeypatch)
     assert taken > 0.5, f"the fused kernel took only {taken:.0%} of the pixels"
     check(got, ref, 1e-9, f"{basis}/{solver}")
 
@@ -105,7 +111,7 @@ def test_the_gamma_rule_runs_in_the_fused_kernel(mosaic, monkeypatch):
     monkeypatch.setattr(fastfit, "fused_fit", spy)
     got = fit_block(stack, lights, scale=global_scale(stack))
     monkeypatch.undo()
-    brightest = fit_block(stack, lights, scale=global_scale(stack), options=FitOptions(gloss_detect=1e9))
+    brightest = fit_block(stack, lights, scale=global_scale(stack), options=f64(gloss_detect=1e9))
     fused = ~np.concatenate(seen).reshape(stack.shape[1:3])
     by_gamma = np.abs(got["rgb"] - brightest["rgb"]).max(axis=0) > 1e-3
     assert (by_gamma & fused).mean() > 0.1
@@ -115,7 +121,7 @@ def test_saturated_pixels_go_to_the_numpy_path(saturated, monkeypatch):
     stack, lights = saturated
     sat = (stack >= 0.995 * 65535).any(axis=(0, 3))
     assert sat.mean() > 0.1
-    got, ref, taken = both(stack, lights, FitOptions(), monkeypatch)
+    got, ref, taken = both(stack, lights, f64(), monkeypatch)
     assert taken <= 1 - sat.mean() + 1e-9
     check(got, ref, 1e-9, "saturated")
 
@@ -136,7 +142,7 @@ def test_saturated_pixels_go_to_the_numpy_path(saturated, monkeypatch):
 )
 def test_fused_equals_numpy_for_options(mosaic, changes, monkeypatch):
     stack, lights = mosaic
-    got, ref, taken = both(stack, lights, FitOptions(**changes), monkeypatch)
+    got, ref, taken = both(stack, lights, f64(**changes), monkeypatch)
     assert taken > 0.3
     check(got, ref, 1e-9, str(changes))
 
@@ -154,13 +160,13 @@ def test_attached_shadows_go_to_the_numpy_path(lamb, monkeypatch):
     """Steep normals put low lights in attached shadow: those pixels must be refitted without the
     shadowed samples (numpy path); the others are fused. Grey and 8-bit input too."""
     stack, lights = lamb
-    got, ref, taken = both(stack, lights, FitOptions(), monkeypatch)
+    got, ref, taken = both(stack, lights, f64(), monkeypatch)
     assert 0.05 < taken < 0.95, f"fused fraction {taken:.2f}: the scene should mix both paths"
     check(got, ref, 1e-9, "uint16 rgb")
     grey = stack[..., :1]
-    check(*both(grey, lights, FitOptions(), monkeypatch)[:2], 1e-9, "grey")
+    check(*both(grey, lights, f64(), monkeypatch)[:2], 1e-9, "grey")
     u8 = (stack // 257).astype(np.uint8)
-    check(*both(u8, lights, FitOptions(), monkeypatch)[:2], 1e-9, "uint8")
+    check(*both(u8, lights, f64(), monkeypatch)[:2], 1e-9, "uint8")
 
 
 def test_attached_shadow_predictions_take_their_normals_from_the_numpy_path(lamb, monkeypatch):
@@ -179,9 +185,9 @@ def test_attached_shadow_predictions_take_their_normals_from_the_numpy_path(lamb
         return out
 
     monkeypatch.setattr(fastfit, "fused_fit", spy)
-    got = fit_block(lit, lights, scale=global_scale(lit))
+    got = fit_block(lit, lights, scale=global_scale(lit), options=f64())
     monkeypatch.setattr(F, "FUSED", False)
-    ref = fit_block(lit, lights, scale=global_scale(lit))
+    ref = fit_block(lit, lights, scale=global_scale(lit), options=f64())
     monkeypatch.undo()
     todo = np.concatenate([t for t, _ in seen])
     ps_todo = np.concatenate([p for _, p in seen])
@@ -195,7 +201,7 @@ def test_inputs_the_fused_kernel_does_not_take(lamb, monkeypatch):
     calls = []
     monkeypatch.setattr(fastfit, "fused_fit", lambda *a, **k: calls.append(1))
     fit_block(stack.astype(np.float32) / 65535, lights, scale=1.0)
-    fit_block(stack, lights, scale=60000.0, options=FitOptions(solver="lts", lts_starts=4))
+    fit_block(stack, lights, scale=60000.0, options=f64(solver="lts", lts_starts=4))
     per_pixel = np.broadcast_to(lights[:, None, None, :], stack.shape[:3] + (3,))
     fit_block(stack, per_pixel, scale=60000.0)
     assert calls == []

@@ -52,11 +52,12 @@ def test_layers_shapes_dtypes_and_finite(lamb):
 @pytest.mark.parametrize("solver", ["qr", "necf", "svd", "lts"])
 def test_blocks_reproduce_the_whole_image(lamb, solver):
     stack, lights, _ = lamb
-    opts = FitOptions(solver=solver, encoding="linear", shadow_floor=0.02, lts_starts=10)
+    opts = FitOptions(solver=solver, encoding="linear", shadow_floor=0.02, lts_starts=10, dtype="float64")
     whole, info = fit_stack(stack, lights, options=opts, return_info=True)
     resolved = info["options"]
     assert resolved.thresholds == info["thresholds"] and len(info["thresholds"]) == 2
-    # uneven blocks; every layer within 1e-6 of the whole-image fit (the contract for CHUNK)
+    # uneven blocks; every layer within 1e-6 of the whole-image fit in float64 (the contract for
+    # CHUNK; float32 rounds shared factorisations apart by its own rounding)
     for rs in (slice(0, 13), slice(13, 40)):
         for cs in (slice(0, 7), slice(7, 29), slice(29, 36)):
             blk = fit_block(stack[:, rs, cs], lights, scale=info["scale"], options=resolved)
@@ -244,7 +245,7 @@ def test_bands_of_rows_give_the_same_layers_as_one_band(lamb, monkeypatch):
     stack = stack.copy()
     stack[::5, ::3, ::4] = 65535  # saturated samples: masked fits in some pixels of each band
     for solver in ("necf", "qr", "svd", "lts"):
-        o = FitOptions(solver=solver, lts_starts=8, shadow_floor=0.02)
+        o = FitOptions(solver=solver, lts_starts=8, shadow_floor=0.02, dtype="float64")
         monkeypatch.setattr(F, "_BAND_PIXELS", 10**9)  # one band
         ref = fit_block(stack, lights, scale=global_scale(stack), options=o)
         monkeypatch.setattr(F, "_BAND_PIXELS", 3 * stack.shape[2] - 1)  # bands of 2 rows

@@ -34,7 +34,10 @@ except ImportError:  # tests/workers is not a package: pytest put its folder on 
     import chunk_data as cd
 
 H, W, N, CHUNK = 40, 36, 8, 16  # 3 x 3 blocks of each image
-ATOL = 1e-6
+ATOL = 1e-5
+"""Block-wise against in-memory: the fit's working precision is float32, and the two differ only by
+which pixels share the numpy path's factorisations, i.e. by float32 rounding (4e-6 seen on masked
+16-bit pixels; 1e-6 holds in float64)."""
 
 
 @pytest.fixture(scope="module")
