@@ -38,8 +38,9 @@ def histogram(values: np.ndarray, *, bins: int = DEFAULT_BINS, range: tuple[floa
     counts : (bins,) int64 ndarray
     edges : (bins + 1,) float64 ndarray
     """
-    v = np.asarray(values, dtype=np.float64).ravel()
-    v = np.clip(v[np.isfinite(v)], range[0], range[1])
+    v = np.asarray(values).ravel()
+    if v.size and not (np.isfinite(v).all() and v.min() >= range[0] and v.max() <= range[1]):
+        v = np.clip(v[np.isfinite(v)], range[0], range[1])  # only then a copy: MV is finite and in [0, 1]
     counts, edges = np.histogram(v, bins=bins, range=range)
     return counts.astype(np.int64), edges
 

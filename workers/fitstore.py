@@ -11,6 +11,7 @@ options, chunk), its luminance scale and resolved options, until the finish rena
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -40,16 +41,14 @@ def write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, i
     """Write one fitted block into every layer, then its marker; return its histogram and counts
     (runs on the workers)."""
     t0 = time.perf_counter()
-    group = zarr.open_group(group_path, mode="r+")
     layers = blockwise.unpack(packed, layout)
+    arrays = _layer_arrays(group_path, tuple(layers))
     crcs = {}
     rows, cols = region
     for name, value in layers.items():
-        if name not in group:
+        if name not in arrays:
             continue
-        # every chunk is written: zarr's default first scans a chunk for "all fill value" to skip
-        # storing it (one more pass over the block)
-        arr = group[name].with_config({"write_empty_chunks": True})
+        arr = arrays[name]
         value = np.asarray(value, dtype=arr.dtype)
         if value.ndim == 3:
             arr[:, rows, cols] = value
@@ -68,6 +67,22 @@ def write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, i
     tmp.replace(marker)  # the block counts as done only once everything above is written
     record["write_s"] = time.perf_counter() - t0
     return record
+
+
+def _layer_arrays(group_path: str, names: tuple[str, ...]) -> dict[str, zarr.Array]:
+    """The result group's arrays of ``names`` it has, opened once per worker process for all the
+    blocks it writes (a group made again at the same path, whose ``zarr.json`` is another file,
+    is opened afresh)."""
+    st = os.stat(Path(group_path) / "zarr.json")
+    return _open_layers(group_path, names, st.st_ino, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=4)
+def _open_layers(group_path: str, names: tuple[str, ...], _ino: int, _mtime_ns: int) -> dict[str, zarr.Array]:
+    group = zarr.open_group(group_path, mode="r+")
+    # every chunk is written: zarr's default first scans a chunk for "all fill value" to skip
+    # storing it (one more pass over the block)
+    return {name: group[name].with_config({"write_empty_chunks": True}) for name in names if name in group}
 
 
 def _verify_block(group: zarr.Group, record: dict, region: tuple[slice, slice]) -> bool:
