@@ -41,9 +41,9 @@ WORKER_ENVIRON = {_PRE_SPAWN + "MALLOC_TRIM_THRESHOLD_": None,
 
 #: what the server the local workers are forked from imports once (multiprocessing's forkserver:
 #: the workers, and any a nanny restarts, start with these loaded instead of importing them again).
-#: ``workers.cli``: multiprocessing makes every child import the parent's main module (the
-#: ``tessera`` script imports it).
-FORKSERVER_PRELOAD = ["distributed", "numpy", "dask.array", "zarr", "workers.preload", "workers.cli"]
+#: Not the command line: the ``tessera`` script, which multiprocessing runs again in each worker,
+#: imports only :mod:`workers.entry`.
+FORKSERVER_PRELOAD = ["distributed", "numpy", "dask.array", "zarr", "workers.preload"]
 
 
 def _use_forkserver() -> None:

@@ -390,7 +390,7 @@ def test_bad_input_is_refused_cleanly(case, inputs, tmp_path, monkeypatch, run_c
 
 
 def _tessera() -> list[str]:
-    """The installed console script (``tessera = workers.cli:run`` in pyproject.toml)."""
+    """The installed console script (``tessera = workers.entry:run`` in pyproject.toml)."""
     script = Path(sys.executable).with_name("tessera")
     if script.exists():
         return [str(script)]
@@ -707,3 +707,16 @@ def test_lights_progress_bar_only_on_a_terminal(tmp_path, run_cli):
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == "", f"stderr is not a terminal, yet: {proc.stderr[:300]!r}"
     assert proc.stdout.strip() == out.strip()
+
+
+def test_the_console_scripts_module_imports_nothing():
+    # multiprocessing runs the script again in every local worker: what the script's module
+    # imports, each worker imports (the command line's modules took about a second)
+    code = ("import sys; before = set(sys.modules); import workers.entry; "
+            "new = sorted(set(sys.modules) - before); print(new)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    new = eval(out.stdout)
+    assert new == ["workers.entry"] or set(new) <= {"workers", "workers.entry"}, new
+    from workers.cluster import FORKSERVER_PRELOAD
+
+    assert not any(m.startswith("workers.cli") for m in FORKSERVER_PRELOAD)
