@@ -161,7 +161,7 @@ def test_interrupted_ingest_of_a_fit_resumes_from_its_verified_images(cluster, c
     record = json.loads((scratch / "ingest.json").read_text())
     assert len(record["images"]) == 4 and not record["complete"]
     first = sorted(record["images"], key=int)[0]
-    (scratch / f"{int(first):05d}.tif").write_bytes(b"\0" * 100)  # damaged: its record must not be trusted
+    (scratch / f"{int(first):05d}.tiles").write_bytes(b"\0" * 100)  # damaged: its record must not be trusted
     with caplog.at_level(logging.INFO, logger="workers.ingest"):
         res = open_result(run_fit(cap, out, scheduler=cluster.scheduler_address, chunk=CHUNK))
     assert f"image {first} of" in caplog.text and "writing it again" in caplog.text
