@@ -264,3 +264,23 @@ def test_layer_entries_are_what_fit_block_returns(lamb, basis):
     stack, lights, _ = lamb
     out = fit_block(stack[:, :3, :3], lights, scale=global_scale(stack), options=FitOptions(basis=basis))
     assert layout_of(out).entries == layer_entries(FitOptions(basis=basis))
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_a_layer_that_overflows_is_zeroed_and_flagged_with_its_reason(dtype):
+    # samples near float64's limit overflow G2 (and the float32 layers): the pixel's layers
+    # become finite fallbacks and its flag says why; every other pixel is untouched
+    lights = dome_lights(24)
+    stack = np.random.default_rng(0).uniform(0.1, 0.9, (24, 4, 5, 3))
+    clean = fit_block(stack, lights, scale=1.0, options=FitOptions(dtype=dtype))
+    stack[:, 1, 2, :] *= 1e300
+    stack[::2, 1, 2, :] *= -1
+    out = fit_block(stack, lights, scale=1.0, options=FitOptions(dtype=dtype))
+    assert all(np.isfinite(v).all() for v in out.values())
+    assert out["flags"][1, 2] >> FLAG_BITS["nonfinite_output"] & 1
+    assert_array_equal(out["normals"][:, 1, 2], [0, 0, 1])
+    others = np.ones((4, 5), bool)
+    others[1, 2] = False
+    for k in clean:
+        assert_array_equal(out[k][..., others], clean[k][..., others], err_msg=k)
