@@ -78,6 +78,29 @@ def s3_server():
         server.stop()
 
 
+class Versioned:
+    """A bucket of the S3 server with versioning on, so that every PUT of a key is kept as a version
+    of its own: what the bucket holds now, and every write it saw, under a key prefix."""
+
+    def __init__(self, endpoint: str, bucket: str):
+        import boto3
+
+        self.bucket = bucket
+        self.s3 = boto3.client("s3", endpoint_url=endpoint, aws_access_key_id=KEY, aws_secret_access_key=SECRET,
+                               region_name=REGION)
+        self.s3.put_bucket_versioning(Bucket=bucket, VersioningConfiguration={"Status": "Enabled"})
+
+    def writes(self, prefix: str) -> list[str]:
+        """One key per write (PUT) under ``prefix``, deleted objects' included."""
+        pages = self.s3.get_paginator("list_object_versions").paginate(Bucket=self.bucket, Prefix=prefix)
+        return sorted(v["Key"] for page in pages for v in page.get("Versions", []))
+
+    def objects(self, prefix: str) -> list[str]:
+        """The keys under ``prefix`` now."""
+        pages = self.s3.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=prefix)
+        return sorted(o["Key"] for page in pages for o in page.get("Contents", []))
+
+
 def store_options(endpoint: str) -> dict:
     return {"key": KEY, "secret": SECRET, "client_kwargs": {"endpoint_url": endpoint, "region_name": REGION},
             "skip_instance_cache": True}

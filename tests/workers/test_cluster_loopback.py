@@ -10,8 +10,8 @@ the project's PostgreSQL. Compared with the same campaign run locally (``run_cam
   mid-fit and the store cut off for 2 s on the way: the same mosaic;
 * the scheduler killed and started again mid-campaign, while a tile has some of its blocks in the
   store: the job is re-run and finishes with the same mosaic; the tiles whose result and manifest
-  were in the store are not fitted again, nor the blocks whose data and marker were (the S3
-  server's request log shows each block written once);
+  were in the store are not fitted again, nor the blocks whose data and marker were (the
+  versioned bucket keeps every write: each block's marker was written once);
 * the store cut off for longer than the retries last: one clear error, nothing in the store that
   does not match its manifest, no mosaic; once the store is back, a re-run resumes.
 """
@@ -19,9 +19,7 @@ the project's PostgreSQL. Compared with the same campaign run locally (``run_cam
 from __future__ import annotations
 
 import json
-import logging
 import os
-import re
 import signal
 import time
 from pathlib import Path
@@ -62,14 +60,16 @@ def reference(campaign, tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def s3(tmp_path_factory):
-    """(bucket, proxy, store options through the proxy, fsspec file system through moto directly)."""
+    """(bucket, proxy, store options through the proxy, fsspec file system through moto directly,
+    the bucket as cluster_sim.Versioned: every write kept)."""
     import s3fs
 
     with sim.s3_server() as (endpoint, bucket):
+        versioned = sim.Versioned(endpoint, bucket)
         proxy = sim.TcpProxy(int(endpoint.rsplit(":", 1)[1]))
         try:
             direct = s3fs.S3FileSystem(**sim.store_options(endpoint))
-            yield bucket, proxy, sim.store_options(f"http://127.0.0.1:{proxy.port}"), direct
+            yield bucket, proxy, sim.store_options(f"http://127.0.0.1:{proxy.port}"), direct, versioned
         finally:
             proxy.down()
 
@@ -198,7 +198,7 @@ def _failure(job: dict, logs: list[str], cluster) -> str:
 
 def test_service_job_on_two_workers_survives_a_killed_worker_and_a_store_cut(
         tmp_path, campaign, reference, s3, cluster, pg_database):  # noqa: F811
-    bucket, proxy, options, fs = s3
+    bucket, proxy, options, fs, versioned = s3
     with Service(tmp_path, pg_database, bucket, options, cluster) as service:
         h, cid = service.upload(campaign)
         job_id = service.start_job(h, cid)
@@ -246,17 +246,15 @@ def _block_markers(fs, bucket: str, job_id: str) -> tuple[dict[str, set[str]], s
     return markers, done
 
 
-def _block_puts(caplog, job_id: str) -> list[str]:
-    """The block markers PUT to the S3 server for the job (werkzeug's request log, in this process)."""
-    text = "\n".join(r.getMessage() for r in caplog.records if r.name == "werkzeug")
-    return [k for k in re.findall(r'"PUT (/\S+) HTTP/1\.1" 200', text)
-            if f"/jobs/{job_id}/result.tiles/" in k and ".zarr.partial/_tessera_blocks/" in k]
+def _block_writes(versioned, fs, job_id: str) -> list[str]:
+    """Every write of a block marker of the job's tiles the S3 server kept (the bucket is versioned)."""
+    prefix = _tiles_prefix(fs, versioned.bucket, job_id).split("/", 1)[1]
+    return [k for k in versioned.writes(prefix + "/") if ".zarr.partial/_tessera_blocks/" in k]
 
 
 def test_scheduler_restart_mid_campaign_resumes_without_refitting_finished_tiles_or_blocks(
-        tmp_path, campaign, reference, s3, cluster, pg_database, caplog):  # noqa: F811
-    bucket, proxy, options, fs = s3
-    caplog.set_level(logging.INFO, logger="werkzeug")
+        tmp_path, campaign, reference, s3, cluster, pg_database):  # noqa: F811
+    bucket, proxy, options, fs, versioned = s3
     with Service(tmp_path, pg_database, bucket, options, cluster) as service:
         h, cid = service.upload(campaign)
         job_id = service.start_job(h, cid)
@@ -285,8 +283,8 @@ def test_scheduler_restart_mid_campaign_resumes_without_refitting_finished_tiles
             blocks = after[f"{tile}.zarr.json"]["blocks"]
             assert blocks["restored"] >= len(markers) and blocks["resumed"] == blocks["restored"], (tile, blocks)
             assert blocks["fitted"] == 16 - blocks["resumed"], (tile, blocks)
-        puts = _block_puts(caplog, job_id)
-        assert puts and len(puts) == len(set(puts)), sorted(puts)  # no block written to the store twice
+        puts = _block_writes(versioned, fs, job_id)
+        assert puts and len(puts) == len(set(puts)), puts  # no block written to the store twice
         result = _fetch_result(fs, _tiles_prefix(fs, bucket, job_id).removesuffix(".tiles"), tmp_path / "fetched.zarr")
     sim.assert_same_mosaic(result, reference)
     cluster.wait_for_workers(2)
@@ -297,7 +295,7 @@ def test_a_store_gone_for_good_fails_clearly_leaves_nothing_corrupt_and_a_rerun_
     from api.storage import push_tree
     from workers.storecampaign import StoreUnavailable, run_campaign_in_store, tile_manifest_ok
 
-    bucket, proxy, options, fs = s3
+    bucket, proxy, options, fs, versioned = s3
     root = f"{bucket}/direct/{tmp_path.name}"
     for p in campaign.iterdir():
         if p.is_dir() and p.name != "truth":

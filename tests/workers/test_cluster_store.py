@@ -1,15 +1,13 @@
 """A tile task on an object store (issue 19): its blocks copied into the store as it fits, a task
 interrupted mid-tile resumed from them, and a task whose worker closes under it trusted with nothing.
 
-The store is moto's S3 server on loopback, in this process: its request log (werkzeug's, one line
-per request) is what counts the objects written, independently of the code under test.
+The store is moto's S3 server on loopback with a versioned bucket: the versions it keeps (one per
+PUT of a key) count the objects written, independently of the code under test.
 """
 
 from __future__ import annotations
 
-import logging
 import os
-import re
 import time
 
 import numpy as np
@@ -29,33 +27,28 @@ CHUNK = 16  # a 64 x 48 tile: 4 x 3 = 12 blocks
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
-    """(fs, store mapping, tile URL, local capture folder): one tile's capture in the bucket."""
+    """(fs, store mapping, tile URL, local capture folder, the bucket as cluster_sim.Versioned): one
+    tile's capture in a versioned bucket (every write kept)."""
     import s3fs
 
     from api.storage import push_tree
 
     cap, _, _ = cd.write_set(tmp_path_factory.mktemp("store") / "t00", 64, 48, 12)
     with sim.s3_server() as (endpoint, bucket):
+        versioned = sim.Versioned(endpoint, bucket)
         fs = s3fs.S3FileSystem(**sim.store_options(endpoint))
         push_tree(fs, cap, f"{bucket}/capture/t00")
         scratch = tmp_path_factory.mktemp("scratch")
         yield fs, {"url": f"s3://{bucket}", "options": sim.store_options(endpoint), "scratch": str(scratch),
-                   "retry_seconds": 5}, f"s3://{bucket}/capture/t00", cap
+                   "retry_seconds": 5}, f"s3://{bucket}/capture/t00", cap, versioned
 
 
 @pytest.fixture(scope="module")
 def reference(store, tmp_path_factory):
     from workers.fit import run_fit
 
-    _, _, _, cap = store
+    _, _, _, cap, _ = store
     return open_result(run_fit(cap, tmp_path_factory.mktemp("ref") / "ref.zarr", chunk=CHUNK))
-
-
-def _puts(caplog, path_part: str) -> list[str]:
-    """The keys PUT to the S3 server whose path contains ``path_part``, in order."""
-    found = re.findall(r'"PUT (/\S+) HTTP/1\.1" 200', "\n".join(r.getMessage() for r in caplog.records
-                                                               if r.name == "werkzeug"))
-    return [k for k in found if path_part in k]
 
 
 def _same(result, reference) -> None:
@@ -86,14 +79,12 @@ def _stopped_after_five_blocks(monkeypatch):
     monkeypatch.setattr(fitstore, "write_block", write_block)
 
 
-def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, reference, tmp_path, monkeypatch,
-                                                                        caplog):
+def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, reference, tmp_path, monkeypatch):
     from api.storage import fetch_tree
     from workers.storecampaign import fit_tile_to_store, tile_manifest_ok
 
-    fs, st, tile_url, _ = store
+    fs, st, tile_url, _, bucket = store
     result_url = f"{st['url']}/run-a/t00.zarr"
-    caplog.set_level(logging.INFO, logger="werkzeug")
     with monkeypatch.context() as m:
         _stopped_after_five_blocks(m)
         with pytest.raises(Interrupt, match="stopped by the test"):
@@ -103,8 +94,9 @@ def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, 
     markers = sorted(p.rsplit("/", 1)[1] for p in fs.find(f"{prefix}/_tessera_blocks"))
     n = len(markers)
     assert n == 5, markers  # every block written before the stop, each after its chunks
-    assert sorted(_puts(caplog, "/run-a/t00.zarr.partial/_tessera_blocks/")) == [
-        f"/{prefix}/_tessera_blocks/{m}" for m in markers]  # each once
+    bucket_prefix = prefix.split("/", 1)[1]  # the key prefix in the bucket
+    assert bucket.writes(f"{bucket_prefix}/_tessera_blocks/") == [f"{bucket_prefix}/_tessera_blocks/{m}"
+                                                            for m in markers]  # each written once
     assert not fs.exists(fs._strip_protocol(result_url) + ".json")  # no result yet
 
     manifest = fit_tile_to_store(tile_url, result_url, st, fit_options=None, chunk=CHUNK, calibrate_lights=False)
@@ -112,10 +104,10 @@ def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, 
     assert (blocks["restored"], blocks["resumed"], blocks["fitted"]) == (n, n, 12 - n)
     assert blocks["copied"] in (12 - n - 1, 12 - n)  # not the block that completed the fit
     fs.invalidate_cache()
-    assert not fs.exists(prefix)  # the copy is removed once the result is in
-    put = _puts(caplog, "/run-a/t00.zarr.partial/_tessera_blocks/")
+    assert bucket.objects(f"{bucket_prefix}/") == []  # the copy is removed once the result is in
+    put = bucket.writes(f"{bucket_prefix}/_tessera_blocks/")
     assert len(put) == len(set(put)) == n + blocks["copied"]  # each block written to the store once
-    objects = _puts(caplog, "/run-a/t00.zarr.partial/")
+    objects = bucket.writes(f"{bucket_prefix}/")
     assert len(objects) == len(set(objects))  # nothing of the copy written twice
     local = tmp_path / "fetched"
     fetch_tree(fs, f"{fs._strip_protocol(result_url).rsplit('/', 1)[0]}/{manifest['data']}", local)
@@ -126,7 +118,7 @@ def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, 
 def test_a_copy_from_other_options_is_not_reused(store, reference, monkeypatch):
     from workers.storecampaign import fit_tile_to_store
 
-    fs, st, tile_url, _ = store
+    fs, st, tile_url, _, _ = store
     result_url = f"{st['url']}/run-b/t00.zarr"
     with monkeypatch.context() as m:
         _stopped_after_five_blocks(m)
@@ -154,7 +146,7 @@ def test_a_tile_task_whose_worker_closes_under_it_writes_no_manifest(store, tmp_
     import workers.fit
     from workers.storecampaign import fit_tile_to_store
 
-    fs, st, tile_url, _ = store
+    fs, st, tile_url, _, _ = store
     result_url = f"{st['url']}/run-c/t00.zarr"
     fit = workers.fit.run_fit
     ended = tmp_path / "ended.txt"  # the task's outcome (the task may be pickled: no shared objects)
