@@ -308,8 +308,9 @@ def fetch_tree(fs, source: str, local: Path) -> list[Path]:
         rel = path[len(source):].lstrip("/") if path.startswith(source) else PurePosixPath(path).name
         target = local.joinpath(*PurePosixPath(rel).parts)
         target.parent.mkdir(parents=True, exist_ok=True)
-        fs.get_file(path, str(target))
         got.append(target)
+    if found:  # one call: an object store's requests go concurrently (fsspec's async file systems)
+        fs.get(list(found), [str(t) for t in got])
     return got
 
 
@@ -322,9 +323,9 @@ def push_tree(fs, local: Path, target: str, *, last: tuple[str, ...] = ()) -> in
     target = target.rstrip("/")
     files = sorted(p for p in Path(local).rglob("*") if p.is_file())
     rel = [p.relative_to(local).as_posix() for p in files]
-    order = sorted(range(len(files)), key=lambda i: rel[i] in last)
-    for i in order:
-        fs.put_file(str(files[i]), f"{target}/{rel[i]}")
+    for batch in ([i for i in range(len(files)) if rel[i] not in last], [i for i in range(len(files)) if rel[i] in last]):
+        if batch:  # one call per batch: an object store's requests go concurrently
+            fs.put([str(files[i]) for i in batch], [f"{target}/{rel[i]}" for i in batch])
     return len(files)
 
 
