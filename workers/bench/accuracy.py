@@ -30,9 +30,6 @@ from pipeline.bases import design_matrix
 from pipeline.fit import FitOptions, fit_stack
 from pipeline.quality import mse_erti, psnr
 from pipeline.render import RenderParams, relight
-from pipeline.simulate import load_scene, render
-from pipeline.simulate.lights import dome_lights, free_hand_lights
-from pipeline.simulate.scene import LightsSpec
 from workers.bench.common import machine_line, markdown_table, median_time, write_section
 
 log = logging.getLogger(__name__)
@@ -51,6 +48,9 @@ class LightSet:
 
 def light_sets(seed: int = 0) -> tuple[list[LightSet], np.ndarray]:
     """The three light sets of the table and the 8 held-out lights."""
+    from pipeline.simulate.lights import dome_lights, free_hand_lights  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate.scene import LightsSpec  # lazy: as above
+
     from workers.bench.hardcases import spread_lights  # lazy: +5 ms to every command's start
 
     rng = np.random.default_rng(seed)
@@ -80,6 +80,8 @@ def angular_error_deg(n: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def render_set(lset: LightSet, held: np.ndarray, size: int, seed: int):
+    from pipeline.simulate import load_scene, render  # lazy: ~0.3 s at the command line's start
+
     dirs = np.concatenate([lset.lights, held])
     scene = load_scene("mosaic", {"size": [size, size], "seed": seed,
                                   "lights": {"kind": "list", "directions": dirs.tolist()},

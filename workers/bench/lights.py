@@ -29,15 +29,11 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from pipeline import lights as L
 from pipeline.fit import FitOptions, fit_block
 from pipeline.luminance import global_scale
 from pipeline.quality import psnr
 from pipeline.render import RenderParams, relight
-from pipeline.simulate import load_scene, render, write_simulation
-from pipeline.simulate.scene import deep_merge, scene_from_dict
 from workers.bench.common import machine_line, markdown_table, write_section
-from workers.lights import run_lights
 
 SPHERE_ID = 12
 MOSAIC = {"kind": "discs", "radius": [4, 9], "dark_fraction": 0.2, "dark_radius": [12, 30]}
@@ -60,6 +56,8 @@ def _sphere_at(seed: int, r: float) -> tuple[float, float]:
 
 def mosaic_scene(seed: int, r: float, *, fmt: dict, effects: dict | None = None, size: int = 512, lights=None):
     """A mosaic of round tesserae with one black sphere, saturated highlights with bloom, noise."""
+    from pipeline.simulate.scene import scene_from_dict  # lazy: ~0.3 s at the command line's start
+
     cx, cy = _sphere_at(seed, r) if size == 512 else (size / 2, size / 2)
     fx = {"noise": {}, "saturation": {"overexpose": 3.0}, "bloom": {}} if effects is None else effects
     return scene_from_dict({"seed": seed, "size": [size, size], "surface": MOSAIC,
@@ -69,6 +67,10 @@ def mosaic_scene(seed: int, r: float, *, fmt: dict, effects: dict | None = None,
 
 def _mosaic_set(seed: int, r: float, fmt: dict, work: Path) -> dict:
     """Render, write, calibrate without and with an integer hint: errors and coverage."""
+    from pipeline import lights as L  # lazy: ~0.2 s at the command line's start
+    from pipeline.simulate import render, write_simulation  # lazy: ~0.3 s at the command line's start
+    from workers.lights import run_lights  # lazy: as pipeline.lights
+
     sim = render(mosaic_scene(seed, r, fmt=fmt))
     cap = work / f"cap-{seed}-{int(r)}"
     write_simulation(sim, cap, overwrite=True)
@@ -86,6 +88,10 @@ def _mosaic_set(seed: int, r: float, fmt: dict, work: Path) -> dict:
 
 def _localisers(seed: int) -> dict:
     """Per variant and method: the angular errors with the sphere given exactly (r = 40)."""
+    from pipeline import lights as L  # lazy: ~0.2 s at the command line's start
+    from pipeline.simulate import render  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate.scene import deep_merge  # lazy: as pipeline.simulate
+
     out = {}
     for name, extra in VARIANTS.items():
         fx = {"noise": {}} if extra is None else deep_merge({"noise": {}, "saturation": {"overexpose": 3.0}}, extra)
@@ -100,6 +106,9 @@ def _localisers(seed: int) -> dict:
 
 
 def _dome(seed: int) -> dict:
+    from pipeline import lights as L  # lazy: ~0.2 s at the command line's start
+    from pipeline.simulate import load_scene, render  # lazy: ~0.3 s at the command line's start
+
     sim = render(load_scene("dome-sphere", {"seed": seed, "effects": {"noise": {}}}))
     true = sim.true_lights
     est = L.estimate_directions(sim.images, mask=sim.truth["materials"] != SPHERE_ID,
@@ -109,6 +118,9 @@ def _dome(seed: int) -> dict:
 
 
 def _freehand(seed: int) -> dict:
+    from pipeline import lights as L  # lazy: ~0.2 s at the command line's start
+    from pipeline.simulate import load_scene, render  # lazy: ~0.3 s at the command line's start
+
     sim = render(load_scene("freehand-two-spheres", {"seed": seed, "effects": {"noise": {}}}))
     images = sim.images
     n, h, w, _ = images.shape
@@ -160,6 +172,8 @@ def near_light_heldout(images: np.ndarray, positions: np.ndarray, held: np.ndarr
     observed, single, near : (held, channel, row, col) ndarrays
         The held-out photos and the two renderings, in the photos' units.
     """
+    from pipeline import lights as L  # lazy: ~0.2 s at the command line's start
+
     _, h, w, _ = images.shape
     train = ~held
     sub = (slice(None), slice(None, None, step), slice(None, None, step))

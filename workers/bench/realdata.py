@@ -42,8 +42,6 @@ from pipeline.io.images import read_image
 from pipeline.luminance import global_scale
 from pipeline.quality import psnr
 from pipeline.render import RenderParams, relight
-from pipeline.simulate import load_scene, render
-from pipeline.simulate.lights import dome_lights
 from workers.bench.accuracy import light_sets
 from workers.bench.common import machine_line, markdown_table, write_section
 
@@ -214,6 +212,9 @@ def _peer_rows(data: Path, cs, stack, held, peer: Path) -> dict[str, Measure]:
 
 
 def _mosaic(size: int, mix: dict | None, seed: int):
+    from pipeline.simulate import load_scene, render  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate.lights import dome_lights  # lazy: as above
+
     _, held = light_sets(seed)
     dirs = np.concatenate([dome_lights("broncolor-48"), held])
     params = {"size": [size, size], "seed": seed, "lights": {"kind": "list", "directions": dirs.tolist()},

@@ -27,7 +27,6 @@ from scipy import ndimage
 
 from pipeline.errors import ParameterError
 from pipeline.options import CampaignOptions, StitchOptions
-from pipeline.simulate import load_scene, render, write_simulation
 from workers.bench.common import machine_line, markdown_table, write_section
 
 TILE = 256
@@ -317,6 +316,8 @@ def _zenith_vs_truth(tile, capture: Path, matte_ids) -> float:
 
 def bench_sim(workdir: Path, scene: dict | None = None) -> dict:
     """Simulated `ceiling` campaign (renderer, near lights, spheres), fitted and stitched end to end."""
+    from pipeline.simulate import load_scene, render, write_simulation  # lazy: ~0.3 s at the command line's start
+
     from workers.campaign import run_campaign  # lazy: +0.51 s to every command's start
 
     spec = SIM_SCENE if scene is None else scene

@@ -22,7 +22,6 @@ import numpy as np
 import typer
 
 from pipeline.fit import FitOptions, fit_stack
-from pipeline.simulate import load_scene, render
 from workers.bench.common import write_section
 
 logger = logging.getLogger(__name__)
@@ -130,6 +129,8 @@ def write_synthetic_result(path: str | Path, **kwargs) -> tuple[Path, dict[str, 
 def write_rbf_result(path: str | Path, *, height: int, width: int, seed: int = 1) -> Path:
     """An rbf result of ``height x width``: a simulated 128 x 128 mosaic fitted with the rbf basis,
     its layers tiled to the size (a redraw costs the same per pixel whatever the values)."""
+    from pipeline.simulate import load_scene, render  # lazy: ~0.3 s at the command line's start
+
     from pipeline.io.result import write_result  # lazy: +0.15 s to every command's start
 
     sim = render(load_scene("mosaic", {"size": [128, 128], "seed": seed}))

@@ -10,7 +10,6 @@ import typer
 
 from pipeline.bases import get_basis
 from pipeline.errors import ParameterError
-from pipeline.lights import Sphere
 from workers.cli.simulate import parse_set
 
 acquire_app = typer.Typer(help="Take capture sets: fire a USB dome LED by LED, or watch a free-hand session.",
@@ -135,6 +134,8 @@ def dome_cmd(
 
 
 def _sphere(text: str | None):
+    from pipeline.lights import Sphere  # lazy: ~0.2 s at the command line's start
+
     if text is None:
         return None
 

@@ -11,7 +11,6 @@ import typer
 
 from pipeline.errors import ParameterError
 from pipeline.options import CampaignOptions
-from pipeline.simulate import load_scene, render, write_simulation
 from workers.cli.stitch import summary
 
 MARKER = ".tessera-demo"
@@ -22,6 +21,8 @@ DEMO_OVERRIDES = {"campaign": {"tiles": [3, 3], "tile_size": [160, 160]}, "light
 def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, export: bool = True,
              progress=None) -> dict[str, Path]:
     """Simulate, run and export the demo campaign into ``out``; returns the paths written."""
+    from pipeline.simulate import load_scene, render, write_simulation  # lazy: ~0.3 s at the command line's start
+
     from workers.campaign import run_campaign  # lazy: +0.51 s to every command's start
 
     out = Path(out)

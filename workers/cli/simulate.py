@@ -10,7 +10,6 @@ from pathlib import Path
 import typer
 
 from pipeline.errors import ParameterError
-from pipeline.simulate import list_presets, load_scene, render, write_simulation
 
 STREAM_BYTES = 2 * 1024**3
 """Above this size of the images, ``simulate`` renders and writes one image at a time."""
@@ -52,6 +51,8 @@ def register(app) -> None:
         list_: bool = typer.Option(False, "--list", help="List the presets and exit."),
     ) -> None:
         """Render a simulated capture set: uint16 TIFFs, lights.lp, capture.json and truth/."""
+        from pipeline.simulate import list_presets, load_scene, render, write_simulation  # lazy: ~0.3 s at the command line's start
+
         if list_:
             typer.echo("\n".join(list_presets()))
             return
