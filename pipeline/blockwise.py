@@ -19,7 +19,10 @@ from dataclasses import dataclass
 import dask.array as da
 import numpy as np
 
+from pipeline.cuts import classify, histogram
 from pipeline.errors import ParameterError
+from pipeline.fit import fit_block, layer_entries, mean_value
+from pipeline.luminance import mean_channel
 
 __all__ = ["Layout", "layout_of", "probe_layout", "fit_blocks_packed", "fit_blocks", "unpack",
            "block_max_luminance", "mean_value_histogram", "classify_blocks", "mean_histogram",
@@ -75,26 +78,22 @@ def _kernel_kwargs(fn, *, lights_block, falloff, scale, options) -> dict:
 
 
 def _fit_one(block, lights, *, scale, options, near, rows, cols, image_shape, kernel=None, model=None):
-    if kernel is None:
-        from pipeline.fit import fit_block
-    else:
-        fit_block = kernel
-
+    fit = fit_block if kernel is None else kernel
     falloff = None
     if near is not None:
-        from pipeline.lights import near_light_field
+        from pipeline.lights import near_light_field  # lazy: near lights only (scipy.ndimage: ~0.23 s in a worker)
 
         field = near_light_field(near["positions"], image_shape, rows, cols,
                                  vignetting_focal=near.get("vignetting_focal"))
         lights = field.directions
         falloff = field.falloff
-    kw = _kernel_kwargs(fit_block, lights_block=lights, falloff=falloff, scale=scale, options=options)
+    kw = _kernel_kwargs(fit, lights_block=lights, falloff=falloff, scale=scale, options=options)
     if model is not None:
         kw["model"] = model
     if falloff is not None and "falloff" not in kw:
         # the kernel has no falloff argument: correct the samples here (observed / relative irradiance)
         block, kw["options"] = correct_falloff(block, falloff, options)
-    return fit_block(block, lights, **kw)
+    return fit(block, lights, **kw)
 
 
 def correct_falloff(block: np.ndarray, falloff: np.ndarray, options):
@@ -123,8 +122,6 @@ def probe_layout(n_lights: int, channels: int, lights: np.ndarray, *, scale: flo
     """The layers the kernel returns: :func:`pipeline.fit.layer_entries` for FIT's kernel, else
     learnt by running it on a 2 x 2 block of mid-level values."""
     if kernel is None:
-        from pipeline.fit import layer_entries
-
         return Layout(layer_entries(options))
     block = np.full((n_lights, 2, 2, channels), max(1.0, scale / 2), dtype=dtype)
     shape = image_shape or (2, 2)
@@ -252,7 +249,7 @@ def fit_blocks(stack: da.Array, lights: np.ndarray, *, scale: float, options, ne
 
 
 def _near_falloff(near, image_shape, loc):
-    from pipeline.lights import near_light_field
+    from pipeline.lights import near_light_field  # lazy: as above
 
     return near_light_field(near["positions"], image_shape, slice(*loc[1]), slice(*loc[2]),
                             vignetting_focal=near.get("vignetting_focal")).falloff
@@ -263,7 +260,7 @@ def _max_channel_sum(block: np.ndarray, compiled: bool = True) -> int:
     only (for a process that has not loaded numba: its import and first kernel load take ~0.8 s,
     the time of ~25 images of 2048^2 summed by numpy)."""
     if compiled:
-        from pipeline import fastfit
+        from pipeline import fastfit  # lazy: numba's import takes ~0.8 s; run_fit's own process does without it
 
         if fastfit.available():
             return fastfit.max_channel_sum(block)
@@ -283,7 +280,6 @@ def _block_max(block, *, near, image_shape, block_info=None, compiled: bool = Tr
         # exact: the float64 mean of a few integers is their (exact) sum divided by the count
         value = float(_max_channel_sum(block, compiled)) / block.shape[-1]
     else:
-        from pipeline.luminance import mean_channel
 
         m = mean_channel(block)
         value = float(np.where(np.isfinite(m), m, 0.0).max())
@@ -306,9 +302,6 @@ def block_max_luminance(stack: da.Array, *, near: dict | None = None) -> da.Arra
 
 
 def _block_mv_hist(block, *, scale, options, near, image_shape, block_info=None):
-    from pipeline.cuts import histogram
-    from pipeline.fit import mean_value
-
     if near is not None:
         falloff = _near_falloff(near, image_shape, block_info[0]["array-location"])
         block, options = correct_falloff(block, falloff, options)
@@ -339,7 +332,6 @@ def _whole_axes(stack: da.Array) -> da.Array:
 
 def classify_blocks(mean: da.Array, thresholds) -> da.Array:
     """Material classes from the MV cuts, blockwise: ``pipeline.cuts.classify`` per block, uint8."""
-    from pipeline.cuts import classify
 
     thresholds = [float(t) for t in thresholds]
     return da.map_blocks(lambda m: np.asarray(classify(m, thresholds), dtype=np.uint8), mean,
@@ -349,7 +341,6 @@ def classify_blocks(mean: da.Array, thresholds) -> da.Array:
 def mean_histogram(mean: np.ndarray, bins: int = HIST_BINS) -> np.ndarray:
     """Counts of MV over [0, 1] in ``bins`` equal bins (:func:`pipeline.cuts.histogram`: fixed edges,
     so block histograms add up)."""
-    from pipeline.cuts import histogram
 
     return histogram(mean, bins=bins, range=(0.0, 1.0))[0]
 

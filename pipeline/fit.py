@@ -304,7 +304,7 @@ def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict
     projected on ``model`` (on the finite, non-shadowed samples, clipped highlights kept: see
     :func:`pipeline.rbf.sample_mask`); pixels fitted on every finite sample are flagged
     ``basis_fallback``."""
-    from pipeline import rbf
+    from pipeline import rbf  # lazy: +10 ms at the command line's start; learnt bases only
 
     if model is None:
         raise FitError(f"basis {opts.basis!r} is learnt from the whole capture: give fit_block its model "
@@ -347,7 +347,7 @@ def learn_model(stack, lights, *, scale: float, options: FitOptions, max_pixels:
     -------
     pipeline.rbf.RBFModel
     """
-    from pipeline import rbf
+    from pipeline import rbf  # lazy: as above
 
     stack, lights = _check_inputs(stack, lights)
     if lights.ndim != 2:

@@ -30,8 +30,6 @@ LAZY = re.compile(r"#\s*lazy:\s*\S")
 #: (issue 19: the store campaign and the modules it is being split into, the backends, the cluster
 #: benchmark) are changing now
 UNREVIEWED = (
-    "pipeline/fit.py", "pipeline/fastfit.py", "pipeline/blockwise.py", "pipeline/io/capture.py",
-    "workers/ingest.py", "workers/fitinput.py", "workers/fit.py", "workers/cluster.py", "workers/bench/peer.py",
     "workers/store*.py", "workers/backends.py", "workers/bench/cluster.py",
 )
 

@@ -36,10 +36,16 @@ import dask
 import dask.array as da
 import numpy as np
 import zarr
+from distributed import as_completed, get_task_stream
 
-from pipeline import blockwise
+from pipeline import blockwise, cuts
+from pipeline.bases import get_basis
 from pipeline.errors import FitError, ParameterError
+from pipeline.fit import FLAG_BITS, FitOptions, condition_info, learn_model, lights_needed
+from pipeline.io.result import LAYERS, create_result, finish_attrs
+from pipeline.rbf import RBFModel
 from workers import fitstore
+from workers.cluster import client_started
 from workers.fitinput import DEFAULT_CHUNK, FitInput, decoded_once, luminance_scale, open_input
 from workers.progress import Phases, ProgressCallback
 
@@ -57,13 +63,11 @@ MARKERS = fitstore.MARKERS
 def _checked_options(inp: FitInput, options, capture) -> Any:
     """The options as they apply to this input (its encoding), refused when the basis needs more
     images than there are."""
-    from pipeline.bases import get_basis
 
     n = int(inp.stack.shape[0])
     if options.encoding != inp.encoding:  # the option describes the input: the capture knows best
         logger.info("%s is %s-encoded: fitting with encoding=%r", capture, inp.encoding, inp.encoding)
         options = options.replace(encoding=inp.encoding)
-    from pipeline.fit import lights_needed
 
     terms = lights_needed(options)
     if n < terms:
@@ -98,8 +102,6 @@ def _class_cuts_first(client, inp: FitInput, scale: float, options, phases: Phas
 
 def _create_group(partial: Path, inp: FitInput, layout: blockwise.Layout, *, identity: dict, scale: float,
                   options, chunk: int, model=None) -> None:
-    from pipeline.bases import get_basis
-    from pipeline.io.result import LAYERS, create_result
 
     h, w = inp.shape
     names = layout.names()
@@ -116,7 +118,6 @@ def _create_group(partial: Path, inp: FitInput, layout: blockwise.Layout, *, ide
 
 def _fit_blocks(client, packed: da.Array, layout, partial: Path, identity: dict, phases: Phases, profile: dict):
     """Fit and write every block not already done; return the records of all blocks in order."""
-    from distributed import as_completed, get_task_stream
 
     group = zarr.open_group(str(partial), mode="r+")
     blocks = list(fitstore.block_regions(packed.chunks[1:]))
@@ -154,8 +155,6 @@ def _classes(client, group: zarr.Group, records: list[dict], options) -> tuple[n
 
 
 def _thresholds(hist: np.ndarray, options) -> tuple[float, ...]:
-    from pipeline import cuts
-
     if options.thresholds is not None:
         return tuple(options.thresholds)
     if options.n_classes <= 1:
@@ -167,8 +166,6 @@ def _thresholds(hist: np.ndarray, options) -> tuple[float, ...]:
 
 def _result_attrs(inp: FitInput, records: list[dict], hist: np.ndarray, *, scale: float, options, chunk: int,
                   profile: dict, model=None, basis_fallback: str | None = None) -> dict:
-    from pipeline.bases import get_basis
-    from pipeline.fit import FLAG_BITS, condition_info
 
     pixels = float(inp.shape[0] * inp.shape[1])
     condition = condition_info(inp.lights, options=options)
@@ -238,8 +235,6 @@ def run_fit(
     FitError
         The set cannot be fitted (every image black, fewer lights than terms).
     """
-    from pipeline.fit import FitOptions
-    from workers.cluster import client_started
 
     out = Path(out)
     t_start = time.perf_counter()
@@ -305,7 +300,6 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     profile.update({"task_read": tt.get("read", 0.0), "task_fit": tt.get("fit", 0.0),
                     "task_write": tt.get("write", 0.0), "task_ingest": tt.get("ingest", 0.0),
                     "total": time.perf_counter() - t_start})
-    from pipeline.io.result import finish_attrs
 
     finish_attrs(group, _result_attrs(inp, records, hist, scale=scale, options=opts, chunk=chunk, profile=profile,
                                       model=model, basis_fallback=basis_fallback),
@@ -327,9 +321,6 @@ def _learnt_basis(client, inp: FitInput, scale: float, opts, state: dict | None)
 
     A near-light capture has no single direction per image, which the learnt basis needs: it is
     fitted with ``ptm`` instead, and the result's ``basis_fallback`` attr says why."""
-    from pipeline.bases import get_basis
-    from pipeline.fit import learn_model
-    from pipeline.rbf import RBFModel
 
     if not get_basis(opts.basis).learned:
         return opts, None, None
@@ -348,7 +339,7 @@ def _learnt_basis(client, inp: FitInput, scale: float, opts, state: dict | None)
 
 def _check_near_lights(capture) -> None:
     try:
-        from pipeline.lights import near_light_field  # noqa: F401
+        from pipeline.lights import near_light_field  # noqa: F401  # lazy: the check that this tessera has near lights
     except ImportError:
         raise FitError(f"{capture}: capture.json gives light_positions (near lights), but this tessera has no "
                        "pipeline.lights.near_light_field yet; remove light_positions to fit with the "

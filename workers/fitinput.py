@@ -22,6 +22,7 @@ from pathlib import Path
 import dask.array as da
 import numpy as np
 import zarr
+from distributed import as_completed
 
 from pipeline import blockwise
 from pipeline.errors import ParameterError
@@ -158,7 +159,6 @@ def luminance_scale(client_future, inp: FitInput, phases: Phases) -> float:
         return float(inp.max_m)  # no pass over the data
     phases.report("scale", 0.0, "luminance scale")
     if near is None and inp.row_mapped:
-        from distributed import as_completed
 
         n = len(inp.capture)
         top, k = 0.0, 0

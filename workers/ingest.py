@@ -21,7 +21,6 @@ modification times), the lights and the options are the ones it was made from.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import shutil
@@ -32,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import zarr
+from distributed import as_completed
 from zarr.codecs import BloscCodec, BloscShuffle
 
 from pipeline.errors import FormatError, ParameterError
@@ -39,6 +39,7 @@ from pipeline.io.capture import CaptureSet, open_capture
 from pipeline.io.checksum import crc32
 from pipeline.io.tiles import TiledStack, TileGrid, read_tiled, write_tiles
 from pipeline.luminance import max_mean_channel
+from workers.cluster import client_for
 from workers.progress import ProgressCallback
 
 logger = logging.getLogger(__name__)
@@ -280,7 +281,6 @@ def ingest(
     ParameterError
         Bad option, or ``out`` exists and ``overwrite`` is false.
     """
-    from workers.cluster import client_for
 
     out = Path(out)
     if out.exists() and not overwrite:
@@ -302,7 +302,6 @@ def ingest_capture(cs: CaptureSet, capture: str | Path, out: Path, client, *, ch
 
     ``layout="tiles"`` writes the fit's scratch stack (:class:`TileStack`) instead of the zarr store.
     """
-    from distributed import as_completed
 
     if chunk < 1:
         raise ParameterError(f"--chunk {chunk}: must be a positive number of pixels (e.g. 512)")

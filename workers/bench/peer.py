@@ -27,14 +27,18 @@ import json
 import logging
 import os
 import shutil
-import statistics
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import tifffile
+import typer
 
-from workers.bench.common import median, run_measured
+from pipeline.io.capture import open_capture
+from pipeline.io.images import write_image
+from pipeline.io.lp import write_lp
+from workers.bench.common import median, run_measured, write_section
 
 logger = logging.getLogger(__name__)
 
@@ -49,7 +53,7 @@ N_LIGHTS = 48
 
 
 def _simulate(path: Path, height: int, width: int, *, fmt: str, bit_depth: int, encoding: str) -> Path:
-    from pipeline.simulate import load_scene, render, write_simulation
+    from pipeline.simulate import load_scene, render, write_simulation  # lazy: ~0.3 s at the command line's start
 
     if (path / "lights.lp").exists():
         return path
@@ -64,8 +68,6 @@ def _simulate(path: Path, height: int, width: int, *, fmt: str, bit_depth: int, 
 
 def _converted(src: Path, dst: Path, write) -> Path:
     """``dst``: every image of ``src`` decoded once and written by ``write(path_stem, image)``."""
-    from pipeline.io.capture import open_capture
-    from pipeline.io.lp import write_lp
 
     if (dst / "lights.lp").exists():
         return dst
@@ -82,16 +84,12 @@ def _converted(src: Path, dst: Path, write) -> Path:
 
 
 def _write_tiff(stem: Path, img: np.ndarray) -> str:
-    import tifffile
-
     tifffile.imwrite(stem.with_suffix(".tif"), img, photometric="rgb")  # uncompressed: row-mapped
     return stem.name + ".tif"
 
 
 def _mirror_tiled_jpeg(h: int, w: int):
     def write(stem: Path, img: np.ndarray) -> str:
-        from pipeline.io.images import write_image
-
         reps = (-(-h // img.shape[0]), -(-w // img.shape[1]))
         tiled = np.pad(img, ((0, reps[0] * img.shape[0] - img.shape[0]), (0, reps[1] * img.shape[1] - img.shape[1]),
                              (0, 0)), mode="symmetric")[:h, :w]
@@ -102,7 +100,7 @@ def _mirror_tiled_jpeg(h: int, w: int):
 
 
 def _write_dng(stem: Path, img: np.ndarray) -> str:
-    from pipeline.io.dng import WHITE_LEVEL, write_dng
+    from pipeline.io.dng import WHITE_LEVEL, write_dng  # lazy: +5 ms at the command line's start; the raw set only
 
     h, w = img.shape[0] // 2 * 2, img.shape[1] // 2 * 2
     levels = (img[:h, :w].astype(np.uint32) * WHITE_LEVEL // 65535).astype(np.uint16)
@@ -135,9 +133,8 @@ def make_sets(workdir: Path, sizes: list[tuple[int, int]], other: int, twins: bo
 
 def _decode_all(folder: str) -> dict:
     """Decode every image of a capture once on two processes; only the decoding is timed."""
-    import multiprocessing
+    import multiprocessing  # lazy: +5 ms at the command line's start; the decode-only floor only
 
-    from pipeline.io.capture import open_capture
 
     cs = open_capture(folder, decode=False)
     with multiprocessing.get_context("fork").Pool(2) as pool:
@@ -163,7 +160,7 @@ def _relight(capture: Path, out: Path) -> dict:
 
 
 def _tessera_fit(capture: Path, out: Path) -> dict:
-    import zarr
+    import zarr  # lazy: ~0.17 s at the command line's start
 
     res = run_measured([sys.executable, "-m", "workers.cli", "fit", str(capture), "--out", str(out), "--overwrite",
                         "--basis", "ptm"])  # the peer's basis
@@ -304,7 +301,6 @@ def render_markdown(rows: list[dict], machine: dict, command: str, peer_note: st
 
 def register(bench_app) -> None:
     """Add this benchmark to the bench group."""
-    import typer
 
     @bench_app.command("peer")
     def peer_cmd(
@@ -325,7 +321,7 @@ def register(bench_app) -> None:
                                   "`bash ../shared/peers/relight-cli/setup.sh`.")
         note = (note + " " if note else "") + ("relight-cli reads neither 16-bit TIFFs nor camera raw (it finds "
                                                "no image in those sets): they have no peer column.")
-        from workers.cluster import default_workers
+        from workers.cluster import default_workers  # lazy: distributed: ~0.3 s at the command line's start
 
         machine = {"cores": default_workers(), "load_start": os.getloadavg()}
         rows, raw = [], {}
@@ -339,7 +335,6 @@ def register(bench_app) -> None:
         md = render_markdown(rows, machine, command.strip(), note)
         typer.echo(md)
         if write:
-            from workers.bench.common import write_section
 
             write_section(SECTION, md.split("\n", 1)[1])
 
