@@ -40,7 +40,7 @@ from distributed import as_completed, get_task_stream
 
 from pipeline import blockwise, cuts
 from pipeline.bases import get_basis
-from pipeline.errors import FitError, ParameterError
+from pipeline.errors import FitError, OutputExists
 from pipeline.fit import FLAG_BITS, FitOptions, condition_info, learn_model, lights_needed
 from pipeline.io.result import LAYERS, create_result, finish_attrs
 from pipeline.rbf import RBFModel
@@ -197,6 +197,7 @@ def run_fit(
     chunk: int = DEFAULT_CHUNK,
     overwrite: bool = False,
     kernel=None,
+    client_future=None,
 ) -> Path:
     """Fit a capture set (or an ingested store) block by block on dask and write the result group.
 
@@ -220,6 +221,10 @@ def run_fit(
     kernel : callable, optional
         For benchmarks: a function with :func:`pipeline.fit.fit_block`'s signature mapped instead
         (it must return at least ``mean`` and ``flags``).
+    client_future : concurrent.futures.Future, optional
+        A client already being started (:func:`workers.cluster.client_started`; its caller closes
+        it), used instead of ``scheduler``: the command line starts the cluster before it imports
+        this module.
 
     Returns
     -------
@@ -239,10 +244,13 @@ def run_fit(
     out = Path(out)
     t_start = time.perf_counter()
     if out.exists() and not overwrite:
-        raise ParameterError(f"{out} exists; choose another --out or pass --overwrite")
+        raise OutputExists(out)
     options = options if options is not None else FitOptions()
-    with client_started(scheduler) as client_future:  # the cluster starts while the input is opened
+    if client_future is not None:
         return _run_fit(capture, out, client_future, options=options, progress=progress, chunk=chunk, kernel=kernel,
+                        t_start=t_start)
+    with client_started(scheduler) as started:  # the cluster starts while the input is opened
+        return _run_fit(capture, out, started, options=options, progress=progress, chunk=chunk, kernel=kernel,
                         t_start=t_start)
 
 

@@ -157,7 +157,7 @@ def test_cli_fit_prints_the_condition_report(cluster, capture, tmp_path, run_cli
 def test_run_fit_refuses_bad_input(cluster, capture, tmp_path):
     cap, imgs, l = capture
     (tmp_path / "taken.zarr").mkdir()
-    with pytest.raises(ParameterError, match="taken.zarr exists; choose another --out or pass --overwrite"):
+    with pytest.raises(ParameterError, match="taken.zarr: exists; choose a new output path or pass overwrite=True"):
         run_fit(cap, tmp_path / "taken.zarr", scheduler=cluster.scheduler_address)
     with pytest.raises(ParameterError, match="--chunk 0: must be a positive number"):
         run_fit(cap, tmp_path / "c.zarr", scheduler=cluster.scheduler_address, chunk=0)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from pipeline.errors import ParameterError
+from pipeline.errors import OutputExists, ParameterError
 from pipeline.options import FitOptions
 from workers.cli.options import flag
 
@@ -75,20 +75,24 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Fit PTM + gloss layers block by block on dask; prints the condition report."""
         from workers.backends import resolve_cluster  # lazy: +5 ms to every command's start
-        from workers.cluster import scheduler_for  # lazy: +0.27 s to every command's start
+        from workers.cluster import client_started, scheduler_for  # lazy: +0.27 s to every command's start
 
         scheduler = resolve_cluster(cluster, scheduler)
-        from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
-        from workers.fit import run_fit  # lazy: +0.37 s to every command's start
-        from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
-
         cuts = _floats(thresholds, "--thresholds")
         if classes is None:
             classes = len(cuts) + 1 if cuts else 3
         options = FitOptions(basis=basis, solver=solver, gamma=gamma, n_classes=classes,
                              thresholds=cuts, normals=normals, dtype=dtype)
-        with scheduler_for(scheduler, cluster_config) as scheduler, terminal_progress("fit") as progress:
-            path = run_fit(capture, out, options=options, scheduler=scheduler, progress=progress, chunk=chunk,
-                           overwrite=overwrite)
+        if out.exists() and not overwrite:
+            raise OutputExists(out)  # before a cluster is started for nothing
+        with scheduler_for(scheduler, cluster_config) as scheduler, client_started(scheduler) as client_future:
+            # imported while the cluster starts in the background (a local one's workers import on the other core)
+            from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
+            from workers.fit import run_fit  # lazy: +0.37 s to every command's start
+            from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
+
+            with terminal_progress("fit") as progress:
+                path = run_fit(capture, out, options=options, progress=progress, chunk=chunk, overwrite=overwrite,
+                               client_future=client_future)
         typer.echo(f"wrote {path}")
         typer.echo(condition_report(open_result(path).attrs))
