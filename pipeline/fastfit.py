@@ -44,12 +44,12 @@ def _jit(fn):
     return numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz"})(fn)
 
 
-#: pixels fitted together: every light's samples of a tile are a short contiguous run, and each
-#: step over the lights is a loop over the tile's pixels that the compiler vectorises (SIMD).
-#: 128 pixels x 48 lights x 8 bytes = 48 kB per (light, pixel) array, in L2. Speed against 64 on
-#: one 512^2 x 48 block (median of 15 alternating pairs' ratios): 16 pixels 0.86x, 32 0.94x,
-#: 128 1.03x, 256 1.05x, 512 0.97x; 128 and 256 are within the noise, 128 keeps the arrays smaller.
-TILE = 128
+#: pixels fitted together: every light's samples of a tile are a short contiguous run, each step over
+#: the lights is a loop over the tile's pixels that the compiler vectorises (SIMD), and the products
+#: with the pseudo-inverses are small matrix products (BLAS). 256 pixels x 48 lights x 4 bytes = 48 kB
+#: per (light, pixel) array in float32. One 512^2 x 48 JPEG block, min of 20 runs, same run: 128
+#: pixels with the products written as loops 0.090 s; with BLAS 128: 0.077, 256: 0.073, 1024: 0.077.
+TILE = 256
 
 
 @_jit
@@ -112,35 +112,24 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
                 else:
                     for t in range(n):
                         lin[i, t] = lut[raw[i, p0 + t, 0]] * inv_ch
+        if n < T:  # the last tile: the missing pixels' samples are zeros (their results are not kept)
+            for i in range(N):
+                for t in range(n, T):
+                    L[i, t] = 0.0
+                    lin[i, t] = 0.0
         # photometric stereo first: a pixel the first fit puts a sample of in attached shadow gets
         # its normal from the numpy path (refitted without those samples), the rest from here
         if do_ps:
-            src = lin if has_lut else L
-            for j in range(3):
-                for t in range(n):
-                    b[j, t] = 0.0
-            for i in range(N):
-                x0 = Xps[0, i]
-                x1 = Xps[1, i]
-                x2 = Xps[2, i]
-                for t in range(n):
-                    b[0, t] += x0 * src[i, t]
-                    b[1, t] += x1 * src[i, t]
-                    b[2, t] += x2 * src[i, t]
+            b[:, :] = np.dot(Xps, lin if has_lut else L)
             for i in range(N):
                 l0 = lights[i, 0]
                 l1 = lights[i, 1]
                 l2 = lights[i, 2]
                 for t in range(n):
                     shade[t] |= not (b[0, t] * l0 + b[1, t] * l1 + b[2, t] * l2 > 0.0)
-        # the matte fit and its residuals
-        for k in range(K):
-            for t in range(n):
-                ck[k, t] = 0.0
-            for i in range(N):
-                x = X[k, i]
-                for t in range(n):
-                    ck[k, t] += x * L[i, t]
+        # the matte fit (a product of small matrices: BLAS) and its residuals
+        ck[:, :] = np.dot(X, L)
+        F = np.dot(A, ck)
         for t in range(n):
             s2[t] = 0.0
             s3[t] = 0.0
@@ -148,13 +137,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
             sv[t] = 0.0
         for i in range(N):
             for t in range(n):
-                fit[t] = 0.0
-            for k in range(K):
-                a_ik = A[i, k]
-                for t in range(n):
-                    fit[t] += a_ik * ck[k, t]
-            for t in range(n):
-                a = abs(fit[t] - L[i, t])
+                a = abs(F[i, t] - L[i, t])
                 s2[t] += a * a
                 s3[t] += a * a * a
                 mu[t] += L[i, t]
