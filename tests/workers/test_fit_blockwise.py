@@ -261,6 +261,14 @@ def test_real_handheld_capture_through_tessera_fit_gives_the_layers_as_before(cl
     assert res.attrs["luminance_scale"] == info["scale"]
     assert tuple(res.attrs["thresholds"]) == info["thresholds"]
     _compare({name: res.read(name) for name in res.layers}, ref)
+    # the float32 default against float64: the fitted layers within float32 rounding; the colour is
+    # a choice of one image per pixel (the brightest, or the one nearest gamma x max L), which near
+    # ties may make otherwise: 537 of 158,790 pixels (0.34 %) here
+    ref64 = fit_stack(before, cs.lights, options=FitOptions(dtype="float64"))
+    for name in ("coefficients", "g2", "g3", "mean", "variance", "normals"):
+        np.testing.assert_allclose(ref[name], ref64[name], rtol=0, atol=2e-6, err_msg=name)
+    same_colour = np.all(np.abs(ref["rgb"] - ref64["rgb"]) < 1e-4, axis=0)
+    assert same_colour.mean() > 0.99, same_colour.mean()
 
 
 def test_a_block_reaches_the_kernel_without_a_copy(monkeypatch):
