@@ -29,9 +29,7 @@ LAZY = re.compile(r"#\s*lazy:\s*\S")
 #: coordinator (issue 15: the fit, the ingest, the cluster, the peer benchmark) and helper cluster2
 #: (issue 19: the store campaign and the modules it is being split into, the backends, the cluster
 #: benchmark) are changing now
-UNREVIEWED = (
-    "workers/store*.py", "workers/backends.py", "workers/bench/cluster.py",
-)
+UNREVIEWED: tuple[str, ...] = ()
 
 
 def _modules() -> dict[str, Path]:

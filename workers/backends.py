@@ -50,7 +50,7 @@ def load_cluster_config(path: str | Path | None) -> dict[str, Any]:
     """The cluster configuration file as a mapping (empty without a file)."""
     if path is None:
         return {}
-    import yaml
+    import yaml  # lazy: only with a cluster configuration file
 
     path = Path(path)
     try:
@@ -80,14 +80,14 @@ def start_cluster(backend: str, config: dict[str, Any], *, source: str = "--clus
     scale = {k: params.pop(k) for k in _SCALE_KEYS if k in params}
     if backend == "slurm":
         try:
-            from dask_jobqueue import SLURMCluster
+            from dask_jobqueue import SLURMCluster  # lazy: dask-jobqueue only for --cluster slurm
         except ImportError:
             raise ParameterError("--cluster slurm needs dask-jobqueue: pip install 'tessera[slurm]'") from None
         cls = SLURMCluster
         params.setdefault("silence_logs", "error")
     elif backend == "kubernetes":
         try:
-            from dask_kubernetes.operator import KubeCluster
+            from dask_kubernetes.operator import KubeCluster  # lazy: dask-kubernetes only for --cluster kubernetes
         except ImportError:
             raise ParameterError("--cluster kubernetes needs dask-kubernetes: "
                                  "pip install 'tessera[kubernetes]'") from None
@@ -127,7 +127,7 @@ def _check_keys(cls, params: dict, backend: str, source: str) -> None:
         if has_kwargs:
             return  # KubeCluster hands the rest to its spec: let it judge
     else:
-        from dask_jobqueue.slurm import SLURMJob
+        from dask_jobqueue.slurm import SLURMJob  # lazy: dask-jobqueue only for --cluster slurm
 
         accepted = (set(inspect.signature(cls.__init__).parameters)
                     | set(inspect.signature(SLURMJob.__init__).parameters)

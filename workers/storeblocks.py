@@ -81,7 +81,7 @@ class StoredPartial:
         self.uploads += 1
 
     def _copy_block(self, marker: Path) -> None:
-        import zarr
+        import zarr  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
         if not self.copied:  # the group's metadata first (with the fit's state): every zarr.json
             for meta in sorted(self.partial.rglob("zarr.json")):

@@ -21,6 +21,7 @@ writes no manifest. Store calls that fail with a connection error are retried wi
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -28,11 +29,12 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import CancelledError
 from pathlib import Path
 from typing import Any
 
 from pipeline.errors import TesseraError
-from pipeline.options import CampaignOptions
+from pipeline.options import CampaignOptions, FitOptions
 from workers.storeio import StoreUnavailable, fetch, file_crc, store_fs, with_retries, worker_closing
 
 logger = logging.getLogger(__name__)
@@ -54,7 +56,7 @@ class WorkerClosing(TesseraError):
 def _scratch_root(store: Mapping[str, Any]) -> Path:
     """This worker's own scratch: its dask local directory (never a path other workers see)."""
     try:
-        from distributed import get_worker
+        from distributed import get_worker  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
         return Path(get_worker().local_directory) / "tessera-scratch"
     except (ImportError, ValueError):
@@ -96,12 +98,11 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
     finds such a copy resumes from it (:mod:`workers.storeblocks`). Returns the manifest it wrote
     beside the result (``<result_url>.json``).
     """
-    from pipeline.io.result import open_result
-    from pipeline.options import FitOptions
-    from workers.campaign import calibrated_capture
-    from workers.cluster import client_for
-    from workers.fit import run_fit
-    from workers.storeblocks import StoredPartial, input_identity
+    from pipeline.io.result import open_result  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.campaign import calibrated_capture  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.cluster import client_for  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.fit import run_fit  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.storeblocks import StoredPartial, input_identity  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
     fs = store_fs(store)
     wait = store.get("retry_seconds")
@@ -168,7 +169,7 @@ def _upload(fs, out: Path, result: str, manifest: dict, wait: float | None) -> b
     The files go to a folder of this fit's own, the manifest (one object, written last) names it:
     a second fit of the same tile (a task that outlived its scheduler) never mixes its files with
     these, and the first manifest written stands."""
-    from api.storage import push_tree
+    from api.storage import push_tree  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
     data = f"{Path(result).name}.{os.urandom(4).hex()}"
     manifest["data"] = data
@@ -194,7 +195,7 @@ def _upload(fs, out: Path, result: str, manifest: dict, wait: float | None) -> b
 
 def _worker_address() -> str | None:
     try:
-        from distributed import get_worker
+        from distributed import get_worker  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
         return get_worker().address
     except (ImportError, ValueError):
@@ -214,7 +215,7 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
     ``options`` are :func:`workers.campaign.run_campaign`'s (a mapping is validated as those); ``scheduler`` is the address the tile
     tasks are submitted to (``None``: a local cluster for the run).
     """
-    from workers.campaign import Campaign, run_campaign
+    from workers.campaign import Campaign, run_campaign  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
     report = progress or (lambda f, s: None)
     opts = options if isinstance(options, CampaignOptions) else CampaignOptions.model_validate(dict(options or {}))
@@ -258,7 +259,7 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
         if missing:
             raise TilesLost(f"tiles {missing}: fitted, but their results in the store do not match "
                                    "their manifests; re-run the job")
-    from workers.campaign import tile_result_complete
+    from workers.campaign import tile_result_complete  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
     incomplete = [t.name for t in doc.tiles if not tile_result_complete(work / f"{t.name}.zarr")]
     if incomplete:  # run_campaign would fit them here, on a cluster of its own inside this worker
@@ -282,11 +283,10 @@ def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, o
     new one) is submitted again once a worker is there, unless its manifest is in the store by
     then; a tile task that fails raises its error here.
     """
-    from concurrent.futures import CancelledError
 
-    from distributed import as_completed
+    from distributed import as_completed  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
-    from workers.cluster import client_for
+    from workers.cluster import client_for  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
     fs = store_fs(store)
     fit_dict = opts.fit.to_dict()
@@ -324,6 +324,4 @@ def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, o
 
 
 def _token(*parts: str) -> str:
-    import hashlib
-
     return hashlib.sha1("/".join(parts).encode() + str(time.time()).encode()).hexdigest()[:10]

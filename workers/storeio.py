@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import TesseraError
+from pipeline.io.checksum import crc32
 
 logger = logging.getLogger(__name__)
 
@@ -70,7 +71,7 @@ def with_retries(call: Callable[[], Any], what: str, *, seconds: float | None = 
 
 def store_fs(store: Mapping[str, Any]):
     """The fsspec file system of a job's store mapping (url, options)."""
-    from fsspec.core import url_to_fs
+    from fsspec.core import url_to_fs  # lazy: fsspec only for a store given by URL (api.jobs imports this module)
 
     fs, _ = url_to_fs(store["url"], **dict(store.get("options") or {}))
     return fs
@@ -78,7 +79,7 @@ def store_fs(store: Mapping[str, Any]):
 
 def fetch(fs, source: str, local: Path, seconds: float | None = None) -> list[Path]:
     """Every file under the store path ``source`` copied into the local folder ``local`` (retried)."""
-    from api.storage import fetch_tree
+    from api.storage import fetch_tree  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
     return with_retries(lambda: fetch_tree(fs, source, local), f"fetching {fs.unstrip_protocol(source)}",
                         seconds=seconds)
@@ -86,7 +87,6 @@ def fetch(fs, source: str, local: Path, seconds: float | None = None) -> list[Pa
 
 def file_crc(path: Path) -> int:
     """CRC-32 of a file's bytes."""
-    from pipeline.io.checksum import crc32
 
     return crc32(np.fromfile(path, dtype=np.uint8))
 
@@ -97,8 +97,8 @@ def worker_closing() -> bool:
     A closing worker deletes its local directory, where a tile task's scratch is, while the task's
     thread may still run: what the task reads there from then on is not its result."""
     try:
-        from distributed import get_worker
-        from distributed.core import Status
+        from distributed import get_worker  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+        from distributed.core import Status  # lazy: as above
 
         return get_worker().status in (Status.closing, Status.closing_gracefully, Status.closed, Status.failed)
     except (ImportError, ValueError):  # not on a dask worker

@@ -40,7 +40,9 @@ from pathlib import Path
 
 import typer
 
+from pipeline.options import CampaignOptions
 from workers.bench.common import machine_line, markdown_table, write_section
+from workers.bench.stitch import bench_grid
 
 #: the ceiling the capacity table is for (San Zeno: 3.5 x 3.5 m at 0.1 mm/px)
 CEILING_TILES, CEILING_TILE_PX, CEILING_IMAGES = 100, 24e6, 50
@@ -55,7 +57,7 @@ def _hwm() -> int:
 
 def _cpu() -> float:
     """CPU seconds (user + system) this process has used."""
-    import psutil
+    import psutil  # lazy: +10 ms at the command line's start
 
     t = psutil.Process().cpu_times()
     return t.user + t.system
@@ -68,7 +70,7 @@ class _FitDone(Exception):
 @contextlib.contextmanager
 def s3_server():
     """moto's S3 server in a process of its own on a free loopback port: (endpoint, its psutil.Process)."""
-    import psutil
+    import psutil  # lazy: +10 ms at the command line's start
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -103,7 +105,7 @@ def _grid(n: int) -> tuple[int, int]:
 
 
 def make_campaign(folder: Path, tiles: int, size: int, lights: int) -> Path:
-    from pipeline.simulate import load_scene, render, write_simulation
+    from pipeline.simulate import load_scene, render, write_simulation  # lazy: ~0.3 s at the command line's start
 
     rows, cols = _grid(tiles)
     scene = {"campaign": {"tiles": [rows, cols], "tile_size": [size, size], "overlap": 0.25, "sphere_radius": 0,
@@ -145,13 +147,12 @@ def run_once(campaign: Path, n_workers: int, store_root: str, options: dict, *, 
 
     ``server`` is the S3 server's process (its CPU time over the fit is measured); ``stitch=False``
     stops the job once every tile is fitted."""
-    from distributed import get_task_stream
+    from distributed import get_task_stream  # lazy: distributed: ~0.3 s at the command line's start
 
-    from pipeline.options import CampaignOptions
-    from workers.cluster import client_for
-    from workers.storecampaign import run_campaign_in_store
+    from workers.cluster import client_for  # lazy: distributed: ~0.3 s at the command line's start
+    from workers.storecampaign import run_campaign_in_store  # lazy: as workers.cluster
 
-    import s3fs
+    import s3fs  # lazy: s3fs (aiobotocore) ~0.4 s at the command line's start
 
     fs = s3fs.S3FileSystem(**options, skip_instance_cache=True)
     store = {"url": f"s3://{store_root}", "options": options}
@@ -320,9 +321,9 @@ def register(bench_app) -> None:
         write: bool = typer.Option(True, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
     ) -> None:
         """A campaign's fit on 1 vs 2 worker processes (files on S3 on loopback) and a ceiling's capacity."""
-        import boto3
+        import boto3  # lazy: boto3 ~0.3 s at the command line's start
 
-        from api.storage import push_tree
+        from api.storage import push_tree  # lazy: the service's storage module, only for this benchmark's store
 
         counts = [int(n) for n in workers.split(",") if n.strip()]
         grid_list = [tuple(int(v) for v in g.split("x")) for g in grids.split(",") if g.strip()]
@@ -336,7 +337,7 @@ def register(bench_app) -> None:
             tmp = Path(tmp)
             typer.echo(f"simulating {tiles} tiles of {size}^2 x {lights} images ...")
             campaign = make_campaign(tmp / "campaign", tiles, size, lights)
-            import s3fs
+            import s3fs  # lazy: s3fs (aiobotocore) ~0.4 s at the command line's start
 
             fs = s3fs.S3FileSystem(**options)
             root = "tessera-bench/campaign"
@@ -357,7 +358,6 @@ def register(bench_app) -> None:
             load_end = os.getloadavg()
             stitched = []
             if grid_list:
-                from workers.bench.stitch import bench_grid
 
                 for rows, cols in grid_list:
                     stitched.append(bench_grid(rows, cols, tmp / "grids", 1))
