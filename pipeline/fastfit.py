@@ -47,8 +47,7 @@ def _jit(fn):
 #: pixels fitted together: every light's samples of a tile are a short contiguous run, each step over
 #: the lights is a loop over the tile's pixels that the compiler vectorises (SIMD), and the products
 #: with the pseudo-inverses are small matrix products (BLAS). 256 pixels x 48 lights x 4 bytes = 48 kB
-#: per (light, pixel) array in float32. One 512^2 x 48 JPEG block, min of 20 runs, same run: 128
-#: pixels with the products written as loops 0.090 s; with BLAS 128: 0.077, 256: 0.073, 1024: 0.077.
+#: per (light, pixel) array in float32, in L2.
 TILE = 256
 
 
@@ -67,7 +66,6 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
     imax = np.empty(T, dtype=np.int64)
     b = np.empty((3, T), X.dtype)
     s2 = np.empty(T, X.dtype)
-    fit = np.empty(T, X.dtype)
     lum = np.empty(T, X.dtype)
     top = np.empty(T, X.dtype)
     s3 = np.empty(T, X.dtype)
@@ -210,7 +208,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
 @_jit
 def _max_channel_sum(a):
     ch = a.shape[1]
-    if ch == 3:  # written out: the compiler vectorises the max over pixels (2x the loop over channels)
+    if ch == 3:  # written out, so that the compiler vectorises the max over the pixels
         best3 = np.int32(0)
         for i in range(a.shape[0]):
             best3 = max(best3, np.int32(a[i, 0]) + np.int32(a[i, 1]) + np.int32(a[i, 2]))

@@ -12,6 +12,7 @@ import logging
 import multiprocessing
 import os
 from collections.abc import Iterator
+from pathlib import Path
 
 import dask
 import psutil

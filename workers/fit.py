@@ -25,6 +25,7 @@ idempotent (same block, same bytes).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import shutil
@@ -251,10 +252,9 @@ def run_fit(
     if out.exists() and not overwrite:
         raise OutputExists(out)
     options = options if options is not None else FitOptions()
-    if client_future is not None:
-        return _run_fit(capture, out, client_future, options=options, progress=progress, chunk=chunk, kernel=kernel,
-                        t_start=t_start, input_id=input_id)
-    with client_started(scheduler) as started:  # the cluster starts while the input is opened
+    # the cluster starts while the input is opened (unless the caller started it)
+    starting = contextlib.nullcontext(client_future) if client_future is not None else client_started(scheduler)
+    with starting as started:
         return _run_fit(capture, out, started, options=options, progress=progress, chunk=chunk, kernel=kernel,
                         t_start=t_start, input_id=input_id)
 

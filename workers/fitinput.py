@@ -81,10 +81,12 @@ def _store_stack(arr: zarr.Array, chunk: int) -> da.Array:
     return da.from_zarr(arr, chunks=(n, min(chunk, h), min(chunk, w), c))
 
 
-def _capture_stack(cs: CaptureSet, chunk: int) -> da.Array:
+def _capture_stack(cs: CaptureSet, chunk: int, source=None) -> da.Array:
+    """``cs``'s images as a lazy stack chunked ``(N, chunk, chunk, C)``, read from ``source`` (an
+    array-like of their samples; default :meth:`CaptureSet.stack`, the files' rows)."""
     n, h, w, c = len(cs), cs.height, cs.width, cs.channels
-    return da.from_array(cs.stack(), chunks=(n, min(chunk, h), min(chunk, w), c), asarray=False, lock=False,
-                         meta=np.empty((0, 0, 0, 0), dtype=cs.dtype))
+    return da.from_array(cs.stack() if source is None else source, chunks=(n, min(chunk, h), min(chunk, w), c),
+                         asarray=False, lock=False, meta=np.empty((0, 0, 0, 0), dtype=cs.dtype))
 
 
 def open_input(path: str | Path | CaptureSet, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
@@ -140,9 +142,7 @@ def decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, ch
     images = record["images"].values()
     profile.update({"ingest": time.perf_counter() - t0, "task_decode": sum(r.get("decode_s", 0.0) for r in images),
                     "task_stack_write": sum(r.get("write_s", 0.0) for r in images)})
-    n, h, w, c = len(inp.capture), inp.capture.height, inp.capture.width, inp.capture.channels
-    tiles = da.from_array(stack.array(n), chunks=(n, min(chunk, h), min(chunk, w), c), asarray=False, lock=False,
-                          meta=np.empty((0, 0, 0, 0), dtype=inp.capture.dtype))
+    tiles = _capture_stack(inp.capture, chunk, stack.array(len(inp.capture)))
     return replace(inp, stack=tiles, capture=None, max_m=max(float(r["max_m"]) for r in images))
 
 
