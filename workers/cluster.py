@@ -9,7 +9,6 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import logging
-import multiprocessing
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,6 +19,7 @@ from distributed import Client, LocalCluster
 from distributed.utils import get_mp_context
 
 from pipeline.errors import ParameterError
+from workers import forkserver
 from workers.backends import BACKENDS, CLUSTER_CHOICES, is_address, load_cluster_config, resolve_cluster, start_cluster
 
 logger = logging.getLogger(__name__)
@@ -35,28 +35,26 @@ __all__ = ["get_client", "client_for", "client_started", "default_workers", "sch
 #: page a local cluster has no server for).
 _PRE_SPAWN = "distributed.nanny.pre-spawn-environ."
 WORKER_ENVIRON = {_PRE_SPAWN + "MALLOC_TRIM_THRESHOLD_": None,
-                  _PRE_SPAWN + "OMP_NUM_THREADS": 1, _PRE_SPAWN + "MKL_NUM_THREADS": 1,
-                  _PRE_SPAWN + "OPENBLAS_NUM_THREADS": 1,
+                  **{_PRE_SPAWN + k: v for k, v in forkserver.THREAD_ENVIRON.items()},
                   "distributed.worker.preload": ["workers.preload"],
                   "distributed.worker.profile.enabled": False}
 
-#: what the server the local workers are forked from imports once (multiprocessing's forkserver:
-#: the workers, and any a nanny restarts, start with these loaded instead of importing them again).
-#: Not the command line: the ``tessera`` script, which multiprocessing runs again in each worker,
-#: imports only :mod:`workers.entry`.
-FORKSERVER_PRELOAD = ["distributed", "numpy", "dask.array", "zarr", "workers.preload"]
+#: what the server the local workers are forked from imports once (:mod:`workers.forkserver`)
+FORKSERVER_PRELOAD = forkserver.PRELOAD
 
 
 def _use_forkserver() -> None:
     """Local workers (and those a nanny restarts) are forked from multiprocessing's forkserver,
-    which imports :data:`FORKSERVER_PRELOAD` once: ours in place of the list distributed sets on
-    its first :func:`distributed.utils.get_mp_context` call. The server starts with the first
-    worker, in its nanny's pre-spawn environment (:data:`WORKER_ENVIRON`). Set for the process, so
-    that restarts take the same path; where there is no forkserver (Windows) workers are spawned."""
-    if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover - not POSIX
+    which imports :data:`FORKSERVER_PRELOAD` once, in the workers' environment
+    (:func:`workers.forkserver.ensure_started`; the ``tessera`` script may have started it already).
+    Ours replaces the list distributed sets on its first :func:`distributed.utils.get_mp_context`
+    call. Set for the process, so that restarts take the same path; where there is no forkserver
+    (Windows) workers are spawned."""
+    if not forkserver.available():  # pragma: no cover - not POSIX
         return
     dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
-    get_mp_context().set_forkserver_preload(FORKSERVER_PRELOAD)
+    get_mp_context()  # distributed's own preload list, set once, before ours replaces it
+    forkserver.ensure_started()
 
 
 def default_workers() -> int:

@@ -8,6 +8,7 @@ import platform
 import re
 import statistics
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -83,6 +84,10 @@ class PeakRSS:
     def __exit__(self, *exc):
         self._stop.set()
         self._thread.join()
+
+
+#: the ``tessera`` command as a user runs it (the console script's own module, in this interpreter)
+TESSERA = [sys.executable, "-m", "workers.entry"]
 
 
 def run_measured(cmd: list[str], *, env: dict | None = None) -> dict:

@@ -38,7 +38,7 @@ import typer
 from pipeline.io.capture import open_capture
 from pipeline.io.images import write_image
 from pipeline.io.lp import write_lp
-from workers.bench.common import median, run_measured, write_section
+from workers.bench.common import TESSERA, median, run_measured, write_section
 
 logger = logging.getLogger(__name__)
 
@@ -162,7 +162,7 @@ def _relight(capture: Path, out: Path) -> dict:
 def _tessera_fit(capture: Path, out: Path) -> dict:
     import zarr  # lazy: ~0.17 s at the command line's start
 
-    res = run_measured([sys.executable, "-m", "workers.cli", "fit", str(capture), "--out", str(out), "--overwrite",
+    res = run_measured([*TESSERA, "fit", str(capture), "--out", str(out), "--overwrite",
                         "--basis", "ptm"])  # the peer's basis
     res["profile"] = dict(zarr.open_group(str(out), mode="r").attrs["profile"])
     return res
