@@ -52,9 +52,10 @@ TILE = 256
 
 
 @_jit
-def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect, glossy_ok,
+def _kernel(raw, ch, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect, glossy_ok,
             thresholds, class_glossy, use_classes, coef, rgb, g2, g3, mean, var, nrm, nfb, todo, ps_todo):
-    N, P, ch = raw.shape
+    N = raw.shape[0]
+    P = raw.shape[1] // ch
     K = X.shape[0]
     T = TILE
     L = np.empty((N, T), X.dtype)
@@ -82,18 +83,20 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
             lmax[t] = -1.0
             imax[t] = 0
         # luminance, saturation, shadow and the linear values, light by light (the channel
-        # loops are written out: the loop over the tile's pixels is then the innermost one)
+        # loops are written out: the loop over the tile's pixels is then the innermost one; the
+        # samples are read from one contiguous run per light, and summed as integers)
         for i in range(N):
+            row = raw[i, p0 * ch : (p0 + n) * ch]  # this light's samples of the tile, channels interleaved
             if ch == 3:
                 for t in range(n):
-                    v0 = float(raw[i, p0 + t, 0])
-                    v1 = float(raw[i, p0 + t, 1])
-                    v2 = float(raw[i, p0 + t, 2])
-                    lum[t] = (v0 + v1 + v2) * to_l
-                    top[t] = max(max(v0, v1), v2)
+                    a0 = np.int32(row[3 * t])
+                    a1 = np.int32(row[3 * t + 1])
+                    a2 = np.int32(row[3 * t + 2])
+                    lum[t] = float(a0 + a1 + a2) * to_l
+                    top[t] = float(max(max(a0, a1), a2))
             else:
                 for t in range(n):
-                    v0 = float(raw[i, p0 + t, 0])
+                    v0 = float(row[t])
                     lum[t] = v0 * to_l
                     top[t] = v0
             for t in range(n):
@@ -106,10 +109,10 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
             if has_lut:
                 if ch == 3:
                     for t in range(n):
-                        lin[i, t] = (lut[raw[i, p0 + t, 0]] + lut[raw[i, p0 + t, 1]] + lut[raw[i, p0 + t, 2]]) * inv_ch
+                        lin[i, t] = (lut[row[3 * t]] + lut[row[3 * t + 1]] + lut[row[3 * t + 2]]) * inv_ch
                 else:
                     for t in range(n):
-                        lin[i, t] = lut[raw[i, p0 + t, 0]] * inv_ch
+                        lin[i, t] = lut[row[t]] * inv_ch
         if n < T:  # the last tile: the missing pixels' samples are zeros (their results are not kept)
             for i in range(N):
                 for t in range(n, T):
@@ -194,7 +197,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
                             idx = i
             m = 0.0
             for c in range(ch):
-                m += float(raw[idx, p, c])
+                m += float(raw[idx, p * ch + c])
             m *= inv_ch
             if ch == 1:
                 rgb[0, p] = 1.0
@@ -202,7 +205,7 @@ def _kernel(raw, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, 
                 rgb[2, p] = 1.0
             else:
                 for c in range(3):
-                    rgb[c, p] = float(raw[idx, p, c]) / m
+                    rgb[c, p] = float(raw[idx, p * ch + c]) / m
 
 
 @_jit
@@ -310,8 +313,8 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
                 class_glossy[c] = True
     lut = np.zeros(0, ft) if lut is None else lut
     _kernel(
-        _readonly(raw, contiguous=False), float(scale), float(sat_level), float(shadow_floor), _readonly(X, ft),
-        _readonly(A, ft), _readonly(lut, ft), _readonly(Xps, ft), _readonly(lights, ft), bool(do_ps),
+        _readonly(raw.reshape(N, P * ch), contiguous=False), ch, float(scale), float(sat_level), float(shadow_floor),
+        _readonly(X, ft), _readonly(A, ft), _readonly(lut, ft), _readonly(Xps, ft), _readonly(lights, ft), bool(do_ps),
         float(gamma), float(gloss_detect), bool(glossy_all), thr, class_glossy, bool(use_classes),
         out["coefficients"], out["rgb"], out["g2"], out["g3"], out["mean"], out["variance"], out["normals"], nfb, todo,
         ps_todo,
