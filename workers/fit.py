@@ -8,8 +8,9 @@
 3. **decode once**: uncompressed TIFFs are read by the fit's tasks straight from the files (the
    rows of each block mapped, no decode). Every other format (JPEG, PNG, compressed TIFF, raw) is
    first ingested image by image on the workers into a scratch stack ``OUT.stack`` (each file
-   decoded once), and the blocks read their pixels from it; an interrupted ingest resumes. The
-   stack is removed at the end.
+   decoded once), and the blocks read their pixels from it; an interrupted ingest resumes. Each
+   block's samples are freed from the stack once the block is written; the stack is removed at
+   the end.
 4. **luminance scale**: the largest mean-channel value over every pixel and light (from the ingest
    record, or one read per TIFF). When the colour depends on the class (``gloss_classes`` set, no
    thresholds given) the MV histogram follows, as :func:`pipeline.fit.fit_stack` makes it.
@@ -25,7 +26,9 @@ idempotent (same block, same bytes).
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
+import functools
 import json
 import logging
 import shutil
@@ -117,8 +120,17 @@ def _create_group(partial: Path, inp: FitInput, layout: blockwise.Layout, *, ide
                                         "basis_model": model.to_dict() if model is not None else None}
 
 
-def _fit_blocks(client, packed: da.Array, layout, partial: Path, identity: dict, phases: Phases, profile: dict):
-    """Fit and write every block not already done; return the records of all blocks in order."""
+class _ScratchReleased(Exception):
+    """A block to fit again whose samples an earlier run freed from the scratch stack."""
+
+
+def _fit_blocks(client, packed: da.Array, layout, partial: Path, identity: dict, phases: Phases, profile: dict,
+                inp: FitInput):
+    """Fit and write every block not already done; return the records of all blocks in order.
+
+    Each block's samples are freed from the scratch stack once it is written (``inp.release``, in
+    a thread of this process, which waits for the workers meanwhile); its future is released at
+    once, so that no lost worker makes the scheduler compute the block again from freed samples."""
 
     group = zarr.open_group(str(partial), mode="r+")
     blocks = list(fitstore.block_regions(packed.chunks[1:]))
@@ -126,20 +138,28 @@ def _fit_blocks(client, packed: da.Array, layout, partial: Path, identity: dict,
     if done:
         logger.info("resuming %s: %d of %d blocks already fitted and verified", partial, len(done), len(blocks))
     todo = [(ij, region) for ij, region in blocks if ij not in done]
+    if any(ij in inp.released for ij, _ in todo):
+        raise _ScratchReleased()
     token = dask.base.tokenize(str(partial), identity, time.time())
     pieces = packed.to_delayed(optimize_graph=False)  # (1, nby, nbx) per-block Delayed
     tasks = [dask.delayed(fitstore.write_block, pure=False)(pieces[(0,) + ij], str(partial), layout, ij, region,
                                                            dask_key_name=f"write-block-{ij[0]}-{ij[1]}-{token}")
              for ij, region in todo]
+    releasing = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-release")
     with get_task_stream(client) as stream:
         futures = client.compute(tasks)
         try:
             for fut in as_completed(futures):
                 record = fut.result()
-                done[tuple(record["ij"])] = record
+                fut.release()
+                ij = tuple(record["ij"])
+                done[ij] = record
+                if inp.release is not None:
+                    releasing.submit(inp.release, ij)
                 phases.report("fit", len(done) / len(blocks), f"block {len(done)}/{len(blocks)}")
         finally:
             client.cancel(futures)
+            releasing.shutdown(wait=True)
     profile["task_times"] = fitstore.task_times(stream.data)
     profile["blocks_fitted"] = len(todo)
     profile["blocks_resumed"] = len(blocks) - len(todo)
@@ -255,8 +275,15 @@ def run_fit(
     # the cluster starts while the input is opened (unless the caller started it)
     starting = contextlib.nullcontext(client_future) if client_future is not None else client_started(scheduler)
     with starting as started:
-        return _run_fit(capture, out, started, options=options, progress=progress, chunk=chunk, kernel=kernel,
-                        t_start=t_start, input_id=input_id)
+        run = functools.partial(_run_fit, capture, out, started, options=options, progress=progress, chunk=chunk,
+                                kernel=kernel, t_start=t_start, input_id=input_id)
+        try:
+            return run()
+        except _ScratchReleased:  # the stack lacks blocks to fit again: decode it anew, resume the rest
+            logger.warning("%s: blocks to fit again were freed from the scratch stack; decoding the images again",
+                           out)
+            shutil.rmtree(out.with_name(out.name + ".stack"), ignore_errors=True)
+            return run()
 
 
 def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int, kernel, t_start: float,
@@ -301,7 +328,7 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
                                                  kernel=kernel, model=model)
     if state is None:
         _create_group(partial, inp, layout, identity=identity, scale=scale, options=opts, chunk=chunk, model=model)
-    records = _fit_blocks(client, packed, layout, partial, identity, phases, profile)
+    records = _fit_blocks(client, packed, layout, partial, identity, phases, profile, inp)
     profile["fit"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()  # 7. classes

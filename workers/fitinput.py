@@ -13,9 +13,11 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -45,7 +47,9 @@ class FitInput:
     """The input of a fit: a lazy stack plus what the result records about it.
 
     ``capture`` is the capture set for a folder (None for an ingested store); ``max_m`` the largest
-    mean-channel value when an ingest record gives it.
+    mean-channel value when an ingest record gives it. A scratch stack's input has ``release``
+    (``release(ij)`` frees block ``ij``'s samples once the fit has written it) and ``released``
+    (the blocks freed by an earlier run).
     """
 
     stack: da.Array
@@ -58,6 +62,8 @@ class FitInput:
     fingerprint: list
     max_m: float | None = None
     capture: CaptureSet | None = None
+    release: Callable[[tuple[int, int]], None] | None = None
+    released: frozenset = frozenset()
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -142,8 +148,10 @@ def decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, ch
     images = record["images"].values()
     profile.update({"ingest": time.perf_counter() - t0, "task_decode": sum(r.get("decode_s", 0.0) for r in images),
                     "task_stack_write": sum(r.get("write_s", 0.0) for r in images)})
-    tiles = _capture_stack(inp.capture, chunk, stack.array(len(inp.capture)))
-    return replace(inp, stack=tiles, capture=None, max_m=max(float(r["max_m"]) for r in images))
+    n = len(inp.capture)
+    tiles = _capture_stack(inp.capture, chunk, stack.array(n))
+    return replace(inp, stack=tiles, capture=None, max_m=max(float(r["max_m"]) for r in images),
+                   release=functools.partial(stack.release, n), released=stack.released())
 
 
 def luminance_scale(client_future, inp: FitInput, phases: Phases) -> float:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -37,7 +38,7 @@ from zarr.codecs import BloscCodec, BloscShuffle
 from pipeline.errors import FormatError, ParameterError
 from pipeline.io.capture import CaptureSet, open_capture
 from pipeline.io.checksum import crc32
-from pipeline.io.tiles import TiledStack, TileGrid, read_tiled, write_tiles
+from pipeline.io.tiles import TiledStack, TileGrid, read_tiled, release_tile, write_tiles
 from pipeline.luminance import max_mean_channel
 from workers.cluster import client_for
 from workers.progress import ProgressCallback
@@ -162,9 +163,11 @@ class TileStack:
     """The fit's scratch stack: each decoded image as one file of the fit's ``chunk x chunk``
     blocks (``NNNNN.tiles``, :mod:`pipeline.io.tiles`), written and read around the page cache, and
     the record in ``ingest.json`` (with the tile grid). A block of the fit reads one tile per
-    image: :meth:`array`."""
+    image: :meth:`array`. Once the fit has written a block it releases the block's tiles
+    (:meth:`release`), each noted in ``released/`` before its bytes are freed."""
 
     RECORD = "ingest.json"
+    RELEASED = "released"
 
     def __init__(self, path: Path, grid: TileGrid):
         self.path = Path(path)
@@ -203,6 +206,20 @@ class TileStack:
     def array(self, n: int) -> TiledStack:
         """The stack of the ``n`` images in this stack's files, for :func:`dask.array.from_array`."""
         return TiledStack([self.file(i) for i in range(n)], self.grid)
+
+    def release(self, n: int, ij: tuple[int, int]) -> None:
+        """Free block ``ij``'s tile of the ``n`` images (the fit has written the block)."""
+        (self.path / self.RELEASED).mkdir(exist_ok=True)
+        (self.path / self.RELEASED / f"{ij[0]}_{ij[1]}").touch()  # noted first: a block half-freed is freed
+        release_tile([self.file(i) for i in range(n)], self.grid, *ij)
+
+    def released(self) -> frozenset[tuple[int, int]]:
+        """The blocks whose tiles have been released."""
+        try:
+            names = os.listdir(self.path / self.RELEASED)
+        except OSError:
+            return frozenset()
+        return frozenset(tuple(int(v) for v in name.split("_")) for name in names)
 
 
 def _ingest_image(capture: CaptureSet, i: int, store) -> dict:

@@ -7,11 +7,17 @@ then one aligned read per image. Files are opened with ``O_DIRECT`` where the fi
 it (not tmpfs, say; then the same reads and writes go through the page cache): the stack is read
 once, by the fit's tasks, so caching it buys nothing and costs the page cache's allocation of
 every byte written.
+
+Once the fit has written a block, that block's tiles are released (:func:`release_tile`: their
+bytes are freed, the files keep their size), so that the device frees the stack while the fit runs
+instead of all at once when the stack is removed.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import ctypes
+import ctypes.util
 import errno
 import os
 import threading
@@ -20,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ALIGN", "TileGrid", "aligned_empty", "write_tiles", "read_tiled", "TiledStack"]
+__all__ = ["ALIGN", "TileGrid", "aligned_empty", "write_tiles", "read_tiled", "release_tile", "TiledStack"]
 
 #: Alignment of every buffer, file offset and transfer size (the page size; a multiple of every
 #: device's logical block size).
@@ -147,6 +153,40 @@ def write_tiles(path: str | Path, img: np.ndarray, chunk: int) -> TileGrid:
     finally:
         os.close(fd)
     return grid
+
+
+#: fallocate(2)'s FALLOC_FL_KEEP_SIZE | FALLOC_FL_PUNCH_HOLE: free a byte range, keep the file's size
+_PUNCH_HOLE = 0x01 | 0x02
+_fallocate = None
+
+
+def _punch(fd: int, offset: int, length: int) -> bool:
+    """Free ``length`` bytes at ``offset`` of ``fd`` (they read as zeros); False where the system or
+    the file system cannot (the bytes stay: the stack's removal frees them)."""
+    global _fallocate
+    if _fallocate is None:
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+            fn = libc.fallocate
+            fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int64, ctypes.c_int64]
+            fn.restype = ctypes.c_int
+        except (OSError, AttributeError):  # pragma: no cover - not glibc / not Linux
+            fn = False
+        _fallocate = fn
+    return bool(_fallocate) and _fallocate(fd, _PUNCH_HOLE, offset, length) == 0
+
+
+def release_tile(files: list[str | Path], grid: TileGrid, ti: int, tj: int) -> bool:
+    """Free tile ``(ti, tj)`` of every file: after it its samples read as zeros. Returns whether the
+    file system freed them."""
+    freed = True
+    for path in files:
+        fd = os.open(path, os.O_WRONLY)
+        try:
+            freed &= _punch(fd, grid.offset(ti, tj), grid.stride)
+        finally:
+            os.close(fd)
+    return freed
 
 
 def read_tiled(path: str | Path, grid: TileGrid) -> np.ndarray:

@@ -86,13 +86,18 @@ def test_interrupted_fit_resumes_without_refitting_finished_blocks(cluster, capt
     assert not out.exists() and partial.exists()
     markers = _settled_markers(partial)
     assert 5 <= len(markers) < 16
-    # damage one finished block: its marker must not be trusted (checked, not assumed)
-    victim = json.loads(markers[0].read_text())
-    i, j = victim["ij"]
+    # damage one finished block: its marker must not be trusted (checked, not assumed). The block
+    # is one whose samples were freed from the scratch stack once it was written
+    released = sorted((tmp_path / "r.zarr.stack" / "released").iterdir())
+    assert released
+    i, j = (int(v) for v in released[0].name.split("_"))
     zarr.open_group(str(partial), mode="r+")["g2"][i * CHUNK:(i + 1) * CHUNK, j * CHUNK:(j + 1) * CHUNK] = 7.0
     with caplog.at_level(logging.INFO, logger="workers.fit"):
         res = open_result(run_fit(cap, out, scheduler=cluster.scheduler_address, chunk=CHUNK))
     assert f"block ({i}, {j}) of" in caplog.text and "fitting it again" in caplog.text
+    # the images are decoded again for the damaged block (from its freed tiles it would be
+    # fitted to zeros)
+    assert "blocks to fit again were freed from the scratch stack" in caplog.text
     resumed = len(markers) - 1
     assert f"{resumed} of 16 blocks already fitted and verified" in caplog.text
     assert res.attrs["profile"]["blocks_resumed"] == resumed

@@ -92,3 +92,18 @@ def test_a_truncated_file_is_an_error_naming_it(tmp_path):
         f.truncate(ts.grid.stride)  # one tile of four left
     with pytest.raises(OSError, match="1.tiles"):
         ts[:, 16:32, 16:32]
+
+
+def test_a_released_tile_is_freed_from_every_file_and_the_rest_stays(tmp_path):
+    imgs = _images(3, 256, 256, 3, np.uint8, seed=2)  # 2 x 2 tiles of 128^2 x 3 B = 48 kB each
+    ts = _stack(tmp_path, imgs, 128)
+    files = [tmp_path / f"{i}.tiles" for i in range(3)]
+    before = [os.stat(f).st_blocks for f in files]
+    assert tiles.release_tile(files, ts.grid, 0, 1)
+    after = [os.stat(f) for f in files]
+    # the tile's bytes are given back to the file system (512-byte st_blocks), the size is kept
+    assert all(b - a.st_blocks >= ts.grid.tile_bytes // 512 for b, a in zip(before, after))
+    assert all(a.st_size == ts.grid.file_bytes for a in after)
+    assert not ts[:, 0:128, 128:256].any()
+    for key in [(slice(None), slice(0, 128), slice(0, 128)), (slice(None), slice(128, 256), slice(None))]:
+        np.testing.assert_array_equal(ts[key], imgs[key], err_msg=str(key))
