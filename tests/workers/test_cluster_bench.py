@@ -69,3 +69,28 @@ def test_demo_runs_a_campaign_of_the_size_given(tmp_path, run_cli):
     assert [t["name"] for t in res.attrs["stitch"]["tiles"]] == ["t00", "t01"]  # the 1 x 2 campaign asked for
     tiles = [open_result(p) for p in sorted((tmp_path / "d" / "mosaic.zarr.tiles").glob("*.zarr"))]
     assert [(t.height, t.width) for t in tiles] == [(64, 64), (64, 64)]
+
+
+def _run(store, workers, wall):
+    return {"store": store, "workers": workers, "tiles": 4, "fit_wall": wall, "stitch": float("nan"),
+            "tile_fetch": 0.1, "tile_fit": 1.0, "tile_task": 1.2, "server_cpu": 0.0, "job_cpu": 0.1,
+            "worker_cpu": 4.0, "overhead": 0.001, "bytes_in": 4e6, "bytes_out": 1e6, "peak_worker": 2**28,
+            "workers_used": workers}
+
+
+def test_the_report_has_one_table_and_speed_up_per_store():
+    from workers.bench.cluster import render_markdown
+
+    runs = [_run("s3", 1, 10.0), _run("s3", 2, 6.0), _run("s3", 2, 6.5), _run("s3", 1, 11.0),
+            _run("files", 1, 8.0), _run("files", 2, 4.4), _run("files", 2, 4.2), _run("files", 1, 8.2)]
+    md = render_markdown(runs, [], {"tiles": 4, "size": 128, "lights": 16, "load": "quiet"}, "cmd")
+    s3, files = md.index("**Store: s3**"), md.index("**Store: files**")
+    assert s3 < files
+    assert "10.0 / 6.0 = 1.67x; 11.0 / 6.5 = 1.69x (median 1.68x)" in md[s3:files]
+    assert "8.0 / 4.4 = 1.82x; 8.2 / 4.2 = 1.95x (median 1.89x)" in md[files:]
+    assert "projected from the 1-worker runs on s3: 2.62 core-s" in md  # median of 10.0 and 11.0 over 4 tiles
+
+
+def test_an_unknown_store_is_refused_naming_the_option(run_cli):
+    code, out, err = run_cli("bench", "cluster", "--stores", "s3,nfs", "--no-write")
+    assert code == 2 and "--stores 's3,nfs': give one or more of s3, files" in err

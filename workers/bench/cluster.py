@@ -40,6 +40,7 @@ from pathlib import Path
 
 import typer
 
+from pipeline.errors import ParameterError
 from pipeline.options import CampaignOptions
 from workers.bench.common import machine_line, markdown_table, write_section
 from workers.bench.stitch import bench_grid
@@ -97,6 +98,30 @@ def s3_server():
             proc.wait(10)
 
 
+#: where the benchmark's campaign files live (``--stores``)
+STORES = ("s3", "files")
+
+
+@contextlib.contextmanager
+def _store(kind: str, tmp: Path):
+    """The store of one kind: ``(store mapping, the campaign's root in it, the S3 server's process
+    or None)``. ``s3``: a bucket of an S3 server on loopback; ``files``: a folder every worker sees (a
+    shared file system), through the same fsspec calls."""
+    if kind == "files":
+        folder = tmp / "store"
+        folder.mkdir()
+        yield {"url": f"file://{folder}", "options": {"auto_mkdir": True}}, f"{folder}/campaign", None
+        return
+    import boto3  # lazy: boto3 ~0.3 s at the command line's start
+
+    with s3_server() as (endpoint, server):
+        options = {"key": "bench", "secret": "bench", "client_kwargs": {"endpoint_url": endpoint,
+                                                                         "region_name": "us-east-1"}}
+        boto3.client("s3", endpoint_url=endpoint, aws_access_key_id="bench", aws_secret_access_key="bench",
+                     region_name="us-east-1").create_bucket(Bucket="tessera-bench")
+        yield {"url": "s3://tessera-bench", "options": options}, "tessera-bench/campaign", server
+
+
 def _grid(n: int) -> tuple[int, int]:
     rows = int(math.floor(math.sqrt(n)))
     while n % rows:
@@ -141,21 +166,21 @@ def _gaps(stream: list[dict], prefix: str = "tessera-tile-") -> list[float]:
     return gaps
 
 
-def run_once(campaign: Path, n_workers: int, store_root: str, options: dict, *, size: int, scratch: Path,
+def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, size: int, scratch: Path,
              server=None, stitch: bool = True) -> dict:
     """One run of the campaign on ``n_workers`` local worker processes; what it measured.
 
-    ``server`` is the S3 server's process (its CPU time over the fit is measured); ``stitch=False``
-    stops the job once every tile is fitted."""
+    ``store`` is the job's store mapping (``url`` of the store's root, fsspec ``options``) and
+    ``store_root`` the campaign's path in it; ``server`` is the S3 server's process (its CPU time
+    over the fit is measured); ``stitch=False`` stops the job once every tile is fitted."""
     from distributed import get_task_stream  # lazy: distributed: ~0.3 s at the command line's start
 
     from workers.cluster import client_for  # lazy: distributed: ~0.3 s at the command line's start
     from workers.storecampaign import run_campaign_in_store  # lazy: as workers.cluster
+    from workers.storeio import store_fs  # lazy: as workers.cluster
 
-    import s3fs  # lazy: s3fs (aiobotocore) ~0.4 s at the command line's start
-
-    fs = s3fs.S3FileSystem(**options, skip_instance_cache=True)
-    store = {"url": f"s3://{store_root}", "options": options}
+    fs = store_fs({**store, "options": {**store.get("options", {}), "skip_instance_cache": True}})
+    proto = store["url"].split("://", 1)[0]
     opts = CampaignOptions.model_validate({"calibrate_lights": False, "fit_chunk": max(16, size),
                                            "stitch": {"chunk": 512}})
     run = f"{store_root}/run-{n_workers}-{os.urandom(3).hex()}"
@@ -180,9 +205,10 @@ def run_once(campaign: Path, n_workers: int, store_root: str, options: dict, *, 
             cpu0 = {"server_cpu": server_cpu(), "job_cpu": _cpu(), "worker_cpu": sum(client.run(_cpu).values())}
             t0 = time.perf_counter()
             try:
-                run_campaign_in_store(f"s3://{store_root}/capture", scratch / f"out-{n_workers}-{os.urandom(3).hex()}" /
-                                      "result", store=store, options=opts, scheduler=client.scheduler.address,
-                                      result_url=f"s3://{run}/result", progress=progress)
+                run_campaign_in_store(f"{proto}://{store_root}/capture",
+                                      scratch / f"out-{n_workers}-{os.urandom(3).hex()}" / "result", store=store,
+                                      options=opts, scheduler=client.scheduler.address,
+                                      result_url=f"{proto}://{run}/result", progress=progress)
             except _FitDone:
                 pass
             total = time.perf_counter() - t0
@@ -194,7 +220,7 @@ def run_once(campaign: Path, n_workers: int, store_root: str, options: dict, *, 
                    json.loads((campaign / "campaign.json").read_text())["tiles"])
     bytes_out = sum(sum(f["size"] for f in m["files"].values()) for m in manifests)
     gaps = _gaps(ts.data)
-    return {"workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall,
+    return {"store": {"file": "files"}.get(proto, proto), "workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall,
             "stitch": total - fit_wall if stitch else float("nan"),
             "tile_fetch": statistics.median(m["seconds"]["fetch"] for m in manifests),
             "tile_fit": statistics.median(m["seconds"]["fit"] for m in manifests),
@@ -233,21 +259,24 @@ def _pair_ratios(runs: list[dict]) -> list[tuple[float, float]]:
     return pairs
 
 
-def render_markdown(runs: list[dict], grids: list[dict], args: dict, command: str) -> str:
+#: how each store is described in the report
+_STORE_TEXT = {
+    "s3": "files in an S3 server on loopback (moto, a process of its own, on the same two cores)",
+    "files": "files in a folder every worker reads and writes (a shared file system), through the same fsspec calls",
+}
+
+
+def _medians(runs: list[dict]) -> dict[int, dict]:
     by = {n: [r for r in runs if r["workers"] == n] for n in sorted({r["workers"] for r in runs})}
-    med = {n: {k: statistics.median(r[k] for r in rs) for k in rs[0] if isinstance(rs[0][k], (int, float))}
-           for n, rs in by.items()}
-    lines = [f"`{command}` ({machine_line()}; {args['load']})", ""]
-    lines.append(f"{args['tiles']} tiles of {args['size']} x {args['size']} px x {args['lights']} images (the "
-                 "simulator's mosaic scene), files in an S3 server on loopback (moto, a process of its own), one task "
-                 "per tile on a local cluster of N worker processes x 1 thread, each task staging its tile into its "
-                 "worker's own scratch, fitting it (one block a tile) and putting its result and manifest back "
-                 "(`run_campaign_in_store`, as a service job on a store, run by the benchmark's process). Fit wall: "
-                 "the job's start to the last tile's manifest. CPU: core-seconds over that wall, of the worker "
-                 "processes (`workers`), the S3 server (`S3`) and the benchmark's process (`job`: the job's "
-                 f"orchestration and its dask client). Medians of {len(runs) // max(1, len(by))} runs per N, the N "
-                 "alternating.")
-    lines.append("")
+    return {n: {k: statistics.median(r[k] for r in rs) for k in rs[0] if isinstance(rs[0][k], (int, float))}
+            for n, rs in by.items()}
+
+
+def _store_table(kind: str, runs: list[dict]) -> list[str]:
+    """One store's runs: the table of medians per worker count and the speed-up per pair of runs."""
+    med = _medians(runs)
+    lines = [f"**Store: {kind}** ({_STORE_TEXT.get(kind, kind)}). Medians of {len(runs) // max(1, len(med))} runs "
+             "per N, the N alternating.", ""]
     header = ["workers", "fit wall (s)", "tiles / s", "speed-up", "per tile in its task: stage in / fit / whole task (s)",
               "CPU in the fit: workers / S3 / job (core-s)", "workers busy (% of N cores)",
               "scheduler gap per task (ms)", "store -> workers (MB)", "workers -> store (MB)",
@@ -262,14 +291,29 @@ def render_markdown(runs: list[dict], grids: list[dict], args: dict, command: st
                      round(100 * m["worker_cpu"] / (n * m["fit_wall"])), round(1000 * m["overhead"], 1),
                      round(m["bytes_in"] / 1e6, 1), round(m["bytes_out"] / 1e6, 1),
                      round(m["peak_worker"] / 2**20), stitched])
-    lines.append(markdown_table(header, rows))
-    lines.append("")
+    lines += [markdown_table(header, rows), ""]
     pairs = _pair_ratios(runs)
     if pairs:
         lines.append("Speed-up of the fit, 2 workers over 1, per pair of runs next to each other (fit walls, s): "
                      + "; ".join(f"{a:.1f} / {b:.1f} = {a / b:.2f}x" for a, b in pairs)
                      + f" (median {statistics.median(a / b for a, b in pairs):.2f}x).")
         lines.append("")
+    return lines
+
+
+def render_markdown(runs: list[dict], grids: list[dict], args: dict, command: str) -> str:
+    kinds = list(dict.fromkeys(r["store"] for r in runs))
+    lines = [f"`{command}` ({machine_line()}; {args['load']})", ""]
+    lines.append(f"{args['tiles']} tiles of {args['size']} x {args['size']} px x {args['lights']} images (the "
+                 "simulator's mosaic scene) in a store, one task per tile on a local cluster of N worker processes x 1 "
+                 "thread, each task staging its tile into its worker's own scratch, fitting it (one block a tile) and "
+                 "putting its result and manifest back (`run_campaign_in_store`, as a service job on a store, run by "
+                 "the benchmark's process). Fit wall: the job's start to the last tile's manifest. CPU: core-seconds "
+                 "over that wall, of the worker processes (`workers`), the S3 server (`S3`) and the benchmark's "
+                 "process (`job`: the job's orchestration and its dask client).")
+    lines.append("")
+    for kind in kinds:
+        lines += _store_table(kind, [r for r in runs if r["store"] == kind])
     if grids:
         lines.append("Stitch memory as tiles grow (synthetic fitted tiles of 256 x 256 px, `workers.bench.stitch."
                      "bench_grid`, each stitch in a fresh process):")
@@ -279,13 +323,14 @@ def render_markdown(runs: list[dict], grids: list[dict], args: dict, command: st
                                     [[g["tiles"], round(g["wall"], 1), round(g["wall"] / g["tiles"], 2),
                                       round(g["peak"] / 2**20), round(g["peak"] / g0["peak"], 2)] for g in grids]))
         lines.append("")
-    one = med[min(med)]
+    first = _medians([r for r in runs if r["store"] == kinds[0]])
+    one = first[min(first)]
     per_tile = one["fit_wall"] / one["tiles"]  # one worker: core-seconds per tile, staging included
     stitch_s_per_mpx = (grids[-1]["wall"] / (grids[-1]["tiles"] * 256 * 256 / 1e6)) if grids else 0.0
     table, model = capacity(per_tile, one["bytes_in"] / one["tiles"], stitch_s_per_mpx, args["size"] ** 2,
                             args["lights"])
     lines.append(f"Capacity of a 1.2-gigapixel ceiling ({CEILING_TILES} tiles x 24 Mpx x {CEILING_IMAGES} images), "
-                 f"projected from the 1-worker run: {per_tile:.2f} core-s per {args['size']}^2 x {args['lights']} tile "
+                 f"projected from the 1-worker runs on {kinds[0]}: {per_tile:.2f} core-s per {args['size']}^2 x {args['lights']} tile "
                  f"-> {model['tile_s'] / 60:.0f} core-min per 24 Mpx x 50 tile (x{model['scale']:.0f}); "
                  f"{model['input_gb']:.0f} GB of input in this simulation's encoding:")
     lines.append("")
@@ -317,55 +362,54 @@ def register(bench_app) -> None:
         repeats: int = typer.Option(2, "--repeats", min=1, help="Runs per worker count (alternating)."),
         grids: str = typer.Option("4x4,8x8", "--stitch-grids", help="Stitch memory check grids ('' to skip)."),
         stitch: bool = typer.Option(True, "--stitch/--no-stitch", help="Stitch each run's mosaic after its fit."),
+        stores: str = typer.Option("s3,files", "--stores",
+                                   help="Where the files are: s3 (an S3 server on loopback), files (a shared folder)."),
         load: str = typer.Option("", "--load-note", help="What else ran on the machine (for the record)."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
     ) -> None:
         """A campaign's fit on 1 vs 2 worker processes (files on S3 on loopback) and a ceiling's capacity."""
-        import boto3  # lazy: boto3 ~0.3 s at the command line's start
-
         from api.storage import push_tree  # lazy: the service's storage module, only for this benchmark's store
+        from workers.storeio import store_fs  # lazy: fsspec, only for this benchmark's stores
 
         counts = [int(n) for n in workers.split(",") if n.strip()]
+        kinds = [k.strip() for k in stores.split(",") if k.strip()]
+        bad = [k for k in kinds if k not in STORES]
+        if bad or not kinds:
+            raise ParameterError(f"--stores {stores!r}: give one or more of {', '.join(STORES)}, separated by commas")
         grid_list = [tuple(int(v) for v in g.split("x")) for g in grids.split(",") if g.strip()]
         load_start = os.getloadavg()
-        with s3_server() as (endpoint, server), \
-                tempfile.TemporaryDirectory(prefix="tessera-bench-cluster-") as tmp:
-            options = {"key": "bench", "secret": "bench", "client_kwargs": {"endpoint_url": endpoint,
-                                                                             "region_name": "us-east-1"}}
-            boto3.client("s3", endpoint_url=endpoint, aws_access_key_id="bench", aws_secret_access_key="bench",
-                         region_name="us-east-1").create_bucket(Bucket="tessera-bench")
+        runs = []
+        with tempfile.TemporaryDirectory(prefix="tessera-bench-cluster-") as tmp:
             tmp = Path(tmp)
             typer.echo(f"simulating {tiles} tiles of {size}^2 x {lights} images ...")
             campaign = make_campaign(tmp / "campaign", tiles, size, lights)
-            import s3fs  # lazy: s3fs (aiobotocore) ~0.4 s at the command line's start
-
-            fs = s3fs.S3FileSystem(**options)
-            root = "tessera-bench/campaign"
-            for p in campaign.iterdir():
-                if p.is_dir() and p.name != "truth":
-                    push_tree(fs, p, f"{root}/capture/{p.name}")
-            fs.pipe_file(f"{root}/capture/campaign.json", (campaign / "campaign.json").read_bytes())
-            runs = []
             t_start = time.strftime("%H:%M", time.gmtime())
-            for rep in range(repeats):
-                for n in (counts if rep % 2 == 0 else counts[::-1]):
-                    r = run_once(campaign, n, root, options, size=size, scratch=tmp, server=server, stitch=stitch)
-                    typer.echo(f"  {n} worker(s): fit {r['fit_wall']:.1f} s (CPU: workers {r['worker_cpu']:.1f}, "
-                               f"S3 {r['server_cpu']:.1f}, job {r['job_cpu']:.1f} s), stitch {r['stitch']:.1f} s, "
-                               f"{r['workers_used']} workers used")
-                    runs.append(r)
+            for kind in kinds:
+                with _store(kind, tmp) as (store, root, server):
+                    fs = store_fs(store)
+                    for p in campaign.iterdir():
+                        if p.is_dir() and p.name != "truth":
+                            push_tree(fs, p, f"{root}/capture/{p.name}")
+                    fs.pipe_file(f"{root}/capture/campaign.json", (campaign / "campaign.json").read_bytes())
+                    for rep in range(repeats):
+                        for n in (counts if rep % 2 == 0 else counts[::-1]):
+                            r = run_once(campaign, n, root, store, size=size, scratch=tmp, server=server,
+                                         stitch=stitch)
+                            typer.echo(f"  {kind}, {n} worker(s): fit {r['fit_wall']:.1f} s (CPU: workers "
+                                       f"{r['worker_cpu']:.1f}, S3 {r['server_cpu']:.1f}, job {r['job_cpu']:.1f} s), "
+                                       f"stitch {r['stitch']:.1f} s, {r['workers_used']} workers used")
+                            runs.append(r)
             t_end = time.strftime("%H:%M", time.gmtime())
             load_end = os.getloadavg()
             stitched = []
-            if grid_list:
-
-                for rows, cols in grid_list:
-                    stitched.append(bench_grid(rows, cols, tmp / "grids", 1))
-                    typer.echo(f"  stitch {rows}x{cols}: peak {stitched[-1]['peak'] / 2**20:.0f} MiB")
+            for rows, cols in grid_list:
+                stitched.append(bench_grid(rows, cols, tmp / "grids", 1))
+                typer.echo(f"  stitch {rows}x{cols}: peak {stitched[-1]['peak'] / 2**20:.0f} MiB")
         load_note = load or (f"runs {t_start}-{t_end} UTC; load average (1 min) {load_start[0]:.2f} at the start, "
                              f"{load_end[0]:.2f} at the end of the runs")
         command = (f"tessera bench cluster --tiles {tiles} --tile-size {size} --lights {lights} --workers {workers} "
-                   f"--repeats {repeats} --stitch-grids {grids or chr(39) * 2}{'' if stitch else ' --no-stitch'}")
+                   f"--repeats {repeats} --stores {stores} --stitch-grids {grids or chr(39) * 2}"
+                   f"{'' if stitch else ' --no-stitch'}")
         text = render_markdown(runs, stitched, {"tiles": tiles, "size": size, "lights": lights, "load": load_note},
                                command)
         typer.echo(text)
