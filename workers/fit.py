@@ -282,14 +282,19 @@ def run_fit(
         except _ScratchReleased:  # the stack lacks blocks to fit again: decode it anew, resume the rest
             logger.warning("%s: blocks to fit again were freed from the scratch stack; decoding the images again",
                            out)
-            shutil.rmtree(out.with_name(out.name + ".stack"), ignore_errors=True)
+            shutil.rmtree(_work_paths(out)[1], ignore_errors=True)
             return run()
+
+
+def _work_paths(out: Path) -> tuple[Path, Path]:
+    """The partial result ``OUT.partial`` and the scratch stack ``OUT.stack`` of a fit into ``out``."""
+    return out.with_name(out.name + ".partial"), out.with_name(out.name + ".stack")
 
 
 def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int, kernel, t_start: float,
              input_id: dict | None = None) -> Path:
     phases = Phases(progress, {"setup": 1, "ingest": 4, "scale": 2, "fit": 20, "classes": 1})
-    partial, scratch = out.with_name(out.name + ".partial"), out.with_name(out.name + ".stack")
+    partial, scratch = _work_paths(out)
     profile: dict[str, Any] = {}
     t0 = time.perf_counter()
 
