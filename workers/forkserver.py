@@ -16,7 +16,7 @@ import multiprocessing
 import multiprocessing.forkserver
 import os
 
-__all__ = ["PRELOAD", "THREAD_ENVIRON", "ensure_started", "start_early", "starts_local_cluster"]
+__all__ = ["PRELOAD", "THREAD_ENVIRON", "ensure_started", "start_early", "starts_local_cluster", "stop"]
 
 #: what the server imports once. Not the command line: the ``tessera`` script, which
 #: multiprocessing runs again in the server, imports only :mod:`workers.entry`.
@@ -74,3 +74,21 @@ def start_early(argv: list[str]) -> None:
     calls it before it imports the command line)."""
     if starts_local_cluster(argv):
         ensure_started()
+
+
+def stop() -> None:
+    """Stop the server this process started, if it runs: the ``tessera`` script calls it once its
+    command is done (its local clusters closed). Left to itself, the server exits after this
+    process, and only then tears down its interpreter (~0.4 s with the fit loaded), holding the
+    command's stdout and stderr open all that time: a caller reading them to their end (a pipe,
+    ``| tee log``) would wait for it. Its workers have exited with their cluster, and it holds no
+    other state. It is not waited for: multiprocessing reaps it, and starts a new one should this
+    process need one again (:func:`ensure_started`)."""
+    import psutil  # lazy: the standard library only at this module's import (above)
+
+    for child in psutil.Process().children():
+        try:
+            if any("multiprocessing.forkserver" in part for part in child.cmdline()):
+                child.terminate()
+        except psutil.NoSuchProcess:  # gone already
+            pass

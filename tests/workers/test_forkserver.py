@@ -83,11 +83,36 @@ def test_the_script_starts_the_server_before_it_loads_the_command_line(monkeypat
 
     calls = []
     monkeypatch.setattr(workers.forkserver, "ensure_started", lambda: calls.append("server"))
+    monkeypatch.setattr(workers.forkserver, "stop", lambda: calls.append("stop"))
     monkeypatch.setattr(workers.cli, "run", lambda: calls.append("command line"))
     monkeypatch.setattr(sys, "argv", ["tessera", "fit", "cap", "--out", "r.zarr"])
     entry.run()
-    assert calls == ["server", "command line"]
+    assert calls == ["server", "command line", "stop"]
     calls.clear()
     monkeypatch.setattr(sys, "argv", ["tessera", "check", "cap"])
     entry.run()
-    assert calls == ["command line"]
+    assert calls == ["command line", "stop"]
+
+
+_STOP = r"""
+import json, os, sys, time
+import multiprocessing.forkserver as mf
+from workers.forkserver import ensure_started, stop
+ensure_started()
+first = mf._forkserver._forkserver_pid
+stop()
+for _ in range(100):  # terminated, not waited for: a zombie until reaped
+    st = open(f"/proc/{first}/stat").read().split(")")[1].split()[0]
+    if st == "Z":
+        break
+    time.sleep(0.02)
+ensure_started()  # a later cluster of this process gets a new server
+second = mf._forkserver._forkserver_pid
+print(json.dumps([st, first != second, os.path.exists(f"/proc/{second}")]))
+"""
+
+
+def test_stop_ends_the_server_and_a_later_cluster_gets_a_new_one():
+    out = subprocess.run([sys.executable, "-c", _STOP], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == ["Z", True, True]
