@@ -3,15 +3,16 @@
 Where the lights are shared (an ``.lp``, not near lights), the solver has a shared pseudo-inverse
 (``necf``, ``qr``, ``svd``) and a pixel has every sample valid (integer input, none saturated,
 none below the shadow floor, every luminance > 0), every layer of the pixel is a fixed sequence
-of small dot products (but the normal where the first photometric-stereo fit puts a sample in
-attached shadow: the numpy path refits it without that sample):
+of small dot products:
 ``p = X L`` with the factorised pseudo-inverse ``X`` (the one :func:`pipeline.solvers.solve`
 uses), the residuals, G2/G3, MV and variance, the colour (brightest image, or the gamma rule
-where gloss is detected, §4.3) and ``b = X_ps lin`` for the normal. numpy does each as a pass
+where gloss is detected, §4.3) and ``b = X_ps lin`` for the normal; where that first fit puts a
+sample in attached shadow, the normal is refitted without it (the 3 x 3 normal equations of the
+lights left, in float64, where they are well-conditioned and the solver adds no ridge; else by
+the numpy path, ``ps_todo``). numpy does each as a pass
 over ``(pixel, light)`` arrays (about 30 of them, each a temporary); here it is one pass over
 tiles of :data:`TILE` pixels whose luminances stay in cache, each step a loop over the tile's
-pixels that compiles to SIMD (2x the per-pixel loop of the previous version, same machine, same
-run). The pixels it does not take (``todo``) go through the numpy path of ``fit_block``
+pixels that compiles to SIMD. The pixels it does not take (``todo``) go through the numpy path of ``fit_block``
 unchanged, so every rule of the fit (masks, fallbacks, flags) has one definition.
 
 The arithmetic is the numpy path's, in the fit's working precision (float32 by default, float64
@@ -52,8 +53,9 @@ TILE = 256
 
 
 @_jit
-def _kernel(raw, ch, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect, glossy_ok,
-            thresholds, class_glossy, use_classes, coef, rgb, g2, g3, mean, var, nrm, nfb, todo, ps_todo):
+def _kernel(raw, ch, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, ps_refit, gamma, gloss_detect,
+            glossy_ok, thresholds, class_glossy, use_classes, coef, rgb, g2, g3, mean, var, nrm, nfb, todo, ps_todo,
+            refitted):
     N = raw.shape[0]
     P = raw.shape[1] // ch
     K = X.shape[0]
@@ -160,19 +162,30 @@ def _kernel(raw, ch, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_
             g3[p] = s3[t] / N
             mean[p] = mu[t]
             var[p] = sv[t] / N
-            if do_ps and shade[t]:
-                ps_todo[p] = True
-            elif do_ps:
-                rho = np.sqrt(b[0, t] * b[0, t] + b[1, t] * b[1, t] + b[2, t] * b[2, t])
-                if rho > 0.0 and b[2, t] > 0.0:
-                    nrm[0, p] = b[0, t] / rho
-                    nrm[1, p] = b[1, t] / rho
-                    nrm[2, p] = b[2, t] / rho
-                else:
-                    nrm[0, p] = 0.0
-                    nrm[1, p] = 0.0
-                    nrm[2, p] = 1.0
-                    nfb[p] = True
+            if do_ps:
+                n0 = b[0, t]
+                n1 = b[1, t]
+                n2 = b[2, t]
+                taken = True
+                if shade[t]:
+                    # refit without the samples the first fit puts in attached shadow where that is
+                    # plain least squares on a well-conditioned system; else the numpy path's
+                    taken = ps_refit
+                    if taken:
+                        taken, n0, n1, n2 = _ps_refit(lin if has_lut else L, t, lights, n0, n1, n2)
+                    refitted[p] = taken
+                    ps_todo[p] = not taken
+                if taken:
+                    rho = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+                    if rho > 0.0 and n2 > 0.0:
+                        nrm[0, p] = n0 / rho
+                        nrm[1, p] = n1 / rho
+                        nrm[2, p] = n2 / rho
+                    else:
+                        nrm[0, p] = 0.0
+                        nrm[1, p] = 0.0
+                        nrm[2, p] = 1.0
+                        nfb[p] = True
             # colour: the brightest image; the gamma rule where gloss is detected in a glossy class
             glossy = glossy_ok
             if use_classes:
@@ -206,6 +219,63 @@ def _kernel(raw, ch, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_
             else:
                 for c in range(3):
                     rgb[c, p] = float(raw[idx, p * ch + c]) / m
+
+
+#: largest condition number of the refit's 3 x 3 normal equations the kernel solves itself (that
+#: of the light directions kept is its square root): above it the numpy path's QR solves it
+REFIT_MAX_CONDITION = 1e4
+
+
+@_jit
+def _ps_refit(values, t, lights, b0, b1, b2):
+    """Photometric stereo of pixel ``t`` again, without the lights ``(b0, b1, b2)`` puts in
+    attached shadow (``b . l <= 0``): the least-squares ``b`` over the others, from the normal
+    equations in float64 (Cholesky). Returns ``(taken, b0, b1, b2)``: fewer than 3 lights left keep
+    the first fit (as the numpy path does); an ill-conditioned system is not taken."""
+    g00 = g01 = g02 = g11 = g12 = g22 = 0.0
+    r0 = r1 = r2 = 0.0
+    cnt = 0
+    for i in range(values.shape[0]):
+        if b0 * lights[i, 0] + b1 * lights[i, 1] + b2 * lights[i, 2] > 0.0:  # as the shade test: not shaded
+            l0 = float(lights[i, 0])
+            l1 = float(lights[i, 1])
+            l2 = float(lights[i, 2])
+            v = float(values[i, t])
+            g00 += l0 * l0
+            g01 += l0 * l1
+            g02 += l0 * l2
+            g11 += l1 * l1
+            g12 += l1 * l2
+            g22 += l2 * l2
+            r0 += l0 * v
+            r1 += l1 * v
+            r2 += l2 * v
+            cnt += 1
+    if cnt < 3:
+        return True, float(b0), float(b1), float(b2)
+    # Cholesky G = C C^T; the pivots bound the condition number from below
+    top = max(g00, max(g11, g22))
+    if not g00 > 0.0:
+        return False, float(b0), float(b1), float(b2)
+    c00 = np.sqrt(g00)
+    c10 = g01 / c00
+    c20 = g02 / c00
+    d1 = g11 - c10 * c10
+    if not d1 > top / REFIT_MAX_CONDITION:
+        return False, float(b0), float(b1), float(b2)
+    c11 = np.sqrt(d1)
+    c21 = (g12 - c20 * c10) / c11
+    d2 = g22 - c20 * c20 - c21 * c21
+    if not (d2 > top / REFIT_MAX_CONDITION and g00 > top / REFIT_MAX_CONDITION):
+        return False, float(b0), float(b1), float(b2)
+    c22 = np.sqrt(d2)
+    y0 = r0 / c00  # forward: C y = r
+    y1 = (r1 - c10 * y0) / c11
+    y2 = (r2 - c20 * y0 - c21 * y1) / c22
+    x2 = y2 / c22  # backward: C^T x = y
+    x1 = (y1 - c21 * x2) / c11
+    x0 = (y0 - c10 * x1 - c20 * x2) / c00
+    return True, x0, x1, x2
 
 
 @_jit
@@ -249,7 +319,7 @@ def max_channel_sum(values: np.ndarray) -> int:
 
 
 def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect,
-              glossy_all, thresholds, gloss_classes, n_classes):
+              glossy_all, thresholds, gloss_classes, n_classes, ps_refit=True):
     """Fit the pixels the fused kernel can take.
 
     Parameters
@@ -284,14 +354,20 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
         MV thresholds; with ``gloss_classes`` they decide which pixels may be glossy.
     gloss_classes : tuple of int or None
     n_classes : int
+    ps_refit : bool
+        Whether the kernel refits a normal without the samples the first photometric-stereo fit
+        puts in attached shadow, for a plain least-squares refit (conditioning without a ridge):
+        where the lights left are well-conditioned (:data:`REFIT_MAX_CONDITION`), from the normal
+        equations in float64; else the numpy path refits it.
 
     Returns
     -------
     dict of arrays of ``X``'s dtype: ``coefficients`` (K, P), ``rgb`` (3, P), ``g2``, ``g3``, ``mean``,
-    ``variance`` (P,), ``normals`` (3, P); ``normal_fallback``, ``todo`` and ``ps_todo`` (P,) bool:
-    the pixels left to the numpy path (their layers here are undefined), and those whose every
-    layer is here but the normal (the first photometric-stereo fit puts a sample in attached
-    shadow: the numpy path refits without it).
+    ``variance`` (P,), ``normals`` (3, P); ``normal_fallback``, ``todo``, ``ps_todo`` and
+    ``refitted`` (P,) bool: the pixels left to the numpy path (their layers here are undefined),
+    those whose every layer is here but the normal (the first photometric-stereo fit puts a sample
+    in attached shadow and the kernel did not refit it: the numpy path refits without it), and
+    those whose normal the kernel refitted.
     """
     N, P, ch = raw.shape
     K = X.shape[0]
@@ -304,6 +380,7 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
     nfb = np.zeros(P, dtype=np.bool_)
     todo = np.zeros(P, dtype=np.bool_)
     ps_todo = np.zeros(P, dtype=np.bool_)
+    refitted = np.zeros(P, dtype=np.bool_)
     use_classes = thresholds is not None and gloss_classes is not None
     thr = np.asarray(thresholds if thresholds is not None else (), dtype=np.float64)
     class_glossy = np.zeros(max(n_classes, len(thr) + 1), dtype=np.bool_)
@@ -315,11 +392,12 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
     _kernel(
         _readonly(raw.reshape(N, P * ch), contiguous=False), ch, float(scale), float(sat_level), float(shadow_floor),
         _readonly(X, ft), _readonly(A, ft), _readonly(lut, ft), _readonly(Xps, ft), _readonly(lights, ft), bool(do_ps),
-        float(gamma), float(gloss_detect), bool(glossy_all), thr, class_glossy, bool(use_classes),
+        bool(ps_refit), float(gamma), float(gloss_detect), bool(glossy_all), thr, class_glossy, bool(use_classes),
         out["coefficients"], out["rgb"], out["g2"], out["g3"], out["mean"], out["variance"], out["normals"], nfb, todo,
-        ps_todo,
+        ps_todo, refitted,
     )
     out["normal_fallback"] = nfb
     out["todo"] = todo
     out["ps_todo"] = ps_todo
+    out["refitted"] = refitted
     return out

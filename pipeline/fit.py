@@ -419,10 +419,11 @@ def _fit_pixels(samples, lights, *, scale, opts: FitOptions, full: float):
         raw, scale=scale, sat_level=opts.saturation_ceiling * full, shadow_floor=opts.shadow_floor, X=X, A=A,
         lut=lut, Xps=Xps, lights=lights, do_ps=ps, gamma=opts.gamma, gloss_detect=opts.gloss_detect,
         glossy_all=glossy_all, thresholds=opts.thresholds, gloss_classes=opts.gloss_classes,
-        n_classes=opts.n_classes,
+        n_classes=opts.n_classes, ps_refit=cond.tikhonov == 0,  # plain least squares: no ridge
     )
     todo = fast.pop("todo")
     ps_todo = fast.pop("ps_todo")
+    fast.pop("refitted")
     nfb = fast.pop("normal_fallback")
     layers = {k: v.astype(dt, copy=False) for k, v in fast.items()}
     if not ps:

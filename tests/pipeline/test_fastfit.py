@@ -169,19 +169,21 @@ def test_attached_shadows_go_to_the_numpy_path(lamb, monkeypatch):
     check(*both(u8, lights, f64(), monkeypatch)[:2], 1e-9, "uint8")
 
 
-def test_attached_shadow_predictions_take_their_normals_from_the_numpy_path(lamb, monkeypatch):
+@pytest.mark.parametrize("in_kernel", [True, False])
+def test_attached_shadow_predictions_get_the_numpy_paths_normals(lamb, monkeypatch, in_kernel):
     """With ambient light no sample is black, but the first photometric-stereo fit over every
-    sample still puts low lights in attached shadow on steep pixels: the fused kernel gives their
-    other layers and leaves the normal to the numpy path's refit without those samples
-    (``ps_todo``); the layers and flags are the numpy path's."""
+    sample still puts low lights in attached shadow on steep pixels: their normals are refitted
+    without those samples, by the fused kernel (``refitted``: the normal equations of the lights
+    left, well-conditioned here) or, when it may not (``ps_refit=False``), by the numpy path
+    (``ps_todo``); either way the layers and flags are the numpy path's."""
     stack, lights = lamb
     lit = (stack.astype(np.int64) + 3000).clip(0, 65535).astype(np.uint16)  # ambient: every L > 0
     seen = []
     real = fastfit.fused_fit
 
     def spy(*a, **k):
-        out = real(*a, **k)
-        seen.append((out["todo"].copy(), out["ps_todo"].copy()))
+        out = real(*a, **{**k, "ps_refit": in_kernel})
+        seen.append((out["todo"].copy(), out["ps_todo"].copy(), out["refitted"].copy()))
         return out
 
     monkeypatch.setattr(fastfit, "fused_fit", spy)
@@ -189,10 +191,39 @@ def test_attached_shadow_predictions_take_their_normals_from_the_numpy_path(lamb
     monkeypatch.setattr(F, "FUSED", False)
     ref = fit_block(lit, lights, scale=global_scale(lit), options=f64())
     monkeypatch.undo()
-    todo = np.concatenate([t for t, _ in seen])
-    ps_todo = np.concatenate([p for _, p in seen])
-    assert todo.mean() < 0.01 and 0.05 < ps_todo.mean() < 0.95, (todo.mean(), ps_todo.mean())
-    check(got, ref, 1e-9, "ps_todo")
+    todo, ps_todo, refitted = (np.concatenate([v[i] for v in seen]) for i in range(3))
+    by_kernel, by_numpy = (refitted, ps_todo) if in_kernel else (ps_todo, refitted)
+    assert todo.mean() < 0.01 and 0.05 < by_kernel.mean() < 0.95 and not by_numpy.any(), \
+        (todo.mean(), ps_todo.mean(), refitted.mean())
+    check(got, ref, 1e-9, "refitted in the kernel" if in_kernel else "ps_todo")
+
+
+def test_the_kernels_refit_is_least_squares_and_leaves_ill_conditioned_systems():
+    """``_ps_refit``: the least-squares b over the lights the first b does not shade; the first b
+    kept when fewer than 3 are left (as the numpy path); not taken (the numpy path's QR decides)
+    when the lights left nearly lie in one plane through the origin."""
+    rng = np.random.default_rng(3)
+    az, el = rng.uniform(0, 2 * np.pi, 30), rng.uniform(0.1, 1.4, 30)
+    lights = np.stack([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)], axis=1)
+    values = np.clip(lights @ np.array([0.5, 0.2, 0.8]), 0, None)[:, None] * 0.7  # (light, 1 pixel)
+    first = np.array([0.9, 0.0, 0.3])  # puts the lights with l_x < -l_z / 3 in attached shadow
+    kept = lights @ first > 0
+    assert 3 <= kept.sum() < 30
+    taken, *b = fastfit._ps_refit(values, 0, lights, *first)
+    assert taken
+    np.testing.assert_allclose(b, np.linalg.lstsq(lights[kept], values[kept, 0], rcond=None)[0], atol=1e-12)
+    # fewer than 3 lights left: the first fit stays
+    few = np.array([-1.0, 0.0, 0.0])  # shades every light with l_x >= 0 ...
+    lx = lights.copy()
+    lx[:, 0] = np.where(np.arange(30) < 2, -0.5, np.abs(lx[:, 0]) + 0.01)  # ... all but two
+    assert (lx @ few > 0).sum() == 2
+    assert fastfit._ps_refit(values, 0, lx, *few) == (True, *few)
+    # the lights left nearly in the x-z plane (l_y ~ 1e-4): not taken
+    flat = lights.copy()
+    flat[:, 1] *= 1e-4
+    flat /= np.linalg.norm(flat, axis=1, keepdims=True)
+    assert not fastfit._ps_refit(values, 0, flat, *first)[0]
+    assert np.linalg.cond(flat[flat @ first > 0].T @ flat[flat @ first > 0]) > fastfit.REFIT_MAX_CONDITION
 
 
 def test_inputs_the_fused_kernel_does_not_take(lamb, monkeypatch):
