@@ -90,5 +90,5 @@ def stop() -> None:
         try:
             if any("multiprocessing.forkserver" in part for part in child.cmdline()):
                 child.terminate()
-        except psutil.NoSuchProcess:  # gone already
+        except psutil.Error:  # gone already, or not ours to inspect
             pass
