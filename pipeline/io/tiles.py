@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import ctypes
-import ctypes.util
 import errno
 import os
 import threading
@@ -166,7 +165,7 @@ def _punch(fd: int, offset: int, length: int) -> bool:
     global _fallocate
     if _fallocate is None:
         try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+            libc = ctypes.CDLL(None, use_errno=True)  # this process's symbols: the C library's among them
             fn = libc.fallocate
             fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int64, ctypes.c_int64]
             fn.restype = ctypes.c_int
