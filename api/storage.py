@@ -310,7 +310,7 @@ def fetch_tree(fs, source: str, local: Path) -> list[Path]:
         target.parent.mkdir(parents=True, exist_ok=True)
         got.append(target)
     if found:  # one call: an object store's requests go concurrently (fsspec's async file systems)
-        fs.get(list(found), [str(t) for t in got])
+        fs.get(found, [str(t) for t in got])
     return got
 
 

@@ -70,7 +70,7 @@ def layout_of(layers: dict[str, np.ndarray]) -> Layout:
     return Layout(tuple(entries))
 
 
-def _kernel_kwargs(fn, *, lights_block, falloff, scale, options) -> dict:
+def _kernel_kwargs(fn, *, falloff, scale, options) -> dict:
     kw = {"scale": scale, "options": options}
     if falloff is not None and "falloff" in inspect.signature(fn).parameters:
         kw["falloff"] = falloff
@@ -87,7 +87,7 @@ def _fit_one(block, lights, *, scale, options, near, rows, cols, image_shape, ke
                                  vignetting_focal=near.get("vignetting_focal"))
         lights = field.directions
         falloff = field.falloff
-    kw = _kernel_kwargs(fit, lights_block=lights, falloff=falloff, scale=scale, options=options)
+    kw = _kernel_kwargs(fit, falloff=falloff, scale=scale, options=options)
     if model is not None:
         kw["model"] = model
     if falloff is not None and "falloff" not in kw:
@@ -280,10 +280,9 @@ def _block_max(block, *, near, image_shape, block_info=None, compiled: bool = Tr
         # exact: the float64 mean of a few integers is their (exact) sum divided by the count
         value = float(_max_channel_sum(block, compiled)) / block.shape[-1]
     else:
-
         m = mean_channel(block)
         value = float(np.where(np.isfinite(m), m, 0.0).max())
-    return np.full((1, 1), value, dtype=np.float64)
+    return np.full((1, 1, 1, 1), value, dtype=np.float64)
 
 
 def block_max_luminance(stack: da.Array, *, near: dict | None = None) -> da.Array:
@@ -293,12 +292,11 @@ def block_max_luminance(stack: da.Array, *, near: dict | None = None) -> da.Arra
     pass of a chunked fit). With ``near`` the samples are falloff-corrected first, as the fit is.
     """
     stack = _whole_axes(stack)
-    nby, nbx = len(stack.chunks[1]), len(stack.chunks[2])
     return da.map_blocks(
         _block_max, stack, near=near, image_shape=tuple(stack.shape[1:3]),
-        dtype=np.float64, chunks=((1,) * nby, (1,) * nbx), drop_axis=[0, 3],
-        meta=np.empty((0, 0), dtype=np.float64), token="block-max",
-    )
+        dtype=np.float64, chunks=_per_block(stack, 1), meta=np.empty((0, 0, 0, 0), dtype=np.float64),
+        token="block-max",
+    )[0, :, :, 0]
 
 
 def _block_mv_hist(block, *, scale, options, near, image_shape, block_info=None):
@@ -306,7 +304,7 @@ def _block_mv_hist(block, *, scale, options, near, image_shape, block_info=None)
         falloff = _near_falloff(near, image_shape, block_info[0]["array-location"])
         block, options = correct_falloff(block, falloff, options)
     counts, _ = histogram(mean_value(block, scale=scale, options=options))
-    return counts[None, None, :]
+    return counts[None, None, None, :]
 
 
 def mean_value_histogram(stack: da.Array, *, scale: float, options, near: dict | None = None) -> da.Array:
@@ -314,14 +312,19 @@ def mean_value_histogram(stack: da.Array, *, scale: float, options, near: dict |
     the whole stack, summed over blocks: ``(bins,)`` int64. Needed before the fit only when the
     colour depends on the class (``options.gloss_classes`` set and no thresholds given)."""
     stack = _whole_axes(stack)
-    nby, nbx = len(stack.chunks[1]), len(stack.chunks[2])
     per_block = da.map_blocks(
         _block_mv_hist, stack, scale=float(scale), options=options, near=near,
-        image_shape=tuple(stack.shape[1:3]), dtype=np.int64,
-        chunks=((1,) * nby, (1,) * nbx, (HIST_BINS,)), drop_axis=[0, 3], new_axis=[2],
-        meta=np.empty((0, 0, 0), dtype=np.int64), token="mv-hist",
+        image_shape=tuple(stack.shape[1:3]), dtype=np.int64, chunks=_per_block(stack, HIST_BINS),
+        meta=np.empty((0, 0, 0, 0), dtype=np.int64), token="mv-hist",
     )
-    return per_block.sum(axis=(0, 1))
+    return per_block.sum(axis=(0, 1, 2))
+
+
+def _per_block(stack: da.Array, values: int) -> tuple:
+    """Output chunks of ``values`` numbers per spatial block of a whole-axes stack, every axis kept:
+    map_blocks would drop the light and channel axes by concatenating each block's one chunk along
+    them (a copy of every block)."""
+    return ((1,), (1,) * len(stack.chunks[1]), (1,) * len(stack.chunks[2]), (values,))
 
 
 def _whole_axes(stack: da.Array) -> da.Array:
@@ -332,7 +335,6 @@ def _whole_axes(stack: da.Array) -> da.Array:
 
 def classify_blocks(mean: da.Array, thresholds) -> da.Array:
     """Material classes from the MV cuts, blockwise: ``pipeline.cuts.classify`` per block, uint8."""
-
     thresholds = [float(t) for t in thresholds]
     return da.map_blocks(lambda m: np.asarray(classify(m, thresholds), dtype=np.uint8), mean,
                          dtype=np.uint8, meta=np.empty((0, 0), dtype=np.uint8), token="classify")
@@ -341,6 +343,5 @@ def classify_blocks(mean: da.Array, thresholds) -> da.Array:
 def mean_histogram(mean: np.ndarray, bins: int = HIST_BINS) -> np.ndarray:
     """Counts of MV over [0, 1] in ``bins`` equal bins (:func:`pipeline.cuts.histogram`: fixed edges,
     so block histograms add up)."""
-
     return histogram(mean, bins=bins, range=(0.0, 1.0))[0]
 

@@ -284,7 +284,7 @@ def _fit_checked(stack: np.ndarray, lights: np.ndarray, *, scale: float, opts: F
     bad = np.zeros((R, C), dtype=bool)
     for k, v in out.items():
         v = v.astype(np.float32, copy=False)
-        if not np.isfinite(v.sum(dtype=np.float64)):  # a NaN or Inf makes the sum so (an overflow only costs the mask)
+        if not np.isfinite(v.sum(dtype=np.float64)):  # a NaN or Inf makes the float64 sum non-finite
             nf = ~np.isfinite(v)
             bad |= nf if v.ndim == 2 else np.any(nf, axis=0)
             v = np.where(nf, 0.0, v).astype(np.float32)

@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import ast
-import fnmatch
 import re
 from pathlib import Path
 
@@ -25,11 +24,6 @@ PACKAGES = ("pipeline", "workers", "api", "stitching")
 MAX_WORKER_LINES = 430
 #: the reason a function-level import gives, on one of its lines
 LAZY = re.compile(r"#\s*lazy:\s*\S")
-#: modules (glob patterns) whose function-level imports are not reviewed yet: the files the
-#: coordinator (issue 15: the fit, the ingest, the cluster, the peer benchmark) and helper cluster2
-#: (issue 19: the store campaign and the modules it is being split into, the backends, the cluster
-#: benchmark) are changing now
-UNREVIEWED: tuple[str, ...] = ()
 
 
 def _modules() -> dict[str, Path]:
@@ -178,15 +172,8 @@ def test_imports_inside_functions_say_why():
     found = []
     for m, path in MODULES.items():
         rel = str(path.relative_to(ROOT))
-        if any(fnmatch.fnmatch(rel, pattern) for pattern in UNREVIEWED):
-            continue
         found += [f"{rel}:{line}" for line in _unexplained_lazy_imports(path.read_text(encoding="utf-8"))]
     assert found == [], "move these imports to the top, or say why not: `# lazy: +N ms to ...`"
-
-
-def test_unreviewed_modules_exist():
-    """A file renamed or split leaves the exception list: it must not go on excusing nothing."""
-    assert sorted(p for p in UNREVIEWED if not list(ROOT.glob(p))) == []
 
 
 @pytest.mark.parametrize("path", sorted(str(p.relative_to(ROOT)) for p in (ROOT / "workers").rglob("*.py")))

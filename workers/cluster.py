@@ -39,13 +39,10 @@ WORKER_ENVIRON = {_PRE_SPAWN + "MALLOC_TRIM_THRESHOLD_": None,
                   "distributed.worker.preload": ["workers.preload"],
                   "distributed.worker.profile.enabled": False}
 
-#: what the server the local workers are forked from imports once (:mod:`workers.forkserver`)
-FORKSERVER_PRELOAD = forkserver.PRELOAD
-
 
 def _use_forkserver() -> None:
     """Local workers (and those a nanny restarts) are forked from multiprocessing's forkserver,
-    which imports :data:`FORKSERVER_PRELOAD` once, in the workers' environment
+    which imports :data:`workers.forkserver.PRELOAD` once, in the workers' environment
     (:func:`workers.forkserver.ensure_started`; the ``tessera`` script may have started it already).
     Ours replaces the list distributed sets on its first :func:`distributed.utils.get_mp_context`
     call. Set for the process, so that restarts take the same path; where there is no forkserver

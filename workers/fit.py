@@ -296,7 +296,6 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     phases = Phases(progress, {"setup": 1, "ingest": 4, "scale": 2, "fit": 20, "classes": 1})
     partial, scratch = _work_paths(out)
     profile: dict[str, Any] = {}
-    t0 = time.perf_counter()
 
     phases.report("setup", 0.0, "opening the input")
     inp = open_input(capture, chunk=chunk)  # 1. input

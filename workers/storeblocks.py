@@ -22,6 +22,8 @@ import json
 import logging
 from pathlib import Path
 
+import zarr
+
 from workers.fitstore import MARKERS, read_state
 from workers.storeio import fetch, file_crc, with_retries, worker_closing
 
@@ -46,17 +48,15 @@ class StoredPartial:
         self.copied: set[str] = set()  # marker names already in the store
         self.restored = 0  # blocks in the store's copy when the task began
         self.blocks_copied = 0  # blocks this task copied
-        self.uploads = 0  # objects this task put into the store
         self._restored: dict | None = None  # the fit state of the copy fetched, until the fit goes on from it
 
-    def restore(self) -> int:
-        """Fetch the store's copy into ``partial`` (which must not exist); the blocks it holds."""
+    def restore(self) -> None:
+        """Fetch the store's copy into ``partial`` (which must not exist); ``restored`` counts its blocks."""
         if not fetch(self.fs, self.prefix, self.partial, self.seconds):
-            return 0
+            return
         self.copied = {p.name for p in (self.partial / MARKERS).glob("*.json")}
         self._restored = read_state(self.partial)
         self.restored = len(self.copied)
-        return self.restored
 
     def progress(self, fraction: float, step: str) -> None:
         """``run_fit``'s progress callback: copy the blocks finished since the last call."""
@@ -78,11 +78,8 @@ class StoredPartial:
         rel = local.relative_to(self.partial).as_posix()
         with_retries(lambda: self.fs.put_file(str(local), f"{self.prefix}/{rel}"),
                      f"copying block data to {self.fs.unstrip_protocol(self.prefix)}", seconds=self.seconds)
-        self.uploads += 1
 
     def _copy_block(self, marker: Path) -> None:
-        import zarr  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-
         if not self.copied:  # the group's metadata first (with the fit's state): every zarr.json
             for meta in sorted(self.partial.rglob("zarr.json")):
                 self._put(meta)

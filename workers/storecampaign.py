@@ -33,9 +33,14 @@ from concurrent.futures import CancelledError
 from pathlib import Path
 from typing import Any
 
+from distributed import as_completed
+
+from api.storage import push_tree
 from pipeline.errors import TesseraError
+from pipeline.io.result import open_result
 from pipeline.options import CampaignOptions, FitOptions
-from workers.storeio import StoreUnavailable, fetch, file_crc, store_fs, with_retries, worker_closing
+from workers.cluster import client_for
+from workers.storeio import StoreUnavailable, current_worker, fetch, file_crc, store_fs, with_retries, worker_closing
 
 logger = logging.getLogger(__name__)
 
@@ -55,12 +60,9 @@ class WorkerClosing(TesseraError):
 
 def _scratch_root(store: Mapping[str, Any]) -> Path:
     """This worker's own scratch: its dask local directory (never a path other workers see)."""
-    try:
-        from distributed import get_worker  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-
-        return Path(get_worker().local_directory) / "tessera-scratch"
-    except (ImportError, ValueError):
-        return Path(store.get("scratch") or tempfile.gettempdir())
+    worker = current_worker()
+    return Path(worker.local_directory) / "tessera-scratch" if worker is not None else \
+        Path(store.get("scratch") or tempfile.gettempdir())
 
 
 def tile_manifest_ok(local: Path, manifest: Mapping[str, Any]) -> bool:
@@ -98,9 +100,7 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
     finds such a copy resumes from it (:mod:`workers.storeblocks`). Returns the manifest it wrote
     beside the result (``<result_url>.json``).
     """
-    from pipeline.io.result import open_result  # lazy: api.jobs imports this module; dask and the fit load where a job runs
     from workers.campaign import calibrated_capture  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-    from workers.cluster import client_for  # lazy: api.jobs imports this module; dask and the fit load where a job runs
     from workers.fit import run_fit  # lazy: api.jobs imports this module; dask and the fit load where a job runs
     from workers.storeblocks import StoredPartial, input_identity  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
@@ -140,7 +140,7 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
         if not uploaded:
             return _read_manifest(fs, result + ".json", wait)
         manifest["seconds"]["upload"] = time.perf_counter() - t1
-        manifest["bytes"] = {"in": sum(p.stat().st_size for p in (scratch / "capture").rglob("*") if p.is_file()),
+        manifest["bytes"] = {"in": sum(size for _, size, _ in identity["fingerprint"]),
                              "out": sum(f["size"] for f in manifest["files"].values())}
         return manifest
     finally:
@@ -169,7 +169,6 @@ def _upload(fs, out: Path, result: str, manifest: dict, wait: float | None) -> b
     The files go to a folder of this fit's own, the manifest (one object, written last) names it:
     a second fit of the same tile (a task that outlived its scheduler) never mixes its files with
     these, and the first manifest written stands."""
-    from api.storage import push_tree  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
     data = f"{Path(result).name}.{os.urandom(4).hex()}"
     manifest["data"] = data
@@ -194,12 +193,8 @@ def _upload(fs, out: Path, result: str, manifest: dict, wait: float | None) -> b
 
 
 def _worker_address() -> str | None:
-    try:
-        from distributed import get_worker  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-
-        return get_worker().address
-    except (ImportError, ValueError):
-        return None
+    worker = current_worker()
+    return worker.address if worker is not None else None
 
 
 def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[str, Any],
@@ -283,11 +278,6 @@ def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, o
     new one) is submitted again once a worker is there, unless its manifest is in the store by
     then; a tile task that fails raises its error here.
     """
-
-    from distributed import as_completed  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-
-    from workers.cluster import client_for  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-
     fs = store_fs(store)
     fit_dict = opts.fit.to_dict()
     total, done = len(todo), 0

@@ -16,14 +16,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from distributed import get_worker
+from distributed.core import Status
+from fsspec.core import url_to_fs
 
+from api.storage import fetch_tree
 from pipeline.errors import TesseraError
 from pipeline.io.checksum import crc32
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["STORE_RETRY_SECONDS", "StoreUnavailable", "with_retries", "store_fs", "fetch", "file_crc",
-           "worker_closing"]
+           "current_worker", "worker_closing"]
 
 #: how long store calls are retried after connection errors before the task gives up
 STORE_RETRY_SECONDS = 60.0
@@ -71,16 +75,12 @@ def with_retries(call: Callable[[], Any], what: str, *, seconds: float | None = 
 
 def store_fs(store: Mapping[str, Any]):
     """The fsspec file system of a job's store mapping (url, options)."""
-    from fsspec.core import url_to_fs  # lazy: fsspec only for a store given by URL (api.jobs imports this module)
-
     fs, _ = url_to_fs(store["url"], **dict(store.get("options") or {}))
     return fs
 
 
 def fetch(fs, source: str, local: Path, seconds: float | None = None) -> list[Path]:
     """Every file under the store path ``source`` copied into the local folder ``local`` (retried)."""
-    from api.storage import fetch_tree  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-
     return with_retries(lambda: fetch_tree(fs, source, local), f"fetching {fs.unstrip_protocol(source)}",
                         seconds=seconds)
 
@@ -91,15 +91,19 @@ def file_crc(path: Path) -> int:
     return crc32(np.fromfile(path, dtype=np.uint8))
 
 
+def current_worker():
+    """The dask worker running this task, or None (not on a dask worker)."""
+    try:
+        return get_worker()
+    except ValueError:
+        return None
+
+
 def worker_closing() -> bool:
     """Is this task's dask worker closing (its scheduler gone, or told to stop)?
 
     A closing worker deletes its local directory, where a tile task's scratch is, while the task's
     thread may still run: what the task reads there from then on is not its result."""
-    try:
-        from distributed import get_worker  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-        from distributed.core import Status  # lazy: as above
-
-        return get_worker().status in (Status.closing, Status.closing_gracefully, Status.closed, Status.failed)
-    except (ImportError, ValueError):  # not on a dask worker
-        return False
+    worker = current_worker()
+    return worker is not None and worker.status in (Status.closing, Status.closing_gracefully, Status.closed,
+                                                     Status.failed)

@@ -297,7 +297,7 @@ def write_image(path: str | Path, image: np.ndarray, *, quality: int = 95) -> Pa
         elif suffix in PIL_SUFFIXES:
             if suffix != ".png" and image.dtype != np.uint8:
                 raise ValueError(f"{path}: JPEG holds 8-bit images only; write a .tif or .png for {image.dtype}")
-            if image.dtype == np.uint16 and image.ndim == 3:
+            if image.dtype == np.uint16 and image.ndim == 3:  # PIL cannot write 16-bit RGB PNG
                 if not cv2.imwrite(str(tmp), image[:, :, ::-1]):
                     raise OSError(f"cannot write {path}")
             else:

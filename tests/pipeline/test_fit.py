@@ -244,15 +244,17 @@ def test_bands_of_rows_give_the_same_layers_as_one_band(lamb, monkeypatch):
     stack, lights, _ = lamb
     stack = stack.copy()
     stack[::5, ::3, ::4] = 65535  # saturated samples: masked fits in some pixels of each band
-    for solver in ("necf", "qr", "svd", "lts"):
+    # the fused kernel takes a block whole (its left-over pixels in bands): the numpy path too
+    for fused, solver in [(f, s) for f in (True, False) for s in ("necf", "qr", "svd", "lts")]:
         o = FitOptions(solver=solver, lts_starts=8, shadow_floor=0.02, dtype="float64")
+        monkeypatch.setattr(F, "FUSED", fused)
         monkeypatch.setattr(F, "_BAND_PIXELS", 10**9)  # one band
         ref = fit_block(stack, lights, scale=global_scale(stack), options=o)
         monkeypatch.setattr(F, "_BAND_PIXELS", 3 * stack.shape[2] - 1)  # bands of 2 rows
         got = fit_block(stack, lights, scale=global_scale(stack), options=o)
         monkeypatch.undo()
         for k in ref:
-            assert_allclose(got[k], ref[k], atol=1e-6, rtol=0, err_msg=f"{solver} {k}")
+            assert_allclose(got[k], ref[k], atol=1e-6, rtol=0, err_msg=f"{solver} {k} (fused {fused})")
 
 
 @pytest.mark.parametrize("basis", ["ptm", "drew", "hsh2", "hsh3"])

@@ -170,8 +170,8 @@ def test_hard_cases_stay_finite_and_fit_their_photos(kind):
     for name, v in layers.items():
         assert np.all(np.isfinite(v)), name
     # finite is not enough (zeros are finite): relit under its own lights the fit gives back the
-    # photos' luminance (measured median error 1e-4 .. 1.5e-3, 1.1e-2 where saturated samples are
-    # clipped; luminance ~0.3 .. 0.7), on every pixel, none flagged
+    # photos' luminance (luminance ~0.3 .. 0.7; saturated samples are clipped), on every pixel,
+    # none flagged
     assert not layers["flags"].any()
     observed = stack.astype(np.float64).mean(axis=-1) / info["scale"]
     relit = np.stack([relight(layers, light, RenderParams(mode="ptm", basis="rbf"), model=model).mean(axis=0)

@@ -711,13 +711,13 @@ def test_lights_progress_bar_only_on_a_terminal(tmp_path, run_cli):
 
 def test_the_console_scripts_module_imports_nothing():
     # multiprocessing runs the script again in every local worker: what the script's module
-    # imports, each worker imports (the command line's modules took about a second)
+    # imports, each worker imports
     code = ("import sys; before = set(sys.modules); import workers.entry; "
             "new = sorted(set(sys.modules) - before); print(new)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     new = eval(out.stdout)
     assert new == ["workers.entry"] or set(new) <= {"workers", "workers.entry"}, new
-    from workers.cluster import FORKSERVER_PRELOAD
+    from workers.forkserver import PRELOAD as FORKSERVER_PRELOAD
 
     assert not any(m.startswith("workers.cli") for m in FORKSERVER_PRELOAD)
 

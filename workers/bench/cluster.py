@@ -19,9 +19,10 @@ alternate between repeats, medians reported):
 * the bytes moved between the workers and the store (capture files in, tile results out);
 * each worker's peak resident memory (VmHWM).
 
-Then (unless ``--no-stitch``, which stops each job once its tiles are fitted) the campaign's
-stitch, the stitch's peak memory as tiles grow (``workers.bench.stitch.bench_grid``, each stitch
-in a fresh process) and the capacity table for a 1.2-gigapixel ceiling.
+Then the campaign's stitch (unless ``--no-stitch``, which stops each job once its tiles are
+fitted), the stitch's peak memory as tiles grow (``workers.bench.stitch.bench_grid``, each stitch
+in a fresh process, for every ``--stitch-grids`` entry) and the capacity table for a
+1.2-gigapixel ceiling.
 """
 
 from __future__ import annotations
@@ -56,11 +57,11 @@ def _hwm() -> int:
     return 0
 
 
-def _cpu() -> float:
-    """CPU seconds (user + system) this process has used."""
+def _cpu(proc=None) -> float:
+    """CPU seconds (user + system) a process (a :class:`psutil.Process`; default this one) has used."""
     import psutil  # lazy: +10 ms at the command line's start
 
-    t = psutil.Process().cpu_times()
+    t = (proc or psutil.Process()).cpu_times()
     return t.user + t.system
 
 
@@ -166,12 +167,12 @@ def _gaps(stream: list[dict], prefix: str = "tessera-tile-") -> list[float]:
     return gaps
 
 
-def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, size: int, scratch: Path,
+def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, kind: str, size: int, scratch: Path,
              server=None, stitch: bool = True) -> dict:
     """One run of the campaign on ``n_workers`` local worker processes; what it measured.
 
-    ``store`` is the job's store mapping (``url`` of the store's root, fsspec ``options``) and
-    ``store_root`` the campaign's path in it; ``server`` is the S3 server's process (its CPU time
+    ``store`` is the job's store mapping (``url`` of the store's root, fsspec ``options``) of the
+    kind ``kind`` (:data:`STORES`) and ``store_root`` the campaign's path in it; ``server`` is the S3 server's process (its CPU time
     over the fit is measured); ``stitch=False`` stops the job once every tile is fitted."""
     from distributed import get_task_stream  # lazy: distributed: ~0.3 s at the command line's start
 
@@ -186,23 +187,23 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, si
     run = f"{store_root}/run-{n_workers}-{os.urandom(3).hex()}"
     marks: dict[str, float] = {}
 
-    def server_cpu() -> float:
-        return server.cpu_times().user + server.cpu_times().system if server is not None else 0.0
-
     with client_for(None, n_workers=n_workers, memory_limit="6GiB") as client:
         client.run(lambda: None)
+
+        def cpus() -> dict:
+            return {"server_cpu": _cpu(server) if server is not None else 0.0, "job_cpu": _cpu(),
+                    "worker_cpu": sum(client.run(_cpu).values())}
 
         def progress(fraction, step):
             if "done (" in step:
                 done, total = step.rsplit("(", 1)[1].rstrip(")").split("/")
                 if done == total and "fit_done" not in marks:
-                    marks.update(fit_done=time.perf_counter(), server_cpu=server_cpu(), job_cpu=_cpu(),
-                                 worker_cpu=sum(client.run(_cpu).values()))
+                    marks.update(fit_done=time.perf_counter(), **cpus())
                     if not stitch:
                         raise _FitDone()
 
         with get_task_stream(client) as ts:
-            cpu0 = {"server_cpu": server_cpu(), "job_cpu": _cpu(), "worker_cpu": sum(client.run(_cpu).values())}
+            cpu0 = cpus()
             t0 = time.perf_counter()
             try:
                 run_campaign_in_store(f"{proto}://{store_root}/capture",
@@ -220,7 +221,7 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, si
                    json.loads((campaign / "campaign.json").read_text())["tiles"])
     bytes_out = sum(sum(f["size"] for f in m["files"].values()) for m in manifests)
     gaps = _gaps(ts.data)
-    return {"store": {"file": "files"}.get(proto, proto), "workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall,
+    return {"store": kind, "workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall,
             "stitch": total - fit_wall if stitch else float("nan"),
             "tile_fetch": statistics.median(m["seconds"]["fetch"] for m in manifests),
             "tile_fit": statistics.median(m["seconds"]["fit"] for m in manifests),
@@ -393,7 +394,7 @@ def register(bench_app) -> None:
                     fs.pipe_file(f"{root}/capture/campaign.json", (campaign / "campaign.json").read_bytes())
                     for rep in range(repeats):
                         for n in (counts if rep % 2 == 0 else counts[::-1]):
-                            r = run_once(campaign, n, root, store, size=size, scratch=tmp, server=server,
+                            r = run_once(campaign, n, root, store, kind=kind, size=size, scratch=tmp, server=server,
                                          stitch=stitch)
                             typer.echo(f"  {kind}, {n} worker(s): fit {r['fit_wall']:.1f} s (CPU: workers "
                                        f"{r['worker_cpu']:.1f}, S3 {r['server_cpu']:.1f}, job {r['job_cpu']:.1f} s), "

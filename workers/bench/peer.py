@@ -204,13 +204,13 @@ def summarise(spec: dict, runs: dict) -> dict:
     relight = [r["wall"] for r in runs["relight"]]
     twin = [r["wall"] for r in runs["twin"]]
     mpx = spec["h"] * spec["w"] / 1e6
-    out = {"set": spec["name"], "mpx": mpx, "fit_s": median(fit), "floor_s": median(floor),
-           "relight_s": median(relight) if relight else None, "twin_s": median(twin) if twin else None,
-           "s_per_mpx_image": median(fit) / (mpx * N_LIGHTS),
+    fit_s = median(fit)
+    out = {"set": spec["name"], "mpx": mpx, "fit_s": fit_s, "floor_s": median(floor),
+           "relight_s": median(relight), "twin_s": median(twin), "s_per_mpx_image": fit_s / (mpx * N_LIGHTS),
            "fit_peak_gb": max(r["peak"] for r in runs["fit"]) / 1e9,
            "relight_peak_gb": max(r["peak"] for r in runs["relight"]) / 1e9 if relight else None,
            "fit_cpu": median([r["cpu"] for r in runs["fit"]]),
-           "relight_cpu": median([r["cpu"] for r in runs["relight"]]) if relight else None,
+           "relight_cpu": median([r["cpu"] for r in runs["relight"]]),
            "rounds": len(fit)}
     if relight:
         out["speedup"] = median([a / b for a, b in zip(relight, fit)])

@@ -26,12 +26,11 @@ from pathlib import Path
 
 import typer
 
-from workers.bench.common import disk_read_rate, median, memory_bandwidth, run_measured, write_section
+from workers.bench.common import TESSERA, disk_read_rate, median, memory_bandwidth, run_measured, write_section
 from workers.bench.scale_reference import make_set, tiff_read_time
 
 logger = logging.getLogger(__name__)
 
-REPO = Path(__file__).resolve().parents[2]
 SECTION = "## scale (issue 5)"
 
 
@@ -54,7 +53,7 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
     row["disk_MBps"] = disk_read_rate(files)
     row["tiff_read_s"] = median(tiff_read_time(files) for _ in range(max(1, repeats)))
     py = sys.executable
-    tessera = [str(Path(py).with_name("tessera"))]
+    tessera = TESSERA
 
     need = nbytes * (1 + 2 * 4 / 6) * 1.2
     import psutil  # lazy: 20 ms, and the command line imports every benchmark module at its start
@@ -118,8 +117,7 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
 def bench_codecs(size: int, workdir: Path, chunk: int) -> list[dict]:
     """Ingest wall time and stored size per codec (same set, same run)."""
     cap = workdir / f"set{size}"
-    py = sys.executable
-    tessera = [str(Path(py).with_name("tessera"))]
+    tessera = TESSERA
     rows = []
     for codec in ("none", "lz4", "zstd"):
         for shard in (False, True):

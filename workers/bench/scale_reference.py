@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
+from pipeline.bases import design_matrix
 from pipeline.io.lp import read_lp, write_lp
 from pipeline.luminance import mean_channel
 
@@ -77,13 +78,12 @@ def reference(capture: Path) -> dict:
     n = len(files)
     stack = np.empty((n,) + tuple(shape), dtype=dtype)
     for i, f in enumerate(files):
-        tifffile.imread(f, out=stack[i])  # decoded straight into the stack (no copy: 0.32 s, not 0.48 s)
+        tifffile.imread(f, out=stack[i])  # decoded straight into the stack (no per-image array to copy)
     t_read = time.perf_counter()
     m = mean_channel(stack, dtype=np.float32).reshape(n, -1)  # (N, P), channel planes summed
     del stack
     m /= m.max()
-    lu, lv = lp.lights[:, 0], lp.lights[:, 1]
-    a = np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=1)
+    a = design_matrix(lp.lights, "ptm")
     pinv = np.linalg.pinv(a).astype(np.float32)
     t_lum = time.perf_counter()
     coef = pinv @ m  # (6, P)
@@ -103,8 +103,7 @@ def reference_kernel(stack, lights, *, scale, options=None):
     n, r, c, _ = stack.shape
     m = mean_channel(stack, dtype=np.float32).reshape(n, r * c)
     m /= np.float32(scale)
-    lu, lv = lights[:, 0], lights[:, 1]
-    a = np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=1)
+    a = design_matrix(lights, "ptm")
     coef = np.linalg.pinv(a).astype(np.float32) @ m
     resid = a.astype(np.float32) @ coef
     resid -= m

@@ -134,10 +134,9 @@ def dome_cmd(
 
 
 def _sphere(text: str | None):
-    from pipeline.lights import Sphere  # lazy: ~0.2 s at the command line's start
-
     if text is None:
         return None
+    from pipeline.lights import Sphere  # lazy: ~0.2 s at the command line's start
 
     try:
         cx, cy, r = (float(v) for v in text.split(","))
@@ -168,7 +167,7 @@ def watch_cmd(
 ) -> None:
     """Build a free-hand capture set from a folder, showing the light coverage live; stop when enough."""
     from workers.acquire.coverage import coverage_table  # lazy: +10 ms to every command's start
-    from workers.acquire.freehand import run_watch  # lazy: +25 ms to every command's start
+    from workers.acquire.freehand import run_watch  # lazy: ~0.2 s (pipeline.lights) to every command's start
 
     try:
         get_basis(basis)

@@ -24,6 +24,7 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
     from pipeline.simulate import load_scene, render, write_simulation  # lazy: ~0.3 s at the command line's start
 
     from workers.campaign import run_campaign  # lazy: +0.51 s to every command's start
+    from workers.stitch import side_files  # lazy: loaded with workers.campaign (above)
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -39,8 +40,6 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
     paths["campaign"] = Path(campaign)
     options = CampaignOptions(fit_chunk=fit_chunk)
     paths["result"] = run_campaign(paths["campaign"], out / "mosaic.zarr", options=options, progress=progress)
-    from workers.stitch import side_files  # lazy: +0.58 s to every command's start
-
     paths["layout"] = side_files(paths["result"])[0]
     if export:
         from pipeline.io.export_iiif import export_iiif  # lazy: +30 ms to every command's start

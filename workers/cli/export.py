@@ -29,9 +29,7 @@ def export(
                          image_format=image_format, quality=quality, mask_spheres=mask_spheres)
     res = open_result(result)
     if opts.format == "iiif":
-        from pipeline.io.export_iiif import export_iiif  # lazy: +30 ms to every command's start
-
-        from pipeline.io.export_iiif import DEFAULT_BASE_URL  # lazy: +30 ms to every command's start
+        from pipeline.io.export_iiif import DEFAULT_BASE_URL, export_iiif  # lazy: +30 ms to every command's start
 
         path = export_iiif(res, out, tile_size=opts.tile_size, base_url=opts.base_url, viewer=opts.viewer,
                            quality=opts.quality, mask_spheres=opts.mask_spheres, overwrite=overwrite)

@@ -49,15 +49,14 @@ def _first_line(exc: BaseException) -> str:
 
 def _check_database_url(url: str) -> None:
     """Refuse a database URL SQLAlchemy cannot parse, has no driver for, or cannot connect to."""
-    import sqlalchemy  # lazy: +0.23 s to every command's start
-    from sqlalchemy.engine import make_url  # lazy: +0.28 s to every command's start
+    from sqlalchemy import create_engine, make_url  # lazy: +0.23 s to every command's start
 
     try:
         shown = make_url(url).render_as_string(hide_password=True)
     except Exception:
         shown = url
     try:
-        engine = sqlalchemy.create_engine(make_url(url))
+        engine = create_engine(make_url(url))
     except Exception as exc:  # ArgumentError (unparsable), NoSuchModuleError (no dialect), ImportError (no driver)
         raise ParameterError(f"--database-url {shown}: not usable ({_first_line(exc)}); "
                              "give a SQLAlchemy URL such as sqlite:///tessera.db or "
@@ -153,7 +152,7 @@ def _start_demo(url: str, admin_key: str) -> None:
     import httpx  # lazy: +90 ms to every command's start
 
     def go() -> None:
-        from api.demo import run_demo  # lazy: +5 ms to every command's start
+        from api.demo import run_demo  # lazy: loads pipeline.simulate (~0.3 s); serve --demo only
 
         for _ in range(300):
             try:
