@@ -117,14 +117,15 @@ def demo(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def demo_server(demo):
-    """The demo's export served where its ids say (DEFAULT_BASE_URL, as `make demo` serves it): (url, log)."""
-    from urllib.parse import urlsplit
+    """The demo's export served on a free port, as `tessera view` serves it: (url, log).
 
+    Its ids name DEFAULT_BASE_URL (where `make demo` serves it); served elsewhere, they are rewritten
+    to the port it is served at, so a `make demo` still serving 8137 does not get in the way."""
     from pipeline.io.export_iiif import DEFAULT_BASE_URL
     from workers.viewer.server import static_server
 
-    with static_server(demo["iiif"], port=urlsplit(DEFAULT_BASE_URL).port) as (url, log):
-        assert url == DEFAULT_BASE_URL
+    with static_server(demo["iiif"]) as (url, log):
+        assert url != DEFAULT_BASE_URL
         yield url, log
 
 

@@ -111,6 +111,20 @@ def test_coverage_rules():
     assert ring.counts[1].tolist() == [3] * 8 and ring.missing == [(0, s) for s in range(8)] + [(2, s) for s in range(8)]
 
 
+def test_the_one_sided_rule_at_its_limit_does_not_flip_with_rounding(monkeypatch):
+    import workers.acquire.coverage as cov_mod
+
+    # five lights 60 deg apart leave a gap of 120 deg, as computed (120 or one ulp either side)
+    five = lights_at([0, 60, 120, 180, 240], [40, 40, 40, 60, 60])
+    assert abs(coverage(five).largest_gap - 120.0) < 1e-9 and not coverage(five).one_sided
+    real = cov_mod._largest_gap
+    for gap in (np.nextafter(120.0, 0.0), 120.0, np.nextafter(120.0, 360.0)):
+        monkeypatch.setattr(cov_mod, "_largest_gap", lambda az, g=gap: (float(g), real(az)[1]))
+        assert not coverage(five).one_sided, gap
+    monkeypatch.setattr(cov_mod, "_largest_gap", lambda az: (120.001, real(az)[1]))
+    assert coverage(five).one_sided  # a thousandth of a degree over is over
+
+
 def test_free_hand_session_warns_when_one_sided_and_clears_when_hemispherical(tmp_path, one_sided, other_side):
     cam = tmp_path / "camera"
     cam.mkdir()

@@ -27,6 +27,9 @@ from pipeline.fit import FitOptions, condition_info
 
 SECTORS = 8
 BANDS = ((10.0, 35.0), (35.0, 60.0), (60.0, 90.0))
+# Angles within this of a limit count as at it: far below any light placement's accuracy, and far
+# above the rounding of the azimuths' arithmetic (which differs between CPUs at the last bits).
+ANGLE_TOL_DEG = 1e-6
 COMPASS = ("right", "up-right", "up", "up-left", "left", "down-left", "down", "down-right")
 
 
@@ -107,7 +110,7 @@ def coverage(lights, *, basis: str = "ptm", min_lights: int = 30, max_gap_deg: f
         band = next((b for b, (lo, hi) in enumerate(BANDS) if e < hi or b == len(BANDS) - 1), 0)
         counts[band, int(a // (360.0 / SECTORS)) % SECTORS] += 1
     warnings = []
-    one_sided = n > 0 and gap > max_gap_deg
+    one_sided = n > 0 and gap > max_gap_deg + ANGLE_TOL_DEG
     if one_sided:
         warnings.append(f"one-sided: no light in the {gap:.0f} deg of azimuth from {start:.0f} to "
                         f"{(start + gap) % 360:.0f} deg (limit {max_gap_deg:g}): move the light round to that side")

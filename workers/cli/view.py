@@ -12,7 +12,7 @@ from pipeline.errors import ParameterError
 def view(
     folder: Path = typer.Argument(..., help="An export folder (tessera export --format iiif, tessera demo)."),
     port: int = typer.Option(8137, "--port", help="Port; 8137 is where an export made without --base-url "
-                             "expects to be served."),
+                             "expects to be served (on another, its ids are rewritten as they are served)."),
     host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on."),
 ) -> None:
     """Serve an export over HTTP (with CORS, for Mirador and other IIIF clients) until Ctrl-C."""
@@ -28,6 +28,8 @@ def view(
         raise ParameterError(f"--port {port}: cannot listen on {host}:{port} ({exc.strerror}); choose another "
                              "--port and export with a matching --base-url") from None
     base = f"http://{host}:{server.server_address[1]}/"
+    if server.moved:
+        typer.echo(f"the export's ids name {server.moved[0]}; its JSON is served with them rewritten to {base}")
     typer.echo(f"serving {folder} at {base}: viewer {base}index.html, IIIF manifest {base}manifest.json; "
                "Ctrl-C stops")
     try:

@@ -4,6 +4,11 @@ what the browser tests and `tessera bench viewer` serve exports with.
 It answers with ``Access-Control-Allow-Origin: *`` (IIIF clients such as Mirador load manifests
 and ``info.json`` from other origins), the right content types for ``.json`` / ``.jpg`` / ``.png``,
 and keeps a log of every request's status and path so a test can count the 404s.
+
+IIIF ids are absolute: an export names the base URL it expects to be served at (its manifest's
+``id``). When it is served elsewhere (another port, another host), every ``.json`` it answers has
+that base rewritten to the one it is served at, so that a client follows the ids back to this
+server and never to whatever else listens at the export's base.
 """
 
 from __future__ import annotations
@@ -11,6 +16,8 @@ from __future__ import annotations
 import contextlib
 import functools
 import http.server
+import io
+import json
 import logging
 import threading
 from collections.abc import Iterator
@@ -20,7 +27,7 @@ from pipeline.errors import ParameterError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ExportHandler", "make_server", "static_server"]
+__all__ = ["ExportHandler", "export_base", "make_server", "static_server"]
 
 
 class ExportHandler(http.server.SimpleHTTPRequestHandler):
@@ -29,6 +36,21 @@ class ExportHandler(http.server.SimpleHTTPRequestHandler):
     extensions_map = {**http.server.SimpleHTTPRequestHandler.extensions_map,
                       ".json": "application/json", ".js": "text/javascript", ".jpg": "image/jpeg",
                       ".png": "image/png", ".mjs": "text/javascript"}
+
+    def send_head(self):
+        moved = getattr(self.server, "moved", None)
+        if moved is None or not self.path.split("?", 1)[0].endswith(".json"):
+            return super().send_head()
+        path = Path(self.translate_path(self.path))
+        if not path.is_file():
+            return super().send_head()
+        served = moved[1] or f"http://{self.headers.get('Host', '')}/"  # a wildcard address: as the client asked
+        body = path.read_bytes().replace(moved[0].encode(), served.encode())
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        return io.BytesIO(body)
 
     def end_headers(self) -> None:
         self.send_header("Access-Control-Allow-Origin", "*")
@@ -56,7 +78,22 @@ def make_server(folder: str | Path, *, host: str = "127.0.0.1", port: int = 0,
     server = http.server.ThreadingHTTPServer((host, int(port)), handler)
     server.requests = []
     server.verbose = verbose
+    wildcard = host in ("", "0.0.0.0", "::")
+    served = "" if wildcard else f"http://{host}:{server.server_address[1]}/"
+    base = export_base(folder)
+    server.moved = (base, served) if base and base != served else None
     return server
+
+
+def export_base(folder: str | Path) -> str | None:
+    """The base URL an export's ids name (its manifest's id less ``manifest.json``), or None."""
+    try:
+        manifest_id = json.loads((Path(folder) / "manifest.json").read_text()).get("id", "")
+    except (OSError, ValueError, AttributeError):
+        return None
+    if not isinstance(manifest_id, str) or not manifest_id.endswith("/manifest.json"):
+        return None
+    return manifest_id[: -len("manifest.json")]
 
 
 @contextlib.contextmanager
