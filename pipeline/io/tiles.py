@@ -223,9 +223,13 @@ class TiledStack:
         key = key + (slice(None),) * (4 - len(key))
         if not all(isinstance(k, slice) for k in key):
             raise TypeError(f"TiledStack takes slices only, got {key!r}")
-        (l0, l1, ls), (r0, r1, _), (c0, c1, _), _ = (k.indices(s) for k, s in zip(key, self.shape))
+        (l0, l1, ls), (r0, r1, rs), (c0, c1, cs), _ = (k.indices(s) for k, s in zip(key, self.shape))
+        if rs < 1 or cs < 1:
+            raise TypeError(f"TiledStack takes positive steps over rows and columns, got {key!r}")
         lights = range(l0, l1, ls)
         ch = key[3]
+        if rs > 1 or cs > 1:  # every step-th row and column of the tiles read (a copy: the tiles are freed)
+            return np.ascontiguousarray(self[key[0], r0:r1, c0:c1, ch][:, ::rs, ::cs])
         c = self.grid.chunk
         ti, tj = r0 // c, c0 // c
         if r0 % c == 0 and c0 % c == 0 and r1 - r0 <= c and c1 - c0 <= c and r1 > r0 and c1 > c0:

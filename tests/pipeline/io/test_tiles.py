@@ -49,6 +49,18 @@ def test_blocks_and_any_key_read_back_what_was_written(tmp_path, shape, chunk, d
     np.testing.assert_array_equal(tiles.read_tiled(tmp_path / "3.tiles", g), imgs[3])
 
 
+def test_strided_keys_read_every_step_th_sample(tmp_path):
+    # the learnt basis samples the stack with a stride; dask hands the step down to the tiles
+    # (a block's key with a step), which once returned the whole block: the image in one process
+    imgs = _images(4, 37, 50, 3, np.uint8)
+    ts = _stack(tmp_path, imgs, 16)
+    for key in [(slice(None), slice(None, None, 5), slice(None, None, 7)),
+                (slice(None), slice(2, 30, 3), slice(16, 32, 2)), (slice(1, 3), slice(0, 16, 4), slice(0, 16))]:
+        np.testing.assert_array_equal(ts[key], imgs[key], err_msg=str(key))
+    stack = da.from_array(ts, chunks=(4, 16, 16, 3), asarray=False, lock=False, meta=np.empty((0, 0, 0, 0), np.uint8))
+    np.testing.assert_array_equal(stack[:, ::6, ::9].compute(scheduler="sync"), imgs[:, ::6, ::9])
+
+
 def test_edge_tiles_are_padded_with_zeros_not_with_the_previous_image(tmp_path):
     # the write buffer is reused from image to image: a partial tile must not keep the last
     # image's samples in its padding (they would be read back by a key past the edge otherwise)
