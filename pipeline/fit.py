@@ -314,11 +314,9 @@ def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict
                        "near-light captures are fitted with --basis ptm or hsh3")
     layers = fit_block(stack, lights, scale=scale, options=opts.replace(basis="ptm"))
     N, R, C, ch = stack.shape
-    raw = np.ascontiguousarray(stack.reshape(N, R * C, ch).transpose(1, 0, 2))
     full = _full_range(stack.dtype, opts)
-    y, valid, finite = rbf.sample_mask(raw, scale=scale, sat_level=opts.saturation_ceiling * full,
-                                       shadow_floor=opts.shadow_floor)
-    coef, colour, fallback = rbf.project(y, valid, finite, model, min_valid=opts.min_valid)
+    coef, colour, fallback = rbf.project_stack(stack, model, scale=scale, sat_level=opts.saturation_ceiling * full,
+                                               shadow_floor=opts.shadow_floor, min_valid=opts.min_valid, fused=FUSED)
     layers["coefficients"] = coef.reshape(-1, R, C).astype(np.float32)
     # the colour the basis was normalised by (the mean colour over the lights) is the rgb layer:
     # the rendering multiplies by it

@@ -52,7 +52,7 @@ import numpy as np
 from pipeline.bases import get_basis
 from pipeline.errors import FitError, ParameterError
 
-__all__ = ["RBFModel", "learn_rbf", "model_of", "pixel_colour", "project", "render_rbf", "sample_mask", "DEFAULT_PLANES", "SIGMA_FACTORS",
+__all__ = ["RBFModel", "learn_rbf", "model_of", "pixel_colour", "project", "project_stack", "render_rbf", "sample_mask", "DEFAULT_PLANES", "SIGMA_FACTORS",
            "REGS"]
 
 DEFAULT_PLANES = 9
@@ -382,6 +382,52 @@ def project(samples, valid, finite, model: RBFModel, *, min_valid: int | None = 
         coef[masked] = np.linalg.solve(G, b[..., None])[..., 0]
     coef = np.where(np.isfinite(coef), coef, 0.0)
     return np.ascontiguousarray(coef.T), np.ascontiguousarray(colour.T), fallback
+
+
+#: Pixels per band of :func:`project_stack`'s numpy path (its (pixel, light, channel) float
+#: temporaries then stay a few MB each, whatever the block).
+_BAND_PIXELS = 16384
+
+
+def project_stack(stack, model: RBFModel, *, scale: float, sat_level: float, shadow_floor: float,
+                  min_valid: int | None = None, fused: bool = True):
+    """:func:`project` of a block's samples as stored, masked by :func:`sample_mask`.
+
+    8/16-bit samples go through the fused kernel (:mod:`pipeline.fastproject`: one matrix product
+    per tile of pixels, weighted solves only for pixels with a masked sample, no copy of the
+    samples); others (or ``fused=False``) through :func:`sample_mask` and :func:`project` in bands
+    of pixels. Either way nothing larger than the block's samples is held.
+
+    Parameters
+    ----------
+    stack : (N, row, col, C) array
+    model : RBFModel
+    scale, sat_level, shadow_floor : float
+        As :func:`sample_mask`.
+    min_valid : int, optional
+        As :func:`project`.
+    fused : bool
+        Whether the fused kernel may be used.
+
+    Returns
+    -------
+    As :func:`project`, over the block's row-major pixels.
+    """
+    stack = np.asarray(stack)
+    N, R, W, C = stack.shape
+    raw = stack.reshape(N, R * W, C)
+    if fused and stack.dtype.kind == "u" and stack.dtype.itemsize <= 2 and (N, C) == model.mean.shape:
+        from pipeline import fastproject  # lazy: numba's import takes ~0.8 s, paid by learnt bases only
+
+        if fastproject.available():
+            return fastproject.project_samples(raw, model, scale=scale, shadow_floor=shadow_floor,
+                                               min_valid=min_valid, ridge=_MASKED_RIDGE)
+    parts = []
+    for p0 in range(0, max(R * W, 1), _BAND_PIXELS):
+        sub = np.ascontiguousarray(raw[:, p0 : p0 + _BAND_PIXELS].transpose(1, 0, 2))
+        y, valid, finite = sample_mask(sub, scale=scale, sat_level=sat_level, shadow_floor=shadow_floor)
+        parts.append(project(y, valid, finite, model, min_valid=min_valid))
+    return tuple(np.concatenate([q[i] for q in parts], axis=-1) for i in range(3))
 
 
 def render_rbf(coefficients, model: RBFModel, light, colour=None, *, rows_per_step: int = 64) -> np.ndarray:

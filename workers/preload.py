@@ -1,7 +1,7 @@
 """Imported by every worker of tessera's local cluster when it starts (dask ``preload``).
 
-The fit's modules and the fused kernel (:mod:`pipeline.fastfit`, numba's cached machine code)
-are loaded while the cluster comes up, in parallel with the client's own set-up, instead of
+The fit's modules and the fused kernels (:mod:`pipeline.fastfit`, :mod:`pipeline.fastproject`:
+numba's cached machine code) are loaded while the cluster comes up, in parallel with the client's own set-up, instead of
 inside the first task of each worker.
 """
 
@@ -13,7 +13,8 @@ import pipeline.blockwise  # noqa: F401
 import pipeline.fit  # noqa: F401
 import workers.fit  # noqa: F401
 import workers.ingest  # noqa: F401
-from pipeline import fastfit
+from pipeline import fastfit, fastproject
+from pipeline.rbf import RBFModel
 
 
 def _warm() -> None:
@@ -23,6 +24,7 @@ def _warm() -> None:
     if fastfit.available():
         lights = np.eye(3)[[0, 1, 2, 0, 1, 2]] * 0.5 + np.array([0, 0, 0.8])
         lights /= np.linalg.norm(lights, axis=1, keepdims=True)
+        model = RBFModel(lights, 0.3, 1e-2, np.zeros((6, 1)), np.zeros((2, 6, 1)))
         for dtype in (np.uint16, np.uint8):
             fastfit.max_channel_sum(np.zeros((2, 3), dtype))
             block = np.full((6, 2, 2, 1), 100, dtype=dtype)
@@ -33,6 +35,7 @@ def _warm() -> None:
                                       Xps=np.zeros((3, 6), ft), lights=lights.astype(ft), do_ps=True, gamma=0.7,
                                       gloss_detect=0.1, glossy_all=True, thresholds=None, gloss_classes=None,
                                       n_classes=3)
+                fastproject.project_samples(raw, model, scale=1000.0, shadow_floor=0.0, ridge=1e-3)
 
 
 _warm()

@@ -1,0 +1,225 @@
+"""The learnt basis's projection of a block of integer samples, fused (the fast path of
+:func:`pipeline.rbf.project` after :func:`pipeline.rbf.sample_mask`).
+
+A pixel's coefficients are ``c = E (y / rgb - mu)`` (``E`` the model's K orthonormal components
+over (light, channel)) where every sample is valid: for a tile of :data:`TILE` pixels, one
+(K, N C) x (N C, TILE) matrix product (BLAS). Only a pixel with a shadowed sample pays for its
+own weighted least squares, ``(E diag(w) E^T + ridge) c = E diag(w) r``: its Gram matrix is the
+full one less the outer products of its few invalid lights (or the sum over its valid ones when
+those are fewer), solved by Cholesky in float64.
+
+The samples are read as stored, light-major ``(N, P ch)`` (a reshaped view of the block), and
+never copied: nothing larger than a tile's (N C, TILE) float32 values is made besides the
+outputs. The rules (masks, the pixel's colour, the fallback to every finite sample, the ridge)
+are :func:`pipeline.rbf.sample_mask`'s and :func:`pipeline.rbf.project`'s, in the same
+precisions (float32 samples, float64 colour sums and weighted solves): the results agree to
+rounding (tests/pipeline/test_fastproject.py compares both).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.fastfit import _jit, _readonly, available
+
+__all__ = ["available", "project_samples", "TILE"]
+
+#: pixels projected together: a tile's (N C, TILE) float32 values (48 x 3 x 256 x 4 bytes = 147 kB)
+#: stay in L2 and the product with the components is one BLAS call.
+TILE = 256
+
+
+@_jit
+def _solve_masked(Ew, outer, gfull, ridge, R, t, valid, G, b):
+    """The weighted least-squares coefficients of pixel ``t`` of the tile (its ``valid`` lights),
+    in float64: ``G c = b`` by Cholesky, into ``b``. Returns False when G is not positive definite
+    (cannot happen with ``ridge > 0``; the caller then zeroes the pixel)."""
+    K = G.shape[0]
+    N = valid.shape[0]
+    C = Ew.shape[2]
+    nbad = 0
+    for i in range(N):
+        if not valid[i, t]:
+            nbad += 1
+    use_full = 2 * nbad <= N  # the full Gram matrix less the few invalid lights' outer products
+    for k in range(K):
+        b[k] = 0.0
+        for m in range(K):
+            G[k, m] = gfull[k, m] if use_full else 0.0
+    for i in range(N):
+        if valid[i, t]:
+            for c in range(C):
+                v = np.float64(R[i * C + c, t])
+                for k in range(K):
+                    b[k] += Ew[k, i, c] * v
+            if not use_full:
+                for k in range(K):
+                    for m in range(K):
+                        G[k, m] += outer[i, k, m]
+        elif use_full:
+            for k in range(K):
+                for m in range(K):
+                    G[k, m] -= outer[i, k, m]
+    for k in range(K):
+        G[k, k] += ridge
+    # Cholesky G = L L^T in place (lower triangle), then L y = b, L^T c = y
+    for j in range(K):
+        d = G[j, j]
+        for m in range(j):
+            d -= G[j, m] * G[j, m]
+        if not d > 0.0:
+            return False
+        d = np.sqrt(d)
+        G[j, j] = d
+        for k in range(j + 1, K):
+            s = G[k, j]
+            for m in range(j):
+                s -= G[k, m] * G[j, m]
+            G[k, j] = s / d
+    for k in range(K):
+        s = b[k]
+        for m in range(k):
+            s -= G[k, m] * b[m]
+        b[k] = s / G[k, k]
+    for k in range(K - 1, -1, -1):
+        s = b[k]
+        for m in range(k + 1, K):
+            s -= G[m, k] * b[m]
+        b[k] = s / G[k, k]
+    return True
+
+
+@_jit
+def _project_kernel(raw, ch, inv_scale, shadow_floor, need, mu, E, Ew, outer, gfull, ridge, coef, colour, fallback):
+    N = raw.shape[0]
+    P = raw.shape[1] // ch
+    K = E.shape[0]
+    T = TILE
+    R = np.zeros((N * ch, T), np.float32)
+    valid = np.empty((N, T), np.bool_)
+    nvalid = np.empty(T, np.int64)
+    s_valid = np.empty((ch, T), np.float64)  # each channel's sum over the valid samples
+    s_all = np.empty((ch, T), np.float64)  # and over every sample (for a pixel with too few valid)
+    col = np.empty((ch, T), np.float32)
+    G = np.empty((K, K), np.float64)
+    b = np.empty(K, np.float64)
+    nch = np.float32(ch)
+    masking = shadow_floor > 0
+    for p0 in range(0, P, T):
+        n = min(T, P - p0)
+        nvalid[:] = 0
+        s_valid[:, :] = 0.0
+        s_all[:, :] = 0.0
+        # samples in units of the scale (float32, as sample_mask), the shadow mask and the colour
+        # sums, light by light (the channel loop written out for RGB: the loop over the tile's
+        # pixels is then the innermost one)
+        for i in range(N):
+            row = raw[i, p0 * ch : (p0 + n) * ch]
+            if ch == 3:
+                for t in range(n):
+                    v0 = np.float32(row[3 * t]) * inv_scale
+                    v1 = np.float32(row[3 * t + 1]) * inv_scale
+                    v2 = np.float32(row[3 * t + 2]) * inv_scale
+                    R[3 * i, t] = v0
+                    R[3 * i + 1, t] = v1
+                    R[3 * i + 2, t] = v2
+                    ok = not (((v0 + v1) + v2) / nch < shadow_floor) if masking else True
+                    valid[i, t] = ok
+                    nvalid[t] += 1 if ok else 0
+                    s_all[0, t] += v0
+                    s_all[1, t] += v1
+                    s_all[2, t] += v2
+                    if ok:
+                        s_valid[0, t] += v0
+                        s_valid[1, t] += v1
+                        s_valid[2, t] += v2
+            else:
+                for t in range(n):
+                    s = np.float32(0.0)
+                    for c in range(ch):
+                        v = np.float32(row[t * ch + c]) * inv_scale
+                        R[i * ch + c, t] = v
+                        s += v
+                        s_all[c, t] += v
+                    ok = not (s / nch < shadow_floor) if masking else True
+                    valid[i, t] = ok
+                    nvalid[t] += 1 if ok else 0
+                    if ok:
+                        for c in range(ch):
+                            s_valid[c, t] += R[i * ch + c, t]
+        # each pixel's colour over the samples it is fitted on (every sample when too few are valid)
+        for t in range(n):
+            fb = nvalid[t] < need
+            fallback[p0 + t] = fb
+            m = 0.0
+            for c in range(ch):
+                m += s_all[c, t] if fb else s_valid[c, t]
+            m /= ch
+            for c in range(ch):
+                v = (s_all[c, t] if fb else s_valid[c, t]) / m if m > 1e-12 else 1.0
+                v = max(v, 0.02)
+                colour[c, p0 + t] = v
+                col[c, t] = np.float32(v)
+            if fb:
+                nvalid[t] = N  # fitted on every (finite) sample: the unmasked product
+                for i in range(N):
+                    valid[i, t] = True
+        # the samples divided by the colour, less the mean function (float32, as project)
+        for i in range(N):
+            for c in range(ch):
+                j = i * ch + c
+                m_j = mu[j]
+                for t in range(n):
+                    R[j, t] = R[j, t] / col[c, t] - m_j
+        ck = np.dot(E, R)  # (K, T): every pixel's unmasked coefficients
+        for t in range(n):
+            p = p0 + t
+            if nvalid[t] == N:
+                for k in range(K):
+                    v = np.float64(ck[k, t])
+                    coef[k, p] = v if np.isfinite(v) else 0.0
+                continue
+            ok = _solve_masked(Ew, outer, gfull, ridge, R, t, valid, G, b)
+            for k in range(K):
+                coef[k, p] = b[k] if ok and np.isfinite(b[k]) else 0.0
+        for j in range(N * ch):  # the last tile's missing pixels stay zeros
+            for t in range(n, T):
+                R[j, t] = 0.0
+
+
+def project_samples(raw: np.ndarray, model, *, scale: float, shadow_floor: float, min_valid: int | None = None,
+                    ridge: float):
+    """The coefficients, colour and fallbacks of a block of 8/16-bit samples on an ``rbf`` model.
+
+    Parameters
+    ----------
+    raw : (N, P, C) uint8/uint16 ndarray
+        The block's samples, light-major as stored (a reshaped view of the (light, row, col,
+        channel) block).
+    model : pipeline.rbf.RBFModel
+    scale, shadow_floor : float
+        As :func:`pipeline.rbf.sample_mask` (saturated samples are kept, as there by default).
+    min_valid : int, optional
+        As :func:`pipeline.rbf.project`.
+    ridge : float
+        The masked projection's ridge (:data:`pipeline.rbf._MASKED_RIDGE`).
+
+    Returns
+    -------
+    As :func:`pipeline.rbf.project`: coefficients (K, P) float64, colour (C, P) float64,
+    fallback (P,) bool.
+    """
+    N, P, C = raw.shape
+    K = model.planes
+    need = max(3, -(-K // C)) if min_valid is None else int(min_valid)
+    Ew = np.ascontiguousarray(model.components, dtype=np.float64)  # (K, N, C)
+    outer = np.einsum("kic,lic->ikl", Ew, Ew)
+    coef = np.zeros((K, P))
+    colour = np.ones((C, P))
+    fallback = np.zeros(P, dtype=np.bool_)
+    if P:
+        _project_kernel(
+            _readonly(raw.reshape(N, P * C), contiguous=False), C, np.float32(1.0 / scale), np.float32(shadow_floor),
+            int(need), _readonly(model.mean.reshape(-1), np.float32), _readonly(Ew.reshape(K, N * C), np.float32),
+            _readonly(Ew), _readonly(outer), _readonly(outer.sum(axis=0)), float(ridge), coef, colour, fallback)
+    return coef, colour, fallback
