@@ -51,6 +51,7 @@ from pipeline.rbf import RBFModel
 from workers import fitstore
 from workers.cluster import client_started
 from workers.fitinput import DEFAULT_CHUNK, FitInput, decoded_once, luminance_scale, open_input
+from workers.ingest import SAMPLE_PIXELS, sample_step
 from workers.progress import Phases, ProgressCallback
 
 logger = logging.getLogger(__name__)
@@ -325,7 +326,7 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     phases.report("scale", 1.0, f"scale {scale:g}")
 
     t0 = time.perf_counter()  # 5. a learnt basis's model (rbf), from a sample of the pixels
-    opts, model, basis_fallback = _learnt_basis(client, inp, scale, opts, state)
+    opts, model, basis_fallback = _learnt_basis(client, inp, scale, opts, state, profile)
     profile["basis_model"] = time.perf_counter() - t0
     t0 = time.perf_counter()  # 6. fit
     packed, layout = blockwise.fit_blocks_packed(inp.stack, inp.lights, scale=scale, options=opts, near=inp.near,
@@ -356,13 +357,10 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     return out
 
 
-#: Pixels a learnt basis (``rbf``) is learnt from: a strided sample of the image.
-MODEL_PIXELS = 20000
-
-
-def _learnt_basis(client, inp: FitInput, scale: float, opts, state: dict | None):
-    """The model of a learnt basis (``rbf``), from a strided sample of the image's pixels read by the
-    workers (or from the state of an interrupted run); ``(options, model, fallback reason)``.
+def _learnt_basis(client, inp: FitInput, scale: float, opts, state: dict | None, profile: dict | None = None):
+    """The model of a learnt basis (``rbf``), from a strided sample of the image's pixels (taken when
+    the images were decoded into the scratch stack, else read by the workers), or from the state
+    of an interrupted run; ``(options, model, fallback reason)``.
 
     A near-light capture has no single direction per image, which the learnt basis needs: it is
     fitted with ``ptm`` instead, and the result's ``basis_fallback`` attr says why."""
@@ -376,10 +374,17 @@ def _learnt_basis(client, inp: FitInput, scale: float, opts, state: dict | None)
         return opts.replace(basis="ptm"), None, reason
     if state is not None and state.get("basis_model"):
         return opts, RBFModel.from_dict(state["basis_model"]), None
+    t0 = time.perf_counter()
     n, h, w, c = inp.stack.shape
-    step = max(1, int(np.ceil(np.sqrt(h * w / MODEL_PIXELS))))
-    sample = client.compute(inp.stack[:, ::step, ::step, :]).result()
-    return opts, learn_model(sample, inp.lights, scale=scale, options=opts, max_pixels=MODEL_PIXELS), None
+    step = sample_step(h, w)  # at most SAMPLE_PIXELS pixels
+    sample = inp.sample() if inp.sample is not None else None
+    if sample is None or sample.shape != (n, len(range(0, h, step)), len(range(0, w, step)), c):
+        sample = client.compute(inp.stack[:, ::step, ::step, :]).result()
+    t1 = time.perf_counter()
+    model = learn_model(sample, inp.lights, scale=scale, options=opts, max_pixels=SAMPLE_PIXELS)
+    if profile is not None:
+        profile.update({"basis_sample": t1 - t0, "basis_learn": time.perf_counter() - t1})
+    return opts, model, None
 
 
 def _check_near_lights(capture) -> None:

@@ -49,7 +49,9 @@ class FitInput:
     ``capture`` is the capture set for a folder (None for an ingested store); ``max_m`` the largest
     mean-channel value when an ingest record gives it. A scratch stack's input has ``release``
     (``release(ij)`` frees block ``ij``'s samples once the fit has written it) and ``released``
-    (the blocks freed by an earlier run).
+    (the blocks freed by an earlier run), and ``sample`` (``sample()``: the images' strided sample
+    ``stack[:, ::step, ::step]`` taken when they were decoded, :func:`workers.ingest.sample_step`;
+    None if missing).
     """
 
     stack: da.Array
@@ -64,6 +66,7 @@ class FitInput:
     capture: CaptureSet | None = None
     release: Callable[[tuple[int, int]], None] | None = None
     released: frozenset = frozenset()
+    sample: Callable[[], np.ndarray | None] | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -151,7 +154,8 @@ def decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, ch
     n = len(inp.capture)
     tiles = _capture_stack(inp.capture, chunk, stack.array(n))
     return replace(inp, stack=tiles, capture=None, max_m=max(float(r["max_m"]) for r in images),
-                   release=functools.partial(stack.release, n), released=stack.released())
+                   release=functools.partial(stack.release, n), released=stack.released(),
+                   sample=functools.partial(stack.sample, n))
 
 
 def luminance_scale(client_future, inp: FitInput, phases: Phases) -> float:

@@ -46,7 +46,7 @@ from workers.progress import ProgressCallback
 logger = logging.getLogger(__name__)
 
 __all__ = ["IngestInfo", "ingest", "ingest_capture", "open_ingested", "is_ingested", "ZarrStack", "TileStack",
-           "CODECS"]
+           "CODECS", "SAMPLE_PIXELS", "sample_step"]
 
 INGEST_FORMAT = "tessera-ingest/2"
 CODECS = ("lz4", "zstd", "none")
@@ -159,10 +159,21 @@ class ZarrStack:
         return zarr.open_array(str(self.path), path="stack", mode="r")[i]
 
 
+#: Pixels of the sample a learnt basis is learnt from (at most: a strided sample of the image).
+SAMPLE_PIXELS = 20000
+
+
+def sample_step(height: int, width: int, pixels: int = SAMPLE_PIXELS) -> int:
+    """The stride of the learnt basis's sample of an image: every ``step``-th row and column
+    keeps at most about ``pixels`` pixels."""
+    return max(1, int(np.ceil(np.sqrt(height * width / pixels))))
+
+
 class TileStack:
     """The fit's scratch stack: each decoded image as one file of the fit's ``chunk x chunk``
-    blocks (``NNNNN.tiles``, :mod:`pipeline.io.tiles`), written and read around the page cache, and
-    the record in ``ingest.json`` (with the tile grid). A block of the fit reads one tile per
+    blocks (``NNNNN.tiles``, :mod:`pipeline.io.tiles`), written and read around the page cache,
+    its strided sample for a learnt basis (``NNNNN.sample.npy``), and the record in
+    ``ingest.json`` (with the tile grid). A block of the fit reads one tile per
     image: :meth:`array`. Once the fit has written a block it releases the block's tiles
     (:meth:`release`), each noted in ``released/`` before its bytes are freed."""
 
@@ -196,9 +207,22 @@ class TileStack:
         return self.path / f"{i:05d}.tiles"
 
     def write(self, i: int, img: np.ndarray) -> None:
+        """Write image ``i``'s tiles, and its strided sample (:meth:`sample`) from the same array."""
+        step = sample_step(self.grid.height, self.grid.width)
+        tmp = self.path / f".{i:05d}.sample.npy"
+        np.save(tmp, np.ascontiguousarray(img[::step, ::step]))
+        tmp.replace(self.path / f"{i:05d}.sample.npy")
         tmp = self.path / f".{i:05d}.tiles.tmp"
         write_tiles(tmp, img, self.grid.chunk)
         tmp.replace(self.file(i))
+
+    def sample(self, n: int) -> np.ndarray | None:
+        """``stack[:, ::step, ::step]`` of the ``n`` images (``step`` :func:`sample_step`), as written
+        with their tiles; None when a file is missing (a stack from an older tessera)."""
+        try:
+            return np.stack([np.load(self.path / f"{i:05d}.sample.npy") for i in range(n)])
+        except (OSError, ValueError):
+            return None
 
     def read(self, i: int) -> np.ndarray:
         return read_tiled(self.file(i), self.grid)

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from pipeline.fit import FitOptions, fit_block
+from pipeline.fit import FitOptions, fit_block, learn_model
 from pipeline.io.result import open_result
 from pipeline.rbf import RBFModel
 from pipeline.render import RenderParams
 from workers.fit import run_fit
+from workers.ingest import SAMPLE_PIXELS, TileStack, sample_step
 from workers.relight import relight_result
 
 try:
@@ -46,6 +47,27 @@ def test_run_fit_rbf_equals_the_kernel_on_its_model(cluster, tmp_path):
     img = relight_result(res, lights[3], RenderParams(mode="ptm", basis="rbf"))
     err = np.abs(img.astype(np.float64) - imgs[3]).mean() / 65535
     assert err < 0.02, err
+
+
+@pytest.mark.parametrize("source", ["ingest", "workers"])
+def test_the_model_is_learnt_from_the_strided_sample(cluster, tmp_path, monkeypatch, source):
+    # 150 x 160 pixels: every 2nd row and column (75 x 80 <= SAMPLE_PIXELS), taken as the images are
+    # decoded into the scratch stack, or (a stack without them) read by the workers through the
+    # tiles' strided keys; once the whole image came back and a random subsample of it was learnt
+    cap, imgs, lights = cd.write_set(tmp_path / "cap", 150, 160, 12)
+    if source == "workers":
+        monkeypatch.setattr(TileStack, "sample", lambda self, n: None)  # called in this process
+    out = run_fit(cap, tmp_path / "r.zarr", options=FitOptions(basis="rbf"), scheduler=cluster.scheduler_address,
+                  chunk=64)
+    attrs = open_result(out).attrs
+    assert sample_step(150, 160) == 2
+    ref = learn_model(imgs[:, ::2, ::2], lights, scale=attrs["luminance_scale"], options=FitOptions(basis="rbf"),
+                      max_pixels=SAMPLE_PIXELS)
+    got = RBFModel.from_dict(attrs["basis_model"])
+    assert got.info["pixels"] == 75 * 80
+    assert_allclose(got.components, ref.components, atol=1e-12)
+    assert (got.sigma, got.reg) == (ref.sigma, ref.reg)
+    assert attrs["profile"]["basis_sample"] >= 0 and attrs["profile"]["basis_learn"] > 0
 
 
 def test_near_lights_fall_back_to_ptm_and_say_so(cluster, tmp_path):
