@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.io.capture import open_capture
-from workers.bench.peer import make_sets, summarise, targets
+from workers.bench.peer import make_sets
+from workers.bench.peer_report import arithmetic_floor, products, summarise, targets
 
 
 def test_the_sets_are_what_the_benchmark_says(tmp_path):
@@ -21,17 +22,27 @@ def test_the_sets_are_what_the_benchmark_says(tmp_path):
     assert t16.dtype == np.uint16 and not t16.row_mapped and raw.is_raw and raw.shape == (32, 32)
 
 
+def _row(set_, pair, mpx, **kw):
+    return {"set": set_, "pair": pair, "basis": "rbf" if pair == "default" else pair, "mpx": mpx, **kw}
+
+
 def test_targets_say_met_or_not():
-    rows = [{"set": "JPEG q95 2048x2048", "mpx": 4.2, "speedup": 1.1, "speedup_cpu": 0.9, "s_per_mpx_image": 0.8,
-             "fit_peak_gb": 1.0, "fit_over_floor_twin": 1.03},
-            {"set": "JPEG q95 6000x4000", "mpx": 24.0, "speedup": 3.2, "speedup_cpu": 3.0, "s_per_mpx_image": 1.0,
-             "fit_peak_gb": 1.6}]
+    rows = [_row("JPEG q95 2048x2048", "default", 4.2, speedup=1.1, speedup_cpu=0.9, s_per_mpx_image=0.8,
+                 fit_peak_gb=1.0, fit_over_floor_twin=1.03),
+            _row("JPEG q95 2048x2048", "ptm", 4.2, speedup=3.0),  # no target below 8 Mpx
+            _row("JPEG q95 6000x4000", "ptm", 24.0, speedup=4.5, speedup_cpu=4.0),
+            _row("JPEG q95 6000x4000", "default", 24.0, speedup=3.2, speedup_cpu=3.0, s_per_mpx_image=1.0,
+                 fit_peak_gb=2.1)]
     lines = targets(rows)
-    assert "JPEG q95 2048x2048 (wall; CPU-s 0.90x): **1.10x** (not met; target >= 2x)" in lines[0]
-    assert "(met; target >= 3x)" in lines[1]
-    assert "time per pixel" in lines[2] and "**1.25x** (not met; target <= 1.2x)" in lines[2]
-    assert "peak memory" in lines[3] and "**1.60x** (not met; target <= 1.5x)" in lines[3]
-    assert "**1.03x** (met; target <= 1.5x)" in lines[4]
+    assert len(lines) == 7, lines
+    assert "default `tessera fit` (rbf), JPEG q95 2048x2048 (wall; CPU-s 0.90x): **1.10x** (not met; target >= 2x)" \
+        in lines[0]
+    assert "6000x4000" in lines[1] and "(met; target >= 3x)" in lines[1]
+    assert "--basis ptm`, JPEG q95 6000x4000" in lines[2] and "**4.50x** (not met; target >= 5x)" in lines[2]
+    assert "peak memory" in lines[3] and "**2.10x** (not met; target <= 1.5x)" in lines[3]
+    assert "**2.10 GB** (not met; target <= 2 GB)" in lines[4]
+    assert "time per pixel" in lines[5] and "**1.25x** (not met; target <= 1.2x)" in lines[5]
+    assert "**1.03x** (met; target <= 1.5x)" in lines[6]
 
 
 def test_summary_ratios_are_medians_of_the_rounds_ratios():
@@ -42,12 +53,23 @@ def test_summary_ratios_are_medians_of_the_rounds_ratios():
         return {"wall": wall, "cpu": cpu, "peak": 1e9, "profile": profile}
 
     spec = {"name": "JPEG q95 64x32", "h": 32, "w": 64}
-    runs = {"fit": [run(5.0, 9.0, fit=1.0), run(10.0, 12.0, fit=3.0), run(8.0, 10.0)],
-            "relight": [run(10.0, 18.0), run(30.0, 36.0), run(12.0, 40.0)],
-            "floor": [{"decode_s": 1.0}, {"decode_s": 2.0}, {"decode_s": 3.0}], "twin": []}
-    out = summarise(spec, runs)
-    assert out["fit_s"] == 8.0 and out["relight_s"] == 12.0 and out["floor_s"] == 2.0
-    assert out["speedup"] == 2.0
-    assert out["speedup_cpu"] == 3.0  # 2.0, 3.0, 4.0
-    assert out["profile"]["fit"] == 2.0 and out["profile"]["setup"] is None  # never measured: "-", not NaN
-    assert out["twin_s"] is None and "fit_over_floor_twin" not in out
+    floor = [{"decode_s": d, "arith_s": {"rbf": 0.5, "ptm": 0.1}} for d in (1.0, 2.0, 3.0)]
+    runs = {"fit:default": [run(5.0, 9.0, fit=1.0, total=4.0), run(10.0, 12.0, fit=3.0, total=9.0), run(8.0, 10.0)],
+            "relight:default": [run(10.0, 18.0), run(30.0, 36.0), run(12.0, 40.0)],
+            "fit:ptm": [run(2.0, 3.0)] * 3, "floor": floor, "twin": []}
+    default, ptm = summarise(spec, runs)
+    assert default["fit_s"] == 8.0 and default["relight_s"] == 12.0 and default["floor_s"] == 2.5
+    assert default["speedup"] == 2.0
+    assert default["speedup_cpu"] == 3.0  # 2.0, 3.0, 4.0
+    assert default["fit_over_floor"] == 5.0 / 1.5  # the median of 5 / 1.5, 10 / 2.5, 8 / 3.5
+    assert default["profile"]["fit"] == 2.0 and default["profile"]["setup"] is None  # never measured: "-", not NaN
+    assert default["profile"]["outside"] == 1.0  # wall less run_fit's total, where measured
+    assert "twin_s" not in default and "fit_over_floor_twin" not in default
+    assert ptm["pair"] == "ptm" and ptm["floor_s"] == 2.1 and ptm["relight_s"] is None and "speedup" not in ptm
+
+
+def test_the_floor_counts_each_basis_s_products():
+    assert products("ptm", 48, 3) == [(6, 48)]
+    assert products("hsh3", 48, 3) == [(9, 48)]
+    assert products("rbf", 48, 3) == [(6, 48), (9, 144)]  # its eRTI layers' PTM and its projection
+    assert 0 < arithmetic_floor("ptm", 48, 3, 1000, band=512) < arithmetic_floor("rbf", 48, 3, 200000, band=4096)
