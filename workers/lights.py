@@ -278,7 +278,7 @@ def run_sphere_free(
     first = src.read(0)
     step = max(1, int(np.ceil(np.sqrt(len(src) * first.nbytes * 4 / first.itemsize / SPHERE_FREE_BYTES))))
     stack = np.stack([src.read(i)[::step, ::step].astype(np.float32) for i in range(len(src))])
-    encoding = src.meta.encoding or ("srgb" if src.dtype == np.uint8 else "linear")
+    encoding = src.encoding
     full = float(np.iinfo(src.dtype).max) if np.issubdtype(src.dtype, np.integer) else 1.0
     saturation = 0.995 * full
     if encoding == "srgb":

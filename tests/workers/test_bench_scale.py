@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from workers.bench import scale, scale_reference
 from workers.bench.common import median, write_section
@@ -21,8 +22,12 @@ def test_write_section_replaces_only_the_scale_section(tmp_path):
 
 
 def test_reference_and_reference_kernel_agree(tmp_path):
+    import time
+
     cap = scale_reference.make_set(tmp_path / "set", 32, 12)
+    t0 = time.perf_counter()
     ref = scale_reference.reference(cap)
+    wall = time.perf_counter() - t0
     import tifffile
 
     from pipeline.io.lp import read_lp
@@ -34,7 +39,10 @@ def test_reference_and_reference_kernel_agree(tmp_path):
     # float32 sums over 1024 pixels of values ~1e-3: relative 1e-4 covers the summation order
     np.testing.assert_allclose(layers["g2"].sum(), ref["g2_sum"], rtol=1e-4)
     assert set(layers) == {"coefficients", "g2", "mean", "flags"}
-    assert all(ref[k] >= 0 for k in ("read", "luminance", "pinv_product", "g2"))
+    # the steps' timings partition the reference's total, which lies within the call's wall time
+    steps = ("read", "luminance", "pinv_product", "g2")
+    assert sum(ref[k] for k in steps) == pytest.approx(ref["total"], abs=1e-9)
+    assert 0 < ref["total"] <= wall and ref["read"] > 0
 
 
 def test_table_reports_the_median_of_paired_ratios():

@@ -117,6 +117,7 @@ def test_overlaps_agree_after_harmonisation(flat):
     # the per-pair ratios the gains were solved from, corrected by the gains, agree within 1 %
     info = res.attrs["stitch"]
     gains = [t["gain"] for t in info["tiles"]]
+    assert len(info["gain_ratios"]) >= 4  # a 2 x 2 campaign: at least its four edge-sharing pairs
     for r in info["gain_ratios"]:
         assert r["ratio"] * gains[r["i"]] / gains[r["j"]] == pytest.approx(1.0, abs=0.01)
 

@@ -358,3 +358,39 @@ def test_jpeg_artefacts_on_a_dark_tessera_are_no_highlights(tmp_path):
     assert [(round(s.cx), round(s.cy), round(s.r)) for s in found.spheres] == [(409, 294, 40)]
     tessera = [e for e in found.candidates if abs(e.disc.cx - 438) < 3 and abs(e.disc.cy - 343) < 3]
     assert tessera and tessera[0].score < 0.2
+
+
+def test_a_16_bit_tiff_capture_without_encoding_is_srgb_in_every_path(tmp_path, monkeypatch, dome_sim):
+    """One rule: a 16-bit TIFF that does not say its encoding is sRGB (as documented), for the fit's
+    reader and for the sphere-free light estimate alike."""
+    import workers.lights as wl
+    from pipeline.io.capture import open_capture
+    from pipeline.luminance import linear_to_srgb
+    from workers.fitinput import open_input
+    from workers.lights_source import open_images
+
+    cap = _photos_only(dome_sim, tmp_path / "cap")
+    meta = json.loads((cap / "capture.json").read_text())
+    meta.pop("encoding", None)
+    (cap / "capture.json").write_text(json.dumps(meta))
+    for name in dome_sim.names:
+        img = tifffile.imread(cap / name)
+        lin = img.astype(np.float64) / np.iinfo(img.dtype).max  # the simulation is linear: encode it as sRGB
+        tifffile.imwrite(cap / name, np.round(linear_to_srgb(lin) * 65535).astype(np.uint16))
+    assert open_capture(cap, decode=False, require_lights=False).encoding == "srgb"
+    assert open_images(cap).encoding == "srgb"
+    t = dome_sim.true_lights
+    lp = cap / "lights.lp"
+    lp.write_text(f"{len(t)}\n" + "".join(f"{n} {x} {y} {z}\n" for n, (x, y, z) in zip(dome_sim.names, t)))
+    assert open_input(cap).encoding == "srgb"
+    lp.unlink()
+    decoded = []
+    real = wl.srgb_to_linear
+    monkeypatch.setattr(wl, "srgb_to_linear", lambda x: decoded.append(np.shape(x)) or real(x))
+    known = tmp_path / "known.lp"
+    t = dome_sim.true_lights
+    known.write_text(f"2\n{dome_sim.names[0]} {t[0][0]} {t[0][1]} {t[0][2]}\n"
+                     f"{dome_sim.names[20]} {t[20][0]} {t[20][1]} {t[20][2]}\n")
+    out, _ = wl.run_sphere_free(cap, tmp_path / "free.lp", anchors_lp=known, region=(170, 0, 150, 256))
+    assert decoded and len(decoded[0]) == 4  # the stack was decoded from sRGB to linear
+    assert np.median(angular_error(read_lp(out).lights, t)) <= 1.0
