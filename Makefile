@@ -25,7 +25,7 @@ install: $(STAMP) bytecode
 # not, and with PYTHONDONTWRITEBYTECODE every process compiles them again: ~0.2 s for each `tessera`
 # command and for the server its local workers fork from). Quick when nothing changed.
 bytecode: $(STAMP)
-	$(PY) -m compileall -q pipeline workers api stitching >/dev/null
+	$(PY) -m compileall -q pipeline storage workers api stitching >/dev/null
 
 demo: $(STAMP) bytecode
 	$(VENV)/bin/tessera demo --out $(DEMO_OUT)

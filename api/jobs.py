@@ -52,7 +52,7 @@ from api.callbacks import CallbackRefused, institution_secret, post, resolve
 from api.db import make_engine, make_sessionmaker
 from api.schemas.jobs import job_public
 from api.settings import Settings
-from api.storage import Storage, fetch_tree, push_tree
+from api.storage import Storage
 from pipeline.errors import CaptureError, TesseraError
 from pipeline.io.export_iiif import export_iiif
 from pipeline.io.result import open_result
@@ -60,6 +60,7 @@ from pipeline.options import CampaignOptions
 from workers.backends import load_cluster_config, resolve_cluster
 from workers.cluster import get_client
 from workers.storecampaign import run_campaign_in_store
+from storage.store import fetch_tree, push_tree, store_path
 from workers.storeio import worker_closing
 
 logger = logging.getLogger(__name__)
@@ -288,7 +289,7 @@ class _StagedJob:
 
     def __init__(self, store: dict, campaign_url: str, out_url: str, job_id: str):
         self.fs, self.out = url_to_fs(out_url, **store.get("options", {}))
-        self.campaign = self.fs._strip_protocol(campaign_url)
+        self.campaign = store_path(campaign_url)
         self.out = self.out.rstrip("/")
         self.parent = self.out.rsplit("/", 1)[0]
         root = Path(store.get("scratch") or tempfile.gettempdir())

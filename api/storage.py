@@ -35,6 +35,7 @@ from pathlib import Path, PurePosixPath
 from urllib.parse import quote
 
 from pipeline.errors import ParameterError, TesseraError
+from storage.store import fetch_tree, open_store
 
 CHUNK = 1024 * 1024
 RATIO_MIN_BYTES = 64 * 1024  # below this a high compression ratio is harmless (text, flat images)
@@ -274,59 +275,6 @@ def discard(staged: list[StoredFile]) -> None:
 
 def remove_tree(path: Path) -> None:
     shutil.rmtree(path, ignore_errors=True)
-
-
-# ----------------------------------------------------------------------------------- fsspec stores
-
-
-def open_store(url: str, options: dict | None = None):
-    """The fsspec file system and root path of ``storage_url``; a bad URL is one clear ParameterError."""
-    from fsspec.core import url_to_fs  # lazy: +50 ms, needed by open_store() only
-
-    try:
-        return url_to_fs(url, **dict(options or {}))
-    except (ValueError, ImportError, TypeError) as exc:
-        raise ParameterError(f"TESSERA_STORAGE_URL {url!r}: {exc}: give an fsspec URL such as "
-                             "s3://bucket/prefix (pip install s3fs), memory://name or file:///path") from None
-
-
-def is_url(path: str | os.PathLike) -> bool:
-    """True for an fsspec URL (``s3://...``), as jobs record their results in a store."""
-    return "://" in str(path)
-
-
-def fetch_tree(fs, source: str, local: Path) -> list[Path]:
-    """Copy every file under ``source`` (an fsspec path) into the local folder ``local``."""
-    source = source.rstrip("/")
-    fs.invalidate_cache(source)  # another process may have written there since this instance listed it
-    got = []
-    try:
-        found = fs.find(source)
-    except FileNotFoundError:
-        found = []
-    for path in found:
-        rel = path[len(source):].lstrip("/") if path.startswith(source) else PurePosixPath(path).name
-        target = local.joinpath(*PurePosixPath(rel).parts)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        got.append(target)
-    if found:  # one call: an object store's requests go concurrently (fsspec's async file systems)
-        fs.get(found, [str(t) for t in got])
-    return got
-
-
-def push_tree(fs, local: Path, target: str, *, last: tuple[str, ...] = ()) -> int:
-    """Put every file of the local folder ``local`` under ``target``; the relative paths in ``last`` go last.
-
-    A zarr group is readable once its root ``zarr.json`` exists, so uploading that last means a
-    reader (or a re-run looking for a finished result) never opens a half-uploaded result.
-    """
-    target = target.rstrip("/")
-    files = sorted(p for p in Path(local).rglob("*") if p.is_file())
-    rel = [p.relative_to(local).as_posix() for p in files]
-    for batch in ([i for i in range(len(files)) if rel[i] not in last], [i for i in range(len(files)) if rel[i] in last]):
-        if batch:  # one call per batch: an object store's requests go concurrently
-            fs.put([str(files[i]) for i in batch], [f"{target}/{rel[i]}" for i in batch])
-    return len(files)
 
 
 # ----------------------------------------------------------------------------------------- archives

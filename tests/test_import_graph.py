@@ -7,7 +7,9 @@
 - imports at the top of a module: one inside a function says why on its own line (``# lazy: ...``,
   e.g. ``# lazy: +0.3 s to every command's start``: what it would cost the commands that import
   the module, measured with ``python -X importtime``);
-- the layering of docs/ARCHITECTURE.md: ``pipeline`` imports none of workers, api, stitching, dask.
+- the layering of docs/ARCHITECTURE.md: ``pipeline`` < ``storage`` < ``stitching`` < ``workers`` <
+  ``api``, each importing only from its own floor and those below (the one stated exception: the
+  command line's ``serve`` starts the service); ``pipeline`` imports no dask either.
 """
 
 from __future__ import annotations
@@ -19,7 +21,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("pipeline", "workers", "api", "stitching")
+PACKAGES = ("pipeline", "storage", "stitching", "workers", "api")
+"""The floors, lowest first: a module imports from its own floor and those below."""
+#: (module, floor it may import from although it is above it): the command line starting the service
+UPWARD_ALLOWED = {("workers.cli.serve", "api")}
 #: "about 400": a module of workers/ may run a little over while it reads as one subject
 MAX_WORKER_LINES = 430
 #: the reason a function-level import gives, on one of its lines
@@ -193,3 +198,20 @@ def test_kernels_do_not_import_workers_api_stitching_or_dask():
                 found.append(f"{path.relative_to(ROOT)}:{line}: imports {target}")
     allowed = [f for f in found if f.startswith("pipeline/blockwise.py")]  # the dask wrappers' own module
     assert sorted(set(found) - set(allowed)) == []
+
+
+def _upward(edges: dict[str, set[str]]) -> list[str]:
+    floor = {p: i for i, p in enumerate(PACKAGES)}
+    return sorted(f"{m} -> {d}" for m, ds in edges.items() for d in ds
+                  if floor[d.split(".")[0]] > floor[m.split(".")[0]] and (m, d.split(".")[0]) not in UPWARD_ALLOWED)
+
+
+def test_upward_imports_are_found():
+    """The check itself: an import from a higher floor is reported, the stated exception is not."""
+    edges = {"storage.store": {"pipeline.errors"}, "workers.fit": {"api.jobs", "storage.store"},
+             "workers.cli.serve": {"api.main"}, "api.jobs": {"workers.fit"}}
+    assert _upward(edges) == ["workers.fit -> api.jobs"]
+
+
+def test_no_floor_imports_from_a_floor_above():
+    assert _upward(_graph()) == []

@@ -25,7 +25,8 @@ from pathlib import Path
 import zarr
 
 from workers.fitstore import MARKERS, read_state
-from workers.storeio import fetch, file_crc, with_retries, worker_closing
+from storage.store import fetch, file_crc, with_retries
+from workers.storeio import worker_closing
 
 logger = logging.getLogger(__name__)
 

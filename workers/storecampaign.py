@@ -35,12 +35,12 @@ from typing import Any
 
 from distributed import as_completed
 
-from api.storage import push_tree
 from pipeline.errors import TesseraError
 from pipeline.io.result import open_result
 from pipeline.options import CampaignOptions, FitOptions
 from workers.cluster import client_for
-from workers.storeio import StoreUnavailable, current_worker, fetch, file_crc, store_fs, with_retries, worker_closing
+from storage.store import StoreUnavailable, fetch, file_crc, push_tree, store_fs, store_path, with_retries
+from workers.storeio import current_worker, worker_closing
 
 logger = logging.getLogger(__name__)
 
@@ -106,7 +106,7 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
 
     fs = store_fs(store)
     wait = store.get("retry_seconds")
-    result = fs._strip_protocol(result_url).rstrip("/")
+    result = store_path(result_url).rstrip("/")
     root = _scratch_root(store)
     root.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix="tile-", dir=root))
@@ -116,7 +116,7 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
         if done is not None:  # another task (of an earlier attempt) finished this tile
             return done
         capture = scratch / "capture"
-        if not fetch(fs, fs._strip_protocol(tile_url), capture, wait):
+        if not fetch(fs, store_path(tile_url), capture, wait):
             raise FileNotFoundError(f"no capture files at {tile_url}")
         identity = input_identity(tile_url, capture)
         out = scratch / "result.zarr"
@@ -215,9 +215,9 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
     report = progress or (lambda f, s: None)
     opts = options if isinstance(options, CampaignOptions) else CampaignOptions.model_validate(dict(options or {}))
     fs = store_fs(store)
-    campaign = fs._strip_protocol(campaign_url).rstrip("/")
+    campaign = store_path(campaign_url).rstrip("/")
     out = Path(out)
-    base = fs._strip_protocol(result_url).rstrip("/") if result_url else f"{campaign}.results/{out.name}"
+    base = store_path(result_url).rstrip("/") if result_url else f"{campaign}.results/{out.name}"
     tiles_at = f"{base}.tiles"
     # the campaign folder as run_campaign reads it: campaign.json and an (empty) folder per tile
     local = out.parent / f"{out.name}.campaign"

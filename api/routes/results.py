@@ -37,9 +37,9 @@ from api.iiif import (
     rebase_export_json,
 )
 from api.schemas.results import LayerPublic, ResultPublic, ResultsPublic
-from api.storage import is_url
 from pipeline.errors import FormatError
 from pipeline.io.result import open_result, open_store_result
+from storage.store import is_url, store_path
 
 router = APIRouter(prefix="/results", tags=["results"])
 
@@ -315,7 +315,7 @@ def _rebased(request: Request, job: models.Job, path: str, response: Response, b
     else:  # streamed from the object store (checked there): read the small JSON file whole
         storage = request.app.state.storage
         where = f"{job.result_path.rstrip('/').rsplit('/', 1)[0]}/export/{posixpath.normpath(path)}"
-        raw = storage.fs.cat_file(storage.fs._strip_protocol(where))
+        raw = storage.fs.cat_file(store_path(where))
     return Response(rebase_export_json(raw, base), media_type="application/json")
 
 
@@ -325,7 +325,7 @@ def _store_file(request: Request, job: models.Job, rel: str, *, media_type: str,
     storage = request.app.state.storage
     where = f"{job.result_path.rstrip('/').rsplit('/', 1)[0]}/{rel}"
     try:
-        return storage.stream(storage.fs._strip_protocol(where), filename=filename, media_type=media_type)
+        return storage.stream(store_path(where), filename=filename, media_type=media_type)
     except FileNotFoundError:
         raise HTTPException(404, detail=f"{rel!r} not found in the {what} of result {job.id} (the job ran with "
                                         "export=false or the export failed: see the job's logs)") from None

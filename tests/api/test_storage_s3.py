@@ -25,7 +25,8 @@ import numpy as np
 import pytest
 
 from api.settings import Settings
-from api.storage import Storage, StoredFile, fetch_tree, push_tree
+from api.storage import Storage, StoredFile
+from storage.store import fetch_tree, push_tree
 from tests.api.helpers import ADMIN, PREFIX, free_port, sha256, wait_for, zip_bytes
 from tests.api.jobfuncs import KNOBS
 

@@ -89,10 +89,10 @@ def cluster(tmp_path_factory):
 
 
 def _fetch_result(fs, url: str, local: Path) -> Path:
-    from api.storage import fetch_tree
+    from storage.store import fetch_tree, store_path
 
     fs.invalidate_cache()
-    assert fetch_tree(fs, fs._strip_protocol(url), local)
+    assert fetch_tree(fs, store_path(url), local)
     return local
 
 
@@ -292,7 +292,7 @@ def test_scheduler_restart_mid_campaign_resumes_without_refitting_finished_tiles
 
 def test_a_store_gone_for_good_fails_clearly_leaves_nothing_corrupt_and_a_rerun_resumes(
         tmp_path, campaign, reference, s3, cluster):
-    from api.storage import push_tree
+    from storage.store import push_tree
     from workers.storecampaign import StoreUnavailable, run_campaign_in_store, tile_manifest_ok
 
     bucket, proxy, options, fs, versioned = s3

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from pipeline.io.result import open_result
+from storage.store import store_path
 
 try:
     from tests.workers import chunk_data as cd
@@ -31,7 +32,7 @@ def store(tmp_path_factory):
     tile's capture in a versioned bucket (every write kept)."""
     import s3fs
 
-    from api.storage import push_tree
+    from storage.store import push_tree
 
     cap, _, _ = cd.write_set(tmp_path_factory.mktemp("store") / "t00", 64, 48, 12)
     with sim.s3_server() as (endpoint, bucket):
@@ -80,7 +81,7 @@ def _stopped_after_five_blocks(monkeypatch):
 
 
 def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, reference, tmp_path, monkeypatch):
-    from api.storage import fetch_tree
+    from storage.store import fetch_tree
     from workers.storecampaign import fit_tile_to_store, tile_manifest_ok
 
     fs, st, tile_url, _, bucket = store
@@ -89,7 +90,7 @@ def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, 
         _stopped_after_five_blocks(m)
         with pytest.raises(Interrupt, match="stopped by the test"):
             fit_tile_to_store(tile_url, result_url, st, fit_options=None, chunk=CHUNK, calibrate_lights=False)
-    prefix = fs._strip_protocol(result_url) + ".partial"
+    prefix = store_path(result_url) + ".partial"
     fs.invalidate_cache()
     markers = sorted(p.rsplit("/", 1)[1] for p in fs.find(f"{prefix}/_tessera_blocks"))
     n = len(markers)
@@ -97,7 +98,7 @@ def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, 
     bucket_prefix = prefix.split("/", 1)[1]  # the key prefix in the bucket
     assert bucket.writes(f"{bucket_prefix}/_tessera_blocks/") == [f"{bucket_prefix}/_tessera_blocks/{m}"
                                                             for m in markers]  # each written once
-    assert not fs.exists(fs._strip_protocol(result_url) + ".json")  # no result yet
+    assert not fs.exists(store_path(result_url) + ".json")  # no result yet
 
     manifest = fit_tile_to_store(tile_url, result_url, st, fit_options=None, chunk=CHUNK, calibrate_lights=False)
     blocks = manifest["blocks"]
@@ -110,7 +111,7 @@ def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, 
     objects = bucket.writes(f"{bucket_prefix}/")
     assert len(objects) == len(set(objects))  # nothing of the copy written twice
     local = tmp_path / "fetched"
-    fetch_tree(fs, f"{fs._strip_protocol(result_url).rsplit('/', 1)[0]}/{manifest['data']}", local)
+    fetch_tree(fs, f"{store_path(result_url).rsplit('/', 1)[0]}/{manifest['data']}", local)
     assert tile_manifest_ok(local, manifest)
     _same(open_result(local), reference)
 
@@ -177,4 +178,4 @@ def test_a_tile_task_whose_worker_closes_under_it_writes_no_manifest(store, tmp_
     assert ended.read_text().startswith("WorkerClosing: "), ended.read_text()
     assert "the worker closed during the tile's fit" in ended.read_text()
     fs.invalidate_cache()
-    assert not fs.exists(fs._strip_protocol(result_url) + ".json")
+    assert not fs.exists(store_path(result_url) + ".json")

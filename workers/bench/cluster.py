@@ -178,7 +178,7 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
 
     from workers.cluster import client_for  # lazy: distributed: ~0.3 s at the command line's start
     from workers.storecampaign import run_campaign_in_store  # lazy: as workers.cluster
-    from workers.storeio import store_fs  # lazy: as workers.cluster
+    from storage.store import store_fs  # lazy: as workers.cluster
 
     fs = store_fs({**store, "options": {**store.get("options", {}), "skip_instance_cache": True}})
     proto = store["url"].split("://", 1)[0]
@@ -369,8 +369,7 @@ def register(bench_app) -> None:
         write: bool = typer.Option(True, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
     ) -> None:
         """A campaign's fit on 1 vs 2 worker processes (files on S3 on loopback) and a ceiling's capacity."""
-        from api.storage import push_tree  # lazy: the service's storage module, only for this benchmark's store
-        from workers.storeio import store_fs  # lazy: fsspec, only for this benchmark's stores
+        from storage.store import push_tree, store_fs  # lazy: fsspec, only for this benchmark's stores
 
         counts = [int(n) for n in workers.split(",") if n.strip()]
         kinds = [k.strip() for k in stores.split(",") if k.strip()]

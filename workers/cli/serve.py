@@ -133,7 +133,7 @@ def register(app: typer.Typer) -> None:
         except ValueError as exc:
             raise ParameterError(f"tessera serve: bad setting: {exc}") from None
         if settings.storage_url:
-            from api.storage import open_store  # lazy: +15 ms to every command's start
+            from storage.store import open_store  # lazy: fsspec, for `serve` with a store only
 
             open_store(settings.storage_url, settings.fsspec_options)  # a bad URL: one line, before starting
         shown = "localhost" if host in ("0.0.0.0", "::") else host

@@ -1,0 +1,1 @@
+"""The storage floor, below ``stitching``, ``workers`` and ``api``: store access, tree copies, CRCs and retries."""
