@@ -23,6 +23,7 @@ from api.routes import campaigns, files, health, institutions, jobs, results, up
 from api.settings import Settings, load_settings
 from api.storage import Storage, UploadRefused
 from pipeline.errors import CaptureError, TesseraError
+from pipeline.io.atomic import read_or_create_secret
 
 logger = logging.getLogger(__name__)
 
@@ -31,13 +32,7 @@ def _secret(settings: Settings) -> bytes:
     """The key that signs viewer links: TESSERA_SECRET_KEY, else one kept in data_dir (made once)."""
     if settings.secret_key is not None:
         return settings.secret_key.get_secret_value().encode()
-    path = settings.data_dir / "secret-key"
-    if not path.exists():
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(secrets.token_hex(32))
-        os.chmod(tmp, 0o600)
-        os.replace(tmp, path)
-    return path.read_text().strip().encode()
+    return read_or_create_secret(settings.data_dir / "secret-key", lambda: secrets.token_hex(32)).encode()
 
 
 def private_database_files(engine) -> None:

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from urllib.parse import quote
 
-from pipeline.errors import ParameterError, TesseraError
+from pipeline.errors import TesseraError
 from storage.store import fetch_tree, open_store
 
 CHUNK = 1024 * 1024

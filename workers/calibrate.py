@@ -25,7 +25,7 @@ from pipeline import colour as C
 from pipeline.errors import CalibrationError, FormatError, ParameterError
 from pipeline.io.capture import CAPTURE_JSON, CaptureMeta, CaptureSet, open_capture
 from pipeline.lights import angular_error
-from workers.lights_report import atomic_write_text
+from pipeline.io.atomic import write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +45,7 @@ def _gains(cs: CaptureSet) -> np.ndarray:
 def _write_meta(cs: CaptureSet, update: dict) -> Path:
     meta = CaptureMeta.model_validate({**cs.meta.model_dump(), **update})
     path = cs.root / CAPTURE_JSON
-    atomic_write_text(path, meta.model_dump_json(indent=2, exclude_defaults=True))
+    write_text_atomic(path, meta.model_dump_json(indent=2, exclude_defaults=True))
     return path
 
 
@@ -107,7 +107,7 @@ def run_dome(capture: str | Path, out: str | Path | None = None, *, dome: str | 
         cal = C.dome_gains(means, cs.lights, dome=name, names=cs.names, source=str(cs.root), region=region)
     except CalibrationError as exc:
         raise CalibrationError(f"{cs.root}: {exc}") from None
-    atomic_write_text(out, json.dumps(cal.to_dict(), indent=2))
+    write_text_atomic(out, json.dumps(cal.to_dict(), indent=2))
     return cal, out
 
 

@@ -31,7 +31,8 @@ from pipeline.io.capture import CAPTURE_JSON
 from pipeline.io.lp import read_lp, write_lp
 from pipeline.lens import CameraModel
 from pipeline.luminance import srgb_to_linear
-from workers.lights_report import Camera, FoundSpheres, LightsResult, atomic_write_text, write_outputs
+from pipeline.io.atomic import write_text_atomic
+from workers.lights_report import Camera, FoundSpheres, LightsResult, write_outputs
 from workers.lights_source import (
     ImageSource,
     clip_level,
@@ -312,5 +313,5 @@ def run_sphere_free(
            "subsample": step, "assumptions": list(est.assumptions),
            "images": [{"name": n, "direction": d.tolist(), "intensity": float(s)}
                       for n, d, s in zip(src.names, est.directions, est.intensity)]}
-    atomic_write_text(out.with_suffix(".json"), json.dumps(doc, indent=2))
+    write_text_atomic(out.with_suffix(".json"), json.dumps(doc, indent=2))
     return out, est

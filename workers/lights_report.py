@@ -1,19 +1,18 @@
 """What a light calibration found, and how it is written: the ``.lp``, ``lights.json`` and ``capture.json``.
 
-Each file is written to a temporary sibling and renamed at the end (:func:`atomic_write_text`).
+Each file is written to a temporary sibling and renamed at the end (:func:`pipeline.io.atomic.write_text_atomic`).
 """
 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from pipeline import lights as L
+from pipeline.io.atomic import write_text_atomic
 from pipeline.io.capture import CAPTURE_JSON, CaptureMeta
 from pipeline.io.lp import write_lp
 from workers.lights_source import ImageSource
@@ -58,19 +57,6 @@ class LightsResult:
     meta: CaptureMeta | None = None  # the capture.json written: the capture's, with spheres and positions
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary sibling of ``path`` and rename it there."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_outputs(res: LightsResult, src: ImageSource, cam: Camera) -> CaptureMeta:
     """The ``.lp``, the report beside it and the merged ``capture.json`` (returned)."""
     out = res.lp
@@ -81,7 +67,7 @@ def write_outputs(res: LightsResult, src: ImageSource, cam: Camera) -> CaptureMe
                             "remove the others before fitting")
     kept = res.kept
     write_lp(out, [n for n, k in zip(src.names, kept) if k], res.directions[kept])
-    atomic_write_text(res.report, json.dumps(report(res, src, cam), indent=2))
+    write_text_atomic(res.report, json.dumps(report(res, src, cam), indent=2))
     base = src.meta
     if res.capture_json.exists() and res.capture_json.resolve() != (src.root / CAPTURE_JSON).resolve():
         try:
@@ -96,7 +82,7 @@ def write_outputs(res: LightsResult, src: ImageSource, cam: Camera) -> CaptureMe
     if base.light_gains is not None and not kept.all():
         update["light_gains"] = [g for g, k in zip(base.light_gains, kept) if k]
     new_meta = CaptureMeta.model_validate({**base.model_dump(), **update})
-    atomic_write_text(res.capture_json, new_meta.model_dump_json(indent=2, exclude_defaults=True))
+    write_text_atomic(res.capture_json, new_meta.model_dump_json(indent=2, exclude_defaults=True))
     return new_meta
 
 

@@ -18,8 +18,6 @@ from __future__ import annotations
 import functools
 import json
 import os
-import shutil
-import tempfile
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -30,6 +28,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from pipeline.errors import CaptureError, Problem
+from pipeline.io.atomic import atomic_dir
 from pipeline.io.images import (
     IMAGE_SUFFIXES,
     RAW_SUFFIXES,
@@ -450,8 +449,7 @@ def write_capture(
     if path.exists():
         raise FileExistsError(f"{path} exists; choose a new output folder or remove it")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
+    with atomic_dir(path) as tmp:
         count = 0
         for name, image in zip(names, images):
             write_image(tmp / name, image)
@@ -463,8 +461,4 @@ def write_capture(
             meta_obj = meta if isinstance(meta, CaptureMeta) else CaptureMeta.model_validate(meta)
             (tmp / CAPTURE_JSON).write_text(
                 meta_obj.model_dump_json(indent=2, exclude_defaults=True), encoding="utf-8")
-        tmp.rename(path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path

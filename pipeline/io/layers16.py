@@ -20,8 +20,6 @@ back gives every value within half a 16-bit step of the float32 layer.
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -30,6 +28,7 @@ import numpy as np
 import tifffile
 
 from pipeline.errors import FormatError, ParameterError
+from pipeline.io.atomic import atomic_dir
 from pipeline.quantize import dequantize16, quantize16
 
 __all__ = ["LAYERS16_FORMAT", "write_layers16", "read_layers16"]
@@ -136,9 +135,7 @@ def write_layers16_arrays(
     }
     if attrs.get("basis_model"):  # a learnt basis: its functions of the light, needed to relight
         meta["basis_model"] = attrs["basis_model"]
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with atomic_dir(out_dir) as tmp:
         q = quantize16(coef)
         meta["coefficients"] = {"scale": _plain(q.scale), "bias": _plain(q.bias)}
         for fname, lo, hi in _coefficient_files(k):
@@ -159,11 +156,6 @@ def write_layers16_arrays(
             meta[name] = {"scale": _plain(qn.scale), "bias": _plain(qn.bias)}
             meta["files"][f"{name}.tif"] = {"layer": name, "planes": list(range(qn.values.shape[0]))}
         (tmp / _META).write_text(json.dumps(meta, indent=1))
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out_dir
 
 

@@ -20,8 +20,6 @@ stitched mosaic); :class:`Result` hides the difference.
 
 from __future__ import annotations
 
-import shutil
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -33,6 +31,7 @@ from zarr.storage import FsspecStore
 
 from pipeline import __version__
 from pipeline.errors import FormatError
+from pipeline.io.atomic import atomic_dir
 
 RESULT_FORMAT = "tessera-result/1"
 
@@ -137,21 +136,14 @@ def write_result(
     ref = layers.get("mean", next(iter(layers.values())))
     height, width = ref.shape[-2:]
     k = layers["coefficients"].shape[0] if "coefficients" in layers else 0
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
-        group = create_result(tmp / "r.zarr", height=height, width=width, n_coefficients=k, attrs=attrs,
+    with atomic_dir(path) as tmp:
+        group = create_result(tmp, height=height, width=width, n_coefficients=k, attrs=attrs,
                               chunk=chunk, layers=tuple(layers), overwrite=True)
         for name, value in layers.items():
             expected = layer_shape(name, height, width, k)
             if tuple(value.shape) != expected:
                 raise ValueError(f"layer {name!r} has shape {value.shape}, expected {expected}")
             group[name][...] = np.asarray(value, dtype=LAYERS[name][1])
-        if path.exists():
-            shutil.rmtree(path)
-        (tmp / "r.zarr").rename(path)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return path
 
 

@@ -10,30 +10,18 @@ same command run again continues from ``acquisition.json``.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.errors import ParameterError
+from pipeline.io.atomic import write_bytes_atomic, write_text_atomic
 from pipeline.io.capture import CAPTURE_JSON, CaptureMeta
 from pipeline.io.lp import write_lp
 
 STATE = "acquisition.json"
 LP = "lights.lp"
 FORMAT = 1
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 class SessionSet:

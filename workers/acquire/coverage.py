@@ -15,7 +15,6 @@ light, and the cells (azimuth sector x elevation band) without a light shaded.
 
 from __future__ import annotations
 
-import os
 import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.bases import get_basis
+from pipeline.io.atomic import atomic_file
 from pipeline.fit import FitOptions, condition_info
 
 SECTORS = 8
@@ -159,9 +159,8 @@ def write_coverage_png(path: str | Path, cov: Coverage, *, title: str = "Light c
                                                  "in degrees (zenith at the centre); shaded: no light"]
     lines = [ln for t in text for ln in textwrap.wrap(t, 78)]
     fig.text(0.04, 0.02, "\n".join(lines), ha="left", va="bottom", fontsize=7, color=colour, family="monospace")
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png")
     return path
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import typer
 
 from pipeline.errors import ParameterError
+from pipeline.io.atomic import read_or_create_secret
 
 logger = logging.getLogger(__name__)
 
@@ -22,13 +23,7 @@ def _admin_key(data_dir: Path) -> tuple[str, Path | None]:
     if key:
         return key, None
     path = data_dir / "admin-key"
-    if not path.exists():
-        data_dir.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(secrets.token_urlsafe(32))
-        os.chmod(tmp, 0o600)
-        os.replace(tmp, path)
-    return path.read_text().strip(), path
+    return read_or_create_secret(path, lambda: secrets.token_urlsafe(32)), path
 
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")
