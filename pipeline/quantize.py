@@ -122,6 +122,18 @@ def quantize16(planes, *, lo=None, hi=None) -> Quantized:
     return Quantized(q, scale, bias)
 
 
+def _planes_scale_bias(values, scale, bias) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``values`` as (K, row, col) planes and ``scale``, ``bias`` as (K,) float64, one per plane."""
+    q = _as_planes(values, "values")
+    scale = np.asarray(scale, dtype=np.float64).reshape(-1)
+    bias = np.asarray(bias, dtype=np.float64).reshape(-1)
+    if scale.shape[0] != q.shape[0] or bias.shape[0] != q.shape[0]:
+        raise ParameterError(
+            f"scale/bias: need one per plane ({q.shape[0]}), got {scale.shape[0]} and {bias.shape[0]}"
+        )
+    return q, scale, bias
+
+
 def dequantize16(values, scale, bias, *, dtype=np.float32) -> np.ndarray:
     """Invert :func:`quantize16`: ``p = q / s_k + b_k``.
 
@@ -136,13 +148,7 @@ def dequantize16(values, scale, bias, *, dtype=np.float32) -> np.ndarray:
     -------
     (K, row, col) ndarray
     """
-    q = _as_planes(values, "values")
-    scale = np.asarray(scale, dtype=np.float64).reshape(-1)
-    bias = np.asarray(bias, dtype=np.float64).reshape(-1)
-    if scale.shape[0] != q.shape[0] or bias.shape[0] != q.shape[0]:
-        raise ParameterError(
-            f"scale/bias: need one per plane ({q.shape[0]}), got {scale.shape[0]} and {bias.shape[0]}"
-        )
+    q, scale, bias = _planes_scale_bias(values, scale, bias)
     if np.any(scale <= 0) or not np.all(np.isfinite(scale)):
         raise ParameterError(f"scale: every scale must be finite and > 0, got {scale.tolist()}")
     return (q / scale[:, None, None] + bias[:, None, None]).astype(dtype)
@@ -195,11 +201,5 @@ def dequantize8(values, scale, bias, *, dtype=np.float32) -> np.ndarray:
     -------
     (K, row, col) ndarray
     """
-    t = _as_planes(values, "values")
-    scale = np.asarray(scale, dtype=np.float64).reshape(-1)
-    bias = np.asarray(bias, dtype=np.float64).reshape(-1)
-    if scale.shape[0] != t.shape[0] or bias.shape[0] != t.shape[0]:
-        raise ParameterError(
-            f"scale/bias: need one per plane ({t.shape[0]}), got {scale.shape[0]} and {bias.shape[0]}"
-        )
+    t, scale, bias = _planes_scale_bias(values, scale, bias)
     return ((t / _MAX8 - bias[:, None, None]) * scale[:, None, None]).astype(dtype)
