@@ -12,6 +12,7 @@ from pathlib import Path
 import typer
 
 from pipeline.errors import ParameterError
+from pipeline.io.atomic import read_or_create_secret
 
 logger = logging.getLogger(__name__)
 
@@ -22,13 +23,7 @@ def _admin_key(data_dir: Path) -> tuple[str, Path | None]:
     if key:
         return key, None
     path = data_dir / "admin-key"
-    if not path.exists():
-        data_dir.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(secrets.token_urlsafe(32))
-        os.chmod(tmp, 0o600)
-        os.replace(tmp, path)
-    return path.read_text().strip(), path
+    return read_or_create_secret(path, lambda: secrets.token_urlsafe(32)), path
 
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")
@@ -133,7 +128,7 @@ def register(app: typer.Typer) -> None:
         except ValueError as exc:
             raise ParameterError(f"tessera serve: bad setting: {exc}") from None
         if settings.storage_url:
-            from api.storage import open_store  # lazy: +15 ms to every command's start
+            from storage.store import open_store  # lazy: fsspec, for `serve` with a store only
 
             open_store(settings.storage_url, settings.fsspec_options)  # a bad URL: one line, before starting
         shown = "localhost" if host in ("0.0.0.0", "::") else host
