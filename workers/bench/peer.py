@@ -111,9 +111,9 @@ def _write_dng(stem: Path, img: np.ndarray) -> str:
     return stem.name + ".dng"
 
 
-def make_sets(workdir: Path, sizes: list[tuple[int, int]], other: int, twins: bool = True) -> list[dict]:
-    """The benchmark's sets (made once): JPEG at each size with its TIFF twin, 16-bit TIFF and raw
-    at ``other`` (none when 0)."""
+def make_sets(workdir: Path, sizes: list[tuple[int, int]], other: int, twins: str = "all") -> list[dict]:
+    """The benchmark's sets (made once): JPEG at each size with its TIFF twin (``twins``: at every
+    size, the first only, or none), 16-bit TIFF and raw at ``other`` (none when 0)."""
     sets = []
     first = None
     for h, w in sizes:
@@ -121,7 +121,8 @@ def make_sets(workdir: Path, sizes: list[tuple[int, int]], other: int, twins: bo
             jpeg = first = _simulate(workdir / f"jpeg-{w}x{h}", h, w, fmt="jpeg", bit_depth=8, encoding="srgb")
         else:
             jpeg = _converted(first, workdir / f"jpeg-{w}x{h}", _mirror_tiled_jpeg(h, w))
-        twin = _converted(jpeg, workdir / f"jpeg-{w}x{h}-as-tiff", _write_tiff) if jpeg is first or twins else None
+        with_twin = twins == "all" or (twins == "first" and jpeg is first)
+        twin = _converted(jpeg, workdir / f"jpeg-{w}x{h}-as-tiff", _write_tiff) if with_twin else None
         sets.append({"name": f"JPEG q95 {w}x{h}", "path": jpeg, "twin": twin, "h": h, "w": w, "kind": "jpeg"})
     if not other:
         return sets
@@ -233,8 +234,8 @@ def register(bench_app) -> None:
         rounds: int = typer.Option(3, help="Rounds of alternating commands per set; medians reported."),
         workdir: Path = typer.Option(Path("/tmp/tessera-bench-peer"), help="Where the sets and outputs go."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the table into BENCHMARKS.md."),
-        twins: bool = typer.Option(True, "--twins/--no-twins", help="TIFF-twin fits at every JPEG size (else the "
-                                                                    "first only)."),
+        twins: str = typer.Option("all", help="TIFF-twin fits: at every JPEG size (all), the first only (first), "
+                                   "or none."),
     ) -> None:
         """tessera fit against relight-cli and the floor on JPEG, 16-bit TIFF and raw sets."""
         from workers.bench import peer_report  # lazy: the report, for this command only
@@ -246,6 +247,8 @@ def register(bench_app) -> None:
         if unknown or not names:
             raise typer.BadParameter(f"{','.join(unknown) or bases!r}: choose among {', '.join(PAIRS)}",
                                      param_hint="--bases")
+        if twins not in ("all", "first", "none"):
+            raise typer.BadParameter(f"{twins!r}: choose all, first or none", param_hint="--twins")
         workdir.mkdir(parents=True, exist_ok=True)
         dims = [tuple(int(v) for v in s.lower().split("x"))[::-1] for s in sizes.split(",") if s.strip()]
         peer = PEER.exists() and os.access(PEER, os.X_OK)
