@@ -239,7 +239,9 @@ class ExportOptions(_Options):
     viewer: bool = Field(True, description="iiif: copy the WebGL viewer.")
     image_format: Literal["jpg", "png"] = Field("jpg", description="relight: jpg (relight's default) or png "
                                                 "(lossless; OpenLIME's image layout reads plane_k.jpg only).")
-    quality: int = Field(95, ge=1, le=100, description="JPEG quality (iiif colour tiles, relight planes).")
+    quality: int | None = Field(None, ge=1, le=100, description="JPEG quality of iiif colour tiles and relight planes "
+                                "(default 95; 98 for the relight planes of an rbf result, whose 12 planes add "
+                                "their JPEG errors).")
 
 
 Grid = tuple[Annotated[float, Field(ge=0, allow_inf_nan=False)], Annotated[float, Field(ge=0, allow_inf_nan=False)],

@@ -49,11 +49,11 @@ from pipeline.io.export_common import (
     ptm_weights,
     read_layers,
 )
+from pipeline.io.export_relight_rbf import render_relight_rbf, write_relight_rbf
 from pipeline.quantize import dequantize8, quantize8
-from pipeline.rbf import model_of
 
 __all__ = ["RelightPTM", "relight_planes", "write_relight", "write_relight_arrays", "read_relight", "render_relight",
-           "write_relight_rbf", "render_relight_rbf", "relight_rbf_planes"]
+           "write_relight_rbf", "render_relight_rbf"]
 
 INFO_KEYS = ("width", "height", "format", "type", "colorspace", "lights", "nplanes", "materials")
 """Keys every relight ``info.json`` for a PTM carries (the fixture's, less ``sigma`` which only the
@@ -167,7 +167,8 @@ def write_relight_arrays(
     return Path(out)
 
 
-def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int = 95, overwrite: bool = False) -> Path:
+def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int | None = None,
+                  overwrite: bool = False) -> Path:
     """Export a tessera PTM result in the relight / OpenLIME layout, planes display-referred (sRGB).
 
     Parameters
@@ -177,6 +178,7 @@ def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int = 9
     fmt : {'jpg', 'png'}, optional
         ``png`` is lossless but not read by OpenLIME's image layout (``plane_k.jpg`` only).
     quality : int, optional
+        JPEG quality; default 95 for a PTM, ``RBF_QUALITY`` (98) for a learnt basis's planes.
     overwrite : bool, optional
 
     Returns
@@ -184,8 +186,9 @@ def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int = 9
     Path
     """
     attrs = result.attrs
-    if attrs.get("basis_model"):  # a learnt basis: relight's rbf layout
+    if attrs.get("basis_model"):  # a learnt basis: relight's bilinear mrgb layout
         return write_relight_rbf(result, out, fmt=fmt, quality=quality, overwrite=overwrite)
+    quality = 95 if quality is None else int(quality)
     coef, rgb, gain = ptm_inputs(result, RELIGHT_ORDER)
     planes, info = display_planes(coef, rgb, result.lights, gain=gain, encoding=attrs.get("encoding"),
                                   order=RELIGHT_ORDER)
@@ -255,166 +258,3 @@ def render_relight(ptm: RelightPTM, light) -> np.ndarray:
     w = ptm_weights(np.asarray(light, dtype=np.float64)[None, :2], RELIGHT_ORDER)[0]
     c = ptm.coefficients.astype(np.float64).reshape(6, 3, *ptm.coefficients.shape[1:])
     return np.tensordot(w, c, axes=1).astype(np.float32)
-
-
-# -------------------------------------------------------------------------------------------------
-# a learnt basis (rbf): relight's ``type: rbf, colorspace: mrgb`` layout
-
-#: Spacing (in lu, lv) of the light nodes an rbf export tabulates its basis at, and the Gaussian
-#: width OpenLIME interpolates them with (``w_i = exp(-|l - l_i|^2 / sigma^2)``, normalised).
-RBF_NODE_SPACING = 0.05
-RBF_PLANES = 9
-
-
-def rbf_nodes(spacing: float = RBF_NODE_SPACING) -> np.ndarray:
-    """Light directions on a square grid of the (lu, lv) disk, (M, 3) unit vectors."""
-    g = np.arange(-1.0, 1.0 + 1e-9, spacing)
-    u, v = (a.ravel() for a in np.meshgrid(g, g))
-    keep = u * u + v * v <= 1.0
-    u, v = u[keep], v[keep]
-    return np.stack([u, v, np.sqrt(np.maximum(0.0, 1.0 - u * u - v * v))], axis=1)
-
-
-def openlime_rbf_weights(light, nodes: np.ndarray, sigma: float) -> np.ndarray:
-    """OpenLIME's RBF interpolation weights of ``light`` over ``nodes`` (``RBF.rbf`` of ShaderRTI):
-    normalised Gaussians, those below 0.001 dropped and the rest normalised again; (M,)."""
-    s = np.asarray(light, dtype=np.float64)
-    w = np.exp(-np.sum((nodes - s) ** 2, axis=1) / (sigma * sigma))
-    w /= w.sum()
-    w = np.where(w > 0.001, w, 0.0)
-    return w / w.sum()
-
-
-def relight_rbf_planes(coefficients, rgb, model, *, gain: float, nplanes: int = RBF_PLANES,
-                       nodes: np.ndarray | None = None):
-    """An rbf result as relight's mixed-RGB PCA: a mean and ``nplanes`` RGB functions on ``nodes``.
-
-    tessera's rendering ``I_c(l) = gain rgb_c [b_0c(l) + sum_k c_k b_kc(l)]`` is linear in the
-    per-pixel vector ``z = (rgb_c, rgb_c c_k)``: on the nodes, ``F = A z`` with ``A`` fixed. The best
-    ``nplanes``-plane PCA of ``F`` over the pixels (relight's mrgb) follows from the small covariance
-    of ``z``: with ``A = Q R``, the components are ``Q V`` where ``V`` diagonalises ``R cov(z) R^T``.
-
-    Parameters
-    ----------
-    coefficients : (K, row, col) array_like
-    rgb : (3, row, col) array_like
-    model : pipeline.rbf.RBFModel
-    gain : float
-        ``luminance_scale / full_range`` (display values 0..1).
-    nplanes : int
-    nodes : (M, 3) ndarray, optional
-        Default :func:`rbf_nodes`.
-
-    Returns
-    -------
-    mean : (M, 3) ndarray
-        The mean function (display values).
-    components : (nplanes, M, 3) ndarray
-        Unit-norm RGB functions.
-    planes : (nplanes, row, col) ndarray
-        Each pixel's coefficients.
-    nodes : (M, 3) ndarray
-    """
-    coef = np.asarray(coefficients, dtype=np.float64)
-    rgb = np.asarray(rgb, dtype=np.float64)
-    K, H, W = coef.shape
-    nodes = rbf_nodes() if nodes is None else nodes
-    B = model.basis_at(nodes) * gain  # (M, K+1, C)
-    C = B.shape[2]
-    if C == 1:
-        B = np.repeat(B, 3, axis=2)
-    M = len(nodes)
-    # z (P, 3 (K+1)), channel-major: z[c (K+1) + k] = rgb_c * (1, c_1..c_K)[k]
-    ones = np.concatenate([np.ones((1, H * W)), coef.reshape(K, -1)], axis=0)  # (K+1, P)
-    z = (rgb.reshape(3, 1, -1) * ones[None]).reshape(3 * (K + 1), -1).T
-    A = np.zeros((M, 3, 3 * (K + 1)))
-    for c in range(3):
-        A[:, c, c * (K + 1):(c + 1) * (K + 1)] = B[:, :, c]
-    A = A.reshape(M * 3, -1)
-    zm = z.mean(axis=0)
-    Q, R = np.linalg.qr(A)
-    zc = z - zm
-    cov = R @ (zc.T @ zc) @ R.T
-    ev, V = np.linalg.eigh(cov)
-    V = V[:, np.argsort(ev)[::-1][:nplanes]]
-    comps = (Q @ V).T  # (nplanes, 3M)
-    planes = (zc @ (R.T @ V)).T.reshape(-1, H, W)
-    mean = (A @ zm).reshape(M, 3)
-    return mean, comps.reshape(-1, M, 3), planes, nodes
-
-
-def write_relight_rbf(result, out: str | Path, *, fmt: str = "jpg", quality: int = 95, overwrite: bool = False,
-                      nplanes: int = RBF_PLANES) -> Path:
-    """Export an rbf result in relight's own rbf layout (``type rbf``, ``colorspace mrgb``).
-
-    ``info.json`` carries relight's keys: ``sigma``, ``lights`` (the nodes), ``nplanes``, ``basis``
-    (bytes: the mean as ``b / 255``, component ``p`` as ``(b - 127) / range[p]``) and ``materials``
-    ``[{range, scale, bias}]``; ``plane_k.<fmt>`` hold planes ``3k..3k+2``. OpenLIME renders
-    ``rgb = base_0 + sum_p base_p(l) (texel_p - bias_p) scale_p`` with ``base(l)`` the
-    :func:`openlime_rbf_weights` of the basis (:func:`render_relight_rbf`).
-    """
-    attrs = result.attrs
-    model = model_of(attrs)
-    if model is None:
-        raise ParameterError(f"{result.path}: basis {attrs.get('basis')!r} is not learnt; use write_relight")
-    layers = read_layers(result, ("coefficients", "rgb"), required=("coefficients", "rgb"))
-    gain = float(attrs.get("luminance_scale") or full_range(attrs)) / full_range(attrs)
-    mean, comps, planes, nodes = relight_rbf_planes(layers["coefficients"], layers["rgb"], model, gain=gain,
-                                                    nplanes=nplanes)
-    if fmt not in ("jpg", "png"):
-        raise ParameterError(f"format: {fmt!r} is not one relight reads; use 'jpg' or 'png'")
-    q = quantize8(planes)
-    peak = np.maximum(np.abs(comps).reshape(len(comps), -1).max(axis=1), 1e-12)
-    rng = 127.0 / peak
-    basis = np.concatenate([np.clip(np.rint(mean * 255.0), 0, 255)[None],
-                            np.clip(np.rint(comps * rng[:, None, None] + 127.0), 0, 255)]).astype(np.uint8)
-    height, width = planes.shape[1:]
-    info: dict[str, Any] = {
-        "width": int(width), "height": int(height), "format": fmt, "type": "rbf", "colorspace": "mrgb",
-        "sigma": RBF_NODE_SPACING, "lights": [round(float(x), 6) for x in nodes.reshape(-1)],
-        "nplanes": int(nplanes), "quality": int(quality), "colorprofile": "RGB",
-        "basis": [int(b) for b in basis.reshape(-1)],
-        "materials": [{"range": [float(r) for r in rng], "scale": [float(v) for v in q.scale],
-                       "bias": [float(v) for v in q.bias]}],
-        "tessera": {"source": str(result.path), "encoding": attrs.get("encoding"), "basis": attrs.get("basis")},
-    }
-    pad = -planes.shape[0] % 3
-    values = np.concatenate([q.values, np.zeros((pad, height, width), np.uint8)]) if pad else q.values
-    with atomic_dir(out, overwrite=overwrite) as tmp:
-        for k in range(values.shape[0] // 3):
-            image = np.moveaxis(values[3 * k: 3 * k + 3], 0, -1)
-            (tmp / f"plane_{k}.{fmt}").write_bytes(encode_image(image, fmt, quality=quality))
-        (tmp / "info.json").write_text(json.dumps(info))
-    return Path(out)
-
-
-def render_relight_rbf(folder: str | Path, light) -> np.ndarray:
-    """Render a relight rbf/mrgb folder for one light as OpenLIME's ShaderRTI does (no clipping).
-
-    Returns
-    -------
-    (3, row, col) ndarray of float64, display values (0..1).
-    """
-    folder = Path(folder)
-    info = json.loads((folder / "info.json").read_text())
-    if info.get("type") != "rbf" or info.get("colorspace") != "mrgb":
-        raise FormatError(f"{folder}/info.json: type {info.get('type')!r} colorspace {info.get('colorspace')!r}; "
-                          "expected rbf / mrgb")
-    n = int(info["nplanes"])
-    nodes = np.asarray(info["lights"], dtype=np.float64).reshape(-1, 3)
-    mat = info["materials"][0]
-    raw = np.asarray(info["basis"], dtype=np.float64).reshape(n + 1, len(nodes), 3)
-    basis = np.concatenate([raw[:1] / 255.0, (raw[1:] - 127.0) / np.asarray(mat["range"])[:, None, None]])
-    s = np.asarray(light, dtype=np.float64)
-    s = s / np.linalg.norm(s)
-    base = np.tensordot(openlime_rbf_weights(s, nodes, float(info["sigma"])), basis, axes=(0, 1))  # (n+1, 3)
-    H, W = int(info["height"]), int(info["width"])
-    out = np.broadcast_to(base[0][:, None, None], (3, H, W)).copy()
-    for k in range(-(-n // 3)):
-        img = decode_image(folder / f"plane_{k}.{info['format']}").astype(np.float64) / 255.0
-        for j in range(3):
-            p = 3 * k + j
-            if p < n:
-                r = (img[..., j] - mat["bias"][p]) * mat["scale"][p]
-                out += base[p + 1][:, None, None] * r[None]
-    return out

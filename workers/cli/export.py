@@ -32,7 +32,7 @@ def export(
         from pipeline.io.export_iiif import DEFAULT_BASE_URL, export_iiif  # lazy: +30 ms to every command's start
 
         path = export_iiif(res, out, tile_size=opts.tile_size, base_url=opts.base_url, viewer=opts.viewer,
-                           quality=opts.quality, mask_spheres=opts.mask_spheres, overwrite=overwrite)
+                           quality=opts.quality or 95, mask_spheres=opts.mask_spheres, overwrite=overwrite)
         typer.echo(f"{path}: IIIF tiles, manifest.json, erti.json" + ("" if not opts.viewer else ", index.html (viewer)"))
         if opts.base_url is None:
             typer.echo(f"ids under {DEFAULT_BASE_URL}: serve it there with `tessera view {path}` "
@@ -42,7 +42,9 @@ def export(
 
         path = write_relight(res, out, fmt=opts.image_format, quality=opts.quality, overwrite=overwrite)
         if res.attrs.get("basis_model"):
-            typer.echo(f"{path}: relight/OpenLIME rbf, mrgb (info.json + plane_0..2.{opts.image_format})")
+            planes = len(list(path.glob(f"plane_*.{opts.image_format}")))
+            typer.echo(f"{path}: relight/OpenLIME bilinear mrgb, the rbf basis tabulated for OpenLIME's "
+                       f"interpolation (info.json + plane_0..{planes - 1}.{opts.image_format})")
         else:
             typer.echo(f"{path}: relight/OpenLIME PTM (info.json + plane_0..5.{opts.image_format})")
     elif opts.format == "ptm":

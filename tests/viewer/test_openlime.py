@@ -1,0 +1,122 @@
+"""The relight export of the default (rbf) result opened in OpenLIME (v1.2.6, the build in
+shared/peers/openlime: not on the npm registry this machine reaches) in headless Chromium, against
+`tessera relight --render ptm` of the same result: the real icon-handheld capture, a crop holding
+gilding, paint and the halo's edge, at three lights (the most overhead capture light, a low capture
+light and one between capture lights).
+
+Screenshots go to $TESSERA_TEST_ARTIFACTS as openlime-*.png (OpenLIME left, tessera right).
+"""
+
+from __future__ import annotations
+
+import io
+import shutil
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from tests.conftest import SHARED
+
+pytestmark = pytest.mark.browser
+
+OPENLIME = SHARED / "peers" / "openlime"
+CROP = (slice(180, 308), slice(230, 390))  # 128 x 160: gold, the face's edge, the halo's rim
+
+
+@pytest.fixture(scope="module")
+def icon_rbf(shared_data, tmp_path_factory):
+    """(result, site folder): the crop fitted with the default basis, its relight export next to
+    OpenLIME's page and bundle (copied from the peers folder)."""
+    from pipeline.fit import FitOptions, fit_stack
+    from pipeline.io.capture import open_capture
+    from pipeline.io.export_relight import write_relight
+    from pipeline.io.result import open_result, write_result
+    from workers.cli.fit import DEFAULT_BASIS
+
+    if not (OPENLIME / "js" / "openlime.min.js").is_file():
+        pytest.fail(f"{OPENLIME} has no js/openlime.min.js: OpenLIME's build is expected there "
+                    "(shared/peers/README.md); set TESSERA_SHARED to the folder holding peers/")
+    basis = DEFAULT_BASIS  # what `tessera fit` uses when no basis is named
+    cs = open_capture(shared_data / "icon-handheld")
+    stack = cs.load()[(slice(None),) + CROP]
+    layers, info = fit_stack(stack, cs.lights, options=FitOptions(encoding=cs.encoding, basis=basis),
+                             return_info=True)
+    attrs = {"lights": cs.lights.tolist(), "basis": basis, "terms": list(info["terms"]),
+             "luminance_scale": float(info["scale"]), "bit_depth": cs.bit_depth, "encoding": cs.encoding,
+             "thresholds": [float(t) for t in info["thresholds"]], "flag_bits": dict(info["flag_bits"]),
+             "basis_model": info["basis_model"]}
+    root = tmp_path_factory.mktemp("openlime")
+    res = open_result(write_result(root / "icon.zarr", layers, attrs))
+    site = root / "site"
+    site.mkdir()
+    for part in ("js", "css"):
+        shutil.copytree(OPENLIME / part, site / part)
+    shutil.copy(OPENLIME / "example.html", site)
+    write_relight(res, site / "export")  # what `tessera export --format relight` writes
+    return res, site
+
+
+def _stable_canvas(page) -> np.ndarray:
+    """The canvas once two screenshots 250 ms apart agree (tiles loaded, light applied)."""
+    prev = None
+    for _ in range(80):
+        page.wait_for_timeout(250)
+        shot = np.asarray(Image.open(io.BytesIO(page.locator("canvas").screenshot())).convert("RGB"))
+        if prev is not None and shot.max() > 0 and np.array_equal(shot, prev):
+            return shot.astype(np.float64)
+        prev = shot
+    raise AssertionError("OpenLIME's canvas did not settle in 20 s")
+
+
+def test_openlime_renders_the_rbf_export_like_tessera_relight(browser, icon_rbf, artifacts_dir):
+    from pipeline.io.export_relight_rbf import openlime_display, render_relight_rbf
+    from pipeline.render import RenderParams
+    from workers.relight import relight_result
+    from workers.viewer.server import static_server
+
+    res, site = icon_rbf
+    lights = np.asarray(res.lights)
+    by_height = np.argsort(lights[:, 2])
+    overhead = lights[by_height[-1]]
+    lights_used = {
+        "overhead": overhead,                                            # 11 degrees from the axis
+        "oblique": lights[int(np.argmin(np.abs(lights[:, 2] - 0.5)))],   # 60 degrees
+        "between": overhead + lights[by_height[-2]],                     # halfway between two capture lights
+        "grazing": lights[by_height[0]],                                 # 84 degrees: a dark image
+    }
+    h, w = res.height, res.width
+    errors: list[str] = []
+    rows = {}
+    with static_server(site) as (url, log):
+        page = browser.new_page(viewport={"width": w, "height": h}, device_scale_factor=1)
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        try:
+            page.goto(f"{url}example.html?info=export/info.json&w={w}&h={h}")
+            page.wait_for_function("() => window.layerReady", timeout=60000)
+            for name, light in lights_used.items():
+                light = light / np.linalg.norm(light)
+                page.evaluate("([x, y]) => { window.layer.setLight([x, y], 0); window.lime.redraw(); }",
+                              [float(light[0]), float(light[1])])
+                shot = _stable_canvas(page)
+                ours = relight_result(res, light, RenderParams(mode="ptm", basis=res.attrs["basis"])).astype(np.float64)
+                model = openlime_display(np.moveaxis(render_relight_rbf(site / "export", light), 0, -1))
+                Image.fromarray(np.concatenate([shot, ours], axis=1).astype(np.uint8)).save(
+                    artifacts_dir / f"openlime-{name}.png")
+                rows[name] = (np.abs(shot - ours).mean(), np.corrcoef(shot.ravel(), ours.ravel())[0, 1],
+                              shot.mean() / ours.mean(), np.abs(shot - model).mean())
+        finally:
+            page.close()
+    assert not errors, errors
+    assert not [p for code, p in log if code >= 400 and not p.endswith("favicon.ico")], log
+    print("OpenLIME vs tessera relight (mean abs codes, correlation, mean ratio; vs tessera's model of OpenLIME):",
+          "; ".join(f"{n} {e:.2f} {c:.4f} {r:.3f}; {m:.2f}" for n, (e, c, r, m) in rows.items()))
+    for name, (err, corr, ratio, model_err) in rows.items():
+        # what OpenLIME draws is what tessera's model of it computes (its bilinear light weights,
+        # its 8-bit linear framebuffer); measured 0.00-0.02 codes
+        assert model_err < 0.1, (name, rows)
+        if name == "grazing":
+            continue  # OpenLIME's own 8-bit linear framebuffer: 2.7 codes in the darks, which the model has
+        assert err <= 2.0, (name, rows)
+        assert corr >= 0.995, (name, rows)
+        assert abs(ratio - 1) < 0.02, (name, rows)
