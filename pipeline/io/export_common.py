@@ -224,6 +224,28 @@ def _check_out(out: str | Path, overwrite: bool, protect: Sequence[str | Path] =
     return out
 
 
+def process_umask() -> int:
+    """This process's umask, read without changing it (``/proc/self/status``, Linux 4.7+); elsewhere
+    set and restored at once (``os.umask`` has no getter)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def as_umask_allows(path: Path) -> Path:
+    """Give a ``tempfile.mkdtemp`` folder or ``mkstemp`` file (created 0700 / 0600) the mode an
+    ordinary ``mkdir`` or ``open`` would have: 0777 or 0666 less the umask (0755 / 0644 under 022),
+    so a web server running as another user can read an export."""
+    path.chmod((0o777 if path.is_dir() else 0o666) & ~process_umask())
+    return path
+
+
 @contextmanager
 def atomic_dir(out: str | Path, *, overwrite: bool = False, protect: Sequence[str | Path] = ()) -> Iterator[Path]:
     """Yield a temporary sibling folder that becomes ``out`` only when the block succeeds.
@@ -233,7 +255,7 @@ def atomic_dir(out: str | Path, *, overwrite: bool = False, protect: Sequence[st
     """
     out = _check_out(out, overwrite, protect)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = as_umask_allows(Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent)))
     try:
         yield tmp
         if out.exists():
@@ -252,6 +274,7 @@ def atomic_file(out: str | Path, *, overwrite: bool = False, protect: Sequence[s
     tmp = Path(name)
     try:
         os.close(fd)
+        as_umask_allows(tmp)
         yield tmp
         tmp.replace(out)
     finally:

@@ -88,9 +88,10 @@ NODATA_FLAGS = ("outside_mosaic", "calibration_sphere")
 LAYERS = ("colour", "normals", "g2", "g3", "mean", "classes", "coefficients")
 """Layers exported by default (``coefficients`` becomes ``coeff_0``, ``coeff_1``...)."""
 
-DEFAULTS = {"kd": 1.25, "ks": 0.65, "ka": 0.0, "alpha": 75.0, "gloss": "g2", "model": "phong", "layer": "erti",
+DEFAULTS = {"kd": 1.25, "ks": 0.65, "ka": 0.0, "alpha": 75.0, "gloss": "g2", "model": "phong", "layer": "ptm",
             "lu": 0.0, "lv": 0.0}
-"""Viewer defaults: the mosaic's MSE minima of the thesis (kd 1.25, ks 0.65, alpha 75, G2; §5.3)."""
+"""Viewer defaults: the plain relighting (``layer`` ``ptm``, as ``tessera relight`` renders by default);
+for the eRTI layer the mosaic's MSE minima of the thesis (kd 1.25, ks 0.65, alpha 75, G2; §5.3)."""
 
 CLASS_PALETTE = np.array(
     [[40, 40, 40], [230, 190, 40], [40, 110, 220], [200, 60, 50], [70, 170, 90], [170, 90, 190],
@@ -730,7 +731,7 @@ def export_iiif(
         if viewer:
             for asset in viewer_assets().iterdir():
                 if asset.suffix in (".html", ".js", ".css"):
-                    shutil.copy2(asset, tmp / asset.name)
+                    shutil.copyfile(asset, tmp / asset.name)  # created per the umask, not as the source is
     return Path(out)
 
 

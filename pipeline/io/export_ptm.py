@@ -39,10 +39,11 @@ import numpy as np
 
 from pipeline.errors import FormatError, ParameterError
 from pipeline.io.export_common import HP_ORDER, atomic_file, display_lrgb, ptm_inputs, ptm_weights
+from pipeline.rbf import model_of
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PTMFile", "ptm_lrgb_planes", "quantize_ptm", "write_ptm", "write_ptm_arrays", "read_ptm", "render_ptm"]
+__all__ = ["PTMFile", "ptm_lrgb_planes", "quantize_ptm", "write_ptm", "write_ptm_arrays", "ptm_arrays", "read_ptm", "render_ptm"]
 
 MAGIC = "PTM_1.2"
 FORMAT_LRGB = "PTM_FORMAT_LRGB"
@@ -172,13 +173,28 @@ def write_ptm_arrays(coefficients, rgb, out: str | Path, *, gain: float, overwri
     return Path(out)
 
 
+def ptm_arrays(result) -> tuple[np.ndarray, np.ndarray, float, dict]:
+    """What :func:`write_ptm` writes of a result: (luminance PTM in HP order, colour, gain, info).
+
+    A PTM result is written as it is (made display-referred for a linear fit); a learnt basis
+    (``rbf``) is fitted as a PTM from its rendering, ``info`` holding the loss
+    (:func:`pipeline.io.export_ptm_rbf.rbf_lrgb`)."""
+    if model_of(result.attrs) is not None:
+        from pipeline.io.export_ptm_rbf import rbf_lrgb  # it builds on this module's quantiser (a cycle at import)
+
+        return rbf_lrgb(result)
+    coef, rgb, gain = ptm_inputs(result, HP_ORDER)
+    return display_lrgb(coef, rgb, result.lights, gain=gain, encoding=result.attrs.get("encoding"), order=HP_ORDER)
+
+
 def write_ptm(result, out: str | Path, *, overwrite: bool = False) -> Path:
     """Write a tessera result as an HP PTM 1.2 ``PTM_FORMAT_LRGB`` file.
 
     Parameters
     ----------
     result : pipeline.io.result.Result
-        A result fitted with the PTM basis (``coefficients`` and ``rgb`` layers).
+        A result with ``coefficients`` and ``rgb`` layers: a PTM fit, or a learnt basis (fitted as
+        a PTM from its rendering, :func:`ptm_arrays`; the loss is logged).
     out : path
         The ``.ptm`` file to write.
     overwrite : bool, optional
@@ -187,10 +203,11 @@ def write_ptm(result, out: str | Path, *, overwrite: bool = False) -> Path:
     -------
     Path
     """
-    coef, rgb, gain = ptm_inputs(result, HP_ORDER)
-    coef, rgb, gain, info = display_lrgb(coef, rgb, result.lights, gain=gain, encoding=result.attrs.get("encoding"),
-                                         order=HP_ORDER)
-    if info["fit_encoding"] != "srgb":
+    coef, rgb, gain, info = ptm_arrays(result)
+    if "loss_rms_codes" in info:
+        logger.info("%s: PTM %s; loss against the rbf rendering %.2f codes rms, %.2f mean, %.1f at most", out,
+                    info["fitted_from"], info["loss_rms_codes"], info["loss_mean_codes"], info["loss_max_codes"])
+    elif info["fit_encoding"] != "srgb":
         logger.info("%s: %s; error at the capture's lights %.2f codes rms, %.1f at most", out, info["conversion"],
                     info["conversion_rms_codes"], info["conversion_max_codes"])
     return write_ptm_arrays(coef, rgb, out, gain=gain, overwrite=overwrite)

@@ -30,6 +30,7 @@ import numpy as np
 import tifffile
 
 from pipeline.errors import FormatError, ParameterError
+from pipeline.io.export_common import as_umask_allows
 from pipeline.quantize import dequantize16, quantize16
 
 __all__ = ["LAYERS16_FORMAT", "write_layers16", "read_layers16"]
@@ -137,7 +138,7 @@ def write_layers16_arrays(
     if attrs.get("basis_model"):  # a learnt basis: its functions of the light, needed to relight
         meta["basis_model"] = attrs["basis_model"]
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    tmp = as_umask_allows(Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent)))
     try:
         q = quantize16(coef)
         meta["coefficients"] = {"scale": _plain(q.scale), "bias": _plain(q.bias)}

@@ -21,33 +21,20 @@ from tests.conftest import SHARED
 pytestmark = pytest.mark.browser
 
 OPENLIME = SHARED / "peers" / "openlime"
-CROP = (slice(180, 308), slice(230, 390))  # 128 x 160: gold, the face's edge, the halo's rim
 
 
 @pytest.fixture(scope="module")
 def icon_rbf(shared_data, tmp_path_factory):
     """(result, site folder): the crop fitted with the default basis, its relight export next to
     OpenLIME's page and bundle (copied from the peers folder)."""
-    from pipeline.fit import FitOptions, fit_stack
-    from pipeline.io.capture import open_capture
     from pipeline.io.export_relight import write_relight
-    from pipeline.io.result import open_result, write_result
-    from workers.cli.fit import DEFAULT_BASIS
+    from tests.pipeline.io.export_helpers import icon_result
 
     if not (OPENLIME / "js" / "openlime.min.js").is_file():
         pytest.fail(f"{OPENLIME} has no js/openlime.min.js: OpenLIME's build is expected there "
                     "(shared/peers/README.md); set TESSERA_SHARED to the folder holding peers/")
-    basis = DEFAULT_BASIS  # what `tessera fit` uses when no basis is named
-    cs = open_capture(shared_data / "icon-handheld")
-    stack = cs.load()[(slice(None),) + CROP]
-    layers, info = fit_stack(stack, cs.lights, options=FitOptions(encoding=cs.encoding, basis=basis),
-                             return_info=True)
-    attrs = {"lights": cs.lights.tolist(), "basis": basis, "terms": list(info["terms"]),
-             "luminance_scale": float(info["scale"]), "bit_depth": cs.bit_depth, "encoding": cs.encoding,
-             "thresholds": [float(t) for t in info["thresholds"]], "flag_bits": dict(info["flag_bits"]),
-             "basis_model": info["basis_model"]}
     root = tmp_path_factory.mktemp("openlime")
-    res = open_result(write_result(root / "icon.zarr", layers, attrs))
+    res, _, _ = icon_result(shared_data, root / "icon.zarr")
     site = root / "site"
     site.mkdir()
     for part in ("js", "css"):

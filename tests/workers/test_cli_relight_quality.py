@@ -287,7 +287,7 @@ def test_gloss_classes_option_overrides_the_result(case, run_cli):
     # the result says gloss on class 1; --gloss-classes 0 moves it to class 0, so class 1 pixels
     # render as with ks = 0 and class 0 pixels get brighter where the highlight falls
     lu, lv, lw = case["lights"][-4]  # near the mirror direction: visible highlights
-    common = ["--light", lu, lv, lw, "--kd", 1.25, "--alpha", 75]
+    common = ["--light", lu, lv, lw, "--render", "erti", "--kd", 1.25, "--alpha", 75]
     paths = {}
     for tag, extra in (("ks0", ["--ks", 0]), ("c0", ["--ks", 0.65, "--gloss-classes", "0"])):
         paths[tag] = case["root"] / f"gc_{tag}.tif"
@@ -324,7 +324,7 @@ def test_relight_near_light_position(case, run_cli):
 
     pos = np.array([-15.0, 10.0, 50.0])
     out = case["root"] / "near.tif"
-    code, _, err = run_cli("relight", case["res"], "--position", *pos, "--out", out, "--kd", 1.25, "--ks", 0.65,
+    code, _, err = run_cli("relight", case["res"], "--position", *pos, "--out", out, "--render", "erti", "--kd", 1.25, "--ks", 0.65,
                            "--block-rows", 7)
     assert code == 0, err
     fld = near_light_field(pos[None], (H, W), dtype=np.float64)

@@ -48,11 +48,16 @@ def export(
         else:
             typer.echo(f"{path}: relight/OpenLIME PTM (info.json + plane_0..5.{opts.image_format})")
     elif opts.format == "ptm":
-        from pipeline.io.export_ptm import write_ptm  # lazy: +10 ms to every command's start
+        from pipeline.io.export_ptm import ptm_arrays, write_ptm_arrays  # lazy: +10 ms to every command's start
 
         target = out if out.suffix == ".ptm" else out / f"{Path(result).stem}.ptm"
-        path = write_ptm(res, target, overwrite=overwrite)
+        coef, rgb, gain, info = ptm_arrays(res)
+        path = write_ptm_arrays(coef, rgb, target, gain=gain, overwrite=overwrite)
         typer.echo(f"{path}: HP PTM 1.2 (PTM_FORMAT_LRGB)")
+        if "loss_rms_codes" in info:
+            typer.echo(f"fitted from the {res.attrs.get('basis')} result: {info['fitted_from']}; loss against its "
+                       f"rendering {info['loss_mean_codes']:.2f} codes mean, {info['loss_rms_codes']:.2f} rms, "
+                       f"{info['loss_p99_codes']:.1f} at the 99th percentile, {info['loss_max_codes']:.0f} at most")
     else:
         from pipeline.io.layers16 import write_layers16  # lazy: +5 ms to every command's start
 

@@ -21,7 +21,9 @@ def relight(
     light: tuple[float, float, float] | None = typer.Option(None, "--light", help="Light direction LU LV LW (x right, y up, z to camera); normalised."),
     position: tuple[float, float, float] | None = typer.Option(None, "--position", help="Instead of --light: a near light at X Y Z pixels (origin image centre, y up, Z above the surface)."),
     out: Path = typer.Option(..., "--out", help="Output image: .tif (16-bit for a 16-bit input), .png or .jpg (8-bit inputs)."),
-    render: str = typer.Option("erti", "--render", help="ptm (plain RTI: f_matte * RGB) or erti (eq. 4.8)."),
+    render: str = typer.Option("ptm", "--render", help="ptm (the default): the plain relighting f_matte * RGB, "
+                               "what a photo under that light shows; erti: enhanced RTI (eq. 4.8, gloss and "
+                               "kd/ks/ka/alpha), brighter or darker than a photo by design."),
     kd: float = typer.Option(1.0, "--kd", help="Diffuse coefficient kd (eRTI)."),
     ks: float = typer.Option(0.65, "--ks", help="Specular coefficient ks (eRTI)."),
     ka: float = typer.Option(0.0, "--ka", help="Ambient coefficient ka (eRTI), times --ambient."),
@@ -35,7 +37,9 @@ def relight(
 ) -> None:
     """Relight a result under a new light: one image in the input's units and bit depth.
 
-    The image has the result's size, so it compares directly with the photo taken under that light.
+    The image has the result's size. By default (``--render ptm``) it is the plain relighting, which
+    compares directly with the photo taken under that light; ``--render erti`` is the enhanced
+    rendering of eq. 4.8 (its kd, ks, ka, alpha and gloss options apply to it only).
     Gloss is normalised by its largest value over the result (0..1, as the thesis displays it) and
     applied to the result's gloss classes."""
     from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
@@ -48,9 +52,10 @@ def relight(
         RenderParams(mode=render, kd=kd, ks=ks, ka=ka, ambient=ambient, alpha=alpha, gloss=gloss, specular=specular)
     except ParameterError as exc:
         raise ParameterError(named_as_flags(str(exc), RENDER_FLAGS)) from None
+    classes = parse_classes(gloss_classes)  # checked whatever the mode: a bad value is refused
     params = default_params(res, gloss=gloss if render == "erti" else "none", mode=render, kd=kd, ks=ks, ka=ka,
                             ambient=ambient, alpha=alpha, specular=specular,
-                            gloss_classes=parse_classes(gloss_classes) if render == "erti" else None)
+                            gloss_classes=classes if render == "erti" else None)
     if render == "erti" and gloss != "none" and gloss not in res.layers:
         raise ParameterError(f"--gloss {gloss}: the result {result} has no {gloss!r} layer; use --gloss none")
     image = relight_result(res, light, params, position=position, block_rows=block_rows)

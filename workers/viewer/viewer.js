@@ -204,7 +204,7 @@ void main() {
       const q = parseQuery(window.location.search);
       const d = meta.defaults || {};
       this.state = {
-        lu: 0, lv: 0, kd: 1.25, ks: 0.65, ka: 0, alpha: 75, gloss: 'g2', model: 'phong', layer: 'erti',
+        lu: 0, lv: 0, kd: 1.25, ks: 0.65, ka: 0, alpha: 75, gloss: 'g2', model: 'phong', layer: 'ptm',
         ...d, ...q,
       };
       if (!this.relightable && ['erti', 'ptm'].includes(this.state.layer)) this.state.layer = 'colour';

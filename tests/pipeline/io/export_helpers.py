@@ -42,3 +42,28 @@ def simulated_result(path: Path, *, size=(97, 131), seed: int = 1, basis: str = 
         "normals_method": info["normals_method"],
     }
     return write_result(path, layers, attrs, overwrite=True), np.asarray(sim.truth["materials"])
+
+
+#: A crop of icon-handheld holding gilding, the face's edge and the halo's rim (rows, cols): 128 x 160.
+ICON_CROP = (slice(180, 308), slice(230, 390))
+
+
+def icon_result(shared_data: Path, path: Path, *, crop=ICON_CROP, basis: str | None = None):
+    """The real icon-handheld capture, cropped, fitted with ``basis`` (default: `tessera fit`'s) and
+    written; returns (result, the cropped photos (N, row, col, 3), the capture's lights)."""
+    from pipeline.fit import FitOptions, fit_stack
+    from pipeline.io.capture import open_capture
+    from pipeline.io.result import open_result, write_result
+    from workers.cli.fit import DEFAULT_BASIS
+
+    basis = basis or DEFAULT_BASIS
+    cs = open_capture(shared_data / "icon-handheld")
+    stack = cs.load()[(slice(None),) + tuple(crop)]
+    layers, info = fit_stack(stack, cs.lights, options=FitOptions(encoding=cs.encoding, basis=basis),
+                             return_info=True)
+    attrs = {"lights": cs.lights.tolist(), "basis": basis, "terms": list(info["terms"]),
+             "luminance_scale": float(info["scale"]), "bit_depth": cs.bit_depth, "encoding": cs.encoding,
+             "thresholds": [float(t) for t in info["thresholds"]], "flag_bits": dict(info["flag_bits"]),
+             "normals_method": info.get("normals_method"), "basis_model": info.get("basis_model"),
+             "source": str(shared_data / "icon-handheld")}
+    return open_result(write_result(path, layers, attrs)), stack, np.asarray(cs.lights)
