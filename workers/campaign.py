@@ -87,7 +87,9 @@ def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: Campaign
     result = stitch_results(fitted, out, names=[t.name for t in campaign.tiles], hints=hints, options=opts.stitch,
                             scheduler=scheduler, progress=lambda f, s: report(0.7 + 0.3 * f, s),
                             extra_attrs={"campaign": {"name": campaign.name, "capture_type": campaign.capture_type,
-                                                      "path": str(root)}}, overwrite=overwrite)
+                                                      "path": str(root)},
+                                         "publication": campaign.iiif.model_dump(exclude_none=True) if campaign.iiif
+                                         else None}, overwrite=overwrite)
     if not opts.keep_tiles:
         shutil.rmtree(work, ignore_errors=True)
     return result

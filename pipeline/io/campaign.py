@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pipeline.errors import FormatError
 
-__all__ = ["CAMPAIGN_JSON", "Campaign", "CampaignTile", "capture_spheres", "load_campaign"]
+__all__ = ["CAMPAIGN_JSON", "Campaign", "CampaignTile", "Publication", "capture_spheres", "load_campaign"]
 
 CAMPAIGN_JSON = "campaign.json"
 
@@ -29,13 +29,40 @@ class CampaignTile(BaseModel):
     rotation: float | None = None
 
 
+class Statement(BaseModel):
+    """A IIIF ``requiredStatement``: what must be shown with the object (an attribution, a credit)."""
+
+    label: str = "Attribution"
+    value: str = Field(min_length=1)
+
+
+class Provider(BaseModel):
+    """The institution that provides the object (IIIF ``provider``)."""
+
+    label: str = Field(min_length=1)
+    homepage: str | None = Field(default=None, pattern=r"^https?://")
+
+
+class Publication(BaseModel):
+    """``iiif`` of ``campaign.json`` (or of a capture's ``capture.json``): what the IIIF manifest states
+    about the object's use (docs/EXPORT.md)."""
+
+    model_config = ConfigDict(extra="forbid")
+    rights: str | None = Field(default=None, pattern=r"^https?://",
+                               description="a Creative Commons or RightsStatements.org URL")
+    required_statement: Statement | None = None
+    provider: Provider | None = None
+
+
 class Campaign(BaseModel):
-    """``campaign.json`` (docs/ARCHITECTURE.md): name, capture type, tiles with optional hints."""
+    """``campaign.json`` (docs/ARCHITECTURE.md): name, capture type, tiles with optional hints, and the
+    ``iiif`` publication metadata the export's manifest carries."""
 
     model_config = ConfigDict(extra="allow")
     name: str
     capture_type: str = "free-hand"
     tiles: list[CampaignTile] = Field(min_length=1)
+    iiif: Publication | None = None
 
 
 def load_campaign(campaign_dir: str | Path) -> tuple[Path, Campaign]:

@@ -30,6 +30,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from pipeline.errors import CaptureError, Problem
+from pipeline.io.campaign import Publication
 from pipeline.io.images import (
     IMAGE_SUFFIXES,
     RAW_SUFFIXES,
@@ -77,6 +78,7 @@ class CaptureMeta(BaseModel):
     pixel_size_mm: float | None = Field(None, gt=0)
     exposure: dict | None = None
     notes: str = ""
+    iiif: Publication | None = Field(None, description="rights, required_statement, provider for the IIIF manifest")
 
     @field_validator("white_region")
     @classmethod

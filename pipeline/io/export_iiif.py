@@ -30,7 +30,7 @@ import json
 import logging
 import math
 import shutil
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,6 +49,10 @@ from pipeline.io.export_common import (
     source_capture_meta,
     term_exponents,
 )
+from pipeline.io.export_manifest import manifest as make_manifest
+from pipeline.io.export_ptm import write_ptm
+from pipeline.io.export_relight import write_relight
+from pipeline.io.export_manifest import mean_light_renderer, publication_of
 from pipeline.quantize import quantize8
 from pipeline.rbf import model_of
 
@@ -116,6 +120,12 @@ class LayerEncoder:
     hi: np.ndarray | None = None
     planes: tuple[int, ...] = ()
     formats: tuple[str, ...] = ("jpg", "png")  # written for every image; jpg always (IIIF level 0)
+    #: a layer computed from the result (``relit``): ``render(r0, r1)`` -> channel-first block of rows
+    render: Callable[[int, int], np.ndarray] | None = None
+
+    def block(self, result, r0: int, r1: int) -> np.ndarray:
+        """Rows ``r0..r1`` of level 0 of the source (or of the rendering), channel-first."""
+        return self.render(r0, r1) if self.render is not None else _block(result, self.source, r0, r1)
 
     @property
     def nearest(self) -> bool:
@@ -132,6 +142,8 @@ class LayerEncoder:
             return np.moveaxis(image, 0, -1)
         if self.kind == "classes":
             return CLASS_PALETTE[block.astype(np.intp) % len(CLASS_PALETTE)]
+        if self.kind == "relit":  # display values already: 0..1 is 0..255, no rescaling
+            return np.moveaxis(np.clip(np.rint(255.0 * block), 0, 255).astype(np.uint8), 0, -1)
         if self.kind == "coefficients":
             idx = list(self.planes)
             q = quantize8(block[idx], lo=self.lo[idx], hi=self.hi[idx]).values
@@ -336,7 +348,8 @@ def _write_band(folder: Path, image: np.ndarray, y0: int, width: int, height: in
 def _stored_level(result, enc: LayerEncoder, level: int, size: tuple[int, int],
                   nodata: NoData | None = None) -> np.ndarray | None:
     """A multiscale layer's own level, encoded like level 0 and brought to the IIIF size."""
-    if result.levels(enc.source) <= level or (nodata is not None and not nodata.has_level(level)):
+    if enc.render is not None or result.levels(enc.source) <= level or \
+            (nodata is not None and not nodata.has_level(level)):
         return None
     image = enc.encode(result.read(enc.source, level))
     if nodata is not None:
@@ -381,7 +394,7 @@ def write_layer(result, enc: LayerEncoder, root: Path, *, tile: int, base_url: s
         fill1 = level1 is None
     image0 = [] if top == 0 else None
     for r0, r1 in _strips(height, strip):
-        block = enc.encode(_block(result, enc.source, r0, r1))
+        block = enc.encode(enc.block(result, r0, r1))
         if nodata is not None:
             block = _with_alpha(block, nodata.rows(r0, r1), enc)
         _write_band(folder, block, r0, width, height, tile, 1, exts, quality)
@@ -516,62 +529,6 @@ def viewer_assets() -> Path:
     return path
 
 
-def _manifest(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, Any], base_url: str,
-              title: str) -> dict[str, Any]:
-    width, height = int(attrs["width"]), int(attrs["height"])
-    canvas = f"{base_url}canvas/1"
-    choice = []
-    display = [li for li in images if li.kind != "coefficients"] + [li for li in images if li.kind == "coefficients"]
-    for li in display:
-        info = infos[li.name]
-        small = info["sizes"][-1] if info["sizes"] else {"width": width, "height": height}
-        choice.append({
-            "id": f"{base_url}iiif/{li.name}/full/{small['width']},{small['height']}/0/default.jpg",
-            "type": "Image",
-            "format": "image/jpeg",
-            "width": small["width"],
-            "height": small["height"],
-            "label": {"en": [li.name]},
-            "service": [{"id": info["id"], "type": "ImageService3", "profile": "level0"}],
-        })
-    erti = {"id": f"{base_url}erti.json", "type": "Dataset", "format": "application/json",
-            "profile": ERTI_PROFILE, "label": {"en": ["eRTI metadata: lights, basis, scale and bias, rendering defaults"]}}
-    return {
-        "@context": PRESENTATION_CONTEXT,
-        "id": f"{base_url}manifest.json",
-        "type": "Manifest",
-        "label": {"en": [title]},
-        "summary": {"en": ["Enhanced RTI (PTM + gloss) layers; open index.html for the relightable viewer."]},
-        "metadata": [
-            {"label": {"en": ["basis"]}, "value": {"en": [str(attrs.get("basis"))]}},
-            {"label": {"en": ["lights"]}, "value": {"en": [str(len(attrs.get("lights") or []))]}},
-            {"label": {"en": ["encoding"]}, "value": {"en": [str(attrs.get("encoding"))]}},
-        ],
-        "seeAlso": [erti],
-        "service": [{"id": f"{base_url}erti.json", "type": "Service", "profile": ERTI_PROFILE,
-                     "label": {"en": ["eRTI relighting metadata"]}}],
-        "rendering": [{"id": f"{base_url}index.html", "type": "Text", "format": "text/html",
-                       "label": {"en": ["eRTI viewer (WebGL)"]}}],
-        "items": [{
-            "id": canvas,
-            "type": "Canvas",
-            "width": width,
-            "height": height,
-            "items": [{
-                "id": f"{canvas}/page/1",
-                "type": "AnnotationPage",
-                "items": [{
-                    "id": f"{canvas}/page/1/annotation/1",
-                    "type": "Annotation",
-                    "motivation": "painting",
-                    "body": {"type": "Choice", "items": choice},
-                    "target": canvas,
-                }],
-            }],
-        }],
-    }
-
-
 def _erti(images: list[LayerEncoder], infos: dict[str, dict], attrs: dict[str, Any], coef_attrs: dict[str, Any],
           tile: int, pixel_size_mm: float | None = None) -> dict[str, Any]:
     width, height = int(attrs["width"]), int(attrs["height"])
@@ -664,9 +621,11 @@ def export_iiif(
     strip: int = 512,
     mask_spheres: bool = False,
     max_full: int = MAX_FULL,
+    rti: bool = True,
     overwrite: bool = False,
 ) -> Path:
-    """Export a result as IIIF level-0 tiles, a Presentation 3 manifest, ``erti.json`` and the viewer.
+    """Export a result as IIIF level-0 tiles, a Presentation 3 manifest, ``erti.json``, the viewer and
+    the relightable files the manifest links (``relight/`` for OpenLIME, ``rti.ptm`` for RTIViewer).
 
     Parameters
     ----------
@@ -699,6 +658,9 @@ def export_iiif(
         pixels are transparent in the PNG images and filled in on the JPEG ones.
     max_full : int, optional
         Largest side of the ``full/max`` image (:data:`MAX_FULL`).
+    rti : bool, optional
+        Also write ``relight/`` (:func:`pipeline.io.export_relight.write_relight`) and ``rti.ptm``
+        (:func:`pipeline.io.export_ptm.write_ptm`), linked from the manifest's ``rendering``.
     overwrite : bool, optional
 
     Returns
@@ -718,13 +680,19 @@ def export_iiif(
     if not encoders:
         raise FormatError(f"{result.path}: none of the layers {list(layers)} is in the result ({result.layers})")
     coef_attrs = dict(result.array("coefficients").attrs) if "coefficients" in result.layers else {}
+    relit = _relit_encoder(result)
     with atomic_dir(out, overwrite=overwrite, protect=[p for p in [getattr(result, "path", None)] if p]) as tmp:
         infos = {}
-        for enc in encoders:
+        for enc in ([relit] if relit else []) + encoders:
             infos[enc.name] = write_layer(result, enc, tmp / "iiif", tile=tile_size, base_url=base,
                                           quality=quality, strip=strip, nodata=nodata, max_full=max_full)
             logger.info("%s: layer %s written", out, enc.name)
-        manifest = _manifest(encoders, infos, attrs, base, title or Path(str(result.path)).name)
+        relight_path, ptm_path = _write_rti(result, tmp) if rti and relit else (None, None)
+        shown = ([("relit", RELIT_LABEL)] if relit else []) + [
+            (e.name, LABELS.get(e.name, e.name)) for e in encoders if e.kind != "coefficients"]
+        manifest = make_manifest(shown, infos, attrs, base, title or Path(str(result.path)).name,
+                                 publication=publication_of(result), relight=relight_path, ptm=ptm_path,
+                                 erti_profile=ERTI_PROFILE, context=PRESENTATION_CONTEXT)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
         erti = _erti(encoders, infos, attrs, coef_attrs, tile_size, pixel_size_mm=_pixel_size_mm(result))
         (tmp / "erti.json").write_text(json.dumps(erti, indent=1))
@@ -733,6 +701,34 @@ def export_iiif(
                 if asset.suffix in (".html", ".js", ".css"):
                     shutil.copyfile(asset, tmp / asset.name)  # created per the umask, not as the source is
     return Path(out)
+
+
+RELIT_LABEL = "relit: the mean of the captures (sRGB; no data filled in)"
+LABELS = {"colour": "colour (albedo, scaled to its maximum)", "normals": "normals", "g2": "gloss G2", "g3": "gloss G3",
+          "mean": "mean value", "classes": "material classes"}
+"""The Choice's labels (what Mirador's layers panel lists)."""
+
+
+def _relit_encoder(result) -> LayerEncoder | None:
+    """The first image's layer (:func:`pipeline.io.export_manifest.mean_light_renderer`), JPEG only so
+    that no-data areas are filled in; None when the result cannot be relit."""
+    if not {"coefficients", "rgb"} <= set(result.layers) or not result.lights.size:
+        return None
+    return LayerEncoder("relit", "relit", "coefficients", "jpg", {"render": "mean of the capture's lights, sRGB"},
+                        formats=("jpg",), render=mean_light_renderer(result, model_of(result.attrs)))
+
+
+def _write_rti(result, folder: Path) -> tuple[str | None, str | None]:
+    """``relight/`` and ``rti.ptm`` in ``folder``; a basis neither can hold is logged and skipped."""
+    paths: list[str | None] = []
+    for name, write, link in (("relight", write_relight, "relight/info.json"), ("rti.ptm", write_ptm, "rti.ptm")):
+        try:
+            write(result, folder / name)
+            paths.append(link)
+        except (ParameterError, FormatError) as exc:
+            logger.warning("%s: no %s in the export: %s", folder, name, exc)
+            paths.append(None)
+    return paths[0], paths[1]
 
 
 def _pixel_size_mm(result) -> float | None:

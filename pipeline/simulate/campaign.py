@@ -87,7 +87,11 @@ class Campaign:
 
     def campaign_json(self) -> dict:
         """The ``campaign.json`` of ARCHITECTURE.md (positions and rotations are hints)."""
-        return {"name": self.name, "capture_type": self.capture_type, "tiles": self.hints}
+        return {"name": self.name, "capture_type": self.capture_type, "tiles": self.hints,
+                "iiif": {"rights": "http://creativecommons.org/licenses/by/4.0/",
+                         "required_statement": {"label": "Attribution",
+                                                "value": "Simulated campaign rendered by tessera"},
+                         "provider": {"label": "tessera (simulation)"}}}
 
     def tiles_json(self) -> list[dict]:
         """The truth of every tile for ``truth/tiles.json``."""

@@ -21,7 +21,9 @@ from pipeline.io.result import open_result
 
 pytestmark = pytest.mark.browser
 
-LAYERS = ("colour", "normals", "g2", "g3", "mean", "classes", "coeff_0", "coeff_1")
+CHOICE = ("relit", "colour", "normals", "g2", "g3", "mean", "classes")
+"""The manifest's images, the first shown first (the coefficient planes are image services, not images)."""
+LAYERS = CHOICE + ("coeff_0", "coeff_1")
 
 
 def _wait(page, script: str, timeout: float = 60.0) -> None:
@@ -63,7 +65,7 @@ def test_iiif_prezi3_loads_the_manifest(demo):
     manifest = Manifest(**data)  # pydantic models of Presentation 3: raises on any invalid field
     choice = manifest.items[0].items[0].items[0].body
     ids = [str(item.model_dump(exclude_none=True)["id"]) for item in choice.items]
-    assert [i.removeprefix(f"{DEFAULT_BASE_URL}iiif/").split("/")[0] for i in ids] == list(LAYERS)
+    assert [i.removeprefix(f"{DEFAULT_BASE_URL}iiif/").split("/")[0] for i in ids] == list(CHOICE)
     assert str(manifest.id) == f"{DEFAULT_BASE_URL}manifest.json"
     # what the export used to write: relative ids, which Presentation 3 (and so iiif-prezi3) refuses
     with pytest.raises(ValueError, match="(?i)url"):
@@ -127,30 +129,34 @@ def _sphere_discs_in_mosaic(demo):
     return res, out
 
 
-def test_mirador_shows_the_canvas_and_switches_colour_to_normals(browser, demo, demo_server, client_pages,
-                                                                 artifacts_dir):
+def test_mirador_shows_the_canvas_and_switches_relit_to_normals(browser, demo, demo_server, client_pages,
+                                                                artifacts_dir):
     url, log = demo_server
     start = len(log)
     with _client(browser, 1100, 800) as (page, errors):
+        console: list[str] = []
+        page.on("console", lambda m: console.append(m.text))
         page.goto(f"{client_pages}pages/mirador.html?manifest={url}manifest.json")
         page.get_by_text("normals", exact=True).wait_for(timeout=60000)  # the layers panel lists the Choice
         _wait(page, "() => document.querySelector('.openseadragon-canvas canvas') !== null")
         time.sleep(1.5)  # tiles drawn (Mirador's viewer is not exposed to wait on)
-        before = _shot(page, artifacts_dir, "mirador-colour")
-        page.get_by_role("button", name="Show layer", exact=True).first.click()  # the first hidden: normals
-        page.get_by_role("button", name="Hide layer", exact=True).first.click()  # the one shown: colour
+        before = _shot(page, artifacts_dir, "mirador-relit")
+        page.get_by_role("button", name="Show layer", exact=True).nth(1).click()  # hidden: colour, normals, ...
+        page.get_by_role("button", name="Hide layer", exact=True).first.click()  # the one shown: relit
         time.sleep(1.5)
         after = _shot(page, artifacts_dir, "mirador-normals")
         state = page.evaluate("() => window.mv.store.getState().layers")
     layers = next(iter(next(iter(state.values())).values()))
     visible = {k.split("/iiif/")[1].split("/")[0]: v.get("visibility") for k, v in layers.items()}
-    assert visible == {"normals": True, "colour": False}, visible
+    assert visible == {"normals": True, "relit": False}, visible
     assert not _errors(log, start) and not errors, (_errors(log, start), errors)
-    # the canvas area (right of the side panel): colour first, then the normals' blue (z up: b >> r, g)
+    # OpenSeadragon's WebGL drawer could read every tile (CORS): no fallback to the canvas drawer
+    assert not [m for m in console if "tainted" in m.lower()], console
+    # the canvas area (right of the side panel): the relit object first, then the normals' blue (z up: b >> r, g)
     view = (slice(100, 700), slice(450, 1050))
     b0, b1 = before[view], after[view]
     assert b1[..., 2].mean() - b1[..., 0].mean() > 40 > b0[..., 2].mean() - b0[..., 0].mean()
-    # no black disc: no-data (the uncovered spheres) is transparent, showing Mirador's light background
+    # no black disc: no-data is filled in on the relit image, transparent on the data layers
     assert (before[view].max(axis=-1) < 40).mean() < 0.002 and (after[view].max(axis=-1) < 40).mean() < 0.002
 
 

@@ -35,7 +35,7 @@ class ExportHandler(http.server.SimpleHTTPRequestHandler):
 
     extensions_map = {**http.server.SimpleHTTPRequestHandler.extensions_map,
                       ".json": "application/json", ".js": "text/javascript", ".jpg": "image/jpeg",
-                      ".png": "image/png", ".mjs": "text/javascript"}
+                      ".png": "image/png", ".mjs": "text/javascript", ".ptm": "application/x-ptm"}
 
     def send_head(self):
         moved = getattr(self.server, "moved", None)
