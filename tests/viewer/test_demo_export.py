@@ -223,3 +223,96 @@ def test_tessera_viewer_shows_no_data_as_a_checkerboard_not_a_black_disc(demo, d
     grey = inner.mean(axis=-1)
     assert inner.size and grey.min() > 180, grey.min()  # 0.75 and 0.90 grey cells: light, no black
     assert set(np.unique(np.rint(grey / 255 * 100))) <= {75.0, 90.0}, np.unique(grey)
+
+
+def _seam_strength(shot: np.ndarray, x: int, rows: slice) -> float:
+    """How much the columns at ``x`` (+-2) stand out in a screenshot: their mean |second difference|
+    across the row over the typical column's (a line along a tile edge is a spike; content is not)."""
+    grey = shot[rows].mean(axis=-1)
+    d2 = np.abs(2 * grey[:, 1:-1] - grey[:, :-2] - grey[:, 2:]).mean(axis=0)  # column j + 1
+    near = d2[x - 3: x + 2]
+    others = np.concatenate([d2[: x - 12], d2[x + 12:]])
+    return float(near.max() / max(np.median(others), 0.05))
+
+
+def test_mirador_draws_no_line_at_a_tile_edge(browser, demo, demo_server, client_pages, artifacts_dir):
+    url, log = demo_server
+    tile = json.loads((demo["iiif"] / "iiif" / "relit" / "info.json").read_text())["tiles"][0]["width"]
+    height = json.loads((demo["iiif"] / "manifest.json").read_text())["items"][0]["height"]
+    with _client(browser, 1100, 800) as (page, errors):
+        console: list[str] = []
+        page.on("console", lambda m: console.append(m.text))
+        page.goto(f"{client_pages}pages/mirador.html?manifest={url}manifest.json")
+        _wait(page, "() => document.querySelector('.openseadragon-canvas canvas') !== null")
+        time.sleep(1.5)
+        # centre the view on the first vertical tile edge (x = tile), magnified about 10 times
+        page.evaluate(f"() => window.mv.store.dispatch(Mirador.actions.updateViewport('w1', "
+                      f"{{x: {tile}, y: {height / 2}, zoom: 6}}))")
+        time.sleep(2.5)
+        box = page.locator(".openseadragon-canvas").bounding_box()
+        shot = _shot(page, artifacts_dir, "mirador-tile-edge")
+    assert not errors and not [m for m in console if "tainted" in m.lower()], (errors, console)
+    cx, cy = int(box["x"] + box["width"] / 2), int(box["y"] + box["height"] / 2)
+    rows = slice(cy - 150, cy + 150)
+    assert shot[rows, cx - 100: cx + 100].std() > 3  # the object, magnified, not an empty view
+    strength = _seam_strength(shot, cx, rows)
+    print(f"tile edge at x={cx}: the columns there stand out {strength:.2f}x")
+    assert strength < 2.0, strength
+
+
+def test_a_vre_finds_the_relightable_data_in_the_manifest_with_prezi3(demo, demo_server):
+    """Reading only the manifest (iiif-prezi3's models) a VRE finds the relight info.json and the .ptm by
+    their declared formats and profiles, opens both, and finds the eRTI service, the thumbnail and the
+    campaign's rights, attribution and provider."""
+    from urllib.request import urlopen
+
+    from iiif_prezi3 import Manifest
+
+    from pipeline.io.export_manifest import PTM_FORMAT, RELIGHT_PROFILE
+
+    url, log = demo_server
+    with urlopen(f"{url}manifest.json") as r:
+        manifest = Manifest(**json.loads(r.read()))
+    rendering = [e.model_dump(exclude_none=True) for e in manifest.rendering]
+    relight = [e for e in rendering if e.get("format") == "application/json" and e.get("profile") == RELIGHT_PROFILE]
+    ptm = [e for e in rendering if e.get("format") == PTM_FORMAT]
+    assert len(relight) == 1 and len(ptm) == 1, rendering
+    with urlopen(str(relight[0]["id"])) as r:
+        info = json.loads(r.read())
+    assert (info["type"], info["colorspace"]) in (("bilinear", "mrgb"), ("ptm", "rgb"))
+    with urlopen(str(info_url := str(relight[0]["id"]).replace("info.json", "plane_0.jpg"))) as r:
+        assert r.status == 200 and r.read(3) == b"\xff\xd8\xff", info_url
+    with urlopen(str(ptm[0]["id"])) as r:
+        assert r.headers["Content-Type"] == PTM_FORMAT and r.read(8) == b"PTM_1.2\n"
+    services = [s.model_dump(exclude_none=True) for s in manifest.service]
+    assert any(s.get("profile") == "urn:tessera:erti:1" for s in services)
+    from tests.conftest import REPO
+
+    assert "urn:tessera:erti:1" in (REPO / "docs" / "EXPORT.md").read_text()  # the profile is documented
+    thumb = manifest.thumbnail[0].model_dump(exclude_none=True)
+    with urlopen(str(thumb["id"])) as r:
+        assert r.status == 200 and "/iiif/relit/" in str(thumb["id"])
+    assert str(manifest.rights).startswith("http://creativecommons.org/licenses/")
+    assert manifest.requiredStatement is not None and manifest.provider
+    assert not _errors(log)
+
+
+def test_the_first_image_is_as_bright_as_the_mean_capture(demo):
+    """The manifest's first image (relit) against the mean of every tile's photos, in display codes."""
+    from pipeline.io.capture import open_capture
+    from pipeline.luminance import linear_to_srgb
+
+    manifest = json.loads((demo["iiif"] / "manifest.json").read_text())
+    first = manifest["items"][0]["items"][0]["items"][0]["body"]["items"][0]
+    assert "/iiif/relit/" in first["id"] and manifest["thumbnail"][0]["id"].split("/full/")[0] in first["id"]
+    with Image.open(demo["iiif"] / "iiif" / "relit" / "full" / "max" / "0" / "default.jpg") as im:
+        relit = np.asarray(im.convert("RGB")).astype(np.float64)
+    means = []
+    for tile in sorted(p for p in demo["campaign"].iterdir() if p.is_dir()):
+        cs = open_capture(tile)
+        stack = cs.load().astype(np.float64) / float(2 ** cs.bit_depth - 1)
+        # the photos as a display shows them (sRGB), like the relit image
+        means.append(255 * (linear_to_srgb(stack.mean(axis=0)) if cs.encoding == "linear" else stack.mean(axis=0)).mean())
+    ratio = relit.mean() / np.mean(means)
+    print(f"relit mean {relit.mean():.1f}, mean capture {np.mean(means):.1f}: ratio {ratio:.3f}")
+    assert abs(ratio - 1) < 0.10, ratio
