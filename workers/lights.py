@@ -31,7 +31,8 @@ from pipeline.io.capture import CAPTURE_JSON
 from pipeline.io.lp import read_lp, write_lp
 from pipeline.lens import CameraModel
 from pipeline.luminance import srgb_to_linear
-from workers.lights_report import Camera, FoundSpheres, LightsResult, atomic_write_text, write_outputs
+from pipeline.io.atomic import write_text_atomic
+from workers.lights_report import Camera, FoundSpheres, LightsResult, write_outputs
 from workers.lights_source import (
     ImageSource,
     clip_level,
@@ -278,7 +279,7 @@ def run_sphere_free(
     first = src.read(0)
     step = max(1, int(np.ceil(np.sqrt(len(src) * first.nbytes * 4 / first.itemsize / SPHERE_FREE_BYTES))))
     stack = np.stack([src.read(i)[::step, ::step].astype(np.float32) for i in range(len(src))])
-    encoding = src.meta.encoding or ("srgb" if src.dtype == np.uint8 else "linear")
+    encoding = src.encoding
     full = float(np.iinfo(src.dtype).max) if np.issubdtype(src.dtype, np.integer) else 1.0
     saturation = 0.995 * full
     if encoding == "srgb":
@@ -312,5 +313,5 @@ def run_sphere_free(
            "subsample": step, "assumptions": list(est.assumptions),
            "images": [{"name": n, "direction": d.tolist(), "intensity": float(s)}
                       for n, d, s in zip(src.names, est.directions, est.intensity)]}
-    atomic_write_text(out.with_suffix(".json"), json.dumps(doc, indent=2))
+    write_text_atomic(out.with_suffix(".json"), json.dumps(doc, indent=2))
     return out, est

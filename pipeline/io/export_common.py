@@ -20,8 +20,6 @@ import io
 import json
 import logging
 import os
-import shutil
-import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -31,6 +29,7 @@ import numpy as np
 from PIL import Image
 
 from pipeline.errors import FormatError, OutputExists, ParameterError
+from pipeline.io import atomic
 from pipeline.luminance import linear_to_srgb
 
 __all__ = [
@@ -224,62 +223,24 @@ def _check_out(out: str | Path, overwrite: bool, protect: Sequence[str | Path] =
     return out
 
 
-def process_umask() -> int:
-    """This process's umask, read without changing it (``/proc/self/status``, Linux 4.7+); elsewhere
-    set and restored at once (``os.umask`` has no getter)."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("Umask:"):
-                return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def as_umask_allows(path: Path) -> Path:
-    """Give a ``tempfile.mkdtemp`` folder or ``mkstemp`` file (created 0700 / 0600) the mode an
-    ordinary ``mkdir`` or ``open`` would have: 0777 or 0666 less the umask (0755 / 0644 under 022),
-    so a web server running as another user can read an export."""
-    path.chmod((0o777 if path.is_dir() else 0o666) & ~process_umask())
-    return path
-
-
 @contextmanager
 def atomic_dir(out: str | Path, *, overwrite: bool = False, protect: Sequence[str | Path] = ()) -> Iterator[Path]:
-    """Yield a temporary sibling folder that becomes ``out`` only when the block succeeds.
+    """Yield a temporary sibling folder that becomes ``out`` only when the block succeeds
+    (:func:`pipeline.io.atomic.atomic_dir`: created with the umask's permissions).
 
     ``out`` is normalised first (``keep/x/..`` is ``keep``), so the temporary folder is never made
     inside the folder it replaces; see :func:`_check_out` for what ``overwrite`` may not replace.
     """
-    out = _check_out(out, overwrite, protect)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = as_umask_allows(Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent)))
-    try:
+    with atomic.atomic_dir(_check_out(out, overwrite, protect)) as tmp:
         yield tmp
-        if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
-        tmp.rename(out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 @contextmanager
 def atomic_file(out: str | Path, *, overwrite: bool = False, protect: Sequence[str | Path] = ()) -> Iterator[Path]:
-    """Yield a temporary sibling file path that is renamed to ``out`` when the block succeeds."""
-    out = _check_out(out, overwrite, protect)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
-    tmp = Path(name)
-    try:
-        os.close(fd)
-        as_umask_allows(tmp)
+    """Yield a temporary sibling file path that is renamed to ``out`` when the block succeeds
+    (:func:`pipeline.io.atomic.atomic_file`: created with the umask's permissions)."""
+    with atomic.atomic_file(_check_out(out, overwrite, protect)) as tmp:
         yield tmp
-        tmp.replace(out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def encode_image(image: np.ndarray, fmt: str, *, quality: int = 95) -> bytes:

@@ -44,10 +44,8 @@ from pipeline.io.export_common import (
     decode_image,
     display_planes,
     encode_image,
-    full_range,
     ptm_inputs,
     ptm_weights,
-    read_layers,
 )
 from pipeline.io.export_relight_rbf import render_relight_rbf, write_relight_rbf
 from pipeline.quantize import dequantize8, quantize8
