@@ -156,9 +156,13 @@ def test_manifest_is_presentation3_with_the_layers_as_a_choice(exported):
     assert anno["motivation"] == "painting" and anno["target"] == canvas["id"]
     body = anno["body"]
     assert body["type"] == "Choice"
-    labels = [item["label"]["en"][0] for item in body["items"]]
-    assert labels[0] == "colour"
-    assert set(labels) == {"colour", "normals", "g2", "g3", "mean", "classes", "coeff_0", "coeff_1"}
+    names = [item["service"][0]["id"].removeprefix(f"{DEFAULT_BASE_URL}iiif/") for item in body["items"]]
+    # the object relit first (Mirador opens on it); the coefficient planes are not images to look at
+    assert names == ["relit", "colour", "normals", "g2", "g3", "mean", "classes"]
+    assert m["thumbnail"][0]["id"].startswith(f"{DEFAULT_BASE_URL}iiif/relit/")
+    formats = {e.get("format") for e in m["rendering"]}
+    assert {"text/html", "application/json", "application/x-ptm"} <= formats
+    assert (exported / "relight" / "info.json").is_file() and (exported / "rti.ptm").is_file()
     for item in body["items"]:
         assert item["service"][0]["type"] == "ImageService3"
         # ids are absolute (Presentation 3), under the default base the folder is served at
