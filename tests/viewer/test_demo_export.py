@@ -246,7 +246,7 @@ def test_mirador_draws_no_line_at_a_tile_edge(browser, demo, demo_server, client
         _wait(page, "() => document.querySelector('.openseadragon-canvas canvas') !== null")
         time.sleep(1.5)
         # centre the view on the first vertical tile edge (x = tile), magnified about 10 times
-        page.evaluate(f"() => window.mv.store.dispatch(Mirador.actions.updateViewport('w1', "
+        page.evaluate(f"() => window.mv.store.dispatch((Mirador.actions || Mirador).updateViewport('w1', "
                       f"{{x: {tile}, y: {height / 2}, zoom: 6}}))")
         time.sleep(2.5)
         box = page.locator(".openseadragon-canvas").bounding_box()
@@ -307,9 +307,12 @@ def test_the_first_image_is_as_bright_as_the_mean_capture(demo):
     assert "/iiif/relit/" in first["id"] and manifest["thumbnail"][0]["id"].split("/full/")[0] in first["id"]
     with Image.open(demo["iiif"] / "iiif" / "relit" / "full" / "max" / "0" / "default.jpg") as im:
         relit = np.asarray(im.convert("RGB")).astype(np.float64)
+    from pipeline.io.campaign import load_campaign
+
+    root, campaign = load_campaign(demo["campaign"])
     means = []
-    for tile in sorted(p for p in demo["campaign"].iterdir() if p.is_dir()):
-        cs = open_capture(tile)
+    for tile in campaign.tiles:
+        cs = open_capture(root / tile.path)
         stack = cs.load().astype(np.float64) / float(2 ** cs.bit_depth - 1)
         # the photos as a display shows them (sRGB), like the relit image
         means.append(255 * (linear_to_srgb(stack.mean(axis=0)) if cs.encoding == "linear" else stack.mean(axis=0)).mean())
