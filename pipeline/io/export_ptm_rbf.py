@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.io.export_common import HP_ORDER, full_range, ptm_weights, read_layers
-from pipeline.io.export_ptm import ptm_lrgb_planes, quantize_ptm
+from pipeline.io.ptm_codec import ptm_lrgb_planes, quantize_ptm
 from pipeline.luminance import linear_to_srgb
 from pipeline.rbf import model_of
 

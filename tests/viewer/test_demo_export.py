@@ -24,6 +24,7 @@ pytestmark = pytest.mark.browser
 CHOICE = ("relit", "colour", "normals", "g2", "g3", "mean", "classes")
 """The manifest's images, the first shown first (the coefficient planes are image services, not images)."""
 LAYERS = CHOICE + ("coeff_0", "coeff_1")
+MIRADOR_PAGE = "mirador.html"  # Mirador configured as docs/EXPORT.md says (crossOriginPolicy 'Anonymous')
 
 
 def _wait(page, script: str, timeout: float = 60.0) -> None:
@@ -225,14 +226,14 @@ def test_tessera_viewer_shows_no_data_as_a_checkerboard_not_a_black_disc(demo, d
     assert set(np.unique(np.rint(grey / 255 * 100))) <= {75.0, 90.0}, np.unique(grey)
 
 
-def _seam_strength(shot: np.ndarray, x: int, rows: slice) -> float:
-    """How much the columns at ``x`` (+-2) stand out in a screenshot: their mean |second difference|
-    across the row over the typical column's (a line along a tile edge is a spike; content is not)."""
+def _seam_strength(shot: np.ndarray, x: int, rows: slice, reach: int = 60) -> float:
+    """How much the most outstanding column within ``reach`` of ``x`` stands out of its neighbours: its
+    mean |second difference| across the row (over ``rows``) over the median of the columns around. A
+    line along a tile edge runs through every row, so it stands out; content averages out."""
     grey = shot[rows].mean(axis=-1)
-    d2 = np.abs(2 * grey[:, 1:-1] - grey[:, :-2] - grey[:, 2:]).mean(axis=0)  # column j + 1
-    near = d2[x - 3: x + 2]
-    others = np.concatenate([d2[: x - 12], d2[x + 12:]])
-    return float(near.max() / max(np.median(others), 0.05))
+    d2 = np.abs(2 * grey[:, 1:-1] - grey[:, :-2] - grey[:, 2:]).mean(axis=0)  # index j: column j + 1
+    window = d2[x - 1 - reach: x - 1 + reach]
+    return float(window.max() / max(np.median(window), 0.02))
 
 
 def test_mirador_draws_no_line_at_a_tile_edge(browser, demo, demo_server, client_pages, artifacts_dir):
@@ -242,22 +243,23 @@ def test_mirador_draws_no_line_at_a_tile_edge(browser, demo, demo_server, client
     with _client(browser, 1100, 800) as (page, errors):
         console: list[str] = []
         page.on("console", lambda m: console.append(m.text))
-        page.goto(f"{client_pages}pages/mirador.html?manifest={url}manifest.json")
+        page.goto(f"{client_pages}pages/{MIRADOR_PAGE}?manifest={url}manifest.json")
         _wait(page, "() => document.querySelector('.openseadragon-canvas canvas') !== null")
         time.sleep(1.5)
-        # centre the view on the first vertical tile edge (x = tile), magnified about 10 times
+        # centre the view on the first vertical tile edge (x = tile), 60 image pixels across (13x)
         page.evaluate(f"() => window.mv.store.dispatch((Mirador.actions || Mirador).updateViewport('w1', "
-                      f"{{x: {tile}, y: {height / 2}, zoom: 6}}))")
+                      f"{{x: {tile}, y: {height / 2}, zoom: {1 / 60}}}))")
         time.sleep(2.5)
         box = page.locator(".openseadragon-canvas").bounding_box()
         shot = _shot(page, artifacts_dir, "mirador-tile-edge")
-    assert not errors and not [m for m in console if "tainted" in m.lower()], (errors, console)
     cx, cy = int(box["x"] + box["width"] / 2), int(box["y"] + box["height"] / 2)
-    rows = slice(cy - 150, cy + 150)
-    assert shot[rows, cx - 100: cx + 100].std() > 3  # the object, magnified, not an empty view
+    rows = slice(cy - 250, cy + 250)
     strength = _seam_strength(shot, cx, rows)
-    print(f"tile edge at x={cx}: the columns there stand out {strength:.2f}x")
-    assert strength < 2.0, strength
+    print(f"tile edge near x={cx}: the most outstanding column there {strength:.2f}x its neighbours")
+    assert not errors and not [m for m in console if "tainted" in m.lower()], (errors, console)
+    assert shot[rows, cx - 100: cx + 100].std() > 3  # the object, magnified, not an empty view
+    # measured on the icon-handheld export: 1.5 with CORS; 2.15 without (the canvas drawer's line)
+    assert strength < 1.8, strength
 
 
 def test_a_vre_finds_the_relightable_data_in_the_manifest_with_prezi3(demo, demo_server):
