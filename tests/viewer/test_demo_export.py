@@ -226,14 +226,13 @@ def test_tessera_viewer_shows_no_data_as_a_checkerboard_not_a_black_disc(demo, d
     assert set(np.unique(np.rint(grey / 255 * 100))) <= {75.0, 90.0}, np.unique(grey)
 
 
-def _seam_strength(shot: np.ndarray, x: int, rows: slice, reach: int = 60) -> float:
-    """How much the most outstanding column within ``reach`` of ``x`` stands out of its neighbours: its
-    mean |second difference| across the row (over ``rows``) over the median of the columns around. A
-    line along a tile edge runs through every row, so it stands out; content averages out."""
+def _line_coverage(shot: np.ndarray, x: int, rows: slice, reach: int = 150) -> float:
+    """The largest share of ``rows`` in which a column within ``reach`` of ``x`` is a light line (its
+    second difference across the row above 1 code). A seam along a tile edge runs through every row;
+    the mosaic's grout and tessera edges are slanted and cross a column in few rows."""
     grey = shot[rows].mean(axis=-1)
-    d2 = np.abs(2 * grey[:, 1:-1] - grey[:, :-2] - grey[:, 2:]).mean(axis=0)  # index j: column j + 1
-    window = d2[x - 1 - reach: x - 1 + reach]
-    return float(window.max() / max(np.median(window), 0.02))
+    d2 = 2 * grey[:, 1:-1] - grey[:, :-2] - grey[:, 2:]  # index j: column j + 1
+    return float((d2 > 1.0).mean(axis=0)[x - 1 - reach: x - 1 + reach].max())
 
 
 def test_mirador_draws_no_line_at_a_tile_edge(browser, demo, demo_server, client_pages, artifacts_dir):
@@ -254,12 +253,13 @@ def test_mirador_draws_no_line_at_a_tile_edge(browser, demo, demo_server, client
         shot = _shot(page, artifacts_dir, "mirador-tile-edge")
     cx, cy = int(box["x"] + box["width"] / 2), int(box["y"] + box["height"] / 2)
     rows = slice(cy - 250, cy + 250)
-    strength = _seam_strength(shot, cx, rows)
-    print(f"tile edge near x={cx}: the most outstanding column there {strength:.2f}x its neighbours")
+    coverage = _line_coverage(shot, cx, rows)
+    print(f"tile edge near x={cx}: the most line-like column there is light in {coverage:.2f} of the rows")
     assert not errors and not [m for m in console if "tainted" in m.lower()], (errors, console)
     assert shot[rows, cx - 100: cx + 100].std() > 3  # the object, magnified, not an empty view
-    # measured on the icon-handheld export: 1.5 with CORS; 2.15 without (the canvas drawer's line)
-    assert strength < 1.8, strength
+    # measured on the demo: 0.31 (a tessera edge) with CORS; 0.44 without, at the tile edge (the
+    # canvas drawer's line, with the tainted warning)
+    assert coverage < 0.38, coverage
 
 
 def test_a_vre_finds_the_relightable_data_in_the_manifest_with_prezi3(demo, demo_server):
@@ -273,6 +273,7 @@ def test_a_vre_finds_the_relightable_data_in_the_manifest_with_prezi3(demo, demo
     from pipeline.io.export_manifest import PTM_FORMAT, RELIGHT_PROFILE
 
     url, log = demo_server
+    start = len(log)
     with urlopen(f"{url}manifest.json") as r:
         manifest = Manifest(**json.loads(r.read()))
     rendering = [e.model_dump(exclude_none=True) for e in manifest.rendering]
@@ -296,7 +297,7 @@ def test_a_vre_finds_the_relightable_data_in_the_manifest_with_prezi3(demo, demo
         assert r.status == 200 and "/iiif/relit/" in str(thumb["id"])
     assert str(manifest.rights).startswith("http://creativecommons.org/licenses/")
     assert manifest.requiredStatement is not None and manifest.provider
-    assert not _errors(log)
+    assert not _errors(log, start)
 
 
 def test_the_first_image_is_as_bright_as_the_mean_capture(demo):

@@ -109,7 +109,7 @@ def test_viewer_computes_eq_4_8_like_pipeline_render(open_page, exported, artifa
     folder, _, res = exported
     meta = erti_meta(exported)
     for model in ("phong", "blinn"):
-        v = open_page(f"panel=0&x={W / 2}&y={H / 2}&z=1&model={model}&gloss=g2", viewport=(W, H))
+        v = open_page(f"panel=0&layer=erti&x={W / 2}&y={H / 2}&z=1&model={model}&gloss=g2", viewport=(W, H))
         v.set(**PARAMS)
         shot = v.canvas().astype(np.float64)
         diff = np.abs(shot - _expected(folder, meta, res, PARAMS, model))
@@ -143,7 +143,7 @@ def test_gloss_only_on_the_glossy_classes(browser, exported, tmp_path):
     with static_server(folder) as url:
         page = browser.new_page(viewport={"width": W, "height": H}, device_scale_factor=1)
         try:
-            v = ViewerPage(page, f"{url}index.html?panel=0&x={W / 2}&y={H / 2}&z=1", SIZE)
+            v = ViewerPage(page, f"{url}index.html?panel=0&layer=erti&x={W / 2}&y={H / 2}&z=1", SIZE)
             v.set(**PARAMS)
             shot = v.canvas().astype(np.float64)
         finally:
@@ -195,7 +195,7 @@ def test_drew_basis_is_relit_like_pipeline_render(browser, tmp_path):
 
 def test_sliders_change_the_image(open_page, exported):
     _, materials, _ = exported
-    v = open_page("panel=1", viewport=(1000, 600))  # the panel covers the right-hand 240 pixels
+    v = open_page("panel=1&layer=erti", viewport=(1000, 600))  # the panel covers the right-hand 240 pixels
     page = v.page
     gold, stone = materials == GOLD, materials == STONE
     x_max = (1000 - 240 - 10)  # compare only pixels left of the panel
@@ -240,7 +240,8 @@ def test_url_parameters_restore_a_view(open_page):
     shot = v.canvas()
     # the same view reached by hand draws the same pixels
     w = open_page()
-    w.set(lu=0.5, lv=-0.25, kd=1.1, ks=0.8, ka=0.1, alpha=90, gloss="g3", model="blinn", x=80, y=60, z=2.5)
+    w.set(lu=0.5, lv=-0.25, kd=1.1, ks=0.8, ka=0.1, alpha=90, gloss="g3", model="blinn", layer="erti", x=80, y=60,
+          z=2.5)
     assert np.array_equal(w.canvas(), shot)
 
 
