@@ -6,7 +6,8 @@ valid choices come from here) and the service takes :class:`CampaignOptions` as 
 workers receive validated instances and check array shapes only.
 
 Valid choices come from the registries: :data:`pipeline.bases.BASES` (a basis registered there is a
-valid ``basis`` at once), :data:`pipeline.solvers.SOLVERS`, :data:`pipeline.cuts.METHODS`.
+valid ``basis`` at once), :data:`pipeline.solvers.SOLVERS`, :data:`pipeline.cuts.METHODS`,
+:data:`pipeline.io.raw.DEMOSAICS`.
 Messages do not repeat the value or the field's name: the caller's error handler adds the name the
 user knows (a flag on the command line, the field path in the service).
 """
@@ -20,6 +21,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInf
 
 from pipeline import cuts
 from pipeline.bases import BASES
+from pipeline.io.raw import DEFAULT_DEMOSAIC, DEMOSAICS
 from pipeline.solvers import FLOAT_DTYPES, SOLVERS, Conditioning, LTSOptions
 
 __all__ = ["CampaignOptions", "ExportOptions", "FitOptions", "QualityOptions", "StitchOptions", "choices", "basis_names",
@@ -60,6 +62,7 @@ def _enum_of(names: Callable[[], Iterable[str]]):
 Basis = Annotated[str, _one_of(basis_names, "basis")]
 Solver = Annotated[str, _one_of(solver_names, "solver")]
 ThresholdMethod = Annotated[str, _one_of(lambda: cuts.METHODS, "threshold method")]
+Demosaic = Annotated[str, _one_of(lambda: DEMOSAICS, "demosaic")]
 
 
 def choices(model: type[BaseModel], field: str) -> list[str]:
@@ -133,6 +136,10 @@ class FitOptions(_Options):
                                           "maximum (ptm; needs basis ptm).")
     encoding: Literal["srgb", "linear"] = Field("srgb", description="Encoding of the input values; the fit "
                                                 "works on them as they are, photometric stereo decodes sRGB.")
+    demosaic: Demosaic = Field(DEFAULT_DEMOSAIC, description="Camera raw input: OpenCV's demosaic of the Bayer "
+                               "samples (bilinear; ea, edge-aware; vng, on 8-bit samples) or LibRaw's full "
+                               "development (ahd, about 8x slower to decode; BENCHMARKS.md raw).",
+                               json_schema_extra=_enum_of(lambda: DEMOSAICS))
     centre: bool = Field(True, description="Centre the non-constant columns of the design matrix.")
     scale_columns: bool = Field(True, description="Scale the design matrix's columns to unit norm.")
     tikhonov: Annotated[float, Field(ge=0, allow_inf_nan=False)] | Literal["auto"] = Field(

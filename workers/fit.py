@@ -298,7 +298,7 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     profile: dict[str, Any] = {}
 
     phases.report("setup", 0.0, "opening the input")
-    inp = open_input(capture, chunk=chunk)  # 1. input
+    inp = open_input(capture, chunk=chunk, demosaic=options.demosaic)  # 1. input
     options = _checked_options(inp, options, capture)
     if inp.near is not None:
         _check_near_lights(capture)

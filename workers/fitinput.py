@@ -29,6 +29,7 @@ from distributed import as_completed
 from pipeline import blockwise
 from pipeline.errors import ParameterError
 from pipeline.io.capture import CaptureSet, open_capture
+from pipeline.io.raw import DEFAULT_DEMOSAIC
 from pipeline.luminance import max_mean_channel
 from workers.ingest import TileStack, ingest_capture, is_ingested, open_ingested
 from workers.progress import Phases
@@ -95,8 +96,10 @@ def _capture_stack(cs: CaptureSet, chunk: int, source=None) -> da.Array:
                          asarray=False, lock=False, meta=np.empty((0, 0, 0, 0), dtype=cs.dtype))
 
 
-def open_input(path: str | Path | CaptureSet, *, chunk: int = DEFAULT_CHUNK) -> FitInput:
-    """Open a capture folder or an ingested store as a lazy stack chunked ``(N, chunk, chunk, C)``.
+def open_input(path: str | Path | CaptureSet, *, chunk: int = DEFAULT_CHUNK,
+               demosaic: str = DEFAULT_DEMOSAIC) -> FitInput:
+    """Open a capture folder or an ingested store as a lazy stack chunked ``(N, chunk, chunk, C)``,
+    a folder's raw files demosaiced by ``demosaic`` (an ingested store holds developed images).
 
     A folder's stack reads blocks through :meth:`CaptureSet.read_rows`: what the fit uses for
     row-mapped TIFFs; other folders are ingested first (:func:`run_fit`). A capture set already
@@ -111,7 +114,7 @@ def open_input(path: str | Path | CaptureSet, *, chunk: int = DEFAULT_CHUNK) -> 
         return FitInput(stack=_store_stack(info.array, chunk), lights=info.lights, names=list(attrs["names"]),
                         meta=dict(attrs["meta"]), encoding=attrs["encoding"], bit_depth=int(attrs["bit_depth"]),
                         source=str(path.resolve()), fingerprint=attrs["fingerprint"], max_m=info.max_m)
-    cs = opened if opened is not None else open_capture(path, decode=False)
+    cs = opened.with_demosaic(demosaic) if opened is not None else open_capture(path, decode=False, demosaic=demosaic)
     return FitInput(stack=_capture_stack(cs, chunk), lights=cs.lights, names=list(cs.names), meta=json.loads(cs.meta.model_dump_json()),
                     encoding=cs.encoding, bit_depth=cs.bit_depth, source=str(path.resolve()),
                     fingerprint=cs.fingerprint(), capture=cs)
@@ -137,7 +140,7 @@ def decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, ch
     stack = TileStack.of(scratch, inp.capture, chunk)
     record = stack.record() if scratch.exists() else None
     if not (record and record.get("complete") and record.get("fingerprint") == inp.fingerprint
-            and record.get("source") == inp.source
+            and record.get("source") == inp.source and record.get("raw") == inp.capture.development
             and record.get("params", {}).get("chunk") == chunk and record.get("params", {}).get("layout") == "tiles"):
         phases.report("ingest", 0.0, "decoding the images")
         client = client_future.result()

@@ -38,6 +38,7 @@ from zarr.codecs import BloscCodec, BloscShuffle
 from pipeline.errors import FormatError, ParameterError
 from pipeline.io.capture import CaptureSet, open_capture
 from pipeline.io.checksum import crc32
+from pipeline.io.raw import DEFAULT_DEMOSAIC
 from pipeline.io.tiles import TiledStack, TileGrid, read_tiled, release_tile, write_tiles
 from pipeline.luminance import max_mean_channel
 from workers.cluster import client_for
@@ -111,6 +112,7 @@ def identity_of(cs: CaptureSet, capture: str | Path, params: dict) -> dict:
         "format": INGEST_FORMAT,
         "source": str(Path(capture).resolve()),
         "fingerprint": cs.fingerprint(),
+        "raw": cs.development,
         "lights": cs.lights.tolist(),
         "names": list(cs.names),
         "meta": json.loads(cs.meta.model_dump_json()),
@@ -257,6 +259,7 @@ def ingest(
     scheduler: str | None = None,
     progress: ProgressCallback | None = None,
     stop_after_images: int | None = None,
+    demosaic: str = DEFAULT_DEMOSAIC,
 ) -> Path:
     """Write a capture set into a zarr v3 stack, one task per image on the dask workers.
 
@@ -285,6 +288,8 @@ def ingest(
         ``progress(fraction, step)``.
     stop_after_images : int, optional
         Stop (leaving the partial store) once this many images are written: for tests of resuming.
+    demosaic : str
+        How raw files are demosaiced (:data:`pipeline.io.raw.DEMOSAICS`).
 
     Returns
     -------
@@ -302,7 +307,7 @@ def ingest(
     out = Path(out)
     if out.exists() and not overwrite:
         raise ParameterError(f"{out} exists; choose another --out or pass --overwrite")
-    cs = open_capture(capture, decode=False)
+    cs = open_capture(capture, decode=False, demosaic=demosaic)
     _codecs(codec, clevel, 1)  # refuse a bad codec before the cluster starts
     if chunk < 1:
         raise ParameterError(f"--chunk {chunk}: must be a positive number of pixels (e.g. 512)")

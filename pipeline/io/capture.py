@@ -15,6 +15,7 @@ call that holds the whole set in memory.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
@@ -36,12 +37,11 @@ from pipeline.io.images import (
     TIFF_SUFFIXES,
     ImageInfo,
     ImageReadError,
-    RawSettings,
-    camera_white_balance,
     probe_image,
     read_image,
     write_image,
 )
+from pipeline.io.raw import DEFAULT_DEMOSAIC, RawSettings, camera_white_balance
 from pipeline.io.lp import read_lp, resolve_image, write_lp
 from pipeline.io.tiff import tiff_strip, with_rows
 
@@ -132,6 +132,22 @@ class CaptureSet:
     @property
     def is_raw(self) -> bool:
         return self.raw is not None
+
+    @property
+    def development(self) -> dict | None:
+        """How the set's raw files are developed (white balance, demosaic) as JSON values; None for
+        other formats."""
+        if self.raw is None:
+            return None
+        wb = self.raw.white_balance
+        return {"white_balance": list(wb) if wb is not None else None, "demosaic": self.raw.demosaic}
+
+    def with_demosaic(self, demosaic: str) -> "CaptureSet":
+        """The same set with its raw files demosaiced by ``demosaic`` (:data:`pipeline.io.raw.DEMOSAICS`);
+        itself when it has no raw files."""
+        if self.raw is None or self.raw.demosaic == demosaic:
+            return self
+        return dataclasses.replace(self, raw=dataclasses.replace(self.raw, demosaic=demosaic))
 
     @property
     def encoding(self) -> str:
@@ -303,7 +319,7 @@ def find_light_file(root: Path, problems: list[Problem]) -> Path | None:
 
 
 def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool = True,
-                 require_lights: bool = True) -> CaptureSet:
+                 require_lights: bool = True, demosaic: str = DEFAULT_DEMOSAIC) -> CaptureSet:
     """Open and validate a capture set.
 
     Parameters
@@ -319,6 +335,8 @@ def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool
     require_lights : bool
         ``False``: a folder without a ``.lp`` is every image file in it, sorted by name, with
         ``lights`` None (the light calibration's input); a folder with one ``.lp`` is read as usual.
+    demosaic : str
+        How raw files are demosaiced (:data:`pipeline.io.raw.DEMOSAICS`; ``FitOptions.demosaic``).
 
     Raises
     ------
@@ -362,7 +380,7 @@ def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool
             continue
         if raw is None and f.suffix.lower() in RAW_SUFFIXES:
             try:  # one white balance for the whole set: the first raw image's as-shot one
-                raw = RawSettings(white_balance=camera_white_balance(f))
+                raw = RawSettings(white_balance=camera_white_balance(f), demosaic=demosaic)
             except Exception as exc:
                 problems.append(Problem(f, f"cannot decode the raw image ({exc})"))
                 continue

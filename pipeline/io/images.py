@@ -1,8 +1,8 @@
 """Reading and writing the images of a capture set, one at a time.
 
 Supported: 8- and 16-bit TIFF, PNG and JPEG, greyscale or RGB (an alpha channel is dropped), and
-camera raw (NEF, CR2, ARW, DNG, ...) through rawpy, developed to linear 16-bit RGB with one white
-balance for the whole set and no auto-brightness. Every image comes back as ``(row, col, channel)``
+camera raw (NEF, CR2, ARW, DNG, ...) read by rawpy and developed to linear 16-bit RGB with one white
+balance for the whole set and no auto-brightness (:mod:`pipeline.io.raw`: OpenCV's demosaic or LibRaw's). Every image comes back as ``(row, col, channel)``
 with 1 or 3 channels in its native dtype (``uint8`` or ``uint16``).
 """
 
@@ -18,6 +18,8 @@ import numpy as np
 import rawpy
 import tifffile
 from PIL import Image
+
+from pipeline.io.raw import RawSettings, develop_raw
 
 RAW_SUFFIXES = frozenset({".nef", ".cr2", ".cr3", ".arw", ".dng", ".orf", ".rw2", ".raf", ".pef", ".srw"})
 TIFF_SUFFIXES = frozenset({".tif", ".tiff"})
@@ -43,13 +45,6 @@ class ImageInfo:
         return int(np.dtype(self.dtype).itemsize * 8)
 
 
-@dataclass(frozen=True)
-class RawSettings:
-    """How raw files are developed: linear 16-bit, one white balance for the whole set."""
-
-    white_balance: tuple[float, float, float, float] | None = None  # None: the camera's, from the first image
-
-
 def _as_hwc(arr: np.ndarray) -> np.ndarray:
     if arr.ndim == 2:
         return arr[:, :, None]
@@ -68,21 +63,13 @@ def _check_dtype(arr: np.ndarray) -> np.ndarray:
     return arr
 
 
-def camera_white_balance(path: str | Path) -> tuple[float, float, float, float]:
-    """The camera's as-shot white balance of a raw file (used once for a whole set)."""
-    with rawpy.imread(str(path)) as raw:
-        wb = tuple(float(v) for v in raw.camera_whitebalance)
-    if not any(wb):
-        wb = (1.0, 1.0, 1.0, 1.0)
-    return wb  # type: ignore[return-value]
-
-
 def read_image(path: str | Path, *, raw: RawSettings | None = None) -> np.ndarray:
     """Decode one image to ``(row, col, channel)`` in its native dtype: the one decode of a file.
 
     JPEG and PNG are decoded by libjpeg-turbo and libpng through imagecodecs (PIL for the layouts
     they do not take: palette PNGs, CMYK JPEGs), TIFF by tifffile, camera raw by LibRaw through
-    rawpy (one ``postprocess``, :func:`develop_raw`).
+    rawpy and developed once (:func:`pipeline.io.raw.develop_raw`: OpenCV's demosaic, or LibRaw's
+    ``postprocess`` for ``ahd``).
 
     Raises
     ------
@@ -98,7 +85,7 @@ def read_image(path: str | Path, *, raw: RawSettings | None = None) -> np.ndarra
                 arr = np.moveaxis(arr, 0, -1)  # planar configuration
         elif suffix in RAW_SUFFIXES:
             with rawpy.imread(str(path)) as r:
-                arr = develop_raw(r, raw or RawSettings())
+                arr = develop_raw(r, raw or RawSettings(), dng=suffix == ".dng")
         elif suffix == ".png":
             data = _read_checked(path, _png_complete)
             arr = imagecodecs.png_decode(data) if _png_header(data)[3] != 3 else _pil_decode(path)
@@ -118,14 +105,6 @@ def read_image(path: str | Path, *, raw: RawSettings | None = None) -> np.ndarra
             msg = "the file is truncated"
         raise ImageReadError(f"cannot decode the image ({msg})") from exc
     return _check_dtype(_as_hwc(np.ascontiguousarray(arr)))
-
-
-def develop_raw(raw, settings: RawSettings) -> np.ndarray:
-    """The one ``postprocess`` of an opened raw file: linear 16-bit sRGB primaries, the set's white
-    balance (the file's own as-shot one when ``settings`` has none), no auto-brightness."""
-    wb = list(settings.white_balance) if settings.white_balance else list(raw.camera_whitebalance)
-    return raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=False,
-                           use_auto_wb=False, user_wb=wb, output_color=rawpy.ColorSpace.sRGB)
 
 
 def _pil_decode(path: Path) -> np.ndarray:

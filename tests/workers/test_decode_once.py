@@ -2,8 +2,8 @@
 format, with several blocks per image; the fit from the decoded stack equals the in-memory fit.
 
 The decodes are counted on the library calls that turn a file into pixels (libjpeg-turbo and
-libpng through imagecodecs, tifffile's page and file reads, LibRaw's postprocess through
-``develop_raw``, PIL's and OpenCV's decoders) in a cluster whose two workers are threads of this
+libpng through imagecodecs, tifffile's page and file reads, a raw file's development through
+``develop_raw``, with OpenCV's demosaic or LibRaw's, PIL's and OpenCV's decoders) in a cluster whose two workers are threads of this
 process, so the counters see the workers' reads. Per file, the one reader's ``read_image`` must
 be called once, and the decoder calls must add up to one per file.
 """
@@ -54,15 +54,16 @@ def threads_cluster():
 
 def _write_set(folder, fmt: str):
     l = cd.lights(N)
-    dtype = np.uint16 if fmt in ("png16", "tiff-zlib", "tiff-tiles", "dng") else np.uint8
+    dtype = np.uint16 if fmt in ("png16", "tiff-zlib", "tiff-tiles", "dng", "dng-ahd") else np.uint8
     imgs = cd.images(H, W, l, dtype=dtype, seed=11)
     folder.mkdir()
-    ext = {"jpeg": "jpg", "png8": "png", "png16": "png", "tiff-zlib": "tif", "tiff-tiles": "tif", "dng": "dng"}[fmt]
+    ext = {"jpeg": "jpg", "png8": "png", "png16": "png", "tiff-zlib": "tif", "tiff-tiles": "tif", "dng": "dng",
+           "dng-ahd": "dng"}[fmt]
     names = [f"img{i:02d}.{ext}" for i in range(N)]
     for name, img in zip(names, imgs):
         if fmt == "tiff-tiles":
             tifffile.imwrite(folder / name, img, photometric="rgb", tile=(16, 16), compression="zlib")
-        elif fmt == "dng":
+        elif fmt.startswith("dng"):
             write_dng(folder / name, (img // 4).astype(np.uint16))  # the DNG's white level is 16383
         else:
             images_mod.write_image(folder / name, img)
@@ -103,13 +104,15 @@ class Counter:
         return wrapper
 
 
-@pytest.mark.parametrize("fmt", ["jpeg", "png8", "png16", "tiff-zlib", "tiff-tiles", "dng"])
+@pytest.mark.parametrize("fmt", ["jpeg", "png8", "png16", "tiff-zlib", "tiff-tiles", "dng", "dng-ahd"])
 def test_tessera_fit_decodes_each_image_once(threads_cluster, tmp_path, monkeypatch, run_cli, fmt):
     cap = _write_set(tmp_path / "cap", fmt)
+    demosaic = "ahd" if fmt == "dng-ahd" else FitOptions().demosaic  # raw: OpenCV's demosaic, or LibRaw's
     counter = Counter(monkeypatch)
     # --basis ptm: compared below with fit_stack's default (the command's default is rbf)
     code, out, err = run_cli("fit", cap, "--out", tmp_path / "r.zarr", "--scheduler",
-                             threads_cluster.scheduler_address, "--chunk", str(CHUNK), "--basis", "ptm")
+                             threads_cluster.scheduler_address, "--chunk", str(CHUNK), "--basis", "ptm",
+                             "--demosaic", demosaic)
     assert code == 0, err
     per_file, decoders = dict(counter.per_file), dict(counter.decoder_calls)
     monkeypatch.undo()  # the reference below decodes again
@@ -122,8 +125,9 @@ def test_tessera_fit_decodes_each_image_once(threads_cluster, tmp_path, monkeypa
     res = open_result(tmp_path / "r.zarr")
     assert res.attrs["profile"]["blocks_fitted"] == 9
     assert not (tmp_path / "r.zarr.stack").exists() and not (tmp_path / "r.zarr.partial").exists()
-    cs = open_capture(cap)
-    ref, info = fit_stack(cs.load(), res.lights, options=FitOptions(encoding=cs.encoding), return_info=True)
+    cs = open_capture(cap, demosaic=demosaic)
+    ref, info = fit_stack(cs.load(), res.lights, options=FitOptions(encoding=cs.encoding, demosaic=demosaic),
+                          return_info=True)
     assert res.attrs["luminance_scale"] == info["scale"]  # from the ingest's one read
     for name, value in ref.items():
         got = res.read(name)

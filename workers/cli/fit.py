@@ -65,6 +65,7 @@ def register(app: typer.Typer) -> None:
         thresholds: str = flag(FitOptions, "thresholds", default=None, help_extra="Numbers separated by commas."),
         normals: str = flag(FitOptions, "normals"),
         dtype: str = flag(FitOptions, "dtype"),
+        demosaic: str = flag(FitOptions, "demosaic"),
         scheduler: str = typer.Option(None, "--scheduler", help="Address of a dask scheduler (default: a local cluster)."),
         cluster: str = typer.Option(None, "--cluster", envvar="TESSERA_CLUSTER",
                                     help="local (default), a scheduler address, slurm or kubernetes."),
@@ -82,7 +83,7 @@ def register(app: typer.Typer) -> None:
         if classes is None:
             classes = len(cuts) + 1 if cuts else 3
         options = FitOptions(basis=basis, solver=solver, gamma=gamma, n_classes=classes,
-                             thresholds=cuts, normals=normals, dtype=dtype)
+                             thresholds=cuts, normals=normals, dtype=dtype, demosaic=demosaic)
         if out.exists() and not overwrite:
             raise OutputExists(out)  # before a cluster is started for nothing
         with scheduler_for(scheduler, cluster_config) as scheduler, client_started(scheduler) as client_future:

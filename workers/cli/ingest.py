@@ -6,6 +6,9 @@ from pathlib import Path
 
 import typer
 
+from pipeline.options import FitOptions
+from workers.cli.options import flag
+
 
 def register(app: typer.Typer) -> None:
     """Add this subcommand to the Typer app."""
@@ -19,12 +22,14 @@ def register(app: typer.Typer) -> None:
         clevel: int = typer.Option(None, "--clevel", help="Compression level (default 5 for lz4, 1 for zstd)."),
         shard: bool = typer.Option(False, "--shard/--no-shard", help="One shard file per band of chunks."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+        demosaic: str = flag(FitOptions, "demosaic"),
     ) -> None:
         """Ingest a capture set into zarr v3 (light, y, x, channel); an interrupted ingest resumes."""
         from workers.ingest import ingest  # lazy: +0.16 s to every command's start
         from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
 
+        demosaic = FitOptions(demosaic=demosaic).demosaic  # a bad name is refused before any work
         with terminal_progress("ingest") as progress:
             path = ingest(capture, out, chunk=chunk, codec=codec, clevel=clevel, shard=shard,
-                          overwrite=overwrite, progress=progress)
+                          overwrite=overwrite, progress=progress, demosaic=demosaic)
         typer.echo(f"wrote {path}")
