@@ -13,10 +13,9 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
-WHITE_LEVEL = 16383
+from pipeline.demosaic import LAYOUTS
 
-#: CFA layouts as their first 2 x 2 block reads, row by row (the DNG's CFAPattern: 0 R, 1 G, 2 B)
-LAYOUTS = ("RGGB", "BGGR", "GRBG", "GBRG")
+WHITE_LEVEL = 16383
 
 #: ColorMatrix1 (XYZ to camera) that makes camera RGB linear sRGB: the inverse of sRGB's D65 matrix
 SRGB_CAMERA = np.linalg.inv(np.array([[0.412453, 0.357580, 0.180423],
@@ -25,8 +24,8 @@ SRGB_CAMERA = np.linalg.inv(np.array([[0.412453, 0.357580, 0.180423],
 
 
 def mosaic(rgb: np.ndarray, layout: str = "RGGB") -> np.ndarray:
-    """The ``(row, col)`` Bayer samples of ``(row, col, 3)`` ``rgb`` in ``layout``: each site keeps
-    its colour's channel."""
+    """The ``(row, col)`` Bayer samples of ``(row, col, 3)`` ``rgb`` in ``layout`` (its first 2 x 2
+    block row by row, :data:`pipeline.demosaic.LAYOUTS`): each site keeps its colour's channel."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout {layout!r} is not one of {', '.join(LAYOUTS)}")
     index = {"R": 0, "G": 1, "B": 2}

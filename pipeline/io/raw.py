@@ -3,19 +3,16 @@
 Two developments, chosen by :attr:`RawSettings.demosaic`:
 
 - ``ahd``: LibRaw's own ``postprocess`` (AHD demosaic) through rawpy;
-- ``bilinear``, ``vng``, ``ea``: rawpy only reads the file (the visible Bayer samples, black and
-  white levels, the CFA layout, the colour matrix); the arithmetic is LibRaw's (black subtracted
-  per CFA colour, white balance and scale to 16 bits with the smallest multiplier at 1, camera RGB
-  to linear sRGB by its matrix, clipped to 0..65535) and the demosaic is OpenCV's
-  (``cv2.cvtColor`` with ``COLOR_Bayer*2RGB``, ``*_VNG``, ``*_EA``).
+- ``bilinear``, ``ea``, ``vng``, ``menon``: rawpy only reads the file (the visible Bayer samples,
+  black and white levels, the CFA layout, the colour matrix); the arithmetic is LibRaw's (black
+  subtracted per CFA colour, white balance and scale to 16 bits with the smallest multiplier at 1,
+  camera RGB to linear sRGB by its matrix, clipped to 0..65535) and the demosaic is
+  :func:`pipeline.demosaic.demosaic` (OpenCV's three, or Menon's directional one in OpenCV's
+  filters).
 
 Both give the same ``(row, col, 3)`` uint16 image, turned as the camera says (``sizes.flip``). A
 file that is not a 2 x 2 Bayer mosaic of three colours (X-Trans, four-colour sensors, linear DNGs)
 is developed by LibRaw whatever the setting.
-
-OpenCV's VNG takes 8-bit samples only: the mosaic is square-root encoded to 8 bits of its own
-largest sample for it and decoded after (a relative step of 2 / (255 sqrt(v)) at a level v of that
-sample; a linear map per image, undone exactly, so a set stays linear).
 """
 
 from __future__ import annotations
@@ -24,21 +21,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import numba
 import numpy as np
 import rawpy
 
-#: The demosaics of :attr:`RawSettings.demosaic`, fastest first; ``ahd`` is LibRaw's postprocess.
-DEMOSAICS = ("bilinear", "ea", "vng", "ahd")
-DEFAULT_DEMOSAIC = "ea"
+from pipeline.demosaic import LAYOUTS, METHODS, demosaic
 
-# OpenCV names a Bayer layout by the second row's second and third samples: a sensor whose first
-# 2 x 2 block reads R G / G B is OpenCV's "BG". The aliases spelled by the first block
-# (COLOR_BayerRGGB2RGB, ...) say the same; the table is keyed by the first block, row by row.
-_CV_CODES = {
-    (layout, name): getattr(cv2, f"COLOR_Bayer{layout}2RGB{suffix}")
-    for layout in ("RGGB", "BGGR", "GRBG", "GBRG")
-    for name, suffix in (("bilinear", ""), ("ea", "_EA"), ("vng", "_VNG"))
-}
+#: The demosaics of :attr:`RawSettings.demosaic`: :data:`pipeline.demosaic.METHODS`, and ``ahd``,
+#: LibRaw's postprocess
+DEMOSAICS = (*METHODS, "ahd")
+DEFAULT_DEMOSAIC = "menon"
 
 # sRGB (D65) primaries to XYZ, as LibRaw's xyz_rgb
 _XYZ_RGB = np.array([[0.412453, 0.357580, 0.180423],
@@ -77,7 +69,7 @@ def develop_raw(raw, settings: RawSettings, *, dng: bool = False) -> np.ndarray:
                                use_auto_wb=False, user_wb=wb, output_color=rawpy.ColorSpace.sRGB,
                                adjust_maximum_thr=0.0)
     mosaic = _scaled_mosaic(raw, wb)
-    rgb = _demosaic(mosaic, layout, settings.demosaic)
+    rgb = demosaic(mosaic, layout, settings.demosaic)
     rgb = cv2.transform(rgb, camera_to_srgb(raw, dng=dng))  # saturating: clipped to 0..65535 as LibRaw's CLIP
     return _turned(rgb, raw.sizes.flip)
 
@@ -91,40 +83,45 @@ def bayer_layout(raw) -> str | None:
     if pattern.shape != (2, 2):
         return None
     desc = raw.color_desc.decode("ascii")
-    colours = raw.raw_colors_visible[:2, :2]  # the pattern as the visible area starts
-    layout = "".join(desc[int(c)] for c in colours.ravel())
-    return layout if layout in ("RGGB", "BGGR", "GRBG", "GBRG") else None
+    layout = "".join(desc[int(c)] for c in _cfa_colours(raw).ravel())
+    return layout if layout in LAYOUTS else None
+
+
+def _cfa_colours(raw) -> np.ndarray:
+    """The colour indices (into ``color_desc``) of the visible area's first 2 x 2 block."""
+    top, left = raw.sizes.top_margin, raw.sizes.left_margin
+    return np.array([[raw.raw_color(top + i, left + j) for j in (0, 1)] for i in (0, 1)])
 
 
 def _scaled_mosaic(raw, wb: list[float]) -> np.ndarray:
     """The visible Bayer samples less their colour's black, times LibRaw's scale: the white
-    balance with the smallest multiplier at 1, times 65535 / (white - black); clipped, uint16."""
+    balance with the smallest multiplier at 1, times 65535 / (white - black); truncated, clipped,
+    uint16 (one lookup table per site of the 2 x 2 block)."""
     wb = [float(v) for v in wb]
     if len(wb) < 4 or wb[3] == 0:
         wb = wb[:3] + [wb[1]]  # the second green as the first
     black = np.asarray(raw.black_level_per_channel, dtype=np.float64)
     white = float(raw.white_level)
     low = min(v for v in wb if v > 0)
-    visible = raw.raw_image_visible
-    out = np.empty(visible.shape, np.uint16)
-    colours = raw.raw_colors_visible[:2, :2]
+    colours = _cfa_colours(raw)
+    levels = np.arange(65536, dtype=np.float64)
+    luts = np.empty((2, 2, 65536), np.uint16)
     for dr in (0, 1):
         for dc in (0, 1):
             c = int(colours[dr, dc])
             scale = wb[c] / low * 65535.0 / max(white - black[c], 1.0)
-            lut = np.clip(np.trunc((np.arange(65536, dtype=np.float64) - black[c]) * scale), 0, 65535)
-            out[dr::2, dc::2] = lut.astype(np.uint16)[visible[dr::2, dc::2]]
+            luts[dr, dc] = np.clip(np.trunc((levels - black[c]) * scale), 0, 65535)
+    visible = raw.raw_image_visible
+    out = np.empty(visible.shape, np.uint16)
+    _lookup(visible, luts, out)
     return out
 
 
-def _demosaic(mosaic: np.ndarray, layout: str, method: str) -> np.ndarray:
-    code = _CV_CODES[(layout, method)]
-    if method != "vng":
-        return cv2.cvtColor(mosaic, code)
-    top = max(float(mosaic.max()), 1.0)
-    encoded = np.rint(np.sqrt(mosaic.astype(np.float32) / top) * 255.0).astype(np.uint8)
-    rgb = cv2.cvtColor(encoded, code).astype(np.float32) / 255.0
-    return np.rint(np.square(rgb) * top).astype(np.uint16)
+@numba.njit(cache=True, nogil=True)
+def _lookup(visible, luts, out):  # pragma: no cover - compiled; tests run it
+    for i in range(visible.shape[0]):
+        for j in range(visible.shape[1]):
+            out[i, j] = luts[i & 1, j & 1, visible[i, j]]
 
 
 def camera_to_srgb(raw, *, dng: bool) -> np.ndarray:

@@ -30,7 +30,8 @@ from pipeline.bases import design_matrix
 from pipeline.fit import FitOptions, fit_stack
 from pipeline.quality import mse_erti, psnr
 from pipeline.render import RenderParams, relight
-from workers.bench.common import machine_line, markdown_table, median_time, write_section
+from workers.bench import raw as raw_bench
+from workers.bench.common import held_out_lights, machine_line, markdown_table, median_time, write_section
 
 log = logging.getLogger(__name__)
 
@@ -57,10 +58,7 @@ def light_sets(seed: int = 0) -> tuple[list[LightSet], np.ndarray]:
     free = free_hand_lights(LightsSpec(kind="free-hand", count=40, azimuth_deg=20.0, spread_deg=70.0), rng)
     sets = [LightSet("dome-48", dome_lights("broncolor-48")), LightSet("free-hand-40", free),
             LightSet("sparse-12", spread_lights(12, rng, el=(25, 70)))]
-    i = np.arange(8)
-    az, el = np.radians(i * 45.0 + 22.5), np.radians(np.where(i % 2, 35.0, 55.0))
-    held = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
-    return sets, held
+    return sets, held_out_lights()
 
 
 def roc_auc(scores: np.ndarray, positive: np.ndarray) -> float:
@@ -263,14 +261,27 @@ of pixels flagged. Lowest median error: **{best}**.
 def register(bench_app: typer.Typer) -> None:
     @bench_app.command("accuracy")
     def accuracy(
-        size: int = typer.Option(128, min=16, help="Side of the simulated mosaic (pixels)."),
-        repeats: int = typer.Option(3, min=1, help="Timing repeats (median); lts runs once."),
+        size: int = typer.Option(None, min=16, help="Side of the simulated scene (pixels; default 128, with --raw "
+                                 "512)."),
+        repeats: int = typer.Option(3, min=1, help="Timing repeats (median); lts runs once. With --raw: rounds of "
+                                    "the decode timing."),
         seed: int = typer.Option(0, help="Random seed of the scene and the free-hand lights."),
         out: Path = typer.Option(Path("docs/bench"), help="Folder for the plot and the raw numbers."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the tables into BENCHMARKS.md."),
+        raw: bool = typer.Option(False, "--raw", help="Instead: each camera raw demosaic's decode time against its "
+                                 "relit accuracy, on the dome scene through a Bayer mosaic (section raw)."),
+        time_size: int = typer.Option(2048, min=16, help="--raw: side of the DNGs the decode is timed on."),
+        time_images: int = typer.Option(8, min=1, help="--raw: DNGs the decode is timed on."),
+        workdir: Path = typer.Option(Path("/tmp/tessera-bench-raw"), help="--raw: where the DNGs are written."),
     ) -> None:
-        """Solver x basis x precision x light set: time against accuracy, with the Pareto front."""
-        _, md = run(size=size, repeats=repeats, seed=seed, out=out)
+        """Solver x basis x precision x light set: time against accuracy, with the Pareto front (or, with
+        --raw, demosaic against decode time)."""
+        if raw:
+            _, md = raw_bench.run(size or 512, seed, repeats, time_size // 2 * 2, time_images, workdir, out)
+            section = "raw"
+        else:
+            _, md = run(size=size or 128, repeats=repeats, seed=seed, out=out)
+            section = "accuracy"
         if write:
-            write_section("accuracy", md)
+            write_section(section, md)
         typer.echo(md)

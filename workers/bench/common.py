@@ -36,6 +36,14 @@ def median_time(fn: Callable[[], object], repeats: int = 3) -> tuple[float, obje
     return statistics.median(times), out
 
 
+def held_out_lights() -> np.ndarray:
+    """The 8 held-out light directions the accuracy benchmarks relight at: azimuths 22.5 + 45 k
+    degrees, elevations 55 and 35 degrees in turn."""
+    i = np.arange(8)
+    az, el = np.radians(i * 45.0 + 22.5), np.radians(np.where(i % 2, 35.0, 55.0))
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+
+
 def machine_line() -> str:
     return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
 

@@ -7,13 +7,15 @@ DNG tags LibRaw needs) with tifffile (:func:`pipeline.io.dng.write_dng`), in sev
 
 from __future__ import annotations
 
+import colour_demosaicing
 import cv2
 import numpy as np
 import pytest
 import rawpy
 
 from pipeline.io.capture import open_capture
-from pipeline.io.dng import LAYOUTS, SRGB_CAMERA, WHITE_LEVEL, write_dng
+from pipeline.demosaic import demosaic
+from pipeline.io.dng import LAYOUTS, SRGB_CAMERA, WHITE_LEVEL, mosaic, write_dng
 from pipeline.io.images import read_image
 from pipeline.io.lp import write_lp
 from pipeline.io.raw import DEMOSAICS, RawSettings, bayer_layout, develop_raw
@@ -88,6 +90,20 @@ def test_each_demosaic_recovers_the_image_in_each_layout(tmp_path, layout, demos
     err = got[inner].astype(np.float64) - truth[inner]
     psnr = 10 * np.log10(65535.0 ** 2 / np.mean(err ** 2))
     assert psnr > 40, psnr  # R and B swapped (the other layout's code) gives about 20 dB
+
+
+@pytest.mark.parametrize("layout", ["RGGB", "BGGR"])
+def test_menon_is_colour_demosaicings_menon2007(layout):
+    """The numba kernel (in bands of rows on threads) gives colour-demosaicing's Menon 2007
+    (scipy, float64, no refining step) inside the edges, where each mirrors the mosaic its own way."""
+    rgb = _scene(160, 128, seed=2).astype(np.float64) * 4
+    rgb[60:90, 40:100] *= 1.7  # edges for the decision to take
+    cfa = mosaic(rgb, layout).astype(np.uint16)
+    with np.errstate(all="ignore"):
+        ref = colour_demosaicing.demosaicing_CFA_Bayer_Menon2007(cfa.astype(np.float64), layout, refining_step=False)
+    got = demosaic(cfa, layout, "menon")
+    inner = (slice(4, -4), slice(4, -4))
+    assert np.abs(got[inner] - np.clip(np.rint(ref[inner]), 0, 65535)).max() <= 1
 
 
 def test_a_turned_camera_develops_turned_as_libraw_turns_it(tmp_path):
