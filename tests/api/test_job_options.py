@@ -12,6 +12,7 @@ import pytest
 import typer
 
 from pipeline.bases import BASES
+from pipeline.io.raw import DEMOSAICS
 from pipeline.solvers import SOLVERS
 from tests.api.helpers import PREFIX, capture_files, files_payload, lambert_capture, new_institution
 
@@ -78,11 +79,13 @@ def test_cli_help_and_openapi_list_the_same_choices(client):
     schemas = client.get(f"{PREFIX}/openapi.json").json()["components"]["schemas"]
     fit = schemas["FitOptions"]["properties"]
     assert "params" in schemas["JobCreate"]["properties"]
-    for field, flag in (("solver", "--solver"), ("basis", "--basis"), ("normals", "--normals"), ("dtype", "--dtype")):
+    for field, flag in (("solver", "--solver"), ("basis", "--basis"), ("normals", "--normals"), ("dtype", "--dtype"),
+                        ("demosaic", "--demosaic")):
         api = fit[field]["enum"]
         assert _cli_choices("fit", flag) == api, field
-        if field in ("solver", "basis"):
+        if field in ("solver", "basis", "demosaic"):
             assert _cli_choices("run", flag) == api, field
+    assert _cli_choices("ingest", "--demosaic") == fit["demosaic"]["enum"] == list(DEMOSAICS)
     # from the registries: a basis registered there is offered by both at once
     assert fit["basis"]["enum"] == sorted(BASES) and fit["solver"]["enum"] == list(SOLVERS)
     # every option is in the schema, with its description

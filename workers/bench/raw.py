@@ -9,7 +9,7 @@ and blue sites hold half and 0.7 of their light, as a camera's do under a warm l
 one white balance (the first file's) gives them back.
 
 Per layout and demosaic (:data:`pipeline.io.raw.DEMOSAICS`; ``ahd`` is LibRaw's own development,
-today's path): the developed images' PSNR against the rendered ones, and the fit of the 48 (the
+the path before issue 28): the developed images' PSNR against the rendered ones, and the fit of the 48 (the
 command's default basis, ``rbf``, and ``ptm``) relit at the held-out lights against their renders,
 with the difference to AHD. Decode time: every image of a 2048^2 set (the scene's images
 mirror-tiled) read by :func:`pipeline.io.images.read_image` in this process, the demosaics in turn
@@ -119,17 +119,22 @@ def timing_rows(sim, workdir: Path, size: int, images: int, rounds: int) -> dict
     big = np.stack([_tiled(img, size) for img in sim.images[:images]])
     paths = write_raw_set(workdir / f"timing-{size}", big, "RGGB")
     del big
-    seconds: dict[str, list[float]] = {d: [] for d in DEMOSAICS}
+    for demosaic in DEMOSAICS:  # compiled (menon) and warm before the clock starts
+        read_image(paths[0], raw=RawSettings(demosaic=demosaic))
+    wall: dict[str, list[float]] = {d: [] for d in DEMOSAICS}
+    cpu: dict[str, list[float]] = {d: [] for d in DEMOSAICS}
     for r in range(rounds):
         for demosaic in DEMOSAICS:
             settings = RawSettings(white_balance=camera_white_balance(paths[0]), demosaic=demosaic)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for p in paths:
                 read_image(p, raw=settings)
-            seconds[demosaic].append((time.perf_counter() - t0) / len(paths))
-        log.info("raw timing round %d: %s", r + 1, {d: round(v[-1], 3) for d, v in seconds.items()})
-    return {d: {"s_per_image": median(v), "runs": v,
-                "ahd_over": median([a / b for a, b in zip(seconds["ahd"], v)])} for d, v in seconds.items()}
+            wall[demosaic].append((time.perf_counter() - t0) / len(paths))
+            cpu[demosaic].append((time.process_time() - c0) / len(paths))
+        log.info("raw timing round %d: %s", r + 1, {d: round(v[-1], 3) for d, v in wall.items()})
+    return {d: {"s_per_image": median(wall[d]), "cpu_per_image": median(cpu[d]), "runs": wall[d], "cpu_runs": cpu[d],
+                "ahd_over": median([a / b for a, b in zip(wall["ahd"], wall[d])]),
+                "ahd_over_cpu": median([a / b for a, b in zip(cpu["ahd"], cpu[d])])} for d in DEMOSAICS}
 
 
 def run(size: int, seed: int, rounds: int, time_size: int, time_images: int, workdir: Path,
@@ -155,7 +160,8 @@ def _verdicts(results: dict) -> list[str]:
     for d in (d for d in DEMOSAICS if d != "ahd"):
         gaps = [r[f"relit_{b}"] - ahd[(r["layout"], b)] for r in rows if r["demosaic"] == d for b in BASES]
         fast, close = timing[d]["ahd_over"] >= 4.0, min(gaps) >= -TOLERANCE_DB
-        out.append(f"- `{d}`: decodes **{timing[d]['ahd_over']:.1f}x** faster than `ahd`; relit PSNR "
+        out.append(f"- `{d}`: decodes **{timing[d]['ahd_over']:.1f}x** faster than `ahd` (wall; CPU seconds "
+                   f"{timing[d]['ahd_over_cpu']:.1f}x); relit PSNR "
                    f"{min(gaps):+.3f} to {max(gaps):+.3f} dB from `ahd`'s over both layouts and bases: "
                    f"{'**both targets met**' if fast and close else 'not both met'} "
                    f"(>= 4x; no more than {TOLERANCE_DB} dB below).")
@@ -164,14 +170,15 @@ def _verdicts(results: dict) -> list[str]:
 
 def render_markdown(results: dict, size: int, seed: int, rounds: int, time_size: int, time_images: int) -> str:
     timing = results["timing"]
-    header = ["layout", "demosaic", "decode s / image", "ahd / this", "developed PSNR dB"]
-    header += [h for b in BASES for h in (f"relit PSNR {b} dB", f"- ahd's (dB)", f"PSNR vs ahd's relit {b} dB")]
+    header = ["layout", "demosaic", "decode s / image", "ahd / this", "CPU s / image", "ahd / this, CPU",
+              "developed PSNR dB"]
+    header += [h for b in BASES for h in (f"relit PSNR {b} dB", f"{b}: this - ahd's dB", f"{b}: PSNR vs ahd's relit dB")]
     ahd = {(r["layout"], b): r[f"relit_{b}"] for r in results["rows"] if r["demosaic"] == "ahd" for b in BASES}
     table = []
     for r in results["rows"]:
         t = timing[r["demosaic"]]
         cells = [r["layout"], r["demosaic"], f"{t['s_per_image']:.3f}", f"{t['ahd_over']:.2f}x",
-                 f"{r['developed_psnr']:.2f}"]
+                 f"{t['cpu_per_image']:.3f}", f"{t['ahd_over_cpu']:.2f}x", f"{r['developed_psnr']:.2f}"]
         for b in BASES:
             same = r["demosaic"] == "ahd"
             cells += [f"{r[f'relit_{b}']:.2f}", "-" if same else f"{r[f'relit_{b}'] - ahd[(r['layout'], b)]:+.3f}",
@@ -183,9 +190,12 @@ load average {load[0]:.1f} at the start, {load[1]:.1f} at the end; {results['sec
 `coins` under the 48-light broncolor dome at {size}x{size}, linear 16-bit with sensor noise, through a Bayer
 mosaic into DNGs (as-shot white {AS_SHOT}, camera RGB = linear sRGB), fitted on the 48 and relit at 8
 held-out lights against their renders. Decode: {time_images} DNGs of {time_size}x{time_size} (RGGB), every
-image read once per round in this process, the demosaics in turn; {rounds} rounds, medians; the ratio is the
-median of the rounds' ratios. `ahd` is LibRaw's own development (rawpy `postprocess`, the path before
-issue 28); the others read rawpy's Bayer samples and demosaic with OpenCV (`pipeline/io/raw.py`).
+image read once per round in this process, the demosaics in turn; {rounds} rounds, medians; a ratio is the
+median of the rounds' ratios. Wall time lets each method use the cores (LibRaw's AHD runs on OpenMP threads,
+`menon` on a thread per core, OpenCV's on its own); CPU seconds (this process's, all threads) is what two
+fit workers on two cores see. `ahd` is LibRaw's own development (rawpy `postprocess`, the path before
+issue 28); the others read rawpy's Bayer samples and demosaic with OpenCV (`bilinear`, `ea`, `vng`) or
+`menon` (`pipeline/io/raw.py`, `pipeline/demosaic.py`).
 Raw numbers: `docs/bench/raw.json`.
 
 Targets (issue 28), from this run:

@@ -20,6 +20,7 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", "-o", help="Stitched result to write; tile fits go to OUT.tiles/."),
         solver: str = flag(CampaignOptions, "fit.solver"),
         basis: str = flag(CampaignOptions, "fit.basis", help_extra="Rotated tiles: ptm or hsh."),
+        demosaic: str = flag(CampaignOptions, "fit.demosaic"),
         chunk: int = flag(CampaignOptions, "stitch.chunk"),
         fit_chunk: int = flag(CampaignOptions, "fit_chunk"),
         no_lights: bool = typer.Option(False, "--no-lights", help="Keep each tile's .lp; do not calibrate from spheres."),
@@ -36,7 +37,7 @@ def register(app: typer.Typer) -> None:
         from workers.campaign import run_campaign  # lazy: +0.51 s to every command's start
         from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
 
-        options = CampaignOptions.model_validate({"fit": {"basis": basis, "solver": solver}, "stitch": {"chunk": chunk},
+        options = CampaignOptions.model_validate({"fit": {"basis": basis, "solver": solver, "demosaic": demosaic}, "stitch": {"chunk": chunk},
                                                   "fit_chunk": fit_chunk, "calibrate_lights": not no_lights})
         with scheduler_for(resolve_cluster(cluster, scheduler), cluster_config) as scheduler, \
                 terminal_progress("run") as progress:
