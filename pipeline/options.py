@@ -136,9 +136,11 @@ class FitOptions(_Options):
                                           "maximum (ptm; needs basis ptm).")
     encoding: Literal["srgb", "linear"] = Field("srgb", description="Encoding of the input values; the fit "
                                                 "works on them as they are, photometric stereo decodes sRGB.")
-    demosaic: Demosaic = Field(DEFAULT_DEMOSAIC, description="Camera raw input: OpenCV's demosaic of the Bayer "
-                               "samples (bilinear; ea, edge-aware; vng, on 8-bit samples) or LibRaw's full "
-                               "development (ahd, about 8x slower to decode; BENCHMARKS.md raw).",
+    demosaic: Demosaic = Field(DEFAULT_DEMOSAIC, description="Camera raw input: the demosaic of the Bayer "
+                               "samples: menon (directional, as accurate as LibRaw's AHD on the simulated dome "
+                               "and 5x faster), OpenCV's bilinear or ea (edge-aware; faster, 0.7-5 dB less "
+                               "accurate) or vng (8-bit; slower than menon, less accurate), or ahd (LibRaw's own "
+                               "full development). BENCHMARKS.md raw.",
                                json_schema_extra=_enum_of(lambda: DEMOSAICS))
     centre: bool = Field(True, description="Centre the non-constant columns of the design matrix.")
     scale_columns: bool = Field(True, description="Scale the design matrix's columns to unit norm.")
