@@ -44,10 +44,11 @@ def _rationals(values) -> tuple[int, ...]:
     return tuple(out)
 
 
-def write_dng(path: str | Path, rgb, *, as_shot_neutral=(1.0, 1.0, 1.0), layout: str = "RGGB",
+def write_dng(path: str | Path, rgb, *, as_shot_neutral=(1.0, 1.0, 1.0), layout: str | None = "RGGB",
               black_level: int = 0, color_matrix=None, orientation: int = 1) -> Path:
     """Write ``rgb`` (``(H, W, 3)`` levels in 0..16383, even H and W; or one (R, G, B) level for a
-    flat 32 x 48 image) as a ``layout`` Bayer mosaic DNG with the as-shot white ``as_shot_neutral``.
+    flat 32 x 48 image) as a ``layout`` Bayer mosaic DNG with the as-shot white ``as_shot_neutral``;
+    ``layout`` None: the three channels as they are (a linear DNG, PhotometricInterpretation LinearRaw).
 
     ``black_level`` is added to every sample (clipped at the white level); ``color_matrix`` is
     ColorMatrix1 (XYZ to camera, 3 x 3; default the identity, :data:`SRGB_CAMERA` makes camera RGB
@@ -58,20 +59,23 @@ def write_dng(path: str | Path, rgb, *, as_shot_neutral=(1.0, 1.0, 1.0), layout:
     h, w = rgb.shape[:2]
     if h % 2 or w % 2:
         raise ValueError(f"a Bayer mosaic needs an even height and width, got {h}x{w}")
-    cfa = np.minimum(mosaic(rgb, layout).astype(np.uint32) + black_level, WHITE_LEVEL).astype(np.uint16)
+    samples = rgb if layout is None else mosaic(rgb, layout)
+    samples = np.minimum(samples.astype(np.uint32) + black_level, WHITE_LEVEL).astype(np.uint16)
     matrix = np.eye(3) if color_matrix is None else np.asarray(color_matrix, dtype=np.float64)
     n = [v for a in as_shot_neutral for v in (int(a * 1000), 1000)]
     tags = [
         (50706, "B", 4, (1, 4, 0, 0), True),  # DNGVersion
         (50708, "s", 0, "tessera test camera", True),  # UniqueCameraModel
         (274, "H", 1, (int(orientation),), True),  # Orientation
-        (33421, "H", 2, (2, 2), True),  # CFARepeatPatternDim
-        (33422, "B", 4, tuple("RGB".index(c) for c in layout), True),  # CFAPattern
         (50717, "I", 1, (WHITE_LEVEL,), True),  # WhiteLevel
         (50714, "I", 1, (int(black_level),), True),  # BlackLevel
         (50721, "2i", 9, _rationals(matrix.ravel()), True),  # ColorMatrix1
         (50778, "H", 1, (21,), True),  # CalibrationIlluminant1: D65
         (50728, "2I", 3, tuple(n), True),  # AsShotNeutral
     ]
-    tifffile.imwrite(path, cfa, photometric=32803, extratags=tags, subfiletype=0, metadata=None)
+    if layout is not None:
+        tags += [(33421, "H", 2, (2, 2), True),  # CFARepeatPatternDim
+                 (33422, "B", 4, tuple("RGB".index(c) for c in layout), True)]  # CFAPattern
+    tifffile.imwrite(path, samples, photometric=32803 if layout is not None else 34892, extratags=tags, subfiletype=0,
+                     metadata=None)
     return Path(path)

@@ -114,3 +114,15 @@ def test_a_turned_camera_develops_turned_as_libraw_turns_it(tmp_path):
     assert ahd.shape == fast.shape == (96, 64, 3)
     err = fast[4:-4, 4:-4].astype(np.float64) - ahd[4:-4, 4:-4]
     assert 10 * np.log10(65535.0 ** 2 / np.mean(err ** 2)) > 40
+
+
+def test_a_file_that_is_no_bayer_mosaic_is_developed_by_libraw(tmp_path):
+    """A linear DNG (three samples per pixel, no CFA) has no layout to demosaic: LibRaw develops it
+    whatever the demosaic asked."""
+    rgb = _scene(32, 48)
+    path = write_dng(tmp_path / "linear.dng", rgb, layout=None, color_matrix=SRGB_CAMERA)
+    with rawpy.imread(str(path)) as raw:
+        assert bayer_layout(raw) is None
+    fast, ahd = (read_image(path, raw=RawSettings(white_balance=(1.0, 1.0, 1.0, 1.0), demosaic=d)) for d in ("menon", "ahd"))
+    np.testing.assert_array_equal(fast, ahd)
+    np.testing.assert_allclose(fast.astype(np.float64), rgb.astype(np.float64) * 65535 / WHITE_LEVEL, atol=8)
