@@ -14,13 +14,12 @@ import numpy as np
 import tifffile
 
 from pipeline.demosaic import LAYOUTS
+from pipeline.io.raw import XYZ_FROM_SRGB
 
 WHITE_LEVEL = 16383
 
 #: ColorMatrix1 (XYZ to camera) that makes camera RGB linear sRGB: the inverse of sRGB's D65 matrix
-SRGB_CAMERA = np.linalg.inv(np.array([[0.412453, 0.357580, 0.180423],
-                                      [0.212671, 0.715160, 0.072169],
-                                      [0.019334, 0.119193, 0.950227]]))
+SRGB_CAMERA = np.linalg.inv(XYZ_FROM_SRGB)
 
 
 def mosaic(rgb: np.ndarray, layout: str = "RGGB") -> np.ndarray:

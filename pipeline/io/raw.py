@@ -32,8 +32,8 @@ from pipeline.demosaic import LAYOUTS, METHODS, demosaic
 DEMOSAICS = (*METHODS, "ahd")
 DEFAULT_DEMOSAIC = "menon"
 
-# sRGB (D65) primaries to XYZ, as LibRaw's xyz_rgb
-_XYZ_RGB = np.array([[0.412453, 0.357580, 0.180423],
+#: sRGB (D65) primaries to XYZ, as LibRaw's xyz_rgb
+XYZ_FROM_SRGB = np.array([[0.412453, 0.357580, 0.180423],
                      [0.212671, 0.715160, 0.072169],
                      [0.019334, 0.119193, 0.950227]])
 
@@ -134,7 +134,7 @@ def camera_to_srgb(raw, *, dng: bool) -> np.ndarray:
     cam_xyz = np.asarray(raw.rgb_xyz_matrix, dtype=np.float64)[:3]
     if not cam_xyz.any():
         return np.eye(3, dtype=np.float32)
-    cam_rgb = cam_xyz @ _XYZ_RGB
+    cam_rgb = cam_xyz @ XYZ_FROM_SRGB
     cam_rgb /= cam_rgb.sum(axis=1, keepdims=True)
     return np.linalg.pinv(cam_rgb).astype(np.float32)
 
