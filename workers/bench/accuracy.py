@@ -274,8 +274,7 @@ def register(bench_app: typer.Typer) -> None:
         time_images: int = typer.Option(8, min=1, help="--raw: DNGs the decode is timed on."),
         workdir: Path = typer.Option(Path("/tmp/tessera-bench-raw"), help="--raw: where the DNGs are written."),
     ) -> None:
-        """Solver x basis x precision x light set: time against accuracy, with the Pareto front (or, with
-        --raw, demosaic against decode time)."""
+        """Time against accuracy: solver x basis x precision x light set, or with --raw the raw demosaics."""
         if raw:
             _, md = raw_bench.run(size or 512, seed, repeats, time_size // 2 * 2, time_images, workdir, out)
             section = "raw"
