@@ -203,7 +203,7 @@ def test_unknown_solver_and_dtype():
 
 @pytest.mark.parametrize("solver", ["necf", "qr", "svd"])
 def test_batched_slices_and_mask_groups_give_the_same_answer(ptm_case, solver, monkeypatch):
-    import pipeline.solvers as S
+    import pipeline.solvers.lstsq as S
 
     A, p, Y, rng = ptm_case
     W = rng.random(Y.shape) > 0.2
