@@ -129,10 +129,30 @@ def estimate_directions(
         st = st[..., None]
     if st.ndim != 4 or st.shape[0] < 4:
         raise ParameterError(f"stack: expected (light, row, col[, channel]) with >= 4 lights, got shape {np.shape(stack)}")
-    n, h, w = st.shape[:3]
+    h, w = st.shape[1:3]
     use = np.ones((h, w), bool) if mask is None else np.asarray(mask, bool)
     if use.shape != (h, w):
         raise ParameterError(f"mask: shape {use.shape} differs from the images' {(h, w)}")
+    rows, cols, m = _lit_samples(st, use, sat, max_pixels, seed)
+    keep = _rank3_pixels(m, np.ones(m.shape[1], bool))
+    xs = cols - (w - 1) / 2.0
+    ys = (h - 1) / 2.0 - rows
+    grad, span = _falloff_gradient(m, keep, xs, ys, h, w)
+    near = span >= MIN_FALLOFF_SPAN
+    if near:
+        # near lights change direction across the image, which no rank-3 model holds: factorise
+        # the central half of the image (a quarter of its area), where they change least
+        central = keep & (np.abs(xs) <= w / 4) & (np.abs(ys) <= h / 4)
+        if central.sum() >= 500:
+            keep = _rank3_pixels(m, central)
+    l2, intensity = _factorise(m[:, keep])
+    dirs, method, fit = _fix_azimuths(l2, anchors, near, span, grad)
+    return SphereFreeEstimate(unit(dirs), intensity, method, fit, int(keep.sum()), ASSUMPTIONS)
+
+
+def _lit_samples(st, use, sat, max_pixels, seed):
+    """Rows, columns and grey values (light, pixel) of up to ``max_pixels`` seeded pixels of ``use``
+    lit by every light (no attached or cast shadow) and unclipped."""
     rows, cols = np.nonzero(use)
     rng = np.random.default_rng(seed)
     if len(rows) > 3 * max_pixels:  # candidates: only these are read
@@ -141,7 +161,7 @@ def estimate_directions(
     values = st[:, rows, cols]  # (light, pixel, channel)
     grey = values.astype(np.float64).mean(axis=2)
     top = float(np.percentile(grey, 99.9)) if grey.size else 0.0
-    lit = np.all(grey > 0.02 * top, axis=0)  # lit by every light (no attached or cast shadow)
+    lit = np.all(grey > 0.02 * top, axis=0)
     if sat is not None:
         lit &= ~np.any(values >= sat, axis=(0, 2))
     rows, cols, grey = rows[lit], cols[lit], grey[:, lit]
@@ -151,32 +171,35 @@ def estimate_directions(
     if len(rows) > max_pixels:
         pick = rng.choice(len(rows), max_pixels, replace=False)
         rows, cols, grey = rows[pick], cols[pick], grey[:, pick]
-    m = grey  # (light, pixel)
-    keep = _rank3_pixels(m, np.ones(m.shape[1], bool))
-    # the near-light cue: each image brightens towards its light's foot (grad log I ~ 3 P_xy / |P|^2,
-    # inverse square and incidence); the mean over lights goes out with the albedo
-    xs = cols - (w - 1) / 2.0
-    ys = (h - 1) / 2.0 - rows
+    return rows, cols, grey
+
+
+def _falloff_gradient(m, keep, xs, ys, h, w):
+    """The near-light cue: per light, the gradient of its log brightness less the mean over lights
+    (complex, x + iy), and the median change it makes across the image.
+
+    Each image brightens towards its light's foot (grad log I ~ 3 P_xy / |P|^2, inverse square and
+    incidence); the mean over lights goes out with the albedo.
+    """
     logm = np.log(np.maximum(m[:, keep], 1e-12))
     ratio = logm - logm.mean(axis=0)
     g_design = np.column_stack([np.ones(int(keep.sum())), xs[keep], ys[keep]])
     g, *_ = np.linalg.lstsq(g_design, ratio.T, rcond=None)  # (3, light)
     grad = g[1] + 1j * g[2]
-    span = float(np.median(np.abs(grad)) * np.hypot(h, w) / 2)
-    near = span >= MIN_FALLOFF_SPAN
-    if near:
-        # near lights change direction across the image, which no rank-3 model holds: factorise
-        # the central half of the image (a quarter of its area), where they change least
-        central = keep & (np.abs(xs) <= w / 4) & (np.abs(ys) <= h / 4)
-        if central.sum() >= 500:
-            keep = _rank3_pixels(m, central)
-    ev_g, u = np.linalg.eigh(m[:, keep] @ m[:, keep].T)
+    return grad, float(np.median(np.abs(grad)) * np.hypot(h, w) / 2)
+
+
+def _factorise(m):
+    """Unit directions (light, 3) up to a rotation about the view axis, and the intensities, from
+    the rank-3 factorisation of ``m`` (light, pixel): equal intensities fix ``A A^T``, the mean
+    normal facing the camera fixes the tilt."""
+    ev_g, u = np.linalg.eigh(m @ m.T)
     lh = u[:, ::-1][:, :3] * np.sqrt(np.sqrt(np.maximum(ev_g[::-1][:3], 0.0)))
-    bh = np.linalg.pinv(lh) @ m[:, keep]
+    bh = np.linalg.pinv(lh) @ m
     # equal intensities: l_i^T Q l_i = 1, Q = A A^T
     x, y, z = lh[:, 0], lh[:, 1], lh[:, 2]
     design = np.column_stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z])
-    q6, *_ = np.linalg.lstsq(design, np.ones(n), rcond=None)
+    q6, *_ = np.linalg.lstsq(design, np.ones(len(lh)), rcond=None)
     q = np.array([[q6[0], q6[3], q6[4]], [q6[3], q6[1], q6[5]], [q6[4], q6[5], q6[2]]])
     ev, evec = np.linalg.eigh(q)
     if ev.min() <= 1e-9 * max(ev.max(), 1e-300):
@@ -190,8 +213,15 @@ def estimate_directions(
     r1 = _rotation_to_z(mean_n / np.linalg.norm(mean_n))
     l2 = l1 @ r1.T
     intensity = np.linalg.norm(l2, axis=1)
-    l2 = l2 / intensity[:, None]
+    return l2 / intensity[:, None], intensity
 
+
+def _fix_azimuths(l2, anchors, near, span, grad):
+    """The rotation about the view axis and the mirror, by the anchors or by the falloff cue.
+
+    Returns the directions (light, 3), the method (``'anchors'`` or ``'falloff'``) and the cue's
+    agreement in [0, 1].
+    """
     if anchors:
         idx = np.array(sorted(anchors))
         if len(idx) < 2:
@@ -232,4 +262,4 @@ def estimate_directions(
     rz = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
     dirs = unit(l2 @ (rz @ np.diag([mirror, 1.0, 1.0])).T)
     dirs[:, 2] = np.maximum(dirs[:, 2], 0.0)
-    return SphereFreeEstimate(unit(dirs), intensity, method, fit, int(keep.sum()), ASSUMPTIONS)
+    return dirs, method, fit
