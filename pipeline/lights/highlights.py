@@ -144,21 +144,8 @@ def find_highlight(
     win, xx, yy, disc = _search_window(sphere, search, np.shape(image)[:2])
     g = grey(image)[win]
     bg = grey(background)[win] if background is not None else np.zeros_like(g)
-    clipped = np.zeros(g.shape, bool)
-    if sat is not None:
-        px = np.asarray(image)[win]
-        clipped = (px >= sat).any(axis=2) if px.ndim == 3 else px >= sat
-        frac = float(clipped[disc].mean())
-        if frac > SATURATED_EVERYWHERE:
-            raise CalibrationError(
-                f"{name}: the sphere at ({sphere.cx + offset[0]:.0f}, {sphere.cy + offset[1]:.0f}) is saturated "
-                f"over {100 * frac:.0f}% of its disc; lower the exposure or the light's power and capture again")
-    d = g - bg
-    level0 = float(np.median(d[disc]))
-    d = d - level0
-    vals = d[disc]
-    peak = float(vals.max())
-    noise = max(1.4826 * float(np.median(np.abs(vals - np.median(vals)))), 1e-6 * max(float(np.abs(g[disc]).max()), 1e-12))
+    clipped = _clipped(image, win, disc, sat, sphere, name, offset)
+    d, level0, peak, noise = _residual(g, bg, disc)
     snr = peak / noise
     if snr < min_snr or peak <= 0:
         return None
@@ -167,21 +154,8 @@ def find_highlight(
     saturated = bool(clipped_blob.any())
     # the residual at saturation, per pixel (the background varies over the sphere)
     dsat = (sat - bg - level0) if saturated else None
-    estimates, sigmas = {}, {}
-    m = _mirror_centroid(d, blob, clipped_blob, dsat, peak, xx, yy, sphere, noise)
-    if m is not None:
-        estimates["mirror"], sigmas["mirror"] = m[:2], m[2]
-    f = _falloff_fit(d, blob, clipped, xx, yy, sphere, noise, peak)
-    if f is not None:
-        estimates["falloff"], sigmas["falloff"] = f[:2], f[2]
-    if saturated:
-        estimates["plateau"] = (float(xx[clipped_blob].mean()), float(yy[clipped_blob].mean()))
-        sigmas["plateau"] = 0.5 / np.sqrt(float(clipped_blob.sum()))
-    chosen = method
-    if method == "auto":
-        chosen = "mirror" if saturated or "falloff" not in estimates else "falloff"
-    if chosen not in estimates:
-        chosen = "mirror" if "mirror" in estimates else next(iter(estimates))
+    estimates, sigmas = _localise(d, blob, clipped, clipped_blob, dsat, peak, xx, yy, sphere, noise)
+    chosen = _chosen_localiser(method, estimates, saturated)
     hx, hy = estimates[chosen]
     disagree = 0.0
     if "mirror" in estimates and "falloff" in estimates:
@@ -192,6 +166,58 @@ def find_highlight(
     return Highlight(float(hx), float(hy), float(conf), float(snr), saturated, float(second), chosen,
                      float(blob.sum()), float(sigmas[chosen]), disagree,
                      {k: (float(x), float(y)) for k, (x, y) in estimates.items()}, peak)
+
+
+def _clipped(image, win, disc, sat, sphere: Sphere, name: str, offset):
+    """The window's clipped pixels (any channel at ``sat``); refuses a sphere clipped nearly everywhere."""
+    clipped = np.zeros(disc.shape, bool)
+    if sat is None:
+        return clipped
+    px = np.asarray(image)[win]
+    clipped = (px >= sat).any(axis=2) if px.ndim == 3 else px >= sat
+    frac = float(clipped[disc].mean())
+    if frac > SATURATED_EVERYWHERE:
+        raise CalibrationError(
+            f"{name}: the sphere at ({sphere.cx + offset[0]:.0f}, {sphere.cy + offset[1]:.0f}) is saturated "
+            f"over {100 * frac:.0f}% of its disc; lower the exposure or the light's power and capture again")
+    return clipped
+
+
+def _residual(g, bg, disc):
+    """The window less the background and the disc's median level; that level, the peak, the noise."""
+    d = g - bg
+    level0 = float(np.median(d[disc]))
+    d = d - level0
+    vals = d[disc]
+    peak = float(vals.max())
+    noise = max(1.4826 * float(np.median(np.abs(vals - np.median(vals)))), 1e-6 * max(float(np.abs(g[disc]).max()), 1e-12))
+    return d, level0, peak, noise
+
+
+def _localise(d, blob, clipped, clipped_blob, dsat, peak, xx, yy, sphere: Sphere, noise):
+    """The position (x, y) and its sigma by each localiser that applies: {name: (x, y)}, {name: sigma}."""
+    estimates, sigmas = {}, {}
+    m = _mirror_centroid(d, blob, clipped_blob, dsat, peak, xx, yy, sphere, noise)
+    if m is not None:
+        estimates["mirror"], sigmas["mirror"] = m[:2], m[2]
+    f = _falloff_fit(d, blob, clipped, xx, yy, sphere, noise, peak)
+    if f is not None:
+        estimates["falloff"], sigmas["falloff"] = f[:2], f[2]
+    if clipped_blob.any():
+        estimates["plateau"] = (float(xx[clipped_blob].mean()), float(yy[clipped_blob].mean()))
+        sigmas["plateau"] = 0.5 / np.sqrt(float(clipped_blob.sum()))
+    return estimates, sigmas
+
+
+def _chosen_localiser(method: str, estimates: dict, saturated: bool) -> str:
+    """``method``, or for ``auto`` the mirror centroid on a clipped highlight and the falloff fit
+    otherwise; the mirror (or any estimate) where the chosen one gave none."""
+    chosen = method
+    if method == "auto":
+        chosen = "mirror" if saturated or "falloff" not in estimates else "falloff"
+    if chosen not in estimates:
+        chosen = "mirror" if "mirror" in estimates else next(iter(estimates))
+    return chosen
 
 
 def _search_window(sphere: Sphere, search: float, shape: tuple[int, int]):
