@@ -228,71 +228,13 @@ def refine_sphere(
     Sphere
     """
     g = ndimage.gaussian_filter(grey(median), 0.7)
-    h, w = g.shape
     angles = np.linspace(0.0, 2 * np.pi, n_rays, endpoint=False)
     ellipse = None
     rms = 0.0
     npts = 0
     for _ in range(iterations):
-        t = np.arange(0.7 * r, 1.3 * r, 0.1)
-        xs = cx + np.cos(angles)[:, None] * t[None, :]
-        ys = cy + np.sin(angles)[:, None] * t[None, :]
-        inside = (xs >= 0) & (xs <= w - 1) & (ys >= 0) & (ys <= h - 1)
-        prof = ndimage.map_coordinates(g, [ys.ravel(), xs.ravel()], order=1, mode="nearest").reshape(xs.shape)
-        d = np.gradient(prof, axis=1)
-        d[~inside] = -np.inf
-        k = np.argmax(d, axis=1)
-        peak = d[np.arange(n_rays), k]
-        ok = np.isfinite(peak) & (k > 0) & (k < len(t) - 1) & inside.all(axis=1)
-        if ok.sum() < 12:
-            raise CalibrationError(
-                f"no sphere found at ({cx:.1f}, {cy:.1f}) r={r:.1f}: its rim is not visible "
-                "(outside the image or no contrast); check --sphere CX CY R"
-            )
-        strong = peak > 0.3 * np.median(peak[ok])
-        ok &= strong
-        # half-level crossing between the levels 1.5 px either side of the steepest rise: for a
-        # blended rim pixel it sits at coverage 0.5, and unlike the derivative's peak it is not
-        # pulled by the gradient of a textured surround
-        kk = np.clip(k, 15, len(t) - 16)
-        rows_i = np.arange(n_rays)
-        lo_lvl = prof[rows_i, kk - 15]
-        hi_lvl = prof[rows_i, kk + 15]
-        half = 0.5 * (lo_lvl + hi_lvl)
-        seg = prof[rows_i[:, None], kk[:, None] + np.arange(-15, 16)[None, :]]
-        above = seg >= half[:, None]
-        first = np.argmax(above, axis=1)
-        first = np.clip(first, 1, 30)
-        p0 = seg[rows_i, first - 1]
-        p1 = seg[rows_i, first]
-        frac = np.where(p1 > p0, (half - p0) / np.where(p1 > p0, p1 - p0, 1.0), 0.5)
-        rad = t[kk] + (first - 1 - 15 + np.clip(frac, 0, 1)) * 0.1
-        ok &= (hi_lvl > lo_lvl) & above.any(axis=1)
-        # a textured surround (a grout line crossing the rim) biases the crossing: keep the rays
-        # whose surround is smoothest, 3 px beyond the rim, relative to the rim's step
-        outside = prof[rows_i[:, None], np.clip(kk[:, None] + np.arange(15, 45)[None, :], 0, len(t) - 1)]
-        rough = np.std(outside, axis=1) / np.maximum(hi_lvl - lo_lvl, 1e-12)
-        if ok.sum() > 60:
-            ok &= rough <= np.percentile(rough[ok], 60)
-        px = cx + np.cos(angles) * rad
-        py = cy + np.sin(angles) * rad
-        x, y = px[ok], py[ok]
-        if len(x) < 12:
-            raise CalibrationError(
-                f"no sphere found at ({cx:.1f}, {cy:.1f}) r={r:.1f}: fewer than 12 rim points with "
-                "contrast; check --sphere CX CY R"
-            )
-        # a robust (soft L1) circle first: rays across a touching dark tessera find its far edge,
-        # and would bias a least-squares fit's residuals; then 3 robust sigmas (at least 0.25 px)
-        c0 = fit_circle_geometric(x, y, fit_circle_algebraic(x, y))
-        res = np.hypot(x - c0[0], y - c0[1]) - c0[2]
-        mad = 1.4826 * np.median(np.abs(res - np.median(res))) + 1e-6
-        keep = np.abs(res - np.median(res)) <= max(3 * mad, 0.25)
-        if keep.sum() < 12:
-            raise CalibrationError(
-                f"no sphere found at ({cx:.1f}, {cy:.1f}) r={r:.1f}: fewer than 12 rim points agree on a "
-                "circle; check --sphere CX CY R")
-        x, y = x[keep], y[keep]
+        x, y = _rim_points(g, cx, cy, r, angles)
+        x, y, c0 = _agreeing_rim_points(x, y, cx, cy, r)
         cx, cy, r = fit_circle_geometric(x, y, c0)
         res = np.hypot(x - cx, y - cy) - r
         rms = float(np.sqrt(np.mean(res**2)))
@@ -303,3 +245,73 @@ def refine_sphere(
     return Sphere(float(cx), float(cy), float(r), ellipse=ellipse, rim_rms=rms, rim_points=npts)
 
 
+def _rim_points(g, cx, cy, r, angles):
+    """The rim's sub-pixel points (x, y) along the rays at ``angles`` from (cx, cy), between 0.7 r
+    and 1.3 r: the rays with a strong rise and a smooth surround."""
+    h, w = g.shape
+    n_rays = len(angles)
+    t = np.arange(0.7 * r, 1.3 * r, 0.1)
+    xs = cx + np.cos(angles)[:, None] * t[None, :]
+    ys = cy + np.sin(angles)[:, None] * t[None, :]
+    inside = (xs >= 0) & (xs <= w - 1) & (ys >= 0) & (ys <= h - 1)
+    prof = ndimage.map_coordinates(g, [ys.ravel(), xs.ravel()], order=1, mode="nearest").reshape(xs.shape)
+    d = np.gradient(prof, axis=1)
+    d[~inside] = -np.inf
+    k = np.argmax(d, axis=1)
+    peak = d[np.arange(n_rays), k]
+    ok = np.isfinite(peak) & (k > 0) & (k < len(t) - 1) & inside.all(axis=1)
+    if ok.sum() < 12:
+        raise CalibrationError(
+            f"no sphere found at ({cx:.1f}, {cy:.1f}) r={r:.1f}: its rim is not visible "
+            "(outside the image or no contrast); check --sphere CX CY R"
+        )
+    strong = peak > 0.3 * np.median(peak[ok])
+    ok &= strong
+    # half-level crossing between the levels 1.5 px either side of the steepest rise: for a
+    # blended rim pixel it sits at coverage 0.5, and unlike the derivative's peak it is not
+    # pulled by the gradient of a textured surround
+    kk = np.clip(k, 15, len(t) - 16)
+    rows_i = np.arange(n_rays)
+    lo_lvl = prof[rows_i, kk - 15]
+    hi_lvl = prof[rows_i, kk + 15]
+    half = 0.5 * (lo_lvl + hi_lvl)
+    seg = prof[rows_i[:, None], kk[:, None] + np.arange(-15, 16)[None, :]]
+    above = seg >= half[:, None]
+    first = np.argmax(above, axis=1)
+    first = np.clip(first, 1, 30)
+    p0 = seg[rows_i, first - 1]
+    p1 = seg[rows_i, first]
+    frac = np.where(p1 > p0, (half - p0) / np.where(p1 > p0, p1 - p0, 1.0), 0.5)
+    rad = t[kk] + (first - 1 - 15 + np.clip(frac, 0, 1)) * 0.1
+    ok &= (hi_lvl > lo_lvl) & above.any(axis=1)
+    # a textured surround (a grout line crossing the rim) biases the crossing: keep the rays
+    # whose surround is smoothest, 3 px beyond the rim, relative to the rim's step
+    outside = prof[rows_i[:, None], np.clip(kk[:, None] + np.arange(15, 45)[None, :], 0, len(t) - 1)]
+    rough = np.std(outside, axis=1) / np.maximum(hi_lvl - lo_lvl, 1e-12)
+    if ok.sum() > 60:
+        ok &= rough <= np.percentile(rough[ok], 60)
+    px = cx + np.cos(angles) * rad
+    py = cy + np.sin(angles) * rad
+    return px[ok], py[ok]
+
+
+def _agreeing_rim_points(x, y, cx, cy, r):
+    """The rim points within 3 robust sigmas (at least 0.25 px) of a robust circle, and that circle.
+
+    The circle is a soft-L1 fit: rays across a touching dark tessera find its far edge, and would
+    bias a least-squares fit's residuals.
+    """
+    if len(x) < 12:
+        raise CalibrationError(
+            f"no sphere found at ({cx:.1f}, {cy:.1f}) r={r:.1f}: fewer than 12 rim points with "
+            "contrast; check --sphere CX CY R"
+        )
+    c0 = fit_circle_geometric(x, y, fit_circle_algebraic(x, y))
+    res = np.hypot(x - c0[0], y - c0[1]) - c0[2]
+    mad = 1.4826 * np.median(np.abs(res - np.median(res))) + 1e-6
+    keep = np.abs(res - np.median(res)) <= max(3 * mad, 0.25)
+    if keep.sum() < 12:
+        raise CalibrationError(
+            f"no sphere found at ({cx:.1f}, {cy:.1f}) r={r:.1f}: fewer than 12 rim points agree on a "
+            "circle; check --sphere CX CY R")
+    return x[keep], y[keep], c0
