@@ -230,17 +230,7 @@ def search_spheres(
             f"no sphere found: none of the {len(ranked)} dark round discs carries one compact highlight per image "
             f"(best {ranked[0].reason()}); {hint}")
     if count is not None:
-        if len(passing) < count:
-            raise CalibrationError(
-                f"no sphere found for {count - len(passing)} of the {count} spheres asked for (found {len(passing)}); "
-                "give them with --sphere CX CY R")
-        if len(passing) > count and passing[count].score >= EQUALLY_LIKELY * passing[count - 1].score:
-            alike = ", ".join(f"({e.disc.cx:.0f}, {e.disc.cy:.0f}) r={e.disc.r:.0f}"
-                              for e in sorted(passing[: count + 1], key=lambda e: (e.disc.cx, e.disc.cy)))
-            raise CalibrationError(
-                f"several equally likely spheres for --count {count}: {alike} carry highlights alike; "
-                "give the one(s) to use with --sphere CX CY R")
-        passing = passing[:count]
+        passing = _best_count(passing, count)
     rim = st.max(axis=0) if rim_image is None else rim_image
     spheres = [refine_sphere(rim, e.disc.cx, e.disc.cy, e.disc.r) for e in passing]
     losers = [e for e in ranked if e not in passing]
@@ -249,6 +239,21 @@ def search_spheres(
         why += f"; next best {losers[0].reason()}"
     order = sorted(range(len(spheres)), key=lambda k: (spheres[k].cx, spheres[k].cy))
     return SphereSearch([spheres[k] for k in order], ranked, why)
+
+
+def _best_count(passing: list, count: int) -> list:
+    """The ``count`` best of the passing discs; refused when fewer pass or the next is as likely."""
+    if len(passing) < count:
+        raise CalibrationError(
+            f"no sphere found for {count - len(passing)} of the {count} spheres asked for (found {len(passing)}); "
+            "give them with --sphere CX CY R")
+    if len(passing) > count and passing[count].score >= EQUALLY_LIKELY * passing[count - 1].score:
+        alike = ", ".join(f"({e.disc.cx:.0f}, {e.disc.cy:.0f}) r={e.disc.r:.0f}"
+                          for e in sorted(passing[: count + 1], key=lambda e: (e.disc.cx, e.disc.cy)))
+        raise CalibrationError(
+            f"several equally likely spheres for --count {count}: {alike} carry highlights alike; "
+            "give the one(s) to use with --sphere CX CY R")
+    return passing[:count]
 
 
 def _by_shape(image, *, count, min_radius, max_radius, rim_image) -> SphereSearch:
