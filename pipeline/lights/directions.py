@@ -244,11 +244,16 @@ def sphere_directions(
             warns.append(f"{names[i]}: the highlight gives a light {below:.1f} deg below the horizon; clamped to it")
         dirs[i], normals[i], conf[i], found[i] = light, n, hl.confidence, True
         unc[i] = direction_uncertainty(hl, whole, n) + below
-    if missing and not skip_unlit:
+    if missing:
+        warns.append(_left_out(missing, whole, skip_unlit))
+    return SphereLights(whole, dirs, normals, hls, conf, found, unc, warns)
+
+
+def _left_out(missing: list[str], whole: Sphere, skip_unlit: bool) -> str:
+    """The warning naming the images without a highlight; refused unless ``skip_unlit``."""
+    if not skip_unlit:
         shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
         raise CalibrationError(
             f"no highlight found on the sphere at ({whole.cx:.0f}, {whole.cy:.0f}) in {shown}; "
             "check that the light was on, or pass --skip-unlit to leave them out")
-    if missing:
-        warns.append(f"left out (no highlight): {', '.join(missing)}")
-    return SphereLights(whole, dirs, normals, hls, conf, found, unc, warns)
+    return f"left out (no highlight): {', '.join(missing)}"
