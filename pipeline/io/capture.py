@@ -348,30 +348,46 @@ def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool
         raise CaptureError(Problem(root, "no such capture folder; check the path"))
     if not root.is_dir():
         raise CaptureError(Problem(root, "a capture set is a folder of images with one .lp file; this is a file"))
-    if lp is None and not require_lights and not any(p.is_file() for p in root.glob("*.lp")):
-        lightfile = None
-        files = sorted(p for p in root.iterdir()
-                       if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file() and not p.name.startswith("."))
-        if not files:
-            problems.append(Problem(root, "no images in the folder (.tif, .png, .jpg or raw)"))
-        names = [p.name for p in files]
-        lp_path = None
-    else:
-        lp_path = Path(lp) if lp is not None else find_light_file(root, problems)
-        if lp_path is None:
-            _read_meta(root / CAPTURE_JSON, problems)
-            raise CaptureError(problems)
-        lightfile = read_lp(lp_path)
-        names = lightfile.names
-        files = [resolve_image(lp_path.parent, name) for name in names]
+    lightfile, lp_path, names, files = _listed_images(root, lp, require_lights, problems)
     meta = _read_meta(root / CAPTURE_JSON, problems)
     if lightfile is not None:
         problems.extend(lightfile.problems)
     warnings = list(lightfile.warnings) if lightfile is not None else []
+    infos, raw = _probe_images(files, names, lp_path, lightfile, decode, demosaic, problems)
+    height, width, channels, dtype = _common_format(infos, files, problems)
+    _check_meta(meta, len(names), (width, height) if infos else None, root / CAPTURE_JSON, problems)
+    if problems:
+        raise CaptureError(problems)
+    return CaptureSet(
+        root=root, lp_path=lp_path, names=list(names), files=files,
+        lights=lightfile.lights if lightfile is not None else None,
+        height=height, width=width, channels=channels, dtype=np.dtype(dtype), meta=meta,
+        warnings=warnings, raw=raw,
+    )
 
+
+def _listed_images(root: Path, lp, require_lights: bool, problems: list[Problem]):
+    """(light file or None, its path or None, image names, image paths) of the folder."""
+    if lp is None and not require_lights and not any(p.is_file() for p in root.glob("*.lp")):
+        files = sorted(p for p in root.iterdir()
+                       if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file() and not p.name.startswith("."))
+        if not files:
+            problems.append(Problem(root, "no images in the folder (.tif, .png, .jpg or raw)"))
+        return None, None, [p.name for p in files], files
+    lp_path = Path(lp) if lp is not None else find_light_file(root, problems)
+    if lp_path is None:
+        _read_meta(root / CAPTURE_JSON, problems)
+        raise CaptureError(problems)
+    lightfile = read_lp(lp_path)
+    return lightfile, lp_path, lightfile.names, [resolve_image(lp_path.parent, name) for name in lightfile.names]
+
+
+def _probe_images(files, names, lp_path, lightfile, decode: bool, demosaic: str, problems: list[Problem]):
+    """{row: ImageInfo} of the readable images (a file named by several rows is read once), and
+    the raw settings (the first raw image's as-shot white balance) or None."""
     raw = None
     infos: dict[int, ImageInfo] = {}
-    probed: dict[Path, ImageInfo | None] = {}  # a file named by several rows is read once
+    probed: dict[Path, ImageInfo | None] = {}
     for i, f in enumerate(files):
         if not f.exists():
             problems.append(Problem(lp_path, f"image {names[i]!r} is listed but missing "
@@ -392,35 +408,42 @@ def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool
         except ImageReadError as exc:
             probed[f] = None
             problems.append(Problem(f, f"{exc}; replace or re-export it"))
+    return infos, raw
 
-    height = width = channels = 0
-    dtype = np.dtype(np.uint8)
-    if infos:
-        for attr, label in (("size", "size"), ("channels", "channel count"), ("dtype", "bit depth")):
-            def key(info: ImageInfo):
-                return {"size": (info.width, info.height), "channels": info.channels,
-                        "dtype": info.bit_depth}[attr]
 
-            counts = Counter(key(info) for info in infos.values())
-            majority, _ = counts.most_common(1)[0]
-            for i, info in infos.items():
-                if key(info) != majority:
-                    shown = {"size": lambda v: f"{v[0]}x{v[1]}", "channels": str, "dtype": lambda v: f"{v}-bit"}[attr]
-                    problems.append(Problem(files[i], f"{label} {shown(key(info))} differs from the rest of the set "
-                                                      f"({shown(majority)}); every image must match"))
-        first = next(iter(infos.values()))
-        sizes = Counter((v.height, v.width) for v in infos.values()).most_common(1)[0][0]
-        height, width = sizes
-        channels = Counter(v.channels for v in infos.values()).most_common(1)[0][0]
-        dtype = Counter(np.dtype(v.dtype) for v in infos.values()).most_common(1)[0][0] if infos else first.dtype
+#: (ImageInfo's key, its name in messages, how a value is shown) of what every image must share
+_SHARED_FORMAT = (
+    (lambda info: (info.width, info.height), "size", lambda v: f"{v[0]}x{v[1]}"),
+    (lambda info: info.channels, "channel count", str),
+    (lambda info: info.bit_depth, "bit depth", lambda v: f"{v}-bit"),
+)
 
-    n = len(names)
-    cj = root / CAPTURE_JSON
+
+def _common_format(infos: dict[int, ImageInfo], files, problems: list[Problem]):
+    """(height, width, channels, dtype) of the majority; each image that differs is a problem."""
+    if not infos:
+        return 0, 0, 0, np.dtype(np.uint8)
+    for key, label, shown in _SHARED_FORMAT:
+        majority, _ = Counter(key(info) for info in infos.values()).most_common(1)[0]
+        for i, info in infos.items():
+            if key(info) != majority:
+                problems.append(Problem(files[i], f"{label} {shown(key(info))} differs from the rest of the set "
+                                                  f"({shown(majority)}); every image must match"))
+    height, width = Counter((v.height, v.width) for v in infos.values()).most_common(1)[0][0]
+    channels = Counter(v.channels for v in infos.values()).most_common(1)[0][0]
+    dtype = Counter(np.dtype(v.dtype) for v in infos.values()).most_common(1)[0][0]
+    return height, width, channels, dtype
+
+
+def _check_meta(meta: CaptureMeta, n: int, size: tuple[int, int] | None, cj: Path, problems: list[Problem]):
+    """``capture.json``'s per-light fields against the ``n`` lights and the white region against
+    the images' ``size`` (width, height; None: no readable image)."""
     for fld in ("light_gains", "light_positions"):
         values = getattr(meta, fld)
         if values is not None and len(values) != n:
             problems.append(Problem(cj, f"field {fld!r} has {len(values)} entries for {n} lights; give one per light"))
-    if meta.white_region is not None and infos:
+    if meta.white_region is not None and size is not None:
+        width, height = size
         x, y, w, h = meta.white_region
         if x < 0 or y < 0 or x + w > width or y + h > height:
             problems.append(Problem(cj, f"field 'white_region' {list(meta.white_region)} lies outside the "
@@ -429,16 +452,6 @@ def open_capture(path: str | Path, *, lp: str | Path | None = None, decode: bool
         flat = np.asarray([g if isinstance(g, (tuple, list)) else (g, g, g) for g in meta.light_gains], float)
         if flat.size and (not np.all(np.isfinite(flat)) or np.any(flat <= 0)):
             problems.append(Problem(cj, "field 'light_gains' must be positive finite numbers"))
-
-    if problems:
-        raise CaptureError(problems)
-    return CaptureSet(
-        root=root, lp_path=lp_path, names=list(names), files=files,
-        lights=lightfile.lights if lightfile is not None else None,
-        height=height, width=width, channels=channels, dtype=np.dtype(dtype), meta=meta,
-        warnings=warnings, raw=raw,
-    )
-
 
 def write_capture(
     path: str | Path,
