@@ -27,6 +27,7 @@ from pipeline.simulate.renderer import (
     radiance_bound,
     render_capture,
     rng_for,
+    true_maps,
 )
 from pipeline.simulate.scene import Scene, SphereSpec
 from pipeline.simulate.surfaces import SurfaceMaps, add_sphere
@@ -163,37 +164,53 @@ def render_campaign(scene: Scene) -> Campaign:
     rotated = any(abs(a % 360) > 1e-9 for a in spec.rotations.values())
     margin = int(math.ceil((math.hypot(th, tw) - min(th, tw)) / 2)) + 2 if rotated else 0
     big, mat = build_maps(scene, shape=(big_h + 2 * margin, big_w + 2 * margin))
-    ids = mat["ids"]
+    plans = [_plan_tile(scene, big, mat["ids"], r, c, (step_y, step_x), margin)
+             for r in range(rows) for c in range(cols)]
+    exposure = _campaign_exposure(scene, plans)
+    tiles, hints = _tiles_and_hints(scene, plans, exposure, mat["materials"])
+    win = (slice(margin, margin + big_h), slice(margin, margin + big_w))
+    capture_type = "free-hand" if scene.lights.kind == "free-hand" else plans[0][-1]
+    info = {"scene": scene.name, "size": [big_h, big_w], "tiles": [rows, cols], "tile_size": [th, tw],
+            "step": [step_y, step_x], "overlap": spec.overlap, "exposure": exposure,
+            "effects": scene.effects.named(), "encoding": scene.encoding, "materials": mat["materials"]}
+    return Campaign(name=scene.name, tiles=tiles, truth=true_maps(big, win), info=info,
+                    capture_type=capture_type, hints=hints)
+
+
+def _plan_tile(scene: Scene, big: SurfaceMaps, ids, r: int, c: int, step: tuple[int, int], margin: int):
+    """What tile (r, c) is made of: (r, c, name, rotation, (x, y), affine, maps, spheres, lights, source)."""
+    spec = scene.campaign
+    rows, cols = spec.tiles
+    th, tw = spec.tile_size
+    name = tile_name(r, c, rows, cols)
+    theta = float(spec.rotations.get(name, 0.0))
+    x, y = c * step[1], r * step[0]
+    centre = (x + (tw - 1) / 2, y + (th - 1) / 2)
+    affine = _affine(theta, (th, tw), centre)
+    if abs(theta % 360) < 1e-9:
+        maps = _crop(big, y + margin, x + margin, th, tw)
+    else:
+        shifted = affine.copy()
+        shifted[:, 2] += margin
+        maps = sample_tile(big, shifted, theta, (th, tw))
+    spheres = []
+    if spec.sphere_radius > 0:
+        sr = spec.sphere_radius
+        jit = rng_for(scene.seed, "sphere", name).uniform(-0.2, 0.2, 2) * sr
+        sph = SphereSpec(cx=float(tw - 1 - 1.6 * sr + jit[0]), cy=float(th - 1 - 1.6 * sr + jit[1]), r=sr)
+        if sph.cx < sr or sph.cy < sr:
+            raise ParameterError(f"scene {scene.name!r}: campaign.sphere_radius {sr} is too large "
+                                 f"for {tw}x{th} tiles")
+        add_sphere(maps, sph, ids, focal_length=scene.camera.focal_length_px if scene.camera else None)
+        spheres = [{"cx": sph.cx, "cy": sph.cy, "r": sph.r, "cz": 0.0}]
+    directions, source = make_lights(scene.lights, rng_for(scene.seed, "lights", name))
+    return (r, c, name, theta, (x, y), affine, maps, spheres, directions, source)
+
+
+def _campaign_exposure(scene: Scene, plans: list) -> float:
+    """One exposure for the whole campaign: the radiance bound over all tiles (their gains and
+    positions as :func:`render_capture` draws them), less the room for the per-tile gains."""
     fx = scene.effects
-
-    plans = []
-    for r in range(rows):
-        for c in range(cols):
-            name = tile_name(r, c, rows, cols)
-            theta = float(spec.rotations.get(name, 0.0))
-            x, y = c * step_x, r * step_y
-            centre = (x + (tw - 1) / 2, y + (th - 1) / 2)
-            affine = _affine(theta, (th, tw), centre)
-            if abs(theta % 360) < 1e-9:
-                maps = _crop(big, y + margin, x + margin, th, tw)
-            else:
-                shifted = affine.copy()
-                shifted[:, 2] += margin
-                maps = sample_tile(big, shifted, theta, (th, tw))
-            spheres = []
-            if spec.sphere_radius > 0:
-                sr = spec.sphere_radius
-                jit = rng_for(scene.seed, "sphere", name).uniform(-0.2, 0.2, 2) * sr
-                sph = SphereSpec(cx=float(tw - 1 - 1.6 * sr + jit[0]), cy=float(th - 1 - 1.6 * sr + jit[1]), r=sr)
-                if sph.cx < sr or sph.cy < sr:
-                    raise ParameterError(f"scene {scene.name!r}: campaign.sphere_radius {sr} is too large "
-                                         f"for {tw}x{th} tiles")
-                add_sphere(maps, sph, ids, focal_length=scene.camera.focal_length_px if scene.camera else None)
-                spheres = [{"cx": sph.cx, "cy": sph.cy, "r": sph.r, "cz": 0.0}]
-            directions, source = make_lights(scene.lights, rng_for(scene.seed, "lights", name))
-            plans.append((r, c, name, theta, (x, y), affine, maps, spheres, directions, source))
-
-    # one exposure for the whole campaign (the bound over all tiles), then per-tile gains
     bounds = []
     for _r, _c, name, _theta, _xy, _affine_, maps, _spheres, directions, _source in plans:
         key = (name,)
@@ -203,8 +220,13 @@ def render_campaign(scene: Scene) -> Campaign:
         if fx.near_lights is not None:
             positions = near_positions(directions, fx.near_lights, rng_for(scene.seed, "near", *key))
         bounds.append(radiance_bound(maps, scene, gains, positions))
-    exposure = auto_exposure(max(bounds), scene) / (1.0 + spec.exposure_spread)
+    return auto_exposure(max(bounds), scene) / (1.0 + scene.campaign.exposure_spread)
 
+
+def _tiles_and_hints(scene: Scene, plans: list, exposure: float, materials) -> tuple[list, list]:
+    """The tiles (each rendered when asked, with its exposure gain) and the position hints."""
+    spec = scene.campaign
+    th, tw = spec.tile_size
     tiles, hints = [], []
     hint_rng = rng_for(scene.seed, "hints")
     for r, c, name, theta, (x, y), affine, maps, spheres, directions, source in plans:
@@ -213,8 +235,8 @@ def render_campaign(scene: Scene) -> Campaign:
             gain = float(rng_for(scene.seed, "gain", name).uniform(1 - spec.exposure_spread,
                                                                    1 + spec.exposure_spread))
         factory = partial(_render_tile, scene, maps, directions, source, name, exposure, gain, spheres,
-                          mat["materials"], dict(scene=scene.name, tile=name, offset=[x, y], rotation=theta,
-                                                 affine=affine.tolist(), size=[th, tw]))
+                          materials, dict(scene=scene.name, tile=name, offset=[x, y], rotation=theta,
+                                          affine=affine.tolist(), size=[th, tw]))
         tiles.append(Tile(name=name, offset=(float(x), float(y)), rotation=theta, gain=gain,
                           affine=affine, grid=(r, c), factory=factory, size=(th, tw), spheres=spheres))
         pos = np.array([x, y], float)
@@ -224,20 +246,4 @@ def render_campaign(scene: Scene) -> Campaign:
         if spec.write_rotation_hints:
             hint["rotation"] = theta
         hints.append(hint)
-
-    win = (slice(margin, margin + big_h), slice(margin, margin + big_w))
-    truth = {
-        "normals": np.ascontiguousarray(np.moveaxis(big.normals[win], -1, 0), np.float32),
-        "albedo": np.ascontiguousarray(np.moveaxis(big.albedo[win], -1, 0), np.float32),
-        "specular": np.ascontiguousarray(np.moveaxis(big.ks[win], -1, 0), np.float32),
-        "gloss": big.ks[win].mean(axis=-1).astype(np.float32),
-        "exponent": big.exponent[win].astype(np.float32),
-        "height": big.height[win].astype(np.float32),
-        "materials": big.material[win].astype(np.uint8),
-    }
-    capture_type = "free-hand" if scene.lights.kind == "free-hand" else plans[0][-1]
-    info = {"scene": scene.name, "size": [big_h, big_w], "tiles": [rows, cols], "tile_size": [th, tw],
-            "step": [step_y, step_x], "overlap": spec.overlap, "exposure": exposure,
-            "effects": fx.named(), "encoding": scene.encoding, "materials": mat["materials"]}
-    return Campaign(name=scene.name, tiles=tiles, truth=truth, info=info, capture_type=capture_type,
-                    hints=hints)
+    return tiles, hints

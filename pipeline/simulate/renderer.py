@@ -209,7 +209,7 @@ def render_capture(scene: Scene, maps: SurfaceMaps, directions: np.ndarray, sour
             images[i] = image
     info["exposure"] = float(exposure)
     info["gain"] = float(gain)
-    truth.update(_true_maps(maps, directions))
+    truth.update(true_maps(maps), lights=np.asarray(directions, np.float64))
     if material_info is not None:
         info["materials"] = material_info
     if spheres:
@@ -306,18 +306,17 @@ def _produce(scene: Scene, maps: SurfaceMaps, directions, exposure: float, key, 
         yield image
 
 
-def _true_maps(maps: SurfaceMaps, directions) -> dict[str, np.ndarray]:
-    """The surface's true maps (channel-first where per channel) and the true lights."""
-    return dict(
-        normals=np.ascontiguousarray(np.moveaxis(maps.normals, -1, 0), np.float32),
-        albedo=np.ascontiguousarray(np.moveaxis(maps.albedo, -1, 0), np.float32),
-        specular=np.ascontiguousarray(np.moveaxis(maps.ks, -1, 0), np.float32),
-        gloss=maps.ks.mean(axis=-1).astype(np.float32),
-        exponent=maps.exponent.astype(np.float32),
-        height=maps.height.astype(np.float32),
-        materials=maps.material.astype(np.uint8),
-        lights=np.asarray(directions, np.float64),
-    )
+def true_maps(maps: SurfaceMaps, win: tuple[slice, slice] = (slice(None), slice(None))) -> dict[str, np.ndarray]:
+    """The surface's true maps in the window ``win`` (row, col slices), channel-first where per channel."""
+    return {
+        "normals": np.ascontiguousarray(np.moveaxis(maps.normals[win], -1, 0), np.float32),
+        "albedo": np.ascontiguousarray(np.moveaxis(maps.albedo[win], -1, 0), np.float32),
+        "specular": np.ascontiguousarray(np.moveaxis(maps.ks[win], -1, 0), np.float32),
+        "gloss": maps.ks[win].mean(axis=-1).astype(np.float32),
+        "exponent": maps.exponent[win].astype(np.float32),
+        "height": maps.height[win].astype(np.float32),
+        "materials": maps.material[win].astype(np.uint8),
+    }
 
 def _sphere_info(scene: Scene) -> list[dict]:
     return [{"cx": s.cx, "cy": s.cy, "r": s.r, "cz": 0.0} for s in scene.spheres]
