@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from pipeline.simulate.scene import BloomFx, JpegFx, LampFx, LightSpreadFx, NoiseFx
+from pipeline.simulate.effect_specs import BloomFx, JpegFx, LampFx, LightSpreadFx, NoiseFx
 
 FULL_SCALE = 65535.0
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.simulate.scene import LightErrorFx, LightsSpec, NearLightsFx
+from pipeline.simulate.effect_specs import LightErrorFx, NearLightsFx
+from pipeline.simulate.scene import LightsSpec
 
 # rings of each dome: (number of lights, elevation in degrees)
 DOME_RINGS: dict[str, list[tuple[int, float]]] = {

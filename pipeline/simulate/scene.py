@@ -18,9 +18,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from pipeline.errors import FormatError
+from pipeline.simulate.effect_specs import Effects, SpecModel
 
 __all__ = [
     "Scene",
@@ -32,10 +33,6 @@ __all__ = [
 RGB = tuple[float, float, float]
 
 
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=False)
-
-
 def _rgb(value: Any) -> Any:
     """Accept one number for a grey colour."""
     if isinstance(value, (int, float)):
@@ -43,7 +40,7 @@ def _rgb(value: Any) -> Any:
     return value
 
 
-class MaterialSpec(_Model):
+class MaterialSpec(SpecModel):
     """Lambertian albedo plus a Blinn-Phong lobe ``ks (n . h)^exponent`` (coloured for metals)."""
 
     albedo: RGB
@@ -67,7 +64,7 @@ class MaterialSpec(_Model):
 
 # --- surfaces --------------------------------------------------------------------------------
 
-class MosaicSurface(_Model):
+class MosaicSurface(SpecModel):
     """Tesserae (jittered Voronoi cells) with small random tilts, set proud of recessed grout."""
 
     kind: Literal["mosaic"]
@@ -78,7 +75,7 @@ class MosaicSurface(_Model):
     mix: dict[str, float] = Field(default_factory=lambda: {"stone": 0.6, "glass": 0.25, "gold": 0.15})
 
 
-class DiscsSurface(_Model):
+class DiscsSurface(SpecModel):
     """Round tesserae (flat, tilted discs) set in grout; some near-black, as calibration distractors."""
 
     kind: Literal["discs"]
@@ -100,7 +97,7 @@ class DiscsSurface(_Model):
         return self
 
 
-class LeafSurface(_Model):
+class LeafSurface(SpecModel):
     """A leaf (ellipse, midrib and veins in relief) lying on paper."""
 
     kind: Literal["leaf"]
@@ -110,7 +107,7 @@ class LeafSurface(_Model):
     background: str = "paper"
 
 
-class CoinsSurface(_Model):
+class CoinsSurface(SpecModel):
     """Coins (raised discs with rim and relief) lying on paper."""
 
     kind: Literal["coins"]
@@ -122,7 +119,7 @@ class CoinsSurface(_Model):
     background: str = "paper"
 
 
-class ChartSurface(_Model):
+class ChartSurface(SpecModel):
     """A flat colour chart: a grid of matte patches on a black card."""
 
     kind: Literal["chart"]
@@ -131,7 +128,7 @@ class ChartSurface(_Model):
     border: float = Field(0.08, ge=0, lt=0.5, description="gap between patches / patch pitch")
 
 
-class FlatSurface(_Model):
+class FlatSurface(SpecModel):
     """One flat material over the whole image (for isolating effects)."""
 
     kind: Literal["flat"]
@@ -149,7 +146,7 @@ Surface = Annotated[
 DOMES = ("broncolor-48", "poly-58", "flash-18")
 
 
-class LightsSpec(_Model):
+class LightsSpec(SpecModel):
     """Where the lights are: a dome preset, a free-hand cluster, or an explicit list."""
 
     kind: Literal["dome", "free-hand", "list"] = "dome"
@@ -170,135 +167,9 @@ class LightsSpec(_Model):
         return self
 
 
-# --- effects -----------------------------------------------------------------------------------
-
-class NoiseFx(_Model):
-    """Sensor noise: Poisson shot noise (Gaussian approximation) plus Gaussian read noise."""
-
-    full_well: float = Field(40000.0, gt=0, description="electrons at 65535 DN (sets the shot noise)")
-    read: float = Field(4.0, ge=0, description="read noise std, DN")
-
-
-class SaturationFx(_Model):
-    """Overexpose and clip at the sensor's saturation level."""
-
-    level: float = Field(1.0, gt=0, le=1, description="clip level / 65535")
-    overexpose: float = Field(1.6, ge=1, description="exposure multiplier over the auto exposure")
-
-
-class ShadowsFx(_Model):
-    """Cast shadows from the height map (binary, marched along each light's direction)."""
-
-    max_distance: float = Field(64.0, gt=0, description="longest shadow searched, pixels")
-
-
-class AmbientFx(_Model):
-    """A constant ambient light ``level * albedo`` added to every image."""
-
-    level: float = Field(0.05, gt=0, le=1)
-
-
-class LightSpreadFx(_Model):
-    """Per-light intensity and colour differences (LEDs of one dome differ)."""
-
-    intensity: float = Field(0.05, ge=0, le=0.5, description="std of log intensity")
-    colour: float = Field(0.02, ge=0, le=0.3, description="std of per-channel gain")
-    write_gains: bool = Field(False, description="write the corrections (1 / true gains) to capture.json light_gains")
-
-
-class NearLightsFx(_Model):
-    """Lights at a finite distance: per-pixel direction, inverse-square falloff."""
-
-    distance: float = Field(1250.0, gt=0, description="light distance from the image centre, pixels")
-    jitter: float = Field(0.0, ge=0, lt=0.5, description="relative spread of the distance")
-    write_positions: bool = Field(True, description="write light_positions to capture.json")
-    write_distance: bool = Field(False, description="write sphere_distance (the mean distance) to capture.json")
-
-
-class VignettingFx(_Model):
-    """Radial falloff ``1 - strength (r / r_corner)^2``."""
-
-    strength: float = Field(0.3, gt=0, lt=1)
-
-
-class DistortionFx(_Model):
-    """Radial lens distortion ``x_d = x_u (1 + k1 r^2 + k2 r^4)``, r normalised by the half diagonal."""
-
-    k1: float = Field(0.05, ge=-0.3, le=0.3)
-    k2: float = Field(0.0, ge=-0.3, le=0.3)
-
-
-class MisregistrationFx(_Model):
-    """Sub-pixel translation of each image (camera creep between shots)."""
-
-    std: float = Field(0.3, gt=0, le=5, description="std of the shift per axis, pixels")
-
-
-class LightErrorFx(_Model):
-    """Error in the light directions written to the ``.lp`` (rendering uses the true ones)."""
-
-    std_deg: float = Field(1.0, gt=0, le=20)
-
-
-class BloomFx(_Model):
-    """Charge spilling from saturated pixels into their neighbours (before clipping)."""
-
-    sigma: float = Field(1.5, gt=0, le=20, description="width of the spill (Gaussian std), pixels")
-    strength: float = Field(0.3, gt=0, le=1, description="share of the light above saturation that spills")
-
-
-class LampFx(_Model):
-    """Lamps of finite size: each light is an elliptical patch of directions, not a point."""
-
-    radius_deg: float = Field(1.5, gt=0, le=15, description="angular half-size across the lamp, degrees")
-    elongation: float = Field(1.0, ge=1, le=8, description="length over width (long axis along the azimuth)")
-    samples: int = Field(13, ge=3, le=200, description="point lights the patch is integrated with")
-
-
-class JpegFx(_Model):
-    """JPEG compression of each rendered 8-bit image (blocking, ringing), kept in the images."""
-
-    quality: int = Field(90, ge=10, le=100)
-
-
-def _named(value: Any) -> Any:
-    if value is True:
-        return {}
-    if value is False:
-        return None
-    return value
-
-
-class Effects(_Model):
-    """The effects a scene names; each is ``None`` (off, not computed) unless named."""
-
-    noise: NoiseFx | None = None
-    saturation: SaturationFx | None = None
-    shadows: ShadowsFx | None = None
-    ambient: AmbientFx | None = None
-    light_spread: LightSpreadFx | None = None
-    near_lights: NearLightsFx | None = None
-    vignetting: VignettingFx | None = None
-    distortion: DistortionFx | None = None
-    misregistration: MisregistrationFx | None = None
-    light_error: LightErrorFx | None = None
-    bloom: BloomFx | None = None
-    lamp: LampFx | None = None
-    jpeg: JpegFx | None = None
-
-    @field_validator("*", mode="before")
-    @classmethod
-    def _on(cls, v: Any) -> Any:
-        return _named(v)
-
-    def named(self) -> list[str]:
-        """Names of the effects that are on."""
-        return [k for k in type(self).model_fields if getattr(self, k) is not None]
-
-
 # --- scene elements ----------------------------------------------------------------------------
 
-class CameraSpec(_Model):
+class CameraSpec(SpecModel):
     """A pinhole camera at height ``focal_length_px`` above the image centre (perspective).
 
     Without ``[camera]`` the camera is orthographic (viewer ``(0, 0, 1)`` everywhere). With it, the
@@ -310,7 +181,7 @@ class CameraSpec(_Model):
     focal_length_px: float = Field(gt=0)
 
 
-class SphereSpec(_Model):
+class SphereSpec(SpecModel):
     """A black glossy calibration sphere, centre in the surface plane (z = 0)."""
 
     cx: float
@@ -322,14 +193,14 @@ class SphereSpec(_Model):
     partly_outside: bool = Field(False, description="allow the disc past the frame (its centre stays inside)")
 
 
-class WhitePatchSpec(_Model):
+class WhitePatchSpec(SpecModel):
     """A flat matte white reference patch ``[x, y, w, h]`` (pixels)."""
 
     region: tuple[int, int, int, int]
     albedo: float = Field(0.9, gt=0, le=1)
 
 
-class CampaignSpec(_Model):
+class CampaignSpec(SpecModel):
     """One large scene cut into overlapping tiles, each its own capture set with its own lights."""
 
     tiles: tuple[int, int] = Field((3, 3), description="rows, cols")
@@ -349,7 +220,7 @@ class CampaignSpec(_Model):
         return v
 
 
-class Scene(_Model):
+class Scene(SpecModel):
     """A whole scene. See ``docs/SCENES.md``."""
 
     name: str = "scene"

@@ -14,7 +14,8 @@ from pipeline.errors import FormatError
 from pipeline.simulate import effects as fxm
 from pipeline.simulate import render
 from pipeline.simulate.materials import MATERIAL_IDS
-from pipeline.simulate.scene import LampFx, scene_from_dict
+from pipeline.simulate.effect_specs import LampFx
+from pipeline.simulate.scene import scene_from_dict
 
 SPHERE = [{"cx": 24.0, "cy": 24.0, "r": 18.0}]
 
