@@ -123,33 +123,13 @@ def run_dome_session(dome: Dome, out: str | Path, *, driver: DomeDriver, camera,
                     continue
                 if progress:
                     progress(len(cset.shots) / count, f"LED {led + 1} of {count}")
-                for attempt in range(1 + retakes):
-                    driver.led_on(led, brightness=cfg.brightness, duration_ms=cfg.duration_ms)
-                    wait_settled(cfg)
-                    shot = camera.capture()
-                    driver.all_off()
-                    image, suffix = decode(shot)
-                    reference = statistics.median(signals) if signals else None
-                    found = check_image(image, dark=dark, reference=reference, options=opts)
-                    if found.lit:
-                        break
-                    if attempt < retakes:
-                        retaken += 1
-                        log.info("LED %d: %s; taking it again", led + 1, found.problems[0])
-                record = {"led": led + 1, "attempts": attempt + 1, "checks": found.to_dict(),
-                          "direction": [float(v) for v in dome.directions[led]]}
+                shot, image, suffix, found, attempts = _photograph(
+                    led, driver=driver, camera=camera, dome=dome, dark=dark, signals=signals, opts=opts,
+                    retakes=retakes)
+                retaken += attempts - 1
+                record = _record(cset, dome, led, shot, image, suffix, found, attempts)
                 if found.lit:
-                    shape = list(image.shape)
-                    if cset.state.setdefault("shape", shape) != shape:
-                        raise DeviceError(f"camera: the photograph of LED {led + 1} is {shape[1]}x{shape[0]}, the set's "
-                                          f"are {cset.state['shape'][1]}x{cset.state['shape'][0]}: put the camera "
-                                          f"back to the session's settings and {RESUME}", "protocol")
-                    name = f"led{led + 1:03d}{suffix}"
-                    cset.add_image(name, shot.data)
-                    record.update(file=name, status="flagged" if found.problems else "ok", camera_file=shot.filename)
                     signals.append(found.signal)
-                else:
-                    record.update(file=None, status="flagged")
                 for p in found.problems:
                     warnings.append(f"LED {led + 1}: {p}")
                     log.info("LED %d: %s", led + 1, p)
@@ -172,6 +152,46 @@ def run_dome_session(dome: Dome, out: str | Path, *, driver: DomeDriver, camera,
     flagged = [s["led"] for s in cset.shots if s["status"] == "flagged"]
     return DomeReport(out=cset.out, leds=count, kept=len(cset.kept()), flagged=flagged, retakes=retaken,
                       resumed_from=resumed_from, warnings=warnings)
+
+
+def _photograph(led: int, *, driver: DomeDriver, camera, dome: Dome, dark: float, signals: list[float],
+                opts: CheckOptions, retakes: int):
+    """LED ``led`` alone, photographed and checked; a dark photograph is taken again ``retakes`` times.
+
+    Returns (shot, image, suffix, checks, attempts).
+    """
+    cfg = dome.config
+    for attempt in range(1 + retakes):
+        driver.led_on(led, brightness=cfg.brightness, duration_ms=cfg.duration_ms)
+        wait_settled(cfg)
+        shot = camera.capture()
+        driver.all_off()
+        image, suffix = decode(shot)
+        reference = statistics.median(signals) if signals else None
+        found = check_image(image, dark=dark, reference=reference, options=opts)
+        if found.lit:
+            break
+        if attempt < retakes:
+            log.info("LED %d: %s; taking it again", led + 1, found.problems[0])
+    return shot, image, suffix, found, attempt + 1
+
+
+def _record(cset: SessionSet, dome: Dome, led: int, shot, image, suffix: str, found, attempts: int) -> dict:
+    """The session's record of LED ``led``; a lit photograph is added to the set (its size must be the set's)."""
+    record = {"led": led + 1, "attempts": attempts, "checks": found.to_dict(),
+              "direction": [float(v) for v in dome.directions[led]]}
+    if not found.lit:
+        record.update(file=None, status="flagged")
+        return record
+    shape = list(image.shape)
+    if cset.state.setdefault("shape", shape) != shape:
+        raise DeviceError(f"camera: the photograph of LED {led + 1} is {shape[1]}x{shape[0]}, the set's "
+                          f"are {cset.state['shape'][1]}x{cset.state['shape'][0]}: put the camera "
+                          f"back to the session's settings and {RESUME}", "protocol")
+    name = f"led{led + 1:03d}{suffix}"
+    cset.add_image(name, shot.data)
+    record.update(file=name, status="flagged" if found.problems else "ok", camera_file=shot.filename)
+    return record
 
 
 def _flag_notes(shots: list[dict]) -> list[str]:
