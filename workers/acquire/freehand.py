@@ -159,32 +159,19 @@ def run_watch(folder: str | Path, out: str | Path, *, basis: str = "ptm", min_li
     watcher = FolderWatcher(folder, settle_s=settle_s, ignore_existing=not existing)
     skipped: list[str] = []
     warnings: list[str] = []
-
-    def current() -> Coverage:
-        lights = np.array([s["direction"] for s in cset.kept()]).reshape(-1, 3)
-        return coverage(lights, basis=basis, min_lights=min_lights, max_gap_deg=max_gap_deg,
-                        max_condition=max_condition)
-
-    cov = current()
-    drawn = [0.0]
-
-    def draw(force: bool = False) -> None:
-        if png is not None and (force or time.monotonic() - drawn[0] >= png_every_s):
-            write_coverage_png(png, cov, title=f"{cset.out.name}: light coverage")
-            drawn[0] = time.monotonic()
-
-    draw(force=True)
+    rules = {"basis": basis, "min_lights": min_lights, "max_gap_deg": max_gap_deg, "max_condition": max_condition}
+    cov = _coverage_of(cset, rules)
+    picture = _CoveragePicture(png, png_every_s, f"{cset.out.name}: light coverage")
+    picture.draw(cov, force=True)
     stopped = "idle"
     last = time.monotonic()
     new = 0
     pending: list[Path] = []  # images seen before the sphere was found
     try:
         while True:
-            if stop_when_enough and cov.enough:
-                stopped = "enough"
-                break
-            if max_images is not None and new >= max_images:
-                stopped = "max-images"
+            reason = _stop_reason(cov, new, stop_when_enough, max_images)
+            if reason:
+                stopped = reason
                 break
             paths = [p for p in watcher.poll() if str(p) not in taken]
             if not paths:
@@ -195,32 +182,70 @@ def run_watch(folder: str | Path, out: str | Path, *, basis: str = "ptm", min_li
             last = time.monotonic()
             for path in paths:
                 new += 1
-                try:
-                    image = read_image(path)
-                except ImageReadError as exc:
-                    skipped.append(path.name)
-                    warnings.append(f"{path.name}: skipped: {exc}")
+                message = _take_file(cset, tracker, path, opts, pending, skipped, warnings, encoding)
+                if message is None:
                     continue
-                message = _take(cset, tracker, path, image, opts, pending, skipped, warnings)
-                if tracker.sphere is not None:
-                    cset.state["sphere"] = tracker.sphere.to_dict()
-                cset.write(_meta(tracker.sphere, encoding))
                 taken.add(str(path))
-                cov = current()
-                draw()
+                cov = _coverage_of(cset, rules)
+                picture.draw(cov)
                 if on_update is not None:
                     on_update(cov, message)
-                if (max_images is not None and new >= max_images) or (stop_when_enough and cov.enough):
+                if _stop_reason(cov, new, stop_when_enough, max_images):
                     break  # the rest of this batch is not taken
     except KeyboardInterrupt:
         stopped = "interrupted"
     cset.state["complete"] = cov.enough
     if cset.shots:
         cset.write(_meta(tracker.sphere, encoding))
-    draw(force=True)
+    picture.draw(cov, force=True)
     return WatchReport(out=cset.out, kept=len(cset.kept()), skipped=skipped, coverage=cov, stopped=stopped,
                        warnings=warnings)
 
+
+def _coverage_of(cset: SessionSet, rules: dict) -> Coverage:
+    """The coverage of the set's kept lights under the session's rules."""
+    lights = np.array([s["direction"] for s in cset.kept()]).reshape(-1, 3)
+    return coverage(lights, **rules)
+
+
+def _stop_reason(cov: Coverage, new: int, stop_when_enough: bool, max_images: int | None) -> str | None:
+    """Why the session stops now (``'enough'``, ``'max-images'``), or None."""
+    if stop_when_enough and cov.enough:
+        return "enough"
+    if max_images is not None and new >= max_images:
+        return "max-images"
+    return None
+
+
+@dataclass
+class _CoveragePicture:
+    """The coverage picture at ``png`` (None: none), redrawn at most every ``every_s`` seconds unless forced."""
+
+    png: Path | None
+    every_s: float
+    title: str
+    drawn: float = 0.0
+
+    def draw(self, cov: Coverage, force: bool = False) -> None:
+        if self.png is not None and (force or time.monotonic() - self.drawn >= self.every_s):
+            write_coverage_png(self.png, cov, title=self.title)
+            self.drawn = time.monotonic()
+
+
+def _take_file(cset: SessionSet, tracker: SphereTracker, path: Path, opts: CheckOptions, pending: list,
+               skipped: list[str], warnings: list[str], encoding: str | None) -> str | None:
+    """Read and take one new file, then write the set; None when it does not decode (skipped)."""
+    try:
+        image = read_image(path)
+    except ImageReadError as exc:
+        skipped.append(path.name)
+        warnings.append(f"{path.name}: skipped: {exc}")
+        return None
+    message = _take(cset, tracker, path, image, opts, pending, skipped, warnings)
+    if tracker.sphere is not None:
+        cset.state["sphere"] = tracker.sphere.to_dict()
+    cset.write(_meta(tracker.sphere, encoding))
+    return message
 
 def _take(cset: SessionSet, tracker: SphereTracker, path: Path, image: np.ndarray, opts: CheckOptions,
           pending: list, skipped: list[str], warnings: list[str]) -> str:
