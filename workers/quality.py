@@ -310,6 +310,41 @@ def _kd_stage(capture, result, base: RenderParams, kds, run) -> list[Curve]:
     return [Curve("ptm", "kd", kds, np.full(len(kds), ptm[0])), Curve("erti ks=0", "kd", kds, ks0)]
 
 
+def _alpha_stage(report: QualityReport, base: RenderParams, gloss: str, kd: float, kss, alphas, run) -> None:
+    """ks swept at ``kd`` for every alpha: which alpha gives the lowest MSE."""
+    fams = [Family(replace(base, alpha=float(a), kd=kd), "ks", tuple(kss)) for a in alphas]
+    values = run(fams, f"ks at kd = {kd:g}")
+    curves = [Curve(f"erti {gloss} alpha={a:g}", "ks", kss, values[k]) for k, a in enumerate(alphas)]
+    report.curves["alpha"] = curves
+    mins = {f"{a:g}": {"ks": c.minimum.x, "mse": c.minimum.y} for a, c in zip(alphas, curves)}
+    best_alpha = min(mins, key=lambda a: mins[a]["mse"])
+    report.summary.update({"ks_min_by_alpha": mins, "alpha_best": float(best_alpha)})
+    report.summary["note_alpha"] = (f"lowest MSE at alpha = {best_alpha} (ks = {mins[best_alpha]['ks']:g}); "
+                                    f"kd = {kd:g} from the ks = 0 search")
+
+
+def _ks_stage(report: QualityReport, base: dict, gloss: str, kd: float, kss, run) -> float:
+    """ks swept at ``kd`` with G2 and with G3; returns the best ks of ``gloss``."""
+    fams = [Family(replace(base[g], kd=kd), "ks", tuple(kss)) for g in ("g2", "g3")]
+    values = run(fams, f"ks at kd = {kd:g}")
+    curves = [Curve(f"erti {g} kd={kd:g}", "ks", kss, values[k]) for k, g in enumerate(("g2", "g3"))]
+    report.curves["ks"] = curves
+    report.summary.update({f"ks_min_{g}": c.minimum.x for g, c in zip(("g2", "g3"), curves)})
+    report.summary.update({f"mse_min_{g}": c.minimum.y for g, c in zip(("g2", "g3"), curves)})
+    return report.summary[f"ks_min_{gloss}"]
+
+
+def _erti_kd_stage(report: QualityReport, base: dict, kd_curves: list[Curve], ks_ref: float, kds, run) -> None:
+    """kd swept at ``ks_ref`` with G2 and with G3, compared with PTM and ks = 0."""
+    fams = [Family(replace(base[g], ks=ks_ref), "kd", tuple(kds)) for g in ("g2", "g3")]
+    values = run(fams, f"kd at ks = {ks_ref:g}")
+    g2c = Curve(f"erti g2 ks={ks_ref:g}", "kd", kds, values[0])
+    g3c = Curve(f"erti g3 ks={ks_ref:g}", "kd", kds, values[1])
+    report.curves["kd"] = kd_curves + [g2c, g3c]
+    ptm = kd_curves[0].mse
+    report.summary.update(comparison(kds, ptm, kd_curves[1].mse, g2c.mse, g3c.mse, ks_ref))
+
+
 def run_quality(capture_path, result_path, options: QualityOptions | None = None, *, out_dir: str | Path | None = None,
                 progress: Callable[[float, str], None] | None = None) -> QualityReport:
     """Run the thesis's MSE_eRTI procedure (§5.3) for one swept parameter; optionally write CSV + PNG.
@@ -362,34 +397,12 @@ def run_quality(capture_path, result_path, options: QualityOptions | None = None
                            "specular": specular, "luminance_scale": result.attrs.get("luminance_scale"),
                            "gloss_classes": None if base[gloss].gloss_classes is None else list(base[gloss].gloss_classes)})
 
-    if sweep in ("ks", "alpha") or ks is None:
-        if sweep == "alpha":
-            fams = [Family(replace(base[gloss], alpha=float(a), kd=kd_best.x), "ks", tuple(kss)) for a in alphas]
-            values = run(fams, f"ks at kd = {kd_best.x:g}")
-            curves = [Curve(f"erti {gloss} alpha={a:g}", "ks", kss, values[k]) for k, a in enumerate(alphas)]
-            report.curves["alpha"] = curves
-            mins = {f"{a:g}": {"ks": c.minimum.x, "mse": c.minimum.y} for a, c in zip(alphas, curves)}
-            best_alpha = min(mins, key=lambda a: mins[a]["mse"])
-            report.summary.update({"ks_min_by_alpha": mins, "alpha_best": float(best_alpha)})
-            report.summary["note_alpha"] = (f"lowest MSE at alpha = {best_alpha} (ks = {mins[best_alpha]['ks']:g}); "
-                                            f"kd = {kd_best.x:g} from the ks = 0 search")
-        else:
-            fams = [Family(replace(base[g], kd=kd_best.x), "ks", tuple(kss)) for g in ("g2", "g3")]
-            values = run(fams, f"ks at kd = {kd_best.x:g}")
-            curves = [Curve(f"erti {g} kd={kd_best.x:g}", "ks", kss, values[k]) for k, g in enumerate(("g2", "g3"))]
-            report.curves["ks"] = curves
-            report.summary.update({f"ks_min_{g}": c.minimum.x for g, c in zip(("g2", "g3"), curves)})
-            report.summary.update({f"mse_min_{g}": c.minimum.y for g, c in zip(("g2", "g3"), curves)})
-            ks_chosen = report.summary[f"ks_min_{gloss}"]
+    if sweep == "alpha":
+        _alpha_stage(report, base[gloss], gloss, kd_best.x, kss, alphas, run)
+    elif sweep == "ks" or ks is None:
+        ks_chosen = _ks_stage(report, base, gloss, kd_best.x, kss, run)
     if sweep == "kd":
-        ks_ref = float(ks) if ks is not None else float(ks_chosen)
-        fams = [Family(replace(base[g], ks=ks_ref), "kd", tuple(kds)) for g in ("g2", "g3")]
-        values = run(fams, f"kd at ks = {ks_ref:g}")
-        g2c = Curve(f"erti g2 ks={ks_ref:g}", "kd", kds, values[0])
-        g3c = Curve(f"erti g3 ks={ks_ref:g}", "kd", kds, values[1])
-        report.curves["kd"] = kd_curves + [g2c, g3c]
-        ptm = kd_curves[0].mse
-        report.summary.update(comparison(kds, ptm, kd_curves[1].mse, g2c.mse, g3c.mse, ks_ref))
+        _erti_kd_stage(report, base, kd_curves, float(ks) if ks is not None else float(ks_chosen), kds, run)
     if out_dir is not None:
         write_outputs(report, Path(out_dir))
     return report
