@@ -4,6 +4,9 @@
   function is still two modules that cannot be understood apart);
 - no private name (``_x``) imported from another module;
 - no module in ``workers/`` over about 400 lines;
+- no module of any floor over about 500 lines, and no function over 80 lines except a numba kernel
+  that its module's docstring names (splitting it would cost speed), for every module but the
+  known offenders listed in ``SIZE_OFFENDERS``;
 - imports at the top of a module: one inside a function says why on its own line (``# lazy: ...``,
   e.g. ``# lazy: +0.3 s to every command's start``: what it would cost the commands that import
   the module, measured with ``python -X importtime``);
@@ -29,6 +32,25 @@ UPWARD_ALLOWED = {("workers.cli.serve", "api")}
 MAX_WORKER_LINES = 430
 #: the reason a function-level import gives, on one of its lines
 LAZY = re.compile(r"#\s*lazy:\s*\S")
+#: "about 500" lines a module, 80 a function (issue 30)
+MAX_MODULE_LINES = 500
+MAX_FUNCTION_LINES = 80
+#: Modules still over the limits, left for the work on their subjects (issue 30); every other module
+#: is held to them. Remove an entry when its module complies (a test says when).
+SIZE_OFFENDERS = {
+    "pipeline/fastfit.py": "fused_fit; the numba kernel _kernel, not yet named in the docstring",
+    "pipeline/fit.py": "659 lines; _fit_pixels_numpy",
+    "pipeline/io/export_iiif.py": "829 lines; export_iiif",
+    "stitching/blend.py": "blend_block",
+    "stitching/registration.py": "514 lines",
+    "workers/bench/api.py": "run_load, client",
+    "workers/cluster.py": "get_client",
+    "workers/lights.py": "run_lights",
+    "api/jobs.py": "647 lines; execute_job",
+    "api/main.py": "create_app",
+    "api/migrations/versions/0001_initial_schema.py": "upgrade (the schema's one migration)",
+    "api/storage.py": "stage_archive",
+}
 
 
 def _modules() -> dict[str, Path]:
@@ -215,3 +237,55 @@ def test_upward_imports_are_found():
 
 def test_no_floor_imports_from_a_floor_above():
     assert _upward(_graph()) == []
+
+
+def _is_jitted(node: ast.FunctionDef) -> bool:
+    """Decorated by numba (``numba.njit``, ``@jit(...)``, a module's own ``_jit`` wrapper...)."""
+    return any("jit" in ast.unparse(d).lower() for d in node.decorator_list)
+
+
+def _oversized(source: str) -> list[str]:
+    """What in ``source`` is over the limits: the module's length, and each function over 80 lines
+    (nested ones too) but a numba kernel that the module docstring names."""
+    tree = ast.parse(source)
+    doc = ast.get_docstring(tree) or ""
+    found = []
+    lines = len(source.splitlines())
+    if lines > MAX_MODULE_LINES:
+        found.append(f"{lines} lines")
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            length = node.end_lineno - node.lineno + 1
+            documented_kernel = _is_jitted(node) and re.search(rf"\b{re.escape(node.name)}\b", doc)
+            if length > MAX_FUNCTION_LINES and not documented_kernel:
+                found.append(f"{node.name}: {length} lines")
+    return found
+
+
+def test_oversized_modules_and_functions_are_found():
+    """The check itself: an 81-line function and a long kernel the docstring does not name are
+    reported; an 80-line function and a named kernel are not."""
+    def function(name, length, decorator=""):
+        return decorator + f"def {name}():\n" + "    x = 1\n" * (length - 2) + "    return x\n"
+
+    source = ('"""Kernels. ``named`` stays one loop: splitting it would cost speed."""\n'
+              + function("short", 80) + function("long", 81)
+              + function("named", 120, "@numba.njit\n") + function("unnamed", 120, "@_jit\n"))
+    assert _oversized(source) == ["long: 81 lines", "unnamed: 120 lines"]
+    assert _oversized("x = 1\n" * 501) == ["501 lines"]
+    assert _oversized("x = 1\n" * 500) == []
+
+
+SIZED = sorted(str(p.relative_to(ROOT)) for p in MODULES.values())
+
+
+@pytest.mark.parametrize("path", [p for p in SIZED if p not in SIZE_OFFENDERS])
+def test_modules_and_functions_keep_their_size(path):
+    found = _oversized((ROOT / path).read_text(encoding="utf-8"))
+    assert found == [], f"{path}: {', '.join(found)}; split by subject, into functions that read as their steps"
+
+
+def test_known_size_offenders_still_offend():
+    """An offender that now complies leaves ``SIZE_OFFENDERS``, so the size test guards it too."""
+    mended = [p for p in SIZE_OFFENDERS if not _oversized((ROOT / p).read_text(encoding="utf-8"))]
+    assert mended == [], f"these comply now: remove them from SIZE_OFFENDERS: {mended}"
