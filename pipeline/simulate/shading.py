@@ -1,4 +1,4 @@
-"""The radiance model of the module docstring of :mod:`pipeline.simulate.renderer`, one light at a time.
+"""The radiance model of :mod:`pipeline.simulate.renderer`'s docstring, one light at a time.
 
 Blinn-Phong direct light on the surface maps (and on the spheres' sub-sampled overlays), times the
 per-light gains, the inverse-square falloff and the cast-shadow visibility, plus the ambient level;

@@ -49,7 +49,7 @@ def _elemental_subsets(A: np.ndarray, opts: LTSOptions, cond: Conditioning, cons
 def lts_fit(A, Y, valid, base: SolveResult, cond: Conditioning, constant, dtype, opts: LTSOptions, info):
     """The ``lts`` solver's fit of every pixel; ``base`` is the least-squares fit on the ``valid`` samples.
 
-    The steps of the module docstring: trimmed size ``h``, the best of the elemental starts and the
+    The steps of :mod:`pipeline.solvers`: trimmed size ``h``, the best of the elemental starts and the
     base fit, C-steps until the trimmed sum stops decreasing, one reweighting step.
     """
     K = A.shape[-1]

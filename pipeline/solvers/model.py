@@ -14,7 +14,7 @@ FLOAT_DTYPES = {"float32": np.float32, "float64": np.float64}
 
 @dataclass(frozen=True)
 class Conditioning:
-    """Conditioning remedies applied by every solver (see the module docstring).
+    """Conditioning remedies applied by every solver (see :mod:`pipeline.solvers`).
 
     Attributes
     ----------
@@ -62,7 +62,7 @@ class Conditioning:
 
 @dataclass(frozen=True)
 class LTSOptions:
-    """Options of the ``lts`` solver (see the module docstring).
+    """Options of the ``lts`` solver (see :mod:`pipeline.solvers`).
 
     ``starts=None`` draws enough elemental starts that, with 25% of the samples outliers, at least
     one start is outlier-free with probability 99.9%: ``ceil(log(0.001) / log(1 - 0.75^K))``,
