@@ -20,8 +20,6 @@ import io
 import json
 import logging
 import os
-import shutil
-import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -31,6 +29,7 @@ import numpy as np
 from PIL import Image
 
 from pipeline.errors import FormatError, OutputExists, ParameterError
+from pipeline.io import atomic
 from pipeline.luminance import linear_to_srgb
 
 __all__ = [
@@ -226,37 +225,22 @@ def _check_out(out: str | Path, overwrite: bool, protect: Sequence[str | Path] =
 
 @contextmanager
 def atomic_dir(out: str | Path, *, overwrite: bool = False, protect: Sequence[str | Path] = ()) -> Iterator[Path]:
-    """Yield a temporary sibling folder that becomes ``out`` only when the block succeeds.
+    """Yield a temporary sibling folder that becomes ``out`` only when the block succeeds
+    (:func:`pipeline.io.atomic.atomic_dir`: created with the umask's permissions).
 
     ``out`` is normalised first (``keep/x/..`` is ``keep``), so the temporary folder is never made
     inside the folder it replaces; see :func:`_check_out` for what ``overwrite`` may not replace.
     """
-    out = _check_out(out, overwrite, protect)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with atomic.atomic_dir(_check_out(out, overwrite, protect)) as tmp:
         yield tmp
-        if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
-        tmp.rename(out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 @contextmanager
 def atomic_file(out: str | Path, *, overwrite: bool = False, protect: Sequence[str | Path] = ()) -> Iterator[Path]:
-    """Yield a temporary sibling file path that is renamed to ``out`` when the block succeeds."""
-    out = _check_out(out, overwrite, protect)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
-    tmp = Path(name)
-    try:
-        os.close(fd)
+    """Yield a temporary sibling file path that is renamed to ``out`` when the block succeeds
+    (:func:`pipeline.io.atomic.atomic_file`: created with the umask's permissions)."""
+    with atomic.atomic_file(_check_out(out, overwrite, protect)) as tmp:
         yield tmp
-        tmp.replace(out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def encode_image(image: np.ndarray, fmt: str, *, quality: int = 95) -> bytes:

@@ -21,7 +21,10 @@ from pipeline.io.result import open_result
 
 pytestmark = pytest.mark.browser
 
-LAYERS = ("colour", "normals", "g2", "g3", "mean", "classes", "coeff_0", "coeff_1")
+CHOICE = ("relit", "colour", "normals", "g2", "g3", "mean", "classes")
+"""The manifest's images, the first shown first (the coefficient planes are image services, not images)."""
+LAYERS = CHOICE + ("coeff_0", "coeff_1")
+MIRADOR_PAGE = "mirador.html"  # Mirador configured as docs/EXPORT.md says (crossOriginPolicy 'Anonymous')
 
 
 def _wait(page, script: str, timeout: float = 60.0) -> None:
@@ -63,7 +66,7 @@ def test_iiif_prezi3_loads_the_manifest(demo):
     manifest = Manifest(**data)  # pydantic models of Presentation 3: raises on any invalid field
     choice = manifest.items[0].items[0].items[0].body
     ids = [str(item.model_dump(exclude_none=True)["id"]) for item in choice.items]
-    assert [i.removeprefix(f"{DEFAULT_BASE_URL}iiif/").split("/")[0] for i in ids] == list(LAYERS)
+    assert [i.removeprefix(f"{DEFAULT_BASE_URL}iiif/").split("/")[0] for i in ids] == list(CHOICE)
     assert str(manifest.id) == f"{DEFAULT_BASE_URL}manifest.json"
     # what the export used to write: relative ids, which Presentation 3 (and so iiif-prezi3) refuses
     with pytest.raises(ValueError, match="(?i)url"):
@@ -127,30 +130,34 @@ def _sphere_discs_in_mosaic(demo):
     return res, out
 
 
-def test_mirador_shows_the_canvas_and_switches_colour_to_normals(browser, demo, demo_server, client_pages,
-                                                                 artifacts_dir):
+def test_mirador_shows_the_canvas_and_switches_relit_to_normals(browser, demo, demo_server, client_pages,
+                                                                artifacts_dir):
     url, log = demo_server
     start = len(log)
     with _client(browser, 1100, 800) as (page, errors):
+        console: list[str] = []
+        page.on("console", lambda m: console.append(m.text))
         page.goto(f"{client_pages}pages/mirador.html?manifest={url}manifest.json")
         page.get_by_text("normals", exact=True).wait_for(timeout=60000)  # the layers panel lists the Choice
         _wait(page, "() => document.querySelector('.openseadragon-canvas canvas') !== null")
         time.sleep(1.5)  # tiles drawn (Mirador's viewer is not exposed to wait on)
-        before = _shot(page, artifacts_dir, "mirador-colour")
-        page.get_by_role("button", name="Show layer", exact=True).first.click()  # the first hidden: normals
-        page.get_by_role("button", name="Hide layer", exact=True).first.click()  # the one shown: colour
+        before = _shot(page, artifacts_dir, "mirador-relit")
+        page.get_by_role("button", name="Show layer", exact=True).nth(1).click()  # hidden: colour, normals, ...
+        page.get_by_role("button", name="Hide layer", exact=True).first.click()  # the one shown: relit
         time.sleep(1.5)
         after = _shot(page, artifacts_dir, "mirador-normals")
         state = page.evaluate("() => window.mv.store.getState().layers")
     layers = next(iter(next(iter(state.values())).values()))
     visible = {k.split("/iiif/")[1].split("/")[0]: v.get("visibility") for k, v in layers.items()}
-    assert visible == {"normals": True, "colour": False}, visible
+    assert visible == {"normals": True, "relit": False}, visible
     assert not _errors(log, start) and not errors, (_errors(log, start), errors)
-    # the canvas area (right of the side panel): colour first, then the normals' blue (z up: b >> r, g)
+    # OpenSeadragon's WebGL drawer could read every tile (CORS): no fallback to the canvas drawer
+    assert not [m for m in console if "tainted" in m.lower()], console
+    # the canvas area (right of the side panel): the relit object first, then the normals' blue (z up: b >> r, g)
     view = (slice(100, 700), slice(450, 1050))
     b0, b1 = before[view], after[view]
     assert b1[..., 2].mean() - b1[..., 0].mean() > 40 > b0[..., 2].mean() - b0[..., 0].mean()
-    # no black disc: no-data (the uncovered spheres) is transparent, showing Mirador's light background
+    # no black disc: no-data is filled in on the relit image, transparent on the data layers
     assert (before[view].max(axis=-1) < 40).mean() < 0.002 and (after[view].max(axis=-1) < 40).mean() < 0.002
 
 
@@ -217,3 +224,101 @@ def test_tessera_viewer_shows_no_data_as_a_checkerboard_not_a_black_disc(demo, d
     grey = inner.mean(axis=-1)
     assert inner.size and grey.min() > 180, grey.min()  # 0.75 and 0.90 grey cells: light, no black
     assert set(np.unique(np.rint(grey / 255 * 100))) <= {75.0, 90.0}, np.unique(grey)
+
+
+def _line_coverage(shot: np.ndarray, x: int, rows: slice, reach: int = 150) -> float:
+    """The largest share of ``rows`` in which a column within ``reach`` of ``x`` is a light line (its
+    second difference across the row above 1 code). A seam along a tile edge runs through every row;
+    the mosaic's grout and tessera edges are slanted and cross a column in few rows."""
+    grey = shot[rows].mean(axis=-1)
+    d2 = 2 * grey[:, 1:-1] - grey[:, :-2] - grey[:, 2:]  # index j: column j + 1
+    return float((d2 > 1.0).mean(axis=0)[x - 1 - reach: x - 1 + reach].max())
+
+
+def test_mirador_draws_no_line_at_a_tile_edge(browser, demo, demo_server, client_pages, artifacts_dir):
+    url, log = demo_server
+    tile = json.loads((demo["iiif"] / "iiif" / "relit" / "info.json").read_text())["tiles"][0]["width"]
+    height = json.loads((demo["iiif"] / "manifest.json").read_text())["items"][0]["height"]
+    with _client(browser, 1100, 800) as (page, errors):
+        console: list[str] = []
+        page.on("console", lambda m: console.append(m.text))
+        page.goto(f"{client_pages}pages/{MIRADOR_PAGE}?manifest={url}manifest.json")
+        _wait(page, "() => document.querySelector('.openseadragon-canvas canvas') !== null")
+        time.sleep(1.5)
+        # centre the view on the first vertical tile edge (x = tile), 60 image pixels across (13x)
+        page.evaluate(f"() => window.mv.store.dispatch((Mirador.actions || Mirador).updateViewport('w1', "
+                      f"{{x: {tile}, y: {height / 2}, zoom: {1 / 60}}}))")
+        time.sleep(2.5)
+        box = page.locator(".openseadragon-canvas").bounding_box()
+        shot = _shot(page, artifacts_dir, "mirador-tile-edge")
+    cx, cy = int(box["x"] + box["width"] / 2), int(box["y"] + box["height"] / 2)
+    rows = slice(cy - 250, cy + 250)
+    coverage = _line_coverage(shot, cx, rows)
+    print(f"tile edge near x={cx}: the most line-like column there is light in {coverage:.2f} of the rows")
+    assert not errors and not [m for m in console if "tainted" in m.lower()], (errors, console)
+    assert shot[rows, cx - 100: cx + 100].std() > 3  # the object, magnified, not an empty view
+    # measured on the demo: 0.31 (a tessera edge) with CORS; 0.44 without, at the tile edge (the
+    # canvas drawer's line, with the tainted warning)
+    assert coverage < 0.38, coverage
+
+
+def test_a_vre_finds_the_relightable_data_in_the_manifest_with_prezi3(demo, demo_server):
+    """Reading only the manifest (iiif-prezi3's models) a VRE finds the relight info.json and the .ptm by
+    their declared formats and profiles, opens both, and finds the eRTI service, the thumbnail and the
+    campaign's rights, attribution and provider."""
+    from urllib.request import urlopen
+
+    from iiif_prezi3 import Manifest
+
+    from pipeline.io.export_manifest import PTM_FORMAT, RELIGHT_PROFILE
+
+    url, log = demo_server
+    start = len(log)
+    with urlopen(f"{url}manifest.json") as r:
+        manifest = Manifest(**json.loads(r.read()))
+    rendering = [e.model_dump(exclude_none=True) for e in manifest.rendering]
+    relight = [e for e in rendering if e.get("format") == "application/json" and e.get("profile") == RELIGHT_PROFILE]
+    ptm = [e for e in rendering if e.get("format") == PTM_FORMAT]
+    assert len(relight) == 1 and len(ptm) == 1, rendering
+    with urlopen(str(relight[0]["id"])) as r:
+        info = json.loads(r.read())
+    assert (info["type"], info["colorspace"]) in (("bilinear", "mrgb"), ("ptm", "rgb"))
+    with urlopen(str(info_url := str(relight[0]["id"]).replace("info.json", "plane_0.jpg"))) as r:
+        assert r.status == 200 and r.read(3) == b"\xff\xd8\xff", info_url
+    with urlopen(str(ptm[0]["id"])) as r:
+        assert r.headers["Content-Type"] == PTM_FORMAT and r.read(8) == b"PTM_1.2\n"
+    services = [s.model_dump(exclude_none=True) for s in manifest.service]
+    assert any(s.get("profile") == "urn:tessera:erti:1" for s in services)
+    from tests.conftest import REPO
+
+    assert "urn:tessera:erti:1" in (REPO / "docs" / "EXPORT.md").read_text()  # the profile is documented
+    thumb = manifest.thumbnail[0].model_dump(exclude_none=True)
+    with urlopen(str(thumb["id"])) as r:
+        assert r.status == 200 and "/iiif/relit/" in str(thumb["id"])
+    assert str(manifest.rights).startswith("http://creativecommons.org/licenses/")
+    assert manifest.requiredStatement is not None and manifest.provider
+    assert not _errors(log, start)
+
+
+def test_the_first_image_is_as_bright_as_the_mean_capture(demo):
+    """The manifest's first image (relit) against the mean of every tile's photos, in display codes."""
+    from pipeline.io.capture import open_capture
+    from pipeline.luminance import linear_to_srgb
+
+    manifest = json.loads((demo["iiif"] / "manifest.json").read_text())
+    first = manifest["items"][0]["items"][0]["items"][0]["body"]["items"][0]
+    assert "/iiif/relit/" in first["id"] and manifest["thumbnail"][0]["id"].split("/full/")[0] in first["id"]
+    with Image.open(demo["iiif"] / "iiif" / "relit" / "full" / "max" / "0" / "default.jpg") as im:
+        relit = np.asarray(im.convert("RGB")).astype(np.float64)
+    from pipeline.io.campaign import load_campaign
+
+    root, campaign = load_campaign(demo["campaign"])
+    means = []
+    for tile in campaign.tiles:
+        cs = open_capture(root / tile.path)
+        stack = cs.load().astype(np.float64) / float(2 ** cs.bit_depth - 1)
+        # the photos as a display shows them (sRGB), like the relit image
+        means.append(255 * (linear_to_srgb(stack.mean(axis=0)) if cs.encoding == "linear" else stack.mean(axis=0)).mean())
+    ratio = relit.mean() / np.mean(means)
+    print(f"relit mean {relit.mean():.1f}, mean capture {np.mean(means):.1f}: ratio {ratio:.3f}")
+    assert abs(ratio - 1) < 0.10, ratio

@@ -199,6 +199,9 @@ CASES = [
     C("fit-thresholds", "fit {cap} --out r.zarr --thresholds abc", "--thresholds", "r.zarr"),
     C("fit-classes-zero", "fit {cap} --out r.zarr --classes 0", "--classes 0", "r.zarr"),
     C("fit-normals", "fit {cap} --out r.zarr --normals foo", "--normals 'foo'", "r.zarr"),
+    C("fit-demosaic", "fit {cap} --out r.zarr --demosaic foo", ("--demosaic 'foo'", "bilinear, ea, vng, menon, ahd"), "r.zarr"),
+    C("ingest-demosaic", "ingest {cap} -o s.zarr --demosaic foo", ("--demosaic 'foo'", "bilinear, ea, vng, menon, ahd"),
+      "s.zarr"),
     C("fit-gamma", "fit {cap} --out r.zarr --gamma -1", "--gamma -1", "r.zarr"),
     C("fit-thresholds-outside", "fit {cap} --out r.zarr --classes 2 --thresholds 2", ("--thresholds", "outside (0, 1)"),
       "r.zarr"),
@@ -293,6 +296,8 @@ CASES = [
     C("run-bad-campaign-json", "run {camp-bad} --out m.zarr", "campaign.json:2", "m.zarr"),
     C("run-tile-missing", "run {camp-no-tile} --out m.zarr", ("campaign.json", "t0"), "m.zarr"),
     C("run-solver", "run {camp} --out m.zarr --solver foo", "solver", "m.zarr"),
+    C("run-demosaic", "run {camp} --out m.zarr --demosaic foo", ("--demosaic 'foo'", "bilinear, ea, vng, menon, ahd"),
+      "m.zarr"),
     C("run-basis", "run {camp} --out m.zarr --basis foo", "basis", "m.zarr"),
     C("demo-out-not-a-demo", "demo --out existing", "existing", existing="existing"),
     # serve (API): refused before the server starts

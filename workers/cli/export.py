@@ -32,7 +32,7 @@ def export(
         from pipeline.io.export_iiif import DEFAULT_BASE_URL, export_iiif  # lazy: +30 ms to every command's start
 
         path = export_iiif(res, out, tile_size=opts.tile_size, base_url=opts.base_url, viewer=opts.viewer,
-                           quality=opts.quality, mask_spheres=opts.mask_spheres, overwrite=overwrite)
+                           quality=opts.quality or 95, mask_spheres=opts.mask_spheres, overwrite=overwrite)
         typer.echo(f"{path}: IIIF tiles, manifest.json, erti.json" + ("" if not opts.viewer else ", index.html (viewer)"))
         if opts.base_url is None:
             typer.echo(f"ids under {DEFAULT_BASE_URL}: serve it there with `tessera view {path}` "
@@ -42,15 +42,22 @@ def export(
 
         path = write_relight(res, out, fmt=opts.image_format, quality=opts.quality, overwrite=overwrite)
         if res.attrs.get("basis_model"):
-            typer.echo(f"{path}: relight/OpenLIME rbf, mrgb (info.json + plane_0..2.{opts.image_format})")
+            planes = len(list(path.glob(f"plane_*.{opts.image_format}")))
+            typer.echo(f"{path}: relight/OpenLIME bilinear mrgb, the rbf basis tabulated for OpenLIME's "
+                       f"interpolation (info.json + plane_0..{planes - 1}.{opts.image_format})")
         else:
             typer.echo(f"{path}: relight/OpenLIME PTM (info.json + plane_0..5.{opts.image_format})")
     elif opts.format == "ptm":
-        from pipeline.io.export_ptm import write_ptm  # lazy: +10 ms to every command's start
+        from pipeline.io.export_ptm import ptm_arrays, write_ptm_arrays  # lazy: +10 ms to every command's start
 
         target = out if out.suffix == ".ptm" else out / f"{Path(result).stem}.ptm"
-        path = write_ptm(res, target, overwrite=overwrite)
+        coef, rgb, gain, info = ptm_arrays(res)
+        path = write_ptm_arrays(coef, rgb, target, gain=gain, overwrite=overwrite)
         typer.echo(f"{path}: HP PTM 1.2 (PTM_FORMAT_LRGB)")
+        if "loss_rms_codes" in info:
+            typer.echo(f"fitted from the {res.attrs.get('basis')} result: {info['fitted_from']}; loss against its "
+                       f"rendering {info['loss_mean_codes']:.2f} codes mean, {info['loss_rms_codes']:.2f} rms, "
+                       f"{info['loss_p99_codes']:.1f} at the 99th percentile, {info['loss_max_codes']:.0f} at most")
     else:
         from pipeline.io.layers16 import write_layers16  # lazy: +5 ms to every command's start
 
