@@ -30,7 +30,7 @@ try:  # numba is a dependency; the numpy path stays the definition and the fallb
 except ImportError:  # pragma: no cover - exercised only without numba installed
     numba = None
 
-__all__ = ["available", "fused_fit", "max_channel_sum"]
+__all__ = ["available", "fused_fit", "jit", "max_channel_sum", "readonly"]
 
 
 def available() -> bool:
@@ -38,7 +38,7 @@ def available() -> bool:
     return numba is not None
 
 
-def _jit(fn):
+def jit(fn):
     # compiled on first use, cached on disk (__pycache__) for the next processes
     if numba is None:  # pragma: no cover
         return fn
@@ -52,7 +52,7 @@ def _jit(fn):
 TILE = 256
 
 
-@_jit
+@jit
 def _kernel(raw, ch, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, ps_refit, gamma, gloss_detect,
             glossy_ok, thresholds, class_glossy, use_classes, coef, rgb, g2, g3, mean, var, nrm, nfb, todo, ps_todo,
             refitted):
@@ -226,7 +226,7 @@ def _kernel(raw, ch, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_
 REFIT_MAX_CONDITION = 1e4
 
 
-@_jit
+@jit
 def _ps_refit(values, t, lights, b0, b1, b2):
     """Photometric stereo of pixel ``t`` again, without the lights ``(b0, b1, b2)`` puts in
     attached shadow (``b . l <= 0``): the least-squares ``b`` over the others, from the normal
@@ -278,7 +278,7 @@ def _ps_refit(values, t, lights, b0, b1, b2):
     return True, x0, x1, x2
 
 
-@_jit
+@jit
 def _max_channel_sum(a):
     ch = a.shape[1]
     if ch == 3:  # written out, so that the compiler vectorises the max over the pixels
@@ -295,7 +295,7 @@ def _max_channel_sum(a):
     return best
 
 
-def _readonly(a: np.ndarray, dtype=None, *, contiguous: bool = True) -> np.ndarray:
+def readonly(a: np.ndarray, dtype=None, *, contiguous: bool = True) -> np.ndarray:
     """A read-only view, C-contiguous unless ``contiguous`` is false (a copy only if the dtype or
     the layout needs one).
 
@@ -315,7 +315,7 @@ def max_channel_sum(values: np.ndarray) -> int:
     flat = values.reshape(-1, ch)
     if flat.dtype.byteorder not in "=|":
         flat = flat.astype(flat.dtype.newbyteorder("="))
-    return int(_max_channel_sum(_readonly(flat))) if flat.shape[0] else 0
+    return int(_max_channel_sum(readonly(flat))) if flat.shape[0] else 0
 
 
 def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect,
@@ -390,8 +390,8 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
                 class_glossy[c] = True
     lut = np.zeros(0, ft) if lut is None else lut
     _kernel(
-        _readonly(raw.reshape(N, P * ch), contiguous=False), ch, float(scale), float(sat_level), float(shadow_floor),
-        _readonly(X, ft), _readonly(A, ft), _readonly(lut, ft), _readonly(Xps, ft), _readonly(lights, ft), bool(do_ps),
+        readonly(raw.reshape(N, P * ch), contiguous=False), ch, float(scale), float(sat_level), float(shadow_floor),
+        readonly(X, ft), readonly(A, ft), readonly(lut, ft), readonly(Xps, ft), readonly(lights, ft), bool(do_ps),
         bool(ps_refit), float(gamma), float(gloss_detect), bool(glossy_all), thr, class_glossy, bool(use_classes),
         out["coefficients"], out["rgb"], out["g2"], out["g3"], out["mean"], out["variance"], out["normals"], nfb, todo,
         ps_todo, refitted,

@@ -8,9 +8,10 @@ own weighted least squares, ``(E diag(w) E^T + ridge) c = E diag(w) r``: its Gra
 full one less the outer products of its few invalid lights (or the sum over its valid ones when
 those are fewer), solved by Cholesky in float64.
 
-The samples are read as stored, light-major ``(N, P ch)`` (a reshaped view of the block), and
-never copied: nothing larger than a tile's (N C, TILE) float32 values is made besides the
-outputs. The rules (masks, the pixel's colour, the fallback to every finite sample, the ridge)
+The kernel (:func:`_project_kernel`, one pass per tile: the samples and their shadow mask, each
+pixel's colour, the product, the masked pixels' solves) reads the samples as stored, light-major
+``(N, P ch)`` (a reshaped view of the block), and never copies them: nothing larger than a
+tile's (N C, TILE) float32 values is made besides the outputs. The rules (masks, the pixel's colour, the fallback to every finite sample, the ridge)
 are :func:`pipeline.rbf.sample_mask`'s and :func:`pipeline.rbf.project`'s, in the same
 precisions (float32 samples, float64 colour sums and weighted solves): the results agree to
 rounding (tests/pipeline/test_fastproject.py compares both).
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.fastfit import _jit, _readonly, available
+from pipeline.fastfit import available, jit, readonly
 
 __all__ = ["available", "project_samples", "TILE"]
 
@@ -29,7 +30,7 @@ __all__ = ["available", "project_samples", "TILE"]
 TILE = 256
 
 
-@_jit
+@jit
 def _solve_masked(Ew, outer, gfull, ridge, R, t, valid, G, b):
     """The weighted least-squares coefficients of pixel ``t`` of the tile (its ``valid`` lights),
     in float64: ``G c = b`` by Cholesky, into ``b``. Returns False when G is not positive definite
@@ -89,7 +90,7 @@ def _solve_masked(Ew, outer, gfull, ridge, R, t, valid, G, b):
     return True
 
 
-@_jit
+@jit
 def _project_kernel(raw, ch, inv_scale, shadow_floor, need, mu, E, Ew, outer, gfull, ridge, coef, colour, fallback):
     N = raw.shape[0]
     P = raw.shape[1] // ch
@@ -219,7 +220,7 @@ def project_samples(raw: np.ndarray, model, *, scale: float, shadow_floor: float
     fallback = np.zeros(P, dtype=np.bool_)
     if P:
         _project_kernel(
-            _readonly(raw.reshape(N, P * C), contiguous=False), C, np.float32(1.0 / scale), np.float32(shadow_floor),
-            int(need), _readonly(model.mean.reshape(-1), np.float32), _readonly(Ew.reshape(K, N * C), np.float32),
-            _readonly(Ew), _readonly(outer), _readonly(outer.sum(axis=0)), float(ridge), coef, colour, fallback)
+            readonly(raw.reshape(N, P * C), contiguous=False), C, np.float32(1.0 / scale), np.float32(shadow_floor),
+            int(need), readonly(model.mean.reshape(-1), np.float32), readonly(Ew.reshape(K, N * C), np.float32),
+            readonly(Ew), readonly(outer), readonly(outer.sum(axis=0)), float(ridge), coef, colour, fallback)
     return coef, colour, fallback

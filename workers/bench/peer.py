@@ -12,7 +12,7 @@ with the simulator's noise) and kept in ``--workdir``:
 - at ``--other-size``: 48 zlib-compressed 16-bit linear TIFFs, and 48 DNGs mosaicked from them
   (:func:`pipeline.io.dng.write_dng`).
 
-Each round runs, in turn and each in its own process, for every basis of ``--bases`` (:data:`PAIRS`):
+Each round runs, in turn and each in its own process, for every basis of ``--bases`` (:data:`workers.bench.peer_report.PAIRS`):
 relight-cli in the same basis (the field's C++ RTI builder, ``../shared/peers``; skipped with a
 note when absent), then ``tessera fit`` in that basis (the whole command; ``default`` is the
 command as users run it, no ``--basis``); then the floor (every image decoded once by
@@ -41,14 +41,14 @@ import typer
 from pipeline.io.capture import open_capture
 from pipeline.io.images import write_image
 from pipeline.io.lp import write_lp
+from workers.bench import peer_report
 from workers.bench.common import TESSERA, run_measured, write_section
+from workers.bench.peer_report import PAIRS, SECTION, default_basis, fit_basis
 
 logger = logging.getLogger(__name__)
 
-SECTION = "peer"
 SHARED = Path(os.environ.get("TESSERA_SHARED", Path(__file__).resolve().parents[3] / "shared"))
 PEER = SHARED / "peers" / "relight-cli" / "relight-cli"
-N_LIGHTS = 48
 
 
 # --------------------------------------------------------------------------------------------
@@ -137,26 +137,6 @@ def make_sets(workdir: Path, sizes: list[tuple[int, int]], other: int, twins: st
 # --------------------------------------------------------------------------------------------
 # the commands
 
-#: tessera's fits and relight-cli's same basis: name -> (``tessera fit`` options, relight-cli's ``-b``, ``-p``).
-#: ``default`` is ``tessera fit`` as users run it (:data:`workers.cli.fit.DEFAULT_BASIS`, ``rbf``).
-PAIRS = {
-    "default": ((), ("rbf", "9")),
-    "ptm": (("--basis", "ptm"), ("ptm", "18")),
-    "hsh3": (("--basis", "hsh3"), ("hsh", "27")),
-}
-
-
-def default_basis() -> str:
-    from workers.cli.fit import DEFAULT_BASIS  # lazy: the command line's fit module, for its default only
-
-    return DEFAULT_BASIS
-
-
-def fit_basis(name: str) -> str:
-    """The basis ``tessera fit`` fits for the pair ``name``."""
-    return default_basis() if name == "default" else name
-
-
 def _decode_all(folder: str) -> dict:
     """Decode every image of a capture once on two processes; only the decoding is timed."""
     import multiprocessing  # lazy: +5 ms at the command line's start; the decode-only floor only
@@ -238,7 +218,6 @@ def register(bench_app) -> None:
                                    "or none."),
     ) -> None:
         """tessera fit against relight-cli and the floor on JPEG, 16-bit TIFF and raw sets."""
-        from workers.bench import peer_report  # lazy: the report, for this command only
         from workers.cluster import default_workers  # lazy: distributed: ~0.3 s at the command line's start
 
         logging.getLogger().setLevel(logging.INFO)
@@ -274,10 +253,8 @@ def register(bench_app) -> None:
 
 if __name__ == "__main__":  # the floor, in its own process
     if len(sys.argv) == 4 and sys.argv[1] == "decode":
-        from workers.bench.peer_report import arithmetic_floor  # lazy: the floor's process only
-
         done = _decode_all(sys.argv[2])
-        done["arith_s"] = {b: arithmetic_floor(b, done["lights"], done["channels"], done["pixels"] // done["lights"])
+        done["arith_s"] = {b: peer_report.arithmetic_floor(b, done["lights"], done["channels"], done["pixels"] // done["lights"])
                            for b in sys.argv[3].split(",")}
         print(json.dumps(done))
     else:

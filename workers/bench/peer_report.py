@@ -1,4 +1,5 @@
-"""`tessera bench peer`'s floor and report: the rows, the targets (issues 15 and 28), the markdown.
+"""`tessera bench peer`'s pairs of commands, floor and report: the rows, the targets (issues 15 and
+28), the markdown.
 
 The floor of a fit, measured in the same run as the fits: every image decoded once (on two
 processes, :func:`workers.bench.peer._decode_all`) plus the basis's minimum arithmetic
@@ -17,9 +18,32 @@ import numpy as np
 
 from pipeline.bases import get_basis
 from workers.bench.common import median
-from workers.bench.peer import N_LIGHTS, SECTION, fit_basis
 
-__all__ = ["arithmetic_floor", "summarise", "targets", "render_markdown"]
+__all__ = ["PAIRS", "SECTION", "arithmetic_floor", "default_basis", "fit_basis", "summarise", "targets",
+           "render_markdown"]
+
+SECTION = "peer"
+N_LIGHTS = 48
+
+#: tessera's fits and relight-cli's same basis: name -> (``tessera fit`` options, relight-cli's ``-b``, ``-p``).
+#: ``default`` is ``tessera fit`` as users run it (:data:`workers.cli.fit.DEFAULT_BASIS`, ``rbf``).
+PAIRS = {
+    "default": ((), ("rbf", "9")),
+    "ptm": (("--basis", "ptm"), ("ptm", "18")),
+    "hsh3": (("--basis", "hsh3"), ("hsh", "27")),
+}
+
+
+def default_basis() -> str:
+    from workers.cli.fit import DEFAULT_BASIS  # lazy: the command line's fit module, for its default only
+
+    return DEFAULT_BASIS
+
+
+def fit_basis(name: str) -> str:
+    """The basis ``tessera fit`` fits for the pair ``name``."""
+    return default_basis() if name == "default" else name
+
 
 #: Pixels per band of the arithmetic floor (a (N C, band) float32 band of 48 x 3 lights: 38 MB).
 FLOOR_BAND = 65536
