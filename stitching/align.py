@@ -31,7 +31,8 @@ from .registration import PairMatch, null_threshold, register_pair, sift_feature
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["AlignParams", "Alignment", "align_tiles", "candidate_pairs", "footprint_overlap", "tile_hint"]
+__all__ = ["AlignParams", "Alignment", "align_tiles", "candidate_pairs", "footprint_overlap", "judge_and_place",
+           "register_candidate", "threshold_for", "tile_hint"]
 
 
 @dataclass
@@ -151,15 +152,26 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
 
     candidates = candidate_pairs(shapes, hints, p.min_overlap)
     logger.info("%d tiles, %d candidate pairs", n, len(candidates))
-    thresholds = _Thresholds(layers, p)
+    thresholds = Thresholds(layers, p)
     report(0.05, "threshold")
-    features = _Features(layers, p.feature_cache)
+    features = Features(layers, p.feature_cache)
+    found = []
+    for step, ((i, j), seed_t) in enumerate(candidates.items()):
+        found.append(register_candidate(layers, shapes, i, j, seed_t, thresholds, features, p))
+        report(0.05 + 0.9 * (step + 1) / max(1, len(candidates)), f"register {i}-{j}")
+    alignment = judge_and_place(found, candidates, shapes, hints, thresholds, p)
+    report(1.0, "placement")
+    return alignment
+
+
+def judge_and_place(found: Sequence[PairMatch | None], candidates: dict, shapes, hints, thresholds,
+                    p: AlignParams) -> Alignment:
+    """Steps 4 and 5: judge each registered candidate (``found``, in the order of ``candidates``;
+    None where nothing was found) and solve the placement on the accepted pairs."""
     default_strip = (max(p.min_overlap, min(s[0] for s in shapes) // 4),
                      max(p.min_overlap, min(s[1] for s in shapes) // 4))
     matches: list[PairMatch] = []
-    for step, ((i, j), seed_t) in enumerate(candidates.items()):
-        match = _register(layers, shapes, i, j, seed_t, thresholds, features, p)
-        report(0.05 + 0.9 * (step + 1) / max(1, len(candidates)), f"register {i}-{j}")
+    for ((i, j), seed_t), match in zip(candidates.items(), found):
         if match is None:
             continue
         _judge(match, shapes, seed_t, thresholds, default_strip, p.min_overlap)
@@ -167,8 +179,7 @@ def align_tiles(layers: Sequence[np.ndarray], *, hints: Sequence[np.ndarray | No
             continue
         matches.append(match)
         logger.debug("pair %d-%d %s score %.3f %s", i, j, match.method, match.score, match.reason or "accepted")
-    placement = _place(n, matches, shapes, hints, p)
-    report(1.0, "placement")
+    placement = _place(len(shapes), matches, shapes, hints, p)
     if not thresholds.nulls:
         thresholds(default_strip)
     nulls = thresholds.nulls
@@ -194,26 +205,35 @@ def candidate_pairs(shapes, hints, min_overlap: int) -> dict[tuple[int, int], np
     return candidates
 
 
-class _Thresholds:
+class Thresholds:
     """Step 2: acceptance thresholds from random non-overlapping strips, one per size of overlap
     (rounded to 8 px; smaller windows reach higher chance correlations), made when first needed."""
 
-    def __init__(self, layers, params: AlignParams):
+    def __init__(self, layers, params: AlignParams, known: dict | None = None, compute: Callable | None = None):
         self.layers, self.params = layers, params
-        self.nulls: dict[tuple[int, int], tuple[float, np.ndarray]] = {}
+        self.nulls: dict[tuple[int, int], tuple[float, np.ndarray]] = dict(known or {})
+        self.compute = compute or (lambda key: threshold_for(self.layers, key, self.params))
+
+    @staticmethod
+    def key(size) -> tuple[int, int]:
+        return tuple(int(max(8, 8 * round(v / 8))) for v in size)
 
     def __call__(self, size) -> float:
-        key = tuple(int(max(8, 8 * round(v / 8))) for v in size)
+        key = self.key(size)
         if key not in self.nulls:
-            p = self.params
-            self.nulls[key] = null_threshold(self.layers, shape=key, n=p.n_null, quantile=p.null_quantile,
-                                             minimum=p.min_score, search=p.search(key), seed=p.seed)
+            self.nulls[key] = self.compute(key)
             logger.info("acceptance threshold %.3f for %s overlaps (null median %.3f)", self.nulls[key][0], key,
                         float(np.median(self.nulls[key][1])) if self.nulls[key][1].size else float("nan"))
         return self.nulls[key][0]
 
 
-class _Features:
+def threshold_for(layers, key: tuple[int, int], p: AlignParams) -> tuple[float, np.ndarray]:
+    """The null threshold (and scores) for overlaps of ``key`` (rows, cols) px."""
+    return null_threshold(layers, shape=key, n=p.n_null, quantile=p.null_quantile, minimum=p.min_score,
+                          search=p.search(key), seed=p.seed)
+
+
+class Features:
     """SIFT features of a few tiles at a time (a tile's are megabytes: memory stays bounded)."""
 
     def __init__(self, layers, size: int):
@@ -230,24 +250,35 @@ class _Features:
         return self.cache[k]
 
 
-def _register(layers, shapes, i, j, seed_t, thresholds: _Thresholds, features: _Features,
-              p: AlignParams) -> PairMatch | None:
+def register_candidate(layers, shapes, i, j, seed_t, thresholds, features, p: AlignParams,
+                       windows=None) -> PairMatch | None:
     """Step 3: register one pair: phase correlation near its hint, else (or if that scores below the
-    threshold on a large expected overlap) feature matching."""
-    ref, mov = layers[i], layers[j]
+    threshold on a large expected overlap) feature matching on the whole layers.
+
+    ``windows``, for a hinted pair: ``(ref, mov, shift_i, shift_j)``, the two registration layers
+    cut to the windows around their overlap and the (3, 3) translations of each tile's pixels into
+    its window; the phase correlation then reads only those (default: the whole ``layers``).
+    """
     if seed_t is None:
-        return register_pair(ref, mov, features=(features[i], features[j]), i=i, j=j)
+        return register_pair(layers[i], layers[j], features=(features[i], features[j]), i=i, j=j)
     size = footprint_overlap(shapes[i], shapes[j], seed_t)
-    match = register_pair(ref, mov, hint=seed_t, i=i, j=j, search=p.search(size))
+    if windows is None:
+        match = register_pair(layers[i], layers[j], hint=seed_t, i=i, j=j, search=p.search(size))
+    else:
+        ref, mov, shift_i, shift_j = windows
+        match = register_pair(ref, mov, hint=shift_i @ seed_t @ np.linalg.inv(shift_j), i=i, j=j,
+                              search=p.search(size))
+        if match is not None:
+            match.transform = np.linalg.inv(shift_i) @ match.transform @ shift_j
     big = size[0] * size[1] >= 0.1 * min(shapes[i][0] * shapes[i][1], shapes[j][0] * shapes[j][1])
     if match is not None and match.score <= thresholds(size) and p.fallback and big:
-        other = register_pair(ref, mov, features=(features[i], features[j]), i=i, j=j)  # the hint may be too far off
+        other = register_pair(layers[i], layers[j], features=(features[i], features[j]), i=i, j=j)  # the hint may be too far off
         if other is not None and other.score > match.score:
             match = other
     return match
 
 
-def _judge(match: PairMatch, shapes, seed_t, thresholds: _Thresholds, default_strip, min_overlap: int) -> None:
+def _judge(match: PairMatch, shapes, seed_t, thresholds: Thresholds, default_strip, min_overlap: int) -> None:
     """Step 4: accept a pair whose overlap is large enough and whose score beats its threshold."""
     i, j = match.i, match.j
     rows, cols = footprint_overlap(shapes[i], shapes[j], match.transform)

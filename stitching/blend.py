@@ -35,7 +35,7 @@ import numpy as np
 
 from pipeline.errors import ParameterError
 
-__all__ = ["TileSource", "blend_block", "blend_layer", "mosaic_extent"]
+__all__ = ["Footprint", "TileSource", "blend_block", "blend_layer", "footprint", "mosaic_extent", "tile_bbox"]
 
 _INTERP = {"cubic": cv2.INTER_CUBIC, "linear": cv2.INTER_LINEAR}
 
@@ -74,10 +74,15 @@ class TileSource:
 
     def bbox(self) -> tuple[float, float, float, float]:
         """Mosaic bounding box (x0, x1, y0, y1) of the tile's pixel footprint."""
-        h, w = self.shape
-        corners = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [-0.5, h - 0.5, 1], [w - 0.5, h - 0.5, 1]]).T
-        xy = (np.asarray(self.transform, float) @ corners)[:2]
-        return xy[0].min(), xy[0].max(), xy[1].min(), xy[1].max()
+        return tile_bbox(self.shape, self.transform)
+
+
+def tile_bbox(shape: tuple[int, int], transform: np.ndarray) -> tuple[float, float, float, float]:
+    """Mosaic bounding box (x0, x1, y0, y1) of the pixel footprint of a tile of ``shape`` (rows, cols)."""
+    h, w = int(shape[0]), int(shape[1])
+    corners = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [-0.5, h - 0.5, 1], [w - 0.5, h - 0.5, 1]]).T
+    xy = (np.asarray(transform, float) @ corners)[:2]
+    return xy[0].min(), xy[0].max(), xy[1].min(), xy[1].max()
 
 
 def mosaic_extent(sources: Sequence[TileSource]) -> tuple[tuple[int, int], np.ndarray]:
@@ -97,8 +102,8 @@ def _lead(array) -> tuple[int, ...]:
 
 
 def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *, mode: str = "feather",
-                feather: float = 1e9, dtype=np.float32, fill=0, interpolation: str = "cubic"
-                ) -> tuple[np.ndarray, np.ndarray]:
+                feather: float = 1e9, dtype=np.float32, fill=0, interpolation: str = "cubic",
+                footprints: Sequence[Footprint | None] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Blend the sources over the mosaic window ``box = (row0, row1, col0, col1)``.
 
     Parameters
@@ -114,6 +119,9 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
         Value where no tile covers the pixel.
     interpolation : {"cubic", "linear"}
         Resampling of real-valued layers (cubic keeps a fine texture sharper).
+    footprints : sequence of Footprint or None, optional
+        Each source's :func:`footprint` over ``box`` (made here when not given): the layers of one
+        tile share it, so a caller blending several layers makes it once.
 
     Returns
     -------
@@ -136,38 +144,20 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
     # nearest mode: what a pixel covered only by excluded discs gets (the tile's value | exclude_value)
     fallback = np.zeros((nch, h, w), dtype) if mode == "nearest" else None
     has_fallback = np.zeros((h, w), bool)
-    for src in sources:
-        bx0, bx1, by0, by1 = src.bbox()
-        # the part of the block the tile can reach: all the work below is on it only
-        q0, q1 = max(r0, int(np.floor(by0)) - 1), min(r1, int(np.ceil(by1)) + 2)
-        p0, p1 = max(c0, int(np.floor(bx0)) - 1), min(c1, int(np.ceil(bx1)) + 2)
-        if q1 <= q0 or p1 <= p0:
+    if footprints is None:
+        footprints = [footprint(src.shape, src.transform, box, feather=feather, exclude=src.exclude)
+                      for src in sources]
+    for src, fp in zip(sources, footprints):
+        if fp is None:
             continue
-        sub = (slice(q0 - r0, q1 - r0), slice(p0 - c0, p1 - c0))
-        gx, gy = np.meshgrid(np.arange(p0, p1, dtype=np.float64), np.arange(q0, q1, dtype=np.float64))
-        th, tw = src.shape
-        inv = np.linalg.inv(np.asarray(src.transform, float))
-        xt = inv[0, 0] * gx + inv[0, 1] * gy + inv[0, 2]
-        yt = inv[1, 0] * gx + inv[1, 1] * gy + inv[1, 2]
-        dist = np.minimum(np.minimum(xt + 0.5, tw - 0.5 - xt), np.minimum(yt + 0.5, th - 0.5 - yt))
-        inside = dist > 0
-        if not inside.any():
-            continue
-        weight = np.where(inside, np.minimum(dist, feather), 0.0)
-        weight, in_disc = _exclude_discs(weight, xt, yt, src.exclude)
-        in_disc &= inside
-        xs0 = max(0, int(np.floor(xt[inside].min())) - 2)
-        xs1 = min(tw, int(np.ceil(xt[inside].max())) + 3)
-        ys0 = max(0, int(np.floor(yt[inside].min())) - 2)
-        ys1 = min(th, int(np.ceil(yt[inside].max())) + 3)
+        sub, weight, in_disc, mx, my = fp.sub, fp.weight, fp.in_disc, fp.mx, fp.my
+        ys0, ys1, xs0, xs1 = fp.window
         window = np.asarray(src.array[..., ys0:ys1, xs0:xs1])
         if src.value_map is not None:
             window = np.asarray(src.value_map(window))
         window = window.reshape((nch, ys1 - ys0, xs1 - xs0))
-        mx = (xt - xs0).astype(np.float32)
-        my = (yt - ys0).astype(np.float32)
         if mode == "feather":
-            w32 = weight.astype(np.float32)
+            w32 = fp.weight32
             for ch in range(nch):
                 plane = np.ascontiguousarray(window[ch], dtype=np.float32)
                 sampled = cv2.remap(plane, mx, my, interp, borderMode=cv2.BORDER_REPLICATE)
@@ -195,6 +185,61 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
         out = np.where((wsum > 0)[None], acc, np.where(has_fallback[None], fallback, fill))
     out = out.astype(dtype).reshape(lead + (h, w))
     return out, wsum.astype(np.float32)
+
+
+@dataclass
+class Footprint:
+    """Where one tile falls on an output block: the part of the block it reaches (``sub``), its
+    blending weight and excluded discs there, the sampling maps (``mx``, ``my``, float32, in the
+    window's pixels) and the window of the tile they sample (``ys0, ys1, xs0, xs1``)."""
+
+    sub: tuple[slice, slice]
+    weight: np.ndarray
+    in_disc: np.ndarray
+    mx: np.ndarray
+    my: np.ndarray
+    window: tuple[int, int, int, int]
+
+    @property
+    def weight32(self) -> np.ndarray:
+        if getattr(self, "_w32", None) is None:
+            self._w32 = self.weight.astype(np.float32)
+        return self._w32
+
+
+def footprint(shape: tuple[int, int], transform: np.ndarray, box: tuple[int, int, int, int], *,
+              feather: float = 1e9, exclude: Sequence[tuple[float, float, float]] = ()) -> Footprint | None:
+    """The :class:`Footprint` on the mosaic window ``box = (row0, row1, col0, col1)`` of a tile of
+    ``shape`` (rows, cols) placed by ``transform``; None if the tile does not reach the window."""
+    r0, r1, c0, c1 = (int(v) for v in box)
+    th, tw = int(shape[0]), int(shape[1])
+    bx0, bx1, by0, by1 = tile_bbox(shape, transform)
+    # the part of the block the tile can reach: all the work below is on it only
+    q0, q1 = max(r0, int(np.floor(by0)) - 1), min(r1, int(np.ceil(by1)) + 2)
+    p0, p1 = max(c0, int(np.floor(bx0)) - 1), min(c1, int(np.ceil(bx1)) + 2)
+    if q1 <= q0 or p1 <= p0:
+        return None
+    sub = (slice(q0 - r0, q1 - r0), slice(p0 - c0, p1 - c0))
+    inv = np.linalg.inv(np.asarray(transform, float))
+    gx = np.arange(p0, p1, dtype=np.float64)[None, :]
+    gy = np.arange(q0, q1, dtype=np.float64)[:, None]
+    xt = inv[0, 0] * gx + inv[0, 1] * gy + inv[0, 2]
+    yt = inv[1, 0] * gx + inv[1, 1] * gy + inv[1, 2]
+    dist = np.minimum(np.minimum(xt + 0.5, tw - 0.5 - xt), np.minimum(yt + 0.5, th - 0.5 - yt))
+    inside = dist > 0
+    if not inside.any():
+        return None
+    weight = np.where(inside, np.minimum(dist, feather), 0.0)
+    weight, in_disc = _exclude_discs(weight, xt, yt, exclude)
+    in_disc &= inside
+    xin, yin = xt[inside], yt[inside]
+    xs0 = max(0, int(np.floor(xin.min())) - 2)
+    xs1 = min(tw, int(np.ceil(xin.max())) + 3)
+    ys0 = max(0, int(np.floor(yin.min())) - 2)
+    ys1 = min(th, int(np.ceil(yin.max())) + 3)
+    mx = (xt - xs0).astype(np.float32)
+    my = (yt - ys0).astype(np.float32)
+    return Footprint(sub, weight, in_disc, mx, my, (ys0, ys1, xs0, xs1))
 
 
 def _exclude_discs(weight: np.ndarray, xt: np.ndarray, yt: np.ndarray,

@@ -1,0 +1,275 @@
+"""The stitch of tiles in a store into a mosaic in the store, as tasks on the current dask
+scheduler (a distributed client's workers, or the threads of this process), read like the algorithm:
+
+1. open the tiles' metadata (attrs, layers, shapes: no pixels) and check they fit together;
+2. align: one task per size of overlap for its acceptance threshold, one task per candidate pair
+   reading the two tiles' windows around the overlap (:mod:`workers.stitchtasks`); the global
+   placement is one small solve here (:func:`stitching.align.judge_and_place`);
+3. harmonise: one task per placed pair for its luminance ratio; the gains are one small solve here;
+4. the plan (placement, gains, mosaic extent, chunks and the tiles reaching each) is written to
+   ``<out>.stitch/plan.json``; a re-run with the same tiles reuses it;
+5. one task per output chunk blends level 0 of every layer, one task per chunk of each level above
+   reduces the 2 x 2 chunks below it (it runs once those are written), every chunk written straight
+   to the store with its marker (resumable: :func:`workers.stitchtasks.marker_ok`);
+6. the OME-Zarr metadata of every layer, the collection, then the root's attrs (the result's
+   ``format``, so a mosaic is a result only once whole), and the layout picture and report beside it.
+
+The job holds the tiles' metadata and the pairs, never a tile's pixels: its memory and disk stay
+flat with the number of tiles.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import dask
+import numpy as np
+import zarr
+
+from pipeline.errors import StitchError
+from pipeline.io.result import LAYERS, RESULT_CODEC, finish_attrs
+from pipeline.options import StitchOptions
+from stitching.align import AlignParams, Thresholds, candidate_pairs, footprint_overlap, judge_and_place
+from stitching.blend import mosaic_extent, tile_bbox, TileSource
+from stitching.harmonise import estimate_gains
+from stitching.pyramid import n_levels, multiscale_attrs
+from workers import stitchtasks as st
+from workers.pyramid import write_collection
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["stitch_tiles"]
+
+
+def _fs_path(url: str, options) -> tuple[Any, str]:
+    return st._fs(url, options)
+
+
+def _read_json(url: str, options) -> dict | None:
+    fs, path = _fs_path(url, options)
+    try:
+        return json.loads(fs.cat_file(path))
+    except (FileNotFoundError, ValueError):
+        return None
+
+
+def _write_bytes(url: str, options, data: bytes) -> None:
+    fs, path = _fs_path(url, options)
+    fs.pipe_file(path, data)
+
+
+def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=None,
+                 opts: StitchOptions | None = None, names: Sequence[str] | None = None,
+                 extra_attrs: Mapping[str, Any] | None = None, pixel_size_mm: float | None = None,
+                 base_attrs: Mapping[str, Any] | None = None, progress: Callable[[float, str], None] | None = None,
+                 side: Callable[[Any, dict], None] | None = None) -> dict:
+    """Stitch ``tiles`` (:func:`workers.stitchtasks.tile_spec` dicts) into the mosaic at ``out_url``.
+
+    ``options``: the store's fsspec options; ``hints``: approximate tile -> mosaic transforms (None
+    where unknown); ``base_attrs``: the first tile's attrs the mosaic keeps; ``side(alignment,
+    report)``: writes the layout picture and the report (once, when the alignment is made).
+    Returns the stitch report with ``timings`` (seconds, bytes read and written per step).
+    """
+    opts = opts if opts is not None else StitchOptions()
+    report = progress or (lambda f, s: None)
+    names = list(names) if names is not None else [Path(t["url"]).name.removesuffix(".zarr") for t in tiles]
+    timings: dict[str, dict] = {}
+    identity = hashlib.sha1(json.dumps([[t["url"], t["token"]] for t in tiles] + [opts.to_dict()],
+                                       sort_keys=True, default=str).encode()).hexdigest()[:16]
+    state = f"{out_url.rstrip('/')}.stitch"
+    plan = _read_json(f"{state}/plan.json", options)
+    if plan is None or plan.get("identity") != identity:
+        plan = _make_plan(tiles, names, hints, opts, options, identity, state, out_url, timings, report, side)
+        _create_output(plan, tiles, opts)
+        _write_bytes(f"{state}/plan.json", options, json.dumps(plan).encode())
+    else:
+        logger.info("resuming the stitch of %s from its plan", out_url)
+    _run_chunks(plan, timings, report)
+    _finish(plan, tiles, opts, base_attrs, extra_attrs, pixel_size_mm)
+    fs, path = _fs_path(state, options)
+    fs.rm(path, recursive=True)
+    info = plan["report"]
+    info["timings"] = timings
+    report(1.0, "stitched")
+    return info
+
+
+def _compute(tasks: list, step: str, timings: dict) -> list:
+    """Run ``tasks`` (dask delayed) on the current scheduler; record the step's wall and bytes."""
+    t0 = time.perf_counter()
+    results = list(dask.compute(*tasks)) if tasks else []
+    infos = [r[1] if isinstance(r, tuple) else r for r in results]
+    timings[step] = {"wall": time.perf_counter() - t0, "tasks": len(tasks),
+                     "task_seconds": sum(i["seconds"] for i in infos),
+                     "read": sum(i["read"] for i in infos), "written": sum(i["written"] for i in infos)}
+    return results
+
+
+def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, report):
+    """Step 2: thresholds and pairs as tasks, the placement here."""
+    shapes = [tuple(t["shape"]) for t in tiles]
+    hints = list(hints) if hints is not None else [None] * len(tiles)
+    candidates = candidate_pairs(shapes, hints, p.min_overlap)
+    params = {k: getattr(p, k) for k in AlignParams.__dataclass_fields__}
+    keys = sorted({Thresholds.key(footprint_overlap(shapes[i], shapes[j], t)) for (i, j), t in candidates.items()
+                   if t is not None})
+    thr_task = dask.delayed(st.threshold_task, pure=False)
+    found = _compute([thr_task(tiles, options, key, params, opts.sigma) for key in keys], "thresholds", timings)
+    known = {r["key"]: (r["threshold"], r["scores"]) for r in found}
+    report(0.1, "thresholds")
+    pair = dask.delayed(st.pair_task, pure=False)
+    pairs = _compute([pair({i: tiles[i], j: tiles[j]}, options, i, j, None if t is None else t.tolist(), known,
+                           params, opts.sigma) for (i, j), t in candidates.items()], "registration", timings)
+    thresholds = Thresholds(None, p, known=known,
+                            compute=lambda key: _threshold_here(tiles, options, key, params, opts.sigma))
+    alignment = judge_and_place([m for m, _ in pairs], candidates, shapes, hints, thresholds, p)
+    if not alignment.placement.placed:
+        raise StitchError("no tile could be placed; check the campaign's positions and overlaps")
+    report(0.35, "placement")
+    return alignment
+
+
+def _threshold_here(tiles, options, key, params, sigma):
+    """A threshold no task measured (the overlap a pair without a hint was found to have), here."""
+    r = st.threshold_task(tiles, options, key, params, sigma)
+    return r["threshold"], r["scores"]
+
+
+def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings) -> tuple[np.ndarray, list]:
+    """Step 3: one task per placed pair for its ratio; the gains solved here."""
+    pl = alignment.placement
+    if not opts.gains:
+        return np.ones(len(tiles)), []
+    gain = dask.delayed(st.gain_task, pure=False)
+    found = _compute([gain(tiles[m.i], tiles[m.j], options, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j), basis)
+                      for m in pl.used], "gains", timings)
+    ratios = [(m.i, m.j, r["ratio"], r["pixels"], r["lights"]) for m, r in zip(pl.used, found)]
+    return estimate_gains(len(tiles), [r[:4] for r in ratios], root=pl.root), ratios
+
+
+def _make_plan(tiles, names, hints, opts: StitchOptions, options, identity, state, out_url, timings, report,
+               side) -> dict:
+    """Steps 2-4: align, harmonise and lay out the chunks; the plan every chunk task is given."""
+    from workers.stitch import OUTSIDE_FLAG, SPHERE_FLAG, stitch_report  # lazy: workers.stitch imports this module
+
+    p = AlignParams(min_overlap=opts.min_overlap, max_residual=opts.max_residual, max_shift=opts.max_shift)
+    alignment = _align(tiles, hints, p, opts, options, timings, report)
+    pl = alignment.placement
+    basis = tiles[0]["basis"]
+    gains, ratios = _gains(tiles, alignment, opts, basis, options, timings)
+    scales = np.array([t["scale"] for t in tiles])
+    out_scale = float(max(gains[k] * scales[k] for k in pl.placed))
+    factors = {k: float(gains[k] * scales[k] / out_scale) for k in pl.placed}
+    report(0.45, "gains")
+    probe = [TileSource(np.empty((0,) + tuple(tiles[k]["shape"])), pl.transforms[k]) for k in pl.placed]
+    shape, shift = mosaic_extent(probe)
+    transforms = {k: shift @ pl.transforms[k] for k in pl.placed}
+    flag_bits = dict(tiles[0]["flag_bits"] or {})
+    if OUTSIDE_FLAG not in flag_bits:
+        flag_bits[OUTSIDE_FLAG] = (max(flag_bits.values()) + 1) if flag_bits else 0
+    if any(tiles[k]["exclude"] for k in pl.placed) and SPHERE_FLAG not in flag_bits:
+        flag_bits[SPHERE_FLAG] = max(flag_bits.values()) + 1
+    root_thr = tiles[pl.root]["thresholds"]
+    mosaic_thr = [t * factors[pl.root] for t in root_thr] if root_thr is not None else tiles[0]["thresholds"]
+    info = stitch_report(alignment, names, [t["url"] for t in tiles], [tuple(t["shape"]) for t in tiles],
+                         transforms, gains, factors, ratios, opts, shift)
+    if side is not None:
+        side(alignment, info)
+    layers = list(tiles[0]["layers"])
+    placed = [dict(tiles[k], transform=transforms[k].tolist(), factor=factors[k], angle=pl.angle(k)) for k in pl.placed]
+    c = int(opts.chunk)
+    boxes = [tile_bbox(t["shape"], np.asarray(t["transform"])) for t in placed]
+    chunks = {}
+    for cy in range(-(-shape[0] // c)):
+        for cx in range(-(-shape[1] // c)):
+            reach = [n for n, (x0, x1, y0, y1) in enumerate(boxes)
+                     if x0 - 2 < (cx + 1) * c and x1 + 2 > cx * c and y0 - 2 < (cy + 1) * c and y1 + 2 > cy * c]
+            chunks[f"{cy}.{cx}"] = reach
+    levels = n_levels(shape, c)
+    if opts.max_levels is not None:
+        levels = max(1, min(levels, int(opts.max_levels)))
+    return {"identity": identity, "id": identity, "out": out_url, "options": dict(options or {}),
+            "markers": f"{state}/chunks", "shape": list(shape), "chunk": c, "levels": levels, "layers": layers,
+            "basis": basis, "feather": float(opts.feather or 1e9), "tiles": placed, "chunks": chunks,
+            "classify": "classes" in layers and "mean" in layers and root_thr is not None,
+            "thresholds": mosaic_thr, "flag_bits": flag_bits, "outside_value": 1 << int(flag_bits[OUTSIDE_FLAG]),
+            "sphere_value": 1 << int(flag_bits[SPHERE_FLAG]) if SPHERE_FLAG in flag_bits else 0,
+            "luminance_scale": out_scale, "report": info}
+
+
+def _level_shapes(plan: dict) -> list[tuple[int, int]]:
+    rows, cols = plan["shape"]
+    out = []
+    for _ in range(plan["levels"]):
+        out.append((rows, cols))
+        rows, cols = (rows + 1) // 2, (cols + 1) // 2
+    return out
+
+
+def _create_output(plan: dict, tiles, opts: StitchOptions) -> None:
+    """Every layer's levels as empty arrays (metadata only: the chunk tasks fill them)."""
+    group, _ = st.open_group(plan["out"], plan["options"], mode="w")
+    c = plan["chunk"]
+    lead = tiles[0]["lead"]
+    for name in plan["layers"]:
+        node = group.create_group(name)
+        dims = (("c",) if lead[name] else ()) + ("y", "x")
+        for k, (rows, cols) in enumerate(_level_shapes(plan)):
+            shape = tuple(lead[name]) + (rows, cols)
+            node.create_array(str(k), shape=shape, chunks=shape[:-2] + (min(c, rows), min(c, cols)),
+                              dtype=LAYERS[name][1], fill_value=0, compressors=RESULT_CODEC, dimension_names=dims)
+
+
+def _run_chunks(plan: dict, timings: dict, report) -> None:
+    """Step 5: the blend and pyramid tasks, as one graph (a level's chunk runs once its 4 are written)."""
+    blend = dask.delayed(st.blend_task, pure=False)
+    pyramid = dask.delayed(st.pyramid_task, pure=False)
+    slim = {k: v for k, v in plan.items() if k not in ("tiles", "chunks", "report")}
+    below = {}
+    for key, reach in plan["chunks"].items():
+        cy, cx = map(int, key.split("."))
+        below[(cy, cx)] = blend(slim, [plan["tiles"][n] for n in reach], cy, cx)
+    every = list(below.values())
+    c = plan["chunk"]
+    for level, (rows, cols) in enumerate(_level_shapes(plan)[1:], start=1):
+        here = {}
+        for cy in range(-(-rows // c)):
+            for cx in range(-(-cols // c)):
+                deps = [below[(y, x)] for y in (2 * cy, 2 * cy + 1) for x in (2 * cx, 2 * cx + 1) if (y, x) in below]
+                here[(cy, cx)] = pyramid(slim, level, cy, cx, *deps)
+        every += list(here.values())
+        below = here
+    report(0.5, "blend")
+    t0 = time.perf_counter()
+    infos = list(dask.compute(*every))
+    wall = time.perf_counter() - t0
+    for step, pick in (("blend", lambda i: i["level"] == 0), ("pyramid", lambda i: i["level"] > 0)):
+        mine = [i for i in infos if pick(i)]
+        timings[step] = {"tasks": len(mine), "skipped": sum(i["skipped"] for i in mine),
+                         "task_seconds": sum(i["seconds"] for i in mine), "read": sum(i["read"] for i in mine),
+                         "written": sum(i["written"] for i in mine)}
+    timings["blend+pyramid"] = {"wall": wall}
+    report(0.95, "pyramid")
+
+
+def _finish(plan: dict, tiles, opts: StitchOptions, base_attrs, extra_attrs, pixel_size_mm) -> None:
+    """Step 6: the layers' OME-Zarr metadata, the collection, then the root's attrs (last)."""
+    group, _ = st.open_group(plan["out"], plan["options"], mode="r+")
+    for name in plan["layers"]:
+        node = group[name]
+        node.attrs.update({"ome": multiscale_attrs(name, 3 if tiles[0]["lead"][name] else 2, plan["levels"],
+                                                   pixel_size_mm=pixel_size_mm), **tiles[0]["layer_attrs"][name]})
+    write_collection(group, plan["layers"])
+    attrs = {k: v for k, v in dict(base_attrs or {}).items() if k not in ("format", "tessera_version", "height", "width")}
+    info = plan["report"]
+    info.update(pixel_size_mm=pixel_size_mm)
+    attrs.update({"luminance_scale": plan["luminance_scale"], "thresholds": plan["thresholds"],
+                  "flag_bits": plan["flag_bits"], "source": [t["url"] for t in tiles], "stitch": info,
+                  **dict(extra_attrs or {})})
+    finish_attrs(group, attrs, height=plan["shape"][0], width=plan["shape"][1])
