@@ -87,7 +87,8 @@ def tile_lights(result, angle: float = 0.0) -> np.ndarray:
 def _open_tiles(results, names, *, mask_spheres: bool, options=None) -> tuple[list, list[str], list[dict]]:
     """Step 1: open every tile result's metadata (a local folder or a store URL); they must share
     the basis and the layers. Returns the results, their names and the tasks' tile specs."""
-    remote = [isinstance(p, str) and "://" in p and not p.startswith("file://") for p in results]
+    results = [p[len("file://"):] if isinstance(p, str) and p.startswith("file://") else p for p in results]
+    remote = [isinstance(p, str) and "://" in p for p in results]
     opened = [open_store_result(p, options) if r else open_result(p) for p, r in zip(results, remote)]
     names = list(names) if names is not None else [str(p).rstrip("/").rsplit("/", 1)[-1].removesuffix(".zarr")
                                                    for p in results]

@@ -200,7 +200,7 @@ def _worker_address() -> str | None:
 def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[str, Any],
                           options: CampaignOptions | Mapping | None = None, scheduler: str | None = None,
                           progress: Callable[[float, str], None] | None = None,
-                          result_url: str | None = None) -> Path:
+                          result_url: str | None = None, mosaic_url: str | None = None) -> Path | str:
     """Process a campaign whose capture files are under ``campaign_url`` in ``store``; the mosaic is
     written to the local folder ``out`` (the caller uploads it), the tile results to
     ``<result_url>.tiles/<tile>.zarr`` in the store (``result_url`` defaults to ``out``'s name
@@ -209,6 +209,10 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
     ``store`` is :meth:`api.storage.Storage.job_store`'s mapping (url, options, scratch);
     ``options`` are :func:`workers.campaign.run_campaign`'s (a mapping is validated as those); ``scheduler`` is the address the tile
     tasks are submitted to (``None``: a local cluster for the run).
+
+    With ``mosaic_url`` (a URL in the store) the tiles are not fetched: the stitch runs as tasks on
+    the cluster that read the tiles straight from the store and write the mosaic there
+    (:func:`stitch_in_store`), and that URL is returned.
     """
     from workers.campaign import Campaign, run_campaign  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
@@ -247,13 +251,23 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
         shutil.rmtree(target, ignore_errors=True)
         return False
 
-    todo = [t for t in doc.tiles if not fetched(t.name)]
+    check = (lambda name: _stored_tile(fs, tiles_at, name, wait) is not None) if mosaic_url else fetched
+    todo = [t for t in doc.tiles if not check(t.name)]
     if todo:
         _fit_on_cluster(todo, doc, campaign, tiles_at, base, store, opts, scheduler, report)
-        missing = [t.name for t in todo if not fetched(t.name)]
+        missing = [t.name for t in todo if not check(t.name)]
         if missing:
             raise TilesLost(f"tiles {missing}: fitted, but their results in the store do not match "
                                    "their manifests; re-run the job")
+    if mosaic_url:
+        proto = store["url"].split("://", 1)[0]
+        urls = [f"{proto}://{tiles_at}/{_stored_tile(fs, tiles_at, t.name, wait)}" for t in doc.tiles]
+        import dask  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+
+        with client_for(scheduler, set_as_default=False, timeout=RESUBMIT_WAIT) as client, \
+                dask.config.set(scheduler=client.get):
+            return stitch_in_store(urls, mosaic_url, doc, store, opts.stitch,
+                                   progress=lambda f, s: report(0.7 + 0.3 * float(f), s))
     from workers.campaign import tile_result_complete  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
     incomplete = [t.name for t in doc.tiles if not tile_result_complete(work / f"{t.name}.zarr")]
@@ -262,6 +276,53 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
     result = run_campaign(local, out, options=opts, scheduler=None,
                           progress=lambda f, s: report(max(0.7, float(f)), s))
     return result
+
+
+def _stored_tile(fs, tiles_at: str, name: str, wait) -> str | None:
+    """The folder (under ``tiles_at``) of the tile's finished result when its manifest is there and
+    every file it lists is in the store with its size (read from the store's listing: no copy)."""
+    manifest = _read_manifest(fs, f"{tiles_at}/{name}.zarr.json", wait)
+    if manifest is None:
+        return None
+    data = manifest.get("data", name + ".zarr")
+    root = f"{tiles_at}/{data}"
+    listing = with_retries(lambda: fs.find(root, detail=True), f"listing {fs.unstrip_protocol(root)}", seconds=wait)
+    sizes = {p[len(root) + 1:]: info.get("size") for p, info in listing.items()}
+    files = manifest.get("files") or {}
+    if manifest.get("format") != MANIFEST_FORMAT or "zarr.json" not in files or \
+            any(sizes.get(rel) != f["size"] for rel, f in files.items()):
+        logger.warning("tile %s: the result in the store does not match its manifest; fitting it again", name)
+        return None
+    return data
+
+
+def stitch_in_store(urls: list[str], mosaic_url: str, doc, store: Mapping[str, Any], options,
+                    progress: Callable[[float, str], None] | None = None) -> str:
+    """Stitch the tile results at ``urls`` (in the store) into ``mosaic_url`` by tasks on the current
+    dask client; the layout picture and report go beside it. Returns ``mosaic_url``."""
+    from stitching.align import tile_hint  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from stitching.layout import plot_layout  # lazy: as above
+    from workers.stitch import _open_tiles, side_files  # lazy: as above
+    from workers.stitchjob import stitch_tiles  # lazy: as above
+
+    fs = store_fs(store)
+    opened, names, specs = _open_tiles(urls, [t.name for t in doc.tiles], mask_spheres=options.mask_spheres,
+                                       options=store.get("options"))
+    hints = [tile_hint(t.position, t.rotation, tuple(s["shape"])) for t, s in zip(doc.tiles, specs)]
+    layout, report_path = (fs._strip_protocol(str(p)) for p in side_files(mosaic_url.split("://", 1)[-1]))
+
+    def side(alignment, info):
+        info["layout"] = layout.rsplit("/", 1)[-1]
+        with tempfile.TemporaryDirectory() as tmp:
+            png = plot_layout(alignment, [tuple(s["shape"]) for s in specs], Path(tmp) / "layout.png", names=names,
+                              hints=hints)
+            fs.put_file(str(png), layout)
+
+    info = stitch_tiles(specs, mosaic_url, options=store.get("options"), hints=hints, opts=options, names=names,
+                        base_attrs=opened[0].attrs, progress=progress, side=side,
+                        extra_attrs={"campaign": {"name": doc.name, "capture_type": doc.capture_type}})
+    fs.pipe_file(report_path, json.dumps(info, indent=2, default=str).encode())
+    return mosaic_url
 
 
 #: how often the tiles lost with their scheduler (a restart) are submitted again, and how long the

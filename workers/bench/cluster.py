@@ -36,6 +36,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -167,13 +168,51 @@ def _gaps(stream: list[dict], prefix: str = "tessera-tile-") -> list[float]:
     return gaps
 
 
+class _RssPeak:
+    """The peak resident memory of this process (the job) over a span, sampled every 50 ms."""
+
+    def __init__(self):
+        import psutil  # lazy: +10 ms at the command line's start
+
+        self.proc, self.start, self.peak = psutil.Process(), 0, 0
+        self._stop = threading.Event()
+
+    def __enter__(self):
+        self.start = self.peak = self.proc.memory_info().rss
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self):
+        while not self._stop.wait(0.05):
+            self.peak = max(self.peak, self.proc.memory_info().rss)
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def _stitch_steps(fs, mosaic: str) -> dict:
+    """The stitch's per-step timings and bytes from its report beside the mosaic in the store."""
+    timings = json.loads(fs.cat_file(f"{mosaic}.stitch.json"))["timings"]
+    out = {}
+    for step in ("thresholds", "registration", "gains", "blend", "pyramid", "blend+pyramid"):
+        t = timings.get(step, {})
+        for k in ("wall", "task_seconds", "read", "written", "tasks"):
+            if k in t:
+                out[f"{step}:{k}"] = t[k]
+    return out
+
+
 def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, kind: str, size: int, scratch: Path,
-             server=None, stitch: bool = True) -> dict:
+             server=None, stitch: bool = True, run: str | None = None) -> dict:
     """One run of the campaign on ``n_workers`` local worker processes; what it measured.
 
     ``store`` is the job's store mapping (``url`` of the store's root, fsspec ``options``) of the
     kind ``kind`` (:data:`STORES`) and ``store_root`` the campaign's path in it; ``server`` is the S3 server's process (its CPU time
-    over the fit is measured); ``stitch=False`` stops the job once every tile is fitted."""
+    over the fit is measured); ``stitch=False`` stops the job once every tile is fitted; ``run``: the
+    run's folder in the store (one whose tiles are fitted already: the run is the stitch alone).
+    The stitch runs as tasks reading the tiles from the store and writing the mosaic there."""
     from distributed import get_task_stream  # lazy: distributed: ~0.3 s at the command line's start
 
     from workers.cluster import client_for  # lazy: distributed: ~0.3 s at the command line's start
@@ -184,7 +223,8 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
     proto = store["url"].split("://", 1)[0]
     opts = CampaignOptions.model_validate({"calibrate_lights": False, "fit_chunk": max(16, size),
                                            "stitch": {"chunk": 512}})
-    run = f"{store_root}/run-{n_workers}-{os.urandom(3).hex()}"
+    run = run or f"{store_root}/run-{n_workers}-{os.urandom(3).hex()}"
+    mosaic = f"{run}/result-{n_workers}-{os.urandom(3).hex()}"
     marks: dict[str, float] = {}
 
     with client_for(None, n_workers=n_workers, memory_limit="6GiB") as client:
@@ -202,18 +242,24 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
                     if not stitch:
                         raise _FitDone()
 
-        with get_task_stream(client) as ts:
+        local = scratch / f"out-{n_workers}-{os.urandom(3).hex()}"
+        with get_task_stream(client) as ts, _RssPeak() as job_rss:
             cpu0 = cpus()
             t0 = time.perf_counter()
             try:
-                run_campaign_in_store(f"{proto}://{store_root}/capture",
-                                      scratch / f"out-{n_workers}-{os.urandom(3).hex()}" / "result", store=store,
+                run_campaign_in_store(f"{proto}://{store_root}/capture", local / "result", store=store,
                                       options=opts, scheduler=client.scheduler.address,
-                                      result_url=f"{proto}://{run}/result", progress=progress)
+                                      result_url=f"{proto}://{run}/result", progress=progress,
+                                      mosaic_url=f"{proto}://{mosaic}.zarr" if stitch else None)
             except _FitDone:
                 pass
             total = time.perf_counter() - t0
+            end = cpus()
         peaks = client.run(_hwm)
+        job_disk = sum(p.stat().st_size for p in local.rglob("*") if p.is_file())
+    fitted = "fit_done" in marks
+    if not fitted:
+        marks.update(fit_done=t0, **cpu0)
     fit_wall = marks["fit_done"] - t0
     fs.invalidate_cache()
     manifests = [json.loads(fs.cat_file(p)) for p in fs.ls(f"{run}/result.tiles") if p.endswith(".zarr.json")]
@@ -221,15 +267,25 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
                    json.loads((campaign / "campaign.json").read_text())["tiles"])
     bytes_out = sum(sum(f["size"] for f in m["files"].values()) for m in manifests)
     gaps = _gaps(ts.data)
-    return {"store": kind, "workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall,
-            "stitch": total - fit_wall if stitch else float("nan"),
+    spans = _task_spans(ts.data)
+    nan = float("nan")
+    steps = _stitch_steps(fs, mosaic) if stitch else {}
+    return {"store": kind, "workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall if fitted else nan,
+            "stitch": total - fit_wall if stitch else nan, "stitch_cpu": end["worker_cpu"] - marks["worker_cpu"],
+            "mosaic_px": _mosaic_px(fs, mosaic) if stitch else 0, "job_rss_start": job_rss.start,
+            "job_rss_peak": job_rss.peak, "job_disk": job_disk, **steps,
             "tile_fetch": statistics.median(m["seconds"]["fetch"] for m in manifests),
             "tile_fit": statistics.median(m["seconds"]["fit"] for m in manifests),
-            "tile_task": statistics.median(_task_spans(ts.data)),
+            "tile_task": statistics.median(spans) if spans else nan,
             **{k: marks[k] - cpu0[k] for k in cpu0},
             "overhead": statistics.median(gaps) if gaps else float("nan"),
             "bytes_in": bytes_in, "bytes_out": bytes_out,
             "peak_worker": max(peaks.values()), "workers_used": len({m["worker"] for m in manifests})}
+
+
+def _mosaic_px(fs, mosaic: str) -> int:
+    attrs = json.loads(fs.cat_file(f"{mosaic}.zarr/zarr.json"))["attributes"]
+    return int(attrs["height"]) * int(attrs["width"])
 
 
 def capacity(per_tile_core_s: float, bytes_per_tile: float, stitch_s_per_mpx: float, tile_px: int,
