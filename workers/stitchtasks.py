@@ -35,6 +35,7 @@ from collections import OrderedDict
 from functools import partial
 from typing import Any
 
+import cv2
 import numpy as np
 import zarr
 from zarr.abc.store import ByteRequest
@@ -49,6 +50,7 @@ from stitching.blend import TileSource, blend_block, footprint
 from stitching.harmonise import harmonise_layer, overlap_points, pair_ratio, tile_directions
 from stitching.pyramid import DOWNSAMPLE, downsample_block
 from stitching.registration import registration_layer
+from workers.storeio import current_worker
 
 __all__ = ["CountingStore", "open_group", "threshold_task", "pair_task", "gain_task", "blend_task",
            "pyramid_task", "marker_ok", "write_marker", "chunk_key"]
@@ -93,6 +95,12 @@ class CountingStore(WrapperStore):
         self.written += len(raw)
         self.crcs[key] = zlib.crc32(raw)
         await self._store.set(key, value)
+
+
+def _on_worker() -> None:
+    """On a dask worker, OpenCV keeps to the task's thread: the worker's threads are its share of the cores."""
+    if current_worker() is not None and cv2.getNumThreads() != 1:
+        cv2.setNumThreads(1)
 
 
 def _local(url: str) -> str | None:
@@ -160,6 +168,7 @@ class _StoreLayers:
 
 def threshold_task(tiles: list[dict], options, key, params: dict, sigma: float) -> dict:
     """The null threshold of overlaps of ``key`` (rows, cols) px from a few of ``tiles``."""
+    _on_worker()
     t0 = time.perf_counter()
     layers = _StoreLayers(tiles, options, sigma)
     threshold, scores = threshold_for(layers, tuple(key), AlignParams(**params))
@@ -188,6 +197,7 @@ def pair_task(tiles: dict, options, i: int, j: int, seed_t, known: dict, params:
     ``(PairMatch or None, info)``. ``known``: the thresholds already measured, by size."""
     from stitching.align import footprint_overlap  # noqa: PLC0415 - one name, kept next to its use
 
+    _on_worker()
     t0 = time.perf_counter()
     p = AlignParams(**params)
     order = sorted(tiles)
@@ -232,6 +242,7 @@ def _sample(array, pts: np.ndarray) -> tuple[np.ndarray, int]:
 
 def gain_task(tile_i: dict, tile_j: dict, options, transform_ij, angle_i: float, angle_j: float, basis: str) -> dict:
     """The luminance ratio of tiles i and j over their overlap (the pair's ``transform_ij``: j -> i)."""
+    _on_worker()
     t0 = time.perf_counter()
     opened = [open_group(t["url"], options, token=t["token"]) for t in (tile_i, tile_j)]
     pts = overlap_points(tuple(tile_i["shape"]), tuple(tile_j["shape"]), np.asarray(transform_ij, float),
@@ -329,6 +340,7 @@ def _write_chunk(plan: dict, level: int, cy: int, cx: int, values: dict[str, np.
 
 def blend_task(plan: dict, tiles: list[dict], cy: int, cx: int) -> dict:
     """Blend chunk (cy, cx) of level 0 of every layer from ``tiles`` (those reaching it) and write it."""
+    _on_worker()
     t0 = time.perf_counter()
     if marker_ok(plan, 0, cy, cx) is not None:
         return {"level": 0, "skipped": True, "seconds": time.perf_counter() - t0, "read": 0, "written": 0}
@@ -345,6 +357,7 @@ def blend_task(plan: dict, tiles: list[dict], cy: int, cx: int) -> dict:
 def pyramid_task(plan: dict, level: int, cy: int, cx: int, *below) -> dict:
     """Chunk (cy, cx) of ``level`` of every layer, from the 2 x 2 chunks of ``level - 1`` in the store
     (``below``: those chunks' tasks, so this one runs after them)."""
+    _on_worker()
     t0 = time.perf_counter()
     if marker_ok(plan, level, cy, cx) is not None:
         return {"level": level, "skipped": True, "seconds": time.perf_counter() - t0, "read": 0, "written": 0}

@@ -45,6 +45,7 @@ import typer
 from pipeline.errors import ParameterError
 from pipeline.options import CampaignOptions
 from workers.bench.common import machine_line, markdown_table, write_section
+from workers.bench.clusterstitch import render as render_stitch
 from workers.bench.stitch import bench_grid
 
 #: the ceiling the capacity table is for (San Zeno: 3.5 x 3.5 m at 0.1 mm/px)
@@ -369,8 +370,20 @@ def render_markdown(runs: list[dict], grids: list[dict], args: dict, command: st
                  "over that wall, of the worker processes (`workers`), the S3 server (`S3`) and the benchmark's "
                  "process (`job`: the job's orchestration and its dask client).")
     lines.append("")
+    fits = [r for r in runs if not math.isnan(r["fit_wall"])]
     for kind in kinds:
-        lines += _store_table(kind, [r for r in runs if r["store"] == kind])
+        mine = [r for r in fits if r["store"] == kind]
+        if mine:
+            lines += _store_table(kind, mine)
+        stitched = [r for r in runs if r["store"] == kind and not math.isnan(r["stitch"])]
+        if stitched:
+            lines.append(f"**Stitch, store: {kind}.**")
+            lines.append("")
+            one = _medians(fits)[min(_medians(fits))] if fits else None
+            scale = (CEILING_TILE_PX / args["size"] ** 2) * (CEILING_IMAGES / args["lights"])
+            per_tile = one["fit_wall"] / one["tiles"] * scale if one else float("nan")
+            lines += render_stitch(stitched, fit_core_s_per_tile=per_tile,
+                                   scale_note=f"the 1-worker fit's wall per tile x{scale:.0f} for pixels x images")
     if grids:
         lines.append("Stitch memory as tiles grow (synthetic fitted tiles of 256 x 256 px, `workers.bench.stitch."
                      "bench_grid`, each stitch in a fresh process):")
@@ -380,7 +393,9 @@ def render_markdown(runs: list[dict], grids: list[dict], args: dict, command: st
                                     [[g["tiles"], round(g["wall"], 1), round(g["wall"] / g["tiles"], 2),
                                       round(g["peak"] / 2**20), round(g["peak"] / g0["peak"], 2)] for g in grids]))
         lines.append("")
-    first = _medians([r for r in runs if r["store"] == kinds[0]])
+    if any(not math.isnan(r["stitch"]) for r in runs) or not fits:
+        return "\n".join(lines)  # the capacity from the measured stitch is in the stitch's section
+    first = _medians([r for r in fits if r["store"] == kinds[0]])
     one = first[min(first)]
     per_tile = one["fit_wall"] / one["tiles"]  # one worker: core-seconds per tile, staging included
     stitch_s_per_mpx = (grids[-1]["wall"] / (grids[-1]["tiles"] * 256 * 256 / 1e6)) if grids else 0.0
@@ -419,6 +434,8 @@ def register(bench_app) -> None:
         repeats: int = typer.Option(2, "--repeats", min=1, help="Runs per worker count (alternating)."),
         grids: str = typer.Option("4x4,8x8", "--stitch-grids", help="Stitch memory check grids ('' to skip)."),
         stitch: bool = typer.Option(True, "--stitch/--no-stitch", help="Stitch each run's mosaic after its fit."),
+        fit_once: bool = typer.Option(False, "--fit-once", help="Fit the tiles in the first run only; the other "
+                                      "runs are the stitch alone, from the same tiles in the store."),
         stores: str = typer.Option("s3,files", "--stores",
                                    help="Where the files are: s3 (an S3 server on loopback), files (a shared folder)."),
         load: str = typer.Option("", "--load-note", help="What else ran on the machine (for the record)."),
@@ -448,10 +465,11 @@ def register(bench_app) -> None:
                         if p.is_dir() and p.name != "truth":
                             push_tree(fs, p, f"{root}/capture/{p.name}")
                     fs.pipe_file(f"{root}/capture/campaign.json", (campaign / "campaign.json").read_bytes())
+                    shared = f"{root}/run-shared" if fit_once else None
                     for rep in range(repeats):
                         for n in (counts if rep % 2 == 0 else counts[::-1]):
                             r = run_once(campaign, n, root, store, kind=kind, size=size, scratch=tmp, server=server,
-                                         stitch=stitch)
+                                         stitch=stitch, run=shared)
                             typer.echo(f"  {kind}, {n} worker(s): fit {r['fit_wall']:.1f} s (CPU: workers "
                                        f"{r['worker_cpu']:.1f}, S3 {r['server_cpu']:.1f}, job {r['job_cpu']:.1f} s), "
                                        f"stitch {r['stitch']:.1f} s, {r['workers_used']} workers used")
@@ -466,7 +484,7 @@ def register(bench_app) -> None:
                              f"{load_end[0]:.2f} at the end of the runs")
         command = (f"tessera bench cluster --tiles {tiles} --tile-size {size} --lights {lights} --workers {workers} "
                    f"--repeats {repeats} --stores {stores} --stitch-grids {grids or chr(39) * 2}"
-                   f"{'' if stitch else ' --no-stitch'}")
+                   f"{'' if stitch else ' --no-stitch'}{' --fit-once' if fit_once else ''}")
         text = render_markdown(runs, stitched, {"tiles": tiles, "size": size, "lights": lights, "load": load_note},
                                command)
         typer.echo(text)

@@ -1,0 +1,118 @@
+"""``tessera bench cluster``'s stitch part: the stitch's steps (registration, gains, blend, pyramid)
+as tasks on 1 and 2 workers, from the tiles in the store to the mosaic in the store, and the
+capacity of a 1.2-gigapixel ceiling and a 10-gigapixel nave from the measured per-step rates.
+
+Each run's stitch writes its report beside the mosaic in the store (``timings``: per step its wall
+time, the seconds its tasks computed, the store bytes its tasks read and wrote). The job's peak
+resident memory over the run and its scratch disk at the end are measured by the benchmark.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+
+from workers.bench.common import markdown_table
+
+#: the capacity table's surfaces: (name, mosaic megapixels, tiles of 24 Mpx x 50 images)
+SURFACES = (("1.2-gigapixel ceiling", 1200.0, 100), ("10-gigapixel nave", 10000.0, 834))
+#: the per-step columns of a run (report step -> label)
+STEPS = (("registration", "registration"), ("gains", "gains"), ("blend", "blend"), ("pyramid", "pyramid"))
+
+
+def _med(runs: list[dict], key: str) -> float:
+    values = [r[key] for r in runs if key in r and not math.isnan(r[key])]
+    return statistics.median(values) if values else float("nan")
+
+
+def stitch_rows(runs: list[dict]) -> tuple[list[str], list[list]]:
+    """The stitch table: per worker count, medians of the stitch's wall, its steps and its bytes."""
+    header = ["workers", "runs", "mosaic (Mpx)", "stitch wall (s)", "s / Mpx", "speed-up",
+              "registration + thresholds wall (s)", "gains wall (s)", "blend + pyramid wall (s)",
+              "task core-s: registration / gains / blend / pyramid", "store read / written (MB)",
+              "job RSS: start / peak (MiB)", "job scratch (kB)", "peak RSS per worker (MiB)"]
+    counts = sorted({r["workers"] for r in runs})
+    base = None
+    rows = []
+    for n in counts:
+        rs = [r for r in runs if r["workers"] == n]
+        wall = _med(rs, "stitch")
+        base = base or wall
+        mpx = _med(rs, "mosaic_px") / 1e6
+        core = [_med(rs, f"{s}:task_seconds") + (_med(rs, "thresholds:task_seconds") if s == "registration" else 0)
+                for s, _ in STEPS]
+        read = sum(_med(rs, f"{s}:read") for s in ("thresholds", "registration", "gains", "blend", "pyramid"))
+        written = sum(_med(rs, f"{s}:written") for s in ("blend", "pyramid"))
+        rows.append([n, len(rs), round(mpx, 2), round(wall, 1), round(wall / mpx, 2), round(base / wall, 2),
+                     round(_med(rs, "thresholds:wall") + _med(rs, "registration:wall"), 1),
+                     round(_med(rs, "gains:wall"), 1), round(_med(rs, "blend+pyramid:wall"), 1),
+                     " / ".join(f"{c:.1f}" for c in core), f"{read / 1e6:.0f} / {written / 1e6:.0f}",
+                     f"{_med(rs, 'job_rss_start') / 2**20:.0f} / {_med(rs, 'job_rss_peak') / 2**20:.0f}",
+                     round(_med(rs, "job_disk") / 1e3, 1), round(_med(rs, "peak_worker") / 2**20)])
+    return header, rows
+
+
+def pair_speedups(runs: list[dict]) -> list[tuple[float, float]]:
+    """(1-worker stitch wall, 2-worker stitch wall) of each pair of stitch runs next to each other."""
+    pairs = []
+    for a, b in zip(runs[::2], runs[1::2]):
+        by = {a["workers"]: a["stitch"], b["workers"]: b["stitch"]}
+        if set(by) == {1, 2}:
+            pairs.append((by[1], by[2]))
+    return pairs
+
+
+def rates(runs: list[dict]) -> dict:
+    """Core-seconds per mosaic megapixel of each step (1-worker runs), the fixed threshold cost and
+    the store bytes per megapixel."""
+    one = [r for r in runs if r["workers"] == min(r["workers"] for r in runs)]
+    mpx = _med(one, "mosaic_px") / 1e6
+    per = {s: _med(one, f"{s}:task_seconds") / mpx for s, _ in STEPS}
+    return {"per_mpx": per, "fixed": _med(one, "thresholds:task_seconds"), "mpx": mpx,
+            "bytes_per_mpx": sum(_med(one, f"{s}:read") + _med(one, f"{s}:written")
+                                 for s in ("registration", "gains", "blend", "pyramid")) / mpx}
+
+
+def capacity_rows(fit_core_s_per_tile: float, measured: dict, efficiency: float) -> list[list]:
+    """Wall hours of each :data:`SURFACES` entry on 2/16/64/256 cores from the measured rates."""
+    rows = []
+    stitch_core_s = sum(measured["per_mpx"].values())
+    for name, mpx, tiles in SURFACES:
+        for cores in (2, 16, 64, 256):
+            waves = math.ceil(tiles / cores) if cores <= tiles else tiles / cores
+            fit_h = waves * fit_core_s_per_tile / 3600
+            stitch_h = (measured["fixed"] + stitch_core_s * mpx / (cores * efficiency)) / 3600
+            rows.append([name, cores, round(fit_h, 3), round(stitch_h, 3), round(60 * (fit_h + stitch_h), 1),
+                         round(measured["bytes_per_mpx"] * mpx / (stitch_h * 3600) / 1e9, 2)])
+    return rows
+
+
+def render(runs: list[dict], *, fit_core_s_per_tile: float, scale_note: str) -> list[str]:
+    """The stitch section's lines: the table, the pair speed-ups, the capacity table and its assumptions."""
+    header, rows = stitch_rows(runs)
+    lines = ["The stitch by tasks (tiles read from the store, the mosaic written to it), 1 vs 2 workers, the "
+             "counts alternating:", "", markdown_table(header, rows), ""]
+    pairs = pair_speedups(runs)
+    eff = 1.0
+    if pairs:
+        ratios = [a / b for a, b in pairs]
+        eff = min(1.0, statistics.median(ratios) / 2)
+        lines += ["Speed-up of the stitch, 2 workers over 1, per pair of runs next to each other (s): "
+                  + "; ".join(f"{a:.1f} / {b:.1f} = {a / b:.2f}x" for a, b in pairs)
+                  + f" (median {statistics.median(ratios):.2f}x).", ""]
+    m = rates(runs)
+    lines += [f"Measured rates (1-worker runs, {m['mpx']:.1f} Mpx mosaic): core-s per mosaic Mpx "
+              + ", ".join(f"{s} {v:.2f}" for s, v in m["per_mpx"].items())
+              + f"; thresholds {m['fixed']:.1f} core-s once; store traffic {m['bytes_per_mpx'] / 1e6:.0f} MB per Mpx. "
+              f"Fit: {fit_core_s_per_tile / 60:.1f} core-min per 24 Mpx x 50 tile ({scale_note}).", ""]
+    lines += [markdown_table(["surface", "cores", "fit (h)", "stitch + pyramid (h)", "total (min)",
+                              "store bandwidth in the stitch (GB/s)"],
+                             capacity_rows(fit_core_s_per_tile, m, eff)), ""]
+    lines += [f"Assumptions: every stitch step is tasks over chunks or pairs (a 1.2-gigapixel mosaic has ~4600 "
+              f"output chunks of 512^2, so 256 cores stay busy) and scales with cores at the 2-worker efficiency "
+              f"measured here ({eff:.2f}); the per-Mpx rates are those of this campaign's tiles (their overlap, "
+              f"layers and chunking), linear in the mosaic's area; the thresholds are a fixed cost; the fit is "
+              f"whole tiles per core in waves, a tile's blocks shared out past one core per tile; the store "
+              f"delivers the bandwidth in the last column (its bytes per Mpx measured here); the job's own solve "
+              f"(placement, gains) is milliseconds and is left out.", ""]
+    return lines
