@@ -1,0 +1,153 @@
+"""The stitch as tasks (issue 29): chunks written with CRC markers, a re-run resuming from the
+chunks written and checked (a chunk cut short or lost made again), the plan's chunks reaching only
+the tiles that cover them, and the same mosaic from tiles in an S3 store on two worker processes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import dask
+import numpy as np
+import pytest
+import zarr
+
+from pipeline.io.result import open_result
+from pipeline.options import StitchOptions
+from workers import stitchjob
+from workers.bench.stitch import make_campaign
+from workers.stitch import _open_tiles
+from workers.stitchjob import stitch_tiles
+
+OPTS = StitchOptions(chunk=128)
+
+
+@pytest.fixture(scope="module")
+def tiles(tmp_path_factory):
+    """A 2 x 3 grid of synthetic fitted tiles of 256^2 (25 % overlap), their specs and hints."""
+    made = make_campaign(tmp_path_factory.mktemp("tiles"), 2, 3)
+    opened, names, specs = _open_tiles(made["paths"], None, mask_spheres=False)
+    return made, opened, names, specs, [np.array(h) for h in made["hints"]]
+
+
+def _stitch(tiles, out: Path):
+    _, opened, names, specs, hints = tiles
+    with dask.config.set(scheduler="threads"):
+        return stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs)
+
+
+@pytest.fixture(scope="module")
+def reference(tiles, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "ref.zarr"
+    info = _stitch(tiles, out)
+    return out, info
+
+
+def _arrays(path) -> dict[str, np.ndarray]:
+    group = zarr.open_group(str(path), mode="r")
+    return {f"{name}/{k}": group[name][k][...] for name in group.group_keys() if name != "OME"
+            for k in group[name].array_keys()}
+
+
+def test_stitch_report_and_result(reference):
+    out, info = reference
+    res = open_result(out)
+    assert res.attrs["stitch"]["unplaced"] == []
+    assert res.levels("mean") >= 2
+    steps = info["timings"]
+    assert steps["blend"]["tasks"] > 0
+    assert steps["blend"]["skipped"] == 0 and steps["blend"]["written"] > 0
+    assert not Path(f"{out}.stitch").exists()  # the plan and markers are gone once the mosaic is whole
+    for name, a in _arrays(out).items():
+        assert np.isfinite(a).all(), name
+
+
+def test_each_chunk_reaches_only_the_tiles_that_cover_it(tiles, reference, tmp_path, monkeypatch):
+    plans = []
+    real = stitchjob._run_chunks
+    monkeypatch.setattr(stitchjob, "_run_chunks", lambda plan, t, r: (plans.append(plan), real(plan, t, r)))
+    _stitch(tiles, tmp_path / "m.zarr")
+    plan = plans[0]
+    c = plan["chunk"]
+    from stitching.blend import tile_bbox
+
+    sizes = [len(reach) for reach in plan["chunks"].values()]
+    assert max(sizes) < len(plan["tiles"]) and min(sizes) >= 1
+    for key, reach in plan["chunks"].items():
+        cy, cx = map(int, key.split("."))
+        for n, t in enumerate(plan["tiles"]):
+            x0, x1, y0, y1 = tile_bbox(t["shape"], np.asarray(t["transform"]))
+            overlaps = x0 < (cx + 1) * c and x1 > cx * c and y0 < (cy + 1) * c and y1 > cy * c
+            assert (n in reach) >= overlaps, (key, n)
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_a_rerun_resumes_from_the_chunks_written_and_checked(tiles, reference, tmp_path, monkeypatch):
+    ref, _ = reference
+    out = tmp_path / "m.zarr"
+
+    def stop(*args, **kwargs):
+        raise Interrupt()
+
+    with monkeypatch.context() as m:
+        m.setattr(stitchjob, "_finish", stop)  # interrupted after the chunks, before the metadata
+        with pytest.raises(Interrupt):
+            _stitch(tiles, out)
+    markers = sorted(Path(f"{out}.stitch/chunks/0").glob("*.json"))
+    assert len(markers) > 2
+    # one chunk cut short (a half-written object), one lost: both are made again, the others kept
+    cut = json.loads(markers[0].read_text())["chunks"]
+    key = next(k for k, crc in cut.items() if crc is not None and k.startswith("coefficients/"))
+    obj = out / key
+    obj.write_bytes(obj.read_bytes()[: obj.stat().st_size // 2])
+    lost = next(k for k, crc in json.loads(markers[1].read_text())["chunks"].items() if crc is not None)
+    (out / lost).unlink()
+    info = _stitch(tiles, out)
+    blend = info["timings"]["blend"]
+    assert blend["skipped"] == blend["tasks"] - 2
+    assert info["timings"]["pyramid"]["skipped"] == info["timings"]["pyramid"]["tasks"]
+    assert "registration" not in info["timings"]  # the plan was reused: no pair registered again
+    a, b = _arrays(ref), _arrays(out)
+    assert a.keys() == b.keys()
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path):
+    try:
+        from tests.workers import cluster_sim as sim
+    except ImportError:  # tests/workers is not a package: pytest put its folder on sys.path
+        import cluster_sim as sim
+    import s3fs
+
+    from api.storage import push_tree
+    from workers.cluster import client_for
+
+    made = make_campaign(tmp_path / "tiles", 1, 2)  # two tiles: the store's requests are many and slow
+    opened, names, specs = _open_tiles(made["paths"], None, mask_spheres=False)
+    hints = [np.array(h) for h in made["hints"]]
+    ref = tmp_path / "ref.zarr"
+    _stitch((made, opened, names, specs, hints), ref)
+    with sim.s3_server() as (endpoint, bucket):
+        options = sim.store_options(endpoint)
+        fs = s3fs.S3FileSystem(**options)
+        urls = []
+        for p in made["paths"]:
+            push_tree(fs, Path(p), f"{bucket}/tiles/{Path(p).name}", last=("zarr.json",))
+            urls.append(f"s3://{bucket}/tiles/{Path(p).name}")
+        opened_s3, _, specs_s3 = _open_tiles(urls, names, mask_spheres=False, options=options)
+        out = f"s3://{bucket}/mosaic.zarr"
+        with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client, \
+                dask.config.set(scheduler=client.get):
+            info = stitch_tiles(specs_s3, out, options=options, hints=hints, opts=OPTS, names=names,
+                                base_attrs=opened_s3[0].attrs)
+        assert info["timings"]["blend"]["read"] > 0
+        local = tmp_path / "mosaic.zarr"
+        fs.get(f"{bucket}/mosaic.zarr", str(local), recursive=True)
+    a, b = _arrays(ref), _arrays(local)
+    assert a.keys() == b.keys()
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
