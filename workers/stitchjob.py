@@ -30,15 +30,14 @@ from typing import Any
 
 import dask
 import numpy as np
-import zarr
 
 from pipeline.errors import StitchError
 from pipeline.io.result import LAYERS, RESULT_CODEC, finish_attrs
 from pipeline.options import StitchOptions
 from stitching.align import AlignParams, Thresholds, candidate_pairs, footprint_overlap, judge_and_place
-from stitching.blend import mosaic_extent, tile_bbox, TileSource
+from stitching.blend import TileSource, mosaic_extent, tile_bbox
 from stitching.harmonise import estimate_gains
-from stitching.pyramid import n_levels, multiscale_attrs
+from stitching.pyramid import multiscale_attrs, n_levels
 from workers import stitchtasks as st
 from workers.pyramid import write_collection
 
@@ -47,12 +46,8 @@ logger = logging.getLogger(__name__)
 __all__ = ["stitch_tiles"]
 
 
-def _fs_path(url: str, options) -> tuple[Any, str]:
-    return st._fs(url, options)
-
-
 def _read_json(url: str, options) -> dict | None:
-    fs, path = _fs_path(url, options)
+    fs, path = st.url_fs(url, options)
     try:
         return json.loads(fs.cat_file(path))
     except (FileNotFoundError, ValueError):
@@ -60,7 +55,7 @@ def _read_json(url: str, options) -> dict | None:
 
 
 def _write_bytes(url: str, options, data: bytes) -> None:
-    fs, path = _fs_path(url, options)
+    fs, path = st.url_fs(url, options)
     fs.pipe_file(path, data)
 
 
@@ -92,7 +87,7 @@ def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=N
         logger.info("resuming the stitch of %s from its plan", out_url)
     _run_chunks(plan, timings, report)
     _finish(plan, tiles, opts, base_attrs, extra_attrs, pixel_size_mm)
-    fs, path = _fs_path(state, options)
+    fs, path = st.url_fs(state, options)
     fs.rm(path, recursive=True)
     info = plan["report"]
     info["timings"] = timings

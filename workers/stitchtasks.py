@@ -33,7 +33,6 @@ import time
 import zlib
 from collections import OrderedDict
 from functools import partial
-from typing import Any
 
 import cv2
 import numpy as np
@@ -53,7 +52,7 @@ from stitching.registration import registration_layer
 from workers.storeio import current_worker
 
 __all__ = ["CountingStore", "open_group", "threshold_task", "pair_task", "gain_task", "blend_task",
-           "pyramid_task", "marker_ok", "write_marker", "chunk_key"]
+           "pyramid_task", "marker_ok", "write_marker", "chunk_key", "tile_spec", "url_fs"]
 
 _META_CACHE: OrderedDict[tuple[str, str], bytes] = OrderedDict()
 _META_LOCK = threading.Lock()
@@ -121,7 +120,8 @@ def open_group(url: str, options: dict | None = None, *, mode: str = "r", token:
     return zarr.open_group(store, mode=mode, zarr_format=3), store
 
 
-def _fs(url: str, options: dict | None):
+def url_fs(url: str, options: dict | None):
+    """The fsspec file system of ``url`` and the path in it (a local folder: the local file system)."""
     from fsspec.core import url_to_fs  # lazy: only the marker checks need a file system
 
     path = _local(url)
@@ -274,9 +274,9 @@ def _marker_path(plan: dict, level: int, cy: int, cx: int) -> str:
 def marker_ok(plan: dict, level: int, cy: int, cx: int) -> dict | None:
     """The chunk's marker when it is there and every chunk object it names matches its CRC-32
     (an object the marker says is absent, a chunk of fill values, must be absent); else None."""
-    fs, root = _fs(plan["out"], plan["options"])
+    fs, root = url_fs(plan["out"], plan["options"])
     try:
-        marker = json.loads(fs.cat_file(_fs(_marker_path(plan, level, cy, cx), plan["options"])[1]))
+        marker = json.loads(fs.cat_file(url_fs(_marker_path(plan, level, cy, cx), plan["options"])[1]))
     except (FileNotFoundError, ValueError):
         return None
     if marker.get("plan") != plan["id"]:
@@ -294,7 +294,7 @@ def marker_ok(plan: dict, level: int, cy: int, cx: int) -> dict | None:
 
 def write_marker(plan: dict, level: int, cy: int, cx: int, store: CountingStore, keys: list[str]) -> dict:
     """Write the marker of a chunk whose objects ``keys`` were just written through ``store``."""
-    fs, path = _fs(_marker_path(plan, level, cy, cx), plan["options"])
+    fs, path = url_fs(_marker_path(plan, level, cy, cx), plan["options"])
     marker = {"plan": plan["id"], "chunks": {k: store.crcs.get(k) for k in keys}}
     fs.pipe_file(path, json.dumps(marker).encode())
     return marker

@@ -94,3 +94,19 @@ def test_the_report_has_one_table_and_speed_up_per_store():
 def test_an_unknown_store_is_refused_naming_the_option(run_cli):
     code, out, err = run_cli("bench", "cluster", "--stores", "s3,nfs", "--no-write")
     assert code == 2 and "--stores 's3,nfs': give one or more of s3, files" in err
+
+
+def test_stitch_capacity_from_the_measured_rates_shrinks_with_cores():
+    from workers.bench.clusterstitch import capacity_rows, pair_speedups, rates
+
+    run = {"workers": 1, "stitch": 10.0, "mosaic_px": 4e6, "thresholds:task_seconds": 2.0,
+           "registration:task_seconds": 1.0, "gains:task_seconds": 1.0, "blend:task_seconds": 5.0,
+           "pyramid:task_seconds": 1.0, **{f"{s}:read": 4e6 for s in ("registration", "gains", "blend", "pyramid")},
+           **{f"{s}:written": 0.0 for s in ("registration", "gains", "blend", "pyramid")}}
+    m = rates([run, dict(run, workers=2, stitch=5.5)])
+    assert m["per_mpx"]["blend"] == pytest.approx(1.25) and m["fixed"] == 2.0  # 5 core-s over 4 Mpx
+    assert pair_speedups([run, dict(run, workers=2, stitch=5.0)]) == [(10.0, 5.0)]
+    rows = [r for r in capacity_rows(60.0, m, 1.0) if r[0].startswith("1.2")]
+    stitch_h = [r[3] for r in rows]  # 2, 16, 64, 256 cores: (2 + 2 core-s/Mpx x 1200 Mpx / cores) / 3600
+    assert stitch_h == [round((2 + 2 * 1200 / c) / 3600, 3) for c in (2, 16, 64, 256)]
+    assert rows[0][2] == round(50 * 60 / 3600, 3)  # 100 tiles on 2 cores: 50 waves of a 60 core-s tile
