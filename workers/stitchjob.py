@@ -177,7 +177,9 @@ def _make_plan(tiles, names, hints, opts: StitchOptions, options, identity, stat
     if side is not None:
         side(alignment, info)
     layers = list(tiles[0]["layers"])
-    placed = [dict(tiles[k], transform=transforms[k].tolist(), factor=factors[k], angle=pl.angle(k)) for k in pl.placed]
+    keep = ("url", "token", "shape", "exclude")  # what a chunk task needs of a tile (no lights: many chunks)
+    placed = [{**{f: tiles[k][f] for f in keep}, "transform": transforms[k].tolist(), "factor": factors[k],
+               "angle": pl.angle(k)} for k in pl.placed]
     c = int(opts.chunk)
     boxes = [tile_bbox(t["shape"], np.asarray(t["transform"])) for t in placed]
     chunks = {}
