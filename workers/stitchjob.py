@@ -91,6 +91,7 @@ def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=N
     fs.rm(path, recursive=True)
     info = plan["report"]
     info["timings"] = timings
+    info["mosaic_px"] = int(plan["shape"][0]) * int(plan["shape"][1])
     report(1.0, "stitched")
     return info
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import statistics
+import time
 
 from workers.bench.common import markdown_table
 
@@ -116,3 +117,91 @@ def render(runs: list[dict], *, fit_core_s_per_tile: float, scale_note: str) -> 
               f"delivers the bandwidth in the last column (its bytes per Mpx measured here); the job's own solve "
               f"(placement, gains) is milliseconds and is left out.", ""]
     return lines
+
+
+def _worker_cpu(client) -> float:
+    from workers.bench.cluster import _cpu  # lazy: workers.bench.cluster imports this module
+
+    return sum(client.run(_cpu).values())
+
+
+def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, chunk: int) -> list[dict]:
+    """Synthetic fitted tiles (``workers.bench.stitch.make_campaign``) in a shared folder, stitched by
+    tasks into that folder on N local worker processes (one thread each), the N alternating."""
+    import dask  # lazy: dask at the command line's start costs 0.2 s
+    import numpy as np
+
+    from pipeline.options import StitchOptions
+    from workers.bench.cluster import _hwm, _RssPeak  # lazy: workers.bench.cluster imports this module
+    from workers.bench.stitch import make_campaign
+    from workers.cluster import client_for
+    from workers.stitch import _open_tiles
+    from workers.stitchjob import stitch_tiles
+
+    made = make_campaign(folder / f"tiles-{rows}x{cols}", rows, cols)
+    opened, names, specs = _open_tiles(made["paths"], None, mask_spheres=False)
+    hints = [np.array(h) for h in made["hints"]]
+    runs = []
+    for rep in range(repeats):
+        for n in (counts if rep % 2 == 0 else counts[::-1]):
+            out = folder / f"mosaic-{rows}x{cols}-{n}-{rep}.zarr"
+            with client_for(None, n_workers=n, memory_limit="4GiB", set_as_default=False) as client, \
+                    dask.config.set(scheduler=client.get):
+                client.run(lambda: None)
+                cpu0 = _worker_cpu(client)
+                with _RssPeak() as rss:
+                    t0 = time.perf_counter()
+                    info = stitch_tiles(specs, str(out), hints=hints, opts=StitchOptions(chunk=chunk), names=names,
+                                        base_attrs=opened[0].attrs)
+                    wall = time.perf_counter() - t0
+                cpu = _worker_cpu(client) - cpu0
+                peaks = client.run(_hwm)
+            run = {"workers": n, "tiles": rows * cols, "stitch": wall, "stitch_cpu": cpu,
+                   "mosaic_px": info["mosaic_px"], "job_rss_start": rss.start, "job_rss_peak": rss.peak,
+                   "job_disk": 0, "peak_worker": max(peaks.values())}
+            for step, t in info["timings"].items():
+                run.update({f"{step}:{k}": v for k, v in t.items()})
+            runs.append(run)
+    return runs
+
+
+def register(bench_app) -> None:
+    import typer  # lazy: as the other benchmarks' modules do at their top, kept with its only use
+
+    @bench_app.command("cluster-stitch")
+    def cluster_stitch_cmd(
+        grids: str = typer.Option("4x4,8x8", "--grids", help="Tile grids (synthetic fitted 256^2 tiles)."),
+        workers: str = typer.Option("1,2", "--workers", help="Worker counts to compare."),
+        repeats: int = typer.Option(2, "--repeats", min=1, help="Runs per worker count (alternating)."),
+        chunk: int = typer.Option(256, "--chunk", min=64, help="Output chunk (px)."),
+        fit_core_s: float = typer.Option(123.0, "--fit-core-s", help="Core-seconds to fit one 24 Mpx x 50 tile, "
+                                         "for the capacity table (default: `tessera bench cluster`'s 1-worker "
+                                         "S3 run of issue 19, 2.56 core-s per 1024^2 x 24 tile x 48)."),
+        write: bool = typer.Option(True, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
+    ) -> None:
+        """The stitch by tasks (registration, gains, blend, pyramid) on 1 vs 2 workers, from tiles in a shared folder."""
+        import os
+        import tempfile
+        from pathlib import Path
+
+        from workers.bench.common import machine_line, write_section
+
+        counts = [int(n) for n in workers.split(",") if n.strip()]
+        load0, t_start = os.getloadavg()[0], time.strftime("%H:%M", time.gmtime())
+        lines = []
+        with tempfile.TemporaryDirectory(prefix="tessera-bench-stitch-") as tmp:
+            for g in [g for g in grids.split(",") if g.strip()]:
+                rows, cols = (int(v) for v in g.split("x"))
+                runs = stitch_grid(Path(tmp), rows, cols, counts, repeats, chunk)
+                for r in runs:
+                    typer.echo(f"  {g}, {r['workers']} worker(s): stitch {r['stitch']:.1f} s, "
+                               f"worker CPU {r['stitch_cpu']:.1f} s, job RSS +{(r['job_rss_peak'] - r['job_rss_start']) / 2**20:.0f} MiB")
+                lines += [f"**{rows} x {cols} tiles** (synthetic fitted 256^2 tiles, 25 % overlap, chunks of {chunk} px):", ""]
+                lines += render(runs, fit_core_s_per_tile=fit_core_s, scale_note="given by --fit-core-s")
+        command = (f"tessera bench cluster-stitch --grids {grids} --workers {workers} --repeats {repeats} "
+                   f"--chunk {chunk} --fit-core-s {fit_core_s:g}")
+        text = "\n".join([f"`{command}` ({machine_line()}; runs {t_start}-{time.strftime('%H:%M', time.gmtime())} "
+                          f"UTC, load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end)", ""] + lines)
+        typer.echo(text)
+        if write:
+            write_section("stitch on the cluster (issue 29)", text)
