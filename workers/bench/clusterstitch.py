@@ -9,6 +9,7 @@ resident memory over the run and its scratch disk at the end are measured by the
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 import time
@@ -28,7 +29,7 @@ def _med(runs: list[dict], key: str) -> float:
 
 def stitch_rows(runs: list[dict]) -> tuple[list[str], list[list]]:
     """The stitch table: per worker count, medians of the stitch's wall, its steps and its bytes."""
-    header = ["workers", "runs", "mosaic (Mpx)", "stitch wall (s)", "s / Mpx", "speed-up",
+    header = ["workers", "runs", "mosaic (Mpx)", "stitch wall (s)", "s / Mpx", "speed-up", "worker CPU (core-s)",
               "registration + thresholds wall (s)", "gains wall (s)", "blend + pyramid wall (s)",
               "task core-s: registration / gains / blend / pyramid", "store read / written (MB)",
               "job RSS: start / peak (MiB)", "job scratch (kB)", "peak RSS per worker (MiB)"]
@@ -45,6 +46,7 @@ def stitch_rows(runs: list[dict]) -> tuple[list[str], list[list]]:
         read = sum(_med(rs, f"{s}:read") for s in ("thresholds", "registration", "gains", "blend", "pyramid"))
         written = sum(_med(rs, f"{s}:written") for s in ("blend", "pyramid"))
         rows.append([n, len(rs), round(mpx, 2), round(wall, 1), round(wall / mpx, 2), round(base / wall, 2),
+                     round(_med(rs, "stitch_cpu"), 1),
                      round(_med(rs, "thresholds:wall") + _med(rs, "registration:wall"), 1),
                      round(_med(rs, "gains:wall"), 1), round(_med(rs, "blend+pyramid:wall"), 1),
                      " / ".join(f"{c:.1f}" for c in core), f"{read / 1e6:.0f} / {written / 1e6:.0f}",
@@ -65,11 +67,17 @@ def pair_speedups(runs: list[dict]) -> list[tuple[float, float]]:
 
 def rates(runs: list[dict]) -> dict:
     """Core-seconds per mosaic megapixel of each step (1-worker runs), the fixed threshold cost and
-    the store bytes per megapixel."""
+    the store bytes per megapixel. With the workers' CPU time measured (``stitch_cpu``), the steps'
+    core-seconds are that CPU time shared out in proportion to their tasks' wall time (on a loaded
+    machine a task's wall time counts the waits for a core too)."""
     one = [r for r in runs if r["workers"] == min(r["workers"] for r in runs)]
     mpx = _med(one, "mosaic_px") / 1e6
-    per = {s: _med(one, f"{s}:task_seconds") / mpx for s, _ in STEPS}
-    return {"per_mpx": per, "fixed": _med(one, "thresholds:task_seconds"), "mpx": mpx,
+    steps = [s for s, _ in STEPS] + ["thresholds"]
+    walls = {s: _med(one, f"{s}:task_seconds") for s in steps}
+    cpu = _med(one, "stitch_cpu")
+    share = cpu / sum(walls.values()) if cpu > 0 and sum(walls.values()) > 0 else 1.0
+    per = {s: walls[s] * share / mpx for s, _ in STEPS}
+    return {"per_mpx": per, "fixed": walls["thresholds"] * share, "mpx": mpx, "cpu_share": share,
             "bytes_per_mpx": sum(_med(one, f"{s}:read") + _med(one, f"{s}:written")
                                  for s in ("registration", "gains", "blend", "pyramid")) / mpx}
 
@@ -102,7 +110,8 @@ def render(runs: list[dict], *, fit_core_s_per_tile: float, scale_note: str) -> 
                   + "; ".join(f"{a:.1f} / {b:.1f} = {a / b:.2f}x" for a, b in pairs)
                   + f" (median {statistics.median(ratios):.2f}x).", ""]
     m = rates(runs)
-    lines += [f"Measured rates (1-worker runs, {m['mpx']:.1f} Mpx mosaic): core-s per mosaic Mpx "
+    lines += [f"Measured rates (1-worker runs, {m['mpx']:.1f} Mpx mosaic; the worker's CPU time, x{m['cpu_share']:.2f} "
+              "its tasks' wall time): core-s per mosaic Mpx "
               + ", ".join(f"{s} {v:.2f}" for s, v in m["per_mpx"].items())
               + f"; thresholds {m['fixed']:.1f} core-s once; store traffic {m['bytes_per_mpx'] / 1e6:.0f} MB per Mpx. "
               f"Fit: {fit_core_s_per_tile / 60:.1f} core-min per 24 Mpx x 50 tile ({scale_note}).", ""]
@@ -193,6 +202,7 @@ def register(bench_app) -> None:
             for g in [g for g in grids.split(",") if g.strip()]:
                 rows, cols = (int(v) for v in g.split("x"))
                 runs = stitch_grid(Path(tmp), rows, cols, counts, repeats, chunk)
+                Path(f"bench-cluster-stitch-{g}.json").write_text(json.dumps(runs))  # the raw runs, for the record
                 for r in runs:
                     typer.echo(f"  {g}, {r['workers']} worker(s): stitch {r['stitch']:.1f} s, "
                                f"worker CPU {r['stitch_cpu']:.1f} s, job RSS +{(r['job_rss_peak'] - r['job_rss_start']) / 2**20:.0f} MiB")
