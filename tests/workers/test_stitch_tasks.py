@@ -151,3 +151,38 @@ def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path)
     assert a.keys() == b.keys()
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_a_worker_killed_mid_stitch_leaves_the_same_mosaic(tiles, reference, tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    from workers.cluster import client_for
+
+    _, opened, names, specs, hints = tiles
+    ref, _ = reference
+    out = tmp_path / "m.zarr"
+    killed = []
+    with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client, \
+            dask.config.set(scheduler=client.get):
+        pids = list(client.run(os.getpid).values())
+
+        def kill_once_chunks_are_written():
+            deadline = time.monotonic() + 600
+            while time.monotonic() < deadline and not killed:
+                if len(list(Path(f"{out}.stitch/chunks/0").glob("*.json"))) >= 3:
+                    os.kill(pids[0], signal.SIGKILL)  # a worker process dies mid-blend
+                    killed.append(pids[0])
+                time.sleep(0.05)
+
+        killer = threading.Thread(target=kill_once_chunks_are_written, daemon=True)
+        killer.start()
+        stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs)
+        killer.join(5)
+    assert killed, "the stitch ended before a worker could be killed"
+    a, b = _arrays(ref), _arrays(out)
+    assert a.keys() == b.keys()
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
