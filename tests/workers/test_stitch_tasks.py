@@ -116,6 +116,7 @@ def test_a_rerun_resumes_from_the_chunks_written_and_checked(tiles, reference, t
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
+@pytest.mark.slow
 def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path):
     try:
         from tests.workers import cluster_sim as sim
@@ -153,6 +154,7 @@ def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path)
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_stitch_leaves_the_same_mosaic(tiles, reference, tmp_path):
     import os
     import signal
