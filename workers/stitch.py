@@ -40,20 +40,16 @@ from pipeline.io.campaign import capture_spheres
 from pipeline.io.export_common import source_capture_meta
 from pipeline.io.result import LAYERS, open_result, open_store_result
 from pipeline.options import StitchOptions
-from stitching.align import Alignment
 from stitching.harmonise import tile_directions
 from stitching.layout import plot_layout
 from workers.cluster import get_client
-from workers.stitchjob import stitch_tiles
+from workers.stitchjob import OUTSIDE_FLAG, SPHERE_FLAG, stitch_tiles
 from workers.stitchtasks import tile_spec
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["OUTSIDE_FLAG", "SPHERE_FLAG", "side_files", "stitch_results", "tile_lights", "tile_spheres"]
+__all__ = ["OUTSIDE_FLAG", "SPHERE_FLAG", "open_tiles", "side_files", "stitch_results", "tile_lights", "tile_spheres"]
 
-OUTSIDE_FLAG = "outside_mosaic"
-#: flag bit of the mosaic pixels in a tile's calibration-sphere region (no-data) that no other tile covers
-SPHERE_FLAG = "calibration_sphere"
 
 
 def tile_spheres(result, *, margin: float = 1.2, pad: float = 3.0) -> list[tuple[float, float, float]]:
@@ -84,7 +80,7 @@ def tile_lights(result, angle: float = 0.0) -> np.ndarray:
     return tile_directions(result.attrs.get("lights"), result.attrs.get("light_positions"), angle)
 
 
-def _open_tiles(results, names, *, mask_spheres: bool, options=None) -> tuple[list, list[str], list[dict]]:
+def open_tiles(results, names, *, mask_spheres: bool, options=None) -> tuple[list, list[str], list[dict]]:
     """Step 1: open every tile result's metadata (a local folder or a store URL); they must share
     the basis and the layers. Returns the results, their names and the tasks' tile specs."""
     results = [p[len("file://"):] if isinstance(p, str) and p.startswith("file://") else p for p in results]
@@ -158,7 +154,7 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
         raise ParameterError("give at least one tile result to stitch")
     if out.exists() and not overwrite:
         raise OutputExists(out)
-    opened, names, specs = _open_tiles(results, names, mask_spheres=opts.mask_spheres)
+    opened, names, specs = open_tiles(results, names, mask_spheres=opts.mask_spheres)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp_root = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))  # a sibling: rename is atomic
     layout_path, report_path = side_files(out)
@@ -187,32 +183,3 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
     if unplaced:
         logger.warning("tiles not placed (no accepted overlap): %s", ", ".join(unplaced))
     return out
-
-
-def stitch_report(alignment: Alignment, names, paths, shapes, transforms, gains, factors, ratios, opts: StitchOptions,
-                  shift) -> dict[str, Any]:
-    """The ``stitch`` attr (and ``stitch.json``): tiles, pairs, gains, options."""
-    pl = alignment.placement
-    entries = []
-    for k, name in enumerate(names):
-        h, w = shapes[k]
-        entry = {"name": name, "result": str(paths[k]), "height": h, "width": w, "placed": k in transforms}
-        if k in transforms:
-            entry.update({"transform": np.round(transforms[k], 9).tolist(), "angle": pl.angle(k),
-                          "gain": float(gains[k]), "factor": factors[k]})
-        entries.append(entry)
-    pairs = [{"i": m.i, "j": m.j, "tiles": [names[m.i], names[m.j]], "method": m.method, "score": m.score,
-              "overlap": m.overlap, "accepted": m.accepted, "reason": m.reason,
-              "residual": pl.residuals.get((m.i, m.j))} for m in alignment.matches]
-    return {
-        "tiles": entries,
-        "unplaced": [names[k] for k in pl.unplaced],
-        "root": names[pl.root],
-        "threshold": alignment.threshold,
-        "null_score_median": float(np.median(alignment.null_scores)) if alignment.null_scores.size else None,
-        "pairs": pairs,
-        "gain_ratios": [{"i": i, "j": j, "ratio": r, "pixels": c, "lights": nl} for i, j, r, c, nl in ratios],
-        "mosaic_shift": np.round(shift, 9).tolist(),
-        "options": opts.to_dict(),
-        "layout": "layout.png",
-    }

@@ -34,7 +34,7 @@ import numpy as np
 from pipeline.errors import StitchError
 from pipeline.io.result import LAYERS, RESULT_CODEC, finish_attrs
 from pipeline.options import StitchOptions
-from stitching.align import AlignParams, Thresholds, candidate_pairs, footprint_overlap, judge_and_place
+from stitching.align import AlignParams, Alignment, Thresholds, candidate_pairs, footprint_overlap, judge_and_place
 from stitching.blend import TileSource, mosaic_extent, tile_bbox
 from stitching.harmonise import estimate_gains
 from stitching.pyramid import multiscale_attrs, n_levels
@@ -43,7 +43,11 @@ from workers.pyramid import write_collection
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["stitch_tiles"]
+__all__ = ["OUTSIDE_FLAG", "SPHERE_FLAG", "stitch_report", "stitch_tiles"]
+
+OUTSIDE_FLAG = "outside_mosaic"
+#: flag bit of the mosaic pixels in a tile's calibration-sphere region (no-data) that no other tile covers
+SPHERE_FLAG = "calibration_sphere"
 
 
 def _read_json(url: str, options) -> dict | None:
@@ -152,8 +156,6 @@ def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings) 
 def _make_plan(tiles, names, hints, opts: StitchOptions, options, identity, state, out_url, timings, report,
                side) -> dict:
     """Steps 2-4: align, harmonise and lay out the chunks; the plan every chunk task is given."""
-    from workers.stitch import OUTSIDE_FLAG, SPHERE_FLAG, stitch_report  # lazy: workers.stitch imports this module
-
     p = AlignParams(min_overlap=opts.min_overlap, max_residual=opts.max_residual, max_shift=opts.max_shift)
     alignment = _align(tiles, hints, p, opts, options, timings, report)
     pl = alignment.placement
@@ -271,3 +273,32 @@ def _finish(plan: dict, tiles, opts: StitchOptions, base_attrs, extra_attrs, pix
                   "flag_bits": plan["flag_bits"], "source": [t["url"] for t in tiles], "stitch": info,
                   **dict(extra_attrs or {})})
     finish_attrs(group, attrs, height=plan["shape"][0], width=plan["shape"][1])
+
+
+def stitch_report(alignment: Alignment, names, paths, shapes, transforms, gains, factors, ratios, opts: StitchOptions,
+                  shift) -> dict[str, Any]:
+    """The ``stitch`` attr (and ``stitch.json``): tiles, pairs, gains, options."""
+    pl = alignment.placement
+    entries = []
+    for k, name in enumerate(names):
+        h, w = shapes[k]
+        entry = {"name": name, "result": str(paths[k]), "height": h, "width": w, "placed": k in transforms}
+        if k in transforms:
+            entry.update({"transform": np.round(transforms[k], 9).tolist(), "angle": pl.angle(k),
+                          "gain": float(gains[k]), "factor": factors[k]})
+        entries.append(entry)
+    pairs = [{"i": m.i, "j": m.j, "tiles": [names[m.i], names[m.j]], "method": m.method, "score": m.score,
+              "overlap": m.overlap, "accepted": m.accepted, "reason": m.reason,
+              "residual": pl.residuals.get((m.i, m.j))} for m in alignment.matches]
+    return {
+        "tiles": entries,
+        "unplaced": [names[k] for k in pl.unplaced],
+        "root": names[pl.root],
+        "threshold": alignment.threshold,
+        "null_score_median": float(np.median(alignment.null_scores)) if alignment.null_scores.size else None,
+        "pairs": pairs,
+        "gain_ratios": [{"i": i, "j": j, "ratio": r, "pixels": c, "lights": nl} for i, j, r, c, nl in ratios],
+        "mosaic_shift": np.round(shift, 9).tolist(),
+        "options": opts.to_dict(),
+        "layout": "layout.png",
+    }

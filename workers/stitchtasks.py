@@ -44,7 +44,7 @@ from zarr.storage import FsspecStore, LocalStore, WrapperStore
 from pipeline.cuts import classify
 from pipeline.io.result import LAYERS, Result
 from pipeline.normals import renormalise
-from stitching.align import AlignParams, Features, Thresholds, register_candidate, threshold_for
+from stitching.align import AlignParams, Features, Thresholds, footprint_overlap, register_candidate, threshold_for
 from stitching.blend import TileSource, blend_block, footprint
 from stitching.harmonise import harmonise_layer, overlap_points, pair_ratio, tile_directions
 from stitching.pyramid import DOWNSAMPLE, downsample_block
@@ -195,8 +195,6 @@ def _shift(box) -> np.ndarray:
 def pair_task(tiles: dict, options, i: int, j: int, seed_t, known: dict, params: dict, sigma: float):
     """Register tile ``j`` onto tile ``i`` (``tiles``: index -> tile spec); returns
     ``(PairMatch or None, info)``. ``known``: the thresholds already measured, by size."""
-    from stitching.align import footprint_overlap  # noqa: PLC0415 - one name, kept next to its use
-
     _on_worker()
     t0 = time.perf_counter()
     p = AlignParams(**params)

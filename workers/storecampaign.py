@@ -302,11 +302,11 @@ def stitch_in_store(urls: list[str], mosaic_url: str, doc, store: Mapping[str, A
     dask client; the layout picture and report go beside it. Returns ``mosaic_url``."""
     from stitching.align import tile_hint  # lazy: api.jobs imports this module; dask and the fit load where a job runs
     from stitching.layout import plot_layout  # lazy: as above
-    from workers.stitch import _open_tiles, side_files  # lazy: as above
+    from workers.stitch import open_tiles, side_files  # lazy: as above
     from workers.stitchjob import stitch_tiles  # lazy: as above
 
     fs = store_fs(store)
-    opened, names, specs = _open_tiles(urls, [t.name for t in doc.tiles], mask_spheres=options.mask_spheres,
+    opened, names, specs = open_tiles(urls, [t.name for t in doc.tiles], mask_spheres=options.mask_spheres,
                                        options=store.get("options"))
     hints = [tile_hint(t.position, t.rotation, tuple(s["shape"])) for t, s in zip(doc.tiles, specs)]
     layout, report_path = (fs._strip_protocol(str(p)) for p in side_files(mosaic_url.split("://", 1)[-1]))

@@ -8,7 +8,8 @@ import math
 import pytest
 
 from pipeline.errors import ParameterError
-from workers.bench.cluster import CEILING_TILES, _gaps, _grid, _pair_ratios, _task_spans, capacity
+from workers.bench.cluster import CEILING_TILES, _gaps, _grid, _task_spans, capacity
+from workers.bench.clusterstitch import pair_speedups
 from workers.cli.demo import DEMO_OVERRIDES, demo_scene
 
 
@@ -30,8 +31,8 @@ def test_tile_task_spans_and_the_speed_up_per_pair_of_runs_next_to_each_other():
     assert _task_spans(stream) == [1.5]
     runs = [{"workers": 1, "fit_wall": 10.0}, {"workers": 2, "fit_wall": 5.5},  # rep 0: 1 then 2
             {"workers": 2, "fit_wall": 6.0}, {"workers": 1, "fit_wall": 11.0}]  # rep 1: 2 then 1
-    assert _pair_ratios(runs) == [(10.0, 5.5), (11.0, 6.0)]
-    assert _pair_ratios(runs[:3]) == [(10.0, 5.5)]  # an unpaired run is left out
+    assert pair_speedups(runs, "fit_wall") == [(10.0, 5.5), (11.0, 6.0)]
+    assert pair_speedups(runs[:3], "fit_wall") == [(10.0, 5.5)]  # an unpaired run is left out
 
 
 def test_capacity_scales_by_pixels_and_images_and_waves_of_tiles():

@@ -16,7 +16,7 @@ from pipeline.io.result import open_result
 from pipeline.options import StitchOptions
 from workers import stitchjob
 from workers.bench.stitch import make_campaign
-from workers.stitch import _open_tiles
+from workers.stitch import open_tiles
 from workers.stitchjob import stitch_tiles
 
 OPTS = StitchOptions(chunk=128)
@@ -26,7 +26,7 @@ OPTS = StitchOptions(chunk=128)
 def tiles(tmp_path_factory):
     """A 2 x 3 grid of synthetic fitted tiles of 256^2 (25 % overlap), their specs and hints."""
     made = make_campaign(tmp_path_factory.mktemp("tiles"), 2, 3)
-    opened, names, specs = _open_tiles(made["paths"], None, mask_spheres=False)
+    opened, names, specs = open_tiles(made["paths"], None, mask_spheres=False)
     return made, opened, names, specs, [np.array(h) for h in made["hints"]]
 
 
@@ -128,7 +128,7 @@ def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path)
     from workers.cluster import client_for
 
     made = make_campaign(tmp_path / "tiles", 1, 2)  # two tiles: the store's requests are many and slow
-    opened, names, specs = _open_tiles(made["paths"], None, mask_spheres=False)
+    opened, names, specs = open_tiles(made["paths"], None, mask_spheres=False)
     hints = [np.array(h) for h in made["hints"]]
     ref = tmp_path / "ref.zarr"
     _stitch((made, opened, names, specs, hints), ref)
@@ -139,7 +139,7 @@ def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path)
         for p in made["paths"]:
             push_tree(fs, Path(p), f"{bucket}/tiles/{Path(p).name}", last=("zarr.json",))
             urls.append(f"s3://{bucket}/tiles/{Path(p).name}")
-        opened_s3, _, specs_s3 = _open_tiles(urls, names, mask_spheres=False, options=options)
+        opened_s3, _, specs_s3 = open_tiles(urls, names, mask_spheres=False, options=options)
         out = f"s3://{bucket}/mosaic.zarr"
         with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client, \
                 dask.config.set(scheduler=client.get):

@@ -36,7 +36,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -45,26 +44,12 @@ import typer
 from pipeline.errors import ParameterError
 from pipeline.options import CampaignOptions
 from workers.bench.common import machine_line, markdown_table, write_section
+from workers.bench.clusterstitch import RssPeak, cpu_seconds, mosaic_px, pair_speedups, peak_rss, stitch_steps
 from workers.bench.clusterstitch import render as render_stitch
 from workers.bench.stitch import bench_grid
 
 #: the ceiling the capacity table is for (San Zeno: 3.5 x 3.5 m at 0.1 mm/px)
 CEILING_TILES, CEILING_TILE_PX, CEILING_IMAGES = 100, 24e6, 50
-
-
-def _hwm() -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) * 1024
-    return 0
-
-
-def _cpu(proc=None) -> float:
-    """CPU seconds (user + system) a process (a :class:`psutil.Process`; default this one) has used."""
-    import psutil  # lazy: +10 ms at the command line's start
-
-    t = (proc or psutil.Process()).cpu_times()
-    return t.user + t.system
 
 
 class _FitDone(Exception):
@@ -169,42 +154,6 @@ def _gaps(stream: list[dict], prefix: str = "tessera-tile-") -> list[float]:
     return gaps
 
 
-class _RssPeak:
-    """The peak resident memory of this process (the job) over a span, sampled every 50 ms."""
-
-    def __init__(self):
-        import psutil  # lazy: +10 ms at the command line's start
-
-        self.proc, self.start, self.peak = psutil.Process(), 0, 0
-        self._stop = threading.Event()
-
-    def __enter__(self):
-        self.start = self.peak = self.proc.memory_info().rss
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-        return self
-
-    def _run(self):
-        while not self._stop.wait(0.05):
-            self.peak = max(self.peak, self.proc.memory_info().rss)
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-
-
-def _stitch_steps(fs, mosaic: str) -> dict:
-    """The stitch's per-step timings and bytes from its report beside the mosaic in the store."""
-    timings = json.loads(fs.cat_file(f"{mosaic}.stitch.json"))["timings"]
-    out = {}
-    for step in ("thresholds", "registration", "gains", "blend", "pyramid", "blend+pyramid"):
-        t = timings.get(step, {})
-        for k in ("wall", "task_seconds", "read", "written", "tasks"):
-            if k in t:
-                out[f"{step}:{k}"] = t[k]
-    return out
-
-
 def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, kind: str, size: int, scratch: Path,
              server=None, stitch: bool = True, run: str | None = None) -> dict:
     """One run of the campaign on ``n_workers`` local worker processes; what it measured.
@@ -232,8 +181,8 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
         client.run(lambda: None)
 
         def cpus() -> dict:
-            return {"server_cpu": _cpu(server) if server is not None else 0.0, "job_cpu": _cpu(),
-                    "worker_cpu": sum(client.run(_cpu).values())}
+            return {"server_cpu": cpu_seconds(server) if server is not None else 0.0, "job_cpu": cpu_seconds(),
+                    "worker_cpu": sum(client.run(cpu_seconds).values())}
 
         def progress(fraction, step):
             if "done (" in step:
@@ -244,7 +193,7 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
                         raise _FitDone()
 
         local = scratch / f"out-{n_workers}-{os.urandom(3).hex()}"
-        with get_task_stream(client) as ts, _RssPeak() as job_rss:
+        with get_task_stream(client) as ts, RssPeak() as job_rss:
             cpu0 = cpus()
             t0 = time.perf_counter()
             try:
@@ -256,7 +205,7 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
                 pass
             total = time.perf_counter() - t0
             end = cpus()
-        peaks = client.run(_hwm)
+        peaks = client.run(peak_rss)
         job_disk = sum(p.stat().st_size for p in local.rglob("*") if p.is_file())
     fitted = "fit_done" in marks
     if not fitted:
@@ -270,10 +219,10 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
     gaps = _gaps(ts.data)
     spans = _task_spans(ts.data)
     nan = float("nan")
-    steps = _stitch_steps(fs, mosaic) if stitch else {}
+    steps = stitch_steps(fs, mosaic) if stitch else {}
     return {"store": kind, "workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall if fitted else nan,
             "stitch": total - fit_wall if stitch else nan, "stitch_cpu": end["worker_cpu"] - marks["worker_cpu"],
-            "mosaic_px": _mosaic_px(fs, mosaic) if stitch else 0, "job_rss_start": job_rss.start,
+            "mosaic_px": mosaic_px(fs, mosaic) if stitch else 0, "job_rss_start": job_rss.start,
             "job_rss_peak": job_rss.peak, "job_disk": job_disk, **steps,
             "tile_fetch": statistics.median(m["seconds"]["fetch"] for m in manifests),
             "tile_fit": statistics.median(m["seconds"]["fit"] for m in manifests),
@@ -282,11 +231,6 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
             "overhead": statistics.median(gaps) if gaps else float("nan"),
             "bytes_in": bytes_in, "bytes_out": bytes_out,
             "peak_worker": max(peaks.values()), "workers_used": len({m["worker"] for m in manifests})}
-
-
-def _mosaic_px(fs, mosaic: str) -> int:
-    attrs = json.loads(fs.cat_file(f"{mosaic}.zarr/zarr.json"))["attributes"]
-    return int(attrs["height"]) * int(attrs["width"])
 
 
 def capacity(per_tile_core_s: float, bytes_per_tile: float, stitch_s_per_mpx: float, tile_px: int,
@@ -305,16 +249,6 @@ def capacity(per_tile_core_s: float, bytes_per_tile: float, stitch_s_per_mpx: fl
         rows.append([cores, round(fit_h, 2), round(stitch_h, 2), round(fit_h + stitch_h, 2),
                      round(input_gb / cores, 1)])
     return rows, {"tile_s": tile_s, "stitch_h": stitch_h, "input_gb": input_gb, "scale": scale}
-
-
-def _pair_ratios(runs: list[dict]) -> list[tuple[float, float]]:
-    """(1-worker fit wall, 2-worker fit wall) of each pair of runs next to each other."""
-    pairs = []
-    for a, b in zip(runs[::2], runs[1::2]):
-        by = {a["workers"]: a["fit_wall"], b["workers"]: b["fit_wall"]}
-        if set(by) == {1, 2}:
-            pairs.append((by[1], by[2]))
-    return pairs
 
 
 #: how each store is described in the report
@@ -350,7 +284,7 @@ def _store_table(kind: str, runs: list[dict]) -> list[str]:
                      round(m["bytes_in"] / 1e6, 1), round(m["bytes_out"] / 1e6, 1),
                      round(m["peak_worker"] / 2**20), stitched])
     lines += [markdown_table(header, rows), ""]
-    pairs = _pair_ratios(runs)
+    pairs = pair_speedups(runs, "fit_wall")
     if pairs:
         lines.append("Speed-up of the fit, 2 workers over 1, per pair of runs next to each other (fit walls, s): "
                      + "; ".join(f"{a:.1f} / {b:.1f} = {a / b:.2f}x" for a, b in pairs)

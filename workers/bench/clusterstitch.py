@@ -11,10 +11,76 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import statistics
+import tempfile
+import threading
 import time
+from pathlib import Path
 
-from workers.bench.common import markdown_table
+import numpy as np
+
+import typer
+
+from pipeline.options import StitchOptions
+from workers.bench.common import machine_line, markdown_table, write_section
+from workers.bench.stitch import make_campaign
+
+def peak_rss() -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+def cpu_seconds(proc=None) -> float:
+    """CPU seconds (user + system) a process (a :class:`psutil.Process`; default this one) has used."""
+    import psutil  # lazy: +10 ms at the command line's start
+
+    t = (proc or psutil.Process()).cpu_times()
+    return t.user + t.system
+
+
+class RssPeak:
+    """The peak resident memory of this process (the job) over a span, sampled every 50 ms."""
+
+    def __init__(self):
+        import psutil  # lazy: +10 ms at the command line's start
+
+        self.proc, self.start, self.peak = psutil.Process(), 0, 0
+        self._stop = threading.Event()
+
+    def __enter__(self):
+        self.start = self.peak = self.proc.memory_info().rss
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self):
+        while not self._stop.wait(0.05):
+            self.peak = max(self.peak, self.proc.memory_info().rss)
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def stitch_steps(fs, mosaic: str) -> dict:
+    """The stitch's per-step timings and bytes from its report beside the mosaic in the store."""
+    timings = json.loads(fs.cat_file(f"{mosaic}.stitch.json"))["timings"]
+    out = {}
+    for step in ("thresholds", "registration", "gains", "blend", "pyramid", "blend+pyramid"):
+        t = timings.get(step, {})
+        for k in ("wall", "task_seconds", "read", "written", "tasks"):
+            if k in t:
+                out[f"{step}:{k}"] = t[k]
+    return out
+
+
+def mosaic_px(fs, mosaic: str) -> int:
+    attrs = json.loads(fs.cat_file(f"{mosaic}.zarr/zarr.json"))["attributes"]
+    return int(attrs["height"]) * int(attrs["width"])
+
 
 #: the capacity table's surfaces: (name, mosaic megapixels, tiles of 24 Mpx x 50 images)
 SURFACES = (("1.2-gigapixel ceiling", 1200.0, 100), ("10-gigapixel nave", 10000.0, 834))
@@ -55,11 +121,11 @@ def stitch_rows(runs: list[dict]) -> tuple[list[str], list[list]]:
     return header, rows
 
 
-def pair_speedups(runs: list[dict]) -> list[tuple[float, float]]:
-    """(1-worker stitch wall, 2-worker stitch wall) of each pair of stitch runs next to each other."""
+def pair_speedups(runs: list[dict], key: str = "stitch") -> list[tuple[float, float]]:
+    """(1-worker wall, 2-worker wall) of ``key`` for each pair of runs next to each other."""
     pairs = []
     for a, b in zip(runs[::2], runs[1::2]):
-        by = {a["workers"]: a["stitch"], b["workers"]: b["stitch"]}
+        by = {a["workers"]: a[key], b["workers"]: b[key]}
         if set(by) == {1, 2}:
             pairs.append((by[1], by[2]))
     return pairs
@@ -129,26 +195,20 @@ def render(runs: list[dict], *, fit_core_s_per_tile: float, scale_note: str) -> 
 
 
 def _worker_cpu(client) -> float:
-    from workers.bench.cluster import _cpu  # lazy: workers.bench.cluster imports this module
-
-    return sum(client.run(_cpu).values())
+    return sum(client.run(cpu_seconds).values())
 
 
 def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, chunk: int) -> list[dict]:
     """Synthetic fitted tiles (``workers.bench.stitch.make_campaign``) in a shared folder, stitched by
     tasks into that folder on N local worker processes (one thread each), the N alternating."""
     import dask  # lazy: dask at the command line's start costs 0.2 s
-    import numpy as np
 
-    from pipeline.options import StitchOptions
-    from workers.bench.cluster import _hwm, _RssPeak  # lazy: workers.bench.cluster imports this module
-    from workers.bench.stitch import make_campaign
-    from workers.cluster import client_for
-    from workers.stitch import _open_tiles
-    from workers.stitchjob import stitch_tiles
+    from workers.cluster import client_for  # lazy: distributed: ~0.3 s at the command line's start
+    from workers.stitch import open_tiles  # lazy: dask and zarr: ~0.3 s at the command line's start
+    from workers.stitchjob import stitch_tiles  # lazy: as workers.stitch
 
     made = make_campaign(folder / f"tiles-{rows}x{cols}", rows, cols)
-    opened, names, specs = _open_tiles(made["paths"], None, mask_spheres=False)
+    opened, names, specs = open_tiles(made["paths"], None, mask_spheres=False)
     hints = [np.array(h) for h in made["hints"]]
     runs = []
     for rep in range(repeats):
@@ -158,13 +218,13 @@ def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, c
                     dask.config.set(scheduler=client.get):
                 client.run(lambda: None)
                 cpu0 = _worker_cpu(client)
-                with _RssPeak() as rss:
+                with RssPeak() as rss:
                     t0 = time.perf_counter()
                     info = stitch_tiles(specs, str(out), hints=hints, opts=StitchOptions(chunk=chunk), names=names,
                                         base_attrs=opened[0].attrs)
                     wall = time.perf_counter() - t0
                 cpu = _worker_cpu(client) - cpu0
-                peaks = client.run(_hwm)
+                peaks = client.run(peak_rss)
             run = {"workers": n, "tiles": rows * cols, "stitch": wall, "stitch_cpu": cpu,
                    "mosaic_px": info["mosaic_px"], "job_rss_start": rss.start, "job_rss_peak": rss.peak,
                    "job_disk": 0, "peak_worker": max(peaks.values())}
@@ -175,8 +235,6 @@ def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, c
 
 
 def register(bench_app) -> None:
-    import typer  # lazy: as the other benchmarks' modules do at their top, kept with its only use
-
     @bench_app.command("cluster-stitch")
     def cluster_stitch_cmd(
         grids: str = typer.Option("4x4,8x8", "--grids", help="Tile grids (synthetic fitted 256^2 tiles)."),
@@ -189,12 +247,6 @@ def register(bench_app) -> None:
         write: bool = typer.Option(True, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
     ) -> None:
         """The stitch by tasks (registration, gains, blend, pyramid) on 1 vs 2 workers, from tiles in a shared folder."""
-        import os
-        import tempfile
-        from pathlib import Path
-
-        from workers.bench.common import machine_line, write_section
-
         counts = [int(n) for n in workers.split(",") if n.strip()]
         load0, t_start = os.getloadavg()[0], time.strftime("%H:%M", time.gmtime())
         lines = []
