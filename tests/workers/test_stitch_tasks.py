@@ -124,7 +124,7 @@ def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path)
         import cluster_sim as sim
     import s3fs
 
-    from api.storage import push_tree
+    from storage.store import push_tree
     from workers.cluster import client_for
 
     made = make_campaign(tmp_path / "tiles", 1, 2)  # two tiles: the store's requests are many and slow
