@@ -44,25 +44,12 @@ import typer
 from pipeline.errors import ParameterError
 from pipeline.options import CampaignOptions
 from workers.bench.common import machine_line, markdown_table, write_section
+from workers.bench.clusterstitch import RssPeak, cpu_seconds, mosaic_px, pair_speedups, peak_rss, stitch_steps
+from workers.bench.clusterstitch import render as render_stitch
 from workers.bench.stitch import bench_grid
 
 #: the ceiling the capacity table is for (San Zeno: 3.5 x 3.5 m at 0.1 mm/px)
 CEILING_TILES, CEILING_TILE_PX, CEILING_IMAGES = 100, 24e6, 50
-
-
-def _hwm() -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) * 1024
-    return 0
-
-
-def _cpu(proc=None) -> float:
-    """CPU seconds (user + system) a process (a :class:`psutil.Process`; default this one) has used."""
-    import psutil  # lazy: +10 ms at the command line's start
-
-    t = (proc or psutil.Process()).cpu_times()
-    return t.user + t.system
 
 
 class _FitDone(Exception):
@@ -168,12 +155,14 @@ def _gaps(stream: list[dict], prefix: str = "tessera-tile-") -> list[float]:
 
 
 def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, kind: str, size: int, scratch: Path,
-             server=None, stitch: bool = True) -> dict:
+             server=None, stitch: bool = True, run: str | None = None) -> dict:
     """One run of the campaign on ``n_workers`` local worker processes; what it measured.
 
     ``store`` is the job's store mapping (``url`` of the store's root, fsspec ``options``) of the
     kind ``kind`` (:data:`STORES`) and ``store_root`` the campaign's path in it; ``server`` is the S3 server's process (its CPU time
-    over the fit is measured); ``stitch=False`` stops the job once every tile is fitted."""
+    over the fit is measured); ``stitch=False`` stops the job once every tile is fitted; ``run``: the
+    run's folder in the store (one whose tiles are fitted already: the run is the stitch alone).
+    The stitch runs as tasks reading the tiles from the store and writing the mosaic there."""
     from distributed import get_task_stream  # lazy: distributed: ~0.3 s at the command line's start
 
     from workers.cluster import client_for  # lazy: distributed: ~0.3 s at the command line's start
@@ -184,15 +173,16 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
     proto = store["url"].split("://", 1)[0]
     opts = CampaignOptions.model_validate({"calibrate_lights": False, "fit_chunk": max(16, size),
                                            "stitch": {"chunk": 512}})
-    run = f"{store_root}/run-{n_workers}-{os.urandom(3).hex()}"
+    run = run or f"{store_root}/run-{n_workers}-{os.urandom(3).hex()}"
+    mosaic = f"{run}/result-{n_workers}-{os.urandom(3).hex()}"
     marks: dict[str, float] = {}
 
     with client_for(None, n_workers=n_workers, memory_limit="6GiB") as client:
         client.run(lambda: None)
 
         def cpus() -> dict:
-            return {"server_cpu": _cpu(server) if server is not None else 0.0, "job_cpu": _cpu(),
-                    "worker_cpu": sum(client.run(_cpu).values())}
+            return {"server_cpu": cpu_seconds(server) if server is not None else 0.0, "job_cpu": cpu_seconds(),
+                    "worker_cpu": sum(client.run(cpu_seconds).values())}
 
         def progress(fraction, step):
             if "done (" in step:
@@ -202,18 +192,24 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
                     if not stitch:
                         raise _FitDone()
 
-        with get_task_stream(client) as ts:
+        local = scratch / f"out-{n_workers}-{os.urandom(3).hex()}"
+        with get_task_stream(client) as ts, RssPeak() as job_rss:
             cpu0 = cpus()
             t0 = time.perf_counter()
             try:
-                run_campaign_in_store(f"{proto}://{store_root}/capture",
-                                      scratch / f"out-{n_workers}-{os.urandom(3).hex()}" / "result", store=store,
+                run_campaign_in_store(f"{proto}://{store_root}/capture", local / "result", store=store,
                                       options=opts, scheduler=client.scheduler.address,
-                                      result_url=f"{proto}://{run}/result", progress=progress)
+                                      result_url=f"{proto}://{run}/result", progress=progress,
+                                      mosaic_url=f"{proto}://{mosaic}.zarr" if stitch else None)
             except _FitDone:
                 pass
             total = time.perf_counter() - t0
-        peaks = client.run(_hwm)
+            end = cpus()
+        peaks = client.run(peak_rss)
+        job_disk = sum(p.stat().st_size for p in local.rglob("*") if p.is_file())
+    fitted = "fit_done" in marks
+    if not fitted:
+        marks.update(fit_done=t0, **cpu0)
     fit_wall = marks["fit_done"] - t0
     fs.invalidate_cache()
     manifests = [json.loads(fs.cat_file(p)) for p in fs.ls(f"{run}/result.tiles") if p.endswith(".zarr.json")]
@@ -221,11 +217,16 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
                    json.loads((campaign / "campaign.json").read_text())["tiles"])
     bytes_out = sum(sum(f["size"] for f in m["files"].values()) for m in manifests)
     gaps = _gaps(ts.data)
-    return {"store": kind, "workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall,
-            "stitch": total - fit_wall if stitch else float("nan"),
+    spans = _task_spans(ts.data)
+    nan = float("nan")
+    steps = stitch_steps(fs, mosaic) if stitch else {}
+    return {"store": kind, "workers": n_workers, "tiles": len(manifests), "fit_wall": fit_wall if fitted else nan,
+            "stitch": total - fit_wall if stitch else nan, "stitch_cpu": end["worker_cpu"] - marks["worker_cpu"],
+            "mosaic_px": mosaic_px(fs, mosaic) if stitch else 0, "job_rss_start": job_rss.start,
+            "job_rss_peak": job_rss.peak, "job_disk": job_disk, **steps,
             "tile_fetch": statistics.median(m["seconds"]["fetch"] for m in manifests),
             "tile_fit": statistics.median(m["seconds"]["fit"] for m in manifests),
-            "tile_task": statistics.median(_task_spans(ts.data)),
+            "tile_task": statistics.median(spans) if spans else nan,
             **{k: marks[k] - cpu0[k] for k in cpu0},
             "overhead": statistics.median(gaps) if gaps else float("nan"),
             "bytes_in": bytes_in, "bytes_out": bytes_out,
@@ -248,16 +249,6 @@ def capacity(per_tile_core_s: float, bytes_per_tile: float, stitch_s_per_mpx: fl
         rows.append([cores, round(fit_h, 2), round(stitch_h, 2), round(fit_h + stitch_h, 2),
                      round(input_gb / cores, 1)])
     return rows, {"tile_s": tile_s, "stitch_h": stitch_h, "input_gb": input_gb, "scale": scale}
-
-
-def _pair_ratios(runs: list[dict]) -> list[tuple[float, float]]:
-    """(1-worker fit wall, 2-worker fit wall) of each pair of runs next to each other."""
-    pairs = []
-    for a, b in zip(runs[::2], runs[1::2]):
-        by = {a["workers"]: a["fit_wall"], b["workers"]: b["fit_wall"]}
-        if set(by) == {1, 2}:
-            pairs.append((by[1], by[2]))
-    return pairs
 
 
 #: how each store is described in the report
@@ -293,7 +284,7 @@ def _store_table(kind: str, runs: list[dict]) -> list[str]:
                      round(m["bytes_in"] / 1e6, 1), round(m["bytes_out"] / 1e6, 1),
                      round(m["peak_worker"] / 2**20), stitched])
     lines += [markdown_table(header, rows), ""]
-    pairs = _pair_ratios(runs)
+    pairs = pair_speedups(runs, "fit_wall")
     if pairs:
         lines.append("Speed-up of the fit, 2 workers over 1, per pair of runs next to each other (fit walls, s): "
                      + "; ".join(f"{a:.1f} / {b:.1f} = {a / b:.2f}x" for a, b in pairs)
@@ -313,8 +304,20 @@ def render_markdown(runs: list[dict], grids: list[dict], args: dict, command: st
                  "over that wall, of the worker processes (`workers`), the S3 server (`S3`) and the benchmark's "
                  "process (`job`: the job's orchestration and its dask client).")
     lines.append("")
+    fits = [r for r in runs if not math.isnan(r["fit_wall"])]
     for kind in kinds:
-        lines += _store_table(kind, [r for r in runs if r["store"] == kind])
+        mine = [r for r in fits if r["store"] == kind]
+        if mine:
+            lines += _store_table(kind, mine)
+        stitched = [r for r in runs if r["store"] == kind and not math.isnan(r["stitch"])]
+        if stitched:
+            lines.append(f"**Stitch, store: {kind}.**")
+            lines.append("")
+            one = _medians(fits)[min(_medians(fits))] if fits else None
+            scale = (CEILING_TILE_PX / args["size"] ** 2) * (CEILING_IMAGES / args["lights"])
+            per_tile = one["fit_wall"] / one["tiles"] * scale if one else float("nan")
+            lines += render_stitch(stitched, fit_core_s_per_tile=per_tile,
+                                   scale_note=f"the 1-worker fit's wall per tile x{scale:.0f} for pixels x images")
     if grids:
         lines.append("Stitch memory as tiles grow (synthetic fitted tiles of 256 x 256 px, `workers.bench.stitch."
                      "bench_grid`, each stitch in a fresh process):")
@@ -324,7 +327,9 @@ def render_markdown(runs: list[dict], grids: list[dict], args: dict, command: st
                                     [[g["tiles"], round(g["wall"], 1), round(g["wall"] / g["tiles"], 2),
                                       round(g["peak"] / 2**20), round(g["peak"] / g0["peak"], 2)] for g in grids]))
         lines.append("")
-    first = _medians([r for r in runs if r["store"] == kinds[0]])
+    if any(not math.isnan(r["stitch"]) for r in runs) or not fits:
+        return "\n".join(lines)  # the capacity from the measured stitch is in the stitch's section
+    first = _medians([r for r in fits if r["store"] == kinds[0]])
     one = first[min(first)]
     per_tile = one["fit_wall"] / one["tiles"]  # one worker: core-seconds per tile, staging included
     stitch_s_per_mpx = (grids[-1]["wall"] / (grids[-1]["tiles"] * 256 * 256 / 1e6)) if grids else 0.0
@@ -363,6 +368,8 @@ def register(bench_app) -> None:
         repeats: int = typer.Option(2, "--repeats", min=1, help="Runs per worker count (alternating)."),
         grids: str = typer.Option("4x4,8x8", "--stitch-grids", help="Stitch memory check grids ('' to skip)."),
         stitch: bool = typer.Option(True, "--stitch/--no-stitch", help="Stitch each run's mosaic after its fit."),
+        fit_once: bool = typer.Option(False, "--fit-once", help="Fit the tiles in the first run only; the other "
+                                      "runs are the stitch alone, from the same tiles in the store."),
         stores: str = typer.Option("s3,files", "--stores",
                                    help="Where the files are: s3 (an S3 server on loopback), files (a shared folder)."),
         load: str = typer.Option("", "--load-note", help="What else ran on the machine (for the record)."),
@@ -391,10 +398,11 @@ def register(bench_app) -> None:
                         if p.is_dir() and p.name != "truth":
                             push_tree(fs, p, f"{root}/capture/{p.name}")
                     fs.pipe_file(f"{root}/capture/campaign.json", (campaign / "campaign.json").read_bytes())
+                    shared = f"{root}/run-shared" if fit_once else None
                     for rep in range(repeats):
                         for n in (counts if rep % 2 == 0 else counts[::-1]):
                             r = run_once(campaign, n, root, store, kind=kind, size=size, scratch=tmp, server=server,
-                                         stitch=stitch)
+                                         stitch=stitch, run=shared)
                             typer.echo(f"  {kind}, {n} worker(s): fit {r['fit_wall']:.1f} s (CPU: workers "
                                        f"{r['worker_cpu']:.1f}, S3 {r['server_cpu']:.1f}, job {r['job_cpu']:.1f} s), "
                                        f"stitch {r['stitch']:.1f} s, {r['workers_used']} workers used")
@@ -409,7 +417,7 @@ def register(bench_app) -> None:
                              f"{load_end[0]:.2f} at the end of the runs")
         command = (f"tessera bench cluster --tiles {tiles} --tile-size {size} --lights {lights} --workers {workers} "
                    f"--repeats {repeats} --stores {stores} --stitch-grids {grids or chr(39) * 2}"
-                   f"{'' if stitch else ' --no-stitch'}")
+                   f"{'' if stitch else ' --no-stitch'}{' --fit-once' if fit_once else ''}")
         text = render_markdown(runs, stitched, {"tiles": tiles, "size": size, "lights": lights, "load": load_note},
                                command)
         typer.echo(text)
