@@ -2,9 +2,9 @@
 
 Only headers and small text files are read here; no pixel is decoded. Per tile:
 
-- exactly one ``.lp``; it may have no more rows than the tile has images (counted before the file
-  is parsed; past twice the tile's file limit it is not parsed at all, so a million-row ``.lp``
-  costs one pass over its bytes), then its own checks;
+- exactly one ``.lp``; it is read line by line (lines of at most :data:`pipeline.io.lp.MAX_LINE`)
+  and at most one row per image of the tile: a row past them is the problem, and the rest of the
+  file is not read, so a 40 MB ``.lp`` costs what its first rows cost; then its own checks;
 - each listed image is present, and its header (read once, however many rows name it) claims no more
   than ``max_image_pixels``;
 - ``capture.json``, when present: at most ``max_capture_json_bytes``, UTF-8, JSON (nesting
@@ -34,14 +34,6 @@ CAPTURE_JSON = "capture.json"
 
 def _problem(tile: str, path: str, message: str, line: int | None = None) -> dict:
     return {"tile": tile, "path": path, "line": line, "message": message}
-
-
-_ROW = re.compile(rb"^[ \t\f\v]*[^\s#]", re.M)
-
-
-def _data_rows(data: bytes) -> int:
-    """Rows of an ``.lp`` after its count line (non-blank, not ``#`` comments), in one regex pass."""
-    return max(len(_ROW.findall(data.replace(b"\r", b"\n"))) - 1, 0)
 
 
 class LocalTile:
@@ -86,11 +78,11 @@ def listed_file(name: str, names: set[str]) -> str | None:
 
 
 def check_tile(files: LocalTile | StoreTile, tile: str, names: list[str], *, max_image_pixels: int,
-               max_capture_json_bytes: int, max_rows: int) -> list[dict]:
+               max_capture_json_bytes: int) -> list[dict]:
     """Problems of one tile's capture set (its stored file ``names``, read through ``files``).
 
-    An ``.lp`` with more rows than images is a problem; up to ``max_rows`` rows its rows are still
-    checked (to name the images missing), beyond that it is not parsed at all.
+    The ``.lp`` is read line by line, at most one row per image of the tile: a row past them is one
+    problem and the rest is not read (nor held in memory).
     """
     problems: list[dict] = []
     stored = set(names)
@@ -106,14 +98,8 @@ def check_tile(files: LocalTile | StoreTile, tile: str, names: list[str], *, max
         return problems
     lp = files.path(lps[0])
     shown = f"{tile}/{lps[0]}"
-    rows = _data_rows(lp.read_bytes())
-    if rows > len(images):
-        problems.append(_problem(tile, shown, f"{rows} light rows but the tile holds {len(images)} images: "
-                                              "give one row per image"))
-        if rows > max_rows:  # too many to look at: the count is the whole answer
-            return problems
-    try:
-        lightfile = read_lp(lp)
+    try:  # streamed, at most one row per image read
+        lightfile = read_lp(lp, max_rows=len(images))
     except CaptureError as exc:
         return problems + [_problem(tile, shown, p.message, p.line) for p in exc.problems]
     problems += [_problem(tile, shown, p.message, p.line) for p in lightfile.problems]

@@ -127,12 +127,17 @@ def parse_region(region: str, width: int, height: int) -> tuple[int, int, int, i
     return x, y, min(w, width - x), min(h, height - y)
 
 
-def parse_size(size: str, w: int, h: int) -> tuple[int, int]:
-    """IIIF size -> output ``(width, height)`` for a region of ``w x h``."""
+def parse_size(size: str, w: int, h: int, *, most: tuple[int, int] = (MAX_SIDE, MAX_SIDE)) -> tuple[int, int]:
+    """IIIF size -> output ``(width, height)`` for a region of ``w x h``.
+
+    An upscaled output (``^``) is at most ``most`` (the service passes the layer's own size, so a
+    1-pixel region cannot ask for 4096 x 4096 pixels), and no side is ever above :data:`MAX_SIDE`.
+    """
     up = size.startswith("^")
     s = size[1:] if up else size
+    cap_w, cap_h = (min(most[0], MAX_SIDE), min(most[1], MAX_SIDE)) if up else (MAX_SIDE, MAX_SIDE)
     if s == "max":
-        scale = min(1.0 if not up else math.inf, MAX_SIDE / w, MAX_SIDE / h)
+        scale = min(1.0 if not up else math.inf, cap_w / w, cap_h / h)
         ow, oh = max(1, round(w * scale)), max(1, round(h * scale))
     elif m := re.fullmatch(rf"pct:({_NUM})", s):
         p = float(m.group(1)) / 100
@@ -162,6 +167,8 @@ def parse_size(size: str, w: int, h: int) -> tuple[int, int]:
         raise IIIFError(f"size {size!r} is larger than the region ({w}x{h}); prefix ^ to upscale")
     if ow > MAX_SIDE or oh > MAX_SIDE:
         raise IIIFError(f"size {size!r}: at most {MAX_SIDE} pixels a side")
+    if up and (ow > max(cap_w, w) or oh > max(cap_h, h)):
+        raise IIIFError(f"size {size!r}: upscaled images are at most {cap_w} x {cap_h} pixels (the image's own size)")
     return ow, oh
 
 
@@ -203,10 +210,12 @@ class LayerRenderer:
             block = np.moveaxis(block, 0, -1)
         block = np.nan_to_num(block.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0) if not nearest else block
         interp = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if ow < block.shape[1] else cv2.INTER_LINEAR)
-        if block.shape[1] != ow or block.shape[0] != oh:
-            src = block if not nearest else block.astype(np.uint8)
-            block = cv2.resize(src, (ow, oh), interpolation=interp)
-        return self._to8(block)
+        if block.shape[1] == ow and block.shape[0] == oh:
+            return self._to8(block)
+        if ow * oh > block.shape[0] * block.shape[1]:  # upscaling: map the small block to 8 bit first, so the
+            return cv2.resize(self._to8(block), (ow, oh), interpolation=interp)  # large image is 1 byte a value
+        src = block if not nearest else block.astype(np.uint8)
+        return self._to8(cv2.resize(src, (ow, oh), interpolation=interp))
 
     def _to8(self, v: np.ndarray) -> np.ndarray:
         kind = self.view.kind

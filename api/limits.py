@@ -16,6 +16,7 @@ import math
 import threading
 import time
 from collections import defaultdict, deque
+from contextlib import contextmanager
 
 from fastapi import HTTPException
 from starlette.responses import JSONResponse
@@ -148,6 +149,35 @@ class Lockout:
 
     def fail(self, address: str) -> None:
         self.window.add(address)
+
+
+class Slots:
+    """At most ``per_key`` requests at once per key (a viewer token, an API key), in this process:
+    the bound on what concurrent expensive requests (IIIF images) of one client can hold in memory."""
+
+    def __init__(self, per_key: int, what: str):
+        self.per_key = per_key
+        self.what = what
+        self.busy: dict[str, int] = defaultdict(int)
+        self.lock = threading.Lock()
+
+    @contextmanager
+    def hold(self, *keys: str):
+        """Take one slot of each key (429 when one is full), for the block."""
+        with self.lock:
+            if any(self.busy[k] >= self.per_key for k in keys):
+                raise too_many(f"more than {self.per_key} {self.what} at once for this key or viewer link: "
+                               "wait for the others to finish", 1)
+            for k in keys:
+                self.busy[k] += 1
+        try:
+            yield
+        finally:
+            with self.lock:
+                for k in keys:
+                    self.busy[k] -= 1
+                    if not self.busy[k]:
+                        del self.busy[k]
 
 
 _CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "

@@ -18,7 +18,7 @@ from fastapi.responses import JSONResponse
 
 from api.db import make_engine, make_sessionmaker, migrate
 from api.iiif import RendererCache
-from api.limits import BodyLimit, Lockout, RateLimit, SecurityHeaders
+from api.limits import BodyLimit, Lockout, RateLimit, SecurityHeaders, Slots
 from api.routes import campaigns, files, health, institutions, jobs, results, uploads
 from api.settings import Settings, load_settings
 from api.storage import Storage, UploadRefused
@@ -93,6 +93,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.rate = RateLimit(settings.requests_per_minute)
     app.state.lockout = Lockout(settings.auth_failures, settings.auth_lockout_seconds)
+    app.state.image_slots = Slots(settings.iiif_concurrency, "IIIF image requests (iiif_concurrency)")
     app.add_middleware(BodyLimit, settings=settings)
     app.add_middleware(SecurityHeaders)
     if settings.cors_origins:

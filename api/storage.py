@@ -24,10 +24,7 @@ import hashlib
 import os
 import re
 import shutil
-import stat
-import tarfile
 import tempfile
-import zipfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -37,7 +34,6 @@ from urllib.parse import quote
 from pipeline.errors import ParameterError, TesseraError
 
 CHUNK = 1024 * 1024
-RATIO_MIN_BYTES = 64 * 1024  # below this a high compression ratio is harmless (text, flat images)
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+()\- ]{0,254}$")
 _TILE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
@@ -327,136 +323,3 @@ def push_tree(fs, local: Path, target: str, *, last: tuple[str, ...] = ()) -> in
         if batch:  # one call per batch: an object store's requests go concurrently
             fs.put([str(files[i]) for i in batch], [f"{target}/{rel[i]}" for i in batch])
     return len(files)
-
-
-# ----------------------------------------------------------------------------------------- archives
-
-
-def _member_name(raw: str, archive: str) -> PurePosixPath:
-    if raw.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", raw):
-        raise UploadRefused(f"archive {archive!r}: member {raw!r} has an absolute path: refuse to extract it")
-    parts = PurePosixPath(raw.replace("\\", "/")).parts
-    if any(p == ".." for p in parts):
-        raise UploadRefused(f"archive {archive!r}: member {raw!r} climbs out with '..': refuse to extract it")
-    return PurePosixPath(*[p for p in parts if p not in ("", ".")])
-
-
-@dataclass(frozen=True)
-class _Member:
-    path: PurePosixPath
-    size: int
-    handle: object
-
-
-def _strip_top(members: list[_Member], archive: str) -> list[tuple[str, _Member]]:
-    """Members must be flat, or all inside one top folder (which is stripped)."""
-    if not members:
-        raise UploadRefused(f"archive {archive!r} holds no files")
-    tops = {m.path.parts[0] for m in members if len(m.path.parts) > 1}
-    depth = {len(m.path.parts) for m in members}
-    if depth == {1}:
-        named = [(m.path.parts[0], m) for m in members]
-    elif depth == {2} and len(tops) == 1:
-        named = [(m.path.parts[1], m) for m in members]
-    else:
-        raise UploadRefused(
-            f"archive {archive!r} has nested folders: put one capture set's files at the top (or in one folder)"
-        )
-    for name, _ in named:
-        check_file_name(name)
-    return named
-
-
-def stage_archive(storage: Storage, archive: Path, display: str, *, max_bytes: int, max_ratio: float,
-                  max_members: int, max_file_bytes: int) -> list[StoredFile]:
-    """Check and extract a zip or tar archive into staged files; refuse links, traversal and bombs.
-
-    Sizes are checked from the headers before anything is extracted (total, ratio to the archive's
-    own size, member count) and again while extracting, so a lying header cannot pass either.
-    """
-    packed = max(archive.stat().st_size, 1)
-    members: list[_Member] = []
-    total = 0
-
-    def account(path: PurePosixPath, size: int, compressed: int | None) -> None:
-        nonlocal total
-        total += size
-        if len(members) >= max_members:
-            raise UploadRefused(f"archive {display!r} has more than {max_members} members", status=413)
-        if total > max_bytes:
-            raise UploadRefused(
-                f"archive {display!r} unpacks to more than {max_bytes} bytes: refused (archive bomb limit)",
-                status=413)
-        if compressed is not None and size > max_ratio * max(compressed, 1) and size > RATIO_MIN_BYTES:
-            raise UploadRefused(
-                f"archive {display!r}: member {str(path)!r} expands {size / max(compressed, 1):.0f}x "
-                f"(limit {max_ratio:g}x): refused as an archive bomb", status=413)
-        if total > max_ratio * packed and total > RATIO_MIN_BYTES:
-            raise UploadRefused(
-                f"archive {display!r} expands {total / packed:.0f}x (limit {max_ratio:g}x): refused as an archive bomb",
-                status=413)
-        if size > max_file_bytes:
-            raise UploadRefused(f"archive {display!r}: member {str(path)!r} is larger than {max_file_bytes} bytes",
-                                status=413)
-
-    staged: list[StoredFile] = []
-    try:
-        if zipfile.is_zipfile(archive):
-            with zipfile.ZipFile(archive) as zf:
-                for info in zf.infolist():
-                    path = _member_name(info.filename, display)
-                    mode = info.external_attr >> 16
-                    if stat.S_ISLNK(mode):
-                        raise UploadRefused(f"archive {display!r}: member {info.filename!r} is a link: refused")
-                    if info.is_dir() or not path.parts:
-                        continue
-                    if stat.S_IFMT(mode) and not stat.S_ISREG(mode):
-                        raise UploadRefused(f"archive {display!r}: member {info.filename!r} is not a regular file")
-                    account(path, info.file_size, info.compress_size)
-                    members.append(_Member(path, info.file_size, info))
-                for name, m in _strip_top(members, display):
-                    with zf.open(m.handle) as fh:
-                        staged.append(storage.stage_stream(name, _bounded(fh, m.size, display, name),
-                                                           max_bytes=max_file_bytes))
-        else:
-            try:
-                tf = tarfile.open(archive, mode="r:*")
-            except tarfile.TarError:
-                raise UploadRefused(f"{display!r} is neither a zip nor a tar archive: send .zip, .tar or .tar.gz",
-                                    status=415) from None
-            with tf:
-                for info in tf:
-                    path = _member_name(info.name, display)
-                    if info.issym() or info.islnk():
-                        raise UploadRefused(f"archive {display!r}: member {info.name!r} is a link: refused")
-                    if info.isdir() or not path.parts:
-                        continue
-                    if not info.isfile():
-                        raise UploadRefused(f"archive {display!r}: member {info.name!r} is not a regular file")
-                    account(path, info.size, None)
-                    members.append(_Member(path, info.size, info))
-                for name, m in _strip_top(members, display):
-                    fh = tf.extractfile(m.handle)
-                    staged.append(storage.stage_stream(name, _bounded(fh, m.size, display, name),
-                                                       max_bytes=max_file_bytes))
-        names = [s.name for s in staged]
-        if len(set(names)) != len(names):
-            raise UploadRefused(f"archive {display!r} holds the same file name twice")
-    except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError) as exc:
-        discard(staged)
-        raise UploadRefused(f"archive {display!r} is damaged ({exc}): upload it again") from None
-    except BaseException:
-        discard(staged)
-        raise
-    return staged
-
-
-def _bounded(fh, declared: int, display: str, name: str) -> Iterator[bytes]:
-    """Read a member, refusing if it yields more bytes than its header declared."""
-    seen = 0
-    for chunk in file_chunks(fh):
-        seen += len(chunk)
-        if seen > declared:
-            raise UploadRefused(f"archive {display!r}: member {name!r} is larger than its header says: refused",
-                                status=413)
-        yield chunk

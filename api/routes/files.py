@@ -19,7 +19,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from api import crud, models
 from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
 from api.schemas.campaigns import FilePublic, FilesPublic
-from api.storage import StoredFile, UploadRefused, check_file_name, discard, file_chunks, stage_archive
+from api.archives import Limits, stage_archive
+from api.storage import StoredFile, UploadRefused, check_file_name, discard, file_chunks
 
 router = APIRouter(prefix="/campaigns/{campaign_id}/tiles/{tile}", tags=["files"])
 
@@ -205,9 +206,7 @@ async def upload_archive(campaign_id: str, tile: str, request: Request, institut
             archive.file.seek(0)
             packed = storage.stage_stream("archive", file_chunks(archive.file), max_bytes=settings.max_request_bytes)
             try:
-                return stage_archive(storage, packed.temp, display, max_bytes=settings.max_archive_bytes,
-                                     max_ratio=settings.max_archive_ratio, max_members=settings.max_archive_members,
-                                     max_file_bytes=settings.max_file_bytes)
+                return stage_archive(storage, packed.temp, display, Limits.of(settings))
             finally:
                 packed.temp.unlink(missing_ok=True)
 

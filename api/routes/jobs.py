@@ -62,8 +62,7 @@ def _problems(session, settings, campaign, tile_files) -> list[dict]:
             continue
         problems += check_tile(tile_files(tile.name), tile.name, [f.name for f in tile.files],
                                max_image_pixels=settings.max_image_pixels,
-                               max_capture_json_bytes=settings.max_capture_json_bytes,
-                               max_rows=2 * settings.max_files_per_tile)
+                               max_capture_json_bytes=settings.max_capture_json_bytes)
     return problems
 
 

@@ -95,12 +95,15 @@ def result_job(job_id: str, request: Request, session: SessionDep, settings: Set
     token = request.query_params.get("token") or request.cookies.get(_cookie(job_id))
     has_key = bool(key) or request.headers.get("authorization", "").lower().startswith("bearer ")
     if has_key or not token:
-        return key_result_job(job_id, request, session, key)
+        job = key_result_job(job_id, request, session, key)
+        request.state.holders = (f"key:{request.state.api_key_id}",)
+        return job
     job = session.get(models.Job, job_id)
     if job is None or not check_token(request.app.state.secret, session, job, token, settings.viewer_token_seconds):
         request.app.state.lockout.fail(request.client.host if request.client else "unknown")
         raise HTTPException(401, detail="invalid or expired viewer token: ask for a new one with the API key "
                                         "(POST /results/{id}/viewer-token)")
+    request.state.holders = (f"token:{token}", f"key:{token.partition('.')[0]}")  # its key's slots too
     return _succeeded(job)
 
 
@@ -260,9 +263,10 @@ def iiif_image(job: ResultJob, layer: str, region: str, size: str, rotation: str
     r = _renderer(request, job, layer)
     try:
         x, y, w, h = parse_region(region, r.width, r.height)
-        ow, oh = parse_size(size, w, h)
-        image = finish(r.render(x, y, w, h, ow, oh), rotation, quality)
-        data, media = encode(image, fmt)
+        ow, oh = parse_size(size, w, h, most=(r.width, r.height))
+        with request.app.state.image_slots.hold(*request.state.holders):
+            image = finish(r.render(x, y, w, h, ow, oh), rotation, quality)
+            data, media = encode(image, fmt)
     except IIIFError as exc:
         raise HTTPException(exc.status, detail=str(exc)) from None
     return Response(data, media_type=media, headers={"Cache-Control": "private, max-age=3600"})

@@ -32,7 +32,8 @@ from starlette.requests import ClientDisconnect
 from api import crud, models
 from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
 from api.routes.files import check_stored_bytes, commit_files
-from api.storage import StoredFile, UploadRefused, check_file_name, stage_archive
+from api.archives import Limits, stage_archive
+from api.storage import StoredFile, UploadRefused, check_file_name
 
 router = APIRouter(prefix="/uploads", tags=["uploads"])
 
@@ -282,9 +283,7 @@ def _finish(session, storage, settings, institution, upload: models.Upload) -> N
     campaign = session.get(models.Campaign, tile.campaign_id)
     if upload.archive:
         try:
-            staged = stage_archive(storage, part, upload.filename, max_bytes=settings.max_archive_bytes,
-                                   max_ratio=settings.max_archive_ratio, max_members=settings.max_archive_members,
-                                   max_file_bytes=settings.max_file_bytes)
+            staged = stage_archive(storage, part, upload.filename, Limits.of(settings))
         except UploadRefused as exc:
             session.delete(upload)
             session.commit()

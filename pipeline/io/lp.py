@@ -30,6 +30,9 @@ from pipeline.errors import CaptureError, Problem
 HORIZON_TOLERANCE = 0.05
 """Lights with ``-HORIZON_TOLERANCE <= lw < 0`` are clamped to the horizon; lower ones are refused."""
 
+MAX_LINE = 4096
+"""The longest line of a ``.lp`` read (a row is a file name, often a path, and three numbers)."""
+
 LENGTH_TOLERANCE = 1e-3
 """Vectors whose length is off by more than this are normalised (with a warning)."""
 
@@ -50,13 +53,35 @@ class LightFile:
             raise CaptureError(self.problems)
 
 
-def read_lp(path: str | Path) -> LightFile:
-    """Read and check a ``.lp`` light file.
+def _rows(path: Path, max_line: int):
+    """``(line number, text)`` of the non-blank, non-comment lines, read one at a time (universal
+    newlines), each at most ``max_line`` characters."""
+    try:
+        fh = open(path, encoding="utf-8", errors="replace", newline=None)
+    except OSError as exc:
+        raise CaptureError(Problem(path, f"cannot read the light file ({exc.strerror}); check the path"))
+    with fh:
+        for n, raw in enumerate(iter(lambda: fh.readline(max_line + 1), ""), 1):
+            if len(raw) > max_line and not raw.endswith("\n"):
+                raise CaptureError(Problem(path, f"line longer than {max_line} characters: a row is "
+                                                 "'filename lu lv lw'", n))
+            text = raw.strip()
+            if text and not text.startswith("#"):
+                yield n, text
+
+
+def read_lp(path: str | Path, *, max_rows: int | None = None, max_line: int = MAX_LINE) -> LightFile:
+    """Read and check a ``.lp`` light file, one line at a time.
 
     Parameters
     ----------
     path : str or Path
         The light file.
+    max_rows : int, optional
+        At most this many rows are read (the images there are): past them one problem says so and
+        the rest of the file is not read.
+    max_line : int
+        The longest line accepted (a longer one is a problem and ends the reading).
 
     Returns
     -------
@@ -68,15 +93,19 @@ def read_lp(path: str | Path) -> LightFile:
     path = Path(path)
     problems: list[Problem] = []
     warnings: list[str] = []
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
-        raise CaptureError(Problem(path, f"cannot read the light file ({exc.strerror}); check the path"))
-    raw_lines = text.splitlines()
-    numbered = [(i + 1, ln.strip()) for i, ln in enumerate(raw_lines)]
-    numbered = [(n, ln) for n, ln in numbered if ln and not ln.startswith("#")]
-    if not numbered:
+    rows_iter = _rows(path, max_line)
+    first = next(rows_iter, None)
+    if first is None:
         raise CaptureError(Problem(path, "the light file is empty; it needs a count line and one row per image", 1))
+    numbered = [first]
+    for row in rows_iter:
+        if max_rows is not None and len(numbered) > max_rows:
+            problems.append(Problem(path, f"more than {max_rows} light rows but the capture set holds {max_rows} "
+                                          "images: give one row per image", row[0]))
+            break
+        numbered.append(row)
+    rows_iter.close()
+    truncated = bool(problems)
 
     count_line, count_text = numbered[0]
     count: int | None
@@ -115,7 +144,7 @@ def read_lp(path: str | Path) -> LightFile:
         lines.append(lineno)
 
     rows = len(numbered) - 1
-    if count is not None and count != rows:
+    if count is not None and count != rows and not truncated:
         problems.append(Problem(path, f"the count line says {count} images but {rows} rows follow", count_line))
 
     lights = np.asarray(vectors, dtype=np.float64).reshape(-1, 3)

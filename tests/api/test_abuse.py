@@ -172,7 +172,7 @@ def test_million_row_lp_is_refused_in_a_second(make_client, capture):
     _upload(client, h, cid, files)
     r, seconds = _within(60, lambda: client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={}, headers=h))
     assert r.status_code == 422, r.text
-    assert any("1000000 light rows but the tile holds 8 images" in p["message"] for p in r.json()["problems"])
+    assert any("more than 8 light rows but the capture set holds 8 images" in p["message"] for p in r.json()["problems"])
     assert seconds < 2.0, f"the submit took {seconds:.2f} s"
 
 
@@ -919,7 +919,7 @@ def test_a_tile_in_an_object_store_is_checked_from_its_headers(capture, tmp_path
     for name, data in files.items():
         fs.pipe_file(f"/abuse-{tmp_path.name}/t00/{name}", data)
         (local / name).write_bytes(data)
-    limits = dict(max_image_pixels=10**8, max_capture_json_bytes=MiB, max_rows=100)
+    limits = dict(max_image_pixels=10**8, max_capture_json_bytes=MiB)
     scratch = tmp_path / "scratch"
     remote = check_tile(StoreTile(fs, f"/abuse-{tmp_path.name}/t00", scratch), "t00", sorted(files), **limits)
     assert sorted(p.name for p in scratch.iterdir()) == ["lights.lp"]
