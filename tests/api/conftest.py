@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import subprocess
 import uuid
 
 import pytest
@@ -7,7 +8,9 @@ from fastapi.testclient import TestClient
 
 from api.main import create_app
 from api.settings import Settings
-from tests.api.helpers import ADMIN, postgres_url
+from tests.api.helpers import ADMIN, PREFIX, free_port, postgres_url, serve
+
+MiB = 1024**2
 
 
 @pytest.fixture
@@ -44,3 +47,54 @@ def pg_database():
     with admin.connect() as conn:
         conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
     admin.dispose()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def database_url(request):
+    return None if request.param == "sqlite" else request.getfixturevalue("pg_database")
+
+
+@pytest.fixture
+def make_settings(tmp_path, database_url):
+    def make(**overrides) -> Settings:
+        base = dict(data_dir=tmp_path / "data", database_url=database_url, run_jobs=False, admin_key=ADMIN,
+                    max_file_bytes=200_000, max_request_bytes=MiB, max_files_per_request=50,
+                    max_archive_bytes=600_000, max_archive_ratio=20.0)
+        return Settings(**{**base, **overrides})
+    return make
+
+
+@pytest.fixture
+def make_client(make_settings):
+    clients = []
+
+    def make(**overrides) -> TestClient:
+        c = TestClient(create_app(make_settings(**overrides)))
+        c.__enter__()
+        clients.append(c)
+        return c
+
+    yield make
+    for c in clients:
+        c.__exit__(None, None, None)
+
+
+@pytest.fixture
+def two_servers(tmp_path, database_url):
+    data = tmp_path / "data"
+    data.mkdir()
+    procs, urls = [], []
+    try:
+        for _ in range(2):  # one after the other: the second finds the schema migrated
+            port = free_port()
+            procs.append(serve(data, database_url, port))
+            urls.append(f"http://127.0.0.1:{port}{PREFIX}")
+        yield urls
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()

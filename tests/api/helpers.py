@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import io
 import os
 import socket
+import subprocess
+import sys
+import threading
 import time
 import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from api import models
 
 ADMIN = "admin-test-key"
 PREFIX = "/api/v1"
@@ -115,3 +121,148 @@ def bomb_tiff(path: Path, *, side: int = 30000, rows_per_strip: int = 1000) -> P
     out += strip
     Path(path).write_bytes(bytes(out))
     return Path(path)
+
+
+class PeakRSS:
+    """The largest growth of this process's resident memory while the block runs (sampled every 2 ms)."""
+
+    def __enter__(self):
+        self.page = os.sysconf("SC_PAGE_SIZE")
+        self.start = self._rss()
+        self.peak = self.start
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def _rss(self) -> int:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * self.page
+
+    def _sample(self):
+        while not self._stop.wait(0.002):
+            self.peak = max(self.peak, self._rss())
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.grown = self.peak - self.start
+
+
+def within(seconds: float, fn):
+    """``fn()`` in a thread; fails (instead of hanging) when it takes longer than ``seconds``."""
+    out = {}
+    thread = threading.Thread(target=lambda: out.setdefault("value", fn()), daemon=True)
+    t0 = time.perf_counter()
+    thread.start()
+    thread.join(seconds)
+    assert not thread.is_alive(), f"took more than {seconds} s"
+    return out["value"], time.perf_counter() - t0
+
+
+def serve(data: Path, database_url: str | None, port: int, **env: str) -> subprocess.Popen:
+    code = ("import sys; from api.main import create_app; from api.settings import Settings; "
+            "from api.server import run; s = Settings(); "
+            "run(create_app(s), s, host='127.0.0.1', port=int(sys.argv[1]), log_level='warning')")
+    environ = {**os.environ, "TESSERA_DATA_DIR": str(data), "TESSERA_RUN_JOBS": "false",
+               "TESSERA_ADMIN_KEY": ADMIN, **{f"TESSERA_{k.upper()}": v for k, v in env.items()}}
+    if database_url:
+        environ["TESSERA_DATABASE_URL"] = database_url
+    proc = subprocess.Popen([sys.executable, "-c", code, str(port)], env=environ,
+                            stdout=subprocess.DEVNULL, stderr=open(data.parent / f"serve-{port}.log", "wb"))
+    import httpx
+
+    def up():
+        if proc.poll() is not None:
+            raise AssertionError(f"server exited: {(data.parent / f'serve-{port}.log').read_text()[-2000:]}")
+        try:
+            return httpx.get(f"http://127.0.0.1:{port}{PREFIX}/health", timeout=1).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    wait_for(up, 60, 0.1, "the server to start")
+    return proc
+
+
+def tar_header(name: str, size: int, kind: bytes = b"0") -> bytes:
+    """One raw 512-byte ustar/GNU header (what tarfile writes), for archives tarfile would not write."""
+    h = bytearray(512)
+    h[0:len(name)] = name.encode()
+    h[100:108], h[108:116], h[116:124] = b"0000644\0", b"0000000\0", b"0000000\0"
+    h[124:136], h[136:148], h[148:156] = b"%011o\0" % size, b"%011o\0" % 0, b" " * 8
+    h[156:157], h[257:265] = kind, b"ustar  \0"
+    h[148:156] = b"%06o\0 " % sum(h)
+    return bytes(h)
+
+
+def _compress(data: bytes, codec: str) -> bytes:
+    import bz2
+    import gzip
+
+    return bz2.compress(data, 9) if codec == "bz2" else gzip.compress(data, 9)
+
+
+def tar_header_bomb(kind: bytes, size: int, *, codec: str = "bz2") -> bytes:
+    """A few hundred bytes of tar.bz2 (or .gz) whose first header is a GNU long name (``b"L"``) or a
+    PAX header (``b"x"``) of ``size`` bytes (a multiple of 1 MiB), then one small regular member.
+
+    The long data is 1 MiB streams repeated (bz2 and gzip readers join concatenated streams), so it
+    is made in milliseconds."""
+    mib = 1 << 20
+    assert size % mib == 0
+    if kind == b"x":  # one PAX record of exactly ``size`` bytes: "<size> comment=aaa...\n"
+        prefix = f"{size} comment=".encode()
+        first, last = prefix + b"a" * (mib - len(prefix) - 1), b"\n"  # with the middles and the newline: size bytes
+    else:
+        first, last = b"a" * mib, b""
+    head = _compress(tar_header("././@LongLink" if kind == b"L" else "PaxHeader", size, kind) + first, codec)
+    middle = _compress(b"a" * mib, codec) * (size // mib - 1)
+    return head + middle + _compress(last + tar_header("img.png", 1) + b"x" + bytes(511) + bytes(1024), codec)
+
+
+TUS = {"Tus-Resumable": "1.0.0"}
+
+
+def tus_meta(**kv: str) -> str:
+    return ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in kv.items())
+
+def campaign(client, h, name="c", tiles=("t00",)) -> str:
+    r = client.post(f"{PREFIX}/campaigns", json={"name": name, "tiles": [{"name": t} for t in tiles]}, headers=h)
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def upload_files(client, h, cid, files, tile="t00"):
+    r = client.post(f"{PREFIX}/campaigns/{cid}/tiles/{tile}/files", files=files_payload(files), headers=h)
+    assert r.status_code == 201, r.text
+
+def ready(client, capture, name="A"):
+    h = new_institution(client, name)
+    cid = campaign(client, h)
+    upload_files(client, h, cid, capture)
+    return h, cid
+
+def finished_job(client, h, cid, tmp_path, *, result: bool = False) -> str:
+    """A succeeded job row with an export folder (and, with ``result``, a small real result)."""
+    factory = client.app.state.sessionmaker
+    storage = client.app.state.storage
+    with factory() as s:
+        inst = s.get(models.Campaign, cid).institution_id
+        job = models.Job(institution_id=inst, campaign_id=cid, status="succeeded")
+        s.add(job)
+        s.flush()
+        out = storage.job_dir(inst, cid, job.id) / "result"
+        if result:
+            from pipeline.io.result import write_result
+
+            rng = np.random.default_rng(0)
+            write_result(out, {"rgb": rng.random((3, 40, 48), dtype=np.float32),
+                               "mean": rng.random((40, 48), dtype=np.float32)}, {"basis": "ptm"})
+        export = out.parent / "export"
+        export.mkdir(parents=True)
+        (export / "index.html").write_text("<!doctype html><title>viewer</title>")
+        (export / "erti.json").write_text("{}")
+        (out.parent / "export.zip").write_bytes(b"PK\x05\x06" + bytes(18))
+        job.result_path = str(out)
+        s.commit()
+        return job.id

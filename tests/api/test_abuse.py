@@ -12,10 +12,7 @@ import base64
 import hashlib
 import hmac
 import json
-import os
 import stat
-import subprocess
-import sys
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -23,10 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 from api import models
-from api.main import create_app
 from api.settings import Settings
 from tests.api.helpers import (
     ADMIN,
@@ -39,103 +34,21 @@ from tests.api.helpers import (
     new_institution,
     wait_for,
 )
+from tests.api.helpers import TUS, PeakRSS
+from tests.api.helpers import campaign as _campaign
+from tests.api.helpers import finished_job as _finished_job
+from tests.api.helpers import ready as _ready
+from tests.api.helpers import tus_meta as _meta
+from tests.api.helpers import upload_files as _upload
+from tests.api.helpers import serve as _serve
+from tests.api.helpers import within as _within
 
-TUS = {"Tus-Resumable": "1.0.0"}
 MiB = 1024**2
-
-
-def _meta(**kv: str) -> str:
-    return ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in kv.items())
-
-
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def database_url(request):
-    return None if request.param == "sqlite" else request.getfixturevalue("pg_database")
-
-
-@pytest.fixture
-def make_settings(tmp_path, database_url):
-    def make(**overrides) -> Settings:
-        base = dict(data_dir=tmp_path / "data", database_url=database_url, run_jobs=False, admin_key=ADMIN,
-                    max_file_bytes=200_000, max_request_bytes=MiB, max_files_per_request=50,
-                    max_archive_bytes=600_000, max_archive_ratio=20.0)
-        return Settings(**{**base, **overrides})
-    return make
-
-
-@pytest.fixture
-def make_client(make_settings):
-    clients = []
-
-    def make(**overrides) -> TestClient:
-        c = TestClient(create_app(make_settings(**overrides)))
-        c.__enter__()
-        clients.append(c)
-        return c
-
-    yield make
-    for c in clients:
-        c.__exit__(None, None, None)
-
-
-def _campaign(client, h, name="c", tiles=("t00",)) -> str:
-    r = client.post(f"{PREFIX}/campaigns", json={"name": name, "tiles": [{"name": t} for t in tiles]}, headers=h)
-    assert r.status_code == 201, r.text
-    return r.json()["id"]
-
-
-def _upload(client, h, cid, files, tile="t00"):
-    r = client.post(f"{PREFIX}/campaigns/{cid}/tiles/{tile}/files", files=files_payload(files), headers=h)
-    assert r.status_code == 201, r.text
 
 
 @pytest.fixture
 def capture(tmp_path) -> dict[str, bytes]:
     return capture_files(lambert_capture(tmp_path / "cap", n=8))
-
-
-def _ready(client, capture, name="A"):
-    h = new_institution(client, name)
-    cid = _campaign(client, h)
-    _upload(client, h, cid, capture)
-    return h, cid
-
-
-class PeakRSS:
-    """The largest growth of this process's resident memory while the block runs (sampled every 2 ms)."""
-
-    def __enter__(self):
-        self.page = os.sysconf("SC_PAGE_SIZE")
-        self.start = self._rss()
-        self.peak = self.start
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._sample, daemon=True)
-        self._thread.start()
-        return self
-
-    def _rss(self) -> int:
-        with open("/proc/self/statm") as fh:
-            return int(fh.read().split()[1]) * self.page
-
-    def _sample(self):
-        while not self._stop.wait(0.002):
-            self.peak = max(self.peak, self._rss())
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.grown = self.peak - self.start
-
-
-def _within(seconds: float, fn):
-    """``fn()`` in a thread; fails (instead of hanging) when it takes longer than ``seconds``."""
-    out = {}
-    thread = threading.Thread(target=lambda: out.setdefault("value", fn()), daemon=True)
-    t0 = time.perf_counter()
-    thread.start()
-    thread.join(seconds)
-    assert not thread.is_alive(), f"took more than {seconds} s"
-    return out["value"], time.perf_counter() - t0
 
 
 # ---------------------------------------------------------------- 1, 2: bounded work per request
@@ -195,32 +108,6 @@ def test_a_listed_image_is_read_once(tmp_path, monkeypatch):
 # ---------------------------------------------------------------- 3: viewer tokens
 
 
-def _finished_job(client, h, cid, tmp_path, *, result: bool = False) -> str:
-    """A succeeded job row with an export folder (and, with ``result``, a small real result)."""
-    factory = client.app.state.sessionmaker
-    storage = client.app.state.storage
-    with factory() as s:
-        inst = s.get(models.Campaign, cid).institution_id
-        job = models.Job(institution_id=inst, campaign_id=cid, status="succeeded")
-        s.add(job)
-        s.flush()
-        out = storage.job_dir(inst, cid, job.id) / "result"
-        if result:
-            from pipeline.io.result import write_result
-
-            rng = np.random.default_rng(0)
-            write_result(out, {"rgb": rng.random((3, 40, 48), dtype=np.float32),
-                               "mean": rng.random((40, 48), dtype=np.float32)}, {"basis": "ptm"})
-        export = out.parent / "export"
-        export.mkdir(parents=True)
-        (export / "index.html").write_text("<!doctype html><title>viewer</title>")
-        (export / "erti.json").write_text("{}")
-        (out.parent / "export.zip").write_bytes(b"PK\x05\x06" + bytes(18))
-        job.result_path = str(out)
-        s.commit()
-        return job.id
-
-
 def test_viewer_tokens_are_bound_to_one_result_and_their_key(make_client, capture, tmp_path):
     client = make_client()
     h, cid = _ready(client, capture)
@@ -262,51 +149,6 @@ def test_viewer_tokens_expire(make_client, capture, tmp_path):
 
 
 # ---------------------------------------------------------------- 4: two servers, one upload
-
-
-def _serve(data: Path, database_url: str | None, port: int, **env: str) -> subprocess.Popen:
-    code = ("import sys; from api.main import create_app; from api.settings import Settings; "
-            "from api.server import run; s = Settings(); "
-            "run(create_app(s), s, host='127.0.0.1', port=int(sys.argv[1]), log_level='warning')")
-    environ = {**os.environ, "TESSERA_DATA_DIR": str(data), "TESSERA_RUN_JOBS": "false",
-               "TESSERA_ADMIN_KEY": ADMIN, **{f"TESSERA_{k.upper()}": v for k, v in env.items()}}
-    if database_url:
-        environ["TESSERA_DATABASE_URL"] = database_url
-    proc = subprocess.Popen([sys.executable, "-c", code, str(port)], env=environ,
-                            stdout=subprocess.DEVNULL, stderr=open(data.parent / f"serve-{port}.log", "wb"))
-    import httpx
-
-    def up():
-        if proc.poll() is not None:
-            raise AssertionError(f"server exited: {(data.parent / f'serve-{port}.log').read_text()[-2000:]}")
-        try:
-            return httpx.get(f"http://127.0.0.1:{port}{PREFIX}/health", timeout=1).status_code == 200
-        except httpx.HTTPError:
-            return False
-
-    wait_for(up, 60, 0.1, "the server to start")
-    return proc
-
-
-@pytest.fixture
-def two_servers(tmp_path, database_url):
-    data = tmp_path / "data"
-    data.mkdir()
-    procs, urls = [], []
-    try:
-        for _ in range(2):  # one after the other: the second finds the schema migrated
-            port = free_port()
-            procs.append(_serve(data, database_url, port))
-            urls.append(f"http://127.0.0.1:{port}{PREFIX}")
-        yield urls
-    finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
 
 
 def test_two_servers_racing_one_upload_end_with_one_consistent_file(two_servers):

@@ -1,0 +1,196 @@
+"""The service under attack, second round (issue 32): one request's work bounded, jobs that stop.
+
+Each case of the probe is a test here, on SQLite and on the project's test PostgreSQL. Where a case
+is about memory or time the test measures it in this process (the TestClient serves in it): the
+high cases must get their 4xx in under 2 s with under 100 MB of growth.
+"""
+
+from __future__ import annotations
+
+import io
+import tarfile
+import threading
+import time
+
+import pytest
+
+from tests.api.helpers import (
+    PREFIX,
+    PeakRSS,
+    campaign,
+    capture_files,
+    finished_job,
+    lambert_capture,
+    new_institution,
+    ready,
+    tar_header_bomb,
+    upload_files,
+    within,
+)
+
+MiB = 1024**2
+
+
+@pytest.fixture
+def capture(tmp_path) -> dict[str, bytes]:
+    return capture_files(lambert_capture(tmp_path / "cap", n=8))
+
+
+def _post_archive(client, h, cid, name: str, data: bytes):
+    return client.post(f"{PREFIX}/campaigns/{cid}/tiles/t00/archive", headers=h,
+                       files=[("archive", (name, data, "application/octet-stream"))])
+
+
+# ---------------------------------------------------------------- 1: tar header bombs
+
+
+@pytest.mark.parametrize("kind, codec", [(b"L", "bz2"), (b"x", "bz2"), (b"L", "gz")])
+def test_a_tar_header_bomb_is_refused_before_tarfile_reads_it(make_client, kind, codec):
+    """A 15 kB tar.bz2 (316 kB tar.gz) whose GNU long name (or PAX header) is 300 MB: 413 in under 2 s and under 100 MB
+    (it cost +587 MB before its 400; the PAX one was stored, 201, at +897 MB)."""
+    client = make_client(max_request_bytes=MiB)
+    h = new_institution(client, "A")
+    cid = campaign(client, h)
+    bomb = tar_header_bomb(kind, 300 * MiB, codec=codec)
+    assert len(bomb) < 400_000  # bz2: 15 kB, gzip: 316 kB
+    with PeakRSS() as rss:
+        r, seconds = within(60, lambda: _post_archive(client, h, cid, f"bomb.tar.{codec}", bomb))
+    assert r.status_code == 413, r.text
+    assert ("PAX header" if kind == b"x" else "GNU long name") in r.json()["detail"]
+    assert seconds < 2.0, f"took {seconds:.2f} s"
+    assert rss.grown < 100 * MiB, f"grew {rss.grown / MiB:.0f} MB"
+    assert client.get(f"{PREFIX}/campaigns/{cid}/tiles/t00/files", headers=h).json()["count"] == 0
+
+
+def test_folders_in_an_archive_count_as_members(make_client, capture):
+    """6000 folder entries beside a capture set, against max_archive_members 5000: 413 (folders were
+    skipped uncounted: 200 000 of them in a 940 kB tar.gz took 15 s and were accepted)."""
+    client = make_client(max_archive_members=5000)
+    h = new_institution(client, "A")
+    cid = campaign(client, h)
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tf:
+        for i in range(6000):
+            info = tarfile.TarInfo(f"d{i:05d}")
+            info.type = tarfile.DIRTYPE
+            tf.addfile(info)
+        for name, data in capture.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tf.addfile(info, io.BytesIO(data))
+    r, seconds = within(60, lambda: _post_archive(client, h, cid, "dirs.tar.gz", buf.getvalue()))
+    assert r.status_code == 413 and "more than 5000 members" in r.json()["detail"], r.text
+    assert seconds < 2.0
+
+
+def test_a_plain_tar_with_folders_under_the_limit_is_unpacked(make_client, capture):
+    """The scan agrees with tarfile on a real archive: one top folder, its entry, the files."""
+    client = make_client()
+    h = new_institution(client, "A")
+    cid = campaign(client, h)
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:bz2", format=tarfile.PAX_FORMAT) as tf:
+        info = tarfile.TarInfo("set")
+        info.type = tarfile.DIRTYPE
+        tf.addfile(info)
+        for name, data in capture.items():
+            info = tarfile.TarInfo(f"set/{name}")
+            info.size = len(data)
+            info.pax_headers = {"comment": "x" * 2000}
+            tf.addfile(info, io.BytesIO(data))
+    r = _post_archive(client, h, cid, "set.tar.bz2", buf.getvalue())
+    assert r.status_code == 201, r.text
+    assert sorted(f["name"] for f in r.json()["data"]) == sorted(capture)
+
+
+# ---------------------------------------------------------------- 2: .lp memory at submit
+
+
+@pytest.mark.parametrize("newline", [True, False])
+def test_a_40_mb_lp_costs_what_its_first_rows_cost(make_client, capture, newline):
+    """One image and a 40 MB ``.lp`` of " x" rows (or one 40 MB line): 422 in under 2 s, under 100 MB
+    (the submit cost +813 MB: the file was read whole and every row became an object)."""
+    client = make_client(max_file_bytes=48 * MiB, max_request_bytes=48 * MiB)
+    h = new_institution(client, "A")
+    cid = campaign(client, h)
+    body = b"1\nimage001.png 0 0 1\n" + (b" x\n" if newline else b" x") * (40 * MiB // (3 if newline else 2))
+    upload_files(client, h, cid, {"image001.png": capture["image001.png"], "lights.lp": body})
+    del body
+    with PeakRSS() as rss:
+        r, seconds = within(60, lambda: client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={}, headers=h))
+    assert r.status_code == 422, r.text
+    messages = " ".join(p["message"] for p in r.json()["problems"])
+    assert ("more than 1 light rows" if newline else "line longer than 4096 characters") in messages
+    assert seconds < 2.0, f"took {seconds:.2f} s"
+    assert rss.grown < 100 * MiB, f"grew {rss.grown / MiB:.0f} MB"
+
+
+# ---------------------------------------------------------------- 3: IIIF upscaling with a viewer link
+
+
+def _token_image(client, capture, tmp_path):
+    h, cid = ready(client, capture)
+    job = finished_job(client, h, cid, tmp_path, result=True)
+    token = client.post(f"{PREFIX}/results/{job}/viewer-token", headers=h).json()["token"]
+    return h, job, token
+
+
+def test_iiif_upscaling_stops_at_the_layers_own_size(make_client, capture, tmp_path):
+    """``0,0,1,1/^4096,4096`` with a viewer link: 400 at once, under 100 MB (four of them took the
+    server from 387 to 3704 MB); ``^`` up to the layer's own size (48 x 40) still works."""
+    client = make_client()
+    _, job, token = _token_image(client, capture, tmp_path)
+    base = f"{PREFIX}/results/{job}/iiif/colour"
+    with PeakRSS() as rss:
+        r, seconds = within(30, lambda: client.get(f"{base}/0,0,1,1/^4096,4096/0/default.png", params={"token": token}))
+    assert r.status_code == 400 and "48 x 40" in r.json()["detail"], r.text
+    assert seconds < 2.0 and rss.grown < 100 * MiB
+    assert client.get(f"{base}/0,0,1,1/^max/0/default.png", params={"token": token}).status_code == 200
+    r = client.get(f"{base}/0,0,4,4/^48,40/0/default.png", params={"token": token})
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+
+
+@pytest.mark.parametrize("by", ["token", "key"])
+def test_iiif_images_at_once_are_capped_per_token_and_per_key(make_client, capture, tmp_path, monkeypatch, by):
+    """With iiif_concurrency 1, a second image request of the same viewer link (or key) while one
+    renders gets 429 with Retry-After; another key is served meanwhile."""
+    from api.iiif import LayerRenderer
+
+    client = make_client(iiif_concurrency=1)
+    h, job, token = _token_image(client, capture, tmp_path)
+    other = client.post(f"{PREFIX}/institutions/me/keys", json={"name": "b"}, headers=h).json()["key"]
+    entered, release = threading.Event(), threading.Event()
+    real = LayerRenderer.render
+
+    def slow(self, *args):
+        if not entered.is_set():
+            entered.set()
+            release.wait(10)
+        return real(self, *args)
+
+    monkeypatch.setattr(LayerRenderer, "render", slow)
+    url = f"{PREFIX}/results/{job}/iiif/colour/full/max/0/default.png"
+    auth = {"params": {"token": token}} if by == "token" else {"headers": h}
+    first = {}
+    t = threading.Thread(target=lambda: first.setdefault("r", client.get(url, **auth)))
+    t.start()
+    assert entered.wait(10)
+    try:
+        r = client.get(url, **auth)
+        assert r.status_code == 429 and r.headers["Retry-After"] == "1", r.text
+        assert "iiif_concurrency" in r.json()["detail"]
+        assert client.get(url, headers={"X-API-Key": other}).status_code == 200
+    finally:
+        release.set()
+        t.join(10)
+    assert first["r"].status_code == 200
+    assert client.get(url, **auth).status_code == 200  # the slot is given back
+
+
+def test_the_memory_probe_sees_a_150_mb_allocation():
+    """PeakRSS sees 150 MB allocated in this process (so the ceilings above can fail)."""
+    with PeakRSS() as rss:
+        block = b"\x01" * (150 * MiB)
+        time.sleep(0.05)
+    del block
+    assert rss.grown > 100 * MiB
