@@ -145,7 +145,7 @@ def _pax_size(data: bytes) -> tuple[int | None, bool]:
         key = m.group(2)
         value = data[m.end(2) + 1:m.start(1) + length - 1]
         if key == b"size":
-            size = int(value) if value.isdigit() else 0
+            size = int(value) if value.isdigit() and len(value) <= 18 else 0
         sparse |= key.startswith(b"GNU.sparse")
         pos += length
     return size, sparse

@@ -1,8 +1,9 @@
 """Job callbacks: only to public addresses, signed, sent from a bounded pool with retries.
 
 A callback URL is checked when the job is submitted and again when it is sent: its host is resolved
-once and *every* address must be public (``ipaddress``'s ``is_global``) unless the host or its
-network is in ``callback_allow_hosts``. The request then goes to the address that was checked (the
+once and *every* address must be public (``ipaddress``'s ``is_global``, not in 192.0.0.0/24; an IPv6
+address's embedded IPv4 too: mapped, compatible, NAT64, 6to4, Teredo) unless the host or its
+network is in ``callback_allow_hosts``; port 0 is refused. The request then goes to the address that was checked (the
 URL's host kept in ``Host`` and in TLS's SNI), so a second resolution cannot point it elsewhere
 (DNS rebinding); redirects are not followed.
 
@@ -47,6 +48,33 @@ def _allowed(host: str, ip: ipaddress._BaseAddress, allow: list[str]) -> bool:
     return False
 
 
+_NAT64 = (ipaddress.ip_network("64:ff9b::/96"), ipaddress.ip_network("64:ff9b:1::/48"))
+_COMPATIBLE = ipaddress.ip_network("::/96")  # deprecated IPv4-compatible addresses (::a.b.c.d)
+_IETF = ipaddress.ip_network("192.0.0.0/24")  # IETF protocol assignments: none is a callback host
+
+
+def addresses_of(ip: ipaddress._BaseAddress) -> list[ipaddress._BaseAddress]:
+    """``ip`` and every IPv4 address it carries (mapped, compatible, NAT64, 6to4, Teredo server and client):
+    a callback goes out only when all of them are public."""
+    out = [ip]
+    if isinstance(ip, ipaddress.IPv6Address):
+        low = ipaddress.IPv4Address(int(ip) & 0xFFFFFFFF)
+        if ip.ipv4_mapped is not None:
+            out.append(ip.ipv4_mapped)
+        if ip in _COMPATIBLE or any(ip in net for net in _NAT64):
+            out.append(low)
+        if ip.sixtofour is not None:
+            out.append(ip.sixtofour)
+        if ip.teredo is not None:
+            out.extend(ip.teredo)
+    return out
+
+
+def public(ip: ipaddress._BaseAddress) -> bool:
+    """Every address ``ip`` is or carries is global, and none is an IETF protocol assignment (192.0.0.0/24)."""
+    return all(a.is_global and not (a.version == 4 and a in _IETF) for a in addresses_of(ip))
+
+
 def resolve(url: str, allow: list[str]) -> Target:
     """Resolve a callback URL's host once and check every address; :class:`CallbackRefused` if not allowed."""
     parts = urlsplit(url)
@@ -54,7 +82,9 @@ def resolve(url: str, allow: list[str]) -> Target:
         raise CallbackRefused(f"callback_url {url!r}: give an http(s) URL with a host name")
     host = parts.hostname
     try:
-        port = parts.port or (443 if parts.scheme == "https" else 80)
+        port = parts.port if parts.port is not None else (443 if parts.scheme == "https" else 80)
+        if port == 0:
+            raise ValueError(port)
     except ValueError:
         raise CallbackRefused(f"callback_url {url!r}: the port is not a number from 1 to 65535") from None
     try:
@@ -64,9 +94,7 @@ def resolve(url: str, allow: list[str]) -> Target:
     addresses = list(dict.fromkeys(info[4][0] for info in infos))
     for address in addresses:
         ip = ipaddress.ip_address(address.split("%")[0])
-        if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
-            ip = ip.ipv4_mapped
-        if not ip.is_global and not _allowed(host, ip, allow):
+        if not public(ip) and not any(_allowed(host, a, allow) for a in addresses_of(ip)):
             raise CallbackRefused(f"callback_url host {host!r} resolves to {address}, which is not a public "
                                   "address: callbacks go to public hosts only (the operator may allow it in "
                                   "callback_allow_hosts)")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import re
 import threading
 import time
 from collections import defaultdict, deque
@@ -22,6 +23,19 @@ from fastapi import HTTPException
 from starlette.responses import JSONResponse
 
 from api.settings import Settings
+
+
+_DECIMAL = re.compile(r"[0-9]{1,18}")
+
+
+def decimal(text: str | bytes | None) -> int | None:
+    """A header's non-negative decimal number (ASCII digits, at most 18 of them), or None: other digits
+    (Latin-1 superscripts, Arabic-Indic) and 5000-digit numbers are malformed, not a server error."""
+    if text is None:
+        return None
+    if isinstance(text, bytes):
+        text = text.decode("latin-1")
+    return int(text) if _DECIMAL.fullmatch(text) else None
 
 
 class BodyTooLarge(HTTPException):
@@ -56,7 +70,7 @@ class BodyLimit:
         if limit is None:
             return await self.app(scope, receive, send)
         for name, value in scope.get("headers", ()):
-            if name == b"content-length" and value.isdigit() and int(value) > limit:
+            if name == b"content-length" and (decimal(value) or 0) > limit:
                 exc = BodyTooLarge(limit, what)
                 response = JSONResponse({"detail": exc.detail}, status_code=413, headers={"Connection": "close"})
                 return await response(scope, receive, send)

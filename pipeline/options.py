@@ -113,9 +113,9 @@ class FitOptions(_Options):
     saturation_ceiling: float = Field(
         0.995, gt=0, le=1, description="Samples with a channel at or above this fraction of the full range are "
         "saturated (masked from the fit and photometric stereo, kept for gloss).")
-    full_range: float | None = Field(None, gt=0, allow_inf_nan=False, description="Full scale of the input "
+    full_range: float | None = Field(None, gt=0, le=1e12, allow_inf_nan=False, description="Full scale of the input "
                                      "values; none: the integer dtype's maximum, 1.0 for floats.")
-    min_valid: int | None = Field(None, ge=1, description="Fewest valid samples a pixel's own masked fit needs; "
+    min_valid: int | None = Field(None, ge=1, le=100_000, description="Fewest valid samples a pixel's own masked fit needs; "
                                   "none: the basis size K.")
     n_classes: int = Field(3, ge=1, le=255, description="Number of material classes cut from the MV histogram "
                            "(one more than the thresholds, when they are given).")
@@ -126,7 +126,7 @@ class FitOptions(_Options):
                                               json_schema_extra=_enum_of(lambda: cuts.METHODS))
     gloss_classes: tuple[Annotated[int, Field(ge=0, le=254)], ...] | None = Field(
         None, description="Classes that are glossy (colour by the gamma rule, gloss rendered); none: all.")
-    gloss_detect: float = Field(0.1, ge=0, allow_inf_nan=False, description="A glossy-class pixel takes the "
+    gloss_detect: float = Field(0.1, ge=0, le=1e12, allow_inf_nan=False, description="A glossy-class pixel takes the "
                                 "gamma-rule colour only where its brightest sample exceeds the matte fit by "
                                 "more than this fraction of its value (gloss detected).")
     normals: Literal["ps", "ptm"] = Field("ps", description="Normals by photometric stereo (ps) or the PTM "
@@ -135,18 +135,17 @@ class FitOptions(_Options):
                                                 "works on them as they are, photometric stereo decodes sRGB.")
     centre: bool = Field(True, description="Centre the non-constant columns of the design matrix.")
     scale_columns: bool = Field(True, description="Scale the design matrix's columns to unit norm.")
-    tikhonov: Annotated[float, Field(ge=0, allow_inf_nan=False)] | Literal["auto"] = Field(
+    tikhonov: Annotated[float, Field(ge=0, le=1e12, allow_inf_nan=False)] | Literal["auto"] = Field(
         0.0, description="Ridge parameter relative to unit column norms (0: off), or 'auto'.")
-    max_condition: float = Field(1e4, gt=1, allow_inf_nan=False,
+    max_condition: float = Field(1e4, gt=1, le=1e16, allow_inf_nan=False,
                                  description="Target condition number of the regularised system (tikhonov 'auto').")
     rcond: float | None = Field(None, gt=0, lt=1, description="Relative singular-value cut-off; none: "
                                 "max(N, K) * eps.")
     lts_fraction: float | None = Field(None, ge=0.5, le=1, description="lts: fraction of samples kept; none: "
                                        "(N + K + 1) / 2N.")
-    lts_starts: int | None = Field(None, ge=0, description="lts: random elemental starts; none: enough for 25% "
-                                   "outliers at 99.9%.")
-    lts_max_iter: int = Field(30, ge=1, description="lts: most C-steps per start.")
-    lts_seed: int = Field(0, ge=0, description="lts: seed of the random starts.")
+    lts_starts: int | None = Field(None, ge=0, le=500, description="lts: random elemental starts (at most 500: each costs\n                                   a fit per pixel); none: enough for 25% outliers at 99.9% (10 to 100).")
+    lts_max_iter: int = Field(30, ge=1, le=200, description="lts: most C-steps per start.")
+    lts_seed: int = Field(0, ge=0, le=2**63 - 1, description="lts: seed of the random starts.")
 
     @field_validator("thresholds")
     @classmethod
@@ -198,17 +197,17 @@ class StitchOptions(_Options):
 
     chunk: int = Field(512, ge=16, le=8192, description="Output chunk and IIIF tile size (pixels).")
     sigma: float = Field(8.0, gt=0, le=256, description="High-pass sigma (pixels) of the registration layer.")
-    min_overlap: int = Field(16, ge=1, description="Smallest overlap (pixels both ways) of a joined pair.")
-    max_residual: float = Field(1.0, gt=0, allow_inf_nan=False,
+    min_overlap: int = Field(16, ge=1, le=65536, description="Smallest overlap (pixels both ways) of a joined pair.")
+    max_residual: float = Field(1.0, gt=0, le=1e6, allow_inf_nan=False,
                                 description="Pairs with a larger residual (pixels) in the global solve are dropped.")
-    feather: float | None = Field(None, gt=0, description="Cap of the feather weight (pixels); none: a ramp "
+    feather: float | None = Field(None, gt=0, le=65536, description="Cap of the feather weight (pixels); none: a ramp "
                                   "from each border to the tile's centre.")
     gains: bool = Field(True, description="Estimate per-tile gains from the overlaps (else 1).")
-    max_levels: int | None = Field(None, ge=1, description="Cap on the pyramid levels.")
+    max_levels: int | None = Field(None, ge=1, le=32, description="Cap on the pyramid levels.")
     cache_tiles: int = Field(4, ge=2, le=1024, description="Registration layers kept in memory at once.")
     mask_spheres: bool = Field(True, description="Leave each tile's calibration spheres out of the registration "
                                "and the gains, and let other tiles cover them in the blend.")
-    max_shift: float | None = Field(None, gt=0, description="How far (pixels) a true shift may be from the "
+    max_shift: float | None = Field(None, gt=0, le=1e6, description="How far (pixels) a true shift may be from the "
                                     "campaign's hint; none: from the overlap.")
 
 
@@ -242,8 +241,9 @@ class ExportOptions(_Options):
     quality: int = Field(95, ge=1, le=100, description="JPEG quality (iiif colour tiles, relight planes).")
 
 
-Grid = tuple[Annotated[float, Field(ge=0, allow_inf_nan=False)], Annotated[float, Field(ge=0, allow_inf_nan=False)],
-             Annotated[float, Field(gt=0, allow_inf_nan=False)]]
+_GridEnd = Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)]
+Grid = tuple[_GridEnd, _GridEnd, Annotated[float, Field(ge=1e-3, le=100, allow_inf_nan=False)]]
+"""(start, stop, step): at most 10^5 values."""
 
 
 class QualityOptions(_Options):
@@ -251,24 +251,24 @@ class QualityOptions(_Options):
 
     sweep: Literal["kd", "ks", "alpha"] = Field("kd", description="kd: MSE vs kd (PTM, eRTI ks=0, G2, G3); ks: kd "
                                                 "then ks; alpha: ks per alpha.")
-    alpha: float = Field(75.0, gt=0, allow_inf_nan=False, description="Shininess exponent held fixed (kd and ks "
+    alpha: float = Field(75.0, gt=0, le=1e4, allow_inf_nan=False, description="Shininess exponent held fixed (kd and ks "
                          "sweeps).")
     gloss: Literal["g2", "g3"] = Field("g2", description="Gloss model whose ks minimum is searched.")
     specular: Literal["phong", "blinn"] = Field("phong", description="Specular function (eq. 2.31 or 2.32).")
-    ka: float = Field(0.0, ge=0, allow_inf_nan=False, description="Ambient coefficient held fixed.")
-    ambient: float = Field(1.0, ge=0, allow_inf_nan=False, description="Ambient luminance La.")
-    ks: float | None = Field(None, ge=0, allow_inf_nan=False, description="For sweep kd: ks of the gloss curves "
+    ka: float = Field(0.0, ge=0, le=1e3, allow_inf_nan=False, description="Ambient coefficient held fixed.")
+    ambient: float = Field(1.0, ge=0, le=1e3, allow_inf_nan=False, description="Ambient luminance La.")
+    ks: float | None = Field(None, ge=0, le=1e3, allow_inf_nan=False, description="For sweep kd: ks of the gloss curves "
                              "(none: found by the procedure).")
     kd_grid: Grid = Field((0.0, 2.5, 0.05), description="kd values (start, stop, step).")
     ks_grid: Grid = Field((0.0, 3.0, 0.05), description="ks values (start, stop, step); a minimum at the end of "
                           "the grid is reported as such: widen it.")
-    alphas: tuple[Annotated[float, Field(gt=0, allow_inf_nan=False)], ...] = Field(
-        (50.0, 75.0, 100.0), min_length=1, description="For sweep alpha: the alphas.")
-    lights: tuple[Annotated[int, Field(ge=0)], ...] | None = Field(None, min_length=1, description="Capture lights "
+    alphas: tuple[Annotated[float, Field(gt=0, le=1e4, allow_inf_nan=False)], ...] = Field(
+        (50.0, 75.0, 100.0), min_length=1, max_length=1000, description="For sweep alpha: the alphas.")
+    lights: tuple[Annotated[int, Field(ge=0, le=100_000)], ...] | None = Field(None, min_length=1, description="Capture lights "
                                                                    "to compare (none: all).")
     gloss_classes: tuple[Annotated[int, Field(ge=0, le=254)], ...] | None = Field(
         None, description="Classes that get gloss (none: the result's gloss_classes; all pixels if unset).")
-    block_rows: int = Field(256, ge=1, description="Rows of result layers read at a time for big results.")
+    block_rows: int = Field(256, ge=1, le=65536, description="Rows of result layers read at a time for big results.")
 
     @field_validator("kd_grid", "ks_grid")
     @classmethod

@@ -18,6 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api import crud, models
 from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
+from api.limits import decimal
 from api.schemas.campaigns import FilePublic, FilesPublic
 from api.archives import Limits, stage_archive
 from api.storage import StoredFile, UploadRefused, check_file_name, discard, file_chunks
@@ -63,7 +64,7 @@ def _refuse(exc: UploadRefused) -> HTTPException:
 
 def _check_length(request: Request, limit: int) -> None:
     length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > limit:
+    if length is not None and (decimal(length) or 0) > limit:
         raise HTTPException(413, detail=f"request of {length} bytes is larger than the limit of {limit} bytes: "
                                         "send fewer files per request or use the resumable uploads (/uploads)")
 

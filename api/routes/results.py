@@ -36,6 +36,7 @@ from api.iiif import (
     parse_size,
     rebase_export_json,
 )
+from api.limits import decimal
 from api.schemas.results import LayerPublic, ResultPublic, ResultsPublic
 from api.storage import is_url
 from pipeline.errors import FormatError
@@ -63,7 +64,7 @@ def check_token(secret: bytes, session, job: models.Job, token: str, max_seconds
     key_id, _, rest = token.partition(".")
     expires, _, sig = rest.partition(".")
     now = time.time()
-    if not expires.isdigit() or not now <= int(expires) <= now + max_seconds + 60:
+    if decimal(expires) is None or not now <= int(expires) <= now + max_seconds + 60:
         return False
     if not hmac.compare_digest(sig.encode(), _sign(secret, job.id, key_id, int(expires)).encode()):
         return False
@@ -294,6 +295,8 @@ def viewer_redirect(job: ResultJob, request: Request) -> RedirectResponse:
 @router.get("/{job_id}/viewer/{path:path}")
 def viewer_file(job: ResultJob, path: str, request: Request, settings: SettingsDep) -> Response:
     """The WebGL eRTI viewer of the static export, and the files it reads."""
+    if "\x00" in path:  # no file has it (a path with it is an error of the OS call, not a 404)
+        raise HTTPException(404, detail=f"{path!r} not found in the viewer of result {job.id}")
     if is_url(job.result_path):
         rel = posixpath.normpath(path or "index.html")
         if rel.startswith(("/", "..")) or "\\" in rel:

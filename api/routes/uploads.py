@@ -31,6 +31,7 @@ from starlette.requests import ClientDisconnect
 
 from api import crud, models
 from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
+from api.limits import decimal
 from api.routes.files import check_stored_bytes, commit_files
 from api.archives import Limits, stage_archive
 from api.storage import StoredFile, UploadRefused, check_file_name
@@ -72,14 +73,14 @@ def tus_options(_institution: CurrentInstitution, settings: SettingsDep) -> Resp
 def create_upload(request: Request, institution: CurrentInstitution, session: SessionDep, storage: StorageDep,
                   settings: SettingsDep) -> Response:
     _check_version(request)
-    length = request.headers.get("upload-length", "")
-    if not length.isdigit():
+    length = decimal(request.headers.get("upload-length"))
+    if length is None:
         raise HTTPException(400, detail="send header Upload-Length with the file's size in bytes "
                                         "(deferred lengths are not supported)")
     meta = parse_metadata(request.headers.get("upload-metadata", ""))
     archive = meta.get("archive", "").lower() in ("1", "true", "yes")
     limit = settings.max_request_bytes if archive else settings.max_file_bytes
-    if int(length) > limit:
+    if length > limit:
         raise HTTPException(413, detail=f"Upload-Length {length} is larger than the limit of {limit} bytes")
     missing = [k for k in ("campaign", "tile", "filename") if not meta.get(k)]
     if missing:
@@ -94,8 +95,8 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
     sha = meta.get("sha256", "").lower() or None
     if sha is not None and (len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha)):
         raise HTTPException(400, detail="Upload-Metadata sha256 must be 64 hex digits")
-    check_stored_bytes(session, settings, institution, int(length))
-    upload = models.Upload(institution_id=institution.id, tile_id=tile.id, filename=name, length=int(length),
+    check_stored_bytes(session, settings, institution, length)
+    upload = models.Upload(institution_id=institution.id, tile_id=tile.id, filename=name, length=length,
                            sha256=sha, archive=int(archive))
     session.add(upload)
     session.flush()
@@ -158,9 +159,12 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
     await run_in_threadpool(crud.refuse_if_busy, session, tile.campaign)
     if upload.completed_at is not None:
         raise HTTPException(409, detail=f"upload {upload_id} is complete already")
-    offset = request.headers.get("upload-offset", "")
-    if not offset.isdigit() or int(offset) != upload.offset:
-        raise HTTPException(409, detail=f"Upload-Offset {offset or '(missing)'} is not the server's offset "
+    offset = decimal(request.headers.get("upload-offset"))
+    if offset is None:
+        raise HTTPException(400, detail="send header Upload-Offset with the server's offset in ASCII digits (HEAD "
+                                        "the upload to learn it)", headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
+    if offset != upload.offset:
+        raise HTTPException(409, detail=f"Upload-Offset {offset} is not the server's offset "
                                         f"{upload.offset}: HEAD the upload and continue from there",
                             headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
     start = int(offset)

@@ -194,3 +194,107 @@ def test_the_memory_probe_sees_a_150_mb_allocation():
         time.sleep(0.05)
     del block
     assert rss.grown > 100 * MiB
+
+
+# ---------------------------------------------------------------- 5: every numeric option is bounded
+
+
+@pytest.mark.parametrize("params, field", [
+    ({"fit": {"solver": "lts", "lts_starts": 10_000_000}}, "lts_starts"),
+    ({"fit": {"solver": "lts", "lts_starts": 10**18}}, "lts_starts"),
+    ({"fit": {"solver": "lts", "lts_max_iter": 10**12}}, "lts_max_iter"),
+    ({"stitch": {"min_overlap": 10**30}}, "min_overlap"),
+    ({"stitch": {"max_levels": 10**18}}, "max_levels"),
+    ({"fit": {"min_valid": 10**30}}, "min_valid"),
+])
+def test_options_past_their_bound_get_422_naming_the_field(make_client, capture, params, field):
+    """The probe's values were accepted (202) and kept a core busy past cancel."""
+    client = make_client()
+    h, cid = ready(client, capture)
+    r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": params}, headers=h)
+    assert r.status_code == 422, r.text
+    assert field in [e["loc"][-1] for e in r.json()["detail"]]
+    assert client.get(f"{PREFIX}/jobs", headers=h).json()["count"] == 0
+
+
+def test_every_numeric_option_has_an_upper_bound_in_its_schema():
+    """So no accepted value can run longer than the job's time limit: the models say how far each goes."""
+    from pipeline.options import CampaignOptions, ExportOptions, QualityOptions
+
+    def unbounded(schema: dict, defs: dict, path: str) -> list[str]:
+        if "$ref" in schema:
+            return unbounded(defs[schema["$ref"].split("/")[-1]], defs, path)
+        out = []
+        for key in ("anyOf", "oneOf", "allOf", "prefixItems"):
+            for i, sub in enumerate(schema.get(key, [])):
+                out += unbounded(sub, defs, f"{path}[{i}]")
+        if "items" in schema and isinstance(schema["items"], dict):
+            out += unbounded(schema["items"], defs, f"{path}[]")
+        for name, sub in schema.get("properties", {}).items():
+            out += unbounded(sub, defs, f"{path}.{name}")
+        if schema.get("type") in ("integer", "number") and "maximum" not in schema and "exclusiveMaximum" not in schema:
+            out.append(path)
+        return out
+
+    inside = {"CampaignOptions.fit.thresholds[0][]"}  # MV cuts: FitOptions' validator keeps them in (0, 1)
+    missing = []
+    for model in (CampaignOptions, ExportOptions, QualityOptions):
+        schema = model.model_json_schema()
+        missing += unbounded(schema, schema.get("$defs", {}), model.__name__)
+    assert sorted(set(missing) - inside) == []
+
+
+# ---------------------------------------------------------------- 9: callbacks to IPv4 inside IPv6, port 0
+
+
+@pytest.mark.parametrize("url", [
+    "http://[::7f00:1]/hook", "http://[64:ff9b::7f00:1]/hook", "http://[2002:7f00:1::1]/hook",
+    "http://[2002:a9fe:a9fe::1]/hook", "http://192.0.0.8/hook", "http://[2001:0:4136:e378:8000:63bf:3fff:fdd2]/h",
+    "http://8.8.8.8:0/hook",
+])
+def test_callbacks_to_embedded_ipv4_and_port_0_are_refused(make_client, capture, url):
+    client = make_client()
+    h, cid = ready(client, capture)
+    r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"callback_url": url}, headers=h)
+    assert r.status_code == 422, r.text
+    assert "not a public address" in r.text or "port" in r.text, r.text
+    assert client.get(f"{PREFIX}/jobs", headers=h).json()["count"] == 0
+
+
+def test_a_public_nat64_address_is_still_a_public_callback():
+    from api.callbacks import resolve
+
+    assert resolve("http://[64:ff9b::808:808]/hook", []).address == "64:ff9b::808:808"
+
+
+# ---------------------------------------------------------------- 13: malformed headers and paths: 4xx, never 500
+
+
+@pytest.mark.parametrize("value", ["\u00b2\u00b3", "1" * 5000, "-1", " 12", "0x10"])
+@pytest.mark.parametrize("header", ["Upload-Length", "Upload-Offset"])
+def test_malformed_tus_numbers_get_400(make_client, capture, header, value):
+    from tests.api.helpers import TUS, tus_meta
+
+    client = make_client()
+    h, cid = ready(client, capture)
+    meta = tus_meta(campaign=cid, tile="t00", filename="x.tif")
+    if header == "Upload-Length":
+        r = client.post(f"{PREFIX}/uploads", headers={**h, **TUS, "Upload-Length": value.encode("latin-1"),
+                                                       "Upload-Metadata": meta})
+    else:
+        loc = client.post(f"{PREFIX}/uploads", headers={**h, **TUS, "Upload-Length": "10", "Upload-Metadata": meta})
+        r = client.patch(loc.headers["Location"], content=b"0123456789", headers={
+            **h, **TUS, "Upload-Offset": value.encode("latin-1"), "Content-Type": "application/offset+octet-stream"})
+    assert r.status_code == 400 and header in r.json()["detail"], r.text
+
+
+def test_a_nul_in_a_viewer_path_or_token_gets_a_4xx(make_client, capture, tmp_path):
+    client = make_client()
+    h, cid = ready(client, capture)
+    job = finished_job(client, h, cid, tmp_path)
+    token = client.post(f"{PREFIX}/results/{job}/viewer-token", headers=h).json()["token"]
+    assert client.get(f"{PREFIX}/results/{job}/viewer/a%00b.json", params={"token": token}).status_code == 404
+    assert client.get(f"{PREFIX}/results/{job}/viewer/%00", headers=h).status_code == 404
+    key_id = token.split(".")[0]
+    r = client.get(f"{PREFIX}/results/{job}/viewer/", params={"token": f"{key_id}.{'9' * 5000}.x"})
+    assert r.status_code == 401
