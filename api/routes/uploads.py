@@ -23,6 +23,7 @@ import secrets
 import time
 from datetime import datetime, timedelta, timezone
 from email.utils import format_datetime
+from functools import partial
 
 from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -167,7 +168,7 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
         raise HTTPException(409, detail=f"Upload-Offset {offset} is not the server's offset "
                                         f"{upload.offset}: HEAD the upload and continue from there",
                             headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
-    start = int(offset)
+    start = offset
     await run_in_threadpool(session.commit)  # no connection held while the bytes arrive
     lease = Lease(session, upload_id, settings.upload_lease_seconds)
     if not await run_in_threadpool(lease.claim, start):
@@ -178,39 +179,13 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
                                 headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
         raise HTTPException(409, detail=f"upload {upload_id} is receiving another PATCH: wait, HEAD it and "
                                         "continue from its offset")
+    chunk_file = storage.upload_part(upload.id).with_suffix(f".{lease.token}.chunk")
     try:
-        part = storage.upload_part(upload.id)
-        digest = ALGORITHMS[checksum[0]]() if checksum else None
-        received = 0
-        cut = False
-        renew_at = time.monotonic() + settings.upload_lease_seconds / 3
-        with open(part, "r+b") as fh:
-            fh.truncate(start)
-            fh.seek(start)
-            try:
-                async for chunk in request.stream():
-                    if start + received + len(chunk) > upload.length:
-                        fh.truncate(start)
-                        raise HTTPException(413, detail=f"more bytes than Upload-Length {upload.length}")
-                    fh.write(chunk)
-                    received += len(chunk)
-                    if digest:
-                        digest.update(chunk)
-                    if time.monotonic() > renew_at:
-                        renew_at = time.monotonic() + settings.upload_lease_seconds / 3
-                        if not await run_in_threadpool(lease.renew):
-                            raise HTTPException(409, detail=f"upload {upload_id}: this PATCH lost its hold on "
-                                                            "the upload (too slow): HEAD it and continue")
-            except ClientDisconnect:
-                cut = True
-            await run_in_threadpool(_sync, fh)  # durable before the offset is acknowledged
-            if digest is not None and (cut or digest.digest() != checksum[1]):
-                fh.truncate(start)
-                if not cut:
-                    raise HTTPException(460, detail="Upload-Checksum does not match the chunk: chunk dropped, "
-                                                    "send it again", headers=_tus_headers(**{"Upload-Offset": str(start)}))
-                received = 0
-        if not await run_in_threadpool(lease.advance, start + received):
+        received = await _receive(request, chunk_file, upload, start, checksum, lease, settings)
+        # the bytes land under the row lock of the compare-and-set that moves the offset: a PATCH that
+        # lost its hold (stalled past upload_lease_seconds) writes nothing into the upload's file
+        land = partial(_land, chunk_file, storage.upload_part(upload.id), start)
+        if not await run_in_threadpool(lease.advance, start + received, land):
             raise HTTPException(409, detail=f"upload {upload_id}: this PATCH lost its hold on the upload (too "
                                             "slow): HEAD it and continue")
         await run_in_threadpool(session.refresh, upload)
@@ -218,7 +193,56 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
             await run_in_threadpool(_finish, session, storage, settings, institution, upload)
         return Response(status_code=204, headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
     finally:
+        chunk_file.unlink(missing_ok=True)
         await run_in_threadpool(lease.release)
+
+
+async def _receive(request: Request, chunk_file, upload: models.Upload, start: int, checksum, lease,
+                   settings) -> int:
+    """Write a PATCH's body to this PATCH's own ``chunk_file``; the bytes to keep (0 when a checksummed
+    chunk was cut). Renews the lease while bytes arrive; 409 when it was lost, 413 past Upload-Length,
+    460 on a checksum mismatch."""
+    digest = ALGORITHMS[checksum[0]]() if checksum else None
+    received = 0
+    cut = False
+    renew_at = time.monotonic() + settings.upload_lease_seconds / 3
+    with open(chunk_file, "wb") as fh:
+        try:
+            async for chunk in request.stream():
+                if start + received + len(chunk) > upload.length:
+                    raise HTTPException(413, detail=f"more bytes than Upload-Length {upload.length}")
+                fh.write(chunk)
+                received += len(chunk)
+                if digest:
+                    digest.update(chunk)
+                if time.monotonic() > renew_at:
+                    renew_at = time.monotonic() + settings.upload_lease_seconds / 3
+                    if not await run_in_threadpool(lease.renew):
+                        raise HTTPException(409, detail=f"upload {upload.id}: this PATCH lost its hold on "
+                                                        "the upload (too slow): HEAD it and continue")
+        except ClientDisconnect:
+            cut = True
+        await run_in_threadpool(_sync, fh)
+    if digest is not None and (cut or digest.digest() != checksum[1]):
+        if not cut:
+            raise HTTPException(460, detail="Upload-Checksum does not match the chunk: chunk dropped, "
+                                            "send it again", headers=_tus_headers(**{"Upload-Offset": str(start)}))
+        return 0
+    return received
+
+
+def _land(chunk_file, part, start: int) -> None:
+    """Put a received chunk at ``start`` of the upload's file (truncated there), durably (kernel copy)."""
+    with open(chunk_file, "rb") as src, open(part, "r+b") as dst:
+        dst.truncate(start)
+        size = os.fstat(src.fileno()).st_size
+        done = 0
+        while done < size:
+            n = os.copy_file_range(src.fileno(), dst.fileno(), size - done, done, start + done)
+            if n == 0:
+                break
+            done += n
+        _sync(dst)
 
 
 class Lease:
@@ -227,7 +251,9 @@ class Lease:
     :meth:`claim` takes the upload only while its offset is the one the client sent and nobody else
     holds it (or their hold expired: a server that died mid-PATCH); the hold lasts
     ``upload_lease_seconds`` and is renewed while bytes arrive; :meth:`advance` moves the offset only
-    if this PATCH still holds it. Each is one atomic ``UPDATE ... WHERE`` (SQLite and PostgreSQL).
+    if this PATCH still holds it, and the PATCH's bytes (received into its own chunk file) are copied
+    into the upload's file under that update's lock. Each is one atomic ``UPDATE ... WHERE`` (SQLite
+    and PostgreSQL).
     """
 
     def __init__(self, session, upload_id: str, seconds: float):
@@ -236,10 +262,18 @@ class Lease:
         self.seconds = seconds
         self.token = secrets.token_hex(16)
 
-    def _update(self, *where, **values) -> bool:
-        """One ``UPDATE ... WHERE``, committed at once (the session's connection goes back to the pool)."""
+    def _update(self, *where, then=None, **values) -> bool:
+        """One ``UPDATE ... WHERE``, committed at once (the session's connection goes back to the pool);
+        ``then()`` runs before the commit when it matched, while the update holds the row's lock (the
+        database's write lock on SQLite), so nobody can claim the upload meanwhile."""
         n = self.session.execute(update(models.Upload).where(models.Upload.id == self.upload_id, *where)
                                  .values(**values).execution_options(synchronize_session=False)).rowcount
+        try:
+            if n and then is not None:
+                then()
+        except BaseException:
+            self.session.rollback()
+            raise
         self.session.commit()
         return bool(n)
 
@@ -255,8 +289,10 @@ class Lease:
     def renew(self) -> bool:
         return self._update(models.Upload.writer == self.token, writer_until=self._until())
 
-    def advance(self, offset: int) -> bool:
-        return self._update(models.Upload.writer == self.token, offset=offset, writer_until=self._until())
+    def advance(self, offset: int, then=None) -> bool:
+        """Move the offset if this PATCH still holds the upload, running ``then()`` (landing the bytes)
+        under the same lock."""
+        return self._update(models.Upload.writer == self.token, then=then, offset=offset, writer_until=self._until())
 
     def release(self) -> None:
         self.session.rollback()  # whatever the PATCH left unfinished (it committed all it keeps)
