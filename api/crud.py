@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from fastapi import HTTPException
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from api import models
@@ -45,6 +45,15 @@ def active_job(session: Session, campaign_id: str) -> models.Job | None:
     return session.scalar(
         select(models.Job).where(models.Job.campaign_id == campaign_id, models.Job.status.in_(ACTIVE))
     )
+
+
+def lock_institution(session: Session, institution_id: str) -> None:
+    """Serialise what changes an institution's quotas (campaigns, keys, stored bytes, active jobs) across
+    every server: a no-op ``UPDATE`` of its row takes the row's lock on PostgreSQL and the database's
+    write lock on SQLite, held until the session commits or rolls back; counts read after it are exact."""
+    session.commit()  # a fresh transaction: its reads come after the lock
+    session.execute(update(models.Institution).where(models.Institution.id == institution_id)
+                    .values(name=models.Institution.name).execution_options(synchronize_session=False))
 
 
 def refuse_if_busy(session: Session, campaign: models.Campaign) -> None:

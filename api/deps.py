@@ -41,7 +41,20 @@ _UNAUTHORIZED = {"WWW-Authenticate": "APIKey"}
 
 
 def client_address(request: Request) -> str:
+    """The peer's address (a configured proxy's X-Forwarded-For already applied: :mod:`api.main`)."""
     return request.client.host if request.client else "unknown"
+
+
+def public_base(request: Request) -> str:
+    """The service's public base URL: ``public_url`` from the settings, else the address the server
+    listens on (never the request's ``Host`` header, which the client chooses)."""
+    settings = request.app.state.settings
+    if settings.public_url:
+        return settings.public_url.rstrip("/")
+    scheme = request.scope.get("scheme", "http")
+    host, port = request.scope.get("server") or ("localhost", None)
+    default = {"http": 80, "https": 443}.get(scheme)
+    return f"{scheme}://{host}" + (f":{port}" if port and port != default else "")
 
 
 def get_current_institution(session: SessionDep, request: Request,
@@ -58,19 +71,19 @@ def get_current_institution(session: SessionDep, request: Request,
     if not key:
         raise HTTPException(401, detail="missing API key: send it in the X-API-Key header",
                             headers=_UNAUTHORIZED)
-    lockout = request.app.state.lockout
+    lockout, engine = request.app.state.lockout, request.app.state.engine
     address = client_address(request)
-    lockout.check(address)
+    lockout.check(engine, address)
     prefix = split_prefix(key)
     row = None
     if prefix is not None:
         row = session.scalar(select(models.ApiKey).options(joinedload(models.ApiKey.institution))
                              .where(models.ApiKey.prefix == prefix))
     if row is None or row.revoked_at is not None or not key_matches(key, row.key_hash):
-        lockout.fail(address)
+        lockout.fail(engine, address)
         raise HTTPException(401, detail="invalid API key", headers=_UNAUTHORIZED)
     request.state.api_key_id = row.id
-    request.app.state.rate.hit(row.institution_id)
+    request.app.state.rate.hit(engine, row.institution_id)
     return row.institution
 
 
@@ -82,11 +95,11 @@ def require_admin(settings: SettingsDep, request: Request, key: Annotated[str | 
     if not key:
         raise HTTPException(401, detail="missing admin key: send it in the X-Admin-Key header",
                             headers=_UNAUTHORIZED)
-    lockout = request.app.state.lockout
-    lockout.check(client_address(request))
+    lockout, engine = request.app.state.lockout, request.app.state.engine
+    lockout.check(engine, client_address(request))
     if settings.admin_key is None or not hmac.compare_digest(
             key.encode("utf-8", "surrogateescape"), settings.admin_key.get_secret_value().encode()):
-        lockout.fail(client_address(request))
+        lockout.fail(engine, client_address(request))
         raise HTTPException(401, detail="invalid admin key", headers=_UNAUTHORIZED)
 
 

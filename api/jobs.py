@@ -50,6 +50,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from api import models
 from api.callbacks import CallbackRefused, institution_secret, post, resolve
 from api.db import make_engine, make_sessionmaker
+from api.limits import prune
 from api.schemas.jobs import job_public
 from api.settings import Settings
 from api.storage import Storage, fetch_tree, push_tree
@@ -436,6 +437,8 @@ class JobRunner:
 
             self._last_expiry = time.monotonic()
             n = expire_uploads(self.factory, self.storage, self.settings.upload_expire_hours)
+            with self.factory() as s:
+                prune(s.get_bind())
             if n:
                 logger.info("deleted %d expired incomplete uploads", n)
         self._reap_stale()

@@ -3,8 +3,9 @@
 - :class:`BodyLimit` (ASGI middleware) counts the bytes of every request body as they arrive and
   stops at the route's limit with a 413, whatever the client announced (chunked bodies included);
 - :class:`RateLimit` (requests per institution and minute) and :class:`Lockout` (bad keys per
-  client address) are sliding windows kept in memory, per server process; over the limit: 429 with
-  ``Retry-After``;
+  client address) are windows counted in the database, shared by every server on it, each event one
+  atomic upsert; over the limit: 429 with ``Retry-After``;
+- :class:`Slots`: expensive requests (IIIF images) at once per viewer link and API key, per process;
 - :class:`SecurityHeaders` (ASGI middleware) adds CSP, ``X-Content-Type-Options``,
   ``X-Frame-Options`` and ``Referrer-Policy`` to every response.
 """
@@ -16,12 +17,16 @@ import math
 import re
 import threading
 import time
-from collections import defaultdict, deque
+from collections import defaultdict
 from contextlib import contextmanager
 
 from fastapi import HTTPException
+from sqlalchemy import case, delete, select
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from starlette.responses import JSONResponse
 
+from api import models
 from api.settings import Settings
 
 
@@ -99,34 +104,37 @@ class BodyLimit:
         return await self.app(scope, counted, send)
 
 
-class _Window:
-    """Events per key in the last ``seconds`` (thread-safe)."""
+def _bump(engine, key: str, seconds: float) -> tuple[int, float]:
+    """Count one event of ``key`` in the database, atomically (one ``INSERT ... ON CONFLICT DO UPDATE``,
+    PostgreSQL and SQLite alike): ``(events in its window, when the window began)``; a window older
+    than ``seconds`` starts again at this event."""
+    table = models.LimitCounter.__table__
+    now = time.time()
+    insert = pg_insert if engine.dialect.name == "postgresql" else sqlite_insert
+    old = table.c.started < now - seconds  # in DO UPDATE, the row already there
+    stmt = insert(table).values(key=key, started=now, count=1).on_conflict_do_update(
+        index_elements=[table.c.key],
+        set_={"count": case((old, 1), else_=table.c.count + 1), "started": case((old, now), else_=table.c.started)},
+    ).returning(table.c.count, table.c.started)
+    with engine.begin() as conn:
+        count, started = conn.execute(stmt).one()
+    return int(count), float(started)
 
-    def __init__(self, seconds: float):
-        self.seconds = seconds
-        self.events: dict[str, deque[float]] = defaultdict(deque)
-        self.lock = threading.Lock()
 
-    def _trim(self, key: str, now: float) -> deque[float]:
-        q = self.events[key]
-        while q and q[0] <= now - self.seconds:
-            q.popleft()
-        return q
+def _peek(engine, key: str, seconds: float) -> tuple[int, float]:
+    table = models.LimitCounter.__table__
+    with engine.connect() as conn:
+        row = conn.execute(select(table.c.count, table.c.started).where(table.c.key == key)).first()
+    if row is None or row[1] < time.time() - seconds:
+        return 0, time.time()
+    return int(row[0]), float(row[1])
 
-    def count(self, key: str) -> tuple[int, float]:
-        """Events in the window, and the seconds until the oldest leaves it."""
-        now = time.monotonic()
-        with self.lock:
-            q = self._trim(key, now)
-            return len(q), (q[0] + self.seconds - now) if q else 0.0
 
-    def add(self, key: str) -> None:
-        now = time.monotonic()
-        with self.lock:
-            self._trim(key, now).append(now)
-            if len(self.events) > 100_000:  # keys of the past: drop the empty ones
-                for k in [k for k, v in self.events.items() if not v]:
-                    del self.events[k]
+def prune(engine, older_than: float = 86400.0) -> None:
+    """Drop the counters of windows that ended long ago (the job runner calls it now and then)."""
+    table = models.LimitCounter.__table__
+    with engine.begin() as conn:
+        conn.execute(delete(table).where(table.c.started < time.time() - older_than))
 
 
 def too_many(detail: str, retry: float) -> HTTPException:
@@ -134,35 +142,42 @@ def too_many(detail: str, retry: float) -> HTTPException:
 
 
 class RateLimit:
-    """At most ``per_minute`` requests per institution (per server process)."""
+    """At most ``per_minute`` requests per institution in a window of 60 s, counted in the database:
+    every server on it shares the count, and exactly ``per_minute`` pass."""
 
     def __init__(self, per_minute: int):
         self.per_minute = per_minute
-        self.window = _Window(60.0)
 
-    def hit(self, institution_id: str) -> None:
-        n, retry = self.window.count(institution_id)
-        if n >= self.per_minute:
+    def hit(self, engine, institution_id: str) -> None:
+        count, started = _bump(engine, f"rate:{institution_id}", 60.0)
+        if count > self.per_minute:
             raise too_many(f"more than {self.per_minute} requests per minute (requests_per_minute): "
-                           "slow down and retry after Retry-After seconds", retry)
-        self.window.add(institution_id)
+                           "slow down and retry after Retry-After seconds", started + 60.0 - time.time())
 
 
 class Lockout:
-    """A client address that sent ``failures`` bad keys within ``seconds`` is refused for that long."""
+    """A client address that sent ``failures`` bad keys within ``seconds`` is refused until that window
+    ends, on every server (counted in the database; the bad key past the limit is refused with 429 too,
+    so exactly ``failures`` are tried)."""
 
     def __init__(self, failures: int, seconds: float):
         self.failures = failures
-        self.window = _Window(seconds)
+        self.seconds = seconds
 
-    def check(self, address: str) -> None:
-        n, retry = self.window.count(address)
-        if n >= self.failures:
-            raise too_many(f"locked out after {n} bad keys from this address (auth_failures): "
-                           "retry after Retry-After seconds with a valid key", retry)
+    def _refuse(self, count: int, started: float) -> HTTPException:
+        return too_many(f"locked out after {self.failures} bad keys from this address (auth_failures): "
+                        "retry after Retry-After seconds with a valid key", started + self.seconds - time.time())
 
-    def fail(self, address: str) -> None:
-        self.window.add(address)
+    def check(self, engine, address: str) -> None:
+        count, started = _peek(engine, f"auth:{address}", self.seconds)
+        if count >= self.failures:
+            raise self._refuse(count, started)
+
+    def fail(self, engine, address: str) -> None:
+        """Count a bad key; raises 429 when it is past the limit (the caller then says 401)."""
+        count, started = _bump(engine, f"auth:{address}", self.seconds)
+        if count > self.failures:
+            raise self._refuse(count, started)
 
 
 class Slots:

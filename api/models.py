@@ -6,8 +6,23 @@ import uuid
 from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint, BigInteger
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+    text,
+)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+
+ACTIVE_SQL = "status IN ('queued', 'running')"
 
 
 def new_id() -> str:
@@ -115,9 +130,12 @@ class Upload(Base):
 
 
 class Job(Base):
-    """A processing job of a campaign. Its state lives here so a service restart loses nothing."""
+    """A processing job of a campaign. Its state lives here so a service restart loses nothing.
+    At most one job of a campaign is queued or running (a partial unique index)."""
 
     __tablename__ = "jobs"
+    __table_args__ = (Index("one_active_job_per_campaign", "campaign_id", unique=True,
+                            sqlite_where=text(ACTIVE_SQL), postgresql_where=text(ACTIVE_SQL)),)
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
     institution_id: Mapped[str] = mapped_column(ForeignKey("institutions.id", ondelete="CASCADE"), index=True)
@@ -139,6 +157,17 @@ class Job(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+
+class LimitCounter(Base):
+    """Events of one key (an institution's requests, an address's bad keys) in the window that began
+    at ``started`` (epoch seconds): the rate limit and the lockout, shared by every server."""
+
+    __tablename__ = "limit_counters"
+
+    key: Mapped[str] = mapped_column(String(200), primary_key=True)
+    started: Mapped[float] = mapped_column(Float)
+    count: Mapped[int] = mapped_column(Integer)
 
 
 class JobLog(Base):

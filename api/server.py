@@ -60,4 +60,5 @@ def protocol(header_timeout: float) -> type[H11Protocol]:
 def run(app, settings: Settings, *, host: str, port: int, log_level: str = "info") -> None:
     """Serve ``app`` with the settings' timeouts (headers, keep-alive, graceful stop)."""
     uvicorn.run(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=20,
+                proxy_headers=False,  # X-Forwarded-* only from settings.trusted_proxies (api.main)
                 timeout_keep_alive=settings.keep_alive_seconds, http=protocol(settings.header_timeout_seconds))

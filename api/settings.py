@@ -52,6 +52,12 @@ class Settings(BaseSettings):
     secret_key: SecretStr | None = Field(
         None, description="Signs viewer links; default: a random key kept in data_dir/secret-key."
     )
+    public_url: str | None = Field(
+        None, description="The service's public base URL (https://rti.example.org) in IIIF ids, manifests, viewer "
+                          "links and upload Locations; default: the address it listens on (never the Host header).")
+    trusted_proxies: list[str] = Field(
+        default_factory=list, description="Addresses or networks of reverse proxies whose X-Forwarded-For / "
+                                          "-Proto are believed; default: none (the peer's own address counts).")
     cors_origins: list[str] = Field(default_factory=list, description="Origins allowed by CORS (VRE front ends).")
 
     # upload limits

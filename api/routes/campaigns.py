@@ -36,6 +36,7 @@ def campaign_public(campaign: models.Campaign) -> CampaignPublic:
 def create_campaign(body: CampaignCreate, institution: CurrentInstitution, session: SessionDep,
                     settings: SettingsDep) -> CampaignPublic:
     """A campaign with its tiles (at most ``max_campaigns`` per institution: 403 beyond)."""
+    crud.lock_institution(session, institution.id)
     have = session.scalar(select(func.count()).select_from(models.Campaign)
                           .where(models.Campaign.institution_id == institution.id))
     if have >= settings.max_campaigns:

@@ -96,6 +96,9 @@ def commit_files(session, storage, settings, institution, campaign, tile, staged
     """Move staged files into the tile and record them; refuse (discarding them) past the tile's file
     limit or the institution's stored bytes (``upload_id``: the upload they come from, not counted)."""
     try:
+        crud.lock_institution(session, institution.id)  # quota and frozen-tile checks exact across servers
+        crud.refuse_if_busy(session, campaign)  # a job submitted while these bytes arrived froze the tile
+        session.refresh(tile)
         existing = {f.name: f for f in tile.files}
         count = len(set(existing) | {s.name for s in staged})
         if count > settings.max_files_per_tile:

@@ -5,7 +5,7 @@ from datetime import datetime, timezone
 from fastapi import APIRouter, HTTPException, Request
 from sqlalchemy import func, select
 
-from api import models
+from api import crud, models
 from api.callbacks import institution_secret
 from api.deps import AdminDep, CurrentInstitution, SessionDep, SettingsDep
 from api.schemas.institutions import (
@@ -65,6 +65,7 @@ def _active_keys(session, institution_id: str) -> int:
 def create_key(body: ApiKeyCreate, institution: CurrentInstitution, session: SessionDep,
                settings: SettingsDep) -> ApiKeyCreated:
     """A new key of the institution (at most ``max_keys`` active ones: 403 beyond)."""
+    crud.lock_institution(session, institution.id)
     if _active_keys(session, institution.id) >= settings.max_keys:
         raise HTTPException(403, detail=f"quota: the institution has {settings.max_keys} active keys (max_keys): "
                                         "revoke one first")

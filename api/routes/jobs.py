@@ -16,6 +16,7 @@ from pathlib import Path
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 
 from api import crud, models
 from api.callbacks import CallbackRefused, resolve
@@ -66,6 +67,16 @@ def _problems(session, settings, campaign, tile_files) -> list[dict]:
     return problems
 
 
+def _contents(session, campaign_id: str) -> list[tuple]:
+    """What a submit checked: every file of the campaign (tile, name, size, SHA-256) and its open uploads."""
+    files = session.execute(select(models.Tile.name, models.File.name, models.File.size, models.File.sha256)
+                            .join(models.File, models.File.tile_id == models.Tile.id)
+                            .where(models.Tile.campaign_id == campaign_id).order_by(models.Tile.name, models.File.name))
+    uploads = session.execute(select(models.Upload.id).join(models.Tile, models.Upload.tile_id == models.Tile.id)
+                              .where(models.Tile.campaign_id == campaign_id, models.Upload.completed_at.is_(None)))
+    return [tuple(r) for r in files] + [tuple(r) for r in uploads]
+
+
 def check_params(params: dict, settings) -> None:
     """The service's own bounds on job parameters (``CampaignOptions.to_dict()``), beyond the options' own."""
     raw = params
@@ -109,16 +120,27 @@ def submit_job(campaign_id: str, body: JobCreate, institution: CurrentInstitutio
     params = body.params.to_dict()
     check_params(params, settings)
     check_callback(body.callback_url, settings)
+    checked = _contents(session, campaign.id)
     problems = validate_campaign(session, storage, settings, institution, campaign)
     if problems:
         return JSONResponse(status_code=422, content={
             "detail": f"the campaign cannot run: {len(problems)} problem(s) in its capture sets",
             "problems": problems})
+    crud.lock_institution(session, institution.id)  # from here to the commit, no upload lands in the campaign
+    crud.refuse_if_busy(session, campaign)
+    if _contents(session, campaign.id) != checked:
+        raise HTTPException(409, detail=f"campaign {campaign.id}: files changed while it was checked (an upload "
+                                        "finished): submit again")
     write_campaign_json(storage, institution, campaign)
     job = models.Job(institution_id=institution.id, campaign_id=campaign.id, params=params, export=int(body.export),
                      callback_url=str(body.callback_url) if body.callback_url else None)
     session.add(job)
-    session.flush()
+    try:
+        session.flush()  # the unique index one_active_job_per_campaign holds even without the lock
+    except IntegrityError:
+        session.rollback()
+        raise HTTPException(409, detail=f"campaign {campaign.id} has an active job already: wait for it or "
+                                        "cancel it first") from None
     add_log(session, job.id, f"queued: campaign {campaign.name!r}, {len(campaign.tiles)} tile(s)")
     session.commit()
     return JSONResponse(status_code=202, content=job_public(job).model_dump(mode="json"),

@@ -23,7 +23,7 @@ from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from sqlalchemy import select
 
 from api import crud, models
-from api.deps import SessionDep, SettingsDep, api_key_header, get_current_institution
+from api.deps import SessionDep, SettingsDep, api_key_header, client_address, get_current_institution, public_base
 from api.iiif import (
     IMAGE_CONTEXT,
     IIIFError,
@@ -101,7 +101,7 @@ def result_job(job_id: str, request: Request, session: SessionDep, settings: Set
         return job
     job = session.get(models.Job, job_id)
     if job is None or not check_token(request.app.state.secret, session, job, token, settings.viewer_token_seconds):
-        request.app.state.lockout.fail(request.client.host if request.client else "unknown")
+        request.app.state.lockout.fail(request.app.state.engine, client_address(request))
         raise HTTPException(401, detail="invalid or expired viewer token: ask for a new one with the API key "
                                         "(POST /results/{id}/viewer-token)")
     request.state.holders = (f"token:{token}", f"key:{token.partition('.')[0]}")  # its key's slots too
@@ -135,7 +135,7 @@ def _renderer(request: Request, job: models.Job, layer: str) -> LayerRenderer:
 
 
 def _base(request: Request, settings, job_id: str) -> str:
-    return f"{str(request.base_url).rstrip('/')}{settings.api_prefix}/results/{job_id}"
+    return f"{public_base(request)}{settings.api_prefix}/results/{job_id}"
 
 
 def result_public(request: Request, settings, job: models.Job) -> ResultPublic:

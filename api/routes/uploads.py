@@ -31,7 +31,7 @@ from sqlalchemy import or_, select, update
 from starlette.requests import ClientDisconnect
 
 from api import crud, models
-from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
+from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep, public_base
 from api.limits import decimal
 from api.routes.files import check_stored_bytes, commit_files
 from api.archives import Limits, stage_archive
@@ -96,6 +96,7 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
     sha = meta.get("sha256", "").lower() or None
     if sha is not None and (len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha)):
         raise HTTPException(400, detail="Upload-Metadata sha256 must be 64 hex digits")
+    crud.lock_institution(session, institution.id)
     check_stored_bytes(session, settings, institution, length)
     upload = models.Upload(institution_id=institution.id, tile_id=tile.id, filename=name, length=length,
                            sha256=sha, archive=int(archive))
@@ -103,7 +104,7 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
     session.flush()
     storage.upload_part(upload.id).touch()
     session.commit()
-    location = f"{str(request.url).split('?')[0].rstrip('/')}/{upload.id}"
+    location = f"{public_base(request)}{settings.api_prefix}/uploads/{upload.id}"
     return Response(status_code=201, headers=_tus_headers(Location=location, **{
         "Upload-Offset": "0", "Upload-Expires": _expires(upload, settings)}))
 
