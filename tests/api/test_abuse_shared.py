@@ -10,6 +10,7 @@ import hashlib
 import subprocess
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
@@ -17,34 +18,37 @@ from tests.api.helpers import ADMIN, PREFIX, TUS, free_port, serve, tus_meta
 
 
 @pytest.fixture
-def lease_servers(tmp_path, database_url):
-    """Two servers on one database with a 2 s tus lease."""
+def servers(tmp_path, database_url):
+    """``servers(**settings)``: two server processes on one database with these settings (as env)."""
     data = tmp_path / "data"
     data.mkdir()
-    procs, urls = [], []
-    try:
-        for _ in range(2):
+    procs = []
+
+    def start(**env: str) -> list[str]:
+        urls = []
+        for _ in range(2):  # one after the other: the second finds the schema migrated
             port = free_port()
-            procs.append(serve(data, database_url, port, upload_lease_seconds="2"))
+            procs.append(serve(data, database_url, port, **env))
             urls.append(f"http://127.0.0.1:{port}{PREFIX}")
-        yield urls
-    finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        return urls
+
+    yield start
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(20)
+        except subprocess.TimeoutExpired:
+            p.kill()
 
 
-def test_a_patch_that_lost_its_lease_never_lands(lease_servers):
+def test_a_patch_that_lost_its_lease_never_lands(servers):
     """Server 1 gets 300 kB and stalls past the lease; server 2 PATCHes from 0 with 600 kB (500 kB, a
     pause, 100 kB); meanwhile server 1 gets 100 kB more: 409. Server 2: 204, and the stored file is its
     body byte for byte (server 1's 100 kB used to land at offset 300000)."""
     import httpx
 
-    a, b = lease_servers
+    a, b = servers(upload_lease_seconds="2")
     size = 600_000
     with httpx.Client(base_url=a, timeout=30) as http:
         key = http.post("/institutions", json={"name": "R"}, headers={"X-Admin-Key": ADMIN}).json()["api_key"]["key"]
@@ -93,3 +97,84 @@ def test_a_patch_that_lost_its_lease_never_lands(lease_servers):
         listed = http.get(f"/campaigns/{cid}/tiles/t00/files").json()["data"]
     assert stored == winner, f"first difference at byte {next(i for i in range(size) if stored[i] != winner[i])}"
     assert listed[0]["sha256"] == hashlib.sha256(winner).hexdigest()
+
+
+def _institution(url: str, name: str) -> dict[str, str]:
+    import httpx
+
+    r = httpx.post(f"{url}/institutions", json={"name": name}, headers={"X-Admin-Key": ADMIN}, timeout=30)
+    assert r.status_code == 201, r.text
+    return {"X-API-Key": r.json()["api_key"]["key"]}
+
+
+def _at_once(urls: list[str], n: int, call) -> list[int]:
+    """``call(client, i)`` ``n`` times from 20 concurrent clients, alternating the two servers; the codes."""
+    import httpx
+
+    clients = [httpx.Client(base_url=urls[i % 2], timeout=60) for i in range(20)]
+    barrier = threading.Barrier(20)
+
+    def run(worker: int) -> list[int]:
+        barrier.wait()
+        return [call(clients[worker], i).status_code for i in range(worker, n, 20)]
+
+    try:
+        with ThreadPoolExecutor(20) as pool:
+            return sorted(c for codes in pool.map(run, range(20)) for c in codes)
+    finally:
+        for c in clients:
+            c.close()
+
+
+def test_limits_hold_exactly_across_two_servers_under_20_clients(servers, tmp_path):
+    """Two servers configured for 60 requests a minute, 5 bad keys, 5 campaigns, 3 keys, 3 MB: the probe
+    got 120 requests, 10 bad keys, 8 campaigns, 7 keys and 7.2 MB of tus reservations through, and
+    three active jobs of one campaign. Now each limit holds exactly."""
+    urls = servers(requests_per_minute="60", auth_failures="5", auth_lockout_seconds="600", max_campaigns="5",
+                   max_keys="3", max_stored_bytes="3000000")
+    rate = _institution(urls[0], "rate")
+    assert _at_once(urls, 120, lambda c, i: c.get("/campaigns", headers=rate)) == [200] * 60 + [429] * 60
+
+    quota = _institution(urls[1], "quota")
+    codes = _at_once(urls, 8, lambda c, i: c.post("/campaigns", json={"name": f"c{i}", "tiles": [{"name": "t00"}]},
+                                                  headers=quota))
+    assert codes == [201] * 5 + [403] * 3
+    codes = _at_once(urls, 7, lambda c, i: c.post("/institutions/me/keys", json={"name": f"k{i}"}, headers=quota))
+    assert codes == [201] * 2 + [403] * 5  # the first key counts
+
+    tus = _institution(urls[0], "tus")
+    import httpx
+
+    cid = httpx.post(f"{urls[0]}/campaigns", json={"name": "u", "tiles": [{"name": "t00"}]}, headers=tus).json()["id"]
+    codes = _at_once(urls, 8, lambda c, i: c.post("/uploads", headers={
+        **tus, **TUS, "Upload-Length": "900000", "Upload-Metadata": tus_meta(campaign=cid, tile="t00",
+                                                                             filename=f"f{i}.tif")}))
+    assert codes == [201] * 3 + [403] * 5
+
+    from tests.api.helpers import capture_files, files_payload, lambert_capture
+
+    jobs = _institution(urls[1], "jobs")
+    cid = httpx.post(f"{urls[1]}/campaigns", json={"name": "j", "tiles": [{"name": "t00"}]}, headers=jobs).json()["id"]
+    cap = capture_files(lambert_capture(tmp_path / "cap", n=8))
+    assert httpx.post(f"{urls[1]}/campaigns/{cid}/tiles/t00/files", files=files_payload(cap), headers=jobs,
+                      timeout=30).status_code == 201
+    codes = _at_once(urls, 3, lambda c, i: c.post(f"/campaigns/{cid}/jobs", json={"export": False}, headers=jobs))
+    assert codes == [202, 409, 409]
+
+    bad = {"X-API-Key": "tsk_000000000000_guess"}  # last: it locks this address out
+    assert _at_once(urls, 10, lambda c, i: c.get("/campaigns", headers=bad)) == [401] * 5 + [429] * 5
+    assert httpx.get(f"{urls[1]}/campaigns", headers=rate, timeout=30).status_code == 429  # every server
+
+
+def test_x_forwarded_for_from_an_untrusted_peer_is_ignored(servers):
+    """Rotating X-Forwarded-For from loopback bypassed the lockout, and could lock out any chosen
+    address for valid keys: without trusted_proxies the peer's address counts."""
+    import httpx
+
+    a, _ = servers(auth_failures="3")
+    h = _institution(a, "A")
+    for i in range(3):
+        r = httpx.get(f"{a}/campaigns", headers={"X-API-Key": "tsk_000000000000_guess", "X-Forwarded-For": f"10.0.0.{i}"})
+        assert r.status_code == 401
+    r = httpx.get(f"{a}/campaigns", headers={**h, "X-Forwarded-For": "10.9.9.9"})
+    assert r.status_code == 429, r.text
