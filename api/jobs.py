@@ -66,6 +66,13 @@ from workers.storeio import worker_closing
 logger = logging.getLogger(__name__)
 
 TERMINAL = ("succeeded", "failed", "cancelled")
+TIME_LIMIT = "time limit"
+STOP_GRACE_SECONDS = 5.0  # a running job asked to stop (cancel, time limit) is ended by the runner after this
+
+
+def over_time(limit: float, step: str) -> str:
+    return (f"stopped at step {step or 'start'}: ran longer than the job time limit of {limit:g} s "
+            "(job_time_limit_seconds): use fewer or smaller tiles, or ask the operator to raise it")
 DEFAULT_JOB_FUNCTION = "workers.campaign:run_campaign"
 
 
@@ -119,7 +126,7 @@ class _ThreadLogHandler(logging.Handler):
 
 def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, out: str, params: dict,
                 scheduler: str | None, job_function: str, heartbeat_seconds: float, export: bool = True,
-                store: dict | None = None) -> str:
+                store: dict | None = None, time_limit: float | None = None) -> str:
     """Run one attempt of a job (on a dask worker). Returns the final status it wrote (or 'stale').
 
     With ``store`` (:meth:`api.storage.Storage.job_store`: the fsspec URL, its options and a local
@@ -134,6 +141,7 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         pass
     factory = _task_engine(database_url)
     state = {"step": "", "steps_done": [], "last_write": 0.0, "stop": None, "fraction": 0.0}
+    began = time.monotonic()
     lock = threading.Lock()
 
     def write(values: dict, *, log: str | None = None, level: str = "info") -> bool:
@@ -168,6 +176,8 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         if log or now - state["last_write"] > 0.25 or fraction >= 1.0:
             state["last_write"] = now
             write(values, log=log)
+        if time_limit is not None and now - began > time_limit:
+            state["stop"] = state["stop"] or TIME_LIMIT
         if state["stop"]:
             raise JobStopped(state["stop"])
 
@@ -226,6 +236,9 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         reason = exc.reason if isinstance(exc, JobStopped) else state["stop"]  # the job may wrap our stop
         if reason == "cancelled":
             status, message, level = "cancelled", "cancelled at step " + (state["step"] or "start"), "info"
+        elif reason == TIME_LIMIT:
+            message = over_time(time_limit, state["step"])
+            values = {"error": message}
         elif reason:
             status = "stale"
         elif worker_closing():  # this attempt's worker is closing (its scheduler gone): its error is the
@@ -393,6 +406,7 @@ class JobRunner:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._futures: dict[str, object] = {}  # owner token -> dask future
+        self._stopping: dict[str, float] = {}  # job id -> when its cancel was first seen (monotonic)
         self.client = None
         self.cluster = None
         self.address: str | None = None
@@ -442,6 +456,7 @@ class JobRunner:
             if n:
                 logger.info("deleted %d expired incomplete uploads", n)
         self._reap_stale()
+        self._stop_overdue()
         self._watch_futures()
         self._claim_queued()
         self._send_callbacks()
@@ -490,7 +505,7 @@ class JobRunner:
                     execute_job, job.id, owner, self.settings.sqlalchemy_url, str(campaign_dir), str(out),
                     dict(job.params or {}), self.address, self.settings.job_function,
                     max(self.settings.job_lease_seconds / 4, 0.2), bool(job.export),
-                    **({"store": store} if store else {}),
+                    **({"store": store} if store else {}), time_limit=self.settings.job_time_limit_seconds,
                     key=f"tessera-job-{job.id}-{attempt}", pure=False)
                 fire_and_forget(future)  # it runs on even if this service (its client) goes away
                 self._futures[owner] = (job.id, future)
@@ -532,6 +547,41 @@ class JobRunner:
                     job.status, job.owner, job.error, job.finished_at = "failed", None, text[:4000], now
                     add_log(s, job_id, f"failed outside the job: {text}", "error")
                 s.commit()
+
+    def _stop_overdue(self) -> None:
+        """End this runner's running jobs that were cancelled, or ran past ``job_time_limit_seconds``, and
+        whose attempt has not stopped itself (at its next progress step) within :data:`STOP_GRACE_SECONDS`:
+        the job's row ends (cancelled / failed), the attempt loses its ownership (it writes nothing more
+        and stops at its next progress call) and its dask future is cancelled."""
+        if not self._futures:
+            return
+        now = utcnow()
+        limit = self.settings.job_time_limit_seconds
+        with self.factory() as s:
+            for owner, (job_id, future) in list(self._futures.items()):
+                job = s.get(models.Job, job_id)
+                if job is None or job.owner != owner or job.status != "running":
+                    continue
+                started = job.started_at if job.started_at.tzinfo else job.started_at.replace(tzinfo=timezone.utc)
+                if job.cancel_requested:
+                    since = self._stopping.setdefault(job_id, time.monotonic())
+                    if time.monotonic() - since < STOP_GRACE_SECONDS:
+                        continue
+                    values = {"status": "cancelled"}
+                    message = f"cancelled at step {job.step or 'start'} (stopped by the runner)"
+                elif (now - started).total_seconds() > limit + STOP_GRACE_SECONDS:
+                    message = over_time(limit, job.step)
+                    values = {"status": "failed", "error": message}
+                else:
+                    continue
+                n = s.execute(update(models.Job).where(models.Job.id == job_id, models.Job.owner == owner)
+                              .values(owner=None, finished_at=now, **values)).rowcount
+                if n:
+                    add_log(s, job_id, message, "info" if values["status"] == "cancelled" else "error")
+                s.commit()
+                self._stopping.pop(job_id, None)
+                del self._futures[owner]
+                self.client.cancel(future, force=True)
 
     def _reap_stale(self) -> None:
         limit = utcnow() - timedelta(seconds=self.settings.job_lease_seconds)

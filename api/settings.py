@@ -80,6 +80,8 @@ class Settings(BaseSettings):
     job_poll_seconds: float = Field(1.0, gt=0)
     job_lease_seconds: float = Field(30.0, gt=0, description="A running job without heartbeat this long is re-run.")
     job_max_attempts: int = Field(3, ge=1)
+    job_time_limit_seconds: float = Field(6 * 3600.0, gt=0, description="A job running longer is stopped (failed, "
+                                                                        "naming this limit).")
     callback_timeout_seconds: float = Field(10.0, gt=0, description="Per attempt, connect and read.")
     callback_allow_hosts: list[str] = Field(
         default_factory=list, description="Callback hosts (names, addresses or networks such as 10.0.0.0/8) "

@@ -75,3 +75,20 @@ def lose_worker(campaign_dir: Path, out: Path, *, options: CampaignOptions, sche
             time.sleep(0.05)
         raise OSError("the connection to the scheduler closed")
     return quick(campaign_dir, out, options=options, scheduler=scheduler, progress=progress)
+
+
+def forever(campaign_dir: Path, out: Path, *, options: CampaignOptions, scheduler=None, progress=None) -> Path:
+    """Works and reports progress until it is stopped."""
+    i = 0
+    while True:
+        progress(min(i / 1000, 0.99), f"step {i}")
+        time.sleep(0.05)
+        i += 1
+
+
+def stuck(campaign_dir: Path, out: Path, *, options: CampaignOptions, scheduler=None, progress=None) -> Path:
+    """One long computation without progress calls (as one huge fit block), 15 s."""
+    progress(0.1, "fit t00")
+    time.sleep(15)
+    progress(0.5, "fit t00: after the block")
+    return Path(out)

@@ -25,6 +25,7 @@ from tests.api.helpers import (
     ready,
     tar_header_bomb,
     upload_files,
+    wait_for,
     within,
 )
 
@@ -298,3 +299,46 @@ def test_a_nul_in_a_viewer_path_or_token_gets_a_4xx(make_client, capture, tmp_pa
     key_id = token.split(".")[0]
     r = client.get(f"{PREFIX}/results/{job}/viewer/", params={"token": f"{key_id}.{'9' * 5000}.x"})
     assert r.status_code == 401
+
+
+# ---------------------------------------------------------------- 5: jobs that stop: cancel, time limit
+
+
+def _running_job(make_client, tmp_path, function: str, **settings):
+    client = make_client(run_jobs=True, cluster_processes=False, cluster_workers=1, job_poll_seconds=0.1,
+                         job_function=f"tests.api.jobfuncs:{function}", **settings)
+    wait_for(lambda: client.get(f"{PREFIX}/health").json()["jobs"] == "running", 90, what="dask to start")
+    h = new_institution(client, "A")
+    cid = campaign(client, h)
+    upload_files(client, h, cid, capture_files(lambert_capture(tmp_path / "cap", n=8)))
+    job = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"export": False}, headers=h).json()["id"]
+    wait_for(lambda: client.get(f"{PREFIX}/jobs/{job}", headers=h).json()["status"] == "running", 60,
+             what="the job to run")
+    return client, h, job
+
+
+def _ended(client, h, job, seconds):
+    t0 = time.monotonic()
+    end = wait_for(lambda: (j := client.get(f"{PREFIX}/jobs/{job}", headers=h).json())["status"] in
+                   ("cancelled", "failed", "succeeded") and j, seconds, 0.1, "the job to end")
+    return end, time.monotonic() - t0
+
+
+def test_cancel_stops_a_job_inside_one_long_computation_within_10_s(make_client, tmp_path):
+    """A job in a 15 s computation that reports no progress (the probe's lts): cancel answers 202 and the
+    job is cancelled within 10 s, its attempt no longer owning it (it was still running 91 s later)."""
+    client, h, job = _running_job(make_client, tmp_path, "stuck")
+    time.sleep(0.5)
+    assert client.post(f"{PREFIX}/jobs/{job}/cancel", headers=h).status_code == 202
+    end, seconds = _ended(client, h, job, 30)
+    assert end["status"] == "cancelled" and seconds < 10, (end, seconds)
+
+
+@pytest.mark.parametrize("function", ["forever", "stuck"])
+def test_a_job_past_the_time_limit_is_stopped_naming_it(make_client, tmp_path, function):
+    """job_time_limit_seconds 2: a job reporting progress stops at its next step, one inside a long
+    computation is ended by the runner 5 s later; either fails naming the limit."""
+    client, h, job = _running_job(make_client, tmp_path, function, job_time_limit_seconds=2)
+    end, seconds = _ended(client, h, job, 30)
+    assert end["status"] == "failed" and "job_time_limit_seconds" in end["error"], end
+    assert seconds < 10
