@@ -62,7 +62,8 @@ def body_limit(settings: Settings, method: str, path: str) -> tuple[int | None, 
 class BodyLimit:
     """Pure ASGI middleware: refuse a body over its route's limit by Content-Length at once, and
     stop reading one without (chunked) at the limit by raising :class:`BodyTooLarge` from
-    ``receive`` (the route's body parsing turns it into the 413)."""
+    ``receive`` (the route's body parsing turns it into the 413). Every body, a tus PATCH's too
+    (whose size its route checks), must keep arriving: a gap of ``header_timeout_seconds`` is a 408."""
 
     def __init__(self, app, settings: Settings):
         self.app = app
@@ -72,10 +73,8 @@ class BodyLimit:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         limit, what = body_limit(self.settings, scope["method"], scope["path"])
-        if limit is None:
-            return await self.app(scope, receive, send)
         for name, value in scope.get("headers", ()):
-            if name == b"content-length" and (decimal(value) or 0) > limit:
+            if name == b"content-length" and limit is not None and (decimal(value) or 0) > limit:
                 exc = BodyTooLarge(limit, what)
                 response = JSONResponse({"detail": exc.detail}, status_code=413, headers={"Connection": "close"})
                 return await response(scope, receive, send)
@@ -95,7 +94,7 @@ class BodyLimit:
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 done = not message.get("more_body", False)
-                if seen > limit:
+                if limit is not None and seen > limit:
                     raise BodyTooLarge(limit, what)
             else:
                 done = True

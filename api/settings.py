@@ -67,7 +67,9 @@ class Settings(BaseSettings):
     max_files_per_tile: int = Field(2000, ge=1)
     max_archive_bytes: int = Field(16 * GiB, ge=1, description="Largest total uncompressed size of an archive.")
     max_archive_ratio: float = Field(50.0, gt=1, description="Largest uncompressed / compressed ratio.")
-    max_archive_members: int = Field(5000, ge=1)
+    max_archive_members: int = Field(5000, ge=1, description="Members of an archive, folders included.")
+    max_tiles_per_campaign: int = Field(1000, ge=1, description="Tiles of one campaign.")
+    max_open_uploads: int = Field(200, ge=1, description="Incomplete resumable uploads of one institution.")
     upload_expire_hours: float = Field(72.0, gt=0, description="Incomplete resumable uploads are deleted after this.")
     max_params_bytes: int = Field(64 * 1024, ge=1, description="Largest JSON of job parameters.")
 

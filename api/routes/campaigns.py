@@ -43,6 +43,9 @@ def create_campaign(body: CampaignCreate, institution: CurrentInstitution, sessi
         raise HTTPException(403, detail=f"quota: the institution has {have} campaigns, the limit is "
                                         f"{settings.max_campaigns} (max_campaigns): delete one first")
     names = [t.name for t in body.tiles]
+    if len(names) > settings.max_tiles_per_campaign:
+        raise HTTPException(413, detail=f"{len(names)} tiles, more than the limit of {settings.max_tiles_per_campaign} "
+                                        "per campaign (max_tiles_per_campaign): split the campaign")
     if len(set(names)) != len(names):
         raise HTTPException(422, detail="tile names must be unique within a campaign")
     campaign = models.Campaign(institution_id=institution.id, name=body.name, capture_type=body.capture_type)
@@ -89,9 +92,14 @@ def delete_campaign(campaign_id: str, institution: CurrentInstitution, session: 
 
 @router.post("/{campaign_id}/tiles", status_code=201, response_model=TilePublic)
 def create_tile(campaign_id: str, body: TileCreate, institution: CurrentInstitution,
-                session: SessionDep) -> TilePublic:
+                session: SessionDep, settings: SettingsDep) -> TilePublic:
     campaign = crud.get_campaign(session, institution, campaign_id)
+    crud.lock_institution(session, institution.id)
     crud.refuse_if_busy(session, campaign)
+    have = session.scalar(select(func.count()).select_from(models.Tile).where(models.Tile.campaign_id == campaign.id))
+    if have >= settings.max_tiles_per_campaign:
+        raise HTTPException(403, detail=f"quota: campaign {campaign.id} has {have} tiles, the limit is "
+                                        f"{settings.max_tiles_per_campaign} (max_tiles_per_campaign)")
     if any(t.name == body.name for t in campaign.tiles):
         raise HTTPException(409, detail=f"tile {body.name!r} exists already in campaign {campaign.id}")
     tile = models.Tile(campaign_id=campaign.id, name=body.name,

@@ -241,7 +241,7 @@ def manifest(job: ResultJob, request: Request, settings: SettingsDep) -> JSONRes
                        "id": f"{canvas}/page/1/annotation/1", "type": "Annotation", "motivation": "painting",
                        "body": {"type": "Choice", "items": items}, "target": canvas}]}]}],
     }
-    return JSONResponse(body, media_type="application/ld+json")
+    return JSONResponse(body, media_type="application/ld+json", headers={"Cache-Control": "private, max-age=300"})
 
 
 @router.get("/{job_id}/iiif/{layer}")
@@ -254,7 +254,8 @@ def iiif_base(job: ResultJob, layer: str, request: Request) -> RedirectResponse:
 def iiif_info(job: ResultJob, layer: str, request: Request, settings: SettingsDep) -> JSONResponse:
     r = _renderer(request, job, layer)
     body = info_json(f"{_base(request, settings, job.id)}/iiif/{layer}", r.width, r.height, r.view.fmt)
-    return JSONResponse(body, media_type=f'application/ld+json;profile="{IMAGE_CONTEXT}"')
+    return JSONResponse(body, media_type=f'application/ld+json;profile="{IMAGE_CONTEXT}"',
+                        headers={"Cache-Control": "private, max-age=300"})
 
 
 @router.get("/{job_id}/iiif/{layer}/{region}/{size}/{rotation}/{quality}.{fmt}")

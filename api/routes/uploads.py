@@ -27,7 +27,7 @@ from functools import partial
 
 from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from sqlalchemy import or_, select, update
+from sqlalchemy import func, or_, select, update
 from starlette.requests import ClientDisconnect
 
 from api import crud, models
@@ -98,6 +98,11 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
         raise HTTPException(400, detail="Upload-Metadata sha256 must be 64 hex digits")
     crud.lock_institution(session, institution.id)
     check_stored_bytes(session, settings, institution, length)
+    open_uploads = session.scalar(select(func.count()).select_from(models.Upload).where(
+        models.Upload.institution_id == institution.id, models.Upload.completed_at.is_(None)))
+    if open_uploads >= settings.max_open_uploads:
+        raise HTTPException(403, detail=f"quota: the institution has {open_uploads} incomplete uploads, the limit is "
+                                        f"{settings.max_open_uploads} (max_open_uploads): finish or delete some")
     upload = models.Upload(institution_id=institution.id, tile_id=tile.id, filename=name, length=length,
                            sha256=sha, archive=int(archive))
     session.add(upload)

@@ -7,6 +7,7 @@ SQLite or the project's test PostgreSQL.
 from __future__ import annotations
 
 import hashlib
+import socket
 import subprocess
 import threading
 import time
@@ -178,3 +179,80 @@ def test_x_forwarded_for_from_an_untrusted_peer_is_ignored(servers):
         assert r.status_code == 401
     r = httpx.get(f"{a}/campaigns", headers={**h, "X-Forwarded-For": "10.9.9.9"})
     assert r.status_code == 429, r.text
+
+
+def _ready_campaign(url: str, tmp_path, name: str = "A"):
+    import httpx
+
+    from tests.api.helpers import capture_files, files_payload, lambert_capture
+
+    h = _institution(url, name)
+    cid = httpx.post(f"{url}/campaigns", json={"name": "c", "tiles": [{"name": "t00"}]}, headers=h).json()["id"]
+    cap = capture_files(lambert_capture(tmp_path / f"cap-{name}", n=8))
+    assert httpx.post(f"{url}/campaigns/{cid}/tiles/t00/files", files=files_payload(cap), headers=h,
+                      timeout=30).status_code == 201
+    return h, cid, cap
+
+
+def _raw_request(url: str, head: str, body: bytes) -> socket.socket:
+    """Open a connection to the server of ``url`` and send ``head`` (request line and headers) and
+    ``body``; the caller sends the rest and reads the answer."""
+    host, port = url.split("//", 1)[1].split("/", 1)[0].split(":")
+    sock = socket.create_connection((host, int(port)), timeout=30)
+    sock.sendall(head.encode() + body)
+    return sock
+
+
+def _status(sock: socket.socket) -> int:
+    data = b""
+    while b"\r\n" not in data:
+        got = sock.recv(4096)
+        if not got:
+            return 0
+        data += got
+    return int(data.split(b" ", 2)[1])
+
+
+def test_an_upload_in_flight_when_a_job_is_submitted_does_not_land(servers, tmp_path):
+    """A slow multipart upload replacing lights.lp is started, a job is submitted on the other server
+    (202), then the upload finishes: 409, and the tile keeps the .lp the job checked (the upload
+    used to land, 201)."""
+    import httpx
+
+    a, b = servers()
+    h, cid, cap = _ready_campaign(a, tmp_path)
+    boundary = "tesseraboundary"
+    part = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"files\"; filename=\"lights.lp\"\r\n"
+            "Content-Type: application/octet-stream\r\n\r\n").encode() + b"8\n" + b"x" * 1000
+    rest = f"\r\n--{boundary}--\r\n".encode()
+    head = (f"POST {PREFIX}/campaigns/{cid}/tiles/t00/files HTTP/1.1\r\nHost: x\r\nX-API-Key: {h['X-API-Key']}\r\n"
+            f"Content-Type: multipart/form-data; boundary={boundary}\r\nContent-Length: {len(part) + len(rest)}\r\n\r\n")
+    sock = _raw_request(a, head, part)
+    time.sleep(0.5)
+    r = httpx.post(f"{b}/campaigns/{cid}/jobs", json={"export": False}, headers=h, timeout=30)
+    assert r.status_code == 202, r.text
+    sock.sendall(rest)
+    assert _status(sock) == 409
+    sock.close()
+    got = httpx.get(f"{b}/campaigns/{cid}/tiles/t00/files/lights.lp", headers=h, timeout=30).content
+    assert got == cap["lights.lp"]
+
+
+def test_a_tus_patch_whose_body_stops_is_dropped_at_the_timeout(servers, tmp_path):
+    """A PATCH that sends 2 bytes of 10 and stalls: 408 within header_timeout_seconds (1 s); it held
+    its connection for over 100 s."""
+    import httpx
+
+    a, _ = servers(header_timeout_seconds="1")
+    h = _institution(a, "A")
+    cid = httpx.post(f"{a}/campaigns", json={"name": "c", "tiles": [{"name": "t00"}]}, headers=h).json()["id"]
+    loc = httpx.post(f"{a}/uploads", headers={**h, **TUS, "Upload-Length": "10", "Upload-Metadata": tus_meta(
+        campaign=cid, tile="t00", filename="x.tif")}).headers["Location"]
+    path = loc.split("//", 1)[1].split("/", 1)[1]
+    head = (f"PATCH /{path} HTTP/1.1\r\nHost: x\r\nX-API-Key: {h['X-API-Key']}\r\nTus-Resumable: 1.0.0\r\n"
+            "Upload-Offset: 0\r\nContent-Type: application/offset+octet-stream\r\nContent-Length: 10\r\n\r\n")
+    t0 = time.monotonic()
+    sock = _raw_request(a, head, b"01")
+    code = _status(sock)
+    sock.close()
+    assert code in (408, 0) and time.monotonic() - t0 < 4, (code, time.monotonic() - t0)
