@@ -342,3 +342,42 @@ def test_a_job_past_the_time_limit_is_stopped_naming_it(make_client, tmp_path, f
     end, seconds = _ended(client, h, job, 30)
     assert end["status"] == "failed" and "job_time_limit_seconds" in end["error"], end
     assert seconds < 10
+
+
+# ---------------------------------------------------------------- 11, 12: counts, Host
+
+
+def test_tiles_per_campaign_and_open_uploads_are_capped(make_client):
+    """10k tiles (8-16 s per listing) and 1500 zero-length uploads (a 272 kB 422 on submit) were accepted."""
+    from tests.api.helpers import TUS, tus_meta
+
+    client = make_client(max_tiles_per_campaign=3, max_open_uploads=4)
+    h = new_institution(client, "A")
+    r = client.post(f"{PREFIX}/campaigns", json={"name": "big", "tiles": [{"name": f"t{i}"} for i in range(4)]},
+                    headers=h)
+    assert r.status_code == 413 and "max_tiles_per_campaign" in r.json()["detail"]
+    cid = campaign(client, h, tiles=("t00", "t01"))
+    assert client.post(f"{PREFIX}/campaigns/{cid}/tiles", json={"name": "t02"}, headers=h).status_code == 201
+    r = client.post(f"{PREFIX}/campaigns/{cid}/tiles", json={"name": "t03"}, headers=h)
+    assert r.status_code == 403 and "max_tiles_per_campaign" in r.json()["detail"]
+    codes = [client.post(f"{PREFIX}/uploads", headers={**h, **TUS, "Upload-Length": "0", "Upload-Metadata": tus_meta(
+        campaign=cid, tile="t00", filename=f"z{i}.tif")}).status_code for i in range(6)]
+    assert codes == [201] * 4 + [403] * 2
+
+
+def test_a_forged_host_is_in_no_url_and_manifests_say_how_long_to_cache(make_client, capture, tmp_path):
+    client = make_client()
+    h, cid = ready(client, capture)
+    job = finished_job(client, h, cid, tmp_path, result=True)
+    evil = {**h, "Host": "evil.example"}
+    texts = [client.get(f"{PREFIX}/results/{job}/manifest.json", headers=evil),
+             client.get(f"{PREFIX}/results/{job}/iiif/colour/info.json", headers=evil),
+             client.post(f"{PREFIX}/results/{job}/viewer-token", headers=evil)]
+    assert all(r.status_code == 200 for r in texts), [r.text for r in texts]
+    assert not any("evil.example" in r.text for r in texts)
+    assert texts[0].headers["Cache-Control"] == "private, max-age=300"
+    public = make_client(public_url="https://rti.example.org", data_dir=tmp_path / "d2")
+    h2, cid2 = ready(public, capture, name="B")
+    job2 = finished_job(public, h2, cid2, tmp_path / "j2", result=True)
+    manifest = public.get(f"{PREFIX}/results/{job2}/manifest.json", headers={**h2, "Host": "evil.example"}).json()
+    assert manifest["id"] == f"https://rti.example.org{PREFIX}/results/{job2}/manifest.json"
