@@ -53,6 +53,7 @@ def public_base(request: Request) -> str:
         return settings.public_url.rstrip("/")
     scheme = request.scope.get("scheme", "http")
     host, port = request.scope.get("server") or ("localhost", None)
+    host = "localhost" if host in ("0.0.0.0", "::") else f"[{host}]" if ":" in host else host  # all interfaces
     default = {"http": 80, "https": 443}.get(scheme)
     return f"{scheme}://{host}" + (f":{port}" if port and port != default else "")
 
