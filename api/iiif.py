@@ -130,8 +130,9 @@ def parse_region(region: str, width: int, height: int) -> tuple[int, int, int, i
 def parse_size(size: str, w: int, h: int, *, most: tuple[int, int] = (MAX_SIDE, MAX_SIDE)) -> tuple[int, int]:
     """IIIF size -> output ``(width, height)`` for a region of ``w x h``.
 
-    An upscaled output (``^``) is at most ``most`` (the service passes the layer's own size, so a
-    1-pixel region cannot ask for 4096 x 4096 pixels), and no side is ever above :data:`MAX_SIDE`.
+    An upscaled output (``^``) is at most ``most`` (the service passes the larger of the layer's own
+    size and its ``iiif_upscale_side``, so a 1-pixel region cannot ask for 4096 x 4096 pixels), and no
+    side is ever above :data:`MAX_SIDE`.
     """
     up = size.startswith("^")
     s = size[1:] if up else size
@@ -168,7 +169,7 @@ def parse_size(size: str, w: int, h: int, *, most: tuple[int, int] = (MAX_SIDE, 
     if ow > MAX_SIDE or oh > MAX_SIDE:
         raise IIIFError(f"size {size!r}: at most {MAX_SIDE} pixels a side")
     if up and (ow > max(cap_w, w) or oh > max(cap_h, h)):
-        raise IIIFError(f"size {size!r}: upscaled images are at most {cap_w} x {cap_h} pixels (the image's own size)")
+        raise IIIFError(f"size {size!r}: upscaled images are at most {cap_w} x {cap_h} pixels (the image's own size or iiif_upscale_side)")
     return ow, oh
 
 

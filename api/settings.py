@@ -109,6 +109,8 @@ class Settings(BaseSettings):
     max_stitch_chunk: int = Field(4096, ge=16, description="Largest params.stitch.chunk (pixels).")
     auth_failures: int = Field(20, ge=1, description="Bad keys from one client address before it is locked out.")
     auth_lockout_seconds: float = Field(600.0, gt=0, description="Window of auth_failures, and the lockout.")
+    iiif_upscale_side: int = Field(1024, ge=1, le=4096, description="An upscaled IIIF image (size ^...) is at most "
+                                                                  "this or the layer's own size a side (400 beyond).")
     iiif_concurrency: int = Field(2, ge=1, description="IIIF image requests served at once per viewer link and "
                                                        "per API key, per server process (more: 429).")
     viewer_token_seconds: int = Field(12 * 3600, ge=60, description="Lifetime of a viewer link.")

@@ -260,12 +260,13 @@ def iiif_info(job: ResultJob, layer: str, request: Request, settings: SettingsDe
 
 @router.get("/{job_id}/iiif/{layer}/{region}/{size}/{rotation}/{quality}.{fmt}")
 def iiif_image(job: ResultJob, layer: str, region: str, size: str, rotation: str, quality: str, fmt: str,
-               request: Request) -> Response:
+               request: Request, settings: SettingsDep) -> Response:
     """IIIF Image API 3.0 image request, rendered from the result's pyramid."""
     r = _renderer(request, job, layer)
     try:
         x, y, w, h = parse_region(region, r.width, r.height)
-        ow, oh = parse_size(size, w, h, most=(r.width, r.height))
+        side = settings.iiif_upscale_side
+        ow, oh = parse_size(size, w, h, most=(max(r.width, side), max(r.height, side)))
         with request.app.state.image_slots.hold(*request.state.holders):
             image = finish(r.render(x, y, w, h, ow, oh), rotation, quality)
             data, media = encode(image, fmt)

@@ -138,13 +138,15 @@ def _token_image(client, capture, tmp_path):
 
 def test_iiif_upscaling_stops_at_the_layers_own_size(make_client, capture, tmp_path):
     """``0,0,1,1/^4096,4096`` with a viewer link: 400 at once, under 100 MB (four of them took the
-    server from 387 to 3704 MB); ``^`` up to the layer's own size (48 x 40) still works."""
-    client = make_client()
+    server from 387 to 3704 MB); ``^`` up to the layer's own size (48 x 40; iiif_upscale_side 16 here)
+    still works."""
+    client = make_client(iiif_upscale_side=16)
     _, job, token = _token_image(client, capture, tmp_path)
     base = f"{PREFIX}/results/{job}/iiif/colour"
     with PeakRSS() as rss:
         r, seconds = within(30, lambda: client.get(f"{base}/0,0,1,1/^4096,4096/0/default.png", params={"token": token}))
     assert r.status_code == 400 and "48 x 40" in r.json()["detail"], r.text
+    assert client.get(f"{base}/0,0,1,1/^49,/0/default.png", params={"token": token}).status_code == 400
     assert seconds < 2.0 and rss.grown < 100 * MiB
     assert client.get(f"{base}/0,0,1,1/^max/0/default.png", params={"token": token}).status_code == 200
     r = client.get(f"{base}/0,0,4,4/^48,40/0/default.png", params={"token": token})
