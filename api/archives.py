@@ -119,8 +119,9 @@ def _number(field: bytes) -> int:
 def _checksum_ok(block: bytes) -> bool:
     want = _number(block[148:156])
     unsigned = sum(block[:148]) + 256 + sum(block[156:])
-    signed = unsigned - 2 * sum(b for b in block[:148] + block[156:] if b > 127)
-    return want in (unsigned, signed)
+    if want == unsigned:
+        return True
+    return want == unsigned - 256 * sum(1 for b in block[:148] + block[156:] if b > 127)  # signed bytes
 
 
 def _padded(size: int) -> int:
