@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import subprocess
 import uuid
 
 import pytest
@@ -8,7 +7,7 @@ from fastapi.testclient import TestClient
 
 from api.main import create_app
 from api.settings import Settings
-from tests.api.helpers import ADMIN, PREFIX, free_port, postgres_url, serve
+from tests.api.helpers import ADMIN, postgres_url, serve_two, stop
 
 MiB = 1024**2
 
@@ -83,18 +82,8 @@ def make_client(make_settings):
 def two_servers(tmp_path, database_url):
     data = tmp_path / "data"
     data.mkdir()
-    procs, urls = [], []
+    procs = []
     try:
-        for _ in range(2):  # one after the other: the second finds the schema migrated
-            port = free_port()
-            procs.append(serve(data, database_url, port))
-            urls.append(f"http://127.0.0.1:{port}{PREFIX}")
-        yield urls
+        yield serve_two(data, database_url, procs)
     finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop(procs)

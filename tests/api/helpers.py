@@ -266,3 +266,23 @@ def finished_job(client, h, cid, tmp_path, *, result: bool = False) -> str:
         job.result_path = str(out)
         s.commit()
         return job.id
+
+
+def serve_two(data: Path, database_url: str | None, procs: list, **env: str) -> list[str]:
+    """Two server processes on one database (appended to ``procs``); their API base URLs."""
+    urls = []
+    for _ in range(2):  # one after the other: the second finds the schema migrated
+        port = free_port()
+        procs.append(serve(data, database_url, port, **env))
+        urls.append(f"http://127.0.0.1:{port}{PREFIX}")
+    return urls
+
+
+def stop(procs: list) -> None:
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(20)
+        except subprocess.TimeoutExpired:
+            p.kill()

@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import hashlib
 import socket
-import subprocess
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
-from tests.api.helpers import ADMIN, PREFIX, TUS, free_port, serve, tus_meta
+from tests.api.helpers import ADMIN, PREFIX, TUS, serve_two, stop, tus_meta
 
 
 @pytest.fixture
@@ -24,23 +23,8 @@ def servers(tmp_path, database_url):
     data = tmp_path / "data"
     data.mkdir()
     procs = []
-
-    def start(**env: str) -> list[str]:
-        urls = []
-        for _ in range(2):  # one after the other: the second finds the schema migrated
-            port = free_port()
-            procs.append(serve(data, database_url, port, **env))
-            urls.append(f"http://127.0.0.1:{port}{PREFIX}")
-        return urls
-
-    yield start
-    for p in procs:
-        p.terminate()
-    for p in procs:
-        try:
-            p.wait(20)
-        except subprocess.TimeoutExpired:
-            p.kill()
+    yield lambda **env: serve_two(data, database_url, procs, **env)
+    stop(procs)
 
 
 def test_a_patch_that_lost_its_lease_never_lands(servers):
