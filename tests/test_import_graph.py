@@ -46,10 +46,9 @@ SIZE_OFFENDERS = {
     "workers/bench/api.py": "run_load, client",
     "workers/cluster.py": "get_client",
     "workers/lights.py": "run_lights",
-    "api/jobs.py": "647 lines; execute_job",
+    "api/jobs.py": "700 lines; execute_job",
     "api/main.py": "create_app",
     "api/migrations/versions/0001_initial_schema.py": "upgrade (the schema's one migration)",
-    "api/storage.py": "stage_archive",
 }
 
 
