@@ -15,10 +15,11 @@ from pathlib import Path
 from fastapi import FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
+from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from api.db import make_engine, make_sessionmaker, migrate
 from api.iiif import RendererCache
-from api.limits import BodyLimit, Lockout, RateLimit, SecurityHeaders
+from api.limits import BodyLimit, Lockout, RateLimit, SecurityHeaders, Slots
 from api.routes import campaigns, files, health, institutions, jobs, results, uploads
 from api.settings import Settings, load_settings
 from api.storage import Storage, UploadRefused
@@ -88,8 +89,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.rate = RateLimit(settings.requests_per_minute)
     app.state.lockout = Lockout(settings.auth_failures, settings.auth_lockout_seconds)
+    app.state.image_slots = Slots(settings.iiif_concurrency, "IIIF image requests (iiif_concurrency)")
     app.add_middleware(BodyLimit, settings=settings)
     app.add_middleware(SecurityHeaders)
+    if settings.trusted_proxies:  # outermost: the client's address is known before anything counts it
+        app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=settings.trusted_proxies)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

@@ -52,6 +52,12 @@ class Settings(BaseSettings):
     secret_key: SecretStr | None = Field(
         None, description="Signs viewer links; default: a random key kept in data_dir/secret-key."
     )
+    public_url: str | None = Field(
+        None, description="The service's public base URL (https://rti.example.org) in IIIF ids, manifests, viewer "
+                          "links and upload Locations; default: the address it listens on (never the Host header).")
+    trusted_proxies: list[str] = Field(
+        default_factory=list, description="Addresses or networks of reverse proxies whose X-Forwarded-For / "
+                                          "-Proto are believed; default: none (the peer's own address counts).")
     cors_origins: list[str] = Field(default_factory=list, description="Origins allowed by CORS (VRE front ends).")
 
     # upload limits
@@ -61,7 +67,9 @@ class Settings(BaseSettings):
     max_files_per_tile: int = Field(2000, ge=1)
     max_archive_bytes: int = Field(16 * GiB, ge=1, description="Largest total uncompressed size of an archive.")
     max_archive_ratio: float = Field(50.0, gt=1, description="Largest uncompressed / compressed ratio.")
-    max_archive_members: int = Field(5000, ge=1)
+    max_archive_members: int = Field(5000, ge=1, description="Members of an archive, folders included.")
+    max_tiles_per_campaign: int = Field(1000, ge=1, description="Tiles of one campaign.")
+    max_open_uploads: int = Field(200, ge=1, description="Incomplete resumable uploads of one institution.")
     upload_expire_hours: float = Field(72.0, gt=0, description="Incomplete resumable uploads are deleted after this.")
     max_params_bytes: int = Field(64 * 1024, ge=1, description="Largest JSON of job parameters.")
 
@@ -74,6 +82,8 @@ class Settings(BaseSettings):
     job_poll_seconds: float = Field(1.0, gt=0)
     job_lease_seconds: float = Field(30.0, gt=0, description="A running job without heartbeat this long is re-run.")
     job_max_attempts: int = Field(3, ge=1)
+    job_time_limit_seconds: float = Field(6 * 3600.0, gt=0, description="A job running longer is stopped (failed, "
+                                                                        "naming this limit).")
     callback_timeout_seconds: float = Field(10.0, gt=0, description="Per attempt, connect and read.")
     callback_allow_hosts: list[str] = Field(
         default_factory=list, description="Callback hosts (names, addresses or networks such as 10.0.0.0/8) "
@@ -99,6 +109,10 @@ class Settings(BaseSettings):
     max_stitch_chunk: int = Field(4096, ge=16, description="Largest params.stitch.chunk (pixels).")
     auth_failures: int = Field(20, ge=1, description="Bad keys from one client address before it is locked out.")
     auth_lockout_seconds: float = Field(600.0, gt=0, description="Window of auth_failures, and the lockout.")
+    iiif_upscale_side: int = Field(1024, ge=1, le=4096, description="An upscaled IIIF image (size ^...) is at most "
+                                                                  "this or the layer's own size a side (400 beyond).")
+    iiif_concurrency: int = Field(2, ge=1, description="IIIF image requests served at once per viewer link and "
+                                                       "per API key, per server process (more: 429).")
     viewer_token_seconds: int = Field(12 * 3600, ge=60, description="Lifetime of a viewer link.")
     upload_lease_seconds: float = Field(60.0, gt=0, description="A PATCH holds its upload this long (renewed "
                                                                 "while bytes arrive); others get 409.")

@@ -18,8 +18,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api import crud, models
 from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
+from api.limits import decimal
 from api.schemas.campaigns import FilePublic, FilesPublic
-from api.storage import StoredFile, UploadRefused, check_file_name, discard, file_chunks, stage_archive
+from api.archives import Limits, stage_archive
+from api.storage import StoredFile, UploadRefused, check_file_name, discard, file_chunks
 
 router = APIRouter(prefix="/campaigns/{campaign_id}/tiles/{tile}", tags=["files"])
 
@@ -62,7 +64,7 @@ def _refuse(exc: UploadRefused) -> HTTPException:
 
 def _check_length(request: Request, limit: int) -> None:
     length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > limit:
+    if length is not None and (decimal(length) or 0) > limit:
         raise HTTPException(413, detail=f"request of {length} bytes is larger than the limit of {limit} bytes: "
                                         "send fewer files per request or use the resumable uploads (/uploads)")
 
@@ -94,6 +96,9 @@ def commit_files(session, storage, settings, institution, campaign, tile, staged
     """Move staged files into the tile and record them; refuse (discarding them) past the tile's file
     limit or the institution's stored bytes (``upload_id``: the upload they come from, not counted)."""
     try:
+        crud.lock_institution(session, institution.id)  # quota and frozen-tile checks exact across servers
+        crud.refuse_if_busy(session, campaign)  # a job submitted while these bytes arrived froze the tile
+        session.refresh(tile)
         existing = {f.name: f for f in tile.files}
         count = len(set(existing) | {s.name for s in staged})
         if count > settings.max_files_per_tile:
@@ -205,9 +210,7 @@ async def upload_archive(campaign_id: str, tile: str, request: Request, institut
             archive.file.seek(0)
             packed = storage.stage_stream("archive", file_chunks(archive.file), max_bytes=settings.max_request_bytes)
             try:
-                return stage_archive(storage, packed.temp, display, max_bytes=settings.max_archive_bytes,
-                                     max_ratio=settings.max_archive_ratio, max_members=settings.max_archive_members,
-                                     max_file_bytes=settings.max_file_bytes)
+                return stage_archive(storage, packed.temp, display, Limits.of(settings))
             finally:
                 packed.temp.unlink(missing_ok=True)
 

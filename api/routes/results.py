@@ -23,7 +23,7 @@ from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from sqlalchemy import select
 
 from api import crud, models
-from api.deps import SessionDep, SettingsDep, api_key_header, get_current_institution
+from api.deps import SessionDep, SettingsDep, api_key_header, client_address, get_current_institution, public_base
 from api.iiif import (
     IMAGE_CONTEXT,
     IIIFError,
@@ -36,6 +36,7 @@ from api.iiif import (
     parse_size,
     rebase_export_json,
 )
+from api.limits import decimal
 from api.schemas.results import LayerPublic, ResultPublic, ResultsPublic
 from pipeline.errors import FormatError
 from pipeline.io.result import open_result, open_store_result
@@ -63,7 +64,7 @@ def check_token(secret: bytes, session, job: models.Job, token: str, max_seconds
     key_id, _, rest = token.partition(".")
     expires, _, sig = rest.partition(".")
     now = time.time()
-    if not expires.isdigit() or not now <= int(expires) <= now + max_seconds + 60:
+    if decimal(expires) is None or not now <= int(expires) <= now + max_seconds + 60:
         return False
     if not hmac.compare_digest(sig.encode(), _sign(secret, job.id, key_id, int(expires)).encode()):
         return False
@@ -95,12 +96,15 @@ def result_job(job_id: str, request: Request, session: SessionDep, settings: Set
     token = request.query_params.get("token") or request.cookies.get(_cookie(job_id))
     has_key = bool(key) or request.headers.get("authorization", "").lower().startswith("bearer ")
     if has_key or not token:
-        return key_result_job(job_id, request, session, key)
+        job = key_result_job(job_id, request, session, key)
+        request.state.holders = (f"key:{request.state.api_key_id}",)
+        return job
     job = session.get(models.Job, job_id)
     if job is None or not check_token(request.app.state.secret, session, job, token, settings.viewer_token_seconds):
-        request.app.state.lockout.fail(request.client.host if request.client else "unknown")
+        request.app.state.lockout.fail(request.app.state.engine, client_address(request))
         raise HTTPException(401, detail="invalid or expired viewer token: ask for a new one with the API key "
                                         "(POST /results/{id}/viewer-token)")
+    request.state.holders = (f"token:{token}", f"key:{token.partition('.')[0]}")  # its key's slots too
     return _succeeded(job)
 
 
@@ -131,7 +135,7 @@ def _renderer(request: Request, job: models.Job, layer: str) -> LayerRenderer:
 
 
 def _base(request: Request, settings, job_id: str) -> str:
-    return f"{str(request.base_url).rstrip('/')}{settings.api_prefix}/results/{job_id}"
+    return f"{public_base(request)}{settings.api_prefix}/results/{job_id}"
 
 
 def result_public(request: Request, settings, job: models.Job) -> ResultPublic:
@@ -237,7 +241,7 @@ def manifest(job: ResultJob, request: Request, settings: SettingsDep) -> JSONRes
                        "id": f"{canvas}/page/1/annotation/1", "type": "Annotation", "motivation": "painting",
                        "body": {"type": "Choice", "items": items}, "target": canvas}]}]}],
     }
-    return JSONResponse(body, media_type="application/ld+json")
+    return JSONResponse(body, media_type="application/ld+json", headers={"Cache-Control": "private, max-age=300"})
 
 
 @router.get("/{job_id}/iiif/{layer}")
@@ -250,19 +254,22 @@ def iiif_base(job: ResultJob, layer: str, request: Request) -> RedirectResponse:
 def iiif_info(job: ResultJob, layer: str, request: Request, settings: SettingsDep) -> JSONResponse:
     r = _renderer(request, job, layer)
     body = info_json(f"{_base(request, settings, job.id)}/iiif/{layer}", r.width, r.height, r.view.fmt)
-    return JSONResponse(body, media_type=f'application/ld+json;profile="{IMAGE_CONTEXT}"')
+    return JSONResponse(body, media_type=f'application/ld+json;profile="{IMAGE_CONTEXT}"',
+                        headers={"Cache-Control": "private, max-age=300"})
 
 
 @router.get("/{job_id}/iiif/{layer}/{region}/{size}/{rotation}/{quality}.{fmt}")
 def iiif_image(job: ResultJob, layer: str, region: str, size: str, rotation: str, quality: str, fmt: str,
-               request: Request) -> Response:
+               request: Request, settings: SettingsDep) -> Response:
     """IIIF Image API 3.0 image request, rendered from the result's pyramid."""
     r = _renderer(request, job, layer)
     try:
         x, y, w, h = parse_region(region, r.width, r.height)
-        ow, oh = parse_size(size, w, h)
-        image = finish(r.render(x, y, w, h, ow, oh), rotation, quality)
-        data, media = encode(image, fmt)
+        side = settings.iiif_upscale_side
+        ow, oh = parse_size(size, w, h, most=(max(r.width, side), max(r.height, side)))
+        with request.app.state.image_slots.hold(*request.state.holders):
+            image = finish(r.render(x, y, w, h, ow, oh), rotation, quality)
+            data, media = encode(image, fmt)
     except IIIFError as exc:
         raise HTTPException(exc.status, detail=str(exc)) from None
     return Response(data, media_type=media, headers={"Cache-Control": "private, max-age=3600"})
@@ -290,6 +297,8 @@ def viewer_redirect(job: ResultJob, request: Request) -> RedirectResponse:
 @router.get("/{job_id}/viewer/{path:path}")
 def viewer_file(job: ResultJob, path: str, request: Request, settings: SettingsDep) -> Response:
     """The WebGL eRTI viewer of the static export, and the files it reads."""
+    if "\x00" in path:  # no file has it (a path with it is an error of the OS call, not a 404)
+        raise HTTPException(404, detail=f"{path!r} not found in the viewer of result {job.id}")
     if is_url(job.result_path):
         rel = posixpath.normpath(path or "index.html")
         if rel.startswith(("/", "..")) or "\\" in rel:

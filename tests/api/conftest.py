@@ -7,7 +7,9 @@ from fastapi.testclient import TestClient
 
 from api.main import create_app
 from api.settings import Settings
-from tests.api.helpers import ADMIN, postgres_url
+from tests.api.helpers import ADMIN, postgres_url, serve_two, stop
+
+MiB = 1024**2
 
 
 @pytest.fixture
@@ -44,3 +46,44 @@ def pg_database():
     with admin.connect() as conn:
         conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
     admin.dispose()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def database_url(request):
+    return None if request.param == "sqlite" else request.getfixturevalue("pg_database")
+
+
+@pytest.fixture
+def make_settings(tmp_path, database_url):
+    def make(**overrides) -> Settings:
+        base = dict(data_dir=tmp_path / "data", database_url=database_url, run_jobs=False, admin_key=ADMIN,
+                    max_file_bytes=200_000, max_request_bytes=MiB, max_files_per_request=50,
+                    max_archive_bytes=600_000, max_archive_ratio=20.0)
+        return Settings(**{**base, **overrides})
+    return make
+
+
+@pytest.fixture
+def make_client(make_settings):
+    clients = []
+
+    def make(**overrides) -> TestClient:
+        c = TestClient(create_app(make_settings(**overrides)))
+        c.__enter__()
+        clients.append(c)
+        return c
+
+    yield make
+    for c in clients:
+        c.__exit__(None, None, None)
+
+
+@pytest.fixture
+def two_servers(tmp_path, database_url):
+    data = tmp_path / "data"
+    data.mkdir()
+    procs = []
+    try:
+        yield serve_two(data, database_url, procs)
+    finally:
+        stop(procs)
