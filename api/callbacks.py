@@ -114,7 +114,7 @@ def institution_secret(app_secret: bytes, institution_id: str) -> bytes:
 
 def post(target: Target, body: bytes, secret: bytes, *, timeout: float) -> int:
     """POST ``body`` to the checked address of ``target``; returns the HTTP status (raises httpx errors)."""
-    import httpx  # lazy: +0.11 s, needed by post() only
+    import httpx  # lazy: httpx, loaded when post() runs
 
     parts = urlsplit(target.url)
     literal = f"[{target.address}]" if ":" in target.address else target.address

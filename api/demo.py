@@ -28,7 +28,7 @@ def simulate_campaign(out: Path, *, tile_size: int = 128, lights: int = 16) -> P
 
 def run_demo(base_url: str, admin_key: str, *, timeout: float = 900.0, tile_size: int = 128) -> str:
     """Institution, campaign, upload, job, wait; returns a signed viewer link (valid 12 h)."""
-    import httpx  # lazy: +90 ms, needed by run_demo() only
+    import httpx  # lazy: httpx, loaded when run_demo() runs
 
     with tempfile.TemporaryDirectory(prefix="tessera-demo-") as tmp, \
             httpx.Client(base_url=base_url + PREFIX, timeout=120) as http:

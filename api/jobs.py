@@ -448,7 +448,7 @@ class JobRunner:
     # one round of bookkeeping; public so tests can drive it
     def tick(self) -> None:
         if time.monotonic() - self._last_expiry > 60:
-            from api.routes.uploads import expire_uploads  # lazy: +0.20 s on the dask workers (execute_job)
+            from api.routes.uploads import expire_uploads  # lazy: api.routes.uploads, loaded when tick() runs
 
             self._last_expiry = time.monotonic()
             n = expire_uploads(self.factory, self.storage, self.settings.upload_expire_hours)

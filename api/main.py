@@ -65,7 +65,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.renderers = RendererCache()
         app.state.runner = None
         if settings.run_jobs:
-            from api.jobs import JobRunner  # lazy: +0.50 s (dask); only an app that runs jobs needs it
+            from api.jobs import JobRunner  # lazy: api.jobs, loaded when lifespan() runs
 
             app.state.runner = JobRunner(settings, app.state.sessionmaker, app.state.storage, app.state.secret)
             app.state.runner.start()

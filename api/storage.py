@@ -176,7 +176,7 @@ class Storage:
         FileNotFoundError
             It is not there (the route says 404 in its own words).
         """
-        from fastapi.responses import StreamingResponse  # lazy: +0.23 s, needed by stream() only
+        from fastapi.responses import StreamingResponse  # lazy: fastapi.responses, loaded when stream() runs
 
         where = self.store_path(path) if isinstance(path, Path) else path
         try:

@@ -81,7 +81,7 @@ def _fit_one(block, lights, *, scale, options, near, rows, cols, image_shape, ke
     fit = fit_block if kernel is None else kernel
     falloff = None
     if near is not None:
-        from pipeline.lights import near_light_field  # lazy: near lights only (scipy.ndimage: ~0.23 s in a worker)
+        from pipeline.lights import near_light_field  # lazy: pipeline.lights, loaded when _fit_one() runs
 
         field = near_light_field(near["positions"], image_shape, rows, cols,
                                  vignetting_focal=near.get("vignetting_focal"))
@@ -260,7 +260,7 @@ def _max_channel_sum(block: np.ndarray, compiled: bool = True) -> int:
     only (for a process that has not loaded numba: its import and first kernel load take ~0.8 s,
     the time of ~25 images of 2048^2 summed by numpy)."""
     if compiled:
-        from pipeline import fastfit  # lazy: numba's import takes ~0.8 s; run_fit's own process does without it
+        from pipeline import fastfit  # lazy: pipeline.fastfit, loaded when _max_channel_sum() runs
 
         if fastfit.available():
             return fastfit.max_channel_sum(block)

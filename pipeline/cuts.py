@@ -75,7 +75,7 @@ def classify(mean: np.ndarray, thresholds) -> np.ndarray:
 
 
 def _otsu(counts, centres, n):
-    from skimage.filters import threshold_multiotsu  # lazy: +10 ms to every command's start
+    from skimage.filters import threshold_multiotsu  # lazy: skimage.filters, loaded when _otsu() runs, not at every command's start
 
     return list(threshold_multiotsu(classes=n, hist=(counts, centres)))
 

@@ -105,7 +105,7 @@ def max_mean_channel(values: np.ndarray, *, compiled: bool = True) -> float:
     if values.size == 0:
         return 0.0
     if compiled:
-        from pipeline import fastfit  # lazy: numba, +0.24 s to every command start; only the fit needs it
+        from pipeline import fastfit  # lazy: pipeline.fastfit, loaded when max_mean_channel() runs, not at every command's start
 
         if fastfit.available():
             return fastfit.max_channel_sum(values) / values.shape[-1]

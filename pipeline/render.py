@@ -218,7 +218,7 @@ def shading_terms(
 
 
 def _learned_matte(coef, s, basis: str, model, rgb) -> np.ndarray:
-    from pipeline.rbf import render_rbf  # lazy: +20 ms to every command's start
+    from pipeline.rbf import render_rbf  # lazy: pipeline.rbf, loaded when _learned_matte() runs, not at every command's start
 
     if model is None:
         raise ParameterError(f"basis {basis!r} is learnt from the capture: relighting needs the result's "

@@ -276,7 +276,7 @@ def blend_layer(sources: Sequence[TileSource], shape: tuple[int, int], *, chunk:
     -------
     dask.array.Array, shape ``lead + shape``, chunks ``lead`` whole and ``chunk`` in rows and cols.
     """
-    import dask.array as da  # lazy: +0.22 s, needed by blend_layer() only
+    import dask.array as da  # lazy: dask.array, loaded when blend_layer() runs
 
     if chunk < 1:
         raise ParameterError(f"chunk must be >= 1 pixel, got {chunk!r}")

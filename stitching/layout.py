@@ -31,10 +31,10 @@ def plot_layout(alignment: Alignment, shapes: Sequence[tuple[int, int]], path: s
     -------
     Path of the PNG.
     """
-    import matplotlib  # lazy: +90 ms, needed by plot_layout() only
+    import matplotlib  # lazy: matplotlib, loaded when plot_layout() runs
 
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure  # lazy: +0.34 s, needed by plot_layout() only
+    from matplotlib.figure import Figure  # lazy: matplotlib.figure, loaded when plot_layout() runs
 
     names = list(names) if names is not None else [str(k) for k in range(len(shapes))]
     pl = alignment.placement

@@ -90,7 +90,7 @@ def store_path(url: str | os.PathLike) -> str:
 
 def open_store(url: str, options: dict | None = None):
     """The fsspec file system and root path of ``storage_url``; a bad URL is one clear ParameterError."""
-    from fsspec.core import url_to_fs  # lazy: +50 ms, needed by open_store() only
+    from fsspec.core import url_to_fs  # lazy: fsspec.core, loaded when open_store() runs
 
     try:
         return url_to_fs(url, **dict(options or {}))

@@ -8,8 +8,9 @@
   that its module's docstring names (splitting it would cost speed), for every module but the
   known offenders listed in ``SIZE_OFFENDERS``;
 - imports at the top of a module: one inside a function says why on its own line (``# lazy: ...``,
-  e.g. ``# lazy: +0.3 s to every command's start``: what it would cost the commands that import
-  the module, measured with ``python -X importtime``);
+  e.g. ``# lazy: matplotlib, loaded when write_histogram_png() runs``: what is loaded, and when),
+  and quotes no timing (timings rot; what the command line's start costs is measured by
+  ``tests/workers/test_startup.py``);
 - the layering of docs/ARCHITECTURE.md: ``pipeline`` < ``storage`` < ``stitching`` < ``workers`` <
   ``api``, each importing only from its own floor and those below (the one stated exception: the
   command line's ``serve`` starts the service); ``pipeline`` imports no dask either.
@@ -32,6 +33,8 @@ UPWARD_ALLOWED = {("workers.cli.serve", "api")}
 MAX_WORKER_LINES = 430
 #: the reason a function-level import gives, on one of its lines
 LAZY = re.compile(r"#\s*lazy:\s*\S")
+#: a measured time quoted in a lazy import's reason
+QUOTED_TIME = re.compile(r"#\s*lazy:.*?(?<![\w.])[+~]?\d+(\.\d+)?\s*(ms|s)\b")
 #: "about 500" lines a module, 80 a function (issue 30)
 MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 80
@@ -199,7 +202,22 @@ def test_imports_inside_functions_say_why():
     for m, path in MODULES.items():
         rel = str(path.relative_to(ROOT))
         found += [f"{rel}:{line}" for line in _unexplained_lazy_imports(path.read_text(encoding="utf-8"))]
-    assert found == [], "move these imports to the top, or say why not: `# lazy: +N ms to ...`"
+    assert found == [], "move these imports to the top, or say why not: `# lazy: MODULE, loaded when f() runs`"
+
+
+def test_quoted_timings_are_found():
+    """The check itself: a reason quoting a time is found, one naming what is loaded is not."""
+    assert QUOTED_TIME.search("import x  # lazy: +0.3 s to every command's start")
+    assert QUOTED_TIME.search("import x  # lazy: numba's import takes ~0.8 s")
+    assert QUOTED_TIME.search("import x  # lazy: 20 ms, and the command line imports it")
+    assert not QUOTED_TIME.search("import x  # lazy: scipy.stats, loaded when _lts() runs")
+    assert not QUOTED_TIME.search("import x  # lazy: h5py, for the v2 files only")
+
+
+def test_lazy_reasons_quote_no_timing():
+    found = [f"{path.relative_to(ROOT)}:{i}" for path in MODULES.values()
+             for i, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if QUOTED_TIME.search(line)]
+    assert found == [], "name what is loaded and when, not how long it takes (timings rot)"
 
 
 @pytest.mark.parametrize("path", sorted(str(p.relative_to(ROOT)) for p in (ROOT / "workers").rglob("*.py")))

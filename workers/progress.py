@@ -107,8 +107,8 @@ def terminal_progress(description: str = "tessera", *, enabled: bool | None = No
         yield log_only
         return
 
-    from rich.console import Console  # lazy: +75 ms, needed by terminal_progress() only
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn  # lazy: +40 ms, needed by terminal_progress() only
+    from rich.console import Console  # lazy: rich.console, loaded when terminal_progress() runs
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn  # lazy: rich.progress, loaded when terminal_progress() runs
 
     columns = (
         TextColumn("[bold]{task.description}"),

@@ -226,7 +226,7 @@ def pair_task(tiles: dict, options, i: int, j: int, seed_t, known: dict, params:
 def _sample(array, pts: np.ndarray) -> tuple[np.ndarray, int]:
     """Bilinear samples of a (C, Y, X) or (Y, X) array at points ``pts`` (2, n) = (x, y), reading one
     window: (C, n) or (n,)."""
-    from scipy.ndimage import map_coordinates  # lazy: +40 ms; the gain tasks only
+    from scipy.ndimage import map_coordinates  # lazy: scipy.ndimage, loaded when _sample() runs
 
     xs, ys = pts
     h, w = array.shape[-2:]

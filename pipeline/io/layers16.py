@@ -49,7 +49,7 @@ def _plain(values) -> list[float]:
 def _layers_of(result) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Read the needed layers and attrs from a :class:`pipeline.io.result.Result` or its path."""
     if isinstance(result, (str, Path)):
-        from pipeline.io.result import open_result  # lazy: +0.19 s, needed by _layers_of() only
+        from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when _layers_of() runs
 
         result = open_result(result)
     layers = {}

@@ -34,10 +34,10 @@ def write_histogram_png(
     -------
     Path of the PNG.
     """
-    import matplotlib  # lazy: +95 ms, needed by write_histogram_png() only
+    import matplotlib  # lazy: matplotlib, loaded when write_histogram_png() runs
 
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure  # lazy: +0.37 s, needed by write_histogram_png() only
+    from matplotlib.figure import Figure  # lazy: matplotlib.figure, loaded when write_histogram_png() runs
 
     path = Path(path)
     counts = np.asarray(counts)

@@ -144,7 +144,7 @@ def _c_steps(A, Y, valid, h, best, cond: Conditioning, constant, dtype, opts: LT
 
 def _reweight(A, Y, valid, h, n, best, best_obj, cond: Conditioning, constant, dtype, opts: LTSOptions):
     """Least squares on the samples within ``cutoff`` robust sigmas; returns (coef, inliers)."""
-    from scipy.stats import chi2  # lazy: scipy.stats takes 0.4 s to import, and only LTS needs it
+    from scipy.stats import chi2  # lazy: scipy.stats, loaded when _reweight() runs
 
     K = A.shape[-1]
     alpha = np.clip(h / np.maximum(n, 1), 1e-6, 1.0)

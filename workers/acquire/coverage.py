@@ -127,10 +127,10 @@ def coverage(lights, *, basis: str = "ptm", min_lights: int = 30, max_gap_deg: f
 
 def write_coverage_png(path: str | Path, cov: Coverage, *, title: str = "Light coverage", size: float = 5.0) -> Path:
     """The hemisphere as a polar plot: lights as dots, empty cells shaded (written atomically)."""
-    import matplotlib  # lazy: +100 ms, needed by write_coverage_png() only
+    import matplotlib  # lazy: matplotlib, loaded when write_coverage_png() runs
 
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure  # lazy: +0.43 s, needed by write_coverage_png() only
+    from matplotlib.figure import Figure  # lazy: matplotlib.figure, loaded when write_coverage_png() runs
 
     path = Path(path)
     fig = Figure(figsize=(size, size + 1.2), dpi=100)
@@ -166,9 +166,9 @@ def write_coverage_png(path: str | Path, cov: Coverage, *, title: str = "Light c
 
 def coverage_table(cov: Coverage):
     """A rich renderable: the cells (elevation bands x azimuth sectors) with their counts, and the state."""
-    from rich.console import Group  # lazy: +45 ms, needed by coverage_table() only
-    from rich.table import Table  # lazy: +25 ms, needed by coverage_table() only
-    from rich.text import Text  # lazy: +20 ms, needed by coverage_table() only
+    from rich.console import Group  # lazy: rich.console, loaded when coverage_table() runs
+    from rich.table import Table  # lazy: rich.table, loaded when coverage_table() runs
+    from rich.text import Text  # lazy: rich.text, loaded when coverage_table() runs
 
     table = Table(title=f"hemisphere coverage: {cov.n} lights", title_justify="left", show_lines=False)
     table.add_column("elevation", justify="right")

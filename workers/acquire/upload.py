@@ -109,9 +109,9 @@ def upload_set(capture: str | Path, url: str, *, api_key: str, retries: int = 5,
     chunk_size : int
         Bytes per PATCH.
     """
-    import requests  # lazy: +65 ms, needed by upload_set() only
-    from tusclient import client as tus  # lazy: +0.21 s, needed by upload_set() only
-    from tusclient.storage.filestorage import FileStorage  # lazy: +10 ms, needed by upload_set() only
+    import requests  # lazy: requests, loaded when upload_set() runs
+    from tusclient import client as tus  # lazy: tusclient, loaded when upload_set() runs
+    from tusclient.storage.filestorage import FileStorage  # lazy: tusclient.storage.filestorage, loaded when upload_set() runs
 
     if not api_key:
         raise ParameterError("--api-key is missing (or set TESSERA_API_KEY): the service needs an institution key")

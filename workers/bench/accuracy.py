@@ -49,10 +49,10 @@ class LightSet:
 
 def light_sets(seed: int = 0) -> tuple[list[LightSet], np.ndarray]:
     """The three light sets of the table and the 8 held-out lights."""
-    from pipeline.simulate.lights import dome_lights, free_hand_lights  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate.lights import dome_lights, free_hand_lights  # lazy: pipeline.simulate.lights, loaded when light_sets() runs, not at every command's start
     from pipeline.simulate.scene import LightsSpec  # lazy: as above
 
-    from workers.bench.hardcases import spread_lights  # lazy: +5 ms to every command's start
+    from workers.bench.hardcases import spread_lights  # lazy: workers.bench.hardcases, loaded when light_sets() runs, not at every command's start
 
     rng = np.random.default_rng(seed)
     free = free_hand_lights(LightsSpec(kind="free-hand", count=40, azimuth_deg=20.0, spread_deg=70.0), rng)
@@ -63,7 +63,7 @@ def light_sets(seed: int = 0) -> tuple[list[LightSet], np.ndarray]:
 
 def roc_auc(scores: np.ndarray, positive: np.ndarray) -> float:
     """Area under the ROC curve (Mann-Whitney U), ties counted half."""
-    from scipy.stats import rankdata  # lazy: +0.33 s to every command's start
+    from scipy.stats import rankdata  # lazy: scipy.stats, loaded when roc_auc() runs, not at every command's start
 
     pos, neg = int(positive.sum()), int((~positive).sum())
     if pos == 0 or neg == 0:
@@ -78,7 +78,7 @@ def angular_error_deg(n: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def render_set(lset: LightSet, held: np.ndarray, size: int, seed: int):
-    from pipeline.simulate import load_scene, render  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate import load_scene, render  # lazy: pipeline.simulate, loaded when render_set() runs, not at every command's start
 
     dirs = np.concatenate([lset.lights, held])
     scene = load_scene("mosaic", {"size": [size, size], "seed": seed,
@@ -142,7 +142,7 @@ def pareto(points: list[tuple[float, float]]) -> list[bool]:
 
 def conditioning_table() -> tuple[list[list], str]:
     """Float32 error against the float64 reference on the hard cases, per remedy."""
-    from workers.bench.hardcases import build_cases, reference_fit  # lazy: +5 ms to every command's start
+    from workers.bench.hardcases import build_cases, reference_fit  # lazy: workers.bench.hardcases, loaded when conditioning_table() runs, not at every command's start
 
     remedies = {
         "none": dict(centre=False, scale_columns=False),
@@ -172,10 +172,10 @@ def conditioning_table() -> tuple[list[list], str]:
 
 
 def plot(results: list[dict], path: Path) -> None:
-    import matplotlib  # lazy: +90 ms to every command's start
+    import matplotlib  # lazy: matplotlib, loaded when plot() runs, not at every command's start
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # lazy: +0.35 s to every command's start
+    import matplotlib.pyplot as plt  # lazy: matplotlib.pyplot, loaded when plot() runs, not at every command's start
 
     sets = sorted({r["set"] for r in results}, key=[r["set"] for r in results].index)
     fig, axes = plt.subplots(1, len(sets), figsize=(5 * len(sets), 4.2), sharey=False)

@@ -68,7 +68,7 @@ def _meta(**kv: str) -> str:
 
 def start_server(data: Path, admin: str, database_url: str | None = None) -> tuple[subprocess.Popen, str]:
     """``tessera serve`` on loopback (1 worker thread: this measures the service, not the fit)."""
-    import httpx  # lazy: +90 ms to every command's start
+    import httpx  # lazy: httpx, loaded when start_server() runs, not at every command's start
 
     port = _free_port()
     cmd = [sys.executable, "-c", "import sys; from workers.cli import main; sys.exit(main())", "serve",
@@ -108,7 +108,7 @@ def stop_server(proc: subprocess.Popen) -> None:
 def run_load(url: str, admin: str, *, clients: int = 20, seconds: float = 60.0, file_bytes: int = 32 * 1024,
              tus_bytes: int = 256 * 1024, tus_chunk: int = 64 * 1024) -> LoadReport:
     """Run the load against a service at ``url`` (loopback) and check that nothing was lost."""
-    import httpx  # lazy: +90 ms to every command's start
+    import httpx  # lazy: httpx, loaded when run_load() runs, not at every command's start
 
     report = LoadReport(clients=clients, seconds=seconds)
     lock = threading.Lock()
@@ -309,7 +309,7 @@ def to_markdown(reports: list[tuple[str, LoadReport]] | LoadReport, command: str
 
 def _postgres_database():
     """A fresh database on the test PostgreSQL (deploy/setup-postgres.sh); returns (url, drop)."""
-    import sqlalchemy as sa  # lazy: +0.23 s to every command's start
+    import sqlalchemy as sa  # lazy: sqlalchemy, loaded when _postgres_database() runs, not at every command's start
 
     url = os.environ.get("TESSERA_TEST_POSTGRES_URL")
     f = Path(__file__).resolve().parents[2] / "deploy" / ".postgres-url"

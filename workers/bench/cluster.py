@@ -59,7 +59,7 @@ class _FitDone(Exception):
 @contextlib.contextmanager
 def s3_server():
     """moto's S3 server in a process of its own on a free loopback port: (endpoint, its psutil.Process)."""
-    import psutil  # lazy: +10 ms at the command line's start
+    import psutil  # lazy: psutil, loaded when s3_server() runs, not at every command's start
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -100,7 +100,7 @@ def _store(kind: str, tmp: Path):
         folder.mkdir()
         yield {"url": f"file://{folder}", "options": {"auto_mkdir": True}}, f"{folder}/campaign", None
         return
-    import boto3  # lazy: boto3 ~0.3 s at the command line's start
+    import boto3  # lazy: boto3, loaded when _store() runs, not at every command's start
 
     with s3_server() as (endpoint, server):
         options = {"key": "bench", "secret": "bench", "client_kwargs": {"endpoint_url": endpoint,
@@ -118,7 +118,7 @@ def _grid(n: int) -> tuple[int, int]:
 
 
 def make_campaign(folder: Path, tiles: int, size: int, lights: int) -> Path:
-    from pipeline.simulate import load_scene, render, write_simulation  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate import load_scene, render, write_simulation  # lazy: pipeline.simulate, loaded when make_campaign() runs, not at every command's start
 
     rows, cols = _grid(tiles)
     scene = {"campaign": {"tiles": [rows, cols], "tile_size": [size, size], "overlap": 0.25, "sphere_radius": 0,
@@ -163,9 +163,9 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
     over the fit is measured); ``stitch=False`` stops the job once every tile is fitted; ``run``: the
     run's folder in the store (one whose tiles are fitted already: the run is the stitch alone).
     The stitch runs as tasks reading the tiles from the store and writing the mosaic there."""
-    from distributed import get_task_stream  # lazy: distributed: ~0.3 s at the command line's start
+    from distributed import get_task_stream  # lazy: distributed, loaded when run_once() runs, not at every command's start
 
-    from workers.cluster import client_for  # lazy: distributed: ~0.3 s at the command line's start
+    from workers.cluster import client_for  # lazy: workers.cluster, loaded when run_once() runs, not at every command's start
     from workers.storecampaign import run_campaign_in_store  # lazy: as workers.cluster
     from storage.store import store_fs  # lazy: as workers.cluster
 

@@ -35,7 +35,7 @@ def peak_rss() -> int:
 
 def cpu_seconds(proc=None) -> float:
     """CPU seconds (user + system) a process (a :class:`psutil.Process`; default this one) has used."""
-    import psutil  # lazy: +10 ms at the command line's start
+    import psutil  # lazy: psutil, loaded when cpu_seconds() runs, not at every command's start
 
     t = (proc or psutil.Process()).cpu_times()
     return t.user + t.system
@@ -45,7 +45,7 @@ class RssPeak:
     """The peak resident memory of this process (the job) over a span, sampled every 50 ms."""
 
     def __init__(self):
-        import psutil  # lazy: +10 ms at the command line's start
+        import psutil  # lazy: psutil, loaded when __init__() runs, not at every command's start
 
         self.proc, self.start, self.peak = psutil.Process(), 0, 0
         self._stop = threading.Event()
@@ -201,10 +201,10 @@ def _worker_cpu(client) -> float:
 def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, chunk: int) -> list[dict]:
     """Synthetic fitted tiles (``workers.bench.stitch.make_campaign``) in a shared folder, stitched by
     tasks into that folder on N local worker processes (one thread each), the N alternating."""
-    import dask  # lazy: dask at the command line's start costs 0.2 s
+    import dask  # lazy: dask, loaded when stitch_grid() runs, not at every command's start
 
-    from workers.cluster import client_for  # lazy: distributed: ~0.3 s at the command line's start
-    from workers.stitch import open_tiles  # lazy: dask and zarr: ~0.3 s at the command line's start
+    from workers.cluster import client_for  # lazy: workers.cluster, loaded when stitch_grid() runs, not at every command's start
+    from workers.stitch import open_tiles  # lazy: workers.stitch, loaded when stitch_grid() runs, not at every command's start
     from workers.stitchjob import stitch_tiles  # lazy: as workers.stitch
 
     made = make_campaign(folder / f"tiles-{rows}x{cols}", rows, cols)

@@ -53,7 +53,7 @@ class PeakRSS:
     seconds (user + system) each process of the tree was last seen to have used."""
 
     def __init__(self, pid: int, interval: float = 0.05):
-        import psutil  # lazy: 20 ms, and the command line imports every benchmark module at its start
+        import psutil  # lazy: psutil, loaded when __init__() runs
 
         self._proc = psutil.Process(pid)
         self.peak = 0
@@ -67,7 +67,7 @@ class PeakRSS:
         return float(sum(self._cpu.values()))
 
     def _run(self, interval: float) -> None:
-        import psutil  # lazy: 20 ms, and the command line imports every benchmark module at its start
+        import psutil  # lazy: psutil, loaded when _run() runs
 
         while not self._stop.is_set():
             try:

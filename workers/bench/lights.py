@@ -56,7 +56,7 @@ def _sphere_at(seed: int, r: float) -> tuple[float, float]:
 
 def mosaic_scene(seed: int, r: float, *, fmt: dict, effects: dict | None = None, size: int = 512, lights=None):
     """A mosaic of round tesserae with one black sphere, saturated highlights with bloom, noise."""
-    from pipeline.simulate.scene import scene_from_dict  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate.scene import scene_from_dict  # lazy: pipeline.simulate.scene, loaded when mosaic_scene() runs, not at every command's start
 
     cx, cy = _sphere_at(seed, r) if size == 512 else (size / 2, size / 2)
     fx = {"noise": {}, "saturation": {"overexpose": 3.0}, "bloom": {}} if effects is None else effects
@@ -67,8 +67,8 @@ def mosaic_scene(seed: int, r: float, *, fmt: dict, effects: dict | None = None,
 
 def _mosaic_set(seed: int, r: float, fmt: dict, work: Path) -> dict:
     """Render, write, calibrate without and with an integer hint: errors and coverage."""
-    from pipeline import lights as L  # lazy: ~0.2 s at the command line's start
-    from pipeline.simulate import render, write_simulation  # lazy: ~0.3 s at the command line's start
+    from pipeline import lights as L  # lazy: pipeline.lights, loaded when _mosaic_set() runs, not at every command's start
+    from pipeline.simulate import render, write_simulation  # lazy: pipeline.simulate, loaded when _mosaic_set() runs, not at every command's start
     from workers.lights import run_lights  # lazy: as pipeline.lights
 
     sim = render(mosaic_scene(seed, r, fmt=fmt))
@@ -88,8 +88,8 @@ def _mosaic_set(seed: int, r: float, fmt: dict, work: Path) -> dict:
 
 def _localisers(seed: int) -> dict:
     """Per variant and method: the angular errors with the sphere given exactly (r = 40)."""
-    from pipeline import lights as L  # lazy: ~0.2 s at the command line's start
-    from pipeline.simulate import render  # lazy: ~0.3 s at the command line's start
+    from pipeline import lights as L  # lazy: pipeline.lights, loaded when _localisers() runs, not at every command's start
+    from pipeline.simulate import render  # lazy: pipeline.simulate, loaded when _localisers() runs, not at every command's start
     from pipeline.simulate.scene import deep_merge  # lazy: as pipeline.simulate
 
     out = {}
@@ -106,8 +106,8 @@ def _localisers(seed: int) -> dict:
 
 
 def _dome(seed: int) -> dict:
-    from pipeline import lights as L  # lazy: ~0.2 s at the command line's start
-    from pipeline.simulate import load_scene, render  # lazy: ~0.3 s at the command line's start
+    from pipeline import lights as L  # lazy: pipeline.lights, loaded when _dome() runs, not at every command's start
+    from pipeline.simulate import load_scene, render  # lazy: pipeline.simulate, loaded when _dome() runs, not at every command's start
 
     sim = render(load_scene("dome-sphere", {"seed": seed, "effects": {"noise": {}}}))
     true = sim.true_lights
@@ -118,8 +118,8 @@ def _dome(seed: int) -> dict:
 
 
 def _freehand(seed: int) -> dict:
-    from pipeline import lights as L  # lazy: ~0.2 s at the command line's start
-    from pipeline.simulate import load_scene, render  # lazy: ~0.3 s at the command line's start
+    from pipeline import lights as L  # lazy: pipeline.lights, loaded when _freehand() runs, not at every command's start
+    from pipeline.simulate import load_scene, render  # lazy: pipeline.simulate, loaded when _freehand() runs, not at every command's start
 
     sim = render(load_scene("freehand-two-spheres", {"seed": seed, "effects": {"noise": {}}}))
     images = sim.images
@@ -172,7 +172,7 @@ def near_light_heldout(images: np.ndarray, positions: np.ndarray, held: np.ndarr
     observed, single, near : (held, channel, row, col) ndarrays
         The held-out photos and the two renderings, in the photos' units.
     """
-    from pipeline import lights as L  # lazy: ~0.2 s at the command line's start
+    from pipeline import lights as L  # lazy: pipeline.lights, loaded when near_light_heldout() runs, not at every command's start
 
     _, h, w, _ = images.shape
     train = ~held

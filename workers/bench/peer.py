@@ -56,7 +56,7 @@ PEER = SHARED / "peers" / "relight-cli" / "relight-cli"
 
 
 def _simulate(path: Path, height: int, width: int, *, fmt: str, bit_depth: int, encoding: str) -> Path:
-    from pipeline.simulate import load_scene, render, write_simulation  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate import load_scene, render, write_simulation  # lazy: pipeline.simulate, loaded when _simulate() runs, not at every command's start
 
     if (path / "lights.lp").exists():
         return path
@@ -103,7 +103,7 @@ def _mirror_tiled_jpeg(h: int, w: int):
 
 
 def _write_dng(stem: Path, img: np.ndarray) -> str:
-    from pipeline.io.dng import WHITE_LEVEL, write_dng  # lazy: +5 ms at the command line's start; the raw set only
+    from pipeline.io.dng import WHITE_LEVEL, write_dng  # lazy: pipeline.io.dng, loaded when _write_dng() runs, not at every command's start
 
     h, w = img.shape[0] // 2 * 2, img.shape[1] // 2 * 2
     levels = (img[:h, :w].astype(np.uint32) * WHITE_LEVEL // 65535).astype(np.uint16)
@@ -139,7 +139,7 @@ def make_sets(workdir: Path, sizes: list[tuple[int, int]], other: int, twins: st
 
 def _decode_all(folder: str) -> dict:
     """Decode every image of a capture once on two processes; only the decoding is timed."""
-    import multiprocessing  # lazy: +5 ms at the command line's start; the decode-only floor only
+    import multiprocessing  # lazy: multiprocessing, loaded when _decode_all() runs, not at every command's start
 
     cs = open_capture(folder, decode=False)
     with multiprocessing.get_context("fork").Pool(2) as pool:
@@ -165,7 +165,7 @@ def _relight(capture: Path, out: Path, basis: str, planes: str) -> dict:
 
 
 def _tessera_fit(capture: Path, out: Path, args=()) -> dict:
-    import zarr  # lazy: ~0.17 s at the command line's start
+    import zarr  # lazy: zarr, loaded when _tessera_fit() runs, not at every command's start
 
     res = run_measured([*TESSERA, "fit", str(capture), "--out", str(out), "--overwrite", *args])
     res["profile"] = dict(zarr.open_group(str(out), mode="r").attrs["profile"])
@@ -218,7 +218,7 @@ def register(bench_app) -> None:
                                    "or none."),
     ) -> None:
         """tessera fit against relight-cli and the floor on JPEG, 16-bit TIFF and raw sets."""
-        from workers.cluster import default_workers  # lazy: distributed: ~0.3 s at the command line's start
+        from workers.cluster import default_workers  # lazy: workers.cluster, loaded when peer_cmd() runs, not at every command's start
 
         logging.getLogger().setLevel(logging.INFO)
         names = [b.strip() for b in bases.split(",") if b.strip()]

@@ -43,7 +43,7 @@ TOLERANCE_DB = 0.1  # issue 28: relit within 0.1 dB of the AHD path
 
 def render_scene(size: int, seed: int):
     """The dome scene at ``size``^2: 48 dome lights then 8 held-out ones."""
-    from pipeline.simulate import load_scene, render  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate import load_scene, render  # lazy: pipeline.simulate, loaded when render_scene() runs, not at every command's start
     from pipeline.simulate.lights import dome_lights  # lazy: as above
 
     dirs = np.concatenate([dome_lights("broncolor-48"), held_out_lights()])
@@ -75,7 +75,7 @@ def _psnr16(a: np.ndarray, b: np.ndarray) -> float:
 
 def relit(stack: np.ndarray, lights: np.ndarray, held: np.ndarray, basis: str) -> np.ndarray:
     """``stack`` fitted in ``basis`` and relit at each ``held`` light: (light, row, col, 3) uint16."""
-    from pipeline import rbf  # lazy: +10 ms to every command's start
+    from pipeline import rbf  # lazy: pipeline.rbf, loaded when relit() runs, not at every command's start
 
     layers, info = fit_stack(stack, lights, options=FitOptions(basis=basis, encoding="linear"), return_info=True)
     model = rbf.RBFModel.from_dict(info["basis_model"]) if info.get("basis_model") else None

@@ -100,7 +100,7 @@ def _psnr(a: np.ndarray, b: np.ndarray, peak: float, mask=None) -> float:
 
 
 def _ssim(a: np.ndarray, b: np.ndarray, peak: float) -> float:
-    from skimage.metrics import structural_similarity  # lazy: +5 ms to every command's start
+    from skimage.metrics import structural_similarity  # lazy: skimage.metrics, loaded when _ssim() runs, not at every command's start
 
     return float(structural_similarity(a.astype(np.float64), b.astype(np.float64), channel_axis=-1,
                                        data_range=peak))
@@ -109,7 +109,7 @@ def _ssim(a: np.ndarray, b: np.ndarray, peak: float) -> float:
 def fit_and_render(stack, lights, held_lights, row: Row):
     """Fit ``stack`` with a row's options; return (renderings (M, H, W, 3) float in the input's units,
     fit seconds, render seconds per pixel, storage)."""
-    from pipeline import rbf  # lazy: +10 ms to every command's start
+    from pipeline import rbf  # lazy: pipeline.rbf, loaded when fit_and_render() runs, not at every command's start
 
     opts = FitOptions(**row.options)
     t0 = time.perf_counter()
@@ -212,7 +212,7 @@ def _peer_rows(data: Path, cs, stack, held, peer: Path) -> dict[str, Measure]:
 
 
 def _mosaic(size: int, mix: dict | None, seed: int):
-    from pipeline.simulate import load_scene, render  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate import load_scene, render  # lazy: pipeline.simulate, loaded when _mosaic() runs, not at every command's start
     from pipeline.simulate.lights import dome_lights  # lazy: as above
 
     _, held = light_sets(seed)

@@ -56,7 +56,7 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
     tessera = TESSERA
 
     need = nbytes * (1 + 2 * 4 / 6) * 1.2
-    import psutil  # lazy: 20 ms, and the command line imports every benchmark module at its start
+    import psutil  # lazy: psutil, loaded when bench_size() runs
 
     fit_out = workdir / f"fit{size}.zarr"
     fit_cmd = tessera + ["fit", str(cap), "--out", str(fit_out), "--chunk", str(chunk), "--overwrite"]
@@ -88,7 +88,7 @@ def bench_size(size: int, workdir: Path, *, n_lights: int, repeats: int, chunk: 
         row["mach_s"] = median(r["wall"] for r in runs)
         row["mach_peak"] = median(r["peak"] for r in runs)
     try:
-        import zarr  # lazy: 0.15 s, and the command line imports every benchmark module at its start
+        import zarr  # lazy: zarr, loaded when bench_size() runs
 
         row["fit_profile"] = dict(zarr.open_group(str(fit_out), mode="r").attrs.get("profile", {}))
     except Exception as exc:  # the profile is a nice-to-have
@@ -224,12 +224,12 @@ def register(bench_app) -> None:
         write: bool = typer.Option(True, "--write/--no-write", help="Write the table into BENCHMARKS.md."),
     ) -> None:
         """Wall time and peak memory of ingest and fit for growing images, against a numpy reference."""
-        import psutil  # lazy: 20 ms, and the command line imports every benchmark module at its start
+        import psutil  # lazy: psutil, loaded when scale_cmd() runs
 
         logging.getLogger().setLevel(logging.INFO)
         workdir.mkdir(parents=True, exist_ok=True)
         size_list = [int(s) for s in sizes.split(",") if s.strip()]
-        from workers.cluster import default_workers  # lazy: 0.2 s (distributed); the CLI imports this at start
+        from workers.cluster import default_workers  # lazy: workers.cluster, loaded when scale_cmd() runs
 
         machine = {"cores": default_workers(), "mem_GBps": memory_bandwidth(),
                    "mem_total": psutil.virtual_memory().total, "repeats": repeats, "fit_repeats": fit_repeats,

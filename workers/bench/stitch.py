@@ -59,9 +59,9 @@ def _cut(big, transform, shape):
 
 def make_campaign(folder: Path, rows: int, cols: int, *, seed: int = 3) -> dict:
     """Write ``rows x cols`` fitted tiles; returns the truth transforms, hints and paths."""
-    from pipeline.io.result import write_result  # lazy: +0.15 s to every command's start
-    from stitching.harmonise import relight_luminance, rotate_coefficients, rotate_normals  # lazy: +5 ms to every command's start
-    from stitching.registration import similarity  # lazy: +15 ms to every command's start
+    from pipeline.io.result import write_result  # lazy: pipeline.io.result, loaded when make_campaign() runs, not at every command's start
+    from stitching.harmonise import relight_luminance, rotate_coefficients, rotate_normals  # lazy: stitching.harmonise, loaded when make_campaign() runs, not at every command's start
+    from stitching.registration import similarity  # lazy: stitching.registration, loaded when make_campaign() runs, not at every command's start
 
     step = round(TILE * (1 - OVERLAP))
     margin = 8
@@ -98,8 +98,8 @@ def make_campaign(folder: Path, rows: int, cols: int, *, seed: int = 3) -> dict:
 def _errors(result: Path, truth_transforms, lights=LIGHTS) -> dict:
     """Registration error (largest tile-corner displacement, rotation) vs the truth, and how well
     the harmonised overlaps agree (largest |median ratio - 1| over pairs and the given lights)."""
-    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
-    from stitching.registration import transform_angle  # lazy: +15 ms to every command's start
+    from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when _errors() runs, not at every command's start
+    from stitching.registration import transform_angle  # lazy: stitching.registration, loaded when _errors() runs, not at every command's start
 
     res = open_result(result)
     info = res.attrs["stitch"]
@@ -144,10 +144,10 @@ def overlap_agreement(res, *, lights=LIGHTS, pairs=None, keep=None, step: int = 
     ``worst_light`` (largest over pairs and lights of |per-light median - 1|), ``pairs`` (per pair:
     tiles, level, worst light, lights, points), ``skipped`` (pairs without enough shared lights or points).
     """
-    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
-    from stitching.harmonise import relight_luminance, rotate_coefficients, shared_lights  # lazy: +5 ms to every command's start
-    from stitching.harmonise import outside_discs  # lazy: +5 ms to every command's start
-    from workers.stitch import tile_lights, tile_spheres  # lazy: +0.58 s to every command's start
+    from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when overlap_agreement() runs, not at every command's start
+    from stitching.harmonise import relight_luminance, rotate_coefficients, shared_lights  # lazy: stitching.harmonise, loaded when overlap_agreement() runs, not at every command's start
+    from stitching.harmonise import outside_discs  # lazy: stitching.harmonise, loaded when overlap_agreement() runs, not at every command's start
+    from workers.stitch import tile_lights, tile_spheres  # lazy: workers.stitch, loaded when overlap_agreement() runs, not at every command's start
 
     info = res.attrs["stitch"]
     tiles = info["tiles"]
@@ -195,9 +195,9 @@ def overlap_agreement(res, *, lights=LIGHTS, pairs=None, keep=None, step: int = 
 
 def _child(spec_json: str) -> None:
     """Run one stitch in this (fresh) process and print its time and memory as JSON."""
-    import psutil  # lazy: +15 ms to every command's start
+    import psutil  # lazy: psutil, loaded when _child() runs, not at every command's start
 
-    from workers.stitch import stitch_results  # lazy: +0.58 s to every command's start
+    from workers.stitch import stitch_results  # lazy: workers.stitch, loaded when _child() runs, not at every command's start
 
     spec = json.loads(spec_json)
     base = psutil.Process().memory_info().rss
@@ -214,7 +214,7 @@ def _hwm() -> int:
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) * 1024
-    import resource  # lazy: +5 ms to every command's start
+    import resource  # lazy: resource, loaded when _hwm() runs, not at every command's start
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
@@ -259,7 +259,7 @@ def sim_agreement(result, folder) -> dict:
     :data:`MATTE` materials); ``level`` is the median over those lights, ``worst light`` the largest
     single one. Gains are compared with the simulator's tile exposures, relative to the root tile.
     """
-    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
+    from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when sim_agreement() runs, not at every command's start
 
     res = open_result(result) if not hasattr(result, "attrs") else result
     folder = Path(folder)
@@ -304,7 +304,7 @@ def sim_agreement(result, folder) -> dict:
 def _zenith_vs_truth(tile, capture: Path, matte_ids) -> float:
     """Median over a tile's matte pixels of its own relit luminance at the zenith over the truth's
     (``exposure x albedo luminance x n_z``), minus 1: how far the tile's PTM extrapolates wrong there."""
-    from stitching.harmonise import relight_luminance  # lazy: +5 ms to every command's start
+    from stitching.harmonise import relight_luminance  # lazy: stitching.harmonise, loaded when _zenith_vs_truth() runs, not at every command's start
 
     info = json.loads((capture / "truth" / "truth.json").read_text())
     albedo = np.load(capture / "truth" / "albedo.npy").mean(axis=0)
@@ -316,9 +316,9 @@ def _zenith_vs_truth(tile, capture: Path, matte_ids) -> float:
 
 def bench_sim(workdir: Path, scene: dict | None = None) -> dict:
     """Simulated `ceiling` campaign (renderer, near lights, spheres), fitted and stitched end to end."""
-    from pipeline.simulate import load_scene, render, write_simulation  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate import load_scene, render, write_simulation  # lazy: pipeline.simulate, loaded when bench_sim() runs, not at every command's start
 
-    from workers.campaign import run_campaign  # lazy: +0.51 s to every command's start
+    from workers.campaign import run_campaign  # lazy: workers.campaign, loaded when bench_sim() runs, not at every command's start
 
     spec = SIM_SCENE if scene is None else scene
     folder = write_simulation(render(load_scene("ceiling", spec)), workdir / "sim-campaign")

@@ -120,7 +120,7 @@ def synthetic_mosaic(height: int = 96, width: int = 128, *, n_lights: int = 30, 
 
 def write_synthetic_result(path: str | Path, **kwargs) -> tuple[Path, dict[str, np.ndarray]]:
     """Write :func:`synthetic_mosaic` as a result group; returns the path and the truth."""
-    from pipeline.io.result import write_result  # lazy: +0.15 s to every command's start
+    from pipeline.io.result import write_result  # lazy: pipeline.io.result, loaded when write_synthetic_result() runs, not at every command's start
 
     layers, attrs, truth = synthetic_mosaic(**kwargs)
     return write_result(path, layers, attrs, overwrite=True), truth
@@ -129,9 +129,9 @@ def write_synthetic_result(path: str | Path, **kwargs) -> tuple[Path, dict[str, 
 def write_rbf_result(path: str | Path, *, height: int, width: int, seed: int = 1) -> Path:
     """An rbf result of ``height x width``: a simulated 128 x 128 mosaic fitted with the rbf basis,
     its layers tiled to the size (a redraw costs the same per pixel whatever the values)."""
-    from pipeline.simulate import load_scene, render  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate import load_scene, render  # lazy: pipeline.simulate, loaded when write_rbf_result() runs, not at every command's start
 
-    from pipeline.io.result import write_result  # lazy: +0.15 s to every command's start
+    from pipeline.io.result import write_result  # lazy: pipeline.io.result, loaded when write_rbf_result() runs, not at every command's start
 
     sim = render(load_scene("mosaic", {"size": [128, 128], "seed": seed}))
     layers, info = fit_stack(sim.images, sim.lights, options=FitOptions(encoding=sim.meta["encoding"], basis="rbf"),
@@ -150,7 +150,7 @@ def write_rbf_result(path: str | Path, *, height: int, width: int, seed: int = 1
 @contextlib.contextmanager
 def static_server(folder: str | Path) -> Iterator[str]:
     """Serve ``folder`` on 127.0.0.1 at a free port in a thread; yields the base URL."""
-    from workers.viewer.server import static_server as serve  # lazy: +20 ms to every command's start
+    from workers.viewer.server import static_server as serve  # lazy: workers.viewer.server, loaded when static_server() runs, not at every command's start
 
     with serve(folder) as (url, _log):
         yield url
@@ -159,7 +159,7 @@ def static_server(folder: str | Path) -> Iterator[str]:
 @contextlib.contextmanager
 def chromium(width: int, height: int) -> Iterator[Any]:
     """A headless Chromium page of ``width x height`` CSS pixels (device pixel ratio 1)."""
-    from playwright.sync_api import sync_playwright  # lazy: +0.14 s to every command's start
+    from playwright.sync_api import sync_playwright  # lazy: playwright.sync_api, loaded when chromium() runs, not at every command's start
 
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
@@ -213,8 +213,8 @@ def measure_redraws(page, moves: int = 30) -> dict[str, float]:
 
 def run_bench(*, width: int = 1920, height: int = 1080, moves: int = 30, repeats: int = 3) -> dict[str, Any]:
     """Export a 2048 x 1152 synthetic mosaic and time redraws at ``width x height``; returns the numbers."""
-    from pipeline.io.export_iiif import export_iiif  # lazy: +30 ms to every command's start
-    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
+    from pipeline.io.export_iiif import export_iiif  # lazy: pipeline.io.export_iiif, loaded when run_bench() runs, not at every command's start
+    from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when run_bench() runs, not at every command's start
 
     with tempfile.TemporaryDirectory(prefix="tessera-bench-viewer-") as tmp:
         tmp = Path(tmp)

@@ -78,7 +78,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 
 def _click_errors() -> tuple[type, ...]:
     """Usage-error classes: click's, and those of the click that typer >= 0.20 vendors (typer._click)."""
-    import click  # lazy: +15 ms to every command's start
+    import click  # lazy: click, loaded when _click_errors() runs, not at every command's start
 
     errors: tuple[type, ...] = (click.exceptions.ClickException,)
     try:

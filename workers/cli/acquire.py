@@ -19,8 +19,8 @@ FAULTS = ("permission", "timeout", "unplug:N", "stuck:N")
 
 
 def _camera(spec: str, backend, timeout_s: float):
-    from workers.acquire.folder import FolderCamera  # lazy: +15 ms to every command's start
-    from workers.acquire.ptp import PtpCamera  # lazy: +15 ms to every command's start
+    from workers.acquire.folder import FolderCamera  # lazy: workers.acquire.folder, loaded when _camera() runs, not at every command's start
+    from workers.acquire.ptp import PtpCamera  # lazy: workers.acquire.ptp, loaded when _camera() runs, not at every command's start
 
     if spec == "ptp":
         return PtpCamera(backend=backend, capture_timeout_s=timeout_s)
@@ -30,7 +30,7 @@ def _camera(spec: str, backend, timeout_s: float):
 
 
 def _simulated(scene: str, set_: list[str], faults: list[str]):
-    from workers.acquire.simusb import SimBackend  # lazy: +35 ms to every command's start
+    from workers.acquire.simusb import SimBackend  # lazy: workers.acquire.simusb, loaded when _simulated() runs, not at every command's start
 
     kw: dict = {"stuck": set()}
     for f in faults:
@@ -51,7 +51,7 @@ def _check_upload(url: str | None, api_key: str | None) -> None:
     """Refuse a bad --upload before the session starts."""
     if url is None:
         return
-    from workers.acquire.upload import parse_target  # lazy: +10 ms to every command's start
+    from workers.acquire.upload import parse_target  # lazy: workers.acquire.upload, loaded when _check_upload() runs, not at every command's start
 
     parse_target(url)
     if not (api_key or os.environ.get("TESSERA_API_KEY")):
@@ -61,7 +61,7 @@ def _check_upload(url: str | None, api_key: str | None) -> None:
 def _upload(out: Path, url: str | None, api_key: str | None) -> None:
     if url is None:
         return
-    from workers.acquire.upload import upload_set  # lazy: +10 ms to every command's start
+    from workers.acquire.upload import upload_set  # lazy: workers.acquire.upload, loaded when _upload() runs, not at every command's start
 
     report = upload_set(out, url, api_key=api_key or os.environ.get("TESSERA_API_KEY", ""))
     typer.echo(f"uploaded {out.name} ({report.bytes} bytes, {report.attempts} attempt(s)) -> {url}")
@@ -88,8 +88,8 @@ def dome_cmd(
                                     help="With --simulate: permission, timeout, unplug:N or stuck:N (tests)."),
 ) -> None:
     """Fire each LED of a USB dome in turn, photograph, check, and write the capture set as it goes."""
-    from workers.acquire.dome import load_dome, write_dome  # lazy: +10 ms to every command's start
-    from workers.acquire.session import run_dome_session  # lazy: +25 ms to every command's start
+    from workers.acquire.dome import load_dome, write_dome  # lazy: workers.acquire.dome, loaded when dome_cmd() runs, not at every command's start
+    from workers.acquire.session import run_dome_session  # lazy: workers.acquire.session, loaded when dome_cmd() runs, not at every command's start
 
     if encoding not in (None, "srgb", "linear"):
         raise ParameterError(f"--encoding {encoding!r}: use srgb or linear")
@@ -116,7 +116,7 @@ def dome_cmd(
     d = load_dome(dome)
     run = dict(driver=d.driver(backend), camera=_camera(camera, backend, timeout), retakes=retakes, encoding=encoding)
     if sys.stderr.isatty():
-        from rich.progress import Progress  # lazy: +35 ms to every command's start
+        from rich.progress import Progress  # lazy: rich.progress, loaded when dome_cmd() runs, not at every command's start
 
         with Progress(transient=True) as bar:
             task = bar.add_task(f"dome {d.name}", total=1.0)
@@ -136,7 +136,7 @@ def dome_cmd(
 def _sphere(text: str | None):
     if text is None:
         return None
-    from pipeline.lights import Sphere  # lazy: ~0.2 s at the command line's start
+    from pipeline.lights import Sphere  # lazy: pipeline.lights, loaded when _sphere() runs, not at every command's start
 
     try:
         cx, cy, r = (float(v) for v in text.split(","))
@@ -166,8 +166,8 @@ def watch_cmd(
     api_key: str = typer.Option(None, "--api-key", help=KEY_HELP),
 ) -> None:
     """Build a free-hand capture set from a folder, showing the light coverage live; stop when enough."""
-    from workers.acquire.coverage import coverage_table  # lazy: +10 ms to every command's start
-    from workers.acquire.freehand import run_watch  # lazy: ~0.2 s (pipeline.lights) to every command's start
+    from workers.acquire.coverage import coverage_table  # lazy: workers.acquire.coverage, loaded when watch_cmd() runs, not at every command's start
+    from workers.acquire.freehand import run_watch  # lazy: workers.acquire.freehand, loaded when watch_cmd() runs, not at every command's start
 
     try:
         get_basis(basis)
@@ -192,15 +192,15 @@ def watch_cmd(
     png = png or out.with_name(out.name + ".coverage.png")
     live = None
     if sys.stdout.isatty():
-        from rich.live import Live  # lazy: +25 ms to every command's start
+        from rich.live import Live  # lazy: rich.live, loaded when watch_cmd() runs, not at every command's start
 
         live = Live(refresh_per_second=4, transient=False)
         live.start()
 
     def show(cov, message):
         if live is not None:
-            from rich.console import Group  # lazy: +25 ms to every command's start
-            from rich.text import Text  # lazy: +20 ms to every command's start
+            from rich.console import Group  # lazy: rich.console, loaded when show() runs, not at every command's start
+            from rich.text import Text  # lazy: rich.text, loaded when show() runs, not at every command's start
 
             live.update(Group(coverage_table(cov), Text(message, style="dim")))
         else:

@@ -21,9 +21,9 @@ DEMO_OVERRIDES = {"campaign": {"tiles": [3, 3], "tile_size": [160, 160]}, "light
 def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, export: bool = True,
              progress=None) -> dict[str, Path]:
     """Simulate, run and export the demo campaign into ``out``; returns the paths written."""
-    from pipeline.simulate import load_scene, render, write_simulation  # lazy: ~0.3 s at the command line's start
+    from pipeline.simulate import load_scene, render, write_simulation  # lazy: pipeline.simulate, loaded when run_demo() runs, not at every command's start
 
-    from workers.campaign import run_campaign  # lazy: +0.51 s to every command's start
+    from workers.campaign import run_campaign  # lazy: workers.campaign, loaded when run_demo() runs, not at every command's start
     from workers.stitch import side_files  # lazy: loaded with workers.campaign (above)
 
     out = Path(out)
@@ -42,8 +42,8 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
     paths["result"] = run_campaign(paths["campaign"], out / "mosaic.zarr", options=options, progress=progress)
     paths["layout"] = side_files(paths["result"])[0]
     if export:
-        from pipeline.io.export_iiif import export_iiif  # lazy: +30 ms to every command's start
-        from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
+        from pipeline.io.export_iiif import export_iiif  # lazy: pipeline.io.export_iiif, loaded when run_demo() runs, not at every command's start
+        from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when run_demo() runs, not at every command's start
 
         paths["iiif"] = Path(export_iiif(open_result(paths["result"]), out / "iiif", viewer=True))
         paths["viewer"] = paths["iiif"] / "index.html"
@@ -84,8 +84,8 @@ def register(app: typer.Typer) -> None:
         tile_size: int = typer.Option(None, "--tile-size", min=32, max=8192, help="Tile side in px (default 160)."),
     ) -> None:
         """Simulate a free-hand ceiling campaign (3 x 3 tiles), fit, stitch and export it with the viewer."""
-        from pipeline.io.export_iiif import DEFAULT_BASE_URL  # lazy: +30 ms to every command's start
-        from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
+        from pipeline.io.export_iiif import DEFAULT_BASE_URL  # lazy: pipeline.io.export_iiif, loaded when demo_cmd() runs, not at every command's start
+        from workers.progress import terminal_progress  # lazy: workers.progress, loaded when demo_cmd() runs, not at every command's start
 
         t0 = time.perf_counter()
         overrides, fit_chunk = demo_scene(tiles, tile_size)

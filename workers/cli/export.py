@@ -23,13 +23,13 @@ def export(
     quality: int = flag(ExportOptions, "quality"),
 ) -> None:
     """Export a fit result for viewers: IIIF + WebGL viewer, relight/OpenLIME, RTIViewer's .ptm, 16-bit TIFFs."""
-    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
+    from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when export() runs, not at every command's start
 
     opts = ExportOptions(format=fmt, tile_size=tile_size, base_url=base_url, viewer=not no_viewer,
                          image_format=image_format, quality=quality, mask_spheres=mask_spheres)
     res = open_result(result)
     if opts.format == "iiif":
-        from pipeline.io.export_iiif import DEFAULT_BASE_URL, export_iiif  # lazy: +30 ms to every command's start
+        from pipeline.io.export_iiif import DEFAULT_BASE_URL, export_iiif  # lazy: pipeline.io.export_iiif, loaded when export() runs, not at every command's start
 
         path = export_iiif(res, out, tile_size=opts.tile_size, base_url=opts.base_url, viewer=opts.viewer,
                            quality=opts.quality or 95, mask_spheres=opts.mask_spheres, overwrite=overwrite)
@@ -38,7 +38,7 @@ def export(
             typer.echo(f"ids under {DEFAULT_BASE_URL}: serve it there with `tessera view {path}` "
                        "(or export again with --base-url)")
     elif opts.format == "relight":
-        from pipeline.io.export_relight import write_relight  # lazy: +20 ms to every command's start
+        from pipeline.io.export_relight import write_relight  # lazy: pipeline.io.export_relight, loaded when export() runs, not at every command's start
 
         path = write_relight(res, out, fmt=opts.image_format, quality=opts.quality, overwrite=overwrite)
         if res.attrs.get("basis_model"):
@@ -48,7 +48,7 @@ def export(
         else:
             typer.echo(f"{path}: relight/OpenLIME PTM (info.json + plane_0..5.{opts.image_format})")
     elif opts.format == "ptm":
-        from pipeline.io.export_ptm import ptm_arrays, write_ptm_arrays  # lazy: +10 ms to every command's start
+        from pipeline.io.export_ptm import ptm_arrays, write_ptm_arrays  # lazy: pipeline.io.export_ptm, loaded when export() runs, not at every command's start
 
         target = out if out.suffix == ".ptm" else out / f"{Path(result).stem}.ptm"
         coef, rgb, gain, info = ptm_arrays(res)
@@ -59,7 +59,7 @@ def export(
                        f"rendering {info['loss_mean_codes']:.2f} codes mean, {info['loss_rms_codes']:.2f} rms, "
                        f"{info['loss_p99_codes']:.1f} at the 99th percentile, {info['loss_max_codes']:.0f} at most")
     else:
-        from pipeline.io.layers16 import write_layers16  # lazy: +5 ms to every command's start
+        from pipeline.io.layers16 import write_layers16  # lazy: pipeline.io.layers16, loaded when export() runs, not at every command's start
 
         path = write_layers16(res, out, overwrite=overwrite)
         typer.echo(f"{path}: 16-bit TIFF layers + layers16.json")

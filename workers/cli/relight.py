@@ -42,9 +42,9 @@ def relight(
     rendering of eq. 4.8 (its kd, ks, ka, alpha and gloss options apply to it only).
     Gloss is normalised by its largest value over the result (0..1, as the thesis displays it) and
     applied to the result's gloss classes."""
-    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
-    from workers.quality import default_params  # lazy: +0.44 s to every command's start
-    from workers.relight import check_relit_out, relight_result, write_relit  # lazy: +10 ms to every command's start
+    from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when relight() runs, not at every command's start
+    from workers.quality import default_params  # lazy: workers.quality, loaded when relight() runs, not at every command's start
+    from workers.relight import check_relit_out, relight_result, write_relit  # lazy: workers.relight, loaded when relight() runs, not at every command's start
 
     res = open_result(result)
     check_relit_out(out, int(res.attrs.get("bit_depth") or 8), overwrite=overwrite)  # before the rendering work

@@ -44,7 +44,7 @@ def _first_line(exc: BaseException) -> str:
 
 def _check_database_url(url: str) -> None:
     """Refuse a database URL SQLAlchemy cannot parse, has no driver for, or cannot connect to."""
-    from sqlalchemy import create_engine, make_url  # lazy: +0.23 s to every command's start
+    from sqlalchemy import create_engine, make_url  # lazy: sqlalchemy, loaded when _check_database_url() runs, not at every command's start
 
     try:
         shown = make_url(url).render_as_string(hide_password=True)
@@ -100,8 +100,8 @@ def register(app: typer.Typer) -> None:
         Institutions are created with the admin key (header X-Admin-Key): TESSERA_ADMIN_KEY, or the key
         kept in DATA_DIR/admin-key. Every other setting can also come from TESSERA_* variables.
         """
-        from api.main import create_app  # lazy: +0.79 s to every command's start
-        from api.settings import Settings  # lazy: +50 ms to every command's start
+        from api.main import create_app  # lazy: api.main, loaded when serve() runs, not at every command's start
+        from api.settings import Settings  # lazy: api.settings, loaded when serve() runs, not at every command's start
 
         data_dir = data_dir.resolve()
         if data_dir.exists() and not data_dir.is_dir():
@@ -111,7 +111,7 @@ def register(app: typer.Typer) -> None:
         key, key_file = _admin_key(data_dir)
         overrides = {"data_dir": data_dir, "admin_key": key}
         if cluster_config is not None:
-            from workers.backends import load_cluster_config  # lazy: +5 ms to every command's start
+            from workers.backends import load_cluster_config  # lazy: workers.backends, loaded when serve() runs, not at every command's start
 
             load_cluster_config(cluster_config)  # a bad file: one line, before starting
         for name, value in (("database_url", database_url), ("scheduler", scheduler), ("cluster", cluster),
@@ -137,17 +137,17 @@ def register(app: typer.Typer) -> None:
         typer.echo("admin key: " + (f"in {key_file}" if key_file else "from TESSERA_ADMIN_KEY"))
         if demo:
             _start_demo(f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}", key)
-        from api.server import run  # lazy: +90 ms to every command's start
+        from api.server import run  # lazy: api.server, loaded when serve() runs, not at every command's start
 
         run(create_app(settings), settings, host=host, port=port, log_level=log_level)
 
 
 def _start_demo(url: str, admin_key: str) -> None:
     """A thread that waits for the service, runs :func:`api.demo.run_demo` and prints the viewer link."""
-    import httpx  # lazy: +90 ms to every command's start
+    import httpx  # lazy: httpx, loaded when _start_demo() runs, not at every command's start
 
     def go() -> None:
-        from api.demo import run_demo  # lazy: loads pipeline.simulate (~0.3 s); serve --demo only
+        from api.demo import run_demo  # lazy: api.demo, loaded when go() runs
 
         for _ in range(300):
             try:

@@ -51,7 +51,7 @@ def register(app) -> None:
         list_: bool = typer.Option(False, "--list", help="List the presets and exit."),
     ) -> None:
         """Render a simulated capture set: uint16 TIFFs, lights.lp, capture.json and truth/."""
-        from pipeline.simulate import list_presets, load_scene, render, write_simulation  # lazy: ~0.3 s at the command line's start
+        from pipeline.simulate import list_presets, load_scene, render, write_simulation  # lazy: pipeline.simulate, loaded when simulate() runs, not at every command's start
 
         if list_:
             typer.echo("\n".join(list_presets()))
@@ -69,7 +69,7 @@ def register(app) -> None:
         stream = stream or n_lights * h * w * sc.channels * sc.bit_depth // 8 > STREAM_BYTES
         result = render(sc, lazy=stream)
         if hasattr(result, "tiles") and sys.stderr.isatty():
-            from rich.progress import Progress  # lazy: +35 ms to every command's start
+            from rich.progress import Progress  # lazy: rich.progress, loaded when simulate() runs, not at every command's start
 
             with Progress(transient=True) as bar:
                 task = bar.add_task("rendering tiles", total=1.0)

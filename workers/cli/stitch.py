@@ -16,9 +16,9 @@ def _hints(path: Path | None, results: list[Path]):
     """Hints from a campaign.json (tiles matched by name = result folder name without .zarr)."""
     if path is None:
         return None, None
-    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
-    from pipeline.io.campaign import load_campaign  # lazy: +10 ms to every command's start
-    from stitching.align import tile_hint  # lazy: +25 ms to every command's start
+    from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when _hints() runs, not at every command's start
+    from pipeline.io.campaign import load_campaign  # lazy: pipeline.io.campaign, loaded when _hints() runs, not at every command's start
+    from stitching.align import tile_hint  # lazy: stitching.align, loaded when _hints() runs, not at every command's start
 
     _, campaign = load_campaign(path)
     by_name = {t.name: t for t in campaign.tiles}
@@ -36,7 +36,7 @@ def _hints(path: Path | None, results: list[Path]):
 
 def summary(path: Path) -> str:
     """What a stitch did, in a few lines (placed / unplaced tiles, pairs, threshold, layout)."""
-    from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
+    from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when summary() runs, not at every command's start
 
     res = open_result(path)
     info = res.attrs.get("stitch", {})
@@ -73,8 +73,8 @@ def register(app: typer.Typer) -> None:
         report_json: bool = typer.Option(False, "--json", help="Print the stitch report as JSON."),
     ) -> None:
         """Register, harmonise and blend fitted tiles into one OME-Zarr multiscale result."""
-        from workers.stitch import stitch_results  # lazy: +0.58 s to every command's start
-        from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
+        from workers.stitch import stitch_results  # lazy: workers.stitch, loaded when stitch_cmd() runs, not at every command's start
+        from workers.progress import terminal_progress  # lazy: workers.progress, loaded when stitch_cmd() runs, not at every command's start
 
         options = StitchOptions(chunk=chunk, min_overlap=min_overlap, max_residual=max_residual,
                                 gains=not no_gains)
@@ -83,7 +83,7 @@ def register(app: typer.Typer) -> None:
             path = stitch_results(results, out, names=names, hints=hints, options=options, scheduler=scheduler,
                                   progress=progress, overwrite=overwrite)
         if report_json:
-            from pipeline.io.result import open_result  # lazy: +0.15 s to every command's start
+            from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when stitch_cmd() runs, not at every command's start
 
             typer.echo(json.dumps(open_result(path).attrs["stitch"], indent=2))
         else:

@@ -16,7 +16,7 @@ def view(
     host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on."),
 ) -> None:
     """Serve an export over HTTP (with CORS, for Mirador and other IIIF clients) until Ctrl-C."""
-    from workers.viewer.server import make_server  # lazy: +20 ms to every command's start
+    from workers.viewer.server import make_server  # lazy: workers.viewer.server, loaded when view() runs, not at every command's start
 
     if not 0 <= port <= 65535:
         raise ParameterError(f"--port {port}: not a port number; use 1..65535 (8137 by default)")
