@@ -72,6 +72,8 @@ class Campaign(Base):
     name: Mapped[str] = mapped_column(String(200))
     capture_type: Mapped[str] = mapped_column(String(64), default="free-hand")
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    #: the IIIF publication metadata (pipeline.io.campaign.Publication) the export's manifest states
+    iiif: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
     tiles: Mapped[list[Tile]] = relationship(
         back_populates="campaign", cascade="all, delete-orphan", order_by="Tile.name"

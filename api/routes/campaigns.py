@@ -10,6 +10,7 @@ from api.deps import CurrentInstitution, Limit, SessionDep, SettingsDep, Skip, S
 from api.schemas.campaigns import (
     CampaignCreate,
     CampaignPublic,
+    CampaignUpdate,
     CampaignsPublic,
     TileCreate,
     TilePublic,
@@ -48,7 +49,8 @@ def create_campaign(body: CampaignCreate, institution: CurrentInstitution, sessi
                                         "per campaign (max_tiles_per_campaign): split the campaign")
     if len(set(names)) != len(names):
         raise HTTPException(422, detail="tile names must be unique within a campaign")
-    campaign = models.Campaign(institution_id=institution.id, name=body.name, capture_type=body.capture_type)
+    campaign = models.Campaign(institution_id=institution.id, name=body.name, capture_type=body.capture_type,
+                               iiif=body.iiif.model_dump(exclude_none=True) if body.iiif else None)
     campaign.tiles = [
         models.Tile(name=t.name, position=list(t.position) if t.position else None, rotation=t.rotation)
         for t in body.tiles
@@ -71,6 +73,16 @@ def list_campaigns(institution: CurrentInstitution, session: SessionDep, skip: S
 @router.get("/{campaign_id}", response_model=CampaignPublic)
 def read_campaign(campaign_id: str, institution: CurrentInstitution, session: SessionDep) -> CampaignPublic:
     return campaign_public(crud.get_campaign(session, institution, campaign_id))
+
+
+@router.patch("/{campaign_id}", response_model=CampaignPublic)
+def update_campaign(campaign_id: str, body: CampaignUpdate, institution: CurrentInstitution,
+                    session: SessionDep) -> CampaignPublic:
+    """Set (or clear, with ``null``) the campaign's IIIF publication metadata; the next job's export states it."""
+    campaign = crud.get_campaign(session, institution, campaign_id)
+    campaign.iiif = body.iiif.model_dump(exclude_none=True) if body.iiif else None
+    session.commit()
+    return campaign_public(campaign)
 
 
 @router.delete("/{campaign_id}", status_code=204)

@@ -106,6 +106,8 @@ def write_campaign_json(storage, institution, campaign) -> Path:
     doc = {"name": campaign.name, "capture_type": campaign.capture_type, "tiles": [
         {"name": t.name, "path": t.name, **({"position": t.position} if t.position else {}),
          **({"rotation": t.rotation} if t.rotation is not None else {})} for t in campaign.tiles]}
+    if campaign.iiif:
+        doc["iiif"] = campaign.iiif
     path = root / "campaign.json"
     storage.write_text(path, json.dumps(doc, indent=2))
     return path

@@ -39,6 +39,7 @@ from api.iiif import (
 from api.limits import decimal
 from api.schemas.results import LayerPublic, ResultPublic, ResultsPublic
 from pipeline.errors import FormatError
+from pipeline.io.export_manifest import publication_fields, publication_of
 from pipeline.io.result import open_result, open_store_result
 from storage.store import is_url, store_path
 
@@ -234,6 +235,7 @@ def manifest(job: ResultJob, request: Request, settings: SettingsDep) -> JSONRes
         "label": {"en": [f"tessera result {job.id}"]},
         "metadata": [{"label": {"en": [k]}, "value": {"en": [str(res.attrs.get(k))]}}
                      for k in ("basis", "encoding") if k in res.attrs],
+        **publication_fields(publication_of(res)),
         "rendering": [{"id": f"{base}/viewer/", "type": "Text", "format": "text/html",
                        "label": {"en": ["eRTI viewer (WebGL)"]}}],
         "items": [{"id": canvas, "type": "Canvas", "width": res.width, "height": res.height,

@@ -4,6 +4,7 @@ from datetime import datetime
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from pipeline.io.campaign import Publication
 
 RESERVED_TILE_NAMES = frozenset({"campaign.json"})
 """Names of the files beside the tiles' folders in a campaign's capture folder."""
@@ -55,6 +56,15 @@ class CampaignCreate(BaseModel):
     name: str = Field(min_length=1, max_length=200)
     capture_type: str = Field("free-hand", max_length=64)
     tiles: list[TileCreate] = Field(default_factory=list)
+    iiif: Publication | None = Field(None, description="rights, required statement and provider, stated by the "
+                                                         "IIIF manifest of the campaign's exports (docs/EXPORT.md)")
+
+
+class CampaignUpdate(BaseModel):
+    """What a campaign's owner may change after creating it: its publication metadata."""
+
+    model_config = ConfigDict(extra="forbid")
+    iiif: Publication | None
 
 
 class CampaignPublic(BaseModel):
@@ -63,6 +73,7 @@ class CampaignPublic(BaseModel):
     name: str
     capture_type: str
     created_at: datetime
+    iiif: Publication | None = None
     tiles: list[TilePublic] = Field(default_factory=list)
 
 

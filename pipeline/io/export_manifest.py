@@ -24,7 +24,7 @@ import numpy as np
 from pipeline.io.export_common import full_range, source_capture_meta
 from pipeline.luminance import linear_to_srgb
 
-__all__ = ["RELIGHT_PROFILE", "PTM_FORMAT", "PTM_PROFILE", "RELIT_LIGHTS", "publication_of", "mean_light_renderer",
+__all__ = ["RELIGHT_PROFILE", "PTM_FORMAT", "PTM_PROFILE", "RELIT_LIGHTS", "publication_of", "publication_fields", "mean_light_renderer",
            "manifest"]
 
 RELIGHT_PROFILE = "https://github.com/cnr-isti-vclab/relight"
@@ -79,7 +79,7 @@ def _choice_item(name: str, info: dict[str, Any], width: int, height: int, label
     }
 
 
-def _publication_fields(meta: dict[str, Any]) -> dict[str, Any]:
+def publication_fields(meta: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if meta.get("rights"):
         out["rights"] = str(meta["rights"])
@@ -144,7 +144,7 @@ def manifest(layers: list[tuple[str, str]], infos: dict[str, dict], attrs: dict[
                 "areas without data (uncovered calibration spheres, outside the mosaic): filled in from their "
                 "surroundings in the relit image and in JPEG tiles; transparent in the PNG tiles of the layers"]}},
         ],
-        **_publication_fields(publication),
+        **publication_fields(publication),
         "thumbnail": [{k: first[k] for k in ("id", "type", "format", "width", "height", "service")}],
         "seeAlso": [erti],
         "service": [{"id": f"{base_url}erti.json", "type": "Service", "profile": erti_profile,

@@ -44,6 +44,11 @@ def campaign_dir(tmp_path_factory) -> Path:
     return write_simulation(render(scene), tmp_path_factory.mktemp("sim") / "campaign")
 
 
+PUBLICATION = {"rights": "http://creativecommons.org/licenses/by/4.0/",
+               "required_statement": {"label": "Attribution", "value": "Photo: the imaging team"},
+               "provider": {"label": "Museo del Duomo", "homepage": "https://example.org/museo"}}
+
+
 def tile_files(campaign_dir: Path, name: str) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted((campaign_dir / name).iterdir()) if p.is_file()}
 
@@ -107,6 +112,11 @@ def run_through_http(url: str, port: int, campaign_dir: Path) -> str:
                                           "tiles": tiles}, headers=h)
         assert c.status_code == 201, c.text
         cid = c.json()["id"]
+        # the publication metadata the exports state: set with the campaign, changed later
+        bad = http.patch(f"/campaigns/{cid}", json={"iiif": {"rights": "not a URL"}}, headers=h)
+        assert bad.status_code == 422 and "rights" in bad.text
+        r = http.patch(f"/campaigns/{cid}", json={"iiif": PUBLICATION}, headers=h)
+        assert r.status_code == 200 and r.json()["iiif"]["provider"]["label"] == "Museo del Duomo"
 
         # t00: many files in one multipart request, with checksums
         t00 = tile_files(campaign_dir, "t00")
@@ -196,6 +206,8 @@ def run_through_http(url: str, port: int, campaign_dir: Path) -> str:
         assert img.shape == (64, 32)  # rotated by 90: rows and columns swap
         m = http.get(f"/results/{job_id}/manifest.json", headers=h).json()
         assert m["type"] == "Manifest" and m["items"][0]["width"] == res["width"]
+        assert m["rights"] == PUBLICATION["rights"] and m["provider"][0]["label"] == {"en": ["Museo del Duomo"]}
+        assert m["requiredStatement"]["value"] == {"en": ["Photo: the imaging team"]}
         bodies = m["items"][0]["items"][0]["items"][0]["body"]["items"]
         service = bodies[0]["service"][0]["id"]
         assert http.get(service + "/info.json", headers=h).status_code == 200
@@ -216,6 +228,7 @@ def run_through_http(url: str, port: int, campaign_dir: Path) -> str:
             here = f"{url}{PREFIX}/results/{job_id}/viewer/"
             static = browser.get(f"{here}manifest.json").json()
             assert static["id"] == f"{here}manifest.json" and static["items"][0]["id"] == f"{here}canvas/1"
+            assert static["rights"] == PUBLICATION["rights"] and static["provider"] == m["provider"]
             info = browser.get(f"{here}iiif/colour/info.json").json()
             assert info["id"] == f"{here}iiif/colour"
             assert browser.get(f"{url}{PREFIX}/results/{job_id}").status_code == 401  # only the viewer
