@@ -52,6 +52,7 @@ __all__ = [
     "flag_names",
     "learn_model",
     "lights_needed",
+    "node_sample",
     "mean_value",
 ]
 
@@ -300,25 +301,22 @@ def _fit_checked(stack: np.ndarray, lights: np.ndarray, *, scale: float, opts: F
 
 def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict[str, np.ndarray]:
     """:func:`fit_block` for a learnt basis: G2/G3, MV, normals and flags from the PTM fit, the colour
-    and the coefficients
-    projected on ``model`` (on the finite, non-shadowed samples, clipped highlights kept: see
-    :func:`pipeline.rbf.sample_mask`); pixels fitted on every finite sample are flagged
-    ``basis_fallback``."""
-    from pipeline import rbf  # lazy: +10 ms at the command line's start; learnt bases only
+    and the coefficients projected on ``model`` (on the finite, non-shadowed samples, clipped
+    highlights kept: see :func:`pipeline.rbf.sample_mask`), at the block's own lights (a basis
+    learnt on nodes, per-pixel lights: :func:`pipeline.rbf_nodes.project_block`); pixels fitted on
+    every finite sample are flagged ``basis_fallback``."""
+    from pipeline import rbf, rbf_nodes  # lazy: +10 ms at the command line's start; learnt bases only
 
     if model is None:
         raise FitError(f"basis {opts.basis!r} is learnt from the whole capture: give fit_block its model "
-                       "(pipeline.rbf.learn_rbf on a sample of the pixels), or use fit_stack")
-    if lights.ndim != 2:
-        raise FitError(f"basis {opts.basis!r} needs one light direction per image (distant lights); "
-                       "near-light captures are fitted with --basis ptm or hsh3")
+                       "(pipeline.fit.learn_model on a sample of the pixels), or use fit_stack")
     layers = fit_block(stack, lights, scale=scale, options=opts.replace(basis="ptm"))
     N, R, C, ch = stack.shape
     raw = np.ascontiguousarray(stack.reshape(N, R * C, ch).transpose(1, 0, 2))
     full = _full_range(stack.dtype, opts)
     y, valid, finite = rbf.sample_mask(raw, scale=scale, sat_level=opts.saturation_ceiling * full,
                                        shadow_floor=opts.shadow_floor)
-    coef, colour, fallback = rbf.project(y, valid, finite, model, min_valid=opts.min_valid)
+    coef, colour, fallback = rbf_nodes.project_block(y, valid, finite, model, lights, (R, C), min_valid=opts.min_valid)
     layers["coefficients"] = coef.reshape(-1, R, C).astype(np.float32)
     # the colour the basis was normalised by (the mean colour over the lights) is the rgb layer:
     # the rendering multiplies by it
@@ -328,33 +326,33 @@ def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict
     return layers
 
 
-def learn_model(stack, lights, *, scale: float, options: FitOptions, max_pixels: int = 20000, seed: int = 0,
-                planes: int | None = None):
-    """The learnt basis of ``options.basis`` from a sample of a block's (or an image's) pixels.
+def node_sample(stack, lights, *, scale: float, options: FitOptions, max_pixels: int = 20000, seed: int = 0,
+                step: int = 1):
+    """A capture's (or a tile's) sampled pixels for a basis learnt on nodes
+    (:class:`pipeline.rbf_nodes.NodeSample`).
 
     Parameters
     ----------
     stack : (light, row, col, channel) array_like
-        The pixels to learn from (all of them, or a sample: a strided view of the image).
-    lights : (light, 3) array_like
+        The pixels to learn from (a strided view of the image: every ``step`` pixels).
+    lights : (light, 3) or (light, row, col, 3) array_like
+        Shared or per-pixel (near lights) directions of those pixels.
     scale : float
     options : FitOptions
-    planes : int, optional
-        Coefficient planes (default: the basis's terms; another number only for benchmarks, with
-        :func:`fit_block` in memory: the result layout has the basis's terms).
-
-    Returns
-    -------
-    pipeline.rbf.RBFModel
+    max_pixels, seed : the random subsample of the pixels (distant lights)
+    step : int
+        The stride of the sample in the image (near lights: cells of about
+        :data:`pipeline.rbf_nodes.CELL` image pixels share one set of directions).
     """
-    from pipeline import rbf  # lazy: as above
+    from pipeline import rbf, rbf_nodes  # lazy: as above
 
     stack, lights = _check_inputs(stack, lights)
-    if lights.ndim != 2:
-        raise FitError(f"basis {options.basis!r} needs distant lights (one direction per image)")
     N, R, C, ch = stack.shape
     raw = stack.reshape(N, R * C, ch)
-    if R * C > max_pixels:
+    groups = None
+    if lights.ndim == 4:
+        groups = rbf_nodes.sample_groups(lights, step)
+    elif R * C > max_pixels:
         raw = raw[:, np.random.default_rng(seed).choice(R * C, max_pixels, replace=False)]
     raw = np.ascontiguousarray(raw.transpose(1, 0, 2))
     full = _full_range(stack.dtype, options)
@@ -362,7 +360,39 @@ def learn_model(stack, lights, *, scale: float, options: FitOptions, max_pixels:
                                    shadow_floor=options.shadow_floor)
     # the PCA takes shadowed and saturated samples as they are: leaving out the pixels that have
     # any would leave out the gilding, whose highlights clip
-    return rbf.learn_rbf(y, finite, lights, planes=planes or get_basis(options.basis).size, seed=seed)
+    return rbf_nodes.NodeSample(y, finite, lights, groups)
+
+
+def learn_model(stack, lights, *, scale: float, options: FitOptions, max_pixels: int = 20000, seed: int = 0,
+                planes: int | None = None, step: int = 1):
+    """The learnt basis of ``options.basis`` from a sample of a block's (or an image's) pixels.
+
+    Parameters
+    ----------
+    stack : (light, row, col, channel) array_like
+        The pixels to learn from (all of them, or a sample: a strided view of the image).
+    lights : (light, 3) or (light, row, col, 3) array_like
+        Distant lights: the basis is learnt on them (:func:`pipeline.rbf.learn_rbf`). Per-pixel
+        (near) lights: on nodes (:func:`pipeline.rbf_nodes.learn_nodes`).
+    scale : float
+    options : FitOptions
+    planes : int, optional
+        Coefficient planes (default: the basis's terms; another number only for benchmarks, with
+        :func:`fit_block` in memory: the result layout has the basis's terms).
+    step : int
+        The stride of the sample in the image (near lights).
+
+    Returns
+    -------
+    pipeline.rbf.RBFModel
+    """
+    from pipeline import rbf, rbf_nodes  # lazy: as above
+
+    sample = node_sample(stack, lights, scale=scale, options=options, max_pixels=max_pixels, seed=seed, step=step)
+    K = planes or get_basis(options.basis).size
+    if sample.groups is not None:
+        return rbf_nodes.learn_nodes([sample], planes=K, seed=seed)
+    return rbf.learn_rbf(sample.y, sample.valid, sample.lights, planes=K, seed=seed)
 
 
 #: Whether fit_block may use the fused kernel (:mod:`pipeline.fastfit`); tests switch it off

@@ -212,10 +212,16 @@ class StitchOptions(_Options):
                                     "campaign's hint; none: from the overlap.")
 
 
+#: The basis of a campaign's tile fits when none is named (`tessera run`, the service's jobs).
+CAMPAIGN_BASIS = "rbf"
+
+
 class CampaignOptions(_Options):
     """Options of a campaign run (``tessera run``, a service job's ``params``)."""
 
-    fit: FitOptions = Field(default_factory=FitOptions, description="Options of every tile's fit.")
+    fit: FitOptions = Field(default_factory=lambda: FitOptions(basis=CAMPAIGN_BASIS),
+                            description="Options of every tile's fit (default basis rbf: one learnt basis for the "
+                            "whole campaign, BENCHMARKS realmosaic).")
     stitch: StitchOptions = Field(default_factory=StitchOptions, description="Options of the stitch.")
     calibrate_lights: bool = Field(True, description="Calibrate the lights of tiles with a sphere (else keep "
                                    "each tile's .lp).")
@@ -223,6 +229,8 @@ class CampaignOptions(_Options):
                              "resumes from them).")
     fit_chunk: int = Field(512, ge=16, le=8192, description="Block size (pixels) of the tile fits: smaller "
                            "than a tile lets the cluster's workers share one tile.")
+    relearn_basis: bool = Field(False, description="Learn the campaign's basis again from every tile (and fit "
+                                "every tile again); else a stored one is kept and new tiles are projected on it.")
 
 
 class ExportOptions(_Options):

@@ -258,6 +258,38 @@ def _loo_error(Y: np.ndarray, lights: np.ndarray, sigma: float, reg: float) -> f
     return float(np.mean(r * r))
 
 
+def principal_components(X: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Mean (D,), ``K`` principal axes (K, D) and the fraction of the variance they keep, of the rows
+    of ``X`` (S, D). Axes with no variance left (a flat capture, too few rows) are zero: their
+    coefficients are 0 and they render nothing."""
+    X = np.asarray(X, dtype=np.float64)
+    mu = X.mean(axis=0)
+    X = X - mu
+    # the principal axes from the D^2 scatter matrix (cheaper than an SVD of the pixels)
+    ev, vec = np.linalg.eigh(X.T @ X)
+    order = np.argsort(ev)[::-1]
+    ev, vec = np.maximum(ev[order], 0.0), vec[:, order]
+    comps = np.zeros((K, X.shape[1]))
+    k = min(K, vec.shape[1], len(X))
+    comps[:k] = vec[:, :k].T
+    comps[:k][ev[:k] <= 1e-12 * max(float(ev[0]) if ev.size else 0.0, 1e-30)] = 0.0
+    total = float(np.sum(ev))
+    return mu, comps, float(np.sum(ev[:k]) / total) if total > 0 else 1.0
+
+
+def choose_kernel(y: np.ndarray, lights: np.ndarray, rng, *, sigmas=None, regs=REGS) -> tuple[float, float, float]:
+    """The ``(sigma, reg)`` of the candidates with the least leave-one-light-out error of
+    interpolating the functions ``y`` (P, N, C) known at ``lights`` (N, 3), and that error (mean
+    square); ``sigmas`` default :data:`SIGMA_FACTORS` times the lights' median spacing."""
+    P, N, C = y.shape
+    spacing = _median_spacing(lights)
+    cand = [float(np.clip(f * spacing, 0.02, 2.0)) for f in SIGMA_FACTORS] if sigmas is None else list(sigmas)
+    sub = np.arange(P) if P <= LOO_PIXELS else rng.choice(P, LOO_PIXELS, replace=False)
+    Y = y[sub].transpose(0, 2, 1).reshape(-1, N)  # each pixel's channel as a function of light
+    err, sigma, reg = min((_loo_error(Y, lights, sg, rg), sg, rg) for sg in cand for rg in regs)
+    return float(sigma), float(reg), float(err)
+
+
 def learn_rbf(samples, valid, lights, *, planes: int = DEFAULT_PLANES, seed: int = 0,
               sigmas=None, regs=REGS) -> RBFModel:
     """Learn the ``rbf`` basis from a sample of pixels.
@@ -306,31 +338,10 @@ def learn_rbf(samples, valid, lights, *, planes: int = DEFAULT_PLANES, seed: int
         raise FitError("no pixels to learn the rbf basis from; the capture is empty")
     pick = pool if pool.size <= PCA_PIXELS else rng.choice(pool, PCA_PIXELS, replace=False)
     y = y[pick] / pixel_colour(y[pick], valid[pick] | fallback)[:, None, :]
-    pick = np.arange(len(pick))
-    X = y.reshape(len(pick), N * C).astype(np.float64)
-    mu = X.mean(axis=0)
-    X -= mu
-    # the principal axes from the (N C)^2 scatter matrix (cheaper than an SVD of the pixels)
-    ev, vec = np.linalg.eigh(X.T @ X)
-    order = np.argsort(ev)[::-1]
-    ev, vec = np.maximum(ev[order], 0.0), vec[:, order]
-    comps = np.zeros((K, N * C))
-    k = min(K, vec.shape[1], len(pick))
-    comps[:k] = vec[:, :k].T
-    # components with no variance left (a flat capture, too few pixels) stay zero: their
-    # coefficients are 0 and they render nothing
-    comps[:k][ev[:k] <= 1e-12 * max(float(ev[0]) if ev.size else 0.0, 1e-30)] = 0.0
-    total = float(np.sum(ev))
-    explained = float(np.sum(ev[:k]) / total) if total > 0 else 1.0
-
-    spacing = _median_spacing(lights)
-    cand = [float(np.clip(f * spacing, 0.02, 2.0)) for f in SIGMA_FACTORS] if sigmas is None else list(sigmas)
-    sub = pick if pick.size <= LOO_PIXELS else rng.choice(pick, LOO_PIXELS, replace=False)
-    Y = y[sub].transpose(0, 2, 1).reshape(-1, N)  # each pixel's channel as a function of light
-    scores = [(_loo_error(Y, lights, sg, rg), sg, rg) for sg in cand for rg in regs]
-    err, sigma, reg = min(scores)
-    info = {"pixels": int(pick.size), "pca_fallback": bool(fallback), "loo_rmse": float(np.sqrt(err)),
-            "explained": explained, "light_spacing": spacing}
+    mu, comps, explained = principal_components(y.reshape(len(pick), N * C), K)
+    sigma, reg, err = choose_kernel(y, lights, rng, sigmas=sigmas, regs=regs)
+    info = {"pixels": int(len(pick)), "pca_fallback": bool(fallback), "loo_rmse": float(np.sqrt(err)),
+            "explained": explained, "light_spacing": _median_spacing(lights)}
     return RBFModel(lights, float(sigma), float(reg), mu.reshape(N, C), comps.reshape(K, N, C), info)
 
 

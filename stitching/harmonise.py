@@ -56,6 +56,10 @@ __all__ = [
 
 #: power of the tile factor ``f_k`` each layer scales with (None: unchanged)
 GAIN_POWER = {"coefficients": 1, "mean": 1, "variance": 2, "g2": 2, "g3": 3}
+#: the same for a learnt basis, whose rendering is ``rgb`` times its functions
+LEARNT_GAIN_POWER = {"rgb": 1, "mean": 1, "variance": 2, "g2": 2, "g3": 3}
+#: in-plane rotation (degrees) of a tile that a learnt basis's coefficients take as they are
+LEARNT_ROTATION = 1.0
 #: layers whose values depend on the in-plane light frame
 DIRECTIONAL = ("coefficients", "normals")
 
@@ -143,9 +147,10 @@ def rotate_normals(normals: np.ndarray, angle: float) -> np.ndarray:
     return np.tensordot(r, n, axes=1).astype(np.float32)
 
 
-def layer_factor(name: str, factor: float) -> float:
-    """The multiplier of layer ``name`` for a tile luminance factor ``f`` (1 if the layer does not scale)."""
-    power = GAIN_POWER.get(name)
+def layer_factor(name: str, factor: float, basis: str = "ptm") -> float:
+    """The multiplier of layer ``name`` for a tile luminance factor ``f`` (1 if the layer does not
+    scale); a learnt basis's ``rgb`` scales, its coefficients do not."""
+    power = (LEARNT_GAIN_POWER if get_basis(basis).learned else GAIN_POWER).get(name)
     return 1.0 if power is None else float(factor) ** power
 
 
@@ -162,22 +167,48 @@ def harmonise_layer(name: str, values: np.ndarray, *, factor: float = 1.0, angle
         Tile luminance factor ``f_k = g_k scale_k / S``.
     angle : float
         Tile rotation in the mosaic, degrees counter-clockwise on screen.
+    basis : str
+        A learnt basis (``rbf``) renders ``rgb (mean + sum_k c_k E_k)``: its ``rgb`` layer takes
+        the factor, not its coefficients; its functions are in the mosaic's light frame, so a tile
+        turned by more than :data:`LEARNT_ROTATION` degrees is refused.
     """
     out = values
-    if name == "coefficients":
+    learnt = get_basis(basis).learned
+    if learnt:
+        turned = abs((float(angle) + 180.0) % 360.0 - 180.0)
+        if turned > LEARNT_ROTATION and name in DIRECTIONAL:
+            raise StitchError(f"a tile is turned by {angle:.2f} degrees in the mosaic; the learnt basis {basis!r} "
+                              "is one for the campaign in the mosaic's light frame: fit rotated tiles with ptm or hsh3")
+    elif name == "coefficients":
         out = rotate_coefficients(out, angle, basis)
-    elif name == "normals":
+    if name == "normals":
         out = rotate_normals(out, angle)
-    mult = layer_factor(name, factor)
+    mult = layer_factor(name, factor, basis)
     if mult != 1.0:
         out = (np.asarray(out, dtype=np.float32) * np.float32(mult)).astype(np.float32)
     return out
 
 
-def relight_luminance(coefficients: np.ndarray, lights: np.ndarray, basis: str = "ptm") -> np.ndarray:
-    """Luminance ``sum_k c_k b_k(l)`` of (K, ...) coefficients at (N, 3) lights: (N, ...) array."""
-    a = design_matrix(np.asarray(lights, float).reshape(-1, 3), basis)
-    return np.tensordot(a, np.asarray(coefficients, np.float64), axes=1)
+def relight_luminance(coefficients: np.ndarray, lights: np.ndarray, basis: str = "ptm", *, model=None,
+                      rgb: np.ndarray | None = None) -> np.ndarray:
+    """Luminance ``sum_k c_k b_k(l)`` of (K, ...) coefficients at (N, 3) lights: (N, ...) array.
+
+    A learnt basis needs its ``model`` and the pixels' ``rgb`` (C, ...): the mean over channels of
+    ``rgb_c (mean_c(l) + sum_k c_k E_kc(l))``."""
+    lights = np.asarray(lights, float).reshape(-1, 3)
+    coef = np.asarray(coefficients, np.float64)
+    if get_basis(basis).learned:
+        if model is None or rgb is None:
+            raise ParameterError(f"basis {basis!r} is learnt: relighting needs its model and the rgb layer")
+        b = model.basis_at(lights)  # (N, K+1, C)
+        col = np.asarray(rgb, np.float64)
+        f = b[:, 0, :, None] + np.einsum("nkc,kp->ncp", b[:, 1:], coef.reshape(coef.shape[0], -1))
+        f = f.reshape((len(lights), b.shape[-1]) + coef.shape[1:])
+        if col.shape[0] != f.shape[1]:
+            col = col.mean(axis=0, keepdims=True)
+        return np.mean(f * col[None], axis=1)
+    a = design_matrix(lights, basis)
+    return np.tensordot(a, coef, axes=1)
 
 
 def estimate_gains(n_tiles: int, ratios: list[tuple[int, int, float, float]], *, root: int) -> np.ndarray:
@@ -326,7 +357,7 @@ def tile_directions(lights, positions=None, angle: float = 0.0) -> np.ndarray:
 
 
 def pair_ratio(samples_i: dict, samples_j: dict, *, lights_i: np.ndarray, lights_j: np.ndarray, angle_i: float,
-               angle_j: float, basis: str, scale_i: float, scale_j: float) -> tuple[float, int, int]:
+               angle_j: float, basis: str, scale_i: float, scale_j: float, model=None) -> tuple[float, int, int]:
     """Ratio (value_i / value_j, input units) of two tiles over their overlap, the pixels and lights used.
 
     Parameters
@@ -335,6 +366,8 @@ def pair_ratio(samples_i: dict, samples_j: dict, *, lights_i: np.ndarray, lights
         Each tile's layers sampled at the same overlap points: ``coefficients`` (K, n) when both
         tiles have them, else ``mean`` (n,); ``g2`` and ``mean`` (n,) when present.
     lights_i, lights_j : (N, 3) directions each tile sampled, in the mosaic frame (:func:`tile_directions`).
+    model : the tiles' learnt basis (:class:`pipeline.rbf.RBFModel`) when ``basis`` is learnt; the
+        samples then carry ``rgb`` (C, n) too.
 
     The relit luminance at the lights both tiles sampled (:func:`shared_lights`; :data:`GAIN_LIGHTS`
     if fewer than 3), on the pixels both fits call matte (:func:`matte_pixels`); the MV layer for
@@ -346,10 +379,16 @@ def pair_ratio(samples_i: dict, samples_j: dict, *, lights_i: np.ndarray, lights
         if len(lights) < 3:
             lights = GAIN_LIGHTS
         n_lights = len(lights)
-        ci = rotate_coefficients(samples_i["coefficients"][:, None, :], angle_i, basis)[:, 0]
-        cj = rotate_coefficients(samples_j["coefficients"][:, None, :], angle_j, basis)[:, 0]
-        vi = scale_i * relight_luminance(ci, lights, basis)
-        vj = scale_j * relight_luminance(cj, lights, basis)
+        if get_basis(basis).learned:  # in the mosaic's frame already (harmonise_layer)
+            vi = scale_i * relight_luminance(samples_i["coefficients"], lights, basis, model=model,
+                                             rgb=samples_i.get("rgb"))
+            vj = scale_j * relight_luminance(samples_j["coefficients"], lights, basis, model=model,
+                                             rgb=samples_j.get("rgb"))
+        else:
+            ci = rotate_coefficients(samples_i["coefficients"][:, None, :], angle_i, basis)[:, 0]
+            cj = rotate_coefficients(samples_j["coefficients"][:, None, :], angle_j, basis)[:, 0]
+            vi = scale_i * relight_luminance(ci, lights, basis)
+            vj = scale_j * relight_luminance(cj, lights, basis)
     else:
         vi = scale_i * np.atleast_2d(samples_i["mean"])
         vj = scale_j * np.atleast_2d(samples_j["mean"])

@@ -28,23 +28,32 @@ from pipeline.io.lp import checked_lights
 from pipeline.io.result import RESULT_FORMAT, open_result
 from pipeline.options import CampaignOptions
 from stitching.align import tile_hint
-from workers.cluster import client_for
+from workers.basis import MODEL_PIXELS, campaign_basis, load_basis, save_basis, tile_sample
+from workers.cluster import client_for, client_started
 from workers.fit import run_fit
 from workers.lights import run_lights
 from workers.stitch import stitch_results
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["run_campaign"]
+__all__ = ["BASIS_JSON", "run_campaign"]
+
+#: The campaign's learnt basis, beside the tile fits (``<out>.tiles/basis.json``).
+BASIS_JSON = "basis.json"
+#: In-plane rotation (degrees) a tile of a learnt-basis campaign may have (the lights are not turned).
+ROTATION_TOLERANCE = 1.0
 
 
 def _check_basis(opts, campaign) -> None:
-    """A learnt basis (rbf) is learnt per capture: tiles fitted with it have different bases, whose
-    coefficients cannot be blended into one mosaic."""
-    if get_basis(opts.fit.basis).learned and len(campaign.tiles) > 1:
-        raise ParameterError(f"--basis {opts.fit.basis}: a learnt basis is learnt per capture, and the "
-                             f"{len(campaign.tiles)} tiles of this campaign are stitched in one basis; "
-                             "use --basis ptm or hsh3 (or fit each tile with `tessera fit`)")
+    """A learnt basis is one for the whole campaign, in the mosaic's light frame: tiles turned in
+    the plane (a rotation hint) would need their own."""
+    if not get_basis(opts.fit.basis).learned:
+        return
+    for t in campaign.tiles:
+        if t.rotation is not None and abs((float(t.rotation) + 180.0) % 360.0 - 180.0) > ROTATION_TOLERANCE:
+            raise ParameterError(f"tile {t.name!r}: rotation {t.rotation} degrees, but the learnt basis "
+                                 f"{opts.fit.basis!r} is one for the campaign in the mosaic's light frame; "
+                                 "use --basis ptm or hsh3 for rotated tiles")
 
 
 def run_campaign(campaign_dir: str | Path, out: str | Path, *, options: CampaignOptions | None = None,
@@ -104,25 +113,71 @@ def tile_result_complete(path: Path) -> bool:
 
 
 def _fit_tiles(campaign: Campaign, root: Path, work: Path, opts: CampaignOptions, scheduler, report) -> list[Path]:
-    """Step 3: lights and fit of every tile not fitted yet; the tile fits' paths, in campaign order."""
+    """Step 3: lights and fit of every tile not fitted yet; the tile fits' paths, in campaign order.
+
+    With a learnt basis, the campaign's (:mod:`workers.basis`) is loaded from ``basis.json`` or
+    learnt from a sample of every tile's pixels first; a tile fitted with another basis (after
+    ``relearn_basis``) is fitted again."""
     n = len(campaign.tiles)
-    fitted = []
-    for k, tile in enumerate(campaign.tiles):
-        done = work / f"{tile.name}.zarr"
-        base = 0.7 * k / n
-        fitted.append(done)
-        if tile_result_complete(done):
-            logger.info("tile %s: reusing %s", tile.name, done)
-            continue
-        if done.exists():
-            shutil.rmtree(done)
-        capture = root / tile.path
+    fitted = [work / f"{t.name}.zarr" for t in campaign.tiles]
+    learned = get_basis(opts.fit.basis).learned
+    model = _stored_basis(work, opts) if learned else None
+    todo = [k for k, done in enumerate(fitted) if not tile_result_complete(done) or not _same_basis(done, model)]
+    for k in sorted(set(range(n)) - set(todo)):
+        logger.info("tile %s: reusing %s", campaign.tiles[k].name, fitted[k])
+    captures = {}
+    for k in todo:
+        tile = campaign.tiles[k]
+        if fitted[k].exists():
+            shutil.rmtree(fitted[k])
+        captures[k] = root / tile.path
         if opts.calibrate_lights:
-            report(base, f"lights {tile.name}")
-            capture = calibrated_capture(capture, work / tile.name)
-        run_fit(capture, done, options=opts.fit, scheduler=scheduler, chunk=opts.fit_chunk,
-                progress=lambda f, s, base=base, name=tile.name: report(base + 0.7 / n * float(f), f"fit {name}: {s}"))
+            report(0.7 * k / n, f"lights {tile.name}")
+            captures[k] = calibrated_capture(captures[k], work / tile.name)
+    if learned and model is None and todo:
+        report(0.0, "learning the campaign's basis")
+        model = _learn_basis(campaign, captures, fitted, opts, scheduler)
+    for k in todo:
+        base = 0.7 * k / n
+        name = campaign.tiles[k].name
+        run_fit(captures[k], fitted[k], options=opts.fit, scheduler=scheduler, chunk=opts.fit_chunk, model=model,
+                progress=lambda f, s, base=base, name=name: report(base + 0.7 / n * float(f), f"fit {name}: {s}"))
     return fitted
+
+
+def _stored_basis(work: Path, opts: CampaignOptions):
+    """The campaign's stored basis, unless it is to be learnt again (or there is none yet)."""
+    path = work / BASIS_JSON
+    if opts.relearn_basis or not path.exists():
+        return None
+    logger.info("projecting onto the campaign's stored basis %s", path)
+    return load_basis(path)
+
+
+def _same_basis(result: Path, model) -> bool:
+    """Whether a finished tile fit was projected onto ``model`` (True without a learnt basis)."""
+    if model is None:
+        return True
+    return (open_result(result).attrs.get("basis_model") or {}).get("mean") == model.to_dict()["mean"]
+
+
+def _learn_basis(campaign: Campaign, captures: dict, fitted: list[Path], opts: CampaignOptions, scheduler):
+    """Learn the campaign's basis from every tile to fit (each sampled from its fit's scratch stack,
+    which its fit then reuses), store it in ``basis.json`` beside the tile fits."""
+    from workers.fit import prepared_input  # lazy: as run_fit
+
+    work = fitted[0].parent
+    with client_started(scheduler) as client_future:
+        samples = []
+        for k, capture in captures.items():
+            inp, scale, options = prepared_input(capture, fitted[k], client_future, opts.fit, opts.fit_chunk)
+            samples.append(tile_sample(client_future.result(), inp, scale, options,
+                                       pixels=max(2000, MODEL_PIXELS // max(len(captures), 1))))
+    model = campaign_basis(samples, planes=get_basis(opts.fit.basis).size)
+    save_basis(work / BASIS_JSON, model)
+    logger.info("campaign basis: %d nodes from %d tiles, %d pixels", model.info.get("nodes"), len(samples),
+                model.info.get("pixels"))
+    return model
 
 
 def calibrated_capture(tile_dir: Path, work: Path) -> CaptureSet:

@@ -220,6 +220,7 @@ def run_fit(
     kernel=None,
     client_future=None,
     input_id: dict | None = None,
+    model=None,
 ) -> Path:
     """Fit a capture set (or an ingested store) block by block on dask and write the result group.
 
@@ -276,7 +277,7 @@ def run_fit(
     starting = contextlib.nullcontext(client_future) if client_future is not None else client_started(scheduler)
     with starting as started:
         run = functools.partial(_run_fit, capture, out, started, options=options, progress=progress, chunk=chunk,
-                                kernel=kernel, t_start=t_start, input_id=input_id)
+                                kernel=kernel, t_start=t_start, input_id=input_id, given=model)
         try:
             return run()
         except _ScratchReleased:  # the stack lacks blocks to fit again: decode it anew, resume the rest
@@ -292,7 +293,7 @@ def _work_paths(out: Path) -> tuple[Path, Path]:
 
 
 def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int, kernel, t_start: float,
-             input_id: dict | None = None) -> Path:
+             input_id: dict | None = None, given=None) -> Path:
     phases = Phases(progress, {"setup": 1, "ingest": 4, "scale": 2, "fit": 20, "classes": 1})
     partial, scratch = _work_paths(out)
     profile: dict[str, Any] = {}
@@ -304,7 +305,8 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
         _check_near_lights(capture)
     identity = json.loads(json.dumps({
         "source": inp.source, "fingerprint": inp.fingerprint, **(input_id or {}), "shape": list(inp.stack.shape),
-        "dtype": str(inp.stack.dtype), "options": options.to_dict(), "chunk": int(chunk)}, default=str))
+        "dtype": str(inp.stack.dtype), "options": options.to_dict(), "chunk": int(chunk),
+        "model": given.to_dict() if given is not None else None}, default=str))
     state = _resume_state(partial, identity)  # 2. resume
     phases.report("setup", 1.0)
     profile["setup"] = time.perf_counter() - t_start
@@ -325,7 +327,7 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     phases.report("scale", 1.0, f"scale {scale:g}")
 
     t0 = time.perf_counter()  # 5. a learnt basis's model (rbf), from a sample of the pixels
-    opts, model, basis_fallback = _learnt_basis(client, inp, scale, opts, state)
+    opts, model, basis_fallback = _learnt_basis(client, inp, scale, opts, state, given)
     profile["basis_model"] = time.perf_counter() - t0
     t0 = time.perf_counter()  # 6. fit
     packed, layout = blockwise.fit_blocks_packed(inp.stack, inp.lights, scale=scale, options=opts, near=inp.near,
@@ -356,30 +358,37 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     return out
 
 
-#: Pixels a learnt basis (``rbf``) is learnt from: a strided sample of the image.
-MODEL_PIXELS = 20000
+def prepared_input(capture, out: Path, client_future, options, chunk: int = DEFAULT_CHUNK):
+    """The input of a fit into ``out`` decoded once (into its scratch stack, which the fit reuses)
+    and its luminance scale, for sampling it before the fit (a campaign's basis):
+    ``(input, scale, options)``."""
+    phases = Phases(None, {"setup": 1, "ingest": 4, "scale": 2})
+    inp = open_input(capture, chunk=chunk)
+    options = _checked_options(inp, options, capture)
+    if inp.near is not None:
+        _check_near_lights(capture)
+    inp = decoded_once(inp, _work_paths(Path(out))[1], client_future, phases, chunk, {})
+    scale = luminance_scale(client_future, inp, phases)
+    if not np.isfinite(scale) or scale <= 0:
+        raise FitError(f"{capture}: every image is black (largest mean channel value {scale}); "
+                       "check the exposure and the files")
+    return inp, float(scale), options
 
 
-def _learnt_basis(client, inp: FitInput, scale: float, opts, state: dict | None):
-    """The model of a learnt basis (``rbf``), from a strided sample of the image's pixels read by the
-    workers (or from the state of an interrupted run); ``(options, model, fallback reason)``.
-
-    A near-light capture has no single direction per image, which the learnt basis needs: it is
-    fitted with ``ptm`` instead, and the result's ``basis_fallback`` attr says why."""
+def _learnt_basis(client, inp: FitInput, scale: float, opts, state: dict | None, given=None):
+    """The model of a learnt basis (``rbf``): the one ``given`` (a campaign's), the one of an
+    interrupted run, or one learnt from a strided sample of the image's pixels read by the workers
+    (:func:`workers.basis.capture_basis`; near lights: on nodes, each pixel with its own
+    directions); ``(options, model, fallback reason)``."""
+    from workers.basis import capture_basis  # lazy: learnt bases only
 
     if not get_basis(opts.basis).learned:
         return opts, None, None
-    if inp.near is not None:
-        reason = (f"basis {opts.basis!r} needs distant lights; this capture has near lights "
-                  "(light_positions): fitted with ptm")
-        logger.warning("%s", reason)
-        return opts.replace(basis="ptm"), None, reason
+    if given is not None:
+        return opts, given, None
     if state is not None and state.get("basis_model"):
         return opts, RBFModel.from_dict(state["basis_model"]), None
-    n, h, w, c = inp.stack.shape
-    step = max(1, int(np.ceil(np.sqrt(h * w / MODEL_PIXELS))))
-    sample = client.compute(inp.stack[:, ::step, ::step, :]).result()
-    return opts, learn_model(sample, inp.lights, scale=scale, options=opts, max_pixels=MODEL_PIXELS), None
+    return opts, capture_basis(client, inp, scale, opts), None
 
 
 def _check_near_lights(capture) -> None:

@@ -47,6 +47,7 @@ from pipeline.io.campaign import capture_spheres
 from pipeline.io.export_common import source_capture_meta
 from pipeline.io.result import LAYERS, finish_attrs, open_result
 from pipeline.normals import renormalise
+from pipeline.rbf import model_of
 from pipeline.options import StitchOptions
 from stitching.align import AlignParams, Alignment, align_tiles
 from stitching.blend import TileSource, blend_layer, mosaic_extent
@@ -104,6 +105,7 @@ class _Tiles:
     basis: str
     layers: list[str]
     excludes: list
+    model: Any = None  # the tiles' learnt basis (one for all), None for a closed-form basis
 
     @property
     def shapes(self) -> list[tuple[int, int]]:
@@ -264,10 +266,26 @@ def _open_tiles(results, names, *, mask_spheres: bool) -> _Tiles:
                               "fit every tile with the same basis")
         if [n for n in LAYERS if n in res.layers] != layers:
             raise StitchError(f"{p}: layers {res.layers} differ from {results[0]}'s {layers}; fit every tile the same way")
+    model = _shared_model(results, opened)
     if "mean" not in layers and "rgb" not in layers:
         raise StitchError(f"{results[0]}: no 'mean' or 'rgb' layer to register on")
     excludes = [tile_spheres(res) if mask_spheres else [] for res in opened]
-    return _Tiles(list(results), names, opened, basis, layers, excludes)
+    return _Tiles(list(results), names, opened, basis, layers, excludes, model)
+
+
+def _shared_model(results, opened):
+    """The tiles' learnt basis: one model for every tile (a campaign's), else :class:`StitchError`;
+    None for a closed-form basis."""
+    models = [model_of(res.attrs) for res in opened]
+    if models[0] is None:
+        return None
+    first = opened[0].attrs["basis_model"]
+    for p, res in zip(results[1:], opened[1:]):
+        d = res.attrs["basis_model"]
+        if d["lights"] != first["lights"] or d["mean"] != first["mean"] or d["components"] != first["components"]:
+            raise StitchError(f"{p}: its learnt basis differs from {results[0]}'s; tiles blend in one basis: run "
+                              "them as one campaign (`tessera run`), or fit them with --basis ptm")
+    return models[0]
 
 
 def _align(tiles: _Tiles, hints, opts: StitchOptions, report) -> Alignment:
@@ -294,12 +312,12 @@ def _gains(tiles: _Tiles, alignment: Alignment, opts: StitchOptions) -> tuple[np
         if pts is None:
             r, count, n_lights = float("nan"), 0, 0
         else:
-            names = ("coefficients", "g2", "mean")
+            names = ("coefficients", "rgb", "g2", "mean")
             r, count, n_lights = pair_ratio(
                 _samples(ri, pts[0], names), _samples(rj, pts[1], names),
                 lights_i=tile_lights(ri, pl.angle(m.i)), lights_j=tile_lights(rj, pl.angle(m.j)),
                 angle_i=pl.angle(m.i), angle_j=pl.angle(m.j), basis=tiles.basis, scale_i=tiles.scales[m.i],
-                scale_j=tiles.scales[m.j])
+                scale_j=tiles.scales[m.j], model=tiles.model)
         ratios.append((m.i, m.j, r, count, n_lights))
     return estimate_gains(n, [r[:4] for r in ratios], root=pl.root), ratios
 

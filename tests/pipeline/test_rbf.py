@@ -208,10 +208,3 @@ def test_missing_samples_fall_back_and_are_flagged():
     assert all(np.all(np.isfinite(v)) for v in layers_all.values())
 
 
-def test_near_lights_are_refused_by_the_kernel():
-    lights, _ = split_lights(30)
-    stack, _ = glossy_stack(lights, size=4)
-    per_pixel = np.broadcast_to(lights[:, None, None, :], (30, 4, 4, 3))
-    model = learn_model(stack, lights, scale=global_scale(stack), options=FitOptions(basis="rbf"))
-    with pytest.raises(FitError, match="needs one light direction per image"):
-        fit_block(stack, per_pixel, scale=global_scale(stack), options=FitOptions(basis="rbf"), model=model)
