@@ -52,7 +52,8 @@ import numpy as np
 from pipeline.bases import get_basis
 from pipeline.errors import FitError, ParameterError
 
-__all__ = ["RBFModel", "learn_rbf", "model_of", "pixel_colour", "project", "render_rbf", "sample_mask", "DEFAULT_PLANES", "SIGMA_FACTORS",
+__all__ = ["RBFModel", "choose_kernel", "features", "interpolator", "learn_rbf", "loo_error", "median_spacing", "model_of",
+           "pixel_colour", "principal_components", "project", "render_rbf", "sample_mask", "DEFAULT_PLANES", "SIGMA_FACTORS",
            "REGS"]
 
 DEFAULT_PLANES = 9
@@ -79,7 +80,7 @@ def _gauss(a: np.ndarray, b: np.ndarray, sigma: float) -> np.ndarray:
     return np.exp(-d2 / (2.0 * sigma * sigma))
 
 
-def _interpolator(lights: np.ndarray, sigma: float, reg: float) -> np.ndarray:
+def interpolator(lights: np.ndarray, sigma: float, reg: float) -> np.ndarray:
     """The (N + 3, N) matrix mapping a function's N samples to its RBF weights and tail."""
     n = len(lights)
     A = np.zeros((n + 3, n + 3))
@@ -99,7 +100,7 @@ def _interpolator(lights: np.ndarray, sigma: float, reg: float) -> np.ndarray:
     return np.linalg.pinv(A, rcond=1e-12)[:, :n]
 
 
-def _features(light: np.ndarray, lights: np.ndarray, sigma: float) -> np.ndarray:
+def features(light: np.ndarray, lights: np.ndarray, sigma: float) -> np.ndarray:
     """``[gauss(l, l_i) for i, 1, lu, lv]`` for light (..., 3) -> (..., N + 3)."""
     return np.concatenate([_gauss(light, lights, sigma), _tail(light)], axis=-1)
 
@@ -142,7 +143,7 @@ class RBFModel:
         """(N + 3, K + 1, C): interpolation weights of the mean (index 0) and the components."""
         t = self.__dict__.get("_table")
         if t is None:
-            W = _interpolator(self.lights, self.sigma, self.reg)
+            W = interpolator(self.lights, self.sigma, self.reg)
             funcs = np.concatenate([self.mean[None], self.components], axis=0)  # (K+1, N, C)
             t = np.einsum("ji,kic->jkc", W, funcs)
             object.__setattr__(self, "_table", t)
@@ -152,7 +153,7 @@ class RBFModel:
         """The K + 1 functions at ``light`` (..., 3) (normalised here) -> (..., K + 1, C)."""
         s = np.asarray(light, dtype=np.float64)
         s = s / np.maximum(np.linalg.norm(s, axis=-1, keepdims=True), 1e-12)
-        return np.tensordot(_features(s, self.lights, self.sigma), self.table, axes=(-1, 0))
+        return np.tensordot(features(s, self.lights, self.sigma), self.table, axes=(-1, 0))
 
     def to_dict(self) -> dict:
         return {"kind": "rbf", "lights": self.lights.tolist(), "sigma": float(self.sigma), "reg": float(self.reg),
@@ -242,7 +243,7 @@ def pixel_colour(y: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.maximum(col, COLOUR_FLOOR)
 
 
-def _median_spacing(lights: np.ndarray) -> float:
+def median_spacing(lights: np.ndarray) -> float:
     d = np.sqrt(np.sum((lights[:, None] - lights[None]) ** 2, axis=-1))
     d[np.diag_indices_from(d)] = np.inf
     nn = d.min(axis=1)
@@ -250,9 +251,9 @@ def _median_spacing(lights: np.ndarray) -> float:
     return float(np.median(nn)) if nn.size else 0.1
 
 
-def _loo_error(Y: np.ndarray, lights: np.ndarray, sigma: float, reg: float) -> float:
+def loo_error(Y: np.ndarray, lights: np.ndarray, sigma: float, reg: float) -> float:
     """Mean squared leave-one-light-out error of interpolating the rows of Y (S, N)."""
-    S = _features(lights, lights, sigma) @ _interpolator(lights, sigma, reg)  # the smoother
+    S = features(lights, lights, sigma) @ interpolator(lights, sigma, reg)  # the smoother
     denom = np.maximum(1.0 - np.diag(S), 1e-6)
     r = (Y - Y @ S.T) / denom
     return float(np.mean(r * r))
@@ -282,11 +283,11 @@ def choose_kernel(y: np.ndarray, lights: np.ndarray, rng, *, sigmas=None, regs=R
     interpolating the functions ``y`` (P, N, C) known at ``lights`` (N, 3), and that error (mean
     square); ``sigmas`` default :data:`SIGMA_FACTORS` times the lights' median spacing."""
     P, N, C = y.shape
-    spacing = _median_spacing(lights)
+    spacing = median_spacing(lights)
     cand = [float(np.clip(f * spacing, 0.02, 2.0)) for f in SIGMA_FACTORS] if sigmas is None else list(sigmas)
     sub = np.arange(P) if P <= LOO_PIXELS else rng.choice(P, LOO_PIXELS, replace=False)
     Y = y[sub].transpose(0, 2, 1).reshape(-1, N)  # each pixel's channel as a function of light
-    err, sigma, reg = min((_loo_error(Y, lights, sg, rg), sg, rg) for sg in cand for rg in regs)
+    err, sigma, reg = min((loo_error(Y, lights, sg, rg), sg, rg) for sg in cand for rg in regs)
     return float(sigma), float(reg), float(err)
 
 
@@ -341,7 +342,7 @@ def learn_rbf(samples, valid, lights, *, planes: int = DEFAULT_PLANES, seed: int
     mu, comps, explained = principal_components(y.reshape(len(pick), N * C), K)
     sigma, reg, err = choose_kernel(y, lights, rng, sigmas=sigmas, regs=regs)
     info = {"pixels": int(len(pick)), "pca_fallback": bool(fallback), "loo_rmse": float(np.sqrt(err)),
-            "explained": explained, "light_spacing": _median_spacing(lights)}
+            "explained": explained, "light_spacing": median_spacing(lights)}
     return RBFModel(lights, float(sigma), float(reg), mu.reshape(N, C), comps.reshape(K, N, C), info)
 
 

@@ -39,8 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.errors import FitError, ParameterError
-from pipeline.rbf import (LOO_PIXELS, PCA_PIXELS, REGS, SIGMA_FACTORS, RBFModel, _features, _interpolator,
-                          _loo_error, _median_spacing,
+from pipeline.rbf import (LOO_PIXELS, PCA_PIXELS, REGS, SIGMA_FACTORS, RBFModel, features, interpolator,
+                          loo_error, median_spacing,
                           pixel_colour, principal_components, project)
 
 __all__ = ["CELL", "MAX_NODES", "MERGE_DEG", "SNAP_DEG", "NodeSample", "campaign_nodes", "cells", "learn_nodes",
@@ -98,7 +98,7 @@ def resample_matrix(lights: np.ndarray, nodes: np.ndarray, sigma: float, reg: fl
     """The (M, N) map from a function's samples at ``lights`` (N, 3) to its values at ``nodes``:
     the sample itself at a node within ``snap_deg`` of a light, the RBF interpolation elsewhere."""
     lights, nodes = _unit(lights), _unit(nodes)
-    R = _features(nodes, lights, sigma) @ _interpolator(lights, sigma, reg)
+    R = features(nodes, lights, sigma) @ interpolator(lights, sigma, reg)
     cos = nodes @ lights.T
     near = np.argmax(cos, axis=1)
     snapped = cos[np.arange(len(nodes)), near] >= np.cos(np.deg2rad(snap_deg))
@@ -174,7 +174,7 @@ def _campaign_kernel(tiles, spacing: float, rng, regs) -> tuple[float, float]:
         idx, lights = groups[0]
         sub = idx if idx.size <= LOO_PIXELS else rng.choice(idx, LOO_PIXELS, replace=False)
         Y = y[sub].transpose(0, 2, 1).reshape(-1, len(lights))
-        total += [_loo_error(Y, lights, sg, rg) for sg, rg in cand]
+        total += [loo_error(Y, lights, sg, rg) for sg, rg in cand]
     return cand[int(np.argmin(total))]
 
 
@@ -249,13 +249,13 @@ def learn_nodes(samples: Sequence[NodeSample], *, planes: int, nodes: np.ndarray
     tiles = [_tile_functions(s, rng, share) for s in samples]
     # one kernel for the tiles' resampling and the interpolation between nodes, cross-validated
     # on the samples of every tile (not on filled-in values)
-    sigma, reg = _campaign_kernel(tiles, _median_spacing(nodes), rng, regs)
+    sigma, reg = _campaign_kernel(tiles, median_spacing(nodes), rng, regs)
     Y, seen = _resampled(tiles, nodes, sigma, reg)
     mu, comps, explained, Y = _completed_pca(Y, seen, K, ITERATIONS if iterations is None else int(iterations))
     P, M, C = Y.shape
-    err = _loo_error(Y.transpose(0, 2, 1).reshape(-1, M)[:LOO_PIXELS], nodes, sigma, reg)
+    err = loo_error(Y.transpose(0, 2, 1).reshape(-1, M)[:LOO_PIXELS], nodes, sigma, reg)
     info = {"pixels": int(P), "pca_fallback": False, "loo_rmse": float(np.sqrt(err)), "explained": explained,
-            "light_spacing": _median_spacing(nodes), "campaign": True, "nodes": int(M), "tiles": len(samples),
+            "light_spacing": median_spacing(nodes), "campaign": True, "nodes": int(M), "tiles": len(samples),
             "observed": float(seen.mean())}
     return RBFModel(nodes, sigma, reg, mu.reshape(M, C), comps.reshape(K, M, C), info)
 

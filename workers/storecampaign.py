@@ -36,10 +36,12 @@ from typing import Any
 from distributed import as_completed
 
 from api.storage import push_tree
-from pipeline.errors import TesseraError
+from pipeline.bases import get_basis
+from pipeline.errors import ParameterError, TesseraError
 from pipeline.io.result import open_result
 from pipeline.options import CampaignOptions, FitOptions
-from workers.cluster import client_for
+from pipeline.rbf import RBFModel
+from workers.cluster import client_for, client_started
 from workers.storeio import StoreUnavailable, current_worker, fetch, file_crc, store_fs, with_retries, worker_closing
 
 logger = logging.getLogger(__name__)
@@ -91,14 +93,15 @@ def _read_manifest(fs, path: str, seconds: float | None = None) -> dict | None:
 
 
 def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], *, fit_options: dict | None,
-                      chunk: int, calibrate_lights: bool) -> dict:
+                      chunk: int, calibrate_lights: bool, model: dict | None = None) -> dict:
     """Fit one tile whose capture files are at ``tile_url`` and put its result at ``result_url``.
 
     Runs as a task on a dask worker, in that worker's own scratch folder (removed at the end); the
     tile's blocks run on an in-process cluster of one thread (the task holds its worker's slot).
     The fit's finished blocks are copied to ``<result_url>.partial`` as it goes, and a task that
     finds such a copy resumes from it (:mod:`workers.storeblocks`). Returns the manifest it wrote
-    beside the result (``<result_url>.json``).
+    beside the result (``<result_url>.json``). ``model``: the campaign's learnt basis
+    (:func:`sample_tile_from_store`), which the tile is projected onto.
     """
     from workers.campaign import calibrated_capture  # lazy: api.jobs imports this module; dask and the fit load where a job runs
     from workers.fit import run_fit  # lazy: api.jobs imports this module; dask and the fit load where a job runs
@@ -128,7 +131,8 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
         options = FitOptions.from_dict(dict(fit_options)) if fit_options else None
         with client_for(None, processes=False, n_workers=1, memory_limit=0, set_as_default=False) as client:
             run_fit(capture, out, options=options, scheduler=client.scheduler.address, chunk=chunk,
-                    progress=blocks.progress, input_id=identity)
+                    progress=blocks.progress, input_id=identity,
+                    model=RBFModel.from_dict(model) if model is not None else None)
         t_fit = time.perf_counter() - t0 - t_fetch
         manifest = _manifest(out, result, scratch, {"fetch": t_fetch, "fit": t_fit})
         profile = open_result(out).attrs["profile"]
@@ -145,6 +149,62 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
         return manifest
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
+
+
+def sample_tile_from_store(tile_url: str, store: Mapping[str, Any], *, fit_options: dict, chunk: int,
+                           calibrate_lights: bool, pixels: int):
+    """A tile's pixel sample for the campaign's learnt basis (:func:`workers.basis.tile_sample`),
+    read on a dask worker from the tile's files fetched into a scratch folder (removed at the end)."""
+    from workers.basis import tile_sample  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.campaign import calibrated_capture  # lazy: as above
+    from workers.fit import prepared_input  # lazy: as above
+
+    fs = store_fs(store)
+    root = _scratch_root(store)
+    root.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix="sample-", dir=root))
+    try:
+        capture = scratch / "capture"
+        if not fetch(fs, fs._strip_protocol(tile_url), capture, store.get("retry_seconds")):
+            raise FileNotFoundError(f"no capture files at {tile_url}")
+        if calibrate_lights:
+            capture = calibrated_capture(capture, scratch / "lights")
+        with client_for(None, processes=False, n_workers=1, memory_limit=0, set_as_default=False) as client:
+            with client_started(client.scheduler.address) as future:
+                inp, scale, options = prepared_input(capture, scratch / "result.zarr", future,
+                                                     FitOptions.from_dict(dict(fit_options)), chunk)
+                return tile_sample(future.result(), inp, scale, options, pixels=pixels)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _campaign_model(todo, doc, campaign: str, tiles_at: str, store, opts: CampaignOptions, scheduler,
+                    work: Path) -> dict | None:
+    """The campaign's learnt basis for the tiles to fit: stored at ``<tiles>/basis.json`` in the
+    store, else learnt from a sample of every tile to fit (one task per tile) and stored there; a
+    copy goes beside the local tile results. None for a closed-form basis."""
+    from workers.basis import MODEL_PIXELS, campaign_basis, save_basis  # lazy: as above
+    from workers.campaign import BASIS_JSON  # lazy: as above
+
+    if not get_basis(opts.fit.basis).learned:
+        return None
+    fs = store_fs(store)
+    wait = store.get("retry_seconds")
+    at = f"{tiles_at}/{BASIS_JSON}"
+    if fs.exists(at):
+        data = json.loads(with_retries(lambda: fs.cat_file(at), f"reading {at}", seconds=wait))
+    else:
+        tiles = todo
+        with client_for(scheduler, set_as_default=False, timeout=RESUBMIT_WAIT) as client:
+            futures = [client.submit(sample_tile_from_store, f"{campaign}/{t.path}", dict(store),
+                                     fit_options=opts.fit.to_dict(), chunk=opts.fit_chunk,
+                                     calibrate_lights=opts.calibrate_lights,
+                                     pixels=max(2000, MODEL_PIXELS // max(len(tiles), 1)), pure=False) for t in tiles]
+            samples = client.gather(futures)
+        data = campaign_basis(samples, planes=get_basis(opts.fit.basis).size).to_dict()
+        with_retries(lambda: fs.pipe_file(at, json.dumps(data).encode()), f"writing {at}", seconds=wait)
+    save_basis(work / BASIS_JSON, RBFModel.from_dict(data))
+    return data
 
 
 def _manifest(out: Path, result: str, scratch: Path, seconds: dict) -> dict:
@@ -247,9 +307,13 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
         shutil.rmtree(target, ignore_errors=True)
         return False
 
+    if opts.relearn_basis:
+        raise ParameterError(f"{campaign_url}: relearn_basis with the files in a store: remove the tile results "
+                             f"under {tiles_at} (basis.json included) and run the job again")
     todo = [t for t in doc.tiles if not fetched(t.name)]
     if todo:
-        _fit_on_cluster(todo, doc, campaign, tiles_at, base, store, opts, scheduler, report)
+        model = _campaign_model(todo, doc, campaign, tiles_at, store, opts, scheduler, work)
+        _fit_on_cluster(todo, doc, campaign, tiles_at, base, store, opts, scheduler, report, model=model)
         missing = [t.name for t in todo if not fetched(t.name)]
         if missing:
             raise TilesLost(f"tiles {missing}: fitted, but their results in the store do not match "
@@ -271,7 +335,7 @@ RESUBMIT_WAIT = "120s"
 
 
 def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, opts: CampaignOptions, scheduler,
-                    report) -> None:
+                    report, model: dict | None = None) -> None:
     """Submit one :func:`fit_tile_to_store` task per tile of ``todo`` and wait for them.
 
     A tile whose task is lost with its scheduler (killed, restarted: the client reconnects to the
@@ -286,7 +350,7 @@ def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, o
         for round_ in range(RESUBMIT_ROUNDS):
             futures = {client.submit(fit_tile_to_store, f"{campaign}/{t.path}", f"{tiles_at}/{t.name}.zarr",
                                      dict(store), fit_options=fit_dict, chunk=opts.fit_chunk,
-                                     calibrate_lights=opts.calibrate_lights,
+                                     calibrate_lights=opts.calibrate_lights, model=model,
                                      key=f"tessera-tile-{t.name}-{_token(base, t.name)}", pure=False): t
                        for t in todo}
             lost = []

@@ -90,4 +90,4 @@ def test_cli_help_and_openapi_list_the_same_choices(client):
         props = schemas[name]["properties"]
         assert props and all(p.get("description") for p in props.values()), name
     assert set(schemas["CampaignOptions"]["properties"]) == {"fit", "stitch", "calibrate_lights", "keep_tiles",
-                                                             "fit_chunk"}
+                                                             "fit_chunk", "relearn_basis"}

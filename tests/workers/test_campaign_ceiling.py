@@ -14,7 +14,7 @@ import pytest
 from pipeline.io.result import open_result
 from pipeline.simulate import load_scene, render, write_simulation
 from workers.bench.stitch import sim_agreement
-from pipeline.options import CampaignOptions, StitchOptions
+from pipeline.options import CampaignOptions, FitOptions, StitchOptions
 from workers.campaign import run_campaign
 from workers.stitch import SPHERE_FLAG, stitch_results
 
@@ -31,7 +31,8 @@ def ceiling(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ceiling")
     folder = write_simulation(render(load_scene("ceiling", SCENE)), tmp / "campaign")
     with client_for(None) as client:
-        out = run_campaign(folder, tmp / "mosaic.zarr", options=CampaignOptions(fit_chunk=64, stitch=StitchOptions(chunk=128)),
+        out = run_campaign(folder, tmp / "mosaic.zarr", options=CampaignOptions(fit=FitOptions(basis="ptm"), fit_chunk=64,
+                                                                     stitch=StitchOptions(chunk=128)),
                            scheduler=client.scheduler.address)
     return open_result(out), folder
 

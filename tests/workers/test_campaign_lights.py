@@ -7,7 +7,7 @@ import workers.campaign
 from pipeline.errors import CaptureError
 from pipeline.io.lp import checked_lights, read_lp, write_lp
 from pipeline.io.result import open_result
-from pipeline.options import CampaignOptions, StitchOptions
+from pipeline.options import CampaignOptions, FitOptions, StitchOptions
 from pipeline.simulate import load_scene, render, write_simulation
 from workers.campaign import run_campaign
 
@@ -31,7 +31,7 @@ def test_tile_fit_takes_the_calibrated_lights_not_the_lp(tmp_path, monkeypatch):
 
     real_run_lights = workers.campaign.run_lights
     monkeypatch.setattr(workers.campaign, "run_lights", calibrate_then_overwrite_the_lp)
-    options = CampaignOptions(fit_chunk=64, keep_tiles=True, stitch=StitchOptions(chunk=64))
+    options = CampaignOptions(fit=FitOptions(basis="ptm"), fit_chunk=64, keep_tiles=True, stitch=StitchOptions(chunk=64))
     out = run_campaign(folder, tmp_path / "mosaic.zarr", options=options)
 
     (res,) = calibrated

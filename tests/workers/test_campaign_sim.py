@@ -16,7 +16,7 @@ from pipeline.simulate import load_scene, render, write_simulation
 from stitching.harmonise import relight_luminance, rotate_coefficients
 from tests.stitching.seams import coverage, mosaic_to_truth, seam_steps
 from tests.stitching.synth import cut, position_error
-from pipeline.options import CampaignOptions, StitchOptions
+from pipeline.options import CampaignOptions, FitOptions, StitchOptions
 from workers.campaign import run_campaign
 from workers.stitch import stitch_results
 
@@ -42,7 +42,8 @@ def _campaign(tmp, cluster, rotations=None):
     if rotations:
         scene["campaign"]["rotations"] = rotations
     folder = write_simulation(render(load_scene("mosaic", scene)), tmp / "campaign")
-    out = run_campaign(folder, tmp / "mosaic.zarr", options=CampaignOptions(fit_chunk=48, stitch=StitchOptions(chunk=64)),
+    out = run_campaign(folder, tmp / "mosaic.zarr", options=CampaignOptions(fit=FitOptions(basis="ptm"), fit_chunk=48,
+                                                                     stitch=StitchOptions(chunk=64)),
                        scheduler=cluster)
     tiles = json.loads((folder / "truth" / "tiles.json").read_text())
     affines = [np.vstack([np.array(t["affine"]), [0, 0, 1.0]]) for t in tiles]

@@ -1,5 +1,5 @@
 """The learnt ``rbf`` basis through the chunked fit: the model in the result, blocks projected on it,
-relighting from the result, near lights falling back to ptm (and saying so)."""
+relighting from the result, near lights fitted and relit with it."""
 
 from __future__ import annotations
 
@@ -48,13 +48,19 @@ def test_run_fit_rbf_equals_the_kernel_on_its_model(cluster, tmp_path):
     assert err < 0.02, err
 
 
-def test_near_lights_fall_back_to_ptm_and_say_so(cluster, tmp_path):
+def test_near_lights_are_fitted_and_relit_with_the_learnt_basis(cluster, tmp_path):
     cap, imgs, lights = cd.write_set(tmp_path / "near", 20, 24, 12)
     meta = json.loads((cap / "capture.json").read_text()) if (cap / "capture.json").exists() else {}
     meta["light_positions"] = (lights * 3000.0).tolist()
     (cap / "capture.json").write_text(json.dumps(meta))
     out = run_fit(cap, tmp_path / "n.zarr", options=FitOptions(basis="rbf"), scheduler=cluster.scheduler_address)
-    attrs = open_result(out).attrs
-    assert attrs["basis"] == "ptm"
-    assert "needs distant lights" in attrs["basis_fallback"]
-    assert attrs["basis_model"] is None
+    res = open_result(out)
+    attrs = res.attrs
+    assert attrs["basis"] == "rbf" and attrs["basis_fallback"] is None
+    model = RBFModel.from_dict(attrs["basis_model"])
+    assert model.info["campaign"]  # learnt on nodes, each sampled pixel with its own directions
+    assert np.all(np.isfinite(np.asarray(res.array("coefficients"))))
+    # relit at a capture lamp's position (each pixel its own direction), close to that photo
+    img = relight_result(res, None, RenderParams(mode="ptm", basis="rbf"), position=lights[3] * 3000.0)
+    err = np.abs(img.astype(np.float64) - imgs[3]).mean() / 65535
+    assert err < 0.02, err

@@ -6,7 +6,7 @@ import importlib
 
 import typer
 
-BENCHMARKS = ("scale", "accuracy", "lights", "stitch", "viewer", "api", "cluster", "peer", "realdata")
+BENCHMARKS = ("scale", "accuracy", "lights", "stitch", "viewer", "api", "cluster", "peer", "realdata", "realmosaic")
 
 bench_app = typer.Typer(help="Benchmarks; each writes its table into BENCHMARKS.md.", no_args_is_help=True)
 

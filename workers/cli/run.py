@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from pipeline.options import CampaignOptions
+from pipeline.options import CAMPAIGN_BASIS, CampaignOptions
 from workers.cli.options import flag
 from workers.cli.stitch import summary
 
@@ -19,7 +19,11 @@ def register(app: typer.Typer) -> None:
         campaign: Path = typer.Argument(..., help="Campaign folder (campaign.json + one capture set per tile)."),
         out: Path = typer.Option(..., "--out", "-o", help="Stitched result to write; tile fits go to OUT.tiles/."),
         solver: str = flag(CampaignOptions, "fit.solver"),
-        basis: str = flag(CampaignOptions, "fit.basis", help_extra="Rotated tiles: ptm or hsh."),
+        basis: str = flag(CampaignOptions, "fit.basis", default=CAMPAIGN_BASIS,
+                          help_extra=f"Default {CAMPAIGN_BASIS}: one learnt basis for the whole campaign (BENCHMARKS "
+                                     "realmosaic); rotated tiles: ptm or hsh."),
+        relearn: bool = typer.Option(False, "--relearn-basis", help="Learn the campaign's basis again from every "
+                                     "tile (else new tiles are projected onto the stored one)."),
         chunk: int = flag(CampaignOptions, "stitch.chunk"),
         fit_chunk: int = flag(CampaignOptions, "fit_chunk"),
         no_lights: bool = typer.Option(False, "--no-lights", help="Keep each tile's .lp; do not calibrate from spheres."),
@@ -37,7 +41,8 @@ def register(app: typer.Typer) -> None:
         from workers.progress import terminal_progress  # lazy: +5 ms to every command's start
 
         options = CampaignOptions.model_validate({"fit": {"basis": basis, "solver": solver}, "stitch": {"chunk": chunk},
-                                                  "fit_chunk": fit_chunk, "calibrate_lights": not no_lights})
+                                                  "fit_chunk": fit_chunk, "calibrate_lights": not no_lights,
+                                                  "relearn_basis": relearn})
         with scheduler_for(resolve_cluster(cluster, scheduler), cluster_config) as scheduler, \
                 terminal_progress("run") as progress:
             path = run_campaign(campaign, out, options=options, scheduler=scheduler, progress=progress,
