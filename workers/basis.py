@@ -45,6 +45,23 @@ def _strided_near(inp, step: int):
     return np.concatenate(dirs, axis=1), np.concatenate(fall, axis=1)
 
 
+def _every(stack, step: int):
+    """Every ``step``-th row and column of a (N, H, W, ch) dask array, block by block (whole blocks
+    read, then strided: a stack whose reader takes a slice's start and stop only is read right)."""
+    import dask.array as da  # lazy: +0.1 s
+
+    def picked(chunks):
+        starts = np.cumsum((0,) + chunks[:-1])
+        return tuple(len(range((-int(s)) % step, n, step)) for s, n in zip(starts, chunks))
+
+    def pick(block, block_info=None):
+        (r0, _), (c0, _) = block_info[0]["array-location"][1:3]
+        return block[:, (-r0) % step::step, (-c0) % step::step]
+
+    chunks = (stack.chunks[0], picked(stack.chunks[1]), picked(stack.chunks[2]), stack.chunks[3])
+    return da.map_blocks(pick, stack, chunks=chunks, dtype=stack.dtype)
+
+
 def _strided(client, inp, pixels: int):
     """Every ``step``-th pixel of the input ((N, R', C', ch) array), the step, and the lights of
     those pixels ((N, 3), or (N, R', C', 3) for near lights, with the sample falloff-corrected)."""
@@ -52,7 +69,7 @@ def _strided(client, inp, pixels: int):
 
     n, h, w, c = inp.stack.shape
     step = max(1, int(np.ceil(np.sqrt(h * w / pixels))))
-    sample = client.compute(inp.stack[:, ::step, ::step, :]).result()
+    sample = client.compute(_every(inp.stack, step)).result()
     if inp.near is None:
         return sample, step, inp.lights, None
     dirs, fall = _strided_near(inp, step)

@@ -116,13 +116,16 @@ def _fit_tiles(campaign: Campaign, root: Path, work: Path, opts: CampaignOptions
     """Step 3: lights and fit of every tile not fitted yet; the tile fits' paths, in campaign order.
 
     With a learnt basis, the campaign's (:mod:`workers.basis`) is loaded from ``basis.json`` or
-    learnt from a sample of every tile's pixels first; a tile fitted with another basis (after
-    ``relearn_basis``) is fitted again."""
+    learnt from a sample of every tile's pixels first (and every tile is then fitted onto it); a
+    tile fitted with another basis is fitted again."""
     n = len(campaign.tiles)
     fitted = [work / f"{t.name}.zarr" for t in campaign.tiles]
     learned = get_basis(opts.fit.basis).learned
     model = _stored_basis(work, opts) if learned else None
-    todo = [k for k, done in enumerate(fitted) if not tile_result_complete(done) or not _same_basis(done, model)]
+    if learned and model is None:  # a basis to learn: every tile is projected onto it
+        todo = list(range(n))
+    else:
+        todo = [k for k, done in enumerate(fitted) if not tile_result_complete(done) or not _same_basis(done, model)]
     for k in sorted(set(range(n)) - set(todo)):
         logger.info("tile %s: reusing %s", campaign.tiles[k].name, fitted[k])
     captures = {}
@@ -134,7 +137,7 @@ def _fit_tiles(campaign: Campaign, root: Path, work: Path, opts: CampaignOptions
         if opts.calibrate_lights:
             report(0.7 * k / n, f"lights {tile.name}")
             captures[k] = calibrated_capture(captures[k], work / tile.name)
-    if learned and model is None and todo:
+    if learned and model is None:
         report(0.0, "learning the campaign's basis")
         model = _learn_basis(campaign, captures, fitted, opts, scheduler)
     for k in todo:

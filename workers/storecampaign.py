@@ -193,6 +193,8 @@ def _campaign_model(todo, doc, campaign: str, tiles_at: str, store, opts: Campai
     at = f"{tiles_at}/{BASIS_JSON}"
     if fs.exists(at):
         data = json.loads(with_retries(lambda: fs.cat_file(at), f"reading {at}", seconds=wait))
+    elif not todo:  # every tile fitted before the campaign had a stored basis
+        return None
     else:
         tiles = todo
         with client_for(scheduler, set_as_default=False, timeout=RESUBMIT_WAIT) as client:
@@ -311,8 +313,8 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
         raise ParameterError(f"{campaign_url}: relearn_basis with the files in a store: remove the tile results "
                              f"under {tiles_at} (basis.json included) and run the job again")
     todo = [t for t in doc.tiles if not fetched(t.name)]
+    model = _campaign_model(todo, doc, campaign, tiles_at, store, opts, scheduler, work)
     if todo:
-        model = _campaign_model(todo, doc, campaign, tiles_at, store, opts, scheduler, work)
         _fit_on_cluster(todo, doc, campaign, tiles_at, base, store, opts, scheduler, report, model=model)
         missing = [t.name for t in todo if not fetched(t.name)]
         if missing:

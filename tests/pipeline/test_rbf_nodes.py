@@ -78,3 +78,27 @@ def test_near_lights_are_projected_cell_by_cell_with_their_own_directions():
     learnt = learn_model(stack, per_pixel, scale=scale, options=OPTS)
     assert learnt.info["campaign"] and np.all(np.isfinite(learnt.components))
 
+
+
+def test_hard_tiles_on_a_campaign_basis_stay_finite_and_are_flagged_where_they_fall_back():
+    from pipeline.fit import FLAG_BITS
+
+    lights, _ = split_lights(40)
+    stack, _ = glossy_stack(lights, size=12)
+    model = rbf_nodes.learn_nodes([_sample(stack, lights)], planes=9)
+    bit = 1 << FLAG_BITS["basis_fallback"]
+    # a one-sided free-hand cluster of 7 lights, two near the zenith, far from most nodes
+    cluster = np.array([[0.6, 0.1, 0.79], [0.55, 0.2, 0.81], [0.62, -0.05, 0.78], [0.5, 0.05, 0.86],
+                        [0.45, 0.15, 0.88], [0.02, 0.01, 0.9997], [0.04, -0.02, 0.999]])
+    cluster /= np.linalg.norm(cluster, axis=1, keepdims=True)
+    sub, _ = glossy_stack(cluster, size=12)
+    sub[:, :3] = 65535  # saturated in every image
+    sub[:2, 6:] = 0  # black in most images: too few valid samples there
+    sub[2:, 6:, :6] = 0
+    opts = OPTS.replace(shadow_floor=0.01)  # black samples are shadowed, not fitted
+    layers = fit_block(sub, cluster, scale=global_scale(sub), options=opts, model=model)
+    assert all(np.all(np.isfinite(v)) for v in layers.values())
+    flagged = (layers["flags"] & bit) > 0
+    assert flagged[6:, :6].all() and not flagged[3:6].any()
+    out = relight(layers, lights[0], RenderParams(mode="ptm", basis="rbf"), model=model)
+    assert np.all(np.isfinite(out))

@@ -46,12 +46,20 @@ def campaign(tmp_path_factory, cluster):
     out = tmp / "mosaic.zarr"
     run_campaign(folder, out, options=OPTIONS, scheduler=cluster)
     work = tmp / "mosaic.zarr.tiles"
-    before = {p.name: p.stat().st_mtime_ns for p in (work / BASIS_JSON, *work.glob("*.zarr/zarr.json"))}
+    before = _mtimes(work)
     two = open_result(out)
+    two = {"attrs": dict(two.attrs), "img": relight_result(two, LIGHT, RenderParams(mode="ptm", basis="rbf")),
+           "ratio": _overlap_ratio(two, *[t["name"] for t in first["tiles"]])}
     (folder / "campaign.json").write_text(json.dumps(full))
     run_campaign(folder, out, options=OPTIONS, scheduler=cluster, overwrite=True)
     return {"folder": folder, "work": work, "two": two, "three": open_result(out), "before": before,
             "names": [t["name"] for t in full["tiles"]]}
+
+
+def _mtimes(work):
+    """When the stored basis and every tile result were written."""
+    return {p.parent.name if p.name == "zarr.json" else p.name: p.stat().st_mtime_ns
+            for p in (work / BASIS_JSON, *work.glob("*.zarr/zarr.json"))}
 
 
 def _overlap_ratio(res, name_i, name_j):
@@ -77,31 +85,31 @@ def _overlap_ratio(res, name_i, name_j):
 
 def test_the_default_campaign_is_one_learnt_basis_over_tiles_with_their_own_lights(campaign):
     two = campaign["two"]
-    assert two.attrs["basis"] == "rbf"
+    assert two["attrs"]["basis"] == "rbf"
     stored = load_basis(campaign["work"] / BASIS_JSON)
     assert stored.info["campaign"] and stored.info["tiles"] == 2
-    assert two.attrs["basis_model"]["mean"] == stored.to_dict()["mean"]
+    assert two["attrs"]["basis_model"]["mean"] == stored.to_dict()["mean"]
     lights = [np.asarray(open_result(campaign["work"] / f"{n}.zarr").attrs["lights"]) for n in campaign["names"][:2]]
     assert lights[0].shape != lights[1].shape or not np.allclose(lights[0], lights[1])  # each tile its own lights
-    img = relight_result(two, LIGHT, RenderParams(mode="ptm", basis="rbf"))
-    assert np.all(np.isfinite(img)) and img.max() > 0
+    assert np.all(np.isfinite(two["img"])) and two["img"].max() > 0
     # the tiles' relit values agree across their overlap once the stitch's gains are applied
-    assert abs(_overlap_ratio(two, *campaign["names"][:2]) - 1) < 0.02
+    assert abs(two["ratio"] - 1) < 0.02, two["ratio"]
 
 
 def test_a_tile_added_later_is_projected_onto_the_stored_basis_without_relearning(campaign):
     work, before = campaign["work"], campaign["before"]
-    after = {p.name: p.stat().st_mtime_ns for p in (work / BASIS_JSON, *work.glob("*.zarr/zarr.json"))}
+    after = _mtimes(work)
     assert after[BASIS_JSON] == before[BASIS_JSON]  # not learnt again
     stored = load_basis(work / BASIS_JSON).to_dict()
     names = campaign["names"]
     for n in names:
         assert open_result(work / f"{n}.zarr").attrs["basis_model"]["mean"] == stored["mean"], n
     # the first two tiles' fits were reused, not refitted
-    assert len(after) == len(before) + 1
+    assert len(after) == len(before) + 1 and all(after[k] == v for k, v in before.items())
     three = campaign["three"]
     assert [t["placed"] for t in three.attrs["stitch"]["tiles"]] == [True] * 3
-    assert abs(_overlap_ratio(three, names[1], names[2]) - 1) < 0.02
+    ratio = _overlap_ratio(three, names[1], names[2])
+    assert abs(ratio - 1) < 0.02, ratio
 
 
 def test_relearning_is_an_explicit_option(campaign, cluster):
@@ -115,3 +123,18 @@ def test_relearning_is_an_explicit_option(campaign, cluster):
     assert not np.allclose(new.mean, old.mean)
     for n in campaign["names"]:  # every tile projected again, onto the new basis
         assert open_result(work / f"{n}.zarr").attrs["basis_model"]["mean"] == new.to_dict()["mean"], n
+
+
+def test_the_strided_sample_is_read_block_by_block_at_every_step():
+    # the sample a basis is learnt from: every step-th pixel whatever the blocks (the scratch stack's
+    # reader takes a slice's start and stop only, so a strided slice of it read every pixel)
+    import dask
+    import dask.array as da
+
+    from workers.basis import _every
+
+    x = np.arange(2 * 37 * 29).reshape(2, 37, 29, 1)
+    d = da.from_array(x, chunks=(2, 10, 7, 1))
+    for step in (1, 2, 3, 5):
+        with dask.config.set(scheduler="sync"):
+            np.testing.assert_array_equal(_every(d, step).compute(), x[:, ::step, ::step])
