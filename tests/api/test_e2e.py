@@ -212,6 +212,8 @@ def run_through_http(url: str, port: int, campaign_dir: Path) -> str:
             assert page.status_code == 200 and "viewer.js" in page.text
             erti = browser.get(f"{url}{PREFIX}/results/{job_id}/viewer/erti.json")
             assert erti.status_code == 200 and erti.json()["format"] == "tessera-erti/1"
+            # the job's default basis: the campaign's one learnt basis, which the viewer relights with
+            assert erti.json()["rbf"]["planes"] == 9 and len(erti.json()["rbf"]["lights"]) % 3 == 0
             # the static export's IIIF ids: under the request's own base, as the service serves it
             here = f"{url}{PREFIX}/results/{job_id}/viewer/"
             static = browser.get(f"{here}manifest.json").json()

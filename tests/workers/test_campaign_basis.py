@@ -20,6 +20,8 @@ SCENE = {"campaign": {"tiles": [1, 3], "tile_size": [64, 64], "overlap": 0.3, "s
 OPTIONS = CampaignOptions(fit_chunk=32, calibrate_lights=False, stitch=StitchOptions(chunk=64))
 LIGHT = np.array([0.3, 0.2, 0.9327])
 
+pytestmark = pytest.mark.slow  # three campaign runs (about a minute on an idle 2-core machine)
+
 
 @pytest.fixture(scope="module")
 def cluster():
@@ -124,17 +126,3 @@ def test_relearning_is_an_explicit_option(campaign, cluster):
     for n in campaign["names"]:  # every tile projected again, onto the new basis
         assert open_result(work / f"{n}.zarr").attrs["basis_model"]["mean"] == new.to_dict()["mean"], n
 
-
-def test_the_strided_sample_is_read_block_by_block_at_every_step():
-    # the sample a basis is learnt from: every step-th pixel whatever the blocks (the scratch stack's
-    # reader takes a slice's start and stop only, so a strided slice of it read every pixel)
-    import dask
-    import dask.array as da
-
-    from workers.basis import _every
-
-    x = np.arange(2 * 37 * 29).reshape(2, 37, 29, 1)
-    d = da.from_array(x, chunks=(2, 10, 7, 1))
-    for step in (1, 2, 3, 5):
-        with dask.config.set(scheduler="sync"):
-            np.testing.assert_array_equal(_every(d, step).compute(), x[:, ::step, ::step])

@@ -64,3 +64,18 @@ def test_near_lights_are_fitted_and_relit_with_the_learnt_basis(cluster, tmp_pat
     img = relight_result(res, None, RenderParams(mode="ptm", basis="rbf"), position=lights[3] * 3000.0)
     err = np.abs(img.astype(np.float64) - imgs[3]).mean() / 65535
     assert err < 0.02, err
+
+
+def test_the_strided_sample_is_read_block_by_block_at_every_step():
+    # the sample a basis is learnt from: every step-th pixel whatever the blocks (the scratch stack's
+    # reader takes a slice's start and stop only, so a strided slice of it read every pixel)
+    import dask
+    import dask.array as da
+
+    from workers.basis import _every
+
+    x = np.arange(2 * 37 * 29).reshape(2, 37, 29, 1)
+    d = da.from_array(x, chunks=(2, 10, 7, 1))
+    for step in (1, 2, 3, 5):
+        with dask.config.set(scheduler="sync"):
+            np.testing.assert_array_equal(_every(d, step).compute(), x[:, ::step, ::step])
