@@ -58,7 +58,7 @@ CELL = 32
 #: is filled in by the PCA with missing values).
 OBSERVED_DEG = 3.0
 #: Rounds of the PCA with missing values.
-ITERATIONS = 8
+ITERATIONS = 0
 #: Ridge of a tile's projection on the basis, relative to its largest singular value squared.
 VIEW_RIDGE = 1e-4
 
