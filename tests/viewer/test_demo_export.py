@@ -155,7 +155,10 @@ def test_mirador_shows_the_canvas_and_switches_colour_to_normals(browser, demo, 
 
 
 def test_demo_mosaic_spheres_are_filled_by_neighbours_or_flagged_and_transparent(demo):
+    from functools import partial
+
     from stitching.blend import TileSource, blend_block
+    from stitching.harmonise import harmonise_layer
 
     res, discs = _sphere_discs_in_mosaic(demo)
     tiles = res.attrs["stitch"]["tiles"]
@@ -171,7 +174,10 @@ def test_demo_mosaic_spheres_are_filled_by_neighbours_or_flagged_and_transparent
     opened = [open_result(demo["result"].parent / f"{demo['result'].name}.tiles" / f"{t['name']}.zarr") for t in tiles]
     box = (0, rgb.shape[1], 0, rgb.shape[2])
     code = lambda v: np.clip(v / top * 255, 0, 255)  # noqa: E731 - the export's 8-bit colour
-    alone = [blend_block([TileSource(o.array("rgb"), np.array(t["transform"]))], box) for o, t in zip(opened, tiles)]
+    # each tile's colour as the stitch harmonises it (a learnt basis's rgb takes the tile's gain)
+    alone = [blend_block([TileSource(o.array("rgb"), np.array(t["transform"]),
+                                     partial(harmonise_layer, "rgb", factor=t["factor"], basis=res.attrs["basis"]))], box)
+             for o, t in zip(opened, tiles)]
     covered_diffs, own_diffs, n_flagged = [], [], 0
     for (x, y, r), k in discs:
         disc = (cols - x) ** 2 + (rows - y) ** 2 <= r * r
