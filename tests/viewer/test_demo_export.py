@@ -21,7 +21,8 @@ from pipeline.io.result import open_result
 
 pytestmark = pytest.mark.browser
 
-LAYERS = ("colour", "normals", "g2", "g3", "mean", "classes", "coeff_0", "coeff_1")
+#: the demo's layers: its campaign's default basis (rbf) has 9 coefficient planes, 3 images of 3
+LAYERS = ("colour", "normals", "g2", "g3", "mean", "classes", "coeff_0", "coeff_1", "coeff_2")
 
 
 def _wait(page, script: str, timeout: float = 60.0) -> None:
