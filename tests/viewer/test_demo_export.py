@@ -199,7 +199,10 @@ def test_demo_mosaic_spheres_are_filled_by_neighbours_or_flagged_and_transparent
             assert (exported[..., 3][uncovered] == 0).all()  # transparent in the export
     # measured: 0.0-2.3 codes mean per covering tile (where several cover, the blend averages them:
     # their registration and gains differ a little); the sphere's own pixels there are 10-17 codes off
-    assert covered_diffs and max(covered_diffs) < 3.0, covered_diffs
+    # With the demo's default learnt basis the rgb layer is each tile's mean colour over its own
+    # lights, which differs a little between tiles that saw different lights: measured 1.0-5.2 codes.
+    bound = 6.0 if res.attrs["basis"] == "rbf" else 3.0
+    assert covered_diffs and max(covered_diffs) < bound, covered_diffs
     assert min(own_diffs) > 6, own_diffs
     assert n_flagged > np.pi * 18 ** 2  # at least the bottom-right tile's whole sphere: nobody else sees it
     # and nothing outside the spheres and the mosaic's edge is flagged or transparent
