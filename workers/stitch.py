@@ -39,9 +39,12 @@ from pipeline.errors import OutputExists, ParameterError, StitchError
 from pipeline.io.campaign import capture_spheres
 from pipeline.io.export_common import source_capture_meta
 from pipeline.io.result import LAYERS, open_result, open_store_result
+from pipeline.rbf import model_of
 from pipeline.options import StitchOptions
+from stitching.align import tile_hint
 from stitching.harmonise import tile_directions
 from stitching.layout import plot_layout
+from storage.store import store_fs, store_path
 from workers.cluster import get_client
 from workers.stitchjob import OUTSIDE_FLAG, SPHERE_FLAG, stitch_tiles
 from workers.stitchtasks import tile_spec
@@ -80,6 +83,18 @@ def tile_lights(result, angle: float = 0.0) -> np.ndarray:
     return tile_directions(result.attrs.get("lights"), result.attrs.get("light_positions"), angle)
 
 
+def _one_learnt_basis(results, opened) -> None:
+    """Tiles of a learnt basis blend in one basis (a campaign's): else :class:`StitchError`."""
+    if model_of(opened[0].attrs) is None:
+        return
+    first = opened[0].attrs["basis_model"]
+    for p, res in zip(results[1:], opened[1:]):
+        d = res.attrs["basis_model"]
+        if d["lights"] != first["lights"] or d["mean"] != first["mean"] or d["components"] != first["components"]:
+            raise StitchError(f"{p}: its learnt basis differs from {results[0]}'s; tiles blend in one basis: run "
+                              "them as one campaign (`tessera run`), or fit them with --basis ptm")
+
+
 def open_tiles(results, names, *, mask_spheres: bool, options=None) -> tuple[list, list[str], list[dict]]:
     """Step 1: open every tile result's metadata (a local folder or a store URL); they must share
     the basis and the layers. Returns the results, their names and the tasks' tile specs."""
@@ -97,6 +112,7 @@ def open_tiles(results, names, *, mask_spheres: bool, options=None) -> tuple[lis
                               "fit every tile with the same basis")
         if res.layers != layers:
             raise StitchError(f"{p}: layers {res.layers} differ from {results[0]}'s {layers}; fit every tile the same way")
+    _one_learnt_basis(results, opened)
     if "mean" not in layers and "rgb" not in layers:
         raise StitchError(f"{results[0]}: no 'mean' or 'rgb' layer to register on")
     specs = [tile_spec(p if r else str(Path(p).absolute()), res, tile_spheres(res) if mask_spheres else [],
@@ -183,3 +199,27 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
     if unplaced:
         logger.warning("tiles not placed (no accepted overlap): %s", ", ".join(unplaced))
     return out
+
+
+def stitch_in_store(urls: list[str], mosaic_url: str, doc, store: Mapping[str, Any], options,
+                    progress: Callable[[float, str], None] | None = None) -> str:
+    """Stitch the tile results at ``urls`` (in the store) into ``mosaic_url`` by tasks on the current
+    dask client; the layout picture and report go beside it. Returns ``mosaic_url``."""
+    fs = store_fs(store)
+    opened, names, specs = open_tiles(urls, [t.name for t in doc.tiles], mask_spheres=options.mask_spheres,
+                                       options=store.get("options"))
+    hints = [tile_hint(t.position, t.rotation, tuple(s["shape"])) for t, s in zip(doc.tiles, specs)]
+    layout, report_path = (store_path(str(p)) for p in side_files(mosaic_url.split("://", 1)[-1]))
+
+    def side(alignment, info):
+        info["layout"] = layout.rsplit("/", 1)[-1]
+        with tempfile.TemporaryDirectory() as tmp:
+            png = plot_layout(alignment, [tuple(s["shape"]) for s in specs], Path(tmp) / "layout.png", names=names,
+                              hints=hints)
+            fs.put_file(str(png), layout)
+
+    info = stitch_tiles(specs, mosaic_url, options=store.get("options"), hints=hints, opts=options, names=names,
+                        base_attrs=opened[0].attrs, progress=progress, side=side,
+                        extra_attrs={"campaign": {"name": doc.name, "capture_type": doc.capture_type}})
+    fs.pipe_file(report_path, json.dumps(info, indent=2, default=str).encode())
+    return mosaic_url

@@ -44,6 +44,7 @@ from zarr.storage import FsspecStore, LocalStore, WrapperStore
 from pipeline.cuts import classify
 from pipeline.io.result import LAYERS, Result
 from pipeline.normals import renormalise
+from pipeline.rbf import model_of
 from stitching.align import AlignParams, Features, Thresholds, footprint_overlap, register_candidate, threshold_for
 from stitching.blend import TileSource, blend_block, footprint
 from stitching.harmonise import harmonise_layer, overlap_points, pair_ratio, tile_directions
@@ -247,13 +248,14 @@ def gain_task(tile_i: dict, tile_j: dict, options, transform_ij, angle_i: float,
                          exclude_i=tile_i["exclude"], exclude_j=tile_j["exclude"])
     ratio, count, n_lights = float("nan"), 0, 0
     if pts is not None:
-        names = ("coefficients", "g2", "mean")
+        names = ("coefficients", "rgb", "g2", "mean")
         samples = [{n: _sample(g[n], pt) for n in names if n in t["layers"]}
                    for (g, _), t, pt in zip(opened, (tile_i, tile_j), pts)]
         ratio, count, n_lights = pair_ratio(
             samples[0], samples[1], lights_i=tile_directions(tile_i["lights"], tile_i["positions"], angle_i),
             lights_j=tile_directions(tile_j["lights"], tile_j["positions"], angle_j), angle_i=angle_i,
-            angle_j=angle_j, basis=basis, scale_i=tile_i["scale"], scale_j=tile_j["scale"])
+            angle_j=angle_j, basis=basis, scale_i=tile_i["scale"], scale_j=tile_j["scale"],
+            model=model_of({"basis": basis, "basis_model": tile_i.get("model")}))
     return {"ratio": ratio, "pixels": count, "lights": n_lights, "seconds": time.perf_counter() - t0,
             "read": sum(s.read for _, s in opened), "written": 0}
 
@@ -383,6 +385,7 @@ def tile_spec(url: str, result: Result, exclude, *, first: bool = False) -> dict
             "exclude": [tuple(map(float, d)) for d in exclude], "lights": attrs.get("lights"),
             "positions": attrs.get("light_positions"), "scale": float(attrs.get("luminance_scale", 1.0) or 1.0),
             "basis": attrs.get("basis", "ptm") or "ptm", "flag_bits": attrs.get("flag_bits"),
+            "model": attrs.get("basis_model"),
             "thresholds": _floats(attrs.get("thresholds"))}
     if first:
         arrays = {name: result.array(name) for name in layers}

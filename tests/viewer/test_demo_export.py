@@ -23,7 +23,8 @@ pytestmark = pytest.mark.browser
 
 CHOICE = ("relit", "colour", "normals", "g2", "g3", "mean", "classes")
 """The manifest's images, the first shown first (the coefficient planes are image services, not images)."""
-LAYERS = CHOICE + ("coeff_0", "coeff_1")
+#: the demo's layers: its campaign's default basis (rbf) has 9 coefficient planes, 3 images of 3
+LAYERS = CHOICE + ("coeff_0", "coeff_1", "coeff_2")
 MIRADOR_PAGE = "mirador.html"  # Mirador configured as docs/EXPORT.md says (crossOriginPolicy 'Anonymous')
 
 
@@ -162,7 +163,10 @@ def test_mirador_shows_the_canvas_and_switches_relit_to_normals(browser, demo, d
 
 
 def test_demo_mosaic_spheres_are_filled_by_neighbours_or_flagged_and_transparent(demo):
+    from functools import partial
+
     from stitching.blend import TileSource, blend_block
+    from stitching.harmonise import harmonise_layer
 
     res, discs = _sphere_discs_in_mosaic(demo)
     tiles = res.attrs["stitch"]["tiles"]
@@ -178,7 +182,10 @@ def test_demo_mosaic_spheres_are_filled_by_neighbours_or_flagged_and_transparent
     opened = [open_result(demo["result"].parent / f"{demo['result'].name}.tiles" / f"{t['name']}.zarr") for t in tiles]
     box = (0, rgb.shape[1], 0, rgb.shape[2])
     code = lambda v: np.clip(v / top * 255, 0, 255)  # noqa: E731 - the export's 8-bit colour
-    alone = [blend_block([TileSource(o.array("rgb"), np.array(t["transform"]))], box) for o, t in zip(opened, tiles)]
+    # each tile's colour as the stitch harmonises it (a learnt basis's rgb takes the tile's gain)
+    alone = [blend_block([TileSource(o.array("rgb"), np.array(t["transform"]),
+                                     partial(harmonise_layer, "rgb", factor=t["factor"], basis=res.attrs["basis"]))], box)
+             for o, t in zip(opened, tiles)]
     covered_diffs, own_diffs, n_flagged = [], [], 0
     for (x, y, r), k in discs:
         disc = (cols - x) ** 2 + (rows - y) ** 2 <= r * r
@@ -199,7 +206,10 @@ def test_demo_mosaic_spheres_are_filled_by_neighbours_or_flagged_and_transparent
             assert (exported[..., 3][uncovered] == 0).all()  # transparent in the export
     # measured: 0.0-2.3 codes mean per covering tile (where several cover, the blend averages them:
     # their registration and gains differ a little); the sphere's own pixels there are 10-17 codes off
-    assert covered_diffs and max(covered_diffs) < 3.0, covered_diffs
+    # With the demo's default learnt basis the rgb layer is each tile's mean colour over its own
+    # lights, which differs a little between tiles that saw different lights: measured 1.0-5.2 codes.
+    bound = 6.0 if res.attrs["basis"] == "rbf" else 3.0
+    assert covered_diffs and max(covered_diffs) < bound, covered_diffs
     assert min(own_diffs) > 6, own_diffs
     assert n_flagged > np.pi * 18 ** 2  # at least the bottom-right tile's whole sphere: nobody else sees it
     # and nothing outside the spheres and the mosaic's edge is flagged or transparent

@@ -1,5 +1,5 @@
 """The learnt ``rbf`` basis through the chunked fit: the model in the result, blocks projected on it,
-relighting from the result, near lights falling back to ptm (and saying so)."""
+relighting from the result, near lights fitted and relit with it."""
 
 from __future__ import annotations
 
@@ -70,13 +70,34 @@ def test_the_model_is_learnt_from_the_strided_sample(cluster, tmp_path, monkeypa
     assert attrs["profile"]["basis_sample"] >= 0 and attrs["profile"]["basis_learn"] > 0
 
 
-def test_near_lights_fall_back_to_ptm_and_say_so(cluster, tmp_path):
+def test_near_lights_are_fitted_and_relit_with_the_learnt_basis(cluster, tmp_path):
     cap, imgs, lights = cd.write_set(tmp_path / "near", 20, 24, 12)
     meta = json.loads((cap / "capture.json").read_text()) if (cap / "capture.json").exists() else {}
     meta["light_positions"] = (lights * 3000.0).tolist()
     (cap / "capture.json").write_text(json.dumps(meta))
     out = run_fit(cap, tmp_path / "n.zarr", options=FitOptions(basis="rbf"), scheduler=cluster.scheduler_address)
-    attrs = open_result(out).attrs
-    assert attrs["basis"] == "ptm"
-    assert "needs distant lights" in attrs["basis_fallback"]
-    assert attrs["basis_model"] is None
+    res = open_result(out)
+    attrs = res.attrs
+    assert attrs["basis"] == "rbf" and attrs["basis_fallback"] is None
+    model = RBFModel.from_dict(attrs["basis_model"])
+    assert model.info["campaign"]  # learnt on nodes, each sampled pixel with its own directions
+    assert np.all(np.isfinite(np.asarray(res.array("coefficients"))))
+    # relit at a capture lamp's position (each pixel its own direction), close to that photo
+    img = relight_result(res, None, RenderParams(mode="ptm", basis="rbf"), position=lights[3] * 3000.0)
+    err = np.abs(img.astype(np.float64) - imgs[3]).mean() / 65535
+    assert err < 0.02, err
+
+
+def test_the_strided_sample_is_read_block_by_block_at_every_step():
+    # the sample a basis is learnt from: every step-th pixel whatever the blocks (the scratch stack's
+    # reader takes a slice's start and stop only, so a strided slice of it read every pixel)
+    import dask
+    import dask.array as da
+
+    from workers.basis import _every
+
+    x = np.arange(2 * 37 * 29).reshape(2, 37, 29, 1)
+    d = da.from_array(x, chunks=(2, 10, 7, 1))
+    for step in (1, 2, 3, 5):
+        with dask.config.set(scheduler="sync"):
+            np.testing.assert_array_equal(_every(d, step).compute(), x[:, ::step, ::step])
