@@ -58,6 +58,7 @@ def _requests(w):
         ("DELETE", "/institutions/me/keys/{key_id}"): (f"/institutions/me/keys/{k}", {}),
         ("GET", "/campaigns/{campaign_id}"): (f"/campaigns/{c}", {}),
         ("DELETE", "/campaigns/{campaign_id}"): (f"/campaigns/{c}", {}),
+        ("PATCH", "/campaigns/{campaign_id}"): (f"/campaigns/{c}", {"json": {"iiif": {"rights": None}}}),
         ("POST", "/campaigns/{campaign_id}/tiles"): (f"/campaigns/{c}/tiles", {"json": {"name": "t9"}}),
         ("GET", "/campaigns/{campaign_id}/tiles"): (f"/campaigns/{c}/tiles", {}),
         ("GET", "/campaigns/{campaign_id}/tiles/{tile}"): (f"/campaigns/{c}/tiles/{t}", {}),

@@ -23,9 +23,9 @@ class CuttingProxy:
     Counts the connections it saw and the body bytes the server received before the cut.
     """
 
-    def __init__(self, upstream: int, cut_at: int):
+    def __init__(self, upstream: int, cut_at: int, port: int):
         self.upstream, self.cut_at = upstream, cut_at
-        self.port = free_port()
+        self.port = port
         self.cuts = 0
         self.patches = 0
         self.offsets: list[int] = []  # Upload-Offset of each PATCH
@@ -92,7 +92,11 @@ class CuttingProxy:
 
 @pytest.fixture
 def service(tmp_path):
-    settings = Settings(data_dir=tmp_path / "data", run_jobs=False, admin_key=ADMIN)
+    """(server port, key, campaign, proxy port): the service's public URL is its proxy's, as behind any
+    reverse proxy, so that the upload Locations it hands out lead through the proxy too."""
+    proxy_port = free_port()
+    settings = Settings(data_dir=tmp_path / "data", run_jobs=False, admin_key=ADMIN,
+                        public_url=f"http://127.0.0.1:{proxy_port}")
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
@@ -103,7 +107,7 @@ def service(tmp_path):
                      headers={"X-Admin-Key": ADMIN}).json()["api_key"]["key"]
     cid = httpx.post(url + PREFIX + "/campaigns", json={"name": "San Vitale", "tiles": [{"name": "t00"}]},
                      headers={"X-API-Key": key}).json()["id"]
-    yield port, key, cid
+    yield port, key, cid, proxy_port
     server.should_exit = True
     thread.join(30)
 
@@ -114,7 +118,7 @@ def tile_files(port, key, cid) -> dict[str, str]:
 
 
 def test_acquire_upload_resumes_a_cut_upload(tmp_path, service, run_cli, monkeypatch):
-    port, key, cid = service
+    port, key, cid, proxy_port = service
     from workers.acquire.upload import pack_set
 
     monkeypatch.chdir(tmp_path)
@@ -123,7 +127,7 @@ def test_acquire_upload_resumes_a_cut_upload(tmp_path, service, run_cli, monkeyp
     code, out, err = run_cli("acquire", "dome", *sim, "--out", "set")
     assert code == 0, err
     size = pack_set(tmp_path / "set", tmp_path / "probe.zip").stat().st_size
-    proxy = CuttingProxy(port, cut_at=int(size * 0.4))
+    proxy = CuttingProxy(port, cut_at=int(size * 0.4), port=proxy_port)
     try:
         url = f"http://127.0.0.1:{proxy.port}{PREFIX}/campaigns/{cid}/tiles/t00"
         # run again on the finished set: nothing to take, the set is handed over
@@ -132,7 +136,7 @@ def test_acquire_upload_resumes_a_cut_upload(tmp_path, service, run_cli, monkeyp
         assert f"uploaded set ({size} bytes" in out
     finally:
         proxy.close()
-    assert proxy.cuts == 1 and proxy.patches >= 2  # cut once in the middle, then resumed from HEAD
+    assert proxy.cuts == 1 and proxy.patches >= 2, (proxy.cuts, proxy.patches, proxy.offsets, size, out)  # cut once in the middle, then resumed from HEAD
     assert proxy.offsets[0] == 0 and 0 < proxy.offsets[-1] < size * 0.4  # the bytes before the cut were kept
     sent = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in (tmp_path / "set").iterdir()
             if p.name != "acquisition.json"}
@@ -141,7 +145,7 @@ def test_acquire_upload_resumes_a_cut_upload(tmp_path, service, run_cli, monkeyp
 
 
 def test_upload_refused_by_the_service_is_one_line(tmp_path, service):
-    port, key, cid = service
+    port, key, cid, _ = service
     from tests.api.helpers import lambert_capture
     from workers.acquire.upload import UploadError, upload_set
 

@@ -514,9 +514,9 @@ def test_every_command_module_is_registered():
     top = {p[0] for p, _ in COMMANDS if len(p) == 1}
     assert top == set(NAMES)
     benches = {p[1] for p, _ in COMMANDS if len(p) == 2 and p[0] == "bench"}
-    assert benches == set(BENCHMARKS)
+    assert benches == {name.replace("_", "-") for name in BENCHMARKS}
     bench_modules = {p.stem for p in (REPO / "workers" / "bench").glob("*.py")} - {"__init__", "common"}
-    assert benches <= bench_modules
+    assert set(BENCHMARKS) <= bench_modules
 
 
 def test_simulate_list_and_no_out(run_cli, tmp_path, monkeypatch):

@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.errors import ParameterError
 from workers.bench.cluster import CEILING_TILES, _gaps, _grid, _task_spans, capacity
-from workers.bench.clusterstitch import pair_speedups
+from workers.bench.cluster_stitch import pair_speedups
 from workers.cli.demo import DEMO_OVERRIDES, demo_scene
 
 
@@ -98,7 +98,7 @@ def test_an_unknown_store_is_refused_naming_the_option(run_cli):
 
 
 def test_stitch_capacity_from_the_measured_rates_shrinks_with_cores():
-    from workers.bench.clusterstitch import capacity_rows, pair_speedups, rates
+    from workers.bench.cluster_stitch import capacity_rows, pair_speedups, rates
 
     run = {"workers": 1, "stitch": 10.0, "mosaic_px": 4e6, "thresholds:task_seconds": 2.0,
            "registration:task_seconds": 1.0, "gains:task_seconds": 1.0, "blend:task_seconds": 5.0,

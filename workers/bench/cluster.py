@@ -44,8 +44,8 @@ import typer
 from pipeline.errors import ParameterError
 from pipeline.options import CampaignOptions
 from workers.bench.common import machine_line, markdown_table, write_section
-from workers.bench.clusterstitch import RssPeak, cpu_seconds, mosaic_px, pair_speedups, peak_rss, stitch_steps
-from workers.bench.clusterstitch import render as render_stitch
+from workers.bench.cluster_stitch import RssPeak, cpu_seconds, mosaic_px, pair_speedups, peak_rss, stitch_steps
+from workers.bench.cluster_stitch import render as render_stitch
 from workers.bench.stitch import bench_grid
 
 #: the ceiling the capacity table is for (San Zeno: 3.5 x 3.5 m at 0.1 mm/px)

@@ -1,4 +1,5 @@
-"""``tessera bench NAME``: benchmarks. Each lives in ``workers/bench/<name>.py`` with ``register(bench_app)``."""
+"""``tessera bench NAME``: benchmarks. Each lives in ``workers/bench/<module>.py`` with ``register(bench_app)``;
+NAME is the module's name with ``-`` for ``_``."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import importlib
 
 import typer
 
-BENCHMARKS = ("scale", "accuracy", "lights", "stitch", "viewer", "api", "cluster", "clusterstitch", "peer", "realdata",
+BENCHMARKS = ("scale", "accuracy", "lights", "stitch", "viewer", "api", "cluster", "cluster_stitch", "peer", "realdata",
               "realmosaic")
 
 bench_app = typer.Typer(help="Benchmarks; each writes its table into BENCHMARKS.md.", no_args_is_help=True)
