@@ -247,6 +247,7 @@ def _line_coverage(shot: np.ndarray, x: int, rows: slice, reach: int = 150) -> f
 
 def test_mirador_draws_no_line_at_a_tile_edge(browser, demo, demo_server, client_pages, artifacts_dir):
     url, log = demo_server
+    start = len(log)
     tile = json.loads((demo["iiif"] / "iiif" / "relit" / "info.json").read_text())["tiles"][0]["width"]
     height = json.loads((demo["iiif"] / "manifest.json").read_text())["items"][0]["height"]
     with _client(browser, 1100, 800) as (page, errors):
@@ -266,6 +267,7 @@ def test_mirador_draws_no_line_at_a_tile_edge(browser, demo, demo_server, client
     coverage = _line_coverage(shot, cx, rows)
     print(f"tile edge near x={cx}: the most line-like column there is light in {coverage:.2f} of the rows")
     assert not errors and not [m for m in console if "tainted" in m.lower()], (errors, console)
+    assert not _errors(log, start), _errors(log, start)  # every image Mirador asked for, at 13x, exists
     assert shot[rows, cx - 100: cx + 100].std() > 3  # the object, magnified, not an empty view
     # measured on the demo: 0.31 (a tessera edge) with CORS; 0.44 without, at the tile edge (the
     # canvas drawer's line, with the tainted warning)
