@@ -17,33 +17,32 @@ Layers: ``colour`` (rgb / max, JPEG), ``normals`` ((n + 1) / 2 as RGB), ``g2``, 
 8-bit scale/bias per plane, :func:`pipeline.quantize.quantize8`). Sizes follow IIIF: a region of
 ``w x h`` full-resolution pixels at scale factor ``s`` is ``ceil(w / s) x ceil(h / s)``.
 
-Level 0 is read, encoded and tiled one strip of rows at a time (the 8-bit scale and bias come from a
-first pass over the whole image), so memory stays bounded by a strip plus level 1 in 8 bit. A layer
-stored as a multiscale pyramid (stitched mosaics) is exported from its own levels where they exist;
-further levels are made by 2 x 2 area averaging of the previous 8-bit level (class labels: the
-top-left label of each block).
+The 8-bit scale and bias come from a first pass over the whole image (:func:`block_ranges` of its
+strips, :func:`encoders_of`), so any region or level is encoded with the same numbers. The images
+are written by :mod:`pipeline.io.export_tiles` in units: regions of tiles read from a stitched
+mosaic's own pyramid levels, and a tail (the level of ``full/max`` and above, or all of a result
+without a pyramid: level 0 one strip of rows at a time, further levels from the result's own levels
+or 2 x 2 area averages of the previous 8-bit level; class labels: the top-left label of each block).
+The store export (:mod:`workers.storeexport`) runs the same units, and this module's
+:func:`write_metadata`, as tasks on a stored mosaic.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import math
-import shutil
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
-import cv2
 import numpy as np
 
 from pipeline.errors import FormatError, ParameterError
 from pipeline.io.campaign import capture_spheres
 from pipeline.io.export_common import (
     atomic_dir,
-    encode_image,
     full_range,
     ptm_term_index,
     source_capture_meta,
@@ -53,6 +52,16 @@ from pipeline.io.export_manifest import manifest as make_manifest
 from pipeline.io.export_ptm import write_ptm
 from pipeline.io.export_relight import write_relight
 from pipeline.io.export_manifest import mean_light_renderer, publication_of
+from pipeline.io.export_tiles import (
+    IMAGE_CONTEXT,
+    MAX_FULL,
+    folder_writer,
+    level_size,
+    scale_factors,
+    strips,
+    tile_regions,
+    write_layer,
+)
 from pipeline.quantize import quantize8
 from pipeline.rbf import model_of
 
@@ -65,6 +74,14 @@ __all__ = [
     "tile_regions",
     "LayerEncoder",
     "plan_layers",
+    "present_layers",
+    "block_ranges",
+    "merge_ranges",
+    "encoders_of",
+    "relit_encoder",
+    "write_metadata",
+    "write_rti",
+    "base_url_of",
     "write_layer",
     "export_iiif",
     "validate_iiif",
@@ -73,7 +90,6 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-IMAGE_CONTEXT = "http://iiif.io/api/image/3/context.json"
 PRESENTATION_CONTEXT = "http://iiif.io/api/presentation/3/context.json"
 ERTI_FORMAT = "tessera-erti/1"
 ERTI_PROFILE = "urn:tessera:erti:1"  # described in docs/EXPORT.md
@@ -81,10 +97,6 @@ ERTI_PROFILE = "urn:tessera:erti:1"  # described in docs/EXPORT.md
 DEFAULT_BASE_URL = "http://127.0.0.1:8137/"
 """Where an export is served when no ``base_url`` is given (IIIF ids must be absolute URLs):
 ``make demo`` serves its export there (``tessera view``)."""
-
-MAX_FULL = 4096
-"""Largest side of the ``full/max`` image; a bigger layer's ``max`` is its first level that fits
-(``maxWidth`` / ``maxHeight`` in ``info.json``)."""
 
 NODATA_FLAGS = ("outside_mosaic", "calibration_sphere")
 """Flag bits of pixels without data: exported transparent (PNG alpha 0; filled in on JPEG)."""
@@ -125,7 +137,14 @@ class LayerEncoder:
 
     def block(self, result, r0: int, r1: int) -> np.ndarray:
         """Rows ``r0..r1`` of level 0 of the source (or of the rendering), channel-first."""
-        return self.render(r0, r1) if self.render is not None else _block(result, self.source, r0, r1)
+        return self.region(result, 0, r0, r1, 0, None)
+
+    def region(self, result, level: int, r0: int, r1: int, c0: int, c1: int | None) -> np.ndarray:
+        """Rows ``r0..r1``, columns ``c0..c1`` of a stored level of the source (or of the rendering from
+        that level), channel-first."""
+        if self.render is not None:
+            return self.render(r0, r1, level=level, c0=c0, c1=c1)
+        return np.asarray(result.array(self.source, level)[..., r0:r1, c0:c1])
 
     @property
     def nearest(self) -> bool:
@@ -167,8 +186,9 @@ class NoData:
     bits: int = 0
     discs: tuple[tuple[float, float, float], ...] = ()
 
-    def _discs(self, rows: np.ndarray, width: int, s: int) -> np.ndarray:
-        cols = (np.arange(width) + 0.5) * s - 0.5
+    def _discs(self, rows: np.ndarray, cols: np.ndarray, s: int) -> np.ndarray:
+        width = cols.size
+        cols = (cols + 0.5) * s - 0.5
         yy = ((rows + 0.5) * s - 0.5)[:, None]
         out = np.zeros((rows.size, width), bool)
         for cx, cy, r in self.discs:
@@ -177,10 +197,13 @@ class NoData:
 
     def rows(self, r0: int, r1: int) -> np.ndarray:
         """(r1 - r0, width) bool: no data at level 0, rows r0..r1."""
-        width = int(self.result.attrs["width"])
-        out = self._discs(np.arange(r0, r1), width, 1)
+        return self.region(0, r0, r1, 0, int(self.result.attrs["width"]))
+
+    def region(self, level: int, r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
+        """(r1 - r0, c1 - c0) bool: no data at a stored level, rows r0..r1, columns c0..c1."""
+        out = self._discs(np.arange(r0, r1), np.arange(c0, c1), 2 ** level)
         if self.bits:
-            out |= (np.asarray(self.result.array("flags", 0)[r0:r1, :]) & self.bits) != 0
+            out |= (np.asarray(self.result.array("flags", level)[r0:r1, c0:c1]) & self.bits) != 0
         return out
 
     def has_level(self, level: int) -> bool:
@@ -193,7 +216,7 @@ class NoData:
             height, width = flags.shape
         else:
             width, height = level_size(int(self.result.attrs["width"]), int(self.result.attrs["height"]), 2 ** level)
-        out = self._discs(np.arange(height), width, 2 ** level)
+        out = self._discs(np.arange(height), np.arange(width), 2 ** level)
         return out | ((flags & self.bits) != 0) if flags is not None else out
 
 
@@ -236,16 +259,6 @@ def _codes(lo, hi) -> tuple[list[float], list[float]]:
     return _plain(q.scale), _plain(q.bias)
 
 
-def _strips(height: int, strip: int) -> Iterable[tuple[int, int]]:
-    for r0 in range(0, height, strip):
-        yield r0, min(height, r0 + strip)
-
-
-def _block(result, name: str, r0: int, r1: int) -> np.ndarray:
-    arr = result.array(name, 0)
-    return np.asarray(arr[..., r0:r1, :])
-
-
 def plan_layers(result, names: Sequence[str] = LAYERS, *, colour_format: str = "jpg",
                 strip: int = 512, transparent: bool = False) -> list[LayerEncoder]:
     """Decide the exported layers and their 8-bit numbers from one pass over the result.
@@ -267,31 +280,61 @@ def plan_layers(result, names: Sequence[str] = LAYERS, *, colour_format: str = "
     -------
     list of LayerEncoder
     """
+    present = present_layers(result, names, colour_format)
+    height = int(result.attrs.get("height") or result.array(SOURCE_OF.get(present[0], present[0])).shape[-2]) \
+        if present else 0
+    ranges: tuple[dict, dict] = ({}, {})
+    for r0, r1 in strips(height, strip):
+        ranges = merge_ranges(ranges, block_ranges(result, present, r0, r1))
+    return encoders_of(result, present, ranges, colour_format=colour_format, transparent=transparent)
+
+
+SOURCE_OF = {"colour": "rgb"}
+"""The result layer an exported layer is made from, where the names differ."""
+
+
+def present_layers(result, names: Sequence[str] = LAYERS, colour_format: str = "jpg") -> list[str]:
+    """The layers of ``names`` (from :data:`LAYERS`) that the result has; bad names are one error."""
     unknown = set(names) - set(LAYERS)
     if unknown:
         raise ParameterError(f"layers: unknown {sorted(unknown)}; choose from {', '.join(LAYERS)}")
     if colour_format not in ("jpg", "png"):
         raise ParameterError(f"colour_format: {colour_format!r}; use 'jpg' or 'png'")
-    source_of = {"colour": "rgb"}
-    present = [n for n in names if source_of.get(n, n) in result.layers]
-    height = int(result.attrs.get("height") or result.array(source_of.get(present[0], present[0])).shape[-2]) \
-        if present else 0
+    return [n for n in names if SOURCE_OF.get(n, n) in result.layers]
+
+
+def block_ranges(result, present: Sequence[str], r0: int, r1: int, c0: int = 0,
+                 c1: int | None = None) -> tuple[dict, dict]:
+    """``(lo, hi)`` by source layer over rows r0..r1, columns c0..c1 of level 0 (what the 8-bit
+    numbers come from): per plane for the coefficients, 0 and the maximum for the others."""
     lo: dict[str, np.ndarray] = {}
     hi: dict[str, np.ndarray] = {}
-    for r0, r1 in _strips(height, strip):
-        for name in present:
-            src = source_of.get(name, name)
-            block = _block(result, src, r0, r1)
-            block = np.nan_to_num(block, nan=0.0, posinf=0.0, neginf=0.0) if block.dtype.kind == "f" else block
-            if src == "coefficients":
-                b_lo, b_hi = block.min(axis=(1, 2)), block.max(axis=(1, 2))
-            elif src == "normals":
-                continue
-            else:
-                b_lo = np.zeros(1)
-                b_hi = np.atleast_1d(np.clip(block, 0, None).max()).astype(np.float64)
-            lo[src] = b_lo if src not in lo else np.minimum(lo[src], b_lo)
-            hi[src] = b_hi if src not in hi else np.maximum(hi[src], b_hi)
+    for name in present:
+        src = SOURCE_OF.get(name, name)
+        if src == "normals":
+            continue
+        block = np.asarray(result.array(src, 0)[..., r0:r1, c0:c1])
+        block = np.nan_to_num(block, nan=0.0, posinf=0.0, neginf=0.0) if block.dtype.kind == "f" else block
+        if src == "coefficients":
+            lo[src], hi[src] = block.min(axis=(1, 2)), block.max(axis=(1, 2))
+        else:
+            lo[src], hi[src] = np.zeros(1), np.atleast_1d(np.clip(block, 0, None).max()).astype(np.float64)
+    return lo, hi
+
+
+def merge_ranges(a: tuple[dict, dict], b: tuple[dict, dict]) -> tuple[dict, dict]:
+    """The ranges of two blocks together."""
+    lo, hi = dict(a[0]), dict(a[1])
+    for src in b[0]:
+        lo[src] = b[0][src] if src not in lo else np.minimum(lo[src], b[0][src])
+        hi[src] = b[1][src] if src not in hi else np.maximum(hi[src], b[1][src])
+    return lo, hi
+
+
+def encoders_of(result, present: Sequence[str], ranges: tuple[dict, dict], *, colour_format: str = "jpg",
+                transparent: bool = False) -> list[LayerEncoder]:
+    """The encoders of the ``present`` layers from their ranges over the whole image (:func:`plan_layers`)."""
+    lo, hi = ranges
     out: list[LayerEncoder] = []
     for name in present:
         if name == "colour":
@@ -323,202 +366,6 @@ def plan_layers(result, names: Sequence[str] = LAYERS, *, colour_format: str = "
                                         {"planes": list(planes), "scale": scale, "bias": bias},
                                         lo=c_lo, hi=c_hi, planes=planes))
     return out
-
-
-def _write_band(folder: Path, image: np.ndarray, y0: int, width: int, height: int, tile: int, s: int,
-                exts: Sequence[str], quality: int) -> None:
-    """Write the tiles of scale factor ``s`` whose region starts in a band of a level image.
-
-    ``image`` holds level rows from ``y0 / s`` on (``y0`` in full-resolution pixels, a multiple of
-    ``tile * s``); every tile starting in the band must be complete in it.
-    """
-    step = tile * s
-    band_end = y0 + image.shape[0] * s
-    for y in range(y0, min(height, band_end), step):
-        h = min(step, height - y)
-        hs = math.ceil(h / s)
-        py = (y - y0) // s
-        for x in range(0, width, step):
-            w = min(step, width - x)
-            ws = math.ceil(w / s)
-            crop = image[py : py + hs, x // s : x // s + ws]
-            _write_image(folder / f"{x},{y},{w},{h}" / f"{ws},{hs}" / "0" / "default", crop, exts, quality)
-
-
-def _stored_level(result, enc: LayerEncoder, level: int, size: tuple[int, int],
-                  nodata: NoData | None = None) -> np.ndarray | None:
-    """A multiscale layer's own level, encoded like level 0 and brought to the IIIF size."""
-    if enc.render is not None or result.levels(enc.source) <= level or \
-            (nodata is not None and not nodata.has_level(level)):
-        return None
-    image = enc.encode(result.read(enc.source, level))
-    if nodata is not None:
-        image = _with_alpha(image, nodata.level(level), enc)
-    if image.shape[:2] != (size[1], size[0]):  # a pyramid rounded down where IIIF rounds up
-        interp = cv2.INTER_NEAREST if enc.nearest else cv2.INTER_AREA
-        image = cv2.resize(image, size, interpolation=interp)
-    return image
-
-
-def write_layer(result, enc: LayerEncoder, root: Path, *, tile: int, base_url: str, quality: int = 90,
-                strip: int = 512, nodata: NoData | None = None, max_full: int = MAX_FULL) -> dict[str, Any]:
-    """Write one layer's tiles of every scale factor and its ``info.json`` under ``root / enc.name``.
-
-    Level 0 is read, encoded and tiled one strip of rows at a time and averaged 2 x 2 into level 1 on
-    the way; each further level is made from the previous one (or taken from a multiscale layer's
-    own levels). Memory: one strip of the source plus level 1 (a quarter of level 0) in 8 bit, and
-    level 0 whole only when it is the ``full/max`` image (at most ``max_full`` pixels a side).
-
-    Every image is written as JPEG (Image API level 0) and, for the layers in ``enc.formats``, as PNG
-    too. ``full/max`` is the largest level of at most ``max_full`` pixels a side; when that is not
-    level 0, ``info.json`` says so with ``maxWidth`` / ``maxHeight``. Where ``nodata`` says a pixel has
-    no data, PNG images are transparent there (alpha 0) and JPEG ones hold the surroundings filled in
-    (inpainted), never black.
-
-    Returns
-    -------
-    dict
-        The ``info.json`` content.
-    """
-    width, height = int(result.attrs["width"]), int(result.attrs["height"])
-    factors = scale_factors(width, height, tile)
-    folder = root / enc.name
-    exts = enc.formats
-    strip = max(2 * tile, (strip // (2 * tile)) * 2 * tile)  # whole tile rows, even: 2 x 2 blocks stay inside
-    top = next((i for i, s in enumerate(factors) if max(level_size(width, height, s)) <= max_full), len(factors) - 1)
-    sizes = []
-    level1 = None
-    if len(factors) > 1:
-        w1, h1 = level_size(width, height, 2)
-        level1 = _stored_level(result, enc, 1, (w1, h1), nodata)
-        fill1 = level1 is None
-    image0 = [] if top == 0 else None
-    for r0, r1 in _strips(height, strip):
-        block = enc.encode(enc.block(result, r0, r1))
-        if nodata is not None:
-            block = _with_alpha(block, nodata.rows(r0, r1), enc)
-        _write_band(folder, block, r0, width, height, tile, 1, exts, quality)
-        if image0 is not None:
-            image0.append(block)
-        if len(factors) > 1 and fill1:
-            half = _downsample(block, (w1, math.ceil((r1 - r0) / 2)), enc.nearest)
-            if level1 is None:
-                level1 = np.zeros((h1,) + half.shape[1:], np.uint8)
-            level1[r0 // 2 : r0 // 2 + half.shape[0]] = half
-    if image0 is not None:
-        image0 = np.concatenate(image0, axis=0)
-        _write_full(folder, image0, exts, quality, full=True)
-        sizes.append({"width": width, "height": height})
-    image = level1
-    for i, s in enumerate(factors[1:], start=1):
-        lw, lh = level_size(width, height, s)
-        if i > 1:
-            image = _stored_level(result, enc, i, (lw, lh), nodata)
-            image = _downsample(previous, (lw, lh), enc.nearest) if image is None else image
-        _write_band(folder, image, 0, width, height, tile, s, exts, quality)
-        if (lw <= tile and lh <= tile) or i == top:
-            _write_full(folder, image, exts, quality, full=i == top)
-            sizes.append({"width": lw, "height": lh})
-        previous = image
-    info: dict[str, Any] = {
-        "@context": IMAGE_CONTEXT,
-        "id": f"{base_url}iiif/{enc.name}",
-        "type": "ImageService3",
-        "protocol": "http://iiif.io/api/image",
-        "profile": "level0",
-        "width": width,
-        "height": height,
-        "sizes": sorted(sizes, key=lambda d: d["width"]),
-        "tiles": [{"width": tile, "height": tile, "scaleFactors": factors}],
-    }
-    if top > 0:
-        info["maxWidth"], info["maxHeight"] = level_size(width, height, factors[top])
-    extra = [e for e in exts if e != "jpg"]
-    if extra:
-        info["preferredFormats"] = extra + ["jpg"]
-        info["extraFormats"] = extra
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "info.json").write_text(json.dumps(info, indent=1))
-    return info
-
-
-def _write_image(path: Path, image: np.ndarray, exts: Sequence[str], quality: int) -> None:
-    """``path.<ext>`` for each format; JPEG drops an alpha channel (its no-data pixels are filled in)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    for ext in exts:
-        data = image
-        if ext == "jpg" and image.ndim == 3 and image.shape[2] in (2, 4):
-            data = image[..., :-1] if image.shape[2] == 4 else image[..., 0]
-        path.with_name(f"{path.name}.{ext}").write_bytes(encode_image(np.ascontiguousarray(data), ext, quality=quality))
-
-
-def _write_full(folder: Path, image: np.ndarray, exts: Sequence[str], quality: int, *, full: bool) -> None:
-    names = [f"{image.shape[1]},{image.shape[0]}"] + (["max"] if full else [])
-    for size_name in names:
-        _write_image(folder / "full" / size_name / "0" / "default", image, exts, quality)
-
-
-def _with_alpha(image: np.ndarray, mask: np.ndarray | None, enc: LayerEncoder) -> np.ndarray:
-    """``image`` with an alpha channel (0 where ``mask`` says no data) and those pixels filled in from
-    their surroundings (so a JPEG, which has no alpha, shows no hole either). Class labels are kept."""
-    if mask is None:
-        mask = np.zeros(image.shape[:2], bool)
-    mask = np.asarray(mask, bool)
-    if mask.any() and not enc.nearest and not mask.all():
-        image = cv2.inpaint(np.ascontiguousarray(image), mask.astype(np.uint8), 3, cv2.INPAINT_TELEA)
-    alpha = np.where(mask, 0, 255).astype(np.uint8)
-    if image.ndim == 2:
-        return np.stack([image, alpha], axis=-1)
-    return np.concatenate([image, alpha[..., None]], axis=-1)
-
-
-def scale_factors(width: int, height: int, tile: int) -> list[int]:
-    """Powers of two from 1 until the whole image fits in one tile.
-
-    Parameters
-    ----------
-    width, height : int
-        Full-resolution size in pixels.
-    tile : int
-        Tile size.
-
-    Returns
-    -------
-    list of int
-    """
-    if tile < 16:
-        raise ParameterError(f"tile_size: {tile} is too small; use 256 or 512")
-    out = [1]
-    while math.ceil(width / out[-1]) > tile or math.ceil(height / out[-1]) > tile:
-        out.append(out[-1] * 2)
-    return out
-
-
-def level_size(width: int, height: int, s: int) -> tuple[int, int]:
-    """IIIF size of the full image at scale factor ``s``: ``(ceil(w / s), ceil(h / s))``."""
-    return math.ceil(width / s), math.ceil(height / s)
-
-
-def tile_regions(width: int, height: int, tile: int, s: int) -> Iterable[tuple[int, int, int, int, int, int]]:
-    """Tiles of one scale factor: ``(x, y, w, h, ws, hs)`` in full-resolution / level pixels."""
-    step = tile * s
-    for y in range(0, height, step):
-        for x in range(0, width, step):
-            w, h = min(step, width - x), min(step, height - y)
-            yield x, y, w, h, math.ceil(w / s), math.ceil(h / s)
-
-
-def _downsample(image: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
-    w, h = size
-    if image.shape[1] == w and image.shape[0] == h:
-        return image
-    if nearest:  # the top-left label of each 2 x 2 block: the same for a strip or the whole image
-        return np.ascontiguousarray(image[::2, ::2][:h, :w])
-    if image.shape[1] % 2 or image.shape[0] % 2:
-        # pad odd sizes by edge replication so every output pixel averages a full 2x2 block
-        pad = ((0, image.shape[0] % 2), (0, image.shape[1] % 2)) + ((0, 0),) * (image.ndim - 2)
-        image = np.pad(image, pad, mode="edge")
-    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
 
 
 def viewer_assets() -> Path:
@@ -667,7 +514,7 @@ def export_iiif(
     -------
     Path
     """
-    base = _base_url(base_url)
+    base = base_url_of(base_url)
     attrs = dict(result.attrs)
     if "coefficients" in layers and "coefficients" not in result.layers:
         raise FormatError(f"{result.path}: the result has no coefficients layer; refit it with `tessera fit`")
@@ -679,28 +526,38 @@ def export_iiif(
     encoders = plan_layers(result, layers, colour_format=colour_format, strip=strip, transparent=nodata is not None)
     if not encoders:
         raise FormatError(f"{result.path}: none of the layers {list(layers)} is in the result ({result.layers})")
-    coef_attrs = dict(result.array("coefficients").attrs) if "coefficients" in result.layers else {}
-    relit = _relit_encoder(result)
+    relit = relit_encoder(result)
     with atomic_dir(out, overwrite=overwrite, protect=[p for p in [getattr(result, "path", None)] if p]) as tmp:
         infos = {}
         for enc in ([relit] if relit else []) + encoders:
             infos[enc.name] = write_layer(result, enc, tmp / "iiif", tile=tile_size, base_url=base,
                                           quality=quality, strip=strip, nodata=nodata, max_full=max_full)
             logger.info("%s: layer %s written", out, enc.name)
-        relight_path, ptm_path = _write_rti(result, tmp) if rti and relit else (None, None)
-        shown = ([("relit", RELIT_LABEL)] if relit else []) + [
-            (e.name, LABELS.get(e.name, e.name)) for e in encoders if e.kind != "coefficients"]
-        manifest = make_manifest(shown, infos, attrs, base, title or Path(str(result.path)).name,
-                                 publication=publication_of(result), relight=relight_path, ptm=ptm_path,
-                                 erti_profile=ERTI_PROFILE, context=PRESENTATION_CONTEXT)
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-        erti = _erti(encoders, infos, attrs, coef_attrs, tile_size, pixel_size_mm=_pixel_size_mm(result))
-        (tmp / "erti.json").write_text(json.dumps(erti, indent=1))
-        if viewer:
-            for asset in viewer_assets().iterdir():
-                if asset.suffix in (".html", ".js", ".css"):
-                    shutil.copyfile(asset, tmp / asset.name)  # created per the umask, not as the source is
+        relight_path, ptm_path = write_rti(result, tmp) if rti and relit else (None, None)
+        write_metadata(folder_writer(tmp), result, encoders, infos, base=base, title=title, relit=relit is not None,
+                       relight=relight_path, ptm=ptm_path, tile_size=tile_size, viewer=viewer)
     return Path(out)
+
+
+def write_metadata(put, result, encoders: Sequence[LayerEncoder], infos: dict[str, dict], *, base: str,
+                   title: str | None, relit: bool, relight: str | None, ptm: str | None, tile_size: int,
+                   viewer: bool = True, erti_hook: Callable[[dict], dict] | None = None) -> None:
+    """``manifest.json``, ``erti.json`` (through ``erti_hook`` when given) and the viewer's files,
+    through ``put(rel, data)``: what an export holds besides its images, written once at its end."""
+    attrs = dict(result.attrs)
+    coef_attrs = dict(result.array("coefficients").attrs) if "coefficients" in result.layers else {}
+    shown = ([("relit", RELIT_LABEL)] if relit else []) + [
+        (e.name, LABELS.get(e.name, e.name)) for e in encoders if e.kind != "coefficients"]
+    manifest = make_manifest(shown, infos, attrs, base, title or Path(str(result.path)).name,
+                             publication=publication_of(result), relight=relight, ptm=ptm,
+                             erti_profile=ERTI_PROFILE, context=PRESENTATION_CONTEXT)
+    erti = _erti(list(encoders), infos, attrs, coef_attrs, tile_size, pixel_size_mm=_pixel_size_mm(result))
+    if viewer:
+        for asset in sorted(viewer_assets().iterdir()):
+            if asset.suffix in (".html", ".js", ".css"):
+                put(asset.name, asset.read_bytes())
+    put("erti.json", json.dumps(erti_hook(erti) if erti_hook else erti, indent=1).encode())
+    put("manifest.json", json.dumps(manifest, indent=1).encode())
 
 
 RELIT_LABEL = "relit: the mean of the captures (sRGB; no data filled in)"
@@ -709,7 +566,7 @@ LABELS = {"colour": "colour (albedo, scaled to its maximum)", "normals": "normal
 """The Choice's labels (what Mirador's layers panel lists)."""
 
 
-def _relit_encoder(result) -> LayerEncoder | None:
+def relit_encoder(result) -> LayerEncoder | None:
     """The first image's layer (:func:`pipeline.io.export_manifest.mean_light_renderer`), JPEG only so
     that no-data areas are filled in; None when the result cannot be relit."""
     if not {"coefficients", "rgb"} <= set(result.layers) or not result.lights.size:
@@ -718,7 +575,7 @@ def _relit_encoder(result) -> LayerEncoder | None:
                         formats=("jpg",), render=mean_light_renderer(result, model_of(result.attrs)))
 
 
-def _write_rti(result, folder: Path) -> tuple[str | None, str | None]:
+def write_rti(result, folder: Path) -> tuple[str | None, str | None]:
     """``relight/`` and ``rti.ptm`` in ``folder``; a basis neither can hold is logged and skipped."""
     paths: list[str | None] = []
     for name, write, link in (("relight", write_relight, "relight/info.json"), ("rti.ptm", write_ptm, "rti.ptm")):
@@ -741,7 +598,7 @@ def _pixel_size_mm(result) -> float | None:
     return float(value) if isinstance(value, (int, float)) and value > 0 else None
 
 
-def _base_url(base_url: str | None) -> str:
+def base_url_of(base_url: str | None) -> str:
     """The export's base URL, absolute and ending in ``/``."""
     base = DEFAULT_BASE_URL if base_url is None else str(base_url)
     parts = urlsplit(base)

@@ -47,9 +47,10 @@ def publication_of(result) -> dict[str, Any]:
     return dict(meta) if isinstance(meta, dict) else {}
 
 
-def mean_light_renderer(result, model) -> Callable[[int, int], np.ndarray]:
-    """``render(r0, r1)`` -> (3, rows, cols) sRGB display values (0..1): the plain relighting of rows
-    ``r0..r1`` averaged over (at most :data:`RELIT_LIGHTS` of) the capture's lights."""
+def mean_light_renderer(result, model) -> Callable[..., np.ndarray]:
+    """``render(r0, r1, level=0, c0=0, c1=None)`` -> (3, rows, cols) sRGB display values (0..1): the
+    plain relighting of rows ``r0..r1`` (columns ``c0..c1``) of a stored level, averaged over (at most
+    :data:`RELIT_LIGHTS` of) the capture's lights."""
     from pipeline.render import RenderParams, relight  # lazy: pipeline.render loads the bases
 
     attrs = result.attrs
@@ -59,8 +60,8 @@ def mean_light_renderer(result, model) -> Callable[[int, int], np.ndarray]:
     gain = float(attrs.get("luminance_scale") or full_range(attrs)) / full_range(attrs)
     linear = attrs.get("encoding") == "linear"
 
-    def render(r0: int, r1: int) -> np.ndarray:
-        layers = {n: np.nan_to_num(np.asarray(result.array(n, 0)[..., r0:r1, :], dtype=np.float32))
+    def render(r0: int, r1: int, level: int = 0, c0: int = 0, c1: int | None = None) -> np.ndarray:
+        layers = {n: np.nan_to_num(np.asarray(result.array(n, level)[..., r0:r1, c0:c1], dtype=np.float32))
                   for n in ("coefficients", "rgb")}
         total = sum(relight(layers, s, params, model=model).astype(np.float64) for s in lights)
         value = np.clip(gain * total / len(lights), 0.0, 1.0)
