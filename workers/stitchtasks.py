@@ -53,7 +53,7 @@ from stitching.registration import registration_layer
 from workers.storeio import current_worker
 
 __all__ = ["CountingStore", "open_group", "threshold_task", "pair_task", "gain_task", "blend_task",
-           "pyramid_task", "marker_ok", "write_marker", "chunk_key", "tile_spec", "url_fs"]
+           "pyramid_task", "marker_ok", "write_marker", "chunk_key", "tile_spec", "url_fs", "on_worker"]
 
 _META_CACHE: OrderedDict[tuple[str, str], bytes] = OrderedDict()
 _META_LOCK = threading.Lock()
@@ -97,7 +97,7 @@ class CountingStore(WrapperStore):
         await self._store.set(key, value)
 
 
-def _on_worker() -> None:
+def on_worker() -> None:
     """On a dask worker, OpenCV keeps to the task's thread: the worker's threads are its share of the cores."""
     if current_worker() is not None and cv2.getNumThreads() != 1:
         cv2.setNumThreads(1)
@@ -169,7 +169,7 @@ class _StoreLayers:
 
 def threshold_task(tiles: list[dict], options, key, params: dict, sigma: float) -> dict:
     """The null threshold of overlaps of ``key`` (rows, cols) px from a few of ``tiles``."""
-    _on_worker()
+    on_worker()
     t0 = time.perf_counter()
     layers = _StoreLayers(tiles, options, sigma)
     threshold, scores = threshold_for(layers, tuple(key), AlignParams(**params))
@@ -196,7 +196,7 @@ def _shift(box) -> np.ndarray:
 def pair_task(tiles: dict, options, i: int, j: int, seed_t, known: dict, params: dict, sigma: float):
     """Register tile ``j`` onto tile ``i`` (``tiles``: index -> tile spec); returns
     ``(PairMatch or None, info)``. ``known``: the thresholds already measured, by size."""
-    _on_worker()
+    on_worker()
     t0 = time.perf_counter()
     p = AlignParams(**params)
     order = sorted(tiles)
@@ -241,7 +241,7 @@ def _sample(array, pts: np.ndarray) -> tuple[np.ndarray, int]:
 
 def gain_task(tile_i: dict, tile_j: dict, options, transform_ij, angle_i: float, angle_j: float, basis: str) -> dict:
     """The luminance ratio of tiles i and j over their overlap (the pair's ``transform_ij``: j -> i)."""
-    _on_worker()
+    on_worker()
     t0 = time.perf_counter()
     opened = [open_group(t["url"], options, token=t["token"]) for t in (tile_i, tile_j)]
     pts = overlap_points(tuple(tile_i["shape"]), tuple(tile_j["shape"]), np.asarray(transform_ij, float),
@@ -340,7 +340,7 @@ def _write_chunk(plan: dict, level: int, cy: int, cx: int, values: dict[str, np.
 
 def blend_task(plan: dict, tiles: list[dict], cy: int, cx: int) -> dict:
     """Blend chunk (cy, cx) of level 0 of every layer from ``tiles`` (those reaching it) and write it."""
-    _on_worker()
+    on_worker()
     t0 = time.perf_counter()
     if marker_ok(plan, 0, cy, cx) is not None:
         return {"level": 0, "skipped": True, "seconds": time.perf_counter() - t0, "read": 0, "written": 0}
@@ -357,7 +357,7 @@ def blend_task(plan: dict, tiles: list[dict], cy: int, cx: int) -> dict:
 def pyramid_task(plan: dict, level: int, cy: int, cx: int, *below) -> dict:
     """Chunk (cy, cx) of ``level`` of every layer, from the 2 x 2 chunks of ``level - 1`` in the store
     (``below``: those chunks' tasks, so this one runs after them)."""
-    _on_worker()
+    on_worker()
     t0 = time.perf_counter()
     if marker_ok(plan, level, cy, cx) is not None:
         return {"level": level, "skipped": True, "seconds": time.perf_counter() - t0, "read": 0, "written": 0}

@@ -1,0 +1,266 @@
+"""The static export of a result in a store (a stitched mosaic), made by tasks on the current dask
+scheduler that read the stored pyramid and write the export straight into the store:
+
+1. the 8-bit numbers: one task per block of :data:`RANGE_SIDE` pixels a side of level 0 for its
+   ranges (:func:`pipeline.io.export_iiif.block_ranges`), merged here into the encoders;
+2. the images: one task per unit of every layer (:func:`pipeline.io.export_tiles.layer_units`: a
+   region of tiles of one level, read from the stored level's window, or a layer's tail), writing
+   its images into ``<export>/iiif/<layer>/`` and then its marker
+   ``<export>.units/<layer>/<unit>.json`` (the size of every image it wrote). A re-run skips a unit
+   whose marker is there, for the same export, with every image at its size; a unit cut short has
+   no marker and is made again;
+3. ``relight/`` and ``rti.ptm`` (:func:`pipeline.io.export_iiif.write_rti`): one task on the worker's
+   own scratch, for a result of at most :data:`RTI_MAX_PIXELS` (their images are whole planes); a
+   larger one's export has neither (logged, and the manifest links none);
+4. every layer's ``info.json``, ``erti.json`` and ``manifest.json`` (last) written here once;
+5. ``export.zip`` (with ``zip_url``): one task streams every file of the export from the store into
+   one object.
+
+The job reads the result's metadata and its coarsest level of flags, never a pyramid level: its
+memory and disk stay flat with the size of the mosaic. The images are those of the local export
+(:func:`pipeline.io.export_iiif.export_iiif`) of the same result, byte for byte: both run the same
+units.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import tempfile
+import time
+import zipfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import dask
+
+from pipeline.errors import FormatError
+from pipeline.io.export_iiif import (
+    LAYERS,
+    NoData,
+    base_url_of,
+    block_ranges,
+    encoders_of,
+    merge_ranges,
+    nodata_of,
+    present_layers,
+    relit_encoder,
+    write_metadata,
+    write_rti,
+)
+from pipeline.io.export_manifest import mean_light_renderer
+from pipeline.io.export_tiles import MAX_FULL, layer_info, layer_units, unit_name, write_unit
+from pipeline.io.result import Result, open_store_result
+from pipeline.rbf import model_of
+from storage.store import push_tree, store_fs, store_path, with_retries
+from workers.stitchtasks import on_worker, open_group
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["RANGE_SIDE", "RTI_MAX_PIXELS", "export_in_store", "range_task", "unit_task", "rti_task", "zip_task"]
+
+#: side of the level-0 blocks whose ranges one task reads
+RANGE_SIDE = 1024
+#: the largest result (pixels) whose relight/ and rti.ptm are made: their images are whole planes
+RTI_MAX_PIXELS = MAX_FULL * MAX_FULL
+#: bytes of images a unit task holds before it puts them into the store
+PUT_BYTES = 32 * 1024 * 1024
+
+
+def _open(url: str, options: Mapping | None, token: str):
+    """The result at ``url`` through a counting store (its metadata cached in this process by ``token``)."""
+    group, counting = open_group(url, dict(options or {}), token=token)
+    return Result(url, group), counting
+
+
+class _StorePut:
+    """``put(rel, data)`` into the store under ``root``: batched (one concurrent call per batch),
+    retried, the size of every object kept for the unit's marker."""
+
+    def __init__(self, fs, root: str, wait: float | None):
+        self.fs, self.root, self.wait = fs, root.rstrip("/"), wait
+        self.sizes: dict[str, int] = {}
+        self._batch: dict[str, bytes] = {}
+        self._bytes = 0
+
+    def __call__(self, rel: str, data: bytes) -> None:
+        self._batch[f"{self.root}/{rel}"] = data
+        self.sizes[rel] = len(data)
+        self._bytes += len(data)
+        if self._bytes >= PUT_BYTES:
+            self.flush()
+
+    def flush(self) -> None:
+        batch, self._batch, self._bytes = self._batch, {}, 0
+        if batch:
+            with_retries(lambda: self.fs.pipe(batch), f"writing {len(batch)} export images under {self.root}",
+                         seconds=self.wait)
+
+
+def range_task(url: str, store: Mapping, token: str, present: list[str], box: tuple[int, int, int, int]):
+    """The ranges (:func:`pipeline.io.export_iiif.block_ranges`) of one block of level 0."""
+    t0 = time.perf_counter()
+    result, counting = _open(url, store.get("options"), token)
+    ranges = block_ranges(result, present, *box)
+    return ranges, {"seconds": time.perf_counter() - t0, "read": counting.read, "written": 0, "skipped": 0}
+
+
+def unit_task(url: str, store: Mapping, token: str, enc, unit: tuple, export: str, *, tile: int, quality: int,
+              nodata: tuple | None, max_full: int, identity: str) -> tuple[None, dict]:
+    """Write one unit of a layer's images (and then its marker) into the export at ``export``."""
+    t0 = time.perf_counter()
+    on_worker()
+    fs = store_fs(store)
+    wait = store.get("retry_seconds")
+    marker = f"{export.rstrip('/')}.units/{enc.name}/{unit_name(unit)}.json"
+    if _unit_done(fs, export, marker, identity, wait):
+        return None, {"seconds": time.perf_counter() - t0, "read": 0, "written": 0, "skipped": 1}
+    result, counting = _open(url, store.get("options"), token)
+    if enc.kind == "relit":
+        enc = dataclasses.replace(enc, render=mean_light_renderer(result, model_of(result.attrs)))
+    holes = NoData(result, *nodata) if nodata is not None else None
+    put = _StorePut(fs, f"{export.rstrip('/')}/iiif", wait)
+    write_unit(result, enc, unit, put, tile=tile, quality=quality, nodata=holes, max_full=max_full)
+    put.flush()
+    doc = json.dumps({"identity": identity, "files": put.sizes}).encode()
+    with_retries(lambda: fs.pipe_file(marker, doc), f"writing {marker}", seconds=wait)  # last: the unit is done
+    return None, {"seconds": time.perf_counter() - t0, "read": counting.read, "written": sum(put.sizes.values()),
+                  "skipped": 0}
+
+
+def _unit_done(fs, export: str, marker: str, identity: str, wait) -> bool:
+    """Is the unit's marker there, for this export, with every image it names at its size?"""
+    try:
+        doc = json.loads(with_retries(lambda: fs.cat_file(marker), f"reading {marker}", seconds=wait))
+    except (FileNotFoundError, ValueError):
+        return False
+    if doc.get("identity") != identity:
+        return False
+    root = f"{export.rstrip('/')}/iiif"
+    try:
+        return all(fs.size(f"{root}/{rel}") == size for rel, size in doc.get("files", {}).items())
+    except FileNotFoundError:
+        return False
+
+
+def rti_task(url: str, store: Mapping, export: str) -> tuple[tuple[str | None, str | None], dict]:
+    """``relight/`` and ``rti.ptm`` made on this worker's scratch from the stored result, put into the
+    export; their links in the export (None: not made)."""
+    t0 = time.perf_counter()
+    fs = store_fs(store)
+    result = open_store_result(url, store.get("options"))
+    with tempfile.TemporaryDirectory(prefix="rti-") as tmp:
+        links = write_rti(result, Path(tmp))
+        written = sum(p.stat().st_size for p in Path(tmp).rglob("*") if p.is_file())
+        with_retries(lambda: push_tree(fs, Path(tmp), export.rstrip("/")), f"writing relight/ under {export}",
+                     seconds=store.get("retry_seconds"))
+    return links, {"seconds": time.perf_counter() - t0, "read": 0, "written": written, "skipped": 0}
+
+
+def zip_task(export: str, zip_path: str, store: Mapping, folder: str = "export") -> tuple[None, dict]:
+    """Every file of the export, streamed from the store into one zip object at ``zip_path``
+    (under ``folder/`` in the archive); written to a temporary object and moved into place."""
+    t0 = time.perf_counter()
+    fs = store_fs(store)
+    root = export.rstrip("/")
+    fs.invalidate_cache(root)
+    files = sorted(fs.find(root))
+    tmp = f"{zip_path}.tmp"
+    read = 0
+    with fs.open(tmp, "wb") as fh, zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for path in files:
+            data = with_retries(lambda p=path: fs.cat_file(p), f"reading {path}", seconds=store.get("retry_seconds"))
+            read += len(data)
+            zf.writestr(f"{folder}/{path[len(root) + 1:]}", data)
+    fs.mv(tmp, zip_path)
+    return None, {"seconds": time.perf_counter() - t0, "read": read, "written": fs.size(zip_path), "skipped": 0}
+
+
+def _identity(enc, unit_args: dict) -> str:
+    """What a unit's images depend on besides the result: the encoder's numbers and the export's options."""
+    doc = {"enc": [enc.name, enc.kind, enc.fmt, list(enc.formats), enc.meta, list(enc.planes),
+                   None if enc.lo is None else enc.lo.tolist(), None if enc.hi is None else enc.hi.tolist()],
+           **{k: v for k, v in unit_args.items() if k != "identity"}}
+    return hashlib.sha1(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _compute(tasks: list, step: str, timings: dict) -> list:
+    """Run ``tasks`` (dask delayed, each giving ``(value, info)``) on the current scheduler; record the
+    step's wall time and its tasks' seconds, store bytes read and written, and units skipped."""
+    t0 = time.perf_counter()
+    results = list(dask.compute(*tasks)) if tasks else []
+    infos = [r[1] for r in results]
+    timings[step] = {"wall": time.perf_counter() - t0, "tasks": len(tasks),
+                     **{k: sum(i.get(k, 0) for i in infos) for k in ("seconds", "read", "written", "skipped")}}
+    return results
+
+
+def _ranges(url: str, store: Mapping, token: str, result, present: list[str], timings: dict):
+    """Step 1: the ranges of every layer over level 0, one task per block."""
+    width, height = int(result.attrs["width"]), int(result.attrs["height"])
+    task = dask.delayed(range_task, pure=False)
+    boxes = [(r, min(height, r + RANGE_SIDE), c, min(width, c + RANGE_SIDE))
+             for r in range(0, height, RANGE_SIDE) for c in range(0, width, RANGE_SIDE)]
+    ranges: tuple[dict, dict] = ({}, {})
+    for block, _ in _compute([task(url, dict(store), token, present, box) for box in boxes], "ranges", timings):
+        ranges = merge_ranges(ranges, block)
+    return ranges
+
+
+def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], *, title: str | None = None,
+                    tile_size: int = 256, quality: int = 90, base_url: str | None = None, max_full: int = MAX_FULL,
+                    zip_url: str | None = None, erti_hook: Callable[[dict], dict] | None = None,
+                    progress: Callable[[float, str], None] | None = None) -> dict:
+    """Export the result at ``result_url`` (in ``store``: :meth:`api.storage.Storage.job_store`'s
+    mapping) to the folder ``export_url`` in the store, by tasks on the current dask scheduler, as
+    :func:`pipeline.io.export_iiif.export_iiif` would locally (every layer, the viewer's files);
+    with ``zip_url`` also the export as one zip there. ``erti_hook(doc)`` may change ``erti.json``.
+
+    Returns the timings of the steps (wall seconds, task seconds, store bytes read and written).
+    """
+    report = progress or (lambda f, s: None)
+    timings: dict[str, dict] = {}
+    fs = store_fs(store)
+    base = base_url_of(base_url)
+    result = open_store_result(result_url, store.get("options"))
+    if not {"width", "height"} <= set(result.attrs) or "coefficients" not in result.layers:
+        raise FormatError(f"{result_url}: no width / height attrs or no coefficients layer; the store export "
+                          "reads stitched mosaics (`tessera run`, or a service job)")
+    token = hashlib.sha1(f"{result_url}#{json.dumps(result.attrs.get('stitch'), default=str)}".encode()).hexdigest()[:16]
+    export = store_path(export_url).rstrip("/")
+    nodata = nodata_of(result)
+    present = present_layers(result, LAYERS)
+    report(0.0, "export: ranges")
+    encoders = encoders_of(result, present, _ranges(result_url, store, token, result, present, timings),
+                           transparent=nodata is not None)
+    relit = relit_encoder(result)
+    layers = ([dataclasses.replace(relit, render=None)] if relit else []) + encoders
+    rti = dask.delayed(rti_task, pure=False)(result_url, dict(store), export) \
+        if relit and result.width * result.height <= RTI_MAX_PIXELS else None
+    if relit and rti is None:
+        logger.warning("%s: %d x %d pixels: no relight/ nor rti.ptm in the export (their images are whole planes)",
+                       result_url, result.width, result.height)
+    report(0.1, "export: images")
+    task = dask.delayed(unit_task, pure=False)
+    args = {"tile": tile_size, "quality": quality, "max_full": max_full,
+            "nodata": (nodata.bits, nodata.discs) if nodata is not None else None}
+    tasks = [task(result_url, dict(store), token, enc, unit, export, identity=_identity(enc, {**args, "unit": unit}),
+                  **args)
+             for enc in layers for unit in layer_units(result, enc, tile=tile_size, max_full=max_full, nodata=nodata)]
+    done = _compute(tasks + ([rti] if rti is not None else []), "images", timings)
+    relight, ptm = done[-1][0] if rti is not None else (None, None)
+    report(0.9, "export: metadata")
+    put = _StorePut(fs, export, store.get("retry_seconds"))
+    infos = {enc.name: layer_info(result, enc, tile=tile_size, base_url=base, max_full=max_full) for enc in layers}
+    for name, info in infos.items():
+        put(f"iiif/{name}/info.json", json.dumps(info, indent=1).encode())
+    write_metadata(put, result, encoders, infos, base=base, title=title, relit=relit is not None, relight=relight,
+                   ptm=ptm, tile_size=tile_size, erti_hook=erti_hook)
+    put.flush()
+    if zip_url:
+        report(0.95, "export: zip")
+        _compute([dask.delayed(zip_task, pure=False)(export, store_path(zip_url), dict(store))], "zip", timings)
+    return timings
