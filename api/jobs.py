@@ -42,6 +42,7 @@ from datetime import datetime, timedelta, timezone
 from functools import partial
 from pathlib import Path
 
+import dask
 from distributed import fire_and_forget, secede
 from fsspec.core import url_to_fs
 from sqlalchemy import Engine, func, select, update
@@ -54,13 +55,14 @@ from api.limits import prune
 from api.schemas.jobs import job_public
 from api.settings import Settings
 from api.storage import Storage
-from pipeline.errors import CaptureError, TesseraError
+from pipeline.errors import CaptureError, FormatError, TesseraError
 from pipeline.io.export_iiif import export_iiif
-from pipeline.io.result import open_result
+from pipeline.io.result import open_result, open_store_result
 from pipeline.options import CampaignOptions
 from workers.backends import load_cluster_config, resolve_cluster
-from workers.cluster import get_client
+from workers.cluster import client_for, get_client
 from workers.storecampaign import run_campaign_in_store
+from workers.storeexport import export_in_store
 from storage.store import fetch_tree, push_tree, store_path
 from workers.storeio import worker_closing
 
@@ -203,36 +205,19 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         with factory() as s:
             state["steps_done"] = list(s.get(models.Job, job_id).steps_done or [])
         run = load_function(job_function)
-        if store and job_function == DEFAULT_JOB_FUNCTION:  # each tile's task stages its own files
-
-            write({}, log="staging the capture files from the store tile by tile, each on the worker that fits it")
+        if store and job_function == DEFAULT_JOB_FUNCTION:  # tiles, stitch and export: tasks on the store
+            write({}, log="staging the capture files from the store tile by tile, each on the worker that fits it; "
+                          "the stitch and the export are tasks that read and write the store")
             staged = _StagedJob(store, campaign_dir, out, job_id)
-            run = partial(run_campaign_in_store, campaign_dir, store=store, result_url=out)
-            campaign_dir, out = staged.fetch(capture=False)
-        elif store:
-            write({}, log="staging the capture files from the store into a scratch folder")
-            staged = _StagedJob(store, campaign_dir, out, job_id)
-            campaign_dir, out = staged.fetch()
-        result = Path(out)
-        if _finished_result(result):
-            write({}, log="reusing the finished result of an earlier attempt")
+            result = _campaign_in_store(staged, campaign_dir, out, params, scheduler, progress, export, write)
         else:
-            share = 0.9 if export else 1.0
-            options = CampaignOptions.model_validate(params)  # as validated at submit
-            args = () if isinstance(run, partial) else (Path(campaign_dir),)
-            result = Path(run(*args, result, options=options, scheduler=scheduler,
-                              progress=lambda f, s: progress(share * float(f), s)) or out)
-        if export:
-            progress(0.92, "export")
-            try:
-                export_result(result, result.parent / "export", title=_campaign_name(campaign_dir))
-            except Exception as exc:  # the result stands without its static export
-                write({}, log=f"no static export: {type(exc).__name__}: {exc}", level="warning")
-        if staged is not None:
-            progress(0.96, "upload")
-            result = staged.push(result)
+            if store:
+                write({}, log="staging the capture files from the store into a scratch folder")
+                staged = _StagedJob(store, campaign_dir, out, job_id)
+                campaign_dir, out = staged.fetch()
+            result = _campaign_here(run, campaign_dir, out, params, scheduler, progress, export, write, staged)
         status, message, level = "succeeded", "finished", "info"
-        values = {"progress": 1.0, "result_path": str(result), "error": None}
+        values = {"progress": 1.0, "result_path": result, "error": None}
     except Exception as exc:  # stopped on purpose, or the job failed
         reason = exc.reason if isinstance(exc, JobStopped) else state["stop"]  # the job may wrap our stop
         if reason == "cancelled":
@@ -276,6 +261,77 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
     return status if n else "stale"
 
 
+def _campaign_here(run, campaign_dir: str, out: str, params: dict, scheduler, progress, export: bool, write,
+                   staged: _StagedJob | None) -> str:
+    """A job on local files (or on staged copies of the store's): run it, export the result, put both
+    back into the store when staged. Returns the result's path (its URL when staged)."""
+    result = Path(out)
+    if _finished_result(result):
+        write({}, log="reusing the finished result of an earlier attempt")
+    else:
+        share = 0.9 if export else 1.0
+        options = CampaignOptions.model_validate(params)  # as validated at submit
+        args = () if isinstance(run, partial) else (Path(campaign_dir),)
+        result = Path(run(*args, result, options=options, scheduler=scheduler,
+                          progress=lambda f, s: progress(share * float(f), s)) or out)
+    if export:
+        progress(0.92, "export")
+        try:
+            export_result(result, result.parent / "export", title=_campaign_name(campaign_dir))
+        except Exception as exc:  # the result stands without its static export
+            write({}, log=f"no static export: {type(exc).__name__}: {exc}", level="warning")
+    if staged is not None:
+        progress(0.96, "upload")
+        result = staged.push(result)
+    return str(result)
+
+
+def _campaign_in_store(staged: _StagedJob, campaign_url: str, out_url: str, params: dict, scheduler, progress,
+                       export: bool, write) -> str:
+    """A campaign job whose files stay in the store: the tiles' fits, the stitch and the export are
+    tasks that read and write the store, so no tile result and no level of the mosaic comes to this
+    machine (:func:`workers.storecampaign.run_campaign_in_store` with ``mosaic_url``,
+    :func:`workers.storeexport.export_in_store`). Returns the mosaic's URL (the result)."""
+    if _finished_in_store(out_url, staged.store):
+        write({}, log="reusing the finished result of an earlier attempt")
+    else:
+        share = 0.9 if export else 1.0
+        _, local_out = staged.fetch(capture=False)  # the campaign's local description only
+        run_campaign_in_store(campaign_url, Path(local_out), store=staged.store, result_url=out_url,
+                              mosaic_url=out_url, options=CampaignOptions.model_validate(params), scheduler=scheduler,
+                              progress=lambda f, s: progress(share * float(f), s))
+    if export:
+        progress(0.92, "export")
+        try:
+            export_stored_result(out_url, staged.store, scheduler, title=staged.campaign_name(),
+                                 progress=lambda f, s: progress(0.92 + 0.07 * float(f), s))
+        except JobStopped:
+            raise
+        except Exception as exc:  # the result stands without its static export
+            write({}, log=f"no static export: {type(exc).__name__}: {relative_paths(str(exc), campaign_url)}",
+                  level="warning")
+    return out_url
+
+
+def _finished_in_store(url: str, store: dict) -> bool:
+    """Is the mosaic at ``url`` whole (its root attrs, written last, say it is a result)?"""
+    try:
+        open_store_result(url, store.get("options"))
+        return True
+    except FormatError:
+        return False
+
+
+def export_stored_result(result_url: str, store: dict, scheduler: str | None, *, title: str,
+                         progress=None) -> dict:
+    """The static export of a result in the store, by tasks on the cluster, beside it in the store
+    (``export/`` and ``export.zip``, where the service serves them from). Returns its timings."""
+    parent = result_url.rstrip("/").rsplit("/", 1)[0]
+    with client_for(scheduler, set_as_default=False, timeout="120s") as client, dask.config.set(scheduler=client.get):
+        return export_in_store(result_url, f"{parent}/export", store, title=title, zip_url=f"{parent}/export.zip",
+                               erti_hook=public_erti, progress=progress)
+
+
 def relative_paths(text: str, root: str | Path) -> str:
     """``text`` with the server's paths under ``root`` (the campaign's capture folder) relative to it,
     and any other absolute path cut to its file name."""
@@ -302,6 +358,7 @@ class _StagedJob:
     """A job whose files live in an fsspec store: local scratch copies in, the result and export out."""
 
     def __init__(self, store: dict, campaign_url: str, out_url: str, job_id: str):
+        self.store = store
         self.fs, self.out = url_to_fs(out_url, **store.get("options", {}))
         self.campaign = store_path(campaign_url)
         self.out = self.out.rstrip("/")
@@ -312,8 +369,8 @@ class _StagedJob:
         self.local_out = self.scratch / "job" / Path(self.out).name
 
     def fetch(self, *, capture: bool = True) -> tuple[str, str]:
-        """Local (capture folder, result path); ``capture=False``: the capture files stay in the store
-        (the folder is then where the job writes the campaign's local description)."""
+        """Local (capture folder, result path); ``capture=False``: the capture files and the result stay in
+        the store (the folder is then where the job writes the campaign's local description)."""
 
         folder = self.local_out.parent / f"{self.local_out.name}.campaign" if not capture else self.scratch / "capture"
         if capture:
@@ -321,9 +378,16 @@ class _StagedJob:
             if not fetch_tree(self.fs, self.campaign, folder):
                 raise FileNotFoundError(f"no capture files at {self.fs.unstrip_protocol(self.campaign)}")
         self.local_out.parent.mkdir(parents=True)
-        if self.fs.exists(f"{self.out}/zarr.json"):  # finished by an earlier attempt (root zarr.json goes last)
+        if capture and self.fs.exists(f"{self.out}/zarr.json"):  # finished by an earlier attempt (root zarr.json last)
             fetch_tree(self.fs, self.out, self.local_out)
         return str(folder), str(self.local_out)
+
+    def campaign_name(self) -> str:
+        """The campaign's name (its ``campaign.json`` in the store), else its folder's."""
+        try:
+            return str(json.loads(self.fs.cat_file(f"{self.campaign}/campaign.json"))["name"])
+        except (OSError, ValueError, KeyError):
+            return self.campaign.rstrip("/").rsplit("/", 2)[-2]
 
     def push(self, result: Path) -> str:
         export, zipped = result.parent / "export", result.parent / "export.zip"
@@ -366,18 +430,23 @@ def _campaign_relative(path: str) -> str:
     return Path(path).name
 
 
+def public_erti(doc: dict) -> dict:
+    """An export's ``erti.json`` for the tenant: the result's sources (server paths, store URLs) cut
+    to what is inside the campaign."""
+    if isinstance(doc.get("source"), (str, list)):
+        sources = doc["source"] if isinstance(doc["source"], list) else [doc["source"]]
+        doc["source"] = [_campaign_relative(str(p)) for p in sources]
+    return doc
+
+
 def export_result(result: Path, folder: Path, *, title: str) -> Path:
     """The static export (IIIF level-0 tiles, manifest, erti.json, viewer) and its zip beside it."""
 
 
     export_iiif(open_result(result), folder, overwrite=True, title=title)
     erti = folder / "erti.json"
-    if erti.is_file():  # the result's source is a server path: keep only what is inside the campaign
-        doc = json.loads(erti.read_text())
-        if isinstance(doc.get("source"), (str, list)):
-            sources = doc["source"] if isinstance(doc["source"], list) else [doc["source"]]
-            doc["source"] = [_campaign_relative(str(p)) for p in sources]
-            erti.write_text(json.dumps(doc))
+    if erti.is_file():
+        erti.write_text(json.dumps(public_erti(json.loads(erti.read_text()))))
     fd, tmp = tempfile.mkstemp(dir=folder.parent, suffix=".zip.tmp")
     os.close(fd)
     try:

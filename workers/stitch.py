@@ -220,6 +220,7 @@ def stitch_in_store(urls: list[str], mosaic_url: str, doc, store: Mapping[str, A
 
     info = stitch_tiles(specs, mosaic_url, options=store.get("options"), hints=hints, opts=options, names=names,
                         base_attrs=opened[0].attrs, progress=progress, side=side,
-                        extra_attrs={"campaign": {"name": doc.name, "capture_type": doc.capture_type}})
+                        extra_attrs={"campaign": {"name": doc.name, "capture_type": doc.capture_type},
+                                     "publication": doc.iiif.model_dump(exclude_none=True) if doc.iiif else None})
     fs.pipe_file(report_path, json.dumps(info, indent=2, default=str).encode())
     return mosaic_url
