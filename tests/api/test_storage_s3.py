@@ -384,3 +384,123 @@ def test_jobs_validation_and_failure_with_a_memory_store(memory_jobs, tmp_path, 
     # locally: the database and the signing key only (no capture copies, no job scratch)
     left = sorted(p.name for p in settings.data_dir.rglob("*") if p.is_file())
     assert all(n.startswith("tessera.db") or n == "secret-key" for n in left), left
+
+
+@pytest.fixture(scope="module")
+def campaign_2x2(tmp_path_factory) -> Path:
+    """SIM's ceiling preset shrunk to a 2 x 2 campaign of 64 x 64 tiles, 12 lights."""
+    pytest.importorskip("workers.campaign")
+    from pipeline.simulate import render
+    from pipeline.simulate.scene import load_scene
+    from pipeline.simulate.writer import write_simulation
+
+    scene = load_scene("ceiling", {"campaign": {"tiles": [2, 2], "tile_size": [64, 64], "overlap": 0.3,
+                                                "sphere_radius": 8.0}, "lights": {"count": 12}})
+    return write_simulation(render(scene), tmp_path_factory.mktemp("sim2x2") / "campaign")
+
+
+def _guard_fetches(monkeypatch) -> list[str]:
+    """Every tree copied out of the store by this process (the service and its dask threads), recorded;
+    a copy of anything under a job's folder (tile results, the mosaic, the export) fails, but for a
+    tile's fitted blocks (``<tile>.zarr.partial``), which the tile's own fit task restores."""
+    import api.jobs
+    import api.storage
+    import storage.store
+
+    real = storage.store.fetch_tree
+    sources: list[str] = []
+
+    def guarded(fs, source, local):
+        sources.append(source)
+        if "/jobs/" in source and not source.rstrip("/").endswith(".partial"):
+            raise AssertionError(f"{source}: a job's file copied out of the store")
+        return real(fs, source, local)
+
+    for module in (storage.store, api.jobs, api.storage):
+        monkeypatch.setattr(module, "fetch_tree", guarded)
+    return sources
+
+
+@pytest.mark.slow
+def test_a_2x2_campaign_is_stitched_and_exported_in_the_store(tmp_path, s3_server, campaign_2x2, monkeypatch):
+    """The job's machine copies no tile result nor the mosaic out of the store (every copy out of the
+    store is guarded: dask runs in threads of this process); the export in the store is the local
+    export of the same mosaic, byte for byte, and the service serves it."""
+    from api.jobs import public_erti
+    from pipeline.io.export_iiif import export_iiif
+    from pipeline.io.result import open_result
+    from tests.api.test_e2e import LiveServer
+
+    endpoint, bucket, fs = s3_server
+    data = tmp_path / "data"
+    settings = Settings(
+        data_dir=data, storage_url=f"s3://{bucket}/t2x2", s3_endpoint_url=endpoint,
+        storage_options={"key": KEY, "secret": SECRET, "client_kwargs": {"region_name": REGION}},
+        database_url=f"sqlite:///{tmp_path / 'db.sqlite'}", admin_key=ADMIN, secret_key="s" * 32,
+        cluster_workers=2, cluster_processes=False, job_poll_seconds=0.2)
+    doc = json.loads((campaign_2x2 / "campaign.json").read_text())
+    sources = _guard_fetches(monkeypatch)
+    with LiveServer(settings) as server, httpx.Client(base_url=server.url + PREFIX, timeout=60) as http:
+        h = {"X-API-Key": http.post("/institutions", json={"name": "A"}, headers={"X-Admin-Key": ADMIN})
+             .json()["api_key"]["key"]}
+        c = http.post("/campaigns", headers=h, json={
+            "name": doc["name"], "capture_type": doc.get("capture_type", "free-hand"),
+            "tiles": [{"name": t["name"], **({"position": t["position"]} if t.get("position") else {})}
+                      for t in doc["tiles"]]})
+        assert c.status_code == 201, c.text
+        cid = c.json()["id"]
+        for t in doc["tiles"]:
+            files = _files(campaign_2x2 / t["name"])
+            r = http.post(f"/campaigns/{cid}/tiles/{t['name']}/files", headers=h,
+                          files=[("files", (n, d)) for n, d in files.items()])
+            assert r.status_code == 201, r.text
+        job_id = http.post(f"/campaigns/{cid}/jobs", json={"params": {"calibrate_lights": False}},
+                           headers=h).json()["id"]
+
+        def done():
+            j = http.get(f"/jobs/{job_id}", headers=h).json()
+            return j["status"] in ("succeeded", "failed", "cancelled") and j
+
+        job = wait_for(done, 300, 0.3, "the job to finish")
+        logs = [e["message"] for e in http.get(f"/jobs/{job_id}/logs", headers=h).json()["data"]]
+        assert job["status"] == "succeeded", (job, logs[-5:])
+        assert not any("no static export" in m for m in logs), logs
+        # copied out of the store: only each tile's capture files and fitted blocks, by its fit's task
+        assert sources and all("/capture/" in s or s.endswith(".partial") for s in sources), sources
+
+        fs.invalidate_cache()
+        job_prefix = f"{fs.ls(f'{bucket}/t2x2/institutions')[0]}/campaigns/{cid}/jobs/{job_id}"
+        assert fs.exists(f"{job_prefix}/result/zarr.json") and fs.exists(f"{job_prefix}/export.zip")
+        assert len(fs.ls(f"{job_prefix}/result.tiles")) >= 8  # 4 tile results and their manifests, left in the store
+        res = http.get(f"/results/{job_id}", headers=h).json()
+        assert res["width"] > 64 and res["height"] > 64  # 2 x 2 tiles, stitched
+
+        # the local export of the same mosaic (fetched here by the test, around the guard)
+        monkeypatch.undo()
+        mosaic = tmp_path / "mosaic.zarr"
+        fetch_tree(fs, f"{job_prefix}/result", mosaic)
+        local = export_iiif(open_result(mosaic), tmp_path / "local", title=doc["name"])
+        stored = tmp_path / "stored"
+        fetch_tree(fs, f"{job_prefix}/export", stored)
+        images = sorted(p.relative_to(local).as_posix() for p in (local / "iiif").rglob("*") if p.is_file())
+        assert images and images == sorted(p.relative_to(stored).as_posix() for p in (stored / "iiif").rglob("*")
+                                           if p.is_file())
+        assert [k for k in images if (local / k).read_bytes() != (stored / k).read_bytes()] == []
+        assert (stored / "manifest.json").read_bytes() == (local / "manifest.json").read_bytes()
+        assert json.loads((stored / "erti.json").read_text()) == public_erti(json.loads((local / "erti.json").read_text()))
+        assert not any("s3://" in str(s) for s in json.loads((stored / "erti.json").read_text())["source"])
+
+        # served: the static export's info.json (rebased), one of its tiles, the viewer, the zip
+        info = http.get(f"/results/{job_id}/viewer/iiif/colour/info.json", headers=h)
+        assert info.status_code == 200 and info.json()["id"].endswith(f"/results/{job_id}/viewer/iiif/colour")
+        rel = next(k for k in images if k.startswith("iiif/colour/0,0,") and k.endswith(".jpg"))
+        tile = http.get(f"/results/{job_id}/viewer/{rel}", headers=h)
+        assert tile.status_code == 200 and tile.content == (local / rel).read_bytes()
+        assert tile.headers["content-type"] == "image/jpeg"
+        assert "viewer.js" in http.get(f"/results/{job_id}/viewer/", headers=h).text
+        z = http.get(f"/results/{job_id}/export", headers=h)
+        assert z.status_code == 200
+        names = zipfile.ZipFile(io.BytesIO(z.content)).namelist()
+        assert f"export/{rel}" in names and "export/manifest.json" in names
+        live = http.get(f"/results/{job_id}/iiif/colour/0,0,64,64/64,/0/default.jpg", headers=h)
+        assert live.status_code == 200
