@@ -137,3 +137,17 @@ def test_a_result_without_a_mosaic_s_attrs_is_one_clear_error(tmp_path):
     assert "coefficients" not in res.layers
     with pytest.raises(FormatError, match="no coefficients layer"):
         export_in_store(f"memory://{root}/result", f"memory://{root}/export", {"url": "memory://", "options": {}})
+
+
+def test_the_bench_s_export_of_a_mosaic_in_a_shared_folder(mosaic, tmp_path):
+    """``tessera bench cluster-stitch``'s export step: the same export from a file:// store, timed by step."""
+    from workers.bench.clusterstitch import export_run
+
+    out, _ = mosaic
+    local = export_iiif(open_result(out), tmp_path / "local", viewer=False, rti=False)
+    with dask.config.set(scheduler="threads"):
+        run = export_run(out, tmp_path / "export")
+    assert run["export"] > 0 and run["export-images:tasks"] >= 8 and run["export-images:written"] > 0
+    assert run["export-ranges:read"] > 0  # the tasks' bytes read from the store are counted
+    images = _files(local / "iiif")
+    assert images == _files(tmp_path / "export" / "iiif")

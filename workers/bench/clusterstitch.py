@@ -1,6 +1,8 @@
 """``tessera bench cluster``'s stitch part: the stitch's steps (registration, gains, blend, pyramid)
-as tasks on 1 and 2 workers, from the tiles in the store to the mosaic in the store, and the
-capacity of a 1.2-gigapixel ceiling and a 10-gigapixel nave from the measured per-step rates.
+as tasks on 1 and 2 workers, from the tiles in the store to the mosaic in the store, then the
+static export of that mosaic by tasks (:mod:`workers.storeexport`: ranges, images) from the store
+to the store, and the capacity of a 1.2-gigapixel ceiling and a 10-gigapixel nave from the
+measured per-step rates (the export's rate is stated beside them).
 
 Each run's stitch writes its report beside the mosaic in the store (``timings``: per step its wall
 time, the seconds its tasks computed, the store bytes its tasks read and wrote). The job's peak
@@ -98,7 +100,8 @@ def stitch_rows(runs: list[dict]) -> tuple[list[str], list[list]]:
     header = ["workers", "runs", "mosaic (Mpx)", "stitch wall (s)", "s / Mpx", "speed-up", "worker CPU (core-s)",
               "registration + thresholds wall (s)", "gains wall (s)", "blend + pyramid wall (s)",
               "task core-s: registration / gains / blend / pyramid", "store read / written (MB)",
-              "job RSS: start / peak (MiB)", "job scratch (kB)", "peak RSS per worker (MiB)"]
+              "job RSS: start / peak (MiB)", "job scratch (kB)", "peak RSS per worker (MiB)",
+              "export wall (s): ranges / images", "export worker CPU (core-s)", "export written (MB)"]
     counts = sorted({r["workers"] for r in runs})
     base = None
     rows = []
@@ -117,7 +120,9 @@ def stitch_rows(runs: list[dict]) -> tuple[list[str], list[list]]:
                      round(_med(rs, "gains:wall"), 1), round(_med(rs, "blend+pyramid:wall"), 1),
                      " / ".join(f"{c:.1f}" for c in core), f"{read / 1e6:.0f} / {written / 1e6:.0f}",
                      f"{_med(rs, 'job_rss_start') / 2**20:.0f} / {_med(rs, 'job_rss_peak') / 2**20:.0f}",
-                     round(_med(rs, "job_disk") / 1e3, 1), round(_med(rs, "peak_worker") / 2**20)])
+                     round(_med(rs, "job_disk") / 1e3, 1), round(_med(rs, "peak_worker") / 2**20),
+                     f"{_med(rs, 'export-ranges:wall'):.1f} / {_med(rs, 'export-images:wall'):.1f}",
+                     round(_med(rs, "export_cpu"), 1), round(_med(rs, "export-images:written") / 1e6, 1)])
     return header, rows
 
 
@@ -144,6 +149,7 @@ def rates(runs: list[dict]) -> dict:
     share = cpu / sum(walls.values()) if cpu > 0 and sum(walls.values()) > 0 else 1.0
     per = {s: walls[s] * share / mpx for s, _ in STEPS}
     return {"per_mpx": per, "fixed": walls["thresholds"] * share, "mpx": mpx, "cpu_share": share,
+            "export_per_mpx": _med(one, "export_cpu") / mpx,
             "bytes_per_mpx": sum(_med(one, f"{s}:read") + _med(one, f"{s}:written")
                                  for s in ("registration", "gains", "blend", "pyramid")) / mpx}
 
@@ -179,7 +185,8 @@ def render(runs: list[dict], *, fit_core_s_per_tile: float, scale_note: str) -> 
     lines += [f"Measured rates (1-worker runs, {m['mpx']:.1f} Mpx mosaic; the worker's CPU time, x{m['cpu_share']:.2f} "
               "its tasks' wall time): core-s per mosaic Mpx "
               + ", ".join(f"{s} {v:.2f}" for s, v in m["per_mpx"].items())
-              + f"; thresholds {m['fixed']:.1f} core-s once; store traffic {m['bytes_per_mpx'] / 1e6:.0f} MB per Mpx. "
+              + f"; thresholds {m['fixed']:.1f} core-s once; store traffic {m['bytes_per_mpx'] / 1e6:.0f} MB per Mpx; "
+              f"the export (not in the capacity table) {m['export_per_mpx']:.2f} core-s per Mpx. "
               f"Fit: {fit_core_s_per_tile / 60:.1f} core-min per 24 Mpx x 50 tile ({scale_note}).", ""]
     lines += [markdown_table(["surface", "cores", "fit (h)", "stitch + pyramid (h)", "total (min)",
                               "store bandwidth in the stitch (GB/s)"],
@@ -224,14 +231,28 @@ def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, c
                                         base_attrs=opened[0].attrs)
                     wall = time.perf_counter() - t0
                 cpu = _worker_cpu(client) - cpu0
+                exported = export_run(out, folder / f"export-{rows}x{cols}-{n}-{rep}")
+                exported["export_cpu"] = _worker_cpu(client) - cpu0 - cpu
                 peaks = client.run(peak_rss)
             run = {"workers": n, "tiles": rows * cols, "stitch": wall, "stitch_cpu": cpu,
                    "mosaic_px": info["mosaic_px"], "job_rss_start": rss.start, "job_rss_peak": rss.peak,
                    "job_disk": 0, "peak_worker": max(peaks.values())}
             for step, t in info["timings"].items():
                 run.update({f"{step}:{k}": v for k, v in t.items()})
-            runs.append(run)
+            runs.append({**run, **exported})
     return runs
+
+
+def export_run(out: Path, target: Path) -> dict:
+    """The export by tasks (on the current dask scheduler) of the mosaic ``out`` in a shared folder
+    into ``target`` there: its wall time and its steps' timings (``export-<step>:<key>``)."""
+    from workers.storeexport import export_in_store  # lazy: workers.storeexport, loaded when export_run() runs, not at every command's start
+
+    store = {"url": f"file://{out.parent}", "options": {"auto_mkdir": True}}
+    t0 = time.perf_counter()
+    timings = export_in_store(f"file://{out}", f"file://{target}", store)
+    wall = time.perf_counter() - t0
+    return {"export": wall, **{f"export-{step}:{k}": v for step, t in timings.items() for k, v in t.items()}}
 
 
 def register(bench_app) -> None:
@@ -246,7 +267,8 @@ def register(bench_app) -> None:
                                          "S3 run of issue 19, 2.56 core-s per 1024^2 x 24 tile x 48)."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
     ) -> None:
-        """The stitch by tasks (registration, gains, blend, pyramid) on 1 vs 2 workers, from tiles in a shared folder."""
+        """The stitch by tasks (registration, gains, blend, pyramid) on 1 vs 2 workers, from tiles in a shared
+        folder, and the export of the mosaic by tasks."""
         counts = [int(n) for n in workers.split(",") if n.strip()]
         load0, t_start = os.getloadavg()[0], time.strftime("%H:%M", time.gmtime())
         lines = []
@@ -257,7 +279,8 @@ def register(bench_app) -> None:
                 Path(f"bench-cluster-stitch-{g}.json").write_text(json.dumps(runs))  # the raw runs, for the record
                 for r in runs:
                     typer.echo(f"  {g}, {r['workers']} worker(s): stitch {r['stitch']:.1f} s, "
-                               f"worker CPU {r['stitch_cpu']:.1f} s, job RSS +{(r['job_rss_peak'] - r['job_rss_start']) / 2**20:.0f} MiB")
+                               f"worker CPU {r['stitch_cpu']:.1f} s, job RSS +{(r['job_rss_peak'] - r['job_rss_start']) / 2**20:.0f} MiB, "
+                               f"export {r['export']:.1f} s")
                 lines += [f"**{rows} x {cols} tiles** (synthetic fitted 256^2 tiles, 25 % overlap, chunks of {chunk} px):", ""]
                 lines += render(runs, fit_core_s_per_tile=fit_core_s, scale_note="given by --fit-core-s")
         command = (f"tessera bench cluster-stitch --grids {grids} --workers {workers} --repeats {repeats} "
