@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import io
+import json
 import os
 import socket
 import subprocess
@@ -286,3 +287,29 @@ def stop(procs: list) -> None:
             p.wait(20)
         except subprocess.TimeoutExpired:
             p.kill()
+
+
+def upload_campaign(http, campaign: Path) -> tuple[dict, str]:
+    """A new institution, and the simulated campaign at ``campaign`` uploaded to it through the API
+    (its tiles' files as multipart posts): the institution's key header and the campaign's id."""
+    h = {"X-API-Key": http.post("/institutions", json={"name": "A"},
+                                headers={"X-Admin-Key": ADMIN}).json()["api_key"]["key"]}
+    doc = json.loads((campaign / "campaign.json").read_text())
+    cid = create_campaign(http, h, doc)
+    for t in doc["tiles"]:
+        files = [("files", (p.name, p.read_bytes())) for p in sorted((campaign / t["path"]).iterdir())
+                 if p.is_file()]
+        r = http.post(f"/campaigns/{cid}/tiles/{t['name']}/files", headers=h, files=files)
+        assert r.status_code == 201, r.text
+    return h, cid
+
+
+def create_campaign(http, h: dict, doc: dict) -> str:
+    """The campaign of a simulated ``campaign.json`` (its name, capture type, tiles and positions) made
+    through the API; its id."""
+    c = http.post("/campaigns", headers=h, json={
+        "name": doc["name"], "capture_type": doc.get("capture_type", "free-hand"),
+        "tiles": [{"name": t["name"], **({"position": t["position"]} if t.get("position") else {})}
+                  for t in doc["tiles"]]})
+    assert c.status_code == 201, c.text
+    return c.json()["id"]

@@ -27,7 +27,7 @@ import pytest
 from api.settings import Settings
 from api.storage import Storage, StoredFile
 from storage.store import fetch_tree, push_tree
-from tests.api.helpers import ADMIN, PREFIX, free_port, sha256, wait_for, zip_bytes
+from tests.api.helpers import ADMIN, PREFIX, create_campaign, free_port, sha256, upload_campaign, wait_for, zip_bytes
 from tests.api.jobfuncs import KNOBS
 
 KEY, SECRET, REGION = "testing-key", "testing-secret", "us-east-1"
@@ -197,17 +197,38 @@ def s3_server():
         server.stop()
 
 
-@pytest.fixture(scope="module")
-def campaign_dir(tmp_path_factory) -> Path:
-    """SIM's ceiling preset shrunk to a 1 x 2 campaign of 64 x 64 tiles, 12 lights."""
+def _simulated_campaign(folder: Path, tiles: list[int]) -> Path:
+    """SIM's ceiling preset shrunk to a campaign of ``tiles`` (rows, columns) of 64 x 64 tiles, 12 lights."""
     pytest.importorskip("workers.campaign")
     from pipeline.simulate import render
     from pipeline.simulate.scene import load_scene
     from pipeline.simulate.writer import write_simulation
 
-    scene = load_scene("ceiling", {"campaign": {"tiles": [1, 2], "tile_size": [64, 64], "overlap": 0.3,
+    scene = load_scene("ceiling", {"campaign": {"tiles": tiles, "tile_size": [64, 64], "overlap": 0.3,
                                                 "sphere_radius": 8.0}, "lights": {"count": 12}})
-    return write_simulation(render(scene), tmp_path_factory.mktemp("sim") / "campaign")
+    return write_simulation(render(scene), folder / "campaign")
+
+
+@pytest.fixture(scope="module")
+def campaign_dir(tmp_path_factory) -> Path:
+    """A 1 x 2 campaign of 64 x 64 tiles, 12 lights."""
+    return _simulated_campaign(tmp_path_factory.mktemp("sim"), [1, 2])
+
+
+@pytest.fixture(scope="module")
+def campaign_2x2(tmp_path_factory) -> Path:
+    """A 2 x 2 campaign of 64 x 64 tiles, 12 lights."""
+    return _simulated_campaign(tmp_path_factory.mktemp("sim2x2"), [2, 2])
+
+
+def _s3_settings(tmp_path: Path, s3_server, prefix: str, *, processes: bool) -> Settings:
+    """The service on the S3 server's bucket under ``prefix``, two dask workers (processes or threads)."""
+    endpoint, bucket, _ = s3_server
+    return Settings(
+        data_dir=tmp_path / "data", storage_url=f"s3://{bucket}/{prefix}", s3_endpoint_url=endpoint,
+        storage_options={"key": KEY, "secret": SECRET, "client_kwargs": {"region_name": REGION}},
+        database_url=f"sqlite:///{tmp_path / 'db.sqlite'}", admin_key=ADMIN, secret_key="s" * 32,
+        cluster_workers=2, cluster_processes=processes, job_poll_seconds=0.2)
 
 
 def _meta(**kv: str) -> str:
@@ -222,26 +243,17 @@ def _files(folder: Path) -> dict[str, bytes]:
 def test_campaign_through_the_api_with_an_s3_store(tmp_path, s3_server, campaign_dir):
     from tests.api.test_e2e import LiveServer
 
-    endpoint, bucket, fs = s3_server
+    _, bucket, fs = s3_server
     data = tmp_path / "data"
-    settings = Settings(
-        data_dir=data, storage_url=f"s3://{bucket}/tessera", s3_endpoint_url=endpoint,
-        storage_options={"key": KEY, "secret": SECRET, "client_kwargs": {"region_name": REGION}},
-        database_url=f"sqlite:///{tmp_path / 'db.sqlite'}", admin_key=ADMIN, secret_key="s" * 32,
-        # worker processes: the job runs in another process that can reach the files only through S3
-        # (nothing is under data_dir, asserted below); ~30 s on 2 cores, threads would take ~10 s
-        cluster_workers=2, cluster_processes=True, job_poll_seconds=0.2)
+    # worker processes: the job runs in another process that can reach the files only through S3
+    # (nothing is under data_dir, asserted below); ~30 s on 2 cores, threads would take ~10 s
+    settings = _s3_settings(tmp_path, s3_server, "tessera", processes=True)
     doc = json.loads((campaign_dir / "campaign.json").read_text())
     with LiveServer(settings) as server, httpx.Client(base_url=server.url + PREFIX, timeout=60) as http:
         admin = {"X-Admin-Key": ADMIN}
         h = {"X-API-Key": http.post("/institutions", json={"name": "A"}, headers=admin).json()["api_key"]["key"]}
         other = {"X-API-Key": http.post("/institutions", json={"name": "B"}, headers=admin).json()["api_key"]["key"]}
-        c = http.post("/campaigns", headers=h, json={
-            "name": doc["name"], "capture_type": doc.get("capture_type", "free-hand"),
-            "tiles": [{"name": t["name"], **({"position": t["position"]} if t.get("position") else {})}
-                      for t in doc["tiles"]]})
-        assert c.status_code == 201, c.text
-        cid = c.json()["id"]
+        cid = create_campaign(http, h, doc)
         t00, t01 = _files(campaign_dir / "t00"), _files(campaign_dir / "t01")
         r = http.post(f"/campaigns/{cid}/tiles/t00/files", headers=h, files=[("files", (n, d)) for n, d in t00.items()])
         assert r.status_code == 201, r.text
@@ -386,19 +398,6 @@ def test_jobs_validation_and_failure_with_a_memory_store(memory_jobs, tmp_path, 
     assert all(n.startswith("tessera.db") or n == "secret-key" for n in left), left
 
 
-@pytest.fixture(scope="module")
-def campaign_2x2(tmp_path_factory) -> Path:
-    """SIM's ceiling preset shrunk to a 2 x 2 campaign of 64 x 64 tiles, 12 lights."""
-    pytest.importorskip("workers.campaign")
-    from pipeline.simulate import render
-    from pipeline.simulate.scene import load_scene
-    from pipeline.simulate.writer import write_simulation
-
-    scene = load_scene("ceiling", {"campaign": {"tiles": [2, 2], "tile_size": [64, 64], "overlap": 0.3,
-                                                "sphere_radius": 8.0}, "lights": {"count": 12}})
-    return write_simulation(render(scene), tmp_path_factory.mktemp("sim2x2") / "campaign")
-
-
 def _guard_fetches(monkeypatch) -> list[str]:
     """Every tree copied out of the store by this process (the service and its dask threads), recorded;
     a copy of anything under a job's folder (tile results, the mosaic, the export) fails, but for a
@@ -431,29 +430,12 @@ def test_a_2x2_campaign_is_stitched_and_exported_in_the_store(tmp_path, s3_serve
     from pipeline.io.result import open_result
     from tests.api.test_e2e import LiveServer
 
-    endpoint, bucket, fs = s3_server
-    data = tmp_path / "data"
-    settings = Settings(
-        data_dir=data, storage_url=f"s3://{bucket}/t2x2", s3_endpoint_url=endpoint,
-        storage_options={"key": KEY, "secret": SECRET, "client_kwargs": {"region_name": REGION}},
-        database_url=f"sqlite:///{tmp_path / 'db.sqlite'}", admin_key=ADMIN, secret_key="s" * 32,
-        cluster_workers=2, cluster_processes=False, job_poll_seconds=0.2)
+    _, bucket, fs = s3_server
+    settings = _s3_settings(tmp_path, s3_server, "t2x2", processes=False)
     doc = json.loads((campaign_2x2 / "campaign.json").read_text())
     sources = _guard_fetches(monkeypatch)
     with LiveServer(settings) as server, httpx.Client(base_url=server.url + PREFIX, timeout=60) as http:
-        h = {"X-API-Key": http.post("/institutions", json={"name": "A"}, headers={"X-Admin-Key": ADMIN})
-             .json()["api_key"]["key"]}
-        c = http.post("/campaigns", headers=h, json={
-            "name": doc["name"], "capture_type": doc.get("capture_type", "free-hand"),
-            "tiles": [{"name": t["name"], **({"position": t["position"]} if t.get("position") else {})}
-                      for t in doc["tiles"]]})
-        assert c.status_code == 201, c.text
-        cid = c.json()["id"]
-        for t in doc["tiles"]:
-            files = _files(campaign_2x2 / t["name"])
-            r = http.post(f"/campaigns/{cid}/tiles/{t['name']}/files", headers=h,
-                          files=[("files", (n, d)) for n, d in files.items()])
-            assert r.status_code == 201, r.text
+        h, cid = upload_campaign(http, campaign_2x2)
         job_id = http.post(f"/campaigns/{cid}/jobs", json={"params": {"calibrate_lights": False}},
                            headers=h).json()["id"]
 

@@ -28,7 +28,7 @@ import httpx
 import pytest
 
 from tests.api.conftest import pg_database  # noqa: F401  (a fixture)
-from tests.api.helpers import ADMIN, PREFIX
+from tests.api.helpers import ADMIN, PREFIX, upload_campaign
 
 try:
     from tests.workers import cluster_sim as sim
@@ -137,22 +137,7 @@ class Service:
         self.server.__exit__(*exc)
 
     def upload(self, campaign: Path) -> tuple[dict, str]:
-        http = self.http
-        h = {"X-API-Key": http.post("/institutions", json={"name": "A"},
-                                    headers={"X-Admin-Key": ADMIN}).json()["api_key"]["key"]}
-        doc = json.loads((campaign / "campaign.json").read_text())
-        c = http.post("/campaigns", headers=h, json={
-            "name": doc["name"], "capture_type": doc.get("capture_type", "free-hand"),
-            "tiles": [{"name": t["name"], **({"position": t["position"]} if t.get("position") else {})}
-                      for t in doc["tiles"]]})
-        assert c.status_code == 201, c.text
-        cid = c.json()["id"]
-        for t in doc["tiles"]:
-            files = [("files", (p.name, p.read_bytes())) for p in sorted((campaign / t["path"]).iterdir())
-                     if p.is_file()]
-            r = http.post(f"/campaigns/{cid}/tiles/{t['name']}/files", headers=h, files=files)
-            assert r.status_code == 201, r.text
-        return h, cid
+        return upload_campaign(self.http, campaign)
 
     def start_job(self, h: dict, cid: str) -> str:
         r = self.http.post(f"/campaigns/{cid}/jobs", json={"params": OPTIONS, "export": False}, headers=h)
