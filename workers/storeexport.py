@@ -64,8 +64,9 @@ __all__ = ["RANGE_SIDE", "RTI_MAX_PIXELS", "export_in_store", "range_task", "uni
 
 #: side of the level-0 blocks whose ranges one task reads
 RANGE_SIDE = 1024
-#: the largest result (pixels) whose relight/ and rti.ptm are made: their images are whole planes
-RTI_MAX_PIXELS = MAX_FULL * MAX_FULL
+#: the largest result (pixels) whose relight/ and rti.ptm are made: their images are whole planes, made
+#: in one task's memory (the coefficients, the colour and 18 planes in float64: about 250 bytes a pixel)
+RTI_MAX_PIXELS = 8 * 2**20
 #: bytes of images a unit task holds before it puts them into the store
 PUT_BYTES = 32 * 1024 * 1024
 
@@ -140,6 +141,7 @@ def _unit_done(fs, export: str, marker: str, identity: str, wait) -> bool:
     if doc.get("identity") != identity:
         return False
     root = f"{export.rstrip('/')}/iiif"
+    fs.invalidate_cache(root)  # sizes as the store has them now, not as this process last listed them
     try:
         return all(fs.size(f"{root}/{rel}") == size for rel, size in doc.get("files", {}).items())
     except FileNotFoundError:
