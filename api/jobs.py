@@ -133,10 +133,12 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
     """Run one attempt of a job (on a dask worker). Returns the final status it wrote (or 'stale').
 
     With ``store`` (:meth:`api.storage.Storage.job_store`: the fsspec URL, its options and a local
-    scratch folder), ``campaign_dir`` and ``out`` are URLs in that store: the capture files are staged
-    into a scratch folder on this worker, the job runs there, the result and the export are put back
-    into the store (the result's root ``zarr.json`` last) and the scratch folder is removed, so the
-    workers need no shared file system.
+    scratch folder), ``campaign_dir`` and ``out`` are URLs in that store, so the workers need no
+    shared file system. A campaign job's fits, stitch and export are then tasks that read and write
+    the store (:func:`_campaign_in_store`): the mosaic is written at ``out``, the export beside it. A
+    job of another ``job_function`` has the capture files staged into a scratch folder on this worker,
+    runs there, and its result and export are put back into the store (the result's root
+    ``zarr.json`` last); the scratch folder is removed.
     """
     try:
         secede()  # long-running: free the worker's slot for the job's own dask tasks
@@ -308,8 +310,8 @@ def _campaign_in_store(staged: _StagedJob, campaign_url: str, out_url: str, para
         except JobStopped:
             raise
         except Exception as exc:  # the result stands without its static export
-            write({}, log=f"no static export: {type(exc).__name__}: {relative_paths(str(exc), campaign_url)}",
-                  level="warning")
+            text = re.sub(r"\b[a-z][a-z0-9+.-]*://\S*?([^/\s]+)(?=[\s,;:)'\"]|$)", r"\1", str(exc))  # no store URL
+            write({}, log=f"no static export: {type(exc).__name__}: {text}", level="warning")
     return out_url
 
 
