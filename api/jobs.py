@@ -42,7 +42,6 @@ from datetime import datetime, timedelta, timezone
 from functools import partial
 from pathlib import Path
 
-import dask
 from distributed import fire_and_forget, secede
 from fsspec.core import url_to_fs
 from sqlalchemy import Engine, func, select, update
@@ -329,9 +328,9 @@ def export_stored_result(result_url: str, store: dict, scheduler: str | None, *,
     """The static export of a result in the store, by tasks on the cluster, beside it in the store
     (``export/`` and ``export.zip``, where the service serves them from). Returns its timings."""
     parent = result_url.rstrip("/").rsplit("/", 1)[0]
-    with client_for(scheduler, set_as_default=False, timeout="120s") as client, dask.config.set(scheduler=client.get):
+    with client_for(scheduler, set_as_default=False, timeout="120s") as client:
         return export_in_store(result_url, f"{parent}/export", store, title=title, zip_url=f"{parent}/export.zip",
-                               erti_hook=public_erti, progress=progress)
+                               erti_hook=public_erti, progress=progress, client=client)
 
 
 def relative_paths(text: str, root: str | Path) -> str:

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import dask
+from distributed import as_completed
 
 from pipeline.errors import FormatError
 from pipeline.io.export_iiif import (
@@ -189,25 +190,35 @@ def _identity(enc, unit_args: dict) -> str:
     return hashlib.sha1(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _compute(tasks: list, step: str, timings: dict) -> list:
-    """Run ``tasks`` (dask delayed, each giving ``(value, info)``) on the current scheduler; record the
-    step's wall time and its tasks' seconds, store bytes read and written, and units skipped."""
+def _compute(tasks: list, step: str, timings: dict, client=None, report=None) -> list:
+    """Run ``tasks`` (dask delayed, each giving ``(value, info)``) on ``client`` (a distributed client:
+    ``report(fraction)`` as they finish, and an exception from it drops the step's tasks) or else on
+    the current scheduler; record the step's wall time and its tasks' seconds, store bytes read and
+    written, and units skipped."""
     t0 = time.perf_counter()
-    results = list(dask.compute(*tasks)) if tasks else []
+    if client is not None and tasks:
+        futures = client.compute(tasks)
+        for done, _ in enumerate(as_completed(futures), start=1):
+            if report is not None:
+                report(done / len(futures))
+        results = client.gather(futures)
+    else:
+        results = list(dask.compute(*tasks)) if tasks else []
     infos = [r[1] for r in results]
     timings[step] = {"wall": time.perf_counter() - t0, "tasks": len(tasks),
                      **{k: sum(i.get(k, 0) for i in infos) for k in ("seconds", "read", "written", "skipped")}}
     return results
 
 
-def _ranges(url: str, store: Mapping, token: str, result, present: list[str], timings: dict):
+def _ranges(url: str, store: Mapping, token: str, result, present: list[str], timings: dict, client, report):
     """Step 1: the ranges of every layer over level 0, one task per block."""
     width, height = int(result.attrs["width"]), int(result.attrs["height"])
     task = dask.delayed(range_task, pure=False)
     boxes = [(r, min(height, r + RANGE_SIDE), c, min(width, c + RANGE_SIDE))
              for r in range(0, height, RANGE_SIDE) for c in range(0, width, RANGE_SIDE)]
     ranges: tuple[dict, dict] = ({}, {})
-    for block, _ in _compute([task(url, dict(store), token, present, box) for box in boxes], "ranges", timings):
+    tasks = [task(url, dict(store), token, present, box) for box in boxes]
+    for block, _ in _compute(tasks, "ranges", timings, client, report):
         ranges = merge_ranges(ranges, block)
     return ranges
 
@@ -215,11 +226,13 @@ def _ranges(url: str, store: Mapping, token: str, result, present: list[str], ti
 def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], *, title: str | None = None,
                     tile_size: int = 256, quality: int = 90, base_url: str | None = None, max_full: int = MAX_FULL,
                     zip_url: str | None = None, erti_hook: Callable[[dict], dict] | None = None,
-                    progress: Callable[[float, str], None] | None = None) -> dict:
+                    progress: Callable[[float, str], None] | None = None, client=None) -> dict:
     """Export the result at ``result_url`` (in ``store``: :meth:`api.storage.Storage.job_store`'s
     mapping) to the folder ``export_url`` in the store, by tasks on the current dask scheduler, as
     :func:`pipeline.io.export_iiif.export_iiif` would locally (every layer, the viewer's files);
     with ``zip_url`` also the export as one zip there. ``erti_hook(doc)`` may change ``erti.json``.
+    With ``client`` (a distributed client) the tasks run there and ``progress`` hears of each as it
+    finishes (an exception from it stops the export: its tasks are dropped).
 
     Returns the timings of the steps (wall seconds, task seconds, store bytes read and written).
     """
@@ -236,8 +249,9 @@ def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], 
     nodata = nodata_of(result)
     present = present_layers(result, LAYERS)
     report(0.0, "export: ranges")
-    encoders = encoders_of(result, present, _ranges(result_url, store, token, result, present, timings),
-                           transparent=nodata is not None)
+    ranges = _ranges(result_url, store, token, result, present, timings, client,
+                     lambda f: report(0.1 * f, "export: ranges"))
+    encoders = encoders_of(result, present, ranges, transparent=nodata is not None)
     relit = relit_encoder(result)
     layers = ([dataclasses.replace(relit, render=None)] if relit else []) + encoders
     rti = dask.delayed(rti_task, pure=False)(result_url, dict(store), export) \
@@ -252,7 +266,8 @@ def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], 
     tasks = [task(result_url, dict(store), token, enc, unit, export, identity=_identity(enc, {**args, "unit": unit}),
                   **args)
              for enc in layers for unit in layer_units(result, enc, tile=tile_size, max_full=max_full, nodata=nodata)]
-    done = _compute(tasks + ([rti] if rti is not None else []), "images", timings)
+    done = _compute(tasks + ([rti] if rti is not None else []), "images", timings, client,
+                    lambda f: report(0.1 + 0.8 * f, "export: images"))
     relight, ptm = done[-1][0] if rti is not None else (None, None)
     report(0.9, "export: metadata")
     put = _StorePut(fs, export, store.get("retry_seconds"))
@@ -264,5 +279,6 @@ def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], 
     put.flush()
     if zip_url:
         report(0.95, "export: zip")
-        _compute([dask.delayed(zip_task, pure=False)(export, store_path(zip_url), dict(store))], "zip", timings)
+        _compute([dask.delayed(zip_task, pure=False)(export, store_path(zip_url), dict(store))], "zip", timings,
+                 client)
     return timings

@@ -151,3 +151,37 @@ def test_the_bench_s_export_of_a_mosaic_in_a_shared_folder(mosaic, tmp_path):
     assert run["export-ranges:read"] > 0  # the tasks' bytes read from the store are counted
     images = _files(local / "iiif")
     assert images == _files(tmp_path / "export" / "iiif")
+
+
+def test_on_a_distributed_client_progress_hears_of_each_unit_and_can_stop_it(mosaic, exports):
+    from distributed import Client
+
+    from workers.storeexport import export_in_store
+
+    out, _ = mosaic
+    local, _, first, _ = exports
+    fs = fsspec.filesystem("memory")
+    root = f"/export-client-{uuid.uuid4().hex[:8]}"
+    push_tree(fs, out, f"{root}/result", last=("zarr.json",))
+    store = {"url": f"memory://{root}", "options": {}}
+    heard: list[tuple[float, str]] = []
+
+    def stop_at_half(f, step):
+        heard.append((f, step))
+        if step == "export: images" and f >= 0.5:
+            raise KeyboardInterrupt("stopped")  # what a job's progress raises to stop it (JobStopped)
+
+    with Client(processes=False, n_workers=1, threads_per_worker=2, dashboard_address=None) as client:
+        with pytest.raises(KeyboardInterrupt):
+            export_in_store(f"memory://{root}/result", f"memory://{root}/export", store, tile_size=TILE,
+                            max_full=MAX_FULL, progress=stop_at_half, client=client)
+        assert not fs.exists(f"{root}/export/manifest.json")  # stopped before its end
+        heard.clear()
+        timings = export_in_store(f"memory://{root}/result", f"memory://{root}/export", store, tile_size=TILE,
+                                  max_full=MAX_FULL, title="m", progress=lambda f, s: heard.append((f, s)),
+                                  client=client)
+    images = [f for f, s in heard if s == "export: images"]
+    assert len(images) >= first["images"]["tasks"] and images == sorted(images) and images[-1] == pytest.approx(0.9)
+    assert 0 < timings["images"]["skipped"] < timings["images"]["tasks"]  # the units done before the stop
+    key = next(k for k in local if k.startswith("iiif/coeff_0/") and k.endswith(".png"))
+    assert fs.cat_file(f"{root}/export/{key}") == local[key]
