@@ -3,9 +3,9 @@ scheduler that read the stored pyramid and write the export straight into the st
 
 1. the 8-bit numbers: one task per block of :data:`RANGE_SIDE` pixels a side of level 0 for its
    ranges (:func:`pipeline.io.export_iiif.block_ranges`), merged here into the encoders;
-2. the images: one task per unit of every layer (:func:`pipeline.io.export_tiles.layer_units`: a
-   region of tiles of one level, read from the stored level's window, or a layer's tail), writing
-   its images into ``<export>/iiif/<layer>/`` and then its marker
+2. the images: one task per region of tiles of one level (:func:`pipeline.io.export_tiles.layer_units`)
+   for every layer, reading each source's window of the stored level once, and one task per layer's
+   tail; a layer's images go into ``<export>/iiif/<layer>/`` and then its marker
    ``<export>.units/<layer>/<unit>.json`` (the size of every image it wrote). A re-run skips a unit
    whose marker is there, for the same export, with every image at its size; a unit cut short has
    no marker and is made again;
@@ -31,6 +31,7 @@ import logging
 import tempfile
 import time
 import zipfile
+from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -70,6 +71,8 @@ RANGE_SIDE = 1024
 RTI_MAX_PIXELS = 8 * 2**20
 #: bytes of images a unit task holds before it puts them into the store
 PUT_BYTES = 32 * 1024 * 1024
+#: source windows a region's task keeps (coefficients, colour, flags and one more)
+KEEP_WINDOWS = 4
 
 
 def _open(url: str, options: Mapping | None, token: str):
@@ -110,27 +113,79 @@ def range_task(url: str, store: Mapping, token: str, present: list[str], box: tu
     return ranges, {"seconds": time.perf_counter() - t0, "read": counting.read, "written": 0, "skipped": 0}
 
 
-def unit_task(url: str, store: Mapping, token: str, enc, unit: tuple, export: str, *, tile: int, quality: int,
-              nodata: tuple | None, max_full: int, identity: str) -> tuple[None, dict]:
-    """Write one unit of a layer's images (and then its marker) into the export at ``export``."""
+class _Windows:
+    """A result whose array windows, once read by a task, are kept (the last :data:`KEEP_WINDOWS`):
+    the layers of one region (the coefficient planes' layers, the relit one, the colour) read each
+    source window from the store once."""
+
+    def __init__(self, result):
+        self._result = result
+        self._kept: OrderedDict[tuple, Any] = OrderedDict()
+
+    def __getattr__(self, name: str):
+        return getattr(self._result, name)
+
+    def array(self, name: str, level: int = 0):
+        return _Window(self, name, level)
+
+    def window(self, name: str, level: int, key) -> Any:
+        tag = (name, level, repr(key))
+        if tag in self._kept:
+            self._kept.move_to_end(tag)
+        else:
+            self._kept[tag] = self._result.array(name, level)[key]
+            while len(self._kept) > KEEP_WINDOWS:
+                self._kept.popitem(last=False)
+        return self._kept[tag]
+
+
+class _Window:
+    """One stored array of a :class:`_Windows` result: its windows come from that result's keep."""
+
+    def __init__(self, owner: _Windows, name: str, level: int):
+        self._owner, self._name, self._level = owner, name, level
+
+    def __getattr__(self, attr: str):
+        return getattr(self._owner._result.array(self._name, self._level), attr)
+
+    def __getitem__(self, key):
+        return self._owner.window(self._name, self._level, key)
+
+
+def _reading_order(enc) -> int:
+    """Layers of one region in the order that keeps their shared source windows in the keep."""
+    return {"relit": 0}.get(enc.kind, {"coefficients": 1, "rgb": 2}.get(enc.source, 3))
+
+
+def unit_task(url: str, store: Mapping, token: str, encs: list, unit: tuple, export: str, *, tile: int,
+              quality: int, nodata: tuple | None, max_full: int, identities: list[str]) -> tuple[None, dict]:
+    """Write one unit of one or more layers' images into the export at ``export``, each layer's
+    marker after its images; a region's layers read each source window once."""
     t0 = time.perf_counter()
     on_worker()
     fs = store_fs(store)
     wait = store.get("retry_seconds")
-    marker = f"{export.rstrip('/')}.units/{enc.name}/{unit_name(unit)}.json"
-    if _unit_done(fs, export, marker, identity, wait):
-        return None, {"seconds": time.perf_counter() - t0, "read": 0, "written": 0, "skipped": 1}
-    result, counting = _open(url, store.get("options"), token)
-    if enc.kind == "relit":
-        enc = dataclasses.replace(enc, render=mean_light_renderer(result, model_of(result.attrs)))
-    holes = NoData(result, *nodata) if nodata is not None else None
-    put = _StorePut(fs, f"{export.rstrip('/')}/iiif", wait)
-    write_unit(result, enc, unit, put, tile=tile, quality=quality, nodata=holes, max_full=max_full)
-    put.flush()
-    doc = json.dumps({"identity": identity, "files": put.sizes}).encode()
-    with_retries(lambda: fs.pipe_file(marker, doc), f"writing {marker}", seconds=wait)  # last: the unit is done
-    return None, {"seconds": time.perf_counter() - t0, "read": counting.read, "written": sum(put.sizes.values()),
-                  "skipped": 0}
+    root = export.rstrip("/")
+    todo = [(enc, ident) for enc, ident in zip(encs, identities)
+            if not _unit_done(fs, export, f"{root}.units/{enc.name}/{unit_name(unit)}.json", ident, wait)]
+    info = {"seconds": 0.0, "read": 0, "written": 0, "skipped": len(encs) - len(todo), "units": len(encs)}
+    if todo:
+        opened, counting = _open(url, store.get("options"), token)
+        result = _Windows(opened) if unit[0] == "region" else opened
+        holes = NoData(result, *nodata) if nodata is not None else None
+        for enc, ident in todo:
+            if enc.kind == "relit":
+                enc = dataclasses.replace(enc, render=mean_light_renderer(result, model_of(result.attrs)))
+            put = _StorePut(fs, f"{root}/iiif", wait)
+            write_unit(result, enc, unit, put, tile=tile, quality=quality, nodata=holes, max_full=max_full)
+            put.flush()
+            marker, doc = f"{root}.units/{enc.name}/{unit_name(unit)}.json", json.dumps({"identity": ident,
+                                                                                        "files": put.sizes})
+            with_retries(lambda: fs.pipe_file(marker, doc.encode()), f"writing {marker}", seconds=wait)  # last
+            info["written"] += sum(put.sizes.values())
+        info["read"] = counting.read
+    info["seconds"] = time.perf_counter() - t0
+    return None, info
 
 
 def _unit_done(fs, export: str, marker: str, identity: str, wait) -> bool:
@@ -192,21 +247,25 @@ def _identity(enc, unit_args: dict) -> str:
 
 def _compute(tasks: list, step: str, timings: dict, client=None, report=None) -> list:
     """Run ``tasks`` (dask delayed, each giving ``(value, info)``) on ``client`` (a distributed client:
-    ``report(fraction)`` as they finish, and an exception from it drops the step's tasks) or else on
+    ``report(fraction)`` as they finish, and an exception from it cancels the step's tasks) or else on
     the current scheduler; record the step's wall time and its tasks' seconds, store bytes read and
     written, and units skipped."""
     t0 = time.perf_counter()
     if client is not None and tasks:
         futures = client.compute(tasks)
-        for done, _ in enumerate(as_completed(futures), start=1):
-            if report is not None:
-                report(done / len(futures))
+        try:
+            for done, _ in enumerate(as_completed(futures), start=1):
+                if report is not None:
+                    report(done / len(futures))
+        except BaseException:
+            client.cancel(futures)
+            raise
         results = client.gather(futures)
     else:
         results = list(dask.compute(*tasks)) if tasks else []
     infos = [r[1] for r in results]
     timings[step] = {"wall": time.perf_counter() - t0, "tasks": len(tasks),
-                     **{k: sum(i.get(k, 0) for i in infos) for k in ("seconds", "read", "written", "skipped")}}
+                     **{k: sum(i.get(k, 0) for i in infos) for k in ("seconds", "read", "written", "skipped", "units")}}
     return results
 
 
@@ -232,7 +291,7 @@ def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], 
     :func:`pipeline.io.export_iiif.export_iiif` would locally (every layer, the viewer's files);
     with ``zip_url`` also the export as one zip there. ``erti_hook(doc)`` may change ``erti.json``.
     With ``client`` (a distributed client) the tasks run there and ``progress`` hears of each as it
-    finishes (an exception from it stops the export: its tasks are dropped).
+    finishes (an exception from it stops the export: the tasks not yet run are cancelled).
 
     Returns the timings of the steps (wall seconds, task seconds, store bytes read and written).
     """
@@ -263,9 +322,14 @@ def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], 
     task = dask.delayed(unit_task, pure=False)
     args = {"tile": tile_size, "quality": quality, "max_full": max_full,
             "nodata": (nodata.bits, nodata.discs) if nodata is not None else None}
-    tasks = [task(result_url, dict(store), token, enc, unit, export, identity=_identity(enc, {**args, "unit": unit}),
+    groups: dict[tuple, list] = {}  # a region's layers in one task; each layer's tail a task of its own
+    for enc in sorted(layers, key=_reading_order):
+        for unit in layer_units(result, enc, tile=tile_size, max_full=max_full, nodata=nodata):
+            groups.setdefault(unit if unit[0] == "region" else (unit, enc.name), []).append(enc)
+    tasks = [task(result_url, dict(store), token, encs, key if key[0] == "region" else key[0], export,
+                  identities=[_identity(e, {**args, "unit": key if key[0] == "region" else key[0]}) for e in encs],
                   **args)
-             for enc in layers for unit in layer_units(result, enc, tile=tile_size, max_full=max_full, nodata=nodata)]
+             for key, encs in groups.items()]
     done = _compute(tasks + ([rti] if rti is not None else []), "images", timings, client,
                     lambda f: report(0.1 + 0.8 * f, "export: images"))
     relight, ptm = done[-1][0] if rti is not None else (None, None)

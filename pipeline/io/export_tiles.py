@@ -6,7 +6,9 @@ its own, in any order:
 * ``("region", level, ty0, ty1, tx0, tx1)``: the tiles of rows ``ty0..ty1`` and columns
   ``tx0..tx1`` of one level below the tail, read from the result's own pyramid level there (a
   stitched mosaic stores every level at its IIIF size), with a margin of :data:`MARGIN` pixels
-  around the region so that the no-data fill sees past its edges;
+  around the region when that holds pixels without data, so that their fill sees past its edges
+  (else just the region: its reads stay on the stored chunks when a region is a whole number of
+  them);
 * ``("tail", t)``: level ``t`` whole and every level above it, with the ``full`` images. ``t`` is
   the level of ``full/max`` (the largest of at most ``max_full`` pixels a side) or the last level
   the result stores at its IIIF size, whichever comes first; a result without a pyramid has only
@@ -227,9 +229,12 @@ def _write_region(result, enc, box: Sequence[int], put: Put, tile: int, quality:
     y0, y1, x0, x1 = ty0 * tile, min(lh, ty1 * tile), tx0 * tile, min(lw, tx1 * tile)
     m = MARGIN if nodata is not None else 0
     r0, r1, c0, c1 = max(0, y0 - m), min(lh, y1 + m), max(0, x0 - m), min(lw, x1 + m)
+    mask = nodata.region(level, r0, r1, c0, c1) if nodata is not None else None
+    if mask is not None and not mask.any():  # no hole to fill: the region's own pixels are read, no margin
+        mask, (r0, r1, c0, c1) = mask[y0 - r0 : y1 - r0, x0 - c0 : x1 - c0], (y0, y1, x0, x1)
     image = enc.encode(enc.region(result, level, r0, r1, c0, c1))
-    if nodata is not None:
-        image = _with_alpha(image, nodata.region(level, r0, r1, c0, c1), enc)
+    if mask is not None:
+        image = _with_alpha(image, mask, enc)
     image = image[y0 - r0 : y1 - r0, x0 - c0 : x1 - c0]
     _write_band(put, enc.name, image, y0 * s, x0 * s, width, height, tile, s, enc.formats, quality)
 

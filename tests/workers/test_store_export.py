@@ -1,7 +1,8 @@
 """The export of a stitched mosaic in a store, by tasks (issue 29, deliver 4): its images are the
-local export's byte for byte (region units below the full/max level, the tail above), a re-run
-skips the units whose images are all there at their sizes and makes again a unit that lost or cut
-short an image, and the zip holds the whole export."""
+local export's byte for byte (region units below the full/max level, every layer of a region in one
+task reading each source window once; the tail above), a re-run skips the units whose images are
+all there at their sizes and makes again a unit that lost or cut short an image, and the zip holds
+the whole export."""
 
 from __future__ import annotations
 
@@ -92,7 +93,9 @@ def test_the_store_export_is_the_local_export_byte_for_byte(exports):
     assert relight and all(stored[k] == local[k] for k in relight)
     info = {k: v for k, v in json.loads(stored["relight/info.json"]).items() if k != "tessera"}
     assert info == {k: v for k, v in json.loads(local["relight/info.json"]).items() if k != "tessera"}
-    assert timings["images"]["tasks"] > 20 and timings["images"]["skipped"] == 0
+    # a task per region of a level, for every layer at once, and one per layer's tail (and the rti task)
+    assert timings["images"]["units"] >= 60 and timings["images"]["tasks"] < timings["images"]["units"] / 3
+    assert timings["images"]["skipped"] == 0
     assert timings["ranges"]["tasks"] >= 1 and timings["images"]["written"] > 0
 
 
@@ -110,7 +113,7 @@ def test_a_rerun_skips_the_units_done_and_makes_again_the_ones_cut_short(mosaic,
     local, _, first, _ = exports
     fs = fsspec.filesystem("memory")
     again = _store_export(root)
-    assert again["images"]["skipped"] == again["images"]["tasks"] - 1  # all but the rti task
+    assert again["images"]["skipped"] == again["images"]["units"]  # every layer's every unit
     def level0(k):  # a tile of scale factor 1: its region's width is its size's
         return k.split("/")[2].split(",")[2] == k.split("/")[3].split(",")[0]
 
@@ -120,7 +123,7 @@ def test_a_rerun_skips_the_units_done_and_makes_again_the_ones_cut_short(mosaic,
     fs.rm_file(f"{root}/export/{lost}")
     fs.pipe_file(f"{root}/export/{cut}", local[cut][:100])  # an image cut short
     third = _store_export(root)
-    assert third["images"]["skipped"] == third["images"]["tasks"] - 1 - 2
+    assert third["images"]["skipped"] == third["images"]["units"] - 2
     assert fs.cat_file(f"{root}/export/{lost}") == local[lost]
     assert fs.cat_file(f"{root}/export/{cut}") == local[cut]
 
@@ -147,7 +150,7 @@ def test_the_bench_s_export_of_a_mosaic_in_a_shared_folder(mosaic, tmp_path):
     local = export_iiif(open_result(out), tmp_path / "local", viewer=False, rti=False)
     with dask.config.set(scheduler="threads"):
         run = export_run(out, tmp_path / "export")
-    assert run["export"] > 0 and run["export-images:tasks"] >= 8 and run["export-images:written"] > 0
+    assert run["export"] > 0 and run["export-images:units"] >= 5 and run["export-images:written"] > 0
     assert run["export-ranges:read"] > 0  # the tasks' bytes read from the store are counted
     images = _files(local / "iiif")
     assert images == _files(tmp_path / "export" / "iiif")
@@ -182,6 +185,6 @@ def test_on_a_distributed_client_progress_hears_of_each_unit_and_can_stop_it(mos
                                   client=client)
     images = [f for f, s in heard if s == "export: images"]
     assert len(images) >= first["images"]["tasks"] and images == sorted(images) and images[-1] == pytest.approx(0.9)
-    assert 0 < timings["images"]["skipped"] < timings["images"]["tasks"]  # the units done before the stop
+    assert 0 < timings["images"]["skipped"] < timings["images"]["units"]  # the units done before the stop
     key = next(k for k in local if k.startswith("iiif/coeff_0/") and k.endswith(".png"))
     assert fs.cat_file(f"{root}/export/{key}") == local[key]
