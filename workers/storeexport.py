@@ -316,8 +316,8 @@ def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], 
     rti = dask.delayed(rti_task, pure=False)(result_url, dict(store), export) \
         if relit and result.width * result.height <= RTI_MAX_PIXELS else None
     if relit and rti is None:
-        logger.warning("%s: %d x %d pixels: no relight/ nor rti.ptm in the export (their images are whole planes)",
-                       result_url, result.width, result.height)
+        logger.warning("the mosaic is %d x %d pixels: its export has no relight/ nor rti.ptm (their images are "
+                       "whole planes, made for at most %d pixels)", result.width, result.height, RTI_MAX_PIXELS)
     report(0.1, "export: images")
     task = dask.delayed(unit_task, pure=False)
     args = {"tile": tile_size, "quality": quality, "max_full": max_full,
