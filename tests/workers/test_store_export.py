@@ -188,3 +188,20 @@ def test_on_a_distributed_client_progress_hears_of_each_unit_and_can_stop_it(mos
     assert 0 < timings["images"]["skipped"] < timings["images"]["units"]  # the units done before the stop
     key = next(k for k in local if k.startswith("iiif/coeff_0/") and k.endswith(".png"))
     assert fs.cat_file(f"{root}/export/{key}") == local[key]
+
+
+def test_a_mosaic_too_large_for_the_relight_planes_is_exported_without_them(mosaic, monkeypatch, caplog):
+    import workers.storeexport
+
+    out, _ = mosaic
+    fs = fsspec.filesystem("memory")
+    root = f"/export-big-{uuid.uuid4().hex[:8]}"
+    push_tree(fs, out, f"{root}/result", last=("zarr.json",))
+    monkeypatch.setattr(workers.storeexport, "RTI_MAX_PIXELS", 1000)
+    timings = _store_export(root)
+    assert any("no relight/ nor rti.ptm" in r.getMessage() and "memory://" not in r.getMessage()
+               for r in caplog.records)
+    assert not fs.exists(f"{root}/export/relight") and not fs.exists(f"{root}/export/rti.ptm")
+    manifest = fs.cat_file(f"{root}/export/manifest.json").decode()
+    assert "relight/info.json" not in manifest and "rti.ptm" not in manifest
+    assert timings["images"]["units"] >= 60 and fs.exists(f"{root}/export/iiif/relit/info.json")
