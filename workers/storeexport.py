@@ -254,7 +254,7 @@ def _compute(tasks: list, step: str, timings: dict, client=None, report=None) ->
     if client is not None and tasks:
         futures = client.compute(tasks)
         try:
-            for done, _ in enumerate(as_completed(futures), start=1):
+            for done, _ in enumerate(as_completed(futures, loop=client.loop), start=1):
                 if report is not None:
                     report(done / len(futures))
         except BaseException:

@@ -446,7 +446,7 @@ def test_a_2x2_campaign_is_stitched_and_exported_in_the_store(tmp_path, s3_serve
         job = wait_for(done, 300, 0.3, "the job to finish")
         logs = [e["message"] for e in http.get(f"/jobs/{job_id}/logs", headers=h).json()["data"]]
         assert job["status"] == "succeeded", (job, logs[-5:])
-        assert not any("no static export" in m for m in logs), logs
+        assert [m for m in logs if "no static export" in m] == []
         # copied out of the store: only each tile's capture files and fitted blocks, by its fit's task
         assert sources and all("/capture/" in s or s.endswith(".partial") for s in sources), sources
 

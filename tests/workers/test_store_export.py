@@ -174,7 +174,9 @@ def test_on_a_distributed_client_progress_hears_of_each_unit_and_can_stop_it(mos
         if step == "export: images" and f >= 0.5:
             raise KeyboardInterrupt("stopped")  # what a job's progress raises to stop it (JobStopped)
 
-    with Client(processes=False, n_workers=1, threads_per_worker=2, dashboard_address=None) as client:
+    # not the default client (as the service's job's): the export must not need one
+    with Client(processes=False, n_workers=1, threads_per_worker=2, dashboard_address=None,
+                set_as_default=False) as client:
         with pytest.raises(KeyboardInterrupt):
             export_in_store(f"memory://{root}/result", f"memory://{root}/export", store, tile_size=TILE,
                             max_full=MAX_FULL, progress=stop_at_half, client=client)
