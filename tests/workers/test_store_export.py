@@ -144,7 +144,7 @@ def test_a_result_without_a_mosaic_s_attrs_is_one_clear_error(tmp_path):
 
 def test_the_bench_s_export_of_a_mosaic_in_a_shared_folder(mosaic, tmp_path):
     """``tessera bench cluster-stitch``'s export step: the same export from a file:// store, timed by step."""
-    from workers.bench.clusterstitch import export_run
+    from workers.bench.cluster_stitch import export_run
 
     out, _ = mosaic
     local = export_iiif(open_result(out), tmp_path / "local", viewer=False, rti=False)

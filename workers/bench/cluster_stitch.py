@@ -267,8 +267,9 @@ def register(bench_app) -> None:
                                          "S3 run of issue 19, 2.56 core-s per 1024^2 x 24 tile x 48)."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
     ) -> None:
-        """The stitch by tasks (registration, gains, blend, pyramid) on 1 vs 2 workers, from tiles in a shared
-        folder, and the export of the mosaic by tasks."""
+        """The stitch and export by tasks on 1 vs 2 workers, from tiles in a shared folder.
+
+        Steps timed: registration, gains, blend, pyramid, then the export of the mosaic."""
         counts = [int(n) for n in workers.split(",") if n.strip()]
         load0, t_start = os.getloadavg()[0], time.strftime("%H:%M", time.gmtime())
         lines = []
