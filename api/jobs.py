@@ -60,6 +60,7 @@ from pipeline.io.result import open_result
 from pipeline.options import CampaignOptions
 from workers.backends import load_cluster_config, resolve_cluster
 from workers.cluster import get_client
+from workers.lineage import restart_workers, running_workers
 from workers.storecampaign import run_campaign_in_store
 from storage.store import fetch_tree, push_tree, store_path
 from workers.storeio import worker_closing
@@ -68,7 +69,6 @@ logger = logging.getLogger(__name__)
 
 TERMINAL = ("succeeded", "failed", "cancelled")
 TIME_LIMIT = "time limit"
-STOP_GRACE_SECONDS = 5.0  # a running job asked to stop (cancel, time limit) is ended by the runner after this
 
 
 def over_time(limit: float, step: str) -> str:
@@ -408,6 +408,7 @@ class JobRunner:
         self._thread: threading.Thread | None = None
         self._futures: dict[str, object] = {}  # owner token -> dask future
         self._stopping: dict[str, float] = {}  # job id -> when its cancel was first seen (monotonic)
+        self._freeing = ThreadPoolExecutor(1, thread_name_prefix="tessera-job-stop")  # restarts workers
         self.client = None
         self.cluster = None
         self.address: str | None = None
@@ -551,13 +552,13 @@ class JobRunner:
 
     def _stop_overdue(self) -> None:
         """End this runner's running jobs that were cancelled, or ran past ``job_time_limit_seconds``, and
-        whose attempt has not stopped itself (at its next progress step) within :data:`STOP_GRACE_SECONDS`:
-        the job's row ends (cancelled / failed), the attempt loses its ownership (it writes nothing more
-        and stops at its next progress call) and its dask future is cancelled."""
+        whose attempt has not stopped itself (at its next progress step) within ``job_stop_grace_seconds``:
+        the job's row ends (cancelled / failed), the attempt loses its ownership (it writes nothing more)
+        and :meth:`_free` stops its tasks."""
         if not self._futures:
             return
         now = utcnow()
-        limit = self.settings.job_time_limit_seconds
+        limit, grace = self.settings.job_time_limit_seconds, self.settings.job_stop_grace_seconds
         with self.factory() as s:
             for owner, (job_id, future) in list(self._futures.items()):
                 job = s.get(models.Job, job_id)
@@ -566,11 +567,11 @@ class JobRunner:
                 started = job.started_at if job.started_at.tzinfo else job.started_at.replace(tzinfo=timezone.utc)
                 if job.cancel_requested:
                     since = self._stopping.setdefault(job_id, time.monotonic())
-                    if time.monotonic() - since < STOP_GRACE_SECONDS:
+                    if time.monotonic() - since < grace:
                         continue
                     values = {"status": "cancelled"}
                     message = f"cancelled at step {job.step or 'start'} (stopped by the runner)"
-                elif (now - started).total_seconds() > limit + STOP_GRACE_SECONDS:
+                elif (now - started).total_seconds() > limit + grace:
                     message = over_time(limit, job.step)
                     values = {"status": "failed", "error": message}
                 else:
@@ -582,7 +583,31 @@ class JobRunner:
                 s.commit()
                 self._stopping.pop(job_id, None)
                 del self._futures[owner]
-                self.client.cancel(future, force=True)
+                self._freeing.submit(self._free, job_id, future)
+
+    def _free(self, job_id: str, future) -> None:
+        """Stop a stopped job's tasks (in the runner's pool, so the tick does not wait): find the workers
+        running its task and what that spawned (:func:`workers.lineage.running_workers`), cancel its
+        future, restart those workers (their nannies kill them within :data:`workers.lineage.KILL_WAIT`
+        seconds and start new ones) and log what was done."""
+        try:
+            workers = running_workers(self.client, future.key)
+            self.client.cancel(future, force=True)
+            if not workers:
+                return
+            done = restart_workers(self.client, workers)
+            freed = sorted(a for a, state in done.items() if state == "OK")
+            left = sorted(a for a, state in done.items() if state != "OK")
+            with self.factory() as s:
+                if freed:
+                    add_log(s, job_id, f"stopped its tasks: restarted dask worker(s) {', '.join(freed)} (their other "
+                                       "tasks are run again)")
+                if left:
+                    add_log(s, job_id, "could not stop its tasks on dask worker(s) " + ", ".join(
+                        f"{a} ({done[a]})" for a in left) + ": they compute on until they return", "warning")
+                s.commit()
+        except Exception:  # a dying cluster: its workers go with it
+            logger.exception("job %s: stopping its tasks failed", job_id)
 
     def _reap_stale(self) -> None:
         limit = utcnow() - timedelta(seconds=self.settings.job_lease_seconds)
@@ -677,6 +702,7 @@ class JobRunner:
         if self._thread is not None:
             self._thread.join(timeout=30)
         self.callbacks.shutdown(wait=False, cancel_futures=True)
+        self._freeing.shutdown(wait=True, cancel_futures=True)
         owners = list(self._futures) if self.cluster is not None else []
         if owners:
             with self.factory() as s:

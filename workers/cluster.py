@@ -21,6 +21,7 @@ from distributed.utils import get_mp_context
 from pipeline.errors import ParameterError
 from workers import forkserver
 from workers.backends import BACKENDS, CLUSTER_CHOICES, is_address, load_cluster_config, resolve_cluster, start_cluster
+from workers.lineage import client_name
 
 logger = logging.getLogger(__name__)
 
@@ -72,6 +73,7 @@ def get_client(
     processes: bool = True,
     config: dict | None = None,
     set_as_default: bool = True,
+    name: str | None = None,
 ):
     """Connect to a dask scheduler, or start a cluster: the one place tessera makes a dask client
     (the command line's ``--cluster`` / ``--scheduler`` and the service's job runner alike).
@@ -99,6 +101,9 @@ def get_client(
         The cluster configuration file's contents (:func:`workers.backends.load_cluster_config`).
     set_as_default : bool
         Make the client dask's default (a service running other work beside it says False).
+    name : str, optional
+        The client's name; default, inside a dask task, one after that task
+        (:func:`workers.lineage.client_name`), so that stopping the task finds what it submitted.
 
     Returns
     -------
@@ -112,16 +117,17 @@ def get_client(
         The scheduler address cannot be reached, the cluster cannot start, or a bad ``scheduler``.
     """
     _quiet_distributed()
+    name = name or client_name()
     if scheduler == "local":
         scheduler = None
     if scheduler in BACKENDS:
         cluster = start_cluster(scheduler, config or {})
-        return Client(cluster, set_as_default=set_as_default)
+        return Client(cluster, set_as_default=set_as_default, name=name)
     if scheduler and not is_address(scheduler):
         raise ParameterError(f"--cluster {scheduler!r}: not one of {CLUSTER_CHOICES}")
     if scheduler:
         try:
-            client = Client(scheduler, timeout=timeout, set_as_default=set_as_default)
+            client = Client(scheduler, timeout=timeout, set_as_default=set_as_default, name=name)
         except (OSError, TimeoutError) as exc:
             raise ParameterError(
                 f"--scheduler {scheduler}: cannot reach a dask scheduler there ({exc}); "
@@ -147,7 +153,7 @@ def get_client(
             silence_logs=logging.ERROR if logging.getLogger().getEffectiveLevel() > logging.DEBUG else False,
             **({"host": "127.0.0.1"} if processes else {}),  # scheduler on loopback (inproc without)
         )
-    client = Client(cluster, set_as_default=set_as_default)
+    client = Client(cluster, set_as_default=set_as_default, name=name)
     logger.info("started a local dask cluster: %d worker processes x %d threads", n, threads_per_worker)
     return client
 
@@ -170,6 +176,7 @@ def client_started(scheduler: str | None = None, **kwargs) -> Iterator:
     Errors of :func:`get_client` (an unreachable scheduler) are raised by ``.result()``.
     """
     pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-cluster")
+    kwargs.setdefault("name", client_name())  # named after this thread's task, not the pool's
     future = pool.submit(get_client, scheduler, **kwargs)
     pool.shutdown(wait=False)
     try:

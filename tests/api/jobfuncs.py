@@ -92,3 +92,42 @@ def stuck(campaign_dir: Path, out: Path, *, options: CampaignOptions, scheduler=
     time.sleep(15)
     progress(0.5, "fit t00: after the block")
     return Path(out)
+
+
+def spin(campaign_dir: Path, out: Path, *, options: CampaignOptions, scheduler=None, progress=None) -> Path:
+    """By the campaign's name (worker processes forked from the forkserver do not see a test's
+    environment, so the knobs are in the name):
+
+    - ``spin-<n>``: keeps cores busy with no progress call (as fit blocks at the largest accepted lts
+      values): submits a task that submits another, ``n`` tasks in all, each burning a core forever and
+      writing its worker's pid to ``spin-<depth>.pid`` beside ``out``; the job waits for them;
+    - ``steps-<n>``: ``n`` progress steps of 0.2 s (each attempt appends ``start`` to ``attempts.txt``
+      beside ``out``), then done.
+    """
+    kind, _, n = json.loads((Path(campaign_dir) / "campaign.json").read_text())["name"].partition("-")
+    if kind == "steps":
+        with open(Path(out).parent / "attempts.txt", "a") as fh:
+            fh.write("start\n")
+        for i in range(int(n)):
+            progress(i / int(n), f"step {i}")
+            time.sleep(0.2)
+        Path(out).mkdir(parents=True, exist_ok=True)
+        return Path(out)
+    from workers.cluster import get_client
+
+    progress(0.1, "fit t00")
+    client = get_client(scheduler, set_as_default=False)
+    client.submit(burn, str(Path(out).parent), scheduler, 1, int(n), pure=False).result()
+    return Path(out)
+
+
+def burn(folder: str, scheduler: str, depth: int, last: int) -> None:
+    """Submit the next task (up to ``last``), write this worker's pid to ``folder/spin-<depth>.pid``, burn."""
+    from workers.cluster import get_client
+
+    if depth < last:  # the future stays referenced (wanted) while this task burns
+        client = get_client(scheduler, set_as_default=False)
+        inner = client.submit(burn, folder, scheduler, depth + 1, last, pure=False)  # noqa: F841
+    (Path(folder) / f"spin-{depth}.pid").write_text(str(os.getpid()))
+    while True:
+        sum(range(10_000))
