@@ -448,12 +448,12 @@ class JobRunner:
 
     # one round of bookkeeping; public so tests can drive it
     def tick(self) -> None:
-        if time.monotonic() - self._last_expiry > 60:
+        if time.monotonic() - self._last_expiry > min(60.0, self.settings.upload_idle_seconds / 4):
             from api.routes.uploads import expire_uploads  # lazy: api.routes.uploads, loaded when tick() runs
 
             self._last_expiry = time.monotonic()
-            n = expire_uploads(self.factory, self.storage, self.settings.upload_expire_hours)
             with self.factory() as s:
+                n = expire_uploads(s, self.storage, self.settings)
                 prune(s.get_bind())
             if n:
                 logger.info("deleted %d expired incomplete uploads", n)

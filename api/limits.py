@@ -1,7 +1,8 @@
 """Bounds on what one client can make the service do: body size, request rate, key guessing, headers.
 
 - :class:`BodyLimit` (ASGI middleware) counts the bytes of every request body as they arrive and
-  stops at the route's limit with a 413, whatever the client announced (chunked bodies included);
+  stops at the route's limit with a 413, whatever the client announced (chunked bodies included),
+  and drops a body that stops or trickles (:class:`BodyPace`, 408);
 - :class:`RateLimit` (requests per institution and minute) and :class:`Lockout` (bad keys per
   client address) are windows counted in the database, shared by every server on it, each event one
   atomic upsert; over the limit: 429 with ``Retry-After``;
@@ -59,11 +60,62 @@ def body_limit(settings: Settings, method: str, path: str) -> tuple[int | None, 
     return settings.max_json_bytes, "this route (max_json_bytes)"
 
 
+class BodyTooSlow(HTTPException):
+    """408: a request body that stopped, or came slower than the minimum rate (the connection closes)."""
+
+    def __init__(self, detail: str):
+        super().__init__(408, detail=detail, headers={"Connection": "close"})
+
+
+class BodyPace:
+    """A body's bytes must keep coming: no gap of ``gap`` seconds, and at least ``rate`` bytes a second
+    over each ``window`` seconds spent waiting for them (time the route spends elsewhere, writing what
+    it got, does not count against the client)."""
+
+    def __init__(self, gap: float, rate: int, window: float):
+        self.gap, self.rate, self.window = gap, rate, window
+        self.waited = 0.0  # in this window
+        self.got = 0
+
+    async def receive(self, receive):
+        """The next message of ``receive``; :class:`BodyTooSlow` when the client is too slow."""
+        began = time.monotonic()
+        while True:
+            timeout = self.gap - (time.monotonic() - began)
+            if self.rate:
+                timeout = min(timeout, self.window - self.waited)
+            t0 = time.monotonic()
+            try:
+                message = await asyncio.wait_for(receive(), max(timeout, 0.001))
+            except asyncio.TimeoutError:
+                self.waited += time.monotonic() - t0
+                if time.monotonic() - began >= self.gap:
+                    raise BodyTooSlow(f"no body bytes for {self.gap:g} s (header_timeout_seconds): send the request "
+                                      "at once") from None
+                self._check()
+                continue
+            self.waited += time.monotonic() - t0
+            if message["type"] == "http.request":
+                self.got += len(message.get("body", b""))
+            if self.rate and self.waited >= self.window:
+                self._check()
+            return message
+
+    def _check(self) -> None:
+        """End of a window: refuse a body slower than the rate, else start the next window."""
+        if self.got < self.rate * self.waited:
+            raise BodyTooSlow(f"request body slower than {self.rate} bytes/s over {self.waited:.3g} s ({self.got} "
+                              "bytes; min_body_rate): send it faster (resumable uploads continue from their offset)")
+        self.waited, self.got = 0.0, 0
+
+
 class BodyLimit:
     """Pure ASGI middleware: refuse a body over its route's limit by Content-Length at once, and
     stop reading one without (chunked) at the limit by raising :class:`BodyTooLarge` from
     ``receive`` (the route's body parsing turns it into the 413). Every body, a tus PATCH's too
-    (whose size its route checks), must keep arriving: a gap of ``header_timeout_seconds`` is a 408."""
+    (whose size its route checks), must keep arriving (:class:`BodyPace`): a gap of
+    ``header_timeout_seconds``, or less than ``min_body_rate`` bytes a second over a window of
+    ``body_rate_window_seconds``, is a 408 (:class:`BodyTooSlow`)."""
 
     def __init__(self, app, settings: Settings):
         self.app = app
@@ -80,17 +132,14 @@ class BodyLimit:
                 return await response(scope, receive, send)
         seen = 0
         done = False
-        gap = self.settings.header_timeout_seconds
+        pace = BodyPace(self.settings.header_timeout_seconds, self.settings.min_body_rate,
+                        self.settings.body_rate_window_seconds)
 
         async def counted():
             nonlocal seen, done
             if done:  # after the body: the app waits for a disconnect, as long as it likes
                 return await receive()
-            try:
-                message = await asyncio.wait_for(receive(), gap)
-            except asyncio.TimeoutError:
-                raise HTTPException(408, detail=f"no body bytes for {gap:g} s (header_timeout_seconds): "
-                                                "send the request at once") from None
+            message = await pace.receive(receive)
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 done = not message.get("more_body", False)

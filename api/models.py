@@ -126,6 +126,10 @@ class Upload(Base):
     archive: Mapped[int] = mapped_column(Integer, default=0)
     completed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # the key that created it (max_open_uploads is per key) and when its bytes last landed (idle expiry)
+    api_key_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True,
+                                                   index=True)
+    active_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     # the PATCH (any server process) that holds the upload, until when (renewed while bytes arrive)
     writer: Mapped[str | None] = mapped_column(String(64), nullable=True)
     writer_until: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)

@@ -69,8 +69,11 @@ class Settings(BaseSettings):
     max_archive_ratio: float = Field(50.0, gt=1, description="Largest uncompressed / compressed ratio.")
     max_archive_members: int = Field(5000, ge=1, description="Members of an archive, folders included.")
     max_tiles_per_campaign: int = Field(1000, ge=1, description="Tiles of one campaign.")
-    max_open_uploads: int = Field(200, ge=1, description="Incomplete resumable uploads of one institution.")
+    max_open_uploads: int = Field(200, ge=1, description="Incomplete resumable uploads of one API key.")
     upload_expire_hours: float = Field(72.0, gt=0, description="Incomplete resumable uploads are deleted after this.")
+    upload_idle_seconds: float = Field(
+        900.0, gt=0, description="An incomplete resumable upload that received no bytes this long (one never "
+                                 "PATCHed: since it was created) is deleted.")
     max_params_bytes: int = Field(64 * 1024, ge=1, description="Largest JSON of job parameters.")
 
     # jobs
@@ -121,7 +124,12 @@ class Settings(BaseSettings):
     upload_lease_seconds: float = Field(60.0, gt=0, description="A PATCH holds its upload this long (renewed "
                                                                 "while bytes arrive); others get 409.")
     header_timeout_seconds: float = Field(10.0, gt=0, description="A client must send a request's headers "
-                                                                  "within this (slow clients are dropped).")
+                                                                  "within this (slow clients are dropped), and "
+                                                                  "leave no longer gap in a body.")
+    min_body_rate: int = Field(500, ge=0, description="Bytes a second a request body must arrive at, over each "
+                                                      "body_rate_window_seconds spent waiting for it (tus PATCHes "
+                                                      "included; slower: 408); 0: no minimum.")
+    body_rate_window_seconds: float = Field(10.0, gt=0, description="The window of min_body_rate.")
     keep_alive_seconds: float = Field(5.0, gt=0, description="Idle keep-alive connections are closed after this.")
 
     @property

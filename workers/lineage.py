@@ -51,7 +51,7 @@ def running_workers(client, key) -> dict[str, str | None]:
     scheduler (defined here, it travels by value: the scheduler needs no tessera)."""
 
     def on_scheduler(dask_scheduler, root, tag_length: int) -> dict[str, str | None]:
-        import hashlib
+        import hashlib  # lazy: hashlib, loaded when on_scheduler() runs (there: it travels by value)
 
         made_in: dict[str, list] = {}
         for cs in dask_scheduler.clients.values():  # "Client-task-<tag>-<uuid>"

@@ -18,7 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api import crud, models
 from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep
-from api.limits import decimal
+from api.limits import BodyTooSlow, decimal
 from api.schemas.campaigns import FilePublic, FilesPublic
 from api.archives import Limits, stage_archive
 from api.storage import StoredFile, UploadRefused, check_file_name, discard, file_chunks
@@ -138,6 +138,8 @@ async def upload_files(campaign_id: str, tile: str, request: Request, institutio
     campaign, row = await run_in_threadpool(_lookup, session, institution, campaign_id, tile)
     try:
         form = await request.form(max_files=settings.max_files_per_request, max_fields=20)
+    except BodyTooSlow:  # the client's pace (408), as it is
+        raise
     except StarletteHTTPException as exc:  # starlette refuses too many files with a 400
         status = exc.status_code if exc.status_code == 413 else 413 if "files" in str(exc.detail).lower() else 400
         raise HTTPException(status, detail=str(exc.detail)) from None
@@ -198,6 +200,8 @@ async def upload_archive(campaign_id: str, tile: str, request: Request, institut
     campaign, row = await run_in_threadpool(_lookup, session, institution, campaign_id, tile)
     try:
         form = await request.form(max_files=1, max_fields=5)
+    except BodyTooSlow:  # the client's pace (408), as it is
+        raise
     except StarletteHTTPException as exc:
         raise HTTPException(exc.status_code if exc.status_code == 413 else 400, detail=str(exc.detail)) from None
     async with _closing(form):

@@ -23,6 +23,7 @@ from api.callbacks import CallbackRefused, resolve
 from api.checks import LocalTile, StoreTile, check_tile
 from api.deps import CurrentInstitution, Limit, LogLimit, SessionDep, SettingsDep, Skip, StorageDep
 from api.jobs import add_log
+from api.routes.uploads import expire_uploads
 from api.schemas.jobs import JobCreate, JobLogPublic, JobLogsPublic, JobPublic, JobsPublic, job_public
 
 router = APIRouter(tags=["jobs"])
@@ -119,6 +120,7 @@ def submit_job(campaign_id: str, body: JobCreate, institution: CurrentInstitutio
     """Validate the campaign's capture sets and queue a job (202; poll ``/jobs/{id}``)."""
     campaign = crud.get_campaign(session, institution, campaign_id)
     crud.refuse_if_busy(session, campaign)
+    expire_uploads(session, storage, settings, campaign_id=campaign.id)  # idle ones block no job
     params = body.params.to_dict()
     check_params(params, settings)
     check_callback(body.callback_url, settings)

@@ -27,12 +27,12 @@ from functools import partial
 
 from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from sqlalchemy import func, or_, select, update
+from sqlalchemy import delete, func, or_, select, update
 from starlette.requests import ClientDisconnect
 
 from api import crud, models
 from api.deps import CurrentInstitution, SessionDep, SettingsDep, StorageDep, public_base
-from api.limits import decimal
+from api.limits import BodyTooSlow, decimal
 from api.routes.files import check_stored_bytes, commit_files
 from api.archives import Limits, stage_archive
 from api.storage import StoredFile, UploadRefused, check_file_name
@@ -96,15 +96,17 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
     sha = meta.get("sha256", "").lower() or None
     if sha is not None and (len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha)):
         raise HTTPException(400, detail="Upload-Metadata sha256 must be 64 hex digits")
-    crud.lock_institution(session, institution.id)
+    key_id = request.state.api_key_id
+    crud.lock_institution(session, institution.id)  # the key's count and the stored bytes exact across servers
     check_stored_bytes(session, settings, institution, length)
     open_uploads = session.scalar(select(func.count()).select_from(models.Upload).where(
-        models.Upload.institution_id == institution.id, models.Upload.completed_at.is_(None)))
+        models.Upload.api_key_id == key_id, models.Upload.completed_at.is_(None)))
     if open_uploads >= settings.max_open_uploads:
-        raise HTTPException(403, detail=f"quota: the institution has {open_uploads} incomplete uploads, the limit is "
-                                        f"{settings.max_open_uploads} (max_open_uploads): finish or delete some")
-    upload = models.Upload(institution_id=institution.id, tile_id=tile.id, filename=name, length=length,
-                           sha256=sha, archive=int(archive))
+        raise HTTPException(403, detail=f"quota: this API key has {open_uploads} incomplete uploads, the limit is "
+                                        f"{settings.max_open_uploads} (max_open_uploads): finish or delete some "
+                                        f"(idle ones are deleted after {settings.upload_idle_seconds:g} s)")
+    upload = models.Upload(institution_id=institution.id, api_key_id=key_id, tile_id=tile.id, filename=name,
+                           length=length, sha256=sha, archive=int(archive))
     session.add(upload)
     session.flush()
     storage.upload_part(upload.id).touch()
@@ -115,21 +117,37 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
 
 
 def _expires(upload: models.Upload, settings) -> str:
-    created = upload.created_at if upload.created_at.tzinfo else upload.created_at.replace(tzinfo=timezone.utc)
-    return format_datetime(created + timedelta(hours=settings.upload_expire_hours), usegmt=True)
+    """When the upload is deleted unless bytes arrive: the earlier of its age limit and its idle limit."""
+    def aware(at: datetime) -> datetime:
+        return at if at.tzinfo else at.replace(tzinfo=timezone.utc)
+
+    old = aware(upload.created_at) + timedelta(hours=settings.upload_expire_hours)
+    idle = aware(upload.active_at or upload.created_at) + timedelta(seconds=settings.upload_idle_seconds)
+    return format_datetime(min(old, idle), usegmt=True)
 
 
-def expire_uploads(factory, storage, hours: float) -> int:
-    """Delete incomplete uploads created more than ``hours`` ago (and their bytes); returns how many."""
-    limit = datetime.now(timezone.utc) - timedelta(hours=hours)
-    with factory() as session:
-        old = session.scalars(select(models.Upload).where(models.Upload.completed_at.is_(None),
-                                                          models.Upload.created_at < limit)).all()
-        for upload in old:
-            storage.upload_part(upload.id).unlink(missing_ok=True)
-            session.delete(upload)
-        session.commit()
-    return len(old)
+def expire_uploads(session, storage, settings, *, campaign_id: str | None = None) -> int:
+    """Delete the incomplete uploads (and their bytes) created more than ``upload_expire_hours`` ago or
+    idle for ``upload_idle_seconds`` (no bytes landed; a never PATCHed one: since it was created), of
+    one campaign or of all; returns how many. Each is one ``DELETE ... WHERE`` that also requires that
+    no PATCH holds it, so a PATCH that claims it meanwhile keeps it."""
+    U = models.Upload
+    now = datetime.now(timezone.utc)
+    due = (U.completed_at.is_(None), or_(U.writer.is_(None), U.writer_until < now),
+           or_(U.created_at < now - timedelta(hours=settings.upload_expire_hours),
+               func.coalesce(U.active_at, U.created_at) < now - timedelta(seconds=settings.upload_idle_seconds)))
+    query = select(U.id).where(*due)
+    if campaign_id is not None:
+        query = query.join(models.Tile, U.tile_id == models.Tile.id).where(models.Tile.campaign_id == campaign_id)
+    n = 0
+    for upload_id in session.scalars(query.limit(10_000)).all():
+        if session.execute(delete(U).where(U.id == upload_id, *due)
+                           .execution_options(synchronize_session=False)).rowcount:
+            session.commit()
+            storage.upload_part(upload_id).unlink(missing_ok=True)
+            n += 1
+    session.commit()
+    return n
 
 
 @router.head("/{upload_id}")
@@ -178,16 +196,18 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
     await run_in_threadpool(session.commit)  # no connection held while the bytes arrive
     lease = Lease(session, upload_id, settings.upload_lease_seconds)
     if not await run_in_threadpool(lease.claim, start):
-        await run_in_threadpool(session.refresh, upload)
-        if upload.offset != start:
-            raise HTTPException(409, detail=f"Upload-Offset {start} is not the server's offset {upload.offset}: "
+        now = await run_in_threadpool(session.scalar, select(models.Upload.offset).where(models.Upload.id == upload_id))
+        if now is None:  # deleted meanwhile (expired, or by a DELETE)
+            raise HTTPException(404, detail=f"upload {upload_id} not found")
+        if now != start:
+            raise HTTPException(409, detail=f"Upload-Offset {start} is not the server's offset {now}: "
                                             "HEAD the upload and continue from there",
-                                headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
+                                headers=_tus_headers(**{"Upload-Offset": str(now)}))
         raise HTTPException(409, detail=f"upload {upload_id} is receiving another PATCH: wait, HEAD it and "
                                         "continue from its offset")
     chunk_file = storage.upload_part(upload.id).with_suffix(f".{lease.token}.chunk")
     try:
-        received = await _receive(request, chunk_file, upload, start, checksum, lease, settings)
+        received, slow = await _receive(request, chunk_file, upload, start, checksum, lease, settings)
         # the bytes land under the row lock of the compare-and-set that moves the offset: a PATCH that
         # lost its hold (stalled past upload_lease_seconds) writes nothing into the upload's file
         land = partial(_land, chunk_file, storage.upload_part(upload.id), start)
@@ -195,6 +215,9 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
             raise HTTPException(409, detail=f"upload {upload_id}: this PATCH lost its hold on the upload (too "
                                             "slow): HEAD it and continue")
         await run_in_threadpool(session.refresh, upload)
+        if slow is not None:  # the bytes that came are kept, as after a cut connection
+            raise HTTPException(408, detail=slow.detail, headers=_tus_headers(
+                **{"Upload-Offset": str(upload.offset), "Connection": "close"}))
         if upload.offset == upload.length:
             await run_in_threadpool(_finish, session, storage, settings, institution, upload)
         return Response(status_code=204, headers=_tus_headers(**{"Upload-Offset": str(upload.offset)}))
@@ -204,13 +227,15 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
 
 
 async def _receive(request: Request, chunk_file, upload: models.Upload, start: int, checksum, lease,
-                   settings) -> int:
-    """Write a PATCH's body to this PATCH's own ``chunk_file``; the bytes to keep (0 when a checksummed
-    chunk was cut). Renews the lease while bytes arrive; 409 when it was lost, 413 past Upload-Length,
-    460 on a checksum mismatch."""
+                   settings) -> tuple[int, BodyTooSlow | None]:
+    """Write a PATCH's body to this PATCH's own ``chunk_file``: the bytes to keep (0 when a checksummed
+    chunk was cut), and the 408 to answer when the body stopped or came too slowly (:mod:`api.limits`;
+    the bytes received are kept, as when the connection is cut). Renews the lease while bytes arrive;
+    409 when it was lost, 413 past Upload-Length, 460 on a checksum mismatch."""
     digest = ALGORITHMS[checksum[0]]() if checksum else None
     received = 0
     cut = False
+    slow = None
     renew_at = time.monotonic() + settings.upload_lease_seconds / 3
     with open(chunk_file, "wb") as fh:
         try:
@@ -228,13 +253,15 @@ async def _receive(request: Request, chunk_file, upload: models.Upload, start: i
                                                         "the upload (too slow): HEAD it and continue")
         except ClientDisconnect:
             cut = True
+        except BodyTooSlow as exc:
+            cut, slow = True, exc
         await run_in_threadpool(_sync, fh)
     if digest is not None and (cut or digest.digest() != checksum[1]):
         if not cut:
             raise HTTPException(460, detail="Upload-Checksum does not match the chunk: chunk dropped, "
                                             "send it again", headers=_tus_headers(**{"Upload-Offset": str(start)}))
-        return 0
-    return received
+        return 0, slow
+    return received, slow
 
 
 def _land(chunk_file, part, start: int) -> None:
@@ -298,7 +325,8 @@ class Lease:
     def advance(self, offset: int, then=None) -> bool:
         """Move the offset if this PATCH still holds the upload, running ``then()`` (landing the bytes)
         under the same lock."""
-        return self._update(models.Upload.writer == self.token, then=then, offset=offset, writer_until=self._until())
+        return self._update(models.Upload.writer == self.token, then=then, offset=offset, writer_until=self._until(),
+                            active_at=datetime.now(timezone.utc))
 
     def release(self) -> None:
         self.session.rollback()  # whatever the PATCH left unfinished (it committed all it keeps)

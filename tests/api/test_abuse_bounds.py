@@ -11,6 +11,7 @@ import io
 import tarfile
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -383,3 +384,36 @@ def test_a_forged_host_is_in_no_url_and_manifests_say_how_long_to_cache(make_cli
     job2 = finished_job(public, h2, cid2, tmp_path / "j2", result=True)
     manifest = public.get(f"{PREFIX}/results/{job2}/manifest.json", headers={**h2, "Host": "evil.example"}).json()
     assert manifest["id"] == f"https://rti.example.org{PREFIX}/results/{job2}/manifest.json"
+
+
+def test_idle_uploads_expire_and_stop_blocking_the_campaigns_jobs(make_client, capture):
+    """1500 zero-length uploads blocked the campaign's jobs (a 272 kB 422) for upload_expire_hours (72 h).
+    With upload_idle_seconds 3: a never-PATCHed upload is gone 3 s after its creation and an upload is
+    kept while its bytes keep landing; the submit deletes the idle ones first, so they block no job."""
+    from tests.api.helpers import TUS, tus_meta
+
+    client = make_client(upload_idle_seconds=3)
+    h, cid = ready(client, capture)
+
+    def create(name: str, length: int) -> str:
+        r = client.post(f"{PREFIX}/uploads", headers={**h, **TUS, "Upload-Length": str(length),
+                                                       "Upload-Metadata": tus_meta(campaign=cid, tile="t00",
+                                                                                   filename=name)})
+        assert r.status_code == 201, r.text
+        return r.headers["Location"]
+
+    empty, busy = create("empty.tif", 0), create("busy.tif", 10)
+    time.sleep(2)
+    r = client.patch(busy, content=b"01234", headers={**h, **TUS, "Upload-Offset": "0",
+                                                       "Content-Type": "application/offset+octet-stream"})
+    assert r.status_code == 204, r.text
+    time.sleep(2)  # empty: idle 4 s; busy: 2 s since its bytes
+    r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"export": False}, headers=h)
+    assert r.status_code == 422 and [p["path"] for p in r.json()["problems"]] == ["t00/busy.tif"], r.text
+    assert client.head(empty, headers={**h, **TUS}).status_code == 404
+    time.sleep(1.5)
+    r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"export": False}, headers=h)
+    assert r.status_code == 202, r.text
+    assert client.head(busy, headers={**h, **TUS}).status_code == 404
+    uploads = Path(client.app.state.settings.data_dir) / "uploads"
+    assert not list(uploads.glob("*.part")), list(uploads.iterdir())

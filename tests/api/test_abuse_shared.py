@@ -240,3 +240,100 @@ def test_a_tus_patch_whose_body_stops_is_dropped_at_the_timeout(servers, tmp_pat
     code = _status(sock)
     sock.close()
     assert code in (408, 0) and time.monotonic() - t0 < 4, (code, time.monotonic() - t0)
+
+
+# ---------------------------------------------------------------- 11: trickled bodies, open uploads per key
+
+
+def _trickle(url: str, head: str, body: bytes, *, piece: int, every: float):
+    """Send ``head`` then ``body`` ``piece`` bytes every ``every`` seconds (a thread) while waiting for
+    the answer: (status, seconds until it came, bytes sent by then)."""
+    sock = _raw_request(url, head, b"")
+    sent, stop = [0], threading.Event()
+
+    def feed():
+        while sent[0] < len(body) and not stop.wait(every):
+            try:
+                sock.sendall(body[sent[0]:sent[0] + piece])
+            except OSError:  # the server closed the connection
+                return
+            sent[0] += piece
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    t0 = time.monotonic()
+    feeder.start()
+    sock.settimeout(15)
+    try:
+        code = _status(sock)
+    except TimeoutError:
+        code = 0
+    seconds = time.monotonic() - t0
+    stop.set()
+    feeder.join(5)
+    sock.close()
+    return code, seconds, sent[0]
+
+
+def test_a_tus_patch_trickled_below_the_minimum_rate_is_cut_and_its_upload_stays_consistent(servers):
+    """A PATCH trickling 100 bytes every 0.3 s (333 bytes/s, never a gap of header_timeout_seconds) was
+    read for as long as it trickled. With min_body_rate 1000 over 1.5 s: 408 within 3 s, the bytes that
+    came are kept (HEAD), and the upload, continued from there, is the whole file byte for byte."""
+    import httpx
+
+    a, b = servers(min_body_rate="1000", body_rate_window_seconds="1.5")
+    h = _institution(a, "A")
+    cid = httpx.post(f"{a}/campaigns", json={"name": "c", "tiles": [{"name": "t00"}]}, headers=h).json()["id"]
+    body = bytes(range(256)) * 80
+    loc = httpx.post(f"{a}/uploads", headers={**h, **TUS, "Upload-Length": str(len(body)), "Upload-Metadata": tus_meta(
+        campaign=cid, tile="t00", filename="x.tif")}).headers["Location"]
+    path = loc.split(PREFIX, 1)[1]
+    head = (f"PATCH {PREFIX}{path} HTTP/1.1\r\nHost: x\r\nX-API-Key: {h['X-API-Key']}\r\nTus-Resumable: 1.0.0\r\n"
+            f"Upload-Offset: 0\r\nContent-Type: application/offset+octet-stream\r\nContent-Length: {len(body)}\r\n\r\n")
+    code, seconds, sent = _trickle(a, head, body, piece=100, every=0.3)
+    assert code == 408 and seconds < 3, (code, seconds)
+    offset = int(httpx.head(f"{b}{path}", headers={**h, **TUS}).headers["Upload-Offset"])
+    assert 0 < offset <= sent, (offset, sent)
+    r = httpx.patch(f"{b}{path}", content=body[offset:], headers={
+        **h, **TUS, "Upload-Offset": str(offset), "Content-Type": "application/offset+octet-stream"})
+    assert r.status_code == 204, r.text
+    assert httpx.get(f"{a}/campaigns/{cid}/tiles/t00/files/x.tif", headers=h).content == body
+
+
+def test_a_file_upload_trickled_below_the_minimum_rate_is_cut(servers):
+    """The same trickle as a multipart upload: 408 within 3 s, nothing stored."""
+    import httpx
+
+    a, _ = servers(min_body_rate="1000", body_rate_window_seconds="1.5")
+    h = _institution(a, "A")
+    cid = httpx.post(f"{a}/campaigns", json={"name": "c", "tiles": [{"name": "t00"}]}, headers=h).json()["id"]
+    boundary = "tesseraboundary"
+    body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"files\"; filename=\"x.tif\"\r\n"
+            "Content-Type: application/octet-stream\r\n\r\n").encode() + b"x" * 20000 + f"\r\n--{boundary}--\r\n".encode()
+    head = (f"POST {PREFIX}/campaigns/{cid}/tiles/t00/files HTTP/1.1\r\nHost: x\r\nX-API-Key: {h['X-API-Key']}\r\n"
+            f"Content-Type: multipart/form-data; boundary={boundary}\r\nContent-Length: {len(body)}\r\n\r\n")
+    code, seconds, _ = _trickle(a, head, body, piece=100, every=0.3)
+    assert code == 408 and seconds < 3, (code, seconds)
+    assert httpx.get(f"{a}/campaigns/{cid}/tiles/t00/files", headers=h).json()["data"] == []
+
+
+def test_open_uploads_are_capped_per_key_exactly_across_two_servers(servers):
+    """max_open_uploads 3 was a cap of the institution: one key's uploads refused every other key's.
+    Now each key has its own 3, exactly, under 20 concurrent clients on two servers."""
+    import httpx
+
+    urls = servers(max_open_uploads="3")
+    first = _institution(urls[0], "K")
+    r = httpx.post(f"{urls[1]}/institutions/me/keys", json={"name": "second"}, headers=first)
+    assert r.status_code == 201, r.text
+    second = {"X-API-Key": r.json()["key"]}
+    cid = httpx.post(f"{urls[0]}/campaigns", json={"name": "u", "tiles": [{"name": "t00"}]}, headers=first).json()["id"]
+
+    def create(h, tag):
+        return lambda c, i: c.post("/uploads", headers={**h, **TUS, "Upload-Length": "0", "Upload-Metadata": tus_meta(
+            campaign=cid, tile="t00", filename=f"{tag}{i}.tif")})
+
+    assert _at_once(urls, 8, create(first, "a")) == [201] * 3 + [403] * 5
+    assert _at_once(urls, 8, create(second, "b")) == [201] * 3 + [403] * 5
+    with httpx.Client(base_url=urls[1]) as c:
+        r = create(first, "c")(c, 0)
+    assert r.status_code == 403 and "this API key has 3 incomplete uploads" in r.json()["detail"], r.text

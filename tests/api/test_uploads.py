@@ -132,13 +132,14 @@ def test_incomplete_uploads_expire(client, target, settings):
     fresh = create(client, h, cid, b"0123456789", name="fresh.png")
     patch(client, h, old, b"01234", 0)
     expires = parsedate_to_datetime(client.head(old, headers={**h, **TUS}).headers["Upload-Expires"])
-    hours = (expires - datetime.now(timezone.utc)).total_seconds() / 3600
-    assert abs(hours - settings.upload_expire_hours) < 0.1  # 6 minutes: the request is well under that
+    seconds = (expires - datetime.now(timezone.utc)).total_seconds()
+    assert abs(seconds - settings.upload_idle_seconds) < 60  # idle from its last bytes, sooner than its age limit
     with client.app.state.sessionmaker() as s:
         row = s.get(models.Upload, old.rsplit("/", 1)[1])
         row.created_at = datetime.now(timezone.utc) - timedelta(hours=settings.upload_expire_hours + 1)
         s.commit()
-    assert expire_uploads(client.app.state.sessionmaker, client.app.state.storage, settings.upload_expire_hours) == 1
+    with client.app.state.sessionmaker() as s:
+        assert expire_uploads(s, client.app.state.storage, settings) == 1
     assert client.head(old, headers={**h, **TUS}).status_code == 404
     assert client.head(fresh, headers={**h, **TUS}).status_code == 200
     parts = sorted(p.name for p in (settings.data_dir / "uploads").iterdir())
