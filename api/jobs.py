@@ -60,7 +60,7 @@ from pipeline.io.result import open_result
 from pipeline.options import CampaignOptions
 from workers.backends import load_cluster_config, resolve_cluster
 from workers.cluster import get_client
-from workers.lineage import restart_workers, running_workers
+from workers.lineage import current_task, restart_workers, running_workers
 from workers.storecampaign import run_campaign_in_store
 from storage.store import fetch_tree, push_tree, store_path
 from workers.storeio import worker_closing
@@ -141,6 +141,7 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
     except ValueError:  # not on a dask worker (called directly)
         pass
     factory = _task_engine(database_url)
+    spawned = _Spawned(current_task(), scheduler)
     state = {"step": "", "steps_done": [], "last_write": 0.0, "stop": None, "fraction": 0.0}
     began = time.monotonic()
     lock = threading.Lock()
@@ -180,6 +181,7 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         if time_limit is not None and now - began > time_limit:
             state["stop"] = state["stop"] or TIME_LIMIT
         if state["stop"]:
+            spawned.find()
             raise JobStopped(state["stop"])
 
     stop_beat = threading.Event()
@@ -260,20 +262,21 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         logging.getLogger().removeHandler(handler)
         if staged is not None:
             staged.cleanup()
-    if status == "stale":
-        return status
-    with lock, factory() as s:
-        n = s.execute(update(models.Job).where(models.Job.id == job_id, models.Job.owner == owner).values(
-            status=status, finished_at=utcnow(), heartbeat_at=utcnow(), owner=None,
-            steps_done=state["steps_done"] + ([state["step"]] if status == "succeeded" and state["step"]
-                                              and state["step"] not in state["steps_done"] else []),
-            **values)).rowcount
-        if n:
-            for lvl, text in handler.records:
-                add_log(s, job_id, text, lvl)
-            add_log(s, job_id, message, level)
-        s.commit()
-    return status if n else "stale"
+    if status != "stale":
+        with lock, factory() as s:
+            n = s.execute(update(models.Job).where(models.Job.id == job_id, models.Job.owner == owner).values(
+                status=status, finished_at=utcnow(), heartbeat_at=utcnow(), owner=None,
+                steps_done=state["steps_done"] + ([state["step"]] if status == "succeeded" and state["step"]
+                                                  and state["step"] not in state["steps_done"] else []),
+                **values)).rowcount
+            if n:
+                for lvl, text in handler.records:
+                    add_log(s, job_id, text, lvl)
+                add_log(s, job_id, message, level)
+            s.commit()
+        status = status if n else "stale"
+    spawned.stop(factory, job_id)
+    return status
 
 
 def relative_paths(text: str, root: str | Path) -> str:
@@ -336,6 +339,54 @@ class _StagedJob:
 
     def cleanup(self) -> None:
         shutil.rmtree(self.scratch, ignore_errors=True)
+
+
+def stop_tasks(client, factory, job_id: str, workers: dict[str, str | None]) -> None:
+    """Restart ``workers`` (:func:`workers.lineage.running_workers` of a stopped job's task), whose
+    nannies kill them within :data:`workers.lineage.KILL_WAIT` seconds and start new ones, and say in
+    the job's log what was done."""
+    if not workers:
+        return
+    done = restart_workers(client, workers)
+    freed = sorted(a for a, state in done.items() if state == "OK")
+    left = sorted(a for a, state in done.items() if state != "OK")
+    with factory() as s:
+        if freed:
+            add_log(s, job_id, f"stopped its tasks: restarted dask worker(s) {', '.join(freed)} (their other tasks "
+                               "are run again)")
+        if left:
+            add_log(s, job_id, "could not stop its tasks on dask worker(s) " + ", ".join(
+                f"{a} ({done[a]})" for a in left) + ": they compute on until they return", "warning")
+        s.commit()
+
+
+class _Spawned:
+    """What an attempt's task ``root`` spawned, to stop when it stops: :meth:`find` the workers
+    computing those tasks while the attempt's clients are still open (they compute on after it), and
+    :meth:`stop` them once it has written its end. It talks to the scheduler through a client of its own."""
+
+    def __init__(self, root, scheduler: str | None):
+        self.root, self.scheduler = root, scheduler
+        self.client = None
+        self.workers: dict[str, str | None] = {}
+
+    def find(self) -> None:
+        if self.root is None or self.scheduler is None or self.client is not None:
+            return
+        try:
+            self.client = get_client(self.scheduler, set_as_default=False)
+            self.workers = running_workers(self.client, self.root, spawned_only=True)
+        except Exception:  # no scheduler to ask: nothing to stop
+            logger.warning("cannot find the tasks of %s", self.root, exc_info=True)
+
+    def stop(self, factory, job_id: str) -> None:
+        if self.client is None:
+            return
+        try:  # last: this attempt's own worker may be among them
+            stop_tasks(self.client, factory, job_id, self.workers)
+            self.client.close()
+        except Exception:  # a dying cluster: its workers go with it
+            logger.warning("job %s: stopping the tasks it spawned failed", job_id, exc_info=True)
 
 
 # ------------------------------------------------------------------------------- the runner (service)
@@ -588,24 +639,11 @@ class JobRunner:
     def _free(self, job_id: str, future) -> None:
         """Stop a stopped job's tasks (in the runner's pool, so the tick does not wait): find the workers
         running its task and what that spawned (:func:`workers.lineage.running_workers`), cancel its
-        future, restart those workers (their nannies kill them within :data:`workers.lineage.KILL_WAIT`
-        seconds and start new ones) and log what was done."""
+        future and restart those workers (:func:`stop_tasks`)."""
         try:
             workers = running_workers(self.client, future.key)
             self.client.cancel(future, force=True)
-            if not workers:
-                return
-            done = restart_workers(self.client, workers)
-            freed = sorted(a for a, state in done.items() if state == "OK")
-            left = sorted(a for a, state in done.items() if state != "OK")
-            with self.factory() as s:
-                if freed:
-                    add_log(s, job_id, f"stopped its tasks: restarted dask worker(s) {', '.join(freed)} (their other "
-                                       "tasks are run again)")
-                if left:
-                    add_log(s, job_id, "could not stop its tasks on dask worker(s) " + ", ".join(
-                        f"{a} ({done[a]})" for a in left) + ": they compute on until they return", "warning")
-                s.commit()
+            stop_tasks(self.client, self.factory, job_id, workers)
         except Exception:  # a dying cluster: its workers go with it
             logger.exception("job %s: stopping its tasks failed", job_id)
 

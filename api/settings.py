@@ -90,7 +90,7 @@ class Settings(BaseSettings):
     job_stop_grace_seconds: float = Field(
         3.0, gt=0, description="A job asked to stop (cancel, time limit) that has not stopped itself this long after "
                                "is ended, and the dask workers running its tasks are restarted: its cores are free "
-                               "within this + job_poll_seconds + 5 s (workers with a nanny).")
+                               "within this + job_poll_seconds + 2 s (workers with a nanny).")
     callback_timeout_seconds: float = Field(10.0, gt=0, description="Per attempt, connect and read.")
     callback_allow_hosts: list[str] = Field(
         default_factory=list, description="Callback hosts (names, addresses or networks such as 10.0.0.0/8) "

@@ -8,8 +8,8 @@ The link from a task to what it spawned is the client it made: :func:`workers.cl
 names a client made inside a dask task after that task (:func:`client_name`, ``Client-task-<hash of
 the key>-<uuid>``), so the scheduler knows, for every client, the task it was made in, and, for
 every task, the clients that want it. :func:`running_workers` follows those links from a root task
-down (its clients' tasks, the clients made in those, ...) and returns the workers processing any of
-them; :func:`restart_workers` has their nannies kill them (after :data:`KILL_WAIT` seconds) and
+down (its clients' tasks and the tasks those still wait for, the clients made in those, ...) and
+returns the workers processing any of them; :func:`restart_workers` has their nannies kill them (after :data:`KILL_WAIT` seconds) and
 start new ones.
 
 What a restart does to other work on those workers is dask's usual handling of a lost worker: their
@@ -24,7 +24,7 @@ import logging
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["client_name", "task_tag", "running_workers", "restart_workers"]
+__all__ = ["current_task", "client_name", "task_tag", "running_workers", "restart_workers"]
 
 _TAG = "task"
 _TAG_LENGTH = 16
@@ -36,21 +36,27 @@ def task_tag(key) -> str:
     return f"{_TAG}-{hashlib.sha1(str(key).encode()).hexdigest()[:_TAG_LENGTH]}"
 
 
-def client_name() -> str | None:
-    """The name of a client made in this thread: after the dask task the thread runs, or None
-    outside a task (a worker's other threads, the service, the command line)."""
+def current_task():
+    """The key of the dask task this thread runs, or None outside a task (a worker's other threads,
+    the service, the command line)."""
     from distributed.worker import thread_state  # lazy: distributed's worker module, loaded on the first call
 
-    key = getattr(thread_state, "key", None)
+    return getattr(thread_state, "key", None)
+
+
+def client_name() -> str | None:
+    """The name of a client made in this thread: after the dask task the thread runs, or None."""
+    key = current_task()
     return task_tag(key) if key is not None else None
 
 
-def running_workers(client, key) -> dict[str, str | None]:
-    """The workers processing the task ``key`` or anything it spawned (through clients made in it, at
-    any depth): {worker address: its nanny's address, None without a nanny}. It runs on the
-    scheduler (defined here, it travels by value: the scheduler needs no tessera)."""
+def running_workers(client, key, *, spawned_only: bool = False) -> dict[str, str | None]:
+    """The workers processing the task ``key`` (unless ``spawned_only``) or anything it spawned
+    (through clients made in it, at any depth), the tasks those wait for included (a client wants a
+    graph's last tasks; its other tasks are their dependencies): {worker address: its nanny's address,
+    None without a nanny}. It runs on the scheduler (defined here, it travels by value: the scheduler needs no tessera)."""
 
-    def on_scheduler(dask_scheduler, root, tag_length: int) -> dict[str, str | None]:
+    def on_scheduler(dask_scheduler, root, tag_length: int, spawned_only: bool) -> dict[str, str | None]:
         import hashlib  # lazy: hashlib, loaded when on_scheduler() runs (there: it travels by value)
 
         made_in: dict[str, list] = {}
@@ -59,21 +65,25 @@ def running_workers(client, key) -> dict[str, str | None]:
             if len(parts) > 2 and parts[1] == "task":
                 made_in.setdefault(parts[2], []).append(cs)
         keys, todo = {root}, [root]
-        while todo:
-            tag = hashlib.sha1(str(todo.pop()).encode()).hexdigest()[:tag_length]
-            for cs in made_in.get(tag, ()):
-                for ts in cs.wants_what:
-                    if ts.key not in keys:
-                        keys.add(ts.key)
-                        todo.append(ts.key)
+        while todo:  # a task -> its clients' tasks, and what those still need computed -> ...
+            key = todo.pop()
+            found = [ts for cs in made_in.get(hashlib.sha1(str(key).encode()).hexdigest()[:tag_length], ())
+                     for ts in cs.wants_what]
+            ts = dask_scheduler.tasks.get(key)
+            if ts is not None and ts.state != "memory":
+                found += ts.dependencies
+            for ts in found:
+                if ts.key not in keys:
+                    keys.add(ts.key)
+                    todo.append(ts.key)
         out = {}
-        for k in keys:
+        for k in keys - ({root} if spawned_only else set()):
             ts = dask_scheduler.tasks.get(k)
             if ts is not None and ts.processing_on is not None:
                 out[ts.processing_on.address] = ts.processing_on.nanny
         return out
 
-    return client.run_on_scheduler(on_scheduler, root=key, tag_length=_TAG_LENGTH)
+    return client.run_on_scheduler(on_scheduler, root=key, tag_length=_TAG_LENGTH, spawned_only=spawned_only)
 
 
 def restart_workers(client, workers: dict[str, str | None], *, wait: float = KILL_WAIT) -> dict[str, str]:

@@ -58,6 +58,16 @@ def _freed(pids: list[int], seconds: float) -> float:
     return time.monotonic() - t0
 
 
+def _cancel_frees(client, h, job: str, pids: list[int], what: str) -> None:
+    """Cancel ``job``: it ends cancelled, and ``pids`` are gone within the stated time (printed)."""
+    t0 = time.monotonic()
+    assert client.post(f"{PREFIX}/jobs/{job}/cancel", headers=h).status_code == 202
+    seconds = _freed(pids, STATED + 10)
+    print(f"{what}: cancel to freed: {time.monotonic() - t0:.2f} s")
+    assert seconds < STATED, seconds
+    assert client.get(f"{PREFIX}/jobs/{job}", headers=h).json()["status"] == "cancelled"
+
+
 def _logs(client, h, job) -> list[str]:
     return [e["message"] for e in client.get(f"{PREFIX}/jobs/{job}/logs", headers=h).json()["data"]]
 
@@ -70,12 +80,7 @@ def test_cancel_frees_the_cores_of_a_job_and_of_the_tasks_it_spawned(make_client
     job = _submit(client, h, tmp_path, "spin-2")
     pids = _burning(client, 2)
     assert len(set(pids)) == 2 and all(_alive(p) for p in pids), pids  # one per worker
-    t0 = time.monotonic()
-    assert client.post(f"{PREFIX}/jobs/{job}/cancel", headers=h).status_code == 202
-    seconds = _freed(pids, STATED + 10)
-    print(f"cancel to freed: {time.monotonic() - t0:.2f} s")
-    assert seconds < STATED, seconds
-    assert client.get(f"{PREFIX}/jobs/{job}", headers=h).json()["status"] == "cancelled"
+    _cancel_frees(client, h, job, pids, "spin")
     wait_for(lambda: any(m.startswith("stopped its tasks: restarted dask worker(s)") for m in _logs(client, h, job)),
              10, what="the log of the restart")
     other = _submit(client, h, tmp_path, "steps-2")
@@ -118,3 +123,41 @@ def test_another_jobs_task_on_a_restarted_worker_is_run_again(make_client, tmp_p
     logs = _logs(client, h, steady)
     assert end["status"] == "succeeded" and end["attempts"] == 1, (end, logs)
     assert sum(m.startswith("attempt started") for m in logs) == 2, logs
+
+
+def test_the_probes_lts_job_is_stopped_by_cancel_and_its_cores_freed(make_client, tmp_path):
+    """The probe's case with the real run_campaign: an lts fit at the largest accepted values (500
+    starts, 200 C-steps) on blocks of 16 x 16 pixels keeps both workers busy; cancel ends the job, the
+    two worker processes are gone within the stated time, and the new ones are idle."""
+    import os
+
+    client = make_client(run_jobs=True, cluster_processes=True, cluster_workers=2, job_poll_seconds=POLL,
+                         job_stop_grace_seconds=GRACE)
+    wait_for(lambda: client.get(f"{PREFIX}/health").json()["jobs"] == "running", 120, what="dask to start")
+    h = new_institution(client, "A")
+    cid = campaign(client, h)
+    upload_files(client, h, cid, capture_files(lambert_capture(tmp_path / "cap", n=12, size=64)))
+    params = {"fit": {"solver": "lts", "lts_starts": 500, "lts_max_iter": 200}, "fit_chunk": 16}
+    r = client.post(f"{PREFIX}/campaigns/{cid}/jobs", json={"params": params, "export": False}, headers=h)
+    assert r.status_code == 202, r.text
+    job = r.json()["id"]
+    dask = client.app.state.runner.client
+    pids = list(dask.run(os.getpid).values())
+    procs = [psutil.Process(p) for p in pids]
+    for p in procs:
+        p.cpu_percent()
+
+    def busy() -> bool:  # both workers fit blocks (a core each)
+        time.sleep(0.5)
+        load = [p.cpu_percent() for p in procs]  # both, for the next window
+        return "block" in client.get(f"{PREFIX}/jobs/{job}", headers=h).json()["step"] and min(load) > 30
+
+    wait_for(busy, 120, 0, "both workers to fit blocks")
+    _cancel_frees(client, h, job, pids, "lts")
+    dask.wait_for_workers(2, timeout=60)
+    fresh = [psutil.Process(p) for p in dask.run(os.getpid).values()]
+    for p in fresh:
+        p.cpu_percent()
+    time.sleep(1.0)
+    load = [p.cpu_percent() for p in fresh]
+    assert all(x < 20 for x in load), load
