@@ -384,9 +384,10 @@ class _Spawned:
             return
         try:  # last: this attempt's own worker may be among them
             stop_tasks(self.client, factory, job_id, self.workers)
-            self.client.close()
         except Exception:  # a dying cluster: its workers go with it
             logger.warning("job %s: stopping the tasks it spawned failed", job_id, exc_info=True)
+        finally:
+            self.client.close()
 
 
 # ------------------------------------------------------------------------------- the runner (service)
