@@ -196,13 +196,13 @@ async def upload_chunk(upload_id: str, request: Request, institution: CurrentIns
     await run_in_threadpool(session.commit)  # no connection held while the bytes arrive
     lease = Lease(session, upload_id, settings.upload_lease_seconds)
     if not await run_in_threadpool(lease.claim, start):
-        now = await run_in_threadpool(session.scalar, select(models.Upload.offset).where(models.Upload.id == upload_id))
-        if now is None:  # deleted meanwhile (expired, or by a DELETE)
+        have = await run_in_threadpool(session.scalar, select(models.Upload.offset).where(models.Upload.id == upload_id))
+        if have is None:  # deleted meanwhile (expired, or by a DELETE)
             raise HTTPException(404, detail=f"upload {upload_id} not found")
-        if now != start:
-            raise HTTPException(409, detail=f"Upload-Offset {start} is not the server's offset {now}: "
+        if have != start:
+            raise HTTPException(409, detail=f"Upload-Offset {start} is not the server's offset {have}: "
                                             "HEAD the upload and continue from there",
-                                headers=_tus_headers(**{"Upload-Offset": str(now)}))
+                                headers=_tus_headers(**{"Upload-Offset": str(have)}))
         raise HTTPException(409, detail=f"upload {upload_id} is receiving another PATCH: wait, HEAD it and "
                                         "continue from its offset")
     chunk_file = storage.upload_part(upload.id).with_suffix(f".{lease.token}.chunk")
