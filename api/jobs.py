@@ -42,7 +42,7 @@ from datetime import datetime, timedelta, timezone
 from functools import partial
 from pathlib import Path
 
-from distributed import fire_and_forget, secede
+from distributed import Future, fire_and_forget, get_worker, secede
 from fsspec.core import url_to_fs
 from sqlalchemy import Engine, func, select, update
 from sqlalchemy.orm import Session, sessionmaker
@@ -383,6 +383,8 @@ class _Spawned:
         if self.client is None:
             return
         try:  # last: this attempt's own worker may be among them
+            if get_worker().address in self.workers:  # its task is released first, so dask does not run it again
+                self.client.cancel([Future(self.root, self.client)], force=True)
             stop_tasks(self.client, factory, job_id, self.workers)
         except Exception:  # a dying cluster: its workers go with it
             logger.warning("job %s: stopping the tasks it spawned failed", job_id, exc_info=True)

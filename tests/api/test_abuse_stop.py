@@ -128,7 +128,8 @@ def test_another_jobs_task_on_a_restarted_worker_is_run_again(make_client, tmp_p
 def test_the_probes_lts_job_is_stopped_by_cancel_and_its_cores_freed(make_client, tmp_path):
     """The probe's case with the real run_campaign: an lts fit at the largest accepted values (500
     starts, 200 C-steps) on blocks of 16 x 16 pixels keeps both workers busy; cancel ends the job, the
-    two worker processes are gone within the stated time, and the new ones are idle."""
+    two worker processes are gone within the stated time, and the new ones are idle (nothing of the job
+runs again)."""
     import os
 
     client = make_client(run_jobs=True, cluster_processes=True, cluster_workers=2, job_poll_seconds=POLL,
@@ -158,6 +159,9 @@ def test_the_probes_lts_job_is_stopped_by_cancel_and_its_cores_freed(make_client
     fresh = [psutil.Process(p) for p in dask.run(os.getpid).values()]
     for p in fresh:
         p.cpu_percent()
-    time.sleep(1.0)
-    load = [p.cpu_percent() for p in fresh]
-    assert all(x < 20 for x in load), load
+
+    def idle() -> bool:  # over 1 s, once they have started (a new worker runs its preload)
+        time.sleep(1.0)
+        return all(p.cpu_percent() < 20 for p in fresh)
+
+    wait_for(idle, 10, 0, "the new workers to be idle")
