@@ -42,7 +42,7 @@ from datetime import datetime, timedelta, timezone
 from functools import partial
 from pathlib import Path
 
-from distributed import fire_and_forget, secede
+from distributed import Future, fire_and_forget, get_worker, secede
 from fsspec.core import url_to_fs
 from sqlalchemy import Engine, func, select, update
 from sqlalchemy.orm import Session, sessionmaker
@@ -60,6 +60,7 @@ from pipeline.io.result import open_result, open_store_result
 from pipeline.options import CampaignOptions
 from workers.backends import load_cluster_config, resolve_cluster
 from workers.cluster import client_for, get_client
+from workers.lineage import current_task, restart_workers, running_workers
 from workers.storecampaign import run_campaign_in_store
 from workers.storeexport import export_in_store
 from storage.store import fetch_tree, push_tree, store_path
@@ -69,7 +70,6 @@ logger = logging.getLogger(__name__)
 
 TERMINAL = ("succeeded", "failed", "cancelled")
 TIME_LIMIT = "time limit"
-STOP_GRACE_SECONDS = 5.0  # a running job asked to stop (cancel, time limit) is ended by the runner after this
 
 
 def over_time(limit: float, step: str) -> str:
@@ -144,6 +144,7 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
     except ValueError:  # not on a dask worker (called directly)
         pass
     factory = _task_engine(database_url)
+    spawned = _Spawned(current_task(), scheduler)
     state = {"step": "", "steps_done": [], "last_write": 0.0, "stop": None, "fraction": 0.0}
     began = time.monotonic()
     lock = threading.Lock()
@@ -183,6 +184,7 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         if time_limit is not None and now - began > time_limit:
             state["stop"] = state["stop"] or TIME_LIMIT
         if state["stop"]:
+            spawned.find()
             raise JobStopped(state["stop"])
 
     stop_beat = threading.Event()
@@ -246,20 +248,21 @@ def execute_job(job_id: str, owner: str, database_url: str, campaign_dir: str, o
         logging.getLogger().removeHandler(handler)
         if staged is not None:
             staged.cleanup()
-    if status == "stale":
-        return status
-    with lock, factory() as s:
-        n = s.execute(update(models.Job).where(models.Job.id == job_id, models.Job.owner == owner).values(
-            status=status, finished_at=utcnow(), heartbeat_at=utcnow(), owner=None,
-            steps_done=state["steps_done"] + ([state["step"]] if status == "succeeded" and state["step"]
-                                              and state["step"] not in state["steps_done"] else []),
-            **values)).rowcount
-        if n:
-            for lvl, text in handler.records:
-                add_log(s, job_id, text, lvl)
-            add_log(s, job_id, message, level)
-        s.commit()
-    return status if n else "stale"
+    if status != "stale":
+        with lock, factory() as s:
+            n = s.execute(update(models.Job).where(models.Job.id == job_id, models.Job.owner == owner).values(
+                status=status, finished_at=utcnow(), heartbeat_at=utcnow(), owner=None,
+                steps_done=state["steps_done"] + ([state["step"]] if status == "succeeded" and state["step"]
+                                                  and state["step"] not in state["steps_done"] else []),
+                **values)).rowcount
+            if n:
+                for lvl, text in handler.records:
+                    add_log(s, job_id, text, lvl)
+                add_log(s, job_id, message, level)
+            s.commit()
+        status = status if n else "stale"
+    spawned.stop(factory, job_id)
+    return status
 
 
 def _campaign_here(run, campaign_dir: str, out: str, params: dict, scheduler, progress, export: bool, write,
@@ -403,6 +406,57 @@ class _StagedJob:
         shutil.rmtree(self.scratch, ignore_errors=True)
 
 
+def stop_tasks(client, factory, job_id: str, workers: dict[str, str | None]) -> None:
+    """Restart ``workers`` (:func:`workers.lineage.running_workers` of a stopped job's task), whose
+    nannies kill them within :data:`workers.lineage.KILL_WAIT` seconds and start new ones, and say in
+    the job's log what was done."""
+    if not workers:
+        return
+    done = restart_workers(client, workers)
+    freed = sorted(a for a, state in done.items() if state == "OK")
+    left = sorted(a for a, state in done.items() if state != "OK")
+    with factory() as s:
+        if freed:
+            add_log(s, job_id, f"stopped its tasks: restarted dask worker(s) {', '.join(freed)} (their other tasks "
+                               "are run again)")
+        if left:
+            add_log(s, job_id, "could not stop its tasks on dask worker(s) " + ", ".join(
+                f"{a} ({done[a]})" for a in left) + ": they compute on until they return", "warning")
+        s.commit()
+
+
+class _Spawned:
+    """What an attempt's task ``root`` spawned, to stop when it stops: :meth:`find` the workers
+    computing those tasks while the attempt's clients are still open (they compute on after it), and
+    :meth:`stop` them once it has written its end. It talks to the scheduler through a client of its own."""
+
+    def __init__(self, root, scheduler: str | None):
+        self.root, self.scheduler = root, scheduler
+        self.client = None
+        self.workers: dict[str, str | None] = {}
+
+    def find(self) -> None:
+        if self.root is None or self.scheduler is None or self.client is not None:
+            return
+        try:
+            self.client = get_client(self.scheduler, set_as_default=False)
+            self.workers = running_workers(self.client, self.root, spawned_only=True)
+        except Exception:  # no scheduler to ask: nothing to stop
+            logger.warning("cannot find the tasks of %s", self.root, exc_info=True)
+
+    def stop(self, factory, job_id: str) -> None:
+        if self.client is None:
+            return
+        try:  # last: this attempt's own worker may be among them
+            if get_worker().address in self.workers:  # its task is released first, so dask does not run it again
+                self.client.cancel([Future(self.root, self.client)], force=True)
+            stop_tasks(self.client, factory, job_id, self.workers)
+        except Exception:  # a dying cluster: its workers go with it
+            logger.warning("job %s: stopping the tasks it spawned failed", job_id, exc_info=True)
+        finally:
+            self.client.close()
+
+
 # ------------------------------------------------------------------------------- the runner (service)
 
 
@@ -478,6 +532,7 @@ class JobRunner:
         self._thread: threading.Thread | None = None
         self._futures: dict[str, object] = {}  # owner token -> dask future
         self._stopping: dict[str, float] = {}  # job id -> when its cancel was first seen (monotonic)
+        self._freeing = ThreadPoolExecutor(1, thread_name_prefix="tessera-job-stop")  # restarts workers
         self.client = None
         self.cluster = None
         self.address: str | None = None
@@ -517,12 +572,12 @@ class JobRunner:
 
     # one round of bookkeeping; public so tests can drive it
     def tick(self) -> None:
-        if time.monotonic() - self._last_expiry > 60:
+        if time.monotonic() - self._last_expiry > min(60.0, self.settings.upload_idle_seconds / 4):
             from api.routes.uploads import expire_uploads  # lazy: api.routes.uploads, loaded when tick() runs
 
             self._last_expiry = time.monotonic()
-            n = expire_uploads(self.factory, self.storage, self.settings.upload_expire_hours)
             with self.factory() as s:
+                n = expire_uploads(s, self.storage, self.settings)
                 prune(s.get_bind())
             if n:
                 logger.info("deleted %d expired incomplete uploads", n)
@@ -621,13 +676,13 @@ class JobRunner:
 
     def _stop_overdue(self) -> None:
         """End this runner's running jobs that were cancelled, or ran past ``job_time_limit_seconds``, and
-        whose attempt has not stopped itself (at its next progress step) within :data:`STOP_GRACE_SECONDS`:
-        the job's row ends (cancelled / failed), the attempt loses its ownership (it writes nothing more
-        and stops at its next progress call) and its dask future is cancelled."""
+        whose attempt has not stopped itself (at its next progress step) within ``job_stop_grace_seconds``:
+        the job's row ends (cancelled / failed), the attempt loses its ownership (it writes nothing more)
+        and :meth:`_free` stops its tasks."""
         if not self._futures:
             return
         now = utcnow()
-        limit = self.settings.job_time_limit_seconds
+        limit, grace = self.settings.job_time_limit_seconds, self.settings.job_stop_grace_seconds
         with self.factory() as s:
             for owner, (job_id, future) in list(self._futures.items()):
                 job = s.get(models.Job, job_id)
@@ -636,11 +691,11 @@ class JobRunner:
                 started = job.started_at if job.started_at.tzinfo else job.started_at.replace(tzinfo=timezone.utc)
                 if job.cancel_requested:
                     since = self._stopping.setdefault(job_id, time.monotonic())
-                    if time.monotonic() - since < STOP_GRACE_SECONDS:
+                    if time.monotonic() - since < grace:
                         continue
                     values = {"status": "cancelled"}
                     message = f"cancelled at step {job.step or 'start'} (stopped by the runner)"
-                elif (now - started).total_seconds() > limit + STOP_GRACE_SECONDS:
+                elif (now - started).total_seconds() > limit + grace:
                     message = over_time(limit, job.step)
                     values = {"status": "failed", "error": message}
                 else:
@@ -652,7 +707,18 @@ class JobRunner:
                 s.commit()
                 self._stopping.pop(job_id, None)
                 del self._futures[owner]
-                self.client.cancel(future, force=True)
+                self._freeing.submit(self._free, job_id, future)
+
+    def _free(self, job_id: str, future) -> None:
+        """Stop a stopped job's tasks (in the runner's pool, so the tick does not wait): find the workers
+        running its task and what that spawned (:func:`workers.lineage.running_workers`), cancel its
+        future and restart those workers (:func:`stop_tasks`)."""
+        try:
+            workers = running_workers(self.client, future.key)
+            self.client.cancel(future, force=True)
+            stop_tasks(self.client, self.factory, job_id, workers)
+        except Exception:  # a dying cluster: its workers go with it
+            logger.exception("job %s: stopping its tasks failed", job_id)
 
     def _reap_stale(self) -> None:
         limit = utcnow() - timedelta(seconds=self.settings.job_lease_seconds)
@@ -747,6 +813,7 @@ class JobRunner:
         if self._thread is not None:
             self._thread.join(timeout=30)
         self.callbacks.shutdown(wait=False, cancel_futures=True)
+        self._freeing.shutdown(wait=True, cancel_futures=True)
         owners = list(self._futures) if self.cluster is not None else []
         if owners:
             with self.factory() as s:
