@@ -42,14 +42,14 @@ MAX_FUNCTION_LINES = 80
 #: is held to them. Remove an entry when its module complies (a test says when).
 SIZE_OFFENDERS = {
     "pipeline/fastfit.py": "fused_fit; the numba kernel _kernel, not yet named in the docstring",
-    "pipeline/fit.py": "659 lines; _fit_pixels_numpy",
-    "pipeline/io/export_iiif.py": "829 lines; export_iiif",
+    "pipeline/fit.py": "694 lines; _fit_pixels_numpy",
+    "pipeline/io/export_iiif.py": "683 lines; export_iiif",
     "stitching/blend.py": "blend_block",
     "stitching/registration.py": "514 lines",
     "workers/bench/api.py": "run_load, client",
     "workers/cluster.py": "get_client",
     "workers/lights.py": "run_lights",
-    "api/jobs.py": "700 lines; execute_job",
+    "api/jobs.py": "837 lines; execute_job",
     "api/main.py": "create_app",
     "api/migrations/versions/0001_initial_schema.py": "upgrade (the schema's one migration)",
 }
