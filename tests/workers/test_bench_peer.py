@@ -73,3 +73,20 @@ def test_the_floor_counts_each_basis_s_products():
     assert products("hsh3", 48, 3) == [(9, 48)]
     assert products("rbf", 48, 3) == [(6, 48), (9, 144)]  # its eRTI layers' PTM and its projection
     assert 0 < arithmetic_floor("ptm", 48, 3, 1000, band=512) < arithmetic_floor("rbf", 48, 3, 200000, band=4096)
+
+
+def test_a_peer_that_cannot_start_is_named_and_skipped(tmp_path):
+    """A fresh machine has relight-cli's binary but not its Qt libraries: the benchmark says why and
+    skips its columns instead of failing at the first call."""
+    from workers.bench.peer import peer_missing
+
+    assert peer_missing(tmp_path / "nowhere") == "is absent"
+    broken = tmp_path / "relight-cli"
+    broken.write_text("#!/bin/sh\necho 'relight-cli: error while loading shared libraries: libQt6Gui.so.6' >&2\n"
+                      "exit 127\n")
+    broken.chmod(0o755)
+    assert "libQt6Gui.so.6" in peer_missing(broken)
+    working = tmp_path / "ok"
+    working.write_text("#!/bin/sh\necho usage\n")
+    working.chmod(0o755)
+    assert peer_missing(working) is None

@@ -30,6 +30,7 @@ import json
 import logging
 import os
 import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -159,6 +160,21 @@ def _decode_one(args) -> int:
     return int(np.prod(cs.read(i).shape[:2]))
 
 
+def peer_missing(peer: Path | None = None) -> str | None:
+    """Why relight-cli cannot be run (absent, not executable, its libraries missing), or None."""
+    peer = peer or PEER
+    if not (peer.exists() and os.access(peer, os.X_OK)):
+        return "is absent"
+    try:  # with no argument it prints its usage and exits 0
+        done = subprocess.run([str(peer)], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"does not start ({exc})"
+    if done.returncode != 0:
+        last = (done.stderr.strip().splitlines() or [f"exit status {done.returncode}"])[-1]
+        return f"does not start ({last[:200]})"
+    return None
+
+
 def _relight(capture: Path, out: Path, basis: str, planes: str) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     return run_measured([str(PEER), "-b", basis, "-p", planes, str(capture), str(out)])
@@ -230,9 +246,12 @@ def register(bench_app) -> None:
             raise typer.BadParameter(f"{twins!r}: choose all, first or none", param_hint="--twins")
         workdir.mkdir(parents=True, exist_ok=True)
         dims = [tuple(int(v) for v in s.lower().split("x"))[::-1] for s in sizes.split(",") if s.strip()]
-        peer = PEER.exists() and os.access(PEER, os.X_OK)
-        note = None if peer else (f"relight-cli is absent ({PEER}): its columns are skipped. Set it up with "
+        why = peer_missing()
+        peer = why is None
+        note = None if peer else (f"relight-cli {why} ({PEER}): its columns are skipped. Set it up with "
                                   "`bash ../shared/peers/relight-cli/setup.sh`.")
+        if note:
+            logger.warning(note)
         if other_size:
             note = (note + " " if note else "") + ("relight-cli reads neither 16-bit TIFFs nor camera raw (it "
                                                    "finds no image in those sets): they have no peer column.")
