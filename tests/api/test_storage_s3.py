@@ -420,8 +420,24 @@ def _guard_fetches(monkeypatch) -> list[str]:
     return sources
 
 
+@pytest.fixture
+def dask_config_restored():
+    """dask's configuration as it was before the test. The job's tasks run in threads of this process,
+    and the clients they make (each fit's own, made the default) share its one configuration: when two
+    of them close out of order, the last restores the other's ``scheduler`` and leaves it behind."""
+    import copy
+
+    import dask
+
+    saved = copy.deepcopy(dask.config.config)
+    yield
+    dask.config.config.clear()
+    dask.config.config.update(saved)
+
+
 @pytest.mark.slow
-def test_a_2x2_campaign_is_stitched_and_exported_in_the_store(tmp_path, s3_server, campaign_2x2, monkeypatch):
+def test_a_2x2_campaign_is_stitched_and_exported_in_the_store(tmp_path, s3_server, campaign_2x2, monkeypatch,
+                                                               dask_config_restored):
     """The job's machine copies no tile result nor the mosaic out of the store (every copy out of the
     store is guarded: dask runs in threads of this process); the export in the store is the local
     export of the same mosaic, byte for byte, and the service serves it."""
