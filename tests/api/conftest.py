@@ -7,9 +7,15 @@ from fastapi.testclient import TestClient
 
 from api.main import create_app
 from api.settings import Settings
-from tests.api.helpers import ADMIN, postgres_url, serve_two, stop
+from tests.api.helpers import ADMIN, capture_files, lambert_capture, postgres_url, serve_two, stop
 
 MiB = 1024**2
+
+
+@pytest.fixture
+def capture(tmp_path) -> dict[str, bytes]:
+    """A small Lambertian capture's files (8 images and its .lp) by name."""
+    return capture_files(lambert_capture(tmp_path / "cap", n=8))
 
 
 @pytest.fixture

@@ -46,10 +46,6 @@ from tests.api.helpers import within as _within
 MiB = 1024**2
 
 
-@pytest.fixture
-def capture(tmp_path) -> dict[str, bytes]:
-    return capture_files(lambert_capture(tmp_path / "cap", n=8))
-
 
 # ---------------------------------------------------------------- 1, 2: bounded work per request
 

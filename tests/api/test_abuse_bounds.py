@@ -33,10 +33,6 @@ from tests.api.helpers import (
 MiB = 1024**2
 
 
-@pytest.fixture
-def capture(tmp_path) -> dict[str, bytes]:
-    return capture_files(lambert_capture(tmp_path / "cap", n=8))
-
 
 def _post_archive(client, h, cid, name: str, data: bytes):
     return client.post(f"{PREFIX}/campaigns/{cid}/tiles/t00/archive", headers=h,
