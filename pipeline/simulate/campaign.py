@@ -147,7 +147,8 @@ def _crop(big: SurfaceMaps, y: int, x: int, th: int, tw: int) -> SurfaceMaps:
 
 
 def _render_tile(scene, maps, directions, source, name, exposure, gain, spheres, materials, extra):
-    sim = render_capture(scene, maps, directions, source, key=(name,), exposure=exposure, gain=gain,
+    """Render one tile's capture set; ``maps`` makes its maps (:func:`_tile_maps`)."""
+    sim = render_capture(scene, maps(), directions, source, key=(name,), exposure=exposure, gain=gain,
                          spheres=spheres, material_info=materials)
     sim.info.update(extra)
     return sim
@@ -177,12 +178,15 @@ def render_campaign(scene: Scene) -> Campaign:
     info = {"scene": scene.name, "size": [big_h, big_w], "tiles": [rows, cols], "tile_size": [th, tw],
             "step": [step_y, step_x], "overlap": spec.overlap, "exposure": exposure,
             "effects": scene.effects.named(), "encoding": scene.encoding, "materials": mat["materials"]}
-    return Campaign(name=scene.name, tiles=tiles, truth=true_maps(big, win), info=info,
+    return Campaign(name=scene.name, tiles=tiles, truth=true_maps(big, win, copy=False), info=info,
                     capture_type=capture_type, hints=hints)
 
 
 def _plan_tile(scene: Scene, big: SurfaceMaps, ids, r: int, c: int, step: tuple[int, int], margin: int):
-    """What tile (r, c) is made of: (r, c, name, rotation, (x, y), affine, maps, spheres, lights, source)."""
+    """What tile (r, c) is made of: (r, c, name, rotation, (x, y), affine, maps, spheres, lights, source).
+
+    ``maps`` is a function making the tile's maps from ``big`` when called (its crop with its
+    sphere), so that a campaign holds the big scene and one tile's maps at a time, not every tile's."""
     spec = scene.campaign
     rows, cols = spec.tiles
     th, tw = spec.tile_size
@@ -191,12 +195,7 @@ def _plan_tile(scene: Scene, big: SurfaceMaps, ids, r: int, c: int, step: tuple[
     x, y = c * step[1], r * step[0]
     centre = (x + (tw - 1) / 2, y + (th - 1) / 2)
     affine = _affine(theta, (th, tw), centre)
-    if abs(theta % 360) < 1e-9:
-        maps = _crop(big, y + margin, x + margin, th, tw)
-    else:
-        shifted = affine.copy()
-        shifted[:, 2] += margin
-        maps = sample_tile(big, shifted, theta, (th, tw))
+    sph = None
     spheres = []
     if spec.sphere_radius > 0:
         sr = spec.sphere_radius
@@ -205,10 +204,26 @@ def _plan_tile(scene: Scene, big: SurfaceMaps, ids, r: int, c: int, step: tuple[
         if sph.cx < sr or sph.cy < sr:
             raise ParameterError(f"scene {scene.name!r}: campaign.sphere_radius {sr} is too large "
                                  f"for {tw}x{th} tiles")
-        add_sphere(maps, sph, ids, focal_length=scene.camera.focal_length_px if scene.camera else None)
         spheres = [{"cx": sph.cx, "cy": sph.cy, "r": sph.r, "cz": 0.0}]
+    maps = partial(_tile_maps, scene, big, ids, (x, y), affine, theta, margin, sph)
     directions, source = make_lights(scene.lights, rng_for(scene.seed, "lights", name))
     return (r, c, name, theta, (x, y), affine, maps, spheres, directions, source)
+
+
+def _tile_maps(scene: Scene, big: SurfaceMaps, ids, xy: tuple[int, int], affine: np.ndarray, theta: float,
+               margin: int, sphere: SphereSpec | None) -> SurfaceMaps:
+    """The maps one tile sees of ``big`` (cropped, or resampled when rotated), with its sphere."""
+    th, tw = scene.campaign.tile_size
+    x, y = xy
+    if abs(theta % 360) < 1e-9:
+        maps = _crop(big, y + margin, x + margin, th, tw)
+    else:
+        shifted = affine.copy()
+        shifted[:, 2] += margin
+        maps = sample_tile(big, shifted, theta, (th, tw))
+    if sphere is not None:
+        add_sphere(maps, sphere, ids, focal_length=scene.camera.focal_length_px if scene.camera else None)
+    return maps
 
 
 def _campaign_exposure(scene: Scene, plans: list) -> float:
@@ -223,7 +238,7 @@ def _campaign_exposure(scene: Scene, plans: list) -> float:
             gains = fxm.light_gains(len(directions), fx.light_spread, rng_for(scene.seed, "spread", *key))
         if fx.near_lights is not None:
             positions = near_positions(directions, fx.near_lights, rng_for(scene.seed, "near", *key))
-        bounds.append(radiance_bound(maps, scene, gains, positions))
+        bounds.append(radiance_bound(maps(), scene, gains, positions))
     return auto_exposure(max(bounds), scene) / (1.0 + scene.campaign.exposure_spread)
 
 

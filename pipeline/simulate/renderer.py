@@ -306,17 +306,26 @@ def _produce(scene: Scene, maps: SurfaceMaps, directions, exposure: float, key, 
         yield image
 
 
-def true_maps(maps: SurfaceMaps, win: tuple[slice, slice] = (slice(None), slice(None))) -> dict[str, np.ndarray]:
-    """The surface's true maps in the window ``win`` (row, col slices), channel-first where per channel."""
+def true_maps(maps: SurfaceMaps, win: tuple[slice, slice] = (slice(None), slice(None)), *,
+              copy: bool = True) -> dict[str, np.ndarray]:
+    """The surface's true maps in the window ``win`` (row, col slices), channel-first where per channel.
+
+    ``copy=False``: views of ``maps`` where the dtype allows (channel-first views are not
+    contiguous), for a large scene whose maps are not changed afterwards."""
+    def planes(a):
+        view = np.moveaxis(a[win], -1, 0)
+        return np.ascontiguousarray(view, np.float32) if copy else view.astype(np.float32, copy=False)
+
     return {
-        "normals": np.ascontiguousarray(np.moveaxis(maps.normals[win], -1, 0), np.float32),
-        "albedo": np.ascontiguousarray(np.moveaxis(maps.albedo[win], -1, 0), np.float32),
-        "specular": np.ascontiguousarray(np.moveaxis(maps.ks[win], -1, 0), np.float32),
+        "normals": planes(maps.normals),
+        "albedo": planes(maps.albedo),
+        "specular": planes(maps.ks),
         "gloss": maps.ks[win].mean(axis=-1).astype(np.float32),
-        "exponent": maps.exponent[win].astype(np.float32),
-        "height": maps.height[win].astype(np.float32),
-        "materials": maps.material[win].astype(np.uint8),
+        "exponent": maps.exponent[win].astype(np.float32, copy=copy),
+        "height": maps.height[win].astype(np.float32, copy=copy),
+        "materials": maps.material[win].astype(np.uint8, copy=copy),
     }
+
 
 def _sphere_info(scene: Scene) -> list[dict]:
     return [{"cx": s.cx, "cy": s.cy, "r": s.r, "cz": 0.0} for s in scene.spheres]
