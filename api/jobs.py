@@ -1,10 +1,10 @@
 """Jobs run on dask distributed, never in a request; their state lives in the database.
 
 The request only writes a ``queued`` row. A :class:`JobRunner` (one per service process) claims
-queued rows and submits :func:`execute_job` to the cluster of :func:`workers.cluster.get_client`:
+queued rows and submits :func:`execute_job` to the cluster of :func:`workers.runtime.cluster.get_client`:
 a ``LocalCluster`` the service starts, an existing scheduler (``TESSERA_CLUSTER=tcp://...``), or a
 SLURM / Kubernetes cluster (``TESSERA_CLUSTER=slurm|kubernetes`` + ``TESSERA_CLUSTER_CONFIG``). The task calls
-``workers.campaign.run_campaign(campaign_dir, out, options=params, scheduler=address,
+``workers.campaign.run.run_campaign(campaign_dir, out, options=params, scheduler=address,
 progress=progress)`` and writes progress, step, heartbeat, logs and the final state straight into
 the database, guarded by the attempt's ``owner`` token, so that
 
@@ -58,13 +58,13 @@ from pipeline.errors import CaptureError, FormatError, TesseraError
 from pipeline.io.export_iiif import export_iiif
 from pipeline.io.result import open_result, open_store_result
 from pipeline.options import CampaignOptions
-from workers.backends import load_cluster_config, resolve_cluster
-from workers.cluster import client_for, get_client
-from workers.lineage import current_task, restart_workers, running_workers
-from workers.storecampaign import run_campaign_in_store
-from workers.storeexport import export_in_store
+from workers.runtime.backends import load_cluster_config, resolve_cluster
+from workers.runtime.cluster import client_for, get_client
+from workers.runtime.lineage import current_task, restart_workers, running_workers
+from workers.store.campaign import run_campaign_in_store
+from workers.store.export import export_in_store
 from storage.store import fetch_tree, push_tree, store_path
-from workers.storeio import worker_closing
+from workers.store.worker import worker_closing
 
 logger = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ TIME_LIMIT = "time limit"
 def over_time(limit: float, step: str) -> str:
     return (f"stopped at step {step or 'start'}: ran longer than the job time limit of {limit:g} s "
             "(job_time_limit_seconds): use fewer or smaller tiles, or ask the operator to raise it")
-DEFAULT_JOB_FUNCTION = "workers.campaign:run_campaign"
+DEFAULT_JOB_FUNCTION = "workers.campaign.run:run_campaign"
 
 
 def utcnow() -> datetime:
@@ -294,8 +294,8 @@ def _campaign_in_store(staged: _StagedJob, campaign_url: str, out_url: str, para
                        export: bool, write) -> str:
     """A campaign job whose files stay in the store: the tiles' fits, the stitch and the export are
     tasks that read and write the store, so no tile result and no level of the mosaic comes to this
-    machine (:func:`workers.storecampaign.run_campaign_in_store` with ``mosaic_url``,
-    :func:`workers.storeexport.export_in_store`). Returns the mosaic's URL (the result)."""
+    machine (:func:`workers.store.campaign.run_campaign_in_store` with ``mosaic_url``,
+    :func:`workers.store.export.export_in_store`). Returns the mosaic's URL (the result)."""
     if _finished_in_store(out_url, staged.store):
         write({}, log="reusing the finished result of an earlier attempt")
     else:
@@ -407,8 +407,8 @@ class _StagedJob:
 
 
 def stop_tasks(client, factory, job_id: str, workers: dict[str, str | None]) -> None:
-    """Restart ``workers`` (:func:`workers.lineage.running_workers` of a stopped job's task), whose
-    nannies kill them within :data:`workers.lineage.KILL_WAIT` seconds and start new ones, and say in
+    """Restart ``workers`` (:func:`workers.runtime.lineage.running_workers` of a stopped job's task), whose
+    nannies kill them within :data:`workers.runtime.lineage.KILL_WAIT` seconds and start new ones, and say in
     the job's log what was done."""
     if not workers:
         return
@@ -711,7 +711,7 @@ class JobRunner:
 
     def _free(self, job_id: str, future) -> None:
         """Stop a stopped job's tasks (in the runner's pool, so the tick does not wait): find the workers
-        running its task and what that spawned (:func:`workers.lineage.running_workers`), cancel its
+        running its task and what that spawned (:func:`workers.runtime.lineage.running_workers`), cancel its
         future and restart those workers (:func:`stop_tasks`)."""
         try:
             workers = running_workers(self.client, future.key)

@@ -40,7 +40,7 @@ class Settings(BaseSettings):
         None, description="dask scheduler address; default: the service starts a LocalCluster."
     )
     cluster: str | None = Field(
-        None, description="Where jobs run (workers.cluster.get_client): local (default), a scheduler address, "
+        None, description="Where jobs run (workers.runtime.cluster.get_client): local (default), a scheduler address, "
                           "slurm or kubernetes; `scheduler` is the older spelling of an address.")
     cluster_config: Path | None = Field(
         None, description="YAML file with the slurm:/kubernetes: cluster parameters (deploy/cluster.yaml).")
@@ -79,8 +79,8 @@ class Settings(BaseSettings):
     # jobs
     run_jobs: bool = Field(True, description="Start the job runner (dask) with the service.")
     job_function: str = Field(
-        "workers.campaign:run_campaign",
-        description="`module:function` with the signature of workers.campaign.run_campaign.",
+        "workers.campaign.run:run_campaign",
+        description="`module:function` with the signature of workers.campaign.run.run_campaign.",
     )
     job_poll_seconds: float = Field(1.0, gt=0)
     job_lease_seconds: float = Field(30.0, gt=0, description="A running job without heartbeat this long is re-run.")

@@ -1,5 +1,5 @@
 # dask configuration for the workers of your own cluster (`tessera fit --scheduler ADDRESS`).
-# tessera's local cluster sets the same (workers/cluster.py WORKER_ENVIRON). Put this file in
+# tessera's local cluster sets the same (workers/runtime/cluster.py WORKER_ENVIRON). Put this file in
 # ~/.config/dask/ (or a directory named by DASK_CONFIG) on every machine that runs `dask worker`
 # (with tessera installed there too).
 distributed:
@@ -11,4 +11,4 @@ distributed:
   worker:
     preload:
       # load the fit's modules and its compiled kernel while the worker starts
-      - workers.preload
+      - workers.runtime.preload

@@ -300,7 +300,7 @@ def readonly(a: np.ndarray, dtype=None, *, contiguous: bool = True) -> np.ndarra
     the layout needs one).
 
     numba compiles a kernel once per argument *type*, and a read-only array is another type: the
-    inputs are always passed read-only, so that the versions ``workers.preload`` loads serve
+    inputs are always passed read-only, so that the versions ``workers.runtime.preload`` loads serve
     callers whose arrays are read-only (memory maps, cached tables) or not. (A block's bands of
     samples are strided views, a small block's samples are contiguous: two layouts, not copied.)"""
     view = (np.ascontiguousarray(a, dtype) if contiguous else np.asarray(a, dtype)).view()

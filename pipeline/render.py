@@ -277,7 +277,7 @@ def luminance_line(terms: ShadingTerms, params: RenderParams, gloss: np.ndarray 
     Every term of eq. 4.8 is linear in ``kd`` and in ``ks``: with ``vary="kd"`` the luminance at
     ``kd = t`` (the other parameters from ``params``) is ``a + t b``, likewise for ``"ks"``; with
     ``vary=None`` it is ``a`` (``b = 0``). The one place eq. 4.8 is composed: :func:`compose`
-    renders with it and the MSE_eRTI sweeps (:mod:`workers.quality`) evaluate whole curves from it.
+    renders with it and the MSE_eRTI sweeps (:mod:`workers.quality.run`) evaluate whole curves from it.
 
     Parameters
     ----------

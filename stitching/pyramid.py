@@ -11,7 +11,7 @@ Layout of one layer ``name`` inside a zarr v3 result group (as ome-zarr-py write
   millimetres (``unit: millimeter``, scale ``pixel_size_mm * 2^k``) when the capture's pixel size is
   known, else in pixels with no unit (OME-NGFF units are UDUNITS-2 lengths; "pixel" is none).
 
-The result group holding the layers is a collection of multiscale images: :func:`workers.pyramid.write_collection`
+The result group holding the layers is a collection of multiscale images: :func:`workers.campaign.pyramid.write_collection`
 gives its root the transitional ``bioformats2raw.layout`` (the OME-NGFF 0.5 way to hold several
 images in one hierarchy) and an ``OME`` group whose ``series`` lists the layers, so OME-Zarr
 readers find every layer. Files that are not zarr nodes do not belong inside the hierarchy.

@@ -47,8 +47,8 @@ SIZE_OFFENDERS = {
     "stitching/blend.py": "blend_block",
     "stitching/registration.py": "514 lines",
     "workers/bench/api.py": "run_load, client",
-    "workers/cluster.py": "get_client",
-    "workers/lights.py": "run_lights",
+    "workers/runtime/cluster.py": "get_client",
+    "workers/lights/run.py": "run_lights",
     "api/jobs.py": "837 lines; execute_job",
     "api/main.py": "create_app",
     "api/migrations/versions/0001_initial_schema.py": "upgrade (the schema's one migration)",
@@ -247,9 +247,9 @@ def _upward(edges: dict[str, set[str]]) -> list[str]:
 
 def test_upward_imports_are_found():
     """The check itself: an import from a higher floor is reported, the stated exception is not."""
-    edges = {"storage.store": {"pipeline.errors"}, "workers.fit": {"api.jobs", "storage.store"},
-             "workers.cli.serve": {"api.main"}, "api.jobs": {"workers.fit"}}
-    assert _upward(edges) == ["workers.fit -> api.jobs"]
+    edges = {"storage.store": {"pipeline.errors"}, "workers.fit.run": {"api.jobs", "storage.store"},
+             "workers.cli.serve": {"api.main"}, "api.jobs": {"workers.fit.run"}}
+    assert _upward(edges) == ["workers.fit.run -> api.jobs"]
 
 
 def test_no_floor_imports_from_a_floor_above():

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 def run() -> None:
     """Run the ``tessera`` command line (:func:`workers.cli.run`); a command that will start a local
-    cluster first starts the server its workers are forked from (:mod:`workers.forkserver`), which
+    cluster first starts the server its workers are forked from (:mod:`workers.runtime.forkserver`), which
     then imports the fit on the other core while this process imports the command line, and stops
     it when the command is done."""
     import sys  # lazy: this module imports nothing at the top (above)
 
-    from workers.forkserver import start_early, stop  # lazy: the standard library only, for the main process
+    from workers.runtime.forkserver import start_early, stop  # lazy: the standard library only, for the main process
 
     start_early(sys.argv[1:])
     from workers.cli import run as cli_run  # lazy: the command line's modules are for the main process only

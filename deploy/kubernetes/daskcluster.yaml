@@ -47,7 +47,7 @@ spec:
               valueFrom: {secretKeyRef: {name: tessera-secrets, key: s3-access-key}}
             - name: AWS_SECRET_ACCESS_KEY
               valueFrom: {secretKeyRef: {name: tessera-secrets, key: s3-secret-key}}
-            - {name: DASK_DISTRIBUTED__WORKER__PRELOAD, value: "[\"workers.preload\"]"}
+            - {name: DASK_DISTRIBUTED__WORKER__PRELOAD, value: "[\"workers.runtime.preload\"]"}
             - {name: OMP_NUM_THREADS, value: "1"}
             - {name: OPENBLAS_NUM_THREADS, value: "1"}
           ports:

@@ -17,4 +17,4 @@ distributed:
     pre-spawn-environ:
       MALLOC_TRIM_THRESHOLD_: null
   worker:
-    preload: [workers.preload]
+    preload: [workers.runtime.preload]

@@ -23,7 +23,7 @@ are written by :mod:`pipeline.io.export_tiles` in units: regions of tiles read f
 mosaic's own pyramid levels, and a tail (the level of ``full/max`` and above, or all of a result
 without a pyramid: level 0 one strip of rows at a time, further levels from the result's own levels
 or 2 x 2 area averages of the previous 8-bit level; class labels: the top-left label of each block).
-The store export (:mod:`workers.storeexport`) runs the same units, and this module's
+The store export (:mod:`workers.store.export`) runs the same units, and this module's
 :func:`write_metadata`, as tasks on a stored mosaic.
 """
 

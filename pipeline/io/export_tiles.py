@@ -18,7 +18,7 @@ its own, in any order:
 
 Every image goes through ``put(rel, data)`` (``rel`` under the layer's folder, e.g.
 ``colour/0,0,256,256/256,256/0/default.jpg``): :func:`folder_writer` writes a local folder
-(:func:`pipeline.io.export_iiif.export_iiif`); the store export (:mod:`workers.storeexport`) runs
+(:func:`pipeline.io.export_iiif.export_iiif`); the store export (:mod:`workers.store.export`) runs
 the same units as tasks that put their images into an object store, so both write the same bytes.
 A region's memory is its window of the source layer; the tail's is level ``t`` in 8 bit (at most
 ``max_full`` pixels a side) plus one strip of the source.

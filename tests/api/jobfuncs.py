@@ -1,7 +1,7 @@
 """Stand-ins with run_campaign's signature, for the job-machinery tests only.
 
 They exercise what the service does around a job (progress, dask from inside the job, cancel,
-failure, restart); the end-to-end tests run the real ``workers.campaign.run_campaign``.
+failure, restart); the end-to-end tests run the real ``workers.campaign.run.run_campaign``.
 A job's options are the real :class:`pipeline.options.CampaignOptions` (validated at submit), so the
 stand-in's own knobs (``steps``, ``delay``, ``fail``) come from the environment variable
 :data:`KNOBS` as JSON, which a test sets (``monkeypatch.setenv``) before it submits.
@@ -37,7 +37,7 @@ def quick(campaign_dir: Path, out: Path, *, options: CampaignOptions, scheduler=
     # dask from inside the job, on the service's cluster
     import dask.array as da
 
-    from workers.cluster import get_client
+    from workers.runtime.cluster import get_client
 
     # not dask's default: concurrent jobs in one process (thread workers) would set and restore
     # dask's global scheduler setting out of order, leaving it on a closed client
@@ -113,7 +113,7 @@ def spin(campaign_dir: Path, out: Path, *, options: CampaignOptions, scheduler=N
             time.sleep(0.2)
         Path(out).mkdir(parents=True, exist_ok=True)
         return Path(out)
-    from workers.cluster import get_client
+    from workers.runtime.cluster import get_client
 
     progress(0.1, "fit t00")
     client = get_client(scheduler, set_as_default=False)
@@ -123,7 +123,7 @@ def spin(campaign_dir: Path, out: Path, *, options: CampaignOptions, scheduler=N
 
 def burn(folder: str, scheduler: str, depth: int, last: int) -> None:
     """Submit the next task (up to ``last``), write this worker's pid to ``folder/spin-<depth>.pid``, burn."""
-    from workers.cluster import get_client
+    from workers.runtime.cluster import get_client
 
     if depth < last:  # the future stays referenced (wanted) while this task burns
         client = get_client(scheduler, set_as_default=False)

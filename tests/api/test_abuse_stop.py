@@ -2,7 +2,7 @@
 
 A job inside one long computation (the probe's ``lts_starts`` 10^7) kept a core busy after cancel:
 dask cannot interrupt a thread. The runner now restarts the workers running the job's task and the
-tasks it spawned (:mod:`workers.lineage`), so their processes, and the loops in them, are gone
+tasks it spawned (:mod:`workers.runtime.lineage`), so their processes, and the loops in them, are gone
 within the stated time: ``job_stop_grace_seconds`` + ``job_poll_seconds`` + 2 s. The service runs
 a LocalCluster of worker processes (nannies), as it does by default.
 """

@@ -3,7 +3,7 @@
 Institution + key -> campaign -> a simulated two-tile campaign uploaded (t00 as many files, t01 as a
 zip through tus, cut mid-transfer by closing the socket and resumed from HEAD) -> job -> poll ->
 IIIF info + tile + manifest -> viewer page (by key and by signed link) -> export zip.
-The job is the real ``workers.campaign.run_campaign`` on 96 x 96 tiles with 16 lights.
+The job is the real ``workers.campaign.run.run_campaign`` on 96 x 96 tiles with 16 lights.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def campaign_dir(tmp_path_factory) -> Path:
     """SIM's ceiling preset shrunk to a 1 x 2 campaign of 96 x 96 tiles, 16 lights."""
-    pytest.importorskip("workers.campaign")
+    pytest.importorskip("workers.campaign.run")
     from pipeline.simulate import render
     from pipeline.simulate.scene import load_scene
     from pipeline.simulate.writer import write_simulation

@@ -3,7 +3,7 @@
 A REAL S3 server on loopback (moto's ThreadedMotoServer on a free 127.0.0.1 port, the bucket made
 by the fixture), the service started with ``storage_url=s3://bucket/prefix``: a simulated two-tile
 campaign (64 x 64 tiles, 12 lights) uploaded through HTTP (t00 as files, t01 as a zip through tus),
-the job run by ``workers.campaign.run_campaign`` on staged scratch copies, then IIIF tile, manifest,
+the job run by ``workers.campaign.run.run_campaign`` on staged scratch copies, then IIIF tile, manifest,
 viewer and export served from the bucket. Asserted: the files are objects in the bucket, nothing is
 left in the local data dir (the scratch copies are removed), another institution's key gets 404.
 A fast part checks the :class:`api.storage.Storage` operations on ``memory://`` and ``file://``,
@@ -199,7 +199,7 @@ def s3_server():
 
 def _simulated_campaign(folder: Path, tiles: list[int]) -> Path:
     """SIM's ceiling preset shrunk to a campaign of ``tiles`` (rows, columns) of 64 x 64 tiles, 12 lights."""
-    pytest.importorskip("workers.campaign")
+    pytest.importorskip("workers.campaign.run")
     from pipeline.simulate import render
     from pipeline.simulate.scene import load_scene
     from pipeline.simulate.writer import write_simulation

@@ -255,11 +255,11 @@ def test_the_worker_preload_loads_every_kernel_version_a_fit_calls(tmp_path):
     """numba compiles a version per argument type (dtype, layout, read-only or not). Whatever a
     fit passes (16- and 8-bit samples, a small contiguous block or the strided bands of a large
     one, the cached read-only tables, the read-only memory maps of the scale pass) must be one of
-    the versions ``workers.preload`` loads: else every worker loads or compiles another one in its
+    the versions ``workers.runtime.preload`` loads: else every worker loads or compiles another one in its
     first task (the read-only sRGB table once did exactly that, unnoticed)."""
     import tifffile
 
-    import workers.preload  # noqa: F401  (loads the versions)
+    import workers.runtime.preload  # noqa: F401  (loads the versions)
     from pipeline.io.tiff import tiff_strip, with_rows
 
     before = (len(fastfit._kernel.signatures), len(fastfit._max_channel_sum.signatures))

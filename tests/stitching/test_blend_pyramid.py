@@ -7,7 +7,7 @@ from numpy.testing import assert_allclose
 from pipeline.errors import ParameterError
 from stitching.blend import TileSource, blend_block, blend_layer, mosaic_extent
 from stitching.pyramid import downsample_block, multiscale_attrs, n_levels
-from workers.pyramid import write_multiscale
+from workers.campaign.pyramid import write_multiscale
 from stitching.registration import similarity
 
 from .synth import cut, texture

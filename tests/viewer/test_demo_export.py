@@ -118,7 +118,7 @@ def test_openseadragon_opens_a_layer_at_several_zooms_with_no_404(browser, demo_
 
 def _sphere_discs_in_mosaic(demo):
     """(mosaic (cx, cy, r), tile index) of every tile's calibration sphere, with the blend's margin."""
-    from workers.stitch import tile_spheres
+    from workers.campaign.stitch import tile_spheres
 
     res = open_result(demo["result"])
     tiles = res.attrs["stitch"]["tiles"]

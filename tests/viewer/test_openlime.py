@@ -59,7 +59,7 @@ def _stable_canvas(page) -> np.ndarray:
 def test_openlime_renders_the_rbf_export_like_tessera_relight(browser, icon_rbf, artifacts_dir):
     from pipeline.io.export_relight_rbf import openlime_display, render_relight_rbf
     from pipeline.render import RenderParams
-    from workers.relight import relight_result
+    from workers.fit.relight import relight_result
     from workers.viewer.server import static_server
 
     res, site = icon_rbf

@@ -51,7 +51,7 @@ def _srgb8(value):
 def test_viewer_relights_rbf_like_tessera_relight(browser, rbf_export, artifacts_dir):
     from PIL import Image
 
-    from workers.relight import relight_result
+    from workers.fit.relight import relight_result
 
     folder, res, materials = rbf_export
     h, w = SIZE

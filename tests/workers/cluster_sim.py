@@ -222,7 +222,7 @@ class LoopbackCluster:
         worker = [sys.executable, "-m", "distributed.cli.dask_worker", self.address, "--nthreads", "1",
                   "--nworkers", "1", "--host", "127.0.0.1", "--no-dashboard", "--memory-limit", "3GiB",
                   "--local-directory", str(local), "--name", f"w{i}", "--death-timeout", "60",
-                  "--preload", "workers.preload"]
+                  "--preload", "workers.runtime.preload"]
         if self.isolated:
             script = (f"mount -t tmpfs tmpfs {self.hidden} && mkdir -p {local} && "
                       f"export TMPDIR={local} && exec \"$@\"")
@@ -241,7 +241,7 @@ class LoopbackCluster:
                         self._start_worker(i)
 
     def client(self):
-        from workers.cluster import get_client
+        from workers.runtime.cluster import get_client
 
         return get_client(self.address, timeout="30s", set_as_default=False)
 

@@ -1,4 +1,4 @@
-"""Stitching fitted tiles end to end (workers.campaign.stitch_results) on synthetic PTM tiles."""
+"""Stitching fitted tiles end to end (workers.campaign.run.stitch_results) on synthetic PTM tiles."""
 
 import json
 
@@ -16,7 +16,7 @@ from tests.stitching.ptm_synth import truth_layers, write_tiles
 from tests.stitching.seams import coverage as _coverage
 from tests.stitching.seams import seam_steps
 from tests.stitching.synth import cut, grid_transforms, position_error
-from workers.stitch import OUTSIDE_FLAG, side_files, stitch_results
+from workers.campaign.stitch import OUTSIDE_FLAG, side_files, stitch_results
 
 TILE = (112, 112)
 STEP = (86, 86)  # 26 px overlaps

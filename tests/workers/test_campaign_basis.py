@@ -11,9 +11,9 @@ from pipeline.io.result import open_result
 from pipeline.options import CampaignOptions, StitchOptions
 from pipeline.render import RenderParams
 from pipeline.simulate import load_scene, render, write_simulation
-from workers.basis import load_basis
-from workers.campaign import BASIS_JSON, run_campaign
-from workers.relight import relight_result
+from workers.fit.basis import load_basis
+from workers.campaign.run import BASIS_JSON, run_campaign
+from workers.fit.relight import relight_result
 
 SCENE = {"campaign": {"tiles": [1, 3], "tile_size": [64, 64], "overlap": 0.3, "sphere_radius": 0,
                       "exposure_spread": 0.15, "position_error": 1.0}}
@@ -25,7 +25,7 @@ pytestmark = pytest.mark.slow  # three campaign runs (about a minute on an idle 
 
 @pytest.fixture(scope="module")
 def cluster():
-    from workers.cluster import client_for
+    from workers.runtime.cluster import client_for
 
     with client_for(None) as client:
         yield client.scheduler.address

@@ -15,8 +15,8 @@ from pipeline.io.result import open_result
 from pipeline.simulate import load_scene, render, write_simulation
 from workers.bench.stitch import sim_agreement
 from pipeline.options import CampaignOptions, FitOptions, StitchOptions
-from workers.campaign import run_campaign
-from workers.stitch import SPHERE_FLAG, stitch_results
+from workers.campaign.run import run_campaign
+from workers.campaign.stitch import SPHERE_FLAG, stitch_results
 
 pytestmark = pytest.mark.slow
 
@@ -26,7 +26,7 @@ SCENE = {"campaign": {"tiles": [3, 3], "tile_size": [128, 128], "position_error"
 
 @pytest.fixture(scope="module")
 def ceiling(tmp_path_factory):
-    from workers.cluster import client_for
+    from workers.runtime.cluster import client_for
 
     tmp = tmp_path_factory.mktemp("ceiling")
     folder = write_simulation(render(load_scene("ceiling", SCENE)), tmp / "campaign")

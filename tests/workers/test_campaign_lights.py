@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-import workers.campaign
+import workers.campaign.run
 from pipeline.errors import CaptureError
 from pipeline.io.lp import checked_lights, read_lp, write_lp
 from pipeline.io.result import open_result
 from pipeline.options import CampaignOptions, FitOptions, StitchOptions
 from pipeline.simulate import load_scene, render, write_simulation
-from workers.campaign import run_campaign
+from workers.campaign.run import run_campaign
 
 # one tile with a calibration sphere; the simulated dome's lights are off by a few degrees from the
 # nominal ones its .lp holds (light-position error), so the calibrated directions differ from them
@@ -29,8 +29,8 @@ def test_tile_fit_takes_the_calibrated_lights_not_the_lp(tmp_path, monkeypatch):
         write_lp(res.lp, nominal.names, nominal.lights)
         return res
 
-    real_run_lights = workers.campaign.run_lights
-    monkeypatch.setattr(workers.campaign, "run_lights", calibrate_then_overwrite_the_lp)
+    real_run_lights = workers.campaign.run.run_lights
+    monkeypatch.setattr(workers.campaign.run, "run_lights", calibrate_then_overwrite_the_lp)
     options = CampaignOptions(fit=FitOptions(basis="ptm"), fit_chunk=64, keep_tiles=True, stitch=StitchOptions(chunk=64))
     out = run_campaign(folder, tmp_path / "mosaic.zarr", options=options)
 

@@ -17,8 +17,8 @@ from stitching.harmonise import relight_luminance, rotate_coefficients
 from tests.stitching.seams import coverage, mosaic_to_truth, seam_steps
 from tests.stitching.synth import cut, position_error
 from pipeline.options import CampaignOptions, FitOptions, StitchOptions
-from workers.campaign import run_campaign
-from workers.stitch import stitch_results
+from workers.campaign.run import run_campaign
+from workers.campaign.stitch import stitch_results
 
 pytestmark = pytest.mark.slow
 
@@ -31,7 +31,7 @@ OBLIQUE = np.array([[0.55, 0.25, 0.7969], [-0.4, 0.5, 0.7681]])
 
 @pytest.fixture(scope="module")
 def cluster():
-    from workers.cluster import client_for
+    from workers.runtime.cluster import client_for
 
     with client_for(None) as client:
         yield client.scheduler.address

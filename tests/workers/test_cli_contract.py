@@ -722,7 +722,7 @@ def test_the_console_scripts_module_imports_nothing():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     new = eval(out.stdout)
     assert new == ["workers.entry"] or set(new) <= {"workers", "workers.entry"}, new
-    from workers.forkserver import PRELOAD as FORKSERVER_PRELOAD
+    from workers.runtime.forkserver import PRELOAD as FORKSERVER_PRELOAD
 
     assert not any(m.startswith("workers.cli") for m in FORKSERVER_PRELOAD)
 
@@ -730,10 +730,10 @@ def test_the_console_scripts_module_imports_nothing():
 def test_fit_refuses_an_existing_out_before_starting_a_cluster(tmp_path, monkeypatch, run_cli):
     # the fit command starts its cluster early (while it imports the fit); a command that is
     # refused anyway must not start one first
-    import workers.cluster
+    import workers.runtime.cluster
 
     started = []
-    monkeypatch.setattr(workers.cluster, "get_client", lambda *a, **k: started.append(1) or 1 / 0)
+    monkeypatch.setattr(workers.runtime.cluster, "get_client", lambda *a, **k: started.append(1) or 1 / 0)
     (tmp_path / "r.zarr").mkdir()
     code, _, err = run_cli("fit", tmp_path, "--out", tmp_path / "r.zarr")
     assert code == 2 and "--out" in err and "exists" in err and "--overwrite" in err, err

@@ -169,7 +169,7 @@ def test_real_icon_without_sphere_refused(tmp_path, run_cli, shared_data):
 def test_exif_focal_length(tmp_path):
     from PIL import Image
 
-    from workers.lights import exif_focal_length
+    from workers.lights.run import exif_focal_length
 
     exif = Image.Exif()
     exif[41989] = 50  # FocalLengthIn35mmFilm: 50 mm on a 36 mm frame
@@ -263,9 +263,9 @@ def test_perspective_with_focal_length(tmp_path, run_cli):
 
 def test_large_images_detect_on_a_decimated_median(tmp_path, run_cli, dome_sim, monkeypatch):
     """Big images: the sphere is found on a subsampled median, refined at full resolution."""
-    import workers.lights_source
+    import workers.lights.source
 
-    monkeypatch.setattr(workers.lights_source, "DETECT_PIXELS", 10_000)  # 256 x 320 -> every 3rd pixel
+    monkeypatch.setattr(workers.lights.source, "DETECT_PIXELS", 10_000)  # 256 x 320 -> every 3rd pixel
     cap = _photos_only(dome_sim, tmp_path / "cap")
     out = tmp_path / "lights.lp"
     code, _, stderr = run_cli("lights", cap, "--out", out)
@@ -348,7 +348,7 @@ def test_jpeg_artefacts_on_a_dark_tessera_are_no_highlights(tmp_path):
     consistent with the known lights, and was taken for a second sphere."""
     from pipeline.lights import search_spheres
     from workers.bench.lights import FORMATS, mosaic_scene
-    from workers.lights_source import clip_level, detection_stack, open_images
+    from workers.lights.source import clip_level, detection_stack, open_images
 
     sim = render(mosaic_scene(302, 40.0, fmt=FORMATS["JPEG"]))
     write_simulation(sim, tmp_path / "cap")
@@ -363,11 +363,11 @@ def test_jpeg_artefacts_on_a_dark_tessera_are_no_highlights(tmp_path):
 def test_a_16_bit_tiff_capture_without_encoding_is_srgb_in_every_path(tmp_path, monkeypatch, dome_sim):
     """One rule: a 16-bit TIFF that does not say its encoding is sRGB (as documented), for the fit's
     reader and for the sphere-free light estimate alike."""
-    import workers.lights as wl
+    import workers.lights.run as wl
     from pipeline.io.capture import open_capture
     from pipeline.luminance import linear_to_srgb
-    from workers.fitinput import open_input
-    from workers.lights_source import open_images
+    from workers.fit.input import open_input
+    from workers.lights.source import open_images
 
     cap = _photos_only(dome_sim, tmp_path / "cap")
     meta = json.loads((cap / "capture.json").read_text())

@@ -171,12 +171,12 @@ def test_quality_refuses_mismatched_inputs(case, run_cli, tmp_path):
 
 
 def test_fast_mse_matches_the_rendering_kernel(case):
-    # workers.quality accumulates eq. 4.8 in float32 with cached terms; it must agree with
+    # workers.quality.run accumulates eq. 4.8 in float32 with cached terms; it must agree with
     # pipeline.render.relight + pipeline.quality.mse_erti (float64) for every kind of parameter set
     from pipeline.io.capture import open_capture
     from pipeline.io.result import open_result
     from pipeline.quality import mse_erti
-    from workers.quality import default_params, mse_for_params
+    from workers.quality.run import default_params, mse_for_params
 
     cap, res = open_capture(case["cap"]), open_result(case["res"])
     layers = {n: res.read(n) for n in res.layers}
@@ -199,7 +199,7 @@ def test_near_lights_are_rendered_per_pixel_with_falloff(case, tmp_path):
     from pipeline.io.capture import open_capture
     from pipeline.io.result import open_result
     from pipeline.lights import near_light_field
-    from workers.quality import default_params, mse_for_params
+    from workers.quality.run import default_params, mse_for_params
 
     layers = case["layers"]
     dirs = case["lights"][:10]
@@ -265,7 +265,7 @@ def test_exact_curves_match_per_parameter_evaluation(case):
     # where the rendering saturates (kd up to 3 overexposes many pixels here)
     from pipeline.io.capture import open_capture
     from pipeline.io.result import open_result
-    from workers.quality import Family, default_params, mse_for_families, mse_for_params
+    from workers.quality.run import Family, default_params, mse_for_families, mse_for_params
 
     cap, res = open_capture(case["cap"]), open_result(case["res"])
     layers = {n: res.read(n) for n in res.layers}
@@ -304,7 +304,7 @@ def test_gloss_classes_option_overrides_the_result(case, run_cli):
 def test_quality_on_a_subset_of_lights(case, run_cli):
     from pipeline.io.capture import open_capture
     from pipeline.io.result import open_result
-    from workers.quality import Family, default_params, mse_for_families
+    from workers.quality.run import Family, default_params, mse_for_families
 
     out = case["root"] / "q_sub"
     code, _, err = run_cli("quality", case["cap"], case["res"], "--sweep", "kd", "--ks", 0.65, "--lights", "1::6",

@@ -10,8 +10,8 @@ import threading
 import pytest
 
 from pipeline.errors import ParameterError
-from workers.cluster import client_for, default_workers, get_client
-from workers.progress import FractionRecorder, Phases, terminal_progress
+from workers.runtime.cluster import client_for, default_workers, get_client
+from workers.runtime.progress import FractionRecorder, Phases, terminal_progress
 
 try:
     from tests.workers import chunk_data as cd
@@ -89,7 +89,7 @@ def test_fraction_recorder_is_read_from_another_thread():
 
 
 def test_terminal_progress_logs_when_not_a_terminal(caplog):
-    with caplog.at_level(logging.INFO, logger="workers.progress"):
+    with caplog.at_level(logging.INFO, logger="workers.runtime.progress"):
         with terminal_progress("fit", enabled=False) as progress:
             for i in range(11):
                 progress(i / 10, f"block {i}")
@@ -125,7 +125,7 @@ def test_local_workers_keep_glibc_malloc_defaults_and_preload_the_fit(monkeypatc
     cluster of one's own."""
     import yaml
 
-    from workers.cluster import WORKER_ENVIRON
+    from workers.runtime.cluster import WORKER_ENVIRON
 
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
     with client_for(None, n_workers=1, memory_limit="1GiB") as client:
@@ -188,7 +188,7 @@ def test_local_workers_get_their_environment_and_leave_ours():
     code = (
         "import os, json, sys, logging\n"
         "logging.basicConfig(level=logging.INFO)  # as the command line does\n"
-        "from workers.cluster import client_for\n"
+        "from workers.runtime.cluster import client_for\n"
         "from tests.workers.test_cluster import _blas_threads, _worker_view\n"
         "blas = _blas_threads()\n"
         "with client_for(None, n_workers=1, memory_limit='1GiB') as c:\n"
@@ -211,7 +211,7 @@ def test_local_workers_get_their_environment_and_leave_ours():
 
 
 def test_client_started_starts_the_cluster_in_the_background_and_closes_it():
-    from workers.cluster import client_started
+    from workers.runtime.cluster import client_started
 
     with client_started(None, n_workers=1, memory_limit="1GiB") as future:
         client = future.result()

@@ -1,4 +1,4 @@
-"""One way to get a cluster (issue 19): ``workers.cluster.get_client`` takes local, an address,
+"""One way to get a cluster (issue 19): ``workers.runtime.cluster.get_client`` takes local, an address,
 slurm or kubernetes; the cluster configuration file; the command line's ``--cluster``; the
 service's job runner on a configured external scheduler."""
 
@@ -9,9 +9,9 @@ import os
 import pytest
 
 from pipeline.errors import ParameterError
-from workers.backends import is_address, load_cluster_config, resolve_cluster
-from workers.cluster import scheduler_for
-from workers.cluster import client_for, get_client
+from workers.runtime.backends import is_address, load_cluster_config, resolve_cluster
+from workers.runtime.cluster import scheduler_for
+from workers.runtime.cluster import client_for, get_client
 
 try:
     from tests.workers import chunk_data as cd
@@ -74,16 +74,16 @@ def test_an_address_through_scheduler_for_is_used_and_left_running():
 
 
 def test_the_service_runner_gets_its_client_from_workers_cluster(tmp_path, monkeypatch):
-    """TESSERA_CLUSTER=ADDRESS: the runner's client is workers.cluster's, on that scheduler, and the
-    runner does not own (close) it; the default is the local cluster workers.cluster starts."""
+    """TESSERA_CLUSTER=ADDRESS: the runner's client is workers.runtime.cluster's, on that scheduler, and the
+    runner does not own (close) it; the default is the local cluster workers.runtime.cluster starts."""
     import api.jobs
-    import workers.cluster
+    import workers.runtime.cluster
     from api.jobs import JobRunner
     from api.settings import Settings
 
-    assert api.jobs.get_client is workers.cluster.get_client  # the runner's is workers.cluster's
+    assert api.jobs.get_client is workers.runtime.cluster.get_client  # the runner's is workers.runtime.cluster's
     made = []
-    real = workers.cluster.get_client
+    real = workers.runtime.cluster.get_client
 
     def spy(*args, **kwargs):
         made.append((args, kwargs))

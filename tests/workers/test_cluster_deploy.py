@@ -140,7 +140,7 @@ def test_the_recipes_set_only_settings_the_service_has():
 
 def test_the_example_cluster_configuration_is_accepted_by_the_backends():
     pytest.importorskip("dask_jobqueue")
-    from workers.backends import _check_keys, load_cluster_config
+    from workers.runtime.backends import _check_keys, load_cluster_config
 
     config = load_cluster_config(DEPLOY / "cluster.yaml")
     assert set(config) == {"slurm", "kubernetes"}

@@ -50,7 +50,7 @@ def campaign(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def reference(campaign, tmp_path_factory) -> Path:
     """The campaign run locally: what every distributed run must give."""
-    from workers.campaign import run_campaign
+    from workers.campaign.run import run_campaign
 
     from pipeline.options import CampaignOptions
 
@@ -278,7 +278,7 @@ def test_scheduler_restart_mid_campaign_resumes_without_refitting_finished_tiles
 def test_a_store_gone_for_good_fails_clearly_leaves_nothing_corrupt_and_a_rerun_resumes(
         tmp_path, campaign, reference, s3, cluster):
     from storage.store import push_tree
-    from workers.storecampaign import StoreUnavailable, run_campaign_in_store, tile_manifest_ok
+    from workers.store.campaign import StoreUnavailable, run_campaign_in_store, tile_manifest_ok
 
     bucket, proxy, options, fs, versioned = s3
     root = f"{bucket}/direct/{tmp_path.name}"

@@ -54,7 +54,7 @@ def test_concurrent_writes_of_chunks_of_one_shard_lose_data(tmp_path):
 @pytest.mark.parametrize("shape,chunk", [((100, 70), 32), ((64, 64), 64), ((513, 1030), 512)])
 def test_fit_blocks_write_whole_unsharded_chunks_of_their_own(tmp_path, shape, chunk):
     from pipeline.io.result import create_result
-    from workers.fitstore import block_regions
+    from workers.fit.results import block_regions
 
     h, w = shape
     create_result(tmp_path / "r.zarr", height=h, width=w, n_coefficients=6, chunk=chunk, attrs={}, overwrite=True)

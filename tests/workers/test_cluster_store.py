@@ -46,7 +46,7 @@ def store(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def reference(store, tmp_path_factory):
-    from workers.fit import run_fit
+    from workers.fit.run import run_fit
 
     _, _, _, cap, _ = store
     return open_result(run_fit(cap, tmp_path_factory.mktemp("ref") / "ref.zarr", chunk=CHUNK))
@@ -68,7 +68,7 @@ def _stopped_after_five_blocks(monkeypatch):
     fit; the tile's blocks are written one at a time), as a worker lost there would stop it."""
     from pathlib import Path
 
-    from workers import fitstore
+    from workers.fit import results as fitstore
 
     real = fitstore.write_block
 
@@ -82,7 +82,7 @@ def _stopped_after_five_blocks(monkeypatch):
 
 def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, reference, tmp_path, monkeypatch):
     from storage.store import fetch_tree
-    from workers.storecampaign import fit_tile_to_store, tile_manifest_ok
+    from workers.store.campaign import fit_tile_to_store, tile_manifest_ok
 
     fs, st, tile_url, _, bucket = store
     result_url = f"{st['url']}/run-a/t00.zarr"
@@ -117,7 +117,7 @@ def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, 
 
 
 def test_a_copy_from_other_options_is_not_reused(store, reference, monkeypatch):
-    from workers.storecampaign import fit_tile_to_store
+    from workers.store.campaign import fit_tile_to_store
 
     fs, st, tile_url, _, _ = store
     result_url = f"{st['url']}/run-b/t00.zarr"
@@ -132,7 +132,7 @@ def test_a_copy_from_other_options_is_not_reused(store, reference, monkeypatch):
 
 
 def test_a_manifest_without_the_groups_metadata_is_no_result(tmp_path):
-    from workers.storecampaign import MANIFEST_FORMAT, tile_manifest_ok
+    from workers.store.campaign import MANIFEST_FORMAT, tile_manifest_ok
 
     (tmp_path / "empty").mkdir()
     assert not tile_manifest_ok(tmp_path / "empty", {"format": MANIFEST_FORMAT, "files": {}})
@@ -144,12 +144,12 @@ def test_a_tile_task_whose_worker_closes_under_it_writes_no_manifest(store, tmp_
     scratch) while the task's thread runs on: the task must not take what is left for its result."""
     from distributed import Client, LocalCluster, get_worker
 
-    import workers.fit
-    from workers.storecampaign import fit_tile_to_store
+    import workers.fit.run
+    from workers.store.campaign import fit_tile_to_store
 
     fs, st, tile_url, _, _ = store
     result_url = f"{st['url']}/run-c/t00.zarr"
-    fit = workers.fit.run_fit
+    fit = workers.fit.run.run_fit
     ended = tmp_path / "ended.txt"  # the task's outcome (the task may be pickled: no shared objects)
 
     def fit_then_lose_the_worker(*args, **kwargs):
@@ -170,7 +170,7 @@ def test_a_tile_task_whose_worker_closes_under_it_writes_no_manifest(store, tmp_
             ended.write_text(f"{type(exc).__name__}: {exc}")
             raise
 
-    monkeypatch.setattr(workers.fit, "run_fit", fit_then_lose_the_worker)
+    monkeypatch.setattr(workers.fit.run, "run_fit", fit_then_lose_the_worker)
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster, \
             Client(cluster) as client:
         client.submit(task, pure=False)

@@ -139,7 +139,7 @@ def test_tessera_fit_decodes_each_image_once(threads_cluster, tmp_path, monkeypa
 
 
 def test_uncompressed_tiffs_are_mapped_not_decoded(threads_cluster, tmp_path, monkeypatch):
-    from workers.fit import run_fit
+    from workers.fit.run import run_fit
 
     cap, imgs, l = cd.write_set(tmp_path / "cap", H, W, N, compressed=False)
     counter = Counter(monkeypatch)

@@ -18,7 +18,7 @@ import pytest
 import zarr
 
 from pipeline.io.result import open_result
-from workers.fit import MARKERS, run_fit
+from workers.fit.run import MARKERS, run_fit
 
 try:
     from tests.workers import chunk_data as cd
@@ -92,7 +92,7 @@ def test_interrupted_fit_resumes_without_refitting_finished_blocks(cluster, capt
     assert released
     i, j = (int(v) for v in released[0].name.split("_"))
     zarr.open_group(str(partial), mode="r+")["g2"][i * CHUNK:(i + 1) * CHUNK, j * CHUNK:(j + 1) * CHUNK] = 7.0
-    with caplog.at_level(logging.INFO, logger="workers.fit"):
+    with caplog.at_level(logging.INFO, logger="workers.fit.run"):
         res = open_result(run_fit(cap, out, scheduler=cluster.scheduler_address, chunk=CHUNK))
     assert f"block ({i}, {j}) of" in caplog.text and "fitting it again" in caplog.text
     # the images are decoded again for the damaged block (from its freed tiles it would be
@@ -120,7 +120,7 @@ def test_changed_options_do_not_reuse_a_partial_fit(cluster, tmp_path, caplog):
         run_fit(cap, out, options=FitOptions(solver="svd"), scheduler=cluster.scheduler_address, chunk=CHUNK,
                 progress=stop)
     assert _settled_markers(tmp_path / "r.zarr.partial")
-    with caplog.at_level(logging.WARNING, logger="workers.fit"):
+    with caplog.at_level(logging.WARNING, logger="workers.fit.run"):
         res = open_result(run_fit(cap, out, scheduler=cluster.scheduler_address, chunk=CHUNK))
     assert "was made from another input or options; starting again" in caplog.text
     assert res.attrs["profile"]["blocks_resumed"] == 0 and res.attrs["solver"] == "qr"
@@ -167,7 +167,7 @@ def test_interrupted_ingest_of_a_fit_resumes_from_its_verified_images(cluster, c
     assert len(record["images"]) == 4 and not record["complete"]
     first = sorted(record["images"], key=int)[0]
     (scratch / f"{int(first):05d}.tiles").write_bytes(b"\0" * 100)  # damaged: its record must not be trusted
-    with caplog.at_level(logging.INFO, logger="workers.ingest"):
+    with caplog.at_level(logging.INFO, logger="workers.capture.ingest"):
         res = open_result(run_fit(cap, out, scheduler=cluster.scheduler_address, chunk=CHUNK))
     assert f"image {first} of" in caplog.text and "writing it again" in caplog.text
     assert "3 of 12 images already written and verified" in caplog.text

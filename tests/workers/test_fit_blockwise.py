@@ -18,7 +18,7 @@ from pipeline import blockwise
 from pipeline.errors import FitError, ParameterError
 from pipeline.fit import FitOptions, fit_stack
 from pipeline.io.result import open_result
-from workers.fit import run_fit
+from workers.fit.run import run_fit
 
 try:
     from tests.workers import chunk_data as cd
@@ -91,7 +91,7 @@ def test_run_fit_equals_in_memory(cluster, capture, tmp_path):
 
 
 def test_fit_from_ingested_store_is_the_same(cluster, capture, tmp_path):
-    from workers.ingest import ingest
+    from workers.capture.ingest import ingest
 
     cap, _, _ = capture
     a = open_result(run_fit(cap, tmp_path / "a.zarr", scheduler=cluster.scheduler_address, chunk=16))
@@ -220,8 +220,8 @@ def test_scale_pass_split_between_this_process_and_the_workers_is_exact(cluster,
     each side of the split, so that an image lost or read twice at the boundary shows)."""
     from distributed import Client
 
-    from workers.fitinput import luminance_scale, open_input
-    from workers.progress import Phases
+    from workers.fit.input import luminance_scale, open_input
+    from workers.runtime.progress import Phases
 
     cap, imgs, _ = cd.write_set(tmp_path / "cap", 61, 47, 12, compressed=False)
     inp = open_input(cap, chunk=16)

@@ -13,9 +13,9 @@ from pipeline.fit import FitOptions, fit_block, learn_model
 from pipeline.io.result import open_result
 from pipeline.rbf import RBFModel
 from pipeline.render import RenderParams
-from workers.fit import run_fit
-from workers.ingest import SAMPLE_PIXELS, TileStack, sample_step
-from workers.relight import relight_result
+from workers.fit.run import run_fit
+from workers.capture.ingest import SAMPLE_PIXELS, TileStack, sample_step
+from workers.fit.relight import relight_result
 
 try:
     from tests.workers import chunk_data as cd
@@ -94,7 +94,7 @@ def test_the_strided_sample_is_read_block_by_block_at_every_step():
     import dask
     import dask.array as da
 
-    from workers.basis import _every
+    from workers.fit.basis import _every
 
     x = np.arange(2 * 37 * 29).reshape(2, 37, 29, 1)
     d = da.from_array(x, chunks=(2, 10, 7, 1))

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from workers.forkserver import THREAD_ENVIRON, starts_local_cluster
+from workers.runtime.forkserver import THREAD_ENVIRON, starts_local_cluster
 
 ROOT = os.path.join(os.path.dirname(__file__), "..", "..")
 
@@ -40,7 +40,7 @@ def test_the_cluster_named_in_the_environment_is_not_local():
 _PROBE = r"""
 import json, os, sys, time
 import multiprocessing.forkserver as mf
-from workers.forkserver import start_early
+from workers.runtime.forkserver import start_early
 start_early(sys.argv[1:])
 pid = mf._forkserver._forkserver_pid
 env = {}
@@ -78,12 +78,12 @@ def test_a_command_with_another_cluster_starts_no_server():
 
 def test_the_script_starts_the_server_before_it_loads_the_command_line(monkeypatch):
     import workers.cli
-    import workers.forkserver
+    import workers.runtime.forkserver
     from workers import entry
 
     calls = []
-    monkeypatch.setattr(workers.forkserver, "ensure_started", lambda: calls.append("server"))
-    monkeypatch.setattr(workers.forkserver, "stop", lambda: calls.append("stop"))
+    monkeypatch.setattr(workers.runtime.forkserver, "ensure_started", lambda: calls.append("server"))
+    monkeypatch.setattr(workers.runtime.forkserver, "stop", lambda: calls.append("stop"))
     monkeypatch.setattr(workers.cli, "run", lambda: calls.append("command line"))
     monkeypatch.setattr(sys, "argv", ["tessera", "fit", "cap", "--out", "r.zarr"])
     entry.run()
@@ -97,7 +97,7 @@ def test_the_script_starts_the_server_before_it_loads_the_command_line(monkeypat
 _STOP = r"""
 import json, os, sys, time
 import multiprocessing.forkserver as mf
-from workers.forkserver import ensure_started, stop
+from workers.runtime.forkserver import ensure_started, stop
 ensure_started()
 first = mf._forkserver._forkserver_pid
 stop()

@@ -10,7 +10,7 @@ import pytest
 import zarr
 
 from pipeline.errors import CaptureError, FormatError, ParameterError
-from workers.ingest import ingest, is_ingested, open_ingested
+from workers.capture.ingest import ingest, is_ingested, open_ingested
 
 try:
     from tests.workers import chunk_data as cd
@@ -56,7 +56,7 @@ def test_interrupted_ingest_resumes_from_verified_images(tmp_path, caplog, sched
     # damage one recorded image on disk: its record must not be trusted
     victim = sorted(p for p in (partial / "stack" / "c" / done[0]).rglob("*") if p.is_file())[0]
     victim.write_bytes(b"\0" * 10)
-    with caplog.at_level(logging.INFO, logger="workers.ingest"):
+    with caplog.at_level(logging.INFO, logger="workers.capture.ingest"):
         ingest(cap, out, chunk=16, scheduler=scheduler)
     text = caplog.text
     assert f"image {done[0]} of" in text and "writing it again" in text
@@ -71,7 +71,7 @@ def test_changed_input_restarts_the_ingest(tmp_path, caplog, scheduler):
     img = sorted(cap.glob("*.tif"))[0]
     st = img.stat()
     os.utime(img, ns=(st.st_atime_ns, st.st_mtime_ns + 10_000_000))  # the source changed since
-    with caplog.at_level(logging.WARNING, logger="workers.ingest"):
+    with caplog.at_level(logging.WARNING, logger="workers.capture.ingest"):
         ingest(cap, out, chunk=16, scheduler=scheduler)
     assert "made from other inputs or options; starting again" in caplog.text
     np.testing.assert_array_equal(open_ingested(out).array[...], imgs)
@@ -166,7 +166,7 @@ def test_tiff_rows_are_read_from_the_file_as_tifffile_decodes_them(tmp_path, lay
 
 def test_image_max_mean_is_the_image_maximum(tmp_path):
     from pipeline.io.capture import open_capture
-    from workers.fitinput import image_max_mean
+    from workers.fit.input import image_max_mean
 
     cap, imgs, _ = cd.write_set(tmp_path / "cap", 45, 31, 7, compressed=False)
     cs = open_capture(cap)

@@ -1,4 +1,4 @@
-"""workers.lineage: the scheduler finds the workers computing a task and everything it spawned."""
+"""workers.runtime.lineage: the scheduler finds the workers computing a task and everything it spawned."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import dask
 import pytest
 from distributed import Client, LocalCluster
 
-from workers.cluster import get_client
-from workers.lineage import client_name, restart_workers, running_workers, task_tag
+from workers.runtime.cluster import get_client
+from workers.runtime.lineage import client_name, restart_workers, running_workers, task_tag
 
 RELEASE = threading.Event()  # the thread cluster runs in this process: the tasks wait on it
 

@@ -14,10 +14,10 @@ import zarr
 
 from pipeline.io.result import open_result
 from pipeline.options import StitchOptions
-from workers import stitchjob
+from workers.campaign import stitch_job as stitchjob
 from workers.bench.stitch import make_campaign
-from workers.stitch import open_tiles
-from workers.stitchjob import stitch_tiles
+from workers.campaign.stitch import open_tiles
+from workers.campaign.stitch_job import stitch_tiles
 
 OPTS = StitchOptions(chunk=128)
 
@@ -125,7 +125,7 @@ def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path)
     import s3fs
 
     from storage.store import push_tree
-    from workers.cluster import client_for
+    from workers.runtime.cluster import client_for
 
     made = make_campaign(tmp_path / "tiles", 1, 2)  # two tiles: the store's requests are many and slow
     opened, names, specs = open_tiles(made["paths"], None, mask_spheres=False)
@@ -161,7 +161,7 @@ def test_a_worker_killed_mid_stitch_leaves_the_same_mosaic(tiles, reference, tmp
     import threading
     import time
 
-    from workers.cluster import client_for
+    from workers.runtime.cluster import client_for
 
     _, opened, names, specs, hints = tiles
     ref, _ = reference

@@ -22,8 +22,8 @@ from pipeline.io.export_tiles import layer_units
 from pipeline.io.result import open_result, open_store_result
 from storage.store import fetch_tree, push_tree
 from workers.bench.stitch import make_campaign
-from workers.stitch import open_tiles
-from workers.stitchjob import stitch_tiles
+from workers.campaign.stitch import open_tiles
+from workers.campaign.stitch_job import stitch_tiles
 from pipeline.options import StitchOptions
 
 TILE, MAX_FULL = 64, 128  # small: the 2 x 3 mosaic has region units at levels 0, 1 and 2
@@ -44,7 +44,7 @@ def mosaic(tmp_path_factory):
 
 
 def _store_export(root: str, **kw) -> dict:
-    from workers.storeexport import export_in_store
+    from workers.store.export import export_in_store
 
     store = {"url": f"memory://{root}", "options": {}}
     with dask.config.set(scheduler="threads"):
@@ -131,7 +131,7 @@ def test_a_rerun_skips_the_units_done_and_makes_again_the_ones_cut_short(mosaic,
 def test_a_result_without_a_mosaic_s_attrs_is_one_clear_error(tmp_path):
     from pipeline.errors import FormatError
     from pipeline.io.result import create_result
-    from workers.storeexport import export_in_store
+    from workers.store.export import export_in_store
 
     create_result(tmp_path / "r.zarr", height=8, width=8, n_coefficients=6, attrs={}, chunk=8, layers=("mean",))
     root = f"/bad-{uuid.uuid4().hex[:8]}"
@@ -159,7 +159,7 @@ def test_the_bench_s_export_of_a_mosaic_in_a_shared_folder(mosaic, tmp_path):
 def test_on_a_distributed_client_progress_hears_of_each_unit_and_can_stop_it(mosaic, exports):
     from distributed import Client
 
-    from workers.storeexport import export_in_store
+    from workers.store.export import export_in_store
 
     out, _ = mosaic
     local, _, first, _ = exports
@@ -193,13 +193,13 @@ def test_on_a_distributed_client_progress_hears_of_each_unit_and_can_stop_it(mos
 
 
 def test_a_mosaic_too_large_for_the_relight_planes_is_exported_without_them(mosaic, monkeypatch, caplog):
-    import workers.storeexport
+    import workers.store.export
 
     out, _ = mosaic
     fs = fsspec.filesystem("memory")
     root = f"/export-big-{uuid.uuid4().hex[:8]}"
     push_tree(fs, out, f"{root}/result", last=("zarr.json",))
-    monkeypatch.setattr(workers.storeexport, "RTI_MAX_PIXELS", 1000)
+    monkeypatch.setattr(workers.store.export, "RTI_MAX_PIXELS", 1000)
     timings = _store_export(root)
     assert any("no relight/ nor rti.ptm" in r.getMessage() and "memory://" not in r.getMessage()
                for r in caplog.records)

@@ -4,7 +4,7 @@ a real ceiling projected from it.
 The campaign (the simulator's ``mosaic`` scene, ``--tiles`` tiles of ``--tile-size`` px with
 ``--lights`` images each) is put into an S3 server on loopback (moto, in a process of its own so
 that its CPU time is measured apart) and run the way the service runs a job whose files are in a
-store (:func:`workers.storecampaign.run_campaign_in_store`, in this process): one task per tile, on
+store (:func:`workers.store.campaign.run_campaign_in_store`, in this process): one task per tile, on
 a local cluster of 1 or 2 worker processes (one thread each), each task staging its tile from the
 store, fitting it and putting its result back. Measured, for each worker count (the counts
 alternate between repeats, medians reported):
@@ -165,9 +165,9 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
     The stitch runs as tasks reading the tiles from the store and writing the mosaic there."""
     from distributed import get_task_stream  # lazy: distributed, loaded when run_once() runs, not at every command's start
 
-    from workers.cluster import client_for  # lazy: workers.cluster, loaded when run_once() runs, not at every command's start
-    from workers.storecampaign import run_campaign_in_store  # lazy: as workers.cluster
-    from storage.store import store_fs  # lazy: as workers.cluster
+    from workers.runtime.cluster import client_for  # lazy: workers.runtime.cluster, loaded when run_once() runs, not at every command's start
+    from workers.store.campaign import run_campaign_in_store  # lazy: as workers.runtime.cluster
+    from storage.store import store_fs  # lazy: as workers.runtime.cluster
 
     fs = store_fs({**store, "options": {**store.get("options", {}), "skip_instance_cache": True}})
     proto = store["url"].split("://", 1)[0]

@@ -1,6 +1,6 @@
 """``tessera bench cluster``'s stitch part: the stitch's steps (registration, gains, blend, pyramid)
 as tasks on 1 and 2 workers, from the tiles in the store to the mosaic in the store, then the
-static export of that mosaic by tasks (:mod:`workers.storeexport`: ranges, images) from the store
+static export of that mosaic by tasks (:mod:`workers.store.export`: ranges, images) from the store
 to the store, and the capacity of a 1.2-gigapixel ceiling and a 10-gigapixel nave from the
 measured per-step rates (the export's rate is stated beside them).
 
@@ -210,9 +210,9 @@ def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, c
     tasks into that folder on N local worker processes (one thread each), the N alternating."""
     import dask  # lazy: dask, loaded when stitch_grid() runs, not at every command's start
 
-    from workers.cluster import client_for  # lazy: workers.cluster, loaded when stitch_grid() runs, not at every command's start
-    from workers.stitch import open_tiles  # lazy: workers.stitch, loaded when stitch_grid() runs, not at every command's start
-    from workers.stitchjob import stitch_tiles  # lazy: as workers.stitch
+    from workers.runtime.cluster import client_for  # lazy: workers.runtime.cluster, loaded when stitch_grid() runs, not at every command's start
+    from workers.campaign.stitch import open_tiles  # lazy: workers.campaign.stitch, loaded when stitch_grid() runs, not at every command's start
+    from workers.campaign.stitch_job import stitch_tiles  # lazy: as workers.campaign.stitch
 
     made = make_campaign(folder / f"tiles-{rows}x{cols}", rows, cols)
     opened, names, specs = open_tiles(made["paths"], None, mask_spheres=False)
@@ -246,7 +246,7 @@ def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, c
 def export_run(out: Path, target: Path) -> dict:
     """The export by tasks (on the current dask scheduler) of the mosaic ``out`` in a shared folder
     into ``target`` there: its wall time and its steps' timings (``export-<step>:<key>``)."""
-    from workers.storeexport import export_in_store  # lazy: workers.storeexport, loaded when export_run() runs, not at every command's start
+    from workers.store.export import export_in_store  # lazy: workers.store.export, loaded when export_run() runs, not at every command's start
 
     store = {"url": f"file://{out.parent}", "options": {"auto_mkdir": True}}
     t0 = time.perf_counter()

@@ -69,7 +69,7 @@ def _mosaic_set(seed: int, r: float, fmt: dict, work: Path) -> dict:
     """Render, write, calibrate without and with an integer hint: errors and coverage."""
     from pipeline import lights as L  # lazy: pipeline.lights, loaded when _mosaic_set() runs, not at every command's start
     from pipeline.simulate import render, write_simulation  # lazy: pipeline.simulate, loaded when _mosaic_set() runs, not at every command's start
-    from workers.lights import run_lights  # lazy: as pipeline.lights
+    from workers.lights.run import run_lights  # lazy: as pipeline.lights
 
     sim = render(mosaic_scene(seed, r, fmt=fmt))
     cap = work / f"cap-{seed}-{int(r)}"

@@ -234,7 +234,7 @@ def register(bench_app) -> None:
                                    "or none."),
     ) -> None:
         """tessera fit against relight-cli and the floor on JPEG, 16-bit TIFF and raw sets."""
-        from workers.cluster import default_workers  # lazy: workers.cluster, loaded when peer_cmd() runs, not at every command's start
+        from workers.runtime.cluster import default_workers  # lazy: workers.runtime.cluster, loaded when peer_cmd() runs, not at every command's start
 
         logging.getLogger().setLevel(logging.INFO)
         names = [b.strip() for b in bases.split(",") if b.strip()]

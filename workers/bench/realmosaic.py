@@ -78,7 +78,7 @@ def make_campaign(folder: Path, stack: np.ndarray, lights: np.ndarray, held: int
 
 
 def _relit(result: Path, light) -> tuple[np.ndarray, dict]:
-    from workers.relight import relight_result  # lazy: workers.relight, loaded when _relit() runs
+    from workers.fit.relight import relight_result  # lazy: workers.fit.relight, loaded when _relit() runs
 
     res = open_result(result)
     return relight_result(res, light, RenderParams(mode="ptm", basis=res.attrs.get("basis") or "ptm")), res.attrs
@@ -103,8 +103,8 @@ def _mosaic_crop(img: np.ndarray, attrs: dict, shape: tuple[int, int]) -> np.nda
 
 def run(data: Path = DATA, held=HELD, seed: int = 0, bases=BASES, work: Path | None = None) -> dict:
     """``{row label: {"psnr": [...], "s_per_mp": [...]}}`` for every basis, campaign and single fit."""
-    from workers.campaign import run_campaign  # lazy: workers.campaign, loaded when run() runs
-    from workers.fit import run_fit  # lazy: workers.fit, loaded when run() runs
+    from workers.campaign.run import run_campaign  # lazy: workers.campaign.run, loaded when run() runs
+    from workers.fit.run import run_fit  # lazy: workers.fit.run, loaded when run() runs
 
     cs = open_capture(data)
     stack, lights = cs.load(), cs.lights
@@ -177,8 +177,8 @@ def near_rows(work: Path, bases=BASES) -> dict:
     every tile relit at its held-out lamp positions (``relight --position``) against the renderer."""
     from pipeline.io.images import read_image  # lazy: pipeline.io.images, loaded when near_rows() runs
     from pipeline.simulate import load_scene, render, write_simulation  # lazy: pipeline.simulate, loaded when near_rows() runs
-    from workers.campaign import run_campaign  # lazy: workers.campaign, loaded when near_rows() runs
-    from workers.relight import relight_result  # lazy: workers.relight, loaded when near_rows() runs
+    from workers.campaign.run import run_campaign  # lazy: workers.campaign.run, loaded when near_rows() runs
+    from workers.fit.relight import relight_result  # lazy: workers.fit.relight, loaded when near_rows() runs
 
     rows: dict[str, dict] = {}
     for scene_name, extra in (("ceiling", {}), ("ceiling, matte", MATTE)):

@@ -229,7 +229,7 @@ def register(bench_app) -> None:
         logging.getLogger().setLevel(logging.INFO)
         workdir.mkdir(parents=True, exist_ok=True)
         size_list = [int(s) for s in sizes.split(",") if s.strip()]
-        from workers.cluster import default_workers  # lazy: workers.cluster, loaded when scale_cmd() runs
+        from workers.runtime.cluster import default_workers  # lazy: workers.runtime.cluster, loaded when scale_cmd() runs
 
         machine = {"cores": default_workers(), "mem_GBps": memory_bandwidth(),
                    "mem_total": psutil.virtual_memory().total, "repeats": repeats, "fit_repeats": fit_repeats,

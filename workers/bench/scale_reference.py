@@ -115,7 +115,7 @@ def reference_kernel(stack, lights, *, scale, options=None):
 def machinery(capture: Path, out: Path, chunk: int) -> dict:
     """``run_fit`` (local cluster, scale pass, blockwise map, aligned writes, classes) with
     :func:`reference_kernel`: the chunked path doing the reference's work."""
-    from workers.fit import run_fit  # lazy: workers.fit, loaded when machinery() runs
+    from workers.fit.run import run_fit  # lazy: workers.fit.run, loaded when machinery() runs
 
     shutil.rmtree(out, ignore_errors=True)
     run_fit(capture, out, chunk=chunk, kernel=reference_kernel, overwrite=True)

@@ -147,7 +147,7 @@ def overlap_agreement(res, *, lights=LIGHTS, pairs=None, keep=None, step: int = 
     from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when overlap_agreement() runs, not at every command's start
     from stitching.harmonise import relight_luminance, rotate_coefficients, shared_lights  # lazy: stitching.harmonise, loaded when overlap_agreement() runs, not at every command's start
     from stitching.harmonise import outside_discs  # lazy: stitching.harmonise, loaded when overlap_agreement() runs, not at every command's start
-    from workers.stitch import tile_lights, tile_spheres  # lazy: workers.stitch, loaded when overlap_agreement() runs, not at every command's start
+    from workers.campaign.stitch import tile_lights, tile_spheres  # lazy: workers.campaign.stitch, loaded when overlap_agreement() runs, not at every command's start
 
     info = res.attrs["stitch"]
     tiles = info["tiles"]
@@ -197,7 +197,7 @@ def _child(spec_json: str) -> None:
     """Run one stitch in this (fresh) process and print its time and memory as JSON."""
     import psutil  # lazy: psutil, loaded when _child() runs, not at every command's start
 
-    from workers.stitch import stitch_results  # lazy: workers.stitch, loaded when _child() runs, not at every command's start
+    from workers.campaign.stitch import stitch_results  # lazy: workers.campaign.stitch, loaded when _child() runs, not at every command's start
 
     spec = json.loads(spec_json)
     base = psutil.Process().memory_info().rss
@@ -318,7 +318,7 @@ def bench_sim(workdir: Path, scene: dict | None = None) -> dict:
     """Simulated `ceiling` campaign (renderer, near lights, spheres), fitted and stitched end to end."""
     from pipeline.simulate import load_scene, render, write_simulation  # lazy: pipeline.simulate, loaded when bench_sim() runs, not at every command's start
 
-    from workers.campaign import run_campaign  # lazy: workers.campaign, loaded when bench_sim() runs, not at every command's start
+    from workers.campaign.run import run_campaign  # lazy: workers.campaign.run, loaded when bench_sim() runs, not at every command's start
 
     spec = SIM_SCENE if scene is None else scene
     folder = write_simulation(render(load_scene("ceiling", spec)), workdir / "sim-campaign")

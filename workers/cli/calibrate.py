@@ -22,7 +22,7 @@ def register(app: typer.Typer) -> None:
                                                          help="Target region (default: white_region, else the central half)."),
     ) -> None:
         """Measure per-light intensity and colour gains of a dome; reuse them for every set of that dome."""
-        from workers.calibrate import run_dome  # lazy: workers.calibrate, loaded when dome() runs, not at every command's start
+        from workers.capture.calibrate import run_dome  # lazy: workers.capture.calibrate, loaded when dome() runs, not at every command's start
 
         cal, out = run_dome(capture, out, dome=name, region=region)
         g = cal.gains
@@ -37,7 +37,7 @@ def register(app: typer.Typer) -> None:
                                        help="The dome calibration JSON (default: the stored one of capture.json's dome)."),
     ) -> None:
         """Write a dome calibration's gains into the set's capture.json (light_gains)."""
-        from workers.calibrate import apply_dome  # lazy: workers.calibrate, loaded when apply() runs, not at every command's start
+        from workers.capture.calibrate import apply_dome  # lazy: workers.capture.calibrate, loaded when apply() runs, not at every command's start
 
         res = apply_dome(capture, dome_file)
         typer.echo(f"light_gains {res.gains.min():.3f}..{res.gains.max():.3f} "
@@ -51,7 +51,7 @@ def register(app: typer.Typer) -> None:
         write: bool = typer.Option(False, "--write", help="Fold the white balance into capture.json light_gains."),
     ) -> None:
         """White balance from the white reference patch (eq. 3.3)."""
-        from workers.calibrate import run_white  # lazy: workers.calibrate, loaded when white() runs, not at every command's start
+        from workers.capture.calibrate import run_white  # lazy: workers.capture.calibrate, loaded when white() runs, not at every command's start
 
         wb, path = run_white(capture, region=region, write=write)
         typer.echo("white balance " + " ".join(f"{v:.4f}" for v in wb))
@@ -65,7 +65,7 @@ def register(app: typer.Typer) -> None:
         write: bool = typer.Option(False, "--write", help="Fold the corrections of flagged images into light_gains."),
     ) -> None:
         """Flag images whose exposure differs from the rest of the set."""
-        from workers.calibrate import run_exposure  # lazy: workers.calibrate, loaded when exposure() runs, not at every command's start
+        from workers.capture.calibrate import run_exposure  # lazy: workers.capture.calibrate, loaded when exposure() runs, not at every command's start
 
         cs, check, path = run_exposure(capture, threshold_stops=threshold, write=write)
         flagged = [i for i in range(len(cs)) if check.outliers[i]]

@@ -23,8 +23,8 @@ def run_demo(out: Path, *, overrides: dict | None = None, fit_chunk: int = 80, e
     """Simulate, run and export the demo campaign into ``out``; returns the paths written."""
     from pipeline.simulate import load_scene, render, write_simulation  # lazy: pipeline.simulate, loaded when run_demo() runs, not at every command's start
 
-    from workers.campaign import run_campaign  # lazy: workers.campaign, loaded when run_demo() runs, not at every command's start
-    from workers.stitch import side_files  # lazy: loaded with workers.campaign (above)
+    from workers.campaign.run import run_campaign  # lazy: workers.campaign.run, loaded when run_demo() runs, not at every command's start
+    from workers.campaign.stitch import side_files  # lazy: loaded with workers.campaign.run (above)
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -85,7 +85,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Simulate a free-hand ceiling campaign (3 x 3 tiles), fit, stitch and export it with the viewer."""
         from pipeline.io.export_iiif import DEFAULT_BASE_URL  # lazy: pipeline.io.export_iiif, loaded when demo_cmd() runs, not at every command's start
-        from workers.progress import terminal_progress  # lazy: workers.progress, loaded when demo_cmd() runs, not at every command's start
+        from workers.runtime.progress import terminal_progress  # lazy: workers.runtime.progress, loaded when demo_cmd() runs, not at every command's start
 
         t0 = time.perf_counter()
         overrides, fit_chunk = demo_scene(tiles, tile_size)

@@ -75,8 +75,8 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Fit PTM + gloss layers block by block on dask; prints the condition report."""
-        from workers.backends import resolve_cluster  # lazy: workers.backends, loaded when fit_cmd() runs, not at every command's start
-        from workers.cluster import client_started, scheduler_for  # lazy: workers.cluster, loaded when fit_cmd() runs, not at every command's start
+        from workers.runtime.backends import resolve_cluster  # lazy: workers.runtime.backends, loaded when fit_cmd() runs, not at every command's start
+        from workers.runtime.cluster import client_started, scheduler_for  # lazy: workers.runtime.cluster, loaded when fit_cmd() runs, not at every command's start
 
         scheduler = resolve_cluster(cluster, scheduler)
         cuts = _floats(thresholds, "--thresholds")
@@ -89,8 +89,8 @@ def register(app: typer.Typer) -> None:
         with scheduler_for(scheduler, cluster_config) as scheduler, client_started(scheduler) as client_future:
             # imported while the cluster starts in the background (a local one's workers import on the other core)
             from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when fit_cmd() runs, not at every command's start
-            from workers.fit import run_fit  # lazy: workers.fit, loaded when fit_cmd() runs, not at every command's start
-            from workers.progress import terminal_progress  # lazy: workers.progress, loaded when fit_cmd() runs, not at every command's start
+            from workers.fit.run import run_fit  # lazy: workers.fit.run, loaded when fit_cmd() runs, not at every command's start
+            from workers.runtime.progress import terminal_progress  # lazy: workers.runtime.progress, loaded when fit_cmd() runs, not at every command's start
 
             with terminal_progress("fit") as progress:
                 path = run_fit(capture, out, options=options, progress=progress, chunk=chunk, overwrite=overwrite,

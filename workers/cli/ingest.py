@@ -25,8 +25,8 @@ def register(app: typer.Typer) -> None:
         demosaic: str = flag(FitOptions, "demosaic"),
     ) -> None:
         """Ingest a capture set into zarr v3 (light, y, x, channel); an interrupted ingest resumes."""
-        from workers.ingest import ingest  # lazy: workers.ingest, loaded when ingest_cmd() runs, not at every command's start
-        from workers.progress import terminal_progress  # lazy: workers.progress, loaded when ingest_cmd() runs, not at every command's start
+        from workers.capture.ingest import ingest  # lazy: workers.capture.ingest, loaded when ingest_cmd() runs, not at every command's start
+        from workers.runtime.progress import terminal_progress  # lazy: workers.runtime.progress, loaded when ingest_cmd() runs, not at every command's start
 
         demosaic = FitOptions(demosaic=demosaic).demosaic  # a bad name is refused before any work
         with terminal_progress("ingest") as progress:

@@ -48,9 +48,9 @@ def register(app: typer.Typer) -> None:
         With two or more spheres (or one and --sphere-distance) the lights' positions are
         triangulated and written to capture.json beside the .lp as light_positions.
         """
-        from workers.lights import run_lights, run_sphere_free  # lazy: workers.lights, loaded when lights() runs, not at every command's start
+        from workers.lights.run import run_lights, run_sphere_free  # lazy: workers.lights.run, loaded when lights() runs, not at every command's start
 
-        from workers.progress import terminal_progress  # lazy: workers.progress, loaded when lights() runs, not at every command's start
+        from workers.runtime.progress import terminal_progress  # lazy: workers.runtime.progress, loaded when lights() runs, not at every command's start
 
         capture, spheres = _split_args([str(capture_arg), *ctx.args], list(sphere or []))
         camera = None

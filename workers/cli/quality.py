@@ -76,14 +76,14 @@ def quality(
 
     Follows the thesis (§5.3): alpha and the gloss model fixed, kd minimised at ks = 0, then ks at
     that kd."""
-    from workers.quality import run_quality  # lazy: workers.quality, loaded when quality() runs, not at every command's start
+    from workers.quality.run import run_quality  # lazy: workers.quality.run, loaded when quality() runs, not at every command's start
 
     try:
         alpha_values = [float(a) for a in alphas.split(",") if a.strip()]
     except ValueError:
         raise ParameterError(f"--alphas {alphas!r}: expected comma-separated numbers, e.g. 50,75,100") from None
 
-    from workers.progress import terminal_progress  # lazy: workers.progress, loaded when quality() runs, not at every command's start
+    from workers.runtime.progress import terminal_progress  # lazy: workers.runtime.progress, loaded when quality() runs, not at every command's start
 
     if out is not None and out.exists() and not out.is_dir():
         raise ParameterError(f"--out {out}: exists and is not a folder; give a folder for the quality files")

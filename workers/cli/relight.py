@@ -43,8 +43,8 @@ def relight(
     Gloss is normalised by its largest value over the result (0..1, as the thesis displays it) and
     applied to the result's gloss classes."""
     from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when relight() runs, not at every command's start
-    from workers.quality import default_params  # lazy: workers.quality, loaded when relight() runs, not at every command's start
-    from workers.relight import check_relit_out, relight_result, write_relit  # lazy: workers.relight, loaded when relight() runs, not at every command's start
+    from workers.quality.run import default_params  # lazy: workers.quality.run, loaded when relight() runs, not at every command's start
+    from workers.fit.relight import check_relit_out, relight_result, write_relit  # lazy: workers.fit.relight, loaded when relight() runs, not at every command's start
 
     res = open_result(result)
     check_relit_out(out, int(res.attrs.get("bit_depth") or 8), overwrite=overwrite)  # before the rendering work

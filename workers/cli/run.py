@@ -36,10 +36,10 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     ) -> None:
         """Process a campaign end to end and print where the result and its layout picture are."""
-        from workers.backends import resolve_cluster  # lazy: workers.backends, loaded when run_cmd() runs, not at every command's start
-        from workers.cluster import scheduler_for  # lazy: workers.cluster, loaded when run_cmd() runs, not at every command's start
-        from workers.campaign import run_campaign  # lazy: workers.campaign, loaded when run_cmd() runs, not at every command's start
-        from workers.progress import terminal_progress  # lazy: workers.progress, loaded when run_cmd() runs, not at every command's start
+        from workers.runtime.backends import resolve_cluster  # lazy: workers.runtime.backends, loaded when run_cmd() runs, not at every command's start
+        from workers.runtime.cluster import scheduler_for  # lazy: workers.runtime.cluster, loaded when run_cmd() runs, not at every command's start
+        from workers.campaign.run import run_campaign  # lazy: workers.campaign.run, loaded when run_cmd() runs, not at every command's start
+        from workers.runtime.progress import terminal_progress  # lazy: workers.runtime.progress, loaded when run_cmd() runs, not at every command's start
 
         options = CampaignOptions.model_validate({"fit": {"basis": basis, "solver": solver, "demosaic": demosaic},
                                                   "stitch": {"chunk": chunk}, "fit_chunk": fit_chunk,

@@ -111,7 +111,7 @@ def register(app: typer.Typer) -> None:
         key, key_file = _admin_key(data_dir)
         overrides = {"data_dir": data_dir, "admin_key": key}
         if cluster_config is not None:
-            from workers.backends import load_cluster_config  # lazy: workers.backends, loaded when serve() runs, not at every command's start
+            from workers.runtime.backends import load_cluster_config  # lazy: workers.runtime.backends, loaded when serve() runs, not at every command's start
 
             load_cluster_config(cluster_config)  # a bad file: one line, before starting
         for name, value in (("database_url", database_url), ("scheduler", scheduler), ("cluster", cluster),

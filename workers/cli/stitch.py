@@ -73,8 +73,8 @@ def register(app: typer.Typer) -> None:
         report_json: bool = typer.Option(False, "--json", help="Print the stitch report as JSON."),
     ) -> None:
         """Register, harmonise and blend fitted tiles into one OME-Zarr multiscale result."""
-        from workers.stitch import stitch_results  # lazy: workers.stitch, loaded when stitch_cmd() runs, not at every command's start
-        from workers.progress import terminal_progress  # lazy: workers.progress, loaded when stitch_cmd() runs, not at every command's start
+        from workers.campaign.stitch import stitch_results  # lazy: workers.campaign.stitch, loaded when stitch_cmd() runs, not at every command's start
+        from workers.runtime.progress import terminal_progress  # lazy: workers.runtime.progress, loaded when stitch_cmd() runs, not at every command's start
 
         options = StitchOptions(chunk=chunk, min_overlap=min_overlap, max_residual=max_residual,
                                 gains=not no_gains)

@@ -59,7 +59,7 @@ def test_export_files_follow_the_umask(results, tmp_path, kind, mask):
 def test_an_rbf_result_writes_a_true_ptm_within_its_reported_loss(results, tmp_path):
     from pipeline.io.export_ptm import ptm_arrays, read_ptm, render_ptm, write_ptm_arrays
     from pipeline.render import RenderParams
-    from workers.relight import relight_result
+    from workers.fit.relight import relight_result
 
     res = results["rbf"]
     coef, rgb, gain, info = ptm_arrays(res)

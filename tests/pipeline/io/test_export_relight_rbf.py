@@ -12,7 +12,7 @@ from pipeline.io.export_relight import render_relight_rbf, write_relight, write_
 from pipeline.io.export_relight_rbf import bln_nodes, bln_weights
 from pipeline.io.result import open_result, write_result
 from pipeline.render import RenderParams
-from workers.relight import relight_result
+from workers.fit.relight import relight_result
 
 try:
     from tests.pipeline.test_rbf import glossy_stack, split_lights

@@ -3,7 +3,7 @@
 :func:`run_fit` reads like the method (``_run_fit``):
 
 1. **input**: the capture folder (or ingested store) opened and checked, headers only
-   (:mod:`workers.fitinput`).
+   (:mod:`workers.fit.input`).
 2. **resume**: a partial fit made from the same input and options is picked up (``OUT.partial``).
 3. **decode once**: uncompressed TIFFs are read by the fit's tasks straight from the files (the
    rows of each block mapped, no decode). Every other format (JPEG, PNG, compressed TIFF, raw) is
@@ -15,7 +15,7 @@
    record, or one read per TIFF). When the colour depends on the class (``gloss_classes`` set, no
    thresholds given) the MV histogram follows, as :func:`pipeline.fit.fit_stack` makes it.
 5. **fit**: :func:`pipeline.blockwise.fit_blocks_packed` (FIT's ``fit_block`` on every block); one
-   task per block writes all of its layers and its marker (:mod:`workers.fitstore`).
+   task per block writes all of its layers and its marker (:mod:`workers.fit.results`).
 6. **classes**: MV thresholds (given, or automatic from the summed block histograms), then the
    classes blockwise from the ``mean`` layer.
 7. **finish**: the group attributes, then ``OUT.partial`` is renamed to ``OUT``.
@@ -48,16 +48,16 @@ from pipeline.errors import FitError, OutputExists
 from pipeline.fit import FLAG_BITS, FitOptions, condition_info, lights_needed
 from pipeline.io.result import LAYERS, create_result, finish_attrs
 from pipeline.rbf import RBFModel
-from workers import fitstore
-from workers.cluster import client_started
-from workers.fitinput import DEFAULT_CHUNK, FitInput, decoded_once, luminance_scale, open_input
-from workers.progress import Phases, ProgressCallback
+from workers.fit import results
+from workers.runtime.cluster import client_started
+from workers.fit.input import DEFAULT_CHUNK, FitInput, decoded_once, luminance_scale, open_input
+from workers.runtime.progress import Phases, ProgressCallback
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["run_fit", "open_input", "FitInput", "MARKERS"]
 
-MARKERS = fitstore.MARKERS
+MARKERS = results.MARKERS
 
 
 # --------------------------------------------------------------------------------------------
@@ -85,7 +85,7 @@ def _checked_options(inp: FitInput, options, capture) -> Any:
 def _resume_state(partial: Path, identity: dict) -> dict | None:
     """The state of a partial fit made from the same input and options, else None (and the
     stale partial removed)."""
-    state = fitstore.read_state(partial)
+    state = results.read_state(partial)
     if state is not None and state.get("identity") != identity:
         logger.warning("%s was made from another input or options; starting again", partial)
         state = None
@@ -116,7 +116,7 @@ def _create_group(partial: Path, inp: FitInput, layout: blockwise.Layout, *, ide
                   chunk=chunk, layers=tuple(nm for nm in LAYERS if nm in names or nm == "classes"), overwrite=True)
     (partial / MARKERS).mkdir()
     group = zarr.open_group(str(partial), mode="r+")
-    group.attrs[fitstore.STATE_ATTR] = {"identity": identity, "scale": scale, "options": options.to_dict(),
+    group.attrs[results.STATE_ATTR] = {"identity": identity, "scale": scale, "options": options.to_dict(),
                                         "basis_model": model.to_dict() if model is not None else None}
 
 
@@ -133,8 +133,8 @@ def _fit_blocks(client, packed: da.Array, layout, partial: Path, identity: dict,
     once, so that no lost worker makes the scheduler compute the block again from freed samples."""
 
     group = zarr.open_group(str(partial), mode="r+")
-    blocks = list(fitstore.block_regions(packed.chunks[1:]))
-    done = fitstore.load_markers(group, partial, blocks)
+    blocks = list(results.block_regions(packed.chunks[1:]))
+    done = results.load_markers(group, partial, blocks)
     if done:
         logger.info("resuming %s: %d of %d blocks already fitted and verified", partial, len(done), len(blocks))
     todo = [(ij, region) for ij, region in blocks if ij not in done]
@@ -142,7 +142,7 @@ def _fit_blocks(client, packed: da.Array, layout, partial: Path, identity: dict,
         raise _ScratchReleased()
     token = dask.base.tokenize(str(partial), identity, time.time())
     pieces = packed.to_delayed(optimize_graph=False)  # (1, nby, nbx) per-block Delayed
-    tasks = [dask.delayed(fitstore.write_block, pure=False)(pieces[(0,) + ij], str(partial), layout, ij, region,
+    tasks = [dask.delayed(results.write_block, pure=False)(pieces[(0,) + ij], str(partial), layout, ij, region,
                                                            dask_key_name=f"write-block-{ij[0]}-{ij[1]}-{token}")
              for ij, region in todo]
     releasing = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-release")
@@ -160,7 +160,7 @@ def _fit_blocks(client, packed: da.Array, layout, partial: Path, identity: dict,
         finally:
             client.cancel(futures)
             releasing.shutdown(wait=True)
-    profile["task_times"] = fitstore.task_times(stream.data)
+    profile["task_times"] = results.task_times(stream.data)
     profile["blocks_fitted"] = len(todo)
     profile["blocks_resumed"] = len(blocks) - len(todo)
     return [done[ij] for ij, _ in blocks]
@@ -227,7 +227,7 @@ def run_fit(
     Parameters
     ----------
     capture : str or Path
-        A capture folder, or a store written by :func:`workers.ingest.ingest`.
+        A capture folder, or a store written by :func:`workers.capture.ingest.ingest`.
     out : str or Path
         The result group to write (``docs/ARCHITECTURE.md``). Written under ``OUT.partial``,
         renamed at the end; an interrupted run resumes from ``OUT.partial`` (and ``OUT.stack``).
@@ -245,12 +245,12 @@ def run_fit(
         For benchmarks: a function with :func:`pipeline.fit.fit_block`'s signature mapped instead
         (it must return at least ``mean`` and ``flags``).
     client_future : concurrent.futures.Future, optional
-        A client already being started (:func:`workers.cluster.client_started`; its caller closes
+        A client already being started (:func:`workers.runtime.cluster.client_started`; its caller closes
         it), used instead of ``scheduler``: the command line starts the cluster before it imports
         this module.
     input_id : dict, optional
         What the input is, for resuming ``OUT.partial``, when its own path and file times say
-        nothing (a copy staged from a store, :mod:`workers.storecampaign`): replaces the capture's
+        nothing (a copy staged from a store, :mod:`workers.store.campaign`): replaces the capture's
         resolved path and ``[name, size, mtime]`` fingerprint in the partial fit's identity.
 
     Returns
@@ -351,7 +351,7 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     finish_attrs(group, _result_attrs(inp, records, hist, scale=scale, options=opts, chunk=chunk, profile=profile,
                                       model=model, basis_fallback=basis_fallback),
                  height=inp.shape[0], width=inp.shape[1])
-    fitstore.finalise(group, partial, out)
+    results.finalise(group, partial, out)
     shutil.rmtree(scratch, ignore_errors=True)
     logger.info("fit %s -> %s: %d blocks (%d resumed), %.1f s", capture, out, len(records),
                 profile["blocks_resumed"], profile["total"])
@@ -380,10 +380,10 @@ def _learnt_basis(client, inp: FitInput, scale: float, opts, state: dict | None,
     """The model of a learnt basis (``rbf``): the one ``given`` (a campaign's), the one of an
     interrupted run, or one learnt from a strided sample of the image's pixels, taken when the
     images were decoded into the scratch stack, else read by the workers
-    (:func:`workers.basis.capture_basis`; near lights: on nodes, each pixel with its own
+    (:func:`workers.fit.basis.capture_basis`; near lights: on nodes, each pixel with its own
     directions); ``(options, model, fallback reason)``; the sample's and the learning's seconds go
     to ``profile``."""
-    from workers.basis import capture_basis  # lazy: learnt bases only
+    from workers.fit.basis import capture_basis  # lazy: learnt bases only
 
     if not get_basis(opts.basis).learned:
         return opts, None, None

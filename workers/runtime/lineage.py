@@ -4,7 +4,7 @@ dask cannot interrupt a running task: cancelling a future releases it on the sch
 thread computes on. To stop a task *and everything it started*, the workers running them are
 restarted (their nannies kill the worker processes and start new ones).
 
-The link from a task to what it spawned is the client it made: :func:`workers.cluster.get_client`
+The link from a task to what it spawned is the client it made: :func:`workers.runtime.cluster.get_client`
 names a client made inside a dask task after that task (:func:`client_name`, ``Client-task-<hash of
 the key>-<uuid>``), so the scheduler knows, for every client, the task it was made in, and, for
 every task, the clients that want it. :func:`running_workers` follows those links from a root task

@@ -5,18 +5,18 @@ file system.
 (``TESSERA_STORAGE_URL``). Each tile is fitted by a task of its own, :func:`fit_tile_to_store`,
 on whichever worker is free: it copies the tile's capture files from the store into that worker's
 own scratch folder, fits them there (the tile's blocks on an in-process cluster of that worker),
-copying each finished block into the store as it goes (:mod:`workers.storeblocks`), and puts the
+copying each finished block into the store as it goes (:mod:`workers.store.blocks`), and puts the
 tile result back into the store (a folder of that fit's own), then a manifest ``<tile>.zarr.json``
 naming that folder, with the size and CRC-32 of every file, last. The job then fetches the tile
 results (each checked against its manifest) into its own scratch folder and stitches them with
-:func:`workers.campaign.run_campaign`, which finds every tile fitted.
+:func:`workers.campaign.run.run_campaign`, which finds every tile fitted.
 
 So a campaign interrupted anywhere (a worker killed, the scheduler restarted, the job re-run)
 resumes from the tiles whose result and manifest are in the store and, within a tile, from the
 blocks whose data and marker are; a tile whose upload was cut short (no manifest, or a file that
 does not match it) is fitted again, and a task whose worker closed under it (a scheduler gone)
 writes no manifest. Store calls that fail with a connection error are retried with back-off
-(:mod:`workers.storeio`); after that the task fails with one :class:`StoreUnavailable` line.
+(:mod:`workers.store.worker`); after that the task fails with one :class:`StoreUnavailable` line.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ from pipeline.io.result import open_result
 from pipeline.options import CampaignOptions, FitOptions
 from pipeline.rbf import RBFModel
 from storage.store import StoreUnavailable, fetch, file_crc, push_tree, store_fs, store_path, with_retries
-from workers.cluster import client_for, client_started
-from workers.storeio import current_worker, worker_closing
+from workers.runtime.cluster import client_for, client_started
+from workers.store.worker import current_worker, worker_closing
 
 logger = logging.getLogger(__name__)
 
@@ -99,13 +99,13 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
     Runs as a task on a dask worker, in that worker's own scratch folder (removed at the end); the
     tile's blocks run on an in-process cluster of one thread (the task holds its worker's slot).
     The fit's finished blocks are copied to ``<result_url>.partial`` as it goes, and a task that
-    finds such a copy resumes from it (:mod:`workers.storeblocks`). Returns the manifest it wrote
+    finds such a copy resumes from it (:mod:`workers.store.blocks`). Returns the manifest it wrote
     beside the result (``<result_url>.json``). ``model``: the campaign's learnt basis
     (:func:`sample_tile_from_store`), which the tile is projected onto.
     """
-    from workers.campaign import calibrated_capture  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-    from workers.fit import run_fit  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-    from workers.storeblocks import StoredPartial, input_identity  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.campaign.run import calibrated_capture  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.fit.run import run_fit  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.store.blocks import StoredPartial, input_identity  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
     fs = store_fs(store)
     wait = store.get("retry_seconds")
@@ -153,11 +153,11 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
 
 def sample_tile_from_store(tile_url: str, store: Mapping[str, Any], *, fit_options: dict, chunk: int,
                            calibrate_lights: bool, pixels: int):
-    """A tile's pixel sample for the campaign's learnt basis (:func:`workers.basis.tile_sample`),
+    """A tile's pixel sample for the campaign's learnt basis (:func:`workers.fit.basis.tile_sample`),
     read on a dask worker from the tile's files fetched into a scratch folder (removed at the end)."""
-    from workers.basis import tile_sample  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-    from workers.campaign import calibrated_capture  # lazy: as above
-    from workers.fit import prepared_input  # lazy: as above
+    from workers.fit.basis import tile_sample  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.campaign.run import calibrated_capture  # lazy: as above
+    from workers.fit.run import prepared_input  # lazy: as above
 
     fs = store_fs(store)
     root = _scratch_root(store)
@@ -183,8 +183,8 @@ def _campaign_model(todo, doc, campaign: str, tiles_at: str, store, opts: Campai
     """The campaign's learnt basis for the tiles to fit: stored at ``<tiles>/basis.json`` in the
     store, else learnt from a sample of every tile to fit (one task per tile) and stored there; a
     copy goes beside the local tile results. None for a closed-form basis."""
-    from workers.basis import MODEL_PIXELS, campaign_basis, save_basis  # lazy: as above
-    from workers.campaign import BASIS_JSON  # lazy: as above
+    from workers.fit.basis import MODEL_PIXELS, campaign_basis, save_basis  # lazy: as above
+    from workers.campaign.run import BASIS_JSON  # lazy: as above
 
     if not get_basis(opts.fit.basis).learned:
         return None
@@ -269,14 +269,14 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
     under the campaign).
 
     ``store`` is :meth:`api.storage.Storage.job_store`'s mapping (url, options, scratch);
-    ``options`` are :func:`workers.campaign.run_campaign`'s (a mapping is validated as those); ``scheduler`` is the address the tile
+    ``options`` are :func:`workers.campaign.run.run_campaign`'s (a mapping is validated as those); ``scheduler`` is the address the tile
     tasks are submitted to (``None``: a local cluster for the run).
 
     With ``mosaic_url`` (a URL in the store) the tiles are not fetched: the stitch runs as tasks on
     the cluster that read the tiles straight from the store and write the mosaic there
-    (:func:`workers.stitch.stitch_in_store`), and that URL is returned.
+    (:func:`workers.campaign.stitch.stitch_in_store`), and that URL is returned.
     """
-    from workers.campaign import Campaign, run_campaign  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.campaign.run import Campaign, run_campaign  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
     report = progress or (lambda f, s: None)
     opts = options if isinstance(options, CampaignOptions) else CampaignOptions.model_validate(dict(options or {}))
@@ -327,7 +327,7 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
                                    "their manifests; re-run the job")
     if mosaic_url:
         return _stitch_stored(fs, tiles_at, doc, store, opts, scheduler, mosaic_url, report)
-    from workers.campaign import tile_result_complete  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.campaign.run import tile_result_complete  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
     incomplete = [t.name for t in doc.tiles if not tile_result_complete(work / f"{t.name}.zarr")]
     if incomplete:  # run_campaign would fit them here, on a cluster of its own inside this worker
@@ -341,7 +341,7 @@ def _stitch_stored(fs, tiles_at: str, doc, store, opts: CampaignOptions, schedul
     """The tiles' results in the store stitched by tasks on the cluster into ``mosaic_url``."""
     import dask  # lazy: api.jobs imports this module; dask and the fit load where a job runs
 
-    from workers.stitch import stitch_in_store  # lazy: as above
+    from workers.campaign.stitch import stitch_in_store  # lazy: as above
 
     wait = store.get("retry_seconds")
     proto = store["url"].split("://", 1)[0]

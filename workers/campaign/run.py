@@ -4,11 +4,11 @@
 
 1. read ``campaign.json`` (:func:`pipeline.io.campaign.load_campaign`);
 2. start one local cluster for every tile's fit (unless a scheduler is given);
-3. per tile: calibrate its lights where it has a sphere (:func:`workers.lights.run_lights`), then
-   fit it (:func:`workers.fit.run_fit`) into ``<out>.tiles/<name>.zarr``; a finished tile fit is
+3. per tile: calibrate its lights where it has a sphere (:func:`workers.lights.run.run_lights`), then
+   fit it (:func:`workers.fit.run.run_fit`) into ``<out>.tiles/<name>.zarr``; a finished tile fit is
    reused, so an interrupted run resumes;
 4. the position hints of ``campaign.json`` as transforms (:func:`stitching.align.tile_hint`);
-5. stitch the tile fits (:func:`workers.stitch.stitch_results`).
+5. stitch the tile fits (:func:`workers.campaign.stitch.stitch_results`).
 """
 
 from __future__ import annotations
@@ -28,11 +28,11 @@ from pipeline.io.lp import checked_lights
 from pipeline.io.result import RESULT_FORMAT, open_result
 from pipeline.options import CampaignOptions
 from stitching.align import tile_hint
-from workers.basis import MODEL_PIXELS, campaign_basis, load_basis, save_basis, tile_sample
-from workers.cluster import client_for, client_started
-from workers.fit import run_fit
-from workers.lights import run_lights
-from workers.stitch import stitch_results
+from workers.fit.basis import MODEL_PIXELS, campaign_basis, load_basis, save_basis, tile_sample
+from workers.runtime.cluster import client_for, client_started
+from workers.fit.run import run_fit
+from workers.lights.run import run_lights
+from workers.campaign.stitch import stitch_results
 
 logger = logging.getLogger(__name__)
 
@@ -117,7 +117,7 @@ def tile_result_complete(path: Path) -> bool:
 def _fit_tiles(campaign: Campaign, root: Path, work: Path, opts: CampaignOptions, scheduler, report) -> list[Path]:
     """Step 3: lights and fit of every tile not fitted yet; the tile fits' paths, in campaign order.
 
-    With a learnt basis, the campaign's (:mod:`workers.basis`) is loaded from ``basis.json`` or
+    With a learnt basis, the campaign's (:mod:`workers.fit.basis`) is loaded from ``basis.json`` or
     learnt from a sample of every tile's pixels first (and every tile is then fitted onto it); a
     tile fitted with another basis is fitted again."""
     n = len(campaign.tiles)
@@ -169,7 +169,7 @@ def _same_basis(result: Path, model) -> bool:
 def _learn_basis(campaign: Campaign, captures: dict, fitted: list[Path], opts: CampaignOptions, scheduler):
     """Learn the campaign's basis from every tile to fit (each sampled from its fit's scratch stack,
     which its fit then reuses), store it in ``basis.json`` beside the tile fits."""
-    from workers.fit import prepared_input  # lazy: as run_fit
+    from workers.fit.run import prepared_input  # lazy: as run_fit
 
     work = fitted[0].parent
     with client_started(scheduler) as client_future:

@@ -1,4 +1,4 @@
-"""The report of ``tessera quality`` (:func:`workers.quality.run_quality`): curves, minima, where the
+"""The report of ``tessera quality`` (:func:`workers.quality.run.run_quality`): curves, minima, where the
 gloss curves beat the references, and the CSV / PNG / JSON files it writes.
 """
 

@@ -11,8 +11,8 @@ import numpy as np
 
 import pipeline.blockwise  # noqa: F401
 import pipeline.fit  # noqa: F401
-import workers.fit  # noqa: F401
-import workers.ingest  # noqa: F401
+import workers.fit.run  # noqa: F401
+import workers.capture.ingest  # noqa: F401
 from pipeline import fastfit, fastproject
 from pipeline.rbf import RBFModel
 

@@ -19,9 +19,9 @@ from distributed import Client, LocalCluster
 from distributed.utils import get_mp_context
 
 from pipeline.errors import ParameterError
-from workers import forkserver
-from workers.backends import BACKENDS, CLUSTER_CHOICES, is_address, load_cluster_config, resolve_cluster, start_cluster
-from workers.lineage import client_name
+from workers.runtime import forkserver
+from workers.runtime.backends import BACKENDS, CLUSTER_CHOICES, is_address, load_cluster_config, resolve_cluster, start_cluster
+from workers.runtime.lineage import client_name
 
 logger = logging.getLogger(__name__)
 
@@ -31,20 +31,20 @@ __all__ = ["get_client", "client_for", "client_started", "default_workers", "sch
 #: glibc's malloc defaults (the nanny's ``MALLOC_TRIM_THRESHOLD_`` turns off glibc's dynamic mmap
 #: threshold, and every temporary above 128 kB is then page-faulted in afresh: set it on your own
 #: workers too, ``deploy/dask.yaml``); one BLAS / OpenMP thread per worker process (the cluster has
-#: one worker per core); ``workers.preload`` loads the fit's modules and compiled kernel while a
+#: one worker per core); ``workers.runtime.preload`` loads the fit's modules and compiled kernel while a
 #: worker starts; no statistical profiler (it samples every thread every 10 ms for a dashboard
 #: page a local cluster has no server for).
 _PRE_SPAWN = "distributed.nanny.pre-spawn-environ."
 WORKER_ENVIRON = {_PRE_SPAWN + "MALLOC_TRIM_THRESHOLD_": None,
                   **{_PRE_SPAWN + k: v for k, v in forkserver.THREAD_ENVIRON.items()},
-                  "distributed.worker.preload": ["workers.preload"],
+                  "distributed.worker.preload": ["workers.runtime.preload"],
                   "distributed.worker.profile.enabled": False}
 
 
 def _use_forkserver() -> None:
     """Local workers (and those a nanny restarts) are forked from multiprocessing's forkserver,
-    which imports :data:`workers.forkserver.PRELOAD` once, in the workers' environment
-    (:func:`workers.forkserver.ensure_started`; the ``tessera`` script may have started it already).
+    which imports :data:`workers.runtime.forkserver.PRELOAD` once, in the workers' environment
+    (:func:`workers.runtime.forkserver.ensure_started`; the ``tessera`` script may have started it already).
     Ours replaces the list distributed sets on its first :func:`distributed.utils.get_mp_context`
     call. Set for the process, so that restarts take the same path; where there is no forkserver
     (Windows) workers are spawned."""
@@ -83,7 +83,7 @@ def get_client(
     scheduler : str or None
         ``None`` or ``"local"`` starts a :class:`distributed.LocalCluster` of worker *processes*
         on this machine; the address of a running dask scheduler (``tcp://host:8786``) connects
-        to it; ``"slurm"`` or ``"kubernetes"`` starts that cluster (:mod:`workers.backends`) with
+        to it; ``"slurm"`` or ``"kubernetes"`` starts that cluster (:mod:`workers.runtime.backends`) with
         its section of ``config``.
     n_workers : int, optional
         Worker processes of the local cluster; default one per core (:func:`default_workers`).
@@ -98,12 +98,12 @@ def get_client(
     processes : bool
         Local cluster of worker processes (default) or of threads in this process.
     config : mapping, optional
-        The cluster configuration file's contents (:func:`workers.backends.load_cluster_config`).
+        The cluster configuration file's contents (:func:`workers.runtime.backends.load_cluster_config`).
     set_as_default : bool
         Make the client dask's default (a service running other work beside it says False).
     name : str, optional
         The client's name; default, inside a dask task, one after that task
-        (:func:`workers.lineage.client_name`), so that stopping the task finds what it submitted.
+        (:func:`workers.runtime.lineage.client_name`), so that stopping the task finds what it submitted.
 
     Returns
     -------
@@ -214,7 +214,7 @@ def scheduler_for(cluster: str | None, config_file: str | Path | None = None) ->
 
     ``None`` (local) yields ``None``: each step then uses the local cluster it starts itself as
     before. An address is yielded as it is. ``slurm`` / ``kubernetes`` start that cluster once
-    (through :func:`workers.cluster.get_client`), yield its scheduler's address and close it at
+    (through :func:`workers.runtime.cluster.get_client`), yield its scheduler's address and close it at
     the end, so a campaign's tiles and its stitch share one cluster.
     """
     spec = resolve_cluster(cluster)

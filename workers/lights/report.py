@@ -15,7 +15,7 @@ from pipeline import lights as L
 from pipeline.io.atomic import write_text_atomic
 from pipeline.io.capture import CAPTURE_JSON, CaptureMeta
 from pipeline.io.lp import write_lp
-from workers.lights_source import ImageSource
+from workers.lights.source import ImageSource
 
 
 @dataclass

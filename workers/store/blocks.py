@@ -1,10 +1,10 @@
 """A tile's partial fit copied into the object store block by block, so that a tile task lost with
 its worker or its scheduler resumes from the blocks already written and checksummed.
 
-:func:`workers.fit.run_fit` writes a tile's fit under ``OUT.partial`` in its worker's scratch: the
+:func:`workers.fit.run.run_fit` writes a tile's fit under ``OUT.partial`` in its worker's scratch: the
 group, whose attribute ``tessera_fit_state`` says what the fit is made from, then for each block
 every layer's chunk and, last, the block's marker with the CRC-32 of each layer
-(:mod:`workers.fitstore`). :class:`StoredPartial` copies that into ``<result>.partial/`` in the
+(:mod:`workers.fit.results`). :class:`StoredPartial` copies that into ``<result>.partial/`` in the
 store as the fit goes, from the fit's progress calls: the group's metadata with the first block
 copied, then each finished block's chunks and, last, its marker. A later task for the tile fetches
 the copy into its own ``OUT.partial`` (:meth:`StoredPartial.restore`); ``run_fit`` then checks
@@ -24,9 +24,9 @@ from pathlib import Path
 
 import zarr
 
-from workers.fitstore import MARKERS, read_state
+from workers.fit.results import MARKERS, read_state
 from storage.store import fetch, file_crc, with_retries
-from workers.storeio import worker_closing
+from workers.store.worker import worker_closing
 
 logger = logging.getLogger(__name__)
 

@@ -39,7 +39,7 @@ from pipeline.options import QualityOptions
 from pipeline.quality import MSEAccumulator, line_sse
 from pipeline.rbf import model_of
 from pipeline.render import RenderParams, gloss_layer, luminance_line, shading_terms
-from workers.quality_report import Curve, QualityReport, comparison, write_outputs
+from workers.quality.report import Curve, QualityReport, comparison, write_outputs
 
 logger = logging.getLogger(__name__)
 

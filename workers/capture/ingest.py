@@ -41,8 +41,8 @@ from pipeline.io.checksum import crc32
 from pipeline.io.raw import DEFAULT_DEMOSAIC
 from pipeline.io.tiles import TiledStack, TileGrid, read_tiled, release_tile, write_tiles
 from pipeline.luminance import max_mean_channel
-from workers.cluster import client_for
-from workers.progress import ProgressCallback
+from workers.runtime.cluster import client_for
+from workers.runtime.progress import ProgressCallback
 
 logger = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """The clusters tessera can run on, besides its own local one: SLURM (dask-jobqueue) and Kubernetes
 (the dask-kubernetes operator's ``KubeCluster``).
 
-:func:`workers.cluster.get_client` is the one entry point; it calls :func:`start_cluster` here
+:func:`workers.runtime.cluster.get_client` is the one entry point; it calls :func:`start_cluster` here
 for ``--cluster slurm`` and ``--cluster kubernetes``. A backend's parameters come from the
 cluster configuration file (``--cluster-config FILE`` or ``TESSERA_CLUSTER_CONFIG``), a YAML
 mapping with one section per backend (``deploy/cluster.yaml`` is a documented example)::
@@ -135,7 +135,7 @@ def _check_keys(cls, params: dict, backend: str, source: str) -> None:
     bad = sorted(set(params) - accepted)
     if bad:
         raise ParameterError(f"{source} {backend}: unknown parameter(s) {bad}; see the documentation of "
-                             f"{cls.__module__}.{cls.__name__} (and workers/backends.py for workers/adapt)")
+                             f"{cls.__module__}.{cls.__name__} (and workers/runtime/backends.py for workers/adapt)")
 
 
 def _forget_failed(cls) -> None:

@@ -50,7 +50,7 @@ from stitching.blend import TileSource, blend_block, footprint
 from stitching.harmonise import harmonise_layer, overlap_points, pair_ratio, tile_directions
 from stitching.pyramid import DOWNSAMPLE, downsample_block
 from stitching.registration import registration_layer
-from workers.storeio import current_worker
+from workers.store.worker import current_worker
 
 __all__ = ["CountingStore", "open_group", "threshold_task", "pair_task", "gain_task", "blend_task",
            "pyramid_task", "marker_ok", "write_marker", "chunk_key", "tile_spec", "url_fs", "on_worker"]

@@ -5,7 +5,7 @@
 - :func:`decoded_once`: uncompressed TIFFs stay as they are (the fit's tasks map the rows of their
   blocks from the files, no decode); any other format (JPEG, PNG, compressed TIFF, raw) is
   ingested image by image on the workers into a scratch stack of tiles of the fit's blocks
-  (:func:`workers.ingest.ingest_capture`: one decode per file, its largest mean-channel value from
+  (:func:`workers.capture.ingest.ingest_capture`: one decode per file, its largest mean-channel value from
   the same decoded array), and the blocks read from that stack, one tile per image.
 - :func:`luminance_scale`: the global scale from the ingest record, or (TIFFs) one banded read
   per image, or (near lights) from the falloff-corrected blocks.
@@ -31,8 +31,8 @@ from pipeline.errors import ParameterError
 from pipeline.io.capture import CaptureSet, open_capture
 from pipeline.io.raw import DEFAULT_DEMOSAIC
 from pipeline.luminance import max_mean_channel
-from workers.ingest import TileStack, ingest_capture, is_ingested, open_ingested
-from workers.progress import Phases
+from workers.capture.ingest import TileStack, ingest_capture, is_ingested, open_ingested
+from workers.runtime.progress import Phases
 
 logger = logging.getLogger(__name__)
 
@@ -51,7 +51,7 @@ class FitInput:
     mean-channel value when an ingest record gives it. A scratch stack's input has ``release``
     (``release(ij)`` frees block ``ij``'s samples once the fit has written it) and ``released``
     (the blocks freed by an earlier run), and ``sample`` (``sample()``: the images' strided sample
-    ``stack[:, ::step, ::step]`` taken when they were decoded, :func:`workers.ingest.sample_step`;
+    ``stack[:, ::step, ::step]`` taken when they were decoded, :func:`workers.capture.ingest.sample_step`;
     None if missing).
     """
 
@@ -135,7 +135,7 @@ def decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, ch
                   profile: dict) -> FitInput:
     """The input with every image decoded exactly once: row-mapped TIFFs as they are; any other
     format ingested image by image on the workers into the scratch stack (tiles of the fit's
-    blocks, :class:`workers.ingest.TileStack`; resumed if interrupted), with the scale from the
+    blocks, :class:`workers.capture.ingest.TileStack`; resumed if interrupted), with the scale from the
     ingest's record."""
     if inp.capture is None or inp.row_mapped:
         return inp

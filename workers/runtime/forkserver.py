@@ -20,7 +20,7 @@ __all__ = ["PRELOAD", "THREAD_ENVIRON", "ensure_started", "start_early", "starts
 
 #: what the server imports once. Not the command line: the ``tessera`` script, which
 #: multiprocessing runs again in the server, imports only :mod:`workers.entry`.
-PRELOAD = ["distributed", "numpy", "dask.array", "zarr", "workers.preload"]
+PRELOAD = ["distributed", "numpy", "dask.array", "zarr", "workers.runtime.preload"]
 
 #: the workers' thread settings (a variable already set in this process's environment wins, as it
 #: does for a dask nanny's ``pre-spawn-environ``)

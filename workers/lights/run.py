@@ -2,7 +2,7 @@
 
 :func:`run_lights` is what ``tessera lights`` (and the service) call. It reads each image twice:
 once area-averaged to about a megapixel for the sphere search, once for crops around the spheres
-in which the highlights are found (``workers.lights_source``), so memory stays bounded for 36 MP
+in which the highlights are found (``workers.lights.source``), so memory stays bounded for 36 MP
 sets. The maths is in :mod:`pipeline.lights`.
 
 Outputs, each written to a temporary sibling and renamed at the end:
@@ -32,8 +32,8 @@ from pipeline.io.lp import read_lp, write_lp
 from pipeline.lens import CameraModel
 from pipeline.luminance import srgb_to_linear
 from pipeline.io.atomic import write_text_atomic
-from workers.lights_report import Camera, FoundSpheres, LightsResult, write_outputs
-from workers.lights_source import (
+from workers.lights.report import Camera, FoundSpheres, LightsResult, write_outputs
+from workers.lights.source import (
     ImageSource,
     clip_level,
     detection_stack,

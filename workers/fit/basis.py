@@ -5,11 +5,11 @@
   each sampled pixel with its own directions).
 - :func:`campaign_basis`: one basis for every tile of a campaign (``tessera run``), learnt on
   nodes from a sample drawn across all the tiles; each tile is then projected onto it by its fit
-  (:func:`workers.fit.run_fit` with ``model``). The campaign keeps it in ``<out>.tiles/basis.json``
+  (:func:`workers.fit.run.run_fit` with ``model``). The campaign keeps it in ``<out>.tiles/basis.json``
   (:func:`save_basis`, :func:`load_basis`): a tile added later is projected onto the stored basis.
 
 A tile's sample is a strided view of its images (about :data:`MODEL_PIXELS` pixels), read from
-the fit's scratch stack (:func:`workers.fitinput.decoded_once`: the tile's fit reuses it, so every
+the fit's scratch stack (:func:`workers.fit.input.decoded_once`: the tile's fit reuses it, so every
 image is still decoded once), with the near lights' falloff corrected as the fit corrects it.
 """
 
@@ -25,7 +25,7 @@ from pipeline.errors import FormatError
 from pipeline.io.atomic import write_text_atomic
 from pipeline.fit import learn_model, node_sample
 from pipeline.rbf import RBFModel
-from workers.ingest import SAMPLE_PIXELS, sample_step
+from workers.capture.ingest import SAMPLE_PIXELS, sample_step
 
 __all__ = ["MODEL_PIXELS", "campaign_basis", "capture_basis", "load_basis", "save_basis", "tile_sample"]
 

@@ -12,7 +12,7 @@
    (:mod:`stitching.blend`, :mod:`stitching.pyramid`), the classes cut again on the stitched MV with
    the root tile's thresholds in the mosaic's scale;
 5. write the attrs, mark the root an OME-Zarr collection of the layers
-   (:func:`workers.pyramid.write_collection`), rename the temporary sibling into place, and put a
+   (:func:`workers.campaign.pyramid.write_collection`), rename the temporary sibling into place, and put a
    layout picture and a report beside it, outside the zarr hierarchy (:func:`side_files`:
    ``mosaic.layout.png`` and ``mosaic.stitch.json`` for ``mosaic.zarr``). The pyramids' axes are in
    millimetres when the tiles' captures give one ``pixel_size_mm``, with no unit otherwise.
@@ -45,9 +45,9 @@ from stitching.align import tile_hint
 from stitching.harmonise import tile_directions
 from stitching.layout import plot_layout
 from storage.store import store_fs, store_path
-from workers.cluster import get_client
-from workers.stitchjob import OUTSIDE_FLAG, SPHERE_FLAG, stitch_tiles
-from workers.stitchtasks import tile_spec
+from workers.runtime.cluster import get_client
+from workers.campaign.stitch_job import OUTSIDE_FLAG, SPHERE_FLAG, stitch_tiles
+from workers.campaign.stitch_tasks import tile_spec
 
 logger = logging.getLogger(__name__)
 

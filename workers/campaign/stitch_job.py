@@ -3,14 +3,14 @@ scheduler (a distributed client's workers, or the threads of this process), read
 
 1. open the tiles' metadata (attrs, layers, shapes: no pixels) and check they fit together;
 2. align: one task per size of overlap for its acceptance threshold, one task per candidate pair
-   reading the two tiles' windows around the overlap (:mod:`workers.stitchtasks`); the global
+   reading the two tiles' windows around the overlap (:mod:`workers.campaign.stitch_tasks`); the global
    placement is one small solve here (:func:`stitching.align.judge_and_place`);
 3. harmonise: one task per placed pair for its luminance ratio; the gains are one small solve here;
 4. the plan (placement, gains, mosaic extent, chunks and the tiles reaching each) is written to
    ``<out>.stitch/plan.json``; a re-run with the same tiles reuses it;
 5. one task per output chunk blends level 0 of every layer, one task per chunk of each level above
    reduces the 2 x 2 chunks below it (it runs once those are written), every chunk written straight
-   to the store with its marker (resumable: :func:`workers.stitchtasks.marker_ok`);
+   to the store with its marker (resumable: :func:`workers.campaign.stitch_tasks.marker_ok`);
 6. the OME-Zarr metadata of every layer, the collection, then the root's attrs (the result's
    ``format``, so a mosaic is a result only once whole), and the layout picture and report beside it.
 
@@ -38,8 +38,8 @@ from stitching.align import AlignParams, Alignment, Thresholds, candidate_pairs,
 from stitching.blend import TileSource, mosaic_extent, tile_bbox
 from stitching.harmonise import estimate_gains
 from stitching.pyramid import multiscale_attrs, n_levels
-from workers import stitchtasks as st
-from workers.pyramid import write_collection
+from workers.campaign import stitch_tasks as st
+from workers.campaign.pyramid import write_collection
 
 logger = logging.getLogger(__name__)
 
@@ -68,7 +68,7 @@ def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=N
                  extra_attrs: Mapping[str, Any] | None = None, pixel_size_mm: float | None = None,
                  base_attrs: Mapping[str, Any] | None = None, progress: Callable[[float, str], None] | None = None,
                  side: Callable[[Any, dict], None] | None = None) -> dict:
-    """Stitch ``tiles`` (:func:`workers.stitchtasks.tile_spec` dicts) into the mosaic at ``out_url``.
+    """Stitch ``tiles`` (:func:`workers.campaign.stitch_tasks.tile_spec` dicts) into the mosaic at ``out_url``.
 
     ``options``: the store's fsspec options; ``hints``: approximate tile -> mosaic transforms (None
     where unknown); ``base_attrs``: the first tile's attrs the mosaic keeps; ``side(alignment,
