@@ -176,14 +176,14 @@ def test_fast_mse_matches_the_rendering_kernel(case):
     from pipeline.io.capture import open_capture
     from pipeline.io.result import open_result
     from pipeline.quality import mse_erti
-    from workers.quality.run import default_params, mse_for_params
+    from workers.quality.run import Reading, default_params, mse_for_params
 
     cap, res = open_capture(case["cap"]), open_result(case["res"])
     layers = {n: res.read(n) for n in res.layers}
     params = [default_params(res, mode="ptm", gloss="none"), default_params(res, kd=0.9, ks=0.0),
               default_params(res, kd=1.1, ks=0.5, gloss="g3", specular="blinn", alpha=40.0),
               default_params(res, kd=1.4, ks=0.9, ka=0.2, ambient=0.5)]
-    fast = mse_for_params(cap, res, params, block_rows=7, layer_budget=0)  # uneven row blocks
+    fast = mse_for_params(cap, res, params, reading=Reading(block_rows=7, layer_budget=0))  # uneven row blocks
     photos = np.stack(case["photos"]).astype(np.float64) / 65535.0
     for value, p in zip(fast, params):
         rendered = np.stack([np.clip(np.moveaxis(relight(layers, s, p), 0, -1).astype(np.float64) * SCALE / 65535.0, 0, 1)
@@ -199,7 +199,7 @@ def test_near_lights_are_rendered_per_pixel_with_falloff(case, tmp_path):
     from pipeline.io.capture import open_capture
     from pipeline.io.result import open_result
     from pipeline.lights import near_light_field
-    from workers.quality.run import default_params, mse_for_params
+    from workers.quality.run import Reading, default_params, mse_for_params
 
     layers = case["layers"]
     dirs = case["lights"][:10]
@@ -216,7 +216,7 @@ def test_near_lights_are_rendered_per_pixel_with_falloff(case, tmp_path):
     res = open_result(case["res"])
     # the photos were made at half the result's scale: render with kd and ks halved, ka = 0
     p = default_params(res, kd=TRUE["kd"] * 0.5, ks=TRUE["ks"] * 0.5, alpha=TRUE["alpha"])
-    near = mse_for_params(open_capture(near_cap), res, [p], block_rows=9, layer_budget=0)[0]
+    near = mse_for_params(open_capture(near_cap), res, [p], reading=Reading(block_rows=9, layer_budget=0))[0]
     far = mse_for_params(open_capture(far_cap), res, [p])[0]
     # 16-bit rounding alone gives ~2e-11; float32 rendering adds less than that
     assert near < 1e-9
@@ -265,7 +265,7 @@ def test_exact_curves_match_per_parameter_evaluation(case):
     # where the rendering saturates (kd up to 3 overexposes many pixels here)
     from pipeline.io.capture import open_capture
     from pipeline.io.result import open_result
-    from workers.quality.run import Family, default_params, mse_for_families, mse_for_params
+    from workers.quality.run import Family, Reading, default_params, mse_for_families, mse_for_params
 
     cap, res = open_capture(case["cap"]), open_result(case["res"])
     layers = {n: res.read(n) for n in res.layers}
@@ -276,7 +276,7 @@ def test_exact_curves_match_per_parameter_evaluation(case):
     fams = [Family(default_params(res, ks=0.65, gloss="g3", specular="blinn", alpha=40.0), "kd", kds),
             Family(default_params(res, kd=1.6, ka=0.1), "ks", kss),
             Family(default_params(res, mode="ptm", gloss="none"))]
-    exact = mse_for_families(cap, res, fams, block_rows=11, layer_budget=0)
+    exact = mse_for_families(cap, res, fams, reading=Reading(block_rows=11, layer_budget=0))
     for fam, values in zip(fams, exact):
         direct = mse_for_params(cap, res, fam.params())
         # the per-set path works in float32: relative 1e-4 of MSE values >= 1e-6
@@ -304,7 +304,7 @@ def test_gloss_classes_option_overrides_the_result(case, run_cli):
 def test_quality_on_a_subset_of_lights(case, run_cli):
     from pipeline.io.capture import open_capture
     from pipeline.io.result import open_result
-    from workers.quality.run import Family, default_params, mse_for_families
+    from workers.quality.run import Family, Reading, default_params, mse_for_families
 
     out = case["root"] / "q_sub"
     code, _, err = run_cli("quality", case["cap"], case["res"], "--sweep", "kd", "--ks", 0.65, "--lights", "1::6",
@@ -313,7 +313,7 @@ def test_quality_on_a_subset_of_lights(case, run_cli):
     summary = json.loads((out / "quality.json").read_text())
     res = open_result(case["res"])
     expected = mse_for_families(open_capture(case["cap"]), res, [Family(default_params(res, mode="ptm", gloss="none"))],
-                                lights=list(range(len(case["lights"])))[1::6])[0]
+                                reading=Reading(lights=list(range(len(case["lights"])))[1::6]))[0]
     assert summary["mse_ptm"] == pytest.approx(expected[0], rel=1e-12)
     code, _, err = run_cli("quality", case["cap"], case["res"], "--lights", "3,99")
     assert code == 2 and "--lights '3,99': gives [99] light(s) outside 0..23" in err

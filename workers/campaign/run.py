@@ -205,12 +205,12 @@ def calibrated_capture(tile_dir: Path, work: Path) -> CaptureSet:
     capture_json = tile_dir / CAPTURE_JSON
     if capture_json.exists():
         shutil.copy(capture_json, target / CAPTURE_JSON)
-    res = run_lights(target, target / "lights.lp")
+    links = open_capture(target, decode=False, require_lights=False)  # the images as the calibration sees them
+    res = run_lights(links, target / "lights.lp")
     names = [n for n, k in zip(res.names, res.kept) if k]
     lights, notes = checked_lights(names, res.directions[res.kept], source=f"the light calibration of {tile_dir}")
     for note in notes:
         logger.warning(note)
-    links = open_capture(target, decode=False, require_lights=False)  # the images as the calibration saw them
     by_name = dict(zip(links.names, links.files))
     return dataclasses.replace(links, lp_path=res.lp, names=names, files=[by_name[n] for n in names], lights=lights,
                                meta=res.meta, warnings=links.warnings + notes)

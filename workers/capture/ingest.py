@@ -318,7 +318,7 @@ def ingest(
     Returns
     -------
     Path
-        ``out``.
+        ``out``, the ingested stack (a zarr v3 group).
 
     Raises
     ------

@@ -27,7 +27,7 @@ import numpy as np
 
 from pipeline import lights as L
 from pipeline.errors import CalibrationError, CaptureError, ParameterError, Problem
-from pipeline.io.capture import CAPTURE_JSON
+from pipeline.io.capture import CAPTURE_JSON, CaptureSet
 from pipeline.io.lp import read_lp, write_lp
 from pipeline.lens import CameraModel
 from pipeline.luminance import srgb_to_linear
@@ -59,7 +59,7 @@ radius (and 2 px) of the hint; else it is used as given, with a warning."""
 
 
 def run_lights(
-    capture: str | Path,
+    capture: str | Path | CaptureSet,
     out: str | Path,
     *,
     spheres: list[tuple[float, float, float]] | None = None,
@@ -77,8 +77,9 @@ def run_lights(
 
     Parameters
     ----------
-    capture : path
-        The capture folder (a ``.lp`` is not needed; when present its lights help the search).
+    capture : path or CaptureSet
+        The capture folder (a ``.lp`` is not needed; when present its lights help the search), or
+        the folder already opened (``open_capture(..., require_lights=False)``).
     out : path
         The ``.lp`` to write.
     spheres : list of (cx, cy, r), optional
@@ -102,34 +103,18 @@ def run_lights(
     max_uncertainty : float, optional
         Leave out of the ``.lp`` the images whose direction is less sure than this (degrees).
     """
-    out = Path(out)
-    if out.suffix.lower() != ".lp":
-        raise ParameterError(f"--out {out}: the light file must end in .lp")
-    if method not in L.LOCALISERS:
-        raise ParameterError(f"--method {method}: choose one of {', '.join(L.LOCALISERS)}")
-    if max_uncertainty is not None and not max_uncertainty > 0:
-        raise ParameterError(f"--max-uncertainty {max_uncertainty}: must be a positive number of degrees")
-    src = open_images(capture, camera=camera)
+    out = _checked_out(out, method, max_uncertainty)
+    src = ImageSource(capture, camera) if isinstance(capture, CaptureSet) else open_images(capture, camera=camera)
     cam = camera_model(src, focal_length, camera)
     found = locate_spheres(src, spheres, count=count, height=sphere_height, progress=progress)
-    boxes = sphere_boxes(found.spheres, src.shape)
-    crops = sphere_crops(src, boxes, progress=progress)
     warnings: list[str] = []
-    per_sphere = []
-    for sphere, box, crop in zip(found.spheres, boxes, crops):
-        measured = measure_sphere(src, sphere, box, crop, refine=found.source != "capture.json", cam=cam,
-                                  method=method, skip_unlit=skip_unlit, warnings=warnings)
-        per_sphere.append(measured)
-        warnings.extend(measured.warnings)
+    per_sphere = _measure_spheres(src, found, cam, method=method, skip_unlit=skip_unlit, warnings=warnings,
+                                  progress=progress)
     sphere_distance = sphere_distance if sphere_distance is not None else src.meta.sphere_distance
     result = combine_spheres(per_sphere, src.shape, sphere_distance, warnings)
     directions, uncertainty, positions, residual, kept = result
     if max_uncertainty is not None:
-        unsure = kept & (uncertainty > max_uncertainty)
-        if unsure.any():
-            warnings.append(f"left out (uncertainty over {max_uncertainty:g} deg): "
-                            + ", ".join(n for n, u in zip(src.names, unsure) if u))
-            kept &= ~unsure
+        kept = _leave_out_unsure(src.names, kept, uncertainty, max_uncertainty, warnings)
     if not kept.any():
         raise CalibrationError(f"{src.root}: no image is left to calibrate; check the spheres and --max-uncertainty")
     confidence = np.min(np.stack([m.confidence for m in per_sphere]), axis=0)
@@ -140,6 +125,42 @@ def run_lights(
     if progress:
         progress(1.0, "lights written")
     return res
+
+
+def _checked_out(out: str | Path, method: str, max_uncertainty: float | None) -> Path:
+    """The ``.lp`` to write, once the options that name no file are checked."""
+    out = Path(out)
+    if out.suffix.lower() != ".lp":
+        raise ParameterError(f"--out {out}: the light file must end in .lp")
+    if method not in L.LOCALISERS:
+        raise ParameterError(f"--method {method}: choose one of {', '.join(L.LOCALISERS)}")
+    if max_uncertainty is not None and not max_uncertainty > 0:
+        raise ParameterError(f"--max-uncertainty {max_uncertainty}: must be a positive number of degrees")
+    return out
+
+
+def _measure_spheres(src: ImageSource, found, cam, *, method: str, skip_unlit: bool, warnings: list[str],
+                     progress) -> list:
+    """Every sphere's highlights, one measurement per sphere; their warnings added to ``warnings``."""
+    boxes = sphere_boxes(found.spheres, src.shape)
+    crops = sphere_crops(src, boxes, progress=progress)
+    per_sphere = []
+    for sphere, box, crop in zip(found.spheres, boxes, crops):
+        measured = measure_sphere(src, sphere, box, crop, refine=found.source != "capture.json", cam=cam,
+                                  method=method, skip_unlit=skip_unlit, warnings=warnings)
+        per_sphere.append(measured)
+        warnings.extend(measured.warnings)
+    return per_sphere
+
+
+def _leave_out_unsure(names: list[str], kept: np.ndarray, uncertainty: np.ndarray, limit: float,
+                      warnings: list[str]) -> np.ndarray:
+    """``kept`` without the images whose direction is less sure than ``limit`` degrees (named in a warning)."""
+    unsure = kept & (uncertainty > limit)
+    if unsure.any():
+        warnings.append(f"left out (uncertainty over {limit:g} deg): "
+                        + ", ".join(n for n, u in zip(names, unsure) if u))
+    return kept & ~unsure
 
 
 def camera_model(src: ImageSource, focal_length: float | None, camera: CameraModel | None) -> Camera:

@@ -43,7 +43,7 @@ from workers.quality.report import Curve, QualityReport, comparison, write_outpu
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Family", "gloss_scale", "mse_for_families", "mse_for_params", "run_quality",
+__all__ = ["Family", "Reading", "gloss_scale", "mse_for_families", "mse_for_params", "run_quality",
            "grid", "SWEEPS"]
 
 SWEEPS = ("kd", "ks", "alpha")
@@ -104,6 +104,44 @@ def _row_blocks(result, block_rows: int, layer_budget: int):
         yield slice(r0, r1), (lambda r0=r0, r1=r1: {n: np.asarray(result.array(n)[..., r0:r1, :]) for n in names})
 
 
+class _Shading:
+    """A block's light-dependent render factors under one light, made once per (mode, alpha,
+    specular, basis), and its gloss layer once per gloss setting, for every parameter set asking."""
+
+    def __init__(self, layers: dict, light, model):
+        self.layers, self.light, self.model = layers, light, model
+        self.terms: dict[tuple, Any] = {}
+        self.glosses: dict[tuple, np.ndarray] = {}
+
+    def of(self, p: RenderParams) -> tuple[Any, np.ndarray | None]:
+        """``(terms, gloss)`` for rendering ``p`` (gloss None outside the eRTI mode)."""
+        erti = p.mode == "erti"
+        key = (erti, p.alpha if erti else None, p.specular if erti else None, p.basis)
+        if key not in self.terms:
+            self.terms[key] = shading_terms(self.layers, self.light, basis=p.basis, alpha=p.alpha,
+                                            specular=p.specular, need_normals=erti, model=self.model,
+                                            coloured=False)
+        if not erti:
+            return self.terms[key], None
+        gkey = (p.gloss, p.gloss_scale, p.gloss_classes)
+        if gkey not in self.glosses:
+            self.glosses[gkey] = gloss_layer(self.layers, p)
+        return self.terms[key], self.glosses[gkey]
+
+
+@dataclass(frozen=True)
+class Reading:
+    """Which of a capture's lights a pass compares (``lights``: indices, default all), and how it
+    reads the result's layers: ``block_rows`` rows at a time unless they fit in ``layer_budget`` bytes."""
+
+    lights: Sequence[int] | None = None
+    block_rows: int = 256
+    layer_budget: int = 256 * 2**20
+
+    def indices(self, count: int) -> list[int]:
+        return list(range(count)) if self.lights is None else [int(i) for i in self.lights]
+
+
 @dataclass(frozen=True)
 class Family:
     """Parameter sets that differ only in one linear coefficient: ``base`` with ``vary`` set to each of ``values``.
@@ -124,10 +162,10 @@ class Family:
         return 1 if self.vary is None else len(self.values)
 
 
-def _blocks_of_images(capture, result, indices, block_rows, layer_budget, progress):
+def _blocks_of_images(capture, result, indices, reading: Reading, progress):
     """Yield (layers, light, observed (C, row, col) float64 in full-range units, falloff or None) per block per image."""
     full = float(np.iinfo(capture.dtype).max)
-    blocks = list(_row_blocks(result, block_rows, layer_budget))
+    blocks = list(_row_blocks(result, reading.block_rows, reading.layer_budget))
     cached = blocks[0][1]() if len(blocks) == 1 else None
     positions = capture.meta.light_positions
     for step, i in enumerate(indices):
@@ -158,9 +196,7 @@ def mse_for_families(
     result,
     families: Sequence[Family],
     *,
-    lights: Sequence[int] | None = None,
-    block_rows: int = 256,
-    layer_budget: int = 256 * 2**20,
+    reading: Reading = Reading(),
     progress: Callable[[float, str], None] | None = None,
 ) -> list[np.ndarray]:
     """MSE_eRTI for whole families of parameter sets, each evaluated exactly in one pass.
@@ -173,7 +209,7 @@ def mse_for_families(
 
     Parameters
     ----------
-    capture, result, lights, block_rows, layer_budget, progress
+    capture, result, reading, progress
         As :func:`mse_for_params`.
     families : sequence of Family
 
@@ -185,8 +221,7 @@ def mse_for_families(
     _check_pair(capture, result)
     if capture.channels == 1:  # grey: the channel mean of clipped channels is not one line; go per set
         flat = [p for f in families for p in f.params()]
-        values = mse_for_params(capture, result, flat, lights=lights, block_rows=block_rows,
-                                layer_budget=layer_budget, progress=progress)
+        values = mse_for_params(capture, result, flat, reading=reading, progress=progress)
         return list(np.split(values, np.cumsum([len(f) for f in families])[:-1]))
     for f in families:
         if f.vary not in (None, "kd", "ks"):
@@ -194,27 +229,18 @@ def mse_for_families(
         if f.vary is not None and (np.any(np.diff(f.values) <= 0) or min(f.values) < 0):
             raise ParameterError(f"family values for {f.vary}: must be increasing and >= 0")
     factor = _factor(capture, result)
-    indices = list(range(len(capture))) if lights is None else [int(i) for i in lights]
+    indices = reading.indices(len(capture))
     sse = [np.zeros(len(f)) for f in families]
     count = 0
     model = _model(result)
-    for layers, light, obs, falloff in _blocks_of_images(capture, result, indices, block_rows, layer_budget, progress):
+    for layers, light, obs, falloff in _blocks_of_images(capture, result, indices, reading, progress):
         w = np.asarray(layers["rgb"], dtype=np.float64) * factor
         if falloff is not None:
             w = w * falloff[np.newaxis]
-        terms: dict[tuple, Any] = {}
-        glosses: dict[tuple, Any] = {}
+        shading = _Shading(layers, light, model)
         for f, acc in zip(families, sse):
-            p = f.base
-            erti = p.mode == "erti"
-            key = (erti, p.alpha if erti else None, p.specular if erti else None, p.basis)
-            if key not in terms:
-                terms[key] = shading_terms(layers, light, basis=p.basis, alpha=p.alpha, specular=p.specular,
-                                           need_normals=erti, model=model, coloured=False)
-            gkey = (p.gloss, p.gloss_scale, p.gloss_classes)
-            if erti and gkey not in glosses:
-                glosses[gkey] = gloss_layer(layers, p)
-            a, b = luminance_line(terms[key], p, glosses.get(gkey) if erti else None, vary=f.vary)
+            terms, gloss = shading.of(f.base)
+            a, b = luminance_line(terms, f.base, gloss, vary=f.vary)
             values = np.asarray(f.values if f.vary is not None else (0.0,), dtype=np.float64)
             acc += line_sse(a, b, w, obs, values)
         count += obs.size
@@ -226,9 +252,7 @@ def mse_for_params(
     result,
     params: Sequence[RenderParams],
     *,
-    lights: Sequence[int] | None = None,
-    block_rows: int = 256,
-    layer_budget: int = 256 * 2**20,
+    reading: Reading = Reading(),
     progress: Callable[[float, str], None] | None = None,
 ) -> np.ndarray:
     """MSE_eRTI of the result rendered with each parameter set against the capture's photos.
@@ -238,12 +262,10 @@ def mse_for_params(
     capture : pipeline.io.capture.CaptureSet
     result : pipeline.io.result.Result
     params : sequence of RenderParams
-    lights : sequence of int, optional
-        Indices of the capture's lights to compare (default: all).
+    reading : Reading
+        Which of the capture's lights to compare, and how the result's layers are read.
         With near lights (``light_positions`` in capture.json) each pixel gets its own direction
         and the rendering is multiplied by the light's relative irradiance (the fit divided by it).
-    block_rows : int
-        Rows of result layers read at a time when they do not fit in ``layer_budget`` bytes.
     progress : callable(fraction, step), optional
 
     Returns
@@ -255,10 +277,10 @@ def mse_for_params(
     if not params:
         raise ParameterError("params: give at least one parameter set")
     factor = _factor(capture, result)
-    indices = list(range(len(capture))) if lights is None else [int(i) for i in lights]
+    indices = reading.indices(len(capture))
     acc = MSEAccumulator(len(params))
     model = _model(result)
-    for layers, light, obs, falloff in _blocks_of_images(capture, result, indices, block_rows, layer_budget, progress):
+    for layers, light, obs, falloff in _blocks_of_images(capture, result, indices, reading, progress):
         _accumulate(acc, params, layers, light, obs.astype(np.float32), factor, falloff, model)
     return acc.values()
 
@@ -283,18 +305,10 @@ def _accumulate(acc: MSEAccumulator, params, layers, light, obs: np.ndarray, fac
     if falloff is not None:
         weight = weight * falloff.astype(np.float32)[np.newaxis]
     grey = obs.shape[0] == 1
-    terms: dict[tuple, Any] = {}
-    glosses: dict[tuple, np.ndarray | None] = {}
+    shading = _Shading(layers, light, model)
     for j, p in enumerate(params):
-        erti = p.mode == "erti"
-        key = (erti, p.alpha if erti else None, p.specular if erti else None, p.basis)
-        if key not in terms:
-            terms[key] = shading_terms(layers, light, basis=p.basis, alpha=p.alpha, specular=p.specular,
-                                       need_normals=erti, model=model, coloured=False)
-        gkey = (p.gloss, p.gloss_scale, p.gloss_classes)
-        if erti and gkey not in glosses:
-            glosses[gkey] = gloss_layer(layers, p)
-        lum = luminance_line(terms[key], p, glosses.get(gkey) if erti else None)[0].astype(np.float32)
+        terms, gloss = shading.of(p)
+        lum = luminance_line(terms, p, gloss)[0].astype(np.float32)
         rendered = lum[np.newaxis] * weight
         np.minimum(rendered, np.float32(1.0), out=rendered)
         if grey:
@@ -383,7 +397,7 @@ def run_quality(capture_path, result_path, options: QualityOptions | None = None
         def sub(fraction, what):
             if progress is not None:
                 progress((done[0] + fraction) / n_passes, f"{step}: {what}")
-        values = mse_for_families(capture, result, families, lights=lights, block_rows=block_rows, progress=sub)
+        values = mse_for_families(capture, result, families, reading=Reading(lights, block_rows), progress=sub)
         done[0] += 1
         logger.info("%s: %d parameter sets done", step, sum(len(f) for f in families))
         return values
