@@ -26,6 +26,8 @@ __all__ = ["rbf_lrgb"]
 
 #: float64 values per strip of rows (lights x 3 x rows x cols)
 _STRIP_VALUES = 4_000_000
+#: bins of the loss's histogram over 0..255 codes (its 99th percentile to 0.001 code)
+_LOSS_BINS = 255_000
 
 
 def _rbf_display(layers: dict[str, np.ndarray], basis: np.ndarray, sl: slice, encoding: str | None) -> np.ndarray:
@@ -44,6 +46,30 @@ def _strips(height: int, width: int, lights: int) -> Iterator[slice]:
     rows = max(1, _STRIP_VALUES // max(1, 3 * lights * width))
     for r0 in range(0, height, rows):
         yield slice(r0, min(height, r0 + rows))
+
+
+class _Loss:
+    """The loss's statistics over strips of differences (8-bit codes, 0..255), in memory of one strip:
+    sums for the rms and the mean, the maximum, and a histogram of :data:`_LOSS_BINS` bins for the
+    99th percentile (the upper edge of the bin where 99 % of the differences are reached)."""
+
+    def __init__(self):
+        self.n, self.sum, self.sq, self.max = 0, 0.0, 0.0, 0.0
+        self.hist = np.zeros(_LOSS_BINS, np.int64)
+
+    def add(self, d: np.ndarray) -> None:
+        self.n += d.size
+        self.sum += float(d.sum())
+        self.sq += float(np.square(d).sum())
+        self.max = max(self.max, float(d.max(initial=0.0)))
+        self.hist += np.histogram(d, bins=_LOSS_BINS, range=(0.0, 255.0))[0]
+
+    def info(self) -> dict[str, float]:
+        n = max(self.n, 1)
+        k = int(np.searchsorted(np.cumsum(self.hist), 0.99 * self.n))
+        return {"loss_rms_codes": round(float(np.sqrt(self.sq / n)), 3), "loss_mean_codes": round(self.sum / n, 3),
+                "loss_p99_codes": round(min((k + 1) * 255.0 / _LOSS_BINS, self.max), 3),
+                "loss_max_codes": round(self.max, 3)}
 
 
 def rbf_lrgb(result) -> tuple[np.ndarray, np.ndarray, float, dict[str, Any]]:
@@ -82,17 +108,12 @@ def rbf_lrgb(result) -> tuple[np.ndarray, np.ndarray, float, dict[str, Any]]:
     a, rgb8 = ptm_lrgb_planes(lum, colour, gain=1.0)
     raw, scale, bias = quantize_ptm(a)
     decoded = (raw.astype(np.float64) - bias[:, None, None]) * scale[:, None, None]
-    diffs = []
+    loss = _Loss()
     for sl in _strips(height, width, len(lights)):
         shown = np.clip(np.tensordot(w, decoded[:, sl], axes=1)[:, None] / 255.0 * rgb8[None, :, sl], 0, 255)
-        diffs.append(np.abs(shown - 255.0 * _rbf_display(layers, basis, sl, encoding)).reshape(len(lights), 3, -1))
-    d = np.concatenate(diffs, axis=2)
+        loss.add(np.abs(shown - 255.0 * _rbf_display(layers, basis, sl, encoding)))
     radius = float(np.hypot(lights[:, 0], lights[:, 1]).max())
     info = {"fitted_from": f"the rbf rendering (display values) at the {len(lights)} capture lights; LRGB by least "
                            "squares (channel mean as the PTM, times a least-squares colour)",
-            "loss_rms_codes": round(float(np.sqrt(np.mean(d * d))), 3),
-            "loss_mean_codes": round(float(d.mean()), 3),
-            "loss_p99_codes": round(float(np.percentile(d, 99)), 3),
-            "loss_max_codes": round(float(d.max()), 3),
-            "loss_lights": int(len(lights)), "loss_radius": round(radius, 4)}
+            **loss.info(), "loss_lights": int(len(lights)), "loss_radius": round(radius, 4)}
     return lum, colour, 1.0, info
