@@ -31,6 +31,7 @@ PCA of ``F`` over the pixels follows from the small covariance of ``z`` (:func:`
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,8 @@ from pipeline.errors import FormatError, ParameterError
 from pipeline.io.export_common import atomic_dir, decode_image, encode_image, full_range, read_layers
 from pipeline.quantize import quantize8
 from pipeline.rbf import model_of
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["RBF_PLANES", "BLN_RESOLUTION", "RBF_QUALITY", "bln_nodes", "bln_weights", "adaptive_rbf_weights",
            "relight_rbf_planes", "write_relight_rbf", "render_relight_rbf", "read_rbf_basis", "openlime_display"]
@@ -89,11 +92,70 @@ def adaptive_rbf_weights(light, nodes: np.ndarray) -> np.ndarray:
     return w / w.sum()
 
 
-def relight_rbf_planes(coefficients, rgb, model, *, gain: float, nplanes: int = RBF_PLANES, nodes: np.ndarray):
-    """An rbf result as relight's mixed-RGB PCA: a mean and ``nplanes`` RGB functions on ``nodes``.
+def _design(model, gain: float, nodes: np.ndarray, k: int) -> np.ndarray:
+    """``A`` (3 M, 3 (K + 1)): the rendering on the nodes as a linear map of ``z`` (channel-major)."""
+    B = model.basis_at(nodes) * gain  # (M, K+1, C)
+    if B.shape[2] == 1:
+        B = np.repeat(B, 3, axis=2)
+    A = np.zeros((len(nodes), 3, 3 * (k + 1)))
+    for c in range(3):
+        A[:, c, c * (k + 1):(c + 1) * (k + 1)] = B[:, :, c]
+    return A.reshape(len(nodes) * 3, -1)
+
+
+def _z(coef: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """Each pixel's ``z`` (P, 3 (K + 1)): ``z[c (K+1) + k] = rgb_c * (1, c_1..c_K)[k]``."""
+    coef = np.asarray(coef, dtype=np.float64)
+    k = coef.shape[0]
+    ones = np.concatenate([np.ones((1, coef[0].size)), coef.reshape(k, -1)], axis=0)  # (K+1, P)
+    return (np.asarray(rgb, dtype=np.float64).reshape(3, 1, -1) * ones[None]).reshape(3 * (k + 1), -1).T
+
+
+def _strips(height: int, width: int, values: int) -> list[slice]:
+    """Strips of rows holding about :data:`_STRIP_VALUES` float64 values of ``values`` per pixel."""
+    rows = max(1, _STRIP_VALUES // max(1, values * width))
+    return [slice(r0, min(height, r0 + rows)) for r0 in range(0, height, rows)]
+
+
+#: float64 values of ``z`` per strip of rows (the memory of one strip's PCA terms)
+_STRIP_VALUES = 4_000_000
+
+
+class RbfPCA:
+    """The best ``nplanes``-plane PCA of the rendering on ``nodes``, from strips of the layers.
 
     With ``A = Q R`` (``F = A z`` on the nodes), the components are ``Q V`` where ``V``
-    diagonalises ``R cov(z) R^T``: the PCA of ``F`` over every pixel without forming ``F``.
+    diagonalises ``R cov(z) R^T``: the PCA of ``F`` over every pixel without forming ``F``. The
+    mean and the covariance of ``z`` are summed strip by strip (``read(sl)`` gives the coefficients
+    and the colour of rows ``sl``), so memory is one strip's whatever the image's size.
+    """
+
+    def __init__(self, read, height: int, width: int, k: int, model, *, gain: float, nplanes: int,
+                 nodes: np.ndarray):
+        self.read, self.strips = read, _strips(height, width, 3 * (k + 1))
+        self.A = _design(model, gain, nodes, k)
+        n = height * width
+        self.zm = sum(_z(*read(sl)).sum(axis=0) for sl in self.strips) / n
+        cov = np.zeros((self.A.shape[1],) * 2)
+        for sl in self.strips:
+            zc = _z(*read(sl)) - self.zm
+            cov += zc.T @ zc
+        Q, self.R = np.linalg.qr(self.A)
+        ev, V = np.linalg.eigh(self.R @ cov @ self.R.T)
+        self.V = V[:, np.argsort(ev)[::-1][:nplanes]]
+        self.mean = (self.A @ self.zm).reshape(len(nodes), 3)
+        self.components = (Q @ self.V).T.reshape(-1, len(nodes), 3)  # unit-norm RGB functions
+        self._proj = self.R.T @ self.V
+
+    def planes(self, sl: slice) -> np.ndarray:
+        """The pixels' coefficients of rows ``sl``, (nplanes, rows, cols)."""
+        coef, rgb = self.read(sl)
+        return ((_z(coef, rgb) - self.zm) @ self._proj).T.reshape(-1, *np.shape(rgb)[1:])
+
+
+def relight_rbf_planes(coefficients, rgb, model, *, gain: float, nplanes: int = RBF_PLANES, nodes: np.ndarray):
+    """An rbf result as relight's mixed-RGB PCA (:class:`RbfPCA`): a mean and ``nplanes`` RGB
+    functions on ``nodes``, and every pixel's coefficients.
 
     Parameters
     ----------
@@ -115,28 +177,33 @@ def relight_rbf_planes(coefficients, rgb, model, *, gain: float, nplanes: int = 
     planes : (nplanes, row, col) ndarray
         Each pixel's coefficients.
     """
-    coef = np.asarray(coefficients, dtype=np.float64)
-    rgb = np.asarray(rgb, dtype=np.float64)
-    K, H, W = coef.shape
-    B = model.basis_at(nodes) * gain  # (M, K+1, C)
-    if B.shape[2] == 1:
-        B = np.repeat(B, 3, axis=2)
-    M = len(nodes)
-    # z (P, 3 (K+1)), channel-major: z[c (K+1) + k] = rgb_c * (1, c_1..c_K)[k]
-    ones = np.concatenate([np.ones((1, H * W)), coef.reshape(K, -1)], axis=0)  # (K+1, P)
-    z = (rgb.reshape(3, 1, -1) * ones[None]).reshape(3 * (K + 1), -1).T
-    A = np.zeros((M, 3, 3 * (K + 1)))
-    for c in range(3):
-        A[:, c, c * (K + 1):(c + 1) * (K + 1)] = B[:, :, c]
-    A = A.reshape(M * 3, -1)
-    zm = z.mean(axis=0)
-    Q, R = np.linalg.qr(A)
-    zc = z - zm
-    ev, V = np.linalg.eigh(R @ (zc.T @ zc) @ R.T)
-    V = V[:, np.argsort(ev)[::-1][:nplanes]]
-    comps = (Q @ V).T  # (nplanes, 3M)
-    planes = (zc @ (R.T @ V)).T.reshape(-1, H, W)
-    return (A @ zm).reshape(M, 3), comps.reshape(-1, M, 3), planes
+    coef, rgb = np.asarray(coefficients), np.asarray(rgb)
+    k, height, width = coef.shape
+    pca = RbfPCA(lambda sl: (coef[:, sl], rgb[:, sl]), height, width, k, model, gain=gain, nplanes=nplanes,
+                 nodes=nodes)
+    planes = np.concatenate([pca.planes(sl) for sl in pca.strips], axis=1)
+    return pca.mean, pca.components, planes
+
+
+def _layer_strips(result):
+    """``read(sl)``: the result's coefficients and colour of rows ``sl`` (float32, non-finite as 0)."""
+    arrays = [result.array(name, 0) for name in ("coefficients", "rgb")]
+    warned = []
+
+    def read(sl: slice):
+        out = []
+        for name, arr in zip(("coefficients", "rgb"), arrays):
+            a = np.asarray(arr[..., sl, :], dtype=np.float32)
+            bad = ~np.isfinite(a)
+            if bad.any():
+                if name not in warned:
+                    logger.warning("%s: layer %s has non-finite values; exported as 0", result.path, name)
+                    warned.append(name)
+                a = np.where(bad, 0, a).astype(np.float32)
+            out.append(a)
+        return tuple(out)
+
+    return read
 
 
 def _basis_bytes(mean: np.ndarray, comps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -167,14 +234,23 @@ def write_relight_rbf(result, out: str | Path, *, fmt: str = "jpg", quality: int
     model = model_of(attrs)
     if model is None:
         raise ParameterError(f"{result.path}: basis {attrs.get('basis')!r} is not learnt; use write_relight")
-    layers = read_layers(result, ("coefficients", "rgb"), required=("coefficients", "rgb"))
+    read_layers(result, (), required=("coefficients", "rgb"))  # both there, else its FormatError
     gain = float(attrs.get("luminance_scale") or full_range(attrs)) / full_range(attrs)
-    nodes = bln_nodes(resolution)
-    mean, comps, planes = relight_rbf_planes(layers["coefficients"], layers["rgb"], model, gain=gain,
-                                             nplanes=nplanes, nodes=nodes)
-    q = quantize8(planes)
+    coefficients = result.array("coefficients", 0)
+    n_coef, height, width = coefficients.shape[-3:]
+    pca = RbfPCA(_layer_strips(result), height, width, n_coef, model, gain=gain, nplanes=nplanes,
+                 nodes=bln_nodes(resolution))
+    mean, comps = pca.mean, pca.components
+    lo, hi = np.full(nplanes, np.inf), np.full(nplanes, -np.inf)
+    for sl in pca.strips:  # the planes' ranges, then the planes quantised in them strip by strip
+        planes = pca.planes(sl)
+        lo, hi = np.minimum(lo, planes.min(axis=(1, 2))), np.maximum(hi, planes.max(axis=(1, 2)))
+    pad = -nplanes % 3
+    values = np.zeros((nplanes + pad, height, width), np.uint8)
+    for sl in pca.strips:
+        q = quantize8(pca.planes(sl), lo=lo, hi=hi)
+        values[:nplanes, sl] = q.values
     basis, rng = _basis_bytes(mean, comps)
-    height, width = planes.shape[1:]
     info: dict[str, Any] = {
         "width": int(width), "height": int(height), "format": fmt, "type": "bilinear", "colorspace": "mrgb",
         "resolution": int(resolution), "nplanes": int(nplanes), "quality": int(quality), "colorprofile": "RGB",
@@ -185,8 +261,6 @@ def write_relight_rbf(result, out: str | Path, *, fmt: str = "jpg", quality: int
         "tessera": {"source": str(result.path), "encoding": attrs.get("encoding"), "basis": attrs.get("basis"),
                     "render": "ptm (f_matte RGB, `tessera relight --render ptm`)"},
     }
-    pad = -planes.shape[0] % 3
-    values = np.concatenate([q.values, np.zeros((pad, height, width), np.uint8)]) if pad else q.values
     with atomic_dir(out, overwrite=overwrite) as tmp:
         for k in range(values.shape[0] // 3):
             image = np.moveaxis(values[3 * k: 3 * k + 3], 0, -1)
