@@ -51,6 +51,7 @@ from pipeline.io.export_common import (
 from pipeline.io.export_manifest import manifest as make_manifest
 from pipeline.io.export_ptm import write_ptm
 from pipeline.io.export_relight import write_relight
+from pipeline.io.export_relight_tiles import LAYOUT, relight_tiles_wanted, write_rti_tiled
 from pipeline.io.export_manifest import mean_light_renderer, publication_of
 from pipeline.io.export_tiles import (
     IMAGE_CONTEXT,
@@ -533,25 +534,34 @@ def export_iiif(
             infos[enc.name] = write_layer(result, enc, tmp / "iiif", tile=tile_size, base_url=base,
                                           quality=quality, strip=strip, nodata=nodata, max_full=max_full)
             logger.info("%s: layer %s written", out, enc.name)
-        relight_path, ptm_path = write_rti(result, tmp) if rti and relit else (None, None)
+        tiled = bool(rti and relit) and relight_tiles_wanted(result)
+        relight_path, ptm_path = None, None
+        if tiled:  # whole planes would not fit one process: relight/ as tile pyramids, no rti.ptm
+            relight_path = write_rti_tiled(result, tmp, tile=tile_size, max_full=max_full)
+        elif rti and relit:
+            relight_path, ptm_path = write_rti(result, tmp)
         write_metadata(folder_writer(tmp), result, encoders, infos, base=base, title=title, relit=relit is not None,
-                       relight=relight_path, ptm=ptm_path, tile_size=tile_size, viewer=viewer)
+                       relight=relight_path, ptm=ptm_path, tile_size=tile_size, viewer=viewer,
+                       relight_layout=LAYOUT if tiled else "image")
     return Path(out)
 
 
 def write_metadata(put, result, encoders: Sequence[LayerEncoder], infos: dict[str, dict], *, base: str,
                    title: str | None, relit: bool, relight: str | None, ptm: str | None, tile_size: int,
-                   viewer: bool = True, erti_hook: Callable[[dict], dict] | None = None) -> None:
+                   viewer: bool = True, erti_hook: Callable[[dict], dict] | None = None,
+                   relight_layout: str = "image") -> None:
     """``manifest.json``, ``erti.json`` (through ``erti_hook`` when given) and the viewer's files,
-    through ``put(rel, data)``: what an export holds besides its images, written once at its end."""
+    through ``put(rel, data)``: what an export holds besides its images, written once at its end.
+    ``relight_layout`` is OpenLIME's layout of ``relight/`` (``image``, or ``deepzoom`` when tiled)."""
     attrs = dict(result.attrs)
     coef_attrs = dict(result.array("coefficients").attrs) if "coefficients" in result.layers else {}
     shown = ([("relit", RELIT_LABEL)] if relit else []) + [
         (e.name, LABELS.get(e.name, e.name)) for e in encoders if e.kind != "coefficients"]
     manifest = make_manifest(shown, infos, attrs, base, title or Path(str(result.path)).name,
                              publication=publication_of(result), relight=relight, ptm=ptm,
-                             erti_profile=ERTI_PROFILE, context=PRESENTATION_CONTEXT)
+                             erti_profile=ERTI_PROFILE, context=PRESENTATION_CONTEXT, relight_layout=relight_layout)
     erti = _erti(list(encoders), infos, attrs, coef_attrs, tile_size, pixel_size_mm=_pixel_size_mm(result))
+    erti["relight"] = {"info": relight, "layout": relight_layout} if relight else None
     if viewer:
         for asset in sorted(viewer_assets().iterdir()):
             if asset.suffix in (".html", ".js", ".css"):

@@ -29,6 +29,8 @@ __all__ = ["RELIGHT_PROFILE", "PTM_FORMAT", "PTM_PROFILE", "RELIT_LIGHTS", "publ
 
 RELIGHT_PROFILE = "https://github.com/cnr-isti-vclab/relight"
 """Profile of the relight / OpenLIME ``info.json`` (its home: the format is relight's)."""
+RELIGHT_FILES = {"image": "info.json + plane_k.jpg", "deepzoom": "info.json + plane_k.dzi, tiles in plane_k_files/"}
+"""What ``relight/`` holds in each of its OpenLIME layouts."""
 PTM_FORMAT = "application/x-ptm"
 PTM_PROFILE = "http://www.hpl.hp.com/research/ptm/downloads/PtmFormat12.pdf"
 """The HP PTM 1.2 file format (``PTM_FORMAT_LRGB``), what RTIViewer opens."""
@@ -102,7 +104,7 @@ def publication_fields(meta: dict[str, Any]) -> dict[str, Any]:
 
 def manifest(layers: list[tuple[str, str]], infos: dict[str, dict], attrs: dict[str, Any], base_url: str,
              title: str, *, publication: dict[str, Any], relight: str | None, ptm: str | None,
-             erti_profile: str, context: str) -> dict[str, Any]:
+             erti_profile: str, context: str, relight_layout: str = "image") -> dict[str, Any]:
     """The Presentation 3 manifest.
 
     Parameters
@@ -113,6 +115,9 @@ def manifest(layers: list[tuple[str, str]], infos: dict[str, dict], attrs: dict[
         Each layer's ``info.json``.
     relight, ptm : str or None
         Paths (under ``base_url``) of the relight ``info.json`` and the ``.ptm``, when written.
+    relight_layout : {'image', 'deepzoom'}
+        The OpenLIME layout of ``relight/``: whole planes (``plane_k.jpg``) or tile pyramids
+        (``plane_k.dzi``, :mod:`pipeline.io.export_relight_tiles`).
     """
     width, height = int(attrs["width"]), int(attrs["height"])
     canvas = f"{base_url}canvas/1"
@@ -122,7 +127,8 @@ def manifest(layers: list[tuple[str, str]], infos: dict[str, dict], attrs: dict[
     if relight:
         rendering.append({"id": f"{base_url}{relight}", "type": "Dataset", "format": "application/json",
                           "profile": RELIGHT_PROFILE,
-                          "label": {"en": ["Relightable RTI for OpenLIME / relight (info.json + plane_k.jpg)"]}})
+                          "label": {"en": [f"Relightable RTI for OpenLIME / relight ({RELIGHT_FILES[relight_layout]}; "
+                                           f"OpenLIME layout '{relight_layout}')"]}})
     if ptm:
         rendering.append({"id": f"{base_url}{ptm}", "type": "Dataset", "format": PTM_FORMAT, "profile": PTM_PROFILE,
                           "label": {"en": ["Relightable RTI as a PTM 1.2 LRGB file (RTIViewer)"]}})

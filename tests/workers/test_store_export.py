@@ -14,17 +14,13 @@ from pathlib import Path
 
 import dask
 import fsspec
-import numpy as np
 import pytest
 
 from pipeline.io.export_iiif import export_iiif, validate_iiif
 from pipeline.io.export_tiles import layer_units
 from pipeline.io.result import open_result, open_store_result
 from storage.store import fetch_tree, push_tree
-from workers.bench.stitch import make_campaign
-from workers.campaign.stitch import open_tiles
-from workers.campaign.stitch_job import stitch_tiles
-from pipeline.options import StitchOptions
+from tests.workers.mosaics import stitched_mosaic
 
 TILE, MAX_FULL = 64, 128  # small: the 2 x 3 mosaic has region units at levels 0, 1 and 2
 
@@ -32,12 +28,7 @@ TILE, MAX_FULL = 64, 128  # small: the 2 x 3 mosaic has region units at levels 0
 @pytest.fixture(scope="module")
 def mosaic(tmp_path_factory):
     """A stitched 2 x 3 mosaic (pyramid of 128^2 chunks), local and pushed into a memory:// store."""
-    made = make_campaign(tmp_path_factory.mktemp("tiles"), 2, 3)
-    opened, names, specs = open_tiles(made["paths"], None, mask_spheres=False)
-    out = tmp_path_factory.mktemp("mosaic") / "mosaic.zarr"
-    with dask.config.set(scheduler="threads"):
-        stitch_tiles(specs, str(out), hints=[np.array(h) for h in made["hints"]], opts=StitchOptions(chunk=128),
-                     names=names, base_attrs=opened[0].attrs)
+    out = stitched_mosaic(tmp_path_factory.mktemp("tiles"), tmp_path_factory.mktemp("mosaic") / "mosaic.zarr")
     root = f"/export-{uuid.uuid4().hex[:8]}"
     push_tree(fsspec.filesystem("memory"), out, f"{root}/result", last=("zarr.json",))
     return out, root
@@ -191,19 +182,3 @@ def test_on_a_distributed_client_progress_hears_of_each_unit_and_can_stop_it(mos
     key = next(k for k in local if k.startswith("iiif/coeff_0/") and k.endswith(".png"))
     assert fs.cat_file(f"{root}/export/{key}") == local[key]
 
-
-def test_a_mosaic_too_large_for_the_relight_planes_is_exported_without_them(mosaic, monkeypatch, caplog):
-    import workers.store.export
-
-    out, _ = mosaic
-    fs = fsspec.filesystem("memory")
-    root = f"/export-big-{uuid.uuid4().hex[:8]}"
-    push_tree(fs, out, f"{root}/result", last=("zarr.json",))
-    monkeypatch.setattr(workers.store.export, "RTI_MAX_PIXELS", 1000)
-    timings = _store_export(root)
-    assert any("no relight/ nor rti.ptm" in r.getMessage() and "memory://" not in r.getMessage()
-               for r in caplog.records)
-    assert not fs.exists(f"{root}/export/relight") and not fs.exists(f"{root}/export/rti.ptm")
-    manifest = fs.cat_file(f"{root}/export/manifest.json").decode()
-    assert "relight/info.json" not in manifest and "rti.ptm" not in manifest
-    assert timings["images"]["units"] >= 60 and fs.exists(f"{root}/export/iiif/relit/info.json")

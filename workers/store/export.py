@@ -2,17 +2,23 @@
 scheduler that read the stored pyramid and write the export straight into the store:
 
 1. the 8-bit numbers: one task per block of :data:`RANGE_SIDE` pixels a side of level 0 for its
-   ranges (:func:`pipeline.io.export_iiif.block_ranges`), merged here into the encoders;
+   ranges (:func:`pipeline.io.export_iiif.block_ranges`, and for a tiled ``relight/`` its planes'
+   :func:`pipeline.io.export_relight_tiles.relight_ranges` from the same windows), merged here into
+   the encoders;
 2. the images: one task per region of tiles of one level (:func:`pipeline.io.export_tiles.layer_units`)
    for every layer, reading each source's window of the stored level once, and one task per layer's
    tail; a layer's images go into ``<export>/iiif/<layer>/`` and then its marker
    ``<export>.units/<layer>/<unit>.json`` (the size of every image it wrote). A re-run skips a unit
    whose marker is there, for the same export, with every image at its size; a unit cut short has
    no marker and is made again;
-3. ``relight/`` and ``rti.ptm`` (:func:`pipeline.io.export_iiif.write_rti`): one task on the worker's
-   own scratch, for a result of at most :data:`RTI_MAX_PIXELS` (their images are whole planes); a
-   larger one's export has neither (logged, and the manifest links none);
-4. every layer's ``info.json``, ``erti.json`` and ``manifest.json`` (last) written here once;
+3. ``relight/`` of a result over :data:`pipeline.io.export_relight_tiles.RTI_MAX_PIXELS`: tile
+   pyramids (OpenLIME's ``deepzoom`` layout), in units keyed like the layers' (a region's tiles made
+   in the task of the layers' same region, from the windows it reads; the tail a task of its own),
+   with markers under ``<export>.units/relight/``; such a result has no ``rti.ptm`` (RTIViewer's
+   single file: logged). A smaller one's ``relight/`` (whole planes) and ``rti.ptm``
+   (:func:`pipeline.io.export_iiif.write_rti`): one task on the worker's own scratch;
+4. every layer's ``info.json``, the tiled ``relight/info.json`` and ``.dzi`` descriptors, ``erti.json``
+   and ``manifest.json`` (last) written here once;
 5. ``export.zip`` (with ``zip_url``): one task streams every file of the export from the store into
    one object.
 
@@ -39,7 +45,7 @@ from typing import Any
 import dask
 from distributed import as_completed
 
-from pipeline.errors import FormatError
+from pipeline.errors import FormatError, ParameterError
 from pipeline.io.export_iiif import (
     LAYERS,
     NoData,
@@ -54,6 +60,17 @@ from pipeline.io.export_iiif import (
     write_rti,
 )
 from pipeline.io.export_manifest import mean_light_renderer
+from pipeline.io import export_relight_tiles as relight_tiles
+from pipeline.io.export_relight_tiles import (
+    RelightTiles,
+    merge_relight_ranges,
+    relight_inputs,
+    relight_plan,
+    relight_ranges,
+    relight_units,
+    write_relight_metadata,
+    write_relight_unit,
+)
 from pipeline.io.export_tiles import MAX_FULL, layer_info, layer_units, unit_name, write_unit
 from pipeline.io.result import Result, open_store_result
 from pipeline.rbf import model_of
@@ -62,17 +79,16 @@ from workers.campaign.stitch_tasks import on_worker, open_group
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RANGE_SIDE", "RTI_MAX_PIXELS", "export_in_store", "range_task", "unit_task", "rti_task", "zip_task"]
+__all__ = ["RANGE_SIDE", "export_in_store", "range_task", "unit_task", "rti_task", "zip_task"]
 
 #: side of the level-0 blocks whose ranges one task reads
 RANGE_SIDE = 1024
-#: the largest result (pixels) whose relight/ and rti.ptm are made: their images are whole planes, made
-#: in one task's memory (the coefficients, the colour and 18 planes in float64: about 250 bytes a pixel)
-RTI_MAX_PIXELS = 8 * 2**20
 #: bytes of images a unit task holds before it puts them into the store
 PUT_BYTES = 32 * 1024 * 1024
 #: source windows a region's task keeps (coefficients, colour, flags and one more)
 KEEP_WINDOWS = 4
+#: source windows a range task keeps (every layer's block: the relight planes' read them again)
+RANGE_WINDOWS = 8
 
 
 def _open(url: str, options: Mapping | None, token: str):
@@ -105,12 +121,16 @@ class _StorePut:
                          seconds=self.wait)
 
 
-def range_task(url: str, store: Mapping, token: str, present: list[str], box: tuple[int, int, int, int]):
-    """The ranges (:func:`pipeline.io.export_iiif.block_ranges`) of one block of level 0."""
+def range_task(url: str, store: Mapping, token: str, present: list[str], box: tuple[int, int, int, int],
+               relight: dict | None = None):
+    """The ranges (:func:`pipeline.io.export_iiif.block_ranges`) of one block of level 0 and, given the
+    PTM's inputs ``relight``, those of the relight planes there (else None), each window read once."""
     t0 = time.perf_counter()
-    result, counting = _open(url, store.get("options"), token)
+    opened, counting = _open(url, store.get("options"), token)
+    result = _Windows(opened, keep=RANGE_WINDOWS)
     ranges = block_ranges(result, present, *box)
-    return ranges, {"seconds": time.perf_counter() - t0, "read": counting.read, "written": 0, "skipped": 0}
+    planes = relight_ranges(result, relight, *box) if relight is not None else None
+    return (ranges, planes), {"seconds": time.perf_counter() - t0, "read": counting.read, "written": 0, "skipped": 0}
 
 
 class _Windows:
@@ -118,8 +138,8 @@ class _Windows:
     the layers of one region (the coefficient planes' layers, the relit one, the colour) read each
     source window from the store once."""
 
-    def __init__(self, result):
-        self._result = result
+    def __init__(self, result, keep: int = KEEP_WINDOWS):
+        self._result, self._keep = result, keep
         self._kept: OrderedDict[tuple, Any] = OrderedDict()
 
     def __getattr__(self, name: str):
@@ -134,7 +154,7 @@ class _Windows:
             self._kept.move_to_end(tag)
         else:
             self._kept[tag] = self._result.array(name, level)[key]
-            while len(self._kept) > KEEP_WINDOWS:
+            while len(self._kept) > self._keep:
                 self._kept.popitem(last=False)
         return self._kept[tag]
 
@@ -153,31 +173,44 @@ class _Window:
 
 
 def _reading_order(enc) -> int:
-    """Layers of one region in the order that keeps their shared source windows in the keep."""
+    """Layers of one region in the order that keeps their shared source windows in the keep (the
+    relight planes, from the coefficients and colour, beside the relit layer)."""
+    if isinstance(enc, RelightTiles):
+        return 0
     return {"relit": 0}.get(enc.kind, {"coefficients": 1, "rgb": 2}.get(enc.source, 3))
+
+
+def _folder(enc) -> str:
+    """Where a layer's images go in the export."""
+    return enc.name if isinstance(enc, RelightTiles) else "iiif"
 
 
 def unit_task(url: str, store: Mapping, token: str, encs: list, unit: tuple, export: str, *, tile: int,
               quality: int, nodata: tuple | None, max_full: int, identities: list[str]) -> tuple[None, dict]:
-    """Write one unit of one or more layers' images into the export at ``export``, each layer's
-    marker after its images; a region's layers read each source window once."""
+    """Write one unit of one or more layers' images (a :class:`RelightTiles` among them: the tiled
+    relight planes) into the export at ``export``, each layer's marker after its images; a region's
+    layers read each source window once."""
     t0 = time.perf_counter()
     on_worker()
     fs = store_fs(store)
     wait = store.get("retry_seconds")
     root = export.rstrip("/")
     todo = [(enc, ident) for enc, ident in zip(encs, identities)
-            if not _unit_done(fs, export, f"{root}.units/{enc.name}/{unit_name(unit)}.json", ident, wait)]
+            if not _unit_done(fs, f"{root}/{_folder(enc)}", f"{root}.units/{enc.name}/{unit_name(unit)}.json",
+                              ident, wait)]
     info = {"seconds": 0.0, "read": 0, "written": 0, "skipped": len(encs) - len(todo), "units": len(encs)}
     if todo:
         opened, counting = _open(url, store.get("options"), token)
         result = _Windows(opened) if unit[0] == "region" else opened
         holes = NoData(result, *nodata) if nodata is not None else None
         for enc, ident in todo:
-            if enc.kind == "relit":
-                enc = dataclasses.replace(enc, render=mean_light_renderer(result, model_of(result.attrs)))
-            put = _StorePut(fs, f"{root}/iiif", wait)
-            write_unit(result, enc, unit, put, tile=tile, quality=quality, nodata=holes, max_full=max_full)
+            put = _StorePut(fs, f"{root}/{_folder(enc)}", wait)
+            if isinstance(enc, RelightTiles):
+                write_relight_unit(result, enc, unit, put)
+            else:
+                if enc.kind == "relit":
+                    enc = dataclasses.replace(enc, render=mean_light_renderer(result, model_of(result.attrs)))
+                write_unit(result, enc, unit, put, tile=tile, quality=quality, nodata=holes, max_full=max_full)
             put.flush()
             marker, doc = f"{root}.units/{enc.name}/{unit_name(unit)}.json", json.dumps({"identity": ident,
                                                                                         "files": put.sizes})
@@ -188,15 +221,14 @@ def unit_task(url: str, store: Mapping, token: str, encs: list, unit: tuple, exp
     return None, info
 
 
-def _unit_done(fs, export: str, marker: str, identity: str, wait) -> bool:
-    """Is the unit's marker there, for this export, with every image it names at its size?"""
+def _unit_done(fs, root: str, marker: str, identity: str, wait) -> bool:
+    """Is the unit's marker there, for this export, with every image it names (under ``root``) at its size?"""
     try:
         doc = json.loads(with_retries(lambda: fs.cat_file(marker), f"reading {marker}", seconds=wait))
     except (FileNotFoundError, ValueError):
         return False
     if doc.get("identity") != identity:
         return False
-    root = f"{export.rstrip('/')}/iiif"
     fs.invalidate_cache(root)  # sizes as the store has them now, not as this process last listed them
     try:
         return all(fs.size(f"{root}/{rel}") == size for rel, size in doc.get("files", {}).items())
@@ -239,8 +271,9 @@ def zip_task(export: str, zip_path: str, store: Mapping, folder: str = "export")
 
 def _identity(enc, unit_args: dict) -> str:
     """What a unit's images depend on besides the result: the encoder's numbers and the export's options."""
-    doc = {"enc": [enc.name, enc.kind, enc.fmt, list(enc.formats), enc.meta, list(enc.planes),
-                   None if enc.lo is None else enc.lo.tolist(), None if enc.hi is None else enc.hi.tolist()],
+    doc = {"enc": enc.identity() if isinstance(enc, RelightTiles) else
+           [enc.name, enc.kind, enc.fmt, list(enc.formats), enc.meta, list(enc.planes),
+            None if enc.lo is None else enc.lo.tolist(), None if enc.hi is None else enc.hi.tolist()],
            **{k: v for k, v in unit_args.items() if k != "identity"}}
     return hashlib.sha1(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -269,17 +302,36 @@ def _compute(tasks: list, step: str, timings: dict, client=None, report=None) ->
     return results
 
 
-def _ranges(url: str, store: Mapping, token: str, result, present: list[str], timings: dict, client, report):
-    """Step 1: the ranges of every layer over level 0, one task per block."""
+def _ranges(url: str, store: Mapping, token: str, result, present: list[str], relight: dict | None, timings: dict,
+            client, report):
+    """Step 1: the ranges of every layer (and of the relight planes, given their inputs) over level 0,
+    one task per block."""
     width, height = int(result.attrs["width"]), int(result.attrs["height"])
     task = dask.delayed(range_task, pure=False)
     boxes = [(r, min(height, r + RANGE_SIDE), c, min(width, c + RANGE_SIDE))
              for r in range(0, height, RANGE_SIDE) for c in range(0, width, RANGE_SIDE)]
     ranges: tuple[dict, dict] = ({}, {})
-    tasks = [task(url, dict(store), token, present, box) for box in boxes]
-    for block, _ in _compute(tasks, "ranges", timings, client, report):
+    planes = None
+    tasks = [task(url, dict(store), token, present, box, relight) for box in boxes]
+    for (block, block_planes), _ in _compute(tasks, "ranges", timings, client, report):
         ranges = merge_ranges(ranges, block)
-    return ranges
+        planes = merge_relight_ranges(planes, block_planes) if relight is not None else None
+    return ranges, planes
+
+
+def _tiled_relight_inputs(result) -> dict | None:
+    """The PTM's inputs of a result over the limit of whole planes (its ``relight/`` tiled), None when its
+    basis has no tiled form; either way it gets no ``rti.ptm`` (logged)."""
+    size, limit = f"{result.width} x {result.height}", relight_tiles.RTI_MAX_PIXELS
+    try:
+        inputs = relight_inputs(result)
+    except (ParameterError, FormatError) as exc:
+        logger.warning("the mosaic is %s pixels: its export has no relight/ (%s) nor rti.ptm (RTIViewer's single "
+                       "file is made for at most %d pixels)", size, exc, limit)
+        return None
+    logger.warning("the mosaic is %s pixels: its relight/ is tiled (OpenLIME layout '%s'); it has no rti.ptm "
+                   "(RTIViewer's single file is made for at most %d pixels)", size, relight_tiles.LAYOUT, limit)
+    return inputs
 
 
 def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], *, title: str | None = None,
@@ -307,24 +359,25 @@ def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], 
     export = store_path(export_url).rstrip("/")
     nodata = nodata_of(result)
     present = present_layers(result, LAYERS)
-    report(0.0, "export: ranges")
-    ranges = _ranges(result_url, store, token, result, present, timings, client,
-                     lambda f: report(0.1 * f, "export: ranges"))
-    encoders = encoders_of(result, present, ranges, transparent=nodata is not None)
     relit = relit_encoder(result)
+    tiled = relit is not None and relight_tiles.relight_tiles_wanted(result)
+    inputs = _tiled_relight_inputs(result) if tiled else None
+    report(0.0, "export: ranges")
+    ranges, plane_ranges = _ranges(result_url, store, token, result, present, inputs, timings, client,
+                                   lambda f: report(0.1 * f, "export: ranges"))
+    encoders = encoders_of(result, present, ranges, transparent=nodata is not None)
+    plan = relight_plan(result, inputs, plane_ranges, tile=tile_size) if inputs is not None else None
     layers = ([dataclasses.replace(relit, render=None)] if relit else []) + encoders
-    rti = dask.delayed(rti_task, pure=False)(result_url, dict(store), export) \
-        if relit and result.width * result.height <= RTI_MAX_PIXELS else None
-    if relit and rti is None:
-        logger.warning("the mosaic is %d x %d pixels: its export has no relight/ nor rti.ptm (their images are "
-                       "whole planes, made for at most %d pixels)", result.width, result.height, RTI_MAX_PIXELS)
+    rti = dask.delayed(rti_task, pure=False)(result_url, dict(store), export) if relit and not tiled else None
     report(0.1, "export: images")
     task = dask.delayed(unit_task, pure=False)
     args = {"tile": tile_size, "quality": quality, "max_full": max_full,
             "nodata": (nodata.bits, nodata.discs) if nodata is not None else None}
     groups: dict[tuple, list] = {}  # a region's layers in one task; each layer's tail a task of its own
-    for enc in sorted(layers, key=_reading_order):
-        for unit in layer_units(result, enc, tile=tile_size, max_full=max_full, nodata=nodata):
+    for enc in sorted(layers + ([plan] if plan else []), key=_reading_order):
+        units = relight_units(result, enc, max_full=max_full) if isinstance(enc, RelightTiles) else \
+            layer_units(result, enc, tile=tile_size, max_full=max_full, nodata=nodata)
+        for unit in units:
             groups.setdefault(unit if unit[0] == "region" else (unit, enc.name), []).append(enc)
     tasks = [task(result_url, dict(store), token, encs, key if key[0] == "region" else key[0], export,
                   identities=[_identity(e, {**args, "unit": key if key[0] == "region" else key[0]}) for e in encs],
@@ -335,11 +388,15 @@ def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], 
     relight, ptm = done[-1][0] if rti is not None else (None, None)
     report(0.9, "export: metadata")
     put = _StorePut(fs, export, store.get("retry_seconds"))
+    if plan is not None:
+        write_relight_metadata(plan, lambda rel, data: put(f"relight/{rel}", data))
+        relight = "relight/info.json"
     infos = {enc.name: layer_info(result, enc, tile=tile_size, base_url=base, max_full=max_full) for enc in layers}
     for name, info in infos.items():
         put(f"iiif/{name}/info.json", json.dumps(info, indent=1).encode())
     write_metadata(put, result, encoders, infos, base=base, title=title, relit=relit is not None, relight=relight,
-                   ptm=ptm, tile_size=tile_size, erti_hook=erti_hook)
+                   ptm=ptm, tile_size=tile_size, erti_hook=erti_hook,
+                   relight_layout=relight_tiles.LAYOUT if plan is not None else "image")
     put.flush()
     if zip_url:
         report(0.95, "export: zip")
