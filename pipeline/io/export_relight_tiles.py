@@ -192,9 +192,10 @@ def relight_plan(result, inputs: dict, ranges: dict, *, tile: int, quality: int 
     conversion = dict(ranges["conversion"] or {})
     if ranges["rms"] is not None:
         conversion.update(conversion_rms_codes=round(ranges["rms"], 3), conversion_max_codes=round(ranges["max"], 3))
+    width, height = int(result.attrs["width"]), int(result.attrs["height"])
     meta = {"source": str(result.path), "basis": result.attrs.get("basis"), **conversion, "layout": LAYOUT,
-            "tile_size": int(tile)}
-    return RelightTiles(int(result.attrs["width"]), int(result.attrs["height"]), int(tile), int(quality),
+            "tile_size": int(tile), "levels": len(scale_factors(width, height, tile))}
+    return RelightTiles(width, height, int(tile), int(quality),
                         inputs["index"], inputs["gain"], inputs["encoding"], inputs["lights"],
                         tuple(float(v) for v in ranges["lo"]), tuple(float(v) for v in ranges["hi"]), meta)
 

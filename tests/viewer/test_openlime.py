@@ -49,7 +49,8 @@ def _stable_canvas(page) -> np.ndarray:
     prev = None
     for _ in range(80):
         page.wait_for_timeout(250)
-        shot = np.asarray(Image.open(io.BytesIO(page.locator("canvas").screenshot())).convert("RGB"))
+        # a loaded machine's software WebGL takes seconds a shot: Playwright's default 30 s is too short
+        shot = np.asarray(Image.open(io.BytesIO(page.locator("canvas").screenshot(timeout=120000))).convert("RGB"))
         if prev is not None and shot.max() > 0 and np.array_equal(shot, prev):
             return shot.astype(np.float64)
         prev = shot

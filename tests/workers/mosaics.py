@@ -8,12 +8,19 @@ from pathlib import Path
 from typing import Any
 
 import dask
+import fsspec
 import numpy as np
 
 from pipeline.options import StitchOptions
+from tests.workers.chunk_data import lights
 from workers.bench.stitch import make_campaign
 from workers.campaign.stitch import open_tiles
 from workers.campaign.stitch_job import stitch_tiles
+
+#: a mosaic's attrs as an 8-bit sRGB fit's under lights over the hemisphere: its relight planes are the
+#: PTM times the colour, and it relights to display values
+SRGB = {"encoding": "srgb", "bit_depth": 8, "luminance_scale": 255.0,
+        "lights": np.vstack([lights(12), [[0.0, 0.0, 1.0]]]).tolist()}
 
 
 def stitched_mosaic(tiles: Path, out: Path, *, extra_attrs: Mapping[str, Any] | None = None) -> Path:
@@ -24,3 +31,22 @@ def stitched_mosaic(tiles: Path, out: Path, *, extra_attrs: Mapping[str, Any] | 
         stitch_tiles(specs, str(out), hints=[np.array(h) for h in made["hints"]], opts=StitchOptions(chunk=128),
                      names=names, base_attrs=opened[0].attrs, extra_attrs=extra_attrs)
     return out
+
+
+def store_export(root: str, *, tile: int, max_full: int, **kw) -> dict:
+    """The store export (by tasks, on the threaded scheduler) of ``memory://<root>/result`` to
+    ``memory://<root>/export``; its timings."""
+    from workers.store.export import export_in_store
+
+    store = {"url": f"memory://{root}", "options": {}}
+    with dask.config.set(scheduler="threads"):
+        return export_in_store(f"memory://{root}/result", f"memory://{root}/export", store, title="m",
+                               tile_size=tile, max_full=max_full, **kw)
+
+
+def pushed(out: Path, root: str) -> str:
+    """``out`` copied into the memory:// store under ``root``/result (its root attrs last); returns ``root``."""
+    from storage.store import push_tree
+
+    push_tree(fsspec.filesystem("memory"), out, f"{root}/result", last=("zarr.json",))
+    return root

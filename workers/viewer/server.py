@@ -35,7 +35,8 @@ class ExportHandler(http.server.SimpleHTTPRequestHandler):
 
     extensions_map = {**http.server.SimpleHTTPRequestHandler.extensions_map,
                       ".json": "application/json", ".js": "text/javascript", ".jpg": "image/jpeg",
-                      ".png": "image/png", ".mjs": "text/javascript", ".ptm": "application/x-ptm"}
+                      ".png": "image/png", ".mjs": "text/javascript", ".ptm": "application/x-ptm",
+                      ".dzi": "application/xml"}
 
     def send_head(self):
         moved = getattr(self.server, "moved", None)
