@@ -56,7 +56,7 @@ from pipeline.io.export_common import RELIGHT_ORDER, display_planes, encode_imag
 from pipeline.io.export_tiles import (
     MAX_FULL,
     REGION_TILES,
-    _downsample,
+    downsample,
     folder_writer,
     level_size,
     scale_factors,
@@ -65,7 +65,7 @@ from pipeline.io.export_tiles import (
 from pipeline.quantize import quantize8
 
 __all__ = ["RTI_MAX_PIXELS", "TAIL_SIDE", "LAYOUT", "RelightTiles", "relight_tiles_wanted", "relight_inputs",
-           "relight_ranges", "merge_relight_ranges", "relight_plan", "relight_units", "write_relight_unit",
+           "relight_ranges", "merge_relight_ranges", "relight_plan", "relight_units", "level_planes", "write_relight_unit",
            "write_relight_metadata", "write_relight_tiles", "write_rti_tiled"]
 
 RTI_MAX_PIXELS = 8 * 2**20
@@ -232,6 +232,11 @@ def relight_units(result, plan: RelightTiles, *, max_full: int = MAX_FULL,
     return units
 
 
+def level_planes(result, plan: RelightTiles, level: int, r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
+    """The 18 planes in 8 bit, (row, col, 18) uint8, of rows r0..r1, columns c0..c1 of a stored level."""
+    return _encode(plan, *_window(result, level, r0, r1, c0, c1))
+
+
 def _encode(plan: RelightTiles, coef: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     """The 18 planes of a window in 8 bit, (row, col, 18) uint8."""
     inputs = {"index": plan.index, "gain": plan.gain, "encoding": plan.encoding, "lights": plan.lights}
@@ -260,7 +265,7 @@ def write_relight_unit(result, plan: RelightTiles, unit: tuple, put: Put, *, str
         level, ty0, ty1, tx0, tx1 = (int(v) for v in unit[1:])
         lw, lh = level_size(plan.width, plan.height, 2 ** level)
         y0, x0 = ty0 * plan.tile, tx0 * plan.tile
-        image = _encode(plan, *_window(result, level, y0, min(lh, ty1 * plan.tile), x0, min(lw, tx1 * plan.tile)))
+        image = level_planes(result, plan, level, y0, min(lh, ty1 * plan.tile), x0, min(lw, tx1 * plan.tile))
         _put_tiles(put, plan, level, image, y0, x0)
     elif unit[0] == "tail":
         _write_tail(result, plan, int(unit[1]), put, strip)
@@ -278,15 +283,15 @@ def _write_tail(result, plan: RelightTiles, t: int, put: Put, strip: int) -> Non
         lw, lh = level_size(plan.width, plan.height, 2 ** level)
         if level >= stored:
             _put_tiles(put, plan, level, below, 0, 0)
-            below = _downsample(below, level_size(plan.width, plan.height, 2 ** (level + 1)), False)
+            below = downsample(below, level_size(plan.width, plan.height, 2 ** (level + 1)), False)
             continue
         nw, nh = level_size(plan.width, plan.height, 2 ** (level + 1))
         below = np.zeros((nh, nw, 18), np.uint8) if stored <= level + 1 < plan.levels else None
         for r0, r1 in strips(lh, strip):
-            image = _encode(plan, *_window(result, level, r0, r1, 0, lw))
+            image = level_planes(result, plan, level, r0, r1, 0, lw)
             _put_tiles(put, plan, level, image, r0, 0)
             if below is not None:
-                half = _downsample(image, (nw, math.ceil((r1 - r0) / 2)), False)
+                half = downsample(image, (nw, math.ceil((r1 - r0) / 2)), False)
                 below[r0 // 2 : r0 // 2 + half.shape[0]] = half
 
 

@@ -39,7 +39,8 @@ from pipeline.errors import ParameterError
 from pipeline.io.export_common import encode_image
 
 __all__ = ["IMAGE_CONTEXT", "MAX_FULL", "REGION_TILES", "MARGIN", "folder_writer", "scale_factors", "level_size",
-           "tile_regions", "strips", "layer_units", "unit_name", "write_unit", "write_layer", "layer_info"]
+           "tile_regions", "strips", "layer_units", "unit_name", "write_unit", "write_layer", "layer_info",
+           "downsample"]
 
 IMAGE_CONTEXT = "http://iiif.io/api/image/3/context.json"
 
@@ -260,7 +261,7 @@ def _write_tail(result, enc, t: int, put: Put, *, tile: int, quality: int, strip
         lw, lh = level_size(width, height, s)
         if i > first:
             image = _stored_level(result, enc, i, (lw, lh), nodata, strip)
-            image = _downsample(previous, (lw, lh), enc.nearest) if image is None else image
+            image = downsample(previous, (lw, lh), enc.nearest) if image is None else image
         _write_band(put, enc.name, image, 0, 0, width, height, tile, s, enc.formats, quality)
         if (lw <= tile and lh <= tile) or i == top:
             _write_full(put, enc.name, image, enc.formats, quality, full=i == top)
@@ -286,7 +287,7 @@ def _write_level0(result, enc, put: Put, *, tile: int, quality: int, strip: int,
         if image0 is not None:
             image0.append(block)
         if fill1:
-            half = _downsample(block, (w1, math.ceil((r1 - r0) / 2)), enc.nearest)
+            half = downsample(block, (w1, math.ceil((r1 - r0) / 2)), enc.nearest)
             if level1 is None:
                 level1 = np.zeros((h1,) + half.shape[1:], np.uint8)
             level1[r0 // 2 : r0 // 2 + half.shape[0]] = half
@@ -363,7 +364,9 @@ def _with_alpha(image: np.ndarray, mask: np.ndarray | None, enc) -> np.ndarray:
     return np.concatenate([image, alpha[..., None]], axis=-1)
 
 
-def _downsample(image: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
+def downsample(image: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
+    """An 8-bit level image (row, col[, channel]) brought to ``size`` (w, h): 2 x 2 area averages (odd sizes
+    edge-padded), or with ``nearest`` the top-left label of each block."""
     w, h = size
     if image.shape[1] == w and image.shape[0] == h:
         return image

@@ -18,7 +18,13 @@ from pipeline.io import export_relight_tiles
 from pipeline.io.export_common import decode_image
 from pipeline.io.export_iiif import export_iiif, nodata_of, plan_layers
 from pipeline.io.export_relight import read_relight, write_relight
-from pipeline.io.export_relight_tiles import relight_inputs, relight_plan, relight_ranges, relight_units
+from pipeline.io.export_relight_tiles import (
+    level_planes,
+    relight_inputs,
+    relight_plan,
+    relight_ranges,
+    relight_units,
+)
 from pipeline.io.export_tiles import layer_units, level_size, scale_factors
 from pipeline.io.result import open_result
 from storage.store import fetch_tree
@@ -155,11 +161,9 @@ def test_a_coarser_level_is_made_from_the_stored_level(mosaic, exports):
     n = len(scale_factors(info["width"], info["height"], TILE))
     inputs = relight_inputs(res)
     plan = relight_plan(res, inputs, relight_ranges(res, inputs, 0, res.height), tile=TILE)
-    from pipeline.io.export_relight_tiles import _encode, _window
-
     lw, lh = level_size(res.width, res.height, 4)
     assert res.array("coefficients", 2).shape[-2:] == (lh, lw)
-    want = _encode(plan, *_window(res, 2, 0, lh, 0, lw))
+    want = level_planes(res, plan, 2, 0, lh, 0, lw)
     got = np.concatenate([_plane_level(stored, k, n - 3) for k in range(6)], axis=-1)
     err = np.abs(got.astype(int) - want)
     assert np.median(err) <= 1 and np.percentile(err, 99) <= 8  # JPEG q95 of the stored level's planes
