@@ -59,6 +59,7 @@ from pipeline.io.export_tiles import (
     downsample,
     folder_writer,
     level_size,
+    region_window,
     scale_factors,
     strips,
 )
@@ -259,14 +260,20 @@ def _put_tiles(put: Put, plan: RelightTiles, level: int, image: np.ndarray, y0: 
                     encode_image(np.ascontiguousarray(block[..., 3 * k : 3 * k + 3]), "jpg", quality=plan.quality))
 
 
-def write_relight_unit(result, plan: RelightTiles, unit: tuple, put: Put, *, strip: int = 512) -> None:
-    """Write one unit of :func:`relight_units` through ``put`` (``rel`` under ``relight/``)."""
+def write_relight_unit(result, plan: RelightTiles, unit: tuple, put: Put, *, strip: int = 512,
+                       nodata=None) -> None:
+    """Write one unit of :func:`relight_units` through ``put`` (``rel`` under ``relight/``). With the
+    result's ``nodata`` (:class:`pipeline.io.export_iiif.NoData`) a region reads the window the IIIF
+    layers' same region reads (:func:`pipeline.io.export_tiles.region_window`), which a task making
+    both keeps; the planes, made pixel by pixel, are the same either way."""
     if unit[0] == "region":
         level, ty0, ty1, tx0, tx1 = (int(v) for v in unit[1:])
         lw, lh = level_size(plan.width, plan.height, 2 ** level)
-        y0, x0 = ty0 * plan.tile, tx0 * plan.tile
-        image = level_planes(result, plan, level, y0, min(lh, ty1 * plan.tile), x0, min(lw, tx1 * plan.tile))
-        _put_tiles(put, plan, level, image, y0, x0)
+        y0, y1, x0, x1 = ty0 * plan.tile, min(lh, ty1 * plan.tile), tx0 * plan.tile, min(lw, tx1 * plan.tile)
+        (r0, r1, c0, c1), _ = region_window(nodata, level, (y0, y1, x0, x1), (lw, lh))
+        coef, rgb = _window(result, level, r0, r1, c0, c1)
+        crop = (slice(None), slice(y0 - r0, y1 - r0), slice(x0 - c0, x1 - c0))
+        _put_tiles(put, plan, level, _encode(plan, coef[crop], rgb[crop]), y0, x0)
     elif unit[0] == "tail":
         _write_tail(result, plan, int(unit[1]), put, strip)
     else:

@@ -40,7 +40,7 @@ from pipeline.io.export_common import encode_image
 
 __all__ = ["IMAGE_CONTEXT", "MAX_FULL", "REGION_TILES", "MARGIN", "folder_writer", "scale_factors", "level_size",
            "tile_regions", "strips", "layer_units", "unit_name", "write_unit", "write_layer", "layer_info",
-           "downsample"]
+           "downsample", "region_window"]
 
 IMAGE_CONTEXT = "http://iiif.io/api/image/3/context.json"
 
@@ -221,6 +221,21 @@ def layer_info(result, enc, *, tile: int, base_url: str, max_full: int = MAX_FUL
     return info
 
 
+def region_window(nodata, level: int, region: tuple[int, int, int, int],
+                  size: tuple[int, int]) -> tuple[tuple[int, int, int, int], np.ndarray | None]:
+    """The window ``(r0, r1, c0, c1)`` a region ``(y0, y1, x0, x1)`` of a level of ``size`` (w, h) is read
+    from, and the no-data mask over it (None: the result has none): the region with a margin of
+    :data:`MARGIN` pixels when that holds pixels without data, so that their fill sees past its edges,
+    else just the region (its reads stay on the stored chunks when it is a whole number of them)."""
+    y0, y1, x0, x1 = region
+    m = MARGIN if nodata is not None else 0
+    r0, r1, c0, c1 = max(0, y0 - m), min(size[1], y1 + m), max(0, x0 - m), min(size[0], x1 + m)
+    mask = nodata.region(level, r0, r1, c0, c1) if nodata is not None else None
+    if mask is not None and not mask.any():  # no hole to fill: the region's own pixels are read, no margin
+        return region, mask[y0 - r0 : y1 - r0, x0 - c0 : x1 - c0]
+    return (r0, r1, c0, c1), mask
+
+
 def _write_region(result, enc, box: Sequence[int], put: Put, tile: int, quality: int, nodata) -> None:
     """The tiles of rows ty0..ty1, columns tx0..tx1 of ``level``, from the result's own level."""
     level, ty0, ty1, tx0, tx1 = (int(v) for v in box)
@@ -228,11 +243,7 @@ def _write_region(result, enc, box: Sequence[int], put: Put, tile: int, quality:
     s = 2 ** level
     lw, lh = level_size(width, height, s)
     y0, y1, x0, x1 = ty0 * tile, min(lh, ty1 * tile), tx0 * tile, min(lw, tx1 * tile)
-    m = MARGIN if nodata is not None else 0
-    r0, r1, c0, c1 = max(0, y0 - m), min(lh, y1 + m), max(0, x0 - m), min(lw, x1 + m)
-    mask = nodata.region(level, r0, r1, c0, c1) if nodata is not None else None
-    if mask is not None and not mask.any():  # no hole to fill: the region's own pixels are read, no margin
-        mask, (r0, r1, c0, c1) = mask[y0 - r0 : y1 - r0, x0 - c0 : x1 - c0], (y0, y1, x0, x1)
+    (r0, r1, c0, c1), mask = region_window(nodata, level, (y0, y1, x0, x1), (lw, lh))
     image = enc.encode(enc.region(result, level, r0, r1, c0, c1))
     if mask is not None:
         image = _with_alpha(image, mask, enc)

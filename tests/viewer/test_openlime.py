@@ -57,11 +57,37 @@ def _stable_canvas(page) -> np.ndarray:
     raise AssertionError("OpenLIME's canvas did not settle in 20 s")
 
 
+def openlime_shots(browser, site, query: str, size: tuple[int, int], lights: dict) -> tuple[dict, list]:
+    """OpenLIME's canvas, (row, col, 3) float, at each light of ``lights`` (name: direction, normalised
+    here) on the page ``query`` of ``site`` served on 127.0.0.1, the viewport ``size`` (rows, cols);
+    with the server's request log. A page error or a request answered 4xx fails."""
+    from workers.viewer.server import static_server
+
+    h, w = size
+    errors: list[str] = []
+    shots = {}
+    with static_server(site) as (url, log):
+        page = browser.new_page(viewport={"width": w, "height": h}, device_scale_factor=1)
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        try:
+            page.goto(f"{url}{query}&w={w}&h={h}")
+            page.wait_for_function("() => window.layerReady", timeout=60000)
+            for name, light in lights.items():
+                light = light / np.linalg.norm(light)
+                page.evaluate("([x, y]) => { window.layer.setLight([x, y], 0); window.lime.redraw(); }",
+                              [float(light[0]), float(light[1])])
+                shots[name] = _stable_canvas(page)
+        finally:
+            page.close()
+    assert not errors, errors
+    assert not [p for code, p in log if code >= 400 and not p.endswith("favicon.ico")], log
+    return shots, list(log)
+
+
 def test_openlime_renders_the_rbf_export_like_tessera_relight(browser, icon_rbf, artifacts_dir):
     from pipeline.io.export_relight_rbf import openlime_display, render_relight_rbf
     from pipeline.render import RenderParams
     from workers.fit.relight import relight_result
-    from workers.viewer.server import static_server
 
     res, site = icon_rbf
     lights = np.asarray(res.lights)
@@ -73,30 +99,16 @@ def test_openlime_renders_the_rbf_export_like_tessera_relight(browser, icon_rbf,
         "between": overhead + lights[by_height[-2]],                     # halfway between two capture lights
         "grazing": lights[by_height[0]],                                 # 84 degrees: a dark image
     }
-    h, w = res.height, res.width
-    errors: list[str] = []
+    shots, _ = openlime_shots(browser, site, "example.html?info=export/info.json", (res.height, res.width),
+                              lights_used)
     rows = {}
-    with static_server(site) as (url, log):
-        page = browser.new_page(viewport={"width": w, "height": h}, device_scale_factor=1)
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-        try:
-            page.goto(f"{url}example.html?info=export/info.json&w={w}&h={h}")
-            page.wait_for_function("() => window.layerReady", timeout=60000)
-            for name, light in lights_used.items():
-                light = light / np.linalg.norm(light)
-                page.evaluate("([x, y]) => { window.layer.setLight([x, y], 0); window.lime.redraw(); }",
-                              [float(light[0]), float(light[1])])
-                shot = _stable_canvas(page)
-                ours = relight_result(res, light, RenderParams(mode="ptm", basis=res.attrs["basis"])).astype(np.float64)
-                model = openlime_display(np.moveaxis(render_relight_rbf(site / "export", light), 0, -1))
-                Image.fromarray(np.concatenate([shot, ours], axis=1).astype(np.uint8)).save(
-                    artifacts_dir / f"openlime-{name}.png")
-                rows[name] = (np.abs(shot - ours).mean(), np.corrcoef(shot.ravel(), ours.ravel())[0, 1],
-                              shot.mean() / ours.mean(), np.abs(shot - model).mean())
-        finally:
-            page.close()
-    assert not errors, errors
-    assert not [p for code, p in log if code >= 400 and not p.endswith("favicon.ico")], log
+    for name, light in lights_used.items():
+        light, shot = light / np.linalg.norm(light), shots[name]
+        ours = relight_result(res, light, RenderParams(mode="ptm", basis=res.attrs["basis"])).astype(np.float64)
+        model = openlime_display(np.moveaxis(render_relight_rbf(site / "export", light), 0, -1))
+        Image.fromarray(np.concatenate([shot, ours], axis=1).astype(np.uint8)).save(artifacts_dir / f"openlime-{name}.png")
+        rows[name] = (np.abs(shot - ours).mean(), np.corrcoef(shot.ravel(), ours.ravel())[0, 1],
+                      shot.mean() / ours.mean(), np.abs(shot - model).mean())
     print("OpenLIME vs tessera relight (mean abs codes, correlation, mean ratio; vs tessera's model of OpenLIME):",
           "; ".join(f"{n} {e:.2f} {c:.4f} {r:.3f}; {m:.2f}" for n, (e, c, r, m) in rows.items()))
     for name, (err, corr, ratio, model_err) in rows.items():

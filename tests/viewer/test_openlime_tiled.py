@@ -19,7 +19,7 @@ import pytest
 from PIL import Image
 
 from tests.conftest import SHARED
-from tests.viewer.test_openlime import _stable_canvas
+from tests.viewer.test_openlime import openlime_shots
 
 pytestmark = pytest.mark.browser
 
@@ -57,36 +57,22 @@ def tiled_site(tmp_path_factory):
 def test_openlime_relights_the_tiled_export_like_tessera_relight(browser, tiled_site, artifacts_dir):
     from pipeline.render import RenderParams
     from workers.fit.relight import relight_result
-    from workers.viewer.server import static_server
 
     res, site = tiled_site
     info = json.loads((site / "export" / "relight" / "info.json").read_text())
     assert info["tessera"]["layout"] == "deepzoom" and not (site / "export" / "relight" / "plane_0.jpg").exists()
     lights_used = {"overhead": np.array([0.1, 0.15, 1.0]), "oblique": np.array([-0.55, 0.35, 0.76])}
-    h, w = res.height, res.width
-    errors: list[str] = []
-    rows, shots = {}, {}
-    with static_server(site) as (url, log):
-        page = browser.new_page(viewport={"width": w, "height": h}, device_scale_factor=1)
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-        try:
-            page.goto(f"{url}openlime.html?info=export/relight/info.json&layout=deepzoom&w={w}&h={h}")
-            page.wait_for_function("() => window.layerReady", timeout=60000)
-            for name, light in lights_used.items():
-                light = light / np.linalg.norm(light)
-                page.evaluate("([x, y]) => { window.layer.setLight([x, y], 0); window.lime.redraw(); }",
-                              [float(light[0]), float(light[1])])
-                shot = shots[name] = _stable_canvas(page)
-                ours = relight_result(res, light, RenderParams(mode="ptm", basis="ptm")).astype(np.float64)
-                Image.fromarray(np.concatenate([shot, ours], axis=1).astype(np.uint8)).save(
-                    artifacts_dir / f"openlime-tiled-{name}.png")
-                inside = ours.max(axis=-1) > 8  # the mosaic (outside it: no data, black in both)
-                rows[name] = (np.abs(shot - ours)[inside].mean(), np.corrcoef(shot[inside].ravel(), ours[inside].ravel())[0, 1],
-                              shot[inside].mean() / ours[inside].mean())
-        finally:
-            page.close()
-    assert not errors, errors
-    assert not [p for code, p in log if code >= 400 and not p.endswith("favicon.ico")], log
+    shots, log = openlime_shots(browser, site, "openlime.html?info=export/relight/info.json&layout=deepzoom",
+                                (res.height, res.width), lights_used)
+    rows = {}
+    for name, light in lights_used.items():
+        light, shot = light / np.linalg.norm(light), shots[name]
+        ours = relight_result(res, light, RenderParams(mode="ptm", basis="ptm")).astype(np.float64)
+        Image.fromarray(np.concatenate([shot, ours], axis=1).astype(np.uint8)).save(
+            artifacts_dir / f"openlime-tiled-{name}.png")
+        inside = ours.max(axis=-1) > 8  # the mosaic (outside it: no data, black in both)
+        rows[name] = (np.abs(shot - ours)[inside].mean(), np.corrcoef(shot[inside].ravel(), ours[inside].ravel())[0, 1],
+                      shot[inside].mean() / ours[inside].mean())
     fetched = [p for code, p in log if "_files/" in p]
     n = max(int(p.split("_files/")[1].split("/")[0]) for p in fetched)
     assert any(p.endswith("plane_0.dzi") for _, p in log) and n == int(info["tessera"]["levels"]) - 1, fetched

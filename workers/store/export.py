@@ -206,7 +206,7 @@ def unit_task(url: str, store: Mapping, token: str, encs: list, unit: tuple, exp
         for enc, ident in todo:
             put = _StorePut(fs, f"{root}/{_folder(enc)}", wait)
             if isinstance(enc, RelightTiles):
-                write_relight_unit(result, enc, unit, put)
+                write_relight_unit(result, enc, unit, put, nodata=holes)
             else:
                 if enc.kind == "relit":
                     enc = dataclasses.replace(enc, render=mean_light_renderer(result, model_of(result.attrs)))
