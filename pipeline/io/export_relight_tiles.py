@@ -114,7 +114,7 @@ class RelightTiles:
     def identity(self) -> dict[str, Any]:
         """What the images depend on besides the result (a unit's marker names it)."""
         return {"relight": [self.width, self.height, self.tile, self.quality, list(self.index), self.gain,
-                            self.encoding, list(self.lo), list(self.hi)]}
+                            self.encoding, list(self.lights), list(self.lo), list(self.hi)]}
 
 
 def relight_tiles_wanted(result) -> bool:
