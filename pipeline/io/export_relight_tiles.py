@@ -21,7 +21,9 @@ where it stores it at its IIIF size (a stitched mosaic stores every level), else
 the 8-bit level below. Each plane's 8-bit scale and bias come from a first pass over level 0 in blocks
 (:func:`relight_ranges`, merged by :func:`merge_relight_ranges`): level 0 is quantised exactly as the
 image layout quantises the whole plane, and its tiles, cut on 8-pixel boundaries, decode to the image
-layout's texels. A coarser level's values outside that range are clipped.
+layout's texels (an sRGB fit's exactly; a linear fit's refit, a matrix product whose last bits depend on
+the block's width, may round one texel in ten thousand the other way). A coarser level's values outside
+that range are clipped.
 
 Units (:func:`relight_units`), each written by :func:`write_relight_unit` on its own, in any order;
 they are keyed like :func:`pipeline.io.export_tiles.layer_units` (``level`` is the pyramid level, 0 the
