@@ -13,8 +13,8 @@ While a step runs, every process of this one's tree (the job, the local cluster'
 processes) is sampled every 0.2 s: its resident memory (the peak per process is kept), its CPU
 seconds and the bytes it read and wrote (``/proc/<pid>/io`` ``rchar`` / ``wchar``: files, pipes and
 sockets). The bytes each step left on disk are the sizes of its outputs. Every step's record is saved
-in ``OUT/bigrun.json`` when it ends, so a run cut short keeps what it measured, and a step already
-done is not run again (``--steps`` names those to run).
+in ``OUT/bigrun.json`` when it ends, also when it is cut short (an error, Ctrl-C, SIGTERM: marked
+``completed: false``); ``--steps`` names the steps to run, each again from its start.
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ from __future__ import annotations
 import gc
 import json
 import os
+import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -150,13 +152,17 @@ class Run:
         """Run one step under a sampler; its phases' summaries and its output bytes into the record."""
         t0, load0 = time.perf_counter(), os.getloadavg()[0]
         started = time.strftime("%H:%M:%S", time.gmtime())
-        with TreeSampler(name) as sampler:
-            written = fn(sampler)
-        phases = [summarise(p, r) for p, r in sampler.phases.items() if r["peaks"]]
-        self.record["steps"][name] = {"started_utc": started, "wall_s": round(time.perf_counter() - t0, 1),
-                                      "load_start": round(load0, 1), "load_end": round(os.getloadavg()[0], 1),
-                                      "disk_mb": round(written / 1e6, 1), "phases": phases}
-        self.save()
+        written, done, sampler = 0, False, TreeSampler(name)
+        try:
+            with sampler:
+                written = fn(sampler)
+            done = True
+        finally:  # a step cut short (an error, Ctrl-C, SIGTERM) keeps what it measured, marked so
+            phases = [summarise(p, r) for p, r in sampler.phases.items() if r["peaks"]]
+            self.record["steps"][name] = {"started_utc": started, "wall_s": round(time.perf_counter() - t0, 1),
+                                          "load_start": round(load0, 1), "load_end": round(os.getloadavg()[0], 1),
+                                          "disk_mb": round(written / 1e6, 1), "phases": phases, "completed": done}
+            self.save()
         for p in phases:
             typer.echo(f"  {name}/{p['step']}: {p['wall_s']} s, job CPU {p['job_cpu_s']} s, workers CPU "
                        f"{p['workers_cpu_s']} s, job peak {p['job_peak_mib']} MiB, workers {p['worker_peaks_mib']} MiB, "
@@ -225,7 +231,8 @@ def render(record: dict, command: str) -> str:
             rows_out.append([f"{name} / {p['step']}" if p["step"] != name else name, p["wall_s"], p["job_cpu_s"],
                              p["workers_cpu_s"], p["job_peak_mib"], " / ".join(map(str, p["worker_peaks_mib"])) or "-",
                              p["read_mb"], p["written_mb"]])
-        rows_out.append([f"**{name}** (started {s['started_utc']} UTC, load {s['load_start']} -> {s['load_end']})",
+        cut = "" if s.get("completed", True) else ", **cut short**"
+        rows_out.append([f"**{name}** (started {s['started_utc']} UTC, load {s['load_start']} -> {s['load_end']}{cut})",
                          s["wall_s"], "", "", "", "", "", f"on disk: {s['disk_mb']}"])
     lines.append(markdown_table(["step", "wall (s)", "job CPU (s)", "workers CPU (s)", "job peak RSS (MiB)",
                                  "peak RSS per worker process (MiB)", "read (MB)", "written (MB)"], rows_out))
@@ -243,12 +250,13 @@ def register(bench_app) -> None:
         tile_size: int = typer.Option(1024, "--tile-size", min=32, help="Tile side (px)."),
         lights: int = typer.Option(16, "--lights", min=9, help="Lights (images) per tile."),
         overlap: float = typer.Option(0.15, "--overlap", min=0.05, max=0.5, help="Tile overlap (fraction)."),
-        steps: str = typer.Option(",".join(STEPS), "--steps", help="Steps to run (those not yet in bigrun.json "
-                                                                    "if not named)."),
+        steps: str = typer.Option(",".join(STEPS), "--steps", help="Steps to run, in order, each from its start (the "
+                                                                    "campaign reuses the tile fits already done)."),
         rti: bool = typer.Option(True, "--rti/--no-rti", help="Export relight/ and rti.ptm too, as the demo does."),
         write: bool = typer.Option(False, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
     ) -> None:
         """One large demo campaign end to end (simulate, lights + fit + stitch, export), per step measured."""
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a step stopped by `kill` is still recorded
         run = Run(out, tiles, tile_size, lights, overlap)
         for name in [s.strip() for s in steps.split(",") if s.strip()]:
             if name not in STEPS:
