@@ -257,10 +257,13 @@ def register(bench_app) -> None:
     ) -> None:
         """One large demo campaign end to end (simulate, lights + fit + stitch, export), per step measured."""
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a step stopped by `kill` is still recorded
+        names = [s.strip() for s in steps.split(",") if s.strip()]
+        unknown = [n for n in names if n not in STEPS]
+        if unknown or not names:
+            raise typer.BadParameter(f"--steps: {', '.join(map(repr, unknown)) or 'none'} given; name steps of "
+                                     f"{', '.join(STEPS)}")
         run = Run(out, tiles, tile_size, lights, overlap)
-        for name in [s.strip() for s in steps.split(",") if s.strip()]:
-            if name not in STEPS:
-                raise typer.BadParameter(f"--steps: {name!r} is not one of {', '.join(STEPS)}")
+        for name in names:
             typer.echo(f"{time.strftime('%H:%M:%S', time.gmtime())} {name}")
             fn = getattr(run, name)
             run.step(name, (lambda s: fn(s, rti=rti)) if name == "export" else fn)
