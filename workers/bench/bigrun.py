@@ -33,7 +33,7 @@ import typer
 from workers.bench.common import machine_line, markdown_table, write_section
 
 STEPS = ("simulate", "campaign", "export")
-SECTION = "bigrun (issue 29: one campaign of >= 100 Mpx of mosaic end to end)"
+SECTION = "bigrun record (issue 29)"
 
 
 def folder_bytes(path: Path) -> int:
