@@ -8,22 +8,20 @@ from __future__ import annotations
 import logging
 import os
 import secrets
-import uuid
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import JSONResponse
 from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from api.db import make_engine, make_sessionmaker, migrate
+from api.errors import add_error_handlers
 from api.iiif import RendererCache
 from api.limits import BodyLimit, Lockout, RateLimit, SecurityHeaders, Slots
 from api.routes import campaigns, files, health, institutions, jobs, results, uploads
 from api.settings import Settings, load_settings
-from api.storage import Storage, UploadRefused
-from pipeline.errors import CaptureError, TesseraError
+from api.storage import Storage
 from pipeline.io.atomic import read_or_create_secret
 
 logger = logging.getLogger(__name__)
@@ -65,7 +63,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.renderers = RendererCache()
         app.state.runner = None
         if settings.run_jobs:
-            from api.jobs import JobRunner  # lazy: api.jobs, loaded when lifespan() runs
+            from api.jobs.runner import JobRunner  # lazy: api.jobs.runner (and dask), loaded when lifespan() runs
 
             app.state.runner = JobRunner(settings, app.state.sessionmaker, app.state.storage, app.state.secret)
             app.state.runner.start()
@@ -104,29 +102,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                             "Tus-Extension", "Tus-Max-Size"],
         )
 
-    @app.exception_handler(CaptureError)
-    async def _capture_error(_request: Request, exc: CaptureError) -> JSONResponse:
-        return JSONResponse(status_code=422, content={
-            "detail": f"capture set validation failed: {len(exc.problems)} problem(s)",
-            "problems": [{"path": Path(str(p.path)).name, "line": p.line, "message": p.message}
-                         for p in exc.problems],
-        })
-
-    @app.exception_handler(Exception)
-    async def _internal(request: Request, exc: Exception) -> JSONResponse:
-        error_id = uuid.uuid4().hex[:12]
-        logger.error("%s %s failed (error id %s)", request.method, request.url.path, error_id, exc_info=exc)
-        return JSONResponse(status_code=500, content={
-            "detail": f"internal error (error id {error_id}); the operator finds the details in the server's log"})
-
-    @app.exception_handler(UploadRefused)
-    async def _refused(_request: Request, exc: UploadRefused) -> JSONResponse:
-        return JSONResponse(status_code=exc.status, content={"detail": str(exc)})
-
-    @app.exception_handler(TesseraError)
-    async def _tessera_error(_request: Request, exc: TesseraError) -> JSONResponse:
-        return JSONResponse(status_code=422, content={"detail": str(exc)})
-
+    add_error_handlers(app)
     for module in (health, institutions, campaigns, files, uploads, jobs, results):
         app.include_router(module.router, prefix=settings.api_prefix)
     return app

@@ -27,7 +27,7 @@ PRELOAD = ["distributed", "numpy", "dask.array", "zarr", "workers.preload"]
 THREAD_ENVIRON = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 #: the commands that start a local cluster
-LOCAL_CLUSTER_COMMANDS = frozenset({"fit", "run", "ingest", "demo"})
+LOCAL_CLUSTER_COMMANDS = frozenset({"fit", "run", "job", "ingest", "demo"})
 
 
 def available() -> bool:

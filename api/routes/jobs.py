@@ -22,9 +22,9 @@ from api import crud, models
 from api.callbacks import CallbackRefused, resolve
 from api.checks import LocalTile, StoreTile, check_tile
 from api.deps import CurrentInstitution, Limit, LogLimit, SessionDep, SettingsDep, Skip, StorageDep
-from api.jobs import add_log
-from api.routes.uploads import expire_uploads
+from api.jobs.records import add_log
 from api.schemas.jobs import JobCreate, JobLogPublic, JobLogsPublic, JobPublic, JobsPublic, job_public
+from api.uploads import expire_uploads
 
 router = APIRouter(tags=["jobs"])
 

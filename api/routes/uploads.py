@@ -22,12 +22,11 @@ import os
 import secrets
 import time
 from datetime import datetime, timedelta, timezone
-from email.utils import format_datetime
 from functools import partial
 
 from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from sqlalchemy import delete, func, or_, select, update
+from sqlalchemy import func, or_, select, update
 from starlette.requests import ClientDisconnect
 
 from api import crud, models
@@ -36,6 +35,7 @@ from api.limits import BodyTooSlow, decimal
 from api.routes.files import check_stored_bytes, commit_files
 from api.archives import Limits, stage_archive
 from api.storage import StoredFile, UploadRefused, check_file_name
+from api.uploads import upload_expires
 
 router = APIRouter(prefix="/uploads", tags=["uploads"])
 
@@ -113,48 +113,14 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
     session.commit()
     location = f"{public_base(request)}{settings.api_prefix}/uploads/{upload.id}"
     return Response(status_code=201, headers=_tus_headers(Location=location, **{
-        "Upload-Offset": "0", "Upload-Expires": _expires(upload, settings)}))
-
-
-def _expires(upload: models.Upload, settings) -> str:
-    """When the upload is deleted unless bytes arrive: the earlier of its age limit and its idle limit."""
-    def aware(at: datetime) -> datetime:
-        return at if at.tzinfo else at.replace(tzinfo=timezone.utc)
-
-    old = aware(upload.created_at) + timedelta(hours=settings.upload_expire_hours)
-    idle = aware(upload.active_at or upload.created_at) + timedelta(seconds=settings.upload_idle_seconds)
-    return format_datetime(min(old, idle), usegmt=True)
-
-
-def expire_uploads(session, storage, settings, *, campaign_id: str | None = None) -> int:
-    """Delete the incomplete uploads (and their bytes) created more than ``upload_expire_hours`` ago or
-    idle for ``upload_idle_seconds`` (no bytes landed; a never PATCHed one: since it was created), of
-    one campaign or of all; returns how many. Each is one ``DELETE ... WHERE`` that also requires that
-    no PATCH holds it, so a PATCH that claims it meanwhile keeps it."""
-    U = models.Upload
-    now = datetime.now(timezone.utc)
-    due = (U.completed_at.is_(None), or_(U.writer.is_(None), U.writer_until < now),
-           or_(U.created_at < now - timedelta(hours=settings.upload_expire_hours),
-               func.coalesce(U.active_at, U.created_at) < now - timedelta(seconds=settings.upload_idle_seconds)))
-    query = select(U.id).where(*due)
-    if campaign_id is not None:
-        query = query.join(models.Tile, U.tile_id == models.Tile.id).where(models.Tile.campaign_id == campaign_id)
-    n = 0
-    for upload_id in session.scalars(query.limit(10_000)).all():
-        if session.execute(delete(U).where(U.id == upload_id, *due)
-                           .execution_options(synchronize_session=False)).rowcount:
-            session.commit()
-            storage.upload_part(upload_id).unlink(missing_ok=True)
-            n += 1
-    session.commit()
-    return n
+        "Upload-Offset": "0", "Upload-Expires": upload_expires(upload, settings)}))
 
 
 @router.head("/{upload_id}")
 def upload_offset(upload_id: str, request: Request, institution: CurrentInstitution,
                   session: SessionDep, settings: SettingsDep) -> Response:
     upload = crud.get_upload(session, institution, upload_id)
-    extra = {} if upload.completed_at else {"Upload-Expires": _expires(upload, settings)}
+    extra = {} if upload.completed_at else {"Upload-Expires": upload_expires(upload, settings)}
     return Response(status_code=200, headers=_tus_headers(**{
         "Upload-Offset": str(upload.offset), "Upload-Length": str(upload.length), **extra}))
 

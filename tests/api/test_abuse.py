@@ -291,7 +291,7 @@ def _ended_jobs(client, cid, urls) -> list[str]:
 
 
 def _runner(client):
-    from api.jobs import JobRunner
+    from api.jobs.runner import JobRunner
 
     app = client.app
     return JobRunner(app.state.settings, app.state.sessionmaker, app.state.storage, app.state.secret)
@@ -314,7 +314,7 @@ def test_callbacks_are_signed_and_sent_outside_the_runner_tick(make_client, capt
     try:
         jobs = _ended_jobs(client, cid, [slow.url] * 4 + [fast.url, broken.url])
         t0 = time.perf_counter()
-        runner._send_callbacks()
+        runner.callbacks.send()
         assert time.perf_counter() - t0 < 2.5  # the tick only hands them to the pool (serially: 20 s)
         wait_for(lambda: _callback_state(client, h, jobs[4]) == "delivered", 4.0, 0.02, "the fast callback")
         assert len(slow.got) == 0  # still answering slowly: the fast one did not wait for them
@@ -360,7 +360,7 @@ def test_a_callback_host_that_rebinds_to_loopback_is_not_called(make_client, cap
         s.commit()
     runner = _runner(client)
     try:
-        runner._send_callbacks()
+        runner.callbacks.send()
         wait_for(lambda: _callback_state(client, h, job) == "failed", 5, 0.05, "the refused callback")
         assert hook.got == []
     finally:
@@ -617,7 +617,7 @@ def test_capture_problems_carry_no_server_path(make_client, capture):
 
 
 def test_a_failed_job_shows_an_error_id_not_a_traceback(make_client, capture, caplog):
-    from api.jobs import execute_job
+    from api.jobs.attempt import execute_job
 
     client = make_client()
     h, cid = _ready(client, capture)
@@ -631,9 +631,9 @@ def test_a_failed_job_shows_an_error_id_not_a_traceback(make_client, capture, ca
         row.status, row.owner, row.attempts = "running", "test/1", 1
         s.commit()
     with caplog.at_level("ERROR", logger="api.jobs"):
-        status = execute_job(job, "test/1", client.app.state.settings.sqlalchemy_url,
-                             str(storage.capture_dir(me, cid)), str(out), {}, None, "tests.api.jobfuncs:explode",
-                             10.0, export=False)
+        description = {"campaign": str(storage.capture_dir(me, cid)), "out": str(out), "export": False,
+                       "function": "tests.api.jobfuncs:explode"}
+        status = execute_job(job, "test/1", client.app.state.settings.sqlalchemy_url, description, None, 10.0)
     assert status == "failed"
     got = client.get(f"{PREFIX}/jobs/{job}", headers=h).json()
     logs = "\n".join(e["message"] for e in client.get(f"{PREFIX}/jobs/{job}/logs", headers=h).json()["data"])
@@ -645,7 +645,7 @@ def test_a_failed_job_shows_an_error_id_not_a_traceback(make_client, capture, ca
 
 
 def test_the_export_names_its_source_relative_to_the_campaign(make_client, capture, tmp_path):
-    from api.jobs import export_result
+    from workers.job import export_result
     from pipeline.io.result import write_result
 
     rng = np.random.default_rng(0)
@@ -769,7 +769,7 @@ def test_a_tile_in_an_object_store_is_checked_from_its_headers(capture, tmp_path
 
 def test_a_job_that_fails_validation_names_the_files_relative_to_the_campaign(tmp_path):
     """The pixel checks run in the job: its error lists each problem with the tile's path, no server path."""
-    from api.jobs import tenant_message
+    from api.errors import tenant_message
     from pipeline.errors import CaptureError, Problem
 
     root = tmp_path / "srv" / "campaigns" / "c" / "capture"

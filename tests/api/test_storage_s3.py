@@ -115,19 +115,19 @@ def test_a_job_stages_its_files_in_and_its_result_out(tmp_path):
     """The worker side of a store job: capture in from the store, result + export out, scratch removed."""
     import fsspec
 
-    from api.jobs import _finished_result, _StagedJob
+    from workers.job import JobStore, StagedJob, finished_result
     from pipeline.io.result import create_result
 
     fs = fsspec.filesystem("memory")
     root = f"/job-{uuid.uuid4().hex[:8]}"
     fs.pipe_file(f"{root}/capture/campaign.json", b'{"name": "c"}')
     fs.pipe_file(f"{root}/capture/t00/a.lp", b"1\na.png 0 0 1\n")
-    store = {"url": f"memory://{root}", "options": {}, "scratch": str(tmp_path / "scratch")}
-    staged = _StagedJob(store, f"memory://{root}/capture", f"memory://{root}/jobs/j1/result", "j1")
+    store = JobStore(url=f"memory://{root}", scratch=str(tmp_path / "scratch"))
+    staged = StagedJob(store, f"memory://{root}/capture", f"memory://{root}/jobs/j1/result", "j1")
     campaign, out = staged.fetch()
     assert Path(campaign, "t00", "a.lp").read_bytes() == b"1\na.png 0 0 1\n"
     assert Path(campaign, "campaign.json").is_file() and not Path(out).exists()
-    assert not _finished_result(Path(out))  # nothing finished yet: the job runs
+    assert not finished_result(Path(out))  # nothing finished yet: the job runs
     create_result(out, height=8, width=8, n_coefficients=6, attrs={}, chunk=8, layers=("mean",))
     (Path(out).parent / "export").mkdir()
     (Path(out).parent / "export" / "index.html").write_text("<html>")
@@ -402,9 +402,9 @@ def _guard_fetches(monkeypatch) -> list[str]:
     """Every tree copied out of the store by this process (the service and its dask threads), recorded;
     a copy of anything under a job's folder (tile results, the mosaic, the export) fails, but for a
     tile's fitted blocks (``<tile>.zarr.partial``), which the tile's own fit task restores."""
-    import api.jobs
     import api.storage
     import storage.store
+    import workers.job.staging
 
     real = storage.store.fetch_tree
     sources: list[str] = []
@@ -415,7 +415,7 @@ def _guard_fetches(monkeypatch) -> list[str]:
             raise AssertionError(f"{source}: a job's file copied out of the store")
         return real(fs, source, local)
 
-    for module in (storage.store, api.jobs, api.storage):
+    for module in (storage.store, workers.job.staging, api.storage):
         monkeypatch.setattr(module, "fetch_tree", guarded)
     return sources
 
@@ -441,7 +441,7 @@ def test_a_2x2_campaign_is_stitched_and_exported_in_the_store(tmp_path, s3_serve
     """The job's machine copies no tile result nor the mosaic out of the store (every copy out of the
     store is guarded: dask runs in threads of this process); the export in the store is the local
     export of the same mosaic, byte for byte, and the service serves it."""
-    from api.jobs import public_erti
+    from workers.job import public_erti
     from pipeline.io.export_iiif import export_iiif
     from pipeline.io.result import open_result
     from tests.api.test_e2e import LiveServer

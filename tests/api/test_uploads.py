@@ -125,7 +125,7 @@ def test_incomplete_uploads_expire(client, target, settings):
     from email.utils import parsedate_to_datetime
 
     from api import models
-    from api.routes.uploads import expire_uploads
+    from api.uploads import expire_uploads
 
     h, cid = target
     old = create(client, h, cid, b"0123456789", name="old.png")

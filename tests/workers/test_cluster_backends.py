@@ -76,12 +76,12 @@ def test_an_address_through_scheduler_for_is_used_and_left_running():
 def test_the_service_runner_gets_its_client_from_workers_cluster(tmp_path, monkeypatch):
     """TESSERA_CLUSTER=ADDRESS: the runner's client is workers.cluster's, on that scheduler, and the
     runner does not own (close) it; the default is the local cluster workers.cluster starts."""
-    import api.jobs
+    import api.jobs.runner
     import workers.cluster
-    from api.jobs import JobRunner
+    from api.jobs.runner import JobRunner
     from api.settings import Settings
 
-    assert api.jobs.get_client is workers.cluster.get_client  # the runner's is workers.cluster's
+    assert api.jobs.runner.get_client is workers.cluster.get_client  # the runner's is workers.cluster's
     made = []
     real = workers.cluster.get_client
 
@@ -89,7 +89,7 @@ def test_the_service_runner_gets_its_client_from_workers_cluster(tmp_path, monke
         made.append((args, kwargs))
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(api.jobs, "get_client", spy)
+    monkeypatch.setattr(api.jobs.runner, "get_client", spy)
     with cd.local_cluster(1) as cluster:
         monkeypatch.setenv("TESSERA_CLUSTER", cluster.scheduler_address)
         settings = Settings(data_dir=tmp_path)

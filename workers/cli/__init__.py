@@ -35,6 +35,7 @@ COMMANDS = (
     "view",
     "stitch",
     "run",
+    "job",
     "serve",
     "bench",
     "demo",
