@@ -185,7 +185,7 @@ class Attempt:
                 self.steps_done = list(s.get(models.Job, self.job_id).steps_done or [])
             spec = JobSpec.model_validate(job)
             result = run_job(spec, scheduler=self.scheduler, progress=self.progress, note=self.note,
-                             label=self.job_id)
+                             label=f"job-{self.job_id}")
         except Exception as exc:  # stopped on purpose, or the job failed
             return self.failed(exc, campaign)
         return Outcome("succeeded", {"progress": 1.0, "result_path": result, "error": None}, "finished", "info")

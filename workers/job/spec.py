@@ -75,6 +75,17 @@ class JobSpec(BaseModel):
         return self.store is not None and self.function == DEFAULT_FUNCTION
 
 
+def _explain(path: Path, exc: ValidationError) -> str:
+    """One line per problem: the file, the field and the value given, what is wrong."""
+    lines = []
+    for err in exc.errors():
+        shown = err.get("input")
+        value = f" {shown!r}" if err["loc"] and isinstance(shown, (str, int, float, bool)) else ""
+        where = ".".join(map(str, err["loc"]))
+        lines.append(f"{path}: {where + value + ': ' if where else ''}{err['msg'].removeprefix('Value error, ')}")
+    return "\n".join(lines)
+
+
 def load_job(path: str | Path) -> JobSpec:
     """The job description in the JSON file ``path``; relative local paths are taken from its folder.
 
@@ -95,8 +106,7 @@ def load_job(path: str | Path) -> JobSpec:
     try:
         spec = JobSpec.model_validate(doc)
     except ValidationError as exc:
-        raise ParameterError("\n".join(f"{path}: {'.'.join(map(str, e['loc']))}: "
-                                       f"{e['msg'].removeprefix('Value error, ')}" for e in exc.errors())) from None
+        raise ParameterError(_explain(path, exc)) from None
     if spec.store is not None:
         return spec
     root = path.resolve().parent

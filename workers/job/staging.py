@@ -33,7 +33,7 @@ class StagedJob:
         self.parent = self.out.rsplit("/", 1)[0]
         root = Path(store.scratch or tempfile.gettempdir())
         root.mkdir(parents=True, exist_ok=True)
-        self.scratch = Path(tempfile.mkdtemp(prefix=f"job-{label}-", dir=root))
+        self.scratch = Path(tempfile.mkdtemp(prefix=f"{label}-", dir=root))
         self.local_out = self.scratch / "job" / Path(self.out).name
 
     def fetch(self, *, capture: bool = True) -> tuple[str, str]:
