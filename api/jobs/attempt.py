@@ -34,8 +34,8 @@ from api.errors import rule_of, tenant_message
 from api.jobs.records import TIME_LIMIT, add_log, over_time, utcnow
 from api.jobs.stopping import Spawned
 from workers.job import JobSpec, JobStopped, run_job
-from workers.lineage import current_task
-from workers.storeio import worker_closing
+from workers.runtime.lineage import current_task
+from workers.store.worker import worker_closing
 
 logger = logging.getLogger(__name__)
 

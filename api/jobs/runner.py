@@ -1,7 +1,7 @@
 """The job runner: one per service process, it claims queued jobs and submits their attempts to dask.
 
 A :class:`JobRunner` submits :func:`api.jobs.attempt.execute_job` for each job it claims to the
-cluster of :func:`workers.cluster.get_client`: a ``LocalCluster`` the service starts, an existing
+cluster of :func:`workers.runtime.cluster.get_client`: a ``LocalCluster`` the service starts, an existing
 scheduler (``TESSERA_CLUSTER=tcp://...``), or a SLURM / Kubernetes cluster
 (``TESSERA_CLUSTER=slurm|kubernetes`` + ``TESSERA_CLUSTER_CONFIG``). Each tick it also
 
@@ -42,9 +42,9 @@ from api.limits import prune
 from api.settings import Settings
 from api.storage import Storage
 from api.uploads import expire_uploads
-from workers.backends import load_cluster_config, resolve_cluster
-from workers.cluster import get_client
-from workers.lineage import running_workers
+from workers.runtime.backends import load_cluster_config, resolve_cluster
+from workers.runtime.cluster import get_client
+from workers.runtime.lineage import running_workers
 
 logger = logging.getLogger(__name__)
 
@@ -255,7 +255,7 @@ class JobRunner:
 
     def _free(self, job_id: str, future) -> None:
         """Stop a stopped job's tasks (in the runner's pool, so the tick does not wait): find the workers
-        running its task and what that spawned (:func:`workers.lineage.running_workers`), cancel its
+        running its task and what that spawned (:func:`workers.runtime.lineage.running_workers`), cancel its
         future and restart those workers (:func:`stop_tasks`)."""
         try:
             workers = running_workers(self.client, future.key)

@@ -1,8 +1,8 @@
 """Stopping a stopped job's tasks: the dask workers that compute them are restarted.
 
 dask cannot interrupt a task's thread. A job that stops (cancelled, past its time limit, taken over)
-finds the workers computing its task and what that task spawned (:func:`workers.lineage.running_workers`)
-and restarts them, whose nannies kill them within :data:`workers.lineage.KILL_WAIT` seconds and start
+finds the workers computing its task and what that task spawned (:func:`workers.runtime.lineage.running_workers`)
+and restarts them, whose nannies kill them within :data:`workers.runtime.lineage.KILL_WAIT` seconds and start
 new ones: :func:`stop_tasks`, by the runner (:meth:`api.jobs.runner.JobRunner._free`) or by the
 attempt itself as it ends (:class:`Spawned`).
 """
@@ -14,8 +14,8 @@ import logging
 from distributed import Future, get_worker
 
 from api.jobs.records import add_log
-from workers.cluster import get_client
-from workers.lineage import restart_workers, running_workers
+from workers.runtime.cluster import get_client
+from workers.runtime.lineage import restart_workers, running_workers
 
 logger = logging.getLogger(__name__)
 
@@ -23,8 +23,8 @@ __all__ = ["Spawned", "stop_tasks"]
 
 
 def stop_tasks(client, factory, job_id: str, workers: dict[str, str | None]) -> None:
-    """Restart ``workers`` (:func:`workers.lineage.running_workers` of a stopped job's task), whose
-    nannies kill them within :data:`workers.lineage.KILL_WAIT` seconds and start new ones, and say in
+    """Restart ``workers`` (:func:`workers.runtime.lineage.running_workers` of a stopped job's task), whose
+    nannies kill them within :data:`workers.runtime.lineage.KILL_WAIT` seconds and start new ones, and say in
     the job's log what was done."""
     if not workers:
         return

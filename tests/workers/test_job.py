@@ -149,3 +149,13 @@ def test_tessera_job_refuses_a_bad_description_in_one_line(tmp_path, run_cli):
     assert code == 2 and out == ""
     assert err.strip().splitlines() == [f"tessera: error: {tmp_path / 'job.json'}: export 'maybe': Input should be a "
                                         "valid boolean, unable to interpret input"]
+
+
+def test_the_service_s_default_job_is_the_library_s_campaign_job():
+    """Else a store job of the default function would be staged whole instead of run as tasks on the store."""
+    from api.settings import Settings
+    from workers.job import DEFAULT_FUNCTION, load_function
+    from workers.campaign.run import run_campaign
+
+    assert Settings.model_fields["job_function"].default == DEFAULT_FUNCTION
+    assert load_function(DEFAULT_FUNCTION) is run_campaign

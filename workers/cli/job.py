@@ -27,10 +27,10 @@ def register(app: typer.Typer) -> None:
         as a library"): the campaign folder and the result (or their URLs in a store), the options of
         `tessera run`, whether to export. A finished result at `out` is reused, as a re-run attempt does.
         """
-        from workers.backends import resolve_cluster  # lazy: workers.backends, loaded when job_cmd() runs, not at every command's start
-        from workers.cluster import client_for, scheduler_for  # lazy: workers.cluster (dask), loaded when job_cmd() runs
+        from workers.runtime.backends import resolve_cluster  # lazy: workers.runtime.backends, loaded when job_cmd() runs, not at every command's start
+        from workers.runtime.cluster import client_for, scheduler_for  # lazy: workers.runtime.cluster (dask), loaded when job_cmd() runs
         from workers.job import load_job, run_job  # lazy: workers.job (the campaign, the fit), loaded when job_cmd() runs
-        from workers.progress import terminal_progress  # lazy: workers.progress, loaded when job_cmd() runs, not at every command's start
+        from workers.runtime.progress import terminal_progress  # lazy: workers.runtime.progress, loaded when job_cmd() runs, not at every command's start
 
         job = load_job(description)
         with scheduler_for(resolve_cluster(cluster, scheduler), cluster_config) as address, \

@@ -14,8 +14,8 @@ from pathlib import Path
 from pipeline.io.atomic import atomic_file
 from pipeline.io.export_iiif import export_iiif
 from pipeline.io.result import open_result
-from workers.cluster import client_for
-from workers.storeexport import export_in_store
+from workers.runtime.cluster import client_for
+from workers.store.export import export_in_store
 
 __all__ = ["campaign_name", "export_result", "export_stored_result", "public_erti"]
 

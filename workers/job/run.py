@@ -4,7 +4,7 @@
 
 1. a campaign job in a store (:attr:`JobSpec.in_store`): the tiles' fits, the stitch and the export
    are tasks on the cluster that read and write the store; only the campaign's description comes to
-   this machine (:func:`workers.storecampaign.run_campaign_in_store`,
+   this machine (:func:`workers.store.campaign.run_campaign_in_store`,
    :func:`workers.job.export.export_stored_result`);
 2. any other job in a store: its capture files are staged into a scratch folder, it runs there as on
    local files (3), and its result and export are put back (:class:`workers.job.staging.StagedJob`);
@@ -29,7 +29,7 @@ from pipeline.errors import CaptureError
 from workers.job.export import campaign_name, export_result, export_stored_result
 from workers.job.spec import JobSpec
 from workers.job.staging import StagedJob, finished_in_store, finished_result
-from workers.storecampaign import run_campaign_in_store
+from workers.store.campaign import run_campaign_in_store
 
 logger = logging.getLogger(__name__)
 

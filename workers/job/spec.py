@@ -28,7 +28,7 @@ from storage.store import is_url
 __all__ = ["DEFAULT_FUNCTION", "JobSpec", "JobStore", "load_job"]
 
 #: what a job runs unless its description names another ``module:function`` of the same signature
-DEFAULT_FUNCTION = "workers.campaign:run_campaign"
+DEFAULT_FUNCTION = "workers.campaign.run:run_campaign"
 
 
 class JobStore(BaseModel):
