@@ -89,10 +89,7 @@ def create_upload(request: Request, institution: CurrentInstitution, session: Se
     campaign = crud.get_campaign(session, institution, meta["campaign"])
     crud.refuse_if_busy(session, campaign)
     tile = crud.get_tile(session, campaign, meta["tile"])
-    try:
-        name = check_file_name(meta["filename"])
-    except UploadRefused as exc:
-        raise HTTPException(exc.status, detail=str(exc)) from None
+    name = check_file_name(meta["filename"])  # a refused name: its status by the one table (api.errors)
     sha = meta.get("sha256", "").lower() or None
     if sha is not None and (len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha)):
         raise HTTPException(400, detail="Upload-Metadata sha256 must be 64 hex digits")
@@ -328,7 +325,7 @@ def _finish(session, storage, settings, institution, upload: models.Upload) -> N
             session.delete(upload)
             session.commit()
             part.unlink(missing_ok=True)
-            raise HTTPException(exc.status, detail=f"{exc} (the upload was deleted)") from None
+            raise UploadRefused(f"{exc} (the upload was deleted)", exc.status) from None
         part.unlink(missing_ok=True)
     else:
         staged = [StoredFile(upload.filename, part, upload.length, sha)]
