@@ -139,11 +139,11 @@ def test_a_job_stages_its_files_in_and_its_result_out(tmp_path):
     assert fs.cat_file(f"{root}/jobs/j1/export.zip") == b"PK"
     staged.cleanup()
     assert list((tmp_path / "scratch").iterdir()) == []  # the scratch folder is gone
-    again = _StagedJob(store, f"memory://{root}/capture", f"memory://{root}/jobs/j1/result", "j1")
+    again = StagedJob(store, f"memory://{root}/capture", f"memory://{root}/jobs/j1/result", "j1")
     _, out2 = again.fetch()  # a re-run finds the finished result in the store and reuses it
-    assert _finished_result(Path(out2))
+    assert finished_result(Path(out2))
     again.cleanup()
-    empty = _StagedJob(store, f"memory://{root}/nothing", f"memory://{root}/jobs/j2/result", "j2")
+    empty = StagedJob(store, f"memory://{root}/nothing", f"memory://{root}/jobs/j2/result", "j2")
     with pytest.raises(FileNotFoundError, match="no capture files at memory://"):
         empty.fetch()
     empty.cleanup()
