@@ -15,6 +15,9 @@ tiles of :data:`TILE` pixels whose luminances stay in cache, each step a loop ov
 pixels that compiles to SIMD. The pixels it does not take (``todo``) go through the numpy path of ``fit_block``
 unchanged, so every rule of the fit (masks, fallbacks, flags) has one definition.
 
+The numba kernel ``_kernel`` stays one long function: its steps share the tile's luminances and
+running sums in registers and cache, and splitting it into calls would cost speed.
+
 The arithmetic is the numpy path's, in the fit's working precision (float32 by default, float64
 on request; the samples are decoded to float64 first), summed in a different order (per pixel,
 over the lights in order): the layers agree to rounding (tests/pipeline/test_fastfit.py compares
@@ -318,6 +321,15 @@ def max_channel_sum(values: np.ndarray) -> int:
     return int(_max_channel_sum(readonly(flat))) if flat.shape[0] else 0
 
 
+def _glossy_classes(gloss_classes, n: int) -> np.ndarray:
+    """(n,) bool: which of the ``n`` MV classes may be glossy (those of ``gloss_classes`` in range)."""
+    glossy = np.zeros(n, dtype=np.bool_)
+    for c in () if gloss_classes is None else gloss_classes:
+        if 0 <= c < n:
+            glossy[c] = True
+    return glossy
+
+
 def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, gamma, gloss_detect,
               glossy_all, thresholds, gloss_classes, n_classes, ps_refit=True):
     """Fit the pixels the fused kernel can take.
@@ -383,11 +395,7 @@ def fused_fit(raw, *, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do
     refitted = np.zeros(P, dtype=np.bool_)
     use_classes = thresholds is not None and gloss_classes is not None
     thr = np.asarray(thresholds if thresholds is not None else (), dtype=np.float64)
-    class_glossy = np.zeros(max(n_classes, len(thr) + 1), dtype=np.bool_)
-    if gloss_classes is not None:
-        for c in gloss_classes:
-            if 0 <= c < class_glossy.size:
-                class_glossy[c] = True
+    class_glossy = _glossy_classes(gloss_classes, max(n_classes, len(thr) + 1))
     lut = np.zeros(0, ft) if lut is None else lut
     _kernel(
         readonly(raw.reshape(N, P * ch), contiguous=False), ch, float(scale), float(sat_level), float(shadow_floor),

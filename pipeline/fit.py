@@ -12,7 +12,8 @@ path over a whole image, and the recipe a blockwise engine reproduces:
 3. ``options = options.replace(thresholds=thresholds)``; ``fit_block`` per block;
 4. ``classes = classify(layers['mean'], thresholds)``.
 
-Samples and fallbacks (each pixel's reasons are bits of ``flags``, names in :data:`FLAG_BITS`):
+Samples and fallbacks (each pixel's reasons are bits of ``flags``, names in :data:`FLAG_BITS`; the
+arithmetic is :mod:`pipeline.pixelfit`'s):
 
 - a sample is *shadowed* if ``L < shadow_floor``, *saturated* if any channel is at or above
   ``saturation_ceiling * full_range`` (``full_range`` the dtype's maximum for integer input, 1.0
@@ -29,18 +30,16 @@ Samples and fallbacks (each pixel's reasons are bits of ``flags``, names in :dat
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 
-from pipeline import cuts
+from pipeline import cuts, pixelfit
 from pipeline.bases import design_matrix, get_basis
 from pipeline.errors import FitError, ParameterError
-from pipeline.gloss import gloss, mean_variance
-from pipeline.luminance import global_scale, pixel_colour, srgb_to_linear
-from pipeline.normals import ps_normals, ptm_normals
+from pipeline.gloss import mean_variance
+from pipeline.luminance import global_scale
 from pipeline.options import FitOptions  # the fit's options; also importable from here
-from pipeline.solvers import Conditioning, condition_report, predict, pseudo_inverse, solve
+from pipeline.pixelfit import FLAG_BITS, channel_stats, fit_checked_block, full_range
+from pipeline.solvers import condition_report
 
 __all__ = [
     "FLAG_BITS",
@@ -56,30 +55,8 @@ __all__ = [
     "mean_value",
 ]
 
-#: Reason bits of the ``flags`` layer (bit index).
-FLAG_BITS = {
-    "few_valid": 0,  # fewer than min_valid valid samples: fitted on all finite samples
-    "black": 1,  # black in every image: coefficients 0, rgb (1, 1, 1)
-    "saturated": 2,  # saturated in every image
-    "rank_deficient": 3,  # system rank deficient / too ill-conditioned: truncated-SVD solution
-    "regularised": 4,  # Tikhonov lambda > 0 applied
-    "lts_not_converged": 5,  # lts C-steps hit lts_max_iter
-    "normal_fallback": 6,  # normal not from the method (see pipeline.normals)
-    "colour_fallback": 7,  # colour source sample was black: rgb (1, 1, 1)
-    "missing_samples": 8,  # some input samples were NaN/Inf (ignored)
-    "nonfinite_output": 9,  # a layer value was not finite and was replaced by 0 (should not happen)
-    "basis_fallback": 10,  # learnt basis: too few valid samples, coefficients fitted on every finite sample
-}
-
 #: Layers fit_block returns, with their channel-first shapes.
 LAYERS = ("coefficients", "rgb", "g2", "g3", "mean", "variance", "normals", "flags")
-
-#: Pixels per band: fit_block fits larger blocks band by band (rows), so that its (pixel, light)
-#: temporaries stay a few MB (cache-sized, below malloc's mmap threshold) instead of ~100 MB each
-#: for a 512 x 512 block, which were page-faulted in afresh for every block. Measured on a
-#: 512^2 x 48 block (float64, 2-core machine): 0.99 s whole, 0.67 s in bands of 16384 pixels.
-#: With per-pixel lights a band's (band, N, K) float64 design matrix is ~38 MB for N = 48, K = 6.
-_BAND_PIXELS = 16384
 
 
 def flag_names(flags: int) -> list[str]:
@@ -88,14 +65,6 @@ def flag_names(flags: int) -> list[str]:
 
 
 # ------------------------------------------------------------------------------------------------
-
-
-def _full_range(dtype, options: FitOptions) -> float:
-    if options.full_range is not None:
-        return float(options.full_range)
-    if np.issubdtype(dtype, np.integer):
-        return float(np.iinfo(dtype).max)
-    return 1.0
 
 
 def _check_inputs(stack, lights):
@@ -146,55 +115,6 @@ def _erti_basis(options: FitOptions) -> str:
     return "ptm" if get_basis(options.basis).learned else options.basis
 
 
-def _channel_stats(raw: np.ndarray, dt):
-    """Mean channel, max channel and finiteness of (N, P, C) samples, without a float copy of
-    the whole stack; NaN/Inf samples get m = 0 and are reported in ``finite``."""
-    ch = raw.shape[-1]
-    if np.issubdtype(raw.dtype, np.integer):
-        finite = np.ones(raw.shape[:2], dtype=bool)
-        if ch == 1:
-            c0 = raw[..., 0]
-            return c0.astype(dt), c0, finite
-        m = raw[..., 0].astype(dt)
-        mx = raw[..., 0].copy()
-        for c in range(1, ch):
-            m += raw[..., c]
-            np.maximum(mx, raw[..., c], out=mx)
-        m /= dt(ch)
-        return m, mx, finite
-    finite = np.all(np.isfinite(raw), axis=-1)
-    clean = raw if finite.all() else np.where(finite[..., None], raw, 0)
-    m = clean[..., 0].astype(dt)
-    mx = clean[..., 0].copy()
-    for c in range(1, ch):
-        m += clean[..., c]
-        np.maximum(mx, clean[..., c], out=mx)
-    m /= dt(ch)
-    return m, mx, finite
-
-
-@functools.lru_cache(maxsize=8)
-def _srgb_lut(n: int, full: float, dt) -> np.ndarray:
-    """``srgb_to_linear(i / full)`` for every integer ``i < n`` (read-only)."""
-    lut = srgb_to_linear(np.arange(n, dtype=np.float64) / full).astype(dt)
-    lut.flags.writeable = False
-    return lut
-
-
-def _linear_mean(raw: np.ndarray, full: float, dt) -> np.ndarray:
-    """Mean over the last (channel) axis of the sRGB-decoded values / full; a lookup table for
-    8/16-bit integers."""
-    if raw.dtype.kind == "u" and raw.dtype.itemsize <= 2:
-        lin = _srgb_lut(int(np.iinfo(raw.dtype).max) + 1, float(full), dt)[raw]  # contiguous gather
-        out = lin[..., 0].copy()
-        for c in range(1, raw.shape[-1]):
-            out += lin[..., c]
-        out /= dt(raw.shape[-1])
-        return out
-    v = np.where(np.isfinite(raw), raw, 0).astype(dt) / dt(full)
-    return srgb_to_linear(v).mean(axis=-1)
-
-
 def mean_value(stack: np.ndarray, *, scale: float, options: FitOptions | None = None) -> np.ndarray:
     """MV of a block (eq. 4.6), exactly as :func:`fit_block`'s ``mean`` layer.
 
@@ -214,7 +134,7 @@ def mean_value(stack: np.ndarray, *, scale: float, options: FitOptions | None = 
     if s.ndim != 4:
         raise FitError(f"stack must have shape (light, row, col, channel); got {s.shape}")
     N, R, C, ch = s.shape
-    m, _, fin = _channel_stats(s.reshape(N, R * C, ch), dt)
+    m, _, fin = channel_stats(s.reshape(N, R * C, ch), dt)
     L = np.ascontiguousarray((m / dt(scale)).T)
     mv, _ = mean_variance(L, np.ascontiguousarray(fin.T))
     return np.nan_to_num(mv).reshape(R, C).astype(np.float32)
@@ -257,46 +177,7 @@ def fit_block(stack, lights, *, scale: float, options: FitOptions | None = None,
     if get_basis(opts.basis).learned:
         return _fit_block_learned(stack, lights, scale=scale, opts=opts, model=model)
     _min_lights(opts, stack.shape[0])  # enough lights for the basis
-    return _fit_checked(stack, lights, scale=scale, opts=opts)
-
-
-def _fit_checked(stack: np.ndarray, lights: np.ndarray, *, scale: float, opts: FitOptions) -> dict[str, np.ndarray]:
-    """:func:`fit_block` on checked inputs (unit ``lights``, a known basis, enough lights)."""
-    N, R, C, ch = stack.shape
-    P = R * C
-    if P > _BAND_PIXELS and R > 1 and not _fused_takes(stack.dtype, lights, opts, N):
-        # the numpy path fits bands of rows to bound its temporaries (every pixel's result is
-        # independent of the others, so this changes nothing but the rounding of shared
-        # factorisations); the fused kernel has none and takes the block whole
-        step = max(1, _BAND_PIXELS // C)
-        parts = [
-            _fit_checked(stack[:, r : r + step], lights if lights.ndim == 2 else lights[:, r : r + step],
-                         scale=scale, opts=opts)
-            for r in range(0, R, step)
-        ]
-        return {k: np.concatenate([q[k] for q in parts], axis=-2) for k in parts[0]}
-    if lights.ndim == 4:
-        lights = np.ascontiguousarray(lights.reshape(N, P, 3).transpose(1, 0, 2))
-    layers, flags = _fit_pixels(stack.reshape(N, P, ch), lights, scale=scale, opts=opts,
-                                full=_full_range(stack.dtype, opts))
-    out = {}
-    for k, v in layers.items():
-        out[k] = v.reshape((-1, R, C) if v.ndim == 2 else (R, C))
-    bad = np.zeros((R, C), dtype=bool)
-    for k, v in out.items():
-        v = v.astype(np.float32, copy=False)
-        if not np.isfinite(v.sum(dtype=np.float64)):  # a NaN or Inf makes the float64 sum non-finite
-            nf = ~np.isfinite(v)
-            bad |= nf if v.ndim == 2 else np.any(nf, axis=0)
-            v = np.where(nf, 0.0, v).astype(np.float32)
-        out[k] = v
-    flags = flags.reshape(R, C)
-    if np.any(bad):
-        flags[bad] |= np.uint16(1 << FLAG_BITS["nonfinite_output"])
-        n = out["normals"]
-        n[:, bad] = np.array([0, 0, 1], np.float32)[:, None]
-    out["flags"] = flags
-    return out
+    return fit_checked_block(stack, lights, scale=scale, opts=opts)
 
 
 def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict[str, np.ndarray]:
@@ -312,10 +193,10 @@ def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict
                        "(pipeline.fit.learn_model on a sample of the pixels), or use fit_stack")
     layers = fit_block(stack, lights, scale=scale, options=opts.replace(basis="ptm"))
     N, R, C, ch = stack.shape
-    full = _full_range(stack.dtype, opts)
+    full = full_range(stack.dtype, opts)
     if lights.ndim == 2 and rbf_nodes.same_lights(model, lights):  # learnt on this capture's own lights
         coef, colour, fallback = rbf.project_stack(stack, model, scale=scale, sat_level=opts.saturation_ceiling * full,
-                                                   shadow_floor=opts.shadow_floor, min_valid=opts.min_valid, fused=FUSED)
+                                                   shadow_floor=opts.shadow_floor, min_valid=opts.min_valid, fused=pixelfit.FUSED)
     else:  # a campaign's basis on its nodes, or near lights: projected at this tile's own directions
         raw = np.ascontiguousarray(stack.reshape(N, R * C, ch).transpose(1, 0, 2))
         y, valid, finite = rbf.sample_mask(raw, scale=scale, sat_level=opts.saturation_ceiling * full,
@@ -360,7 +241,7 @@ def node_sample(stack, lights, *, scale: float, options: FitOptions, max_pixels:
     elif R * C > max_pixels:
         raw = raw[:, np.random.default_rng(seed).choice(R * C, max_pixels, replace=False)]
     raw = np.ascontiguousarray(raw.transpose(1, 0, 2))
-    full = _full_range(stack.dtype, options)
+    full = full_range(stack.dtype, options)
     y, _, finite = rbf.sample_mask(raw, scale=scale, sat_level=options.saturation_ceiling * full,
                                    shadow_floor=options.shadow_floor)
     # the PCA takes shadowed and saturated samples as they are: leaving out the pixels that have
@@ -398,206 +279,6 @@ def learn_model(stack, lights, *, scale: float, options: FitOptions, max_pixels:
     if sample.groups is not None:
         return rbf_nodes.learn_nodes([sample], planes=K, seed=seed)
     return rbf.learn_rbf(sample.y, sample.valid, sample.lights, planes=K, seed=seed)
-
-
-#: Whether fit_block may use the fused kernel (:mod:`pipeline.fastfit`); tests switch it off
-#: to compare with the numpy path.
-FUSED = True
-
-
-def _pixel_major(samples: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
-    """(N, P, ch) samples (of pixels ``idx``) as a contiguous (P, N, ch) array: every (P, N) array
-    of the numpy path is then contiguous along the lights, without transposes."""
-    sub = samples if idx is None else samples[:, idx]
-    return np.ascontiguousarray(sub.transpose(1, 0, 2))
-
-
-@functools.lru_cache(maxsize=16)
-def _shared_inverses(lights_bytes: bytes, n: int, basis: str, solver: str, cond: Conditioning, dtype: str, ps: bool):
-    """The design matrix, its pseudo-inverse (and its report) and the lights' pseudo-inverse of
-    shared lights, read-only: made once per set of lights, not once per band of every block."""
-
-    dt = np.dtype(dtype).type
-    lights = np.frombuffer(lights_bytes, dtype=np.float64).reshape(n, 3)
-    b = get_basis(basis)
-    A = design_matrix(lights, b, dtype=dt)
-    X, sinfo = pseudo_inverse(A, solver=solver, conditioning=cond, constant=b.constant, dtype=dt)
-    Xps = (pseudo_inverse(lights.astype(dt), solver=solver, conditioning=cond, constant=None, dtype=dt)[0]
-           if ps else np.zeros((3, n), dt))
-    for a in (A, X, Xps):
-        a.flags.writeable = False
-    return A, X, sinfo, Xps
-
-
-def _fit_pixels(samples, lights, *, scale, opts: FitOptions, full: float):
-    """Every layer of ``samples`` (N, P, ch); ``lights`` (N, 3) or (P, N, 3).
-
-    The fused kernel takes the pixels it can (see :mod:`pipeline.fastfit`), the numpy path the
-    rest. Returns (layers: dict of (K, P) / (P,) arrays, flags (P,) uint16).
-    """
-    N, P, ch = samples.shape
-    raw = samples
-    if P == 0 or not _fused_takes(raw.dtype, lights, opts, N):
-        return _fit_pixels_numpy(_pixel_major(raw), lights, scale=scale, opts=opts, full=full)
-    from pipeline import fastfit  # lazy: pipeline.fastfit, loaded when _fit_pixels() runs
-
-    dt = opts.float_dtype
-    cond = opts.conditioning
-    ps = opts.normals == "ps"
-    A, X, sinfo, Xps = _shared_inverses(lights.tobytes(), N, opts.basis, opts.solver, cond, np.dtype(dt).name, ps)
-    lut = _srgb_lut(int(np.iinfo(raw.dtype).max) + 1, float(full), dt) if ps and opts.encoding == "srgb" else None
-    if opts.thresholds is not None:
-        glossy_all = opts.gloss_classes is None
-    else:
-        glossy_all = opts.gloss_classes is None or 0 in opts.gloss_classes
-    fast = fastfit.fused_fit(
-        raw, scale=scale, sat_level=opts.saturation_ceiling * full, shadow_floor=opts.shadow_floor, X=X, A=A,
-        lut=lut, Xps=Xps, lights=lights, do_ps=ps, gamma=opts.gamma, gloss_detect=opts.gloss_detect,
-        glossy_all=glossy_all, thresholds=opts.thresholds, gloss_classes=opts.gloss_classes,
-        n_classes=opts.n_classes, ps_refit=cond.tikhonov == 0,  # plain least squares: no ridge
-    )
-    todo = fast.pop("todo")
-    ps_todo = fast.pop("ps_todo")
-    fast.pop("refitted")
-    nfb = fast.pop("normal_fallback")
-    layers = {k: v.astype(dt, copy=False) for k, v in fast.items()}
-    if not ps:
-        nrm, nfb = ptm_normals(np.ascontiguousarray(layers["coefficients"].T))
-        layers["normals"] = np.ascontiguousarray(nrm.T)
-    else:  # every sample valid, some in attached shadow: the numpy path's normals
-        for idx in _bands(np.flatnonzero(ps_todo)):
-            sub = _pixel_major(raw, idx)
-            L = _channel_stats(sub, dt)[0] / dt(scale)
-            nrm, nfb[idx] = _ps_fit(sub, L, lights, None, opts=opts, full=full, dt=dt)
-            layers["normals"][:, idx] = nrm.T
-    flags = np.zeros(P, dtype=np.uint16)
-    if sinfo["rank_deficient"]:
-        flags |= np.uint16(1 << FLAG_BITS["rank_deficient"])
-    if sinfo["lambda"] > 0:
-        flags |= np.uint16(1 << FLAG_BITS["regularised"])
-    flags[nfb] |= np.uint16(1 << FLAG_BITS["normal_fallback"])
-    for idx in _bands(np.flatnonzero(todo)):
-        rest, rest_flags = _fit_pixels_numpy(_pixel_major(raw, idx), lights, scale=scale, opts=opts, full=full)
-        for k, v in rest.items():
-            layers[k][..., idx] = v
-        flags[idx] = rest_flags
-    return layers, flags
-
-
-def _fused_takes(dtype: np.dtype, lights: np.ndarray, opts: FitOptions, n_lights: int) -> bool:
-    """Whether the fused kernel fits samples of ``dtype`` with these lights and options (shared
-    directions, a solver with a shared pseudo-inverse, 8/16-bit integers, enough lights)."""
-    K = get_basis(opts.basis).size
-    min_valid = K if opts.min_valid is None else int(opts.min_valid)
-    if not (FUSED and lights.ndim == 2 and opts.solver != "lts" and dtype.kind == "u" and dtype.itemsize <= 2
-            and n_lights >= max(min_valid, K)):
-        return False
-    from pipeline import fastfit  # lazy: pipeline.fastfit, loaded when _fused_takes() runs
-
-    return fastfit.available()
-
-
-def _bands(idx: np.ndarray) -> list[np.ndarray]:
-    """``idx`` in runs of at most :data:`_BAND_PIXELS`: the numpy path's temporaries stay bounded."""
-    return [idx[i : i + _BAND_PIXELS] for i in range(0, idx.size, _BAND_PIXELS)]
-
-
-def _ps_fit(raw, L, lights, valid, *, opts: FitOptions, full: float, dt):
-    """Photometric-stereo normals and fallbacks of pixel-major samples ``raw`` (P, N, ch) with
-    luminances ``L`` (P, N): fitted to the mean of the sRGB-decoded channels for sRGB input, to
-    ``L`` for linear input; ``valid`` (P, N) or None (every sample)."""
-    lin = _linear_mean(raw, full, dt) if opts.encoding == "srgb" else L
-    nrm, _, nfb = ps_normals(lin, lights.astype(dt), valid=valid, solver=opts.solver, conditioning=opts.conditioning,
-                             lts=opts.lts, dtype=dt)
-    return nrm, nfb
-
-
-def _fit_pixels_numpy(raw, lights, *, scale, opts: FitOptions, full: float):
-    """The numpy path of :func:`_fit_pixels`: masks, solvers and fallbacks for every pixel."""
-    P, N, ch = raw.shape
-    K = get_basis(opts.basis).size
-    basis = get_basis(opts.basis)
-    dt = opts.float_dtype
-    cond = opts.conditioning
-    L, mx, fin = _channel_stats(raw, dt)  # (P, N) each
-    L /= dt(scale)
-    sat = mx >= opts.saturation_ceiling * full
-    del mx
-    sat &= fin
-    shadow = (L < dt(opts.shadow_floor)) & fin
-    valid = fin & ~sat & ~shadow
-    nvalid = valid.sum(axis=1)
-    min_valid = K if opts.min_valid is None else int(opts.min_valid)
-    few = nvalid < max(min_valid, K)
-    wfit = np.where(few[:, None], fin, valid)
-    few_finite = wfit.sum(axis=1) < K  # not even K finite samples: all samples, zeros in
-    wfit[few_finite] = True
-
-    flags = np.zeros(P, dtype=np.uint16)
-
-    def setbit(mask, name):
-        flags[mask] |= np.uint16(1 << FLAG_BITS[name])
-
-    setbit(few, "few_valid")
-    setbit(~np.any(fin & (L > 0), axis=1), "black")
-    setbit(np.all(sat | ~fin, axis=1) & np.any(sat, axis=1), "saturated")
-    setbit(~np.all(fin, axis=1), "missing_samples")
-
-    # design matrix: shared (N, K) or per pixel (P, N, K)
-    if lights.ndim == 2:
-        A = design_matrix(lights, basis, dtype=dt)
-    else:
-        A = design_matrix(lights.transpose(1, 0, 2), basis, dtype=dt).transpose(1, 0, 2)
-    Lpp = lights
-
-    res = solve(A, L, weights=wfit, solver=opts.solver, conditioning=cond, constant=basis.constant,
-                dtype=dt, lts=opts.lts)
-    coef = res.coef
-    setbit(res.rank_deficient, "rank_deficient")
-    setbit(res.regularised, "regularised")
-    setbit(res.not_converged, "lts_not_converged")
-
-    resid = predict(A, coef)
-    resid -= L
-    gw = fin & ~shadow
-    gw = np.where(few[:, None], fin, gw)
-    g2, g3 = gloss(resid, gw)
-    mean, var = mean_variance(L, fin)
-
-    # colour: pixels of a glossy class (by class when thresholds are known) where gloss is
-    # detected use the gamma rule. Detected: the brightest finite sample (saturated ones too:
-    # a clipped highlight is still a highlight) lies more than gloss_detect * L above the matte
-    # fit. The colour itself comes from unsaturated samples only.
-    if opts.thresholds is not None:
-        cls = cuts.classify(mean, opts.thresholds)
-        glossy = np.ones(P, dtype=bool) if opts.gloss_classes is None else np.isin(cls, opts.gloss_classes)
-    else:
-        glossy = np.full(P, opts.gloss_classes is None or 0 in opts.gloss_classes)
-    csrc = fin & ~sat
-    imax = np.argmax(np.where(fin, L, -np.inf), axis=1)
-    rows = np.arange(P)
-    glossy &= -resid[rows, imax] > dt(opts.gloss_detect) * L[rows, imax]
-    rgb, cfb = pixel_colour(raw, L, valid=csrc, glossy=glossy, gamma=opts.gamma, dtype=dt)
-    setbit(cfb, "colour_fallback")
-
-    # normals
-    if opts.normals == "ps":
-        # a black sample (L = 0) is in attached or cast shadow: no Lambertian information
-        nrm, nfb = _ps_fit(raw, L, Lpp, valid & (L > 0), opts=opts, full=full, dt=dt)
-    else:
-        nrm, nfb = ptm_normals(coef)
-    setbit(nfb, "normal_fallback")
-
-    layers = {
-        "coefficients": np.ascontiguousarray(coef.T),
-        "rgb": rgb,
-        "g2": g2,
-        "g3": g3,
-        "mean": mean,
-        "variance": var,
-        "normals": np.ascontiguousarray(nrm.T),
-    }
-    return layers, flags
 
 
 def condition_info(lights, *, options: FitOptions | None = None, flags: np.ndarray | None = None) -> dict:

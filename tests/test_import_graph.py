@@ -41,8 +41,6 @@ MAX_FUNCTION_LINES = 80
 #: Modules still over the limits, left for the work on their subjects (issue 30); every other module
 #: is held to them. Remove an entry when its module complies (a test says when).
 SIZE_OFFENDERS = {
-    "pipeline/fastfit.py": "fused_fit; the numba kernel _kernel, not yet named in the docstring",
-    "pipeline/fit.py": "694 lines; _fit_pixels_numpy",
     "pipeline/io/export_iiif.py": "683 lines; export_iiif",
     "stitching/blend.py": "blend_block",
     "stitching/registration.py": "514 lines",

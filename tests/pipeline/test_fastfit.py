@@ -2,7 +2,7 @@
 
 fit_block sends the pixels it can take (shared lights, every sample valid) through the fused
 kernel (which leaves to the numpy path the normals of pixels with a sample the first photometric-
-stereo fit puts in attached shadow) and the rest through the numpy path; ``pipeline.fit.FUSED = False``
+stereo fit puts in attached shadow) and the rest through the numpy path; ``pipeline.pixelfit.FUSED = False``
 forces the numpy path everywhere. Both must agree on every layer and flag bit.
 
 Tolerances: float64 1e-9 absolute. The two paths evaluate the same products (the same factorised
@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-import pipeline.fit as F
+import pipeline.pixelfit as F
 from pipeline import fastfit
 from pipeline.fit import FitOptions, fit_block
 from pipeline.luminance import global_scale

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-import pipeline.fit as F
+import pipeline.pixelfit as F
 from pipeline import fastproject, rbf
 from pipeline.fit import FitOptions, fit_block, learn_model
 from pipeline.luminance import global_scale

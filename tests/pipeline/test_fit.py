@@ -214,7 +214,7 @@ def test_condition_info_reports_condition_rank_and_flags(lamb):
 
 
 def test_near_lights_bands_give_the_same_layers(lamb, monkeypatch):
-    import pipeline.fit as F
+    import pipeline.pixelfit as F
 
     _, _, normals = lamb
     H, W = SHAPE
@@ -239,7 +239,7 @@ def test_bands_of_rows_give_the_same_layers_as_one_band(lamb, monkeypatch):
     """fit_block fits large blocks in bands of rows (memory); shared lights, every solver, with
     saturated and shadowed samples so that masked and unmasked pixels share a band. 1e-6: the
     bands change only which pixels share a factorisation (rounding level in float64)."""
-    import pipeline.fit as F
+    import pipeline.pixelfit as F
 
     stack, lights, _ = lamb
     stack = stack.copy()
