@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.io.export_iiif import CLASS_PALETTE, DEFAULT_BASE_URL
+from pipeline.io.export_iiif import DEFAULT_BASE_URL
+from pipeline.io.export_layers import CLASS_PALETTE
 
 IMAGE_CONTEXT = "http://iiif.io/api/image/3/context.json"
 TILE = 256

@@ -41,7 +41,6 @@ MAX_FUNCTION_LINES = 80
 #: Modules still over the limits, left for the work on their subjects (issue 30); every other module
 #: is held to them. Remove an entry when its module complies (a test says when).
 SIZE_OFFENDERS = {
-    "pipeline/io/export_iiif.py": "683 lines; export_iiif",
     "stitching/blend.py": "blend_block",
     "stitching/registration.py": "514 lines",
     "workers/bench/api.py": "run_load, client",

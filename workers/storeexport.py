@@ -2,7 +2,7 @@
 scheduler that read the stored pyramid and write the export straight into the store:
 
 1. the 8-bit numbers: one task per block of :data:`RANGE_SIDE` pixels a side of level 0 for its
-   ranges (:func:`pipeline.io.export_iiif.block_ranges`), merged here into the encoders;
+   ranges (:func:`pipeline.io.export_layers.block_ranges`), merged here into the encoders;
 2. the images: one task per region of tiles of one level (:func:`pipeline.io.export_tiles.layer_units`)
    for every layer, reading each source's window of the stored level once, and one task per layer's
    tail; a layer's images go into ``<export>/iiif/<layer>/`` and then its marker
@@ -40,18 +40,15 @@ import dask
 from distributed import as_completed
 
 from pipeline.errors import FormatError
-from pipeline.io.export_iiif import (
+from pipeline.io.export_iiif import base_url_of, relit_encoder, write_metadata, write_rti
+from pipeline.io.export_layers import (
     LAYERS,
     NoData,
-    base_url_of,
     block_ranges,
     encoders_of,
     merge_ranges,
     nodata_of,
     present_layers,
-    relit_encoder,
-    write_metadata,
-    write_rti,
 )
 from pipeline.io.export_manifest import mean_light_renderer
 from pipeline.io.export_tiles import MAX_FULL, layer_info, layer_units, unit_name, write_unit
@@ -106,7 +103,7 @@ class _StorePut:
 
 
 def range_task(url: str, store: Mapping, token: str, present: list[str], box: tuple[int, int, int, int]):
-    """The ranges (:func:`pipeline.io.export_iiif.block_ranges`) of one block of level 0."""
+    """The ranges (:func:`pipeline.io.export_layers.block_ranges`) of one block of level 0."""
     t0 = time.perf_counter()
     result, counting = _open(url, store.get("options"), token)
     ranges = block_ranges(result, present, *box)

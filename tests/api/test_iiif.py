@@ -109,7 +109,7 @@ def test_layers_map_to_8_bit_like_the_export():
     out = LayerRenderer(res, views["normals"]).render(0, 0, 8, 8, 8, 8)
     assert out.shape == (8, 8, 3) and (out[..., 0] == 128).all() and (out[..., 2] == 255).all()
     classes = LayerRenderer(res, views["classes"]).render(0, 0, 8, 8, 4, 4)  # nearest: palette colours only
-    from pipeline.io.export_iiif import CLASS_PALETTE
+    from pipeline.io.export_layers import CLASS_PALETTE
 
     assert {tuple(c) for c in classes.reshape(-1, 3)} <= {tuple(c) for c in CLASS_PALETTE[:3]}
     c1 = LayerRenderer(res, views["coeff_1"]).render(0, 0, 8, 8, 8, 8)  # plane 3 only, padded to RGB

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from pipeline.io.export_common import decode_image
-from pipeline.io.export_iiif import tile_regions
+from pipeline.io.export_tiles import tile_regions
 from pipeline.render import RenderParams, relight
 from tests.pipeline.io.export_helpers import GOLD, STONE
 from tests.viewer.conftest import SIZE, TILE, erti_meta

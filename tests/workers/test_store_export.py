@@ -70,7 +70,7 @@ def exports(mosaic, tmp_path_factory):
 
 def test_the_mosaic_has_region_units_and_holes(mosaic):
     res = open_result(mosaic[0])
-    from pipeline.io.export_iiif import nodata_of, plan_layers
+    from pipeline.io.export_layers import nodata_of, plan_layers
 
     nodata = nodata_of(res)
     assert nodata is not None  # outside-mosaic pixels: the regions read a margin for the fill

@@ -12,7 +12,8 @@ from numpy.testing import assert_allclose
 
 from pipeline.errors import FormatError, ParameterError
 from pipeline.io.export_common import decode_image
-from pipeline.io.export_iiif import DEFAULT_BASE_URL, export_iiif, scale_factors, tile_regions, validate_iiif
+from pipeline.io.export_iiif import DEFAULT_BASE_URL, export_iiif, validate_iiif
+from pipeline.io.export_tiles import scale_factors, tile_regions
 from pipeline.io.result import open_result
 from tests.pipeline.io.export_helpers import simulated_result
 
