@@ -43,7 +43,6 @@ MAX_FUNCTION_LINES = 80
 SIZE_OFFENDERS = {
     "stitching/blend.py": "blend_block",
     "stitching/registration.py": "514 lines",
-    "workers/bench/api.py": "run_load, client",
     "workers/cluster.py": "get_client",
     "workers/lights.py": "run_lights",
     "api/jobs.py": "837 lines; execute_job",

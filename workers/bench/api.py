@@ -111,129 +111,172 @@ def run_load(url: str, admin: str, *, clients: int = 20, seconds: float = 60.0, 
     import httpx  # lazy: httpx, loaded when run_load() runs, not at every command's start
 
     report = LoadReport(clients=clients, seconds=seconds)
-    lock = threading.Lock()
     with httpx.Client(base_url=url + PREFIX, timeout=60) as http:
         key = http.post("/institutions", json={"name": f"bench-{secrets.token_hex(4)}"},
                         headers={"X-Admin-Key": admin}).raise_for_status().json()["api_key"]["key"]
-        h = {"X-API-Key": key}
-        for _ in range(30):  # the reference: the idle service, one client
-            for name, call in (("GET /health", lambda: http.get("/health")),
-                               ("GET /campaigns", lambda: http.get("/campaigns", headers=h))):
-                t0 = time.perf_counter()
-                call().raise_for_status()
-                report.idle[name].append(time.perf_counter() - t0)
-        cid = http.post("/campaigns", json={"name": "poll-target", "tiles": [{"name": "t00"}]},
-                        headers=h).raise_for_status().json()["id"]
-        # a real (small) job runs on the service's dask while the clients upload; they poll it
-        http.post(f"/campaigns/{cid}/tiles/t00/files", headers=h,
-                  files=[("files", (k, v)) for k, v in _small_capture().items()]).raise_for_status()
-        job_ids = [http.post(f"/campaigns/{cid}/jobs", json={"params": {"calibrate_lights": False}},
-                             headers=h).raise_for_status().json()["id"]]
-
-    def client(index: int) -> None:
-        rng = np.random.default_rng(index)
-        expected: dict[str, str] = {}
-        with httpx.Client(base_url=url + PREFIX, timeout=60, headers=h) as c:
-            def timed(name: str, fn):
-                while True:  # a 429 (requests_per_minute) is the limit working: wait as told, send again
-                    t0 = time.perf_counter()
-                    try:
-                        r = fn()
-                    except httpx.HTTPError as exc:
-                        with lock:
-                            report.errors.append(f"{name}: {type(exc).__name__}: {exc}")
-                        return None
-                    if r.status_code != 429 or "Retry-After" not in r.headers:
-                        break
-                    with lock:
-                        report.throttled[name] += 1
-                    time.sleep(min(float(r.headers["Retry-After"]), 60.0) * (0.5 + rng.random()))
-                dt = time.perf_counter() - t0
-                with lock:
-                    report.latencies[name].append(dt)
-                if r.status_code >= 400:
-                    with lock:
-                        report.errors.append(f"{name}: HTTP {r.status_code} {r.text[:200]}")
-                    return None
-                return r
-
-            camp = timed("POST /campaigns", lambda: c.post("/campaigns", json={
-                "name": f"load-{index}", "tiles": [{"name": "t00"}]}))
-            if camp is None:
-                return
-            ccid = camp.json()["id"]
-            tile = f"/campaigns/{ccid}/tiles/t00"
-            end = time.monotonic() + seconds
-            n = 0
-            while time.monotonic() < end:
-                n += 1
-                files = {f"f{n:05d}_{k}.tif": rng.bytes(file_bytes) for k in range(4)}
-                r = timed("POST files (4 x %d KiB)" % (file_bytes // 1024),
-                          lambda: c.post(f"{tile}/files", files=[("files", (k, v)) for k, v in files.items()]))
-                if r is not None:
-                    got = {f["name"]: f["sha256"] for f in r.json()["data"]}
-                    for k, v in files.items():
-                        if got.get(k) == hashlib.sha256(v).hexdigest():
-                            expected[k] = got[k]
-                        else:
-                            with lock:
-                                report.errors.append(f"upload {k}: acknowledged without the right checksum")
-                    with lock:
-                        report.bytes_up += sum(len(v) for v in files.values())
-                blob = rng.bytes(tus_bytes)
-                name = f"big{n:05d}.tif"
-                r = timed("POST /uploads (tus create)", lambda: c.post("/uploads", headers={
-                    "Tus-Resumable": "1.0.0", "Upload-Length": str(len(blob)),
-                    "Upload-Metadata": _meta(campaign=ccid, tile="t00", filename=name,
-                                             sha256=hashlib.sha256(blob).hexdigest())}))
-                if r is not None:
-                    loc = r.headers["Location"]
-                    ok = True
-                    for off in range(0, len(blob), tus_chunk):
-                        chunk = blob[off:off + tus_chunk]
-                        r = timed("PATCH /uploads (%d KiB)" % (tus_chunk // 1024), lambda: c.patch(loc, content=chunk, headers={
-                            "Tus-Resumable": "1.0.0", "Upload-Offset": str(off),
-                            "Content-Type": "application/offset+octet-stream"}))
-                        ok = ok and r is not None
-                        if r is None:
-                            break
-                        timed("HEAD /uploads (offset)", lambda: c.head(loc, headers={"Tus-Resumable": "1.0.0"}))
-                    if ok:
-                        expected[name] = hashlib.sha256(blob).hexdigest()
-                        with lock:
-                            report.bytes_up += len(blob)
-                timed("GET files (listing)", lambda: c.get(f"{tile}/files"))
-                timed("GET /campaigns/{id}", lambda: c.get(f"/campaigns/{ccid}"))
-                timed("GET /jobs", lambda: c.get("/jobs", params={"campaign_id": cid}))
-                for jid in job_ids[:1]:
-                    timed("GET /jobs/{id}", lambda: c.get(f"/jobs/{jid}"))
-            listed = c.get(f"{tile}/files")
-            while listed.status_code == 429:
-                time.sleep(float(listed.headers.get("Retry-After", "1")))
-                listed = c.get(f"{tile}/files")
-            have = {f["name"]: f["sha256"] for f in listed.json()["data"]} if listed.status_code == 200 else {}
-            lost = sum(1 for k, v in expected.items() if have.get(k) != v)
-            with lock:
-                report.uploaded += len(expected)
-                report.lost += lost
-
+        headers = {"X-API-Key": key}
+        _measure_idle(http, headers, report)
+        poll_campaign, report.job_id = _start_small_job(http, headers)
+    lock = threading.Lock()
+    sizes = (file_bytes, tus_bytes, tus_chunk)
+    threads = [threading.Thread(target=_run_client, name=f"load-{i}",
+                                args=(url, headers, i, report, lock, seconds, poll_campaign, sizes))
+               for i in range(clients)]
     t0 = time.perf_counter()
     report.load_before = os.getloadavg()[0]
-    report.job_id = job_ids[0]
-    threads = [threading.Thread(target=client, args=(i,), name=f"load-{i}") for i in range(clients)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
     report.elapsed = time.perf_counter() - t0
     report.load_after = os.getloadavg()[0]
-    with httpx.Client(base_url=url + PREFIX, timeout=60, headers=h) as http:
-        job = http.get(f"/jobs/{report.job_id}")
-        while job.status_code == 429:
-            time.sleep(float(job.headers.get("Retry-After", "1")))
-            job = http.get(f"/jobs/{report.job_id}")
-        report.job_status = job.json()["status"]
+    with httpx.Client(base_url=url + PREFIX, timeout=60, headers=headers) as http:
+        report.job_status = _get_waiting(http, f"/jobs/{report.job_id}").json()["status"]
     return report
+
+
+def _measure_idle(http, headers: dict[str, str], report: LoadReport) -> None:
+    """The reference: 30 reads of the idle service by one client."""
+    for _ in range(30):
+        for name, call in (("GET /health", lambda: http.get("/health")),
+                           ("GET /campaigns", lambda: http.get("/campaigns", headers=headers))):
+            t0 = time.perf_counter()
+            call().raise_for_status()
+            report.idle[name].append(time.perf_counter() - t0)
+
+
+def _start_small_job(http, headers: dict[str, str]) -> tuple[str, str]:
+    """A real (small) job on the service's dask while the clients upload (they poll it):
+    ``(campaign id, job id)``."""
+    cid = http.post("/campaigns", json={"name": "poll-target", "tiles": [{"name": "t00"}]},
+                    headers=headers).raise_for_status().json()["id"]
+    http.post(f"/campaigns/{cid}/tiles/t00/files", headers=headers,
+              files=[("files", (k, v)) for k, v in _small_capture().items()]).raise_for_status()
+    job = http.post(f"/campaigns/{cid}/jobs", json={"params": {"calibrate_lights": False}}, headers=headers)
+    return cid, job.raise_for_status().json()["id"]
+
+
+def _get_waiting(http, path: str):
+    """``GET path``, waiting out the service's 429s (requests_per_minute) as it says."""
+    r = http.get(path)
+    while r.status_code == 429:
+        time.sleep(float(r.headers.get("Retry-After", "1")))
+        r = http.get(path)
+    return r
+
+
+def _run_client(url: str, headers: dict[str, str], index: int, report: LoadReport, lock: threading.Lock,
+                seconds: float, poll_campaign: str, sizes: tuple[int, int, int]) -> None:
+    """One client: its own campaign and tile, a loop of uploads and polls for ``seconds``, then the
+    check that every upload it was acknowledged is listed with its SHA-256."""
+    import httpx  # lazy: httpx, loaded when run_load() starts its clients
+
+    file_bytes, tus_bytes, tus_chunk = sizes
+    with httpx.Client(base_url=url + PREFIX, timeout=60, headers=headers) as http:
+        client = _LoadClient(http, index, report, lock, httpx.HTTPError)
+        camp = client.timed("POST /campaigns", lambda: http.post("/campaigns", json={
+            "name": f"load-{index}", "tiles": [{"name": "t00"}]}))
+        if camp is None:
+            return
+        campaign = camp.json()["id"]
+        tile = f"/campaigns/{campaign}/tiles/t00"
+        end = time.monotonic() + seconds
+        n = 0
+        while time.monotonic() < end:
+            n += 1
+            client.upload_files(tile, n, file_bytes)
+            client.upload_tus(campaign, n, tus_bytes, tus_chunk)
+            client.poll(tile, campaign, poll_campaign)
+        listed = _get_waiting(http, f"{tile}/files")
+        have = {f["name"]: f["sha256"] for f in listed.json()["data"]} if listed.status_code == 200 else {}
+        lost = sum(1 for k, v in client.expected.items() if have.get(k) != v)
+        with lock:
+            report.uploaded += len(client.expected)
+            report.lost += lost
+
+
+class _LoadClient:
+    """The requests of one client, each timed into the shared report (under its lock)."""
+
+    def __init__(self, http, index: int, report: LoadReport, lock: threading.Lock, http_error: type[Exception]):
+        self.http = http
+        self.rng = np.random.default_rng(index)
+        self.report = report
+        self.lock = lock
+        self.http_error = http_error
+        self.expected: dict[str, str] = {}  # name -> SHA-256 of every upload the service acknowledged
+
+    def _error(self, text: str) -> None:
+        with self.lock:
+            self.report.errors.append(text)
+
+    def timed(self, name: str, fn):
+        """``fn()``'s response, its latency recorded under ``name``; None (an error recorded) for a
+        failed request or an HTTP error. A 429 is the limit working: waited out as told, sent again."""
+        while True:
+            t0 = time.perf_counter()
+            try:
+                r = fn()
+            except self.http_error as exc:
+                self._error(f"{name}: {type(exc).__name__}: {exc}")
+                return None
+            if r.status_code != 429 or "Retry-After" not in r.headers:
+                break
+            with self.lock:
+                self.report.throttled[name] += 1
+            time.sleep(min(float(r.headers["Retry-After"]), 60.0) * (0.5 + self.rng.random()))
+        dt = time.perf_counter() - t0
+        with self.lock:
+            self.report.latencies[name].append(dt)
+        if r.status_code >= 400:
+            self._error(f"{name}: HTTP {r.status_code} {r.text[:200]}")
+            return None
+        return r
+
+    def upload_files(self, tile: str, n: int, file_bytes: int) -> None:
+        """A multipart upload of 4 files, each acknowledged with its SHA-256."""
+        files = {f"f{n:05d}_{k}.tif": self.rng.bytes(file_bytes) for k in range(4)}
+        r = self.timed("POST files (4 x %d KiB)" % (file_bytes // 1024),
+                       lambda: self.http.post(f"{tile}/files", files=[("files", (k, v)) for k, v in files.items()]))
+        if r is None:
+            return
+        got = {f["name"]: f["sha256"] for f in r.json()["data"]}
+        for k, v in files.items():
+            if got.get(k) == hashlib.sha256(v).hexdigest():
+                self.expected[k] = got[k]
+            else:
+                self._error(f"upload {k}: acknowledged without the right checksum")
+        with self.lock:
+            self.report.bytes_up += sum(len(v) for v in files.values())
+
+    def upload_tus(self, campaign: str, n: int, tus_bytes: int, tus_chunk: int) -> None:
+        """A resumable (tus) upload in chunks, its offset read after each."""
+        blob = self.rng.bytes(tus_bytes)
+        digest = hashlib.sha256(blob).hexdigest()
+        r = self.timed("POST /uploads (tus create)", lambda: self.http.post("/uploads", headers={
+            "Tus-Resumable": "1.0.0", "Upload-Length": str(len(blob)),
+            "Upload-Metadata": _meta(campaign=campaign, tile="t00", filename=f"big{n:05d}.tif", sha256=digest)}))
+        if r is None:
+            return
+        loc = r.headers["Location"]
+        for off in range(0, len(blob), tus_chunk):
+            chunk = blob[off:off + tus_chunk]
+            r = self.timed("PATCH /uploads (%d KiB)" % (tus_chunk // 1024), lambda: self.http.patch(
+                loc, content=chunk, headers={"Tus-Resumable": "1.0.0", "Upload-Offset": str(off),
+                                             "Content-Type": "application/offset+octet-stream"}))
+            if r is None:
+                return
+            self.timed("HEAD /uploads (offset)", lambda: self.http.head(loc, headers={"Tus-Resumable": "1.0.0"}))
+        self.expected[f"big{n:05d}.tif"] = digest
+        with self.lock:
+            self.report.bytes_up += len(blob)
+
+    def poll(self, tile: str, campaign: str, poll_campaign: str) -> None:
+        """The reads a client polls: its files, its campaign, the job list and the running job."""
+        self.timed("GET files (listing)", lambda: self.http.get(f"{tile}/files"))
+        self.timed("GET /campaigns/{id}", lambda: self.http.get(f"/campaigns/{campaign}"))
+        self.timed("GET /jobs", lambda: self.http.get("/jobs", params={"campaign_id": poll_campaign}))
+        self.timed("GET /jobs/{id}", lambda: self.http.get(f"/jobs/{self.report.job_id}"))
 
 
 def _small_capture() -> dict[str, bytes]:
