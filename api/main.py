@@ -46,9 +46,9 @@ def private_database_files(engine) -> None:
             os.chmod(path, 0o600)
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """Build the service. ``settings`` defaults to the environment (:func:`api.settings.load_settings`)."""
-    settings = settings or load_settings()
+def _lifespan(settings: Settings):
+    """The service's start and stop: the database (migrated), storage, the signing key and the job
+    runner made when it starts, the runner stopped and the engine closed when it stops."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -77,19 +77,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 app.state.runner.stop()
             engine.dispose()
 
-    app = FastAPI(
-        title="tessera",
-        summary="Batch eRTI processing of mosaics and glossy surfaces: upload capture sets, run, fetch results.",
-        version="0.1.0",
-        lifespan=lifespan,
-        openapi_url=f"{settings.api_prefix}/openapi.json",
-        docs_url="/docs",
-        redoc_url=None,
-    )
-    app.state.settings = settings
-    app.state.rate = RateLimit(settings.requests_per_minute)
-    app.state.lockout = Lockout(settings.auth_failures, settings.auth_lockout_seconds)
-    app.state.image_slots = Slots(settings.iiif_concurrency, "IIIF image requests (iiif_concurrency)")
+    return lifespan
+
+
+def _add_middleware(app: FastAPI, settings: Settings) -> None:
+    """Body limit, security headers, the trusted proxies' client address and CORS."""
     app.add_middleware(BodyLimit, settings=settings)
     app.add_middleware(SecurityHeaders)
     if settings.trusted_proxies:  # outermost: the client's address is known before anything counts it
@@ -103,6 +95,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             expose_headers=["Location", "Upload-Offset", "Upload-Length", "Tus-Resumable", "Tus-Version",
                             "Tus-Extension", "Tus-Max-Size"],
         )
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the service. ``settings`` defaults to the environment (:func:`api.settings.load_settings`)."""
+    settings = settings or load_settings()
+
+    app = FastAPI(
+        title="tessera",
+        summary="Batch eRTI processing of mosaics and glossy surfaces: upload capture sets, run, fetch results.",
+        version="0.1.0",
+        lifespan=_lifespan(settings),
+        openapi_url=f"{settings.api_prefix}/openapi.json",
+        docs_url="/docs",
+        redoc_url=None,
+    )
+    app.state.settings = settings
+    app.state.rate = RateLimit(settings.requests_per_minute)
+    app.state.lockout = Lockout(settings.auth_failures, settings.auth_lockout_seconds)
+    app.state.image_slots = Slots(settings.iiif_concurrency, "IIIF image requests (iiif_concurrency)")
+    _add_middleware(app, settings)
 
     @app.exception_handler(CaptureError)
     async def _capture_error(_request: Request, exc: CaptureError) -> JSONResponse:

@@ -16,58 +16,22 @@ gives its root the transitional ``bioformats2raw.layout`` (the OME-NGFF 0.5 way 
 images in one hierarchy) and an ``OME`` group whose ``series`` lists the layers, so OME-Zarr
 readers find every layer. Files that are not zarr nodes do not belong inside the hierarchy.
 
-Downsampling by 2 per level: the mean of each 2 x 2 block for real-valued layers (``mean``),
-renormalised for unit vectors (``normals``), the top-left pixel for labels (``nearest``: classes),
-and the bitwise OR for bit fields (``or``: flags, so a flagged pixel stays visible).
+Downsampling by 2 per level, by :func:`pipeline.pyramid.downsample_block` (the export's 8-bit levels
+use the same rule): the mean of each 2 x 2 block for real-valued layers (``mean``), renormalised for
+unit vectors (``normals``), the top-left pixel for labels (``nearest``: classes), and the bitwise OR
+for bit fields (``or``: flags, so a flagged pixel stays visible).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
-from pipeline.errors import ParameterError
-
-__all__ = ["OME_VERSION", "DOWNSAMPLE", "downsample_block", "n_levels", "multiscale_attrs"]
+__all__ = ["OME_VERSION", "DOWNSAMPLE", "n_levels", "multiscale_attrs"]
 
 OME_VERSION = "0.5"
-#: how each result layer is reduced from one level to the next
+#: how each result layer is reduced from one level to the next (a method of
+#: :func:`pipeline.pyramid.downsample_block`; the others: ``mean``)
 DOWNSAMPLE = {"normals": "normals", "classes": "nearest", "flags": "or"}
-
-
-def downsample_block(block: np.ndarray, method: str = "mean") -> np.ndarray:
-    """Halve the last two axes of ``block`` (odd sizes: the last row/col is repeated).
-
-    Parameters
-    ----------
-    block : (..., rows, cols) array
-    method : {"mean", "normals", "nearest", "or"}
-
-    Returns
-    -------
-    (..., ceil(rows / 2), ceil(cols / 2)) array of the same dtype.
-    """
-    if method not in ("mean", "normals", "nearest", "or"):
-        raise ParameterError(f"downsampling method must be mean, normals, nearest or or; got {method!r}")
-    rows, cols = block.shape[-2:]
-    if method == "nearest":
-        return block[..., ::2, ::2].copy()
-    pad = [(0, 0)] * (block.ndim - 2) + [(0, rows % 2), (0, cols % 2)]
-    if rows % 2 or cols % 2:
-        block = np.pad(block, pad, mode="edge")
-    a = block[..., 0::2, 0::2]
-    b = block[..., 1::2, 0::2]
-    c = block[..., 0::2, 1::2]
-    d = block[..., 1::2, 1::2]
-    if method == "or":
-        return a | b | c | d
-    work = np.float32 if block.dtype in (np.float32, np.float16) else np.float64  # float32 kept: half the memory
-    out = (a.astype(work) + b + c + d) * work(0.25)
-    if method == "normals":
-        norm = np.sqrt((out ** 2).sum(axis=-3, keepdims=True))
-        out = np.where(norm > 0, out / np.where(norm > 0, norm, 1.0), np.array([0, 0, 1.0]).reshape(3, 1, 1))
-    return out.astype(block.dtype)
 
 
 def n_levels(shape: tuple[int, int], tile: int = 512) -> int:

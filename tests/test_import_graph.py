@@ -46,8 +46,6 @@ SIZE_OFFENDERS = {
     "workers/cluster.py": "get_client",
     "workers/lights.py": "run_lights",
     "api/jobs.py": "837 lines; execute_job",
-    "api/main.py": "create_app",
-    "api/migrations/versions/0001_initial_schema.py": "upgrade (the schema's one migration)",
 }
 
 

@@ -14,7 +14,8 @@ import numpy as np
 import zarr
 
 from pipeline.errors import ParameterError
-from stitching.pyramid import OME_VERSION, downsample_block, multiscale_attrs, n_levels
+from pipeline.pyramid import downsample_block
+from stitching.pyramid import OME_VERSION, multiscale_attrs, n_levels
 
 __all__ = ["write_collection", "write_multiscale"]
 

@@ -48,7 +48,8 @@ from pipeline.rbf import model_of
 from stitching.align import AlignParams, Features, Thresholds, footprint_overlap, register_candidate, threshold_for
 from stitching.blend import TileSource, blend_block, footprint
 from stitching.harmonise import harmonise_layer, overlap_points, pair_ratio, tile_directions
-from stitching.pyramid import DOWNSAMPLE, downsample_block
+from pipeline.pyramid import downsample_block
+from stitching.pyramid import DOWNSAMPLE
 from stitching.registration import registration_layer
 from workers.storeio import current_worker
 

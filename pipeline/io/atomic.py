@@ -4,7 +4,8 @@ Everything is written to a temporary sibling (same folder, so the same file syst
 name, then renamed into place; on any error the temporary is removed, so nothing half-written is
 ever left behind. What is created gets the permissions the process's umask gives (``0o666`` or
 ``0o777`` less the umask), as a plain ``open`` or ``mkdir`` would, not the private ``0o600`` /
-``0o700`` of :mod:`tempfile`; secrets ask for ``0o600`` explicitly.
+``0o700`` of :mod:`tempfile`; secrets ask for ``0o600`` explicitly. An existing output is replaced
+only when the caller allows it, and never when it is or holds the current folder or an input.
 """
 
 from __future__ import annotations
@@ -13,10 +14,12 @@ import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
-__all__ = ["atomic_dir", "atomic_file", "read_or_create_secret", "umask", "write_bytes_atomic", "write_text_atomic"]
+from pipeline.errors import OutputExists
+
+__all__ = ["atomic_dir", "atomic_file", "output_path", "read_or_create_secret", "umask", "write_bytes_atomic", "write_text_atomic"]
 
 
 def umask() -> int:
@@ -33,13 +36,37 @@ def umask() -> int:
     return old
 
 
+def output_path(out: str | os.PathLike, *, overwrite: bool = True, protect: Sequence[str | os.PathLike] = ()) -> Path:
+    """``out`` made absolute with ``..`` resolved (its parent is then really beside it), checked.
+
+    An existing ``out`` needs ``overwrite``; even then a folder that is or holds the current working
+    directory or one of ``protect`` (the inputs) is refused, since replacing it would delete them
+    (:class:`pipeline.errors.OutputExists`).
+    """
+    given = out
+    out = Path(os.path.abspath(out))
+    if not out.exists() and not out.is_symlink():
+        return out
+    if not overwrite:
+        raise OutputExists(given)
+    target = os.path.realpath(out)
+    held = [(os.getcwd(), "the current folder")] + [(p, f"the input {p}") for p in protect]
+    for path, what in held:
+        path = os.path.realpath(path)
+        if path == target or path.startswith(target.rstrip(os.sep) + os.sep):
+            raise OutputExists(given, holds=what)
+    return out
+
+
 @contextlib.contextmanager
-def atomic_file(path: str | os.PathLike, *, mode: int | None = None) -> Iterator[Path]:
+def atomic_file(path: str | os.PathLike, *, mode: int | None = None, overwrite: bool = True,
+                protect: Sequence[str | os.PathLike] = ()) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; renamed to ``path`` when the block ends without error.
 
-    ``mode``: the file's permissions (default: ``0o666`` less the umask).
+    ``mode``: the file's permissions (default: ``0o666`` less the umask). ``overwrite``,
+    ``protect``: what an existing ``path`` may be replaced by (:func:`output_path`).
     """
-    path = Path(path)
+    path = output_path(path, overwrite=overwrite, protect=protect)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
@@ -53,12 +80,15 @@ def atomic_file(path: str | os.PathLike, *, mode: int | None = None) -> Iterator
 
 
 @contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_dir(path: str | os.PathLike, *, overwrite: bool = True,
+               protect: Sequence[str | os.PathLike] = ()) -> Iterator[Path]:
     """Yield an empty temporary folder beside ``path``; it replaces ``path`` when the block ends without error.
 
-    An existing ``path`` is removed just before the rename (a folder cannot be renamed over a full one).
+    ``path`` is normalised first (``keep/x/..`` is ``keep``), so the temporary folder is never made
+    inside the folder it replaces; an existing ``path`` is replaced only as :func:`output_path`
+    allows, and removed just before the rename (a folder cannot be renamed over a full one).
     """
-    path = Path(path)
+    path = output_path(path, overwrite=overwrite, protect=protect)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:

@@ -1,5 +1,5 @@
-"""What the exporters share: the PTM term order of each format, reading a result's layers, writing
-an output folder atomically, and 8-bit image encoding.
+"""What the exporters share: the PTM term order of each format, reading a result's layers and 8-bit
+image encoding (the output folder is written by :mod:`pipeline.io.atomic`).
 
 The PTM basis is written in three orders:
 
@@ -19,17 +19,14 @@ from __future__ import annotations
 import io
 import json
 import logging
-import os
-from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from PIL import Image
 
-from pipeline.errors import FormatError, OutputExists, ParameterError
-from pipeline.io import atomic
+from pipeline.errors import FormatError, ParameterError
 from pipeline.luminance import linear_to_srgb
 
 __all__ = [
@@ -41,8 +38,6 @@ __all__ = [
     "term_exponents",
     "read_layers",
     "full_range",
-    "atomic_dir",
-    "atomic_file",
     "encode_image",
     "decode_image",
     "source_capture_meta",
@@ -200,47 +195,6 @@ def ptm_inputs(result, order: Sequence[str] = HP_ORDER) -> tuple[np.ndarray, np.
     index = ptm_term_index(coef_attrs.get("terms", attrs.get("terms")), coef_attrs.get("basis", attrs.get("basis")), order)
     gain = float(attrs.get("luminance_scale") or full_range(attrs)) / full_range(attrs)
     return layers["coefficients"][index], layers["rgb"], gain
-
-
-def _check_out(out: str | Path, overwrite: bool, protect: Sequence[str | Path] = ()) -> Path:
-    """``out`` made absolute with ``..`` resolved (its parent is then really beside it), checked.
-
-    An existing ``out`` needs ``overwrite``; even then a folder that is or holds the current working
-    directory or one of ``protect`` (the inputs) is refused, since replacing it would delete them.
-    """
-    given = out
-    out = Path(os.path.abspath(out))
-    if not out.exists() and not out.is_symlink():
-        return out
-    if not overwrite:
-        raise OutputExists(given)
-    target = os.path.realpath(out)
-    held = [(os.getcwd(), "the current folder")] + [(p, f"the input {p}") for p in protect]
-    for path, what in held:
-        path = os.path.realpath(path)
-        if path == target or path.startswith(target.rstrip(os.sep) + os.sep):
-            raise OutputExists(given, holds=what)
-    return out
-
-
-@contextmanager
-def atomic_dir(out: str | Path, *, overwrite: bool = False, protect: Sequence[str | Path] = ()) -> Iterator[Path]:
-    """Yield a temporary sibling folder that becomes ``out`` only when the block succeeds
-    (:func:`pipeline.io.atomic.atomic_dir`: created with the umask's permissions).
-
-    ``out`` is normalised first (``keep/x/..`` is ``keep``), so the temporary folder is never made
-    inside the folder it replaces; see :func:`_check_out` for what ``overwrite`` may not replace.
-    """
-    with atomic.atomic_dir(_check_out(out, overwrite, protect)) as tmp:
-        yield tmp
-
-
-@contextmanager
-def atomic_file(out: str | Path, *, overwrite: bool = False, protect: Sequence[str | Path] = ()) -> Iterator[Path]:
-    """Yield a temporary sibling file path that is renamed to ``out`` when the block succeeds
-    (:func:`pipeline.io.atomic.atomic_file`: created with the umask's permissions)."""
-    with atomic.atomic_file(_check_out(out, overwrite, protect)) as tmp:
-        yield tmp
 
 
 def encode_image(image: np.ndarray, fmt: str, *, quality: int = 95) -> bytes:

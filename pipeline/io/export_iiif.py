@@ -37,13 +37,8 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from pipeline.errors import FormatError, ParameterError
-from pipeline.io.export_common import (
-    atomic_dir,
-    full_range,
-    ptm_term_index,
-    source_capture_meta,
-    term_exponents,
-)
+from pipeline.io.atomic import atomic_dir
+from pipeline.io.export_common import full_range, ptm_term_index, source_capture_meta, term_exponents
 from pipeline.io.export_layers import LAYERS, NODATA_FLAGS, LayerEncoder, nodata_of, plan_layers
 from pipeline.io.export_manifest import manifest as make_manifest
 from pipeline.io.export_manifest import mean_light_renderer, publication_of

@@ -38,7 +38,8 @@ from typing import NamedTuple
 import numpy as np
 
 from pipeline.errors import FormatError
-from pipeline.io.export_common import HP_ORDER, atomic_file, display_lrgb, ptm_inputs, ptm_weights
+from pipeline.io.atomic import atomic_file
+from pipeline.io.export_common import HP_ORDER, display_lrgb, ptm_inputs, ptm_weights
 from pipeline.io.export_ptm_rbf import rbf_lrgb
 from pipeline.io.ptm_codec import ptm_lrgb_planes, quantize_ptm
 from pipeline.rbf import model_of

@@ -38,9 +38,9 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from pipeline.errors import FormatError, ParameterError
+from pipeline.io.atomic import atomic_dir
 from pipeline.io.export_common import (
     RELIGHT_ORDER,
-    atomic_dir,
     decode_image,
     display_planes,
     encode_image,

@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import FormatError, ParameterError
-from pipeline.io.export_common import atomic_dir, decode_image, encode_image, full_range, read_layers
+from pipeline.io.atomic import atomic_dir
+from pipeline.io.export_common import decode_image, encode_image, full_range, read_layers
 from pipeline.quantize import quantize8
 from pipeline.rbf import model_of
 

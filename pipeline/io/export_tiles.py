@@ -37,6 +37,7 @@ import numpy as np
 
 from pipeline.errors import ParameterError
 from pipeline.io.export_common import encode_image
+from pipeline.pyramid import downsample_block
 
 __all__ = ["IMAGE_CONTEXT", "MAX_FULL", "REGION_TILES", "MARGIN", "folder_writer", "scale_factors", "level_size",
            "tile_regions", "strips", "layer_units", "unit_name", "write_unit", "write_layer", "layer_info"]
@@ -364,13 +365,12 @@ def _with_alpha(image: np.ndarray, mask: np.ndarray | None, enc) -> np.ndarray:
 
 
 def _downsample(image: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
+    """The next level of a (row, col[, channel]) 8-bit image of ``size`` (w, h): the pyramid's 2 x 2
+    rule (:func:`pipeline.pyramid.downsample_block`); class labels: the top-left label of each block,
+    the same for a strip or the whole image."""
     w, h = size
     if image.shape[1] == w and image.shape[0] == h:
         return image
-    if nearest:  # the top-left label of each 2 x 2 block: the same for a strip or the whole image
-        return np.ascontiguousarray(image[::2, ::2][:h, :w])
-    if image.shape[1] % 2 or image.shape[0] % 2:
-        # pad odd sizes by edge replication so every output pixel averages a full 2x2 block
-        pad = ((0, image.shape[0] % 2), (0, image.shape[1] % 2)) + ((0, 0),) * (image.ndim - 2)
-        image = np.pad(image, pad, mode="edge")
-    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+    planes = image if image.ndim == 2 else np.moveaxis(image, -1, 0)
+    half = downsample_block(planes, "nearest" if nearest else "mean")
+    return np.ascontiguousarray(half if image.ndim == 2 else np.moveaxis(half, 0, -1))

@@ -6,7 +6,8 @@ from numpy.testing import assert_allclose
 
 from pipeline.errors import ParameterError
 from stitching.blend import TileSource, blend_block, blend_layer, mosaic_extent
-from stitching.pyramid import downsample_block, multiscale_attrs, n_levels
+from pipeline.pyramid import downsample_block
+from stitching.pyramid import multiscale_attrs, n_levels
 from workers.pyramid import write_multiscale
 from stitching.registration import similarity
 
@@ -83,21 +84,6 @@ def test_nearest_mode_keeps_integer_values():
     assert out[20, 5] == 3 and out[20, 65] == 7
     with pytest.raises(ParameterError, match="mode must be 'feather' or 'nearest'"):
         blend_block([a], (0, 4, 0, 4), mode="multiband")
-
-
-def test_downsample_methods():
-    x = np.arange(2 * 5 * 5, dtype=np.float32).reshape(2, 5, 5)
-    out = downsample_block(x)
-    assert out.shape == (2, 3, 3)
-    assert_allclose(out[0, 0, 0], (0 + 1 + 5 + 6) / 4)
-    assert_allclose(out[0, 2, 2], 24.0)  # odd edge: the last pixel repeated
-    flags = np.array([[1, 2], [4, 0]], np.uint16)
-    assert downsample_block(flags, "or")[0, 0] == 7
-    n = np.zeros((3, 2, 2), np.float32)
-    n[0, 0, 0] = n[2, 0, 1] = n[2, 1, 0] = n[2, 1, 1] = 1
-    assert_allclose(np.linalg.norm(downsample_block(n, "normals")[:, 0, 0]), 1.0, atol=1e-6)
-    with pytest.raises(ParameterError, match="downsampling method"):
-        downsample_block(x, "median")
 
 
 def test_multiscale_written_level_by_level_and_valid(tmp_path):

@@ -654,7 +654,7 @@ def test_atomic_dir_resolves_dot_dot_and_never_replaces_a_folder_holding_the_wor
     inside ``keep``, deleted with it, and the rename crashed); a folder holding the current folder or
     a protected input is refused even with ``overwrite``."""
     from pipeline.errors import ParameterError
-    from pipeline.io.export_common import atomic_dir, atomic_file
+    from pipeline.io.atomic import atomic_dir, atomic_file
     from pipeline.io.export_iiif import export_iiif
     from pipeline.io.result import open_result
 
@@ -674,7 +674,7 @@ def test_atomic_dir_resolves_dot_dot_and_never_replaces_a_folder_holding_the_wor
             with atomic_dir(out, overwrite=True):
                 pass
     with pytest.raises(ParameterError, match=r"output \.\.: exists; choose a new output path or pass overwrite=True"):
-        with atomic_dir(".."):
+        with atomic_dir("..", overwrite=False):
             pass
     with pytest.raises(ParameterError, match=r"is or holds the input .*res\.zarr"):
         with atomic_file(inputs, overwrite=True, protect=[inputs / "res.zarr"]):

@@ -3,6 +3,9 @@
 Revision ID: 0001
 Revises: 
 Create Date: 2026-12-12
+
+One step a table, parents first; the columns every table repeats (its id, a reference to a parent,
+the creation time) are made by the helpers below, and each table's indexes by :data:`TABLES`.
 """
 from alembic import op
 import sqlalchemy as sa
@@ -14,45 +17,79 @@ branch_labels = None
 depends_on = None
 
 
-def upgrade() -> None:
+def _id() -> sa.Column:
+    return sa.Column('id', sa.String(length=32), nullable=False)
+
+
+def _ref(column: str) -> sa.Column:
+    """A column holding a parent's id."""
+    return sa.Column(column, sa.String(length=32), nullable=False)
+
+
+def _created() -> sa.Column:
+    return sa.Column('created_at', sa.DateTime(timezone=True), nullable=False)
+
+
+def _cascade(column: str, parent: str) -> sa.ForeignKeyConstraint:
+    """``column`` references ``parent.id``; the row goes with its parent."""
+    return sa.ForeignKeyConstraint([column], [f'{parent}.id'], ondelete='CASCADE')
+
+
+def _index(table: str, *columns: str) -> None:
+    with op.batch_alter_table(table, schema=None) as batch_op:
+        for column in columns:
+            batch_op.create_index(batch_op.f(f'ix_{table}_{column}'), [column], unique=False)
+
+
+def _drop(table: str, *indexed: str) -> None:
+    with op.batch_alter_table(table, schema=None) as batch_op:
+        for column in indexed:
+            batch_op.drop_index(batch_op.f(f'ix_{table}_{column}'))
+    op.drop_table(table)
+
+
+def _institutions() -> None:
     op.create_table('institutions',
-    sa.Column('id', sa.String(length=32), nullable=False),
+    _id(),
     sa.Column('name', sa.String(length=200), nullable=False),
-    sa.Column('created_at', sa.DateTime(timezone=True), nullable=False),
+    _created(),
     sa.PrimaryKeyConstraint('id'),
     sa.UniqueConstraint('name')
     )
+
+
+def _api_keys() -> None:
     op.create_table('api_keys',
-    sa.Column('id', sa.String(length=32), nullable=False),
-    sa.Column('institution_id', sa.String(length=32), nullable=False),
+    _id(),
+    _ref('institution_id'),
     sa.Column('name', sa.String(length=200), nullable=False),
     sa.Column('prefix', sa.String(length=16), nullable=False),
     sa.Column('key_hash', sa.String(length=64), nullable=False),
-    sa.Column('created_at', sa.DateTime(timezone=True), nullable=False),
+    _created(),
     sa.Column('revoked_at', sa.DateTime(timezone=True), nullable=True),
-    sa.ForeignKeyConstraint(['institution_id'], ['institutions.id'], ondelete='CASCADE'),
+    _cascade('institution_id', 'institutions'),
     sa.PrimaryKeyConstraint('id'),
     sa.UniqueConstraint('prefix')
     )
-    with op.batch_alter_table('api_keys', schema=None) as batch_op:
-        batch_op.create_index(batch_op.f('ix_api_keys_institution_id'), ['institution_id'], unique=False)
 
+
+def _campaigns() -> None:
     op.create_table('campaigns',
-    sa.Column('id', sa.String(length=32), nullable=False),
-    sa.Column('institution_id', sa.String(length=32), nullable=False),
+    _id(),
+    _ref('institution_id'),
     sa.Column('name', sa.String(length=200), nullable=False),
     sa.Column('capture_type', sa.String(length=64), nullable=False),
-    sa.Column('created_at', sa.DateTime(timezone=True), nullable=False),
-    sa.ForeignKeyConstraint(['institution_id'], ['institutions.id'], ondelete='CASCADE'),
+    _created(),
+    _cascade('institution_id', 'institutions'),
     sa.PrimaryKeyConstraint('id')
     )
-    with op.batch_alter_table('campaigns', schema=None) as batch_op:
-        batch_op.create_index(batch_op.f('ix_campaigns_institution_id'), ['institution_id'], unique=False)
 
+
+def _jobs() -> None:
     op.create_table('jobs',
-    sa.Column('id', sa.String(length=32), nullable=False),
-    sa.Column('institution_id', sa.String(length=32), nullable=False),
-    sa.Column('campaign_id', sa.String(length=32), nullable=False),
+    _id(),
+    _ref('institution_id'),
+    _ref('campaign_id'),
     sa.Column('status', sa.String(length=16), nullable=False),
     sa.Column('params', sa.JSON(), nullable=False),
     sa.Column('export', sa.Integer(), nullable=False),
@@ -67,109 +104,93 @@ def upgrade() -> None:
     sa.Column('heartbeat_at', sa.DateTime(timezone=True), nullable=True),
     sa.Column('error', sa.Text(), nullable=True),
     sa.Column('result_path', sa.String(length=2000), nullable=True),
-    sa.Column('created_at', sa.DateTime(timezone=True), nullable=False),
+    _created(),
     sa.Column('started_at', sa.DateTime(timezone=True), nullable=True),
     sa.Column('finished_at', sa.DateTime(timezone=True), nullable=True),
-    sa.ForeignKeyConstraint(['campaign_id'], ['campaigns.id'], ondelete='CASCADE'),
-    sa.ForeignKeyConstraint(['institution_id'], ['institutions.id'], ondelete='CASCADE'),
+    _cascade('campaign_id', 'campaigns'),
+    _cascade('institution_id', 'institutions'),
     sa.PrimaryKeyConstraint('id')
     )
-    with op.batch_alter_table('jobs', schema=None) as batch_op:
-        batch_op.create_index(batch_op.f('ix_jobs_campaign_id'), ['campaign_id'], unique=False)
-        batch_op.create_index(batch_op.f('ix_jobs_institution_id'), ['institution_id'], unique=False)
-        batch_op.create_index(batch_op.f('ix_jobs_status'), ['status'], unique=False)
 
+
+def _tiles() -> None:
     op.create_table('tiles',
-    sa.Column('id', sa.String(length=32), nullable=False),
-    sa.Column('campaign_id', sa.String(length=32), nullable=False),
+    _id(),
+    _ref('campaign_id'),
     sa.Column('name', sa.String(length=64), nullable=False),
     sa.Column('position', sa.JSON(), nullable=True),
     sa.Column('rotation', sa.Float(), nullable=True),
-    sa.Column('created_at', sa.DateTime(timezone=True), nullable=False),
-    sa.ForeignKeyConstraint(['campaign_id'], ['campaigns.id'], ondelete='CASCADE'),
+    _created(),
+    _cascade('campaign_id', 'campaigns'),
     sa.PrimaryKeyConstraint('id'),
     sa.UniqueConstraint('campaign_id', 'name')
     )
-    with op.batch_alter_table('tiles', schema=None) as batch_op:
-        batch_op.create_index(batch_op.f('ix_tiles_campaign_id'), ['campaign_id'], unique=False)
 
+
+def _files() -> None:
     op.create_table('files',
-    sa.Column('id', sa.String(length=32), nullable=False),
-    sa.Column('tile_id', sa.String(length=32), nullable=False),
+    _id(),
+    _ref('tile_id'),
     sa.Column('name', sa.String(length=255), nullable=False),
     sa.Column('size', sa.BigInteger(), nullable=False),
     sa.Column('sha256', sa.String(length=64), nullable=False),
-    sa.Column('created_at', sa.DateTime(timezone=True), nullable=False),
-    sa.ForeignKeyConstraint(['tile_id'], ['tiles.id'], ondelete='CASCADE'),
+    _created(),
+    _cascade('tile_id', 'tiles'),
     sa.PrimaryKeyConstraint('id'),
     sa.UniqueConstraint('tile_id', 'name')
     )
-    with op.batch_alter_table('files', schema=None) as batch_op:
-        batch_op.create_index(batch_op.f('ix_files_tile_id'), ['tile_id'], unique=False)
 
+
+def _job_logs() -> None:
     op.create_table('job_logs',
     sa.Column('id', sa.Integer(), autoincrement=True, nullable=False),
-    sa.Column('job_id', sa.String(length=32), nullable=False),
+    _ref('job_id'),
     sa.Column('at', sa.DateTime(timezone=True), nullable=False),
     sa.Column('level', sa.String(length=16), nullable=False),
     sa.Column('message', sa.Text(), nullable=False),
-    sa.ForeignKeyConstraint(['job_id'], ['jobs.id'], ondelete='CASCADE'),
+    _cascade('job_id', 'jobs'),
     sa.PrimaryKeyConstraint('id')
     )
-    with op.batch_alter_table('job_logs', schema=None) as batch_op:
-        batch_op.create_index(batch_op.f('ix_job_logs_job_id'), ['job_id'], unique=False)
 
+
+def _uploads() -> None:
     op.create_table('uploads',
-    sa.Column('id', sa.String(length=32), nullable=False),
-    sa.Column('institution_id', sa.String(length=32), nullable=False),
-    sa.Column('tile_id', sa.String(length=32), nullable=False),
+    _id(),
+    _ref('institution_id'),
+    _ref('tile_id'),
     sa.Column('filename', sa.String(length=255), nullable=False),
     sa.Column('length', sa.BigInteger(), nullable=False),
     sa.Column('offset', sa.BigInteger(), nullable=False),
     sa.Column('sha256', sa.String(length=64), nullable=True),
     sa.Column('archive', sa.Integer(), nullable=False),
     sa.Column('completed_at', sa.DateTime(timezone=True), nullable=True),
-    sa.Column('created_at', sa.DateTime(timezone=True), nullable=False),
-    sa.ForeignKeyConstraint(['institution_id'], ['institutions.id'], ondelete='CASCADE'),
-    sa.ForeignKeyConstraint(['tile_id'], ['tiles.id'], ondelete='CASCADE'),
+    _created(),
+    _cascade('institution_id', 'institutions'),
+    _cascade('tile_id', 'tiles'),
     sa.PrimaryKeyConstraint('id')
     )
-    with op.batch_alter_table('uploads', schema=None) as batch_op:
-        batch_op.create_index(batch_op.f('ix_uploads_institution_id'), ['institution_id'], unique=False)
-        batch_op.create_index(batch_op.f('ix_uploads_tile_id'), ['tile_id'], unique=False)
 
+
+#: (table, its step, its indexed columns), parents before children
+TABLES = (
+    ('institutions', _institutions, ()),
+    ('api_keys', _api_keys, ('institution_id',)),
+    ('campaigns', _campaigns, ('institution_id',)),
+    ('jobs', _jobs, ('campaign_id', 'institution_id', 'status')),
+    ('tiles', _tiles, ('campaign_id',)),
+    ('files', _files, ('tile_id',)),
+    ('job_logs', _job_logs, ('job_id',)),
+    ('uploads', _uploads, ('institution_id', 'tile_id')),
+)
+
+
+def upgrade() -> None:
+    for table, step, indexed in TABLES:
+        step()
+        if indexed:
+            _index(table, *indexed)
 
 
 def downgrade() -> None:
-    with op.batch_alter_table('uploads', schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f('ix_uploads_tile_id'))
-        batch_op.drop_index(batch_op.f('ix_uploads_institution_id'))
-
-    op.drop_table('uploads')
-    with op.batch_alter_table('job_logs', schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f('ix_job_logs_job_id'))
-
-    op.drop_table('job_logs')
-    with op.batch_alter_table('files', schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f('ix_files_tile_id'))
-
-    op.drop_table('files')
-    with op.batch_alter_table('tiles', schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f('ix_tiles_campaign_id'))
-
-    op.drop_table('tiles')
-    with op.batch_alter_table('jobs', schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f('ix_jobs_status'))
-        batch_op.drop_index(batch_op.f('ix_jobs_institution_id'))
-        batch_op.drop_index(batch_op.f('ix_jobs_campaign_id'))
-
-    op.drop_table('jobs')
-    with op.batch_alter_table('campaigns', schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f('ix_campaigns_institution_id'))
-
-    op.drop_table('campaigns')
-    with op.batch_alter_table('api_keys', schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f('ix_api_keys_institution_id'))
-
-    op.drop_table('api_keys')
-    op.drop_table('institutions')
+    for table, _, indexed in reversed(TABLES):
+        _drop(table, *reversed(indexed))
