@@ -5,7 +5,7 @@ The 8-bit scale and bias come from a first pass over the whole image (:func:`blo
 strips, merged by :func:`merge_ranges`, then :func:`encoders_of`; :func:`plan_layers` does the
 three in memory), so any region or pyramid level is encoded with the same numbers and the tiles
 agree at their seams. The IIIF export (:mod:`pipeline.io.export_iiif`) and the store export
-(:mod:`workers.storeexport`) both encode through the :class:`LayerEncoder` made here.
+(:mod:`workers.store.export`) both encode through the :class:`LayerEncoder` made here.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ from pipeline.errors import ParameterError
 from stitching.blend import TileSource, blend_block, blend_layer, mosaic_extent
 from pipeline.pyramid import downsample_block
 from stitching.pyramid import multiscale_attrs, n_levels
-from workers.pyramid import write_multiscale
+from workers.campaign.pyramid import write_multiscale
 from stitching.registration import similarity
 
 from .synth import cut, texture

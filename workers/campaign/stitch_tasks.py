@@ -51,7 +51,7 @@ from stitching.harmonise import harmonise_layer, overlap_points, pair_ratio, til
 from pipeline.pyramid import downsample_block
 from stitching.pyramid import DOWNSAMPLE
 from stitching.registration import registration_layer
-from workers.storeio import current_worker
+from workers.store.worker import current_worker
 
 __all__ = ["CountingStore", "open_group", "threshold_task", "pair_task", "gain_task", "blend_task",
            "pyramid_task", "marker_ok", "write_marker", "chunk_key", "tile_spec", "url_fs", "on_worker"]
