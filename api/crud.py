@@ -11,11 +11,16 @@ from api import models
 ACTIVE = ("queued", "running")
 
 
+def _owned(session: Session, model, institution: models.Institution, ident: str, what: str):
+    """The ``model`` row ``ident`` if ``institution`` owns it; else 404 (another's is not found)."""
+    row = session.get(model, ident)
+    if row is None or row.institution_id != institution.id:
+        raise HTTPException(404, detail=f"{what} {ident} not found")
+    return row
+
+
 def get_campaign(session: Session, institution: models.Institution, campaign_id: str) -> models.Campaign:
-    campaign = session.get(models.Campaign, campaign_id)
-    if campaign is None or campaign.institution_id != institution.id:
-        raise HTTPException(404, detail=f"campaign {campaign_id} not found")
-    return campaign
+    return _owned(session, models.Campaign, institution, campaign_id, "campaign")
 
 
 def get_tile(session: Session, campaign: models.Campaign, name: str) -> models.Tile:
@@ -28,17 +33,11 @@ def get_tile(session: Session, campaign: models.Campaign, name: str) -> models.T
 
 
 def get_job(session: Session, institution: models.Institution, job_id: str) -> models.Job:
-    job = session.get(models.Job, job_id)
-    if job is None or job.institution_id != institution.id:
-        raise HTTPException(404, detail=f"job {job_id} not found")
-    return job
+    return _owned(session, models.Job, institution, job_id, "job")
 
 
 def get_upload(session: Session, institution: models.Institution, upload_id: str) -> models.Upload:
-    upload = session.get(models.Upload, upload_id)
-    if upload is None or upload.institution_id != institution.id:
-        raise HTTPException(404, detail=f"upload {upload_id} not found")
-    return upload
+    return _owned(session, models.Upload, institution, upload_id, "upload")
 
 
 def active_job(session: Session, campaign_id: str) -> models.Job | None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import uuid
 from datetime import datetime, timezone
-from typing import Any
+from typing import Annotated, Any
 
 from sqlalchemy import (
     JSON,
@@ -34,6 +34,17 @@ def utcnow() -> datetime:
     return datetime.now(timezone.utc)
 
 
+#: a row's primary key: a random identifier (:func:`new_id`)
+RowId = Annotated[str, mapped_column(String(32), primary_key=True, default=new_id)]
+#: when a row was made (UTC)
+CreatedAt = Annotated[datetime, mapped_column(DateTime(timezone=True), default=utcnow)]
+
+
+def parent(table: str):
+    """A column holding the id of the ``table`` row this one belongs to: indexed, deleted with it."""
+    return mapped_column(ForeignKey(f"{table}.id", ondelete="CASCADE"), index=True)
+
+
 class Base(DeclarativeBase):
     type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}
 
@@ -41,9 +52,9 @@ class Base(DeclarativeBase):
 class Institution(Base):
     __tablename__ = "institutions"
 
-    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    id: Mapped[RowId]
     name: Mapped[str] = mapped_column(String(200), unique=True)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
 
     keys: Mapped[list[ApiKey]] = relationship(back_populates="institution", cascade="all, delete-orphan")
 
@@ -53,12 +64,12 @@ class ApiKey(Base):
 
     __tablename__ = "api_keys"
 
-    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    institution_id: Mapped[str] = mapped_column(ForeignKey("institutions.id", ondelete="CASCADE"), index=True)
+    id: Mapped[RowId]
+    institution_id: Mapped[str] = parent("institutions")
     name: Mapped[str] = mapped_column(String(200), default="")
     prefix: Mapped[str] = mapped_column(String(16), unique=True)
     key_hash: Mapped[str] = mapped_column(String(64))
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 
     institution: Mapped[Institution] = relationship(back_populates="keys")
@@ -67,11 +78,11 @@ class ApiKey(Base):
 class Campaign(Base):
     __tablename__ = "campaigns"
 
-    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    institution_id: Mapped[str] = mapped_column(ForeignKey("institutions.id", ondelete="CASCADE"), index=True)
+    id: Mapped[RowId]
+    institution_id: Mapped[str] = parent("institutions")
     name: Mapped[str] = mapped_column(String(200))
     capture_type: Mapped[str] = mapped_column(String(64), default="free-hand")
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
     #: the IIIF publication metadata (pipeline.io.campaign.Publication) the export's manifest states
     iiif: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
@@ -84,12 +95,12 @@ class Tile(Base):
     __tablename__ = "tiles"
     __table_args__ = (UniqueConstraint("campaign_id", "name"),)
 
-    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    campaign_id: Mapped[str] = mapped_column(ForeignKey("campaigns.id", ondelete="CASCADE"), index=True)
+    id: Mapped[RowId]
+    campaign_id: Mapped[str] = parent("campaigns")
     name: Mapped[str] = mapped_column(String(64))
     position: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
     rotation: Mapped[float | None] = mapped_column(Float, nullable=True)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
 
     campaign: Mapped[Campaign] = relationship(back_populates="tiles")
     files: Mapped[list[File]] = relationship(
@@ -101,12 +112,12 @@ class File(Base):
     __tablename__ = "files"
     __table_args__ = (UniqueConstraint("tile_id", "name"),)
 
-    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    tile_id: Mapped[str] = mapped_column(ForeignKey("tiles.id", ondelete="CASCADE"), index=True)
+    id: Mapped[RowId]
+    tile_id: Mapped[str] = parent("tiles")
     name: Mapped[str] = mapped_column(String(255))
     size: Mapped[int] = mapped_column(BigInteger)
     sha256: Mapped[str] = mapped_column(String(64))
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
 
     tile: Mapped[Tile] = relationship(back_populates="files")
 
@@ -116,16 +127,16 @@ class Upload(Base):
 
     __tablename__ = "uploads"
 
-    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    institution_id: Mapped[str] = mapped_column(ForeignKey("institutions.id", ondelete="CASCADE"), index=True)
-    tile_id: Mapped[str] = mapped_column(ForeignKey("tiles.id", ondelete="CASCADE"), index=True)
+    id: Mapped[RowId]
+    institution_id: Mapped[str] = parent("institutions")
+    tile_id: Mapped[str] = parent("tiles")
     filename: Mapped[str] = mapped_column(String(255))
     length: Mapped[int] = mapped_column(BigInteger)
     offset: Mapped[int] = mapped_column(BigInteger, default=0)
     sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     archive: Mapped[int] = mapped_column(Integer, default=0)
     completed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
     # the key that created it (max_open_uploads is per key) and when its bytes last landed (idle expiry)
     api_key_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True,
                                                    index=True)
@@ -143,9 +154,9 @@ class Job(Base):
     __table_args__ = (Index("one_active_job_per_campaign", "campaign_id", unique=True,
                             sqlite_where=text(ACTIVE_SQL), postgresql_where=text(ACTIVE_SQL)),)
 
-    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    institution_id: Mapped[str] = mapped_column(ForeignKey("institutions.id", ondelete="CASCADE"), index=True)
-    campaign_id: Mapped[str] = mapped_column(ForeignKey("campaigns.id", ondelete="CASCADE"), index=True)
+    id: Mapped[RowId]
+    institution_id: Mapped[str] = parent("institutions")
+    campaign_id: Mapped[str] = parent("campaigns")
     status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
     params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     export: Mapped[int] = mapped_column(Integer, default=1)
@@ -160,7 +171,7 @@ class Job(Base):
     heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     result_path: Mapped[str | None] = mapped_column(String(2000), nullable=True)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 
@@ -180,7 +191,7 @@ class JobLog(Base):
     __tablename__ = "job_logs"
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    job_id: Mapped[str] = parent("jobs")
     at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     level: Mapped[str] = mapped_column(String(16), default="info")
     message: Mapped[str] = mapped_column(Text)

@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.errors import FitError, ParameterError
 
-__all__ = ["colour", "global_scale", "linear_to_srgb", "luminance", "mean_channel", "pixel_colour", "srgb_to_linear"]
+__all__ = ["global_scale", "linear_to_srgb", "luminance", "mean_channel", "pixel_colour", "srgb_to_linear"]
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -134,7 +134,7 @@ def luminance(stack: np.ndarray, scale: float, *, dtype=np.float64) -> np.ndarra
     return mean_channel(stack, dtype=dtype) / dtype(scale)
 
 
-def colour(
+def pixel_colour(
     values: np.ndarray,
     L: np.ndarray,
     *,
@@ -147,11 +147,12 @@ def colour(
 
     Parameters
     ----------
-    values : (light, pixel, channel) ndarray
-        Channel values (any positive units; only ratios matter).
-    L : (light, pixel) ndarray
+    values : (pixel, light, channel) ndarray
+        Channel values (any positive units; only ratios matter); pixel-major, the layout
+        :func:`pipeline.fit.fit_block` works in.
+    L : (pixel, light) ndarray
         Luminance.
-    valid : (light, pixel) bool ndarray, optional
+    valid : (pixel, light) bool ndarray, optional
         Samples allowed as the colour source (not saturated, finite). A pixel with no valid sample
         uses all of them.
     glossy : (pixel,) bool ndarray, optional
@@ -166,23 +167,6 @@ def colour(
     fallback : (pixel,) bool ndarray
         The chosen sample was black: ``rgb = (1, 1, 1)``.
     """
-    return pixel_colour(
-        values.transpose(1, 0, 2), np.asarray(L).T, valid=None if valid is None else np.asarray(valid).T,
-        glossy=glossy, gamma=gamma, dtype=dtype,
-    )
-
-
-def pixel_colour(
-    values: np.ndarray,
-    L: np.ndarray,
-    *,
-    valid: np.ndarray | None = None,
-    glossy: np.ndarray | None = None,
-    gamma: float = 0.7,
-    dtype=np.float64,
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`colour` on pixel-major arrays: ``values`` (pixel, light, channel), ``L`` and ``valid``
-    (pixel, light). The same result; the layout :func:`pipeline.fit.fit_block` works in."""
     if not (0 < gamma <= 1):
         raise ParameterError(f"gamma={gamma!r} must be in (0, 1]")
     p, n, ch = values.shape

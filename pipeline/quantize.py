@@ -189,17 +189,7 @@ def quantize8(planes, *, lo=None, hi=None, shared_scale: bool = False) -> Quanti
 
 
 def dequantize8(values, scale, bias, *, dtype=np.float32) -> np.ndarray:
-    """Invert :func:`quantize8`: ``coef = (t / 255 - bias_k) * scale_k``.
-
-    Parameters
-    ----------
-    values : (K, row, col) or (row, col) array_like of uint8
-    scale, bias : (K,) array_like
-    dtype : numpy dtype, optional
-
-    Returns
-    -------
-    (K, row, col) ndarray
-    """
+    """Invert :func:`quantize8`: ``coef = (t / 255 - bias_k) * scale_k``, for ``values`` (K, row, col)
+    or (row, col) of uint8, with the parameters and the result of :func:`dequantize16`."""
     t, scale, bias = _planes_scale_bias(values, scale, bias)
     return ((t / _MAX8 - bias[:, None, None]) * scale[:, None, None]).astype(dtype)

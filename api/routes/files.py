@@ -130,19 +130,29 @@ def _lookup(session, institution, campaign_id, tile):
     return campaign, crud.get_tile(session, campaign, tile)
 
 
+async def _upload_form(request: Request, settings, session, institution, campaign_id: str, tile: str, *,
+                       max_files: int, max_fields: int):
+    """``(campaign, tile row, multipart form)`` of an upload request: a body over the request limit
+    or more files than ``max_files`` is a 413 (starlette refuses too many files with a 400), another
+    malformed form a 400, a body sent too slowly its 408."""
+    _check_length(request, settings.max_request_bytes)
+    campaign, row = await run_in_threadpool(_lookup, session, institution, campaign_id, tile)
+    try:
+        form = await request.form(max_files=max_files, max_fields=max_fields)
+    except BodyTooSlow:  # the client's pace (408), as it is
+        raise
+    except StarletteHTTPException as exc:
+        status = exc.status_code if exc.status_code == 413 else 413 if "files" in str(exc.detail).lower() else 400
+        raise HTTPException(status, detail=str(exc.detail)) from None
+    return campaign, row, form
+
+
 @router.post("/files", status_code=201, response_model=FilesPublic, openapi_extra=_MULTIPART)
 async def upload_files(campaign_id: str, tile: str, request: Request, institution: CurrentInstitution,
                        session: SessionDep, storage: StorageDep, settings: SettingsDep) -> FilesPublic:
     """Upload many files into a tile (form field ``files``, repeated); optional ``checksums`` to verify."""
-    _check_length(request, settings.max_request_bytes)
-    campaign, row = await run_in_threadpool(_lookup, session, institution, campaign_id, tile)
-    try:
-        form = await request.form(max_files=settings.max_files_per_request, max_fields=20)
-    except BodyTooSlow:  # the client's pace (408), as it is
-        raise
-    except StarletteHTTPException as exc:  # starlette refuses too many files with a 400
-        status = exc.status_code if exc.status_code == 413 else 413 if "files" in str(exc.detail).lower() else 400
-        raise HTTPException(status, detail=str(exc.detail)) from None
+    campaign, row, form = await _upload_form(request, settings, session, institution, campaign_id, tile,
+                                             max_files=settings.max_files_per_request, max_fields=20)
     async with _closing(form):
         uploads = [f for f in form.getlist("files") if isinstance(f, UploadFile)]
         if not uploads:
@@ -196,14 +206,8 @@ async def upload_files(campaign_id: str, tile: str, request: Request, institutio
 async def upload_archive(campaign_id: str, tile: str, request: Request, institution: CurrentInstitution,
                          session: SessionDep, storage: StorageDep, settings: SettingsDep) -> FilesPublic:
     """Upload one zip or tar(.gz/.bz2/.xz) archive of a capture set (flat, or in one top folder)."""
-    _check_length(request, settings.max_request_bytes)
-    campaign, row = await run_in_threadpool(_lookup, session, institution, campaign_id, tile)
-    try:
-        form = await request.form(max_files=1, max_fields=5)
-    except BodyTooSlow:  # the client's pace (408), as it is
-        raise
-    except StarletteHTTPException as exc:
-        raise HTTPException(exc.status_code if exc.status_code == 413 else 400, detail=str(exc.detail)) from None
+    campaign, row, form = await _upload_form(request, settings, session, institution, campaign_id, tile,
+                                             max_files=1, max_fields=5)
     async with _closing(form):
         archive = form.get("archive")
         if not isinstance(archive, UploadFile):

@@ -4,6 +4,7 @@ from datetime import datetime
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from api.schemas.common import RowPublic
 from pipeline.io.campaign import Publication
 
 RESERVED_TILE_NAMES = frozenset({"campaign.json"})
@@ -36,10 +37,7 @@ class FilesPublic(BaseModel):
     count: int
 
 
-class TilePublic(BaseModel):
-    model_config = ConfigDict(from_attributes=True)
-    id: str
-    name: str
+class TilePublic(RowPublic):
     position: list[float] | None = None
     rotation: float | None = None
     created_at: datetime
@@ -67,10 +65,7 @@ class CampaignUpdate(BaseModel):
     iiif: Publication | None
 
 
-class CampaignPublic(BaseModel):
-    model_config = ConfigDict(from_attributes=True)
-    id: str
-    name: str
+class CampaignPublic(RowPublic):
     capture_type: str
     created_at: datetime
     iiif: Publication | None = None

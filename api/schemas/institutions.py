@@ -2,17 +2,16 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
+
+from api.schemas.common import RowPublic
 
 
 class InstitutionCreate(BaseModel):
     name: str = Field(min_length=1, max_length=200)
 
 
-class InstitutionPublic(BaseModel):
-    model_config = ConfigDict(from_attributes=True)
-    id: str
-    name: str
+class InstitutionPublic(RowPublic):
     created_at: datetime
 
 
@@ -20,10 +19,7 @@ class ApiKeyCreate(BaseModel):
     name: str = Field("", max_length=200)
 
 
-class ApiKeyPublic(BaseModel):
-    model_config = ConfigDict(from_attributes=True)
-    id: str
-    name: str
+class ApiKeyPublic(RowPublic):
     prefix: str
     created_at: datetime
     revoked_at: datetime | None = None

@@ -40,6 +40,7 @@ __all__ = [
     "full_range",
     "encode_image",
     "decode_image",
+    "read_folder_json",
     "source_capture_meta",
     "display_planes",
     "display_lrgb",
@@ -195,6 +196,21 @@ def ptm_inputs(result, order: Sequence[str] = HP_ORDER) -> tuple[np.ndarray, np.
     index = ptm_term_index(coef_attrs.get("terms", attrs.get("terms")), coef_attrs.get("basis", attrs.get("basis")), order)
     gain = float(attrs.get("luminance_scale") or full_range(attrs)) / full_range(attrs)
     return layers["coefficients"][index], layers["rgb"], gain
+
+
+def read_folder_json(folder: str | Path, name: str, *, written_by: str) -> tuple[Path, dict[str, Any]]:
+    """``(path, parsed content)`` of the JSON file ``name`` that describes an exported folder; a
+    missing file or invalid JSON is a :class:`~pipeline.errors.FormatError` naming it and what
+    writes such a folder (``written_by``)."""
+    path = Path(folder) / name
+    if not path.is_file():
+        raise FormatError(f"{folder}: no {name}; give a folder written by {written_by}")
+    try:
+        return path, json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        line = getattr(exc, "lineno", 1)
+        raise FormatError(f"{path}:{line}: not valid JSON ({getattr(exc, 'msg', exc)}); write the folder again "
+                          f"with {written_by}") from None
 
 
 def encode_image(image: np.ndarray, fmt: str, *, quality: int = 95) -> bytes:

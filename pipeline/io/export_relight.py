@@ -46,6 +46,7 @@ from pipeline.io.export_common import (
     encode_image,
     ptm_inputs,
     ptm_weights,
+    read_folder_json,
 )
 from pipeline.io.export_relight_rbf import render_relight_rbf, write_relight_rbf
 from pipeline.quantize import dequantize8, quantize8
@@ -209,13 +210,7 @@ def read_relight(path: str | Path) -> RelightPTM:
     RelightPTM
     """
     path = Path(path)
-    info_path = path / "info.json"
-    if not info_path.is_file():
-        raise FormatError(f"{path}: no info.json; give a folder written by relight or `tessera export --format relight`")
-    try:
-        info = json.loads(info_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise FormatError(f"{info_path}:{exc.lineno}: not valid JSON ({exc.msg})") from exc
+    info_path, info = read_folder_json(path, "info.json", written_by="relight or `tessera export --format relight`")
     missing = [k for k in INFO_KEYS if k not in info]
     if missing:
         raise FormatError(f"{info_path}: missing keys {missing}; not a relight info.json")

@@ -29,6 +29,7 @@ import tifffile
 
 from pipeline.errors import FormatError, ParameterError
 from pipeline.io.atomic import atomic_dir
+from pipeline.io.export_common import read_folder_json
 from pipeline.quantize import dequantize16, quantize16
 
 __all__ = ["LAYERS16_FORMAT", "write_layers16", "read_layers16"]
@@ -179,13 +180,7 @@ def read_layers16(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, An
         The content of ``layers16.json``.
     """
     path = Path(path)
-    meta_path = path / _META
-    if not meta_path.is_file():
-        raise FormatError(f"{path}: no {_META}; give a folder written by `tessera export --format tiff16`")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise FormatError(f"{meta_path}:{exc.lineno}: not valid JSON ({exc.msg}); rewrite the layers") from exc
+    meta_path, meta = read_folder_json(path, _META, written_by="`tessera export --format tiff16`")
     if meta.get("format") != LAYERS16_FORMAT:
         raise FormatError(f"{meta_path}: format is {meta.get('format')!r}, expected {LAYERS16_FORMAT!r}")
     height, width = int(meta["height"]), int(meta["width"])

@@ -64,26 +64,28 @@ class MaterialSpec(SpecModel):
 
 # --- surfaces --------------------------------------------------------------------------------
 
-class MosaicSurface(SpecModel):
+class _Tesserae(SpecModel):
+    """What the surfaces of tesserae in grout share: their tilts, their relief, their materials."""
+
+    tilt_deg: float = Field(6.0, ge=0, le=45, description="std of the tessera tilt, degrees")
+    relief: float = Field(2.0, ge=0, description="height of a tessera above the grout, pixels")
+    mix: dict[str, float] = Field(default_factory=lambda: {"stone": 0.6, "glass": 0.25, "gold": 0.15})
+
+
+class MosaicSurface(_Tesserae):
     """Tesserae (jittered Voronoi cells) with small random tilts, set proud of recessed grout."""
 
     kind: Literal["mosaic"]
     tessera_size: float = Field(14.0, ge=3, description="mean spacing of tesserae, pixels")
     grout: float = Field(1.5, ge=0, description="grout line width, pixels")
-    tilt_deg: float = Field(6.0, ge=0, le=45, description="std of the tessera tilt, degrees")
-    relief: float = Field(2.0, ge=0, description="height of a tessera above the grout, pixels")
-    mix: dict[str, float] = Field(default_factory=lambda: {"stone": 0.6, "glass": 0.25, "gold": 0.15})
 
 
-class DiscsSurface(SpecModel):
+class DiscsSurface(_Tesserae):
     """Round tesserae (flat, tilted discs) set in grout; some near-black, as calibration distractors."""
 
     kind: Literal["discs"]
     radius: tuple[float, float] = Field((4.0, 9.0), description="min, max radius of a tessera, pixels")
     gap: float = Field(1.5, ge=0.5, description="smallest grout between two tesserae, pixels")
-    tilt_deg: float = Field(6.0, ge=0, le=45, description="std of the tessera tilt, degrees")
-    relief: float = Field(2.0, ge=0, description="height of a tessera above the grout, pixels")
-    mix: dict[str, float] = Field(default_factory=lambda: {"stone": 0.6, "glass": 0.25, "gold": 0.15})
     dark_fraction: float = Field(0.15, ge=0, le=1, description="share of near-black tesserae")
     dark_radius: tuple[float, float] = Field((8.0, 16.0), description="min, max radius of a near-black tessera")
     dark_material: str = Field("black-glass", description="their material (the library's near-black glass)")

@@ -5,7 +5,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from pipeline.errors import FitError, ParameterError
-from pipeline.luminance import colour, global_scale, luminance, mean_channel, srgb_to_linear
+from pipeline.luminance import global_scale, luminance, mean_channel, pixel_colour, srgb_to_linear
 
 
 def test_global_scale_is_largest_mean_channel():
@@ -32,24 +32,24 @@ def test_luminance_bad_scale():
 
 
 def _vals():
-    # one pixel, 5 lights: a reddish matte response and a white highlight at light 4
+    # one pixel, 5 lights: a reddish matte response and a white highlight at light 4 (pixel-major)
     base = np.array([0.6, 0.3, 0.3])
     L = np.array([0.2, 0.5, 0.7, 0.75, 1.0])
     v = L[:, None] * base[None] / base.mean()
     v[4] = (1.0, 1.0, 1.0)
-    return v[:, None, :], L[:, None]
+    return v[None], L[None]
 
 
 def test_colour_from_brightest_image_for_matte():
     v, L = _vals()
-    rgb, fb = colour(v, L, glossy=np.array([False]))
+    rgb, fb = pixel_colour(v, L, glossy=np.array([False]))
     assert_allclose(rgb[:, 0], [1.0, 1.0, 1.0])  # the highlight's white
     assert not fb.any()
 
 
 def test_colour_gamma_rule_for_glossy():
     v, L = _vals()
-    rgb, _ = colour(v, L, glossy=np.array([True]), gamma=0.7)
+    rgb, _ = pixel_colour(v, L, glossy=np.array([True]), gamma=0.7)
     # 0.7 * 1.0 = 0.7 is light 2: the material colour, normalised to mean 1
     assert_allclose(rgb[:, 0], np.array([0.6, 0.3, 0.3]) / 0.4, rtol=1e-12)
     assert rgb[:, 0].mean() == pytest.approx(1.0)
@@ -58,17 +58,17 @@ def test_colour_gamma_rule_for_glossy():
 def test_colour_skips_invalid_samples_and_flags_black():
     v, L = _vals()
     valid = np.ones_like(L, bool)
-    valid[4] = False  # saturated highlight not allowed as the colour source
-    rgb, _ = colour(v, L, valid=valid, glossy=np.array([False]))
+    valid[0, 4] = False  # saturated highlight not allowed as the colour source
+    rgb, _ = pixel_colour(v, L, valid=valid, glossy=np.array([False]))
     assert_allclose(rgb[:, 0], np.array([0.6, 0.3, 0.3]) / 0.4, rtol=1e-12)
-    rgb, fb = colour(np.zeros((3, 1, 3)), np.zeros((3, 1)))
+    rgb, fb = pixel_colour(np.zeros((1, 3, 3)), np.zeros((1, 3)))
     assert fb.all() and np.array_equal(rgb, np.ones((3, 1)))
     with pytest.raises(ParameterError, match=r"gamma=1.5 must be in \(0, 1\]"):
-        colour(v, L, gamma=1.5)
+        pixel_colour(v, L, gamma=1.5)
 
 
 def test_grey_input_colour_is_white():
-    rgb, fb = colour(np.full((2, 4, 1), 0.3), np.full((2, 4), 0.3))
+    rgb, fb = pixel_colour(np.full((4, 2, 1), 0.3), np.full((4, 2), 0.3))
     assert rgb.shape == (3, 4) and np.all(rgb == 1) and not fb.any()
 
 

@@ -362,10 +362,11 @@ def test_jpeg_artefacts_on_a_dark_tessera_are_no_highlights(tmp_path):
 
 def test_a_16_bit_tiff_capture_without_encoding_is_srgb_in_every_path(tmp_path, monkeypatch, dome_sim):
     """One rule: a 16-bit TIFF that does not say its encoding is sRGB (as documented), for the fit's
-    reader and for the sphere-free light estimate alike."""
+    reader, the ingest and the sphere-free light estimate alike (all read CaptureSet.encoding)."""
     import workers.lights.run as wl
     from pipeline.io.capture import open_capture
     from pipeline.luminance import linear_to_srgb
+    from workers.capture.ingest import identity_of
     from workers.fit.input import open_input
     from workers.lights.source import open_images
 
@@ -383,6 +384,7 @@ def test_a_16_bit_tiff_capture_without_encoding_is_srgb_in_every_path(tmp_path, 
     lp = cap / "lights.lp"
     lp.write_text(f"{len(t)}\n" + "".join(f"{n} {x} {y} {z}\n" for n, (x, y, z) in zip(dome_sim.names, t)))
     assert open_input(cap).encoding == "srgb"
+    assert identity_of(open_capture(cap), cap, {})["encoding"] == "srgb"  # what an ingest records
     lp.unlink()
     decoded = []
     real = wl.srgb_to_linear
