@@ -45,6 +45,11 @@ def parent(table: str):
     return mapped_column(ForeignKey(f"{table}.id", ondelete="CASCADE"), index=True)
 
 
+def children(back: str, order_by: str | None = None):
+    """The rows that belong to this one (through their :func:`parent` column ``back``), deleted with it."""
+    return relationship(back_populates=back, cascade="all, delete-orphan", order_by=order_by)
+
+
 class Base(DeclarativeBase):
     type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}
 
@@ -56,7 +61,7 @@ class Institution(Base):
     name: Mapped[str] = mapped_column(String(200), unique=True)
     created_at: Mapped[CreatedAt]
 
-    keys: Mapped[list[ApiKey]] = relationship(back_populates="institution", cascade="all, delete-orphan")
+    keys: Mapped[list[ApiKey]] = children("institution")
 
 
 class ApiKey(Base):
@@ -86,9 +91,7 @@ class Campaign(Base):
     #: the IIIF publication metadata (pipeline.io.campaign.Publication) the export's manifest states
     iiif: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
-    tiles: Mapped[list[Tile]] = relationship(
-        back_populates="campaign", cascade="all, delete-orphan", order_by="Tile.name"
-    )
+    tiles: Mapped[list[Tile]] = children("campaign", "Tile.name")
 
 
 class Tile(Base):
@@ -103,9 +106,7 @@ class Tile(Base):
     created_at: Mapped[CreatedAt]
 
     campaign: Mapped[Campaign] = relationship(back_populates="tiles")
-    files: Mapped[list[File]] = relationship(
-        back_populates="tile", cascade="all, delete-orphan", order_by="File.name"
-    )
+    files: Mapped[list[File]] = children("tile", "File.name")
 
 
 class File(Base):

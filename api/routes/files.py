@@ -147,6 +147,20 @@ async def _upload_form(request: Request, settings, session, institution, campaig
     return campaign, row, form
 
 
+async def _staged(stage) -> list[StoredFile]:
+    """``stage()`` in a worker thread; a refused upload is its HTTP error."""
+    try:
+        return await run_in_threadpool(stage)
+    except UploadRefused as exc:
+        raise _refuse(exc) from None
+
+
+async def _committed(session, storage, settings, institution, campaign, row, staged) -> FilesPublic:
+    """The staged files moved into the tile and recorded (:func:`commit_files`), as the response."""
+    data = await run_in_threadpool(commit_files, session, storage, settings, institution, campaign, row, staged)
+    return FilesPublic(data=data, count=len(data))
+
+
 @router.post("/files", status_code=201, response_model=FilesPublic, openapi_extra=_MULTIPART)
 async def upload_files(campaign_id: str, tile: str, request: Request, institution: CurrentInstitution,
                        session: SessionDep, storage: StorageDep, settings: SettingsDep) -> FilesPublic:
@@ -194,12 +208,8 @@ async def upload_files(campaign_id: str, tile: str, request: Request, institutio
                 raise
             return staged
 
-        try:
-            staged = await run_in_threadpool(stage)
-        except UploadRefused as exc:
-            raise _refuse(exc) from None
-    data = await run_in_threadpool(commit_files, session, storage, settings, institution, campaign, row, staged)
-    return FilesPublic(data=data, count=len(data))
+        staged = await _staged(stage)
+    return await _committed(session, storage, settings, institution, campaign, row, staged)
 
 
 @router.post("/archive", status_code=201, response_model=FilesPublic, openapi_extra=_ARCHIVE)
@@ -222,12 +232,8 @@ async def upload_archive(campaign_id: str, tile: str, request: Request, institut
             finally:
                 packed.temp.unlink(missing_ok=True)
 
-        try:
-            staged = await run_in_threadpool(stage)
-        except UploadRefused as exc:
-            raise _refuse(exc) from None
-    data = await run_in_threadpool(commit_files, session, storage, settings, institution, campaign, row, staged)
-    return FilesPublic(data=data, count=len(data))
+        staged = await _staged(stage)
+    return await _committed(session, storage, settings, institution, campaign, row, staged)
 
 
 @router.get("/files", response_model=FilesPublic)

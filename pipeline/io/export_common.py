@@ -41,7 +41,6 @@ __all__ = [
     "encode_image",
     "decode_image",
     "read_folder_json",
-    "source_capture_meta",
     "display_planes",
     "display_lrgb",
     "refit_lights",
@@ -246,19 +245,6 @@ def decode_image(path: str | Path) -> np.ndarray:
         raise FormatError(f"{path}: missing; the export folder is incomplete, export again") from None
     except OSError as exc:
         raise FormatError(f"{path}: not a readable image ({exc}); export again") from exc
-
-
-def source_capture_meta(result) -> dict[str, Any]:
-    """The ``capture.json`` of a result's source capture as a dict ({} when the source is not one
-    capture folder or has none)."""
-    source = result.attrs.get("source")
-    if not isinstance(source, str):
-        return {}
-    try:
-        meta = json.loads((Path(source) / "capture.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
-    return meta if isinstance(meta, dict) else {}
 
 
 # ------------------------------------------------------------------ display-referred PTM planes

@@ -38,7 +38,7 @@ from urllib.parse import urlsplit
 
 from pipeline.errors import FormatError, ParameterError
 from pipeline.io.atomic import atomic_dir
-from pipeline.io.export_common import full_range, ptm_term_index, source_capture_meta, term_exponents
+from pipeline.io.export_common import full_range, ptm_term_index, term_exponents
 from pipeline.io.export_layers import LAYERS, NODATA_FLAGS, LayerEncoder, nodata_of, plan_layers
 from pipeline.io.export_manifest import manifest as make_manifest
 from pipeline.io.export_manifest import mean_light_renderer, publication_of
@@ -52,6 +52,7 @@ from pipeline.io.export_tiles import (
     tile_regions,
     write_layer,
 )
+from pipeline.io.result import source_capture_meta
 from pipeline.rbf import model_of
 
 __all__ = [

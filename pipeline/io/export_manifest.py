@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.io.export_common import full_range, source_capture_meta
+from pipeline.io.export_common import full_range
+from pipeline.io.result import source_capture_meta
 from pipeline.luminance import linear_to_srgb
 
 __all__ = ["RELIGHT_PROFILE", "PTM_FORMAT", "PTM_PROFILE", "RELIT_LIGHTS", "publication_of", "publication_fields", "mean_light_renderer",

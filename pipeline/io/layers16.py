@@ -165,12 +165,7 @@ def _write_tiff(path: Path, image: np.ndarray) -> None:
 
 
 def read_layers16(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Read a folder written by :func:`write_layers16` back to float32 layers.
-
-    Parameters
-    ----------
-    path : path
-        The folder.
+    """Read the folder ``path`` written by :func:`write_layers16` back to float32 layers.
 
     Returns
     -------

@@ -20,6 +20,7 @@ stitched mosaic); :class:`Result` hides the difference.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -225,3 +226,16 @@ def open_store_result(url: str, options: dict | None = None):
     if group.attrs.get("format") != RESULT_FORMAT:
         raise FormatError(f"{url}: not a tessera result (missing format attribute {RESULT_FORMAT!r})")
     return Result(url, group)
+
+
+def source_capture_meta(result) -> dict[str, Any]:
+    """The ``capture.json`` of a result's source capture as a dict ({} when the source is not one
+    capture folder or has none)."""
+    source = result.attrs.get("source")
+    if not isinstance(source, str):
+        return {}
+    try:
+        meta = json.loads((Path(source) / "capture.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}

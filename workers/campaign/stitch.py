@@ -37,8 +37,7 @@ import numpy as np
 
 from pipeline.errors import OutputExists, ParameterError, StitchError
 from pipeline.io.campaign import capture_spheres
-from pipeline.io.export_common import source_capture_meta
-from pipeline.io.result import LAYERS, open_result, open_store_result
+from pipeline.io.result import LAYERS, open_result, open_store_result, source_capture_meta
 from pipeline.rbf import model_of
 from pipeline.options import StitchOptions
 from stitching.align import tile_hint
