@@ -38,7 +38,7 @@ from pipeline.errors import FitError, ParameterError
 from pipeline.gloss import mean_variance
 from pipeline.luminance import global_scale
 from pipeline.options import FitOptions  # the fit's options; also importable from here
-from pipeline.pixelfit import FLAG_BITS, channel_stats, fit_checked_block, full_range
+from pipeline.pixelfit import FLAG_BITS, channel_stats, dtype_full_range, fit_checked_block
 from pipeline.solvers import condition_report
 
 __all__ = [
@@ -193,7 +193,7 @@ def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict
                        "(pipeline.fit.learn_model on a sample of the pixels), or use fit_stack")
     layers = fit_block(stack, lights, scale=scale, options=opts.replace(basis="ptm"))
     N, R, C, ch = stack.shape
-    full = full_range(stack.dtype, opts)
+    full = dtype_full_range(stack.dtype, opts)
     if lights.ndim == 2 and rbf_nodes.same_lights(model, lights):  # learnt on this capture's own lights
         coef, colour, fallback = rbf.project_stack(stack, model, scale=scale, sat_level=opts.saturation_ceiling * full,
                                                    shadow_floor=opts.shadow_floor, min_valid=opts.min_valid, fused=pixelfit.FUSED)
@@ -241,7 +241,7 @@ def node_sample(stack, lights, *, scale: float, options: FitOptions, max_pixels:
     elif R * C > max_pixels:
         raw = raw[:, np.random.default_rng(seed).choice(R * C, max_pixels, replace=False)]
     raw = np.ascontiguousarray(raw.transpose(1, 0, 2))
-    full = full_range(stack.dtype, options)
+    full = dtype_full_range(stack.dtype, options)
     y, _, finite = rbf.sample_mask(raw, scale=scale, sat_level=options.saturation_ceiling * full,
                                    shadow_floor=options.shadow_floor)
     # the PCA takes shadowed and saturated samples as they are: leaving out the pixels that have

@@ -23,7 +23,7 @@ from pipeline.normals import ps_normals, ptm_normals
 from pipeline.options import FitOptions
 from pipeline.solvers import Conditioning, predict, pseudo_inverse, solve
 
-__all__ = ["FLAG_BITS", "FUSED", "channel_stats", "fit_checked_block", "full_range"]
+__all__ = ["FLAG_BITS", "FUSED", "channel_stats", "dtype_full_range", "fit_checked_block"]
 
 #: Reason bits of the ``flags`` layer (bit index).
 FLAG_BITS = {
@@ -55,7 +55,7 @@ def _bit(name: str) -> np.uint16:
     return np.uint16(1 << FLAG_BITS[name])
 
 
-def full_range(dtype, options: FitOptions) -> float:
+def dtype_full_range(dtype, options: FitOptions) -> float:
     """The samples' full range: the options' ``full_range``, else the integer dtype's maximum, else 1."""
     if options.full_range is not None:
         return float(options.full_range)
@@ -128,7 +128,7 @@ def fit_checked_block(stack: np.ndarray, lights: np.ndarray, *, scale: float,
     if lights.ndim == 4:
         lights = np.ascontiguousarray(lights.reshape(N, P, 3).transpose(1, 0, 2))
     layers, flags = _fit_pixels(stack.reshape(N, P, ch), lights, scale=scale, opts=opts,
-                                full=full_range(stack.dtype, opts))
+                                full=dtype_full_range(stack.dtype, opts))
     out = {k: v.reshape((-1, R, C) if v.ndim == 2 else (R, C)) for k, v in layers.items()}
     return _finite_layers(out, flags.reshape(R, C))
 
