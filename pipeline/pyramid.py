@@ -48,8 +48,8 @@ def downsample_block(block: np.ndarray, method: str = "mean") -> np.ndarray:
     if method == "or":
         return a | b | c | d
     if method == "mean" and block.dtype.kind in "iu":
-        if block.dtype in (np.uint8, np.uint16) and block.ndim <= 3:  # OpenCV: the same numbers, faster
-            return _area_mean(block)
+        if block.dtype in (np.uint8, np.uint16) and (block.ndim == 2 or block.ndim == 3 and len(block) in (1, 3, 4)):
+            return _area_mean(block)  # OpenCV: the same numbers, faster
         total = a.astype(np.int64) + b + c + d + 2
         return (total // 4).astype(block.dtype)
     work = np.float32 if block.dtype in (np.float32, np.float16) else np.float64  # float32 kept: half the memory
@@ -62,8 +62,10 @@ def downsample_block(block: np.ndarray, method: str = "mean") -> np.ndarray:
 
 def _area_mean(block: np.ndarray) -> np.ndarray:
     """The rounded 2 x 2 mean of an even-sized 8/16-bit (rows, cols) or (channel, rows, cols)
-    block by OpenCV's area resampling, which rounds half up as :func:`downsample_block` does; a
-    channel-first view of a channel-last image (an export's 8-bit level) is read without a copy."""
+    block of 1, 3 or 4 channels by OpenCV's area resampling, which for these rounds half up as
+    :func:`downsample_block` does (for 2 or more than 4 channels it does not: those take numpy's
+    path); a channel-first view of a channel-last image (an export's 8-bit level) is read without
+    a copy."""
     image = block if block.ndim == 2 else np.moveaxis(block, 0, -1)
     rows, cols = image.shape[:2]
     half = cv2.resize(np.ascontiguousarray(image), (cols // 2, rows // 2), interpolation=cv2.INTER_AREA)

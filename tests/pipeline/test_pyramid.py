@@ -20,10 +20,11 @@ def _reference_mean(block: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int32])
-@pytest.mark.parametrize("shape", [(7, 9), (8, 10), (1, 7, 9), (3, 8, 11), (4, 9, 10), (2, 3, 5, 7)])
+@pytest.mark.parametrize("shape", [(7, 9), (8, 10), (1, 7, 9), (2, 8, 10), (3, 8, 11), (4, 9, 10), (7, 10, 12),
+                                   (2, 3, 5, 7)])
 def test_integer_mean_is_rounded_half_up_on_every_path(dtype, shape):
-    """8/16-bit planes and images go through OpenCV, other shapes and dtypes through numpy: the
-    same numbers, 0.5 rounded up (sums of 2 mod 4 are in every case)."""
+    """8/16-bit planes and 1, 3 or 4-channel images go through OpenCV, other shapes and dtypes
+    through numpy: the same numbers, 0.5 rounded up (sums of 2 mod 4 are in every case)."""
     top = min(np.iinfo(dtype).max, 65535)
     block = np.random.default_rng(3).integers(0, top + 1, shape).astype(dtype)
     got = downsample_block(block)
