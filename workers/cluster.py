@@ -177,6 +177,7 @@ def client_started(scheduler: str | None = None, **kwargs) -> Iterator:
     """
     pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-cluster")
     kwargs.setdefault("name", client_name())  # named after this thread's task, not the pool's
+    kwargs.setdefault("set_as_default", False)
     future = pool.submit(get_client, scheduler, **kwargs)
     pool.shutdown(wait=False)
     try:

@@ -149,7 +149,7 @@ def _fit_blocks(client, packed: da.Array, layout, partial: Path, identity: dict,
     with get_task_stream(client) as stream:
         futures = client.compute(tasks)
         try:
-            for fut in as_completed(futures):
+            for fut in as_completed(futures, loop=client.loop):
                 record = fut.result()
                 fut.release()
                 ij = tuple(record["ij"])

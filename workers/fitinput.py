@@ -181,8 +181,9 @@ def luminance_scale(client_future, inp: FitInput, phases: Phases) -> float:
             top = max(top, image_max_mean(inp.capture, k, compiled=False))  # numba is not loaded here
             k += 1
             phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
-        futures = client_future.result().map(image_max_mean, [inp.capture] * (n - k), range(k, n), pure=False)
-        for k, fut in enumerate(as_completed(futures), k + 1):
+        client = client_future.result()
+        futures = client.map(image_max_mean, [inp.capture] * (n - k), range(k, n), pure=False)
+        for k, fut in enumerate(as_completed(futures, loop=client.loop), k + 1):
             top = max(top, float(fut.result()))
             phases.report("scale", 0.5 * k / n, f"image {k}/{n}")
         return top

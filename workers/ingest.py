@@ -369,7 +369,7 @@ def ingest_capture(cs: CaptureSet, capture: str | Path, out: Path, client, *, ch
     futures = client.map(_ingest_image, [cs] * len(todo), todo, [store] * len(todo), pure=False)
     written = 0
     try:
-        for fut in as_completed(futures):
+        for fut in as_completed(futures, loop=client.loop):
             rec = fut.result()
             record[str(rec.pop("i"))] = rec
             store.save({**identity, "images": record, "complete": False})  # after the image's data
