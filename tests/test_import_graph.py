@@ -47,7 +47,6 @@ SIZE_OFFENDERS = {
     "stitching/blend.py": "blend_block",
     "stitching/registration.py": "514 lines",
     "workers/bench/api.py": "run_load, client",
-    "workers/runtime/cluster.py": "get_client",
     "api/jobs.py": "837 lines; execute_job",
     "api/main.py": "create_app",
     "api/migrations/versions/0001_initial_schema.py": "upgrade (the schema's one migration)",

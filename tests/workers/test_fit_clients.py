@@ -17,7 +17,7 @@ from distributed import LocalCluster
 from distributed.client import _get_global_client
 
 from pipeline.io.result import open_result
-from workers.fit import run_fit
+from workers.fit.run import run_fit
 
 try:
     from tests.workers import chunk_data as cd

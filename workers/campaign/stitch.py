@@ -45,7 +45,7 @@ from stitching.align import tile_hint
 from stitching.harmonise import tile_directions
 from stitching.layout import plot_layout
 from storage.store import store_fs, store_path
-from workers.runtime.cluster import get_client
+from workers.runtime.cluster import client_for
 from workers.campaign.stitch_job import OUTSIDE_FLAG, SPHERE_FLAG, stitch_tiles
 from workers.campaign.stitch_tasks import tile_spec
 
@@ -122,13 +122,12 @@ def open_tiles(results, names, *, mask_spheres: bool, options=None) -> tuple[lis
 
 @contextlib.contextmanager
 def _scheduler(scheduler: str | None):
-    """Use a dask distributed client when an address is given, else dask's threaded scheduler."""
+    """The scheduler the stitch's tasks run on (``dask.compute`` in :mod:`workers.campaign.stitch_job`),
+    for the stitch only: a client of ``scheduler`` when an address is given (not made dask's
+    default client), else dask's threaded scheduler."""
     if scheduler:
-        client = get_client(scheduler)
-        try:
+        with client_for(scheduler) as client, dask.config.set(scheduler=client.get):
             yield
-        finally:
-            client.close()
     else:
         with dask.config.set(scheduler="threads"):
             yield

@@ -72,7 +72,7 @@ def get_client(
     timeout: str = "10s",
     processes: bool = True,
     config: dict | None = None,
-    set_as_default: bool = True,
+    set_as_default: bool = False,
     name: str | None = None,
 ):
     """Connect to a dask scheduler, or start a cluster: the one place tessera makes a dask client
@@ -100,7 +100,9 @@ def get_client(
     config : mapping, optional
         The cluster configuration file's contents (:func:`workers.runtime.backends.load_cluster_config`).
     set_as_default : bool
-        Make the client dask's default (a service running other work beside it says False).
+        Make the client dask's default for the whole process (``dask.compute`` without a
+        scheduler then runs on it). Off by default: tessera passes its client to every step, so
+        that two jobs in one process (threads of a service, tasks of a worker) keep their own.
     name : str, optional
         The client's name; default, inside a dask task, one after that task
         (:func:`workers.runtime.lineage.client_name`), so that stopping the task finds what it submitted.
@@ -117,25 +119,36 @@ def get_client(
         The scheduler address cannot be reached, the cluster cannot start, or a bad ``scheduler``.
     """
     _quiet_distributed()
-    name = name or client_name()
+    client_kw = {"set_as_default": set_as_default, "name": name or client_name()}
     if scheduler == "local":
         scheduler = None
     if scheduler in BACKENDS:
-        cluster = start_cluster(scheduler, config or {})
-        return Client(cluster, set_as_default=set_as_default, name=name)
+        return Client(start_cluster(scheduler, config or {}), **client_kw)
     if scheduler and not is_address(scheduler):
         raise ParameterError(f"--cluster {scheduler!r}: not one of {CLUSTER_CHOICES}")
     if scheduler:
-        try:
-            client = Client(scheduler, timeout=timeout, set_as_default=set_as_default, name=name)
-        except (OSError, TimeoutError) as exc:
-            raise ParameterError(
-                f"--scheduler {scheduler}: cannot reach a dask scheduler there ({exc}); "
-                "start one with `dask scheduler` or omit --scheduler to run locally"
-            ) from None
-        logger.info("connected to dask scheduler %s (%d workers)", scheduler,
-                    len(client.scheduler_info().get("workers", {})))
-        return client
+        return _connect(scheduler, timeout, client_kw)
+    cluster = _local_cluster(n_workers, threads_per_worker, memory_limit, processes)
+    return Client(cluster, **client_kw)
+
+
+def _connect(address: str, timeout: str, client_kw: dict):
+    """A client of the running scheduler at ``address``."""
+    try:
+        client = Client(address, timeout=timeout, **client_kw)
+    except (OSError, TimeoutError) as exc:
+        raise ParameterError(
+            f"--scheduler {address}: cannot reach a dask scheduler there ({exc}); "
+            "start one with `dask scheduler` or omit --scheduler to run locally"
+        ) from None
+    logger.info("connected to dask scheduler %s (%d workers)", address,
+                len(client.scheduler_info().get("workers", {})))
+    return client
+
+
+def _local_cluster(n_workers: int | None, threads_per_worker: int, memory_limit, processes: bool) -> LocalCluster:
+    """A :class:`distributed.LocalCluster` on this machine (:func:`get_client`'s parameters); its
+    worker processes forked from the forkserver, with :data:`WORKER_ENVIRON`."""
     n = default_workers() if n_workers is None else int(n_workers)
     if n < 1:
         raise ParameterError(f"n_workers={n_workers}: need at least one worker process")
@@ -153,9 +166,8 @@ def get_client(
             silence_logs=logging.ERROR if logging.getLogger().getEffectiveLevel() > logging.DEBUG else False,
             **({"host": "127.0.0.1"} if processes else {}),  # scheduler on loopback (inproc without)
         )
-    client = Client(cluster, set_as_default=set_as_default, name=name)
     logger.info("started a local dask cluster: %d worker processes x %d threads", n, threads_per_worker)
-    return client
+    return cluster
 
 
 def _quiet_distributed() -> None:
@@ -177,7 +189,6 @@ def client_started(scheduler: str | None = None, **kwargs) -> Iterator:
     """
     pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-cluster")
     kwargs.setdefault("name", client_name())  # named after this thread's task, not the pool's
-    kwargs.setdefault("set_as_default", False)
     future = pool.submit(get_client, scheduler, **kwargs)
     pool.shutdown(wait=False)
     try:
@@ -225,5 +236,5 @@ def scheduler_for(cluster: str | None, config_file: str | Path | None = None) ->
             raise ParameterError(f"--cluster {spec!r}: not one of {CLUSTER_CHOICES}")
         yield spec
         return
-    with client_for(spec, config=config, set_as_default=False) as client:
+    with client_for(spec, config=config) as client:
         yield client.scheduler.address
