@@ -30,9 +30,8 @@ import cv2
 import numba
 import numpy as np
 
-#: Every method of :func:`demosaic`
-METHODS = ("bilinear", "ea", "vng", "menon")
-LAYOUTS = ("RGGB", "BGGR", "GRBG", "GBRG")
+from pipeline.bayer import LAYOUTS, METHODS
+
 
 # OpenCV names a Bayer layout by the second row's second and third samples: a sensor whose first
 # 2 x 2 block reads R G / G B is OpenCV's "BG". The aliases spelled by the first block
@@ -165,3 +164,12 @@ def _put(out, i, j, r, g, b):  # pragma: no cover - compiled
     out[i, j, 0] = np.uint16(min(max(r, 0.0), 65535.0) + 0.5)
     out[i, j, 1] = np.uint16(min(max(g, 0.0), 65535.0) + 0.5)
     out[i, j, 2] = np.uint16(min(max(b, 0.0), 65535.0) + 0.5)
+
+
+@numba.njit(cache=True, nogil=True)
+def bayer_lookup(visible, luts, out):  # pragma: no cover - compiled; tests run it
+    """``out[i, j] = luts[i % 2, j % 2, visible[i, j]]``: a mosaic's samples through one table per
+    site of its 2 x 2 block."""
+    for i in range(visible.shape[0]):
+        for j in range(visible.shape[1]):
+            out[i, j] = luts[i & 1, j & 1, visible[i, j]]

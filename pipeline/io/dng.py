@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
-from pipeline.demosaic import LAYOUTS
+from pipeline.bayer import LAYOUTS
 from pipeline.io.raw import XYZ_FROM_SRGB
 
 WHITE_LEVEL = 16383

@@ -21,13 +21,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
-import numba
 import numpy as np
 import rawpy
 
-from pipeline.demosaic import LAYOUTS, METHODS, demosaic
+from pipeline.bayer import LAYOUTS, METHODS
 
-#: The demosaics of :attr:`RawSettings.demosaic`: :data:`pipeline.demosaic.METHODS`, and ``ahd``,
+#: The demosaics of :attr:`RawSettings.demosaic`: :data:`pipeline.bayer.METHODS`, and ``ahd``,
 #: LibRaw's postprocess
 DEMOSAICS = (*METHODS, "ahd")
 DEFAULT_DEMOSAIC = "menon"
@@ -68,6 +67,8 @@ def develop_raw(raw, settings: RawSettings, *, dng: bool = False) -> np.ndarray:
         return raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=False,
                                use_auto_wb=False, user_wb=wb, output_color=rawpy.ColorSpace.sRGB,
                                adjust_maximum_thr=0.0)
+    from pipeline.demosaic import demosaic  # lazy: numba's kernels, loaded when a raw file is developed
+
     mosaic = _scaled_mosaic(raw, wb)
     rgb = demosaic(mosaic, layout, settings.demosaic)
     rgb = cv2.transform(rgb, camera_to_srgb(raw, dng=dng))  # saturating: clipped to 0..65535 as LibRaw's CLIP
@@ -111,17 +112,12 @@ def _scaled_mosaic(raw, wb: list[float]) -> np.ndarray:
             c = int(colours[dr, dc])
             scale = wb[c] / low * 65535.0 / max(white - black[c], 1.0)
             luts[dr, dc] = np.clip(np.trunc((levels - black[c]) * scale), 0, 65535)
+    from pipeline.demosaic import bayer_lookup  # lazy: as in develop_raw
+
     visible = raw.raw_image_visible
     out = np.empty(visible.shape, np.uint16)
-    _lookup(visible, luts, out)
+    bayer_lookup(visible, luts, out)
     return out
-
-
-@numba.njit(cache=True, nogil=True)
-def _lookup(visible, luts, out):  # pragma: no cover - compiled; tests run it
-    for i in range(visible.shape[0]):
-        for j in range(visible.shape[1]):
-            out[i, j] = luts[i & 1, j & 1, visible[i, j]]
 
 
 def camera_to_srgb(raw, *, dng: bool) -> np.ndarray:
