@@ -11,6 +11,7 @@ options, chunk), its luminance scale and resolved options, until the finish rena
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import json
 import logging
@@ -22,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import zarr
+from zarr.core.sync import sync
 
 from pipeline import blockwise
 from pipeline.fit import FLAG_BITS
@@ -45,16 +47,15 @@ def write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, i
     arrays = _layer_arrays(group_path, tuple(layers))
     crcs = {}
     rows, cols = region
+    writes = []
     for name, value in layers.items():
         if name not in arrays:
             continue
         arr = arrays[name]
         value = np.asarray(value, dtype=arr.dtype)
-        if value.ndim == 3:
-            arr[:, rows, cols] = value
-        else:
-            arr[rows, cols] = value
+        writes.append(arr.async_array.setitem((slice(None), rows, cols) if value.ndim == 3 else (rows, cols), value))
         crcs[name] = crc32(value)
+    sync(_every(writes))  # the layers' chunks encoded and stored together: one wait for zarr's I/O loop
     hist = blockwise.mean_histogram(layers["mean"])
     flags = np.asarray(layers["flags"]).astype(np.uint16)
     record = {"ij": [int(ij[0]), int(ij[1])], "crc32": crcs, "hist": hist.tolist(),
@@ -67,6 +68,10 @@ def write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, i
     tmp.replace(marker)  # the block counts as done only once everything above is written
     record["write_s"] = time.perf_counter() - t0
     return record
+
+
+async def _every(coroutines: list) -> None:
+    await asyncio.gather(*coroutines)
 
 
 def _layer_arrays(group_path: str, names: tuple[str, ...]) -> dict[str, zarr.Array]:
