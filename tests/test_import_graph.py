@@ -43,7 +43,6 @@ MAX_FUNCTION_LINES = 80
 SIZE_OFFENDERS = {
     "stitching/blend.py": "blend_block",
     "stitching/registration.py": "514 lines",
-    "workers/runtime/cluster.py": "get_client",
     "api/jobs.py": "837 lines; execute_job",
 }
 
