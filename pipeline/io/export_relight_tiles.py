@@ -265,7 +265,7 @@ def _put_tiles(put: Put, plan: RelightTiles, level: int, image: np.ndarray, y0: 
 def write_relight_unit(result, plan: RelightTiles, unit: tuple, put: Put, *, strip: int = 512,
                        nodata=None) -> None:
     """Write one unit of :func:`relight_units` through ``put`` (``rel`` under ``relight/``). With the
-    result's ``nodata`` (:class:`pipeline.io.export_iiif.NoData`) a region reads the window the IIIF
+    result's ``nodata`` (:class:`pipeline.io.export_layers.NoData`) a region reads the window the IIIF
     layers' same region reads (:func:`pipeline.io.export_tiles.region_window`), which a task making
     both keeps; the planes, made pixel by pixel, are the same either way."""
     if unit[0] == "region":

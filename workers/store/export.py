@@ -2,7 +2,7 @@
 scheduler that read the stored pyramid and write the export straight into the store:
 
 1. the 8-bit numbers: one task per block of :data:`RANGE_SIDE` pixels a side of level 0 for its
-   ranges (:func:`pipeline.io.export_iiif.block_ranges`, and for a tiled ``relight/`` its planes'
+   ranges (:func:`pipeline.io.export_layers.block_ranges`, and for a tiled ``relight/`` its planes'
    :func:`pipeline.io.export_relight_tiles.relight_ranges` from the same windows), merged here into
    the encoders;
 2. the images: one task per region of tiles of one level (:func:`pipeline.io.export_tiles.layer_units`)
@@ -46,18 +46,15 @@ import dask
 from distributed import as_completed
 
 from pipeline.errors import FormatError, ParameterError
-from pipeline.io.export_iiif import (
+from pipeline.io.export_iiif import base_url_of, relit_encoder, write_metadata, write_rti
+from pipeline.io.export_layers import (
     LAYERS,
     NoData,
-    base_url_of,
     block_ranges,
     encoders_of,
     merge_ranges,
     nodata_of,
     present_layers,
-    relit_encoder,
-    write_metadata,
-    write_rti,
 )
 from pipeline.io.export_manifest import mean_light_renderer
 from pipeline.io import export_relight_tiles as relight_tiles
@@ -123,7 +120,7 @@ class _StorePut:
 
 def range_task(url: str, store: Mapping, token: str, present: list[str], box: tuple[int, int, int, int],
                relight: dict | None = None):
-    """The ranges (:func:`pipeline.io.export_iiif.block_ranges`) of one block of level 0 and, given the
+    """The ranges (:func:`pipeline.io.export_layers.block_ranges`) of one block of level 0 and, given the
     PTM's inputs ``relight``, those of the relight planes there (else None), each window read once."""
     t0 = time.perf_counter()
     opened, counting = _open(url, store.get("options"), token)
