@@ -111,6 +111,12 @@ def _compute(tasks: list, step: str, timings: dict) -> list:
     return results
 
 
+def _shared(obj):
+    """``obj`` as one node of the graph, shared by the tasks given it: dask neither looks inside it
+    (tile specs hold lists of lights) nor copies it into every task."""
+    return dask.delayed(obj, traverse=False, pure=False)
+
+
 def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, report):
     """Step 2: thresholds and pairs as tasks, the placement here."""
     shapes = [tuple(t["shape"]) for t in tiles]
@@ -124,7 +130,8 @@ def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, 
     known = {r["key"]: (r["threshold"], r["scores"]) for r in found}
     report(0.1, "thresholds")
     pair = dask.delayed(st.pair_task, pure=False)
-    pairs = _compute([pair({i: tiles[i], j: tiles[j]}, options, i, j, None if t is None else t.tolist(), known,
+    nodes, shared_known = [_shared(t) for t in tiles], _shared(known)
+    pairs = _compute([pair({i: nodes[i], j: nodes[j]}, options, i, j, None if t is None else t.tolist(), shared_known,
                            params, opts.sigma) for (i, j), t in candidates.items()], "registration", timings)
     thresholds = Thresholds(None, p, known=known,
                             compute=lambda key: _threshold_here(tiles, options, key, params, opts.sigma))
@@ -147,7 +154,8 @@ def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings) 
     if not opts.gains:
         return np.ones(len(tiles)), []
     gain = dask.delayed(st.gain_task, pure=False)
-    found = _compute([gain(tiles[m.i], tiles[m.j], options, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j), basis)
+    nodes = [_shared(t) for t in tiles]
+    found = _compute([gain(nodes[m.i], nodes[m.j], options, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j), basis)
                       for m in pl.used], "gains", timings)
     ratios = [(m.i, m.j, r["ratio"], r["pixels"], r["lights"]) for m, r in zip(pl.used, found)]
     return estimate_gains(len(tiles), [r[:4] for r in ratios], root=pl.root), ratios
@@ -197,6 +205,7 @@ def _make_plan(tiles, names, hints, opts: StitchOptions, options, identity, stat
     return {"identity": identity, "id": identity, "out": out_url, "options": dict(options or {}),
             "markers": f"{state}/chunks", "shape": list(shape), "chunk": c, "levels": levels, "layers": layers,
             "basis": basis, "feather": float(opts.feather or 1e9), "tiles": placed, "chunks": chunks,
+            "lead": {name: list(tiles[0]["lead"][name]) for name in layers},
             "classify": "classes" in layers and "mean" in layers and root_thr is not None,
             "thresholds": mosaic_thr, "flag_bits": flag_bits, "outside_value": 1 << int(flag_bits[OUTSIDE_FLAG]),
             "sphere_value": 1 << int(flag_bits[SPHERE_FLAG]) if SPHERE_FLAG in flag_bits else 0,
@@ -230,11 +239,12 @@ def _run_chunks(plan: dict, timings: dict, report) -> None:
     """Step 5: the blend and pyramid tasks, as one graph (a level's chunk runs once its 4 are written)."""
     blend = dask.delayed(st.blend_task, pure=False)
     pyramid = dask.delayed(st.pyramid_task, pure=False)
-    slim = {k: v for k, v in plan.items() if k not in ("tiles", "chunks", "report")}
+    slim = _shared({k: v for k, v in plan.items() if k not in ("tiles", "chunks", "report")})
+    nodes = [_shared(t) for t in plan["tiles"]]
     below = {}
     for key, reach in plan["chunks"].items():
         cy, cx = map(int, key.split("."))
-        below[(cy, cx)] = blend(slim, [plan["tiles"][n] for n in reach], cy, cx)
+        below[(cy, cx)] = blend(slim, [nodes[n] for n in reach], cy, cx)
     every = list(below.values())
     c = plan["chunk"]
     for level, (rows, cols) in enumerate(_level_shapes(plan)[1:], start=1):

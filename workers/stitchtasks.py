@@ -19,27 +19,20 @@ cut short (its bytes do not match) is made again. Tasks return small dicts (seco
 written), never arrays.
 
 A tile or mosaic is named by a URL (``s3://...``; a local path or ``file://`` for a folder every
-worker sees) with the store's fsspec options; every zarr read and write goes through a
-:class:`CountingStore`, which counts the bytes and serves the (unchanging) metadata documents of
-the tiles from a cache of its process.
+worker sees) with the store's fsspec options; a task reads all the windows it needs, and writes all
+the chunks it makes, in one round trip through :mod:`workers.stitchstore`, which counts the bytes.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import threading
 import time
 import zlib
 from collections import OrderedDict
 from functools import partial
 
-import cv2
 import numpy as np
-import zarr
-from zarr.abc.store import ByteRequest
-from zarr.core.buffer import Buffer, BufferPrototype
-from zarr.storage import FsspecStore, LocalStore, WrapperStore
 
 from pipeline.cuts import classify
 from pipeline.io.result import LAYERS, Result
@@ -50,89 +43,10 @@ from stitching.blend import TileSource, blend_block, footprint
 from stitching.harmonise import harmonise_layer, overlap_points, pair_ratio, tile_directions
 from stitching.pyramid import DOWNSAMPLE, downsample_block
 from stitching.registration import registration_layer
-from workers.storeio import current_worker
+from workers.stitchstore import CountingStore, on_worker, open_group, read_windows, url_fs, write_regions
 
 __all__ = ["CountingStore", "open_group", "threshold_task", "pair_task", "gain_task", "blend_task",
            "pyramid_task", "marker_ok", "write_marker", "chunk_key", "tile_spec", "url_fs", "on_worker"]
-
-_META_CACHE: OrderedDict[tuple[str, str], bytes] = OrderedDict()
-_META_LOCK = threading.Lock()
-
-
-class CountingStore(WrapperStore):
-    """A zarr store that counts the bytes read and written through it and records the CRC-32 of
-    every object written; read-only stores serve ``zarr.json`` documents from a per-process cache."""
-
-    def __init__(self, store, *, name: str = "", cache_meta: bool = False) -> None:
-        super().__init__(store)
-        self.name, self.cache_meta = name, cache_meta
-        self.read = 0
-        self.written = 0
-        self.crcs: dict[str, int] = {}
-
-    def _with_store(self, store):
-        return type(self)(store, name=self.name, cache_meta=self.cache_meta)
-
-    async def get(self, key: str, prototype: BufferPrototype, byte_range: ByteRequest | None = None) -> Buffer | None:
-        cached = self.cache_meta and byte_range is None and key.endswith("zarr.json")
-        if cached:
-            with _META_LOCK:
-                hit = _META_CACHE.get((self.name, key))
-            if hit is not None:
-                return prototype.buffer.from_bytes(hit)
-        buf = await self._store.get(key, prototype, byte_range)
-        if buf is not None:
-            self.read += len(buf)
-            if cached:
-                with _META_LOCK:
-                    _META_CACHE[(self.name, key)] = buf.to_bytes()
-                    while len(_META_CACHE) > 4096:
-                        _META_CACHE.popitem(last=False)
-        return buf
-
-    async def set(self, key: str, value: Buffer) -> None:
-        raw = value.to_bytes()
-        self.written += len(raw)
-        self.crcs[key] = zlib.crc32(raw)
-        await self._store.set(key, value)
-
-
-def on_worker() -> None:
-    """On a dask worker, OpenCV keeps to the task's thread: the worker's threads are its share of the cores."""
-    if current_worker() is not None and cv2.getNumThreads() != 1:
-        cv2.setNumThreads(1)
-
-
-def _local(url: str) -> str | None:
-    if url.startswith("file://"):
-        return url[len("file://"):]
-    return None if "://" in url else url
-
-
-def open_group(url: str, options: dict | None = None, *, mode: str = "r", token: str | None = None
-               ) -> tuple[zarr.Group, CountingStore]:
-    """The zarr group at ``url`` (a local folder, ``file://`` or any fsspec URL) and its counting
-    store; a ``token`` (a tile's version) lets its metadata come from the process's cache."""
-    path = _local(url)
-    read_only = mode == "r"
-    inner = LocalStore(path, read_only=read_only) if path is not None else \
-        FsspecStore.from_url(url, storage_options=dict(options or {}) or None, read_only=read_only)
-    store = CountingStore(inner, name=f"{url}#{token}", cache_meta=read_only and token is not None)
-    return zarr.open_group(store, mode=mode, zarr_format=3), store
-
-
-def url_fs(url: str, options: dict | None):
-    """The fsspec file system of ``url`` and the path in it (a local folder: the local file system)."""
-    from fsspec.core import url_to_fs  # lazy: only the marker checks need a file system
-
-    path = _local(url)
-    if path is not None:
-        from fsspec.implementations.local import LocalFileSystem  # lazy: as above
-
-        return LocalFileSystem(auto_mkdir=True), path
-    fs, root = url_to_fs(url, **dict(options or {}))
-    return fs, root
-
 
 # ---------------------------------------------------------------------------------- registration
 
@@ -149,13 +63,17 @@ class _StoreLayers:
 
     def window(self, k: int, box=None) -> np.ndarray:
         """Tile ``k``'s registration layer over ``box`` (r0, r1, c0, c1; default the whole tile)."""
-        t = self.tiles[k]
-        group, store = open_group(t["url"], self.options, token=t["token"])
-        r0, r1, c0, c1 = box or (0, t["shape"][0], 0, t["shape"][1])
-        image = np.asarray(group[t["reg"]][..., r0:r1, c0:c1])
-        self.read += store.read
-        discs = [(cx - c0, cy - r0, r) for cx, cy, r in t["exclude"]]
-        return registration_layer(image, sigma=self.sigma, exclude=discs)
+        return self.windows([(k, box)])[0]
+
+    def windows(self, wanted) -> list[np.ndarray]:
+        """The registration layers of tiles ``k`` over their ``box`` for each ``(k, box)``, read at once."""
+        boxes = [(self.tiles[k], box or (0, self.tiles[k]["shape"][0], 0, self.tiles[k]["shape"][1]))
+                 for k, box in wanted]
+        images, read = read_windows([(t["url"], t["token"], t["reg"], (Ellipsis, slice(r0, r1), slice(c0, c1)))
+                                     for t, (r0, r1, c0, c1) in boxes], self.options)
+        self.read += read
+        return [registration_layer(image, sigma=self.sigma, exclude=[(cx - c0, cy - r0, r) for cx, cy, r in t["exclude"]])
+                for image, (t, (r0, _, c0, _)) in zip(images, boxes)]
 
     def __getitem__(self, k: int) -> np.ndarray:
         k = int(k)
@@ -219,21 +137,29 @@ def pair_task(tiles: dict, options, i: int, j: int, seed_t, known: dict, params:
         margin = int(np.ceil(4 * sigma + p.search(size))) + 8
         box_i = _window_around(shapes[i], shapes[j], seed_t, margin)
         box_j = _window_around(shapes[j], shapes[i], np.linalg.inv(seed_t), margin)
-        windows = (layers.window(index[i], box_i), layers.window(index[j], box_j), _shift(box_i), _shift(box_j))
+        windows = (*layers.windows([(index[i], box_i), (index[j], box_j)]), _shift(box_i), _shift(box_j))
     match = register_candidate(whole, shapes, i, j, seed_t, thresholds, Features(whole, 2), p, windows=windows)
     return match, {"seconds": time.perf_counter() - t0, "read": layers.read, "written": 0}
 
 
-def _sample(array, pts: np.ndarray) -> tuple[np.ndarray, int]:
-    """Bilinear samples of a (C, Y, X) or (Y, X) array at points ``pts`` (2, n) = (x, y), reading one
-    window: (C, n) or (n,)."""
+def _sample_box(shape, pts: np.ndarray) -> tuple:
+    """The selection of a (C, Y, X) or (Y, X) array of tile ``shape`` (rows, cols) that holds the
+    points ``pts`` (2, n) = (x, y) and their bilinear neighbours."""
+    xs, ys = pts
+    h, w = shape
+    x0, x1 = max(0, int(np.floor(xs.min()))), min(w, int(np.ceil(xs.max())) + 2)
+    y0, y1 = max(0, int(np.floor(ys.min()))), min(h, int(np.ceil(ys.max())) + 2)
+    return (Ellipsis, slice(y0, y1), slice(x0, x1))
+
+
+def _sample(window: np.ndarray, selection: tuple, pts: np.ndarray) -> np.ndarray:
+    """Bilinear samples at points ``pts`` (2, n) = (x, y) of the tile's window read at ``selection``
+    (:func:`_sample_box`): (C, n) or (n,)."""
     from scipy.ndimage import map_coordinates  # lazy: scipy.ndimage, loaded when _sample() runs
 
     xs, ys = pts
-    h, w = array.shape[-2:]
-    x0, x1 = max(0, int(np.floor(xs.min()))), min(w, int(np.ceil(xs.max())) + 2)
-    y0, y1 = max(0, int(np.floor(ys.min()))), min(h, int(np.ceil(ys.max())) + 2)
-    win = np.asarray(array[..., y0:y1, x0:x1], dtype=np.float64)
+    y0, x0 = selection[1].start, selection[2].start
+    win = np.asarray(window, dtype=np.float64)
     planes = win.reshape((-1,) + win.shape[-2:])
     out = np.stack([map_coordinates(p, [ys - y0, xs - x0], order=1, mode="nearest") for p in planes])
     return out if win.ndim == 3 else out[0]
@@ -243,21 +169,22 @@ def gain_task(tile_i: dict, tile_j: dict, options, transform_ij, angle_i: float,
     """The luminance ratio of tiles i and j over their overlap (the pair's ``transform_ij``: j -> i)."""
     on_worker()
     t0 = time.perf_counter()
-    opened = [open_group(t["url"], options, token=t["token"]) for t in (tile_i, tile_j)]
     pts = overlap_points(tuple(tile_i["shape"]), tuple(tile_j["shape"]), np.asarray(transform_ij, float),
                          exclude_i=tile_i["exclude"], exclude_j=tile_j["exclude"])
-    ratio, count, n_lights = float("nan"), 0, 0
+    ratio, count, n_lights, read = float("nan"), 0, 0, 0
     if pts is not None:
-        names = ("coefficients", "rgb", "g2", "mean")
-        samples = [{n: _sample(g[n], pt) for n in names if n in t["layers"]}
-                   for (g, _), t, pt in zip(opened, (tile_i, tile_j), pts)]
+        pairs = (tile_i, tile_j)
+        wanted = [(t, n, pt, _sample_box(t["shape"], pt)) for t, pt in zip(pairs, pts)
+                  for n in ("coefficients", "rgb", "g2", "mean") if n in t["layers"]]
+        windows, read = read_windows([(t["url"], t["token"], n, box) for t, n, _, box in wanted], options)
+        samples = [{n: _sample(w, box, pt) for (t, n, pt, box), w in zip(wanted, windows) if t is tile} for tile in pairs]
         ratio, count, n_lights = pair_ratio(
             samples[0], samples[1], lights_i=tile_directions(tile_i["lights"], tile_i["positions"], angle_i),
             lights_j=tile_directions(tile_j["lights"], tile_j["positions"], angle_j), angle_i=angle_i,
             angle_j=angle_j, basis=basis, scale_i=tile_i["scale"], scale_j=tile_j["scale"],
             model=model_of({"basis": basis, "basis_model": tile_i.get("model")}))
     return {"ratio": ratio, "pixels": count, "lights": n_lights, "seconds": time.perf_counter() - t0,
-            "read": sum(s.read for _, s in opened), "written": 0}
+            "read": read, "written": 0}
 
 
 # ---------------------------------------------------------------------------------- chunks
@@ -304,38 +231,54 @@ def _harmonised(name: str, tile: dict, basis: str):
     return partial(harmonise_layer, name, factor=tile["factor"], angle=tile["angle"], basis=basis)
 
 
+class _ReadAhead:
+    """A window of a tile's layer read ahead, sliced in the tile's own pixels as
+    :func:`stitching.blend.blend_block` slices its sources (``[..., rows, cols]``)."""
+
+    def __init__(self, data: np.ndarray, tile_shape, origin: tuple[int, int]):
+        self.data, self.origin = data, origin
+        self.shape = tuple(data.shape[:-2]) + tuple(tile_shape)
+
+    def __getitem__(self, key):
+        _, rows, cols = key
+        y0, x0 = self.origin
+        return self.data[..., rows.start - y0:rows.stop - y0, cols.start - x0:cols.stop - x0]
+
+
 def _blend_chunk(plan: dict, tiles: list[dict], box) -> tuple[dict[str, np.ndarray], int]:
     """Every layer of the mosaic over ``box``, from the tiles that reach it; and the bytes read."""
-    opened = [open_group(t["url"], plan["options"], token=t["token"]) for t in tiles]
     feather = plan["feather"]
     fps = [footprint(tuple(t["shape"]), np.asarray(t["transform"], float), box, feather=feather, exclude=t["exclude"])
            for t in tiles]
+    reach = [(t, fp) for t, fp in zip(tiles, fps) if fp is not None]
+    names = [n for n in plan["layers"] if not (n == "classes" and plan["classify"])]
+    wanted = [(t, fp, n) for t, fp in reach for n in names]
+    windows, read = read_windows([(t["url"], t["token"], n, (Ellipsis, slice(*fp.window[:2]), slice(*fp.window[2:])))
+                                  for t, fp, n in wanted], plan["options"])
+    ahead = {(id(t), n): _ReadAhead(w, t["shape"], (fp.window[0], fp.window[2])) for (t, fp, n), w in zip(wanted, windows)}
     out = {}
-    for name in plan["layers"]:
-        if name == "classes" and plan["classify"]:
-            continue
-        sources = [TileSource(g[name], np.asarray(t["transform"], float), _harmonised(name, t, plan["basis"]),
+    for name in names:
+        sources = [TileSource(ahead[(id(t), name)], np.asarray(t["transform"], float), _harmonised(name, t, plan["basis"]),
                               exclude=t["exclude"], exclude_value=plan["sphere_value"] if name == "flags" else 0)
-                   for (g, _), t in zip(opened, tiles)]
+                   for t, _ in reach]
         nearest = name in ("classes", "flags")
         values, _ = blend_block(sources, box, mode="nearest" if nearest else "feather", feather=feather,
                                 dtype=np.dtype(LAYERS[name][1]), fill=plan["outside_value"] if name == "flags" else 0,
-                                footprints=fps)
+                                footprints=[fp for _, fp in reach])
+        if not reach:  # nothing reaches the chunk: every channel is the fill
+            values = np.broadcast_to(values, tuple(plan["lead"][name]) + values.shape).copy()
         out[name] = renormalise(values) if name == "normals" else values
     if "classes" in plan["layers"] and plan["classify"]:
         out["classes"] = classify(out["mean"], plan["thresholds"])
-    return out, sum(s.read for _, s in opened)
+    return out, read
 
 
 def _write_chunk(plan: dict, level: int, cy: int, cx: int, values: dict[str, np.ndarray]) -> tuple[CountingStore, list]:
-    group, store = open_group(plan["out"], plan["options"], mode="r+")
     c = plan["chunk"]
-    keys = []
-    for name, v in values.items():
-        arr = group[f"{name}/{level}"]
-        arr[..., cy * c:cy * c + v.shape[-2], cx * c:cx * c + v.shape[-1]] = v
-        keys.append(chunk_key(name, level, v.ndim, cy, cx))
-    return store, keys
+    writes = [(f"{name}/{level}", (Ellipsis, slice(cy * c, cy * c + v.shape[-2]), slice(cx * c, cx * c + v.shape[-1])), v)
+              for name, v in values.items()]
+    store = write_regions(plan["out"], plan["options"], writes, token=plan["id"])
+    return store, [chunk_key(name, level, v.ndim, cy, cx) for name, v in values.items()]
 
 
 def blend_task(plan: dict, tiles: list[dict], cy: int, cx: int) -> dict:
@@ -361,16 +304,14 @@ def pyramid_task(plan: dict, level: int, cy: int, cx: int, *below) -> dict:
     t0 = time.perf_counter()
     if marker_ok(plan, level, cy, cx) is not None:
         return {"level": level, "skipped": True, "seconds": time.perf_counter() - t0, "read": 0, "written": 0}
-    group, store = open_group(plan["out"], plan["options"])
     c = plan["chunk"]
-    values = {}
-    for name in plan["layers"]:
-        src = group[f"{name}/{level - 1}"]
-        block = np.asarray(src[..., 2 * cy * c:2 * (cy + 1) * c, 2 * cx * c:2 * (cx + 1) * c])
-        values[name] = downsample_block(block, DOWNSAMPLE.get(name, "mean"))
+    box = (Ellipsis, slice(2 * cy * c, 2 * (cy + 1) * c), slice(2 * cx * c, 2 * (cx + 1) * c))
+    blocks, read = read_windows([(plan["out"], plan["id"], f"{name}/{level - 1}", box) for name in plan["layers"]],
+                                plan["options"], cache=False)
+    values = {name: downsample_block(block, DOWNSAMPLE.get(name, "mean")) for name, block in zip(plan["layers"], blocks)}
     out_store, keys = _write_chunk(plan, level, cy, cx, values)
     write_marker(plan, level, cy, cx, out_store, keys)
-    return {"level": level, "skipped": False, "seconds": time.perf_counter() - t0, "read": store.read,
+    return {"level": level, "skipped": False, "seconds": time.perf_counter() - t0, "read": read,
             "written": out_store.written}
 
 

@@ -58,7 +58,7 @@ from pipeline.io.export_tiles import MAX_FULL, layer_info, layer_units, unit_nam
 from pipeline.io.result import Result, open_store_result
 from pipeline.rbf import model_of
 from storage.store import push_tree, store_fs, store_path, with_retries
-from workers.stitchtasks import on_worker, open_group
+from workers.stitchstore import on_worker, open_group
 
 logger = logging.getLogger(__name__)
 

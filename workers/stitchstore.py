@@ -1,0 +1,247 @@
+"""The stitch tasks' access to the store: zarr groups through a byte-counting store, and the windows
+of many arrays read (or the chunks of many arrays written) in one round trip to zarr's event loop.
+
+A stitch task reads a few windows of every layer of each tile it needs. Read one by one, each
+window is a trip to zarr's I/O thread and back, and each array opened parses its metadata again;
+:func:`read_windows` gathers them all into one coroutine (the reads run concurrently, which on S3
+also overlaps their latencies) and keeps the parsed metadata of the arrays of a tile's version
+(``token``: tiles do not change under a token) in a cache of the process. :func:`write_regions`
+does the same for a chunk's layers.
+
+A tile or mosaic is named by a URL (``s3://...``; a local path or ``file://`` for a folder every
+worker sees) with the store's fsspec options; every zarr read and write goes through a
+:class:`CountingStore`, which counts the bytes and records the CRC-32 of what it writes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import zlib
+from collections import OrderedDict
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+import zarr
+from zarr.abc.store import ByteRequest
+from zarr.core.array import AsyncArray
+from zarr.core.buffer import Buffer, BufferPrototype
+from zarr.core.sync import sync
+from zarr.storage import FsspecStore, LocalStore, StorePath, WrapperStore
+
+from workers.storeio import current_worker
+
+__all__ = ["CountingStore", "open_group", "url_fs", "on_worker", "read_windows", "write_regions"]
+
+_META_CACHE: OrderedDict[tuple[str, str], object] = OrderedDict()
+_META_LOCK = threading.Lock()
+#: metadata documents (and parsed array metadata) kept per process
+_META_SIZE = 4096
+
+
+def _cached(key: tuple[str, str]):
+    with _META_LOCK:
+        return _META_CACHE.get(key)
+
+
+def _cache(key: tuple[str, str], value) -> None:
+    with _META_LOCK:
+        _META_CACHE[key] = value
+        while len(_META_CACHE) > _META_SIZE:
+            _META_CACHE.popitem(last=False)
+
+
+class CountingStore(WrapperStore):
+    """A zarr store that counts the bytes read and written through it and records the CRC-32 of
+    every object written; read-only stores serve ``zarr.json`` documents from a per-process cache."""
+
+    def __init__(self, store, *, name: str = "", cache_meta: bool = False) -> None:
+        super().__init__(store)
+        self.name, self.cache_meta = name, cache_meta
+        self.read = 0
+        self.written = 0
+        self.crcs: dict[str, int] = {}
+
+    def _with_store(self, store):
+        return type(self)(store, name=self.name, cache_meta=self.cache_meta)
+
+    async def get(self, key: str, prototype: BufferPrototype, byte_range: ByteRequest | None = None) -> Buffer | None:
+        cached = self.cache_meta and byte_range is None and key.endswith("zarr.json")
+        if cached:
+            hit = _cached((self.name, key))
+            if hit is not None:
+                return prototype.buffer.from_bytes(hit)
+        buf = await self._store.get(key, prototype, byte_range)
+        if buf is not None:
+            self.read += len(buf)
+            if cached:
+                _cache((self.name, key), buf.to_bytes())
+        return buf
+
+    async def set(self, key: str, value: Buffer) -> None:
+        raw = value.to_bytes()
+        self.written += len(raw)
+        self.crcs[key] = zlib.crc32(raw)
+        await self._store.set(key, value)
+
+
+def on_worker() -> None:
+    """On a dask worker, OpenCV keeps to the task's thread: the worker's threads are its share of the cores."""
+    if current_worker() is not None and cv2.getNumThreads() != 1:
+        cv2.setNumThreads(1)
+
+
+def _local(url: str) -> str | None:
+    if url.startswith("file://"):
+        return url[len("file://"):]
+    return None if "://" in url else url
+
+
+def _store(url: str, options: dict | None, *, read_only: bool, token: str | None) -> CountingStore:
+    path = _local(url)
+    inner = LocalStore(path, read_only=read_only) if path is not None else \
+        FsspecStore.from_url(url, storage_options=dict(options or {}) or None, read_only=read_only)
+    return CountingStore(inner, name=f"{url}#{token}", cache_meta=read_only and token is not None)
+
+
+def open_group(url: str, options: dict | None = None, *, mode: str = "r", token: str | None = None
+               ) -> tuple[zarr.Group, CountingStore]:
+    """The zarr group at ``url`` (a local folder, ``file://`` or any fsspec URL) and its counting
+    store; a ``token`` (a tile's version) lets its metadata come from the process's cache."""
+    store = _store(url, options, read_only=mode == "r", token=token)
+    return zarr.open_group(store, mode=mode, zarr_format=3), store
+
+
+def url_fs(url: str, options: dict | None):
+    """The fsspec file system of ``url`` and the path in it (a local folder: the local file system)."""
+    from fsspec.core import url_to_fs  # lazy: only the marker checks need a file system
+
+    path = _local(url)
+    if path is not None:
+        from fsspec.implementations.local import LocalFileSystem  # lazy: as above
+
+        return LocalFileSystem(auto_mkdir=True), path
+    fs, root = url_to_fs(url, **dict(options or {}))
+    return fs, root
+
+
+async def _array(store: CountingStore, path: str, cache_key: tuple[str, str] | None) -> AsyncArray:
+    """The array at ``path`` of ``store``, its parsed metadata from the cache when ``cache_key`` is given."""
+    meta = _cached(cache_key) if cache_key is not None else None
+    if meta is not None:
+        return AsyncArray(metadata=meta, store_path=StorePath(store, path))
+    arr = await AsyncArray.open(StorePath(store, path), zarr_format=3)
+    if cache_key is not None:
+        _cache(cache_key, arr.metadata)
+    return arr
+
+
+class ChunkCache:
+    """Decoded chunks of unchanging arrays (a tile's layers, under its version's token), least
+    recently used first out past ``limit`` bytes: the neighbouring pairs and output chunks a worker
+    runs read the same tile chunks, decoded once."""
+
+    def __init__(self, limit: int):
+        self.limit, self.size = int(limit), 0
+        self.data: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self.lock = threading.Lock()
+
+    def get(self, key: tuple) -> np.ndarray | None:
+        with self.lock:
+            hit = self.data.get(key)
+            if hit is not None:
+                self.data.move_to_end(key)
+            return hit
+
+    def put(self, key: tuple, value: np.ndarray) -> None:
+        with self.lock:
+            if key in self.data or value.nbytes > self.limit:
+                return
+            self.data[key] = value
+            self.size += value.nbytes
+            while self.size > self.limit:
+                _, old = self.data.popitem(last=False)
+                self.size -= old.nbytes
+
+
+#: the decoded tile chunks a process keeps
+CHUNKS = ChunkCache(256 * 2**20)
+
+
+def _spans(start: int, stop: int, size: int):
+    """The chunks (index, start, stop) of ``size`` that rows or columns ``start:stop`` cross."""
+    for k in range(start // size, -(-stop // size)):
+        yield k, max(start, k * size), min(stop, (k + 1) * size)
+
+
+async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple) -> np.ndarray:
+    """The window ``(..., rows, cols)`` of ``arr`` assembled from its chunks, each decoded once per
+    process (:data:`CHUNKS`); arrays chunked along their leading axes are read as they are."""
+    shape, chunks = arr.metadata.shape, arr.metadata.chunk_grid.chunk_shape
+    if tuple(chunks[:-2]) != tuple(shape[:-2]):
+        return np.asarray(await arr.getitem(selection))
+    rows, cols = (sl.indices(n)[:2] for sl, n in zip(selection[-2:], shape[-2:]))
+    ch, cw = chunks[-2:]
+    parts = [(i, j, r0, r1, c0, c1) for i, r0, r1 in _spans(*rows, ch) for j, c0, c1 in _spans(*cols, cw)]
+
+    async def chunk(i, j):
+        key = (name, path, i, j)
+        hit = CHUNKS.get(key)
+        if hit is None:
+            hit = np.asarray(await arr.getitem((Ellipsis, slice(i * ch, min(shape[-2], (i + 1) * ch)),
+                                                 slice(j * cw, min(shape[-1], (j + 1) * cw)))))
+            CHUNKS.put(key, hit)
+        return hit
+
+    decoded = await asyncio.gather(*(chunk(i, j) for i, j, *_ in parts))
+    out = np.empty(tuple(shape[:-2]) + (rows[1] - rows[0], cols[1] - cols[0]), dtype=decoded[0].dtype)
+    for (i, j, r0, r1, c0, c1), data in zip(parts, decoded):
+        out[..., r0 - rows[0]:r1 - rows[0], c0 - cols[0]:c1 - cols[0]] = \
+            data[..., r0 - i * ch:r1 - i * ch, c0 - j * cw:c1 - j * cw]
+    return out
+
+
+def read_windows(requests: Sequence[tuple[str, str | None, str, tuple]], options: dict | None = None, *,
+                 cache: bool = True) -> tuple[list[np.ndarray], int]:
+    """Read every ``(url, token, array path, selection)`` of ``requests`` at once: the windows (in
+    order) and the bytes read from the store. A selection is ``(..., rows, cols)``, slices of step 1.
+    Arrays of one URL share a store; a ``token`` (the version of an unchanging group) lets their
+    metadata come from the process's cache and, with ``cache``, their decoded chunks (:data:`CHUNKS`)."""
+    stores = {(url, token): _store(url, options, read_only=True, token=token) for url, token, _, _ in requests}
+
+    async def one(url, token, path, selection):
+        store = stores[(url, token)]
+        if token is None:
+            return np.asarray(await (await _array(store, path, None)).getitem(selection))
+        arr = await _array(store, path, (store.name, f"{path}#array"))
+        if not cache:
+            return np.asarray(await arr.getitem(selection))
+        return await _cached_window(arr, store.name, path, selection)
+
+    async def every():
+        return await asyncio.gather(*(one(*r) for r in requests))
+
+    windows = sync(every()) if requests else []
+    return list(windows), sum(s.read for s in stores.values())
+
+
+def write_regions(url: str, options: dict | None, writes: Sequence[tuple[str, tuple, np.ndarray]], *,
+                  token: str | None = None) -> CountingStore:
+    """Write every ``(array path, selection, values)`` of ``writes`` into the group at ``url`` at once
+    (a selection ``(..., rows, cols)``; values broadcast to it, as zarr's own assignment does);
+    the counting store they went through (its bytes written and CRC-32s). A ``token`` names a state
+    of the group's arrays (their shapes and codecs), so their metadata may come from the cache."""
+    store = _store(url, options, read_only=False, token=None)
+
+    async def one(path, selection, values):
+        arr = await _array(store, path, (f"{url}#{token}", f"{path}#array") if token is not None else None)
+        shape = tuple(len(range(*sl.indices(n))) for sl, n in zip(selection[-2:], arr.metadata.shape[-2:]))
+        await arr.setitem(selection, np.broadcast_to(values, tuple(arr.metadata.shape[:-2]) + shape))
+
+    async def every():
+        await asyncio.gather(*(one(*w) for w in writes))
+
+    if writes:
+        sync(every())
+    return store
