@@ -130,12 +130,19 @@ def rotate_coefficients(coefficients: np.ndarray, angle: float, basis: str = "pt
     (K, row, col) float32 array such that ``sum_k c'_k b_k(R l) = sum_k c_k b_k(l)``.
     """
     c = np.asarray(coefficients, dtype=np.float32)
-    m = rotation_matrix_for_basis(basis, angle)
-    if c.shape[0] != m.shape[0]:
-        raise ParameterError(f"coefficients have {c.shape[0]} planes but basis {basis!r} has {m.shape[0]} terms")
-    if np.allclose(m, np.eye(m.shape[0])):
+    k, m32 = _rotation32(basis, float(angle))
+    if c.shape[0] != k:
+        raise ParameterError(f"coefficients have {c.shape[0]} planes but basis {basis!r} has {k} terms")
+    if m32 is None:
         return c
-    return np.tensordot(m.astype(np.float32), c, axes=1).astype(np.float32)
+    return np.tensordot(m32, c, axes=1).astype(np.float32)
+
+
+@lru_cache(maxsize=1024)
+def _rotation32(basis: str, angle: float) -> tuple[int, np.ndarray | None]:
+    """The basis' size and its rotation matrix in float32 (None when it is the identity)."""
+    m = rotation_matrix_for_basis(basis, angle)
+    return m.shape[0], None if np.allclose(m, np.eye(m.shape[0])) else m.astype(np.float32)
 
 
 def rotate_normals(normals: np.ndarray, angle: float) -> np.ndarray:
@@ -300,11 +307,16 @@ def overlap_ratio(values_i: np.ndarray, values_j: np.ndarray, *, floor: float = 
     vi = np.atleast_2d(np.asarray(values_i, float))
     vj = np.atleast_2d(np.asarray(values_j, float))
     medians, count = [], 0
-    for a, b in zip(vi, vj):
-        fin = np.isfinite(a) & np.isfinite(b)
+    fins = np.isfinite(vi) & np.isfinite(vj)
+    whole = fins.all(axis=1)  # the lights with every pixel finite: their percentiles at once
+    tops = np.maximum(np.percentile(vi[whole], 99, axis=1), np.percentile(vj[whole], 99, axis=1)) \
+        if whole.any() else np.zeros(0)
+    top = dict(zip(np.flatnonzero(whole), tops))
+    for n, (a, b, fin) in enumerate(zip(vi, vj, fins)):
         if fin.sum() < 16:
             continue
-        low = floor * max(float(np.percentile(a[fin], 99)), float(np.percentile(b[fin], 99)), 1e-12)
+        high = top[n] if n in top else max(float(np.percentile(a[fin], 99)), float(np.percentile(b[fin], 99)))
+        low = floor * max(float(high), 1e-12)
         ok = fin & (a > low) & (b > low)
         if ok.sum() < 16:
             continue
@@ -329,10 +341,28 @@ def outside_discs(xs: np.ndarray, ys: np.ndarray, discs) -> np.ndarray:
     return keep
 
 
+#: the most overlap points a pair's ratio is measured on (its medians are robust: a sample does)
+MAX_OVERLAP_POINTS = 16384
+
+
 def overlap_points(shape_i, shape_j, transform_ij: np.ndarray, *, step: int = 2, exclude_i=(),
-                   exclude_j=()) -> tuple[np.ndarray, np.ndarray] | None:
+                   exclude_j=(), max_points: int = MAX_OVERLAP_POINTS) -> tuple[np.ndarray, np.ndarray] | None:
     """Points of tile i (every ``step`` pixels) that tile j also covers, outside both tiles' excluded
-    discs: ``(pts_i, pts_j)``, each (2, n) as (x, y) in its own tile; None if fewer than 16."""
+    discs: ``(pts_i, pts_j)``, each (2, n) as (x, y) in its own tile; None if fewer than 16. Past
+    ``max_points`` the grid is made coarser (a whole multiple of ``step``) until it holds no more."""
+    while True:
+        pts = _grid_overlap(shape_i, shape_j, transform_ij, step, exclude_i, exclude_j)
+        n = pts[0].shape[1]
+        if n <= max_points:
+            break
+        step *= max(2, int(np.ceil(np.sqrt(n / max_points))))
+    if n < 16:
+        return None
+    return pts
+
+
+def _grid_overlap(shape_i, shape_j, transform_ij, step: int, exclude_i, exclude_j) -> tuple[np.ndarray, np.ndarray]:
+    """The points of tile i's grid of ``step`` inside tile j and outside both tiles' discs (see overlap_points)."""
     hi, wi = shape_i
     hj, wj = shape_j
     gy, gx = np.mgrid[1:hi - 1:step, 1:wi - 1:step]
@@ -340,8 +370,6 @@ def overlap_points(shape_i, shape_j, transform_ij: np.ndarray, *, step: int = 2,
     pj = np.linalg.inv(transform_ij) @ pts
     inside = (pj[0] >= 1) & (pj[0] <= wj - 2) & (pj[1] >= 1) & (pj[1] <= hj - 2)
     inside &= outside_discs(pts[0], pts[1], exclude_i) & outside_discs(pj[0], pj[1], exclude_j)
-    if inside.sum() < 16:
-        return None
     return pts[:2, inside], pj[:2, inside]
 
 

@@ -66,3 +66,16 @@ def test_gains_from_ratios():
     gains = estimate_gains(5, ratios, root=0)
     assert_allclose(gains[:4], true, rtol=0.005)  # noise 0.2 % per ratio
     assert gains[4] == 1.0  # a tile without ratios keeps its gain
+
+
+def test_overlap_points_are_a_bounded_coarser_grid_past_max_points():
+    from stitching.harmonise import overlap_points
+
+    shift = np.array([[1.0, 0, 768], [0, 1.0, 0], [0, 0, 1.0]])  # 1024^2 tiles side by side, 256 px of overlap
+    full_i, _ = overlap_points((1024, 1024), (1024, 1024), shift, max_points=10**9)
+    assert full_i.shape[1] > 60000  # the step-2 grid of the overlap
+    assert overlap_points((1024, 1024), (1024, 1024), shift)[0].shape[1] <= 16384  # the default bound
+    few_i, few_j = overlap_points((1024, 1024), (1024, 1024), shift, max_points=5000)
+    assert 5000 // 16 < few_i.shape[1] <= 5000
+    assert np.all((few_i[0] - 1) % 2 == 0) and np.all((few_i[1] - 1) % 2 == 0)  # on the step-2 grid still
+    np.testing.assert_allclose(few_j[0], few_i[0] - 768)
