@@ -27,7 +27,8 @@ import numpy as np
 from pipeline.errors import ParameterError
 
 from .placement import Placement, place_tiles
-from .registration import PairMatch, null_threshold, register_pair, sift_features, similarity
+from .features import sift_features
+from .registration import PairMatch, null_threshold, register_pair, similarity
 
 logger = logging.getLogger(__name__)
 

@@ -133,58 +133,75 @@ def blend_block(sources: Sequence[TileSource], box: tuple[int, int, int, int], *
         raise ParameterError(f"mode must be 'feather' or 'nearest', got {mode!r}")
     if interpolation not in _INTERP:
         raise ParameterError(f"interpolation must be one of {sorted(_INTERP)}, got {interpolation!r}")
-    interp = _INTERP[interpolation]
     r0, r1, c0, c1 = (int(v) for v in box)
-    h, w = r1 - r0, c1 - c0
     lead = _lead(sources[0].array) if sources else ()
-    nch = int(np.prod(lead)) if lead else 1
-    acc = np.zeros((nch, h, w), np.float32 if mode == "feather" else dtype)
-    wsum = np.zeros((h, w), np.float64)
-    best = np.zeros((h, w), np.float64)
-    # nearest mode: what a pixel covered only by excluded discs gets (the tile's value | exclude_value)
-    fallback = np.zeros((nch, h, w), dtype) if mode == "nearest" else None
-    has_fallback = np.zeros((h, w), bool)
     if footprints is None:
         footprints = [footprint(src.shape, src.transform, box, feather=feather, exclude=src.exclude)
                       for src in sources]
-    for src, fp in zip(sources, footprints):
-        if fp is None:
-            continue
-        sub, weight, in_disc, mx, my = fp.sub, fp.weight, fp.in_disc, fp.mx, fp.my
-        ys0, ys1, xs0, xs1 = fp.window
-        window = np.asarray(src.array[..., ys0:ys1, xs0:xs1])
-        if src.value_map is not None:
-            window = np.asarray(src.value_map(window))
-        window = window.reshape((nch, ys1 - ys0, xs1 - xs0))
-        if mode == "feather":
-            w32 = fp.weight32
-            for ch in range(nch):
-                plane = np.ascontiguousarray(window[ch], dtype=np.float32)
-                sampled = cv2.remap(plane, mx, my, interp, borderMode=cv2.BORDER_REPLICATE)
-                acc[ch][sub] += w32 * sampled
-            wsum[sub] += weight
-        else:
-            better = weight > best[sub]
-            spare = in_disc & ~has_fallback[sub]
-            if better.any() or spare.any():
-                ix = np.clip(np.rint(mx).astype(np.intp), 0, xs1 - xs0 - 1)
-                iy = np.clip(np.rint(my).astype(np.intp), 0, ys1 - ys0 - 1)
-                for ch in range(nch):
-                    acc[ch][sub][better] = window[ch][iy[better], ix[better]]
-                    taken = window[ch][iy[spare], ix[spare]]
-                    fallback[ch][sub][spare] = taken | np.asarray(src.exclude_value, taken.dtype)
-                best[sub] = np.where(better, weight, best[sub])
-                has_fallback[sub] |= spare
-            wsum[sub] += weight
+    placed = [(src, fp) for src, fp in zip(sources, footprints) if fp is not None]
+    size = (r1 - r0, c1 - c0)
     if mode == "feather":
-        covered = wsum > 0
-        out = np.full((nch, h, w), fill, np.float32)
-        np.divide(acc, wsum.astype(np.float32), out=out, where=covered[None])
-        out = np.where(np.isfinite(out), out, fill)
+        out, wsum = _feather(placed, size, lead, _INTERP[interpolation], fill)
     else:
-        out = np.where((wsum > 0)[None], acc, np.where(has_fallback[None], fallback, fill))
-    out = out.astype(dtype).reshape(lead + (h, w))
-    return out, wsum.astype(np.float32)
+        out, wsum = _nearest(placed, size, lead, dtype, fill)
+    return out.astype(dtype).reshape(lead + size), wsum.astype(np.float32)
+
+
+def _window(src: TileSource, fp: Footprint, nch: int) -> np.ndarray:
+    """The window of ``src`` that ``fp`` samples, harmonised, as (channels, rows, cols)."""
+    ys0, ys1, xs0, xs1 = fp.window
+    window = np.asarray(src.array[..., ys0:ys1, xs0:xs1])
+    if src.value_map is not None:
+        window = np.asarray(src.value_map(window))
+    return window.reshape((nch, ys1 - ys0, xs1 - xs0))
+
+
+def _feather(placed, size: tuple[int, int], lead: tuple[int, ...], interp: int, fill) -> tuple[np.ndarray, np.ndarray]:
+    """The weighted mean of the placed ``(source, footprint)`` over a block of ``size``: every
+    channel resampled by ``interp``; ``fill`` where no weight. Returns (values (C, rows, cols), weight sum)."""
+    nch = int(np.prod(lead)) if lead else 1
+    acc = np.zeros((nch,) + size, np.float32)
+    wsum = np.zeros(size, np.float64)
+    for src, fp in placed:
+        window = _window(src, fp, nch)
+        w32 = fp.weight32
+        for ch in range(nch):
+            plane = np.ascontiguousarray(window[ch], dtype=np.float32)
+            sampled = cv2.remap(plane, fp.mx, fp.my, interp, borderMode=cv2.BORDER_REPLICATE)
+            acc[ch][fp.sub] += w32 * sampled
+        wsum[fp.sub] += fp.weight
+    covered = wsum > 0
+    out = np.full((nch,) + size, fill, np.float32)
+    np.divide(acc, wsum.astype(np.float32), out=out, where=covered[None])
+    return np.where(np.isfinite(out), out, fill), wsum
+
+
+def _nearest(placed, size: tuple[int, int], lead: tuple[int, ...], dtype, fill) -> tuple[np.ndarray, np.ndarray]:
+    """The value of the highest-weight placed source at the nearest pixel over a block of ``size``;
+    where only excluded discs cover a pixel, the disc's tile value OR-ed with its ``exclude_value``;
+    ``fill`` where nothing does. Returns (values (C, rows, cols), weight sum)."""
+    nch = int(np.prod(lead)) if lead else 1
+    acc = np.zeros((nch,) + size, dtype)
+    wsum = np.zeros(size, np.float64)
+    best = np.zeros(size, np.float64)
+    fallback = np.zeros((nch,) + size, dtype)
+    has_fallback = np.zeros(size, bool)
+    for src, fp in placed:
+        sub, weight = fp.sub, fp.weight
+        better = weight > best[sub]
+        spare = fp.in_disc & ~has_fallback[sub]
+        if better.any() or spare.any():
+            window = _window(src, fp, nch)
+            ix = np.clip(np.rint(fp.mx).astype(np.intp), 0, window.shape[2] - 1)
+            iy = np.clip(np.rint(fp.my).astype(np.intp), 0, window.shape[1] - 1)
+            for ch in range(nch):
+                acc[ch][sub][better] = window[ch][iy[better], ix[better]]
+                taken = window[ch][iy[spare], ix[spare]]
+                fallback[ch][sub][spare] = taken | np.asarray(src.exclude_value, taken.dtype)
+            best[sub] = np.where(better, weight, best[sub])
+            has_fallback[sub] |= spare
+        wsum[sub] += weight
+    return np.where((wsum > 0)[None], acc, np.where(has_fallback[None], fallback, fill)), wsum
 
 
 @dataclass

@@ -11,7 +11,8 @@ Two estimators, as in ASHLAR [1]_ for the translation and as in panorama stitchi
   degrees), and the remaining shift is measured by phase correlation with sub-pixel upsampling
   [2]_ (two passes, the second on the corrected overlap).
 * :func:`register_pair` without a hint: SIFT key points, Lowe's ratio test, and a similarity
-  transform (rotation, uniform scale, translation) by RANSAC, then refined as above.
+  transform (rotation, uniform scale, translation) by RANSAC (:mod:`stitching.features`), then
+  refined as above.
 
 A match is accepted when the normalised cross-correlation (NCC) of the overlap, after alignment,
 exceeds a threshold measured on pairs of random *non-overlapping* strips registered in the same way
@@ -40,6 +41,8 @@ from scipy import ndimage
 from skimage.registration import phase_cross_correlation
 
 from pipeline.errors import ParameterError
+
+from .features import sift_features, sift_transform
 
 __all__ = [
     "PairMatch",
@@ -293,59 +296,6 @@ def _peak_within(ref: np.ndarray, mov: np.ndarray, search: float) -> tuple[float
     sy = parabola(corr[(iy - 1) % h, ix], corr[iy, ix], corr[(iy + 1) % h, ix])
     sx = parabola(corr[iy, (ix - 1) % w], corr[iy, ix], corr[iy, (ix + 1) % w])
     return float(dy[iy] + sy), float(dx[ix] + sx)
-
-
-def _to_uint8(layer: np.ndarray) -> np.ndarray:
-    lo, hi = np.percentile(layer, [0.5, 99.5])
-    if hi <= lo:
-        return np.zeros(layer.shape, np.uint8)
-    return np.clip((layer - lo) / (hi - lo) * 255.0, 0, 255).astype(np.uint8)
-
-
-def sift_features(layer: np.ndarray, *, nfeatures: int = 4000):
-    """SIFT key points and descriptors of a registration layer: (points (n, 2) float32, descriptors)."""
-    sift = cv2.SIFT_create(nfeatures=nfeatures)
-    kps, desc = sift.detectAndCompute(_to_uint8(layer), None)
-    pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
-    return pts, desc
-
-
-def sift_transform(ref_feat, mov_feat, *, ratio: float = 0.75, reproj: float = 2.0, min_inliers: int = 8):
-    """Similarity (moving -> reference) from SIFT matches by RANSAC; ``(None, n_inliers)`` if none."""
-    pr, dr = ref_feat
-    pm, dm = mov_feat
-    if dr is None or dm is None or len(pr) < min_inliers or len(pm) < min_inliers:
-        return None, 0
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    knn = matcher.knnMatch(dm, dr, k=2)
-    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
-    if len(good) < min_inliers:
-        return None, len(good)
-    src = np.float32([pm[m.queryIdx] for m in good])
-    dst = np.float32([pr[m.trainIdx] for m in good])
-    model, inl = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=reproj,
-                                             maxIters=4000, confidence=0.999, refineIters=20)
-    if model is None or inl is None:
-        return None, 0
-    n_in = int(inl.sum())
-    if n_in < min_inliers:
-        return None, n_in
-    # least-squares similarity on the inliers (closed form, Umeyama without reflection)
-    mask = inl.ravel().astype(bool)
-    model = _similarity_lsq(src[mask].astype(float), dst[mask].astype(float))
-    return model, n_in
-
-
-def _similarity_lsq(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Least-squares similarity mapping ``src`` (n, 2) onto ``dst`` (n, 2): x' = a x + b y + tx, y' = -b x + a y + ty."""
-    x, y = src[:, 0], src[:, 1]
-    n = len(x)
-    a_mat = np.zeros((2 * n, 4))
-    a_mat[0::2] = np.column_stack([x, y, np.ones(n), np.zeros(n)])
-    a_mat[1::2] = np.column_stack([y, -x, np.zeros(n), np.ones(n)])
-    rhs = dst.reshape(-1)
-    (a, b, tx, ty), *_ = np.linalg.lstsq(a_mat, rhs, rcond=None)
-    return np.array([[a, b, tx], [-b, a, ty], [0.0, 0.0, 1.0]])
 
 
 def _ecc_refine(reference, moving, transform, iterations: int = 100, motion: str = "euclidean"):

@@ -44,8 +44,6 @@ SIZE_OFFENDERS = {
     "pipeline/fastfit.py": "fused_fit; the numba kernel _kernel, not yet named in the docstring",
     "pipeline/fit.py": "694 lines; _fit_pixels_numpy",
     "pipeline/io/export_iiif.py": "683 lines; export_iiif",
-    "stitching/blend.py": "blend_block",
-    "stitching/registration.py": "514 lines",
     "workers/bench/api.py": "run_load, client",
     "workers/cluster.py": "get_client",
     "workers/lights.py": "run_lights",
