@@ -27,8 +27,8 @@ import zarr
 
 from pipeline.options import StitchOptions
 from workers.bench.stitch import make_campaign
-from workers.stitch import open_tiles
-from workers.stitchjob import stitch_tiles
+from workers.campaign.stitch import open_tiles
+from workers.campaign.stitch_job import stitch_tiles
 
 try:
     from tests.workers import cluster_sim as sim

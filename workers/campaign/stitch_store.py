@@ -30,7 +30,7 @@ from zarr.core.buffer import Buffer, BufferPrototype
 from zarr.core.sync import sync
 from zarr.storage import FsspecStore, LocalStore, StorePath, WrapperStore
 
-from workers.storeio import current_worker
+from workers.store.worker import current_worker
 
 __all__ = ["CountingStore", "open_group", "url_fs", "on_worker", "read_windows", "write_regions"]
 

@@ -20,7 +20,7 @@ written), never arrays.
 
 A tile or mosaic is named by a URL (``s3://...``; a local path or ``file://`` for a folder every
 worker sees) with the store's fsspec options; a task reads all the windows it needs, and writes all
-the chunks it makes, in one round trip through :mod:`workers.stitchstore`, which counts the bytes.
+the chunks it makes, in one round trip through :mod:`workers.campaign.stitch_store`, which counts the bytes.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from stitching.blend import TileSource, blend_block, footprint
 from stitching.harmonise import harmonise_layer, overlap_points, pair_ratio, tile_directions
 from stitching.pyramid import DOWNSAMPLE, downsample_block
 from stitching.registration import registration_layer
-from workers.stitchstore import CountingStore, on_worker, open_group, read_windows, url_fs, write_regions
+from workers.campaign.stitch_store import CountingStore, on_worker, open_group, read_windows, url_fs, write_regions
 
 __all__ = ["CountingStore", "open_group", "threshold_task", "pair_task", "gain_task", "blend_task",
            "pyramid_task", "marker_ok", "write_marker", "chunk_key", "tile_spec", "url_fs", "on_worker"]
