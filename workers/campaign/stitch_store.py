@@ -16,6 +16,7 @@ worker sees) with the store's fsspec options; every zarr read and write goes thr
 from __future__ import annotations
 
 import asyncio
+import json
 import threading
 import zlib
 from collections import OrderedDict
@@ -98,10 +99,30 @@ def _local(url: str) -> str | None:
     return None if "://" in url else url
 
 
+_FILE_SYSTEMS: dict[str, object] = {}
+
+
+def _fsspec_store(url: str, options: dict | None, read_only: bool) -> FsspecStore:
+    """The zarr store of ``url`` on an asynchronous fsspec file system made once per process for
+    its protocol and options (a new one a call would open a new connection pool each time); its
+    listings are not cached, so no task sees another's writes late."""
+    from fsspec.core import split_protocol, url_to_fs  # lazy: only remote stores need it
+
+    key = json.dumps([split_protocol(url)[0], options or {}], sort_keys=True, default=str)
+    fs = _FILE_SYSTEMS.get(key)
+    if fs is None:
+        fs, path = url_to_fs(url, **{"asynchronous": True, **dict(options or {}), "use_listings_cache": False})
+        if not fs.async_impl:
+            return FsspecStore.from_url(url, storage_options=dict(options or {}) or None, read_only=read_only)
+        _FILE_SYSTEMS[key] = fs
+    else:
+        path = fs._strip_protocol(url)
+    return FsspecStore(fs=fs, path=path, read_only=read_only)
+
+
 def _store(url: str, options: dict | None, *, read_only: bool, token: str | None) -> CountingStore:
     path = _local(url)
-    inner = LocalStore(path, read_only=read_only) if path is not None else \
-        FsspecStore.from_url(url, storage_options=dict(options or {}) or None, read_only=read_only)
+    inner = LocalStore(path, read_only=read_only) if path is not None else _fsspec_store(url, options, read_only)
     return CountingStore(inner, name=f"{url}#{token}", cache_meta=read_only and token is not None)
 
 
