@@ -41,8 +41,6 @@ MAX_FUNCTION_LINES = 80
 #: Modules still over the limits, left for the work on their subjects (issue 30); every other module
 #: is held to them. Remove an entry when its module complies (a test says when).
 SIZE_OFFENDERS = {
-    "stitching/blend.py": "blend_block",
-    "stitching/registration.py": "514 lines",
     "api/jobs.py": "837 lines; execute_job",
 }
 
