@@ -58,10 +58,6 @@ async def _closing(form):
         await form.close()
 
 
-def _refuse(exc: UploadRefused) -> HTTPException:
-    return HTTPException(exc.status, detail=str(exc))
-
-
 def _check_length(request: Request, limit: int) -> None:
     length = request.headers.get("content-length")
     if length is not None and (decimal(length) or 0) > limit:
@@ -148,11 +144,8 @@ async def _upload_form(request: Request, settings, session, institution, campaig
 
 
 async def _staged(stage) -> list[StoredFile]:
-    """``stage()`` in a worker thread; a refused upload is its HTTP error."""
-    try:
-        return await run_in_threadpool(stage)
-    except UploadRefused as exc:
-        raise _refuse(exc) from None
+    """``stage()`` in a worker thread (a refused upload is said by the service's error table)."""
+    return await run_in_threadpool(stage)
 
 
 async def _committed(session, storage, settings, institution, campaign, row, staged) -> FilesPublic:
@@ -177,10 +170,7 @@ async def upload_files(campaign_id: str, tile: str, request: Request, institutio
                 raise ValueError("not an object")
         except ValueError as exc:
             raise HTTPException(422, detail=f"field 'checksums' must be a JSON object name -> sha256 ({exc})") from None
-        try:
-            names = [check_file_name(f.filename) for f in uploads]
-        except UploadRefused as exc:
-            raise _refuse(exc) from None
+        names = [check_file_name(f.filename) for f in uploads]
         if len(set(names)) != len(names):
             raise HTTPException(400, detail="the same file name is sent twice in one request")
         unknown = set(checksums) - set(names)
