@@ -32,6 +32,7 @@ from pathlib import Path, PurePosixPath
 from urllib.parse import quote
 
 from pipeline.errors import TesseraError
+from pipeline.io.atomic import write_text_atomic
 from storage.store import fetch_tree, open_store
 
 CHUNK = 1024 * 1024
@@ -146,10 +147,7 @@ class Storage:
         if self.remote:
             self.fs.pipe_file(self.store_path(path), text.encode())
             return
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.parent / f".{path.name}.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, path)
+        write_text_atomic(path, text)
 
     @contextmanager
     def local_copy(self, path: Path) -> Iterator[Path]:

@@ -42,6 +42,7 @@ import typer
 from pipeline.io.capture import open_capture
 from pipeline.io.images import write_image
 from pipeline.io.lp import write_lp
+from pipeline.io.atomic import atomic_dir
 from workers.bench import peer_report
 from workers.bench.common import TESSERA, run_measured, write_section
 from workers.bench.peer_report import PAIRS, SECTION, default_basis, fit_basis
@@ -76,14 +77,11 @@ def _converted(src: Path, dst: Path, write) -> Path:
     if (dst / "lights.lp").exists():
         return dst
     cs = open_capture(src, decode=False)
-    tmp = dst.with_name(dst.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    names = [write(tmp / Path(f).stem, cs.read(i)) for i, f in enumerate(cs.files)]
-    write_lp(tmp / "lights.lp", names, cs.lights)
-    if (src / "capture.json").exists():
-        shutil.copy(src / "capture.json", tmp / "capture.json")
-    tmp.rename(dst)
+    with atomic_dir(dst) as tmp:
+        names = [write(tmp / Path(f).stem, cs.read(i)) for i, f in enumerate(cs.files)]
+        write_lp(tmp / "lights.lp", names, cs.lights)
+        if (src / "capture.json").exists():
+            shutil.copy(src / "capture.json", tmp / "capture.json")
     return dst
 
 

@@ -19,6 +19,7 @@ import tifffile
 from pipeline.bases import design_matrix
 from pipeline.io.lp import read_lp, write_lp
 from pipeline.luminance import mean_channel
+from pipeline.io.atomic import atomic_dir
 
 
 def make_set(path: Path, size: int, n_lights: int = 48, seed: int = 5) -> Path:
@@ -26,31 +27,27 @@ def make_set(path: Path, size: int, n_lights: int = 48, seed: int = 5) -> Path:
     done = path / "lights.lp"
     if done.exists() and len(list(path.glob("*.tif"))) == n_lights:
         return path
-    shutil.rmtree(path, ignore_errors=True)
-    tmp = path.with_name(path.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    rng = np.random.default_rng(seed)
-    # lights: a hemisphere of elevations 15..75 degrees
-    az = np.linspace(0, 2 * np.pi, n_lights, endpoint=False)
-    el = np.deg2rad(np.linspace(15, 75, n_lights))
-    lights = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
-    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / np.float32(size)
-    hgt = 0.04 * (np.sin(17 * xx) * np.cos(13 * yy) + np.sin(40 * xx * yy))
-    gy, gx = np.gradient(hgt * size / 8)
-    normals = np.stack([-gx, gy, np.ones_like(gx)], axis=-1).astype(np.float32)
-    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
-    albedo = (0.5 + 0.3 * np.stack([np.sin(9 * xx), np.cos(7 * yy), np.sin(5 * (xx + yy))], -1)).astype(np.float32)
-    names = []
-    for i, light in enumerate(lights):
-        shade = np.clip(normals @ light.astype(np.float32), 0, None)
-        img = albedo * shade[..., None] * np.float32(50000)
-        img += rng.normal(0, 200, size=img.shape).astype(np.float32)
-        name = f"img{i:03d}.tif"
-        tifffile.imwrite(tmp / name, np.clip(img, 0, 65535).astype(np.uint16), photometric="rgb")
-        names.append(name)
-    write_lp(tmp / "lights.lp", names, lights)
-    tmp.rename(path)
+    with atomic_dir(path) as tmp:
+        rng = np.random.default_rng(seed)
+        # lights: a hemisphere of elevations 15..75 degrees
+        az = np.linspace(0, 2 * np.pi, n_lights, endpoint=False)
+        el = np.deg2rad(np.linspace(15, 75, n_lights))
+        lights = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+        yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / np.float32(size)
+        hgt = 0.04 * (np.sin(17 * xx) * np.cos(13 * yy) + np.sin(40 * xx * yy))
+        gy, gx = np.gradient(hgt * size / 8)
+        normals = np.stack([-gx, gy, np.ones_like(gx)], axis=-1).astype(np.float32)
+        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+        albedo = (0.5 + 0.3 * np.stack([np.sin(9 * xx), np.cos(7 * yy), np.sin(5 * (xx + yy))], -1)).astype(np.float32)
+        names = []
+        for i, light in enumerate(lights):
+            shade = np.clip(normals @ light.astype(np.float32), 0, None)
+            img = albedo * shade[..., None] * np.float32(50000)
+            img += rng.normal(0, 200, size=img.shape).astype(np.float32)
+            name = f"img{i:03d}.tif"
+            tifffile.imwrite(tmp / name, np.clip(img, 0, 65535).astype(np.uint16), photometric="rgb")
+            names.append(name)
+        write_lp(tmp / "lights.lp", names, lights)
     return path
 
 
