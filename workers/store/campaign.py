@@ -103,9 +103,9 @@ def fit_tile_to_store(tile_url: str, result_url: str, store: Mapping[str, Any], 
     beside the result (``<result_url>.json``). ``model``: the campaign's learnt basis
     (:func:`sample_tile_from_store`), which the tile is projected onto.
     """
-    from workers.campaign.run import calibrated_capture  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-    from workers.fit.run import run_fit  # lazy: api.jobs imports this module; dask and the fit load where a job runs
-    from workers.store.blocks import StoredPartial, input_identity  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.campaign.run import calibrated_capture  # lazy: workers.job (the service's jobs) imports this module; dask and the fit load where a job runs
+    from workers.fit.run import run_fit  # lazy: workers.job (the service's jobs) imports this module; dask and the fit load where a job runs
+    from workers.store.blocks import StoredPartial, input_identity  # lazy: workers.job (the service's jobs) imports this module; dask and the fit load where a job runs
 
     fs = store_fs(store)
     wait = store.get("retry_seconds")
@@ -155,7 +155,7 @@ def sample_tile_from_store(tile_url: str, store: Mapping[str, Any], *, fit_optio
                            calibrate_lights: bool, pixels: int):
     """A tile's pixel sample for the campaign's learnt basis (:func:`workers.fit.basis.tile_sample`),
     read on a dask worker from the tile's files fetched into a scratch folder (removed at the end)."""
-    from workers.fit.basis import tile_sample  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.fit.basis import tile_sample  # lazy: workers.job (the service's jobs) imports this module; dask and the fit load where a job runs
     from workers.campaign.run import calibrated_capture  # lazy: as above
     from workers.fit.run import prepared_input  # lazy: as above
 
@@ -276,7 +276,7 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
     the cluster that read the tiles straight from the store and write the mosaic there
     (:func:`workers.campaign.stitch.stitch_in_store`), and that URL is returned.
     """
-    from workers.campaign.run import Campaign, run_campaign  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.campaign.run import Campaign, run_campaign  # lazy: workers.job (the service's jobs) imports this module; dask and the fit load where a job runs
 
     report = progress or (lambda f, s: None)
     opts = options if isinstance(options, CampaignOptions) else CampaignOptions.model_validate(dict(options or {}))
@@ -327,7 +327,7 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
                                    "their manifests; re-run the job")
     if mosaic_url:
         return _stitch_stored(fs, tiles_at, doc, store, opts, scheduler, mosaic_url, report)
-    from workers.campaign.run import tile_result_complete  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    from workers.campaign.run import tile_result_complete  # lazy: workers.job (the service's jobs) imports this module; dask and the fit load where a job runs
 
     incomplete = [t.name for t in doc.tiles if not tile_result_complete(work / f"{t.name}.zarr")]
     if incomplete:  # run_campaign would fit them here, on a cluster of its own inside this worker
@@ -339,7 +339,7 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
 
 def _stitch_stored(fs, tiles_at: str, doc, store, opts: CampaignOptions, scheduler, mosaic_url: str, report) -> str:
     """The tiles' results in the store stitched by tasks on the cluster into ``mosaic_url``."""
-    import dask  # lazy: api.jobs imports this module; dask and the fit load where a job runs
+    import dask  # lazy: workers.job (the service's jobs) imports this module; dask and the fit load where a job runs
 
     from workers.campaign.stitch import stitch_in_store  # lazy: as above
 
