@@ -106,6 +106,17 @@ def store_options(endpoint: str) -> dict:
             "skip_instance_cache": True}
 
 
+def push_tiles(fs, bucket: str, paths) -> list[str]:
+    """Copy fitted tile groups into ``bucket/tiles/`` (each group's ``zarr.json`` last); their URLs."""
+    from storage.store import push_tree  # lazy: the storage floor, loaded when a test pushes tiles
+
+    urls = []
+    for p in map(Path, paths):
+        push_tree(fs, p, f"{bucket}/tiles/{p.name}", last=("zarr.json",))
+        urls.append(f"s3://{bucket}/tiles/{p.name}")
+    return urls
+
+
 class TcpProxy:
     """A TCP relay on a loopback port in front of ``target``; :meth:`down` makes the endpoint
     unreachable (connections refused, open ones cut) until :meth:`up`."""

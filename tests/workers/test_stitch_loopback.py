@@ -64,17 +64,13 @@ def s3(tiles):
     """(bucket, store options, fsspec file system, cluster_sim.Versioned, the tiles' specs in the bucket)."""
     import s3fs
 
-    from storage.store import push_tree
 
     made, _ = tiles
     with sim.s3_server() as (endpoint, bucket):
         versioned = sim.Versioned(endpoint, bucket)
         options = sim.store_options(endpoint)
         fs = s3fs.S3FileSystem(**options)
-        urls = []
-        for p in made["paths"]:
-            push_tree(fs, Path(p), f"{bucket}/tiles/{Path(p).name}", last=("zarr.json",))
-            urls.append(f"s3://{bucket}/tiles/{Path(p).name}")
+        urls = sim.push_tiles(fs, bucket, made["paths"])
         opened, names, specs = open_tiles(urls, None, mask_spheres=False, options=options)
         yield bucket, options, fs, versioned, (opened, names, specs)
 

@@ -124,7 +124,6 @@ def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path)
         import cluster_sim as sim
     import s3fs
 
-    from storage.store import push_tree
     from workers.runtime.cluster import client_for
 
     made = make_campaign(tmp_path / "tiles", 1, 2)  # two tiles: the store's requests are many and slow
@@ -135,10 +134,7 @@ def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path)
     with sim.s3_server() as (endpoint, bucket):
         options = sim.store_options(endpoint)
         fs = s3fs.S3FileSystem(**options)
-        urls = []
-        for p in made["paths"]:
-            push_tree(fs, Path(p), f"{bucket}/tiles/{Path(p).name}", last=("zarr.json",))
-            urls.append(f"s3://{bucket}/tiles/{Path(p).name}")
+        urls = sim.push_tiles(fs, bucket, made["paths"])
         opened_s3, _, specs_s3 = open_tiles(urls, names, mask_spheres=False, options=options)
         out = f"s3://{bucket}/mosaic.zarr"
         with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client, \
