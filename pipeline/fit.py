@@ -184,7 +184,7 @@ def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict
     """:func:`fit_block` for a learnt basis: G2/G3, MV, normals and flags from the PTM fit, the colour
     and the coefficients projected on ``model`` (on the finite, non-shadowed samples, clipped
     highlights kept: see :func:`pipeline.rbf.sample_mask`), at the block's own lights (a basis
-    learnt on nodes, per-pixel lights: :func:`pipeline.rbf_nodes.project_block`); pixels fitted on
+    learnt on nodes, per-pixel lights: :func:`pipeline.rbf_nodes.project_stack_at`); pixels fitted on
     every finite sample are flagged ``basis_fallback``."""
     from pipeline import rbf, rbf_nodes  # lazy: pipeline.rbf, loaded when _fit_block_learned() runs, not at every command's start
 
@@ -194,15 +194,12 @@ def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict
     layers = fit_block(stack, lights, scale=scale, options=opts.replace(basis="ptm"))
     N, R, C, ch = stack.shape
     full = dtype_full_range(stack.dtype, opts)
+    mask = dict(scale=scale, sat_level=opts.saturation_ceiling * full, shadow_floor=opts.shadow_floor,
+                min_valid=opts.min_valid, fused=pixelfit.FUSED)
     if lights.ndim == 2 and rbf_nodes.same_lights(model, lights):  # learnt on this capture's own lights
-        coef, colour, fallback = rbf.project_stack(stack, model, scale=scale, sat_level=opts.saturation_ceiling * full,
-                                                   shadow_floor=opts.shadow_floor, min_valid=opts.min_valid, fused=pixelfit.FUSED)
+        coef, colour, fallback = rbf.project_stack(stack, model, **mask)
     else:  # a campaign's basis on its nodes, or near lights: projected at this tile's own directions
-        raw = np.ascontiguousarray(stack.reshape(N, R * C, ch).transpose(1, 0, 2))
-        y, valid, finite = rbf.sample_mask(raw, scale=scale, sat_level=opts.saturation_ceiling * full,
-                                           shadow_floor=opts.shadow_floor)
-        coef, colour, fallback = rbf_nodes.project_block(y, valid, finite, model, lights, (R, C),
-                                                         min_valid=opts.min_valid)
+        coef, colour, fallback = rbf_nodes.project_stack_at(stack, model, lights, **mask)
     layers["coefficients"] = coef.reshape(-1, R, C).astype(np.float32)
     # the colour the basis was normalised by (the mean colour over the lights) is the rgb layer:
     # the rendering multiplies by it

@@ -41,10 +41,10 @@ import numpy as np
 from pipeline.errors import FitError, ParameterError
 from pipeline.rbf import (LOO_PIXELS, PCA_PIXELS, REGS, SIGMA_FACTORS, RBFModel, features, interpolator,
                           loo_error, median_spacing,
-                          pixel_colour, principal_components, project)
+                          pixel_colour, principal_components, project, project_stack)
 
 __all__ = ["CELL", "MAX_NODES", "MERGE_DEG", "SNAP_DEG", "NodeSample", "campaign_nodes", "cells", "learn_nodes",
-           "node_view", "project_nodes", "resample_matrix"]
+           "node_view", "project_nodes", "project_stack_at", "resample_matrix"]
 
 #: Most nodes of a campaign basis (the rendering's cost per pixel grows with them).
 MAX_NODES = 256
@@ -303,30 +303,35 @@ def same_lights(model: RBFModel, lights: np.ndarray) -> bool:
     return model.lights.shape == lights.shape and bool(np.allclose(model.lights, _unit(lights), atol=1e-9))
 
 
-def project_block(y, valid, finite, model: RBFModel, lights, shape: tuple[int, int], *, min_valid: int | None = None):
-    """The coefficients of a block's pixel-major samples ``y`` (R C, N, C) on ``model``.
+def project_stack_at(stack, model: RBFModel, lights, *, scale: float, sat_level: float, shadow_floor: float,
+                     min_valid: int | None = None, fused: bool = True):
+    """The coefficients of a block's samples as stored (N, R, C, ch) on ``model``, through
+    :func:`pipeline.rbf.project_stack` (the fused kernel for 8/16-bit samples) on the model seen
+    from the block's lights (:func:`node_view`), then mapped back by ``T``.
 
-    ``lights`` (N, 3): :func:`pipeline.rbf.project` when the model was learnt on these lights,
-    else :func:`project_nodes`. ``lights`` (N, R, C, 3) (near lights): :func:`project_nodes` cell
-    by cell (:data:`CELL`), each cell with the directions at its centre. Returns what
-    :func:`pipeline.rbf.project` returns."""
+    ``lights`` (N, 3): one view for the block. ``lights`` (N, R, C, 3) (near lights): one view per
+    cell (:data:`CELL`) from the directions at its centre, the cell's samples projected together.
+    Returns what :func:`pipeline.rbf.project` returns, over the block's row-major pixels."""
+    stack = np.asarray(stack)
     lights = np.asarray(lights, dtype=np.float64)
+    N, R, W, ch = stack.shape
+    kw = dict(scale=scale, sat_level=sat_level, shadow_floor=shadow_floor, min_valid=min_valid, fused=fused)
     if lights.ndim == 2:
-        if same_lights(model, lights):
-            return project(y, valid, finite, model, min_valid=min_valid)
-        return project_nodes(y, valid, finite, model, lights, min_valid=min_valid)
-    R, W = shape
-    P = R * W
-    coef = np.empty((model.planes, P))
-    colour = np.empty((y.shape[-1], P))
-    fallback = np.empty(P, dtype=bool)
-    index = np.arange(P).reshape(R, W)
+        view, T = node_view(model, lights)
+        q, colour, fallback = project_stack(stack, view, **kw)
+        return T @ q, colour, fallback
+    coef = np.empty((model.planes, R, W))
+    colour = np.empty((ch, R, W))
+    fallback = np.empty((R, W), dtype=bool)
     for rows, cols in cells((R, W)):
-        idx = index[rows, cols].ravel()
         centre = lights[:, (rows.start + rows.stop - 1) // 2, (cols.start + cols.stop - 1) // 2]
-        coef[:, idx], colour[:, idx], fallback[idx] = project_nodes(y[idx], valid[idx], finite[idx], model, centre,
-                                                                     min_valid=min_valid)
-    return coef, colour, fallback
+        view, T = node_view(model, centre)
+        q, col, fb = project_stack(stack[:, rows, cols], view, **kw)
+        r, c = rows.stop - rows.start, cols.stop - cols.start
+        coef[:, rows, cols] = (T @ q).reshape(-1, r, c)
+        colour[:, rows, cols] = col.reshape(ch, r, c)
+        fallback[rows, cols] = fb.reshape(r, c)
+    return coef.reshape(model.planes, -1), colour.reshape(ch, -1), fallback.reshape(-1)
 
 
 def sample_groups(lights: np.ndarray, step: int = 1, *, max_groups: int = 1024) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -85,3 +85,43 @@ def test_fit_block_takes_the_fused_projection(monkeypatch):
     assert_allclose(fast["rgb"], slow["rgb"], rtol=1e-5)
     assert_array_equal(fast["flags"], slow["flags"])
     assert (fast["flags"] >> F.FLAG_BITS["basis_fallback"] & 1).any()
+
+
+def _near_field(lights, size, distance=4.0):
+    """Per-pixel directions (N, size, size, 3) of lamps ``distance`` block widths away along
+    ``lights``: they turn by several degrees across the block."""
+    lamp = lights * distance * size
+    yy, xx = np.mgrid[:size, :size].astype(np.float64)
+    pix = np.stack([xx - size / 2, yy - size / 2, np.zeros_like(xx)], axis=-1)
+    d = lamp[:, None, None, :] - pix[None]
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+@pytest.mark.parametrize("near", [False, True])
+def test_campaign_basis_at_a_tiles_own_lights_takes_the_fused_projection(near, monkeypatch):
+    # a basis learnt on nodes (another tile's lights), projected at this tile's lights, shared or
+    # per pixel: the fused kernel gives the numpy path's coefficients, colours and fallbacks
+    from pipeline import rbf_nodes
+    from pipeline.fit import node_sample
+
+    stack, lights = shadowed_stack(n=40, size=40)
+    scale = global_scale(stack)
+    opts = FitOptions(basis="rbf", shadow_floor=0.05)
+    model = rbf_nodes.learn_nodes([node_sample(stack[:32], lights[:32], scale=scale, options=opts)], planes=9)
+    tile, at = stack[6:], (_near_field(lights[6:], 40) if near else lights[6:])
+    assert not rbf_nodes.same_lights(model, lights[6:])
+    kw = dict(scale=scale, sat_level=0.995 * 65535, shadow_floor=0.05)
+    calls = []
+    real = fastproject.project_samples
+    monkeypatch.setattr(fastproject, "project_samples", lambda *a, **k: calls.append(1) or real(*a, **k))
+    fused = rbf_nodes.project_stack_at(tile, model, at, **kw)
+    assert calls
+    n = len(calls)
+    ref = rbf_nodes.project_stack_at(tile, model, at, fused=False, **kw)
+    assert len(calls) == n
+    assert_allclose(fused[0], ref[0], atol=2e-5 * max(1.0, np.abs(ref[0]).max()))
+    assert_allclose(fused[1], ref[1], rtol=1e-6)
+    assert_array_equal(fused[2], ref[2])
+    assert ref[2].any() and not ref[2].all()
+    layers = fit_block(tile, at, scale=scale, options=opts, model=model)
+    assert_allclose(layers["coefficients"], fused[0].reshape(-1, 40, 40), atol=1e-5 * max(1.0, np.abs(ref[0]).max()))
