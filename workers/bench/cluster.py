@@ -155,14 +155,14 @@ def _gaps(stream: list[dict], prefix: str = "tessera-tile-") -> list[float]:
 
 
 def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, kind: str, size: int, scratch: Path,
-             server=None, stitch: bool = True, run: str | None = None) -> dict:
+             server=None, stitch: bool = True, run: str | None = None, basis: str | None = None) -> dict:
     """One run of the campaign on ``n_workers`` local worker processes; what it measured.
 
     ``store`` is the job's store mapping (``url`` of the store's root, fsspec ``options``) of the
     kind ``kind`` (:data:`STORES`) and ``store_root`` the campaign's path in it; ``server`` is the S3 server's process (its CPU time
     over the fit is measured); ``stitch=False`` stops the job once every tile is fitted; ``run``: the
-    run's folder in the store (one whose tiles are fitted already: the run is the stitch alone).
-    The stitch runs as tasks reading the tiles from the store and writing the mosaic there."""
+    run's folder in the store (one whose tiles are fitted already: the run is the stitch alone);
+    ``basis``: the tiles' fit basis (``None``: the campaign's default). The stitch runs as tasks reading the tiles from the store and writing the mosaic there."""
     from distributed import get_task_stream  # lazy: distributed, loaded when run_once() runs, not at every command's start
 
     from workers.runtime.cluster import client_for  # lazy: workers.runtime.cluster, loaded when run_once() runs, not at every command's start
@@ -172,7 +172,7 @@ def run_once(campaign: Path, n_workers: int, store_root: str, store: dict, *, ki
     fs = store_fs({**store, "options": {**store.get("options", {}), "skip_instance_cache": True}})
     proto = store["url"].split("://", 1)[0]
     opts = CampaignOptions.model_validate({"calibrate_lights": False, "fit_chunk": max(16, size),
-                                           "stitch": {"chunk": 512}})
+                                           "stitch": {"chunk": 512}, **({"fit": {"basis": basis}} if basis else {})})
     run = run or f"{store_root}/run-{n_workers}-{os.urandom(3).hex()}"
     mosaic = f"{run}/result-{n_workers}-{os.urandom(3).hex()}"
     marks: dict[str, float] = {}
@@ -372,6 +372,7 @@ def register(bench_app) -> None:
                                       "runs are the stitch alone, from the same tiles in the store."),
         stores: str = typer.Option("s3,files", "--stores",
                                    help="Where the files are: s3 (an S3 server on loopback), files (a shared folder)."),
+        basis: str = typer.Option("", "--basis", help="The tiles' fit basis (default: the campaign's, the learnt rbf)."),
         load: str = typer.Option("", "--load-note", help="What else ran on the machine (for the record)."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
     ) -> None:
@@ -402,7 +403,7 @@ def register(bench_app) -> None:
                     for rep in range(repeats):
                         for n in (counts if rep % 2 == 0 else counts[::-1]):
                             r = run_once(campaign, n, root, store, kind=kind, size=size, scratch=tmp, server=server,
-                                         stitch=stitch, run=shared)
+                                         stitch=stitch, run=shared, basis=basis or None)
                             typer.echo(f"  {kind}, {n} worker(s): fit {r['fit_wall']:.1f} s (CPU: workers "
                                        f"{r['worker_cpu']:.1f}, S3 {r['server_cpu']:.1f}, job {r['job_cpu']:.1f} s), "
                                        f"stitch {r['stitch']:.1f} s, {r['workers_used']} workers used")
@@ -417,7 +418,8 @@ def register(bench_app) -> None:
                              f"{load_end[0]:.2f} at the end of the runs")
         command = (f"tessera bench cluster --tiles {tiles} --tile-size {size} --lights {lights} --workers {workers} "
                    f"--repeats {repeats} --stores {stores} --stitch-grids {grids or chr(39) * 2}"
-                   f"{'' if stitch else ' --no-stitch'}{' --fit-once' if fit_once else ''}")
+                   f"{'' if stitch else ' --no-stitch'}{' --fit-once' if fit_once else ''}"
+                   f"{f' --basis {basis}' if basis else ''}")
         text = render_markdown(runs, stitched, {"tiles": tiles, "size": size, "lights": lights, "load": load_note},
                                command)
         typer.echo(text)
