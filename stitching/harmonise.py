@@ -365,7 +365,11 @@ def _grid_overlap(shape_i, shape_j, transform_ij, step: int, exclude_i, exclude_
     """The points of tile i's grid of ``step`` inside tile j and outside both tiles' discs (see overlap_points)."""
     hi, wi = shape_i
     hj, wj = shape_j
-    gy, gx = np.mgrid[1:hi - 1:step, 1:wi - 1:step]
+    # the grid over tile j's bounding box in tile i only: the points outside it are outside tile j
+    corners = np.asarray(transform_ij, float) @ np.array([[0, wj - 1, 0, wj - 1], [0, 0, hj - 1, hj - 1], [1, 1, 1, 1.0]])
+    (x0, y0), (x1, y1) = np.floor(corners[:2].min(axis=1)) - 1, np.ceil(corners[:2].max(axis=1)) + 1
+    r0, c0 = (max(0, int(v) - 1) // step for v in (y0, x0))
+    gy, gx = np.mgrid[1 + r0 * step:min(hi - 1, int(y1) + 1):step, 1 + c0 * step:min(wi - 1, int(x1) + 1):step]
     pts = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)]).astype(float)
     pj = np.linalg.inv(transform_ij) @ pts
     inside = (pj[0] >= 1) & (pj[0] <= wj - 2) & (pj[1] >= 1) & (pj[1] <= hj - 2)

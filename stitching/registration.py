@@ -37,7 +37,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy import ndimage
 from skimage.registration import phase_cross_correlation
 
 from pipeline.errors import ParameterError
@@ -136,15 +135,24 @@ def registration_layer(image: np.ndarray, *, sigma: float = 8.0, smooth: float =
         if masked.all():
             return np.zeros(image.shape, np.float32)
         image = np.where(masked, np.median(image[~masked]), image)
-    high = image - ndimage.gaussian_filter(image, sigma, mode="reflect")
+    high = image - _gaussian(image, sigma)
     if smooth > 0:
-        high = ndimage.gaussian_filter(high, smooth, mode="reflect")
+        high = _gaussian(high, smooth)
     high = high - high[~masked].mean()
     std = float(high[~masked].std())
     if std > 0:
         high /= std
     high[masked] = 0.0
     return high.astype(np.float32)
+
+
+def _gaussian(image: np.ndarray, sigma: float) -> np.ndarray:
+    """``image`` (float32) low-passed by a Gaussian of ``sigma`` pixels: scipy.ndimage's
+    ``gaussian_filter`` (kernel radius ``4 sigma``, mode ``reflect``) by OpenCV's separable filter,
+    equal to it within float32 rounding."""
+    radius = int(4.0 * float(sigma) + 0.5)
+    kernel = cv2.getGaussianKernel(2 * radius + 1, float(sigma))
+    return cv2.sepFilter2D(np.ascontiguousarray(image, np.float32), -1, kernel, kernel, borderType=cv2.BORDER_REFLECT)
 
 
 def similarity(*, angle: float = 0.0, scale: float = 1.0, tx: float = 0.0, ty: float = 0.0) -> np.ndarray:
@@ -282,7 +290,7 @@ def _peak_within(ref: np.ndarray, mov: np.ndarray, search: float) -> tuple[float
     """Shift (dy, dx) with ``ref(x) ~ mov(x - shift)``: the cross-correlation peak within ``search``
     pixels of zero, refined to sub-pixel by a parabola through the peak and its neighbours."""
     h, w = ref.shape
-    corr = np.fft.ifft2(np.fft.fft2(ref) * np.conj(np.fft.fft2(mov))).real
+    corr = np.fft.irfft2(np.fft.rfft2(ref) * np.conj(np.fft.rfft2(mov)), s=(h, w))
     dy = np.fft.fftfreq(h) * h
     dx = np.fft.fftfreq(w) * w
     allowed = (np.abs(dy)[:, None] <= search) & (np.abs(dx)[None, :] <= search)

@@ -20,7 +20,6 @@ import threading
 import time
 from pathlib import Path
 
-import dask
 import numpy as np
 import pytest
 import zarr
@@ -54,8 +53,7 @@ def reference(tiles, tmp_path_factory) -> dict[str, np.ndarray]:
     made, hints = tiles
     opened, names, specs = open_tiles(made["paths"], None, mask_spheres=False)
     out = tmp_path_factory.mktemp("ref") / "ref.zarr"
-    with dask.config.set(scheduler="threads"):
-        stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs)
+    stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs, scheduler="threads")
     return _arrays(zarr.open_group(str(out), mode="r"))
 
 
@@ -98,9 +96,8 @@ def _stitch(cluster, s3, hints, out: str) -> dict:
     _, options, _, _, (opened, names, specs) = s3
     client = cluster.client()
     try:
-        with dask.config.set(scheduler=client.get):
-            return stitch_tiles(specs, out, options=options, hints=hints, opts=OPTS, names=names,
-                                base_attrs=opened[0].attrs)
+        return stitch_tiles(specs, out, options=options, hints=hints, opts=OPTS, names=names,
+                            base_attrs=opened[0].attrs, scheduler=client)
     finally:
         client.close()
 

@@ -30,10 +30,10 @@ def tiles(tmp_path_factory):
     return made, opened, names, specs, [np.array(h) for h in made["hints"]]
 
 
-def _stitch(tiles, out: Path):
+def _stitch(tiles, out: Path, scheduler="threads", progress=None):
     _, opened, names, specs, hints = tiles
-    with dask.config.set(scheduler="threads"):
-        return stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs)
+    return stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs,
+                        scheduler=scheduler, progress=progress)
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,7 @@ def test_stitch_report_and_result(reference):
 def test_each_chunk_reaches_only_the_tiles_that_cover_it(tiles, reference, tmp_path, monkeypatch):
     plans = []
     real = stitchjob._run_chunks
-    monkeypatch.setattr(stitchjob, "_run_chunks", lambda plan, t, r: (plans.append(plan), real(plan, t, r)))
+    monkeypatch.setattr(stitchjob, "_run_chunks", lambda plan, t, r, s: (plans.append(plan), real(plan, t, r, s)))
     _stitch(tiles, tmp_path / "m.zarr")
     plan = plans[0]
     c = plan["chunk"]
@@ -137,10 +137,9 @@ def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path)
         urls = sim.push_tiles(fs, bucket, made["paths"])
         opened_s3, _, specs_s3 = open_tiles(urls, names, mask_spheres=False, options=options)
         out = f"s3://{bucket}/mosaic.zarr"
-        with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client, \
-                dask.config.set(scheduler=client.get):
+        with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client:
             info = stitch_tiles(specs_s3, out, options=options, hints=hints, opts=OPTS, names=names,
-                                base_attrs=opened_s3[0].attrs)
+                                base_attrs=opened_s3[0].attrs, scheduler=client)
         assert info["timings"]["blend"]["read"] > 0
         local = tmp_path / "mosaic.zarr"
         fs.get(f"{bucket}/mosaic.zarr", str(local), recursive=True)
@@ -163,8 +162,7 @@ def test_a_worker_killed_mid_stitch_leaves_the_same_mosaic(tiles, reference, tmp
     ref, _ = reference
     out = tmp_path / "m.zarr"
     killed = []
-    with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client, \
-            dask.config.set(scheduler=client.get):
+    with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client:
         pids = list(client.run(os.getpid).values())
 
         def kill_once_chunks_are_written():
@@ -177,10 +175,54 @@ def test_a_worker_killed_mid_stitch_leaves_the_same_mosaic(tiles, reference, tmp
 
         killer = threading.Thread(target=kill_once_chunks_are_written, daemon=True)
         killer.start()
-        stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs)
+        stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs,
+                     scheduler=client)
         killer.join(5)
     assert killed, "the stitch ended before a worker could be killed"
     a, b = _arrays(ref), _arrays(out)
     assert a.keys() == b.keys()
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_two_stitches_on_two_clients_in_two_threads_keep_to_their_own_and_leave_dask_config_alone(
+        tiles, reference, tmp_path):
+    """The scheduler is given to every ``dask.compute`` of the stitch, never set in dask's config:
+    each stitch's tasks run on its own client's workers, and dask's config is the same during and after."""
+    import threading
+
+    from workers.runtime.cluster import client_for
+
+    ref, _ = reference
+    before = dask.config.get("scheduler", None)
+    seen, infos, errors = [], {}, []
+
+    def run(name, client):
+        try:
+            infos[name] = _stitch(tiles, tmp_path / f"{name}.zarr", scheduler=client,
+                                  progress=lambda f, s: seen.append(dask.config.get("scheduler", None)))
+        except Exception as exc:  # reported below: a thread's exception is not raised in the test
+            errors.append(exc)
+
+    with client_for(None, n_workers=1, processes=False) as a, client_for(None, n_workers=1, processes=False) as b:
+        for client in (a, b):
+            client.get_task_stream()  # the schedulers record their task streams from here on
+        threads = [threading.Thread(target=run, args=(name, client)) for name, client in (("a", a), ("b", b))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(600)
+        assert not errors, errors
+        for name, client in (("a", a), ("b", b)):
+            keys = [str(t["key"]) for t in client.get_task_stream()]
+            blends = sum(k.startswith("blend_task") for k in keys)
+            assert blends == infos[name]["timings"]["blend"]["tasks"] > 0, (name, blends)
+            assert sum(k.startswith("pair_task") for k in keys) == infos[name]["timings"]["registration"]["tasks"]
+    assert seen and all(s == before for s in seen), set(map(str, seen))
+    assert dask.config.get("scheduler", None) == before
+    want = _arrays(ref)
+    for name in ("a", "b"):
+        got = _arrays(tmp_path / f"{name}.zarr")
+        assert got.keys() == want.keys()
+        for key in want:
+            np.testing.assert_array_equal(got[key], want[key], err_msg=f"{name}: {key}")

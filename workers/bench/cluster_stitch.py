@@ -221,17 +221,17 @@ def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, c
     for rep in range(repeats):
         for n in (counts if rep % 2 == 0 else counts[::-1]):
             out = folder / f"mosaic-{rows}x{cols}-{n}-{rep}.zarr"
-            with client_for(None, n_workers=n, memory_limit="4GiB", set_as_default=False) as client, \
-                    dask.config.set(scheduler=client.get):
+            with client_for(None, n_workers=n, memory_limit="4GiB", set_as_default=False) as client:
                 client.run(lambda: None)
                 cpu0 = _worker_cpu(client)
                 with RssPeak() as rss:
                     t0 = time.perf_counter()
                     info = stitch_tiles(specs, str(out), hints=hints, opts=StitchOptions(chunk=chunk), names=names,
-                                        base_attrs=opened[0].attrs)
+                                        base_attrs=opened[0].attrs, scheduler=client)
                     wall = time.perf_counter() - t0
                 cpu = _worker_cpu(client) - cpu0
-                exported = export_run(out, folder / f"export-{rows}x{cols}-{n}-{rep}")
+                with dask.config.set(scheduler=client.get):  # the export runs on dask's current scheduler
+                    exported = export_run(out, folder / f"export-{rows}x{cols}-{n}-{rep}")
                 exported["export_cpu"] = _worker_cpu(client) - cpu0 - cpu
                 peaks = client.run(peak_rss)
             run = {"workers": n, "tiles": rows * cols, "stitch": wall, "stitch_cpu": cpu,

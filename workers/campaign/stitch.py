@@ -32,7 +32,6 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import dask
 import numpy as np
 
 from pipeline.errors import OutputExists, ParameterError, StitchError
@@ -121,15 +120,15 @@ def open_tiles(results, names, *, mask_spheres: bool, options=None) -> tuple[lis
 
 @contextlib.contextmanager
 def _scheduler(scheduler: str | None):
-    """The scheduler the stitch's tasks run on (``dask.compute`` in :mod:`workers.campaign.stitch_job`),
-    for the stitch only: a client of ``scheduler`` when an address is given (not made dask's
-    default client), else dask's threaded scheduler."""
+    """The scheduler the stitch's tasks run on (given to every ``dask.compute`` of
+    :func:`workers.campaign.stitch_job.stitch_tiles`; dask's config is left alone): a client of
+    ``scheduler`` when an address is given (not made dask's default client), else dask's threaded
+    scheduler."""
     if scheduler:
-        with client_for(scheduler) as client, dask.config.set(scheduler=client.get):
-            yield
+        with client_for(scheduler, set_as_default=False) as client:
+            yield client
     else:
-        with dask.config.set(scheduler="threads"):
-            yield
+        yield "threads"
 
 
 def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Sequence[str] | None = None,
@@ -180,10 +179,10 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
 
     try:
         target = tmp_root / "r.zarr"
-        with _scheduler(scheduler):
+        with _scheduler(scheduler) as tasks_on:
             info = stitch_tiles(specs, str(target), hints=hints, opts=opts, names=names, extra_attrs=extra_attrs,
                                 pixel_size_mm=_pixel_size_mm(opened), base_attrs=opened[0].attrs,
-                                progress=report, side=side)
+                                progress=report, side=side, scheduler=tasks_on)
         info.pop("timings", None)
         (tmp_root / report_path.name).write_text(json.dumps(info, indent=2), encoding="utf-8")
         if out.exists():
@@ -200,9 +199,10 @@ def stitch_results(results: Sequence[str | Path], out: str | Path, *, names: Seq
 
 
 def stitch_in_store(urls: list[str], mosaic_url: str, doc, store: Mapping[str, Any], options,
-                    progress: Callable[[float, str], None] | None = None) -> str:
-    """Stitch the tile results at ``urls`` (in the store) into ``mosaic_url`` by tasks on the current
-    dask client; the layout picture and report go beside it. Returns ``mosaic_url``."""
+                    progress: Callable[[float, str], None] | None = None, scheduler=None) -> str:
+    """Stitch the tile results at ``urls`` (in the store) into ``mosaic_url`` by tasks on ``scheduler``
+    (a distributed client; None: dask's default); the layout picture and report go beside it.
+    Returns ``mosaic_url``."""
     fs = store_fs(store)
     opened, names, specs = open_tiles(urls, [t.name for t in doc.tiles], mask_spheres=options.mask_spheres,
                                        options=store.get("options"))
@@ -217,7 +217,7 @@ def stitch_in_store(urls: list[str], mosaic_url: str, doc, store: Mapping[str, A
             fs.put_file(str(png), layout)
 
     info = stitch_tiles(specs, mosaic_url, options=store.get("options"), hints=hints, opts=options, names=names,
-                        base_attrs=opened[0].attrs, progress=progress, side=side,
+                        base_attrs=opened[0].attrs, progress=progress, side=side, scheduler=scheduler,
                         extra_attrs={"campaign": {"name": doc.name, "capture_type": doc.capture_type},
                                      "publication": doc.iiif.model_dump(exclude_none=True) if doc.iiif else None})
     fs.pipe_file(report_path, json.dumps(info, indent=2, default=str).encode())

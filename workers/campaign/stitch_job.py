@@ -1,5 +1,5 @@
-"""The stitch of tiles in a store into a mosaic in the store, as tasks on the current dask
-scheduler (a distributed client's workers, or the threads of this process), read like the algorithm:
+"""The stitch of tiles in a store into a mosaic in the store, as tasks on the dask scheduler it is
+given (a distributed client's workers, or the threads of this process), read like the algorithm:
 
 1. open the tiles' metadata (attrs, layers, shapes: no pixels) and check they fit together;
 2. align: one task per size of overlap for its acceptance threshold, one task per candidate pair
@@ -67,12 +67,16 @@ def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=N
                  opts: StitchOptions | None = None, names: Sequence[str] | None = None,
                  extra_attrs: Mapping[str, Any] | None = None, pixel_size_mm: float | None = None,
                  base_attrs: Mapping[str, Any] | None = None, progress: Callable[[float, str], None] | None = None,
-                 side: Callable[[Any, dict], None] | None = None) -> dict:
+                 side: Callable[[Any, dict], None] | None = None, scheduler=None) -> dict:
     """Stitch ``tiles`` (:func:`workers.campaign.stitch_tasks.tile_spec` dicts) into the mosaic at ``out_url``.
 
     ``options``: the store's fsspec options; ``hints``: approximate tile -> mosaic transforms (None
     where unknown); ``base_attrs``: the first tile's attrs the mosaic keeps; ``side(alignment,
-    report)``: writes the layout picture and the report (once, when the alignment is made).
+    report)``: writes the layout picture and the report (once, when the alignment is made);
+    ``scheduler``: what every ``dask.compute`` of the stitch runs on (a distributed ``Client``, a
+    scheduler name such as ``"threads"`` or ``"sync"``, or a ``get`` function), given to each call
+    and never set in dask's config, so stitches on different clients in one process do not cross;
+    None: dask's default scheduler.
     Returns the stitch report with ``timings`` (seconds, bytes read and written per step).
     """
     opts = opts if opts is not None else StitchOptions()
@@ -84,12 +88,13 @@ def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=N
     state = f"{out_url.rstrip('/')}.stitch"
     plan = _read_json(f"{state}/plan.json", options)
     if plan is None or plan.get("identity") != identity:
-        plan = _make_plan(tiles, names, hints, opts, options, identity, state, out_url, timings, report, side)
+        plan = _make_plan(tiles, names, hints, opts, options, identity, state, out_url, timings, report, side,
+                          scheduler)
         _create_output(plan, tiles, opts)
         _write_bytes(f"{state}/plan.json", options, json.dumps(plan).encode())
     else:
         logger.info("resuming the stitch of %s from its plan", out_url)
-    _run_chunks(plan, timings, report)
+    _run_chunks(plan, timings, report, scheduler)
     _finish(plan, tiles, opts, base_attrs, extra_attrs, pixel_size_mm)
     fs, path = st.url_fs(state, options)
     fs.rm(path, recursive=True)
@@ -100,10 +105,10 @@ def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=N
     return info
 
 
-def _compute(tasks: list, step: str, timings: dict) -> list:
-    """Run ``tasks`` (dask delayed) on the current scheduler; record the step's wall and bytes."""
+def _compute(tasks: list, step: str, timings: dict, scheduler) -> list:
+    """Run ``tasks`` (dask delayed) on ``scheduler``; record the step's wall and bytes."""
     t0 = time.perf_counter()
-    results = list(dask.compute(*tasks)) if tasks else []
+    results = list(dask.compute(*tasks, scheduler=scheduler)) if tasks else []
     infos = [r[1] if isinstance(r, tuple) else r for r in results]
     timings[step] = {"wall": time.perf_counter() - t0, "tasks": len(tasks),
                      "task_seconds": sum(i["seconds"] for i in infos),
@@ -117,7 +122,7 @@ def _shared(obj):
     return dask.delayed(obj, traverse=False, pure=False)
 
 
-def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, report):
+def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, report, scheduler):
     """Step 2: thresholds and pairs as tasks, the placement here."""
     shapes = [tuple(t["shape"]) for t in tiles]
     hints = list(hints) if hints is not None else [None] * len(tiles)
@@ -126,13 +131,15 @@ def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, 
     keys = sorted({Thresholds.key(footprint_overlap(shapes[i], shapes[j], t)) for (i, j), t in candidates.items()
                    if t is not None})
     thr_task = dask.delayed(st.threshold_task, pure=False)
-    found = _compute([thr_task(tiles, options, key, params, opts.sigma) for key in keys], "thresholds", timings)
+    found = _compute([thr_task(tiles, options, key, params, opts.sigma) for key in keys], "thresholds", timings,
+                     scheduler)
     known = {r["key"]: (r["threshold"], r["scores"]) for r in found}
     report(0.1, "thresholds")
     pair = dask.delayed(st.pair_task, pure=False)
     nodes, shared_known = [_shared(t) for t in tiles], _shared(known)
     pairs = _compute([pair({i: nodes[i], j: nodes[j]}, options, i, j, None if t is None else t.tolist(), shared_known,
-                           params, opts.sigma) for (i, j), t in candidates.items()], "registration", timings)
+                           params, opts.sigma) for (i, j), t in candidates.items()], "registration", timings,
+                     scheduler)
     thresholds = Thresholds(None, p, known=known,
                             compute=lambda key: _threshold_here(tiles, options, key, params, opts.sigma))
     alignment = judge_and_place([m for m, _ in pairs], candidates, shapes, hints, thresholds, p)
@@ -148,7 +155,7 @@ def _threshold_here(tiles, options, key, params, sigma):
     return r["threshold"], r["scores"]
 
 
-def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings) -> tuple[np.ndarray, list]:
+def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings, scheduler) -> tuple[np.ndarray, list]:
     """Step 3: one task per placed pair for its ratio; the gains solved here."""
     pl = alignment.placement
     if not opts.gains:
@@ -156,19 +163,19 @@ def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings) 
     gain = dask.delayed(st.gain_task, pure=False)
     nodes = [_shared(t) for t in tiles]
     found = _compute([gain(nodes[m.i], nodes[m.j], options, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j), basis)
-                      for m in pl.used], "gains", timings)
+                      for m in pl.used], "gains", timings, scheduler)
     ratios = [(m.i, m.j, r["ratio"], r["pixels"], r["lights"]) for m, r in zip(pl.used, found)]
     return estimate_gains(len(tiles), [r[:4] for r in ratios], root=pl.root), ratios
 
 
 def _make_plan(tiles, names, hints, opts: StitchOptions, options, identity, state, out_url, timings, report,
-               side) -> dict:
+               side, scheduler) -> dict:
     """Steps 2-4: align, harmonise and lay out the chunks; the plan every chunk task is given."""
     p = AlignParams(min_overlap=opts.min_overlap, max_residual=opts.max_residual, max_shift=opts.max_shift)
-    alignment = _align(tiles, hints, p, opts, options, timings, report)
+    alignment = _align(tiles, hints, p, opts, options, timings, report, scheduler)
     pl = alignment.placement
     basis = tiles[0]["basis"]
-    gains, ratios = _gains(tiles, alignment, opts, basis, options, timings)
+    gains, ratios = _gains(tiles, alignment, opts, basis, options, timings, scheduler)
     scales = np.array([t["scale"] for t in tiles])
     out_scale = float(max(gains[k] * scales[k] for k in pl.placed))
     factors = {k: float(gains[k] * scales[k] / out_scale) for k in pl.placed}
@@ -235,7 +242,7 @@ def _create_output(plan: dict, tiles, opts: StitchOptions) -> None:
                               dtype=LAYERS[name][1], fill_value=0, compressors=RESULT_CODEC, dimension_names=dims)
 
 
-def _run_chunks(plan: dict, timings: dict, report) -> None:
+def _run_chunks(plan: dict, timings: dict, report, scheduler) -> None:
     """Step 5: the blend and pyramid tasks, as one graph (a level's chunk runs once its 4 are written)."""
     blend = dask.delayed(st.blend_task, pure=False)
     pyramid = dask.delayed(st.pyramid_task, pure=False)
@@ -257,7 +264,7 @@ def _run_chunks(plan: dict, timings: dict, report) -> None:
         below = here
     report(0.5, "blend")
     t0 = time.perf_counter()
-    infos = list(dask.compute(*every))
+    infos = list(dask.compute(*every, scheduler=scheduler))
     wall = time.perf_counter() - t0
     for step, pick in (("blend", lambda i: i["level"] == 0), ("pyramid", lambda i: i["level"] > 0)):
         mine = [i for i in infos if pick(i)]

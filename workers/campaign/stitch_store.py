@@ -27,7 +27,8 @@ import numpy as np
 import zarr
 from zarr.abc.store import ByteRequest
 from zarr.core.array import AsyncArray
-from zarr.core.buffer import Buffer, BufferPrototype
+from zarr.codecs import BloscCodec, BytesCodec
+from zarr.core.buffer import Buffer, BufferPrototype, default_buffer_prototype
 from zarr.core.sync import sync
 from zarr.storage import FsspecStore, LocalStore, StorePath, WrapperStore
 
@@ -258,7 +259,9 @@ def write_regions(url: str, options: dict | None, writes: Sequence[tuple[str, tu
     async def one(path, selection, values):
         arr = await _array(store, path, (f"{url}#{token}", f"{path}#array") if token is not None else None)
         shape = tuple(len(range(*sl.indices(n))) for sl, n in zip(selection[-2:], arr.metadata.shape[-2:]))
-        await arr.setitem(selection, np.broadcast_to(values, tuple(arr.metadata.shape[:-2]) + shape))
+        values = np.broadcast_to(values, tuple(arr.metadata.shape[:-2]) + shape)
+        if not await _put_chunk(store, arr, path, selection, values):
+            await arr.setitem(selection, values)
 
     async def every():
         await asyncio.gather(*(one(*w) for w in writes))
@@ -266,3 +269,50 @@ def write_regions(url: str, options: dict | None, writes: Sequence[tuple[str, tu
     if writes:
         sync(every())
     return store
+
+
+def _one_chunk(arr: AsyncArray, selection: tuple, values: np.ndarray) -> tuple[int, ...] | None:
+    """The chunk coordinates when ``selection`` (``(..., rows, cols)``) is exactly one whole chunk of
+    ``arr`` (an edge chunk as the array's edge cuts it) and its leading axes are whole; else None."""
+    meta = arr.metadata
+    shape, chunks = tuple(meta.shape), tuple(meta.chunk_grid.chunk_shape)
+    if tuple(chunks[:-2]) != shape[:-2] or values.shape[:-2] != shape[:-2]:
+        return None
+    coords = []
+    for sl, n, c in zip(selection[-2:], shape[-2:], chunks[-2:]):
+        start, stop, step = sl.indices(n)
+        if step != 1 or start % c or stop != min(start + c, n):
+            return None
+        coords.append(start // c)
+    return (0,) * (len(shape) - 2) + tuple(coords)
+
+
+async def _put_chunk(store: CountingStore, arr: AsyncArray, path: str, selection: tuple, values: np.ndarray) -> bool:
+    """Write ``values`` as the one whole chunk ``selection`` covers, encoded here: the bytes zarr's
+    own write would store (the chunk padded with the fill value, little-endian bytes, the array's
+    Blosc codec; a chunk whose bits are all the fill value's deleted, not stored, as zarr compares
+    them), without the codec pipeline's per-chunk machinery. False (nothing written) for any other
+    selection or codecs, or a fill value other than all-zero bits."""
+    meta = arr.metadata
+    codecs = getattr(meta, "codecs", ())
+    coords = _one_chunk(arr, selection, values)
+    if coords is None or len(codecs) != 2 or not isinstance(codecs[0], BytesCodec) or \
+            not isinstance(codecs[1], BloscCodec) or codecs[0].endian is None or \
+            codecs[0].endian.value != "little" or arr._config.write_empty_chunks:
+        return False
+    dtype = np.dtype(meta.dtype.to_native_dtype()).newbyteorder("<")
+    if np.asarray(meta.fill_value, dtype).reshape(1).view(np.uint8).any():
+        return False
+    chunk = tuple(meta.chunk_grid.chunk_shape)
+    if values.shape == chunk:
+        full = np.ascontiguousarray(values, dtype=dtype)
+    else:  # an edge chunk: padded with the fill value
+        full = np.zeros(chunk, dtype=dtype)
+        full[(Ellipsis,) + tuple(slice(0, n) for n in values.shape[-2:])] = values
+    key = f"{path}/{meta.encode_chunk_key(coords)}"
+    if not full.reshape(-1).view(np.uint8).any():
+        await store.delete(key)
+    else:
+        data = codecs[1]._blosc_codec.encode(full.reshape(-1).view(np.uint8))
+        await store.set(key, default_buffer_prototype().buffer.from_bytes(data))
+    return True

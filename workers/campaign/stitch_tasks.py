@@ -154,15 +154,24 @@ def _sample_box(shape, pts: np.ndarray) -> tuple:
 
 
 def _sample(window: np.ndarray, selection: tuple, pts: np.ndarray) -> np.ndarray:
-    """Bilinear samples at points ``pts`` (2, n) = (x, y) of the tile's window read at ``selection``
-    (:func:`_sample_box`): (C, n) or (n,)."""
-    from scipy.ndimage import map_coordinates  # lazy: scipy.ndimage, loaded when _sample() runs
-
-    xs, ys = pts
-    y0, x0 = selection[1].start, selection[2].start
-    win = np.asarray(window, dtype=np.float64)
+    """Bilinear samples (float64) at points ``pts`` (2, n) = (x, y) of the tile's window read at
+    ``selection`` (:func:`_sample_box`): (C, n) or (n,). Every plane at once, with the arithmetic of
+    ``scipy.ndimage.map_coordinates(order=1, mode="nearest")`` (its weights and the order of its
+    sums), so the samples are equal to its, bit for bit."""
+    xs, ys = pts[0] - selection[2].start, pts[1] - selection[1].start
+    win = np.asarray(window)
     planes = win.reshape((-1,) + win.shape[-2:])
-    out = np.stack([map_coordinates(p, [ys - y0, xs - x0], order=1, mode="nearest") for p in planes])
+    h, w = planes.shape[-2:]
+    x0, y0 = np.floor(xs), np.floor(ys)
+    wx0, wy0 = 1.0 - (xs - x0), 1.0 - (ys - y0)
+    wx1, wy1 = 1.0 - wx0, 1.0 - wy0
+    x0, y0 = x0.astype(np.intp), y0.astype(np.intp)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+
+    def at(yy, xx):
+        return planes[:, yy, xx].astype(np.float64)
+
+    out = at(y0, x0) * wy0 * wx0 + at(y0, x1) * wy0 * wx1 + at(y1, x0) * wy1 * wx0 + at(y1, x1) * wy1 * wx1
     return out if win.ndim == 3 else out[0]
 
 
@@ -175,15 +184,15 @@ def gain_task(tile_i: dict, tile_j: dict, options, transform_ij, angle_i: float,
     ratio, count, n_lights, read = float("nan"), 0, 0, 0
     if pts is not None:
         pairs = (tile_i, tile_j)
-        wanted = [(t, n, pt, _sample_box(t["shape"], pt)) for t, pt in zip(pairs, pts)
-                  for n in ("coefficients", "rgb", "g2", "mean") if n in t["layers"]]
+        model = model_of({"basis": basis, "basis_model": tile_i.get("model")})
+        names = ("coefficients", "rgb", "g2", "mean") if model is not None else ("coefficients", "g2", "mean")
+        wanted = [(t, n, pt, _sample_box(t["shape"], pt)) for t, pt in zip(pairs, pts) for n in names if n in t["layers"]]
         windows, read = read_windows([(t["url"], t["token"], n, box) for t, n, _, box in wanted], options)
         samples = [{n: _sample(w, box, pt) for (t, n, pt, box), w in zip(wanted, windows) if t is tile} for tile in pairs]
         ratio, count, n_lights = pair_ratio(
             samples[0], samples[1], lights_i=tile_directions(tile_i["lights"], tile_i["positions"], angle_i),
             lights_j=tile_directions(tile_j["lights"], tile_j["positions"], angle_j), angle_i=angle_i,
-            angle_j=angle_j, basis=basis, scale_i=tile_i["scale"], scale_j=tile_j["scale"],
-            model=model_of({"basis": basis, "basis_model": tile_i.get("model")}))
+            angle_j=angle_j, basis=basis, scale_i=tile_i["scale"], scale_j=tile_j["scale"], model=model)
     return {"ratio": ratio, "pixels": count, "lights": n_lights, "seconds": time.perf_counter() - t0,
             "read": read, "written": 0}
 

@@ -339,17 +339,14 @@ def run_campaign_in_store(campaign_url: str, out: str | Path, *, store: Mapping[
 
 def _stitch_stored(fs, tiles_at: str, doc, store, opts: CampaignOptions, scheduler, mosaic_url: str, report) -> str:
     """The tiles' results in the store stitched by tasks on the cluster into ``mosaic_url``."""
-    import dask  # lazy: workers.job (the service's jobs) imports this module; dask and the fit load where a job runs
-
-    from workers.campaign.stitch import stitch_in_store  # lazy: as above
+    from workers.campaign.stitch import stitch_in_store  # lazy: workers.job (the service's jobs) imports this module; dask and the fit load where a job runs
 
     wait = store.get("retry_seconds")
     proto = store["url"].split("://", 1)[0]
     urls = [f"{proto}://{tiles_at}/{_stored_tile(fs, tiles_at, t.name, wait)}" for t in doc.tiles]
-    with client_for(scheduler, set_as_default=False, timeout=RESUBMIT_WAIT) as client, \
-            dask.config.set(scheduler=client.get):
+    with client_for(scheduler, set_as_default=False, timeout=RESUBMIT_WAIT) as client:
         return stitch_in_store(urls, mosaic_url, doc, store, opts.stitch,
-                               progress=lambda f, s: report(0.7 + 0.3 * float(f), s))
+                               progress=lambda f, s: report(0.7 + 0.3 * float(f), s), scheduler=client)
 
 
 def _stored_tile(fs, tiles_at: str, name: str, wait) -> str | None:
