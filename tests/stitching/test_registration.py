@@ -112,3 +112,46 @@ def test_sift_registration_recovers_scale_of_a_closer_tile():
     scale = np.sqrt(np.linalg.det(m.transform[:2, :2]))
     assert abs(scale - 1 / 1.12) < 2e-3  # ECC keeps the SIFT scale; RANSAC on ~100 inliers
     assert _corner_error(m.transform, truth) < 1.0
+
+
+@pytest.mark.parametrize("shape", [(1, 40), (3, 5), (8, 8), (70, 33), (176, 256)])
+@pytest.mark.parametrize("sigma", [0.7, 3.0, 8.0])
+def test_the_registration_gaussian_is_scipys_within_float32_rounding(shape, sigma):
+    """OpenCV's separable filter stands for ``scipy.ndimage.gaussian_filter(mode="reflect")``
+    (the same kernel, radius 4 sigma): equal within 1e-6 of the image's range, windows smaller
+    than the kernel included."""
+    from scipy import ndimage
+
+    from stitching.registration import _gaussian
+
+    image = np.random.default_rng(7).random(shape).astype(np.float32) * 2 - 0.5
+    want = ndimage.gaussian_filter(image, sigma, mode="reflect")
+    got = _gaussian(image, sigma)
+    assert got.dtype == np.float32 and got.shape == image.shape
+    assert np.abs(got - want).max() <= 1e-6 * np.ptp(image)
+
+
+def test_the_correlation_peak_by_real_ffts_is_the_complex_ones():
+    """The cross-correlation of two real windows by rfft2 / irfft2: the same peak as by complex
+    FFTs, its sub-pixel shift within 1e-6 px."""
+    from stitching.registration import _peak_within
+
+    a, b, _ = _pair(similarity(tx=100, ty=80), similarity(tx=103.4, ty=78.7), shape=(64, 250))
+
+    def complex_peak(ref, mov, search):
+        h, w = ref.shape
+        corr = np.fft.ifft2(np.fft.fft2(ref.astype(np.float64)) * np.conj(np.fft.fft2(mov.astype(np.float64)))).real
+        dy, dx = np.fft.fftfreq(h) * h, np.fft.fftfreq(w) * w
+        masked = np.where((np.abs(dy)[:, None] <= search) & (np.abs(dx)[None, :] <= search), corr, -np.inf)
+        iy, ix = np.unravel_index(int(np.argmax(masked)), corr.shape)
+
+        def parabola(m1, c0, p1):
+            den = m1 - 2 * c0 + p1
+            return 0.0 if den >= 0 else float(np.clip(0.5 * (m1 - p1) / den, -0.5, 0.5))
+
+        return (dy[iy] + parabola(corr[(iy - 1) % h, ix], corr[iy, ix], corr[(iy + 1) % h, ix]),
+                dx[ix] + parabola(corr[iy, (ix - 1) % w], corr[iy, ix], corr[iy, (ix + 1) % w]))
+
+    got, want = _peak_within(a, b, 8.0), complex_peak(a, b, 8.0)
+    assert abs(want[0]) + abs(want[1]) > 1  # a real shift was found
+    assert_allclose(got, want, atol=1e-6)

@@ -226,3 +226,63 @@ def test_two_stitches_on_two_clients_in_two_threads_keep_to_their_own_and_leave_
         assert got.keys() == want.keys()
         for key in want:
             np.testing.assert_array_equal(got[key], want[key], err_msg=f"{name}: {key}")
+
+
+def test_the_gains_bilinear_samples_are_map_coordinates_bit_for_bit():
+    """Every plane sampled at once with ``map_coordinates(order=1, mode="nearest")``'s own
+    arithmetic: the samples (float64) equal its, points on whole pixels and the window's last
+    row and column included."""
+    from scipy.ndimage import map_coordinates
+
+    from workers.campaign.stitch_tasks import _sample, _sample_box
+
+    rng = np.random.default_rng(3)
+    tile = (rng.random((6, 90, 120), dtype=np.float32) * 3 - 1)
+    xs, ys = rng.uniform(10, 119, 3000), rng.uniform(20, 89, 3000)
+    xs[:50], ys[50:100] = np.floor(xs[:50]), np.floor(ys[50:100])
+    xs[100:110], ys[110:120] = 119.0, 89.0
+    pts = np.stack([xs, ys])
+    box = _sample_box((90, 120), pts)
+    window = tile[box]
+    want = np.stack([map_coordinates(p.astype(np.float64), [ys - box[1].start, xs - box[2].start], order=1,
+                                     mode="nearest") for p in window])
+    np.testing.assert_array_equal(_sample(window, box, pts), want)
+    np.testing.assert_array_equal(_sample(window[0], box, pts), want[0])
+
+
+def test_whole_chunks_written_by_the_stitch_are_zarrs_own_bytes(tmp_path):
+    """A whole chunk encoded by ``write_regions`` (no codec pipeline) is the object zarr's own
+    assignment stores: inner and edge chunks, a chunk of zeros (absent either way) and one of -0.0
+    (stored: zarr compares bits), float32 and uint16."""
+    from pipeline.io.result import RESULT_CODEC
+    from workers.campaign.stitch_store import write_regions
+
+    rng = np.random.default_rng(5)
+    cases = {"inner": (Ellipsis, slice(0, 64), slice(64, 128)), "edge": (Ellipsis, slice(64, 100), slice(128, 150)),
+             "zeros": (Ellipsis, slice(0, 64), slice(0, 64)), "minus0": (Ellipsis, slice(64, 100), slice(0, 64))}
+    layers = (("f", np.float32, (3,)), ("u", np.uint16, ()))
+    writes = []
+    for name, dtype, lead in layers:
+        for case, sel in cases.items():
+            shape = lead + tuple(len(range(*s.indices(n))) for s, n in zip(sel[1:], (100, 150)))
+            values = (rng.random(shape) * 1000).astype(dtype)
+            if case == "zeros":
+                values[...] = 0
+            if case == "minus0":
+                values[...] = -0.0 if dtype == np.float32 else 0
+            writes.append((name, sel, values))
+    stores = {}
+    for how in ("zarr", "ours"):
+        root = zarr.open_group(str(tmp_path / f"{how}.zarr"), mode="w")
+        for name, dtype, lead in layers:
+            root.create_array(name, shape=lead + (100, 150), chunks=lead + (64, 64), dtype=dtype, fill_value=0,
+                              compressors=RESULT_CODEC)
+        if how == "zarr":
+            for name, sel, values in writes:
+                root[name][sel] = values
+        else:
+            write_regions(str(tmp_path / "ours.zarr"), None, writes, token="t")
+        stores[how] = {p.relative_to(tmp_path / f"{how}.zarr"): p.read_bytes()
+                       for p in (tmp_path / f"{how}.zarr").rglob("*") if p.is_file() and "c" in p.parts}
+    assert stores["ours"] == stores["zarr"]
+    assert any(p.parts[0] == "f" for p in stores["zarr"]) and len(stores["zarr"]) >= 5

@@ -197,9 +197,10 @@ def _spans(start: int, stop: int, size: int):
         yield k, max(start, k * size), min(stop, (k + 1) * size)
 
 
-async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple) -> np.ndarray:
+async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple, keep: bool = True) -> np.ndarray:
     """The window ``(..., rows, cols)`` of ``arr`` assembled from its chunks, each decoded once per
-    process (:data:`CHUNKS`); arrays chunked along their leading axes are read as they are."""
+    process (:data:`CHUNKS`; a chunk decoded here is kept there only with ``keep``); arrays
+    chunked along their leading axes are read as they are."""
     shape, chunks = arr.metadata.shape, arr.metadata.chunk_grid.chunk_shape
     if tuple(chunks[:-2]) != tuple(shape[:-2]):
         return np.asarray(await arr.getitem(selection))
@@ -213,7 +214,8 @@ async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple
         if hit is None:
             hit = np.asarray(await arr.getitem((Ellipsis, slice(i * ch, min(shape[-2], (i + 1) * ch)),
                                                  slice(j * cw, min(shape[-1], (j + 1) * cw)))))
-            CHUNKS.put(key, hit)
+            if keep:
+                CHUNKS.put(key, hit)
         return hit
 
     decoded = await asyncio.gather(*(chunk(i, j) for i, j, *_ in parts))
@@ -225,11 +227,12 @@ async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple
 
 
 def read_windows(requests: Sequence[tuple[str, str | None, str, tuple]], options: dict | None = None, *,
-                 cache: bool = True) -> tuple[list[np.ndarray], int]:
+                 cache: bool | str = True) -> tuple[list[np.ndarray], int]:
     """Read every ``(url, token, array path, selection)`` of ``requests`` at once: the windows (in
     order) and the bytes read from the store. A selection is ``(..., rows, cols)``, slices of step 1.
     Arrays of one URL share a store; a ``token`` (the version of an unchanging group) lets their
-    metadata come from the process's cache and, with ``cache``, their decoded chunks (:data:`CHUNKS`)."""
+    metadata come from the process's cache and, with ``cache``, their decoded chunks (:data:`CHUNKS`;
+    ``cache="peek"``: the chunks found there are taken, the others read and not kept)."""
     stores = {(url, token): _store(url, options, read_only=True, token=token) for url, token, _, _ in requests}
 
     async def one(url, token, path, selection):
@@ -239,7 +242,7 @@ def read_windows(requests: Sequence[tuple[str, str | None, str, tuple]], options
         arr = await _array(store, path, (store.name, f"{path}#array"))
         if not cache:
             return np.asarray(await arr.getitem(selection))
-        return await _cached_window(arr, store.name, path, selection)
+        return await _cached_window(arr, store.name, path, selection, keep=cache != "peek")
 
     async def every():
         return await asyncio.gather(*(one(*r) for r in requests))
@@ -249,11 +252,14 @@ def read_windows(requests: Sequence[tuple[str, str | None, str, tuple]], options
 
 
 def write_regions(url: str, options: dict | None, writes: Sequence[tuple[str, tuple, np.ndarray]], *,
-                  token: str | None = None) -> CountingStore:
+                  token: str | None = None, keep: bool = False) -> CountingStore:
     """Write every ``(array path, selection, values)`` of ``writes`` into the group at ``url`` at once
     (a selection ``(..., rows, cols)``; values broadcast to it, as zarr's own assignment does);
     the counting store they went through (its bytes written and CRC-32s). A ``token`` names a state
-    of the group's arrays (their shapes and codecs), so their metadata may come from the cache."""
+    of the group's arrays (their shapes and codecs), so their metadata may come from the cache;
+    with ``keep``, each write that is one whole chunk is kept in :data:`CHUNKS` as decoded under
+    that token, so a task of this process reading it back (``read_windows(..., cache="peek")``)
+    does not decode it."""
     store = _store(url, options, read_only=False, token=None)
 
     async def one(path, selection, values):
@@ -262,6 +268,10 @@ def write_regions(url: str, options: dict | None, writes: Sequence[tuple[str, tu
         values = np.broadcast_to(values, tuple(arr.metadata.shape[:-2]) + shape)
         if not await _put_chunk(store, arr, path, selection, values):
             await arr.setitem(selection, values)
+        coords = _one_chunk(arr, selection, values) if keep and token is not None else None
+        if coords is not None:
+            dtype = np.dtype(arr.metadata.dtype.to_native_dtype())
+            CHUNKS.put((f"{url}#{token}", path, coords[-2], coords[-1]), np.array(values, dtype=dtype))
 
     async def every():
         await asyncio.gather(*(one(*w) for w in writes))
@@ -298,7 +308,7 @@ async def _put_chunk(store: CountingStore, arr: AsyncArray, path: str, selection
     coords = _one_chunk(arr, selection, values)
     if coords is None or len(codecs) != 2 or not isinstance(codecs[0], BytesCodec) or \
             not isinstance(codecs[1], BloscCodec) or codecs[0].endian is None or \
-            codecs[0].endian.value != "little" or arr._config.write_empty_chunks:
+            codecs[0].endian.value != "little" or arr.config.write_empty_chunks:
         return False
     dtype = np.dtype(meta.dtype.to_native_dtype()).newbyteorder("<")
     if np.asarray(meta.fill_value, dtype).reshape(1).view(np.uint8).any():

@@ -287,7 +287,7 @@ def _write_chunk(plan: dict, level: int, cy: int, cx: int, values: dict[str, np.
     c = plan["chunk"]
     writes = [(f"{name}/{level}", (Ellipsis, slice(cy * c, cy * c + v.shape[-2]), slice(cx * c, cx * c + v.shape[-1])), v)
               for name, v in values.items()]
-    store = write_regions(plan["out"], plan["options"], writes, token=plan["id"])
+    store = write_regions(plan["out"], plan["options"], writes, token=plan["id"], keep=True)
     return store, [chunk_key(name, level, v.ndim, cy, cx) for name, v in values.items()]
 
 
@@ -317,7 +317,7 @@ def pyramid_task(plan: dict, level: int, cy: int, cx: int, *below) -> dict:
     c = plan["chunk"]
     box = (Ellipsis, slice(2 * cy * c, 2 * (cy + 1) * c), slice(2 * cx * c, 2 * (cx + 1) * c))
     blocks, read = read_windows([(plan["out"], plan["id"], f"{name}/{level - 1}", box) for name in plan["layers"]],
-                                plan["options"], cache=False)
+                                plan["options"], cache="peek")
     values = {name: downsample_block(block, DOWNSAMPLE.get(name, "mean")) for name, block in zip(plan["layers"], blocks)}
     out_store, keys = _write_chunk(plan, level, cy, cx, values)
     write_marker(plan, level, cy, cx, out_store, keys)
