@@ -168,7 +168,7 @@ def _feather(placed, size: tuple[int, int], lead: tuple[int, ...], interp: int, 
         for ch in range(nch):
             plane = np.ascontiguousarray(window[ch], dtype=np.float32)
             sampled = cv2.remap(plane, fp.mx, fp.my, interp, borderMode=cv2.BORDER_REPLICATE)
-            acc[ch][fp.sub] += w32 * sampled
+            acc[ch][fp.sub] += np.multiply(w32, sampled, out=sampled)
         wsum[fp.sub] += fp.weight
     covered = wsum > 0
     out = np.full((nch,) + size, fill, np.float32)

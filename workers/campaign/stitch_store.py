@@ -189,6 +189,9 @@ class ChunkCache:
 
 #: the decoded tile chunks a process keeps
 CHUNKS = ChunkCache(256 * 2**20)
+#: the mosaic chunks a process's tasks wrote, kept apart from :data:`CHUNKS` (they would push the
+#: tiles' chunks out) until the task of the level above reads them, most often next
+WRITTEN = ChunkCache(96 * 2**20)
 
 
 def _spans(start: int, stop: int, size: int):
@@ -197,10 +200,11 @@ def _spans(start: int, stop: int, size: int):
         yield k, max(start, k * size), min(stop, (k + 1) * size)
 
 
-async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple, keep: bool = True) -> np.ndarray:
+async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple, cache: ChunkCache = CHUNKS,
+                         keep: bool = True) -> np.ndarray:
     """The window ``(..., rows, cols)`` of ``arr`` assembled from its chunks, each decoded once per
-    process (:data:`CHUNKS`; a chunk decoded here is kept there only with ``keep``); arrays
-    chunked along their leading axes are read as they are."""
+    process (``cache``; a chunk decoded here is kept there only with ``keep``); arrays chunked
+    along their leading axes are read as they are."""
     shape, chunks = arr.metadata.shape, arr.metadata.chunk_grid.chunk_shape
     if tuple(chunks[:-2]) != tuple(shape[:-2]):
         return np.asarray(await arr.getitem(selection))
@@ -210,12 +214,12 @@ async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple
 
     async def chunk(i, j):
         key = (name, path, i, j)
-        hit = CHUNKS.get(key)
+        hit = cache.get(key)
         if hit is None:
             hit = np.asarray(await arr.getitem((Ellipsis, slice(i * ch, min(shape[-2], (i + 1) * ch)),
                                                  slice(j * cw, min(shape[-1], (j + 1) * cw)))))
             if keep:
-                CHUNKS.put(key, hit)
+                cache.put(key, hit)
         return hit
 
     decoded = await asyncio.gather(*(chunk(i, j) for i, j, *_ in parts))
@@ -232,7 +236,8 @@ def read_windows(requests: Sequence[tuple[str, str | None, str, tuple]], options
     order) and the bytes read from the store. A selection is ``(..., rows, cols)``, slices of step 1.
     Arrays of one URL share a store; a ``token`` (the version of an unchanging group) lets their
     metadata come from the process's cache and, with ``cache``, their decoded chunks (:data:`CHUNKS`;
-    ``cache="peek"``: the chunks found there are taken, the others read and not kept)."""
+    ``cache="peek"``: the chunks this process wrote that :data:`WRITTEN` still holds, the others read
+    and not kept)."""
     stores = {(url, token): _store(url, options, read_only=True, token=token) for url, token, _, _ in requests}
 
     async def one(url, token, path, selection):
@@ -242,7 +247,9 @@ def read_windows(requests: Sequence[tuple[str, str | None, str, tuple]], options
         arr = await _array(store, path, (store.name, f"{path}#array"))
         if not cache:
             return np.asarray(await arr.getitem(selection))
-        return await _cached_window(arr, store.name, path, selection, keep=cache != "peek")
+        if cache == "peek":
+            return await _cached_window(arr, store.name, path, selection, WRITTEN, keep=False)
+        return await _cached_window(arr, store.name, path, selection)
 
     async def every():
         return await asyncio.gather(*(one(*r) for r in requests))
@@ -257,7 +264,7 @@ def write_regions(url: str, options: dict | None, writes: Sequence[tuple[str, tu
     (a selection ``(..., rows, cols)``; values broadcast to it, as zarr's own assignment does);
     the counting store they went through (its bytes written and CRC-32s). A ``token`` names a state
     of the group's arrays (their shapes and codecs), so their metadata may come from the cache;
-    with ``keep``, each write that is one whole chunk is kept in :data:`CHUNKS` as decoded under
+    with ``keep``, each write that is one whole chunk is kept in :data:`WRITTEN` as decoded under
     that token, so a task of this process reading it back (``read_windows(..., cache="peek")``)
     does not decode it."""
     store = _store(url, options, read_only=False, token=None)
@@ -271,7 +278,7 @@ def write_regions(url: str, options: dict | None, writes: Sequence[tuple[str, tu
         coords = _one_chunk(arr, selection, values) if keep and token is not None else None
         if coords is not None:
             dtype = np.dtype(arr.metadata.dtype.to_native_dtype())
-            CHUNKS.put((f"{url}#{token}", path, coords[-2], coords[-1]), np.array(values, dtype=dtype))
+            WRITTEN.put((f"{url}#{token}", path, coords[-2], coords[-1]), np.array(values, dtype=dtype))
 
     async def every():
         await asyncio.gather(*(one(*w) for w in writes))
