@@ -30,10 +30,10 @@ def tiles(tmp_path_factory):
     return made, opened, names, specs, [np.array(h) for h in made["hints"]]
 
 
-def _stitch(tiles, out: Path):
+def _stitch(tiles, out: Path, scheduler="threads", progress=None):
     _, opened, names, specs, hints = tiles
-    with dask.config.set(scheduler="threads"):
-        return stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs)
+    return stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs,
+                        scheduler=scheduler, progress=progress)
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,7 @@ def test_stitch_report_and_result(reference):
 def test_each_chunk_reaches_only_the_tiles_that_cover_it(tiles, reference, tmp_path, monkeypatch):
     plans = []
     real = stitchjob._run_chunks
-    monkeypatch.setattr(stitchjob, "_run_chunks", lambda plan, t, r: (plans.append(plan), real(plan, t, r)))
+    monkeypatch.setattr(stitchjob, "_run_chunks", lambda plan, t, r, s: (plans.append(plan), real(plan, t, r, s)))
     _stitch(tiles, tmp_path / "m.zarr")
     plan = plans[0]
     c = plan["chunk"]
@@ -137,10 +137,9 @@ def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path)
         urls = sim.push_tiles(fs, bucket, made["paths"])
         opened_s3, _, specs_s3 = open_tiles(urls, names, mask_spheres=False, options=options)
         out = f"s3://{bucket}/mosaic.zarr"
-        with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client, \
-                dask.config.set(scheduler=client.get):
+        with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client:
             info = stitch_tiles(specs_s3, out, options=options, hints=hints, opts=OPTS, names=names,
-                                base_attrs=opened_s3[0].attrs)
+                                base_attrs=opened_s3[0].attrs, scheduler=client)
         assert info["timings"]["blend"]["read"] > 0
         local = tmp_path / "mosaic.zarr"
         fs.get(f"{bucket}/mosaic.zarr", str(local), recursive=True)
@@ -163,8 +162,7 @@ def test_a_worker_killed_mid_stitch_leaves_the_same_mosaic(tiles, reference, tmp
     ref, _ = reference
     out = tmp_path / "m.zarr"
     killed = []
-    with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client, \
-            dask.config.set(scheduler=client.get):
+    with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client:
         pids = list(client.run(os.getpid).values())
 
         def kill_once_chunks_are_written():
@@ -177,10 +175,114 @@ def test_a_worker_killed_mid_stitch_leaves_the_same_mosaic(tiles, reference, tmp
 
         killer = threading.Thread(target=kill_once_chunks_are_written, daemon=True)
         killer.start()
-        stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs)
+        stitch_tiles(specs, str(out), hints=hints, opts=OPTS, names=names, base_attrs=opened[0].attrs,
+                     scheduler=client)
         killer.join(5)
     assert killed, "the stitch ended before a worker could be killed"
     a, b = _arrays(ref), _arrays(out)
     assert a.keys() == b.keys()
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_two_stitches_on_two_clients_in_two_threads_keep_to_their_own_and_leave_dask_config_alone(
+        tiles, reference, tmp_path):
+    """The scheduler is given to every ``dask.compute`` of the stitch, never set in dask's config:
+    each stitch's tasks run on its own client's workers, and dask's config is the same during and after."""
+    import threading
+
+    from workers.runtime.cluster import client_for
+
+    ref, _ = reference
+    before = dask.config.get("scheduler", None)
+    seen, infos, errors = [], {}, []
+
+    def run(name, client):
+        try:
+            infos[name] = _stitch(tiles, tmp_path / f"{name}.zarr", scheduler=client,
+                                  progress=lambda f, s: seen.append(dask.config.get("scheduler", None)))
+        except Exception as exc:  # reported below: a thread's exception is not raised in the test
+            errors.append(exc)
+
+    with client_for(None, n_workers=1, processes=False) as a, client_for(None, n_workers=1, processes=False) as b:
+        for client in (a, b):
+            client.get_task_stream()  # the schedulers record their task streams from here on
+        threads = [threading.Thread(target=run, args=(name, client)) for name, client in (("a", a), ("b", b))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(600)
+        assert not errors, errors
+        for name, client in (("a", a), ("b", b)):
+            keys = [str(t["key"]) for t in client.get_task_stream()]
+            blends = sum(k.startswith("blend_task") for k in keys)
+            assert blends == infos[name]["timings"]["blend"]["tasks"] > 0, (name, blends)
+            assert sum(k.startswith("pair_task") for k in keys) == infos[name]["timings"]["registration"]["tasks"]
+    assert seen and all(s == before for s in seen), set(map(str, seen))
+    assert dask.config.get("scheduler", None) == before
+    want = _arrays(ref)
+    for name in ("a", "b"):
+        got = _arrays(tmp_path / f"{name}.zarr")
+        assert got.keys() == want.keys()
+        for key in want:
+            np.testing.assert_array_equal(got[key], want[key], err_msg=f"{name}: {key}")
+
+
+def test_the_gains_bilinear_samples_are_map_coordinates_bit_for_bit():
+    """Every plane sampled at once with ``map_coordinates(order=1, mode="nearest")``'s own
+    arithmetic: the samples (float64) equal its, points on whole pixels and the window's last
+    row and column included."""
+    from scipy.ndimage import map_coordinates
+
+    from workers.campaign.stitch_tasks import _sample, _sample_box
+
+    rng = np.random.default_rng(3)
+    tile = (rng.random((6, 90, 120), dtype=np.float32) * 3 - 1)
+    xs, ys = rng.uniform(10, 119, 3000), rng.uniform(20, 89, 3000)
+    xs[:50], ys[50:100] = np.floor(xs[:50]), np.floor(ys[50:100])
+    xs[100:110], ys[110:120] = 119.0, 89.0
+    pts = np.stack([xs, ys])
+    box = _sample_box((90, 120), pts)
+    window = tile[box]
+    want = np.stack([map_coordinates(p.astype(np.float64), [ys - box[1].start, xs - box[2].start], order=1,
+                                     mode="nearest") for p in window])
+    np.testing.assert_array_equal(_sample(window, box, pts), want)
+    np.testing.assert_array_equal(_sample(window[0], box, pts), want[0])
+
+
+def test_whole_chunks_written_by_the_stitch_are_zarrs_own_bytes(tmp_path):
+    """A whole chunk encoded by ``write_regions`` (no codec pipeline) is the object zarr's own
+    assignment stores: inner and edge chunks, a chunk of zeros (absent either way) and one of -0.0
+    (stored: zarr compares bits), float32 and uint16."""
+    from pipeline.io.result import RESULT_CODEC
+    from workers.campaign.stitch_store import write_regions
+
+    rng = np.random.default_rng(5)
+    cases = {"inner": (Ellipsis, slice(0, 64), slice(64, 128)), "edge": (Ellipsis, slice(64, 100), slice(128, 150)),
+             "zeros": (Ellipsis, slice(0, 64), slice(0, 64)), "minus0": (Ellipsis, slice(64, 100), slice(0, 64))}
+    layers = (("f", np.float32, (3,)), ("u", np.uint16, ()))
+    writes = []
+    for name, dtype, lead in layers:
+        for case, sel in cases.items():
+            shape = lead + tuple(len(range(*s.indices(n))) for s, n in zip(sel[1:], (100, 150)))
+            values = (rng.random(shape) * 1000).astype(dtype)
+            if case == "zeros":
+                values[...] = 0
+            if case == "minus0":
+                values[...] = -0.0 if dtype == np.float32 else 0
+            writes.append((name, sel, values))
+    stores = {}
+    for how in ("zarr", "ours"):
+        root = zarr.open_group(str(tmp_path / f"{how}.zarr"), mode="w")
+        for name, dtype, lead in layers:
+            root.create_array(name, shape=lead + (100, 150), chunks=lead + (64, 64), dtype=dtype, fill_value=0,
+                              compressors=RESULT_CODEC)
+        if how == "zarr":
+            for name, sel, values in writes:
+                root[name][sel] = values
+        else:
+            write_regions(str(tmp_path / "ours.zarr"), None, writes, token="t")
+        stores[how] = {p.relative_to(tmp_path / f"{how}.zarr"): p.read_bytes()
+                       for p in (tmp_path / f"{how}.zarr").rglob("*") if p.is_file() and "c" in p.parts}
+    assert stores["ours"] == stores["zarr"]
+    assert any(p.parts[0] == "f" for p in stores["zarr"]) and len(stores["zarr"]) >= 5

@@ -27,7 +27,8 @@ import numpy as np
 import zarr
 from zarr.abc.store import ByteRequest
 from zarr.core.array import AsyncArray
-from zarr.core.buffer import Buffer, BufferPrototype
+from zarr.codecs import BloscCodec, BytesCodec
+from zarr.core.buffer import Buffer, BufferPrototype, default_buffer_prototype
 from zarr.core.sync import sync
 from zarr.storage import FsspecStore, LocalStore, StorePath, WrapperStore
 
@@ -188,6 +189,9 @@ class ChunkCache:
 
 #: the decoded tile chunks a process keeps
 CHUNKS = ChunkCache(256 * 2**20)
+#: the mosaic chunks a process's tasks wrote, kept apart from :data:`CHUNKS` (they would push the
+#: tiles' chunks out) until the task of the level above reads them, most often next
+WRITTEN = ChunkCache(96 * 2**20)
 
 
 def _spans(start: int, stop: int, size: int):
@@ -196,9 +200,11 @@ def _spans(start: int, stop: int, size: int):
         yield k, max(start, k * size), min(stop, (k + 1) * size)
 
 
-async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple) -> np.ndarray:
+async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple, cache: ChunkCache = CHUNKS,
+                         keep: bool = True) -> np.ndarray:
     """The window ``(..., rows, cols)`` of ``arr`` assembled from its chunks, each decoded once per
-    process (:data:`CHUNKS`); arrays chunked along their leading axes are read as they are."""
+    process (``cache``; a chunk decoded here is kept there only with ``keep``); arrays chunked
+    along their leading axes are read as they are."""
     shape, chunks = arr.metadata.shape, arr.metadata.chunk_grid.chunk_shape
     if tuple(chunks[:-2]) != tuple(shape[:-2]):
         return np.asarray(await arr.getitem(selection))
@@ -208,11 +214,12 @@ async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple
 
     async def chunk(i, j):
         key = (name, path, i, j)
-        hit = CHUNKS.get(key)
+        hit = cache.get(key)
         if hit is None:
             hit = np.asarray(await arr.getitem((Ellipsis, slice(i * ch, min(shape[-2], (i + 1) * ch)),
                                                  slice(j * cw, min(shape[-1], (j + 1) * cw)))))
-            CHUNKS.put(key, hit)
+            if keep:
+                cache.put(key, hit)
         return hit
 
     decoded = await asyncio.gather(*(chunk(i, j) for i, j, *_ in parts))
@@ -224,11 +231,13 @@ async def _cached_window(arr: AsyncArray, name: str, path: str, selection: tuple
 
 
 def read_windows(requests: Sequence[tuple[str, str | None, str, tuple]], options: dict | None = None, *,
-                 cache: bool = True) -> tuple[list[np.ndarray], int]:
+                 cache: bool | str = True) -> tuple[list[np.ndarray], int]:
     """Read every ``(url, token, array path, selection)`` of ``requests`` at once: the windows (in
     order) and the bytes read from the store. A selection is ``(..., rows, cols)``, slices of step 1.
     Arrays of one URL share a store; a ``token`` (the version of an unchanging group) lets their
-    metadata come from the process's cache and, with ``cache``, their decoded chunks (:data:`CHUNKS`)."""
+    metadata come from the process's cache and, with ``cache``, their decoded chunks (:data:`CHUNKS`;
+    ``cache="peek"``: the chunks this process wrote that :data:`WRITTEN` still holds, the others read
+    and not kept)."""
     stores = {(url, token): _store(url, options, read_only=True, token=token) for url, token, _, _ in requests}
 
     async def one(url, token, path, selection):
@@ -238,6 +247,8 @@ def read_windows(requests: Sequence[tuple[str, str | None, str, tuple]], options
         arr = await _array(store, path, (store.name, f"{path}#array"))
         if not cache:
             return np.asarray(await arr.getitem(selection))
+        if cache == "peek":
+            return await _cached_window(arr, store.name, path, selection, WRITTEN, keep=False)
         return await _cached_window(arr, store.name, path, selection)
 
     async def every():
@@ -248,17 +259,26 @@ def read_windows(requests: Sequence[tuple[str, str | None, str, tuple]], options
 
 
 def write_regions(url: str, options: dict | None, writes: Sequence[tuple[str, tuple, np.ndarray]], *,
-                  token: str | None = None) -> CountingStore:
+                  token: str | None = None, keep: bool = False) -> CountingStore:
     """Write every ``(array path, selection, values)`` of ``writes`` into the group at ``url`` at once
     (a selection ``(..., rows, cols)``; values broadcast to it, as zarr's own assignment does);
     the counting store they went through (its bytes written and CRC-32s). A ``token`` names a state
-    of the group's arrays (their shapes and codecs), so their metadata may come from the cache."""
+    of the group's arrays (their shapes and codecs), so their metadata may come from the cache;
+    with ``keep``, each write that is one whole chunk is kept in :data:`WRITTEN` as decoded under
+    that token, so a task of this process reading it back (``read_windows(..., cache="peek")``)
+    does not decode it."""
     store = _store(url, options, read_only=False, token=None)
 
     async def one(path, selection, values):
         arr = await _array(store, path, (f"{url}#{token}", f"{path}#array") if token is not None else None)
         shape = tuple(len(range(*sl.indices(n))) for sl, n in zip(selection[-2:], arr.metadata.shape[-2:]))
-        await arr.setitem(selection, np.broadcast_to(values, tuple(arr.metadata.shape[:-2]) + shape))
+        values = np.broadcast_to(values, tuple(arr.metadata.shape[:-2]) + shape)
+        if not await _put_chunk(store, arr, path, selection, values):
+            await arr.setitem(selection, values)
+        coords = _one_chunk(arr, selection, values) if keep and token is not None else None
+        if coords is not None:
+            dtype = np.dtype(arr.metadata.dtype.to_native_dtype())
+            WRITTEN.put((f"{url}#{token}", path, coords[-2], coords[-1]), np.array(values, dtype=dtype))
 
     async def every():
         await asyncio.gather(*(one(*w) for w in writes))
@@ -266,3 +286,50 @@ def write_regions(url: str, options: dict | None, writes: Sequence[tuple[str, tu
     if writes:
         sync(every())
     return store
+
+
+def _one_chunk(arr: AsyncArray, selection: tuple, values: np.ndarray) -> tuple[int, ...] | None:
+    """The chunk coordinates when ``selection`` (``(..., rows, cols)``) is exactly one whole chunk of
+    ``arr`` (an edge chunk as the array's edge cuts it) and its leading axes are whole; else None."""
+    meta = arr.metadata
+    shape, chunks = tuple(meta.shape), tuple(meta.chunk_grid.chunk_shape)
+    if tuple(chunks[:-2]) != shape[:-2] or values.shape[:-2] != shape[:-2]:
+        return None
+    coords = []
+    for sl, n, c in zip(selection[-2:], shape[-2:], chunks[-2:]):
+        start, stop, step = sl.indices(n)
+        if step != 1 or start % c or stop != min(start + c, n):
+            return None
+        coords.append(start // c)
+    return (0,) * (len(shape) - 2) + tuple(coords)
+
+
+async def _put_chunk(store: CountingStore, arr: AsyncArray, path: str, selection: tuple, values: np.ndarray) -> bool:
+    """Write ``values`` as the one whole chunk ``selection`` covers, encoded here: the bytes zarr's
+    own write would store (the chunk padded with the fill value, little-endian bytes, the array's
+    Blosc codec; a chunk whose bits are all the fill value's deleted, not stored, as zarr compares
+    them), without the codec pipeline's per-chunk machinery. False (nothing written) for any other
+    selection or codecs, or a fill value other than all-zero bits."""
+    meta = arr.metadata
+    codecs = getattr(meta, "codecs", ())
+    coords = _one_chunk(arr, selection, values)
+    if coords is None or len(codecs) != 2 or not isinstance(codecs[0], BytesCodec) or \
+            not isinstance(codecs[1], BloscCodec) or codecs[0].endian is None or \
+            codecs[0].endian.value != "little" or arr.config.write_empty_chunks:
+        return False
+    dtype = np.dtype(meta.dtype.to_native_dtype()).newbyteorder("<")
+    if np.asarray(meta.fill_value, dtype).reshape(1).view(np.uint8).any():
+        return False
+    chunk = tuple(meta.chunk_grid.chunk_shape)
+    if values.shape == chunk:
+        full = np.ascontiguousarray(values, dtype=dtype)
+    else:  # an edge chunk: padded with the fill value
+        full = np.zeros(chunk, dtype=dtype)
+        full[(Ellipsis,) + tuple(slice(0, n) for n in values.shape[-2:])] = values
+    key = f"{path}/{meta.encode_chunk_key(coords)}"
+    if not full.reshape(-1).view(np.uint8).any():
+        await store.delete(key)
+    else:
+        data = codecs[1]._blosc_codec.encode(full.reshape(-1).view(np.uint8))
+        await store.set(key, default_buffer_prototype().buffer.from_bytes(data))
+    return True
