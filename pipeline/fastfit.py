@@ -33,7 +33,7 @@ try:  # numba is a dependency; the numpy path stays the definition and the fallb
 except ImportError:  # pragma: no cover - exercised only without numba installed
     numba = None
 
-__all__ = ["available", "fused_fit", "jit", "max_channel_sum", "readonly"]
+__all__ = ["available", "fused_fit", "jit", "matmul_into", "max_channel_sum", "readonly"]
 
 
 def available() -> bool:
@@ -48,9 +48,24 @@ def jit(fn):
     return numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz"})(fn)
 
 
+@jit
+def matmul_into(a, b, out):
+    """``out = a @ b`` for a few rows of ``a`` and a tile's columns of ``b``: each row of ``out`` a
+    sum over ``a``'s columns in order, the loop over the tile's columns innermost (SIMD). For
+    these shapes ((3-9, 48-144) x (48-144, 256)) it is faster than BLAS, whose blocking is made for
+    large matrices (BENCHMARKS.md, peer)."""
+    for k in range(a.shape[0]):
+        for t in range(b.shape[1]):
+            out[k, t] = 0.0
+        for i in range(a.shape[1]):
+            e = a[k, i]
+            for t in range(b.shape[1]):
+                out[k, t] += e * b[i, t]
+
+
 #: pixels fitted together: every light's samples of a tile are a short contiguous run, each step over
 #: the lights is a loop over the tile's pixels that the compiler vectorises (SIMD), and the products
-#: with the pseudo-inverses are small matrix products (BLAS). 256 pixels x 48 lights x 4 bytes = 48 kB
+#: with the pseudo-inverses are small matrix products (:func:`matmul_into`). 256 pixels x 48 lights x 4 bytes = 48 kB
 #: per (light, pixel) array in float32, in L2.
 TILE = 256
 
@@ -66,6 +81,7 @@ def _kernel(raw, ch, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_
     L = np.empty((N, T), X.dtype)
     lin = np.empty((N, T), X.dtype)
     ck = np.empty((K, T), X.dtype)
+    F = np.empty((N, T), X.dtype)
     bad = np.empty(T, dtype=np.bool_)
     shade = np.empty(T, dtype=np.bool_)
     lmax = np.empty(T, X.dtype)
@@ -126,16 +142,16 @@ def _kernel(raw, ch, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_
         # photometric stereo first: a pixel the first fit puts a sample of in attached shadow gets
         # its normal from the numpy path (refitted without those samples), the rest from here
         if do_ps:
-            b[:, :] = np.dot(Xps, lin if has_lut else L)
+            matmul_into(Xps, lin if has_lut else L, b)
             for i in range(N):
                 l0 = lights[i, 0]
                 l1 = lights[i, 1]
                 l2 = lights[i, 2]
                 for t in range(n):
                     shade[t] |= not (b[0, t] * l0 + b[1, t] * l1 + b[2, t] * l2 > 0.0)
-        # the matte fit (a product of small matrices: BLAS) and its residuals
-        ck[:, :] = np.dot(X, L)
-        F = np.dot(A, ck)
+        # the matte fit (products of small matrices) and its residuals
+        matmul_into(X, L, ck)
+        np.dot(A, ck, F)
         for t in range(n):
             s2[t] = 0.0
             s3[t] = 0.0

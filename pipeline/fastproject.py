@@ -3,17 +3,18 @@
 
 A pixel's coefficients are ``c = E (y / rgb - mu)`` (``E`` the model's K orthonormal components
 over (light, channel)) where every sample is valid: for a tile of :data:`TILE` pixels, one
-(K, N C) x (N C, TILE) matrix product (BLAS). Only a pixel with a shadowed sample pays for its
+(K, N C) x (N C, TILE) matrix product (:func:`pipeline.fastfit.matmul_into`). Only a pixel with a shadowed sample pays for its
 own weighted least squares, ``(E diag(w) E^T + ridge) c = E diag(w) r``: its Gram matrix is the
 full one less the outer products of its few invalid lights (or the sum over its valid ones when
 those are fewer), solved by Cholesky in float64.
 
-The kernel (:func:`_project_kernel`, one pass per tile: the samples and their shadow mask, each
-pixel's colour, the product, the masked pixels' solves) reads the samples as stored, light-major
-``(N, P ch)`` (a reshaped view of the block), and never copies them: nothing larger than a
-tile's (N C, TILE) float32 values is made besides the outputs. The rules (masks, the pixel's colour, the fallback to every finite sample, the ridge)
-are :func:`pipeline.rbf.sample_mask`'s and :func:`pipeline.rbf.project`'s, in the same
-precisions (float32 samples, float64 colour sums and weighted solves): the results agree to
+The kernel (:func:`_project_kernel`, per tile: each pixel's channel sums (integers: exact) and,
+with a shadow floor, its shadow mask; each pixel's colour; the samples divided by it; the product;
+the masked pixels' solves) reads the samples as stored, light-major ``(N, P ch)`` (a reshaped view
+of the block), and never copies them: nothing larger than a tile's (N C, TILE) float32 values is
+made besides the outputs. The rules (masks, the pixel's colour, the fallback to every finite
+sample, the ridge) are :func:`pipeline.rbf.sample_mask`'s and :func:`pipeline.rbf.project`'s, in
+the same precisions (float32 samples, float64 colour and weighted solves): the results agree to
 rounding (tests/pipeline/test_fastproject.py compares both).
 """
 
@@ -21,12 +22,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.fastfit import available, jit, readonly
+from pipeline.fastfit import available, jit, matmul_into, readonly
 
 __all__ = ["available", "project_samples", "TILE"]
 
 #: pixels projected together: a tile's (N C, TILE) float32 values (48 x 3 x 256 x 4 bytes = 147 kB)
-#: stay in L2 and the product with the components is one BLAS call.
+#: stay in L2 and the product with the components is one call.
 TILE = 256
 
 
@@ -97,67 +98,58 @@ def _project_kernel(raw, ch, inv_scale, shadow_floor, need, mu, E, Ew, outer, gf
     K = E.shape[0]
     T = TILE
     R = np.zeros((N * ch, T), np.float32)
-    valid = np.empty((N, T), np.bool_)
+    valid = np.ones((N, T), np.bool_)
     nvalid = np.empty(T, np.int64)
-    s_valid = np.empty((ch, T), np.float64)  # each channel's sum over the valid samples
-    s_all = np.empty((ch, T), np.float64)  # and over every sample (for a pixel with too few valid)
+    s_valid = np.empty((ch, T), np.int64)  # each channel's sum over the valid samples (exact: integers)
+    s_all = np.empty((ch, T), np.int64)  # and over every sample (for a pixel with too few valid)
     col = np.empty((ch, T), np.float32)
+    ck = np.empty((K, T), np.float32)
     G = np.empty((K, K), np.float64)
     b = np.empty(K, np.float64)
     nch = np.float32(ch)
     masking = shadow_floor > 0
     for p0 in range(0, P, T):
         n = min(T, P - p0)
-        nvalid[:] = 0
-        s_valid[:, :] = 0.0
-        s_all[:, :] = 0.0
-        # samples in units of the scale (float32, as sample_mask), the shadow mask and the colour
-        # sums, light by light (the channel loop written out for RGB: the loop over the tile's
-        # pixels is then the innermost one)
+        nvalid[:] = N
+        s_all[:, :] = 0
+        # the channel sums and (with a shadow floor) the shadow mask, light by light (the channel
+        # loop written out for RGB: the loop over the tile's pixels is then the innermost one)
         for i in range(N):
             row = raw[i, p0 * ch : (p0 + n) * ch]
             if ch == 3:
                 for t in range(n):
-                    v0 = np.float32(row[3 * t]) * inv_scale
-                    v1 = np.float32(row[3 * t + 1]) * inv_scale
-                    v2 = np.float32(row[3 * t + 2]) * inv_scale
-                    R[3 * i, t] = v0
-                    R[3 * i + 1, t] = v1
-                    R[3 * i + 2, t] = v2
-                    ok = not (((v0 + v1) + v2) / nch < shadow_floor) if masking else True
-                    valid[i, t] = ok
-                    nvalid[t] += 1 if ok else 0
-                    s_all[0, t] += v0
-                    s_all[1, t] += v1
-                    s_all[2, t] += v2
-                    if ok:
-                        s_valid[0, t] += v0
-                        s_valid[1, t] += v1
-                        s_valid[2, t] += v2
+                    s_all[0, t] += row[3 * t]
+                    s_all[1, t] += row[3 * t + 1]
+                    s_all[2, t] += row[3 * t + 2]
             else:
+                for t in range(n):
+                    for c in range(ch):
+                        s_all[c, t] += row[t * ch + c]
+        if masking:  # the samples in units of the scale (float32, as sample_mask) against the floor
+            nvalid[:] = 0
+            s_valid[:, :] = 0
+            for i in range(N):
+                row = raw[i, p0 * ch : (p0 + n) * ch]
                 for t in range(n):
                     s = np.float32(0.0)
                     for c in range(ch):
-                        v = np.float32(row[t * ch + c]) * inv_scale
-                        R[i * ch + c, t] = v
-                        s += v
-                        s_all[c, t] += v
-                    ok = not (s / nch < shadow_floor) if masking else True
+                        s += np.float32(row[t * ch + c]) * inv_scale
+                    ok = not (s / nch < shadow_floor)
                     valid[i, t] = ok
-                    nvalid[t] += 1 if ok else 0
                     if ok:
+                        nvalid[t] += 1
                         for c in range(ch):
-                            s_valid[c, t] += R[i * ch + c, t]
+                            s_valid[c, t] += row[t * ch + c]
         # each pixel's colour over the samples it is fitted on (every sample when too few are valid)
         for t in range(n):
             fb = nvalid[t] < need
             fallback[p0 + t] = fb
             m = 0.0
             for c in range(ch):
-                m += s_all[c, t] if fb else s_valid[c, t]
+                m += float(s_all[c, t] if fb or not masking else s_valid[c, t])
             m /= ch
             for c in range(ch):
-                v = (s_all[c, t] if fb else s_valid[c, t]) / m if m > 1e-12 else 1.0
+                v = float(s_all[c, t] if fb or not masking else s_valid[c, t]) / m if m > 0.0 else 1.0
                 v = max(v, 0.02)
                 colour[c, p0 + t] = v
                 col[c, t] = np.float32(v)
@@ -165,14 +157,26 @@ def _project_kernel(raw, ch, inv_scale, shadow_floor, need, mu, E, Ew, outer, gf
                 nvalid[t] = N  # fitted on every (finite) sample: the unmasked product
                 for i in range(N):
                     valid[i, t] = True
-        # the samples divided by the colour, less the mean function (float32, as project)
+        # the samples in units of the scale divided by the colour, less the mean function (float32,
+        # as project)
         for i in range(N):
-            for c in range(ch):
-                j = i * ch + c
-                m_j = mu[j]
+            row = raw[i, p0 * ch : (p0 + n) * ch]
+            if ch == 3:
+                j = 3 * i
+                m0 = mu[j]
+                m1 = mu[j + 1]
+                m2 = mu[j + 2]
                 for t in range(n):
-                    R[j, t] = R[j, t] / col[c, t] - m_j
-        ck = np.dot(E, R)  # (K, T): every pixel's unmasked coefficients
+                    R[j, t] = (np.float32(row[3 * t]) * inv_scale) / col[0, t] - m0
+                    R[j + 1, t] = (np.float32(row[3 * t + 1]) * inv_scale) / col[1, t] - m1
+                    R[j + 2, t] = (np.float32(row[3 * t + 2]) * inv_scale) / col[2, t] - m2
+            else:
+                for c in range(ch):
+                    j = i * ch + c
+                    m_j = mu[j]
+                    for t in range(n):
+                        R[j, t] = (np.float32(row[t * ch + c]) * inv_scale) / col[c, t] - m_j
+        matmul_into(E, R, ck)  # (K, T): every pixel's unmasked coefficients
         for t in range(n):
             p = p0 + t
             if nvalid[t] == N:
