@@ -273,3 +273,18 @@ def test_the_worker_preload_loads_every_kernel_version_a_fit_calls(tmp_path):
     with_rows(path, tiff_strip(path), range(0, 20), lambda v: fastfit.max_channel_sum(v))  # read-only map
     assert (len(fastfit._kernel.signatures), len(fastfit._max_channel_sum.signatures)) == before, \
         [str(s[0]) for s in fastfit._kernel.signatures]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("shape", [(3, 48, 256), (9, 144, 256), (6, 7, 5)])
+def test_matmul_into_is_the_matrix_product(dtype, shape):
+    # the kernels' small products: every entry of out is written (out starts as garbage), for
+    # strided and read-only operands as the kernels pass them
+    k, m, t = shape
+    rng = np.random.default_rng(1)
+    a = fastfit.readonly(rng.normal(size=(k, m)).astype(dtype))
+    b = rng.normal(size=(m, 2 * t)).astype(dtype)[:, ::2]
+    out = np.full((k, t), np.nan, dtype)
+    fastfit.matmul_into(a, b, out)
+    tol = 1e-5 if dtype == np.float32 else 1e-12
+    assert_allclose(out, a.astype(np.float64) @ b.astype(np.float64), rtol=tol, atol=tol * np.sqrt(m))

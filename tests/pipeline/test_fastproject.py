@@ -125,3 +125,24 @@ def test_campaign_basis_at_a_tiles_own_lights_takes_the_fused_projection(near, m
     assert ref[2].any() and not ref[2].all()
     layers = fit_block(tile, at, scale=scale, options=opts, model=model)
     assert_allclose(layers["coefficients"], fused[0].reshape(-1, 40, 40), atol=1e-5 * max(1.0, np.abs(ref[0]).max()))
+
+
+@pytest.mark.parametrize("channels", [3, 1])
+def test_black_and_one_channel_pixels_get_the_numpy_paths_colour(channels):
+    # the colour from the pixel's integer channel sums: a pixel black in every image keeps (1, ...),
+    # one lit in a single channel has the others at the floor 0.02, as the numpy path gives them
+    stack, lights = shadowed_stack(channels=channels, dtype=np.uint8)
+    stack[:, 5, 5] = 0
+    stack[:, 6, 6] = 0
+    stack[:, 6, 6, 0] = 200
+    scale = global_scale(stack)
+    model = learn_model(stack, lights, scale=scale, options=FitOptions(basis="rbf"))
+    kw = dict(scale=scale, sat_level=255.0, shadow_floor=0.0)
+    fused = rbf.project_stack(stack, model, **kw)
+    ref = rbf.project_stack(stack, model, fused=False, **kw)
+    assert_allclose(fused[1], ref[1], rtol=1e-6)
+    assert_allclose(fused[0], ref[0], atol=2e-5 * max(1.0, np.abs(ref[0]).max()))
+    colour = fused[1].reshape(channels, 30, 30)
+    assert_array_equal(colour[:, 5, 5], 1.0)
+    if channels == 3:
+        assert_allclose(colour[:, 6, 6], [3.0, 0.02, 0.02], rtol=1e-12)
