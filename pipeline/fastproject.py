@@ -194,7 +194,7 @@ def project_samples(raw: np.ndarray, model, *, scale: float, shadow_floor: float
 
     Parameters
     ----------
-    raw : (N, P, C) uint8/uint16 ndarray
+    raw : (N, P, C) uint8/uint16 (or finite float32) ndarray
         The block's samples, light-major as stored (a reshaped view of the (light, row, col,
         channel) block).
     model : pipeline.rbf.RBFModel

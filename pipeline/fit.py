@@ -86,7 +86,8 @@ def _check_inputs(stack, lights):
         )
     if not np.all(np.isfinite(lights)):
         raise FitError("lights contain NaN or Inf; check the .lp file")
-    norm = np.linalg.norm(lights, axis=-1)
+    # the length as np.linalg.norm sums it (((x^2 + y^2) + z^2)), without its reduction over an axis of 3
+    norm = np.sqrt(lights[..., 0] * lights[..., 0] + lights[..., 1] * lights[..., 1] + lights[..., 2] * lights[..., 2])
     if np.any(norm < 1e-9):
         raise FitError("a light direction has zero length; check the .lp file")
     lights = lights / norm[..., None]
@@ -191,7 +192,9 @@ def _fit_block_learned(stack, lights, *, scale, opts: FitOptions, model) -> dict
     if model is None:
         raise FitError(f"basis {opts.basis!r} is learnt from the whole capture: give fit_block its model "
                        "(pipeline.fit.learn_model on a sample of the pixels), or use fit_stack")
-    layers = fit_block(stack, lights, scale=scale, options=opts.replace(basis="ptm"))
+    erti = opts.replace(basis="ptm")
+    _min_lights(erti, stack.shape[0])
+    layers = fit_checked_block(stack, lights, scale=scale, opts=erti)  # the inputs are checked already
     N, R, C, ch = stack.shape
     full = dtype_full_range(stack.dtype, opts)
     mask = dict(scale=scale, sat_level=opts.saturation_ceiling * full, shadow_floor=opts.shadow_floor,

@@ -114,6 +114,14 @@ def fit_checked_block(stack: np.ndarray, lights: np.ndarray, *, scale: float,
     lights): the layers (row, col) / (planes, row, col) float32, ``flags`` (row, col) uint16."""
     N, R, C, ch = stack.shape
     P = R * C
+    if lights.ndim == 4 and FUSED and P > 0:
+        from pipeline import fastnear  # lazy: per-pixel (near) lights only
+
+        if fastnear.takes(opts, N):
+            layers, flags = fastnear.fit_near_block(stack, lights, scale=scale, opts=opts,
+                                                    full=dtype_full_range(stack.dtype, opts))
+            out = {k: v.reshape((-1, R, C) if v.ndim == 2 else (R, C)) for k, v in layers.items()}
+            return _finite_layers(out, flags.reshape(R, C))
     if P > _BAND_PIXELS and R > 1 and not _fused_takes(stack.dtype, lights, opts, N):
         # the numpy path fits bands of rows to bound its temporaries (every pixel's result is
         # independent of the others, so this changes nothing but the rounding of shared

@@ -402,11 +402,19 @@ def project(samples, valid, finite, model: RBFModel, *, min_valid: int | None = 
 _BAND_PIXELS = 16384
 
 
+def _fused_samples(raw: np.ndarray) -> bool:
+    """Whether the fused kernel takes these samples: 8/16-bit integers, or float32 ones that are all
+    finite (a near-light block corrected for its falloff), which it reads as :func:`sample_mask` does."""
+    if raw.dtype.kind == "u" and raw.dtype.itemsize <= 2:
+        return True
+    return raw.dtype == np.float32 and bool(np.isfinite(raw).all())
+
+
 def project_stack(stack, model: RBFModel, *, scale: float, sat_level: float, shadow_floor: float,
                   min_valid: int | None = None, fused: bool = True):
     """:func:`project` of a block's samples as stored, masked by :func:`sample_mask`.
 
-    8/16-bit samples go through the fused kernel (:mod:`pipeline.fastproject`: one matrix product
+    8/16-bit samples (and finite float32 ones) go through the fused kernel (:mod:`pipeline.fastproject`: one matrix product
     per tile of pixels, weighted solves only for pixels with a masked sample, no copy of the
     samples); others (or ``fused=False``) through :func:`sample_mask` and :func:`project` in bands
     of pixels. Either way nothing larger than the block's samples is held.
@@ -429,7 +437,7 @@ def project_stack(stack, model: RBFModel, *, scale: float, sat_level: float, sha
     stack = np.asarray(stack)
     N, R, W, C = stack.shape
     raw = stack.reshape(N, R * W, C)
-    if fused and stack.dtype.kind == "u" and stack.dtype.itemsize <= 2 and (N, C) == model.mean.shape:
+    if fused and _fused_samples(raw) and (N, C) == model.mean.shape:
         from pipeline import fastproject  # lazy: pipeline.fastproject, loaded when project_stack() runs
 
         if fastproject.available():

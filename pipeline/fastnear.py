@@ -1,0 +1,399 @@
+"""The fused per-pixel kernel of :func:`pipeline.fit.fit_block` for per-pixel (near) lights.
+
+With near lights every pixel has its own light directions, so no pseudo-inverse is shared
+(:mod:`pipeline.fastfit` needs one): the numpy path then builds a ``(pixel, light, term)`` design
+matrix, conditions it and factorises it pixel by pixel (batched QR), and does the same for the
+photometric-stereo normal. Here each pixel is one pass over its lights: the PTM design rows from
+its own directions, the conditioned normal equations (centred, unit columns: 21 products a light
+for the six terms) solved by Cholesky in float64, the residuals, G2/G3, MV and variance, the
+colour (brightest image, or the gamma rule where gloss is detected), and the normal from the
+3 x 3 normal equations of its lights (refitted without the lights the first fit puts in attached
+shadow).
+
+A pixel is taken where every sample is valid (finite, none saturated, none below the shadow floor,
+every luminance > 0) and both systems are well-conditioned (every Cholesky pivot of the
+conditioned system above :data:`MIN_PIVOT` of the largest; the numpy path's QR flags a pixel
+rank-deficient only far below that). The other pixels (``todo``), and the normals of pixels whose
+photometric-stereo system is not well-conditioned (``ps_todo``), go through the numpy path of
+:mod:`pipeline.pixelfit` unchanged, so every rule of the fit (masks, fallbacks, flags) keeps one
+definition.
+
+The solution is the numpy path's least-squares solution (the conditioning changes the arithmetic,
+not the solution), computed in float64 and stored in the fit's working precision: in float64 the
+two agree to ~1e-12, in float32 to the numpy path's own float32 rounding
+(tests/pipeline/test_fastnear.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.bases import get_basis
+from pipeline.fastfit import _glossy_classes, available, jit, readonly
+
+__all__ = ["MIN_PIVOT", "fit_near_block", "fit_near_pixels", "takes"]
+
+#: Smallest Cholesky pivot of a conditioned system (relative to the largest) the kernel solves
+#: itself; below it the numpy path's QR (and its rank-deficiency test) solves the pixel.
+MIN_PIVOT = 1e-3
+
+
+def takes(opts, n_lights: int) -> bool:
+    """Whether the kernel fits blocks with these options: the PTM basis, a solver with a plain
+    least-squares solution (no ridge, no robust fit), the default conditioning, enough lights."""
+    K = get_basis(opts.basis).size
+    min_valid = K if opts.min_valid is None else int(opts.min_valid)
+    cond = opts.conditioning
+    return (available() and opts.basis == "ptm" and opts.solver in ("necf", "qr", "svd") and cond.tikhonov == 0
+            and cond.centre and cond.scale and n_lights >= max(min_valid, K))
+
+
+@jit
+def _cholesky_solve(G, r, n, x):
+    """Solve ``G x = r`` for the leading ``n`` x ``n`` symmetric part of ``G`` (float64, in place:
+    ``G`` is overwritten by its Cholesky factor). False (``x`` undefined) where a pivot is below
+    :data:`MIN_PIVOT` of the largest (the system is scaled to a unit diagonal first)."""
+    for j in range(n):  # unit diagonal: the pivots then bound the condition number
+        if not G[j, j] > 0.0:
+            return False
+    big = 0.0
+    small = np.inf
+    for j in range(n):
+        s = G[j, j]
+        for k in range(j):
+            s -= G[j, k] * G[j, k]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        big = max(big, d)
+        small = min(small, d)
+        G[j, j] = d
+        for i in range(j + 1, n):
+            t = G[i, j]
+            for k in range(j):
+                t -= G[i, k] * G[j, k]
+            G[i, j] = t / d
+    if not small > MIN_PIVOT * big:
+        return False
+    for i in range(n):  # forward: C y = r
+        t = r[i]
+        for k in range(i):
+            t -= G[i, k] * x[k]
+        x[i] = t / G[i, i]
+    for i in range(n - 1, -1, -1):  # backward: C^T x = y
+        t = x[i]
+        for k in range(i + 1, n):
+            t -= G[k, i] * x[k]
+        x[i] = t / G[i, i]
+    return True
+
+
+@jit
+def _ps_solve(lights, p, values, mask, b, G, r, d):
+    """Photometric stereo of pixel ``p``: ``b`` the least-squares solution of ``b . l_i = v_i`` over
+    the lights with ``mask`` set, from the 3 x 3 normal equations with unit columns. False where
+    the system is not well-conditioned. ``G`` (3, 3), ``r`` and ``d`` (3,): work arrays."""
+    G[:, :] = 0.0
+    r[:] = 0.0
+    for i in range(values.shape[0]):
+        if mask[i]:
+            l0 = lights[i, p, 0]
+            l1 = lights[i, p, 1]
+            l2 = lights[i, p, 2]
+            v = values[i]
+            G[0, 0] += l0 * l0
+            G[1, 0] += l1 * l0
+            G[1, 1] += l1 * l1
+            G[2, 0] += l2 * l0
+            G[2, 1] += l2 * l1
+            G[2, 2] += l2 * l2
+            r[0] += l0 * v
+            r[1] += l1 * v
+            r[2] += l2 * v
+    for j in range(3):
+        d[j] = np.sqrt(G[j, j]) if G[j, j] > 0.0 else 1.0
+    for j in range(3):
+        r[j] /= d[j]
+        for k in range(j + 1):
+            G[j, k] /= d[j] * d[k]
+    if not _cholesky_solve(G, r, 3, b):
+        return False
+    for j in range(3):
+        b[j] /= d[j]
+    return True
+
+
+@jit
+def _matte(A, L, coef, C, mu, d, G, r, q):
+    """The PTM coefficients of one pixel from its design rows ``A`` (N, 6), through the centred,
+    unit-column normal equations (the constant is column 5). False where ill-conditioned.
+    ``C`` (N, 6), ``G`` (6, 6), ``mu``, ``d``, ``r``, ``q`` (6,): work arrays."""
+    N = A.shape[0]
+    K = 6
+    mu[:] = 0.0
+    for i in range(N):
+        for k in range(K - 1):
+            mu[k] += A[i, k]
+    for k in range(K - 1):
+        mu[k] /= N
+    for i in range(N):
+        for k in range(K - 1):
+            C[i, k] = A[i, k] - mu[k]
+        C[i, K - 1] = 1.0
+    d[:] = 0.0
+    for i in range(N):
+        for k in range(K):
+            d[k] += C[i, k] * C[i, k]
+    for k in range(K):
+        d[k] = np.sqrt(d[k]) if d[k] > 0.0 else 1.0
+        q[k] = 1.0 / d[k]
+    G[:, :] = 0.0
+    r[:] = 0.0
+    for i in range(N):
+        for k in range(K):
+            C[i, k] *= q[k]  # unit columns
+        for j in range(K):
+            cj = C[i, j]
+            r[j] += cj * L[i]
+            for k in range(j + 1):
+                G[j, k] += cj * C[i, k]
+    if not _cholesky_solve(G, r, K, q):
+        return False
+    s = 0.0
+    for k in range(K - 1):
+        coef[k] = q[k] / d[k]
+        s += mu[k] * coef[k]
+    coef[K - 1] = q[K - 1] / d[K - 1] - s
+    return True
+
+
+@jit
+def _kernel(raw, lights, scale, sat_level, shadow_floor, full, srgb, do_ps, gamma, gloss_detect, glossy_ok,
+            thresholds, class_glossy, use_classes, coef, rgb, g2, g3, mean, var, nrm, nfb, todo, ps_todo):
+    N, P, ch = raw.shape
+    K = 6
+    L = np.empty(N)
+    lin = np.empty(N)
+    A = np.empty((N, K))
+    c = np.empty(K)
+    b = np.empty(3)
+    mask = np.ones(N, dtype=np.bool_)
+    Cw = np.empty((N, K))  # work arrays of the solves
+    mu_w = np.empty(K)
+    d_w = np.empty(K)
+    G_w = np.empty((K, K))
+    r_w = np.empty(K)
+    q_w = np.empty(K)
+    inv_ch = 1.0 / ch
+    for p in range(P):
+        bad = False
+        lmax = -1.0
+        imax = 0
+        for i in range(N):  # luminance and the masks: any invalid sample leaves the pixel to numpy
+            s = 0.0
+            top = -np.inf
+            for k in range(ch):
+                x = float(raw[i, p, k])
+                bad |= not np.isfinite(x)
+                s += x
+                top = max(top, x)
+            li = s * inv_ch / scale
+            bad |= (top >= sat_level) | (not (li > 0.0)) | (li < shadow_floor)
+            L[i] = li
+            if li > lmax:
+                lmax = li
+                imax = i
+        if bad:
+            todo[p] = True
+            continue
+        for i in range(N):
+            lu = lights[i, p, 0]
+            lv = lights[i, p, 1]
+            A[i, 0] = lu * lu
+            A[i, 1] = lv * lv
+            A[i, 2] = lu * lv
+            A[i, 3] = lu
+            A[i, 4] = lv
+            A[i, 5] = 1.0
+        if not _matte(A, L, c, Cw, mu_w, d_w, G_w, r_w, q_w):
+            todo[p] = True
+            continue
+        s2 = 0.0
+        s3 = 0.0
+        mu = 0.0
+        for i in range(N):
+            f = 0.0
+            for k in range(K):
+                f += A[i, k] * c[k]
+            a = abs(f - L[i])
+            s2 += a * a
+            s3 += a * a * a
+            mu += L[i]
+        mu /= N
+        sv = 0.0
+        for i in range(N):
+            dl = L[i] - mu
+            sv += dl * dl
+        for k in range(K):
+            coef[k, p] = c[k]
+        g2[p] = s2 / N
+        g3[p] = s3 / N
+        mean[p] = mu
+        var[p] = sv / N
+        if do_ps:
+            if srgb:  # the mean of the sRGB-decoded channels (pipeline.luminance.srgb_to_linear)
+                for i in range(N):
+                    t = 0.0
+                    for k in range(ch):
+                        x = min(max(float(raw[i, p, k]) / full, 0.0), 1.0)
+                        t += x / 12.92 if x <= 0.04045 else ((x + 0.055) / 1.055) ** 2.4
+                    lin[i] = t * inv_ch
+            else:
+                for i in range(N):
+                    lin[i] = L[i]
+            for i in range(N):
+                mask[i] = True
+            ok = _ps_solve(lights, p, lin, mask, b, G_w, r_w, d_w)
+            if ok:  # refit without the lights the first fit puts in attached shadow (3 or more left)
+                kept = 0
+                for i in range(N):
+                    mask[i] = b[0] * lights[i, p, 0] + b[1] * lights[i, p, 1] + b[2] * lights[i, p, 2] > 0.0
+                    kept += mask[i]
+                if kept < N and kept >= 3:
+                    ok = _ps_solve(lights, p, lin, mask, b, G_w, r_w, d_w)
+            if not ok:
+                ps_todo[p] = True
+            else:
+                rho = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+                if rho > 0.0 and b[2] > 0.0:
+                    for k in range(3):
+                        nrm[k, p] = b[k] / rho
+                else:
+                    nrm[0, p] = 0.0
+                    nrm[1, p] = 0.0
+                    nrm[2, p] = 1.0
+                    nfb[p] = True
+        # colour: the brightest image; the gamma rule where gloss is detected in a glossy class
+        glossy = glossy_ok
+        if use_classes:
+            cls = 0
+            for j in range(thresholds.shape[0]):
+                if thresholds[j] <= mu:
+                    cls += 1
+            glossy = class_glossy[cls]
+        idx = imax
+        if glossy:
+            f = 0.0
+            for k in range(K):
+                f += A[imax, k] * c[k]
+            if -(f - L[imax]) > gloss_detect * L[imax]:
+                target = gamma * lmax
+                best = np.inf
+                for i in range(N):
+                    dl = abs(L[i] - target)
+                    if dl < best:
+                        best = dl
+                        idx = i
+        if ch == 1:
+            for k in range(3):
+                rgb[k, p] = 1.0
+        else:
+            m = 0.0
+            for k in range(ch):
+                m += float(raw[idx, p, k])
+            m *= inv_ch
+            for k in range(3):
+                rgb[k, p] = float(raw[idx, p, k]) / m
+
+
+def fit_near_pixels(raw: np.ndarray, lights: np.ndarray, *, scale: float, opts, full: float):
+    """Fit the pixels the kernel takes.
+
+    Parameters
+    ----------
+    raw : (light, pixel, channel) ndarray
+        The block's samples (any numeric dtype, any strides).
+    lights : (light, pixel, 3) ndarray
+        Unit light directions of every pixel.
+    scale, opts, full : as :func:`pipeline.pixelfit.fit_checked_block` (``full`` the samples' full range)
+
+    Returns
+    -------
+    dict of float64 arrays: ``coefficients`` (6, P), ``rgb`` (3, P), ``g2``, ``g3``, ``mean``,
+    ``variance`` (P,), ``normals`` (3, P); ``normal_fallback``, ``todo`` and ``ps_todo`` (P,) bool:
+    the pixels left to the numpy path (their layers here are undefined) and those whose every layer
+    is here but the normal.
+    """
+    N, P, ch = raw.shape
+    out = {"coefficients": np.zeros((6, P)), "rgb": np.ones((3, P)), "g2": np.zeros(P), "g3": np.zeros(P),
+           "mean": np.zeros(P), "variance": np.zeros(P), "normals": np.zeros((3, P))}
+    nfb = np.zeros(P, dtype=np.bool_)
+    todo = np.zeros(P, dtype=np.bool_)
+    ps_todo = np.zeros(P, dtype=np.bool_)
+    dt = opts.float_dtype
+    if opts.thresholds is not None:
+        glossy_all = opts.gloss_classes is None
+    else:
+        glossy_all = opts.gloss_classes is None or 0 in opts.gloss_classes
+    use_classes = opts.thresholds is not None and opts.gloss_classes is not None
+    thr = np.asarray(opts.thresholds if opts.thresholds is not None else (), dtype=np.float64)
+    class_glossy = _glossy_classes(opts.gloss_classes, max(opts.n_classes, len(thr) + 1))
+    # the masks' levels as the numpy path compares them: in the working precision
+    sat_level = float(dt(opts.saturation_ceiling * full))
+    _kernel(readonly(raw, contiguous=False), readonly(lights, np.float64, contiguous=False), float(scale), sat_level,
+            float(dt(opts.shadow_floor)), float(full), opts.encoding == "srgb", opts.normals == "ps", float(opts.gamma),
+            float(opts.gloss_detect), bool(glossy_all), thr, class_glossy, bool(use_classes), out["coefficients"],
+            out["rgb"], out["g2"], out["g3"], out["mean"], out["variance"], out["normals"], nfb, todo, ps_todo)
+    out["normal_fallback"] = nfb
+    out["todo"] = todo
+    out["ps_todo"] = ps_todo
+    return out
+
+
+def fit_near_block(stack: np.ndarray, lights: np.ndarray, *, scale: float, opts, full: float):
+    """Every layer of a block with per-pixel lights: the kernel's pixels, the rest by the numpy
+    path of :mod:`pipeline.pixelfit`.
+
+    Parameters
+    ----------
+    stack : (light, row, col, channel) ndarray
+    lights : (light, row, col, 3) ndarray of unit directions
+    scale, opts, full : as :func:`pipeline.pixelfit.fit_checked_block`
+
+    Returns
+    -------
+    (layers: dict of (planes, P) / (P,) arrays in the working precision, flags (P,) uint16)
+    """
+    from pipeline import pixelfit as F  # the numpy path (which imports this module lazily)
+    from pipeline.normals import ptm_normals
+
+    N, R, C, ch = stack.shape
+    P = R * C
+    raw = stack.reshape(N, P, ch)
+    pl = lights.reshape(N, P, 3)
+    dt = opts.float_dtype
+    fast = fit_near_pixels(raw, pl, scale=scale, opts=opts, full=full)
+    todo, ps_todo, nfb = fast.pop("todo"), fast.pop("ps_todo"), fast.pop("normal_fallback")
+    layers = {k: v.astype(dt) for k, v in fast.items()}
+    if opts.normals != "ps":
+        nrm, nfb = ptm_normals(np.ascontiguousarray(layers["coefficients"].T))
+        layers["normals"] = np.ascontiguousarray(nrm.T)
+    flags = np.zeros(P, dtype=np.uint16)
+    flags[nfb] |= F._bit("normal_fallback")
+
+    def pixel_lights(idx):
+        return np.ascontiguousarray(pl[:, idx].transpose(1, 0, 2))
+
+    for idx in F._bands(np.flatnonzero(ps_todo)):  # every layer here but the normal
+        sub = F._pixel_major(raw, idx)
+        L = F.channel_stats(sub, dt)[0] / dt(scale)
+        nrm, pfb = F._ps_fit(sub, L, pixel_lights(idx), None, opts=opts, full=full, dt=dt)
+        layers["normals"][:, idx] = nrm.T
+        flags[idx[pfb]] |= F._bit("normal_fallback")
+    for idx in F._bands(np.flatnonzero(todo)):
+        rest, rest_flags = F._fit_pixels_numpy(F._pixel_major(raw, idx), pixel_lights(idx), scale=scale, opts=opts,
+                                               full=full)
+        for k, v in rest.items():
+            layers[k][..., idx] = v
+        flags[idx] = rest_flags
+    return layers, flags
