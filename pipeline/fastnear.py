@@ -29,9 +29,9 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.bases import get_basis
-from pipeline.fastfit import _glossy_classes, available, jit, readonly
+from pipeline.fastfit import _glossy_classes, available, jit, numba, readonly
 
-__all__ = ["MIN_PIVOT", "fit_near_block", "fit_near_pixels", "takes"]
+__all__ = ["MIN_PIVOT", "fit_near_block", "fit_near_pixels", "light_field", "takes", "unit_lights"]
 
 #: Smallest Cholesky pivot of a conditioned system (relative to the largest) the kernel solves
 #: itself; below it the numpy path's QR (and its rank-deficiency test) solves the pixel.
@@ -124,46 +124,44 @@ def _ps_solve(lights, p, values, mask, b, G, r, d):
 
 
 @jit
-def _matte(A, L, coef, C, mu, d, G, r, q):
+def _matte(A, L, coef, cv, mu, d, G, r, q):
     """The PTM coefficients of one pixel from its design rows ``A`` (N, 6), through the centred,
-    unit-column normal equations (the constant is column 5). False where ill-conditioned.
-    ``C`` (N, 6), ``G`` (6, 6), ``mu``, ``d``, ``r``, ``q`` (6,): work arrays."""
+    unit-column normal equations (the constant is column 5: centred, the other columns are
+    orthogonal to it, so the system is their 5 x 5 one and the mean). False where ill-conditioned.
+    ``G`` (6, 6), ``cv``, ``mu``, ``d``, ``r``, ``q`` (6,): work arrays."""
     N = A.shape[0]
-    K = 6
+    K = 5
     mu[:] = 0.0
+    lsum = 0.0
     for i in range(N):
-        for k in range(K - 1):
-            mu[k] += A[i, k]
-    for k in range(K - 1):
-        mu[k] /= N
-    for i in range(N):
-        for k in range(K - 1):
-            C[i, k] = A[i, k] - mu[k]
-        C[i, K - 1] = 1.0
-    d[:] = 0.0
-    for i in range(N):
+        lsum += L[i]
         for k in range(K):
-            d[k] += C[i, k] * C[i, k]
+            mu[k] += A[i, k]
     for k in range(K):
-        d[k] = np.sqrt(d[k]) if d[k] > 0.0 else 1.0
-        q[k] = 1.0 / d[k]
+        mu[k] /= N
     G[:, :] = 0.0
     r[:] = 0.0
     for i in range(N):
         for k in range(K):
-            C[i, k] *= q[k]  # unit columns
+            cv[k] = A[i, k] - mu[k]
         for j in range(K):
-            cj = C[i, j]
-            r[j] += cj * L[i]
+            r[j] += cv[j] * L[i]
             for k in range(j + 1):
-                G[j, k] += cj * C[i, k]
+                G[j, k] += cv[j] * cv[k]
+    for k in range(K):  # unit columns
+        d[k] = np.sqrt(G[k, k]) if G[k, k] > 0.0 else 1.0
+        cv[k] = 1.0 / d[k]
+    for j in range(K):
+        r[j] *= cv[j]
+        for k in range(j + 1):
+            G[j, k] *= cv[j] * cv[k]
     if not _cholesky_solve(G, r, K, q):
         return False
     s = 0.0
-    for k in range(K - 1):
-        coef[k] = q[k] / d[k]
+    for k in range(K):
+        coef[k] = q[k] * cv[k]
         s += mu[k] * coef[k]
-    coef[K - 1] = q[K - 1] / d[K - 1] - s
+    coef[K] = lsum / N - s
     return True
 
 
@@ -178,7 +176,7 @@ def _kernel(raw, lights, scale, sat_level, shadow_floor, full, srgb, do_ps, gamm
     c = np.empty(K)
     b = np.empty(3)
     mask = np.ones(N, dtype=np.bool_)
-    Cw = np.empty((N, K))  # work arrays of the solves
+    cv_w = np.empty(K)  # work arrays of the solves
     mu_w = np.empty(K)
     d_w = np.empty(K)
     G_w = np.empty((K, K))
@@ -193,7 +191,7 @@ def _kernel(raw, lights, scale, sat_level, shadow_floor, full, srgb, do_ps, gamm
             s = 0.0
             top = -np.inf
             for k in range(ch):
-                x = float(raw[i, p, k])
+                x = np.float64(raw[i, p, k])
                 bad |= not np.isfinite(x)
                 s += x
                 top = max(top, x)
@@ -215,7 +213,7 @@ def _kernel(raw, lights, scale, sat_level, shadow_floor, full, srgb, do_ps, gamm
             A[i, 3] = lu
             A[i, 4] = lv
             A[i, 5] = 1.0
-        if not _matte(A, L, c, Cw, mu_w, d_w, G_w, r_w, q_w):
+        if not _matte(A, L, c, cv_w, mu_w, d_w, G_w, r_w, q_w):
             todo[p] = True
             continue
         s2 = 0.0
@@ -245,7 +243,7 @@ def _kernel(raw, lights, scale, sat_level, shadow_floor, full, srgb, do_ps, gamm
                 for i in range(N):
                     t = 0.0
                     for k in range(ch):
-                        x = min(max(float(raw[i, p, k]) / full, 0.0), 1.0)
+                        x = min(max(np.float64(raw[i, p, k]) / full, 0.0), 1.0)
                         t += x / 12.92 if x <= 0.04045 else ((x + 0.055) / 1.055) ** 2.4
                     lin[i] = t * inv_ch
             else:
@@ -300,10 +298,10 @@ def _kernel(raw, lights, scale, sat_level, shadow_floor, full, srgb, do_ps, gamm
         else:
             m = 0.0
             for k in range(ch):
-                m += float(raw[idx, p, k])
+                m += np.float64(raw[idx, p, k])
             m *= inv_ch
             for k in range(3):
-                rgb[k, p] = float(raw[idx, p, k]) / m
+                rgb[k, p] = np.float64(raw[idx, p, k]) / m
 
 
 def fit_near_pixels(raw: np.ndarray, lights: np.ndarray, *, scale: float, opts, full: float):
@@ -397,3 +395,71 @@ def fit_near_block(stack: np.ndarray, lights: np.ndarray, *, scale: float, opts,
             layers[k][..., idx] = v
         flags[idx] = rest_flags
     return layers, flags
+
+
+def _exact(fn):
+    # without fastmath (no contraction into fused multiply-adds, no reassociation): the same
+    # roundings as numpy's element-wise operations, bit for bit
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn) if numba is not None else fn
+
+
+@_exact
+def _field_kernel(p, x, y, vig, has_vig, dirs, fall):
+    for n in range(p.shape[0]):
+        p0 = p[n, 0]
+        p1 = p[n, 1]
+        p2 = p[n, 2]
+        ref = (p0 * p0 + p1 * p1) + p2 * p2
+        for r in range(y.shape[0]):
+            v1 = p1 - y[r]
+            for c in range(x.shape[0]):
+                v0 = p0 - x[c]
+                d2 = (v0 * v0 + v1 * v1) + p2 * p2
+                s = np.sqrt(d2)
+                dirs[n, r, c, 0] = v0 / s
+                dirs[n, r, c, 1] = v1 / s
+                dirs[n, r, c, 2] = p2 / s
+                f = ref / d2
+                fall[n, r, c] = f * vig[r, c] if has_vig else f
+
+
+def light_field(positions: np.ndarray, x: np.ndarray, y: np.ndarray, vig: np.ndarray | None):
+    """:func:`pipeline.lights.near_light_field`'s float32 ``(directions, falloff)`` of lights at
+    ``positions`` (N, 3) over the pixels at ``x`` (cols,) and ``y`` (rows,) of the surface frame, in
+    one pass (numpy's arithmetic, in its order: the same bits); ``vig`` (rows, cols) or None."""
+    N, R, C = len(positions), len(y), len(x)
+    dirs = np.empty((N, R, C, 3), np.float32)
+    fall = np.empty((N, R, C), np.float32)
+    has_vig = vig is not None
+    _field_kernel(readonly(positions, np.float64), readonly(x, np.float64), readonly(y, np.float64),
+                  readonly(vig if has_vig else np.ones((1, 1)), np.float64), has_vig, dirs, fall)
+    return dirs, fall
+
+
+@_exact
+def _unit_kernel(src, out):
+    finite = True
+    shortest = np.inf
+    for j in range(src.shape[0]):
+        a = np.float64(src[j, 0])
+        b = np.float64(src[j, 1])
+        c = np.float64(src[j, 2])
+        finite &= np.isfinite(a) and np.isfinite(b) and np.isfinite(c)
+        n = np.sqrt((a * a + b * b) + c * c)
+        shortest = min(shortest, n)
+        out[j, 0] = a / n
+        out[j, 1] = b / n
+        out[j, 2] = c / n
+    return finite, shortest
+
+
+def unit_lights(lights: np.ndarray):
+    """``(lights / |lights|`` as float64, whether every value is finite, the shortest length)`` of
+    (..., 3) directions in one pass: the bits of ``x / np.linalg.norm(x, axis=-1)[..., None]`` on
+    ``x = lights.astype(float64)`` (the unit vectors are undefined where a value is not finite)."""
+    src = readonly(np.asarray(lights).reshape(-1, 3), contiguous=False)
+    if src.dtype not in (np.float32, np.float64):
+        src = readonly(src, np.float64)
+    out = np.empty(src.shape, np.float64)
+    finite, shortest = _unit_kernel(src, out)
+    return out.reshape(np.shape(lights)), bool(finite), float(shortest)

@@ -74,24 +74,33 @@ def _check_inputs(stack, lights):
     if not (np.issubdtype(stack.dtype, np.integer) or np.issubdtype(stack.dtype, np.floating)):
         raise FitError(f"stack dtype {stack.dtype} is not numeric")
     N, R, C, _ = stack.shape
-    lights = np.asarray(lights, dtype=np.float64)
-    if lights.shape == (N, 3):
-        pass
-    elif lights.shape == (N, R, C, 3):
-        pass
-    else:
+    lights = np.asarray(lights)
+    if lights.shape not in ((N, 3), (N, R, C, 3)):
         raise FitError(
             f"lights of shape {lights.shape} do not match the stack {stack.shape}: "
             f"give ({N}, 3) directions or ({N}, {R}, {C}, 3) per-pixel directions"
         )
-    if not np.all(np.isfinite(lights)):
+    unit, finite, shortest = _unit_lights(lights)
+    if not finite:
         raise FitError("lights contain NaN or Inf; check the .lp file")
-    # the length as np.linalg.norm sums it (((x^2 + y^2) + z^2)), without its reduction over an axis of 3
-    norm = np.sqrt(lights[..., 0] * lights[..., 0] + lights[..., 1] * lights[..., 1] + lights[..., 2] * lights[..., 2])
-    if np.any(norm < 1e-9):
+    if shortest < 1e-9:
         raise FitError("a light direction has zero length; check the .lp file")
-    lights = lights / norm[..., None]
-    return stack, lights
+    return stack, unit
+
+
+def _unit_lights(lights: np.ndarray):
+    """``(lights / |lights|`` in float64, whether all are finite, the shortest length)``: per-pixel
+    lights in one pass (:func:`pipeline.fastnear.unit_lights`, the same bits)."""
+    if lights.ndim == 4:
+        from pipeline import fastnear  # lazy: per-pixel lights only
+
+        if fastnear.available():
+            return fastnear.unit_lights(lights)
+    lights = np.asarray(lights, dtype=np.float64)
+    if not np.all(np.isfinite(lights)):
+        return lights, False, 0.0
+    norm = np.linalg.norm(lights, axis=-1)
+    return lights / norm[..., None], True, float(norm.min())
 
 
 def _min_lights(options: FitOptions, n: int):

@@ -195,6 +195,13 @@ def near_light_field(
         raise ParameterError("rows and cols must be contiguous slices (step 1)")
     x = np.arange(c0, c1, dtype=np.float64) - (w - 1) / 2.0
     y = (h - 1) / 2.0 - np.arange(r0, r1, dtype=np.float64)
+    if vignetting_focal is not None and vignetting_focal <= 0:
+        raise ParameterError(f"vignetting_focal={vignetting_focal}: must be positive (pixels)")
+    vig = vignetting(shape, vignetting_focal, rows, cols) if vignetting_focal is not None else None
+    from pipeline import fastnear  # lazy: numba, loaded when a field is first made
+
+    if fastnear.available() and np.dtype(dtype) == np.float32:  # the same arithmetic, in one pass
+        return NearLightField(*fastnear.light_field(p, x, y, vig))
     vec = np.empty((len(p), len(y), len(x), 3))
     vec[..., 0] = p[:, None, None, 0] - x[None, None, :]
     vec[..., 1] = p[:, None, None, 1] - y[None, :, None]
@@ -203,10 +210,8 @@ def near_light_field(
     dirs = vec / np.sqrt(d2)[..., None]
     ref = np.sum(p * p, axis=1)
     fall = ref[:, None, None] / d2
-    if vignetting_focal is not None:
-        if vignetting_focal <= 0:
-            raise ParameterError(f"vignetting_focal={vignetting_focal}: must be positive (pixels)")
-        fall = fall * vignetting(shape, vignetting_focal, rows, cols)[None]
+    if vig is not None:
+        fall = fall * vig[None]
     return NearLightField(dirs.astype(dtype), fall.astype(dtype))
 
 

@@ -191,3 +191,37 @@ def test_projection_of_finite_float32_samples_is_fused():
     assert not rbf._fused_samples(bad.reshape(16, -1, 3))
     got = rbf.project_stack(bad, model, **kw)
     assert np.all(np.isfinite(got[0]))
+
+
+@pytest.mark.parametrize("focal", [None, 1500.0])
+def test_light_field_is_numpys_bit_for_bit(focal, monkeypatch):
+    """near_light_field's one-pass kernel gives the numpy arithmetic's float32 directions and
+    falloff exactly (a block away from the origin, vignetting or not)."""
+    rng = np.random.default_rng(8)
+    pos = np.column_stack([rng.uniform(-2000, 2000, 12), rng.uniform(-2000, 2000, 12), rng.uniform(300, 2000, 12)])
+    args = (pos, (1024, 1000), slice(100, 230), slice(7, 190))
+    got = near_light_field(*args, vignetting_focal=focal)
+    monkeypatch.setattr(fastnear, "available", lambda: False)
+    ref = near_light_field(*args, vignetting_focal=focal)
+    assert got.directions.dtype == ref.directions.dtype == np.float32
+    assert_array_equal(got.directions, ref.directions)
+    assert_array_equal(got.falloff, ref.falloff)
+
+
+def test_unit_lights_are_numpys_bit_for_bit():
+    rng = np.random.default_rng(9)
+    d = rng.normal(size=(6, 20, 30, 3))
+    for src in (d.astype(np.float32), d * 3.7, d.astype(np.float32)[:, ::2, 1::3]):
+        x = src.astype(np.float64)
+        got, finite, shortest = fastnear.unit_lights(src)
+        assert finite and shortest == pytest.approx(np.linalg.norm(x, axis=-1).min(), rel=1e-15)
+        assert_array_equal(got, x / np.linalg.norm(x, axis=-1)[..., None])
+    bad = d.copy()
+    bad[1, 2, 3, 1] = np.inf
+    assert not fastnear.unit_lights(bad)[1]
+    with pytest.raises(Exception, match="NaN or Inf"):
+        fit_block(np.ones((6, 20, 30, 3), np.uint16), bad, scale=1.0)
+    zero = d.copy()
+    zero[0, 0, 0] = 0.0
+    with pytest.raises(Exception, match="zero length"):
+        fit_block(np.ones((6, 20, 30, 3), np.uint16), zero, scale=1.0)
