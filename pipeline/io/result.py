@@ -113,10 +113,11 @@ def create_result(
 
 
 def finish_attrs(group: zarr.Group, attrs: Mapping[str, Any], *, height: int, width: int) -> None:
-    """Write the group attributes (once, at the end of a write)."""
+    """Write the group attributes (once, at the end of a write: one rewrite of the group's
+    metadata, not one per key as ``group.attrs.update`` makes)."""
     full = {"format": RESULT_FORMAT, "tessera_version": __version__, "height": int(height), "width": int(width)}
     full.update(_jsonable(dict(attrs)))
-    group.attrs.update(full)
+    group.update_attributes(full)
 
 
 def write_result(
