@@ -22,6 +22,8 @@ from pipeline import fastnear, rbf
 from pipeline.fit import FitOptions, fit_block
 from pipeline.lights import near_light_field
 
+from .test_fastfit import check  # every layer within atol, finite, and the flags equal
+
 pytestmark = pytest.mark.skipif(not fastnear.available(), reason="numba is not installed")
 
 FULL = 65535.0
@@ -65,16 +67,6 @@ def both(stack, lights, options, monkeypatch, *, scale=FULL):
     ref = fit_block(stack, lights, scale=scale, options=options)
     monkeypatch.undo()
     return got, ref, (np.concatenate(seen).mean() if seen else 0.0)
-
-
-def check(got, ref, atol, label):
-    assert set(got) == set(ref)
-    for k in ref:
-        if k == "flags":
-            assert_array_equal(got[k], ref[k], err_msg=f"{label}: flags")
-        else:
-            assert np.all(np.isfinite(got[k])), f"{label}: {k} not finite"
-            assert_allclose(got[k], ref[k], atol=atol, rtol=0, err_msg=f"{label}: {k}")
 
 
 @pytest.mark.parametrize("solver", ["qr", "necf", "svd"])
