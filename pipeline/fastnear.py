@@ -50,10 +50,11 @@ def takes(opts, n_lights: int) -> bool:
 
 @jit
 def _cholesky_solve(G, r, n, x):
-    """Solve ``G x = r`` for the leading ``n`` x ``n`` symmetric part of ``G`` (float64, in place:
-    ``G`` is overwritten by its Cholesky factor). False (``x`` undefined) where a pivot is below
-    :data:`MIN_PIVOT` of the largest (the system is scaled to a unit diagonal first)."""
-    for j in range(n):  # unit diagonal: the pivots then bound the condition number
+    """Solve ``G x = r`` for the symmetric ``n`` x ``n`` system in the lower triangle of ``G``
+    (float64; ``G`` is overwritten by its Cholesky factor). False (``x`` undefined) where a pivot is
+    below :data:`MIN_PIVOT` of the largest (the callers scale the system to a unit diagonal, so the
+    pivots bound its condition number)."""
+    for j in range(n):
         if not G[j, j] > 0.0:
             return False
     big = 0.0
