@@ -16,12 +16,14 @@ conditioned system above :data:`MIN_PIVOT` of the largest; the numpy path's QR f
 rank-deficient only far below that). The other pixels (``todo``), and the normals of pixels whose
 photometric-stereo system is not well-conditioned (``ps_todo``), go through the numpy path of
 :mod:`pipeline.pixelfit` unchanged, so every rule of the fit (masks, fallbacks, flags) keeps one
-definition.
+definition. The kernel (``_kernel``, one pass over the pixels, each pixel's steps in turn) stays one
+function: its steps share the pixel's luminances and sums.
 
 The solution is the numpy path's least-squares solution (the conditioning changes the arithmetic,
 not the solution), computed in float64 and stored in the fit's working precision: in float64 the
 two agree to ~1e-12, in float32 to the numpy path's own float32 rounding
-(tests/pipeline/test_fastnear.py).
+(tests/pipeline/test_fastnear.py). :func:`pipeline.pixelfit.fit_checked_block` calls it and
+sends the pixels it leaves to the numpy path.
 """
 
 from __future__ import annotations
@@ -29,9 +31,9 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.bases import get_basis
-from pipeline.fastfit import _glossy_classes, available, jit, numba, readonly
+from pipeline.fastfit import available, jit, numba, readonly
 
-__all__ = ["MIN_PIVOT", "fit_near_block", "fit_near_pixels", "light_field", "takes", "unit_lights"]
+__all__ = ["MIN_PIVOT", "fit_near_pixels", "light_field", "takes", "unit_lights"]
 
 #: Smallest Cholesky pivot of a conditioned system (relative to the largest) the kernel solves
 #: itself; below it the numpy path's QR (and its rank-deficiency test) solves the pixel.
@@ -336,7 +338,10 @@ def fit_near_pixels(raw: np.ndarray, lights: np.ndarray, *, scale: float, opts, 
         glossy_all = opts.gloss_classes is None or 0 in opts.gloss_classes
     use_classes = opts.thresholds is not None and opts.gloss_classes is not None
     thr = np.asarray(opts.thresholds if opts.thresholds is not None else (), dtype=np.float64)
-    class_glossy = _glossy_classes(opts.gloss_classes, max(opts.n_classes, len(thr) + 1))
+    class_glossy = np.zeros(max(opts.n_classes, len(thr) + 1), dtype=np.bool_)  # the classes that may be glossy
+    for c in opts.gloss_classes or ():
+        if c < class_glossy.size:
+            class_glossy[c] = True
     # the masks' levels as the numpy path compares them: in the working precision
     sat_level = float(dt(opts.saturation_ceiling * full))
     _kernel(readonly(raw, contiguous=False), readonly(lights, np.float64, contiguous=False), float(scale), sat_level,
@@ -347,55 +352,6 @@ def fit_near_pixels(raw: np.ndarray, lights: np.ndarray, *, scale: float, opts, 
     out["todo"] = todo
     out["ps_todo"] = ps_todo
     return out
-
-
-def fit_near_block(stack: np.ndarray, lights: np.ndarray, *, scale: float, opts, full: float):
-    """Every layer of a block with per-pixel lights: the kernel's pixels, the rest by the numpy
-    path of :mod:`pipeline.pixelfit`.
-
-    Parameters
-    ----------
-    stack : (light, row, col, channel) ndarray
-    lights : (light, row, col, 3) ndarray of unit directions
-    scale, opts, full : as :func:`pipeline.pixelfit.fit_checked_block`
-
-    Returns
-    -------
-    (layers: dict of (planes, P) / (P,) arrays in the working precision, flags (P,) uint16)
-    """
-    from pipeline import pixelfit as F  # the numpy path (which imports this module lazily)
-    from pipeline.normals import ptm_normals
-
-    N, R, C, ch = stack.shape
-    P = R * C
-    raw = stack.reshape(N, P, ch)
-    pl = lights.reshape(N, P, 3)
-    dt = opts.float_dtype
-    fast = fit_near_pixels(raw, pl, scale=scale, opts=opts, full=full)
-    todo, ps_todo, nfb = fast.pop("todo"), fast.pop("ps_todo"), fast.pop("normal_fallback")
-    layers = {k: v.astype(dt) for k, v in fast.items()}
-    if opts.normals != "ps":
-        nrm, nfb = ptm_normals(np.ascontiguousarray(layers["coefficients"].T))
-        layers["normals"] = np.ascontiguousarray(nrm.T)
-    flags = np.zeros(P, dtype=np.uint16)
-    flags[nfb] |= F._bit("normal_fallback")
-
-    def pixel_lights(idx):
-        return np.ascontiguousarray(pl[:, idx].transpose(1, 0, 2))
-
-    for idx in F._bands(np.flatnonzero(ps_todo)):  # every layer here but the normal
-        sub = F._pixel_major(raw, idx)
-        L = F.channel_stats(sub, dt)[0] / dt(scale)
-        nrm, pfb = F._ps_fit(sub, L, pixel_lights(idx), None, opts=opts, full=full, dt=dt)
-        layers["normals"][:, idx] = nrm.T
-        flags[idx[pfb]] |= F._bit("normal_fallback")
-    for idx in F._bands(np.flatnonzero(todo)):
-        rest, rest_flags = F._fit_pixels_numpy(F._pixel_major(raw, idx), pixel_lights(idx), scale=scale, opts=opts,
-                                               full=full)
-        for k, v in rest.items():
-            layers[k][..., idx] = v
-        flags[idx] = rest_flags
-    return layers, flags
 
 
 def _exact(fn):

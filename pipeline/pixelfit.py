@@ -118,8 +118,8 @@ def fit_checked_block(stack: np.ndarray, lights: np.ndarray, *, scale: float,
         from pipeline import fastnear  # lazy: per-pixel (near) lights only
 
         if fastnear.takes(opts, N):
-            layers, flags = fastnear.fit_near_block(stack, lights, scale=scale, opts=opts,
-                                                    full=dtype_full_range(stack.dtype, opts))
+            layers, flags = _fit_near_block(fastnear, stack, lights, scale=scale, opts=opts,
+                                            full=dtype_full_range(stack.dtype, opts))
             out = {k: v.reshape((-1, R, C) if v.ndim == 2 else (R, C)) for k, v in layers.items()}
             return _finite_layers(out, flags.reshape(R, C))
     if P > _BAND_PIXELS and R > 1 and not _fused_takes(stack.dtype, lights, opts, N):
@@ -365,4 +365,50 @@ def _fit_pixels_numpy(raw, lights, *, scale, opts: FitOptions, full: float):
     _set(flags, nfb, "normal_fallback")
     layers = {"coefficients": np.ascontiguousarray(res.coef.T), "rgb": rgb, "g2": g2, "g3": g3, "mean": mean,
               "variance": var, "normals": np.ascontiguousarray(nrm.T)}
+    return layers, flags
+
+
+def _fit_near_block(fastnear, stack: np.ndarray, lights: np.ndarray, *, scale: float, opts, full: float):
+    """Every layer of a block with per-pixel lights: the kernel's pixels, the rest by the numpy
+    path (``fastnear``: the module :mod:`pipeline.fastnear`).
+
+    Parameters
+    ----------
+    stack : (light, row, col, channel) ndarray
+    lights : (light, row, col, 3) ndarray of unit directions
+    scale, opts, full : as :func:`fit_checked_block`
+
+    Returns
+    -------
+    (layers: dict of (planes, P) / (P,) arrays in the working precision, flags (P,) uint16)
+    """
+    N, R, C, ch = stack.shape
+    P = R * C
+    raw = stack.reshape(N, P, ch)
+    pl = lights.reshape(N, P, 3)
+    dt = opts.float_dtype
+    fast = fastnear.fit_near_pixels(raw, pl, scale=scale, opts=opts, full=full)
+    todo, ps_todo, nfb = fast.pop("todo"), fast.pop("ps_todo"), fast.pop("normal_fallback")
+    layers = {k: v.astype(dt) for k, v in fast.items()}
+    if opts.normals != "ps":
+        nrm, nfb = ptm_normals(np.ascontiguousarray(layers["coefficients"].T))
+        layers["normals"] = np.ascontiguousarray(nrm.T)
+    flags = np.zeros(P, dtype=np.uint16)
+    flags[nfb] |= _bit("normal_fallback")
+
+    def pixel_lights(idx):
+        return np.ascontiguousarray(pl[:, idx].transpose(1, 0, 2))
+
+    for idx in _bands(np.flatnonzero(ps_todo)):  # every layer here but the normal
+        sub = _pixel_major(raw, idx)
+        L = channel_stats(sub, dt)[0] / dt(scale)
+        nrm, pfb = _ps_fit(sub, L, pixel_lights(idx), None, opts=opts, full=full, dt=dt)
+        layers["normals"][:, idx] = nrm.T
+        flags[idx[pfb]] |= _bit("normal_fallback")
+    for idx in _bands(np.flatnonzero(todo)):
+        rest, rest_flags = _fit_pixels_numpy(_pixel_major(raw, idx), pixel_lights(idx), scale=scale, opts=opts,
+                                               full=full)
+        for k, v in rest.items():
+            layers[k][..., idx] = v
+        flags[idx] = rest_flags
     return layers, flags

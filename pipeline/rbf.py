@@ -402,14 +402,6 @@ def project(samples, valid, finite, model: RBFModel, *, min_valid: int | None = 
 _BAND_PIXELS = 16384
 
 
-def _fused_samples(raw: np.ndarray) -> bool:
-    """Whether the fused kernel takes these samples: 8/16-bit integers, or float32 ones that are all
-    finite (a near-light block corrected for its falloff), which it reads as :func:`sample_mask` does."""
-    if raw.dtype.kind == "u" and raw.dtype.itemsize <= 2:
-        return True
-    return raw.dtype == np.float32 and bool(np.isfinite(raw).all())
-
-
 def project_stack(stack, model: RBFModel, *, scale: float, sat_level: float, shadow_floor: float,
                   min_valid: int | None = None, fused: bool = True):
     """:func:`project` of a block's samples as stored, masked by :func:`sample_mask`.
@@ -437,7 +429,8 @@ def project_stack(stack, model: RBFModel, *, scale: float, sat_level: float, sha
     stack = np.asarray(stack)
     N, R, W, C = stack.shape
     raw = stack.reshape(N, R * W, C)
-    if fused and _fused_samples(raw) and (N, C) == model.mean.shape:
+    small_int = stack.dtype.kind == "u" and stack.dtype.itemsize <= 2  # or finite float32 (near lights' blocks):
+    if fused and (small_int or stack.dtype == np.float32 and np.isfinite(raw).all()) and (N, C) == model.mean.shape:
         from pipeline import fastproject  # lazy: pipeline.fastproject, loaded when project_stack() runs
 
         if fastproject.available():

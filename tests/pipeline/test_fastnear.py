@@ -18,7 +18,7 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 import pipeline.pixelfit as F
-from pipeline import fastnear, rbf
+from pipeline import fastnear, fastproject, rbf
 from pipeline.fit import FitOptions, fit_block
 from pipeline.lights import near_light_field
 
@@ -164,7 +164,7 @@ def test_options_the_kernel_does_not_take(monkeypatch):
         check(got, ref, 0.0, str(changes))
 
 
-def test_projection_of_finite_float32_samples_is_fused():
+def test_projection_of_finite_float32_samples_is_fused(monkeypatch):
     """A near-light block after its falloff is float32: projected by the fused kernel when every
     sample is finite, as sample_mask and project would; with a NaN, by them."""
     stack, lights = near_scene(seed=7)
@@ -172,17 +172,19 @@ def test_projection_of_finite_float32_samples_is_fused():
     model = rbf.learn_rbf(*rbf.sample_mask(np.ascontiguousarray(stack.reshape(16, -1, 3).transpose(1, 0, 2)),
                                            scale=FULL, sat_level=FULL, shadow_floor=0.0)[:2], directions, planes=9)
     kw = dict(scale=FULL, sat_level=0.995 * FULL, shadow_floor=0.02)
-    assert rbf._fused_samples(stack.reshape(16, -1, 3))
+    calls = []
+    real = fastproject.project_samples
+    monkeypatch.setattr(fastproject, "project_samples", lambda *a, **k: calls.append(1) or real(*a, **k))
     fused = rbf.project_stack(stack, model, **kw)
+    assert calls == [1]
     ref = rbf.project_stack(stack, model, fused=False, **kw)
     assert_allclose(fused[0], ref[0], atol=2e-5 * max(1.0, np.abs(ref[0]).max()))
     assert_allclose(fused[1], ref[1], rtol=1e-6)
     assert_array_equal(fused[2], ref[2])
     bad = stack.copy()
     bad[0, 0, 0, 0] = np.nan
-    assert not rbf._fused_samples(bad.reshape(16, -1, 3))
     got = rbf.project_stack(bad, model, **kw)
-    assert np.all(np.isfinite(got[0]))
+    assert calls == [1] and np.all(np.isfinite(got[0]))
 
 
 @pytest.mark.parametrize("focal", [None, 1500.0])

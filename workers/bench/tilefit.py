@@ -21,6 +21,12 @@ from pathlib import Path
 
 import psutil
 
+from pipeline.options import CampaignOptions
+from workers.campaign.run import calibrated_capture
+from workers.fit.basis import load_basis
+from workers.fit.run import prepared_input, run_fit
+from workers.runtime.cluster import client_for, client_started
+
 
 def _job_cpu() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
@@ -28,12 +34,6 @@ def _job_cpu() -> float:
 
 
 def main(argv: list[str]) -> None:
-    from pipeline.options import CampaignOptions
-    from workers.campaign.run import calibrated_capture
-    from workers.fit.basis import load_basis
-    from workers.fit.run import prepared_input, run_fit
-    from workers.runtime.cluster import client_for, client_started
-
     if len(argv) < 3:
         raise SystemExit("usage: python -m workers.bench.tilefit CAMPAIGN BASIS_JSON TILE [TILE ...]")
     campaign, basis, tiles = Path(argv[0]), Path(argv[1]), argv[2:]
