@@ -406,7 +406,7 @@ def project_stack(stack, model: RBFModel, *, scale: float, sat_level: float, sha
                   min_valid: int | None = None, fused: bool = True):
     """:func:`project` of a block's samples as stored, masked by :func:`sample_mask`.
 
-    8/16-bit samples go through the fused kernel (:mod:`pipeline.fastproject`: one matrix product
+    8/16-bit samples (and finite float32 ones) go through the fused kernel (:mod:`pipeline.fastproject`: one matrix product
     per tile of pixels, weighted solves only for pixels with a masked sample, no copy of the
     samples); others (or ``fused=False``) through :func:`sample_mask` and :func:`project` in bands
     of pixels. Either way nothing larger than the block's samples is held.
@@ -429,7 +429,8 @@ def project_stack(stack, model: RBFModel, *, scale: float, sat_level: float, sha
     stack = np.asarray(stack)
     N, R, W, C = stack.shape
     raw = stack.reshape(N, R * W, C)
-    if fused and stack.dtype.kind == "u" and stack.dtype.itemsize <= 2 and (N, C) == model.mean.shape:
+    small_int = stack.dtype.kind == "u" and stack.dtype.itemsize <= 2  # or finite float32 (near lights' blocks):
+    if fused and (small_int or stack.dtype == np.float32 and np.isfinite(raw).all()) and (N, C) == model.mean.shape:
         from pipeline import fastproject  # lazy: pipeline.fastproject, loaded when project_stack() runs
 
         if fastproject.available():
