@@ -8,7 +8,7 @@ own weighted least squares, ``(E diag(w) E^T + ridge) c = E diag(w) r``: its Gra
 full one less the outer products of its few invalid lights (or the sum over its valid ones when
 those are fewer), solved by Cholesky in float64.
 
-The kernel (:func:`_project_kernel`, per tile: each pixel's channel sums (integers: exact) and,
+The kernel (:func:`_project_kernel`, per tile: each pixel's channel sums (int64 for integer samples: exact) and,
 with a shadow floor, its shadow mask; each pixel's colour; the samples divided by it; the product;
 the masked pixels' solves) reads the samples as stored, light-major ``(N, P ch)`` (a reshaped view
 of the block), and never copies them: nothing larger than a tile's (N C, TILE) float32 values is
@@ -92,7 +92,8 @@ def _solve_masked(Ew, outer, gfull, ridge, R, t, valid, G, b):
 
 
 @jit
-def _project_kernel(raw, ch, inv_scale, shadow_floor, need, mu, E, Ew, outer, gfull, ridge, coef, colour, fallback):
+def _project_kernel(raw, ch, inv_scale, shadow_floor, need, mu, E, Ew, outer, gfull, ridge, s_valid, s_all, coef, colour,
+                    fallback):
     N = raw.shape[0]
     P = raw.shape[1] // ch
     K = E.shape[0]
@@ -100,8 +101,6 @@ def _project_kernel(raw, ch, inv_scale, shadow_floor, need, mu, E, Ew, outer, gf
     R = np.zeros((N * ch, T), np.float32)
     valid = np.ones((N, T), np.bool_)
     nvalid = np.empty(T, np.int64)
-    s_valid = np.empty((ch, T), np.int64)  # each channel's sum over the valid samples (exact: integers)
-    s_all = np.empty((ch, T), np.int64)  # and over every sample (for a pixel with too few valid)
     col = np.empty((ch, T), np.float32)
     ck = np.empty((K, T), np.float32)
     G = np.empty((K, K), np.float64)
@@ -222,9 +221,14 @@ def project_samples(raw: np.ndarray, model, *, scale: float, shadow_floor: float
     coef = np.zeros((K, P))
     colour = np.ones((C, P))
     fallback = np.zeros(P, dtype=np.bool_)
+    # each channel's sums over a tile's valid samples and over all of them (for a pixel with too few
+    # valid): exact in int64 for integer samples, float64 for float32 ones
+    acc = np.int64 if raw.dtype.kind in "ui" else np.float64
+    s_valid, s_all = np.empty((C, TILE), acc), np.empty((C, TILE), acc)
     if P:
         _project_kernel(
             readonly(raw.reshape(N, P * C), contiguous=False), C, np.float32(1.0 / scale), np.float32(shadow_floor),
             int(need), readonly(model.mean.reshape(-1), np.float32), readonly(Ew.reshape(K, N * C), np.float32),
-            readonly(Ew), readonly(outer), readonly(outer.sum(axis=0)), float(ridge), coef, colour, fallback)
+            readonly(Ew), readonly(outer), readonly(outer.sum(axis=0)), float(ridge), s_valid, s_all, coef, colour,
+            fallback)
     return coef, colour, fallback
