@@ -41,7 +41,7 @@ services:
 	bash deploy/setup-slurm.sh
 
 test: $(STAMP) bytecode services
-	TESSERA_TEST_ARTIFACTS=$(CURDIR)/test-artifacts $(PY) -m pytest -q -p no:cacheprovider
+	TESSERA_TEST_ARTIFACTS=$(CURDIR)/test-artifacts $(PY) -m pytest -q -p no:cacheprovider --durations=25
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) test-artifacts

@@ -152,6 +152,7 @@ def test_a_worker_killed_mid_blend_leaves_the_same_mosaic(tiles, reference, s3, 
     info = _stitch(cluster, s3, tiles[1], f"s3://{path}")
     watcher.join(5)
     assert killed, "the stitch ended before a worker could be killed"
+    assert info["timings"]["blend"]["read"] > 0  # the workers read the tiles from the bucket
     _same_mosaic(s3, path, reference)
     cluster.wait_for_workers(2, timeout=300)
 

@@ -1,6 +1,7 @@
 """The stitch as tasks (issue 29): chunks written with CRC markers, a re-run resuming from the
 chunks written and checked (a chunk cut short or lost made again), the plan's chunks reaching only
-the tiles that cover them, and the same mosaic from tiles in an S3 store on two worker processes."""
+the tiles that cover them, and the same mosaic with a worker process killed mid-stitch. The stitch
+of tiles in an S3 store on worker processes is test_stitch_loopback.py's."""
 
 from __future__ import annotations
 
@@ -111,40 +112,6 @@ def test_a_rerun_resumes_from_the_chunks_written_and_checked(tiles, reference, t
     assert info["timings"]["pyramid"]["skipped"] == info["timings"]["pyramid"]["tasks"]
     assert "registration" not in info["timings"]  # the plan was reused: no pair registered again
     a, b = _arrays(ref), _arrays(out)
-    assert a.keys() == b.keys()
-    for name in a:
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-
-
-@pytest.mark.slow
-def test_the_stitch_from_an_s3_store_on_two_workers_is_the_same_mosaic(tmp_path):
-    try:
-        from tests.workers import cluster_sim as sim
-    except ImportError:  # tests/workers is not a package: pytest put its folder on sys.path
-        import cluster_sim as sim
-    import s3fs
-
-    from workers.runtime.cluster import client_for
-
-    made = make_campaign(tmp_path / "tiles", 1, 2)  # two tiles: the store's requests are many and slow
-    opened, names, specs = open_tiles(made["paths"], None, mask_spheres=False)
-    hints = [np.array(h) for h in made["hints"]]
-    ref = tmp_path / "ref.zarr"
-    _stitch((made, opened, names, specs, hints), ref)
-    with sim.s3_server() as (endpoint, bucket):
-        options = sim.store_options(endpoint)
-        fs = s3fs.S3FileSystem(**options)
-        urls = sim.push_tiles(fs, bucket, made["paths"])
-        opened_s3, _, specs_s3 = open_tiles(urls, names, mask_spheres=False, options=options)
-        out = f"s3://{bucket}/mosaic.zarr"
-        with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client, \
-                dask.config.set(scheduler=client.get):
-            info = stitch_tiles(specs_s3, out, options=options, hints=hints, opts=OPTS, names=names,
-                                base_attrs=opened_s3[0].attrs)
-        assert info["timings"]["blend"]["read"] > 0
-        local = tmp_path / "mosaic.zarr"
-        fs.get(f"{bucket}/mosaic.zarr", str(local), recursive=True)
-    a, b = _arrays(ref), _arrays(local)
     assert a.keys() == b.keys()
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
