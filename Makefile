@@ -4,6 +4,7 @@
 #               there; Ctrl-C stops; NOSERVE=1 skips serving)
 #   make test   set up .venv (and the browser, database and SLURM daemons the tests use), run the
 #               whole suite
+#   make test PYTEST_ARGS="-k viewer"   pytest arguments added to the suite's (a selection, -n 2 for pytest-xdist)
 #   make demo SERVE=1   instead start the REST service, put a small campaign through it, print its viewer URL
 PYTHON ?= python3
 VENV   := .venv
@@ -41,7 +42,7 @@ services:
 	bash deploy/setup-slurm.sh
 
 test: $(STAMP) bytecode services
-	TESSERA_TEST_ARTIFACTS=$(CURDIR)/test-artifacts $(PY) -m pytest -q -p no:cacheprovider --durations=25
+	TESSERA_TEST_ARTIFACTS=$(CURDIR)/test-artifacts $(PY) -m pytest -q -p no:cacheprovider --durations=25 $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) test-artifacts
