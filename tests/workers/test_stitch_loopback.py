@@ -43,8 +43,10 @@ OPTS = StitchOptions(chunk=128)
 
 @pytest.fixture(scope="module")
 def tiles(tmp_path_factory):
-    """A 2 x 2 grid of synthetic fitted tiles of 256^2 in a local folder, their names and hints."""
-    made = make_campaign(tmp_path_factory.mktemp("tiles"), 2, 2)
+    """A 1 x 2 grid of synthetic fitted tiles of 256^2 in a local folder, their names and hints: a
+    mosaic of 3 x 4 chunks at level 0 and 2 x 2 at level 1, so that each interruption lands with
+    some chunks of its level written and some still to be made."""
+    made = make_campaign(tmp_path_factory.mktemp("tiles"), 1, 2)
     return made, [np.array(h) for h in made["hints"]]
 
 
