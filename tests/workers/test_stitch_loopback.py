@@ -42,8 +42,10 @@ OPTS = StitchOptions(chunk=128)
 
 @pytest.fixture(scope="module")
 def tiles(tmp_path_factory):
-    """A 2 x 2 grid of synthetic fitted tiles of 256^2 in a local folder, their names and hints."""
-    made = make_campaign(tmp_path_factory.mktemp("tiles"), 2, 2)
+    """A 1 x 2 grid of synthetic fitted tiles of 256^2 in a local folder, their names and hints: a
+    mosaic of 3 x 4 chunks at level 0 and 2 x 2 at level 1, so that each interruption lands with
+    some chunks of its level written and some still to be made."""
+    made = make_campaign(tmp_path_factory.mktemp("tiles"), 1, 2)
     return made, [np.array(h) for h in made["hints"]]
 
 
@@ -149,6 +151,7 @@ def test_a_worker_killed_mid_blend_leaves_the_same_mosaic(tiles, reference, s3, 
     info = _stitch(cluster, s3, tiles[1], f"s3://{path}")
     watcher.join(5)
     assert killed, "the stitch ended before a worker could be killed"
+    assert info["timings"]["blend"]["read"] > 0  # the workers read the tiles from the bucket
     _same_mosaic(s3, path, reference)
     cluster.wait_for_workers(2, timeout=300)
 
