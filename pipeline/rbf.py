@@ -466,7 +466,8 @@ def render_rbf(coefficients, model: RBFModel, light, colour=None, *, rows_per_st
     K, R, W = coef.shape
     if s.shape == (3,):
         b = model.basis_at(s)  # (K+1, C)
-        out = b[0][:, None, None] + np.tensordot(b[1:].T, coef, axes=(1, 0))
+        out = np.tensordot(b[1:].T, coef, axes=(1, 0))
+        out += b[0][:, None, None]
         return _coloured(out, colour)
     out = np.empty((model.channels, R, W))
     for r0 in range(0, R, rows_per_step):
@@ -477,12 +478,16 @@ def render_rbf(coefficients, model: RBFModel, light, colour=None, *, rows_per_st
 
 
 def _coloured(out: np.ndarray, colour) -> np.ndarray:
+    """``out`` (a float64 array of the caller's, reused where the shapes allow) times ``colour``, >= 0."""
     if colour is not None:
         col = np.asarray(colour, dtype=np.float64)
-        if col.shape[0] != out.shape[0]:  # a grey model under a colour layer (or the reverse)
-            out = np.broadcast_to(out.mean(axis=0, keepdims=True), col.shape) if out.shape[0] > 1 else out
-        out = out * col
-    return np.maximum(out, 0.0)
+        if col.shape != out.shape:  # a grey model under a colour layer (or the reverse)
+            if col.shape[0] != out.shape[0]:
+                out = np.broadcast_to(out.mean(axis=0, keepdims=True), col.shape) if out.shape[0] > 1 else out
+            out = out * col
+        else:
+            out *= col
+    return np.maximum(out, 0.0, out=out)
 
 
 def model_of(attrs) -> RBFModel | None:

@@ -38,6 +38,7 @@ __all__ = [
     "term_exponents",
     "read_layers",
     "full_range",
+    "finite",
     "encode_image",
     "decode_image",
     "read_folder_json",
@@ -212,20 +213,33 @@ def read_folder_json(folder: str | Path, name: str, *, written_by: str) -> tuple
                           f"with {written_by}") from None
 
 
+def finite(block: np.ndarray) -> np.ndarray:
+    """``block`` with NaN and +-Inf as 0 (``block`` itself when every value is finite, or not floating)."""
+    if block.dtype.kind != "f" or np.isfinite(block).all():
+        return block
+    return np.nan_to_num(block, nan=0.0, posinf=0.0, neginf=0.0)
+
+
 def encode_image(image: np.ndarray, fmt: str, *, quality: int = 95) -> bytes:
     """Encode an 8-bit (row, col) or (row, col, 3) image as PNG or JPEG bytes.
 
     JPEG is written at ``quality`` without chroma subsampling (coefficient planes are data, not
-    pictures: 4:2:0 would mix neighbouring planes' resolution away).
+    pictures: 4:2:0 would mix neighbouring planes' resolution away), by libjpeg-turbo through
+    ``imagecodecs`` (the bytes Pillow writes with the same settings, without its image copy).
     """
     image = np.ascontiguousarray(image)
     if image.dtype != np.uint8:
         raise ParameterError(f"image: expected uint8, got {image.dtype}")
+    if fmt in ("jpg", "jpeg"):
+        import imagecodecs  # lazy: imagecodecs, loaded when a JPEG is written, not at every command's start
+
+        if image.ndim == 3 and image.shape[2] != 3:
+            raise ParameterError(f"image: JPEG takes grey or RGB, got {image.shape[2]} channels")
+        return bytes(imagecodecs.jpeg8_encode(image, level=int(quality), subsampling="444" if image.ndim == 3 else None,
+                                              optimize=False))
     pil = Image.fromarray(image)
     buf = io.BytesIO()
-    if fmt in ("jpg", "jpeg"):
-        pil.save(buf, format="JPEG", quality=int(quality), subsampling=0, optimize=False)
-    elif fmt == "png":
+    if fmt == "png":
         pil.save(buf, format="PNG", compress_level=3)
     else:
         raise ParameterError(f"format: {fmt!r} is not an image format; use 'jpg' or 'png'")

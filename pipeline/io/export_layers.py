@@ -18,6 +18,7 @@ import numpy as np
 
 from pipeline.errors import ParameterError
 from pipeline.io.campaign import capture_spheres
+from pipeline.io.export_common import finite
 from pipeline.io.export_tiles import level_size, strips
 from pipeline.quantize import quantize8
 
@@ -85,9 +86,7 @@ class LayerEncoder:
 
     def encode(self, block: np.ndarray) -> np.ndarray:
         """Encode a channel-first block of the source layer as a (row, col) or (row, col, 3) uint8 image."""
-        block = np.asarray(block)
-        if block.dtype.kind == "f":
-            block = np.nan_to_num(block, nan=0.0, posinf=0.0, neginf=0.0)
+        block = finite(np.asarray(block))
         if self.kind == "normals":
             image = np.clip(np.rint((np.clip(block, -1, 1) + 1) * 127.5), 0, 255).astype(np.uint8)
             return np.moveaxis(image, 0, -1)
@@ -245,8 +244,7 @@ def block_ranges(result, present: Sequence[str], r0: int, r1: int, c0: int = 0,
         src = SOURCE_OF.get(name, name)
         if src == "normals":
             continue
-        block = np.asarray(result.array(src, 0)[..., r0:r1, c0:c1])
-        block = np.nan_to_num(block, nan=0.0, posinf=0.0, neginf=0.0) if block.dtype.kind == "f" else block
+        block = finite(np.asarray(result.array(src, 0)[..., r0:r1, c0:c1]))
         if src == "coefficients":
             lo[src], hi[src] = block.min(axis=(1, 2)), block.max(axis=(1, 2))
         else:

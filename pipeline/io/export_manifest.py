@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.io.export_common import full_range
+from pipeline.io.export_common import finite, full_range
 from pipeline.io.result import source_capture_meta
 from pipeline.luminance import linear_to_srgb
 
@@ -64,9 +64,12 @@ def mean_light_renderer(result, model) -> Callable[..., np.ndarray]:
     linear = attrs.get("encoding") == "linear"
 
     def render(r0: int, r1: int, level: int = 0, c0: int = 0, c1: int | None = None) -> np.ndarray:
-        layers = {n: np.nan_to_num(np.asarray(result.array(n, level)[..., r0:r1, c0:c1], dtype=np.float32))
+        # in float64 once (the renderer's own precision), not once per light
+        layers = {n: finite(np.asarray(result.array(n, level)[..., r0:r1, c0:c1], dtype=np.float32)).astype(np.float64)
                   for n in ("coefficients", "rgb")}
-        total = sum(relight(layers, s, params, model=model).astype(np.float64) for s in lights)
+        total = relight(layers, lights[0], params, model=model).astype(np.float64)
+        for s in lights[1:]:
+            total += relight(layers, s, params, model=model)
         value = np.clip(gain * total / len(lights), 0.0, 1.0)
         return linear_to_srgb(value) if linear else value
 

@@ -54,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import FormatError, ParameterError
-from pipeline.io.export_common import RELIGHT_ORDER, display_planes, encode_image, full_range, ptm_term_index
+from pipeline.io.export_common import RELIGHT_ORDER, display_planes, encode_image, finite, full_range, ptm_term_index
 from pipeline.io.export_tiles import (
     MAX_FULL,
     REGION_TILES,
@@ -146,8 +146,7 @@ def _window(result, level: int, r0: int, r1: int, c0: int, c1: int) -> tuple[np.
     """Coefficients and colour of a window of a stored level (non-finite values as 0)."""
     out = []
     for name in ("coefficients", "rgb"):
-        block = np.asarray(result.array(name, level)[..., r0:r1, c0:c1])
-        out.append(np.nan_to_num(block, nan=0.0, posinf=0.0, neginf=0.0))
+        out.append(finite(np.asarray(result.array(name, level)[..., r0:r1, c0:c1])))
     return out[0], out[1]
 
 
