@@ -218,3 +218,22 @@ def test_a_learnt_basis_over_the_limit_has_no_relight(over_the_limit, tmp_path, 
     assert not (tmp_path / "export" / "relight").exists()
     assert any("no relight/ in the export" in r.getMessage() and "no rti.ptm" in m.getMessage()
                for r in caplog.records for m in caplog.records)
+
+
+@pytest.mark.parametrize("tiled", [True, False], ids=["tiled", "whole planes"])
+def test_the_services_relight_info_names_no_store(mosaic, monkeypatch, tiled):
+    """The service's public export (``relight_hook=public_relight``): relight/info.json holds no store URL
+    (tessera's ``source`` entry cut), the rest as the plain store export writes it."""
+    from workers.job import public_relight
+
+    out, root = mosaic
+    if tiled:
+        monkeypatch.setattr(export_relight_tiles, "RTI_MAX_PIXELS", 1000)
+    _store_export(root, tile=TILE, max_full=MAX_FULL, relight_hook=public_relight)
+    fs = fsspec.filesystem("memory")
+    public = fs.cat_file(f"{root}/export/relight/info.json")
+    assert b"memory://" not in public and "source" not in json.loads(public)["tessera"]
+    _store_export(root, tile=TILE, max_full=MAX_FULL)  # the plain export, again into the same folder
+    plain = json.loads(fs.cat_file(f"{root}/export/relight/info.json"))
+    assert plain["tessera"].pop("source").startswith("memory://")
+    assert json.loads(public) == plain and (plain["tessera"].get("layout") == "deepzoom") == tiled

@@ -2,7 +2,8 @@
 
 A local result is exported here (:func:`export_result`); a result in a store by tasks on the cluster
 that read and write the store (:func:`export_stored_result`). Either way the export names its
-sources as the campaign knows them (:func:`public_erti`), never a server path or a store URL.
+sources as the campaign knows them (:func:`public_erti`, :func:`public_relight`), never a server path or
+a store URL.
 """
 
 from __future__ import annotations
@@ -15,9 +16,9 @@ from pipeline.io.atomic import atomic_file
 from pipeline.io.export_iiif import export_iiif
 from pipeline.io.result import open_result
 from workers.runtime.cluster import client_for
-from workers.store.export import export_in_store
+from workers.store.export import export_in_store, hooked
 
-__all__ = ["campaign_name", "export_result", "export_stored_result", "public_erti"]
+__all__ = ["campaign_name", "export_result", "export_stored_result", "public_erti", "public_relight"]
 
 
 def campaign_name(campaign_dir: str | Path) -> str:
@@ -45,12 +46,23 @@ def public_erti(doc: dict) -> dict:
     return doc
 
 
+def public_relight(doc: dict) -> dict:
+    """An export's ``relight/info.json`` for the tenant: without the result's location (a server path or
+    the store's URL) among tessera's entries."""
+    if isinstance(doc.get("tessera"), dict):
+        doc["tessera"].pop("source", None)
+    return doc
+
+
 def export_result(result: Path, folder: Path, *, title: str) -> Path:
     """The static export of the local ``result`` into ``folder``, and its zip beside it (``export.zip``)."""
     export_iiif(open_result(result), folder, overwrite=True, title=title)
     erti = folder / "erti.json"
     if erti.is_file():
         erti.write_text(json.dumps(public_erti(json.loads(erti.read_text()))))
+    relight = folder / "relight" / "info.json"
+    if relight.is_file():
+        relight.write_bytes(hooked(relight.read_bytes(), public_relight))
     with atomic_file(folder.parent / "export.zip") as tmp:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             for path in sorted(folder.rglob("*")):
@@ -66,4 +78,5 @@ def export_stored_result(result_url: str, store: dict, scheduler: str | None, *,
     parent = result_url.rstrip("/").rsplit("/", 1)[0]
     with client_for(scheduler, set_as_default=False, timeout="120s") as client:
         return export_in_store(result_url, f"{parent}/export", store, title=title, zip_url=f"{parent}/export.zip",
-                               erti_hook=public_erti, progress=progress, client=client)
+                               erti_hook=public_erti, relight_hook=public_relight, progress=progress,
+                               client=client)

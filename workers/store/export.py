@@ -76,7 +76,7 @@ from workers.campaign.stitch_store import on_worker, open_group
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RANGE_SIDE", "export_in_store", "range_task", "unit_task", "rti_task", "zip_task"]
+__all__ = ["RANGE_SIDE", "export_in_store", "hooked", "range_task", "unit_task", "rti_task", "zip_task"]
 
 #: side of the level-0 blocks whose ranges one task reads
 RANGE_SIDE = 1024
@@ -233,18 +233,27 @@ def _unit_done(fs, root: str, marker: str, identity: str, wait) -> bool:
         return False
 
 
-def rti_task(url: str, store: Mapping, export: str) -> tuple[tuple[str | None, str | None], dict]:
+def rti_task(url: str, store: Mapping, export: str,
+             relight_hook: Callable[[dict], dict] | None = None) -> tuple[tuple[str | None, str | None], dict]:
     """``relight/`` and ``rti.ptm`` made on this worker's scratch from the stored result, put into the
-    export; their links in the export (None: not made)."""
+    export (``relight/info.json`` through ``relight_hook``); their links in the export (None: not made)."""
     t0 = time.perf_counter()
     fs = store_fs(store)
     result = open_store_result(url, store.get("options"))
     with tempfile.TemporaryDirectory(prefix="rti-") as tmp:
         links = write_rti(result, Path(tmp))
+        info = Path(tmp) / "relight" / "info.json"
+        if relight_hook is not None and info.is_file():
+            info.write_bytes(hooked(info.read_bytes(), relight_hook))
         written = sum(p.stat().st_size for p in Path(tmp).rglob("*") if p.is_file())
         with_retries(lambda: push_tree(fs, Path(tmp), export.rstrip("/")), f"writing relight/ under {export}",
                      seconds=store.get("retry_seconds"))
     return links, {"seconds": time.perf_counter() - t0, "read": 0, "written": written, "skipped": 0}
+
+
+def hooked(data: bytes, hook: Callable[[dict], dict]) -> bytes:
+    """A JSON document of the export (its bytes) changed by ``hook(doc)``, written as the exporters write it."""
+    return json.dumps(hook(json.loads(data)), indent=1).encode()
 
 
 def zip_task(export: str, zip_path: str, store: Mapping, folder: str = "export") -> tuple[None, dict]:
@@ -334,11 +343,13 @@ def _tiled_relight_inputs(result) -> dict | None:
 def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], *, title: str | None = None,
                     tile_size: int = 256, quality: int = 90, base_url: str | None = None, max_full: int = MAX_FULL,
                     zip_url: str | None = None, erti_hook: Callable[[dict], dict] | None = None,
+                    relight_hook: Callable[[dict], dict] | None = None,
                     progress: Callable[[float, str], None] | None = None, client=None) -> dict:
     """Export the result at ``result_url`` (in ``store``: :meth:`api.storage.Storage.job_store`'s
     mapping) to the folder ``export_url`` in the store, by tasks on the current dask scheduler, as
     :func:`pipeline.io.export_iiif.export_iiif` would locally (every layer, the viewer's files);
-    with ``zip_url`` also the export as one zip there. ``erti_hook(doc)`` may change ``erti.json``.
+    with ``zip_url`` also the export as one zip there. ``erti_hook(doc)`` may change ``erti.json``,
+    ``relight_hook(doc)`` ``relight/info.json``.
     With ``client`` (a distributed client) the tasks run there and ``progress`` hears of each as it
     finishes (an exception from it stops the export: the tasks not yet run are cancelled).
 
@@ -365,7 +376,8 @@ def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], 
     encoders = encoders_of(result, present, ranges, transparent=nodata is not None)
     plan = relight_plan(result, inputs, plane_ranges, tile=tile_size) if inputs is not None else None
     layers = ([dataclasses.replace(relit, render=None)] if relit else []) + encoders
-    rti = dask.delayed(rti_task, pure=False)(result_url, dict(store), export) if relit and not tiled else None
+    rti = dask.delayed(rti_task, pure=False)(result_url, dict(store), export, relight_hook) \
+        if relit and not tiled else None
     report(0.1, "export: images")
     task = dask.delayed(unit_task, pure=False)
     args = {"tile": tile_size, "quality": quality, "max_full": max_full,
@@ -386,7 +398,8 @@ def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], 
     report(0.9, "export: metadata")
     put = _StorePut(fs, export, store.get("retry_seconds"))
     if plan is not None:
-        write_relight_metadata(plan, lambda rel, data: put(f"relight/{rel}", data))
+        write_relight_metadata(plan, lambda rel, data: put(f"relight/{rel}", hooked(data, relight_hook)
+                                                           if relight_hook and rel == "info.json" else data))
         relight = "relight/info.json"
     infos = {enc.name: layer_info(result, enc, tile=tile_size, base_url=base, max_full=max_full) for enc in layers}
     for name, info in infos.items():
