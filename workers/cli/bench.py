@@ -8,7 +8,7 @@ import importlib
 import typer
 
 BENCHMARKS = ("scale", "accuracy", "lights", "stitch", "viewer", "api", "cluster", "cluster_stitch", "peer", "realdata",
-              "realmosaic", "bigrun")
+              "realmosaic", "bigrun", "capacity")
 
 bench_app = typer.Typer(help="Benchmarks; each writes its table into BENCHMARKS.md.", no_args_is_help=True)
 
