@@ -43,6 +43,8 @@ def test_the_table_shares_each_step_over_the_cores():
                                round((fit_s + stitch_s + export_s) / 60, 1)]
     assert ceiling_64[6] == pytest.approx(100 * 1200 / 1e3 / (stitch_s + export_s), abs=0.01)
     assert [r[1] for r in rows] == [2, 16, 64, 256] * 2 and rows[-1][0].endswith("nave")
+    nave_2 = next(r for r in rows if r[0].endswith("nave") and r[1] == 2)
+    assert nave_2[2] == round(834 * 24 * 50 * 0.5 / (2 * 0.8) / 60)  # whole minutes from 100 on
 
 
 def test_the_command_takes_a_record_and_lets_a_given_rate_win(tmp_path):

@@ -68,10 +68,15 @@ def capacity_rows(rates: dict, *, tile_mpx: float, images: int, efficiency: floa
         stitch_core_s, export_core_s = rates["stitch"] * mpx, rates["export"] * mpx
         for cores in CORES:
             fit, stitch, export = (c / (cores * efficiency) for c in (fit_core_s, stitch_core_s, export_core_s))
-            rows.append([name, cores, round(fit / 60, 1), round(stitch / 60, 2), round(export / 60, 2),
-                         round((fit + stitch + export) / 60, 1),
+            rows.append([name, cores, _minutes(fit, 1), _minutes(stitch, 2), _minutes(export, 2),
+                         _minutes(fit + stitch + export, 1),
                          round(rates["store_mb"] * mpx / 1e3 / max(stitch + export, 1e-9), 2)])
     return rows
+
+
+def _minutes(seconds: float, digits: int):
+    """Minutes, whole from 100 on (the table's cells stay plain numbers)."""
+    return round(seconds / 60) if seconds >= 6000 else round(seconds / 60, digits)
 
 
 def render(rates: dict, *, tile_mpx: float, images: int, efficiency: float, source: str) -> str:
