@@ -29,7 +29,7 @@ from workers.bench.common import markdown_table
 SURFACES = (("1.2-gigapixel ceiling", 1200.0, 100), ("10-gigapixel nave", 10000.0, 834))
 CORES = (2, 16, 64, 256)
 #: the rates when none are given (the bigrun's: BENCHMARKS.md, section "bigrun")
-DEFAULTS = {"fit": 1.03, "stitch": 4.45, "export": 4.26, "store_mb": 733.0}
+DEFAULTS = {"fit": 1.83, "stitch": 2.36, "export": 3.99, "store_mb": 678.0}
 
 
 def rates_of_record(record: dict, fitted_tiles: int | None = None) -> dict:
