@@ -71,6 +71,74 @@ TILE = 256
 
 
 @jit
+def cholesky_solve(G, r, n, x, min_pivot):
+    """Solve ``G x = r`` for the symmetric ``n`` x ``n`` system in the lower triangle of ``G``
+    (float64; ``G`` is overwritten by its Cholesky factor; ``x`` may be ``r``). False (``x``
+    undefined) where a pivot is not positive or is below ``min_pivot`` of the largest (with a system
+    scaled to a unit diagonal the pivots bound its condition number)."""
+    for j in range(n):
+        if not G[j, j] > 0.0:
+            return False
+    big = 0.0
+    small = np.inf
+    for j in range(n):
+        s = G[j, j]
+        for k in range(j):
+            s -= G[j, k] * G[j, k]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        big = max(big, d)
+        small = min(small, d)
+        G[j, j] = d
+        for i in range(j + 1, n):
+            t = G[i, j]
+            for k in range(j):
+                t -= G[i, k] * G[j, k]
+            G[i, j] = t / d
+    if not small > min_pivot * big:
+        return False
+    for i in range(n):  # forward: C y = r
+        t = r[i]
+        for k in range(i):
+            t -= G[i, k] * x[k]
+        x[i] = t / G[i, i]
+    for i in range(n - 1, -1, -1):  # backward: C^T x = y
+        t = x[i]
+        for k in range(i + 1, n):
+            t -= G[k, i] * x[k]
+        x[i] = t / G[i, i]
+    return True
+
+
+@jit
+def set_unit_normal(nrm, nfb, p, b0, b1, b2):
+    """Pixel ``p``'s normal: ``b`` made unit into ``nrm[:, p]``; (0, 0, 1) with ``nfb[p]`` set where
+    ``b`` is zero or faces away from the camera."""
+    rho = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    if rho > 0.0 and b2 > 0.0:
+        nrm[0, p] = b0 / rho
+        nrm[1, p] = b1 / rho
+        nrm[2, p] = b2 / rho
+    else:
+        nrm[0, p] = 0.0
+        nrm[1, p] = 0.0
+        nrm[2, p] = 1.0
+        nfb[p] = True
+
+
+@jit
+def class_is_glossy(thresholds, class_glossy, mu):
+    """Whether the material class of a pixel of mean value ``mu`` (its index: the thresholds at or
+    below ``mu``) is one where the colour's gamma rule applies."""
+    cls = 0
+    for j in range(thresholds.shape[0]):
+        if thresholds[j] <= mu:
+            cls += 1
+    return class_glossy[cls]
+
+
+@jit
 def _kernel(raw, ch, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_ps, ps_refit, gamma, gloss_detect,
             glossy_ok, thresholds, class_glossy, use_classes, coef, rgb, g2, g3, mean, var, nrm, nfb, todo, ps_todo,
             refitted):
@@ -195,24 +263,9 @@ def _kernel(raw, ch, scale, sat_level, shadow_floor, X, A, lut, Xps, lights, do_
                     refitted[p] = taken
                     ps_todo[p] = not taken
                 if taken:
-                    rho = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-                    if rho > 0.0 and n2 > 0.0:
-                        nrm[0, p] = n0 / rho
-                        nrm[1, p] = n1 / rho
-                        nrm[2, p] = n2 / rho
-                    else:
-                        nrm[0, p] = 0.0
-                        nrm[1, p] = 0.0
-                        nrm[2, p] = 1.0
-                        nfb[p] = True
+                    set_unit_normal(nrm, nfb, p, n0, n1, n2)
             # colour: the brightest image; the gamma rule where gloss is detected in a glossy class
-            glossy = glossy_ok
-            if use_classes:
-                cls = 0
-                for j in range(thresholds.shape[0]):
-                    if thresholds[j] <= mu[t]:
-                        cls += 1
-                glossy = class_glossy[cls]
+            glossy = class_is_glossy(thresholds, class_glossy, mu[t]) if use_classes else glossy_ok
             im = imax[t]
             idx = im
             if glossy:

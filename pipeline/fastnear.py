@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.bases import get_basis
-from pipeline.fastfit import available, jit, numba, readonly
+from pipeline.fastfit import available, cholesky_solve, class_is_glossy, jit, numba, readonly, set_unit_normal
 
 __all__ = ["MIN_PIVOT", "fit_near_pixels", "light_field", "takes", "unit_lights"]
 
@@ -48,47 +48,6 @@ def takes(opts, n_lights: int) -> bool:
     cond = opts.conditioning
     return (available() and opts.basis == "ptm" and opts.solver in ("necf", "qr", "svd") and cond.tikhonov == 0
             and cond.centre and cond.scale and n_lights >= max(min_valid, K))
-
-
-@jit
-def _cholesky_solve(G, r, n, x):
-    """Solve ``G x = r`` for the symmetric ``n`` x ``n`` system in the lower triangle of ``G``
-    (float64; ``G`` is overwritten by its Cholesky factor). False (``x`` undefined) where a pivot is
-    below :data:`MIN_PIVOT` of the largest (the callers scale the system to a unit diagonal, so the
-    pivots bound its condition number)."""
-    for j in range(n):
-        if not G[j, j] > 0.0:
-            return False
-    big = 0.0
-    small = np.inf
-    for j in range(n):
-        s = G[j, j]
-        for k in range(j):
-            s -= G[j, k] * G[j, k]
-        if not s > 0.0:
-            return False
-        d = np.sqrt(s)
-        big = max(big, d)
-        small = min(small, d)
-        G[j, j] = d
-        for i in range(j + 1, n):
-            t = G[i, j]
-            for k in range(j):
-                t -= G[i, k] * G[j, k]
-            G[i, j] = t / d
-    if not small > MIN_PIVOT * big:
-        return False
-    for i in range(n):  # forward: C y = r
-        t = r[i]
-        for k in range(i):
-            t -= G[i, k] * x[k]
-        x[i] = t / G[i, i]
-    for i in range(n - 1, -1, -1):  # backward: C^T x = y
-        t = x[i]
-        for k in range(i + 1, n):
-            t -= G[k, i] * x[k]
-        x[i] = t / G[i, i]
-    return True
 
 
 @jit
@@ -119,7 +78,7 @@ def _ps_solve(lights, p, values, mask, b, G, r, d):
         r[j] /= d[j]
         for k in range(j + 1):
             G[j, k] /= d[j] * d[k]
-    if not _cholesky_solve(G, r, 3, b):
+    if not cholesky_solve(G, r, 3, b, MIN_PIVOT):
         return False
     for j in range(3):
         b[j] /= d[j]
@@ -158,7 +117,7 @@ def _matte(A, L, coef, cv, mu, d, G, r, q):
         r[j] *= cv[j]
         for k in range(j + 1):
             G[j, k] *= cv[j] * cv[k]
-    if not _cholesky_solve(G, r, K, q):
+    if not cholesky_solve(G, r, K, q, MIN_PIVOT):
         return False
     s = 0.0
     for k in range(K):
@@ -265,23 +224,9 @@ def _kernel(raw, lights, scale, sat_level, shadow_floor, full, srgb, do_ps, gamm
             if not ok:
                 ps_todo[p] = True
             else:
-                rho = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
-                if rho > 0.0 and b[2] > 0.0:
-                    for k in range(3):
-                        nrm[k, p] = b[k] / rho
-                else:
-                    nrm[0, p] = 0.0
-                    nrm[1, p] = 0.0
-                    nrm[2, p] = 1.0
-                    nfb[p] = True
+                set_unit_normal(nrm, nfb, p, b[0], b[1], b[2])
         # colour: the brightest image; the gamma rule where gloss is detected in a glossy class
-        glossy = glossy_ok
-        if use_classes:
-            cls = 0
-            for j in range(thresholds.shape[0]):
-                if thresholds[j] <= mu:
-                    cls += 1
-            glossy = class_glossy[cls]
+        glossy = class_is_glossy(thresholds, class_glossy, mu) if use_classes else glossy_ok
         idx = imax
         if glossy:
             f = 0.0

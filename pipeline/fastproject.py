@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.fastfit import available, jit, matmul_into, readonly
+from pipeline.fastfit import available, cholesky_solve, jit, matmul_into, readonly
 
 __all__ = ["available", "project_samples", "TILE"]
 
@@ -64,31 +64,7 @@ def _solve_masked(Ew, outer, gfull, ridge, R, t, valid, G, b):
                     G[k, m] -= outer[i, k, m]
     for k in range(K):
         G[k, k] += ridge
-    # Cholesky G = L L^T in place (lower triangle), then L y = b, L^T c = y
-    for j in range(K):
-        d = G[j, j]
-        for m in range(j):
-            d -= G[j, m] * G[j, m]
-        if not d > 0.0:
-            return False
-        d = np.sqrt(d)
-        G[j, j] = d
-        for k in range(j + 1, K):
-            s = G[k, j]
-            for m in range(j):
-                s -= G[k, m] * G[j, m]
-            G[k, j] = s / d
-    for k in range(K):
-        s = b[k]
-        for m in range(k):
-            s -= G[k, m] * b[m]
-        b[k] = s / G[k, k]
-    for k in range(K - 1, -1, -1):
-        s = b[k]
-        for m in range(k + 1, K):
-            s -= G[m, k] * b[m]
-        b[k] = s / G[k, k]
-    return True
+    return cholesky_solve(G, b, K, b, 0.0)  # G = L L^T in place, then L y = b, L^T c = y
 
 
 @jit

@@ -32,8 +32,8 @@ interpolation weights times the functions, so ``basis(l) = features(l) @ table``
     I_c(\\mathbf{l}) = \\mathrm{rgb}_c \\left[\\mathrm{basis}_{0c}(\\mathbf{l})
                       + \\sum_k c_k\\, \\mathrm{basis}_{kc}(\\mathbf{l})\\right],
 
-times the pixel's ``rgb_c``: the arithmetic of an RGB PTM with ``K`` planes, whatever the light. Values are in units of the
-luminance scale (as every tessera layer).
+times the pixel's ``rgb_c``: the arithmetic of an RGB PTM with ``K`` planes, whatever the light.
+Values are in units of the luminance scale (as every tessera layer).
 
 References
 ----------
@@ -52,10 +52,9 @@ import numpy as np
 from pipeline.bases import get_basis
 from pipeline.errors import FitError, ParameterError
 
-__all__ = ["RBFModel", "choose_kernel", "features", "interpolator", "learn_rbf", "loo_error", "median_spacing", "model_of",
-           "pixel_colour", "principal_components", "project", "project_stack", "render_rbf", "sample_mask", "DEFAULT_PLANES",
-           "SIGMA_FACTORS",
-           "REGS"]
+__all__ = ["RBFModel", "choose_kernel", "features", "interpolator", "learn_rbf", "loo_error", "median_spacing",
+           "model_of", "pixel_colour", "principal_components", "project", "project_stack", "render_rbf", "sample_mask",
+           "DEFAULT_PLANES", "SIGMA_FACTORS", "REGS"]
 
 DEFAULT_PLANES = 9
 """Coefficient planes of the ``rbf`` basis (relight's ``-b rbf -p 9``)."""
@@ -406,9 +405,9 @@ def project_stack(stack, model: RBFModel, *, scale: float, sat_level: float, sha
                   min_valid: int | None = None, fused: bool = True):
     """:func:`project` of a block's samples as stored, masked by :func:`sample_mask`.
 
-    8/16-bit samples (and finite float32 ones) go through the fused kernel (:mod:`pipeline.fastproject`: one matrix product
-    per tile of pixels, weighted solves only for pixels with a masked sample, no copy of the
-    samples); others (or ``fused=False``) through :func:`sample_mask` and :func:`project` in bands
+    8/16-bit samples and finite float32 ones go through the fused kernel (:mod:`pipeline.fastproject`:
+    a matrix product per tile of pixels, weighted solves only for pixels with a masked sample, no
+    copy of the samples); others (or ``fused=False``) through :func:`sample_mask` and :func:`project` in bands
     of pixels. Either way nothing larger than the block's samples is held.
 
     Parameters
@@ -429,8 +428,8 @@ def project_stack(stack, model: RBFModel, *, scale: float, sat_level: float, sha
     stack = np.asarray(stack)
     N, R, W, C = stack.shape
     raw = stack.reshape(N, R * W, C)
-    small_int = stack.dtype.kind == "u" and stack.dtype.itemsize <= 2  # or finite float32 (near lights' blocks):
-    if fused and (small_int or stack.dtype == np.float32 and np.isfinite(raw).all()) and (N, C) == model.mean.shape:
+    fusable = stack.dtype.kind == "u" and stack.dtype.itemsize <= 2 or stack.dtype == np.float32 and np.isfinite(raw).all()
+    if fused and fusable and (N, C) == model.mean.shape:
         from pipeline import fastproject  # lazy: pipeline.fastproject, loaded when project_stack() runs
 
         if fastproject.available():
@@ -482,12 +481,9 @@ def _coloured(out: np.ndarray, colour) -> np.ndarray:
     """``out`` (a float64 array of the caller's, reused where the shapes allow) times ``colour``, >= 0."""
     if colour is not None:
         col = np.asarray(colour, dtype=np.float64)
-        if col.shape != out.shape:  # a grey model under a colour layer (or the reverse)
-            if col.shape[0] != out.shape[0]:
-                out = np.broadcast_to(out.mean(axis=0, keepdims=True), col.shape) if out.shape[0] > 1 else out
-            out = out * col
-        else:
-            out *= col
+        if col.shape[0] != out.shape[0] and out.shape[0] > 1:  # a colour model under a grey layer
+            out = out.mean(axis=0, keepdims=True)
+        out = out * col if col.shape != out.shape else np.multiply(out, col, out=out)
     return np.maximum(out, 0.0, out=out)
 
 
