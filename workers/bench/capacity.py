@@ -25,7 +25,7 @@ import typer
 
 from workers.bench.common import markdown_table
 
-#: the surfaces: (name, mosaic megapixels, tiles)
+#: the surfaces of every capacity table: (name, mosaic megapixels, tiles of 24 Mpx x 50 images)
 SURFACES = (("1.2-gigapixel ceiling", 1200.0, 100), ("10-gigapixel nave", 10000.0, 834))
 CORES = (2, 16, 64, 256)
 #: the rates when none are given (the bigrun's: BENCHMARKS.md, section "bigrun")

@@ -25,6 +25,7 @@ import numpy as np
 import typer
 
 from pipeline.options import StitchOptions
+from workers.bench.capacity import CORES, SURFACES
 from workers.bench.common import machine_line, markdown_table, write_section
 from workers.bench.stitch import make_campaign
 
@@ -84,8 +85,6 @@ def mosaic_px(fs, mosaic: str) -> int:
     return int(attrs["height"]) * int(attrs["width"])
 
 
-#: the capacity table's surfaces: (name, mosaic megapixels, tiles of 24 Mpx x 50 images)
-SURFACES = (("1.2-gigapixel ceiling", 1200.0, 100), ("10-gigapixel nave", 10000.0, 834))
 #: the per-step columns of a run (report step -> label)
 STEPS = (("registration", "registration"), ("gains", "gains"), ("blend", "blend"), ("pyramid", "pyramid"))
 
@@ -155,11 +154,12 @@ def rates(runs: list[dict]) -> dict:
 
 
 def capacity_rows(fit_core_s_per_tile: float, measured: dict, efficiency: float) -> list[list]:
-    """Wall hours of each :data:`SURFACES` entry on 2/16/64/256 cores from the measured rates."""
+    """Wall hours of each :data:`workers.bench.capacity.SURFACES` entry on its :data:`~workers.bench.capacity.CORES`
+    from the measured rates."""
     rows = []
     stitch_core_s = sum(measured["per_mpx"].values())
     for name, mpx, tiles in SURFACES:
-        for cores in (2, 16, 64, 256):
+        for cores in CORES:
             waves = math.ceil(tiles / cores) if cores <= tiles else tiles / cores
             fit_h = waves * fit_core_s_per_tile / 3600
             stitch_h = (measured["fixed"] + stitch_core_s * mpx / (cores * efficiency)) / 3600
