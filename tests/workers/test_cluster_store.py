@@ -116,6 +116,32 @@ def test_a_tile_interrupted_mid_fit_resumes_from_the_blocks_in_the_store(store, 
     _same(open_result(local), reference)
 
 
+def test_a_copy_cut_before_its_first_block_resumes_from_nothing(store, reference, tmp_path, monkeypatch):
+    """The store went away after the group's metadata was copied and before the first block's marker:
+    the copy holds the fit's state but no markers' folder, and the next task fits every block."""
+    from storage.store import fetch_tree
+    from workers.store.campaign import fit_tile_to_store
+
+    fs, st, tile_url, _, _ = store
+    result_url = f"{st['url']}/run-d/t00.zarr"
+    with monkeypatch.context() as m:
+        _stopped_after_five_blocks(m)
+        with pytest.raises(Interrupt):
+            fit_tile_to_store(tile_url, result_url, st, fit_options=None, chunk=CHUNK, calibrate_lights=False)
+    prefix = store_path(result_url) + ".partial"
+    fs.invalidate_cache()
+    copied = fs.find(prefix)
+    fs.rm([p for p in copied if not p.endswith("/zarr.json")])  # what a cut after the metadata leaves
+    fs.invalidate_cache()
+    assert fs.exists(f"{prefix}/zarr.json") and not fs.find(f"{prefix}/_tessera_blocks")
+
+    manifest = fit_tile_to_store(tile_url, result_url, st, fit_options=None, chunk=CHUNK, calibrate_lights=False)
+    assert (manifest["blocks"]["restored"], manifest["blocks"]["resumed"], manifest["blocks"]["fitted"]) == (0, 0, 12)
+    local = tmp_path / "fetched"
+    fetch_tree(fs, f"{store_path(result_url).rsplit('/', 1)[0]}/{manifest['data']}", local)
+    _same(open_result(local), reference)
+
+
 def test_a_copy_from_other_options_is_not_reused(store, reference, monkeypatch):
     from workers.store.campaign import fit_tile_to_store
 

@@ -91,6 +91,8 @@ def _resume_state(partial: Path, identity: dict) -> dict | None:
         state = None
     if state is None and partial.exists():
         shutil.rmtree(partial)
+    if state is not None:  # a copy made before its first block was written has no markers' folder
+        (partial / results.MARKERS).mkdir(exist_ok=True)
     return state
 
 

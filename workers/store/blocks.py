@@ -81,8 +81,9 @@ class StoredPartial:
                      f"copying block data to {self.fs.unstrip_protocol(self.prefix)}", seconds=self.seconds)
 
     def _copy_block(self, marker: Path) -> None:
-        if not self.copied:  # the group's metadata first (with the fit's state): every zarr.json
-            for meta in sorted(self.partial.rglob("zarr.json")):
+        if not self.copied:  # the metadata first: the arrays', then the group's (with the fit's state)
+            root = self.partial / "zarr.json"
+            for meta in [*sorted(p for p in self.partial.rglob("zarr.json") if p != root), root]:
                 self._put(meta)
         record = json.loads(marker.read_text())
         i, j = record["ij"]
