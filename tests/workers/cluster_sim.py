@@ -50,6 +50,7 @@ import threading
 import time
 
 from tests.api.helpers import free_port, wait_for  # noqa: E402  (helpers shared with the API tests)
+from workers.runtime.children import end_with_parent
 
 KEY, SECRET, REGION = "testing-key", "testing-secret", "us-east-1"
 
@@ -222,7 +223,8 @@ class LoopbackCluster:
         self.scheduler = subprocess.Popen(
             [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",
              str(self.port), "--no-dashboard", "--no-show"],
-            stdout=self._log("scheduler"), stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
+            stdout=self._log("scheduler"), stderr=subprocess.STDOUT, env=self.env, start_new_session=True,
+            preexec_fn=end_with_parent)
 
     def kill_scheduler(self) -> None:
         os.killpg(self.scheduler.pid, signal.SIGKILL)
@@ -242,7 +244,7 @@ class LoopbackCluster:
             local.mkdir(parents=True, exist_ok=True)
             cmd = worker
         self.workers[i] = subprocess.Popen(cmd, stdout=self._log(f"worker-{i}"), stderr=subprocess.STDOUT,
-                                           env=self.env, start_new_session=True)
+                                           env=self.env, start_new_session=True, preexec_fn=end_with_parent)
 
     def _supervise(self) -> None:
         while not self._stop.wait(0.5):

@@ -34,6 +34,7 @@ import typer
 from pipeline.errors import ParameterError, TesseraError
 from pipeline.io.capture import write_capture
 from workers.bench.common import machine_line, markdown_table, write_section
+from workers.runtime.children import end_with_parent
 
 PREFIX = "/api/v1"
 
@@ -77,6 +78,7 @@ def start_server(data: Path, admin: str, database_url: str | None = None) -> tup
     if database_url:
         cmd += ["--database-url", database_url]
     proc = subprocess.Popen(cmd, env={**os.environ, "TESSERA_ADMIN_KEY": admin}, stdout=subprocess.DEVNULL,
+                            preexec_fn=end_with_parent,
                             stderr=open(data / "serve.log", "ab"))
     url = f"http://127.0.0.1:{port}"
     end = time.monotonic() + 90

@@ -47,6 +47,7 @@ from workers.bench.common import machine_line, markdown_table, write_section
 from workers.bench.cluster_stitch import RssPeak, cpu_seconds, mosaic_px, pair_speedups, peak_rss, stitch_steps
 from workers.bench.cluster_stitch import render as render_stitch
 from workers.bench.stitch import bench_grid
+from workers.runtime.children import end_with_parent
 
 #: the ceiling the capacity table is for (San Zeno: 3.5 x 3.5 m at 0.1 mm/px)
 CEILING_TILES, CEILING_TILE_PX, CEILING_IMAGES = 100, 24e6, 50
@@ -65,7 +66,7 @@ def s3_server():
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=end_with_parent)
     try:
         deadline = time.monotonic() + 60
         while True:

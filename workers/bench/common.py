@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
+from workers.runtime.children import end_with_parent
 
 REPO = Path(__file__).resolve().parents[2]
 BENCHMARKS_MD = REPO / "BENCHMARKS.md"
@@ -103,7 +104,7 @@ def run_measured(cmd: list[str], *, env: dict | None = None) -> dict:
     and its stdout."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, **(env or {})})
+                            env={**os.environ, **(env or {})}, preexec_fn=end_with_parent)
     with PeakRSS(proc.pid) as peak:
         out, err = proc.communicate()
     wall = time.perf_counter() - t0
