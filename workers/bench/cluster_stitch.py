@@ -205,16 +205,18 @@ def _worker_cpu(client) -> float:
     return sum(client.run(cpu_seconds).values())
 
 
-def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, chunk: int) -> list[dict]:
-    """Synthetic fitted tiles (``workers.bench.stitch.make_campaign``) in a shared folder, stitched by
-    tasks into that folder on N local worker processes (one thread each), the N alternating."""
+def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, chunk: int, *, tile: int = 256,
+                export: bool = True) -> list[dict]:
+    """Synthetic fitted ``tile`` x ``tile`` px tiles (``workers.bench.stitch.make_campaign``) in a shared
+    folder, stitched by tasks into that folder on N local worker processes (one thread each), the N
+    alternating; then (``export``) the mosaic exported by tasks."""
     import dask  # lazy: dask, loaded when stitch_grid() runs, not at every command's start
 
     from workers.runtime.cluster import client_for  # lazy: workers.runtime.cluster, loaded when stitch_grid() runs, not at every command's start
     from workers.campaign.stitch import open_tiles  # lazy: workers.campaign.stitch, loaded when stitch_grid() runs, not at every command's start
     from workers.campaign.stitch_job import stitch_tiles  # lazy: as workers.campaign.stitch
 
-    made = make_campaign(folder / f"tiles-{rows}x{cols}", rows, cols)
+    made = make_campaign(folder / f"tiles-{rows}x{cols}-{tile}", rows, cols, tile=tile)
     opened, names, specs = open_tiles(made["paths"], None, mask_spheres=False)
     hints = [np.array(h) for h in made["hints"]]
     runs = []
@@ -230,9 +232,11 @@ def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, c
                                         base_attrs=opened[0].attrs, scheduler=client)
                     wall = time.perf_counter() - t0
                 cpu = _worker_cpu(client) - cpu0
-                with dask.config.set(scheduler=client.get):  # the export runs on dask's current scheduler
-                    exported = export_run(out, folder / f"export-{rows}x{cols}-{n}-{rep}")
-                exported["export_cpu"] = _worker_cpu(client) - cpu0 - cpu
+                exported = {}
+                if export:
+                    with dask.config.set(scheduler=client.get):  # the export runs on dask's current scheduler
+                        exported = export_run(out, folder / f"export-{rows}x{cols}-{n}-{rep}")
+                    exported["export_cpu"] = _worker_cpu(client) - cpu0 - cpu
                 peaks = client.run(peak_rss)
             run = {"workers": n, "tiles": rows * cols, "stitch": wall, "stitch_cpu": cpu,
                    "mosaic_px": info["mosaic_px"], "job_rss_start": rss.start, "job_rss_peak": rss.peak,
@@ -258,13 +262,15 @@ def export_run(out: Path, target: Path) -> dict:
 def register(bench_app) -> None:
     @bench_app.command("cluster-stitch")
     def cluster_stitch_cmd(
-        grids: str = typer.Option("4x4,8x8", "--grids", help="Tile grids (synthetic fitted 256^2 tiles)."),
+        grids: str = typer.Option("4x4,8x8", "--grids", help="Tile grids (synthetic fitted tiles)."),
+        tile_size: int = typer.Option(256, "--tile-size", min=64, help="Side of a synthetic tile (px)."),
         workers: str = typer.Option("1,2", "--workers", help="Worker counts to compare."),
         repeats: int = typer.Option(2, "--repeats", min=1, help="Runs per worker count (alternating)."),
         chunk: int = typer.Option(256, "--chunk", min=64, help="Output chunk (px)."),
         fit_core_s: float = typer.Option(123.0, "--fit-core-s", help="Core-seconds to fit one 24 Mpx x 50 tile, "
                                          "for the capacity table (default: `tessera bench cluster`'s 1-worker "
                                          "S3 run of issue 19, 2.56 core-s per 1024^2 x 24 tile x 48)."),
+        export: bool = typer.Option(True, "--export/--no-export", help="Also export each mosaic by tasks."),
         write: bool = typer.Option(True, "--write/--no-write", help="Write the section into BENCHMARKS.md."),
     ) -> None:
         """The stitch and export by tasks on 1 vs 2 workers, from tiles in a shared folder.
@@ -276,16 +282,17 @@ def register(bench_app) -> None:
         with tempfile.TemporaryDirectory(prefix="tessera-bench-stitch-") as tmp:
             for g in [g for g in grids.split(",") if g.strip()]:
                 rows, cols = (int(v) for v in g.split("x"))
-                runs = stitch_grid(Path(tmp), rows, cols, counts, repeats, chunk)
+                runs = stitch_grid(Path(tmp), rows, cols, counts, repeats, chunk, tile=tile_size, export=export)
                 Path(f"bench-cluster-stitch-{g}.json").write_text(json.dumps(runs))  # the raw runs, for the record
                 for r in runs:
                     typer.echo(f"  {g}, {r['workers']} worker(s): stitch {r['stitch']:.1f} s, "
-                               f"worker CPU {r['stitch_cpu']:.1f} s, job RSS +{(r['job_rss_peak'] - r['job_rss_start']) / 2**20:.0f} MiB, "
-                               f"export {r['export']:.1f} s")
-                lines += [f"**{rows} x {cols} tiles** (synthetic fitted 256^2 tiles, 25 % overlap, chunks of {chunk} px):", ""]
+                               f"worker CPU {r['stitch_cpu']:.1f} s, job RSS +{(r['job_rss_peak'] - r['job_rss_start']) / 2**20:.0f} MiB"
+                               + (f", export {r['export']:.1f} s" if export else ""))
+                lines += [f"**{rows} x {cols} tiles** (synthetic fitted {tile_size}^2 tiles, 25 % overlap, chunks of "
+                          f"{chunk} px):", ""]
                 lines += render(runs, fit_core_s_per_tile=fit_core_s, scale_note="given by --fit-core-s")
-        command = (f"tessera bench cluster-stitch --grids {grids} --workers {workers} --repeats {repeats} "
-                   f"--chunk {chunk} --fit-core-s {fit_core_s:g}")
+        command = (f"tessera bench cluster-stitch --grids {grids} --tile-size {tile_size} --workers {workers} "
+                   f"--repeats {repeats} --chunk {chunk} --fit-core-s {fit_core_s:g}" + ("" if export else " --no-export"))
         text = "\n".join([f"`{command}` ({machine_line()}; runs {t_start}-{time.strftime('%H:%M', time.gmtime())} "
                           f"UTC, load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end)", ""] + lines)
         typer.echo(text)

@@ -57,18 +57,19 @@ def _cut(big, transform, shape):
     return out if big.ndim == 3 else out[0]
 
 
-def make_campaign(folder: Path, rows: int, cols: int, *, seed: int = 3) -> dict:
-    """Write ``rows x cols`` fitted tiles; returns the truth transforms, hints and paths."""
+def make_campaign(folder: Path, rows: int, cols: int, *, seed: int = 3, tile: int = TILE) -> dict:
+    """Write ``rows x cols`` fitted tiles of ``tile`` x ``tile`` px; returns the truth transforms,
+    hints and paths."""
     from pipeline.io.result import write_result  # lazy: pipeline.io.result, loaded when make_campaign() runs, not at every command's start
     from stitching.harmonise import relight_luminance, rotate_coefficients, rotate_normals  # lazy: stitching.harmonise, loaded when make_campaign() runs, not at every command's start
     from stitching.registration import similarity  # lazy: stitching.registration, loaded when make_campaign() runs, not at every command's start
 
-    step = round(TILE * (1 - OVERLAP))
+    step = round(tile * (1 - OVERLAP))
     margin = 8
-    shape = (margin * 2 + step * (rows - 1) + TILE, margin * 2 + step * (cols - 1) + TILE)
+    shape = (margin * 2 + step * (rows - 1) + tile, margin * 2 + step * (cols - 1) + tile)
     truth = _truth(shape)
     rng = np.random.default_rng(seed)
-    centre = np.array([(TILE - 1) / 2.0] * 2)
+    centre = np.array([(tile - 1) / 2.0] * 2)
     transforms, hints, paths = [], [], []
     for r in range(rows):
         for c in range(cols):
@@ -80,13 +81,13 @@ def make_campaign(folder: Path, rows: int, cols: int, *, seed: int = 3) -> dict:
             t[:2, 2] = true_c - t[:2, :2] @ centre
             h[:2, 2] = nominal - h[:2, :2] @ centre
             exposure, scale = rng.uniform(0.85, 1.15), rng.uniform(0.7, 1.0)
-            coef = rotate_coefficients(_cut(truth["coefficients"], t, (TILE, TILE)), -angle) * (exposure / scale)
-            normals = rotate_normals(_cut(truth["normals"], t, (TILE, TILE)), -angle)
+            coef = rotate_coefficients(_cut(truth["coefficients"], t, (tile, tile)), -angle) * (exposure / scale)
+            normals = rotate_normals(_cut(truth["normals"], t, (tile, tile)), -angle)
             mean = relight_luminance(coef, [[0, 0, 1.0]])[0].astype(np.float32)
-            layers = {"coefficients": coef.astype(np.float32), "rgb": _cut(truth["rgb"], t, (TILE, TILE)),
+            layers = {"coefficients": coef.astype(np.float32), "rgb": _cut(truth["rgb"], t, (tile, tile)),
                       "normals": (normals / np.linalg.norm(normals, axis=0, keepdims=True)).astype(np.float32),
-                      "mean": mean, "g2": np.full((TILE, TILE), 1e-3, np.float32),
-                      "flags": np.zeros((TILE, TILE), np.uint16)}
+                      "mean": mean, "g2": np.full((tile, tile), 1e-3, np.float32),
+                      "flags": np.zeros((tile, tile), np.uint16)}
             attrs = {"basis": "ptm", "terms": ["lu^2", "lv^2", "lu*lv", "lu", "lv", "1"], "luminance_scale": scale,
                      "flag_bits": {"shadow": 0}, "lights": [[0, 0, 1.0]], "encoding": "linear", "bit_depth": 16}
             paths.append(str(write_result(folder / f"t{k:03d}.zarr", layers, attrs)))

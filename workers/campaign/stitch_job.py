@@ -2,15 +2,16 @@
 given (a distributed client's workers, or the threads of this process), read like the algorithm:
 
 1. open the tiles' metadata (attrs, layers, shapes: no pixels) and check they fit together;
-2. align: one task per size of overlap for its acceptance threshold, one task per candidate pair
-   reading the two tiles' windows around the overlap (:mod:`workers.campaign.stitch_tasks`); the global
+2. align: one task per size of overlap for its acceptance threshold, one task per few candidate
+   pairs (:data:`PAIRS_PER_TASK`) reading the two tiles' windows around each overlap (:mod:`workers.campaign.stitch_tasks`); the global
    placement is one small solve here (:func:`stitching.align.judge_and_place`);
-3. harmonise: one task per placed pair for its luminance ratio; the gains are one small solve here;
+3. harmonise: one task per few placed pairs for their luminance ratios; the gains are one small solve here;
 4. the plan (placement, gains, mosaic extent, chunks and the tiles reaching each) is written to
    ``<out>.stitch/plan.json``; a re-run with the same tiles reuses it;
-5. one task per output chunk blends level 0 of every layer, one task per chunk of each level above
-   reduces the 2 x 2 chunks below it (it runs once those are written), every chunk written straight
-   to the store with its marker (resumable: :func:`workers.campaign.stitch_tasks.marker_ok`);
+5. one task per region of 2 x 2 output chunks blends level 0 of every layer there and reduces them
+   to their chunk of level 1 in memory; one task per chunk of each level above reduces the 2 x 2
+   chunks below it (it runs once those are written), every chunk written straight to the store
+   with its marker (resumable: :func:`workers.campaign.stitch_tasks.marker_ok`);
 6. the OME-Zarr metadata of every layer, the collection, then the root's attrs (the result's
    ``format``, so a mosaic is a result only once whole), and the layout picture and report beside it.
 
@@ -105,44 +106,62 @@ def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=N
     return info
 
 
-def _compute(tasks: list, step: str, timings: dict, scheduler) -> list:
-    """Run ``tasks`` (dask delayed) on ``scheduler``; record the step's wall and bytes."""
+#: candidate or placed pairs registered (or harmonised) by one task: the pairs of neighbouring tiles,
+#: their windows decoded once by the process, and a tenth of the tasks for the scheduler
+PAIRS_PER_TASK = 8
+
+
+def _compute(steps: dict[str, list], timings: dict, scheduler, wall: str) -> dict[str, list]:
+    """Run every step's ``tasks`` (dask delayed) in one ``dask.compute`` on ``scheduler`` (a step's
+    tasks may depend on an earlier step's); record each step's tasks, their seconds and bytes, and
+    the wall time of the whole under ``wall``. Returns each step's results."""
     t0 = time.perf_counter()
+    tasks = [t for ts in steps.values() for t in ts]
     results = list(dask.compute(*tasks, scheduler=scheduler)) if tasks else []
-    infos = [r[1] if isinstance(r, tuple) else r for r in results]
-    timings[step] = {"wall": time.perf_counter() - t0, "tasks": len(tasks),
-                     "task_seconds": sum(i["seconds"] for i in infos),
-                     "read": sum(i["read"] for i in infos), "written": sum(i["written"] for i in infos)}
-    return results
+    out, start = {}, 0
+    for step, ts in steps.items():
+        out[step] = results[start:start + len(ts)]
+        start += len(ts)
+        infos = [r[1] if isinstance(r, tuple) else r for r in out[step]]
+        timings[step] = {"tasks": len(ts), "task_seconds": sum(i["seconds"] for i in infos),
+                         "read": sum(i["read"] for i in infos), "written": sum(i["written"] for i in infos)}
+    timings[wall]["wall"] = time.perf_counter() - t0
+    return out
 
 
-def _shared(obj):
-    """``obj`` as one node of the graph, shared by the tasks given it: dask neither looks inside it
-    (tile specs hold lists of lights) nor copies it into every task."""
-    return dask.delayed(obj, traverse=False, pure=False)
+def _batches(pairs: list) -> list[list]:
+    """``pairs`` ((i, j, ...), in the order of ``i``) cut into runs of :data:`PAIRS_PER_TASK`."""
+    return [pairs[k:k + PAIRS_PER_TASK] for k in range(0, len(pairs), PAIRS_PER_TASK)]
+
+
+def _their_tiles(batch: list, tiles: list) -> dict:
+    """The tiles ``batch``'s pairs name (index -> tile spec)."""
+    return {k: tiles[k] for k in sorted({k for pair in batch for k in pair[:2]})}
 
 
 def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, report, scheduler):
-    """Step 2: thresholds and pairs as tasks, the placement here."""
+    """Step 2: thresholds and pairs as tasks of one graph (a batch of pairs waits only for the
+    thresholds of its sizes of overlap), the placement here."""
     shapes = [tuple(t["shape"]) for t in tiles]
     hints = list(hints) if hints is not None else [None] * len(tiles)
     candidates = candidate_pairs(shapes, hints, p.min_overlap)
     params = {k: getattr(p, k) for k in AlignParams.__dataclass_fields__}
-    keys = sorted({Thresholds.key(footprint_overlap(shapes[i], shapes[j], t)) for (i, j), t in candidates.items()
-                   if t is not None})
+    size_key = {pair: Thresholds.key(footprint_overlap(shapes[pair[0]], shapes[pair[1]], t))
+                for pair, t in candidates.items() if t is not None}
     thr_task = dask.delayed(st.threshold_task, pure=False)
-    found = _compute([thr_task(tiles, options, key, params, opts.sigma) for key in keys], "thresholds", timings,
-                     scheduler)
-    known = {r["key"]: (r["threshold"], r["scores"]) for r in found}
+    thr = {key: thr_task(tiles, options, key, params, opts.sigma) for key in sorted(set(size_key.values()))}
+    pair = dask.delayed(st.pair_batch_task, pure=False)
+    batches = _batches([(i, j, None if t is None else t.tolist()) for (i, j), t in candidates.items()])
+    found = _compute({"thresholds": list(thr.values()), "registration": [
+        pair(_their_tiles(b, tiles), options, b, params, opts.sigma,
+             *[thr[k] for k in sorted({size_key[(i, j)] for i, j, _ in b if (i, j) in size_key})])
+        for b in batches]}, timings, scheduler, wall="registration")
+    known = {tuple(r["key"]): (r["threshold"], r["scores"]) for r in found["thresholds"]}
     report(0.1, "thresholds")
-    pair = dask.delayed(st.pair_task, pure=False)
-    nodes, shared_known = [_shared(t) for t in tiles], _shared(known)
-    pairs = _compute([pair({i: nodes[i], j: nodes[j]}, options, i, j, None if t is None else t.tolist(), shared_known,
-                           params, opts.sigma) for (i, j), t in candidates.items()], "registration", timings,
-                     scheduler)
     thresholds = Thresholds(None, p, known=known,
                             compute=lambda key: _threshold_here(tiles, options, key, params, opts.sigma))
-    alignment = judge_and_place([m for m, _ in pairs], candidates, shapes, hints, thresholds, p)
+    matches = [m for ms, _ in found["registration"] for m in ms]
+    alignment = judge_and_place(matches, candidates, shapes, hints, thresholds, p)
     if not alignment.placement.placed:
         raise StitchError("no tile could be placed; check the campaign's positions and overlaps")
     report(0.35, "placement")
@@ -156,15 +175,15 @@ def _threshold_here(tiles, options, key, params, sigma):
 
 
 def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings, scheduler) -> tuple[np.ndarray, list]:
-    """Step 3: one task per placed pair for its ratio; the gains solved here."""
+    """Step 3: tasks of a few placed pairs each for their ratios; the gains solved here."""
     pl = alignment.placement
     if not opts.gains:
         return np.ones(len(tiles)), []
-    gain = dask.delayed(st.gain_task, pure=False)
-    nodes = [_shared(t) for t in tiles]
-    found = _compute([gain(nodes[m.i], nodes[m.j], options, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j), basis)
-                      for m in pl.used], "gains", timings, scheduler)
-    ratios = [(m.i, m.j, r["ratio"], r["pixels"], r["lights"]) for m, r in zip(pl.used, found)]
+    gain = dask.delayed(st.gain_batch_task, pure=False)
+    batches = _batches([(m.i, m.j, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j)) for m in pl.used])
+    found = _compute({"gains": [gain(_their_tiles(b, tiles), options, b, basis) for b in batches]}, timings,
+                     scheduler, wall="gains")["gains"]
+    ratios = [(m.i, m.j, r["ratio"], r["pixels"], r["lights"]) for m, r in zip(pl.used, [r for rs, _ in found for r in rs])]
     return estimate_gains(len(tiles), [r[:4] for r in ratios], root=pl.root), ratios
 
 
@@ -242,19 +261,32 @@ def _create_output(plan: dict, tiles, opts: StitchOptions) -> None:
                               dtype=LAYERS[name][1], fill_value=0, compressors=RESULT_CODEC, dimension_names=dims)
 
 
+def _regions(plan: dict, slim: dict) -> dict[tuple[int, int], Any]:
+    """The region tasks (:func:`workers.campaign.stitch_tasks.region_task`), by their chunk of level 1."""
+    region = dask.delayed(st.region_task, pure=False)
+    rows, cols = plan["shape"]
+    span = 2 * plan["chunk"]
+    tasks = {}
+    for ry in range(-(-rows // span)):
+        for rx in range(-(-cols // span)):
+            keys = [f"{cy}.{cx}" for cy, cx in st.region_cells(plan, ry, rx)]
+            used = sorted({n for key in keys for n in plan["chunks"][key]})
+            index = {n: m for m, n in enumerate(used)}
+            reach = {key: [index[n] for n in plan["chunks"][key]] for key in keys}
+            tasks[(ry, rx)] = region(slim, [plan["tiles"][n] for n in used], reach, ry, rx)
+    return tasks
+
+
 def _run_chunks(plan: dict, timings: dict, report, scheduler) -> None:
-    """Step 5: the blend and pyramid tasks, as one graph (a level's chunk runs once its 4 are written)."""
-    blend = dask.delayed(st.blend_task, pure=False)
+    """Step 5: the region and pyramid tasks, as one graph (a level's chunk runs once its 4 are written).
+    A task is given what it needs of the plan and the tiles as its own arguments, not as nodes of the
+    graph: it depends on no other task's data, so the scheduler may run it on any worker."""
     pyramid = dask.delayed(st.pyramid_task, pure=False)
-    slim = _shared({k: v for k, v in plan.items() if k not in ("tiles", "chunks", "report")})
-    nodes = [_shared(t) for t in plan["tiles"]]
-    below = {}
-    for key, reach in plan["chunks"].items():
-        cy, cx = map(int, key.split("."))
-        below[(cy, cx)] = blend(slim, [nodes[n] for n in reach], cy, cx)
+    slim = {k: v for k, v in plan.items() if k not in ("tiles", "chunks", "report")}
+    below = _regions(plan, slim)
     every = list(below.values())
     c = plan["chunk"]
-    for level, (rows, cols) in enumerate(_level_shapes(plan)[1:], start=1):
+    for level, (rows, cols) in enumerate(_level_shapes(plan)[2:], start=2):
         here = {}
         for cy in range(-(-rows // c)):
             for cx in range(-(-cols // c)):
@@ -264,11 +296,14 @@ def _run_chunks(plan: dict, timings: dict, report, scheduler) -> None:
         below = here
     report(0.5, "blend")
     t0 = time.perf_counter()
-    infos = list(dask.compute(*every, scheduler=scheduler))
+    results = list(dask.compute(*every, scheduler=scheduler))
     wall = time.perf_counter() - t0
-    for step, pick in (("blend", lambda i: i["level"] == 0), ("pyramid", lambda i: i["level"] > 0)):
+    infos = [i for r in results for i in (r if isinstance(r, list) else [r])]
+    n_regions = sum(isinstance(r, list) for r in results)
+    for step, pick, tasks in (("blend", lambda i: i["level"] == 0, n_regions),
+                              ("pyramid", lambda i: i["level"] > 0, len(results) - n_regions)):
         mine = [i for i in infos if pick(i)]
-        timings[step] = {"tasks": len(mine), "skipped": sum(i["skipped"] for i in mine),
+        timings[step] = {"tasks": tasks, "chunks": len(mine), "skipped": sum(i["skipped"] for i in mine),
                          "task_seconds": sum(i["seconds"] for i in mine), "read": sum(i["read"] for i in mine),
                          "written": sum(i["written"] for i in mine)}
     timings["blend+pyramid"] = {"wall": wall}

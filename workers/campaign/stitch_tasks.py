@@ -7,10 +7,13 @@ needs straight from the store and writes its part of the mosaic straight to the 
   expected overlap (the whole tiles only when the pair has no hint, or its hint fails and feature
   matching is tried);
 * :func:`gain_task`: one placed pair's luminance ratio over its overlap (:func:`stitching.harmonise.pair_ratio`);
-* :func:`blend_task`: one output chunk of level 0, every layer at once (each tile's footprint on the
-  chunk is made once, :func:`stitching.blend.footprint`);
-* :func:`pyramid_task`: one chunk of level ``k`` of every layer from the 2 x 2 chunks of level ``k - 1``
-  read back from the store.
+* :func:`pair_batch_task`, :func:`gain_batch_task`: a few of those pairs in one task (the pairs of
+  neighbouring tiles: their windows decoded once by the process, fewer tasks for the scheduler);
+* :func:`region_task`: the 2 x 2 output chunks of level 0 under one chunk of level 1, every layer
+  at once (each tile's footprint on a chunk made once, :func:`stitching.blend.footprint`), and that
+  chunk of level 1 reduced from them in memory;
+* :func:`pyramid_task`: one chunk of level ``k`` (2 or more) of every layer from the 2 x 2 chunks of
+  level ``k - 1`` read back from the store.
 
 A chunk task writes, after its chunks, a marker (:func:`write_marker`) holding the CRC-32 of every
 chunk object it wrote; a task finding its marker with every chunk matching it (:func:`marker_ok`)
@@ -46,8 +49,8 @@ from stitching.pyramid import DOWNSAMPLE
 from stitching.registration import registration_layer
 from workers.campaign.stitch_store import CountingStore, on_worker, open_group, read_windows, url_fs, write_regions
 
-__all__ = ["CountingStore", "open_group", "threshold_task", "pair_task", "gain_task", "blend_task",
-           "pyramid_task", "marker_ok", "write_marker", "chunk_key", "tile_spec", "url_fs", "on_worker"]
+__all__ = ["CountingStore", "open_group", "threshold_task", "pair_task", "gain_task", "pair_batch_task",
+           "gain_batch_task", "region_task", "region_cells", "pyramid_task", "marker_ok", "write_marker", "chunk_key", "tile_spec", "url_fs", "on_worker"]
 
 # ---------------------------------------------------------------------------------- registration
 
@@ -197,6 +200,27 @@ def gain_task(tile_i: dict, tile_j: dict, options, transform_ij, angle_i: float,
             "read": read, "written": 0}
 
 
+def _summed(infos) -> dict:
+    return {k: sum(i[k] for i in infos) for k in ("seconds", "read", "written")}
+
+
+def pair_batch_task(tiles: dict, options, pairs: list, params: dict, sigma: float, *found) -> tuple[list, dict]:
+    """Register each ``(i, j, seed_t)`` of ``pairs`` (:func:`pair_task`; ``tiles``: index -> spec of
+    the tiles they name), one task for a few pairs sharing tiles; ``found``: the :func:`threshold_task`
+    results of the sizes of overlap they need. Returns ``([PairMatch or None], info)``."""
+    known = {tuple(r["key"]): (r["threshold"], r["scores"]) for r in found}
+    done = [pair_task({i: tiles[i], j: tiles[j]}, options, i, j, seed_t, known, params, sigma)
+            for i, j, seed_t in pairs]
+    return [m for m, _ in done], _summed([info for _, info in done])
+
+
+def gain_batch_task(tiles: dict, options, pairs: list, basis: str) -> tuple[list, dict]:
+    """The ratio of each ``(i, j, transform_ij, angle_i, angle_j)`` of ``pairs`` (:func:`gain_task`),
+    one task for a few pairs sharing tiles. Returns ``([gain_task's dict], info)``."""
+    done = [gain_task(tiles[i], tiles[j], options, t, a_i, a_j, basis) for i, j, t, a_i, a_j in pairs]
+    return done, _summed(done)
+
+
 # ---------------------------------------------------------------------------------- chunks
 
 def chunk_key(layer: str, level: int, ndim: int, cy: int, cx: int) -> str:
@@ -283,46 +307,99 @@ def _blend_chunk(plan: dict, tiles: list[dict], box) -> tuple[dict[str, np.ndarr
     return out, read
 
 
-def _write_chunk(plan: dict, level: int, cy: int, cx: int, values: dict[str, np.ndarray]) -> tuple[CountingStore, list]:
+def _write_chunk(plan: dict, level: int, cy: int, cx: int, values: dict[str, np.ndarray], *,
+                 keep: bool = True) -> tuple[CountingStore, list]:
+    """Write chunk (cy, cx) of ``level`` of every layer (``keep``: kept decoded in the process for the
+    level above, :func:`workers.campaign.stitch_store.write_regions`)."""
     c = plan["chunk"]
     writes = [(f"{name}/{level}", (Ellipsis, slice(cy * c, cy * c + v.shape[-2]), slice(cx * c, cx * c + v.shape[-1])), v)
               for name, v in values.items()]
-    store = write_regions(plan["out"], plan["options"], writes, token=plan["id"], keep=True)
+    store = write_regions(plan["out"], plan["options"], writes, token=plan["id"], keep=keep)
     return store, [chunk_key(name, level, v.ndim, cy, cx) for name, v in values.items()]
 
 
-def blend_task(plan: dict, tiles: list[dict], cy: int, cx: int) -> dict:
-    """Blend chunk (cy, cx) of level 0 of every layer from ``tiles`` (those reaching it) and write it."""
-    on_worker()
+def _skipped(level: int, t0: float) -> dict:
+    return {"level": level, "skipped": True, "seconds": time.perf_counter() - t0, "read": 0, "written": 0}
+
+
+def _blend_one(plan: dict, tiles: list[dict], cy: int, cx: int) -> tuple[dict, dict | None]:
+    """Chunk (cy, cx) of level 0 of every layer blended from ``tiles`` (those reaching it) and written:
+    its info and its values (None when its marker checks and it is left as it is)."""
     t0 = time.perf_counter()
     if marker_ok(plan, 0, cy, cx) is not None:
-        return {"level": 0, "skipped": True, "seconds": time.perf_counter() - t0, "read": 0, "written": 0}
+        return _skipped(0, t0), None
     c = plan["chunk"]
     rows, cols = plan["shape"]
     box = (cy * c, min(rows, (cy + 1) * c), cx * c, min(cols, (cx + 1) * c))
     values, read = _blend_chunk(plan, tiles, box)
-    store, keys = _write_chunk(plan, 0, cy, cx, values)
+    store, keys = _write_chunk(plan, 0, cy, cx, values, keep=False)
     write_marker(plan, 0, cy, cx, store, keys)
     return {"level": 0, "skipped": False, "seconds": time.perf_counter() - t0, "read": read,
-            "written": store.written}
+            "written": store.written}, values
 
 
-def pyramid_task(plan: dict, level: int, cy: int, cx: int, *below) -> dict:
-    """Chunk (cy, cx) of ``level`` of every layer, from the 2 x 2 chunks of ``level - 1`` in the store
-    (``below``: those chunks' tasks, so this one runs after them)."""
+def region_cells(plan: dict, ry: int, rx: int) -> list[tuple[int, int]]:
+    """The chunks (cy, cx) of level 0 under chunk (ry, rx) of level 1 (2 x 2, fewer at the edges)."""
+    c = plan["chunk"]
+    rows, cols = plan["shape"]
+    return [(cy, cx) for cy in (2 * ry, 2 * ry + 1) for cx in (2 * rx, 2 * rx + 1) if cy * c < rows and cx * c < cols]
+
+
+def region_task(plan: dict, tiles: list[dict], reach: dict[str, list[int]], ry: int, rx: int) -> list[dict]:
+    """The chunks of level 0 under chunk (ry, rx) of level 1 (:func:`region_cells`), each blended from
+    the tiles reaching it (``reach``: chunk key ``"cy.cx"`` -> indices into ``tiles``) and written,
+    then, when the mosaic has a level 1, its chunk (ry, rx) reduced from them in memory and written:
+    the tiles' windows read once for the four, level 0 never read back. The chunks' infos."""
     on_worker()
+    cells = region_cells(plan, ry, rx)
+    infos, made = [], []
+    for cy, cx in cells:
+        info, values = _blend_one(plan, [tiles[n] for n in reach[f"{cy}.{cx}"]], cy, cx)
+        infos.append(info)
+        made.append(values)
+    if plan["levels"] > 1:
+        infos.append(_level_up(plan, 1, ry, rx, dict(zip(cells, made))))
+    return infos
+
+
+def _assembled(plan: dict, made: dict[tuple[int, int], dict]) -> dict[str, np.ndarray]:
+    """Every layer over the chunks ``made`` ((cy, cx) -> values), as the store would give them back."""
+    rows = sorted({cy for cy, _ in made})
+    out = {}
+    for name in plan["layers"]:
+        dtype, lead = np.dtype(LAYERS[name][1]), tuple(plan["lead"][name])
+        part = {cell: np.broadcast_to(np.asarray(v[name], dtype), lead + v[name].shape[-2:]) for cell, v in made.items()}
+        out[name] = np.concatenate([np.concatenate([part[cell] for cell in sorted(part) if cell[0] == cy], axis=-1)
+                                    for cy in rows], axis=-2)
+    return out
+
+
+def _level_up(plan: dict, level: int, cy: int, cx: int, made: dict | None = None) -> dict:
+    """Chunk (cy, cx) of ``level`` of every layer, the 2 x 2 reduction of the chunks of ``level - 1``
+    under it: those ``made`` in memory when every one is there, else read back from the store."""
     t0 = time.perf_counter()
     if marker_ok(plan, level, cy, cx) is not None:
-        return {"level": level, "skipped": True, "seconds": time.perf_counter() - t0, "read": 0, "written": 0}
-    c = plan["chunk"]
-    box = (Ellipsis, slice(2 * cy * c, 2 * (cy + 1) * c), slice(2 * cx * c, 2 * (cx + 1) * c))
-    blocks, read = read_windows([(plan["out"], plan["id"], f"{name}/{level - 1}", box) for name in plan["layers"]],
-                                plan["options"], cache="peek")
-    values = {name: downsample_block(block, DOWNSAMPLE.get(name, "mean")) for name, block in zip(plan["layers"], blocks)}
+        return _skipped(level, t0)
+    if made and all(v is not None for v in made.values()):
+        blocks, read = _assembled(plan, made), 0
+    else:
+        c = plan["chunk"]
+        box = (Ellipsis, slice(2 * cy * c, 2 * (cy + 1) * c), slice(2 * cx * c, 2 * (cx + 1) * c))
+        found, read = read_windows([(plan["out"], plan["id"], f"{name}/{level - 1}", box) for name in plan["layers"]],
+                                   plan["options"], cache="peek")
+        blocks = dict(zip(plan["layers"], found))
+    values = {name: downsample_block(block, DOWNSAMPLE.get(name, "mean")) for name, block in blocks.items()}
     out_store, keys = _write_chunk(plan, level, cy, cx, values)
     write_marker(plan, level, cy, cx, out_store, keys)
     return {"level": level, "skipped": False, "seconds": time.perf_counter() - t0, "read": read,
             "written": out_store.written}
+
+
+def pyramid_task(plan: dict, level: int, cy: int, cx: int, *below) -> dict:
+    """Chunk (cy, cx) of ``level`` (2 or more) of every layer, from the 2 x 2 chunks of ``level - 1`` in
+    the store (``below``: those chunks' tasks, so this one runs after them)."""
+    on_worker()
+    return _level_up(plan, level, cy, cx)
 
 
 def tile_spec(url: str, result: Result, exclude, *, first: bool = False) -> dict:
