@@ -22,9 +22,11 @@ flat with the number of tiles.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import logging
 import time
+import uuid
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -129,6 +131,15 @@ def _compute(steps: dict[str, list], timings: dict, scheduler, wall: str) -> dic
     return out
 
 
+def _named(fn, run: str):
+    """``fn`` as a maker of dask tasks keyed ``<fn>-<run>-<n>``, ``n`` counting up in the order they
+    are made (neighbouring pairs and regions one after the other): dask orders tasks that depend on
+    nothing by their keys, so a worker takes them in that order and finds the tiles it decoded for
+    the last one still in its cache."""
+    task, count = dask.delayed(fn, pure=False), itertools.count()
+    return lambda *args: task(*args, dask_key_name=f"{fn.__name__}-{run}-{next(count):06d}")
+
+
 def _batches(pairs: list) -> list[list]:
     """``pairs`` ((i, j, ...), in the order of ``i``) cut into runs of :data:`PAIRS_PER_TASK`."""
     return [pairs[k:k + PAIRS_PER_TASK] for k in range(0, len(pairs), PAIRS_PER_TASK)]
@@ -139,7 +150,7 @@ def _their_tiles(batch: list, tiles: list) -> dict:
     return {k: tiles[k] for k in sorted({k for pair in batch for k in pair[:2]})}
 
 
-def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, report, scheduler):
+def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, report, scheduler, run: str):
     """Step 2: thresholds and pairs as tasks of one graph (a batch of pairs waits only for the
     thresholds of its sizes of overlap), the placement here."""
     shapes = [tuple(t["shape"]) for t in tiles]
@@ -148,9 +159,9 @@ def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, 
     params = {k: getattr(p, k) for k in AlignParams.__dataclass_fields__}
     size_key = {pair: Thresholds.key(footprint_overlap(shapes[pair[0]], shapes[pair[1]], t))
                 for pair, t in candidates.items() if t is not None}
-    thr_task = dask.delayed(st.threshold_task, pure=False)
+    thr_task = _named(st.threshold_task, run)
     thr = {key: thr_task(tiles, options, key, params, opts.sigma) for key in sorted(set(size_key.values()))}
-    pair = dask.delayed(st.pair_batch_task, pure=False)
+    pair = _named(st.pair_batch_task, run)
     batches = _batches([(i, j, None if t is None else t.tolist()) for (i, j), t in candidates.items()])
     found = _compute({"thresholds": list(thr.values()), "registration": [
         pair(_their_tiles(b, tiles), options, b, params, opts.sigma,
@@ -174,16 +185,20 @@ def _threshold_here(tiles, options, key, params, sigma):
     return r["threshold"], r["scores"]
 
 
-def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings, scheduler) -> tuple[np.ndarray, list]:
-    """Step 3: tasks of a few placed pairs each for their ratios; the gains solved here."""
+def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings, scheduler, run: str
+           ) -> tuple[np.ndarray, list]:
+    """Step 3: tasks of a few placed pairs each (neighbours together) for their ratios; the gains
+    solved here."""
     pl = alignment.placement
     if not opts.gains:
         return np.ones(len(tiles)), []
-    gain = dask.delayed(st.gain_batch_task, pure=False)
-    batches = _batches([(m.i, m.j, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j)) for m in pl.used])
+    gain = _named(st.gain_batch_task, run)
+    order = sorted(range(len(pl.used)), key=lambda k: (pl.used[k].i, pl.used[k].j))
+    batches = _batches([(m.i, m.j, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j)) for m in (pl.used[k] for k in order)])
     found = _compute({"gains": [gain(_their_tiles(b, tiles), options, b, basis) for b in batches]}, timings,
                      scheduler, wall="gains")["gains"]
-    ratios = [(m.i, m.j, r["ratio"], r["pixels"], r["lights"]) for m, r in zip(pl.used, [r for rs, _ in found for r in rs])]
+    by_pair = dict(zip(order, [r for rs, _ in found for r in rs]))
+    ratios = [(m.i, m.j, by_pair[k]["ratio"], by_pair[k]["pixels"], by_pair[k]["lights"]) for k, m in enumerate(pl.used)]
     return estimate_gains(len(tiles), [r[:4] for r in ratios], root=pl.root), ratios
 
 
@@ -191,10 +206,11 @@ def _make_plan(tiles, names, hints, opts: StitchOptions, options, identity, stat
                side, scheduler) -> dict:
     """Steps 2-4: align, harmonise and lay out the chunks; the plan every chunk task is given."""
     p = AlignParams(min_overlap=opts.min_overlap, max_residual=opts.max_residual, max_shift=opts.max_shift)
-    alignment = _align(tiles, hints, p, opts, options, timings, report, scheduler)
+    run = uuid.uuid4().hex[:12]
+    alignment = _align(tiles, hints, p, opts, options, timings, report, scheduler, run)
     pl = alignment.placement
     basis = tiles[0]["basis"]
-    gains, ratios = _gains(tiles, alignment, opts, basis, options, timings, scheduler)
+    gains, ratios = _gains(tiles, alignment, opts, basis, options, timings, scheduler, run)
     scales = np.array([t["scale"] for t in tiles])
     out_scale = float(max(gains[k] * scales[k] for k in pl.placed))
     factors = {k: float(gains[k] * scales[k] / out_scale) for k in pl.placed}
@@ -261,9 +277,9 @@ def _create_output(plan: dict, tiles, opts: StitchOptions) -> None:
                               dtype=LAYERS[name][1], fill_value=0, compressors=RESULT_CODEC, dimension_names=dims)
 
 
-def _regions(plan: dict, slim: dict) -> dict[tuple[int, int], Any]:
+def _regions(plan: dict, slim: dict, run: str) -> dict[tuple[int, int], Any]:
     """The region tasks (:func:`workers.campaign.stitch_tasks.region_task`), by their chunk of level 1."""
-    region = dask.delayed(st.region_task, pure=False)
+    region = _named(st.region_task, run)
     rows, cols = plan["shape"]
     span = 2 * plan["chunk"]
     tasks = {}
@@ -281,9 +297,10 @@ def _run_chunks(plan: dict, timings: dict, report, scheduler) -> None:
     """Step 5: the region and pyramid tasks, as one graph (a level's chunk runs once its 4 are written).
     A task is given what it needs of the plan and the tiles as its own arguments, not as nodes of the
     graph: it depends on no other task's data, so the scheduler may run it on any worker."""
-    pyramid = dask.delayed(st.pyramid_task, pure=False)
+    run = uuid.uuid4().hex[:12]
+    pyramid = _named(st.pyramid_task, run)
     slim = {k: v for k, v in plan.items() if k not in ("tiles", "chunks", "report")}
-    below = _regions(plan, slim)
+    below = _regions(plan, slim, run)
     every = list(below.values())
     c = plan["chunk"]
     for level, (rows, cols) in enumerate(_level_shapes(plan)[2:], start=2):

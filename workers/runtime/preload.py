@@ -1,7 +1,8 @@
 """Imported by every worker of tessera's local cluster when it starts (dask ``preload``).
 
 The fit's modules and the fused kernels (:mod:`pipeline.fastfit`, :mod:`pipeline.fastproject`:
-numba's cached machine code) are loaded while the cluster comes up, in parallel with the client's own set-up, instead of
+numba's cached machine code), and the stitch's tasks (:mod:`workers.campaign.stitch_tasks`, with
+zarr and the stitcher), are loaded while the cluster comes up, in parallel with the client's own set-up, instead of
 inside the first task of each worker.
 """
 
@@ -13,6 +14,7 @@ import pipeline.blockwise  # noqa: F401
 import pipeline.fit  # noqa: F401
 import workers.fit.run  # noqa: F401
 import workers.capture.ingest  # noqa: F401
+import workers.campaign.stitch_tasks  # noqa: F401
 from pipeline import fastfit, fastproject
 from pipeline.rbf import RBFModel
 
