@@ -108,11 +108,33 @@ def test_a_rerun_resumes_from_the_chunks_written_and_checked(tiles, reference, t
     (out / lost).unlink()
     info = _stitch(tiles, out)
     blend = info["timings"]["blend"]
-    assert blend["skipped"] == blend["tasks"] - 2
-    assert info["timings"]["pyramid"]["skipped"] == info["timings"]["pyramid"]["tasks"]
+    assert blend["skipped"] == blend["chunks"] - 2
+    assert info["timings"]["pyramid"]["skipped"] == info["timings"]["pyramid"]["chunks"]
     assert "registration" not in info["timings"]  # the plan was reused: no pair registered again
     a, b = _arrays(ref), _arrays(out)
     assert a.keys() == b.keys()
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_a_chunk_of_level_1_lost_is_made_again_from_level_0_read_back(tiles, reference, tmp_path, monkeypatch):
+    """A region task makes its chunk of level 1 from the level-0 chunks it blended, in memory; when
+    those were already written and checked (a re-run), it reads them back from the store instead."""
+    ref, _ = reference
+    out = tmp_path / "m.zarr"
+    with monkeypatch.context() as m:
+        m.setattr(stitchjob, "_finish", lambda *a, **k: (_ for _ in ()).throw(Interrupt()))
+        with pytest.raises(Interrupt):
+            _stitch(tiles, out)
+    marker = sorted(Path(f"{out}.stitch/chunks/1").glob("*.json"))[0]
+    lost = [k for k, crc in json.loads(marker.read_text())["chunks"].items() if crc is not None]
+    for key in lost:
+        (out / key).unlink()
+    info = _stitch(tiles, out)
+    steps = info["timings"]
+    assert steps["blend"]["skipped"] == steps["blend"]["chunks"]  # level 0 kept, not blended again
+    assert steps["pyramid"]["skipped"] == steps["pyramid"]["chunks"] - 1 and steps["pyramid"]["read"] > 0
+    a, b = _arrays(ref), _arrays(out)
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
@@ -183,9 +205,10 @@ def test_two_stitches_on_two_clients_in_two_threads_keep_to_their_own_and_leave_
         assert not errors, errors
         for name, client in (("a", a), ("b", b)):
             keys = [str(t["key"]) for t in client.get_task_stream()]
-            blends = sum(k.startswith("blend_task") for k in keys)
-            assert blends == infos[name]["timings"]["blend"]["tasks"] > 0, (name, blends)
-            assert sum(k.startswith("pair_task") for k in keys) == infos[name]["timings"]["registration"]["tasks"]
+            regions = sum(k.startswith("region_task") for k in keys)
+            assert regions == infos[name]["timings"]["blend"]["tasks"] > 0, (name, regions)
+            pairs = sum(k.startswith("pair_batch_task") for k in keys)
+            assert pairs == infos[name]["timings"]["registration"]["tasks"] > 0, (name, pairs)
     assert seen and all(s == before for s in seen), set(map(str, seen))
     assert dask.config.get("scheduler", None) == before
     want = _arrays(ref)

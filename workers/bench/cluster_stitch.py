@@ -94,12 +94,17 @@ def _med(runs: list[dict], key: str) -> float:
     return statistics.median(values) if values else float("nan")
 
 
+def _zero_nan(v: float) -> float:
+    """0 for a step's wall time not measured apart (the thresholds run in the registration's graph)."""
+    return 0.0 if math.isnan(v) else v
+
+
 def stitch_rows(runs: list[dict]) -> tuple[list[str], list[list]]:
     """The stitch table: per worker count, medians of the stitch's wall, its steps and its bytes."""
     header = ["workers", "runs", "mosaic (Mpx)", "stitch wall (s)", "s / Mpx", "speed-up", "worker CPU (core-s)",
               "registration + thresholds wall (s)", "gains wall (s)", "blend + pyramid wall (s)",
               "task core-s: registration / gains / blend / pyramid", "store read / written (MB)",
-              "job RSS: start / peak (MiB)", "job scratch (kB)", "peak RSS per worker (MiB)",
+              "job RSS: start / peak (MiB)", "job scratch (kB)", "peak RSS per worker: stitch / export (MiB)",
               "export wall (s): ranges / images", "export worker CPU (core-s)", "export written (MB)"]
     counts = sorted({r["workers"] for r in runs})
     base = None
@@ -115,11 +120,12 @@ def stitch_rows(runs: list[dict]) -> tuple[list[str], list[list]]:
         written = sum(_med(rs, f"{s}:written") for s in ("blend", "pyramid"))
         rows.append([n, len(rs), round(mpx, 2), round(wall, 1), round(wall / mpx, 2), round(base / wall, 2),
                      round(_med(rs, "stitch_cpu"), 1),
-                     round(_med(rs, "thresholds:wall") + _med(rs, "registration:wall"), 1),
+                     round(_med(rs, "registration:wall") + _zero_nan(_med(rs, "thresholds:wall")), 1),
                      round(_med(rs, "gains:wall"), 1), round(_med(rs, "blend+pyramid:wall"), 1),
                      " / ".join(f"{c:.1f}" for c in core), f"{read / 1e6:.0f} / {written / 1e6:.0f}",
                      f"{_med(rs, 'job_rss_start') / 2**20:.0f} / {_med(rs, 'job_rss_peak') / 2**20:.0f}",
-                     round(_med(rs, "job_disk") / 1e3, 1), round(_med(rs, "peak_worker") / 2**20),
+                     round(_med(rs, "job_disk") / 1e3, 1),
+                     f"{_med(rs, 'peak_worker') / 2**20:.0f} / {_med(rs, 'export_peak_worker') / 2**20:.0f}",
                      f"{_med(rs, 'export-ranges:wall'):.1f} / {_med(rs, 'export-images:wall'):.1f}",
                      round(_med(rs, "export_cpu"), 1), round(_med(rs, "export-images:written") / 1e6, 1)])
     return header, rows
@@ -232,12 +238,13 @@ def stitch_grid(folder, rows: int, cols: int, counts: list[int], repeats: int, c
                                         base_attrs=opened[0].attrs, scheduler=client)
                     wall = time.perf_counter() - t0
                 cpu = _worker_cpu(client) - cpu0
+                peaks = client.run(peak_rss)  # the stitch's, before the export's
                 exported = {}
                 if export:
                     with dask.config.set(scheduler=client.get):  # the export runs on dask's current scheduler
                         exported = export_run(out, folder / f"export-{rows}x{cols}-{n}-{rep}")
                     exported["export_cpu"] = _worker_cpu(client) - cpu0 - cpu
-                peaks = client.run(peak_rss)
+                    exported["export_peak_worker"] = max(client.run(peak_rss).values())
             run = {"workers": n, "tiles": rows * cols, "stitch": wall, "stitch_cpu": cpu,
                    "mosaic_px": info["mosaic_px"], "job_rss_start": rss.start, "job_rss_peak": rss.peak,
                    "job_disk": 0, "peak_worker": max(peaks.values())}

@@ -27,6 +27,7 @@ import json
 import logging
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -93,7 +94,6 @@ def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=N
     if plan is None or plan.get("identity") != identity:
         plan = _make_plan(tiles, names, hints, opts, options, identity, state, out_url, timings, report, side,
                           scheduler)
-        _create_output(plan, tiles, opts)
         _write_bytes(f"{state}/plan.json", options, json.dumps(plan).encode())
     else:
         logger.info("resuming the stitch of %s from its plan", out_url)
@@ -210,13 +210,17 @@ def _make_plan(tiles, names, hints, opts: StitchOptions, options, identity, stat
     alignment = _align(tiles, hints, p, opts, options, timings, report, scheduler, run)
     pl = alignment.placement
     basis = tiles[0]["basis"]
-    gains, ratios = _gains(tiles, alignment, opts, basis, options, timings, scheduler, run)
+    probe = [TileSource(np.empty((0,) + tuple(tiles[k]["shape"])), pl.transforms[k]) for k in pl.placed]
+    shape, shift = mosaic_extent(probe)
+    grid = _grid(out_url, options, shape, opts, tiles)
+    with ThreadPoolExecutor(1) as pool:  # the output's empty arrays made here while the tasks harmonise
+        made = pool.submit(_create_output, grid, tiles)
+        gains, ratios = _gains(tiles, alignment, opts, basis, options, timings, scheduler, run)
+        made.result()
     scales = np.array([t["scale"] for t in tiles])
     out_scale = float(max(gains[k] * scales[k] for k in pl.placed))
     factors = {k: float(gains[k] * scales[k] / out_scale) for k in pl.placed}
     report(0.45, "gains")
-    probe = [TileSource(np.empty((0,) + tuple(tiles[k]["shape"])), pl.transforms[k]) for k in pl.placed]
-    shape, shift = mosaic_extent(probe)
     transforms = {k: shift @ pl.transforms[k] for k in pl.placed}
     flag_bits = dict(tiles[0]["flag_bits"] or {})
     if OUTSIDE_FLAG not in flag_bits:
@@ -229,29 +233,39 @@ def _make_plan(tiles, names, hints, opts: StitchOptions, options, identity, stat
                          transforms, gains, factors, ratios, opts, shift)
     if side is not None:
         side(alignment, info)
-    layers = list(tiles[0]["layers"])
+    layers = grid["layers"]
     keep = ("url", "token", "shape", "exclude")  # what a chunk task needs of a tile (no lights: many chunks)
     placed = [{**{f: tiles[k][f] for f in keep}, "transform": transforms[k].tolist(), "factor": factors[k],
                "angle": pl.angle(k)} for k in pl.placed]
-    c = int(opts.chunk)
-    boxes = [tile_bbox(t["shape"], np.asarray(t["transform"])) for t in placed]
-    chunks = {}
-    for cy in range(-(-shape[0] // c)):
-        for cx in range(-(-shape[1] // c)):
-            reach = [n for n, (x0, x1, y0, y1) in enumerate(boxes)
-                     if x0 - 2 < (cx + 1) * c and x1 + 2 > cx * c and y0 - 2 < (cy + 1) * c and y1 + 2 > cy * c]
-            chunks[f"{cy}.{cx}"] = reach
-    levels = n_levels(shape, c)
-    if opts.max_levels is not None:
-        levels = max(1, min(levels, int(opts.max_levels)))
-    return {"identity": identity, "id": identity, "out": out_url, "options": dict(options or {}),
-            "markers": f"{state}/chunks", "shape": list(shape), "chunk": c, "levels": levels, "layers": layers,
-            "basis": basis, "feather": float(opts.feather or 1e9), "tiles": placed, "chunks": chunks,
+    return {**grid, "identity": identity, "id": identity, "markers": f"{state}/chunks", "basis": basis,
+            "feather": float(opts.feather or 1e9), "tiles": placed, "chunks": _chunk_reach(placed, shape, grid["chunk"]),
             "lead": {name: list(tiles[0]["lead"][name]) for name in layers},
             "classify": "classes" in layers and "mean" in layers and root_thr is not None,
             "thresholds": mosaic_thr, "flag_bits": flag_bits, "outside_value": 1 << int(flag_bits[OUTSIDE_FLAG]),
             "sphere_value": 1 << int(flag_bits[SPHERE_FLAG]) if SPHERE_FLAG in flag_bits else 0,
             "luminance_scale": out_scale, "report": info}
+
+
+def _grid(out_url: str, options, shape, opts: StitchOptions, tiles) -> dict:
+    """The output's arrays: where, the mosaic's shape, its chunk, levels and layers."""
+    c = int(opts.chunk)
+    levels = n_levels(shape, c)
+    if opts.max_levels is not None:
+        levels = max(1, min(levels, int(opts.max_levels)))
+    return {"out": out_url, "options": dict(options or {}), "shape": list(shape), "chunk": c, "levels": levels,
+            "layers": list(tiles[0]["layers"])}
+
+
+def _chunk_reach(placed: list[dict], shape, c: int) -> dict[str, list[int]]:
+    """Per output chunk ``"cy.cx"``, the placed tiles whose box (2 px wider) reaches it."""
+    boxes = [tile_bbox(t["shape"], np.asarray(t["transform"])) for t in placed]
+    chunks = {}
+    for cy in range(-(-shape[0] // c)):
+        for cx in range(-(-shape[1] // c)):
+            chunks[f"{cy}.{cx}"] = [n for n, (x0, x1, y0, y1) in enumerate(boxes)
+                                    if x0 - 2 < (cx + 1) * c and x1 + 2 > cx * c and y0 - 2 < (cy + 1) * c
+                                    and y1 + 2 > cy * c]
+    return chunks
 
 
 def _level_shapes(plan: dict) -> list[tuple[int, int]]:
@@ -263,8 +277,9 @@ def _level_shapes(plan: dict) -> list[tuple[int, int]]:
     return out
 
 
-def _create_output(plan: dict, tiles, opts: StitchOptions) -> None:
-    """Every layer's levels as empty arrays (metadata only: the chunk tasks fill them)."""
+def _create_output(plan: dict, tiles) -> None:
+    """Every layer's levels as empty arrays (metadata only: the chunk tasks fill them); ``plan``:
+    at least its :func:`_grid`."""
     group, _ = st.open_group(plan["out"], plan["options"], mode="w")
     c = plan["chunk"]
     lead = tiles[0]["lead"]
