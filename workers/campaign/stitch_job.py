@@ -134,8 +134,8 @@ def _compute(steps: dict[str, list], timings: dict, scheduler, wall: str) -> dic
 def _named(fn, run: str):
     """``fn`` as a maker of dask tasks keyed ``<fn>-<run>-<n>``, ``n`` counting up in the order they
     are made (neighbouring pairs and regions one after the other): dask orders tasks that depend on
-    nothing by their keys, so a worker takes them in that order and finds the tiles it decoded for
-    the last one still in its cache."""
+    nothing by their keys (the highest first), so a worker takes neighbours one after the other and
+    finds the tiles it decoded for the last one still in its cache."""
     task, count = dask.delayed(fn, pure=False), itertools.count()
     return lambda *args: task(*args, dask_key_name=f"{fn.__name__}-{run}-{next(count):06d}")
 
@@ -162,7 +162,9 @@ def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, 
     thr_task = _named(st.threshold_task, run)
     thr = {key: thr_task(tiles, options, key, params, opts.sigma) for key in sorted(set(size_key.values()))}
     pair = _named(st.pair_batch_task, run)
-    batches = _batches([(i, j, None if t is None else t.tolist()) for (i, j), t in candidates.items()])
+    # the pairs of one size of overlap together (a batch then waits for one threshold), in tile order
+    order = sorted(candidates, key=lambda ij: (ij not in size_key, size_key.get(ij, (0, 0)), ij))
+    batches = _batches([(i, j, None if candidates[(i, j)] is None else candidates[(i, j)].tolist()) for i, j in order])
     found = _compute({"thresholds": list(thr.values()), "registration": [
         pair(_their_tiles(b, tiles), options, b, params, opts.sigma,
              *[thr[k] for k in sorted({size_key[(i, j)] for i, j, _ in b if (i, j) in size_key})])
@@ -171,7 +173,8 @@ def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, 
     report(0.1, "thresholds")
     thresholds = Thresholds(None, p, known=known,
                             compute=lambda key: _threshold_here(tiles, options, key, params, opts.sigma))
-    matches = [m for ms, _ in found["registration"] for m in ms]
+    by_pair = dict(zip(order, [m for ms, _ in found["registration"] for m in ms]))
+    matches = [by_pair[ij] for ij in candidates]
     alignment = judge_and_place(matches, candidates, shapes, hints, thresholds, p)
     if not alignment.placement.placed:
         raise StitchError("no tile could be placed; check the campaign's positions and overlaps")
@@ -298,8 +301,10 @@ def _regions(plan: dict, slim: dict, run: str) -> dict[tuple[int, int], Any]:
     rows, cols = plan["shape"]
     span = 2 * plan["chunk"]
     tasks = {}
-    for ry in range(-(-rows // span)):
-        for rx in range(-(-cols // span)):
+    # made from the last region back: dask takes them from the highest key, the first region, on,
+    # and the edge's smaller regions come last
+    for ry in reversed(range(-(-rows // span))):
+        for rx in reversed(range(-(-cols // span))):
             keys = [f"{cy}.{cx}" for cy, cx in st.region_cells(plan, ry, rx)]
             used = sorted({n for key in keys for n in plan["chunks"][key]})
             index = {n: m for m, n in enumerate(used)}
