@@ -86,17 +86,21 @@ class Interrupt(Exception):
     pass
 
 
-def test_a_rerun_resumes_from_the_chunks_written_and_checked(tiles, reference, tmp_path, monkeypatch):
-    ref, _ = reference
-    out = tmp_path / "m.zarr"
-
+def _interrupted(tiles, out: Path, monkeypatch) -> None:
+    """A stitch into ``out`` interrupted after its chunks, before the metadata."""
     def stop(*args, **kwargs):
         raise Interrupt()
 
     with monkeypatch.context() as m:
-        m.setattr(stitchjob, "_finish", stop)  # interrupted after the chunks, before the metadata
+        m.setattr(stitchjob, "_finish", stop)
         with pytest.raises(Interrupt):
             _stitch(tiles, out)
+
+
+def test_a_rerun_resumes_from_the_chunks_written_and_checked(tiles, reference, tmp_path, monkeypatch):
+    ref, _ = reference
+    out = tmp_path / "m.zarr"
+    _interrupted(tiles, out, monkeypatch)
     markers = sorted(Path(f"{out}.stitch/chunks/0").glob("*.json"))
     assert len(markers) > 2
     # one chunk cut short (a half-written object), one lost: both are made again, the others kept
@@ -122,10 +126,7 @@ def test_a_chunk_of_level_1_lost_is_made_again_from_level_0_read_back(tiles, ref
     those were already written and checked (a re-run), it reads them back from the store instead."""
     ref, _ = reference
     out = tmp_path / "m.zarr"
-    with monkeypatch.context() as m:
-        m.setattr(stitchjob, "_finish", lambda *a, **k: (_ for _ in ()).throw(Interrupt()))
-        with pytest.raises(Interrupt):
-            _stitch(tiles, out)
+    _interrupted(tiles, out, monkeypatch)
     marker = sorted(Path(f"{out}.stitch/chunks/1").glob("*.json"))[0]
     lost = [k for k, crc in json.loads(marker.read_text())["chunks"].items() if crc is not None]
     for key in lost:
