@@ -3,8 +3,9 @@ given (a distributed client's workers, or the threads of this process), read lik
 
 1. open the tiles' metadata (attrs, layers, shapes: no pixels) and check they fit together;
 2. align: one task per size of overlap for its acceptance threshold, one task per few candidate
-   pairs (:data:`PAIRS_PER_TASK`) reading the two tiles' windows around each overlap (:mod:`workers.campaign.stitch_tasks`); the global
-   placement is one small solve here (:func:`stitching.align.judge_and_place`);
+   pairs (:data:`PAIRS_PER_TASK`) reading the two tiles' windows around each overlap
+   (:mod:`workers.campaign.stitch_tasks`); the global placement is one small solve here
+   (:func:`stitching.align.judge_and_place`);
 3. harmonise: one task per few placed pairs for their luminance ratios; the gains are one small solve here;
 4. the plan (placement, gains, mosaic extent, chunks and the tiles reaching each) is written to
    ``<out>.stitch/plan.json``; a re-run with the same tiles reuses it;
@@ -27,8 +28,8 @@ import json
 import logging
 import time
 import uuid
-from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -109,7 +110,7 @@ def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=N
 
 
 #: candidate or placed pairs registered (or harmonised) by one task: the pairs of neighbouring tiles,
-#: their windows decoded once by the process, and a tenth of the tasks for the scheduler
+#: their windows decoded once by the process, and an eighth of the tasks for the scheduler
 PAIRS_PER_TASK = 8
 
 
@@ -141,7 +142,7 @@ def _named(fn, run: str):
 
 
 def _batches(pairs: list) -> list[list]:
-    """``pairs`` ((i, j, ...), in the order of ``i``) cut into runs of :data:`PAIRS_PER_TASK`."""
+    """``pairs`` ((i, j, ...), neighbours next to each other) cut into runs of :data:`PAIRS_PER_TASK`."""
     return [pairs[k:k + PAIRS_PER_TASK] for k in range(0, len(pairs), PAIRS_PER_TASK)]
 
 
@@ -197,11 +198,13 @@ def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings, 
         return np.ones(len(tiles)), []
     gain = _named(st.gain_batch_task, run)
     order = sorted(range(len(pl.used)), key=lambda k: (pl.used[k].i, pl.used[k].j))
-    batches = _batches([(m.i, m.j, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j)) for m in (pl.used[k] for k in order)])
+    batches = _batches([(m.i, m.j, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j))
+                        for m in (pl.used[k] for k in order)])
     found = _compute({"gains": [gain(_their_tiles(b, tiles), options, b, basis) for b in batches]}, timings,
                      scheduler, wall="gains")["gains"]
     by_pair = dict(zip(order, [r for rs, _ in found for r in rs]))
-    ratios = [(m.i, m.j, by_pair[k]["ratio"], by_pair[k]["pixels"], by_pair[k]["lights"]) for k, m in enumerate(pl.used)]
+    ratios = [(m.i, m.j, by_pair[k]["ratio"], by_pair[k]["pixels"], by_pair[k]["lights"])
+              for k, m in enumerate(pl.used)]
     return estimate_gains(len(tiles), [r[:4] for r in ratios], root=pl.root), ratios
 
 
@@ -241,7 +244,8 @@ def _make_plan(tiles, names, hints, opts: StitchOptions, options, identity, stat
     placed = [{**{f: tiles[k][f] for f in keep}, "transform": transforms[k].tolist(), "factor": factors[k],
                "angle": pl.angle(k)} for k in pl.placed]
     return {**grid, "identity": identity, "id": identity, "markers": f"{state}/chunks", "basis": basis,
-            "feather": float(opts.feather or 1e9), "tiles": placed, "chunks": _chunk_reach(placed, shape, grid["chunk"]),
+            "feather": float(opts.feather or 1e9), "tiles": placed,
+            "chunks": _chunk_reach(placed, shape, grid["chunk"]),
             "lead": {name: list(tiles[0]["lead"][name]) for name in layers},
             "classify": "classes" in layers and "mean" in layers and root_thr is not None,
             "thresholds": mosaic_thr, "flag_bits": flag_bits, "outside_value": 1 << int(flag_bits[OUTSIDE_FLAG]),

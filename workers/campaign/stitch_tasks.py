@@ -50,7 +50,8 @@ from stitching.registration import registration_layer
 from workers.campaign.stitch_store import CountingStore, on_worker, open_group, read_windows, url_fs, write_regions
 
 __all__ = ["CountingStore", "open_group", "threshold_task", "pair_task", "gain_task", "pair_batch_task",
-           "gain_batch_task", "region_task", "region_cells", "pyramid_task", "marker_ok", "write_marker", "chunk_key", "tile_spec", "url_fs", "on_worker"]
+           "gain_batch_task", "region_task", "region_cells", "pyramid_task", "marker_ok", "write_marker",
+           "chunk_key", "tile_spec", "url_fs", "on_worker"]
 
 # ---------------------------------------------------------------------------------- registration
 
@@ -368,7 +369,8 @@ def _assembled(plan: dict, made: dict[tuple[int, int], dict]) -> dict[str, np.nd
     out = {}
     for name in plan["layers"]:
         dtype, lead = np.dtype(LAYERS[name][1]), tuple(plan["lead"][name])
-        part = {cell: np.broadcast_to(np.asarray(v[name], dtype), lead + v[name].shape[-2:]) for cell, v in made.items()}
+        part = {cell: np.broadcast_to(np.asarray(v[name], dtype), lead + v[name].shape[-2:])
+                for cell, v in made.items()}
         out[name] = np.concatenate([np.concatenate([part[cell] for cell in sorted(part) if cell[0] == cy], axis=-1)
                                     for cy in rows], axis=-2)
     return out
