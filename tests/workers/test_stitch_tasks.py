@@ -82,6 +82,42 @@ def test_each_chunk_reaches_only_the_tiles_that_cover_it(tiles, reference, tmp_p
             assert (n in reach) >= overlaps, (key, n)
 
 
+def test_pairs_batched_out_of_order_come_back_to_their_own_pair(tiles, tmp_path, monkeypatch):
+    """Pairs run in batches of one size of overlap (registration) or in tile order (gains): each
+    match and each ratio the job solves with is the one its own pair's task found."""
+    from workers.campaign import stitch_tasks
+
+    _, _, _, specs, _ = tiles
+    seen, solved, found = {}, {}, {}
+    real_judge, real_gains, real_gain = stitchjob.judge_and_place, stitchjob.estimate_gains, stitch_tasks.gain_task
+
+    def judge(matches, candidates, *args):
+        seen["pairs"] = [(m.i, m.j) if m is not None else pair for m, pair in zip(matches, candidates)]
+        seen["candidates"] = list(candidates)
+        alignment = real_judge(matches, candidates, *args)
+        alignment.placement.used.reverse()  # placed pairs out of tile order: the gains' tasks take them sorted
+        return alignment
+
+    def gain(tile_i, tile_j, *args):
+        out = real_gain(tile_i, tile_j, *args)
+        found[(tile_i["url"], tile_j["url"])] = out["ratio"]
+        return out
+
+    def gains(n, ratios, **kwargs):
+        solved["ratios"] = ratios
+        return real_gains(n, ratios, **kwargs)
+
+    monkeypatch.setattr(stitchjob, "judge_and_place", judge)
+    monkeypatch.setattr(stitchjob, "estimate_gains", gains)
+    monkeypatch.setattr(stitch_tasks, "gain_task", gain)
+    monkeypatch.setattr(stitchjob, "PAIRS_PER_TASK", 2)  # several batches on six tiles
+    _stitch(tiles, tmp_path / "m.zarr")
+    assert seen["pairs"] == seen["candidates"] and len(seen["pairs"]) > 2
+    assert len(solved["ratios"]) > 2
+    for i, j, ratio, _ in solved["ratios"]:
+        np.testing.assert_equal(ratio, found[(specs[i]["url"], specs[j]["url"])])
+
+
 class Interrupt(Exception):
     pass
 
