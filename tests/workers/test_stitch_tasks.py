@@ -82,21 +82,61 @@ def test_each_chunk_reaches_only_the_tiles_that_cover_it(tiles, reference, tmp_p
             assert (n in reach) >= overlaps, (key, n)
 
 
+def test_pairs_batched_out_of_order_come_back_to_their_own_pair(tiles, tmp_path, monkeypatch):
+    """Pairs run in batches of one size of overlap (registration) or in tile order (gains): each
+    match and each ratio the job solves with is the one its own pair's task found."""
+    from workers.campaign import stitch_tasks
+
+    _, _, _, specs, _ = tiles
+    seen, solved, found = {}, {}, {}
+    real_judge, real_gains, real_gain = stitchjob.judge_and_place, stitchjob.estimate_gains, stitch_tasks.gain_task
+
+    def judge(matches, candidates, *args):
+        seen["pairs"] = [(m.i, m.j) if m is not None else pair for m, pair in zip(matches, candidates)]
+        seen["candidates"] = list(candidates)
+        alignment = real_judge(matches, candidates, *args)
+        alignment.placement.used.reverse()  # placed pairs out of tile order: the gains' tasks take them sorted
+        return alignment
+
+    def gain(tile_i, tile_j, *args):
+        out = real_gain(tile_i, tile_j, *args)
+        found[(tile_i["url"], tile_j["url"])] = out["ratio"]
+        return out
+
+    def gains(n, ratios, **kwargs):
+        solved["ratios"] = ratios
+        return real_gains(n, ratios, **kwargs)
+
+    monkeypatch.setattr(stitchjob, "judge_and_place", judge)
+    monkeypatch.setattr(stitchjob, "estimate_gains", gains)
+    monkeypatch.setattr(stitch_tasks, "gain_task", gain)
+    monkeypatch.setattr(stitchjob, "PAIRS_PER_TASK", 2)  # several batches on six tiles
+    _stitch(tiles, tmp_path / "m.zarr")
+    assert seen["pairs"] == seen["candidates"] and len(seen["pairs"]) > 2
+    assert len(solved["ratios"]) > 2
+    for i, j, ratio, _ in solved["ratios"]:
+        np.testing.assert_equal(ratio, found[(specs[i]["url"], specs[j]["url"])])
+
+
 class Interrupt(Exception):
     pass
+
+
+def _interrupted(tiles, out: Path, monkeypatch) -> None:
+    """A stitch into ``out`` interrupted after its chunks, before the metadata."""
+    def stop(*args, **kwargs):
+        raise Interrupt()
+
+    with monkeypatch.context() as m:
+        m.setattr(stitchjob, "_finish", stop)
+        with pytest.raises(Interrupt):
+            _stitch(tiles, out)
 
 
 def test_a_rerun_resumes_from_the_chunks_written_and_checked(tiles, reference, tmp_path, monkeypatch):
     ref, _ = reference
     out = tmp_path / "m.zarr"
-
-    def stop(*args, **kwargs):
-        raise Interrupt()
-
-    with monkeypatch.context() as m:
-        m.setattr(stitchjob, "_finish", stop)  # interrupted after the chunks, before the metadata
-        with pytest.raises(Interrupt):
-            _stitch(tiles, out)
+    _interrupted(tiles, out, monkeypatch)
     markers = sorted(Path(f"{out}.stitch/chunks/0").glob("*.json"))
     assert len(markers) > 2
     # one chunk cut short (a half-written object), one lost: both are made again, the others kept
@@ -108,11 +148,30 @@ def test_a_rerun_resumes_from_the_chunks_written_and_checked(tiles, reference, t
     (out / lost).unlink()
     info = _stitch(tiles, out)
     blend = info["timings"]["blend"]
-    assert blend["skipped"] == blend["tasks"] - 2
-    assert info["timings"]["pyramid"]["skipped"] == info["timings"]["pyramid"]["tasks"]
+    assert blend["skipped"] == blend["chunks"] - 2
+    assert info["timings"]["pyramid"]["skipped"] == info["timings"]["pyramid"]["chunks"]
     assert "registration" not in info["timings"]  # the plan was reused: no pair registered again
     a, b = _arrays(ref), _arrays(out)
     assert a.keys() == b.keys()
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_a_chunk_of_level_1_lost_is_made_again_from_level_0_read_back(tiles, reference, tmp_path, monkeypatch):
+    """A region task makes its chunk of level 1 from the level-0 chunks it blended, in memory; when
+    those were already written and checked (a re-run), it reads them back from the store instead."""
+    ref, _ = reference
+    out = tmp_path / "m.zarr"
+    _interrupted(tiles, out, monkeypatch)
+    marker = sorted(Path(f"{out}.stitch/chunks/1").glob("*.json"))[0]
+    lost = [k for k, crc in json.loads(marker.read_text())["chunks"].items() if crc is not None]
+    for key in lost:
+        (out / key).unlink()
+    info = _stitch(tiles, out)
+    steps = info["timings"]
+    assert steps["blend"]["skipped"] == steps["blend"]["chunks"]  # level 0 kept, not blended again
+    assert steps["pyramid"]["skipped"] == steps["pyramid"]["chunks"] - 1 and steps["pyramid"]["read"] > 0
+    a, b = _arrays(ref), _arrays(out)
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
@@ -183,9 +242,10 @@ def test_two_stitches_on_two_clients_in_two_threads_keep_to_their_own_and_leave_
         assert not errors, errors
         for name, client in (("a", a), ("b", b)):
             keys = [str(t["key"]) for t in client.get_task_stream()]
-            blends = sum(k.startswith("blend_task") for k in keys)
-            assert blends == infos[name]["timings"]["blend"]["tasks"] > 0, (name, blends)
-            assert sum(k.startswith("pair_task") for k in keys) == infos[name]["timings"]["registration"]["tasks"]
+            regions = sum(k.startswith("region_task") for k in keys)
+            assert regions == infos[name]["timings"]["blend"]["tasks"] > 0, (name, regions)
+            pairs = sum(k.startswith("pair_batch_task") for k in keys)
+            assert pairs == infos[name]["timings"]["registration"]["tasks"] > 0, (name, pairs)
     assert seen and all(s == before for s in seen), set(map(str, seen))
     assert dask.config.get("scheduler", None) == before
     want = _arrays(ref)

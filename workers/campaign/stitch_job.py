@@ -2,15 +2,17 @@
 given (a distributed client's workers, or the threads of this process), read like the algorithm:
 
 1. open the tiles' metadata (attrs, layers, shapes: no pixels) and check they fit together;
-2. align: one task per size of overlap for its acceptance threshold, one task per candidate pair
-   reading the two tiles' windows around the overlap (:mod:`workers.campaign.stitch_tasks`); the global
-   placement is one small solve here (:func:`stitching.align.judge_and_place`);
-3. harmonise: one task per placed pair for its luminance ratio; the gains are one small solve here;
+2. align: one task per size of overlap for its acceptance threshold, one task per few candidate
+   pairs (:data:`PAIRS_PER_TASK`) reading the two tiles' windows around each overlap
+   (:mod:`workers.campaign.stitch_tasks`); the global placement is one small solve here
+   (:func:`stitching.align.judge_and_place`);
+3. harmonise: one task per few placed pairs for their luminance ratios; the gains are one small solve here;
 4. the plan (placement, gains, mosaic extent, chunks and the tiles reaching each) is written to
    ``<out>.stitch/plan.json``; a re-run with the same tiles reuses it;
-5. one task per output chunk blends level 0 of every layer, one task per chunk of each level above
-   reduces the 2 x 2 chunks below it (it runs once those are written), every chunk written straight
-   to the store with its marker (resumable: :func:`workers.campaign.stitch_tasks.marker_ok`);
+5. one task per region of 2 x 2 output chunks blends level 0 of every layer there and reduces them
+   to their chunk of level 1 in memory; one task per chunk of each level above reduces the 2 x 2
+   chunks below it (it runs once those are written), every chunk written straight to the store
+   with its marker (resumable: :func:`workers.campaign.stitch_tasks.marker_ok`);
 6. the OME-Zarr metadata of every layer, the collection, then the root's attrs (the result's
    ``format``, so a mosaic is a result only once whole), and the layout picture and report beside it.
 
@@ -21,10 +23,13 @@ flat with the number of tiles.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import logging
 import time
+import uuid
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -90,7 +95,6 @@ def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=N
     if plan is None or plan.get("identity") != identity:
         plan = _make_plan(tiles, names, hints, opts, options, identity, state, out_url, timings, report, side,
                           scheduler)
-        _create_output(plan, tiles, opts)
         _write_bytes(f"{state}/plan.json", options, json.dumps(plan).encode())
     else:
         logger.info("resuming the stitch of %s from its plan", out_url)
@@ -105,44 +109,74 @@ def stitch_tiles(tiles, out_url: str, *, options: Mapping | None = None, hints=N
     return info
 
 
-def _compute(tasks: list, step: str, timings: dict, scheduler) -> list:
-    """Run ``tasks`` (dask delayed) on ``scheduler``; record the step's wall and bytes."""
+#: candidate or placed pairs registered (or harmonised) by one task: the pairs of neighbouring tiles,
+#: their windows decoded once by the process, and an eighth of the tasks for the scheduler
+PAIRS_PER_TASK = 8
+
+
+def _compute(steps: dict[str, list], timings: dict, scheduler, wall: str) -> dict[str, list]:
+    """Run every step's ``tasks`` (dask delayed) in one ``dask.compute`` on ``scheduler`` (a step's
+    tasks may depend on an earlier step's); record each step's tasks, their seconds and bytes, and
+    the wall time of the whole under ``wall``. Returns each step's results."""
     t0 = time.perf_counter()
+    tasks = [t for ts in steps.values() for t in ts]
     results = list(dask.compute(*tasks, scheduler=scheduler)) if tasks else []
-    infos = [r[1] if isinstance(r, tuple) else r for r in results]
-    timings[step] = {"wall": time.perf_counter() - t0, "tasks": len(tasks),
-                     "task_seconds": sum(i["seconds"] for i in infos),
-                     "read": sum(i["read"] for i in infos), "written": sum(i["written"] for i in infos)}
-    return results
+    out, start = {}, 0
+    for step, ts in steps.items():
+        out[step] = results[start:start + len(ts)]
+        start += len(ts)
+        infos = [r[1] if isinstance(r, tuple) else r for r in out[step]]
+        timings[step] = {"tasks": len(ts), "task_seconds": sum(i["seconds"] for i in infos),
+                         "read": sum(i["read"] for i in infos), "written": sum(i["written"] for i in infos)}
+    timings[wall]["wall"] = time.perf_counter() - t0
+    return out
 
 
-def _shared(obj):
-    """``obj`` as one node of the graph, shared by the tasks given it: dask neither looks inside it
-    (tile specs hold lists of lights) nor copies it into every task."""
-    return dask.delayed(obj, traverse=False, pure=False)
+def _named(fn, run: str):
+    """``fn`` as a maker of dask tasks keyed ``<fn>-<run>-<n>``, ``n`` counting up in the order they
+    are made (neighbouring pairs and regions one after the other): dask orders tasks that depend on
+    nothing by their keys (the highest first), so a worker takes neighbours one after the other and
+    finds the tiles it decoded for the last one still in its cache."""
+    task, count = dask.delayed(fn, pure=False), itertools.count()
+    return lambda *args: task(*args, dask_key_name=f"{fn.__name__}-{run}-{next(count):06d}")
 
 
-def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, report, scheduler):
-    """Step 2: thresholds and pairs as tasks, the placement here."""
+def _batches(pairs: list) -> list[list]:
+    """``pairs`` ((i, j, ...), neighbours next to each other) cut into runs of :data:`PAIRS_PER_TASK`."""
+    return [pairs[k:k + PAIRS_PER_TASK] for k in range(0, len(pairs), PAIRS_PER_TASK)]
+
+
+def _their_tiles(batch: list, tiles: list) -> dict:
+    """The tiles ``batch``'s pairs name (index -> tile spec)."""
+    return {k: tiles[k] for k in sorted({k for pair in batch for k in pair[:2]})}
+
+
+def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, report, scheduler, run: str):
+    """Step 2: thresholds and pairs as tasks of one graph (a batch of pairs waits only for the
+    thresholds of its sizes of overlap), the placement here."""
     shapes = [tuple(t["shape"]) for t in tiles]
     hints = list(hints) if hints is not None else [None] * len(tiles)
     candidates = candidate_pairs(shapes, hints, p.min_overlap)
     params = {k: getattr(p, k) for k in AlignParams.__dataclass_fields__}
-    keys = sorted({Thresholds.key(footprint_overlap(shapes[i], shapes[j], t)) for (i, j), t in candidates.items()
-                   if t is not None})
-    thr_task = dask.delayed(st.threshold_task, pure=False)
-    found = _compute([thr_task(tiles, options, key, params, opts.sigma) for key in keys], "thresholds", timings,
-                     scheduler)
-    known = {r["key"]: (r["threshold"], r["scores"]) for r in found}
+    size_key = {pair: Thresholds.key(footprint_overlap(shapes[pair[0]], shapes[pair[1]], t))
+                for pair, t in candidates.items() if t is not None}
+    thr_task = _named(st.threshold_task, run)
+    thr = {key: thr_task(tiles, options, key, params, opts.sigma) for key in sorted(set(size_key.values()))}
+    pair = _named(st.pair_batch_task, run)
+    # the pairs of one size of overlap together (a batch then waits for one threshold), in tile order
+    order = sorted(candidates, key=lambda ij: (ij not in size_key, size_key.get(ij, (0, 0)), ij))
+    batches = _batches([(i, j, None if candidates[(i, j)] is None else candidates[(i, j)].tolist()) for i, j in order])
+    found = _compute({"thresholds": list(thr.values()), "registration": [
+        pair(_their_tiles(b, tiles), options, b, params, opts.sigma,
+             *[thr[k] for k in sorted({size_key[(i, j)] for i, j, _ in b if (i, j) in size_key})])
+        for b in batches]}, timings, scheduler, wall="registration")
+    known = {tuple(r["key"]): (r["threshold"], r["scores"]) for r in found["thresholds"]}
     report(0.1, "thresholds")
-    pair = dask.delayed(st.pair_task, pure=False)
-    nodes, shared_known = [_shared(t) for t in tiles], _shared(known)
-    pairs = _compute([pair({i: nodes[i], j: nodes[j]}, options, i, j, None if t is None else t.tolist(), shared_known,
-                           params, opts.sigma) for (i, j), t in candidates.items()], "registration", timings,
-                     scheduler)
     thresholds = Thresholds(None, p, known=known,
                             compute=lambda key: _threshold_here(tiles, options, key, params, opts.sigma))
-    alignment = judge_and_place([m for m, _ in pairs], candidates, shapes, hints, thresholds, p)
+    by_pair = dict(zip(order, [m for ms, _ in found["registration"] for m in ms]))
+    matches = [by_pair[ij] for ij in candidates]
+    alignment = judge_and_place(matches, candidates, shapes, hints, thresholds, p)
     if not alignment.placement.placed:
         raise StitchError("no tile could be placed; check the campaign's positions and overlaps")
     report(0.35, "placement")
@@ -155,16 +189,22 @@ def _threshold_here(tiles, options, key, params, sigma):
     return r["threshold"], r["scores"]
 
 
-def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings, scheduler) -> tuple[np.ndarray, list]:
-    """Step 3: one task per placed pair for its ratio; the gains solved here."""
+def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings, scheduler, run: str
+           ) -> tuple[np.ndarray, list]:
+    """Step 3: tasks of a few placed pairs each (neighbours together) for their ratios; the gains
+    solved here."""
     pl = alignment.placement
     if not opts.gains:
         return np.ones(len(tiles)), []
-    gain = dask.delayed(st.gain_task, pure=False)
-    nodes = [_shared(t) for t in tiles]
-    found = _compute([gain(nodes[m.i], nodes[m.j], options, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j), basis)
-                      for m in pl.used], "gains", timings, scheduler)
-    ratios = [(m.i, m.j, r["ratio"], r["pixels"], r["lights"]) for m, r in zip(pl.used, found)]
+    gain = _named(st.gain_batch_task, run)
+    order = sorted(range(len(pl.used)), key=lambda k: (pl.used[k].i, pl.used[k].j))
+    batches = _batches([(m.i, m.j, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j))
+                        for m in (pl.used[k] for k in order)])
+    found = _compute({"gains": [gain(_their_tiles(b, tiles), options, b, basis) for b in batches]}, timings,
+                     scheduler, wall="gains")["gains"]
+    by_pair = dict(zip(order, [r for rs, _ in found for r in rs]))
+    ratios = [(m.i, m.j, by_pair[k]["ratio"], by_pair[k]["pixels"], by_pair[k]["lights"])
+              for k, m in enumerate(pl.used)]
     return estimate_gains(len(tiles), [r[:4] for r in ratios], root=pl.root), ratios
 
 
@@ -172,16 +212,21 @@ def _make_plan(tiles, names, hints, opts: StitchOptions, options, identity, stat
                side, scheduler) -> dict:
     """Steps 2-4: align, harmonise and lay out the chunks; the plan every chunk task is given."""
     p = AlignParams(min_overlap=opts.min_overlap, max_residual=opts.max_residual, max_shift=opts.max_shift)
-    alignment = _align(tiles, hints, p, opts, options, timings, report, scheduler)
+    run = uuid.uuid4().hex[:12]
+    alignment = _align(tiles, hints, p, opts, options, timings, report, scheduler, run)
     pl = alignment.placement
     basis = tiles[0]["basis"]
-    gains, ratios = _gains(tiles, alignment, opts, basis, options, timings, scheduler)
+    probe = [TileSource(np.empty((0,) + tuple(tiles[k]["shape"])), pl.transforms[k]) for k in pl.placed]
+    shape, shift = mosaic_extent(probe)
+    grid = _grid(out_url, options, shape, opts, tiles)
+    with ThreadPoolExecutor(1) as pool:  # the output's empty arrays made here while the tasks harmonise
+        made = pool.submit(_create_output, grid, tiles)
+        gains, ratios = _gains(tiles, alignment, opts, basis, options, timings, scheduler, run)
+        made.result()
     scales = np.array([t["scale"] for t in tiles])
     out_scale = float(max(gains[k] * scales[k] for k in pl.placed))
     factors = {k: float(gains[k] * scales[k] / out_scale) for k in pl.placed}
     report(0.45, "gains")
-    probe = [TileSource(np.empty((0,) + tuple(tiles[k]["shape"])), pl.transforms[k]) for k in pl.placed]
-    shape, shift = mosaic_extent(probe)
     transforms = {k: shift @ pl.transforms[k] for k in pl.placed}
     flag_bits = dict(tiles[0]["flag_bits"] or {})
     if OUTSIDE_FLAG not in flag_bits:
@@ -194,29 +239,40 @@ def _make_plan(tiles, names, hints, opts: StitchOptions, options, identity, stat
                          transforms, gains, factors, ratios, opts, shift)
     if side is not None:
         side(alignment, info)
-    layers = list(tiles[0]["layers"])
+    layers = grid["layers"]
     keep = ("url", "token", "shape", "exclude")  # what a chunk task needs of a tile (no lights: many chunks)
     placed = [{**{f: tiles[k][f] for f in keep}, "transform": transforms[k].tolist(), "factor": factors[k],
                "angle": pl.angle(k)} for k in pl.placed]
-    c = int(opts.chunk)
-    boxes = [tile_bbox(t["shape"], np.asarray(t["transform"])) for t in placed]
-    chunks = {}
-    for cy in range(-(-shape[0] // c)):
-        for cx in range(-(-shape[1] // c)):
-            reach = [n for n, (x0, x1, y0, y1) in enumerate(boxes)
-                     if x0 - 2 < (cx + 1) * c and x1 + 2 > cx * c and y0 - 2 < (cy + 1) * c and y1 + 2 > cy * c]
-            chunks[f"{cy}.{cx}"] = reach
-    levels = n_levels(shape, c)
-    if opts.max_levels is not None:
-        levels = max(1, min(levels, int(opts.max_levels)))
-    return {"identity": identity, "id": identity, "out": out_url, "options": dict(options or {}),
-            "markers": f"{state}/chunks", "shape": list(shape), "chunk": c, "levels": levels, "layers": layers,
-            "basis": basis, "feather": float(opts.feather or 1e9), "tiles": placed, "chunks": chunks,
+    return {**grid, "identity": identity, "id": identity, "markers": f"{state}/chunks", "basis": basis,
+            "feather": float(opts.feather or 1e9), "tiles": placed,
+            "chunks": _chunk_reach(placed, shape, grid["chunk"]),
             "lead": {name: list(tiles[0]["lead"][name]) for name in layers},
             "classify": "classes" in layers and "mean" in layers and root_thr is not None,
             "thresholds": mosaic_thr, "flag_bits": flag_bits, "outside_value": 1 << int(flag_bits[OUTSIDE_FLAG]),
             "sphere_value": 1 << int(flag_bits[SPHERE_FLAG]) if SPHERE_FLAG in flag_bits else 0,
             "luminance_scale": out_scale, "report": info}
+
+
+def _grid(out_url: str, options, shape, opts: StitchOptions, tiles) -> dict:
+    """The output's arrays: where, the mosaic's shape, its chunk, levels and layers."""
+    c = int(opts.chunk)
+    levels = n_levels(shape, c)
+    if opts.max_levels is not None:
+        levels = max(1, min(levels, int(opts.max_levels)))
+    return {"out": out_url, "options": dict(options or {}), "shape": list(shape), "chunk": c, "levels": levels,
+            "layers": list(tiles[0]["layers"])}
+
+
+def _chunk_reach(placed: list[dict], shape, c: int) -> dict[str, list[int]]:
+    """Per output chunk ``"cy.cx"``, the placed tiles whose box (2 px wider) reaches it."""
+    boxes = [tile_bbox(t["shape"], np.asarray(t["transform"])) for t in placed]
+    chunks = {}
+    for cy in range(-(-shape[0] // c)):
+        for cx in range(-(-shape[1] // c)):
+            chunks[f"{cy}.{cx}"] = [n for n, (x0, x1, y0, y1) in enumerate(boxes)
+                                    if x0 - 2 < (cx + 1) * c and x1 + 2 > cx * c and y0 - 2 < (cy + 1) * c
+                                    and y1 + 2 > cy * c]
+    return chunks
 
 
 def _level_shapes(plan: dict) -> list[tuple[int, int]]:
@@ -228,8 +284,9 @@ def _level_shapes(plan: dict) -> list[tuple[int, int]]:
     return out
 
 
-def _create_output(plan: dict, tiles, opts: StitchOptions) -> None:
-    """Every layer's levels as empty arrays (metadata only: the chunk tasks fill them)."""
+def _create_output(plan: dict, tiles) -> None:
+    """Every layer's levels as empty arrays (metadata only: the chunk tasks fill them); ``plan``:
+    at least its :func:`_grid`."""
     group, _ = st.open_group(plan["out"], plan["options"], mode="w")
     c = plan["chunk"]
     lead = tiles[0]["lead"]
@@ -242,19 +299,35 @@ def _create_output(plan: dict, tiles, opts: StitchOptions) -> None:
                               dtype=LAYERS[name][1], fill_value=0, compressors=RESULT_CODEC, dimension_names=dims)
 
 
+def _regions(plan: dict, slim: dict, run: str) -> dict[tuple[int, int], Any]:
+    """The region tasks (:func:`workers.campaign.stitch_tasks.region_task`), by their chunk of level 1."""
+    region = _named(st.region_task, run)
+    rows, cols = plan["shape"]
+    span = 2 * plan["chunk"]
+    tasks = {}
+    # made from the last region back: dask takes them from the highest key, the first region, on,
+    # and the edge's smaller regions come last
+    for ry in reversed(range(-(-rows // span))):
+        for rx in reversed(range(-(-cols // span))):
+            keys = [f"{cy}.{cx}" for cy, cx in st.region_cells(plan, ry, rx)]
+            used = sorted({n for key in keys for n in plan["chunks"][key]})
+            index = {n: m for m, n in enumerate(used)}
+            reach = {key: [index[n] for n in plan["chunks"][key]] for key in keys}
+            tasks[(ry, rx)] = region(slim, [plan["tiles"][n] for n in used], reach, ry, rx)
+    return tasks
+
+
 def _run_chunks(plan: dict, timings: dict, report, scheduler) -> None:
-    """Step 5: the blend and pyramid tasks, as one graph (a level's chunk runs once its 4 are written)."""
-    blend = dask.delayed(st.blend_task, pure=False)
-    pyramid = dask.delayed(st.pyramid_task, pure=False)
-    slim = _shared({k: v for k, v in plan.items() if k not in ("tiles", "chunks", "report")})
-    nodes = [_shared(t) for t in plan["tiles"]]
-    below = {}
-    for key, reach in plan["chunks"].items():
-        cy, cx = map(int, key.split("."))
-        below[(cy, cx)] = blend(slim, [nodes[n] for n in reach], cy, cx)
+    """Step 5: the region and pyramid tasks, as one graph (a level's chunk runs once its 4 are written).
+    A task is given what it needs of the plan and the tiles as its own arguments, not as nodes of the
+    graph: it depends on no other task's data, so the scheduler may run it on any worker."""
+    run = uuid.uuid4().hex[:12]
+    pyramid = _named(st.pyramid_task, run)
+    slim = {k: v for k, v in plan.items() if k not in ("tiles", "chunks", "report")}
+    below = _regions(plan, slim, run)
     every = list(below.values())
     c = plan["chunk"]
-    for level, (rows, cols) in enumerate(_level_shapes(plan)[1:], start=1):
+    for level, (rows, cols) in enumerate(_level_shapes(plan)[2:], start=2):
         here = {}
         for cy in range(-(-rows // c)):
             for cx in range(-(-cols // c)):
@@ -264,11 +337,14 @@ def _run_chunks(plan: dict, timings: dict, report, scheduler) -> None:
         below = here
     report(0.5, "blend")
     t0 = time.perf_counter()
-    infos = list(dask.compute(*every, scheduler=scheduler))
+    results = list(dask.compute(*every, scheduler=scheduler))
     wall = time.perf_counter() - t0
-    for step, pick in (("blend", lambda i: i["level"] == 0), ("pyramid", lambda i: i["level"] > 0)):
+    infos = [i for r in results for i in (r if isinstance(r, list) else [r])]
+    n_regions = sum(isinstance(r, list) for r in results)
+    for step, pick, tasks in (("blend", lambda i: i["level"] == 0, n_regions),
+                              ("pyramid", lambda i: i["level"] > 0, len(results) - n_regions)):
         mine = [i for i in infos if pick(i)]
-        timings[step] = {"tasks": len(mine), "skipped": sum(i["skipped"] for i in mine),
+        timings[step] = {"tasks": tasks, "chunks": len(mine), "skipped": sum(i["skipped"] for i in mine),
                          "task_seconds": sum(i["seconds"] for i in mine), "read": sum(i["read"] for i in mine),
                          "written": sum(i["written"] for i in mine)}
     timings["blend+pyramid"] = {"wall": wall}
