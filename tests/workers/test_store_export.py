@@ -43,6 +43,17 @@ def _store_export(root: str, **kw) -> dict:
                                tile_size=TILE, max_full=MAX_FULL, zip_url=f"memory://{root}/export.zip", **kw)
 
 
+@pytest.fixture
+def rti_left_out(monkeypatch):
+    """The store export's one task making ``relight/`` and ``rti.ptm`` whole (no units, made again on every
+    run) writes nothing and links them as before: for the tests of the units and of the bench's and a
+    client's runs, which do not look at those files (test_the_store_export_is_the_local_export_byte_for_byte
+    does). The linear mosaic's display refit makes that task most of an export's time."""
+    import workers.store.export
+
+    monkeypatch.setattr(workers.store.export, "write_rti", lambda result, folder: ("relight/info.json", "rti.ptm"))
+
+
 def _files(folder: Path) -> dict[str, bytes]:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
@@ -99,7 +110,7 @@ def test_the_zip_holds_the_export(mosaic, exports):
         assert zf.read("export/erti.json") == stored["erti.json"]
 
 
-def test_a_rerun_skips_the_units_done_and_makes_again_the_ones_cut_short(mosaic, exports):
+def test_a_rerun_skips_the_units_done_and_makes_again_the_ones_cut_short(mosaic, exports, rti_left_out):
     _, root = mosaic
     local, _, first, _ = exports
     fs = fsspec.filesystem("memory")
@@ -133,7 +144,7 @@ def test_a_result_without_a_mosaic_s_attrs_is_one_clear_error(tmp_path):
         export_in_store(f"memory://{root}/result", f"memory://{root}/export", {"url": "memory://", "options": {}})
 
 
-def test_the_bench_s_export_of_a_mosaic_in_a_shared_folder(mosaic, tmp_path):
+def test_the_bench_s_export_of_a_mosaic_in_a_shared_folder(mosaic, tmp_path, rti_left_out):
     """``tessera bench cluster-stitch``'s export step: the same export from a file:// store, timed by step."""
     from workers.bench.cluster_stitch import export_run
 
@@ -147,7 +158,7 @@ def test_the_bench_s_export_of_a_mosaic_in_a_shared_folder(mosaic, tmp_path):
     assert images == _files(tmp_path / "export" / "iiif")
 
 
-def test_on_a_distributed_client_progress_hears_of_each_unit_and_can_stop_it(mosaic, exports):
+def test_on_a_distributed_client_progress_hears_of_each_unit_and_can_stop_it(mosaic, exports, rti_left_out):
     from distributed import Client
 
     from workers.store.export import export_in_store
