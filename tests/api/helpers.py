@@ -161,7 +161,7 @@ def within(seconds: float, fn):
     return out["value"], time.perf_counter() - t0
 
 
-def serve(data: Path, database_url: str | None, port: int, **env: str) -> subprocess.Popen:
+def serve(data: Path, database_url: str | None, port: int, *, wait: bool = True, **env: str) -> subprocess.Popen:
     code = ("import sys; from api.main import create_app; from api.settings import Settings; "
             "from api.server import run; s = Settings(); "
             "run(create_app(s), s, host='127.0.0.1', port=int(sys.argv[1]), log_level='warning')")
@@ -171,6 +171,13 @@ def serve(data: Path, database_url: str | None, port: int, **env: str) -> subpro
         environ["TESSERA_DATABASE_URL"] = database_url
     proc = subprocess.Popen([sys.executable, "-c", code, str(port)], env=environ,
                             stdout=subprocess.DEVNULL, stderr=open(data.parent / f"serve-{port}.log", "wb"))
+    if wait:
+        wait_served(proc, data, port)
+    return proc
+
+
+def wait_served(proc: subprocess.Popen, data: Path, port: int) -> None:
+    """Wait until the server ``proc`` started by :func:`serve` answers on ``port``."""
     import httpx
 
     def up():
@@ -182,7 +189,6 @@ def serve(data: Path, database_url: str | None, port: int, **env: str) -> subpro
             return False
 
     wait_for(up, 60, 0.1, "the server to start")
-    return proc
 
 
 def tar_header(name: str, size: int, kind: bytes = b"0") -> bytes:
@@ -270,13 +276,25 @@ def finished_job(client, h, cid, tmp_path, *, result: bool = False) -> str:
 
 
 def serve_two(data: Path, database_url: str | None, procs: list, **env: str) -> list[str]:
-    """Two server processes on one database (appended to ``procs``); their API base URLs."""
-    urls = []
-    for _ in range(2):  # one after the other: the second finds the schema migrated
-        port = free_port()
-        procs.append(serve(data, database_url, port, **env))
-        urls.append(f"http://127.0.0.1:{port}{PREFIX}")
-    return urls
+    """Two server processes on one database (appended to ``procs``); their API base URLs. The schema
+    is migrated here first, so both start at once and each finds it at head."""
+    from api.db import make_engine, migrate
+    from api.settings import Settings
+
+    engine = make_engine(Settings(data_dir=data, database_url=database_url).sqlalchemy_url)
+    try:
+        migrate(engine)
+    finally:
+        engine.dispose()
+    ports = [free_port()]
+    while len(ports) < 2:  # two free ports, not one twice
+        if (port := free_port()) not in ports:
+            ports.append(port)
+    started = [serve(data, database_url, port, wait=False, **env) for port in ports]
+    procs.extend(started)
+    for proc, port in zip(started, ports):
+        wait_served(proc, data, port)
+    return [f"http://127.0.0.1:{port}{PREFIX}" for port in ports]
 
 
 def stop(procs: list) -> None:
