@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import ast
+import functools
 import re
 from pathlib import Path
 
@@ -57,6 +58,12 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
+@functools.cache
+def _parse(source: str) -> ast.Module:
+    """The syntax tree of ``source``, parsed once for every check that reads it (none changes it)."""
+    return ast.parse(source)
+
+
 def _target(module: str, node: ast.ImportFrom) -> str | None:
     if not node.level:
         return node.module
@@ -76,7 +83,7 @@ def _owner(name: str) -> str | None:
 
 def _imports(module: str):
     """(imported module, name imported from it or None, line) for every import of ``module``."""
-    tree = ast.parse(MODULES[module].read_text(encoding="utf-8"))
+    tree = _parse(MODULES[module].read_text(encoding="utf-8"))
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for alias in node.names:
@@ -99,7 +106,7 @@ def _unexplained_lazy_imports(source: str) -> list[int]:
                     found.append(child.lineno)
             visit(child, in_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
 
-    visit(ast.parse(source), False)
+    visit(_parse(source), False)
     return found
 
 
@@ -253,7 +260,7 @@ def _is_jitted(node: ast.FunctionDef) -> bool:
 def _oversized(source: str) -> list[str]:
     """What in ``source`` is over the limits: the module's length, and each function over 80 lines
     (nested ones too) but a numba kernel that the module docstring names."""
-    tree = ast.parse(source)
+    tree = _parse(source)
     doc = ast.get_docstring(tree) or ""
     found = []
     lines = len(source.splitlines())
