@@ -85,11 +85,11 @@ def test_each_chunk_reaches_only_the_tiles_that_cover_it(tiles, reference, tmp_p
 def test_pairs_batched_out_of_order_come_back_to_their_own_pair(tiles, tmp_path, monkeypatch):
     """Pairs run in batches of one size of overlap (registration) or in tile order (gains): each
     match and each ratio the job solves with is the one its own pair's task found."""
-    from workers.campaign import stitch_tasks
+    from workers.campaign import stitch_pairs
 
     _, _, _, specs, _ = tiles
     seen, solved, found = {}, {}, {}
-    real_judge, real_gains, real_gain = stitchjob.judge_and_place, stitchjob.estimate_gains, stitch_tasks.gain_task
+    real_judge, real_gains, real_gain = stitchjob.judge_and_place, stitchjob.estimate_gains, stitch_pairs.gain_task
 
     def judge(matches, candidates, *args):
         seen["pairs"] = [(m.i, m.j) if m is not None else pair for m, pair in zip(matches, candidates)]
@@ -109,7 +109,7 @@ def test_pairs_batched_out_of_order_come_back_to_their_own_pair(tiles, tmp_path,
 
     monkeypatch.setattr(stitchjob, "judge_and_place", judge)
     monkeypatch.setattr(stitchjob, "estimate_gains", gains)
-    monkeypatch.setattr(stitch_tasks, "gain_task", gain)
+    monkeypatch.setattr(stitch_pairs, "gain_task", gain)
     monkeypatch.setattr(stitchjob, "PAIRS_PER_TASK", 2)  # several batches on six tiles
     _stitch(tiles, tmp_path / "m.zarr")
     assert seen["pairs"] == seen["candidates"] and len(seen["pairs"]) > 2
@@ -262,7 +262,7 @@ def test_the_gains_bilinear_samples_are_map_coordinates_bit_for_bit():
     row and column included."""
     from scipy.ndimage import map_coordinates
 
-    from workers.campaign.stitch_tasks import _sample, _sample_box
+    from workers.campaign.stitch_pairs import _sample, _sample_box
 
     rng = np.random.default_rng(3)
     tile = (rng.random((6, 90, 120), dtype=np.float32) * 3 - 1)

@@ -43,6 +43,7 @@ from stitching.align import AlignParams, Alignment, Thresholds, candidate_pairs,
 from stitching.blend import TileSource, mosaic_extent, tile_bbox
 from stitching.harmonise import estimate_gains
 from stitching.pyramid import multiscale_attrs, n_levels
+from workers.campaign import stitch_pairs as sp
 from workers.campaign import stitch_tasks as st
 from workers.campaign.pyramid import write_collection
 
@@ -160,9 +161,9 @@ def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, 
     params = {k: getattr(p, k) for k in AlignParams.__dataclass_fields__}
     size_key = {pair: Thresholds.key(footprint_overlap(shapes[pair[0]], shapes[pair[1]], t))
                 for pair, t in candidates.items() if t is not None}
-    thr_task = _named(st.threshold_task, run)
+    thr_task = _named(sp.threshold_task, run)
     thr = {key: thr_task(tiles, options, key, params, opts.sigma) for key in sorted(set(size_key.values()))}
-    pair = _named(st.pair_batch_task, run)
+    pair = _named(sp.pair_batch_task, run)
     # the pairs of one size of overlap together (a batch then waits for one threshold), in tile order
     order = sorted(candidates, key=lambda ij: (ij not in size_key, size_key.get(ij, (0, 0)), ij))
     batches = _batches([(i, j, None if candidates[(i, j)] is None else candidates[(i, j)].tolist()) for i, j in order])
@@ -185,7 +186,7 @@ def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, 
 
 def _threshold_here(tiles, options, key, params, sigma):
     """A threshold no task measured (the overlap a pair without a hint was found to have), here."""
-    r = st.threshold_task(tiles, options, key, params, sigma)
+    r = sp.threshold_task(tiles, options, key, params, sigma)
     return r["threshold"], r["scores"]
 
 
@@ -196,7 +197,7 @@ def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings, 
     pl = alignment.placement
     if not opts.gains:
         return np.ones(len(tiles)), []
-    gain = _named(st.gain_batch_task, run)
+    gain = _named(sp.gain_batch_task, run)
     order = sorted(range(len(pl.used)), key=lambda k: (pl.used[k].i, pl.used[k].j))
     batches = _batches([(m.i, m.j, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j))
                         for m in (pl.used[k] for k in order)])

@@ -14,6 +14,7 @@ import pipeline.blockwise  # noqa: F401
 import pipeline.fit  # noqa: F401
 import workers.fit.run  # noqa: F401
 import workers.capture.ingest  # noqa: F401
+import workers.campaign.stitch_pairs  # noqa: F401
 import workers.campaign.stitch_tasks  # noqa: F401
 from pipeline import fastfit, fastproject
 from pipeline.rbf import RBFModel
