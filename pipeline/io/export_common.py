@@ -303,6 +303,34 @@ def _display_strips(coefficients, rgb, lights, gain: float, order: Sequence[str]
         yield sl, w, linear_to_srgb(linear)
 
 
+LRGB_CONVERSION = "; LRGB: their channel mean refitted as the luminance PTM, times a least-squares colour"
+
+
+def _fused_refit(coefficients, rgb, lights, gain: float, order: Sequence[str], out, colour=None):
+    """The refit of :func:`display_planes` into ``out`` (or, given ``colour``, of :func:`display_lrgb`
+    into ``out`` and ``colour``) by the fused kernels of :mod:`pipeline.fastdisplay`, strip by strip
+    of rows; its conversion info, or None where the kernels cannot run (numba missing)."""
+    from pipeline import fastdisplay  # lazy: numba (through pipeline.fastfit), loaded when a linear fit's planes are refitted, not by every exporter's import
+
+    if not fastdisplay.available():  # pragma: no cover - numba is a dependency
+        return None
+    w = ptm_weights(refit_lights(lights), order)
+    pinv, lut = np.linalg.pinv(w), fastdisplay.srgb_table()
+    height, width = coefficients.shape[1:]
+    rows = max(1, _REFIT_VALUES // max(1, 9 * width))
+    sq, worst = 0.0, 0.0
+    for r0 in range(0, height, rows):
+        sl = slice(r0, min(height, r0 + rows))
+        coef = np.ascontiguousarray(coefficients[:, sl], np.float64)
+        col = np.ascontiguousarray(rgb[:, sl], np.float64)
+        if colour is None:
+            s, m = fastdisplay.refit_planes(coef, col, w, pinv, float(gain), lut, out[:, :, sl])
+        else:
+            s, m = fastdisplay.refit_lrgb(coef, col, w, pinv, float(gain), lut, out[:, sl], colour[:, sl])
+        sq, worst = sq + s, max(worst, m)
+    return _conversion(sq, len(w) * 3 * height * width, worst, lights)
+
+
 def _conversion(sq: float, count: int, worst: float, lights) -> dict[str, Any]:
     grid = refit_lights(lights)
     radius = float(np.hypot(grid[:, 0], grid[:, 1]).max())
@@ -351,6 +379,9 @@ def display_planes(coefficients, rgb, lights, *, gain: float, encoding: str | No
     if encoding != "linear":
         raise ParameterError(f"encoding: {encoding!r} is not 'srgb' or 'linear'; the result's attrs are malformed")
     planes = np.zeros((6, 3) + coefficients.shape[1:], np.float64)
+    fused = _fused_refit(coefficients, rgb, lights, gain, order, planes)
+    if fused is not None:
+        return planes, fused
     sq, count, worst = 0.0, 0, 0.0
     for sl, w, srgb in _display_strips(coefficients, rgb, lights, gain, order):
         fit = np.tensordot(np.linalg.pinv(w), srgb, axes=1)  # (6, 3, rows, cols)
@@ -383,6 +414,10 @@ def display_lrgb(coefficients, rgb, lights, *, gain: float, encoding: str | None
     coefficients = np.asarray(coefficients)
     lum = np.zeros(coefficients.shape, np.float64)
     colour = np.zeros((3,) + coefficients.shape[1:], np.float64)
+    info = _fused_refit(coefficients, rgb, lights, gain, order, lum, colour)
+    if info is not None:
+        info["conversion"] += LRGB_CONVERSION
+        return lum, colour, 1.0, info
     sq, count, worst = 0.0, 0, 0.0
     for sl, w, srgb in _display_strips(coefficients, rgb, lights, gain, order):
         e = srgb.mean(axis=1)  # (N, rows, cols)
@@ -393,5 +428,5 @@ def display_lrgb(coefficients, rgb, lights, *, gain: float, encoding: str | None
         lum[:, sl], colour[:, sl] = p, k
         sq, count, worst = sq + float((resid ** 2).sum()), count + resid.size, max(worst, float(np.abs(resid).max()))
     info = _conversion(sq, count, worst, lights)
-    info["conversion"] += "; LRGB: their channel mean refitted as the luminance PTM, times a least-squares colour"
+    info["conversion"] += LRGB_CONVERSION
     return lum, colour, 1.0, info
