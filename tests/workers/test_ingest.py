@@ -174,3 +174,84 @@ def test_image_max_mean_is_the_image_maximum(tmp_path):
         want = imgs[i].astype(np.float64).mean(-1).max()
         assert image_max_mean(cs, i, compiled=False) == pytest.approx(want, rel=1e-15)
         assert image_max_mean(cs, i) == pytest.approx(want, rel=1e-15)
+
+
+class _Decoded:
+    """A capture whose image ``i`` is all ``i``; each read noted (an event per image)."""
+
+    def __init__(self, n: int):
+        import threading
+
+        self.started = [threading.Event() for _ in range(n)]
+
+    def read(self, i: int) -> np.ndarray:
+        self.started[i].set()
+        return np.full((4, 5, 3), i, np.uint8)
+
+
+def test_a_scratch_stack_image_is_written_while_the_next_is_decoded():
+    """Into the fit's scratch stack, a task's image is written while the next one is decoded
+    (the write of a direct-I/O stack waits for the device): each write below waits for the next
+    image's decode to start, which a task writing before decoding on would never do."""
+    from pipeline.luminance import max_mean_channel
+    from workers.capture.ingest import _ingest_images
+
+    max_mean_channel(np.zeros((2, 2, 3), np.uint8))  # its compiled code loaded before the clock below runs
+    capture, written = _Decoded(4), {}
+
+    class Store:
+        def write(self, i, img):
+            if i + 1 < 4:
+                assert capture.started[i + 1].wait(20), f"image {i + 1} was not decoded while image {i} was written"
+            written[i] = img.copy()
+
+    records = _ingest_images(capture, [0, 1, 2, 3], Store())
+    assert [r["i"] for r in records] == [0, 1, 2, 3]
+    assert [r["max_m"] for r in records] == [0.0, 1.0, 2.0, 3.0]
+    assert all({"crc32", "decode_s", "write_s"} <= set(r) for r in records)
+    assert sorted(written) == [0, 1, 2, 3] and all((written[i] == i).all() for i in written)
+
+
+def test_a_failed_scratch_stack_write_fails_its_task():
+    from workers.capture.ingest import _ingest_images
+
+    class Store:
+        def write(self, i, img):
+            if i == 1:
+                raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        _ingest_images(_Decoded(3), [0, 1, 2], Store())
+
+
+def test_a_failed_decode_fails_its_task_once_the_write_in_flight_has_ended():
+    import time
+
+    from workers.capture.ingest import _ingest_images
+
+    class Capture(_Decoded):
+        def read(self, i):
+            if i == 2:
+                raise OSError("image 2 is damaged")
+            return super().read(i)
+
+    ended = []
+
+    class Store:
+        def write(self, i, img):
+            time.sleep(0.3 if i == 1 else 0)  # still writing image 1 when image 2 fails
+            ended.append(i)
+
+    with pytest.raises(OSError, match="image 2 is damaged"):
+        _ingest_images(Capture(3), [0, 1, 2], Store())
+    assert ended == [0, 1]
+
+
+def test_scratch_stack_tasks_take_several_images_and_a_store_one():
+    from workers.capture.ingest import SCRATCH_IMAGES_PER_TASK, _task_images
+
+    todo = [0, 2, 3, 5, 6, 7, 8, 9, 11]
+    groups = _task_images(todo, "tiles")
+    assert [i for g in groups for i in g] == todo
+    assert max(len(g) for g in groups) == SCRATCH_IMAGES_PER_TASK > 1
+    assert _task_images(todo, "zarr") == [[i] for i in todo]
