@@ -10,9 +10,11 @@ Layout of an ingested store (a zarr v3 group)::
               mean-channel value, so the fit's luminance scale needs no pass over the data);
               "complete": true at the end.
 
-Each image is decoded exactly once (:meth:`pipeline.io.capture.CaptureSet.read`), by one task
-on a worker, which writes it and returns its CRC-32 and largest mean-channel value from the same
-decoded array. Memory is one decoded image per worker. The store is written under
+Each image is decoded exactly once (:meth:`pipeline.io.capture.CaptureSet.read`), by a task on
+a worker, which writes it and returns its CRC-32 and largest mean-channel value from the same
+decoded array: one image per task into a store (memory: one decoded image per worker), several
+into the fit's scratch stack (:class:`TileStack`), each written while the next is decoded
+(memory: two decoded images per worker). The store is written under
 ``OUT.partial`` and renamed to ``OUT`` at the end. An interrupted ingest resumes: an image counts
 as done only if it is in the record *and* its data read back from the store has the recorded
 CRC-32 (``verify=True``); the record is only accepted if the source files (names, sizes,
