@@ -41,9 +41,9 @@ def _exit_after_atexit():
     operating system would not. Armed, the handler (registered first, so run after every other)
     flushes stdout and stderr and ends the process with the command's code. A command that raises
     instead of returning (``--debug``) leaves it unarmed: the interpreter exits as usual."""
-    import atexit  # lazy: the standard library only (module docstring)
-    import os
-    import sys
+    import atexit  # lazy: the standard library only, loaded when run() runs (module docstring)
+    import os  # lazy: as atexit
+    import sys  # lazy: as atexit
 
     armed: list[int] = []
 

@@ -194,7 +194,7 @@ def test_a_scratch_stack_image_is_written_while_the_next_is_decoded():
     (the write of a direct-I/O stack waits for the device): each write below waits for the next
     image's decode to start, which a task writing before decoding on would never do."""
     from pipeline.luminance import max_mean_channel
-    from workers.capture.ingest import _ingest_images
+    from workers.capture.tasks import ingest_images
 
     max_mean_channel(np.zeros((2, 2, 3), np.uint8))  # its compiled code loaded before the clock below runs
     capture, written = _Decoded(4), {}
@@ -205,7 +205,7 @@ def test_a_scratch_stack_image_is_written_while_the_next_is_decoded():
                 assert capture.started[i + 1].wait(20), f"image {i + 1} was not decoded while image {i} was written"
             written[i] = img.copy()
 
-    records = _ingest_images(capture, [0, 1, 2, 3], Store())
+    records = ingest_images(capture, [0, 1, 2, 3], Store())
     assert [r["i"] for r in records] == [0, 1, 2, 3]
     assert [r["max_m"] for r in records] == [0.0, 1.0, 2.0, 3.0]
     assert all({"crc32", "decode_s", "write_s"} <= set(r) for r in records)
@@ -213,7 +213,7 @@ def test_a_scratch_stack_image_is_written_while_the_next_is_decoded():
 
 
 def test_a_failed_scratch_stack_write_fails_its_task():
-    from workers.capture.ingest import _ingest_images
+    from workers.capture.tasks import ingest_images
 
     class Store:
         def write(self, i, img):
@@ -221,13 +221,13 @@ def test_a_failed_scratch_stack_write_fails_its_task():
                 raise OSError("disk full")
 
     with pytest.raises(OSError, match="disk full"):
-        _ingest_images(_Decoded(3), [0, 1, 2], Store())
+        ingest_images(_Decoded(3), [0, 1, 2], Store())
 
 
 def test_a_failed_decode_fails_its_task_once_the_write_in_flight_has_ended():
     import time
 
-    from workers.capture.ingest import _ingest_images
+    from workers.capture.tasks import ingest_images
 
     class Capture(_Decoded):
         def read(self, i):
@@ -243,15 +243,15 @@ def test_a_failed_decode_fails_its_task_once_the_write_in_flight_has_ended():
             ended.append(i)
 
     with pytest.raises(OSError, match="image 2 is damaged"):
-        _ingest_images(Capture(3), [0, 1, 2], Store())
+        ingest_images(Capture(3), [0, 1, 2], Store())
     assert ended == [0, 1]
 
 
 def test_scratch_stack_tasks_take_several_images_and_a_store_one():
-    from workers.capture.ingest import SCRATCH_IMAGES_PER_TASK, _task_images
+    from workers.capture.tasks import SCRATCH_IMAGES_PER_TASK, task_images
 
     todo = [0, 2, 3, 5, 6, 7, 8, 9, 11]
-    groups = _task_images(todo, "tiles")
+    groups = task_images(todo, "tiles")
     assert [i for g in groups for i in g] == todo
     assert max(len(g) for g in groups) == SCRATCH_IMAGES_PER_TASK > 1
-    assert _task_images(todo, "zarr") == [[i] for i in todo]
+    assert task_images(todo, "zarr") == [[i] for i in todo]

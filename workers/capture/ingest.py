@@ -23,12 +23,10 @@ modification times), the lights and the options are the ones it was made from.
 
 from __future__ import annotations
 
-import concurrent.futures
 import json
 import logging
 import os
 import shutil
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +42,7 @@ from pipeline.io.capture import CaptureSet, open_capture
 from pipeline.io.checksum import crc32
 from pipeline.io.raw import DEFAULT_DEMOSAIC
 from pipeline.io.tiles import TiledStack, TileGrid, read_tiled, release_tile, write_tiles
-from pipeline.luminance import max_mean_channel
+from workers.capture.tasks import ingest_images, task_images
 from workers.runtime.cluster import client_for
 from workers.runtime.progress import ProgressCallback
 
@@ -56,11 +54,6 @@ __all__ = ["IngestInfo", "ingest", "ingest_capture", "open_ingested", "is_ingest
 INGEST_FORMAT = "tessera-ingest/2"
 CODECS = ("lz4", "zstd", "none")
 DEFAULT_CHUNK = 512
-
-#: Images decoded per task into the fit's scratch stack (:func:`_ingest_images`): each task's
-#: first decode and last write are not overlapped, and the cluster's last task is up to this many
-#: images long.
-SCRATCH_IMAGES_PER_TASK = 4
 
 
 @dataclass(frozen=True)
@@ -257,70 +250,6 @@ class TileStack:
         return frozenset(tuple(int(v) for v in name.split("_")) for name in names)
 
 
-def _ingest_images(capture: CaptureSet, images: list[int], store) -> list[dict]:
-    """Decode each of ``images`` once, write it into the store, and return its record: CRC-32 and
-    largest mean-channel value (from the same decoded array), decode and write seconds. Runs on
-    the workers.
-
-    Each image is written by this process's writer thread (:func:`_writer`) while this thread
-    takes its record and decodes the next one: a scratch stack's direct write waits for the
-    device, with the GIL released. Memory: two decoded images. Every write has ended when the
-    task returns (or raises)."""
-    records: list[dict] = []
-    pending = None
-    try:
-        for i in images:
-            t0 = time.perf_counter()
-            img = capture.read(i)
-            decode_s = time.perf_counter() - t0
-            if pending is not None:
-                records.append(pending.result())
-            pending = _writer().submit(_write_image, store, i, img)
-            records.append({"i": int(i), "crc32": crc32(img), "max_m": max_mean_channel(img), "decode_s": decode_s})
-            img = None  # the writer holds it until written
-        if pending is not None:
-            records.append(pending.result())
-    finally:
-        if pending is not None:
-            concurrent.futures.wait([pending])
-    return _merged(records)
-
-
-def _write_image(store, i: int, img: np.ndarray) -> dict:
-    t0 = time.perf_counter()
-    store.write(i, img)
-    return {"i": int(i), "write_s": time.perf_counter() - t0}
-
-
-def _merged(parts: list[dict]) -> list[dict]:
-    """The records of :func:`_ingest_images`, whose parts (decode, write) came in apart, one per
-    image in the order of the images."""
-    merged: dict[int, dict] = {}
-    for part in parts:
-        merged.setdefault(part["i"], {}).update(part)
-    return list(merged.values())
-
-
-_write_pool: concurrent.futures.ThreadPoolExecutor | None = None
-_write_lock = threading.Lock()
-
-
-def _writer() -> concurrent.futures.ThreadPoolExecutor:
-    """This process's one writer thread (kept: its write buffer is reused by the next image)."""
-    global _write_pool
-    with _write_lock:
-        if _write_pool is None:
-            _write_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-ingest-write")
-        return _write_pool
-
-
-def _task_images(todo: list[int], layout: str) -> list[list[int]]:
-    """The images of each ingest task: :data:`SCRATCH_IMAGES_PER_TASK` at a time into the fit's
-    scratch stack (a task's writes overlap its decodes), one at a time into a store."""
-    size = SCRATCH_IMAGES_PER_TASK if layout == "tiles" else 1
-    return [todo[k : k + size] for k in range(0, len(todo), size)]
-
-
 def _verify_image(store, i: int, crc: int) -> bool:
     try:
         return crc32(np.ascontiguousarray(store.read(i))) == crc
@@ -428,8 +357,8 @@ def ingest_capture(cs: CaptureSet, capture: str | Path, out: Path, client, *, ch
         logger.info("resuming ingest into %s: %d of %d images already written and verified", partial, len(record), n)
     todo = [i for i in range(n) if str(i) not in record]
     t0 = time.perf_counter()
-    groups = _task_images(todo, layout)
-    futures = client.map(_ingest_images, [cs] * len(groups), groups, [store] * len(groups), pure=False)
+    groups = task_images(todo, layout)
+    futures = client.map(ingest_images, [cs] * len(groups), groups, [store] * len(groups), pure=False)
     written = 0
     try:
         for fut in as_completed(futures, loop=client.loop):

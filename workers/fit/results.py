@@ -138,7 +138,7 @@ def load_markers(group: zarr.Group, partial: Path, blocks) -> dict:
 
 def task_times(stream: list[dict]) -> dict[str, float]:
     """Seconds per kind of task (ingest, read, scale, fit, write, classes) from a task stream."""
-    kinds = (("_ingest_image", "ingest"), ("array", "read"), ("original", "read"), ("from-zarr", "read"),
+    kinds = (("ingest_images", "ingest"), ("array", "read"), ("original", "read"), ("from-zarr", "read"),
              ("block-max", "scale"), ("fit-block", "fit"), ("write-block", "write"), ("classify", "classes"),
              ("store", "classes"))
     out: dict[str, float] = defaultdict(float)
