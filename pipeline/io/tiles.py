@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ALIGN", "TileGrid", "aligned_empty", "write_tiles", "read_tiled", "release_tile", "TiledStack"]
+__all__ = ["ALIGN", "TileGrid", "aligned_empty", "write_tiles", "read_tiled", "release_tile", "TiledStack", "kept_pool"]
 
 #: Alignment of every buffer, file offset and transfer size (the page size; a multiple of every
 #: device's logical block size).
@@ -37,16 +37,22 @@ READERS = 8
 
 _DIRECT = getattr(os, "O_DIRECT", 0)
 _local = threading.local()
-_pool: concurrent.futures.ThreadPoolExecutor | None = None
-_pool_lock = threading.Lock()
+_pools: dict[str, concurrent.futures.ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
+
+
+def kept_pool(name: str, threads: int) -> concurrent.futures.ThreadPoolExecutor:
+    """This process's pool ``name`` of ``threads`` threads, made on first use and kept (each
+    thread's buffer, :func:`_buffer`, is reused by the next task)."""
+    with _pools_lock:
+        pool = _pools.get(name)
+        if pool is None:
+            pool = _pools[name] = concurrent.futures.ThreadPoolExecutor(threads, thread_name_prefix=name)
+        return pool
 
 
 def _readers() -> concurrent.futures.ThreadPoolExecutor:
-    global _pool
-    with _pool_lock:
-        if _pool is None:
-            _pool = concurrent.futures.ThreadPoolExecutor(READERS, thread_name_prefix="tessera-tiles")
-        return _pool
+    return kept_pool("tessera-tiles", READERS)
 
 
 @dataclass(frozen=True)

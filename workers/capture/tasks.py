@@ -8,13 +8,13 @@ images and writes each while it decodes the next; a task into an ingested store 
 from __future__ import annotations
 
 import concurrent.futures
-import threading
 import time
 
 import numpy as np
 
 from pipeline.io.capture import CaptureSet
 from pipeline.io.checksum import crc32
+from pipeline.io.tiles import kept_pool
 from pipeline.luminance import max_mean_channel
 
 __all__ = ["ingest_images", "task_images", "SCRATCH_IMAGES_PER_TASK"]
@@ -69,17 +69,9 @@ def _merged(parts: list[dict]) -> list[dict]:
     return list(merged.values())
 
 
-_write_pool: concurrent.futures.ThreadPoolExecutor | None = None
-_write_lock = threading.Lock()
-
-
 def _writer() -> concurrent.futures.ThreadPoolExecutor:
     """This process's one writer thread (kept: its write buffer is reused by the next image)."""
-    global _write_pool
-    with _write_lock:
-        if _write_pool is None:
-            _write_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-ingest-write")
-        return _write_pool
+    return kept_pool("tessera-ingest-write", 1)
 
 
 def task_images(todo: list[int], layout: str) -> list[list[int]]:
