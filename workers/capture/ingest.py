@@ -10,9 +10,11 @@ Layout of an ingested store (a zarr v3 group)::
               mean-channel value, so the fit's luminance scale needs no pass over the data);
               "complete": true at the end.
 
-Each image is decoded exactly once (:meth:`pipeline.io.capture.CaptureSet.read`), by one task
-on a worker, which writes it and returns its CRC-32 and largest mean-channel value from the same
-decoded array. Memory is one decoded image per worker. The store is written under
+Each image is decoded exactly once (:meth:`pipeline.io.capture.CaptureSet.read`), by a task on
+a worker, which writes it and returns its CRC-32 and largest mean-channel value from the same
+decoded array: one image per task into a store (memory: one decoded image per worker), several
+into the fit's scratch stack (:class:`TileStack`), each written while the next is decoded
+(memory: two decoded images per worker). The store is written under
 ``OUT.partial`` and renamed to ``OUT`` at the end. An interrupted ingest resumes: an image counts
 as done only if it is in the record *and* its data read back from the store has the recorded
 CRC-32 (``verify=True``); the record is only accepted if the source files (names, sizes,
@@ -40,7 +42,7 @@ from pipeline.io.capture import CaptureSet, open_capture
 from pipeline.io.checksum import crc32
 from pipeline.io.raw import DEFAULT_DEMOSAIC
 from pipeline.io.tiles import TiledStack, TileGrid, read_tiled, release_tile, write_tiles
-from pipeline.luminance import max_mean_channel
+from workers.capture.tasks import ingest_images, task_images
 from workers.runtime.cluster import client_for
 from workers.runtime.progress import ProgressCallback
 
@@ -248,17 +250,6 @@ class TileStack:
         return frozenset(tuple(int(v) for v in name.split("_")) for name in names)
 
 
-def _ingest_image(capture: CaptureSet, i: int, store) -> dict:
-    """Decode image ``i`` once, write it into the store, return its CRC-32 and largest mean-channel
-    value (from the same decoded array). Runs on the workers."""
-    t0 = time.perf_counter()
-    img = capture.read(i)
-    t1 = time.perf_counter()
-    store.write(i, img)
-    return {"i": int(i), "crc32": crc32(img), "max_m": max_mean_channel(img),
-            "decode_s": t1 - t0, "write_s": time.perf_counter() - t1}
-
-
 def _verify_image(store, i: int, crc: int) -> bool:
     try:
         return crc32(np.ascontiguousarray(store.read(i))) == crc
@@ -366,19 +357,20 @@ def ingest_capture(cs: CaptureSet, capture: str | Path, out: Path, client, *, ch
         logger.info("resuming ingest into %s: %d of %d images already written and verified", partial, len(record), n)
     todo = [i for i in range(n) if str(i) not in record]
     t0 = time.perf_counter()
-    futures = client.map(_ingest_image, [cs] * len(todo), todo, [store] * len(todo), pure=False)
+    groups = task_images(todo, layout)
+    futures = client.map(ingest_images, [cs] * len(groups), groups, [store] * len(groups), pure=False)
     written = 0
     try:
         for fut in as_completed(futures, loop=client.loop):
-            rec = fut.result()
-            record[str(rec.pop("i"))] = rec
-            store.save({**identity, "images": record, "complete": False})  # after the image's data
-            written += 1
-            if progress is not None:
-                progress(len(record) / n, f"ingest image {len(record)}/{n}")
-            if stop_after_images is not None and written >= stop_after_images and len(record) < n:
-                logger.info("stopping after %d images as asked; run again to resume", written)
-                return out
+            for rec in fut.result():
+                record[str(rec.pop("i"))] = rec
+                store.save({**identity, "images": record, "complete": False})  # after the image's data
+                written += 1
+                if progress is not None:
+                    progress(len(record) / n, f"ingest image {len(record)}/{n}")
+                if stop_after_images is not None and written >= stop_after_images and len(record) < n:
+                    logger.info("stopping after %d images as asked; run again to resume", written)
+                    return out
     finally:
         client.cancel(futures)
     store.save({**identity, "images": record, "complete": True})
