@@ -51,6 +51,17 @@ def _encode(x, lut):
 
 
 @jit
+def _encoded_renderings(coef, rgb, r, col, w, gain, lut, s):
+    """Pixel (r, col)'s sRGB-encoded renderings at the lights of ``w`` into ``s`` (M, 3)."""
+    for m in range(w.shape[0]):
+        lum = 0.0
+        for k in range(6):
+            lum += w[m, k] * coef[k, r, col]
+        for c in range(3):
+            s[m, c] = _encode(gain * lum * max(rgb[c, r, col], 0.0), lut)
+
+
+@jit
 def refit_planes(coef, rgb, w, pinv, gain, lut, out):
     """Write into ``out`` (6, 3, rows, cols) the per-channel PTM refit of the sRGB-encoded renderings
     of ``coef`` (6, rows, cols) times ``max(rgb, 0)`` (3, rows, cols) at the lights of ``w`` (M, 6);
@@ -62,12 +73,7 @@ def refit_planes(coef, rgb, w, pinv, gain, lut, out):
     worst = 0.0
     for r in range(coef.shape[1]):
         for col in range(coef.shape[2]):
-            for m in range(m_count):
-                lum = 0.0
-                for k in range(6):
-                    lum += w[m, k] * coef[k, r, col]
-                for c in range(3):
-                    s[m, c] = _encode(gain * lum * max(rgb[c, r, col], 0.0), lut)
+            _encoded_renderings(coef, rgb, r, col, w, gain, lut, s)
             for k in range(6):
                 for c in range(3):
                     acc = 0.0
@@ -100,13 +106,9 @@ def refit_lrgb(coef, rgb, w, pinv, gain, lut, lum_out, colour_out):
     worst = 0.0
     for r in range(coef.shape[1]):
         for col in range(coef.shape[2]):
+            _encoded_renderings(coef, rgb, r, col, w, gain, lut, s)
             ee = 0.0
             for m in range(m_count):
-                lum = 0.0
-                for k in range(6):
-                    lum += w[m, k] * coef[k, r, col]
-                for c in range(3):
-                    s[m, c] = _encode(gain * lum * max(rgb[c, r, col], 0.0), lut)
                 e[m] = (s[m, 0] + s[m, 1] + s[m, 2]) / 3.0
                 ee += e[m] * e[m]
             for c in range(3):
