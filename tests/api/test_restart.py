@@ -21,6 +21,7 @@ import pytest
 
 from tests.api.helpers import ADMIN, PREFIX, free_port, sha256, wait_for
 from tests.api.test_e2e import campaign_dir, tile_files  # noqa: F401  (module-scoped fixture)
+from workers.campaign.run import tile_result_complete
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
@@ -84,6 +85,8 @@ def test_restart_during_a_job_loses_nothing(tmp_path, campaign_dir):  # noqa: F8
     finally:
         code = stop(proc)
     assert code == 0, log.read_text()[-2000:]
+    # t01's fit may have ended in the moments the service took to stop: then it is kept, not fitted again
+    t01_kept = any(tile_result_complete(p) for p in data.rglob("t01.zarr"))
 
     proc = start(data, port, log)
     try:
@@ -99,7 +102,7 @@ def test_restart_during_a_job_loses_nothing(tmp_path, campaign_dir):  # noqa: F8
             after = logs[second:]
             # the second attempt resumed after the finished tile: it never fitted t00 again
             assert not any(m.startswith("step: fit t00") for m in after), after
-            assert any(m.startswith("step: fit t01") for m in after)
+            assert any(m.startswith("step: fit t01") for m in after) != t01_kept, (t01_kept, after)
             # nothing lost: every uploaded file is there with its checksum, the result serves tiles
             for t, want in uploaded.items():
                 got = {f["name"]: f["sha256"] for f in http.get(f"/campaigns/{cid}/tiles/{t}/files",

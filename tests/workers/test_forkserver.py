@@ -84,14 +84,19 @@ def test_the_script_starts_the_server_before_it_loads_the_command_line(monkeypat
     calls = []
     monkeypatch.setattr(workers.runtime.forkserver, "ensure_started", lambda: calls.append("server"))
     monkeypatch.setattr(workers.runtime.forkserver, "stop", lambda: calls.append("stop"))
-    monkeypatch.setattr(workers.cli, "run", lambda: calls.append("command line"))
+    monkeypatch.setattr(workers.cli, "main", lambda: calls.append("command line") or 0)
+    # the script's exit without teardown is not armed in this (pytest's) process: tests/workers/test_entry.py
+    monkeypatch.setattr(entry, "_exit_after_atexit", lambda: lambda code: calls.append(f"exit {code}"))
     monkeypatch.setattr(sys, "argv", ["tessera", "fit", "cap", "--out", "r.zarr"])
-    entry.run()
-    assert calls == ["server", "command line", "stop"]
+    with pytest.raises(SystemExit) as exited:
+        entry.run()
+    assert exited.value.code == 0
+    assert calls == ["server", "command line", "stop", "exit 0"]
     calls.clear()
     monkeypatch.setattr(sys, "argv", ["tessera", "check", "cap"])
-    entry.run()
-    assert calls == ["command line", "stop"]
+    with pytest.raises(SystemExit):
+        entry.run()
+    assert calls == ["command line", "stop", "exit 0"]
 
 
 _STOP = r"""
