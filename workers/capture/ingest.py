@@ -362,15 +362,19 @@ def ingest_capture(cs: CaptureSet, capture: str | Path, out: Path, client, *, ch
     written = 0
     try:
         for fut in as_completed(futures, loop=client.loop):
-            for rec in fut.result():
+            recs = fut.result()
+            if stop_after_images is not None:
+                recs = recs[:max(0, stop_after_images - written)]
+            for rec in recs:
                 record[str(rec.pop("i"))] = rec
-                store.save({**identity, "images": record, "complete": False})  # after the image's data
+            store.save({**identity, "images": record, "complete": False})  # once per task, after its images' data
+            for k in range(len(record) - len(recs), len(record)):
                 written += 1
                 if progress is not None:
-                    progress(len(record) / n, f"ingest image {len(record)}/{n}")
-                if stop_after_images is not None and written >= stop_after_images and len(record) < n:
-                    logger.info("stopping after %d images as asked; run again to resume", written)
-                    return out
+                    progress((k + 1) / n, f"ingest image {k + 1}/{n}")
+            if stop_after_images is not None and written >= stop_after_images and len(record) < n:
+                logger.info("stopping after %d images as asked; run again to resume", written)
+                return out
     finally:
         client.cancel(futures)
     store.save({**identity, "images": record, "complete": True})

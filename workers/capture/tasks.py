@@ -35,38 +35,35 @@ def ingest_images(capture: CaptureSet, images: list[int], store) -> list[dict]:
     device, with the GIL released. Memory: two decoded images. Every write has ended when the
     task returns (or raises)."""
     records: list[dict] = []
-    pending = None
+    pending = None  # the record of the image being written, and its write
     try:
         for i in images:
             t0 = time.perf_counter()
             img = capture.read(i)
             decode_s = time.perf_counter() - t0
             if pending is not None:
-                records.append(pending.result())
-            pending = _writer().submit(_write_image, store, i, img)
+                _written(*pending)
+            write = _writer().submit(_write_image, store, i, img)
             records.append({"i": int(i), "crc32": crc32(img), "max_m": max_mean_channel(img), "decode_s": decode_s})
+            pending = records[-1], write
             img = None  # the writer holds it until written
         if pending is not None:
-            records.append(pending.result())
+            _written(*pending)
     finally:
         if pending is not None:
-            concurrent.futures.wait([pending])
-    return _merged(records)
+            concurrent.futures.wait([pending[1]])
+    return records
 
 
-def _write_image(store, i: int, img: np.ndarray) -> dict:
+def _write_image(store, i: int, img: np.ndarray) -> float:
     t0 = time.perf_counter()
     store.write(i, img)
-    return {"i": int(i), "write_s": time.perf_counter() - t0}
+    return time.perf_counter() - t0
 
 
-def _merged(parts: list[dict]) -> list[dict]:
-    """The records of :func:`ingest_images`, whose parts (decode, write) came in apart, one per
-    image in the order of the images."""
-    merged: dict[int, dict] = {}
-    for part in parts:
-        merged.setdefault(part["i"], {}).update(part)
-    return list(merged.values())
+def _written(record: dict, write: concurrent.futures.Future) -> None:
+    """Wait for ``record``'s image to be written (its error raised here) and add the write's seconds."""
+    record["write_s"] = write.result()
 
 
 def _writer() -> concurrent.futures.ThreadPoolExecutor:
