@@ -59,24 +59,29 @@ def lamb():
     return stack, lights
 
 
-def both(stack, lights, options, monkeypatch, *, scale=None):
-    """(fused, numpy, fraction of pixels the fused kernel took)."""
-    scale = global_scale(stack) if scale is None else scale
-    seen = []
-    real = fastfit.fused_fit
+def kernel_and_numpy(stack, lights, options, monkeypatch, *, kernel, name: str, scale):
+    """(kernel path, numpy path, fraction of the pixels the kernel took): ``fit_block`` with the
+    fused kernels on, spying on ``kernel.name`` for the pixels it leaves (``todo``), then off."""
+    left = []
+    real = getattr(kernel, name)
 
     def spy(*a, **k):
         out = real(*a, **k)
-        seen.append(out["todo"].copy())
+        left.append(np.asarray(out["todo"]).copy())
         return out
 
-    monkeypatch.setattr(fastfit, "fused_fit", spy)
+    monkeypatch.setattr(kernel, name, spy)
     got = fit_block(stack, lights, scale=scale, options=options)
     monkeypatch.setattr(F, "FUSED", False)
     ref = fit_block(stack, lights, scale=scale, options=options)
     monkeypatch.undo()
-    taken = 1 - np.concatenate(seen).mean() if seen else 0.0
-    return got, ref, taken
+    return got, ref, (1 - np.concatenate(left).mean() if left else 0.0)
+
+
+def both(stack, lights, options, monkeypatch, *, scale=None):
+    """(fused, numpy, fraction of pixels the fused kernel took)."""
+    scale = global_scale(stack) if scale is None else scale
+    return kernel_and_numpy(stack, lights, options, monkeypatch, kernel=fastfit, name="fused_fit", scale=scale)
 
 
 def check(got, ref, atol, label):

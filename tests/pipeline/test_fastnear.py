@@ -22,7 +22,7 @@ from pipeline import fastnear, fastproject, rbf
 from pipeline.fit import FitOptions, fit_block
 from pipeline.lights import near_light_field
 
-from .test_fastfit import check  # every layer within atol, finite, and the flags equal
+from .test_fastfit import check, kernel_and_numpy  # check: every layer within atol, finite, and the flags equal
 
 pytestmark = pytest.mark.skipif(not fastnear.available(), reason="numba is not installed")
 
@@ -53,20 +53,7 @@ def opts(**changes) -> FitOptions:
 
 def both(stack, lights, options, monkeypatch, *, scale=FULL):
     """(kernel path, numpy path, fraction of the pixels the kernel took)."""
-    seen = []
-    real = fastnear.fit_near_pixels
-
-    def spy(*a, **k):
-        out = real(*a, **k)
-        seen.append(~out["todo"])
-        return out
-
-    monkeypatch.setattr(fastnear, "fit_near_pixels", spy)
-    got = fit_block(stack, lights, scale=scale, options=options)
-    monkeypatch.setattr(F, "FUSED", False)
-    ref = fit_block(stack, lights, scale=scale, options=options)
-    monkeypatch.undo()
-    return got, ref, (np.concatenate(seen).mean() if seen else 0.0)
+    return kernel_and_numpy(stack, lights, options, monkeypatch, kernel=fastnear, name="fit_near_pixels", scale=scale)
 
 
 @pytest.mark.parametrize("solver", ["qr", "necf", "svd"])
