@@ -142,6 +142,24 @@ def test_a_copy_cut_before_its_first_block_resumes_from_nothing(store, reference
     _same(open_result(local), reference)
 
 
+def test_a_copy_removed_while_it_is_fetched_is_not_taken_up(store, tmp_path, monkeypatch):
+    """The task that wrote a tile's copy finished the tile and removed the copy while another task
+    fetched it: the other task starts from nothing, with no half-fetched partial left."""
+    from workers.store import blocks
+
+    fs, st, _, _, _ = store
+    partial = tmp_path / "t.zarr.partial"
+
+    def gone(fs_, prefix, local, seconds):
+        (local / "coefficients").mkdir(parents=True)  # part of it fetched, then a key is gone
+        raise FileNotFoundError("The specified key does not exist.")
+
+    monkeypatch.setattr(blocks, "fetch", gone)
+    copy = blocks.StoredPartial(fs, f"{store_path(st['url'])}/run-e/t00.zarr.partial", partial, seconds=1)
+    copy.restore()
+    assert copy.restored == 0 and not partial.exists()
+
+
 def test_a_copy_from_other_options_is_not_reused(store, reference, monkeypatch):
     from workers.store.campaign import fit_tile_to_store
 

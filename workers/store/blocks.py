@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 from pathlib import Path
 
 import zarr
@@ -52,8 +53,19 @@ class StoredPartial:
         self._restored: dict | None = None  # the fit state of the copy fetched, until the fit goes on from it
 
     def restore(self) -> None:
-        """Fetch the store's copy into ``partial`` (which must not exist); ``restored`` counts its blocks."""
-        if not fetch(self.fs, self.prefix, self.partial, self.seconds):
+        """Fetch the store's copy into ``partial`` (which must not exist); ``restored`` counts its blocks.
+
+        A copy whose objects go while it is fetched (the task that wrote it finished the tile and
+        removed it) is not taken up: the fit starts from nothing, and the tile's upload finds the
+        other task's result."""
+        try:
+            found = fetch(self.fs, self.prefix, self.partial, self.seconds)
+        except FileNotFoundError:
+            logger.warning("%s went while it was fetched; fitting the tile from the start",
+                           self.fs.unstrip_protocol(self.prefix))
+            shutil.rmtree(self.partial, ignore_errors=True)
+            return
+        if not found:
             return
         self.copied = {p.name for p in (self.partial / MARKERS).glob("*.json")}
         self._restored = read_state(self.partial)
