@@ -8,6 +8,7 @@ PUT of a key) count the objects written, independently of the code under test.
 from __future__ import annotations
 
 import os
+import threading
 import time
 
 import numpy as np
@@ -223,3 +224,99 @@ def test_a_tile_task_whose_worker_closes_under_it_writes_no_manifest(store, tmp_
     assert "the worker closed during the tile's fit" in ended.read_text()
     fs.invalidate_cache()
     assert not fs.exists(store_path(result_url) + ".json")
+
+
+def _earlier_run(client, log, st, tiles_at: str, base: str, finish: dict[str, bool]) -> list:
+    """Tile tasks of an earlier run of the job, started, then cancelled by their client (as a run
+    that failed leaves them): each runs on until ``log/release`` exists, writes its tile's manifest
+    when ``finish[name]`` (it finished the tile) and records when it ended."""
+    import json
+
+    from storage.store import store_fs
+    from workers.store.campaign import MANIFEST_FORMAT, _tile_key
+
+    def earlier(name: str, done: bool) -> None:
+        (log / f"earlier-{name}-started").write_text("")
+        deadline = time.monotonic() + 60
+        while not (log / "release").exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if done:
+            store_fs(st).pipe_file(f"{tiles_at}/{name}.zarr.json", json.dumps({"format": MANIFEST_FORMAT}).encode())
+        (log / f"earlier-{name}-ended").write_text(repr(time.monotonic()))
+
+    futures = [client.submit(earlier, name, done, key=_tile_key(base, name, "run1"), pure=False)
+               for name, done in finish.items()]
+    sim.wait_until(lambda: all((log / f"earlier-{n}-started").exists() for n in finish), 60, "the earlier tasks")
+    client.cancel(futures)
+    assert not any(client.processing().values())  # the scheduler forgot them: only their worker knows
+    return [(log / f"earlier-{n}-ended") for n in finish]
+
+
+def test_a_rerun_waits_for_the_cancelled_tasks_of_its_tiles_that_still_run(store, tmp_path, monkeypatch):
+    """An earlier run's tile tasks cancelled by their client run on: the rerun's task for a tile
+    starts once the earlier one ended (they never run side by side), and a tile the earlier task
+    finished is not fitted again. The worker has threads to spare: nothing else holds the rerun."""
+    from types import SimpleNamespace
+
+    from distributed import Client, LocalCluster
+
+    from pipeline.options import CampaignOptions
+    from workers.store import campaign as sc
+
+    fs, st, _, _, _ = store
+    base = f"{store_path(st['url'])}/run-f/result"
+    tiles_at = f"{base}.tiles"
+    log = tmp_path / "log"
+    log.mkdir()
+
+    def rerun_fit(tile_url, result_url, store, **kwargs):
+        (log / f"{result_url.rsplit('/', 1)[1]}-started").write_text(repr(time.monotonic()))
+        return {}
+
+    monkeypatch.setattr(sc, "fit_tile_to_store", rerun_fit)
+    monkeypatch.setattr(sc, "EARLIER_TASKS_POLL", 0.1)
+    steps = []
+    tiles = [SimpleNamespace(name="t00", path="t00"), SimpleNamespace(name="t01", path="t01")]
+    with LocalCluster(n_workers=1, threads_per_worker=4, processes=False, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        ended = _earlier_run(client, log, st, tiles_at, base, {"t00": False, "t01": True})
+        releaser = threading.Timer(1.5, (log / "release").write_text, [""])
+        releaser.start()
+        try:
+            sc._fit_on_cluster(tiles, None, "c", tiles_at, base, st, CampaignOptions(), cluster.scheduler_address,
+                               lambda f, s: steps.append(s))
+        finally:
+            releaser.join()
+            sim.wait_until(lambda: all(p.exists() for p in ended), 60, "the earlier tasks to end")
+    assert (log / "t00.zarr-started").exists(), steps
+    assert float((log / "t00.zarr-started").read_text()) > float((log / "earlier-t00-ended").read_text())
+    assert not (log / "t01.zarr-started").exists()  # finished by the earlier task
+    assert any(s.startswith("fit: waiting for an earlier run's tasks of tiles ['t00', 't01']") for s in steps), steps
+    assert "fit t01: finished by an earlier task (1/2)" in steps and "fit t00: done (2/2)" in steps, steps
+
+
+def test_a_rerun_whose_tiles_an_earlier_task_holds_too_long_fails_clearly(store, tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from distributed import Client, LocalCluster
+
+    from pipeline.options import CampaignOptions
+    from workers.store import campaign as sc
+
+    fs, st, _, _, _ = store
+    base = f"{store_path(st['url'])}/run-g/result"
+    log = tmp_path / "log"
+    log.mkdir()
+    monkeypatch.setattr(sc, "EARLIER_TASKS_WAIT", 0.5)
+    monkeypatch.setattr(sc, "EARLIER_TASKS_POLL", 0.1)
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        ended = _earlier_run(client, log, st, f"{base}.tiles", base, {"t00": False})
+        try:
+            with pytest.raises(sc.TilesBusy, match=r"tiles \['t00'\]: a task of an earlier run of this job still "
+                                                   r"fits them on inproc://\S+ after 0 s .* restart those workers"):
+                sc._fit_on_cluster([SimpleNamespace(name="t00", path="t00")], None, "c", f"{base}.tiles", base, st,
+                                   CampaignOptions(), cluster.scheduler_address, lambda f, s: None)
+        finally:
+            (log / "release").write_text("")
+            sim.wait_until(lambda: all(p.exists() for p in ended), 60, "the earlier task to end")
