@@ -290,43 +290,65 @@ def refit_lights(lights) -> np.ndarray:
     return np.stack([u, v, np.sqrt(np.clip(1 - u * u - v * v, 0, 1))], axis=1)
 
 
-def _display_strips(coefficients, rgb, lights, gain: float, order: Sequence[str]):
-    """Per strip of rows: (row slice, W (M, 6), the sRGB-encoded renderings S (M, 3, rows, cols)) at
-    :func:`refit_lights`."""
-    w = ptm_weights(refit_lights(lights), order)
-    n, (_, height, width) = w.shape[0], coefficients.shape
-    rows = max(1, _REFIT_VALUES // max(1, 3 * n * width))
-    for r0 in range(0, height, rows):
-        sl = slice(r0, min(height, r0 + rows))
-        lum = np.tensordot(w, np.asarray(coefficients[:, sl], np.float64), axes=1)  # (N, rows, cols)
-        linear = gain * lum[:, None] * np.clip(np.asarray(rgb[:, sl], np.float64), 0.0, None)[None]
-        yield sl, w, linear_to_srgb(linear)
+def _encoded_renderings(coef, rgb, w, gain: float) -> np.ndarray:
+    """The sRGB-encoded renderings (M, 3, rows, cols) of a strip's PTM ``coef`` (6, rows, cols) times
+    ``max(rgb, 0)`` (3, rows, cols) at the lights of ``w`` (M, 6)."""
+    lum = np.tensordot(w, coef, axes=1)  # (M, rows, cols)
+    return linear_to_srgb(gain * lum[:, None] * np.clip(rgb, 0.0, None)[None])
+
+
+def _numpy_planes(coef, rgb, w, pinv, gain: float, out) -> tuple[float, float]:
+    """:func:`pipeline.fastdisplay.refit_planes` in numpy (its definition): the per-channel PTM refit
+    of a strip's renderings into ``out`` (6, 3, rows, cols); the squared residuals' sum and largest."""
+    srgb = _encoded_renderings(coef, rgb, w, gain)
+    out[...] = np.tensordot(pinv, srgb, axes=1)
+    resid = np.tensordot(w, out, axes=1) - srgb
+    return float((resid ** 2).sum()), float(np.abs(resid).max())
+
+
+def _numpy_lrgb(coef, rgb, w, pinv, gain: float, lum, colour) -> tuple[float, float]:
+    """:func:`pipeline.fastdisplay.refit_lrgb` in numpy (its definition): the PTM refit of the
+    renderings' channel mean ``E`` into ``lum`` (6, rows, cols) and the least-squares colour
+    ``sum E S_c / sum E^2`` (0 where E is 0) into ``colour`` (3, rows, cols)."""
+    srgb = _encoded_renderings(coef, rgb, w, gain)
+    e = srgb.mean(axis=1)  # (M, rows, cols)
+    ee = (e * e).sum(axis=0)
+    colour[...] = np.where(ee > 0, (srgb * e[:, None]).sum(axis=0) / np.where(ee > 0, ee, 1.0), 0.0)
+    lum[...] = np.tensordot(pinv, e, axes=1)
+    resid = np.tensordot(w, lum, axes=1)[:, None] * colour[None] - srgb
+    return float((resid ** 2).sum()), float(np.abs(resid).max())
+
+
+def _strip_refit(lrgb: bool, lights: int):
+    """The refit of one strip of rows (``refit(coef, rgb, w, pinv, gain, *outs)``) and the float64
+    values it holds a pixel (what sizes the strips): the fused kernel of :mod:`pipeline.fastdisplay`
+    (the strip's PTM and colour), else (numba missing) numpy's (every rendering)."""
+    from pipeline import fastdisplay  # lazy: numba (through pipeline.fastfit), loaded when a linear fit's planes are refitted, not by every exporter's import
+
+    if not fastdisplay.available():
+        return (_numpy_lrgb if lrgb else _numpy_planes), 3 * lights
+    kernel, lut = (fastdisplay.refit_lrgb if lrgb else fastdisplay.refit_planes), fastdisplay.srgb_table()
+    return (lambda coef, rgb, w, pinv, gain, *outs: kernel(coef, rgb, w, pinv, gain, lut, *outs)), 9
 
 
 LRGB_CONVERSION = "; LRGB: their channel mean refitted as the luminance PTM, times a least-squares colour"
 
 
-def _fused_refit(coefficients, rgb, lights, gain: float, order: Sequence[str], out, colour=None):
-    """The refit of :func:`display_planes` into ``out`` (or, given ``colour``, of :func:`display_lrgb`
-    into ``out`` and ``colour``) by the fused kernels of :mod:`pipeline.fastdisplay`, strip by strip
-    of rows; its conversion info, or None where the kernels cannot run (numba missing)."""
-    from pipeline import fastdisplay  # lazy: numba (through pipeline.fastfit), loaded when a linear fit's planes are refitted, not by every exporter's import
-
-    if not fastdisplay.available():  # pragma: no cover - numba is a dependency
-        return None
+def _refit(coefficients, rgb, lights, gain: float, order: Sequence[str], *outs) -> dict[str, Any]:
+    """The display refit of a linear fit, strip by strip of rows, at :func:`refit_lights`: of
+    :func:`display_planes` into ``outs`` = (planes,), or of :func:`display_lrgb` into (lum, colour)
+    (:func:`_strip_refit`); its conversion info."""
     w = ptm_weights(refit_lights(lights), order)
-    pinv, lut = np.linalg.pinv(w), fastdisplay.srgb_table()
+    pinv = np.linalg.pinv(w)
+    refit, per_pixel = _strip_refit(len(outs) == 2, len(w))
     height, width = coefficients.shape[1:]
-    rows = max(1, _REFIT_VALUES // max(1, 9 * width))
+    rows = max(1, _REFIT_VALUES // max(1, per_pixel * width))
     sq, worst = 0.0, 0.0
     for r0 in range(0, height, rows):
         sl = slice(r0, min(height, r0 + rows))
-        coef = np.ascontiguousarray(coefficients[:, sl], np.float64)
-        col = np.ascontiguousarray(rgb[:, sl], np.float64)
-        if colour is None:
-            s, m = fastdisplay.refit_planes(coef, col, w, pinv, float(gain), lut, out[:, :, sl])
-        else:
-            s, m = fastdisplay.refit_lrgb(coef, col, w, pinv, float(gain), lut, out[:, sl], colour[:, sl])
+        s, m = refit(np.ascontiguousarray(coefficients[:, sl], np.float64),
+                     np.ascontiguousarray(rgb[:, sl], np.float64), w, pinv, float(gain),
+                     *(out[..., sl, :] for out in outs))
         sq, worst = sq + s, max(worst, m)
     return _conversion(sq, len(w) * 3 * height * width, worst, lights)
 
@@ -379,16 +401,7 @@ def display_planes(coefficients, rgb, lights, *, gain: float, encoding: str | No
     if encoding != "linear":
         raise ParameterError(f"encoding: {encoding!r} is not 'srgb' or 'linear'; the result's attrs are malformed")
     planes = np.zeros((6, 3) + coefficients.shape[1:], np.float64)
-    fused = _fused_refit(coefficients, rgb, lights, gain, order, planes)
-    if fused is not None:
-        return planes, fused
-    sq, count, worst = 0.0, 0, 0.0
-    for sl, w, srgb in _display_strips(coefficients, rgb, lights, gain, order):
-        fit = np.tensordot(np.linalg.pinv(w), srgb, axes=1)  # (6, 3, rows, cols)
-        resid = np.tensordot(w, fit, axes=1) - srgb
-        planes[:, :, sl] = fit
-        sq, count, worst = sq + float((resid ** 2).sum()), count + resid.size, max(worst, float(np.abs(resid).max()))
-    return planes, _conversion(sq, count, worst, lights)
+    return planes, _refit(coefficients, rgb, lights, gain, order, planes)
 
 
 def display_lrgb(coefficients, rgb, lights, *, gain: float, encoding: str | None,
@@ -414,19 +427,6 @@ def display_lrgb(coefficients, rgb, lights, *, gain: float, encoding: str | None
     coefficients = np.asarray(coefficients)
     lum = np.zeros(coefficients.shape, np.float64)
     colour = np.zeros((3,) + coefficients.shape[1:], np.float64)
-    info = _fused_refit(coefficients, rgb, lights, gain, order, lum, colour)
-    if info is not None:
-        info["conversion"] += LRGB_CONVERSION
-        return lum, colour, 1.0, info
-    sq, count, worst = 0.0, 0, 0.0
-    for sl, w, srgb in _display_strips(coefficients, rgb, lights, gain, order):
-        e = srgb.mean(axis=1)  # (N, rows, cols)
-        ee = (e * e).sum(axis=0)
-        k = np.where(ee > 0, (srgb * e[:, None]).sum(axis=0) / np.where(ee > 0, ee, 1.0), 0.0)
-        p = np.tensordot(np.linalg.pinv(w), e, axes=1)
-        resid = np.tensordot(w, p, axes=1)[:, None] * k[None] - srgb
-        lum[:, sl], colour[:, sl] = p, k
-        sq, count, worst = sq + float((resid ** 2).sum()), count + resid.size, max(worst, float(np.abs(resid).max()))
-    info = _conversion(sq, count, worst, lights)
+    info = _refit(coefficients, rgb, lights, gain, order, lum, colour)
     info["conversion"] += LRGB_CONVERSION
     return lum, colour, 1.0, info

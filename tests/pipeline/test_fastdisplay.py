@@ -30,7 +30,7 @@ def _fit(h: int = 23, w: int = 31):
 
 def _numpy_path(monkeypatch, fn, *args, **kwargs):
     with monkeypatch.context() as m:
-        m.setattr(ec, "_fused_refit", lambda *a, **k: None)
+        m.setattr(fastdisplay, "available", lambda: False)  # as where numba is missing
         return fn(*args, **kwargs)
 
 
