@@ -233,7 +233,8 @@ def _earlier_run(client, log, st, tiles_at: str, base: str, finish: dict[str, bo
     import json
 
     from storage.store import store_fs
-    from workers.store.campaign import MANIFEST_FORMAT, _tile_key
+    from workers.store.campaign import MANIFEST_FORMAT
+    from workers.store.tile_tasks import tile_key
 
     def earlier(name: str, done: bool) -> None:
         (log / f"earlier-{name}-started").write_text("")
@@ -244,7 +245,7 @@ def _earlier_run(client, log, st, tiles_at: str, base: str, finish: dict[str, bo
             store_fs(st).pipe_file(f"{tiles_at}/{name}.zarr.json", json.dumps({"format": MANIFEST_FORMAT}).encode())
         (log / f"earlier-{name}-ended").write_text(repr(time.monotonic()))
 
-    futures = [client.submit(earlier, name, done, key=_tile_key(base, name, "run1"), pure=False)
+    futures = [client.submit(earlier, name, done, key=tile_key(base, name, "run1"), pure=False)
                for name, done in finish.items()]
     sim.wait_until(lambda: all((log / f"earlier-{n}-started").exists() for n in finish), 60, "the earlier tasks")
     client.cancel(futures)
@@ -262,6 +263,7 @@ def test_a_rerun_waits_for_the_cancelled_tasks_of_its_tiles_that_still_run(store
 
     from pipeline.options import CampaignOptions
     from workers.store import campaign as sc
+    from workers.store import tile_tasks
 
     fs, st, _, _, _ = store
     base = f"{store_path(st['url'])}/run-f/result"
@@ -274,7 +276,7 @@ def test_a_rerun_waits_for_the_cancelled_tasks_of_its_tiles_that_still_run(store
         return {}
 
     monkeypatch.setattr(sc, "fit_tile_to_store", rerun_fit)
-    monkeypatch.setattr(sc, "EARLIER_TASKS_POLL", 0.1)
+    monkeypatch.setattr(tile_tasks, "EARLIER_TASKS_POLL", 0.1)
     steps = []
     tiles = [SimpleNamespace(name="t00", path="t00"), SimpleNamespace(name="t01", path="t01")]
     with LocalCluster(n_workers=1, threads_per_worker=4, processes=False, dashboard_address=":0") as cluster, \
@@ -302,18 +304,19 @@ def test_a_rerun_whose_tiles_an_earlier_task_holds_too_long_fails_clearly(store,
 
     from pipeline.options import CampaignOptions
     from workers.store import campaign as sc
+    from workers.store import tile_tasks
 
     fs, st, _, _, _ = store
     base = f"{store_path(st['url'])}/run-g/result"
     log = tmp_path / "log"
     log.mkdir()
-    monkeypatch.setattr(sc, "EARLIER_TASKS_WAIT", 0.5)
-    monkeypatch.setattr(sc, "EARLIER_TASKS_POLL", 0.1)
+    monkeypatch.setattr(tile_tasks, "EARLIER_TASKS_WAIT", 0.5)
+    monkeypatch.setattr(tile_tasks, "EARLIER_TASKS_POLL", 0.1)
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0") as cluster, \
             Client(cluster) as client:
         ended = _earlier_run(client, log, st, f"{base}.tiles", base, {"t00": False})
         try:
-            with pytest.raises(sc.TilesBusy, match=r"tiles \['t00'\]: a task of an earlier run of this job still "
+            with pytest.raises(tile_tasks.TilesBusy, match=r"tiles \['t00'\]: a task of an earlier run of this job still "
                                                    r"fits them on inproc://\S+ after 0 s .* restart those workers"):
                 sc._fit_on_cluster([SimpleNamespace(name="t00", path="t00")], None, "c", f"{base}.tiles", base, st,
                                    CampaignOptions(), cluster.scheduler_address, lambda f, s: None)

@@ -18,14 +18,12 @@ does not match it) is fitted again, and a task whose worker closed under it (a s
 writes no manifest. Store calls that fail with a connection error are retried with back-off
 (:mod:`workers.store.worker`); after that the task fails with one :class:`StoreUnavailable` line.
 
-A tile is fitted by one task at a time: a run submits its tasks only once no task of an earlier run
-of the job for those tiles still runs on the cluster (:func:`_after_earlier_tasks`), since a task
-its client cancelled (a run that failed, a job's attempt lost) goes on until it ends.
+The tile tasks run on the cluster as :mod:`workers.store.tile_tasks` submits them: never beside a
+task of an earlier run for the same tile (one its client cancelled runs on until it ends).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -33,11 +31,8 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Mapping
-from concurrent.futures import CancelledError
 from pathlib import Path
 from typing import Any
-
-from distributed import as_completed
 
 from pipeline.bases import get_basis
 from pipeline.errors import ParameterError, TesseraError
@@ -46,22 +41,15 @@ from pipeline.options import CampaignOptions, FitOptions
 from pipeline.rbf import RBFModel
 from storage.store import StoreUnavailable, fetch, file_crc, push_tree, store_fs, store_path, with_retries
 from workers.runtime.cluster import client_for, client_started
+from workers.store.tile_tasks import RESUBMIT_WAIT, TilesLost, fit_tiles
 from workers.store.worker import current_worker, worker_closing
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["StoreUnavailable", "TilesBusy", "TilesLost", "WorkerClosing", "fit_tile_to_store", "run_campaign_in_store",
+__all__ = ["StoreUnavailable", "TilesLost", "WorkerClosing", "fit_tile_to_store", "run_campaign_in_store",
            "tile_manifest_ok"]
 
 MANIFEST_FORMAT = "tessera-tile-manifest-1"
-
-
-class TilesLost(TesseraError):
-    """Tiles whose tasks were lost with their scheduler too often, or whose results do not check."""
-
-
-class TilesBusy(TesseraError):
-    """Tiles that a task of an earlier run still fits on the cluster after :data:`EARLIER_TASKS_WAIT`."""
 
 
 class WorkerClosing(TesseraError):
@@ -375,151 +363,20 @@ def _stored_tile(fs, tiles_at: str, name: str, wait) -> str | None:
     return data
 
 
-#: how often the tiles lost with their scheduler (a restart) are submitted again, and how long the
-#: scheduler and a worker are waited for each time
-RESUBMIT_ROUNDS = 3
-RESUBMIT_WAIT = "120s"
-#: how long (seconds) a run waits for the tasks of an earlier run that still fit its tiles, and how
-#: often it looks (:func:`_after_earlier_tasks`)
-EARLIER_TASKS_WAIT = 900.0
-EARLIER_TASKS_POLL = 1.0
-
-
 def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, opts: CampaignOptions, scheduler,
                     report, model: dict | None = None) -> None:
-    """Submit one :func:`fit_tile_to_store` task per tile of ``todo`` and wait for them.
-
-    A tile whose task is lost with its scheduler (killed, restarted: the client reconnects to the
-    new one) is submitted again once a worker is there, unless its manifest is in the store by
-    then; a tile task that fails raises its error here. Each round's tasks are submitted once no
-    task of an earlier round or run still fits those tiles (:func:`_after_earlier_tasks`).
-    """
+    """One :func:`fit_tile_to_store` task per tile of ``todo`` on the cluster, waited for
+    (:func:`workers.store.tile_tasks.fit_tiles`); a tile is finished once its manifest is in the store."""
     fs = store_fs(store)
-    total = len(todo)
-    done = [0]
 
-    def finished(name: str, how: str) -> None:
-        done[0] += 1
-        report(0.7 * done[0] / total, f"fit {name}: {how} ({done[0]}/{total})")
+    def unfinished(tiles):
+        return [t for t in tiles if _read_manifest(fs, f"{tiles_at}/{t.name}.zarr.json") is None]
 
-    submit = {"campaign": campaign, "tiles_at": tiles_at, "base": base, "store": dict(store),
-              "opts": opts, "model": model}
     # a long timeout: it is also how long the client waits for a restarted scheduler (10 s by default)
     with client_for(scheduler, set_as_default=False, timeout=RESUBMIT_WAIT) as client:
-        for _ in range(RESUBMIT_ROUNDS):
-            todo = _after_earlier_tasks(client, fs, todo, tiles_at, base, finished,
-                                        lambda s: report(0.7 * done[0] / total, s))
-            if not todo:
-                return
-            lost = _fit_round(client, todo, finished, **submit)
-            if not lost:
-                return
-            logger.warning("tiles %s: lost with the scheduler; submitting them again", [t.name for t in lost])
-            client.wait_for_workers(1, timeout=RESUBMIT_WAIT)
-            todo = lost
-        todo = _unfinished(fs, tiles_at, todo)
-        if not todo:
-            return
-    raise TilesLost(f"tiles {[t.name for t in todo]}: lost with the scheduler {RESUBMIT_ROUNDS} times; "
-                           "check the cluster, then re-run the job (finished tiles are kept)")
+        def submit(tile, key):
+            return client.submit(fit_tile_to_store, f"{campaign}/{tile.path}", f"{tiles_at}/{tile.name}.zarr",
+                                 dict(store), fit_options=opts.fit.to_dict(), chunk=opts.fit_chunk,
+                                 calibrate_lights=opts.calibrate_lights, model=model, key=key, pure=False)
 
-
-def _fit_round(client, todo, finished, *, campaign: str, tiles_at: str, base: str, store: dict,
-               opts: CampaignOptions, model: dict | None) -> list:
-    """One task per tile of ``todo`` (keys of a run of their own, :func:`_tile_key`), waited for:
-    the tiles lost with the scheduler. Every task not ended is cancelled on the way out."""
-    run = os.urandom(4).hex()
-    futures = {client.submit(fit_tile_to_store, f"{campaign}/{t.path}", f"{tiles_at}/{t.name}.zarr", store,
-                             fit_options=opts.fit.to_dict(), chunk=opts.fit_chunk,
-                             calibrate_lights=opts.calibrate_lights, model=model,
-                             key=_tile_key(base, t.name, run), pure=False): t
-               for t in todo}
-    lost = []
-    try:
-        for future in as_completed(futures, loop=client.loop):
-            tile = futures[future]
-            try:
-                future.result()
-            except CancelledError:  # its scheduler went away
-                lost.append(tile)
-                continue
-            finished(tile.name, "done")
-    finally:
-        client.cancel(list(futures))
-    return lost
-
-
-def _unfinished(fs, tiles_at: str, tiles: list) -> list:
-    """The ``tiles`` with no manifest in the store."""
-    return [t for t in tiles if _read_manifest(fs, f"{tiles_at}/{t.name}.zarr.json") is None]
-
-
-def _after_earlier_tasks(client, fs, todo: list, tiles_at: str, base: str, finished, say) -> list:
-    """Wait until no task of an earlier run fits a tile of ``todo`` on the cluster; the tiles of
-    ``todo`` still to fit then: those with no manifest in the store (a tile an earlier task
-    finished is not fitted again).
-
-    A task its client cancelled (the run failed, the job's attempt was lost) runs on until it ends:
-    a worker cannot stop a task's thread. The scheduler forgets the task at once, but its worker
-    counts it among its running tasks until the thread returns, so every worker is asked
-    (:func:`_running_keys`, through the scheduler: workers on other machines too). Such a task
-    copies the tile's blocks, uploads its result and removes the tile's copy in the store; a new
-    task for the tile running beside it would fetch that copy as it goes. A worker that lost its
-    scheduler (so that it is asked nothing) is closing, and a task on a closing worker writes nothing
-    more to the store (:func:`workers.store.worker.worker_closing`).
-
-    A lease in the store instead (the run's id written per tile, checked by the earlier task before
-    it writes or removes anything) would not exclude the two: neither S3 nor a shared folder has a
-    compare-and-swap on every backend, and a task that read its lease can act after a new run took
-    it over, unless leases expire by clocks and are renewed as the fit goes. An earlier task that
-    runs holds its worker's thread anyway, so the wait takes little from the run.
-
-    ``say(step)`` reports the wait (every 10 s), ``finished(name, how)`` each tile an earlier task
-    finished. After :data:`EARLIER_TASKS_WAIT` seconds: :class:`TilesBusy`, naming the tiles and
-    workers.
-    """
-    names = {_tile_prefix(base, t.name): t.name for t in todo}
-    t0 = time.monotonic()
-    said = None
-    while running := _earlier_tasks(client, tuple(names)):
-        waited = time.monotonic() - t0
-        busy = sorted({names[p] for keys in running.values() for k in keys for p in names if k.startswith(p)})
-        where = ", ".join(sorted(running))
-        if waited > EARLIER_TASKS_WAIT:
-            raise TilesBusy(f"tiles {busy}: a task of an earlier run of this job still fits them on {where} after "
-                            f"{EARLIER_TASKS_WAIT:.0f} s (a cancelled task runs until it ends); wait for it or "
-                            "restart those workers, then re-run the job (finished tiles are kept)")
-        if said is None or waited - said >= 10:
-            said = waited
-            logger.info("tiles %s: a task of an earlier run still fits them on %s; waiting", busy, where)
-            say(f"fit: waiting for an earlier run's tasks of tiles {busy} to end ({waited:.0f} s)")
-        time.sleep(EARLIER_TASKS_POLL)
-    left = _unfinished(fs, tiles_at, todo)
-    for t in todo:
-        if t not in left:
-            finished(t.name, "finished by an earlier task")
-    return left
-
-
-def _earlier_tasks(client, prefixes: tuple[str, ...]) -> dict[str, list[str]]:
-    """The keys starting with one of ``prefixes`` of the tasks running on each worker (a worker
-    that does not answer is left out: it is closing)."""
-    answers = client.run(_running_keys, prefixes, on_error="return")
-    return {w: keys for w, keys in answers.items() if isinstance(keys, list) and keys}
-
-
-def _running_keys(prefixes: tuple[str, ...], dask_worker=None) -> list[str]:
-    """Run on a worker (``client.run``): the keys starting with one of ``prefixes`` of the tasks whose
-    thread runs there, those cancelled by their client included."""
-    return sorted(k for k in (str(ts.key) for ts in dask_worker.state.all_running_tasks) if k.startswith(prefixes))
-
-
-def _tile_prefix(base: str, name: str) -> str:
-    """How the keys of the tasks fitting tile ``name`` of the job whose results are at ``base`` begin
-    (the same in every run of the job, no other job's)."""
-    return f"tessera-tile-{name}-{hashlib.sha1(f'{base}/{name}'.encode()).hexdigest()[:10]}-"
-
-
-def _tile_key(base: str, name: str, run: str) -> str:
-    """The key of the task fitting tile ``name`` of the job at ``base`` in the run ``run``."""
-    return _tile_prefix(base, name) + run
+        fit_tiles(client, todo, base, submit, unfinished, report)
