@@ -29,6 +29,7 @@ The store export (:mod:`workers.store.export`) runs the same units, and this mod
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 from collections.abc import Callable, Iterable, Sequence
@@ -185,6 +186,8 @@ def export_iiif(
     max_full: int = MAX_FULL,
     rti: bool = True,
     overwrite: bool = False,
+    erti_hook: Callable[[dict], dict] | None = None,
+    relight_hook: Callable[[dict], dict] | None = None,
 ) -> Path:
     """Export a result as IIIF level-0 tiles, a Presentation 3 manifest, ``erti.json``, the viewer and
     the relightable files the manifest links (``relight/`` for OpenLIME, ``rti.ptm`` for RTIViewer).
@@ -224,6 +227,8 @@ def export_iiif(
         Also write ``relight/`` (:func:`pipeline.io.export_relight.write_relight`) and ``rti.ptm``
         (:func:`pipeline.io.export_ptm.write_ptm`), linked from the manifest's ``rendering``.
     overwrite : bool, optional
+    erti_hook, relight_hook : callable, optional
+        ``hook(doc)`` is the ``erti.json``, the ``relight/info.json`` written (the service's: :mod:`workers.job`).
 
     Returns
     -------
@@ -237,25 +242,35 @@ def export_iiif(
         raise FormatError(f"{result.path}: none of the layers {list(layers)} is in the result ({result.layers})")
     relit = relit_encoder(result)
     with atomic_dir(out, overwrite=overwrite, protect=[p for p in [getattr(result, "path", None)] if p]) as tmp:
-        infos = {}
-        for enc in ([relit] if relit else []) + encoders:
-            infos[enc.name] = write_layer(result, enc, tmp / "iiif", tile=tile_size, base_url=base,
-                                          quality=quality, strip=strip, nodata=nodata, max_full=max_full)
-            logger.info("%s: layer %s written", out, enc.name)
-        relight_path, ptm_path, layout = (_write_relightable(result, tmp, tile=tile_size, max_full=max_full)
+        infos = _write_layers(result, ([relit] if relit else []) + encoders, tmp, out, tile=tile_size, base_url=base,
+                              quality=quality, strip=strip, nodata=nodata, max_full=max_full)
+        relight_path, ptm_path, layout = (_write_relightable(result, tmp, tile_size, max_full, relight_hook)
                                           if rti and relit else (None, None, "image"))
         write_metadata(folder_writer(tmp), result, encoders, infos, base=base, title=title, relit=relit is not None,
-                       relight=relight_path, ptm=ptm_path, tile_size=tile_size, viewer=viewer, relight_layout=layout)
+                       relight=relight_path, ptm=ptm_path, tile_size=tile_size, viewer=viewer, erti_hook=erti_hook,
+                       relight_layout=layout)
     return Path(out)
 
 
-def _write_relightable(result, folder: Path, *, tile: int, max_full: int) -> tuple[str | None, str | None, str]:
-    """``relight/`` and ``rti.ptm`` in ``folder`` (:func:`write_rti`); where whole planes would not fit
-    one process, ``relight/`` as tile pyramids and no ``rti.ptm``. Returns their links and relight's
-    layout (``image`` or :data:`pipeline.io.export_relight_tiles.LAYOUT`)."""
+def _write_layers(result, encoders: Sequence[LayerEncoder], folder: Path, out, **options) -> dict[str, dict]:
+    """Every layer of ``encoders`` under ``folder/iiif`` (:func:`write_layer` with ``options``), logged
+    as written for ``out``; their ``info.json`` by name."""
+    infos = {}
+    for enc in encoders:
+        infos[enc.name] = write_layer(result, enc, folder / "iiif", **options)
+        logger.info("%s: layer %s written", out, enc.name)
+    return infos
+
+
+def _write_relightable(result, folder: Path, tile: int, max_full: int,
+                       relight_hook: Callable[[dict], dict] | None) -> tuple[str | None, str | None, str]:
+    """``relight/`` (its ``info.json`` through ``relight_hook``) and ``rti.ptm`` in ``folder``
+    (:func:`write_rti`); where whole planes would not fit one process, ``relight/`` as tile pyramids
+    and no ``rti.ptm``. Returns their links and relight's layout (``image`` or
+    :data:`pipeline.io.export_relight_tiles.LAYOUT`)."""
     if relight_tiles_wanted(result):
-        return write_rti_tiled(result, folder, tile=tile, max_full=max_full), None, LAYOUT
-    return (*write_rti(result, folder), "image")
+        return write_rti_tiled(result, folder, tile=tile, max_full=max_full, relight_hook=relight_hook), None, LAYOUT
+    return (*write_rti(result, folder, relight_hook), "image")
 
 
 def _check_exportable(result, layers: Sequence[str]) -> None:
@@ -307,10 +322,13 @@ def relit_encoder(result) -> LayerEncoder | None:
                         formats=("jpg",), render=mean_light_renderer(result, model_of(result.attrs)))
 
 
-def write_rti(result, folder: Path) -> tuple[str | None, str | None]:
-    """``relight/`` and ``rti.ptm`` in ``folder``; a basis neither can hold is logged and skipped."""
+def write_rti(result, folder: Path,
+              relight_hook: Callable[[dict], dict] | None = None) -> tuple[str | None, str | None]:
+    """``relight/`` (its ``info.json`` through ``relight_hook``) and ``rti.ptm`` in ``folder``; a basis
+    neither can hold is logged and skipped."""
     paths: list[str | None] = []
-    for name, write, link in (("relight", write_relight, "relight/info.json"), ("rti.ptm", write_ptm, "rti.ptm")):
+    relight = functools.partial(write_relight, info_hook=relight_hook)
+    for name, write, link in (("relight", relight, "relight/info.json"), ("rti.ptm", write_ptm, "rti.ptm")):
         try:
             write(result, folder / name)
             paths.append(link)

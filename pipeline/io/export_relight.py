@@ -32,6 +32,7 @@ they are for relight and for tessera's own reader, not for OpenLIME.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -116,6 +117,7 @@ def write_relight_arrays(
     quality: int = 95,
     overwrite: bool = False,
     extra: dict[str, Any] | None = None,
+    info_hook: Callable[[dict], dict] | None = None,
 ) -> Path:
     """Write RGB PTM planes as a relight folder.
 
@@ -135,6 +137,8 @@ def write_relight_arrays(
     overwrite : bool, optional
     extra : dict, optional
         More keys for ``info.json`` (tessera keeps its provenance there).
+    info_hook : callable, optional
+        ``info_hook(info)`` is the ``info.json`` written (the service's export cuts tessera's ``source``).
 
     Returns
     -------
@@ -158,6 +162,7 @@ def write_relight_arrays(
         "materials": [{"scale": [float(s) for s in q.scale], "bias": [float(b) for b in q.bias]}],
     }
     info.update(extra or {})
+    info = info_hook(info) if info_hook else info
     with atomic_dir(out, overwrite=overwrite) as tmp:
         for k in range(planes.shape[0] // 3):
             image = np.moveaxis(q.values[3 * k : 3 * k + 3], 0, -1)
@@ -167,7 +172,7 @@ def write_relight_arrays(
 
 
 def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int | None = None,
-                  overwrite: bool = False) -> Path:
+                  overwrite: bool = False, info_hook: Callable[[dict], dict] | None = None) -> Path:
     """Export a tessera PTM result in the relight / OpenLIME layout, planes display-referred (sRGB).
 
     Parameters
@@ -179,6 +184,8 @@ def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int | N
     quality : int, optional
         JPEG quality; default 95 for a PTM, ``RBF_QUALITY`` (98) for a learnt basis's planes.
     overwrite : bool, optional
+    info_hook : callable, optional
+        ``info_hook(info)`` is the ``info.json`` written.
 
     Returns
     -------
@@ -186,7 +193,7 @@ def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int | N
     """
     attrs = result.attrs
     if attrs.get("basis_model"):  # a learnt basis: relight's bilinear mrgb layout
-        return write_relight_rbf(result, out, fmt=fmt, quality=quality, overwrite=overwrite)
+        return write_relight_rbf(result, out, fmt=fmt, quality=quality, overwrite=overwrite, info_hook=info_hook)
     quality = 95 if quality is None else int(quality)
     coef, rgb, gain = ptm_inputs(result, RELIGHT_ORDER)
     planes, info = display_planes(coef, rgb, result.lights, gain=gain, encoding=attrs.get("encoding"),
@@ -194,7 +201,8 @@ def write_relight(result, out: str | Path, *, fmt: str = "jpg", quality: int | N
     planes = planes.reshape(18, *coef.shape[1:])
     extra = {"encoding": "srgb",
              "tessera": {"source": str(result.path), "basis": attrs.get("basis"), **info}}
-    return write_relight_arrays(planes, result.lights, out, fmt=fmt, quality=quality, overwrite=overwrite, extra=extra)
+    return write_relight_arrays(planes, result.lights, out, fmt=fmt, quality=quality, overwrite=overwrite, extra=extra,
+                                info_hook=info_hook)
 
 
 def read_relight(path: str | Path) -> RelightPTM:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -218,13 +219,14 @@ def _basis_bytes(mean: np.ndarray, comps: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def write_relight_rbf(result, out: str | Path, *, fmt: str = "jpg", quality: int | None = None, overwrite: bool = False,
-                      nplanes: int = RBF_PLANES, resolution: int = BLN_RESOLUTION) -> Path:
+                      nplanes: int = RBF_PLANES, resolution: int = BLN_RESOLUTION,
+                      info_hook: Callable[[dict], dict] | None = None) -> Path:
     """Export an rbf result in relight's ``bilinear`` / ``mrgb`` layout, which OpenLIME renders as tessera does.
 
     ``info.json`` carries relight's keys: ``type`` ``"bilinear"``, ``resolution``, ``nplanes``,
     ``basis`` (bytes, :func:`_basis_bytes`, sample ``x + y R`` of :func:`bln_nodes`), ``materials``
     ``[{range, scale, bias}]``; ``plane_k.<fmt>`` hold planes ``3k..3k+2`` (JPEG at ``quality``,
-    default :data:`RBF_QUALITY`).
+    default :data:`RBF_QUALITY`). ``info_hook(info)``, when given, is the ``info.json`` written.
     """
     quality = RBF_QUALITY if quality is None else int(quality)
     if fmt not in ("jpg", "png"):
@@ -266,7 +268,7 @@ def write_relight_rbf(result, out: str | Path, *, fmt: str = "jpg", quality: int
         for k in range(values.shape[0] // 3):
             image = np.moveaxis(values[3 * k: 3 * k + 3], 0, -1)
             (tmp / f"plane_{k}.{fmt}").write_bytes(encode_image(image, fmt, quality=quality))
-        (tmp / "info.json").write_text(json.dumps(info))
+        (tmp / "info.json").write_text(json.dumps(info_hook(info) if info_hook else info))
     return Path(out)
 
 

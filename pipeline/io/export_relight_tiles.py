@@ -303,8 +303,9 @@ def _write_tail(result, plan: RelightTiles, t: int, put: Put, strip: int) -> Non
                 below[r0 // 2 : r0 // 2 + half.shape[0]] = half
 
 
-def write_relight_metadata(plan: RelightTiles, put: Put) -> None:
-    """``info.json`` and every plane's ``.dzi``, through ``put`` (written once, after the tiles)."""
+def write_relight_metadata(plan: RelightTiles, put: Put, info_hook: Callable[[dict], dict] | None = None) -> None:
+    """``info.json`` (``info_hook(info)`` when given) and every plane's ``.dzi``, through ``put``
+    (written once, after the tiles)."""
     scale, bias = quantize8(np.zeros((18, 1, 1)), lo=np.asarray(plan.lo), hi=np.asarray(plan.hi))[1:]
     info = {"width": plan.width, "height": plan.height, "format": "jpg", "type": "ptm", "colorspace": "rgb",
             "lights": list(plan.lights), "nplanes": 18,
@@ -315,11 +316,11 @@ def write_relight_metadata(plan: RelightTiles, put: Put) -> None:
            '</Image>\n').encode()
     for k in range(6):
         put(f"plane_{k}.dzi", dzi)
-    put("info.json", json.dumps(info, indent=1).encode())
+    put("info.json", json.dumps(info_hook(info) if info_hook else info, indent=1).encode())
 
 
 def write_relight_tiles(result, out: str | Path, *, tile: int = 256, quality: int = 95, strip: int = 512,
-                        max_full: int = MAX_FULL) -> Path:
+                        max_full: int = MAX_FULL, info_hook: Callable[[dict], dict] | None = None) -> Path:
     """The tiled ``relight/`` of a result in the folder ``out`` (made if needed): a pass over level 0 in
     strips for the 8-bit numbers, then every unit. The store export runs the same units as tasks."""
     inputs = relight_inputs(result)
@@ -330,18 +331,20 @@ def write_relight_tiles(result, out: str | Path, *, tile: int = 256, quality: in
     put = folder_writer(Path(out))
     for unit in relight_units(result, plan, max_full=max_full):
         write_relight_unit(result, plan, unit, put, strip=strip)
-    write_relight_metadata(plan, put)
+    write_relight_metadata(plan, put, info_hook)
     return Path(out)
 
 
-def write_rti_tiled(result, folder: Path, *, tile: int = 256, max_full: int = MAX_FULL) -> str | None:
-    """The tiled ``relight/`` of a result over :data:`RTI_MAX_PIXELS` in ``folder``, and no ``rti.ptm``
-    (both logged); its link in the export (None: a basis it cannot hold, logged)."""
+def write_rti_tiled(result, folder: Path, *, tile: int = 256, max_full: int = MAX_FULL,
+                    relight_hook: Callable[[dict], dict] | None = None) -> str | None:
+    """The tiled ``relight/`` of a result over :data:`RTI_MAX_PIXELS` in ``folder`` (its ``info.json``
+    through ``relight_hook``), and no ``rti.ptm`` (both logged); its link in the export (None: a basis
+    it cannot hold, logged)."""
     logger.warning("%s: %d x %d pixels: relight/ is tiled (OpenLIME layout '%s'); no rti.ptm (RTIViewer's single "
                    "file is made for at most %d pixels)", folder, result.attrs["width"], result.attrs["height"],
                    LAYOUT, RTI_MAX_PIXELS)
     try:
-        write_relight_tiles(result, Path(folder) / "relight", tile=tile, max_full=max_full)
+        write_relight_tiles(result, Path(folder) / "relight", tile=tile, max_full=max_full, info_hook=relight_hook)
     except (ParameterError, FormatError) as exc:
         logger.warning("%s: no relight/ in the export: %s", folder, exc)
         return None

@@ -650,14 +650,20 @@ def test_the_export_names_its_source_relative_to_the_campaign(make_client, captu
 
     rng = np.random.default_rng(0)
     root = tmp_path / "srv" / "institutions" / "i" / "campaigns" / "c"
+    th = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    lights = np.stack([0.6 * np.cos(th), 0.6 * np.sin(th), np.full(8, 0.8)], axis=1)
     out = write_result(root / "jobs" / "j" / "result", {
         "coefficients": rng.random((6, 24, 32), dtype=np.float32), "rgb": rng.random((3, 24, 32), dtype=np.float32),
         "mean": rng.random((24, 32), dtype=np.float32)},
-        {"basis": "ptm", "terms": [], "encoding": "srgb", "bit_depth": 8, "source": str(root / "capture" / "t00")})
-    export_result(out, out.parent / "export", title="c")
-    doc = json.loads((out.parent / "export" / "erti.json").read_text())
+        {"basis": "ptm", "terms": ["uu", "vv", "uv", "u", "v", "1"], "encoding": "srgb", "bit_depth": 8,
+         "lights": lights.tolist(), "source": str(root / "capture" / "t00")})
+    export = export_result(out, out.parent / "export", title="c")
+    doc = json.loads((export / "erti.json").read_text())
     assert doc["source"] == ["t00"]
-    assert str(tmp_path) not in (out.parent / "export" / "erti.json").read_text()
+    relight = json.loads((export / "relight" / "info.json").read_text())
+    assert relight["type"] == "ptm" and "source" not in relight["tessera"]
+    for path in ("erti.json", "relight/info.json"):
+        assert str(tmp_path) not in (export / path).read_text(), path
 
 
 def test_the_database_file_is_private(make_client, database_url):

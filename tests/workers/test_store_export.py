@@ -51,7 +51,8 @@ def rti_left_out(monkeypatch):
     does). The linear mosaic's display refit makes that task most of an export's time."""
     import workers.store.export
 
-    monkeypatch.setattr(workers.store.export, "write_rti", lambda result, folder: ("relight/info.json", "rti.ptm"))
+    monkeypatch.setattr(workers.store.export, "write_rti",
+                        lambda result, folder, hook=None: ("relight/info.json", "rti.ptm"))
 
 
 def _files(folder: Path) -> dict[str, bytes]:

@@ -16,7 +16,7 @@ from pipeline.io.atomic import atomic_file
 from pipeline.io.export_iiif import export_iiif
 from pipeline.io.result import open_result
 from workers.runtime.cluster import client_for
-from workers.store.export import export_in_store, hooked
+from workers.store.export import export_in_store
 
 __all__ = ["campaign_name", "export_result", "export_stored_result", "public_erti", "public_relight"]
 
@@ -55,14 +55,11 @@ def public_relight(doc: dict) -> dict:
 
 
 def export_result(result: Path, folder: Path, *, title: str) -> Path:
-    """The static export of the local ``result`` into ``folder``, and its zip beside it (``export.zip``)."""
-    export_iiif(open_result(result), folder, overwrite=True, title=title)
-    erti = folder / "erti.json"
-    if erti.is_file():
-        erti.write_text(json.dumps(public_erti(json.loads(erti.read_text()))))
-    relight = folder / "relight" / "info.json"
-    if relight.is_file():
-        relight.write_bytes(hooked(relight.read_bytes(), public_relight))
+    """The static export of the local ``result`` into ``folder`` (its ``erti.json`` and
+    ``relight/info.json`` as :func:`public_erti` and :func:`public_relight` make them), and its zip
+    beside it (``export.zip``)."""
+    export_iiif(open_result(result), folder, overwrite=True, title=title, erti_hook=public_erti,
+                relight_hook=public_relight)
     with atomic_file(folder.parent / "export.zip") as tmp:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             for path in sorted(folder.rglob("*")):

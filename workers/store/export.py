@@ -76,7 +76,7 @@ from workers.campaign.stitch_store import on_worker, open_group
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RANGE_SIDE", "export_in_store", "hooked", "range_task", "unit_task", "rti_task", "zip_task"]
+__all__ = ["RANGE_SIDE", "export_in_store", "range_task", "unit_task", "rti_task", "zip_task"]
 
 #: side of the level-0 blocks whose ranges one task reads
 RANGE_SIDE = 1024
@@ -241,19 +241,11 @@ def rti_task(url: str, store: Mapping, export: str,
     fs = store_fs(store)
     result = open_store_result(url, store.get("options"))
     with tempfile.TemporaryDirectory(prefix="rti-") as tmp:
-        links = write_rti(result, Path(tmp))
-        info = Path(tmp) / "relight" / "info.json"
-        if relight_hook is not None and info.is_file():
-            info.write_bytes(hooked(info.read_bytes(), relight_hook))
+        links = write_rti(result, Path(tmp), relight_hook)
         written = sum(p.stat().st_size for p in Path(tmp).rglob("*") if p.is_file())
         with_retries(lambda: push_tree(fs, Path(tmp), export.rstrip("/")), f"writing relight/ under {export}",
                      seconds=store.get("retry_seconds"))
     return links, {"seconds": time.perf_counter() - t0, "read": 0, "written": written, "skipped": 0}
-
-
-def hooked(data: bytes, hook: Callable[[dict], dict]) -> bytes:
-    """A JSON document of the export (its bytes) changed by ``hook(doc)``, written as the exporters write it."""
-    return json.dumps(hook(json.loads(data)), indent=1).encode()
 
 
 def zip_task(export: str, zip_path: str, store: Mapping, folder: str = "export") -> tuple[None, dict]:
@@ -398,8 +390,7 @@ def export_in_store(result_url: str, export_url: str, store: Mapping[str, Any], 
     report(0.9, "export: metadata")
     put = _StorePut(fs, export, store.get("retry_seconds"))
     if plan is not None:
-        write_relight_metadata(plan, lambda rel, data: put(f"relight/{rel}", hooked(data, relight_hook)
-                                                           if relight_hook and rel == "info.json" else data))
+        write_relight_metadata(plan, lambda rel, data: put(f"relight/{rel}", data), relight_hook)
         relight = "relight/info.json"
     infos = {enc.name: layer_info(result, enc, tile=tile_size, base_url=base, max_full=max_full) for enc in layers}
     for name, info in infos.items():
