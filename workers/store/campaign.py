@@ -17,11 +17,13 @@ blocks whose data and marker are; a tile whose upload was cut short (no manifest
 does not match it) is fitted again, and a task whose worker closed under it (a scheduler gone)
 writes no manifest. Store calls that fail with a connection error are retried with back-off
 (:mod:`workers.store.worker`); after that the task fails with one :class:`StoreUnavailable` line.
+
+The tile tasks run on the cluster as :mod:`workers.store.tile_tasks` submits them: never beside a
+task of an earlier run for the same tile (one its client cancelled runs on until it ends).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -29,11 +31,8 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Mapping
-from concurrent.futures import CancelledError
 from pathlib import Path
 from typing import Any
-
-from distributed import as_completed
 
 from pipeline.bases import get_basis
 from pipeline.errors import ParameterError, TesseraError
@@ -42,6 +41,7 @@ from pipeline.options import CampaignOptions, FitOptions
 from pipeline.rbf import RBFModel
 from storage.store import StoreUnavailable, fetch, file_crc, push_tree, store_fs, store_path, with_retries
 from workers.runtime.cluster import client_for, client_started
+from workers.store.tile_tasks import RESUBMIT_WAIT, TilesLost, fit_tiles
 from workers.store.worker import current_worker, worker_closing
 
 logger = logging.getLogger(__name__)
@@ -50,10 +50,6 @@ __all__ = ["StoreUnavailable", "TilesLost", "WorkerClosing", "fit_tile_to_store"
            "tile_manifest_ok"]
 
 MANIFEST_FORMAT = "tessera-tile-manifest-1"
-
-
-class TilesLost(TesseraError):
-    """Tiles whose tasks were lost with their scheduler too often, or whose results do not check."""
 
 
 class WorkerClosing(TesseraError):
@@ -367,54 +363,20 @@ def _stored_tile(fs, tiles_at: str, name: str, wait) -> str | None:
     return data
 
 
-#: how often the tiles lost with their scheduler (a restart) are submitted again, and how long the
-#: scheduler and a worker are waited for each time
-RESUBMIT_ROUNDS = 3
-RESUBMIT_WAIT = "120s"
-
-
 def _fit_on_cluster(todo, doc, campaign: str, tiles_at: str, base: str, store, opts: CampaignOptions, scheduler,
                     report, model: dict | None = None) -> None:
-    """Submit one :func:`fit_tile_to_store` task per tile of ``todo`` and wait for them.
-
-    A tile whose task is lost with its scheduler (killed, restarted: the client reconnects to the
-    new one) is submitted again once a worker is there, unless its manifest is in the store by
-    then; a tile task that fails raises its error here.
-    """
+    """One :func:`fit_tile_to_store` task per tile of ``todo`` on the cluster, waited for
+    (:func:`workers.store.tile_tasks.fit_tiles`); a tile is finished once its manifest is in the store."""
     fs = store_fs(store)
-    fit_dict = opts.fit.to_dict()
-    total, done = len(todo), 0
+
+    def unfinished(tiles):
+        return [t for t in tiles if _read_manifest(fs, f"{tiles_at}/{t.name}.zarr.json") is None]
+
     # a long timeout: it is also how long the client waits for a restarted scheduler (10 s by default)
     with client_for(scheduler, set_as_default=False, timeout=RESUBMIT_WAIT) as client:
-        for round_ in range(RESUBMIT_ROUNDS):
-            futures = {client.submit(fit_tile_to_store, f"{campaign}/{t.path}", f"{tiles_at}/{t.name}.zarr",
-                                     dict(store), fit_options=fit_dict, chunk=opts.fit_chunk,
-                                     calibrate_lights=opts.calibrate_lights, model=model,
-                                     key=f"tessera-tile-{t.name}-{_token(base, t.name)}", pure=False): t
-                       for t in todo}
-            lost = []
-            try:
-                for future in as_completed(futures, loop=client.loop):
-                    tile = futures[future]
-                    try:
-                        future.result()
-                    except CancelledError:  # its scheduler went away
-                        lost.append(tile)
-                        continue
-                    done += 1
-                    report(0.7 * done / total, f"fit {tile.name}: done ({done}/{total})")
-            finally:
-                client.cancel(list(futures))
-            if not lost:
-                return
-            logger.warning("tiles %s: lost with the scheduler; submitting them again", [t.name for t in lost])
-            client.wait_for_workers(1, timeout=RESUBMIT_WAIT)
-            todo = [t for t in lost if _read_manifest(fs, f"{tiles_at}/{t.name}.zarr.json") is None]
-            if not todo:
-                return
-    raise TilesLost(f"tiles {[t.name for t in todo]}: lost with the scheduler {RESUBMIT_ROUNDS} times; "
-                           "check the cluster, then re-run the job (finished tiles are kept)")
+        def submit(tile, key):
+            return client.submit(fit_tile_to_store, f"{campaign}/{tile.path}", f"{tiles_at}/{tile.name}.zarr",
+                                 dict(store), fit_options=opts.fit.to_dict(), chunk=opts.fit_chunk,
+                                 calibrate_lights=opts.calibrate_lights, model=model, key=key, pure=False)
 
-
-def _token(*parts: str) -> str:
-    return hashlib.sha1("/".join(parts).encode() + str(time.time()).encode()).hexdigest()[:10]
+        fit_tiles(client, todo, base, submit, unfinished, report)
