@@ -35,6 +35,30 @@ def _wait(page, script: str, timeout: float = 60.0) -> None:
 def _shot(page, artifacts_dir, name: str) -> np.ndarray:
     png = page.screenshot()
     (artifacts_dir / f"clients-{name}.png").write_bytes(png)
+    return _pixels(png)
+
+
+def _settled_shot(page, artifacts_dir, name: str, log, *, unlike: np.ndarray | None = None,
+                  pause: float = 0.4, timeout: float = 60.0) -> np.ndarray:
+    """The page once it has settled: two screenshots ``pause`` apart the same, and no image asked of
+    the server between them (Mirador does not expose its viewer to wait on its tiles). With ``unlike``
+    (an earlier shot), only once the page has first changed from it."""
+    deadline = time.monotonic() + timeout
+    last, seen = page.screenshot(), len(log)
+    while unlike is not None and np.array_equal(_pixels(last), unlike) and time.monotonic() < deadline:
+        time.sleep(pause / 4)
+        last, seen = page.screenshot(), len(log)
+    while time.monotonic() < deadline:
+        time.sleep(pause)
+        png = page.screenshot()
+        if png == last and len(log) == seen:
+            break
+        last, seen = png, len(log)
+    (artifacts_dir / f"clients-{name}.png").write_bytes(last)
+    return _pixels(last)
+
+
+def _pixels(png: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(np.float64)
 
 
@@ -141,12 +165,10 @@ def test_mirador_shows_the_canvas_and_switches_relit_to_normals(browser, demo, d
         page.goto(f"{client_pages}pages/mirador.html?manifest={url}manifest.json")
         page.get_by_text("normals", exact=True).wait_for(timeout=60000)  # the layers panel lists the Choice
         _wait(page, "() => document.querySelector('.openseadragon-canvas canvas') !== null")
-        time.sleep(1.5)  # tiles drawn (Mirador's viewer is not exposed to wait on)
-        before = _shot(page, artifacts_dir, "mirador-relit")
+        before = _settled_shot(page, artifacts_dir, "mirador-relit", log)
         page.get_by_role("button", name="Show layer", exact=True).nth(1).click()  # hidden: colour, normals, ...
         page.get_by_role("button", name="Hide layer", exact=True).first.click()  # the one shown: relit
-        time.sleep(1.5)
-        after = _shot(page, artifacts_dir, "mirador-normals")
+        after = _settled_shot(page, artifacts_dir, "mirador-normals", log, unlike=before)
         state = page.evaluate("() => window.mv.store.getState().layers")
     layers = next(iter(next(iter(state.values())).values()))
     visible = {k.split("/iiif/")[1].split("/")[0]: v.get("visibility") for k, v in layers.items()}
@@ -236,13 +258,19 @@ def test_tessera_viewer_shows_no_data_as_a_checkerboard_not_a_black_disc(demo, d
     assert set(np.unique(np.rint(grey / 255 * 100))) <= {75.0, 90.0}, np.unique(grey)
 
 
-def _line_coverage(shot: np.ndarray, x: int, rows: slice, reach: int = 150) -> float:
-    """The largest share of ``rows`` in which a column within ``reach`` of ``x`` is a light line (its
-    second difference across the row above 1 code). A seam along a tile edge runs through every row;
-    the mosaic's grout and tessera edges are slanted and cross a column in few rows."""
+def _line_strength(shot: np.ndarray, x: int, rows: slice, reach: int = 150) -> float:
+    """The strongest line along ``rows`` in a column within ``reach`` of ``x``: the column's second
+    difference across the row, averaged over the rows (grey levels). A seam along a tile edge is the
+    same in every row and adds up; the mosaic's grout and tessera edges are slanted, cross a column in
+    few rows, and average out."""
     grey = shot[rows].mean(axis=-1)
-    d2 = 2 * grey[:, 1:-1] - grey[:, :-2] - grey[:, 2:]  # index j: column j + 1
-    return float((d2 > 1.0).mean(axis=0)[x - 1 - reach: x - 1 + reach].max())
+    d2 = (2 * grey[:, 1:-1] - grey[:, :-2] - grey[:, 2:]).mean(axis=0)  # index j: column j + 1
+    return float(np.abs(d2[x - 1 - reach: x - 1 + reach]).max())
+
+
+#: The strongest column a view may hold (:func:`_line_strength`, grey levels): the demo's texture
+#: gives 0.2-0.7 at the tile edge's zoom, a line one grey level lighter than its neighbours 2.
+LINE_STRENGTH = 1.5
 
 
 def test_mirador_draws_no_line_at_a_tile_edge(browser, demo, demo_server, client_pages, artifacts_dir):
@@ -255,23 +283,23 @@ def test_mirador_draws_no_line_at_a_tile_edge(browser, demo, demo_server, client
         page.on("console", lambda m: console.append(m.text))
         page.goto(f"{client_pages}pages/{MIRADOR_PAGE}?manifest={url}manifest.json")
         _wait(page, "() => document.querySelector('.openseadragon-canvas canvas') !== null")
-        time.sleep(1.5)
+        opened = _settled_shot(page, artifacts_dir, "mirador-opened", log)
         # centre the view on the first vertical tile edge (x = tile), 60 image pixels across (13x)
         page.evaluate(f"() => window.mv.store.dispatch((Mirador.actions || Mirador).updateViewport('w1', "
                       f"{{x: {tile}, y: {height / 2}, zoom: {1 / 60}}}))")
-        time.sleep(2.5)
         box = page.locator(".openseadragon-canvas").bounding_box()
-        shot = _shot(page, artifacts_dir, "mirador-tile-edge")
+        shot = _settled_shot(page, artifacts_dir, "mirador-tile-edge", log, unlike=opened)
     cx, cy = int(box["x"] + box["width"] / 2), int(box["y"] + box["height"] / 2)
     rows = slice(cy - 250, cy + 250)
-    coverage = _line_coverage(shot, cx, rows)
-    print(f"tile edge near x={cx}: the most line-like column there is light in {coverage:.2f} of the rows")
+    strength = _line_strength(shot, cx, rows)
+    print(f"tile edge near x={cx}: the strongest column there is a line of {strength:.2f} grey levels")
     assert not errors and not [m for m in console if "tainted" in m.lower()], (errors, console)
     assert not _errors(log, start), _errors(log, start)  # every image Mirador asked for, at 13x, exists
     assert shot[rows, cx - 100: cx + 100].std() > 3  # the object, magnified, not an empty view
-    # measured on the demo: 0.31 (a tessera edge) with CORS; 0.44 without, at the tile edge (the
-    # canvas drawer's line, with the tainted warning)
-    assert coverage < 0.38, coverage
+    assert strength < LINE_STRENGTH, strength
+    seam = shot.copy()
+    seam[:, cx] += 1.0  # a seam one grey level light at the tile edge is found in the same view
+    assert _line_strength(seam, cx, rows) > LINE_STRENGTH
 
 
 def test_a_vre_finds_the_relightable_data_in_the_manifest_with_prezi3(demo, demo_server):
