@@ -13,6 +13,7 @@ the order of a :class:`Layout`, so one task per block computes all of them once;
 
 from __future__ import annotations
 
+import functools
 import inspect
 from dataclasses import dataclass
 
@@ -24,7 +25,7 @@ from pipeline.errors import ParameterError
 from pipeline.fit import fit_block, layer_entries, mean_value
 from pipeline.luminance import mean_channel
 
-__all__ = ["Layout", "layout_of", "probe_layout", "fit_blocks_packed", "fit_blocks", "unpack",
+__all__ = ["Layout", "layout_of", "probe_layout", "fit_blocks_packed", "block_fit", "fit_packed", "fit_blocks", "unpack",
            "block_max_luminance", "mean_value_histogram", "classify_blocks", "mean_histogram",
            "correct_falloff", "HIST_BINS"]
 
@@ -136,12 +137,19 @@ def _packed_block(block, lights, *, scale, options, layout: Layout, near, image_
     block = block.transpose(0, 2, 3, 1)  # back to (light, row, col, channel): a view of the samples
     loc = block_info[0]["array-location"] if block_info else [(0, block.shape[0]), (0, block.shape[3]),
                                                               (0, block.shape[1]), (0, block.shape[2])]
-    rows, cols = slice(*loc[2]), slice(*loc[3])
+    return fit_packed(block, slice(*loc[2]), slice(*loc[3]), lights, scale=scale, options=options, layout=layout,
+                      near=near, image_shape=image_shape, kernel=kernel, model=model)[None]
+
+
+def fit_packed(block, rows: slice, cols: slice, lights, *, scale, options, layout: Layout, near, image_shape,
+               kernel=None, model=None) -> np.ndarray:
+    """Fit one ``(light, row, col, channel)`` block at ``rows, cols`` of the image; its layers packed
+    ``(P, row, col)`` in the order of ``layout``. :func:`block_fit` gives it with its arguments bound."""
     layers = _fit_one(block, lights, scale=scale, options=options, near=near, rows=rows, cols=cols,
                       image_shape=image_shape, kernel=kernel, model=model)
-    out = np.empty((1, layout.n_planes) + block.shape[1:3], dtype=layout.dtype)
+    out = np.empty((layout.n_planes,) + block.shape[1:3], dtype=layout.dtype)
     for name, sl in layout.slices().items():
-        out[0, sl] = np.asarray(layers[name]).reshape((-1,) + block.shape[1:3])
+        out[sl] = np.asarray(layers[name]).reshape((-1,) + block.shape[1:3])
     return out
 
 
@@ -196,6 +204,23 @@ def fit_blocks_packed(
         Chunked like the stack's spatial axes.
     layout : Layout
     """
+    stack, kw = _prepared(stack, lights, scale=scale, options=options, near=near, layout=layout, kernel=kernel,
+                          model=model)
+    layout, lights = kw["layout"], kw.pop("lights")
+    # mapped over the (light, channel, row, col) view: the output's (1, P) axes then stand for the
+    # stack's whole light and channel axes, which map_blocks would otherwise drop by concatenating
+    # each block's one chunk along them (a copy of every block)
+    packed = da.map_blocks(
+        _packed_block, stack.transpose(0, 3, 1, 2), lights, **kw, dtype=layout.dtype,
+        chunks=((1,), (layout.n_planes,)) + stack.chunks[1:3],
+        meta=np.empty((0, 0, 0, 0), dtype=layout.dtype),
+        token="fit-block",
+    )[0]
+    return packed, layout
+
+
+def _prepared(stack: da.Array, lights, *, scale, options, near, layout, kernel, model) -> tuple[da.Array, dict]:
+    """The stack with its whole light and channel axes, and the per-block fit's arguments, checked."""
     lights = np.asarray(lights, dtype=np.float64)
     stack = _check_stack(stack, lights)
     if not np.isfinite(scale) or scale <= 0:
@@ -209,18 +234,18 @@ def fit_blocks_packed(
     if layout is None:
         layout = probe_layout(stack.shape[0], stack.shape[3], lights, scale=scale, options=options,
                               dtype=stack.dtype, near=near, image_shape=image_shape, kernel=kernel)
-    # mapped over the (light, channel, row, col) view: the output's (1, P) axes then stand for the
-    # stack's whole light and channel axes, which map_blocks would otherwise drop by concatenating
-    # each block's one chunk along them (a copy of every block)
-    packed = da.map_blocks(
-        _packed_block, stack.transpose(0, 3, 1, 2), lights,
-        scale=float(scale), options=options, layout=layout, near=near, image_shape=image_shape, kernel=kernel,
-        model=model, dtype=layout.dtype,
-        chunks=((1,), (layout.n_planes,)) + stack.chunks[1:3],
-        meta=np.empty((0, 0, 0, 0), dtype=layout.dtype),
-        token="fit-block",
-    )[0]
-    return packed, layout
+    return stack, {"lights": lights, "scale": float(scale), "options": options, "layout": layout, "near": near,
+                   "image_shape": image_shape, "kernel": kernel, "model": model}
+
+
+def block_fit(stack: da.Array, lights: np.ndarray, *, scale: float, options, near: dict | None = None,
+              layout: Layout | None = None, kernel=None, model=None):
+    """The fit of one block as a function, for a task that reads its blocks itself (the arguments
+    as :func:`fit_blocks_packed`'s): ``(fit, layout)``, ``fit(block, rows, cols)`` being
+    :func:`fit_packed` of a ``(light, row, col, channel)`` block at ``rows, cols`` of the image."""
+    _, kw = _prepared(stack, lights, scale=scale, options=options, near=near, layout=layout, kernel=kernel,
+                      model=model)
+    return functools.partial(fit_packed, **kw), kw["layout"]
 
 
 def unpack(packed: da.Array | np.ndarray, layout: Layout) -> dict:

@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import dask.array as da
 import numpy as np
@@ -52,7 +53,8 @@ class FitInput:
     (``release(ij)`` frees block ``ij``'s samples once the fit has written it) and ``released``
     (the blocks freed by an earlier run), and ``sample`` (``sample()``: the images' strided sample
     ``stack[:, ::step, ::step]`` taken when they were decoded, :func:`workers.capture.ingest.sample_step`;
-    None if missing).
+    None if missing). ``array`` is the array-like ``stack`` reads from (``array[:, rows, cols, :]``
+    a block's samples), for the fit's tasks, which read their blocks themselves.
     """
 
     stack: da.Array
@@ -68,6 +70,7 @@ class FitInput:
     release: Callable[[tuple[int, int]], None] | None = None
     released: frozenset = frozenset()
     sample: Callable[[], np.ndarray | None] | None = None
+    array: Any = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -114,12 +117,13 @@ def open_input(path: str | Path | CaptureSet, *, chunk: int = DEFAULT_CHUNK,
     if opened is None and is_ingested(path):
         info = open_ingested(path)
         attrs = info.attrs
-        return FitInput(stack=_store_stack(info.array, chunk), lights=info.lights, names=list(attrs["names"]),
-                        meta=dict(attrs["meta"]), encoding=attrs["encoding"], bit_depth=int(attrs["bit_depth"]),
+        return FitInput(stack=_store_stack(info.array, chunk), array=info.array, lights=info.lights,
+                        names=list(attrs["names"]), meta=dict(attrs["meta"]), encoding=attrs["encoding"], bit_depth=int(attrs["bit_depth"]),
                         source=str(path.resolve()), fingerprint=attrs["fingerprint"], max_m=info.max_m)
     cs = opened.with_demosaic(demosaic) if opened is not None else open_capture(path, decode=False, demosaic=demosaic)
-    return FitInput(stack=_capture_stack(cs, chunk), lights=cs.lights, names=list(cs.names), meta=json.loads(cs.meta.model_dump_json()),
-                    encoding=cs.encoding, bit_depth=cs.bit_depth, source=str(path.resolve()),
+    rows = cs.stack()
+    return FitInput(stack=_capture_stack(cs, chunk, rows), array=rows, lights=cs.lights, names=list(cs.names),
+                    meta=json.loads(cs.meta.model_dump_json()), encoding=cs.encoding, bit_depth=cs.bit_depth, source=str(path.resolve()),
                     fingerprint=cs.fingerprint(), capture=cs)
 
 
@@ -155,9 +159,9 @@ def decoded_once(inp: FitInput, scratch: Path, client_future, phases: Phases, ch
     profile.update({"ingest": time.perf_counter() - t0, "task_decode": sum(r.get("decode_s", 0.0) for r in images),
                     "task_stack_write": sum(r.get("write_s", 0.0) for r in images)})
     n = len(inp.capture)
-    tiles = _capture_stack(inp.capture, chunk, stack.array(n))
-    return replace(inp, stack=tiles, capture=None, max_m=max(float(r["max_m"]) for r in images),
-                   release=functools.partial(stack.release, n), released=stack.released(),
+    array = stack.array(n)
+    return replace(inp, stack=_capture_stack(inp.capture, chunk, array), array=array, capture=None,
+                   max_m=max(float(r["max_m"]) for r in images), release=functools.partial(stack.release, n), released=stack.released(),
                    sample=functools.partial(stack.sample, n))
 
 

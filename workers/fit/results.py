@@ -18,7 +18,6 @@ import logging
 import os
 import shutil
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +30,7 @@ from pipeline.io.checksum import crc32
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["MARKERS", "STATE_ATTR", "write_block", "read_state", "load_markers", "block_regions", "task_times",
-           "finalise"]
+__all__ = ["MARKERS", "STATE_ATTR", "write_block", "read_state", "load_markers", "block_regions", "finalise"]
 
 MARKERS = "_tessera_blocks"
 STATE_ATTR = "tessera_fit_state"
@@ -134,22 +132,6 @@ def load_markers(group: zarr.Group, partial: Path, blocks) -> dict:
         else:
             logger.warning("block %s of %s does not match its record; fitting it again", ij, partial)
     return done
-
-
-def task_times(stream: list[dict]) -> dict[str, float]:
-    """Seconds per kind of task (ingest, read, scale, fit, write, classes) from a task stream."""
-    kinds = (("ingest_images", "ingest"), ("array", "read"), ("original", "read"), ("from-zarr", "read"),
-             ("block-max", "scale"), ("fit-block", "fit"), ("write-block", "write"), ("classify", "classes"),
-             ("store", "classes"))
-    out: dict[str, float] = defaultdict(float)
-    for rec in stream:
-        key = rec.get("key")
-        name = str(key[0] if isinstance(key, tuple) else key).strip("('\"")
-        kind = next((v for k, v in kinds if name.startswith(k)), "other")
-        for ss in rec.get("startstops", ()):
-            if ss.get("action") == "compute":
-                out[kind] += ss["stop"] - ss["start"]
-    return dict(out)
 
 
 def finalise(group: zarr.Group, partial: Path, out: Path) -> None:

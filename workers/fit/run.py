@@ -14,8 +14,9 @@
 4. **luminance scale**: the largest mean-channel value over every pixel and light (from the ingest
    record, or one read per TIFF). When the colour depends on the class (``gloss_classes`` set, no
    thresholds given) the MV histogram follows, as :func:`pipeline.fit.fit_stack` makes it.
-5. **fit**: :func:`pipeline.blockwise.fit_blocks_packed` (FIT's ``fit_block`` on every block); one
-   task per block writes all of its layers and its marker (:mod:`workers.fit.results`).
+5. **fit**: FIT's ``fit_block`` on every block (:func:`pipeline.blockwise.block_fit`); each task
+   fits a run of blocks, reading the next block and writing the last one's layers and marker
+   beside its arithmetic (:mod:`workers.fit.blocks`, :mod:`workers.fit.results`).
 6. **classes**: MV thresholds (given, or automatic from the summed block histograms), then the
    classes blockwise from the ``mean`` layer.
 7. **finish**: the group attributes, then ``OUT.partial`` is renamed to ``OUT``.
@@ -40,7 +41,7 @@ import dask
 import dask.array as da
 import numpy as np
 import zarr
-from distributed import as_completed, get_task_stream
+from distributed import as_completed
 
 from pipeline import blockwise, cuts
 from pipeline.bases import get_basis
@@ -48,7 +49,7 @@ from pipeline.errors import FitError, OutputExists
 from pipeline.fit import FLAG_BITS, FitOptions, condition_info, lights_needed
 from pipeline.io.result import LAYERS, create_result, finish_attrs
 from pipeline.rbf import RBFModel
-from workers.fit import results
+from workers.fit import blocks, results
 from workers.runtime.cluster import client_started
 from workers.fit.input import DEFAULT_CHUNK, FitInput, decoded_once, luminance_scale, open_input
 from workers.runtime.progress import Phases, ProgressCallback
@@ -126,46 +127,48 @@ class _ScratchReleased(Exception):
     """A block to fit again whose samples an earlier run freed from the scratch stack."""
 
 
-def _fit_blocks(client, packed: da.Array, layout, partial: Path, identity: dict, phases: Phases, profile: dict,
-                inp: FitInput):
-    """Fit and write every block not already done; return the records of all blocks in order.
+def _fit_blocks(client, fit, source: blocks.BlockSource, layout, partial: Path, identity: dict, phases: Phases,
+                profile: dict, inp: FitInput):
+    """Fit and write every block not already done, in runs of blocks (:mod:`workers.fit.blocks`);
+    return the records of all blocks in order.
 
     Each block's samples are freed from the scratch stack once it is written (``inp.release``, in
-    a thread of this process, which waits for the workers meanwhile); its future is released at
-    once, so that no lost worker makes the scheduler compute the block again from freed samples."""
+    a thread of this process, which waits for the workers meanwhile); a run's future is released
+    at once, so that no lost worker makes the scheduler fit its blocks again from freed samples."""
 
     group = zarr.open_group(str(partial), mode="r+")
-    blocks = list(results.block_regions(packed.chunks[1:]))
-    done = results.load_markers(group, partial, blocks)
+    regions = list(results.block_regions(inp.stack.chunks[1:3]))
+    done = results.load_markers(group, partial, regions)
     if done:
-        logger.info("resuming %s: %d of %d blocks already fitted and verified", partial, len(done), len(blocks))
-    todo = [(ij, region) for ij, region in blocks if ij not in done]
+        logger.info("resuming %s: %d of %d blocks already fitted and verified", partial, len(done), len(regions))
+    todo = [(ij, region) for ij, region in regions if ij not in done]
     if any(ij in inp.released for ij, _ in todo):
         raise _ScratchReleased()
     token = dask.base.tokenize(str(partial), identity, time.time())
-    pieces = packed.to_delayed(optimize_graph=False)  # (1, nby, nbx) per-block Delayed
-    tasks = [dask.delayed(results.write_block, pure=False)(pieces[(0,) + ij], str(partial), layout, ij, region,
-                                                           dask_key_name=f"write-block-{ij[0]}-{ij[1]}-{token}")
-             for ij, region in todo]
+    slots = sum(w.get("nthreads", 1) for w in client.scheduler_info(n_workers=-1).get("workers", {}).values())
+    futures = [client.submit(blocks.fit_and_write, source, fit, str(partial), layout, run, pure=False,
+                             key=f"write-blocks-{run[0][0][0]}-{run[0][0][1]}-{token}")
+               for run in blocks.runs(todo, slots)]
     releasing = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-release")
-    with get_task_stream(client) as stream:
-        futures = client.compute(tasks)
-        try:
-            for fut in as_completed(futures, loop=client.loop):
-                record = fut.result()
-                fut.release()
+    fitted = []
+    try:
+        for fut in as_completed(futures, loop=client.loop):
+            records = fut.result()
+            fut.release()
+            for record in records:
                 ij = tuple(record["ij"])
                 done[ij] = record
+                fitted.append(record)
                 if inp.release is not None:
                     releasing.submit(inp.release, ij)
-                phases.report("fit", len(done) / len(blocks), f"block {len(done)}/{len(blocks)}")
-        finally:
-            client.cancel(futures)
-            releasing.shutdown(wait=True)
-    profile["task_times"] = results.task_times(stream.data)
+                phases.report("fit", len(done) / len(regions), f"block {len(done)}/{len(regions)}")
+    finally:
+        client.cancel(futures)
+        releasing.shutdown(wait=True)
+    profile.update({f"task_{kind}": sum(r.get(f"{kind}_s", 0.0) for r in fitted) for kind in ("read", "fit", "write")})
     profile["blocks_fitted"] = len(todo)
-    profile["blocks_resumed"] = len(blocks) - len(todo)
-    return [done[ij] for ij, _ in blocks]
+    profile["blocks_resumed"] = len(regions) - len(todo)
+    return [done[ij] for ij, _ in regions]
 
 
 def _classes(client, group: zarr.Group, records: list[dict], options) -> tuple[np.ndarray, Any]:
@@ -332,11 +335,11 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     opts, model, basis_fallback = _learnt_basis(client, inp, scale, opts, state, given, profile)
     profile["basis_model"] = time.perf_counter() - t0
     t0 = time.perf_counter()  # 6. fit
-    packed, layout = blockwise.fit_blocks_packed(inp.stack, inp.lights, scale=scale, options=opts, near=inp.near,
-                                                 kernel=kernel, model=model)
+    fit, layout = blockwise.block_fit(inp.stack, inp.lights, scale=scale, options=opts, near=inp.near,
+                                      kernel=kernel, model=model)
     if state is None:
         _create_group(partial, inp, layout, identity=identity, scale=scale, options=opts, chunk=chunk, model=model)
-    records = _fit_blocks(client, packed, layout, partial, identity, phases, profile, inp)
+    records = _fit_blocks(client, fit, blocks.BlockSource(inp.array), layout, partial, identity, phases, profile, inp)
     profile["fit"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()  # 7. classes
@@ -345,10 +348,7 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     profile["classes"] = time.perf_counter() - t0
     phases.report("classes", 1.0, "classes")
 
-    tt = profile["task_times"]  # 8. finish
-    profile.update({"task_read": tt.get("read", 0.0), "task_fit": tt.get("fit", 0.0),
-                    "task_write": tt.get("write", 0.0), "task_ingest": tt.get("ingest", 0.0),
-                    "total": time.perf_counter() - t_start})
+    profile["total"] = time.perf_counter() - t_start  # 8. finish
 
     finish_attrs(group, _result_attrs(inp, records, hist, scale=scale, options=opts, chunk=chunk, profile=profile,
                                       model=model, basis_fallback=basis_fallback),
