@@ -147,7 +147,7 @@ def _fit_blocks(client, fit, source: blocks.BlockSource, layout, partial: Path, 
     token = dask.base.tokenize(str(partial), identity, time.time())
     slots = sum(w.get("nthreads", 1) for w in client.scheduler_info(n_workers=-1).get("workers", {}).values())
     futures = [client.submit(blocks.fit_and_write, source, fit, str(partial), layout, run, pure=False,
-                             key=f"write-blocks-{run[0][0][0]}-{run[0][0][1]}-{token}")
+                             key=f"write-block-{run[0][0][0]}-{run[0][0][1]}-{token}")
                for run in blocks.runs(todo, slots)]
     releasing = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-release")
     fitted = []

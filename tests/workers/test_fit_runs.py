@@ -1,0 +1,84 @@
+"""The fit's tasks (workers.fit.blocks): runs of blocks, each block's read and write beside the
+arithmetic of its neighbours, a failed write raised and no later block written."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from workers.fit import blocks, results
+
+WAIT = 10.0  # seconds a step waits for its neighbour before the test counts it as not overlapped
+
+
+def _blocks(n):
+    return [((0, k), (slice(0, 2), slice(2 * k, 2 * k + 2))) for k in range(n)]
+
+
+class _Source:
+    def __init__(self):
+        self.started = set()
+
+    def read(self, region):
+        k = region[1].start // 2
+        self.started.add(k)
+        return np.full((3, 2, 2, 1), k, dtype=np.uint8)
+
+
+def test_runs_cover_the_blocks_in_order_longest_first():
+    todo = list(range(64))
+    runs = blocks.runs(todo, slots=2)
+    assert [b for run in runs for b in run] == todo
+    sizes = [len(run) for run in runs]
+    assert sizes == sorted(sizes, reverse=True) and sizes[0] <= blocks.RUN_MAX and sizes[-1] == 1
+    assert len(runs) < len(todo)  # runs, not one task per block
+    assert blocks.runs([], 2) == [] and blocks.runs([7], 4) == [[7]]
+
+
+def test_the_next_block_is_read_and_the_last_written_while_a_block_is_fitted(monkeypatch):
+    source = _Source()
+    writing = set()
+
+    def write_block(packed, group_path, layout, ij, region):
+        writing.add(ij[1])
+        return {"ij": list(ij), "value": int(packed[0, 0, 0])}
+
+    def fit(samples, rows, cols):
+        k = int(samples[0, 0, 0, 0])
+        if k + 1 < 4:  # the next block's read has started before this fit returns
+            assert _waited(lambda: k + 1 in source.started), f"block {k + 1} was not read during block {k}'s fit"
+        if k >= 1:  # the previous block's write too
+            assert _waited(lambda: k - 1 in writing), f"block {k - 1} was not written during block {k}'s fit"
+        return np.full((1, 2, 2), 10 + k, dtype=np.float32)
+
+    monkeypatch.setattr(results, "write_block", write_block)
+    records = blocks.fit_and_write(source, fit, "unused", None, _blocks(4))
+    assert [r["ij"] for r in records] == [[0, k] for k in range(4)]
+    assert [r["value"] for r in records] == [10, 11, 12, 13]
+    assert all(r["read_s"] >= 0 and r["fit_s"] >= 0 for r in records)
+
+
+def _waited(cond) -> bool:
+    deadline = time.monotonic() + WAIT
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_a_failed_write_is_raised_and_no_later_block_is_written(monkeypatch):
+    written = []
+
+    def write_block(packed, group_path, layout, ij, region):
+        if ij == (0, 1):
+            raise OSError("disk full")
+        written.append(ij)
+        return {"ij": list(ij)}
+
+    monkeypatch.setattr(results, "write_block", write_block)
+    with pytest.raises(OSError, match="disk full"):
+        blocks.fit_and_write(_Source(), lambda s, r, c: np.zeros((1, 2, 2), np.float32), "unused", None, _blocks(5))
+    assert written == [(0, 0)]
