@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 from pipeline.errors import ParameterError
 from pipeline.solvers.conditioning import auto_lambda, transform
@@ -63,6 +62,8 @@ def pseudo_inverse(
             rank_deficient = True
     elif solver == "qr" and not rank_deficient:
         Aa = np.vstack([Ap, np.sqrt(lam) * np.eye(K, dtype=dtype)]) if lam > 0 else Ap
+        import scipy.linalg  # lazy: scipy.linalg, loaded by the first pivoted QR (the command line's start does without it)
+
         Q, R, piv = scipy.linalg.qr(Aa, mode="economic", pivoting=True, check_finite=False)
         rd = np.abs(np.diag(R))
         if rd.min() <= cut * rd.max():

@@ -30,7 +30,6 @@ import typer
 
 from pipeline.io.capture import open_capture
 from pipeline.io.lp import write_lp
-from pipeline.io.result import open_result
 from pipeline.options import CAMPAIGN_BASIS, CampaignOptions, FitOptions
 from pipeline.quality import psnr
 from pipeline.render import RenderParams
@@ -78,6 +77,7 @@ def make_campaign(folder: Path, stack: np.ndarray, lights: np.ndarray, held: int
 
 
 def _relit(result: Path, light) -> tuple[np.ndarray, dict]:
+    from pipeline.io.result import open_result  # lazy: pipeline.io.result (zarr), loaded when _relit() runs, not at every command's start
     from workers.fit.relight import relight_result  # lazy: workers.fit.relight, loaded when _relit() runs
 
     res = open_result(result)
@@ -175,9 +175,11 @@ def _hold_out(tile: Path) -> list[tuple[np.ndarray, Path]]:
 def near_rows(work: Path, bases=BASES) -> dict:
     """The simulated near-light campaign (glossy, and matte): each basis through ``run_campaign``,
     every tile relit at its held-out lamp positions (``relight --position``) against the renderer."""
+
     from pipeline.io.images import read_image  # lazy: pipeline.io.images, loaded when near_rows() runs
     from pipeline.simulate import load_scene, render, write_simulation  # lazy: pipeline.simulate, loaded when near_rows() runs
     from workers.campaign.run import run_campaign  # lazy: workers.campaign.run, loaded when near_rows() runs
+    from pipeline.io.result import open_result  # lazy: pipeline.io.result (zarr), loaded when near_rows() runs, not at every command's start
     from workers.fit.relight import relight_result  # lazy: workers.fit.relight, loaded when near_rows() runs
 
     rows: dict[str, dict] = {}

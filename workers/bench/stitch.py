@@ -23,7 +23,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import typer
-from scipy import ndimage
 
 from pipeline.errors import ParameterError
 from pipeline.options import CampaignOptions, StitchOptions
@@ -35,6 +34,8 @@ LIGHTS = np.array([[0, 0, 1.0], [0.6, 0.3, 0.7416], [-0.5, -0.55, 0.6690]])
 
 
 def _texture(shape, seed, sigma):
+    from scipy import ndimage  # lazy: scipy.ndimage, loaded when the bench makes its images, not at every command's start
+
     img = ndimage.gaussian_filter(np.random.default_rng(seed).standard_normal(shape), sigma)
     return ((img - img.mean()) / img.std()).astype(np.float32)
 
@@ -146,6 +147,7 @@ def overlap_agreement(res, *, lights=LIGHTS, pairs=None, keep=None, step: int = 
     tiles, level, worst light, lights, points), ``skipped`` (pairs without enough shared lights or points).
     """
     from pipeline.io.result import open_result  # lazy: pipeline.io.result, loaded when overlap_agreement() runs, not at every command's start
+    from scipy import ndimage  # lazy: scipy.ndimage, loaded when overlap_agreement() runs, not at every command's start
     from stitching.harmonise import relight_luminance, rotate_coefficients, shared_lights  # lazy: stitching.harmonise, loaded when overlap_agreement() runs, not at every command's start
     from stitching.harmonise import outside_discs  # lazy: stitching.harmonise, loaded when overlap_agreement() runs, not at every command's start
     from workers.campaign.stitch import tile_lights, tile_spheres  # lazy: workers.campaign.stitch, loaded when overlap_agreement() runs, not at every command's start

@@ -1,14 +1,16 @@
 """Imported by every worker of tessera's local cluster when it starts (dask ``preload``).
 
-The fit's modules and the fused kernels (:mod:`pipeline.fastfit`, :mod:`pipeline.fastproject`:
-numba's cached machine code), and the stitch's tasks (:mod:`workers.campaign.stitch_tasks`, with
-zarr and the stitcher), are loaded while the cluster comes up, in parallel with the client's own set-up, instead of
-inside the first task of each worker.
+The fit's modules (with scipy.linalg, which the solvers load only when first used) and the fused
+kernels (:mod:`pipeline.fastfit`, :mod:`pipeline.fastproject`: numba's cached machine code), and
+the stitch's tasks (:mod:`workers.campaign.stitch_tasks`, with zarr and the stitcher), are loaded
+while the cluster comes up, in parallel with the client's own set-up, instead of inside the first
+task of each worker.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg  # noqa: F401  # the solvers' pivoted QR (pipeline.solvers.shared imports it when first used)
 
 import pipeline.blockwise  # noqa: F401
 import pipeline.fit  # noqa: F401
