@@ -251,10 +251,26 @@ class TiledStack:
                     tile[:, rr.start - i * c : rr.stop - i * c, cc.start - j * c : cc.stop - j * c]
         return out[..., ch]
 
-    def _tile(self, lights: range, ti: int, tj: int) -> np.ndarray:
-        """Tile ``(ti, tj)`` of each image in ``lights``: ``(light, chunk, chunk, channel)``."""
+    def buffer(self) -> np.ndarray:
+        """An aligned buffer of one tile of every image, for :meth:`block`."""
+        return aligned_empty(len(self.files) * self.grid.stride).reshape(len(self.files), self.grid.stride)
+
+    def block(self, rows: slice, cols: slice, raw: np.ndarray) -> np.ndarray:
+        """The block ``rows, cols`` of every image (one tile each: ``rows`` and ``cols`` start on a
+        tile and end within it), ``(light, row, col, channel)``, read into ``raw`` (a :meth:`buffer`,
+        which the block is a view of: the caller reuses it once it is done with the block)."""
+        c = self.grid.chunk
+        if rows.start % c or cols.start % c or rows.stop - rows.start > c or cols.stop - cols.start > c:
+            raise ValueError(f"rows {rows}, cols {cols}: not within one tile of {c} x {c}")
+        tile = self._tile(range(len(self.files)), rows.start // c, cols.start // c, raw)
+        return tile[:, : rows.stop - rows.start, : cols.stop - cols.start]
+
+    def _tile(self, lights: range, ti: int, tj: int, raw: np.ndarray | None = None) -> np.ndarray:
+        """Tile ``(ti, tj)`` of each image in ``lights``: ``(light, chunk, chunk, channel)`` (read into
+        ``raw``, ``(light, stride)`` bytes, when given)."""
         g = self.grid
-        raw = aligned_empty(len(lights) * g.stride).reshape(len(lights), g.stride)
+        if raw is None:
+            raw = aligned_empty(len(lights) * g.stride).reshape(len(lights), g.stride)
         offset = g.offset(ti, tj)
 
         def read(k: int) -> None:

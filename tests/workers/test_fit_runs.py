@@ -1,5 +1,6 @@
 """The fit's tasks (workers.fit.blocks): runs of blocks, each block's read and write beside the
-arithmetic of its neighbours, a failed write raised and no later block written."""
+arithmetic of its neighbours (the next block read into the other of the task's two buffers), a
+failed write raised and no later block written."""
 
 from __future__ import annotations
 
@@ -18,13 +19,19 @@ def _blocks(n):
 
 
 class _Source:
-    def __init__(self):
-        self.started = set()
+    """Blocks read into the task's buffers, as a scratch stack's are."""
 
-    def read(self, region):
+    def __init__(self):
+        self.read_in = set()
+
+    def buffer(self):
+        return np.empty((3, 2, 2, 1), dtype=np.uint8)
+
+    def read(self, region, buffer):
         k = region[1].start // 2
-        self.started.add(k)
-        return np.full((3, 2, 2, 1), k, dtype=np.uint8)
+        buffer[...] = k
+        self.read_in.add(k)
+        return buffer
 
 
 def test_runs_cover_the_blocks_in_order_longest_first():
@@ -47,8 +54,9 @@ def test_the_next_block_is_read_and_the_last_written_while_a_block_is_fitted(mon
 
     def fit(samples, rows, cols):
         k = int(samples[0, 0, 0, 0])
-        if k + 1 < 4:  # the next block's read has started before this fit returns
-            assert _waited(lambda: k + 1 in source.started), f"block {k + 1} was not read during block {k}'s fit"
+        if k + 1 < 4:  # the next block is read before this fit returns
+            assert _waited(lambda: k + 1 in source.read_in), f"block {k + 1} was not read during block {k}'s fit"
+            assert (samples == k).all(), "the next block was read into this block's buffer"
         if k >= 1:  # the previous block's write too
             assert _waited(lambda: k - 1 in writing), f"block {k - 1} was not written during block {k}'s fit"
         return np.full((1, 2, 2), 10 + k, dtype=np.float32)

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.io.tiles import kept_pool
+from pipeline.io.tiles import TiledStack, kept_pool
 from workers.fit import results
 
 __all__ = ["BlockSource", "fit_and_write", "runs", "RUN_SHARE", "RUN_MAX"]
@@ -37,12 +37,19 @@ RUN_MAX = 16
 @dataclass(frozen=True)
 class BlockSource:
     """The input's samples as a task reads them: one block at a time, every light and channel, on
-    the task's worker (``array``: the array-like of :attr:`workers.fit.input.FitInput.array`)."""
+    the task's worker (``array``: the array-like of :attr:`workers.fit.input.FitInput.array`). A
+    scratch stack's blocks are read into buffers the task reuses (:meth:`buffer`; ``None`` for
+    other inputs): a new buffer of a block's size would be page-faulted in afresh every time."""
 
     array: Any
 
-    def read(self, region: tuple[slice, slice]) -> np.ndarray:
+    def buffer(self) -> np.ndarray | None:
+        return self.array.buffer() if isinstance(self.array, TiledStack) else None
+
+    def read(self, region: tuple[slice, slice], buffer: np.ndarray | None = None) -> np.ndarray:
         rows, cols = region
+        if buffer is not None:
+            return self.array.block(rows, cols, buffer)
         return np.asarray(self.array[:, rows, cols, :])
 
 
@@ -67,13 +74,16 @@ def fit_and_write(source: BlockSource, fit: Callable, group_path: str, layout, b
     :func:`workers.fit.results.write_block`'s, with the block's ``read_s`` and ``fit_s``). Runs on
     the workers; ``fit`` is :func:`pipeline.blockwise.block_fit`'s."""
     reader, writer = kept_pool("tessera-fit-read", 1), kept_pool("tessera-fit-write", 1)
+    buffers = [source.buffer(), source.buffer()]  # np.empty: pages are touched only when read into
     records: list[dict] = []
-    reading = reader.submit(_timed, source.read, blocks[0][1])
+    reading = reader.submit(_timed, source.read, blocks[0][1], buffers[0])
     writing = None  # the previous block's write, and its read and fit seconds
     try:
         for k, (ij, region) in enumerate(blocks):
             samples, read_s = reading.result()
-            reading = reader.submit(_timed, source.read, blocks[k + 1][1]) if k + 1 < len(blocks) else None
+            # block k + 1 into the buffer of block k - 1, whose fit has ended
+            reading = (reader.submit(_timed, source.read, blocks[k + 1][1], buffers[(k + 1) % 2])
+                       if k + 1 < len(blocks) else None)
             packed, fit_s = _timed(fit, samples, *region)
             samples = None  # while the next block is fitted, only its own samples are held
             if writing is not None:

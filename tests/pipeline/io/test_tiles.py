@@ -49,6 +49,18 @@ def test_blocks_and_any_key_read_back_what_was_written(tmp_path, shape, chunk, d
     np.testing.assert_array_equal(tiles.read_tiled(tmp_path / "3.tiles", g), imgs[3])
 
 
+
+def test_a_block_read_into_a_reused_buffer_is_the_block_and_a_view_of_it(tmp_path):
+    imgs = _images(3, 37, 50, 3, np.uint8)
+    ts = _stack(tmp_path, imgs, 16)
+    raw = ts.buffer()
+    for rows, cols in [(slice(0, 16), slice(16, 32)), (slice(32, 37), slice(48, 50))]:  # a whole and an edge tile
+        block = ts.block(rows, cols, raw)
+        np.testing.assert_array_equal(block, imgs[:, rows, cols])
+        assert np.shares_memory(block, raw)  # read into the buffer, not a new array
+    with pytest.raises(ValueError, match="not within one tile"):
+        ts.block(slice(8, 24), slice(0, 16), raw)
+
 def test_strided_keys_read_every_step_th_sample(tmp_path):
     # the learnt basis samples the stack with a stride; dask hands the step down to the tiles
     # (a block's key with a step), which once returned the whole block: the image in one process
