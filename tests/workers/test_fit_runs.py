@@ -4,6 +4,7 @@ failed write raised and no later block written."""
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -90,3 +91,18 @@ def test_a_failed_write_is_raised_and_no_later_block_is_written(monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         blocks.fit_and_write(_Source(), lambda s, r, c: np.zeros((1, 2, 2), np.float32), "unused", None, _blocks(5))
     assert written == [(0, 0)]
+
+
+def test_a_run_fitted_again_skips_the_blocks_whose_markers_are_written(tmp_path, monkeypatch):
+    # a run is fitted again when its worker is lost; its blocks written by then may have had their
+    # samples freed, so they are not read again
+    (tmp_path / results.MARKERS).mkdir()
+    results.marker_path(tmp_path, (0, 1)).write_text(json.dumps({"ij": [0, 1], "from": "marker"}))
+    source = _Source()
+    monkeypatch.setattr(results, "write_block", lambda packed, gp, layout, ij, region: {"ij": list(ij)})
+    records = blocks.fit_and_write(source, lambda s, r, c: np.zeros((1, 2, 2), np.float32), str(tmp_path), None,
+                                   _blocks(3))
+    assert source.read_in == {0, 2}
+    assert sorted(r["ij"] for r in records) == [[0, 0], [0, 1], [0, 2]]
+    assert [r for r in records if r["ij"] == [0, 1]] == [{"ij": [0, 1], "from": "marker"}]
+    assert blocks.written(tmp_path) == {(0, 1)}

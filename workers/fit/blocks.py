@@ -8,17 +8,23 @@ fitted at a time per task, so the arithmetic's temporaries are those of one bloc
 the next block's samples and the previous block's layers. Every read and write has ended when the
 task returns (or raises); a block counts as done once its marker is written, as before.
 
-The runs shorten towards the end of the fit (guided: each about a quarter of what is left per
-worker thread), so that no worker is left with a long run while the others are idle.
+The runs shorten towards the end of the fit (guided: each about half of what is left per worker
+thread), so that no worker is left with a long run while the others are idle. The client learns
+of each block as its marker appears (:func:`written`), not only when its run ends; a run fitted
+again after its worker was lost skips the blocks already written.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import json
 import math
+import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,12 +32,14 @@ import numpy as np
 from pipeline.io.tiles import TiledStack, kept_pool
 from workers.fit import results
 
-__all__ = ["BlockSource", "fit_and_write", "runs", "RUN_SHARE", "RUN_MAX"]
+__all__ = ["BlockSource", "fit_and_write", "runs", "written", "Ending", "RUN_SHARE", "RUN_MAX", "POLL_S"]
 
 #: A run is about ``1 / RUN_SHARE`` of the blocks left per worker thread ...
 RUN_SHARE = 2
-#: ... and at most this many blocks (a lost worker's run is fitted again elsewhere).
+#: ... and at most this many blocks.
 RUN_MAX = 16
+#: How often the client looks for the blocks written (their markers), in seconds.
+POLL_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -64,6 +72,44 @@ def runs(todo: list, slots: int) -> list[list]:
     return out
 
 
+def written(partial: Path) -> set[tuple[int, int]]:
+    """The blocks of the partial fit ``partial`` whose markers are written."""
+    try:
+        names = os.listdir(partial / results.MARKERS)
+    except FileNotFoundError:
+        return set()
+    return {tuple(int(v) for v in name.removesuffix(".json").split("_")) for name in names if name.endswith(".json")}
+
+
+class Ending:
+    """The futures of a fit's runs, as they end (on the client)."""
+
+    def __init__(self, futures: list):
+        self.remaining = set(futures)
+        self._ended = threading.Event()
+        for fut in futures:
+            fut.add_done_callback(lambda _: self._ended.set())
+
+    def ended(self) -> list:
+        """The futures done and not yet taken, once one is or after :data:`POLL_S`."""
+        self._ended.wait(POLL_S)
+        self._ended.clear()
+        done = [fut for fut in self.remaining if fut.done()]
+        self.remaining.difference_update(done)
+        return done
+
+
+def _split_written(partial: Path, blocks: list) -> tuple[list[dict], list]:
+    """The records of ``blocks`` whose markers are written, and the other blocks."""
+    records, todo = [], []
+    for ij, region in blocks:
+        try:
+            records.append(json.loads(results.marker_path(partial, ij).read_text()))
+        except FileNotFoundError:
+            todo.append((ij, region))
+    return records, todo
+
+
 def _timed(fn: Callable, *args):
     t0 = time.perf_counter()
     return fn(*args), time.perf_counter() - t0
@@ -72,10 +118,14 @@ def _timed(fn: Callable, *args):
 def fit_and_write(source: BlockSource, fit: Callable, group_path: str, layout, blocks: list) -> list[dict]:
     """Fit and write ``blocks`` (``[(ij, (rows, cols)), ...]``) in turn; return their records (as
     :func:`workers.fit.results.write_block`'s, with the block's ``read_s`` and ``fit_s``). Runs on
-    the workers; ``fit`` is :func:`pipeline.blockwise.block_fit`'s."""
+    the workers; ``fit`` is :func:`pipeline.blockwise.block_fit`'s. A block whose marker is
+    written already (this run fitted again after its worker was lost) is not read again: its
+    samples may be freed; its record is its marker's."""
+    records, blocks = _split_written(Path(group_path), blocks)
+    if not blocks:
+        return records
     reader, writer = kept_pool("tessera-fit-read", 1), kept_pool("tessera-fit-write", 1)
     buffers = [source.buffer(), source.buffer()]  # np.empty: pages are touched only when read into
-    records: list[dict] = []
     reading = reader.submit(_timed, source.read, blocks[0][1], buffers[0])
     writing = None  # the previous block's write, and its read and fit seconds
     try:

@@ -30,7 +30,7 @@ from pipeline.io.checksum import crc32
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["MARKERS", "STATE_ATTR", "write_block", "read_state", "load_markers", "block_regions", "finalise"]
+__all__ = ["MARKERS", "STATE_ATTR", "write_block", "marker_path", "read_state", "load_markers", "block_regions", "finalise"]
 
 MARKERS = "_tessera_blocks"
 STATE_ATTR = "tessera_fit_state"
@@ -60,12 +60,17 @@ def write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, i
               "flagged": int(np.count_nonzero(flags)),
               "bits": {name: int(np.count_nonzero(flags >> bit & 1)) for name, bit in FLAG_BITS.items()},
               "pixels": int(packed.shape[1] * packed.shape[2])}
-    marker = Path(group_path) / MARKERS / f"{ij[0]}_{ij[1]}.json"
+    marker = marker_path(Path(group_path), ij)
     tmp = marker.with_suffix(f".tmp{os.getpid()}")
     tmp.write_text(json.dumps(record))
     tmp.replace(marker)  # the block counts as done only once everything above is written
     record["write_s"] = time.perf_counter() - t0
     return record
+
+
+def marker_path(partial: Path, ij) -> Path:
+    """The marker of block ``ij`` of the partial fit ``partial``."""
+    return partial / MARKERS / f"{ij[0]}_{ij[1]}.json"
 
 
 async def _every(coroutines: list) -> None:
@@ -120,7 +125,7 @@ def load_markers(group: zarr.Group, partial: Path, blocks) -> dict:
     """The records of the blocks already written whose data match their marker."""
     done = {}
     for ij, region in blocks:
-        marker = partial / MARKERS / f"{ij[0]}_{ij[1]}.json"
+        marker = marker_path(partial, ij)
         if not marker.exists():
             continue
         try:

@@ -41,7 +41,6 @@ import dask
 import dask.array as da
 import numpy as np
 import zarr
-from distributed import as_completed
 
 from pipeline import blockwise, cuts
 from pipeline.bases import get_basis
@@ -132,9 +131,11 @@ def _fit_blocks(client, fit, source: blocks.BlockSource, layout, partial: Path, 
     """Fit and write every block not already done, in runs of blocks (:mod:`workers.fit.blocks`);
     return the records of all blocks in order.
 
-    Each block's samples are freed from the scratch stack once it is written (``inp.release``, in
-    a thread of this process, which waits for the workers meanwhile); a run's future is released
-    at once, so that no lost worker makes the scheduler fit its blocks again from freed samples."""
+    A block is reported done once its marker is written (this process looks every
+    :data:`workers.fit.blocks.POLL_S`), and its samples are then freed from the scratch stack
+    (``inp.release``, in a thread of this process, which waits for the workers meanwhile): a run
+    fitted again after a lost worker skips the blocks with markers. Each run's future is released
+    once its records are in."""
 
     group = zarr.open_group(str(partial), mode="r+")
     regions = list(results.block_regions(inp.stack.chunks[1:3]))
@@ -144,27 +145,30 @@ def _fit_blocks(client, fit, source: blocks.BlockSource, layout, partial: Path, 
     todo = [(ij, region) for ij, region in regions if ij not in done]
     if any(ij in inp.released for ij, _ in todo):
         raise _ScratchReleased()
+    for ij, _ in todo:  # a marker left by a block that failed its check: the block is fitted again
+        results.marker_path(partial, ij).unlink(missing_ok=True)
     token = dask.base.tokenize(str(partial), identity, time.time())
     slots = sum(w.get("nthreads", 1) for w in client.scheduler_info(n_workers=-1).get("workers", {}).values())
     futures = [client.submit(blocks.fit_and_write, source, fit, str(partial), layout, run, pure=False,
                              key=f"write-block-{run[0][0][0]}-{run[0][0][1]}-{token}")
                for run in blocks.runs(todo, slots)]
     releasing = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-release")
-    fitted = []
+    fitted, reported, runs = [], set(done), blocks.Ending(futures)
     try:
-        for fut in as_completed(futures, loop=client.loop):
-            records = fut.result()
-            fut.release()
-            for record in records:
-                ij = tuple(record["ij"])
-                done[ij] = record
-                fitted.append(record)
+        while runs.remaining:
+            ended = runs.ended()
+            for ij in sorted(blocks.written(partial) - reported):  # before a failed run's error: its blocks written
+                reported.add(ij)
                 if inp.release is not None:
                     releasing.submit(inp.release, ij)
-                phases.report("fit", len(done) / len(regions), f"block {len(done)}/{len(regions)}")
+                phases.report("fit", len(reported) / len(regions), f"block {len(reported)}/{len(regions)}")
+            for fut in ended:
+                fitted += fut.result()
+                fut.release()
     finally:
         client.cancel(futures)
         releasing.shutdown(wait=True)
+    done.update((tuple(r["ij"]), r) for r in fitted)
     profile.update({f"task_{kind}": sum(r.get(f"{kind}_s", 0.0) for r in fitted) for kind in ("read", "fit", "write")})
     profile["blocks_fitted"] = len(todo)
     profile["blocks_resumed"] = len(regions) - len(todo)
