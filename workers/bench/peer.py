@@ -183,7 +183,6 @@ def _tessera_fit(capture: Path, out: Path, args=()) -> dict:
 
     res = run_measured([*TESSERA, "fit", str(capture), "--out", str(out), "--overwrite", *args])
     res["profile"] = dict(zarr.open_group(str(out), mode="r").attrs["profile"])
-    res["profile"].pop("task_times", None)
     return res
 
 

@@ -1,7 +1,8 @@
 """The fit's result store: block writes with their markers, resume checks, and the finish.
 
-A fit writes under ``OUT.partial``. One task per block writes every layer of its block (a block is
-a chunk of the result, so no two tasks write one chunk), then the block's marker
+A fit writes under ``OUT.partial``. Each block's layers are written together, by one write of the
+task that fitted it (:mod:`workers.fit.blocks`; a block is a chunk of the result, so no two writes
+fill one chunk), then the block's marker
 (``_tessera_blocks/I_J.json``: the block's MV histogram, flag counts and the CRC-32 of each layer
 it wrote). A block counts as done only once its marker exists and the data read back match it.
 The group attribute ``tessera_fit_state`` holds what the partial fit was made from (input,
