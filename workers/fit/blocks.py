@@ -2,11 +2,12 @@
 
 A task (:func:`fit_and_write`) takes the blocks of one run (:func:`runs`). While its thread fits a
 block, the process's reader thread reads the next block's samples and its writer thread writes the
-previous block's layers and marker (:func:`workers.fit.results.write_block`): the reads and writes
-wait for the device, with the GIL released, and the arithmetic goes on meanwhile. One block is
-fitted at a time per task, so the arithmetic's temporaries are those of one block; beside them are
-the next block's samples and the previous block's layers. Every read and write has ended when the
-task returns (or raises); a block counts as done once its marker is written, as before.
+previous block's layers and marker (:func:`workers.fit.results.write_block`): the reads wait for
+the device and the writes compress in zarr's threads, with the GIL released, and the arithmetic goes
+on meanwhile. One block is fitted at a time per task, so the arithmetic's temporaries are those of
+one block; beside them are the next block's samples and the previous block's layers. Every read and
+write has ended when the task returns (or raises); a block counts as done once its marker is
+written.
 
 The runs shorten towards the end of the fit (guided: each about half of what is left per worker
 thread), so that no worker is left with a long run while the others are idle. The client learns
