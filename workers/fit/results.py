@@ -26,12 +26,13 @@ import zarr
 from zarr.core.sync import sync
 
 from pipeline import blockwise
+from pipeline.cuts import classify
 from pipeline.fit import FLAG_BITS
 from pipeline.io.checksum import crc32
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["MARKERS", "STATE_ATTR", "write_block", "marker_path", "read_state", "load_markers", "block_regions", "finalise"]
+__all__ = ["MARKERS", "STATE_ATTR", "write_block", "write_classes", "marker_path", "read_state", "load_markers", "block_regions", "finalise"]
 
 MARKERS = "_tessera_blocks"
 STATE_ATTR = "tessera_fit_state"
@@ -67,6 +68,16 @@ def write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, i
     tmp.replace(marker)  # the block counts as done only once everything above is written
     record["write_s"] = time.perf_counter() - t0
     return record
+
+
+def write_classes(group_path: str, thresholds: list[float], blocks: list) -> int:
+    """Write the ``classes`` of ``blocks`` (``[(ij, (rows, cols)), ...]``) from their ``mean`` layer
+    (:func:`pipeline.cuts.classify`); returns how many (runs on the workers)."""
+    group = zarr.open_group(group_path, mode="r+")
+    mean, classes = group["mean"], group["classes"]
+    for _, (rows, cols) in blocks:
+        classes[rows, cols] = np.asarray(classify(mean[rows, cols], thresholds), dtype=np.uint8)
+    return len(blocks)
 
 
 def marker_path(partial: Path, ij) -> Path:

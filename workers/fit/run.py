@@ -38,7 +38,6 @@ from pathlib import Path
 from typing import Any
 
 import dask
-import dask.array as da
 import numpy as np
 import zarr
 
@@ -148,10 +147,9 @@ def _fit_blocks(client, fit, source: blocks.BlockSource, layout, partial: Path, 
     for ij, _ in todo:  # a marker left by a block that failed its check: the block is fitted again
         results.marker_path(partial, ij).unlink(missing_ok=True)
     token = dask.base.tokenize(str(partial), identity, time.time())
-    slots = sum(w.get("nthreads", 1) for w in client.scheduler_info(n_workers=-1).get("workers", {}).values())
     futures = [client.submit(blocks.fit_and_write, source, fit, str(partial), layout, run, pure=False,
                              key=f"write-block-{run[0][0][0]}-{run[0][0][1]}-{token}")
-               for run in blocks.runs(todo, slots)]
+               for run in blocks.runs(todo, _slots(client))]
     releasing = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tessera-release")
     fitted, reported, runs = [], set(done), blocks.Ending(futures)
     try:
@@ -175,13 +173,20 @@ def _fit_blocks(client, fit, source: blocks.BlockSource, layout, partial: Path, 
     return [done[ij] for ij, _ in regions]
 
 
-def _classes(client, group: zarr.Group, records: list[dict], options) -> tuple[np.ndarray, Any]:
-    """The MV histogram of all blocks, the options with their thresholds, the classes written."""
+def _classes(client, partial: Path, regions: list, records: list[dict], options) -> tuple[np.ndarray, Any]:
+    """The MV histogram of all blocks, the options with their thresholds, the classes written (one
+    task per run of blocks)."""
     hist = np.sum([np.asarray(r["hist"], dtype=np.int64) for r in records], axis=0)
     options = options.replace(thresholds=_thresholds(hist, options))
-    classes = blockwise.classify_blocks(da.from_zarr(group["mean"]), options.thresholds)
-    client.compute(da.store(classes, group["classes"], lock=False, compute=False)).result()
+    runs = blocks.runs(regions, _slots(client))
+    thresholds = [list(options.thresholds)] * len(runs)
+    client.gather(client.map(results.write_classes, [str(partial)] * len(runs), thresholds, runs, pure=False))
     return hist, options
+
+
+def _slots(client) -> int:
+    """The threads of the cluster's workers."""
+    return sum(w.get("nthreads", 1) for w in client.scheduler_info(n_workers=-1).get("workers", {}).values())
 
 
 def _thresholds(hist: np.ndarray, options) -> tuple[float, ...]:
@@ -347,8 +352,8 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
     profile["fit"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()  # 7. classes
+    hist, opts = _classes(client, partial, list(results.block_regions(inp.stack.chunks[1:3])), records, opts)
     group = zarr.open_group(str(partial), mode="r+")
-    hist, opts = _classes(client, group, records, opts)
     profile["classes"] = time.perf_counter() - t0
     phases.report("classes", 1.0, "classes")
 
