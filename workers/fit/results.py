@@ -1,7 +1,8 @@
 """The fit's result store: block writes with their markers, resume checks, and the finish.
 
-A fit writes under ``OUT.partial``. One task per block writes every layer of its block (a block is
-a chunk of the result, so no two tasks write one chunk), then the block's marker
+A fit writes under ``OUT.partial``. Each block's layers are written together, by one write of the
+task that fitted it (:mod:`workers.fit.blocks`; a block is a chunk of the result, so no two writes
+fill one chunk), then the block's marker
 (``_tessera_blocks/I_J.json``: the block's MV histogram, flag counts and the CRC-32 of each layer
 it wrote). A block counts as done only once its marker exists and the data read back match it.
 The group attribute ``tessera_fit_state`` holds what the partial fit was made from (input,
@@ -18,7 +19,6 @@ import logging
 import os
 import shutil
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -26,13 +26,13 @@ import zarr
 from zarr.core.sync import sync
 
 from pipeline import blockwise
+from pipeline.cuts import classify
 from pipeline.fit import FLAG_BITS
 from pipeline.io.checksum import crc32
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["MARKERS", "STATE_ATTR", "write_block", "read_state", "load_markers", "block_regions", "task_times",
-           "finalise"]
+__all__ = ["MARKERS", "STATE_ATTR", "write_block", "write_classes", "marker_path", "read_state", "load_markers", "block_regions", "finalise"]
 
 MARKERS = "_tessera_blocks"
 STATE_ATTR = "tessera_fit_state"
@@ -62,12 +62,27 @@ def write_block(packed: np.ndarray, group_path: str, layout: blockwise.Layout, i
               "flagged": int(np.count_nonzero(flags)),
               "bits": {name: int(np.count_nonzero(flags >> bit & 1)) for name, bit in FLAG_BITS.items()},
               "pixels": int(packed.shape[1] * packed.shape[2])}
-    marker = Path(group_path) / MARKERS / f"{ij[0]}_{ij[1]}.json"
+    marker = marker_path(Path(group_path), ij)
     tmp = marker.with_suffix(f".tmp{os.getpid()}")
     tmp.write_text(json.dumps(record))
     tmp.replace(marker)  # the block counts as done only once everything above is written
     record["write_s"] = time.perf_counter() - t0
     return record
+
+
+def write_classes(group_path: str, thresholds: list[float], blocks: list) -> int:
+    """Write the ``classes`` of ``blocks`` (``[(ij, (rows, cols)), ...]``) from their ``mean`` layer
+    (:func:`pipeline.cuts.classify`); returns how many (runs on the workers)."""
+    group = zarr.open_group(group_path, mode="r+")
+    mean, classes = group["mean"], group["classes"]
+    for _, (rows, cols) in blocks:
+        classes[rows, cols] = np.asarray(classify(mean[rows, cols], thresholds), dtype=np.uint8)
+    return len(blocks)
+
+
+def marker_path(partial: Path, ij) -> Path:
+    """The marker of block ``ij`` of the partial fit ``partial``."""
+    return partial / MARKERS / f"{ij[0]}_{ij[1]}.json"
 
 
 async def _every(coroutines: list) -> None:
@@ -122,7 +137,7 @@ def load_markers(group: zarr.Group, partial: Path, blocks) -> dict:
     """The records of the blocks already written whose data match their marker."""
     done = {}
     for ij, region in blocks:
-        marker = partial / MARKERS / f"{ij[0]}_{ij[1]}.json"
+        marker = marker_path(partial, ij)
         if not marker.exists():
             continue
         try:
@@ -134,22 +149,6 @@ def load_markers(group: zarr.Group, partial: Path, blocks) -> dict:
         else:
             logger.warning("block %s of %s does not match its record; fitting it again", ij, partial)
     return done
-
-
-def task_times(stream: list[dict]) -> dict[str, float]:
-    """Seconds per kind of task (ingest, read, scale, fit, write, classes) from a task stream."""
-    kinds = (("ingest_images", "ingest"), ("array", "read"), ("original", "read"), ("from-zarr", "read"),
-             ("block-max", "scale"), ("fit-block", "fit"), ("write-block", "write"), ("classify", "classes"),
-             ("store", "classes"))
-    out: dict[str, float] = defaultdict(float)
-    for rec in stream:
-        key = rec.get("key")
-        name = str(key[0] if isinstance(key, tuple) else key).strip("('\"")
-        kind = next((v for k, v in kinds if name.startswith(k)), "other")
-        for ss in rec.get("startstops", ()):
-            if ss.get("action") == "compute":
-                out[kind] += ss["stop"] - ss["start"]
-    return dict(out)
 
 
 def finalise(group: zarr.Group, partial: Path, out: Path) -> None:
