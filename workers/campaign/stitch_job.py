@@ -43,6 +43,7 @@ from stitching.align import AlignParams, Alignment, Thresholds, candidate_pairs,
 from stitching.blend import TileSource, mosaic_extent, tile_bbox
 from stitching.harmonise import estimate_gains
 from stitching.pyramid import multiscale_attrs, n_levels
+from workers.campaign import stitch_owners as so
 from workers.campaign import stitch_pairs as sp
 from workers.campaign import stitch_tasks as st
 from workers.campaign.pyramid import write_collection
@@ -167,10 +168,14 @@ def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, 
     # the pairs of one size of overlap together (a batch then waits for one threshold), in tile order
     order = sorted(candidates, key=lambda ij: (ij not in size_key, size_key.get(ij, (0, 0)), ij))
     batches = _batches([(i, j, None if candidates[(i, j)] is None else candidates[(i, j)].tolist()) for i, j in order])
-    found = _compute({"thresholds": list(thr.values()), "registration": [
-        pair(_their_tiles(b, tiles), options, b, params, opts.sigma,
-             *[thr[k] for k in sorted({size_key[(i, j)] for i, j, _ in b if (i, j) in size_key})])
-        for b in batches]}, timings, scheduler, wall="registration")
+    centres = None if any(h is None for h in hints) else [so.tile_centre(s, h) for s, h in zip(shapes, hints)]
+    tasks = []
+    for b, owner in zip(batches, _batch_owners(batches, centres, scheduler)):
+        with so.pinned(owner):
+            tasks.append(pair(_their_tiles(b, tiles), options, b, params, opts.sigma,
+                              *[thr[k] for k in sorted({size_key[(i, j)] for i, j, _ in b if (i, j) in size_key})]))
+    found = _compute({"thresholds": list(thr.values()), "registration": tasks}, timings, scheduler,
+                     wall="registration")
     known = {tuple(r["key"]): (r["threshold"], r["scores"]) for r in found["thresholds"]}
     report(0.1, "thresholds")
     thresholds = Thresholds(None, p, known=known,
@@ -182,6 +187,15 @@ def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, 
         raise StitchError("no tile could be placed; check the campaign's positions and overlaps")
     report(0.35, "placement")
     return alignment
+
+
+def _batch_owners(batches: list[list], centres, scheduler) -> list[str | None]:
+    """The worker each batch of pairs is meant for (:mod:`workers.campaign.stitch_owners`), by the mean
+    centre of its pairs' tiles (``centres``: per tile, in one frame; None: no batch is pinned)."""
+    if centres is None:
+        return [None] * len(batches)
+    points = [np.mean([centres[k] for pair in b for k in pair[:2]], axis=0) for b in batches]
+    return so.owners(points, [len(b) for b in batches], so.workers_of(scheduler))
 
 
 def _threshold_here(tiles, options, key, params, sigma):
@@ -201,8 +215,12 @@ def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings, 
     order = sorted(range(len(pl.used)), key=lambda k: (pl.used[k].i, pl.used[k].j))
     batches = _batches([(m.i, m.j, m.transform.tolist(), pl.angle(m.i), pl.angle(m.j))
                         for m in (pl.used[k] for k in order)])
-    found = _compute({"gains": [gain(_their_tiles(b, tiles), options, b, basis) for b in batches]}, timings,
-                     scheduler, wall="gains")["gains"]
+    centres = {k: so.tile_centre(tiles[k]["shape"], pl.transforms[k]) for k in pl.placed}
+    tasks = []
+    for b, owner in zip(batches, _batch_owners(batches, centres, scheduler)):
+        with so.pinned(owner):
+            tasks.append(gain(_their_tiles(b, tiles), options, b, basis))
+    found = _compute({"gains": tasks}, timings, scheduler, wall="gains")["gains"]
     by_pair = dict(zip(order, [r for rs, _ in found for r in rs]))
     ratios = [(m.i, m.j, by_pair[k]["ratio"], by_pair[k]["pixels"], by_pair[k]["lights"])
               for k, m in enumerate(pl.used)]
@@ -300,22 +318,52 @@ def _create_output(plan: dict, tiles) -> None:
                               dtype=LAYERS[name][1], fill_value=0, compressors=RESULT_CODEC, dimension_names=dims)
 
 
-def _regions(plan: dict, slim: dict, run: str) -> dict[tuple[int, int], Any]:
-    """The region tasks (:func:`workers.campaign.stitch_tasks.region_task`), by their chunk of level 1."""
+def _regions(plan: dict, slim: dict, run: str, workers) -> tuple[dict[tuple[int, int], Any], dict]:
+    """The region tasks (:func:`workers.campaign.stitch_tasks.region_task`), by their chunk of level 1,
+    and the worker each is meant for (:mod:`workers.campaign.stitch_owners`: by its centre, weighed
+    by its chunks' pixels times the tiles reaching them)."""
     region = _named(st.region_task, run)
     rows, cols = plan["shape"]
-    span = 2 * plan["chunk"]
-    tasks = {}
+    c, span = plan["chunk"], 2 * plan["chunk"]
     # made from the last region back: dask takes them from the highest key, the first region, on,
     # and the edge's smaller regions come last
-    for ry in reversed(range(-(-rows // span))):
-        for rx in reversed(range(-(-cols // span))):
-            keys = [f"{cy}.{cx}" for cy, cx in st.region_cells(plan, ry, rx)]
-            used = sorted({n for key in keys for n in plan["chunks"][key]})
-            index = {n: m for m, n in enumerate(used)}
-            reach = {key: [index[n] for n in plan["chunks"][key]] for key in keys}
+    cells = {(ry, rx): st.region_cells(plan, ry, rx)
+             for ry in reversed(range(-(-rows // span))) for rx in reversed(range(-(-cols // span)))}
+    area = {cell: (min(rows, (cell[0] + 1) * c) - cell[0] * c) * (min(cols, (cell[1] + 1) * c) - cell[1] * c)
+            for cs in cells.values() for cell in cs}
+    weights = [sum(area[cell] * len(plan["chunks"][f"{cell[0]}.{cell[1]}"]) for cell in cs) for cs in cells.values()]
+    points = [((rx + 0.5) * span, (ry + 0.5) * span) for ry, rx in cells]
+    owners = dict(zip(cells, so.owners(points, weights, workers)))
+    tasks = {}
+    for (ry, rx), cs in cells.items():
+        keys = [f"{cy}.{cx}" for cy, cx in cs]
+        used = sorted({n for key in keys for n in plan["chunks"][key]})
+        index = {n: m for m, n in enumerate(used)}
+        reach = {key: [index[n] for n in plan["chunks"][key]] for key in keys}
+        with so.pinned(owners[(ry, rx)]):
             tasks[(ry, rx)] = region(slim, [plan["tiles"][n] for n in used], reach, ry, rx)
-    return tasks
+    return tasks, owners
+
+
+def _pyramid(plan: dict, slim: dict, run: str, below: dict, owners: dict) -> list:
+    """The pyramid tasks of levels 2 and above (:func:`workers.campaign.stitch_tasks.pyramid_task`), each
+    after the 2 x 2 tasks of the level below (``below``: the regions, by their chunk of level 1) and
+    meant for the worker most of those are meant for (``owners``): it finds their chunks in that
+    process's cache of written chunks."""
+    pyramid = _named(st.pyramid_task, run)
+    c, every = plan["chunk"], []
+    for level, (rows, cols) in enumerate(_level_shapes(plan)[2:], start=2):
+        here, pins = {}, {}
+        for cy in range(-(-rows // c)):
+            for cx in range(-(-cols // c)):
+                under = [(y, x) for y in (2 * cy, 2 * cy + 1) for x in (2 * cx, 2 * cx + 1) if (y, x) in below]
+                votes = [owners[u] for u in under]
+                pins[(cy, cx)] = max(votes, key=votes.count) if votes else None
+                with so.pinned(pins[(cy, cx)]):
+                    here[(cy, cx)] = pyramid(slim, level, cy, cx, *[below[u] for u in under])
+        every += list(here.values())
+        below, owners = here, pins
+    return every
 
 
 def _run_chunks(plan: dict, timings: dict, report, scheduler) -> None:
@@ -323,19 +371,9 @@ def _run_chunks(plan: dict, timings: dict, report, scheduler) -> None:
     A task is given what it needs of the plan and the tiles as its own arguments, not as nodes of the
     graph: it depends on no other task's data, so the scheduler may run it on any worker."""
     run = uuid.uuid4().hex[:12]
-    pyramid = _named(st.pyramid_task, run)
     slim = {k: v for k, v in plan.items() if k not in ("tiles", "chunks", "report")}
-    below = _regions(plan, slim, run)
-    every = list(below.values())
-    c = plan["chunk"]
-    for level, (rows, cols) in enumerate(_level_shapes(plan)[2:], start=2):
-        here = {}
-        for cy in range(-(-rows // c)):
-            for cx in range(-(-cols // c)):
-                deps = [below[(y, x)] for y in (2 * cy, 2 * cy + 1) for x in (2 * cx, 2 * cx + 1) if (y, x) in below]
-                here[(cy, cx)] = pyramid(slim, level, cy, cx, *deps)
-        every += list(here.values())
-        below = here
+    regions, owners = _regions(plan, slim, run, so.workers_of(scheduler))
+    every = list(regions.values()) + _pyramid(plan, slim, run, regions, owners)
     report(0.5, "blend")
     t0 = time.perf_counter()
     results = list(dask.compute(*every, scheduler=scheduler))

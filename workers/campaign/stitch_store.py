@@ -89,9 +89,30 @@ class CountingStore(WrapperStore):
 
 
 def on_worker() -> None:
-    """On a dask worker, OpenCV keeps to the task's thread: the worker's threads are its share of the cores."""
-    if current_worker() is not None and cv2.getNumThreads() != 1:
+    """On a dask worker, OpenCV keeps to the task's thread (the worker's threads are its share of the
+    cores), and the process's cache of decoded tile chunks takes its share of the worker's memory
+    (:func:`cache_limit`)."""
+    worker = current_worker()
+    if worker is None:
+        return
+    if cv2.getNumThreads() != 1:
         cv2.setNumThreads(1)
+    CHUNKS.resize(cache_limit(getattr(getattr(worker, "memory_manager", None), "memory_limit", None)))
+
+
+#: the decoded tile chunks a process keeps: off a worker, or on one without a memory limit
+CHUNKS_DEFAULT = 256 * 2**20
+#: the most a worker's cache keeps (a campaign's part of the mosaic for one worker is often less)
+CHUNKS_MAX = 1024 * 2**20
+
+
+def cache_limit(memory_limit: int | None) -> int:
+    """The bytes of decoded tile chunks a worker keeps: a quarter of its ``memory_limit`` (the rest is
+    its tasks' arrays, well below dask's pause at 80 %), between :data:`CHUNKS_DEFAULT` and
+    :data:`CHUNKS_MAX`; :data:`CHUNKS_DEFAULT` without a limit."""
+    if not memory_limit:
+        return CHUNKS_DEFAULT
+    return int(min(max(memory_limit // 4, CHUNKS_DEFAULT), CHUNKS_MAX))
 
 
 def _local(url: str) -> str | None:
@@ -182,13 +203,22 @@ class ChunkCache:
                 return
             self.data[key] = value
             self.size += value.nbytes
-            while self.size > self.limit:
-                _, old = self.data.popitem(last=False)
-                self.size -= old.nbytes
+            self._trim()
+
+    def resize(self, limit: int) -> None:
+        """Keep at most ``limit`` bytes from now on (the least recently used out)."""
+        with self.lock:
+            self.limit = int(limit)
+            self._trim()
+
+    def _trim(self) -> None:
+        while self.size > self.limit:
+            _, old = self.data.popitem(last=False)
+            self.size -= old.nbytes
 
 
-#: the decoded tile chunks a process keeps
-CHUNKS = ChunkCache(256 * 2**20)
+#: the decoded tile chunks a process keeps (on a dask worker, resized by :func:`on_worker`)
+CHUNKS = ChunkCache(CHUNKS_DEFAULT)
 #: the mosaic chunks a process's tasks wrote, kept apart from :data:`CHUNKS` (they would push the
 #: tiles' chunks out) until the task of the level above reads them, most often next
 WRITTEN = ChunkCache(96 * 2**20)
@@ -273,10 +303,10 @@ def write_regions(url: str, options: dict | None, writes: Sequence[tuple[str, tu
         arr = await _array(store, path, (f"{url}#{token}", f"{path}#array") if token is not None else None)
         shape = tuple(len(range(*sl.indices(n))) for sl, n in zip(selection[-2:], arr.metadata.shape[-2:]))
         values = np.broadcast_to(values, tuple(arr.metadata.shape[:-2]) + shape)
-        if not await _put_chunk(store, arr, path, selection, values):
+        coords = _one_chunk(arr, selection, values)
+        if not await _put_chunk(store, arr, path, coords, values):
             await arr.setitem(selection, values)
-        coords = _one_chunk(arr, selection, values) if keep and token is not None else None
-        if coords is not None:
+        if coords is not None and keep and token is not None:
             dtype = np.dtype(arr.metadata.dtype.to_native_dtype())
             WRITTEN.put((f"{url}#{token}", path, coords[-2], coords[-1]), np.array(values, dtype=dtype))
 
@@ -304,15 +334,16 @@ def _one_chunk(arr: AsyncArray, selection: tuple, values: np.ndarray) -> tuple[i
     return (0,) * (len(shape) - 2) + tuple(coords)
 
 
-async def _put_chunk(store: CountingStore, arr: AsyncArray, path: str, selection: tuple, values: np.ndarray) -> bool:
-    """Write ``values`` as the one whole chunk ``selection`` covers, encoded here: the bytes zarr's
-    own write would store (the chunk padded with the fill value, little-endian bytes, the array's
-    Blosc codec; a chunk whose bits are all the fill value's deleted, not stored, as zarr compares
-    them), without the codec pipeline's per-chunk machinery. False (nothing written) for any other
-    selection or codecs, or a fill value other than all-zero bits."""
+async def _put_chunk(store: CountingStore, arr: AsyncArray, path: str, coords: tuple[int, ...] | None,
+                     values: np.ndarray) -> bool:
+    """Write ``values`` as the one whole chunk at ``coords`` (:func:`_one_chunk` of the selection),
+    encoded here: the bytes zarr's own write would store (the chunk padded with the fill value,
+    little-endian bytes, the array's Blosc codec; a chunk whose bits are all the fill value's
+    deleted, not stored, as zarr compares them), without the codec pipeline's per-chunk machinery.
+    False (nothing written) when ``coords`` is None (not one whole chunk), for other codecs, or a
+    fill value other than all-zero bits."""
     meta = arr.metadata
     codecs = getattr(meta, "codecs", ())
-    coords = _one_chunk(arr, selection, values)
     if coords is None or len(codecs) != 2 or not isinstance(codecs[0], BytesCodec) or \
             not isinstance(codecs[1], BloscCodec) or codecs[0].endian is None or \
             codecs[0].endian.value != "little" or arr.config.write_empty_chunks:

@@ -1,0 +1,123 @@
+"""The stitch's tasks pinned to workers by space (workers.campaign.stitch_owners): the tasks cut into
+one run of neighbours per worker, each run's weight its worker's share of the threads; on a
+distributed client of two workers every pair, gain and region task runs on the worker it was meant
+for, with the same mosaic; the cache of decoded tile chunks sized from the worker's memory limit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zarr
+
+from pipeline.options import StitchOptions
+from workers.bench.stitch import make_campaign
+from workers.campaign import stitch_owners as so
+from workers.campaign.stitch import open_tiles
+from workers.campaign.stitch_job import stitch_tiles
+from workers.campaign.stitch_store import CHUNKS_DEFAULT, CHUNKS_MAX, ChunkCache, cache_limit
+
+
+def _grid(nx: int, ny: int, edge: float = 0.25):
+    """Centres of an ny x nx grid of tasks, those of the last row and column lighter (the mosaic's edge)."""
+    points = [(x, y) for y in range(ny) for x in range(nx)]
+    weights = [(edge if x == nx - 1 else 1.0) * (edge if y == ny - 1 else 1.0) for x, y in points]
+    return points, weights
+
+
+def _runs(owners: list[str], points) -> list[str]:
+    """The owners in the order of the rows across the longer side (y, then x here)."""
+    return [o for _, o in sorted(zip([(y, x) for x, y in points], owners))]
+
+
+@pytest.mark.parametrize("threads", [{"a": 1, "b": 1}, {"a": 1, "b": 3}, {"a": 2, "b": 1, "c": 1}])
+def test_each_worker_gets_one_run_of_neighbours_and_its_share_of_the_weight(threads):
+    points, weights = _grid(4, 5)
+    owners = so.owners(points, weights, threads)
+    runs = _runs(owners, points)
+    changes = [k for k in range(1, len(runs)) if runs[k] != runs[k - 1]]
+    assert len(changes) == len(threads) - 1, runs  # one run each, in the workers' order
+    assert [runs[0]] + [runs[k] for k in changes] == sorted(threads)
+    total = sum(weights)
+    for name, n in threads.items():
+        got = sum(w for w, o in zip(weights, owners) if o == name)
+        # each end of a run is off its share by at most half the task across it
+        assert abs(got - total * n / sum(threads.values())) <= max(weights) + 1e-9, (name, got)
+
+
+def test_the_runs_are_cut_across_the_longer_side():
+    points = [(x, y) for y in range(2) for x in range(8)]  # a strip, 8 wide and 2 high
+    owners = so.owners(points, [1.0] * len(points), {"a": 1, "b": 1})
+    assert {o for (x, _), o in zip(points, owners) if x < 4} == {"a"}
+    assert {o for (x, _), o in zip(points, owners) if x >= 4} == {"b"}
+
+
+def test_only_a_distributed_client_of_two_workers_or_more_is_cut():
+    class Client:  # what workers_of reads of a distributed client
+        def __init__(self, workers):
+            self.workers = workers
+
+        def scheduler_info(self):
+            return {"workers": {addr: {"nthreads": n} for addr, n in self.workers.items()}}
+
+    assert so.workers_of("threads") is None and so.workers_of("sync") is None and so.workers_of(None) is None
+    assert so.workers_of(Client({"tcp://a:1": 2})) is None
+    assert so.workers_of(Client({"tcp://a:1": 2, "tcp://b:1": 1})) == {"tcp://a:1": 2, "tcp://b:1": 1}
+    assert so.owners([(0, 0), (1, 0)], [1, 1], None) == [None, None]
+
+
+def test_the_tile_cache_takes_a_quarter_of_the_workers_memory_within_bounds():
+    assert cache_limit(None) == CHUNKS_DEFAULT == cache_limit(0)
+    assert cache_limit(3 * 2**30) == 3 * 2**28
+    assert cache_limit(2**29) == CHUNKS_DEFAULT
+    assert cache_limit(64 * 2**30) == CHUNKS_MAX
+    cache = ChunkCache(100)
+    for k in range(3):
+        cache.put(k, np.zeros(40, np.uint8))
+    assert cache.get(0) is None and cache.get(2) is not None  # 3 x 40 > 100: the oldest out
+    cache.resize(50)
+    assert cache.get(1) is None and cache.get(2) is not None and cache.size == 40
+
+
+def _arrays(path) -> dict[str, np.ndarray]:
+    group = zarr.open_group(str(path), mode="r")
+    return {f"{name}/{k}": group[name][k][...] for name in group.group_keys() if name != "OME"
+            for k in group[name].array_keys()}
+
+
+@pytest.mark.slow
+def test_on_two_workers_each_task_runs_on_the_worker_it_is_meant_for(tmp_path, monkeypatch):
+    """With work stealing off (an idle worker may otherwise take a loosely pinned task), every pair,
+    gain and region task runs where :func:`so.owners` put it, both workers get some, and the mosaic is
+    the one the threads scheduler makes."""
+    import dask
+
+    from workers.runtime.cluster import client_for
+
+    made = make_campaign(tmp_path / "tiles", 2, 4)
+    opened, names, specs = open_tiles(made["paths"], None, mask_spheres=False)
+    hints = [np.array(h) for h in made["hints"]]
+    opts = StitchOptions(chunk=128)
+
+    def stitch(out, scheduler):
+        stitch_tiles(specs, str(out), hints=hints, opts=opts, names=names, base_attrs=opened[0].attrs,
+                     scheduler=scheduler)
+
+    stitch(tmp_path / "ref.zarr", "threads")
+    meant: list[list] = []  # each call's owners: the pair batches, the gain batches, the regions
+    real = so.owners
+    monkeypatch.setattr(so, "owners", lambda *a: meant.append(real(*a)) or meant[-1])
+    with dask.config.set({"distributed.scheduler.work-stealing": False}):
+        with client_for(None, n_workers=2, memory_limit="2GiB", set_as_default=False) as client:
+            client.get_task_stream()
+            stitch(tmp_path / "m.zarr", client)
+            ran = {str(t["key"]): t["worker"] for t in client.get_task_stream()}
+    assert len(meant) == 3
+    for prefix, owners in zip(("pair_batch_task", "gain_batch_task", "region_task"), meant):
+        mine = sorted((k, w) for k, w in ran.items() if k.startswith(prefix))
+        assert len(mine) == len(owners) > 1, prefix
+        assert [w for _, w in mine] == owners, prefix  # keys count up in the order the tasks are made
+        assert len(set(owners)) == 2, prefix
+    want, got = _arrays(tmp_path / "ref.zarr"), _arrays(tmp_path / "m.zarr")
+    assert got.keys() == want.keys()
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)

@@ -1,0 +1,77 @@
+"""Which worker a stitch task is meant for: the mosaic cut by space among the workers.
+
+A stitch task decodes the tile chunks it needs into its process's cache
+(:data:`workers.campaign.stitch_store.CHUNKS`). Left to the scheduler, the pairs and chunks of one
+neighbourhood land on every worker, and each worker decodes most tiles. :class:`Partition` cuts the
+tasks, by where they lie, into one run of neighbours per worker (its share of the work in proportion
+to its threads), and a task made under :func:`pinned` asks for its run's worker: each worker decodes
+its own part's tiles and those along its borders.
+
+The ask is loose (dask's ``allow_other_workers``): a task whose worker is gone runs on another, and
+an idle worker may still take a busy one's tasks. Only a distributed client's workers are cut
+(:func:`workers_of`); the threads or sync schedulers ignore the annotations and none are made.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+
+import dask
+import numpy as np
+
+__all__ = ["Partition", "owners", "workers_of", "pinned", "tile_centre"]
+
+
+def workers_of(scheduler) -> dict[str, int] | None:
+    """The workers (address -> threads) of ``scheduler`` when it is a distributed client with at
+    least two; None for any other scheduler (nothing to choose between)."""
+    info = getattr(scheduler, "scheduler_info", None)
+    if info is None:
+        return None
+    workers = {addr: int(w.get("nthreads", 1) or 1) for addr, w in info()["workers"].items()}
+    return workers if len(workers) >= 2 else None
+
+
+class Partition:
+    """The tasks to share out (their centres (x, y) and weights) cut among the workers (address ->
+    threads): the tasks in rows across the spread's shorter side (by the longer axis, then the
+    other), cut into one run of them per worker, each run's share of the weight its worker's share
+    of the threads. A run's border is a staircase, not a straight line: the runs' weights stay even
+    when the tasks are few and coarse. ``owners``: each task's worker, in the order given."""
+
+    def __init__(self, points: Sequence[Sequence[float]], weights: Sequence[float], workers: dict[str, int]):
+        pts = np.asarray(points, float).reshape(-1, 2)
+        w = np.asarray(weights, float)
+        major = int(np.ptp(pts[:, 1]) >= np.ptp(pts[:, 0])) if len(pts) else 1
+        order = np.lexsort((pts[:, 1 - major], pts[:, major]))
+        names = sorted(workers)
+        shares = np.cumsum([workers[n] for n in names], dtype=float)
+        # each task to the run its weight's midpoint falls in
+        mid = (np.cumsum(w[order]) - 0.5 * w[order]) / max(float(w.sum()), 1e-300)
+        runs = np.searchsorted(shares / shares[-1], mid, side="right")
+        self.owners: list[str] = [""] * len(pts)
+        for k, run in zip(order, runs):
+            self.owners[k] = names[min(int(run), len(names) - 1)]
+
+
+def owners(points: Sequence[Sequence[float]], weights: Sequence[float], workers: dict[str, int] | None
+           ) -> list[str | None]:
+    """Each task's worker (:class:`Partition`); all None without ``workers`` (:func:`workers_of`)."""
+    if workers is None or not len(points):
+        return [None] * len(points)
+    return list(Partition(points, weights, workers).owners)
+
+
+def tile_centre(shape: Sequence[int], transform) -> np.ndarray:
+    """The centre (x, y) of a tile of ``shape`` (rows, cols) under ``transform`` (3 x 3, tile -> mosaic)."""
+    h, w = shape
+    return (np.asarray(transform, float) @ np.array([(w - 1) / 2, (h - 1) / 2, 1.0]))[:2]
+
+
+def pinned(owner: str | None):
+    """The context in which dask tasks made ask for worker ``owner`` (loosely: any worker may still
+    run them); none asked for when ``owner`` is None."""
+    if owner is None:
+        return contextlib.nullcontext()
+    return dask.annotate(workers=[owner], allow_other_workers=True)
