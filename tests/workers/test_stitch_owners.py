@@ -32,7 +32,7 @@ def _runs(owners: list[str], points) -> list[str]:
 @pytest.mark.parametrize("threads", [{"a": 1, "b": 1}, {"a": 1, "b": 3}, {"a": 2, "b": 1, "c": 1}])
 def test_each_worker_gets_one_run_of_neighbours_and_its_share_of_the_weight(threads):
     points, weights = _grid(4, 5)
-    owners = so.owners(points, weights, threads)
+    owners = so.Partition(points, weights, threads).owners
     runs = _runs(owners, points)
     changes = [k for k in range(1, len(runs)) if runs[k] != runs[k - 1]]
     assert len(changes) == len(threads) - 1, runs  # one run each, in the workers' order
@@ -44,9 +44,24 @@ def test_each_worker_gets_one_run_of_neighbours_and_its_share_of_the_weight(thre
         assert abs(got - total * n / sum(threads.values())) <= max(weights) + 1e-9, (name, got)
 
 
+def test_the_task_across_a_cut_is_left_to_the_first_worker_free():
+    points, weights = _grid(4, 5)
+    cut = so.Partition(points, weights, {"a": 1, "b": 1}).owners
+    owners = so.owners(points, weights, {"a": 1, "b": 1})
+    runs = _runs(owners, points)
+    free = [k for k, o in enumerate(runs) if o == so.FREE]
+    assert len(free) == 1 and set(runs[:free[0]]) == {"a"} and set(runs[free[0] + 1:]) == {"b"}, runs
+    order = sorted(range(len(points)), key=lambda k: (points[k][1], points[k][0]))
+    before = sum(weights[k] for k in order[:free[0]])
+    assert before < sum(weights) / 2 < before + weights[order[free[0]]]  # the half falls inside it
+    assert all(o == c for o, c in zip(owners, cut) if o != so.FREE)
+    # two tasks: the cut falls between them, none is free
+    assert so.owners([(0, 0), (1, 0)], [1.0, 1.0], {"a": 1, "b": 1}) == ["a", "b"]
+
+
 def test_the_runs_are_cut_across_the_longer_side():
     points = [(x, y) for y in range(2) for x in range(8)]  # a strip, 8 wide and 2 high
-    owners = so.owners(points, [1.0] * len(points), {"a": 1, "b": 1})
+    owners = so.Partition(points, [1.0] * len(points), {"a": 1, "b": 1}).owners
     assert {o for (x, _), o in zip(points, owners) if x < 4} == {"a"}
     assert {o for (x, _), o in zip(points, owners) if x >= 4} == {"b"}
 
@@ -87,8 +102,8 @@ def _arrays(path) -> dict[str, np.ndarray]:
 @pytest.mark.slow
 def test_on_two_workers_each_task_runs_on_the_worker_it_is_meant_for(tmp_path, monkeypatch):
     """With work stealing off (an idle worker may otherwise take a loosely pinned task), every pair,
-    gain and region task runs where :func:`so.owners` put it, both workers get some, and the mosaic is
-    the one the threads scheduler makes."""
+    gain and region task not left free runs where :func:`so.owners` put it, both workers get some,
+    and the mosaic is the one the threads scheduler makes."""
     import dask
 
     from workers.runtime.cluster import client_for
@@ -115,8 +130,9 @@ def test_on_two_workers_each_task_runs_on_the_worker_it_is_meant_for(tmp_path, m
     for prefix, owners in zip(("pair_batch_task", "gain_batch_task", "region_task"), meant):
         mine = sorted((k, w) for k, w in ran.items() if k.startswith(prefix))
         assert len(mine) == len(owners) > 1, prefix
-        assert [w for _, w in mine] == owners, prefix  # keys count up in the order the tasks are made
-        assert len(set(owners)) == 2, prefix
+        # keys count up in the order the tasks are made; a free task may run on either worker
+        assert [w for (_, w), o in zip(mine, owners) if o != so.FREE] == [o for o in owners if o != so.FREE], prefix
+        assert len(set(owners) - {so.FREE}) == 2, prefix
     want, got = _arrays(tmp_path / "ref.zarr"), _arrays(tmp_path / "m.zarr")
     assert got.keys() == want.keys()
     for key in want:

@@ -348,8 +348,8 @@ def _regions(plan: dict, slim: dict, run: str, workers) -> tuple[dict[tuple[int,
 def _pyramid(plan: dict, slim: dict, run: str, below: dict, owners: dict) -> list:
     """The pyramid tasks of levels 2 and above (:func:`workers.campaign.stitch_tasks.pyramid_task`), each
     after the 2 x 2 tasks of the level below (``below``: the regions, by their chunk of level 1) and
-    meant for the worker most of those are meant for (``owners``): it finds their chunks in that
-    process's cache of written chunks."""
+    meant for the worker most of those are meant for (``owners``; free when they all are): it finds
+    their chunks in that process's cache of written chunks."""
     pyramid = _named(st.pyramid_task, run)
     c, every = plan["chunk"], []
     for level, (rows, cols) in enumerate(_level_shapes(plan)[2:], start=2):
@@ -358,7 +358,8 @@ def _pyramid(plan: dict, slim: dict, run: str, below: dict, owners: dict) -> lis
             for cx in range(-(-cols // c)):
                 under = [(y, x) for y in (2 * cy, 2 * cy + 1) for x in (2 * cx, 2 * cx + 1) if (y, x) in below]
                 votes = [owners[u] for u in under]
-                pins[(cy, cx)] = max(votes, key=votes.count) if votes else None
+                meant = [v for v in votes if v]  # not None, nor free
+                pins[(cy, cx)] = max(meant, key=meant.count) if meant else (votes[0] if votes else None)
                 with so.pinned(pins[(cy, cx)]):
                     here[(cy, cx)] = pyramid(slim, level, cy, cx, *[below[u] for u in under])
         every += list(here.values())

@@ -5,7 +5,8 @@ A stitch task decodes the tile chunks it needs into its process's cache
 neighbourhood land on every worker, and each worker decodes most tiles. :class:`Partition` cuts the
 tasks, by where they lie, into one run of neighbours per worker (its share of the work in proportion
 to its threads), and a task made under :func:`pinned` asks for its run's worker: each worker decodes
-its own part's tiles and those along its borders.
+its own part's tiles and those along its borders. The task across a cut is left to the first
+worker free (:data:`FREE`): it evens out the ends of the workers' runs.
 
 The ask is loose (dask's ``allow_other_workers``): a task whose worker is gone runs on another, and
 an idle worker may still take a busy one's tasks. Only a distributed client's workers are cut
@@ -20,7 +21,7 @@ from collections.abc import Sequence
 import dask
 import numpy as np
 
-__all__ = ["Partition", "owners", "workers_of", "pinned", "tile_centre"]
+__all__ = ["FREE", "Partition", "owners", "workers_of", "pinned", "tile_centre"]
 
 
 def workers_of(scheduler) -> dict[str, int] | None:
@@ -33,34 +34,44 @@ def workers_of(scheduler) -> dict[str, int] | None:
     return workers if len(workers) >= 2 else None
 
 
+#: the owner of a task left to whichever worker is free first (:func:`owners`, :func:`pinned`)
+FREE = ""
+
+
 class Partition:
     """The tasks to share out (their centres (x, y) and weights) cut among the workers (address ->
     threads): the tasks in rows across the spread's shorter side (by the longer axis, then the
     other), cut into one run of them per worker, each run's share of the weight its worker's share
     of the threads. A run's border is a staircase, not a straight line: the runs' weights stay even
-    when the tasks are few and coarse. ``owners``: each task's worker, in the order given."""
+    when the tasks are few and coarse. ``owners``: each task's worker, in the order given; with
+    ``free``, the task across a cut (a cut falls inside its weight) is :data:`FREE`."""
 
-    def __init__(self, points: Sequence[Sequence[float]], weights: Sequence[float], workers: dict[str, int]):
+    def __init__(self, points: Sequence[Sequence[float]], weights: Sequence[float], workers: dict[str, int],
+                 free: bool = False):
         pts = np.asarray(points, float).reshape(-1, 2)
         w = np.asarray(weights, float)
         major = int(np.ptp(pts[:, 1]) >= np.ptp(pts[:, 0])) if len(pts) else 1
         order = np.lexsort((pts[:, 1 - major], pts[:, major]))
         names = sorted(workers)
         shares = np.cumsum([workers[n] for n in names], dtype=float)
+        cuts = shares[:-1] / shares[-1] * w.sum()
+        end = np.cumsum(w[order])
+        start = end - w[order]
         # each task to the run its weight's midpoint falls in
-        mid = (np.cumsum(w[order]) - 0.5 * w[order]) / max(float(w.sum()), 1e-300)
-        runs = np.searchsorted(shares / shares[-1], mid, side="right")
-        self.owners: list[str] = [""] * len(pts)
-        for k, run in zip(order, runs):
-            self.owners[k] = names[min(int(run), len(names) - 1)]
+        runs = np.searchsorted(cuts, 0.5 * (start + end), side="right")
+        across = ((start[:, None] < cuts[None, :]) & (cuts[None, :] < end[:, None])).any(axis=1)
+        self.owners: list[str] = [FREE] * len(pts)
+        for k, run, cut in zip(order, runs, across):
+            self.owners[k] = FREE if free and cut else names[int(run)]
 
 
 def owners(points: Sequence[Sequence[float]], weights: Sequence[float], workers: dict[str, int] | None
            ) -> list[str | None]:
-    """Each task's worker (:class:`Partition`); all None without ``workers`` (:func:`workers_of`)."""
+    """Each task's worker (:class:`Partition`), the task across each cut :data:`FREE` (it evens out
+    the workers' ends); all None without ``workers`` (:func:`workers_of`)."""
     if workers is None or not len(points):
         return [None] * len(points)
-    return list(Partition(points, weights, workers).owners)
+    return list(Partition(points, weights, workers, free=True).owners)
 
 
 def tile_centre(shape: Sequence[int], transform) -> np.ndarray:
@@ -71,7 +82,11 @@ def tile_centre(shape: Sequence[int], transform) -> np.ndarray:
 
 def pinned(owner: str | None):
     """The context in which dask tasks made ask for worker ``owner`` (loosely: any worker may still
-    run them); none asked for when ``owner`` is None."""
+    run them). A :data:`FREE` task asks for none and comes after the others (dask's priority -1):
+    the scheduler holds it back (dask queues tasks without restrictions) until a worker has run
+    out of its own; None: nothing asked."""
     if owner is None:
         return contextlib.nullcontext()
+    if owner == FREE:
+        return dask.annotate(priority=-1)
     return dask.annotate(workers=[owner], allow_other_workers=True)
