@@ -170,7 +170,7 @@ def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, 
     batches = _batches([(i, j, None if candidates[(i, j)] is None else candidates[(i, j)].tolist()) for i, j in order])
     centres = None if any(h is None for h in hints) else [so.tile_centre(s, h) for s, h in zip(shapes, hints)]
     tasks = []
-    for b, owner in zip(batches, _batch_owners(batches, centres, scheduler)):
+    for b, owner in zip(batches, so.batch_owners(batches, centres, so.workers_of(scheduler))):
         with so.pinned(owner):
             tasks.append(pair(_their_tiles(b, tiles), options, b, params, opts.sigma,
                               *[thr[k] for k in sorted({size_key[(i, j)] for i, j, _ in b if (i, j) in size_key})]))
@@ -187,15 +187,6 @@ def _align(tiles, hints, p: AlignParams, opts: StitchOptions, options, timings, 
         raise StitchError("no tile could be placed; check the campaign's positions and overlaps")
     report(0.35, "placement")
     return alignment
-
-
-def _batch_owners(batches: list[list], centres, scheduler) -> list[str | None]:
-    """The worker each batch of pairs is meant for (:mod:`workers.campaign.stitch_owners`), by the mean
-    centre of its pairs' tiles (``centres``: per tile, in one frame; None: no batch is pinned)."""
-    if centres is None:
-        return [None] * len(batches)
-    points = [np.mean([centres[k] for pair in b for k in pair[:2]], axis=0) for b in batches]
-    return so.owners(points, [len(b) for b in batches], so.workers_of(scheduler))
 
 
 def _threshold_here(tiles, options, key, params, sigma):
@@ -217,7 +208,7 @@ def _gains(tiles, alignment, opts: StitchOptions, basis: str, options, timings, 
                         for m in (pl.used[k] for k in order)])
     centres = {k: so.tile_centre(tiles[k]["shape"], pl.transforms[k]) for k in pl.placed}
     tasks = []
-    for b, owner in zip(batches, _batch_owners(batches, centres, scheduler)):
+    for b, owner in zip(batches, so.batch_owners(batches, centres, so.workers_of(scheduler))):
         with so.pinned(owner):
             tasks.append(gain(_their_tiles(b, tiles), options, b, basis))
     found = _compute({"gains": tasks}, timings, scheduler, wall="gains")["gains"]
@@ -320,20 +311,15 @@ def _create_output(plan: dict, tiles) -> None:
 
 def _regions(plan: dict, slim: dict, run: str, workers) -> tuple[dict[tuple[int, int], Any], dict]:
     """The region tasks (:func:`workers.campaign.stitch_tasks.region_task`), by their chunk of level 1,
-    and the worker each is meant for (:mod:`workers.campaign.stitch_owners`: by its centre, weighed
-    by its chunks' pixels times the tiles reaching them)."""
+    and the worker each is meant for (:func:`workers.campaign.stitch_owners.region_owners`)."""
     region = _named(st.region_task, run)
     rows, cols = plan["shape"]
-    c, span = plan["chunk"], 2 * plan["chunk"]
+    span = 2 * plan["chunk"]
     # made from the last region back: dask takes them from the highest key, the first region, on,
     # and the edge's smaller regions come last
     cells = {(ry, rx): st.region_cells(plan, ry, rx)
              for ry in reversed(range(-(-rows // span))) for rx in reversed(range(-(-cols // span)))}
-    area = {cell: (min(rows, (cell[0] + 1) * c) - cell[0] * c) * (min(cols, (cell[1] + 1) * c) - cell[1] * c)
-            for cs in cells.values() for cell in cs}
-    weights = [sum(area[cell] * len(plan["chunks"][f"{cell[0]}.{cell[1]}"]) for cell in cs) for cs in cells.values()]
-    points = [((rx + 0.5) * span, (ry + 0.5) * span) for ry, rx in cells]
-    owners = dict(zip(cells, so.owners(points, weights, workers)))
+    owners = so.region_owners(plan, cells, workers)
     tasks = {}
     for (ry, rx), cs in cells.items():
         keys = [f"{cy}.{cx}" for cy, cx in cs]

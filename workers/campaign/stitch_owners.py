@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import dask
 import numpy as np
 
-__all__ = ["FREE", "Partition", "owners", "workers_of", "pinned", "tile_centre"]
+__all__ = ["FREE", "Partition", "batch_owners", "owners", "pinned", "region_owners", "tile_centre", "workers_of"]
 
 
 def workers_of(scheduler) -> dict[str, int] | None:
@@ -72,6 +72,29 @@ def owners(points: Sequence[Sequence[float]], weights: Sequence[float], workers:
     if workers is None or not len(points):
         return [None] * len(points)
     return list(Partition(points, weights, workers, free=True).owners)
+
+
+def batch_owners(batches: Sequence[Sequence[tuple]], centres, workers: dict[str, int] | None) -> list[str | None]:
+    """The worker each batch of pairs ``(i, j, ...)`` is meant for (:func:`owners`), by the mean centre of
+    its pairs' tiles (``centres``: per tile index, (x, y) in one frame; None: no batch is pinned),
+    weighed by its pairs."""
+    if centres is None:
+        return [None] * len(batches)
+    points = [np.mean([centres[k] for pair in b for k in pair[:2]], axis=0) for b in batches]
+    return owners(points, [len(b) for b in batches], workers)
+
+
+def region_owners(plan: dict, cells: dict[tuple[int, int], list[tuple[int, int]]], workers: dict[str, int] | None
+                  ) -> dict[tuple[int, int], str | None]:
+    """The worker each region of the blend is meant for (:func:`owners`; ``cells``: region (ry, rx) ->
+    its chunks (cy, cx) of level 0), by its centre, weighed by its chunks' pixels times the tiles
+    reaching them (``plan["chunks"]``)."""
+    rows, cols = plan["shape"]
+    c = plan["chunk"]
+    weights = [sum((min(rows, (cy + 1) * c) - cy * c) * (min(cols, (cx + 1) * c) - cx * c)
+                   * len(plan["chunks"][f"{cy}.{cx}"]) for cy, cx in cs) for cs in cells.values()]
+    points = [((rx + 0.5) * 2 * c, (ry + 0.5) * 2 * c) for ry, rx in cells]
+    return dict(zip(cells, owners(points, weights, workers)))
 
 
 def tile_centre(shape: Sequence[int], transform) -> np.ndarray:
