@@ -1,7 +1,7 @@
 """The stitch's tasks pinned to workers by space (workers.campaign.stitch_owners): the tasks cut into
 one run of neighbours per worker, each run's weight its worker's share of the threads; on a
 distributed client of two workers every pair, gain and region task runs on the worker it was meant
-for, with the same mosaic; the cache of decoded tile chunks sized from the worker's memory limit."""
+for, with the same mosaic."""
 
 from __future__ import annotations
 
@@ -14,7 +14,6 @@ from workers.bench.stitch import make_campaign
 from workers.campaign import stitch_owners as so
 from workers.campaign.stitch import open_tiles
 from workers.campaign.stitch_job import stitch_tiles
-from workers.campaign.stitch_store import CHUNKS_DEFAULT, CHUNKS_MAX, ChunkCache, cache_limit
 
 
 def _grid(nx: int, ny: int, edge: float = 0.25):
@@ -78,19 +77,6 @@ def test_only_a_distributed_client_of_two_workers_or_more_is_cut():
     assert so.workers_of(Client({"tcp://a:1": 2})) is None
     assert so.workers_of(Client({"tcp://a:1": 2, "tcp://b:1": 1})) == {"tcp://a:1": 2, "tcp://b:1": 1}
     assert so.owners([(0, 0), (1, 0)], [1, 1], None) == [None, None]
-
-
-def test_the_tile_cache_takes_a_quarter_of_the_workers_memory_within_bounds():
-    assert cache_limit(None) == CHUNKS_DEFAULT == cache_limit(0)
-    assert cache_limit(3 * 2**30) == 3 * 2**28
-    assert cache_limit(2**29) == CHUNKS_DEFAULT
-    assert cache_limit(64 * 2**30) == CHUNKS_MAX
-    cache = ChunkCache(100)
-    for k in range(3):
-        cache.put(k, np.zeros(40, np.uint8))
-    assert cache.get(0) is None and cache.get(2) is not None  # 3 x 40 > 100: the oldest out
-    cache.resize(50)
-    assert cache.get(1) is None and cache.get(2) is not None and cache.size == 40
 
 
 def _arrays(path) -> dict[str, np.ndarray]:

@@ -89,30 +89,9 @@ class CountingStore(WrapperStore):
 
 
 def on_worker() -> None:
-    """On a dask worker, OpenCV keeps to the task's thread (the worker's threads are its share of the
-    cores), and the process's cache of decoded tile chunks takes its share of the worker's memory
-    (:func:`cache_limit`)."""
-    worker = current_worker()
-    if worker is None:
-        return
-    if cv2.getNumThreads() != 1:
+    """On a dask worker, OpenCV keeps to the task's thread: the worker's threads are its share of the cores."""
+    if current_worker() is not None and cv2.getNumThreads() != 1:
         cv2.setNumThreads(1)
-    CHUNKS.resize(cache_limit(getattr(getattr(worker, "memory_manager", None), "memory_limit", None)))
-
-
-#: the decoded tile chunks a process keeps: off a worker, or on one without a memory limit
-CHUNKS_DEFAULT = 256 * 2**20
-#: the most a worker's cache keeps (a campaign's part of the mosaic for one worker is often less)
-CHUNKS_MAX = 1024 * 2**20
-
-
-def cache_limit(memory_limit: int | None) -> int:
-    """The bytes of decoded tile chunks a worker keeps: a quarter of its ``memory_limit`` (the rest is
-    its tasks' arrays, well below dask's pause at 80 %), between :data:`CHUNKS_DEFAULT` and
-    :data:`CHUNKS_MAX`; :data:`CHUNKS_DEFAULT` without a limit."""
-    if not memory_limit:
-        return CHUNKS_DEFAULT
-    return int(min(max(memory_limit // 4, CHUNKS_DEFAULT), CHUNKS_MAX))
 
 
 def _local(url: str) -> str | None:
@@ -203,22 +182,13 @@ class ChunkCache:
                 return
             self.data[key] = value
             self.size += value.nbytes
-            self._trim()
-
-    def resize(self, limit: int) -> None:
-        """Keep at most ``limit`` bytes from now on (the least recently used out)."""
-        with self.lock:
-            self.limit = int(limit)
-            self._trim()
-
-    def _trim(self) -> None:
-        while self.size > self.limit:
-            _, old = self.data.popitem(last=False)
-            self.size -= old.nbytes
+            while self.size > self.limit:
+                _, old = self.data.popitem(last=False)
+                self.size -= old.nbytes
 
 
-#: the decoded tile chunks a process keeps (on a dask worker, resized by :func:`on_worker`)
-CHUNKS = ChunkCache(CHUNKS_DEFAULT)
+#: the decoded tile chunks a process keeps
+CHUNKS = ChunkCache(256 * 2**20)
 #: the mosaic chunks a process's tasks wrote, kept apart from :data:`CHUNKS` (they would push the
 #: tiles' chunks out) until the task of the level above reads them, most often next
 WRITTEN = ChunkCache(96 * 2**20)
