@@ -273,10 +273,10 @@ def write_regions(url: str, options: dict | None, writes: Sequence[tuple[str, tu
         arr = await _array(store, path, (f"{url}#{token}", f"{path}#array") if token is not None else None)
         shape = tuple(len(range(*sl.indices(n))) for sl, n in zip(selection[-2:], arr.metadata.shape[-2:]))
         values = np.broadcast_to(values, tuple(arr.metadata.shape[:-2]) + shape)
-        if not await _put_chunk(store, arr, path, selection, values):
+        coords = _one_chunk(arr, selection, values)
+        if not await _put_chunk(store, arr, path, coords, values):
             await arr.setitem(selection, values)
-        coords = _one_chunk(arr, selection, values) if keep and token is not None else None
-        if coords is not None:
+        if coords is not None and keep and token is not None:
             dtype = np.dtype(arr.metadata.dtype.to_native_dtype())
             WRITTEN.put((f"{url}#{token}", path, coords[-2], coords[-1]), np.array(values, dtype=dtype))
 
@@ -304,15 +304,16 @@ def _one_chunk(arr: AsyncArray, selection: tuple, values: np.ndarray) -> tuple[i
     return (0,) * (len(shape) - 2) + tuple(coords)
 
 
-async def _put_chunk(store: CountingStore, arr: AsyncArray, path: str, selection: tuple, values: np.ndarray) -> bool:
-    """Write ``values`` as the one whole chunk ``selection`` covers, encoded here: the bytes zarr's
-    own write would store (the chunk padded with the fill value, little-endian bytes, the array's
-    Blosc codec; a chunk whose bits are all the fill value's deleted, not stored, as zarr compares
-    them), without the codec pipeline's per-chunk machinery. False (nothing written) for any other
-    selection or codecs, or a fill value other than all-zero bits."""
+async def _put_chunk(store: CountingStore, arr: AsyncArray, path: str, coords: tuple[int, ...] | None,
+                     values: np.ndarray) -> bool:
+    """Write ``values`` as the one whole chunk at ``coords`` (:func:`_one_chunk` of the selection),
+    encoded here: the bytes zarr's own write would store (the chunk padded with the fill value,
+    little-endian bytes, the array's Blosc codec; a chunk whose bits are all the fill value's
+    deleted, not stored, as zarr compares them), without the codec pipeline's per-chunk machinery.
+    False (nothing written) when ``coords`` is None (not one whole chunk), for other codecs, or a
+    fill value other than all-zero bits."""
     meta = arr.metadata
     codecs = getattr(meta, "codecs", ())
-    coords = _one_chunk(arr, selection, values)
     if coords is None or len(codecs) != 2 or not isinstance(codecs[0], BytesCodec) or \
             not isinstance(codecs[1], BloscCodec) or codecs[0].endian is None or \
             codecs[0].endian.value != "little" or arr.config.write_empty_chunks:
