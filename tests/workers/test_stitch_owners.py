@@ -31,7 +31,7 @@ def _runs(owners: list[str], points) -> list[str]:
 @pytest.mark.parametrize("threads", [{"a": 1, "b": 1}, {"a": 1, "b": 3}, {"a": 2, "b": 1, "c": 1}])
 def test_each_worker_gets_one_run_of_neighbours_and_its_share_of_the_weight(threads):
     points, weights = _grid(4, 5)
-    owners = so.Partition(points, weights, threads).owners
+    owners = so.partition(points, weights, threads)
     runs = _runs(owners, points)
     changes = [k for k in range(1, len(runs)) if runs[k] != runs[k - 1]]
     assert len(changes) == len(threads) - 1, runs  # one run each, in the workers' order
@@ -45,7 +45,7 @@ def test_each_worker_gets_one_run_of_neighbours_and_its_share_of_the_weight(thre
 
 def test_the_task_across_a_cut_is_left_to_the_first_worker_free():
     points, weights = _grid(4, 5)
-    cut = so.Partition(points, weights, {"a": 1, "b": 1}).owners
+    cut = so.partition(points, weights, {"a": 1, "b": 1})
     owners = so.owners(points, weights, {"a": 1, "b": 1})
     runs = _runs(owners, points)
     free = [k for k, o in enumerate(runs) if o == so.FREE]
@@ -60,7 +60,7 @@ def test_the_task_across_a_cut_is_left_to_the_first_worker_free():
 
 def test_the_runs_are_cut_across_the_longer_side():
     points = [(x, y) for y in range(2) for x in range(8)]  # a strip, 8 wide and 2 high
-    owners = so.Partition(points, [1.0] * len(points), {"a": 1, "b": 1}).owners
+    owners = so.partition(points, [1.0] * len(points), {"a": 1, "b": 1})
     assert {o for (x, _), o in zip(points, owners) if x < 4} == {"a"}
     assert {o for (x, _), o in zip(points, owners) if x >= 4} == {"b"}
 

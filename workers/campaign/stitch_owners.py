@@ -2,7 +2,7 @@
 
 A stitch task decodes the tile chunks it needs into its process's cache
 (:data:`workers.campaign.stitch_store.CHUNKS`). Left to the scheduler, the pairs and chunks of one
-neighbourhood land on every worker, and each worker decodes most tiles. :class:`Partition` cuts the
+neighbourhood land on every worker, and each worker decodes most tiles. :func:`partition` cuts the
 tasks, by where they lie, into one run of neighbours per worker (its share of the work in proportion
 to its threads), and a task made under :func:`pinned` asks for its run's worker: each worker decodes
 its own part's tiles and those along its borders. The task across a cut is left to the first
@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import dask
 import numpy as np
 
-__all__ = ["FREE", "Partition", "batch_owners", "owners", "pinned", "region_owners", "tile_centre", "workers_of"]
+__all__ = ["FREE", "partition", "batch_owners", "owners", "pinned", "region_owners", "tile_centre", "workers_of"]
 
 
 def workers_of(scheduler) -> dict[str, int] | None:
@@ -38,40 +38,39 @@ def workers_of(scheduler) -> dict[str, int] | None:
 FREE = ""
 
 
-class Partition:
+def partition(points: Sequence[Sequence[float]], weights: Sequence[float], workers: dict[str, int],
+              free: bool = False) -> list[str]:
     """The tasks to share out (their centres (x, y) and weights) cut among the workers (address ->
     threads): the tasks in rows across the spread's shorter side (by the longer axis, then the
     other), cut into one run of them per worker, each run's share of the weight its worker's share
     of the threads. A run's border is a staircase, not a straight line: the runs' weights stay even
-    when the tasks are few and coarse. ``owners``: each task's worker, in the order given; with
+    when the tasks are few and coarse. Returns each task's worker, in the order given; with
     ``free``, the task across a cut (a cut falls inside its weight) is :data:`FREE`."""
-
-    def __init__(self, points: Sequence[Sequence[float]], weights: Sequence[float], workers: dict[str, int],
-                 free: bool = False):
-        pts = np.asarray(points, float).reshape(-1, 2)
-        w = np.asarray(weights, float)
-        major = int(np.ptp(pts[:, 1]) >= np.ptp(pts[:, 0])) if len(pts) else 1
-        order = np.lexsort((pts[:, 1 - major], pts[:, major]))
-        names = sorted(workers)
-        shares = np.cumsum([workers[n] for n in names], dtype=float)
-        cuts = shares[:-1] / shares[-1] * w.sum()
-        end = np.cumsum(w[order])
-        start = end - w[order]
-        # each task to the run its weight's midpoint falls in
-        runs = np.searchsorted(cuts, 0.5 * (start + end), side="right")
-        across = ((start[:, None] < cuts[None, :]) & (cuts[None, :] < end[:, None])).any(axis=1)
-        self.owners: list[str] = [FREE] * len(pts)
-        for k, run, cut in zip(order, runs, across):
-            self.owners[k] = FREE if free and cut else names[int(run)]
+    pts = np.asarray(points, float).reshape(-1, 2)
+    w = np.asarray(weights, float)
+    major = int(np.ptp(pts[:, 1]) >= np.ptp(pts[:, 0])) if len(pts) else 1
+    order = np.lexsort((pts[:, 1 - major], pts[:, major]))
+    names = sorted(workers)
+    shares = np.cumsum([workers[n] for n in names], dtype=float)
+    cuts = shares[:-1] / shares[-1] * w.sum()
+    end = np.cumsum(w[order])
+    start = end - w[order]
+    # each task to the run its weight's midpoint falls in
+    runs = np.searchsorted(cuts, 0.5 * (start + end), side="right")
+    across = ((start[:, None] < cuts[None, :]) & (cuts[None, :] < end[:, None])).any(axis=1)
+    out: list[str] = [FREE] * len(pts)
+    for k, run, cut in zip(order, runs, across):
+        out[k] = FREE if free and cut else names[int(run)]
+    return out
 
 
 def owners(points: Sequence[Sequence[float]], weights: Sequence[float], workers: dict[str, int] | None
            ) -> list[str | None]:
-    """Each task's worker (:class:`Partition`), the task across each cut :data:`FREE` (it evens out
+    """Each task's worker (:func:`partition`), the task across each cut :data:`FREE` (it evens out
     the workers' ends); all None without ``workers`` (:func:`workers_of`)."""
     if workers is None or not len(points):
         return [None] * len(points)
-    return list(Partition(points, weights, workers, free=True).owners)
+    return partition(points, weights, workers, free=True)
 
 
 def batch_owners(batches: Sequence[Sequence[tuple]], centres, workers: dict[str, int] | None) -> list[str | None]:
