@@ -125,10 +125,10 @@ class _ScratchReleased(Exception):
     """A block to fit again whose samples an earlier run freed from the scratch stack."""
 
 
-def _fit_blocks(client, fit, source: blocks.BlockSource, layout, partial: Path, identity: dict, phases: Phases,
-                profile: dict, inp: FitInput):
-    """Fit and write every block not already done, in runs of blocks (:mod:`workers.fit.blocks`);
-    return the records of all blocks in order.
+def _fit_blocks(client, fit, source: blocks.BlockSource, layout, partial: Path, regions: list, identity: dict,
+                phases: Phases, profile: dict, inp: FitInput):
+    """Fit and write every block of ``regions`` not already done, in runs of blocks
+    (:mod:`workers.fit.blocks`); return the records of all blocks in order.
 
     A block is reported done once its marker is written (this process looks every
     :data:`workers.fit.blocks.POLL_S`), and its samples are then freed from the scratch stack
@@ -137,7 +137,6 @@ def _fit_blocks(client, fit, source: blocks.BlockSource, layout, partial: Path, 
     once its records are in."""
 
     group = zarr.open_group(str(partial), mode="r+")
-    regions = list(results.block_regions(inp.stack.chunks[1:3]))
     done = results.load_markers(group, partial, regions)
     if done:
         logger.info("resuming %s: %d of %d blocks already fitted and verified", partial, len(done), len(regions))
@@ -348,11 +347,13 @@ def _run_fit(capture, out: Path, client_future, *, options, progress, chunk: int
                                       kernel=kernel, model=model)
     if state is None:
         _create_group(partial, inp, layout, identity=identity, scale=scale, options=opts, chunk=chunk, model=model)
-    records = _fit_blocks(client, fit, blocks.BlockSource(inp.array), layout, partial, identity, phases, profile, inp)
+    regions = list(results.block_regions(inp.stack.chunks[1:3]))  # ((i, j), (rows, cols)) of every block
+    records = _fit_blocks(client, fit, blocks.BlockSource(inp.array), layout, partial, regions, identity, phases,
+                          profile, inp)
     profile["fit"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()  # 7. classes
-    hist, opts = _classes(client, partial, list(results.block_regions(inp.stack.chunks[1:3])), records, opts)
+    hist, opts = _classes(client, partial, regions, records, opts)
     group = zarr.open_group(str(partial), mode="r+")
     profile["classes"] = time.perf_counter() - t0
     phases.report("classes", 1.0, "classes")
