@@ -105,4 +105,4 @@ def test_a_run_fitted_again_skips_the_blocks_whose_markers_are_written(tmp_path,
     assert source.read_in == {0, 2}
     assert sorted(r["ij"] for r in records) == [[0, 0], [0, 1], [0, 2]]
     assert [r for r in records if r["ij"] == [0, 1]] == [{"ij": [0, 1], "from": "marker"}]
-    assert blocks.written(tmp_path) == {(0, 1)}
+    assert results.written_blocks(tmp_path) == {(0, 1)}

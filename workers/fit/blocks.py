@@ -11,7 +11,7 @@ written.
 
 The runs shorten towards the end of the fit (guided: each about half of what is left per worker
 thread), so that no worker is left with a long run while the others are idle. The client learns
-of each block as its marker appears (:func:`written`), not only when its run ends; a run fitted
+of each block as its marker appears (:func:`workers.fit.results.written_blocks`), not only when its run ends; a run fitted
 again after its worker was lost skips the blocks already written.
 """
 
@@ -20,7 +20,6 @@ from __future__ import annotations
 import concurrent.futures
 import json
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -33,7 +32,7 @@ import numpy as np
 from pipeline.io.tiles import TiledStack, kept_pool
 from workers.fit import results
 
-__all__ = ["BlockSource", "fit_and_write", "runs", "written", "Ending", "RUN_SHARE", "RUN_MAX", "POLL_S"]
+__all__ = ["BlockSource", "fit_and_write", "runs", "Ending", "RUN_SHARE", "RUN_MAX", "POLL_S"]
 
 #: A run is about ``1 / RUN_SHARE`` of the blocks left per worker thread ...
 RUN_SHARE = 2
@@ -71,15 +70,6 @@ def runs(todo: list, slots: int) -> list[list]:
         out.append(todo[k : k + size])
         k += size
     return out
-
-
-def written(partial: Path) -> set[tuple[int, int]]:
-    """The blocks of the partial fit ``partial`` whose markers are written."""
-    try:
-        names = os.listdir(partial / results.MARKERS)
-    except FileNotFoundError:
-        return set()
-    return {tuple(int(v) for v in name.removesuffix(".json").split("_")) for name in names if name.endswith(".json")}
 
 
 class Ending:

@@ -32,7 +32,7 @@ from pipeline.io.checksum import crc32
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["MARKERS", "STATE_ATTR", "write_block", "write_classes", "marker_path", "read_state", "load_markers", "block_regions", "finalise"]
+__all__ = ["MARKERS", "STATE_ATTR", "write_block", "write_classes", "marker_path", "written_blocks", "read_state", "load_markers", "block_regions", "finalise"]
 
 MARKERS = "_tessera_blocks"
 STATE_ATTR = "tessera_fit_state"
@@ -83,6 +83,15 @@ def write_classes(group_path: str, thresholds: list[float], blocks: list) -> int
 def marker_path(partial: Path, ij) -> Path:
     """The marker of block ``ij`` of the partial fit ``partial``."""
     return partial / MARKERS / f"{ij[0]}_{ij[1]}.json"
+
+
+def written_blocks(partial: Path) -> set[tuple[int, int]]:
+    """The blocks of the partial fit ``partial`` whose markers (:func:`marker_path`) are written."""
+    try:
+        names = os.listdir(partial / MARKERS)
+    except FileNotFoundError:
+        return set()
+    return {tuple(int(v) for v in name.removesuffix(".json").split("_")) for name in names if name.endswith(".json")}
 
 
 async def _every(coroutines: list) -> None:

@@ -154,7 +154,7 @@ def _fit_blocks(client, fit, source: blocks.BlockSource, layout, partial: Path, 
     try:
         while runs.remaining:
             ended = runs.ended()
-            for ij in sorted(blocks.written(partial) - reported):  # before a failed run's error: its blocks written
+            for ij in sorted(results.written_blocks(partial) - reported):  # before a failed run's error: its blocks written
                 reported.add(ij)
                 if inp.release is not None:
                     releasing.submit(inp.release, ij)
